@@ -1,0 +1,1 @@
+"""Command-line glue: click commands that parse options, call one stage function, report."""

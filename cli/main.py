@@ -1,0 +1,52 @@
+"""`mvba` entry point: the click group, logging set-up and the one place errors become exit codes.
+
+Every command module in `cli/` defines one click command and is registered below. Commands import
+the library lazily inside their function body so that `mvba --help` stays instant.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+
+import click
+
+from cli.common import run_stage
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+@click.version_option(package_name="mvba")
+def cli(verbose: int) -> None:
+    """mvba: calibration, tracking and incremental bundle adjustment for multi-camera
+    fisheye rigs, with points at infinity."""
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    logging.getLogger("mvba").setLevel(level)
+
+
+def _register() -> None:
+    import importlib
+    import pkgutil
+
+    import cli as cli_pkg
+
+    for mod in sorted(m.name for m in pkgutil.iter_modules(cli_pkg.__path__)):
+        if mod in ("main", "common", "__init__"):
+            continue
+        module = importlib.import_module(f"cli.{mod}")
+        command = getattr(module, "command", None)
+        if isinstance(command, click.Command):
+            cli.add_command(command)
+
+
+_register()
+
+
+def main() -> None:
+    """Console-script entry: domain errors -> one line + exit 1; usage errors -> exit 2."""
+    run_stage(cli)
+
+
+if __name__ == "__main__":
+    main()

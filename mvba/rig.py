@@ -1,0 +1,222 @@
+"""A camera rig: cameras, their `cam_from_rig` poses, stereo pairs and image noise; `rig.yaml` I/O.
+
+Format (DESIGN.md §4)::
+
+    cameras:
+      - name: cam0
+        model: OPENCV_FISHEYE
+        width: 752
+        height: 480
+        params: [fx, fy, cx, cy, k1, k2, k3, k4]   # COLMAP order, mvba pixel convention
+        max_ray_angle_deg: 97.5
+        cam_from_rig: {rotation_wxyz: [1, 0, 0, 0], translation: [0, 0, 0]}   # metres
+        pixel_sigma: 0.5
+    stereo_pairs: [[cam0, cam1], [cam2, cam3]]
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from mvba.cameras import CameraModel, camera_from_colmap
+from mvba.config import read_yaml
+from mvba.errors import ConfigError
+from mvba.geometry import Rigid3
+
+_CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg",
+                "cam_from_rig", "pixel_sigma"}
+_POSE_KEYS = {"rotation_wxyz", "translation"}
+_RIG_KEYS = {"cameras", "stereo_pairs"}
+
+
+@dataclass(frozen=True)
+class RigCamera:
+    """One camera of the rig."""
+    name: str                 # unique name, also the image folder name (cam0, ...)
+    camera: CameraModel       # intrinsics: pixel <-> ray
+    cam_from_rig: Rigid3      # pose of the rig frame in the camera frame (metres)
+    pixel_sigma: float = 0.5  # std of a measured image point (pixels)
+
+
+@dataclass
+class Rig:
+    """Cameras rigidly mounted together; `stereo_pairs` are index pairs with overlap."""
+    cameras: list[RigCamera]
+    stereo_pairs: list[tuple[int, int]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"camera names must be unique, found {names}")
+        for a, b in self.stereo_pairs:
+            if not (0 <= a < len(self.cameras) and 0 <= b < len(self.cameras)) or a == b:
+                raise ConfigError(f"stereo pair ({a}, {b}) does not name two cameras of {names}")
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def index(self, name: str) -> int:
+        """Index of camera `name`; `ConfigError` if the rig has no such camera."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise ConfigError(f"rig has no camera '{name}' (cameras: {', '.join(self.names)})") \
+                from None
+
+    def cam_from_rig_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(C,3,3) rotations and (C,3) translations of all `cam_from_rig`, for vectorised code."""
+        R = np.stack([c.cam_from_rig.rotation_matrix for c in self.cameras])
+        t = np.stack([c.cam_from_rig.translation for c in self.cameras])
+        return R, t
+
+    def replace_camera(self, index: int, **changes) -> "Rig":
+        """A copy of the rig with camera `index` changed (e.g. `camera=..., cam_from_rig=...`)."""
+        cams = list(self.cameras)
+        old = cams[index]
+        cams[index] = RigCamera(
+            name=changes.get("name", old.name), camera=changes.get("camera", old.camera),
+            cam_from_rig=changes.get("cam_from_rig", old.cam_from_rig),
+            pixel_sigma=changes.get("pixel_sigma", old.pixel_sigma))
+        return Rig(cams, list(self.stereo_pairs))
+
+    # ---------------------------------------------------------------- I/O
+    def to_dict(self) -> dict:
+        cams = []
+        for c in self.cameras:
+            cams.append({
+                "name": c.name,
+                "model": c.camera.model_name,
+                "width": int(c.camera.width),
+                "height": int(c.camera.height),
+                "params": [float(p) for p in c.camera.params],
+                "max_ray_angle_deg": float(math.degrees(c.camera.max_ray_angle)),
+                "cam_from_rig": {
+                    "rotation_wxyz": [float(v) for v in c.cam_from_rig.rotation_wxyz],
+                    "translation": [float(v) for v in c.cam_from_rig.translation],
+                },
+                "pixel_sigma": float(c.pixel_sigma),
+            })
+        pairs = [[self.cameras[a].name, self.cameras[b].name] for a, b in self.stereo_pairs]
+        return {"cameras": cams, "stereo_pairs": pairs}
+
+    def save(self, path: str | Path) -> Path:
+        """Write rig.yaml atomically; returns the path."""
+        from mvba.io.atomic import atomic_write_text
+
+        text = yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None,
+                              width=100)
+        return atomic_write_text(path, text)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Rig":
+        """Read and validate rig.yaml; every problem is a `ConfigError` naming file and key."""
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: rig file not found; pass --rig PATH to a rig.yaml "
+                              "(written by `mvba calibrate` or `mvba simulate`)")
+        return cls.from_dict(read_yaml(path), source=str(path))
+
+    @classmethod
+    def from_dict(cls, data, source: str = "<rig>") -> "Rig":
+        if not isinstance(data, dict):
+            raise ConfigError(f"{source}: expected a mapping with 'cameras' and 'stereo_pairs'")
+        _reject_unknown(data, _RIG_KEYS, source, "")
+        cams_data = data.get("cameras")
+        if not isinstance(cams_data, list) or not cams_data:
+            raise ConfigError(f"{source}: 'cameras' must be a non-empty list of cameras")
+        cameras = [_camera_from_dict(c, source, f"cameras[{i}]")
+                   for i, c in enumerate(cams_data)]
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"{source}: camera names must be unique, found {names}")
+        pairs = []
+        pairs_data = data.get("stereo_pairs") or []
+        if not isinstance(pairs_data, list):
+            raise ConfigError(f"{source}: 'stereo_pairs' must be a list of [name, name] pairs")
+        for i, pair in enumerate(pairs_data):
+            key = f"stereo_pairs[{i}]"
+            if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+                raise ConfigError(f"{source}: '{key}' must be a pair of camera names, "
+                                  f"found {pair!r}")
+            idx = []
+            for name in pair:
+                if name not in names:
+                    raise ConfigError(f"{source}: '{key}' names camera {name!r}, "
+                                      f"but the rig has {names}")
+                idx.append(names.index(name))
+            if idx[0] == idx[1]:
+                raise ConfigError(f"{source}: '{key}' pairs camera {pair[0]!r} with itself")
+            pairs.append((idx[0], idx[1]))
+        return cls(cameras, pairs)
+
+
+def _reject_unknown(data: dict, known: set[str], source: str, prefix: str) -> None:
+    for k in data:
+        if k not in known:
+            raise ConfigError(f"{source}: unknown key '{prefix}{k}' (known keys: "
+                              f"{', '.join(sorted(known))}); check its spelling")
+
+
+def _numbers(value, n: int | None, source: str, key: str) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise ConfigError(f"{source}: '{key}' must be a list of numbers, found {value!r}")
+    if n is not None and len(value) != n:
+        raise ConfigError(f"{source}: '{key}' must have {n} numbers, found {len(value)}")
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{source}: '{key}' contains a non-finite number: {value!r}")
+    return arr
+
+
+def _camera_from_dict(data, source: str, key: str) -> RigCamera:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: '{key}' must be a mapping, found {data!r}")
+    _reject_unknown(data, _CAMERA_KEYS, source, f"{key}.")
+    for required in ("name", "model", "width", "height", "params"):
+        if required not in data:
+            raise ConfigError(f"{source}: '{key}.{required}' is missing")
+    name = data["name"]
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{source}: '{key}.name' must be a non-empty string")
+    key = f"{key}({name})"
+    for dim in ("width", "height"):
+        v = data[dim]
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{source}: '{key}.{dim}' must be a positive integer, found {v!r}")
+    params = _numbers(data["params"], None, source, f"{key}.params")
+    max_angle = data.get("max_ray_angle_deg")
+    if max_angle is not None:
+        max_angle = float(_numbers([max_angle], 1, source, f"{key}.max_ray_angle_deg")[0])
+        if not 0 < max_angle <= 180:
+            raise ConfigError(f"{source}: '{key}.max_ray_angle_deg' must be in (0, 180], "
+                              f"found {max_angle}")
+        max_angle = math.radians(max_angle)
+    try:
+        camera = camera_from_colmap(str(data["model"]), data["width"], data["height"], params,
+                                    max_ray_angle=max_angle)
+    except ValueError as e:
+        raise ConfigError(f"{source}: '{key}': {e}") from None
+    pose = data.get("cam_from_rig", {"rotation_wxyz": [1, 0, 0, 0], "translation": [0, 0, 0]})
+    if not isinstance(pose, dict):
+        raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping")
+    _reject_unknown(pose, _POSE_KEYS, source, f"{key}.cam_from_rig.")
+    q = _numbers(pose.get("rotation_wxyz"), 4, source, f"{key}.cam_from_rig.rotation_wxyz")
+    t = _numbers(pose.get("translation"), 3, source, f"{key}.cam_from_rig.translation")
+    if abs(np.linalg.norm(q) - 1.0) > 1e-6:
+        raise ConfigError(f"{source}: '{key}.cam_from_rig.rotation_wxyz' must be a unit "
+                          f"quaternion, found norm {np.linalg.norm(q):.6g}")
+    sigma = data.get("pixel_sigma", 0.5)
+    sigma = float(_numbers([sigma], 1, source, f"{key}.pixel_sigma")[0])
+    if sigma <= 0:
+        raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
+    return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / np.linalg.norm(q), t),
+                     pixel_sigma=sigma)

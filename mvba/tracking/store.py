@@ -1,0 +1,191 @@
+"""The tracks file: every observation of every track, written by `mvba track`, read by reconstruct.
+
+Format (`tracks.npz`, version 1; numpy's npz, no pickles), one row per observation:
+
+| key | shape, dtype | meaning |
+| --- | --- | --- |
+| `format` | () str | `"mvba-tracks"` |
+| `version` | () int | `TRACKS_VERSION` |
+| `frame` | (N,) int32 | frame-set index (0-based, row of `frame_names`) |
+| `camera` | (N,) int16 | camera index in the rig (row of `camera_names`) |
+| `track_id` | (N,) int64 | multi-camera track id: stereo-associated features share one id |
+| `pixel` | (N, 2) float32 | measured pixel, mvba convention (centre of top-left pixel = 0,0) |
+| `ray` | (N, 3) float32 | unit ray in the camera frame (from the rig's camera model) |
+| `quality` | (N,) float32 | KLT/NCC quality in [0, 1] (1 best) |
+| `camera_names` | (C,) str | names of the rig's cameras, in rig order |
+| `frame_names` | (F,) str | image stem of each frame set (e.g. `000042`) |
+| `timestamps` | (F,) float64 | seconds (frame index / rate when the sequence has none) |
+| `rig_fingerprint` | () str | `rig_fingerprint(rig)`: which rig the rays were computed with |
+| `frame_status` | (F, C) int8 | 0 ok, 1 image missing/unreadable, 2 image dark/textureless |
+| `stats_json` | () str | per-frame statistics and run parameters as JSON |
+
+Rows are sorted by (frame, camera, track_id).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mvba.errors import InputError
+
+TRACKS_FORMAT = "mvba-tracks"
+TRACKS_VERSION = 1
+
+FRAME_OK, FRAME_MISSING, FRAME_DARK = 0, 1, 2
+
+
+def rig_fingerprint(rig) -> str:
+    """A short hash of everything in the rig that rays depend on (models, params, poses)."""
+    h = hashlib.sha256()
+    for c in rig.cameras:
+        h.update(c.name.encode())
+        h.update(c.camera.model_name.encode())
+        h.update(np.asarray([c.camera.width, c.camera.height], np.int64).tobytes())
+        h.update(np.round(np.asarray(c.camera.params, float), 9).tobytes())
+        h.update(np.round(np.asarray(c.cam_from_rig.rotation_wxyz, float), 9).tobytes())
+        h.update(np.round(np.asarray(c.cam_from_rig.translation, float), 9).tobytes())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class Tracks:
+    """All observations; arrays of equal length N (see the module docstring for the format)."""
+    frame: np.ndarray
+    camera: np.ndarray
+    track_id: np.ndarray
+    pixel: np.ndarray
+    ray: np.ndarray
+    quality: np.ndarray
+    camera_names: list[str]
+    frame_names: list[str]
+    timestamps: np.ndarray
+    rig_fingerprint: str
+    frame_status: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.frame)
+        self.frame = np.asarray(self.frame, np.int32)
+        self.camera = np.asarray(self.camera, np.int16)
+        self.track_id = np.asarray(self.track_id, np.int64)
+        self.pixel = np.asarray(self.pixel, np.float32).reshape(n, 2)
+        self.ray = np.asarray(self.ray, np.float32).reshape(n, 3)
+        self.quality = np.asarray(self.quality, np.float32).reshape(n)
+        self.timestamps = np.asarray(self.timestamps, np.float64)
+        if self.frame_status is None:
+            self.frame_status = np.zeros((len(self.frame_names), len(self.camera_names)), np.int8)
+        self.frame_status = np.asarray(self.frame_status, np.int8)
+        for name in ("camera", "track_id", "pixel", "ray", "quality"):
+            if len(getattr(self, name)) != n:
+                raise InputError(f"tracks: '{name}' has {len(getattr(self, name))} rows, "
+                                 f"'frame' has {n}")
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_names)
+
+    def sorted(self) -> "Tracks":
+        """Rows sorted by (frame, camera, track_id)."""
+        order = np.lexsort((self.track_id, self.camera, self.frame))
+        return self.select(order)
+
+    def select(self, rows: np.ndarray) -> "Tracks":
+        """A Tracks with only `rows` (index or boolean mask) kept; metadata shared."""
+        return Tracks(self.frame[rows], self.camera[rows], self.track_id[rows],
+                      self.pixel[rows], self.ray[rows], self.quality[rows],
+                      list(self.camera_names), list(self.frame_names), self.timestamps,
+                      self.rig_fingerprint, self.frame_status, dict(self.stats))
+
+    def frame_slices(self) -> np.ndarray:
+        """(F+1,) row offsets: rows of frame f are [off[f], off[f+1]) (requires sorted rows)."""
+        return np.searchsorted(self.frame, np.arange(self.num_frames + 1), side="left")
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez_compressed(
+            buf, format=np.array(TRACKS_FORMAT), version=np.array(TRACKS_VERSION),
+            frame=self.frame, camera=self.camera, track_id=self.track_id, pixel=self.pixel,
+            ray=self.ray, quality=self.quality, camera_names=np.array(self.camera_names, dtype=str),
+            frame_names=np.array(self.frame_names, dtype=str), timestamps=self.timestamps,
+            rig_fingerprint=np.array(self.rig_fingerprint), frame_status=self.frame_status,
+            stats_json=np.array(json.dumps(self.stats)))
+        return buf.getvalue()
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically (never a half-written tracks file)."""
+        from mvba.io.atomic import atomic_write_bytes
+
+        return atomic_write_bytes(path, self.to_bytes())
+
+
+def load_tracks(path: str | Path) -> Tracks:
+    """Read a tracks file (a `tracks.npz`, or a folder containing one); `InputError` if invalid."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "tracks.npz"
+    if not path.is_file():
+        raise InputError(f"{path}: tracks file not found; run `mvba track` first "
+                         "(it writes <out>/tracks.npz)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise InputError(f"{path}: not a readable tracks file ({e}); re-run `mvba track`") \
+            from None
+    if str(data.get("format", "")) != TRACKS_FORMAT:
+        raise InputError(f"{path}: not an mvba tracks file (format key missing)")
+    version = int(data.get("version", -1))
+    if version != TRACKS_VERSION:
+        raise InputError(f"{path}: tracks file version {version}, this mvba reads version "
+                         f"{TRACKS_VERSION}; re-run `mvba track` with this version")
+    required = ("frame", "camera", "track_id", "pixel", "ray", "quality", "camera_names",
+                "frame_names", "timestamps", "rig_fingerprint")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise InputError(f"{path}: tracks file lacks {', '.join(missing)}; re-run `mvba track`")
+    try:
+        stats = json.loads(str(data["stats_json"])) if "stats_json" in data else {}
+        tracks = Tracks(
+            data["frame"], data["camera"], data["track_id"], data["pixel"], data["ray"],
+            data["quality"], [str(s) for s in data["camera_names"]],
+            [str(s) for s in data["frame_names"]], data["timestamps"],
+            str(data["rig_fingerprint"]), data.get("frame_status"), stats)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{path}: malformed tracks file ({e}); re-run `mvba track`") from None
+    F, C = tracks.num_frames, len(tracks.camera_names)
+    if len(tracks) and (tracks.frame.min() < 0 or tracks.frame.max() >= F
+                        or tracks.camera.min() < 0 or tracks.camera.max() >= C):
+        raise InputError(f"{path}: frame or camera index out of range; re-run `mvba track`")
+    if not (np.all(np.isfinite(tracks.pixel)) and np.all(np.isfinite(tracks.ray))):
+        raise InputError(f"{path}: tracks file holds non-finite pixels or rays; re-run `mvba track`")
+    if tracks.frame_status.shape != (F, C):
+        raise InputError(f"{path}: frame_status has shape {tracks.frame_status.shape}, "
+                         f"expected {(F, C)}")
+    return tracks
+
+
+def check_tracks_match_rig(tracks: Tracks, rig, source: str = "tracks") -> bool:
+    """`InputError` when the tracks belong to another rig (other cameras or image sizes).
+
+    Returns True when the rays were computed with exactly this calibration; False when only the
+    calibration differs (then the caller recomputes rays from the pixels with `rig`).
+    """
+    if list(tracks.camera_names) != rig.names:
+        raise InputError(f"{source}: tracks are for cameras {tracks.camera_names}, the rig has "
+                         f"{rig.names}; pass the rig.yaml the tracks were made with")
+    sizes = tracks.stats.get("image_sizes")
+    if sizes is not None:
+        rig_sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
+        if [list(s) for s in sizes] != rig_sizes:
+            raise InputError(f"{source}: tracks were made on images of sizes {sizes}, the rig's "
+                             f"cameras are {rig_sizes}; pass the matching rig.yaml")
+    return tracks.rig_fingerprint == rig_fingerprint(rig)
