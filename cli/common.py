@@ -12,7 +12,7 @@ def run_stage(group: click.Group) -> None:
     from mvba.errors import MvbaError
 
     try:
-        group.main(standalone_mode=False)
+        rc = group.main(standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("mvba: interrupted; outputs of the interrupted stage were not written",
                    err=True)
@@ -27,7 +27,7 @@ def run_stage(group: click.Group) -> None:
         click.echo("mvba: interrupted; outputs of the interrupted stage were not written",
                    err=True)
         sys.exit(130)
-    sys.exit(0)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 def common_options(f: Callable) -> Callable:

@@ -1,0 +1,69 @@
+"""Typed config loading: unknown keys, wrong types and overrides are handled as promised."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from mvba.config import load_config, override, to_dict
+from mvba.errors import ConfigError
+
+
+@dataclass
+class Inner:
+    radius: float = 1.0   # metres
+    count: int = 3        # how many
+
+
+@dataclass
+class Outer:
+    name: str = "x"                       # a label
+    mode: Literal["a", "b"] = "a"         # one of two
+    size: tuple[int, int] = (752, 480)    # width, height
+    inner: Inner = field(default_factory=Inner)
+    flag: bool = False                    # a switch
+    maybe: float | None = None            # optional
+
+
+def test_defaults_and_values(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("name: y\nsize: [10, 20]\ninner: {radius: 2}\nmaybe: 3\n")
+    cfg = load_config(Outer, p)
+    assert cfg.name == "y" and cfg.size == (10, 20)
+    assert cfg.inner.radius == 2.0 and isinstance(cfg.inner.radius, float)
+    assert cfg.inner.count == 3 and cfg.maybe == 3.0
+    assert load_config(Outer, None) == Outer()
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("nmae: y\n", "unknown config key 'nmae'"),
+    ("inner: {raduis: 2}\n", "unknown config key 'inner.raduis'"),
+    ("size: [1, 2, 3]\n", "'size' must have 2 entries"),
+    ("inner: {count: 2.5}\n", "'inner.count' must be an integer"),
+    ("flag: 1\n", "'flag' must be true or false"),
+    ("mode: c\n", "'mode' must be one of"),
+    ("inner: {radius: .nan}\n", "must be finite"),
+    ("[1, 2]\n", "expected a mapping"),
+    ("a: [\n", "not valid YAML"),
+])
+def test_bad_configs_name_file_and_key(tmp_path, text, fragment):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(Outer, p)
+    assert fragment in str(e.value)
+    assert str(p) in str(e.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(Outer, tmp_path / "nope.yaml")
+
+
+def test_override_and_roundtrip():
+    cfg = override(Outer(), {"inner.count": 7, "name": None, "flag": True})
+    assert cfg.inner.count == 7 and cfg.name == "x" and cfg.flag is True
+    assert load_config(Outer, to_dict(cfg)) == cfg
+    with pytest.raises(ConfigError, match="unknown config key 'inner.nope'"):
+        override(Outer(), {"inner.nope": 1})
