@@ -1,0 +1,255 @@
+"""Ray-casting renderer: every valid pixel of every camera, through mvba's own camera models.
+
+Per camera, the pixels inside the field of view (`camera.valid_mask()`) are unprojected once and
+cached (rays in the camera frame, the angular pixel size, 16x16-pixel tiles with bounding cones
+for culling). Per frame set the rays are rotated to the world, cast (`World.trace`) and shaded
+with footprint-filtered (trilinear mip-map) textures. Pixels where the surface changes
+(silhouettes, face edges) are re-rendered with 2x2 sub-pixel rays and averaged (anti-aliasing).
+Pixels outside the field of view are black. Optional sensor noise and vignetting.
+"""
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from mvba.rig import Rig
+from mvba.synthetic.world import Hit, World, rotate_rows
+
+_TILE = 16
+_SUB = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
+
+
+def _as_rt(pose) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of a Rigid3, a (3,4)/(4,4) matrix or an (R, t) pair."""
+    if hasattr(pose, "rotation_matrix"):
+        return np.asarray(pose.rotation_matrix, float), np.asarray(pose.translation, float)
+    if isinstance(pose, (tuple, list)) and len(pose) == 2:
+        return np.asarray(pose[0], float), np.asarray(pose[1], float)
+    M = np.asarray(pose, float)
+    return M[:3, :3], M[:3, 3]
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(s, s + l) for all (s, l)."""
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    offs = np.cumsum(lengths) - lengths
+    return np.repeat(starts - offs, lengths) + np.arange(total)
+
+
+class CameraRays:
+    """Cached per-camera ray data (camera frame, float32)."""
+
+    def __init__(self, camera):
+        self.camera = camera
+        h, w = camera.height, camera.width
+        self.shape = (h, w)
+        mask = camera.valid_mask()
+        vv, uu = np.nonzero(mask)
+        tile = (vv // _TILE) * (-(-w // _TILE)) + (uu // _TILE)
+        order = np.lexsort((uu, vv, tile))
+        vv, uu, tile = vv[order], uu[order], tile[order]
+        self.pix = (vv * w + uu).astype(np.int64)           # flat pixel index of each ray
+        self.lookup = np.full(h * w, -1, np.int64)          # flat pixel -> ray index
+        self.lookup[self.pix] = np.arange(self.pix.size)
+        self.uv = np.stack([uu, vv], axis=1).astype(np.float64)
+        rays = camera.unproject(self.uv)
+        self.rays = rays.astype(np.float32)
+        # angular pixel size: geometric mean of the angles across the pixel in u and v
+        def ang(a, b):
+            return np.arccos(np.clip((a * b).sum(axis=1), -1.0, 1.0))
+        du = ang(camera.unproject(self.uv + (0.5, 0)), camera.unproject(self.uv - (0.5, 0)))
+        dv = ang(camera.unproject(self.uv + (0, 0.5)), camera.unproject(self.uv - (0, 0.5)))
+        self.pixel_angle = np.sqrt(du * dv).astype(np.float32)
+        self.theta = np.arccos(np.clip(rays[:, 2], -1, 1)).astype(np.float32)
+        # tiles: contiguous ranges of rays with a bounding cone
+        ut, starts, counts = np.unique(tile, return_index=True, return_counts=True)
+        self.tile_start = starts.astype(np.int64)
+        self.tile_count = counts.astype(np.int64)
+        sums = np.add.reduceat(rays, starts, axis=0)
+        axes = sums / np.linalg.norm(sums, axis=1, keepdims=True)
+        cosang = np.clip((rays * np.repeat(axes, counts, axis=0)).sum(axis=1), -1, 1)
+        half = np.maximum.reduceat(np.arccos(cosang), starts)
+        self.tile_axis = axes
+        self.tile_half = half + 2 * self.pixel_angle.max()   # margin for sub-pixel rays
+        self._sub: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return self.pix.size
+
+    def sub_rays(self, idx: np.ndarray) -> np.ndarray:
+        """(4, len(idx), 3) float32 rays through the 2x2 sub-pixel positions of rays `idx`."""
+        uv = self.uv[idx]
+        return np.stack([self.camera.unproject(uv + off) for off in _SUB]).astype(np.float32)
+
+
+@dataclass
+class CameraHits:
+    """What the valid pixels of one camera see in one frame set (float32 cast)."""
+    pix: np.ndarray          # (N,) flat pixel indices (row * width + col)
+    origin: np.ndarray       # (3,) camera centre in the world (float64)
+    dirs: np.ndarray         # (N,3) unit ray directions in the world (float32)
+    hit: Hit                 # distance, surface id, face code
+
+
+class Renderer:
+    """Renders frame sets of `rig` in `world`; rays are cached per camera.
+
+    `render(rig_from_world, frame=k)` -> list of (H,W) uint8 images, one per camera.
+    """
+
+    def __init__(self, world: World, rig: Rig, *, noise_sigma: float = 0.0,
+                 vignetting: float = 0.0, supersample_edges: bool = True,
+                 anisotropy: float = 0.5, threads: int = 2, seed: int = 0):
+        self.world = world
+        self.rig = rig
+        self.noise_sigma = float(noise_sigma)
+        self.vignetting = float(vignetting)
+        self.supersample_edges = bool(supersample_edges)
+        self.anisotropy = float(anisotropy)
+        self.threads = max(1, int(threads))
+        self.seed = int(seed)
+        self.cams = [_cached_rays(c.camera) for c in rig.cameras]
+        self._gain = []
+        for cr, c in zip(self.cams, rig.cameras):
+            tmax = max(float(c.camera.max_ray_angle), 1e-6)
+            self._gain.append((1.0 - self.vignetting * (cr.theta / tmax) ** 2).astype(np.float32))
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __del__(self):  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def camera_poses(self, rig_from_world) -> list[tuple[np.ndarray, np.ndarray]]:
+        """cam_from_world (R, t) of every camera for a rig pose."""
+        R_rw, t_rw = _as_rt(rig_from_world)
+        out = []
+        for c in self.rig.cameras:
+            R_cr = c.cam_from_rig.rotation_matrix
+            t_cr = c.cam_from_rig.translation
+            out.append((R_cr @ R_rw, R_cr @ t_rw + t_cr))
+        return out
+
+    def render(self, rig_from_world, frame: int = 0, world: World | None = None,
+               return_hits: bool = False):
+        """Images (list of (H,W) uint8) of all cameras; with `return_hits` also CameraHits."""
+        world = world or self.world
+        poses = self.camera_poses(rig_from_world)
+        jobs = [(k, poses[k], world, frame) for k in range(len(self.cams))]
+        if self._pool is not None:
+            res = list(self._pool.map(lambda a: self._render_camera(*a), jobs))
+        else:
+            res = [self._render_camera(*a) for a in jobs]
+        images = [r[0] for r in res]
+        if return_hits:
+            return images, [r[1] for r in res]
+        return images
+
+    # ------------------------------------------------------------------ internals
+    def _candidates(self, cr: CameraRays, axes_w: np.ndarray, origin: np.ndarray):
+        def fn(centres: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
+            w = centres - origin                               # (K,3)
+            dist = np.linalg.norm(w, axis=1)
+            inside = dist <= radii * 1.001 + 1e-3
+            wu = w / np.maximum(dist, 1e-9)[:, None]
+            cosang = np.clip(np.einsum('tj,kj->tk', axes_w, wu), -1, 1)   # (T,K)
+            reach = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1))
+            ok = np.arccos(cosang) <= cr.tile_half[:, None] + reach[None, :] + 1e-3
+            ok |= inside[None, :]
+            return [_ranges(cr.tile_start[ok[:, k]], cr.tile_count[ok[:, k]])
+                    for k in range(len(radii))]
+        return fn
+
+    def _render_camera(self, k: int, pose, world: World, frame: int):
+        cr = self.cams[k]
+        R_cw, t_cw = pose
+        origin = -R_cw.T @ t_cw
+        o32 = origin.astype(np.float32)
+        d = rotate_rows(cr.rays, R_cw)                         # (N,3) world directions
+        axes_w = rotate_rows(cr.tile_axis, R_cw)
+        cand = self._candidates(cr, axes_w, origin)
+        hit = world.trace(o32, d, cand)
+        vals = world.shade(o32, d, hit, cr.pixel_angle, self.anisotropy)
+        if self.supersample_edges:
+            self._antialias(cr, R_cw, o32, world, hit, vals, cand)
+        vals *= self._gain[k]
+        if self.noise_sigma > 0:
+            rng = np.random.default_rng([self.seed, int(frame), k])
+            vals += self.noise_sigma * rng.standard_normal(vals.shape[0], dtype=np.float32)
+        img = np.zeros(cr.shape, np.uint8)
+        img.reshape(-1)[cr.pix] = np.clip(np.rint(vals), 0, 255).astype(np.uint8)
+        return img, CameraHits(cr.pix, origin, d, hit)
+
+    def _antialias(self, cr: CameraRays, R_cw, o32, world, hit, vals, cand) -> None:
+        h, w = cr.shape
+        code = np.full(h * w, -1, np.int64)
+        code[cr.pix] = hit.face_code()
+        code = code.reshape(h, w)
+        edge = np.zeros((h, w), bool)
+        dh = (code[:, 1:] != code[:, :-1]) & (code[:, 1:] >= 0) & (code[:, :-1] >= 0)
+        dv = (code[1:, :] != code[:-1, :]) & (code[1:, :] >= 0) & (code[:-1, :] >= 0)
+        edge[:, 1:] |= dh
+        edge[:, :-1] |= dh
+        edge[1:, :] |= dv
+        edge[:-1, :] |= dv
+        idx = cr.lookup[np.flatnonzero(edge.reshape(-1))]
+        idx = idx[idx >= 0]
+        if idx.size == 0:
+            return
+        sub = cr.sub_rays(idx)                                  # (4,M,3)
+        m = idx.size
+        d = rotate_rows(sub.reshape(-1, 3), R_cw)
+        pa = np.tile(cr.pixel_angle[idx] * np.float32(0.5), 4)
+        shit = world.trace(o32, d, None if m * 4 < 20000 else _subset_candidates(cand, idx, m))
+        sv = world.shade(o32, d, shit, pa, self.anisotropy)
+        vals[idx] = sv.reshape(4, m).mean(axis=0)
+
+
+def _subset_candidates(cand, idx: np.ndarray, m: int):
+    """Candidates of the 4 sub-ray copies of rays `idx`, from the full-frame tile candidates."""
+    def fn(centres, radii):
+        out = []
+        pos = np.full(int(idx.max()) + 1, -1, np.int64)
+        pos[idx] = np.arange(m)
+        for c in cand(centres, radii):
+            c = c[c <= idx.max()]
+            p = pos[c]
+            p = p[p >= 0]
+            out.append(np.concatenate([p + j * m for j in range(4)]) if p.size else p)
+        return out
+    return fn
+
+
+_RAY_CACHE: dict = {}
+
+
+def _cached_rays(camera) -> CameraRays:
+    key = (camera.model_name, camera.width, camera.height, camera.params.tobytes(),
+           camera.max_ray_angle)
+    cr = _RAY_CACHE.get(key)
+    if cr is None:
+        if len(_RAY_CACHE) > 16:
+            _RAY_CACHE.clear()
+        cr = _RAY_CACHE[key] = CameraRays(camera)
+    return cr
+
+
+def render_frame_set(world: World, rig: Rig, rig_from_world, **kwargs) -> list[np.ndarray]:
+    """Images of all cameras of `rig` at pose `rig_from_world` (see `Renderer` for options)."""
+    r = Renderer(world, rig, **kwargs)
+    try:
+        return r.render(rig_from_world)
+    finally:
+        r.close()
