@@ -1,0 +1,306 @@
+"""Forward intersection of rays in homogeneous coordinates (points at infinity allowed).
+
+Each point p is observed by rays i with camera centre ``C_i`` (world, m) and unit direction
+``m_i`` (world). The estimate is the homogeneous point ``X = [X0, Xh]`` on S^3 minimising
+``sum_i |J(m_i)^T N(X0 - Xh C_i)|^2 / sigma_i^2`` — the ray residual of DESIGN.md §1 (and of
+`mvba.estimation.residuals`) written in the world frame, where it has the same value up to a
+rotation of each tangent basis (isotropic sigma).
+
+Method, vectorised over all points (segment sums over the rays of each point):
+
+1. per point a local frame (origin at the mean centre, unit = rms spread of the centres) for
+   conditioning;
+2. linear solution: the eigenvector of the smallest eigenvalue of ``sum_i P_i^T P_i / sigma_i^2``
+   with ``P_i = J(m_i)^T [I | -C_i]`` (2x4: the point lies on the ray's line), its sign chosen so
+   the point is in front along the majority of rays;
+3. Gauss–Newton on the ray residual in reduced coordinates of S^3 (step halving per point when
+   the cost rises). A solution with ``Xh < 0`` (rays diverge: "beyond infinity") is constrained
+   to ``Xh = 0`` and its direction re-estimated on S^2, so ``Xh >= 0`` always holds with the
+   point in front;
+4. covariance (3x3, reduced coordinates of the returned world X, a priori: sigma0 = 1) from the
+   normal matrix at the solution; classification (see `IntersectionResult`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mvba.geometry.sphere import null_space
+
+__all__ = ["intersect_rays", "IntersectionResult", "rays_in_world", "FINITE", "AT_INFINITY",
+           "REJECTED", "REJECT_REASONS"]
+
+FINITE, AT_INFINITY, REJECTED = 0, 1, 2
+#: reject_reason codes (index into this tuple); 0 = not rejected.
+REJECT_REASONS = ("none", "too_few_rays", "degenerate", "behind", "large_residual")
+_OK, _FEW, _DEGENERATE, _BEHIND, _RESIDUAL = range(5)
+
+
+@dataclass(frozen=True)
+class IntersectionResult:
+    """Forward intersection of N points (index = the point_index given to `intersect_rays`).
+
+    X (N, 4): spherically normalised world points, Xh >= 0 (NaN where no ray was given).
+    cov (N, 3, 3): covariance of the reduced coordinates of X (tangent basis
+        ``mvba.geometry.null_space(X)``), a priori (from the rays' sigma, sigma0 = 1).
+    parallax (N,): largest angle (rad) between two rays of the point.
+    status (N,) int8: FINITE (distance significantly determined: ``Xh > infinity_k * sigma_Xh``),
+        AT_INFINITY (kept; X is the estimate, Xh ~ 0, with its uncertainty), REJECTED.
+    reject_reason (N,) int8: index into REJECT_REASONS (too few rays, degenerate normal
+        matrix, a ray pointing away from the point, a normalised ray error above the limit).
+    n_rays (N,), sigma0 (N,): rms whitened residual sqrt(sum|r|^2 / (2 n - 3)) (NaN if n < 2).
+    ray_error (M,): angle between each ray and its point divided by that ray's sigma, in the
+        order of the input rays (pi / sigma for a point behind the ray).
+    iterations: Gauss–Newton iterations used (max over points).
+    """
+    X: np.ndarray
+    cov: np.ndarray
+    parallax: np.ndarray
+    status: np.ndarray
+    reject_reason: np.ndarray
+    n_rays: np.ndarray
+    sigma0: np.ndarray
+    ray_error: np.ndarray
+    iterations: int
+
+    @property
+    def finite(self) -> np.ndarray:
+        return self.status == FINITE
+
+    @property
+    def at_infinity(self) -> np.ndarray:
+        return self.status == AT_INFINITY
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return self.status != REJECTED
+
+
+def rays_in_world(rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_from_rig_t, rays):
+    """Camera centres (M, 3) and unit ray directions (M, 3) in the world of camera-frame rays.
+
+    Per ray the rig pose (R (3,3)|(M,3,3), t (3,)|(M,3)) and cam_from_rig (R_c, t_c, same
+    broadcasting); rays (M, 3) in the camera frame (any norm).
+    """
+    R = np.asarray(rig_from_world_R, dtype=np.float64)
+    t = np.asarray(rig_from_world_t, dtype=np.float64)
+    Rc = np.asarray(cam_from_rig_R, dtype=np.float64)
+    tc = np.asarray(cam_from_rig_t, dtype=np.float64)
+    Rcw = Rc @ R                                                       # cam_from_world
+    tcw = (Rc @ t[..., None])[..., 0] + tc
+    RcwT = np.swapaxes(Rcw, -1, -2)
+    centers = -(RcwT @ tcw[..., None])[..., 0]
+    m = np.asarray(rays, dtype=np.float64)
+    dirs = (RcwT @ m[..., None])[..., 0]
+    dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    return np.broadcast_to(centers, dirs.shape).copy(), dirs
+
+
+def _segsum(a: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    return np.add.reduceat(a, starts, axis=0)
+
+
+def _ray_terms(Xr, c, Jt, s):
+    """Whitened residuals (M,2), Jacobians (M,2,3) w.r.t. S^3 reduced coords of the per-ray point
+    Xr (M,4), centres c (M,3), transposed ray bases Jt (M,2,3), sigma s (M,)."""
+    e = Xr[:, :3] - Xr[:, 3:] * c
+    ne = np.linalg.norm(e, axis=1, keepdims=True)
+    n = e / ne
+    r = (Jt @ n[..., None])[..., 0]
+    A = (Jt - r[:, :, None] * n[:, None, :]) / (ne * s[:, None])[..., None]      # dr/de
+    P = np.concatenate([np.broadcast_to(np.eye(3), (len(c), 3, 3)), -c[:, :, None]], axis=2)
+    return r / s[:, None], (A @ P) @ null_space(Xr)
+
+
+def _cost(Xr, c, Jt, s, seg, starts):
+    e = Xr[:, :3] - Xr[:, 3:] * c
+    n = e / np.linalg.norm(e, axis=1, keepdims=True)
+    r = (Jt @ n[..., None])[..., 0] / s[:, None]
+    return _segsum(np.sum(r * r, axis=1), starts)
+
+
+def _direction_terms(U, Jt, s):
+    """Residuals and Jacobians w.r.t. S^2 reduced coords of a point at infinity [U, 0]."""
+    r = (Jt @ U[..., None])[..., 0]
+    A = (Jt - r[:, :, None] * U[:, None, :]) / s[:, None, None]
+    return r / s[:, None], A @ null_space(U)
+
+
+def _solve_sym(H, g):
+    """Batched solve H dx = g with a tiny relative ridge (H symmetric PSD)."""
+    tr = np.trace(H, axis1=1, axis2=2)
+    k = H.shape[-1]
+    Hr = H + (1e-12 * tr + 1e-300)[:, None, None] * np.eye(k)
+    return np.linalg.solve(Hr, g[..., None])[..., 0]
+
+
+def _parallax(dirs, seg, starts, counts):
+    """Max pairwise angle between the rays of each segment (sorted order), chunked padding."""
+    K = len(starts)
+    out = np.zeros(K)
+    pos = np.arange(len(seg)) - starts[seg]
+    kmax = int(counts.max()) if K else 0
+    if kmax < 2:
+        return out
+    chunk = max(1, int(2_000_000 // (kmax * kmax)))
+    for a in range(0, K, chunk):
+        b = min(K, a + chunk)
+        sel = (seg >= a) & (seg < b)
+        D = np.zeros((b - a, kmax, 3))
+        valid = np.zeros((b - a, kmax), bool)
+        D[seg[sel] - a, pos[sel]] = dirs[sel]
+        valid[seg[sel] - a, pos[sel]] = True
+        # chord lengths |d_i - d_j|^2 = 2 - 2 d_i.d_j; the maximum gives the largest angle
+        G = D @ np.swapaxes(D, 1, 2)
+        ch2 = np.where(valid[:, :, None] & valid[:, None, :], 2.0 - 2.0 * G, 0.0)
+        chord = np.sqrt(np.clip(ch2.max(axis=(1, 2)), 0.0, 4.0))
+        out[a:b] = 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0))
+    return out
+
+
+def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: int | None = None,
+                   iterations: int = 10, max_normalized_error: float = 4.0,
+                   infinity_k: float = 3.0, min_rays: int = 2) -> IntersectionResult:
+    """Forward intersection of M rays into N homogeneous points (see the module docstring).
+
+    point_index (M,) int in [0, N): the point each ray belongs to (any order, any counts);
+    centers (M, 3) camera centres in the world (m); directions (M, 3) ray directions in the world
+    (any norm); sigma scalar or (M,) angular std of each ray (rad); n_points N (default
+    max(point_index) + 1); iterations: Gauss–Newton limit (stops earlier when every update is
+    below 1e-12); max_normalized_error: reject a point if any ray's angle to it exceeds this many
+    sigma; infinity_k: a point is FINITE only if ``Xh > infinity_k * sigma(Xh)``; min_rays:
+    fewer rays -> rejected. Cost: O(M) vectorised numpy, no loop over points.
+    """
+    pidx = np.asarray(point_index)
+    if pidx.ndim != 1 or not np.issubdtype(pidx.dtype, np.integer):
+        raise ValueError(f"point_index: expected a 1-D integer array, got {pidx.dtype} {pidx.shape}")
+    M = len(pidx)
+    C = np.asarray(centers, dtype=np.float64).reshape(M, 3)
+    D = np.asarray(directions, dtype=np.float64).reshape(M, 3)
+    S = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (M,)).copy()
+    if not (np.isfinite(C).all() and np.isfinite(D).all() and np.all(S > 0)):
+        raise ValueError("intersect_rays: centers/directions must be finite and sigma > 0")
+    if M and pidx.min() < 0:
+        raise ValueError("point_index: negative index")
+    N = int(n_points) if n_points is not None else (int(pidx.max()) + 1 if M else 0)
+    if M and pidx.max() >= N:
+        raise ValueError(f"point_index: index {int(pidx.max())} >= n_points {N}")
+    D = D / np.linalg.norm(D, axis=1, keepdims=True)
+
+    X_out = np.full((N, 4), np.nan)
+    cov_out = np.full((N, 3, 3), np.nan)
+    par_out = np.zeros(N)
+    status = np.full(N, REJECTED, np.int8)
+    reason = np.full(N, _FEW, np.int8)
+    nr_out = np.bincount(pidx, minlength=N) if M else np.zeros(N, int)
+    s0_out = np.full(N, np.nan)
+    err_out = np.full(M, np.nan)
+    if M == 0:
+        return IntersectionResult(X_out, cov_out, par_out, status, reason, nr_out, s0_out,
+                                  err_out, 0)
+
+    # ---- sorted, compact segments
+    order = np.argsort(pidx, kind="stable")
+    ps = pidx[order]
+    uniq, starts, counts = np.unique(ps, return_index=True, return_counts=True)
+    K = len(uniq)
+    seg = np.repeat(np.arange(K), counts)
+    c, d, s = C[order], D[order], S[order]
+    Jt = np.swapaxes(null_space(d), 1, 2)                              # (M, 2, 3)
+
+    # ---- local frames
+    cbar = _segsum(c, starts) / counts[:, None]
+    spread = np.sqrt(_segsum(np.sum((c - cbar[seg]) ** 2, axis=1), starts) / counts)
+    scale = np.where(spread > 1e-9 * (1.0 + np.linalg.norm(cbar, axis=1)), spread, 1.0)
+    cl = (c - cbar[seg]) / scale[seg, None]
+
+    # ---- linear solution
+    P = np.concatenate([Jt, -(Jt @ cl[:, :, None])], axis=2) / s[:, None, None]   # (M, 2, 4)
+    A4 = _segsum(np.swapaxes(P, 1, 2) @ P, starts)
+    _, V = np.linalg.eigh(A4)
+    Xl = V[:, :, 0]
+    front = np.sum(d * (Xl[seg, :3] - Xl[seg, 3:] * cl), axis=1)
+    vote = _segsum(np.sign(front), starts) + 1e-3 * np.sign(_segsum(front, starts))
+    Xl = np.where(vote[:, None] < 0, -Xl, Xl)
+
+    # ---- Gauss–Newton on S^3 (local frame), per-point step halving
+    cost = _cost(Xl[seg], cl, Jt, s, seg, starts)
+    it_used = 0
+    active = counts >= 2
+    for it in range(iterations):
+        r, A = _ray_terms(Xl[seg], cl, Jt, s)
+        H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
+        g = _segsum((np.swapaxes(A, 1, 2) @ r[..., None])[..., 0], starts)
+        dx = -_solve_sym(H, g)
+        dx[~active] = 0.0
+        step = np.ones(K)
+        Jl = null_space(Xl)
+        for _ in range(8):
+            Xn = Xl + (Jl @ (dx * step[:, None])[..., None])[..., 0]
+            Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
+            cn = _cost(Xn[seg], cl, Jt, s, seg, starts)
+            worse = cn > cost * (1.0 + 1e-12) + 1e-300
+            if not worse.any():
+                break
+            step = np.where(worse, 0.5 * step, step)
+        ok = ~worse
+        Xl = np.where(ok[:, None], Xn, Xl)
+        cost = np.where(ok, cn, cost)
+        it_used = it + 1
+        if np.max(np.abs(dx * step[:, None]) * ok[:, None], initial=0.0) < 1e-12:
+            break
+
+    # ---- diverging rays: constrain to infinity (Xh = 0) and re-estimate the direction on S^2
+    neg = Xl[:, 3] < 0
+    if neg.any():
+        U = Xl[:, :3] / np.linalg.norm(Xl[:, :3], axis=1, keepdims=True)
+        for _ in range(iterations):
+            r, A = _direction_terms(U[seg], Jt, s)
+            H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
+            g = _segsum((np.swapaxes(A, 1, 2) @ r[..., None])[..., 0], starts)
+            du = -_solve_sym(H, g)
+            Un = U + (null_space(U) @ du[..., None])[..., 0]
+            Un /= np.linalg.norm(Un, axis=1, keepdims=True)
+            U = np.where(neg[:, None], Un, U)
+            if np.max(np.abs(du[neg])) < 1e-12:
+                break
+        Xl = np.where(neg[:, None], np.concatenate([U, np.zeros((K, 1))], axis=1), Xl)
+
+    # ---- back to the world frame
+    Xw = np.concatenate([Xl[:, :3] * scale[:, None] + Xl[:, 3:] * cbar, Xl[:, 3:]], axis=1)
+    Xw /= np.linalg.norm(Xw, axis=1, keepdims=True)
+
+    # ---- covariance, errors, classification
+    r, A = _ray_terms(Xw[seg], c, Jt, s)
+    H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
+    ev = np.linalg.eigvalsh(H)
+    degenerate = ~(ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300))
+    cov = np.linalg.inv(np.where(degenerate[:, None, None], np.eye(3), H))
+    J4 = null_space(Xw)
+    var_h = np.einsum("ki,kij,kj->k", J4[:, 3, :], cov, J4[:, 3, :])
+    e = Xw[seg, :3] - Xw[seg, 3:] * c
+    err = np.arctan2(np.linalg.norm(np.cross(d, e), axis=1), np.sum(d * e, axis=1)) / s
+    behind = _segsum((np.sum(d * e, axis=1) <= 0).astype(int), starts) > 0
+    maxerr = np.maximum.reduceat(err, starts)
+    rss = _segsum(np.sum(r * r, axis=1), starts)
+    red = 2 * counts - 3
+    sig0 = np.where(red > 0, np.sqrt(rss / np.maximum(red, 1)), np.nan)
+
+    rs = np.full(K, _OK, np.int8)
+    rs[maxerr > max_normalized_error] = _RESIDUAL
+    rs[behind] = _BEHIND
+    rs[degenerate] = _DEGENERATE
+    rs[counts < max(min_rays, 2)] = _FEW
+    st = np.where(Xw[:, 3] > infinity_k * np.sqrt(np.maximum(var_h, 0.0)), FINITE, AT_INFINITY)
+    st = np.where(rs != _OK, REJECTED, st).astype(np.int8)
+
+    X_out[uniq] = Xw
+    cov_out[uniq] = np.where(degenerate[:, None, None], np.nan, cov)
+    par_out[uniq] = _parallax(d, seg, starts, counts)
+    status[uniq] = st
+    reason[uniq] = rs
+    s0_out[uniq] = sig0
+    err_out[order] = err
+    return IntersectionResult(X_out, cov_out, par_out, status, reason, nr_out, s0_out,
+                              err_out, it_used)
