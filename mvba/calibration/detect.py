@@ -1,0 +1,330 @@
+"""Calibration image sets and board-corner detection (OpenCV), with sub-pixel refinement.
+
+Folder layout read by `list_images`::
+
+    IMAGES_DIR/cam0/000000.png ...   one folder per camera; the same file stem in two folders
+    IMAGES_DIR/cam1/000000.png ...   means the same instant (the board did not move in between)
+
+A folder holding images directly (no camera sub-folders) is a one-camera set named ``cam0``.
+
+Chessboards are found with `cv2.findChessboardCorners` (+ `cornerSubPix`) and, where that fails,
+`cv2.findChessboardCornersSB` (exhaustive); ChArUco boards with `cv2.aruco.CharucoDetector`. The
+`cornerSubPix` window shrinks with the local corner spacing, so the small, strongly distorted
+squares near a fisheye's image circle are refined without pulling in neighbouring corners.
+
+Chessboard labels are made unique from the image alone: the corner grid is relabelled so that it
+has positive orientation in the image (the printed side is seen, board +z points away from the
+camera) and so that the square diagonally outside corner 0 is dark. Two cameras looking at the
+same board at the same instant thus label its corners the same (needs nx + ny odd).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mvba.calibration.target import Target
+from mvba.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+@dataclass
+class ImageSet:
+    """The calibration images: `paths[c][f]` is camera c's image of frame f, or None."""
+    root: Path
+    camera_names: list[str]
+    frame_names: list[str]
+    paths: list[list[Path | None]]
+
+    @property
+    def num_images(self) -> int:
+        return sum(p is not None for row in self.paths for p in row)
+
+
+@dataclass
+class Detections:
+    """Detected board corners of a calibration set, as flat arrays over all corners."""
+    camera_names: list[str]
+    frame_names: list[str]
+    image_sizes: list[tuple[int, int]]        # (width, height) per camera
+    camera: np.ndarray                        # (N,) camera index of each corner
+    frame: np.ndarray                         # (N,) frame index
+    corner_id: np.ndarray                     # (N,) board corner id (Target.object_points row)
+    pixel: np.ndarray                         # (N, 2) mvba pixel convention
+    images: np.ndarray                        # (C, F) bool: camera c has an image of frame f
+    found: np.ndarray                         # (C, F) bool: board detected there
+    status: dict[tuple[int, int], str] = field(default_factory=dict)  # why not found
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.camera_names)
+
+    def select(self, mask: np.ndarray) -> "Detections":
+        """A copy keeping only corners where `mask` (N,) is True."""
+        found = np.zeros_like(self.found)
+        found[self.camera[mask], self.frame[mask]] = True
+        return Detections(self.camera_names, self.frame_names, self.image_sizes,
+                          self.camera[mask], self.frame[mask], self.corner_id[mask],
+                          self.pixel[mask], self.images, found, dict(self.status))
+
+
+def _image_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir()
+                  if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+                  and not p.name.startswith("."))
+
+
+def _natural_key(name: str):
+    import re
+
+    return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", name)]
+
+
+def list_images(images_dir: str | Path) -> ImageSet:
+    """Find the camera folders and frames of a calibration set; `InputError` if there are none."""
+    root = Path(images_dir)
+    if not root.is_dir():
+        raise InputError(f"{root}: calibration image folder not found; expected IMAGES_DIR/cam0/"
+                         "*.png, IMAGES_DIR/cam1/*.png, ... (one folder per camera)")
+    subdirs = sorted((d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")),
+                     key=lambda d: _natural_key(d.name))
+    per_camera = [(d.name, _image_files(d)) for d in subdirs]
+    per_camera = [(n, f) for n, f in per_camera if f]
+    if not per_camera:
+        direct = _image_files(root)
+        if not direct:
+            raise InputError(f"{root}: no images found (looked for {', '.join(IMAGE_SUFFIXES)} in "
+                             "camera sub-folders and in the folder itself); expected "
+                             "IMAGES_DIR/cam0/*.png, IMAGES_DIR/cam1/*.png, ...")
+        per_camera = [("cam0", direct)]
+    frames = sorted({p.stem for _, files in per_camera for p in files}, key=_natural_key)
+    index = {f: i for i, f in enumerate(frames)}
+    paths: list[list[Path | None]] = []
+    for name, files in per_camera:
+        row: list[Path | None] = [None] * len(frames)
+        for p in files:
+            if row[index[p.stem]] is not None:
+                raise InputError(f"{root / name}: two images for frame '{p.stem}' "
+                                 f"({row[index[p.stem]].name}, {p.name}); keep one per frame")
+            row[index[p.stem]] = p
+        paths.append(row)
+    return ImageSet(root, [n for n, _ in per_camera], frames, paths)
+
+
+# ---------------------------------------------------------------------------- one image
+def read_gray(path: Path) -> np.ndarray:
+    """8-bit grayscale image; `InputError` if unreadable."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{path}: cannot read image (corrupt or unsupported format)")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return img
+
+
+def _nearest_distance(px: np.ndarray) -> np.ndarray:
+    d2 = np.sum((px[:, None, :] - px[None, :, :]) ** 2, axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    return np.sqrt(d2.min(axis=1))
+
+
+def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int) -> np.ndarray:
+    """`cv2.cornerSubPix` with a half window of min(max_half_window, 0.3 x nearest-corner
+    distance) per corner (at least 2 px), so that no window reaches a neighbouring corner."""
+    import cv2
+
+    if max_half_window <= 0 or len(px) < 2:
+        return px
+    half = np.clip(np.floor(0.3 * _nearest_distance(px)), 2, max_half_window).astype(int)
+    out = px.astype(np.float32).copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    for w in np.unique(half):
+        sel = half == w
+        pts = out[sel].reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit)
+        out[sel] = pts.reshape(-1, 2)
+    # cornerSubPix can run off to another corner in a blurred or clipped region: keep the
+    # original estimate where the refinement moved a corner by more than its window.
+    moved = np.linalg.norm(out - px, axis=1)
+    out[moved > half] = px[moved > half]
+    return out.astype(np.float64)
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Mean intensity of 3x3 patches around pts (N, 2)."""
+    import cv2
+
+    vals = [float(cv2.getRectSubPix(gray, (3, 3), (float(x), float(y))).mean()) for x, y in pts]
+    return np.asarray(vals)
+
+
+def canonical_chessboard(gray: np.ndarray, corners: np.ndarray, nx: int, ny: int) -> np.ndarray:
+    """Relabel a detected (ny*nx, 2) corner grid (OpenCV row-major order) canonically.
+
+    1. Orientation: the grid must turn positively in the image (x right, y down), i.e. the
+       printed side is seen; else rows are reversed (a mirrored labelling).
+    2. Colour: the squares of even parity (a + b) are dark, so the square diagonally outside
+       corner 0 is dark; else the grid is turned by 180 degrees (changes parity iff nx + ny odd).
+    """
+    g = corners.reshape(ny, nx, 2)
+    dx = g[:, 1:] - g[:, :-1]
+    dy = g[1:, :] - g[:-1, :]
+    cross = dx[:-1, :, 0] * dy[:, :-1, 1] - dx[:-1, :, 1] * dy[:, :-1, 0]
+    if np.median(cross) < 0:
+        g = g[::-1]
+    if (nx + ny) % 2 == 1:
+        # interior square (a, b), a in 1..nx-1, b in 1..ny-1: corners (a-1..a, b-1..b)
+        centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])   # (ny-1, nx-1)
+        bb, aa = np.mgrid[1:ny, 1:nx]
+        vals = _sample(gray, centres.reshape(-1, 2))
+        even = ((aa + bb) % 2 == 0).ravel()
+        if vals[even].mean() > vals[~even].mean():
+            g = g[::-1, ::-1]
+    return np.ascontiguousarray(g.reshape(-1, 2))
+
+
+def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, use_sb: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray, str]:
+    """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found."""
+    import cv2
+
+    nx, ny = target.inner_corners
+    found, c = cv2.findChessboardCorners(
+        gray, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    how = "classic"
+    if found:
+        px = refine_corners(gray, c.reshape(-1, 2).astype(np.float64), subpix)
+    elif use_sb:
+        found, c = cv2.findChessboardCornersSB(
+            gray, (nx, ny), flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
+            | cv2.CALIB_CB_ACCURACY)
+        how = "sb"
+        if found:
+            px = c.reshape(-1, 2).astype(np.float64)
+    if not found:
+        return np.zeros(0, int), np.zeros((0, 2)), "board not found"
+    px = canonical_chessboard(gray, px, nx, ny)
+    return np.arange(nx * ny), px, how
+
+
+def detect_charuco(gray: np.ndarray, target: Target, subpix: int
+                   ) -> tuple[np.ndarray, np.ndarray, str]:
+    """(ids (K,), pixels (K, 2), how) of the ChArUco corners found."""
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    cparams = cv2.aruco.CharucoParameters()
+    cparams.tryRefineMarkers = True
+    det = cv2.aruco.CharucoDetector(target.charuco_board(), cparams, params)
+    cc, ci, _, mi = det.detectBoard(gray)
+    if ci is None or len(ci) == 0:
+        n = 0 if mi is None else len(mi)
+        return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n} markers)"
+    ids = ci.ravel().astype(int)
+    px = cc.reshape(-1, 2).astype(np.float64)
+    px = refine_corners(gray, px, subpix)
+    order = np.argsort(ids)
+    return ids[order], px[order], "charuco"
+
+
+def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
+    path, target, subpix = args
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        gray = read_gray(Path(path))
+    except InputError as e:
+        return None, np.zeros(0, int), np.zeros((0, 2)), str(e)
+    size = (gray.shape[1], gray.shape[0])
+    if target.type == "charuco":
+        ids, px, how = detect_charuco(gray, target, subpix)
+    else:
+        ids, px, how = detect_chessboard(gray, target, subpix)
+    return size, ids, px, how
+
+
+def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int = 5,
+                   min_corners: int = 6, workers: int = 0, progress=None) -> Detections:
+    """Detect the board in every image (in `workers` processes; 0 = one per core).
+
+    Raises `InputError` for unreadable images and for images of different sizes within one
+    camera. A view with fewer than `min_corners` corners counts as "board not found".
+    """
+    jobs, keys = [], []
+    for c, row in enumerate(images.paths):
+        for f, p in enumerate(row):
+            if p is not None:
+                jobs.append((str(p), target, subpix_half_window))
+                keys.append((c, f))
+    n_workers = workers if workers > 0 else (os.cpu_count() or 1)
+    n_workers = max(1, min(n_workers, len(jobs)))
+    if n_workers == 1:
+        it = map(_detect_one, jobs)
+        pool = None
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+        it = pool.map(_detect_one, jobs, chunksize=max(1, min(8, len(jobs) // (4 * n_workers))))
+    if progress is not None:
+        it = progress(it, total=len(jobs), desc="detect corners")
+    results = []
+    try:
+        for r in it:
+            results.append(r)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+    C, F = len(images.camera_names), len(images.frame_names)
+    sizes: list[dict[tuple[int, int], list[str]]] = [dict() for _ in range(C)]
+    cam, frm, cid, pix = [], [], [], []
+    has = np.zeros((C, F), bool)
+    found = np.zeros((C, F), bool)
+    status: dict[tuple[int, int], str] = {}
+    for (c, f), (size, ids, px, how) in zip(keys, results):
+        if size is None:
+            raise InputError(how)
+        has[c, f] = True
+        sizes[c].setdefault(size, []).append(images.paths[c][f].name)
+        if len(ids) < min_corners:
+            status[(c, f)] = how if len(ids) == 0 else f"only {len(ids)} corners found"
+            continue
+        found[c, f] = True
+        status[(c, f)] = how
+        cam.append(np.full(len(ids), c))
+        frm.append(np.full(len(ids), f))
+        cid.append(ids)
+        pix.append(px)
+    image_sizes = []
+    for c in range(C):
+        if len(sizes[c]) > 1:
+            desc = "; ".join(f"{w}x{h}: {len(n)} images (e.g. {n[0]})"
+                             for (w, h), n in sizes[c].items())
+            raise InputError(f"{images.root / images.camera_names[c]}: images of different "
+                             f"sizes in one camera ({desc}); every image of a camera must have "
+                             "the same size")
+        image_sizes.append(next(iter(sizes[c])))
+    if cam:
+        cat = np.concatenate
+        det = Detections(list(images.camera_names), list(images.frame_names), image_sizes,
+                         cat(cam), cat(frm), cat(cid), cat(pix), has, found, status)
+    else:
+        det = Detections(list(images.camera_names), list(images.frame_names), image_sizes,
+                         np.zeros(0, int), np.zeros(0, int), np.zeros(0, int),
+                         np.zeros((0, 2)), has, found, status)
+    return det

@@ -1,0 +1,336 @@
+"""Rig calibration from detected board corners: per-camera initialisation, rig initialisation,
+the calibrating bundle adjustment with outlier-view rejection, and the uncertainty of the result.
+
+`calibrate_detections` is pure (no files); `mvba.calibration.stage.calibrate` wraps it with image
+detection and the outputs.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mvba.calibration.bundle import (CalibratingBA, Observations, RigState, Solution,
+                                     pixel_residuals)
+from mvba.calibration.config import CalibrationConfig
+from mvba.calibration.detect import Detections
+from mvba.calibration.intrinsics import initial_intrinsics, view_poses
+from mvba.calibration.poses import initial_rig, robust_average_pose
+from mvba.calibration.target import Target
+from mvba.cameras import CameraModel, ray_angle
+from mvba.errors import ConfigError, EstimationError, InputError
+from mvba.geometry import Rigid3, matrix_to_quat
+from mvba.rig import Rig, RigCamera
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class CalibrationResult:
+    """Everything `calibrate_detections` found; `rig` is what rig.yaml holds."""
+    rig: Rig
+    state: RigState
+    obs: Observations                 # observations of the final adjustment
+    obs_frame: np.ndarray             # (N,) frame index (into detections.frame_names)
+    obs_corner: np.ndarray            # (N,) board corner id
+    frames: np.ndarray                # (T,) frame index of each rig_from_board pose
+    pixel_residual: np.ndarray        # (N, 2) projected prediction - measured (px)
+    ray_angle_deg: np.ndarray         # (N,) observed ray angle from the optical axis
+    solution: Solution
+    rejected: list[dict] = field(default_factory=list)   # views not used, with the reason
+    initial: dict = field(default_factory=dict)           # per-camera initialisation summary
+    timings: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _fixed_masks(cfg: CalibrationConfig, names: list[str], cams: list[CameraModel]):
+    masks = [np.zeros(cam.num_params, bool) for cam in cams]
+    for entry in cfg.fix_params:
+        cam_name, _, pname = entry.rpartition(".")
+        targets = [i for i, n in enumerate(names) if not cam_name or n == cam_name]
+        if cam_name and not targets:
+            raise ConfigError(f"fix_params: '{entry}' names camera '{cam_name}', but the "
+                              f"cameras are {', '.join(names)}")
+        hit = False
+        for i in targets:
+            if pname in cams[i].param_names:
+                masks[i][cams[i].param_names.index(pname)] = True
+                hit = True
+        if not hit:
+            raise ConfigError(f"fix_params: '{entry}' is no parameter of "
+                              f"{', '.join(sorted({cams[i].model_name for i in targets}))} "
+                              f"(parameters: {', '.join(cams[targets[0]].param_names)})")
+    return masks
+
+
+def _problem(o, state, ref, cfg, fixed, names) -> CalibratingBA:
+    return CalibratingBA(o, state, reference=ref, pixel_sigma=cfg.pixel_sigma, fixed=fixed,
+                         loss=cfg.loss, loss_scale=cfg.loss_scale, weighting=cfg.weighting,
+                         camera_names=names)
+
+
+def _view_rms(res_px: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
+    ss = np.bincount(key, np.sum(res_px ** 2, axis=1), minlength=n)
+    cnt = np.bincount(key, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(ss / cnt)
+
+
+def _outlier_views(rms: np.ndarray, cfg: CalibrationConfig) -> tuple[np.ndarray, float]:
+    ok = np.isfinite(rms)
+    med = float(np.median(rms[ok])) if ok.any() else 0.0
+    thr = max(cfg.outlier_view_factor * med, cfg.outlier_view_min_px)
+    return ~ok | (rms > thr), thr
+
+
+def _connected(pairs_frames: dict[int, set[int]], C: int, ref: int) -> set[int]:
+    """Cameras connected to `ref` through shared frames (frames -> set of cameras)."""
+    adj = {c: set() for c in range(C)}
+    for cams in pairs_frames.values():
+        for a in cams:
+            adj[a] |= cams - {a}
+    seen, stack = {ref}, [ref]
+    while stack:
+        a = stack.pop()
+        for b in adj[a] - seen:
+            seen.add(b)
+            stack.append(b)
+    return seen
+
+
+def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig,
+                         progress=None) -> CalibrationResult:
+    """Calibrate the rig from detected corners (see the module docstring)."""
+    t0 = time.perf_counter()
+    names = det.camera_names
+    C = len(names)
+    for k in cfg.camera_models:
+        if k not in names:
+            raise ConfigError(f"camera_models names camera '{k}', but the cameras are "
+                              f"{', '.join(names)}")
+    ref = 0 if cfg.reference_camera is None else (
+        names.index(cfg.reference_camera) if cfg.reference_camera in names else -1)
+    if ref < 0:
+        raise ConfigError(f"reference_camera '{cfg.reference_camera}' is not one of "
+                          f"{', '.join(names)}")
+    if C > 1 and not target.orientation_unique:
+        raise ConfigError(f"{target.source}: a chessboard with {target.inner_corners[0]}x"
+                          f"{target.inner_corners[1]} inner corners looks the same turned by "
+                          "180 degrees, so two cameras cannot agree on its corner labels; use "
+                          "one even and one odd count (e.g. 9x6) or a ChArUco board")
+    obj_all = target.object_points()
+    rejected: list[dict] = []
+    warnings: list[str] = []
+
+    # group corners by view (camera, frame) once
+    order = np.lexsort((det.corner_id, det.frame, det.camera))
+    cam_s, frm_s = det.camera[order], det.frame[order]
+    key = cam_s * len(det.frame_names) + frm_s
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], len(key)]
+    views = {(int(cam_s[s]), int(frm_s[s])): order[s:e] for s, e in zip(starts, ends)}
+
+    for c in range(C):
+        if not any(k[0] == c for k in views):
+            n_img = int(det.images[c].sum())
+            raise InputError(f"{names[c]}: the board ({target.describe()}) was not found in any "
+                             f"of its {n_img} images; check the --target file and that the "
+                             "board is visible and sharp")
+
+    # ------------------------------------------------------------ per-camera initialisation
+    cams: list[CameraModel] = []
+    cam_from_board_R: dict = {}
+    cam_from_board_t: dict = {}
+    init_info = {}
+    steps = range(C) if progress is None else progress(range(C), total=C,
+                                                         desc="initialise cameras")
+    for c in steps:
+        W, H = det.image_sizes[c]
+        model = cfg.model_of(names[c])
+        fr = sorted(f for (cc, f) in views if cc == c)
+        pix = [det.pixel[views[(c, f)]] for f in fr]
+        objs = [obj_all[det.corner_id[views[(c, f)]]] for f in fr]
+        try:
+            cam, generic_rms = initial_intrinsics(model, W, H, pix, objs)
+        except EstimationError as e:
+            raise EstimationError(f"{names[c]}: intrinsics initialisation failed ({e})") from None
+        R, t, ok, _ = view_poses(cam, pix, objs)
+        for v in np.flatnonzero(~ok):
+            rejected.append({"camera": names[c], "frame": det.frame_names[fr[v]],
+                             "stage": "initialisation", "reason": "board pose not found"})
+        keep = np.flatnonzero(ok)
+        if len(keep) == 0:
+            raise EstimationError(f"{names[c]}: no board pose could be initialised")
+        # single-camera adjustment (intrinsics + cam_from_board), with view rejection
+        vidx = list(keep)
+        fixed = _fixed_masks(cfg, [names[c]], [cam])
+        state = RigState([cam], np.eye(3)[None], np.zeros((1, 3)), R[keep], t[keep])
+        for rnd in range(cfg.max_rejection_rounds + 1):
+            o = Observations(
+                np.zeros(sum(len(pix[v]) for v in vidx), int),
+                np.concatenate([np.full(len(pix[v]), i) for i, v in enumerate(vidx)]),
+                np.concatenate([objs[v] for v in vidx]),
+                np.concatenate([pix[v] for v in vidx]))
+            ba = _problem(o, state, 0, cfg, fixed, [names[c]])
+            sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
+            state = sol.state
+            rms = _view_rms(pixel_residuals(state, o), o.view, len(vidx))
+            bad, thr = _outlier_views(rms, cfg)
+            if not bad.any() or rnd == cfg.max_rejection_rounds or bad.all():
+                break
+            for i in np.flatnonzero(bad):
+                rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]]],
+                                 "stage": "camera", "rms_px": float(rms[i]),
+                                 "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
+                                           f"({cfg.outlier_view_factor:g} x median)"})
+            keepi = np.flatnonzero(~bad)
+            vidx = [vidx[i] for i in keepi]
+            state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keepi],
+                             state.board_t[keepi])
+        cams.append(state.cameras[0])
+        for i, v in enumerate(vidx):
+            cam_from_board_R[(c, fr[v])] = state.board_R[i]
+            cam_from_board_t[(c, fr[v])] = state.board_t[i]
+        res = pixel_residuals(state, o)
+        init_info[names[c]] = {
+            "model": model, "generic_focal_rms_px": float(generic_rms),
+            "views": len(vidx),
+            "rms_px": float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))),
+            "params": [float(p) for p in state.cameras[0].params],
+        }
+        logger.info("%s: single-camera %s calibration RMS %.3f px over %d views", names[c],
+                    model, init_info[names[c]]["rms_px"], len(vidx))
+    t_init = time.perf_counter()
+
+    # ------------------------------------------------------------ rig initialisation
+    cam_R, cam_t, edges = initial_rig(cam_from_board_R, cam_from_board_t, C, ref, names)
+    frames = sorted({f for (_, f) in cam_from_board_R})
+    frame_pos = {f: i for i, f in enumerate(frames)}
+    board_R = np.zeros((len(frames), 3, 3))
+    board_t = np.zeros((len(frames), 3))
+    for f in frames:
+        cs = [c for c in range(C) if (c, f) in cam_from_board_R]
+        Rs = np.stack([cam_R[c].T @ cam_from_board_R[(c, f)] for c in cs])
+        ts = np.stack([cam_R[c].T @ (cam_from_board_t[(c, f)] - cam_t[c]) for c in cs])
+        if len(cs) > 1:
+            Rm, tm, _ = robust_average_pose(Rs, ts)
+        else:
+            Rm, tm = Rs[0], ts[0]
+        board_R[frame_pos[f]], board_t[frame_pos[f]] = Rm, tm
+
+    # ------------------------------------------------------------ rig adjustment
+    used = sorted(cam_from_board_R)             # (camera, frame) views still in use
+    state = RigState(cams, cam_R, cam_t, board_R, board_t)
+    fixed = _fixed_masks(cfg, names, cams)
+    for rnd in range(cfg.max_rejection_rounds + 1):
+        fr_used = sorted({f for (_, f) in used})
+        fpos = {f: i for i, f in enumerate(fr_used)}
+        sel = [views[k] for k in used]
+        rows = np.concatenate(sel)
+        o = Observations(det.camera[rows],
+                         np.concatenate([np.full(len(s), fpos[f]) for s, (_, f) in
+                                         zip(sel, used)]),
+                         obj_all[det.corner_id[rows]], det.pixel[rows])
+        # keep the board poses of the frames still in use
+        keep_idx = np.array([frame_pos[f] for f in fr_used])
+        state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keep_idx],
+                         state.board_t[keep_idx])
+        frame_pos = fpos
+        by_frame: dict[int, set[int]] = {}
+        for (c, f) in used:
+            by_frame.setdefault(f, set()).add(c)
+        conn = _connected(by_frame, C, ref)
+        lost = [names[c] for c in range(C) if c not in conn]
+        if lost:
+            raise EstimationError(
+                f"after rejecting outlier views, camera(s) {', '.join(lost)} no longer share a "
+                f"frame with {names[ref]} or a camera connected to it; cam_from_rig is "
+                "undetermined (add frames where it sees the board together with another camera)")
+        ba = _problem(o, state, ref, cfg, fixed, names)
+        last = False
+        sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
+        state = sol.state
+        vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
+        okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
+        pos = np.searchsorted(vkey, okey)
+        rms = _view_rms(pixel_residuals(state, o), pos, len(used))
+        bad, thr = _outlier_views(rms, cfg)
+        if not bad.any() or rnd == cfg.max_rejection_rounds:
+            last = True
+        if last:
+            break
+        for i in np.flatnonzero(bad):
+            c, f = used[i]
+            rejected.append({"camera": names[c], "frame": det.frame_names[f], "stage": "rig",
+                             "rms_px": float(rms[i]),
+                             "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
+                                       f"({cfg.outlier_view_factor:g} x median)"})
+        used = [k for k, b in zip(used, bad) if not b]
+    # final covariance at the solution
+    ba = _problem(o, state, ref, cfg, fixed, names)
+    sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
+                    covariance=True)
+    state = sol.state
+    t_ba = time.perf_counter()
+
+    res_px = pixel_residuals(state, o)
+    angles = np.empty(len(o))
+    for c in range(C):
+        idx = np.flatnonzero(o.camera == c)
+        angles[idx] = np.degrees(ray_angle(state.cameras[c].unproject(o.pixel[idx])))
+    rig_cams = []
+    for c in range(C):
+        cam = state.cameras[c]
+        mra = _max_ray_angle(cam, angles[o.camera == c], cfg.max_ray_angle_deg)
+        cam = cam.__class__(cam.width, cam.height, cam.params, mra)
+        q = matrix_to_quat(state.cam_R[c])
+        rig_cams.append(RigCamera(names[c], cam, Rigid3(q, state.cam_t[c]), cfg.rig_pixel_sigma))
+    rig = Rig(rig_cams, _stereo_pairs(state, names))
+    rows_used = np.concatenate([views[k] for k in used])
+    return CalibrationResult(
+        rig=rig, state=state, obs=o, obs_frame=np.array(fr_used)[o.view],
+        obs_corner=det.corner_id[rows_used], frames=np.array(fr_used), pixel_residual=res_px,
+        ray_angle_deg=angles, solution=sol, rejected=rejected,
+        initial={"cameras": init_info,
+                 "rig_edges": [{"from": names[a], "to": names[b], "shared_frames": n,
+                                "inliers": i} for a, b, n, i in edges]},
+        timings={"initialisation_s": t_init - t0, "adjustment_s": t_ba - t_init},
+        warnings=warnings)
+
+
+def _max_ray_angle(cam: CameraModel, observed_deg: np.ndarray, requested: float | None
+                   ) -> float:
+    """Validity (rad) written to rig.yaml: the requested value, else the largest angle that the
+    image border reaches, capped 5 degrees past the widest corner used (the model is not
+    constrained beyond) and at the model's own limit."""
+    if requested is not None:
+        return min(math.radians(requested), cam.model_angle_limit)
+    W, H = cam.width, cam.height
+    s = np.linspace(0, 1, 200)
+    border = np.concatenate([np.c_[s * (W - 1), np.zeros_like(s)],
+                             np.c_[s * (W - 1), np.full_like(s, H - 1)],
+                             np.c_[np.zeros_like(s), s * (H - 1)],
+                             np.c_[np.full_like(s, W - 1), s * (H - 1)]])
+    rays, valid = cam.unproject_with_validity(border)
+    border_max = float(np.max(ray_angle(rays))) if len(rays) else cam.model_angle_limit
+    obs_max = math.radians(float(np.max(observed_deg))) if len(observed_deg) else border_max
+    return float(min(border_max, obs_max + math.radians(5.0), cam.model_angle_limit))
+
+
+def _stereo_pairs(state: RigState, names: list[str]) -> list[tuple[int, int]]:
+    """Camera pairs whose optical axes are less than 60 degrees apart (a large common field of
+    view, usable for stereo association), closest pairs first, each camera in one pair."""
+    C = len(names)
+    axes = np.stack([state.cam_R[c].T @ np.array([0.0, 0.0, 1.0]) for c in range(C)])
+    pairs = []
+    used = set()
+    cand = sorted(((float(np.degrees(np.arccos(np.clip(axes[a] @ axes[b], -1, 1)))), a, b)
+                   for a in range(C) for b in range(a + 1, C)))
+    for ang, a, b in cand:
+        if ang < 60.0 and a not in used and b not in used:
+            pairs.append((a, b))
+            used |= {a, b}
+    return pairs

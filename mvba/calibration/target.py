@@ -1,0 +1,162 @@
+"""Calibration targets: chessboard and ChArUco boards, read from `configs/targets/*.yaml`.
+
+Format (DESIGN.md §4)::
+
+    type: chessboard            # or: charuco
+    inner_corners: [9, 6]       # chessboard: inner corners per row, per column
+    square_size: 0.12           # metres (the unit of every calibrated translation)
+    # charuco only: squares: [7, 5], marker_size: 0.09, dictionary: DICT_5X5_100,
+    #               legacy_pattern: false (OpenCV < 4.6 layout for boards with an even row count)
+
+Board frame: x along a row of corners (index i), y along a column (index j), z = x cross y, the
+board plane is z = 0. Corner ids are ``j * nx + i``. For a chessboard corner (i, j) sits at
+``(i * s, j * s, 0)``; for ChArUco the board frame is OpenCV's (first inner corner at (s, s)).
+A camera that looks at the printed side of the board sees it with +z pointing away from itself.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mvba.config import read_yaml
+from mvba.errors import ConfigError
+
+_COMMON_KEYS = {"type", "square_size"}
+_KEYS = {
+    "chessboard": _COMMON_KEYS | {"inner_corners"},
+    "charuco": _COMMON_KEYS | {"squares", "marker_size", "dictionary", "legacy_pattern"},
+}
+
+
+@dataclass(frozen=True)
+class Target:
+    """A planar calibration board."""
+    type: str                          # "chessboard" or "charuco"
+    square_size: float                 # edge of one square (metres)
+    inner_corners: tuple[int, int]     # inner corners per row (nx), per column (ny)
+    marker_size: float = 0.0           # charuco: edge of one ArUco marker (metres)
+    dictionary: str = ""               # charuco: OpenCV predefined dictionary name
+    legacy_pattern: bool = False       # charuco: OpenCV's pre-4.6 layout
+    source: str = "<target>"           # file it was read from (for messages)
+
+    @property
+    def num_corners(self) -> int:
+        return self.inner_corners[0] * self.inner_corners[1]
+
+    @property
+    def squares(self) -> tuple[int, int]:
+        return self.inner_corners[0] + 1, self.inner_corners[1] + 1
+
+    def object_points(self) -> np.ndarray:
+        """(num_corners, 3) corner positions in the board frame (metres), indexed by corner id."""
+        if self.type == "charuco":
+            return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64)
+        nx, ny = self.inner_corners
+        j, i = np.mgrid[0:ny, 0:nx]
+        pts = np.stack([i.ravel() * self.square_size, j.ravel() * self.square_size,
+                        np.zeros(nx * ny)], axis=1)
+        return pts.astype(np.float64)
+
+    def grid_index(self) -> np.ndarray:
+        """(num_corners, 2) integer (i, j) of each corner id."""
+        nx, ny = self.inner_corners
+        ids = np.arange(nx * ny)
+        return np.stack([ids % nx, ids // nx], axis=1)
+
+    @property
+    def orientation_unique(self) -> bool:
+        """False for chessboards whose colour pattern is symmetric under a 180 degree turn
+        (nx + ny even): two cameras may then label the same board differently."""
+        if self.type == "charuco":
+            return True
+        return (self.inner_corners[0] + self.inner_corners[1]) % 2 == 1
+
+    def charuco_board(self):
+        """The `cv2.aruco.CharucoBoard` of a ChArUco target."""
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        board = cv2.aruco.CharucoBoard(self.squares, self.square_size, self.marker_size, d)
+        if self.legacy_pattern:
+            board.setLegacyPattern(True)
+        return board
+
+    def describe(self) -> str:
+        if self.type == "charuco":
+            return (f"ChArUco {self.squares[0]}x{self.squares[1]} squares of "
+                    f"{self.square_size * 1000:g} mm, {self.dictionary}")
+        return (f"chessboard {self.inner_corners[0]}x{self.inner_corners[1]} inner corners, "
+                f"{self.square_size * 1000:g} mm squares")
+
+
+def _int_pair(data: dict, key: str, source: str, minimum: int) -> tuple[int, int]:
+    v = data.get(key)
+    if v is None:
+        raise ConfigError(f"{source}: '{key}' is missing (expected a pair of integers, "
+                          f"e.g. {key}: [9, 6])")
+    if (not isinstance(v, (list, tuple)) or len(v) != 2
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in v)):
+        raise ConfigError(f"{source}: '{key}' must be a pair of integers, found {v!r}")
+    if min(v) < minimum:
+        raise ConfigError(f"{source}: '{key}' must be at least {minimum} each, found {v!r}")
+    return int(v[0]), int(v[1])
+
+
+def _positive(data: dict, key: str, source: str) -> float:
+    v = data.get(key)
+    if v is None:
+        raise ConfigError(f"{source}: '{key}' is missing (a length in metres)")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+        raise ConfigError(f"{source}: '{key}' must be a positive number of metres, found {v!r}")
+    return float(v)
+
+
+def target_from_dict(data, source: str = "<target>") -> Target:
+    """Validate a target mapping; unknown keys and bad values are `ConfigError`s naming them."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: a target file must be a mapping with a 'type' key")
+    kind = data.get("type")
+    if kind not in _KEYS:
+        raise ConfigError(f"{source}: 'type' must be 'chessboard' or 'charuco', found {kind!r}")
+    for k in data:
+        if k not in _KEYS[kind]:
+            raise ConfigError(f"{source}: unknown key '{k}' for a {kind} target (known keys: "
+                              f"{', '.join(sorted(_KEYS[kind]))}); check its spelling")
+    square = _positive(data, "square_size", source)
+    if kind == "chessboard":
+        inner = _int_pair(data, "inner_corners", source, 2)
+        return Target("chessboard", square, inner, source=source)
+    import cv2
+
+    squares = _int_pair(data, "squares", source, 3)
+    marker = _positive(data, "marker_size", source)
+    if marker >= square:
+        raise ConfigError(f"{source}: 'marker_size' ({marker}) must be smaller than "
+                          f"'square_size' ({square})")
+    dictionary = data.get("dictionary")
+    if not isinstance(dictionary, str) or not dictionary.startswith("DICT_") \
+            or not hasattr(cv2.aruco, dictionary):
+        raise ConfigError(f"{source}: 'dictionary' must name an OpenCV ArUco dictionary such as "
+                          f"DICT_5X5_100, found {dictionary!r}")
+    legacy = data.get("legacy_pattern", False)
+    if not isinstance(legacy, bool):
+        raise ConfigError(f"{source}: 'legacy_pattern' must be true or false, found {legacy!r}")
+    target = Target("charuco", square, (squares[0] - 1, squares[1] - 1), marker, dictionary,
+                    legacy, source=source)
+    n_markers = (squares[0] * squares[1]) // 2
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    if n_markers > d.bytesList.shape[0]:
+        raise ConfigError(f"{source}: a {squares[0]}x{squares[1]} ChArUco board needs "
+                          f"{n_markers} markers, {dictionary} has only {d.bytesList.shape[0]}")
+    return target
+
+
+def load_target(path: str | Path) -> Target:
+    """Read a target description (YAML); `ConfigError` naming the file for every problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: target file not found; pass --target with a YAML file such "
+                          "as configs/targets/chessboard_9x6.yaml")
+    return target_from_dict(read_yaml(path), source=str(path))
