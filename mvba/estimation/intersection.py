@@ -41,7 +41,8 @@ _OK, _FEW, _DEGENERATE, _BEHIND, _RESIDUAL = range(5)
 class IntersectionResult:
     """Forward intersection of N points (index = the point_index given to `intersect_rays`).
 
-    X (N, 4): spherically normalised world points, Xh >= 0 (NaN where no ray was given).
+    X (N, 4): spherically normalised world points, Xh >= 0 (NaN where no ray was given);
+        AT_INFINITY points are exactly [u, 0] with snap_to_infinity (the default).
     cov (N, 3, 3): covariance of the reduced coordinates of X (tangent basis
         ``mvba.geometry.null_space(X)``), a priori (from the rays' sigma, sigma0 = 1).
     parallax (N,): largest angle (rad) between two rays of the point.
@@ -105,17 +106,17 @@ def _ray_terms(Xr, c, Jt, s):
     """Whitened residuals (M,2), Jacobians (M,2,3) w.r.t. S^3 reduced coords of the per-ray point
     Xr (M,4), centres c (M,3), transposed ray bases Jt (M,2,3), sigma s (M,)."""
     e = Xr[:, :3] - Xr[:, 3:] * c
-    ne = np.linalg.norm(e, axis=1, keepdims=True)
+    ne = np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)    # 0: point at a centre
     n = e / ne
     r = (Jt @ n[..., None])[..., 0]
     A = (Jt - r[:, :, None] * n[:, None, :]) / (ne * s[:, None])[..., None]      # dr/de
-    P = np.concatenate([np.broadcast_to(np.eye(3), (len(c), 3, 3)), -c[:, :, None]], axis=2)
-    return r / s[:, None], (A @ P) @ null_space(Xr)
+    AP = np.concatenate([A, -np.einsum("mij,mj->mi", A, c)[:, :, None]], axis=2)   # A [I | -c]
+    return r / s[:, None], np.einsum("mij,mjk->mik", AP, null_space(Xr))
 
 
 def _cost(Xr, c, Jt, s, seg, starts):
     e = Xr[:, :3] - Xr[:, 3:] * c
-    n = e / np.linalg.norm(e, axis=1, keepdims=True)
+    n = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
     r = (Jt @ n[..., None])[..., 0] / s[:, None]
     return _segsum(np.sum(r * r, axis=1), starts)
 
@@ -124,7 +125,7 @@ def _direction_terms(U, Jt, s):
     """Residuals and Jacobians w.r.t. S^2 reduced coords of a point at infinity [U, 0]."""
     r = (Jt @ U[..., None])[..., 0]
     A = (Jt - r[:, :, None] * U[:, None, :]) / s[:, None, None]
-    return r / s[:, None], A @ null_space(U)
+    return r / s[:, None], np.einsum("mij,mjk->mik", A, null_space(U))
 
 
 def _solve_sym(H, g):
@@ -159,9 +160,55 @@ def _parallax(dirs, seg, starts, counts):
     return out
 
 
+def _constrain_to_infinity(Xl, mask, seg, starts, d, Jt, s, iterations):
+    """Replace the points in mask by the ML direction [u, 0] (Gauss–Newton on S^2), starting
+    from X0 (or from the mean ray direction where X0 = 0)."""
+    if not mask.any():
+        return Xl
+    mean_dir = _segsum(d, starts)
+    n0 = np.linalg.norm(Xl[:, :3], axis=1, keepdims=True)
+    U = np.where(n0 > 1e-9, Xl[:, :3], mean_dir)
+    U = U / np.maximum(np.linalg.norm(U, axis=1, keepdims=True), 1e-300)
+    U[~np.isfinite(U).all(axis=1) | (np.linalg.norm(U, axis=1) < 0.5)] = [0.0, 0.0, 1.0]
+    for _ in range(max(iterations, 3)):
+        r, A = _direction_terms(U[seg], Jt, s)
+        H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
+        g = _segsum(np.einsum("mki,mk->mi", A, r), starts)
+        du = -_solve_sym(H, g)
+        Un = U + (null_space(U) @ du[..., None])[..., 0]
+        Un /= np.linalg.norm(Un, axis=1, keepdims=True)
+        U = np.where(mask[:, None], Un, U)
+        if np.max(np.abs(du[mask])) < 1e-12:
+            break
+    return np.where(mask[:, None], np.concatenate([U, np.zeros((len(U), 1))], axis=1), Xl)
+
+
+def _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre):
+    """World points, covariance, per-ray errors and per-point checks for local solutions Xl."""
+    Xw = np.concatenate([Xl[:, :3] * scale[:, None] + Xl[:, 3:] * cbar, Xl[:, 3:]], axis=1)
+    Xw /= np.linalg.norm(Xw, axis=1, keepdims=True)
+    r, A = _ray_terms(Xw[seg], c, Jt, s)
+    H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
+    ev = np.linalg.eigvalsh(H)
+    degenerate = ~(ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300)) | one_centre
+    cov = np.linalg.inv(np.where(degenerate[:, None, None], np.eye(3), H))
+    J4 = null_space(Xw)
+    var_h = np.einsum("ki,kij,kj->k", J4[:, 3, :], cov, J4[:, 3, :])
+    e = Xw[seg, :3] - Xw[seg, 3:] * c
+    dots = np.sum(d * e, axis=1)
+    err = np.arctan2(np.linalg.norm(np.cross(d, e), axis=1), dots) / s
+    red = 2 * counts - 3
+    rss = _segsum(np.sum(r * r, axis=1), starts)
+    return dict(Xw=Xw, degenerate=degenerate, cov=cov, var_h=var_h, err=err,
+                behind=_segsum((dots <= 0).astype(int), starts) > 0,
+                maxerr=np.maximum.reduceat(err, starts),
+                sigma0=np.where(red > 0, np.sqrt(rss / np.maximum(red, 1)), np.nan))
+
+
 def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: int | None = None,
-                   iterations: int = 10, max_normalized_error: float = 4.0,
-                   infinity_k: float = 3.0, min_rays: int = 2) -> IntersectionResult:
+                   iterations: int = 10, max_normalized_error: float = 5.0,
+                   infinity_k: float = 3.0, min_rays: int = 2,
+                   snap_to_infinity: bool = True) -> IntersectionResult:
     """Forward intersection of M rays into N homogeneous points (see the module docstring).
 
     point_index (M,) int in [0, N): the point each ray belongs to (any order, any counts);
@@ -170,7 +217,10 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     max(point_index) + 1); iterations: Gauss–Newton limit (stops earlier when every update is
     below 1e-12); max_normalized_error: reject a point if any ray's angle to it exceeds this many
     sigma; infinity_k: a point is FINITE only if ``Xh > infinity_k * sigma(Xh)``; min_rays:
-    fewer rays -> rejected. Cost: O(M) vectorised numpy, no loop over points.
+    fewer rays -> rejected; snap_to_infinity: return AT_INFINITY points as the constrained
+    estimate [u, 0] (ML direction with Xh = 0, covariance there) instead of the unconstrained
+    ML estimate with Xh ~ 0 (whose X0 direction, seen from the world origin, is off by up to
+    |camera offset| * Xh). Cost: O(M) vectorised numpy, no loop over points.
     """
     pidx = np.asarray(point_index)
     if pidx.ndim != 1 or not np.issubdtype(pidx.dtype, np.integer):
@@ -212,7 +262,8 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     # ---- local frames
     cbar = _segsum(c, starts) / counts[:, None]
     spread = np.sqrt(_segsum(np.sum((c - cbar[seg]) ** 2, axis=1), starts) / counts)
-    scale = np.where(spread > 1e-9 * (1.0 + np.linalg.norm(cbar, axis=1)), spread, 1.0)
+    one_centre = ~(spread > 1e-9 * (1.0 + np.linalg.norm(cbar, axis=1)))   # no depth at all
+    scale = np.where(one_centre, 1.0, spread)
     cl = (c - cbar[seg]) / scale[seg, None]
 
     # ---- linear solution
@@ -227,11 +278,11 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     # ---- Gauss–Newton on S^3 (local frame), per-point step halving
     cost = _cost(Xl[seg], cl, Jt, s, seg, starts)
     it_used = 0
-    active = counts >= 2
+    active = (counts >= 2) & ~one_centre
     for it in range(iterations):
         r, A = _ray_terms(Xl[seg], cl, Jt, s)
-        H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
-        g = _segsum((np.swapaxes(A, 1, 2) @ r[..., None])[..., 0], starts)
+        H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
+        g = _segsum(np.einsum("mki,mk->mi", A, r), starts)
         dx = -_solve_sym(H, g)
         dx[~active] = 0.0
         step = np.ones(K)
@@ -240,7 +291,7 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
             Xn = Xl + (Jl @ (dx * step[:, None])[..., None])[..., 0]
             Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
             cn = _cost(Xn[seg], cl, Jt, s, seg, starts)
-            worse = cn > cost * (1.0 + 1e-12) + 1e-300
+            worse = cn > cost * (1.0 + 1e-10) + 1e-20
             if not worse.any():
                 break
             step = np.where(worse, 0.5 * step, step)
@@ -248,51 +299,28 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
         Xl = np.where(ok[:, None], Xn, Xl)
         cost = np.where(ok, cn, cost)
         it_used = it + 1
-        if np.max(np.abs(dx * step[:, None]) * ok[:, None], initial=0.0) < 1e-12:
+        if np.max(np.abs(dx * step[:, None]) * ok[:, None], initial=0.0) < 1e-11:
             break
 
-    # ---- diverging rays: constrain to infinity (Xh = 0) and re-estimate the direction on S^2
-    neg = Xl[:, 3] < 0
-    if neg.any():
-        U = Xl[:, :3] / np.linalg.norm(Xl[:, :3], axis=1, keepdims=True)
-        for _ in range(iterations):
-            r, A = _direction_terms(U[seg], Jt, s)
-            H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
-            g = _segsum((np.swapaxes(A, 1, 2) @ r[..., None])[..., 0], starts)
-            du = -_solve_sym(H, g)
-            Un = U + (null_space(U) @ du[..., None])[..., 0]
-            Un /= np.linalg.norm(Un, axis=1, keepdims=True)
-            U = np.where(neg[:, None], Un, U)
-            if np.max(np.abs(du[neg])) < 1e-12:
-                break
-        Xl = np.where(neg[:, None], np.concatenate([U, np.zeros((K, 1))], axis=1), Xl)
-
-    # ---- back to the world frame
-    Xw = np.concatenate([Xl[:, :3] * scale[:, None] + Xl[:, 3:] * cbar, Xl[:, 3:]], axis=1)
-    Xw /= np.linalg.norm(Xw, axis=1, keepdims=True)
-
-    # ---- covariance, errors, classification
-    r, A = _ray_terms(Xw[seg], c, Jt, s)
-    H = _segsum(np.swapaxes(A, 1, 2) @ A, starts)
-    ev = np.linalg.eigvalsh(H)
-    degenerate = ~(ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300))
-    cov = np.linalg.inv(np.where(degenerate[:, None, None], np.eye(3), H))
-    J4 = null_space(Xw)
-    var_h = np.einsum("ki,kij,kj->k", J4[:, 3, :], cov, J4[:, 3, :])
-    e = Xw[seg, :3] - Xw[seg, 3:] * c
-    err = np.arctan2(np.linalg.norm(np.cross(d, e), axis=1), np.sum(d * e, axis=1)) / s
-    behind = _segsum((np.sum(d * e, axis=1) <= 0).astype(int), starts) > 0
-    maxerr = np.maximum.reduceat(err, starts)
-    rss = _segsum(np.sum(r * r, axis=1), starts)
-    red = 2 * counts - 3
-    sig0 = np.where(red > 0, np.sqrt(rss / np.maximum(red, 1)), np.nan)
-
+    # ---- classification on the unconstrained solution: Xh significantly > 0 -> finite; < 0 ->
+    # the rays' intersection lies behind them; else at infinity. Then diverging rays
+    # (Xh < 0, "beyond infinity") and, with snap_to_infinity, every point at infinity are
+    # constrained to Xh = 0 with the direction re-estimated on S^2.
+    ev = _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre)
+    sd_h = np.sqrt(np.maximum(ev["var_h"], 0.0))
+    xh = ev["Xw"][:, 3]
+    st = np.where(xh > infinity_k * sd_h, FINITE, AT_INFINITY)
+    behind_sig = xh < -infinity_k * sd_h
+    constrain = (xh < 0) | ((st == AT_INFINITY) & (xh != 0.0) & snap_to_infinity)
+    if constrain.any():
+        Xl = _constrain_to_infinity(Xl, constrain, seg, starts, d, Jt, s, iterations)
+        ev = _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre)
+    Xw, degenerate, cov, err = ev["Xw"], ev["degenerate"], ev["cov"], ev["err"]
     rs = np.full(K, _OK, np.int8)
-    rs[maxerr > max_normalized_error] = _RESIDUAL
-    rs[behind] = _BEHIND
+    rs[ev["maxerr"] > max_normalized_error] = _RESIDUAL
+    rs[ev["behind"] | behind_sig] = _BEHIND
     rs[degenerate] = _DEGENERATE
     rs[counts < max(min_rays, 2)] = _FEW
-    st = np.where(Xw[:, 3] > infinity_k * np.sqrt(np.maximum(var_h, 0.0)), FINITE, AT_INFINITY)
     st = np.where(rs != _OK, REJECTED, st).astype(np.int8)
 
     X_out[uniq] = Xw
@@ -300,7 +328,7 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     par_out[uniq] = _parallax(d, seg, starts, counts)
     status[uniq] = st
     reason[uniq] = rs
-    s0_out[uniq] = sig0
+    s0_out[uniq] = ev["sigma0"]
     err_out[order] = err
     return IntersectionResult(X_out, cov_out, par_out, status, reason, nr_out, s0_out,
                               err_out, it_used)

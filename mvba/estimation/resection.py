@@ -156,6 +156,7 @@ def _irls(X, rays, cam, Rc, tc, s, R, t, *, kernel, kernel_k, max_iterations, ou
             active = new_active
             if (q < update_tol or tiny) and not changed:
                 return R, t, active, it, True, "ok"
+    active = _normalized_errors(X, rays, cam, Rc, tc, s, R, t) < outlier_k
     return R, t, active, max_iterations, False, f"not converged in {max_iterations} iterations"
 
 
