@@ -1,0 +1,494 @@
+"""Calibrating batch bundle adjustment through Ceres (pycolmap), with covariances.
+
+Refines intrinsics, ``cam_from_rig`` (camera 0 is the reference sensor), every handed-over frame
+pose and every point, with a robust loss, on the observations that COLMAP can hold
+(`mvba.io.colmap.to_colmap` says which are left out and why).
+
+**Gauge.** Seven degrees of freedom are not observable: position and orientation of the whole
+block (6) and -- because the rig is refined -- its scale (1). They are fixed by holding
+
+- the pose of one frame set constant (default: the first keyframe, at its incremental value:
+  the incremental solution and the batch then share their datum and can be compared without any
+  alignment), and
+- the ``cam_from_rig`` of one more camera (``scale_camera``; default: the one farthest from
+  camera 0) constant at its calibrated value: the calibrated metric baseline carries the scale.
+  pycolmap can only hold a sensor pose as a whole, so that camera's rotation relative to camera 0
+  is not refined either (5 of its 6 constraints are real, not gauge; stated in the result).
+
+COLMAP's ``TWO_CAMS_FROM_WORLD`` gauge is not used: it fixes the distance between two frames at
+its initial value and so takes the scale from the initial guess, not from the rig. With a single
+camera there is no baseline; then that gauge is the only choice and the result says so.
+
+**Far points** (at infinity, or beyond ``far_point_distance``) are placed on a sphere of
+``far_point_radius`` and held constant in each Ceres solve (as variables Ceres carries them
+through infinity to where COLMAP's residuals are silently zero); between ``far_point_rounds``
+re-solves their directions are re-estimated from the refined poses and rig (normalised mean of
+the observed world rays, the ML direction for isotropic ray noise), so they still orient the
+block, as the paper's points at infinity do, without being frozen at the incremental values.
+
+**Covariances.** pycolmap's estimator refuses rigs (it asks every image to be its frame's
+reference sensor); the documented workaround is ``experimental_custom_poses``: one pose block per
+frame (its 7-vector ``rig_from_world``, keyed by the frame's first image). The covariance is
+``sigma0^2 (J^T J)^-1`` at the solution, points eliminated by the Schur complement, marginal over
+all other parameters; sigma0 is the a-priori pixel sigma of the rig (or, configurable, the
+a-posteriori one). Ceres' quaternion tangent ``delta`` rotates by ``2 |delta|`` and translations
+add, so the 6x6 blocks are mapped to mvba's ``[omega, v]`` left perturbation
+(``omega = 2 delta_q``, ``v = delta_t + [t]x omega``) and from COLMAP's rig frame (camera 0) to
+mvba's (the adjoint of ``rig_from_cam0``).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from mvba.errors import ConfigError, EstimationError
+from mvba.geometry import Rigid3, skew
+from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
+                            from_colmap_rigid, native_output_captured, read_back, to_colmap)
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["CeresBatchConfig", "CeresBatchResult", "run_ceres_batch", "scale_camera_index",
+           "ceres_to_left_jacobian", "adjoint"]
+
+
+@dataclass
+class CeresBatchConfig:
+    """Calibrating batch BA through pycolmap/Ceres."""
+    refine_focal_length: bool = True       # refine fx, fy
+    refine_principal_point: bool = True    # refine cx, cy
+    refine_extra_params: bool = True       # refine distortion / EUCM alpha, beta
+    refine_cam_from_rig: bool = True       # refine cam_from_rig of cameras other than 0 and scale
+    loss: Literal["trivial", "huber", "cauchy", "soft_l1"] = "cauchy"  # robust loss
+    loss_scale_px: float = 1.5             # pixels where the robust loss starts to bend
+    max_iterations: int = 100              # Ceres iterations
+    gradient_tolerance: float = 1e-10      # Ceres gradient tolerance (COLMAP default 1e-4)
+    function_tolerance: float = 1e-6       # Ceres relative cost decrease tolerance
+    dense_schur_max_frames: int = 300      # DENSE_SCHUR up to this many frames, else sparse
+    num_threads: int = -1                  # Ceres threads (-1: all cores)
+    datum_frame: int = -1                  # frame set held constant; -1: the first keyframe
+    scale_camera: str = ""                 # camera whose cam_from_rig carries the scale; "": auto
+    covariance: bool = True                # estimate covariances of poses, intrinsics, rig
+    variance_factor: Literal["a_priori", "a_posteriori"] = "a_priori"  # sigma0 for covariances
+    covariance_damping: float = 1e-8       # damping of the point blocks in the Schur complement
+    frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
+    max_ray_angle_deg: float = 88.0        # observations beyond this angle are left out (x/z)
+    far_point_distance: float = 1.0e3      # m: finite points beyond are handled as far points
+    far_point_radius: float = 1.0e5        # m: far points are placed on this sphere, held
+    far_point_rounds: int = 1              # re-estimations of far directions (+ re-solve)
+    min_track_length: int = 2              # points with fewer usable observations left out
+
+    def validate(self) -> None:
+        if self.loss_scale_px <= 0:
+            raise ConfigError(f"loss_scale_px must be positive, found {self.loss_scale_px}")
+        if self.far_point_rounds < 0:
+            raise ConfigError(f"far_point_rounds must be >= 0, found {self.far_point_rounds}")
+        if self.max_iterations < 1:
+            raise ConfigError(f"max_iterations must be >= 1, found {self.max_iterations}")
+        self.handover_options().validate()
+
+    def handover_options(self) -> HandoverOptions:
+        return HandoverOptions(frames=self.frames, max_ray_angle_deg=self.max_ray_angle_deg,
+                               far_point_distance=self.far_point_distance,
+                               far_point_radius=self.far_point_radius,
+                               min_track_length=self.min_track_length)
+
+
+@dataclass
+class CeresBatchResult:
+    """The refined model plus everything a comparison needs."""
+    model: object                          # SparseModel, refined (pose_cov set where estimated)
+    rig_before: object                     # Rig handed over
+    handover: Handover
+    intrinsics_cov: list                   # per camera (P,P) in mvba param order, or None
+    cam_from_rig_cov: list                 # per camera (6,6) of [omega, v] (left), or None
+    pose_cov: np.ndarray                   # (F,6,6) NaN where not estimated; datum frame zeros
+    summary: dict = field(default_factory=dict)
+    log: str = ""                          # captured native output
+
+    def calibration_changes(self) -> list[dict]:
+        """Per camera: intrinsics before/after/change/sigma, cam_from_rig change (mm, gon)."""
+        out = []
+        for c, (a, b) in enumerate(zip(self.rig_before.cameras, self.model.rig.cameras)):
+            cov = self.intrinsics_cov[c]
+            sig = np.sqrt(np.clip(np.diag(cov), 0, None)) if cov is not None else \
+                np.full(len(a.camera.params), np.nan)
+            d = np.asarray(b.camera.params) - np.asarray(a.camera.params)
+            rel = b.cam_from_rig @ a.cam_from_rig.inverse()
+            omega = rel.log()[:3]
+            dt = np.asarray(b.cam_from_rig.translation) - np.asarray(a.cam_from_rig.translation)
+            pc = self.cam_from_rig_cov[c]
+            entry = {
+                "camera": a.name,
+                "params": list(a.camera.param_names),
+                "before": [float(v) for v in a.camera.params],
+                "after": [float(v) for v in b.camera.params],
+                "change": [float(v) for v in d],
+                "sigma": [None if not np.isfinite(v) else float(v) for v in sig],
+                "change_over_sigma": [None if not (np.isfinite(s) and s > 0) else float(x / s)
+                                      for x, s in zip(d, sig)],
+                "cam_from_rig_translation_change_mm": [float(v * 1e3) for v in dt],
+                "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * 200 / math.pi),
+                "cam_from_rig_held": self.summary.get("held_cameras", {}).get(a.name, ""),
+            }
+            if pc is not None:
+                st = np.sqrt(np.clip(np.diag(pc), 0, None))
+                entry["cam_from_rig_sigma_rotation_gon"] = [float(v * 200 / math.pi)
+                                                            for v in st[:3]]
+                entry["cam_from_rig_sigma_translation_mm"] = [float(v * 1e3) for v in st[3:]]
+                # translation change in the camera frame vs its sigma (left perturbation v)
+                v = dt - np.cross(omega, np.asarray(a.cam_from_rig.translation))
+                entry["cam_from_rig_translation_change_over_sigma"] = [
+                    float(x / s) if s > 0 else None for x, s in zip(v, st[3:])]
+            out.append(entry)
+        return out
+
+
+# ---------------------------------------------------------------------------- helpers
+def adjoint(pose: Rigid3) -> np.ndarray:
+    """6x6 adjoint of ``b_from_a`` for tangents ``[omega, v]``: ``exp(Ad xi) = T exp(xi) T^-1``."""
+    R = pose.rotation_matrix
+    t = np.asarray(pose.translation)
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[3:, 3:] = R
+    Ad[3:, :3] = skew(t) @ R
+    return Ad
+
+
+def ceres_to_left_jacobian(t: np.ndarray) -> np.ndarray:
+    """d[omega, v] / d[delta_q, delta_t] for a pycolmap pose block with translation t.
+
+    Ceres' (Eigen)quaternion manifold: ``q' = [cos|d|, sin|d| d/|d|] * q`` (a rotation by 2|d|
+    on the left); translation ``t' = t + delta_t``. mvba: ``T' = exp([omega, v]) T``, i.e.
+    ``R' = exp(omega) R``, ``t' = exp(omega) t + v``. Hence omega = 2 d, v = delta_t + [t]x omega.
+    """
+    J = np.zeros((6, 6))
+    J[:3, :3] = 2.0 * np.eye(3)
+    J[3:, :3] = 2.0 * skew(np.asarray(t, float))
+    J[3:, 3:] = np.eye(3)
+    return J
+
+
+def scale_camera_index(rig, name: str = "") -> int | None:
+    """Camera whose cam_from_rig is held for the scale: `name`, else the camera farthest from
+    camera 0 (largest baseline, most scale information); None for a one-camera rig."""
+    if len(rig) < 2:
+        return None
+    if name:
+        c = rig.index(name)
+        if c == 0:
+            raise ConfigError("scale_camera must not be camera 0 (the reference sensor, always "
+                              "held); name another camera of the rig")
+        return c
+    A = colmap_rig_frame_offset(rig).inverse()
+    base = [np.linalg.norm((rc.cam_from_rig @ A).translation) for rc in rig.cameras]
+    base[0] = -1.0
+    c = int(np.argmax(base))
+    if base[c] <= 1e-9:
+        return None
+    return c
+
+
+def _loss_type(pc, name: str):
+    return {"trivial": pc.LossFunctionType.TRIVIAL, "huber": pc.LossFunctionType.HUBER,
+            "cauchy": pc.LossFunctionType.CAUCHY,
+            "soft_l1": pc.LossFunctionType.SOFT_L1}[name]
+
+
+def bundle_adjustment_options(cfg: CeresBatchConfig, num_frames: int | None = None):
+    """pycolmap.BundleAdjustmentOptions of a config (also used by the benchmark).
+
+    COLMAP picks the linear solver by the number of *images*; for a rig the reduced camera
+    system has one pose per *frame* (plus a few rig/intrinsics blocks), so up to
+    `dense_schur_max_frames` frames DENSE_SCHUR is chosen (1.4-2x faster linear solves here).
+    """
+    import pycolmap as pc
+
+    o = pc.BundleAdjustmentOptions()
+    o.refine_focal_length = cfg.refine_focal_length
+    o.refine_principal_point = cfg.refine_principal_point
+    o.refine_extra_params = cfg.refine_extra_params
+    o.refine_sensor_from_rig = cfg.refine_cam_from_rig
+    o.refine_rig_from_world = True
+    o.refine_points3D = True
+    o.print_summary = False
+    o.ceres.loss_function_type = _loss_type(pc, cfg.loss)
+    o.ceres.loss_function_scale = float(cfg.loss_scale_px)
+    so = o.ceres.solver_options
+    so.max_num_iterations = int(cfg.max_iterations)
+    so.gradient_tolerance = float(cfg.gradient_tolerance)
+    so.function_tolerance = float(cfg.function_tolerance)
+    so.num_threads = int(cfg.num_threads)
+    if num_frames is not None and num_frames <= cfg.dense_schur_max_frames:
+        o.ceres.auto_select_solver_type = False
+        so.linear_solver_type = pc._core.pyceres.LinearSolverType.DENSE_SCHUR
+    o.ceres.solver_options = so
+    o.ceres.min_num_residuals_for_cpu_multi_threading = 1 if cfg.num_threads != 1 else 10 ** 9
+    return o
+
+
+def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
+    """pycolmap.BundleAdjustmentConfig: all images; one frame, the scale camera and the far
+    points constant."""
+    import pycolmap as pc
+
+    rec = handover.reconstruction
+    cfg = pc.BundleAdjustmentConfig()
+    for iid in rec.images:
+        cfg.add_image(iid)
+    for p in handover.points[handover.far[handover.points]]:
+        cfg.add_constant_point(int(p) + 1)
+    cfg.set_constant_rig_from_world_pose(int(datum_frame) + 1)
+    if scale_camera is None:
+        cfg.fix_gauge(pc.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    else:
+        cfg.set_constant_sensor_from_rig_pose(_sensor(pc, scale_camera))
+    return cfg
+
+
+def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
+    """Indices of the refined intrinsics, in COLMAP/mvba order (what pycolmap keeps variable)."""
+    import pycolmap as pc
+
+    tmp = pc.Camera(camera_id=1, model=camera.model_name, width=int(camera.width),
+                    height=int(camera.height), params=np.asarray(camera.colmap_params()))
+    idx = []
+    if cfg.refine_focal_length:
+        idx += list(tmp.focal_length_idxs())
+    if cfg.refine_principal_point:
+        idx += list(tmp.principal_point_idxs())
+    if cfg.refine_extra_params:
+        idx += list(tmp.extra_params_idxs())
+    return np.array(sorted(idx), dtype=int)
+
+
+def far_directions(model, handover: Handover) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, unit directions (n, 3)): far points re-estimated from their used observations as
+    the normalised mean of the observed rays rotated into the world (model's poses and rig)."""
+    rows = handover.points[handover.far[handover.points]]
+    if rows.size == 0:
+        return rows, np.zeros((0, 3))
+    sel = handover.obs_used & handover.far[model.obs_point]
+    of, oc, op = model.obs_frame[sel], model.obs_camera[sel], model.obs_point[sel]
+    rays = np.zeros((sel.sum(), 3))
+    cam_R, _ = model.rig.cam_from_rig_arrays()
+    for c in range(len(model.rig)):
+        m = oc == c
+        if np.any(m):
+            rays[m] = model.rig.cameras[c].camera.unproject(model.obs_pixel[sel][m]) @ cam_R[c]
+    world = np.einsum("nba,nb->na", model.rig_from_world_R[of], rays)   # R^T ray
+    acc = np.zeros((len(model.points), 3))
+    np.add.at(acc, op, world)
+    d = acc[rows]
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return rows, d / np.where(n > 0, n, 1.0)
+
+
+def _residual_sigma0(model, handover: Handover) -> dict:
+    """Reprojection residuals (pixels) of the used observations with mvba's camera models."""
+    rig = model.rig
+    used = handover.obs_used
+    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
+    px = model.obs_pixel[used]
+    X = model.points[op]
+    res = np.full((used.sum(), 2), np.nan)
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+    Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
+        X[:, 3:] * model.rig_from_world_t[of]
+    for c in range(len(rig)):
+        m = oc == c
+        if not np.any(m):
+            continue
+        Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
+        pix, _ = rig.cameras[c].camera.project(Xc)
+        res[m] = pix - px[m]
+    r = np.linalg.norm(res, axis=1)
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return {"rms_px": None, "median_px": None}
+    comp = res[np.all(np.isfinite(res), axis=1)].ravel()
+    return {"rms_px": float(np.sqrt(np.mean(r ** 2))), "median_px": float(np.median(r)),
+            "robust_sigma_px": float(1.4826 * np.median(np.abs(comp))),
+            "max_px": float(np.max(r)), "n": int(r.size)}
+
+
+# ---------------------------------------------------------------------------- main entry
+def run_ceres_batch(model, config: CeresBatchConfig | None = None,
+                    log_path=None) -> CeresBatchResult:
+    """Calibrating batch BA of a SparseModel through pycolmap; returns the refined model with
+    covariances (see the module docstring for the gauge and the covariance conventions).
+
+    Raises `EstimationError` when Ceres fails or there is nothing to adjust.
+    """
+    import pycolmap as pc
+
+    cfg = config or CeresBatchConfig()
+    cfg.validate()
+    times = {}
+    t0 = time.perf_counter()
+    handover = to_colmap(model, cfg.handover_options())
+    rec = handover.reconstruction
+    times["handover_s"] = time.perf_counter() - t0
+    if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
+        raise EstimationError("no observation could be handed to COLMAP (all left out: "
+                              f"{handover.report()['observations_left_out_total']})")
+    frames = handover.frames
+    datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
+    if datum not in set(frames.tolist()):
+        raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
+                          f"(handed over: {frames.tolist()[:10]}...)")
+    scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
+
+    t1 = time.perf_counter()
+    options = bundle_adjustment_options(cfg, len(frames))
+    ba_cfg = bundle_adjustment_config(handover, datum, scale_cam)
+    log_parts = []
+    rounds = []
+    n_far = int(np.count_nonzero(handover.far[handover.points]))
+    for r in range(1 + (cfg.far_point_rounds if n_far else 0)):
+        if r > 0:   # re-estimate the far directions from the refined block, then re-solve
+            current = read_back(model, handover, rec)
+            rows, dirs = far_directions(current, handover)
+            for p, d in zip(rows.tolist(), dirs):
+                rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
+        with native_output_captured(log_path) as captured:
+            ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)
+            summary = ba.solve()
+        log_parts += captured
+        cs = summary.ceres_summary
+        rounds.append({"iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
+                       "initial_cost": float(cs.initial_cost),
+                       "final_cost": float(cs.final_cost)})
+        if not summary.is_solution_usable():
+            raise EstimationError(f"Ceres batch adjustment failed: {cs.message}")
+    times["solve_s"] = time.perf_counter() - t1
+
+    # ---- covariances
+    C = len(model.rig)
+    F = model.num_frames
+    pose_cov = np.full((F, 6, 6), np.nan)
+    intr_cov: list = [None] * C
+    rig_cov: list = [None] * C
+    cov_info = {"estimated": False}
+    t2 = time.perf_counter()
+    refined = read_back(model, handover, rec)
+    times["read_back_s"] = time.perf_counter() - t2
+    resid = _residual_sigma0(refined, handover)
+    # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
+    ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
+    n_used = np.array(handover.used_per_camera, float)
+    s0_prior = float(np.sqrt(np.sum(n_used * ps ** 2) / max(n_used.sum(), 1)))
+    n_obs = 2 * int(n_used.sum())
+    n_unknowns = 6 * (len(frames) - 1) + 3 * (len(handover.points) - n_far)
+    for rc in model.rig.cameras:
+        n_unknowns += len(_variable_param_indices(cfg, rc.camera))
+    if cfg.refine_cam_from_rig:
+        n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
+    redundancy = n_obs - n_unknowns
+    s0_post = float(math.sqrt(2.0 * cs.final_cost / redundancy)) if redundancy > 0 else None
+    if cfg.covariance:
+        t3 = time.perf_counter()
+        s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
+        copt = pc.BACovarianceOptions()
+        copt.params = pc.BACovarianceOptionsParams.ALL
+        copt.damping = float(cfg.covariance_damping)
+        custom = []
+        var_frames = [int(f) for f in frames if int(f) != datum]
+        for f in var_frames:
+            pp = pc.ExperimentalPoseParam()
+            pp.image_id = int(f) * C + 1
+            # the frame's 7-vector pose block [qx qy qz qw tx ty tz]; the binding takes the
+            # block's start address through a view of its first 4 values
+            pp.cam_from_world = rec.frames[f + 1].rig_from_world.params[:4]
+            custom.append(pp)
+        copt.experimental_custom_poses = custom
+        with native_output_captured(log_path) as captured:
+            try:
+                bac = pc.estimate_ba_covariance(copt, rec, ba)
+            except Exception as e:  # pycolmap raises ValueError/RuntimeError on check failures
+                bac = None
+                cov_info["error"] = f"{type(e).__name__}: {e}"
+        log_parts += captured
+        if bac is None:
+            cov_info.setdefault("error", "pycolmap covariance estimation failed (the problem "
+                                "is rank deficient: a gauge freedom or a degenerate block)")
+            logger.warning("covariance: %s", cov_info["error"])
+        else:
+            cov_info.update(estimated=True, sigma0_px=s0,
+                            variance_factor=cfg.variance_factor)
+            s2 = s0 * s0
+            A = colmap_rig_frame_offset(model.rig)
+            Ad = adjoint(A.inverse())
+            for f in var_frames:
+                Cq = bac.get_cam_cov_from_world(int(f) * C + 1)
+                if Cq is None or np.shape(Cq) != (6, 6):
+                    continue
+                pose_c = from_colmap_rigid(rec.frames[f + 1].rig_from_world)
+                J = Ad @ ceres_to_left_jacobian(pose_c.translation)
+                pose_cov[f] = s2 * J @ np.asarray(Cq) @ J.T
+            pose_cov[datum] = 0.0
+            sensors = rec.rigs[1].non_ref_sensors
+            for c in range(C):
+                cam = rec.cameras[c + 1]
+                vi = _variable_param_indices(cfg, model.rig.cameras[c].camera)
+                Ci = bac.get_other_params_cov(cam.params) if vi.size else None
+                if Ci is not None and np.shape(Ci) == (vi.size, vi.size):
+                    full = np.zeros((len(cam.params), len(cam.params)))
+                    full[np.ix_(vi, vi)] = s2 * np.asarray(Ci)
+                    intr_cov[c] = full
+                if c == 0 or c == scale_cam or not cfg.refine_cam_from_rig:
+                    continue
+                sp = sensors[_sensor(pc, c)]
+                Cs = bac.get_other_params_cov(sp.params)
+                if Cs is not None and np.shape(Cs) == (6, 6):
+                    J = ceres_to_left_jacobian(np.asarray(sp.translation))
+                    rig_cov[c] = s2 * J @ np.asarray(Cs) @ J.T
+        times["covariance_s"] = time.perf_counter() - t3
+    refined.pose_cov = pose_cov if cov_info["estimated"] else None
+    times["total_s"] = time.perf_counter() - t0
+
+    held = {model.rig.cameras[0].name: "reference sensor (defines the COLMAP rig frame)"}
+    if scale_cam is not None:
+        held[model.rig.cameras[scale_cam].name] = "scale camera (metric baseline held)"
+    if not cfg.refine_cam_from_rig:
+        for rc in model.rig.cameras[1:]:
+            held.setdefault(rc.name, "cam_from_rig not refined (config)")
+    result_summary = {
+        "termination": str(cs.termination_type).split(".")[-1],
+        "message": cs.message,
+        "iterations": int(sum(r["iterations"] for r in rounds)),
+        "rounds": rounds,
+        "far_points_held": n_far,
+        "initial_cost": float(rounds[0]["initial_cost"]),
+        "final_cost": float(cs.final_cost),
+        "num_residuals": int(cs.num_residuals),
+        "num_threads_used": int(cs.num_threads_used),
+        "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
+        "datum_frame": datum,
+        "datum_frame_name": model.frame_names[datum],
+        "gauge": ("first keyframe held + cam_from_rig of "
+                  f"{model.rig.cameras[scale_cam].name} held (metric baseline)")
+        if scale_cam is not None else
+        "TWO_CAMS_FROM_WORLD (single camera: scale from the initial guess)",
+        "scale_camera": model.rig.cameras[scale_cam].name if scale_cam is not None else None,
+        "held_cameras": held,
+        "loss": cfg.loss, "loss_scale_px": cfg.loss_scale_px,
+        "sigma0_a_priori_px": s0_prior,
+        "sigma0_a_posteriori_px": s0_post,
+        "redundancy": int(redundancy),
+        "residuals_after": resid,
+        "covariance": cov_info,
+        "handover": handover.report(),
+        "times": times,
+    }
+    refined.meta = dict(model.meta)
+    refined.meta["ceres_batch"] = {k: v for k, v in result_summary.items() if k != "handover"}
+    return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
+                            intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
+                            pose_cov=pose_cov, summary=result_summary, log="".join(log_parts))

@@ -1,0 +1,517 @@
+"""Hand-over between mvba's `SparseModel` and `pycolmap.Reconstruction`; COLMAP model files.
+
+COLMAP holds neither points at infinity nor rays more than 90 deg off the optical axis (its camera
+models project through x/z: such a residual is NaN / silently zero). What is handed over, and
+how (docs/compare_batch.md has the reasoning):
+
+- **One rig** (``rig_id`` 1) whose reference sensor is camera 0. COLMAP's rig frame *is* the frame
+  of its reference sensor, mvba's rig frame need not be: ``colmap rig_from_world = cam_from_rig[0]
+  @ rig_from_world`` and ``sensor_from_rig[c] = cam_from_rig[c] @ cam_from_rig[0]^-1``. Reading
+  back inverts this and keeps ``cam_from_rig[0]`` (it defines mvba's rig frame).
+- Ids: ``camera_id = c + 1``, ``frame_id = f + 1``, ``image_id = f * C + c + 1``,
+  ``point3D_id = row + 1``; image names ``"<camera name>/<frame name><ext>"``.
+- **Frames**: ``frames="keyframes"`` (the default; the frame sets that carry observations, what a
+  bundle adjustment uses) or ``"registered"`` (every frame set with a pose; non-keyframes get
+  images without keypoints, so the exported trajectory is complete).
+- **Pixels**: keypoints and principal points get +0.5 (COLMAP puts the centre of the top-left
+  pixel at (0.5, 0.5), mvba at (0, 0)); -0.5 when reading back (via the camera classes).
+- **Quaternions**: pycolmap's ``[x, y, z, w]`` is converted here only (`to_colmap_rigid`).
+- **Far points**: points at infinity (``Xh ~ 0``) and finite points farther than
+  ``far_point_distance`` from the centre of the handed-over rig positions are placed on the sphere
+  of radius ``far_point_radius`` around that centre in their direction, and flagged
+  (`Handover.far`). A bundle adjustment must hold them constant (`mvba.ba.colmap_batch` does, and
+  re-estimates their directions between rounds): as Euclidean variables their depth is
+  unobservable, Ceres' steps carry them through infinity to the antipode, where COLMAP's x/z
+  projection puts them behind the cameras and their residuals silently become zero. Reading
+  back, a far point keeps its kind: a point at infinity gets the (refined) direction and
+  ``Xh = 0``, a far finite point its position.
+- **Observations left out** are counted per camera and reason (`LEFT_OUT_REASONS`); every
+  observation is either used or counted under exactly one reason (the first that applies).
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Iterator, Literal
+
+import numpy as np
+
+from mvba.errors import InputError, OutputError
+from mvba.geometry import Rigid3, matrix_to_quat
+from mvba.rig import Rig, RigCamera
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "HandoverOptions", "Handover", "LEFT_OUT_REASONS", "to_colmap", "read_back",
+    "to_colmap_rigid", "from_colmap_rigid", "rig_to_colmap", "write_colmap", "read_colmap",
+    "image_poses", "split_image_name", "native_output_captured", "colmap_rig_frame_offset",
+]
+
+#: Why an observation was not handed to COLMAP, in the order the checks are applied.
+LEFT_OUT_REASONS = (
+    "frame_not_handed_over",          # frame set not registered (or not a keyframe)
+    "point_not_finite",               # NaN point
+    "pixel_not_finite",               # NaN / inf pixel
+    "ray_beyond_colmap_limit",        # observed ray more than max_ray_angle_deg off the axis
+    "predicted_beyond_colmap_limit",  # the point, as estimated, lies beyond that angle
+    "duplicate_in_image",             # second observation of one point in one image
+    "track_too_short",                # fewer than min_track_length usable observations left
+)
+
+
+@dataclass(frozen=True)
+class HandoverOptions:
+    """How a SparseModel is handed to COLMAP."""
+    frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
+    max_ray_angle_deg: float = 88.0     # observations beyond this angle off the axis are left out
+    far_point_distance: float = 1.0e3   # m: finite points beyond this are handed over as far
+    far_point_radius: float = 1.0e5     # m: far points are placed on a sphere of this radius
+    min_track_length: int = 2           # points with fewer usable observations are left out
+    image_ext: str = ".png"             # suffix of image names "<camera>/<frame><ext>"
+
+    def validate(self) -> None:
+        from mvba.errors import ConfigError
+
+        if not 0.0 < self.max_ray_angle_deg < 90.0:
+            raise ConfigError("max_ray_angle_deg must be in (0, 90): COLMAP projects through "
+                              f"x/z, found {self.max_ray_angle_deg}")
+        if not 0.0 < self.far_point_distance <= self.far_point_radius:
+            raise ConfigError("need 0 < far_point_distance <= far_point_radius, found "
+                              f"{self.far_point_distance}, {self.far_point_radius}")
+        if self.min_track_length < 1:
+            raise ConfigError(f"min_track_length must be >= 1, found {self.min_track_length}")
+
+
+@dataclass
+class Handover:
+    """A SparseModel as a pycolmap.Reconstruction, with the mapping back and what was left out."""
+    reconstruction: object                # pycolmap.Reconstruction
+    frames: np.ndarray                    # (Fh,) frame-set indices handed over (frame_id = f + 1)
+    points: np.ndarray                    # (Ph,) rows of model.points handed over (id = row + 1)
+    far: np.ndarray                       # (P,) bool: handed over as a far point (on the sphere)
+    centre: np.ndarray                    # (3,) centre of the far-point sphere, world, metres
+    radius: float                         # metres
+    obs_used: np.ndarray                  # (O,) bool: observation handed over
+    obs_image_id: np.ndarray              # (O,) image id (0 where not used)
+    obs_point2D_idx: np.ndarray           # (O,) keypoint index in its image (-1 where not used)
+    left_out: dict[str, list[int]]        # reason -> per-camera counts
+    used_per_camera: list[int]            # observations handed over, per camera
+    camera_names: list[str]
+    options: HandoverOptions = field(default_factory=HandoverOptions)
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.camera_names)
+
+    def image_id(self, f, c):
+        return np.asarray(f) * self.num_cameras + np.asarray(c) + 1
+
+    def report(self) -> dict:
+        """JSON-ready counts: used and left out, per camera and reason, with the decisions."""
+        left = {r: dict(zip(self.camera_names, map(int, v))) for r, v in self.left_out.items()}
+        total_left = {r: int(sum(v)) for r, v in self.left_out.items()}
+        return {
+            "frames_handed_over": int(len(self.frames)),
+            "points_handed_over": int(len(self.points)),
+            "far_points_on_sphere": int(np.count_nonzero(self.far[self.points]))
+            if len(self.points) else 0,
+            "far_point_radius_m": float(self.radius),
+            "far_point_distance_m": float(self.options.far_point_distance),
+            "far_point_centre": [float(v) for v in self.centre],
+            "max_ray_angle_deg": float(self.options.max_ray_angle_deg),
+            "frames": self.options.frames,
+            "observations_used": dict(zip(self.camera_names, map(int, self.used_per_camera))),
+            "observations_used_total": int(sum(self.used_per_camera)),
+            "observations_left_out": left,
+            "observations_left_out_total": total_left,
+        }
+
+
+# ---------------------------------------------------------------------------- conversions
+def _pycolmap():
+    try:
+        import pycolmap
+    except ImportError as e:  # pragma: no cover - a dependency
+        raise InputError(f"pycolmap is not importable ({e}); reinstall mvba's dependencies") \
+            from None
+    return pycolmap
+
+
+def to_colmap_rigid(pose: Rigid3):
+    """mvba `Rigid3` (quaternion [w, x, y, z]) -> pycolmap.Rigid3d (quaternion [x, y, z, w])."""
+    pc = _pycolmap()
+    w, x, y, z = pose.rotation_wxyz
+    return pc.Rigid3d(pc.Rotation3d(np.array([x, y, z, w])), np.asarray(pose.translation, float))
+
+
+def from_colmap_rigid(pose) -> Rigid3:
+    """pycolmap.Rigid3d -> mvba `Rigid3`."""
+    x, y, z, w = np.asarray(pose.rotation.quat, float)
+    return Rigid3(np.array([w, x, y, z]) / np.linalg.norm([w, x, y, z]),
+                  np.asarray(pose.translation, float))
+
+
+def colmap_rig_frame_offset(rig: Rig) -> Rigid3:
+    """``cam0_from_rig``: maps mvba's rig frame to COLMAP's (= camera 0's) rig frame."""
+    return rig.cameras[0].cam_from_rig
+
+
+def _sensor(pc, camera_index: int):
+    return pc.sensor_t(type=pc.SensorType.CAMERA, id=int(camera_index) + 1)
+
+
+def rig_to_colmap(rig: Rig):
+    """(cameras, pycolmap.Rig) of an mvba rig: camera ids c + 1, reference sensor camera 0."""
+    pc = _pycolmap()
+    cams = []
+    for c, rc in enumerate(rig.cameras):
+        cam = rc.camera
+        cams.append(pc.Camera(camera_id=c + 1, model=cam.model_name, width=int(cam.width),
+                              height=int(cam.height),
+                              params=np.asarray(cam.colmap_params(), float)))
+    prig = pc.Rig(rig_id=1)
+    prig.add_ref_sensor(_sensor(pc, 0))
+    rig0_inv = colmap_rig_frame_offset(rig).inverse()
+    for c in range(1, len(rig)):
+        prig.add_sensor(_sensor(pc, c), to_colmap_rigid(rig.cameras[c].cam_from_rig @ rig0_inv))
+    return cams, prig
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def _ray_angle_deg(rays: np.ndarray) -> np.ndarray:
+    r = _unit(rays)
+    return np.degrees(np.arccos(np.clip(r[..., 2], -1.0, 1.0)))
+
+
+# ---------------------------------------------------------------------------- to COLMAP
+def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
+    """Hand a `SparseModel` to pycolmap (see the module docstring for every decision).
+
+    Raises `InputError` when no frame set is registered. Observations that cannot be used are
+    counted, never silently dropped (`Handover.left_out`, `Handover.report()`).
+    """
+    pc = _pycolmap()
+    opt = options or HandoverOptions()
+    opt.validate()
+    rig: Rig = model.rig
+    C = len(rig)
+    F = model.num_frames
+    registered = model.registered
+    if not np.any(registered):
+        raise InputError("model has no registered frame set; nothing to hand to COLMAP")
+    if opt.frames == "keyframes":
+        sel = np.zeros(F, bool)
+        kf = model.keyframes[(model.keyframes >= 0) & (model.keyframes < F)]
+        sel[kf] = True
+        sel &= registered
+    else:
+        sel = registered.copy()
+    frames = np.flatnonzero(sel)
+    if frames.size == 0:
+        raise InputError("model has no registered keyframe; nothing to hand to COLMAP")
+
+    # COLMAP rig frame = camera 0
+    A = colmap_rig_frame_offset(rig)                      # cam0_from_rig
+    Rc = A.rotation_matrix @ model.rig_from_world_R        # (F,3,3) cam0_from_world
+    tc = model.rig_from_world_t @ A.rotation_matrix.T + A.translation
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+
+    # ---- points: Euclidean positions, far points on the sphere
+    X = model.points
+    P = len(X)
+    centre = model.world_from_rig_positions()[frames].mean(axis=0)
+    R_far = float(opt.far_point_radius)
+    finite_pt = np.all(np.isfinite(X), axis=1) & (np.linalg.norm(X, axis=1) > 0)
+    at_inf = finite_pt & model.at_infinity()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Y = X[:, :3] / X[:, 3:4]
+    beyond = finite_pt & ~at_inf & (np.linalg.norm(Y - centre, axis=1) > opt.far_point_distance)
+    far = at_inf | beyond
+    direction = np.where(at_inf[:, None], _unit(np.where(finite_pt[:, None], X[:, :3], 1.0)),
+                         _unit(Y - centre))
+    Y = np.where(far[:, None], centre + R_far * direction, Y)
+
+    # ---- observations: checks in the order of LEFT_OUT_REASONS
+    O = len(model.obs_frame)
+    of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
+    if O and (of.min() < 0 or of.max() >= F or oc.min() < 0 or oc.max() >= C
+              or op.min() < 0 or op.max() >= P):
+        raise InputError("model observations refer to frames, cameras or points that do not "
+                         "exist; the model file is inconsistent, re-run `mvba reconstruct`")
+    reason = np.full(O, -1, dtype=np.int64)              # -1: used
+
+    def mark(mask, k):
+        reason[(reason < 0) & mask] = k
+
+    mark(~sel[of], 0)
+    mark(~finite_pt[op], 1)
+    mark(~np.all(np.isfinite(px), axis=1), 2)
+    limit = float(opt.max_ray_angle_deg)
+    obs_angle = np.full(O, np.inf)
+    pred_angle = np.full(O, np.inf)
+    for c in range(C):
+        m = (oc == c) & (reason < 0)
+        if not np.any(m):
+            continue
+        cam = rig.cameras[c].camera
+        obs_angle[m] = _ray_angle_deg(cam.unproject(px[m]))
+        Xr = np.einsum("nab,nb->na", Rc[of[m]], Y[op[m]]) + tc[of[m]]   # cam0 frame
+        # camera c from cam0 = cam_from_rig[c] @ A^-1
+        S = rig.cameras[c].cam_from_rig @ A.inverse()
+        pred_angle[m] = _ray_angle_deg(Xr @ S.rotation_matrix.T + S.translation)
+    mark(obs_angle > limit, 3)
+    mark(~(pred_angle <= limit), 4)
+    # duplicates: same (frame, camera, point) among the still-usable ones
+    ok = np.flatnonzero(reason < 0)
+    if ok.size:
+        key = (of[ok] * C + oc[ok]) * (P + 1) + op[ok]
+        _, first = np.unique(key, return_index=True)
+        dup = np.ones(ok.size, bool)
+        dup[first] = False
+        reason[ok[dup]] = 5
+    # track length
+    ok = reason < 0
+    counts = np.bincount(op[ok], minlength=P)
+    mark(counts[op] < opt.min_track_length, 6)
+    used = reason < 0
+
+    left_out = {r: np.bincount(oc[reason == k], minlength=C).astype(int).tolist()
+                for k, r in enumerate(LEFT_OUT_REASONS)}
+    used_per_camera = np.bincount(oc[used], minlength=C).astype(int).tolist()
+
+    # ---- build the reconstruction
+    rec = pc.Reconstruction()
+    cams, prig = rig_to_colmap(rig)
+    for cam in cams:
+        rec.add_camera(cam)
+    rec.add_rig(prig)
+
+    image_id = np.where(used, of * C + oc + 1, 0)
+    point2D_idx = np.full(O, -1, dtype=np.int64)
+    u_idx = np.flatnonzero(used)
+    order = u_idx[np.lexsort((op[u_idx], image_id[u_idx]))]
+    img_sorted = image_id[order]
+    starts = np.flatnonzero(np.r_[True, img_sorted[1:] != img_sorted[:-1]]) if order.size else \
+        np.zeros(0, int)
+    rank = np.arange(order.size) - np.repeat(starts, np.diff(np.r_[starts, order.size]))
+    point2D_idx[order] = rank
+    kp = px + 0.5                                            # COLMAP pixel convention
+    bounds = {}
+    for s, e in zip(starts, np.r_[starts[1:], order.size]):
+        bounds[int(img_sorted[s])] = (s, e)
+
+    names = rig.names
+    ext = opt.image_ext
+    P2 = pc.Point2D
+    for f in frames:
+        fr = pc.Frame(frame_id=int(f) + 1, rig_id=1)
+        fr.rig_from_world = pc.Rigid3d(pc.Rotation3d(Rc[f]), tc[f])
+        for c in range(C):
+            fr.add_data_id(pc.data_t(sensor_id=_sensor(pc, c), id=int(f) * C + c + 1))
+        rec.add_frame(fr)
+        for c in range(C):
+            iid = int(f) * C + c + 1
+            im = pc.Image(image_id=iid, name=f"{names[c]}/{model.frame_names[f]}{ext}",
+                          camera_id=c + 1, frame_id=int(f) + 1)
+            if iid in bounds:
+                s, e = bounds[iid]
+                im.points2D = pc.Point2DList([P2(kp[o]) for o in order[s:e]])
+            rec.add_image(im)
+
+    TE = pc.TrackElement
+    pts_used = np.flatnonzero(np.bincount(op[used], minlength=P) > 0)
+    by_point = u_idx[np.argsort(op[u_idx], kind="stable")]
+    p_sorted = op[by_point]
+    p_starts = np.searchsorted(p_sorted, pts_used)
+    p_ends = np.searchsorted(p_sorted, pts_used, side="right")
+    iids = image_id.tolist()
+    kidx = point2D_idx.tolist()
+    for p, s, e in zip(pts_used.tolist(), p_starts.tolist(), p_ends.tolist()):
+        els = [TE(iids[o], kidx[o]) for o in by_point[s:e].tolist()]
+        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p], track=pc.Track(els)))
+
+    return Handover(reconstruction=rec, frames=frames, points=pts_used, far=far, centre=centre,
+                    radius=R_far, obs_used=used, obs_image_id=image_id,
+                    obs_point2D_idx=point2D_idx, left_out=left_out,
+                    used_per_camera=used_per_camera, camera_names=list(names), options=opt)
+
+
+# ---------------------------------------------------------------------------- back to mvba
+def _camera_from_colmap_camera(old, pcam):
+    """mvba camera of the same model with pycolmap's (COLMAP-convention) parameters."""
+    cam = old.camera
+    if pcam.model_name != cam.model_name:
+        raise InputError(f"COLMAP camera {pcam.camera_id} has model {pcam.model_name}, "
+                         f"the rig has {cam.model_name}")
+    return type(cam).from_colmap_params(cam.width, cam.height, np.asarray(pcam.params, float),
+                                        cam.max_ray_angle)
+
+
+def read_rig(rig: Rig, rec) -> Rig:
+    """The rig with intrinsics and cam_from_rig taken from a reconstruction made by `to_colmap`
+    (camera 0 keeps its cam_from_rig: it defines mvba's rig frame)."""
+    pc = _pycolmap()
+    A = colmap_rig_frame_offset(rig)
+    prig = rec.rigs[1]
+    sensors = prig.non_ref_sensors
+    cams = []
+    for c, rc in enumerate(rig.cameras):
+        camera = _camera_from_colmap_camera(rc, rec.cameras[c + 1])
+        if c == 0:
+            cam_from_rig = rc.cam_from_rig
+        else:
+            cam_from_rig = from_colmap_rigid(sensors[_sensor(pc, c)]) @ A
+        cams.append(RigCamera(name=rc.name, camera=camera, cam_from_rig=cam_from_rig,
+                              pixel_sigma=rc.pixel_sigma))
+    return Rig(cams, list(rig.stereo_pairs))
+
+
+def read_back(model, handover: Handover, rec=None):
+    """A copy of `model` with rig, poses and points taken from `rec` (default: the handover's
+    reconstruction, e.g. after a bundle adjustment). Frame sets and points that were not handed
+    over keep their values; covariances are dropped (they belong to the old estimate)."""
+    rec = handover.reconstruction if rec is None else rec
+    rig = read_rig(model.rig, rec)
+    A_inv = colmap_rig_frame_offset(model.rig).inverse()
+    R = model.rig_from_world_R.copy()
+    t = model.rig_from_world_t.copy()
+    for f in handover.frames:
+        fr = rec.frames[int(f) + 1]
+        pose = A_inv @ from_colmap_rigid(fr.rig_from_world)
+        R[f], t[f] = pose.rotation_matrix, pose.translation
+    X = model.points.copy()
+    if len(handover.points):
+        Y = np.array([rec.points3D[int(p) + 1].xyz for p in handover.points])
+        rel = Y - handover.centre
+        far = handover.far[handover.points]
+        was_inf = model.at_infinity()[handover.points]
+        Xn = np.concatenate([Y, np.ones((len(Y), 1))], axis=1)
+        inf = far & was_inf
+        Xn[inf] = np.concatenate([rel[inf], np.zeros((inf.sum(), 1))], axis=1)
+        # a far finite point keeps its original distance along the refined direction
+        fin_far = far & ~was_inf
+        if np.any(fin_far):
+            old = model.points[handover.points[fin_far]]
+            dist = np.linalg.norm(old[:, :3] / old[:, 3:] - handover.centre, axis=1)
+            u = rel[fin_far] / np.linalg.norm(rel[fin_far], axis=1, keepdims=True)
+            Xn[fin_far, :3] = handover.centre + dist[:, None] * u
+        Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
+        X[handover.points] = Xn
+    return replace(model, rig=rig, rig_from_world_R=R, rig_from_world_t=t, points=X,
+                   point_cov=None, pose_cov=None, meta=dict(model.meta))
+
+
+def split_image_name(name: str) -> tuple[str, str]:
+    """``"cam0/000012.png" -> ("cam0", "000012")`` (folder, stem without suffix)."""
+    p = Path(name)
+    folder = p.parent.as_posix() if p.parent.as_posix() != "." else ""
+    return folder, p.stem
+
+
+def image_poses(rec) -> dict[str, Rigid3]:
+    """cam_from_world of every registered image of any reconstruction, by image name."""
+    out = {}
+    for iid, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        out[im.name] = from_colmap_rigid(im.cam_from_world())
+    return out
+
+
+# ---------------------------------------------------------------------------- files
+def write_colmap(model, folder: str | Path, text: bool = False,
+                 options: HandoverOptions | None = None, overwrite: bool = False) -> dict:
+    """Write the model as a COLMAP sparse model (binary ``*.bin`` or text ``*.txt``: cameras,
+    images, points3D, rigs, frames) into `folder`, atomically. Returns `Handover.report()`.
+    Default frames: every registered frame set (the full trajectory)."""
+    opt = options or HandoverOptions(frames="registered")
+    ho = to_colmap(model, opt)
+    from mvba.io.atomic import atomic_dir
+
+    with atomic_dir(folder, overwrite=overwrite) as tmp:
+        try:
+            if text:
+                ho.reconstruction.write_text(str(tmp))
+            else:
+                ho.reconstruction.write_binary(str(tmp))
+        except Exception as e:  # pycolmap raises RuntimeError/ValueError variants
+            raise OutputError(f"{folder}: pycolmap could not write the model ({e})") from None
+    return ho.report()
+
+
+def read_colmap(folder: str | Path):
+    """Read a COLMAP sparse model folder (binary or text) into a pycolmap.Reconstruction."""
+    pc = _pycolmap()
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder; expected a COLMAP sparse model folder")
+    have = {p.name for p in folder.iterdir()}
+    if not ({"cameras.bin", "images.bin"} <= have or {"cameras.txt", "images.txt"} <= have):
+        raise InputError(f"{folder}: no cameras/images files; expected a COLMAP sparse model")
+    rec = pc.Reconstruction()
+    try:
+        rec.read(str(folder))
+    except Exception as e:
+        raise InputError(f"{folder}: pycolmap cannot read this model ({e})") from None
+    return rec
+
+
+# ---------------------------------------------------------------------------- native logs
+@contextlib.contextmanager
+def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[str]]:
+    """Redirect the process's stdout and stderr file descriptors (where COLMAP, glog and Ceres
+    write) into a temporary file while the block runs; yields a list that receives the captured
+    text afterwards. With `log_path` the text is also appended to that file."""
+    captured: list[str] = []
+    for s in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            s.flush()
+    try:
+        saved = (os.dup(1), os.dup(2))
+    except OSError:  # no usable descriptors (embedded interpreter): nothing to capture
+        yield captured
+        return
+    tmp = tempfile.TemporaryFile(mode="w+b")
+    libc = None
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL(None)
+    try:
+        os.dup2(tmp.fileno(), 1)
+        os.dup2(tmp.fileno(), 2)
+        yield captured
+    finally:
+        if libc is not None:
+            with contextlib.suppress(Exception):
+                libc.fflush(None)
+        for s in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                s.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        os.close(saved[0])
+        os.close(saved[1])
+        tmp.seek(0)
+        text = tmp.read().decode("utf-8", errors="replace")
+        tmp.close()
+        captured.append(text)
+        if log_path is not None and text:
+            with contextlib.suppress(OSError):
+                with open(log_path, "a", encoding="utf-8") as f:
+                    f.write(text)
+
+
+def quat_wxyz_of(R: np.ndarray) -> np.ndarray:
+    """Quaternions [w, x, y, z] of rotation matrices (..., 3, 3) (for JSON/TUM writers)."""
+    return matrix_to_quat(R)
