@@ -46,11 +46,11 @@ def view_poses(cam: CameraModel, pixels: list[np.ndarray], objs: list[np.ndarray
     R = np.tile(np.eye(3), (V, 1, 1))
     t = np.tile(np.array([0.0, 0.0, 1.0]), (V, 1))
     ok = np.zeros(V, bool)
-    rays_all = []
+    counts = np.cumsum([0] + [len(p) for p in pixels])
+    rays_cat = cam.unproject(np.concatenate(pixels))
+    rays_all = [rays_cat[counts[v]:counts[v + 1]] for v in range(V)]
     for v in range(V):
-        rays = cam.unproject(pixels[v])
-        rays_all.append(rays)
-        pose = planar_pose_from_rays(rays, objs[v])
+        pose = planar_pose_from_rays(rays_all[v], objs[v])
         if pose is not None:
             R[v], t[v] = pose
             ok[v] = True
@@ -71,11 +71,13 @@ def _score(cam: CameraModel, pixels, objs) -> float:
     R, t, ok, _ = view_poses(cam, pixels, objs, iterations=3)
     if not ok.any():
         return math.inf
-    rms = []
-    for v in np.flatnonzero(ok):
-        px, _ = cam.project(objs[v] @ R[v].T + t[v])
-        rms.append(np.sqrt(np.mean(np.sum((px - pixels[v]) ** 2, axis=1))))
-    rms = np.asarray(rms)
+    use = np.flatnonzero(ok)
+    pts = np.concatenate([objs[v] @ R[v].T + t[v] for v in use])
+    px, _ = cam.project(pts)
+    meas = np.concatenate([pixels[v] for v in use])
+    view = np.concatenate([np.full(len(pixels[v]), i) for i, v in enumerate(use)])
+    ss = np.bincount(view, np.sum((px - meas) ** 2, axis=1), minlength=len(use))
+    rms = np.sqrt(ss / np.bincount(view, minlength=len(use)))
     rms = rms[np.isfinite(rms)]
     return float(np.median(rms)) if len(rms) else math.inf
 
@@ -87,7 +89,7 @@ def search_focal(fisheye: bool, width: int, height: int, pixels: list[np.ndarray
     cx, cy = principal_point or ((width - 1) / 2.0, (height - 1) / 2.0)
     D = 0.5 * max(width, height)
     lo, hi = (0.1 * D, 3.0 * D) if fisheye else (0.2 * D, 30.0 * D)
-    grid = np.exp(np.linspace(math.log(lo), math.log(hi), 36))
+    grid = np.exp(np.linspace(math.log(lo), math.log(hi), 28))
 
     def score(f):
         return _score(generic_camera(fisheye, width, height, float(f), cx, cy), pixels, objs)
@@ -100,7 +102,7 @@ def search_focal(fisheye: bool, width: int, height: int, pixels: list[np.ndarray
     g = (math.sqrt(5) - 1) / 2
     x1, x2 = b - g * (b - a), a + g * (b - a)
     f1, f2 = score(math.exp(x1)), score(math.exp(x2))
-    for _ in range(25):
+    for _ in range(18):
         if f1 < f2:
             b, x2, f2 = x2, x1, f1
             x1 = b - g * (b - a)
