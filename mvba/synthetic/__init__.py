@@ -1,7 +1,26 @@
-"""Rendered rig sequences with ground truth: worlds, textures, trajectories, rigs, renderer."""
+"""Rendered rig sequences with ground truth (`mvba simulate`).
+
+- `world`: `World` (ground, box buildings, far mountains, sky at infinity, boards) with
+  `World.cast(origins, dirs) -> (X (N,4), surface_id (N,))`, `build_world(spec, seed, path_xy)`.
+- `textures`: procedural textures, `MipAtlas` (trilinear, footprint-filtered look-ups).
+- `render`: `Renderer(world, rig, ...)`, `render_frame_set(world, rig, rig_from_world)`.
+- `rigs`: presets `uav4`, `uav4_eucm`, `stereo2`, `mono1` (`rig_preset(name)`).
+- `trajectories`: `TrajectorySpec`, `make_trajectory(spec, n_frames, rate_hz)`.
+- `boards`, `calibration`: target descriptions, board textures, board poses, corner truth.
+- `landmarks`: true landmarks with visibility, `observations(...)`.
+- `stage`: `SimulateConfig`, `load_simulate_config(path)`, `simulate(config, out_dir)`,
+  `load_world(seq_dir)`, `load_landmarks(seq_dir)`, `read_tum(path)`.
+"""
 from mvba.synthetic.render import Renderer, render_frame_set
 from mvba.synthetic.rigs import PRESETS, rig_preset
-from mvba.synthetic.world import World, WorldSpec, build_world
+from mvba.synthetic.stage import (SimulateConfig, build_scene, load_landmarks,
+                                  load_simulate_config, load_world, read_tum, simulate)
+from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
+from mvba.synthetic.world import (GROUND, MOUNTAINS, SKY, World, WorldSpec, build_world)
 
-__all__ = ["Renderer", "render_frame_set", "PRESETS", "rig_preset", "World", "WorldSpec",
-           "build_world"]
+__all__ = [
+    "Renderer", "render_frame_set", "PRESETS", "rig_preset", "SimulateConfig", "build_scene",
+    "load_landmarks", "load_simulate_config", "load_world", "read_tum", "simulate",
+    "Trajectory", "TrajectorySpec", "make_trajectory", "GROUND", "MOUNTAINS", "SKY", "World",
+    "WorldSpec", "build_world",
+]

@@ -10,6 +10,7 @@ Pixels outside the field of view are black. Optional sensor noise and vignetting
 from __future__ import annotations
 
 import math
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -48,8 +49,10 @@ class CameraRays:
         self.camera = camera
         h, w = camera.height, camera.width
         self.shape = (h, w)
-        mask = camera.valid_mask()
-        vv, uu = np.nonzero(mask)
+        vg, ug = np.mgrid[0:h, 0:w]
+        grid = np.stack([ug, vg], axis=-1).astype(np.float64)
+        rays_all, valid = camera.unproject_with_validity(grid)     # (H,W,3), (H,W)
+        vv, uu = np.nonzero(valid)
         tile = (vv // _TILE) * (-(-w // _TILE)) + (uu // _TILE)
         order = np.lexsort((uu, vv, tile))
         vv, uu, tile = vv[order], uu[order], tile[order]
@@ -57,13 +60,27 @@ class CameraRays:
         self.lookup = np.full(h * w, -1, np.int64)          # flat pixel -> ray index
         self.lookup[self.pix] = np.arange(self.pix.size)
         self.uv = np.stack([uu, vv], axis=1).astype(np.float64)
-        rays = camera.unproject(self.uv)
+        rays = rays_all[vv, uu]
         self.rays = rays.astype(np.float32)
-        # angular pixel size: geometric mean of the angles across the pixel in u and v
-        def ang(a, b):
-            return np.arccos(np.clip((a * b).sum(axis=1), -1.0, 1.0))
-        du = ang(camera.unproject(self.uv + (0.5, 0)), camera.unproject(self.uv - (0.5, 0)))
-        dv = ang(camera.unproject(self.uv + (0, 0.5)), camera.unproject(self.uv - (0, 0.5)))
+        # angular pixel size: geometric mean of the angles to the neighbours in u and v
+        # (one-sided at the border of the field of view, where the other neighbour is missing)
+        pad = np.pad(rays_all, ((1, 1), (1, 1), (0, 0)), mode="edge")
+        vpad = np.pad(valid, 1)
+
+        def step(dv, du):
+            nb = pad[vv + 1 + dv, uu + 1 + du]
+            ok = vpad[vv + 1 + dv, uu + 1 + du]
+            a = np.arccos(np.clip((nb * rays).sum(axis=1), -1.0, 1.0))
+            return np.where(ok, a, np.nan)
+
+        def both(a, b):
+            m = np.nanmean(np.stack([a, b]), axis=0)
+            return np.where(np.isfinite(m), m, 1.0 / camera.params[0])
+
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)         # nanmean of all-NaN
+            du = both(step(0, 1), step(0, -1))
+            dv = both(step(1, 0), step(-1, 0))
         self.pixel_angle = np.sqrt(du * dv).astype(np.float32)
         self.theta = np.arccos(np.clip(rays[:, 2], -1, 1)).astype(np.float32)
         # tiles: contiguous ranges of rays with a bounding cone

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import scipy.fft
 
 _PAD = 2  # atlas padding around every level (texels); bilinear reads at most one beyond
 
@@ -29,22 +30,25 @@ def fbm_noise(rng: np.random.Generator, height: int, width: int, beta: float = 2
 
     `min_period`/`max_period` (texels) band-limit the spectrum: features smaller than
     `min_period` are suppressed (no aliasing inside the texture), larger than `max_period` too.
+    Synthesised directly in the Fourier domain (random complex spectrum, one inverse FFT).
     """
-    white = rng.standard_normal((height, width))
-    spec = np.fft.rfft2(white)
-    fy = np.fft.fftfreq(height)[:, None]
-    fx = np.fft.rfftfreq(width)[None, :]
+    fy = np.fft.fftfreq(height).astype(np.float32)[:, None]
+    fx = np.fft.rfftfreq(width).astype(np.float32)[None, :]
     f = np.sqrt(fx * fx + fy * fy)
     f[0, 0] = 1.0
-    amp = f ** (-beta / 2.0)
-    amp *= np.exp(-(f * min_period / 1.5) ** 2)          # soft low-pass
+    amp = f ** np.float32(-beta / 2.0)
+    amp *= np.exp(-(f * np.float32(min_period / 1.5)) ** 2)       # soft low-pass
     if max_period is not None:
-        amp *= 1.0 - np.exp(-(f * max_period) ** 2)      # soft high-pass
+        amp *= 1.0 - np.exp(-(f * np.float32(max_period)) ** 2)   # soft high-pass
     amp[0, 0] = 0.0
-    out = np.fft.irfft2(spec * amp, s=(height, width))
+    shape = amp.shape
+    spec = (rng.standard_normal(shape, dtype=np.float32)
+            + 1j * rng.standard_normal(shape, dtype=np.float32)).astype(np.complex64)
+    spec *= amp
+    out = scipy.fft.irfft2(spec, s=(height, width), workers=2).astype(np.float32)
     out -= out.mean()
     std = out.std()
-    return (out / (std if std > 0 else 1.0)).astype(np.float32)
+    return out / (std if std > 0 else 1.0)
 
 
 def _smoothstep(x: np.ndarray, a: float, b: float) -> np.ndarray:
@@ -224,12 +228,13 @@ def sky_texture(rng: np.random.Generator, size: int, theta_max: float,
     y, x = np.mgrid[0:size, 0:size].astype(np.float32)
     r = np.hypot(x - c, y - c) / (size / 2.0)                # = theta / theta_max
     theta = r * theta_max
-    base = 175 + 45 * np.clip(theta / (math.pi / 2), 0, 1.2) ** 2
-    n = fbm_noise(rng, size, size, beta=2.6, min_period=3)
-    n2 = fbm_noise(rng, size, size, beta=1.6, min_period=2)
+    base = 165 + 50 * np.clip(theta / (math.pi / 2), 0, 1.2) ** 2
+    n = fbm_noise(rng, size, size, beta=3.2, min_period=6, max_period=size / 3)
+    n2 = fbm_noise(rng, size, size, beta=2.0, min_period=2)
+    n = n + 0.35 * n2
     thr = float(np.quantile(n, 1.0 - cloud_cover)) if cloud_cover > 0 else 1e9
-    cloud = _smoothstep(n + 0.25 * n2, thr, thr + 0.6)
-    shade = 1.0 - 0.22 * _smoothstep(n, thr + 0.4, thr + 1.8)  # darker cores
+    cloud = _smoothstep(n, thr, thr + 0.35)
+    shade = 1.0 - 0.25 * _smoothstep(n, thr + 0.5, thr + 2.0)  # darker cores
     img = base * (1 - cloud) + 245 * shade * cloud
     return _to_u8(img)
 

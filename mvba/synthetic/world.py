@@ -54,7 +54,7 @@ class WorldSpec:
     facade_texel: float = 0.0125          # facade texture resolution (m per texel)
     facade_size: int = 512                # facade tile (texels): two bays x two storeys
     mountain_radius: float = 4000.0       # distance of the mountain ring (m)
-    mountain_height: tuple[float, float] = (150.0, 650.0)  # ridge height range (m)
+    mountain_height: tuple[float, float] = (250.0, 900.0)  # ridge height range (m)
     mountain_texture_width: int = 4096    # texels around the ring
     sky_size: int = 2048                  # sky texture (texels, azimuthal-equidistant)
     cloud_cover: float = 0.35             # fraction of the sky texture covered by clouds

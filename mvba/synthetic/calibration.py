@@ -1,0 +1,210 @@
+"""Calibration sequences: a board moved in front of a static rig, with exact corner truth.
+
+Board poses are drawn (deterministically from a seed) so that every camera sees the board in
+many views spread over its whole field of view -- including views whose corners lie more than
+90 degrees off the optical axis -- and so that cameras of *different* stereo pairs see it at the
+same time (views in the overlap of their fields of view), which ties their `cam_from_rig`
+together. Views are cycled: one camera after the other, and every `shared_every`-th view a view
+seen completely by two cameras of different pairs (or of the same pair when the rig has one pair).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mvba.errors import ConfigError
+from mvba.geometry import so3_exp
+from mvba.rig import Rig
+
+
+@dataclass
+class CalibrationSpec:
+    """Board motion of a calibration sequence (part of the `mvba simulate` config)."""
+    target: str = "chessboard"           # configs/targets/<name>.yaml or a path to a target file
+    margin: int = 1                      # white border around the pattern (squares)
+    distance: tuple[float, float] = (0.6, 1.6)   # board centre distance from the camera (m)
+    max_tilt_deg: float = 40.0           # board normal vs viewing direction (degrees)
+    max_off_axis_deg: float = 95.0       # how far off-axis board centres may go (degrees)
+    shared_every: int = 3                # every n-th view is seen fully by two cameras at once
+    min_visible_fraction: float = 1.0    # corners that must be visible in the target camera(s)
+    #                                      (1.0: the whole board, needed by chessboard detectors)
+
+    def validate(self) -> None:
+        lo, hi = self.distance
+        if not 0.2 <= lo <= hi:
+            raise ConfigError(f"calibration.distance must be [min, max] with 0.2 <= min <= max, "
+                              f"found {[lo, hi]}")
+        if not 0 <= self.max_tilt_deg < 80:
+            raise ConfigError("calibration.max_tilt_deg must be in [0, 80)")
+        if not 0 < self.max_off_axis_deg <= 180:
+            raise ConfigError("calibration.max_off_axis_deg must be in (0, 180]")
+        if self.shared_every < 0:
+            raise ConfigError("calibration.shared_every must be >= 0 (0: no shared views)")
+        if not 0 < self.min_visible_fraction <= 1:
+            raise ConfigError("calibration.min_visible_fraction must be in (0, 1]")
+        if self.margin < 0:
+            raise ConfigError("calibration.margin must be >= 0")
+
+
+def _orthonormal(z: np.ndarray) -> np.ndarray:
+    a = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+def corner_truth(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, board_index: int = 0):
+    """Exact corner pixels of board `board_index` in every camera for rig pose world_from_rig.
+
+    Returns (pixels (C,K,2), visible (C,K) bool): visible = within the camera's field of view,
+    on the image, the board's front side facing the camera and the ray not blocked.
+    """
+    board = world.boards[board_index]
+    Xw = board.corners_world()                           # (K,3)
+    normal_front = -board.R[:, 2]                        # pattern faces -z of the board frame
+    C = len(rig)
+    K = len(Xw)
+    pix = np.zeros((C, K, 2))
+    vis = np.zeros((C, K), bool)
+    sid = world.board_surface_id(board_index)
+    for c, rc in enumerate(rig.cameras):
+        R_cr = rc.cam_from_rig.rotation_matrix
+        t_cr = rc.cam_from_rig.translation
+        R_cw = R_cr @ R_wr.T
+        t_cw = t_cr - R_cw @ t_wr
+        centre = -R_cw.T @ t_cw
+        Xc = Xw @ R_cw.T + t_cw
+        p, ok = rc.camera.project(Xc)
+        ok &= rc.camera.in_image(np.where(np.isfinite(p), p, -1e9))
+        facing = (centre - board.t) @ normal_front > 0
+        ok &= facing
+        if np.any(ok):
+            d = Xw[ok] - centre
+            dist = np.linalg.norm(d, axis=1)
+            t_hit, surf = world.cast_distance(centre, d)
+            ok_idx = np.flatnonzero(ok)
+            blocked = (surf != sid) | (np.abs(t_hit - dist) > 1e-6 + 1e-6 * dist)
+            ok[ok_idx[blocked]] = False
+        pix[c] = p
+        vis[c] = ok
+    return pix, vis
+
+
+def _cam_centres(rig: Rig, R_wr, t_wr):
+    out = []
+    for rc in rig.cameras:
+        R_cr = rc.cam_from_rig.rotation_matrix
+        t_cr = rc.cam_from_rig.translation
+        c_rig = -R_cr.T @ t_cr
+        axis_rig = R_cr.T @ np.array([0.0, 0.0, 1.0])
+        out.append((R_wr @ c_rig + t_wr, R_wr @ axis_rig))
+    return out
+
+
+def board_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: int,
+                spec: CalibrationSpec, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """world_from_board poses (R (F,3,3), t (F,3)) of `n_views` views and the camera(s) each
+    view was aimed at ((F,2) int, -1 = none).
+
+    Rejection sampling (deterministic in `seed`): the board centre is placed in the chosen
+    camera's field of view at a random off-axis angle and distance, the board faces the camera
+    (tilted by up to `max_tilt_deg`, random in-plane rotation), stays above the ground and clear
+    of the rig; the required fraction of corners must be visible in the aimed camera(s).
+    """
+    spec.validate()
+    rng = np.random.default_rng([int(seed), 77])
+    board = world.boards[0]
+    centres = _cam_centres(rig, R_wr, t_wr)
+    C = len(rig)
+    mid = np.array([board.x0 + board.width / 2, board.y0 + board.height / 2, 0.0])
+    outline = np.array([[board.x0, board.y0, 0], [board.x0 + board.width, board.y0, 0],
+                        [board.x0, board.y0 + board.height, 0],
+                        [board.x0 + board.width, board.y0 + board.height, 0]])
+    pair_of = {}
+    for p, (a, b) in enumerate(rig.stereo_pairs):
+        pair_of[a] = pair_of[b] = p
+    # camera pairs (a, b) from different stereo pairs whose fields of view overlap
+    cross = []
+    for a in range(C):
+        for b in range(a + 1, C):
+            if len(rig.stereo_pairs) > 1 and pair_of.get(a, -a - 1) == pair_of.get(b, -b - 1):
+                continue
+            ang = math.acos(np.clip(centres[a][1] @ centres[b][1], -1, 1))
+            fa = rig.cameras[a].camera.max_ray_angle
+            fb = rig.cameras[b].camera.max_ray_angle
+            if ang < fa + fb - math.radians(10):
+                cross.append((a, b))
+    R_out = np.zeros((n_views, 3, 3))
+    t_out = np.zeros((n_views, 3))
+    aimed = np.full((n_views, 2), -1, np.int64)
+    tilt_max = math.radians(spec.max_tilt_deg)
+    cam_cycle = 0
+    cross_cycle = 0
+    lo, hi = spec.distance
+    for v in range(n_views):
+        shared = bool(cross) and spec.shared_every > 0 and v % spec.shared_every == \
+            spec.shared_every - 1
+        if shared:
+            targets = cross[cross_cycle % len(cross)]
+            cross_cycle += 1
+        else:
+            targets = (cam_cycle % C,)
+            cam_cycle += 1
+        found = False
+        for attempt in range(4000):
+            if shared:
+                a, b = targets
+                # a direction between the two axes, jittered
+                dirn = centres[a][1] + centres[b][1]
+                if np.linalg.norm(dirn) < 1e-6:
+                    dirn = np.cross(centres[a][1], rng.normal(size=3))
+                dirn /= np.linalg.norm(dirn)
+                dirn = so3_exp(rng.normal(scale=0.35, size=3)) @ dirn
+                origin = 0.5 * (centres[a][0] + centres[b][0])
+            else:
+                c = targets[0]
+                origin, axis = centres[c]
+                fov = min(rig.cameras[c].camera.max_ray_angle,
+                          math.radians(spec.max_off_axis_deg))
+                # off-axis angle: uniform in solid angle-ish, biased to use the whole FOV
+                th = fov * math.sqrt(rng.uniform(0, 1))
+                ph = rng.uniform(0, 2 * math.pi)
+                basis = _orthonormal(axis)
+                dirn = basis @ np.array([math.sin(th) * math.cos(ph),
+                                         math.sin(th) * math.sin(ph), math.cos(th)])
+            dist = rng.uniform(lo, hi)
+            centre = origin + dist * dirn
+            # board z (into the board) points away from the viewer: z ~ dirn, then tilt
+            Rb = _orthonormal(dirn)
+            Rb = Rb @ _rot_z(rng.uniform(-math.pi, math.pi))
+            tilt_axis = rng.normal(size=2)
+            tilt_axis = np.r_[tilt_axis / np.linalg.norm(tilt_axis), 0.0]
+            Rb = Rb @ so3_exp(tilt_axis * rng.uniform(0, tilt_max))
+            tb = centre - Rb @ mid
+            corners_w = outline @ Rb.T + tb
+            if corners_w[:, 2].min() < 0.05:
+                continue
+            if np.min(np.linalg.norm(corners_w - t_wr, axis=1)) < 0.35 or \
+                    np.linalg.norm(centre - t_wr) < 0.45:
+                continue
+            w = world.with_board_pose(0, Rb, tb)
+            _, vis = corner_truth(w, rig, R_wr, t_wr)
+            frac = vis[list(targets)].mean(axis=1)
+            if np.all(frac >= spec.min_visible_fraction - 1e-9):
+                found = True
+                break
+        if not found:
+            raise ConfigError(f"calibration: could not place the board for view {v} (cameras "
+                              f"{list(targets)}); widen calibration.distance or lower "
+                              "min_visible_fraction")
+        R_out[v], t_out[v] = Rb, tb
+        aimed[v, :len(targets)] = targets
+    return R_out, t_out, aimed
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -1,0 +1,313 @@
+"""Geometric synthetic sequences without rendering: a rig flying past landmarks -> `Tracks` + truth.
+
+Used by the reconstruct tests and the paper-scale benchmark (bench/bench_reconstruct.py), where
+rendering 1,800 frame sets would cost more than the reconstruction itself. What is simulated:
+
+- **Rig**: a preset of `mvba.synthetic.rigs` (default ``uav4``: four 190 deg OPENCV_FISHEYE
+  cameras, stereo pairs forward/backward with 20 cm baselines).
+- **Trajectory**: `mvba.synthetic.trajectories.make_trajectory` (smooth UAV flight, metres).
+- **Landmarks**: points on vertical facades on both sides of the path (6-20 m off it, 0-15 m
+  high, facing the path), on the ground (z = 0) and a fraction at infinity (directions above the
+  horizon, Xh = 0). Landmarks are homogeneous, spherically normalised.
+- **Visibility** (no occlusion model): a finite landmark is visible from a camera when it is
+  within `max_range`, its facade faces the camera and its ray is inside the camera's field of
+  view and image; a point at infinity when its direction is.
+- **Tracks** (like KLT with cross-camera association): each camera keeps up to
+  `features_per_camera` tracks; a track survives a frame with probability `track_survival` while
+  its landmark stays visible; lost tracks are replaced by new detections among visible landmarks
+  the camera does not track. A new detection is associated to the stereo partner camera (same
+  track id) with probability `stereo_association` when the partner sees the landmark.
+- **Noise**: Gaussian pixel noise `pixel_noise` (px, per coordinate) on every observation; rays
+  are unprojected from the noisy pixels with the rig's camera models.
+- **Gross outliers** (`outlier_fraction` of the tracks): from a random frame on, a constant jump
+  of 4-25 px ("jump"), a drift growing 0.3-1.5 px per frame ("drift"), or, for stereo tracks,
+  one camera's observations offset by 5-20 px (wrong association, "stereo").
+
+`simulate_observations(config) -> SyntheticSequence`; `SyntheticSequence.write(folder)` writes
+`tracks.npz`, `rig.yaml`, `groundtruth.txt` (TUM, world_from_rig) and `truth/landmarks.npz`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mvba.errors import ConfigError
+from mvba.geometry import from_direction, from_euclidean, matrix_to_quat
+from mvba.rig import Rig
+from mvba.synthetic.rigs import rig_preset
+from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
+from mvba.tracking.store import Tracks, rig_fingerprint
+
+__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations"]
+
+
+@dataclass
+class ObservationConfig:
+    """Parameters of a geometric synthetic sequence (all lengths in metres)."""
+    rig: str = "uav4"                      # rig preset of mvba.synthetic.rigs
+    frames: int = 300                      # number of frame sets
+    rate_hz: float = 14.0                  # frame-set rate
+    trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)  # flight path
+    facade_density: float = 0.35           # facade landmarks per square metre
+    facade_offset: tuple[float, float] = (6.0, 20.0)   # facade distance range from the path
+    facade_height: float = 15.0            # facade height
+    facade_segment: float = 12.0           # length of one facade segment (one offset each)
+    ground_density: float = 0.06           # ground landmarks per square metre
+    ground_width: float = 25.0             # ground landmarks up to this distance from the path
+    infinity_fraction: float = 0.10        # fraction of landmarks at infinity
+    infinity_min_elevation_deg: float = 2.0  # directions at infinity above this elevation
+    max_range: float = 35.0                # finite landmarks farther than this are not tracked
+    features_per_camera: int = 150         # tracks kept per camera (detections refill to this)
+    track_survival: float = 0.995          # per-frame survival probability of a visible track
+    stereo_association: float = 0.8        # probability a detection is associated in the partner
+    pixel_noise: float = 0.3               # std of the pixel noise (px, per coordinate)
+    outlier_fraction: float = 0.0          # fraction of tracks with gross errors
+    no_stereo_frames: int = 0              # first frames without any stereo association
+    seed: int = 0                          # random seed (everything is deterministic)
+
+    def validate(self) -> None:
+        if self.frames < 2:
+            raise ConfigError(f"frames must be >= 2, found {self.frames}")
+        if not 0.0 <= self.infinity_fraction < 1.0:
+            raise ConfigError(f"infinity_fraction must be in [0, 1), found {self.infinity_fraction}")
+        if not 0.0 <= self.outlier_fraction < 1.0:
+            raise ConfigError(f"outlier_fraction must be in [0, 1), found {self.outlier_fraction}")
+        if not 0.0 < self.track_survival <= 1.0:
+            raise ConfigError(f"track_survival must be in (0, 1], found {self.track_survival}")
+        if self.features_per_camera < 1:
+            raise ConfigError("features_per_camera must be >= 1")
+
+
+@dataclass
+class SyntheticSequence:
+    """A simulated sequence: rig, tracks and the ground truth they were made from."""
+    rig: Rig
+    tracks: Tracks
+    trajectory: Trajectory                 # world_from_rig per frame set (truth)
+    landmarks: np.ndarray                  # (L, 4) homogeneous world points (truth)
+    landmark_kind: np.ndarray              # (L,) 0 facade, 1 ground, 2 at infinity
+    track_landmark: np.ndarray             # (T,) landmark of track id t (ids are 0..T-1)
+    outlier_tracks: np.ndarray             # (n,) ids of tracks with gross errors
+    outlier_type: dict = field(default_factory=dict)   # track id -> "jump" | "drift" | "stereo"
+
+    @property
+    def path_length(self) -> float:
+        p = self.trajectory.t
+        return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+    def rig_from_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """(F, 3, 3), (F, 3) true rig_from_world."""
+        R = np.swapaxes(self.trajectory.R, 1, 2)
+        t = -(R @ self.trajectory.t[:, :, None])[:, :, 0]
+        return R, t
+
+    def track_points(self, track_ids: np.ndarray) -> np.ndarray:
+        """(n, 4) true homogeneous points of tracks `track_ids`."""
+        return self.landmarks[self.track_landmark[np.asarray(track_ids, np.int64)]]
+
+    def groundtruth_text(self) -> str:
+        return self.trajectory.tum_text()
+
+    def write(self, folder) -> dict:
+        """Write tracks.npz, rig.yaml, groundtruth.txt, truth/landmarks.npz into `folder`."""
+        from pathlib import Path
+
+        from mvba.io.atomic import atomic_write_bytes, atomic_write_text
+
+        folder = Path(folder)
+        out = {"tracks": self.tracks.save(folder / "tracks.npz"),
+               "rig": self.rig.save(folder / "rig.yaml"),
+               "groundtruth": atomic_write_text(folder / "groundtruth.txt",
+                                                self.groundtruth_text())}
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, X=self.landmarks, kind=self.landmark_kind,
+                            track_id=np.arange(len(self.track_landmark)),
+                            track_landmark=self.track_landmark,
+                            outlier_tracks=self.outlier_tracks)
+        out["landmarks"] = atomic_write_bytes(folder / "truth" / "landmarks.npz", buf.getvalue())
+        return out
+
+
+# ----------------------------------------------------------------------------- landmarks
+def _landmarks(cfg: ObservationConfig, traj: Trajectory, rng: np.random.Generator):
+    path = np.asarray(traj.path_xy, float)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    total = s[-1]
+    pts, kinds = [], []
+    # facades: segments of fixed length; per side an offset; points uniform on the wall
+    n_seg = max(1, int(math.ceil(total / cfg.facade_segment)))
+    for i in range(n_seg):
+        s0, s1 = i * cfg.facade_segment, min(total, (i + 1) * cfg.facade_segment)
+        if s1 <= s0:
+            continue
+        for side in (-1.0, 1.0):
+            off = rng.uniform(*cfg.facade_offset)
+            n = rng.poisson(cfg.facade_density * (s1 - s0) * cfg.facade_height)
+            u = rng.uniform(s0, s1, n)
+            xy = np.column_stack([np.interp(u, s, path[:, 0]), np.interp(u, s, path[:, 1])])
+            k = np.clip(np.searchsorted(s, u) - 1, 0, len(seg) - 1)
+            tang = (path[k + 1] - path[k]) / np.maximum(seg[k], 1e-9)[:, None]
+            normal = side * np.column_stack([-tang[:, 1], tang[:, 0]])   # away from the path
+            P = np.column_stack([xy + off * normal, rng.uniform(0.3, cfg.facade_height, n)])
+            nrm = np.column_stack([-normal, np.zeros(n)])                  # facing the path
+            pts.append(np.column_stack([P, nrm]))
+            kinds.append(np.zeros(n, np.int64))
+    # ground
+    n = rng.poisson(cfg.ground_density * total * 2 * cfg.ground_width)
+    u = rng.uniform(0, total, n)
+    xy = np.column_stack([np.interp(u, s, path[:, 0]), np.interp(u, s, path[:, 1])])
+    xy += rng.uniform(-cfg.ground_width, cfg.ground_width, (n, 2))
+    pts.append(np.column_stack([xy, np.zeros(n), np.tile([0.0, 0.0, 1.0], (n, 1))]))
+    kinds.append(np.ones(n, np.int64))
+    finite = np.vstack(pts)
+    kind = np.concatenate(kinds)
+    # at infinity: uniform over the sphere cap above the minimum elevation
+    n_inf = int(round(cfg.infinity_fraction / (1 - cfg.infinity_fraction) * len(finite)))
+    zmin = math.sin(math.radians(cfg.infinity_min_elevation_deg))
+    z = rng.uniform(zmin, 1.0, n_inf)
+    a = rng.uniform(0, 2 * math.pi, n_inf)
+    r = np.sqrt(1 - z * z)
+    dirs = np.column_stack([r * np.cos(a), r * np.sin(a), z])
+    X = np.vstack([from_euclidean(finite[:, :3]), from_direction(dirs)])
+    normals = np.vstack([finite[:, 3:], np.zeros((n_inf, 3))])
+    kind = np.concatenate([kind, np.full(n_inf, 2, np.int64)])
+    return X, normals, kind
+
+
+# ----------------------------------------------------------------------------- simulation
+def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequence:
+    """Simulate a sequence (see the module docstring); deterministic for a given config."""
+    cfg = cfg or ObservationConfig()
+    cfg.validate()
+    rng = np.random.default_rng(cfg.seed)
+    rig = rig_preset(cfg.rig, pixel_sigma=max(cfg.pixel_noise, 0.05))
+    traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+    X, normals, kind = _landmarks(cfg, traj, rng)
+    L = len(X)
+    C = len(rig)
+    Rc, tc = rig.cam_from_rig_arrays()
+    partner = {}
+    for a, b in rig.stereo_pairs:
+        partner[a], partner[b] = b, a
+    finite = kind != 2
+    Pf = X[:, :3] / np.where(finite, X[:, 3], 1.0)[:, None]
+
+    # per camera: landmark -> track id currently tracked (-1 none)
+    active = np.full((C, L), -1, np.int64)
+    next_id = 0
+    track_lm: list[int] = []
+    rows_f, rows_c, rows_t, rows_px, rows_true = [], [], [], [], []
+    for f in range(cfg.frames):
+        Rw, pw = traj.R[f], traj.t[f]                  # world_from_rig
+        R_rw = Rw.T
+        t_rw = -R_rw @ pw
+        vis = np.zeros((C, L), bool)
+        pix = np.zeros((C, L, 2))
+        for c in range(C):
+            cam = rig.cameras[c].camera
+            d = (X[:, :3] @ R_rw.T + X[:, 3:] * t_rw) @ Rc[c].T + X[:, 3:] * tc[c]
+            px, valid = cam.project(d)
+            valid &= cam.in_image(px)
+            centre = Rw @ (-Rc[c].T @ tc[c]) + pw   # camera centre in the world
+            dist = np.linalg.norm(Pf - centre, axis=1)
+            facing = np.einsum("ij,ij->i", normals, centre - Pf) > 0.15 * dist
+            ok = np.where(finite, (dist <= cfg.max_range) & (facing | (kind == 1)), True)
+            vis[c] = valid & ok
+            pix[c] = px
+        # continue tracks
+        for c in range(C):
+            tr = active[c] >= 0
+            lost = tr & (~vis[c] | (rng.random(L) > cfg.track_survival))
+            active[c, lost] = -1
+        # detect new tracks
+        stereo_ok = f >= cfg.no_stereo_frames
+        for c in range(C):
+            need = cfg.features_per_camera - int(np.count_nonzero(active[c] >= 0))
+            if need <= 0:
+                continue
+            cand = np.flatnonzero(vis[c] & (active[c] < 0))
+            if len(cand) == 0:
+                continue
+            new = rng.choice(cand, size=min(need, len(cand)), replace=False)
+            ids = np.arange(next_id, next_id + len(new))
+            next_id += len(new)
+            track_lm.extend(new.tolist())
+            active[c, new] = ids
+            if c in partner and stereo_ok:
+                b = partner[c]
+                assoc = vis[b, new] & (active[b, new] < 0) & \
+                    (rng.random(len(new)) < cfg.stereo_association)
+                active[b, new[assoc]] = ids[assoc]
+        for c in range(C):
+            lm = np.flatnonzero(active[c] >= 0)
+            rows_f.append(np.full(len(lm), f))
+            rows_c.append(np.full(len(lm), c))
+            rows_t.append(active[c, lm])
+            rows_px.append(pix[c, lm])
+            rows_true.append(lm)
+    frame = np.concatenate(rows_f)
+    camera = np.concatenate(rows_c)
+    tid = np.concatenate(rows_t)
+    px_true = np.concatenate(rows_px)
+    track_landmark = np.asarray(track_lm, np.int64)
+    px = px_true + rng.normal(0.0, cfg.pixel_noise, px_true.shape)
+
+    # gross outliers
+    outlier_type: dict[int, str] = {}
+    T = len(track_landmark)
+    n_out = int(round(cfg.outlier_fraction * T))
+    out_ids = np.sort(rng.choice(T, size=n_out, replace=False)) if n_out else np.zeros(0, int)
+    if n_out:
+        order = np.argsort(tid, kind="stable")
+        starts = np.searchsorted(tid[order], out_ids, side="left")
+        ends = np.searchsorted(tid[order], out_ids, side="right")
+        for t_id, a, b in zip(out_ids, starts, ends):
+            rows = order[a:b]
+            cams = np.unique(camera[rows])
+            kind_o = rng.choice(["jump", "drift", "stereo"] if len(cams) > 1 else ["jump", "drift"])
+            ang = rng.uniform(0, 2 * math.pi)
+            u = np.array([math.cos(ang), math.sin(ang)])
+            fr = frame[rows]
+            if kind_o == "stereo":
+                sel = rows[camera[rows] == rng.choice(cams)]
+                px[sel] += rng.uniform(5, 20) * u
+            else:
+                f0 = rng.integers(fr.min(), fr.max() + 1)
+                sel = rows[fr >= f0]
+                if kind_o == "jump":
+                    px[sel] += rng.uniform(4, 25) * u
+                else:
+                    px[sel] += (rng.uniform(0.3, 1.5) * (frame[sel] - f0 + 1))[:, None] * u
+            outlier_type[int(t_id)] = str(kind_o)
+
+    rays = np.zeros((len(frame), 3))
+    keep = np.ones(len(frame), bool)
+    for c in range(C):
+        m = camera == c
+        cam = rig.cameras[c].camera
+        inside = cam.in_image(px[m])
+        r = cam.unproject(np.where(inside[:, None], px[m], px_true[m]))
+        rays[m] = r
+        keep[np.flatnonzero(m)[~inside]] = False       # noise pushed it out of the image
+    frame, camera, tid, px, rays = frame[keep], camera[keep], tid[keep], px[keep], rays[keep]
+    tracks = Tracks(frame=frame, camera=camera, track_id=tid, pixel=px, ray=rays,
+                    quality=np.ones(len(frame)), camera_names=rig.names,
+                    frame_names=[f"{i:06d}" for i in range(cfg.frames)],
+                    timestamps=traj.timestamps, rig_fingerprint=rig_fingerprint(rig),
+                    stats={"image_sizes": [[c.camera.width, c.camera.height]
+                                           for c in rig.cameras],
+                           "source": "mvba.synthetic.observations",
+                           "seed": cfg.seed}).sorted()
+    return SyntheticSequence(rig=rig, tracks=tracks, trajectory=traj, landmarks=X,
+                             landmark_kind=kind, track_landmark=track_landmark,
+                             outlier_tracks=out_ids.astype(np.int64), outlier_type=outlier_type)
+
+
+def groundtruth_quaternions(traj: Trajectory) -> np.ndarray:
+    """(F, 4) [w, x, y, z] of world_from_rig (helper for evaluation)."""
+    return matrix_to_quat(traj.R)

@@ -1,0 +1,389 @@
+"""The `mvba simulate` stage: render a rig sequence or a calibration set with ground truth.
+
+Output (DESIGN.md §4 "Sequence input", plus `truth/`)::
+
+    <out>/rig.yaml                 the true rig
+    <out>/cam0/000000.png ...      grey uint8 images, black outside the field of view
+    <out>/timestamps.txt           one line per frame set, seconds
+    <out>/groundtruth.txt          TUM: timestamp tx ty tz qx qy qz qw of world_from_rig
+    <out>/truth/world.yaml         seed + full scene description (mvba.synthetic.load_world)
+    <out>/truth/simulate.yaml      the resolved config that produced the folder
+    <out>/truth/landmarks.npz      true homogeneous points and their visibility (landmarks.py)
+    calibration sets also:
+    <out>/truth/target.yaml        the target description (configs/targets format)
+    <out>/truth/board_poses.txt    TUM: timestamp tx ty tz qx qy qz qw of world_from_board
+    <out>/truth/corners.npz        object_points (K,3), ids (K,), pixels (F,C,K,2),
+                                   visible (F,C,K), board_from_rig poses, see calibration.py
+
+The folder is written atomically (temporary sibling, then rename) and frames are streamed to
+disk. Re-running with the same config on an existing complete folder does nothing.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import cv2
+import numpy as np
+import yaml
+
+from mvba.config import load_config, read_yaml, to_dict
+from mvba.errors import ConfigError, InputError, OutputError
+from mvba.geometry import matrix_to_quat
+from mvba.io.atomic import atomic_dir, atomic_write_text
+from mvba.rig import Rig
+from mvba.synthetic.boards import load_target, validate_target
+from mvba.synthetic.calibration import CalibrationSpec, board_poses, corner_truth
+from mvba.synthetic.landmarks import (LandmarkPicker, LandmarkSpec, sample_frame_indices,
+                                      visibility)
+from mvba.synthetic.render import Renderer
+from mvba.synthetic.rigs import PRESETS, rig_preset, scale_rig
+from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
+from mvba.synthetic.world import FIRST_OBJECT, World, WorldSpec, build_world
+
+logger = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+CONFIG_DIR = REPO_ROOT / "configs" / "simulate"
+TARGET_DIR = REPO_ROOT / "configs" / "targets"
+
+
+@dataclass
+class RigSpec:
+    """Which rig to simulate."""
+    preset: str = "uav4"                 # uav4 | uav4_eucm | stereo2 | mono1
+    file: str | None = None              # a rig.yaml to use instead of the preset
+    width: int | None = None             # image width override (intrinsics scaled)
+    height: int | None = None            # image height override (intrinsics scaled)
+    pixel_sigma: float = 0.5             # std of a measured image point written to rig.yaml
+
+    def validate(self) -> None:
+        if self.file is None and self.preset not in PRESETS:
+            raise ConfigError(f"rig.preset must be one of {', '.join(PRESETS)}, "
+                              f"found {self.preset!r}")
+        for k in ("width", "height"):
+            v = getattr(self, k)
+            if v is not None and v <= 0:
+                raise ConfigError(f"rig.{k} (image size) must be a positive integer, found {v}")
+        if (self.width is None) != (self.height is None):
+            raise ConfigError("rig.width and rig.height must be given together")
+        if self.pixel_sigma <= 0:
+            raise ConfigError(f"rig.pixel_sigma must be positive, found {self.pixel_sigma}")
+
+
+@dataclass
+class RenderSpec:
+    """Image formation."""
+    noise_sigma: float = 1.0             # std of additive Gaussian sensor noise (grey levels)
+    vignetting: float = 0.15             # brightness loss at the edge of the field of view
+    supersample_edges: bool = True       # 2x2 sub-pixel rays where the surface changes
+    anisotropy: float = 0.5              # texture footprint: d * pixel_angle / |cos|^anisotropy
+    threads: int = 2                     # cameras rendered in parallel
+    png_compression: int = 3             # 0 (fast, large) .. 9 (slow, small)
+
+    def validate(self) -> None:
+        if self.noise_sigma < 0:
+            raise ConfigError(f"render.noise_sigma must be >= 0, found {self.noise_sigma}")
+        if not 0 <= self.vignetting < 1:
+            raise ConfigError(f"render.vignetting must be in [0, 1), found {self.vignetting}")
+        if not 0 <= self.anisotropy <= 1:
+            raise ConfigError(f"render.anisotropy must be in [0, 1], found {self.anisotropy}")
+        if self.threads < 1:
+            raise ConfigError(f"render.threads must be >= 1, found {self.threads}")
+        if not 0 <= self.png_compression <= 9:
+            raise ConfigError(f"render.png_compression must be in 0..9, "
+                              f"found {self.png_compression}")
+
+
+@dataclass
+class SimulateConfig:
+    """Config of `mvba simulate` (configs/simulate/*.yaml)."""
+    kind: Literal["sequence", "calibration"] = "sequence"   # flight or board calibration set
+    seed: int = 0                        # every random choice derives from this
+    frames: int = 100                    # number of frame sets
+    rate_hz: float = 14.0                # frame-set rate (timestamps)
+    rig: RigSpec = field(default_factory=RigSpec)
+    world: WorldSpec = field(default_factory=WorldSpec)
+    trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
+    calibration: CalibrationSpec = field(default_factory=CalibrationSpec)
+    render: RenderSpec = field(default_factory=RenderSpec)
+    landmarks: LandmarkSpec = field(default_factory=LandmarkSpec)
+
+    def validate(self) -> None:
+        if self.frames < 1:
+            raise ConfigError(f"frames must be >= 1, found {self.frames}")
+        if not self.rate_hz > 0:
+            raise ConfigError(f"rate_hz must be positive, found {self.rate_hz}")
+        for part in (self.rig, self.world, self.trajectory, self.calibration, self.render,
+                     self.landmarks):
+            part.validate()
+        if self.kind == "calibration" and self.trajectory.type != "static":
+            raise ConfigError("a calibration set needs trajectory.type: static (the board "
+                              "moves, the rig stands still)")
+
+
+# ----------------------------------------------------------------------------- config files
+
+def resolve_config_path(name: str | Path) -> Path:
+    """A config path, or a preset name from configs/simulate/ (`uav4_paper`)."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    cand = CONFIG_DIR / f"{name}.yaml"
+    if p.suffix == "" and cand.is_file():
+        return cand
+    presets = sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")) if CONFIG_DIR.is_dir() else []
+    raise ConfigError(f"{name}: config file not found; pass a YAML file or one of the presets "
+                      f"{', '.join(presets)}")
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_simulate_config(path: str | Path, extra: str | Path | None = None) -> SimulateConfig:
+    """Load a simulate config (path or preset name); `extra` YAML keys override it."""
+    p = resolve_config_path(path)
+    data = read_yaml(p) or {}
+    source = str(p)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping at top level")
+    if extra is not None:
+        more = read_yaml(extra) or {}
+        if not isinstance(more, dict):
+            raise ConfigError(f"{extra}: expected a mapping at top level")
+        data = _merge(data, more)
+        source = f"{p} + {extra}"
+    return load_config(SimulateConfig, data, source=source)
+
+
+def resolve_target(name: str) -> tuple[dict, Path]:
+    p = Path(name)
+    if not p.is_file():
+        cand = TARGET_DIR / f"{name}.yaml"
+        if p.suffix == "" and cand.is_file():
+            p = cand
+        elif (REPO_ROOT / name).is_file():
+            p = REPO_ROOT / name
+        else:
+            raise ConfigError(f"calibration.target: target file {name!r} not found (give a "
+                              f"path or a name from {TARGET_DIR})")
+    return load_target(p), p
+
+
+# ----------------------------------------------------------------------------- the stage
+
+def build_rig(cfg: SimulateConfig) -> Rig:
+    if cfg.rig.file:
+        rig = Rig.load(cfg.rig.file)
+        if cfg.rig.width is not None:
+            rig = scale_rig(rig, cfg.rig.width, cfg.rig.height)
+        return rig
+    return rig_preset(cfg.rig.preset, cfg.rig.width, cfg.rig.height, cfg.rig.pixel_sigma)
+
+
+def build_scene(cfg: SimulateConfig) -> tuple[Rig, Trajectory, World, dict | None]:
+    """Rig, trajectory and world of a config (no rendering); target description if any."""
+    rig = build_rig(cfg)
+    traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+    target = None
+    boards = []
+    if cfg.kind == "calibration":
+        target, _ = resolve_target(cfg.calibration.target)
+        target = dict(target)
+        target["margin"] = cfg.calibration.margin
+        boards = [validate_target(target)]
+    world = build_world(cfg.world, cfg.seed, traj.path_xy, boards=boards)
+    return rig, traj, world, target
+
+
+def _tum_line(ts: float, R: np.ndarray, t: np.ndarray) -> str:
+    w, x, y, z = matrix_to_quat(R)
+    return (f"{ts:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} "
+            f"{x:.12f} {y:.12f} {z:.12f} {w:.12f}")
+
+
+def _identity_progress(iterable, total=None, desc=""):
+    return iterable
+
+
+def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = False,
+             progress: Callable | None = None) -> Path:
+    """Render the sequence of `config` into `out_dir` (atomically); returns `out_dir`.
+
+    `progress(iterable, total=, desc=)` wraps the frame loop (e.g. a tqdm factory). An existing
+    folder written by the same config is left alone; another one needs `overwrite`.
+    """
+    if not isinstance(config, SimulateConfig):
+        raise ConfigError("simulate() needs a SimulateConfig (see load_simulate_config)")
+    config.validate()
+    out_dir = Path(out_dir)
+    progress = progress or _identity_progress
+    cfg_text = yaml.safe_dump(to_dict(config), sort_keys=False)
+    marker = out_dir / "truth" / "simulate.yaml"
+    if out_dir.exists() and not overwrite:
+        if marker.is_file() and marker.read_text(encoding="utf-8") == cfg_text \
+                and (out_dir / "groundtruth.txt").is_file():
+            logger.info("%s is up to date (same config); nothing to do", out_dir)
+            return out_dir
+        raise OutputError(f"{out_dir}: output already exists; pass --overwrite to replace it "
+                          "or choose another output path")
+    rig, traj, world, target = build_scene(config)
+    F = len(traj)
+    C = len(rig)
+    calib = config.kind == "calibration"
+    if calib:
+        R_wb, t_wb, aimed = board_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
+                                        config.seed)
+    rend = config.render
+    renderer = Renderer(world, rig, noise_sigma=rend.noise_sigma, vignetting=rend.vignetting,
+                        supersample_edges=rend.supersample_edges, anisotropy=rend.anisotropy,
+                        threads=rend.threads, seed=config.seed)
+    sample = set(sample_frame_indices(F, config.landmarks).tolist())
+    static_max = FIRST_OBJECT + world.n_boxes
+    picker = LandmarkPicker(config.landmarks, len(sample), C, static_max)
+    png = [cv2.IMWRITE_PNG_COMPRESSION, int(rend.png_compression)]
+    if rend.png_compression >= 6:       # smallest files: zlib 'filtered' strategy
+        png += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
+    try:
+        with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+            truth = tmp / "truth"
+            truth.mkdir()
+            rig.save(tmp / "rig.yaml")
+            for rc in rig.cameras:
+                (tmp / rc.name).mkdir()
+            atomic_write_text(tmp / "timestamps.txt",
+                              "".join(f"{ts:.6f}\n" for ts in traj.timestamps))
+            atomic_write_text(tmp / "groundtruth.txt", traj.tum_text())
+            desc = world.description()
+            atomic_write_text(truth / "world.yaml",
+                              "# scene description for mvba.synthetic.load_world (seed + boxes "
+                              "+ spec); boards are posed per frame by board_poses.txt\n"
+                              + yaml.safe_dump(desc, sort_keys=False, default_flow_style=None,
+                                               width=100))
+            if calib:
+                pub = {k: v for k, v in target.items() if k not in ("margin", "px_per_square")}
+                atomic_write_text(truth / "target.yaml", yaml.safe_dump(pub, sort_keys=False,
+                                                                        default_flow_style=None))
+                K = len(world.boards[0].corners)
+                corner_px = np.zeros((F, C, K, 2))
+                corner_vis = np.zeros((F, C, K), bool)
+            for f in progress(range(F), total=F, desc="simulate"):
+                R_wr, t_wr = traj.R[f], traj.t[f]
+                w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
+                want = f in sample
+                rig_from_world = (R_wr.T, -R_wr.T @ t_wr)
+                res = renderer.render(rig_from_world, frame=f, world=w_f, return_hits=want)
+                images, hits = res if want else (res, None)
+                for c, (rc, img) in enumerate(zip(rig.cameras, images)):
+                    path = tmp / rc.name / f"{f:06d}.png"
+                    if not cv2.imwrite(str(path), img, png):
+                        raise OutputError(f"{path}: cannot write image")
+                if want:
+                    poses = renderer.camera_poses(rig_from_world)
+                    for c, rc in enumerate(rig.cameras):
+                        picker.add(f, c, rc.camera, images[c], hits[c], poses[c][0],
+                                   poses[c][1], w_f)
+                if calib:
+                    corner_px[f], corner_vis[f] = corner_truth(w_f, rig, R_wr, t_wr)
+            lm = picker.result()
+            vis = np.zeros((len(lm["X"]), F, C), bool)
+            for f in range(F):
+                R_wr, t_wr = traj.R[f], traj.t[f]
+                w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
+                poses = renderer.camera_poses((R_wr.T, -R_wr.T @ t_wr))
+                for c, rc in enumerate(rig.cameras):
+                    vis[:, f, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera,
+                                              *poses[c])
+            np.savez_compressed(truth / "landmarks.npz", visible=vis, **lm)
+            if calib:
+                board = world.boards[0]
+                lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame = "
+                         "OpenCV object-point frame of the target)"]
+                lines += [_tum_line(traj.timestamps[f], R_wb[f], t_wb[f]) for f in range(F)]
+                atomic_write_text(truth / "board_poses.txt", "\n".join(lines) + "\n")
+                # board_from_rig per view (the rig is static, but keep it general)
+                R_br = np.einsum("fji,fjk->fik", R_wb, traj.R)
+                t_br = np.einsum("fji,fj->fi", R_wb, traj.t - t_wb)
+                np.savez_compressed(truth / "corners.npz", object_points=board.corners,
+                                    ids=board.corner_ids, pixels=corner_px, visible=corner_vis,
+                                    aimed_cameras=aimed, board_from_rig_R=R_br,
+                                    board_from_rig_t=t_br, camera_names=np.array(rig.names))
+            atomic_write_text(truth / "README.md", _TRUTH_README)
+            atomic_write_text(truth / "simulate.yaml", cfg_text)
+    finally:
+        renderer.close()
+    return out_dir
+
+
+_TRUTH_README = """# Ground truth of a rendered mvba sequence
+
+- `world.yaml`: seed and full scene description; `mvba.synthetic.load_world(seq_dir)` rebuilds
+  the identical world (`world.cast(origins, dirs)` = what a ray sees).
+- `simulate.yaml`: the config that produced this folder (`mvba simulate truth/simulate.yaml OUT`
+  reproduces it byte for byte).
+- `landmarks.npz`: `X` (M,4) homogeneous world points (|X| = 1, Xh >= 0, Xh = 0 at infinity),
+  `surface_id` (M,) (0 sky, 1 ground, 2 mountains, 3+ boxes), `visible` (M,F,C) bool,
+  `first_frame`, `first_camera`, `first_pixel`; `mvba.synthetic.landmarks.observations` turns
+  them into pixel/ray observations.
+- calibration sets: `target.yaml` (target description), `board_poses.txt` (TUM, world_from_board),
+  `corners.npz`: `object_points` (K,3) board frame, `ids` (K,), `pixels` (F,C,K,2) exact corner
+  pixels (mvba convention, centre of the top-left pixel = (0,0)), `visible` (F,C,K),
+  `aimed_cameras` (F,2), `board_from_rig_R` (F,3,3), `board_from_rig_t` (F,3), `camera_names`.
+- `../groundtruth.txt`: TUM `timestamp tx ty tz qx qy qz qw` of world_from_rig per frame set.
+"""
+
+
+# ----------------------------------------------------------------------------- readers
+
+def load_world(seq_dir: str | Path, frame: int | None = None) -> World:
+    """Rebuild the World of a simulated sequence from `truth/world.yaml` (boards placed at
+    `frame`'s pose when given)."""
+    seq_dir = Path(seq_dir)
+    p = seq_dir / "truth" / "world.yaml"
+    if not p.is_file():
+        raise InputError(f"{p}: not found; {seq_dir} is not a folder written by mvba simulate")
+    world = World.from_description(read_yaml(p))
+    if frame is not None and world.boards:
+        poses = read_tum(seq_dir / "truth" / "board_poses.txt")
+        if not 0 <= frame < len(poses[0]):
+            raise InputError(f"frame {frame} out of range 0..{len(poses[0]) - 1}")
+        world = world.with_board_pose(0, poses[1][frame], poses[2][frame])
+    return world
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(timestamps (F,), R (F,3,3), t (F,3)) of a TUM file (`#` lines are comments)."""
+    from mvba.geometry import quat_to_matrix
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: trajectory file not found")
+    rows = []
+    for i, line in enumerate(path.read_text(encoding="utf-8").splitlines()):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise InputError(f"{path}:{i + 1}: expected 8 numbers "
+                             f"(timestamp tx ty tz qx qy qz qw), found {len(parts)}")
+        rows.append([float(v) for v in parts])
+    a = np.array(rows).reshape(-1, 8)
+    q = np.column_stack([a[:, 7], a[:, 4:7]])
+    return a[:, 0], quat_to_matrix(q), a[:, 1:4]
+
+
+def load_landmarks(seq_dir: str | Path) -> dict:
+    """The arrays of `truth/landmarks.npz` as a dict."""
+    p = Path(seq_dir) / "truth" / "landmarks.npz"
+    if not p.is_file():
+        raise InputError(f"{p}: not found")
+    with np.load(p) as z:
+        return {k: z[k] for k in z.files}
