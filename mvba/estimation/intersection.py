@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 from mvba.geometry.sphere import null_space
 
@@ -98,34 +99,90 @@ def rays_in_world(rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_from_r
     return np.broadcast_to(centers, dirs.shape).copy(), dirs
 
 
-def _segsum(a: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    return np.add.reduceat(a, starts, axis=0)
+class _Segments:
+    """Rays sorted by point: segment k is rays starts[k] : starts[k] + counts[k]. Segment sums
+    use a sparse (K, M) indicator matrix (10x faster than np.add.reduceat on small blocks)."""
+
+    def __init__(self, seg, starts, counts):
+        self.starts, self.counts, self.K, self.M = starts, counts, len(starts), len(seg)
+        self.S = sparse.csr_matrix((np.ones(len(seg)), (seg, np.arange(len(seg)))),
+                                   shape=(len(starts), len(seg)))
 
 
-def _ray_terms(Xr, c, Jt, s):
-    """Whitened residuals (M,2), Jacobians (M,2,3) w.r.t. S^3 reduced coords of the per-ray point
-    Xr (M,4), centres c (M,3), transposed ray bases Jt (M,2,3), sigma s (M,)."""
+def _segsum(a: np.ndarray, sg: _Segments) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    return (sg.S @ a.reshape(sg.M, -1)).reshape((sg.K,) + a.shape[1:])
+
+
+_PAIRS3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_PAIRS4 = _PAIRS3 + ((0, 3), (1, 3), (2, 3), (3, 3))
+
+
+def _dot(a, b):
+    return np.einsum("mi,mi->m", a, b)
+
+
+def _sin2(m, n):
+    """|m x n|^2 = |J(m)^T n|^2 for unit m, n (exact also for small angles)."""
+    x = np.cross(m, n)
+    return _dot(x, x)
+
+
+def _assemble(Q, pairs, n):
+    H = np.empty((Q.shape[0], n, n))
+    for k, (i, j) in enumerate(pairs):
+        H[:, i, j] = Q[:, k]
+        H[:, j, i] = Q[:, k]
+    return H
+
+
+def _normal_eq(n, ne, m, s, c, sg):
+    """Segment-summed normal equations of the ray residual ``r = J(m)^T N(e) / s`` with
+    ``e = X0 - Xh c`` (or e = U for a point at infinity, c None), w.r.t. the 4-vector X (or the
+    3-vector U), in closed form: with ``J J^T = I - m m^T``, ``P = I - n n^T``, ``q = P m``,
+    the per-ray blocks are ``A^T A = (P - q q^T) / (|e| s)^2`` and ``A^T r = -(m.n) q / (|e| s^2)``,
+    mapped through ``[I | -c]``. Returns H (K, 4|3, 4|3), g (K, 4|3), per-ray |r|^2 (M,)."""
+    mn = _dot(m, n)
+    q = m - mn[:, None] * n
+    w = 1.0 / (ne * s) ** 2
+    cols = [w * (float(i == j) - n[:, i] * n[:, j] - q[:, i] * q[:, j]) for i, j in _PAIRS3]
+    a = -(mn * w * ne)[:, None] * q
+    if c is None:
+        pairs, k = _PAIRS3, 3
+    else:
+        nc, qc = _dot(n, c), _dot(q, c)
+        Bc = w[:, None] * (c - n * nc[:, None] - q * qc[:, None])
+        cols += [-Bc[:, 0], -Bc[:, 1], -Bc[:, 2], w * (_dot(c, c) - nc * nc - qc * qc)]
+        a = np.concatenate([a, -_dot(a, c)[:, None]], axis=1)
+        pairs, k = _PAIRS4, 4
+    H = _assemble(_segsum(np.stack(cols, axis=1), sg), pairs, k)
+    return H, _segsum(a, sg), _sin2(m, n) / (s * s)
+
+
+def _unit_e(X, c, seg):
+    Xr = X[seg]
     e = Xr[:, :3] - Xr[:, 3:] * c
-    ne = np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)    # 0: point at a centre
-    n = e / ne
-    r = (Jt @ n[..., None])[..., 0]
-    A = (Jt - r[:, :, None] * n[:, None, :]) / (ne * s[:, None])[..., None]      # dr/de
-    AP = np.concatenate([A, -np.einsum("mij,mj->mi", A, c)[:, :, None]], axis=2)   # A [I | -c]
-    return r / s[:, None], np.einsum("mij,mjk->mik", AP, null_space(Xr))
+    ne = np.maximum(np.linalg.norm(e, axis=1), 1e-12)                   # 0: point at a centre
+    return e / ne[:, None], ne
 
 
-def _cost(Xr, c, Jt, s, seg, starts):
-    e = Xr[:, :3] - Xr[:, 3:] * c
-    n = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-    r = (Jt @ n[..., None])[..., 0] / s[:, None]
-    return _segsum(np.sum(r * r, axis=1), starts)
+def _point_normal_eq(X, c, m, s, seg, sg):
+    """Normal equations (K,3,3), (K,3) in S^3 reduced coordinates of X (K, 4) and |r|^2 (M,)."""
+    n, ne = _unit_e(X, c, seg)
+    H4, g4, r2 = _normal_eq(n, ne, m, s, c, sg)
+    H, g = _project(null_space(X), H4, g4)
+    return H, g, r2
 
 
-def _direction_terms(U, Jt, s):
-    """Residuals and Jacobians w.r.t. S^2 reduced coords of a point at infinity [U, 0]."""
-    r = (Jt @ U[..., None])[..., 0]
-    A = (Jt - r[:, :, None] * U[:, None, :]) / s[:, None, None]
-    return r / s[:, None], np.einsum("mij,mjk->mik", A, null_space(U))
+def _cost(X, c, m, s, seg, sg):
+    n, _ = _unit_e(X, c, seg)
+    return _segsum(_sin2(m, n) / (s * s), sg)
+
+
+def _project(J, H4, g4):
+    """Normal equations in reduced coordinates: J^T H J, J^T g (J (K, n, n-1))."""
+    Jt = np.swapaxes(J, 1, 2)
+    return Jt @ H4 @ J, (Jt @ g4[..., None])[..., 0]
 
 
 def _solve_sym(H, g):
@@ -160,20 +217,19 @@ def _parallax(dirs, seg, starts, counts):
     return out
 
 
-def _constrain_to_infinity(Xl, mask, seg, starts, d, Jt, s, iterations):
+def _constrain_to_infinity(Xl, mask, seg, sg, d, s, iterations):
     """Replace the points in mask by the ML direction [u, 0] (Gauss–Newton on S^2), starting
     from X0 (or from the mean ray direction where X0 = 0)."""
     if not mask.any():
         return Xl
-    mean_dir = _segsum(d, starts)
+    mean_dir = _segsum(d, sg)
     n0 = np.linalg.norm(Xl[:, :3], axis=1, keepdims=True)
     U = np.where(n0 > 1e-9, Xl[:, :3], mean_dir)
     U = U / np.maximum(np.linalg.norm(U, axis=1, keepdims=True), 1e-300)
     U[~np.isfinite(U).all(axis=1) | (np.linalg.norm(U, axis=1) < 0.5)] = [0.0, 0.0, 1.0]
     for _ in range(max(iterations, 3)):
-        r, A = _direction_terms(U[seg], Jt, s)
-        H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
-        g = _segsum(np.einsum("mki,mk->mi", A, r), starts)
+        H3, g3, _ = _normal_eq(U[seg], np.ones(len(seg)), d, s, None, sg)
+        H, g = _project(null_space(U), H3, g3)
         du = -_solve_sym(H, g)
         Un = U + (null_space(U) @ du[..., None])[..., 0]
         Un /= np.linalg.norm(Un, axis=1, keepdims=True)
@@ -183,12 +239,11 @@ def _constrain_to_infinity(Xl, mask, seg, starts, d, Jt, s, iterations):
     return np.where(mask[:, None], np.concatenate([U, np.zeros((len(U), 1))], axis=1), Xl)
 
 
-def _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre):
+def _evaluate(Xl, scale, cbar, c, d, s, seg, sg, counts, one_centre):
     """World points, covariance, per-ray errors and per-point checks for local solutions Xl."""
     Xw = np.concatenate([Xl[:, :3] * scale[:, None] + Xl[:, 3:] * cbar, Xl[:, 3:]], axis=1)
     Xw /= np.linalg.norm(Xw, axis=1, keepdims=True)
-    r, A = _ray_terms(Xw[seg], c, Jt, s)
-    H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
+    H, _, r2 = _point_normal_eq(Xw, c, d, s, seg, sg)
     ev = np.linalg.eigvalsh(H)
     degenerate = ~(ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300)) | one_centre
     cov = np.linalg.inv(np.where(degenerate[:, None, None], np.eye(3), H))
@@ -198,10 +253,10 @@ def _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre):
     dots = np.sum(d * e, axis=1)
     err = np.arctan2(np.linalg.norm(np.cross(d, e), axis=1), dots) / s
     red = 2 * counts - 3
-    rss = _segsum(np.sum(r * r, axis=1), starts)
+    rss = _segsum(r2, sg)
     return dict(Xw=Xw, degenerate=degenerate, cov=cov, var_h=var_h, err=err,
-                behind=_segsum((dots <= 0).astype(int), starts) > 0,
-                maxerr=np.maximum.reduceat(err, starts),
+                behind=_segsum((dots <= 0).astype(int), sg) > 0,
+                maxerr=np.maximum.reduceat(err, sg.starts),
                 sigma0=np.where(red > 0, np.sqrt(rss / np.maximum(red, 1)), np.nan))
 
 
@@ -256,33 +311,32 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     uniq, starts, counts = np.unique(ps, return_index=True, return_counts=True)
     K = len(uniq)
     seg = np.repeat(np.arange(K), counts)
+    sg = _Segments(seg, starts, counts)
     c, d, s = C[order], D[order], S[order]
-    Jt = np.swapaxes(null_space(d), 1, 2)                              # (M, 2, 3)
 
     # ---- local frames
-    cbar = _segsum(c, starts) / counts[:, None]
-    spread = np.sqrt(_segsum(np.sum((c - cbar[seg]) ** 2, axis=1), starts) / counts)
+    cbar = _segsum(c, sg) / counts[:, None]
+    spread = np.sqrt(_segsum(np.sum((c - cbar[seg]) ** 2, axis=1), sg) / counts)
     one_centre = ~(spread > 1e-9 * (1.0 + np.linalg.norm(cbar, axis=1)))   # no depth at all
     scale = np.where(one_centre, 1.0, spread)
     cl = (c - cbar[seg]) / scale[seg, None]
 
     # ---- linear solution
-    P = np.concatenate([Jt, -(Jt @ cl[:, :, None])], axis=2) / s[:, None, None]   # (M, 2, 4)
-    A4 = _segsum(np.swapaxes(P, 1, 2) @ P, starts)
+    # sum_i P_i^T P_i / s_i^2 with P_i = J(m_i)^T [I | -c_i]: J J^T = I - m m^T, i.e. the normal
+    # matrix of a "residual" with n = 0, q = m and |e| = 1
+    A4 = _normal_eq(np.zeros_like(d), np.ones(len(d)), d, s, cl, sg)[0]
     _, V = np.linalg.eigh(A4)
     Xl = V[:, :, 0]
     front = np.sum(d * (Xl[seg, :3] - Xl[seg, 3:] * cl), axis=1)
-    vote = _segsum(np.sign(front), starts) + 1e-3 * np.sign(_segsum(front, starts))
+    vote = _segsum(np.sign(front), sg) + 1e-3 * np.sign(_segsum(front, sg))
     Xl = np.where(vote[:, None] < 0, -Xl, Xl)
 
     # ---- Gauss–Newton on S^3 (local frame), per-point step halving
-    cost = _cost(Xl[seg], cl, Jt, s, seg, starts)
+    cost = _cost(Xl, cl, d, s, seg, sg)
     it_used = 0
     active = (counts >= 2) & ~one_centre
     for it in range(iterations):
-        r, A = _ray_terms(Xl[seg], cl, Jt, s)
-        H = _segsum(np.einsum("mki,mkj->mij", A, A), starts)
-        g = _segsum(np.einsum("mki,mk->mi", A, r), starts)
+        H, g, _ = _point_normal_eq(Xl, cl, d, s, seg, sg)
         dx = -_solve_sym(H, g)
         dx[~active] = 0.0
         step = np.ones(K)
@@ -290,7 +344,7 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
         for _ in range(8):
             Xn = Xl + (Jl @ (dx * step[:, None])[..., None])[..., 0]
             Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
-            cn = _cost(Xn[seg], cl, Jt, s, seg, starts)
+            cn = _cost(Xn, cl, d, s, seg, sg)
             worse = cn > cost * (1.0 + 1e-10) + 1e-20
             if not worse.any():
                 break
@@ -306,15 +360,15 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     # the rays' intersection lies behind them; else at infinity. Then diverging rays
     # (Xh < 0, "beyond infinity") and, with snap_to_infinity, every point at infinity are
     # constrained to Xh = 0 with the direction re-estimated on S^2.
-    ev = _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre)
+    ev = _evaluate(Xl, scale, cbar, c, d, s, seg, sg, counts, one_centre)
     sd_h = np.sqrt(np.maximum(ev["var_h"], 0.0))
     xh = ev["Xw"][:, 3]
     st = np.where(xh > infinity_k * sd_h, FINITE, AT_INFINITY)
     behind_sig = xh < -infinity_k * sd_h
     constrain = (xh < 0) | ((st == AT_INFINITY) & (xh != 0.0) & snap_to_infinity)
     if constrain.any():
-        Xl = _constrain_to_infinity(Xl, constrain, seg, starts, d, Jt, s, iterations)
-        ev = _evaluate(Xl, scale, cbar, c, d, Jt, s, seg, starts, counts, one_centre)
+        Xl = _constrain_to_infinity(Xl, constrain, seg, sg, d, s, iterations)
+        ev = _evaluate(Xl, scale, cbar, c, d, s, seg, sg, counts, one_centre)
     Xw, degenerate, cov, err = ev["Xw"], ev["degenerate"], ev["cov"], ev["err"]
     rs = np.full(K, _OK, np.int8)
     rs[ev["maxerr"] > max_normalized_error] = _RESIDUAL
