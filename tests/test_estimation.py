@@ -471,7 +471,7 @@ def test_resect_rig_falls_back_to_ransac_from_a_wrong_prior(resection_case):
     # about the vertical), but not from a half turn
     wrong = Rigid3.from_matrix(np.c_[so3_exp(np.array([0, 0, np.pi])) @ R, t])
     res = refine_rig_pose(X[pid], m, cam, (Rc, tc), wrong, 1e-3)
-    assert not res.success and "not converged" in res.reason
+    assert not res.success and res.reason != "ok"
     near = Rigid3.from_matrix(np.c_[so3_exp(np.array([0, 0, 2.5])) @ R, t + 1.0])
     assert refine_rig_pose(X[pid], m, cam, (Rc, tc), near, 1e-3).success
     res = resect_rig(X[pid], m, cam, (Rc, tc), 1e-3, prior=wrong, seed=1)

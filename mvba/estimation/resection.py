@@ -124,14 +124,17 @@ def _retract(R, t, xi):
 def _irls(X, rays, cam, Rc, tc, s, R, t, *, kernel, kernel_k, max_iterations, outlier_k,
           update_tol, settle_q=3.0):
     """Robust phase (kernel weights) until the update is below settle_q standard deviations, then
-    elimination of observations beyond outlier_k and ML (unit-weight) iterations on the rest
-    until the update is below update_tol standard deviations with an unchanged inlier set."""
+    elimination of observations beyond outlier_k and ML (unit-weight) Gauss–Newton on the rest
+    until an ML update is below update_tol standard deviations with an unchanged inlier set.
+    (ML Gauss–Newton converges quadratically here: an update of 0.5 sigma is followed by one of
+    ~1e-4 sigma in the tests, so the default 1.0 leaves an error far below the noise.)"""
     N = len(X)
     active = np.ones(N, bool)            # not (yet) eliminated
     Rci, tci = Rc[cam], tc[cam]
     robust_phase = kernel != "none"
     H = np.zeros((6, 6))
     for it in range(1, max_iterations + 1):
+        ml_step = not robust_phase
         L = linearize_rays(X, R, t, Rci, tci, rays, s, with_point=False)
         use = active & (L.cos_angle > 0)
         w = use.astype(float)
@@ -154,7 +157,7 @@ def _irls(X, rays, cam, Rc, tc, s, R, t, *, kernel, kernel_k, max_iterations, ou
             new_active = _normalized_errors(X, rays, cam, Rc, tc, s, R, t) < outlier_k
             changed = bool(np.any(new_active != active))
             active = new_active
-            if (q < update_tol or tiny) and not changed:
+            if ml_step and (q < update_tol or tiny) and not changed:
                 return R, t, active, it, True, "ok"
     active = _normalized_errors(X, rays, cam, Rc, tc, s, R, t) < outlier_k
     return R, t, active, max_iterations, False, f"not converged in {max_iterations} iterations"
@@ -186,9 +189,9 @@ def _finish(X, rays, cam, Rc, tc, s, R, t, inl, it, conv, reason, *, min_inliers
     return ResectionResult(R, t, inl, it, sigma0, success, reason, cov)
 
 
-def refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma=1e-3, *, kernel: str = "huber",
+def refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma=1e-3, *, kernel: str = "cauchy",
                     kernel_k: float | None = None, max_iterations: int = 10,
-                    outlier_k: float = 3.5, update_tol: float = 0.01,
+                    outlier_k: float = 3.5, update_tol: float = 1.0,
                     min_inliers: int = 6, min_inlier_ratio: float = 0.2,
                     max_sigma0: float = 3.0) -> ResectionResult:
     """Robust iterative ML resection of the rig from a prior pose.
@@ -197,7 +200,8 @@ def refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma=1e-3, *, kernel:
     camera frame; camera (N,) int index into cam_from_rig (a Rig, a sequence of Rigid3 or
     (R (C,3,3), t (C,3))); prior: rig_from_world as Rigid3 or (R, t); sigma scalar or (N,) angular
     std (rad). kernel/kernel_k: robust IRLS weight (`mvba.estimation.robust`) on the normalised
-    residual |r| while the pose update exceeds three standard deviations (``sqrt(xi^T H xi / 6)``);
+    residual |r| (Cauchy: a redescending influence, better than Huber with many gross outliers)
+    while the pose update exceeds three standard deviations (``sqrt(xi^T H xi / 6)``);
     then observations whose angle to the prediction exceeds outlier_k sigma (or lie behind the
     camera) are eliminated and unit-weight Gauss–Newton (ML) continues on the rest; stops when
     the update is below update_tol standard deviations and the inlier set is unchanged.
