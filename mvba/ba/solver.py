@@ -1,0 +1,826 @@
+"""Ray bundle adjustment of a camera rig with homogeneous points: incremental (iSAM2-style) and batch.
+
+Unknowns: keyframe rig poses ``rig_from_world`` (SE(3), left perturbation ``xi = [omega, v]``,
+as `Rigid3.retract`) and homogeneous points ``X`` on S^3 (reduced coordinates ``dx`` (3,), as
+`mvba.geometry.sphere.retract`; points at infinity are ordinary points with ``Xh ~ 0``).
+``cam_from_rig`` is fixed. One factor per ray observation: the whitened 2-vector
+``J(m)^T N(d) / sigma`` of `mvba.estimation.residuals` (DESIGN.md §1). Gauge: pose 0 fixed.
+
+Design (docs/incremental_ba.md gives the reasons and the numbers):
+
+- **Linearisation point and delta, as in iSAM2.** Every variable has a linearisation point
+  ``theta`` and a current update ``delta``; the estimate is ``theta (+) delta``. Each factor is
+  linearised once at the ``theta`` of its two variables and its whitened, robust-weighted
+  Jacobian blocks are cached (numpy, all factors of an update at once).
+- **Fluid re-linearisation.** A variable is re-linearised (``theta <- theta (+) delta``, its
+  factors recomputed) only when ``delta`` moves its rays by more than `relin_threshold` standard
+  deviations (RMS over its factors: ``sqrt(delta^T H_vv delta / n)``); a scale-free test, unlike a
+  fixed step in S^3 coordinates whose metric meaning depends on the point's distance.
+- **Points eliminated by Schur complement.** Per point, ``H_ll`` (3x3) is factorised and the
+  blocks ``B_f = H_pl,f H_ll^-1/2`` are cached per factor; the reduced camera system
+  ``S = H_pp - sum_i H_pl,i H_ll,i^-1 H_lp,i`` (6K x 6K, K keyframes) is kept up to date by
+  removing the old and adding the new contribution of the *affected* points only (points with
+  new or re-linearised factors), as dense GEMMs over the few pose rows those points touch.
+- **Solve and back-substitution.** S (small, dense) is Cholesky-factorised each update; the point
+  updates are back-substituted only for affected points and for points seen by poses whose update
+  changed by more than `wildfire_threshold` (iSAM2's "wildfire" rule).
+- **Batch mode** (`solve_batch`): Levenberg-Marquardt over all variables, all factors re-linearised
+  every iteration, same factors, kernel, Schur machinery and gauge — for like-for-like comparison.
+
+Robust loss: IRLS weights of the configured kernel, evaluated when a factor is (re)linearised;
+factors whose whitened residual exceeds `reject_sigma` (or whose point is behind the ray) are
+switched off at that linearisation (they may come back at a later one). A point whose active
+factors no longer fix it (fewer than two rays, or H_ll singular) is switched off as a whole.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from mvba.ba._blas import blas_threads
+from mvba.estimation.residuals import linearize_rays
+from mvba.estimation.robust import robust_rho, robust_weight
+from mvba.geometry import null_space, se3_exp
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["SolverOptions", "RayBundleAdjuster", "UpdateStats", "BatchStats"]
+
+
+@dataclass
+class SolverOptions:
+    """Numerical options of the ray bundle adjuster (part of the reconstruct config)."""
+    robust_kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"  # IRLS kernel on whitened ray residuals
+    robust_k: float = 2.5                 # kernel constant (standard deviations)
+    reject_sigma: float = 8.0             # factors with |residual| above this many sigma are switched off
+    relin_threshold: float = 0.25         # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
+    wildfire_threshold: float = 0.01      # back-substitute points of poses whose update changed by > this (sigma)
+    max_iterations_per_update: int = 1    # re-linearise + solve rounds per incremental update (iSAM2: 1)
+    min_point_conditioning: float = 1e-12  # H_ll eigenvalue ratio below which a point is singular (off)
+    batch_max_iterations: int = 50        # Levenberg-Marquardt iterations of the batch mode
+    batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
+    blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
+
+
+@dataclass
+class UpdateStats:
+    """What one incremental update did (the paper's Fig. 18 quantities and more)."""
+    time_s: float = 0.0                   # wall time of `update`
+    new_factors: int = 0                  # factors added since the previous update
+    new_points: int = 0                   # points added since the previous update
+    relinearized_poses: int = 0           # poses whose linearisation point moved
+    relinearized_points: int = 0          # points whose linearisation point moved
+    relinearized_factors: int = 0         # old factors linearised again
+    affected_points: int = 0              # points whose Schur contribution was recomputed
+    affected_poses: int = 0               # pose blocks (rows of S) touched by those contributions
+    backsubstituted_points: int = 0       # points whose update was recomputed
+    rejected_factors: int = 0             # factors switched off (robust rejection), total
+    inactive_points: int = 0              # points not constrained by their active factors, total
+    iterations: int = 0                   # re-linearise + solve rounds
+    times: dict = field(default_factory=dict)  # seconds per phase
+
+    @property
+    def relinearized_variables(self) -> int:
+        return self.relinearized_poses + self.relinearized_points
+
+
+@dataclass
+class BatchStats:
+    """Result summary of `solve_batch`."""
+    iterations: int = 0
+    initial_cost: float = 0.0
+    final_cost: float = 0.0
+    time_s: float = 0.0
+    converged: bool = False
+    rejected_factors: int = 0
+
+
+def _scatter_sum(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Sum rows of `values` (N, ...) into (size, ...) by `index` (N,) (sparse matrix product)."""
+    n = len(index)
+    shape = (size,) + values.shape[1:]
+    if n == 0:
+        return np.zeros(shape)
+    M = sp.csr_matrix((np.ones(n), (index, np.arange(n))), shape=(size, n))
+    return np.asarray(M @ values.reshape(n, -1)).reshape(shape)
+
+
+def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """sqrt(d^T H d / max(n, 1)) per row: RMS shift of a variable's rays in sigma units."""
+    q = np.einsum("ni,nij,nj->n", d, H, d)
+    return np.sqrt(np.maximum(q, 0.0) / np.maximum(n, 1))
+
+
+class _Grow:
+    """A set of equally long numpy arrays with amortised O(1) append (capacity doubling)."""
+
+    def __init__(self, specs: dict[str, tuple[tuple, object, float]]):
+        self._specs = specs
+        self.n = 0
+        self._cap = 0
+        for name, (shape, dtype, fill) in specs.items():
+            setattr(self, name, np.full((0,) + shape, fill, dtype=dtype))
+
+    def reserve(self, extra: int) -> None:
+        need = self.n + extra
+        if need <= self._cap:
+            return
+        cap = max(need, 2 * self._cap, 64)
+        for name, (shape, dtype, fill) in self._specs.items():
+            old = getattr(self, name)
+            new = np.full((cap,) + shape, fill, dtype=dtype)
+            new[:self.n] = old[:self.n]
+            setattr(self, name, new)
+        self._cap = cap
+
+    def append(self, count: int) -> slice:
+        self.reserve(count)
+        s = slice(self.n, self.n + count)
+        self.n += count
+        return s
+
+
+class RayBundleAdjuster:
+    """Incremental / batch ray bundle adjustment of a rig with fixed ``cam_from_rig``.
+
+    Parameters
+    ----------
+    cam_from_rig_R : (C, 3, 3) rotations and `cam_from_rig_t` (C, 3) translations (m) of the cameras.
+    options : SolverOptions.
+
+    Usage: `add_pose` / `add_points` / `add_factors`, then `update()` once per keyframe; read
+    `pose_estimates()` / `point_estimates()`. `solve_batch()` re-solves everything (in place; use
+    `copy()` first to keep the incremental state).
+    """
+
+    def __init__(self, cam_from_rig_R: np.ndarray, cam_from_rig_t: np.ndarray,
+                 options: SolverOptions | None = None):
+        self.opt = options or SolverOptions()
+        self.cam_R = np.asarray(cam_from_rig_R, float).reshape(-1, 3, 3)
+        self.cam_t = np.asarray(cam_from_rig_t, float).reshape(-1, 3)
+        self.poses = _Grow({
+            "R": ((3, 3), float, 0.0), "t": ((3,), float, 0.0), "dp": ((6,), float, 0.0),
+            "dp_ref": ((6,), float, 0.0), "H": ((6, 6), float, 0.0), "g": ((6,), float, 0.0),
+            "nf": ((), np.int64, 0), "fixed": ((), bool, False)})
+        self.points = _Grow({
+            "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0), "H": ((3, 3), float, 0.0),
+            "g": ((3,), float, 0.0), "Linv": ((3, 3), float, 0.0), "z": ((3,), float, 0.0),
+            "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False)})
+        self.factors = _Grow({
+            "kf": ((), np.int64, 0), "cam": ((), np.int64, 0), "pt": ((), np.int64, 0),
+            "ray": ((3,), float, 0.0), "sigma": ((), float, 1.0), "active": ((), bool, False),
+            "w": ((), float, 0.0), "e": ((2,), float, 0.0), "Ap": ((2, 6), float, 0.0),
+            "Al": ((2, 3), float, 0.0), "B": ((6, 3), float, 0.0),
+            "in_schur": ((), bool, False), "linearized": ((), bool, False),
+            "looks": ((), np.int64, 0)})
+        self._W = np.zeros((0, 0))        # sum of point Schur contributions, (6K, 6K)
+        self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
+        self._pending_factors = 0
+        self._pending_points = 0
+        self._scale_prior: tuple[int, float, float] | None = None
+        self.history: list[UpdateStats] = []
+
+    def set_scale_prior(self, k: int, distance: float, sigma: float) -> None:
+        """Fix the scale gauge (central rigs initialised from a relative pose): a prior on the
+        distance (m) between the centres of pose `k` and pose 0, with std `sigma` (m)."""
+        self._scale_prior = (int(k), float(distance), float(sigma))
+
+    def _scale_prior_terms(self, R: np.ndarray, t: np.ndarray):
+        """(k, r, J (6,)) of the scale prior at poses (R, t), or None."""
+        if self._scale_prior is None:
+            return None
+        k, d, s = self._scale_prior
+        c0 = -R[0].T @ t[0]
+        ck = -R[k].T @ t[k]
+        dist = float(np.linalg.norm(ck - c0))
+        u = (ck - c0) / max(dist, 1e-12)
+        J = np.zeros(6)
+        J[3:] = -(R[k] @ u) / s          # d|c_k - c_0| / dv = -u^T R^T  (left perturbation)
+        return k, (dist - d) / s, J
+
+    # ------------------------------------------------------------------ building the problem
+    @property
+    def num_poses(self) -> int:
+        return self.poses.n
+
+    @property
+    def num_points(self) -> int:
+        return self.points.n
+
+    @property
+    def num_factors(self) -> int:
+        return self.factors.n
+
+    def add_pose(self, rig_from_world_R: np.ndarray, rig_from_world_t: np.ndarray,
+                 fixed: bool | None = None) -> int:
+        """Add a keyframe pose (initial value); the first pose is fixed (gauge). Returns its index."""
+        k = self.poses.n
+        self.poses.append(1)
+        self.poses.R[k] = rig_from_world_R
+        self.poses.t[k] = rig_from_world_t
+        self.poses.fixed[k] = (k == 0) if fixed is None else bool(fixed)
+        K = self.poses.n
+        if 6 * K > self._W.shape[0]:
+            cap = max(6 * K, 2 * self._W.shape[0], 60)
+            W = np.zeros((cap, cap))
+            n = self._W.shape[0]
+            W[:n, :n] = self._W
+            self._W = W
+            v = np.zeros(cap)
+            v[:n] = self._v
+            self._v = v
+        return k
+
+    def add_points(self, X: np.ndarray, anchor: np.ndarray | None = None) -> np.ndarray:
+        """Add homogeneous world points (n, 4) (initial values) with anchors (n, 3) or (3,) (m,
+        world; default the origin). Returns their indices.
+
+        A point is stored and updated in the frame of its anchor, ``X_local = [X0 - A Xh; Xh]``
+        (normalised): S^3 reduced coordinates are well conditioned only near the origin of the
+        frame they are taken in (far from it, the weakly determined depth direction mixes X0 and
+        Xh and linear steps become very nonlinear). The rig centre of the keyframe that creates
+        a point is a good anchor.
+        """
+        X = np.asarray(X, float).reshape(-1, 4)
+        A = np.zeros((len(X), 3)) if anchor is None else \
+            np.broadcast_to(np.asarray(anchor, float), (len(X), 3))
+        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], X[:, 3:]], axis=1)
+        s = self.points.append(len(X))
+        self.points.X[s] = Xl / np.linalg.norm(Xl, axis=1, keepdims=True)
+        self.points.A[s] = A
+        self._pending_points += len(X)
+        return np.arange(s.start, s.stop)
+
+    def add_factors(self, kf: np.ndarray, cam: np.ndarray, pt: np.ndarray, rays: np.ndarray,
+                    sigma: np.ndarray) -> np.ndarray:
+        """Add ray observations: pose index, camera index, point index, unit ray (camera frame),
+        angular std (rad). They are linearised at the next `update`. Returns their indices."""
+        kf = np.asarray(kf, np.int64).reshape(-1)
+        n = len(kf)
+        s = self.factors.append(n)
+        f = self.factors
+        f.kf[s] = kf
+        f.cam[s] = np.asarray(cam, np.int64).reshape(n)
+        f.pt[s] = np.asarray(pt, np.int64).reshape(n)
+        rays = np.asarray(rays, float).reshape(n, 3)
+        f.ray[s] = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        f.sigma[s] = np.broadcast_to(np.asarray(sigma, float), (n,))
+        f.active[s] = True
+        f.linearized[s] = False
+        f.looks[s] = 0
+        f.in_schur[s] = False
+        self._pending_factors += n
+        return np.arange(s.start, s.stop)
+
+    # ------------------------------------------------------------------ estimates
+    def pose_estimates(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current rig_from_world of every pose: (K, 3, 3), (K, 3) = theta (+) delta."""
+        p = self.poses
+        n = p.n
+        dR, dt = se3_exp(p.dp[:n])
+        R = dR @ p.R[:n]
+        t = (dR @ p.t[:n, :, None])[..., 0] + dt
+        return R, t
+
+    def point_estimates(self, local: bool = False) -> np.ndarray:
+        """Current homogeneous world points (P, 4), unit norm (sign as estimated: Xh may be
+        slightly negative for points at infinity). `local=True`: in their anchor frames."""
+        q = self.points
+        n = q.n
+        if n == 0:
+            return np.zeros((0, 4))
+        X = q.X[:n] + (null_space(q.X[:n]) @ q.dl[:n, :, None])[..., 0]
+        X /= np.linalg.norm(X, axis=1, keepdims=True)
+        return X if local else self._to_world(X)
+
+    def _to_world(self, Xl: np.ndarray) -> np.ndarray:
+        A = self.points.A[:len(Xl)]
+        Xw = np.concatenate([Xl[:, :3] + A * Xl[:, 3:], Xl[:, 3:]], axis=1)
+        return Xw / np.linalg.norm(Xw, axis=1, keepdims=True)
+
+    def point_anchors(self) -> np.ndarray:
+        return self.points.A[:self.points.n].copy()
+
+    def point_active(self) -> np.ndarray:
+        return self.points.active[:self.points.n].copy()
+
+    def factor_active(self) -> np.ndarray:
+        return self.factors.active[:self.factors.n].copy()
+
+    def copy(self) -> "RayBundleAdjuster":
+        """A deep copy (e.g. to run `solve_batch` without touching this incremental state)."""
+        import copy as _copy
+
+        return _copy.deepcopy(self)
+
+    # ------------------------------------------------------------------ linearisation
+    def _linearize(self, idx: np.ndarray) -> None:
+        """(Re)linearise factors `idx` at theta; update their pose sums H_pp, g_p."""
+        if len(idx) == 0:
+            return
+        f, p, q = self.factors, self.poses, self.points
+        kf = f.kf[idx]
+        # remove the old contributions of factors linearised before
+        old = idx[f.linearized[idx]]
+        if len(old):
+            self._pose_sums(old, sign=-1.0)
+        R = p.R[kf]
+        t = p.t[kf] + (R @ q.A[f.pt[idx]][:, :, None])[:, :, 0]     # rig_from_anchor
+        lin = linearize_rays(q.X[f.pt[idx]], R, t, self.cam_R[f.cam[idx]],
+                             self.cam_t[f.cam[idx]], f.ray[idx], f.sigma[idx])
+        s = np.linalg.norm(lin.residual, axis=1)
+        # hard rejection only from a factor's second linearisation on: at its first one the
+        # point may be weakly determined and the new ray is what corrects it (robust weight only)
+        seen = f.looks[idx] >= 1
+        ok = (lin.cos_angle > 0.0) & ((s <= self.opt.reject_sigma) | ~seen)
+        w = robust_weight(s, self.opt.robust_kernel, self.opt.robust_k) * ok
+        f.e[idx] = lin.residual
+        f.Ap[idx] = lin.d_pose
+        f.Al[idx] = lin.d_point
+        f.w[idx] = w
+        f.active[idx] = ok
+        f.linearized[idx] = True
+        f.looks[idx] += 1
+        self._pose_sums(idx, sign=1.0)
+
+    def _pose_sums(self, idx: np.ndarray, sign: float) -> None:
+        f, p = self.factors, self.poses
+        w = f.w[idx]
+        Ap = f.Ap[idx]
+        H = np.einsum("n,nai,naj->nij", w, Ap, Ap)
+        g = np.einsum("n,nai,na->ni", w, Ap, f.e[idx])
+        kf = f.kf[idx]
+        uk, inv = np.unique(kf, return_inverse=True)
+        p.H[uk] += sign * _scatter_sum(inv, H, len(uk))
+        p.g[uk] += sign * _scatter_sum(inv, g, len(uk))
+        p.nf[uk] += int(sign) * np.bincount(inv, weights=f.active[idx], minlength=len(uk)
+                                            ).astype(np.int64)
+
+    # ------------------------------------------------------------------ Schur complement
+    def _factors_of_points(self, pts_mask: np.ndarray) -> np.ndarray:
+        f = self.factors
+        return np.flatnonzero(pts_mask[f.pt[:f.n]])
+
+    def _refresh_points(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Recompute H_ll, g_l, factorisation and B blocks of points `pts`; returns
+        (old factor ids in the Schur complement, their old B blocks), for removal."""
+        f, q = self.factors, self.points
+        mask = np.zeros(q.n, bool)
+        mask[pts] = True
+        fid = self._factors_of_points(mask)
+        old_ids = fid[f.in_schur[fid]]
+        old_B = f.B[old_ids].copy()
+        # per-point sums over active factors
+        act = fid[f.active[fid]]
+        local = np.full(q.n, -1, np.int64)
+        local[pts] = np.arange(len(pts))
+        la = local[f.pt[act]]
+        w = f.w[act]
+        Al = f.Al[act]
+        Hll = _scatter_sum(la, np.einsum("n,nai,naj->nij", w, Al, Al), len(pts))
+        gl = _scatter_sum(la, np.einsum("n,nai,na->ni", w, Al, f.e[act]), len(pts))
+        nf = np.bincount(la, minlength=len(pts))
+        lam, V = np.linalg.eigh(Hll)
+        good = (nf >= 2) & (lam[:, 0] > self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)) \
+            & (lam[:, 2] > 0)
+        lam_safe = np.where(good[:, None], lam, 1.0)
+        Linv = np.swapaxes(V, 1, 2) / np.sqrt(lam_safe)[:, :, None]      # Linv^T Linv = H^-1
+        Linv[~good] = 0.0
+        q.H[pts] = Hll
+        q.g[pts] = gl
+        q.Linv[pts] = Linv
+        q.z[pts] = (Linv @ gl[:, :, None])[:, :, 0]
+        q.nf[pts] = nf
+        q.active[pts] = good
+        # new B blocks of all factors of these points (zero for inactive factors / points)
+        Hpl = np.einsum("n,nai,naj->nij", f.w[fid], f.Ap[fid], f.Al[fid])
+        B = Hpl @ np.swapaxes(q.Linv[f.pt[fid]], 1, 2)
+        use = f.active[fid] & q.active[f.pt[fid]]
+        B[~use] = 0.0
+        f.B[fid] = B
+        f.in_schur[fid] = use
+        q.in_schur[pts] = good
+        return old_ids, old_B
+
+    def _schur_update(self, pts: np.ndarray, old_ids: np.ndarray, old_B: np.ndarray,
+                      old_z: np.ndarray, old_pts_ok: np.ndarray) -> tuple[int, int]:
+        """Replace the Schur contributions of points `pts`: remove the old ones (factor ids
+        `old_ids` with their cached blocks `old_B`, point vectors `old_z` where `old_pts_ok`),
+        add the current ones. Returns (pose blocks touched, GEMM columns)."""
+        f, q = self.factors, self.points
+        mask = np.zeros(q.n, bool)
+        mask[pts] = True
+        new_ids = self._factors_of_points(mask)
+        new_ids = new_ids[f.in_schur[new_ids]]
+        local = np.full(q.n, -1, np.int64)
+        local[pts] = np.arange(len(pts))
+        # columns: one 3-block per point and per (old/new) side; rows: pose blocks
+        kf_all = np.concatenate([f.kf[old_ids], f.kf[new_ids]])
+        if len(kf_all) == 0:
+            return 0, 0
+        # chunk points by the first pose they touch, so that GEMMs stay within pose windows
+        kmin = np.full(len(pts), np.iinfo(np.int64).max)
+        kmax = np.full(len(pts), -1)
+        lp = np.concatenate([local[f.pt[old_ids]], local[f.pt[new_ids]]])
+        np.minimum.at(kmin, lp, kf_all)
+        np.maximum.at(kmax, lp, kf_all)
+        used = kmax >= 0
+        K = self.poses.n
+        age = K - kmin
+        bins = np.where(used, np.floor(np.log2(np.maximum(age, 1) / 4.0)).clip(0), -1).astype(int)
+        touched = np.zeros(K, bool)
+        ncols = 0
+        sides = ((old_ids, old_B, old_z, old_pts_ok, 1.0),
+                 (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts], -1.0))
+        for b in np.unique(bins[used]):
+            sel = np.flatnonzero(bins == b)
+            lo = int(kmin[sel].min())
+            hi = int(kmax[sel].max()) + 1
+            touched[lo:hi] = True
+            nb = hi - lo
+            cl = np.full(len(pts), -1, np.int64)
+            cl[sel] = np.arange(len(sel))
+            blocks, signed, zs = [], [], []
+            for ids, Bf, zz, ok, sgn in sides:
+                c = cl[local[f.pt[ids]]]
+                m = c >= 0
+                if not np.any(m):
+                    continue
+                B4 = np.zeros((nb, len(sel), 6, 3))
+                np.add.at(B4, (f.kf[ids[m]] - lo, c[m]), Bf[m])
+                Bd = B4.transpose(0, 2, 1, 3).reshape(6 * nb, 3 * len(sel))
+                blocks.append(Bd)
+                signed.append(Bd if sgn > 0 else -Bd)
+                zs.append(np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1))
+            if not blocks:
+                continue
+            M = np.hstack(blocks) if len(blocks) > 1 else blocks[0]
+            Ms = np.hstack(signed) if len(signed) > 1 else signed[0]
+            ncols += M.shape[1]
+            # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
+            self._W[6 * lo:6 * hi, 6 * lo:6 * hi] -= Ms @ M.T
+            self._v[6 * lo:6 * hi] -= Ms @ np.concatenate(zs)
+        return int(touched.sum()), ncols
+
+    # ------------------------------------------------------------------ solve
+    def _solve_poses(self, damping: float = 0.0) -> np.ndarray:
+        """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0."""
+        p = self.poses
+        K = p.n
+        free = np.flatnonzero(~p.fixed[:K])
+        dp = np.zeros((K, 6))
+        if len(free) == 0:
+            return dp
+        rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+        S = -self._W[np.ix_(rows, rows)]
+        Hb = p.H[free]
+        if damping > 0:
+            Hb = Hb + damping * np.einsum("nii->ni", Hb)[:, :, None] * np.eye(6)
+        idx = np.arange(len(free))
+        S6 = S.reshape(len(free), 6, len(free), 6)
+        S6[idx, :, idx, :] += Hb
+        rhs = (-p.g[free] + self._v[rows].reshape(-1, 6)).reshape(-1)
+        sp_terms = self._scale_prior_terms(p.R[:K], p.t[:K])
+        if sp_terms is not None and not p.fixed[sp_terms[0]]:
+            k, r, J = sp_terms
+            j = int(np.searchsorted(free, k))
+            # linear model at theta: r + J dp_k
+            S6[j, :, j, :] += np.outer(J, J)
+            rhs[6 * j:6 * j + 6] -= J * r
+        try:
+            c = sla.cho_factor(S, lower=True, check_finite=False)
+            x = sla.cho_solve(c, rhs, check_finite=False)
+        except np.linalg.LinAlgError:
+            # not positive definite (a weakly constrained pose): tiny Levenberg damping
+            d = np.abs(np.diag(S)).mean() * 1e-9 + 1e-12
+            logger.debug("reduced system not positive definite; damping %.3g", d)
+            x = sla.solve(S + d * np.eye(len(S)), rhs, assume_a="sym", check_finite=False)
+        dp[free] = x.reshape(-1, 6)
+        return dp
+
+    def _back_substitute(self, pts: np.ndarray) -> None:
+        f, q, p = self.factors, self.points, self.poses
+        if len(pts) == 0:
+            return
+        mask = np.zeros(q.n, bool)
+        mask[pts] = True
+        fid = self._factors_of_points(mask)
+        fid = fid[f.in_schur[fid]]
+        local = np.full(q.n, -1, np.int64)
+        local[pts] = np.arange(len(pts))
+        s = _scatter_sum(local[f.pt[fid]],
+                         np.einsum("nij,ni->nj", f.B[fid], p.dp[f.kf[fid]]), len(pts))
+        dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
+        dl[~q.active[pts]] = 0.0
+        q.dl[pts] = dl
+
+    # ------------------------------------------------------------------ incremental update
+    def update(self) -> UpdateStats:
+        """One incremental step: linearise new factors, re-linearise variables whose delta exceeds
+        the threshold, update the Schur complement of affected points, solve, back-substitute."""
+        t_start = time.perf_counter()
+        st = UpdateStats(new_factors=self._pending_factors, new_points=self._pending_points)
+        with blas_threads(self.opt.blas_threads):
+            for it in range(max(1, self.opt.max_iterations_per_update)):
+                self._step(st, first=(it == 0))
+                st.iterations += 1
+                if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
+                    break
+        self._pending_factors = 0
+        self._pending_points = 0
+        f, q = self.factors, self.points
+        st.rejected_factors = int(np.count_nonzero(~f.active[:f.n]))
+        st.inactive_points = int(np.count_nonzero(~q.active[:q.n]))
+        st.time_s = time.perf_counter() - t_start
+        self.history.append(st)
+        return st
+
+    def _needs_relin(self) -> np.ndarray:
+        p = self.poses
+        return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
+
+    def _step(self, st: UpdateStats, first: bool) -> None:
+        f, p, q = self.factors, self.poses, self.points
+        K, P, F = p.n, q.n, f.n
+        tm = st.times
+        t0 = time.perf_counter()
+        # 1. variables to re-linearise (from the current delta)
+        rp = (~p.fixed[:K]) & (_quadratic_norm(p.dp[:K], p.H[:K], p.nf[:K])
+                               > self.opt.relin_threshold)
+        rl = q.active[:P] & (_quadratic_norm(q.dl[:P], q.H[:P], q.nf[:P])
+                             > self.opt.relin_threshold)
+        if np.any(rp):
+            dR, dt = se3_exp(p.dp[:K][rp])
+            p.R[:K][rp] = dR @ p.R[:K][rp]
+            p.t[:K][rp] = (dR @ p.t[:K][rp][:, :, None])[:, :, 0] + dt
+            p.dp[:K][rp] = 0.0
+            p.dp_ref[:K][rp] = 0.0
+        if np.any(rl):
+            X = q.X[:P][rl]
+            X = X + (null_space(X) @ q.dl[:P][rl][:, :, None])[:, :, 0]
+            q.X[:P][rl] = X / np.linalg.norm(X, axis=1, keepdims=True)
+            q.dl[:P][rl] = 0.0
+        st.relinearized_poses += int(rp.sum())
+        st.relinearized_points += int(rl.sum())
+        # 2. factors to (re)linearise
+        redo = np.zeros(F, bool)
+        redo |= ~f.linearized[:F]
+        nnew = int(redo.sum())
+        redo |= rp[f.kf[:F]] | rl[f.pt[:F]]
+        redo |= f.looks[:F] == 1            # second look at last update's new factors
+        idx = np.flatnonzero(redo)
+        st.relinearized_factors += len(idx) - nnew
+        t1 = time.perf_counter()
+        self._linearize(idx)
+        t2 = time.perf_counter()
+        # 3. affected points: those with changed factors
+        pmask = np.zeros(P, bool)
+        pmask[f.pt[idx]] = True
+        pts = np.flatnonzero(pmask)
+        old_z = q.z[pts].copy()
+        old_ok = q.in_schur[pts].copy()
+        old_ids, old_B = self._refresh_points(pts)
+        t3 = time.perf_counter()
+        touched, _ = self._schur_update(pts, old_ids, old_B, old_z, old_ok)
+        st.affected_points += len(pts)
+        st.affected_poses += touched
+        t4 = time.perf_counter()
+        # 4. solve the reduced camera system
+        dp_new = self._solve_poses()
+        t5 = time.perf_counter()
+        # 5. back-substitution: affected points + points of poses whose update changed
+        change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
+        marked = change > self.opt.wildfire_threshold
+        p.dp[:K] = dp_new
+        p.dp_ref[:K][marked] = dp_new[marked]
+        bmask = pmask.copy()
+        if np.any(marked):
+            bmask[f.pt[:F][marked[f.kf[:F]]]] = True
+        bs = np.flatnonzero(bmask)
+        self._back_substitute(bs)
+        st.backsubstituted_points += len(bs)
+        t6 = time.perf_counter()
+        for name, dt_ in (("select", t1 - t0), ("linearize", t2 - t1), ("points", t3 - t2),
+                          ("schur", t4 - t3), ("solve", t5 - t4), ("backsub", t6 - t5)):
+            tm[name] = tm.get(name, 0.0) + dt_
+
+    # ------------------------------------------------------------------ batch mode
+    def _fold_delta(self) -> None:
+        """theta <- theta (+) delta for every variable (delta <- 0)."""
+        p, q = self.poses, self.points
+        R, t = self.pose_estimates()
+        p.R[:p.n], p.t[:p.n] = R, t
+        p.dp[:p.n] = 0.0
+        p.dp_ref[:p.n] = 0.0
+        q.X[:q.n] = self.point_estimates(local=True)
+        q.dl[:q.n] = 0.0
+
+    def _rebuild_all(self) -> None:
+        """Linearise every factor at theta and rebuild all sums and the Schur complement."""
+        f, p, q = self.factors, self.poses, self.points
+        F = f.n
+        p.H[:p.n] = 0.0
+        p.g[:p.n] = 0.0
+        p.nf[:p.n] = 0
+        f.linearized[:F] = False
+        f.in_schur[:F] = False
+        q.in_schur[:q.n] = False
+        self._W[:] = 0.0
+        self._v[:] = 0.0
+        self._linearize(np.arange(F))
+        pts = np.arange(q.n)
+        old_z = q.z[pts].copy()
+        old_ok = q.in_schur[pts].copy()
+        old_ids, old_B = self._refresh_points(pts)
+        self._schur_update(pts, old_ids, old_B, old_z, old_ok)
+
+    def cost(self) -> float:
+        """Robust cost sum rho(|r|) over active factors at the current estimate."""
+        return float(self._cost_at(*self.pose_estimates(), self.point_estimates(local=True)))
+
+    def _cost_at(self, R: np.ndarray, t: np.ndarray, X: np.ndarray,
+                 active: np.ndarray | None = None) -> float:
+        from mvba.estimation.residuals import ray_residuals
+
+        f = self.factors
+        F = f.n
+        act = f.active[:F] if active is None else active
+        act = act & self.points.active[f.pt[:F]]
+        i = np.flatnonzero(act)
+        Rk = R[f.kf[i]]
+        tk = t[f.kf[i]] + (Rk @ self.points.A[f.pt[i]][:, :, None])[:, :, 0]
+        r = ray_residuals(X[f.pt[i]], Rk, tk, self.cam_R[f.cam[i]],
+                          self.cam_t[f.cam[i]], f.ray[i], f.sigma[i])
+        cost = float(np.sum(robust_rho(np.linalg.norm(r, axis=1), self.opt.robust_kernel,
+                                       self.opt.robust_k)))
+        sp_terms = self._scale_prior_terms(R, t)
+        if sp_terms is not None:
+            cost += 0.5 * sp_terms[1] ** 2
+        return cost
+
+    def solve_batch(self, max_iterations: int | None = None,
+                    tolerance: float | None = None) -> BatchStats:
+        """Levenberg-Marquardt over all poses and points, all factors re-linearised every
+        iteration (robust IRLS weights and rejection as in the incremental mode). In place."""
+        t0 = time.perf_counter()
+        max_it = self.opt.batch_max_iterations if max_iterations is None else max_iterations
+        tol = self.opt.batch_tolerance if tolerance is None else tolerance
+        st = BatchStats()
+        p, q, f = self.poses, self.points, self.factors
+        lam = 1e-6
+        with blas_threads(self.opt.blas_threads):
+            self._fold_delta()
+            self._rebuild_all()
+            cost = self._cost_at(p.R[:p.n], p.t[:p.n], q.X[:q.n])
+            st.initial_cost = cost
+            for it in range(max_it):
+                st.iterations = it + 1
+                accepted = False
+                for _ in range(10):
+                    dp, dl = self._damped_solution(lam)
+                    dR, dt = se3_exp(dp)
+                    R = dR @ p.R[:p.n]
+                    t = (dR @ p.t[:p.n, :, None])[:, :, 0] + dt
+                    X = q.X[:q.n] + (null_space(q.X[:q.n]) @ dl[:, :, None])[:, :, 0]
+                    X /= np.linalg.norm(X, axis=1, keepdims=True)
+                    new_cost = self._cost_at(R, t, X)
+                    if new_cost <= cost:
+                        accepted = True
+                        break
+                    lam *= 10.0
+                if not accepted:
+                    st.converged = True
+                    break
+                p.R[:p.n], p.t[:p.n], q.X[:q.n] = R, t, X
+                rel = (cost - new_cost) / max(cost, 1e-300)
+                cost = new_cost
+                lam = max(lam / 10.0, 1e-12)
+                self._rebuild_all()
+                # the active set may change at re-linearisation: re-evaluate the cost there
+                cost = self._cost_at(p.R[:p.n], p.t[:p.n], q.X[:q.n])
+                if rel < tol:
+                    st.converged = True
+                    break
+            # leave the state consistent for further incremental updates (delta = 0)
+            p.dp[:p.n] = 0.0
+            q.dl[:q.n] = 0.0
+        st.final_cost = cost
+        st.rejected_factors = int(np.count_nonzero(~f.active[:f.n]))
+        st.time_s = time.perf_counter() - t0
+        return st
+
+    def _damped_solution(self, lam: float) -> tuple[np.ndarray, np.ndarray]:
+        """LM step with Marquardt damping lam * diag(H) on poses and points (rebuilt Schur)."""
+        f, p, q = self.factors, self.poses, self.points
+        if lam <= 0:
+            dp = self._solve_poses()
+            saved = p.dp[:p.n].copy()
+            p.dp[:p.n] = dp
+            self._back_substitute(np.arange(q.n))
+            p.dp[:p.n] = saved
+            dl = q.dl[:q.n].copy()
+            return dp, dl
+        # damped point blocks change the Schur complement: recompute it with damped H_ll
+        saved_H = q.H[:q.n].copy()
+        Wsave, vsave = self._W.copy(), self._v.copy()
+        Bsave = f.B[:f.n].copy()
+        zsave = q.z[:q.n].copy()
+        Lsave = q.Linv[:q.n].copy()
+        act_save = q.active[:q.n].copy()
+        fis_save = f.in_schur[:f.n].copy()
+        qis_save = q.in_schur[:q.n].copy()
+        try:
+            self._W[:] = 0.0
+            self._v[:] = 0.0
+            self._refresh_points_damped(lam)
+            pts = np.arange(q.n)
+            self._schur_update(pts, np.zeros(0, np.int64), np.zeros((0, 6, 3)),
+                               np.zeros((q.n, 3)), np.zeros(q.n, bool))
+            dp = self._solve_poses(damping=lam)
+            saved = p.dp[:p.n].copy()
+            p.dp[:p.n] = dp
+            self._back_substitute(pts)
+            p.dp[:p.n] = saved
+            dl = q.dl[:q.n].copy()
+            q.dl[:q.n] = 0.0
+        finally:
+            q.H[:q.n] = saved_H
+            self._W[:], self._v[:] = Wsave, vsave
+            f.B[:f.n] = Bsave
+            q.z[:q.n] = zsave
+            q.Linv[:q.n] = Lsave
+            q.active[:q.n] = act_save
+            f.in_schur[:f.n] = fis_save
+            q.in_schur[:q.n] = qis_save
+        return dp, dl
+
+    def _refresh_points_damped(self, lam: float) -> None:
+        """Like `_refresh_points` for all points, with H_ll + lam diag(H_ll) (batch LM)."""
+        f, q = self.factors, self.points
+        P = q.n
+        H = q.H[:P] + lam * np.einsum("nii->ni", q.H[:P])[:, :, None] * np.eye(3)
+        good = q.active[:P].copy()
+        lam_e, V = np.linalg.eigh(np.where(good[:, None, None], H, np.eye(3)))
+        Linv = np.swapaxes(V, 1, 2) / np.sqrt(np.maximum(lam_e, 1e-300))[:, :, None]
+        Linv[~good] = 0.0
+        q.Linv[:P] = Linv
+        q.z[:P] = (Linv @ q.g[:P, :, None])[:, :, 0]
+        F = f.n
+        Hpl = np.einsum("n,nai,naj->nij", f.w[:F], f.Ap[:F], f.Al[:F])
+        B = Hpl @ np.swapaxes(Linv[f.pt[:F]], 1, 2)
+        use = f.active[:F] & good[f.pt[:F]]
+        B[~use] = 0.0
+        f.B[:F] = B
+        f.in_schur[:F] = use
+        q.in_schur[:P] = good
+
+    # ------------------------------------------------------------------ uncertainty
+    def covariances(self) -> tuple[np.ndarray, np.ndarray]:
+        """Marginal covariances at the current linearisation: poses (K, 6, 6) of [omega, v]
+        (zero for fixed poses) and points (P, 3, 3) in S^3 reduced coordinates (NaN if inactive),
+        both relative to the gauge (pose 0 fixed)."""
+        p, q, f = self.poses, self.points, self.factors
+        K, P, F = p.n, q.n, f.n
+        with blas_threads(self.opt.blas_threads):
+            free = np.flatnonzero(~p.fixed[:K])
+            rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+            S = -self._W[np.ix_(rows, rows)]
+            S6 = S.reshape(len(free), 6, len(free), 6)
+            ii = np.arange(len(free))
+            S6[ii, :, ii, :] += p.H[free]
+            Sinv_free = sla.cho_solve(sla.cho_factor(S, lower=True), np.eye(len(S)))
+            Sinv = np.zeros((6 * K, 6 * K))
+            Sinv[np.ix_(rows, rows)] = Sinv_free
+            pose_cov = np.zeros((K, 6, 6))
+            pose_cov[free] = Sinv_free.reshape(len(free), 6, len(free), 6)[ii, :, ii, :]
+            # point marginal: H^-1 + Linv^T (B_i^T Sinv B_i) Linv, with B_i the (6K x 3) column
+            act = np.flatnonzero(f.in_schur[:F])
+            pt = f.pt[act]
+            kf = f.kf[act]
+            Bf = f.B[act]
+            # sum over factor pairs (a, b) of the same point: B_a^T Sinv[k_a, k_b] B_b
+            order = np.argsort(pt, kind="stable")
+            pt, kf, Bf = pt[order], kf[order], Bf[order]
+            starts = np.flatnonzero(np.r_[True, pt[1:] != pt[:-1]])
+            ends = np.r_[starts[1:], len(pt)]
+            Sblk = Sinv.reshape(K, 6, K, 6)
+            extra = np.zeros((P, 3, 3))
+            counts = ends - starts
+            for m in np.unique(counts):
+                sel = starts[counts == m]
+                ids = sel[:, None] + np.arange(m)                   # (n, m)
+                kk = kf[ids]
+                Bm = Bf[ids]                                        # (n, m, 6, 3)
+                Sm = Sblk[kk[:, :, None], :, kk[:, None, :], :]     # (n, m, m, 6, 6)
+                extra[pt[sel]] = np.einsum("naic,nabij,nbjd->ncd", Bm, Sm, Bm)
+            Linv = q.Linv[:P]
+            Hinv = np.swapaxes(Linv, 1, 2) @ Linv
+            point_cov = Hinv + np.swapaxes(Linv, 1, 2) @ extra @ Linv
+            point_cov[~q.active[:P]] = np.nan
+        return pose_cov, point_cov

@@ -1,0 +1,1033 @@
+"""`mvba reconstruct`: keyframes and incremental bundle adjustment with points at infinity.
+
+The pipeline of Schneider, Läbe & Förstner (2013) on a tracks file (DESIGN.md §1):
+
+1. **Map initialisation** by forward intersection of the stereo-associated rays (a track id seen
+   by both cameras of a stereo pair) in the first usable frame set; the rig is metric, so is the
+   map. A rig without stereo pairs starts from a two-view relative pose on rays (scale arbitrary,
+   stated in report.json and the log).
+2. **Spatial resection** of every frame set from all cameras' rays to mapped points: robust IRLS
+   from the previous pose (`mvba.estimation.resection`), gP3P RANSAC when that fails (tracking
+   loss, first frame set after a gap).
+3. **Keyframes** (`mvba.keyframes`): moved >= d, turned >= a, or too few mapped tracks.
+4. **Forward intersection** of new tracks at keyframes from all their keyframe rays
+   (`mvba.estimation.intersection`, homogeneous: far points stay points at infinity); a point
+   needs two rays from distinct centres (two keyframes, or a stereo pair).
+5. **Incremental bundle adjustment** after each keyframe (`mvba.ba.RayBundleAdjuster`).
+6. At the end: every non-keyframe is resected again against the final map, the batch mode of the
+   same solver is run on the same factors (incremental vs batch), covariances are computed and
+   the outputs of DESIGN.md §4 are written atomically.
+
+`run_reconstruction(tracks, rig, config)` is the in-memory core (tests and the benchmark feed it
+synthetic tracks directly); `reconstruct(config, tracks_path, rig_path, out_dir, ...)` is the
+stage function that reads the files, runs it and writes the workspace.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+
+from mvba.ba.solver import RayBundleAdjuster, SolverOptions
+from mvba.config import to_dict
+from mvba.errors import ConfigError, EstimationError, InputError
+from mvba.keyframes import KeyframeConfig, keyframe_decision
+from mvba.model import SparseModel
+from mvba.rig import Rig
+from mvba.tracking.store import Tracks
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ReconstructConfig", "InitConfig", "ResectionConfig", "IntersectionConfig",
+           "ReconstructionResult", "run_reconstruction", "reconstruct",
+           "evaluate_against_groundtruth", "write_outputs"]
+
+GON_PER_RAD = 200.0 / math.pi
+
+
+# ============================================================================ configuration
+@dataclass
+class InitConfig:
+    """Map initialisation."""
+    search_frames: int = 30               # look for the first usable frame set among the first N
+    min_points: int = 30                  # stereo points (accepted intersections) needed
+    min_finite_points: int = 15           # of which finite (not at infinity)
+    relative_pose_min_parallax_deg: float = 2.0  # rig without stereo pairs: median parallax needed
+    relative_pose_min_tracks: int = 40    # rig without stereo pairs: tracks common to both frames
+
+    def validate(self) -> None:
+        if self.search_frames < 1 or self.min_points < 3 or self.min_finite_points < 3:
+            raise ConfigError("init.search_frames must be >= 1, init.min_points and "
+                              "init.min_finite_points >= 3")
+
+
+@dataclass
+class ResectionConfig:
+    """Spatial resection of each frame set (mvba.estimation.resection)."""
+    kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"  # robust IRLS kernel
+    outlier_k: float = 3.5                # rays off by more than this many sigma are eliminated
+    max_iterations: int = 10              # IRLS iteration limit
+    min_inliers: int = 12                 # fewer inlier rays: the frame set is not registered
+    min_inlier_ratio: float = 0.3         # fewer inliers than this fraction of mapped rays: failure
+    max_sigma0: float = 3.0               # a posteriori sigma0 above this: failure (wrong pose)
+    ransac_threshold_k: float = 3.5       # gP3P RANSAC inlier threshold (sigma)
+    ransac_max_iterations: int = 2000     # gP3P RANSAC sample limit
+
+
+@dataclass
+class IntersectionConfig:
+    """Forward intersection of new points at keyframes (mvba.estimation.intersection)."""
+    max_normalized_error: float = 4.0     # a ray off by more than this many sigma is an outlier
+    infinity_k: float = 3.0               # a point is finite only if Xh > infinity_k * sigma(Xh)
+    retries: int = 1                      # re-intersect without the outlier rays this many times
+
+
+@dataclass
+class ReconstructConfig:
+    """Configuration of `mvba reconstruct` (configs/reconstruct.yaml)."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)   # keyframe selection
+    init: InitConfig = field(default_factory=InitConfig)                # map initialisation
+    resection: ResectionConfig = field(default_factory=ResectionConfig)  # per frame set
+    intersection: IntersectionConfig = field(default_factory=IntersectionConfig)  # new points
+    ba: SolverOptions = field(default_factory=SolverOptions)            # incremental/batch BA
+    ba_gate_sigma: float = 30.0           # rays of mapped points off by more: not given to the BA
+    batch: bool = True                    # also run the batch mode of the solver (inc vs batch)
+    refine_frames: bool = True            # re-resect non-keyframes against the final map
+    min_registered_fraction: float = 0.5  # fewer registered frame sets: fail, write nothing
+    infinity_k: float = 3.0               # output: point at infinity if |Xh| <= k sigma(Xh)
+    far_sphere_radius: float = 1000.0     # points.ply: points at infinity on this sphere (m)
+    plots: bool = True                    # write PNG plots
+    seed: int = 0                         # seed of every random choice (RANSAC)
+
+    def validate(self) -> None:
+        self.keyframes.validate()
+        self.init.validate()
+        if not 0.0 <= self.min_registered_fraction <= 1.0:
+            raise ConfigError("min_registered_fraction must be in [0, 1]")
+        if not self.far_sphere_radius > 0:
+            raise ConfigError("far_sphere_radius must be > 0")
+
+
+# ============================================================================ result
+@dataclass
+class ReconstructionResult:
+    """Everything `run_reconstruction` produced (the stage function writes it to files)."""
+    model: SparseModel                    # final (incremental) solution
+    keyframe_stats: list[dict]            # per keyframe: frame, timings, counts
+    frame_stats: list[dict]               # per frame set: registered, inliers, iterations, ...
+    warnings: list[str]
+    counts: dict
+    batch: dict | None                    # batch solve summary and incremental-vs-batch deviations
+    batch_poses: tuple[np.ndarray, np.ndarray] | None   # keyframe rig_from_world of the batch
+    point_at_infinity: np.ndarray         # (P,) bool, rows of model.points
+    point_sigma_dir: np.ndarray           # (P,) angular std of the point direction (rad)
+    point_xh_ratio: np.ndarray            # (P,) |Xh| / sigma(Xh) in the anchor frame
+    scale_arbitrary: bool
+    timing: dict
+    solver: RayBundleAdjuster | None = None
+    solver_point_track_ids: np.ndarray | None = None   # (solver points,) track id of each
+
+
+# ============================================================================ helpers
+def _centres_rig(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    Rc, tc = rig.cam_from_rig_arrays()
+    c_rig = -np.einsum("cji,cj->ci", Rc, tc)                  # camera centres in the rig frame
+    return Rc, tc, c_rig
+
+
+def _world_rays(R: np.ndarray, t: np.ndarray, Rc: np.ndarray, c_rig: np.ndarray,
+                cam: np.ndarray, ray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centres (N, 3) and ray directions (N, 3) in the world for rig poses R (N,3,3),
+    t (N,3) (rig_from_world), cameras cam (N,), camera-frame rays (N, 3)."""
+    RT = np.swapaxes(R, 1, 2)
+    centres = np.einsum("nij,nj->ni", RT, c_rig[cam] - t)
+    dirs = np.einsum("nij,nj->ni", RT, np.einsum("nji,nj->ni", Rc[cam], ray))
+    return centres, dirs
+
+
+def _rig_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return -R.T @ t
+
+
+def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    dR = Ra @ np.swapaxes(Rb, -1, -2)
+    c = (np.trace(dR, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def _observation_sigma(tracks: Tracks, rig: Rig) -> np.ndarray:
+    sig = np.empty(len(tracks))
+    for c, rc in enumerate(rig.cameras):
+        m = tracks.camera == c
+        if np.any(m):
+            sig[m] = rc.camera.ray_sigma(tracks.pixel[m].astype(float), rc.pixel_sigma)
+    return sig
+
+
+def _observation_rays(tracks: Tracks, rig: Rig, recompute: bool) -> np.ndarray:
+    if not recompute:
+        r = tracks.ray.astype(float)
+        return r / np.linalg.norm(r, axis=1, keepdims=True)
+    rays = np.empty((len(tracks), 3))
+    for c, rc in enumerate(rig.cameras):
+        m = tracks.camera == c
+        if np.any(m):
+            rays[m] = rc.camera.unproject(tracks.pixel[m].astype(float))
+    return rays
+
+
+# ============================================================================ the pipeline
+class _Pipeline:
+    """State of one incremental reconstruction (see the module docstring)."""
+
+    def __init__(self, tracks: Tracks, rig: Rig, cfg: ReconstructConfig, rays: np.ndarray,
+                 sigma: np.ndarray):
+        self.cfg = cfg
+        self.tracks = tracks
+        self.rig = rig
+        self.F = tracks.num_frames
+        self.off = tracks.frame_slices()
+        self.cam = tracks.camera.astype(np.int64)
+        self.ray = rays
+        self.sigma = sigma
+        self.uid, self.tix = np.unique(tracks.track_id, return_inverse=True)
+        T = len(self.uid)
+        self.point_of = np.full(T, -1, np.int64)          # BA point of each track
+        self.state = np.zeros(T, np.int8)                  # 0 pending, 1 mapped, 2 bad
+        self.fails = np.zeros(T, np.int8)
+        self.Rc, self.tc, self.c_rig = _centres_rig(rig)
+        self.ba = RayBundleAdjuster(self.Rc, self.tc, cfg.ba)
+        self.Xw = np.zeros((0, 4))                         # current world points of the BA
+        self.pt_active = np.zeros(0, bool)
+        self.factor_rows: list[np.ndarray] = []           # tracks row of every BA factor
+        self.kf_frames: list[int] = []
+        self.pend_rows = np.zeros(0, np.int64)             # pending keyframe observations
+        self.pend_kf = np.zeros(0, np.int64)
+        self.R = np.full((self.F, 3, 3), np.nan)
+        self.t = np.full((self.F, 3), np.nan)
+        self.frame_info: list[dict] = [dict(frame=f, registered=False) for f in range(self.F)]
+        self.kf_stats: list[dict] = []
+        self.warnings: list[str] = []
+        self.scale_arbitrary = False
+        self.mapped_at_last_kf = 0
+
+    # ------------------------------------------------------------------ small utilities
+    def rows(self, f: int) -> np.ndarray:
+        return np.arange(self.off[f], self.off[f + 1])
+
+    def warn(self, msg: str) -> None:
+        logger.warning(msg)
+        self.warnings.append(msg)
+
+    def _refresh_points(self) -> None:
+        self.Xw = self.ba.point_estimates()
+        self.pt_active = self.ba.point_active()
+
+    # ------------------------------------------------------------------ initialisation
+    def initialise(self) -> int:
+        """Create the map; returns the frame of the first keyframe."""
+        from mvba.estimation.intersection import REJECTED, intersect_rays
+
+        cfg = self.cfg.init
+        if not self.rig.stereo_pairs:
+            return self._initialise_relative_pose()
+        best = (0, -1)
+        for f in range(min(self.F, cfg.search_frames)):
+            rows = self.rows(f)
+            sel = []
+            for a, b in self.rig.stereo_pairs:
+                ra, rb = rows[self.cam[rows] == a], rows[self.cam[rows] == b]
+                common = np.intersect1d(self.tix[ra], self.tix[rb])
+                sel.append(np.concatenate([ra[np.isin(self.tix[ra], common)],
+                                           rb[np.isin(self.tix[rb], common)]]))
+            sel = np.concatenate(sel) if sel else np.zeros(0, np.int64)
+            if len(sel) < 2 * cfg.min_points:
+                best = max(best, (len(sel) // 2, f))
+                continue
+            ut, local = np.unique(self.tix[sel], return_inverse=True)
+            I = np.eye(3)[None].repeat(len(sel), 0)
+            centres, dirs = _world_rays(I, np.zeros((len(sel), 3)), self.Rc, self.c_rig,
+                                        self.cam[sel], self.ray[sel])
+            res = intersect_rays(local, centres, dirs, self.sigma[sel], n_points=len(ut),
+                                 max_normalized_error=self.cfg.intersection.max_normalized_error,
+                                 infinity_k=self.cfg.intersection.infinity_k)
+            ok = res.status != REJECTED
+            n_fin = int(np.count_nonzero(res.finite))
+            best = max(best, (int(ok.sum()), f))
+            if ok.sum() < cfg.min_points or n_fin < cfg.min_finite_points:
+                continue
+            k = self.ba.add_pose(np.eye(3), np.zeros(3))
+            self.kf_frames.append(f)
+            self.R[f], self.t[f] = np.eye(3), np.zeros(3)
+            self.frame_info[f].update(registered=True, keyframe=0, method="init",
+                                      inliers=int(ok.sum()), iterations=0)
+            keep = ok[local]
+            self._add_new_points(ut[ok], res.X[ok], np.zeros(3), sel[keep],
+                                 np.full(int(keep.sum()), k), np.searchsorted(ut[ok], self.tix[sel[keep]]))
+            # the frame's other rows become pending observations of keyframe 0
+            rest = rows[self.state[self.tix[rows]] == 0]
+            self._add_pending(rest, k)
+            st = self.ba.update()
+            self._refresh_points()
+            self._record_keyframe(f, k, st, reason="init")
+            self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[rows]] == 1))
+            logger.info("map initialised at frame set %d from %d stereo points (%d finite)",
+                        f, int(ok.sum()), n_fin)
+            return f
+        raise EstimationError(
+            f"no stereo overlap at the start of the sequence: none of the first "
+            f"{min(self.F, cfg.search_frames)} frame sets has {cfg.min_points} stereo-associated "
+            f"tracks that intersect (best: {best[0]} at frame set {best[1]}); the map cannot be "
+            "initialised metrically. Check stereo_pairs in rig.yaml and the tracker's "
+            "cross-camera association, or raise init.search_frames")
+
+    def _initialise_relative_pose(self) -> int:
+        from mvba.estimation.intersection import REJECTED, intersect_rays
+        from mvba.estimation.relative_pose import relative_pose
+
+        cfg = self.cfg.init
+        first = next((f for f in range(self.F) if self.off[f + 1] > self.off[f]), None)
+        if first is None:
+            raise InputError("tracks file has no observations")
+        r0 = self.rows(first)
+        tried = 0
+        for f1 in range(first + 1, min(self.F, first + 1 + 4 * cfg.search_frames)):
+            r1 = self.rows(f1)
+            best_c, best_n = -1, 0
+            for c in range(len(self.rig)):
+                n = len(np.intersect1d(self.tix[r0[self.cam[r0] == c]],
+                                       self.tix[r1[self.cam[r1] == c]]))
+                if n > best_n:
+                    best_c, best_n = c, n
+            if best_n < cfg.relative_pose_min_tracks:
+                continue
+            c = best_c
+            a, b = r0[self.cam[r0] == c], r1[self.cam[r1] == c]
+            common, ia, ib = np.intersect1d(self.tix[a], self.tix[b], return_indices=True)
+            # median parallax of the rotation-compensated rays is unknown before the pose; test
+            # after estimating it
+            tried += 1
+            res = relative_pose(self.ray[a[ia]], self.ray[b[ib]],
+                                np.hypot(self.sigma[a[ia]], self.sigma[b[ib]]) / math.sqrt(2),
+                                seed=self.cfg.seed,
+                                min_parallax=math.radians(cfg.relative_pose_min_parallax_deg),
+                                min_inliers=cfg.relative_pose_min_tracks)
+            if not res.success:
+                continue
+            # cam2_from_cam1 -> rig poses (world = rig frame of `first`)
+            Rcc, tcc = res.cam2_from_cam1_R, res.cam2_from_cam1_t
+            Rc, tc = self.Rc[c], self.tc[c]
+            R1 = Rc.T @ Rcc @ Rc
+            t1 = Rc.T @ (Rcc @ tc + tcc - tc)
+            # intersect every track common to both frame sets (all cameras)
+            rows = np.concatenate([r0, r1])
+            both = np.intersect1d(self.tix[r0], self.tix[r1])
+            rows = rows[np.isin(self.tix[rows], both)]
+            ut, local = np.unique(self.tix[rows], return_inverse=True)
+            isf1 = rows >= self.off[f1]
+            Rr = np.where(isf1[:, None, None], R1[None], np.eye(3)[None])
+            tr = np.where(isf1[:, None], t1[None], 0.0)
+            centres, dirs = _world_rays(Rr, tr, self.Rc, self.c_rig, self.cam[rows],
+                                        self.ray[rows])
+            ir = intersect_rays(local, centres, dirs, self.sigma[rows], n_points=len(ut),
+                                max_normalized_error=self.cfg.intersection.max_normalized_error,
+                                infinity_k=self.cfg.intersection.infinity_k)
+            ok = ir.status != REJECTED
+            if ok.sum() < cfg.min_points or np.count_nonzero(ir.finite) < cfg.min_finite_points:
+                continue
+            k0 = self.ba.add_pose(np.eye(3), np.zeros(3))
+            k1 = self.ba.add_pose(R1, t1)
+            self.kf_frames += [first, f1]
+            for f, (R, t) in ((first, (np.eye(3), np.zeros(3))), (f1, (R1, t1))):
+                self.R[f], self.t[f] = R, t
+                self.frame_info[f].update(registered=True, keyframe=len(self.kf_frames) - 1,
+                                          method="relative_pose", inliers=int(ok.sum()),
+                                          iterations=res.iterations)
+            keep = ok[local]
+            kr = rows[keep]
+            self._add_new_points(ut[ok], ir.X[ok], np.zeros(3), kr,
+                                 np.where(kr >= self.off[f1], k1, k0),
+                                 np.searchsorted(ut[ok], self.tix[kr]))
+            self._add_pending(r0[self.state[self.tix[r0]] == 0], k0)
+            self._add_pending(r1[self.state[self.tix[r1]] == 0], k1)
+            centres_cam = self.c_rig
+            if np.max(np.linalg.norm(centres_cam - centres_cam.mean(0), axis=1)) < 1e-3:
+                # central rig: nothing fixes the scale but a prior on the first baseline
+                self.ba.set_scale_prior(k1, 1.0, 1e-4)
+            self.scale_arbitrary = True
+            self.warn(f"rig has no stereo pairs: map initialised from a two-view relative pose "
+                      f"(frame sets {first}, {f1}, camera {self.rig.names[c]}); the scale is "
+                      "arbitrary (first baseline = 1 unit)")
+            st = self.ba.update()
+            self._refresh_points()
+            self._record_keyframe(first, k0, st, reason="init")
+            self._record_keyframe(f1, k1, st, reason="init")
+            self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[r1]] == 1))
+            return f1
+        raise EstimationError(
+            f"rig has no stereo pairs and no two-view relative pose could be estimated from "
+            f"frame set {first} and the next {4 * cfg.search_frames} frame sets ({tried} tried; "
+            f"need {cfg.relative_pose_min_tracks} common tracks and "
+            f"{cfg.relative_pose_min_parallax_deg} deg parallax)")
+
+    # ------------------------------------------------------------------ map maintenance
+    def _add_pending(self, rows: np.ndarray, k: int) -> None:
+        self.pend_rows = np.concatenate([self.pend_rows, rows])
+        self.pend_kf = np.concatenate([self.pend_kf, np.full(len(rows), k, np.int64)])
+
+    def _add_new_points(self, track_ix: np.ndarray, X: np.ndarray, anchor: np.ndarray,
+                        rows: np.ndarray, kfs: np.ndarray, local: np.ndarray) -> None:
+        """Add points (tracks `track_ix`, world X, anchor) and factors of their rays
+        (`rows`, at keyframes `kfs`, point = `local` index into track_ix)."""
+        idx = self.ba.add_points(X, anchor)
+        self.point_of[track_ix] = idx
+        self.state[track_ix] = 1
+        self._add_factors(kfs, rows, idx[local])
+
+    def _add_factors(self, kfs: np.ndarray, rows: np.ndarray, pts: np.ndarray) -> None:
+        if len(rows) == 0:
+            return
+        self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows], self.sigma[rows])
+        self.factor_rows.append(rows)
+
+    def _new_points_at(self, k: int, f: int) -> int:
+        """Forward-intersect pending tracks seen at keyframe k (frame f) from all their rays."""
+        from mvba.estimation.intersection import REJECTED, _BEHIND, _RESIDUAL, intersect_rays
+
+        cfg = self.cfg.intersection
+        rows_f = self.rows(f)
+        cand = np.unique(self.tix[rows_f][self.state[self.tix[rows_f]] == 0])
+        if len(cand) == 0:
+            return 0
+        cmask = np.zeros(len(self.uid), bool)
+        cmask[cand] = True
+        sel = np.flatnonzero(cmask[self.tix[self.pend_rows]])
+        rows = self.pend_rows[sel]
+        kfs = self.pend_kf[sel]
+        ut, local, counts = np.unique(self.tix[rows], return_inverse=True, return_counts=True)
+        good = counts[local] >= 2
+        sel, rows, kfs = sel[good], rows[good], kfs[good]
+        if len(rows) == 0:
+            return 0
+        ut, local = np.unique(self.tix[rows], return_inverse=True)
+        Rk, tk = self.ba.pose_estimates()
+        centres, dirs = _world_rays(Rk[kfs], tk[kfs], self.Rc, self.c_rig, self.cam[rows],
+                                    self.ray[rows])
+        use = np.ones(len(rows), bool)
+        accepted = np.zeros(len(ut), bool)
+        X = np.zeros((len(ut), 4))
+        for attempt in range(cfg.retries + 1):
+            i = np.flatnonzero(use)
+            res = intersect_rays(local[i], centres[i], dirs[i], self.sigma[rows[i]],
+                                 n_points=len(ut), max_normalized_error=cfg.max_normalized_error,
+                                 infinity_k=cfg.infinity_k)
+            ok = (res.status != REJECTED) & ~accepted
+            X[ok] = res.X[ok]
+            accepted |= ok
+            retry = (res.reject_reason == _RESIDUAL) & ~accepted
+            if attempt == cfg.retries or not retry.any():
+                break
+            bad = np.zeros(len(rows), bool)
+            bad[i] = retry[local[i]] & (res.ray_error > cfg.max_normalized_error)
+            use &= ~bad
+        hopeless = ~accepted & np.isin(res.reject_reason, (_RESIDUAL, _BEHIND))
+        self.fails[ut[hopeless]] += 1
+        self.state[ut[hopeless & (self.fails[ut] >= 2)]] = 2
+        if accepted.any():
+            keep = use & accepted[local]
+            kr = rows[keep]
+            lp = np.searchsorted(ut[accepted], self.tix[kr])
+            self._add_new_points(ut[accepted], X[accepted], _rig_centre(Rk[k], tk[k]), kr,
+                                 kfs[keep], lp)
+        # drop pending rows of tracks that left the pending state
+        alive = self.state[self.tix[self.pend_rows]] == 0
+        self.pend_rows, self.pend_kf = self.pend_rows[alive], self.pend_kf[alive]
+        return int(accepted.sum())
+
+    # ------------------------------------------------------------------ per frame set
+    def resect(self, f: int, prior) -> tuple[object | None, np.ndarray, np.ndarray]:
+        """Resect frame set f from mapped points; returns (result, rows used, their points)."""
+        from mvba.estimation.resection import ransac_rig_pose, refine_rig_pose
+
+        c = self.cfg.resection
+        rows = self.rows(f)
+        pts = self.point_of[self.tix[rows]]
+        m = pts >= 0
+        m[m] &= self.pt_active[pts[m]]
+        rows, pts = rows[m], pts[m]
+        if len(rows) < max(c.min_inliers, 3):
+            return None, rows, pts
+        X, ray, cam, sig = self.Xw[pts], self.ray[rows], self.cam[rows], self.sigma[rows]
+        kw = dict(kernel=c.kernel, outlier_k=c.outlier_k, max_iterations=c.max_iterations,
+                  min_inliers=c.min_inliers, min_inlier_ratio=c.min_inlier_ratio,
+                  max_sigma0=c.max_sigma0)
+        res = None
+        if prior is not None:
+            res = refine_rig_pose(X, ray, cam, (self.Rc, self.tc), prior, sig, **kw)
+            if res.success:
+                return res, rows, pts
+            logger.debug("frame set %d: resection from the previous pose failed (%s); gP3P "
+                         "RANSAC", f, res.reason)
+        # (resect_rig would pass max_iterations to both RANSAC and the refinement: chain here)
+        hyp = ransac_rig_pose(X, ray, cam, (self.Rc, self.tc), sig,
+                              threshold_k=c.ransac_threshold_k,
+                              max_iterations=c.ransac_max_iterations, seed=self.cfg.seed + f,
+                              refine=False)
+        if not hyp.success:
+            return (res if res is not None else hyp), rows, pts
+        ref = refine_rig_pose(X, ray, cam, (self.Rc, self.tc),
+                              (hyp.rig_from_world_R, hyp.rig_from_world_t), sig, **kw)
+        from mvba.estimation.resection import ResectionResult
+        ref = ResectionResult(ref.rig_from_world_R, ref.rig_from_world_t, ref.inliers,
+                              ref.iterations, ref.sigma0, ref.success, ref.reason, ref.cov,
+                              "ransac+irls", hyp.ransac_iterations)
+        return ref, rows, pts
+
+    def _gate(self, f: int, rows: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """Rays of mapped points within `ba_gate_sigma` of their prediction at frame f's pose."""
+        from mvba.estimation.residuals import angular_error, predict_directions
+
+        d = predict_directions(self.Xw[pts], self.R[f], self.t[f], self.Rc[self.cam[rows]],
+                               self.tc[self.cam[rows]])
+        return angular_error(self.ray[rows], d) <= self.cfg.ba_gate_sigma * self.sigma[rows]
+
+    def process_frame(self, f: int) -> None:
+        prev = f - 1
+        prior = None
+        if prev >= 0 and self.frame_info[prev]["registered"]:
+            prior = (self.R[prev], self.t[prev])
+        res, rows, pts = self.resect(f, prior)
+        info = self.frame_info[f]
+        info["observations"] = int(self.off[f + 1] - self.off[f])
+        info["mapped"] = int(len(rows))
+        if res is None or not res.success:
+            info.update(registered=False,
+                        reason="too few mapped tracks" if res is None else res.reason)
+            return
+        self.R[f], self.t[f] = res.rig_from_world_R, res.rig_from_world_t
+        n_inl = res.n_inliers
+        info.update(registered=True, inliers=n_inl, iterations=int(res.iterations),
+                    method=res.method, sigma0=float(res.sigma0))
+        kR, kt = self.ba.pose_estimates()
+        last = self.ba.num_poses - 1
+        dec = keyframe_decision(self.cfg.keyframes, kR[last], kt[last], self.R[f], self.t[f],
+                                n_inl, self.mapped_at_last_kf, f - self.kf_frames[-1])
+        if not dec.is_keyframe:
+            return
+        k = self.ba.add_pose(self.R[f], self.t[f])
+        self.kf_frames.append(f)
+        info["keyframe"] = k
+        # every ray of a mapped point enters the BA (its robust kernel judges): keeping only the
+        # resection's inliers would drop exactly the rays that could correct a badly placed
+        # point (the resection holds points fixed) and biases the solution (measured: 2% scale)
+        use = self._gate(f, rows, pts)
+        self._add_factors(np.full(int(use.sum()), k), rows[use], pts[use])
+        all_rows = self.rows(f)
+        self._add_pending(all_rows[self.state[self.tix[all_rows]] == 0], k)
+        n_new = self._new_points_at(k, f)
+        st = self.ba.update()
+        self._refresh_points()
+        R, t = self.ba.pose_estimates()
+        self.R[f], self.t[f] = R[k], t[k]
+        self._record_keyframe(f, k, st, reason=dec.reason, new_points=n_new)
+        self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[all_rows]] == 1))
+
+    def _record_keyframe(self, f: int, k: int, st, reason: str, new_points: int | None = None
+                         ) -> None:
+        self.kf_stats.append(dict(
+            keyframe=k, frame=int(f), reason=reason, update_time_s=st.time_s,
+            relinearized_variables=st.relinearized_variables,
+            relinearized_poses=st.relinearized_poses, relinearized_points=st.relinearized_points,
+            relinearized_factors=st.relinearized_factors, new_factors=st.new_factors,
+            new_points=st.new_points if new_points is None else new_points,
+            affected_points=st.affected_points, affected_poses=st.affected_poses,
+            affected_blocks=st.affected_points + st.affected_poses,
+            backsubstituted_points=st.backsubstituted_points,
+            poses=self.ba.num_poses, points=self.ba.num_points, factors=self.ba.num_factors,
+            rejected_factors=st.rejected_factors,
+            phase_times_ms={kk: round(v * 1e3, 3) for kk, v in st.times.items()}))
+
+    # ------------------------------------------------------------------ the end
+    def refine_frames(self) -> int:
+        """Resect every registered non-keyframe (and retry failed ones) against the final map."""
+        kR, kt = self.ba.pose_estimates()
+        kf_of = {f: k for k, f in enumerate(self.kf_frames)}
+        for f, k in kf_of.items():
+            self.R[f], self.t[f] = kR[k], kt[k]
+        n = 0
+        for f in range(self.F):
+            if f in kf_of:
+                continue
+            info = self.frame_info[f]
+            prior = (self.R[f], self.t[f]) if info["registered"] else None
+            if prior is None and f > 0 and self.frame_info[f - 1]["registered"]:
+                prior = (self.R[f - 1], self.t[f - 1])
+            res, rows, _ = self.resect(f, prior)
+            if res is not None and res.success:
+                if not info["registered"]:
+                    info["recovered_at_end"] = True
+                self.R[f], self.t[f] = res.rig_from_world_R, res.rig_from_world_t
+                info.update(registered=True, final_inliers=res.n_inliers,
+                            final_iterations=int(res.iterations))
+                n += 1
+            elif info["registered"]:
+                # keep the online pose, moved with its keyframe's correction
+                info["final_resection_failed"] = res.reason if res is not None else "too few"
+        return n
+
+
+def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | None = None,
+                       progress: Callable | None = None, rays: np.ndarray | None = None
+                       ) -> ReconstructionResult:
+    """Reconstruct from tracks in memory (no files). `rays` (N, 3) override tracks.ray."""
+    cfg = config or ReconstructConfig()
+    cfg.validate()
+    t_start = time.perf_counter()
+    if len(tracks) == 0:
+        raise InputError("tracks file has no observations")
+    tracks = tracks.sorted()
+    if rays is None:
+        rays = _observation_rays(tracks, rig, recompute=False)
+    sigma = _observation_sigma(tracks, rig)
+    P = _Pipeline(tracks, rig, cfg, rays, sigma)
+    f0 = P.initialise()
+    frames = range(f0 + 1, P.F)
+    it = progress(frames, total=len(frames), desc="reconstruct") if progress else frames
+    t_loop = time.perf_counter()
+    for f in it:
+        P.process_frame(f)
+    t_inc = time.perf_counter() - t_loop
+    solver = P.ba
+    timing = {"incremental_loop_s": t_inc,
+              "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats))}
+    # batch mode of the same solver on the same factors
+    batch = None
+    batch_poses = None
+    R_inc, t_inc_ = solver.pose_estimates()
+    if cfg.batch:
+        b = solver.copy()
+        bst = b.solve_batch()
+        Rb, tb = b.pose_estimates()
+        batch_poses = (Rb, tb)
+        dpos = np.linalg.norm(-np.einsum("kji,kj->ki", R_inc, t_inc_)
+                              + np.einsum("kji,kj->ki", Rb, tb), axis=1)
+        dang = _rot_angle(R_inc, Rb) * GON_PER_RAD
+        batch = dict(time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
+                     initial_cost=bst.initial_cost, final_cost=bst.final_cost,
+                     incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
+                     max_position_deviation_m=float(dpos.max()),
+                     rms_position_deviation_m=float(np.sqrt(np.mean(dpos ** 2))),
+                     max_rotation_deviation_gon=float(dang.max()),
+                     rms_rotation_deviation_gon=float(np.sqrt(np.mean(dang ** 2))),
+                     per_keyframe_position_m=dpos.tolist(),
+                     per_keyframe_rotation_gon=dang.tolist())
+        timing["batch_s"] = bst.time_s
+    t0 = time.perf_counter()
+    if cfg.refine_frames:
+        P.refine_frames()
+    else:
+        kR, kt = solver.pose_estimates()
+        for k, f in enumerate(P.kf_frames):
+            P.R[f], P.t[f] = kR[k], kt[k]
+    timing["refine_frames_s"] = time.perf_counter() - t0
+    registered = np.array([fi["registered"] for fi in P.frame_info])
+    frac = registered.mean()
+    if frac < cfg.min_registered_fraction:
+        raise EstimationError(
+            f"only {registered.sum()} of {P.F} frame sets ({100 * frac:.0f}%) could be "
+            f"registered (min_registered_fraction {cfg.min_registered_fraction}); tracking was "
+            "lost — no model written")
+    t0 = time.perf_counter()
+    model, extra = _build_model(P, cfg)
+    timing["model_s"] = time.perf_counter() - t0
+    timing["total_s"] = time.perf_counter() - t_start
+    times = np.array([s["update_time_s"] for s in P.kf_stats])
+    counts = dict(frames=P.F, registered=int(registered.sum()), keyframes=len(P.kf_frames),
+                  points=int(len(model.points)), points_at_infinity=int(extra["at_inf"].sum()),
+                  observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
+                  rejected_factors=int(np.count_nonzero(~solver.factor_active())),
+                  dropped_points=int(extra["dropped"]),
+                  tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
+                  update_time_median_s=float(np.median(times)) if len(times) else None,
+                  update_time_max_s=float(np.max(times)) if len(times) else None)
+    frame_stats = P.frame_info
+    for fi in frame_stats:
+        fi.setdefault("keyframe", -1)
+    if registered.sum() < P.F:
+        P.warn(f"{P.F - int(registered.sum())} of {P.F} frame sets not registered")
+    return ReconstructionResult(
+        model=model, keyframe_stats=P.kf_stats, frame_stats=frame_stats, warnings=P.warnings,
+        counts=counts, batch=batch, batch_poses=batch_poses, point_at_infinity=extra["at_inf"],
+        point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
+        scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
+        solver_point_track_ids=extra["track_of_point"])
+
+
+def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dict]:
+    """SparseModel of the final incremental solution (+ per-point classification)."""
+    from mvba.geometry import null_space
+
+    ba = P.ba
+    pose_cov_k, point_cov_l = ba.covariances()
+    Xl = ba.point_estimates(local=True)
+    A = ba.point_anchors()
+    active = ba.point_active()
+    Jl = null_space(Xl)                                         # (P, 4, 3)
+    var_h = np.einsum("pi,pij,pj->p", Jl[:, 3, :], point_cov_l, Jl[:, 3, :])
+    sig_h = np.sqrt(np.maximum(var_h, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.abs(Xl[:, 3]) / sig_h
+    at_inf = active & (np.abs(Xl[:, 3]) <= cfg.infinity_k * sig_h)
+    behind = active & ~at_inf & (Xl[:, 3] < 0)
+    keep = active & ~behind & np.all(np.isfinite(point_cov_l), axis=(1, 2))
+    # world points; points at infinity: the direction from the anchor, Xh = 0 exactly
+    Xw = np.concatenate([Xl[:, :3] + A * Xl[:, 3:], Xl[:, 3:]], axis=1)
+    Xw /= np.linalg.norm(Xw, axis=1, keepdims=True)
+    d = Xl[:, :3] / np.linalg.norm(Xl[:, :3], axis=1, keepdims=True)
+    Xw[at_inf] = np.concatenate([d[at_inf], np.zeros((int(at_inf.sum()), 1))], axis=1)
+    # covariance in the reduced coordinates of the world point: G = Jw^T dN(T_A X)/dX Jl
+    TA = np.zeros((len(Xl), 4, 4))
+    TA[:, :4, :4] = np.eye(4)
+    TA[:, :3, 3] = A
+    Y = np.einsum("pij,pj->pi", TA, Xl)
+    ny = np.linalg.norm(Y, axis=1)
+    Yn = Y / ny[:, None]
+    Jw = null_space(Xw)
+    G = np.swapaxes(Jw, 1, 2) @ ((np.eye(4) - Yn[:, :, None] * Yn[:, None, :]) / ny[:, None, None]
+                                 ) @ TA @ Jl
+    cov_w = G @ point_cov_l @ np.swapaxes(G, 1, 2)
+    # angular std of the direction (of X0) from the 2x2 direction part
+    Jd = null_space(d)                                          # (P, 3, 2)
+    Jd4 = np.concatenate([Jd, np.zeros((len(d), 1, 2))], axis=1)
+    Cd = np.swapaxes(Jd4, 1, 2) @ (Jl @ point_cov_l @ np.swapaxes(Jl, 1, 2)) @ Jd4
+    with np.errstate(invalid="ignore"):
+        sigma_dir = np.sqrt(np.maximum(np.trace(Cd, axis1=1, axis2=2), 0.0) / 2.0) / \
+            np.linalg.norm(Xl[:, :3], axis=1)
+    rows_out = np.flatnonzero(keep)
+    new_index = np.full(len(Xl), -1, np.int64)
+    new_index[rows_out] = np.arange(len(rows_out))
+    # observations: active factors of kept points
+    f = ba.factors
+    factor_rows = np.concatenate(P.factor_rows) if P.factor_rows else np.zeros(0, np.int64)
+    fa = ba.factor_active() & keep[f.pt[:f.n]]
+    kf_frames = np.asarray(P.kf_frames, np.int64)
+    track_of_point = np.full(ba.num_points, -1, np.int64)
+    mapped = np.flatnonzero(P.point_of >= 0)
+    track_of_point[P.point_of[mapped]] = P.uid[mapped]
+    F = P.F
+    pose_cov = np.full((F, 6, 6), np.nan)
+    pose_cov[kf_frames] = pose_cov_k
+    meta = dict(config=to_dict(cfg), scale_arbitrary=P.scale_arbitrary,
+                gauge="first keyframe fixed", world_frame="rig frame of the first keyframe",
+                point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
+                                     "at infinity (|Xh| <= infinity_k sigma)",
+                points_at_infinity=int(at_inf[keep].sum()))
+    model = SparseModel(
+        rig=P.rig, frame_names=list(P.tracks.frame_names), timestamps=P.tracks.timestamps,
+        rig_from_world_R=np.where(np.array([fi["registered"] for fi in P.frame_info])[:, None, None],
+                                  P.R, np.nan),
+        rig_from_world_t=np.where(np.array([fi["registered"] for fi in P.frame_info])[:, None],
+                                  P.t, np.nan),
+        keyframes=kf_frames, point_ids=track_of_point[rows_out], points=Xw[rows_out],
+        obs_frame=kf_frames[f.kf[:f.n][fa]], obs_camera=f.cam[:f.n][fa],
+        obs_point=new_index[f.pt[:f.n][fa]], obs_pixel=P.tracks.pixel[factor_rows[fa]],
+        point_cov=cov_w[rows_out], pose_cov=pose_cov, meta=meta)
+    extra = dict(at_inf=at_inf[rows_out], sigma_dir=sigma_dir[rows_out],
+                 xh_ratio=ratio[rows_out], dropped=int(np.count_nonzero(active & ~keep)),
+                 factor_rows=factor_rows, track_of_point=track_of_point)
+    return model, extra
+
+
+# ============================================================================ the stage
+def _load_groundtruth(path: Path, tracks: Tracks):
+    """(F, 3, 3), (F, 3) rig_from_world of the ground truth per frame set (NaN where missing)."""
+    from mvba.io.tum import associate, read_tum
+
+    gt = read_tum(path)
+    F = tracks.num_frames
+    if len(gt) == F:
+        idx = np.arange(F)
+    else:
+        dt = np.median(np.diff(tracks.timestamps)) if F > 1 else 1.0
+        idx = associate(tracks.timestamps, gt.timestamps, max_dt=0.5 * dt)
+    if np.count_nonzero(idx >= 0) < 3:
+        raise InputError(f"{path}: ground truth matches only {int(np.count_nonzero(idx >= 0))} "
+                         f"of {F} frame sets (by count or timestamp); pass the groundtruth.txt "
+                         "of this sequence")
+    R, t = gt.rig_from_world()
+    Rg = np.full((F, 3, 3), np.nan)
+    tg = np.full((F, 3), np.nan)
+    m = idx >= 0
+    Rg[m], tg[m] = R[idx[m]], t[idx[m]]
+    return Rg, tg
+
+
+def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.ndarray,
+                                 scale_arbitrary: bool = False) -> dict:
+    """ATE (SE(3) alignment; Sim(3) when the scale is arbitrary) of all registered frame sets
+    and of the keyframes, rotation errors after alignment, relative to the path length."""
+    from mvba.evaluation.metrics import ate
+
+    ok = model.registered & np.all(np.isfinite(t_gt), axis=1)
+    c_est = model.world_from_rig_positions()
+    c_gt = -np.einsum("fji,fj->fi", R_gt, t_gt)
+    align = "sim3" if scale_arbitrary else "se3"
+    out = {"align": align, "frames": int(ok.sum())}
+    if ok.sum() < 3:
+        return out
+    a = ate(c_est[ok], c_gt[ok], align=align)
+    sim = a["alignment"]
+    Ra = np.asarray(sim["R"])
+    path = float(np.sum(np.linalg.norm(np.diff(c_gt[ok], axis=0), axis=1)))
+    # rotation error: world_from_rig aligned vs truth
+    R_wr = np.swapaxes(model.rig_from_world_R[ok], 1, 2)
+    R_wr_gt = np.swapaxes(R_gt[ok], 1, 2)
+    rot = _rot_angle(Ra @ R_wr, R_wr_gt) * GON_PER_RAD
+    kf = np.zeros(model.num_frames, bool)
+    kf[model.keyframes] = True
+    okk = ok & kf
+    out.update(ate_rmse_m=a["rmse"], ate_max_m=a["max"], ate_median_m=a["median"],
+               path_length_m=path,
+               ate_rmse_percent_of_path=100 * a["rmse"] / path if path > 0 else None,
+               ate_max_percent_of_path=100 * a["max"] / path if path > 0 else None,
+               rotation_rmse_gon=float(np.sqrt(np.mean(rot ** 2))),
+               rotation_max_gon=float(rot.max()), alignment=sim, scale=a["scale"])
+    if okk.sum() >= 3:
+        ak = ate(c_est[okk], c_gt[okk], align=align)
+        out.update(keyframe_ate_rmse_m=ak["rmse"], keyframe_ate_max_m=ak["max"])
+    return out
+
+
+def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_path: str | Path,
+                out_dir: str | Path, groundtruth: str | Path | None = None,
+                overwrite: bool = False, progress: Callable | None = None) -> Path:
+    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir` (DESIGN.md §4).
+
+    Writes (atomically, all or nothing) model.npz + rig.yaml (SparseModel), trajectory.txt,
+    points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
+    workspace is kept unless `overwrite`. Returns `out_dir`.
+    """
+    from mvba.io.atomic import atomic_dir
+    from mvba.tracking.store import check_tracks_match_rig, load_tracks
+
+    cfg = config or ReconstructConfig()
+    out_dir = Path(out_dir)
+    if not overwrite and (out_dir / "report.json").is_file() and (out_dir / "model.npz").is_file():
+        logger.info("%s: reconstruction exists; skipped (pass --overwrite to redo)", out_dir)
+        return out_dir
+    tracks = load_tracks(tracks_path)
+    rig = Rig.load(rig_path)
+    same = check_tracks_match_rig(tracks, rig, source=str(tracks_path))
+    rays = None
+    warnings = []
+    if not same:
+        msg = (f"{rig_path}: calibration differs from the one the tracks were made with; rays "
+               "recomputed from the pixels with this rig")
+        logger.warning(msg)
+        warnings.append(msg)
+        rays = _observation_rays(tracks.sorted(), rig, recompute=True)
+    gt = _load_groundtruth(Path(groundtruth), tracks) if groundtruth is not None else None
+    if out_dir.exists() and not overwrite:
+        # fail before the (long) computation rather than after it
+        from mvba.errors import OutputError
+        raise OutputError(f"{out_dir}: output already exists; pass --overwrite to replace it "
+                          "or choose another output path")
+    result = run_reconstruction(tracks, rig, cfg, progress=progress, rays=rays)
+    result.warnings[:0] = warnings
+    evaluation = None
+    if gt is not None:
+        evaluation = evaluate_against_groundtruth(result.model, *gt, result.scale_arbitrary)
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        write_outputs(result, tmp, cfg, evaluation=evaluation, groundtruth=gt,
+                      inputs=dict(tracks=str(tracks_path), rig=str(rig_path),
+                                  groundtruth=None if groundtruth is None else str(groundtruth)))
+    return out_dir
+
+
+# ============================================================================ outputs
+def write_ply(path: Path, xyz: np.ndarray, at_infinity: np.ndarray, comment: str = "") -> None:
+    """Binary little-endian PLY: x y z (float32), red green blue (uchar), at_infinity (uchar)."""
+    from mvba.io.atomic import atomic_write_bytes
+
+    n = len(xyz)
+    header = ["ply", "format binary_little_endian 1.0"]
+    for line in comment.splitlines():
+        header.append(f"comment {line}")
+    header += [f"element vertex {n}", "property float x", "property float y", "property float z",
+               "property uchar red", "property uchar green", "property uchar blue",
+               "property uchar at_infinity", "end_header"]
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
+                   ("b", "u1"), ("inf", "u1")])
+    v = np.zeros(n, dt)
+    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    col = np.where(at_infinity[:, None], [[80, 140, 255]], [[200, 200, 200]])
+    v["r"], v["g"], v["b"] = col[:, 0], col[:, 1], col[:, 2]
+    v["inf"] = at_infinity.astype(np.uint8)
+    atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + v.tobytes())
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructConfig,
+                  evaluation: dict | None = None, groundtruth=None, inputs: dict | None = None
+                  ) -> dict[str, Path]:
+    """Write the workspace files of DESIGN.md §4 into `folder` (an atomic_dir temp folder)."""
+    from mvba.io.atomic import atomic_write_text
+    from mvba.io.tum import Trajectory, write_tum
+
+    folder = Path(folder)
+    model = result.model
+    out = {"model": model.save(folder) / "model.npz", "rig": folder / "rig.yaml"}
+    reg = model.registered
+    traj = Trajectory.from_rig_from_world(model.timestamps[reg], model.rig_from_world_R[reg],
+                                          model.rig_from_world_t[reg])
+    out["trajectory"] = write_tum(folder / "trajectory.txt", traj,
+                                  header="mvba reconstruct: world_from_rig of every registered "
+                                         "frame set (world = rig frame of the first keyframe)"
+                                  + ("; SCALE ARBITRARY" if result.scale_arbitrary else ""))
+    # points
+    X = model.points
+    inf = result.point_at_infinity
+    origin = model.world_from_rig_positions()[model.keyframes[0]]
+    xyz = np.empty((len(X), 3))
+    xyz[~inf] = X[~inf, :3] / X[~inf, 3:]
+    xyz[inf] = origin + cfg.far_sphere_radius * X[inf, :3] / np.linalg.norm(X[inf, :3], axis=1,
+                                                                            keepdims=True)
+    write_ply(folder / "points.ply", xyz, inf,
+              comment=f"mvba reconstruct: {int((~inf).sum())} finite points, {int(inf.sum())} "
+                      f"points at infinity drawn on a sphere of radius {cfg.far_sphere_radius} m "
+                      "around the first keyframe (flag at_infinity = 1)")
+    out["points"] = folder / "points.ply"
+    cnt = np.bincount(model.obs_point, minlength=len(X))
+    pinf = []
+    for i in np.flatnonzero(inf):
+        pinf.append(dict(track_id=int(model.point_ids[i]),
+                         direction=[float(v) for v in X[i, :3]],
+                         sigma_direction_mrad=float(result.point_sigma_dir[i] * 1e3),
+                         xh_over_sigma=float(result.point_xh_ratio[i]),
+                         observations=int(cnt[i]),
+                         cov_reduced=np.asarray(model.point_cov[i]).tolist()))
+    out["points_at_infinity"] = atomic_write_text(
+        folder / "points_at_infinity.json",
+        json.dumps(dict(frame="world (rig frame of the first keyframe)",
+                        description="directions (unit, world) of points with |Xh| <= "
+                                    f"{cfg.infinity_k} sigma(Xh); sigma_direction_mrad: angular "
+                                    "std of the direction; cov_reduced: 3x3 covariance in the "
+                                    "S^3 reduced coordinates of [direction, 0]",
+                        count=len(pinf), points=pinf), indent=1, default=_json_default))
+    # report
+    report = dict(
+        stage="reconstruct", inputs=inputs or {}, counts=result.counts,
+        scale_arbitrary=result.scale_arbitrary, warnings=result.warnings,
+        timing=result.timing, batch=result.batch, evaluation=evaluation,
+        keyframes=result.keyframe_stats, frames=result.frame_stats, config=to_dict(cfg))
+    out["report"] = atomic_write_text(folder / "report.json",
+                                      json.dumps(report, indent=1, default=_json_default))
+    if cfg.plots:
+        out.update(write_plots(result, folder, evaluation, groundtruth))
+    return out
+
+
+def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | None,
+                groundtruth) -> dict[str, Path]:
+    """trajectory.png (vs ground truth when given), timing.png (Fig. 18 of the paper),
+    deviations.png (incremental vs batch per keyframe)."""
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mvba.io.atomic import atomic_write_bytes
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        return atomic_write_bytes(folder / name, buf.getvalue())
+
+    out = {}
+    model = result.model
+    reg = model.registered
+    c = model.world_from_rig_positions()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    ax = axes[0]
+    if groundtruth is not None and evaluation and "alignment" in evaluation:
+        al = evaluation["alignment"]
+        ca = al["scale"] * c @ np.asarray(al["R"]).T + np.asarray(al["t"])
+        Rg, tg = groundtruth
+        cg = -np.einsum("fji,fj->fi", Rg, tg)
+        ax.plot(cg[:, 0], cg[:, 1], "k-", lw=2, alpha=0.4, label="ground truth")
+        ax.plot(ca[reg, 0], ca[reg, 1], "b-", lw=1, label="mvba (aligned)")
+        kf = model.keyframes
+        ax.plot(ca[kf, 0], ca[kf, 1], "r.", ms=4, label="keyframes")
+        err = np.linalg.norm(ca - cg, axis=1)
+        axes[1].plot(np.flatnonzero(reg), 100 * err[reg], "b-")
+        axes[1].set_ylabel("position error after alignment (cm)")
+        axes[1].set_title(f"ATE rmse {100 * evaluation['ate_rmse_m']:.2f} cm = "
+                          f"{evaluation['ate_rmse_percent_of_path']:.3f}% of "
+                          f"{evaluation['path_length_m']:.0f} m")
+    else:
+        ax.plot(c[reg, 0], c[reg, 1], "b-", lw=1, label="mvba")
+        kf = model.keyframes
+        ax.plot(c[kf, 0], c[kf, 1], "r.", ms=4, label="keyframes")
+        axes[1].plot(np.flatnonzero(reg), c[reg, 2], "b-")
+        axes[1].set_ylabel("z (m)")
+    axes[1].set_xlabel("frame set")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.axis("equal")
+    ax.legend()
+    ax.set_title("rig trajectory (top view)")
+    fig.tight_layout()
+    out["trajectory_png"] = save(fig, "trajectory.png")
+    ks = result.keyframe_stats
+    if ks:
+        k = np.arange(len(ks))
+        fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+        axes[0].plot(k, [1e3 * s["update_time_s"] for s in ks], "b.-", ms=3)
+        axes[0].set_ylabel("update time (ms)")
+        axes[0].set_title("incremental BA per keyframe (cf. paper Fig. 18)")
+        axes[1].plot(k, [s["relinearized_variables"] for s in ks], "g.-", ms=3,
+                     label="re-linearised variables")
+        axes[1].plot(k, [s["affected_points"] for s in ks], "c.-", ms=2, alpha=0.6,
+                     label="affected points")
+        axes[1].legend(fontsize=8)
+        axes[1].set_ylabel("variables")
+        axes[2].plot(k, [s["new_factors"] for s in ks], "r.-", ms=3)
+        axes[2].set_ylabel("new factors")
+        axes[2].set_xlabel("keyframe")
+        for a in axes:
+            a.grid(alpha=0.3)
+        fig.tight_layout()
+        out["timing_png"] = save(fig, "timing.png")
+    if result.batch:
+        b = result.batch
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(1e3 * np.asarray(b["per_keyframe_position_m"]), "b.-", ms=3, label="position (mm)")
+        ax2 = ax.twinx()
+        ax2.plot(1e3 * np.asarray(b["per_keyframe_rotation_gon"]), "r.-", ms=3,
+                 label="rotation (mgon)")
+        ax.set_xlabel("keyframe")
+        ax.set_ylabel("position deviation (mm)", color="b")
+        ax2.set_ylabel("rotation deviation (mgon)", color="r")
+        ax.set_title("incremental vs batch solution")
+        fig.tight_layout()
+        out["deviations_png"] = save(fig, "deviations.png")
+    return out
