@@ -15,7 +15,7 @@ from mvba.estimation import (
     AT_INFINITY, FINITE, REJECT_REASONS, REJECTED, angular_error, cauchy_rho, cauchy_weight,
     huber_rho, huber_weight, intersect_rays, linearize_rays, msac_cost, predict_directions,
     ransac_iterations, ransac_rig_pose, rays_in_world, ray_residuals, refine_rig_pose,
-    relative_pose, resect_rig, robust_weight, solve_gp3p, tukey_rho, tukey_weight,
+    relative_pose, resect_rig, robust_weight, sampson_errors, solve_gp3p, tukey_rho, tukey_weight,
 )
 from mvba.geometry import Rigid3, se3_exp, so3_exp, so3_log, sphere
 
@@ -547,6 +547,22 @@ def test_relative_pose_noise_outliers_wide_rays(solver):
         assert np.mean(~res.inliers[~out]) < 0.03
         assert np.mean(res.inliers[~out & wide]) > 0.95         # wide rays are used
         assert 0.8 < res.sigma0 < 1.2
+
+
+def test_relative_pose_sampson_jacobian_matches_central_differences():
+    from mvba.estimation.relative_pose import _sampson_jacobian
+    rng = np.random.default_rng(SEED + 11)
+    f1, f2, R, t, _, wide = _two_views(rng, 200, 1e-2)
+    assert wide.any()
+    e, A = _sampson_jacobian(R, t, f1, f2)
+    np.testing.assert_allclose(e, sampson_errors(R, t, f1, f2)[0], atol=1e-15)
+
+    def f(x):
+        t2 = t + sphere.null_space(t) @ x[3:]
+        return _sampson_jacobian(so3_exp(x[:3]) @ R, t2 / np.linalg.norm(t2), f1, f2)[0]
+    An = _numeric_jacobian(f, 5)
+    rel = np.linalg.norm(An - A, axis=1) / np.linalg.norm(A, axis=1)
+    assert rel.max() < 1e-6, rel.max()
 
 
 def test_relative_pose_pure_rotation_is_flagged():

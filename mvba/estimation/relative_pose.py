@@ -141,26 +141,33 @@ def _five_point(f1, f2):
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
 
 
+def _sampson_jacobian(R, t, f1, f2):
+    """Sampson residuals e (N,) (rad) and their analytic derivatives (N, 5) w.r.t.
+    ``R <- exp(omega) R`` (3) and ``t <- N(t + J(t) delta)`` (2), for unit t."""
+    u = f1 @ R.T
+    a = np.cross(t, u)                                      # E f1
+    b = np.cross(t, f2)
+    eps = np.sum(f2 * a, axis=1)
+    den = np.maximum(np.sum(a * a, 1) + np.sum(b * b, 1) - 2 * eps * eps, 1e-300)
+    tu = u @ t
+    g_eps_w = tu[:, None] * f2 - np.sum(f2 * u, 1)[:, None] * t
+    g_eps_t = np.cross(u, f2)
+    g_den_w = 2 * tu[:, None] * a - 4 * eps[:, None] * g_eps_w
+    g_den_t = 2 * np.cross(u, a) + 2 * np.cross(f2, b) - 4 * eps[:, None] * g_eps_t
+    sq = np.sqrt(den)
+    k = (eps / (2 * den * sq))[:, None]
+    gw = g_eps_w / sq[:, None] - k * g_den_w
+    gt = (g_eps_t / sq[:, None] - k * g_den_t) @ null_space(t)
+    return eps / sq, np.concatenate([gw, gt], axis=1)
+
+
 def _refine(R, t, f1, f2, s, inl, *, threshold_k, max_iterations):
     """Cauchy-weighted Gauss–Newton on the Sampson residuals (5 DoF)."""
     it = 0
     for it in range(1, max_iterations + 1):
-        e, u = sampson_errors(R, t, f1, f2)
+        e, A = _sampson_jacobian(R, t, f1, f2)
         r = e / s
-        # analytic derivatives of e = eps / sqrt(den)
-        a = np.cross(t, u)
-        b = np.cross(t, f2)
-        eps = np.sum(f2 * a, axis=1)
-        den = np.maximum(np.sum(a * a, 1) + np.sum(b * b, 1) - 2 * eps * eps, 1e-300)
-        tu = u @ t
-        g_eps_w = tu[:, None] * f2 - np.sum(f2 * u, 1)[:, None] * t
-        g_eps_t = np.cross(u, f2)
-        g_den_w = 2 * tu[:, None] * a - 4 * eps[:, None] * g_eps_w
-        g_den_t = 2 * np.cross(u, a) + 2 * np.cross(f2, b) - 4 * eps[:, None] * g_eps_t
-        sq = np.sqrt(den)
-        gw = g_eps_w / sq[:, None] - (eps / (2 * den * sq))[:, None] * g_den_w
-        gt = (g_eps_t / sq[:, None] - (eps / (2 * den * sq))[:, None] * g_den_t) @ null_space(t)
-        A = np.concatenate([gw, gt], axis=1) / s[:, None]
+        A = A / s[:, None]
         w = robust_weight(r, "cauchy") * inl
         H = (A * w[:, None]).T @ A
         g = (A * w[:, None]).T @ r
@@ -173,7 +180,7 @@ def _refine(R, t, f1, f2, s, inl, *, threshold_k, max_iterations):
         q = float(np.sqrt(max(dx @ H @ dx, 0.0) / 5.0))
         changed = bool(np.any(new_inl != inl))
         inl = new_inl
-        if q < 1e-3 and not changed:
+        if q < 1e-2 and not changed:
             return R, t, inl, it, True
     return R, t, inl, it, False
 

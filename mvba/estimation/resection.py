@@ -105,6 +105,7 @@ def _inputs(X, rays, camera, cam_from_rig, sigma):
     if not (np.all(s > 0) and np.isfinite(X).all() and np.isfinite(rays).all()):
         raise ValueError("resection: X and rays must be finite and sigma > 0")
     X = X / np.linalg.norm(X, axis=1, keepdims=True)
+    X = np.where(X[:, 3:] < 0, -X, X)          # same point, Xh >= 0 (points at infinity: as given)
     rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
     return X, rays, cam, Rc, tc, s
 
@@ -196,7 +197,8 @@ def refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma=1e-3, *, kernel:
                     max_sigma0: float = 3.0) -> ResectionResult:
     """Robust iterative ML resection of the rig from a prior pose.
 
-    X (N, 4) homogeneous world points (finite or at infinity); rays (N, 3) observed rays in the
+    X (N, 4) homogeneous world points (finite or at infinity; a point at infinity [d, 0] is the
+    direction d, its sign matters); rays (N, 3) observed rays in the
     camera frame; camera (N,) int index into cam_from_rig (a Rig, a sequence of Rigid3 or
     (R (C,3,3), t (C,3))); prior: rig_from_world as Rigid3 or (R, t); sigma scalar or (N,) angular
     std (rad). kernel/kernel_k: robust IRLS weight (`mvba.estimation.robust`) on the normalised
@@ -252,7 +254,7 @@ def ransac_rig_pose(X, rays, camera, cam_from_rig, sigma=1e-3, *, threshold_k: f
     needed, drawn = min_iterations, 0
     X0, Xh = X[:, :3], X[:, 3:]
     Rci, tci = Rc[cam], tc[cam]
-    chunk = max(1, int(2_000_000 // max(N, 1)))
+    chunk = max(1, int(1_000_000 // max(N, 1)))
     while drawn < min(max(needed, min_iterations), max_iterations):
         idx = rng.integers(0, len(finite), size=(batch, 3))
         ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
