@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mvba.estimation import (
-    AT_INFINITY, FINITE, REJECT_REASONS, REJECTED, angular_error, cauchy_rho, cauchy_weight,
+    AT_INFINITY, FINITE, REJECT_BEHIND, REJECT_REASONS, REJECT_RESIDUAL, REJECTED, angular_error, cauchy_rho, cauchy_weight,
     huber_rho, huber_weight, intersect_rays, linearize_rays, msac_cost, predict_directions,
     ransac_iterations, ransac_rig_pose, rays_in_world, ray_residuals, refine_rig_pose,
     relative_pose, resect_rig, robust_weight, sampson_errors, solve_gp3p, tukey_rho, tukey_weight,
@@ -337,6 +337,8 @@ def test_intersection_classifies_near_far_infinite_and_rejects():
     assert st[3 * n] == REJECTED and why[3 * n] == "too_few_rays"
     assert st[3 * n + 1] == REJECTED and why[3 * n + 1] == "degenerate"
     assert st[3 * n + 2] == REJECTED and why[3 * n + 2] == "too_few_rays"   # no rays at all
+    assert REJECT_REASONS[REJECT_BEHIND] == "behind" and REJECT_REASONS[REJECT_RESIDUAL] == \
+        "large_residual" and res.reject_reason[10] == REJECT_BEHIND
     assert np.isnan(res.X[3 * n + 2]).all()
     # parallax: near points see metres of baseline, far ones almost none
     assert np.median(res.parallax[good_near]) > 0.02 and np.max(res.parallax[far_ok]) < 2e-2
@@ -481,6 +483,11 @@ def test_resect_rig_falls_back_to_ransac_from_a_wrong_prior(resection_case):
     good = resect_rig(X[pid], m, cam, (Rc, tc), 1e-3,
                       prior=Rigid3.from_matrix(np.c_[R, t]))
     assert good.success and good.method == "irls" and good.iterations <= 3
+    # refinement options reach the refinement after RANSAC, not RANSAC's own iteration limit
+    res = resect_rig(X[pid], m, cam, (Rc, tc), 1e-3, prior=wrong, seed=1, max_iterations=4,
+                     ransac_kwargs=dict(min_iterations=64))
+    assert res.success and res.method == "ransac+irls" and res.ransac_iterations >= 64
+    assert res.iterations <= 4
 
 
 def test_resection_failures_have_reasons(resection_case):

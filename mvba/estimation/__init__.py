@@ -6,8 +6,8 @@ x/z image coordinates. See docs/estimation.md for the choices made.
 """
 from mvba.estimation.gp3p import kabsch, solve_gp3p
 from mvba.estimation.intersection import (
-    AT_INFINITY, FINITE, REJECT_REASONS, REJECTED, IntersectionResult, intersect_rays,
-    rays_in_world,
+    AT_INFINITY, FINITE, REJECT_BEHIND, REJECT_DEGENERATE, REJECT_FEW_RAYS, REJECT_NONE,
+    REJECT_REASONS, REJECT_RESIDUAL, REJECTED, IntersectionResult, intersect_rays, rays_in_world,
 )
 from mvba.estimation.relative_pose import (
     RelativePoseResult, decompose_essential, essential_from_pose, relative_pose, sampson_errors,
@@ -32,7 +32,8 @@ __all__ = [
     "mad_sigma",
     # intersection
     "intersect_rays", "IntersectionResult", "rays_in_world", "FINITE", "AT_INFINITY", "REJECTED",
-    "REJECT_REASONS",
+    "REJECT_REASONS", "REJECT_NONE", "REJECT_FEW_RAYS", "REJECT_DEGENERATE", "REJECT_BEHIND",
+    "REJECT_RESIDUAL",
     # resection
     "resect_rig", "refine_rig_pose", "ransac_rig_pose", "ResectionResult", "solve_gp3p", "kabsch",
     # relative pose

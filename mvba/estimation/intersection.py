@@ -30,12 +30,15 @@ from scipy import sparse
 from mvba.geometry.sphere import null_space
 
 __all__ = ["intersect_rays", "IntersectionResult", "rays_in_world", "FINITE", "AT_INFINITY",
-           "REJECTED", "REJECT_REASONS"]
+           "REJECTED", "REJECT_REASONS", "REJECT_NONE", "REJECT_FEW_RAYS", "REJECT_DEGENERATE",
+           "REJECT_BEHIND", "REJECT_RESIDUAL"]
 
 FINITE, AT_INFINITY, REJECTED = 0, 1, 2
 #: reject_reason codes (index into this tuple); 0 = not rejected.
 REJECT_REASONS = ("none", "too_few_rays", "degenerate", "behind", "large_residual")
 _OK, _FEW, _DEGENERATE, _BEHIND, _RESIDUAL = range(5)
+#: public names of the reject_reason codes
+REJECT_NONE, REJECT_FEW_RAYS, REJECT_DEGENERATE, REJECT_BEHIND, REJECT_RESIDUAL = range(5)
 
 
 @dataclass(frozen=True)

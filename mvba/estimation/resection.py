@@ -226,14 +226,16 @@ def refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma=1e-3, *, kernel:
 def ransac_rig_pose(X, rays, camera, cam_from_rig, sigma=1e-3, *, threshold_k: float = 3.5,
                     confidence: float = 0.999, max_iterations: int = 2000,
                     min_iterations: int = 10, batch: int = 32, seed: int = 0,
-                    refine: bool = True, **refine_kwargs) -> ResectionResult:
+                    refine: bool = True, refine_options: dict | None = None) -> ResectionResult:
     """Generalized-P3P MSAC for the rig pose without a prior, then `refine_rig_pose`.
 
     Samples three observations of finite points (different points), solves gP3P (up to 8 poses
     each, batched), scores every hypothesis on all observations by the MSAC cost of the angular
     error / sigma truncated at threshold_k, and draws ``ransac_iterations(inlier_ratio, 3,
     confidence)`` samples (at least min_iterations, at most max_iterations). seed makes it
-    deterministic. refine_kwargs go to `refine_rig_pose`.
+    deterministic. refine_options: keyword arguments of `refine_rig_pose` (run from the best
+    hypothesis if refine; with refine=False the unrefined hypothesis is returned, inliers by
+    threshold_k).
     """
     X, rays, cam, Rc, tc, s = _inputs(X, rays, camera, cam_from_rig, sigma)
     N = len(X)
@@ -281,7 +283,7 @@ def ransac_rig_pose(X, rays, camera, cam_from_rig, sigma=1e-3, *, threshold_k: f
         inl = _normalized_errors(X, rays, cam, Rc, tc, s, R, t) < threshold_k
         return ResectionResult(R, t, inl, 0, float("nan"), True, "ok (unrefined)",
                                method="ransac", ransac_iterations=drawn)
-    res = refine_rig_pose(X, rays, cam, (Rc, tc), (R, t), s, **refine_kwargs)
+    res = refine_rig_pose(X, rays, cam, (Rc, tc), (R, t), s, **(refine_options or {}))
     return ResectionResult(res.rig_from_world_R, res.rig_from_world_t, res.inliers,
                            res.iterations, res.sigma0, res.success, res.reason, res.cov,
                            "ransac+irls", drawn)
@@ -291,11 +293,12 @@ def resect_rig(X, rays, camera, cam_from_rig, sigma=1e-3, prior=None, *,
                ransac_fallback: bool = True, seed: int = 0, ransac_kwargs: dict | None = None,
                **refine_kwargs) -> ResectionResult:
     """Rig resection: `refine_rig_pose` from `prior` (Rigid3 or (R, t)); if there is no prior or
-    the refinement fails, `ransac_rig_pose` (if ransac_fallback). Arguments as those functions."""
+    the refinement fails, `ransac_rig_pose` (if ransac_fallback). refine_kwargs go to every
+    `refine_rig_pose` call (also the one after RANSAC), ransac_kwargs to `ransac_rig_pose`."""
     if prior is not None:
         res = refine_rig_pose(X, rays, camera, cam_from_rig, prior, sigma, **refine_kwargs)
         if res.success or not ransac_fallback:
             return res
         log.debug("resection from the prior failed (%s); trying gP3P RANSAC", res.reason)
     return ransac_rig_pose(X, rays, camera, cam_from_rig, sigma, seed=seed,
-                           **(ransac_kwargs or {}), **refine_kwargs)
+                           **(ransac_kwargs or {}), refine_options=refine_kwargs)
