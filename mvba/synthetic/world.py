@@ -327,7 +327,7 @@ class World:
 
     def _mountain_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         m = self.mountain_profile.shape[0]
-        phi = np.arctan2(y, x)
+        phi = np.arctan2(np.nan_to_num(y), np.nan_to_num(x))
         s = np.mod(phi * (m / (2 * math.pi)), m)
         i0 = np.floor(s).astype(np.int64)
         f = (s - i0).astype(x.dtype)
