@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from mvba.estimation import (
-    AT_INFINITY, FINITE, REJECT_BEHIND, REJECT_REASONS, REJECT_RESIDUAL, REJECTED, angular_error, cauchy_rho, cauchy_weight,
-    huber_rho, huber_weight, intersect_rays, linearize_rays, msac_cost, predict_directions,
-    ransac_iterations, ransac_rig_pose, rays_in_world, ray_residuals, refine_rig_pose,
-    relative_pose, resect_rig, robust_weight, sampson_errors, solve_gp3p, tukey_rho, tukey_weight,
+    AT_INFINITY, FINITE, REJECT_BEHIND, REJECT_REASONS, REJECT_RESIDUAL, REJECTED, angular_error,
+    cauchy_rho, cauchy_weight, huber_rho, huber_weight, intersect_rays, linearize_rays, msac_cost,
+    predict_directions, ransac_iterations, ransac_rig_pose, rays_in_world, ray_residuals,
+    refine_rig_pose, relative_pose, resect_rig, robust_weight, sampson_errors, solve_gp3p,
+    tukey_rho, tukey_weight,
 )
 from mvba.geometry import Rigid3, se3_exp, so3_exp, so3_log, sphere
 
@@ -433,7 +434,7 @@ def test_resection_with_noise_and_outliers(resection_case):
         R0, t0 = perturb(R, t, rng, 1.0, 0.1)
         res = refine_rig_pose(X[pid], m, cam, (Rc, tc), (R0, t0), sigma)
         assert res.success, res.reason
-        assert res.iterations <= 6
+        assert res.iterations <= 5
         assert 0.85 < res.sigma0 < 1.15
         if out.any():
             assert np.mean(~res.inliers[out]) > 0.97               # outliers flagged
