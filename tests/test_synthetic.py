@@ -313,11 +313,43 @@ def test_charuco_board_texture_matches_opencv_detection():
     img = b.image
     det = cv2.aruco.CharucoDetector(charuco_board(spec))
     corners, ids, _, _ = det.detectBoard(img)
-    assert ids is not None and len(ids) >= 20
+    assert ids is not None and len(ids) == len(b.corners)
     # texel coordinates of the true corners (texel i spans [i, i+1): centre convention -0.5)
     uv = (b.corners[:, :2] - [b.x0, b.y0]) / b.texel - 0.5
     err = np.linalg.norm(corners.reshape(-1, 2) - uv[ids.ravel()], axis=1)
     assert err.max() < 0.5
+
+
+@pytest.mark.slow
+def test_rendered_charuco_views_detected(tmp_path):
+    """ChArUco sets: OpenCV decodes most visible corners in the rendered fisheye views, at the
+    true pixels (median < 0.15 px)."""
+    from mvba.synthetic.boards import charuco_board, load_target
+
+    cfg = dict(TINY_CALIB, calibration={"target": "charuco", "distance": [0.5, 1.0],
+                                        "shared_every": 0, "min_visible_fraction": 0.6,
+                                        "max_off_axis_deg": 70.0})
+    out = simulate(_cfg(cfg), tmp_path / "ch")
+    z = np.load(out / "truth" / "corners.npz")
+    det = cv2.aruco.CharucoDetector(charuco_board(load_target(REPO / "configs/targets/"
+                                                              "charuco.yaml")))
+    n_vis = n_found = 0
+    errs = []
+    for f in range(z["visible"].shape[0]):
+        for c in range(4):
+            if z["visible"][f, c].sum() < 4:
+                continue
+            img = cv2.imread(str(out / f"cam{c}" / f"{f:06d}.png"), cv2.IMREAD_UNCHANGED)
+            corners, ids, _, _ = det.detectBoard(img)
+            n_vis += int(z["visible"][f, c].sum())
+            if ids is None:
+                continue
+            ids = ids.ravel()
+            assert z["visible"][f, c][ids].all()
+            n_found += len(ids)
+            errs.append(np.linalg.norm(corners.reshape(-1, 2) - z["pixels"][f, c][ids], axis=1))
+    assert n_found >= 0.5 * n_vis and n_vis > 30
+    assert np.median(np.concatenate(errs)) < 0.15
 
 
 # ----------------------------------------------------------------------------- pieces

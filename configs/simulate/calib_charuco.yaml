@@ -16,7 +16,7 @@ world:
   object_clearance: 4.0
 calibration:
   target: charuco
-  distance: [0.5, 1.5]
+  distance: [0.5, 1.2]
   shared_every: 3
   min_visible_fraction: 0.6
 render:

@@ -1,6 +1,7 @@
-# ChArUco target (cv2.aruco.CharucoBoard, DESIGN.md §4 "Target description").
+# ChArUco target (cv2.aruco.CharucoBoard, DESIGN.md §4 "Target description"). Markers are large
+# (4x4 bits, 10.5 cm) so that they decode in 752x480 fisheye images (~150 px/rad) up to ~1.3 m.
 type: charuco
-squares: [7, 5]             # squares per row, per column
-square_size: 0.08           # metres
-marker_size: 0.06           # metres (ArUco marker side)
-dictionary: DICT_5X5_100
+squares: [6, 4]             # squares per row, per column
+square_size: 0.14           # metres
+marker_size: 0.105          # metres (ArUco marker side)
+dictionary: DICT_4X4_50
