@@ -376,6 +376,21 @@ def test_intersection_is_independent_of_ray_order():
         intersect_rays(pid.astype(float), c, d)
 
 
+def test_intersection_parallax_is_the_largest_ray_angle():
+    rng = np.random.default_rng(SEED + 12)
+    counts = np.r_[np.full(300, 2), rng.integers(3, 40, 40), 150]
+    pid = np.repeat(np.arange(len(counts)), counts)
+    X = random_points(rng, len(counts), frac_inf=0.0, dmin=1.0, dmax=5.0)
+    c = rng.normal(size=(len(pid), 3))
+    d = X[pid, :3] / X[pid, 3:] - c
+    res = intersect_rays(pid, c, d, 1e-3)
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    ref = np.array([np.arccos(np.clip(u[pid == k] @ u[pid == k].T, -1, 1)).max()
+                    for k in range(len(counts))])
+    np.testing.assert_allclose(res.parallax, ref, atol=1e-7)
+    assert np.all(res.status == FINITE)
+
+
 # =========================================================================== gP3P
 def test_gp3p_minimal_solver_finds_the_true_pose():
     rng = np.random.default_rng(SEED + 6)

@@ -197,26 +197,34 @@ def _solve_sym(H, g):
 
 
 def _parallax(dirs, seg, starts, counts):
-    """Max pairwise angle between the rays of each segment (sorted order), chunked padding."""
+    """Max pairwise angle between the rays of each segment (sorted order). Segments are grouped
+    by ray count (powers of two) and padded within a group, in chunks of bounded size."""
     K = len(starts)
     out = np.zeros(K)
-    pos = np.arange(len(seg)) - starts[seg]
-    kmax = int(counts.max()) if K else 0
-    if kmax < 2:
+    if K == 0:
         return out
-    chunk = max(1, int(2_000_000 // (kmax * kmax)))
-    for a in range(0, K, chunk):
-        b = min(K, a + chunk)
-        sel = (seg >= a) & (seg < b)
-        D = np.zeros((b - a, kmax, 3))
-        valid = np.zeros((b - a, kmax), bool)
-        D[seg[sel] - a, pos[sel]] = dirs[sel]
-        valid[seg[sel] - a, pos[sel]] = True
-        # chord lengths |d_i - d_j|^2 = 2 - 2 d_i.d_j; the maximum gives the largest angle
-        G = D @ np.swapaxes(D, 1, 2)
-        ch2 = np.where(valid[:, :, None] & valid[:, None, :], 2.0 - 2.0 * G, 0.0)
-        chord = np.sqrt(np.clip(ch2.max(axis=(1, 2)), 0.0, 4.0))
-        out[a:b] = 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0))
+    pos = np.arange(len(seg)) - starts[seg]
+    group = np.ceil(np.log2(np.maximum(counts, 1))).astype(int)
+    for gval in np.unique(group):
+        pts = np.flatnonzero((group == gval) & (counts >= 2))
+        if len(pts) == 0:
+            continue
+        kmax = int(counts[pts].max())
+        chunk = max(1, int(2_000_000 // (kmax * kmax)))
+        for a in range(0, len(pts), chunk):
+            p = pts[a:a + chunk]
+            local = np.full(K, -1)
+            local[p] = np.arange(len(p))
+            sel = np.flatnonzero(local[seg] >= 0)
+            D = np.zeros((len(p), kmax, 3))
+            valid = np.zeros((len(p), kmax), bool)
+            D[local[seg[sel]], pos[sel]] = dirs[sel]
+            valid[local[seg[sel]], pos[sel]] = True
+            # chord lengths |d_i - d_j|^2 = 2 - 2 d_i.d_j; the largest gives the largest angle
+            G = D @ np.swapaxes(D, 1, 2)
+            ch2 = np.where(valid[:, :, None] & valid[:, None, :], 2.0 - 2.0 * G, 0.0)
+            chord = np.sqrt(np.clip(ch2.max(axis=(1, 2)), 0.0, 4.0))
+            out[p] = 2.0 * np.arcsin(np.minimum(chord / 2.0, 1.0))
     return out
 
 
@@ -282,7 +290,8 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     """
     pidx = np.asarray(point_index)
     if pidx.ndim != 1 or not np.issubdtype(pidx.dtype, np.integer):
-        raise ValueError(f"point_index: expected a 1-D integer array, got {pidx.dtype} {pidx.shape}")
+        raise ValueError(f"point_index: expected a 1-D integer array, got {pidx.dtype} "
+                         f"{pidx.shape}")
     M = len(pidx)
     C = np.asarray(centers, dtype=np.float64).reshape(M, 3)
     D = np.asarray(directions, dtype=np.float64).reshape(M, 3)
