@@ -7,7 +7,8 @@ in front along the ray: no x/z projection, so rays beyond 90 deg off-axis are fi
 
 Method (distance constraints, then elimination): rigidity gives three quadrics
 ``|c_i + l_i d_i - c_j - l_j d_j|^2 = |P_i - P_j|^2`` in (l1, l2, l3). Eliminating l2 (resultant of
-two monic quadratics, ``(c1-c2)^2 + (b1-b2)(b1 c2 - b2 c1)``) and then l3 (reduction modulo the (1,3) quadric) leaves one univariate
+two monic quadratics, ``(c1-c2)^2 + (b1-b2)(b1 c2 - b2 c1)``) and then l3 (reduction modulo
+the (1,3) quadric) leaves one univariate
 polynomial of degree <= 8 in l1, solved by batched companion-matrix eigenvalues. Each real
 positive root gives (l1, l2, l3) (choosing the consistent root pair), polished by Newton on the
 three quadrics, then (R, t) by absolute orientation (Kabsch) of the three point pairs.

@@ -9,7 +9,8 @@ Model: ``lambda2 f2 = R lambda1 f1 + t`` with ``(R, t) = cam2_from_cam1``; epipo
   the optical axis are fine) or '8point' (linear, directly on the bearing vectors, batched).
 - MSAC scoring on the sphere, per (R, t) hypothesis (each E gives four): the Sampson error of
   ``eps`` w.r.t. tangent perturbations of both rays,
-  ``e^2 = eps^2 / (|J1^T E^T f2|^2 + |J2^T E f1|^2) = eps^2 / (|t x R f1|^2 + |t x f2|^2 - 2 eps^2)``
+  ``e^2 = eps^2 / (|J1^T E^T f2|^2 + |J2^T E f1|^2)
+  = eps^2 / (|t x R f1|^2 + |t x f2|^2 - 2 eps^2)``
   (rad^2, divided by sigma^2), with cheirality on rays: a correspondence counts as an outlier if
   the rotated rays are antipodal (``R f1 . f2 <= 0``) or if its triangulated depths are negative
   while the parallax exceeds 3 sigma.

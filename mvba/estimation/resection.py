@@ -79,7 +79,8 @@ def _cam_arrays(cam_from_rig):
         return R, t
     poses = list(cam_from_rig)
     if not all(isinstance(p, Rigid3) for p in poses):
-        raise ValueError("cam_from_rig: expected a Rig, a sequence of Rigid3 or (R (C,3,3), t (C,3))")
+        raise ValueError("cam_from_rig: expected a Rig, a sequence of Rigid3 or "
+                         "(R (C,3,3), t (C,3))")
     return (np.stack([p.rotation_matrix for p in poses]), np.stack([p.translation for p in poses]))
 
 

@@ -20,7 +20,7 @@ Perturbations (all first order at zero, consistent with ``Rigid3.retract`` and
 
 - rig pose, left, in the rig frame: ``rig_from_world <- exp(xi) @ rig_from_world``,
   ``xi = [omega (rad), v (m)]``  ->  ``d_pose`` (N, 2, 6);
-- point, reduced coordinates on S^3: ``X <- N(X + J4(X) dx)``, ``dx`` (3,)  ->  ``d_point`` (N, 2, 3);
+- point, reduced coordinates on S^3: ``X <- N(X + J4(X) dx)``, dx (3,) -> ``d_point`` (N, 2, 3);
   ``X`` is normalised first (the residual does not depend on its scale), J4 is taken at N(X);
 - camera, left, in the camera frame: ``cam_from_rig <- exp(eta) @ cam_from_rig``  ->  ``d_cam``.
 
