@@ -88,6 +88,15 @@ def sampson_errors(R, t, f1, f2) -> tuple[np.ndarray, np.ndarray]:
     return eps / np.sqrt(np.maximum(den, 1e-300)), u
 
 
+def _sampson_e(E, f1, f2):
+    """Sampson residuals (K, N) of essential matrices E (K, 3, 3) with |E|_F = sqrt(2)."""
+    Ef1 = np.einsum("kij,nj->kni", E, f1)
+    Etf2 = np.einsum("kji,nj->kni", E, f2)
+    eps = np.sum(f2[None] * Ef1, axis=-1)
+    den = np.sum(Ef1 * Ef1, -1) + np.sum(Etf2 * Etf2, -1) - 2.0 * eps * eps
+    return eps / np.sqrt(np.maximum(den, 1e-300))
+
+
 def _in_front(u, f2, t, sigma):
     """Cheirality of correspondences for rotated rays u = R f1, f2, translation t (..., 3)."""
     ab = np.sum(u * f2, axis=-1)
@@ -230,7 +239,16 @@ def relative_pose(rays1, rays2, sigma=1e-3, *, solver: str = "5point", threshold
         E = _five_point(f1[idx], f2[idx]) if k == 5 else _eight_point(f1[idx], f2[idx])
         if len(E) == 0:
             continue
-        Rh, th = decompose_essential(E)
+        # the Sampson cost is the same for the four poses of an E and cheirality can only add to
+        # it: prune every E whose cheirality-free cost is not below the best (exact pruning)
+        E = E / np.linalg.norm(E, axis=(1, 2), keepdims=True) * np.sqrt(2.0)
+        keep = np.zeros(len(E), bool)
+        for a in range(0, len(E), chunk):
+            e2 = (_sampson_e(E[a:a + chunk], f1, f2) / s) ** 2
+            keep[a:a + chunk] = msac_cost(e2, thr2) < best_cost
+        if not keep.any():
+            continue
+        Rh, th = decompose_essential(E[keep])
         Rh, th = Rh.reshape(-1, 3, 3), th.reshape(-1, 3)
         for a in range(0, len(Rh), chunk):
             Rb, tb = Rh[a:a + chunk], th[a:a + chunk]
