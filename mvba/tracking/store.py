@@ -20,12 +20,18 @@ Format (`tracks.npz`, version 1; numpy's npz, no pickles), one row per observati
 | `stats_json` | () str | per-frame statistics and run parameters as JSON |
 
 Rows are sorted by (frame, camera, track_id).
+
+Writers: `Tracks.save(path)` (everything in memory) or `write_tracks_streaming(path, chunks,
+...)`, which writes the identical file from row chunks on disk without holding all rows at once
+(used by `mvba track` so that memory stays flat with the sequence length).
 """
 from __future__ import annotations
 
 import hashlib
 import io
 import json
+import os
+import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +44,11 @@ TRACKS_FORMAT = "mvba-tracks"
 TRACKS_VERSION = 1
 
 FRAME_OK, FRAME_MISSING, FRAME_DARK = 0, 1, 2
+
+#: per-observation columns and their on-disk dtypes / trailing shapes
+ROW_COLUMNS = {"frame": (np.int32, ()), "camera": (np.int16, ()), "track_id": (np.int64, ()),
+               "pixel": (np.float32, (2,)), "ray": (np.float32, (3,)),
+               "quality": (np.float32, ())}
 
 
 def rig_fingerprint(rig) -> str:
@@ -189,3 +200,68 @@ def check_tracks_match_rig(tracks: Tracks, rig, source: str = "tracks") -> bool:
             raise InputError(f"{source}: tracks were made on images of sizes {sizes}, the rig's "
                              f"cameras are {rig_sizes}; pass the matching rig.yaml")
     return tracks.rig_fingerprint == rig_fingerprint(rig)
+
+
+def _metadata_arrays(camera_names, frame_names, timestamps, rig_fingerprint, frame_status,
+                     stats) -> dict:
+    F, C = len(frame_names), len(camera_names)
+    status = np.zeros((F, C), np.int8) if frame_status is None else \
+        np.asarray(frame_status, np.int8)
+    return {"format": np.array(TRACKS_FORMAT), "version": np.array(TRACKS_VERSION),
+            "camera_names": np.array(list(camera_names), dtype=str),
+            "frame_names": np.array(list(frame_names), dtype=str),
+            "timestamps": np.asarray(timestamps, np.float64),
+            "rig_fingerprint": np.array(rig_fingerprint), "frame_status": status,
+            "stats_json": np.array(json.dumps(stats))}
+
+
+def write_tracks_streaming(path: str | Path, chunks, camera_names, frame_names, timestamps,
+                           rig_fingerprint: str, frame_status=None, stats=None) -> Path:
+    """Write a tracks file (same format as `Tracks.save`) from row chunks, atomically.
+
+    `chunks` is a sequence of `.npz` paths or mappings, each holding the `ROW_COLUMNS` arrays of
+    consecutive rows (already in (frame, camera, track_id) order). Only one column of one chunk
+    is in memory at a time.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def column(chunk, key):
+        if isinstance(chunk, (str, Path)):
+            with np.load(chunk, allow_pickle=False) as z:
+                return z[key]
+        return chunk[key]
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+            for key, arr in _metadata_arrays(camera_names, frame_names, timestamps,
+                                             rig_fingerprint, frame_status,
+                                             stats or {}).items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+            lengths = None
+            for key, (dtype, tail) in ROW_COLUMNS.items():
+                parts_len = [len(column(c, key)) for c in chunks]
+                if lengths is None:
+                    lengths = parts_len
+                elif parts_len != lengths:
+                    raise InputError(f"{path}: chunk columns of different lengths ({key})")
+                header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+                          "fortran_order": False, "shape": (int(sum(lengths)),) + tail}
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array_header_2_0(f, header)
+                    for c in chunks:
+                        a = np.ascontiguousarray(column(c, key), dtype=dtype)
+                        f.write(a.reshape((len(a),) + tail).tobytes())
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path

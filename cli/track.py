@@ -1,0 +1,40 @@
+"""`mvba track SEQUENCE --out DIR`: KLT tracks per fisheye camera + stereo association."""
+from __future__ import annotations
+
+import click
+
+from cli.common import common_options, progress
+
+
+@click.command("track")
+@click.argument("sequence", type=click.Path(file_okay=False))
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None,
+              help="rig.yaml (default: SEQUENCE/rig.yaml).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Output folder; tracks.npz is written there.")
+@click.option("--preview", "preview_dir", type=click.Path(file_okay=False), default=None,
+              help="Write PNG pictures of tracks and associations into this folder.")
+@common_options
+def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, quiet):
+    """Track features through SEQUENCE (one image folder or video per camera) and associate
+    them across the rig's stereo pairs; writes OUT/tracks.npz (resumable: a re-run continues)."""
+    from mvba.config import load_config
+    from mvba.tracking import TrackConfig, track
+
+    cfg = load_config(TrackConfig, config_path)
+
+    def bar(iterable, total=None, desc=""):
+        return progress(iterable, total=total, desc=desc, quiet=quiet)
+
+    path = track(cfg, sequence, rig_path, out_dir, overwrite=overwrite, progress=bar,
+                 preview_dir=preview_dir)
+    from mvba.tracking import load_tracks
+
+    t = load_tracks(path)
+    s = t.stats.get("summary", {})
+    click.echo(f"{path}: {len(t)} observations of {s.get('tracks', '?')} tracks in "
+               f"{t.num_frames} frame sets ({s.get('frame_sets_per_second', '?')} frame sets/s)")
+    gaps = [int(v) for v in s.get("frames_missing", [])] + [int(v) for v in s.get("frames_dark", [])]
+    if any(gaps):
+        click.echo(f"gaps: missing {s.get('frames_missing')}, dark {s.get('frames_dark')} "
+                   f"frames per camera (see stats['gaps'])")

@@ -1,0 +1,251 @@
+"""Cross-camera association along the epipolar *curve* of a fisheye stereo pair.
+
+For a feature with ray `r_a` in camera A, the scene point lies on `X_a = r_a / rho` for an inverse
+depth `rho` in [0, 1/min_depth] (rho = 0: the point at infinity). In camera B it is seen along
+`R_ba r_a + rho t_ba` (homogeneous, `b_from_a = cam_from_rig[b] o rig_from_cam[a]`), and its pixel
+is the projection of that ray through B's model: a curve, not a line, for a fisheye. The search
+
+1. samples rho coarsely, projects, measures the curve's pixel length and resamples it at a fixed
+   pixel step (ragged, vectorised over all features: no Python loop per feature);
+2. compares a small patch of A with B by normalised cross-correlation (NCC) at every sample. The
+   patch is *warped* by the local affine map A -> B at that inverse depth (the Jacobian of
+   pixel_a -> ray -> point at the same inverse depth -> B pixel, by finite differences), which
+   removes the rotation and scale difference between the two fisheye views;
+3. keeps the best sample if its NCC passes a threshold and is distinctive (uniqueness ratio
+   against the best sample away from the peak);
+4. refines it to sub-pixel by an affine inverse-compositional Lucas-Kanade of A's patch in B,
+   started from the local warp (2-D, so the refined point is *not* forced onto the curve and
+   calibration errors stay visible).
+
+`associate_pair` adds the left-right check (the match searched back from B must land on the
+feature in A). All geometry is ray-based; rays past 90 degrees are handled like the others.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mvba.tracking.klt import in_mask as _in_mask
+from mvba.tracking.klt import make_templates, refine_affine, template_offsets
+
+_REMAP_ROWS = 30000   # cv2.remap handles maps with fewer than 32767 rows
+
+
+@dataclass
+class PairGeometry:
+    """Relative pose of camera B w.r.t. camera A (x_b = R_ba x_a + t_ba)."""
+    R_ba: np.ndarray
+    t_ba: np.ndarray
+
+    @classmethod
+    def from_rig(cls, R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.ndarray):
+        """From cam_from_rig of A and B."""
+        R_ba = R_b @ R_a.T
+        return cls(R_ba, t_b - R_ba @ t_a)
+
+    def inverse(self) -> "PairGeometry":
+        return PairGeometry(self.R_ba.T, -self.R_ba.T @ self.t_ba)
+
+    def essential(self) -> np.ndarray:
+        """E with r_b^T E r_a = 0 for rays of one point."""
+        t = self.t_ba
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0.0]])
+        return tx @ self.R_ba
+
+
+@dataclass
+class SearchResult:
+    """Per query feature: best position in the other camera."""
+    ok: np.ndarray          # (M,) bool: a distinctive match above the threshold was found
+    pixel: np.ndarray       # (M, 2) float64 best (refined) pixel in the other camera
+    ncc: np.ndarray         # (M,) best NCC (-1 where nothing was searched)
+    second: np.ndarray      # (M,) best NCC away from the peak
+    samples: int            # total curve samples scored
+    warp: np.ndarray | None = None   # (M, 2, 2) local affine map pixel_a -> pixel_b at the match
+
+
+def sample_bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples (float32) of a float32 image at points xy (..., 2), mvba convention.
+
+    Points outside the image take the nearest border value (callers mask them anyway)."""
+    shape = xy.shape[:-1]
+    flat = np.ascontiguousarray(xy.reshape(-1, 2), dtype=np.float32)
+    n = flat.shape[0]
+    if n == 0:
+        return np.zeros(shape, np.float32)
+    width = 1024
+    rows = -(-n // width)
+    pad = np.zeros((rows * width, 2), np.float32)
+    pad[:n] = flat
+    mx = pad[:, 0].reshape(rows, width)
+    my = pad[:, 1].reshape(rows, width)
+    out = np.empty((rows, width), np.float32)
+    for r0 in range(0, rows, _REMAP_ROWS):
+        r1 = min(r0 + _REMAP_ROWS, rows)
+        out[r0:r1] = cv2.remap(image, mx[r0:r1], my[r0:r1], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:n].reshape(shape)
+
+
+def patch_offsets(patch_px: int) -> np.ndarray:
+    """(P*P, 2) integer offsets (du, dv) of a square patch centred on 0."""
+    r = patch_px // 2
+    g = np.arange(-r, r + 1, dtype=np.float64)
+    uu, vv = np.meshgrid(g, g)
+    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+
+
+def _normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-mean, unit-norm rows of patches (..., K); returns (normalised, std)."""
+    p = p - p.mean(axis=-1, keepdims=True)
+    norm = np.sqrt((p * p).sum(axis=-1, keepdims=True))
+    std = norm[..., 0] / np.sqrt(p.shape[-1])
+    return p / np.maximum(norm, 1e-6), std
+
+
+def _local_warp(cam_a, cam_b, geo: PairGeometry, pix_a: np.ndarray, rho: np.ndarray,
+                h: float = 1.0) -> np.ndarray:
+    """(M, S, 2, 2) Jacobians d pixel_b / d pixel_a at inverse depths rho (M, S).
+
+    Neighbouring pixels of A are taken at the same inverse depth (a surface facing camera A),
+    projected into B; finite differences of +-h pixels.
+    """
+    M = len(pix_a)
+    d = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+    rays = cam_a.unproject((pix_a[:, None, :] + d[None]).reshape(-1, 2)).reshape(M, 4, 3)
+    X = (rays @ geo.R_ba.T)[:, :, None, :] + rho[:, None, :, None] * geo.t_ba   # (M,4,S,3)
+    pb, _ = cam_b.project(X)
+    J = np.empty((M, rho.shape[1], 2, 2))
+    J[..., 0] = (pb[:, 0] - pb[:, 1]) / (2 * h)
+    J[..., 1] = (pb[:, 2] - pb[:, 3]) / (2 * h)
+    return J
+
+
+def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGeometry,
+                 pix_a: np.ndarray, mask_b: np.ndarray, cfg, refine: bool = True,
+                 coarse: int = 48) -> SearchResult:
+    """Best match in B of features `pix_a` (M, 2) of A along their epipolar curves.
+
+    `img_a`, `img_b` are float32 grey images; `mask_b` (H, W) bool is where B's patches may be
+    centred (valid field of view, eroded by at least the patch radius).
+    """
+    M = len(pix_a)
+    res = SearchResult(np.zeros(M, bool), np.full((M, 2), np.nan), np.full(M, -1.0),
+                       np.full(M, -1.0), 0, np.broadcast_to(np.eye(2), (M, 2, 2)).copy())
+    if M == 0:
+        return res
+    offs = patch_offsets(cfg.patch_px)
+    K = len(offs)
+    ref, ref_std = _normalise(sample_bilinear(img_a, pix_a[:, None, :] + offs[None]))
+    textured = ref_std >= cfg.min_texture
+    rays_a = cam_a.unproject(pix_a)
+
+    # 1. coarse samples in inverse depth, pixel length of each curve
+    rho_c = np.linspace(0.0, 1.0 / cfg.min_depth_m, coarse)
+    Rr = rays_a @ geo.R_ba.T
+    Xc = Rr[:, None, :] + rho_c[None, :, None] * geo.t_ba                  # (M, S0, 3)
+    pc, vc = cam_b.project(Xc)
+    vc &= _in_mask(mask_b, pc)
+    vc &= textured[:, None]
+    seg = np.linalg.norm(np.diff(pc, axis=1), axis=2)
+    seg = np.where(vc[:, 1:] & vc[:, :-1] & np.isfinite(seg), seg, 0.0)
+    has = vc.any(axis=1)
+    first = np.argmax(vc, axis=1)
+    last = coarse - 1 - np.argmax(vc[:, ::-1], axis=1)
+    cum = np.concatenate([np.zeros((M, 1)), np.cumsum(seg, axis=1)], axis=1)  # (M, S0)
+    lo = cum[np.arange(M), first]
+    hi = cum[np.arange(M), last]
+    length = np.where(has, hi - lo, 0.0)
+    n = np.where(has, np.clip(np.ceil(length / cfg.sample_step_px).astype(int) + 1, 1,
+                              cfg.max_samples), 0)
+    T = int(n.sum())
+    res.samples = T
+    if T == 0:
+        return res
+
+    # 2. dense, ragged resampling by arc length: inverse depth of every sample
+    feat = np.repeat(np.arange(M), n)
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    k = np.arange(T) - start[feat]
+    denom = np.maximum(n[feat] - 1, 1)
+    s_t = lo[feat] + (hi - lo)[feat] * (k / denom)
+    big = float(cum.max()) + 1.0
+    keys = (cum + np.arange(M)[:, None] * big).ravel()
+    j = np.searchsorted(keys, s_t + feat * big, side="right") - 1
+    j = np.clip(j, feat * coarse, feat * coarse + coarse - 2)
+    jl = j - feat * coarse
+    c0, c1 = cum[feat, jl], cum[feat, jl + 1]
+    w = np.where(c1 > c0, (s_t - c0) / np.where(c1 > c0, c1 - c0, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)
+    rho = rho_c[jl] * (1 - w) + rho_c[jl + 1] * w
+    pix, valid = cam_b.project(Rr[feat] + rho[:, None] * geo.t_ba)
+    valid &= _in_mask(mask_b, pix)
+
+    # 3. local warps (coarse, interpolated in rho) and NCC of warped patches
+    Jc = _local_warp(cam_a, cam_b, geo, pix_a, np.broadcast_to(rho_c, (M, coarse)))
+    J = Jc[feat, jl] * (1 - w)[:, None, None] + Jc[feat, jl + 1] * w[:, None, None]
+    J = np.where(np.isfinite(J), J, 0.0)
+    pts = pix[:, None, :] + offs[None] @ np.swapaxes(J, 1, 2)             # (T, K, 2)
+    cand, cand_std = _normalise(sample_bilinear(img_b, np.where(np.isfinite(pts), pts, -1e4)))
+    ncc = (cand * ref[feat]).sum(axis=1)
+    ncc = np.where(valid & (cand_std >= 0.5 * cfg.min_texture), ncc, -2.0)
+
+    # 4. best and second best per feature (ragged)
+    order = np.lexsort((-ncc, feat))
+    safe_start = np.minimum(start, T - 1)
+    best_idx = np.where(n > 0, order[safe_start], 0)
+    best = np.where(n > 0, ncc[best_idx], -2.0)
+    dist = np.linalg.norm(pix - pix[best_idx[feat]], axis=1)
+    far = np.where(dist > cfg.peak_exclusion_px, ncc, -2.0)
+    second = np.where(n > 0, np.maximum.reduceat(far, safe_start), -2.0)
+    unique = (1.0 - best) <= cfg.uniqueness * (1.0 - np.maximum(second, -1.0))
+    ok = (n > 0) & (best >= cfg.ncc_threshold) & unique
+    res.ncc[:] = best
+    res.second[:] = second
+    res.pixel[:] = np.where(ok[:, None], pix[best_idx], np.nan)
+    res.warp[:] = np.where((n > 0)[:, None, None], J[best_idx], np.eye(2))
+    if refine and ok.any():
+        idx = np.flatnonzero(ok)
+        offs_r = template_offsets(cfg.refine_px)
+        tm, gr, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
+        start_px = pix[best_idx[idx]]
+        p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, J[best_idx[idx]], tm, gr, hi,
+                                              offs_r, iterations=10)
+        good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
+                & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
+        res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)
+        res.ncc[idx] = np.where(good, ncc_ref, res.ncc[idx])
+        res.warp[idx] = np.where(good[:, None, None], A_ref, res.warp[idx])
+        ok[idx] &= good
+    res.ok = ok
+    return res
+
+
+@dataclass
+class PairMatches:
+    """Result of `associate_pair` for the queried features of A."""
+    ok: np.ndarray           # (M,) bool: match found, unique, left-right consistent
+    pixel_b: np.ndarray      # (M, 2) refined pixel in B
+    ncc: np.ndarray          # (M,) NCC of the refined match
+    warp: np.ndarray         # (M, 2, 2) local affine map pixel_a -> pixel_b at the match
+    searched: int            # features searched
+    candidates: int          # passed threshold + uniqueness before the left-right check
+    samples: int             # curve samples scored (both directions)
+
+
+def associate_pair(img_a, img_b, cam_a, cam_b, geo: PairGeometry, pix_a, mask_a, mask_b,
+                   cfg) -> PairMatches:
+    """Search features of A in B, then check left-right consistency by searching back."""
+    fwd = search_curve(img_a, img_b, cam_a, cam_b, geo, pix_a, mask_b, cfg, refine=True)
+    ok = fwd.ok.copy()
+    samples = fwd.samples
+    if ok.any():
+        idx = np.flatnonzero(ok)
+        back = search_curve(img_b, img_a, cam_b, cam_a, geo.inverse(), fwd.pixel[idx], mask_a,
+                            cfg, refine=False)
+        samples += back.samples
+        d = np.linalg.norm(back.pixel - pix_a[idx], axis=1)
+        ok[idx] = back.ok & (d <= cfg.lr_threshold_px)
+    return PairMatches(ok, fwd.pixel, fwd.ncc, fwd.warp, len(pix_a), int(fwd.ok.sum()), samples)

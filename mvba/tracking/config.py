@@ -1,0 +1,152 @@
+"""Configuration of `mvba track` (loaded by `mvba.config.load_config`; unknown keys rejected).
+
+Defaults are tuned for 752x480 fisheye images of a 4-camera rig at 20-30 Hz; configs/track.yaml
+lists every field with the same defaults. docs/tracking.md explains the choices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from mvba.errors import ConfigError
+
+
+@dataclass
+class DetectConfig:
+    """Shi-Tomasi detection with bucketing inside the camera's valid field of view."""
+    grid: tuple[int, int] = (12, 8)           # buckets across x down (cells span the whole image)
+    max_per_cell: int = 3                     # feature cap per bucket (spreads features over the circle)
+    quality_level: float = 0.002              # goodFeaturesToTrack quality, relative to the image's best corner
+    min_distance_px: float = 8.0              # minimum distance between features (new and existing)
+    block_size: int = 5                       # Shi-Tomasi structure-tensor window (px)
+    mask_erosion_px: int = 8                  # features stay this far inside the valid-FOV mask
+    redetect_every: int = 4                   # detect in empty buckets at least every N frames
+    redetect_below: float = 0.85              # ... or when the feature count fell below this fraction of the last count after detection
+
+    def validate(self) -> None:
+        if self.grid[0] < 1 or self.grid[1] < 1:
+            raise ConfigError(f"'detect.grid' must be two positive integers, found {self.grid}")
+        if self.max_per_cell < 1:
+            raise ConfigError("'detect.max_per_cell' must be >= 1")
+        if not 0 < self.quality_level < 1:
+            raise ConfigError("'detect.quality_level' must be in (0, 1)")
+        if self.block_size < 3 or self.block_size % 2 == 0:
+            raise ConfigError("'detect.block_size' must be an odd integer >= 3")
+        if self.redetect_every < 1:
+            raise ConfigError("'detect.redetect_every' must be >= 1")
+
+
+@dataclass
+class KLTConfig:
+    """Pyramidal Lucas-Kanade with a forward-backward check."""
+    window_px: int = 15                       # LK window side (odd, px)
+    levels: int = 3                           # pyramid levels above the base image
+    max_iterations: int = 20                  # LK iterations per level
+    epsilon: float = 0.02                     # LK stop when the update is below this (px)
+    min_eigenvalue: float = 1e-4              # LK drops points whose gradient matrix is weaker (cv2 minEigThreshold)
+    fb_threshold_px: float = 0.5              # forward-backward error above which a track ends (px)
+    template_px: int = 11                     # affine refinement against the feature's first patch: template side (odd px; 0 = off)
+    template_iterations: int = 4              # inverse-compositional Gauss-Newton iterations per frame
+    template_min_ncc: float = 0.8             # a track whose patch no longer matches its template (NCC) ends
+    template_max_shift_px: float = 1.5        # ... or whose refinement moves it further from the KLT result
+    reanchor_scale: float = 1.6               # the template is re-taken when its affine scale leaves [1/s, s]
+    max_gap_frames: int = 2                   # missing/dark frames a camera may skip and keep its tracks
+
+    def validate(self) -> None:
+        if self.window_px < 5 or self.window_px % 2 == 0:
+            raise ConfigError("'klt.window_px' must be an odd integer >= 5")
+        if not 0 <= self.levels <= 6:
+            raise ConfigError("'klt.levels' must be in 0..6")
+        if self.fb_threshold_px <= 0:
+            raise ConfigError("'klt.fb_threshold_px' must be positive")
+        if self.max_gap_frames < 0:
+            raise ConfigError("'klt.max_gap_frames' must be >= 0")
+        if self.template_px != 0 and (self.template_px < 5 or self.template_px % 2 == 0):
+            raise ConfigError("'klt.template_px' must be 0 (off) or an odd integer >= 5")
+        if self.reanchor_scale <= 1.0:
+            raise ConfigError("'klt.reanchor_scale' must be > 1")
+
+
+@dataclass
+class OutlierConfig:
+    """Per-camera robust two-view check on rays between frame t and frame t - frame_gap."""
+    enabled: bool = True                      # run the check (off: keep every KLT track)
+    frame_gap: int = 4                        # reference frame distance; also the observation look-back that is dropped on rejection
+    threshold_px: float = 1.5                 # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
+    rotation_threshold_px: float = 4.0        # threshold when the baseline is too small for E (rotation-only model)
+    min_parallax_px: float = 1.5              # below this 80th-percentile parallax the motion counts as pure rotation
+    min_tracks: int = 12                      # fewer common tracks: skip the check this frame
+    min_inlier_ratio: float = 0.5             # a best model explaining fewer tracks is not trusted (no rejection)
+    max_hypotheses: int = 256                 # MSAC hypothesis budget (drawn in vectorised batches)
+    batch: int = 32                           # hypotheses scored per batch (early stop by the RANSAC bound)
+    confidence: float = 0.999                 # RANSAC termination confidence
+
+    def validate(self) -> None:
+        if self.frame_gap < 1:
+            raise ConfigError("'outliers.frame_gap' must be >= 1")
+        if self.threshold_px <= 0 or self.rotation_threshold_px <= 0:
+            raise ConfigError("'outliers' thresholds must be positive")
+        if self.min_tracks < 8:
+            raise ConfigError("'outliers.min_tracks' must be >= 8 (the 8-point model)")
+        if not 0 < self.confidence < 1:
+            raise ConfigError("'outliers.confidence' must be in (0, 1)")
+
+
+@dataclass
+class AssociationConfig:
+    """Cross-camera association along the epipolar curve of each stereo pair."""
+    enabled: bool = True                      # associate features between the rig's stereo pairs
+    min_depth_m: float = 0.5                  # nearest point searched (the curve runs from here to infinity)
+    sample_step_px: float = 0.7               # spacing of NCC samples along the curve (px, partner image)
+    max_samples: int = 640                    # cap on samples per curve
+    patch_px: int = 9                         # NCC patch side (odd, px), warped by the local ray-to-ray map
+    refine_px: int = 11                       # template side of the affine sub-pixel refinement (odd, px)
+    ncc_threshold: float = 0.85               # minimum normalised cross-correlation of the best sample
+    uniqueness: float = 0.6                   # (1 - best) <= uniqueness * (1 - second best away from the peak)
+    peak_exclusion_px: float = 3.0            # samples this close to the best are not 'second best'
+    lr_threshold_px: float = 1.5              # left-right check: the back-search must land this close to the start
+    merge_radius_px: float = 2.0              # a match this close to a partner feature joins that feature
+    min_texture: float = 4.0                  # patch standard deviation (grey levels) below which no search is made
+    epipolar_threshold_px: float = 2.0        # associated pairs drifting off the calibrated epipolar curve are split
+    retry_every: int = 10                     # unassociated older features are searched again every N frames
+    max_per_pair: int = 150                   # search budget per pair and direction per frame
+
+    def validate(self) -> None:
+        if self.min_depth_m <= 0:
+            raise ConfigError("'association.min_depth_m' must be positive")
+        if self.patch_px < 3 or self.patch_px % 2 == 0:
+            raise ConfigError("'association.patch_px' must be an odd integer >= 3")
+        if self.refine_px < 5 or self.refine_px % 2 == 0:
+            raise ConfigError("'association.refine_px' must be an odd integer >= 5")
+        if not 0 < self.ncc_threshold < 1:
+            raise ConfigError("'association.ncc_threshold' must be in (0, 1)")
+        if not 0 < self.uniqueness <= 1:
+            raise ConfigError("'association.uniqueness' must be in (0, 1]")
+        if self.sample_step_px <= 0 or self.max_samples < 8:
+            raise ConfigError("'association.sample_step_px' must be > 0 and max_samples >= 8")
+        if self.retry_every < 1:
+            raise ConfigError("'association.retry_every' must be >= 1")
+
+
+@dataclass
+class TrackConfig:
+    """Everything `mvba track` does; one section per step."""
+    detect: DetectConfig = field(default_factory=DetectConfig)            # detection and bucketing
+    klt: KLTConfig = field(default_factory=KLTConfig)                     # frame-to-frame tracking
+    outliers: OutlierConfig = field(default_factory=OutlierConfig)        # ray-based MSAC rejection
+    association: AssociationConfig = field(default_factory=AssociationConfig)  # stereo association
+    dark_mean: float = 10.0                   # an image whose valid area has a lower mean grey level is 'dark'
+    dark_std: float = 3.0                     # ... or a lower standard deviation ('textureless'); its tracks pause
+    frame_rate: float = 20.0                  # Hz for timestamps when the sequence has no timestamps.txt (videos use their own rate)
+    allow_missing_frames: bool = False        # cameras with different frame names: error (False) or gaps in frame_status (True)
+    checkpoint_every: int = 200               # frame sets between checkpoints of the resumable partial output
+    preview_every: int = 10                   # with --preview: one picture every N frame sets
+    threads: int = 2                          # worker threads for per-camera work (OpenCV releases the GIL)
+    seed: int = 0                             # seed of every random choice (MSAC samples)
+
+    def validate(self) -> None:
+        if self.checkpoint_every < 1 or self.preview_every < 1:
+            raise ConfigError("'checkpoint_every' and 'preview_every' must be >= 1")
+        if self.threads < 1:
+            raise ConfigError("'threads' must be >= 1")
+        if self.frame_rate <= 0:
+            raise ConfigError("'frame_rate' must be positive")

@@ -1,0 +1,239 @@
+"""Per-camera primitives: field-of-view masks, bucketed Shi-Tomasi detection, KLT with FB check."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+def fov_mask(camera, erosion_px: int) -> np.ndarray:
+    """(H, W) uint8 mask (255 = usable): the model's valid field of view, eroded by `erosion_px`
+    (and kept `erosion_px` away from the image border) so that KLT windows and NCC patches stay
+    inside the image circle."""
+    valid = np.asarray(camera.valid_mask(), bool).astype(np.uint8) * 255
+    if erosion_px > 0:
+        k = 2 * erosion_px + 1
+        valid = cv2.erode(valid, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)),
+                          borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        valid[:erosion_px] = 0
+        valid[-erosion_px:] = 0
+        valid[:, :erosion_px] = 0
+        valid[:, -erosion_px:] = 0
+    return valid
+
+
+@dataclass
+class Grid:
+    """Bucketing grid over the image: `cols` x `rows` cells."""
+    width: int
+    height: int
+    cols: int
+    rows: int
+
+    @property
+    def n(self) -> int:
+        return self.cols * self.rows
+
+    def cell_of(self, pts: np.ndarray) -> np.ndarray:
+        """Cell index (row-major) of pixels (N, 2)."""
+        cx = np.clip((pts[:, 0] + 0.5) * self.cols / self.width, 0, self.cols - 1).astype(np.int64)
+        cy = np.clip((pts[:, 1] + 0.5) * self.rows / self.height, 0, self.rows - 1).astype(np.int64)
+        return cy * self.cols + cx
+
+    def cell_box(self, i: int) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1) pixel bounds of cell i (x1, y1 exclusive)."""
+        cy, cx = divmod(i, self.cols)
+        x0 = int(round(cx * self.width / self.cols))
+        x1 = int(round((cx + 1) * self.width / self.cols))
+        y0 = int(round(cy * self.height / self.rows))
+        y1 = int(round((cy + 1) * self.height / self.rows))
+        return x0, y0, x1, y1
+
+    def usable_cells(self, mask: np.ndarray, min_fraction: float = 0.25) -> np.ndarray:
+        """(n,) bool: cells of which at least `min_fraction` is inside `mask`."""
+        out = np.zeros(self.n, bool)
+        m = mask > 0
+        for i in range(self.n):
+            x0, y0, x1, y1 = self.cell_box(i)
+            out[i] = m[y0:y1, x0:x1].mean() >= min_fraction if (x1 > x0 and y1 > y0) else False
+        return out
+
+
+def detect_bucketed(image: np.ndarray, mask: np.ndarray, existing: np.ndarray, grid: Grid,
+                    cfg) -> np.ndarray:
+    """New Shi-Tomasi corners (K, 2) float32 filling under-populated grid cells.
+
+    Existing features (N, 2) block a disc of `min_distance_px` and count toward their cell's cap
+    of `max_per_cell`; cells already full are masked out before detection. Corners are taken in
+    order of corner strength, at most the remaining capacity of each cell.
+    """
+    counts = np.bincount(grid.cell_of(existing), minlength=grid.n) if len(existing) else \
+        np.zeros(grid.n, np.int64)
+    need = np.maximum(cfg.max_per_cell - counts, 0)
+    if not need.any():
+        return np.zeros((0, 2), np.float32)
+    m = mask.copy()
+    for i in np.flatnonzero(need == 0):
+        x0, y0, x1, y1 = grid.cell_box(int(i))
+        m[y0:y1, x0:x1] = 0
+    r = max(1, int(round(cfg.min_distance_px)))
+    for x, y in np.rint(existing).astype(np.int64):
+        cv2.circle(m, (int(x), int(y)), r, 0, -1)
+    if not m.any():
+        return np.zeros((0, 2), np.float32)
+    corners = cv2.goodFeaturesToTrack(image, maxCorners=0, qualityLevel=cfg.quality_level,
+                                      minDistance=cfg.min_distance_px, mask=m,
+                                      blockSize=cfg.block_size)
+    if corners is None or len(corners) == 0:
+        return np.zeros((0, 2), np.float32)
+    corners = corners.reshape(-1, 2).astype(np.float32)
+    cell = grid.cell_of(corners)
+    order = np.argsort(cell, kind="stable")      # stable: strength order kept inside each cell
+    cs = cell[order]
+    first = np.searchsorted(cs, cs, side="left")
+    rank = np.arange(len(cs)) - first
+    keep = order[rank < need[cs]]
+    return corners[np.sort(keep)]
+
+
+def klt_forward_backward(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, cfg
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Track pts (N, 2) from `prev` to `cur` and back.
+
+    Returns (new points (N, 2) float32, status (N,) bool from both LK passes, forward-backward
+    error (N,) px; inf where a pass failed).
+    """
+    n = len(pts)
+    if n == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0)
+    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.max_iterations, cfg.epsilon)
+    win = (cfg.window_px, cfg.window_px)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=win, maxLevel=cfg.levels,
+                                          criteria=crit, minEigThreshold=cfg.min_eigenvalue)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=win,
+                                          maxLevel=cfg.levels, criteria=crit,
+                                          flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                          minEigThreshold=cfg.min_eigenvalue)
+    p1 = p1.reshape(-1, 2)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & np.all(np.isfinite(p1), axis=1)
+    fb = np.linalg.norm(pb.reshape(-1, 2) - pts, axis=1)
+    fb = np.where(ok & np.isfinite(fb), fb, np.inf)
+    return p1, ok, fb
+
+
+def in_mask(mask: np.ndarray, pix: np.ndarray) -> np.ndarray:
+    """mask (H, W) looked up at the nearest pixel of pix (..., 2); False outside or for NaN."""
+    H, W = mask.shape
+    x = pix[..., 0]
+    y = pix[..., 1]
+    fin = np.isfinite(x) & np.isfinite(y)
+    xi = np.where(fin, np.rint(x), -1).astype(np.int64)
+    yi = np.where(fin, np.rint(y), -1).astype(np.int64)
+    inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
+    out = np.zeros(x.shape, bool)
+    out[inside] = mask[yi[inside], xi[inside]] > 0
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# drift-free refinement: inverse-compositional affine Lucas-Kanade against the birth template
+def template_offsets(patch_px: int) -> np.ndarray:
+    """(K, 2) offsets (x, y) of a square template centred on 0 (float64)."""
+    r = patch_px // 2
+    g = np.arange(-r, r + 1, dtype=np.float64)
+    xx, yy = np.meshgrid(g, g)
+    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+
+
+def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    from mvba.tracking.association import sample_bilinear
+
+    return sample_bilinear(image, xy)
+
+
+def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping: float = 1e-3
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Templates of features pts (M, 2) in float32 `image`, for `refine_affine`.
+
+    Returns (normalised template (M, K), its gradient (M, K, 2), inverse Gauss-Newton matrix
+    (M, 6, 6) of the affine parameters, template standard deviation (M,) in grey levels).
+    """
+    P = pts[:, None, :].astype(np.float64) + offs[None]
+    T = _sample(image, P).astype(np.float64)
+    ex = np.array([0.5, 0.0])
+    ey = np.array([0.0, 0.5])
+    gx = (_sample(image, P + ex) - _sample(image, P - ex)).astype(np.float64)
+    gy = (_sample(image, P + ey) - _sample(image, P - ey)).astype(np.float64)
+    mean = T.mean(axis=1, keepdims=True)
+    std = np.maximum(T.std(axis=1, keepdims=True), 1e-3)
+    Tn = (T - mean) / std
+    grad = np.stack([gx, gy], -1) / std[..., None]
+    SD = _steepest_descent(grad, offs)
+    H = np.einsum("mki,mkj->mij", SD, SD)
+    H += damping * np.eye(6) * np.trace(H, axis1=1, axis2=2)[:, None, None] / 6 + 1e-9 * np.eye(6)
+    return (Tn.astype(np.float32), grad.astype(np.float32),
+            np.linalg.inv(H).astype(np.float32), std[:, 0].astype(np.float32))
+
+
+def _steepest_descent(grad: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """(M, K, 6) d I / d p of the affine parameters [a11-1, a21, a12, a22-1, tx, ty]."""
+    out = np.empty(grad.shape[:-1] + (6,), grad.dtype)
+    x, y = offs[:, 0], offs[:, 1]
+    out[..., 0] = grad[..., 0] * x
+    out[..., 1] = grad[..., 1] * x
+    out[..., 2] = grad[..., 0] * y
+    out[..., 3] = grad[..., 1] * y
+    out[..., 4:6] = grad
+    return out
+
+
+def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndarray,
+                  grad: np.ndarray, hinv: np.ndarray, offs: np.ndarray, iterations: int = 4
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align templates to `image`: warp x -> c + A x (template offsets x), inverse compositional.
+
+    c (M, 2) start centres (e.g. the frame-to-frame KLT result), A (M, 2, 2) start affine part.
+    Returns refined (c, A, NCC between the warped image patch and the template).
+    Photometric gain and bias are removed by normalising each warped patch.
+    """
+    c = c.astype(np.float64).copy()
+    A = A.astype(np.float64).copy()
+    M = len(c)
+    if M == 0:
+        return c, A, np.zeros(0)
+    # steepest-descent images combined with the inverse Hessian: dp = G e, G (M, 6, K)
+    SD = _steepest_descent(grad, offs.astype(np.float32))                   # (M, K, 6) f32
+    G = hinv @ np.swapaxes(SD, 1, 2)                                         # (M, 6, K)
+    Tn = tmpl
+    offT = offs.T.astype(np.float64)                                         # (2, K)
+    active = np.ones(M, bool)
+
+    def warped(idx):
+        pts = c[idx, :, None] + A[idx] @ offT                                # (m, 2, K)
+        I = _sample(image, np.swapaxes(pts, 1, 2))
+        I = I - I.mean(axis=1, keepdims=True)
+        I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
+        return I
+
+    for _ in range(iterations):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        e = warped(idx) - Tn[idx]
+        dp = (G[idx] @ e[:, :, None])[:, :, 0].astype(np.float64)            # (m, 6)
+        a11, a21, a12, a22 = 1 + dp[:, 0], dp[:, 1], dp[:, 2], 1 + dp[:, 3]
+        det = a11 * a22 - a12 * a21
+        det = np.where(np.abs(det) > 1e-6, det, 1e-6)
+        inv = np.empty((len(idx), 2, 2))
+        inv[:, 0, 0] = a22 / det
+        inv[:, 0, 1] = -a12 / det
+        inv[:, 1, 0] = -a21 / det
+        inv[:, 1, 1] = a11 / det
+        An = A[idx] @ inv
+        A[idx] = An
+        c[idx] -= (An @ dp[:, 4:6, None])[:, :, 0]
+        active[idx] = np.abs(dp[:, 4:6]).max(axis=1) >= 0.01
+    ncc = (warped(np.arange(M)) * Tn).mean(axis=1)
+    return c, A, ncc

@@ -1,0 +1,290 @@
+"""The `mvba track` stage: sequence + rig -> `<out>/tracks.npz` (resumable, bounded memory).
+
+    track(config, sequence_dir, rig_path, out_dir, overwrite=False, progress=None) -> Path
+
+Streaming: images are read a few frame sets ahead by a background thread and dropped after use.
+Finished observations are appended to numbered chunk files in `<out>/.tracks.partial/`; every
+`checkpoint_every` frame sets the tracker's state (live features, last images, look-back window,
+statistics so far) is written there too, atomically and after the chunks it refers to. A re-run
+with the same inputs and settings continues after the last checkpoint (`overwrite=True` starts
+over); at the end the chunks are streamed into `tracks.npz` (atomic) and the partial folder is
+removed. A finished `tracks.npz` made with the same inputs and settings is not recomputed.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mvba.config import load_config, to_dict
+from mvba.errors import InputError, OutputError
+from mvba.io.atomic import atomic_write_bytes, atomic_write_text
+from mvba.io.images import open_sequence
+from mvba.rig import Rig
+from mvba.tracking.config import TrackConfig
+from mvba.tracking.store import (FRAME_MISSING, FRAME_OK, ROW_COLUMNS, load_tracks,
+                                 rig_fingerprint, write_tracks_streaming)
+from mvba.tracking.tracker import STAT_KEYS, RigTracker
+
+logger = logging.getLogger(__name__)
+
+PARTIAL = ".tracks.partial"
+_MAX_GAP_RECORDS = 2000
+# settings that do not change the result (excluded from the run fingerprint)
+_NEUTRAL_KEYS = ("threads", "checkpoint_every", "preview_every")
+
+
+def run_fingerprint(cfg: TrackConfig, rig, camera_names, frame_names) -> str:
+    """Hash of everything the tracks depend on: settings, rig, cameras and frame names."""
+    d = to_dict(cfg)
+    for k in _NEUTRAL_KEYS:
+        d.pop(k, None)
+    h = hashlib.sha256()
+    h.update(json.dumps(d, sort_keys=True).encode())
+    h.update(rig_fingerprint(rig).encode())
+    h.update(json.dumps([list(camera_names), list(frame_names)]).encode())
+    return h.hexdigest()[:16]
+
+
+class _Partial:
+    """The resumable partial output: chunk files + state checkpoint."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def chunk_path(self, i: int) -> Path:
+        return self.folder / f"chunk_{i:06d}.npz"
+
+    def write_chunk(self, i: int, rows: dict) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, **{k: rows[k] for k in ROW_COLUMNS})
+        atomic_write_bytes(self.chunk_path(i), buf.getvalue())
+
+    def write_state(self, arrays: dict, meta: dict) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write_bytes(self.folder / "state.npz", buf.getvalue())
+        atomic_write_text(self.folder / "state.json", json.dumps(meta))
+
+    def read(self, fingerprint: str):
+        """(meta, arrays) of a usable checkpoint, else None."""
+        if not (self.folder / "state.json").is_file():
+            return None
+        try:
+            meta = json.loads((self.folder / "state.json").read_text())
+            if meta.get("fingerprint") != fingerprint:
+                logger.warning("%s: checkpoint of another run (inputs or settings changed); "
+                               "starting over", self.folder)
+                return None
+            with np.load(self.folder / "state.npz", allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            if int(arrays.get("_state_serial", -1)) != int(meta.get("serial", -2)):
+                logger.warning("%s: checkpoint files do not belong together; starting over",
+                               self.folder)
+                return None
+            for i in range(int(meta["chunks"])):
+                if not self.chunk_path(i).is_file():
+                    logger.warning("%s: chunk %d missing; starting over", self.folder, i)
+                    return None
+        except (OSError, ValueError, KeyError) as e:
+            logger.warning("%s: unreadable checkpoint (%s); starting over", self.folder, e)
+            return None
+        return meta, arrays
+
+
+def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir: str | Path,
+          overwrite: bool = False, progress=None, preview_dir: str | Path | None = None,
+          max_frames: int | None = None) -> Path:
+    """Track features through a sequence and write `<out_dir>/tracks.npz`; returns its path.
+
+    `config` is a `TrackConfig`, a YAML path, a mapping or None (defaults). `rig_path` None means
+    `<sequence_dir>/rig.yaml`. `preview_dir` gets PNG pictures of tracks and associations every
+    `preview_every` frame sets. `max_frames` stops after that many frame sets and leaves the
+    resumable partial output instead of `tracks.npz` (for tests and benchmarks of resuming).
+    """
+    cfg = config if isinstance(config, TrackConfig) else load_config(TrackConfig, config)
+    sequence_dir = Path(sequence_dir)
+    rig_path = Path(rig_path) if rig_path is not None else sequence_dir / "rig.yaml"
+    if not rig_path.is_file():
+        raise InputError(f"{rig_path}: rig file not found; pass --rig PATH (a rig.yaml from "
+                         "`mvba calibrate` or `mvba simulate`)")
+    rig = Rig.load(rig_path)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"{out_dir}: exists and is not a folder; choose an output folder")
+    seq = open_sequence(sequence_dir, rig.names, frame_rate=cfg.frame_rate,
+                        allow_missing_frames=cfg.allow_missing_frames)
+    F, C = len(seq), len(rig)
+    fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names)
+    out_path = out_dir / "tracks.npz"
+
+    if out_path.exists() and not overwrite:
+        try:
+            old = load_tracks(out_path)
+            same = old.stats.get("run_fingerprint") == fp
+        except InputError:
+            same = False
+        if same:
+            logger.info("%s: tracks of this sequence and settings exist; skipped (pass "
+                        "--overwrite to recompute)", out_path)
+            return out_path
+        raise OutputError(f"{out_path}: exists (made from other inputs or settings); pass "
+                          "--overwrite to replace it or choose another --out")
+
+    partial = _Partial(out_dir / PARTIAL)
+    if overwrite and partial.folder.exists():
+        shutil.rmtree(partial.folder)
+    try:
+        partial.folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot create the output folder ({e.strerror}); "
+                          "choose a writable --out") from None
+
+    R, t = rig.cam_from_rig_arrays()
+    tracker = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg,
+                         seed=cfg.seed)
+    per_frame = {k: [] for k in STAT_KEYS + ("model",)}
+    status = np.zeros((F, C), np.int8)
+    gaps: list[dict] = []
+    start, n_chunks, serial, elapsed = 0, 0, 0, 0.0
+    resumed = partial.read(fp)
+    if resumed is not None:
+        meta, arrays = resumed
+        start, n_chunks, serial = int(meta["next_frame"]), int(meta["chunks"]), int(meta["serial"])
+        per_frame = meta["per_frame"]
+        gaps = meta["gaps"]
+        elapsed = float(meta.get("seconds", 0.0))
+        status[:start] = np.asarray(meta["status"], np.int8).reshape(start, C)
+        tracker.load_state_dict(arrays)
+        logger.info("resuming %s at frame set %d of %d", sequence_dir, start, F)
+    for stale in sorted(partial.folder.glob("chunk_*.npz")):
+        if int(stale.stem.split("_")[1]) >= n_chunks:
+            stale.unlink()
+    sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
+    seen_size = [start > 0] * C
+
+    def checkpoint(next_frame: int) -> None:
+        nonlocal n_chunks, serial
+        rows = tracker.pop_committed()
+        if rows is not None:
+            partial.write_chunk(n_chunks, rows)
+            n_chunks += 1
+        serial += 1
+        arrays = tracker.state_dict()
+        arrays["_state_serial"] = np.array(serial)
+        partial.write_state(arrays, {
+            "fingerprint": fp, "next_frame": next_frame, "chunks": n_chunks, "serial": serial,
+            "per_frame": per_frame, "gaps": gaps, "status": status[:next_frame].tolist(),
+            "seconds": elapsed + (time.perf_counter() - t_start)})
+
+    preview = None
+    if preview_dir is not None:
+        from mvba.tracking.preview import PreviewWriter
+
+        preview = PreviewWriter(Path(preview_dir), rig, tracker)
+    stop = F if max_frames is None else min(F, start + max_frames)
+    t_start = time.perf_counter()
+    frames = seq.frames(start)
+    it = progress(frames, total=F - start, desc="track") if progress else frames
+    try:
+        for i, cam_frames in it:
+            if i >= stop:
+                break
+            images = []
+            for c, fr in enumerate(cam_frames):
+                img, problem = fr.image, fr.problem
+                if img is not None and [img.shape[1], img.shape[0]] != sizes[c]:
+                    msg = (f"{rig.names[c]}/{seq.frame_names[i]}: image is "
+                           f"{img.shape[1]}x{img.shape[0]}, the rig's {rig.names[c]} is "
+                           f"{sizes[c][0]}x{sizes[c][1]}")
+                    if not seen_size[c]:
+                        raise InputError(f"{msg}; pass the rig.yaml of this camera (--rig)")
+                    img, problem = None, msg
+                if img is not None:
+                    seen_size[c] = True
+                if problem is not None:
+                    logger.warning("frame set %d: %s", i, problem)
+                images.append(img)
+                if img is None and len(gaps) < _MAX_GAP_RECORDS:
+                    gaps.append({"frame": i, "camera": rig.names[c], "status": FRAME_MISSING,
+                                 "reason": problem})
+            st = tracker.process(i, images)
+            status[i] = st["status"]
+            for k in per_frame:
+                per_frame[k].append(st[k])
+            for c in range(C):
+                if st["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
+                        len(gaps) < _MAX_GAP_RECORDS:
+                    gaps.append({"frame": i, "camera": rig.names[c], "status": int(st["status"][c]),
+                                 "reason": "dark or textureless image"})
+            if preview is not None and i % cfg.preview_every == 0:
+                preview.write(i, images)
+            if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:
+                checkpoint(i + 1)
+        if stop < F:
+            checkpoint(stop)
+            logger.info("stopped after frame set %d of %d (partial output kept)", stop, F)
+            return partial.folder
+        tracker.flush()
+        elapsed += time.perf_counter() - t_start
+        rows = tracker.pop_committed()
+        chunks: list = [partial.chunk_path(k) for k in range(n_chunks)]
+        if rows is not None:
+            chunks.append(rows)
+        stats = _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, elapsed, F)
+        write_tracks_streaming(out_path, chunks, rig.names, seq.frame_names, seq.timestamps,
+                               rig_fingerprint(rig), status, stats)
+    finally:
+        if it is not frames and hasattr(it, "close"):
+            it.close()
+        frames.close()
+        tracker.close()
+    shutil.rmtree(partial.folder, ignore_errors=True)
+    atomic_write_text(out_dir / "track_report.json", json.dumps(
+        {k: stats[k] for k in ("summary", "image_sizes", "run_fingerprint")}, indent=2))
+    return out_path
+
+
+def _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, seconds, F) -> dict:
+    """The tracks file's `stats`: per-frame columns, gaps, totals, parameters."""
+    arr = {k: np.asarray(per_frame[k], np.int64).reshape(F, -1) for k in STAT_KEYS}
+    usable = [int(u.sum()) for u in tracker.usable]
+    ok = status == FRAME_OK
+    summary = {
+        "frame_sets": F,
+        "seconds": round(seconds, 3),
+        "frame_sets_per_second": round(F / seconds, 2) if seconds > 0 else None,
+        "tracks": int(tracker.next_id),
+        "mean_features_per_camera": [round(float(arr["features"][ok[:, c], c].mean()), 1)
+                                     if ok[:, c].any() else 0.0 for c in range(len(rig))],
+        "mean_occupied_cells": [round(float(arr["occupied_cells"][ok[:, c], c].mean()), 1)
+                                if ok[:, c].any() else 0.0 for c in range(len(rig))],
+        "usable_cells": usable,
+        "fb_rejected": arr["fb_rejected"].sum(0).tolist(),
+        "msac_rejected": arr["msac_rejected"].sum(0).tolist(),
+        "klt_lost": arr["klt_lost"].sum(0).tolist(),
+        "new": arr["new"].sum(0).tolist(),
+        "new_associations": arr["new_associations"].sum(0).tolist(),
+        "epipolar_split": arr["epipolar_split"].sum(0).tolist(),
+        "frames_missing": (status == FRAME_MISSING).sum(0).tolist(),
+        "frames_dark": (status == 2).sum(0).tolist(),
+    }
+    return {
+        "per_frame": {k: per_frame[k] for k in per_frame},
+        "summary": summary,
+        "gaps": gaps,
+        "image_sizes": sizes,
+        "stereo_pairs": [[rig.names[a], rig.names[b]] for a, b in rig.stereo_pairs],
+        "grid": list(cfg.detect.grid),
+        "config": to_dict(cfg),
+        "run_fingerprint": fp,
+    }

@@ -1,0 +1,530 @@
+"""The multi-camera tracker: per-camera KLT + ray MSAC, stereo association, observation window.
+
+`RigTracker.process(t, images)` advances every camera by one frame set:
+
+1. per camera (threads): dark/missing check; pyramidal LK forward and backward; tracks failing
+   LK, leaving the eroded field-of-view mask or with a forward-backward error above the threshold
+   end; rays of the survivors; a robust two-view check (`twoview.check_two_view`) between this
+   frame and frame t - K (K = outliers.frame_gap) ends inconsistent tracks and drops their
+   observations after t - K;
+2. associated pairs that left the calibrated epipolar curve are split (the younger feature ends);
+3. per camera: bucketed re-detection in under-populated cells;
+4. per stereo pair (A, B) and direction: unassociated features (new ones, and older ones every
+   `association.retry_every` frames) are searched along their epipolar curves; a left-right
+   consistent match joins a new feature of the partner within `merge_radius_px` or starts a new
+   feature there, sharing one track id;
+5. observations of this frame enter a window of K + 1 frames; frames older than t - K are
+   *committed* (final) and handed out by `pop_committed()`.
+
+The tracker's whole state (features, last images, window) round-trips through `state_dict()` /
+`load_state_dict()`, which is what makes `mvba track` resumable.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mvba.tracking.association import PairGeometry, associate_pair
+from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
+                               make_templates, refine_affine, template_offsets)
+from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
+from mvba.tracking.twoview import check_two_view, sampson_sphere
+
+logger = logging.getLogger(__name__)
+
+_FEATURE_KEYS = ("pts", "ids", "born", "assoc", "tried", "quality", "A", "tmpl", "tgrad",
+                 "hinv")
+_DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int32,
+           "tried": np.int32, "quality": np.float32, "A": np.float32, "tmpl": np.float32,
+           "tgrad": np.float32, "hinv": np.float32}
+
+#: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
+STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected",
+             "msac_rejected", "new", "associated", "new_associations", "epipolar_split",
+             "occupied_cells", "reanchored")
+
+
+class CamState:
+    """Live features of one camera (parallel arrays) and what is needed to track them.
+
+    Per feature: pixel `pts`, track id `ids`, frame `born`, `assoc` (bit p: associated in stereo
+    pair p), `tried` (frame of the last association search), `quality`, and for the drift-free
+    refinement the affine part `A` of the template warp, the normalised template `tmpl`, its
+    gradient `tgrad` and the inverse Gauss-Newton matrix `hinv`.
+    """
+
+    def __init__(self, K: int):
+        self.pts = np.zeros((0, 2), np.float32)
+        self.ids = np.zeros(0, np.int64)
+        self.born = np.zeros(0, np.int32)
+        self.assoc = np.zeros(0, np.int32)
+        self.tried = np.zeros(0, np.int32)
+        self.quality = np.zeros(0, np.float32)
+        self.A = np.zeros((0, 2, 2), np.float32)
+        self.tmpl = np.zeros((0, K), np.float32)
+        self.tgrad = np.zeros((0, K, 2), np.float32)
+        self.hinv = np.zeros((0, 6, 6), np.float32)
+        self.prev: np.ndarray | None = None   # last good image (uint8)
+        self.gap = 0                          # consecutive missing/dark frames
+        self.last_detect = -(10 ** 9)         # frame of the last detection
+        self.count_after_detect = 0           # features right after it
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def keep(self, mask: np.ndarray) -> None:
+        for k in _FEATURE_KEYS:
+            setattr(self, k, getattr(self, k)[mask])
+
+    def append(self, **cols) -> None:
+        for k in _FEATURE_KEYS:
+            old = getattr(self, k)
+            setattr(self, k, np.concatenate([old, np.asarray(cols[k], _DTYPES[k]).reshape(
+                (-1,) + old.shape[1:])]))
+
+    def clear(self) -> None:
+        self.keep(np.zeros(len(self), bool))
+        self.prev = None
+
+
+@dataclass
+class FrameObs:
+    """Observations of one frame set, per camera: ids (sorted), pixels, rays, quality."""
+    frame: int
+    ids: list
+    pix: list
+    rays: list
+    quality: list
+
+    def drop(self, cam: int, ids: np.ndarray) -> int:
+        m = np.isin(self.ids[cam], ids)
+        if m.any():
+            k = ~m
+            self.ids[cam], self.pix[cam] = self.ids[cam][k], self.pix[cam][k]
+            self.rays[cam], self.quality[cam] = self.rays[cam][k], self.quality[cam][k]
+        return int(m.sum())
+
+
+class RigTracker:
+    """Tracks features through a rig's image sequence (see the module docstring)."""
+
+    def __init__(self, cameras: list, cam_from_rig_R: np.ndarray, cam_from_rig_t: np.ndarray,
+                 stereo_pairs: list[tuple[int, int]], cfg, seed: int = 0):
+        self.cameras = cameras
+        self.C = len(cameras)
+        self.cfg = cfg
+        self.seed = seed
+        self.pairs = [tuple(p) for p in stereo_pairs]
+        self.geo = [PairGeometry.from_rig(cam_from_rig_R[a], cam_from_rig_t[a],
+                                          cam_from_rig_R[b], cam_from_rig_t[b])
+                    for a, b in self.pairs]
+        self.masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
+        self.bool_masks = [m > 0 for m in self.masks]
+        self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
+        self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.masks)]
+        self._sigma_maps = [_ray_scale_map(c, m) for c, m in zip(cameras, self.bool_masks)]
+        tp = cfg.klt.template_px
+        self.offs = template_offsets(tp) if tp else np.zeros((1, 2))
+        self.state = [CamState(len(self.offs)) for _ in cameras]
+        self.window: deque[FrameObs] = deque()
+        self.next_id = 0
+        self._committed: list[tuple] = []
+        threads = max(1, int(cfg.threads))
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
+            if threads > 1 else None
+
+    # ------------------------------------------------------------------ helpers
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def _map(self, fn, items):
+        items = list(items)
+        if self._pool is None or len(items) <= 1:
+            return [fn(i) for i in items]
+        return list(self._pool.map(fn, items))
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        return ids
+
+    def _feature_cols(self, fimg: np.ndarray, pts: np.ndarray) -> dict:
+        """Template columns (A, tmpl, tgrad, hinv) of new features at pts in float image."""
+        n = len(pts)
+        if self.cfg.klt.template_px and n:
+            tmpl, grad, hinv, _ = make_templates(fimg, pts, self.offs)
+        else:
+            K = len(self.offs)
+            tmpl, grad, hinv = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, 6))
+        return {"A": np.broadcast_to(np.eye(2), (n, 2, 2)), "tmpl": tmpl, "tgrad": grad,
+                "hinv": hinv}
+
+    def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
+        """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
+        smap, step = self._sigma_maps[cam]
+        ix = np.clip(np.rint(pix[:, 0] / step).astype(int), 0, smap.shape[1] - 1)
+        iy = np.clip(np.rint(pix[:, 1] / step).astype(int), 0, smap.shape[0] - 1)
+        return smap[iy, ix]
+
+    def _reject(self, cam: int, rows: np.ndarray, after_frame: int) -> int:
+        """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
+        st = self.state[cam]
+        ids = st.ids[rows]
+        for obs in self.window:
+            if obs.frame > after_frame:
+                obs.drop(cam, ids)
+        st.keep(~rows)
+        return int(rows.sum())
+
+    # ------------------------------------------------------------------ one frame set
+    def process(self, t: int, images: list) -> dict:
+        """Advance to frame set `t`; images[c] is (H, W) uint8 or None (missing).
+
+        Returns this frame's statistics: `status` (C,) and every `STAT_KEYS` entry (C,).
+        """
+        cfg = self.cfg
+        C = self.C
+        stats = {k: [0] * C for k in STAT_KEYS}
+        stats["status"] = [FRAME_OK] * C
+        stats["model"] = ["-"] * C
+        K = cfg.outliers.frame_gap
+        ref = self.window[0] if self.window and self.window[0].frame == t - K else None
+        rays_now: list = [None] * C
+        fimg: list = [None] * C
+
+        def track_camera(c: int) -> None:
+            st = self.state[c]
+            img = images[c]
+            status = FRAME_OK
+            if img is None:
+                status = FRAME_MISSING
+            else:
+                mean, std = cv2.meanStdDev(img, mask=self.masks[c])
+                if mean[0, 0] < cfg.dark_mean or std[0, 0] < cfg.dark_std:
+                    status = FRAME_DARK
+            stats["status"][c] = status
+            if status != FRAME_OK:
+                st.gap += 1
+                if st.gap > cfg.klt.max_gap_frames and (len(st) or st.prev is not None):
+                    st.clear()
+                return
+            st.gap = 0
+            fimg[c] = img.astype(np.float32)
+            if st.prev is not None and len(st):
+                kc = cfg.klt
+                p1, ok, fb = klt_forward_backward(st.prev, img, st.pts, kc)
+                inside = ok & in_mask(self.masks[c], p1)
+                good = inside & (fb <= kc.fb_threshold_px)
+                stats["klt_lost"][c] = int((~inside).sum())
+                stats["fb_rejected"][c] = int((inside & ~good).sum())
+                st.pts = p1.astype(np.float32)
+                st.quality = np.clip(1.0 - fb / kc.fb_threshold_px, 0.0, 1.0).astype(np.float32)
+                st.keep(good)
+                if kc.template_px and len(st):
+                    cr, Ar, ncc = refine_affine(fimg[c], st.pts, st.A, st.tmpl, st.tgrad,
+                                                st.hinv, self.offs, kc.template_iterations)
+                    shift = np.linalg.norm(cr - st.pts, axis=1)
+                    fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
+                            & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
+                    st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
+                    st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
+                    st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
+                    stats["drift_rejected"][c] = int((~fine).sum())
+                    st.keep(fine)
+                    # strong deformation: the template is re-taken here (rare; restarts nothing)
+                    sv = np.linalg.svd(st.A.astype(np.float64), compute_uv=False)
+                    s_max = kc.reanchor_scale
+                    re = (sv[:, 0] > s_max) | (sv[:, 1] < 1.0 / s_max)
+                    if re.any():
+                        cols = self._feature_cols(fimg[c], st.pts[re])
+                        for k, v in cols.items():
+                            getattr(st, k)[re] = v
+                        stats["reanchored"][c] = int(re.sum())
+                stats["tracked"][c] = len(st)
+            elif st.prev is None:
+                st.clear()
+            rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
+                np.zeros((0, 3))
+            if cfg.outliers.enabled and ref is not None and len(ref.ids[c]) and len(st):
+                common, i_ref, i_cur = np.intersect1d(ref.ids[c], st.ids, assume_unique=True,
+                                                      return_indices=True)
+                if len(common) >= cfg.outliers.min_tracks:
+                    rng = np.random.default_rng([self.seed, t, c])
+                    scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) +
+                                   self.ray_scale(c, st.pts[i_cur]))
+                    res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur],
+                                         scale, cfg.outliers, rng)
+                    stats["model"][c] = res.model
+                    if not res.inliers.all():
+                        bad = np.zeros(len(st), bool)
+                        bad[i_cur[~res.inliers]] = True
+                        stats["msac_rejected"][c] = self._reject(c, bad, t - K)
+                        rays = rays[~bad]
+            rays_now[c] = rays
+
+        self._map(track_camera, range(C))
+        ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
+
+        # associated features drifting off the calibrated epipolar curve are split
+        for p, (a, b) in enumerate(self.pairs):
+            if not (ok_cam[a] and ok_cam[b]) or not cfg.association.enabled:
+                continue
+            sa, sb = self.state[a], self.state[b]
+            common, ia, ib = np.intersect1d(sa.ids, sb.ids, assume_unique=True,
+                                            return_indices=True)
+            if not len(common):
+                continue
+            err = sampson_sphere(self.geo[p].essential(), rays_now[a][ia], rays_now[b][ib])
+            scale = 0.5 * (self.ray_scale(a, sa.pts[ia]) + self.ray_scale(b, sb.pts[ib]))
+            bad = err / scale > cfg.association.epipolar_threshold_px
+            if bad.any():
+                younger_b = sb.born[ib] >= sa.born[ia]
+                for cam, st, rows_idx, sel in ((b, sb, ib, bad & younger_b),
+                                               (a, sa, ia, bad & ~younger_b)):
+                    rows = np.zeros(len(st), bool)
+                    rows[rows_idx[sel]] = True
+                    if rows.any():
+                        stats["epipolar_split"][cam] += int(rows.sum())
+                        rays_now[cam] = rays_now[cam][~rows]
+                        st.keep(~rows)
+
+        # detection in under-populated cells (threads detect; ids are allocated in camera order)
+        def detect_camera(c: int):
+            st = self.state[c]
+            if not ok_cam[c]:
+                return None
+            d = cfg.detect
+            due = (t - st.last_detect >= d.redetect_every or
+                   len(st) < d.redetect_below * st.count_after_detect or st.prev is None)
+            if not due:
+                return None
+            return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d)
+
+        for c, new in enumerate(self._map(detect_camera, range(C))):
+            if new is None:
+                continue
+            st = self.state[c]
+            n = len(new)
+            if n:
+                st.append(pts=new, ids=self._new_ids(n), born=np.full(n, t),
+                          assoc=np.zeros(n), tried=np.full(n, -(10 ** 6)), quality=np.ones(n),
+                          **self._feature_cols(fimg[c], new))
+                rays_now[c] = np.concatenate([rays_now[c],
+                                              self.cameras[c].unproject(new.astype(float))])
+            stats["new"][c] = n
+            st.last_detect = t
+            st.count_after_detect = len(st)
+
+        # stereo association
+        if cfg.association.enabled and self.pairs:
+            for p, (a, b) in enumerate(self.pairs):
+                if not (ok_cam[a] and ok_cam[b]):
+                    continue
+                for src, dst, geo in ((a, b, self.geo[p]), (b, a, self.geo[p].inverse())):
+                    made = self._associate(t, p, src, dst, geo, fimg, rays_now)
+                    stats["new_associations"][src] += made
+                    stats["new_associations"][dst] += made
+
+        # record this frame, commit what is older than the look-back window
+        obs = FrameObs(t, [], [], [], [])
+        for c in range(C):
+            st = self.state[c]
+            if ok_cam[c] and len(st):
+                order = np.argsort(st.ids, kind="stable")
+                obs.ids.append(st.ids[order].copy())
+                obs.pix.append(st.pts[order].copy())
+                obs.rays.append(rays_now[c][order].astype(np.float32))
+                obs.quality.append(st.quality[order].copy())
+            else:
+                obs.ids.append(np.zeros(0, np.int64))
+                obs.pix.append(np.zeros((0, 2), np.float32))
+                obs.rays.append(np.zeros((0, 3), np.float32))
+                obs.quality.append(np.zeros(0, np.float32))
+            if ok_cam[c]:
+                self.state[c].prev = images[c]
+                stats["features"][c] = len(st)
+                stats["associated"][c] = int(np.count_nonzero(st.assoc))
+                if len(st):
+                    cells = np.unique(self.grids[c].cell_of(st.pts))
+                    stats["occupied_cells"][c] = int(len(cells))
+        self.window.append(obs)
+        while self.window and self.window[0].frame <= t - K:
+            self._commit(self.window.popleft())
+        return stats
+
+    def _associate(self, t: int, p: int, src: int, dst: int, geo: PairGeometry, fimg: list,
+                   rays_now: list) -> int:
+        """Search unassociated features of `src` in `dst` (pair p); returns the matches made.
+
+        `rays_now[dst]` is kept in step with the features of `dst` (moved and added ones)."""
+        cfg = self.cfg.association
+        bit = np.int32(1 << p)
+        sa, sb = self.state[src], self.state[dst]
+        free = (sa.assoc & bit) == 0
+        new = free & (sa.born == t)
+        retry = free & ~new & (t - sa.tried >= cfg.retry_every)
+        cand = np.concatenate([np.flatnonzero(new), np.flatnonzero(retry)])[:cfg.max_per_pair]
+        if not len(cand):
+            return 0
+        sa.tried[cand] = t
+        m = associate_pair(fimg[src], fimg[dst], self.cameras[src], self.cameras[dst], geo,
+                           sa.pts[cand].astype(np.float64), self.bool_masks[src],
+                           self.bool_masks[dst], cfg)
+        hits = np.flatnonzero(m.ok)
+        if not len(hits):
+            return 0
+        made = 0
+        moved: list[int] = []
+        moved_a: list[int] = []
+        new_pix, new_ids, new_q = [], [], []
+        ids_b = set(sb.ids.tolist())
+        ids_a = set(sa.ids.tolist())
+        free_b = (sb.assoc & bit) == 0
+        grid_b = self.grids[dst]
+        cell_count = np.bincount(grid_b.cell_of(sb.pts), minlength=grid_b.n) if len(sb) else \
+            np.zeros(grid_b.n, np.int64)
+        cell_cap = 2 * self.cfg.detect.max_per_cell
+        for h in hits:
+            i = cand[h]
+            q = m.pixel_b[h]
+            d = np.linalg.norm(sb.pts - q, axis=1) if len(sb) else np.zeros(0)
+            d = np.where(free_b, d, np.inf)
+            j = int(np.argmin(d)) if len(d) else -1
+            if j >= 0 and d[j] <= cfg.merge_radius_px:
+                if sb.born[j] == t and sa.ids[i] not in ids_b:          # new partner adopts
+                    ids_b.discard(int(sb.ids[j]))
+                    sb.ids[j] = sa.ids[i]
+                    ids_b.add(int(sa.ids[i]))
+                    sb.pts[j] = q
+                    sb.quality[j] = m.ncc[h]
+                    moved.append(j)
+                elif sa.born[i] == t and sb.ids[j] not in ids_a:        # new query adopts
+                    # ... and moves to where the partner's feature maps (local warp inverse)
+                    try:
+                        shift = np.linalg.solve(m.warp[h], sb.pts[j] - q)
+                    except np.linalg.LinAlgError:
+                        continue
+                    p_new = sa.pts[i] + shift
+                    if not in_mask(self.masks[src], p_new[None])[0]:
+                        continue
+                    ids_a.discard(int(sa.ids[i]))
+                    sa.ids[i] = sb.ids[j]
+                    ids_a.add(int(sb.ids[j]))
+                    sa.pts[i] = p_new
+                    moved_a.append(i)
+                else:          # two tracks with histories: left apart (ids are never rewritten)
+                    continue
+                sb.assoc[j] |= bit
+                free_b[j] = False
+            else:
+                cell = int(grid_b.cell_of(q[None])[0])
+                if sa.ids[i] in ids_b or cell_count[cell] >= cell_cap:
+                    continue
+                cell_count[cell] += 1
+                new_pix.append(q)
+                new_ids.append(sa.ids[i])
+                new_q.append(m.ncc[h])
+                ids_b.add(int(sa.ids[i]))
+            sa.assoc[i] |= bit
+            made += 1
+        if moved_a:
+            rays_now[src][moved_a] = self.cameras[src].unproject(
+                sa.pts[moved_a].astype(np.float64))
+            for k, v in self._feature_cols(fimg[src], sa.pts[moved_a]).items():
+                getattr(sa, k)[moved_a] = v
+        if moved:   # merged partners moved to the refined match: rays and templates follow
+            rays_now[dst][moved] = self.cameras[dst].unproject(sb.pts[moved].astype(np.float64))
+            for k, v in self._feature_cols(fimg[dst], sb.pts[moved]).items():
+                getattr(sb, k)[moved] = v
+        if new_pix:
+            n = len(new_pix)
+            pix = np.asarray(new_pix, np.float32)
+            sb.append(pts=pix, ids=np.asarray(new_ids), born=np.full(n, t),
+                      assoc=np.full(n, bit), tried=np.full(n, t), quality=np.asarray(new_q),
+                      **self._feature_cols(fimg[dst], pix))
+            rays_now[dst] = np.concatenate([rays_now[dst],
+                                            self.cameras[dst].unproject(pix.astype(np.float64))])
+        return made
+
+    # ------------------------------------------------------------------ output
+    def _commit(self, obs: FrameObs) -> None:
+        n = [len(i) for i in obs.ids]
+        if sum(n) == 0:
+            return
+        self._committed.append((
+            np.full(sum(n), obs.frame, np.int32),
+            np.repeat(np.arange(self.C, dtype=np.int16), n),
+            np.concatenate(obs.ids), np.concatenate(obs.pix).astype(np.float32),
+            np.concatenate(obs.rays).astype(np.float32),
+            np.concatenate(obs.quality).astype(np.float32)))
+
+    def pop_committed(self) -> dict | None:
+        """Committed observations since the last call as one dict of arrays (or None)."""
+        if not self._committed:
+            return None
+        cols = list(zip(*self._committed))
+        self._committed = []
+        keys = ("frame", "camera", "track_id", "pixel", "ray", "quality")
+        return {k: np.concatenate(v) for k, v in zip(keys, cols)}
+
+    def flush(self) -> None:
+        """End of sequence: commit the look-back window."""
+        while self.window:
+            self._commit(self.window.popleft())
+
+    # ------------------------------------------------------------------ resume
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly where the tracker is (arrays + scalars)."""
+        d: dict = {"next_id": np.array(self.next_id), "C": np.array(self.C)}
+        for c, st in enumerate(self.state):
+            for k in _FEATURE_KEYS:
+                d[f"cam{c}_{k}"] = getattr(st, k)
+            d[f"cam{c}_scalars"] = np.array([st.gap, st.last_detect, st.count_after_detect,
+                                             st.prev is not None], np.int64)
+            if st.prev is not None:
+                d[f"cam{c}_prev"] = st.prev
+        d["window_frames"] = np.array([o.frame for o in self.window], np.int64)
+        for w, o in enumerate(self.window):
+            for c in range(self.C):
+                d[f"win{w}_{c}_ids"] = o.ids[c]
+                d[f"win{w}_{c}_pix"] = o.pix[c]
+                d[f"win{w}_{c}_rays"] = o.rays[c]
+                d[f"win{w}_{c}_q"] = o.quality[c]
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        if int(d["C"]) != self.C:
+            raise ValueError("checkpoint is for another number of cameras")
+        self.next_id = int(d["next_id"])
+        for c, st in enumerate(self.state):
+            for k in _FEATURE_KEYS:
+                setattr(st, k, np.asarray(d[f"cam{c}_{k}"], _DTYPES[k]))
+            gap, last, cnt, has_prev = (int(v) for v in d[f"cam{c}_scalars"])
+            st.gap, st.last_detect, st.count_after_detect = gap, last, cnt
+            st.prev = np.asarray(d[f"cam{c}_prev"]) if has_prev else None
+        self.window.clear()
+        for w, f in enumerate(np.asarray(d["window_frames"]).tolist()):
+            self.window.append(FrameObs(
+                int(f), [np.asarray(d[f"win{w}_{c}_ids"]) for c in range(self.C)],
+                [np.asarray(d[f"win{w}_{c}_pix"]) for c in range(self.C)],
+                [np.asarray(d[f"win{w}_{c}_rays"]) for c in range(self.C)],
+                [np.asarray(d[f"win{w}_{c}_q"]) for c in range(self.C)]))
+
+
+def _ray_scale_map(camera, mask: np.ndarray, step: int = 8) -> tuple[np.ndarray, int]:
+    """Coarse map of the angle per pixel (rad) over the image, for pixel-unit thresholds."""
+    H, W = mask.shape
+    ys = np.arange(0, H + step - 1, step, dtype=float)
+    xs = np.arange(0, W + step - 1, step, dtype=float)
+    uu, vv = np.meshgrid(np.minimum(xs, W - 1), np.minimum(ys, H - 1))
+    s = np.asarray(camera.ray_sigma(np.stack([uu, vv], -1), 1.0), float)
+    finite = np.isfinite(s) & (s > 0)
+    fill = float(np.median(s[finite])) if finite.any() else 1e-3
+    return np.where(finite, s, fill), step

@@ -1,0 +1,168 @@
+"""Robust two-view models on unit rays (valid for rays beyond 90 degrees): E and rotation-only.
+
+Everything works on bearing vectors, never on x/z image coordinates, so a fisheye's rays past
+the image plane are handled like all others. Hypotheses are generated and scored in vectorised
+batches (H hypotheses x N correspondences at once).
+
+- `essential_8pt(f1, f2)`: 8-point essential matrix from rays, batched, with the singular values
+  forced to (1, 1, 0).
+- `sampson_sphere(E, f1, f2)`: first-order angular distance of (f1, f2) from `f2^T E f1 = 0`,
+  with the perturbations taken in the tangent planes of the two unit rays (radians).
+- `rotation_kabsch(f1, f2)`: least-squares rotation with `f2 ~ R f1`, batched.
+- `check_two_view(f1, f2, scale, cfg, rng)`: the per-camera outlier test of `mvba track`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def essential_8pt(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Essential matrices (..., 3, 3) from rays f1, f2 (..., k, 3), k >= 8, `f2^T E f1 = 0`."""
+    A = (f2[..., :, :, None] * f1[..., :, None, :]).reshape(f1.shape[:-1] + (9,))
+    if weights is not None:
+        A = A * weights[..., None]
+    if A.shape[-2] > 9:  # normal equations: one 9x9 eigenproblem per batch item
+        M = np.swapaxes(A, -1, -2) @ A
+        _, V = np.linalg.eigh(M)
+        e = V[..., :, 0]
+    else:
+        _, _, Vt = np.linalg.svd(A, full_matrices=True)
+        e = Vt[..., -1, :]
+    E = e.reshape(e.shape[:-1] + (3, 3))
+    U, _, Vt = np.linalg.svd(E)
+    return (U * np.array([1.0, 1.0, 0.0])) @ Vt
+
+
+def sampson_sphere(E: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
+    """Angular Sampson error (radians) of rays f1, f2 (N, 3) under E (..., 3, 3) -> (..., N)."""
+    Ef1 = f1 @ np.swapaxes(E, -1, -2)                    # (..., N, 3)
+    Etf2 = f2 @ E
+    num = (Ef1 * f2).sum(-1)
+    # squared norms of the tangent parts: |g|^2 - (g . f)^2 for unit f
+    den = ((Ef1 * Ef1).sum(-1) - num * num) + ((Etf2 * Etf2).sum(-1) - num * num)
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def rotation_kabsch(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Rotations (..., 3, 3) minimising sum |f2 - R f1|^2 over rays (..., k, 3), k >= 2."""
+    w = 1.0 if weights is None else weights[..., :, None]
+    M = np.swapaxes(f2 * w, -1, -2) @ f1                 # sum f2 f1^T
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = d
+    return (U * D[..., None, :]) @ Vt
+
+
+def rotation_residual(R: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
+    """Angle (radians) between R f1 and f2 for R (..., 3, 3), rays (N, 3) -> (..., N)."""
+    d = f1 @ np.swapaxes(R, -1, -2) - f2
+    chord = np.sqrt((d * d).sum(-1))
+    return 2.0 * np.arcsin(np.minimum(0.5 * chord, 1.0))
+
+
+@dataclass
+class TwoViewResult:
+    """Outcome of `check_two_view`."""
+    inliers: np.ndarray      # (N,) bool: keep these tracks
+    model: str               # 'E' essential matrix, 'R' rotation only, 'skip' no decision
+    parallax_px: float       # 80th percentile of the rotation-compensated motion (px units)
+    inlier_ratio: float      # fraction of correspondences the chosen model explains
+    hypotheses: int          # hypotheses scored
+
+
+def _msac(residual_fn, fit_fn, n: int, k: int, thr: float, rng: np.random.Generator,
+          max_hyp: int, batch: int, confidence: float):
+    """Vectorised LO-MSAC: batches of minimal samples; every new best model is re-fitted by
+    least squares on its inliers (kept if that lowers the cost) before the RANSAC bound
+    ``log(1 - confidence) / log(1 - w^k)`` is updated. Returns (model, residuals, hypotheses)."""
+    best_cost, best_model, best_res = math.inf, None, None
+    drawn = 0
+    needed = max_hyp
+    thr2 = thr * thr
+
+    def cost_of(res):
+        return np.minimum(res * res, thr2).sum(axis=-1)
+
+    while drawn < min(needed, max_hyp):
+        h = min(batch, max_hyp - drawn)
+        idx = rng.integers(0, n, size=(h, k))
+        models = fit_fn(idx)
+        res = residual_fn(models)                           # (h, n), px units
+        cost = cost_of(res)
+        j = int(np.argmin(cost))
+        drawn += h
+        if cost[j] >= best_cost:
+            continue
+        best_cost, best_model, best_res = float(cost[j]), models[j], res[j]
+        for _ in range(3):                                  # local optimisation
+            inl = np.flatnonzero(best_res < thr)
+            if len(inl) <= k:
+                break
+            model = fit_fn(inl[None, :])[0]
+            r = residual_fn(model[None])[0]
+            c = float(cost_of(r))
+            if c >= best_cost:
+                break
+            best_cost, best_model, best_res = c, model, r
+        w = float(np.mean(best_res < thr))
+        if w >= 1.0:
+            needed = 0
+        elif w > 0:
+            denom = math.log(max(1e-12, 1.0 - w ** k))
+            needed = int(math.ceil(math.log(1.0 - confidence) / denom)) if denom < 0 else max_hyp
+    return best_model, best_res, drawn
+
+
+def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
+                   rng: np.random.Generator) -> TwoViewResult:
+    """Which of the correspondences f1[i] <-> f2[i] (unit rays, one camera, two frames) to keep.
+
+    `scale` (N,) is the angle (rad) that one pixel subtends at each correspondence, so that all
+    thresholds are in pixels whatever the position in the fisheye image. First a rotation-only
+    model is fitted (3-ray Kabsch MSAC). If the rotation-compensated motion (parallax) of most
+    tracks is below `cfg.min_parallax_px`, E is degenerate: the rotation model decides with the
+    looser `cfg.rotation_threshold_px`. Otherwise an 8-point MSAC on the sphere decides with the
+    Sampson angle and `cfg.threshold_px`; a model that explains fewer than
+    `cfg.min_inlier_ratio` of the tracks rejects nothing ('skip').
+    """
+    n = len(f1)
+    keep_all = np.ones(n, bool)
+    if n < cfg.min_tracks:
+        return TwoViewResult(keep_all, "skip", float("nan"), 1.0, 0)
+    inv = 1.0 / scale
+
+    def fit_R(idx):
+        return rotation_kabsch(f1[idx], f2[idx])
+
+    def res_R(R):
+        return rotation_residual(R, f1, f2) * inv
+
+    # the rotation model only has to show whether rotation explains the motion: two batches
+    R, rR, hR = _msac(res_R, fit_R, n, 3, cfg.rotation_threshold_px, rng,
+                      min(cfg.max_hypotheses, 2 * cfg.batch), cfg.batch, cfg.confidence)
+    parallax = float(np.percentile(rR, 80))
+    if parallax < cfg.min_parallax_px:
+        inl = rR < cfg.rotation_threshold_px
+        ratio = float(inl.mean())
+        if ratio < cfg.min_inlier_ratio:
+            return TwoViewResult(keep_all, "skip", parallax, ratio, hR)
+        return TwoViewResult(inl, "R", parallax, ratio, hR)
+
+    def fit_E(idx):
+        return essential_8pt(f1[idx], f2[idx])
+
+    def res_E(E):
+        return sampson_sphere(E, f1, f2) * inv
+
+    E, rE, hE = _msac(res_E, fit_E, n, 8, cfg.threshold_px, rng, cfg.max_hypotheses,
+                      cfg.batch, cfg.confidence)
+    inl = rE < cfg.threshold_px
+    ratio = float(inl.mean())
+    if ratio < cfg.min_inlier_ratio:
+        return TwoViewResult(keep_all, "skip", parallax, ratio, hR + hE)
+    return TwoViewResult(inl, "E", parallax, ratio, hR + hE)
