@@ -1,0 +1,47 @@
+"""`mvba run [SEQUENCE]`: every stage on a sequence (default: the bundled sample_data/)."""
+from __future__ import annotations
+
+import click
+
+from cli.common import progress
+
+
+@click.command("run")
+@click.argument("sequence", required=False, type=click.Path(file_okay=False))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="mvba_out",
+              show_default=True, help="Output folder (one subfolder per stage).")
+@click.option("--calib", "calibration_dir", type=click.Path(file_okay=False), default=None,
+              help="Calibration image set to calibrate first (default for the sample: "
+                   "sample_data/calib).")
+@click.option("--target", "target_path", type=click.Path(dir_okay=False), default=None,
+              help="Board description of the calibration set (default: CALIB/truth/target.yaml).")
+@click.option("--no-calibrate", is_flag=True, help="Skip the calibration stage.")
+@click.option("--no-compare", is_flag=True, help="Skip compare-batch.")
+@click.option("--no-reference", is_flag=True,
+              help="Skip pycolmap's own SIFT reconstruction inside compare-batch.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="YAML RunConfig (stage config paths, which stages run).")
+@click.option("--overwrite", is_flag=True, help="Recompute every stage.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_compare,
+            no_reference, config_path, overwrite, quiet):
+    """Run calibrate -> track -> reconstruct -> compare-batch on SEQUENCE (default: the
+    bundled sample_data/uav with its calibration set sample_data/calib) and print where the
+    results are. Finished stages are reused unless --overwrite."""
+    from mvba.config import load_config, override
+    from mvba.pipeline import RunConfig, run_all
+
+    cfg = load_config(RunConfig, config_path)
+    cfg = override(cfg, {"calibrate": False if no_calibrate else None,
+                         "compare_batch": False if no_compare else None,
+                         "reference": False if no_reference else None})
+
+    def bar(iterable, total=None, desc=""):
+        return progress(iterable, total=total, desc=desc, quiet=quiet)
+
+    def report(stage, path):
+        click.echo(f"{stage:>14}: {path}")
+
+    run_all(sequence, out_dir, calibration_dir=calibration_dir, target_path=target_path,
+            config=cfg, overwrite=overwrite, progress=bar, on_stage=report)
+    click.echo(f"results are in {out_dir}/")
