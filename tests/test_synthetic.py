@@ -245,6 +245,13 @@ def test_calibration_truth_files(tiny_calib):
     Pc = Pr @ cam.cam_from_rig.rotation_matrix.T + cam.cam_from_rig.translation
     p, _ = cam.camera.project(Pc)
     assert np.abs(p - z["pixels"][f, c]).max() < 1e-6
+    # load_world(seq, frame) places the board: rays to the true corners end on the board
+    world = load_world(tiny_calib, frame=f)
+    centre = t_wr[f] + R_wr[f] @ (-cam.cam_from_rig.rotation_matrix.T
+                                  @ cam.cam_from_rig.translation)
+    X, sid = world.cast(centre, Pw - centre)
+    assert np.all(sid == world.board_surface_id(0))
+    assert np.abs(X[:, :3] / X[:, 3:4] - Pw).max() < 1e-9
 
 
 def test_rendered_chessboard_corners_match_detector(tiny_calib):
@@ -387,6 +394,45 @@ def test_uav_paper_trajectory_length():
     assert 5 <= traj.t[:, 2].min() and traj.t[:, 2].max() <= 15
     lawn = make_trajectory(TrajectorySpec(type="lawnmower", size=(30.0, 16.0)), 200, 14.0)
     assert np.all(np.linalg.norm(np.diff(lawn.t, axis=0), axis=1) < 0.06)
+
+
+def test_all_presets_load_and_keep_obstacles_clear_of_the_path():
+    from mvba.synthetic.stage import load_simulate_config
+    from mvba.synthetic.world import _dist_path_to_box, generate_boxes
+
+    names = sorted(p.stem for p in (REPO / "configs/simulate").glob("*.yaml"))
+    assert {"uav4_paper", "sample_uav", "sample_calib"} <= set(names)
+    for name in names:
+        cfg = load_simulate_config(name)
+        traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+        boxes = generate_boxes(cfg.world, cfg.seed, traj.path_xy)
+        assert len(boxes) >= cfg.world.n_buildings // 2, name
+        for b in boxes:
+            clear = cfg.world.clearance if b.kind == "building" else cfg.world.object_clearance
+            d = _dist_path_to_box(traj.t[:, :2], b.center, b.half_size, math.radians(b.yaw_deg))
+            assert d >= clear - 1e-9, (name, b)
+
+
+def test_uav_views_show_buildings_sky_ground_and_horizon():
+    """Along the benchmark flight every frame set sees buildings, and every camera sees sky and
+    ground (the horizon) -- checked by casting a coarse grid of pixels."""
+    data = yaml.safe_load((REPO / "configs/simulate/uav4_paper.yaml").read_text())
+    data["world"] = dict(data["world"], **SMALL_WORLD)        # same layout, smaller textures
+    cfg = _cfg(data)
+    rig, traj, world, _ = build_scene(cfg)
+    ren = Renderer(world, rig, threads=1)
+    for k in range(0, cfg.frames, 150):
+        poses = ren.camera_poses(traj.rig_from_world(k))
+        building = 0.0
+        for rc, (R_cw, t_cw) in zip(rig.cameras, poses):
+            v, u = np.mgrid[0:480:8, 0:752:8]
+            pix = np.stack([u.ravel(), v.ravel()], 1).astype(float)
+            rays, ok = rc.camera.unproject_with_validity(pix)
+            _, sid = world.cast(-R_cw.T @ t_cw, rays[ok] @ R_cw)
+            assert np.mean(sid == SKY) > 0.1 and np.mean(sid == GROUND) > 0.1, k
+            building = max(building, np.mean(sid >= 3))
+        assert building > 0.05, k
+    ren.close()
 
 
 def test_mip_atlas_sampling_exact_at_texel_centres_and_wraps():
