@@ -1,0 +1,109 @@
+"""PLY point clouds of a sparse map (via open3d).
+
+Finite points are written at their position; points at infinity (and finite points farther than
+`far_distance` from the centre of the registered rig positions) cannot be drawn where they are,
+so they are placed on a sphere of radius `far_radius` around that centre, in their direction
+(default: twice the 98th-percentile distance of the finite points from that centre, at least
+10 m, so the sphere frames the map in a viewer; the radius used is returned and reported).
+Every vertex carries ``red green blue`` (uchar; far points light blue, finite points grey by
+height) and a ``far`` flag (uchar, 1 on the sphere), so a viewer can hide or colour them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mvba.errors import InputError, OutputError
+
+__all__ = ["point_cloud_arrays", "write_ply", "read_ply", "auto_far_radius", "FAR_COLOUR"]
+
+FAR_COLOUR = (110, 170, 255)
+
+
+def auto_far_radius(model) -> float:
+    """Twice the 98th-percentile distance of finite points from the rig centroid (>= 10 m)."""
+    X = np.asarray(model.points, float)
+    reg = model.registered
+    centre = model.world_from_rig_positions()[reg].mean(axis=0) if np.any(reg) else np.zeros(3)
+    fin = np.all(np.isfinite(X), axis=1) & ~model.at_infinity()
+    if not np.any(fin):
+        return 10.0
+    d = np.linalg.norm(X[fin, :3] / X[fin, 3:4] - centre, axis=1)
+    return float(max(10.0, 2.0 * np.percentile(d, 98)))
+
+
+def point_cloud_arrays(model, far_radius: float | None = None,
+                       far_distance: float | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(positions (N,3), colours (N,3) uint8, far flags (N,) uint8, rows (N,) into model.points)
+    of every point with finite coordinates; far points on the sphere (see the module doc)."""
+    if far_radius is None:
+        far_radius = auto_far_radius(model)
+    X = np.asarray(model.points, float)
+    ok = np.all(np.isfinite(X), axis=1) & (np.linalg.norm(X, axis=1) > 0)
+    rows = np.flatnonzero(ok)
+    X = X[rows]
+    reg = model.registered
+    centre = model.world_from_rig_positions()[reg].mean(axis=0) if np.any(reg) else np.zeros(3)
+    far_distance = far_radius if far_distance is None else far_distance
+    inf = model.at_infinity()[rows]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Y = X[:, :3] / X[:, 3:4]
+    rel = np.where(inf[:, None], X[:, :3], Y - centre)
+    dist = np.linalg.norm(rel, axis=1)
+    far = inf | (dist > far_distance)
+    unit = rel / np.where(dist > 0, dist, 1.0)[:, None]
+    pos = np.where(far[:, None], centre + far_radius * unit, Y)
+    col = np.empty((len(pos), 3), np.uint8)
+    z = pos[~far, 2]
+    if z.size:
+        lo, hi = np.percentile(z, [2, 98])
+        g = np.clip((z - lo) / max(hi - lo, 1e-9), 0, 1)
+        col[~far] = (60 + 160 * g)[:, None].astype(np.uint8)
+    col[far] = FAR_COLOUR
+    return pos, col, far.astype(np.uint8), rows
+
+
+def write_ply(model, path: str | Path, far_radius: float | None = None,
+              far_distance: float | None = None, binary: bool = True) -> dict:
+    """Write the sparse map as PLY atomically; returns counts (finite, far, radius)."""
+    import open3d as o3d
+
+    from mvba.io.atomic import atomic_write_bytes
+
+    if far_radius is None:
+        far_radius = auto_far_radius(model)
+    pos, col, far, _ = point_cloud_arrays(model, far_radius, far_distance)
+    pc = o3d.t.geometry.PointCloud()
+    pc.point.positions = o3d.core.Tensor(pos.astype(np.float64))
+    pc.point.colors = o3d.core.Tensor(col)
+    pc.point.far = o3d.core.Tensor(far.reshape(-1, 1))
+    path = Path(path)
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir=path.parent if path.parent.exists() else None) as td:
+        tmp = Path(td) / "points.ply"
+        ok = o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=not binary)
+        if not ok:
+            raise OutputError(f"{path}: open3d could not write the point cloud")
+        atomic_write_bytes(path, tmp.read_bytes())
+    return {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
+            "far_on_sphere": int(far.sum()), "far_radius_m": float(far_radius),
+            "far_distance_m": float(far_radius if far_distance is None else far_distance)}
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(positions, colours or None, far flags or None) of a PLY written by `write_ply`."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: PLY file not found")
+    pc = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pc.point:
+        raise InputError(f"{path}: no vertices in PLY file")
+    pos = pc.point.positions.numpy().astype(float)
+    col = pc.point.colors.numpy() if "colors" in pc.point else None
+    far = pc.point.far.numpy().reshape(-1) if "far" in pc.point else None
+    return pos, col, far

@@ -1,0 +1,247 @@
+"""Hand-over SparseModel <-> pycolmap: files pycolmap reads back identically, the +0.5 pixel
+convention, quaternion order, far points and the per-camera count of what was left out."""
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from mvba.errors import InputError, OutputError  # noqa: E402
+from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
+from mvba.geometry import Rigid3, so3_exp  # noqa: E402
+from mvba.io.colmap import (LEFT_OUT_REASONS, HandoverOptions, from_colmap_rigid,  # noqa: E402
+                            native_output_captured, read_back, read_colmap, to_colmap,
+                            to_colmap_rigid, write_colmap)
+
+
+@pytest.fixture(scope="module")
+def model():
+    est, _ = make_sparse_model(seed=3, num_frames=6, num_points=300, frac_at_infinity=0.15,
+                               keyframe_every=2)
+    return est
+
+
+def test_quaternion_order_and_pose_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pose = Rigid3.exp(np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 5, 3)])
+        pc_pose = to_colmap_rigid(pose)
+        # pycolmap stores [x, y, z, w]; the rotation matrix must be the same
+        np.testing.assert_allclose(pc_pose.rotation.matrix(), pose.rotation_matrix, atol=1e-12)
+        w, x, y, z = pose.rotation_wxyz
+        np.testing.assert_allclose(pc_pose.rotation.quat, [x, y, z, w], atol=1e-12)
+        np.testing.assert_allclose(pc_pose.translation, pose.translation, atol=1e-12)
+        back = from_colmap_rigid(pc_pose)
+        np.testing.assert_allclose(back.matrix(), pose.matrix(), atol=1e-12)
+        p = rng.normal(size=(5, 3))
+        np.testing.assert_allclose(pc_pose * p, pose.apply(p), atol=1e-9)
+
+
+def test_written_model_reads_back_identically(model, tmp_path):
+    out = tmp_path / "colmap"
+    report = write_colmap(model, out)
+    assert {"cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"} <= \
+        set(os.listdir(out))
+    rec = read_colmap(out)
+    rig = model.rig
+    C = len(rig)
+    # cameras: model, size, params with +0.5 on the principal point only
+    assert rec.num_cameras() == C
+    for c, rc in enumerate(rig.cameras):
+        cam = rec.cameras[c + 1]
+        assert cam.model_name == rc.camera.model_name
+        assert (cam.width, cam.height) == (rc.camera.width, rc.camera.height)
+        expect = np.array(rc.camera.params, float)
+        expect[2:4] += 0.5
+        np.testing.assert_allclose(cam.params, expect, rtol=0, atol=1e-12)
+    # one rig, reference sensor = camera 0, sensor_from_rig = cam_c_from_cam0
+    assert rec.num_rigs() == 1
+    prig = rec.rigs[1]
+    assert prig.ref_sensor_id.id == 1
+    cam0_from_rig = rig.cameras[0].cam_from_rig
+    for c in range(1, C):
+        s = from_colmap_rigid(prig.sensor_from_rig(pycolmap.sensor_t(
+            type=pycolmap.SensorType.CAMERA, id=c + 1)))
+        expect = rig.cameras[c].cam_from_rig @ cam0_from_rig.inverse()
+        np.testing.assert_allclose(s.matrix(), expect.matrix(), atol=1e-12)
+    # frames: every registered frame set (export default), poses in COLMAP's rig frame
+    reg = np.flatnonzero(model.registered)
+    assert rec.num_frames() == len(reg) == report["frames_handed_over"]
+    assert rec.num_images() == len(reg) * C
+    for f in reg:
+        fr = rec.frames[int(f) + 1]
+        got = cam0_from_rig.inverse() @ from_colmap_rigid(fr.rig_from_world)
+        np.testing.assert_allclose(got.matrix(), model.rig_from_world(f).matrix(), atol=1e-9)
+        # image poses = cam_from_rig @ rig_from_world
+        for c in range(C):
+            im = rec.images[int(f) * C + c + 1]
+            assert im.name == f"{rig.names[c]}/{model.frame_names[f]}.png"
+            want = rig.cameras[c].cam_from_rig @ model.rig_from_world(f)
+            np.testing.assert_allclose(from_colmap_rigid(im.cam_from_world()).matrix(),
+                                       want.matrix(), atol=1e-9)
+    # points and observations
+    assert rec.num_points3D() == report["points_handed_over"]
+    assert rec.compute_num_observations() == report["observations_used_total"]
+    # text format holds the same
+    out_txt = tmp_path / "colmap_txt"
+    write_colmap(model, out_txt, text=True)
+    assert (out_txt / "rigs.txt").is_file() and (out_txt / "frames.txt").is_file()
+    rec_t = read_colmap(out_txt)
+    assert (rec_t.num_frames(), rec_t.num_images(), rec_t.num_points3D(),
+            rec_t.compute_num_observations()) == (rec.num_frames(), rec.num_images(),
+                                                   rec.num_points3D(),
+                                                   rec.compute_num_observations())
+    np.testing.assert_allclose(rec_t.cameras[2].params, rec.cameras[2].params, atol=1e-9)
+
+
+def test_pixel_convention_plus_half_pinned(model):
+    """COLMAP's projection of a handed-over point equals mvba's pixel + 0.5, and the written
+    keypoint equals the measured pixel + 0.5: without the shift the residual would be 0.5 px."""
+    ho = to_colmap(model)
+    rec = ho.reconstruction
+    used = np.flatnonzero(ho.obs_used)[:200]
+    rig = model.rig
+    diffs, kp_diffs = [], []
+    for o in used:
+        f, c, p = model.obs_frame[o], model.obs_camera[o], model.obs_point[o]
+        im = rec.images[int(ho.obs_image_id[o])]
+        kp = im.points2D[int(ho.obs_point2D_idx[o])]
+        kp_diffs.append(np.asarray(kp.xy) - model.obs_pixel[o])
+        assert kp.point3D_id == p + 1
+        xyz = rec.points3D[int(p) + 1].xyz
+        pix_colmap = im.project_point(xyz)
+        X = model.points[p]
+        Xc = (rig.cameras[c].cam_from_rig @ model.rig_from_world(f)).apply(xyz)
+        pix_mvba, ok = rig.cameras[c].camera.project(Xc)
+        if X[3] > 1e-9 and pix_colmap is not None:
+            diffs.append(np.asarray(pix_colmap) - pix_mvba)
+    np.testing.assert_allclose(kp_diffs, 0.5, atol=1e-9)
+    assert len(diffs) > 100
+    np.testing.assert_allclose(diffs, 0.5, atol=1e-6)
+
+
+def test_identity_round_trip_keeps_model(model):
+    ho = to_colmap(model)
+    back = read_back(model, ho)
+    np.testing.assert_allclose(back.rig_from_world_R[ho.frames], model.rig_from_world_R[ho.frames],
+                               atol=1e-12)
+    np.testing.assert_allclose(back.rig_from_world_t[ho.frames], model.rig_from_world_t[ho.frames],
+                               atol=1e-9)
+    for a, b in zip(back.rig.cameras, model.rig.cameras):
+        np.testing.assert_allclose(a.camera.params, b.camera.params, atol=1e-12)
+        np.testing.assert_allclose(a.cam_from_rig.matrix(), b.cam_from_rig.matrix(), atol=1e-12)
+    # points at infinity stay at infinity with the same direction, finite points unchanged
+    inf = model.at_infinity()
+    assert inf.sum() > 10
+    np.testing.assert_array_equal(back.at_infinity(), inf)
+    np.testing.assert_allclose(back.points[ho.points], model.points[ho.points], atol=1e-9)
+
+
+def test_far_points_on_the_stated_sphere(model):
+    ho = to_colmap(model, HandoverOptions(far_point_radius=5e4, far_point_distance=20.0))
+    rec = ho.reconstruction
+    X = model.points
+    fin = ~model.at_infinity()
+    dist = np.full(len(X), np.inf)
+    dist[fin] = np.linalg.norm(X[fin, :3] / X[fin, 3:] - ho.centre, axis=1)
+    expect_far = (~fin) | (dist > 20.0)
+    np.testing.assert_array_equal(ho.far, expect_far)
+    assert 0 < (fin & expect_far).sum() < fin.sum()   # some finite points beyond 20 m
+    for p in ho.points:
+        xyz = rec.points3D[int(p) + 1].xyz
+        r = np.linalg.norm(xyz - ho.centre)
+        if ho.far[p]:
+            assert r == pytest.approx(5e4, rel=1e-9)
+            d = X[p, :3] if not fin[p] else X[p, :3] / X[p, 3] - ho.centre
+            np.testing.assert_allclose((xyz - ho.centre) / r, d / np.linalg.norm(d), atol=1e-9)
+        else:
+            np.testing.assert_allclose(xyz, X[p, :3] / X[p, 3], atol=1e-9)
+    assert ho.report()["far_points_on_sphere"] == int(expect_far[ho.points].sum())
+
+
+def _angle_pixel(cam, deg, azimuth=0.4):
+    a = np.radians(deg)
+    ray = np.array([np.sin(a) * np.cos(azimuth), np.sin(a) * np.sin(azimuth), np.cos(a)])
+    pix, ok = cam.project(ray)
+    assert ok
+    return pix
+
+
+def test_left_out_observations_counted_per_camera_and_reason(model):
+    m = replace(model, obs_pixel=model.obs_pixel.copy(), obs_frame=model.obs_frame.copy())
+    ho0 = to_colmap(m)
+    base = {r: list(v) for r, v in ho0.left_out.items()}
+    used0 = np.flatnonzero(ho0.obs_used)
+    # pick used observations of camera 1 and camera 2 and break them in known ways
+    cam1 = used0[m.obs_camera[used0] == 1]
+    cam2 = used0[m.obs_camera[used0] == 2]
+    m.obs_pixel[cam1[0]] = np.nan                                          # pixel_not_finite
+    m.obs_pixel[cam1[1]] = _angle_pixel(m.rig.cameras[1].camera, 91.0)     # beyond 88 deg
+    m.obs_pixel[cam2[2]] = _angle_pixel(m.rig.cameras[2].camera, 89.0)     # beyond 88 deg
+    nonkf = np.setdiff1d(np.arange(m.num_frames), m.keyframes)[0]
+    m.obs_frame[cam2[3]] = nonkf                                           # not handed over
+    # a duplicate: append a copy of a used observation of camera 1
+    d = cam1[5]
+    m = replace(m, obs_frame=np.r_[m.obs_frame, m.obs_frame[d]],
+                obs_camera=np.r_[m.obs_camera, m.obs_camera[d]],
+                obs_point=np.r_[m.obs_point, m.obs_point[d]],
+                obs_pixel=np.r_[m.obs_pixel, m.obs_pixel[d:d + 1]])
+    ho = to_colmap(m)
+    got = ho.left_out
+    exp = {r: list(v) for r, v in base.items()}
+    exp["pixel_not_finite"][1] += 1
+    exp["ray_beyond_colmap_limit"][1] += 1
+    exp["ray_beyond_colmap_limit"][2] += 1
+    exp["frame_not_handed_over"][2] += 1
+    exp["duplicate_in_image"][1] += 1
+    # the broken observations may shorten a track below 2: account for those exactly
+    for r in LEFT_OUT_REASONS:
+        if r != "track_too_short":
+            assert got[r] == exp[r], r
+    total = len(m.obs_frame)
+    assert int(ho.obs_used.sum()) + sum(sum(v) for v in got.values()) == total
+    assert sum(ho.used_per_camera) == int(ho.obs_used.sum())
+    assert ho.reconstruction.compute_num_observations() == int(ho.obs_used.sum())
+    # the real model of a 185 deg lens loses its > 88 deg ring: counted, not zero
+    assert sum(base["ray_beyond_colmap_limit"]) > 0
+    rep = ho.report()
+    assert rep["observations_left_out"]["ray_beyond_colmap_limit"]["cam1"] == \
+        exp["ray_beyond_colmap_limit"][1]
+
+
+def test_track_too_short_and_keyframes_only(model):
+    ho = to_colmap(model, HandoverOptions(min_track_length=5))
+    assert sum(ho.left_out["track_too_short"]) > 0
+    cnt = np.bincount(model.obs_point[ho.obs_used], minlength=len(model.points))
+    assert cnt[ho.points].min() >= 5
+    # keyframes only: observations are on keyframes in this model, so none is lost here
+    assert sum(ho.left_out["frame_not_handed_over"]) == 0
+    np.testing.assert_array_equal(ho.frames, model.keyframes)
+
+
+def test_bad_input_messages(model, tmp_path):
+    empty = replace(model, rig_from_world_t=np.full_like(model.rig_from_world_t, np.nan))
+    with pytest.raises(InputError, match="no registered frame set"):
+        to_colmap(empty)
+    with pytest.raises(InputError, match="not a folder"):
+        read_colmap(tmp_path / "nope")
+    (tmp_path / "junk").mkdir()
+    with pytest.raises(InputError, match="no cameras/images"):
+        read_colmap(tmp_path / "junk")
+    write_colmap(model, tmp_path / "c")
+    with pytest.raises(OutputError, match="already exists"):
+        write_colmap(model, tmp_path / "c")
+    write_colmap(model, tmp_path / "c", overwrite=True)
+
+
+def test_native_output_is_captured(capfd):
+    with native_output_captured() as captured:
+        os.write(1, b"native stdout line\n")
+        os.write(2, b"native stderr line\n")
+    out, err = capfd.readouterr()
+    assert "native" not in out and "native" not in err
+    assert "native stdout line" in captured[0] and "native stderr line" in captured[0]
