@@ -115,7 +115,7 @@ class CalibratingBA:
                  pixel_sigma: np.ndarray | float = 0.5, fixed: list[np.ndarray] | None = None,
                  fixed_poses: tuple[int, ...] = (), loss: str = "huber",
                  loss_scale: float = 3.0, camera_names: list[str] | None = None,
-                 weighting: str = "covariance") -> None:
+                 weighting: str = "covariance", weight_derivative: bool = True) -> None:
         self.obs = obs
         C = len(state.cameras)
         self.C, self.T = C, len(state.board_R)
@@ -125,6 +125,9 @@ class CalibratingBA:
         if weighting not in ("covariance", "isotropic"):
             raise ValueError(f"weighting must be 'covariance' or 'isotropic', got {weighting!r}")
         self.weighting = weighting
+        # False drops dL/dtheta r from the Jacobian (cheaper, slightly biased fixed point):
+        # good enough for initial estimates that a full adjustment refines
+        self.weight_derivative = weight_derivative
         self.names = camera_names or [f"cam{c}" for c in range(C)]
         self.fixed = fixed or [np.zeros(cam.num_params, bool) for cam in state.cameras]
         self.by_cam = [np.flatnonzero(obs.camera == c) for c in range(C)]
@@ -151,17 +154,20 @@ class CalibratingBA:
             raise EstimationError("internal: a board pose has no observation")
 
     # ------------------------------------------------------------------ evaluation
-    def _weights(self, cam: CameraModel, u: np.ndarray, c: int) -> np.ndarray:
+    def _weights(self, cam: CameraModel, u: np.ndarray, c: int,
+                 P: np.ndarray | None = None, B: np.ndarray | None = None) -> np.ndarray:
         """Whitening L (n, 2, 2) of the reduced ray residual at observed rays u (n, 3).
 
         covariance: L = P_ray J(u) / pixel_sigma, the inverse square root of the ray's 2x2
         covariance sigma_px^2 (A^T A)^-1 (A = P_ray J(u)), so L r = P_ray N(d) / sigma_px;
         isotropic: L = I / sigma_ray with `CameraModel.ray_sigma`'s scalar
-        sigma_px sqrt(|P|_F^2 / (2 det(P P^T))).
+        sigma_px sqrt(|P|_F^2 / (2 det(P P^T))). P (the model's d_pixel_d_ray at u) and B (the
+        tangent basis at u) are computed unless given.
         """
-        _, _, P, _ = cam.project_with_jacobians(u)
+        if P is None:
+            _, _, P, _ = cam.project_with_jacobians(u)
         if self.weighting == "covariance":
-            return (P @ tangent_basis(u)) / self.sigma_px[c]
+            return (P @ (tangent_basis(u) if B is None else B)) / self.sigma_px[c]
         PPt = P @ np.swapaxes(P, 1, 2)
         det = PPt[:, 0, 0] * PPt[:, 1, 1] - PPt[:, 0, 1] * PPt[:, 1, 0]
         unit = np.sqrt(np.einsum("nij,nij->n", P, P) / (2.0 * det))
@@ -203,7 +209,7 @@ class CalibratingBA:
             _, _, P_ray, P_th = cam.project_with_jacobians(u)
             B = tangent_basis(u)
             A = P_ray @ B                                                    # (n, 2, 2)
-            L = self._weights(cam, u, c)
+            L = self._weights(cam, u, c, P_ray, B)
             rw[idx] = np.einsum("nij,nj->ni", L, r)
             Ld[idx] = L @ dr_dd
             free, fcols = self.intr_cols[c]
@@ -213,24 +219,35 @@ class CalibratingBA:
             # project(u(theta), theta) = x: du/dtheta = -J (P_ray J)^-1 P_theta (analytic).
             du_dth = -B @ np.linalg.solve(A, P_th[:, :, free])              # (n, 3, p)
             Ji = L @ (dr_du @ du_dth)                                        # (n, 2, p)
-            # dL/dtheta multiplies the small residual r: forward differences suffice there.
+            if not self.weight_derivative:
+                self._append_block(rows, cols, vals, row0[idx], fcols, Ji)
+                continue
+            # dL/dtheta (the model has no second derivatives): central differences, h = 1e-6
+            # relative, with u moved along its analytic du/dtheta (the O(h^2) error of that
+            # cancels in the central difference); one-sided at a border of the domain.
             p0 = np.array(cam.params, float)
             for j, k in enumerate(free):
-                h = 1e-7 * max(abs(p0[k]), 1.0)
-                p1 = p0.copy()
-                p1[k] += h
-                try:
-                    cam1 = cam.with_params(p1)
-                except ValueError:
-                    p1[k] -= 2 * h
-                    h = -h
-                    cam1 = cam.with_params(p1)
-                L1 = self._weights(cam1, cam1.unproject(x), c)
-                Ji[:, :, j] += np.einsum("nij,nj->ni", (L1 - L) / h, r)
-            rr = np.repeat(row0[idx][:, None, None] + np.arange(2)[None, :, None], len(free), 2)
-            rows.append(rr.ravel())
-            cols.append(np.broadcast_to(fcols[None, None, :], rr.shape).ravel())
-            vals.append(Ji.ravel())
+                h = 1e-6 * max(abs(p0[k]), 1.0)
+                Lpm = []
+                for sgn in (1.0, -1.0):
+                    p1 = p0.copy()
+                    p1[k] += sgn * h
+                    try:
+                        cam1 = cam.with_params(p1)
+                    except ValueError:
+                        Lpm.append(None)
+                        continue
+                    u1 = u + sgn * h * du_dth[:, :, j]
+                    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+                    Lpm.append(self._weights(cam1, u1, c))
+                if Lpm[0] is not None and Lpm[1] is not None:
+                    dL = (Lpm[0] - Lpm[1]) / (2 * h)
+                elif Lpm[0] is not None:
+                    dL = (Lpm[0] - L) / h
+                else:
+                    dL = (L - Lpm[1]) / h
+                Ji[:, :, j] += np.einsum("nij,nj->ni", dL, r)
+            self._append_block(rows, cols, vals, row0[idx], fcols, Ji)
         # cam_from_rig (left perturbation in the camera frame)
         has_pose = self.pose_col[obs.camera] >= 0
         if np.any(has_pose):
@@ -246,6 +263,14 @@ class CalibratingBA:
         dr_dp = Ld @ Rc                                                      # (N, 2, 3)
         Jb = np.concatenate([-dr_dp @ skew_batch(pr), dr_dp], axis=2)        # (N, 2, 6)
         return rw, rows, cols, vals, Jb
+
+    @staticmethod
+    def _append_block(rows, cols, vals, row0, fcols, J):
+        """COO entries of J (n, 2, p) at rows row0 + (0, 1) and columns fcols (p,)."""
+        rr = np.repeat(row0[:, None, None] + np.arange(2)[None, :, None], len(fcols), 2)
+        rows.append(rr.ravel())
+        cols.append(np.broadcast_to(fcols[None, None, :], rr.shape).ravel())
+        vals.append(J.ravel())
 
     # ------------------------------------------------------------------ normal equations
     def _normal_equations(self, r, rows, cols, vals, Jb, w):

@@ -194,9 +194,14 @@ def canonical_chessboard(gray: np.ndarray, corners: np.ndarray, nx: int, ny: int
     return np.ascontiguousarray(g.reshape(-1, 2))
 
 
-def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, use_sb: bool = True
+def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: str = "sb"
                       ) -> tuple[np.ndarray, np.ndarray, str]:
-    """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found."""
+    """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found.
+
+    `cv2.findChessboardCorners` (adaptive threshold; fast, also where it fails) with
+    `refine_corners`; where it fails `fallback`: "sb" (`findChessboardCornersSB`, sub-pixel
+    accurate itself), "sb_exhaustive" (slower, finds more strongly distorted boards) or "none".
+    """
     import cv2
 
     nx, ny = target.inner_corners
@@ -205,11 +210,12 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, use_sb: boo
     how = "classic"
     if found:
         px = refine_corners(gray, c.reshape(-1, 2).astype(np.float64), subpix)
-    elif use_sb:
-        found, c = cv2.findChessboardCornersSB(
-            gray, (nx, ny), flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
-            | cv2.CALIB_CB_ACCURACY)
-        how = "sb"
+    elif fallback != "none":
+        flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
+        if fallback == "sb_exhaustive":
+            flags |= cv2.CALIB_CB_EXHAUSTIVE
+        found, c = cv2.findChessboardCornersSB(gray, (nx, ny), flags=flags)
+        how = fallback
         if found:
             px = c.reshape(-1, 2).astype(np.float64)
     if not found:
@@ -240,7 +246,7 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
-    path, target, subpix = args
+    path, target, subpix, fallback = args
     import cv2
 
     cv2.setNumThreads(1)
@@ -252,12 +258,13 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
     if target.type == "charuco":
         ids, px, how = detect_charuco(gray, target, subpix)
     else:
-        ids, px, how = detect_chessboard(gray, target, subpix)
+        ids, px, how = detect_chessboard(gray, target, subpix, fallback)
     return size, ids, px, how
 
 
 def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int = 5,
-                   min_corners: int = 6, workers: int = 0, progress=None) -> Detections:
+                   min_corners: int = 6, workers: int = 0, fallback: str = "sb",
+                   progress=None) -> Detections:
     """Detect the board in every image (in `workers` processes; 0 = one per core).
 
     Raises `InputError` for unreadable images and for images of different sizes within one
@@ -267,7 +274,7 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
     for c, row in enumerate(images.paths):
         for f, p in enumerate(row):
             if p is not None:
-                jobs.append((str(p), target, subpix_half_window))
+                jobs.append((str(p), target, subpix_half_window, fallback))
                 keys.append((c, f))
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
     n_workers = max(1, min(n_workers, len(jobs)))

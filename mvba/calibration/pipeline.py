@@ -46,30 +46,31 @@ class CalibrationResult:
     warnings: list[str] = field(default_factory=list)
 
 
-def _fixed_masks(cfg: CalibrationConfig, names: list[str], cams: list[CameraModel]):
+def _fixed_masks(cfg: CalibrationConfig, names: list[str], cams: list[CameraModel],
+                 all_names: list[str] | None = None) -> list[np.ndarray]:
+    """Per camera a bool mask of the parameters held constant (`fix_params`): "k4" fixes k4
+    of every camera, "cam1.k4" only cam1's. Entries are checked against `all_names`."""
+    all_names = all_names or names
     masks = [np.zeros(cam.num_params, bool) for cam in cams]
     for entry in cfg.fix_params:
         cam_name, _, pname = entry.rpartition(".")
-        targets = [i for i, n in enumerate(names) if not cam_name or n == cam_name]
-        if cam_name and not targets:
+        if cam_name and cam_name not in all_names:
             raise ConfigError(f"fix_params: '{entry}' names camera '{cam_name}', but the "
-                              f"cameras are {', '.join(names)}")
-        hit = False
+                              f"cameras are {', '.join(all_names)}")
+        targets = [i for i, n in enumerate(names) if not cam_name or n == cam_name]
         for i in targets:
-            if pname in cams[i].param_names:
-                masks[i][cams[i].param_names.index(pname)] = True
-                hit = True
-        if not hit:
-            raise ConfigError(f"fix_params: '{entry}' is no parameter of "
-                              f"{', '.join(sorted({cams[i].model_name for i in targets}))} "
-                              f"(parameters: {', '.join(cams[targets[0]].param_names)})")
+            if pname not in cams[i].param_names:
+                raise ConfigError(f"fix_params: '{entry}' is no parameter of "
+                                  f"{cams[i].model_name} (parameters: "
+                                  f"{', '.join(cams[i].param_names)})")
+            masks[i][cams[i].param_names.index(pname)] = True
     return masks
 
 
-def _problem(o, state, ref, cfg, fixed, names) -> CalibratingBA:
+def _problem(o, state, ref, cfg, fixed, names, exact: bool = True) -> CalibratingBA:
     return CalibratingBA(o, state, reference=ref, pixel_sigma=cfg.pixel_sigma, fixed=fixed,
                          loss=cfg.loss, loss_scale=cfg.loss_scale, weighting=cfg.weighting,
-                         camera_names=names)
+                         camera_names=names, weight_derivative=exact)
 
 
 def _view_rms(res_px: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
@@ -166,7 +167,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
             raise EstimationError(f"{names[c]}: no board pose could be initialised")
         # single-camera adjustment (intrinsics + cam_from_board), with view rejection
         vidx = list(keep)
-        fixed = _fixed_masks(cfg, [names[c]], [cam])
+        fixed = _fixed_masks(cfg, [names[c]], [cam], names)
         state = RigState([cam], np.eye(3)[None], np.zeros((1, 3)), R[keep], t[keep])
         for rnd in range(cfg.max_rejection_rounds + 1):
             o = Observations(
@@ -174,7 +175,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                 np.concatenate([np.full(len(pix[v]), i) for i, v in enumerate(vidx)]),
                 np.concatenate([objs[v] for v in vidx]),
                 np.concatenate([pix[v] for v in vidx]))
-            ba = _problem(o, state, 0, cfg, fixed, [names[c]])
+            ba = _problem(o, state, 0, cfg, fixed, [names[c]], exact=False)
             sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
             state = sol.state
             rms = _view_rms(pixel_residuals(state, o), o.view, len(vidx))
@@ -250,8 +251,8 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                 f"frame with {names[ref]} or a camera connected to it; cam_from_rig is "
                 "undetermined (add frames where it sees the board together with another camera)")
         ba = _problem(o, state, ref, cfg, fixed, names)
-        last = False
-        sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
+        sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
+                        covariance=True)
         state = sol.state
         vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
         okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
@@ -259,8 +260,6 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         rms = _view_rms(pixel_residuals(state, o), pos, len(used))
         bad, thr = _outlier_views(rms, cfg)
         if not bad.any() or rnd == cfg.max_rejection_rounds:
-            last = True
-        if last:
             break
         for i in np.flatnonzero(bad):
             c, f = used[i]
@@ -269,11 +268,6 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                              "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
                                        f"({cfg.outlier_view_factor:g} x median)"})
         used = [k for k, b in zip(used, bad) if not b]
-    # final covariance at the solution
-    ba = _problem(o, state, ref, cfg, fixed, names)
-    sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
-                    covariance=True)
-    state = sol.state
     t_ba = time.perf_counter()
 
     res_px = pixel_residuals(state, o)

@@ -50,6 +50,7 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
                 ", ".join(images.camera_names), len(images.frame_names), images.num_images)
     det = detect_corners(images, target, subpix_half_window=config.subpix_half_window,
                          min_corners=config.min_corners, workers=config.workers,
+                         fallback=config.chessboard_fallback,
                          progress=progress)
     t_det = time.perf_counter()
     result = calibrate_detections(det, target, config, progress=progress)

@@ -23,7 +23,9 @@ import numpy as np
 from mvba.config import read_yaml
 from mvba.errors import ConfigError
 
-_COMMON_KEYS = {"type", "square_size"}
+# margin / px_per_square only shape the board texture that `mvba simulate` renders; accepted
+# so that one target file serves both stages.
+_COMMON_KEYS = {"type", "square_size", "margin", "px_per_square"}
 _KEYS = {
     "chessboard": _COMMON_KEYS | {"inner_corners"},
     "charuco": _COMMON_KEYS | {"squares", "marker_size", "dictionary", "legacy_pattern"},

@@ -1,0 +1,23 @@
+# Defaults of `mvba calibrate` (mvba.calibration.config.CalibrationConfig; a test keeps the two
+# equal). Copy, edit and pass with --config; command-line options (--model) win over the file.
+model: OPENCV_FISHEYE          # camera model of every camera: OPENCV_FISHEYE, EUCM, PINHOLE, OPENCV
+camera_models: {}              # per-camera overrides, e.g. {cam2: EUCM} (same as --model cam2=EUCM)
+reference_camera: null         # camera whose frame is the rig frame (null: the first folder)
+fix_params: []                 # parameters held constant: "k4" (every camera) or "cam1.k4"
+pixel_sigma: 0.3               # prior std of a detected corner (px); weights the ray residuals
+rig_pixel_sigma: 0.5           # pixel_sigma written to rig.yaml (noise of tracked points)
+min_corners: 8                 # views with fewer detected corners are not used
+subpix_half_window: 5          # cornerSubPix half window (px); shrunk where corners are dense
+chessboard_fallback: sb        # when findChessboardCorners fails: sb, sb_exhaustive or none
+workers: 0                     # detection processes (0: one per core)
+weighting: covariance          # ray residual whitening: covariance (2x2) or isotropic (scalar)
+loss: huber                    # robust kernel: huber, cauchy or none
+loss_scale: 3.0                # kernel width in robust std of the whitened residuals
+outlier_view_factor: 4.0       # views with RMS > factor x median RMS ...
+outlier_view_min_px: 1.0       # ... and above this many pixels are rejected
+max_rejection_rounds: 3        # adjust / reject rounds
+max_iterations: 100            # Levenberg-Marquardt iterations per adjustment
+tolerance: 1.0e-10             # relative cost decrease that ends an adjustment
+correlation_warning: 0.95      # warn for parameter pairs with |rho| above this
+max_ray_angle_deg: null        # FOV written to rig.yaml (null: image border, <= widest corner + 5 deg)
+plots: true                    # write calibration_*.png next to rig.yaml

@@ -1,0 +1,358 @@
+"""Calibration library: targets, ray residual and its Jacobians, ray DLT, rig initialisation,
+the calibrating bundle adjustment on synthetic corner observations (no images), detection
+labelling on drawn boards."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mvba.calibration.bundle import CalibratingBA, Observations, RigState, pixel_residuals
+from mvba.calibration.config import CalibrationConfig
+from mvba.calibration.detect import canonical_chessboard
+from mvba.calibration.pipeline import calibrate_detections
+from mvba.calibration.poses import (initial_rig, planar_pose_from_rays, reduced_residual,
+                                    refine_poses, robust_average_pose, tangent_basis)
+from mvba.calibration.synthetic import (fisheye_185, four_camera_rig, simulate_observations,
+                                        stereo_rig)
+from mvba.calibration.target import load_target, target_from_dict
+from mvba.errors import ConfigError, EstimationError
+from mvba.geometry import null_space, so3_exp, so3_log
+
+CHESS = {"type": "chessboard", "inner_corners": [9, 6], "square_size": 0.12}
+CHARUCO = {"type": "charuco", "squares": [7, 5], "square_size": 0.12, "marker_size": 0.09,
+           "dictionary": "DICT_5X5_100"}
+
+
+def rot_err_deg(Ra, Rb):
+    return float(np.degrees(np.linalg.norm(so3_log(Ra @ Rb.T))))
+
+
+# ---------------------------------------------------------------------------- targets
+def test_target_files(tmp_path):
+    p = tmp_path / "t.yaml"
+    p.write_text("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 0.12\n")
+    t = load_target(p)
+    assert t.num_corners == 54 and t.orientation_unique
+    obj = t.object_points()
+    assert obj.shape == (54, 3)
+    np.testing.assert_allclose(obj[10], [0.12, 0.12, 0.0])     # id = j * nx + i
+    c = target_from_dict(CHARUCO)
+    assert c.object_points().shape == (24, 3) and c.squares == (7, 5)
+    assert not target_from_dict({**CHESS, "inner_corners": [7, 7]}).orientation_unique
+    # render-only keys of mvba simulate's target files are accepted
+    target_from_dict({**CHESS, "margin": 1, "px_per_square": 40})
+
+
+@pytest.mark.parametrize("data, message", [
+    ({**CHESS, "squre_size": 0.1}, "unknown key 'squre_size'"),
+    ({**CHESS, "inner_corners": [9]}, "'inner_corners' must be a pair of integers"),
+    ({**CHESS, "square_size": -1}, "'square_size' must be a positive number"),
+    ({"type": "circles"}, "'type' must be 'chessboard' or 'charuco'"),
+    ({**CHARUCO, "dictionary": "DICT_FOO"}, "'dictionary' must name an OpenCV ArUco"),
+    ({**CHARUCO, "marker_size": 0.2}, "'marker_size' (0.2) must be smaller"),
+    ({**CHARUCO, "squares": [12, 12], "dictionary": "DICT_4X4_50"}, "needs 72 markers"),
+])
+def test_target_errors_name_the_key(data, message):
+    with pytest.raises(ConfigError, match=None) as e:
+        target_from_dict(data, source="board.yaml")
+    assert message in str(e.value) and str(e.value).startswith("board.yaml: ")
+
+
+def test_config_preset_matches_dataclass_defaults(repo_root):
+    from mvba.config import load_config, to_dict
+
+    cfg = load_config(CalibrationConfig, repo_root / "configs" / "calibrate.yaml")
+    assert to_dict(cfg) == to_dict(CalibrationConfig())
+    with pytest.raises(ConfigError, match="unknown config key 'modle'"):
+        load_config(CalibrationConfig, {"modle": "EUCM"})
+    with pytest.raises(ConfigError, match="'model' must be one of"):
+        load_config(CalibrationConfig, {"model": "FISHEYE"})
+
+
+# ---------------------------------------------------------------------------- ray residual
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def test_reduced_residual_matches_geometry_and_finite_differences():
+    rng = np.random.default_rng(0)
+    # observed rays from the axis to 110 degrees off it, including the axis itself
+    th = np.r_[0.0, 1e-9, rng.uniform(0, np.radians(110), 40), np.radians(100)]
+    ph = rng.uniform(0, 2 * np.pi, len(th))
+    u = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+    d = 2.5 * u + 0.05 * rng.normal(size=u.shape)
+    r, dr_dd, dr_du = reduced_residual(u, d)
+    np.testing.assert_allclose(tangent_basis(u), null_space(u), atol=1e-15)
+    np.testing.assert_allclose(r, np.einsum("nij,ni->nj", null_space(u), _unit(d)),
+                               atol=1e-15)
+    eps = 1e-6
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = eps
+        num = (reduced_residual(u, d + e, False)[0]
+               - reduced_residual(u, d - e, False)[0]) / (2 * eps)
+        np.testing.assert_allclose(dr_dd[:, :, k], num, atol=1e-8)
+    B = tangent_basis(u)
+    for k in range(2):
+        up, um = _unit(u + eps * B[:, :, k]), _unit(u - eps * B[:, :, k])
+        num = (reduced_residual(up, d, False)[0] - reduced_residual(um, d, False)[0]) / (2 * eps)
+        np.testing.assert_allclose(np.einsum("nij,nj->ni", dr_du, B[:, :, k]), num, atol=1e-8)
+    # the residual is the reduced coordinate: small angles give |r| ~ angle
+    turned = (so3_exp(np.array([1e-4, 0, 0])) @ u[0])[None]
+    assert abs(np.linalg.norm(reduced_residual(u[:1], turned, False)[0]) - 1e-4) < 1e-10
+
+
+def test_planar_pose_from_rays_beyond_90_degrees():
+    t = target_from_dict(CHESS)
+    obj = t.object_points()
+    # a board beside the camera: every corner more than 90 degrees off the optical axis
+    a = math.radians(112)
+    z = np.array([math.sin(a), 0.0, math.cos(a)])            # board normal = viewing direction
+    x = np.cross([0.0, 1.0, 0.0], z)
+    R = so3_exp(np.array([0.0, 0.0, 0.0])) @ np.stack([x, np.cross(z, x), z], axis=1)
+    R = R @ so3_exp(np.array([0.2, -0.3, 0.4]))              # tilted
+    tr = 2.0 * z - R @ obj.mean(axis=0)
+    pc = obj @ R.T + tr
+    rays = _unit(pc)
+    ang = np.degrees(np.arccos(rays[:, 2]))
+    assert ang.min() > 90
+    Re, te = planar_pose_from_rays(rays, obj)
+    assert rot_err_deg(Re, R) < 1e-6 and np.linalg.norm(te - tr) < 1e-7
+    # with noise the DLT is close, the refinement reaches the noise level
+    rng = np.random.default_rng(1)
+    noisy = _unit(rays + 2e-4 * rng.normal(size=rays.shape))
+    Re, te = planar_pose_from_rays(noisy, obj)
+    dlt_err = rot_err_deg(Re, R)
+    zero = np.zeros(len(obj), int)
+    _, _, rms_dlt = refine_poses(noisy, obj, zero, Re[None], te[None], iterations=0)
+    Rr, tr2, rms = refine_poses(noisy, obj, zero, Re[None], te[None])
+    assert 1e-4 < dlt_err < 0.5 and rot_err_deg(Rr[0], R) < 0.1
+    # unit-ray noise of 2e-4 per axis leaves ~2e-4 x sqrt(2 - 6/54) in the tangent plane
+    assert 1.5e-4 < rms[0] < 3e-4 and rms[0] <= rms_dlt[0]
+    assert planar_pose_from_rays(rays[:3], obj[:3]) is None
+
+
+def test_robust_average_pose_ignores_outliers():
+    rng = np.random.default_rng(2)
+    R0 = so3_exp(np.array([0.3, -0.2, 1.0]))
+    t0 = np.array([0.1, -0.2, 0.05])
+    Rs = np.stack([so3_exp(rng.normal(scale=1e-3, size=3)) @ R0 for _ in range(20)])
+    ts = t0 + rng.normal(scale=1e-3, size=(20, 3))
+    Rs[3] = so3_exp(np.array([0, 0, np.pi])) @ R0          # a flipped board labelling
+    ts[3] += 0.5
+    Rm, tm, inl = robust_average_pose(Rs, ts)
+    assert not inl[3] and inl.sum() >= 17
+    assert rot_err_deg(Rm, R0) < 0.05 and np.linalg.norm(tm - t0) < 1e-3
+
+
+def test_disconnected_camera_is_named():
+    R = {(0, 0): np.eye(3), (1, 0): np.eye(3), (2, 5): np.eye(3)}
+    t = {k: np.zeros(3) for k in R}
+    with pytest.raises(EstimationError, match=r"camera cam2 never sees the board at the same "
+                                              r"time as cam0"):
+        initial_rig(R, t, 3, 0, ["cam0", "cam1", "cam2"])
+
+
+# ---------------------------------------------------------------------------- BA Jacobians
+def _small_problem(model: str, weighting: str):
+    tg = target_from_dict(CHARUCO)
+    cams, R, t = stereo_rig(model)
+    syn = simulate_observations(tg, cams, R, t, num_frames=6, pixel_sigma=0.5, seed=3)
+    d = syn.detections
+    obj = tg.object_points()[d.corner_id]
+    obs = Observations(d.camera, d.frame, obj, d.pixel)
+    # perturb the truth so that residuals are not zero
+    rng = np.random.default_rng(4)
+    cams2 = [c.with_params(c.params * (1 + 1e-3 * rng.normal(size=c.num_params))) for c in cams]
+    st = RigState(cams2, R.copy(), t.copy(), syn.rig_from_board_R, syn.rig_from_board_t)
+    ba = CalibratingBA(obs, st, reference=0, pixel_sigma=0.5, weighting=weighting)
+    pred = st.predicted(obs)
+    return ba, st, np.degrees(np.arccos(pred[:, 2] / np.linalg.norm(pred, axis=1)))
+
+
+@pytest.mark.parametrize("model, weighting", [("OPENCV_FISHEYE", "covariance"),
+                                              ("EUCM", "covariance"),
+                                              ("OPENCV_FISHEYE", "isotropic")])
+def test_bundle_jacobian_matches_finite_differences(model, weighting):
+    import scipy.sparse as sp
+
+    ba, st, ang = _small_problem(model, weighting)
+    assert np.sum(ang > 90) > 5          # the check covers rays beyond 90 degrees
+    r, rows, cols, vals, Jb = ba.linearize(st)
+    N = len(r)
+    Jg = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(2 * N, ba.G)).toarray()
+    np.testing.assert_allclose(r, ba.residuals(st), atol=1e-12)
+    rng = np.random.default_rng(5)
+    values = np.concatenate([c.params for c in st.cameras])
+    for k in rng.choice(ba.G, 12, replace=False):
+        dg = np.zeros(ba.G)
+        h = 1e-6 * max(1.0, abs(values[k])) if k < len(values) else 1e-6
+        dg[k] = h
+        rp = ba.residuals(ba._apply(st, dg, np.zeros((ba.T, 6))))
+        rm = ba.residuals(ba._apply(st, -dg, np.zeros((ba.T, 6))))
+        num = ((rp - rm) / (2 * h)).ravel()
+        scale = np.abs(num).max()
+        assert np.abs(Jg[:, k] - num).max() < 2e-6 * scale + 1e-7, ba.param_names[k]
+    view = ba.obs.view
+    for v, j in [(0, 0), (1, 4), (2, 2), (3, 5)]:
+        db = np.zeros((ba.T, 6))
+        db[v, j] = 1e-6
+        rp = ba.residuals(ba._apply(st, np.zeros(ba.G), db))
+        rm = ba.residuals(ba._apply(st, np.zeros(ba.G), -db))
+        num = (rp - rm) / 2e-6
+        an = np.where((view == v)[:, None], Jb[:, :, j], 0.0)
+        assert np.abs(an - num).max() < 2e-6 * np.abs(num).max()
+
+
+# ---------------------------------------------------------------------------- end to end
+def _truth_errors(res, syn):
+    out = []
+    for c, cam in enumerate(syn.cameras):
+        p, p0 = res.state.cameras[c].params, cam.params
+        out.append({"focal_pct": float(100 * np.abs(p[:2] / p0[:2] - 1).max()),
+                    "pp_px": float(np.abs(p[2:4] - p0[2:4]).max()),
+                    "rot_deg": rot_err_deg(res.state.cam_R[c], syn.cam_from_rig_R[c]),
+                    "t_mm": float(1000 * np.linalg.norm(res.state.cam_t[c]
+                                                        - syn.cam_from_rig_t[c]))})
+    return out
+
+
+@pytest.mark.parametrize("target, model, rig", [(CHESS, "OPENCV_FISHEYE", "four"),
+                                                (CHARUCO, "EUCM", "stereo")])
+def test_noise_free_observations_are_reproduced_exactly(target, model, rig):
+    tg = target_from_dict(target)
+    cams, R, t = four_camera_rig(model) if rig == "four" else stereo_rig(model)
+    syn = simulate_observations(tg, cams, R, t, num_frames=24, pixel_sigma=0.0, seed=11)
+    res = calibrate_detections(syn.detections, tg, CalibrationConfig(model=model))
+    for e in _truth_errors(res, syn):
+        assert e["focal_pct"] < 1e-8 and e["pp_px"] < 1e-7
+        assert e["rot_deg"] < 1e-8 and e["t_mm"] < 1e-6
+    assert np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1))) < 1e-7
+    assert np.sum(res.ray_angle_deg > 90) > 10
+    assert not res.rejected
+
+
+def test_noisy_observations_agree_with_their_standard_deviations():
+    """Errors against the truth are consistent with the reported sigmas (two-sided): the
+    a-posteriori variance factor is ~1 and the normalised errors have unit RMS."""
+    tg = target_from_dict(CHESS)
+    cams, R, t = four_camera_rig()
+    sigma = 0.3
+    syn = simulate_observations(tg, cams, R, t, num_frames=60, pixel_sigma=sigma, seed=5)
+    res = calibrate_detections(syn.detections, tg, CalibrationConfig(loss="none"))
+    sol = res.solution
+    assert 0.9 < sol.variance_factor < 1.1 and sol.converged
+    rms = np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1)))
+    assert 0.9 * sigma * math.sqrt(2) < rms < 1.05 * sigma * math.sqrt(2)
+    sd = np.sqrt(np.diag(sol.covariance))
+    err = []
+    for c in range(4):
+        err += list(res.state.cameras[c].params - cams[c].params)
+    for c in range(1, 4):
+        err += list(so3_log(res.state.cam_R[c] @ R[c].T)) + list(res.state.cam_t[c] - t[c])
+    z = np.asarray(err) / sd
+    assert 0.6 < np.sqrt(np.mean(z ** 2)) < 1.5 and np.abs(z).max() < 4.5
+    # sigmas are plausible in absolute terms: focal ~0.1-0.5 px, rotation ~0.01-0.2 deg
+    fx = sol.param_names.index("cam1.fx")
+    assert 0.05 < sd[fx] < 0.6
+    rx = sol.param_names.index("cam1.cam_from_rig.rx")
+    assert 0.005 < np.degrees(sd[rx]) < 0.2
+    assert np.sum(res.ray_angle_deg > 90) > 10
+
+
+def test_focal_is_unbiased_over_seeds():
+    """A ray residual weighted by a fixed angular sigma overestimates f by ~0.3% here; the
+    covariance weighting must not (mean error over seeds well inside its standard error)."""
+    tg = target_from_dict(CHESS)
+    errs, sds = [], []
+    for seed in range(4):
+        cams, R, t = stereo_rig()
+        syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=0.3, seed=seed)
+        res = calibrate_detections(syn.detections, tg, CalibrationConfig(loss="none"))
+        errs.append(res.state.cameras[0].params[0] - cams[0].params[0])
+        sds.append(np.sqrt(res.solution.covariance[0, 0]))
+    assert abs(np.mean(errs)) < 2.0 * np.mean(sds) / math.sqrt(len(errs)) + 1e-9
+
+
+def test_outlier_view_is_rejected_and_reported():
+    tg = target_from_dict(CHESS)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=0.2, seed=8)
+    d = syn.detections
+    # camera 1's view of frame f: corners shifted by a wrong sub-pixel refinement (3 px)
+    f = int(np.flatnonzero(d.found[1])[4])
+    rows = np.flatnonzero((d.camera == 1) & (d.frame == f))
+    rng = np.random.default_rng(0)
+    d.pixel[rows] += rng.normal(scale=3.0, size=(len(rows), 2))
+    res = calibrate_detections(d, tg, CalibrationConfig())
+    rej = [r for r in res.rejected if r["camera"] == "cam1"]
+    assert [r["frame"] for r in rej] == [d.frame_names[f]]
+    assert rej[0]["rms_px"] > 2.0 and "median" in rej[0]["reason"]
+    assert not np.any((res.obs.camera == 1) & (res.obs_frame == f))
+    e = _truth_errors(res, syn)
+    assert e[1]["focal_pct"] < 0.3 and e[1]["rot_deg"] < 0.1
+
+
+def test_camera_without_shared_frames_is_a_clear_error():
+    tg = target_from_dict(CHESS)
+    cams, R, t = four_camera_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=40, pixel_sigma=0.2, seed=9)
+    d = syn.detections
+    # drop every view of cam3 taken while another camera saw the board
+    shared = d.found.sum(0) > 1
+    drop = (d.camera == 3) & shared[d.frame]
+    d = d.select(~drop)
+    with pytest.raises(EstimationError, match="camera cam3 never sees the board at the same "
+                                              "time as cam0"):
+        calibrate_detections(d, tg, CalibrationConfig())
+
+
+def test_fixed_parameters_stay_fixed():
+    tg = target_from_dict(CHESS)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=20, pixel_sigma=0.2, seed=10)
+    cfg = CalibrationConfig(fix_params=["k4", "cam1.k3"])
+    res = calibrate_detections(syn.detections, tg, cfg)
+    assert res.state.cameras[0].params[7] == 0.0 and res.state.cameras[1].params[6] == 0.0
+    assert res.state.cameras[0].params[6] != 0.0
+    assert "cam0.k4" not in res.solution.param_names
+    with pytest.raises(ConfigError, match="'cam1.k9' is no parameter of OPENCV_FISHEYE"):
+        calibrate_detections(syn.detections, tg, CalibrationConfig(fix_params=["cam1.k9"]))
+
+
+# ---------------------------------------------------------------------------- labelling
+def _draw_board(nx, ny, H):
+    """A chessboard image (nx x ny inner corners) warped by homography H, and its corners."""
+    import cv2
+
+    s = 40
+    W0, H0 = (nx + 3) * s, (ny + 3) * s
+    tex = np.full((H0, W0), 230, np.uint8)
+    # square (a, b) spans corners a-1..a, b-1..b; corner (i, j) sits at ((i+1) s, (j+1) s);
+    # square (0, 0), diagonally outside corner 0, is dark
+    for b in range(ny + 1):
+        for a in range(nx + 1):
+            if (a + b) % 2 == 0:
+                tex[b * s:(b + 1) * s, a * s:(a + 1) * s] = 20
+    img = cv2.warpPerspective(tex, H, (640, 480), borderValue=230)
+    j, i = np.mgrid[0:ny, 0:nx]
+    pts = np.stack([(i.ravel() + 1) * s, (j.ravel() + 1) * s, np.ones(nx * ny)], 1) @ H.T
+    return img, pts[:, :2] / pts[:, 2:]
+
+
+@pytest.mark.parametrize("turn", [0, 180])
+def test_canonical_chessboard_labels_are_unique(turn):
+    """Whatever order OpenCV returns (reversed, mirrored), the canonical labelling puts corner
+    0 at the dark outer square and keeps the grid positively oriented."""
+    nx, ny = 9, 6
+    a = math.radians(20 + turn)
+    H = np.array([[math.cos(a), -math.sin(a), 320], [math.sin(a), math.cos(a), 240],
+                  [0, 0, 1.0]]) @ np.array([[1, 0, -200], [0, 1, -140], [0, 0, 1.0]])
+    img, truth = _draw_board(nx, ny, H)
+    g = truth.reshape(ny, nx, 2)
+    for given in (g, g[::-1], g[:, ::-1], g[::-1, ::-1]):
+        out = canonical_chessboard(img, given.reshape(-1, 2).copy(), nx, ny)
+        np.testing.assert_allclose(out, truth, atol=1e-9)
