@@ -6,6 +6,7 @@ Output (DESIGN.md §4 "Sequence input", plus `truth/`)::
     <out>/cam0/000000.png ...      grey uint8 images, black outside the field of view
     <out>/timestamps.txt           one line per frame set, seconds
     <out>/groundtruth.txt          TUM: timestamp tx ty tz qx qy qz qw of world_from_rig
+    <out>/truth/rig.yaml           the true rig again (next to the rest of the truth)
     <out>/truth/world.yaml         seed + full scene description (mvba.synthetic.load_world)
     <out>/truth/simulate.yaml      the resolved config that produced the folder
     <out>/truth/landmarks.npz      true homogeneous points and their visibility (landmarks.py)
@@ -256,6 +257,7 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
             truth = tmp / "truth"
             truth.mkdir()
             rig.save(tmp / "rig.yaml")
+            rig.save(truth / "rig.yaml")         # the true rig, also kept beside the truth
             for rc in rig.cameras:
                 (tmp / rc.name).mkdir()
             atomic_write_text(tmp / "timestamps.txt",
@@ -324,6 +326,7 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
 
 _TRUTH_README = """# Ground truth of a rendered mvba sequence
 
+- `rig.yaml`: the true rig (same as `../rig.yaml`).
 - `world.yaml`: seed and full scene description; `mvba.synthetic.load_world(seq_dir)` rebuilds
   the identical world (`world.cast(origins, dirs)` = what a ray sees).
 - `simulate.yaml`: the config that produced this folder (`mvba simulate truth/simulate.yaml OUT`
