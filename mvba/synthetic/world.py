@@ -287,8 +287,12 @@ class World:
         hmax = float(self.mountain_profile.max())
         if single:
             r_o = math.hypot(float(ox), float(oy))
-            slope = (hmax - float(oz)) / max(float(R) - r_o, 1.0)
-            m_idx = np.flatnonzero(dz <= slope * np.hypot(dx, dy) + 1e-3)
+            # rays that can reach the ring between z = 0 and the highest ridge (rays that hit
+            # the ground inside the ring never reach it)
+            hxy = np.hypot(dx, dy)
+            hi_slope = (hmax - float(oz)) / max(float(R) - r_o, 1.0)
+            lo_slope = -max(float(oz), 0.0) / max(float(R) - r_o, 1.0)
+            m_idx = np.flatnonzero((dz <= hi_slope * hxy + 1e-3) & (dz >= lo_slope * hxy - 1e-3))
         else:
             m_idx = np.arange(n)
         if m_idx.size:
