@@ -37,10 +37,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".tif", ".tiff", ".bmp")
 @dataclass
 class ReferenceConfig:
     """pycolmap's reference pipeline (SIFT + matching + incremental mapping)."""
-    enabled: bool = True                   # run the reference (needs the sequence's images)
     matcher: Literal["sequential", "exhaustive"] = "sequential"  # image pairing
-    overlap: int = 8                       # sequential: neighbouring frame sets matched
-    max_num_features: int = 4096           # SIFT features per image
+    overlap: int = 5                       # sequential: neighbouring images matched (per camera)
+    max_num_features: int = 2048           # SIFT features per image
     use_rig: bool = True                   # apply mvba's calibrated rig (apply_rig_config)
     refine_rig: bool = False               # let COLMAP refine sensor_from_rig (changes scale)
     refine_intrinsics: bool = True         # let COLMAP refine focal length + extra params

@@ -30,8 +30,9 @@ class SyntheticTruth:
 
 
 def make_rig(num_cameras: int = 4, model: str = "OPENCV_FISHEYE", width: int = 640,
-             height: int = 480, pixel_sigma: float = 0.5, fov_deg: float = 185.0) -> Rig:
-    """Cameras looking horizontally at yaw c * 360/C deg, 0.25 m from the rig centre, rig frame
+             height: int = 480, pixel_sigma: float = 0.5, fov_deg: float = 185.0,
+             radius: float = 0.25) -> Rig:
+    """Cameras looking horizontally at yaw c * 360/C deg, `radius` m from the rig centre, rig frame
     x forward, z up; camera z = viewing direction, camera y down. Stereo pairs (0,1), (2,3)."""
     f = 0.5 * min(width, height) / np.radians(fov_deg / 2) * 1.02
     cams = []
@@ -41,7 +42,7 @@ def make_rig(num_cameras: int = 4, model: str = "OPENCV_FISHEYE", width: int = 6
         down = np.array([0.0, 0.0, -1.0])
         right = np.cross(down, view)
         R_rig_from_cam = np.stack([right, down, view], axis=1)
-        pos = 0.25 * view + np.array([0.0, 0.0, 0.02 * c])
+        pos = radius * view + np.array([0.0, 0.0, 0.02 * c])
         rig_from_cam = Rigid3.from_matrix(np.hstack([R_rig_from_cam, pos[:, None]]))
         if model == "OPENCV_FISHEYE":
             params = [f, f * 1.001, (width - 1) / 2 + 1.5, (height - 1) / 2 - 1.0,
@@ -73,7 +74,8 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
                       pose_noise: tuple[float, float] = (2e-4, 0.01),
                       point_noise: float = 0.02, intrinsics_noise: float = 0.5,
                       rig_noise: tuple[float, float] = (5e-4, 0.002), scale_camera: int | None = None,
-                      perturb: bool = True) -> tuple[SparseModel, SyntheticTruth]:
+                      perturb: bool = True, rig_radius: float = 0.25
+                      ) -> tuple[SparseModel, SyntheticTruth]:
     """A noisy SparseModel and its truth. Observations exist for keyframes only.
 
     `pose_noise` = (rad, m) std of the pose perturbations, `point_noise` m (finite points; the
@@ -82,7 +84,7 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
     `scale_camera` (None: the one the batch step holds, `scale_camera_index`). `outlier_frac` of the observations get a gross error of 20-50 px.
     """
     rng = np.random.default_rng(seed)
-    rig = make_rig(num_cameras, model=model, pixel_sigma=pixel_sigma)
+    rig = make_rig(num_cameras, model=model, pixel_sigma=pixel_sigma, radius=rig_radius)
     F = num_frames
     # trajectory: forward along x with a gentle S-curve, slight height changes
     R = np.empty((F, 3, 3)); t = np.empty((F, 3))

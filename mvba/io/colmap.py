@@ -472,8 +472,8 @@ def read_colmap(folder: str | Path):
 @contextlib.contextmanager
 def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[str]]:
     """Redirect the process's stdout and stderr file descriptors (where COLMAP, glog and Ceres
-    write) into a temporary file while the block runs; yields a list that receives the captured
-    text afterwards. With `log_path` the text is also appended to that file."""
+    write) while the block runs: into `log_path` (appended, readable live) or a temporary file.
+    Yields a list that receives the captured text afterwards."""
     captured: list[str] = []
     for s in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
@@ -483,13 +483,14 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
     except OSError:  # no usable descriptors (embedded interpreter): nothing to capture
         yield captured
         return
-    tmp = tempfile.TemporaryFile(mode="w+b")
+    sink = open(log_path, "ab") if log_path is not None else tempfile.TemporaryFile(mode="w+b")
+    start = sink.seek(0, os.SEEK_END)
     libc = None
     with contextlib.suppress(Exception):
         libc = ctypes.CDLL(None)
     try:
-        os.dup2(tmp.fileno(), 1)
-        os.dup2(tmp.fileno(), 2)
+        os.dup2(sink.fileno(), 1)
+        os.dup2(sink.fileno(), 2)
         yield captured
     finally:
         if libc is not None:
@@ -502,14 +503,17 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
         os.dup2(saved[1], 2)
         os.close(saved[0])
         os.close(saved[1])
-        tmp.seek(0)
-        text = tmp.read().decode("utf-8", errors="replace")
-        tmp.close()
+        sink.flush()
+        if log_path is not None:
+            sink.close()
+            with open(log_path, "rb") as f:
+                f.seek(start)
+                text = f.read().decode("utf-8", errors="replace")
+        else:
+            sink.seek(start)
+            text = sink.read().decode("utf-8", errors="replace")
+            sink.close()
         captured.append(text)
-        if log_path is not None and text:
-            with contextlib.suppress(OSError):
-                with open(log_path, "a", encoding="utf-8") as f:
-                    f.write(text)
 
 
 def quat_wxyz_of(R: np.ndarray) -> np.ndarray:

@@ -1,0 +1,52 @@
+"""`mvba compare-batch DIR`: calibrating Ceres batch BA and the comparisons of a workspace."""
+from __future__ import annotations
+
+import functools
+
+import click
+
+from cli.common import common_options, progress
+
+
+@click.command("compare-batch")
+@click.argument("workspace", type=click.Path(file_okay=False))
+@click.option("--sequence", "sequence", type=click.Path(file_okay=False), default=None,
+              help="Sequence folder (images, groundtruth.txt); default: from report.json.")
+@click.option("--no-reference", is_flag=True, help="Skip pycolmap's SIFT reference pipeline.")
+@common_options
+def command(workspace: str, sequence: str | None, no_reference: bool, config_path: str | None,
+            overwrite: bool, quiet: bool) -> None:
+    """Calibrating batch BA through Ceres (pycolmap) on the workspace DIR of `mvba reconstruct`,
+    compared with the incremental solution, mvba's own batch mode, pycolmap's reference
+    reconstruction and the ground truth. Writes DIR/comparison.json and DIR/compare_*.png."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.config import load_config, override
+
+    cfg = load_config(CompareConfig, config_path)
+    if no_reference:
+        cfg = override(cfg, {"reference": False})
+    path = compare_batch(cfg, workspace, sequence_dir=sequence, overwrite=overwrite,
+                         progress=functools.partial(progress, quiet=quiet))
+    click.echo(_summary(path))
+
+
+def _summary(path) -> str:
+    import json
+
+    d = json.loads(open(path, encoding="utf-8").read())
+    lines = [f"comparison -> {path}"]
+    for name, s in d["solutions"].items():
+        st = s.get("status")
+        extra = s.get("error") or s.get("reason") or ""
+        lines.append(f"  {name:20s} {st}{': ' + extra if extra and st != 'ok' else ''}")
+    for name, dev in (d.get("incremental_vs_batch") or {}).items():
+        sm = dev["summary"]
+        pos = max((sm[k]["max_abs"] or 0.0) for k in ("dx", "dy", "dz"))
+        lines.append(f"  incremental vs {name}: max |dpos| {1e3 * pos:.2f} mm, max angle "
+                     f"{1e3 * (sm['angle_gon']['max_abs'] or 0):.2f} mgon")
+    gt = d.get("ground_truth") or {}
+    for name in ("incremental", "mvba_batch", "ceres_batch", "pycolmap_reference"):
+        e = (gt.get(name) or {}).get("keyframes") or {}
+        if e.get("status") == "ok":
+            lines.append(f"  ATE (keyframes, SE3) {name:20s} {100 * e['ate_se3']['rmse']:.2f} cm")
+    return "\n".join(lines)

@@ -1,0 +1,34 @@
+"""`mvba export DIR --format F --out PATH`: a workspace's model as COLMAP, PLY, JSON or TUM."""
+from __future__ import annotations
+
+import click
+
+from cli.common import common_options
+
+FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
+
+
+@click.command("export")
+@click.argument("workspace", type=click.Path(file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(FORMATS), required=True,
+              help="colmap / colmap-text: a COLMAP sparse model folder (pycolmap-readable); "
+                   "ply: point cloud (far points on a sphere, flagged); json: poses, points, "
+                   "points at infinity with uncertainty; tum: trajectory (world_from_rig).")
+@click.option("--out", "out", type=click.Path(), required=True, help="Output file or folder.")
+@common_options
+def command(workspace: str, fmt: str, out: str, config_path: str | None, overwrite: bool,
+            quiet: bool) -> None:
+    """Export the model of an mvba workspace DIR (model.npz + rig.yaml; also DIR/batch_ceres)."""
+    from mvba.compare import ExportConfig, export
+    from mvba.config import load_config
+
+    cfg = load_config(ExportConfig, config_path)
+    path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
+    msg = f"exported {fmt} -> {path}"
+    if fmt.startswith("colmap"):
+        left = sum(info["observations_left_out_total"].values())
+        msg += (f" ({info['frames_handed_over']} frames, {info['points_handed_over']} points, "
+                f"{info['observations_used_total']} observations; {left} left out: "
+                + ", ".join(f"{k} {v}" for k, v in info["observations_left_out_total"].items()
+                            if v) + ")")
+    click.echo(msg)

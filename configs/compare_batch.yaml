@@ -1,0 +1,43 @@
+# mvba compare-batch: calibrating Ceres batch BA (pycolmap) and the comparisons.
+# Every key is optional (these are the defaults); unknown keys are an error.
+ceres:
+  refine_focal_length: true       # refine fx, fy
+  refine_principal_point: true    # refine cx, cy
+  refine_extra_params: true       # refine distortion / EUCM alpha, beta
+  refine_cam_from_rig: true       # refine cam_from_rig (camera 0 and the scale camera are held)
+  loss: cauchy                    # trivial | huber | cauchy | soft_l1
+  loss_scale_px: 1.5              # pixels where the robust loss starts to bend
+  max_iterations: 100             # Ceres iterations per solve
+  gradient_tolerance: 1.0e-10     # Ceres gradient tolerance
+  function_tolerance: 1.0e-06     # Ceres relative cost decrease tolerance
+  dense_schur_max_frames: 300     # DENSE_SCHUR up to this many frames (rig poses)
+  num_threads: -1                 # -1: all cores
+  datum_frame: -1                 # frame set held constant; -1: the first keyframe
+  scale_camera: ''                # camera whose cam_from_rig carries the scale; '': farthest from cam0
+  covariance: true                # covariances of poses, intrinsics, cam_from_rig
+  variance_factor: a_priori       # a_priori (rig pixel_sigma) | a_posteriori (sigma0 of the fit)
+  covariance_damping: 1.0e-08     # damping of the point blocks in the Schur complement
+  frames: keyframes               # keyframes | registered (frame sets handed to COLMAP)
+  max_ray_angle_deg: 88.0         # observations farther off the axis are left out (COLMAP x/z)
+  far_point_distance: 1000.0      # m: finite points beyond are treated as far points
+  far_point_radius: 100000.0      # m: far points are placed on this sphere and held
+  far_point_rounds: 1             # re-estimate far directions and re-solve this many times
+  min_track_length: 2             # points with fewer usable observations are left out
+mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
+reference: true                   # pycolmap's own SIFT + matching + mapping on the images
+reference_pipeline:
+  matcher: sequential             # sequential | exhaustive
+  overlap: 5                      # sequential: neighbouring images matched (per camera)
+  max_num_features: 2048          # SIFT features per image
+  use_rig: true                   # apply mvba's calibrated rig (apply_rig_config)
+  refine_rig: false               # let COLMAP refine sensor_from_rig (its scale then drifts)
+  refine_intrinsics: true         # let COLMAP refine focal length + extra parameters
+  max_extra_param: 0.0            # COLMAP's "bogus camera" bound; 0: automatic (EUCM beta > 1)
+  min_num_matches: 15             # minimum matches of an image pair
+  num_threads: -1                 # -1: all cores
+  seed: 0                         # COLMAP's PRNG seed
+  frames: all                     # all | keyframes: frame sets whose images are used
+groundtruth_max_dt: 0.02          # s: timestamps matched to groundtruth.txt within this
+rpe_delta: 1                      # RPE over keyframe pairs this far apart
+write_models: true                # write batch_ceres/ (model.npz, rig.yaml, colmap/, ceres.log)
+plots: true                       # write compare_*.png

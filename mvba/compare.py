@@ -1,0 +1,546 @@
+"""`mvba compare-batch` and `mvba export`: the calibrating batch BA and the comparisons.
+
+`compare_batch(config, workspace, sequence_dir=None, overwrite=False, progress=None)` reads an
+mvba workspace (`model.npz` + `rig.yaml`, from `mvba reconstruct`) and compares, side by side:
+
+- **incremental**: the model as reconstructed (mvba's iSAM2-style solution);
+- **mvba batch**: the batch mode of mvba's own ray solver (`RayBundleAdjuster.solve_batch`, rig
+  fixed) on the model's observations;
+- **Ceres batch**: the calibrating batch BA through pycolmap (`mvba.ba.colmap_batch`: refines
+  intrinsics and cam_from_rig too; the observations COLMAP cannot hold are counted);
+- **pycolmap reference**: pycolmap's own SIFT + matching + incremental mapping on the same
+  images (`mvba.evaluation.reference`), when the sequence's images are available;
+- **ground truth**: the sequence's `groundtruth.txt` (TUM, world_from_rig), when present.
+
+Incremental and both batch solutions share their datum (the first keyframe held at the same
+pose, the metric rig), so their per-keyframe deviations need no alignment (the paper's Fig. 19);
+they are divided by the batch's propagated standard deviations. Against the ground truth and
+for the reference, trajectories are aligned by Umeyama (SE3 and Sim3 both reported).
+
+Outputs in the workspace: ``comparison.json`` (written last: its presence marks the stage as
+done), ``compare_deviations.png``, ``compare_trajectory.png``, ``compare_calibration.png``,
+``compare_timings.png``, ``batch_ceres/`` (the refined SparseModel + its COLMAP model + the
+Ceres log) and ``reference/`` (pycolmap's database, model and log). The incremental result
+(``model.npz``) is never modified.
+
+`export(workspace, fmt, out, ...)` writes a workspace's model as COLMAP (binary / text), PLY,
+JSON or TUM.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+
+from mvba.ba.colmap_batch import CeresBatchConfig
+from mvba.errors import ConfigError, InputError, MvbaError, OutputError
+from mvba.evaluation.reference import ReferenceConfig
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["CompareConfig", "compare_batch", "ExportConfig", "export", "load_workspace",
+           "EXPORT_FORMATS", "mvba_batch"]
+
+EXPORT_FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
+COMPARISON_FORMAT = "mvba-comparison"
+COMPARISON_VERSION = 1
+
+
+@dataclass
+class CompareConfig:
+    """Configuration of `mvba compare-batch` (configs/compare_batch.yaml)."""
+    ceres: CeresBatchConfig = field(default_factory=CeresBatchConfig)  # calibrating Ceres BA
+    mvba_batch: bool = True                # run the batch mode of mvba's ray solver
+    reference: bool = True                 # run pycolmap's own pipeline on the images
+    reference_pipeline: ReferenceConfig = field(default_factory=ReferenceConfig)  # its options
+    groundtruth_max_dt: float = 0.02       # s: timestamps matched to groundtruth.txt within this
+    rpe_delta: int = 1                     # RPE over pairs of keyframes this far apart
+    write_models: bool = True              # write batch_ceres/ (model.npz, rig.yaml, colmap/)
+    plots: bool = True                     # write the PNG plots
+
+    def validate(self) -> None:
+        self.ceres.validate()
+        self.reference_pipeline.validate()
+        if self.groundtruth_max_dt <= 0:
+            raise ConfigError(f"groundtruth_max_dt must be positive, found "
+                              f"{self.groundtruth_max_dt}")
+        if self.rpe_delta < 1:
+            raise ConfigError(f"rpe_delta must be >= 1, found {self.rpe_delta}")
+
+
+# ============================================================================ workspace
+def load_workspace(workspace: str | Path):
+    """The SparseModel of a workspace, with one-line messages for what is missing or old."""
+    from mvba.model import SparseModel
+
+    ws = Path(workspace)
+    if not ws.is_dir():
+        raise InputError(f"{ws}: workspace folder not found; pass the output folder of "
+                         "`mvba reconstruct`")
+    if not (ws / "model.npz").is_file():
+        raise InputError(f"{ws}: no model.npz; expected an output folder of `mvba reconstruct`")
+    if not (ws / "rig.yaml").is_file():
+        raise InputError(f"{ws}: model.npz has no rig.yaml beside it; the workspace is "
+                         "incomplete, re-run `mvba reconstruct`")
+    try:
+        return SparseModel.load(ws)
+    except InputError:
+        raise
+    except MvbaError as e:          # rig.yaml malformed (ConfigError)
+        raise InputError(f"{ws}: {e}") from None
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return [_json_default(v) if isinstance(v, (np.floating, float)) else v
+                for v in o.tolist()]
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
+
+
+def _clean(o):
+    """Replace non-finite floats by None, recursively (strict JSON)."""
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    return o
+
+
+# ============================================================================ mvba batch
+def mvba_batch(model, options=None) -> dict:
+    """The batch mode of mvba's ray solver on the model's keyframe observations.
+
+    Builds a `mvba.ba.RayBundleAdjuster` as the reconstruction does (rays unprojected from the
+    pixels, angular sigma from the pixel sigma, first keyframe fixed, rig fixed, each point
+    anchored at the first keyframe that sees it), runs `solve_batch()` and returns keyframe
+    poses, their covariances and the solver's statistics. Raises ImportError when the solver
+    is not available.
+    """
+    from mvba.ba.solver import RayBundleAdjuster, SolverOptions
+
+    opts = options or SolverOptions()
+    if isinstance(model.meta.get("config"), dict) and isinstance(model.meta["config"].get("ba"),
+                                                                 dict):
+        try:
+            from mvba.config import load_config
+            opts = load_config(SolverOptions, model.meta["config"]["ba"],
+                               source="model.npz meta.config.ba")
+        except MvbaError:
+            opts = options or SolverOptions()
+    rig = model.rig
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+    kfs = np.asarray(model.keyframes)
+    kindex = np.full(model.num_frames, -1)
+    kindex[kfs] = np.arange(len(kfs))
+    t0 = time.perf_counter()
+    ba = RayBundleAdjuster(cam_R, cam_t, opts)
+    for f in kfs:
+        ba.add_pose(model.rig_from_world_R[f], model.rig_from_world_t[f])
+    of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
+    ok = (kindex[of] >= 0) & np.all(np.isfinite(px), axis=1)
+    of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
+    rays = np.zeros((len(of), 3))
+    sig = np.zeros(len(of))
+    for c, rc in enumerate(rig.cameras):
+        m = oc == c
+        if np.any(m):
+            rays[m] = rc.camera.unproject(px[m])
+            sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
+    good = np.isfinite(sig) & (sig > 0)
+    of, oc, op, rays, sig = of[good], oc[good], op[good], rays[good], sig[good]
+    # anchor: centre of the first keyframe observing the point
+    centres = model.world_from_rig_positions()
+    first = np.full(len(model.points), np.iinfo(np.int64).max)
+    np.minimum.at(first, op, kindex[of])
+    seen = first < np.iinfo(np.int64).max
+    anchors = np.zeros((len(model.points), 3))
+    anchors[seen] = centres[kfs[first[seen]]]
+    idx = ba.add_points(model.points, anchors)
+    ba.add_factors(kindex[of], oc, idx[op], rays, sig)
+    ba.update()                    # linearise once (the batch starts from the model's state)
+    t_build = time.perf_counter() - t0
+    st = ba.solve_batch()
+    R, t = ba.pose_estimates()
+    t1 = time.perf_counter()
+    pose_cov, _ = ba.covariances()
+    t_cov = time.perf_counter() - t1
+    return {"R": R, "t": t, "pose_cov": pose_cov,
+            "stats": {k: (v if not isinstance(v, (np.floating, np.integer)) else v.item())
+                      for k, v in vars(st).items() if not k.startswith("_")},
+            "times": {"build_s": t_build, "solve_s": float(st.time_s), "covariance_s": t_cov,
+                      "total_s": time.perf_counter() - t0}}
+
+
+# ============================================================================ the stage
+def _sequence_from_report(ws: Path) -> tuple[Path | None, dict | None]:
+    rep = _read_json(ws / "report.json")
+    if not rep:
+        return None, None
+    inputs = rep.get("inputs") or {}
+    gt = inputs.get("groundtruth")
+    if gt:
+        return Path(gt).parent, rep
+    return None, rep
+
+
+def _tracks_seconds(report: dict | None) -> float | None:
+    if not report:
+        return None
+    tracks = (report.get("inputs") or {}).get("tracks")
+    if not tracks:
+        return None
+    try:
+        from mvba.tracking import load_tracks
+        tr = load_tracks(tracks)
+        return float(tr.stats.get("summary", {}).get("seconds"))
+    except Exception:       # noqa: BLE001 - optional information only
+        return None
+
+
+def _groundtruth(model, sequence_dir: Path | None, max_dt: float):
+    """(R (F,3,3), t (F,3)) rig_from_world of the ground truth per frame set (NaN: none)."""
+    if sequence_dir is None:
+        return None, "no sequence folder known (pass --sequence)"
+    path = Path(sequence_dir) / "groundtruth.txt"
+    if not path.is_file():
+        return None, f"{path} not found"
+    from mvba.io.tum import associate, read_tum
+
+    gt = read_tum(path)
+    idx = associate(model.timestamps, gt.timestamps, max_dt)
+    if np.count_nonzero(idx >= 0) < 3 and len(gt) == model.num_frames:
+        idx = np.arange(model.num_frames)        # no usable timestamps: by frame index
+    R_all, t_all = gt.rig_from_world()
+    R = np.full((model.num_frames, 3, 3), np.nan)
+    t = np.full((model.num_frames, 3), np.nan)
+    ok = idx >= 0
+    R[ok], t[ok] = R_all[idx[ok]], t_all[idx[ok]]
+    return (R, t), str(path)
+
+
+def _traj_errors(R_est, t_est, R_gt, t_gt, rpe_delta: int) -> dict:
+    from mvba.evaluation.metrics import ate, centres, rpe
+
+    ok = np.all(np.isfinite(t_est), axis=1) & np.all(np.isfinite(t_gt), axis=1)
+    if ok.sum() < 3:
+        return {"status": "not available", "reason": f"only {int(ok.sum())} poses in common"}
+    ce, cg = centres(R_est[ok], t_est[ok]), centres(R_gt[ok], t_gt[ok])
+    out = {"n": int(ok.sum())}
+    try:
+        out["ate_se3"] = ate(ce, cg, "se3")
+        out["ate_sim3"] = ate(ce, cg, "sim3")
+    except MvbaError as e:
+        return {"status": "not available", "reason": str(e)}
+    out["ate_none"] = ate(ce, cg, "none")
+    out["rpe"] = rpe(R_est[ok], t_est[ok], R_gt[ok], t_gt[ok], delta=rpe_delta)
+    seg = np.linalg.norm(np.diff(cg, axis=0), axis=1)
+    out["path_length_m"] = float(seg.sum())
+    out["status"] = "ok"
+    return out
+
+
+def _deviation_entry(model, R_b, t_b, cov_b, sigma_from: str) -> dict:
+    from mvba.evaluation.metrics import deviations, summarize
+
+    kf = model.keyframes
+    dev = deviations(model.rig_from_world_R[kf], model.rig_from_world_t[kf], R_b, t_b, cov_b)
+    return {"status": "ok", "datum": "shared (first keyframe held at the same pose, metric rig)",
+            "sign": "incremental minus batch; x, y, z of the rig centre (world axes, m), "
+                    "rotation angle of R_inc R_batch^T (gon)",
+            "sigma_from": sigma_from,
+            "summary": summarize(dev),
+            "per_keyframe": {k: np.asarray(v).tolist() for k, v in dev.items()},
+            "_dev": dev}
+
+
+def compare_batch(config: CompareConfig | None, workspace: str | Path,
+                  sequence_dir: str | Path | None = None, overwrite: bool = False,
+                  progress: Callable | None = None) -> Path:
+    """Run the batch adjustments and comparisons of a workspace; returns comparison.json.
+
+    Skipped (returns the existing file) when comparison.json exists and `overwrite` is False.
+    A failing solution (Ceres, the mvba batch, pycolmap's reference) is recorded in the JSON
+    with its one-line reason; the stage fails only when nothing could be compared.
+    """
+    from mvba.ba.colmap_batch import run_ceres_batch
+    from mvba.evaluation.metrics import centres
+    from mvba.io.atomic import atomic_dir, atomic_write_text
+
+    cfg = config or CompareConfig()
+    cfg.validate()
+    ws = Path(workspace)
+    out_json = ws / "comparison.json"
+    model = load_workspace(ws)
+    if out_json.exists() and not overwrite:
+        logger.info("%s exists; compare-batch skipped (pass --overwrite to redo)", out_json)
+        return out_json
+    t_stage = time.perf_counter()
+    seq_from_report, report = _sequence_from_report(ws)
+    seq = Path(sequence_dir) if sequence_dir is not None else seq_from_report
+    if seq is not None and not seq.is_dir():
+        raise InputError(f"{seq}: sequence folder not found")
+    steps = ["ceres batch", "mvba batch", "reference", "comparisons"]
+    it = progress(steps, total=len(steps), desc="compare-batch") if progress else steps
+    solutions: dict[str, dict] = {"incremental": {
+        "status": "ok", "frames_registered": int(model.registered.sum()),
+        "keyframes": int(len(model.keyframes)), "points": int(len(model.points)),
+        "points_at_infinity": int(model.at_infinity().sum()),
+        "observations": int(len(model.obs_frame)),
+        "has_pose_covariance": model.pose_cov is not None}}
+    poses: dict[str, tuple] = {"incremental": (model.rig_from_world_R, model.rig_from_world_t)}
+    kf = model.keyframes
+    devs: dict[str, dict] = {}
+    timings: dict[str, float | None] = {}
+    timings["track_s"] = _tracks_seconds(report)
+    timings["reconstruct_s"] = ((report or {}).get("timing") or {}).get("total_s")
+    calib_changes = None
+    ceres_res = None
+    ref_res = None
+    for step in it:
+        if step == "ceres batch":
+            try:
+                if cfg.write_models:
+                    (ws / ".batch_ceres.log").unlink(missing_ok=True)
+                ceres_res = run_ceres_batch(model, cfg.ceres,
+                                            log_path=ws / ".batch_ceres.log"
+                                            if cfg.write_models else None)
+                s = dict(ceres_res.summary)
+                solutions["ceres_batch"] = {"status": "ok", **s}
+                m = ceres_res.model
+                poses["ceres_batch"] = (m.rig_from_world_R, m.rig_from_world_t)
+                cov = m.pose_cov[kf] if m.pose_cov is not None else None
+                devs["ceres_batch"] = _deviation_entry(
+                    model, m.rig_from_world_R[kf], m.rig_from_world_t[kf], cov,
+                    "Ceres batch covariance (pycolmap, a-priori sigma0)" if cov is not None
+                    else "none (covariance not available)")
+                calib_changes = ceres_res.calibration_changes()
+                for k, v in s["times"].items():
+                    timings[f"ceres_batch_{k}"] = v
+            except MvbaError as e:
+                solutions["ceres_batch"] = {"status": "failed", "error": str(e)}
+                logger.warning("Ceres batch failed: %s", e)
+        elif step == "mvba batch":
+            if not cfg.mvba_batch:
+                solutions["mvba_batch"] = {"status": "not run", "reason": "disabled in config"}
+                continue
+            try:
+                mb = mvba_batch(model)
+            except ImportError as e:
+                solutions["mvba_batch"] = {"status": "not available",
+                                           "reason": f"mvba.ba.solver batch mode missing ({e})"}
+                continue
+            except (MvbaError, np.linalg.LinAlgError, ValueError) as e:
+                solutions["mvba_batch"] = {"status": "failed", "error": str(e)}
+                continue
+            solutions["mvba_batch"] = {"status": "ok", "solver": "mvba.ba.RayBundleAdjuster."
+                                       "solve_batch (rig fixed)", "stats": mb["stats"],
+                                       "times": mb["times"]}
+            Rf = model.rig_from_world_R.copy()
+            tf = model.rig_from_world_t.copy()
+            Rf[kf], tf[kf] = mb["R"], mb["t"]
+            poses["mvba_batch"] = (Rf, tf)
+            devs["mvba_batch"] = _deviation_entry(model, mb["R"], mb["t"], mb["pose_cov"],
+                                                  "mvba batch covariance (ray solver)")
+            timings["mvba_batch_s"] = mb["times"]["total_s"]
+        elif step == "reference":
+            if not cfg.reference:
+                solutions["pycolmap_reference"] = {"status": "not run",
+                                                   "reason": "disabled (--no-reference)"}
+                continue
+            if seq is None:
+                solutions["pycolmap_reference"] = {
+                    "status": "not available",
+                    "reason": "no sequence folder known; pass --sequence SEQ"}
+                continue
+            from mvba.evaluation.reference import run_reference
+
+            ref_dir = ws / "reference"
+            try:
+                ref_res = run_reference(model, seq, ref_dir, cfg.reference_pipeline)
+            except MvbaError as e:
+                solutions["pycolmap_reference"] = {"status": "failed", "error": str(e)}
+                logger.warning("pycolmap reference failed: %s", e)
+                continue
+            solutions["pycolmap_reference"] = {"status": "ok", **ref_res.summary()}
+            for k, v in ref_res.times.items():
+                timings[f"reference_{k}"] = v
+            # aligned to mvba's frame (Sim3 on common frame sets), as the trajectory plot shows
+            from mvba.evaluation.alignment import umeyama
+            from mvba.evaluation.metrics import ate
+            both = ref_res.registered & model.registered
+            if both.sum() >= 3:
+                cr = centres(ref_res.rig_from_world_R[both], ref_res.rig_from_world_t[both])
+                ci = centres(model.rig_from_world_R[both], model.rig_from_world_t[both])
+                try:
+                    solutions["pycolmap_reference"]["vs_incremental"] = {
+                        "sim3": ate(cr, ci, "sim3"), "se3": ate(cr, ci, "se3")}
+                    sim = umeyama(cr, ci, with_scale=True)
+                    solutions["pycolmap_reference"]["aligned_to_mvba"] = sim.to_dict()
+                except MvbaError as e:
+                    solutions["pycolmap_reference"]["vs_incremental"] = {"error": str(e)}
+            poses["pycolmap_reference"] = (ref_res.rig_from_world_R, ref_res.rig_from_world_t)
+
+    # ---- ground truth
+    gt, gt_src = _groundtruth(model, seq, cfg.groundtruth_max_dt)
+    gt_entry: dict = {"available": gt is not None, "source": gt_src}
+    if gt is not None:
+        for name, (R, t) in poses.items():
+            gt_entry[name] = {
+                "keyframes": _traj_errors(R[kf], t[kf], gt[0][kf], gt[1][kf], cfg.rpe_delta)}
+            if name in ("incremental", "pycolmap_reference"):
+                gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, gt[0], gt[1],
+                                                                cfg.rpe_delta)
+    # ---- outputs
+    written: list[str] = []
+    if ceres_res is not None and cfg.write_models:
+        from mvba.io.colmap import write_colmap
+
+        with atomic_dir(ws / "batch_ceres", overwrite=True) as tmp:
+            ceres_res.model.save(tmp)
+            write_colmap(ceres_res.model, tmp / "colmap")
+            if (ws / ".batch_ceres.log").exists():
+                (ws / ".batch_ceres.log").replace(tmp / "ceres.log")
+        written.append(str(ws / "batch_ceres"))
+    timings["compare_total_s"] = time.perf_counter() - t_stage
+    plots = []
+    if cfg.plots:
+        from mvba.evaluation import plots as P
+
+        if devs:
+            plots.append(P.plot_deviations(ws / "compare_deviations.png", kf,
+                                           {k: v["_dev"] for k, v in devs.items()}))
+        traj = {}
+        if gt is not None:
+            traj["ground_truth"] = centres(*gt)
+        for name, (R, t) in poses.items():
+            c = centres(R, t)
+            if name == "pycolmap_reference" and "aligned_to_mvba" in \
+                    solutions["pycolmap_reference"]:
+                a = solutions["pycolmap_reference"]["aligned_to_mvba"]
+                c = a["scale"] * c @ np.asarray(a["R"]).T + np.asarray(a["t"])
+            if name in ("ceres_batch", "mvba_batch"):
+                c = np.where(np.isin(np.arange(len(c)), kf)[:, None], c, np.nan)
+            traj[name] = c
+        if gt is not None and "incremental" in gt_entry and \
+                gt_entry["incremental"]["all_frame_sets"].get("status") == "ok":
+            # draw the ground truth in mvba's frame: inverse of the SE3 alignment mvba -> gt
+            al = gt_entry["incremental"]["all_frame_sets"]["ate_se3"]["alignment"]
+            Ra, ta = np.asarray(al["R"]), np.asarray(al["t"])
+            traj["ground_truth"] = (traj["ground_truth"] - ta) @ Ra
+        plots.append(P.plot_trajectories(ws / "compare_trajectory.png", traj))
+        if calib_changes:
+            plots.append(P.plot_calibration(ws / "compare_calibration.png", calib_changes))
+        plots.append(P.plot_timings(ws / "compare_timings.png",
+                                    {k: v for k, v in timings.items() if v is not None}))
+    for d in devs.values():
+        d.pop("_dev", None)
+    if not any(s.get("status") == "ok" for k, s in solutions.items() if k != "incremental"):
+        reasons = "; ".join(f"{k}: {s.get('error') or s.get('reason')}"
+                            for k, s in solutions.items() if k != "incremental")
+        logger.warning("compare-batch: no batch or reference solution (%s)", reasons)
+    result = {
+        "format": COMPARISON_FORMAT, "version": COMPARISON_VERSION,
+        "workspace": str(ws), "sequence": str(seq) if seq else None,
+        "solutions": solutions,
+        "incremental_vs_batch": devs,
+        "ground_truth": gt_entry,
+        "calibration_changes": calib_changes,
+        "timings_s": timings,
+        "units": {"positions": "m", "rotations": "gon (400 gon = 360 deg)",
+                  "rpe_rotation": "deg", "pixels": "mvba convention"},
+        "outputs": {"plots": [str(p) for p in plots], "models": written},
+    }
+    return atomic_write_text(out_json, json.dumps(_clean(result), indent=1, allow_nan=False))
+
+
+# ============================================================================ export
+@dataclass
+class ExportConfig:
+    """Configuration of `mvba export`."""
+    frames: Literal["registered", "keyframes"] = "registered"  # COLMAP: frame sets written
+    far_point_radius: float = 1.0e5        # COLMAP: far points placed on this sphere (m)
+    far_point_distance: float = 1.0e3      # COLMAP: finite points beyond are far points (m)
+    max_ray_angle_deg: float = 88.0        # COLMAP: observations beyond are left out
+    ply_far_radius: float = 0.0            # PLY: sphere of far points (m); 0: automatic
+    ply_binary: bool = True                # PLY: binary (else ASCII)
+
+    def validate(self) -> None:
+        if self.ply_far_radius < 0:
+            raise ConfigError(f"ply_far_radius must be >= 0, found {self.ply_far_radius}")
+
+
+def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfig | None = None,
+           overwrite: bool = False) -> tuple[Path, dict]:
+    """Write a workspace's model as `fmt` (one of EXPORT_FORMATS) to `out`; returns the path and
+    counts (for COLMAP: what was handed over and left out, per camera)."""
+    from mvba.io.colmap import HandoverOptions, write_colmap
+
+    cfg = config or ExportConfig()
+    cfg.validate()
+    if fmt not in EXPORT_FORMATS:
+        raise ConfigError(f"unknown export format {fmt!r}; choose one of "
+                          f"{', '.join(EXPORT_FORMATS)}")
+    model = load_workspace(workspace)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise OutputError(f"{out}: output already exists; pass --overwrite to replace it")
+    if fmt in ("colmap", "colmap-text"):
+        opt = HandoverOptions(frames=cfg.frames, far_point_radius=cfg.far_point_radius,
+                              far_point_distance=cfg.far_point_distance,
+                              max_ray_angle_deg=cfg.max_ray_angle_deg)
+        info = write_colmap(model, out, text=(fmt == "colmap-text"), options=opt,
+                            overwrite=overwrite)
+        return out, info
+    if out.is_dir():
+        raise OutputError(f"{out}: is a folder; format {fmt} writes a file")
+    if fmt == "ply":
+        from mvba.io.ply import write_ply
+
+        info = write_ply(model, out, far_radius=cfg.ply_far_radius or None,
+                         binary=cfg.ply_binary)
+        return out, info
+    if fmt == "json":
+        from mvba.io.json_io import write_model_json
+
+        write_model_json(model, out)
+        return out, {"frames": model.num_frames, "points": int(len(model.points)),
+                     "points_at_infinity": int(model.at_infinity().sum())}
+    from mvba.io.tum import Trajectory, write_tum
+
+    reg = model.registered
+    traj = Trajectory.from_rig_from_world(model.timestamps[reg], model.rig_from_world_R[reg],
+                                          model.rig_from_world_t[reg])
+    write_tum(out, traj, header=f"mvba export of {workspace}: world_from_rig of every "
+                                "registered frame set")
+    return out, {"poses": int(reg.sum())}

@@ -1,0 +1,242 @@
+"""Calibrating Ceres batch BA (pycolmap): truth recovered within sigma, metric scale kept by the
+rig baseline (not by the initial guess), covariances consistent, far points handled."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from mvba.ba.colmap_batch import (CeresBatchConfig, adjoint, ceres_to_left_jacobian,  # noqa: E402
+                                  run_ceres_batch, scale_camera_index)
+from mvba.errors import ConfigError, EstimationError  # noqa: E402
+from mvba.evaluation.metrics import ate, centres, position_sigma  # noqa: E402
+from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
+from mvba.geometry import Rigid3  # noqa: E402
+
+# a well-conditioned rig (2 m baselines, 0.2 px): the scale is determined to ~0.03%
+GOOD = dict(num_frames=12, num_points=1000, rig_radius=1.0, pixel_sigma=0.2)
+
+
+@pytest.fixture(scope="module")
+def solved():
+    est, truth = make_sparse_model(seed=0, **GOOD)
+    return est, truth, run_ceres_batch(est, CeresBatchConfig())
+
+
+def test_intrinsics_and_rig_recovered_within_sigma(solved):
+    est, truth, res = solved
+    m = res.model
+    z = []
+    for c in range(len(m.rig)):
+        d = np.asarray(m.rig.cameras[c].camera.params) - np.asarray(truth.rig.cameras[c].camera.params)
+        sig = np.sqrt(np.diag(res.intrinsics_cov[c]))
+        assert np.all(sig > 0)
+        z.append(d / sig)
+        # and the BA really moved them: the input was off by ~0.5 px
+        d0 = np.asarray(est.rig.cameras[c].camera.params) - np.asarray(truth.rig.cameras[c].camera.params)
+        assert np.abs(d0[:4]).max() > 5 * np.abs(d[:4]).max()
+    z = np.concatenate(z)
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.2 < rms < 2.0, rms
+    assert np.abs(z).max() < 4.5
+    # cam_from_rig of the refined cameras within 4 sigma (translation, left perturbation)
+    held = {0, scale_camera_index(est.rig)}
+    refined = [c for c in range(len(m.rig)) if c not in held]
+    assert refined
+    for c in refined:
+        e = (m.rig.cameras[c].cam_from_rig @ truth.rig.cameras[c].cam_from_rig.inverse()).log()
+        s = np.sqrt(np.diag(res.cam_from_rig_cov[c]))
+        assert np.all(np.abs(e / s) < 4.5), (c, e / s)
+        assert res.cam_from_rig_cov[c] is not None
+    # held cameras are exactly unchanged
+    for c in held:
+        np.testing.assert_allclose(m.rig.cameras[c].cam_from_rig.matrix(),
+                                   est.rig.cameras[c].cam_from_rig.matrix(), atol=1e-12)
+        assert res.cam_from_rig_cov[c] is None
+
+
+def test_scale_kept_within_a_tenth_of_a_percent(solved):
+    est, truth, res = solved
+    m = res.model
+    kf = m.keyframes
+    ce = centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf])
+    ct = centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf])
+    s = ate(ce, ct, "sim3")["scale"]
+    assert abs(s - 1.0) < 1e-3
+    # and within 4 sigma of what the covariance says about the scale (along-track sigma)
+    sig = position_sigma(m.rig_from_world_R[kf], m.pose_cov[kf])[-1]
+    L = np.linalg.norm(ct[-1] - ct[0])
+    assert abs(s - 1.0) < 4 * np.linalg.norm(sig) / L + 1e-5
+    # the datum frame is held at its input pose
+    f0 = int(kf[0])
+    np.testing.assert_allclose(m.rig_from_world(f0).matrix(), est.rig_from_world(f0).matrix(),
+                               atol=1e-12)
+    assert np.all(m.pose_cov[f0] == 0)
+
+
+def test_positions_within_sigma_of_truth(solved):
+    _, truth, res = solved
+    m = res.model
+    kf = m.keyframes[1:]
+    ce = centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf])
+    ct = centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf])
+    sig = position_sigma(m.rig_from_world_R[kf], m.pose_cov[kf])
+    z = (ce - ct) / sig
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert 0.2 < rms < 2.5, rms
+
+
+def test_metric_scale_comes_from_the_rig_not_the_initial_guess():
+    """Start from a solution 2% too large: holding one frame plus the calibrated baseline
+    restores the metric scale; pycolmap's TWO_CAMS_FROM_WORLD gauge (printed for the record)
+    does worse."""
+    est, truth = make_sparse_model(seed=1, **GOOD)
+    # the first keyframe sits near the world origin; scale everything about its centre
+    c0 = est.world_from_rig_positions()[est.keyframes[0]]
+    k = 1.02
+    t_sc = est.rig_from_world_t.copy()
+    R = est.rig_from_world_R
+    cen = est.world_from_rig_positions()
+    cen = c0 + k * (cen - c0)
+    t_sc = -np.einsum("fab,fb->fa", R, cen)
+    X = est.points.copy()
+    fin = X[:, 3] > 0
+    E = X[fin, :3] / X[fin, 3:]
+    E = c0 + k * (E - c0)
+    X[fin] = np.c_[E, np.ones(len(E))] / np.linalg.norm(np.c_[E, np.ones(len(E))], axis=1,
+                                                        keepdims=True)
+    scaled = replace(est, rig_from_world_t=t_sc, points=X)
+    res = run_ceres_batch(scaled, CeresBatchConfig(covariance=False))
+    m = res.model
+    kf = m.keyframes
+    ce = centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf])
+    ct = centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf])
+    s = ate(ce, ct, "sim3")["scale"]
+    assert abs(s - 1.0) < 2e-3, s
+    # contrast: pycolmap's own two-camera gauge keeps the scale of the initial guess
+    from mvba.ba.colmap_batch import bundle_adjustment_options
+    from mvba.io.colmap import read_back, to_colmap
+
+    ho = to_colmap(scaled)
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in ho.reconstruction.images:
+        cfg.add_image(iid)
+    for p in ho.points[ho.far[ho.points]]:
+        cfg.add_constant_point(int(p) + 1)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    ba = pycolmap.create_default_ceres_bundle_adjuster(
+        bundle_adjustment_options(CeresBatchConfig(), 12), cfg, ho.reconstruction)
+    ba.solve()
+    m2 = read_back(scaled, ho)
+    c2 = centres(m2.rig_from_world_R[kf], m2.rig_from_world_t[kf])
+    s2 = ate(c2, ct, "sim3")["scale"]
+    print(f"scale from a 2% too large start: rig-baseline gauge {s:.5f}, "
+          f"TWO_CAMS_FROM_WORLD {s2:.5f}")
+    assert abs(s2 - 1.0) > abs(s - 1.0)
+
+
+def test_covariance_conventions_monte_carlo():
+    """Same geometry, independent pixel noise: the spread of the estimates matches the reported
+    covariance, which pins Ceres' quaternion tangent (rotation = 2 delta) and the frame change."""
+    zs_rot, zs_pos = [], []
+    for seed in range(8):
+        est, truth = make_sparse_model(seed=100 + seed, num_frames=6, num_points=350,
+                                       frac_at_infinity=0.0, perturb=False)
+        # same geometry for every seed: rebuild from seed 100's truth with new noise
+        if seed == 0:
+            geo = (est, truth)
+        base, tru = geo
+        rng = np.random.default_rng(seed)
+        noisy = replace(base, obs_pixel=base.obs_pixel - (base.obs_pixel - _ideal(base, tru))
+                        + rng.normal(0, 0.5, base.obs_pixel.shape))
+        res = run_ceres_batch(noisy, CeresBatchConfig(loss="trivial", refine_cam_from_rig=True))
+        m = res.model
+        for f in m.keyframes[1:]:
+            C = m.pose_cov[f]
+            e = (m.rig_from_world(f) @ Rigid3.from_matrix(np.hstack(
+                [tru.rig_from_world_R[f], tru.rig_from_world_t[f][:, None]])).inverse()).log()
+            zs_rot.append(e[:3] / np.sqrt(np.diag(C)[:3]))
+            zs_pos.append(e[3:] / np.sqrt(np.diag(C)[3:]))
+    r = float(np.sqrt(np.mean(np.square(zs_rot))))
+    p = float(np.sqrt(np.mean(np.square(zs_pos))))
+    # a factor 2 error in the rotation tangent would give 0.5 or 2
+    assert 0.6 < r < 1.5, r
+    assert 0.6 < p < 1.5, p
+
+
+def _ideal(model, truth):
+    """Noise-free pixels of the model's observations under the truth."""
+    out = np.empty_like(model.obs_pixel)
+    cam_R, cam_t = truth.rig.cam_from_rig_arrays()
+    X = truth.points[model.obs_point]
+    of, oc = model.obs_frame, model.obs_camera
+    Xr = np.einsum("nab,nb->na", truth.rig_from_world_R[of], X[:, :3]) + \
+        X[:, 3:] * truth.rig_from_world_t[of]
+    for c in range(len(truth.rig)):
+        m = oc == c
+        Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
+        out[m] = truth.rig.cameras[c].camera.project(Xc)[0]
+    return out
+
+
+def test_ceres_jacobian_and_adjoint_against_finite_differences():
+    rng = np.random.default_rng(3)
+    pose = Rigid3.exp(np.r_[rng.normal(0, 0.5, 3), rng.normal(0, 2, 3)])
+    J = ceres_to_left_jacobian(pose.translation)
+    eps = 1e-6
+    from mvba.geometry import quat_multiply
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = eps
+        # Ceres: q' = [cos|d|, sin|d| d/|d|] (x) q ; t' = t + dt  (quaternions [w, x, y, z])
+        dq = d[:3]
+        n = np.linalg.norm(dq)
+        qd = np.r_[np.cos(n), np.sin(n) * dq / n] if n > 0 else np.r_[1.0, 0, 0, 0]
+        q2 = quat_multiply(qd, pose.rotation_wxyz)
+        p2 = Rigid3(q2 / np.linalg.norm(q2), pose.translation + d[3:])
+        xi = pose.local(p2)            # left perturbation [omega, v]
+        np.testing.assert_allclose(xi / eps, J[:, i], atol=1e-5)
+    A = Rigid3.exp(rng.normal(size=6))
+    xi = rng.normal(size=6) * 1e-6
+    lhs = (A @ Rigid3.exp(xi) @ A.inverse()).log()
+    np.testing.assert_allclose(lhs, adjoint(A) @ xi, atol=1e-12)
+
+
+def test_far_points_held_then_reestimated_and_kept_at_infinity():
+    # directions of points at infinity off by ~10 mrad (point_noise / 20), rays 3.4 mrad
+    est, truth = make_sparse_model(seed=4, num_frames=8, num_points=600, frac_at_infinity=0.3,
+                                   point_noise=0.2)
+    held = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_rounds=0))
+    inf0 = est.at_infinity()
+    np.testing.assert_allclose(held.model.points[inf0], est.points[inf0], atol=1e-9)
+    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_rounds=1))
+    m = res.model
+    inf = truth.points[:, 3] == 0
+    assert inf.sum() > 50
+    assert np.all(m.points[inf, 3] == 0)          # still exactly at infinity
+    def ang(X):
+        d = X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True)
+        return np.arccos(np.clip(np.sum(d * truth.points[inf, :3], axis=1), -1, 1))
+    before = np.median(ang(est.points[inf]))
+    after = np.median(ang(m.points[inf]))
+    assert after < 0.3 * before, (before, after)
+    assert after > 1e-5                 # a noisy estimate, not the truth copied
+    assert res.summary["far_points_held"] == int(inf.sum())
+    assert len(res.summary["rounds"]) == 2
+    # COLMAP residuals of far points never fell behind a camera: all residuals small
+    assert res.summary["residuals_after"]["max_px"] < 10
+
+
+def test_bad_inputs():
+    est, _ = make_sparse_model(seed=2, num_frames=4, num_points=100)
+    with pytest.raises(EstimationError, match="no observation"):
+        run_ceres_batch(replace(est, obs_pixel=np.full_like(est.obs_pixel, np.nan)))
+    with pytest.raises(ConfigError, match="loss_scale_px"):
+        run_ceres_batch(est, CeresBatchConfig(loss_scale_px=0))
+    with pytest.raises(ConfigError, match="camera 0"):
+        run_ceres_batch(est, CeresBatchConfig(scale_camera="cam0"))
+    with pytest.raises(ConfigError, match="datum_frame"):
+        run_ceres_batch(est, CeresBatchConfig(datum_frame=99))
