@@ -99,6 +99,8 @@ class ReconstructConfig:
     ba_gate_sigma: float = 30.0           # rays of mapped points off by more: not given to the BA
     batch: bool = True                    # also run the batch mode of the solver (inc vs batch)
     refine_frames: bool = True            # re-resect non-keyframes against the final map
+    constant_velocity: bool = True        # resection prior: previous pose + last motion
+    point_uncertainty: bool = True        # resection: ray sigma includes the point's uncertainty
     min_registered_fraction: float = 0.5  # fewer registered frame sets: fail, write nothing
     infinity_k: float = 3.0               # output: point at infinity if |Xh| <= k sigma(Xh)
     far_sphere_radius: float = 1000.0     # points.ply: points at infinity on this sphere (m)
@@ -149,6 +151,16 @@ def _world_rays(R: np.ndarray, t: np.ndarray, Rc: np.ndarray, c_rig: np.ndarray,
     centres = np.einsum("nij,nj->ni", RT, c_rig[cam] - t)
     dirs = np.einsum("nij,nj->ni", RT, np.einsum("nji,nj->ni", Rc[cam], ray))
     return centres, dirs
+
+
+def _orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation (SVD projection): products of rotations accumulate rounding errors, and
+    the constant-velocity chain R_f R_{f-1}^T R_f multiplies them by ~3 per frame set (measured:
+    visible mrad-level "rotations" after 30 frame sets without this)."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.ones(R.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
 
 
 def _rig_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -216,6 +228,8 @@ class _Pipeline:
         self.warnings: list[str] = []
         self.scale_arbitrary = False
         self.mapped_at_last_kf = 0
+        self.raw = None          # (frame, R, t) of the last raw resection
+        self.motion = None       # (frame, dR, dt): rig_f_from_rig_{f-1} between raw resections
 
     # ------------------------------------------------------------------ small utilities
     def rows(self, f: int) -> np.ndarray:
@@ -226,8 +240,32 @@ class _Pipeline:
         self.warnings.append(msg)
 
     def _refresh_points(self) -> None:
-        self.Xw = self.ba.point_estimates()
+        # the solver's estimate may lie slightly "beyond infinity" (Xh < 0 within its noise);
+        # other modules take DESIGN's Xh >= 0 convention (and flip X -> -X, the antipodal
+        # direction): hand them the constrained estimate at infinity, [X0 / |X0|, 0]
+        Xw = self.ba.point_estimates()
+        neg = Xw[:, 3] < 0
+        Xw[neg, 3] = 0.0
+        Xw[neg] /= np.linalg.norm(Xw[neg], axis=1, keepdims=True)
+        self.Xw = Xw
+        self.Xl = self.ba.point_estimates(local=True)
+        self.anchor = self.ba.point_anchors()
+        self.Cl = self.ba.point_conditional_covariances()
         self.pt_active = self.ba.point_active()
+
+    def _point_sigma(self, pts: np.ndarray, rows: np.ndarray, R: np.ndarray,
+                     t: np.ndarray) -> np.ndarray:
+        """Angular std (N,) of the predicted rays of points `pts` seen in `rows` at pose (R, t)
+        due to the points' own uncertainty (isotropic part of J C J^T)."""
+        from mvba.estimation.residuals import linearize_rays
+
+        Rn = np.broadcast_to(R, (len(pts), 3, 3))
+        tl = t + self.anchor[pts] @ R.T                           # rig_from_anchor
+        L = linearize_rays(self.Xl[pts], Rn, tl, self.Rc[self.cam[rows]],
+                           self.tc[self.cam[rows]], self.ray[rows], 1.0)
+        D = L.d_point
+        var = np.einsum("nai,nij,naj->n", D, self.Cl[pts], D) / 2.0
+        return np.sqrt(np.maximum(var, 0.0))
 
     # ------------------------------------------------------------------ initialisation
     def initialise(self) -> int:
@@ -464,6 +502,15 @@ class _Pipeline:
         if len(rows) < max(c.min_inliers, 3):
             return None, rows, pts
         X, ray, cam, sig = self.Xw[pts], self.ray[rows], self.cam[rows], self.sigma[rows]
+        if self.cfg.point_uncertainty:
+            # the points are known only as well as the map knows them: add their projected
+            # uncertainty (else uncertain points look like outliers to the resection)
+            if prior is not None:
+                Rp, tp = prior
+            else:
+                Rk, tk = self.ba.pose_estimates()
+                Rp, tp = Rk[-1], tk[-1]
+            sig = np.sqrt(sig ** 2 + self._point_sigma(pts, rows, Rp, tp) ** 2)
         kw = dict(kernel=c.kernel, outlier_k=c.outlier_k, max_iterations=c.max_iterations,
                   min_inliers=c.min_inliers, min_inlier_ratio=c.min_inlier_ratio,
                   max_sigma0=c.max_sigma0)
@@ -497,11 +544,21 @@ class _Pipeline:
                                self.tc[self.cam[rows]])
         return angular_error(self.ray[rows], d) <= self.cfg.ba_gate_sigma * self.sigma[rows]
 
+    def _predict(self, f: int):
+        """Prior pose of frame f: the previous pose moved by the last inter-frame motion
+        (constant velocity) when both previous frame sets are registered; None after a gap."""
+        if not (f >= 1 and self.frame_info[f - 1]["registered"]):
+            return None
+        R1, t1 = self.R[f - 1], self.t[f - 1]
+        if not self.cfg.constant_velocity or self.motion is None or self.motion[0] != f - 1:
+            return R1, t1
+        # the motion comes from the raw resections of f-2 and f-1 (same map); the pose of f-1
+        # may since have been corrected by the BA (keyframe), so apply the motion to it
+        _, dR, dt = self.motion
+        return _orthonormalize(dR @ R1), dR @ t1 + dt
+
     def process_frame(self, f: int) -> None:
-        prev = f - 1
-        prior = None
-        if prev >= 0 and self.frame_info[prev]["registered"]:
-            prior = (self.R[prev], self.t[prev])
+        prior = self._predict(f)
         res, rows, pts = self.resect(f, prior)
         info = self.frame_info[f]
         info["observations"] = int(self.off[f + 1] - self.off[f])
@@ -510,7 +567,13 @@ class _Pipeline:
             info.update(registered=False,
                         reason="too few mapped tracks" if res is None else res.reason)
             return
-        self.R[f], self.t[f] = res.rig_from_world_R, res.rig_from_world_t
+        self.R[f], self.t[f] = _orthonormalize(res.rig_from_world_R), res.rig_from_world_t
+        if self.raw is not None and self.raw[0] == f - 1:
+            dR = _orthonormalize(self.R[f] @ self.raw[1].T)   # rig_f_from_rig_{f-1}
+            self.motion = (f, dR, self.t[f] - dR @ self.raw[2])
+        else:
+            self.motion = None
+        self.raw = (f, self.R[f].copy(), self.t[f].copy())
         n_inl = res.n_inliers
         info.update(registered=True, inliers=n_inl, iterations=int(res.iterations),
                     method=res.method, sigma0=float(res.sigma0))
@@ -535,6 +598,7 @@ class _Pipeline:
         self._refresh_points()
         R, t = self.ba.pose_estimates()
         self.R[f], self.t[f] = R[k], t[k]
+        self.raw = (f, self.R[f].copy(), self.t[f].copy())   # next motion: in the new map
         self._record_keyframe(f, k, st, reason=dec.reason, new_points=n_new)
         self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[all_rows]] == 1))
 

@@ -59,12 +59,13 @@ class SolverOptions:
     robust_kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"  # IRLS kernel on whitened ray residuals
     robust_k: float = 2.5                 # kernel constant (standard deviations)
     reject_sigma: float = 8.0             # factors with |residual| above this many sigma are switched off
-    relin_threshold: float = 0.25         # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
-    wildfire_threshold: float = 0.01      # back-substitute points of poses whose update changed by > this (sigma)
+    relin_threshold: float = 0.5          # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
+    wildfire_threshold: float = 0.05      # back-substitute points of poses whose update changed by > this (sigma)
     max_iterations_per_update: int = 1    # re-linearise + solve rounds per incremental update (iSAM2: 1)
     min_point_conditioning: float = 1e-12  # H_ll eigenvalue ratio below which a point is singular (off)
     batch_max_iterations: int = 50        # Levenberg-Marquardt iterations of the batch mode
     batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
+    schur_bucket: int = 8                 # points grouped by first/last keyframe // this for the Schur GEMMs
     blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
 
 
@@ -109,6 +110,25 @@ def _scatter_sum(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
         return np.zeros(shape)
     M = sp.csr_matrix((np.ones(n), (index, np.arange(n))), shape=(size, n))
     return np.asarray(M @ values.reshape(n, -1)).reshape(shape)
+
+
+def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """sum_a w A[:, a, :]^T B[:, a, :] for 2-row blocks: (n, 2, i), (n, 2, j) -> (n, i, j).
+    (Batched matmul: measured 8x faster than einsum or broadcast products for 10k 6x6 blocks.)"""
+    return (np.swapaxes(A, 1, 2) * w[:, None, None]) @ B
+
+
+def _wAte(w: np.ndarray, A: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """sum_a w A[:, a, :] e[:, a]: (n, 2, i), (n, 2) -> (n, i)."""
+    return w[:, None] * (A[:, 0, :] * e[:, 0:1] + A[:, 1, :] * e[:, 1:2])
+
+
+def _orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotations (SVD): repeated re-linearisation composes rotations (rounding drift)."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.ones(R.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
 
 
 def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -304,6 +324,12 @@ class RayBundleAdjuster:
         Xw = np.concatenate([Xl[:, :3] + A * Xl[:, 3:], Xl[:, 3:]], axis=1)
         return Xw / np.linalg.norm(Xw, axis=1, keepdims=True)
 
+    def point_conditional_covariances(self) -> np.ndarray:
+        """(P, 3, 3) covariances of the points' local reduced coordinates given the poses
+        (H_ll^-1 at the current linearisation; zero for inactive points). Cheap (cached)."""
+        L = self.points.Linv[:self.points.n]
+        return np.swapaxes(L, 1, 2) @ L
+
     def point_anchors(self) -> np.ndarray:
         return self.points.A[:self.points.n].copy()
 
@@ -353,8 +379,8 @@ class RayBundleAdjuster:
         f, p = self.factors, self.poses
         w = f.w[idx]
         Ap = f.Ap[idx]
-        H = np.einsum("n,nai,naj->nij", w, Ap, Ap)
-        g = np.einsum("n,nai,na->ni", w, Ap, f.e[idx])
+        H = _wAtA(w, Ap, Ap)
+        g = _wAte(w, Ap, f.e[idx])
         kf = f.kf[idx]
         uk, inv = np.unique(kf, return_inverse=True)
         p.H[uk] += sign * _scatter_sum(inv, H, len(uk))
@@ -383,8 +409,8 @@ class RayBundleAdjuster:
         la = local[f.pt[act]]
         w = f.w[act]
         Al = f.Al[act]
-        Hll = _scatter_sum(la, np.einsum("n,nai,naj->nij", w, Al, Al), len(pts))
-        gl = _scatter_sum(la, np.einsum("n,nai,na->ni", w, Al, f.e[act]), len(pts))
+        Hll = _scatter_sum(la, _wAtA(w, Al, Al), len(pts))
+        gl = _scatter_sum(la, _wAte(w, Al, f.e[act]), len(pts))
         nf = np.bincount(la, minlength=len(pts))
         lam, V = np.linalg.eigh(Hll)
         good = (nf >= 2) & (lam[:, 0] > self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)) \
@@ -399,7 +425,7 @@ class RayBundleAdjuster:
         q.nf[pts] = nf
         q.active[pts] = good
         # new B blocks of all factors of these points (zero for inactive factors / points)
-        Hpl = np.einsum("n,nai,naj->nij", f.w[fid], f.Ap[fid], f.Al[fid])
+        Hpl = _wAtA(f.w[fid], f.Ap[fid], f.Al[fid])
         B = Hpl @ np.swapaxes(q.Linv[f.pt[fid]], 1, 2)
         use = f.active[fid] & q.active[f.pt[fid]]
         B[~use] = 0.0
@@ -420,52 +446,71 @@ class RayBundleAdjuster:
         new_ids = new_ids[f.in_schur[new_ids]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
-        # columns: one 3-block per point and per (old/new) side; rows: pose blocks
-        kf_all = np.concatenate([f.kf[old_ids], f.kf[new_ids]])
-        if len(kf_all) == 0:
+        if len(old_ids) + len(new_ids) == 0:
             return 0, 0
-        # chunk points by the first pose they touch, so that GEMMs stay within pose windows
-        kmin = np.full(len(pts), np.iinfo(np.int64).max)
-        kmax = np.full(len(pts), -1)
-        lp = np.concatenate([local[f.pt[old_ids]], local[f.pt[new_ids]]])
-        np.minimum.at(kmin, lp, kf_all)
-        np.maximum.at(kmax, lp, kf_all)
-        used = kmax >= 0
+        # blocks summed per (pose, point) pair (stereo rays of one keyframe share a pair)
+        P = q.n
+        sides = []
+        for sgn, ids, Bf, zz, ok in ((1.0, old_ids, old_B, old_z, old_pts_ok),
+                                     (-1.0, new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])):
+            key = f.kf[ids] * P + f.pt[ids]
+            uk, inv = np.unique(key, return_inverse=True)
+            sides.append((sgn, uk // P, local[uk % P], _scatter_sum(inv, Bf, len(uk)), zz, ok))
+        # bucket points by (first, last) pose they touch, so that each dense GEMM spans only a
+        # short window of pose rows (long-lived points get their own buckets)
+        lp = np.concatenate([sides[0][2], sides[1][2]])
+        kk = np.concatenate([sides[0][1], sides[1][1]])
+        o = np.lexsort((kk, lp))
+        lp, kk = lp[o], kk[o]
+        st_ = np.flatnonzero(np.r_[True, lp[1:] != lp[:-1]])
+        used = lp[st_]
+        kmin = np.zeros(len(pts), np.int64)
+        kmax = np.zeros(len(pts), np.int64)
+        kmin[used] = kk[st_]
+        kmax[used] = kk[np.r_[st_[1:], len(kk)] - 1]
         K = self.poses.n
-        age = K - kmin
-        bins = np.where(used, np.floor(np.log2(np.maximum(age, 1) / 4.0)).clip(0), -1).astype(int)
+        w = self.opt.schur_bucket
+        key = (kmin[used] // w) * (K // w + 1) + kmax[used] // w
+        order = np.argsort(key, kind="stable")
+        used, key = used[order], key[order]
+        bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+        nbk = len(bounds) - 1
+        col = np.full(len(pts), -1, np.int64)
+        bucket_of = np.full(len(pts), -1, np.int64)
+        for b_i in range(nbk):
+            sel = used[bounds[b_i]:bounds[b_i + 1]]
+            col[sel] = np.arange(len(sel))
+            bucket_of[sel] = b_i
+        side_data = []
+        for sgn, pk, pl, Bp, zz, ok in sides:
+            bo = bucket_of[pl]
+            o = np.argsort(bo, kind="stable")
+            side_data.append((pk[o], pl[o], Bp[o], np.searchsorted(bo[o], np.arange(nbk + 1)),
+                              zz, ok))
         touched = np.zeros(K, bool)
         ncols = 0
-        sides = ((old_ids, old_B, old_z, old_pts_ok, 1.0),
-                 (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts], -1.0))
-        for b in np.unique(bins[used]):
-            sel = np.flatnonzero(bins == b)
+        for b_i in range(nbk):
+            sel = used[bounds[b_i]:bounds[b_i + 1]]
             lo = int(kmin[sel].min())
             hi = int(kmax[sel].max()) + 1
             touched[lo:hi] = True
-            nb = hi - lo
-            cl = np.full(len(pts), -1, np.int64)
-            cl[sel] = np.arange(len(sel))
-            blocks, signed, zs = [], [], []
-            for ids, Bf, zz, ok, sgn in sides:
-                c = cl[local[f.pt[ids]]]
-                m = c >= 0
-                if not np.any(m):
+            nb, npt = hi - lo, len(sel)
+            M4 = np.zeros((nb, 6, 2 * npt, 3))
+            zvec = np.zeros(2 * 3 * npt)
+            for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+                a0, a1 = starts[b_i], starts[b_i + 1]
+                if a1 <= a0:
                     continue
-                B4 = np.zeros((nb, len(sel), 6, 3))
-                np.add.at(B4, (f.kf[ids[m]] - lo, c[m]), Bf[m])
-                Bd = B4.transpose(0, 2, 1, 3).reshape(6 * nb, 3 * len(sel))
-                blocks.append(Bd)
-                signed.append(Bd if sgn > 0 else -Bd)
-                zs.append(np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1))
-            if not blocks:
-                continue
-            M = np.hstack(blocks) if len(blocks) > 1 else blocks[0]
-            Ms = np.hstack(signed) if len(signed) > 1 else signed[0]
-            ncols += M.shape[1]
+                M4[pk[a0:a1] - lo, :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
+                zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
+                    np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
+            M = M4.reshape(6 * nb, 6 * npt)
+            Ms = M.copy()
+            Ms[:, 3 * npt:] *= -1.0
+            ncols += 3 * npt
             # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
             self._W[6 * lo:6 * hi, 6 * lo:6 * hi] -= Ms @ M.T
-            self._v[6 * lo:6 * hi] -= Ms @ np.concatenate(zs)
+            self._v[6 * lo:6 * hi] -= Ms @ zvec
         return int(touched.sum()), ncols
 
     # ------------------------------------------------------------------ solve
@@ -515,7 +560,7 @@ class RayBundleAdjuster:
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
         s = _scatter_sum(local[f.pt[fid]],
-                         np.einsum("nij,ni->nj", f.B[fid], p.dp[f.kf[fid]]), len(pts))
+                         np.sum(f.B[fid] * p.dp[f.kf[fid]][:, :, None], axis=1), len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
         q.dl[pts] = dl
@@ -557,7 +602,7 @@ class RayBundleAdjuster:
                              > self.opt.relin_threshold)
         if np.any(rp):
             dR, dt = se3_exp(p.dp[:K][rp])
-            p.R[:K][rp] = dR @ p.R[:K][rp]
+            p.R[:K][rp] = _orthonormalize(dR @ p.R[:K][rp])
             p.t[:K][rp] = (dR @ p.t[:K][rp][:, :, None])[:, :, 0] + dt
             p.dp[:K][rp] = 0.0
             p.dp_ref[:K][rp] = 0.0
@@ -685,7 +730,7 @@ class RayBundleAdjuster:
                 for _ in range(10):
                     dp, dl = self._damped_solution(lam)
                     dR, dt = se3_exp(dp)
-                    R = dR @ p.R[:p.n]
+                    R = _orthonormalize(dR @ p.R[:p.n])
                     t = (dR @ p.t[:p.n, :, None])[:, :, 0] + dt
                     X = q.X[:q.n] + (null_space(q.X[:q.n]) @ dl[:, :, None])[:, :, 0]
                     X /= np.linalg.norm(X, axis=1, keepdims=True)
@@ -772,7 +817,7 @@ class RayBundleAdjuster:
         q.Linv[:P] = Linv
         q.z[:P] = (Linv @ q.g[:P, :, None])[:, :, 0]
         F = f.n
-        Hpl = np.einsum("n,nai,naj->nij", f.w[:F], f.Ap[:F], f.Al[:F])
+        Hpl = _wAtA(f.w[:F], f.Ap[:F], f.Al[:F])
         B = Hpl @ np.swapaxes(Linv[f.pt[:F]], 1, 2)
         use = f.active[:F] & good[f.pt[:F]]
         B[~use] = 0.0
