@@ -45,9 +45,12 @@ class ReferenceConfig:
     refine_intrinsics: bool = True         # let COLMAP refine focal length + extra params
     max_extra_param: float = 0.0           # COLMAP's "bogus camera" bound; 0: automatic
     min_num_matches: int = 15              # minimum matches of an image pair
+    init_min_tri_angle_deg: float = 4.0    # initial pair triangulation angle (COLMAP: 16)
+    init_num_trials: int = 30              # initial pairs tried before giving up (COLMAP: 200)
+    max_runtime_s: float = 900.0           # mapping is stopped after this (-1: no limit)
     num_threads: int = -1                  # -1: all cores
     seed: int = 0                          # COLMAP's PRNG seed
-    frames: Literal["keyframes", "all"] = "all"  # frame sets whose images are used
+    frames: Literal["keyframes", "all"] = "keyframes"  # frame sets whose images are used
 
     def validate(self) -> None:
         if self.overlap < 1:
@@ -220,6 +223,8 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     opts.num_threads = int(cfg.num_threads)
     opts.random_seed = int(cfg.seed)
     opts.min_num_matches = int(cfg.min_num_matches)
+    opts.init_num_trials = int(cfg.init_num_trials)
+    opts.max_runtime_seconds = float(cfg.max_runtime_s)
     opts.ba_refine_sensor_from_rig = bool(cfg.refine_rig)
     opts.ba_refine_focal_length = bool(cfg.refine_intrinsics)
     opts.ba_refine_extra_params = bool(cfg.refine_intrinsics)
@@ -227,6 +232,7 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     opts.max_extra_param = mx
     mapper = opts.mapper
     mapper.max_extra_param = mx
+    mapper.init_min_tri_angle = float(cfg.init_min_tri_angle_deg)
     opts.mapper = mapper
     tri = opts.triangulation
     tri.max_extra_param = mx

@@ -1,0 +1,213 @@
+"""The compare-batch and export stages on a synthetic workspace, and their CLI commands."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pycolmap")
+
+from click.testing import CliRunner  # noqa: E402
+
+from mvba.compare import CompareConfig, ExportConfig, compare_batch, export  # noqa: E402
+from mvba.errors import InputError, OutputError  # noqa: E402
+from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
+from mvba.io.tum import Trajectory, read_tum, write_tum  # noqa: E402
+
+
+def _fast_config(**kw) -> CompareConfig:
+    cfg = CompareConfig(**kw)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cmp")
+    est, truth = make_sparse_model(seed=7, num_frames=8, num_points=500, rig_radius=0.6,
+                                   pixel_sigma=0.3)
+    ws = root / "ws"
+    est.save(ws)
+    seq = root / "seq"
+    seq.mkdir()
+    write_tum(seq / "groundtruth.txt",
+              Trajectory.from_rig_from_world(est.timestamps, truth.rig_from_world_R,
+                                             truth.rig_from_world_t))
+    digest = hashlib.sha256((ws / "model.npz").read_bytes()).hexdigest()
+    path = compare_batch(_fast_config(), ws, sequence_dir=seq)
+    return {"ws": ws, "seq": seq, "est": est, "truth": truth, "json": path, "digest": digest}
+
+
+def test_comparison_json_contents(workspace):
+    d = json.loads(Path(workspace["json"]).read_text())
+    est = workspace["est"]
+    K = len(est.keyframes)
+    sol = d["solutions"]
+    assert sol["incremental"]["status"] == "ok"
+    assert sol["ceres_batch"]["status"] == "ok"
+    assert sol["mvba_batch"]["status"] == "ok"
+    # no images in the sequence folder: the reference fails with a one-line reason, the stage
+    # completes
+    assert sol["pycolmap_reference"]["status"] == "failed"
+    assert "no images" in sol["pycolmap_reference"]["error"]
+    # handover counts per camera and reason are part of the Ceres entry
+    lo = sol["ceres_batch"]["handover"]["observations_left_out"]
+    assert set(lo["ray_beyond_colmap_limit"]) == set(est.rig.names)
+    # incremental vs batch: per keyframe x, y, z, angle with sigmas, max and RMS
+    for name in ("ceres_batch", "mvba_batch"):
+        dev = d["incremental_vs_batch"][name]
+        pk = dev["per_keyframe"]
+        for key in ("dx", "dy", "dz", "angle_gon", "sigma_x", "dx_norm", "angle_norm"):
+            assert len(pk[key]) == K, key
+        sm = dev["summary"]
+        assert sm["dx"]["max_abs"] >= sm["dx"]["rms"] > 0
+        assert pk["dx"][0] == pytest.approx(0.0, abs=1e-9)      # shared datum
+    # the perturbed "incremental" input is ~1 cm off; the batches are closer to the truth
+    gt = d["ground_truth"]
+    assert gt["available"]
+    inc = gt["incremental"]["keyframes"]["ate_se3"]["rmse"]
+    cer = gt["ceres_batch"]["keyframes"]["ate_se3"]["rmse"]
+    assert 0.0005 < cer < inc < 0.05
+    assert 0.99 < gt["ceres_batch"]["keyframes"]["ate_sim3"]["scale"] < 1.01
+    assert gt["ceres_batch"]["keyframes"]["rpe"]["translation"]["n"] == K - 1
+    # calibration changes with sigma for every camera and parameter
+    ch = d["calibration_changes"]
+    assert [c["camera"] for c in ch] == est.rig.names
+    assert all(s is not None and s > 0 for s in ch[1]["sigma"])
+    # run times side by side
+    t = d["timings_s"]
+    for key in ("ceres_batch_solve_s", "ceres_batch_covariance_s", "mvba_batch_s",
+                "compare_total_s"):
+        assert t[key] > 0, key
+
+
+def test_outputs_written_and_incremental_untouched(workspace):
+    ws = workspace["ws"]
+    for name in ("compare_deviations.png", "compare_trajectory.png", "compare_calibration.png",
+                 "compare_timings.png"):
+        data = (ws / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    assert hashlib.sha256((ws / "model.npz").read_bytes()).hexdigest() == workspace["digest"]
+    # the refined model is a workspace of its own (exportable), with its COLMAP model and log
+    from mvba.model import SparseModel
+
+    b = SparseModel.load(ws / "batch_ceres")
+    assert b.pose_cov is not None and "ceres_batch" in b.meta
+    assert (ws / "batch_ceres" / "colmap" / "frames.bin").is_file()
+    assert (ws / "batch_ceres" / "ceres.log").is_file()
+
+
+def test_rerun_skips_unless_overwrite(workspace):
+    p = Path(workspace["json"])
+    mtime = p.stat().st_mtime_ns
+    again = compare_batch(_fast_config(), workspace["ws"], sequence_dir=workspace["seq"])
+    assert again == p and p.stat().st_mtime_ns == mtime
+
+
+def test_no_reference_and_no_mvba_batch(tmp_path):
+    est, _ = make_sparse_model(seed=8, num_frames=5, num_points=250)
+    est.save(tmp_path / "ws")
+    cfg = _fast_config(reference=False, mvba_batch=False, plots=False, write_models=False)
+    p = compare_batch(cfg, tmp_path / "ws")
+    d = json.loads(p.read_text())
+    assert d["solutions"]["pycolmap_reference"]["status"] == "not run"
+    assert d["solutions"]["mvba_batch"]["status"] == "not run"
+    assert d["ground_truth"]["available"] is False
+    assert not (tmp_path / "ws" / "batch_ceres").exists()
+
+
+def test_bad_workspaces(tmp_path):
+    with pytest.raises(InputError, match="workspace folder not found"):
+        compare_batch(None, tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no model.npz"):
+        compare_batch(None, tmp_path / "empty")
+    est, _ = make_sparse_model(seed=9, num_frames=4, num_points=100)
+    est.save(tmp_path / "norig")
+    (tmp_path / "norig" / "rig.yaml").unlink()
+    with pytest.raises(InputError, match="no rig.yaml"):
+        compare_batch(None, tmp_path / "norig")
+    # a model file of an older version
+    est.save(tmp_path / "old")
+    import io
+    import zipfile
+    z = np.load(tmp_path / "old" / "model.npz")
+    arrays = {k: z[k] for k in z.files}
+    arrays["version"] = np.array(0)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (tmp_path / "old" / "model.npz").write_bytes(buf.getvalue())
+    with pytest.raises(InputError, match="model version 0"):
+        compare_batch(None, tmp_path / "old")
+    assert zipfile.is_zipfile(tmp_path / "old" / "model.npz")
+
+
+@pytest.mark.parametrize("fmt", ["colmap", "colmap-text", "ply", "json", "tum"])
+def test_export_every_format(workspace, tmp_path, fmt):
+    suffix = {"ply": ".ply", "json": ".json", "tum": ".txt"}.get(fmt, "")
+    out = tmp_path / f"out_{fmt}{suffix}"
+    path, info = export(workspace["ws"], fmt, out)
+    est = workspace["est"]
+    if fmt.startswith("colmap"):
+        import pycolmap
+
+        rec = pycolmap.Reconstruction(str(path))
+        assert rec.num_frames() == int(est.registered.sum())
+        assert rec.num_points3D() == info["points_handed_over"]
+    elif fmt == "ply":
+        import open3d as o3d
+
+        assert len(o3d.io.read_point_cloud(str(path)).points) == len(est.points)
+    elif fmt == "json":
+        d = json.loads(path.read_text())
+        assert len(d["frames"]) == est.num_frames
+    else:
+        t = read_tum(path)
+        np.testing.assert_allclose(t.positions, est.world_from_rig_positions()[est.registered],
+                                   atol=1e-8)
+    with pytest.raises(OutputError, match="already exists"):
+        export(workspace["ws"], fmt, out)
+    export(workspace["ws"], fmt, out, overwrite=True)
+
+
+def test_export_of_the_batch_result(workspace, tmp_path):
+    path, _ = export(workspace["ws"] / "batch_ceres", "json", tmp_path / "b.json")
+    d = json.loads(path.read_text())
+    assert "sigma_position_m" in d["frames"][1]
+
+
+def test_cli_export_and_compare(workspace, tmp_path):
+    from cli.main import cli
+
+    runner = CliRunner()
+    r = runner.invoke(cli, ["export", str(workspace["ws"]), "--format", "tum", "--out",
+                            str(tmp_path / "t.txt")], standalone_mode=False)
+    assert r.exit_code == 0, r.output
+    assert "exported tum" in r.output
+    r = runner.invoke(cli, ["export", str(workspace["ws"]), "--format", "colmap", "--out",
+                            str(tmp_path / "c")], standalone_mode=False)
+    assert r.exit_code == 0 and "left out" in r.output, r.output
+    r = runner.invoke(cli, ["compare-batch", str(workspace["ws"]), "--quiet"],
+                      standalone_mode=False)
+    assert r.exit_code == 0, r.output
+    assert "ceres_batch" in r.output and "ATE" in r.output
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).parent / "mvba"
+    if not exe.exists():
+        pytest.skip("mvba console script not installed")
+    r = subprocess.run([str(exe), "compare-batch", str(tmp_path / "nope")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 1
+    assert r.stderr.strip().count("\n") == 0
+    assert r.stderr.startswith("mvba: error:") and "workspace folder not found" in r.stderr
+    r = subprocess.run([str(exe), "export", str(tmp_path), "--format", "xyz", "--out", "x"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
