@@ -18,13 +18,19 @@ klt:  # frame-to-frame tracking
   fb_threshold_px: 0.5  # forward-backward error above which a track ends (px)
   template_px: 11  # affine refinement against the feature's first patch: template side (odd px; 0 = off)
   template_iterations: 4  # inverse-compositional Gauss-Newton iterations per frame
+  template_sigma_px: 0.0  # Gaussian weighting of the template around the feature (px; 0 = uniform)
   template_min_ncc: 0.8  # a track whose patch no longer matches its template (NCC) ends
   template_max_shift_px: 1.5  # ... or whose refinement moves it further from the KLT result
   reanchor_scale: 1.6  # the template is re-taken when its affine scale leaves [1/s, s]
+  split_threshold_px: 0.3  # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
   max_gap_frames: 2  # missing/dark frames a camera may skip and keep its tracks
 outliers:  # ray-based MSAC rejection
   enabled: true  # run the check (off: keep every KLT track)
-  frame_gap: 4  # reference frame distance; also the observation look-back that is dropped on rejection
+  frame_gap: 4  # short check: reference frame t - frame_gap, every frame
+  long_gap: 16  # long check (catches slowly sliding tracks, e.g. on occlusion edges): reference t - long_gap
+  long_every: 2  # ... run every N frames; observations are final only after long_gap frames
+  three_view: true  # long check also with frame t - long_gap/2: one static point must explain all three rays
+  three_view_threshold_px: 2.0  # largest residual of the three-ray triangulation (px units)
   threshold_px: 1.5  # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
   rotation_threshold_px: 4.0  # threshold when the baseline is too small for E (rotation-only model)
   min_parallax_px: 1.5  # below this 80th-percentile parallax the motion counts as pure rotation

@@ -46,9 +46,11 @@ class KLTConfig:
     fb_threshold_px: float = 0.5              # forward-backward error above which a track ends (px)
     template_px: int = 11                     # affine refinement against the feature's first patch: template side (odd px; 0 = off)
     template_iterations: int = 4              # inverse-compositional Gauss-Newton iterations per frame
+    template_sigma_px: float = 0.0            # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_min_ncc: float = 0.8             # a track whose patch no longer matches its template (NCC) ends
     template_max_shift_px: float = 1.5        # ... or whose refinement moves it further from the KLT result
     reanchor_scale: float = 1.6               # the template is re-taken when its affine scale leaves [1/s, s]
+    split_threshold_px: float = 0.3           # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
     max_gap_frames: int = 2                   # missing/dark frames a camera may skip and keep its tracks
 
     def validate(self) -> None:
@@ -70,7 +72,11 @@ class KLTConfig:
 class OutlierConfig:
     """Per-camera robust two-view check on rays between frame t and frame t - frame_gap."""
     enabled: bool = True                      # run the check (off: keep every KLT track)
-    frame_gap: int = 4                        # reference frame distance; also the observation look-back that is dropped on rejection
+    frame_gap: int = 4                        # short check: reference frame t - frame_gap, every frame
+    long_gap: int = 16                        # long check (catches slowly sliding tracks, e.g. on occlusion edges): reference t - long_gap
+    long_every: int = 2                       # ... run every N frames; observations are final only after long_gap frames
+    three_view: bool = True                   # long check also with frame t - long_gap/2: one static point must explain all three rays
+    three_view_threshold_px: float = 2.0      # largest residual of the three-ray triangulation (px units)
     threshold_px: float = 1.5                 # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
     rotation_threshold_px: float = 4.0        # threshold when the baseline is too small for E (rotation-only model)
     min_parallax_px: float = 1.5              # below this 80th-percentile parallax the motion counts as pure rotation
@@ -83,6 +89,8 @@ class OutlierConfig:
     def validate(self) -> None:
         if self.frame_gap < 1:
             raise ConfigError("'outliers.frame_gap' must be >= 1")
+        if self.long_gap < self.frame_gap or self.long_every < 1:
+            raise ConfigError("'outliers.long_gap' must be >= frame_gap and long_every >= 1")
         if self.threshold_px <= 0 or self.rotation_threshold_px <= 0:
             raise ConfigError("'outliers' thresholds must be positive")
         if self.min_tracks < 8:

@@ -153,7 +153,15 @@ def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return sample_bilinear(image, xy)
 
 
-def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping: float = 1e-3
+def template_weights(offs: np.ndarray, sigma: float) -> np.ndarray | None:
+    """(K,) Gaussian weights of the template pixels (None for sigma <= 0: uniform)."""
+    if sigma <= 0:
+        return None
+    return np.exp(-0.5 * (offs ** 2).sum(axis=1) / sigma ** 2)
+
+
+def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping: float = 1e-3,
+                   weights: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Templates of features pts (M, 2) in float32 `image`, for `refine_affine`.
 
@@ -171,7 +179,8 @@ def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping
     Tn = (T - mean) / std
     grad = np.stack([gx, gy], -1) / std[..., None]
     SD = _steepest_descent(grad, offs)
-    H = np.einsum("mki,mkj->mij", SD, SD)
+    SDw = SD if weights is None else SD * weights[None, :, None]
+    H = np.einsum("mki,mkj->mij", SDw, SD)
     H += damping * np.eye(6) * np.trace(H, axis1=1, axis2=2)[:, None, None] / 6 + 1e-9 * np.eye(6)
     return (Tn.astype(np.float32), grad.astype(np.float32),
             np.linalg.inv(H).astype(np.float32), std[:, 0].astype(np.float32))
@@ -190,21 +199,25 @@ def _steepest_descent(grad: np.ndarray, offs: np.ndarray) -> np.ndarray:
 
 
 def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndarray,
-                  grad: np.ndarray, hinv: np.ndarray, offs: np.ndarray, iterations: int = 4
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  grad: np.ndarray, hinv: np.ndarray, offs: np.ndarray, iterations: int = 4,
+                  return_residual: bool = False, weights: np.ndarray | None = None):
     """Align templates to `image`: warp x -> c + A x (template offsets x), inverse compositional.
 
     c (M, 2) start centres (e.g. the frame-to-frame KLT result), A (M, 2, 2) start affine part.
-    Returns refined (c, A, NCC between the warped image patch and the template).
+    Returns refined (c, A, NCC between the warped image patch and the template) and with
+    `return_residual` also the final residual (M, K) of the normalised patches.
     Photometric gain and bias are removed by normalising each warped patch.
     """
     c = c.astype(np.float64).copy()
     A = A.astype(np.float64).copy()
     M = len(c)
     if M == 0:
-        return c, A, np.zeros(0)
+        z = np.zeros(0)
+        return (c, A, z, np.zeros((0, len(offs)))) if return_residual else (c, A, z)
     # steepest-descent images combined with the inverse Hessian: dp = G e, G (M, 6, K)
     SD = _steepest_descent(grad, offs.astype(np.float32))                   # (M, K, 6) f32
+    if weights is not None:
+        SD = SD * weights.astype(np.float32)[None, :, None]
     G = hinv @ np.swapaxes(SD, 1, 2)                                         # (M, 6, K)
     Tn = tmpl
     offT = offs.T.astype(np.float64)                                         # (2, K)
@@ -235,5 +248,39 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
         A[idx] = An
         c[idx] -= (An @ dp[:, 4:6, None])[:, :, 0]
         active[idx] = np.abs(dp[:, 4:6]).max(axis=1) >= 0.01
-    ncc = (warped(np.arange(M)) * Tn).mean(axis=1)
+    I = warped(np.arange(M))
+    ncc = (I * Tn).mean(axis=1)
+    if return_residual:
+        return c, A, ncc, I - Tn
     return c, A, ncc
+
+
+def quadrant_masks(offs: np.ndarray) -> np.ndarray:
+    """(4, K) bool: the template's quadrants (each includes its half of the centre lines)."""
+    x, y = offs[:, 0], offs[:, 1]
+    return np.stack([(x <= 0) & (y <= 0), (x >= 0) & (y <= 0), (x <= 0) & (y >= 0),
+                     (x >= 0) & (y >= 0)])
+
+
+def quadrant_shifts(grad: np.ndarray, resid: np.ndarray, quads: np.ndarray,
+                    damping: float = 0.1) -> np.ndarray:
+    """(M, 4) length (px) of the translation that one Gauss-Newton step would give each quadrant
+    of the template on its own, from the whole template's solution (residual `resid` (M, K)).
+
+    A patch on one surface has all four near zero; a patch across a depth discontinuity (an
+    occluding contour) does not, because its parts move differently. The 2x2 systems are damped
+    by `damping` times their mean eigenvalue, so that a textureless quadrant stays quiet.
+    """
+    g = grad.astype(np.float64)
+    e = resid.astype(np.float64)
+    Q = quads.astype(np.float64)                                             # (4, K)
+    H = np.einsum("qk,mki,mkj->mqij", Q, g, g)                               # (M, 4, 2, 2)
+    b = np.einsum("qk,mki,mk->mqi", Q, g, e)                                 # (M, 4, 2)
+    tr = H[..., 0, 0] + H[..., 1, 1]
+    lam = damping * tr / 2 + 1e-9
+    H[..., 0, 0] += lam
+    H[..., 1, 1] += lam
+    det = H[..., 0, 0] * H[..., 1, 1] - H[..., 0, 1] * H[..., 1, 0]
+    dx = (H[..., 1, 1] * b[..., 0] - H[..., 0, 1] * b[..., 1]) / det
+    dy = (-H[..., 1, 0] * b[..., 0] + H[..., 0, 0] * b[..., 1]) / det
+    return np.hypot(dx, dy)

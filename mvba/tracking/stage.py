@@ -240,7 +240,15 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         chunks: list = [partial.chunk_path(k) for k in range(n_chunks)]
         if rows is not None:
             chunks.append(rows)
+        seen = np.zeros(max(tracker.next_id, 1), bool)
+        n_obs = 0
+        for ch in chunks:
+            ids = _column(ch, "track_id")
+            seen[ids] = True
+            n_obs += len(ids)
         stats = _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, elapsed, F)
+        stats["summary"]["tracks"] = int(seen.sum())
+        stats["summary"]["observations"] = int(n_obs)
         write_tracks_streaming(out_path, chunks, rig.names, seq.frame_names, seq.timestamps,
                                rig_fingerprint(rig), status, stats)
     finally:
@@ -254,6 +262,13 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     return out_path
 
 
+def _column(chunk, key: str) -> np.ndarray:
+    if isinstance(chunk, Path):
+        with np.load(chunk, allow_pickle=False) as z:
+            return z[key]
+    return chunk[key]
+
+
 def _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, seconds, F) -> dict:
     """The tracks file's `stats`: per-frame columns, gaps, totals, parameters."""
     arr = {k: np.asarray(per_frame[k], np.int64).reshape(F, -1) for k in STAT_KEYS}
@@ -263,18 +278,14 @@ def _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, seconds, F) 
         "frame_sets": F,
         "seconds": round(seconds, 3),
         "frame_sets_per_second": round(F / seconds, 2) if seconds > 0 else None,
-        "tracks": int(tracker.next_id),
+        "track_ids_allocated": int(tracker.next_id),
         "mean_features_per_camera": [round(float(arr["features"][ok[:, c], c].mean()), 1)
                                      if ok[:, c].any() else 0.0 for c in range(len(rig))],
         "mean_occupied_cells": [round(float(arr["occupied_cells"][ok[:, c], c].mean()), 1)
                                 if ok[:, c].any() else 0.0 for c in range(len(rig))],
         "usable_cells": usable,
-        "fb_rejected": arr["fb_rejected"].sum(0).tolist(),
-        "msac_rejected": arr["msac_rejected"].sum(0).tolist(),
-        "klt_lost": arr["klt_lost"].sum(0).tolist(),
-        "new": arr["new"].sum(0).tolist(),
-        "new_associations": arr["new_associations"].sum(0).tolist(),
-        "epipolar_split": arr["epipolar_split"].sum(0).tolist(),
+        **{k: arr[k].sum(0).tolist() for k in STAT_KEYS
+           if k not in ("features", "tracked", "associated", "occupied_cells")},
         "frames_missing": (status == FRAME_MISSING).sum(0).tolist(),
         "frames_dark": (status == 2).sum(0).tolist(),
     }

@@ -13,7 +13,7 @@
    `association.retry_every` frames) are searched along their epipolar curves; a left-right
    consistent match joins a new feature of the partner within `merge_radius_px` or starts a new
    feature there, sharing one track id;
-5. observations of this frame enter a window of K + 1 frames; frames older than t - K are
+5. observations of this frame enter a window of L + 1 frames; frames older than t - L are
    *committed* (final) and handed out by `pop_committed()`.
 
 The tracker's whole state (features, last images, window) round-trips through `state_dict()` /
@@ -31,9 +31,10 @@ import numpy as np
 
 from mvba.tracking.association import PairGeometry, associate_pair
 from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
-                               make_templates, refine_affine, template_offsets)
+                               make_templates, quadrant_masks, quadrant_shifts, refine_affine,
+                               template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
-from mvba.tracking.twoview import check_two_view, sampson_sphere
+from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
 
 logger = logging.getLogger(__name__)
 
@@ -44,8 +45,9 @@ _DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int
            "tgrad": np.float32, "hinv": np.float32}
 
 #: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
-STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected",
-             "msac_rejected", "new", "associated", "new_associations", "epipolar_split",
+STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
+             "msac_rejected", "slide_rejected", "new", "associated", "new_associations",
+             "epipolar_split",
              "occupied_cells", "reanchored")
 
 
@@ -130,10 +132,13 @@ class RigTracker:
         self._sigma_maps = [_ray_scale_map(c, m) for c, m in zip(cameras, self.bool_masks)]
         tp = cfg.klt.template_px
         self.offs = template_offsets(tp) if tp else np.zeros((1, 2))
+        self.quads = quadrant_masks(self.offs)
+        self.tweights = template_weights(self.offs, cfg.klt.template_sigma_px)
         self.state = [CamState(len(self.offs)) for _ in cameras]
         self.window: deque[FrameObs] = deque()
         self.next_id = 0
         self._committed: list[tuple] = []
+        self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
             if threads > 1 else None
@@ -159,7 +164,7 @@ class RigTracker:
         """Template columns (A, tmpl, tgrad, hinv) of new features at pts in float image."""
         n = len(pts)
         if self.cfg.klt.template_px and n:
-            tmpl, grad, hinv, _ = make_templates(fimg, pts, self.offs)
+            tmpl, grad, hinv, _ = make_templates(fimg, pts, self.offs, weights=self.tweights)
         else:
             K = len(self.offs)
             tmpl, grad, hinv = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, 6))
@@ -194,8 +199,14 @@ class RigTracker:
         stats = {k: [0] * C for k in STAT_KEYS}
         stats["status"] = [FRAME_OK] * C
         stats["model"] = ["-"] * C
-        K = cfg.outliers.frame_gap
-        ref = self.window[0] if self.window and self.window[0].frame == t - K else None
+        oc = cfg.outliers
+        K, L = oc.frame_gap, oc.long_gap
+        checks = [self._entry(t - K)]
+        if t % oc.long_every == 0 and L > K:
+            checks.append(self._entry(t - L))
+        checks = [r for r in checks if r is not None]
+        mid = self._entry(t - L // 2) if (oc.three_view and t % oc.long_every == 0 and L >= 2
+                                          and self._entry(t - L) is not None) else None
         rays_now: list = [None] * C
         fimg: list = [None] * C
 
@@ -228,11 +239,20 @@ class RigTracker:
                 st.quality = np.clip(1.0 - fb / kc.fb_threshold_px, 0.0, 1.0).astype(np.float32)
                 st.keep(good)
                 if kc.template_px and len(st):
-                    cr, Ar, ncc = refine_affine(fimg[c], st.pts, st.A, st.tmpl, st.tgrad,
-                                                st.hinv, self.offs, kc.template_iterations)
+                    cr, Ar, ncc, resid = refine_affine(fimg[c], st.pts, st.A, st.tmpl, st.tgrad,
+                                                       st.hinv, self.offs, kc.template_iterations,
+                                                       return_residual=True,
+                                                       weights=self.tweights)
                     shift = np.linalg.norm(cr - st.pts, axis=1)
                     fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
                             & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
+                    if kc.split_threshold_px > 0:
+                        qs = quadrant_shifts(st.tgrad, resid, self.quads).max(axis=1)
+                        if self.debug_hook is not None:
+                            self.debug_hook("split", t, c, st.ids, qs)
+                        split = qs > kc.split_threshold_px
+                        stats["split_rejected"][c] = int((fine & split).sum())
+                        fine &= ~split
                     st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
                     st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
                     st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
@@ -252,20 +272,42 @@ class RigTracker:
                 st.clear()
             rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
                 np.zeros((0, 3))
-            if cfg.outliers.enabled and ref is not None and len(ref.ids[c]) and len(st):
+            for ref in checks if oc.enabled else ():
+                if not (len(ref.ids[c]) and len(st)):
+                    continue
                 common, i_ref, i_cur = np.intersect1d(ref.ids[c], st.ids, assume_unique=True,
                                                       return_indices=True)
-                if len(common) >= cfg.outliers.min_tracks:
-                    rng = np.random.default_rng([self.seed, t, c])
-                    scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) +
-                                   self.ray_scale(c, st.pts[i_cur]))
-                    res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur],
-                                         scale, cfg.outliers, rng)
-                    stats["model"][c] = res.model
-                    if not res.inliers.all():
+                if len(common) < oc.min_tracks:
+                    continue
+                rng = np.random.default_rng([self.seed, t, c, t - ref.frame])
+                scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) +
+                               self.ray_scale(c, st.pts[i_cur]))
+                res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur],
+                                     scale, oc, rng)
+                stats["model"][c] = res.model if ref.frame == t - K else \
+                    stats["model"][c] + "/" + res.model
+                if not res.inliers.all():
+                    bad = np.zeros(len(st), bool)
+                    bad[i_cur[~res.inliers]] = True
+                    stats["msac_rejected"][c] += self._reject(c, bad, ref.frame)
+                    rays = rays[~bad]
+            if mid is not None and len(st):
+                r1 = self._entry(t - L)
+                common = np.intersect1d(np.intersect1d(r1.ids[c], mid.ids[c]), st.ids)
+                if len(common) >= oc.min_tracks:
+                    i1 = np.searchsorted(r1.ids[c], common)
+                    i2 = np.searchsorted(mid.ids[c], common)
+                    order = np.argsort(st.ids)
+                    i3 = order[np.searchsorted(st.ids[order], common)]
+                    rng = np.random.default_rng([self.seed, t, c, 3])
+                    scale = (self.ray_scale(c, r1.pix[c][i1]) + self.ray_scale(c, st.pts[i3])) / 2
+                    keep, _ = check_three_view(r1.rays[c][i1].astype(np.float64),
+                                               mid.rays[c][i2].astype(np.float64), rays[i3],
+                                               scale, oc, rng)
+                    if keep is not None and not keep.all():
                         bad = np.zeros(len(st), bool)
-                        bad[i_cur[~res.inliers]] = True
-                        stats["msac_rejected"][c] = self._reject(c, bad, t - K)
+                        bad[i3[~keep]] = True
+                        stats["slide_rejected"][c] += self._reject(c, bad, r1.frame)
                         rays = rays[~bad]
             rays_now[c] = rays
 
@@ -355,9 +397,20 @@ class RigTracker:
                     cells = np.unique(self.grids[c].cell_of(st.pts))
                     stats["occupied_cells"][c] = int(len(cells))
         self.window.append(obs)
-        while self.window and self.window[0].frame <= t - K:
+        keep_back = max(K, L if oc.long_gap > K else K)
+        while self.window and self.window[0].frame <= t - keep_back:
             self._commit(self.window.popleft())
         return stats
+
+    def _entry(self, frame: int) -> FrameObs | None:
+        """The window's observations of `frame` (None if not held)."""
+        if not self.window or frame < self.window[0].frame:
+            return None
+        i = frame - self.window[0].frame
+        if i >= len(self.window):
+            return None
+        obs = self.window[i]
+        return obs if obs.frame == frame else None
 
     def _associate(self, t: int, p: int, src: int, dst: int, geo: PairGeometry, fimg: list,
                    rays_now: list) -> int:

@@ -10,6 +10,9 @@ batches (H hypotheses x N correspondences at once).
   with the perturbations taken in the tangent planes of the two unit rays (radians).
 - `rotation_kabsch(f1, f2)`: least-squares rotation with `f2 ~ R f1`, batched.
 - `check_two_view(f1, f2, scale, cfg, rng)`: the per-camera outlier test of `mvba track`.
+- `check_three_view(f1, f2, f3, scale, cfg, rng)`: the test for tracks that slide slowly along
+  their epipolar lines (features on occlusion edges: T-junctions), which no two-view test can
+  see: one static point must explain all three rays.
 """
 from __future__ import annotations
 
@@ -73,6 +76,7 @@ class TwoViewResult:
     parallax_px: float       # 80th percentile of the rotation-compensated motion (px units)
     inlier_ratio: float      # fraction of correspondences the chosen model explains
     hypotheses: int          # hypotheses scored
+    E: np.ndarray | None = None   # the essential matrix when model == 'E' 
 
 
 def _msac(residual_fn, fit_fn, n: int, k: int, thr: float, rng: np.random.Generator,
@@ -165,4 +169,87 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     ratio = float(inl.mean())
     if ratio < cfg.min_inlier_ratio:
         return TwoViewResult(keep_all, "skip", parallax, ratio, hR + hE)
-    return TwoViewResult(inl, "E", parallax, ratio, hR + hE)
+    return TwoViewResult(inl, "E", parallax, ratio, hR + hE, E)
+
+
+def depths_two_view(R: np.ndarray, t: np.ndarray, f1: np.ndarray, f2: np.ndarray):
+    """Least-squares depths (l1, l2) with l2 f2 ~ R l1 f1 + t, and sin(parallax), per ray pair."""
+    u = f1 @ R.T
+    ab = (u * f2).sum(-1)
+    at = u @ t
+    bt = f2 @ t
+    det = np.maximum(1.0 - ab * ab, 1e-300)
+    return (-at + ab * bt) / det, (bt - ab * at) / det, np.sqrt(det)
+
+
+def pose_from_essential(E: np.ndarray, f1: np.ndarray, f2: np.ndarray):
+    """(R, t) with |t| = 1 of the four decompositions of E that puts most points in front."""
+    from mvba.estimation.relative_pose import decompose_essential
+
+    Rs, ts = decompose_essential(E[None])
+    best, best_n = None, -1
+    for R, t in zip(Rs[0], ts[0]):
+        l1, l2, _ = depths_two_view(R, t, f1, f2)
+        n = int(np.count_nonzero((l1 > 0) & (l2 > 0)))
+        if n > best_n:
+            best, best_n = (R, t), n
+    return best
+
+
+def triangulate_rays(Rs, ts, fs) -> np.ndarray:
+    """Homogeneous points (N, 4) seen along rays fs[k] (N, 3) by cameras x_k = R_k X + t_k w
+    (linear, on the sphere: f_k x (R_k X + t_k w) = 0; points at infinity included)."""
+    from mvba.geometry.rotation import skew
+
+    rows = []
+    for R, t, f in zip(Rs, ts, fs):
+        P = np.hstack([R, t[:, None]])                       # (3, 4)
+        rows.append(skew(f) @ P)                              # (N, 3, 4)
+    A = np.concatenate(rows, axis=1)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1, :]
+    # sign: in front of the first camera (w may be ~0 or slightly negative for far points)
+    front = np.einsum("ni,ni->n", X[:, :3] @ Rs[0].T + X[:, 3:] * ts[0], fs[0])
+    return X * np.where(front < 0, -1.0, 1.0)[:, None]
+
+
+def check_three_view(f1, f2, f3, scale, cfg, rng) -> tuple[np.ndarray | None, dict]:
+    """Which tracks (rays f1, f2, f3 of frames r1 < r2 < t) are one static point.
+
+    Relative poses (r1 -> r2) and (r1 -> t) come from the two-view models (need 'E' for both);
+    the ratio of the two unknown baselines is the median depth ratio of tracks with parallax;
+    every track is then triangulated from its three rays and kept if its largest angular
+    residual is below `cfg.three_view_threshold_px` (pixel units via `scale`). Returns
+    (keep mask, info), or (None, info) when the motion does not allow the test.
+    """
+    info = {"model": "skip"}
+    r13 = check_two_view(f1, f3, scale, cfg, rng)
+    if r13.model != "E":
+        return None, info
+    r12 = check_two_view(f1, f2, scale, cfg, rng)
+    if r12.model != "E":
+        return None, info
+    both = r13.inliers & r12.inliers
+    if both.sum() < cfg.min_tracks:
+        return None, info
+    R12, t12 = pose_from_essential(r12.E, f1[both], f2[both])
+    R13, t13 = pose_from_essential(r13.E, f1[both], f3[both])
+    l12, _, s12 = depths_two_view(R12, t12, f1, f2)
+    l13, _, s13 = depths_two_view(R13, t13, f1, f3)
+    px = cfg.min_parallax_px * 2
+    use = both & (l12 > 0) & (l13 > 0) & (s12 / scale > px) & (s13 / scale > px)
+    if use.sum() < max(5, cfg.min_tracks // 2):
+        return None, info
+    ratio = float(np.median(l12[use] / l13[use]))
+    Rs = [np.eye(3), R12, R13]
+    ts = [np.zeros(3), t12, ratio * t13]
+    fs = [f1, f2, f3]
+    X = triangulate_rays(Rs, ts, fs)
+    worst = np.zeros(len(f1))
+    for R, t, f in zip(Rs, ts, fs):
+        x = X[:, :3] @ R.T + X[:, 3:] * t
+        x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
+        ang = 2.0 * np.arcsin(np.minimum(0.5 * np.linalg.norm(x - f, axis=1), 1.0))
+        worst = np.maximum(worst, ang / scale)
+    info = {"model": "3v", "ratio": ratio, "used": int(use.sum())}
+    return worst < cfg.three_view_threshold_px, info
