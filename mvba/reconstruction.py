@@ -97,6 +97,7 @@ class ReconstructConfig:
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)  # new points
     ba: SolverOptions = field(default_factory=SolverOptions)            # incremental/batch BA
     ba_gate_sigma: float = 30.0           # rays of mapped points off by more: not given to the BA
+    final_updates: int = 3                # extra incremental updates (no new factors) at the end
     batch: bool = True                    # also run the batch mode of the solver (inc vs batch)
     refine_frames: bool = True            # re-resect non-keyframes against the final map
     constant_velocity: bool = True        # resection prior: previous pose + last motion
@@ -668,8 +669,22 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
         P.process_frame(f)
     t_inc = time.perf_counter() - t_loop
     solver = P.ba
+    # the estimate after the last keyframe lags one step (its re-linearisations are pending):
+    # finish with updates without new factors until nothing is re-linearised (as one calls
+    # iSAM2's update() again at the end); the online state is kept for the report
+    R_online, t_online = solver.pose_estimates()
+    flush = []
+    for _ in range(cfg.final_updates):
+        st = solver.update()
+        flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
+                          affected_points=st.affected_points))
+        if st.relinearized_variables == 0:
+            break
+    if flush:
+        P._refresh_points()
     timing = {"incremental_loop_s": t_inc,
-              "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats))}
+              "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats)),
+              "final_updates": flush}
     # batch mode of the same solver on the same factors
     batch = None
     batch_poses = None
@@ -682,7 +697,12 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
         dpos = np.linalg.norm(-np.einsum("kji,kj->ki", R_inc, t_inc_)
                               + np.einsum("kji,kj->ki", Rb, tb), axis=1)
         dang = _rot_angle(R_inc, Rb) * GON_PER_RAD
+        dpos_on = np.linalg.norm(-np.einsum("kji,kj->ki", R_online, t_online)
+                                 + np.einsum("kji,kj->ki", Rb, tb), axis=1)
+        dang_on = _rot_angle(R_online, Rb) * GON_PER_RAD
         batch = dict(time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
+                     online_max_position_deviation_m=float(dpos_on.max()),
+                     online_max_rotation_deviation_gon=float(dang_on.max()),
                      initial_cost=bst.initial_cost, final_cost=bst.final_cost,
                      incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
                      max_position_deviation_m=float(dpos.max()),

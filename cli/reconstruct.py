@@ -1,0 +1,60 @@
+"""`mvba reconstruct TRACKS --rig rig.yaml --out DIR`: keyframes + incremental BA with points at
+infinity (Schneider, Läbe & Förstner 2013); see docs/incremental_ba.md."""
+from __future__ import annotations
+
+import functools
+
+import click
+
+from cli.common import common_options, progress
+
+
+@click.command("reconstruct")
+@click.argument("tracks", type=click.Path())
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False), required=True,
+              help="rig.yaml the tracks were made with.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Workspace folder to write (model.npz, trajectory.txt, points.ply, ...).")
+@click.option("--groundtruth", "groundtruth", type=click.Path(dir_okay=False), default=None,
+              help="TUM file (world_from_rig per frame set) to evaluate against.")
+@common_options
+def command(tracks: str, rig_path: str, out_dir: str, groundtruth: str | None,
+            config_path: str | None, overwrite: bool, quiet: bool) -> None:
+    """Reconstruct rig poses and a sparse map (points may lie at infinity) from TRACKS (a
+    tracks.npz or the folder of `mvba track`): map initialisation from stereo rays, robust
+    resection of every frame set, keyframes, forward intersection and incremental bundle
+    adjustment. Writes DIR atomically; an existing workspace is kept unless --overwrite."""
+    from mvba.config import load_config
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+
+    cfg = load_config(ReconstructConfig, config_path)
+    path = reconstruct(cfg, tracks, rig_path, out_dir, groundtruth=groundtruth,
+                       overwrite=overwrite, progress=functools.partial(progress, quiet=quiet))
+    click.echo(_summary(path))
+
+
+def _summary(path) -> str:
+    import json
+    from pathlib import Path
+
+    rep = json.loads((Path(path) / "report.json").read_text(encoding="utf-8"))
+    c = rep["counts"]
+    lines = [f"reconstruction -> {path}",
+             f"  {c['registered']}/{c['frames']} frame sets registered, {c['keyframes']} keyframes, "
+             f"{c['points']} points ({c['points_at_infinity']} at infinity)"]
+    if c.get("update_time_median_s") is not None:
+        lines.append(f"  incremental BA per keyframe: median {1e3 * c['update_time_median_s']:.0f} "
+                     f"ms, max {1e3 * c['update_time_max_s']:.0f} ms")
+    b = rep.get("batch")
+    if b:
+        lines.append(f"  incremental vs batch: max {1e3 * b['max_position_deviation_m']:.2f} mm, "
+                     f"{1e3 * b['max_rotation_deviation_gon']:.2f} mgon (batch {b['time_s']:.1f} s)")
+    e = rep.get("evaluation") or {}
+    if e.get("ate_rmse_m") is not None:
+        lines.append(f"  vs ground truth ({e['align']}): ATE rmse {100 * e['ate_rmse_m']:.2f} cm = "
+                     f"{e['ate_rmse_percent_of_path']:.3f}% of {e['path_length_m']:.0f} m")
+    if rep.get("scale_arbitrary"):
+        lines.append("  WARNING: scale is arbitrary (rig without stereo pairs)")
+    for w in rep.get("warnings", [])[:5]:
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)

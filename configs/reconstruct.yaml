@@ -1,0 +1,51 @@
+# mvba reconstruct: defaults of every setting (mvba.reconstruction.ReconstructConfig);
+# docs/incremental_ba.md explains the method. Copy, edit and pass with --config; unknown keys
+# are an error.
+keyframes:  # keyframe selection
+  min_distance: 1.0  # rig moved at least this far since the last keyframe (m)
+  min_rotation_deg: 15.0  # or turned at least this much (degrees)
+  min_mapped_tracks: 40  # or fewer mapped tracks than this are still seen (inliers)
+  min_mapped_fraction: 0.3  # or fewer than this fraction of the last keyframe's count
+  max_frames: 0  # or this many frame sets passed (0: no limit)
+init:  # map initialisation
+  search_frames: 30  # look for the first usable frame set among the first N
+  min_points: 30  # stereo points (accepted intersections) needed
+  min_finite_points: 15  # of which finite (not at infinity)
+  relative_pose_min_parallax_deg: 2.0  # rig without stereo pairs: median parallax needed
+  relative_pose_min_tracks: 40  # rig without stereo pairs: tracks common to both frames
+resection:  # per frame set
+  kernel: huber  # robust IRLS kernel
+  outlier_k: 3.5  # rays off by more than this many sigma are eliminated
+  max_iterations: 10  # IRLS iteration limit
+  min_inliers: 12  # fewer inlier rays: the frame set is not registered
+  min_inlier_ratio: 0.3  # fewer inliers than this fraction of mapped rays: failure
+  max_sigma0: 3.0  # a posteriori sigma0 above this: failure (wrong pose)
+  ransac_threshold_k: 3.5  # gP3P RANSAC inlier threshold (sigma)
+  ransac_max_iterations: 2000  # gP3P RANSAC sample limit
+intersection:  # new points
+  max_normalized_error: 4.0  # a ray off by more than this many sigma is an outlier
+  infinity_k: 3.0  # a point is finite only if Xh > infinity_k * sigma(Xh)
+  retries: 1  # re-intersect without the outlier rays this many times
+ba:  # incremental/batch BA
+  robust_kernel: huber  # IRLS kernel on whitened ray residuals
+  robust_k: 2.5  # kernel constant (standard deviations)
+  reject_sigma: 8.0  # factors with |residual| above this many sigma are switched off
+  relin_threshold: 0.5  # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
+  wildfire_threshold: 0.05  # back-substitute points of poses whose update changed by > this (sigma)
+  max_iterations_per_update: 1  # re-linearise + solve rounds per incremental update (iSAM2: 1)
+  min_point_conditioning: 1.0e-12  # H_ll eigenvalue ratio below which a point is singular (off)
+  batch_max_iterations: 50  # Levenberg-Marquardt iterations of the batch mode
+  batch_tolerance: 1.0e-10  # batch stops when the relative cost decrease is below this
+  schur_bucket: 8  # points grouped by first/last keyframe // this for the Schur GEMMs
+  blas_threads: 1  # BLAS threads for the dense algebra (None: library default)
+ba_gate_sigma: 30.0  # rays of mapped points off by more: not given to the BA
+final_updates: 3  # extra incremental updates (no new factors) at the end
+batch: true  # also run the batch mode of the solver (inc vs batch)
+refine_frames: true  # re-resect non-keyframes against the final map
+constant_velocity: true  # resection prior: previous pose + last motion
+point_uncertainty: true  # resection: ray sigma includes the point's uncertainty
+min_registered_fraction: 0.5  # fewer registered frame sets: fail, write nothing
+infinity_k: 3.0  # output: point at infinity if |Xh| <= k sigma(Xh)
+far_sphere_radius: 1000.0  # points.ply: points at infinity on this sphere (m)
+plots: true  # write PNG plots
+seed: 0  # seed of every random choice (RANSAC)
