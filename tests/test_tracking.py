@@ -1,0 +1,358 @@
+"""Unit tests of mvba.tracking: ray two-view models, detection, KLT refinement, association,
+tracker state, config, tracks file writer. Fast (a few seconds in total)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mvba.config import load_config, to_dict
+from mvba.errors import ConfigError
+from mvba.geometry import Rigid3, so3_exp
+from mvba.tracking import Tracks, load_tracks, write_tracks_streaming
+from mvba.tracking.config import OutlierConfig, TrackConfig
+from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, make_templates, quadrant_masks,
+                               quadrant_shifts, refine_affine, template_offsets)
+from mvba.tracking.twoview import (check_three_view, check_two_view, essential_8pt,
+                                   rotation_kabsch, sampson_sphere)
+from test_tracking_helpers import MiniWorld, fisheye, trajectory, yaw_rig
+
+
+# ------------------------------------------------------------------------------- two-view
+def _scene(rng, n=300, behind=0.4):
+    """Unit rays of points all around a camera, a fraction `behind` beyond 90 deg."""
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    d[: int(behind * n), 2] *= -0.3           # rays past 90 degrees off the optical axis
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * rng.uniform(2.0, 30.0, (n, 1))
+
+
+def _view(X, R, t):
+    x = X @ R.T + t
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_essential_8pt_exact_on_rays_beyond_90_degrees():
+    rng = np.random.default_rng(0)
+    X = _scene(rng)
+    R, t = so3_exp(np.array([0.03, -0.2, 0.05])), np.array([0.4, -0.1, 0.2])
+    f1, f2 = _view(X, np.eye(3), np.zeros(3)), _view(X, R, t)
+    assert (f1[:, 2] < 0).sum() > 80                                 # really past 90 deg
+    E = essential_8pt(f1[None], f2[None])[0]
+    err = sampson_sphere(E, f1, f2)
+    assert err.max() < 1e-9
+    sv = np.linalg.svd(E, compute_uv=False)
+    assert np.allclose(sv, [1, 1, 0], atol=1e-9)
+    # the same residual as the estimation module's independent implementation
+    from mvba.estimation.relative_pose import sampson_errors
+
+    f2n = f2 + rng.normal(scale=1e-3, size=f2.shape)
+    f2n /= np.linalg.norm(f2n, axis=1, keepdims=True)
+    tu = t / np.linalg.norm(t)
+    tx = np.array([[0, -tu[2], tu[1]], [tu[2], 0, -tu[0]], [-tu[1], tu[0], 0]])
+    ref, _ = sampson_errors(R, tu, f1, f2n)
+    assert np.allclose(sampson_sphere(tx @ R, f1, f2n), np.abs(ref), rtol=1e-6, atol=1e-12)
+    assert 1e-5 < np.median(np.abs(ref)) < 1e-2                     # noise really entered
+
+
+def test_rotation_kabsch_recovers_rotation():
+    rng = np.random.default_rng(1)
+    f1 = rng.normal(size=(20, 3))
+    f1 /= np.linalg.norm(f1, axis=1, keepdims=True)
+    R = so3_exp(np.array([0.5, -1.0, 2.0]))
+    Rk = rotation_kabsch(f1[None], (f1 @ R.T)[None])[0]
+    assert np.allclose(Rk, R, atol=1e-12)
+
+
+@pytest.mark.parametrize("motion", ["general", "rotation"])
+def test_check_two_view_rejects_outliers_keeps_inliers(motion):
+    rng = np.random.default_rng(2)
+    X = _scene(rng)
+    R = so3_exp(np.array([0.02, 0.05, -0.01]))
+    t = np.array([0.3, 0.05, 0.1]) if motion == "general" else np.zeros(3)
+    f1 = _view(X, np.eye(3), np.zeros(3))
+    sigma = 1 / 300                                               # rad per pixel
+    f2 = _view(X, R, t) + rng.normal(size=X.shape) * 0.3 * sigma
+    f2 /= np.linalg.norm(f2, axis=1, keepdims=True)
+    bad = rng.choice(len(X), 30, replace=False)
+    f2[bad] += rng.normal(size=(30, 3)) * 0.05                  # gross errors, ~15 px
+    f2 /= np.linalg.norm(f2, axis=1, keepdims=True)
+    res = check_two_view(f1, f2, np.full(len(X), sigma), OutlierConfig(),
+                         np.random.default_rng(0))
+    assert res.model == ("E" if motion == "general" else "R")
+    is_bad = np.zeros(len(X), bool)
+    is_bad[bad] = True
+    # an error along the epipolar line is invisible to two views: every outlier that leaves
+    # its true epipolar curve by > 2 thresholds (general motion, E) or its rotated ray by more
+    # than the rotation model's threshold + 1 px (rotation) must go
+    cfg = OutlierConfig()
+    if motion == "general":
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        off = sampson_sphere(tx @ R, f1, f2) / sigma / (2 * cfg.threshold_px)
+    else:
+        off = np.arccos(np.clip((f1 @ R.T * f2).sum(1), -1, 1)) / sigma / \
+            (cfg.rotation_threshold_px + 1)
+    visible = is_bad & (off > 1)
+    assert visible.sum() >= 20
+    assert not res.inliers[visible].any()                         # outliers ended
+    assert (~res.inliers[~is_bad]).sum() <= 1                     # good tracks kept
+    assert 0 < res.hypotheses <= OutlierConfig().max_hypotheses
+
+
+def test_check_two_view_tiny_baseline_kills_no_good_track():
+    """Translation so small that E is noise: the rotation model decides, nothing good dies."""
+    rng = np.random.default_rng(3)
+    X = _scene(rng)
+    sigma = 1 / 300
+    f1 = _view(X, np.eye(3), np.zeros(3))
+    f2 = _view(X, so3_exp(np.array([0.0, 0.01, 0.0])), np.array([0.002, 0, 0]))
+    f2 += rng.normal(size=X.shape) * 0.3 * sigma
+    f2 /= np.linalg.norm(f2, axis=1, keepdims=True)
+    res = check_two_view(f1, f2, np.full(len(X), sigma), OutlierConfig(),
+                         np.random.default_rng(0))
+    assert res.model == "R"
+    assert res.inliers.all()
+    assert res.parallax_px < OutlierConfig().min_parallax_px
+
+
+def test_check_three_view_catches_a_point_sliding_along_its_epipolar_line():
+    """A track whose depth drifts keeps every two-view constraint of (1,3) but is no static point."""
+    rng = np.random.default_rng(4)
+    X = _scene(rng, behind=0.2)
+    sigma = 1 / 300
+    poses = [(np.eye(3), np.zeros(3)),
+             (so3_exp(np.array([0, 0.02, 0])), np.array([0.5, 0, 0.1])),
+             (so3_exp(np.array([0, 0.04, 0])), np.array([1.0, 0, 0.2]))]
+    f = [_view(X, R, t) + rng.normal(size=X.shape) * 0.2 * sigma for R, t in poses]
+    f = [v / np.linalg.norm(v, axis=1, keepdims=True) for v in f]
+    slid = np.arange(10)
+    X3 = X.copy()
+    X3[slid] *= 0.6                     # same ray in view 1, other depth in view 3 only
+    moved_px = np.linalg.norm(_view(X3[slid], *poses[2]) - f[2][slid], axis=1) / sigma
+    f[2][slid] = _view(X3[slid], *poses[2])
+    cfg = OutlierConfig()
+    two = check_two_view(f[0], f[2], np.full(len(X), sigma), cfg, np.random.default_rng(0))
+    assert two.inliers[slid].all()                                   # invisible to two views
+    keep, info = check_three_view(f[0], f[1], f[2], np.full(len(X), sigma), cfg,
+                                  np.random.default_rng(0))
+    assert info["model"] == "3v" and 1.8 < info["ratio"] < 2.2       # baselines 1 : 2
+    # the three-ray fit spreads an inconsistency of m px over the views (largest residual
+    # about m / 2.5 here): sliders by more than 4 thresholds must end
+    big = moved_px > 4 * cfg.three_view_threshold_px
+    assert big.sum() >= 5
+    assert not keep[slid][big].any()                               # the sliders end
+    assert (~keep[10:]).sum() <= 2                                  # static points stay
+
+
+# ------------------------------------------------------------------------------- detection
+def test_detection_respects_mask_cap_and_spreads_over_the_circle():
+    world = MiniWorld(5)
+    cam = fisheye(376, 240)
+    img = world.render(cam, trajectory(1)[0])
+    mask = fov_mask(cam, 6)
+    cfg = TrackConfig().detect
+    grid = Grid(376, 240, 12, 8)
+    pts = detect_bucketed(img, mask, np.zeros((0, 2), np.float32), grid, cfg)
+    assert len(pts) > 150
+    assert np.all(mask[np.rint(pts[:, 1]).astype(int), np.rint(pts[:, 0]).astype(int)] > 0)
+    counts = np.bincount(grid.cell_of(pts), minlength=grid.n)
+    assert counts.max() <= cfg.max_per_cell
+    usable = grid.usable_cells(mask)
+    assert (counts[usable] > 0).mean() > 0.9                          # the whole circle
+    # existing features block their neighbourhood and count toward the cap
+    more = detect_bucketed(img, mask, pts, grid, cfg)
+    assert len(more) < 0.2 * len(pts)
+    if len(more):
+        d = np.linalg.norm(more[:, None] - pts[None], axis=2).min(axis=1)
+        assert d.min() >= cfg.min_distance_px - 1
+
+
+def test_fov_mask_is_the_eroded_valid_field_of_view():
+    cam = fisheye(200, 140, fov_deg=190)
+    m0 = fov_mask(cam, 0) > 0
+    m5 = fov_mask(cam, 5) > 0
+    assert np.array_equal(m0, cam.valid_mask())
+    assert m5.sum() < m0.sum() and not (m5 & ~m0).any()
+    assert not m5[:5].any() and not m5[:, -5:].any()
+
+
+# ------------------------------------------------------------------------------- refinement
+def _textured(seed=0, h=120, w=160):
+    return MiniWorld(seed).ground[:h, :w].astype(np.float32)
+
+
+def test_affine_refinement_recovers_subpixel_shift_and_affine():
+    import cv2
+
+    img = _textured()
+    offs = template_offsets(11)
+    pts = np.array([[60.0, 50.0], [90.3, 70.7], [110.0, 40.0]])
+    tm, gr, hi, _ = make_templates(img, pts, offs)
+    # the image warped by x' = c + A (x - c) + d around each point: use one global affine
+    A = np.array([[1.03, 0.02], [-0.015, 0.98]])
+    d = np.array([0.6, -0.4])
+    M = np.hstack([A, (d + np.array([80, 55]) - A @ np.array([80, 55]))[:, None]])
+    warped = cv2.warpAffine(img, M, (160, 120), flags=cv2.INTER_LINEAR)
+    true = pts @ A.T + M[:, 2]
+    c, Ar, ncc = refine_affine(warped, pts + 0.0, np.broadcast_to(np.eye(2), (3, 2, 2)),
+                               tm, gr, hi, offs, iterations=10)
+    assert np.abs(c - true).max() < 0.1          # bilinear resampling of the warp itself blurs
+    assert np.abs(Ar - A).max() < 0.02
+    assert np.all(ncc > 0.98)
+
+
+def test_quadrant_split_statistic_separates_one_surface_from_two():
+    """A patch on one surface: all quadrants agree; a patch at the corner of a box over a
+    background that moves behind it: the background quadrants disagree (occluding edge)."""
+    import cv2
+
+    bg, fg = _textured(1), _textured(2) * 0.3 + 170
+    offs = template_offsets(11)
+    quads = quadrant_masks(offs)
+
+    def scene(bg_shift, box=True):
+        M = np.float32([[1, 0, bg_shift], [0, 1, 0]])
+        img = cv2.warpAffine(bg, M, (bg.shape[1], bg.shape[0]))
+        if box:
+            img[:58, :62] = fg[:58, :62]                  # a box with its corner at (62, 58)
+        return img
+
+    pts = np.array([[63.0, 59.0]])
+    stats = {}
+    for name, box in (("one", False), ("two", True)):
+        tm, gr, hi, _ = make_templates(scene(0, box), pts, offs)
+        c, _, ncc, resid = refine_affine(scene(1.0, box), pts, np.eye(2)[None], tm, gr, hi,
+                                         offs, 8, return_residual=True)
+        stats[name] = quadrant_shifts(gr, resid, quads).max()
+        if not box:
+            assert abs(c[0, 0] - 64.0) < 0.05                # the plain patch moved 1 px
+    assert stats["one"] < 0.1
+    assert stats["two"] > TrackConfig().klt.split_threshold_px
+
+
+# ------------------------------------------------------------------------------- association
+@pytest.fixture(scope="module")
+def stereo_frame():
+    world = MiniWorld(7)
+    rig = yaw_rig(376, 240, yaw_deg=60, baseline=0.25)
+    pose = trajectory(1)[0]
+    imgs = [world.render(c.camera, pose @ c.cam_from_rig.inverse()) for c in rig.cameras]
+    return world, rig, pose, imgs
+
+
+def _true_pixel_in(world, rig, pose, a, b, pix_a):
+    ca, cb = rig.cameras[a], rig.cameras[b]
+    w_from_a = pose @ ca.cam_from_rig.inverse()
+    rays = ca.camera.unproject(pix_a)
+    X, _ = world.cast(np.broadcast_to(w_from_a.translation, rays.shape),
+                      rays @ w_from_a.rotation_matrix.T)
+    b_from_w = cb.cam_from_rig @ pose.inverse()
+    p, v = cb.camera.project(b_from_w.apply_homogeneous(X)[:, :3])
+    return p, v, X
+
+
+def test_association_along_the_epipolar_curve_is_precise(stereo_frame):
+    from mvba.tracking.association import PairGeometry, associate_pair
+
+    world, rig, pose, imgs = stereo_frame
+    R, t = rig.cam_from_rig_arrays()
+    geo = PairGeometry.from_rig(R[0], t[0], R[1], t[1])
+    cfg = TrackConfig()
+    masks = [fov_mask(c.camera, 8) > 0 for c in rig.cameras]
+    pts = detect_bucketed(imgs[0], fov_mask(rig.cameras[0].camera, 8), np.zeros((0, 2)),
+                          Grid(376, 240, 12, 8), cfg.detect).astype(float)
+    m = associate_pair(imgs[0].astype(np.float32), imgs[1].astype(np.float32),
+                       rig.cameras[0].camera, rig.cameras[1].camera, geo, pts, masks[0],
+                       masks[1], cfg.association)
+    truth, vis, X = _true_pixel_in(world, rig, pose, 0, 1, pts)
+    err = np.linalg.norm(m.pixel_b - truth, axis=1)
+    assert m.ok.sum() >= 60                                       # many found ...
+    assert np.mean(err[m.ok] < 1.0) >= 0.98                       # ... and right
+    assert np.median(err[m.ok]) < 0.2
+    sky = X[:, 3] == 0
+    assert (m.ok & sky).sum() >= 15                               # points at infinity too
+    assert np.mean(err[m.ok & sky] < 1.0) >= 0.98
+    # a wrong relative pose (pitched by 3 deg: the curves, nearly horizontal here, move off the
+    # true matches by several pixels) leaves almost nothing
+    wrong = PairGeometry(so3_exp(np.array([0.05, 0, 0])) @ geo.R_ba, geo.t_ba)
+    m2 = associate_pair(imgs[0].astype(np.float32), imgs[1].astype(np.float32),
+                        rig.cameras[0].camera, rig.cameras[1].camera, wrong, pts, masks[0],
+                        masks[1], cfg.association)
+    assert m2.ok.sum() <= 0.1 * m.ok.sum()
+
+
+# ------------------------------------------------------------------------------- tracker state
+def _run(tracker, frames, start=0):
+    for i, imgs in enumerate(frames, start):
+        tracker.process(i, imgs)
+
+
+def test_tracker_state_round_trip_continues_identically():
+    from mvba.tracking.tracker import RigTracker
+
+    world = MiniWorld(9)
+    rig = yaw_rig(188, 120)
+    poses = trajectory(10, speed=0.05)
+    frames = [[world.render(c.camera, p @ c.cam_from_rig.inverse()) for c in rig.cameras]
+              for p in poses]
+    cfg = TrackConfig()
+    cfg.outliers.long_gap = 4
+    R, t = rig.cam_from_rig_arrays()
+
+    def make():
+        return RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+
+    a = make()
+    _run(a, frames)
+    a.flush()
+    full = a.pop_committed()
+    b = make()
+    _run(b, frames[:5])
+    part1 = b.pop_committed()
+    state = {k: np.array(v) for k, v in b.state_dict().items()}
+    c = make()
+    c.load_state_dict(state)
+    _run(c, frames[5:], 5)
+    c.flush()
+    part2 = c.pop_committed()
+    for k in full:
+        joined = np.concatenate([p[k] for p in (part1, part2) if p is not None])
+        assert np.array_equal(full[k], joined), k
+    assert len(full["frame"]) > 500
+
+
+# ------------------------------------------------------------------------------- config, file
+def test_config_file_matches_defaults_and_rejects_unknown_keys(repo_root, tmp_path):
+    cfg = load_config(TrackConfig, repo_root / "configs" / "track.yaml")
+    assert to_dict(cfg) == to_dict(TrackConfig())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("klt:\n  windw_px: 11\n")
+    with pytest.raises(ConfigError, match="klt.windw_px"):
+        load_config(TrackConfig, bad)
+    bad.write_text("klt:\n  window_px: 10\n")
+    with pytest.raises(ConfigError, match="window_px"):
+        load_config(TrackConfig, bad)
+
+
+def test_streaming_writer_equals_tracks_save(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 1000
+    frame = np.sort(rng.integers(0, 10, n))
+    t = Tracks(frame, rng.integers(0, 4, n), rng.integers(0, 100, n), rng.random((n, 2)),
+               rng.random((n, 3)), rng.random(n), ["a", "b", "c", "d"],
+               [f"{i:06d}" for i in range(10)], np.arange(10.0), "fp", None, {"x": [1, 2]})
+    t.save(tmp_path / "a.npz")
+    chunks = []
+    for i, (lo, hi) in enumerate([(0, 300), (300, 300), (300, 1000)]):
+        p = tmp_path / f"c{i}.npz"
+        np.savez(p, frame=t.frame[lo:hi], camera=t.camera[lo:hi], track_id=t.track_id[lo:hi],
+                 pixel=t.pixel[lo:hi], ray=t.ray[lo:hi], quality=t.quality[lo:hi])
+        chunks.append(p)
+    write_tracks_streaming(tmp_path / "b.npz", chunks, t.camera_names, t.frame_names,
+                           t.timestamps, "fp", None, {"x": [1, 2]})
+    A, B = load_tracks(tmp_path / "a.npz"), load_tracks(tmp_path / "b.npz")
+    for k in ("frame", "camera", "track_id", "pixel", "ray", "quality", "timestamps",
+              "frame_status"):
+        assert np.array_equal(getattr(A, k), getattr(B, k)) and \
+            getattr(A, k).dtype == getattr(B, k).dtype, k
+    assert A.stats == B.stats and A.frame_names == B.frame_names
