@@ -46,6 +46,6 @@ constant_velocity: true  # resection prior: previous pose + last motion
 point_uncertainty: true  # resection: ray sigma includes the point's uncertainty
 min_registered_fraction: 0.5  # fewer registered frame sets: fail, write nothing
 infinity_k: 3.0  # output: point at infinity if |Xh| <= k sigma(Xh)
-far_sphere_radius: 1000.0  # points.ply: points at infinity on this sphere (m)
+far_sphere_radius: null  # points.ply: far points on this sphere (m; None: auto)
 plots: true  # write PNG plots
 seed: 0  # seed of every random choice (RANSAC)

@@ -104,7 +104,7 @@ class ReconstructConfig:
     point_uncertainty: bool = True        # resection: ray sigma includes the point's uncertainty
     min_registered_fraction: float = 0.5  # fewer registered frame sets: fail, write nothing
     infinity_k: float = 3.0               # output: point at infinity if |Xh| <= k sigma(Xh)
-    far_sphere_radius: float = 1000.0     # points.ply: points at infinity on this sphere (m)
+    far_sphere_radius: float | None = None  # points.ply: far points on this sphere (m; None: auto)
     plots: bool = True                    # write PNG plots
     seed: int = 0                         # seed of every random choice (RANSAC)
 
@@ -113,8 +113,8 @@ class ReconstructConfig:
         self.init.validate()
         if not 0.0 <= self.min_registered_fraction <= 1.0:
             raise ConfigError("min_registered_fraction must be in [0, 1]")
-        if not self.far_sphere_radius > 0:
-            raise ConfigError("far_sphere_radius must be > 0")
+        if self.far_sphere_radius is not None and not self.far_sphere_radius > 0:
+            raise ConfigError("far_sphere_radius must be > 0 (or null: automatic)")
 
 
 # ============================================================================ result
@@ -935,27 +935,6 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
 
 
 # ============================================================================ outputs
-def write_ply(path: Path, xyz: np.ndarray, at_infinity: np.ndarray, comment: str = "") -> None:
-    """Binary little-endian PLY: x y z (float32), red green blue (uchar), at_infinity (uchar)."""
-    from mvba.io.atomic import atomic_write_bytes
-
-    n = len(xyz)
-    header = ["ply", "format binary_little_endian 1.0"]
-    for line in comment.splitlines():
-        header.append(f"comment {line}")
-    header += [f"element vertex {n}", "property float x", "property float y", "property float z",
-               "property uchar red", "property uchar green", "property uchar blue",
-               "property uchar at_infinity", "end_header"]
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
-                   ("b", "u1"), ("inf", "u1")])
-    v = np.zeros(n, dt)
-    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    col = np.where(at_infinity[:, None], [[80, 140, 255]], [[200, 200, 200]])
-    v["r"], v["g"], v["b"] = col[:, 0], col[:, 1], col[:, 2]
-    v["inf"] = at_infinity.astype(np.uint8)
-    atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + v.tobytes())
-
-
 def _json_default(o):
     if isinstance(o, (np.integer,)):
         return int(o)
@@ -985,18 +964,12 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
                                   header="mvba reconstruct: world_from_rig of every registered "
                                          "frame set (world = rig frame of the first keyframe)"
                                   + ("; SCALE ARBITRARY" if result.scale_arbitrary else ""))
-    # points
+    # points: finite ones in place, points at infinity on a sphere (mvba.io.ply, open3d)
+    from mvba.io.ply import write_ply
+
     X = model.points
     inf = result.point_at_infinity
-    origin = model.world_from_rig_positions()[model.keyframes[0]]
-    xyz = np.empty((len(X), 3))
-    xyz[~inf] = X[~inf, :3] / X[~inf, 3:]
-    xyz[inf] = origin + cfg.far_sphere_radius * X[inf, :3] / np.linalg.norm(X[inf, :3], axis=1,
-                                                                            keepdims=True)
-    write_ply(folder / "points.ply", xyz, inf,
-              comment=f"mvba reconstruct: {int((~inf).sum())} finite points, {int(inf.sum())} "
-                      f"points at infinity drawn on a sphere of radius {cfg.far_sphere_radius} m "
-                      "around the first keyframe (flag at_infinity = 1)")
+    ply = write_ply(model, folder / "points.ply", far_radius=cfg.far_sphere_radius)
     out["points"] = folder / "points.ply"
     cnt = np.bincount(model.obs_point, minlength=len(X))
     pinf = []
@@ -1019,7 +992,7 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
     report = dict(
         stage="reconstruct", inputs=inputs or {}, counts=result.counts,
         scale_arbitrary=result.scale_arbitrary, warnings=result.warnings,
-        timing=result.timing, batch=result.batch, evaluation=evaluation,
+        timing=result.timing, batch=result.batch, evaluation=evaluation, points_ply=ply,
         keyframes=result.keyframe_stats, frames=result.frame_stats, config=to_dict(cfg))
     out["report"] = atomic_write_text(folder / "report.json",
                                       json.dumps(report, indent=1, default=_json_default))

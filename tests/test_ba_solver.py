@@ -1,0 +1,387 @@
+"""The ray bundle adjuster (mvba/ba/solver.py): Jacobians of the anchored factors and the scale
+prior against central differences, exactness of the incrementally maintained Schur complement,
+incremental vs batch vs truth, marginal covariances vs a dense inverse, robust rejection, points
+at infinity, the gauge."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mvba.ba.solver import RayBundleAdjuster, SolverOptions, _wAtA, _wAte
+from mvba.estimation.residuals import ray_residuals
+from mvba.geometry import Rigid3, from_direction, from_euclidean, null_space, se3_exp, so3_exp
+from mvba.synthetic.rigs import rig_preset
+
+SIGMA = 2e-3
+
+
+def _rig_arrays():
+    return rig_preset("uav4").cam_from_rig_arrays()
+
+
+def _poses(n: int, step: float = 1.0, seed: int = 0):
+    """rig_from_world of a rig moving along +x with small wobbles (world = pose 0)."""
+    rng = np.random.default_rng(seed)
+    Rs, ts = [], []
+    for k in range(n):
+        R_wr = so3_exp(np.array([0.02, -0.01, 0.05]) * np.sin(0.7 * k) + rng.normal(0, 0.005, 3))
+        c = np.array([step * k, 0.3 * math.sin(0.5 * k), 0.1 * k])
+        R = R_wr.T
+        Rs.append(R)
+        ts.append(-R @ c)
+    R0, t0 = Rs[0], ts[0]
+    # express in the frame of pose 0 (pose 0 = identity)
+    out_R = [R @ R0.T for R in Rs]
+    out_t = [t - (R @ R0.T) @ t0 for R, t in zip(Rs, ts)]
+    return np.array(out_R), np.array(out_t)
+
+
+def _problem(n_poses=8, n_points=250, frac_inf=0.15, seed=0, outlier_frac=0.0):
+    """Truth and noisy ray observations of a small rig BA problem."""
+    rng = np.random.default_rng(seed)
+    Rc, tc = _rig_arrays()
+    R, t = _poses(n_poses, seed=seed)
+    n_inf = int(frac_inf * n_points)
+    P = np.column_stack([rng.uniform(-5, 5 + n_poses, n_points - n_inf),
+                         rng.choice([-1, 1], n_points - n_inf) * rng.uniform(4, 12, n_points - n_inf),
+                         rng.uniform(-2, 8, n_points - n_inf)])
+    d = rng.normal(size=(n_inf, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.2
+    X = np.vstack([from_euclidean(P), from_direction(d)])
+    obs = []
+    for k in range(n_poses):
+        for c in range(len(Rc)):
+            dcam = (X[:, :3] @ R[k].T + X[:, 3:] * t[k]) @ Rc[c].T + X[:, 3:] * tc[c]
+            u = dcam / np.linalg.norm(dcam, axis=1, keepdims=True)
+            vis = np.flatnonzero(u[:, 2] > math.cos(math.radians(95)))
+            vis = vis[rng.random(len(vis)) < 0.7]
+            noise = (null_space(u[vis]) @ rng.normal(0, SIGMA, (len(vis), 2, 1)))[:, :, 0]
+            m = u[vis] + noise
+            obs += [(k, c, i, *r) for i, r in zip(vis, m / np.linalg.norm(m, axis=1)[:, None])]
+    obs = np.array(obs)
+    kf, cam, pt = obs[:, 0].astype(int), obs[:, 1].astype(int), obs[:, 2].astype(int)
+    rays = obs[:, 3:]
+    bad = np.zeros(len(kf), bool)
+    if outlier_frac:
+        bad = rng.random(len(kf)) < outlier_frac
+        rays[bad] = rays[bad] + rng.normal(0, 40 * SIGMA, (bad.sum(), 3))
+        rays[bad] /= np.linalg.norm(rays[bad], axis=1)[:, None]
+    return dict(R=R, t=t, X=X, kf=kf, cam=cam, pt=pt, rays=rays, Rc=Rc, tc=tc, bad=bad)
+
+
+def _centres(R, t):
+    return -np.einsum("kji,kj->ki", R, t)
+
+
+def _incremental(pb, opts=None, seed=1, flush=3):
+    """Feed `pb` keyframe by keyframe with perturbed initial values; returns the solver."""
+    rng = np.random.default_rng(seed)
+    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], opts or SolverOptions())
+    K = len(pb["R"])
+    added = np.full(len(pb["X"]), -1)
+    for k in range(K):
+        xi = np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)] if k else np.zeros(6)
+        dR, dt = se3_exp(xi)
+        ba.add_pose(dR @ pb["R"][k], dR @ pb["t"][k] + dt)
+        seen = np.flatnonzero(pb["kf"] <= k)
+        counts = np.bincount(pb["pt"][seen], minlength=len(pb["X"]))
+        new = np.flatnonzero((counts >= 2) & (added < 0))
+        if len(new):
+            X = pb["X"][new].copy()
+            fin = X[:, 3] > 0
+            X[fin, :3] += rng.normal(0, 0.02, (fin.sum(), 3)) * X[fin, 3:]
+            X[~fin, :3] += rng.normal(0, 3e-4, ((~fin).sum(), 3))
+            Rk, tk = ba.pose_estimates()
+            added[new] = ba.add_points(X, -Rk[k].T @ tk[k])
+        rows = np.flatnonzero((added[pb["pt"]] >= 0) & (
+            (pb["kf"] == k) | np.isin(pb["pt"], new) & (pb["kf"] < k)))
+        ba.add_factors(pb["kf"][rows], pb["cam"][rows], added[pb["pt"][rows]], pb["rays"][rows],
+                       SIGMA)
+        ba.update()
+    for _ in range(flush):
+        if ba.update().relinearized_variables == 0:
+            break
+    return ba, added
+
+
+# ------------------------------------------------------------------------- small kernels
+def test_block_products_match_einsum():
+    rng = np.random.default_rng(0)
+    A, B, e, w = rng.normal(size=(50, 2, 6)), rng.normal(size=(50, 2, 3)), rng.normal(
+        size=(50, 2)), rng.random(50)
+    np.testing.assert_allclose(_wAtA(w, A, B), np.einsum("n,nai,naj->nij", w, A, B), atol=1e-13)
+    np.testing.assert_allclose(_wAte(w, A, e), np.einsum("n,nai,na->ni", w, A, e), atol=1e-13)
+
+
+# ------------------------------------------------------------------------- Jacobians
+@pytest.mark.parametrize("case", ["finite", "infinity", "behind_axis", "far_anchor"])
+def test_anchored_factor_jacobians_vs_central_differences(case):
+    """The solver's cached d_pose / d_point of an anchored point equal central differences of
+    the residual of the *world* point N([X0l + A Xhl, Xhl]) under the documented perturbations
+    (pose: exp(xi) @ rig_from_world; point: retract of the local S^3 coordinates)."""
+    Rc, tc = _rig_arrays()
+    pose = Rigid3.exp(np.array([0.1, -0.2, 0.3, 1.0, -2.0, 0.5]))
+    anchor = {"finite": np.array([0.5, -1.0, 2.0]), "infinity": np.array([3.0, 1.0, 0.0]),
+              "behind_axis": np.array([0.0, 0.0, 0.0]),
+              "far_anchor": np.array([250.0, -40.0, 10.0])}[case]
+    rig_c = pose.inverse().apply(np.zeros(3))
+    if case == "infinity":
+        Xw = from_direction(np.array([0.3, 0.2, 0.9]))
+    elif case == "behind_axis":   # a ray ~100 deg off the optical axis of camera 0
+        cam0 = Rigid3(*[np.asarray(a) for a in (rig_preset("uav4").cameras[0].cam_from_rig
+                                                  .rotation_wxyz, rig_preset("uav4").cameras[0]
+                                                  .cam_from_rig.translation)])
+        d_cam = np.array([math.sin(math.radians(100)), 0.0, math.cos(math.radians(100))])
+        d_world = (cam0 @ pose).inverse().rotate(d_cam)
+        Xw = from_euclidean(rig_c + 6.0 * d_world)
+    else:
+        Xw = from_euclidean(rig_c + np.array([4.0, 3.0, -1.0]))
+    cams = np.array([0, 1, 2, 3])
+    ba = RayBundleAdjuster(Rc, tc)
+    ba.add_pose(np.eye(3), np.zeros(3))                # fixed gauge pose (unused)
+    k = ba.add_pose(pose.rotation_matrix, pose.translation, fixed=False)
+    i = int(ba.add_points(Xw[None], anchor)[0])
+    # observed rays: prediction perturbed (so that the residual is not zero)
+    rng = np.random.default_rng(3)
+    d = (Xw[:3] @ pose.rotation_matrix.T + Xw[3] * pose.translation) @ np.swapaxes(
+        Rc[cams], 1, 2) + Xw[3] * tc[cams]
+    rays = d / np.linalg.norm(d, axis=1, keepdims=True) + rng.normal(0, 3e-3, (4, 3))
+    idx = ba.add_factors(np.full(4, k), cams, np.full(4, i), rays, SIGMA)
+    ba._linearize(idx)
+    f = ba.factors
+    Xl = ba.points.X[i].copy()
+
+    def resid(xi, dx):
+        R, t = se3_exp(xi)
+        Rn, tn = R @ pose.rotation_matrix, R @ pose.translation + t
+        y = Xl + null_space(Xl) @ dx
+        y /= np.linalg.norm(y)
+        xw = np.r_[y[:3] + anchor * y[3], y[3]]
+        return ray_residuals(np.tile(xw, (4, 1)), Rn, tn, Rc[cams], tc[cams],
+                             rays / np.linalg.norm(rays, axis=1, keepdims=True), SIGMA)
+
+    h = 1e-6
+    Jp = np.stack([(resid(h * e, np.zeros(3)) - resid(-h * e, np.zeros(3))) / (2 * h)
+                   for e in np.eye(6)], axis=-1)
+    # step scaled to the point Jacobian (far from its anchor a point's S^3 coordinates are very
+    # sensitive: the reason points are anchored near the cameras)
+    hl = h / max(1.0, np.abs(f.Al[idx]).max() / 1e4)
+    Jl = np.stack([(resid(np.zeros(6), hl * e) - resid(np.zeros(6), -hl * e)) / (2 * hl)
+                   for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(f.e[idx], resid(np.zeros(6), np.zeros(3)), atol=1e-9)
+    scale = np.abs(Jp).max()
+    np.testing.assert_allclose(f.Ap[idx], Jp, atol=1e-6 * scale)
+    np.testing.assert_allclose(f.Al[idx], Jl, atol=1e-6 * max(np.abs(Jl).max(), 1.0))
+
+
+def test_scale_prior_jacobian_vs_central_differences():
+    ba = RayBundleAdjuster(*_rig_arrays())
+    R, t = _poses(3)
+    for k in range(3):
+        ba.add_pose(R[k], t[k])
+    ba.set_scale_prior(2, 1.7, 1e-3)
+    k, r, J = ba._scale_prior_terms(R, t)
+
+    def res(xi):
+        dR, dt = se3_exp(xi)
+        R2, t2 = R.copy(), t.copy()
+        R2[2], t2[2] = dR @ R[2], dR @ t[2] + dt
+        return ba._scale_prior_terms(R2, t2)[1]
+
+    h = 1e-7
+    num = np.array([(res(h * e) - res(-h * e)) / (2 * h) for e in np.eye(6)])
+    assert k == 2
+    np.testing.assert_allclose(J, num, atol=1e-5 * np.abs(J).max())
+
+
+# ------------------------------------------------------------------------- bookkeeping
+def test_incremental_schur_complement_equals_rebuild_from_scratch():
+    pb = _problem(seed=2)
+    ba, _ = _incremental(pb, flush=0)
+    K = ba.num_poses
+    W, v = ba._W[:6 * K, :6 * K].copy(), ba._v[:6 * K].copy()
+    b = ba.copy()
+    b._W[:] = 0.0
+    b._v[:] = 0.0
+    q, f = b.points, b.factors
+    q.in_schur[:q.n] = False
+    f.in_schur[:f.n] = False
+    pts = np.arange(q.n)
+    old = b._refresh_points(pts)
+    b._schur_update(pts, *old, q.z[pts].copy(), np.zeros(q.n, bool))
+    assert np.abs(W).max() > 1.0
+    np.testing.assert_allclose(b._W[:6 * K, :6 * K], W, atol=1e-12 * np.abs(W).max())
+    np.testing.assert_allclose(b._v[:6 * K], v, atol=1e-12 * np.abs(v).max())
+
+
+def test_copy_is_independent():
+    pb = _problem(seed=3, n_poses=5, n_points=120)
+    ba, _ = _incremental(pb)
+    R0, t0 = ba.pose_estimates()
+    X0 = ba.point_estimates()
+    b = ba.copy()
+    b.solve_batch()
+    R1, t1 = ba.pose_estimates()
+    np.testing.assert_array_equal(R0, R1)
+    np.testing.assert_array_equal(X0, ba.point_estimates())
+    assert not np.allclose(_centres(*b.pose_estimates())[1:], _centres(R0, t0)[1:], atol=1e-12)
+
+
+# ------------------------------------------------------------------------- accuracy
+@pytest.fixture(scope="module")
+def solved():
+    pb = _problem(seed=0)
+    ba, added = _incremental(pb)
+    b = ba.copy()
+    st = b.solve_batch()
+    return pb, ba, b, st, added
+
+
+def test_gauge_first_pose_fixed(solved):
+    pb, ba, b, _, _ = solved
+    for s in (ba, b):
+        R, t = s.pose_estimates()
+        np.testing.assert_allclose(R[0], pb["R"][0], atol=1e-15)
+        np.testing.assert_allclose(t[0], pb["t"][0], atol=1e-15)
+
+
+def test_incremental_close_to_batch(solved):
+    pb, ba, b, st, _ = solved
+    assert st.converged
+    Ri, ti = ba.pose_estimates()
+    Rb, tb = b.pose_estimates()
+    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
+    dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1) / 2,
+                             -1, 1))
+    assert dpos.max() < 1e-3                       # m
+    assert dang.max() * 200 / math.pi < 1e-2       # gon
+    assert b.cost() <= ba.cost() + 1e-6
+    # the batch moved (it is not trivially equal)
+    assert dpos.max() > 1e-9
+
+
+def test_batch_matches_truth_within_its_covariance(solved):
+    """Normalised position errors of the batch estimate against the truth: RMS near 1 (two
+    sided: a solver that ignores the data or one with wrong covariances fails)."""
+    pb, _, b, _, _ = solved
+    Rb, tb = b.pose_estimates()
+    cov, _ = b.covariances()
+    err = _centres(Rb, tb) - _centres(pb["R"], pb["t"])
+    z = []
+    for k in range(1, len(Rb)):
+        C = Rb[k].T @ cov[k, 3:, 3:] @ Rb[k]           # centre moves by -R^T v
+        z.append(err[k] @ np.linalg.solve(C, err[k]) / 3.0)
+    rms = math.sqrt(np.mean(z))
+    assert 0.3 < rms < 2.5, rms
+    assert np.abs(err).max() < 0.02
+
+
+def test_points_at_infinity_stay_directions(solved):
+    pb, _, b, _, added = solved
+    X = b.point_estimates()
+    inf = np.flatnonzero((pb["X"][:, 3] == 0) & (added >= 0))
+    assert len(inf) > 10
+    Xe = X[added[inf]]
+    cosang = np.sum(Xe[:, :3] / np.linalg.norm(Xe[:, :3], axis=1)[:, None] * pb["X"][inf, :3]
+                    / np.linalg.norm(pb["X"][inf, :3], axis=1)[:, None], axis=1)
+    ang = np.arccos(np.clip(cosang, -1, 1))
+    # against the points' own marginal covariance (direction part, tangent plane of X0)
+    _, cov = b.covariances()
+    Xl = b.point_estimates(local=True)[added[inf]]
+    Jl = null_space(Xl)
+    C4 = Jl @ cov[added[inf]] @ np.swapaxes(Jl, 1, 2)
+    d = Xl[:, :3] / np.linalg.norm(Xl[:, :3], axis=1)[:, None]
+    Jd = null_space(d)
+    Cd = np.swapaxes(Jd, 1, 2) @ C4[:, :3, :3] @ Jd / np.sum(Xl[:, :3] ** 2, 1)[:, None, None]
+    sig = np.sqrt(np.trace(Cd, axis1=1, axis2=2) / 2)
+    z = np.sqrt(np.mean((ang / sig) ** 2) / 2)     # ~1 for a consistent estimate
+    assert 0.5 < z < 2.0, z
+    assert np.median(ang) < 3e-3                   # rad (sigma 2 mrad per ray)
+    assert np.median(np.abs(Xe[:, 3])) < 1e-2      # still (nearly) at infinity
+    # finite points stay finite: median relative depth error small
+    fin = np.flatnonzero((pb["X"][:, 3] > 0) & (added >= 0))
+    Pe = X[added[fin], :3] / X[added[fin], 3:]
+    Pt = pb["X"][fin, :3] / pb["X"][fin, 3:]
+    assert np.median(np.linalg.norm(Pe - Pt, axis=1)) < 0.1
+
+
+def test_covariances_equal_dense_inverse():
+    """Marginal pose and point covariances from the Schur machinery equal the blocks of the
+    inverse of the full (dense) normal matrix."""
+    pb = _problem(seed=4, n_poses=5, n_points=80)
+    ba, _ = _incremental(pb)
+    b = ba.copy()
+    b.solve_batch()
+    pose_cov, point_cov = b.covariances()
+    f, q = b.factors, b.points
+    K, P = b.num_poses, q.n
+    act = np.flatnonzero(f.in_schur[:f.n])
+    n = 6 * (K - 1) + 3 * P
+    H = np.zeros((n, n))
+    for j in act:
+        A = np.zeros((2, n))
+        k = f.kf[j]
+        if k > 0:
+            A[:, 6 * (k - 1):6 * k] = f.Ap[j]
+        A[:, 6 * (K - 1) + 3 * f.pt[j]:6 * (K - 1) + 3 * f.pt[j] + 3] = f.Al[j]
+        H += f.w[j] * A.T @ A
+    good = q.active[:P]
+    keep = np.r_[np.ones(6 * (K - 1), bool), np.repeat(good, 3)]
+    Hinv = np.zeros((n, n))
+    Hinv[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
+    for k in range(1, K):
+        s = slice(6 * (k - 1), 6 * k)
+        np.testing.assert_allclose(pose_cov[k], Hinv[s, s], rtol=1e-6,
+                                   atol=1e-9 * np.abs(Hinv[s, s]).max())
+    np.testing.assert_array_equal(pose_cov[0], 0.0)
+    for i in np.flatnonzero(good)[:40]:
+        s = slice(6 * (K - 1) + 3 * i, 6 * (K - 1) + 3 * i + 3)
+        np.testing.assert_allclose(point_cov[i], Hinv[s, s], rtol=1e-5,
+                                   atol=1e-8 * np.abs(Hinv[s, s]).max())
+
+
+def test_gross_outliers_are_rejected_and_accuracy_kept():
+    clean = _problem(seed=5)
+    dirty = _problem(seed=5, outlier_frac=0.05)
+    res = {}
+    for name, pb in (("clean", clean), ("dirty", dirty)):
+        ba, _ = _incremental(pb)
+        b = ba.copy()
+        b.solve_batch()
+        R, t = b.pose_estimates()
+        res[name] = (np.abs(_centres(R, t) - _centres(pb["R"], pb["t"])).max(), b, ba)
+    b = res["dirty"][1]
+    act = b.factor_active()
+    # the solver saw the factors in the order of _incremental: map its rows back by content
+    bad_rays = dirty["rays"][dirty["bad"]]
+    f = b.factors
+    is_bad = (np.abs(f.ray[:f.n, None, :] - bad_rays[None]).sum(-1) < 1e-12).any(1)
+    assert is_bad.sum() > 20
+    assert np.mean(~act[is_bad]) > 0.8          # most gross outliers switched off
+    assert np.mean(~act[~is_bad]) < 0.01        # almost no inlier lost
+    assert res["dirty"][0] < 1.5 * res["clean"][0] + 2e-3
+
+
+def test_update_stats_count_new_factors_and_relinearisation():
+    pb = _problem(seed=6, n_poses=4, n_points=100)
+    ba, _ = _incremental(pb, flush=0)
+    h = ba.history
+    assert len(h) == 4
+    assert h[0].new_factors > 0 and h[0].relinearized_variables == 0
+    assert all(s.affected_points > 0 for s in h)
+    assert sum(s.new_factors for s in h) == ba.num_factors
+    # no new data: a further update re-linearises little and adds nothing
+    st = ba.update()
+    assert st.new_factors == 0
+
+
+def test_relinearisation_threshold_trades_work_for_accuracy():
+    """A looser threshold re-linearises fewer variables (the iSAM2 trade-off is real)."""
+    pb = _problem(seed=7, n_poses=6, n_points=150)
+    tight, _ = _incremental(pb, SolverOptions(relin_threshold=0.05), flush=0)
+    loose, _ = _incremental(pb, SolverOptions(relin_threshold=5.0), flush=0)
+    n_t = sum(s.relinearized_variables for s in tight.history)
+    n_l = sum(s.relinearized_variables for s in loose.history)
+    assert n_t > 2 * n_l
