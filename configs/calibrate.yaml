@@ -15,6 +15,8 @@ loss: huber                    # robust kernel: huber, cauchy or none
 loss_scale: 3.0                # kernel width in robust std of the whitened residuals
 outlier_view_factor: 4.0       # views with RMS > factor x median RMS ...
 outlier_view_min_px: 1.0       # ... and above this many pixels are rejected
+outlier_corner_factor: 5.0     # corners with error > factor x robust std ...
+outlier_corner_min_px: 0.3     # ... and above this many pixels are removed
 max_rejection_rounds: 3        # adjust / reject rounds
 max_iterations: 100            # Levenberg-Marquardt iterations per adjustment
 tolerance: 1.0e-10             # relative cost decrease that ends an adjustment

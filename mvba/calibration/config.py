@@ -27,6 +27,8 @@ class CalibrationConfig:
     loss_scale: float = 3.0                    # kernel width in robust std of the residuals
     outlier_view_factor: float = 4.0           # reject views with RMS > factor x median RMS ...
     outlier_view_min_px: float = 1.0           # ... and above this many pixels
+    outlier_corner_factor: float = 5.0         # drop corners with error > factor x robust std
+    outlier_corner_min_px: float = 0.3         # ... and above this many pixels
     max_rejection_rounds: int = 3              # adjust / reject views rounds
     max_iterations: int = 100                  # Levenberg-Marquardt iterations per adjustment
     tolerance: float = 1e-10                   # relative cost decrease that ends an adjustment
@@ -46,8 +48,10 @@ class CalibrationConfig:
             raise ConfigError("'pixel_sigma' and 'rig_pixel_sigma' must be positive")
         if self.min_corners < 4:
             raise ConfigError(f"'min_corners' must be at least 4, found {self.min_corners}")
-        if self.loss_scale <= 0 or self.outlier_view_factor <= 1:
-            raise ConfigError("'loss_scale' must be positive and 'outlier_view_factor' above 1")
+        if self.loss_scale <= 0 or self.outlier_view_factor <= 1 \
+                or self.outlier_corner_factor <= 1:
+            raise ConfigError("'loss_scale' must be positive, 'outlier_view_factor' and "
+                              "'outlier_corner_factor' above 1")
         if self.max_ray_angle_deg is not None and not 0 < self.max_ray_angle_deg <= 180:
             raise ConfigError(f"'max_ray_angle_deg' must be in (0, 180], "
                               f"found {self.max_ray_angle_deg}")

@@ -194,32 +194,44 @@ def canonical_chessboard(gray: np.ndarray, corners: np.ndarray, nx: int, ny: int
     return np.ascontiguousarray(g.reshape(-1, 2))
 
 
-def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: str = "sb"
+def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: str = "sb",
+                      classic: bool = True, roi: tuple[int, int, int, int] | None = None
                       ) -> tuple[np.ndarray, np.ndarray, str]:
     """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found.
 
-    `cv2.findChessboardCorners` (adaptive threshold; fast, also where it fails) with
-    `refine_corners`; where it fails `fallback`: "sb" (`findChessboardCornersSB`, sub-pixel
-    accurate itself), "sb_exhaustive" (slower, finds more strongly distorted boards) or "none".
+    `cv2.findChessboardCorners` (adaptive threshold; fast, also where it fails), then where it
+    fails (or with classic=False) `fallback`: "sb" (`findChessboardCornersSB`), "sb_exhaustive"
+    (slower, finds more strongly distorted boards) or "none"; SB runs on `roi` (x0, y0, x1, y1)
+    when given. Corners of both are refined by `refine_corners`: SB's own sub-pixel estimate is
+    biased radially on strongly distorted fisheye boards (measured: ~0.1% of the focal length
+    on rendered sets, against 0.02% after cornerSubPix).
     """
     import cv2
 
     nx, ny = target.inner_corners
-    found, c = cv2.findChessboardCorners(
-        gray, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    how = "classic"
-    if found:
-        px = refine_corners(gray, c.reshape(-1, 2).astype(np.float64), subpix)
-    elif fallback != "none":
+    found, how, px = False, "board not found", None
+    if classic:
+        found, c = cv2.findChessboardCorners(
+            gray, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if found:
+            how = "classic"
+            px = c.reshape(-1, 2).astype(np.float64)
+    if not found and fallback != "none":
         flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
         if fallback == "sb_exhaustive":
             flags |= cv2.CALIB_CB_EXHAUSTIVE
-        found, c = cv2.findChessboardCornersSB(gray, (nx, ny), flags=flags)
-        how = fallback
+        x0, y0 = 0, 0
+        sub = gray
+        if roi is not None:
+            x0, y0, x1, y1 = roi
+            sub = np.ascontiguousarray(gray[y0:y1, x0:x1])
+        found, c = cv2.findChessboardCornersSB(sub, (nx, ny), flags=flags)
         if found:
-            px = c.reshape(-1, 2).astype(np.float64)
+            how = fallback
+            px = c.reshape(-1, 2).astype(np.float64) + [x0, y0]
     if not found:
         return np.zeros(0, int), np.zeros((0, 2)), "board not found"
+    px = refine_corners(gray, px, subpix)
     px = canonical_chessboard(gray, px, nx, ny)
     return np.arange(nx * ny), px, how
 
@@ -246,7 +258,7 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
-    path, target, subpix, fallback = args
+    path, target, subpix, fallback, classic, roi = args
     import cv2
 
     cv2.setNumThreads(1)
@@ -258,37 +270,41 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
     if target.type == "charuco":
         ids, px, how = detect_charuco(gray, target, subpix)
     else:
-        ids, px, how = detect_chessboard(gray, target, subpix, fallback)
+        ids, px, how = detect_chessboard(gray, target, subpix, fallback, classic, roi)
     return size, ids, px, how
 
 
 def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int = 5,
                    min_corners: int = 6, workers: int = 0, fallback: str = "sb",
-                   progress=None) -> Detections:
+                   classic: bool = True, only: dict | None = None, progress=None,
+                   desc: str = "detect corners") -> Detections:
     """Detect the board in every image (in `workers` processes; 0 = one per core).
 
-    Raises `InputError` for unreadable images and for images of different sizes within one
-    camera. A view with fewer than `min_corners` corners counts as "board not found".
+    `only` restricts detection to {(camera, frame): roi or None} (other images count as
+    "not searched"). Raises `InputError` for unreadable images and for images of different
+    sizes within one camera. A view with fewer than `min_corners` corners counts as "board not
+    found".
     """
     jobs, keys = [], []
     for c, row in enumerate(images.paths):
         for f, p in enumerate(row):
-            if p is not None:
-                jobs.append((str(p), target, subpix_half_window, fallback))
+            if p is not None and (only is None or (c, f) in only):
+                roi = None if only is None else only[(c, f)]
+                jobs.append((str(p), target, subpix_half_window, fallback, classic, roi))
                 keys.append((c, f))
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
     n_workers = max(1, min(n_workers, len(jobs)))
+    pool = None
     if n_workers == 1:
         it = map(_detect_one, jobs)
-        pool = None
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
         pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
         it = pool.map(_detect_one, jobs, chunksize=max(1, min(8, len(jobs) // (4 * n_workers))))
-    if progress is not None:
-        it = progress(it, total=len(jobs), desc="detect corners")
+    if progress is not None and jobs:
+        it = progress(it, total=len(jobs), desc=desc)
     results = []
     try:
         for r in it:
@@ -325,7 +341,7 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
             raise InputError(f"{images.root / images.camera_names[c]}: images of different "
                              f"sizes in one camera ({desc}); every image of a camera must have "
                              "the same size")
-        image_sizes.append(next(iter(sizes[c])))
+        image_sizes.append(next(iter(sizes[c])) if sizes[c] else (0, 0))
     if cam:
         cat = np.concatenate
         det = Detections(list(images.camera_names), list(images.frame_names), image_sizes,
@@ -335,3 +351,20 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
                          np.zeros(0, int), np.zeros(0, int), np.zeros(0, int),
                          np.zeros((0, 2)), has, found, status)
     return det
+
+
+def merge_detections(first: Detections, second: Detections) -> Detections:
+    """`first` plus the views that `second` found and `first` did not (same image set)."""
+    add = second.found & ~first.found
+    m = add[second.camera, second.frame]
+    found = first.found | add
+    status = dict(first.status)
+    for k, v in second.status.items():
+        if add[k] or k not in status:
+            status[k] = v
+    return Detections(first.camera_names, first.frame_names, first.image_sizes,
+                      np.concatenate([first.camera, second.camera[m]]),
+                      np.concatenate([first.frame, second.frame[m]]),
+                      np.concatenate([first.corner_id, second.corner_id[m]]),
+                      np.concatenate([first.pixel, second.pixel[m]]),
+                      first.images | second.images, found, status)

@@ -16,12 +16,12 @@ import numpy as np
 from mvba.calibration.bundle import (CalibratingBA, Observations, RigState, Solution,
                                      pixel_residuals)
 from mvba.calibration.config import CalibrationConfig
-from mvba.calibration.detect import Detections
+from mvba.calibration.detect import Detections, ImageSet, detect_corners, merge_detections
 from mvba.calibration.intrinsics import initial_intrinsics, view_poses
 from mvba.calibration.poses import initial_rig, robust_average_pose
 from mvba.calibration.target import Target
 from mvba.cameras import CameraModel, ray_angle
-from mvba.errors import ConfigError, EstimationError, InputError
+from mvba.errors import ConfigError, EstimationError, InputError, MvbaError
 from mvba.geometry import Rigid3, matrix_to_quat
 from mvba.rig import Rig, RigCamera
 
@@ -44,6 +44,7 @@ class CalibrationResult:
     initial: dict = field(default_factory=dict)           # per-camera initialisation summary
     timings: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    corners_rejected: dict = field(default_factory=dict)  # per camera: outlier corners removed
 
 
 def _fixed_masks(cfg: CalibrationConfig, names: list[str], cams: list[CameraModel],
@@ -224,12 +225,14 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
 
     # ------------------------------------------------------------ rig adjustment
     used = sorted(cam_from_board_R)             # (camera, frame) views still in use
+    corner_ok = np.ones(len(det.camera), bool)  # detections not rejected as outliers
+    corners_rejected = np.zeros(C, int)
     state = RigState(cams, cam_R, cam_t, board_R, board_t)
     fixed = _fixed_masks(cfg, names, cams)
     for rnd in range(cfg.max_rejection_rounds + 1):
         fr_used = sorted({f for (_, f) in used})
         fpos = {f: i for i, f in enumerate(fr_used)}
-        sel = [views[k] for k in used]
+        sel = [views[k][corner_ok[views[k]]] for k in used]
         rows = np.concatenate(sel)
         o = Observations(det.camera[rows],
                          np.concatenate([np.full(len(s), fpos[f]) for s, (_, f) in
@@ -254,20 +257,46 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
                         covariance=True)
         state = sol.state
+        if rnd == cfg.max_rejection_rounds:
+            break
+        res = pixel_residuals(state, o)
+        # 1. views far worse than the others (wrong detection, blur)
         vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
         okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
         pos = np.searchsorted(vkey, okey)
-        rms = _view_rms(pixel_residuals(state, o), pos, len(used))
+        rms = _view_rms(res, pos, len(used))
         bad, thr = _outlier_views(rms, cfg)
-        if not bad.any() or rnd == cfg.max_rejection_rounds:
-            break
         for i in np.flatnonzero(bad):
             c, f = used[i]
             rejected.append({"camera": names[c], "frame": det.frame_names[f], "stage": "rig",
                              "rms_px": float(rms[i]),
                              "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
                                        f"({cfg.outlier_view_factor:g} x median)"})
-        used = [k for k, b in zip(used, bad) if not b]
+        # 2. single corners far off in the remaining views (a mislocated corner)
+        nrm = np.linalg.norm(res, axis=1)
+        bad_corner = np.zeros(len(o), bool)
+        for c in range(C):
+            m = (o.camera == c) & ~bad[pos]
+            if m.any():
+                s_c = np.median(nrm[m]) / 1.1774        # robust std of one coordinate
+                bad_corner |= m & (nrm > max(cfg.outlier_corner_factor * s_c,
+                                             cfg.outlier_corner_min_px))
+        corner_ok[rows[bad_corner]] = False
+        np.add.at(corners_rejected, o.camera[bad_corner], 1)
+        new_used = []
+        for i, k in enumerate(used):
+            if bad[i]:
+                continue
+            if int(corner_ok[views[k]].sum()) < cfg.min_corners:
+                rejected.append({"camera": names[k[0]], "frame": det.frame_names[k[1]],
+                                 "stage": "rig", "rms_px": float(rms[i]),
+                                 "reason": "fewer than min_corners corners left after "
+                                           "removing outlier corners"})
+                continue
+            new_used.append(k)
+        if not bad.any() and not bad_corner.any():
+            break
+        used = new_used
     t_ba = time.perf_counter()
 
     res_px = pixel_residuals(state, o)
@@ -283,7 +312,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         q = matrix_to_quat(state.cam_R[c])
         rig_cams.append(RigCamera(names[c], cam, Rigid3(q, state.cam_t[c]), cfg.rig_pixel_sigma))
     rig = Rig(rig_cams, _stereo_pairs(state, names))
-    rows_used = np.concatenate([views[k] for k in used])
+    rows_used = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
     return CalibrationResult(
         rig=rig, state=state, obs=o, obs_frame=np.array(fr_used)[o.view],
         obs_corner=det.corner_id[rows_used], frames=np.array(fr_used), pixel_residual=res_px,
@@ -292,6 +321,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                  "rig_edges": [{"from": names[a], "to": names[b], "shared_frames": n,
                                 "inliers": i} for a, b, n, i in edges]},
         timings={"initialisation_s": t_init - t0, "adjustment_s": t_ba - t_init},
+        corners_rejected={names[c]: int(corners_rejected[c]) for c in range(C)},
         warnings=warnings)
 
 
@@ -328,3 +358,90 @@ def _stereo_pairs(state: RigState, names: list[str]) -> list[tuple[int, int]]:
             pairs.append((a, b))
             used |= {a, b}
     return pairs
+
+
+# ---------------------------------------------------------------------------- detection
+def predicted_roi(result: CalibrationResult, camera: int, frame: int, obj: np.ndarray,
+                  min_fraction: float = 0.8) -> tuple[int, int, int, int] | None:
+    """Image region (x0, y0, x1, y1) where camera `camera` should see the board of frame
+    `frame` under a calibration `result`, or None if it should not see (enough of) it."""
+    pos = np.flatnonzero(result.frames == frame)
+    if not len(pos):
+        return None
+    st = result.state
+    i = int(pos[0])
+    pr = obj @ st.board_R[i].T + st.board_t[i]
+    pc = pr @ st.cam_R[camera].T + st.cam_t[camera]
+    # the printed side faces the camera iff the camera centre lies on the board's -z side
+    centre_board = st.board_R[i].T @ (-st.cam_R[camera].T @ st.cam_t[camera] - st.board_t[i])
+    if centre_board[2] >= 0:
+        return None
+    cam = st.cameras[camera]
+    px, valid = cam.project(pc)
+    ok = valid & cam.in_image(px)
+    if ok.mean() < min_fraction:
+        return None
+    lo, hi = px[ok].min(axis=0), px[ok].max(axis=0)
+    pad = 0.25 * (hi - lo) + 12.0
+    x0, y0 = np.maximum(np.floor(lo - pad), 0).astype(int)
+    x1 = int(min(np.ceil(hi[0] + pad[0]), cam.width))
+    y1 = int(min(np.ceil(hi[1] + pad[1]), cam.height))
+    return int(x0), int(y0), x1, y1
+
+
+def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
+                 ) -> tuple[Detections, dict]:
+    """Detect the board in all images; returns the detections and a summary.
+
+    ChArUco: `cv2.aruco.CharucoDetector` on every image. Chessboard, two passes: the classic
+    finder on every image (fast, also where there is no board), then a quick calibration from
+    those views predicts where each camera should have seen the board, and
+    `findChessboardCornersSB` (slow, finds strongly distorted boards near the image circle)
+    runs only there, on the predicted region; in frames that no camera's classic pass found it
+    runs on the whole images. Without a usable quick calibration SB searches every image the
+    classic pass missed.
+    """
+    common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
+                  workers=cfg.workers, progress=progress)
+    if target.type != "chessboard" or cfg.chessboard_fallback == "none":
+        det = detect_corners(images, target, fallback="none", **common)
+        return det, {"passes": 1}
+    det = detect_corners(images, target, fallback="none", **common)
+    missing = [(c, f) for c, row in enumerate(images.paths) for f, p in enumerate(row)
+               if p is not None and not det.found[c, f]]
+    info = {"passes": 2, "classic_views": int(det.found.sum()), "sb_searched": 0,
+            "sb_searched_whole_image": 0, "sb_views": 0, "prediction": "none"}
+    if not missing:
+        return det, info
+    only: dict = {}
+    pre = None
+    if det.found.any():
+        import dataclasses
+
+        quick = dataclasses.replace(cfg, max_rejection_rounds=0, fix_params=[])
+        try:
+            pre = calibrate_detections(det, target, quick)
+        except MvbaError as e:
+            logger.info("no quick calibration from the classic detections (%s); SB searches "
+                        "every image without a board", e)
+    obj = target.object_points()
+    if pre is not None:
+        info["prediction"] = "quick calibration"
+        seen_frames = set(pre.frames.tolist())
+        for (c, f) in missing:
+            if f not in seen_frames:
+                only[(c, f)] = None
+            else:
+                roi = predicted_roi(pre, c, f, obj)
+                if roi is not None:
+                    only[(c, f)] = roi
+    else:
+        only = {k: None for k in missing}
+    info["sb_searched"] = len(only)
+    info["sb_searched_whole_image"] = sum(v is None for v in only.values())
+    if only:
+        det2 = detect_corners(images, target, classic=False, fallback=cfg.chessboard_fallback,
+                              only=only, desc="detect corners (SB)", **common)
+        info["sb_views"] = int((det2.found & ~det.found).sum())
+        det = merge_detections(det, det2)
+    return det, info

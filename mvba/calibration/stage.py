@@ -7,8 +7,8 @@ import time
 from pathlib import Path
 
 from mvba.calibration.config import CalibrationConfig
-from mvba.calibration.detect import detect_corners, list_images
-from mvba.calibration.pipeline import calibrate_detections
+from mvba.calibration.detect import list_images
+from mvba.calibration.pipeline import calibrate_detections, detect_board
 from mvba.calibration.report import (build_report, plot_coverage, plot_names, plot_residuals,
                                      plot_view_rms)
 from mvba.calibration.target import load_target
@@ -48,14 +48,12 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     images = list_images(images_dir)
     logger.info("%d cameras (%s), %d frames, %d images", len(images.camera_names),
                 ", ".join(images.camera_names), len(images.frame_names), images.num_images)
-    det = detect_corners(images, target, subpix_half_window=config.subpix_half_window,
-                         min_corners=config.min_corners, workers=config.workers,
-                         fallback=config.chessboard_fallback,
-                         progress=progress)
+    det, det_info = detect_board(images, target, config, progress=progress)
     t_det = time.perf_counter()
     result = calibrate_detections(det, target, config, progress=progress)
     result.timings = {"detection_s": t_det - t0, **result.timings}
     report = build_report(result, det, target, config, images_dir=Path(images_dir))
+    report["detection"] = det_info
     blobs = {}
     if config.plots:
         blobs["residuals"] = plot_residuals(result)
