@@ -34,9 +34,12 @@ reference_pipeline:
   refine_intrinsics: true         # let COLMAP refine focal length + extra parameters
   max_extra_param: 0.0            # COLMAP's "bogus camera" bound; 0: automatic (EUCM beta > 1)
   min_num_matches: 15             # minimum matches of an image pair
+  init_min_tri_angle_deg: 4.0     # initial pair triangulation angle (COLMAP's default: 16)
+  init_num_trials: 30             # initial pairs tried before giving up (COLMAP's default: 200)
+  max_runtime_s: 900              # s: mapping is stopped after this (-1: no limit)
   num_threads: -1                 # -1: all cores
   seed: 0                         # COLMAP's PRNG seed
-  frames: all                     # all | keyframes: frame sets whose images are used
+  frames: keyframes               # keyframes | all: frame sets whose images are used
 groundtruth_max_dt: 0.02          # s: timestamps matched to groundtruth.txt within this
 rpe_delta: 1                      # RPE over keyframe pairs this far apart
 write_models: true                # write batch_ceres/ (model.npz, rig.yaml, colmap/, ceres.log)

@@ -47,7 +47,7 @@ class ReferenceConfig:
     min_num_matches: int = 15              # minimum matches of an image pair
     init_min_tri_angle_deg: float = 4.0    # initial pair triangulation angle (COLMAP: 16)
     init_num_trials: int = 30              # initial pairs tried before giving up (COLMAP: 200)
-    max_runtime_s: float = 900.0           # mapping is stopped after this (-1: no limit)
+    max_runtime_s: int = 900               # s: mapping is stopped after this (-1: no limit)
     num_threads: int = -1                  # -1: all cores
     seed: int = 0                          # COLMAP's PRNG seed
     frames: Literal["keyframes", "all"] = "keyframes"  # frame sets whose images are used
@@ -224,7 +224,7 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     opts.random_seed = int(cfg.seed)
     opts.min_num_matches = int(cfg.min_num_matches)
     opts.init_num_trials = int(cfg.init_num_trials)
-    opts.max_runtime_seconds = float(cfg.max_runtime_s)
+    opts.max_runtime_seconds = int(round(cfg.max_runtime_s))
     opts.ba_refine_sensor_from_rig = bool(cfg.refine_rig)
     opts.ba_refine_focal_length = bool(cfg.refine_intrinsics)
     opts.ba_refine_extra_params = bool(cfg.refine_intrinsics)

@@ -1,0 +1,99 @@
+"""Benchmark: mvba's calibrating batch step vs a bare pycolmap bundle adjustment of the same
+problem (target: <= 1.2x).
+
+The problem: a synthetic 4-camera 185-deg fisheye rig (`mvba.evaluation.synthetic_model`),
+~100k ray observations, 10% points at infinity, an "incremental" estimate off by ~1 cm.
+
+- **mvba batch step** = `run_ceres_batch`: hand-over (SparseModel -> pycolmap), Ceres solve(s)
+  (far points held, one re-estimation round by default), covariances of poses, intrinsics and
+  cam_from_rig, read-back -- everything `compare-batch` pays for the calibrating BA.
+- **bare pycolmap BA** = only `create_default_ceres_bundle_adjuster(...).solve()` on the same,
+  already built Reconstruction with the same options and gauge (one solve, nothing else).
+
+Both are timed in the same process, alternately, `--repeat` times; the minimum of each is
+compared (the machine may be shared). Prints one table and the ratio.
+
+    .venv/bin/python bench/bench_batch.py [--frames 30] [--points 4000] [--repeat 3]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--points", type=int, default=4000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--far-rounds", type=int, default=None,
+                    help="override CeresBatchConfig.far_point_rounds")
+    ap.add_argument("--no-covariance", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    import pycolmap
+
+    from mvba.ba.colmap_batch import (CeresBatchConfig, bundle_adjustment_config,
+                                      bundle_adjustment_options, run_ceres_batch,
+                                      scale_camera_index)
+    from mvba.evaluation.synthetic_model import make_sparse_model
+    from mvba.io.colmap import native_output_captured, to_colmap
+
+    model, _ = make_sparse_model(seed=args.seed, num_frames=args.frames,
+                                 num_points=args.points)
+    cfg = CeresBatchConfig()
+    if args.far_rounds is not None:
+        cfg.far_point_rounds = args.far_rounds
+    if args.no_covariance:
+        cfg.covariance = False
+    print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
+          f"{len(model.points)} points ({int(model.at_infinity().sum())} at infinity), "
+          f"{len(model.obs_frame)} observations")
+    mvba_t, bare_t, bare_default_t = [], [], []
+    parts = None
+    for r in range(args.repeat):
+        t0 = time.perf_counter()
+        res = run_ceres_batch(model, cfg)
+        mvba_t.append(time.perf_counter() - t0)
+        if parts is None or mvba_t[-1] == min(mvba_t):
+            parts = res.summary["times"]
+            iters = res.summary["iterations"]
+        # bare: same reconstruction, same options and gauge, one solve, nothing else
+        ho = to_colmap(model, cfg.handover_options())
+        opts = bundle_adjustment_options(cfg, len(ho.frames))
+        bcfg = bundle_adjustment_config(ho, int(ho.frames[0]), scale_camera_index(model.rig))
+        with native_output_captured():
+            t1 = time.perf_counter()
+            ba = pycolmap.create_default_ceres_bundle_adjuster(opts, bcfg, ho.reconstruction)
+            s = ba.solve()
+            bare_t.append(time.perf_counter() - t1)
+        bare_iters = s.ceres_summary.num_successful_steps + s.ceres_summary.num_unsuccessful_steps
+        # for the record: pycolmap's bundle_adjustment() with COLMAP's default options
+        ho2 = to_colmap(model, cfg.handover_options())
+        o2 = pycolmap.BundleAdjustmentOptions()
+        o2.print_summary = False
+        o2.refine_principal_point = True
+        with native_output_captured():
+            t2 = time.perf_counter()
+            ba2 = pycolmap.create_default_ceres_bundle_adjuster(o2, bundle_adjustment_config(
+                ho2, int(ho2.frames[0]), scale_camera_index(model.rig)), ho2.reconstruction)
+            ba2.solve()
+            bare_default_t.append(time.perf_counter() - t2)
+        print(f"  run {r + 1}: mvba batch step {mvba_t[-1]:.2f} s, bare pycolmap BA "
+              f"{bare_t[-1]:.2f} s, pycolmap defaults {bare_default_t[-1]:.2f} s")
+    m, b, d = min(mvba_t), min(bare_t), min(bare_default_t)
+    print("\nmvba batch step (best of %d): %.2f s  [%s], %d Ceres iterations" % (
+        args.repeat, m, ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), iters))
+    print("bare pycolmap BA (same options, one solve): %.2f s, %d iterations" % (b, bare_iters))
+    print("pycolmap BA with COLMAP's default solver options: %.2f s" % d)
+    print("RATIO mvba batch step / bare pycolmap BA = %.2f (target <= 1.2)" % (m / b))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
