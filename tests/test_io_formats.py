@@ -72,7 +72,7 @@ def test_ply_read_by_open3d_with_far_flag(model, tmp_path):
     pts = np.asarray(pc.points)
     n_inf = int(model.at_infinity().sum())
     assert len(pts) == len(model.points) == info["points"]
-    assert info["far_on_sphere"] >= n_inf > 0
+    assert info["far_on_sphere"] == n_inf > 0
     assert pc.has_colors()
     pos, col, far = read_ply(tmp_path / "points.ply")
     assert far is not None and int(far.sum()) == info["far_on_sphere"]
@@ -80,8 +80,14 @@ def test_ply_read_by_open3d_with_far_flag(model, tmp_path):
     np.testing.assert_allclose(np.linalg.norm(pos[far == 1] - centre, axis=1), 500.0, rtol=1e-9)
     fin = ~model.at_infinity()
     E = model.points[fin, :3] / model.points[fin, 3:]
-    near = np.linalg.norm(E - centre, axis=1) <= 500.0
-    np.testing.assert_allclose(pos[far == 0], E[near], atol=1e-9)
+    np.testing.assert_allclose(pos[far == 0], E, atol=1e-9)
+    # with far_distance, finite points beyond it go on the sphere as well
+    info2 = write_ply(model, tmp_path / "p2.ply", far_radius=500.0, far_distance=15.0)
+    pos2, _, far2 = read_ply(tmp_path / "p2.ply")
+    beyond = np.linalg.norm(E - centre, axis=1) > 15.0
+    assert 0 < beyond.sum() < fin.sum()
+    assert info2["far_on_sphere"] == n_inf + int(beyond.sum()) == int(far2.sum())
+    np.testing.assert_allclose(pos2[far2 == 0], E[~beyond], atol=1e-9)
 
 
 def test_json_export_poses_points_and_infinity_uncertainty(model, tmp_path):

@@ -1,8 +1,9 @@
 """PLY point clouds of a sparse map (via open3d).
 
-Finite points are written at their position; points at infinity (and finite points farther than
-`far_distance` from the centre of the registered rig positions) cannot be drawn where they are,
-so they are placed on a sphere of radius `far_radius` around that centre, in their direction
+Finite points are written at their position; points at infinity cannot be drawn where they are,
+so they are placed on a sphere of radius `far_radius` around the centre of the registered rig
+positions, in their direction (with `far_distance` given, finite points farther than that from
+the centre go on the sphere too)
 (default: twice the 98th-percentile distance of the finite points from that centre, at least
 10 m, so the sphere frames the map in a viewer; the radius used is returned and reported).
 Every vertex carries ``red green blue`` (uchar; far points light blue, finite points grey by
@@ -46,13 +47,12 @@ def point_cloud_arrays(model, far_radius: float | None = None,
     X = X[rows]
     reg = model.registered
     centre = model.world_from_rig_positions()[reg].mean(axis=0) if np.any(reg) else np.zeros(3)
-    far_distance = far_radius if far_distance is None else far_distance
     inf = model.at_infinity()[rows]
     with np.errstate(divide="ignore", invalid="ignore"):
         Y = X[:, :3] / X[:, 3:4]
     rel = np.where(inf[:, None], X[:, :3], Y - centre)
     dist = np.linalg.norm(rel, axis=1)
-    far = inf | (dist > far_distance)
+    far = inf | (dist > far_distance) if far_distance is not None else inf.copy()
     unit = rel / np.where(dist > 0, dist, 1.0)[:, None]
     pos = np.where(far[:, None], centre + far_radius * unit, Y)
     col = np.empty((len(pos), 3), np.uint8)
@@ -90,7 +90,7 @@ def write_ply(model, path: str | Path, far_radius: float | None = None,
         atomic_write_bytes(path, tmp.read_bytes())
     return {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
             "far_on_sphere": int(far.sum()), "far_radius_m": float(far_radius),
-            "far_distance_m": float(far_radius if far_distance is None else far_distance)}
+            "far_distance_m": None if far_distance is None else float(far_distance)}
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
