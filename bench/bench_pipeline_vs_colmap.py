@@ -69,8 +69,11 @@ def main() -> int:
     model = SparseModel.load(ws)
 
     # ---- pycolmap on the same images
+    # COLMAP's own mapping defaults (global BA iterations and refinements), not the lighter
+    # settings compare-batch uses for its reference
     ref_cfg = ReferenceConfig(frames="all", max_num_features=args.features,
-                              overlap=args.overlap)
+                              overlap=args.overlap, ba_global_max_iterations=-1,
+                              ba_global_max_refinements=5)
     t2 = time.perf_counter()
     ref_error = None
     try:

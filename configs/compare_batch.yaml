@@ -37,6 +37,8 @@ reference_pipeline:
   init_min_tri_angle_deg: 4.0     # initial pair triangulation angle (COLMAP's default: 16)
   init_num_trials: 30             # initial pairs tried before giving up (COLMAP's default: 200)
   max_runtime_s: 900              # s: mapping is stopped after this (-1: no limit)
+  ba_global_max_iterations: 25    # Ceres iterations per global BA (COLMAP's default: -1 = 100)
+  ba_global_max_refinements: 2    # global BA refinement rounds (COLMAP's default: 5)
   num_threads: -1                 # -1: all cores
   seed: 0                         # COLMAP's PRNG seed
   frames: keyframes               # keyframes | all: frame sets whose images are used

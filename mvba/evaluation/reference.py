@@ -48,6 +48,8 @@ class ReferenceConfig:
     init_min_tri_angle_deg: float = 4.0    # initial pair triangulation angle (COLMAP: 16)
     init_num_trials: int = 30              # initial pairs tried before giving up (COLMAP: 200)
     max_runtime_s: int = 900               # s: mapping is stopped after this (-1: no limit)
+    ba_global_max_iterations: int = 25     # Ceres iterations per global BA (COLMAP: -1 = 100)
+    ba_global_max_refinements: int = 2     # global BA refinement rounds (COLMAP: 5)
     num_threads: int = -1                  # -1: all cores
     seed: int = 0                          # COLMAP's PRNG seed
     frames: Literal["keyframes", "all"] = "keyframes"  # frame sets whose images are used
@@ -225,6 +227,8 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     opts.min_num_matches = int(cfg.min_num_matches)
     opts.init_num_trials = int(cfg.init_num_trials)
     opts.max_runtime_seconds = int(round(cfg.max_runtime_s))
+    opts.ba_global_max_num_iterations = int(cfg.ba_global_max_iterations)
+    opts.ba_global_max_refinements = int(cfg.ba_global_max_refinements)
     opts.ba_refine_sensor_from_rig = bool(cfg.refine_rig)
     opts.ba_refine_focal_length = bool(cfg.refine_intrinsics)
     opts.ba_refine_extra_params = bool(cfg.refine_intrinsics)
