@@ -10,8 +10,9 @@ block (6) and -- because the rig is refined -- its scale (1). They are fixed by 
 - the pose of one frame set constant (default: the first keyframe, at its incremental value:
   the incremental solution and the batch then share their datum and can be compared without any
   alignment), and
-- the ``cam_from_rig`` of one more camera (``scale_camera``; default: the one farthest from
-  camera 0) constant at its calibrated value: the calibrated metric baseline carries the scale.
+- the ``cam_from_rig`` of one more camera (``scale_camera``; default: camera 0's stereo
+  partner, else the camera farthest from camera 0) constant at its calibrated value: the
+  calibrated metric baseline carries the scale.
   pycolmap can only hold a sensor pose as a whole, so that camera's rotation relative to camera 0
   is not refined either (5 of its 6 constraints are real, not gauge; stated in the result).
 
@@ -176,8 +177,11 @@ def ceres_to_left_jacobian(t: np.ndarray) -> np.ndarray:
 
 
 def scale_camera_index(rig, name: str = "") -> int | None:
-    """Camera whose cam_from_rig is held for the scale: `name`, else the camera farthest from
-    camera 0 (largest baseline, most scale information); None for a one-camera rig."""
+    """Camera whose cam_from_rig is held for the scale: `name`; else camera 0's stereo partner
+    (the two see common points, so the held baseline fixes the scale by direct triangulation --
+    a held camera without overlap with camera 0 transfers it only through the motion, which a
+    short sequence hardly constrains); else the camera farthest from camera 0. None for a
+    one-camera rig."""
     if len(rig) < 2:
         return None
     if name:
@@ -186,6 +190,9 @@ def scale_camera_index(rig, name: str = "") -> int | None:
             raise ConfigError("scale_camera must not be camera 0 (the reference sensor, always "
                               "held); name another camera of the rig")
         return c
+    for a, b in rig.stereo_pairs:
+        if 0 in (a, b):
+            return b if a == 0 else a
     A = colmap_rig_frame_offset(rig).inverse()
     base = [np.linalg.norm((rc.cam_from_rig @ A).translation) for rc in rig.cameras]
     base[0] = -1.0
