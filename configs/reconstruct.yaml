@@ -13,6 +13,7 @@ init:  # map initialisation
   min_finite_points: 15  # of which finite (not at infinity)
   relative_pose_min_parallax_deg: 2.0  # rig without stereo pairs: median parallax needed
   relative_pose_min_tracks: 40  # rig without stereo pairs: tracks common to both frames
+  max_iterations: 30  # LM iterations that converge the initial map
 resection:  # per frame set
   kernel: huber  # robust IRLS kernel
   outlier_k: 3.5  # rays off by more than this many sigma are eliminated

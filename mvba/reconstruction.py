@@ -60,6 +60,7 @@ class InitConfig:
     min_finite_points: int = 15           # of which finite (not at infinity)
     relative_pose_min_parallax_deg: float = 2.0  # rig without stereo pairs: median parallax needed
     relative_pose_min_tracks: int = 40    # rig without stereo pairs: tracks common to both frames
+    max_iterations: int = 30              # LM iterations that converge the initial map
 
     def validate(self) -> None:
         if self.search_frames < 1 or self.min_points < 3 or self.min_finite_points < 3:
@@ -135,6 +136,7 @@ class ReconstructionResult:
     timing: dict
     solver: RayBundleAdjuster | None = None
     solver_point_track_ids: np.ndarray | None = None   # (solver points,) track id of each
+    solver_factor_rows: np.ndarray | None = None       # (solver factors,) row of tracks (sorted)
 
 
 # ============================================================================ helpers
@@ -312,6 +314,7 @@ class _Pipeline:
             # the frame's other rows become pending observations of keyframe 0
             rest = rows[self.state[self.tix[rows]] == 0]
             self._add_pending(rest, k)
+            self._converge_initial_map()
             st = self.ba.update()
             self._refresh_points()
             self._record_keyframe(f, k, st, reason="init")
@@ -395,14 +398,16 @@ class _Pipeline:
                                  np.searchsorted(ut[ok], self.tix[kr]))
             self._add_pending(r0[self.state[self.tix[r0]] == 0], k0)
             self._add_pending(r1[self.state[self.tix[r1]] == 0], k1)
-            centres_cam = self.c_rig
-            if np.max(np.linalg.norm(centres_cam - centres_cam.mean(0), axis=1)) < 1e-3:
-                # central rig: nothing fixes the scale but a prior on the first baseline
-                self.ba.set_scale_prior(k1, 1.0, 1e-4)
+            # the scale gauge: a prior on the first baseline (central rigs have no scale
+            # information at all; for rigs without overlap the camera offsets make it
+            # observable only through rotation x offset, far too weakly to solve for:
+            # measured, the LM then drifts to 4x the true baseline)
+            self.ba.set_scale_prior(k1, float(np.linalg.norm(R1.T @ t1)), 1e-4)
             self.scale_arbitrary = True
             self.warn(f"rig has no stereo pairs: map initialised from a two-view relative pose "
                       f"(frame sets {first}, {f1}, camera {self.rig.names[c]}); the scale is "
                       "arbitrary (first baseline = 1 unit)")
+            self._converge_initial_map()
             st = self.ba.update()
             self._refresh_points()
             self._record_keyframe(first, k0, st, reason="init")
@@ -414,6 +419,15 @@ class _Pipeline:
             f"frame set {first} and the next {4 * cfg.search_frames} frame sets ({tried} tried; "
             f"need {cfg.relative_pose_min_tracks} common tracks and "
             f"{cfg.relative_pose_min_parallax_deg} deg parallax)")
+
+    def _converge_initial_map(self) -> None:
+        """Solve the initial map to convergence (batch LM of the same solver: a few hundred
+        points, milliseconds). One Gauss-Newton step is not enough from a stereo-only or
+        relative-pose start (measured: 3 cm off the optimum at the first keyframe, and a
+        diverging scale without stereo pairs), and every later step builds on this map."""
+        st = self.ba.solve_batch(max_iterations=self.cfg.init.max_iterations)
+        logger.info("initial map: %d LM iterations, cost %.1f -> %.1f", st.iterations,
+                    st.initial_cost, st.final_cost)
 
     # ------------------------------------------------------------------ map maintenance
     def _add_pending(self, rows: np.ndarray, k: int) -> None:
@@ -750,7 +764,7 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
         counts=counts, batch=batch, batch_poses=batch_poses, point_at_infinity=extra["at_inf"],
         point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
         scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
-        solver_point_track_ids=extra["track_of_point"])
+        solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"])
 
 
 def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dict]:

@@ -514,14 +514,12 @@ class RayBundleAdjuster:
         return int(touched.sum()), ncols
 
     # ------------------------------------------------------------------ solve
-    def _solve_poses(self, damping: float = 0.0) -> np.ndarray:
-        """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0."""
+    def _reduced_system(self, damping: float = 0.0):
+        """(S, rhs, free): the reduced camera system over the free poses (Marquardt damping
+        `damping` on the pose blocks), with the scale prior when one is set."""
         p = self.poses
         K = p.n
         free = np.flatnonzero(~p.fixed[:K])
-        dp = np.zeros((K, 6))
-        if len(free) == 0:
-            return dp
         rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
         S = -self._W[np.ix_(rows, rows)]
         Hb = p.H[free]
@@ -538,6 +536,15 @@ class RayBundleAdjuster:
             # linear model at theta: r + J dp_k
             S6[j, :, j, :] += np.outer(J, J)
             rhs[6 * j:6 * j + 6] -= J * r
+        return S, rhs, free
+
+    def _solve_poses(self, damping: float = 0.0) -> np.ndarray:
+        """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0."""
+        K = self.poses.n
+        dp = np.zeros((K, 6))
+        if not np.any(~self.poses.fixed[:K]):
+            return dp
+        S, rhs, free = self._reduced_system(damping)
         try:
             c = sla.cho_factor(S, lower=True, check_finite=False)
             x = sla.cho_solve(c, rhs, check_finite=False)
@@ -833,12 +840,9 @@ class RayBundleAdjuster:
         p, q, f = self.poses, self.points, self.factors
         K, P, F = p.n, q.n, f.n
         with blas_threads(self.opt.blas_threads):
-            free = np.flatnonzero(~p.fixed[:K])
+            S, _, free = self._reduced_system()
             rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-            S = -self._W[np.ix_(rows, rows)]
-            S6 = S.reshape(len(free), 6, len(free), 6)
             ii = np.arange(len(free))
-            S6[ii, :, ii, :] += p.H[free]
             Sinv_free = sla.cho_solve(sla.cho_factor(S, lower=True), np.eye(len(S)))
             Sinv = np.zeros((6 * K, 6 * K))
             Sinv[np.ix_(rows, rows)] = Sinv_free

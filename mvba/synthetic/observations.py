@@ -40,7 +40,7 @@ from mvba.synthetic.rigs import rig_preset
 from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
 from mvba.tracking.store import Tracks, rig_fingerprint
 
-__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations"]
+__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations", "evaluate_against_truth"]
 
 
 @dataclass
@@ -91,6 +91,7 @@ class SyntheticSequence:
     track_landmark: np.ndarray             # (T,) landmark of track id t (ids are 0..T-1)
     outlier_tracks: np.ndarray             # (n,) ids of tracks with gross errors
     outlier_type: dict = field(default_factory=dict)   # track id -> "jump" | "drift" | "stereo"
+    gross_offset_px: np.ndarray | None = None  # (N,) injected pixel offset per row of tracks
 
     @property
     def path_length(self) -> float:
@@ -256,6 +257,7 @@ def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequ
     px_true = np.concatenate(rows_px)
     track_landmark = np.asarray(track_lm, np.int64)
     px = px_true + rng.normal(0.0, cfg.pixel_noise, px_true.shape)
+    px_noisy = px.copy()
 
     # gross outliers
     outlier_type: dict[int, str] = {}
@@ -294,7 +296,10 @@ def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequ
         r = cam.unproject(np.where(inside[:, None], px[m], px_true[m]))
         rays[m] = r
         keep[np.flatnonzero(m)[~inside]] = False       # noise pushed it out of the image
+    offset = np.linalg.norm(px - px_noisy, axis=1)
     frame, camera, tid, px, rays = frame[keep], camera[keep], tid[keep], px[keep], rays[keep]
+    offset = offset[keep]
+    order = np.lexsort((tid, camera, frame))
     tracks = Tracks(frame=frame, camera=camera, track_id=tid, pixel=px, ray=rays,
                     quality=np.ones(len(frame)), camera_names=rig.names,
                     frame_names=[f"{i:06d}" for i in range(cfg.frames)],
@@ -302,12 +307,67 @@ def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequ
                     stats={"image_sizes": [[c.camera.width, c.camera.height]
                                            for c in rig.cameras],
                            "source": "mvba.synthetic.observations",
-                           "seed": cfg.seed}).sorted()
+                           "seed": cfg.seed}).select(order)
     return SyntheticSequence(rig=rig, tracks=tracks, trajectory=traj, landmarks=X,
                              landmark_kind=kind, track_landmark=track_landmark,
-                             outlier_tracks=out_ids.astype(np.int64), outlier_type=outlier_type)
+                             outlier_tracks=out_ids.astype(np.int64), outlier_type=outlier_type,
+                             gross_offset_px=offset[order])
 
 
 def groundtruth_quaternions(traj: Trajectory) -> np.ndarray:
     """(F, 4) [w, x, y, z] of world_from_rig (helper for evaluation)."""
     return matrix_to_quat(traj.R)
+
+
+def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool = False) -> dict:
+    """Accuracy of a `SparseModel` reconstructed from `seq` against its ground truth.
+
+    Trajectory: ATE of the registered frame sets and of the keyframes after an SE(3) alignment
+    (Sim(3) when the scale is arbitrary), in metres and in % of the true path length; rotation
+    errors (gon). Points: direction errors (rad) of points at infinity (model Xh = 0 whose
+    landmark is at infinity), rotated into the truth frame by the alignment; classification
+    counts; median position error of finite points (m).
+    """
+    from mvba.evaluation.metrics import ate
+
+    R_gt, t_gt = seq.rig_from_world()
+    reg = model.registered
+    c_est = model.world_from_rig_positions()
+    c_gt = -np.einsum("fji,fj->fi", R_gt, t_gt)
+    align = "sim3" if scale_arbitrary else "se3"
+    a = ate(c_est[reg], c_gt[reg], align=align)
+    Ra = np.asarray(a["alignment"]["R"])
+    s = float(a["alignment"]["scale"])
+    ta = np.asarray(a["alignment"]["t"])
+    path = float(np.sum(np.linalg.norm(np.diff(c_gt, axis=0), axis=1)))
+    kf = model.keyframes
+    ak = ate(c_est[kf], c_gt[kf], align=align) if len(kf) >= 3 else {"rmse": None, "max": None}
+    R_wr = np.swapaxes(model.rig_from_world_R[reg], 1, 2)
+    dR = (Ra @ R_wr) @ np.swapaxes(np.swapaxes(R_gt[reg], 1, 2), 1, 2)
+    rot = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)) * 200 / math.pi
+    out = dict(registered_fraction=float(reg.mean()), path_length_m=path, align=align,
+               scale=s, ate_rmse_m=a["rmse"], ate_max_m=a["max"],
+               ate_rmse_percent=100 * a["rmse"] / path, ate_max_percent=100 * a["max"] / path,
+               keyframe_ate_rmse_m=ak["rmse"], keyframe_ate_max_m=ak["max"],
+               rotation_rmse_gon=float(np.sqrt(np.mean(rot ** 2))),
+               rotation_max_gon=float(rot.max()))
+    X = model.points
+    Xt = seq.track_points(model.point_ids)
+    est_inf = model.at_infinity()
+    true_inf = Xt[:, 3] == 0
+    both = est_inf & true_inf
+    d_est = X[both, :3] @ Ra.T
+    d_est /= np.linalg.norm(d_est, axis=1, keepdims=True)
+    d_true = Xt[both, :3] / np.linalg.norm(Xt[both, :3], axis=1, keepdims=True)
+    ang = np.arccos(np.clip(np.sum(d_est * d_true, axis=1), -1, 1))
+    fin = ~est_inf & ~true_inf
+    P_est = s * (X[fin, :3] / X[fin, 3:]) @ Ra.T + ta
+    P_true = Xt[fin, :3] / Xt[fin, 3:]
+    out.update(points=int(len(X)), inf_true_and_est=int(both.sum()),
+               inf_true_est_finite=int((true_inf & ~est_inf).sum()),
+               inf_est_true_finite=int((est_inf & ~true_inf).sum()),
+               inf_direction_median_rad=float(np.median(ang)) if len(ang) else None,
+               inf_direction_p90_rad=float(np.percentile(ang, 90)) if len(ang) else None,
+               finite_position_median_m=float(np.median(np.linalg.norm(P_est - P_true, axis=1)))
+               if fin.any() else None)
+    return out

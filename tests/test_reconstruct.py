@@ -1,0 +1,388 @@
+"""`mvba reconstruct` on geometric synthetic sequences (mvba/synthetic/observations.py): accuracy
+windows (two-sided), gross outliers, the stage outputs, bad input (one line, exit code 1,
+nothing written), the rig without stereo pairs, keyframe selection and the config file."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvba.config import load_config, to_dict
+from mvba.errors import ConfigError, EstimationError, InputError, OutputError
+from mvba.keyframes import KeyframeConfig, keyframe_decision
+from mvba.model import SparseModel
+from mvba.reconstruction import ReconstructConfig, reconstruct, run_reconstruction
+from mvba.rig import Rig
+from mvba.synthetic.observations import (ObservationConfig, evaluate_against_truth,
+                                         simulate_observations)
+from mvba.tracking.store import Tracks, load_tracks, rig_fingerprint
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES = 150          # ~8.7 m at 0.8 m/s and 14 Hz: 9 keyframes at 1 m
+
+
+@pytest.fixture(scope="module")
+def clean():
+    seq = simulate_observations(ObservationConfig(frames=FRAMES, seed=5))
+    res = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig())
+    return seq, res, evaluate_against_truth(res.model, seq)
+
+
+@pytest.fixture(scope="module")
+def dirty():
+    seq = simulate_observations(ObservationConfig(frames=FRAMES, seed=5, outlier_fraction=0.10))
+    res = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig())
+    return seq, res, evaluate_against_truth(res.model, seq)
+
+
+# ------------------------------------------------------------------------- accuracy
+def test_every_frame_set_registered_and_keyframes_every_metre(clean):
+    seq, res, ev = clean
+    assert ev["registered_fraction"] >= 0.95
+    kf = res.model.keyframes
+    c = res.model.world_from_rig_positions()[kf]
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    assert 0.9 < np.median(step) < 1.3            # keyframe every ~1 m (config min_distance)
+    assert ev["path_length_m"] / 1.3 < len(kf) < ev["path_length_m"] / 0.9 + 2
+
+
+def test_trajectory_accuracy_window(clean):
+    """ATE (SE(3)) well below 0.1% of the path length, but not zero (noise is 0.3 px)."""
+    _, _, ev = clean
+    assert 1e-4 < ev["ate_rmse_m"]
+    assert ev["ate_rmse_percent"] < 0.1 * 1.5       # short path: ~0.07% measured
+    assert ev["keyframe_ate_rmse_m"] < 0.012
+    assert 1e-4 < ev["rotation_rmse_gon"] < 0.1
+    assert abs(ev["scale"] - 1.0) < 1e-12            # SE(3): metric from the rig
+
+
+def test_incremental_close_to_batch(clean):
+    _, res, _ = clean
+    b = res.batch
+    assert b["converged"]
+    assert b["max_position_deviation_m"] < 0.01
+    assert b["max_rotation_deviation_gon"] < 0.02
+    assert b["final_cost"] <= b["incremental_cost"] * (1 + 1e-9)
+    assert len(b["per_keyframe_position_m"]) == len(res.model.keyframes)
+
+
+def test_points_at_infinity(clean):
+    seq, res, ev = clean
+    m = res.model
+    assert ev["inf_true_and_est"] > 30
+    assert ev["inf_direction_median_rad"] < 2e-3      # short sequence; 1 mrad on the benchmark
+    assert ev["inf_true_est_finite"] <= 0.05 * ev["inf_true_and_est"]
+    # points at infinity are exactly Xh = 0 in the model, finite ones have Xh > 0
+    inf = m.at_infinity()
+    assert np.all(m.points[inf, 3] == 0.0) and np.all(m.points[~inf, 3] > 0)
+    np.testing.assert_allclose(np.linalg.norm(m.points, axis=1), 1.0, atol=1e-12)
+    assert res.point_at_infinity.sum() == inf.sum()
+    # their uncertainty is stated and plausible (sigma 2 mrad per ray, several rays)
+    s = res.point_sigma_dir[inf]
+    assert np.all(np.isfinite(s)) and 1e-5 < np.median(s) < 3e-3
+
+
+def test_model_is_consistent(clean):
+    _, res, _ = clean
+    m = res.model
+    assert set(np.unique(m.obs_frame)) <= set(m.keyframes.tolist())
+    assert m.obs_point.min() >= 0 and m.obs_point.max() < len(m.points)
+    assert len(np.unique(m.point_ids)) == len(m.point_ids)
+    assert np.all(np.isfinite(m.pose_cov[m.keyframes[1:]]))
+    assert np.all(np.isnan(m.pose_cov[np.setdiff1d(np.arange(m.num_frames), m.keyframes)]))
+    assert m.point_cov.shape == (len(m.points), 3, 3)
+    # observations are those of the factors: pixels of the tracks
+    assert np.all(np.isfinite(m.obs_pixel))
+
+
+def test_ten_percent_outlier_tracks(clean, dirty):
+    seq, res, ev = dirty
+    _, _, ev0 = clean
+    assert len(seq.outlier_tracks) > 50
+    assert ev["registered_fraction"] >= 0.95
+    assert ev["ate_rmse_m"] <= 1.5 * ev0["ate_rmse_m"] + 1e-3
+    assert ev["rotation_rmse_gon"] <= 1.5 * ev0["rotation_rmse_gon"] + 5e-3
+    assert res.batch["max_position_deviation_m"] < 0.01
+    # gross observations (> 3 px) that reached the BA are mostly switched off
+    off = seq.gross_offset_px[res.solver_factor_rows]
+    act = res.solver.factor_active()
+    gross = off > 3.0
+    assert gross.sum() > 10
+    assert np.mean(act[gross]) < 0.5
+    assert np.mean(~act[~gross]) < 0.005
+
+
+def test_update_report_fields(clean):
+    _, res, _ = clean
+    ks = res.keyframe_stats
+    assert len(ks) == len(res.model.keyframes)
+    for k in ks:
+        for key in ("update_time_s", "relinearized_variables", "new_factors", "affected_blocks",
+                    "affected_points", "affected_poses", "backsubstituted_points"):
+            assert key in k
+    assert all(k["new_factors"] > 0 for k in ks)
+    assert all(0 < k["update_time_s"] < 5 for k in ks)
+    assert sum(k["relinearized_variables"] for k in ks[1:]) > 0
+    fs = [f for f in res.frame_stats if f.get("method") not in (None, "init")]
+    it = np.array([f["iterations"] for f in fs])
+    assert np.median(it) <= 3                      # resection from the previous pose: 2-3
+
+
+def test_deterministic():
+    seq = simulate_observations(ObservationConfig(frames=60, seed=8))
+    a = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig(batch=False))
+    b = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig(batch=False))
+    np.testing.assert_array_equal(a.model.rig_from_world_t, b.model.rig_from_world_t)
+    np.testing.assert_array_equal(a.model.points, b.model.points)
+
+
+# ------------------------------------------------------------------------- the stage
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    seq = simulate_observations(ObservationConfig(frames=100, seed=9))
+    paths = seq.write(d / "seq")
+    out = reconstruct(None, paths["tracks"], paths["rig"], d / "ws",
+                      groundtruth=paths["groundtruth"])
+    return seq, paths, out
+
+
+def test_stage_writes_every_output(workspace):
+    seq, paths, out = workspace
+    names = {p.name for p in out.iterdir()}
+    for n in ("model.npz", "rig.yaml", "trajectory.txt", "points.ply", "points_at_infinity.json",
+              "report.json", "trajectory.png", "timing.png", "deviations.png"):
+        assert n in names, n
+    assert not [n for n in names if n.startswith(".")]       # no temporary leftovers
+    for png in ("trajectory.png", "timing.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (out / png).stat().st_size > 10_000
+
+
+def test_stage_outputs_are_readable_and_agree(workspace):
+    from mvba.io.ply import read_ply
+    from mvba.io.tum import read_tum
+
+    seq, paths, out = workspace
+    m = SparseModel.load(out)
+    rep = json.loads((out / "report.json").read_text())
+    traj = read_tum(out / "trajectory.txt")
+    assert len(traj) == int(m.registered.sum()) == rep["counts"]["registered"]
+    np.testing.assert_allclose(traj.positions, m.world_from_rig_positions()[m.registered],
+                               atol=1e-8)
+    pos, col, far = read_ply(out / "points.ply")
+    assert len(pos) == len(m.points)
+    # every point at infinity is on the sphere (mvba.io.ply also puts finite points beyond the
+    # stated radius there); the radius and counts are reported
+    assert np.all(far[m.at_infinity()] == 1)
+    assert int(m.at_infinity().sum()) == rep["counts"]["points_at_infinity"]
+    assert rep["points_ply"]["far_on_sphere"] == int(far.sum())
+    r = rep["points_ply"]["far_radius_m"]
+    centre = m.world_from_rig_positions()[m.registered].mean(axis=0)
+    np.testing.assert_allclose(np.linalg.norm(pos[far == 1] - centre, axis=1), r, rtol=1e-5)
+    pinf = json.loads((out / "points_at_infinity.json").read_text())
+    assert pinf["count"] == int(m.at_infinity().sum())
+    d = np.array([p["direction"] for p in pinf["points"]])
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-9)
+    assert all(p["sigma_direction_mrad"] > 0 for p in pinf["points"])
+    ev = rep["evaluation"]
+    assert ev["align"] == "se3" and 0 < ev["ate_rmse_percent_of_path"] < 0.2
+    assert rep["scale_arbitrary"] is False
+    assert len(rep["keyframes"]) == len(m.keyframes) and len(rep["frames"]) == m.num_frames
+    assert Rig.load(out / "rig.yaml").names == seq.rig.names
+
+
+def test_stage_skips_finished_work_and_overwrites(workspace, tmp_path):
+    seq, paths, out = workspace
+    before = (out / "model.npz").stat().st_mtime_ns
+    reconstruct(None, paths["tracks"], paths["rig"], out)
+    assert (out / "model.npz").stat().st_mtime_ns == before
+    # an existing folder that is not a finished workspace is not replaced silently
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    with pytest.raises(OutputError, match="--overwrite"):
+        reconstruct(None, paths["tracks"], paths["rig"], other)
+    assert (other / "keep.txt").is_file()
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-c", "from cli.main import main; main()", *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+def test_cli_success_prints_summary(workspace, tmp_path):
+    seq, paths, _ = workspace
+    r = _cli("reconstruct", str(paths["tracks"]), "--rig", str(paths["rig"]), "--out",
+             str(tmp_path / "ws"), "--quiet", "--groundtruth", str(paths["groundtruth"]))
+    assert r.returncode == 0, r.stderr
+    assert "frame sets registered" in r.stdout and "incremental vs batch" in r.stdout
+    assert (tmp_path / "ws" / "report.json").is_file()
+
+
+def _assert_one_line_error(r, needle):
+    assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    err = [ln for ln in lines if ln.startswith("mvba: error:")]
+    assert len(err) == 1, r.stderr
+    assert needle in err[0], err[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_cli_tracks_of_another_version(workspace, tmp_path):
+    seq, paths, _ = workspace
+    d = dict(np.load(paths["tracks"], allow_pickle=False))
+    d["version"] = np.array(99)
+    bad = tmp_path / "tracks.npz"
+    np.savez(bad, **d)
+    r = _cli("reconstruct", str(bad), "--rig", str(paths["rig"]), "--out", str(tmp_path / "ws"))
+    _assert_one_line_error(r, "version 99")
+    assert not (tmp_path / "ws").exists()
+
+
+def test_cli_tracks_of_another_rig(workspace, tmp_path):
+    seq, paths, _ = workspace
+    rig = seq.rig
+    other = Rig(rig.cameras[:2], [(0, 1)])                 # two of the four cameras
+    other.save(tmp_path / "rig.yaml")
+    r = _cli("reconstruct", str(paths["tracks"]), "--rig", str(tmp_path / "rig.yaml"), "--out",
+             str(tmp_path / "ws"))
+    _assert_one_line_error(r, "cameras")
+    assert not (tmp_path / "ws").exists()
+
+
+def test_cli_rig_yaml_with_other_image_size(workspace, tmp_path):
+    from mvba.synthetic.rigs import scale_rig
+
+    seq, paths, _ = workspace
+    scale_rig(seq.rig, 640, 400).save(tmp_path / "rig.yaml")
+    r = _cli("reconstruct", str(paths["tracks"]), "--rig", str(tmp_path / "rig.yaml"), "--out",
+             str(tmp_path / "ws"))
+    _assert_one_line_error(r, "sizes")
+    assert not (tmp_path / "ws").exists()
+
+
+def test_cli_no_stereo_overlap_at_start(tmp_path):
+    seq = simulate_observations(ObservationConfig(frames=60, seed=10, no_stereo_frames=60))
+    paths = seq.write(tmp_path / "seq")
+    r = _cli("reconstruct", str(paths["tracks"]), "--rig", str(paths["rig"]), "--out",
+             str(tmp_path / "ws"))
+    _assert_one_line_error(r, "no stereo overlap")
+    assert not (tmp_path / "ws").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".ws")]
+
+
+def test_cli_missing_tracks_and_bad_config(tmp_path, workspace):
+    seq, paths, _ = workspace
+    r = _cli("reconstruct", str(tmp_path / "nope.npz"), "--rig", str(paths["rig"]), "--out",
+             str(tmp_path / "ws"))
+    _assert_one_line_error(r, "not found")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("keyframes:\n  min_distanse: 2.0\n")
+    r = _cli("reconstruct", str(paths["tracks"]), "--rig", str(paths["rig"]), "--out",
+             str(tmp_path / "ws"), "--config", str(cfg))
+    _assert_one_line_error(r, "min_distanse")
+
+
+def test_changed_calibration_recomputes_rays(workspace, tmp_path, caplog):
+    """Same cameras and sizes, different intrinsics: a warning, rays recomputed from pixels."""
+    seq, paths, _ = workspace
+    rig = seq.rig
+    cam = rig.cameras[0].camera
+    p = np.array(cam.params)
+    p[0] *= 1.0005
+    rig2 = rig.replace_camera(0, camera=cam.with_params(p))
+    rig2.save(tmp_path / "rig.yaml")
+    assert rig_fingerprint(rig2) != load_tracks(paths["tracks"]).rig_fingerprint
+    out = reconstruct(ReconstructConfig(batch=False, plots=False), paths["tracks"],
+                      tmp_path / "rig.yaml", tmp_path / "ws")
+    rep = json.loads((out / "report.json").read_text())
+    assert any("recomputed" in w for w in rep["warnings"])
+
+
+def test_too_few_registered_frame_sets_writes_nothing(tmp_path):
+    """Tracking lost after 30 of 90 frame sets: an error, and no model that looks complete."""
+    seq = simulate_observations(ObservationConfig(frames=90, seed=11))
+    t = seq.tracks
+    keep = t.frame < 30
+    lost = t.select(np.flatnonzero(keep))
+    with pytest.raises(EstimationError, match="registered"):
+        run_reconstruction(lost, seq.rig, ReconstructConfig(batch=False))
+    lost.save(tmp_path / "tracks.npz")
+    seq.rig.save(tmp_path / "rig.yaml")
+    with pytest.raises(EstimationError):
+        reconstruct(None, tmp_path / "tracks.npz", tmp_path / "rig.yaml", tmp_path / "ws")
+    assert not (tmp_path / "ws").exists()
+
+
+def test_empty_tracks_is_an_input_error():
+    seq = simulate_observations(ObservationConfig(frames=20, seed=12))
+    empty = seq.tracks.select(np.zeros(0, np.int64))
+    with pytest.raises(InputError, match="no observations"):
+        run_reconstruction(empty, seq.rig)
+
+
+# ------------------------------------------------------------------------- no stereo pairs
+def test_rig_without_stereo_pairs_uses_relative_pose_and_says_scale_is_arbitrary(caplog):
+    seq = simulate_observations(ObservationConfig(frames=120, seed=13, stereo_association=0.0))
+    rig = Rig(seq.rig.cameras, [])
+    res = run_reconstruction(seq.tracks, rig, ReconstructConfig())
+    assert res.scale_arbitrary
+    assert any("scale is arbitrary" in w for w in res.warnings)
+    assert any("scale is arbitrary" in r.getMessage() for r in caplog.records)
+    assert res.model.meta["scale_arbitrary"] is True
+    ev = evaluate_against_truth(res.model, seq, scale_arbitrary=True)
+    assert ev["registered_fraction"] >= 0.95
+    assert ev["align"] == "sim3"
+    assert ev["ate_rmse_percent"] < 1.0            # up to a similarity, the shape is right
+    assert ev["rotation_rmse_gon"] < 0.5
+
+
+def test_single_camera_rig_fixes_the_scale_gauge():
+    """A central rig (one camera): the relative-pose baseline is the unit of length."""
+    cfg = ObservationConfig(frames=120, seed=14, rig="mono1", features_per_camera=250)
+    seq = simulate_observations(cfg)
+    res = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig())
+    assert res.scale_arbitrary
+    m = res.model
+    c = m.world_from_rig_positions()
+    assert abs(np.linalg.norm(c[m.keyframes[1]] - c[m.keyframes[0]]) - 1.0) < 0.05
+    ev = evaluate_against_truth(m, seq, scale_arbitrary=True)
+    assert ev["registered_fraction"] >= 0.9
+    assert ev["ate_rmse_percent"] < 2.0
+
+
+# ------------------------------------------------------------------------- keyframes, config
+def test_keyframe_decision_criteria():
+    cfg = KeyframeConfig(min_distance=1.0, min_rotation_deg=10.0, min_mapped_tracks=40,
+                         min_mapped_fraction=0.3)
+    I, z = np.eye(3), np.zeros(3)
+    move = lambda d: -np.array([d, 0.0, 0.0])               # noqa: E731 (t of a rig at x = d)
+    assert not keyframe_decision(cfg, I, z, I, move(0.5), 100, 100).is_keyframe
+    d = keyframe_decision(cfg, I, z, I, move(1.0), 100, 100)
+    assert d.is_keyframe and d.reason == "distance" and abs(d.distance - 1.0) < 1e-12
+    from mvba.geometry import so3_exp
+    R = so3_exp(np.array([0, 0, math.radians(11)]))
+    d = keyframe_decision(cfg, I, z, R, z, 100, 100)
+    assert d.is_keyframe and d.reason == "rotation" and abs(d.rotation_deg - 11) < 1e-9
+    assert keyframe_decision(cfg, I, z, I, z, 39, 100).reason == "tracks"
+    assert keyframe_decision(cfg, I, z, I, z, 50, 200).reason == "tracks"
+    assert not keyframe_decision(cfg, I, z, I, z, 70, 200).is_keyframe
+    cfg.max_frames = 5
+    assert keyframe_decision(cfg, I, z, I, z, 70, 200, frames_since_last=5).reason == "interval"
+
+
+def test_config_file_matches_defaults_and_rejects_unknown_keys(tmp_path):
+    cfg = load_config(ReconstructConfig, REPO / "configs" / "reconstruct.yaml")
+    assert to_dict(cfg) == to_dict(ReconstructConfig())
+    with pytest.raises(ConfigError, match="relin_treshold"):
+        load_config(ReconstructConfig, {"ba": {"relin_treshold": 1.0}})
+    with pytest.raises(ConfigError, match="min_distance"):
+        load_config(ReconstructConfig, {"keyframes": {"min_distance": -1.0}})
+    with pytest.raises(ConfigError):
+        load_config(ReconstructConfig, {"ba": {"robust_kernel": "l1"}})
