@@ -6,6 +6,11 @@ for culling). Per frame set the rays are rotated to the world, cast (`World.trac
 with footprint-filtered (trilinear mip-map) textures. Pixels where the surface changes
 (silhouettes, face edges) are re-rendered with 2x2 sub-pixel rays and averaged (anti-aliasing).
 Pixels outside the field of view are black. Optional sensor noise and vignetting.
+
+Image formation is split in two steps: `render_radiance` (scene grey levels of every valid pixel
+and what it sees) and `finish` (vignetting, sensor noise, rounding); the faults of
+`mvba.synthetic.faults` (motion blur, fog, a dark camera) act on the radiance in between, so that
+the sensor noise is added after them, as in a camera.
 """
 from __future__ import annotations
 
@@ -138,6 +143,12 @@ class Renderer:
             self._gain.append((1.0 - self.vignetting * (cr.theta / tmax) ** 2).astype(np.float32))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
+    def map(self, fn, items):
+        """`fn` over `items` on the renderer's threads (in order; serial with threads=1)."""
+        if self._pool is not None:
+            return self._pool.map(fn, items)
+        return map(fn, items)
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown()
@@ -162,17 +173,43 @@ class Renderer:
     def render(self, rig_from_world, frame: int = 0, world: World | None = None,
                return_hits: bool = False):
         """Images (list of (H,W) uint8) of all cameras; with `return_hits` also CameraHits."""
+        vals, hits = self.render_radiance(rig_from_world, world)
+        images = self.finish(vals, frame)
+        if return_hits:
+            return images, hits
+        return images
+
+    def render_radiance(self, rig_from_world, world: World | None = None
+                        ) -> tuple[list[np.ndarray], list[CameraHits]]:
+        """Scene radiance of every valid pixel of every camera (float32 grey levels, before
+        vignetting and noise; rows in `CameraRays.pix` order) and what each pixel sees.
+
+        `finish(values, frame)` turns them into images; image-formation faults (motion blur,
+        fog, a dark camera: mvba.synthetic.faults) act on the radiance in between.
+        """
         world = world or self.world
         poses = self.camera_poses(rig_from_world)
-        jobs = [(k, poses[k], world, frame) for k in range(len(self.cams))]
+        jobs = [(k, poses[k], world) for k in range(len(self.cams))]
         if self._pool is not None:
-            res = list(self._pool.map(lambda a: self._render_camera(*a), jobs))
+            res = list(self._pool.map(lambda a: self._radiance_camera(*a), jobs))
         else:
-            res = [self._render_camera(*a) for a in jobs]
-        images = [r[0] for r in res]
-        if return_hits:
-            return images, [r[1] for r in res]
-        return images
+            res = [self._radiance_camera(*a) for a in jobs]
+        return [r[0] for r in res], [r[1] for r in res]
+
+    def finish(self, values: list[np.ndarray], frame: int = 0) -> list[np.ndarray]:
+        """Images (H,W) uint8 from per-camera radiance: vignetting, sensor noise (seeded by
+        (seed, frame, camera)), rounding and clipping; black outside the field of view."""
+        return [self.finish_camera(k, v, frame) for k, v in enumerate(values)]
+
+    def finish_camera(self, k: int, values: np.ndarray, frame: int = 0) -> np.ndarray:
+        cr = self.cams[k]
+        vals = values * self._gain[k]
+        if self.noise_sigma > 0:
+            rng = np.random.default_rng([self.seed, int(frame), k])
+            vals += self.noise_sigma * rng.standard_normal(vals.shape[0], dtype=np.float32)
+        img = np.zeros(cr.shape, np.uint8)
+        img.reshape(-1)[cr.pix] = np.clip(np.rint(vals), 0, 255).astype(np.uint8)
+        return img
 
     # ------------------------------------------------------------------ internals
     def _candidates(self, cr: CameraRays, axes_w: np.ndarray, origin: np.ndarray):
@@ -189,7 +226,7 @@ class Renderer:
                     for k in range(len(radii))]
         return fn
 
-    def _render_camera(self, k: int, pose, world: World, frame: int):
+    def _radiance_camera(self, k: int, pose, world: World):
         cr = self.cams[k]
         R_cw, t_cw = pose
         origin = -R_cw.T @ t_cw
@@ -201,13 +238,7 @@ class Renderer:
         vals = world.shade(o32, d, hit, cr.pixel_angle, self.anisotropy)
         if self.supersample_edges:
             self._antialias(cr, R_cw, o32, world, hit, vals, cand)
-        vals *= self._gain[k]
-        if self.noise_sigma > 0:
-            rng = np.random.default_rng([self.seed, int(frame), k])
-            vals += self.noise_sigma * rng.standard_normal(vals.shape[0], dtype=np.float32)
-        img = np.zeros(cr.shape, np.uint8)
-        img.reshape(-1)[cr.pix] = np.clip(np.rint(vals), 0, 255).astype(np.uint8)
-        return img, CameraHits(cr.pix, origin, d, hit)
+        return vals, CameraHits(cr.pix, origin, d, hit)
 
     def _antialias(self, cr: CameraRays, R_cw, o32, world, hit, vals, cand) -> None:
         h, w = cr.shape

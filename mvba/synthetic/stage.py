@@ -10,6 +10,8 @@ Output (DESIGN.md §4 "Sequence input", plus `truth/`)::
     <out>/truth/world.yaml         seed + full scene description (mvba.synthetic.load_world)
     <out>/truth/simulate.yaml      the resolved config that produced the folder
     <out>/truth/landmarks.npz      true homogeneous points and their visibility (landmarks.py)
+    <out>/truth/faults.json        with a `faults:` section: what was done to which frame sets
+                                   (dropped, missing, dark, fog visibility, blur lengths in px)
     calibration sets also:
     <out>/truth/target.yaml        the target description (configs/targets format)
     <out>/truth/board_poses.txt    TUM: timestamp tx ty tz qx qy qz qw of world_from_board
@@ -21,6 +23,7 @@ disk. Re-running with the same config on an existing complete folder does nothin
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -38,6 +41,8 @@ from mvba.io.atomic import atomic_dir, atomic_write_text
 from mvba.rig import Rig
 from mvba.synthetic.boards import load_target, validate_target
 from mvba.synthetic.calibration import CalibrationSpec, board_poses, corner_truth
+from mvba.synthetic.faults import FaultPlan, FaultSpec, apply_fog, blur_lengths_render, \
+    blur_reproject
 from mvba.synthetic.landmarks import (LandmarkPicker, LandmarkSpec, sample_frame_indices,
                                       visibility)
 from mvba.synthetic.render import Renderer
@@ -112,6 +117,7 @@ class SimulateConfig:
     calibration: CalibrationSpec = field(default_factory=CalibrationSpec)
     render: RenderSpec = field(default_factory=RenderSpec)
     landmarks: LandmarkSpec = field(default_factory=LandmarkSpec)
+    faults: FaultSpec = field(default_factory=FaultSpec)    # fault scenarios (docs/faults.md)
 
     def validate(self) -> None:
         if self.frames < 1:
@@ -119,11 +125,26 @@ class SimulateConfig:
         if not self.rate_hz > 0:
             raise ConfigError(f"rate_hz must be positive, found {self.rate_hz}")
         for part in (self.rig, self.world, self.trajectory, self.calibration, self.render,
-                     self.landmarks):
+                     self.landmarks, self.faults):
             part.validate()
         if self.kind == "calibration" and self.trajectory.type != "static":
             raise ConfigError("a calibration set needs trajectory.type: static (the board "
                               "moves, the rig stands still)")
+        if self.kind == "calibration" and self.faults.active:
+            raise ConfigError("faults apply to sequences (kind: sequence), not to calibration "
+                              "sets")
+
+
+def config_text(config: SimulateConfig) -> str:
+    """The resolved config as YAML (truth/simulate.yaml). Sections that are off (no faults, no
+    rotate-in-place segments) are left out, so that folders written before these options
+    existed still count as up to date."""
+    d = to_dict(config)
+    if not config.faults.active:
+        d.pop("faults", None)
+    if not config.trajectory.rotate_in_place:
+        d["trajectory"].pop("rotate_in_place", None)
+    return yaml.safe_dump(d, sort_keys=False)
 
 
 # ----------------------------------------------------------------------------- config files
@@ -226,7 +247,7 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     config.validate()
     out_dir = Path(out_dir)
     progress = progress or _identity_progress
-    cfg_text = yaml.safe_dump(to_dict(config), sort_keys=False)
+    cfg_text = config_text(config)
     marker = out_dir / "truth" / "simulate.yaml"
     if out_dir.exists() and not overwrite:
         if marker.is_file() and marker.read_text(encoding="utf-8") == cfg_text \
@@ -239,6 +260,12 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     F = len(traj)
     C = len(rig)
     calib = config.kind == "calibration"
+    plan = (FaultPlan(config.faults, F, rig.names, config.rate_hz) if config.faults.active
+            else None)
+    kept = plan.kept if plan is not None else np.arange(F)       # frame sets written
+    kept_index = np.full(F, -1, np.int64)
+    kept_index[kept] = np.arange(len(kept))
+    missing = plan.missing if plan is not None else np.zeros((F, C), bool)
     if calib:
         R_wb, t_wb, aimed = board_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
                                         config.seed)
@@ -246,12 +273,13 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     renderer = Renderer(world, rig, noise_sigma=rend.noise_sigma, vignetting=rend.vignetting,
                         supersample_edges=rend.supersample_edges, anisotropy=rend.anisotropy,
                         threads=rend.threads, seed=config.seed)
-    sample = set(sample_frame_indices(F, config.landmarks).tolist())
+    sample = set(kept[sample_frame_indices(len(kept), config.landmarks)].tolist())
     static_max = FIRST_OBJECT + world.n_boxes
     picker = LandmarkPicker(config.landmarks, len(sample), C, static_max)
     png = [cv2.IMWRITE_PNG_COMPRESSION, int(rend.png_compression)]
     if rend.png_compression >= 6:       # smallest files: zlib 'filtered' strategy
         png += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
+    blur_stats: dict = {}
     try:
         with atomic_dir(out_dir, overwrite=overwrite) as tmp:
             truth = tmp / "truth"
@@ -261,8 +289,9 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
             for rc in rig.cameras:
                 (tmp / rc.name).mkdir()
             atomic_write_text(tmp / "timestamps.txt",
-                              "".join(f"{ts:.6f}\n" for ts in traj.timestamps))
-            atomic_write_text(tmp / "groundtruth.txt", traj.tum_text())
+                              "".join(f"{traj.timestamps[f]:.6f}\n" for f in kept))
+            atomic_write_text(tmp / "groundtruth.txt", traj.tum_text() if len(kept) == F
+                              else _tum_subset(traj, kept))
             desc = world.description()
             atomic_write_text(truth / "world.yaml",
                               "# scene description for mvba.synthetic.load_world (seed + boxes "
@@ -277,33 +306,52 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
                 corner_px = np.zeros((F, C, K, 2))
                 corner_vis = np.zeros((F, C, K), bool)
             for f in progress(range(F), total=F, desc="simulate"):
+                if kept_index[f] < 0:
+                    continue                      # frame set dropped by every camera
                 R_wr, t_wr = traj.R[f], traj.t[f]
                 w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
                 want = f in sample
                 rig_from_world = (R_wr.T, -R_wr.T @ t_wr)
-                res = renderer.render(rig_from_world, frame=f, world=w_f, return_hits=want)
-                images, hits = res if want else (res, None)
+                if plan is None:
+                    res = renderer.render(rig_from_world, frame=f, world=w_f, return_hits=want)
+                    images, hits = res if want else (res, None)
+                    clean = images
+                else:
+                    vals, hits = renderer.render_radiance(rig_from_world, w_f)
+                    clean = renderer.finish(vals, f) if want else None
+                    vals = _apply_faults(plan, f, vals, hits, renderer, traj, w_f, blur_stats)
+                    images = renderer.finish(vals, f)
                 for c, (rc, img) in enumerate(zip(rig.cameras, images)):
+                    if missing[f, c]:
+                        continue
                     path = tmp / rc.name / f"{f:06d}.png"
                     if not cv2.imwrite(str(path), img, png):
                         raise OutputError(f"{path}: cannot write image")
                 if want:
                     poses = renderer.camera_poses(rig_from_world)
                     for c, rc in enumerate(rig.cameras):
-                        picker.add(f, c, rc.camera, images[c], hits[c], poses[c][0],
-                                   poses[c][1], w_f)
+                        picker.add(int(kept_index[f]), c, rc.camera, clean[c], hits[c],
+                                   poses[c][0], poses[c][1], w_f)
                 if calib:
                     corner_px[f], corner_vis[f] = corner_truth(w_f, rig, R_wr, t_wr)
             lm = picker.result()
-            vis = np.zeros((len(lm["X"]), F, C), bool)
-            for f in range(F):
+            vis = np.zeros((len(lm["X"]), len(kept), C), bool)
+            for i, f in enumerate(kept):
                 R_wr, t_wr = traj.R[f], traj.t[f]
                 w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
                 poses = renderer.camera_poses((R_wr.T, -R_wr.T @ t_wr))
                 for c, rc in enumerate(rig.cameras):
-                    vis[:, f, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera,
+                    vis[:, i, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera,
                                               *poses[c])
             np.savez_compressed(truth / "landmarks.npz", visible=vis, **lm)
+            if plan is not None:
+                info = plan.truth(rig.names, [f"{f:06d}" for f in kept])
+                info["config"] = to_dict(config.faults)
+                info["blur_px"] = {
+                    "description": "per blurred frame set and camera: median, 95th percentile "
+                                   "and max blur length (px) of the valid pixels",
+                    "frames": blur_stats}
+                atomic_write_text(truth / "faults.json", json.dumps(info, indent=1))
             if calib:
                 board = world.boards[0]
                 lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame = "
@@ -324,11 +372,68 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     return out_dir
 
 
+def _tum_subset(traj: Trajectory, frames: np.ndarray) -> str:
+    lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_rig, metres, world z up)"]
+    lines += [_tum_line(traj.timestamps[f], traj.R[f], traj.t[f]) for f in frames]
+    return "\n".join(lines) + "\n"
+
+
+def _apply_faults(plan: FaultPlan, f: int, vals: list, hits: list, renderer: Renderer,
+                  traj: Trajectory, world: World, blur_stats: dict) -> list:
+    """Radiance of frame set f after motion blur, fog and dark cameras (in this order: the
+    exposure integrates the fogged scene, a dark camera receives less of it)."""
+    C = len(vals)
+    if plan.blurred[f]:
+        b = plan.spec.blur
+        e = b.exposure / plan.rate_hz
+        ts = traj.timestamps[f]
+        R_ends, t_ends = traj.world_from_rig_at([ts - e / 2, ts + e / 2])
+        ends = [renderer.camera_poses((R.T, -R.T @ t)) for R, t in zip(R_ends, t_ends)]
+        stats = []
+        if b.method == "render":
+            Rs, tsub = traj.world_from_rig_at(plan.sub_times(f))
+            acc = [np.zeros_like(v, dtype=np.float64) for v in vals]
+            for R, t in zip(Rs, tsub):
+                sub, _ = renderer.render_radiance((R.T, -R.T @ t), world)
+                for c in range(C):
+                    acc[c] += sub[c]
+            new = [(a / len(Rs)).astype(np.float32) for a in acc]
+            for c in range(C):
+                L = blur_lengths_render(renderer.cams[c], renderer.rig.cameras[c].camera,
+                                        hits[c], ends[0][c], ends[1][c])
+                stats.append(L)
+        else:
+            def one(c):
+                return blur_reproject(vals[c], renderer.cams[c], renderer.rig.cameras[c].camera,
+                                      hits[c], ends[0][c], ends[1][c], b.samples)
+            res = list(renderer.map(one, range(C)))
+            new = [r[0] for r in res]
+            stats = [r[1] for r in res]
+        vals = new
+        blur_stats[int(f)] = [[round(float(np.median(L)), 2),
+                               round(float(np.percentile(L, 95)), 2),
+                               round(float(L.max()), 2)] if L.size else [0.0, 0.0, 0.0]
+                              for L in stats]
+    if plan.fogged(f):
+        vals = [apply_fog(v, h, float(plan.visibility[f]), float(plan.airlight[f]))
+                for v, h in zip(vals, hits)]
+    for c in range(C):
+        if plan.dark_level[f, c] < 1:
+            vals[c] = vals[c] * plan.dark_level[f, c]
+    return vals
+
+
 _TRUTH_README = """# Ground truth of a rendered mvba sequence
 
 - `rig.yaml`: the true rig (same as `../rig.yaml`).
 - `world.yaml`: seed and full scene description; `mvba.synthetic.load_world(seq_dir)` rebuilds
   the identical world (`world.cast(origins, dirs)` = what a ray sees).
+- `faults.json` (sequences with a `faults:` section, docs/faults.md): the clock's frame count,
+  the frame sets written (`frame_names`), `dropped_frame_sets` (by every camera: also absent from
+  timestamps.txt and groundtruth.txt), `missing_images` per camera, `dark` frame sets per camera,
+  `fog_visibility_m` per frame set, `blurred_frame_sets` and `blur_px` (median, 95th percentile,
+  max blur length per camera). Frame numbers are clock numbers (= image file names); the frame
+  axis of `landmarks.npz` runs over the frame sets written.
 - `simulate.yaml`: the config that produced this folder (`mvba simulate truth/simulate.yaml OUT`
   reproduces it byte for byte).
 - `landmarks.npz`: `X` (M,4) homogeneous world points (|X| = 1, Xh >= 0, Xh = 0 at infinity),

@@ -3,18 +3,46 @@
 A trajectory is a path p(s) in the world (z up) parametrised by arc length s, flown at constant
 speed; the rig frame (x forward, y left, z up) is yawed along the path tangent, pitched slightly
 nose-down, banked into turns (coordinated turn: tan(roll) = v^2 kappa / g) and gently wobbles.
+
+`rotate_in_place` segments (fault scenario "pure rotation", docs/faults.md) stop the rig on the
+path: it decelerates over `ramp_frames` frame sets (raised-cosine speed profile), stands still for
+`frames` frame sets while it yaws by `yaw_deg` about the world vertical (smoothstep profile: zero
+angular rate at both ends), then accelerates again; the yaw offset is kept afterwards (the rig
+flies on turned by `yaw_deg` relative to the path tangent). During the hold the rig centre is
+exactly constant; pitch and bank fade with the speed (a hovering UAV is level), the wobble stays.
+
+Poses are a function of time (`Trajectory.world_from_rig_at(times)`), so sub-frame poses (motion
+blur, mvba.synthetic.faults) come from the same motion model as the frame poses.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Callable, Literal
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
 from mvba.errors import ConfigError
 from mvba.geometry import Rigid3, matrix_to_quat
+
+
+@dataclass
+class RotateInPlace:
+    """A stop on the path with a pure rotation (rig centre constant) of the rig."""
+    start: int = 0                       # first frame set of the hold (rig centre constant from here)
+    frames: int = 20                     # frame sets of the hold (the rotation happens inside it)
+    yaw_deg: float = 90.0                # yaw turned during the hold (kept afterwards), degrees
+    ramp_frames: int = 7                 # frame sets of deceleration before / acceleration after
+
+    def validate(self) -> None:
+        if self.start < 0 or self.frames < 1 or self.ramp_frames < 0:
+            raise ConfigError("trajectory.rotate_in_place: start and ramp_frames must be >= 0 "
+                              f"and frames >= 1, found start {self.start}, frames {self.frames},"
+                              f" ramp_frames {self.ramp_frames}")
+        if not abs(self.yaw_deg) <= 720:
+            raise ConfigError(f"trajectory.rotate_in_place.yaw_deg must be within +-720, found "
+                              f"{self.yaw_deg}")
 
 
 @dataclass
@@ -33,6 +61,8 @@ class TrajectorySpec:
     wobble_deg: float = 1.5              # amplitude of roll/pitch/yaw oscillations (degrees)
     position: tuple[float, float, float] = (0.0, 0.0, 1.6)   # static / line start (m)
     yaw_deg: float = 0.0                 # static / line heading (degrees from +x towards +y)
+    rotate_in_place: list[RotateInPlace] = field(default_factory=list)  # stops with a pure
+    #                                      rotation (fault scenario; frame sets, in time order)
 
     def validate(self) -> None:
         if self.type != "static" and not self.speed > 0:
@@ -50,6 +80,16 @@ class TrajectorySpec:
             raise ConfigError(f"trajectory.lanes must be >= 2, found {self.lanes}")
         if self.position[2] < 0.3:
             raise ConfigError(f"trajectory.position must be >= 0.3 m above ground")
+        last_end = -math.inf
+        for seg in self.rotate_in_place:
+            seg.validate()
+            if seg.start - seg.ramp_frames < last_end:
+                raise ConfigError("trajectory.rotate_in_place segments (with their ramps) must "
+                                  "not overlap and must be in time order")
+            last_end = seg.start + seg.frames + seg.ramp_frames
+        if self.rotate_in_place and self.type == "static":
+            raise ConfigError("trajectory.rotate_in_place needs a moving trajectory (a static "
+                              "rig does not rotate)")
 
 
 @dataclass
@@ -60,9 +100,17 @@ class Trajectory:
     t: np.ndarray                 # (F,3) world_from_rig translations (rig positions)
     path_xy: np.ndarray           # (P,2) horizontal path samples (obstacles keep clear)
     length: float                 # metres flown
+    pose_fn: Callable | None = field(default=None, repr=False)   # times -> (R (N,3,3), t (N,3))
 
     def __len__(self) -> int:
         return len(self.timestamps)
+
+    def world_from_rig_at(self, times) -> tuple[np.ndarray, np.ndarray]:
+        """world_from_rig (R (N,3,3), t (N,3)) at arbitrary times (s) of the same motion."""
+        times = np.atleast_1d(np.asarray(times, float))
+        if self.pose_fn is None:
+            raise ValueError("this trajectory has no motion model (built without make_trajectory)")
+        return self.pose_fn(times)
 
     def world_from_rig(self, k: int) -> Rigid3:
         return Rigid3(matrix_to_quat(self.R[k]), self.t[k])
@@ -157,6 +205,39 @@ def _lawnmower_waypoints(length: float, width: float, lanes: int) -> np.ndarray:
     return np.array(pts)
 
 
+def _hold_schedule(spec: TrajectorySpec, rate_hz: float):
+    """Functions of time for the rotate-in-place segments: lost(t) (s of standing time lost,
+    s = start + v (t - lost)), g(t) (speed factor in [0, 1]) and psi(t) (extra yaw, rad)."""
+    segs = [((seg.start) / rate_hz, seg.frames / rate_hz, seg.ramp_frames / rate_hz,
+             math.radians(seg.yaw_deg)) for seg in spec.rotate_in_place]
+
+    def schedule(ts: np.ndarray):
+        lost = np.zeros_like(ts)
+        g = np.ones_like(ts)
+        psi = np.zeros_like(ts)
+        for t0, dur, r, yaw in segs:
+            t1 = t0 + dur
+            if r > 0:
+                u = ts - (t0 - r)                                    # deceleration ramp
+                m = (u > 0) & (ts < t0)
+                lost[m] += u[m] / 2 - r / (2 * math.pi) * np.sin(math.pi * u[m] / r)
+                g[m] *= (1 + np.cos(math.pi * u[m] / r)) / 2
+                lost[ts >= t0] += r / 2
+                u = ts - t1                                          # acceleration ramp
+                m = (u > 0) & (u < r)
+                lost[m] += u[m] / 2 + r / (2 * math.pi) * np.sin(math.pi * u[m] / r)
+                g[m] *= (1 - np.cos(math.pi * u[m] / r)) / 2
+                lost[u >= r] += r / 2
+            hold = (ts >= t0) & (ts <= t1)
+            lost[hold] += ts[hold] - t0
+            lost[ts > t1] += dur
+            g[hold] = 0.0
+            x = np.clip((ts - t0) / dur, 0.0, 1.0)
+            psi += yaw * x * x * (3 - 2 * x)
+        return lost, g, psi
+    return schedule
+
+
 def make_trajectory(spec: TrajectorySpec, n_frames: int, rate_hz: float) -> Trajectory:
     """Poses of `n_frames` frame sets at `rate_hz` along the path of `spec`."""
     spec.validate()
@@ -167,42 +248,69 @@ def make_trajectory(spec: TrajectorySpec, n_frames: int, rate_hz: float) -> Traj
     ts = np.arange(n_frames) / rate_hz
     wob = math.radians(spec.wobble_deg)
     if spec.type == "static":
-        pos = np.tile(np.asarray(spec.position, float), (n_frames, 1))
-        yaw = np.full(n_frames, math.radians(spec.yaw_deg))
-        R = _rot_z(yaw)
-        return Trajectory(ts, R, pos, pos[:1, :2].copy(), 0.0)
+        position = np.asarray(spec.position, float)
+        yaw0 = math.radians(spec.yaw_deg)
+
+        def static_poses(times):
+            times = np.asarray(times, float)
+            return _rot_z(np.full(len(times), yaw0)), np.tile(position, (len(times), 1))
+        R, pos = static_poses(ts)
+        return Trajectory(ts, R, pos, pos[:1, :2].copy(), 0.0, static_poses)
     v = spec.speed
-    s = spec.start + v * ts
+    schedule = _hold_schedule(spec, rate_hz) if spec.rotate_in_place else None
+
+    def arc(times):
+        if schedule is None:
+            return spec.start + v * times, None, None
+        lost, g, psi = schedule(times)
+        return spec.start + v * (times - lost), g, psi
+
+    s_frames, _, _ = arc(ts)
+    s_last = float(s_frames[-1])
     if spec.type == "line":
-        length = max(spec.size[0], float(s[-1]) + 1.0)
+        length = max(spec.size[0], s_last + 1.0)
         a = math.radians(spec.yaw_deg)
         fwd = np.array([math.cos(a), math.sin(a)])
         p0 = np.asarray(spec.position[:2], float)
-        xy = p0 + s[:, None] * fwd
-        tang = np.tile(fwd, (n_frames, 1))
-        kappa = np.zeros(n_frames)
         path_xy = p0 + np.linspace(0, length, max(2, int(length / 0.5)))[:, None] * fwd
         total = length
+
+        def along(s):
+            return p0 + s[:, None] * fwd, np.tile(fwd, (len(s), 1)), np.zeros(len(s))
     else:
         if spec.type == "loop":
             path = _Path2D(_loop_waypoints(*spec.size), closed=True)
         else:
             path = _Path2D(_lawnmower_waypoints(spec.size[0], spec.size[1], spec.lanes),
                            closed=False)
-            if s[-1] > path.length:
+            if s_last > path.length:
                 raise ConfigError(
                     f"trajectory: a {spec.lanes}-lane lawnmower of {spec.size[0]} m lanes is "
                     f"{path.length:.0f} m long, but {n_frames} frames at {v} m/s and "
-                    f"{rate_hz} Hz need {s[-1]:.0f} m; add lanes or lengthen them")
-        xy, tang, kappa = path.at(s)
+                    f"{rate_hz} Hz need {s_last:.0f} m; add lanes or lengthen them")
+        along = path.at
         path_xy, _, _ = path.at(np.linspace(0, path.length, max(8, int(path.length / 0.5))))
         total = path.length
-    z = spec.altitude + spec.altitude_amplitude * np.sin(2 * math.pi * s / spec.altitude_period)
-    yaw = np.arctan2(tang[:, 1], tang[:, 0]) + 0.5 * wob * np.sin(2 * math.pi * ts / 9.7 + 2.0)
-    pitch = (math.radians(spec.pitch_deg)
-             + wob * np.sin(2 * math.pi * ts / 7.3 + 0.4))
-    roll = (-np.arctan(v * v * kappa / 9.81)
-            + wob * np.sin(2 * math.pi * ts / 5.1 + 1.0))
-    R = _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
-    pos = np.column_stack([xy, z])
-    return Trajectory(ts, R, pos, np.asarray(path_xy), float(min(total, s[-1] - s[0])))
+
+    def poses(times):
+        times = np.asarray(times, float)
+        s, g, psi = arc(times)
+        xy, tang, kappa = along(s)
+        z = (spec.altitude
+             + spec.altitude_amplitude * np.sin(2 * math.pi * s / spec.altitude_period))
+        yaw = (np.arctan2(tang[:, 1], tang[:, 0])
+               + 0.5 * wob * np.sin(2 * math.pi * times / 9.7 + 2.0))
+        pitch0 = math.radians(spec.pitch_deg)
+        roll0 = -np.arctan(v * v * kappa / 9.81)
+        if g is not None:                 # hovering: level, no bank; extra yaw of the hold
+            yaw = yaw + psi
+            pitch0 = pitch0 * g
+            roll0 = -np.arctan((v * g) ** 2 * kappa / 9.81)
+        pitch = pitch0 + wob * np.sin(2 * math.pi * times / 7.3 + 0.4)
+        roll = roll0 + wob * np.sin(2 * math.pi * times / 5.1 + 1.0)
+        R = _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+        return R, np.column_stack([xy, z])
+
+    R, pos = poses(ts)
+    return Trajectory(ts, R, pos, np.asarray(path_xy), float(min(total, s_last - s_frames[0])),
+                      poses)

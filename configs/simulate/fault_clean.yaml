@@ -1,0 +1,28 @@
+# Fault scenarios (docs/faults.md): the clean reference flight. The uav4 rig at 564 x 360 px
+# (intrinsics scaled by 3/4, same 190 deg lenses), 40 frame sets at 14 Hz and 6 m/s (16.7 m,
+# ~17 keyframes at 1 m) through the building area. Scenarios 2 (blur), 4 (outlier tracks) and
+# 7 (rig off by 1 deg) are compared with this run.
+#   mvba simulate fault_clean out/fault_clean
+kind: sequence
+seed: 0
+frames: 40
+rate_hz: 14.0
+rig:
+  preset: uav4
+  width: 564
+  height: 360
+trajectory:
+  type: loop
+  speed: 6.0
+  size: [40.0, 24.0]
+  altitude: 8.0
+  altitude_amplitude: 2.0
+world:
+  n_buildings: 16
+  n_objects: 14
+render:
+  noise_sigma: 1.0
+  png_compression: 1
+landmarks:
+  count: 300
+  sample_frames: 4
