@@ -16,12 +16,14 @@ ceres:
   scale_camera: ''                # camera whose cam_from_rig carries the scale; '': farthest from cam0
   covariance: true                # covariances of poses, intrinsics, cam_from_rig
   variance_factor: a_priori       # a_priori (rig pixel_sigma) | a_posteriori (sigma0 of the fit)
+  covariance_backend: pycolmap    # pycolmap (estimate_ba_covariance) | numpy (same, in mvba)
   covariance_damping: 1.0e-08     # damping of the point blocks in the Schur complement
   frames: keyframes               # keyframes | registered (frame sets handed to COLMAP)
   max_ray_angle_deg: 88.0         # observations farther off the axis are left out (COLMAP x/z)
   far_point_distance: 1000.0      # m: finite points beyond are treated as far points
   far_point_radius: 100000.0      # m: far points are placed on this sphere and held
   far_point_rounds: 1             # re-estimate far directions and re-solve this many times
+  far_point_resolve_sigma: 0.5    # re-solve only if the directions moved more (RMS, sigmas)
   min_track_length: 2             # points with fewer usable observations are left out
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images

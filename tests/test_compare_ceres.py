@@ -240,3 +240,36 @@ def test_bad_inputs():
         run_ceres_batch(est, CeresBatchConfig(scale_camera="cam0"))
     with pytest.raises(ConfigError, match="datum_frame"):
         run_ceres_batch(est, CeresBatchConfig(datum_frame=99))
+
+
+def test_numpy_and_pycolmap_covariances_agree():
+    """Two independent implementations of the same covariance: pycolmap's estimator (with the
+    experimental_custom_poses workaround) and mvba's numpy Schur complement."""
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    for loss in ("trivial", "cauchy"):
+        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))
+        b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap"))
+        assert a.summary["covariance"]["backend"].startswith("numpy")
+        assert b.summary["covariance"]["backend"].startswith("pycolmap")
+        kf = est.keyframes[1:]
+        np.testing.assert_allclose(a.pose_cov[kf], b.pose_cov[kf], rtol=2e-3,
+                                   atol=2e-3 * np.abs(b.pose_cov[kf]).max())
+        for c in range(len(est.rig)):
+            for x, y in ((a.intrinsics_cov[c], b.intrinsics_cov[c]),
+                         (a.cam_from_rig_cov[c], b.cam_from_rig_cov[c])):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    np.testing.assert_allclose(np.sqrt(np.diag(x)), np.sqrt(np.diag(y)),
+                                               rtol=2e-3)
+
+
+def test_far_re_solve_skipped_when_directions_hardly_move():
+    est, _ = make_sparse_model(seed=4, num_frames=6, num_points=300, frac_at_infinity=0.3)
+    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6))
+    assert len(res.summary["rounds"]) == 1
+    assert len(res.summary["far_direction_moves_rms_sigma"]) == 1
+    inf = est.at_infinity()
+    # the directions were still re-estimated (conditioned on the refined block)
+    assert np.max(np.abs(res.model.points[inf] - est.points[inf])) > 1e-5
+    forced = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=0.0))
+    assert len(forced.summary["rounds"]) == 2

@@ -211,3 +211,16 @@ def test_cli_errors_are_one_line(tmp_path):
     r = subprocess.run([str(exe), "export", str(tmp_path), "--format", "xyz", "--out", "x"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
+
+
+def test_shipped_config_is_the_defaults_and_unknown_keys_fail(tmp_path):
+    from mvba.config import load_config, to_dict
+    from mvba.errors import ConfigError
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(CompareConfig, root / "configs" / "compare_batch.yaml")
+    assert to_dict(cfg) == to_dict(CompareConfig())
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ceres:\n  loss_scal_px: 2\n")
+    with pytest.raises(ConfigError, match="loss_scal_px"):
+        load_config(CompareConfig, bad)

@@ -76,12 +76,14 @@ class CeresBatchConfig:
     scale_camera: str = ""                 # camera whose cam_from_rig carries the scale; "": auto
     covariance: bool = True                # estimate covariances of poses, intrinsics, rig
     variance_factor: Literal["a_priori", "a_posteriori"] = "a_priori"  # sigma0 for covariances
+    covariance_backend: Literal["pycolmap", "numpy"] = "pycolmap"  # who computes it
     covariance_damping: float = 1e-8       # damping of the point blocks in the Schur complement
     frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
     max_ray_angle_deg: float = 88.0        # observations beyond this angle are left out (x/z)
     far_point_distance: float = 1.0e3      # m: finite points beyond are handled as far points
     far_point_radius: float = 1.0e5        # m: far points are placed on this sphere, held
     far_point_rounds: int = 1              # re-estimations of far directions (+ re-solve)
+    far_point_resolve_sigma: float = 0.5   # re-solve only if they moved by more (RMS, sigmas)
     min_track_length: int = 2              # points with fewer usable observations left out
 
     def validate(self) -> None:
@@ -275,26 +277,190 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     return np.array(sorted(idx), dtype=int)
 
 
-def far_directions(model, handover: Handover) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, unit directions (n, 3)): far points re-estimated from their used observations as
-    the normalised mean of the observed rays rotated into the world (model's poses and rig)."""
+def far_directions(model, handover: Handover, with_sigma: bool = False):
+    """(rows, unit directions (n, 3)[, sigma (n,) rad]): far points re-estimated from their used
+    observations as the normalised mean of the observed rays rotated into the world (model's
+    poses and rig); sigma = RMS ray sigma / sqrt(number of rays)."""
     rows = handover.points[handover.far[handover.points]]
     if rows.size == 0:
-        return rows, np.zeros((0, 3))
+        return (rows, np.zeros((0, 3)), np.zeros(0)) if with_sigma else (rows, np.zeros((0, 3)))
     sel = handover.obs_used & handover.far[model.obs_point]
     of, oc, op = model.obs_frame[sel], model.obs_camera[sel], model.obs_point[sel]
     rays = np.zeros((sel.sum(), 3))
+    s2 = np.zeros(sel.sum())
     cam_R, _ = model.rig.cam_from_rig_arrays()
     for c in range(len(model.rig)):
         m = oc == c
         if np.any(m):
-            rays[m] = model.rig.cameras[c].camera.unproject(model.obs_pixel[sel][m]) @ cam_R[c]
+            rc = model.rig.cameras[c]
+            rays[m] = rc.camera.unproject(model.obs_pixel[sel][m]) @ cam_R[c]
+            if with_sigma:
+                s2[m] = rc.camera.ray_sigma(model.obs_pixel[sel][m], rc.pixel_sigma) ** 2
     world = np.einsum("nba,nb->na", model.rig_from_world_R[of], rays)   # R^T ray
     acc = np.zeros((len(model.points), 3))
     np.add.at(acc, op, world)
     d = acc[rows]
     n = np.linalg.norm(d, axis=1, keepdims=True)
-    return rows, d / np.where(n > 0, n, 1.0)
+    d = d / np.where(n > 0, n, 1.0)
+    if not with_sigma:
+        return rows, d
+    cnt = np.bincount(op, minlength=len(model.points))[rows]
+    ss = np.bincount(op, weights=np.where(np.isfinite(s2), s2, 0.0),
+                     minlength=len(model.points))[rows]
+    sig = np.sqrt(ss / np.maximum(cnt, 1)) / np.sqrt(np.maximum(cnt, 1))
+    return rows, d, sig
+
+
+
+def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+                     scale_cam: int | None) -> tuple[np.ndarray, list, list]:
+    """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
+    Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
+    cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
+    by the Schur complement (damped like COLMAP's), far points constant. Robust loss as Ceres
+    applies it to Jacobians (``sqrt(rho')`` scaling; its second-order term is used only where
+    rho'' > 0, never for the supported robust losses). Unit pixel sigma: the caller scales.
+
+    Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
+    entries) or None, cam_from_rig (6,6) per camera or None).
+    """
+    import scipy.sparse as sp
+
+    rig = model.rig
+    C = len(rig)
+    F = model.num_frames
+    used = handover.obs_used
+    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
+    px = model.obs_pixel[used]
+    O = len(of)
+    var_frames = [int(f) for f in handover.frames if int(f) != datum]
+    fk = np.full(F, -1)
+    fk[var_frames] = np.arange(len(var_frames))
+    n = 6 * len(var_frames)
+    sk = np.full(C, -1)
+    if cfg.refine_cam_from_rig:
+        sens = [c for c in range(1, C) if c != scale_cam]
+        for j, c in enumerate(sens):
+            sk[c] = n + 6 * j
+        n += 6 * len(sens)
+    vidx = [_variable_param_indices(cfg, rc.camera) for rc in rig.cameras]
+    ioff = []
+    for c in range(C):
+        ioff.append(n)
+        n += len(vidx[c])
+    far = handover.far
+    var_pts = handover.points[~far[handover.points]]
+    pq = np.full(len(model.points), -1)
+    pq[var_pts] = np.arange(len(var_pts))
+    Q = len(var_pts)
+
+    X = model.points[op]
+    finite = ~far[op]
+    Xf = np.where(finite[:, None], X / np.where(finite, X[:, 3], 1.0)[:, None],
+                  np.concatenate([X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True),
+                                  np.zeros((O, 1))], axis=1))
+    h = Xf[:, 3:]
+    Rf = model.rig_from_world_R[of]
+    Xr = np.einsum("nab,nb->na", Rf, Xf[:, :3]) + h * model.rig_from_world_t[of]
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+    Xc = np.einsum("nab,nb->na", cam_R[oc], Xr) + h * cam_t[oc]
+    Jray = np.zeros((O, 2, 3))
+    res = np.zeros((O, 2))
+    rows, cols, vals = [], [], []
+    r2 = 2 * np.arange(O)
+
+    def put(mask, J, col0, idx=None):
+        """Scatter the (m, 2, k) Jacobian J of the observations `mask` into columns col0 + j."""
+        m = np.flatnonzero(mask)
+        k = J.shape[2]
+        cc = col0[:, None] + (np.arange(k) if idx is None else idx)[None, :]
+        for a in range(2):
+            rows.append(np.repeat(r2[m] + a, k))
+            cols.append(cc.reshape(-1))
+            vals.append(J[:, a, :].reshape(-1))
+
+    for c in range(C):
+        m = oc == c
+        if not np.any(m):
+            continue
+        pix, _, Jr, Jp = rig.cameras[c].camera.project_with_jacobians(Xc[m])
+        Jray[m] = Jr
+        res[m] = pix - px[m]
+        if vidx[c].size:
+            put(m, Jp[:, :, vidx[c]], np.full(m.sum(), ioff[c]))
+    sq = np.sum(res ** 2, axis=1)
+    if cfg.loss == "trivial":
+        rho1 = np.ones(O)
+    else:
+        c2 = float(cfg.loss_scale_px) ** 2
+        if cfg.loss == "cauchy":
+            rho1 = 1.0 / (1.0 + sq / c2)
+        elif cfg.loss == "huber":
+            rho1 = np.where(sq > c2, np.sqrt(c2 / np.maximum(sq, 1e-300)), 1.0)
+        else:  # soft_l1
+            rho1 = 1.0 / np.sqrt(1.0 + sq / c2)
+    wsq = np.sqrt(rho1)[:, None, None]
+    # every J_a value is put unweighted and weighted per row at assembly
+    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]
+    def skew_n(v):
+        Z = np.zeros((len(v), 3, 3))
+        Z[:, 0, 1], Z[:, 0, 2] = -v[:, 2], v[:, 1]
+        Z[:, 1, 0], Z[:, 1, 2] = v[:, 2], -v[:, 0]
+        Z[:, 2, 0], Z[:, 2, 1] = -v[:, 1], v[:, 0]
+        return Z
+    JRc = Jray @ cam_R[oc]                                      # (O,2,3)
+    mf = fk[of] >= 0
+    Jf = np.concatenate([-JRc @ skew_n(Xr), JRc * h[:, :, None]], axis=2)
+    put(mf, Jf[mf], 6 * fk[of[mf]])
+    ms = sk[oc] >= 0
+    if np.any(ms):
+        Js = np.concatenate([-Jray @ skew_n(Xc), Jray * h[:, :, None]], axis=2)
+        put(ms, Js[ms], sk[oc[ms]])
+    rr = np.concatenate(rows)
+    w_row = np.repeat(np.sqrt(rho1), 2)
+    Ja = sp.csr_matrix((np.concatenate(vals) * w_row[rr], (rr, np.concatenate(cols))),
+                       shape=(2 * O, n))
+    S = (Ja.T @ Ja).toarray()
+    mp = pq[op] >= 0
+    if Q:
+        Jpt = (JRc @ Rf)[mp] * wsq[mp]                         # (m,2,3) Euclidean point
+        qq = pq[op[mp]]
+        Hpp = np.zeros((Q, 3, 3))
+        np.add.at(Hpp, qq, np.swapaxes(Jpt, 1, 2) @ Jpt)
+        Hpp += float(cfg.covariance_damping) * np.eye(3)
+        Hinv = np.linalg.inv(Hpp)
+        mrows = np.flatnonzero(mp)
+        pr = np.concatenate([np.repeat(r2[mrows], 3), np.repeat(r2[mrows] + 1, 3)])
+        pc_ = np.concatenate([(3 * qq[:, None] + np.arange(3)).reshape(-1)] * 2)
+        pv = np.concatenate([Jpt[:, 0, :].reshape(-1), Jpt[:, 1, :].reshape(-1)])
+        Jp = sp.csr_matrix((pv, (pr, pc_)), shape=(2 * O, 3 * Q))
+        Hap = (Ja.T @ Jp).tocsr()                               # (n, 3Q)
+        Bi = sp.block_diag(list(Hinv), format="csr")
+        S -= (Hap @ Bi @ Hap.T).toarray()
+    try:
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+        Linv = np.linalg.inv(L)
+        cov = Linv.T @ Linv
+    except np.linalg.LinAlgError:
+        raise EstimationError("covariance: the reduced normal matrix is not positive definite "
+                              "(a gauge freedom or degenerate block)") from None
+    pose_cov = np.full((F, 6, 6), np.nan)
+    for f in var_frames:
+        o = 6 * fk[f]
+        pose_cov[f] = cov[o:o + 6, o:o + 6]
+    intr = [None] * C
+    rigc = [None] * C
+    for c in range(C):
+        P_ = len(rig.cameras[c].camera.params)
+        if vidx[c].size:
+            full = np.zeros((P_, P_))
+            o = ioff[c]
+            full[np.ix_(vidx[c], vidx[c])] = cov[o:o + len(vidx[c]), o:o + len(vidx[c])]
+            intr[c] = full
+        if sk[c] >= 0:
+            o = sk[c]
+            rigc[c] = cov[o:o + 6, o:o + 6]
+    return pose_cov, intr, rigc
 
 
 def _residual_sigma0(model, handover: Handover) -> dict:
@@ -358,12 +524,25 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     log_parts = []
     rounds = []
     n_far = int(np.count_nonzero(handover.far[handover.points]))
+    far_moves = []
     for r in range(1 + (cfg.far_point_rounds if n_far else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
             current = read_back(model, handover, rec)
-            rows, dirs = far_directions(current, handover)
+            rows, dirs, sig = far_directions(current, handover, with_sigma=True)
+            old = current.points[rows, :3] / np.linalg.norm(current.points[rows, :3], axis=1,
+                                                            keepdims=True)
+            if current.points[rows, 3].any():      # far finite points: direction from centre
+                fin = current.points[rows, 3] > 0
+                rel = current.points[rows[fin], :3] / current.points[rows[fin], 3:] - \
+                    handover.centre
+                old[fin] = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+            ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
+            move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
+            far_moves.append(move)
             for p, d in zip(rows.tolist(), dirs):
                 rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
+            if move < cfg.far_point_resolve_sigma:
+                break           # directions updated, but they hardly moved: no re-solve
         with native_output_captured(log_path) as captured:
             ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)
             summary = ba.solve()
@@ -399,7 +578,23 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
     redundancy = n_obs - n_unknowns
     s0_post = float(math.sqrt(2.0 * cs.final_cost / redundancy)) if redundancy > 0 else None
-    if cfg.covariance:
+    if cfg.covariance and cfg.covariance_backend == "numpy":
+        t3 = time.perf_counter()
+        s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
+        try:
+            pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
+            s2 = s0 * s0
+            pose_cov = pc_ * s2
+            pose_cov[datum] = 0.0
+            intr_cov = [None if x is None else x * s2 for x in ic_]
+            rig_cov = [None if x is None else x * s2 for x in rc_]
+            cov_info.update(estimated=True, sigma0_px=s0, variance_factor=cfg.variance_factor,
+                            backend="numpy (mvba camera Jacobians, Schur complement)")
+        except EstimationError as e:
+            cov_info["error"] = str(e)
+            logger.warning("covariance: %s", e)
+        times["covariance_s"] = time.perf_counter() - t3
+    elif cfg.covariance:
         t3 = time.perf_counter()
         s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
         copt = pc.BACovarianceOptions()
@@ -428,7 +623,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             logger.warning("covariance: %s", cov_info["error"])
         else:
             cov_info.update(estimated=True, sigma0_px=s0,
-                            variance_factor=cfg.variance_factor)
+                            variance_factor=cfg.variance_factor,
+                            backend="pycolmap estimate_ba_covariance (experimental_custom_poses)")
             s2 = s0 * s0
             A = colmap_rig_frame_offset(model.rig)
             Ad = adjoint(A.inverse())
@@ -472,6 +668,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         "iterations": int(sum(r["iterations"] for r in rounds)),
         "rounds": rounds,
         "far_points_held": n_far,
+        "far_direction_moves_rms_sigma": far_moves,
         "initial_cost": float(rounds[0]["initial_cost"]),
         "final_cost": float(cs.final_cost),
         "num_residuals": int(cs.num_residuals),
