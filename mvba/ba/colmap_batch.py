@@ -364,21 +364,14 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Xr = np.einsum("nab,nb->na", Rf, Xf[:, :3]) + h * model.rig_from_world_t[of]
     cam_R, cam_t = rig.cam_from_rig_arrays()
     Xc = np.einsum("nab,nb->na", cam_R[oc], Xr) + h * cam_t[oc]
+    # per observation a local dense Jacobian L_o = [pose (6) | cam_from_rig (6) | intrinsics]
+    # (zero where a block is not variable); one image (frame, camera) shares its columns, so
+    # J_a^T J_a is summed per image with one GEMM each and scattered as a few dense blocks
+    kmax = max([len(v) for v in vidx] + [0])
+    W = 12 + kmax
+    Lo = np.zeros((O, 2, W))
     Jray = np.zeros((O, 2, 3))
     res = np.zeros((O, 2))
-    rows, cols, vals = [], [], []
-    r2 = 2 * np.arange(O)
-
-    def put(mask, J, col0, idx=None):
-        """Scatter the (m, 2, k) Jacobian J of the observations `mask` into columns col0 + j."""
-        m = np.flatnonzero(mask)
-        k = J.shape[2]
-        cc = col0[:, None] + (np.arange(k) if idx is None else idx)[None, :]
-        for a in range(2):
-            rows.append(np.repeat(r2[m] + a, k))
-            cols.append(cc.reshape(-1))
-            vals.append(J[:, a, :].reshape(-1))
-
     for c in range(C):
         m = oc == c
         if not np.any(m):
@@ -387,7 +380,7 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
         Jray[m] = Jr
         res[m] = pix - px[m]
         if vidx[c].size:
-            put(m, Jp[:, :, vidx[c]], np.full(m.sum(), ioff[c]))
+            Lo[m, :, 12:12 + len(vidx[c])] = Jp[:, :, vidx[c]]
     sq = np.sum(res ** 2, axis=1)
     if cfg.loss == "trivial":
         rho1 = np.ones(O)
@@ -400,43 +393,64 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
         else:  # soft_l1
             rho1 = 1.0 / np.sqrt(1.0 + sq / c2)
     wsq = np.sqrt(rho1)[:, None, None]
-    # every J_a value is put unweighted and weighted per row at assembly
-    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]
+
     def skew_n(v):
         Z = np.zeros((len(v), 3, 3))
         Z[:, 0, 1], Z[:, 0, 2] = -v[:, 2], v[:, 1]
         Z[:, 1, 0], Z[:, 1, 2] = v[:, 2], -v[:, 0]
         Z[:, 2, 0], Z[:, 2, 1] = -v[:, 1], v[:, 0]
         return Z
+
     JRc = Jray @ cam_R[oc]                                      # (O,2,3)
     mf = fk[of] >= 0
-    Jf = np.concatenate([-JRc @ skew_n(Xr), JRc * h[:, :, None]], axis=2)
-    put(mf, Jf[mf], 6 * fk[of[mf]])
+    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c = [-[Xc]x | h I]
+    Lo[mf, :, 0:3] = -(JRc[mf] @ skew_n(Xr[mf]))
+    Lo[mf, :, 3:6] = JRc[mf] * h[mf][:, :, None]
     ms = sk[oc] >= 0
-    if np.any(ms):
-        Js = np.concatenate([-Jray @ skew_n(Xc), Jray * h[:, :, None]], axis=2)
-        put(ms, Js[ms], sk[oc[ms]])
-    rr = np.concatenate(rows)
-    w_row = np.repeat(np.sqrt(rho1), 2)
-    Ja = sp.csr_matrix((np.concatenate(vals) * w_row[rr], (rr, np.concatenate(cols))),
-                       shape=(2 * O, n))
-    S = (Ja.T @ Ja).toarray()
+    Lo[ms, :, 6:9] = -(Jray[ms] @ skew_n(Xc[ms]))
+    Lo[ms, :, 9:12] = Jray[ms] * h[ms][:, :, None]
+    Lo *= wsq
+    # column of each local entry (-1: not variable)
+    img = of * C + oc
+    order = np.argsort(img, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, img[order][1:] != img[order][:-1], True])
+    S = np.zeros((n, n))
     mp = pq[op] >= 0
+    Jpt = (JRc @ Rf) * wsq * mp[:, None, None]                  # (O,2,3) Euclidean point
+    B = np.zeros((n, max(Q, 1), 3)) if Q else None
+    for s0_, e0_ in zip(bounds[:-1], bounds[1:]):
+        ob = order[s0_:e0_]
+        f, c = int(of[ob[0]]), int(oc[ob[0]])
+        colmap_ = []
+        loc = []
+        if fk[f] >= 0:
+            colmap_ += list(range(6 * fk[f], 6 * fk[f] + 6))
+            loc += list(range(0, 6))
+        if sk[c] >= 0:
+            colmap_ += list(range(sk[c], sk[c] + 6))
+            loc += list(range(6, 12))
+        k = len(vidx[c])
+        colmap_ += list(range(ioff[c], ioff[c] + k))
+        loc += list(range(12, 12 + k))
+        if not colmap_:
+            continue
+        cols_ = np.asarray(colmap_)
+        Li = Lo[ob][:, :, loc].reshape(-1, len(loc))            # (2n, k)
+        S[np.ix_(cols_, cols_)] += Li.T @ Li
+        if Q:
+            sel = mp[ob]
+            if np.any(sel):
+                obp = ob[sel]
+                blk = np.einsum("oai,oaj->ioj", Lo[obp][:, :, loc], Jpt[obp])   # (k, n, 3)
+                B[cols_[:, None], pq[op[obp]][None, :], :] += blk
     if Q:
-        Jpt = (JRc @ Rf)[mp] * wsq[mp]                         # (m,2,3) Euclidean point
         qq = pq[op[mp]]
         Hpp = np.zeros((Q, 3, 3))
-        np.add.at(Hpp, qq, np.swapaxes(Jpt, 1, 2) @ Jpt)
+        np.add.at(Hpp, qq, np.swapaxes(Jpt[mp], 1, 2) @ Jpt[mp])
         Hpp += float(cfg.covariance_damping) * np.eye(3)
         Hinv = np.linalg.inv(Hpp)
-        mrows = np.flatnonzero(mp)
-        pr = np.concatenate([np.repeat(r2[mrows], 3), np.repeat(r2[mrows] + 1, 3)])
-        pc_ = np.concatenate([(3 * qq[:, None] + np.arange(3)).reshape(-1)] * 2)
-        pv = np.concatenate([Jpt[:, 0, :].reshape(-1), Jpt[:, 1, :].reshape(-1)])
-        Jp = sp.csr_matrix((pv, (pr, pc_)), shape=(2 * O, 3 * Q))
-        Hap = (Ja.T @ Jp).tocsr()                               # (n, 3Q)
-        Bi = sp.block_diag(list(Hinv), format="csr")
-        S -= (Hap @ Bi @ Hap.T).toarray()
+        BH = np.einsum("nqi,qij->nqj", B, Hinv)
+        S -= BH.reshape(n, -1) @ B.reshape(n, -1).T
     try:
         L = np.linalg.cholesky(0.5 * (S + S.T))
         Linv = np.linalg.inv(L)
