@@ -8,7 +8,9 @@ The problem: a synthetic 4-camera 185-deg fisheye rig (`mvba.evaluation.syntheti
   (far points held, one re-estimation round by default), covariances of poses, intrinsics and
   cam_from_rig, read-back -- everything `compare-batch` pays for the calibrating BA.
 - **bare pycolmap BA** = only `create_default_ceres_bundle_adjuster(...).solve()` on the same,
-  already built Reconstruction with the same options and gauge (one solve, nothing else).
+  already built Reconstruction with the same options and gauge (one solve, nothing else); and,
+  for the record, the same with COLMAP's default solver options (its linear-solver choice and
+  tolerances), which is what one gets calling pycolmap directly.
 
 Both are timed in the same process, alternately, `--repeat` times; the minimum of each is
 compared (the machine may be shared). Prints one table and the ratio.
@@ -33,6 +35,8 @@ def main() -> int:
     ap.add_argument("--far-rounds", type=int, default=None,
                     help="override CeresBatchConfig.far_point_rounds")
     ap.add_argument("--no-covariance", action="store_true")
+    ap.add_argument("--backend", choices=("pycolmap", "numpy"), default=None,
+                    help="override CeresBatchConfig.covariance_backend")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -51,6 +55,8 @@ def main() -> int:
         cfg.far_point_rounds = args.far_rounds
     if args.no_covariance:
         cfg.covariance = False
+    if args.backend:
+        cfg.covariance_backend = args.backend
     print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
           f"{len(model.points)} points ({int(model.at_infinity().sum())} at infinity), "
           f"{len(model.obs_frame)} observations")
@@ -91,7 +97,10 @@ def main() -> int:
         args.repeat, m, ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), iters))
     print("bare pycolmap BA (same options, one solve): %.2f s, %d iterations" % (b, bare_iters))
     print("pycolmap BA with COLMAP's default solver options: %.2f s" % d)
-    print("RATIO mvba batch step / bare pycolmap BA = %.2f (target <= 1.2)" % (m / b))
+    print("RATIO mvba batch step / bare pycolmap BA (same solver options) = %.2f "
+          "(target <= 1.2)" % (m / b))
+    print("RATIO mvba batch step / bare pycolmap BA (COLMAP's default solver options) = %.2f"
+          % (m / d))
     return 0
 
 
