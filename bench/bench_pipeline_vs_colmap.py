@@ -32,8 +32,6 @@ def main() -> int:
     ap.add_argument("--preset", type=str, default="uav4_short")
     args = ap.parse_args()
 
-    import numpy as np
-
     from mvba.config import load_config, override
     from mvba.evaluation.metrics import ate, centres
     from mvba.evaluation.reference import ReferenceConfig, run_reference

@@ -103,20 +103,6 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        v = float(o)
-        return v if math.isfinite(v) else None
-    if isinstance(o, np.ndarray):
-        return [_json_default(v) if isinstance(v, (np.floating, float)) else v
-                for v in o.tolist()]
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o).__name__)
-
-
 def _clean(o):
     """Replace non-finite floats by None, recursively (strict JSON)."""
     if isinstance(o, dict):

@@ -24,6 +24,28 @@ from mvba.errors import ConfigError
 T = TypeVar("T")
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """`yaml.SafeLoader` that rejects a key given twice in one mapping (PyYAML keeps the last,
+    silently dropping the first value)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *base` may be overridden
+                continue
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                duplicate = key in seen
+                seen.add(key)
+            except TypeError:  # unhashable key: the base class reports it
+                continue
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found duplicate key {short_repr(key, 40)}", key_node.start_mark)
+        return super().construct_mapping(node, deep=deep)
+
+
 def read_yaml(path: str | Path) -> Any:
     """Parse a YAML file; a missing, unreadable or malformed file is a `ConfigError`."""
     path = Path(path)
@@ -31,11 +53,39 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}: config file not found; expected a YAML file at this path")
     try:
         with path.open("r", encoding="utf-8") as f:
-            return yaml.safe_load(f)
-    except (OSError, UnicodeDecodeError) as e:
+            return yaml.load(f, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {e.start}: {e.reason}); "
+                          "save it as UTF-8 YAML") from None
+    except OSError as e:
         raise ConfigError(f"{path}: cannot read config file ({e})") from None
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+        raise ConfigError(f"{path}: not valid YAML ({_yaml_problem(e)}); fix the file") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid YAML for mvba (nested too deeply); "
+                          "fix the file") from None
+    except Exception as e:  # noqa: BLE001 - PyYAML's own failures on odd scalars/tags
+        # e.g. ValueError for the date 2024-13-45, AttributeError for !!timestamp 'yesterday':
+        # only the parser runs in this try, so whatever it raises is about the file
+        what = (str(e).splitlines() or [""])[0][:100]
+        raise ConfigError(f"{path}: not valid YAML (a value cannot be read: "
+                          f"{type(e).__name__}: {what}); quote it if it is meant as a "
+                          "string") from None
+
+
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """One line from a PyYAML error: the problem and where (line, column; 1-based)."""
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    mark = getattr(e, "problem_mark", None)
+    if mark is not None:
+        return f"{problem} at line {mark.line + 1}, column {mark.column + 1}"
+    return problem
+
+
+def short_repr(value: Any, limit: int = 80) -> str:
+    """`repr(value)` cut to `limit` characters, for error messages on arbitrary input."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def load_config(cls: type[T], data: str | Path | dict | None, source: str | None = None) -> T:
@@ -130,14 +180,17 @@ def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
         if value not in allowed:
             raise ConfigError(
                 f"{source}: '{key}' must be one of {', '.join(map(repr, allowed))}, "
-                f"found {value!r}")
+                f"found {short_repr(value)}")
         return value
     if dataclasses.is_dataclass(tp):
         return _build(tp, value if value is not None else {}, source, prefix=f"{key}.")
+    if tp in (list, tuple, dict):  # bare annotation: check the container type only
+        origin = tp
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(
-                f"{source}: '{key}' must be a list, found {type(value).__name__} {value!r}")
+                f"{source}: '{key}' must be a list, found {type(value).__name__} "
+                f"{short_repr(value)}")
         args = get_args(tp)
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
@@ -150,28 +203,34 @@ def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
         return tuple(out) if origin is tuple else out
     if origin is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{source}: '{key}' must be a mapping, found {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a mapping, found {short_repr(value)}")
         return dict(value)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: '{key}' must be true or false, found {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be true or false, "
+                              f"found {short_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{source}: '{key}' must be an integer, found {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be an integer, found {short_repr(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: '{key}' must be a number, found {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{source}: '{key}' must be finite, found {value!r}")
-        return float(value)
+            raise ConfigError(f"{source}: '{key}' must be a number, found {short_repr(value)}")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond the float range
+            number = math.inf
+        if not math.isfinite(number):
+            raise ConfigError(f"{source}: '{key}' must be finite, found {short_repr(value)}")
+        return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{source}: '{key}' must be a string, found {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a string, found {short_repr(value)}")
         return value
     if tp is Path:
         if not isinstance(value, str):
-            raise ConfigError(f"{source}: '{key}' must be a path string, found {value!r}")
+            raise ConfigError(f"{source}: '{key}' must be a path string, "
+                              f"found {short_repr(value)}")
         return Path(value)
     return value

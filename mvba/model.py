@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 from mvba.errors import InputError
 from mvba.geometry import Rigid3
 from mvba.rig import Rig
+from mvba.tracking.store import in_range, npz_field, read_npz
 
 MODEL_FORMAT = "mvba-model"
 MODEL_VERSION = 1
@@ -116,27 +116,56 @@ class SparseModel:
         if not path.is_file():
             raise InputError(f"{folder}: no model.npz; expected an output folder of "
                              "`mvba reconstruct`")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {k: z[k] for k in z.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise InputError(f"{path}: unreadable model file ({e}); re-run `mvba reconstruct`") \
-                from None
-        if str(d.get("format", "")) != MODEL_FORMAT:
-            raise InputError(f"{path}: not an mvba model file")
-        version = int(d.get("version", -1))
+        rerun = "re-run `mvba reconstruct`"
+        d = read_npz(path, "model file", rerun)
+        fmt = d.get("format")
+        if fmt is None or fmt.shape != () or fmt.dtype.kind != "U" or str(fmt) != MODEL_FORMAT:
+            found = "no format key" if fmt is None else f"format {str(fmt)[:40]!r}"
+            raise InputError(f"{path}: not an mvba model file (expected format {MODEL_FORMAT!r}, "
+                             f"found {found}); pass an output folder of `mvba reconstruct`")
+        v = d.get("version")
+        version = int(v) if v is not None and v.shape == () and v.dtype.kind in "iu" else None
         if version != MODEL_VERSION:
-            raise InputError(f"{path}: model version {version}, this mvba reads version "
+            found = version if version is not None else "none" if v is None else \
+                repr(v.tolist())[:40] if v.size <= 4 else f"{v.dtype} {v.shape}"
+            raise InputError(f"{path}: model version {found}, this mvba reads version "
                              f"{MODEL_VERSION}; re-run `mvba reconstruct` with this version")
+        missing = [k for k in ("frame_names", "timestamps", "rig_from_world_R",
+                               "rig_from_world_t", "keyframes", "point_ids", "points",
+                               "obs_frame", "obs_camera", "obs_point", "obs_pixel", "meta_json")
+                   if k not in d]
+        if missing:
+            raise InputError(f"{path}: model file lacks {', '.join(missing)}; {rerun}")
         rig = Rig.load(folder / "rig.yaml")
+        frame_names = [str(s) for s in npz_field(d, "frame_names", "U", (None,), path, rerun)]
+        F, C = len(frame_names), len(rig)
+        P = len(npz_field(d, "point_ids", "iu", (None,), path, rerun))
+        O = len(npz_field(d, "obs_frame", "iu", (None,), path, rerun))
+        a = {k: npz_field(d, k, kinds, shape, path, rerun) for k, kinds, shape in [
+            ("timestamps", "iuf", (F,)), ("rig_from_world_R", "iuf", (F, 3, 3)),
+            ("rig_from_world_t", "iuf", (F, 3)), ("keyframes", "iu", (None,)),
+            ("point_ids", "iu", (P,)), ("points", "iuf", (P, 4)), ("obs_frame", "iu", (O,)),
+            ("obs_camera", "iu", (O,)), ("obs_point", "iu", (O,)), ("obs_pixel", "iuf", (O, 2)),
+            ("meta_json", "U", ())]}
+        for k, shape in (("point_cov", (P, 3, 3)), ("pose_cov", (F, 6, 6))):
+            a[k] = npz_field(d, k, "iuf", shape, path, rerun) if k in d else None
+        for k, hi, what in (("keyframes", F, "frame sets"), ("obs_frame", F, "frame sets"),
+                            ("obs_camera", C, "cameras in rig.yaml"), ("obs_point", P, "points")):
+            if not in_range(a[k], 0, hi):
+                raise InputError(f"{path}: '{k}' holds indices outside [0, {hi}) ({hi} {what}); "
+                                 f"{rerun} (or pass the rig.yaml it was made with)")
+        if not (np.all(np.isfinite(a["points"])) and np.all(np.isfinite(a["obs_pixel"]))):
+            raise InputError(f"{path}: non-finite points or observed pixels; {rerun}")
         try:
-            return cls(rig=rig, frame_names=[str(s) for s in d["frame_names"]],
-                       timestamps=d["timestamps"], rig_from_world_R=d["rig_from_world_R"],
-                       rig_from_world_t=d["rig_from_world_t"], keyframes=d["keyframes"],
-                       point_ids=d["point_ids"], points=d["points"], obs_frame=d["obs_frame"],
-                       obs_camera=d["obs_camera"], obs_point=d["obs_point"],
-                       obs_pixel=d["obs_pixel"], point_cov=d.get("point_cov"),
-                       pose_cov=d.get("pose_cov"), meta=json.loads(str(d["meta_json"])))
-        except (KeyError, ValueError) as e:
-            raise InputError(f"{path}: malformed model file ({e}); re-run `mvba reconstruct`") \
-                from None
+            meta = json.loads(str(a["meta_json"]))
+        except ValueError as e:
+            raise InputError(f"{path}: meta_json is not valid JSON ({e}); {rerun}") from None
+        if not isinstance(meta, dict):
+            raise InputError(f"{path}: meta_json must hold a JSON object, found "
+                             f"{type(meta).__name__}; {rerun}")
+        return cls(rig=rig, frame_names=frame_names, timestamps=a["timestamps"],
+                   rig_from_world_R=a["rig_from_world_R"], rig_from_world_t=a["rig_from_world_t"],
+                   keyframes=a["keyframes"], point_ids=a["point_ids"], points=a["points"],
+                   obs_frame=a["obs_frame"], obs_camera=a["obs_camera"],
+                   obs_point=a["obs_point"], obs_pixel=a["obs_pixel"],
+                   point_cov=a["point_cov"], pose_cov=a["pose_cov"], meta=meta)

@@ -23,7 +23,7 @@ import numpy as np
 import yaml
 
 from mvba.cameras import CameraModel, camera_from_colmap
-from mvba.config import read_yaml
+from mvba.config import read_yaml, short_repr
 from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 
@@ -31,6 +31,7 @@ _CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg
                 "cam_from_rig", "pixel_sigma"}
 _POSE_KEYS = {"rotation_wxyz", "translation"}
 _RIG_KEYS = {"cameras", "stereo_pairs"}
+_MAX_IMAGE_SIDE = 100_000  # pixels; larger sizes are typos (and overflow image-sized arrays)
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,9 @@ class Rig:
     @classmethod
     def from_dict(cls, data, source: str = "<rig>") -> "Rig":
         if not isinstance(data, dict):
-            raise ConfigError(f"{source}: expected a mapping with 'cameras' and 'stereo_pairs'")
+            found = "an empty file" if data is None else type(data).__name__
+            raise ConfigError(f"{source}: expected a mapping with 'cameras' and 'stereo_pairs', "
+                              f"found {found}")
         _reject_unknown(data, _RIG_KEYS, source, "")
         cams_data = data.get("cameras")
         if not isinstance(cams_data, list) or not cams_data:
@@ -136,7 +139,8 @@ class Rig:
                    for i, c in enumerate(cams_data)]
         names = [c.name for c in cameras]
         if len(set(names)) != len(names):
-            raise ConfigError(f"{source}: camera names must be unique, found {names}")
+            raise ConfigError(f"{source}: camera names must be unique, found "
+                              f"{short_repr(names)}")
         pairs = []
         pairs_data = data.get("stereo_pairs") or []
         if not isinstance(pairs_data, list):
@@ -145,15 +149,16 @@ class Rig:
             key = f"stereo_pairs[{i}]"
             if not isinstance(pair, (list, tuple)) or len(pair) != 2:
                 raise ConfigError(f"{source}: '{key}' must be a pair of camera names, "
-                                  f"found {pair!r}")
+                                  f"found {short_repr(pair)}")
             idx = []
             for name in pair:
                 if name not in names:
-                    raise ConfigError(f"{source}: '{key}' names camera {name!r}, "
-                                      f"but the rig has {names}")
+                    raise ConfigError(f"{source}: '{key}' names camera {short_repr(name)}, "
+                                      f"but the rig has {short_repr(names)}")
                 idx.append(names.index(name))
             if idx[0] == idx[1]:
-                raise ConfigError(f"{source}: '{key}' pairs camera {pair[0]!r} with itself")
+                raise ConfigError(f"{source}: '{key}' pairs camera {short_repr(pair[0])} "
+                                  "with itself")
             pairs.append((idx[0], idx[1]))
         return cls(cameras, pairs)
 
@@ -168,34 +173,55 @@ def _reject_unknown(data: dict, known: set[str], source: str, prefix: str) -> No
 def _numbers(value, n: int | None, source: str, key: str) -> np.ndarray:
     if not isinstance(value, (list, tuple)) or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise ConfigError(f"{source}: '{key}' must be a list of numbers, found {value!r}")
+        raise ConfigError(f"{source}: '{key}' must be a list of numbers, "
+                          f"found {short_repr(value)}")
     if n is not None and len(value) != n:
         raise ConfigError(f"{source}: '{key}' must have {n} numbers, found {len(value)}")
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except OverflowError:  # an integer beyond the float range
+        arr = np.array([np.inf])
     if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{source}: '{key}' contains a non-finite number: {value!r}")
+        raise ConfigError(f"{source}: '{key}' contains a non-finite number: "
+                          f"{short_repr(value)}")
     return arr
+
+
+def _number(value, source: str, key: str) -> float:
+    """A finite scalar (int or float, not bool) from the YAML tree, as float."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{source}: '{key}' must be a number, found {short_repr(value)}")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the float range
+        number = math.inf
+    if not math.isfinite(number):
+        raise ConfigError(f"{source}: '{key}' must be a finite number, found "
+                          f"{short_repr(value)}")
+    return number
 
 
 def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: '{key}' must be a mapping, found {data!r}")
+        raise ConfigError(f"{source}: '{key}' must be a mapping, found {short_repr(data)}")
     _reject_unknown(data, _CAMERA_KEYS, source, f"{key}.")
     for required in ("name", "model", "width", "height", "params"):
         if required not in data:
             raise ConfigError(f"{source}: '{key}.{required}' is missing")
     name = data["name"]
     if not isinstance(name, str) or not name:
-        raise ConfigError(f"{source}: '{key}.name' must be a non-empty string")
-    key = f"{key}({name})"
+        raise ConfigError(f"{source}: '{key}.name' must be a non-empty string, "
+                          f"found {short_repr(name)}")
+    key = f"{key}({name if name.isprintable() and len(name) <= 40 else short_repr(name, 40)})"
     for dim in ("width", "height"):
         v = data[dim]
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{source}: '{key}.{dim}' must be a positive integer, found {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= _MAX_IMAGE_SIDE:
+            raise ConfigError(f"{source}: '{key}.{dim}' must be a positive integer (pixels, at "
+                              f"most {_MAX_IMAGE_SIDE}), found {short_repr(v)}")
     params = _numbers(data["params"], None, source, f"{key}.params")
     max_angle = data.get("max_ray_angle_deg")
     if max_angle is not None:
-        max_angle = float(_numbers([max_angle], 1, source, f"{key}.max_ray_angle_deg")[0])
+        max_angle = _number(max_angle, source, f"{key}.max_ray_angle_deg")
         if not 0 < max_angle <= 180:
             raise ConfigError(f"{source}: '{key}.max_ray_angle_deg' must be in (0, 180], "
                               f"found {max_angle}")
@@ -207,7 +233,8 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
         raise ConfigError(f"{source}: '{key}': {e}") from None
     pose = data.get("cam_from_rig", {"rotation_wxyz": [1, 0, 0, 0], "translation": [0, 0, 0]})
     if not isinstance(pose, dict):
-        raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping")
+        raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping with "
+                          f"rotation_wxyz and translation, found {short_repr(pose)}")
     _reject_unknown(pose, _POSE_KEYS, source, f"{key}.cam_from_rig.")
     q = _numbers(pose.get("rotation_wxyz"), 4, source, f"{key}.cam_from_rig.rotation_wxyz")
     t = _numbers(pose.get("translation"), 3, source, f"{key}.cam_from_rig.translation")
@@ -215,7 +242,7 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
         raise ConfigError(f"{source}: '{key}.cam_from_rig.rotation_wxyz' must be a unit "
                           f"quaternion, found norm {np.linalg.norm(q):.6g}")
     sigma = data.get("pixel_sigma", 0.5)
-    sigma = float(_numbers([sigma], 1, source, f"{key}.pixel_sigma")[0])
+    sigma = _number(sigma, source, f"{key}.pixel_sigma")
     if sigma <= 0:
         raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / np.linalg.norm(q), t),

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ pytest.importorskip("pycolmap")
 
 from click.testing import CliRunner  # noqa: E402
 
-from mvba.compare import CompareConfig, ExportConfig, compare_batch, export  # noqa: E402
+from mvba.compare import CompareConfig, compare_batch, export  # noqa: E402
 from mvba.errors import InputError, OutputError  # noqa: E402
 from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
 from mvba.io.tum import Trajectory, read_tum, write_tum  # noqa: E402

@@ -12,7 +12,7 @@ pycolmap = pytest.importorskip("pycolmap")
 
 from mvba.errors import InputError, OutputError  # noqa: E402
 from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
-from mvba.geometry import Rigid3, so3_exp  # noqa: E402
+from mvba.geometry import Rigid3  # noqa: E402
 from mvba.io.colmap import (LEFT_OUT_REASONS, HandoverOptions, from_colmap_rigid,  # noqa: E402
                             native_output_captured, read_back, read_colmap, to_colmap,
                             to_colmap_rigid, write_colmap)

@@ -195,7 +195,7 @@ def test_affine_refinement_recovers_subpixel_shift_and_affine():
     warped = cv2.warpAffine(img, M, (160, 120), flags=cv2.INTER_LINEAR)
     true = pts @ A.T + M[:, 2]
     c, Ar, ncc = refine_affine(warped, pts + 0.0, np.broadcast_to(np.eye(2), (3, 2, 2)),
-                               tm, gr, hi, offs, iterations=10)
+                               tm, hi, offs, iterations=10)
     assert np.abs(c - true).max() < 0.1          # bilinear resampling of the warp itself blurs
     assert np.abs(Ar - A).max() < 0.02
     assert np.all(ncc > 0.98)
@@ -221,7 +221,7 @@ def test_quadrant_split_statistic_separates_one_surface_from_two():
     stats = {}
     for name, box in (("one", False), ("two", True)):
         tm, gr, hi, _ = make_templates(scene(0, box), pts, offs)
-        c, _, ncc, resid = refine_affine(scene(1.0, box), pts, np.eye(2)[None], tm, gr, hi,
+        c, _, ncc, resid = refine_affine(scene(1.0, box), pts, np.eye(2)[None], tm, hi,
                                          offs, 8, return_residual=True)
         stats[name] = quadrant_shifts(gr, resid, quads).max()
         if not box:

@@ -21,7 +21,7 @@ class CalibrationConfig:
     min_corners: int = 8                       # views with fewer detected corners are not used
     subpix_half_window: int = 5                # cornerSubPix half window (px), shrunk near the rim
     chessboard_fallback: Literal["sb", "sb_exhaustive", "none"] = "sb"  # if classic fails
-    workers: int = 0                           # detection processes (0: one per core)
+    workers: int = 0                           # detection threads (0: one per core)
     weighting: Literal["covariance", "isotropic"] = "covariance"  # ray residual weight (docs)
     loss: Literal["huber", "cauchy", "none"] = "huber"   # robust kernel of the adjustment
     loss_scale: float = 3.0                    # kernel width in robust std of the residuals

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -259,9 +259,6 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
     path, target, subpix, fallback, classic, roi = args
-    import cv2
-
-    cv2.setNumThreads(1)
     try:
         gray = read_gray(Path(path))
     except InputError as e:
@@ -278,7 +275,7 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
                    min_corners: int = 6, workers: int = 0, fallback: str = "sb",
                    classic: bool = True, only: dict | None = None, progress=None,
                    desc: str = "detect corners") -> Detections:
-    """Detect the board in every image (in `workers` processes; 0 = one per core).
+    """Detect the board in every image (in `workers` threads; 0 = one per core).
 
     `only` restricts detection to {(camera, frame): roi or None} (other images count as
     "not searched"). Raises `InputError` for unreadable images and for images of different
@@ -294,15 +291,19 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
                 keys.append((c, f))
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
     n_workers = max(1, min(n_workers, len(jobs)))
-    pool = None
-    if n_workers == 1:
-        it = map(_detect_one, jobs)
-    else:
-        import multiprocessing as mp
+    # Threads, not processes: OpenCV releases the GIL in imread and the finders, and threads
+    # avoid fork-after-threads deadlocks and process start-up. OpenCV's own pool is limited to
+    # one thread meanwhile (restored afterwards) so that workers do not oversubscribe cores.
+    import cv2
 
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
-        it = pool.map(_detect_one, jobs, chunksize=max(1, min(8, len(jobs) // (4 * n_workers))))
+    cv_threads = cv2.getNumThreads()
+    pool = None
+    if n_workers > 1:
+        cv2.setNumThreads(1)
+        pool = ThreadPoolExecutor(max_workers=n_workers)
+        it = pool.map(_detect_one, jobs)
+    else:
+        it = map(_detect_one, jobs)
     if progress is not None and jobs:
         it = progress(it, total=len(jobs), desc=desc)
     results = []
@@ -312,6 +313,7 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+        cv2.setNumThreads(cv_threads)
 
     C, F = len(images.camera_names), len(images.frame_names)
     sizes: list[dict[tuple[int, int], list[str]]] = [dict() for _ in range(C)]

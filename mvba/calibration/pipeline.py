@@ -389,17 +389,78 @@ def predicted_roi(result: CalibrationResult, camera: int, frame: int, obj: np.nd
     return int(x0), int(y0), x1, y1
 
 
+def _camera_subset(det: Detections, cams: list[int]) -> Detections:
+    """Detections of cameras `cams` only, re-indexed 0..len(cams)-1."""
+    m = np.isin(det.camera, cams)
+    remap = np.full(det.num_cameras, -1)
+    remap[cams] = np.arange(len(cams))
+    return Detections([det.camera_names[c] for c in cams], det.frame_names,
+                      [det.image_sizes[c] for c in cams], remap[det.camera[m]], det.frame[m],
+                      det.corner_id[m], det.pixel[m], det.images[cams], det.found[cams],
+                      {(int(remap[c]), f): v for (c, f), v in det.status.items() if c in cams})
+
+
+def _components(found: np.ndarray) -> list[list[int]]:
+    """Cameras connected through frames in which both saw the board (found (C, F))."""
+    C = found.shape[0]
+    by_frame = {f: set(np.flatnonzero(found[:, f]).tolist()) for f in range(found.shape[1])}
+    left, comps = set(range(C)), []
+    while left:
+        c = min(left)
+        comp = sorted(_connected(by_frame, C, c))
+        comps.append(comp)
+        left -= set(comp)
+    return comps
+
+
+def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
+                   candidates: set) -> tuple[dict, set]:
+    """For views (camera, frame) in `candidates` not detected yet: {view: roi} where a quick
+    calibration of the camera's connected component predicts the board, and the set of views
+    where it predicts no (usable) board. Views it cannot predict are in neither."""
+    import dataclasses
+
+    quick = dataclasses.replace(cfg, max_rejection_rounds=0, fix_params=[], camera_models={
+        k: v for k, v in cfg.camera_models.items()})
+    obj = target.object_points()
+    visible, invisible = {}, set()
+    for comp in _components(det.found):
+        if not det.found[comp].any():
+            continue
+        sub = _camera_subset(det, [c for c in comp if det.found[c].any()])
+        names = sub.camera_names
+        q = dataclasses.replace(quick, reference_camera=None, camera_models={
+            k: v for k, v in quick.camera_models.items() if k in names})
+        try:
+            pre = calibrate_detections(sub, target, q)
+        except MvbaError as e:
+            logger.info("no quick calibration of %s (%s)", ", ".join(names), e)
+            continue
+        frames = set(pre.frames.tolist())
+        for ci, c in enumerate(det.camera_names.index(n) for n in names):
+            for f in frames:
+                if (c, f) in candidates:
+                    roi = predicted_roi(pre, ci, f, obj)
+                    if roi is None:
+                        invisible.add((c, f))
+                    else:
+                        visible[(c, f)] = roi
+    return visible, invisible
+
+
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
                  ) -> tuple[Detections, dict]:
     """Detect the board in all images; returns the detections and a summary.
 
-    ChArUco: `cv2.aruco.CharucoDetector` on every image. Chessboard, two passes: the classic
-    finder on every image (fast, also where there is no board), then a quick calibration from
-    those views predicts where each camera should have seen the board, and
-    `findChessboardCornersSB` (slow, finds strongly distorted boards near the image circle)
-    runs only there, on the predicted region; in frames that no camera's classic pass found it
-    runs on the whole images. Without a usable quick calibration SB searches every image the
-    classic pass missed.
+    ChArUco: `cv2.aruco.CharucoDetector` on every image. Chessboard: the classic finder on every
+    image (fast, also where there is no board), then `findChessboardCornersSB` (slow; finds
+    the strongly distorted boards near a fisheye's image circle) where the classic finder
+    failed, in two rounds: (1) on the predicted image region where a quick calibration of the
+    camera's connected component (cameras linked by shared views) predicts the board, and on
+    whole images of frames in which no camera found it; (2) after re-predicting with the new
+    views (components may now be linked), on the newly predicted regions. Views predicted to
+    lie outside a camera's view are not searched; views no calibration can predict are
+    searched whole only with chessboard_fallback = sb_exhaustive.
     """
     common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
                   workers=cfg.workers, progress=progress)
@@ -407,41 +468,31 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
         det = detect_corners(images, target, fallback="none", **common)
         return det, {"passes": 1}
     det = detect_corners(images, target, fallback="none", **common)
-    missing = [(c, f) for c, row in enumerate(images.paths) for f, p in enumerate(row)
-               if p is not None and not det.found[c, f]]
-    info = {"passes": 2, "classic_views": int(det.found.sum()), "sb_searched": 0,
-            "sb_searched_whole_image": 0, "sb_views": 0, "prediction": "none"}
-    if not missing:
-        return det, info
-    only: dict = {}
-    pre = None
-    if det.found.any():
-        import dataclasses
-
-        quick = dataclasses.replace(cfg, max_rejection_rounds=0, fix_params=[])
-        try:
-            pre = calibrate_detections(det, target, quick)
-        except MvbaError as e:
-            logger.info("no quick calibration from the classic detections (%s); SB searches "
-                        "every image without a board", e)
-    obj = target.object_points()
-    if pre is not None:
-        info["prediction"] = "quick calibration"
-        seen_frames = set(pre.frames.tolist())
-        for (c, f) in missing:
-            if f not in seen_frames:
+    missing = {(c, f) for c, row in enumerate(images.paths) for f, p in enumerate(row)
+               if p is not None and not det.found[c, f]}
+    info = {"passes": 2, "classic_views": int(det.found.sum()), "sb_searched_region": 0,
+            "sb_searched_whole_image": 0, "sb_views": 0, "not_searched_predicted_absent": 0}
+    searched: set = set()
+    for rnd in (1, 2):
+        todo = missing - searched
+        if not todo:
+            break
+        visible, invisible = _predict_views(det, target, cfg, todo)
+        searched |= invisible
+        only = dict(visible)
+        for (c, f) in todo - invisible - set(visible):
+            if (rnd == 1 and not det.found[:, f].any()) or \
+                    (rnd == 2 and cfg.chessboard_fallback == "sb_exhaustive"):
                 only[(c, f)] = None
-            else:
-                roi = predicted_roi(pre, c, f, obj)
-                if roi is not None:
-                    only[(c, f)] = roi
-    else:
-        only = {k: None for k in missing}
-    info["sb_searched"] = len(only)
-    info["sb_searched_whole_image"] = sum(v is None for v in only.values())
-    if only:
+        if not only:
+            continue
+        searched |= set(only)
+        info["sb_searched_region"] += sum(v is not None for v in only.values())
+        info["sb_searched_whole_image"] += sum(v is None for v in only.values())
         det2 = detect_corners(images, target, classic=False, fallback=cfg.chessboard_fallback,
-                              only=only, desc="detect corners (SB)", **common)
-        info["sb_views"] = int((det2.found & ~det.found).sum())
+                              only=only, desc=f"detect corners (SB, round {rnd})", **common)
+        info["sb_views"] += int((det2.found & ~det.found).sum())
         det = merge_detections(det, det2)
+    info["not_searched_predicted_absent"] = len(missing & searched) - (
+        info["sb_searched_region"] + info["sb_searched_whole_image"])
     return det, info

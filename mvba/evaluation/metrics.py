@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mvba.evaluation.alignment import Similarity, align_positions
+from mvba.evaluation.alignment import align_positions
 
 __all__ = ["GON_PER_RAD", "centres", "rotation_angle", "rotation_log", "ate", "rpe",
            "deviations", "position_sigma", "summarize"]

@@ -23,7 +23,6 @@ from typing import Literal
 import numpy as np
 
 from mvba.errors import ConfigError, EstimationError, InputError
-from mvba.geometry import Rigid3
 from mvba.io.colmap import (colmap_rig_frame_offset, from_colmap_rigid, native_output_captured,
                             split_image_name, to_colmap_rigid)
 

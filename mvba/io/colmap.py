@@ -43,7 +43,7 @@ from typing import Iterator, Literal
 import numpy as np
 
 from mvba.errors import InputError, OutputError
-from mvba.geometry import Rigid3, matrix_to_quat
+from mvba.geometry import Rigid3
 from mvba.rig import Rig, RigCamera
 
 logger = logging.getLogger(__name__)
@@ -515,7 +515,3 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
             sink.close()
         captured.append(text)
 
-
-def quat_wxyz_of(R: np.ndarray) -> np.ndarray:
-    """Quaternions [w, x, y, z] of rotation matrices (..., 3, 3) (for JSON/TUM writers)."""
-    return matrix_to_quat(R)

@@ -71,6 +71,10 @@ def sample_bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
     Points outside the image take the nearest border value (callers mask them anyway)."""
     shape = xy.shape[:-1]
+    if len(shape) == 2 and 0 < shape[0] < _REMAP_ROWS and 0 < shape[1] < _REMAP_ROWS:
+        m = xy.astype(np.float32, copy=False)            # (rows, cols, 2): one remap call
+        return cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
     flat = np.ascontiguousarray(xy.reshape(-1, 2), dtype=np.float32)
     n = flat.shape[0]
     if n == 0:
@@ -211,7 +215,7 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
         offs_r = template_offsets(cfg.refine_px)
         tm, gr, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
         start_px = pix[best_idx[idx]]
-        p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, J[best_idx[idx]], tm, gr, hi,
+        p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, J[best_idx[idx]], tm, hi,
                                               offs_r, iterations=10)
         good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
                 & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))

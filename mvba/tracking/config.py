@@ -38,14 +38,14 @@ class DetectConfig:
 @dataclass
 class KLTConfig:
     """Pyramidal Lucas-Kanade with a forward-backward check."""
-    window_px: int = 15                       # LK window side (odd, px)
+    window_px: int = 11                       # LK window side (odd, px)
     levels: int = 3                           # pyramid levels above the base image
-    max_iterations: int = 20                  # LK iterations per level
+    max_iterations: int = 10                  # LK iterations per level
     epsilon: float = 0.02                     # LK stop when the update is below this (px)
     min_eigenvalue: float = 1e-4              # LK drops points whose gradient matrix is weaker (cv2 minEigThreshold)
     fb_threshold_px: float = 0.5              # forward-backward error above which a track ends (px)
     template_px: int = 11                     # affine refinement against the feature's first patch: template side (odd px; 0 = off)
-    template_iterations: int = 4              # inverse-compositional Gauss-Newton iterations per frame
+    template_iterations: int = 2              # inverse-compositional Gauss-Newton iterations per frame
     template_sigma_px: float = 0.0            # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_min_ncc: float = 0.8             # a track whose patch no longer matches its template (NCC) ends
     template_max_shift_px: float = 1.5        # ... or whose refinement moves it further from the KLT result
@@ -72,9 +72,10 @@ class KLTConfig:
 class OutlierConfig:
     """Per-camera robust two-view check on rays between frame t and frame t - frame_gap."""
     enabled: bool = True                      # run the check (off: keep every KLT track)
-    frame_gap: int = 4                        # short check: reference frame t - frame_gap, every frame
+    frame_gap: int = 4                        # short check: reference frame t - frame_gap ...
+    short_every: int = 2                      # ... on every N-th frame that has no long check
     long_gap: int = 16                        # long check (catches slowly sliding tracks, e.g. on occlusion edges): reference t - long_gap
-    long_every: int = 2                       # ... run every N frames; observations are final only after long_gap frames
+    long_every: int = 4                       # ... run every N frames; observations are final only after long_gap frames
     three_view: bool = True                   # long check also with frame t - long_gap/2: one static point must explain all three rays
     three_view_threshold_px: float = 2.0      # largest residual of the three-ray triangulation (px units)
     threshold_px: float = 1.5                 # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
@@ -89,8 +90,9 @@ class OutlierConfig:
     def validate(self) -> None:
         if self.frame_gap < 1:
             raise ConfigError("'outliers.frame_gap' must be >= 1")
-        if self.long_gap < self.frame_gap or self.long_every < 1:
-            raise ConfigError("'outliers.long_gap' must be >= frame_gap and long_every >= 1")
+        if self.long_gap < self.frame_gap or self.long_every < 1 or self.short_every < 1:
+            raise ConfigError("'outliers.long_gap' must be >= frame_gap, long_every and "
+                              "short_every >= 1")
         if self.threshold_px <= 0 or self.rotation_threshold_px <= 0:
             raise ConfigError("'outliers' thresholds must be positive")
         if self.min_tracks < 8:
@@ -104,9 +106,9 @@ class AssociationConfig:
     """Cross-camera association along the epipolar curve of each stereo pair."""
     enabled: bool = True                      # associate features between the rig's stereo pairs
     min_depth_m: float = 0.5                  # nearest point searched (the curve runs from here to infinity)
-    sample_step_px: float = 0.7               # spacing of NCC samples along the curve (px, partner image)
+    sample_step_px: float = 1.0               # spacing of NCC samples along the curve (px, partner image)
     max_samples: int = 640                    # cap on samples per curve
-    patch_px: int = 9                         # NCC patch side (odd, px), warped by the local ray-to-ray map
+    patch_px: int = 7                         # NCC patch side (odd, px), warped by the local ray-to-ray map
     refine_px: int = 11                       # template side of the affine sub-pixel refinement (odd, px)
     ncc_threshold: float = 0.85               # minimum normalised cross-correlation of the best sample
     uniqueness: float = 0.6                   # (1 - best) <= uniqueness * (1 - second best away from the peak)
@@ -158,3 +160,51 @@ class TrackConfig:
             raise ConfigError("'threads' must be >= 1")
         if self.frame_rate <= 0:
             raise ConfigError("'frame_rate' must be positive")
+
+
+def defaults_yaml() -> str:
+    """configs/track.yaml: every field with its default and its comment from this module.
+
+    Regenerate with `python -m mvba.tracking.config > configs/track.yaml`.
+    """
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    src = Path(__file__).read_text(encoding="utf-8").splitlines()
+    comments: dict[tuple[str, str], str] = {}
+    cls = None
+    for line in src:
+        m = re.match(r"class (\w+)", line)
+        if m:
+            cls = m.group(1)
+        m = re.match(r"    (\w+): [^=]+= .*?#\s*(.*)$", line)
+        if m and cls:
+            comments[(cls, m.group(1))] = m.group(2)
+
+    def fmt(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return repr(v) if not isinstance(v, str) else v
+
+    out = ["# mvba track: every setting with its default (generated by "
+           "`python -m mvba.tracking.config`",
+           "# from mvba/tracking/config.py; docs/tracking.md explains them). Copy, edit, pass "
+           "with --config;", "# unknown keys are an error."]
+    cfg = TrackConfig()
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out.append(f"{f.name}:  # {comments[('TrackConfig', f.name)]}")
+            for g in dataclasses.fields(v):
+                out.append(f"  {g.name}: {fmt(getattr(v, g.name))}  "
+                           f"# {comments[(type(v).__name__, g.name)]}")
+        else:
+            out.append(f"{f.name}: {fmt(v)}  # {comments[('TrackConfig', f.name)]}")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    print(defaults_yaml(), end="")

@@ -112,9 +112,9 @@ def klt_forward_backward(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, cfg
     win = (cfg.window_px, cfg.window_px)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=win, maxLevel=cfg.levels,
                                           criteria=crit, minEigThreshold=cfg.min_eigenvalue)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=win,
+    # backward from p1 itself (no initial guess at p0: that would bias the check to pass)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, winSize=win,
                                           maxLevel=cfg.levels, criteria=crit,
-                                          flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                           minEigThreshold=cfg.min_eigenvalue)
     p1 = p1.reshape(-1, 2)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & np.all(np.isfinite(p1), axis=1)
@@ -165,8 +165,9 @@ def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Templates of features pts (M, 2) in float32 `image`, for `refine_affine`.
 
-    Returns (normalised template (M, K), its gradient (M, K, 2), inverse Gauss-Newton matrix
-    (M, 6, 6) of the affine parameters, template standard deviation (M,) in grey levels).
+    Returns (normalised template (M, K), its gradient (M, K, 2), the Gauss-Newton update
+    operator G = H^-1 SD^T (M, 6, K) of the affine parameters (constant for a template in the
+    inverse-compositional scheme), template standard deviation (M,) in grey levels).
     """
     P = pts[:, None, :].astype(np.float64) + offs[None]
     T = _sample(image, P).astype(np.float64)
@@ -180,10 +181,11 @@ def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping
     grad = np.stack([gx, gy], -1) / std[..., None]
     SD = _steepest_descent(grad, offs)
     SDw = SD if weights is None else SD * weights[None, :, None]
-    H = np.einsum("mki,mkj->mij", SDw, SD)
+    H = np.swapaxes(SDw, 1, 2) @ SD
     H += damping * np.eye(6) * np.trace(H, axis1=1, axis2=2)[:, None, None] / 6 + 1e-9 * np.eye(6)
-    return (Tn.astype(np.float32), grad.astype(np.float32),
-            np.linalg.inv(H).astype(np.float32), std[:, 0].astype(np.float32))
+    G = np.linalg.inv(H) @ np.swapaxes(SDw, 1, 2)
+    return (Tn.astype(np.float32), grad.astype(np.float32), G.astype(np.float32),
+            std[:, 0].astype(np.float32))
 
 
 def _steepest_descent(grad: np.ndarray, offs: np.ndarray) -> np.ndarray:
@@ -199,11 +201,12 @@ def _steepest_descent(grad: np.ndarray, offs: np.ndarray) -> np.ndarray:
 
 
 def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndarray,
-                  grad: np.ndarray, hinv: np.ndarray, offs: np.ndarray, iterations: int = 4,
-                  return_residual: bool = False, weights: np.ndarray | None = None):
+                  G: np.ndarray, offs: np.ndarray, iterations: int = 4,
+                  return_residual: bool = False):
     """Align templates to `image`: warp x -> c + A x (template offsets x), inverse compositional.
 
-    c (M, 2) start centres (e.g. the frame-to-frame KLT result), A (M, 2, 2) start affine part.
+    c (M, 2) start centres (e.g. the frame-to-frame KLT result), A (M, 2, 2) start affine part,
+    tmpl / G from `make_templates`.
     Returns refined (c, A, NCC between the warped image patch and the template) and with
     `return_residual` also the final residual (M, K) of the normalised patches.
     Photometric gain and bias are removed by normalising each warped patch.
@@ -214,11 +217,6 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
     if M == 0:
         z = np.zeros(0)
         return (c, A, z, np.zeros((0, len(offs)))) if return_residual else (c, A, z)
-    # steepest-descent images combined with the inverse Hessian: dp = G e, G (M, 6, K)
-    SD = _steepest_descent(grad, offs.astype(np.float32))                   # (M, K, 6) f32
-    if weights is not None:
-        SD = SD * weights.astype(np.float32)[None, :, None]
-    G = hinv @ np.swapaxes(SD, 1, 2)                                         # (M, 6, K)
     Tn = tmpl
     offT = offs.T.astype(np.float64)                                         # (2, K)
     active = np.ones(M, bool)
@@ -235,7 +233,8 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
         if not len(idx):
             break
         e = warped(idx) - Tn[idx]
-        dp = (G[idx] @ e[:, :, None])[:, :, 0].astype(np.float64)            # (m, 6)
+        Gi = G if len(idx) == M else G[idx]
+        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 6)
         a11, a21, a12, a22 = 1 + dp[:, 0], dp[:, 1], dp[:, 2], 1 + dp[:, 3]
         det = a11 * a22 - a12 * a21
         det = np.where(np.abs(det) > 1e-6, det, 1e-6)
@@ -271,11 +270,17 @@ def quadrant_shifts(grad: np.ndarray, resid: np.ndarray, quads: np.ndarray,
     occluding contour) does not, because its parts move differently. The 2x2 systems are damped
     by `damping` times their mean eigenvalue, so that a textureless quadrant stays quiet.
     """
-    g = grad.astype(np.float64)
-    e = resid.astype(np.float64)
-    Q = quads.astype(np.float64)                                             # (4, K)
-    H = np.einsum("qk,mki,mkj->mqij", Q, g, g)                               # (M, 4, 2, 2)
-    b = np.einsum("qk,mki,mk->mqi", Q, g, e)                                 # (M, 4, 2)
+    g = grad.astype(np.float32)
+    e = resid.astype(np.float32)
+    M, K = e.shape
+    Q = quads.astype(np.float32)                                             # (4, K)
+    # one GEMM each: (4, K) @ (K, M*n)
+    gg = np.concatenate([g * g[..., :1], g * g[..., 1:]], axis=-1)           # (M, K, 4)
+    H = (Q @ np.swapaxes(gg, 0, 1).reshape(K, M * 4)).reshape(4, M, 2, 2)
+    H = np.swapaxes(H, 0, 1).astype(np.float64)                              # (M, 4, 2, 2)
+    ge = g * e[..., None]                                                    # (M, K, 2)
+    b = (Q @ np.swapaxes(ge, 0, 1).reshape(K, M * 2)).reshape(4, M, 2)
+    b = np.swapaxes(b, 0, 1).astype(np.float64)                              # (M, 4, 2)
     tr = H[..., 0, 0] + H[..., 1, 1]
     lam = damping * tr / 2 + 1e-9
     H[..., 0, 0] += lam

@@ -138,6 +138,47 @@ class Tracks:
         return atomic_write_bytes(path, self.to_bytes())
 
 
+def read_npz(path: Path, what: str, rerun: str) -> dict[str, np.ndarray]:
+    """Every array of an `.npz` archive (no pickles); any damage is an `InputError`.
+
+    `what` names the file kind ("tracks file"), `rerun` says what to do ("re-run `mvba track`").
+    """
+    with open(path, "rb") as f:
+        head = f.read(6)
+    if head[:4] not in (b"PK\x03\x04", b"PK\x05\x06"):  # zip local header / empty archive
+        found = ("an empty file" if not head else "a single .npy array"
+                 if head == b"\x93NUMPY" else f"a file starting with {head!r}")
+        raise InputError(f"{path}: expected a {what} (an .npz archive), found {found}; {rerun}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - only the archive is read here: any failure
+        # (truncation, CRC/zlib errors, pickled object arrays, bad .npy headers) means damage
+        brief = (str(e).splitlines() or [""])[0][:120] or "no details"
+        raise InputError(f"{path}: damaged {what} ({type(e).__name__}: {brief}); {rerun}") \
+            from None
+
+
+def _kind_name(kinds: str) -> str:
+    return {"iu": "an integer", "iuf": "a numeric", "U": "a string"}[kinds]
+
+
+def npz_field(data: dict, key: str, kinds: str, shape: tuple, path: Path, rerun: str) -> np.ndarray:
+    """`data[key]` checked for dtype kind and shape (None in `shape`: any length)."""
+    a = data[key]
+    if a.dtype.kind not in kinds or len(a.shape) != len(shape) or any(
+            want is not None and got != want for got, want in zip(a.shape, shape)):
+        want = "(" + ", ".join("n" if d is None else str(d) for d in shape) + \
+            ("," if len(shape) == 1 else "") + ")"
+        raise InputError(f"{path}: '{key}' must be {_kind_name(kinds)} array of shape {want}, "
+                         f"found {a.dtype} of shape {a.shape}; {rerun}")
+    return a
+
+
+def in_range(a: np.ndarray, lo: int, hi: int) -> bool:
+    return a.size == 0 or (int(a.min()) >= lo and int(a.max()) < hi)
+
+
 def load_tracks(path: str | Path) -> Tracks:
     """Read a tracks file (a `tracks.npz`, or a folder containing one); `InputError` if invalid."""
     path = Path(path)
@@ -146,42 +187,57 @@ def load_tracks(path: str | Path) -> Tracks:
     if not path.is_file():
         raise InputError(f"{path}: tracks file not found; run `mvba track` first "
                          "(it writes <out>/tracks.npz)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise InputError(f"{path}: not a readable tracks file ({e}); re-run `mvba track`") \
-            from None
-    if str(data.get("format", "")) != TRACKS_FORMAT:
-        raise InputError(f"{path}: not an mvba tracks file (format key missing)")
-    version = int(data.get("version", -1))
+    rerun = "re-run `mvba track`"
+    data = read_npz(path, "tracks file", rerun)
+    fmt = data.get("format")
+    if fmt is None or fmt.shape != () or fmt.dtype.kind != "U" or str(fmt) != TRACKS_FORMAT:
+        found = "no format key" if fmt is None else f"format {str(fmt)[:40]!r}"
+        raise InputError(f"{path}: not an mvba tracks file (expected format {TRACKS_FORMAT!r}, "
+                         f"found {found}); pass the tracks.npz written by `mvba track`")
+    v = data.get("version")
+    version = int(v) if v is not None and v.shape == () and v.dtype.kind in "iu" else None
     if version != TRACKS_VERSION:
-        raise InputError(f"{path}: tracks file version {version}, this mvba reads version "
+        found = version if version is not None else "none" if v is None else \
+                repr(v.tolist())[:40] if v.size <= 4 else f"{v.dtype} {v.shape}"
+        raise InputError(f"{path}: tracks file version {found}, this mvba reads version "
                          f"{TRACKS_VERSION}; re-run `mvba track` with this version")
     required = ("frame", "camera", "track_id", "pixel", "ray", "quality", "camera_names",
                 "frame_names", "timestamps", "rig_fingerprint")
     missing = [k for k in required if k not in data]
     if missing:
         raise InputError(f"{path}: tracks file lacks {', '.join(missing)}; re-run `mvba track`")
-    try:
-        stats = json.loads(str(data["stats_json"])) if "stats_json" in data else {}
-        tracks = Tracks(
-            data["frame"], data["camera"], data["track_id"], data["pixel"], data["ray"],
-            data["quality"], [str(s) for s in data["camera_names"]],
-            [str(s) for s in data["frame_names"]], data["timestamps"],
-            str(data["rig_fingerprint"]), data.get("frame_status"), stats)
-    except (ValueError, TypeError) as e:
-        raise InputError(f"{path}: malformed tracks file ({e}); re-run `mvba track`") from None
-    F, C = tracks.num_frames, len(tracks.camera_names)
-    if len(tracks) and (tracks.frame.min() < 0 or tracks.frame.max() >= F
-                        or tracks.camera.min() < 0 or tracks.camera.max() >= C):
-        raise InputError(f"{path}: frame or camera index out of range; re-run `mvba track`")
-    if not (np.all(np.isfinite(tracks.pixel)) and np.all(np.isfinite(tracks.ray))):
-        raise InputError(f"{path}: tracks file holds non-finite pixels or rays; re-run `mvba track`")
-    if tracks.frame_status.shape != (F, C):
-        raise InputError(f"{path}: frame_status has shape {tracks.frame_status.shape}, "
-                         f"expected {(F, C)}")
-    return tracks
+    n = len(npz_field(data, "frame", "iu", (None,), path, rerun))
+    camera_names = [str(s) for s in npz_field(data, "camera_names", "U", (None,), path, rerun)]
+    frame_names = [str(s) for s in npz_field(data, "frame_names", "U", (None,), path, rerun)]
+    F, C = len(frame_names), len(camera_names)
+    cols = {k: npz_field(data, k, kinds, shape, path, rerun) for k, kinds, shape in [
+        ("frame", "iu", (n,)), ("camera", "iu", (n,)), ("track_id", "iu", (n,)),
+        ("pixel", "iuf", (n, 2)), ("ray", "iuf", (n, 3)), ("quality", "iuf", (n,)),
+        ("timestamps", "iuf", (F,)), ("rig_fingerprint", "U", ())]}
+    if not in_range(cols["frame"], 0, F) or not in_range(cols["camera"], 0, C):
+        raise InputError(f"{path}: frame or camera index out of range (expected frame in "
+                         f"[0, {F}), camera in [0, {C})); re-run `mvba track`")
+    if not in_range(cols["track_id"], -2 ** 63, 2 ** 63):
+        raise InputError(f"{path}: track ids beyond the int64 range; re-run `mvba track`")
+    if not (np.all(np.isfinite(cols["pixel"])) and np.all(np.isfinite(cols["ray"]))):
+        raise InputError(f"{path}: tracks file holds non-finite pixels or rays; {rerun}")
+    status = None
+    if "frame_status" in data:
+        status = npz_field(data, "frame_status", "iu", (F, C), path, rerun)
+        if not in_range(status, 0, 128):
+            raise InputError(f"{path}: frame_status values must be in 0..127; {rerun}")
+    stats = {}
+    if "stats_json" in data:
+        try:
+            stats = json.loads(str(npz_field(data, "stats_json", "U", (), path, rerun)))
+        except ValueError as e:
+            raise InputError(f"{path}: stats_json is not valid JSON ({e}); {rerun}") from None
+        if not isinstance(stats, dict):
+            raise InputError(f"{path}: stats_json must hold a JSON object, found "
+                             f"{type(stats).__name__}; {rerun}")
+    return Tracks(cols["frame"], cols["camera"], cols["track_id"], cols["pixel"], cols["ray"],
+                  cols["quality"], camera_names, frame_names, cols["timestamps"],
+                  str(cols["rig_fingerprint"]), status, stats)
 
 
 def check_tracks_match_rig(tracks: Tracks, rig, source: str = "tracks") -> bool:
@@ -196,6 +252,10 @@ def check_tracks_match_rig(tracks: Tracks, rig, source: str = "tracks") -> bool:
     sizes = tracks.stats.get("image_sizes")
     if sizes is not None:
         rig_sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
+        if not isinstance(sizes, (list, tuple)) or not all(
+                isinstance(s, (list, tuple)) for s in sizes):
+            raise InputError(f"{source}: stats 'image_sizes' must be a list of [width, height], "
+                             f"found {str(sizes)[:60]}; re-run `mvba track`")
         if [list(s) for s in sizes] != rig_sizes:
             raise InputError(f"{source}: tracks were made on images of sizes {sizes}, the rig's "
                              f"cameras are {rig_sizes}; pass the matching rig.yaml")

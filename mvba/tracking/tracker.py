@@ -1,12 +1,16 @@
-"""The multi-camera tracker: per-camera KLT + ray MSAC, stereo association, observation window.
+"""The multi-camera tracker: per-camera KLT + ray checks, stereo association, observation window.
 
 `RigTracker.process(t, images)` advances every camera by one frame set:
 
-1. per camera (threads): dark/missing check; pyramidal LK forward and backward; tracks failing
-   LK, leaving the eroded field-of-view mask or with a forward-backward error above the threshold
-   end; rays of the survivors; a robust two-view check (`twoview.check_two_view`) between this
-   frame and frame t - K (K = outliers.frame_gap) ends inconsistent tracks and drops their
-   observations after t - K;
+1. per camera (threads): dark/missing check; pyramidal LK forward and backward (tracks failing
+   LK, leaving the eroded field-of-view mask or with a forward-backward error above the
+   threshold end); affine inverse-compositional alignment of every track with its *first* patch
+   (drift-free positions), which also ends tracks whose patch no longer matches (NCC) or whose
+   template quadrants disagree (a patch across an occluding edge); rays of the survivors;
+   ray checks: on most frames a two-view MSAC (`twoview.check_two_view`) against frame t - K
+   (K = outliers.frame_gap), every `long_every` frames the three-view test against t - L and
+   t - L/2 (L = outliers.long_gap) for tracks sliding along their epipolar lines. Rejected
+   tracks end and their observations after the reference frame are dropped;
 2. associated pairs that left the calibrated epipolar curve are split (the younger feature ends);
 3. per camera: bucketed re-detection in under-populated cells;
 4. per stereo pair (A, B) and direction: unassociated features (new ones, and older ones every
@@ -17,12 +21,15 @@
    *committed* (final) and handed out by `pop_committed()`.
 
 The tracker's whole state (features, last images, window) round-trips through `state_dict()` /
-`load_state_dict()`, which is what makes `mvba track` resumable.
+`load_state_dict()`, which is what makes `mvba track` resumable. `timing` holds the CPU seconds
+of each step.
 """
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
+from contextlib import contextmanager
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -39,10 +46,10 @@ from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphe
 logger = logging.getLogger(__name__)
 
 _FEATURE_KEYS = ("pts", "ids", "born", "assoc", "tried", "quality", "A", "tmpl", "tgrad",
-                 "hinv")
+                 "G")
 _DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int32,
            "tried": np.int32, "quality": np.float32, "A": np.float32, "tmpl": np.float32,
-           "tgrad": np.float32, "hinv": np.float32}
+           "tgrad": np.float32, "G": np.float32}
 
 #: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
@@ -57,7 +64,7 @@ class CamState:
     Per feature: pixel `pts`, track id `ids`, frame `born`, `assoc` (bit p: associated in stereo
     pair p), `tried` (frame of the last association search), `quality`, and for the drift-free
     refinement the affine part `A` of the template warp, the normalised template `tmpl`, its
-    gradient `tgrad` and the inverse Gauss-Newton matrix `hinv`.
+    gradient `tgrad` and the Gauss-Newton update operator `G` (6 x K).
     """
 
     def __init__(self, K: int):
@@ -70,7 +77,7 @@ class CamState:
         self.A = np.zeros((0, 2, 2), np.float32)
         self.tmpl = np.zeros((0, K), np.float32)
         self.tgrad = np.zeros((0, K, 2), np.float32)
-        self.hinv = np.zeros((0, 6, 6), np.float32)
+        self.G = np.zeros((0, 6, K), np.float32)
         self.prev: np.ndarray | None = None   # last good image (uint8)
         self.gap = 0                          # consecutive missing/dark frames
         self.last_detect = -(10 ** 9)         # frame of the last detection
@@ -125,8 +132,17 @@ class RigTracker:
         self.geo = [PairGeometry.from_rig(cam_from_rig_R[a], cam_from_rig_t[a],
                                           cam_from_rig_R[b], cam_from_rig_t[b])
                     for a, b in self.pairs]
+        self._pair_rounds: list[list[int]] = []       # pairs in groups without a shared camera
+        for p, ab in enumerate(self.pairs):
+            for rnd in self._pair_rounds:
+                if not any(set(ab) & set(self.pairs[q]) for q in rnd):
+                    rnd.append(p)
+                    break
+            else:
+                self._pair_rounds.append([p])
         self.masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
         self.bool_masks = [m > 0 for m in self.masks]
+        self._dark_masks = [m[::4, ::4] for m in self.bool_masks]
         self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
         self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.masks)]
         self._sigma_maps = [_ray_scale_map(c, m) for c, m in zip(cameras, self.bool_masks)]
@@ -139,6 +155,7 @@ class RigTracker:
         self.next_id = 0
         self._committed: list[tuple] = []
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
+        self._timing: list[dict[str, float]] = [{} for _ in cameras]
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
             if threads > 1 else None
@@ -161,15 +178,15 @@ class RigTracker:
         return ids
 
     def _feature_cols(self, fimg: np.ndarray, pts: np.ndarray) -> dict:
-        """Template columns (A, tmpl, tgrad, hinv) of new features at pts in float image."""
+        """Template columns (A, tmpl, tgrad, G) of new features at pts in float image."""
         n = len(pts)
         if self.cfg.klt.template_px and n:
-            tmpl, grad, hinv, _ = make_templates(fimg, pts, self.offs, weights=self.tweights)
+            tmpl, grad, G, _ = make_templates(fimg, pts, self.offs, weights=self.tweights)
         else:
             K = len(self.offs)
-            tmpl, grad, hinv = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, 6))
+            tmpl, grad, G = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, K))
         return {"A": np.broadcast_to(np.eye(2), (n, 2, 2)), "tmpl": tmpl, "tgrad": grad,
-                "hinv": hinv}
+                "G": G}
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -188,6 +205,124 @@ class RigTracker:
         st.keep(~rows)
         return int(rows.sum())
 
+    # ------------------------------------------------------------------ per-camera steps
+    @contextmanager
+    def _clock(self, cam: int, name: str):
+        """Accumulate this thread's CPU time of a step in `self.timing[name]` (seconds)."""
+        t0 = time.thread_time()
+        try:
+            yield
+        finally:
+            self._timing[cam][name] = self._timing[cam].get(name, 0.0) + time.thread_time() - t0
+
+    @property
+    def timing(self) -> dict[str, float]:
+        """CPU seconds spent per step so far, summed over cameras and threads."""
+        out: dict[str, float] = {}
+        for d in self._timing:
+            for k, v in d.items():
+                out[k] = out.get(k, 0.0) + v
+        return out
+
+    def _image_status(self, c: int, img) -> int:
+        if img is None:
+            return FRAME_MISSING
+        sub = img[::4, ::4][self._dark_masks[c]]              # every 16th pixel suffices
+        if sub.size == 0 or sub.mean() < self.cfg.dark_mean or sub.std() < self.cfg.dark_std:
+            return FRAME_DARK
+        return FRAME_OK
+
+    def _klt_step(self, c: int, img: np.ndarray, stats: dict) -> np.ndarray:
+        """LK forward and backward; returns which tracks passed (the others fail LK, leave the
+        mask or fail the FB test; they are removed by the caller, with one copy of the state)."""
+        st, kc = self.state[c], self.cfg.klt
+        p1, ok, fb = klt_forward_backward(st.prev, img, st.pts, kc)
+        inside = ok & in_mask(self.masks[c], p1)
+        good = inside & (fb <= kc.fb_threshold_px)
+        stats["klt_lost"][c] = int((~inside).sum())
+        stats["fb_rejected"][c] = int((inside & ~good).sum())
+        st.pts = np.where(good[:, None], p1, st.pts).astype(np.float32)
+        st.quality = np.clip(1.0 - fb / kc.fb_threshold_px, 0.0, 1.0).astype(np.float32)
+        return good
+
+    def _refine_step(self, c: int, t: int, fimg: np.ndarray, stats: dict,
+                     good: np.ndarray) -> None:
+        """Affine alignment with each feature's first patch (drift-free position), NCC and
+        quadrant (occluding-edge) tests on the KLT survivors `good`; removes every failed
+        track; re-anchors strongly deformed templates."""
+        st, kc = self.state[c], self.cfg.klt
+        cr, Ar, ncc, resid = refine_affine(fimg, st.pts, st.A, st.tmpl, st.G, self.offs,
+                                           kc.template_iterations, return_residual=True)
+        shift = np.linalg.norm(cr - st.pts, axis=1)
+        fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
+                & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
+        stats["drift_rejected"][c] = int((good & ~fine).sum())
+        fine &= good
+        if kc.split_threshold_px > 0:
+            qs = quadrant_shifts(st.tgrad, resid, self.quads).max(axis=1)
+            if self.debug_hook is not None:
+                self.debug_hook("split", t, c, st.ids, qs)
+            split = fine & (qs > kc.split_threshold_px)
+            stats["split_rejected"][c] = int(split.sum())
+            fine &= ~split
+        st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
+        st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
+        st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
+        st.keep(fine)
+        # strong deformation: the template is re-taken here (rare; the track goes on)
+        a = st.A.astype(np.float64)
+        sv = np.linalg.svd(a, compute_uv=False) if len(a) else np.zeros((0, 2))
+        re = (sv[:, 0] > kc.reanchor_scale) | (sv[:, 1] < 1.0 / kc.reanchor_scale)
+        if re.any():
+            for k, v in self._feature_cols(fimg, st.pts[re]).items():
+                getattr(st, k)[re] = v
+            stats["reanchored"][c] = int(re.sum())
+
+    def _check_step(self, c: int, t: int, rays: np.ndarray, checks: list, mid, stats: dict
+                    ) -> np.ndarray:
+        """Ray two-view checks against earlier frames and the three-view test; returns the rays
+        of the surviving features."""
+        st, oc = self.state[c], self.cfg.outliers
+        if not oc.enabled:
+            return rays
+        for ref in checks:
+            if not (len(ref.ids[c]) and len(st)):
+                continue
+            common, i_ref, i_cur = np.intersect1d(ref.ids[c], st.ids, assume_unique=True,
+                                                  return_indices=True)
+            if len(common) < oc.min_tracks:
+                continue
+            rng = np.random.default_rng([self.seed, t, c, t - ref.frame])
+            scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) + self.ray_scale(c, st.pts[i_cur]))
+            res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur], scale, oc,
+                                 rng)
+            stats["model"][c] = res.model
+            if not res.inliers.all():
+                bad = np.zeros(len(st), bool)
+                bad[i_cur[~res.inliers]] = True
+                stats["msac_rejected"][c] += self._reject(c, bad, ref.frame)
+                rays = rays[~bad]
+        if mid is not None and len(st):
+            r1 = self._entry(t - oc.long_gap)
+            common = np.intersect1d(np.intersect1d(r1.ids[c], mid.ids[c]), st.ids)
+            if len(common) >= oc.min_tracks:
+                i1 = np.searchsorted(r1.ids[c], common)
+                i2 = np.searchsorted(mid.ids[c], common)
+                order = np.argsort(st.ids)
+                i3 = order[np.searchsorted(st.ids[order], common)]
+                rng = np.random.default_rng([self.seed, t, c, 3])
+                scale = 0.5 * (self.ray_scale(c, r1.pix[c][i1]) + self.ray_scale(c, st.pts[i3]))
+                keep, info = check_three_view(r1.rays[c][i1].astype(np.float64),
+                                              mid.rays[c][i2].astype(np.float64), rays[i3],
+                                              scale, oc, rng)
+                stats["model"][c] = info["model"]
+                if keep is not None and not keep.all():
+                    bad = np.zeros(len(st), bool)
+                    bad[i3[~keep]] = True
+                    stats["slide_rejected"][c] += self._reject(c, bad, r1.frame)
+                    rays = rays[~bad]
+        return rays
+
     # ------------------------------------------------------------------ one frame set
     def process(self, t: int, images: list) -> dict:
         """Advance to frame set `t`; images[c] is (H, W) uint8 or None (missing).
@@ -201,26 +336,22 @@ class RigTracker:
         stats["model"] = ["-"] * C
         oc = cfg.outliers
         K, L = oc.frame_gap, oc.long_gap
-        checks = [self._entry(t - K)]
-        if t % oc.long_every == 0 and L > K:
+        long_now = t % oc.long_every == 0 and L > K and self._entry(t - L) is not None
+        short_now = t % oc.short_every == 0 and not (long_now and oc.three_view)
+        checks = [self._entry(t - K)] if short_now else []
+        if long_now and not oc.three_view:
             checks.append(self._entry(t - L))
         checks = [r for r in checks if r is not None]
-        mid = self._entry(t - L // 2) if (oc.three_view and t % oc.long_every == 0 and L >= 2
-                                          and self._entry(t - L) is not None) else None
+        # with three_view the long check is the three-view test (its two-view parts included)
+        mid = self._entry(t - L // 2) if (long_now and oc.three_view and L >= 2) else None
         rays_now: list = [None] * C
         fimg: list = [None] * C
 
         def track_camera(c: int) -> None:
-            st = self.state[c]
             img = images[c]
-            status = FRAME_OK
-            if img is None:
-                status = FRAME_MISSING
-            else:
-                mean, std = cv2.meanStdDev(img, mask=self.masks[c])
-                if mean[0, 0] < cfg.dark_mean or std[0, 0] < cfg.dark_std:
-                    status = FRAME_DARK
+            status = self._image_status(c, img)
             stats["status"][c] = status
+            st = self.state[c]
             if status != FRAME_OK:
                 st.gap += 1
                 if st.gap > cfg.klt.max_gap_frames and (len(st) or st.prev is not None):
@@ -228,88 +359,22 @@ class RigTracker:
                 return
             st.gap = 0
             fimg[c] = img.astype(np.float32)
-            if st.prev is not None and len(st):
-                kc = cfg.klt
-                p1, ok, fb = klt_forward_backward(st.prev, img, st.pts, kc)
-                inside = ok & in_mask(self.masks[c], p1)
-                good = inside & (fb <= kc.fb_threshold_px)
-                stats["klt_lost"][c] = int((~inside).sum())
-                stats["fb_rejected"][c] = int((inside & ~good).sum())
-                st.pts = p1.astype(np.float32)
-                st.quality = np.clip(1.0 - fb / kc.fb_threshold_px, 0.0, 1.0).astype(np.float32)
-                st.keep(good)
-                if kc.template_px and len(st):
-                    cr, Ar, ncc, resid = refine_affine(fimg[c], st.pts, st.A, st.tmpl, st.tgrad,
-                                                       st.hinv, self.offs, kc.template_iterations,
-                                                       return_residual=True,
-                                                       weights=self.tweights)
-                    shift = np.linalg.norm(cr - st.pts, axis=1)
-                    fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
-                            & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
-                    if kc.split_threshold_px > 0:
-                        qs = quadrant_shifts(st.tgrad, resid, self.quads).max(axis=1)
-                        if self.debug_hook is not None:
-                            self.debug_hook("split", t, c, st.ids, qs)
-                        split = qs > kc.split_threshold_px
-                        stats["split_rejected"][c] = int((fine & split).sum())
-                        fine &= ~split
-                    st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
-                    st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
-                    st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
-                    stats["drift_rejected"][c] = int((~fine).sum())
-                    st.keep(fine)
-                    # strong deformation: the template is re-taken here (rare; restarts nothing)
-                    sv = np.linalg.svd(st.A.astype(np.float64), compute_uv=False)
-                    s_max = kc.reanchor_scale
-                    re = (sv[:, 0] > s_max) | (sv[:, 1] < 1.0 / s_max)
-                    if re.any():
-                        cols = self._feature_cols(fimg[c], st.pts[re])
-                        for k, v in cols.items():
-                            getattr(st, k)[re] = v
-                        stats["reanchored"][c] = int(re.sum())
-                stats["tracked"][c] = len(st)
-            elif st.prev is None:
+            if st.prev is None:
                 st.clear()
-            rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
-                np.zeros((0, 3))
-            for ref in checks if oc.enabled else ():
-                if not (len(ref.ids[c]) and len(st)):
-                    continue
-                common, i_ref, i_cur = np.intersect1d(ref.ids[c], st.ids, assume_unique=True,
-                                                      return_indices=True)
-                if len(common) < oc.min_tracks:
-                    continue
-                rng = np.random.default_rng([self.seed, t, c, t - ref.frame])
-                scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) +
-                               self.ray_scale(c, st.pts[i_cur]))
-                res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur],
-                                     scale, oc, rng)
-                stats["model"][c] = res.model if ref.frame == t - K else \
-                    stats["model"][c] + "/" + res.model
-                if not res.inliers.all():
-                    bad = np.zeros(len(st), bool)
-                    bad[i_cur[~res.inliers]] = True
-                    stats["msac_rejected"][c] += self._reject(c, bad, ref.frame)
-                    rays = rays[~bad]
-            if mid is not None and len(st):
-                r1 = self._entry(t - L)
-                common = np.intersect1d(np.intersect1d(r1.ids[c], mid.ids[c]), st.ids)
-                if len(common) >= oc.min_tracks:
-                    i1 = np.searchsorted(r1.ids[c], common)
-                    i2 = np.searchsorted(mid.ids[c], common)
-                    order = np.argsort(st.ids)
-                    i3 = order[np.searchsorted(st.ids[order], common)]
-                    rng = np.random.default_rng([self.seed, t, c, 3])
-                    scale = (self.ray_scale(c, r1.pix[c][i1]) + self.ray_scale(c, st.pts[i3])) / 2
-                    keep, _ = check_three_view(r1.rays[c][i1].astype(np.float64),
-                                               mid.rays[c][i2].astype(np.float64), rays[i3],
-                                               scale, oc, rng)
-                    if keep is not None and not keep.all():
-                        bad = np.zeros(len(st), bool)
-                        bad[i3[~keep]] = True
-                        stats["slide_rejected"][c] += self._reject(c, bad, r1.frame)
-                        rays = rays[~bad]
-            rays_now[c] = rays
+            elif len(st):
+                with self._clock(c, "klt"):
+                    good = self._klt_step(c, img, stats)
+                if cfg.klt.template_px:
+                    with self._clock(c, "refine"):
+                        self._refine_step(c, t, fimg[c], stats, good)
+                else:
+                    st.keep(good)
+                stats["tracked"][c] = len(st)
+            with self._clock(c, "rays"):
+                rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
+                    np.zeros((0, 3))
+            with self._clock(c, "checks"):
+                rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
 
         self._map(track_camera, range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
@@ -347,7 +412,8 @@ class RigTracker:
                    len(st) < d.redetect_below * st.count_after_detect or st.prev is None)
             if not due:
                 return None
-            return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d)
+            with self._clock(c, "detect"):
+                return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d)
 
         for c, new in enumerate(self._map(detect_camera, range(C))):
             if new is None:
@@ -364,15 +430,22 @@ class RigTracker:
             st.last_detect = t
             st.count_after_detect = len(st)
 
-        # stereo association
+        # stereo association; pairs without a common camera run in parallel (rounds)
         if cfg.association.enabled and self.pairs:
-            for p, (a, b) in enumerate(self.pairs):
+            def associate(p: int) -> list[tuple[int, int, int]]:
+                a, b = self.pairs[p]
                 if not (ok_cam[a] and ok_cam[b]):
-                    continue
-                for src, dst, geo in ((a, b, self.geo[p]), (b, a, self.geo[p].inverse())):
-                    made = self._associate(t, p, src, dst, geo, fimg, rays_now)
-                    stats["new_associations"][src] += made
-                    stats["new_associations"][dst] += made
+                    return []
+                with self._clock(a, "associate"):
+                    return [(src, dst, self._associate(t, p, src, dst, geo, fimg, rays_now))
+                            for src, dst, geo in ((a, b, self.geo[p]),
+                                                  (b, a, self.geo[p].inverse()))]
+
+            for rnd in self._pair_rounds:
+                for done in self._map(associate, rnd):
+                    for src, dst, made in done:
+                        stats["new_associations"][src] += made
+                        stats["new_associations"][dst] += made
 
         # record this frame, commit what is older than the look-back window
         obs = FrameObs(t, [], [], [], [])

@@ -122,6 +122,17 @@ def _msac(residual_fn, fit_fn, n: int, k: int, thr: float, rng: np.random.Genera
     return best_model, best_res, drawn
 
 
+def _robust_rotation(f1, f2, inv_scale, c_px: float, iterations: int = 4) -> np.ndarray:
+    """Rotation f2 ~ R f1 by iteratively reweighted Kabsch (Cauchy weights, scale c_px)."""
+    w = np.ones(len(f1))
+    R = np.eye(3)
+    for _ in range(iterations):
+        R = rotation_kabsch(f1[None], f2[None], w[None])[0]
+        r = rotation_residual(R[None], f1, f2)[0] * inv_scale
+        w = 1.0 / (1.0 + (r / c_px) ** 2)
+    return R
+
+
 def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
                    rng: np.random.Generator) -> TwoViewResult:
     """Which of the correspondences f1[i] <-> f2[i] (unit rays, one camera, two frames) to keep.
@@ -146,9 +157,14 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     def res_R(R):
         return rotation_residual(R, f1, f2) * inv
 
-    # the rotation model only has to show whether rotation explains the motion: two batches
-    R, rR, hR = _msac(res_R, fit_R, n, 3, cfg.rotation_threshold_px, rng,
-                      min(cfg.max_hypotheses, 2 * cfg.batch), cfg.batch, cfg.confidence)
+    # does rotation alone explain the motion? A robust (IRLS, Cauchy) least-squares rotation
+    # answers cheaply; only when it says 'nearly pure rotation' is a rotation MSAC run
+    R = _robust_rotation(f1, f2, inv, cfg.rotation_threshold_px)
+    rR = res_R(R[None])[0]
+    hR = 0
+    if float(np.percentile(rR, 80)) < 2.0 * cfg.min_parallax_px:
+        R, rR, hR = _msac(res_R, fit_R, n, 3, cfg.rotation_threshold_px, rng,
+                          min(cfg.max_hypotheses, 2 * cfg.batch), cfg.batch, cfg.confidence)
     parallax = float(np.percentile(rR, 80))
     if parallax < cfg.min_parallax_px:
         inl = rR < cfg.rotation_threshold_px
