@@ -38,8 +38,14 @@ def main() -> int:
     ap.add_argument("--backend", choices=("pycolmap", "numpy"), default=None,
                     help="override CeresBatchConfig.covariance_backend")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--intrinsics-noise", type=float, default=0.1,
+                    help="px std of the initial intrinsics error (an incremental solution "
+                         "starts from a calibration)")
+    ap.add_argument("--independent-far", action="store_true",
+                    help="keep far directions perturbed independently of the poses")
     args = ap.parse_args()
 
+    import numpy as np
     import pycolmap
 
     from mvba.ba.colmap_batch import (CeresBatchConfig, bundle_adjustment_config,
@@ -49,7 +55,16 @@ def main() -> int:
     from mvba.io.colmap import native_output_captured, to_colmap
 
     model, _ = make_sparse_model(seed=args.seed, num_frames=args.frames,
-                                 num_points=args.points)
+                                 num_points=args.points, intrinsics_noise=args.intrinsics_noise)
+    if not args.independent_far:
+        # as an incremental solver leaves them: far directions consistent with its own poses
+        from mvba.ba.colmap_batch import far_directions
+
+        ho = to_colmap(model)
+        rows, dirs = far_directions(model, ho)
+        pts = model.points.copy()
+        pts[rows] = np.c_[dirs, np.zeros(len(rows))]
+        model.points = pts
     cfg = CeresBatchConfig()
     if args.far_rounds is not None:
         cfg.far_point_rounds = args.far_rounds

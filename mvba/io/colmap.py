@@ -314,7 +314,6 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
 
     names = rig.names
     ext = opt.image_ext
-    P2 = pc.Point2D
     for f in frames:
         fr = pc.Frame(frame_id=int(f) + 1, rig_id=1)
         fr.rig_from_world = pc.Rigid3d(pc.Rotation3d(Rc[f]), tc[f])
@@ -323,14 +322,17 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
         rec.add_frame(fr)
         for c in range(C):
             iid = int(f) * C + c + 1
-            im = pc.Image(image_id=iid, name=f"{names[c]}/{model.frame_names[f]}{ext}",
-                          camera_id=c + 1, frame_id=int(f) + 1)
+            name = f"{names[c]}/{model.frame_names[f]}{ext}"
             if iid in bounds:
                 s, e = bounds[iid]
-                im.points2D = pc.Point2DList([P2(kp[o]) for o in order[s:e]])
+                # the keypoints overload builds all Point2D in C++ (vectorised)
+                im = pc.Image(name=name, keypoints=np.ascontiguousarray(kp[order[s:e]]),
+                              camera_id=c + 1, image_id=iid)
+            else:
+                im = pc.Image(name=name, camera_id=c + 1, image_id=iid)
+            im.frame_id = int(f) + 1
             rec.add_image(im)
 
-    TE = pc.TrackElement
     pts_used = np.flatnonzero(np.bincount(op[used], minlength=P) > 0)
     by_point = u_idx[np.argsort(op[u_idx], kind="stable")]
     p_sorted = op[by_point]
@@ -339,8 +341,11 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     iids = image_id.tolist()
     kidx = point2D_idx.tolist()
     for p, s, e in zip(pts_used.tolist(), p_starts.tolist(), p_ends.tolist()):
-        els = [TE(iids[o], kidx[o]) for o in by_point[s:e].tolist()]
-        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p], track=pc.Track(els)))
+        tr = pc.Track()
+        add = tr.add_element
+        for o in by_point[s:e].tolist():
+            add(iids[o], kidx[o])
+        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p], track=tr))
 
     return Handover(reconstruction=rec, frames=frames, points=pts_used, far=far, centre=centre,
                     radius=R_far, obs_used=used, obs_image_id=image_id,
