@@ -1,0 +1,604 @@
+"""Fault scenarios end to end (issue 7, docs/faults.md): rendered by `mvba simulate` from
+configs/simulate/fault_*.yaml, then track -> reconstruct (-> compare-batch), each with the outcome
+a photogrammetrist expects, asserted with the measured values in mind (windows in docs/faults.md).
+
+All slow (rendered images, every stage), but small enough for CI: 564 x 360 px images, 32-70
+frame sets per scenario; one process renders every scenario (textures and ray caches are shared).
+Metrics: the stage's own report (ATE after SE3 alignment) and, where a datum matters, errors in
+the reconstruction's own datum (world = rig frame of the first keyframe, mapped onto the truth by
+that keyframe's true pose), which needs no alignment and hides nothing.
+
+Tests marked `xfail(strict=True)` state an expected outcome that another module does not deliver
+yet (the reason names the module and the measured value); they turn into failures (XPASS) once it
+does, so that the marker gets removed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mvba.config import load_config
+from mvba.errors import EstimationError, InputError
+from mvba.rig import Rig
+from mvba.synthetic import SimulateConfig, load_simulate_config, simulate
+from mvba.synthetic.faults import corrupt_tracks, perturb_rig
+from mvba.tracking import TrackConfig, load_tracks, track
+from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
+
+pytestmark = pytest.mark.slow
+
+GON = 200.0 / math.pi
+
+
+# ============================================================================ helpers
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("faults")
+
+
+_CACHE: dict = {}
+
+
+def _sequence(work: Path, name: str) -> Path:
+    """Render configs/simulate/<name>.yaml once per test module."""
+    key = ("seq", name)
+    if key not in _CACHE:
+        _CACHE[key] = simulate(load_simulate_config(name), work / name / "seq")
+    return _CACHE[key]
+
+
+def _track(seq: Path, out: Path, **settings) -> Path:
+    cfg = load_config(TrackConfig, settings, source="test")
+    return track(cfg, seq, seq / "rig.yaml", out)
+
+
+def _reconstruct(tracks_path: Path, rig_path: Path, seq: Path, out: Path, **settings):
+    """reconstruct() with the sequence's ground truth; returns (workspace, report)."""
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+
+    cfg = load_config(ReconstructConfig, settings, source="test")
+    ws = reconstruct(cfg, tracks_path, rig_path, out, groundtruth=seq / "groundtruth.txt")
+    return ws, json.loads((ws / "report.json").read_text())
+
+
+def _truth(seq: Path):
+    """True rig_from_world (R (F,3,3), t (F,3)) of the frame sets written."""
+    from mvba.io.tum import read_tum
+
+    gt = read_tum(seq / "groundtruth.txt")
+    return gt.rig_from_world()
+
+
+def _centres(R, t):
+    return -np.einsum("fji,fj->fi", R, t)
+
+
+def _datum_error_vectors(model, R_gt, t_gt):
+    """Position error vectors (F,3) (m) in the reconstruction's own datum (its world is the rig
+    frame of the first keyframe; that keyframe's true pose maps it onto the true world), and
+    the mapping rotation A (true_world_from_est_world). NaN for unregistered frame sets."""
+    k0 = int(model.keyframes[0])
+    Re, te = model.rig_from_world_R, model.rig_from_world_t
+    A = R_gt[k0].T @ Re[k0]
+    a = R_gt[k0].T @ (te[k0] - t_gt[k0])
+    return _centres(Re, te) @ A.T + a - _centres(R_gt, t_gt), A
+
+
+def _datum_errors(model, R_gt, t_gt):
+    """Position (m) and rotation (gon) errors per frame set in the reconstruction's own datum
+    (see `_datum_error_vectors`). NaN for unregistered frame sets."""
+    e, A = _datum_error_vectors(model, R_gt, t_gt)
+    pos = np.linalg.norm(e, axis=1)
+    R_wr = A @ np.swapaxes(model.rig_from_world_R, 1, 2)
+    dR = R_wr @ R_gt                                          # (A R_e^T) (R_gt^T)^T
+    ang = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)) * GON
+    return pos, ang
+
+
+def _fog_frames(seq: Path) -> dict[int, float]:
+    info = json.loads((seq / "truth" / "faults.json").read_text())
+    return {int(k): v for k, v in info["fog_visibility_m"].items()}
+
+
+# ============================================================================ clean reference
+@pytest.fixture(scope="module")
+def clean(work):
+    """fault_clean: 40 frame sets at 6 m/s (16.9 m), the reference of scenarios 2, 4 and 7."""
+    seq = _sequence(work, "fault_clean")
+    tp = _track(seq, work / "fault_clean" / "tracks")
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, work / "fault_clean" / "rec")
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
+
+
+def test_clean_reference_run(clean):
+    rep = clean["report"]
+    assert rep["counts"]["registered"] == rep["counts"]["frames"] == 40
+    ev = rep["evaluation"]
+    assert 15.0 < ev["path_length_m"] < 18.0
+    assert ev["ate_rmse_percent_of_path"] < 0.3               # measured 0.08-0.19 % (1.3-3.2 cm)
+    tr = load_tracks(clean["tracks"])
+    assert np.all(tr.frame_status == FRAME_OK)
+
+
+# ============================================================================ 1. dark camera
+@pytest.fixture(scope="module")
+def dark(work):
+    seq = _sequence(work, "fault_dark")
+    tp = _track(seq, work / "fault_dark" / "tracks")
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, work / "fault_dark" / "rec")
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
+
+
+def test_dark_camera_images_are_dark(dark):
+    seq = dark["seq"]
+    info = json.loads((seq / "truth" / "faults.json").read_text())
+    assert info["dark"] == {"cam2": list(range(10, 60))}
+    mask = Rig.load(seq / "rig.yaml").cameras[2].camera.valid_mask()
+    for f, lo, hi in ((9, 60, 200), (10, 0, 2), (59, 0, 2), (60, 60, 200)):
+        img = cv2.imread(str(seq / "cam2" / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert lo <= img[mask].mean() <= hi, f
+
+
+def test_dark_camera_tracking_survives_and_reports_the_gap(dark):
+    tr = load_tracks(dark["tracks"])
+    assert tr.num_frames == 70
+    expected = np.full((70, 4), FRAME_OK, np.int8)
+    expected[10:60, 2] = FRAME_DARK
+    np.testing.assert_array_equal(tr.frame_status, expected)
+    assert tr.stats["summary"]["frames_dark"] == [0, 0, 50, 0]
+    gaps = [(g["frame"], g["camera"]) for g in tr.stats["gaps"]]
+    assert gaps == [(f, "cam2") for f in range(10, 60)]
+    per = np.zeros((70, 4), int)
+    np.add.at(per, (tr.frame, tr.camera), 1)
+    assert per[10:60, 2].sum() == 0                           # nothing tracked in the dark
+    assert per[10:60, [0, 1, 3]].min() >= 100                  # the other cameras carry on
+    assert per[62:, 2].min() >= 100                            # cam2 is tracked again after it
+    # no cam2 track spans the 50 dark frame sets (KLT cannot bridge them)
+    c2 = tr.camera == 2
+    before = np.unique(tr.track_id[c2 & (tr.frame < 10)])
+    after = np.unique(tr.track_id[c2 & (tr.frame >= 60)])
+    assert len(np.intersect1d(before, after)) == 0
+
+
+def test_dark_camera_reconstruction_keeps_registering(dark):
+    from mvba.model import SparseModel
+
+    rep = dark["report"]
+    assert rep["counts"]["registered"] == 70                  # every frame set, dark ones too
+    assert all(fi["registered"] for fi in rep["frames"])
+    ev = rep["evaluation"]
+    assert ev["ate_rmse_percent_of_path"] < 0.4               # measured 0.10-0.14 % of 10 m
+    model = SparseModel.load(dark["ws"])
+    kf_dark = [k for k in model.keyframes if 10 <= k < 60]
+    assert len(kf_dark) >= 4                                   # keyframes go on in the dark
+    in_dark = np.isin(model.obs_frame, kf_dark)
+    assert np.count_nonzero(in_dark & (model.obs_camera == 2)) == 0
+    for c in (0, 1, 3):                                       # >= 50 rays per keyframe
+        assert np.count_nonzero(in_dark & (model.obs_camera == c)) >= 50 * len(kf_dark)
+    pos, ang = _datum_errors(model, *_truth(dark["seq"]))
+    assert np.nanmax(pos) < 0.01 * ev["path_length_m"]         # measured 2.5-3.3 cm
+    assert np.nanmax(ang) < 0.3                                # measured 0.04-0.09 gon
+
+
+# ============================================================================ 2. motion blur
+@pytest.fixture(scope="module")
+def blur(work):
+    seq = _sequence(work, "fault_blur")
+    tp = _track(seq, work / "fault_blur" / "tracks")
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, work / "fault_blur" / "rec")
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
+
+
+def test_blur_reproject_agrees_with_subframe_renders():
+    """The cheap blur (one render, image paths of the true 3D points) against the exact one
+    (mean of renders at 24 sub-exposure poses), on small images of a fast flight."""
+    from mvba.synthetic import Renderer, build_scene
+    from mvba.synthetic.faults import FaultPlan
+    from mvba.synthetic.stage import _apply_faults
+
+    cfg = load_config(SimulateConfig, {
+        "frames": 6, "seed": 5, "rig": {"width": 282, "height": 180},
+        "world": {"ground_size": 512, "sky_size": 512, "facade_size": 256,
+                  "mountain_texture_width": 1024},
+        "trajectory": {"speed": 8.0},
+        "faults": {"blur": {"exposure": 1.0, "samples": 8}}}, source="test")
+    rig, traj, world, _ = build_scene(cfg)
+    r = Renderer(world, rig, noise_sigma=0.0, threads=2)
+    plan = FaultPlan(cfg.faults, cfg.frames, rig.names, cfg.rate_hz)
+    f = 3
+    R, t = traj.R[f], traj.t[f]
+    sharp, hits = r.render_radiance((R.T, -R.T @ t))
+    stats = {}
+    fast = _apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, stats)
+    plan.spec.blur.method, plan.spec.blur.samples = "render", 24
+    exact = _apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, {})
+    r.close()
+    assert 3.0 < np.mean([s[0] for s in stats[f]]) < 9.0       # median blur (px), measured 5.6
+    for c in range(len(rig)):
+        effect = np.sqrt(np.mean((sharp[c] - exact[c]) ** 2))
+        error = np.sqrt(np.mean((fast[c] - exact[c]) ** 2))
+        assert error < 0.35 * effect, (c, error, effect)       # measured 0.24
+
+
+def test_blur_lengths_recorded(blur):
+    info = json.loads((blur["seq"] / "truth" / "faults.json").read_text())
+    assert info["blurred_frame_sets"] == list(range(40))
+    b = np.array(list(info["blur_px"]["frames"].values()))    # (F, C, [median, p95, max])
+    assert b.shape == (40, 4, 3)
+    assert 4.0 < b[:, :, 0].mean() < 8.0                       # measured 6.0 px median
+    assert 8.0 < b[:, :, 1].mean() < 12.0                      # measured 9.7 px p95
+    assert b[:, :, 2].max() < 16.0                             # measured 14.1 px max
+
+
+def test_blur_tracking_degrades_gracefully(blur, clean):
+    from mvba.tracking.evaluate import evaluate_tracks
+
+    tb, tc = load_tracks(blur["tracks"]), load_tracks(clean["tracks"])
+    assert np.all(tb.frame_status == FRAME_OK)                # blurred is not dark
+    eb = evaluate_tracks(tb, blur["seq"])
+    ec = evaluate_tracks(tc, clean["seq"])
+    # still tracking everywhere, with fewer and shorter tracks and larger errors
+    assert 0.7 * len(tc) < len(tb) < len(tc)                   # measured 0.88
+    per = np.bincount(tb.frame, minlength=40)
+    assert per.min() >= 400
+    assert 1.5 < eb["median_error_px"] / ec["median_error_px"] < 6.0   # measured 0.24 / 0.07
+    assert eb["median_error_px"] < 0.5
+    assert eb["within_tol"] > 0.8                              # measured 0.87 (clean 0.98)
+    assert eb["association_precision"] > 0.95                  # measured 0.99
+    assert 3 <= eb["median_track_length_frames"] <= ec["median_track_length_frames"]
+    #                                                            measured 3-4 vs 6-7 frame sets
+
+
+def test_blur_reconstruction_within_bounds(blur, clean):
+    rep = blur["report"]
+    assert rep["counts"]["registered"] == 40
+    ev = rep["evaluation"]
+    assert ev["ate_rmse_percent_of_path"] < 0.6                # measured 0.33 % (clean 0.08 %)
+    assert ev["ate_rmse_m"] < 0.10                             # measured 5.5 cm
+    from mvba.model import SparseModel
+
+    pos, ang = _datum_errors(SparseModel.load(blur["ws"]), *_truth(blur["seq"]))
+    # measured: a constant 0.52 gon offset between the first keyframe (map initialisation)
+    # and every later frame set (clean: 0.005 gon), see docs/faults.md
+    assert np.nanmax(ang) < 1.0
+
+
+# ============================================================================ 3. dropped frames
+@pytest.fixture(scope="module")
+def drop(work):
+    seq = _sequence(work, "fault_drop")
+    out = work / "fault_drop"
+    with pytest.raises(InputError) as e:
+        _track(seq, out / "tracks_strict")
+    tp = _track(seq, out / "tracks", allow_missing_frames=True)
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, out / "rec")
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep, "strict_error": str(e.value)}
+
+
+def test_drop_partial_images_clear_error(drop):
+    msg = drop["strict_error"]
+    assert "lacks 000008" in msg and "allow_missing_frames" in msg and "\n" not in msg
+
+
+def test_drop_sequence_layout(drop):
+    seq = drop["seq"]
+    info = json.loads((seq / "truth" / "faults.json").read_text())
+    assert info["dropped_frame_sets"] == list(range(20, 28))
+    assert info["missing_images"] == {"cam1": [8, 9]}
+    names = sorted(p.stem for p in (seq / "cam0").glob("*.png"))
+    assert len(names) == 32 and "000019" in names and "000028" in names and "000020" not in names
+    assert len((seq / "timestamps.txt").read_text().split()) == 32
+    assert len(_truth(seq)[0]) == 32
+
+
+def test_drop_tracking_survives(drop):
+    tr = load_tracks(drop["tracks"])
+    assert tr.num_frames == 32
+    assert tr.frame_names[19:21] == ["000019", "000028"]
+    expected = np.full((32, 4), FRAME_OK, np.int8)
+    expected[8:10, 1] = FRAME_MISSING
+    np.testing.assert_array_equal(tr.frame_status, expected)
+    assert [(g["frame"], g["camera"]) for g in tr.stats["gaps"][:2]] == [(8, "cam1"), (9, "cam1")]
+    dt = np.diff(tr.timestamps)
+    assert np.isclose(dt[19], 9 / 14.0) and np.allclose(np.delete(dt, 19), 1 / 14.0)
+    # KLT bridges the 1.1 m jump for part of the features (the rest restart)
+    ids19 = tr.track_id[tr.frame == 19]
+    ids20 = tr.track_id[tr.frame == 20]
+    assert len(np.intersect1d(ids19, ids20)) >= 200            # measured 563
+
+
+@pytest.mark.xfail(strict=True, reason="mvba.tracking does not report a gap in the timestamps "
+                   "(frame sets 20..27 never recorded, dt = 0.64 s instead of 0.071 s): nothing "
+                   "in frame_status or stats['gaps'] says so")
+def test_drop_time_gap_reported_by_tracker(drop):
+    tr = load_tracks(drop["tracks"])
+    assert any(g["frame"] == 20 for g in tr.stats["gaps"])
+
+
+def test_drop_resection_recovers_after_the_gap(drop):
+    from mvba.model import SparseModel
+
+    rep = drop["report"]
+    assert rep["counts"]["registered"] == 32
+    after = rep["frames"][20]                                  # 000028, 1.1 m after 000019
+    assert after["registered"] and after["inliers"] >= 200
+    # recovered from the constant-velocity prior (predicting 0.14 m of the 1.14 m) by the
+    # robust iterative resection itself, or by the gP3P RANSAC fallback when that fails
+    assert after["method"] in ("irls", "ransac+irls")
+    pos, ang = _datum_errors(SparseModel.load(drop["ws"]), *_truth(drop["seq"]))
+    assert pos[20] < 0.03 and ang[20] < 0.1                    # measured 1.7-14 mm, 0.01 gon
+    assert np.nanmax(pos) < 0.05                               # measured 2.7-17 mm
+
+
+# ============================================================================ 4. outlier tracks
+def test_outlier_tracks_accuracy_within_1_5x_of_clean(clean, work):
+    """10 % of the tracks get random pixels (all their observations); three corruptions."""
+    from mvba.model import SparseModel
+
+    seq = clean["seq"]
+    rig = Rig.load(seq / "rig.yaml")
+    tracks = load_tracks(clean["tracks"])
+    ate0 = clean["report"]["evaluation"]["ate_rmse_m"]
+    ratios = []
+    for seed in (1, 2, 3):
+        bad, ids = corrupt_tracks(tracks, rig, 0.10, seed=seed)
+        assert bad.stats["faults"]["corrupted_tracks"] == round(0.1 * len(np.unique(
+            tracks.track_id)))
+        path = bad.save(work / "fault_clean" / f"tracks_outliers_{seed}.npz")
+        ws, rep = _reconstruct(path, seq / "rig.yaml", seq,
+                               work / "fault_clean" / f"rec_outliers_{seed}")
+        assert rep["counts"]["registered"] == 40
+        model = SparseModel.load(ws)
+        obs_bad = np.isin(model.point_ids[model.obs_point], ids)
+        assert obs_bad.mean() < 0.002                          # measured <= 8 of 10k rays
+        assert np.isin(model.point_ids, ids).sum() <= 10       # measured <= 4 of 1,100 points
+        ratios.append(rep["evaluation"]["ate_rmse_m"] / ate0)
+    # ATE of one run of this 17 m flight varies by a factor ~3 with the data subset alone
+    # (docs/faults.md), hence the median of three corruptions
+    assert np.median(ratios) <= 1.5, ratios                    # measured 1.49, 0.77, 0.34
+    assert max(ratios) <= 2.5, ratios
+
+
+# ============================================================================ 5. pure rotation
+@pytest.fixture(scope="module")
+def rotation(work):
+    seq = _sequence(work, "fault_rotation")
+    tp = _track(seq, work / "fault_rotation" / "tracks")
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, work / "fault_rotation" / "rec")
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
+
+
+def test_pure_rotation_truth(rotation):
+    R, t = _truth(rotation["seq"])
+    c = _centres(R, t)
+    hold = slice(15, 36)
+    assert np.ptp(c[hold], axis=0).max() < 1e-9                # the rig centre stands still
+    yaw = np.degrees(np.arctan2(R[:, 0, 1], R[:, 0, 0]))       # rig x axis = row 0 of R
+    assert abs((yaw[35] - yaw[15]) - 60.0) < 1.0
+    assert np.linalg.norm(c[14] - c[0]) > 1.0                  # it flew before
+
+
+def test_pure_rotation_invents_no_translation(rotation):
+    from mvba.model import SparseModel
+
+    rep = rotation["report"]
+    assert rep["counts"]["registered"] == 50
+    model = SparseModel.load(rotation["ws"])
+    R_gt, t_gt = _truth(rotation["seq"])
+    c = model.world_from_rig_positions()
+    hold = np.arange(15, 36)
+    spread = np.linalg.norm(c[hold] - c[hold].mean(axis=0), axis=1).max()
+    # the noise of the run: rms of the frame-to-frame position error outside the hold
+    e, _ = _datum_error_vectors(model, R_gt, t_gt)
+    de = np.diff(e, axis=0)
+    flying = np.ones(len(de), bool)
+    flying[14:36] = False
+    noise = float(np.sqrt(np.mean(np.sum(de[flying] ** 2, axis=1))))
+    assert noise < 0.003                                       # measured 1.1 mm
+    assert spread < max(4 * noise, 0.002), (spread, noise)     # measured 1.2 mm
+    assert spread < 0.005
+    # the rotation itself is measured: 60 degrees of yaw over the hold
+    Rw = np.swapaxes(model.rig_from_world_R, 1, 2)
+    dR = Rw[35] @ Rw[15].T
+    turned = math.degrees(math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    true_dR = R_gt[35].T @ R_gt[15]
+    true_turn = math.degrees(math.acos(np.clip((np.trace(true_dR) - 1) / 2, -1, 1)))
+    assert abs(turned - true_turn) < 0.1                       # measured < 0.01 deg
+    assert rep["evaluation"]["ate_rmse_m"] < 0.01              # measured 3.5 mm
+    kf_hold = [k for k in model.keyframes if 15 <= k <= 35]
+    assert len(kf_hold) >= 2                                   # rotation keyframes (15 deg)
+
+
+# ============================================================================ 6. textureless
+@pytest.fixture(scope="module")
+def fog(work):
+    seq = _sequence(work, "fault_fog")
+    out = work / "fault_fog"
+    tp = _track(seq, out / "tracks")
+    try:
+        res = _reconstruct(tp, seq / "rig.yaml", seq, out / "rec")
+        error = None
+    except EstimationError as e:
+        res, error = None, str(e)
+    # the same with every frame set kept (to look at what was registered)
+    ws0, rep0 = _reconstruct(tp, seq / "rig.yaml", seq, out / "rec_all",
+                             min_registered_fraction=0.0)
+    return {"seq": seq, "tracks": tp, "result": res, "error": error, "ws_all": ws0,
+            "report_all": rep0}
+
+
+@pytest.fixture(scope="module")
+def fog_checked(work, fog):
+    """The fog sequence tracked with a texture test that sees through vignetting (dark_std 10:
+    a white-out has std 7.8 from vignetting alone, a textured frame 37-49)."""
+    seq = fog["seq"]
+    tp = _track(seq, work / "fault_fog" / "tracks_std10", dark_std=10.0)
+    ws, rep = _reconstruct(tp, seq / "rig.yaml", seq, work / "fault_fog" / "rec_std10",
+                           min_registered_fraction=0.0)
+    return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
+
+
+def test_fog_images_are_textureless(fog):
+    seq = fog["seq"]
+    vis = _fog_frames(seq)
+    assert sorted(f for f, v in vis.items() if v == 0) == [12, 13, *range(36, 44)]
+    assert sorted(f for f, v in vis.items() if v > 0) == [34, 35, 44, 45]   # ramps
+    mask = cv2.erode(Rig.load(seq / "rig.yaml").cameras[0].camera.valid_mask().astype(np.uint8),
+                     np.ones((5, 5), np.uint8)) > 0
+    for f in (11, 12, 40, 46):
+        img = cv2.imread(str(seq / "cam0" / f"{f:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        lap = cv2.Laplacian(img.astype(np.float64), cv2.CV_64F)[mask].std()
+        # sensor noise alone (sigma 1) gives a Laplacian std of sqrt(20) = 4.5
+        assert (lap < 5.0) == (f in (12, 40)), (f, lap)
+
+
+@pytest.mark.xfail(strict=True, reason="mvba.tracking flags an image as dark/textureless only by "
+                   "the std of its grey levels (dark_std 3); a white-out's vignetting alone gives "
+                   "std 7.8, so fog frame sets are status 0 and KLT tracks sensor noise")
+def test_fog_textureless_frames_reported_by_tracker(fog):
+    tr = load_tracks(fog["tracks"])
+    whiteout = [f for f, v in _fog_frames(fog["seq"]).items() if v == 0]
+    assert np.all(tr.frame_status[whiteout] == FRAME_DARK)
+
+
+def test_fog_no_crash_no_invented_poses(fog):
+    # default settings: either a clear error (too few frame sets registered) or a model
+    if fog["error"] is not None:
+        assert "registered" in fog["error"] and "\n" not in fog["error"]
+    rep = fog["report_all"]
+    vis = _fog_frames(fog["seq"])
+    whiteout = [f for f, v in vis.items() if v == 0]
+    frames = rep["frames"]
+    assert not any(frames[f]["registered"] for f in whiteout)  # no pose without an image
+    assert all(frames[f]["registered"] for f in range(12))     # the clear start
+    for fi in frames:
+        if not fi["registered"]:
+            assert fi.get("reason")                            # every gap says why
+    from mvba.model import SparseModel
+
+    model = SparseModel.load(fog["ws_all"])
+    pos, _ = _datum_errors(model, *_truth(fog["seq"]))
+    assert np.nanmax(pos) < 0.02                               # what is registered is right
+
+
+def test_fog_bridged_by_relocalisation_when_flagged(fog_checked):
+    """With the texture test seeing the fog: tracks pause over the 2-frame white-out, the first
+    frame set after it is re-localised by gP3P RANSAC; after the 8-frame fog bank every track
+    is gone and the rest of the flight is reported unregistered (no new map is started)."""
+    tr = load_tracks(fog_checked["tracks"])
+    vis = _fog_frames(fog_checked["seq"])
+    whiteout = sorted(f for f, v in vis.items() if v == 0)
+    dark = np.flatnonzero(np.all(tr.frame_status == FRAME_DARK, axis=1))
+    np.testing.assert_array_equal(dark, whiteout)
+    frames = fog_checked["report"]["frames"]
+    assert frames[14]["registered"] and frames[14]["method"] == "ransac+irls"
+    assert all(frames[f]["registered"] for f in range(14, 35))
+    assert not any(frames[f]["registered"] for f in whiteout)
+    from mvba.model import SparseModel
+
+    model = SparseModel.load(fog_checked["ws"])
+    pos, ang = _datum_errors(model, *_truth(fog_checked["seq"]))
+    assert pos[14] < 0.01 and np.nanmax(pos) < 0.02           # measured 2 mm, 3 mm
+    for f in range(44, 54):                                    # after the fog bank
+        assert (not frames[f]["registered"] and frames[f].get("reason")) or pos[f] < 0.05
+
+
+# ============================================================================ 7. rig off by 1 deg
+ANGLE = 1.0
+
+
+@pytest.fixture(scope="module")
+def rig_off(clean, work):
+    """Reconstruct the clean tracks with cam2's cam_from_rig rotated by 1 degree, then run the
+    calibrating batch BA of compare-batch on that workspace."""
+    from mvba.compare import CompareConfig, compare_batch
+
+    seq = clean["seq"]
+    true_rig = Rig.load(seq / "rig.yaml")
+    bad_path = perturb_rig(true_rig, "cam2", ANGLE).save(work / "fault_clean" / "rig_off.yaml")
+    ws, rep = _reconstruct(clean["tracks"], bad_path, seq, work / "fault_clean" / "rec_rig_off")
+    cfg = CompareConfig()
+    cfg.reference = False
+    comp = json.loads(compare_batch(cfg, ws, sequence_dir=seq).read_text())
+    return {"seq": seq, "ws": ws, "report": rep, "comparison": comp, "true_rig": true_rig}
+
+
+def _sigma0(report) -> float:
+    return float(np.median([fi["sigma0"] for fi in report["frames"] if "sigma0" in fi]))
+
+
+def test_rig_off_shows_in_reconstruction_residuals(rig_off, clean):
+    rep = rig_off["report"]
+    assert any("calibration differs" in w for w in rep["warnings"])
+    assert rep["counts"]["registered"] == 40
+    ratio = _sigma0(rep) / _sigma0(clean["report"])
+    assert 2.5 < ratio < 8.0, ratio                            # measured 0.77 / 0.19 = 4.1
+    # the wrong backward pair biases the stereo depths: metric scale is lost
+    assert rep["evaluation"]["ate_rmse_m"] > 10 * clean["report"]["evaluation"]["ate_rmse_m"]
+
+
+def _changes(comparison) -> dict:
+    assert comparison["solutions"]["ceres_batch"]["status"] == "ok", comparison["solutions"]
+    return {e["camera"]: e for e in comparison["calibration_changes"]}
+
+
+def test_rig_off_detected_by_calibrating_batch(rig_off):
+    ch = _changes(rig_off["comparison"])
+    rot = {k: v["cam_from_rig_rotation_change_gon"] for k, v in ch.items()}
+    assert rot["cam0"] < 1e-9 and rot["cam1"] < 1e-9          # held: reference and scale
+    assert max(rot, key=rot.get) == "cam2", rot                # the camera that is off
+    sig = np.linalg.norm(ch["cam2"]["cam_from_rig_sigma_rotation_gon"])
+    assert rot["cam2"] > 10 * sig                              # measured 0.73 gon, 15 sigma
+    assert 0.5 < rot["cam2"] < 1.3                             # 1 deg = 1.11 gon
+    # the refined camera is nearer the truth than the perturbed one
+    from mvba.model import SparseModel
+
+    refined = SparseModel.load(rig_off["ws"] / "batch_ceres").rig.cameras[2].cam_from_rig
+    err = math.degrees(refined.angle_to(rig_off["true_rig"].cameras[2].cam_from_rig))
+    assert err < 0.6 * ANGLE, err                              # measured 0.37 deg
+
+
+def test_rig_off_recovered_from_a_good_model(clean, work):
+    """The calibrating batch BA started from the clean reconstruction with only rig.yaml
+    replaced by the perturbed one: it has to find the 1 degree itself."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.model import SparseModel
+
+    ws = work / "fault_clean" / "rec_clean_rig_off"
+    shutil.copytree(clean["ws"], ws)
+    true_rig = Rig.load(clean["seq"] / "rig.yaml")
+    perturb_rig(true_rig, "cam2", ANGLE).save(ws / "rig.yaml")
+    cfg = CompareConfig()
+    cfg.reference = False
+    ch = _changes(json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text()))
+    change = ch["cam2"]["cam_from_rig_rotation_change_gon"] / GON      # rad
+    assert 0.9 < math.degrees(change) / ANGLE < 1.1, change    # measured 0.98
+    assert ch["cam3"]["cam_from_rig_rotation_change_gon"] < 0.05      # measured 0.0095 gon
+    refined = SparseModel.load(ws / "batch_ceres").rig.cameras[2].cam_from_rig
+    err = math.degrees(refined.angle_to(true_rig.cameras[2].cam_from_rig))
+    assert err < 0.1, err                                      # measured 0.027 deg
+
+
+@pytest.mark.xfail(strict=True, reason="mvba.ba.colmap_batch: on fault_clean with the true rig the "
+                   "calibrating batch moves cam2/cam3 by ~37 mm along their optical axes (3.8 "
+                   "a-priori sigma, 15 a-posteriori) and scales the block by 0.94 (keyframe ATE "
+                   "after SE3 alignment 0.30 m vs 1.4 cm incremental)")
+def test_calibrating_batch_keeps_the_true_rig(clean, work):
+    from mvba.compare import CompareConfig, compare_batch
+
+    ws = work / "fault_clean" / "rec_true_rig_batch"
+    shutil.copytree(clean["ws"], ws)
+    cfg = CompareConfig()
+    cfg.reference = False
+    comp = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+    ch = _changes(comp)
+    for cam in ("cam2", "cam3"):
+        assert np.linalg.norm(ch[cam]["cam_from_rig_translation_change_mm"]) < 10.0
+    scale = comp["ground_truth"]["ceres_batch"]["keyframes"]["ate_sim3"]["scale"]
+    assert abs(scale - 1.0) < 0.01
