@@ -249,19 +249,18 @@ def _scene_points(hits) -> tuple[np.ndarray, np.ndarray]:
 def pixel_paths(camera, hits, uv: np.ndarray, cam_from_world: list[tuple[np.ndarray, np.ndarray]]
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Image positions (K,N,2) of every pixel's true scene point under poses cam_from_world[k]
-    and validity (K,N) (in the field of view)."""
+    and validity (K,N) (in the field of view); one projection call for all poses."""
     P, inf = _scene_points(hits)
-    out = np.empty((len(cam_from_world), len(uv), 2))
-    ok = np.empty((len(cam_from_world), len(uv)), bool)
     fin = np.where(inf, 0.0, 1.0)[:, None]
-    for k, (R, t) in enumerate(cam_from_world):
-        # rows R P (einsum, not BLAS: BLAS threads contend with the renderer's and OpenCV's)
-        Xc = np.einsum("ij,nj->ni", R, P) + fin * np.asarray(t)[None, :]
-        pix, valid = camera.project(Xc)
-        valid &= np.all(np.isfinite(pix), axis=1)
-        out[k] = np.where(valid[:, None], pix, uv)
-        ok[k] = valid
-    return out, ok
+    K, N = len(cam_from_world), len(uv)
+    # rows R P (einsum, not BLAS: BLAS threads contend with the renderer's and OpenCV's)
+    Xc = np.concatenate([np.einsum("ij,nj->ni", R, P) + fin * np.asarray(t)[None, :]
+                         for R, t in cam_from_world])
+    pix, valid = camera.project(Xc)
+    pix, valid = pix.reshape(K, N, 2), valid.reshape(K, N)
+    valid &= np.isfinite(pix).all(axis=2)
+    out = np.where(valid[..., None], pix, uv[None])
+    return out, valid
 
 
 def blur_reproject(values: np.ndarray, cr, camera, hits, pose_start, pose_end, samples: int
@@ -276,35 +275,29 @@ def blur_reproject(values: np.ndarray, cr, camera, hits, pose_start, pose_end, s
     h, w = cr.shape
     uv = cr.uv
     ends, ok = pixel_paths(camera, hits, uv, [pose_start, pose_end])
-    w_start = ends[0] - uv                                  # flow mid -> start (N,2)
-    w_end = ends[1] - uv
-    both = ok[0] & ok[1]
-    w_start[~both] = 0.0
-    w_end[~both] = 0.0
-    length = (np.linalg.norm(w_start, axis=1) + np.linalg.norm(w_end, axis=1))
-    img = np.zeros(h * w, np.float32)
-    img[cr.pix] = values
-    img = img.reshape(h, w)
-    mask = np.zeros(h * w, np.float32)
-    mask[cr.pix] = 1.0
-    mask = mask.reshape(h, w)
+    both = (ok[0] & ok[1])[:, None]
+    w_start = np.where(both, ends[0] - uv, 0.0).astype(np.float32)   # flow mid -> start
+    w_end = np.where(both, ends[1] - uv, 0.0).astype(np.float32)
+    length = np.hypot(w_start[:, 0], w_start[:, 1]) + np.hypot(w_end[:, 0], w_end[:, 1])
     # image and mask in two channels: one remap per sample gathers both
-    both_ch = np.stack([img, mask], axis=-1)
+    src = np.zeros((h * w, 2), np.float32)
+    src[cr.pix, 0] = values
+    src[cr.pix, 1] = 1.0
+    src = src.reshape(h, w, 2)
+    uv32 = uv.astype(np.float32)
     mx = np.zeros(h * w, np.float32)
     my = np.zeros(h * w, np.float32)
-    acc = np.zeros(len(uv), np.float32)
-    wsum = np.zeros(len(uv), np.float32)
+    acc = np.zeros((len(uv), 2), np.float32)
     for k in range(samples):
-        s = -1.0 + (2 * k + 1) / samples                    # in (-1, 1): start .. end
-        flow = (-s) * w_start if s < 0 else s * w_end
-        mx[cr.pix] = uv[:, 0] - flow[:, 0]
-        my[cr.pix] = uv[:, 1] - flow[:, 1]
-        g = cv2.remap(both_ch, mx.reshape(h, w), my.reshape(h, w), cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(h * w, 2)[cr.pix]
-        acc += g[:, 0]
-        wsum += g[:, 1]
-    out = np.where(wsum > 1e-3, acc / np.maximum(wsum, 1e-3), values).astype(np.float32)
-    return out, length.astype(np.float32)
+        s = np.float32(-1.0 + (2 * k + 1) / samples)        # in (-1, 1): start .. end
+        at = uv32 - ((-s) * w_start if s < 0 else s * w_end)
+        mx[cr.pix] = at[:, 0]
+        my[cr.pix] = at[:, 1]
+        acc += cv2.remap(src, mx.reshape(h, w), my.reshape(h, w), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(h * w, 2)[cr.pix]
+    wsum = acc[:, 1]
+    out = np.where(wsum > 1e-3, acc[:, 0] / np.maximum(wsum, 1e-3), values).astype(np.float32)
+    return out, length
 
 
 def blur_lengths_render(cr, camera, hits, pose_start, pose_end) -> np.ndarray:
