@@ -2,8 +2,9 @@
 configs/simulate/fault_*.yaml, then track -> reconstruct (-> compare-batch), each with the outcome
 a photogrammetrist expects, asserted with the measured values in mind (windows in docs/faults.md).
 
-All slow (rendered images, every stage), but small enough for CI: 564 x 360 px images, 32-70
-frame sets per scenario; one process renders every scenario (textures and ray caches are shared).
+The scenario tests are slow (rendered images, every stage), but small enough for CI: 564 x 360 px
+images, 32-70 frame sets per scenario; one process renders every scenario (textures and ray
+caches are shared). The unit tests of the fault machinery at the top are fast.
 Metrics: the stage's own report (ATE after SE3 alignment) and, where a datum matters, errors in
 the reconstruction's own datum (world = rig frame of the first keyframe, mapped onto the truth by
 that keyframe's true pose), which needs no alignment and hides nothing.
@@ -31,9 +32,161 @@ from mvba.synthetic.faults import corrupt_tracks, perturb_rig
 from mvba.tracking import TrackConfig, load_tracks, track
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 
-pytestmark = pytest.mark.slow
-
 GON = 200.0 / math.pi
+slow = pytest.mark.slow
+
+
+# ============================================================================ fast unit tests
+def _sim_cfg(extra: dict) -> SimulateConfig:
+    base = {"frames": 30, "rig": {"width": 188, "height": 120}}
+    base.update(extra)
+    return load_config(SimulateConfig, base, source="test.yaml")
+
+
+@pytest.mark.parametrize("extra, needle", [
+    ({"faults": {"dark": [{"camera": "cam2", "start": 3, "level": 1.5}]}},
+     "faults.dark.level must be in [0, 1]"),
+    ({"faults": {"fog": [{"start": 3, "visibilty_m": 1.0}]}}, "faults.fog[0].visibilty_m"),
+    ({"faults": {"blur": {"exposure": 1.5}}}, "faults.blur.exposure must be in [0, 1]"),
+    ({"faults": {"drop": [{"start": 3, "cameras": []}]}}, "faults.drop.cameras"),
+    ({"trajectory": {"rotate_in_place": [{"start": 5, "frames": 10},
+                                         {"start": 12, "frames": 4}]}}, "must not overlap"),
+    ({"kind": "calibration", "trajectory": {"type": "static"},
+      "faults": {"dark": [{"camera": "cam0"}]}}, "faults apply to sequences"),
+])
+def test_fault_config_errors(extra, needle):
+    from mvba.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        _sim_cfg(extra)
+    assert needle in str(e.value) and "test.yaml" in str(e.value)
+
+
+def test_fault_plan_unknown_camera_and_range():
+    from mvba.errors import ConfigError
+    from mvba.synthetic.faults import FaultPlan
+
+    names = ["cam0", "cam1"]
+    cfg = _sim_cfg({"faults": {"dark": [{"camera": "cam7"}]}})
+    with pytest.raises(ConfigError, match="no camera 'cam7'"):
+        FaultPlan(cfg.faults, 30, names, 14.0)
+    cfg = _sim_cfg({"faults": {"drop": [{"start": 40}]}})
+    with pytest.raises(ConfigError, match="beyond the last frame set"):
+        FaultPlan(cfg.faults, 30, names, 14.0)
+    cfg = _sim_cfg({"faults": {"drop": [{"start": 0, "count": 30}]}})
+    with pytest.raises(ConfigError, match="every frame set"):
+        FaultPlan(cfg.faults, 30, names, 14.0)
+
+
+def test_fault_plan_masks():
+    from mvba.synthetic.faults import CLEAR_VISIBILITY_M, FaultPlan
+
+    cfg = _sim_cfg({"faults": {
+        "dark": [{"camera": "cam1", "start": 5, "count": 5, "level": 0.2}],
+        "drop": [{"start": 10, "count": 3}, {"start": 20, "cameras": ["cam0"]}],
+        "fog": [{"start": 15, "count": 2, "visibility_m": 0.0, "ramp": 2}],
+        "blur": {"exposure": 0.5, "samples": 4, "start": 25}}})
+    plan = FaultPlan(cfg.faults, 30, ["cam0", "cam1"], 10.0)
+    assert np.flatnonzero(plan.dark_level[:, 1] < 1).tolist() == [5, 6, 7, 8, 9]
+    assert np.all(plan.dark_level[5:10, 1] == np.float32(0.2)) and np.all(plan.dark_level[:, 0] == 1)
+    assert plan.kept.tolist() == [f for f in range(30) if f not in (10, 11, 12)]
+    assert np.flatnonzero(plan.missing[:, 0]).tolist() == [10, 11, 12, 20]
+    assert np.flatnonzero(plan.missing[:, 1]).tolist() == [10, 11, 12]
+    vis = plan.visibility
+    assert np.flatnonzero(np.isfinite(vis)).tolist() == [13, 14, 15, 16, 17, 18]
+    assert vis[15] == vis[16] == 0.0
+    assert vis[14] == vis[17] and vis[13] == vis[18] and 1.0 < vis[14] < vis[13] < CLEAR_VISIBILITY_M
+    np.testing.assert_allclose([vis[14], vis[13]], [20000 ** (1 / 3), 20000 ** (2 / 3)])
+    assert np.flatnonzero(plan.blurred).tolist() == list(range(25, 30))
+    st = plan.sub_times(26)
+    np.testing.assert_allclose(st, 2.6 + 0.05 * (np.arange(4) + 0.5) / 4 - 0.025)
+    info = plan.truth(["cam0", "cam1"], [])
+    assert info["dropped_frame_sets"] == [10, 11, 12]
+    assert info["missing_images"] == {"cam0": [20]} and info["dark"] == {"cam1": [5, 6, 7, 8, 9]}
+
+
+def test_config_text_leaves_out_unused_options():
+    from mvba.synthetic.stage import config_text
+
+    # folders written before the fault options existed are still up to date
+    for name, folder in (("sample_uav", "uav"), ("sample_calib", "calib")):
+        marker = Path(__file__).resolve().parents[1] / "sample_data" / folder / "truth" / \
+            "simulate.yaml"
+        if marker.is_file():
+            assert config_text(load_simulate_config(name)) == marker.read_text(encoding="utf-8")
+    text = config_text(load_simulate_config("fault_rotation"))
+    assert "rotate_in_place" in text and "faults" not in text
+    assert "faults" in config_text(load_simulate_config("fault_dark"))
+
+
+def test_rotate_in_place_trajectory():
+    from mvba.synthetic import make_trajectory
+
+    spec = load_config(SimulateConfig, {"trajectory": {
+        "speed": 2.0, "rotate_in_place": [{"start": 15, "frames": 20, "yaw_deg": 60.0,
+                                           "ramp_frames": 7}]}}, source="t").trajectory
+    tr = make_trajectory(spec, 50, 14.0)
+    c = tr.t
+    assert np.ptp(c[15:36], axis=0).max() == 0.0               # frame sets 15..35: no motion
+    speed = np.linalg.norm(np.diff(c, axis=0), axis=1) * 14.0
+    assert speed[:7].min() > 1.9 and speed[44:].min() > 1.9     # full speed outside the ramps
+    assert np.all(np.abs(np.diff(speed)) < 0.5)                 # smooth (<= 7 m/s^2)
+    R_wr = tr.R                                                # world_from_rig
+    yaw = np.degrees(np.unwrap(np.arctan2(R_wr[:, 1, 0], R_wr[:, 0, 0])))
+    # the path's own heading hardly changes in 1 m; the hold adds 60 degrees
+    assert abs((yaw[35] - yaw[15]) - 60.0) < 1.0
+    rate = np.diff(yaw[15:36])
+    assert rate[0] < 1.0 and rate[-1] < 1.0 and rate.max() < 4.8   # smoothstep: 4.5 deg peak
+    R2, t2 = tr.world_from_rig_at(tr.timestamps)
+    np.testing.assert_array_equal(R2, tr.R)
+    np.testing.assert_array_equal(t2, tr.t)
+
+
+def test_perturb_rig_rotates_about_the_centre():
+    from mvba.synthetic import rig_preset
+
+    rig = rig_preset("uav4", 188, 120)
+    bad = perturb_rig(rig, "cam2", 1.0)
+    for a, b in zip(rig.cameras, bad.cameras):
+        ca = -a.cam_from_rig.rotation_matrix.T @ a.cam_from_rig.translation
+        cb = -b.cam_from_rig.rotation_matrix.T @ b.cam_from_rig.translation
+        np.testing.assert_allclose(ca, cb, atol=1e-12)
+        angle = math.degrees(a.cam_from_rig.angle_to(b.cam_from_rig))
+        assert angle == pytest.approx(1.0 if a.name == "cam2" else 0.0, abs=1e-9)
+
+
+def test_corrupt_tracks():
+    from mvba.synthetic import rig_preset
+    from mvba.tracking.store import Tracks
+
+    rig = rig_preset("uav4", 188, 120)
+    rng = np.random.default_rng(0)
+    n_tracks, per = 200, 5
+    tid = np.repeat(np.arange(n_tracks), per)
+    cam = np.repeat(rng.integers(0, 4, n_tracks), per)
+    frame = np.tile(np.arange(per), n_tracks)
+    pix = np.column_stack([rng.uniform(60, 120, len(tid)), rng.uniform(40, 80, len(tid))])
+    rays = np.zeros((len(tid), 3))
+    for c in range(4):
+        rays[cam == c] = rig.cameras[c].camera.unproject(pix[cam == c])
+    tracks = Tracks(frame, cam, tid, pix, rays, np.ones(len(tid)), rig.names,
+                    [f"{f:06d}" for f in range(per)], np.arange(per) / 14.0, "x")
+    for mode in ("random", "offset"):
+        bad, ids = corrupt_tracks(tracks, rig, 0.1, seed=3, mode=mode)
+        assert len(ids) == 20 and bad.stats["faults"]["corrupted_observations"] == 100
+        rows = np.isin(tracks.track_id, ids)
+        np.testing.assert_array_equal(bad.pixel[~rows], tracks.pixel[~rows])
+        moved = np.linalg.norm(bad.pixel[rows] - tracks.pixel[rows], axis=1)
+        assert np.all(moved > 0)
+        if mode == "offset":
+            assert np.all((moved > 4.9) & (moved < 20.1))
+        for c in range(4):
+            m = bad.camera == c
+            np.testing.assert_allclose(bad.ray[m], rig.cameras[c].camera.unproject(
+                bad.pixel[m].astype(float)), atol=1e-6)
+            inside = rig.cameras[c].camera.valid_mask()
+            px = np.rint(bad.pixel[m & rows]).astype(int)
+            assert inside[px[:, 1].clip(0, 119), px[:, 0].clip(0, 187)].mean() > 0.95
 
 
 # ============================================================================ helpers
@@ -116,6 +269,7 @@ def clean(work):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
 
 
+@slow
 def test_clean_reference_run(clean):
     rep = clean["report"]
     assert rep["counts"]["registered"] == rep["counts"]["frames"] == 40
@@ -135,6 +289,7 @@ def dark(work):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
 
 
+@slow
 def test_dark_camera_images_are_dark(dark):
     seq = dark["seq"]
     info = json.loads((seq / "truth" / "faults.json").read_text())
@@ -145,6 +300,7 @@ def test_dark_camera_images_are_dark(dark):
         assert lo <= img[mask].mean() <= hi, f
 
 
+@slow
 def test_dark_camera_tracking_survives_and_reports_the_gap(dark):
     tr = load_tracks(dark["tracks"])
     assert tr.num_frames == 70
@@ -166,6 +322,7 @@ def test_dark_camera_tracking_survives_and_reports_the_gap(dark):
     assert len(np.intersect1d(before, after)) == 0
 
 
+@slow
 def test_dark_camera_reconstruction_keeps_registering(dark):
     from mvba.model import SparseModel
 
@@ -195,6 +352,7 @@ def blur(work):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
 
 
+@slow
 def test_blur_reproject_agrees_with_subframe_renders():
     """The cheap blur (one render, image paths of the true 3D points) against the exact one
     (mean of renders at 24 sub-exposure poses), on small images of a fast flight."""
@@ -226,6 +384,7 @@ def test_blur_reproject_agrees_with_subframe_renders():
         assert error < 0.35 * effect, (c, error, effect)       # measured 0.24
 
 
+@slow
 def test_blur_lengths_recorded(blur):
     info = json.loads((blur["seq"] / "truth" / "faults.json").read_text())
     assert info["blurred_frame_sets"] == list(range(40))
@@ -236,6 +395,7 @@ def test_blur_lengths_recorded(blur):
     assert b[:, :, 2].max() < 16.0                             # measured 14.1 px max
 
 
+@slow
 def test_blur_tracking_degrades_gracefully(blur, clean):
     from mvba.tracking.evaluate import evaluate_tracks
 
@@ -255,6 +415,7 @@ def test_blur_tracking_degrades_gracefully(blur, clean):
     #                                                            measured 3-4 vs 6-7 frame sets
 
 
+@slow
 def test_blur_reconstruction_within_bounds(blur, clean):
     rep = blur["report"]
     assert rep["counts"]["registered"] == 40
@@ -281,11 +442,13 @@ def drop(work):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep, "strict_error": str(e.value)}
 
 
+@slow
 def test_drop_partial_images_clear_error(drop):
     msg = drop["strict_error"]
     assert "lacks 000008" in msg and "allow_missing_frames" in msg and "\n" not in msg
 
 
+@slow
 def test_drop_sequence_layout(drop):
     seq = drop["seq"]
     info = json.loads((seq / "truth" / "faults.json").read_text())
@@ -297,6 +460,7 @@ def test_drop_sequence_layout(drop):
     assert len(_truth(seq)[0]) == 32
 
 
+@slow
 def test_drop_tracking_survives(drop):
     tr = load_tracks(drop["tracks"])
     assert tr.num_frames == 32
@@ -316,11 +480,13 @@ def test_drop_tracking_survives(drop):
 @pytest.mark.xfail(strict=True, reason="mvba.tracking does not report a gap in the timestamps "
                    "(frame sets 20..27 never recorded, dt = 0.64 s instead of 0.071 s): nothing "
                    "in frame_status or stats['gaps'] says so")
+@slow
 def test_drop_time_gap_reported_by_tracker(drop):
     tr = load_tracks(drop["tracks"])
     assert any(g["frame"] == 20 for g in tr.stats["gaps"])
 
 
+@slow
 def test_drop_resection_recovers_after_the_gap(drop):
     from mvba.model import SparseModel
 
@@ -337,6 +503,7 @@ def test_drop_resection_recovers_after_the_gap(drop):
 
 
 # ============================================================================ 4. outlier tracks
+@slow
 def test_outlier_tracks_accuracy_within_1_5x_of_clean(clean, work):
     """10 % of the tracks get random pixels (all their observations); three corruptions."""
     from mvba.model import SparseModel
@@ -374,6 +541,7 @@ def rotation(work):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
 
 
+@slow
 def test_pure_rotation_truth(rotation):
     R, t = _truth(rotation["seq"])
     c = _centres(R, t)
@@ -384,6 +552,7 @@ def test_pure_rotation_truth(rotation):
     assert np.linalg.norm(c[14] - c[0]) > 1.0                  # it flew before
 
 
+@slow
 def test_pure_rotation_invents_no_translation(rotation):
     from mvba.model import SparseModel
 
@@ -444,6 +613,7 @@ def fog_checked(work, fog):
     return {"seq": seq, "tracks": tp, "ws": ws, "report": rep}
 
 
+@slow
 def test_fog_images_are_textureless(fog):
     seq = fog["seq"]
     vis = _fog_frames(seq)
@@ -461,12 +631,14 @@ def test_fog_images_are_textureless(fog):
 @pytest.mark.xfail(strict=True, reason="mvba.tracking flags an image as dark/textureless only by "
                    "the std of its grey levels (dark_std 3); a white-out's vignetting alone gives "
                    "std 7.8, so fog frame sets are status 0 and KLT tracks sensor noise")
+@slow
 def test_fog_textureless_frames_reported_by_tracker(fog):
     tr = load_tracks(fog["tracks"])
     whiteout = [f for f, v in _fog_frames(fog["seq"]).items() if v == 0]
     assert np.all(tr.frame_status[whiteout] == FRAME_DARK)
 
 
+@slow
 def test_fog_no_crash_no_invented_poses(fog):
     # default settings: either a clear error (too few frame sets registered) or a model
     if fog["error"] is not None:
@@ -487,6 +659,7 @@ def test_fog_no_crash_no_invented_poses(fog):
     assert np.nanmax(pos) < 0.02                               # what is registered is right
 
 
+@slow
 def test_fog_bridged_by_relocalisation_when_flagged(fog_checked):
     """With the texture test seeing the fog: tracks pause over the 2-frame white-out, the first
     frame set after it is re-localised by gP3P RANSAC; after the 8-frame fog bank every track
@@ -533,6 +706,7 @@ def _sigma0(report) -> float:
     return float(np.median([fi["sigma0"] for fi in report["frames"] if "sigma0" in fi]))
 
 
+@slow
 def test_rig_off_shows_in_reconstruction_residuals(rig_off, clean):
     rep = rig_off["report"]
     assert any("calibration differs" in w for w in rep["warnings"])
@@ -548,6 +722,7 @@ def _changes(comparison) -> dict:
     return {e["camera"]: e for e in comparison["calibration_changes"]}
 
 
+@slow
 def test_rig_off_detected_by_calibrating_batch(rig_off):
     ch = _changes(rig_off["comparison"])
     rot = {k: v["cam_from_rig_rotation_change_gon"] for k, v in ch.items()}
@@ -564,6 +739,7 @@ def test_rig_off_detected_by_calibrating_batch(rig_off):
     assert err < 0.6 * ANGLE, err                              # measured 0.37 deg
 
 
+@slow
 def test_rig_off_recovered_from_a_good_model(clean, work):
     """The calibrating batch BA started from the clean reconstruction with only rig.yaml
     replaced by the perturbed one: it has to find the 1 degree itself."""
@@ -589,6 +765,7 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
                    "calibrating batch moves cam2/cam3 by ~37 mm along their optical axes (3.8 "
                    "a-priori sigma, 15 a-posteriori) and scales the block by 0.94 (keyframe ATE "
                    "after SE3 alignment 0.30 m vs 1.4 cm incremental)")
+@slow
 def test_calibrating_batch_keeps_the_true_rig(clean, work):
     from mvba.compare import CompareConfig, compare_batch
 
