@@ -107,6 +107,9 @@ def main() -> int:
                                         ref.registered)
     else:
         res["pycolmap"]["error"] = ref_error
+    log = work / "reference" / "colmap_reference.log"
+    capped = log.is_file() and "Reached maximum runtime" in log.read_text(errors="replace")
+    res["pycolmap"]["stopped_at_max_runtime_s"] = ref_cfg.max_runtime_s if capped else None
     res["speed_ratio_pycolmap_over_mvba"] = t_colmap / t_mvba
     (work / "bench_pipeline_vs_colmap.json").write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
@@ -120,6 +123,9 @@ def main() -> int:
               f"({res['pycolmap']['ate']['frame_sets']} frame sets registered)")
     else:
         print(f"pycolmap failed after {t_colmap:.1f} s: {ref_error}")
+    if capped:
+        print(f"(pycolmap's mapping was stopped at its max_runtime_s = {ref_cfg.max_runtime_s} s "
+              "before registering every frame set: the ratio is a lower bound)")
     print(f"RATIO pycolmap / mvba = {t_colmap / t_mvba:.1f}x (target >= 20x)")
     return 0
 
