@@ -72,9 +72,10 @@ def sample_bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     Points outside the image take the nearest border value (callers mask them anyway)."""
     shape = xy.shape[:-1]
     if len(shape) == 2 and 0 < shape[0] < _REMAP_ROWS and 0 < shape[1] < _REMAP_ROWS:
-        m = xy.astype(np.float32, copy=False)            # (rows, cols, 2): one remap call
-        return cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        # (rows, cols, 2): one remap call; contiguous maps (strided ones cost 10x in cv2)
+        mx = np.ascontiguousarray(xy[..., 0], dtype=np.float32)
+        my = np.ascontiguousarray(xy[..., 1], dtype=np.float32)
+        return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     flat = np.ascontiguousarray(xy.reshape(-1, 2), dtype=np.float32)
     n = flat.shape[0]
     if n == 0:
@@ -129,7 +130,7 @@ def _local_warp(cam_a, cam_b, geo: PairGeometry, pix_a: np.ndarray, rho: np.ndar
 
 def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGeometry,
                  pix_a: np.ndarray, mask_b: np.ndarray, cfg, refine: bool = True,
-                 coarse: int = 48) -> SearchResult:
+                 coarse: int = 32, warp_every: int = 4) -> SearchResult:
     """Best match in B of features `pix_a` (M, 2) of A along their epipolar curves.
 
     `img_a`, `img_b` are float32 grey images; `mask_b` (H, W) bool is where B's patches may be
@@ -187,9 +188,16 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     pix, valid = cam_b.project(Rr[feat] + rho[:, None] * geo.t_ba)
     valid &= _in_mask(mask_b, pix)
 
-    # 3. local warps (coarse, interpolated in rho) and NCC of warped patches
-    Jc = _local_warp(cam_a, cam_b, geo, pix_a, np.broadcast_to(rho_c, (M, coarse)))
-    J = Jc[feat, jl] * (1 - w)[:, None, None] + Jc[feat, jl + 1] * w[:, None, None]
+    # 3. local warps (at every warp_every-th coarse sample, interpolated linearly in rho: the
+    #    warp changes slowly along the curve) and NCC of warped patches
+    kw = np.arange(0, coarse, warp_every)
+    if kw[-1] != coarse - 1:
+        kw = np.append(kw, coarse - 1)
+    Jw = _local_warp(cam_a, cam_b, geo, pix_a, np.broadcast_to(rho_c[kw], (M, len(kw))))
+    seg = np.clip(np.searchsorted(rho_c[kw], rho, side="right") - 1, 0, len(kw) - 2)
+    r0, r1 = rho_c[kw][seg], rho_c[kw][seg + 1]
+    u = np.clip((rho - r0) / np.where(r1 > r0, r1 - r0, 1.0), 0.0, 1.0)
+    J = Jw[feat, seg] * (1 - u)[:, None, None] + Jw[feat, seg + 1] * u[:, None, None]
     J = np.where(np.isfinite(J), J, 0.0)
     pts = pix[:, None, :] + offs[None] @ np.swapaxes(J, 1, 2)             # (T, K, 2)
     cand, cand_std = _normalise(sample_bilinear(img_b, np.where(np.isfinite(pts), pts, -1e4)))

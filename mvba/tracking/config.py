@@ -45,12 +45,14 @@ class KLTConfig:
     min_eigenvalue: float = 1e-4              # LK drops points whose gradient matrix is weaker (cv2 minEigThreshold)
     fb_threshold_px: float = 0.5              # forward-backward error above which a track ends (px)
     template_px: int = 11                     # affine refinement against the feature's first patch: template side (odd px; 0 = off)
-    template_iterations: int = 2              # inverse-compositional Gauss-Newton iterations per frame
+    template_iterations: int = 2              # inverse-compositional Gauss-Newton iterations per refinement
+    template_every: int = 2                   # refine (and test) against the template every N frames (between: KLT only; no drift builds up)
     template_sigma_px: float = 0.0            # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_min_ncc: float = 0.8             # a track whose patch no longer matches its template (NCC) ends
     template_max_shift_px: float = 1.5        # ... or whose refinement moves it further from the KLT result
     reanchor_scale: float = 1.6               # the template is re-taken when its affine scale leaves [1/s, s]
     split_threshold_px: float = 0.3           # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
+    drop_back_frames: int = 16                # a track ended by the template tests also loses its observations of the last N frames (<= outliers.long_gap)
     max_gap_frames: int = 2                   # missing/dark frames a camera may skip and keep its tracks
 
     def validate(self) -> None:
@@ -117,7 +119,7 @@ class AssociationConfig:
     merge_radius_px: float = 2.0              # a match this close to a partner feature joins that feature
     min_texture: float = 4.0                  # patch standard deviation (grey levels) below which no search is made
     epipolar_threshold_px: float = 2.0        # associated pairs drifting off the calibrated epipolar curve are split
-    retry_every: int = 10                     # unassociated older features are searched again every N frames
+    retry_every: int = 10                     # unassociated older features are searched again after N frames (on detection frames)
     max_per_pair: int = 150                   # search budget per pair and direction per frame
 
     def validate(self) -> None:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -52,6 +52,8 @@ _DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int
            "tgrad": np.float32, "G": np.float32}
 
 #: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
+_NO_CLOCK = nullcontext()
+
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
              "msac_rejected", "slide_rejected", "new", "associated", "new_associations",
              "epipolar_split",
@@ -156,6 +158,7 @@ class RigTracker:
         self._committed: list[tuple] = []
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
+        self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
             if threads > 1 else None
@@ -195,21 +198,27 @@ class RigTracker:
         iy = np.clip(np.rint(pix[:, 1] / step).astype(int), 0, smap.shape[0] - 1)
         return smap[iy, ix]
 
-    def _reject(self, cam: int, rows: np.ndarray, after_frame: int) -> int:
-        """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
-        st = self.state[cam]
-        ids = st.ids[rows]
+    def _drop_recent(self, cam: int, ids: np.ndarray, after_frame: int) -> None:
+        """Remove observations of track ids in camera `cam` made after `after_frame`."""
         for obs in self.window:
             if obs.frame > after_frame:
                 obs.drop(cam, ids)
+
+    def _reject(self, cam: int, rows: np.ndarray, after_frame: int) -> int:
+        """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
+        st = self.state[cam]
+        self._drop_recent(cam, st.ids[rows], after_frame)
         st.keep(~rows)
         return int(rows.sum())
 
     # ------------------------------------------------------------------ per-camera steps
-    @contextmanager
     def _clock(self, cam: int, name: str):
-        """Accumulate this thread's CPU time of a step in `self.timing[name]` (seconds)."""
-        t0 = time.thread_time()
+        """With `profile` on: accumulate this thread's CPU time of a step in `timing[name]`."""
+        return self._timed(cam, name) if self.profile else _NO_CLOCK
+
+    @contextmanager
+    def _timed(self, cam: int, name: str):
+        t0 = time.thread_time()            # (a system call: ~0.1 ms here, so off by default)
         try:
             yield
         finally:
@@ -268,6 +277,10 @@ class RigTracker:
         st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
         st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
         st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
+        # a patch that fails now was already sliding before: its recent observations go too
+        back = min(kc.drop_back_frames, self.cfg.outliers.long_gap)
+        if back > 0 and (good & ~fine).any():
+            self._drop_recent(c, st.ids[good & ~fine], t - back)
         st.keep(fine)
         # strong deformation: the template is re-taken here (rare; the track goes on)
         a = st.A.astype(np.float64)
@@ -364,7 +377,7 @@ class RigTracker:
             elif len(st):
                 with self._clock(c, "klt"):
                     good = self._klt_step(c, img, stats)
-                if cfg.klt.template_px:
+                if cfg.klt.template_px and t % cfg.klt.template_every == 0:
                     with self._clock(c, "refine"):
                         self._refine_step(c, t, fimg[c], stats, good)
                 else:
@@ -495,7 +508,8 @@ class RigTracker:
         sa, sb = self.state[src], self.state[dst]
         free = (sa.assoc & bit) == 0
         new = free & (sa.born == t)
-        retry = free & ~new & (t - sa.tried >= cfg.retry_every)
+        # older features are retried only on frames where this camera detected (every few frames)
+        retry = free & ~new & (t - sa.tried >= cfg.retry_every) & (sa.last_detect == t)
         cand = np.concatenate([np.flatnonzero(new), np.flatnonzero(retry)])[:cfg.max_per_pair]
         if not len(cand):
             return 0

@@ -1,0 +1,193 @@
+"""Benchmark of `mvba track`: frame sets per second (4 cameras, 752x480, with association) and
+peak memory against sequence length.
+
+Speed. The bundled `sample_data/uav` (40 frame sets of the 4-camera uav4 rig, 752x480) is
+played forwards and backwards ("ping-pong", so the motion stays continuous) up to `--frames`
+frame sets and tracked with the default config (detection, KLT + forward-backward + template
+refinement, ray MSAC, three-view test, stereo association of both pairs):
+
+- `tracker`: `RigTracker.process` on images already in memory;
+- `stage`:   the full `track()` stage on the same frames read from PNG files (symlinks), with
+             decoding, checkpoints and the final write;
+- reference, measured in the same run on the same frames: bare `cv2.calcOpticalFlowPyrLK`
+  (one forward call per camera and frame set, as many points as the tracker has, same window
+  and pyramid). The ratio tracker / reference is the machine-independent number: the load of
+  the machine (printed) changes both.
+
+Memory (`--memory`): the stage runs in fresh subprocesses on ping-pong sequences of 200 and
+1800 frame sets (rendering 1,800 frames takes long; the 40 rendered frames are looped) and each
+prints its peak RSS.
+
+    .venv/bin/python bench/bench_tracking.py [--frames 200] [--threads 2] [--memory]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mvba.rig import Rig  # noqa: E402
+from mvba.tracking import load_tracks, track  # noqa: E402
+from mvba.tracking.config import TrackConfig  # noqa: E402
+from mvba.tracking.tracker import RigTracker  # noqa: E402
+
+
+def ping_pong(n_src: int, n: int) -> list[int]:
+    cycle = list(range(n_src)) + list(range(n_src - 2, 0, -1))
+    return [cycle[i % len(cycle)] for i in range(n)]
+
+
+def looped_sequence(src: Path, rig: Rig, n: int, dst: Path) -> Path:
+    """A sequence folder of n frame sets made of symlinks to src's images (ping-pong order)."""
+    names = sorted(p.stem for p in (src / rig.names[0]).glob("*.png"))
+    order = ping_pong(len(names), n)
+    for cam in rig.names:
+        (dst / cam).mkdir(parents=True, exist_ok=True)
+        for i, k in enumerate(order):
+            os.symlink((src / cam / f"{names[k]}.png").resolve(), dst / cam / f"{i:06d}.png")
+    (dst / "rig.yaml").write_text((src / "rig.yaml").read_text())
+    return dst
+
+
+def bench_speed(src: Path, n: int, threads: int) -> dict:
+    rig = Rig.load(src / "rig.yaml")
+    names = sorted(p.stem for p in (src / rig.names[0]).glob("*.png"))
+    imgs = [[cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE) for c in rig.names]
+            for nm in names]
+    order = ping_pong(len(imgs), n)
+    cfg = TrackConfig()
+    cfg.threads = threads
+    R, t = rig.cam_from_rig_arrays()
+    tracker = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    kc = cfg.klt
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, kc.max_iterations, kc.epsilon)
+
+    def reference(n_pts: int) -> tuple[float, float]:
+        """Bare forward LK over the same frames: (wall s, CPU s)."""
+        pts = [cv2.goodFeaturesToTrack(imgs[0][c], n_pts, 0.001, 5).astype(np.float32)
+               for c in range(len(rig))]
+        w0, c0 = time.perf_counter(), time.process_time()
+        for i in range(1, n):
+            a, b = imgs[order[i - 1]], imgs[order[i]]
+            for c in range(len(rig)):
+                cv2.calcOpticalFlowPyrLK(a[c], b[c], pts[c], None,
+                                         winSize=(kc.window_px,) * 2, maxLevel=kc.levels,
+                                         criteria=crit)
+        return time.perf_counter() - w0, time.process_time() - c0
+
+    # the reference runs before and after the tracker (the machine's load drifts)
+    ref1 = reference(250)
+    feats = []
+    w0, c0 = time.perf_counter(), time.process_time()
+    for i, k in enumerate(order):
+        st = tracker.process(i, imgs[k])
+        feats.append(st["features"])
+        tracker.pop_committed()
+    t_tracker, cpu_tracker = time.perf_counter() - w0, time.process_time() - c0
+    tracker.close()
+    # CPU time by step, in a second pass with the (slightly costly) step clocks on
+    prof = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    prof.profile = True
+    for i, k in enumerate(order[:min(n, 80)]):
+        prof.process(i, imgs[k])
+        prof.pop_committed()
+    prof.close()
+    steps = {k: v / min(n, 80) for k, v in sorted(prof.timing.items(), key=lambda kv: -kv[1])}
+    n_pts = int(np.mean(feats))
+    ref2 = reference(n_pts)
+    t_ref = ref2[0]
+    cpu_ref = ref2[1]
+
+    # the whole stage from PNG files
+    with tempfile.TemporaryDirectory() as tmp:
+        seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
+        t0 = time.perf_counter()
+        out = track({"threads": threads}, seq, None, Path(tmp) / "out")
+        t_stage = time.perf_counter() - t0
+        s = load_tracks(out).stats["summary"]
+    return {"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
+                                                           rig.cameras[0].camera.height],
+            "threads": threads, "points_per_camera": n_pts,
+            "tracker_fps": n / t_tracker, "stage_fps": n / t_stage,
+            "reference_lk_fps": (n - 1) / t_ref,
+            "reference_lk_fps_before": (n - 1) / ref1[0],
+            "tracker_over_reference": (n / t_tracker) / ((n - 1) / t_ref),
+            "tracker_cpu_seconds_per_frame_set": cpu_tracker / n,
+            "reference_cpu_seconds_per_frame_set": cpu_ref / (n - 1),
+            "cpu_ratio": (cpu_ref / (n - 1)) / (cpu_tracker / n),
+            "cpu_ms_per_frame_set_by_step": {k: round(1e3 * v, 2) for k, v in steps.items()},
+            "new_associations_per_frame": float(np.sum(s["new_associations"]) / 2 / n),
+            "mean_occupied_cells": s["mean_occupied_cells"], "usable_cells": s["usable_cells"]}
+
+
+def bench_memory(src: Path, lengths: list[int], threads: int) -> list[dict]:
+    rig = Rig.load(src / "rig.yaml")
+    rows = []
+    for n in lengths:
+        with tempfile.TemporaryDirectory() as tmp:
+            seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
+            code = ("import json, resource, sys, time; sys.path.insert(0, %r);"
+                    "from mvba.tracking import track, load_tracks;"
+                    "t0 = time.perf_counter();"
+                    "p = track({'threads': %d}, %r, None, %r);"
+                    "dt = time.perf_counter() - t0;"
+                    "n = load_tracks(p).stats['summary']['observations'];"
+                    "print(json.dumps({'peak_rss_mb': resource.getrusage("
+                    "resource.RUSAGE_SELF).ru_maxrss / 1024, 'seconds': dt, "
+                    "'observations': n}))") % (str(REPO), threads, str(seq), str(Path(tmp) / "o"))
+            r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                               check=True)
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            row["frame_sets"] = n
+            rows.append(row)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sequence", type=Path, default=REPO / "sample_data" / "uav")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
+    args = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} "
+          f"(other processes slow both the tracker and the reference)")
+    r = bench_speed(args.sequence, args.frames, args.threads)
+    print(f"{r['cameras']} cameras {r['image'][0]}x{r['image'][1]}, {r['frame_sets']} frame "
+          f"sets, {r['points_per_camera']} features per camera, threads={r['threads']}, "
+          f"{r['new_associations_per_frame']:.1f} new associations per frame set")
+    print(f"tracker (images in memory)   {r['tracker_fps']:7.1f} frame sets/s")
+    print(f"stage (PNG decode + write)   {r['stage_fps']:7.1f} frame sets/s")
+    print(f"reference: bare forward LK   {r['reference_lk_fps']:7.1f} frame sets/s")
+    print(f"   (reference before the tracker: {r['reference_lk_fps_before']:.1f} frame sets/s)")
+    print(f"ratio tracker / reference    {r['tracker_over_reference']:7.3f}   (wall clock)")
+    print(f"CPU time per frame set: tracker {1e3 * r['tracker_cpu_seconds_per_frame_set']:.1f} "
+          f"ms (all threads), reference {1e3 * r['reference_cpu_seconds_per_frame_set']:.1f} "
+          f"ms; ratio {r['cpu_ratio']:.3f} (CPU time does not count other processes: the "
+          f"steadier number on a shared machine)")
+    print("CPU ms per frame set by step: " + ", ".join(
+        f"{k} {v:.1f}" for k, v in r["cpu_ms_per_frame_set_by_step"].items()))
+    cpu_fps = 2.0 / r['tracker_cpu_seconds_per_frame_set']
+    print(f"=> on 2 idle cores at most {cpu_fps:.1f} frame sets/s (CPU time / 2; the "
+          f"tracker's own parallelism is per camera)")
+    if args.memory:
+        for row in bench_memory(args.sequence, [200, 1800], args.threads):
+            print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS {row['peak_rss_mb']:7.1f} MB"
+                  f"  ({row['observations']} observations, {row['seconds']:.0f} s)")
+    print(json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()
