@@ -238,12 +238,14 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     _reject_unknown(pose, _POSE_KEYS, source, f"{key}.cam_from_rig.")
     q = _numbers(pose.get("rotation_wxyz"), 4, source, f"{key}.cam_from_rig.rotation_wxyz")
     t = _numbers(pose.get("translation"), 3, source, f"{key}.cam_from_rig.translation")
-    if abs(np.linalg.norm(q) - 1.0) > 1e-6:
+    with np.errstate(over="ignore"):  # [1e308, ...] has norm inf: rejected just below
+        q_norm = float(np.linalg.norm(q))
+    if abs(q_norm - 1.0) > 1e-6:
         raise ConfigError(f"{source}: '{key}.cam_from_rig.rotation_wxyz' must be a unit "
-                          f"quaternion, found norm {np.linalg.norm(q):.6g}")
+                          f"quaternion, found norm {q_norm:.6g}")
     sigma = data.get("pixel_sigma", 0.5)
     sigma = _number(sigma, source, f"{key}.pixel_sigma")
     if sigma <= 0:
         raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
-    return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / np.linalg.norm(q), t),
+    return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
                      pixel_sigma=sigma)

@@ -149,8 +149,8 @@ def read_npz(path: Path, what: str, rerun: str) -> dict[str, np.ndarray]:
         found = ("an empty file" if not head else "a single .npy array"
                  if head == b"\x93NUMPY" else f"a file starting with {head!r}")
         raise InputError(f"{path}: expected a {what} (an .npz archive), found {found}; {rerun}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
+    try:  # our own handle: numpy leaks it when the archive is damaged
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 - only the archive is read here: any failure
         # (truncation, CRC/zlib errors, pickled object arrays, bad .npy headers) means damage
