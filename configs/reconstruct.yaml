@@ -29,8 +29,9 @@ intersection:  # new points
   retries: 1  # re-intersect without the outlier rays this many times
 ba:  # incremental/batch BA
   robust_kernel: huber  # IRLS kernel on whitened ray residuals
-  robust_k: 2.5  # kernel constant (standard deviations)
+  robust_k: 4.0  # kernel constant (sigma; inliers (Rayleigh) stay at weight 1)
   reject_sigma: 8.0  # factors with |residual| above this many sigma are switched off
+  readmit_sigma: 4.0  # a switched-off factor comes back below this many sigma
   relin_threshold: 0.5  # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
   wildfire_threshold: 0.05  # back-substitute points of poses whose update changed by > this (sigma)
   max_iterations_per_update: 1  # re-linearise + solve rounds per incremental update (iSAM2: 1)
@@ -39,8 +40,9 @@ ba:  # incremental/batch BA
   batch_tolerance: 1.0e-10  # batch stops when the relative cost decrease is below this
   schur_bucket: 8  # points grouped by first/last keyframe // this for the Schur GEMMs
   blas_threads: 1  # BLAS threads for the dense algebra (None: library default)
-ba_gate_sigma: 30.0  # rays of mapped points off by more: not given to the BA
+ba_gate_sigma: 12.0  # rays farther from their prediction (Mahalanobis) skip the BA
 final_updates: 3  # extra incremental updates (no new factors) at the end
+final_relin_threshold: 0.2  # ... with this re-linearisation threshold (sigma)
 batch: true  # also run the batch mode of the solver (inc vs batch)
 refine_frames: true  # re-resect non-keyframes against the final map
 constant_velocity: true  # resection prior: previous pose + last motion

@@ -97,8 +97,9 @@ class ReconstructConfig:
     resection: ResectionConfig = field(default_factory=ResectionConfig)  # per frame set
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)  # new points
     ba: SolverOptions = field(default_factory=SolverOptions)            # incremental/batch BA
-    ba_gate_sigma: float = 30.0           # rays of mapped points off by more: not given to the BA
+    ba_gate_sigma: float = 12.0           # rays farther from their prediction (Mahalanobis) skip the BA
     final_updates: int = 3                # extra incremental updates (no new factors) at the end
+    final_relin_threshold: float = 0.2    # ... with this re-linearisation threshold (sigma)
     batch: bool = True                    # also run the batch mode of the solver (inc vs batch)
     refine_frames: bool = True            # re-resect non-keyframes against the final map
     constant_velocity: bool = True        # resection prior: previous pose + last motion
@@ -247,9 +248,13 @@ class _Pipeline:
         # other modules take DESIGN's Xh >= 0 convention (and flip X -> -X, the antipodal
         # direction): hand them the constrained estimate at infinity, [X0 / |X0|, 0]
         Xw = self.ba.point_estimates()
+        Xl = self.ba.point_estimates(local=True)
         neg = Xw[:, 3] < 0
-        Xw[neg, 3] = 0.0
-        Xw[neg] /= np.linalg.norm(Xw[neg], axis=1, keepdims=True)
+        # at infinity the direction is the one from the anchor (X0 of the local point), not
+        # X0 + A Xh of the world point, which is off by |A| |Xh|
+        Xw[neg] = np.concatenate([Xl[neg, :3] / np.linalg.norm(Xl[neg, :3], axis=1,
+                                                                keepdims=True),
+                                  np.zeros((int(neg.sum()), 1))], axis=1)
         self.Xw = Xw
         self.Xl = self.ba.point_estimates(local=True)
         self.anchor = self.ba.point_anchors()
@@ -552,12 +557,25 @@ class _Pipeline:
         return ref, rows, pts
 
     def _gate(self, f: int, rows: np.ndarray, pts: np.ndarray) -> np.ndarray:
-        """Rays of mapped points within `ba_gate_sigma` of their prediction at frame f's pose."""
-        from mvba.estimation.residuals import angular_error, predict_directions
+        """Rays of mapped points whose innovation at frame f's pose is plausible: the
+        Mahalanobis distance of the ray residual r (2,) with covariance ``sigma^2 I + J C J^T``
+        (J = dr/dpoint, C the point's covariance given the poses) below `ba_gate_sigma`. A point
+        whose depth is undetermined (e.g. a stereo pair looking along its baseline) may be far
+        off along that direction, and exactly its new rays fix it; an isotropic inflation would
+        also let through rays that are off across it (measured: 10% outlier tracks then cost
+        4x the clean ATE)."""
+        from mvba.estimation.residuals import linearize_rays
 
-        d = predict_directions(self.Xw[pts], self.R[f], self.t[f], self.Rc[self.cam[rows]],
-                               self.tc[self.cam[rows]])
-        return angular_error(self.ray[rows], d) <= self.cfg.ba_gate_sigma * self.sigma[rows]
+        R, t = self.R[f], self.t[f]
+        Rn = np.broadcast_to(R, (len(pts), 3, 3))
+        L = linearize_rays(self.Xl[pts], Rn, t + self.anchor[pts] @ R.T, self.Rc[self.cam[rows]],
+                           self.tc[self.cam[rows]], self.ray[rows], 1.0)
+        D = L.d_point
+        S = np.einsum("nai,nij,nbj->nab", D, self.Cl[pts], D) + \
+            (self.sigma[rows] ** 2)[:, None, None] * np.eye(2)
+        r = L.residual
+        m2 = np.einsum("na,nab,nb->n", r, np.linalg.inv(S), r)
+        return (L.cos_angle > 0) & (m2 <= self.cfg.ba_gate_sigma ** 2)
 
     def _predict(self, f: int):
         """Prior pose of frame f: the previous pose moved by the last inter-frame motion
@@ -688,12 +706,17 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
     # iSAM2's update() again at the end); the online state is kept for the report
     R_online, t_online = solver.pose_estimates()
     flush = []
-    for _ in range(cfg.final_updates):
-        st = solver.update()
-        flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
-                          affected_points=st.affected_points))
-        if st.relinearized_variables == 0:
-            break
+    online_threshold = solver.opt.relin_threshold
+    solver.opt.relin_threshold = min(online_threshold, cfg.final_relin_threshold)
+    try:
+        for i in range(cfg.final_updates):
+            st = solver.update(robust_recheck=True)
+            flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
+                              affected_points=st.affected_points))
+            if st.relinearized_variables == 0:
+                break
+    finally:
+        solver.opt.relin_threshold = online_threshold
     if flush:
         P._refresh_points()
     timing = {"incremental_loop_s": t_inc,

@@ -108,13 +108,30 @@ def test_ten_percent_outlier_tracks(clean, dirty):
     assert ev["ate_rmse_m"] <= 1.5 * ev0["ate_rmse_m"] + 1e-3
     assert ev["rotation_rmse_gon"] <= 1.5 * ev0["rotation_rmse_gon"] + 5e-3
     assert res.batch["max_position_deviation_m"] < 0.01
-    # gross observations (> 3 px) that reached the BA are mostly switched off
-    off = seq.gross_offset_px[res.solver_factor_rows]
-    act = res.solver.factor_active()
-    gross = off > 3.0
-    assert gross.sum() > 10
-    assert np.mean(act[gross]) < 0.5
-    assert np.mean(~act[~gross]) < 0.005
+    # gross observations (> 3 px, i.e. > 10 sigma) at keyframes mostly never reach the BA (the
+    # innovation gate and the intersection checks stop them) ...
+    t = seq.tracks
+    at_kf = np.isin(t.frame, res.model.keyframes)
+    gross_kf = np.flatnonzero(at_kf & (seq.gross_offset_px > 3.0))
+    rows = res.solver_factor_rows
+    assert len(gross_kf) > 100
+    assert np.isin(gross_kf, rows).mean() < 0.2
+    # ... and what the BA keeps active is consistent with the solution (below reject_sigma);
+    # almost no clean factor is lost
+    ba = res.solver
+    f = ba.factors
+    R, tt = ba.pose_estimates()
+    X = ba.point_estimates(local=True)
+    A = ba.point_anchors()
+    from mvba.estimation.residuals import ray_residuals
+    n = f.n
+    Rk = R[f.kf[:n]]
+    r = ray_residuals(X[f.pt[:n]], Rk, tt[f.kf[:n]] + (Rk @ A[f.pt[:n]][:, :, None])[:, :, 0],
+                      ba.cam_R[f.cam[:n]], ba.cam_t[f.cam[:n]], f.ray[:n], f.sigma[:n])
+    act = ba.factor_active() & ba.point_active()[f.pt[:n]]
+    assert np.linalg.norm(r, axis=1)[act].max() < ba.opt.reject_sigma
+    clean_f = seq.gross_offset_px[rows] == 0
+    assert np.mean(~ba.factor_active()[clean_f]) < 0.005
 
 
 def test_update_report_fields(clean):

@@ -57,8 +57,9 @@ __all__ = ["SolverOptions", "RayBundleAdjuster", "UpdateStats", "BatchStats"]
 class SolverOptions:
     """Numerical options of the ray bundle adjuster (part of the reconstruct config)."""
     robust_kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"  # IRLS kernel on whitened ray residuals
-    robust_k: float = 2.5                 # kernel constant (standard deviations)
+    robust_k: float = 4.0                 # kernel constant (sigma; inliers (Rayleigh) stay at weight 1)
     reject_sigma: float = 8.0             # factors with |residual| above this many sigma are switched off
+    readmit_sigma: float = 4.0            # a switched-off factor comes back below this many sigma
     relin_threshold: float = 0.5          # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
     wildfire_threshold: float = 0.05      # back-substitute points of poses whose update changed by > this (sigma)
     max_iterations_per_update: int = 1    # re-linearise + solve rounds per incremental update (iSAM2: 1)
@@ -364,7 +365,11 @@ class RayBundleAdjuster:
         # hard rejection only from a factor's second linearisation on: at its first one the
         # point may be weakly determined and the new ray is what corrects it (robust weight only)
         seen = f.looks[idx] >= 1
-        ok = (lin.cos_angle > 0.0) & ((s <= self.opt.reject_sigma) | ~seen)
+        # hysteresis: an active factor is switched off above reject_sigma, a switched-off one
+        # comes back only below readmit_sigma (borderline factors do not flip between
+        # linearisations, so incremental and batch mode take the same decisions)
+        limit = np.where(f.active[idx], self.opt.reject_sigma, self.opt.readmit_sigma)
+        ok = (lin.cos_angle > 0.0) & ((s <= limit) | ~seen)
         w = robust_weight(s, self.opt.robust_kernel, self.opt.robust_k) * ok
         f.e[idx] = lin.residual
         f.Ap[idx] = lin.d_pose
@@ -573,14 +578,18 @@ class RayBundleAdjuster:
         q.dl[pts] = dl
 
     # ------------------------------------------------------------------ incremental update
-    def update(self) -> UpdateStats:
+    def update(self, robust_recheck: bool = False) -> UpdateStats:
         """One incremental step: linearise new factors, re-linearise variables whose delta exceeds
-        the threshold, update the Schur complement of affected points, solve, back-substitute."""
+        the threshold, update the Schur complement of affected points, solve, back-substitute.
+
+        `robust_recheck`: also re-linearise every factor outside the quadratic regime (robust
+        weight < 1 or switched off), so that their weights and rejections are decided again at
+        the current estimate, as the batch mode does at every iteration (used when finishing)."""
         t_start = time.perf_counter()
         st = UpdateStats(new_factors=self._pending_factors, new_points=self._pending_points)
         with blas_threads(self.opt.blas_threads):
             for it in range(max(1, self.opt.max_iterations_per_update)):
-                self._step(st, first=(it == 0))
+                self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0)
                 st.iterations += 1
                 if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
                     break
@@ -597,7 +606,7 @@ class RayBundleAdjuster:
         p = self.poses
         return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
 
-    def _step(self, st: UpdateStats, first: bool) -> None:
+    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False) -> None:
         f, p, q = self.factors, self.poses, self.points
         K, P, F = p.n, q.n, f.n
         tm = st.times
@@ -626,6 +635,8 @@ class RayBundleAdjuster:
         nnew = int(redo.sum())
         redo |= rp[f.kf[:F]] | rl[f.pt[:F]]
         redo |= f.looks[:F] == 1            # second look at last update's new factors
+        if robust_recheck:
+            redo |= f.linearized[:F] & (f.w[:F] < 1.0)
         idx = np.flatnonzero(redo)
         st.relinearized_factors += len(idx) - nnew
         t1 = time.perf_counter()

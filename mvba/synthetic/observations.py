@@ -325,8 +325,10 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
     Trajectory: ATE of the registered frame sets and of the keyframes after an SE(3) alignment
     (Sim(3) when the scale is arbitrary), in metres and in % of the true path length; rotation
     errors (gon). Points: direction errors (rad) of points at infinity (model Xh = 0 whose
-    landmark is at infinity), rotated into the truth frame by the alignment; classification
-    counts; median position error of finite points (m).
+    landmark is at infinity), rotated into the truth frame by the orientation alignment (the
+    rotation mapping the estimated rig orientations onto the true ones; `_se3`: by the
+    position-fitted SE(3) alignment instead); classification counts; median position error of
+    finite points (m, SE(3)-aligned).
     """
     from mvba.evaluation.metrics import ate
 
@@ -356,10 +358,21 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
     est_inf = model.at_infinity()
     true_inf = Xt[:, 3] == 0
     both = est_inf & true_inf
-    d_est = X[both, :3] @ Ra.T
-    d_est /= np.linalg.norm(d_est, axis=1, keepdims=True)
     d_true = Xt[both, :3] / np.linalg.norm(Xt[both, :3], axis=1, keepdims=True)
-    ang = np.arccos(np.clip(np.sum(d_est * d_true, axis=1), -1, 1))
+
+    def dir_err(R):
+        d = X[both, :3] @ R.T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return np.arccos(np.clip(np.sum(d * d_true, axis=1), -1, 1))
+
+    # directions are compared in the datum of orientations: the rotation that best maps the
+    # estimated rig orientations onto the true ones (chordal mean); the SE(3) alignment's
+    # rotation is fitted to positions and carries their (cm over tens of m) error
+    M = np.einsum("fij,fkj->ik", np.swapaxes(R_gt[reg], 1, 2), R_wr)
+    U, _, Vt = np.linalg.svd(M)
+    Ro = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    ang = dir_err(Ro)
+    ang_se3 = dir_err(Ra)
     fin = ~est_inf & ~true_inf
     P_est = s * (X[fin, :3] / X[fin, 3:]) @ Ra.T + ta
     P_true = Xt[fin, :3] / Xt[fin, 3:]
@@ -368,6 +381,9 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
                inf_est_true_finite=int((est_inf & ~true_inf).sum()),
                inf_direction_median_rad=float(np.median(ang)) if len(ang) else None,
                inf_direction_p90_rad=float(np.percentile(ang, 90)) if len(ang) else None,
+               inf_direction_median_rad_se3=float(np.median(ang_se3)) if len(ang) else None,
+               orientation_vs_se3_alignment_mrad=float(1e3 * np.arccos(np.clip(
+                   (np.trace(Ro @ Ra.T) - 1) / 2, -1, 1))),
                finite_position_median_m=float(np.median(np.linalg.norm(P_est - P_true, axis=1)))
                if fin.any() else None)
     return out
