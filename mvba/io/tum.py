@@ -54,8 +54,8 @@ def format_tum(traj: Trajectory, header: str | None = None) -> str:
     if header:
         lines += [f"# {h}" for h in header.splitlines()]
     lines.append("# timestamp tx ty tz qx qy qz qw")
-    q = traj.quat_wxyz
-    for ts, p, (w, x, y, z) in zip(traj.timestamps, traj.positions, q):
+    q = traj.quat_wxyz + 0.0                    # + 0.0: no "-0.000" in the file
+    for ts, p, (w, x, y, z) in zip(traj.timestamps, traj.positions + 0.0, q):
         lines.append(f"{ts:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
                      f"{x:.12f} {y:.12f} {z:.12f} {w:.12f}")
     return "\n".join(lines) + "\n"
