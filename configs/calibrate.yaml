@@ -9,7 +9,7 @@ rig_pixel_sigma: 0.5           # pixel_sigma written to rig.yaml (noise of track
 min_corners: 8                 # views with fewer detected corners are not used
 subpix_half_window: 5          # cornerSubPix half window (px); shrunk where corners are dense
 chessboard_fallback: sb        # when findChessboardCorners fails: sb, sb_exhaustive or none
-workers: 0                     # detection processes (0: one per core)
+workers: 0                     # detection threads (0: one per core)
 weighting: covariance          # ray residual whitening: covariance (2x2) or isotropic (scalar)
 loss: huber                    # robust kernel: huber, cauchy or none
 loss_scale: 3.0                # kernel width in robust std of the whitened residuals

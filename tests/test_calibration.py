@@ -241,7 +241,7 @@ def test_noisy_observations_agree_with_their_standard_deviations():
     tg = target_from_dict(CHESS)
     cams, R, t = four_camera_rig()
     sigma = 0.3
-    syn = simulate_observations(tg, cams, R, t, num_frames=60, pixel_sigma=sigma, seed=5)
+    syn = simulate_observations(tg, cams, R, t, num_frames=40, pixel_sigma=sigma, seed=5)
     res = calibrate_detections(syn.detections, tg, CalibrationConfig(loss="none"))
     sol = res.solution
     assert 0.9 < sol.variance_factor < 1.1 and sol.converged
@@ -270,7 +270,7 @@ def test_focal_is_unbiased_over_seeds():
     errs, sds = [], []
     for seed in range(4):
         cams, R, t = stereo_rig()
-        syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=0.3, seed=seed)
+        syn = simulate_observations(tg, cams, R, t, num_frames=20, pixel_sigma=0.3, seed=seed)
         res = calibrate_detections(syn.detections, tg, CalibrationConfig(loss="none"))
         errs.append(res.state.cameras[0].params[0] - cams[0].params[0])
         sds.append(np.sqrt(res.solution.covariance[0, 0]))

@@ -20,6 +20,7 @@ same board at the same instant thus label its corners the same (needs nx + ny od
 from __future__ import annotations
 
 import logging
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -257,6 +258,77 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
     return ids[order], px[order], "charuco"
 
 
+@dataclass
+class VirtualView:
+    """A perspective view rendered from a fisheye image: pixel (u, v) of the view sees the ray
+    cam_from_view @ K^-1 [u, v, 1]; `map_x`, `map_y` are the fisheye pixels of its pixels."""
+    K: np.ndarray                 # (3, 3) intrinsics of the view
+    cam_from_view: np.ndarray     # (3, 3) rotation
+    map_x: np.ndarray             # (h, w) float32
+    map_y: np.ndarray
+
+
+def virtual_views(cam, off_axis_deg: float = 62.0, half_fov_deg: float = 48.0,
+                  azimuths: int = 8, max_size: int = 640) -> list[VirtualView]:
+    """Perspective views covering a fisheye's field of view: one along the optical axis and a
+    ring of `azimuths` views `off_axis_deg` off it (reaching off_axis + half_fov from the axis),
+    at the fisheye's central pixel density. A board far off the axis, strongly distorted in the
+    fisheye image, looks nearly like a pinhole view of it in the view that faces it."""
+    from mvba.geometry import so3_exp
+
+    # the fisheye's central pixel density, but views of at most max_size pixels
+    f = min(float(cam.params[0]), max_size / (2 * math.tan(math.radians(half_fov_deg))))
+    n = int(2 * f * math.tan(math.radians(half_fov_deg)))
+    K = np.array([[f, 0.0, (n - 1) / 2], [0.0, f, (n - 1) / 2], [0.0, 0.0, 1.0]])
+    vv, uu = np.mgrid[0:n, 0:n].astype(np.float64)
+    rays_v = np.stack([(uu - K[0, 2]) / f, (vv - K[1, 2]) / f, np.ones_like(uu)], -1)
+    rays_v = rays_v.reshape(-1, 3)
+    dirs = [np.zeros(3)]
+    a = math.radians(off_axis_deg)
+    for k in range(azimuths):
+        ph = 2 * math.pi * k / azimuths
+        dirs.append(a * np.array([-math.sin(ph), math.cos(ph), 0.0]))   # axis of the tilt
+    views = []
+    for w in dirs:
+        R = so3_exp(w)
+        px, valid = cam.project(rays_v @ R.T)
+        valid &= cam.in_image(px)
+        if valid.mean() < 0.3:
+            continue
+        px = np.where(valid[:, None], px, -10.0).astype(np.float32)
+        views.append(VirtualView(K, R, px[:, 0].reshape(n, n).copy(),
+                                 px[:, 1].reshape(n, n).copy()))
+    return views
+
+
+def detect_chessboard_virtual(gray: np.ndarray, target: Target, cam, views: list[VirtualView],
+                              subpix: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """The classic finder in perspective views rendered from the fisheye image (see
+    `virtual_views`); corners found there are mapped back through the camera model and refined
+    in the original image."""
+    import cv2
+
+    nx, ny = target.inner_corners
+    for i, v in enumerate(views):
+        img = cv2.remap(gray, v.map_x, v.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=128)
+        found, c = cv2.findChessboardCorners(
+            img, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not found:
+            continue
+        c = cv2.cornerSubPix(img, c.reshape(-1, 1, 2).astype(np.float32), (3, 3), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 1e-3))
+        c = c.reshape(-1, 2).astype(np.float64)
+        rays = np.c_[(c - v.K[:2, 2]) / v.K[0, 0], np.ones(len(c))] @ v.cam_from_view.T
+        px, valid = cam.project(rays)
+        if not (valid.all() and cam.in_image(px).all()):
+            continue
+        px = refine_corners(gray, px, subpix)
+        px = canonical_chessboard(gray, px, nx, ny)
+        return np.arange(nx * ny), px, f"virtual view {i}"
+    return np.zeros(0, int), np.zeros((0, 2)), "board not found"
+
+
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
     path, target, subpix, fallback, classic, roi = args
     try:
@@ -264,7 +336,9 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
     except InputError as e:
         return None, np.zeros(0, int), np.zeros((0, 2)), str(e)
     size = (gray.shape[1], gray.shape[0])
-    if target.type == "charuco":
+    if isinstance(roi, tuple) and len(roi) == 2 and roi[0] == "virtual":
+        ids, px, how = detect_chessboard_virtual(gray, target, roi[1][0], roi[1][1], subpix)
+    elif target.type == "charuco":
         ids, px, how = detect_charuco(gray, target, subpix)
     else:
         ids, px, how = detect_chessboard(gray, target, subpix, fallback, classic, roi)
@@ -278,7 +352,8 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
     """Detect the board in every image (in `workers` threads; 0 = one per core).
 
     `only` restricts detection to {(camera, frame): roi or None} (other images count as
-    "not searched"). Raises `InputError` for unreadable images and for images of different
+    "not searched"); a roi ("virtual", (camera model, views)) searches virtual perspective
+    views instead (`detect_chessboard_virtual`). Raises `InputError` for unreadable images and for images of different
     sizes within one camera. A view with fewer than `min_corners` corners counts as "board not
     found".
     """

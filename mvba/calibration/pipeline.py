@@ -16,7 +16,8 @@ import numpy as np
 from mvba.calibration.bundle import (CalibratingBA, Observations, RigState, Solution,
                                      pixel_residuals)
 from mvba.calibration.config import CalibrationConfig
-from mvba.calibration.detect import Detections, ImageSet, detect_corners, merge_detections
+from mvba.calibration.detect import (Detections, ImageSet, detect_corners, merge_detections,
+                                     virtual_views)
 from mvba.calibration.intrinsics import initial_intrinsics, view_poses
 from mvba.calibration.poses import initial_rig, robust_average_pose
 from mvba.calibration.target import Target
@@ -414,16 +415,17 @@ def _components(found: np.ndarray) -> list[list[int]]:
 
 
 def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
-                   candidates: set) -> tuple[dict, set]:
+                   candidates: set) -> tuple[dict, set, dict]:
     """For views (camera, frame) in `candidates` not detected yet: {view: roi} where a quick
-    calibration of the camera's connected component predicts the board, and the set of views
-    where it predicts no (usable) board. Views it cannot predict are in neither."""
+    calibration of the camera's connected component predicts the board, the set of views
+    where it predicts no (usable) board (views it cannot predict are in neither), and the
+    quick calibration's camera model of every camera {camera: CameraModel}."""
     import dataclasses
 
     quick = dataclasses.replace(cfg, max_rejection_rounds=0, fix_params=[], camera_models={
         k: v for k, v in cfg.camera_models.items()})
     obj = target.object_points()
-    visible, invisible = {}, set()
+    visible, invisible, models = {}, set(), {}
     for comp in _components(det.found):
         if not det.found[comp].any():
             continue
@@ -438,6 +440,7 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
             continue
         frames = set(pre.frames.tolist())
         for ci, c in enumerate(det.camera_names.index(n) for n in names):
+            models[c] = pre.state.cameras[ci]
             for f in frames:
                 if (c, f) in candidates:
                     roi = predicted_roi(pre, ci, f, obj)
@@ -445,7 +448,7 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
                         invisible.add((c, f))
                     else:
                         visible[(c, f)] = roi
-    return visible, invisible
+    return visible, invisible, models
 
 
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
@@ -467,32 +470,74 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
     if target.type != "chessboard" or cfg.chessboard_fallback == "none":
         det = detect_corners(images, target, fallback="none", **common)
         return det, {"passes": 1}
+    t0 = time.perf_counter()
     det = detect_corners(images, target, fallback="none", **common)
     missing = {(c, f) for c, row in enumerate(images.paths) for f, p in enumerate(row)
                if p is not None and not det.found[c, f]}
+    tim = {"classic_s": time.perf_counter() - t0, "prediction_s": 0.0, "virtual_s": 0.0,
+           "sb_s": 0.0}
     info = {"passes": 2, "classic_views": int(det.found.sum()), "sb_searched_region": 0,
             "sb_searched_whole_image": 0, "sb_views": 0, "not_searched_predicted_absent": 0}
     searched: set = set()
+    tried_virtual: set = set()
+    views_of: dict = {}
     for rnd in (1, 2):
         todo = missing - searched
         if not todo:
             break
-        visible, invisible = _predict_views(det, target, cfg, todo)
+        t0 = time.perf_counter()
+        visible, invisible, models = _predict_views(det, target, cfg, todo)
+        tim["prediction_s"] += time.perf_counter() - t0
         searched |= invisible
-        only = dict(visible)
+        # (a) the classic finder in perspective views rendered from the fisheye image: the two
+        # views facing the predicted board, or all of them in frames nobody found it in
+        virt = {}
+        for (c, f) in sorted(todo - invisible):
+            # only for wide-angle cameras: a pinhole view of a pinhole image gains nothing
+            if c not in models or (c, f) in tried_virtual \
+                    or models[c].max_ray_angle <= math.radians(70):
+                continue
+            if c not in views_of:
+                views_of[c] = virtual_views(models[c])
+            vs = views_of[c]
+            if (c, f) in visible:
+                x0, y0, x1, y1 = visible[(c, f)]
+                ray = models[c].unproject(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]))[0]
+                score = [v.cam_from_view[:, 2] @ ray for v in vs]
+                vs = [vs[i] for i in np.argsort(score)[::-1][:2]]
+            elif det.found[:, f].any():
+                continue
+            virt[(c, f)] = ("virtual", (models[c], vs))
+        if virt:
+            tried_virtual |= set(virt)
+            info["virtual_searched"] = info.get("virtual_searched", 0) + len(virt)
+            t0 = time.perf_counter()
+            det2 = detect_corners(images, target, only=virt,
+                                  desc=f"detect corners (virtual views, round {rnd})", **common)
+            tim["virtual_s"] += time.perf_counter() - t0
+            info["virtual_views"] = info.get("virtual_views", 0) + int(
+                (det2.found & ~det.found).sum())
+            det = merge_detections(det, det2)
+        # (b) SB on predicted regions and on whole images of frames nobody saw the board in
+        only = {k: r for k, r in visible.items() if not det.found[k]}
         for (c, f) in todo - invisible - set(visible):
+            if det.found[c, f]:
+                continue
             if (rnd == 1 and not det.found[:, f].any()) or \
                     (rnd == 2 and cfg.chessboard_fallback == "sb_exhaustive"):
                 only[(c, f)] = None
+        searched |= {k for k in todo if det.found[k]}
         if not only:
             continue
         searched |= set(only)
         info["sb_searched_region"] += sum(v is not None for v in only.values())
         info["sb_searched_whole_image"] += sum(v is None for v in only.values())
+        t0 = time.perf_counter()
         det2 = detect_corners(images, target, classic=False, fallback=cfg.chessboard_fallback,
                               only=only, desc=f"detect corners (SB, round {rnd})", **common)
+        tim["sb_s"] += time.perf_counter() - t0
         info["sb_views"] += int((det2.found & ~det.found).sum())
         det = merge_detections(det, det2)
-    info["not_searched_predicted_absent"] = len(missing & searched) - (
-        info["sb_searched_region"] + info["sb_searched_whole_image"])
+    info["views"] = int(det.found.sum())
+    info["timings_s"] = {k: round(v, 2) for k, v in tim.items()}
     return det, info
