@@ -8,6 +8,7 @@ detect:  # detection and bucketing
   min_distance_px: 8.0  # minimum distance between features (new and existing)
   block_size: 5  # Shi-Tomasi structure-tensor window (px)
   mask_erosion_px: 8  # features stay this far inside the valid-FOV mask
+  border_level: 12.0  # ... and inside the image area that was ever brighter than this grey level (a lens' black border; 0 = off)
   redetect_every: 4  # detect in empty buckets at least every N frames
   redetect_below: 0.85  # ... or when the feature count fell below this fraction of the last count after detection
 klt:  # frame-to-frame tracking

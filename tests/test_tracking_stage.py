@@ -252,3 +252,30 @@ def test_timestamps_file_is_used_and_checked(mini_seq, tmp_path):
     (seq / "timestamps.txt").write_text("1\n2\n")
     with pytest.raises(InputError, match="2 timestamps for 24 frame sets"):
         track(QUICK, seq, None, tmp_path / "out2")
+
+
+# ----------------------------------------------------------------------------- rendered sample
+@pytest.mark.slow
+def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
+    """sample_data/uav (4 cameras, 2 stereo pairs, buildings, sky): accuracy, association,
+    points at infinity, coverage, track length, measured with mvba.tracking.evaluate."""
+    from mvba.tracking.evaluate import evaluate_tracks
+
+    seq = repo_root / "sample_data" / "uav"
+    if not (seq / "truth" / "world.yaml").is_file():
+        pytest.skip("sample_data/uav is not there")
+    t = load_tracks(track(None, seq, None, tmp_path / "out"))
+    r = evaluate_tracks(t, seq)
+    assert r["observations"] > 20000
+    assert r["within_tol"] >= 0.98                                 # <= 1 px of the true point
+    assert 0.01 < r["median_error_px"] < 0.2
+    assert r["association_precision"] >= 0.99                     # <= 2 px
+    assert 0.7 <= r["association_recall"] <= 1.0
+    assert r["at_infinity"]["tracks"] >= 100                       # the sky is tracked ...
+    assert r["at_infinity"]["within_tol"] >= 0.98
+    assert r["at_infinity"]["associations"] >= 50                  # ... and associated
+    assert r["at_infinity"]["association_precision"] >= 0.98
+    assert r["median_track_length_frames"] >= 10
+    s = t.stats["summary"]
+    for c in range(4):
+        assert s["mean_occupied_cells"][c] >= 0.9 * s["usable_cells"][c]

@@ -19,6 +19,7 @@ class DetectConfig:
     min_distance_px: float = 8.0              # minimum distance between features (new and existing)
     block_size: int = 5                       # Shi-Tomasi structure-tensor window (px)
     mask_erosion_px: int = 8                  # features stay this far inside the valid-FOV mask
+    border_level: float = 12.0                # ... and inside the image area that was ever brighter than this grey level (a lens' black border; 0 = off)
     redetect_every: int = 4                   # detect in empty buckets at least every N frames
     redetect_below: float = 0.85              # ... or when the feature count fell below this fraction of the last count after detection
 

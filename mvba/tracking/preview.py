@@ -20,6 +20,8 @@ from mvba.io.atomic import atomic_write_bytes
 
 def _id_colours(ids: np.ndarray) -> np.ndarray:
     """A bright BGR colour per track id (deterministic hash), avoiding green and yellow."""
+    if len(ids) == 0:
+        return np.zeros((0, 3), int)
     h = (np.asarray(ids, np.uint64) * np.uint64(2654435761)) % np.uint64(360)
     hue = ((h.astype(np.int64) + 150) % 360) // 2          # OpenCV hue 0..179
     hsv = np.stack([hue, np.full_like(hue, 255), np.full_like(hue, 255)], -1).astype(np.uint8)
@@ -35,11 +37,11 @@ class PreviewWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.rig = rig
         self.tracker = tracker
-        self.contours = []
-        for m in tracker.masks:
-            cs, _ = cv2.findContours((m > 0).astype(np.uint8), cv2.RETR_EXTERNAL,
-                                     cv2.CHAIN_APPROX_SIMPLE)
-            self.contours.append(cs)
+
+    def _contours(self, cam: int):
+        cs, _ = cv2.findContours((self.tracker.masks[cam] > 0).astype(np.uint8),
+                                 cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        return cs
 
     def _tails(self, cam: int) -> dict:
         pts: dict[int, list] = {}
@@ -64,7 +66,7 @@ class PreviewWriter:
         for k in range(1, g.rows):
             y = int(round(k * H / g.rows))
             cv2.line(out, (0, y), (W - 1, y), (70, 70, 70), 1)
-        cv2.drawContours(out, self.contours[cam], -1, (255, 120, 0), 1, cv2.LINE_AA)
+        cv2.drawContours(out, self._contours(cam), -1, (255, 120, 0), 1, cv2.LINE_AA)
         st = tr.state[cam]
         colours = _id_colours(st.ids)
         tails = self._tails(cam)

@@ -142,12 +142,14 @@ class RigTracker:
                     break
             else:
                 self._pair_rounds.append([p])
-        self.masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
+        self.fov_masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
+        self.masks = [m.copy() for m in self.fov_masks]   # fov & seen content (see _update_mask)
         self.bool_masks = [m > 0 for m in self.masks]
-        self._dark_masks = [m[::4, ::4] for m in self.bool_masks]
+        self._dark_masks = [m[::4, ::4] > 0 for m in self.fov_masks]
+        self._seen = [None] * len(cameras)                 # per camera: max of the blurred images
         self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
-        self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.masks)]
-        self._sigma_maps = [_ray_scale_map(c, m) for c, m in zip(cameras, self.bool_masks)]
+        self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.fov_masks)]
+        self._sigma_maps = [_ray_scale_map(c, m > 0) for c, m in zip(cameras, self.fov_masks)]
         tp = cfg.klt.template_px
         self.offs = template_offsets(tp) if tp else np.zeros((1, 2))
         self.quads = quadrant_masks(self.offs)
@@ -232,6 +234,34 @@ class RigTracker:
             for k, v in d.items():
                 out[k] = out.get(k, 0.0) + v
         return out
+
+    def _update_mask(self, c: int, img: np.ndarray) -> None:
+        """Keep features off a lens' black border that the model's field of view includes: the
+        usable area is the model's (eroded) field of view where some image so far was brighter
+        than `detect.border_level` (max of 4x-reduced blurred images), eroded again."""
+        level = self.cfg.detect.border_level
+        if level <= 0:
+            return
+        small = cv2.resize(img, (img.shape[1] // 4, img.shape[0] // 4),
+                           interpolation=cv2.INTER_AREA)
+        seen = self._seen[c]
+        if seen is not None and not (small > seen).any():
+            return
+        self._seen[c] = small if seen is None else np.maximum(seen, small)
+        self._mask_from_seen(c)
+
+    def _mask_from_seen(self, c: int) -> None:
+        level = self.cfg.detect.border_level
+        H, W = self.fov_masks[c].shape
+        lit = (self._seen[c] > level).astype(np.uint8)
+        r = max(1, self.cfg.detect.mask_erosion_px // 4)
+        lit = cv2.erode(lit, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2),
+                        borderType=cv2.BORDER_CONSTANT, borderValue=1)
+        lit = cv2.resize(lit, (W, H), interpolation=cv2.INTER_NEAREST)
+        mask = np.where(lit > 0, self.fov_masks[c], 0).astype(np.uint8)
+        if not np.array_equal(mask, self.masks[c]):
+            self.masks[c] = mask
+            self.bool_masks[c] = mask > 0
 
     def _image_status(self, c: int, img) -> int:
         if img is None:
@@ -371,6 +401,7 @@ class RigTracker:
                     st.clear()
                 return
             st.gap = 0
+            self._update_mask(c, img)
             fimg[c] = img.astype(np.float32)
             if st.prev is None:
                 st.clear()
@@ -628,6 +659,8 @@ class RigTracker:
                 d[f"cam{c}_{k}"] = getattr(st, k)
             d[f"cam{c}_scalars"] = np.array([st.gap, st.last_detect, st.count_after_detect,
                                              st.prev is not None], np.int64)
+            if self._seen[c] is not None:
+                d[f"cam{c}_seen"] = self._seen[c]
             if st.prev is not None:
                 d[f"cam{c}_prev"] = st.prev
         d["window_frames"] = np.array([o.frame for o in self.window], np.int64)
@@ -649,6 +682,12 @@ class RigTracker:
             gap, last, cnt, has_prev = (int(v) for v in d[f"cam{c}_scalars"])
             st.gap, st.last_detect, st.count_after_detect = gap, last, cnt
             st.prev = np.asarray(d[f"cam{c}_prev"]) if has_prev else None
+            self._seen[c] = None
+            self.masks[c] = self.fov_masks[c].copy()
+            self.bool_masks[c] = self.masks[c] > 0
+            if f"cam{c}_seen" in d:
+                self._seen[c] = np.asarray(d[f"cam{c}_seen"], np.uint8)
+                self._mask_from_seen(c)
         self.window.clear()
         for w, f in enumerate(np.asarray(d["window_frames"]).tolist()):
             self.window.append(FrameObs(
