@@ -6,7 +6,8 @@ Runs the stage function on files (tracks.npz, rig.yaml, groundtruth.txt in a tem
 and prints, against the targets of issue #5:
 
 - per-keyframe incremental update time: median <= 100 ms, max <= 500 ms, and its growth with
-  the sequence (median of the last third / median of the first third of the keyframes);
+  the sequence (median of the last third / median of the middle third of the keyframes; the
+  first third is the warm-up while tracks accumulate observations);
 - the whole stage <= 180 s;
 - references measured in the same run: the batch mode of the same solver on the same factors
   (total and per iteration) and one full Gauss-Newton step of all variables at the end (what a
@@ -91,7 +92,9 @@ def run_case(frames: int, outliers: float, seed: int, work: Path) -> dict:
         keyframes=len(ts), counts=rep["counts"], timing=rep["timing"],
         update_median_s=float(np.median(ts)), update_max_s=float(ts.max()),
         update_p90_s=float(np.percentile(ts, 90)),
-        update_growth=float(np.median(ts[-third:]) / np.median(ts[:third])),
+        # growth after the warm-up (the first ~20 keyframes fill the map): last vs middle third
+        update_growth=float(np.median(ts[-third:]) / np.median(ts[third:2 * third])),
+        update_warmup_ratio=float(np.median(ts[:third]) / np.median(ts[third:2 * third])),
         update_times_s=ts.tolist(),
         relinearized=[k["relinearized_variables"] for k in rep["keyframes"]],
         new_factors=[k["new_factors"] for k in rep["keyframes"]],
@@ -135,8 +138,8 @@ def main() -> int:
         ("update median", f"{ms(c['update_median_s']):.1f} ms", "<= 100 ms",
          c["update_median_s"] <= 0.1),
         ("update max", f"{ms(c['update_max_s']):.1f} ms", "<= 500 ms", c["update_max_s"] <= 0.5),
-        ("update growth (last/first third)", f"{c['update_growth']:.2f}x", "no growth (~1x)",
-         c["update_growth"] < 2.0),
+        ("update growth (last/middle third)", f"{c['update_growth']:.2f}x", "no growth (~1x)",
+         c["update_growth"] < 1.3),
         ("whole stage", f"{c['stage_s']:.1f} s", "<= 180 s", c["stage_s"] <= 180),
         ("inc vs batch position", f"{c['inc_vs_batch_mm']:.2f} mm", "<= 10 mm",
          c["inc_vs_batch_mm"] <= 10),

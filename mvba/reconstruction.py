@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["ReconstructConfig", "InitConfig", "ResectionConfig", "IntersectionConfig",
            "ReconstructionResult", "run_reconstruction", "reconstruct",
-           "evaluate_against_groundtruth", "write_outputs"]
+           "evaluate_against_groundtruth", "orientation_alignment", "write_outputs"]
 
 GON_PER_RAD = 200.0 / math.pi
 
@@ -889,10 +889,19 @@ def _load_groundtruth(path: Path, tracks: Tracks):
     return Rg, tg
 
 
+def orientation_alignment(R_est_wr: np.ndarray, R_ref_wr: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum |R R_est_i - R_ref_i|_F^2 (chordal L2 mean) over
+    world_from_rig rotations (N, 3, 3): maps the estimate's world axes onto the reference's."""
+    M = np.einsum("fij,fkj->ik", R_ref_wr, R_est_wr)
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
 def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.ndarray,
                                  scale_arbitrary: bool = False) -> dict:
     """ATE (SE(3) alignment; Sim(3) when the scale is arbitrary) of all registered frame sets
-    and of the keyframes, rotation errors after alignment, relative to the path length."""
+    and of the keyframes, relative to the path length; rotation errors after aligning the
+    orientations (`orientation_alignment`)."""
     from mvba.evaluation.metrics import ate
 
     ok = model.registered & np.all(np.isfinite(t_gt), axis=1)
@@ -906,10 +915,13 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
     sim = a["alignment"]
     Ra = np.asarray(sim["R"])
     path = float(np.sum(np.linalg.norm(np.diff(c_gt[ok], axis=0), axis=1)))
-    # rotation error: world_from_rig aligned vs truth
+    # rotation errors in the datum of orientations: the rotation mapping the estimated rig
+    # orientations best onto the true ones (the SE(3) alignment's rotation is fitted to positions;
+    # on a short, straight path its roll about the path is undetermined)
     R_wr = np.swapaxes(model.rig_from_world_R[ok], 1, 2)
     R_wr_gt = np.swapaxes(R_gt[ok], 1, 2)
-    rot = _rot_angle(Ra @ R_wr, R_wr_gt) * GON_PER_RAD
+    Ro = orientation_alignment(R_wr, R_wr_gt)
+    rot = _rot_angle(Ro @ R_wr, R_wr_gt) * GON_PER_RAD
     kf = np.zeros(model.num_frames, bool)
     kf[model.keyframes] = True
     okk = ok & kf
@@ -918,7 +930,9 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
                ate_rmse_percent_of_path=100 * a["rmse"] / path if path > 0 else None,
                ate_max_percent_of_path=100 * a["max"] / path if path > 0 else None,
                rotation_rmse_gon=float(np.sqrt(np.mean(rot ** 2))),
-               rotation_max_gon=float(rot.max()), alignment=sim, scale=a["scale"])
+               rotation_max_gon=float(rot.max()), alignment=sim, scale=a["scale"],
+               orientation_alignment=Ro.tolist(),
+               se3_vs_orientation_alignment_gon=float(_rot_angle(Ra, Ro) * GON_PER_RAD))
     if okk.sum() >= 3:
         ak = ate(c_est[okk], c_gt[okk], align=align)
         out.update(keyframe_ate_rmse_m=ak["rmse"], keyframe_ate_max_m=ak["max"])

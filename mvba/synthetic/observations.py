@@ -345,7 +345,11 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
     kf = model.keyframes
     ak = ate(c_est[kf], c_gt[kf], align=align) if len(kf) >= 3 else {"rmse": None, "max": None}
     R_wr = np.swapaxes(model.rig_from_world_R[reg], 1, 2)
-    dR = (Ra @ R_wr) @ np.swapaxes(np.swapaxes(R_gt[reg], 1, 2), 1, 2)
+    # rotations and directions in the datum of orientations (see `orientation_alignment`)
+    M = np.einsum("fij,fkj->ik", np.swapaxes(R_gt[reg], 1, 2), R_wr)
+    U, _, Vt = np.linalg.svd(M)
+    Ro = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    dR = (Ro @ R_wr) @ R_gt[reg]
     rot = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)) * 200 / math.pi
     out = dict(registered_fraction=float(reg.mean()), path_length_m=path, align=align,
                scale=s, ate_rmse_m=a["rmse"], ate_max_m=a["max"],
@@ -365,12 +369,8 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         return np.arccos(np.clip(np.sum(d * d_true, axis=1), -1, 1))
 
-    # directions are compared in the datum of orientations: the rotation that best maps the
-    # estimated rig orientations onto the true ones (chordal mean); the SE(3) alignment's
+    # directions are compared in the datum of orientations (Ro above); the SE(3) alignment's
     # rotation is fitted to positions and carries their (cm over tens of m) error
-    M = np.einsum("fij,fkj->ik", np.swapaxes(R_gt[reg], 1, 2), R_wr)
-    U, _, Vt = np.linalg.svd(M)
-    Ro = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     ang = dir_err(Ro)
     ang_se3 = dir_err(Ra)
     fin = ~est_inf & ~true_inf
