@@ -279,3 +279,30 @@ def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
     s = t.stats["summary"]
     for c in range(4):
         assert s["mean_occupied_cells"][c] >= 0.9 * s["usable_cells"][c]
+
+
+def test_crash_mid_run_leaves_a_valid_checkpoint(mini_seq, mini_run, tmp_path):
+    """Ctrl-C (here: raised by the progress callback) after frame 12: no tracks.npz, the last
+    checkpoint (frame 7) is intact, and a re-run finishes with the uninterrupted result."""
+    root = mini_seq[0]
+    _, _, full = mini_run
+
+    def interrupt_after(k):
+        def progress(iterable, total=None, desc=""):
+            for i, item in enumerate(iterable):
+                if i == k:
+                    raise KeyboardInterrupt
+                yield item
+        return progress
+
+    out = tmp_path / "c"
+    with pytest.raises(KeyboardInterrupt):
+        track(QUICK, root, None, out, progress=interrupt_after(12))
+    assert not (out / "tracks.npz").exists()
+    import json
+
+    state = json.loads((out / ".tracks.partial" / "state.json").read_text())
+    assert state["next_frame"] == 7 and (out / ".tracks.partial" / "state.npz").is_file()
+    resumed = load_tracks(track(QUICK, root, None, out))
+    for k in ("frame", "camera", "track_id", "pixel"):
+        assert np.array_equal(getattr(full, k), getattr(resumed, k)), k
