@@ -140,14 +140,17 @@ def _nearest_distance(px: np.ndarray) -> np.ndarray:
     return np.sqrt(d2.min(axis=1))
 
 
-def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int) -> np.ndarray:
-    """`cv2.cornerSubPix` with a half window of min(max_half_window, 0.3 x nearest-corner
-    distance) per corner (at least 2 px), so that no window reaches a neighbouring corner."""
+def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
+                   spacing_factor: float = 0.3) -> np.ndarray:
+    """`cv2.cornerSubPix` with a half window of min(max_half_window, spacing_factor x
+    nearest-corner distance) per corner (at least 2 px), so that no window reaches a
+    neighbouring corner (or, on ChArUco boards, the marker inside a square)."""
     import cv2
 
     if max_half_window <= 0 or len(px) < 2:
         return px
-    half = np.clip(np.floor(0.3 * _nearest_distance(px)), 2, max_half_window).astype(int)
+    half = np.clip(np.floor(spacing_factor * _nearest_distance(px)), 2,
+                   max_half_window).astype(int)
     out = px.astype(np.float32).copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
     for w in np.unique(half):
@@ -253,7 +256,11 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
         return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n} markers)"
     ids = ci.ravel().astype(int)
     px = cc.reshape(-1, 2).astype(np.float64)
-    px = refine_corners(gray, px, subpix)
+    # The window reaches into the markers of small squares whatever its size. Measured on the
+    # rendered stereo set (focal error, two cameras): OpenCV's refinement alone +0.09%, half
+    # window 0.15 x spacing -0.13% (smallest median error, 0.06 px), 0.3 x spacing -0.06%
+    # (median 0.09 px), 0.4 x -0.06%: 0.3 x, the least biased, is used (docs/calibration.md).
+    px = refine_corners(gray, px, subpix, 0.3)
     order = np.argsort(ids)
     return ids[order], px[order], "charuco"
 

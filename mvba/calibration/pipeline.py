@@ -451,6 +451,14 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
     return visible, invisible, models
 
 
+def _wide_angle(cam: CameraModel, limit_deg: float = 70.0) -> bool:
+    """True if rays from the image corners lie more than `limit_deg` off the optical axis."""
+    W, H = cam.width, cam.height
+    rays, _ = cam.unproject_with_validity(np.array([[0, 0], [W - 1, 0], [0, H - 1],
+                                                    [W - 1, H - 1]], float))
+    return bool(np.max(ray_angle(rays)) > math.radians(limit_deg))
+
+
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
                  ) -> tuple[Detections, dict]:
     """Detect the board in all images; returns the detections and a summary.
@@ -494,8 +502,7 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
         virt = {}
         for (c, f) in sorted(todo - invisible):
             # only for wide-angle cameras: a pinhole view of a pinhole image gains nothing
-            if c not in models or (c, f) in tried_virtual \
-                    or models[c].max_ray_angle <= math.radians(70):
+            if c not in models or (c, f) in tried_virtual or not _wide_angle(models[c]):
                 continue
             if c not in views_of:
                 views_of[c] = virtual_views(models[c])
