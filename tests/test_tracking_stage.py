@@ -306,3 +306,28 @@ def test_crash_mid_run_leaves_a_valid_checkpoint(mini_seq, mini_run, tmp_path):
     resumed = load_tracks(track(QUICK, root, None, out))
     for k in ("frame", "camera", "track_id", "pixel"):
         assert np.array_equal(getattr(full, k), getattr(resumed, k)), k
+
+
+def test_camera_black_for_50_frames(tmp_path):
+    """One camera of a pair goes black for 50 of 64 frame sets: the run survives, the gap is in
+    frame_status and stats, the other camera tracks on, the black one recovers."""
+    world = MiniWorld(11)
+    rig = yaw_rig(188, 120)
+    seq = write_sequence(tmp_path / "seq", world, rig, trajectory(64, speed=0.03))
+    black = np.zeros((120, 188), np.uint8)
+    for i in range(5, 55):
+        cv2.imwrite(str(seq / "cam1" / f"{i:06d}.png"), black)
+    t = load_tracks(track(None, seq, None, tmp_path / "out"))
+    assert np.all(t.frame_status[5:55, 1] == FRAME_DARK)
+    assert (t.frame_status == FRAME_DARK).sum() == 50
+    assert t.stats["summary"]["frames_dark"] == [0, 50]
+    assert not np.any((t.camera == 1) & (t.frame >= 5) & (t.frame < 55))
+    feats = np.asarray(t.stats["per_frame"]["features"])
+    assert np.all(feats[5:55, 0] > 30) and np.all(feats[56:, 1] > 30)
+    # cam0's tracks run through the gap; after it cam1's new features are associated with them
+    # again (the same track ids: the same points)
+    through = set(t.track_id[(t.camera == 0) & (t.frame == 4)].tolist()) & \
+        set(t.track_id[(t.camera == 0) & (t.frame == 56)].tolist())
+    after = set(t.track_id[(t.camera == 1) & (t.frame == 58)].tolist())
+    assert len(through) > 20
+    assert len(through & after) > 5

@@ -423,6 +423,14 @@ class RigTracker:
         self._map(track_camera, range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
 
+        # a feature whose partner track ended may be associated again (same id: same point)
+        for p, (a, b) in enumerate(self.pairs):
+            bit = np.int32(1 << p)
+            for x, y in ((a, b), (b, a)):
+                sx, sy = self.state[x], self.state[y]
+                lone = ((sx.assoc & bit) != 0) & ~np.isin(sx.ids, sy.ids)
+                if lone.any():
+                    sx.assoc[lone] &= ~bit
         # associated features drifting off the calibrated epipolar curve are split
         for p, (a, b) in enumerate(self.pairs):
             if not (ok_cam[a] and ok_cam[b]) or not cfg.association.enabled:
