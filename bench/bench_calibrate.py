@@ -170,7 +170,8 @@ def main() -> None:
               f"(1 process), cv2.fisheye.calibrate {t_cvcal[-1]:.1f} s", flush=True)
     med = statistics.median
     print(f"\nmedian of {args.runs} runs ({os.cpu_count()} cores):")
-    print(f"  stage        {med(t_stage):7.1f} s   ratio to the 60 s budget {med(t_stage) / 60:.2f}")
+    print(f"  stage        {med(t_stage):7.1f} s   ratio to the 60 s budget "
+          f"{med(t_stage) / 60:.2f}")
     print(f"  detection    {med(t_det):7.1f} s   ratio to one OpenCV finder pass over every "
           f"image (one thread) {med(t_det) / med(t_cvdet):.2f}")
     print(f"  calibration  {med(t_cal):7.1f} s   ratio to cv2.fisheye.calibrate per camera "

@@ -8,14 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from mvba.calibration.bundle import CalibratingBA, Observations, RigState, pixel_residuals
+from mvba.calibration.bundle import CalibratingBA, Observations, RigState
 from mvba.calibration.config import CalibrationConfig
 from mvba.calibration.detect import canonical_chessboard
 from mvba.calibration.pipeline import calibrate_detections
 from mvba.calibration.poses import (initial_rig, planar_pose_from_rays, reduced_residual,
                                     refine_poses, robust_average_pose, tangent_basis)
-from mvba.calibration.synthetic import (fisheye_185, four_camera_rig, simulate_observations,
-                                        stereo_rig)
+from mvba.calibration.synthetic import four_camera_rig, simulate_observations, stereo_rig
 from mvba.calibration.target import load_target, target_from_dict
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import null_space, so3_exp, so3_log

@@ -360,9 +360,9 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
 
     `only` restricts detection to {(camera, frame): roi or None} (other images count as
     "not searched"); a roi ("virtual", (camera model, views)) searches virtual perspective
-    views instead (`detect_chessboard_virtual`). Raises `InputError` for unreadable images and for images of different
-    sizes within one camera. A view with fewer than `min_corners` corners counts as "board not
-    found".
+    views instead (`detect_chessboard_virtual`). Raises `InputError` for unreadable images
+    and for images of different sizes within one camera. A view with fewer than
+    `min_corners` corners counts as "board not found".
     """
     jobs, keys = [], []
     for c, row in enumerate(images.paths):

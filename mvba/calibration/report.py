@@ -291,15 +291,21 @@ def plot_view_rms(result: CalibrationResult, det: Detections, report: dict) -> b
         y = np.array([v["rms_px"] for v in vs])
         ax.bar(x, y, width=0.8, color="tab:blue", label="used")
         rej = [r for r in result.rejected if r["camera"] == name and "rms_px" in r]
+        # the axis follows the used views; taller rejected bars are clipped and labelled
+        top = 1.6 * max(y.max() if len(y) else 0.0, 1e-3)
         if rej:
-            ax.bar([fpos[r["frame"]] for r in rej], [r["rms_px"] for r in rej], width=0.8,
-                   color="tab:red", label="rejected")
+            xr = [fpos[r["frame"]] for r in rej]
+            yr = [r["rms_px"] for r in rej]
+            ax.bar(xr, np.minimum(yr, top), width=0.8, color="tab:red", label="rejected")
+            for xv, yv in zip(xr, yr):
+                if yv > top:
+                    ax.text(xv, top * 0.97, f"{yv:.2f}", ha="center", va="top", fontsize=6,
+                            rotation=90, color="white")
         if len(y):
             ax.axhline(np.median(y), color="0.3", lw=0.8, ls="--", label="median")
         ax.set_ylabel(f"{name}\nRMS (px)", fontsize=8)
         ax.tick_params(labelsize=7)
-        top = max([*y, *[r["rms_px"] for r in rej]], default=1.0)
-        ax.set_ylim(0, top * 1.15)
+        ax.set_ylim(0, top * 1.05)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1, 0].set_xlabel("frame index", fontsize=8)
     fig.suptitle("Reprojection RMS per view (camera, frame)", fontsize=11)
