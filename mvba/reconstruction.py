@@ -232,6 +232,7 @@ class _Pipeline:
         self.warnings: list[str] = []
         self.scale_arbitrary = False
         self.mapped_at_last_kf = 0
+        self.entered_at_infinity = np.zeros(0, bool)   # per BA point: intersected at infinity
         self.raw = None          # (frame, R, t) of the last raw resection
         self.motion = None       # (frame, dR, dt): rig_f_from_rig_{f-1} between raw resections
 
@@ -444,6 +445,8 @@ class _Pipeline:
         """Add points (tracks `track_ix`, world X, anchor) and factors of their rays
         (`rows`, at keyframes `kfs`, point = `local` index into track_ix)."""
         idx = self.ba.add_points(X, anchor)
+        self.entered_at_infinity = np.concatenate([self.entered_at_infinity,
+                                                   np.asarray(X)[:, 3] == 0.0])
         self.point_of[track_ix] = idx
         self.state[track_ix] = 1
         self._add_factors(kfs, rows, idx[local])
@@ -774,6 +777,9 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
                   observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
                   rejected_factors=int(np.count_nonzero(~solver.factor_active())),
                   dropped_points=int(extra["dropped"]),
+                  points_entered_at_infinity=extra["entered_at_infinity"],
+                  points_promoted_to_finite=extra["promoted_to_finite"],
+                  points_finite_to_infinity=extra["finite_to_infinity"],
                   tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
                   update_time_median_s=float(np.median(times)) if len(times) else None,
                   update_time_max_s=float(np.max(times)) if len(times) else None)
@@ -859,7 +865,11 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
         obs_frame=kf_frames[f.kf[:f.n][fa]], obs_camera=f.cam[:f.n][fa],
         obs_point=new_index[f.pt[:f.n][fa]], obs_pixel=P.tracks.pixel[factor_rows[fa]],
         point_cov=cov_w[rows_out], pose_cov=pose_cov, meta=meta)
+    entered = P.entered_at_infinity[:len(Xl)]
     extra = dict(at_inf=at_inf[rows_out], sigma_dir=sigma_dir[rows_out],
+                 entered_at_infinity=int(entered[keep].sum()),
+                 promoted_to_finite=int((entered & ~at_inf & keep).sum()),
+                 finite_to_infinity=int((~entered & at_inf & keep).sum()),
                  xh_ratio=ratio[rows_out], dropped=int(np.count_nonzero(active & ~keep)),
                  factor_rows=factor_rows, track_of_point=track_of_point)
     return model, extra

@@ -82,6 +82,12 @@ def test_points_at_infinity(clean):
     assert np.all(m.points[inf, 3] == 0.0) and np.all(m.points[~inf, 3] > 0)
     np.testing.assert_allclose(np.linalg.norm(m.points, axis=1), 1.0, atol=1e-12)
     assert res.point_at_infinity.sum() == inf.sum()
+    # far points enter at infinity (stereo baseline 20 cm) and some become finite as the
+    # baseline grows; counts are consistent
+    c = res.counts
+    assert c["points_entered_at_infinity"] > c["points_promoted_to_finite"] > 0
+    assert c["points_entered_at_infinity"] - c["points_promoted_to_finite"] + \
+        c["points_finite_to_infinity"] == c["points_at_infinity"]
     # their uncertainty is stated and plausible (sigma 2 mrad per ray, several rays)
     s = res.point_sigma_dir[inf]
     assert np.all(np.isfinite(s)) and 1e-5 < np.median(s) < 3e-3
