@@ -7,9 +7,7 @@ seed: 0
 frames: 40
 rate_hz: 14.0
 rig:
-  preset: uav4
-  width: 564
-  height: 360
+  preset: uav4              # 752 x 480 fisheyes, two stereo pairs
 trajectory:
   type: loop
   speed: 6.0

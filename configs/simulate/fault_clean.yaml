@@ -1,5 +1,5 @@
-# Fault scenarios (docs/faults.md): the clean reference flight. The uav4 rig at 564 x 360 px
-# (intrinsics scaled by 3/4, same 190 deg lenses), 40 frame sets at 14 Hz and 6 m/s (16.7 m,
+# Fault scenarios (docs/faults.md): the clean reference flight. The uav4 rig (752 x 480 px,
+# 190 deg fisheyes, two stereo pairs), 40 frame sets at 14 Hz and 6 m/s (16.7 m,
 # ~17 keyframes at 1 m) through the building area. Scenarios 2 (blur), 4 (outlier tracks) and
 # 7 (rig off by 1 deg) are compared with this run.
 #   mvba simulate fault_clean out/fault_clean
@@ -8,9 +8,7 @@ seed: 0
 frames: 40
 rate_hz: 14.0
 rig:
-  preset: uav4
-  width: 564
-  height: 360
+  preset: uav4              # 752 x 480 fisheyes, two stereo pairs
 trajectory:
   type: loop
   speed: 6.0
