@@ -324,10 +324,12 @@ def test_camera_black_for_50_frames(tmp_path):
     assert not np.any((t.camera == 1) & (t.frame >= 5) & (t.frame < 55))
     feats = np.asarray(t.stats["per_frame"]["features"])
     assert np.all(feats[5:55, 0] > 30) and np.all(feats[56:, 1] > 30)
-    # cam0's tracks run through the gap; after it cam1's new features are associated with them
-    # again (the same track ids: the same points)
+    # cam0's tracks run through the gap; cam1's tracks do not (new ids after it), and its new
+    # features are associated with cam0 again
     through = set(t.track_id[(t.camera == 0) & (t.frame == 4)].tolist()) & \
         set(t.track_id[(t.camera == 0) & (t.frame == 56)].tolist())
-    after = set(t.track_id[(t.camera == 1) & (t.frame == 58)].tolist())
+    before = set(t.track_id[(t.camera == 1) & (t.frame < 5)].tolist())
+    after = set(t.track_id[(t.camera == 1) & (t.frame >= 55)].tolist())
     assert len(through) > 20
-    assert len(through & after) > 5
+    assert before and after and not (before & after)
+    assert np.asarray(t.stats["per_frame"]["new_associations"])[55:, 1].sum() > 30

@@ -389,7 +389,6 @@ class RigTracker:
         mid = self._entry(t - L // 2) if (long_now and oc.three_view and L >= 2) else None
         rays_now: list = [None] * C
         fimg: list = [None] * C
-        cleared: set[int] = set()          # cameras whose tracks all ended in a gap this frame
 
         def track_camera(c: int) -> None:
             img = images[c]
@@ -400,7 +399,6 @@ class RigTracker:
                 st.gap += 1
                 if st.gap > cfg.klt.max_gap_frames and (len(st) or st.prev is not None):
                     st.clear()
-                    cleared.add(c)
                 return
             st.gap = 0
             self._update_mask(c, img)
@@ -425,14 +423,6 @@ class RigTracker:
         self._map(track_camera, range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
 
-        # a camera that lost all its tracks in a gap: its partners' features may be associated
-        # with it again (same id: same point). (Not done when a single partner track ends: that
-        # is often a sign of trouble, and re-associating such features cost precision.)
-        for p, (a, b) in enumerate(self.pairs):
-            bit = np.int32(1 << p)
-            for x, y in ((a, b), (b, a)):
-                if y in cleared and len(self.state[x]):
-                    self.state[x].assoc &= ~bit
         # associated features drifting off the calibrated epipolar curve are split
         for p, (a, b) in enumerate(self.pairs):
             if not (ok_cam[a] and ok_cam[b]) or not cfg.association.enabled:
