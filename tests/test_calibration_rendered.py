@@ -1,10 +1,10 @@
 """End to end on the bundled rendered calibration set (sample_data/calib: the uav4 rig, 9x6
 chessboard, ground truth in its rig.yaml): detection, calibration, outputs.
 
-The bundled set is small (21 frames; the two stereo pairs share few views), so the bounds here
-are looser than the accuracy measured on the 100-frame sets of bench/bench_calibrate.py (see
-docs/calibration.md); they are set from measured errors with a margin and would catch a
-regression of several times."""
+The bundled set is small (21 frames; the two stereo pairs share few views). Measured here
+(docs/calibration.md): focal <= 0.057 %, principal point <= 0.105 px, cam_from_rig <= 0.039 deg
+and <= 0.5 mm (front pair 0.008 deg, 0.18 mm), 105 corners beyond 90 deg. The bounds leave a
+margin of about 3x, so a regression of that size fails."""
 from __future__ import annotations
 
 import json
@@ -39,18 +39,18 @@ def test_sample_calibration_against_truth(sample_run):
     t0 = truth.cameras[0].cam_from_rig.translation
     for a, b in zip(truth.cameras, est.cameras):
         pa, pb = a.camera.params, b.camera.params
-        assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.003, a.name          # 0.3 % focal
-        assert np.abs(pb[2:4] - pa[2:4]).max() < 1.0, a.name               # principal point
+        assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.0015, a.name         # 0.15 % focal
+        assert np.abs(pb[2:4] - pa[2:4]).max() < 0.3, a.name               # principal point
         Ra = a.cam_from_rig.rotation_matrix @ R0.T                         # rig frame = cam0
         ta = a.cam_from_rig.translation - Ra @ t0
         rot = math.degrees(np.linalg.norm(so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)))
-        assert rot < 0.5, a.name
-        assert np.linalg.norm(b.cam_from_rig.translation - ta) < 0.01, a.name   # 1 cm
+        assert rot < 0.15, a.name
+        assert np.linalg.norm(b.cam_from_rig.translation - ta) < 0.002, a.name   # 2 mm
     # the front pair (cam0, cam1) shares many views: tighter
     R1 = truth.cameras[1].cam_from_rig.rotation_matrix @ R0.T
     rot1 = math.degrees(np.linalg.norm(so3_log(est.cameras[1].cam_from_rig.rotation_matrix
                                                @ R1.T)))
-    assert rot1 < 0.05
+    assert rot1 < 0.03
 
 
 def test_sample_report_is_complete_and_plausible(sample_run):
@@ -59,7 +59,7 @@ def test_sample_report_is_complete_and_plausible(sample_run):
     s = rep["summary"]
     assert s["cameras"] == 4 and 15 <= s["frames_used"] <= 24
     assert 0.03 < s["rms_px"] < 0.3                  # rendered corners: ~0.1 px, never zero
-    assert s["corners_beyond_90deg"] > 20             # the set puts corners past 90 deg
+    assert s["corners_beyond_90deg"] > 50             # the set puts corners past 90 deg
     for cam in rep["cameras"]:
         assert cam["views_used"] >= 8 and cam["corners_used"] >= 8 * 54 * 0.8
         assert 0.0 < cam["sigma"]["fx"] < 0.5 and 0.0 < cam["sigma"]["cx"] < 0.5

@@ -336,6 +336,36 @@ def detect_chessboard_virtual(gray: np.ndarray, target: Target, cam, views: list
     return np.zeros(0, int), np.zeros((0, 2)), "board not found"
 
 
+def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[VirtualView],
+                           subpix: int) -> tuple[np.ndarray, np.ndarray, str]:
+    """ChArUco corners found in perspective views rendered from the fisheye image (markers
+    near the image circle are too distorted for the ArUco detector in the fisheye image). A
+    corner seen in several views is taken from the view whose centre it is closest to; all are
+    refined in the original image."""
+    import cv2
+
+    best: dict[int, tuple[float, np.ndarray]] = {}
+    for v in views:
+        img = cv2.remap(gray, v.map_x, v.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=128)
+        ids, pv, _ = detect_charuco(img, target, 0)
+        if not len(ids):
+            continue
+        rays = np.c_[(pv - v.K[:2, 2]) / v.K[0, 0], np.ones(len(pv))] @ v.cam_from_view.T
+        px, valid = cam.project(rays)
+        ok = valid & cam.in_image(px)
+        dist = np.linalg.norm(pv - v.K[:2, 2], axis=1)
+        for i in np.flatnonzero(ok):
+            k = int(ids[i])
+            if k not in best or dist[i] < best[k][0]:
+                best[k] = (float(dist[i]), px[i])
+    if not best:
+        return np.zeros(0, int), np.zeros((0, 2)), "board not found"
+    ids = np.array(sorted(best))
+    px = np.array([best[k][1] for k in ids])
+    return ids, refine_corners(gray, px, subpix, 0.3), "charuco virtual views"
+
+
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
     path, target, subpix, fallback, classic, roi = args
     try:
@@ -344,7 +374,11 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
         return None, np.zeros(0, int), np.zeros((0, 2)), str(e)
     size = (gray.shape[1], gray.shape[0])
     if isinstance(roi, tuple) and len(roi) == 2 and roi[0] == "virtual":
-        ids, px, how = detect_chessboard_virtual(gray, target, roi[1][0], roi[1][1], subpix)
+        if target.type == "charuco":
+            ids, px, how = detect_charuco_virtual(gray, target, roi[1][0], roi[1][1], subpix)
+        else:
+            ids, px, how = detect_chessboard_virtual(gray, target, roi[1][0], roi[1][1],
+                                                     subpix)
     elif target.type == "charuco":
         ids, px, how = detect_charuco(gray, target, subpix)
     else:
@@ -452,3 +486,29 @@ def merge_detections(first: Detections, second: Detections) -> Detections:
                       np.concatenate([first.corner_id, second.corner_id[m]]),
                       np.concatenate([first.pixel, second.pixel[m]]),
                       first.images | second.images, found, status)
+
+
+def union_detections(first: Detections, second: Detections, min_corners: int) -> Detections:
+    """Per view the corners of `first` plus those of `second` with ids `first` lacks (the
+    same image set); views reaching `min_corners` count as found."""
+    F = len(first.frame_names)
+    k1 = (first.camera * F + first.frame) * 100000 + first.corner_id
+    k2 = (second.camera * F + second.frame) * 100000 + second.corner_id
+    new = ~np.isin(k2, k1)
+    cam = np.concatenate([first.camera, second.camera[new]])
+    frm = np.concatenate([first.frame, second.frame[new]])
+    cid = np.concatenate([first.corner_id, second.corner_id[new]])
+    pix = np.concatenate([first.pixel, second.pixel[new]])
+    counts = np.zeros(first.found.shape, int)
+    np.add.at(counts, (cam, frm), 1)
+    found = counts >= min_corners
+    keep = found[cam, frm]
+    status = dict(first.status)
+    for key, v in second.status.items():
+        if found[key] and not first.found[key]:
+            status[key] = v
+        elif found[key] and np.any(new & (second.camera == key[0]) & (second.frame == key[1])):
+            status[key] = f"{status.get(key, '')} + {v}".strip(" +")
+    return Detections(first.camera_names, first.frame_names, first.image_sizes, cam[keep],
+                      frm[keep], cid[keep], pix[keep], first.images | second.images, found,
+                      status)

@@ -89,7 +89,7 @@ def search_focal(fisheye: bool, width: int, height: int, pixels: list[np.ndarray
     cx, cy = principal_point or ((width - 1) / 2.0, (height - 1) / 2.0)
     D = 0.5 * max(width, height)
     lo, hi = (0.1 * D, 3.0 * D) if fisheye else (0.2 * D, 30.0 * D)
-    grid = np.exp(np.linspace(math.log(lo), math.log(hi), 28))
+    grid = np.exp(np.linspace(math.log(lo), math.log(hi), 20))
 
     def score(f):
         return _score(generic_camera(fisheye, width, height, float(f), cx, cy), pixels, objs)
@@ -102,7 +102,7 @@ def search_focal(fisheye: bool, width: int, height: int, pixels: list[np.ndarray
     g = (math.sqrt(5) - 1) / 2
     x1, x2 = b - g * (b - a), a + g * (b - a)
     f1, f2 = score(math.exp(x1)), score(math.exp(x2))
-    for _ in range(18):
+    for _ in range(14):
         if f1 < f2:
             b, x2, f2 = x2, x1, f1
             x1 = b - g * (b - a)
@@ -160,7 +160,7 @@ def fit_model(model: str, reference: CameraModel, max_angle: float, start: np.nd
 
 
 def initial_intrinsics(model: str, width: int, height: int, pixels: list[np.ndarray],
-                       objs: list[np.ndarray], max_views: int = 12) -> tuple[CameraModel, float]:
+                       objs: list[np.ndarray], max_views: int = 8) -> tuple[CameraModel, float]:
     """A first guess of camera `model` from its views' corners (see the module docstring).
 
     Returns the camera and the generic model's median view RMS (px) as a plausibility check.

@@ -17,7 +17,7 @@ from mvba.calibration.bundle import (CalibratingBA, Observations, RigState, Solu
                                      pixel_residuals)
 from mvba.calibration.config import CalibrationConfig
 from mvba.calibration.detect import (Detections, ImageSet, detect_corners, merge_detections,
-                                     virtual_views)
+                                     union_detections, virtual_views)
 from mvba.calibration.intrinsics import initial_intrinsics, view_poses
 from mvba.calibration.poses import initial_rig, robust_average_pose
 from mvba.calibration.target import Target
@@ -451,6 +451,40 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
     return visible, invisible, models
 
 
+def _detect_charuco(images: ImageSet, target: Target, cfg: CalibrationConfig, common: dict
+                    ) -> tuple[Detections, dict]:
+    """ChArUco: the detector on every image, then (wide-angle cameras with a quick
+    calibration) again in virtual perspective views of every image, adding the corners the
+    first pass missed (near the image circle the markers are too distorted for it)."""
+    t0 = time.perf_counter()
+    det = detect_corners(images, target, **common)
+    info = {"passes": 2, "charuco_views": int(det.found.sum()),
+            "charuco_corners": int(len(det.camera)), "timings_s": {}}
+    info["timings_s"]["charuco_s"] = round(time.perf_counter() - t0, 2)
+    if not det.found.any():
+        return det, info
+    t0 = time.perf_counter()
+    _, _, models = _predict_views(det, target, cfg, set())
+    only = {}
+    for c, row in enumerate(images.paths):
+        if c not in models or not _wide_angle(models[c]):
+            continue
+        vs = (models[c], virtual_views(models[c]))
+        for f, p in enumerate(row):
+            if p is not None:
+                only[(c, f)] = ("virtual", vs)
+    info["timings_s"]["prediction_s"] = round(time.perf_counter() - t0, 2)
+    if only:
+        t0 = time.perf_counter()
+        det2 = detect_corners(images, target, only=only,
+                              desc="detect corners (virtual views)", **common)
+        det = union_detections(det, det2, cfg.min_corners)
+        info["timings_s"]["virtual_s"] = round(time.perf_counter() - t0, 2)
+    info["views"] = int(det.found.sum())
+    info["corners"] = int(len(det.camera))
+    return det, info
+
+
 def _wide_angle(cam: CameraModel, limit_deg: float = 70.0) -> bool:
     """True if rays from the image corners lie more than `limit_deg` off the optical axis."""
     W, H = cam.width, cam.height
@@ -475,7 +509,9 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
     """
     common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
                   workers=cfg.workers, progress=progress)
-    if target.type != "chessboard" or cfg.chessboard_fallback == "none":
+    if target.type == "charuco":
+        return _detect_charuco(images, target, cfg, common)
+    if cfg.chessboard_fallback == "none":
         det = detect_corners(images, target, fallback="none", **common)
         return det, {"passes": 1}
     t0 = time.perf_counter()
