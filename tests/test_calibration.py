@@ -14,7 +14,8 @@ from mvba.calibration.detect import canonical_chessboard
 from mvba.calibration.pipeline import calibrate_detections
 from mvba.calibration.poses import (initial_rig, planar_pose_from_rays, reduced_residual,
                                     refine_poses, robust_average_pose, tangent_basis)
-from mvba.calibration.synthetic import four_camera_rig, simulate_observations, stereo_rig
+from mvba.calibration.synthetic import (fisheye_185, four_camera_rig, simulate_observations,
+                                        stereo_rig)
 from mvba.calibration.target import load_target, target_from_dict
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import null_space, so3_exp, so3_log
@@ -355,3 +356,61 @@ def test_canonical_chessboard_labels_are_unique(turn):
     for given in (g, g[::-1], g[:, ::-1], g[::-1, ::-1]):
         out = canonical_chessboard(img, given.reshape(-1, 2).copy(), nx, ny)
         np.testing.assert_allclose(out, truth, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- fisheye rim
+def _render_fisheye_board(cam, R, t, nx=9, ny=6, sq=0.04, ss=3):
+    """Ray-cast a chessboard (cam_from_board R, t; corner (i, j) at (i sq, j sq, 0), square
+    (0, 0) diagonally outside corner 0 dark) through a fisheye model, ss x ss supersampled."""
+    H, W = cam.height, cam.width
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    acc = np.zeros((H, W))
+    n = R[:, 2]
+    for dy in off:
+        for dx in off:
+            v, u = np.mgrid[0:H, 0:W].astype(float)
+            rays = cam.unproject(np.stack([u + dx, v + dy], -1).reshape(-1, 2))
+            den = rays @ n
+            s = np.where(np.abs(den) > 1e-9, (n @ t) / np.where(den == 0, 1, den), -1)
+            q = (s[:, None] * rays - t) @ R                      # board coordinates
+            a = np.floor(q[:, 0] / sq + 1).astype(int)
+            b = np.floor(q[:, 1] / sq + 1).astype(int)
+            on = (s > 0) & (a >= -1) & (a <= nx + 1) & (b >= -1) & (b <= ny + 1)
+            sq_on = on & (a >= 0) & (a <= nx) & (b >= 0) & (b <= ny)
+            val = np.full(len(s), 90.0)
+            val[on] = 235.0
+            val[sq_on & ((a + b) % 2 == 0)] = 20.0
+            acc += val.reshape(H, W)
+    img = acc / ss ** 2
+    _, valid = cam.unproject_with_validity(np.stack(np.meshgrid(np.arange(W), np.arange(H)),
+                                                    -1).reshape(-1, 2).astype(float))
+    img[~valid.reshape(H, W)] = 0
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_board_near_the_image_circle_is_found_in_virtual_views():
+    """A board 60-93 degrees off a 185-degree fisheye's axis, curved in the image, next to the
+    image circle: found in a virtual perspective view, mapped back with labels that match the
+    board frame (errors are by corner id) and sub-pixel accurate (measured: median 0.10 px,
+    max 0.23 px), corners beyond 90 degrees included."""
+    from mvba.calibration.detect import detect_chessboard_virtual, virtual_views
+
+    cam = fisheye_185()
+    tg = target_from_dict({"type": "chessboard", "inner_corners": [9, 6], "square_size": 0.04})
+    obj = tg.object_points()
+    a = math.radians(80)
+    z = np.array([math.sin(a), 0.1, math.cos(a)])
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z], axis=1) @ so3_exp(np.array([0.15, 0.2, 0.1]))
+    t = 0.75 * z - R @ obj.mean(axis=0)
+    img = _render_fisheye_board(cam, R, t)
+    truth, valid = cam.project(obj @ R.T + t)
+    ang = np.degrees(np.arccos(_unit(obj @ R.T + t)[:, 2]))
+    assert valid.all() and ang.max() > 90 and ang.min() > 60 and np.sum(ang > 90) >= 2
+    ids, px, how = detect_chessboard_virtual(img, tg, cam, virtual_views(cam), 5)
+    assert len(ids) == 54 and how.startswith("virtual view")
+    err = np.linalg.norm(px - truth, axis=1)
+    # labels agree with the board frame (printed side seen, dark square outside corner 0)
+    assert np.median(err) < 0.15 and err.max() < 0.5
