@@ -767,9 +767,10 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
 
 
 @pytest.mark.xfail(strict=True, reason="mvba.ba.colmap_batch: on fault_clean with the true rig the "
-                   "calibrating batch moves cam2/cam3 by ~37 mm along their optical axes (3.8 "
-                   "a-priori sigma, 15 a-posteriori) and scales the block by 0.94 (keyframe ATE "
-                   "after SE3 alignment 0.30 m vs 1.4 cm incremental)")
+                   "calibrating batch moves cam2/cam3 by 31-38 mm, mostly along their optical "
+                   "axes (~3 a-priori sigma, > 10 a-posteriori), and scales the block by "
+                   "0.94-0.965 (keyframe ATE after SE3 alignment 0.17-0.30 m vs 1.4 cm "
+                   "incremental)")
 @slow
 def test_calibrating_batch_keeps_the_true_rig(clean, work):
     from mvba.compare import CompareConfig, compare_batch
