@@ -315,11 +315,13 @@ def test_dark_camera_tracking_survives_and_reports_the_gap(dark):
     assert per[10:60, 2].sum() == 0                           # nothing tracked in the dark
     assert per[10:60, [0, 1, 3]].min() >= 100                  # the other cameras carry on
     assert per[62:, 2].min() >= 100                            # cam2 is tracked again after it
-    # no cam2 track spans the 50 dark frame sets (KLT cannot bridge them)
+    # KLT cannot bridge 50 dark frame sets: a cam2 track id seen before and after the dark
+    # segment is fine only if another camera carried it through (stereo re-association)
     c2 = tr.camera == 2
     before = np.unique(tr.track_id[c2 & (tr.frame < 10)])
     after = np.unique(tr.track_id[c2 & (tr.frame >= 60)])
-    assert len(np.intersect1d(before, after)) == 0
+    carried = np.unique(tr.track_id[~c2 & (tr.frame >= 10) & (tr.frame < 60)])
+    assert np.all(np.isin(np.intersect1d(before, after), carried))
 
 
 @slow
