@@ -176,8 +176,8 @@ def main() -> None:
           f"image (one thread) {med(t_det) / med(t_cvdet):.2f}")
     print(f"  calibration  {med(t_cal):7.1f} s   ratio to cv2.fisheye.calibrate per camera "
           f"{med(t_cal) / max(med(t_cvcal), 1e-9):.2f}")
-    print(f"  views {int(det.found.sum())} (classic {info.get('classic_views')}, SB "
-          f"{info.get('sb_views')} of {info.get('sb_searched')} searched), corners "
+    print(f"  detection passes: {info}")
+    print(f"  views {int(det.found.sum())}, corners "
           f"{len(res.obs)}, beyond 90 deg {int(np.sum(res.ray_angle_deg > 90))}, RMS "
           f"{np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1))):.3f} px")
     if (images_dir / "rig.yaml").is_file():

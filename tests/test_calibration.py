@@ -364,11 +364,18 @@ def _render_fisheye_board(cam, R, t, nx=9, ny=6, sq=0.04, ss=3):
     (0, 0) diagonally outside corner 0 dark) through a fisheye model, ss x ss supersampled."""
     H, W = cam.height, cam.width
     off = (np.arange(ss) + 0.5) / ss - 0.5
-    acc = np.zeros((H, W))
+    acc = np.full((H, W), 90.0 * ss * ss)
     n = R[:, 2]
+    # ray-cast only around the board (its outline with the margin square, projected)
+    edge = np.array([[-1, -1], [nx, -1], [nx, ny], [-1, ny]], float) * sq
+    s_ = np.linspace(0, 1, 50)[:, None]
+    outline = np.concatenate([edge[k] + s_ * (edge[(k + 1) % 4] - edge[k]) for k in range(4)])
+    opx, _ = cam.project(np.c_[outline, np.zeros(len(outline))] @ R.T + t)
+    x0, y0 = np.maximum(np.floor(opx.min(0)) - 4, 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(opx.max(0)) + 5, [W, H]).astype(int)
     for dy in off:
         for dx in off:
-            v, u = np.mgrid[0:H, 0:W].astype(float)
+            v, u = np.mgrid[y0:y1, x0:x1].astype(float)
             rays = cam.unproject(np.stack([u + dx, v + dy], -1).reshape(-1, 2))
             den = rays @ n
             s = np.where(np.abs(den) > 1e-9, (n @ t) / np.where(den == 0, 1, den), -1)
@@ -380,7 +387,7 @@ def _render_fisheye_board(cam, R, t, nx=9, ny=6, sq=0.04, ss=3):
             val = np.full(len(s), 90.0)
             val[on] = 235.0
             val[sq_on & ((a + b) % 2 == 0)] = 20.0
-            acc += val.reshape(H, W)
+            acc[y0:y1, x0:x1] += val.reshape(y1 - y0, x1 - x0) - 90.0
     img = acc / ss ** 2
     _, valid = cam.unproject_with_validity(np.stack(np.meshgrid(np.arange(W), np.arange(H)),
                                                     -1).reshape(-1, 2).astype(float))
