@@ -28,7 +28,7 @@ def _parse_models(values: tuple[str, ...]) -> tuple[str | None, dict[str, str]]:
 @click.command("calibrate")
 @click.argument("images_dir", type=click.Path(file_okay=False, path_type=str))
 @click.option("--target", "target", required=True, type=click.Path(dir_okay=False),
-              help="Board description YAML (e.g. configs/targets/chessboard_9x6.yaml).")
+              help="Board description YAML (e.g. configs/targets/chessboard.yaml).")
 @click.option("--model", "models", multiple=True, metavar="MODEL|CAMERA=MODEL",
               help="Camera model for every camera (OPENCV_FISHEYE, EUCM, PINHOLE, OPENCV), or "
                    "for one camera as cam2=EUCM; repeatable. Default: OPENCV_FISHEYE.")

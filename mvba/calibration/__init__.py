@@ -2,7 +2,7 @@
 
     from mvba.calibration import CalibrationConfig, calibrate
     paths = calibrate(CalibrationConfig(model="OPENCV_FISHEYE"), "calib_images/",
-                      "configs/targets/chessboard_9x6.yaml", "out/rig.yaml")
+                      "configs/targets/chessboard.yaml", "out/rig.yaml")
 
 Modules: `target` (board descriptions), `detect` (image sets, OpenCV corner detection),
 `intrinsics` (initial intrinsics per model), `poses` (ray-based resection, rotation averaging,

@@ -160,5 +160,5 @@ def load_target(path: str | Path) -> Target:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: target file not found; pass --target with a YAML file such "
-                          "as configs/targets/chessboard_9x6.yaml")
+                          "as configs/targets/chessboard.yaml")
     return target_from_dict(read_yaml(path), source=str(path))
