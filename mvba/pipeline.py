@@ -1,6 +1,7 @@
 """`mvba run`: every stage chained on one sequence (default: the bundled `sample_data/`).
 
-calibrate (on a calibration set, when one is given) -> track -> reconstruct -> compare-batch.
+calibrate (on a calibration set, when one is given) -> track -> reconstruct -> COLMAP export of
+the incremental model (`<workspace>/colmap/`, all registered frame sets) -> compare-batch.
 The sequence is tracked with its own `rig.yaml` (for the sample: the true rig), so that the
 trajectory is expressed in the rig frame of its `groundtruth.txt`; the calibration result is
 compared with that rig camera by camera (`calibration/calibration_vs_rig.json`).
@@ -93,6 +94,14 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
                             overwrite=overwrite, progress=progress)
     results["reconstruct"] = workspace
     notify("reconstruct", workspace)
+
+    from mvba.compare import export
+
+    colmap_dir = Path(workspace) / "colmap"
+    if overwrite or not colmap_dir.is_dir():
+        export(workspace, "colmap", colmap_dir, overwrite=True)
+    results["export"] = colmap_dir
+    notify("export", colmap_dir)
 
     if cfg.compare_batch:
         from mvba.compare import CompareConfig, compare_batch

@@ -21,7 +21,7 @@ def test_mvba_run_on_sample_data(tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(cli, ["run", "--out", str(out), "--no-reference", "--quiet"])
     assert result.exit_code == 0, result.output
-    for stage in ("calibrate", "track", "reconstruct", "compare-batch"):
+    for stage in ("calibrate", "track", "reconstruct", "export", "compare-batch"):
         assert f"{stage}:" in result.output
     assert f"results are in {out}" in result.output
 
@@ -38,6 +38,11 @@ def test_mvba_run_on_sample_data(tmp_path):
     assert 0 < ev["ate_rmse_m"] < 0.05
     assert 0 < ev["ate_rmse_percent_of_path"] < 1.0
     assert len(report["keyframes"]) >= 4
+
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "reconstruction" / "colmap"))
+    assert rec.num_reg_images() >= 0.95 * 40 * 4 and rec.num_points3D() > 100
 
     comparison = json.loads((out / "reconstruction" / "comparison.json").read_text())
     assert comparison  # content is checked in tests/test_compare_stage.py
