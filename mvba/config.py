@@ -157,6 +157,19 @@ def _build(cls: type, data: Any, source: str, prefix: str) -> Any:
     return obj
 
 
+def finite_float(value: Any, source: str, key: str) -> float:
+    """A finite scalar (int or float, not bool) from a YAML tree, as float; else `ConfigError`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{source}: '{key}' must be a number, found {short_repr(value)}")
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the float range
+        number = math.inf
+    if not math.isfinite(number):
+        raise ConfigError(f"{source}: '{key}' must be finite, found {short_repr(value)}")
+    return number
+
+
 def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
     """Check `value` against type annotation `tp`, coercing int->float where harmless."""
     origin = get_origin(tp)
@@ -215,15 +228,7 @@ def _convert(tp: Any, value: Any, source: str, key: str) -> Any:
             raise ConfigError(f"{source}: '{key}' must be an integer, found {short_repr(value)}")
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: '{key}' must be a number, found {short_repr(value)}")
-        try:
-            number = float(value)
-        except OverflowError:  # an integer beyond the float range
-            number = math.inf
-        if not math.isfinite(number):
-            raise ConfigError(f"{source}: '{key}' must be finite, found {short_repr(value)}")
-        return number
+        return finite_float(value, source, key)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{source}: '{key}' must be a string, found {short_repr(value)}")

@@ -23,7 +23,7 @@ import numpy as np
 import yaml
 
 from mvba.cameras import CameraModel, camera_from_colmap
-from mvba.config import read_yaml, short_repr
+from mvba.config import finite_float, read_yaml, short_repr
 from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 
@@ -187,20 +187,6 @@ def _numbers(value, n: int | None, source: str, key: str) -> np.ndarray:
     return arr
 
 
-def _number(value, source: str, key: str) -> float:
-    """A finite scalar (int or float, not bool) from the YAML tree, as float."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{source}: '{key}' must be a number, found {short_repr(value)}")
-    try:
-        number = float(value)
-    except OverflowError:  # an integer beyond the float range
-        number = math.inf
-    if not math.isfinite(number):
-        raise ConfigError(f"{source}: '{key}' must be a finite number, found "
-                          f"{short_repr(value)}")
-    return number
-
-
 def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: '{key}' must be a mapping, found {short_repr(data)}")
@@ -221,7 +207,7 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     params = _numbers(data["params"], None, source, f"{key}.params")
     max_angle = data.get("max_ray_angle_deg")
     if max_angle is not None:
-        max_angle = _number(max_angle, source, f"{key}.max_ray_angle_deg")
+        max_angle = finite_float(max_angle, source, f"{key}.max_ray_angle_deg")
         if not 0 < max_angle <= 180:
             raise ConfigError(f"{source}: '{key}.max_ray_angle_deg' must be in (0, 180], "
                               f"found {max_angle}")
@@ -244,7 +230,7 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
         raise ConfigError(f"{source}: '{key}.cam_from_rig.rotation_wxyz' must be a unit "
                           f"quaternion, found norm {q_norm:.6g}")
     sigma = data.get("pixel_sigma", 0.5)
-    sigma = _number(sigma, source, f"{key}.pixel_sigma")
+    sigma = finite_float(sigma, source, f"{key}.pixel_sigma")
     if sigma <= 0:
         raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
