@@ -21,7 +21,7 @@ import numpy as np
 from mvba.errors import InputError
 from mvba.geometry import Rigid3
 from mvba.rig import Rig
-from mvba.tracking.store import in_range, npz_field, read_npz
+from mvba.tracking.store import check_npz_header, in_range, npz_field, read_npz
 
 MODEL_FORMAT = "mvba-model"
 MODEL_VERSION = 1
@@ -118,18 +118,8 @@ class SparseModel:
                              "`mvba reconstruct`")
         rerun = "re-run `mvba reconstruct`"
         d = read_npz(path, "model file", rerun)
-        fmt = d.get("format")
-        if fmt is None or fmt.shape != () or fmt.dtype.kind != "U" or str(fmt) != MODEL_FORMAT:
-            found = "no format key" if fmt is None else f"format {str(fmt)[:40]!r}"
-            raise InputError(f"{path}: not an mvba model file (expected format {MODEL_FORMAT!r}, "
-                             f"found {found}); pass an output folder of `mvba reconstruct`")
-        v = d.get("version")
-        version = int(v) if v is not None and v.shape == () and v.dtype.kind in "iu" else None
-        if version != MODEL_VERSION:
-            found = version if version is not None else "none" if v is None else \
-                repr(v.tolist())[:40] if v.size <= 4 else f"{v.dtype} {v.shape}"
-            raise InputError(f"{path}: model version {found}, this mvba reads version "
-                             f"{MODEL_VERSION}; re-run `mvba reconstruct` with this version")
+        check_npz_header(d, path, MODEL_FORMAT, MODEL_VERSION, "model file", "mvba reconstruct",
+                         "an output folder of `mvba reconstruct`", version_label="model")
         missing = [k for k in ("frame_names", "timestamps", "rig_from_world_R",
                                "rig_from_world_t", "keyframes", "point_ids", "points",
                                "obs_frame", "obs_camera", "obs_point", "obs_pixel", "meta_json")

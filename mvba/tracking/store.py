@@ -179,6 +179,27 @@ def in_range(a: np.ndarray, lo: int, hi: int) -> bool:
     return a.size == 0 or (int(a.min()) >= lo and int(a.max()) < hi)
 
 
+def check_npz_header(data: dict, path: Path, fmt_name: str, version_expected: int, kind: str,
+                     stage: str, what_to_pass: str, version_label: str | None = None) -> None:
+    """`InputError` unless `data` has `format == fmt_name` and `version == version_expected`.
+
+    Messages: "not an mvba {kind} ...; pass {what_to_pass}" and "{version_label} version N, ...;
+    re-run `{stage}`" (`version_label` defaults to `kind`).
+    """
+    fmt = data.get("format")
+    if fmt is None or fmt.shape != () or fmt.dtype.kind != "U" or str(fmt) != fmt_name:
+        found = "no format key" if fmt is None else f"format {str(fmt)[:40]!r}"
+        raise InputError(f"{path}: not an mvba {kind} (expected format {fmt_name!r}, "
+                         f"found {found}); pass {what_to_pass}")
+    v = data.get("version")
+    version = int(v) if v is not None and v.shape == () and v.dtype.kind in "iu" else None
+    if version != version_expected:
+        found = version if version is not None else "none" if v is None else \
+            repr(v.tolist())[:40] if v.size <= 4 else f"{v.dtype} {v.shape}"
+        raise InputError(f"{path}: {version_label or kind} version {found}, this mvba reads "
+                         f"version {version_expected}; re-run `{stage}` with this version")
+
+
 def load_tracks(path: str | Path) -> Tracks:
     """Read a tracks file (a `tracks.npz`, or a folder containing one); `InputError` if invalid."""
     path = Path(path)
@@ -189,18 +210,8 @@ def load_tracks(path: str | Path) -> Tracks:
                          "(it writes <out>/tracks.npz)")
     rerun = "re-run `mvba track`"
     data = read_npz(path, "tracks file", rerun)
-    fmt = data.get("format")
-    if fmt is None or fmt.shape != () or fmt.dtype.kind != "U" or str(fmt) != TRACKS_FORMAT:
-        found = "no format key" if fmt is None else f"format {str(fmt)[:40]!r}"
-        raise InputError(f"{path}: not an mvba tracks file (expected format {TRACKS_FORMAT!r}, "
-                         f"found {found}); pass the tracks.npz written by `mvba track`")
-    v = data.get("version")
-    version = int(v) if v is not None and v.shape == () and v.dtype.kind in "iu" else None
-    if version != TRACKS_VERSION:
-        found = version if version is not None else "none" if v is None else \
-                repr(v.tolist())[:40] if v.size <= 4 else f"{v.dtype} {v.shape}"
-        raise InputError(f"{path}: tracks file version {found}, this mvba reads version "
-                         f"{TRACKS_VERSION}; re-run `mvba track` with this version")
+    check_npz_header(data, path, TRACKS_FORMAT, TRACKS_VERSION, "tracks file", "mvba track",
+                     "the tracks.npz written by `mvba track`")
     required = ("frame", "camera", "track_id", "pixel", "ray", "quality", "camera_names",
                 "frame_names", "timestamps", "rig_fingerprint")
     missing = [k for k in required if k not in data]
