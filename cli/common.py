@@ -7,26 +7,35 @@ from typing import Callable
 import click
 
 
+INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not written"
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def run_stage(group: click.Group) -> None:
-    """Run the click group; `MvbaError` -> 'mvba: error: ...' on stderr and exit 1."""
+    """Run the click group. Every failure the user can act on ends in ONE line on stderr:
+    `MvbaError` -> 'mvba: error: ...', exit 1; a usage error (unknown option, bad choice,
+    missing argument) -> 'mvba: error: ...; see 'mvba CMD --help'', exit 2; Ctrl-C -> 'mvba:
+    interrupted; ...', exit 130. Anything else is a bug and keeps its traceback."""
     from mvba.errors import MvbaError
 
     try:
         rc = group.main(standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("mvba: interrupted; outputs of the interrupted stage were not written",
-                   err=True)
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        click.echo(INTERRUPTED, err=True)
         sys.exit(130)
-    except click.ClickException as e:  # usage errors
-        e.show()
+    except click.UsageError as e:
+        hint = f"; see '{e.ctx.command_path} --help'" if e.ctx is not None else ""
+        click.echo(f"mvba: error: {_one_line(e.format_message()).rstrip('.')}{hint}", err=True)
+        sys.exit(e.exit_code)
+    except click.ClickException as e:
+        click.echo(f"mvba: error: {_one_line(e.format_message())}", err=True)
         sys.exit(e.exit_code)
     except MvbaError as e:
-        click.echo(f"mvba: error: {e}", err=True)
+        click.echo(f"mvba: error: {_one_line(e)}", err=True)
         sys.exit(1)
-    except KeyboardInterrupt:
-        click.echo("mvba: interrupted; outputs of the interrupted stage were not written",
-                   err=True)
-        sys.exit(130)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

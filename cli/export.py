@@ -19,10 +19,16 @@ FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
 def command(workspace: str, fmt: str, out: str, config_path: str | None, overwrite: bool,
             quiet: bool) -> None:
     """Export the model of an mvba workspace DIR (model.npz + rig.yaml; also DIR/batch_ceres)."""
+    from pathlib import Path
+
     from mvba.compare import ExportConfig, export
     from mvba.config import load_config
+    from mvba.io.atomic import check_not_over_inputs, check_writable
 
     cfg = load_config(ExportConfig, config_path)
+    ws = Path(workspace)
+    check_not_over_inputs(out, {"model": ws / "model.npz", "rig": ws / "rig.yaml"})
+    check_writable(out, overwrite)
     path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
     msg = f"exported {fmt} -> {path}"
     if fmt.startswith("colmap"):

@@ -22,3 +22,14 @@ class EstimationError(MvbaError):
 
 class OutputError(MvbaError):
     """An output could not be written (folder not writable, exists without --overwrite)."""
+
+
+class DiskFullError(OutputError):
+    """An output could not be written because the file system is full (ENOSPC / EDQUOT).
+
+    `path` is the output being written (for a file inside an `atomic_dir`, its final path).
+    """
+
+    def __init__(self, path) -> None:
+        self.path = path
+        super().__init__(f"disk full while writing {path}: free space and re-run")

@@ -958,17 +958,30 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
     points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
     workspace is kept unless `overwrite`. Returns `out_dir`.
     """
-    from mvba.io.atomic import atomic_dir
+    from mvba.io.atomic import atomic_dir, check_not_over_inputs, check_writable
     from mvba.tracking.store import check_tracks_match_rig, load_tracks
 
     cfg = config or ReconstructConfig()
+    cfg.validate()
     out_dir = Path(out_dir)
+    inputs = {"tracks": Path(tracks_path), "rig": Path(rig_path)}
+    if groundtruth is not None:
+        inputs["groundtruth"] = Path(groundtruth)
+    check_not_over_inputs(out_dir, inputs)
+    # the inputs are read (cheap) before a finished workspace is reused, so that a wrong path
+    # or a damaged file is reported instead of silently "skipped"
+    tracks = load_tracks(tracks_path)
+    rig = Rig.load(rig_path)
+    if len(tracks) == 0:
+        raise InputError(f"{tracks_path}: tracks file has no observations (0 rows over "
+                         f"{tracks.num_frames} frame sets); re-run `mvba track` on a sequence "
+                         "whose images show texture")
+    same = check_tracks_match_rig(tracks, rig, source=str(tracks_path))
+    gt = _load_groundtruth(Path(groundtruth), tracks) if groundtruth is not None else None
     if not overwrite and (out_dir / "report.json").is_file() and (out_dir / "model.npz").is_file():
         logger.info("%s: reconstruction exists; skipped (pass --overwrite to redo)", out_dir)
         return out_dir
-    tracks = load_tracks(tracks_path)
-    rig = Rig.load(rig_path)
-    same = check_tracks_match_rig(tracks, rig, source=str(tracks_path))
+    check_writable(out_dir, overwrite)      # fail before the (long) computation, not after it
     rays = None
     warnings = []
     if not same:
@@ -977,12 +990,6 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
         logger.warning(msg)
         warnings.append(msg)
         rays = _observation_rays(tracks.sorted(), rig, recompute=True)
-    gt = _load_groundtruth(Path(groundtruth), tracks) if groundtruth is not None else None
-    if out_dir.exists() and not overwrite:
-        # fail before the (long) computation rather than after it
-        from mvba.errors import OutputError
-        raise OutputError(f"{out_dir}: output already exists; pass --overwrite to replace it "
-                          "or choose another output path")
     result = run_reconstruction(tracks, rig, cfg, progress=progress, rays=rays)
     result.warnings[:0] = warnings
     evaluation = None

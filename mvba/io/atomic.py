@@ -1,18 +1,27 @@
 """Atomic outputs: write under a temporary name in the same folder, then rename.
 
 A crash or Ctrl-C mid-write leaves either the previous complete result or nothing, never a
-half-written file or folder that looks valid.
+half-written file or folder that looks valid. The renames that swap a result into place run
+with SIGINT blocked, so an interrupt cannot fall between "old result moved away" and "new
+result moved in". A full disk (ENOSPC, EDQUOT) is reported as `DiskFullError`
+("disk full while writing X: free space and re-run"), naming the final path, never the
+temporary one.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Iterator
 
-from mvba.errors import OutputError
+from mvba.errors import DiskFullError, OutputError
+
+_FULL = {errno.ENOSPC, errno.EDQUOT}
 
 
 def _umask() -> int:
@@ -21,43 +30,139 @@ def _umask() -> int:
     return mask
 
 
+def _write_error(path: Path, e: OSError) -> OutputError:
+    """The one-line error for an OSError while writing `path` (disk full recognised)."""
+    if e.errno in _FULL:
+        return DiskFullError(path)
+    return OutputError(f"{path}: cannot write output ({e.strerror or e}); "
+                       "choose a writable location")
+
+
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Defer SIGINT while the block runs (main thread, POSIX; otherwise a no-op).
+
+    A Ctrl-C arriving inside is delivered (as KeyboardInterrupt) right after the block.
+    """
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not \
+            threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _check_parent(path: Path) -> None:
     parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise OutputError(f"{parent}: cannot create output folder (a file of that name "
+                          "exists); choose another output path")
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
+        if e.errno in _FULL:
+            raise DiskFullError(parent) from None
         raise OutputError(f"{parent}: cannot create output folder ({e.strerror}); "
                           "choose a writable location") from None
     if not os.access(parent, os.W_OK):
         raise OutputError(f"{parent}: output folder is not writable; choose a writable location")
 
 
+def check_writable(path: str | Path, overwrite: bool = False) -> Path:
+    """Fail early (before a long computation) when `path` cannot be written later.
+
+    Raises `OutputError` when `path` exists and `overwrite` is False, when its parent cannot be
+    created or is not a folder, or when a temporary entry cannot be created beside it (a
+    read-only or full file system; `os.access` alone is not trusted: it says yes to root).
+    Creates the missing parent folders; leaves nothing else behind. Returns `path`.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
+                          "or choose another output path")
+    _check_parent(path)
+    try:
+        probe = tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        os.rmdir(probe)
+    except OSError as e:
+        raise _write_error(path, e) from None
+    return path
+
+
+def check_not_over_inputs(out: str | Path, inputs: dict[str, str | Path]) -> None:
+    """`OutputError` when the output path `out` is one of the inputs or a folder holding one.
+
+    Writing `out` (replacing it with --overwrite) would delete that input. An output *inside*
+    an input's folder (`seq/ws`, `ws/colmap`) is fine. `inputs`: {role: path}.
+    """
+    o = Path(out).resolve()
+    for role, p in inputs.items():
+        q = Path(p).resolve()
+        if q == o or o in q.parents:
+            raise OutputError(f"{out}: output path holds the input {role} {p}; writing it would "
+                              "replace the input, choose another output path")
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write `data` to `path` atomically; returns the path."""
     path = Path(path)
     _check_parent(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with _sigint_blocked():
+            os.replace(tmp, path)
+            tmp = None
     except OSError as e:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise OutputError(f"{path}: cannot write output ({e.strerror})") from None
+        _remove(tmp)
+        raise _write_error(path, e) from None
     except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+        _remove(tmp)
         raise
     return path
+
+
+def _remove(tmp: str | None) -> None:
+    if tmp is not None:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Write `text` (UTF-8) to `path` atomically; returns the path."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _disk_full_after_writing(folder: Path) -> bool:
+    """True when the file system holding `folder` has no free block left.
+
+    Writers outside Python (pycolmap, open3d, OpenCV) do not all report a failed write; a file
+    system left without a single free block after writing a result means one of them may have
+    been cut short, so the result is not trusted.
+    """
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return False
+    free = st.f_bfree if hasattr(os, "geteuid") and os.geteuid() == 0 else st.f_bavail
+    return st.f_blocks > 0 and free == 0
+
+
+def _map_inner_path(e: DiskFullError, tmp: Path, path: Path) -> DiskFullError:
+    """A DiskFullError raised for a file inside the temporary folder, renamed to its final path."""
+    try:
+        inner = Path(e.path).relative_to(tmp)
+    except ValueError:
+        return e
+    return DiskFullError(path / inner if str(inner) != "." else path)
 
 
 @contextlib.contextmanager
@@ -72,21 +177,43 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
         raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
                           "or choose another output path")
     _check_parent(path)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    tmp = None
     try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial",
+                                    dir=path.parent))
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
         yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        if _disk_full_after_writing(tmp):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        _swap_in(tmp, path)
+    except DiskFullError as e:
+        _rmtree(tmp)
+        raise _map_inner_path(e, tmp, path) from None
     except OSError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise OutputError(f"{path}: cannot write output ({e.strerror or e})") from None
+        _rmtree(tmp)
+        raise _write_error(path, e) from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _rmtree(tmp)
         raise
+
+
+def _swap_in(tmp: Path, path: Path) -> None:
+    """Rename `tmp` to `path`, replacing an existing `path` (SIGINT deferred meanwhile)."""
+    with _sigint_blocked():
+        if not path.exists():
+            os.replace(tmp, path)
+            return
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(path, old)
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            os.replace(old, path)           # put the previous result back
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _rmtree(tmp: Path | None) -> None:
+    if tmp is not None:
+        shutil.rmtree(tmp, ignore_errors=True)

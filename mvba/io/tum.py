@@ -70,6 +70,9 @@ def write_tum(path: str | Path, traj: Trajectory, header: str | None = None) -> 
     return atomic_write_text(path, format_tum(traj, header))
 
 
+_FIX = "fix the file or pass another TUM trajectory"
+
+
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM file (comments '#', blank lines skipped; commas accepted as separators).
 
@@ -78,11 +81,13 @@ def read_tum(path: str | Path) -> Trajectory:
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: trajectory file not found")
+        raise InputError(f"{path}: trajectory file not found; expected a TUM file (lines "
+                         "'timestamp tx ty tz qx qy qz qw'), e.g. the sequence's groundtruth.txt")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read trajectory ({e})") from None
+        raise InputError(f"{path}: cannot read trajectory ({e}); expected a UTF-8 TUM text "
+                         "file") from None
     rows = []
     for no, line in enumerate(text.splitlines(), 1):
         s = line.strip()
@@ -91,19 +96,19 @@ def read_tum(path: str | Path) -> Trajectory:
         parts = s.replace(",", " ").split()
         if len(parts) != 8:
             raise InputError(f"{path}:{no}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', "
-                             f"found {len(parts)}")
+                             f"found {len(parts)}; {_FIX}")
         try:
             vals = [float(v) for v in parts]
         except ValueError:
-            raise InputError(f"{path}:{no}: not a number in {s!r}") from None
+            raise InputError(f"{path}:{no}: not a number in {s[:80]!r}; {_FIX}") from None
         if not np.all(np.isfinite(vals)):
-            raise InputError(f"{path}:{no}: non-finite value")
+            raise InputError(f"{path}:{no}: non-finite value; {_FIX}")
         n = np.linalg.norm(vals[4:8])
         if abs(n - 1.0) > 1e-3:
-            raise InputError(f"{path}:{no}: quaternion norm {n:.6g}, expected a unit quaternion")
+            raise InputError(f"{path}:{no}: quaternion norm {n:.6g}, expected a unit quaternion; {_FIX}")
         rows.append(vals)
     if not rows:
-        raise InputError(f"{path}: no poses in trajectory file")
+        raise InputError(f"{path}: no poses in trajectory file; {_FIX}")
     a = np.asarray(rows)
     q = a[:, [7, 4, 5, 6]]
     q /= np.linalg.norm(q, axis=1, keepdims=True)
