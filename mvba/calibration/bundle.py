@@ -5,11 +5,16 @@ Unknowns (left-perturbed on the manifold; tangent order rotation then translatio
 - intrinsics of every camera (the model's `params`, COLMAP order; single entries can be fixed),
 - ``cam_from_rig[c]`` for every camera except the reference (``R <- exp(omega) R``,
   ``t <- t + v``; the rig frame is the reference camera's frame),
-- ``rig_from_board[t]`` for every time instant t at which some camera saw the board.
+- ``rig_from_board[t]`` for every time instant t at which some camera saw the board,
+- with several boards (a calibration room: boards static relative to each other, or one rigid
+  multi-board target), ``board0_from_board[b]`` for every board b > 0; ``rig_from_board[t]``
+  is then the pose of board 0 (the room frame) and a corner X of board b is at
+  ``board0_from_board[b] * X`` in it. One free pose per board instead of one per (board,
+  instant) is what ties cameras that never see the same board at the same instant.
 
 Observation: a board corner X (board frame) seen by camera c at instant t at pixel x. The
 observed ray is ``u = unproject_c(x)`` (it moves with the intrinsics), the predicted direction
-``d = cam_from_rig[c] * rig_from_board[t] * X``; the residual is DESIGN.md §1's 2-vector
+``d = cam_from_rig[c] * rig_from_board[t] * board0_from_board[b] * X``; the residual is DESIGN.md §1's 2-vector
 ``r = J(u)^T N(d)`` (reduced coordinates of the prediction in the tangent plane of the observed
 ray), divided by the ray's angular standard deviation ``sigma_c(x)`` propagated from the pixel
 noise through the camera model. Rays more than 90 degrees off the axis count like all others.
@@ -45,12 +50,18 @@ class Observations:
     view: np.ndarray        # (N,) index of the rig_from_board pose (time instant)
     obj: np.ndarray         # (N, 3) corner in the board frame (metres)
     pixel: np.ndarray       # (N, 2) measured pixel (mvba convention)
+    board: np.ndarray | None = None   # (N,) board index (None: all on board 0)
 
     def __len__(self) -> int:
         return len(self.camera)
 
     def subset(self, mask: np.ndarray) -> "Observations":
-        return Observations(self.camera[mask], self.view[mask], self.obj[mask], self.pixel[mask])
+        return Observations(self.camera[mask], self.view[mask], self.obj[mask], self.pixel[mask],
+                            None if self.board is None else self.board[mask])
+
+    def board_index(self) -> np.ndarray:
+        """(N,) board of every observation (zeros without boards)."""
+        return np.zeros(len(self.camera), int) if self.board is None else self.board
 
 
 @dataclass
@@ -61,14 +72,31 @@ class RigState:
     cam_t: np.ndarray       # (C, 3)
     board_R: np.ndarray     # (T, 3, 3) rig_from_board rotations
     board_t: np.ndarray     # (T, 3)
+    sub_R: np.ndarray | None = None   # (B, 3, 3) board0_from_board rotations (None: one board)
+    sub_t: np.ndarray | None = None   # (B, 3) (metres); entry 0 is the identity
 
     def copy(self) -> "RigState":
         return RigState(list(self.cameras), self.cam_R.copy(), self.cam_t.copy(),
-                        self.board_R.copy(), self.board_t.copy())
+                        self.board_R.copy(), self.board_t.copy(),
+                        None if self.sub_R is None else self.sub_R.copy(),
+                        None if self.sub_t is None else self.sub_t.copy())
+
+    def with_boards(self, board_R: np.ndarray, board_t: np.ndarray) -> "RigState":
+        """The same intrinsics, cam_from_rig and board0_from_board with other per-instant poses."""
+        return RigState(self.cameras, self.cam_R, self.cam_t, board_R, board_t, self.sub_R,
+                        self.sub_t)
+
+    def object_points(self, obs: Observations) -> np.ndarray:
+        """Corners (N, 3) in the frame of board 0 (board0_from_board[b] * X)."""
+        if self.sub_R is None or obs.board is None:
+            return obs.obj
+        b = obs.board
+        return np.einsum("nij,nj->ni", self.sub_R[b], obs.obj) + self.sub_t[b]
 
     def predicted(self, obs: Observations) -> np.ndarray:
         """Predicted directions d (N, 3) in the camera frames (not normalised)."""
-        pr = np.einsum("nij,nj->ni", self.board_R[obs.view], obs.obj) + self.board_t[obs.view]
+        X = self.object_points(obs)
+        pr = np.einsum("nij,nj->ni", self.board_R[obs.view], X) + self.board_t[obs.view]
         return np.einsum("nij,nj->ni", self.cam_R[obs.camera], pr) + self.cam_t[obs.camera]
 
 
@@ -147,6 +175,18 @@ class CalibratingBA:
                 self.param_names += [f"{self.names[c]}.cam_from_rig.{k}" for k in
                                      ("rx", "ry", "rz", "tx", "ty", "tz")]
                 col += 6
+        # board0_from_board of every board but board 0 (left perturbation in the board-0 frame)
+        B = 0 if state.sub_R is None else len(state.sub_R)
+        self.sub_col = np.full(max(B, 1), -1)
+        for b in range(1, B):
+            self.sub_col[b] = col
+            self.param_names += [f"board{b}.board0_from_board.{k}" for k in
+                                 ("rx", "ry", "rz", "tx", "ty", "tz")]
+            col += 6
+        if B > 1:
+            seen_b = np.bincount(obs.board_index(), minlength=B)
+            if np.any(seen_b == 0):
+                raise EstimationError("internal: a board has no observation")
         self.G = col
         self.n_params = self.G + 6 * self.T
         seen = np.bincount(obs.view, minlength=self.T)
@@ -191,7 +231,8 @@ class CalibratingBA:
         board-pose Jacobian blocks (N, 2, 6)."""
         obs = self.obs
         N = len(obs)
-        pr = np.einsum("nij,nj->ni", state.board_R[obs.view], obs.obj)     # R_t X
+        X = state.object_points(obs)                                         # board-0 frame
+        pr = np.einsum("nij,nj->ni", state.board_R[obs.view], X)             # R_t X
         prr = pr + state.board_t[obs.view]                                    # rig frame
         Rc = state.cam_R[obs.camera]
         d = np.einsum("nij,nj->ni", Rc, prr) + state.cam_t[obs.camera]
@@ -262,6 +303,19 @@ class CalibratingBA:
         # rig_from_board (left perturbation in the rig frame)
         dr_dp = Ld @ Rc                                                      # (N, 2, 3)
         Jb = np.concatenate([-dr_dp @ skew_batch(pr), dr_dp], axis=2)        # (N, 2, 6)
+        # board0_from_board[b] (left perturbation in the board-0 frame): dX = -[S X]x w + v
+        bidx = obs.board_index()
+        has_sub = self.sub_col[bidx] >= 0 if obs.board is not None else np.zeros(N, bool)
+        if np.any(has_sub):
+            sel = np.flatnonzero(has_sub)
+            dr_dX = dr_dp[sel] @ state.board_R[obs.view[sel]]                # (n, 2, 3)
+            Xs = X[sel] - state.sub_t[bidx[sel]]                             # S_b X (rotated)
+            Js = np.concatenate([-dr_dX @ skew_batch(Xs), dr_dX], axis=2)    # (n, 2, 6)
+            rr = np.repeat(row0[sel][:, None, None] + np.arange(2)[None, :, None], 6, 2)
+            cc = self.sub_col[bidx[sel]][:, None, None] + np.arange(6)[None, None, :]
+            rows.append(rr.ravel())
+            cols.append(np.broadcast_to(cc, rr.shape).ravel())
+            vals.append(Js.ravel())
         return rw, rows, cols, vals, Jb
 
     @staticmethod
@@ -336,6 +390,10 @@ class CalibratingBA:
             if k >= 0:
                 new.cam_R[c] = so3_exp(dg[k:k + 3]) @ state.cam_R[c]
                 new.cam_t[c] = state.cam_t[c] + dg[k + 3:k + 6]
+        for b, k in enumerate(self.sub_col):
+            if k >= 0:
+                new.sub_R[b] = so3_exp(dg[k:k + 3]) @ state.sub_R[b]
+                new.sub_t[b] = state.sub_t[b] + dg[k + 3:k + 6]
         new.board_R = so3_exp(db[:, :3]) @ state.board_R
         new.board_t = state.board_t + db[:, 3:]
         return new

@@ -19,6 +19,7 @@ from mvba.calibration.config import CalibrationConfig
 from mvba.calibration.detect import (Detections, ImageSet, detect_corners, merge_detections,
                                      union_detections, virtual_views)
 from mvba.calibration.intrinsics import initial_intrinsics, view_poses
+from mvba.calibration.multiboard import board_of
 from mvba.calibration.poses import initial_rig, robust_average_pose
 from mvba.calibration.target import Target
 from mvba.cameras import CameraModel, ray_angle
@@ -125,16 +126,15 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                           "180 degrees, so two cameras cannot agree on its corner labels; use "
                           "one even and one odd count (e.g. 9x6) or a ChArUco board")
     obj_all = target.object_points()
+    bof = board_of(target)                      # several boards: board of every corner id
+    B = 1 if bof is None else len(np.unique(bof))
+    det_board = np.zeros(len(det.camera), int) if bof is None else bof[det.corner_id]
     rejected: list[dict] = []
     warnings: list[str] = []
 
-    # group corners by view (camera, frame) once
-    order = np.lexsort((det.corner_id, det.frame, det.camera))
-    cam_s, frm_s = det.camera[order], det.frame[order]
-    key = cam_s * len(det.frame_names) + frm_s
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    ends = np.r_[starts[1:], len(key)]
-    views = {(int(cam_s[s]), int(frm_s[s])): order[s:e] for s, e in zip(starts, ends)}
+    # group corners by view (camera, frame) once, and by board view (camera, frame * B + board)
+    views = _group(det.camera, det.frame, det.corner_id)
+    bviews = views if B == 1 else _group(det.camera, det.frame * B + det_board, det.corner_id)
 
     for c in range(C):
         if not any(k[0] == c for k in views):
@@ -153,16 +153,17 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     for c in steps:
         W, H = det.image_sizes[c]
         model = cfg.model_of(names[c])
-        fr = sorted(f for (cc, f) in views if cc == c)
-        pix = [det.pixel[views[(c, f)]] for f in fr]
-        objs = [obj_all[det.corner_id[views[(c, f)]]] for f in fr]
+        fr = sorted(f for (cc, f) in bviews if cc == c)      # f * B + board
+        pix = [det.pixel[bviews[(c, f)]] for f in fr]
+        objs = [obj_all[det.corner_id[bviews[(c, f)]]] for f in fr]
         try:
             cam, generic_rms = initial_intrinsics(model, W, H, pix, objs)
         except EstimationError as e:
             raise EstimationError(f"{names[c]}: intrinsics initialisation failed ({e})") from None
         R, t, ok, _ = view_poses(cam, pix, objs)
         for v in np.flatnonzero(~ok):
-            rejected.append({"camera": names[c], "frame": det.frame_names[fr[v]],
+            rejected.append({"camera": names[c], "frame": det.frame_names[fr[v] // B],
+                             **({"board": fr[v] % B} if B > 1 else {}),
                              "stage": "initialisation", "reason": "board pose not found"})
         keep = np.flatnonzero(ok)
         if len(keep) == 0:
@@ -185,7 +186,8 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
             if not bad.any() or rnd == cfg.max_rejection_rounds or bad.all():
                 break
             for i in np.flatnonzero(bad):
-                rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]]],
+                rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]] // B],
+                                 **({"board": fr[vidx[i]] % B} if B > 1 else {}),
                                  "stage": "camera", "rms_px": float(rms[i]),
                                  "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
                                            f"({cfg.outlier_view_factor:g} x median)"})
@@ -209,6 +211,11 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     t_init = time.perf_counter()
 
     # ------------------------------------------------------------ rig initialisation
+    sub_R = sub_t = None
+    board_edges: list = []
+    if B > 1:
+        sub_R, sub_t, board_edges, cam_from_board_R, cam_from_board_t = _initial_boards(
+            cam_from_board_R, cam_from_board_t, B, target)
     cam_R, cam_t, edges = initial_rig(cam_from_board_R, cam_from_board_t, C, ref, names)
     frames = sorted({f for (_, f) in cam_from_board_R})
     frame_pos = {f: i for i, f in enumerate(frames)}
@@ -228,7 +235,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     used = sorted(cam_from_board_R)             # (camera, frame) views still in use
     corner_ok = np.ones(len(det.camera), bool)  # detections not rejected as outliers
     corners_rejected = np.zeros(C, int)
-    state = RigState(cams, cam_R, cam_t, board_R, board_t)
+    state = RigState(cams, cam_R, cam_t, board_R, board_t, sub_R, sub_t)
     fixed = _fixed_masks(cfg, names, cams)
     for rnd in range(cfg.max_rejection_rounds + 1):
         fr_used = sorted({f for (_, f) in used})
@@ -238,11 +245,11 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         o = Observations(det.camera[rows],
                          np.concatenate([np.full(len(s), fpos[f]) for s, (_, f) in
                                          zip(sel, used)]),
-                         obj_all[det.corner_id[rows]], det.pixel[rows])
+                         obj_all[det.corner_id[rows]], det.pixel[rows],
+                         None if B == 1 else det_board[rows])
         # keep the board poses of the frames still in use
         keep_idx = np.array([frame_pos[f] for f in fr_used])
-        state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keep_idx],
-                         state.board_t[keep_idx])
+        state = state.with_boards(state.board_R[keep_idx], state.board_t[keep_idx])
         frame_pos = fpos
         by_frame: dict[int, set[int]] = {}
         for (c, f) in used:
@@ -320,10 +327,71 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         ray_angle_deg=angles, solution=sol, rejected=rejected,
         initial={"cameras": init_info,
                  "rig_edges": [{"from": names[a], "to": names[b], "shared_frames": n,
-                                "inliers": i} for a, b, n, i in edges]},
+                                "inliers": i} for a, b, n, i in edges],
+                 **({"board_edges": board_edges} if B > 1 else {})},
         timings={"initialisation_s": t_init - t0, "adjustment_s": t_ba - t_init},
         corners_rejected={names[c]: int(corners_rejected[c]) for c in range(C)},
         warnings=warnings)
+
+
+def _group(camera: np.ndarray, frame: np.ndarray, corner_id: np.ndarray) -> dict:
+    """{(camera, frame): row indices (sorted by corner id)} of the detections."""
+    order = np.lexsort((corner_id, frame, camera))
+    cam_s, frm_s = camera[order], frame[order]
+    key = cam_s * (int(frame.max()) + 1 if len(frame) else 1) + frm_s
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], len(key)]
+    return {(int(cam_s[s]), int(frm_s[s])): order[s:e] for s, e in zip(starts, ends)}
+
+
+def _initial_boards(cam_from_board_R: dict, cam_from_board_t: dict, B: int, target):
+    """board0_from_board[b] from cameras that saw two boards at one instant, and the per-view
+    poses of board 0 (the room frame).
+
+    cam_from_board_R/t map (camera, frame * B + board) -> pose. The boards are chained to board
+    0 like cameras to the reference (`initial_rig` with boards as nodes and (camera, frame) as
+    the shared object: node_from_common = board_from_cam). Every view's cam_from_board0 is the
+    robust mean over the boards it saw of cam_from_board[b] * board_b_from_board0.
+    Returns (sub_R (B,3,3), sub_t (B,3), edges, cam_from_board0_R, cam_from_board0_t) with the
+    last two keyed (camera, frame).
+    """
+    inv_R = {(b, (c, pf // B)): R.T for (c, pf), R in cam_from_board_R.items()
+             for b in [pf % B]}
+    inv_t = {(b, (c, pf // B)): -R.T @ cam_from_board_t[(c, pf)]
+             for (c, pf), R in cam_from_board_R.items() for b in [pf % B]}
+    keys = sorted({k for (_, k) in inv_R})
+    kpos = {k: i for i, k in enumerate(keys)}
+    R_n = {(b, kpos[k]): v for (b, k), v in inv_R.items()}
+    t_n = {(b, kpos[k]): v for (b, k), v in inv_t.items()}
+    try:
+        bR, bt, edges = initial_rig(R_n, t_n, B, 0, [f"board{b}" for b in range(B)])
+    except EstimationError:
+        seen = {b for (b, _) in R_n}
+        linked = {0} | {b for b in range(B) if any((b, k) in R_n and (0, k) in R_n
+                                                   for k in range(len(keys)))}
+        raise EstimationError(
+            f"boards {sorted(seen - linked) or sorted(set(range(B)) - seen)} of "
+            f"{target.describe()} are never seen in one image together with a board linked to "
+            "board 0, so their poses in the room are undetermined; add views in which a camera "
+            "sees two boards at once") from None
+    # bR[b] = board_b_from_board0
+    sub_R = np.swapaxes(bR, 1, 2)
+    sub_t = -np.einsum("bji,bj->bi", bR, bt)
+    out_R, out_t = {}, {}
+    for k in keys:
+        c, f = k
+        bs = [b for b in range(B) if (b, k) in inv_R]
+        Rs = np.stack([cam_from_board_R[(c, f * B + b)] @ bR[b] for b in bs])
+        ts = np.stack([cam_from_board_R[(c, f * B + b)] @ bt[b] + cam_from_board_t[(c, f * B + b)]
+                       for b in bs])
+        if len(bs) > 1:
+            Rm, tm, _ = robust_average_pose(Rs, ts)
+        else:
+            Rm, tm = Rs[0], ts[0]
+        out_R[k], out_t[k] = Rm, tm
+    edge_info = [{"from": f"board{a}", "to": f"board{b}", "shared_views": n, "inliers": i}
+                 for a, b, n, i in edges]
+    return sub_R, sub_t, edge_info, out_R, out_t
 
 
 def _max_ray_angle(cam: CameraModel, observed_deg: np.ndarray, requested: float | None

@@ -6,11 +6,19 @@ many views spread over its whole field of view -- including views whose corners 
 same time (views in the overlap of their fields of view), which ties their `cam_from_rig`
 together. Views are cycled: one camera after the other, and every `shared_every`-th view a view
 seen completely by two cameras of different pairs (or of the same pair when the rig has one pair).
+
+A *calibration room* (`room_boards` non-empty) is the procedure for rigs whose cameras look in
+opposite directions: several distinct boards stand still around the rig (facing its centre) and
+the rig is turned through them (random yaw over the full circle, tilt and shift per frame). Every
+camera then sees a board near the middle of its image in most frames, and cameras that never see
+the same board at once are tied through the fixed board layout (which the calibration
+estimates). The set is rendered as the equivalent relative motion: the rig stays put and the
+whole room (all boards together) moves; board 0 is `target`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +38,15 @@ class CalibrationSpec:
     shared_every: int = 3                # every n-th view is seen fully by two cameras at once
     min_visible_fraction: float = 1.0    # corners that must be visible in the target camera(s)
     #                                      (1.0: the whole board, needed by chessboard detectors)
+    # calibration room: the boards besides `target`, each a target description plus its place,
+    # {type, inner_corners, square_size, azimuth_deg, elevation_deg, distance} (rig frame at
+    # yaw 0: azimuth about the rig's up axis from its x axis, elevation above the horizon,
+    # distance of the board centre from the rig centre, metres); `target` is placed by
+    # room_target (azimuth_deg, elevation_deg, distance)
+    room_boards: list = field(default_factory=list)
+    room_target: tuple[float, float, float] = (0.0, -10.0, 1.1)
+    room_tilt_deg: float = 20.0          # rig roll and pitch per frame: uniform in +-this
+    room_shift: float = 0.15             # rig centre per frame: uniform in +-this (metres)
 
     def validate(self) -> None:
         lo, hi = self.distance
@@ -46,6 +63,26 @@ class CalibrationSpec:
             raise ConfigError("calibration.min_visible_fraction must be in (0, 1]")
         if self.margin < 0:
             raise ConfigError("calibration.margin must be >= 0")
+        for i, b in enumerate(self.room_boards):
+            if not isinstance(b, dict) or not {"azimuth_deg", "elevation_deg",
+                                               "distance"} <= set(b):
+                raise ConfigError(f"calibration.room_boards[{i}] must be a target description "
+                                  "with azimuth_deg, elevation_deg and distance")
+            if not 0.4 <= float(b["distance"]) <= 10:
+                raise ConfigError(f"calibration.room_boards[{i}].distance must be in "
+                                  f"[0.4, 10] m, found {b['distance']}")
+        if not 0 <= self.room_tilt_deg <= 60 or not 0 <= self.room_shift <= 0.5:
+            raise ConfigError("calibration.room_tilt_deg must be in [0, 60] and room_shift in "
+                              "[0, 0.5] m")
+
+    @property
+    def is_room(self) -> bool:
+        return bool(self.room_boards)
+
+    def room_board_targets(self) -> list[dict]:
+        """Target descriptions of the boards besides board 0 (placement keys removed)."""
+        drop = {"azimuth_deg", "elevation_deg", "distance"}
+        return [{k: v for k, v in b.items() if k not in drop} for b in self.room_boards]
 
 
 def _orthonormal(z: np.ndarray) -> np.ndarray:
@@ -208,3 +245,60 @@ def board_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: in
 def _rot_z(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def room_layout(world, spec: CalibrationSpec) -> tuple[np.ndarray, np.ndarray]:
+    """room_from_board poses (R (B,3,3), t (B,3)) of every board of the room (board 0 first).
+
+    The room frame is the world frame at the rig (z up). Each board faces the rig centre
+    (its z axis, into the board, points away from it), upright (board y along -z) and centred
+    at (azimuth, elevation, distance).
+    """
+    places = [spec.room_target] + [(b["azimuth_deg"], b["elevation_deg"], b["distance"])
+                                   for b in spec.room_boards]
+    Rs, ts = [], []
+    for j, (az, el, dist) in enumerate(places):
+        b = world.boards[j]
+        a, e = math.radians(az), math.radians(el)
+        z = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+        x = np.cross(np.array([0.0, 0.0, 1.0]), z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.column_stack([-x, y, z]) if y[2] > 0 else np.column_stack([x, y, z])
+        if np.linalg.det(R) < 0:
+            R[:, 0] = -R[:, 0]
+        mid = np.array([b.x0 + b.width / 2, b.y0 + b.height / 2, 0.0])
+        Rs.append(R)
+        ts.append(float(dist) * z - R @ mid)
+    return np.stack(Rs), np.stack(ts)
+
+
+def room_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: int,
+               spec: CalibrationSpec, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """world_from_board poses (R (F,B,3,3), t (F,B,3)) of every board in every frame when the
+    rig (world_from_rig = R_wr, t_wr, held fixed) is turned inside the room.
+
+    Frame f turns the rig by yaw f * 360 / F plus a random offset (so that every direction is
+    covered evenly), a random roll and pitch in +-room_tilt_deg and shifts it by +-room_shift;
+    rendering keeps the rig fixed and applies the inverse motion to the whole room.
+    """
+    spec.validate()
+    rng = np.random.default_rng([int(seed), 78])
+    Rr, tr = room_layout(world, spec)                    # room_from_board
+    B = len(Rr)
+    R_out = np.zeros((n_views, B, 3, 3))
+    t_out = np.zeros((n_views, B, 3))
+    tilt = math.radians(spec.room_tilt_deg)
+    for f in range(n_views):
+        yaw = 2 * math.pi * (f + rng.uniform(0, 1)) / n_views
+        rp = rng.uniform(-tilt, tilt, size=2)
+        R_room_rig = _rot_z(yaw) @ so3_exp(np.array([rp[0], rp[1], 0.0]))   # rig in the room
+        t_room_rig = rng.uniform(-spec.room_shift, spec.room_shift, size=3)
+        # the room has the world's axes with its origin at the rig centre; in frame f the rig
+        # stands in it at room_from_rig = (R_room_rig R_wr, t_room_rig), so
+        # world_from_room = world_from_rig * rig_from_room = (R_room_rig^T, t_wr - R^T t)
+        M_R = R_room_rig.T
+        M_t = t_wr - M_R @ t_room_rig
+        R_out[f] = M_R[None] @ Rr
+        t_out[f] = tr @ M_R.T + M_t
+    return R_out, t_out

@@ -40,7 +40,7 @@ from mvba.geometry import matrix_to_quat
 from mvba.io.atomic import atomic_dir, atomic_write_text
 from mvba.rig import Rig
 from mvba.synthetic.boards import load_target, validate_target
-from mvba.synthetic.calibration import CalibrationSpec, board_poses, corner_truth
+from mvba.synthetic.calibration import CalibrationSpec, board_poses, corner_truth, room_poses
 from mvba.synthetic.faults import FaultPlan, FaultSpec, apply_fog, blur_lengths_render, \
     blur_reproject
 from mvba.synthetic.landmarks import (LandmarkPicker, LandmarkSpec, sample_frame_indices,
@@ -221,6 +221,8 @@ def build_scene(cfg: SimulateConfig) -> tuple[Rig, Trajectory, World, dict | Non
         target = dict(target)
         target["margin"] = cfg.calibration.margin
         boards = [validate_target(target)]
+        for extra in cfg.calibration.room_board_targets():
+            boards.append(validate_target({**extra, "margin": cfg.calibration.margin}))
     world = build_world(cfg.world, cfg.seed, traj.path_xy, boards=boards)
     return rig, traj, world, target
 
@@ -266,9 +268,24 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     kept_index = np.full(F, -1, np.int64)
     kept_index[kept] = np.arange(len(kept))
     missing = plan.missing if plan is not None else np.zeros((F, C), bool)
-    if calib:
+    if calib and config.calibration.is_room:
+        R_wb, t_wb = room_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
+                                config.seed)                        # (F, B, 3, 3), (F, B, 3)
+        aimed = np.full((F, 2), -1, np.int64)
+    elif calib:
         R_wb, t_wb, aimed = board_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
                                         config.seed)
+        R_wb, t_wb = R_wb[:, None], t_wb[:, None]
+    B = len(world.boards)
+
+    def posed(f: int):
+        """The world of frame f (every board at its pose)."""
+        if not calib:
+            return world
+        w = world
+        for j in range(B):
+            w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
+        return w
     rend = config.render
     renderer = Renderer(world, rig, noise_sigma=rend.noise_sigma, vignetting=rend.vignetting,
                         supersample_edges=rend.supersample_edges, anisotropy=rend.anisotropy,
@@ -302,14 +319,18 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
                 pub = {k: v for k, v in target.items() if k not in ("margin", "px_per_square")}
                 atomic_write_text(truth / "target.yaml", yaml.safe_dump(pub, sort_keys=False,
                                                                         default_flow_style=None))
-                K = len(world.boards[0].corners)
+                for j, extra in enumerate(config.calibration.room_board_targets(), start=1):
+                    atomic_write_text(truth / f"target_board{j}.yaml",
+                                      yaml.safe_dump(extra, sort_keys=False,
+                                                     default_flow_style=None))
+                K = sum(len(b.corners) for b in world.boards)
                 corner_px = np.zeros((F, C, K, 2))
                 corner_vis = np.zeros((F, C, K), bool)
             for f in progress(range(F), total=F, desc="simulate"):
                 if kept_index[f] < 0:
                     continue                      # frame set dropped by every camera
                 R_wr, t_wr = traj.R[f], traj.t[f]
-                w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
+                w_f = posed(f)
                 want = f in sample
                 rig_from_world = (R_wr.T, -R_wr.T @ t_wr)
                 if plan is None:
@@ -333,12 +354,14 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
                         picker.add(int(kept_index[f]), c, rc.camera, clean[c], hits[c],
                                    poses[c][0], poses[c][1], w_f)
                 if calib:
-                    corner_px[f], corner_vis[f] = corner_truth(w_f, rig, R_wr, t_wr)
+                    truth_b = [corner_truth(w_f, rig, R_wr, t_wr, j) for j in range(B)]
+                    corner_px[f] = np.concatenate([p for p, _ in truth_b], axis=1)
+                    corner_vis[f] = np.concatenate([v for _, v in truth_b], axis=1)
             lm = picker.result()
             vis = np.zeros((len(lm["X"]), len(kept), C), bool)
             for i, f in enumerate(kept):
                 R_wr, t_wr = traj.R[f], traj.t[f]
-                w_f = world.with_board_pose(0, R_wb[f], t_wb[f]) if calib else world
+                w_f = posed(f)
                 poses = renderer.camera_poses((R_wr.T, -R_wr.T @ t_wr))
                 for c, rc in enumerate(rig.cameras):
                     vis[:, i, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera,
@@ -353,18 +376,28 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
                     "frames": blur_stats}
                 atomic_write_text(truth / "faults.json", json.dumps(info, indent=1))
             if calib:
-                board = world.boards[0]
-                lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame = "
-                         "OpenCV object-point frame of the target)"]
-                lines += [_tum_line(traj.timestamps[f], R_wb[f], t_wb[f]) for f in range(F)]
-                atomic_write_text(truth / "board_poses.txt", "\n".join(lines) + "\n")
-                # board_from_rig per view (the rig is static, but keep it general)
-                R_br = np.einsum("fji,fjk->fik", R_wb, traj.R)
-                t_br = np.einsum("fji,fj->fi", R_wb, traj.t - t_wb)
-                np.savez_compressed(truth / "corners.npz", object_points=board.corners,
-                                    ids=board.corner_ids, pixels=corner_px, visible=corner_vis,
-                                    aimed_cameras=aimed, board_from_rig_R=R_br,
-                                    board_from_rig_t=t_br, camera_names=np.array(rig.names))
+                for j in range(B):
+                    lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame "
+                             "= OpenCV object-point frame of the target)"]
+                    lines += [_tum_line(traj.timestamps[f], R_wb[f, j], t_wb[f, j])
+                              for f in range(F)]
+                    atomic_write_text(truth / ("board_poses.txt" if j == 0 else
+                                               f"board{j}_poses.txt"), "\n".join(lines) + "\n")
+                # board_from_rig per view and board (the rig is static, but keep it general)
+                R_br = np.einsum("fbji,fjk->fbik", R_wb, traj.R)
+                t_br = np.einsum("fbji,fbj->fbi", R_wb, traj.t[:, None] - t_wb)
+                extra = {} if B == 1 else {
+                    "board": np.concatenate([np.full(len(b.corners), j)
+                                             for j, b in enumerate(world.boards)]),
+                    "board_from_rig_R_all": R_br, "board_from_rig_t_all": t_br}
+                np.savez_compressed(truth / "corners.npz",
+                                    object_points=np.concatenate([b.corners
+                                                                  for b in world.boards]),
+                                    ids=np.concatenate([b.corner_ids for b in world.boards]),
+                                    pixels=corner_px, visible=corner_vis,
+                                    aimed_cameras=aimed, board_from_rig_R=R_br[:, 0],
+                                    board_from_rig_t=t_br[:, 0],
+                                    camera_names=np.array(rig.names), **extra)
             atomic_write_text(truth / "README.md", _TRUTH_README)
             atomic_write_text(truth / "simulate.yaml", cfg_text)
     finally:
@@ -444,6 +477,10 @@ _TRUTH_README = """# Ground truth of a rendered mvba sequence
   `corners.npz`: `object_points` (K,3) board frame, `ids` (K,), `pixels` (F,C,K,2) exact corner
   pixels (mvba convention, centre of the top-left pixel = (0,0)), `visible` (F,C,K),
   `aimed_cameras` (F,2), `board_from_rig_R` (F,3,3), `board_from_rig_t` (F,3), `camera_names`.
+- calibration rooms (several boards, `calibration.room_boards`): also `target_board<j>.yaml` and
+  `board<j>_poses.txt` per extra board j; in `corners.npz` the corners of all boards one after
+  the other (board j's ids follow board j-1's), `board` (K,) their board index and
+  `board_from_rig_R_all` (F,B,3,3), `board_from_rig_t_all` (F,B,3).
 - `../groundtruth.txt`: TUM `timestamp tx ty tz qx qy qz qw` of world_from_rig per frame set.
 """
 
