@@ -254,6 +254,29 @@ def test_timestamps_file_is_used_and_checked(mini_seq, tmp_path):
         track(QUICK, seq, None, tmp_path / "out2")
 
 
+def test_time_gap_in_the_timestamps_is_reported(mini_seq, tmp_path, caplog):
+    """Frame sets never recorded (dropped before they reached the disk) show only in the
+    timestamps: the frame set after the hole gets a 'time_gap' record, its images stay ok."""
+    seq = _copy(mini_seq, tmp_path)
+    stamps = 0.05 * np.arange(24)
+    stamps[15:] += 0.05 * 6                                   # 6 frame sets missing before 15
+    (seq / "timestamps.txt").write_text("\n".join(f"{v:.3f}" for v in stamps))
+    with caplog.at_level("WARNING", logger="mvba.tracking.stage"):
+        t = load_tracks(track(QUICK, seq, None, tmp_path / "out"))
+    tg = [g for g in t.stats["gaps"] if g.get("kind") == "time_gap"]
+    assert len(tg) == 1 and tg[0]["frame"] == 15 and tg[0]["camera"] is None
+    assert tg[0]["missing_frame_sets"] == 6 and np.isclose(tg[0]["dt_s"], 0.35)
+    assert np.isclose(tg[0]["expected_dt_s"], 0.05) and "time gap" in tg[0]["reason"]
+    assert t.stats["summary"]["time_gaps"] == 1
+    assert np.all(t.frame_status == FRAME_OK)
+    assert any("time gap" in r.getMessage() for r in caplog.records)
+    # the mini sequence's own timestamps (frame index / rate) have no gap
+    (seq / "timestamps.txt").unlink()
+    t = load_tracks(track(QUICK, seq, None, tmp_path / "out2"))
+    assert not any(g.get("kind") == "time_gap" for g in t.stats["gaps"])
+    assert t.stats["summary"]["time_gaps"] == 0
+
+
 # ----------------------------------------------------------------------------- rendered sample
 @pytest.mark.slow
 def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):

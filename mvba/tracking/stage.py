@@ -171,6 +171,10 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
             stale.unlink()
     sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
     seen_size = [start > 0] * C
+    if start == 0:
+        gaps.extend(time_gaps(seq.timestamps))
+        for g in gaps:
+            logger.warning("frame set %d: %s", g["frame"], g["reason"])
 
     def checkpoint(next_frame: int) -> None:
         nonlocal n_chunks, serial
@@ -262,6 +266,37 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     return out_path
 
 
+#: a frame set whose time step exceeds this multiple of the median step follows a time gap
+TIME_GAP_FACTOR = 1.5
+
+
+def time_gaps(timestamps) -> list[dict]:
+    """Gap records (see `store.py`, `stats['gaps']`) for frame sets after a hole in time.
+
+    timestamps (F,) s, strictly increasing. A frame set i whose step `t[i] - t[i-1]` exceeds
+    `TIME_GAP_FACTOR` times the median step follows frame sets that were never recorded (dropped
+    by the camera or the recorder): one record with `camera` None (all cameras), `status`
+    FRAME_MISSING, the step `dt_s`, the median `expected_dt_s` and the estimated number
+    `missing_frame_sets`. The frame set itself is fine (its `frame_status` stays 0).
+    """
+    t = np.asarray(timestamps, np.float64)
+    if len(t) < 3:
+        return []
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    if not med > 0:
+        return []
+    out = []
+    for i in np.flatnonzero(dt > TIME_GAP_FACTOR * med)[:_MAX_GAP_RECORDS]:
+        missing = max(1, int(round(dt[i] / med)) - 1)
+        out.append({"frame": int(i + 1), "camera": None, "status": FRAME_MISSING,
+                    "kind": "time_gap", "dt_s": round(float(dt[i]), 6),
+                    "expected_dt_s": round(med, 6), "missing_frame_sets": missing,
+                    "reason": f"time gap: {dt[i]:.3f} s since the previous frame set (median "
+                              f"step {med:.3f} s), about {missing} frame sets not recorded"})
+    return out
+
+
 def _column(chunk, key: str) -> np.ndarray:
     if isinstance(chunk, Path):
         with np.load(chunk, allow_pickle=False) as z:
@@ -288,11 +323,12 @@ def _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, seconds, F) 
            if k not in ("features", "tracked", "associated", "occupied_cells")},
         "frames_missing": (status == FRAME_MISSING).sum(0).tolist(),
         "frames_dark": (status == 2).sum(0).tolist(),
+        "time_gaps": sum(1 for g in gaps if g.get("kind") == "time_gap"),
     }
     return {
         "per_frame": {k: per_frame[k] for k in per_frame},
         "summary": summary,
-        "gaps": gaps,
+        "gaps": sorted(gaps, key=lambda g: g["frame"]),      # stable: per frame as recorded
         "image_sizes": sizes,
         "stereo_pairs": [[rig.names[a], rig.names[b]] for a, b in rig.stereo_pairs],
         "grid": list(cfg.detect.grid),

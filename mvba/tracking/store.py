@@ -21,6 +21,14 @@ Format (`tracks.npz`, version 1; numpy's npz, no pickles), one row per observati
 
 Rows are sorted by (frame, camera, track_id).
 
+`stats_json` of `mvba track` (additions keep version 1: readers ignore keys they do not know)
+holds `per_frame`, `summary`, `config`, `image_sizes`, ... (docs/tracking.md) and `gaps`, a list
+sorted by frame of records `{frame, camera, status, reason}`: `camera` names the camera of a
+missing/unreadable (status 1) or dark/textureless (status 2) image; `camera` None with
+`kind: "time_gap"` marks a frame set recorded after a hole in the timestamps (frame sets never
+recorded: step `dt_s` > 1.5 x the median step `expected_dt_s`, about `missing_frame_sets`
+missing); its images are fine and its `frame_status` stays 0.
+
 Writers: `Tracks.save(path)` (everything in memory) or `write_tracks_streaming(path, chunks,
 ...)`, which writes the identical file from row chunks on disk without holding all rows at once
 (used by `mvba track` so that memory stays flat with the sequence length).
