@@ -62,6 +62,17 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     if not sequence_dir.is_dir():
         raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
                          "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
+    rig_path = sequence_dir / "rig.yaml"
+    if not rig_path.is_file():
+        raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
+                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+    # every stage's config is read before the first stage runs: a typo fails in a second,
+    # not after tracking
+    from mvba.compare import CompareConfig
+
+    track_cfg = load_config(TrackConfig, cfg.track_config)
+    rec_cfg = load_config(ReconstructConfig, cfg.reconstruct_config)
+    cmp_cfg = load_config(CompareConfig, cfg.compare_config) if cfg.compare_batch else None
     notify = on_stage or (lambda name, path: None)
     results: dict[str, Path] = {}
 
@@ -81,14 +92,13 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
                 paths["rig"], reference_rig, out_dir / "calibration" / "calibration_vs_rig.json")
         notify("calibrate", paths["rig"])
 
-    rig_path = sequence_dir / "rig.yaml"
-    tracks_path = track(load_config(TrackConfig, cfg.track_config), sequence_dir, rig_path,
+    tracks_path = track(track_cfg, sequence_dir, rig_path,
                         out_dir / "tracks", overwrite=overwrite, progress=progress)
     results["track"] = tracks_path
     notify("track", tracks_path)
 
     groundtruth = sequence_dir / "groundtruth.txt"
-    workspace = reconstruct(load_config(ReconstructConfig, cfg.reconstruct_config), tracks_path,
+    workspace = reconstruct(rec_cfg, tracks_path,
                             rig_path, out_dir / "reconstruction",
                             groundtruth=groundtruth if groundtruth.is_file() else None,
                             overwrite=overwrite, progress=progress)
@@ -104,12 +114,11 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     notify("export", colmap_dir)
 
     if cfg.compare_batch:
-        from mvba.compare import CompareConfig, compare_batch
+        from mvba.compare import compare_batch
 
-        ccfg = load_config(CompareConfig, cfg.compare_config)
         if not cfg.reference:
-            ccfg.reference = False
-        results["compare-batch"] = compare_batch(ccfg, workspace, sequence_dir=sequence_dir,
+            cmp_cfg.reference = False
+        results["compare-batch"] = compare_batch(cmp_cfg, workspace, sequence_dir=sequence_dir,
                                                  overwrite=overwrite, progress=progress)
         notify("compare-batch", results["compare-batch"])
     return results

@@ -284,7 +284,7 @@ class _Pipeline:
         cfg = self.cfg.init
         if not self.rig.stereo_pairs:
             return self._initialise_relative_pose()
-        best = (0, -1)
+        best = (-1, -1, -1, -1)    # (intersecting, finite, stereo tracks, first frame set)
         for f in range(min(self.F, cfg.search_frames)):
             rows = self.rows(f)
             sel = []
@@ -294,10 +294,10 @@ class _Pipeline:
                 sel.append(np.concatenate([ra[np.isin(self.tix[ra], common)],
                                            rb[np.isin(self.tix[rb], common)]]))
             sel = np.concatenate(sel) if sel else np.zeros(0, np.int64)
-            if len(sel) < 2 * cfg.min_points:
-                best = max(best, (len(sel) // 2, f))
-                continue
             ut, local = np.unique(self.tix[sel], return_inverse=True)
+            if len(ut) < cfg.min_points:
+                best = max(best, (0, 0, len(ut), f), key=lambda b: b[:3])
+                continue
             I = np.eye(3)[None].repeat(len(sel), 0)
             centres, dirs = _world_rays(I, np.zeros((len(sel), 3)), self.Rc, self.c_rig,
                                         self.cam[sel], self.ray[sel])
@@ -306,7 +306,7 @@ class _Pipeline:
                                  infinity_k=self.cfg.intersection.infinity_k)
             ok = res.status != REJECTED
             n_fin = int(np.count_nonzero(res.finite))
-            best = max(best, (int(ok.sum()), f))
+            best = max(best, (int(ok.sum()), n_fin, len(ut), f), key=lambda b: b[:3])
             if ok.sum() < cfg.min_points or n_fin < cfg.min_finite_points:
                 continue
             k = self.ba.add_pose(np.eye(3), np.zeros(3))
@@ -328,11 +328,14 @@ class _Pipeline:
             logger.info("map initialised at frame set %d from %d stereo points (%d finite)",
                         f, int(ok.sum()), n_fin)
             return f
+        n_ok, n_fin, n_stereo, f_best = best
+        found = (f"best: frame set {f_best} with {n_stereo} stereo-associated tracks, {n_ok} of "
+                 f"them intersecting, {n_fin} finite" if f_best >= 0 else "no frame set")
         raise EstimationError(
             f"no stereo overlap at the start of the sequence: none of the first "
             f"{min(self.F, cfg.search_frames)} frame sets has {cfg.min_points} stereo-associated "
-            f"tracks that intersect (best: {best[0]} at frame set {best[1]}); the map cannot be "
-            "initialised metrically. Check stereo_pairs in rig.yaml and the tracker's "
+            f"tracks that intersect, {cfg.min_finite_points} of them finite ({found}); the map "
+            "cannot be initialised metrically. Check stereo_pairs in rig.yaml and the tracker's "
             "cross-camera association, or raise init.search_frames")
 
     def _initialise_relative_pose(self) -> int:
@@ -345,7 +348,8 @@ class _Pipeline:
             raise InputError("tracks file has no observations")
         r0 = self.rows(first)
         tried = 0
-        for f1 in range(first + 1, min(self.F, first + 1 + 4 * cfg.search_frames)):
+        window = range(first + 1, min(self.F, first + 1 + 4 * cfg.search_frames))
+        for f1 in window:
             r1 = self.rows(f1)
             best_c, best_n = -1, 0
             for c in range(len(self.rig)):
@@ -422,7 +426,7 @@ class _Pipeline:
             return f1
         raise EstimationError(
             f"rig has no stereo pairs and no two-view relative pose could be estimated from "
-            f"frame set {first} and the next {4 * cfg.search_frames} frame sets ({tried} tried; "
+            f"frame set {first} and the next {len(window)} frame sets ({tried} tried; "
             f"need {cfg.relative_pose_min_tracks} common tracks and "
             f"{cfg.relative_pose_min_parallax_deg} deg parallax)")
 

@@ -74,19 +74,23 @@ def _check_parent(path: Path) -> None:
 def check_writable(path: str | Path, overwrite: bool = False) -> Path:
     """Fail early (before a long computation) when `path` cannot be written later.
 
-    Raises `OutputError` when `path` exists and `overwrite` is False, when its parent cannot be
-    created or is not a folder, or when a temporary entry cannot be created beside it (a
+    Raises `OutputError` when `path` exists and `overwrite` is False, when a parent of it is a
+    file, or when a temporary entry cannot be created in its nearest existing parent folder (a
     read-only or full file system; `os.access` alone is not trusted: it says yes to root).
-    Creates the missing parent folders; leaves nothing else behind. Returns `path`.
+    Creates nothing and leaves nothing behind. Returns `path`.
     """
     path = Path(path)
     if path.exists() and not overwrite:
         raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
                           "or choose another output path")
-    _check_parent(path)
+    parent = Path(os.path.abspath(path)).parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{parent}: cannot create output folder (a file of that name "
+                          "exists); choose another output path")
     try:
-        probe = tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
-        os.rmdir(probe)
+        os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=parent))
     except OSError as e:
         raise _write_error(path, e) from None
     return path
