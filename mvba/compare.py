@@ -296,7 +296,7 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     seq = Path(sequence_dir) if sequence_dir is not None else seq_from_report
     if seq is not None and not seq.is_dir():
         raise InputError(f"{seq}: sequence folder not found; pass --sequence SEQ, the folder "
-                         "with the images and groundtruth.txt (or --no-reference)")
+                         "with the images and groundtruth.txt")
     steps = ["ceres batch", "mvba batch", "reference", "comparisons"]
     it = progress(steps, total=len(steps), desc="compare-batch") if progress else steps
     solutions: dict[str, dict] = {"incremental": {
