@@ -20,8 +20,9 @@ ceres:
   covariance_damping: 1.0e-08     # damping of the point blocks in the Schur complement
   frames: keyframes               # keyframes | registered (frame sets handed to COLMAP)
   max_ray_angle_deg: 88.0         # observations farther off the axis are left out (COLMAP x/z)
-  far_point_distance: 1000.0      # m: finite points beyond are treated as far points
-  far_point_radius: 100000.0      # m: far points are placed on this sphere and held
+  far_point_distance: 1000.0      # m: finite points beyond are held where they are
+  far_point_radius: 10000000.0    # m: points at infinity are placed on this sphere and held
+  triangulate_at_infinity: true   # points at infinity whose rays meet: free finite points
   far_point_rounds: 1             # re-estimate far directions and re-solve this many times
   far_point_resolve_sigma: 0.5    # re-solve only if the directions moved more (RMS, sigmas)
   min_track_length: 2             # points with fewer usable observations are left out

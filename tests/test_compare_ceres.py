@@ -273,3 +273,94 @@ def test_far_re_solve_skipped_when_directions_hardly_move():
     assert np.max(np.abs(res.model.points[inf] - est.points[inf])) > 1e-5
     forced = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=0.0))
     assert len(forced.summary["rounds"]) == 2
+
+
+def _exact_model(seed: int = 5, num_far: int = 40, num_finite_as_inf: int = 60):
+    """(model, truth): noise-free pixels of every visible point in every keyframe; the model
+    holds the true poses, rig and points except that `num_finite_as_inf` true finite points (7-30
+    m away) are stored at infinity (as an incremental solver does with points entered at
+    infinity and never promoted), plus `num_far` finite points 3-5 km away (mountains)."""
+    from mvba.geometry import normalize_homogeneous
+    from mvba.model import SparseModel
+
+    _, tru = make_sparse_model(seed=seed, num_frames=8, num_points=600, frac_at_infinity=0.2,
+                               perturb=False)
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(num_far, 3))
+    d[:, 2] = np.abs(d[:, 2]) * 0.1
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    far = d * rng.uniform(3e3, 5e3, (num_far, 1)) + np.array([3.5, 1.0, 0.0])
+    X = np.concatenate([tru.points, normalize_homogeneous(np.c_[far, np.ones(num_far)])])
+    cam_R, cam_t = tru.rig.cam_from_rig_arrays()
+    obs = []
+    for f in range(len(tru.rig_from_world_R)):
+        Xr = X[:, :3] @ tru.rig_from_world_R[f].T + X[:, 3:] * tru.rig_from_world_t[f]
+        for c, rc in enumerate(tru.rig.cameras):
+            pix, ok = rc.camera.project(Xr @ cam_R[c].T + X[:, 3:] * cam_t[c])
+            idx = np.flatnonzero(ok & rc.camera.in_image(pix))
+            obs.append((np.full(idx.size, f), np.full(idx.size, c), idx, pix[idx]))
+    of, oc, op, px = (np.concatenate([o[k] for o in obs]) for k in range(4))
+    F = len(tru.rig_from_world_R)
+    truth = replace(tru, points=X)
+    est = X.copy()
+    cnt = np.bincount(op, minlength=len(X))
+    cand = np.flatnonzero((X[:, 3] > 0) & (cnt >= 2))
+    cand = cand[np.linalg.norm(X[cand, :3] / X[cand, 3:], axis=1) < 100]
+    sel = rng.choice(cand, num_finite_as_inf, replace=False)
+    c0 = -tru.rig_from_world_R[0].T @ tru.rig_from_world_t[0]
+    u = X[sel, :3] / X[sel, 3:] - c0
+    est[sel] = np.c_[u / np.linalg.norm(u, axis=1, keepdims=True), np.zeros(len(sel))]
+    model = SparseModel(rig=tru.rig, frame_names=[f"{f:06d}" for f in range(F)],
+                        timestamps=np.arange(F) * 0.1, rig_from_world_R=tru.rig_from_world_R,
+                        rig_from_world_t=tru.rig_from_world_t, keyframes=np.arange(F),
+                        point_ids=np.arange(len(X)), points=est, obs_frame=of, obs_camera=oc,
+                        obs_point=op, obs_pixel=px)
+    return model, truth, sel
+
+
+def _distance_from_truth(res, model, truth) -> dict:
+    """Relative changes of the batch result against the truth: poses (m per m of the path),
+    scale, cam_from_rig translations (m per m of baseline), intrinsics (relative)."""
+    m = res.model
+    kf = m.keyframes
+    ce = centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf])
+    ct = centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf])
+    L = float(np.sum(np.linalg.norm(np.diff(ct, axis=0), axis=1)))
+    rig_t = max(np.linalg.norm(np.asarray(a.cam_from_rig.translation) -
+                               np.asarray(b.cam_from_rig.translation)) /
+                np.linalg.norm(b.cam_from_rig.translation)
+                for a, b in zip(m.rig.cameras, truth.rig.cameras))
+    intr = max(np.max(np.abs(np.asarray(a.camera.params) - np.asarray(b.camera.params)) /
+                      np.maximum(np.abs(np.asarray(b.camera.params)), 1.0))
+               for a, b in zip(m.rig.cameras, truth.rig.cameras))
+    return {"pose": float(np.max(np.linalg.norm(ce - ct, axis=1)) / L),
+            "scale": abs(ate(ce, ct, "sim3")["scale"] - 1.0), "rig": float(rig_t),
+            "intrinsics": float(intr)}
+
+
+def test_noise_free_handover_stays_at_truth():
+    """Exact observations, the truth handed over: the calibrating batch must not move. Any
+    motion is a bias of the hand-over (on the rendered fault_clean flight the old hand-over,
+    which held points at infinity with parallax there and far points on a 100 km sphere, moved
+    the rear cameras by 45 mm and the scale by -3.5 %)."""
+    model, truth, as_inf = _exact_model()
+    res = run_ceres_batch(model, CeresBatchConfig(covariance=False))
+    ho = res.summary["handover"]
+    assert ho["points_at_infinity_handed_over_finite"] == len(as_inf)
+    assert ho["far_points_held"] >= 40 + 80           # the mountains and the true ones
+    d = _distance_from_truth(res, model, truth)
+    assert max(d.values()) < 1e-6, d
+    # the points at infinity with parallax came back as finite points, at their true place
+    X = res.model.points[as_inf]
+    np.testing.assert_allclose(X[:, :3] / X[:, 3:], truth.points[as_inf, :3] /
+                               truth.points[as_inf, 3:], rtol=1e-6, atol=1e-6)
+    # contrast: what the old hand-over did with the same model
+    old = run_ceres_batch(model, CeresBatchConfig(covariance=False,
+                                                  triangulate_at_infinity=False))
+    d_old = _distance_from_truth(old, model, truth)
+    assert max(d_old.values()) > 1e-4, d_old
+    sphere = run_ceres_batch(model, CeresBatchConfig(covariance=False, far_point_radius=1e5))
+    d_sphere = _distance_from_truth(sphere, model, truth)
+    assert max(d_sphere.values()) > 1e-6, d_sphere
+    print(f"max relative motion from truth: {max(d.values()):.1e} (old hand-over "
+          f"{max(d_old.values()):.1e}, 100 km sphere {max(d_sphere.values()):.1e})")

@@ -142,6 +142,9 @@ def test_identity_round_trip_keeps_model(model):
 
 
 def test_far_points_on_the_stated_sphere(model):
+    """Points at infinity go onto the sphere; finite points beyond far_point_distance are flagged
+    far (held by the batch) but stay where they are (on the sphere they would be held at the
+    wrong distance: a bias of the hand-over)."""
     ho = to_colmap(model, HandoverOptions(far_point_radius=5e4, far_point_distance=20.0))
     rec = ho.reconstruction
     X = model.points
@@ -154,13 +157,40 @@ def test_far_points_on_the_stated_sphere(model):
     for p in ho.points:
         xyz = rec.points3D[int(p) + 1].xyz
         r = np.linalg.norm(xyz - ho.centre)
-        if ho.far[p]:
+        if not fin[p]:
             assert r == pytest.approx(5e4, rel=1e-9)
-            d = X[p, :3] if not fin[p] else X[p, :3] / X[p, 3] - ho.centre
-            np.testing.assert_allclose((xyz - ho.centre) / r, d / np.linalg.norm(d), atol=1e-9)
+            np.testing.assert_allclose((xyz - ho.centre) / r, X[p, :3] / np.linalg.norm(X[p, :3]),
+                                       atol=1e-9)
         else:
             np.testing.assert_allclose(xyz, X[p, :3] / X[p, 3], atol=1e-9)
-    assert ho.report()["far_points_on_sphere"] == int(expect_far[ho.points].sum())
+    assert ho.report()["far_points_held"] == int(expect_far[ho.points].sum())
+    assert ho.report()["points_at_infinity_handed_over_finite"] == 0   # off for exports
+    back = read_back(model, ho)
+    np.testing.assert_allclose(back.points[ho.points], model.points[ho.points], atol=1e-9)
+
+
+def test_points_at_infinity_with_parallax_handed_over_finite(model):
+    """triangulate_at_infinity: a point at infinity whose rays meet in front of the cameras is
+    handed over as a free point at the triangulation; true points at infinity stay far."""
+    fin = np.flatnonzero(~model.at_infinity())
+    Y = model.points[fin, :3] / model.points[fin, 3:]
+    centre = model.world_from_rig_positions()[model.keyframes].mean(axis=0)
+    near = fin[np.linalg.norm(Y - centre, axis=1) < 30][:25]
+    X = model.points.copy()
+    u = X[near, :3] / X[near, 3:] - centre
+    X[near] = np.c_[u / np.linalg.norm(u, axis=1, keepdims=True), np.zeros(len(near))]
+    m = replace(model, points=X)
+    ho = to_colmap(m, HandoverOptions(triangulate_at_infinity=True))
+    got = np.flatnonzero(ho.triangulated)
+    assert set(got.tolist()) >= set(near[np.isin(near, ho.points)].tolist())
+    assert len(got) <= len(near) + 0.5 * model.at_infinity().sum()   # noisy true ones: some
+    assert not ho.far[near].any()
+    for p in near[np.isin(near, ho.points)]:
+        xyz = ho.reconstruction.points3D[int(p) + 1].xyz
+        true = model.points[p, :3] / model.points[p, 3]
+        assert np.linalg.norm(xyz - true) < 0.1 * np.linalg.norm(true - centre)
+    back = read_back(m, ho)
+    assert np.all(back.points[got, 3] > 0)            # read back as finite points
 
 
 def _angle_pixel(cam, deg, azimuth=0.4):

@@ -81,7 +81,8 @@ class CeresBatchConfig:
     frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
     max_ray_angle_deg: float = 88.0        # observations beyond this angle are left out (x/z)
     far_point_distance: float = 1.0e3      # m: finite points beyond are handled as far points
-    far_point_radius: float = 1.0e5        # m: far points are placed on this sphere, held
+    far_point_radius: float = 1.0e7        # m: points at infinity are placed on this sphere
+    triangulate_at_infinity: bool = True   # points at infinity with parallax: free finite points
     far_point_rounds: int = 1              # re-estimations of far directions (+ re-solve)
     far_point_resolve_sigma: float = 0.5   # re-solve only if they moved by more (RMS, sigmas)
     min_track_length: int = 2              # points with fewer usable observations left out
@@ -99,7 +100,8 @@ class CeresBatchConfig:
         return HandoverOptions(frames=self.frames, max_ray_angle_deg=self.max_ray_angle_deg,
                                far_point_distance=self.far_point_distance,
                                far_point_radius=self.far_point_radius,
-                               min_track_length=self.min_track_length)
+                               min_track_length=self.min_track_length,
+                               triangulate_at_infinity=self.triangulate_at_infinity)
 
 
 @dataclass
@@ -281,10 +283,11 @@ def far_directions(model, handover: Handover, with_sigma: bool = False):
     """(rows, unit directions (n, 3)[, sigma (n,) rad]): far points re-estimated from their used
     observations as the normalised mean of the observed rays rotated into the world (model's
     poses and rig); sigma = RMS ray sigma / sqrt(number of rays)."""
-    rows = handover.points[handover.far[handover.points]]
+    on_sphere = handover.far & model.at_infinity()
+    rows = handover.points[on_sphere[handover.points]]
     if rows.size == 0:
         return (rows, np.zeros((0, 3)), np.zeros(0)) if with_sigma else (rows, np.zeros((0, 3)))
-    sel = handover.obs_used & handover.far[model.obs_point]
+    sel = handover.obs_used & on_sphere[model.obs_point]
     of, oc, op = model.obs_frame[sel], model.obs_camera[sel], model.obs_point[sel]
     rays = np.zeros((sel.sum(), 3))
     s2 = np.zeros(sel.sum())
@@ -538,18 +541,14 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     log_parts = []
     rounds = []
     n_far = int(np.count_nonzero(handover.far[handover.points]))
+    n_sphere = int(np.count_nonzero((handover.far & model.at_infinity())[handover.points]))
     far_moves = []
-    for r in range(1 + (cfg.far_point_rounds if n_far else 0)):
+    for r in range(1 + (cfg.far_point_rounds if n_sphere else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
             current = read_back(model, handover, rec)
             rows, dirs, sig = far_directions(current, handover, with_sigma=True)
             old = current.points[rows, :3] / np.linalg.norm(current.points[rows, :3], axis=1,
                                                             keepdims=True)
-            if current.points[rows, 3].any():      # far finite points: direction from centre
-                fin = current.points[rows, 3] > 0
-                rel = current.points[rows[fin], :3] / current.points[rows[fin], 3:] - \
-                    handover.centre
-                old[fin] = rel / np.linalg.norm(rel, axis=1, keepdims=True)
             ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
             move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
             far_moves.append(move)

@@ -16,15 +16,24 @@ how (docs/compare_batch.md has the reasoning):
 - **Pixels**: keypoints and principal points get +0.5 (COLMAP puts the centre of the top-left
   pixel at (0.5, 0.5), mvba at (0, 0)); -0.5 when reading back (via the camera classes).
 - **Quaternions**: pycolmap's ``[x, y, z, w]`` is converted here only (`to_colmap_rigid`).
-- **Far points**: points at infinity (``Xh ~ 0``) and finite points farther than
-  ``far_point_distance`` from the centre of the handed-over rig positions are placed on the sphere
-  of radius ``far_point_radius`` around that centre in their direction, and flagged
-  (`Handover.far`). A bundle adjustment must hold them constant (`mvba.ba.colmap_batch` does, and
-  re-estimates their directions between rounds): as Euclidean variables their depth is
-  unobservable, Ceres' steps carry them through infinity to the antipode, where COLMAP's x/z
-  projection puts them behind the cameras and their residuals silently become zero. Reading
-  back, a far point keeps its kind: a point at infinity gets the (refined) direction and
-  ``Xh = 0``, a far finite point its position.
+- **Points at infinity that the observations place at a finite distance**
+  (``triangulate_at_infinity``, on for the batch BA, off for exports): a point with ``Xh = 0``
+  whose used observations triangulate (weighted least squares on the world rays) in front of
+  every observing camera, within ``far_point_distance``, and fit them better there than any
+  direction does (chi^2 gain > 0), is handed over as an ordinary (free) point at that
+  triangulation (`Handover.triangulated`). Held at infinity it would force rays with parallax to
+  be parallel: on the rendered fault_clean flight 154 of 550 points at infinity were seen only by
+  the stereo pair cam0/cam1 of the first keyframe (true distance 3-20 m, median 14 m, 1.5 px
+  residual at infinity) and biased cy by 10 sigma and the scale by -3.5 %.
+- **Far points**: points at infinity (``Xh ~ 0``) are placed on the sphere of radius
+  ``far_point_radius`` around the centre of the handed-over rig positions in their direction;
+  finite points farther than ``far_point_distance`` from that centre stay where they are. Both
+  are flagged (`Handover.far`). A bundle adjustment must hold them constant
+  (`mvba.ba.colmap_batch` does, and re-estimates the directions of the points at infinity between
+  rounds): as Euclidean variables their depth is unobservable, Ceres' steps carry them through
+  infinity to the antipode, where COLMAP's x/z projection puts them behind the cameras and their
+  residuals silently become zero. Reading back, a far point keeps its kind: a point at infinity
+  gets the (refined) direction and ``Xh = 0``, a far finite point its position.
 - **Observations left out** are counted per camera and reason (`LEFT_OUT_REASONS`); every
   observation is either used or counted under exactly one reason (the first that applies).
 """
@@ -75,6 +84,7 @@ class HandoverOptions:
     far_point_radius: float = 1.0e5     # m: far points are placed on a sphere of this radius
     min_track_length: int = 2           # points with fewer usable observations are left out
     image_ext: str = ".png"             # suffix of image names "<camera>/<frame><ext>"
+    triangulate_at_infinity: bool = False  # hand over points at infinity with parallax as finite
 
     def validate(self) -> None:
         from mvba.errors import ConfigError
@@ -95,7 +105,7 @@ class Handover:
     reconstruction: object                # pycolmap.Reconstruction
     frames: np.ndarray                    # (Fh,) frame-set indices handed over (frame_id = f + 1)
     points: np.ndarray                    # (Ph,) rows of model.points handed over (id = row + 1)
-    far: np.ndarray                       # (P,) bool: handed over as a far point (on the sphere)
+    far: np.ndarray                       # (P,) bool: handed over as a far point (held)
     centre: np.ndarray                    # (3,) centre of the far-point sphere, world, metres
     radius: float                         # metres
     obs_used: np.ndarray                  # (O,) bool: observation handed over
@@ -105,6 +115,7 @@ class Handover:
     used_per_camera: list[int]            # observations handed over, per camera
     camera_names: list[str]
     options: HandoverOptions = field(default_factory=HandoverOptions)
+    triangulated: np.ndarray | None = None  # (P,) bool: at infinity, handed over finite (free)
 
     @property
     def num_cameras(self) -> int:
@@ -120,8 +131,11 @@ class Handover:
         return {
             "frames_handed_over": int(len(self.frames)),
             "points_handed_over": int(len(self.points)),
-            "far_points_on_sphere": int(np.count_nonzero(self.far[self.points]))
+            "far_points_held": int(np.count_nonzero(self.far[self.points]))
             if len(self.points) else 0,
+            "points_at_infinity_handed_over_finite": int(np.count_nonzero(
+                self.triangulated[self.points])) if self.triangulated is not None and
+            len(self.points) else 0,
             "far_point_radius_m": float(self.radius),
             "far_point_distance_m": float(self.options.far_point_distance),
             "far_point_centre": [float(v) for v in self.centre],
@@ -238,10 +252,8 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     with np.errstate(divide="ignore", invalid="ignore"):
         Y = X[:, :3] / X[:, 3:4]
     beyond = finite_pt & ~at_inf & (np.linalg.norm(Y - centre, axis=1) > opt.far_point_distance)
-    far = at_inf | beyond
-    direction = np.where(at_inf[:, None], _unit(np.where(finite_pt[:, None], X[:, :3], 1.0)),
-                         _unit(Y - centre))
-    Y = np.where(far[:, None], centre + R_far * direction, Y)
+    direction = _unit(np.where(finite_pt[:, None], X[:, :3], 1.0))
+    Y = np.where(at_inf[:, None], centre + R_far * direction, Y)
 
     # ---- observations: checks in the order of LEFT_OUT_REASONS
     O = len(model.obs_frame)
@@ -261,17 +273,28 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     limit = float(opt.max_ray_angle_deg)
     obs_angle = np.full(O, np.inf)
     pred_angle = np.full(O, np.inf)
+    rays = np.zeros((O, 3))
+    for c in range(C):
+        m = (oc == c) & (reason < 0)
+        if np.any(m):
+            rays[m] = rig.cameras[c].camera.unproject(px[m])
+    obs_angle[reason < 0] = _ray_angle_deg(rays[reason < 0])
+    mark(obs_angle > limit, 3)
+    triangulated = np.zeros(P, bool)
+    if opt.triangulate_at_infinity and np.any(at_inf):
+        rows, Yt = triangulate_points_at_infinity(model, reason < 0, rays, centre,
+                                                  opt.far_point_distance)
+        triangulated[rows] = True
+        Y[rows] = Yt
+    far = (at_inf & ~triangulated) | beyond
     for c in range(C):
         m = (oc == c) & (reason < 0)
         if not np.any(m):
             continue
-        cam = rig.cameras[c].camera
-        obs_angle[m] = _ray_angle_deg(cam.unproject(px[m]))
         Xr = np.einsum("nab,nb->na", Rc[of[m]], Y[op[m]]) + tc[of[m]]   # cam0 frame
         # camera c from cam0 = cam_from_rig[c] @ A^-1
         S = rig.cameras[c].cam_from_rig @ A.inverse()
         pred_angle[m] = _ray_angle_deg(Xr @ S.rotation_matrix.T + S.translation)
-    mark(obs_angle > limit, 3)
     mark(~(pred_angle <= limit), 4)
     # duplicates: same (frame, camera, point) among the still-usable ones
     ok = np.flatnonzero(reason < 0)
@@ -350,7 +373,70 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     return Handover(reconstruction=rec, frames=frames, points=pts_used, far=far, centre=centre,
                     radius=R_far, obs_used=used, obs_image_id=image_id,
                     obs_point2D_idx=point2D_idx, left_out=left_out,
-                    used_per_camera=used_per_camera, camera_names=list(names), options=opt)
+                    used_per_camera=used_per_camera, camera_names=list(names), options=opt,
+                    triangulated=triangulated)
+
+
+def triangulate_points_at_infinity(model, usable: np.ndarray, rays: np.ndarray,
+                                   centre: np.ndarray, max_distance: float
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Points at infinity (Xh = 0) that their observations place at a finite distance.
+
+    `usable` (O,) bool selects the observations that may be handed over, `rays` (O,3) their
+    unprojected camera rays. Per point at infinity with >= 2 of them: the weighted least-squares
+    point ``Y = argmin sum_k |(I - d_k d_k^T)(Y - o_k)|^2 / sigma_k^2`` (world rays d_k from
+    camera centres o_k, sigma_k the ray's angular sigma from the pixel sigma) and the chi^2 of
+    the angular residuals at Y and at the best direction (the normalised mean of the d_k).
+    Returns (rows, Y (n,3) world, metres) of the points whose Y lies in front of every observing
+    camera, within `max_distance` of `centre` and fits better than every direction (chi^2 gain
+    > 0, the one extra unknown, depth, is what the data ask for).
+    """
+    at_inf = model.at_infinity()
+    sel = usable & at_inf[model.obs_point]
+    P = len(model.points)
+    op = model.obs_point[sel]
+    cnt = np.bincount(op, minlength=P)
+    cand = np.flatnonzero(at_inf & (cnt >= 2))
+    if cand.size == 0:
+        return cand, np.zeros((0, 3))
+    sel &= np.isin(model.obs_point, cand)
+    op, of, oc = model.obs_point[sel], model.obs_frame[sel], model.obs_camera[sel]
+    rig = model.rig
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+    sig = np.zeros(len(op))
+    for c in range(len(rig)):
+        m = oc == c
+        if np.any(m):
+            rc = rig.cameras[c]
+            sig[m] = rc.camera.ray_sigma(model.obs_pixel[sel][m], rc.pixel_sigma)
+    w = 1.0 / np.where(np.isfinite(sig) & (sig > 0), sig, np.inf) ** 2
+    R_f, t_f = model.rig_from_world_R[of], model.rig_from_world_t[of]
+    d = _unit(np.einsum("nba,nb->na", R_f, np.einsum("nba,nb->na", cam_R[oc], rays[sel])))
+    o = np.einsum("nba,nb->na", R_f, -np.einsum("nba,nb->na", cam_R[oc], cam_t[oc]) - t_f)
+    A = np.eye(3) - d[:, :, None] * d[:, None, :]                 # (n,3,3) ray normal space
+    Ao = np.einsum("nab,nb->na", A, o)
+    idx = np.searchsorted(cand, op)
+    SA = np.stack([np.bincount(idx, weights=w * A[:, i, j], minlength=cand.size)
+                   for i in range(3) for j in range(3)], axis=1).reshape(-1, 3, 3)
+    Sb = np.stack([np.bincount(idx, weights=w * Ao[:, i], minlength=cand.size)
+                   for i in range(3)], axis=1)
+    ev = np.linalg.eigvalsh(SA)
+    ok = ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300)        # rays not all parallel
+    Y = np.full((cand.size, 3), np.nan)
+    Y[ok] = np.linalg.solve(SA[ok], Sb[ok][:, :, None])[:, :, 0]
+    dbar = _unit(np.stack([np.bincount(idx, weights=d[:, i], minlength=cand.size)
+                           for i in range(3)], axis=1))
+    v = Y[idx] - o
+    depth = np.einsum("ni,ni->n", v, d)
+    with np.errstate(invalid="ignore"):
+        e_fin = np.arccos(np.clip(depth / np.linalg.norm(v, axis=1), -1.0, 1.0))
+    e_inf = np.arccos(np.clip(np.einsum("ni,ni->n", dbar[idx], d), -1.0, 1.0))
+    gain = np.bincount(idx, weights=w * (e_inf ** 2 - np.nan_to_num(e_fin, nan=np.pi) ** 2),
+                       minlength=cand.size)
+    front = np.bincount(idx, weights=~(depth > 0), minlength=cand.size) == 0
+    near = np.linalg.norm(Y - centre, axis=1) <= max_distance
+    keep = ok & front & near & (gain > 0)
+    return cand[keep], Y[keep]
 
 
 # ---------------------------------------------------------------------------- back to mvba
@@ -403,15 +489,8 @@ def read_back(model, handover: Handover, rec=None):
         far = handover.far[handover.points]
         was_inf = model.at_infinity()[handover.points]
         Xn = np.concatenate([Y, np.ones((len(Y), 1))], axis=1)
-        inf = far & was_inf
-        Xn[inf] = np.concatenate([rel[inf], np.zeros((inf.sum(), 1))], axis=1)
-        # a far finite point keeps its original distance along the refined direction
-        fin_far = far & ~was_inf
-        if np.any(fin_far):
-            old = model.points[handover.points[fin_far]]
-            dist = np.linalg.norm(old[:, :3] / old[:, 3:] - handover.centre, axis=1)
-            u = rel[fin_far] / np.linalg.norm(rel[fin_far], axis=1, keepdims=True)
-            Xn[fin_far, :3] = handover.centre + dist[:, None] * u
+        inf = far & was_inf          # on the sphere: direction only; a far finite point and
+        Xn[inf] = np.concatenate([rel[inf], np.zeros((inf.sum(), 1))], axis=1)  # the others: Y
         Xn /= np.linalg.norm(Xn, axis=1, keepdims=True)
         X[handover.points] = Xn
     return replace(model, rig=rig, rig_from_world_R=R, rig_from_world_t=t, points=X,
