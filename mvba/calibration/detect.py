@@ -173,6 +173,42 @@ def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.asarray(vals)
 
 
+# A chessboard's inner corners are ideal X-junctions of full contrast: the strongest saddles of
+# the image. The saddle strength s = Ixy^2 - Ixx Iyy of the image smoothed with sigma = 1 px
+# (3x3 Sobel second derivatives), divided by the squared contrast of the image (2-98 %
+# percentiles), is 0.22-0.9 at the 0.75 nx ny-th strongest saddle peak of every view in which
+# the classic finder found the board (rendered uav4 set, 1800 virtual views, 400 fisheye
+# images), and below 0.1 in 89 % of the virtual views and 40 % of the fisheye images where it
+# found none. Views below BOARD_SADDLE_MIN are not searched (the finder costs ~30 ms where it
+# fails, the test ~1 ms).
+BOARD_SADDLE_MIN = 0.1
+
+
+def board_saddle_strength(gray: np.ndarray, count: int) -> float:
+    """The `count`-th strongest saddle of `gray` (H, W) uint8 (local maxima of
+    Ixy^2 - Ixx Iyy, smoothed with sigma = 1 px, 5x5 non-maximum suppression), divided by the
+    squared 2-98 % intensity range: dimensionless, 0 if there are fewer saddles."""
+    import cv2
+
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    xx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
+    yy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
+    xy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3)
+    s = xy * xy - xx * yy
+    peaks = s[(s == cv2.dilate(s, np.ones((5, 5), np.uint8))) & (s > 0)]
+    if len(peaks) < count:
+        return 0.0
+    kth = float(np.partition(peaks, len(peaks) - count)[len(peaks) - count])
+    lo, hi = np.percentile(gray[::4, ::4], [2, 98])
+    return kth / max(float(hi) - float(lo), 1.0) ** 2
+
+
+def board_likely(gray: np.ndarray, target: Target) -> bool:
+    """False where the image cannot hold a whole chessboard (see BOARD_SADDLE_MIN)."""
+    nx, ny = target.inner_corners
+    return board_saddle_strength(gray, math.ceil(0.75 * nx * ny)) >= BOARD_SADDLE_MIN
+
+
 def canonical_chessboard(gray: np.ndarray, corners: np.ndarray, nx: int, ny: int) -> np.ndarray:
     """Relabel a detected (ny*nx, 2) corner grid (OpenCV row-major order) canonically.
 
@@ -214,7 +250,7 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
 
     nx, ny = target.inner_corners
     found, how, px = False, "board not found", None
-    if classic:
+    if classic and board_likely(gray, target):
         found, c = cv2.findChessboardCorners(
             gray, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if found:
@@ -319,6 +355,8 @@ def detect_chessboard_virtual(gray: np.ndarray, target: Target, cam, views: list
     for i, v in enumerate(views):
         img = cv2.remap(gray, v.map_x, v.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=128)
+        if not board_likely(img, target):
+            continue
         found, c = cv2.findChessboardCorners(
             img, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not found:
