@@ -22,7 +22,7 @@ def run_stage(group: click.Group) -> None:
     from mvba.errors import MvbaError
 
     try:
-        rc = group.main(standalone_mode=False)
+        rc = group.main(standalone_mode=False, prog_name="mvba")
     except (click.exceptions.Abort, KeyboardInterrupt):
         click.echo(INTERRUPTED, err=True)
         sys.exit(130)

@@ -23,12 +23,16 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
 
     from mvba.compare import ExportConfig, export
     from mvba.config import load_config
+    from mvba.errors import OutputError
     from mvba.io.atomic import check_not_over_inputs, check_writable
 
     cfg = load_config(ExportConfig, config_path)
     ws = Path(workspace)
     check_not_over_inputs(out, {"model": ws / "model.npz", "rig": ws / "rig.yaml"})
     check_writable(out, overwrite)
+    if not fmt.startswith("colmap") and Path(out).is_dir():
+        raise OutputError(f"{out}: is a folder, format {fmt} writes a file; pass a file path "
+                          "to --out")
     path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
     msg = f"exported {fmt} -> {path}"
     if fmt.startswith("colmap"):

@@ -32,9 +32,12 @@ class KeyframeConfig:
         if not self.min_rotation_deg > 0:
             raise ConfigError(f"keyframes.min_rotation_deg must be > 0, found "
                               f"{self.min_rotation_deg}")
-        if self.min_mapped_tracks < 0 or not 0 <= self.min_mapped_fraction < 1:
-            raise ConfigError("keyframes.min_mapped_tracks must be >= 0 and "
-                              "keyframes.min_mapped_fraction in [0, 1)")
+        if self.min_mapped_tracks < 0:
+            raise ConfigError(f"keyframes.min_mapped_tracks must be >= 0, found "
+                              f"{self.min_mapped_tracks}")
+        if not 0 <= self.min_mapped_fraction < 1:
+            raise ConfigError(f"keyframes.min_mapped_fraction must be in [0, 1), found "
+                              f"{self.min_mapped_fraction}")
         if self.max_frames < 0:
             raise ConfigError(f"keyframes.max_frames must be >= 0, found {self.max_frames}")
 

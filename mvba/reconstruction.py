@@ -63,9 +63,11 @@ class InitConfig:
     max_iterations: int = 30              # LM iterations that converge the initial map
 
     def validate(self) -> None:
-        if self.search_frames < 1 or self.min_points < 3 or self.min_finite_points < 3:
-            raise ConfigError("init.search_frames must be >= 1, init.min_points and "
-                              "init.min_finite_points >= 3")
+        if self.search_frames < 1:
+            raise ConfigError(f"init.search_frames must be >= 1, found {self.search_frames}")
+        for name in ("min_points", "min_finite_points"):
+            if getattr(self, name) < 3:
+                raise ConfigError(f"init.{name} must be >= 3, found {getattr(self, name)}")
 
 
 @dataclass
@@ -114,9 +116,11 @@ class ReconstructConfig:
         self.keyframes.validate()
         self.init.validate()
         if not 0.0 <= self.min_registered_fraction <= 1.0:
-            raise ConfigError("min_registered_fraction must be in [0, 1]")
+            raise ConfigError(f"min_registered_fraction must be in [0, 1], found "
+                              f"{self.min_registered_fraction}")
         if self.far_sphere_radius is not None and not self.far_sphere_radius > 0:
-            raise ConfigError("far_sphere_radius must be > 0 (or null: automatic)")
+            raise ConfigError(f"far_sphere_radius must be > 0 (or null: automatic), found "
+                              f"{self.far_sphere_radius}")
 
 
 # ============================================================================ result
@@ -994,7 +998,10 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
         logger.warning(msg)
         warnings.append(msg)
         rays = _observation_rays(tracks.sorted(), rig, recompute=True)
-    result = run_reconstruction(tracks, rig, cfg, progress=progress, rays=rays)
+    try:
+        result = run_reconstruction(tracks, rig, cfg, progress=progress, rays=rays)
+    except EstimationError as e:        # name the input the failure is about
+        raise EstimationError(f"{tracks_path}: {e}") from None
     result.warnings[:0] = warnings
     evaluation = None
     if gt is not None:
