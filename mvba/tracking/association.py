@@ -94,6 +94,13 @@ def sample_bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out.ravel()[:n].reshape(shape)
 
 
+def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear samples (float32) of a float32 image at float32 maps mx, my (m, K)."""
+    if 0 < mx.shape[0] < _REMAP_ROWS and 0 < mx.shape[1] < _REMAP_ROWS:
+        return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return sample_bilinear(image, np.stack([mx, my], -1))
+
+
 def patch_offsets(patch_px: int) -> np.ndarray:
     """(P*P, 2) integer offsets (du, dv) of a square patch centred on 0."""
     r = patch_px // 2
@@ -199,8 +206,12 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     u = np.clip((rho - r0) / np.where(r1 > r0, r1 - r0, 1.0), 0.0, 1.0)
     J = Jw[feat, seg] * (1 - u)[:, None, None] + Jw[feat, seg + 1] * u[:, None, None]
     J = np.where(np.isfinite(J), J, 0.0)
-    pts = pix[:, None, :] + offs[None] @ np.swapaxes(J, 1, 2)             # (T, K, 2)
-    cand, cand_std = _normalise(sample_bilinear(img_b, np.where(np.isfinite(pts), pts, -1e4)))
+    # sampling maps (T, K) = [J | pix] [offset; 1] (one GEMM per coordinate, float32)
+    B = np.concatenate([offs.T, np.ones((1, K))]).astype(np.float32)        # (3, K)
+    pfin = np.where(np.isfinite(pix), pix, -1e4)
+    mx = np.concatenate([J[:, 0], pfin[:, :1]], axis=1).astype(np.float32) @ B
+    my = np.concatenate([J[:, 1], pfin[:, 1:]], axis=1).astype(np.float32) @ B
+    cand, cand_std = _normalise(_sample_maps(img_b, mx, my))
     ncc = (cand * ref[feat]).sum(axis=1)
     ncc = np.where(valid & (cand_std >= 0.5 * cfg.min_texture), ncc, -2.0)
 

@@ -147,10 +147,11 @@ def template_offsets(patch_px: int) -> np.ndarray:
     return np.stack([xx.ravel(), yy.ravel()], axis=1)
 
 
-def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    from mvba.tracking.association import sample_bilinear
+def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """Bilinear samples (float32, same shape) of a float32 image at float32 maps mx, my (m, K)."""
+    from mvba.tracking.association import _sample_maps as sample_maps
 
-    return sample_bilinear(image, xy)
+    return sample_maps(image, mx, my)
 
 
 def template_weights(offs: np.ndarray, sigma: float) -> np.ndarray | None:
@@ -169,12 +170,12 @@ def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping
     operator G = H^-1 SD^T (M, 6, K) of the affine parameters (constant for a template in the
     inverse-compositional scheme), template standard deviation (M,) in grey levels).
     """
-    P = pts[:, None, :].astype(np.float64) + offs[None]
-    T = _sample(image, P).astype(np.float64)
-    ex = np.array([0.5, 0.0])
-    ey = np.array([0.0, 0.5])
-    gx = (_sample(image, P + ex) - _sample(image, P - ex)).astype(np.float64)
-    gy = (_sample(image, P + ey) - _sample(image, P - ey)).astype(np.float64)
+    mx = (pts[:, :1].astype(np.float64) + offs[:, 0]).astype(np.float32)    # (M, K) maps
+    my = (pts[:, 1:].astype(np.float64) + offs[:, 1]).astype(np.float32)
+    T = _sample_maps(image, mx, my).astype(np.float64)
+    h = np.float32(0.5)
+    gx = (_sample_maps(image, mx + h, my) - _sample_maps(image, mx - h, my)).astype(np.float64)
+    gy = (_sample_maps(image, mx, my + h) - _sample_maps(image, mx, my - h)).astype(np.float64)
     mean = T.mean(axis=1, keepdims=True)
     std = np.maximum(T.std(axis=1, keepdims=True), 1e-3)
     Tn = (T - mean) / std
@@ -218,13 +219,17 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
         z = np.zeros(0)
         return (c, A, z, np.zeros((0, len(offs)))) if return_residual else (c, A, z)
     Tn = tmpl
-    offT = offs.T.astype(np.float64)                                         # (2, K)
+    B = np.concatenate([offs.T, np.ones((1, len(offs)))]).astype(np.float32)   # (3, K)
     active = np.ones(M, bool)
 
     def warped(idx):
-        pts = c[idx, :, None] + A[idx] @ offT                                # (m, 2, K)
-        I = _sample(image, np.swapaxes(pts, 1, 2))
-        I = I - I.mean(axis=1, keepdims=True)
+        # sampling maps (m, K) = [A | c] [x; 1]: one small GEMM per coordinate, contiguous
+        # float32 as cv2.remap wants them
+        ci, Ai = c[idx], A[idx]
+        mx = np.concatenate([Ai[:, 0], ci[:, :1]], axis=1).astype(np.float32) @ B
+        my = np.concatenate([Ai[:, 1], ci[:, 1:]], axis=1).astype(np.float32) @ B
+        I = _sample_maps(image, mx, my)
+        I -= I.mean(axis=1, keepdims=True)
         I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
         return I
 

@@ -113,12 +113,22 @@ class FrameObs:
     quality: list
 
     def drop(self, cam: int, ids: np.ndarray) -> int:
-        m = np.isin(self.ids[cam], ids)
-        if m.any():
-            k = ~m
-            self.ids[cam], self.pix[cam] = self.ids[cam][k], self.pix[cam][k]
-            self.rays[cam], self.quality[cam] = self.rays[cam][k], self.quality[cam][k]
-        return int(m.sum())
+        """Remove the observations of track `ids` (unique) in camera `cam`; returns how many.
+        (`self.ids[cam]` is sorted, so membership is a binary search.)"""
+        have = self.ids[cam]
+        if not (len(have) and len(ids)):
+            return 0
+        pos = np.searchsorted(have, ids)
+        inside = pos < len(have)
+        pos = pos[inside]
+        pos = pos[have[pos] == ids[inside]]
+        if not len(pos):
+            return 0
+        k = np.ones(len(have), bool)
+        k[pos] = False
+        self.ids[cam], self.pix[cam] = have[k], self.pix[cam][k]
+        self.rays[cam], self.quality[cam] = self.rays[cam][k], self.quality[cam][k]
+        return int(len(have) - k.sum())
 
 
 class RigTracker:
@@ -313,9 +323,8 @@ class RigTracker:
             self._drop_recent(c, st.ids[good & ~fine], t - back)
         st.keep(fine)
         # strong deformation: the template is re-taken here (rare; the track goes on)
-        a = st.A.astype(np.float64)
-        sv = np.linalg.svd(a, compute_uv=False) if len(a) else np.zeros((0, 2))
-        re = (sv[:, 0] > kc.reanchor_scale) | (sv[:, 1] < 1.0 / kc.reanchor_scale)
+        s_max, s_min = _singular_values_2x2(st.A.astype(np.float64))
+        re = (s_max > kc.reanchor_scale) | (s_min < 1.0 / kc.reanchor_scale)
         if re.any():
             for k, v in self._feature_cols(fimg, st.pts[re]).items():
                 getattr(st, k)[re] = v
@@ -695,6 +704,14 @@ class RigTracker:
                 [np.asarray(d[f"win{w}_{c}_pix"]) for c in range(self.C)],
                 [np.asarray(d[f"win{w}_{c}_rays"]) for c in range(self.C)],
                 [np.asarray(d[f"win{w}_{c}_q"]) for c in range(self.C)]))
+
+
+def _singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(largest, smallest) singular values of matrices a (N, 2, 2), in closed form."""
+    ss = (a * a).sum(axis=(1, 2))                                # s1^2 + s2^2
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]      # +- s1 s2
+    root = np.sqrt(np.maximum(ss * ss - 4.0 * det * det, 0.0))
+    return np.sqrt(0.5 * (ss + root)), np.sqrt(np.maximum(0.5 * (ss - root), 0.0))
 
 
 def _ray_scale_map(camera, mask: np.ndarray, step: int = 8) -> tuple[np.ndarray, int]:
