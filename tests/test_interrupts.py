@@ -1,0 +1,310 @@
+"""Ctrl-C (SIGINT) in the middle of every stage (issue 7): the previous complete result or nothing.
+
+Each test starts the real CLI in a subprocess on a small input, waits for a sign that the stage
+is working (a log line of `-v`, a checkpoint file, the temporary folder of `mvba.io.atomic`),
+sends SIGINT and requires:
+
+- exit code 130 and, apart from the log records `-v` asked for, exactly one line on stderr:
+  `mvba: interrupted; outputs of the interrupted stage were not written` (no traceback);
+- the output is absent, or byte-identical (sha256 of every file) to the previous complete
+  result when the run had `--overwrite` onto one;
+- no temporary entry is left (`.*.partial`, `.*.tmp`, `.*.old`, `.*.probe`); the one
+  documented exception is `mvba track`'s resumable checkpoint folder `.tracks.partial/`;
+- re-running the same command completes normally.
+
+A process that finished before the sign of progress was seen fails the test (the interrupt
+would not have been mid-stage). Timings on 2 shared cores: about 2-3 minutes for the file.
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "sample_data"
+INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not written"
+LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
+TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)$|^\..*\.(partial|tmp|old|probe)\.")
+
+
+# =============================================================================== harness
+def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
+    err = open(err_path, "w")
+    return subprocess.Popen([sys.executable, "-c", "from cli.main import main; main()", *argv],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True)
+
+
+def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300
+              ) -> tuple[int, str]:
+    """Run `mvba ARGV`, send SIGINT as soon as `ready()` holds; (exit code, stderr)."""
+    err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
+    p = _spawn(argv, err_path)
+    t0 = time.monotonic()
+    try:
+        while not ready():
+            if p.poll() is not None:
+                pytest.fail(f"mvba {' '.join(argv)} ended (exit {p.returncode}) before the sign "
+                            f"of progress: {err_path.read_text()[-2000:]}")
+            if time.monotonic() - t0 > timeout:
+                pytest.fail(f"no sign of progress within {timeout} s")
+            time.sleep(0.005)
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    text = err_path.read_text()
+    err_path.unlink()
+    return rc, text
+
+
+def run(argv: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from cli.main import main; main()", *argv],
+                          cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+def assert_interrupted(rc: int, err: str) -> None:
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip() and not LOG_RECORD.match(ln)]
+    assert lines == [INTERRUPTED], err[-3000:]
+    assert rc == 130, (rc, err[-3000:])
+
+
+def temp_entries(root: Path, allowed: tuple[str, ...] = ()) -> list[str]:
+    """Temporary names of mvba.io.atomic (and others) anywhere under `root`."""
+    return [str(p.relative_to(root)) for p in root.rglob(".*")
+            if TEMP_ENTRY.match(p.name) and p.name not in allowed
+            and not any(a in p.relative_to(root).parts for a in allowed)]
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): "dir" if p.is_dir() else
+            hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))}
+
+
+def partial_of(path: Path) -> Callable[[], bool]:
+    """True once the temporary sibling folder of `atomic_dir(path)` exists."""
+    return lambda: any(path.parent.glob(f".{path.name}.*.partial"))
+
+
+def log_line(tmp: Path, needle: str) -> Callable[[], bool]:
+    """True once the newest stderr capture under `tmp` contains `needle`."""
+    def ready() -> bool:
+        files = sorted(tmp.glob("stderr_*.txt"))
+        return bool(files) and needle in files[-1].read_text(errors="replace")
+    return ready
+
+
+# =============================================================================== reconstruct
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory) -> dict:
+    from mvba.synthetic.observations import ObservationConfig, simulate_observations
+
+    root = tmp_path_factory.mktemp("flight")
+    return simulate_observations(ObservationConfig(frames=150, seed=9)).write(root / "seq")
+
+
+def test_reconstruct_interrupted_mid_computation_and_mid_write(tmp_path, flight):
+    out = tmp_path / "ws"
+    argv = ["-v", "reconstruct", str(flight["tracks"]), "--rig", str(flight["rig"]),
+            "--out", str(out), "--quiet"]
+    # 1. mid-computation (after the map initialisation): nothing written
+    rc, err = interrupt(argv, log_line(tmp_path, "map initialised"), tmp_path)
+    assert_interrupted(rc, err)
+    assert not out.exists() and not temp_entries(tmp_path)
+    # 2. the re-run completes
+    r = run(argv)
+    assert r.returncode == 0, r.stderr
+    assert (out / "report.json").is_file() and (out / "model.npz").is_file()
+    before = snapshot(out)
+    # 3. --overwrite interrupted while the new workspace is being written: the old one stays
+    rc, err = interrupt(argv + ["--overwrite"], partial_of(out), tmp_path)
+    assert_interrupted(rc, err)
+    assert snapshot(out) == before
+    assert not temp_entries(tmp_path)
+
+
+# =============================================================================== compare-batch
+@pytest.fixture()
+def small_workspace(tmp_path) -> Path:
+    pytest.importorskip("pycolmap")
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    est, _ = make_sparse_model(seed=7, num_frames=8, num_points=500, rig_radius=0.6,
+                               pixel_sigma=0.3)
+    return est.save(tmp_path / "ws")
+
+
+def test_compare_batch_interrupted(tmp_path, small_workspace):
+    ws = small_workspace
+    inputs = {n: hashlib.sha256((ws / n).read_bytes()).hexdigest()
+              for n in ("model.npz", "rig.yaml")}
+    argv = ["compare-batch", str(ws), "--no-reference", "--quiet"]
+    # the Ceres log is the first file the stage creates (its step is under way)
+    rc, err = interrupt(argv, lambda: (ws / ".batch_ceres.log").exists(), tmp_path)
+    assert_interrupted(rc, err)
+    assert not (ws / "comparison.json").exists()
+    assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
+    assert not temp_entries(tmp_path)
+    # (the Ceres log .batch_ceres.log of the interrupted run stays: see the xfail tests below)
+    r = run(argv)
+    assert r.returncode == 0, r.stderr
+    before = (ws / "comparison.json").read_bytes()
+    rc, err = interrupt(argv + ["--overwrite"], lambda: (ws / ".batch_ceres.log").exists(),
+                        tmp_path)
+    assert_interrupted(rc, err)
+    assert (ws / "comparison.json").read_bytes() == before
+    assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
+    assert not temp_entries(tmp_path)
+
+
+@pytest.mark.xfail(strict=True, reason="compare-batch writes batch_ceres/ and compare_*.png "
+                   "before comparison.json, each on its own: an interrupt between them leaves "
+                   "the new batch model and plots beside the previous comparison.json "
+                   "(mvba/compare.py, owned by the compare-batch engineer)")
+def test_compare_batch_interrupt_after_batch_model_keeps_previous_result(tmp_path,
+                                                                          small_workspace,
+                                                                          monkeypatch):
+    """Deterministic: Ctrl-C arrives while the last plot is drawn (after batch_ceres/ was
+    replaced). Every output of the previous run must be unchanged."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.evaluation import plots
+
+    ws = small_workspace
+    compare_batch(CompareConfig(reference=False), ws)
+    before = snapshot(ws)
+
+    monkeypatch.setattr(plots, "plot_timings", _ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        compare_batch(CompareConfig(reference=False), ws, overwrite=True)
+    assert snapshot(ws) == before
+
+
+def _ctrl_c(*args, **kwargs):
+    raise KeyboardInterrupt
+
+
+@pytest.mark.xfail(strict=True, reason="compare-batch writes batch_ceres/ and compare_*.png "
+                   "before comparison.json, each on its own: an interrupt between them leaves "
+                   "a batch model and plots without comparison.json (mvba/compare.py)")
+def test_compare_batch_interrupt_after_batch_model_leaves_nothing(tmp_path, small_workspace,
+                                                                  monkeypatch):
+    """Deterministic: Ctrl-C while the last plot is drawn, first run: only the inputs remain."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.evaluation import plots
+
+    ws = small_workspace
+    before = snapshot(ws)
+    monkeypatch.setattr(plots, "plot_timings", _ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        compare_batch(CompareConfig(reference=False), ws)
+    assert snapshot(ws) == before
+
+
+@pytest.mark.xfail(strict=True, reason="compare-batch creates <ws>/.batch_ceres.log before the "
+                   "Ceres batch and moves it into batch_ceres/ only at the end: an interrupt in "
+                   "between leaves it in the workspace (mvba/compare.py)")
+def test_compare_batch_interrupt_in_ceres_leaves_no_log(tmp_path, small_workspace, monkeypatch):
+    """Deterministic: Ctrl-C while Ceres runs (after it opened its log)."""
+    import mvba.ba.colmap_batch as colmap_batch
+    from mvba.compare import CompareConfig, compare_batch
+
+    def ceres_interrupted(model, cfg, log_path=None):
+        if log_path is not None:
+            Path(log_path).write_text("Ceres output so far\n")
+        raise KeyboardInterrupt
+
+    ws = small_workspace
+    before = snapshot(ws)
+    monkeypatch.setattr(colmap_batch, "run_ceres_batch", ceres_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        compare_batch(CompareConfig(reference=False), ws)
+    assert snapshot(ws) == before
+
+
+# =============================================================================== export
+@pytest.fixture(scope="module")
+def big_workspace(tmp_path_factory) -> Path:
+    """A model large enough (1.6 s to write as COLMAP) to be caught while it is written."""
+    pytest.importorskip("pycolmap")
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    est, _ = make_sparse_model(seed=3, num_frames=30, num_points=8000)
+    return est.save(tmp_path_factory.mktemp("big") / "ws")
+
+
+@pytest.mark.parametrize("fmt", ["colmap", "ply"])
+def test_export_interrupted(tmp_path, big_workspace, fmt):
+    out = tmp_path / ("model" if fmt == "colmap" else "points.ply")
+    argv = ["export", str(big_workspace), "--format", fmt, "--out", str(out)]
+    if fmt == "colmap":
+        ready = partial_of(out)
+    else:   # the PLY is written by open3d into a temporary folder beside the output first
+        ready = lambda: any(p.is_dir() and p.name.startswith("tmp")  # noqa: E731
+                            for p in tmp_path.iterdir())
+    rc, err = interrupt(argv, ready, tmp_path)
+    assert_interrupted(rc, err)
+    assert not out.exists()
+    assert not temp_entries(tmp_path) and not [p for p in tmp_path.iterdir() if p.is_dir()]
+    r = run(argv)
+    assert r.returncode == 0, r.stderr
+    before = snapshot(tmp_path)
+    rc, err = interrupt(argv + ["--overwrite"], ready, tmp_path)
+    assert_interrupted(rc, err)
+    assert snapshot(tmp_path) == before
+
+
+# =============================================================================== track
+def test_track_interrupted_resumes(tmp_path):
+    """The tracker keeps a resumable checkpoint folder by design (.tracks.partial/): after
+    Ctrl-C there is no tracks.npz, and the re-run continues from the checkpoint."""
+    seq = SAMPLE / "uav"
+    out = tmp_path / "tracks"
+    cfg = tmp_path / "track.yaml"
+    cfg.write_text("checkpoint_every: 5\n")
+    argv = ["-v", "track", str(seq), "--rig", str(seq / "rig.yaml"), "--out", str(out),
+            "--config", str(cfg), "--quiet"]
+    partial = out / ".tracks.partial"
+    rc, err = interrupt(argv, lambda: partial.is_dir() and any(partial.glob("chunk_*")),
+                        tmp_path)
+    assert_interrupted(rc, err)
+    assert not (out / "tracks.npz").exists()
+    assert not temp_entries(tmp_path, allowed=(".tracks.partial",))
+    r = run(argv)
+    assert r.returncode == 0, r.stderr
+    assert "resuming" in r.stderr
+    assert (out / "tracks.npz").is_file() and not partial.exists()
+    assert not temp_entries(tmp_path)
+
+
+# =============================================================================== calibrate
+def test_calibrate_interrupted(tmp_path):
+    """Two cameras of the sample calibration set (about 30 s on 2 shared cores)."""
+    images = tmp_path / "calib"
+    for cam in ("cam0", "cam1"):
+        shutil.copytree(SAMPLE / "calib" / cam, images / cam)
+    target = SAMPLE / "calib" / "truth" / "target.yaml"
+    out = tmp_path / "out"
+    argv = ["-v", "calibrate", str(images), "--target", str(target), "--out",
+            str(out / "rig.yaml"), "--quiet"]
+    # after the first camera's single-camera calibration: detection done, bundle to come
+    rc, err = interrupt(argv, log_line(tmp_path, "single-camera"), tmp_path)
+    assert_interrupted(rc, err)
+    assert not out.exists() or not any(out.iterdir()), sorted(out.iterdir())
+    assert not temp_entries(tmp_path)
+    r = run(argv)
+    assert r.returncode == 0, r.stderr
+    assert (out / "rig.yaml").is_file()
+    assert not temp_entries(tmp_path)
