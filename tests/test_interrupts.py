@@ -245,15 +245,12 @@ def big_workspace(tmp_path_factory) -> Path:
     return est.save(tmp_path_factory.mktemp("big") / "ws")
 
 
-@pytest.mark.parametrize("fmt", ["colmap", "ply"])
-def test_export_interrupted(tmp_path, big_workspace, fmt):
-    out = tmp_path / ("model" if fmt == "colmap" else "points.ply")
-    argv = ["export", str(big_workspace), "--format", fmt, "--out", str(out)]
-    if fmt == "colmap":
-        ready = partial_of(out)
-    else:   # the PLY is written by open3d into a temporary folder beside the output first
-        ready = lambda: any(p.is_dir() and p.name.startswith("tmp")  # noqa: E731
-                            for p in tmp_path.iterdir())
+def test_export_interrupted(tmp_path, big_workspace):
+    """COLMAP export (its folder is written for about a second); the file formats are written
+    in one atomic_write_bytes (milliseconds), covered by tests/test_atomic.py."""
+    out = tmp_path / "model"
+    argv = ["export", str(big_workspace), "--format", "colmap", "--out", str(out)]
+    ready = partial_of(out)
     rc, err = interrupt(argv, ready, tmp_path)
     assert_interrupted(rc, err)
     assert not out.exists()

@@ -1,4 +1,4 @@
-"""PLY point clouds of a sparse map (via open3d).
+"""PLY point clouds of a sparse map (written with numpy, read with open3d).
 
 Finite points are written at their position; points at infinity cannot be drawn where they are,
 so they are placed on a sphere of radius `far_radius` around the centre of the registered rig
@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.errors import InputError, OutputError
+from mvba.errors import InputError
 
-__all__ = ["point_cloud_arrays", "write_ply", "read_ply", "auto_far_radius", "FAR_COLOUR"]
+__all__ = ["point_cloud_arrays", "encode_ply", "write_ply", "read_ply", "auto_far_radius", "FAR_COLOUR"]
 
 FAR_COLOUR = (110, 170, 255)
 
@@ -65,29 +65,43 @@ def point_cloud_arrays(model, far_radius: float | None = None,
     return pos, col, far.astype(np.uint8), rows
 
 
+def encode_ply(pos: np.ndarray, col: np.ndarray, far: np.ndarray, binary: bool = True) -> bytes:
+    """PLY bytes of vertices `pos` (N,3) float64, `col` (N,3) uint8, `far` (N,) uint8.
+
+    Properties ``x y z`` (double), ``red green blue far`` (uchar), as open3d writes them (its
+    readers load the file); binary little-endian or ASCII.
+    """
+    n = len(pos)
+    header = ("ply\nformat " + ("binary_little_endian" if binary else "ascii") + " 1.0\n"
+              "comment Created by mvba\n"
+              f"element vertex {n}\n"
+              "property double x\nproperty double y\nproperty double z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              "property uchar far\nend_header\n").encode("ascii")
+    if binary:
+        rec = np.empty(n, dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("red", "u1"),
+                                 ("green", "u1"), ("blue", "u1"), ("far", "u1")])
+        rec["x"], rec["y"], rec["z"] = pos[:, 0], pos[:, 1], pos[:, 2]
+        rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+        rec["far"] = far
+        return header + rec.tobytes()
+    import io
+
+    buf = io.StringIO()
+    np.savetxt(buf, np.column_stack([pos, col, far]), fmt=["%.17g"] * 3 + ["%d"] * 4)
+    return header + buf.getvalue().encode("ascii")
+
+
 def write_ply(model, path: str | Path, far_radius: float | None = None,
               far_distance: float | None = None, binary: bool = True) -> dict:
-    """Write the sparse map as PLY atomically; returns counts (finite, far, radius)."""
-    import open3d as o3d
-
+    """Write the sparse map as PLY atomically (through `mvba.io.atomic`, so a full disk is a
+    one-line `DiskFullError`); returns counts (finite, far, radius)."""
     from mvba.io.atomic import atomic_write_bytes
 
     if far_radius is None:
         far_radius = auto_far_radius(model)
     pos, col, far, _ = point_cloud_arrays(model, far_radius, far_distance)
-    pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(pos.astype(np.float64))
-    pc.point.colors = o3d.core.Tensor(col)
-    pc.point.far = o3d.core.Tensor(far.reshape(-1, 1))
-    path = Path(path)
-    import tempfile
-
-    with tempfile.TemporaryDirectory(dir=path.parent if path.parent.exists() else None) as td:
-        tmp = Path(td) / "points.ply"
-        ok = o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=not binary)
-        if not ok:
-            raise OutputError(f"{path}: open3d could not write the point cloud")
-        atomic_write_bytes(path, tmp.read_bytes())
+    atomic_write_bytes(path, encode_ply(pos.astype(np.float64), col, far, binary=binary))
     return {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
             "far_on_sphere": int(far.sum()), "far_radius_m": float(far_radius),
             "far_distance_m": None if far_distance is None else float(far_distance)}
