@@ -167,6 +167,43 @@ def test_detection_respects_mask_cap_and_spreads_over_the_circle():
         assert d.min() >= cfg.min_distance_px - 1
 
 
+def test_textureless_check_sees_through_vignetting_and_noise_level():
+    """A white-out (smooth vignetting, std ~8 grey levels, plus sensor noise of any level) is
+    textureless; a textured image at a sixth of its contrast (plus noise) is not."""
+    from mvba.tracking.store import FRAME_DARK, FRAME_OK
+    from mvba.tracking.tracker import TEXTURE_MIN_RATIO, RigTracker, texture_to_noise
+
+    rig = yaw_rig(376, 240)
+    R, t = rig.cam_from_rig_arrays()
+    tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, TrackConfig())
+    cam = rig.cameras[0].camera
+    H, W = cam.height, cam.width
+    vv, uu = np.mgrid[0:H, 0:W]
+    r2 = ((uu - W / 2) ** 2 + (vv - H / 2) ** 2) / (W / 2) ** 2
+    glow = 190.0 - 30.0 * r2                                          # vignetting of a white-out
+    textured = MiniWorld(5).render(cam, trajectory(1)[0]).astype(float)
+    rng = np.random.default_rng(0)
+    mask = cam.valid_mask()
+    ratios = {}
+    for sigma in (1.0, 3.0):
+        img = np.clip(np.rint(glow + rng.normal(0, sigma, glow.shape)), 0, 255).astype(np.uint8)
+        assert img[mask].std() > 2 * TrackConfig().dark_std       # the grey-level std is fooled
+        status, reason = tr._image_status(0, img)
+        ratios[("whiteout", sigma)] = texture_to_noise(img.astype(np.float32),
+                                                       *tr._texture_mask(0))
+        assert status == FRAME_DARK and "textureless" in reason, (sigma, reason)
+        low = textured.mean() + (textured - textured.mean()) / 6 + rng.normal(0, sigma, glow.shape)
+        low = np.clip(np.rint(low), 0, 255).astype(np.uint8)
+        ratios[("low contrast", sigma)] = texture_to_noise(low.astype(np.float32),
+                                                           *tr._texture_mask(0))
+        assert tr._image_status(0, low) == (FRAME_OK, "ok"), (sigma, ratios)
+    tr.close()
+    # measured: white-outs 1.15 at either noise level; the low-contrast image 7.0 (noise 1)
+    # and 3.0 (noise 3)
+    assert max(ratios[("whiteout", s)] for s in (1.0, 3.0)) < 1.3
+    assert min(ratios[("low contrast", s)] for s in (1.0, 3.0)) > 1.5 * TEXTURE_MIN_RATIO
+
+
 def test_fov_mask_is_the_eroded_valid_field_of_view():
     cam = fisheye(200, 140, fov_deg=190)
     m0 = fov_mask(cam, 0) > 0

@@ -229,7 +229,7 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
                 if st["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
                         len(gaps) < _MAX_GAP_RECORDS:
                     gaps.append({"frame": i, "camera": rig.names[c], "status": int(st["status"][c]),
-                                 "reason": "dark or textureless image"})
+                                 "reason": st["image_check"][c]})
             if preview is not None and i % cfg.preview_every == 0:
                 preview.write(i, images)
             if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:

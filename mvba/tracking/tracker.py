@@ -156,6 +156,7 @@ class RigTracker:
         self.masks = [m.copy() for m in self.fov_masks]   # fov & seen content (see _update_mask)
         self.bool_masks = [m > 0 for m in self.masks]
         self._dark_masks = [m[::4, ::4] > 0 for m in self.fov_masks]
+        self._texture_masks: list = [None] * len(cameras)   # (mask they belong to, small, rows)
         self._seen = [None] * len(cameras)                 # per camera: max of the blurred images
         self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
         self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.fov_masks)]
@@ -273,13 +274,37 @@ class RigTracker:
             self.masks[c] = mask
             self.bool_masks[c] = mask > 0
 
-    def _image_status(self, c: int, img) -> int:
+    def _image_status(self, c: int, img, fimg=None) -> tuple[int, str]:
+        """(status, reason) of camera c's image: missing, dark (mean or std of the grey levels
+        below `dark_mean` / `dark_std`), textureless (`texture_to_noise` below
+        `TEXTURE_MIN_RATIO`: fog, a white-out, a lens cap with light leaking in) or ok.
+        fimg: the image as float32 (made here when not given)."""
         if img is None:
-            return FRAME_MISSING
+            return FRAME_MISSING, "missing"
         sub = img[::4, ::4][self._dark_masks[c]]              # every 16th pixel suffices
         if sub.size == 0 or sub.mean() < self.cfg.dark_mean or sub.std() < self.cfg.dark_std:
-            return FRAME_DARK
-        return FRAME_OK
+            return FRAME_DARK, (f"dark image (mean {sub.mean():.1f}, std {sub.std():.1f} grey "
+                                f"levels; dark_mean {self.cfg.dark_mean}, dark_std "
+                                f"{self.cfg.dark_std})") if sub.size else "dark image"
+        small_mask, row_mask = self._texture_mask(c)
+        ratio = texture_to_noise(img.astype(np.float32) if fimg is None else fimg, small_mask,
+                                 row_mask)
+        if ratio < TEXTURE_MIN_RATIO:
+            return FRAME_DARK, (f"textureless image (texture / noise {ratio:.2f} < "
+                                f"{TEXTURE_MIN_RATIO}: fog, white-out or covered lens)")
+        return FRAME_OK, "ok"
+
+    def _texture_mask(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Masks of `texture_to_noise` for camera c's current usable area `masks[c]`."""
+        cached = self._texture_masks[c]
+        mask = self.masks[c]
+        if cached is None or cached[0] is not mask:
+            H, W = mask.shape
+            small = cv2.resize(mask, (W // 4, H // 4), interpolation=cv2.INTER_NEAREST)
+            small = cv2.erode(small, np.ones((3, 3), np.uint8), borderValue=0) > 0
+            cached = (mask, small, mask[2::8, 1:-1] > 0)
+            self._texture_masks[c] = cached
+        return cached[1], cached[2]
 
     def _klt_step(self, c: int, img: np.ndarray, stats: dict) -> np.ndarray:
         """LK forward and backward; returns which tracks passed (the others fail LK, leave the
@@ -385,6 +410,7 @@ class RigTracker:
         C = self.C
         stats = {k: [0] * C for k in STAT_KEYS}
         stats["status"] = [FRAME_OK] * C
+        stats["image_check"] = ["ok"] * C
         stats["model"] = ["-"] * C
         oc = cfg.outliers
         K, L = oc.frame_gap, oc.long_gap
@@ -401,7 +427,8 @@ class RigTracker:
 
         def track_camera(c: int) -> None:
             img = images[c]
-            status = self._image_status(c, img)
+            fimg[c] = img.astype(np.float32) if img is not None else None
+            status, stats["image_check"][c] = self._image_status(c, img, fimg[c])
             stats["status"][c] = status
             st = self.state[c]
             if status != FRAME_OK:
@@ -411,7 +438,6 @@ class RigTracker:
                 return
             st.gap = 0
             self._update_mask(c, img)
-            fimg[c] = img.astype(np.float32)
             if st.prev is None:
                 st.clear()
             elif len(st):
@@ -704,6 +730,36 @@ class RigTracker:
                 [np.asarray(d[f"win{w}_{c}_pix"]) for c in range(self.C)],
                 [np.asarray(d[f"win{w}_{c}_rays"]) for c in range(self.C)],
                 [np.asarray(d[f"win{w}_{c}_q"]) for c in range(self.C)]))
+
+
+#: an image is textureless when `texture_to_noise` is below this (pure noise gives 1.1)
+TEXTURE_MIN_RATIO = 1.5
+
+
+def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndarray) -> float:
+    """Texture of an image relative to its own pixel noise (dimensionless; cheap: one 4x area
+    reduction and every 8th row).
+
+    Numerator: std of the Laplacian of the image averaged over 4 x 4 blocks (`cv2.resize`
+    INTER_AREA), inside `small_mask` (H//4, W//4): structure at a scale of a few pixels, which a
+    smooth brightness ramp (vignetting, a white-out's glow) does not have. Averaging divides iid
+    pixel noise of std s by 4, so noise alone contributes sqrt(20) s / 4 = 1.12 s.
+    Denominator: the noise level, std / sqrt(6) of second differences along every 8th row at
+    full resolution (rows 2, 10, ...; `row_mask` (len(rows), W - 2)): s for pure noise, more
+    with texture.
+    Measured (docs/tracking.md): 1.10-1.15 on fog white-outs whatever the noise level (s = 1, 2,
+    3), >= 5 on fog with 27 m visibility, 6.5-15 on textured rendered and real fisheye images,
+    2.5 / 1.9 on a real image with its contrast cut to 15 % / 10 % plus noise s = 1.
+    """
+    H, W = fimg.shape
+    small = cv2.resize(fimg, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    lap = cv2.Laplacian(small, cv2.CV_32F)[small_mask]
+    rows = fimg[2::8]
+    d = (rows[:, :-2] + rows[:, 2:] - 2.0 * rows[:, 1:-1])[row_mask]
+    if lap.size < 16 or d.size < 16:
+        return 0.0
+    noise = max(float(d.std()) / np.sqrt(6.0), 0.3)     # 0.3: 8-bit rounding of clean images
+    return float(lap.std()) / noise
 
 
 def _singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
