@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from cli.common import common_options, progress
+from cli.common import common_options, disk_full_is_an_error, progress
 
 MODELS = ("OPENCV_FISHEYE", "EUCM", "PINHOLE", "OPENCV")
 
@@ -69,7 +69,8 @@ def command(images_dir, target, models, out, config_path, overwrite, quiet):
     def bar(it, total=None, desc=""):
         return progress(it, total=total, desc=desc, quiet=quiet)
 
-    paths = calibrate(cfg, images_dir, target, out, overwrite=overwrite, progress=bar)
+    with disk_full_is_an_error(out):
+        paths = calibrate(cfg, images_dir, target, out, overwrite=overwrite, progress=bar)
     if existed:
         click.echo(f"{out} exists; calibration skipped (pass --overwrite to recompute)")
         return

@@ -1,8 +1,10 @@
 """Shared CLI helpers: error mapping, common options, progress bars."""
 from __future__ import annotations
 
+import contextlib
+import errno
 import sys
-from typing import Callable
+from typing import Callable, Iterator
 
 import click
 
@@ -37,6 +39,24 @@ def run_stage(group: click.Group) -> None:
         click.echo(f"mvba: error: {_one_line(e)}", err=True)
         sys.exit(1)
     sys.exit(rc if isinstance(rc, int) else 0)
+
+
+@contextlib.contextmanager
+def disk_full_is_an_error(output) -> Iterator[None]:
+    """A full disk (ENOSPC, EDQUOT) met by any writer inside the block -> `DiskFullError`
+    naming the stage's `output`: "disk full while writing OUTPUT: free space and re-run".
+
+    `mvba.io.atomic` already reports it for what it writes; this catches the writers that do
+    not go through it (zip streams, native libraries' files, logs).
+    """
+    from mvba.errors import DiskFullError
+
+    try:
+        yield
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(output) from None
+        raise
 
 
 def common_options(f: Callable) -> Callable:

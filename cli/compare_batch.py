@@ -5,7 +5,7 @@ import functools
 
 import click
 
-from cli.common import common_options, progress
+from cli.common import common_options, disk_full_is_an_error, progress
 
 
 @click.command("compare-batch")
@@ -25,8 +25,9 @@ def command(workspace: str, sequence: str | None, no_reference: bool, config_pat
     cfg = load_config(CompareConfig, config_path)
     if no_reference:
         cfg = override(cfg, {"reference": False})
-    path = compare_batch(cfg, workspace, sequence_dir=sequence, overwrite=overwrite,
-                         progress=functools.partial(progress, quiet=quiet))
+    with disk_full_is_an_error(workspace):
+        path = compare_batch(cfg, workspace, sequence_dir=sequence, overwrite=overwrite,
+                             progress=functools.partial(progress, quiet=quiet))
     click.echo(_summary(path))
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from cli.common import common_options
+from cli.common import common_options, disk_full_is_an_error
 
 FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
 
@@ -33,7 +33,8 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
     if not fmt.startswith("colmap") and Path(out).is_dir():
         raise OutputError(f"{out}: is a folder, format {fmt} writes a file; pass a file path "
                           "to --out")
-    path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
+    with disk_full_is_an_error(out):
+        path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
     msg = f"exported {fmt} -> {path}"
     if fmt.startswith("colmap"):
         left = sum(info["observations_left_out_total"].values())

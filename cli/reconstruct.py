@@ -6,7 +6,7 @@ import functools
 
 import click
 
-from cli.common import common_options, progress
+from cli.common import common_options, disk_full_is_an_error, progress
 
 
 @click.command("reconstruct")
@@ -28,8 +28,10 @@ def command(tracks: str, rig_path: str, out_dir: str, groundtruth: str | None,
     from mvba.reconstruction import ReconstructConfig, reconstruct
 
     cfg = load_config(ReconstructConfig, config_path)
-    path = reconstruct(cfg, tracks, rig_path, out_dir, groundtruth=groundtruth,
-                       overwrite=overwrite, progress=functools.partial(progress, quiet=quiet))
+    with disk_full_is_an_error(out_dir):
+        path = reconstruct(cfg, tracks, rig_path, out_dir, groundtruth=groundtruth,
+                           overwrite=overwrite,
+                           progress=functools.partial(progress, quiet=quiet))
     click.echo(_summary(path))
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from cli.common import progress
+from cli.common import disk_full_is_an_error, progress
 
 
 @click.command("run")
@@ -42,6 +42,7 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
     def report(stage, path):
         click.echo(f"{stage:>14}: {path}")
 
-    run_all(sequence, out_dir, calibration_dir=calibration_dir, target_path=target_path,
-            config=cfg, overwrite=overwrite, progress=bar, on_stage=report)
+    with disk_full_is_an_error(out_dir):
+        run_all(sequence, out_dir, calibration_dir=calibration_dir, target_path=target_path,
+                config=cfg, overwrite=overwrite, progress=bar, on_stage=report)
     click.echo(f"results are in {out_dir}/")

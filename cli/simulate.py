@@ -5,7 +5,7 @@ import functools
 
 import click
 
-from cli.common import common_options, progress
+from cli.common import common_options, disk_full_is_an_error, progress
 
 
 @click.command("simulate")
@@ -26,6 +26,7 @@ def command(config: str, out: str, frames: int | None, seed: int | None,
 
     cfg = load_simulate_config(config, extra=config_path)
     cfg = override(cfg, {"frames": frames, "seed": seed})
-    path = simulate(cfg, out, overwrite=overwrite,
-                    progress=functools.partial(progress, quiet=quiet))
+    with disk_full_is_an_error(out):
+        path = simulate(cfg, out, overwrite=overwrite,
+                        progress=functools.partial(progress, quiet=quiet))
     click.echo(f"simulated {cfg.frames} frame sets of {cfg.kind} -> {path}")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from cli.common import common_options, progress
+from cli.common import common_options, disk_full_is_an_error, progress
 
 
 @click.command("track")
@@ -26,8 +26,9 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     def bar(iterable, total=None, desc=""):
         return progress(iterable, total=total, desc=desc, quiet=quiet)
 
-    path = track(cfg, sequence, rig_path, out_dir, overwrite=overwrite, progress=bar,
-                 preview_dir=preview_dir)
+    with disk_full_is_an_error(out_dir):
+        path = track(cfg, sequence, rig_path, out_dir, overwrite=overwrite, progress=bar,
+                     preview_dir=preview_dir)
     from mvba.tracking import load_tracks
 
     t = load_tracks(path)

@@ -119,9 +119,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            _write_file(f, data)
         with _sigint_blocked():
             os.replace(tmp, path)
             tmp = None
@@ -132,6 +130,14 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         _remove(tmp)
         raise
     return path
+
+
+def _write_file(f, data: bytes) -> None:
+    """Write `data` to the open binary file `f` and flush it to the disk (every file content
+    mvba writes itself passes here; tests/test_disk_full.py makes it fail like a full disk)."""
+    f.write(data)
+    f.flush()
+    os.fsync(f.fileno())
 
 
 def _remove(tmp: str | None) -> None:

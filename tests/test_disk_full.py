@@ -1,0 +1,293 @@
+"""A full disk while a stage writes (issue 7): one line, exit 1, the previous result or nothing.
+
+Two ways to fill the disk:
+
+- **a real tiny file system** (tmpfs mounted in the test's folder, Linux and root only; skipped
+  with the reason otherwise): every writer hits ENOSPC for real, mvba's own and the native
+  ones (pycolmap, the tracker's zip stream);
+- **a simulated one** (everywhere): `mvba.io.atomic._write_file`, through which every file
+  content mvba writes itself passes, raises `OSError(ENOSPC)` after a byte budget.
+
+Required: exit code 1, exactly one error line on stderr `mvba: error: disk full while writing
+X: free space and re-run` (X the output being written; log records of the stage's work before
+it, such as calibrate's correlation warning, are allowed), and the output absent or byte-identical to the
+previous complete result; no temporary entries left.
+"""
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "sample_data"
+FULL = re.compile(r"^mvba: error: disk full while writing (?P<x>\S+): free space and re-run$")
+LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
+TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)(\..*)?$")
+
+
+# =============================================================================== harness
+class TinyFS:
+    """tmpfs file systems mounted under a test's folder (unmounted at teardown)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.mounts: list[Path] = []
+
+    def __call__(self, name: str, size_bytes: int) -> Path:
+        d = self.root / name
+        d.mkdir()
+        size = max(4096, (size_bytes + 4095) // 4096 * 4096)
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0755", "tmpfs",
+                            str(d)], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs to fill ({r.stderr.strip() or r.returncode}); "
+                        "the simulated disk-full tests cover mvba's own writers")
+        self.mounts.append(d)
+        return d
+
+    def close(self) -> None:
+        for d in reversed(self.mounts):
+            subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+@pytest.fixture()
+def tiny_fs(tmp_path):
+    if sys.platform != "linux" or not hasattr(os, "geteuid") or os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs Linux and root; the simulated disk-full tests "
+                    "cover mvba's own writers")
+    fs = TinyFS(tmp_path)
+    yield fs
+    fs.close()
+
+
+def mvba(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from cli.main import main; main()",
+                           *map(str, argv)], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def assert_disk_full(r: subprocess.CompletedProcess, output: Path) -> str:
+    """Exit 1, the one line, naming `output` or a file inside it; returns X."""
+    assert r.returncode == 1, (r.returncode, r.stderr[-3000:])
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    # the stage's own log records before the failure (calibrate warns about correlated
+    # parameters) are not part of the error; the error is one line
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not LOG_RECORD.match(ln)]
+    assert len(lines) == 1, r.stderr[-3000:]
+    m = FULL.match(lines[0])
+    assert m, r.stderr
+    x = m.group("x")
+    assert x == str(output) or x.startswith(str(output) + "/"), (x, output)
+    return x
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): "dir" if p.is_dir() else
+            hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))}
+
+
+def temp_entries(root: Path, allowed: tuple[str, ...] = ()) -> list[str]:
+    return [str(p.relative_to(root)) for p in root.rglob(".*")
+            if TEMP_ENTRY.match(p.name) and not set(p.relative_to(root).parts) & set(allowed)]
+
+
+def du(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+# =============================================================================== inputs
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory) -> dict:
+    """A 30-frame-set sequence and its complete workspace (plots included)."""
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+    from mvba.synthetic.observations import ObservationConfig, simulate_observations
+
+    root = tmp_path_factory.mktemp("flight")
+    paths = simulate_observations(ObservationConfig(frames=30, seed=9)).write(root / "seq")
+    paths["ws"] = reconstruct(ReconstructConfig(batch=False), paths["tracks"], paths["rig"],
+                              root / "ws")
+    return paths
+
+
+@pytest.fixture(scope="module")
+def model_ws(tmp_path_factory) -> Path:
+    pytest.importorskip("pycolmap")
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    est, _ = make_sparse_model(seed=7, num_frames=8, num_points=2000)
+    return est.save(tmp_path_factory.mktemp("model") / "ws")
+
+
+# =============================================================================== real disk full
+def test_reconstruct_on_a_full_disk_writes_nothing(tiny_fs, flight):
+    mnt = tiny_fs("mnt", 64 * 1024)
+    r = mvba("reconstruct", flight["tracks"], "--rig", flight["rig"], "--out", mnt / "ws", "-q")
+    assert_disk_full(r, mnt / "ws")
+    assert list(mnt.iterdir()) == []
+
+
+def test_reconstruct_overwrite_on_a_full_disk_keeps_the_previous_workspace(tiny_fs, flight):
+    prev = du(flight["ws"])
+    assert prev > 128 * 1024          # the new workspace cannot fit in the margin below
+    mnt = tiny_fs("mnt", prev + 64 * 1024)
+    ws = shutil.copytree(flight["ws"], mnt / "ws")
+    before = snapshot(mnt)
+    r = mvba("reconstruct", flight["tracks"], "--rig", flight["rig"], "--out", ws,
+             "--overwrite", "-q")
+    assert_disk_full(r, ws)
+    assert snapshot(mnt) == before
+
+
+@pytest.mark.parametrize("fmt", ["colmap", "ply", "json"])
+def test_export_on_a_full_disk(tiny_fs, model_ws, fmt):
+    mnt = tiny_fs("mnt", 16 * 1024)
+    out = mnt / f"export_{fmt}"
+    r = mvba("export", model_ws, "--format", fmt, "--out", out)
+    assert_disk_full(r, out)
+    assert list(mnt.iterdir()) == []
+
+
+def test_export_overwrite_on_a_full_disk_keeps_the_previous_export(tiny_fs, model_ws, tmp_path):
+    first = tmp_path / "first.json"
+    assert mvba("export", model_ws, "--format", "json", "--out", first).returncode == 0
+    mnt = tiny_fs("mnt", first.stat().st_size + 8 * 1024)
+    out = Path(shutil.copy2(first, mnt / "model.json"))
+    before = snapshot(mnt)
+    r = mvba("export", model_ws, "--format", "json", "--out", out, "--overwrite")
+    assert_disk_full(r, out)
+    assert snapshot(mnt) == before
+
+
+def test_compare_batch_on_a_full_disk_keeps_the_incremental_result(tiny_fs, model_ws):
+    mnt = tiny_fs("mnt", du(model_ws) + 16 * 1024)
+    ws = shutil.copytree(model_ws, mnt / "ws")
+    inputs = {n: hashlib.sha256((ws / n).read_bytes()).hexdigest()
+              for n in ("model.npz", "rig.yaml")}
+    r = mvba("compare-batch", ws, "--no-reference", "-q")
+    assert_disk_full(r, ws)
+    assert not (ws / "comparison.json").exists()
+    assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
+    assert not temp_entries(mnt)
+
+
+@pytest.mark.xfail(strict=True, reason="compare-batch creates <ws>/.batch_ceres.log before the "
+                   "Ceres batch and moves it into batch_ceres/ only at the end; a failure in "
+                   "between leaves it in the workspace (mvba/compare.py)")
+def test_compare_batch_on_a_full_disk_leaves_nothing(tiny_fs, model_ws):
+    mnt = tiny_fs("mnt", du(model_ws) + 16 * 1024)
+    ws = shutil.copytree(model_ws, mnt / "ws")
+    before = snapshot(mnt)
+    r = mvba("compare-batch", ws, "--no-reference", "-q")
+    assert r.returncode == 1
+    assert snapshot(mnt) == before
+
+
+@pytest.mark.slow
+def test_track_on_a_full_disk(tiny_fs):
+    """The tracker's resumable checkpoint folder (.tracks.partial/) may stay; no tracks.npz."""
+    mnt = tiny_fs("mnt", 64 * 1024)
+    seq = SAMPLE / "uav"
+    r = mvba("track", seq, "--rig", seq / "rig.yaml", "--out", mnt / "tracks", "-q")
+    assert_disk_full(r, mnt / "tracks")
+    assert not (mnt / "tracks" / "tracks.npz").exists()
+    assert not temp_entries(mnt, allowed=(".tracks.partial",))
+
+
+@pytest.mark.slow
+def test_calibrate_on_a_full_disk(tiny_fs, tmp_path):
+    """Two cameras of the sample calibration set (about 30 s): rig.yaml is never written."""
+    images = tmp_path / "calib"
+    for cam in ("cam0", "cam1"):
+        shutil.copytree(SAMPLE / "calib" / cam, images / cam)
+    mnt = tiny_fs("mnt", 64 * 1024)
+    r = mvba("calibrate", images, "--target", SAMPLE / "calib" / "truth" / "target.yaml",
+             "--out", mnt / "out" / "rig.yaml", "-q")
+    assert_disk_full(r, mnt / "out")
+    assert not (mnt / "out" / "rig.yaml").exists()
+    assert not temp_entries(mnt)
+
+
+# =============================================================================== simulated
+def _disk_full_after(budget: int):
+    """A replacement for mvba.io.atomic._write_file: ENOSPC once `budget` bytes are written."""
+    state = {"left": budget}
+
+    def write(f, data: bytes) -> None:
+        if len(data) > state["left"]:
+            f.write(data[:state["left"]])
+            state["left"] = 0
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        state["left"] -= len(data)
+        f.write(data)
+    return write
+
+
+def _run_cli(argv: list[str]) -> tuple[int, str]:
+    from test_bad_inputs_stages import run_cli
+
+    return run_cli([str(a) for a in argv])
+
+
+@pytest.mark.parametrize("budget", [0, 3000, 200_000])
+def test_simulated_full_disk_in_reconstruct(tmp_path, flight, monkeypatch, budget):
+    """Full at the first file, after rig.yaml, in the middle of the workspace: nothing."""
+    import mvba.io.atomic as atomic
+
+    monkeypatch.setattr(atomic, "_write_file", _disk_full_after(budget))
+    out = tmp_path / "ws"
+    rc, err = _run_cli(["reconstruct", flight["tracks"], "--rig", flight["rig"], "--out", out,
+                        "-q"])
+    assert rc == 1 and err.count("\n") == 1, err
+    m = FULL.match(err.strip())
+    assert m and m.group("x").startswith(str(out)), err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_simulated_full_disk_in_overwrite_keeps_previous(tmp_path, flight, monkeypatch):
+    import mvba.io.atomic as atomic
+
+    ws = shutil.copytree(flight["ws"], tmp_path / "ws")
+    before = snapshot(tmp_path)
+    monkeypatch.setattr(atomic, "_write_file", _disk_full_after(100_000))
+    rc, err = _run_cli(["reconstruct", flight["tracks"], "--rig", flight["rig"], "--out", ws,
+                        "--overwrite", "-q"])
+    assert rc == 1 and FULL.match(err.strip()), err
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("fmt", ["ply", "json", "tum"])
+def test_simulated_full_disk_in_export(tmp_path, flight, monkeypatch, fmt):
+    import mvba.io.atomic as atomic
+
+    monkeypatch.setattr(atomic, "_write_file", _disk_full_after(100))
+    out = tmp_path / f"out.{fmt}"
+    rc, err = _run_cli(["export", flight["ws"], "--format", fmt, "--out", out])
+    assert rc == 1 and err.strip() == f"mvba: error: disk full while writing {out}: free " \
+                                      "space and re-run", err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_write_on_a_full_disk_keeps_the_previous_file(tmp_path, monkeypatch):
+    import mvba.io.atomic as atomic
+    from mvba.errors import DiskFullError
+
+    p = atomic.atomic_write_text(tmp_path / "a.txt", "previous")
+    monkeypatch.setattr(atomic, "_write_file", _disk_full_after(3))
+    with pytest.raises(DiskFullError, match=f"^disk full while writing {p}: free space and "
+                                            "re-run$"):
+        atomic.atomic_write_text(p, "new content")
+    assert p.read_text() == "previous" and [x.name for x in tmp_path.iterdir()] == ["a.txt"]
+    # inside an atomic_dir the message names the final path, not the temporary folder
+    with pytest.raises(DiskFullError) as e:
+        with atomic.atomic_dir(tmp_path / "ws") as tmp:
+            atomic.atomic_write_text(tmp / "model.txt", "x" * 100)
+    assert e.value.path == tmp_path / "ws" / "model.txt"
+    assert [x.name for x in tmp_path.iterdir()] == ["a.txt"]
