@@ -488,3 +488,20 @@ if __name__ == "__main__":  # print the doc rows of every case: python tests/tes
             rc, err = run_cli(build(tmp, d))
             line = err.strip().replace(str(tmp), "<tmp>")
             print(_doc_row(case_id, what, line if rc == code else f"EXIT {rc}: {line}"))
+
+
+def test_simulate_checks_the_output_before_building_the_scene(tmp_path, monkeypatch):
+    """An unwritable OUT fails at once, not after the scene was built (and rendered)."""
+    import mvba.synthetic.stage as stage
+
+    def build_scene(config):
+        raise AssertionError("the scene was built before the output was checked")
+
+    monkeypatch.setattr(stage, "build_scene", build_scene)
+    blocker = _write(tmp_path / "a_file", "x")
+    rc, err = run_cli(["simulate", "sample_uav", str(blocker / "out")])
+    assert rc == 1, err
+    assert err.strip() == (f"mvba: error: {blocker}: cannot create output folder (a file of "
+                           "that name exists); choose another output path")
+    rc, err = run_cli(["simulate", "sample_uav", UNWRITABLE])
+    assert rc == 1 and err.strip().startswith(f"mvba: error: {UNWRITABLE}: cannot write"), err

@@ -258,6 +258,9 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
             return out_dir
         raise OutputError(f"{out_dir}: output already exists; pass --overwrite to replace it "
                           "or choose another output path")
+    from mvba.io.atomic import check_writable
+
+    check_writable(out_dir, overwrite=True)   # before the scene is built, not after rendering
     rig, traj, world, target = build_scene(config)
     F = len(traj)
     C = len(rig)
