@@ -13,7 +13,8 @@ The problem: a synthetic 4-camera 185-deg fisheye rig (`mvba.evaluation.syntheti
   tolerances), which is what one gets calling pycolmap directly.
 
 Both are timed in the same process, alternately, `--repeat` times; the minimum of each is
-compared (the machine may be shared). Prints one table and the ratio.
+compared (the machine may be shared), and the per-run ratios (min, median). Prints one table
+and the ratios.
 
     .venv/bin/python bench/bench_batch.py [--frames 30] [--points 4000] [--repeat 3]
 """
@@ -108,12 +109,15 @@ def main() -> int:
         print(f"  run {r + 1}: mvba batch step {mvba_t[-1]:.2f} s, bare pycolmap BA "
               f"{bare_t[-1]:.2f} s, pycolmap defaults {bare_default_t[-1]:.2f} s")
     m, b, d = min(mvba_t), min(bare_t), min(bare_default_t)
+    ratios = np.array(mvba_t) / np.array(bare_t)       # per run: measured back to back
     print("\nmvba batch step (best of %d): %.2f s  [%s], %d Ceres iterations" % (
         args.repeat, m, ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), iters))
     print("bare pycolmap BA (same options, one solve): %.2f s, %d iterations" % (b, bare_iters))
     print("pycolmap BA with COLMAP's default solver options: %.2f s" % d)
     print("RATIO mvba batch step / bare pycolmap BA (same solver options) = %.2f "
-          "(target <= 1.2)" % (m / b))
+          "(best of each; target <= 1.2)" % (m / b))
+    print("RATIO per run (same run, back to back): min %.2f, median %.2f, max %.2f" % (
+        ratios.min(), np.median(ratios), ratios.max()))
     print("RATIO mvba batch step / bare pycolmap BA (COLMAP's default solver options) = %.2f"
           % (m / d))
     return 0

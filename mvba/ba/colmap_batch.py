@@ -315,6 +315,57 @@ def far_directions(model, handover: Handover, with_sigma: bool = False):
 
 
 
+def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
+                           damping) -> np.ndarray:
+    """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
+    (n, n) of whitened per-observation Jacobians.
+
+    `Lo` (O,2,W) local Jacobians [frame pose 0:6 | cam_from_rig 6:12 | intrinsics 12:12+k] and
+    `Jpt` (O,2,3) w.r.t. the Euclidean point; `image` (O,) image key; `frame_col`, `sensor_col`
+    (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
+    per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
+    constant); `damping` d added to every point block (as COLMAP's estimator does).
+    The direct part is one GEMM per image (its observations share their columns); the point
+    part uses ``B_p H_p^-1 B_p^T = (B_p U_p)(B_p U_p)^T`` with ``H_p^-1 = U_p U_p^T``: every
+    observation adds ``L_o^T J_o U_p`` (W,3) to the columns of its point in one (n, 3Q) matrix
+    M (a single bincount), and ``S -= M M^T`` is one GEMM.
+    """
+    O, _, W = Lo.shape
+    # global column of every local column (-1: not variable)
+    cols = np.full((O, W), -1, dtype=np.int64)
+    mf = frame_col >= 0
+    cols[mf, 0:6] = frame_col[mf, None] + np.arange(6)
+    ms = sensor_col >= 0
+    cols[ms, 6:12] = sensor_col[ms, None] + np.arange(6)
+    for c, (o0, k) in enumerate(intr):
+        m = cam == c
+        cols[m, 12:12 + k] = o0 + np.arange(k)
+    S = np.zeros((n, n))
+    order = np.argsort(image, kind="stable")
+    bounds = np.flatnonzero(np.r_[True, image[order][1:] != image[order][:-1], True])
+    for s0, e0 in zip(bounds[:-1], bounds[1:]):
+        ob = order[s0:e0]
+        cj = cols[ob[0]]
+        loc = np.flatnonzero(cj >= 0)
+        if loc.size:
+            Li = Lo[ob][:, :, loc].reshape(-1, loc.size)
+            S[np.ix_(cj[loc], cj[loc])] += Li.T @ Li
+    mp = point >= 0
+    if Q and np.any(mp):
+        Jp, Lp, cp, pp = Jpt[mp], Lo[mp], cols[mp], point[mp]
+        H = np.zeros((Q, 3, 3))
+        np.add.at(H, pp, np.swapaxes(Jp, 1, 2) @ Jp)
+        H += damping * np.eye(3)
+        U = np.linalg.cholesky(np.linalg.inv(H))                    # H^-1 = U U^T
+        K = np.einsum("oaw,oaj->owj", Lp, Jp @ U[pp])                # (Op, W, 3)
+        ok = cp >= 0
+        flat = (cp[:, :, None] * (3 * Q) + 3 * pp[:, None, None] + np.arange(3))
+        M = np.bincount(flat[ok].ravel(), weights=K[ok].ravel(),
+                        minlength=n * 3 * Q).reshape(n, 3 * Q)
+        S -= M @ M.T
+    return S
+
+
 def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                      scale_cam: int | None) -> tuple[np.ndarray, list, list]:
     """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
@@ -327,8 +378,6 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
     entries) or None, cam_from_rig (6,6) per camera or None).
     """
-    import scipy.sparse as sp
-
     rig = model.rig
     C = len(rig)
     F = model.num_frames
@@ -358,7 +407,7 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Q = len(var_pts)
 
     X = model.points[op]
-    finite = ~far[op]
+    finite = X[:, 3] > 0           # far finite points too (held at their own distance)
     Xf = np.where(finite[:, None], X / np.where(finite, X[:, 3], 1.0)[:, None],
                   np.concatenate([X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True),
                                   np.zeros((O, 1))], axis=1))
@@ -413,47 +462,10 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Lo[ms, :, 6:9] = -(Jray[ms] @ skew_n(Xc[ms]))
     Lo[ms, :, 9:12] = Jray[ms] * h[ms][:, :, None]
     Lo *= wsq
-    # column of each local entry (-1: not variable)
-    img = of * C + oc
-    order = np.argsort(img, kind="stable")
-    bounds = np.flatnonzero(np.r_[True, img[order][1:] != img[order][:-1], True])
-    S = np.zeros((n, n))
-    mp = pq[op] >= 0
-    Jpt = (JRc @ Rf) * wsq * mp[:, None, None]                  # (O,2,3) Euclidean point
-    B = np.zeros((n, max(Q, 1), 3)) if Q else None
-    for s0_, e0_ in zip(bounds[:-1], bounds[1:]):
-        ob = order[s0_:e0_]
-        f, c = int(of[ob[0]]), int(oc[ob[0]])
-        colmap_ = []
-        loc = []
-        if fk[f] >= 0:
-            colmap_ += list(range(6 * fk[f], 6 * fk[f] + 6))
-            loc += list(range(0, 6))
-        if sk[c] >= 0:
-            colmap_ += list(range(sk[c], sk[c] + 6))
-            loc += list(range(6, 12))
-        k = len(vidx[c])
-        colmap_ += list(range(ioff[c], ioff[c] + k))
-        loc += list(range(12, 12 + k))
-        if not colmap_:
-            continue
-        cols_ = np.asarray(colmap_)
-        Li = Lo[ob][:, :, loc].reshape(-1, len(loc))            # (2n, k)
-        S[np.ix_(cols_, cols_)] += Li.T @ Li
-        if Q:
-            sel = mp[ob]
-            if np.any(sel):
-                obp = ob[sel]
-                blk = np.einsum("oai,oaj->ioj", Lo[obp][:, :, loc], Jpt[obp])   # (k, n, 3)
-                B[cols_[:, None], pq[op[obp]][None, :], :] += blk
-    if Q:
-        qq = pq[op[mp]]
-        Hpp = np.zeros((Q, 3, 3))
-        np.add.at(Hpp, qq, np.swapaxes(Jpt[mp], 1, 2) @ Jpt[mp])
-        Hpp += float(cfg.covariance_damping) * np.eye(3)
-        Hinv = np.linalg.inv(Hpp)
-        BH = np.einsum("nqi,qij->nqj", B, Hinv)
-        S -= BH.reshape(n, -1) @ B.reshape(n, -1).T
+    S = _reduced_normal_matrix(Lo, JRc @ Rf * wsq, of * C + oc,
+                               np.where(fk[of] >= 0, 6 * fk[of], -1), sk[oc],
+                               [(ioff[c], vidx[c].size) for c in range(C)], oc,
+                               pq[op], Q, n, float(cfg.covariance_damping))
     try:
         L = np.linalg.cholesky(0.5 * (S + S.T))
         Linv = np.linalg.inv(L)
@@ -557,8 +569,9 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             if move < cfg.far_point_resolve_sigma:
                 break           # directions updated, but they hardly moved: no re-solve
         with native_output_captured(log_path) as captured:
-            ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)
-            summary = ba.solve()
+            if r == 0:      # the re-solve reuses the problem: the held far points are constant
+                ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)   # blocks,
+            summary = ba.solve()            # read from rec's memory, updated in place above
         log_parts += captured
         cs = summary.ceres_summary
         rounds.append({"iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
