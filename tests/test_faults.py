@@ -768,11 +768,12 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
     assert err < 0.1, err                                      # measured 0.027 deg
 
 
-@pytest.mark.xfail(strict=True, reason="mvba.ba.colmap_batch: on fault_clean with the true rig the "
-                   "calibrating batch moves cam2/cam3 by 31-38 mm, mostly along their optical "
-                   "axes (~3 a-priori sigma, > 10 a-posteriori), and scales the block by "
-                   "0.94-0.965 (keyframe ATE after SE3 alignment 0.17-0.30 m vs 1.4 cm "
-                   "incremental)")
+@pytest.mark.xfail(strict=True, reason="tracks (mvba.tracking) vs mvba.ba.colmap_batch's 1.5 px "
+                   "Cauchy loss: on fault_clean with the true rig the calibrating batch moves "
+                   "cam2/cam3 by 12-13 mm across their optical axes (0.6-0.9 a-priori sigma per "
+                   "axis), scale 0.992; the hand-over itself is unbiased (noise-free: < 1e-6), a "
+                   "start at the truth with the real pixels ends there too, and without the 2.9% "
+                   "observations > 0.5 px off the truth it is 6 mm")
 @slow
 def test_calibrating_batch_keeps_the_true_rig(clean, work):
     from mvba.compare import CompareConfig, compare_batch
