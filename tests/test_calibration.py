@@ -421,3 +421,157 @@ def test_board_near_the_image_circle_is_found_in_virtual_views():
     err = np.linalg.norm(px - truth, axis=1)
     # labels agree with the board frame (printed side seen, dark square outside corner 0)
     assert np.median(err) < 0.15 and err.max() < 0.5
+
+
+# ---------------------------------------------------------------------------- calibration room
+def _room_problem():
+    """The small stereo problem with its corners split over two boards: board 1 holds the odd
+    corner ids, expressed in its own frame (board0_from_board1 = S)."""
+    ba0, st0, _ = _small_problem("OPENCV_FISHEYE", "covariance")
+    obs = ba0.obs
+    board = (np.arange(len(obs)) % 2).astype(int)
+    S_R, S_t = so3_exp(np.array([0.3, -0.2, 0.5])), np.array([0.4, -0.1, 0.2])
+    obj = obs.obj.copy()
+    obj[board == 1] = (obj[board == 1] - S_t) @ S_R          # board-1 frame
+    obs2 = Observations(obs.camera, obs.view, obj, obs.pixel, board)
+    st = RigState(st0.cameras, st0.cam_R, st0.cam_t, st0.board_R, st0.board_t,
+                  np.stack([np.eye(3), S_R]), np.stack([np.zeros(3), S_t]))
+    np.testing.assert_allclose(st.predicted(obs2), st0.predicted(obs), atol=1e-12)
+    return CalibratingBA(obs2, st, reference=0, pixel_sigma=0.5), st
+
+
+def test_room_bundle_jacobian_of_board_poses_matches_finite_differences():
+    import scipy.sparse as sp
+
+    ba, st = _room_problem()
+    cols = [k for k, n in enumerate(ba.param_names) if n.startswith("board1.board0_from_board")]
+    assert len(cols) == 6 and not any(n.startswith("board0.") for n in ba.param_names)
+    r, rows, cc, vals, Jb = ba.linearize(st)
+    N = len(r)
+    Jg = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cc))),
+                       shape=(2 * N, ba.G)).toarray()
+    on_board1 = np.repeat(ba.obs.board == 1, 2)
+    for k in cols:
+        dg = np.zeros(ba.G)
+        dg[k] = 1e-6
+        rp = ba.residuals(ba._apply(st, dg, np.zeros((ba.T, 6))))
+        rm = ba.residuals(ba._apply(st, -dg, np.zeros((ba.T, 6))))
+        num = ((rp - rm) / 2e-6).ravel()
+        assert np.abs(num).max() > 1.0
+        assert np.all(num[~on_board1] == 0) and np.all(Jg[~on_board1, k] == 0)
+        assert np.abs(Jg[:, k] - num).max() < 2e-6 * np.abs(num).max(), ba.param_names[k]
+
+
+def _room_detections(frames: int, noise: float, seed: int = 0):
+    """Exact corners of the configs/simulate/calib_uav4_room.yaml room (4 boards) with noise."""
+    from mvba.calibration.detect import Detections
+    from mvba.calibration.multiboard import BoardSet
+    from mvba.config import override
+    from mvba.synthetic.calibration import corner_truth, room_poses
+    from mvba.synthetic.stage import build_scene, load_simulate_config
+
+    cfg = override(load_simulate_config("calib_uav4_room"), {"frames": frames})
+    rig, traj, world, target = build_scene(cfg)
+    R_wb, t_wb = room_poses(world, rig, traj.R[0], traj.t[0], frames, cfg.calibration, cfg.seed)
+    specs = [target] + cfg.calibration.room_board_targets()
+    boards = BoardSet(tuple(target_from_dict({k: v for k, v in s.items()
+                                              if k not in ("margin", "px_per_square")},
+                                             f"board{j}") for j, s in enumerate(specs)))
+    rng = np.random.default_rng(seed)
+    C, B = len(rig), len(world.boards)
+    parts = []
+    found = np.zeros((C, frames), bool)
+    for f in range(frames):
+        w = world
+        for j in range(B):
+            w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
+        for j in range(B):
+            px, vis = corner_truth(w, rig, traj.R[0], traj.t[0], j)
+            for c in np.flatnonzero(vis.all(axis=1)):
+                K = vis.shape[1]
+                parts.append((np.full(K, c), np.full(K, f), boards.offsets[j] + np.arange(K),
+                              px[c] + rng.normal(scale=noise, size=(K, 2))))
+                found[c, f] = True
+    cam, frm, cid, pix = (np.concatenate(a) for a in zip(*parts))
+    det = Detections(rig.names, [f"{f:06d}" for f in range(frames)],
+                     [(r.camera.width, r.camera.height) for r in rig.cameras], cam, frm, cid,
+                     pix, np.ones((C, frames), bool), found)
+    # truth: board0_from_board from the room layout
+    Rr, tr = R_wb[0, 0].T @ R_wb[0], np.einsum("ji,bj->bi", R_wb[0, 0], t_wb[0] - t_wb[0, 0])
+    return det, boards, rig, (Rr, tr)
+
+
+def test_room_noise_free_is_reproduced_exactly():
+    """Four boards around the uav4 rig: intrinsics, cam_from_rig of the backward pair and the
+    board layout come back exactly, although no board is shared by a forward and a backward
+    camera at one instant in most frames."""
+    det, boards, rig, (Rr, tr) = _room_detections(16, 0.0)
+    res = calibrate_detections(det, boards, CalibrationConfig())
+    R0, t0 = rig.cameras[0].cam_from_rig.rotation_matrix, rig.cameras[0].cam_from_rig.translation
+    for c, rc in enumerate(rig.cameras):
+        p, p0 = res.state.cameras[c].params, rc.camera.params
+        assert np.abs(p / p0 - 1).max() < 1e-8
+        Ra = rc.cam_from_rig.rotation_matrix @ R0.T
+        assert rot_err_deg(res.state.cam_R[c], Ra) < 1e-8
+        assert np.linalg.norm(res.state.cam_t[c] - (rc.cam_from_rig.translation - Ra @ t0)) \
+            < 1e-9
+    for b in range(1, 4):
+        assert rot_err_deg(res.state.sub_R[b], Rr[b]) < 1e-8
+        assert np.linalg.norm(res.state.sub_t[b] - tr[b]) < 1e-9
+    assert res.initial["board_edges"] and not res.rejected
+
+
+def test_room_errors_agree_with_their_standard_deviations():
+    """Noisy room (0.085 px, the rendered sets' corner RMS): the a-posteriori variance factor
+    matches the noise (two-sided), and the backward pair's cam_from_rig errors lie within
+    4 sigma of the reported sigma, which is itself below the 0.01 deg / 0.5 mm target."""
+    det, boards, rig, _ = _room_detections(40, 0.085, seed=3)
+    res = calibrate_detections(det, boards, CalibrationConfig())
+    sol = res.solution
+    assert 0.8 < sol.variance_factor / (0.085 / 0.3) ** 2 < 1.2
+    sd = np.sqrt(np.diag(sol.covariance))
+    R0, t0 = rig.cameras[0].cam_from_rig.rotation_matrix, rig.cameras[0].cam_from_rig.translation
+    for c in (2, 3):
+        k = sol.param_names.index(f"cam{c}.cam_from_rig.rx")
+        Ra = rig.cameras[c].cam_from_rig.rotation_matrix @ R0.T
+        e_rot = so3_log(res.state.cam_R[c] @ Ra.T)
+        e_t = res.state.cam_t[c] - (rig.cameras[c].cam_from_rig.translation - Ra @ t0)
+        assert np.all(np.abs(e_rot) < 4 * sd[k:k + 3]) and np.all(np.abs(e_t) < 4 * sd[k + 3:k + 6])
+        assert math.degrees(np.linalg.norm(sd[k:k + 3])) < 0.01
+        assert 1000 * np.linalg.norm(sd[k + 3:k + 6]) < 0.5
+
+
+def test_board_set_rejects_patterns_that_fit_into_each_other():
+    from mvba.calibration.multiboard import BoardSet
+
+    a = target_from_dict(CHESS, "a.yaml")
+    b = target_from_dict({**CHESS, "inner_corners": [7, 4]}, "b.yaml")
+    with pytest.raises(ConfigError, match="fits inside"):
+        BoardSet((a, b))
+    c = target_from_dict({**CHESS, "inner_corners": [7, 8]}, "c.yaml")
+    bs = BoardSet((a, c))
+    assert bs.num_corners == 54 + 56 and list(bs.offsets) == [0, 54, 110]
+    assert np.array_equal(np.bincount(bs.board_of()), [54, 56])
+    with pytest.raises(ConfigError, match="must all be chessboards"):
+        BoardSet((a, target_from_dict(CHARUCO, "d.yaml")))
+
+
+def test_room_board_never_seen_with_another_is_a_clear_error():
+    """A board that no camera sees in one image together with a linked board has no pose."""
+    det, boards, rig, _ = _room_detections(16, 0.0)
+    from mvba.calibration.detect import Detections
+
+    # keep board 3 only in images that show no other board
+    off = boards.offsets
+    b = np.searchsorted(off, det.corner_id, side="right") - 1
+    key = det.camera * 1000 + det.frame
+    with_other = np.isin(key, key[b != 3])
+    keep = (b != 3) | ~with_other
+    if not np.any(keep & (b == 3)):
+        pytest.skip("board 3 is never seen alone in this set")
+    d2 = Detections(det.camera_names, det.frame_names, det.image_sizes, det.camera[keep],
+                    det.frame[keep], det.corner_id[keep], det.pixel[keep], det.images, det.found)
+    with pytest.raises(EstimationError, match=r"^board 3 \(chessboard 5x10 inner corners, 70 mm "
+                                              r"squares\) never appears in one image together "
+                                              r"with a board linked to board 0"):
+        calibrate_detections(d2, boards, CalibrationConfig())

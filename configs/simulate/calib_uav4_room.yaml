@@ -1,5 +1,7 @@
 # A calibration room for the uav4 rig (front/back fisheye pairs, docs/calibration.md): four
-# distinct chessboards stand still around the rig, facing it (front, left, back, right), and the
+# distinct chessboards stand still around the rig, facing it (front and back 35 deg below the
+# horizon, left and right 5 deg above: boards at different heights fix the rotations better
+# than a level ring, measured in docs/calibration.md), and the
 # rig is turned through them: yaw over the full circle (evenly spread over the frames), roll and
 # pitch within +-20 deg, centre shifted within +-15 cm. Every camera sees a board near its image
 # centre in most frames (intrinsics), and the backward pair is tied to the forward pair through
@@ -24,14 +26,14 @@ world:
   object_clearance: 4.0
 calibration:
   target: chessboard                 # board 0: 9x6, 50 mm squares
-  room_target: [0.0, -15.0, 0.75]    # azimuth, elevation (deg), distance (m)
-  room_boards:
+  room_target: [0.0, -35.0, 0.75]    # azimuth, elevation (deg), distance (m) of board 0
+  room_boards:                       # front and back low, the sides at eye height
     - {type: chessboard, inner_corners: [7, 8], square_size: 0.07,
-       azimuth_deg: 90.0, elevation_deg: -15.0, distance: 1.0}
+       azimuth_deg: 90.0, elevation_deg: 5.0, distance: 1.0}
     - {type: chessboard, inner_corners: [11, 4], square_size: 0.07,
-       azimuth_deg: 180.0, elevation_deg: -15.0, distance: 1.0}
+       azimuth_deg: 180.0, elevation_deg: -35.0, distance: 1.0}
     - {type: chessboard, inner_corners: [5, 10], square_size: 0.07,
-       azimuth_deg: 270.0, elevation_deg: -15.0, distance: 1.0}
+       azimuth_deg: 270.0, elevation_deg: 5.0, distance: 1.0}
   room_tilt_deg: 20.0
   room_shift: 0.15
 render:

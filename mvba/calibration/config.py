@@ -35,6 +35,9 @@ class CalibrationConfig:
     correlation_warning: float = 0.95          # warn for parameter pairs with |rho| above this
     max_ray_angle_deg: Optional[float] = None  # FOV written to rig.yaml (None: see docs)
     plots: bool = True                         # write the PNG plots next to rig.yaml
+    extra_targets: list[str] = field(default_factory=list)  # calibration room: target files
+    #   of the boards besides --target (chessboards told apart by their corner counts; the
+    #   boards must stand still relative to each other), docs/calibration.md
 
     def validate(self) -> None:
         for name, m in [("model", self.model), *[(f"camera_models.{k}", v)
@@ -55,6 +58,8 @@ class CalibrationConfig:
         if self.max_ray_angle_deg is not None and not 0 < self.max_ray_angle_deg <= 180:
             raise ConfigError(f"'max_ray_angle_deg' must be in (0, 180], "
                               f"found {self.max_ray_angle_deg}")
+        if not all(isinstance(p, str) and p for p in self.extra_targets):
+            raise ConfigError("'extra_targets' must be a list of target file paths")
         if not 0 < self.correlation_warning < 1:
             raise ConfigError("'correlation_warning' must lie in (0, 1)")
 

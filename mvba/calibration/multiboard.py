@@ -118,3 +118,12 @@ def combine_detections(parts: list[Detections], boards: BoardSet) -> Detections:
                       np.concatenate([d.corner_id + off[b] for b, d in enumerate(parts)]),
                       np.concatenate([d.pixel for d in parts]),
                       np.logical_or.reduce([d.images for d in parts]), found, status)
+
+
+def with_extra_targets(target, extra_targets: list[str]):
+    """`target` alone, or a `BoardSet` of it and the boards in `extra_targets` (file paths)."""
+    if not extra_targets or isinstance(target, BoardSet):
+        return target
+    from mvba.calibration.target import load_target
+
+    return BoardSet((target, *[load_target(p) for p in extra_targets]))

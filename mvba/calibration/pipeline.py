@@ -6,6 +6,7 @@ detection and the outputs.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -19,7 +20,8 @@ from mvba.calibration.config import CalibrationConfig
 from mvba.calibration.detect import (Detections, ImageSet, detect_corners, merge_detections,
                                      union_detections, virtual_views)
 from mvba.calibration.intrinsics import initial_intrinsics, view_poses
-from mvba.calibration.multiboard import board_of
+from mvba.calibration.multiboard import (BoardSet, board_of, combine_detections,
+                                         with_extra_targets)
 from mvba.calibration.poses import initial_rig, robust_average_pose
 from mvba.calibration.target import Target
 from mvba.cameras import CameraModel, ray_angle
@@ -109,6 +111,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                          progress=None) -> CalibrationResult:
     """Calibrate the rig from detected corners (see the module docstring)."""
     t0 = time.perf_counter()
+    target = with_extra_targets(target, cfg.extra_targets)
     names = det.camera_names
     C = len(names)
     for k in cfg.camera_models:
@@ -366,14 +369,16 @@ def _initial_boards(cam_from_board_R: dict, cam_from_board_t: dict, B: int, targ
     try:
         bR, bt, edges = initial_rig(R_n, t_n, B, 0, [f"board{b}" for b in range(B)])
     except EstimationError:
-        seen = {b for (b, _) in R_n}
-        linked = {0} | {b for b in range(B) if any((b, k) in R_n and (0, k) in R_n
-                                                   for k in range(len(keys)))}
+        by_key: dict = {}
+        for (bb, k) in R_n:
+            by_key.setdefault(k, set()).add(bb)
+        lost = sorted(set(range(B)) - _connected(by_key, B, 0))
         raise EstimationError(
-            f"boards {sorted(seen - linked) or sorted(set(range(B)) - seen)} of "
-            f"{target.describe()} are never seen in one image together with a board linked to "
-            "board 0, so their poses in the room are undetermined; add views in which a camera "
-            "sees two boards at once") from None
+            f"board{'s' if len(lost) > 1 else ''} {', '.join(map(str, lost))} ("
+            + "; ".join(target.targets[bb].describe() for bb in lost)
+            + f") never appear{'' if len(lost) > 1 else 's'} in one image together with a "
+            "board linked to board 0, so their place in the room is undetermined; add views in "
+            "which a camera sees two boards at once") from None
     # bR[b] = board_b_from_board0
     sub_R = np.swapaxes(bR, 1, 2)
     sub_t = -np.einsum("bji,bj->bi", bR, bt)
@@ -561,6 +566,27 @@ def _wide_angle(cam: CameraModel, limit_deg: float = 70.0) -> bool:
     return bool(np.max(ray_angle(rays)) > math.radians(limit_deg))
 
 
+def _detect_boards(images: ImageSet, boards: BoardSet, cfg: CalibrationConfig, progress=None
+                   ) -> tuple[Detections, dict]:
+    """Every board of a calibration room detected on its own (`detect_board` per board); the
+    corner ids of board b follow those of board b-1 (`BoardSet`)."""
+    parts, infos = [], []
+    one = dataclasses.replace(cfg, extra_targets=[])
+    for t in boards.targets:
+        d, i = detect_board(images, t, one, progress)
+        parts.append(d)
+        infos.append(i)
+    det = combine_detections(parts, boards)
+    views = [int(d.found.sum()) for d in parts]
+    info = {"boards": [{"target": t.describe(), **i} for t, i in zip(boards.targets, infos)],
+            "views": int(sum(views)), "images_with_a_board": int(det.found.sum())}
+    for k in ("classic_views", "sb_views", "virtual_views"):
+        info[k] = int(sum(i.get(k, 0) for i in infos))
+    info["timings_s"] = {k: round(sum(i.get("timings_s", {}).get(k, 0.0) for i in infos), 2)
+                         for k in ("classic_s", "prediction_s", "virtual_s", "sb_s")}
+    return det, info
+
+
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
                  ) -> tuple[Detections, dict]:
     """Detect the board in all images; returns the detections and a summary.
@@ -575,6 +601,9 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
     lie outside a camera's view are not searched; views no calibration can predict are
     searched whole only with chessboard_fallback = sb_exhaustive.
     """
+    target = with_extra_targets(target, cfg.extra_targets)
+    if isinstance(target, BoardSet):
+        return _detect_boards(images, target, cfg, progress)
     common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
                   workers=cfg.workers, progress=progress)
     if target.type == "charuco":

@@ -9,9 +9,11 @@ import numpy as np
 
 from mvba.calibration.config import CalibrationConfig
 from mvba.calibration.detect import Detections
+from mvba.calibration.multiboard import BoardSet, with_extra_targets
 from mvba.calibration.pipeline import CalibrationResult
 from mvba.calibration.target import Target
 from mvba.config import to_dict
+from mvba.geometry import matrix_to_quat
 
 
 def _rms(a: np.ndarray) -> float:
@@ -53,6 +55,30 @@ def correlated_pairs(names: list[str], cov: np.ndarray, threshold: float) -> lis
         if np.isfinite(rho[i, j]) and abs(rho[i, j]) > threshold:
             out.append({"a": names[i], "b": names[j], "rho": float(rho[i, j])})
     out.sort(key=lambda d: -abs(d["rho"]))
+    return out
+
+
+def board_table(result: CalibrationResult, boards: BoardSet, sd: np.ndarray,
+                pindex: dict) -> list[dict]:
+    """Per board of a calibration room: its description, board0_from_board (rotation wxyz,
+    translation in metres) with sigma (degrees about the board-0 axes, mm) and its corners used."""
+    st = result.state
+    bidx = result.obs.board_index()
+    out = []
+    for b, t in enumerate(boards.targets):
+        entry = {"board": b, "target": t.describe(), "source": t.source,
+                 "corners_used": int(np.sum(bidx == b))}
+        if st.sub_R is not None:
+            entry["board0_from_board"] = {
+                "rotation_wxyz": [float(v) for v in matrix_to_quat(st.sub_R[b])],
+                "translation": [float(v) for v in st.sub_t[b]]}
+            k = pindex.get(f"board{b}.board0_from_board.rx")
+            if k is not None:
+                entry["board0_from_board"]["sigma_rotation_deg"] = [
+                    float(math.degrees(v)) for v in sd[k:k + 3]]
+                entry["board0_from_board"]["sigma_translation_mm"] = [
+                    float(v * 1000) for v in sd[k + 3:k + 6]]
+        out.append(entry)
     return out
 
 
@@ -110,8 +136,11 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
                         f"{cfg.correlation_warning:g} (strongest: {corr[0]['a']} ~ "
                         f"{corr[0]['b']}, rho = {corr[0]['rho']:.3f}); see 'correlations'")
     w = sol.robust_weight
+    target = with_extra_targets(target, cfg.extra_targets)
     return {
         "images_dir": str(images_dir) if images_dir is not None else None,
+        **({"boards": board_table(result, target, sd, pindex)}
+           if isinstance(target, BoardSet) else {}),
         "target": {"type": target.type, "description": target.describe(),
                    "source": target.source, "square_size": target.square_size},
         "config": to_dict(cfg),
