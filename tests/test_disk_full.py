@@ -74,8 +74,13 @@ def mvba(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
-def assert_disk_full(r: subprocess.CompletedProcess, output: Path) -> str:
-    """Exit 1, the one line, naming `output` or a file inside it; returns X."""
+def assert_disk_full(r: subprocess.CompletedProcess, output: Path, row: str | None = None,
+                     tmp: Path | None = None, subst: dict[str, str] | None = None) -> str:
+    """Exit 1, the one line, naming `output` or a file inside it; returns X.
+
+    With `row`, the line (`tmp` written `<tmp>`, then `subst` replacements) must be that row's
+    message in docs/bad_inputs.md.
+    """
     assert r.returncode == 1, (r.returncode, r.stderr[-3000:])
     assert "Traceback" not in r.stderr, r.stderr[-3000:]
     # the stage's own log records before the failure (calibrate warns about correlated
@@ -86,6 +91,13 @@ def assert_disk_full(r: subprocess.CompletedProcess, output: Path) -> str:
     assert m, r.stderr
     x = m.group("x")
     assert x == str(output) or x.startswith(str(output) + "/"), (x, output)
+    if row is not None:
+        from test_fuzz_readers import doc_messages
+
+        line = lines[0].replace(str(tmp), "<tmp>")
+        for k, v in (subst or {}).items():
+            line = line.replace(k, v)
+        assert doc_messages().get(row) == line, (row, line)
     return x
 
 
@@ -130,7 +142,7 @@ def model_ws(tmp_path_factory) -> Path:
 def test_reconstruct_on_a_full_disk_writes_nothing(tiny_fs, flight):
     mnt = tiny_fs("mnt", 64 * 1024)
     r = mvba("reconstruct", flight["tracks"], "--rig", flight["rig"], "--out", mnt / "ws", "-q")
-    assert_disk_full(r, mnt / "ws")
+    assert_disk_full(r, mnt / "ws", "disk-full-reconstruct", tiny_fs.root)
     assert list(mnt.iterdir()) == []
 
 
@@ -151,7 +163,7 @@ def test_export_on_a_full_disk(tiny_fs, model_ws, fmt):
     mnt = tiny_fs("mnt", 16 * 1024)
     out = mnt / f"export_{fmt}"
     r = mvba("export", model_ws, "--format", fmt, "--out", out)
-    assert_disk_full(r, out)
+    assert_disk_full(r, out, "disk-full-export", tiny_fs.root, {f"export_{fmt}": "export_FMT"})
     assert list(mnt.iterdir()) == []
 
 
@@ -162,7 +174,7 @@ def test_export_overwrite_on_a_full_disk_keeps_the_previous_export(tiny_fs, mode
     out = Path(shutil.copy2(first, mnt / "model.json"))
     before = snapshot(mnt)
     r = mvba("export", model_ws, "--format", "json", "--out", out, "--overwrite")
-    assert_disk_full(r, out)
+    assert_disk_full(r, out, "disk-full-export-overwrite", tiny_fs.root)
     assert snapshot(mnt) == before
 
 
@@ -172,7 +184,7 @@ def test_compare_batch_on_a_full_disk_keeps_the_incremental_result(tiny_fs, mode
     inputs = {n: hashlib.sha256((ws / n).read_bytes()).hexdigest()
               for n in ("model.npz", "rig.yaml")}
     r = mvba("compare-batch", ws, "--no-reference", "-q")
-    assert_disk_full(r, ws)
+    assert_disk_full(r, ws, "disk-full-compare-batch", tiny_fs.root)
     assert not (ws / "comparison.json").exists()
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
     assert not temp_entries(mnt)
@@ -196,7 +208,7 @@ def test_track_on_a_full_disk(tiny_fs):
     mnt = tiny_fs("mnt", 64 * 1024)
     seq = SAMPLE / "uav"
     r = mvba("track", seq, "--rig", seq / "rig.yaml", "--out", mnt / "tracks", "-q")
-    assert_disk_full(r, mnt / "tracks")
+    assert_disk_full(r, mnt / "tracks", "disk-full-track", tiny_fs.root)
     assert not (mnt / "tracks" / "tracks.npz").exists()
     assert not temp_entries(mnt, allowed=(".tracks.partial",))
 
@@ -210,7 +222,7 @@ def test_calibrate_on_a_full_disk(tiny_fs, tmp_path):
     mnt = tiny_fs("mnt", 64 * 1024)
     r = mvba("calibrate", images, "--target", SAMPLE / "calib" / "truth" / "target.yaml",
              "--out", mnt / "out" / "rig.yaml", "-q")
-    assert_disk_full(r, mnt / "out")
+    assert_disk_full(r, mnt / "out", "disk-full-calibrate", tiny_fs.root)
     assert not (mnt / "out" / "rig.yaml").exists()
     assert not temp_entries(mnt)
 
