@@ -117,19 +117,14 @@ def _normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return p / np.maximum(norm, 1e-6), std
 
 
-def _local_warp(cam_a, cam_b, geo: PairGeometry, pix_a: np.ndarray, rho: np.ndarray,
-                h: float = 1.0) -> np.ndarray:
-    """(M, S, 2, 2) Jacobians d pixel_b / d pixel_a at inverse depths rho (M, S).
+_NEIGHBOURS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])   # +-h in x, y
 
-    Neighbouring pixels of A are taken at the same inverse depth (a surface facing camera A),
-    projected into B; finite differences of +-h pixels.
-    """
-    M = len(pix_a)
-    d = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
-    rays = cam_a.unproject((pix_a[:, None, :] + d[None]).reshape(-1, 2)).reshape(M, 4, 3)
-    X = (rays @ geo.R_ba.T)[:, :, None, :] + rho[:, None, :, None] * geo.t_ba   # (M,4,S,3)
-    pb, _ = cam_b.project(X)
-    J = np.empty((M, rho.shape[1], 2, 2))
+
+def _warp_from_projections(pb: np.ndarray, h: float = 1.0) -> np.ndarray:
+    """(M, S, 2, 2) Jacobians d pixel_b / d pixel_a from the projections pb (M, 4, S, 2) of
+    A's neighbouring pixels `pixel_a + h * _NEIGHBOURS` at the same inverse depths (a surface
+    facing camera A); central finite differences."""
+    J = np.empty(pb.shape[:1] + pb.shape[2:3] + (2, 2))
     J[..., 0] = (pb[:, 0] - pb[:, 1]) / (2 * h)
     J[..., 1] = (pb[:, 2] - pb[:, 3]) / (2 * h)
     return J
@@ -152,13 +147,23 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     K = len(offs)
     ref, ref_std = _normalise(sample_bilinear(img_a, pix_a[:, None, :] + offs[None]))
     textured = ref_std >= cfg.min_texture
-    rays_a = cam_a.unproject(pix_a)
+    # the features' rays and those of their 4 neighbours (local warps) in one call
+    allpix = np.concatenate([pix_a, (pix_a[:, None, :] + _NEIGHBOURS).reshape(-1, 2)])
+    allrays = cam_a.unproject(allpix)
+    rays_a, rays_nb = allrays[:M], allrays[M:].reshape(M, 4, 3)
 
-    # 1. coarse samples in inverse depth, pixel length of each curve
+    # 1. coarse samples in inverse depth, pixel length of each curve; and the neighbours at
+    #    every warp_every-th coarse sample (one projection call for both)
     rho_c = np.linspace(0.0, 1.0 / cfg.min_depth_m, coarse)
+    kw = np.arange(0, coarse, warp_every)
+    if kw[-1] != coarse - 1:
+        kw = np.append(kw, coarse - 1)
     Rr = rays_a @ geo.R_ba.T
     Xc = Rr[:, None, :] + rho_c[None, :, None] * geo.t_ba                  # (M, S0, 3)
-    pc, vc = cam_b.project(Xc)
+    Xw = (rays_nb @ geo.R_ba.T)[:, :, None, :] + rho_c[kw][:, None] * geo.t_ba  # (M,4,S,3)
+    p_all, v_all = cam_b.project(np.concatenate([Xc.reshape(-1, 3), Xw.reshape(-1, 3)]))
+    pc, vc = p_all[:M * coarse].reshape(M, coarse, 2), v_all[:M * coarse].reshape(M, coarse)
+    Jw = _warp_from_projections(p_all[M * coarse:].reshape(M, 4, len(kw), 2))
     vc &= _in_mask(mask_b, pc)
     vc &= textured[:, None]
     seg = np.linalg.norm(np.diff(pc, axis=1), axis=2)
@@ -197,10 +202,6 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
 
     # 3. local warps (at every warp_every-th coarse sample, interpolated linearly in rho: the
     #    warp changes slowly along the curve) and NCC of warped patches
-    kw = np.arange(0, coarse, warp_every)
-    if kw[-1] != coarse - 1:
-        kw = np.append(kw, coarse - 1)
-    Jw = _local_warp(cam_a, cam_b, geo, pix_a, np.broadcast_to(rho_c[kw], (M, len(kw))))
     seg = np.clip(np.searchsorted(rho_c[kw], rho, side="right") - 1, 0, len(kw) - 2)
     r0, r1 = rho_c[kw][seg], rho_c[kw][seg + 1]
     u = np.clip((rho - r0) / np.where(r1 > r0, r1 - r0, 1.0), 0.0, 1.0)

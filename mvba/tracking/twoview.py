@@ -41,11 +41,13 @@ def essential_8pt(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None = N
 
 def sampson_sphere(E: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
     """Angular Sampson error (radians) of rays f1, f2 (N, 3) under E (..., 3, 3) -> (..., N)."""
-    Ef1 = f1 @ np.swapaxes(E, -1, -2)                    # (..., N, 3)
-    Etf2 = f2 @ E
-    num = (Ef1 * f2).sum(-1)
+    F1, F2 = f1.T, f2.T                                  # (3, N): sums over a short axis 0 are
+    Ef1 = E @ F1                                         # row additions, not 3-element reduces
+    Etf2 = np.swapaxes(E, -1, -2) @ F2                   # (..., 3, N)
+    num = (Ef1 * F2).sum(-2)
+    n2 = num * num
     # squared norms of the tangent parts: |g|^2 - (g . f)^2 for unit f
-    den = ((Ef1 * Ef1).sum(-1) - num * num) + ((Etf2 * Etf2).sum(-1) - num * num)
+    den = ((Ef1 * Ef1).sum(-2) - n2) + ((Etf2 * Etf2).sum(-2) - n2)
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
@@ -63,8 +65,8 @@ def rotation_kabsch(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None =
 
 def rotation_residual(R: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
     """Angle (radians) between R f1 and f2 for R (..., 3, 3), rays (N, 3) -> (..., N)."""
-    d = f1 @ np.swapaxes(R, -1, -2) - f2
-    chord = np.sqrt((d * d).sum(-1))
+    d = R @ f1.T - f2.T                                  # (..., 3, N)
+    chord = np.sqrt((d * d).sum(-2))
     return 2.0 * np.arcsin(np.minimum(0.5 * chord, 1.0))
 
 
@@ -221,9 +223,11 @@ def triangulate_rays(Rs, ts, fs) -> np.ndarray:
     for R, t, f in zip(Rs, ts, fs):
         P = np.hstack([R, t[:, None]])                       # (3, 4)
         rows.append(skew(f) @ P)                              # (N, 3, 4)
-    A = np.concatenate(rows, axis=1)
-    _, _, Vt = np.linalg.svd(A)
-    X = Vt[:, -1, :]
+    A = np.concatenate(rows, axis=1)                          # (N, 3k, 4)
+    # the null vector of A: eigenvector of the smallest eigenvalue of A^T A (4 x 4, batched;
+    # cheaper than the SVD of A and as accurate for unit-ray rows)
+    _, V = np.linalg.eigh(np.swapaxes(A, 1, 2) @ A)
+    X = V[:, :, 0]
     # sign: in front of the first camera (w may be ~0 or slightly negative for far points)
     front = np.einsum("ni,ni->n", X[:, :3] @ Rs[0].T + X[:, 3:] * ts[0], fs[0])
     return X * np.where(front < 0, -1.0, 1.0)[:, None]
