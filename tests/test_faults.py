@@ -481,9 +481,6 @@ def test_drop_tracking_survives(drop):
     assert len(np.intersect1d(ids19, ids20)) >= 200            # measured 563
 
 
-@pytest.mark.xfail(strict=True, reason="mvba.tracking does not report a gap in the timestamps "
-                   "(frame sets 20..27 never recorded, dt = 0.64 s instead of 0.071 s): nothing "
-                   "in frame_status or stats['gaps'] says so")
 @slow
 def test_drop_time_gap_reported_by_tracker(drop):
     tr = load_tracks(drop["tracks"])
@@ -632,9 +629,6 @@ def test_fog_images_are_textureless(fog):
         assert (lap < 5.0) == (f in (12, 40)), (f, lap)
 
 
-@pytest.mark.xfail(strict=True, reason="mvba.tracking flags an image as dark/textureless only by "
-                   "the std of its grey levels (dark_std 3); a white-out's vignetting alone gives "
-                   "std 7.8, so fog frame sets are status 0 and KLT tracks sensor noise")
 @slow
 def test_fog_textureless_frames_reported_by_tracker(fog):
     tr = load_tracks(fog["tracks"])
