@@ -72,3 +72,81 @@ def test_sample_report_is_complete_and_plausible(sample_run):
     assert len(rep["views"]) == s["views_used"]
     for name in ("residuals", "coverage", "view_rms"):
         assert paths[name].stat().st_size > 20_000
+
+
+# ---------------------------------------------------------------------------- calibration room
+ROOM_FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def room_run(tmp_path_factory):
+    """A 12-frame version of configs/simulate/calib_uav4_room.yaml (four static chessboards,
+    the uav4 rig turned through them), rendered, detected (classic finder only: the boards are
+    seen near the image centres) and calibrated through the stage with extra_targets."""
+    from mvba.config import override
+    from mvba.synthetic.stage import load_simulate_config, simulate
+
+    root = tmp_path_factory.mktemp("room")
+    data = root / "set"
+    simulate(override(load_simulate_config("calib_uav4_room"), {"frames": ROOM_FRAMES}), data)
+    cfg = CalibrationConfig(extra_targets=[str(data / "truth" / f"target_board{j}.yaml")
+                                           for j in (1, 2, 3)],
+                            chessboard_fallback="none", plots=False)
+    paths = calibrate(cfg, data, data / "truth" / "target.yaml", root / "out" / "rig.yaml")
+    return data, paths
+
+
+def test_room_calibration_against_truth(room_run):
+    """Measured (docs/calibration.md): focal <= 0.027 %, principal point <= 0.05 px,
+    cam_from_rig <= 0.014 deg and <= 0.28 mm, the backward pair included. Upper bounds ~3x
+    that; the errors must also agree with the reported sigmas (< 4 sigma) and the sigmas lie
+    in a window around the measured ones (a model that ignored the board layout or
+    mis-weighted the corners would move them)."""
+    data, paths = room_run
+    truth = Rig.load(data / "rig.yaml")
+    est = Rig.load(paths["rig"])
+    rep = json.loads(paths["report"].read_text())
+    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
+    t0 = truth.cameras[0].cam_from_rig.translation
+    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
+        pa, pb = a.camera.params, b.camera.params
+        assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.0008, a.name           # 0.08 %
+        assert np.abs(pb[2:4] - pa[2:4]).max() < 0.15, a.name
+        if k == 0:
+            continue
+        Ra = a.cam_from_rig.rotation_matrix @ R0.T
+        ta = a.cam_from_rig.translation - Ra @ t0
+        e_rot = so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)
+        e_t = b.cam_from_rig.translation - ta
+        assert math.degrees(np.linalg.norm(e_rot)) < 0.04, a.name
+        assert 1000 * np.linalg.norm(e_t) < 0.8, a.name
+        cr = rep["cameras"][k]["cam_from_rig"]
+        s_rot = np.radians(cr["sigma_rotation_deg"])
+        s_t = np.array(cr["sigma_translation_mm"]) / 1000
+        assert 0.004 < math.degrees(np.linalg.norm(s_rot)) < 0.03, a.name
+        assert 0.1 < 1000 * np.linalg.norm(s_t) < 0.8, a.name
+        # camera-frame rotation error vs its sigma (the report's axes are the camera's)
+        assert np.all(np.abs(e_rot) < 4 * s_rot + 1e-7), a.name
+        assert np.all(np.abs(e_t) < 4 * s_t + 1e-7), a.name
+
+
+def test_room_report_lists_boards_and_detections(room_run):
+    data, paths = room_run
+    rep = json.loads(paths["report"].read_text())
+    s = rep["summary"]
+    assert s["frames_used"] == ROOM_FRAMES and 0.04 < s["rms_px"] < 0.2
+    assert 40 <= s["views_used"] <= 4 * ROOM_FRAMES and s["rejected_views"] <= 2
+    assert [b["target"] for b in rep["boards"]] == [
+        "chessboard 9x6 inner corners, 50 mm squares", "chessboard 7x8 inner corners, 70 mm "
+        "squares", "chessboard 11x4 inner corners, 70 mm squares", "chessboard 5x10 inner "
+        "corners, 70 mm squares"]
+    for b in rep["boards"]:
+        assert b["corners_used"] > 500
+        if b["board"] > 0:
+            sig = b["board0_from_board"]["sigma_rotation_deg"]
+            assert 0.003 < max(sig) < 0.15
+    det = rep["detection"]
+    assert len(det["boards"]) == 4 and det["views"] >= 60     # views of single boards
+    # cameras see more than one board in many images: a view (camera, frame) holds corners of
+    # several boards
+    assert det["views"] > det["images_with_a_board"]
