@@ -184,29 +184,28 @@ def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
 BOARD_SADDLE_MIN = 0.1
 
 
-def board_saddle_strength(gray: np.ndarray, count: int) -> float:
-    """The `count`-th strongest saddle of `gray` (H, W) uint8 (local maxima of
-    Ixy^2 - Ixx Iyy, smoothed with sigma = 1 px, 5x5 non-maximum suppression), divided by the
-    squared 2-98 % intensity range: dimensionless, 0 if there are fewer saddles."""
+def board_saddle_count(gray: np.ndarray, level: float) -> int:
+    """Number of saddles of `gray` (H, W) uint8 stronger than `level` x the squared 2-98 %
+    intensity range: local maxima (5x5) of Ixy^2 - Ixx Iyy of the image smoothed with
+    sigma = 1 px (3x3 Sobel second derivatives)."""
     import cv2
 
+    lo, hi = np.percentile(gray[::4, ::4], [2, 98])
     g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
     xx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
     yy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
     xy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3)
-    s = xy * xy - xx * yy
-    peaks = s[(s == cv2.dilate(s, np.ones((5, 5), np.uint8))) & (s > 0)]
-    if len(peaks) < count:
-        return 0.0
-    kth = float(np.partition(peaks, len(peaks) - count)[len(peaks) - count])
-    lo, hi = np.percentile(gray[::4, ::4], [2, 98])
-    return kth / max(float(hi) - float(lo), 1.0) ** 2
+    s = cv2.subtract(cv2.multiply(xy, xy), cv2.multiply(xx, yy))
+    peak = cv2.compare(s, cv2.dilate(s, np.ones((5, 5), np.uint8)), cv2.CMP_GE)
+    strong = cv2.compare(s, level * max(float(hi) - float(lo), 1.0) ** 2, cv2.CMP_GE)
+    return int(cv2.countNonZero(cv2.bitwise_and(peak, strong)))
 
 
 def board_likely(gray: np.ndarray, target: Target) -> bool:
-    """False where the image cannot hold a whole chessboard (see BOARD_SADDLE_MIN)."""
+    """False where the image cannot hold a whole chessboard: fewer than 0.75 nx ny saddles
+    of strength BOARD_SADDLE_MIN."""
     nx, ny = target.inner_corners
-    return board_saddle_strength(gray, math.ceil(0.75 * nx * ny)) >= BOARD_SADDLE_MIN
+    return board_saddle_count(gray, BOARD_SADDLE_MIN) >= math.ceil(0.75 * nx * ny)
 
 
 def canonical_chessboard(gray: np.ndarray, corners: np.ndarray, nx: int, ny: int) -> np.ndarray:
@@ -239,7 +238,8 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
                       ) -> tuple[np.ndarray, np.ndarray, str]:
     """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found.
 
-    `cv2.findChessboardCorners` (adaptive threshold; fast, also where it fails), then where it
+    `cv2.findChessboardCorners` (adaptive threshold; skipped where `board_likely` says the
+    image holds no board: the finder is slowest where it fails), then where it
     fails (or with classic=False) `fallback`: "sb" (`findChessboardCornersSB`), "sb_exhaustive"
     (slower, finds more strongly distorted boards) or "none"; SB runs on `roi` (x0, y0, x1, y1)
     when given. Corners of both are refined by `refine_corners`: SB's own sub-pixel estimate is
