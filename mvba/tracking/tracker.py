@@ -155,7 +155,7 @@ class RigTracker:
         self.fov_masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
         self.masks = [m.copy() for m in self.fov_masks]   # fov & seen content (see _update_mask)
         self.bool_masks = [m > 0 for m in self.masks]
-        self._dark_masks = [m[::4, ::4] > 0 for m in self.fov_masks]
+        self._dark_masks = [(m[::4, ::4] > 0).astype(np.uint8) for m in self.fov_masks]
         self._texture_masks: list = [None] * len(cameras)   # (mask they belong to, small, rows)
         self._seen = [None] * len(cameras)                 # per camera: max of the blurred images
         self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
@@ -246,15 +246,18 @@ class RigTracker:
                 out[k] = out.get(k, 0.0) + v
         return out
 
-    def _update_mask(self, c: int, img: np.ndarray) -> None:
+    def _update_mask(self, c: int, img: np.ndarray, small=None) -> None:
         """Keep features off a lens' black border that the model's field of view includes: the
         usable area is the model's (eroded) field of view where some image so far was brighter
-        than `detect.border_level` (max of 4x-reduced blurred images), eroded again."""
+        than `detect.border_level` (max of 4x-reduced blurred images), eroded again.
+        small: the image reduced 4x (INTER_AREA, float32) when already computed."""
         level = self.cfg.detect.border_level
         if level <= 0:
             return
-        small = cv2.resize(img, (img.shape[1] // 4, img.shape[0] // 4),
-                           interpolation=cv2.INTER_AREA)
+        if small is None:
+            small = cv2.resize(img.astype(np.float32), (img.shape[1] // 4, img.shape[0] // 4),
+                               interpolation=cv2.INTER_AREA)
+        small = np.rint(small).astype(np.uint8)
         seen = self._seen[c]
         if seen is not None and not (small > seen).any():
             return
@@ -274,21 +277,25 @@ class RigTracker:
             self.masks[c] = mask
             self.bool_masks[c] = mask > 0
 
-    def _image_status(self, c: int, img, fimg=None) -> tuple[int, str]:
+    def _image_status(self, c: int, img, fimg=None, small=None) -> tuple[int, str]:
         """(status, reason) of camera c's image: missing, dark (mean or std of the grey levels
         below `dark_mean` / `dark_std`), textureless (`texture_to_noise` below
         `TEXTURE_MIN_RATIO`: fog, a white-out, a lens cap with light leaking in) or ok.
-        fimg: the image as float32 (made here when not given)."""
+        fimg: the image as float32, small: fimg reduced 4x (INTER_AREA) (both made here when
+        not given)."""
         if img is None:
             return FRAME_MISSING, "missing"
-        sub = img[::4, ::4][self._dark_masks[c]]              # every 16th pixel suffices
-        if sub.size == 0 or sub.mean() < self.cfg.dark_mean or sub.std() < self.cfg.dark_std:
-            return FRAME_DARK, (f"dark image (mean {sub.mean():.1f}, std {sub.std():.1f} grey "
-                                f"levels; dark_mean {self.cfg.dark_mean}, dark_std "
-                                f"{self.cfg.dark_std})") if sub.size else "dark image"
+        dmask = self._dark_masks[c]                               # every 16th pixel suffices
+        if not dmask.any():
+            return FRAME_DARK, "dark image (no usable pixel)"
+        mean, std = (float(v[0, 0]) for v in cv2.meanStdDev(np.ascontiguousarray(img[::4, ::4]),
+                                                             mask=dmask))
+        if mean < self.cfg.dark_mean or std < self.cfg.dark_std:
+            return FRAME_DARK, (f"dark image (mean {mean:.1f}, std {std:.1f} grey levels; "
+                                f"dark_mean {self.cfg.dark_mean}, dark_std {self.cfg.dark_std})")
         small_mask, row_mask = self._texture_mask(c)
         ratio = texture_to_noise(img.astype(np.float32) if fimg is None else fimg, small_mask,
-                                 row_mask)
+                                 row_mask, small)
         if ratio < TEXTURE_MIN_RATIO:
             return FRAME_DARK, (f"textureless image (texture / noise {ratio:.2f} < "
                                 f"{TEXTURE_MIN_RATIO}: fog, white-out or covered lens)")
@@ -302,7 +309,7 @@ class RigTracker:
             H, W = mask.shape
             small = cv2.resize(mask, (W // 4, H // 4), interpolation=cv2.INTER_NEAREST)
             small = cv2.erode(small, np.ones((3, 3), np.uint8), borderValue=0) > 0
-            cached = (mask, small, mask[2::8, 1:-1] > 0)
+            cached = (mask, small, mask[2::16, 1:-1] > 0)
             self._texture_masks[c] = cached
         return cached[1], cached[2]
 
@@ -427,8 +434,12 @@ class RigTracker:
 
         def track_camera(c: int) -> None:
             img = images[c]
-            fimg[c] = img.astype(np.float32) if img is not None else None
-            status, stats["image_check"][c] = self._image_status(c, img, fimg[c])
+            small = None
+            if img is not None:
+                fimg[c] = img.astype(np.float32)
+                small = cv2.resize(fimg[c], (img.shape[1] // 4, img.shape[0] // 4),
+                                   interpolation=cv2.INTER_AREA)
+            status, stats["image_check"][c] = self._image_status(c, img, fimg[c], small)
             stats["status"][c] = status
             st = self.state[c]
             if status != FRAME_OK:
@@ -437,7 +448,7 @@ class RigTracker:
                     st.clear()
                 return
             st.gap = 0
-            self._update_mask(c, img)
+            self._update_mask(c, img, small)
             if st.prev is None:
                 st.clear()
             elif len(st):
@@ -736,25 +747,27 @@ class RigTracker:
 TEXTURE_MIN_RATIO = 1.5
 
 
-def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndarray) -> float:
+def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndarray,
+                     small: np.ndarray | None = None) -> float:
     """Texture of an image relative to its own pixel noise (dimensionless; cheap: one 4x area
-    reduction and every 8th row).
+    reduction and every 16th row).
 
     Numerator: std of the Laplacian of the image averaged over 4 x 4 blocks (`cv2.resize`
     INTER_AREA), inside `small_mask` (H//4, W//4): structure at a scale of a few pixels, which a
     smooth brightness ramp (vignetting, a white-out's glow) does not have. Averaging divides iid
     pixel noise of std s by 4, so noise alone contributes sqrt(20) s / 4 = 1.12 s.
-    Denominator: the noise level, std / sqrt(6) of second differences along every 8th row at
-    full resolution (rows 2, 10, ...; `row_mask` (len(rows), W - 2)): s for pure noise, more
+    Denominator: the noise level, std / sqrt(6) of second differences along every 16th row
+    at full resolution (rows 2, 18, ...; `row_mask` (len(rows), W - 2)): s for pure noise, more
     with texture.
     Measured (docs/tracking.md): 1.10-1.15 on fog white-outs whatever the noise level (s = 1, 2,
     3), >= 5 on fog with 27 m visibility, 6.5-15 on textured rendered and real fisheye images,
     2.5 / 1.9 on a real image with its contrast cut to 15 % / 10 % plus noise s = 1.
     """
     H, W = fimg.shape
-    small = cv2.resize(fimg, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    if small is None:                                   # (the caller may have it already)
+        small = cv2.resize(fimg, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
     lap = cv2.Laplacian(small, cv2.CV_32F)[small_mask]
-    rows = fimg[2::8]
+    rows = fimg[2::16]
     d = (rows[:, :-2] + rows[:, 2:] - 2.0 * rows[:, 1:-1])[row_mask]
     if lap.size < 16 or d.size < 16:
         return 0.0
