@@ -134,7 +134,7 @@ def model_ws(tmp_path_factory) -> Path:
     pytest.importorskip("pycolmap")
     from mvba.evaluation.synthetic_model import make_sparse_model
 
-    est, _ = make_sparse_model(seed=7, num_frames=8, num_points=2000)
+    est, _ = make_sparse_model(seed=7, num_frames=8, num_points=500)
     return est.save(tmp_path_factory.mktemp("model") / "ws")
 
 
@@ -160,7 +160,7 @@ def test_reconstruct_overwrite_on_a_full_disk_keeps_the_previous_workspace(tiny_
 
 @pytest.mark.parametrize("fmt", ["colmap", "ply", "json"])
 def test_export_on_a_full_disk(tiny_fs, model_ws, fmt):
-    mnt = tiny_fs("mnt", 16 * 1024)
+    mnt = tiny_fs("mnt", 4096)
     out = mnt / f"export_{fmt}"
     r = mvba("export", model_ws, "--format", fmt, "--out", out)
     assert_disk_full(r, out, "disk-full-export", tiny_fs.root, {f"export_{fmt}": "export_FMT"})
