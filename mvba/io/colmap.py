@@ -22,9 +22,10 @@ how (docs/compare_batch.md has the reasoning):
   every observing camera, within ``far_point_distance``, and fit them better there than any
   direction does (chi^2 gain > 0), is handed over as an ordinary (free) point at that
   triangulation (`Handover.triangulated`). Held at infinity it would force rays with parallax to
-  be parallel: on the rendered fault_clean flight 154 of 550 points at infinity were seen only by
-  the stereo pair cam0/cam1 of the first keyframe (true distance 3-20 m, median 14 m, 1.5 px
-  residual at infinity) and biased cy by 10 sigma and the scale by -3.5 %.
+  be parallel: on the rendered fault_clean flight 155 of the 550 points at infinity are really at
+  a finite distance (median 20 m, a tenth nearer than 8 m), nearly all seen only by the stereo
+  pair cam0/cam1 of the first keyframe (1.5 px residual at infinity); held, they biased cy by
+  10 sigma and the scale by -3.5 %.
 - **Far points**: points at infinity (``Xh ~ 0``) are placed on the sphere of radius
   ``far_point_radius`` around the centre of the handed-over rig positions in their direction;
   finite points farther than ``far_point_distance`` from that centre stay where they are. Both
