@@ -277,20 +277,18 @@ def quadrant_shifts(grad: np.ndarray, resid: np.ndarray, quads: np.ndarray,
     """
     g = grad.astype(np.float32)
     e = resid.astype(np.float32)
-    M, K = e.shape
-    Q = quads.astype(np.float32)                                             # (4, K)
-    # one GEMM each: (4, K) @ (K, M*n)
-    gg = np.concatenate([g * g[..., :1], g * g[..., 1:]], axis=-1)           # (M, K, 4)
-    H = (Q @ np.swapaxes(gg, 0, 1).reshape(K, M * 4)).reshape(4, M, 2, 2)
-    H = np.swapaxes(H, 0, 1).astype(np.float64)                              # (M, 4, 2, 2)
-    ge = g * e[..., None]                                                    # (M, K, 2)
-    b = (Q @ np.swapaxes(ge, 0, 1).reshape(K, M * 2)).reshape(4, M, 2)
-    b = np.swapaxes(b, 0, 1).astype(np.float64)                              # (M, 4, 2)
-    tr = H[..., 0, 0] + H[..., 1, 1]
-    lam = damping * tr / 2 + 1e-9
-    H[..., 0, 0] += lam
-    H[..., 1, 1] += lam
-    det = H[..., 0, 0] * H[..., 1, 1] - H[..., 0, 1] * H[..., 1, 0]
-    dx = (H[..., 1, 1] * b[..., 0] - H[..., 0, 1] * b[..., 1]) / det
-    dy = (-H[..., 1, 0] * b[..., 0] + H[..., 0, 0] * b[..., 1]) / det
+    gx, gy = g[..., 0], g[..., 1]                                          # (M, K)
+    QT = quads.T.astype(np.float32)                                        # (K, 4)
+    # per quadrant sums as (M, K) @ (K, 4) GEMMs: H = [[hxx, hxy], [hxy, hyy]], b = [bx, by]
+    hxx = ((gx * gx) @ QT).astype(np.float64)
+    hxy = ((gx * gy) @ QT).astype(np.float64)
+    hyy = ((gy * gy) @ QT).astype(np.float64)
+    bx = ((gx * e) @ QT).astype(np.float64)
+    by = ((gy * e) @ QT).astype(np.float64)
+    lam = damping * (hxx + hyy) / 2 + 1e-9
+    hxx += lam
+    hyy += lam
+    det = hxx * hyy - hxy * hxy
+    dx = (hyy * bx - hxy * by) / det
+    dy = (-hxy * bx + hxx * by) / det
     return np.hypot(dx, dy)
