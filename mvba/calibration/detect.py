@@ -276,6 +276,16 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
     return np.arange(nx * ny), px, how
 
 
+# cornerSubPix half window of ChArUco corners, x the distance to the nearest corner. A wider
+# window reaches the markers inside the white squares, which lie at different pixel distances
+# on the two sides of a corner in a fisheye image and pull it outwards. Measured against the
+# exact corners of the rendered sets (stereo2 60 frames / uav4 100 frames, detected corners):
+# median error 0.058 / 0.060 px and mean radial error +0.005..+0.043 px (0-90 deg off-axis)
+# with 0.15, against 0.090 / 0.094 px and +0.013..+0.106 px with 0.3 and 0.072 / 0.081 px,
+# +0.012..+0.064 px with OpenCV's own refinement (docs/calibration.md).
+CHARUCO_SPACING_FACTOR = 0.15
+
+
 def detect_charuco(gray: np.ndarray, target: Target, subpix: int
                    ) -> tuple[np.ndarray, np.ndarray, str]:
     """(ids (K,), pixels (K, 2), how) of the ChArUco corners found."""
@@ -292,11 +302,7 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
         return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n} markers)"
     ids = ci.ravel().astype(int)
     px = cc.reshape(-1, 2).astype(np.float64)
-    # The window reaches into the markers of small squares whatever its size. Measured on the
-    # rendered stereo set (focal error, two cameras): OpenCV's refinement alone +0.09%, half
-    # window 0.15 x spacing -0.13% (smallest median error, 0.06 px), 0.3 x spacing -0.06%
-    # (median 0.09 px), 0.4 x -0.06%: 0.3 x, the least biased, is used (docs/calibration.md).
-    px = refine_corners(gray, px, subpix, 0.3)
+    px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR)
     order = np.argsort(ids)
     return ids[order], px[order], "charuco"
 
@@ -401,7 +407,7 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
         return np.zeros(0, int), np.zeros((0, 2)), "board not found"
     ids = np.array(sorted(best))
     px = np.array([best[k][1] for k in ids])
-    return ids, refine_corners(gray, px, subpix, 0.3), "charuco virtual views"
+    return ids, refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR), "charuco virtual views"
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
