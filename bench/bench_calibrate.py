@@ -124,6 +124,30 @@ def truth_errors(images_dir: Path, rig) -> list[str]:
     return lines
 
 
+def corner_errors(images_dir: Path, det) -> str:
+    """Detected corners against the exact ones of the rendered set (truth/corners.npz): median
+    error and mean radial error (outward positive, px) per ray-angle bin of the true corner."""
+    from mvba.rig import Rig
+
+    tr = np.load(images_dir / "truth" / "corners.npz")
+    truth = tr["pixels"][det.frame, det.camera, det.corner_id]
+    rig = Rig.load(images_dir / "rig.yaml")
+    angle = np.zeros(len(truth))
+    radial = np.zeros(len(truth))
+    for c, rc in enumerate(rig.cameras):
+        m = det.camera == c
+        angle[m] = np.degrees(np.arccos(np.clip(rc.camera.unproject(truth[m])[:, 2], -1, 1)))
+        r = truth[m] - rc.camera.params[2:4]
+        radial[m] = np.sum((det.pixel[m] - truth[m]) * r, 1) / np.linalg.norm(r, axis=1)
+    err = np.linalg.norm(det.pixel - truth, axis=1)
+    bins = [0, 30, 60, 75, 90, 180]
+    parts = [f"{lo}-{hi} deg: {np.mean(radial[(angle >= lo) & (angle < hi)]):+.3f} "
+             f"({int(np.sum((angle >= lo) & (angle < hi)))})"
+             for lo, hi in zip(bins[:-1], bins[1:]) if np.any((angle >= lo) & (angle < hi))]
+    return (f"  detected corners vs truth: median {np.median(err):.3f} px, 95 % "
+            f"{np.percentile(err, 95):.3f} px; mean radial error (corners) " + ", ".join(parts))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--images", type=Path, default=None, help="existing calibration set")
@@ -180,6 +204,8 @@ def main() -> None:
     print(f"  views {int(det.found.sum())}, corners "
           f"{len(res.obs)}, beyond 90 deg {int(np.sum(res.ray_angle_deg > 90))}, RMS "
           f"{np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1))):.3f} px")
+    if (images_dir / "truth" / "corners.npz").is_file():
+        print(corner_errors(images_dir, det))
     if (images_dir / "rig.yaml").is_file():
         print("errors against the ground truth (rig frame = cam0):")
         print("\n".join(truth_errors(images_dir, res.rig)))
