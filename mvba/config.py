@@ -109,12 +109,17 @@ def override(cfg: T, values: dict[str, Any], source: str = "command line") -> T:
         parts = key.split(".")
         for p in parts[:-1]:
             if not isinstance(node.get(p), dict):
-                raise ConfigError(f"{source}: unknown config key '{key}'")
+                raise ConfigError(f"{source}: unknown config key '{printable(key)}'")
             node = node[p]
         if parts[-1] not in node:
-            raise ConfigError(f"{source}: unknown config key '{key}'")
+            raise ConfigError(f"{source}: unknown config key '{printable(key)}'")
         node[parts[-1]] = value
     return _build(type(cfg), merged, source, prefix="")
+
+
+def printable(text: Any) -> str:
+    """`text` with control characters escaped, so that an error message stays one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
 def to_dict(cfg: Any) -> Any:
@@ -138,7 +143,7 @@ def _build(cls: type, data: Any, source: str, prefix: str) -> Any:
     if unknown:
         known = ", ".join(sorted(fields))
         raise ConfigError(
-            f"{source}: unknown config key '{prefix}{unknown[0]}' (known keys: {known}); "
+            f"{source}: unknown config key '{printable(f'{prefix}{unknown[0]}')}' (known keys: {known}); "
             "check its spelling")
     hints = typing.get_type_hints(cls)
     kwargs = {}
