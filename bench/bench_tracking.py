@@ -162,7 +162,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
     args = ap.parse_args()
-    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} "
+    load0 = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} cores, load average {load0:.1f} "
           f"(other processes slow both the tracker and the reference)")
     r = bench_speed(args.sequence, args.frames, args.threads)
     print(f"{r['cameras']} cameras {r['image'][0]}x{r['image'][1]}, {r['frame_sets']} frame "
@@ -186,6 +187,9 @@ def main() -> None:
         for row in bench_memory(args.sequence, [200, 1800], args.threads):
             print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS {row['peak_rss_mb']:7.1f} MB"
                   f"  ({row['observations']} observations, {row['seconds']:.0f} s)")
+    r["load_average_before_after"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
+    print(f"load average before / after: {load0:.1f} / {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores")
     print(json.dumps(r))
 
 

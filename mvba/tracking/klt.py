@@ -97,6 +97,10 @@ def detect_bucketed(image: np.ndarray, mask: np.ndarray, existing: np.ndarray, g
     return corners[np.sort(keep)]
 
 
+#: forward motion (px) below which the backward pass needs only 2 pyramid levels
+BACKWARD_SHORT_PX = 8.0
+
+
 def klt_forward_backward(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, cfg
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Track pts (N, 2) from `prev` to `cur` and back.
@@ -112,10 +116,20 @@ def klt_forward_backward(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, cfg
     win = (cfg.window_px, cfg.window_px)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=win, maxLevel=cfg.levels,
                                           criteria=crit, minEigThreshold=cfg.min_eigenvalue)
-    # backward from p1 itself (no initial guess at p0: that would bias the check to pass)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, winSize=win,
-                                          maxLevel=cfg.levels, criteria=crit,
-                                          minEigThreshold=cfg.min_eigenvalue)
+    # backward from p1 itself (no initial guess at p0: that would bias the check to pass).
+    # Points that moved less than BACKWARD_SHORT_PX forward go back through a 2-level pyramid
+    # (its capture range, ~15 px for an 11 px window, covers the way back); the rest through
+    # all levels. Fewer levels can only lose a wrong way back, never invent one.
+    pb = np.empty_like(p1)
+    st2 = np.zeros((n, 1), np.uint8)
+    moved = np.linalg.norm(p1.reshape(-1, 2) - pts, axis=1)
+    short = (st1.ravel() == 1) & (moved < BACKWARD_SHORT_PX)
+    for sel, levels in ((short, min(1, cfg.levels)), (~short, cfg.levels)):
+        if sel.any():
+            q, s, _ = cv2.calcOpticalFlowPyrLK(cur, prev, np.ascontiguousarray(p1[sel]), None,
+                                               winSize=win, maxLevel=levels, criteria=crit,
+                                               minEigThreshold=cfg.min_eigenvalue)
+            pb[sel], st2[sel] = q, s
     p1 = p1.reshape(-1, 2)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & np.all(np.isfinite(p1), axis=1)
     fb = np.linalg.norm(pb.reshape(-1, 2) - pts, axis=1)
