@@ -463,40 +463,16 @@ def test_room_bundle_jacobian_of_board_poses_matches_finite_differences():
 
 
 def _room_detections(frames: int, noise: float, seed: int = 0):
-    """Exact corners of the configs/simulate/calib_uav4_room.yaml room (4 boards) with noise."""
-    from mvba.calibration.detect import Detections
-    from mvba.calibration.multiboard import BoardSet
+    """Exact corners of the configs/simulate/calib_uav4_room.yaml room (4 boards) with noise,
+    and the true board layout (board0_from_board, from the boards' poses in frame 0)."""
     from mvba.config import override
-    from mvba.synthetic.calibration import corner_truth, room_poses
+    from mvba.synthetic.calibration import exact_corner_detections, room_poses
     from mvba.synthetic.stage import build_scene, load_simulate_config
 
     cfg = override(load_simulate_config("calib_uav4_room"), {"frames": frames})
-    rig, traj, world, target = build_scene(cfg)
+    det, boards, rig = exact_corner_detections(cfg, noise, seed)
+    _, traj, world, _ = build_scene(cfg)
     R_wb, t_wb = room_poses(world, rig, traj.R[0], traj.t[0], frames, cfg.calibration, cfg.seed)
-    specs = [target] + cfg.calibration.room_board_targets()
-    boards = BoardSet(tuple(target_from_dict({k: v for k, v in s.items()
-                                              if k not in ("margin", "px_per_square")},
-                                             f"board{j}") for j, s in enumerate(specs)))
-    rng = np.random.default_rng(seed)
-    C, B = len(rig), len(world.boards)
-    parts = []
-    found = np.zeros((C, frames), bool)
-    for f in range(frames):
-        w = world
-        for j in range(B):
-            w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
-        for j in range(B):
-            px, vis = corner_truth(w, rig, traj.R[0], traj.t[0], j)
-            for c in np.flatnonzero(vis.all(axis=1)):
-                K = vis.shape[1]
-                parts.append((np.full(K, c), np.full(K, f), boards.offsets[j] + np.arange(K),
-                              px[c] + rng.normal(scale=noise, size=(K, 2))))
-                found[c, f] = True
-    cam, frm, cid, pix = (np.concatenate(a) for a in zip(*parts))
-    det = Detections(rig.names, [f"{f:06d}" for f in range(frames)],
-                     [(r.camera.width, r.camera.height) for r in rig.cameras], cam, frm, cid,
-                     pix, np.ones((C, frames), bool), found)
-    # truth: board0_from_board from the room layout
     Rr, tr = R_wb[0, 0].T @ R_wb[0], np.einsum("ji,bj->bi", R_wb[0, 0], t_wb[0] - t_wb[0, 0])
     return det, boards, rig, (Rr, tr)
 

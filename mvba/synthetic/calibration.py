@@ -302,3 +302,51 @@ def room_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: int
         R_out[f] = M_R[None] @ Rr
         t_out[f] = tr @ M_R.T + M_t
     return R_out, t_out
+
+
+def exact_corner_detections(config, noise_px: float = 0.0, seed: int = 0):
+    """The corners a calibration config (`mvba simulate`, kind: calibration) would show, from
+    the truth instead of images: exact pixels plus Gaussian noise of `noise_px` (px, per
+    coordinate), for judging a calibration design in seconds (docs/calibration.md).
+
+    A view counts when the whole board is visible (as the chessboard finders need). Returns
+    (detections (`mvba.calibration.detect.Detections`, global corner ids), the target (a
+    `Target`, or a `BoardSet` for a room), the true rig).
+    """
+    from mvba.calibration.detect import Detections
+    from mvba.calibration.multiboard import BoardSet
+    from mvba.calibration.target import target_from_dict
+    from mvba.synthetic.stage import build_scene
+
+    rig, traj, world, target = build_scene(config)
+    F, C, B = config.frames, len(rig), len(world.boards)
+    spec = config.calibration
+    if spec.is_room:
+        R_wb, t_wb = room_poses(world, rig, traj.R[0], traj.t[0], F, spec, config.seed)
+    else:
+        R_wb, t_wb, _ = board_poses(world, rig, traj.R[0], traj.t[0], F, spec, config.seed)
+        R_wb, t_wb = R_wb[:, None], t_wb[:, None]
+    drop = ("margin", "px_per_square")
+    targets = [target_from_dict({k: v for k, v in d.items() if k not in drop}, f"board{j}")
+               for j, d in enumerate([target] + spec.room_board_targets())]
+    tg = BoardSet(tuple(targets)) if B > 1 else targets[0]
+    offsets = np.r_[0, np.cumsum([t.num_corners for t in targets])]
+    rng = np.random.default_rng(seed)
+    parts = []
+    found = np.zeros((C, F), bool)
+    for f in range(F):
+        w = world
+        for j in range(B):
+            w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
+        for j in range(B):
+            px, vis = corner_truth(w, rig, traj.R[0], traj.t[0], j)
+            for c in np.flatnonzero(vis.all(axis=1)):
+                K = vis.shape[1]
+                parts.append((np.full(K, c), np.full(K, f), offsets[j] + np.arange(K),
+                              px[c] + rng.normal(scale=noise_px, size=(K, 2))))
+                found[c, f] = True
+    cam, frm, cid, pix = (np.concatenate(a) for a in zip(*parts))
+    det = Detections(rig.names, [f"{f:06d}" for f in range(F)],
+                     [(r.camera.width, r.camera.height) for r in rig.cameras], cam, frm, cid,
+                     pix, np.ones((C, F), bool), found)
+    return det, tg, rig
