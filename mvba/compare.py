@@ -17,10 +17,14 @@ pose, the metric rig), so their per-keyframe deviations need no alignment (the p
 they are divided by the batch's propagated standard deviations. Against the ground truth and
 for the reference, trajectories are aligned by Umeyama (SE3 and Sim3 both reported).
 
-Outputs in the workspace: ``comparison.json`` (written last: its presence marks the stage as
+Outputs in the workspace (`OUTPUTS`): ``comparison.json`` (its presence marks the stage as
 done), ``compare_deviations.png``, ``compare_trajectory.png``, ``compare_calibration.png``,
 ``compare_timings.png``, ``batch_ceres/`` (the refined SparseModel + its COLMAP model + the
-Ceres log) and ``reference/`` (pycolmap's database, model and log). The incremental result
+Ceres log) and ``reference/`` (pycolmap's database, model and log). They are all written into
+one hidden staging folder ``<ws>/.compare.XXXX.partial/`` and published together at the end
+(`mvba.io.atomic.publish`: SIGINT deferred, the previous run's outputs moved away first,
+``comparison.json`` moved in last), so an interrupt, a failure or a full disk leaves the
+previous complete outputs (or none) and no temporary entry. The incremental result
 (``model.npz``) is never modified.
 
 `export(workspace, fmt, out, ...)` writes a workspace's model as COLMAP (binary / text), PLY,
@@ -50,6 +54,9 @@ __all__ = ["CompareConfig", "compare_batch", "ExportConfig", "export", "load_wor
 EXPORT_FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
 COMPARISON_FORMAT = "mvba-comparison"
 COMPARISON_VERSION = 1
+# every output of compare-batch in the workspace, published as one unit; the done marker last
+OUTPUTS = ("batch_ceres", "reference", "compare_deviations.png", "compare_trajectory.png",
+           "compare_calibration.png", "compare_timings.png", "comparison.json")
 
 
 @dataclass
@@ -276,12 +283,12 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     """Run the batch adjustments and comparisons of a workspace; returns comparison.json.
 
     Skipped (returns the existing file) when comparison.json exists and `overwrite` is False.
+    With `overwrite`, every output of the previous run (`OUTPUTS`, also those this run does not
+    produce) is replaced as one unit; nothing changes in the workspace before that swap.
     A failing solution (Ceres, the mvba batch, pycolmap's reference) is recorded in the JSON
     with its one-line reason; the stage fails only when nothing could be compared.
     """
-    from mvba.ba.colmap_batch import run_ceres_batch
-    from mvba.evaluation.metrics import centres
-    from mvba.io.atomic import atomic_dir, atomic_write_text
+    from mvba.io.atomic import atomic_write_text, publish, staging_dir
 
     cfg = config or CompareConfig()
     cfg.validate()
@@ -291,12 +298,41 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     if out_json.exists() and not overwrite:
         logger.info("%s exists; compare-batch skipped (pass --overwrite to redo)", out_json)
         return out_json
-    t_stage = time.perf_counter()
     seq_from_report, report = _sequence_from_report(ws)
     seq = Path(sequence_dir) if sequence_dir is not None else seq_from_report
     if seq is not None and not seq.is_dir():
         raise InputError(f"{seq}: sequence folder not found; pass --sequence SEQ, the folder "
                          "with the images and groundtruth.txt")
+    with staging_dir(ws, "compare") as stage:
+        result = _compare_staged(cfg, model, ws, stage, seq, report, progress)
+        atomic_write_text(stage / "comparison.json",
+                          json.dumps(_relocate(_clean(result), stage, ws), indent=1,
+                                     allow_nan=False))
+        publish(stage, ws, list(OUTPUTS))
+    return out_json
+
+
+def _relocate(o, stage: Path, ws: Path):
+    """Paths inside the staging folder `stage` (in strings, recursively) named at their final
+    place in the workspace `ws`."""
+    if isinstance(o, dict):
+        return {k: _relocate(v, stage, ws) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_relocate(v, stage, ws) for v in o]
+    if isinstance(o, str):
+        return o.replace(str(stage), str(ws))
+    return o
+
+
+def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path | None,
+                    report: dict | None, progress: Callable | None) -> dict:
+    """Run the solutions and comparisons; write their outputs (batch_ceres/, reference/, the
+    plots; names as in the workspace) into the staging folder `stage`; return the content of
+    comparison.json (paths still inside `stage`)."""
+    from mvba.ba.colmap_batch import run_ceres_batch
+    from mvba.evaluation.metrics import centres
+
+    t_stage = time.perf_counter()
     steps = ["ceres batch", "mvba batch", "reference", "comparisons"]
     it = progress(steps, total=len(steps), desc="compare-batch") if progress else steps
     solutions: dict[str, dict] = {"incremental": {
@@ -317,10 +353,8 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     for step in it:
         if step == "ceres batch":
             try:
-                if cfg.write_models:
-                    (ws / ".batch_ceres.log").unlink(missing_ok=True)
                 ceres_res = run_ceres_batch(model, cfg.ceres,
-                                            log_path=ws / ".batch_ceres.log"
+                                            log_path=stage / "ceres.log"
                                             if cfg.write_models else None)
                 s = dict(ceres_res.summary)
                 solutions["ceres_batch"] = {"status": "ok", **s}
@@ -372,12 +406,11 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
                 continue
             from mvba.evaluation.reference import run_reference
 
-            ref_dir = ws / "reference"
             try:
-                ref_res = run_reference(model, seq, ref_dir, cfg.reference_pipeline)
+                ref_res = run_reference(model, seq, stage / "reference", cfg.reference_pipeline)
             except MvbaError as e:
                 solutions["pycolmap_reference"] = {"status": "failed", "error": str(e)}
-                logger.warning("pycolmap reference failed: %s", e)
+                logger.warning("pycolmap reference failed: %s", _relocate(str(e), stage, ws))
                 continue
             solutions["pycolmap_reference"] = {"status": "ok", **ref_res.summary()}
             for k, v in ref_res.times.items():
@@ -413,11 +446,12 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     if ceres_res is not None and cfg.write_models:
         from mvba.io.colmap import write_colmap
 
-        with atomic_dir(ws / "batch_ceres", overwrite=True) as tmp:
-            ceres_res.model.save(tmp)
-            write_colmap(ceres_res.model, tmp / "colmap")
-            if (ws / ".batch_ceres.log").exists():
-                (ws / ".batch_ceres.log").replace(tmp / "ceres.log")
+        out = stage / "batch_ceres"
+        out.mkdir()
+        ceres_res.model.save(out)
+        write_colmap(ceres_res.model, out / "colmap")
+        if (stage / "ceres.log").exists():
+            (stage / "ceres.log").replace(out / "ceres.log")
         written.append(str(ws / "batch_ceres"))
     timings["compare_total_s"] = time.perf_counter() - t_stage
     plots = []
@@ -425,7 +459,7 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
         from mvba.evaluation import plots as P
 
         if devs:
-            plots.append(P.plot_deviations(ws / "compare_deviations.png", kf,
+            plots.append(P.plot_deviations(stage / "compare_deviations.png", kf,
                                            {k: v["_dev"] for k, v in devs.items()}))
         traj = {}
         if gt is not None:
@@ -445,10 +479,10 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
             al = gt_entry["incremental"]["all_frame_sets"]["ate_se3"]["alignment"]
             Ra, ta = np.asarray(al["R"]), np.asarray(al["t"])
             traj["ground_truth"] = (traj["ground_truth"] - ta) @ Ra
-        plots.append(P.plot_trajectories(ws / "compare_trajectory.png", traj))
+        plots.append(P.plot_trajectories(stage / "compare_trajectory.png", traj))
         if calib_changes:
-            plots.append(P.plot_calibration(ws / "compare_calibration.png", calib_changes))
-        plots.append(P.plot_timings(ws / "compare_timings.png",
+            plots.append(P.plot_calibration(stage / "compare_calibration.png", calib_changes))
+        plots.append(P.plot_timings(stage / "compare_timings.png",
                                     {k: v for k, v in timings.items() if v is not None}))
     for d in devs.values():
         d.pop("_dev", None)
@@ -456,7 +490,7 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
         reasons = "; ".join(f"{k}: {s.get('error') or s.get('reason')}"
                             for k, s in solutions.items() if k != "incremental")
         logger.warning("compare-batch: no batch or reference solution (%s)", reasons)
-    result = {
+    return {
         "format": COMPARISON_FORMAT, "version": COMPARISON_VERSION,
         "workspace": str(ws), "sequence": str(seq) if seq else None,
         "solutions": solutions,
@@ -468,7 +502,6 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
                   "rpe_rotation": "deg", "pixels": "mvba convention"},
         "outputs": {"plots": [str(p) for p in plots], "models": written},
     }
-    return atomic_write_text(out_json, json.dumps(_clean(result), indent=1, allow_nan=False))
 
 
 # ============================================================================ export
@@ -490,7 +523,11 @@ class ExportConfig:
 def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfig | None = None,
            overwrite: bool = False) -> tuple[Path, dict]:
     """Write a workspace's model as `fmt` (one of EXPORT_FORMATS) to `out`; returns the path and
-    counts (for COLMAP: what was handed over and left out, per camera)."""
+    counts (for COLMAP: what was handed over and left out, per camera).
+
+    `OutputError` before anything is written when `out` is the workspace's model.npz or
+    rig.yaml or a folder holding them (with `overwrite` it would replace the workspace)."""
+    from mvba.io.atomic import check_not_over_inputs
     from mvba.io.colmap import HandoverOptions, write_colmap
 
     cfg = config or ExportConfig()
@@ -498,7 +535,9 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
     if fmt not in EXPORT_FORMATS:
         raise ConfigError(f"unknown export format {fmt!r}; choose one of "
                           f"{', '.join(EXPORT_FORMATS)}")
-    model = load_workspace(workspace)
+    ws = Path(workspace)
+    check_not_over_inputs(out, {"model": ws / "model.npz", "rig": ws / "rig.yaml"})
+    model = load_workspace(ws)
     out = Path(out)
     if out.exists() and not overwrite:
         raise OutputError(f"{out}: output already exists; pass --overwrite to replace it")

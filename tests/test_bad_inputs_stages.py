@@ -477,6 +477,30 @@ def test_reference_failure_keeps_the_incremental_result(tmp_path, data):
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in kept} == kept
 
 
+@pytest.mark.parametrize("fmt, target", [("colmap", "."), ("colmap-text", "."),
+                                         ("ply", "model.npz"), ("json", "rig.yaml")])
+def test_export_library_refuses_its_own_workspace(tmp_path, data, fmt, target):
+    """`mvba.compare.export` itself (not only the CLI) refuses an output that is the workspace
+    or one of its inputs, with `overwrite=True`, before anything is written; the message is
+    the CLI's documented one (row `cli-export-out-is-workspace`)."""
+    from mvba.compare import export
+    from mvba.errors import OutputError
+
+    ws = _ws(tmp_path, data)
+    out = ws if target == "." else ws / target
+    before = snapshot(tmp_path)
+    with pytest.raises(OutputError) as e:
+        export(ws, fmt, out, overwrite=True)
+    assert snapshot(tmp_path) == before
+    held = ws / "model.npz" if target in (".", "model.npz") else ws / "rig.yaml"
+    role = "model" if held.name == "model.npz" else "rig"
+    assert str(e.value) == (f"{out}: output path holds the input {role} {held}; writing it "
+                            "would replace the input, choose another output path")
+    if target == ".":
+        line = f"mvba: error: {e.value}".replace(str(tmp_path), "<tmp>")
+        assert _documented()["cli-export-out-is-workspace"] == line
+
+
 if __name__ == "__main__":  # print the doc rows of every case: python tests/test_bad_inputs_stages.py
     import tempfile
 

@@ -190,9 +190,6 @@ def test_compare_batch_on_a_full_disk_keeps_the_incremental_result(tiny_fs, mode
     assert not temp_entries(mnt)
 
 
-@pytest.mark.xfail(strict=True, reason="compare-batch creates <ws>/.batch_ceres.log before the "
-                   "Ceres batch and moves it into batch_ceres/ only at the end; a failure in "
-                   "between leaves it in the workspace (mvba/compare.py)")
 def test_compare_batch_on_a_full_disk_leaves_nothing(tiny_fs, model_ws):
     mnt = tiny_fs("mnt", du(model_ws) + 16 * 1024)
     ws = shutil.copytree(model_ws, mnt / "ws")

@@ -152,33 +152,32 @@ def test_compare_batch_interrupted(tmp_path, small_workspace):
     inputs = {n: hashlib.sha256((ws / n).read_bytes()).hexdigest()
               for n in ("model.npz", "rig.yaml")}
     argv = ["compare-batch", str(ws), "--no-reference", "--quiet"]
-    # the Ceres log is the first file the stage creates (its step is under way)
-    rc, err = interrupt(argv, lambda: (ws / ".batch_ceres.log").exists(), tmp_path)
+    # the Ceres log in the staging folder is the first file the stage creates (its step is
+    # under way)
+    ceres_running = lambda: any(ws.glob(".compare.*.partial/ceres.log"))  # noqa: E731
+    first = snapshot(ws)
+    rc, err = interrupt(argv, ceres_running, tmp_path)
     assert_interrupted(rc, err)
     assert not (ws / "comparison.json").exists()
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
+    assert snapshot(ws) == first            # no log, no staging folder, nothing else
     assert not temp_entries(tmp_path)
-    # (the Ceres log .batch_ceres.log of the interrupted run stays: see the xfail tests below)
     r = run(argv)
     assert r.returncode == 0, r.stderr
-    before = (ws / "comparison.json").read_bytes()
-    rc, err = interrupt(argv + ["--overwrite"], lambda: (ws / ".batch_ceres.log").exists(),
-                        tmp_path)
+    assert (ws / "batch_ceres" / "ceres.log").is_file()
+    before = snapshot(ws)
+    rc, err = interrupt(argv + ["--overwrite"], ceres_running, tmp_path)
     assert_interrupted(rc, err)
-    assert (ws / "comparison.json").read_bytes() == before
+    assert snapshot(ws) == before
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in inputs} == inputs
     assert not temp_entries(tmp_path)
 
 
-@pytest.mark.xfail(strict=True, reason="compare-batch writes batch_ceres/ and compare_*.png "
-                   "before comparison.json, each on its own: an interrupt between them leaves "
-                   "the new batch model and plots beside the previous comparison.json "
-                   "(mvba/compare.py, owned by the compare-batch engineer)")
 def test_compare_batch_interrupt_after_batch_model_keeps_previous_result(tmp_path,
                                                                           small_workspace,
                                                                           monkeypatch):
     """Deterministic: Ctrl-C arrives while the last plot is drawn (after batch_ceres/ was
-    replaced). Every output of the previous run must be unchanged."""
+    written into the staging folder). Every output of the previous run must be unchanged."""
     from mvba.compare import CompareConfig, compare_batch
     from mvba.evaluation import plots
 
@@ -196,9 +195,6 @@ def _ctrl_c(*args, **kwargs):
     raise KeyboardInterrupt
 
 
-@pytest.mark.xfail(strict=True, reason="compare-batch writes batch_ceres/ and compare_*.png "
-                   "before comparison.json, each on its own: an interrupt between them leaves "
-                   "a batch model and plots without comparison.json (mvba/compare.py)")
 def test_compare_batch_interrupt_after_batch_model_leaves_nothing(tmp_path, small_workspace,
                                                                   monkeypatch):
     """Deterministic: Ctrl-C while the last plot is drawn, first run: only the inputs remain."""
@@ -213,9 +209,6 @@ def test_compare_batch_interrupt_after_batch_model_leaves_nothing(tmp_path, smal
     assert snapshot(ws) == before
 
 
-@pytest.mark.xfail(strict=True, reason="compare-batch creates <ws>/.batch_ceres.log before the "
-                   "Ceres batch and moves it into batch_ceres/ only at the end: an interrupt in "
-                   "between leaves it in the workspace (mvba/compare.py)")
 def test_compare_batch_interrupt_in_ceres_leaves_no_log(tmp_path, small_workspace, monkeypatch):
     """Deterministic: Ctrl-C while Ceres runs (after it opened its log)."""
     import mvba.ba.colmap_batch as colmap_batch

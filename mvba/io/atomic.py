@@ -227,3 +227,64 @@ def _swap_in(tmp: Path, path: Path) -> None:
 def _rmtree(tmp: Path | None) -> None:
     if tmp is not None:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------- several outputs as one unit
+@contextlib.contextmanager
+def staging_dir(folder: str | Path, name: str) -> Iterator[Path]:
+    """Yield a hidden temporary folder ``folder/.NAME.XXXX.partial`` for a stage's outputs.
+
+    The folder is always removed on exit (after `publish`, what is left in it is the previous
+    result). On any exception nothing in `folder` is touched. A `DiskFullError` for a file
+    inside it, or an ENOSPC/EDQUOT `OSError`, is reported for its final path under `folder`.
+    """
+    folder = Path(folder)
+    tmp = None
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=folder))
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
+        yield tmp
+    except DiskFullError as e:
+        raise (e if tmp is None else _map_inner_path(e, tmp, folder)) from None
+    except OSError as e:
+        if e.errno in _FULL:
+            raise DiskFullError(folder) from None
+        raise
+    finally:
+        _rmtree(tmp)
+
+
+def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
+    """Move the entries `names` of `stage` into `folder` as one unit; the last name is the
+    "done" marker (it appears last, and the previous one disappears first).
+
+    Every existing ``folder/NAME`` (the previous result, also the names this run did not
+    produce) is first moved into ``stage/.previous/``, then the new entries are moved in, all
+    with SIGINT deferred. On an `OSError` the previous entries are put back. Before anything
+    moves, a file system left without a free block counts as full (`_disk_full_after_writing`).
+    Returns the names published.
+    """
+    stage, folder = Path(stage), Path(folder)
+    if _disk_full_after_writing(stage):
+        raise DiskFullError(folder)
+    backup = stage / ".previous"
+    old: list[str] = []
+    new: list[str] = []
+    with _sigint_blocked():
+        try:
+            backup.mkdir()
+            for n in reversed(names):                       # the done marker first
+                if os.path.lexists(folder / n):
+                    os.replace(folder / n, backup / n)
+                    old.append(n)
+            for n in names:                                 # the done marker last
+                if os.path.lexists(stage / n):
+                    os.replace(stage / n, folder / n)
+                    new.append(n)
+        except OSError as e:
+            for n in reversed(new):
+                os.replace(folder / n, stage / n)
+            for n in reversed(old):
+                os.replace(backup / n, folder / n)
+            raise _write_error(folder / names[-1], e) from None
+    return new
