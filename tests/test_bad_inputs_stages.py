@@ -472,6 +472,10 @@ def test_reference_failure_keeps_the_incremental_result(tmp_path, data):
     d = json.loads((ws / "comparison.json").read_text())
     ref = d["solutions"]["pycolmap_reference"]
     assert ref["status"] == "failed" and "registered no images" in ref["error"], ref
+    # the reason names the log where it was published, not the staging folder it was written to
+    assert f"see {ws / 'reference' / 'colmap_reference.log'}" in ref["error"], ref
+    assert (ws / "reference" / "colmap_reference.log").stat().st_size > 0
+    assert not list(ws.glob(".*")), sorted(ws.glob(".*"))
     assert d["solutions"]["incremental"]["status"] == "ok"
     assert d["solutions"]["ceres_batch"]["status"] == "ok"
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in kept} == kept

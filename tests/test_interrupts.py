@@ -227,6 +227,61 @@ def test_compare_batch_interrupt_in_ceres_leaves_no_log(tmp_path, small_workspac
     assert snapshot(ws) == before
 
 
+def test_publish_puts_the_previous_outputs_back_when_a_rename_fails(tmp_path, monkeypatch):
+    """`mvba.io.atomic.publish`: a rename failing half-way through the swap (the new
+    `a/` moved in, the marker not) restores every previous entry; `staging_dir` then removes
+    the staging folder."""
+    import errno
+    import os
+
+    import mvba.io.atomic as atomic
+    from mvba.errors import OutputError
+
+    folder = tmp_path / "ws"
+    (folder / "a").mkdir(parents=True)
+    (folder / "a" / "x.txt").write_text("old a")
+    (folder / "stale.png").write_text("old plot, not produced by the new run")
+    (folder / "done.json").write_text("old marker")
+    before = snapshot(tmp_path)
+    real = os.replace
+    calls = []
+
+    def failing_replace(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 5:     # 3 old entries moved away, new a/ moved in, then the marker
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real(src, dst)
+
+    with pytest.raises(OutputError, match="cannot write output"):
+        with atomic.staging_dir(folder, "unit") as stage:
+            (stage / "a").mkdir()
+            (stage / "a" / "x.txt").write_text("new a")
+            (stage / "done.json").write_text("new marker")
+            monkeypatch.setattr(atomic.os, "replace", failing_replace)
+            atomic.publish(stage, folder, ["a", "stale.png", "done.json"])
+    monkeypatch.setattr(atomic.os, "replace", real)
+    assert len(calls) > 5                   # the rollback ran
+    assert snapshot(tmp_path) == before
+    assert not temp_entries(tmp_path)
+
+
+def test_publish_replaces_the_whole_previous_result(tmp_path):
+    """After a successful swap only the new run's entries are there (a previous entry the new
+    run did not produce is gone), and the staging folder is removed."""
+    import mvba.io.atomic as atomic
+
+    folder = tmp_path / "ws"
+    folder.mkdir()
+    (folder / "input.txt").write_text("not an output")
+    (folder / "stale.png").write_text("old")
+    (folder / "done.json").write_text("old marker")
+    with atomic.staging_dir(folder, "unit") as stage:
+        (stage / "done.json").write_text("new marker")
+        assert atomic.publish(stage, folder, ["stale.png", "done.json"]) == ["done.json"]
+    assert sorted(p.name for p in folder.iterdir()) == ["done.json", "input.txt"]
+    assert (folder / "done.json").read_text() == "new marker"
+
+
 # =============================================================================== export
 @pytest.fixture(scope="module")
 def big_workspace(tmp_path_factory) -> Path:
