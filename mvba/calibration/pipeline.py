@@ -581,9 +581,11 @@ def _detect_boards(images: ImageSet, boards: BoardSet, cfg: CalibrationConfig, p
     info = {"boards": [{"target": t.describe(), **i} for t, i in zip(boards.targets, infos)],
             "views": int(sum(views)), "images_with_a_board": int(det.found.sum())}
     for k in ("classic_views", "sb_views", "virtual_views"):
-        info[k] = int(sum(i.get(k, 0) for i in infos))
-    info["timings_s"] = {k: round(sum(i.get("timings_s", {}).get(k, 0.0) for i in infos), 2)
-                         for k in ("classic_s", "prediction_s", "virtual_s", "sb_s")}
+        if any(k in i for i in infos):
+            info[k] = int(sum(i.get(k, 0) for i in infos))
+    if any("timings_s" in i for i in infos):
+        info["timings_s"] = {k: round(sum(i.get("timings_s", {}).get(k, 0.0) for i in infos), 2)
+                             for k in ("classic_s", "prediction_s", "virtual_s", "sb_s")}
     return det, info
 
 
