@@ -9,7 +9,10 @@
 # The boards differ in their inner-corner counts (9x6, 7x8, 11x4, 5x10: none fits into
 # another), which is how the detector tells them apart. Rendered as the equivalent relative
 # motion: the rig stays, the room turns.
-#   mvba simulate calib_uav4_room out/calib_uav4_room
+#   mvba simulate calib_uav4_room out/room
+#   mvba calibrate out/room --target out/room/truth/target.yaml --config room.yaml --out rig.yaml
+# with room.yaml: extra_targets: [out/room/truth/target_board1.yaml, (board2, board3)]
+#                 chessboard_fallback: none     (boards near the image centres; 3x less CPU)
 kind: calibration
 seed: 11
 frames: 60
