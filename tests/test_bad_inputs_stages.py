@@ -505,6 +505,42 @@ def test_export_library_refuses_its_own_workspace(tmp_path, data, fmt, target):
         assert _documented()["cli-export-out-is-workspace"] == line
 
 
+def test_compare_batch_on_a_read_only_workspace_fails_before_the_work(tmp_path, data,
+                                                                      monkeypatch):
+    """The staging folder of compare-batch cannot be created in a read-only workspace: one-line
+    OutputError at the start (before the Ceres batch), nothing written. Needs a read-only bind
+    mount (Linux, root; skipped otherwise: root ignores file modes)."""
+    import os
+
+    pytest.importorskip("pycolmap")
+    import mvba.ba.colmap_batch as colmap_batch
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.errors import OutputError
+
+    if sys.platform != "linux" or os.geteuid() != 0:
+        pytest.skip("a read-only bind mount needs Linux and root")
+    ws = _ws(tmp_path, data)
+    before = snapshot(tmp_path)
+    for args in (["--bind", str(ws), str(ws)], ["-o", "remount,ro,bind", str(ws)]):
+        r = subprocess.run(["mount", *args], capture_output=True, text=True)
+        if r.returncode != 0:
+            subprocess.run(["umount", str(ws)], capture_output=True)
+            pytest.skip(f"cannot bind-mount read-only: {r.stderr.strip()}")
+    calls = []
+    orig = colmap_batch.run_ceres_batch
+    monkeypatch.setattr(colmap_batch, "run_ceres_batch",
+                        lambda *a, **k: calls.append(1) or orig(*a, **k))
+    try:
+        with pytest.raises(OutputError) as e:
+            compare_batch(CompareConfig(reference=False), ws)
+    finally:
+        subprocess.run(["umount", str(ws)], capture_output=True)
+    assert str(e.value) == (f"{ws}: cannot write output (Read-only file system); choose a "
+                            "writable location")
+    assert calls == []
+    assert snapshot(tmp_path) == before
+
+
 if __name__ == "__main__":  # print the doc rows of every case: python tests/test_bad_inputs_stages.py
     import tempfile
 

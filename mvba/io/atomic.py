@@ -235,17 +235,20 @@ def staging_dir(folder: str | Path, name: str) -> Iterator[Path]:
     """Yield a hidden temporary folder ``folder/.NAME.XXXX.partial`` for a stage's outputs.
 
     The folder is always removed on exit (after `publish`, what is left in it is the previous
-    result). On any exception nothing in `folder` is touched. A `DiskFullError` for a file
+    result). On any exception nothing in `folder` is touched. `OutputError` (one line) when
+    the folder cannot be created (read-only or full file system). A `DiskFullError` for a file
     inside it, or an ENOSPC/EDQUOT `OSError`, is reported for its final path under `folder`.
     """
     folder = Path(folder)
-    tmp = None
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=folder))
+    except OSError as e:                  # read-only or full: one line, before any work
+        raise _write_error(folder, e) from None
+    try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
         yield tmp
     except DiskFullError as e:
-        raise (e if tmp is None else _map_inner_path(e, tmp, folder)) from None
+        raise _map_inner_path(e, tmp, folder) from None
     except OSError as e:
         if e.errno in _FULL:
             raise DiskFullError(folder) from None
