@@ -308,8 +308,8 @@ class RigTracker:
         if cached is None or cached[0] is not mask:
             H, W = mask.shape
             small = cv2.resize(mask, (W // 4, H // 4), interpolation=cv2.INTER_NEAREST)
-            small = cv2.erode(small, np.ones((3, 3), np.uint8), borderValue=0) > 0
-            cached = (mask, small, mask[2::16, 1:-1] > 0)
+            small = (cv2.erode(small, np.ones((3, 3), np.uint8), borderValue=0) > 0)
+            cached = (mask, small.astype(np.uint8), (mask[2::16, 1:-1] > 0).astype(np.uint8))
             self._texture_masks[c] = cached
         return cached[1], cached[2]
 
@@ -753,8 +753,9 @@ def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndar
     reduction and every 16th row).
 
     Numerator: std of the Laplacian of the image averaged over 4 x 4 blocks (`cv2.resize`
-    INTER_AREA), inside `small_mask` (H//4, W//4): structure at a scale of a few pixels, which a
-    smooth brightness ramp (vignetting, a white-out's glow) does not have. Averaging divides iid
+    INTER_AREA; `small` when given), inside `small_mask` (H//4, W//4; uint8, nonzero = used):
+    structure at a scale of a few pixels, which a smooth brightness ramp (vignetting, a
+    white-out's glow) does not have. Averaging divides iid
     pixel noise of std s by 4, so noise alone contributes sqrt(20) s / 4 = 1.12 s.
     Denominator: the noise level, std / sqrt(6) of second differences along every 16th row
     at full resolution (rows 2, 18, ...; `row_mask` (len(rows), W - 2)): s for pure noise, more
@@ -766,13 +767,15 @@ def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndar
     H, W = fimg.shape
     if small is None:                                   # (the caller may have it already)
         small = cv2.resize(fimg, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
-    lap = cv2.Laplacian(small, cv2.CV_32F)[small_mask]
+    lap = cv2.Laplacian(small, cv2.CV_32F)
     rows = fimg[2::16]
-    d = (rows[:, :-2] + rows[:, 2:] - 2.0 * rows[:, 1:-1])[row_mask]
-    if lap.size < 16 or d.size < 16:
+    d = rows[:, :-2] + rows[:, 2:] - 2.0 * rows[:, 1:-1]
+    if cv2.countNonZero(small_mask) < 16 or cv2.countNonZero(row_mask) < 16:
         return 0.0
-    noise = max(float(d.std()) / np.sqrt(6.0), 0.3)     # 0.3: 8-bit rounding of clean images
-    return float(lap.std()) / noise
+    lap_std = float(cv2.meanStdDev(lap, mask=small_mask)[1][0, 0])
+    d_std = float(cv2.meanStdDev(d, mask=row_mask)[1][0, 0])
+    noise = max(d_std / np.sqrt(6.0), 0.3)              # 0.3: 8-bit rounding of clean images
+    return lap_std / noise
 
 
 def _singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
