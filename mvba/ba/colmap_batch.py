@@ -47,6 +47,7 @@ from typing import Literal
 
 import numpy as np
 
+from mvba.ba._blas import blas_threads
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import Rigid3, skew
 from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
@@ -315,6 +316,22 @@ def far_directions(model, handover: Handover, with_sigma: bool = False):
 
 
 
+def _sym3_inverse(H: np.ndarray) -> np.ndarray:
+    """Inverses (N,3,3) of symmetric positive definite 3x3 matrices (N,3,3), closed form
+    (adjugate / determinant; no per-matrix LAPACK call)."""
+    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
+    d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+    A = d * f - e * e
+    B = c * e - b * f
+    Cc = b * e - c * d
+    det = a * A + b * B + c * Cc
+    inv = np.empty_like(H)
+    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = A, B, Cc
+    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, a * f - c * c, b * c - a * e
+    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = Cc, b * c - a * e, a * d - b * b
+    return inv / det[:, None, None]
+
+
 def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
                            damping) -> np.ndarray:
     """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
@@ -325,10 +342,11 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
     per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
     constant); `damping` d added to every point block (as COLMAP's estimator does).
-    The direct part is one GEMM per image (its observations share their columns); the point
-    part uses ``B_p H_p^-1 B_p^T = (B_p U_p)(B_p U_p)^T`` with ``H_p^-1 = U_p U_p^T``: every
-    observation adds ``L_o^T J_o U_p`` (W,3) to the columns of its point in one (n, 3Q) matrix
-    M (a single bincount), and ``S -= M M^T`` is one GEMM.
+    One pass over the images (an image's observations share their columns and are contiguous
+    after one sort): the direct part ``L_i^T L_i`` is one GEMM per image, and ``B = J_c^T J_p``
+    (n, Q, 3) gets the image's products ``L_o^T J_o`` in one scatter (a point is seen at most
+    once per image). ``H_p^-1`` in closed form (Q,3,3); then ``S -= (B H^-1) B^T``, one
+    (n, 3Q) x (3Q, n) GEMM.
     """
     O, _, W = Lo.shape
     # global column of every local column (-1: not variable)
@@ -341,28 +359,42 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
         m = cam == c
         cols[m, 12:12 + k] = o0 + np.arange(k)
     S = np.zeros((n, n))
-    order = np.argsort(image, kind="stable")
-    bounds = np.flatnonzero(np.r_[True, image[order][1:] != image[order][:-1], True])
+    bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
+    if len(bounds) - 1 == len(np.unique(image)):    # each image already contiguous
+        order = np.arange(O)
+        Ls, Js, ps = Lo, Jpt, point
+    else:
+        order = np.argsort(image, kind="stable")
+        srt = image[order]
+        bounds = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1], True])
+        Ls, Js, ps = Lo[order], Jpt[order], point[order]   # each image a contiguous slice
+    mp = ps >= 0
+    Q = int(Q) if np.any(mp) else 0
+    B = np.zeros((n, Q, 3))                     # J_c^T J_p, per point a (n, 3) block
+    Bf = B.reshape(-1)
+    if Q:
+        JtJ = np.einsum("oai,oaj->oij", Js[mp], Js[mp]).reshape(-1, 9)
+        H = np.stack([np.bincount(ps[mp], weights=JtJ[:, k], minlength=Q) for k in range(9)],
+                     axis=1).reshape(Q, 3, 3)
+        Hinv = _sym3_inverse(H + damping * np.eye(3))
     for s0, e0 in zip(bounds[:-1], bounds[1:]):
-        ob = order[s0:e0]
-        cj = cols[ob[0]]
+        cj = cols[order[s0]]
         loc = np.flatnonzero(cj >= 0)
-        if loc.size:
-            Li = Lo[ob][:, :, loc].reshape(-1, loc.size)
-            S[np.ix_(cj[loc], cj[loc])] += Li.T @ Li
-    mp = point >= 0
-    if Q and np.any(mp):
-        Jp, Lp, cp, pp = Jpt[mp], Lo[mp], cols[mp], point[mp]
-        H = np.zeros((Q, 3, 3))
-        np.add.at(H, pp, np.swapaxes(Jp, 1, 2) @ Jp)
-        H += damping * np.eye(3)
-        U = np.linalg.cholesky(np.linalg.inv(H))                    # H^-1 = U U^T
-        K = np.einsum("oaw,oaj->owj", Lp, Jp @ U[pp])                # (Op, W, 3)
-        ok = cp >= 0
-        flat = (cp[:, :, None] * (3 * Q) + 3 * pp[:, None, None] + np.arange(3))
-        M = np.bincount(flat[ok].ravel(), weights=K[ok].ravel(),
-                        minlength=n * 3 * Q).reshape(n, 3 * Q)
-        S -= M @ M.T
+        if not loc.size:
+            continue
+        Li = Ls[s0:e0][:, :, loc]               # (Oi, 2, w)
+        G = Li.reshape(-1, loc.size).T @ Li.reshape(-1, loc.size)
+        S[np.ix_(cj[loc], cj[loc])] += G
+        if Q:
+            v = mp[s0:e0]
+            K = np.matmul(Li[v].transpose(0, 2, 1), Js[s0:e0][v])     # (Oi, w, 3)
+            # a point is observed at most once per image: no repeated index in the scatter
+            at = (cj[loc][None, :, None] * (3 * Q) + 3 * ps[s0:e0][v][:, None, None] +
+                  np.arange(3))
+            Bf[at.ravel()] += K.ravel()
+    if Q:
+        BH = np.einsum("nqa,qab->nqb", B, Hinv)
+        S -= BH.reshape(n, 3 * Q) @ B.reshape(n, 3 * Q).T
     return S
 
 
@@ -381,10 +413,13 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     rig = model.rig
     C = len(rig)
     F = model.num_frames
-    used = handover.obs_used
+    used = np.flatnonzero(handover.obs_used)
+    # camera-major, then frame: each camera and each image (frame, camera) a contiguous slice
+    used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
     of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
     px = model.obs_pixel[used]
     O = len(of)
+    cam_bounds = np.searchsorted(oc, np.arange(C + 1))
     var_frames = [int(f) for f in handover.frames if int(f) != datum]
     fk = np.full(F, -1)
     fk[var_frames] = np.arange(len(var_frames))
@@ -425,14 +460,13 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Jray = np.zeros((O, 2, 3))
     res = np.zeros((O, 2))
     for c in range(C):
-        m = oc == c
-        if not np.any(m):
+        a, b = cam_bounds[c], cam_bounds[c + 1]
+        if a == b:
             continue
-        pix, _, Jr, Jp = rig.cameras[c].camera.project_with_jacobians(Xc[m])
-        Jray[m] = Jr
-        res[m] = pix - px[m]
+        pix, _, Jray[a:b], Jp = rig.cameras[c].camera.project_with_jacobians(Xc[a:b])
+        res[a:b] = pix - px[a:b]
         if vidx[c].size:
-            Lo[m, :, 12:12 + len(vidx[c])] = Jp[:, :, vidx[c]]
+            Lo[a:b, :, 12:12 + len(vidx[c])] = Jp[:, :, vidx[c]]
     sq = np.sum(res ** 2, axis=1)
     if cfg.loss == "trivial":
         rho1 = np.ones(O)
@@ -446,21 +480,14 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
             rho1 = 1.0 / np.sqrt(1.0 + sq / c2)
     wsq = np.sqrt(rho1)[:, None, None]
 
-    def skew_n(v):
-        Z = np.zeros((len(v), 3, 3))
-        Z[:, 0, 1], Z[:, 0, 2] = -v[:, 2], v[:, 1]
-        Z[:, 1, 0], Z[:, 1, 2] = v[:, 2], -v[:, 0]
-        Z[:, 2, 0], Z[:, 2, 1] = -v[:, 1], v[:, 0]
-        return Z
-
     JRc = Jray @ cam_R[oc]                                      # (O,2,3)
-    mf = fk[of] >= 0
-    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c = [-[Xc]x | h I]
-    Lo[mf, :, 0:3] = -(JRc[mf] @ skew_n(Xr[mf]))
-    Lo[mf, :, 3:6] = JRc[mf] * h[mf][:, :, None]
-    ms = sk[oc] >= 0
-    Lo[ms, :, 6:9] = -(Jray[ms] @ skew_n(Xc[ms]))
-    Lo[ms, :, 9:12] = Jray[ms] * h[ms][:, :, None]
+    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c = [-[Xc]x | h I];
+    # j^T [v]x = (j x v)^T. Blocks that are not variable are filled too (their columns are
+    # not used: -1 below)
+    Lo[:, :, 0:3] = np.cross(Xr[:, None, :], JRc)
+    Lo[:, :, 3:6] = JRc * h[:, :, None]
+    Lo[:, :, 6:9] = np.cross(Xc[:, None, :], Jray)
+    Lo[:, :, 9:12] = Jray * h[:, :, None]
     Lo *= wsq
     S = _reduced_normal_matrix(Lo, JRc @ Rf * wsq, of * C + oc,
                                np.where(fk[of] >= 0, 6 * fk[of], -1), sk[oc],
@@ -608,7 +635,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         t3 = time.perf_counter()
         s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
         try:
-            pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
+            with blas_threads(1):   # small dense algebra: extra BLAS threads only spin
+                pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
             s2 = s0 * s0
             pose_cov = pc_ * s2
             pose_cov[datum] = 0.0
