@@ -16,7 +16,7 @@ ceres:
   scale_camera: ''                # camera whose cam_from_rig carries the scale; '': farthest from cam0
   covariance: true                # covariances of poses, intrinsics, cam_from_rig
   variance_factor: a_priori       # a_priori (rig pixel_sigma) | a_posteriori (sigma0 of the fit)
-  covariance_backend: pycolmap    # pycolmap (estimate_ba_covariance) | numpy (same, in mvba)
+  covariance_backend: numpy       # numpy (mvba, default) | pycolmap (estimate_ba_covariance)
   covariance_damping: 1.0e-08     # damping of the point blocks in the Schur complement
   frames: keyframes               # keyframes | registered (frame sets handed to COLMAP)
   max_ray_angle_deg: 88.0         # observations farther off the axis are left out (COLMAP x/z)

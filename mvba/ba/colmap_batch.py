@@ -35,7 +35,10 @@ all other parameters; sigma0 is the a-priori pixel sigma of the rig (or, configu
 a-posteriori one). Ceres' quaternion tangent ``delta`` rotates by ``2 |delta|`` and translations
 add, so the 6x6 blocks are mapped to mvba's ``[omega, v]`` left perturbation
 (``omega = 2 delta_q``, ``v = delta_t + [t]x omega``) and from COLMAP's rig frame (camera 0) to
-mvba's (the adjoint of ``rig_from_cam0``).
+mvba's (the adjoint of ``rig_from_cam0``). The default backend (``covariance_backend: numpy``,
+`covariance_numpy`) computes the same quantity from mvba's analytic camera Jacobians, directly in
+mvba's tangents (agrees to < 1e-5 relative, less time); pycolmap's estimator is the other choice
+and is used for the one-camera ``TWO_CAMS_FROM_WORLD`` gauge.
 """
 from __future__ import annotations
 
@@ -77,7 +80,7 @@ class CeresBatchConfig:
     scale_camera: str = ""                 # camera whose cam_from_rig carries the scale; "": auto
     covariance: bool = True                # estimate covariances of poses, intrinsics, rig
     variance_factor: Literal["a_priori", "a_posteriori"] = "a_priori"  # sigma0 for covariances
-    covariance_backend: Literal["pycolmap", "numpy"] = "pycolmap"  # who computes it
+    covariance_backend: Literal["pycolmap", "numpy"] = "numpy"  # who computes it
     covariance_damping: float = 1e-8       # damping of the point blocks in the Schur complement
     frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
     max_ray_angle_deg: float = 88.0        # observations beyond this angle are left out (x/z)
@@ -631,7 +634,9 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
     redundancy = n_obs - n_unknowns
     s0_post = float(math.sqrt(2.0 * cs.final_cost / redundancy)) if redundancy > 0 else None
-    if cfg.covariance and cfg.covariance_backend == "numpy":
+    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
+    backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    if cfg.covariance and backend == "numpy":
         t3 = time.perf_counter()
         s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
         try:
