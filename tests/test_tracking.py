@@ -204,6 +204,22 @@ def test_textureless_check_sees_through_vignetting_and_noise_level():
     assert min(ratios[("low contrast", s)] for s in (1.0, 3.0)) > 1.5 * TEXTURE_MIN_RATIO
 
 
+def test_ray_lookup_of_the_curve_search_is_within_0_02_px_of_the_model():
+    from mvba.tracking.association import RayLookup
+
+    cam = fisheye(376, 240)                                   # 190 degrees: rays past 90 too
+    lut = RayLookup(cam)
+    ys, xs = np.nonzero(fov_mask(cam, 8) > 0)
+    rng = np.random.default_rng(3)
+    k = rng.integers(0, len(xs), 5000)
+    pix = np.stack([xs[k] + rng.uniform(-0.5, 0.5, 5000), ys[k] + rng.uniform(-0.5, 0.5, 5000)], 1)
+    a, b = cam.unproject(pix), lut.unproject(pix)
+    err_px = np.arccos(np.clip((a * b).sum(1), -1, 1)) / cam.ray_sigma(pix, 1.0)
+    assert err_px.max() < 0.02 and np.median(err_px) < 0.01    # measured 0.014 / 0.0068
+    assert np.allclose(np.linalg.norm(b, axis=1), 1)
+    assert lut.width == cam.width and np.array_equal(lut.project(a)[0], cam.project(a)[0])
+
+
 def test_fov_mask_is_the_eroded_valid_field_of_view():
     cam = fisheye(200, 140, fov_deg=190)
     m0 = fov_mask(cam, 0) > 0

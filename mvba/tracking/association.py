@@ -55,6 +55,43 @@ class PairGeometry:
         return tx @ self.R_ba
 
 
+class RayLookup:
+    """A camera whose `unproject` interpolates rays tabulated every `step` px (bilinear, then
+    normalised): ~4x cheaper than the model's iterative inverse for ~100 pixels, and within
+    0.015 px (angle / angle per pixel) of it inside the field of view at step 4 (measured on
+    the uav4 cameras: median 0.006 px). For the curve search only, where a ray fixes a curve that is
+    sampled every pixel and the match is then aligned in the image; the tracks' rays come from
+    the model itself. Everything else (`project`, sizes, ...) is the camera's.
+    """
+
+    def __init__(self, camera, step: int = 4):
+        self.camera = camera
+        self.step = step
+        W, H = camera.width, camera.height
+        xs = np.arange(0, W + step, step, dtype=np.float64)
+        ys = np.arange(0, H + step, step, dtype=np.float64)
+        uu, vv = np.meshgrid(xs, ys)
+        self.table = np.asarray(camera.unproject(np.stack([uu, vv], -1)), np.float64)
+
+    def __getattr__(self, name):
+        return getattr(self.camera, name)
+
+    def unproject(self, pixels) -> np.ndarray:
+        """Unit rays (..., 3) of pixels (..., 2), bilinear in the table."""
+        pix = np.asarray(pixels, np.float64)
+        g = pix / self.step
+        Hg, Wg = self.table.shape[:2]
+        x0 = np.clip(np.floor(g[..., 0]), 0, Wg - 2)
+        y0 = np.clip(np.floor(g[..., 1]), 0, Hg - 2)
+        fx = np.clip(g[..., 0] - x0, 0.0, 1.0)[..., None]
+        fy = np.clip(g[..., 1] - y0, 0.0, 1.0)[..., None]
+        xi, yi = x0.astype(np.int64), y0.astype(np.int64)
+        t = self.table
+        r = ((t[yi, xi] * (1 - fx) + t[yi, xi + 1] * fx) * (1 - fy)
+             + (t[yi + 1, xi] * (1 - fx) + t[yi + 1, xi + 1] * fx) * fy)
+        return r / np.linalg.norm(r, axis=-1, keepdims=True)
+
+
 @dataclass
 class SearchResult:
     """Per query feature: best position in the other camera."""

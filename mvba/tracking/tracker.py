@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mvba.tracking.association import PairGeometry, associate_pair
+from mvba.tracking.association import PairGeometry, RayLookup, associate_pair
 from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
                                make_templates, quadrant_masks, quadrant_shifts, refine_affine,
                                template_offsets, template_weights)
@@ -153,6 +153,8 @@ class RigTracker:
             else:
                 self._pair_rounds.append([p])
         self.fov_masks = [fov_mask(c, cfg.detect.mask_erosion_px) for c in cameras]
+        self._search_cams = [RayLookup(c) for c in cameras] if cfg.association.enabled and \
+            stereo_pairs else list(cameras)              # tabulated rays for the curve search
         self.masks = [m.copy() for m in self.fov_masks]   # fov & seen content (see _update_mask)
         self.bool_masks = [m > 0 for m in self.masks]
         self._dark_masks = [(m[::4, ::4] > 0).astype(np.uint8) for m in self.fov_masks]
@@ -591,8 +593,8 @@ class RigTracker:
         if not len(cand):
             return 0
         sa.tried[cand] = t
-        m = associate_pair(fimg[src], fimg[dst], self.cameras[src], self.cameras[dst], geo,
-                           sa.pts[cand].astype(np.float64), self.bool_masks[src],
+        m = associate_pair(fimg[src], fimg[dst], self._search_cams[src], self._search_cams[dst],
+                           geo, sa.pts[cand].astype(np.float64), self.bool_masks[src],
                            self.bool_masks[dst], cfg)
         hits = np.flatnonzero(m.ok)
         if not len(hits):
