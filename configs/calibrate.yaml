@@ -23,3 +23,5 @@ tolerance: 1.0e-10             # relative cost decrease that ends an adjustment
 correlation_warning: 0.95      # warn for parameter pairs with |rho| above this
 max_ray_angle_deg: null        # FOV written to rig.yaml (null: image border, <= widest corner + 5 deg)
 plots: true                    # write calibration_*.png next to rig.yaml
+extra_targets: []              # calibration room: target files of the boards besides --target
+#                                (distinct chessboards, told apart by corner counts), docs/calibration.md
