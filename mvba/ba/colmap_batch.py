@@ -376,7 +376,8 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     B = np.zeros((n, Q, 3))                     # J_c^T J_p, per point a (n, 3) block
     Bf = B.reshape(-1)
     if Q:
-        JtJ = np.einsum("oai,oaj->oij", Js[mp], Js[mp]).reshape(-1, 9)
+        Jm = Js[mp]
+        JtJ = np.matmul(Jm.transpose(0, 2, 1), Jm).reshape(-1, 9)
         H = np.stack([np.bincount(ps[mp], weights=JtJ[:, k], minlength=Q) for k in range(9)],
                      axis=1).reshape(Q, 3, 3)
         Hinv = _sym3_inverse(H + damping * np.eye(3))
@@ -396,8 +397,8 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
                   np.arange(3))
             Bf[at.ravel()] += K.ravel()
     if Q:
-        BH = np.einsum("nqa,qab->nqb", B, Hinv)
-        S -= BH.reshape(n, 3 * Q) @ B.reshape(n, 3 * Q).T
+        Bq = B.transpose(1, 0, 2)                          # (Q, n, 3) view
+        S -= np.tensordot(np.matmul(Bq, Hinv), Bq, axes=([0, 2], [0, 2]))
     return S
 
 
