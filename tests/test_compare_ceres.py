@@ -252,15 +252,16 @@ def test_numpy_and_pycolmap_covariances_agree():
         assert a.summary["covariance"]["backend"].startswith("numpy")
         assert b.summary["covariance"]["backend"].startswith("pycolmap")
         kf = est.keyframes[1:]
-        np.testing.assert_allclose(a.pose_cov[kf], b.pose_cov[kf], rtol=2e-3,
-                                   atol=2e-3 * np.abs(b.pose_cov[kf]).max())
+        # measured: 1.2e-6 relative (poses), 9e-7 (sigmas); the bench problem: < 7e-6
+        np.testing.assert_allclose(a.pose_cov[kf], b.pose_cov[kf], rtol=2e-5,
+                                   atol=2e-5 * np.abs(b.pose_cov[kf]).max())
         for c in range(len(est.rig)):
             for x, y in ((a.intrinsics_cov[c], b.intrinsics_cov[c]),
                          (a.cam_from_rig_cov[c], b.cam_from_rig_cov[c])):
                 assert (x is None) == (y is None)
                 if x is not None:
                     np.testing.assert_allclose(np.sqrt(np.diag(x)), np.sqrt(np.diag(y)),
-                                               rtol=2e-3)
+                                               rtol=2e-5)
 
 
 def test_far_re_solve_skipped_when_directions_hardly_move():
