@@ -176,12 +176,13 @@ def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # A chessboard's inner corners are ideal X-junctions of full contrast: the strongest saddles of
 # the image. The saddle strength s = Ixy^2 - Ixx Iyy of the image smoothed with sigma = 1 px
 # (3x3 Sobel second derivatives), divided by the squared contrast of the image (2-98 %
-# percentiles), is 0.22-0.9 at the 0.75 nx ny-th strongest saddle peak of every view in which
-# the classic finder found the board (rendered uav4 set, 1800 virtual views, 400 fisheye
-# images), and below 0.1 in 89 % of the virtual views and 40 % of the fisheye images where it
-# found none. Views below BOARD_SADDLE_MIN are not searched (the finder costs ~30 ms where it
-# fails, the test ~1 ms).
-BOARD_SADDLE_MIN = 0.1
+# percentiles), is >= 0.22 at the 0.75 nx ny-th strongest saddle peak of every virtual view in
+# which the classic finder found the board (rendered uav4 set, 1800 virtual views), and below
+# 0.07 in 72 % of those where it found none. Virtual views below BOARD_SADDLE_MIN are not
+# searched (the finder costs ~30 ms where it fails, the test ~2 ms). Not used on the fisheye
+# images themselves: on the real CamOdoCal images a board the finder finds has only 37 saddles
+# above 0.1 (41 needed), and the rendered images without a board reach 0.07-0.1.
+BOARD_SADDLE_MIN = 0.07
 
 
 def board_saddle_count(gray: np.ndarray, level: float) -> int:
@@ -238,8 +239,7 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
                       ) -> tuple[np.ndarray, np.ndarray, str]:
     """(ids (K,), pixels (K, 2), how) of a chessboard; K = 0 if not found.
 
-    `cv2.findChessboardCorners` (adaptive threshold; skipped where `board_likely` says the
-    image holds no board: the finder is slowest where it fails), then where it
+    `cv2.findChessboardCorners` (adaptive threshold; fast, also where it fails), then where it
     fails (or with classic=False) `fallback`: "sb" (`findChessboardCornersSB`), "sb_exhaustive"
     (slower, finds more strongly distorted boards) or "none"; SB runs on `roi` (x0, y0, x1, y1)
     when given. Corners of both are refined by `refine_corners`: SB's own sub-pixel estimate is
@@ -250,7 +250,7 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
 
     nx, ny = target.inner_corners
     found, how, px = False, "board not found", None
-    if classic and board_likely(gray, target):
+    if classic:
         found, c = cv2.findChessboardCorners(
             gray, (nx, ny), flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
         if found:
