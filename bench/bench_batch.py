@@ -73,6 +73,10 @@ def main() -> int:
         cfg.covariance = False
     if args.backend:
         cfg.covariance_backend = args.backend
+    import os
+
+    load0 = os.getloadavg()[0]
+    print(f"covariance backend: {cfg.covariance_backend if cfg.covariance else 'off'}")
     print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
           f"{len(model.points)} points ({int(model.at_infinity().sum())} at infinity), "
           f"{len(model.obs_frame)} observations")
@@ -120,6 +124,8 @@ def main() -> int:
         ratios.min(), np.median(ratios), ratios.max()))
     print("RATIO mvba batch step / bare pycolmap BA (COLMAP's default solver options) = %.2f"
           % (m / d))
+    print("load average (1 min) at start %.1f, at end %.1f (2 cores: ratios are noisy above 2)"
+          % (load0, os.getloadavg()[0]))
     return 0
 
 
