@@ -365,3 +365,47 @@ def test_noise_free_handover_stays_at_truth():
     assert max(d_sphere.values()) > 1e-6, d_sphere
     print(f"max relative motion from truth: {max(d.values()):.1e} (old hand-over "
           f"{max(d_old.values()):.1e}, 100 km sphere {max(d_sphere.values()):.1e})")
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
+    """`_reduced_normal_matrix` (per-image GEMMs, scatter of J_c^T J_p, closed-form point
+    inverses) against the Schur complement of an explicitly assembled dense Jacobian; with a
+    point seen twice in one image the scatter must still add both observations."""
+    from mvba.ba.colmap_batch import _reduced_normal_matrix
+
+    rng = np.random.default_rng(3)
+    F, C, Q, k = 4, 2, 7, 3
+    # columns: frames 1..3 variable (6 each), sensor of camera 1 (6), intrinsics k per camera
+    fcol = {1: 0, 2: 6, 3: 12}
+    scol = {1: 18}
+    intr = [(24, k), (24 + k, k)]
+    n = 24 + 2 * k
+    obs = [(f, c, p) for f in range(F) for c in range(C) for p in range(Q) if rng.random() < 0.7]
+    obs += [(f, c, -1) for f in range(F) for c in range(C)]          # a constant (far) point
+    if duplicates:
+        obs.append(obs[3])
+    obs.sort(key=lambda o: (o[1], o[0]))            # camera-major, as covariance_numpy sorts
+    of, oc, op = (np.array([o[i] for o in obs]) for i in range(3))
+    O, W = len(obs), 12 + k
+    Lo = rng.normal(size=(O, 2, W))
+    Jpt = rng.normal(size=(O, 2, 3))
+    J = np.zeros((2 * O, n + 3 * Q))
+    for o in range(O):
+        r = slice(2 * o, 2 * o + 2)
+        if of[o] in fcol:
+            J[r, fcol[of[o]]:fcol[of[o]] + 6] += Lo[o, :, 0:6]
+        if oc[o] in scol:
+            J[r, scol[oc[o]]:scol[oc[o]] + 6] += Lo[o, :, 6:12]
+        J[r, intr[oc[o]][0]:intr[oc[o]][0] + k] += Lo[o, :, 12:12 + k]
+        if op[o] >= 0:
+            J[r, n + 3 * op[o]:n + 3 * op[o] + 3] += Jpt[o]
+    N = J.T @ J
+    damping = 1e-8
+    Npp = N[n:, n:] + damping * np.eye(3 * Q)
+    ref = N[:n, :n] - N[:n, n:] @ np.linalg.solve(Npp, N[n:, :n])
+    S = _reduced_normal_matrix(Lo, Jpt, of * C + oc,
+                               np.array([fcol.get(f, -1) for f in of]),
+                               np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n,
+                               damping)
+    np.testing.assert_allclose(S, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())

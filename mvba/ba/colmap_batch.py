@@ -348,7 +348,7 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     One pass over the images (an image's observations share their columns and are contiguous
     after one sort): the direct part ``L_i^T L_i`` is one GEMM per image, and ``B = J_c^T J_p``
     (n, Q, 3) gets the image's products ``L_o^T J_o`` in one scatter (a point is seen at most
-    once per image). ``H_p^-1`` in closed form (Q,3,3); then ``S -= (B H^-1) B^T``, one
+    once per image after the hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then ``S -= (B H^-1) B^T``, one
     (n, 3Q) x (3Q, n) GEMM.
     """
     O, _, W = Lo.shape
@@ -381,6 +381,9 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
         H = np.stack([np.bincount(ps[mp], weights=JtJ[:, k], minlength=Q) for k in range(9)],
                      axis=1).reshape(Q, 3, 3)
         Hinv = _sym3_inverse(H + damping * np.eye(3))
+        # the hand-over leaves out duplicates in an image; if any remain, scatter with add.at
+        key = image[order][mp].astype(np.int64) * Q + ps[mp]
+        unique_in_image = np.unique(key).size == key.size
     for s0, e0 in zip(bounds[:-1], bounds[1:]):
         cj = cols[order[s0]]
         loc = np.flatnonzero(cj >= 0)
@@ -392,10 +395,12 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
         if Q:
             v = mp[s0:e0]
             K = np.matmul(Li[v].transpose(0, 2, 1), Js[s0:e0][v])     # (Oi, w, 3)
-            # a point is observed at most once per image: no repeated index in the scatter
             at = (cj[loc][None, :, None] * (3 * Q) + 3 * ps[s0:e0][v][:, None, None] +
-                  np.arange(3))
-            Bf[at.ravel()] += K.ravel()
+                  np.arange(3)).ravel()
+            if unique_in_image:     # no repeated index: a plain fancy-index add is exact
+                Bf[at] += K.ravel()
+            else:
+                np.add.at(Bf, at, K.ravel())
     if Q:
         Bq = B.transpose(1, 0, 2)                          # (Q, n, 3) view
         S -= np.tensordot(np.matmul(Bq, Hinv), Bq, axes=([0, 2], [0, 2]))
