@@ -39,3 +39,6 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     if any(gaps):
         click.echo(f"gaps: missing {s.get('frames_missing')}, dark {s.get('frames_dark')} "
                    f"frames per camera (see stats['gaps'])")
+    if s.get("time_gaps"):
+        click.echo(f"time gaps: {s['time_gaps']} (frame sets missing from the timestamps; "
+                   "see stats['gaps'], kind time_gap)")
