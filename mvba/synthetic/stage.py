@@ -137,13 +137,16 @@ class SimulateConfig:
 
 def config_text(config: SimulateConfig) -> str:
     """The resolved config as YAML (truth/simulate.yaml). Sections that are off (no faults, no
-    rotate-in-place segments) are left out, so that folders written before these options
+    rotate-in-place segments, no calibration room) are left out, so that folders written before these options
     existed still count as up to date."""
     d = to_dict(config)
     if not config.faults.active:
         d.pop("faults", None)
     if not config.trajectory.rotate_in_place:
         d["trajectory"].pop("rotate_in_place", None)
+    if not config.calibration.room_boards:          # no calibration room: its keys are unused
+        for key in ("room_boards", "room_target", "room_tilt_deg", "room_shift"):
+            d["calibration"].pop(key, None)
     return yaml.safe_dump(d, sort_keys=False)
 
 
