@@ -41,8 +41,15 @@ TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)$|^\..*\.(partial|tmp|ol
 # =============================================================================== harness
 def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
     err = open(err_path, "w")
+    # SIGINT back to its default in the child, as in a terminal: a test run started in the
+    # background by a non-interactive shell inherits SIGINT ignored, and so would mvba
     return subprocess.Popen([sys.executable, "-c", "from cli.main import main; main()", *argv],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True)
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True,
+                            preexec_fn=_default_sigint)
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300
