@@ -409,3 +409,22 @@ def test_streaming_writer_equals_tracks_save(tmp_path):
         assert np.array_equal(getattr(A, k), getattr(B, k)) and \
             getattr(A, k).dtype == getattr(B, k).dtype, k
     assert A.stats == B.stats and A.frame_names == B.frame_names
+
+
+def test_streaming_writer_on_a_full_disk_raises_disk_full_and_leaves_nothing(tmp_path,
+                                                                             monkeypatch):
+    import errno
+
+    from mvba.errors import DiskFullError
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np.lib.format, "write_array_header_2_0", full)
+    chunk = {"frame": np.zeros(3, np.int32), "camera": np.zeros(3, np.int8),
+             "track_id": np.arange(3), "pixel": np.zeros((3, 2)), "ray": np.ones((3, 3)),
+             "quality": np.ones(3)}
+    out = tmp_path / "tracks.npz"
+    with pytest.raises(DiskFullError, match="disk full while writing .*tracks.npz"):
+        write_tracks_streaming(out, [chunk], ["a"], ["000000"], np.zeros(1), "fp")
+    assert list(tmp_path.iterdir()) == []                      # no tracks.npz, no temp file

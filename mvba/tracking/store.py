@@ -35,6 +35,7 @@ Writers: `Tracks.save(path)` (everything in memory) or `write_tracks_streaming(p
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
@@ -46,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.errors import InputError
+from mvba.errors import DiskFullError, InputError
 
 TRACKS_FORMAT = "mvba-tracks"
 TRACKS_VERSION = 1
@@ -337,10 +338,12 @@ def write_tracks_streaming(path: str | Path, chunks, camera_names, frame_names, 
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(path) from None
         raise
     return path
