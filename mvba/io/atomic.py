@@ -39,7 +39,7 @@ def _write_error(path: Path, e: OSError) -> OutputError:
 
 
 @contextlib.contextmanager
-def _sigint_blocked() -> Iterator[None]:
+def sigint_deferred() -> Iterator[None]:
     """Defer SIGINT while the block runs (main thread, POSIX; otherwise a no-op).
 
     A Ctrl-C arriving inside is delivered (as KeyboardInterrupt) right after the block.
@@ -120,7 +120,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
         with os.fdopen(fd, "wb") as f:
             _write_file(f, data)
-        with _sigint_blocked():
+        with sigint_deferred():
             os.replace(tmp, path)
             tmp = None
     except OSError as e:
@@ -209,7 +209,7 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
 
 def _swap_in(tmp: Path, path: Path) -> None:
     """Rename `tmp` to `path`, replacing an existing `path` (SIGINT deferred meanwhile)."""
-    with _sigint_blocked():
+    with sigint_deferred():
         if not path.exists():
             os.replace(tmp, path)
             return
@@ -273,7 +273,7 @@ def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
     backup = stage / ".previous"
     old: list[str] = []
     new: list[str] = []
-    with _sigint_blocked():
+    with sigint_deferred():
         try:
             backup.mkdir()
             for n in reversed(names):                       # the done marker first

@@ -54,6 +54,7 @@ import numpy as np
 
 from mvba.errors import InputError, OutputError
 from mvba.geometry import Rigid3
+from mvba.io.atomic import sigint_deferred
 from mvba.rig import Rig, RigCamera
 
 logger = logging.getLogger(__name__)
@@ -563,40 +564,48 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
     for s in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             s.flush()
-    try:
-        saved = (os.dup(1), os.dup(2))
-    except OSError:  # no usable descriptors (embedded interpreter): nothing to capture
-        yield captured
-        return
-    sink = open(log_path, "ab") if log_path is not None else tempfile.TemporaryFile(mode="w+b")
-    start = sink.seek(0, os.SEEK_END)
     libc = None
     with contextlib.suppress(Exception):
         libc = ctypes.CDLL(None)
+    # Ctrl-C is deferred while the descriptors are swapped (either way): interrupted half-way,
+    # the process would go on writing its own messages into the log and lose them with it. A
+    # Ctrl-C deferred that way arrives inside the `try`, so the descriptors are always restored.
+    saved: tuple[int, int] | None = None
+    sink = None
     try:
-        os.dup2(sink.fileno(), 1)
-        os.dup2(sink.fileno(), 2)
+        with sigint_deferred():
+            with contextlib.suppress(OSError):  # no usable descriptors: nothing to capture
+                saved = (os.dup(1), os.dup(2))
+            if saved is not None:
+                sink = (open(log_path, "ab") if log_path is not None
+                        else tempfile.TemporaryFile(mode="w+b"))
+                start = sink.seek(0, os.SEEK_END)
+                os.dup2(sink.fileno(), 1)
+                os.dup2(sink.fileno(), 2)
         yield captured
     finally:
-        if libc is not None:
-            with contextlib.suppress(Exception):
-                libc.fflush(None)
-        for s in (sys.stdout, sys.stderr):
-            with contextlib.suppress(Exception):
-                s.flush()
-        os.dup2(saved[0], 1)
-        os.dup2(saved[1], 2)
-        os.close(saved[0])
-        os.close(saved[1])
-        sink.flush()
-        if log_path is not None:
-            sink.close()
-            with open(log_path, "rb") as f:
-                f.seek(start)
-                text = f.read().decode("utf-8", errors="replace")
-        else:
-            sink.seek(start)
-            text = sink.read().decode("utf-8", errors="replace")
-            sink.close()
-        captured.append(text)
+        if saved is not None:
+            with sigint_deferred():
+                if libc is not None:
+                    with contextlib.suppress(Exception):
+                        libc.fflush(None)
+                for s in (sys.stdout, sys.stderr):
+                    with contextlib.suppress(Exception):
+                        s.flush()
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
+                os.close(saved[0])
+                os.close(saved[1])
+        if sink is not None:
+            sink.flush()
+            if log_path is not None:
+                sink.close()
+                with open(log_path, "rb") as f:
+                    f.seek(start)
+                    text = f.read().decode("utf-8", errors="replace")
+            else:
+                sink.seek(start)
+                text = sink.read().decode("utf-8", errors="replace")
+                sink.close()
+            captured.append(text)
 
