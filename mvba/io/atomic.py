@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
+import logging
 import os
 import shutil
 import signal
@@ -20,6 +22,13 @@ from pathlib import Path
 from typing import Iterator
 
 from mvba.errors import DiskFullError, OutputError
+
+try:
+    import fcntl
+except ImportError:         # not POSIX: no locks, and `recover` leaves staging folders alone
+    fcntl = None
+
+logger = logging.getLogger(__name__)
 
 _FULL = {errno.ENOSPC, errno.EDQUOT}
 
@@ -40,19 +49,30 @@ def _write_error(path: Path, e: OSError) -> OutputError:
 
 @contextlib.contextmanager
 def sigint_deferred() -> Iterator[None]:
-    """Defer SIGINT while the block runs (main thread, POSIX; otherwise a no-op).
+    """Defer SIGINT while the block runs (main thread; elsewhere a no-op).
 
-    A Ctrl-C arriving inside is delivered (as KeyboardInterrupt) right after the block.
+    A Ctrl-C arriving inside is delivered (the previous handler is called: KeyboardInterrupt
+    by default) right after the block. The Python-level handler is swapped for one that only
+    records the signal; blocking SIGINT in the thread's mask is not enough: the kernel then
+    hands a process-directed SIGINT to any other thread (OpenBLAS, OpenCV, Ceres, a pool's
+    workers) and CPython still raises KeyboardInterrupt in the main thread inside the block.
+    Nested blocks defer to the outermost one.
     """
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not \
-            threading.main_thread():
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.getsignal(signal.SIGINT)
+    if not callable(old):               # SIG_IGN (ignored anyway), SIG_DFL, or not from Python
+        yield
+        return
+    pending: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.signal(signal.SIGINT, old)
+        if pending:
+            old(signal.SIGINT, None)
 
 
 def _check_parent(path: Path) -> None:
@@ -116,9 +136,12 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     _check_parent(path)
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
-        with os.fdopen(fd, "wb") as f:
+        # created and named with Ctrl-C deferred: an interrupt in between would leave it behind
+        with sigint_deferred():
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            f = os.fdopen(fd, "wb")
+        with f:
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
             _write_file(f, data)
         with sigint_deferred():
             os.replace(tmp, path)
@@ -142,7 +165,7 @@ def _write_file(f, data: bytes) -> None:
 
 def _remove(tmp: str | None) -> None:
     if tmp is not None:
-        with contextlib.suppress(OSError):
+        with sigint_deferred(), contextlib.suppress(OSError):
             os.unlink(tmp)
 
 
@@ -180,17 +203,20 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary sibling folder; on success it replaces `path` in one rename.
 
     Raises `OutputError` when `path` exists and `overwrite` is False. On any exception the
-    temporary folder is removed and `path` is untouched.
+    temporary folder is removed and `path` is untouched. A previous result left aside by a
+    killed swap (``.NAME.old`` without ``NAME``) is put back first.
     """
     path = Path(path)
+    _recover_swap(path)
     if path.exists() and not overwrite:
         raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
                           "or choose another output path")
     _check_parent(path)
     tmp = None
     try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial",
-                                    dir=path.parent))
+        with sigint_deferred():     # created and named at once: an interrupt cannot leave it
+            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial",
+                                        dir=path.parent))
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
         yield tmp
         if _disk_full_after_writing(tmp):
@@ -224,12 +250,121 @@ def _swap_in(tmp: Path, path: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _recover_swap(path: Path) -> None:
+    """After a process was killed (SIGKILL, power cut) inside `_swap_in`: ``.NAME.old`` is the
+    previous result; put it back when `path` is missing, else remove it."""
+    old = path.with_name(f".{path.name}.old")
+    if not os.path.lexists(old):
+        return
+    with sigint_deferred():
+        if not os.path.lexists(path):
+            logger.warning("%s: put back the previous result that an interrupted run left "
+                           "aside as %s", path, old.name)
+            os.replace(old, path)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+
+
 def _rmtree(tmp: Path | None) -> None:
+    """Remove a temporary folder (Ctrl-C deferred: an interrupted removal would leave half)."""
     if tmp is not None:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with sigint_deferred():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------- several outputs as one unit
+JOURNAL = ".publish.json"   # in a staging folder: what `publish` moves (written before it does)
+
+
+def _lock(folder: Path) -> int | None:
+    """An exclusive flock on `folder`, held until the descriptor is closed or the process
+    dies (also by SIGKILL); None where flock is unavailable."""
+    if fcntl is None:
+        return None
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _held(folder: Path) -> bool:
+    """True when a live process holds `folder`'s lock (or the lock cannot be checked)."""
+    if fcntl is None:
+        return True
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)                        # also releases the lock just taken
+    return False
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+def recover(folder: str | Path, name: str) -> list[str]:
+    """Clean up after a run of a `staging_dir(folder, name)` stage that was killed (SIGKILL,
+    power cut: no `finally` ran): every ``folder/.NAME.*.partial`` no live process holds.
+
+    When the run was killed inside `publish` (its journal and ``.previous/`` exist and the
+    done marker is not in `folder`), the previous entries are put back and the new ones
+    taken out again, the done marker last, so `folder` holds the previous complete result
+    (or none); when the marker is in place the new result is complete. Then the staging
+    folder is removed. Safe to repeat if itself interrupted. Returns the folders removed.
+    """
+    folder = Path(folder)
+    removed = []
+    for stage in sorted(folder.glob(f".{name}.*.partial")):
+        if not stage.is_dir() or _held(stage):
+            continue
+        with sigint_deferred():
+            try:
+                rolled_back = _roll_back(stage, folder)
+                shutil.rmtree(stage)
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise OutputError(f"{stage}: cannot clean up what an interrupted run left "
+                                  f"({getattr(e, 'strerror', None) or e}); check {folder} and "
+                                  "remove it by hand") from None
+        logger.warning("%s: removed %s left by an interrupted run%s", folder, stage.name,
+                       " (its previous outputs put back)" if rolled_back else "")
+        removed.append(stage.name)
+    return removed
+
+
+def _roll_back(stage: Path, folder: Path) -> bool:
+    """Undo an unfinished `publish` from `stage` into `folder` (see `recover`); True when
+    entries were moved."""
+    backup = stage / ".previous"
+    if not backup.is_dir() or not (stage / JOURNAL).is_file():
+        return False                        # publish had not started moving: nothing to undo
+    journal = json.loads((stage / JOURNAL).read_text())
+    names, new = list(journal["names"]), set(journal["new"])
+    if os.path.lexists(folder / names[-1]):
+        return False                        # done marker in place: complete (or not begun)
+    moved = False
+    for n in names:                         # the done marker last
+        if os.path.lexists(backup / n):     # the previous entry: what is at its place is new
+            if os.path.lexists(folder / n):
+                os.replace(folder / n, stage / n)
+            os.replace(backup / n, folder / n)
+            moved = True
+        elif n in new and not os.path.lexists(stage / n) and os.path.lexists(folder / n):
+            os.replace(folder / n, stage / n)   # a new entry without a previous one
+            moved = True
+    return moved
+
+
 @contextlib.contextmanager
 def staging_dir(folder: str | Path, name: str) -> Iterator[Path]:
     """Yield a hidden temporary folder ``folder/.NAME.XXXX.partial`` for a stage's outputs.
@@ -238,11 +373,18 @@ def staging_dir(folder: str | Path, name: str) -> Iterator[Path]:
     result). On any exception nothing in `folder` is touched. `OutputError` (one line) when
     the folder cannot be created (read-only or full file system). A `DiskFullError` for a file
     inside it, or an ENOSPC/EDQUOT `OSError`, is reported for its final path under `folder`.
+    What a killed earlier run left is cleaned up first (`recover`); the folder is locked
+    (flock) while in use so that another run's `recover` leaves it alone.
     """
     folder = Path(folder)
+    recover(folder, name)
+    tmp = lock = None
     try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=folder))
+        with sigint_deferred():     # created, named and locked at once
+            tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=folder))
+            lock = _lock(tmp)
     except OSError as e:                  # read-only or full: one line, before any work
+        _rmtree(tmp)
         raise _write_error(folder, e) from None
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
@@ -255,6 +397,7 @@ def staging_dir(folder: str | Path, name: str) -> Iterator[Path]:
         raise
     finally:
         _rmtree(tmp)
+        _unlock(lock)
 
 
 def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
@@ -264,8 +407,9 @@ def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
     Every existing ``folder/NAME`` (the previous result, also the names this run did not
     produce) is first moved into ``stage/.previous/``, then the new entries are moved in, all
     with SIGINT deferred. On an `OSError` the previous entries are put back. Before anything
-    moves, a file system left without a free block counts as full (`_disk_full_after_writing`).
-    Returns the names published.
+    moves, a file system left without a free block counts as full (`_disk_full_after_writing`),
+    and the journal ``stage/.publish.json`` (names, and those this run produced) is written
+    for `recover`, should the process be killed half-way. Returns the names published.
     """
     stage, folder = Path(stage), Path(folder)
     if _disk_full_after_writing(stage):
@@ -275,7 +419,8 @@ def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
     new: list[str] = []
     with sigint_deferred():
         try:
-            backup.mkdir()
+            _write_journal(stage, names)
+            backup.mkdir()                                  # after the complete journal
             for n in reversed(names):                       # the done marker first
                 if os.path.lexists(folder / n):
                     os.replace(folder / n, backup / n)
@@ -291,3 +436,13 @@ def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
                 os.replace(backup / n, folder / n)
             raise _write_error(folder / names[-1], e) from None
     return new
+
+
+def _write_journal(stage: Path, names: list[str]) -> None:
+    """``stage/.publish.json``: {"names": names, "new": the names present in `stage`}, synced."""
+    text = json.dumps({"names": list(names),
+                       "new": [n for n in names if os.path.lexists(stage / n)]})
+    with open(stage / JOURNAL, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
