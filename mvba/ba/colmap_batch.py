@@ -45,7 +45,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -89,6 +89,10 @@ class CeresBatchConfig:
     triangulate_at_infinity: bool = True   # points at infinity with parallax: free finite points
     far_point_rounds: int = 1              # re-estimations of far directions (+ re-solve)
     far_point_resolve_sigma: float = 0.5   # re-solve only if they moved by more (RMS, sigmas)
+    # how the block is re-solved after the far directions moved: one Gauss-Newton step on the
+    # reduced system the numpy covariance builds anyway ("gauss_newton"; needs the numpy backend
+    # and a metric-baseline gauge, else Ceres), or a second Ceres solve ("ceres")
+    far_point_resolve: Literal["gauss_newton", "ceres"] = "gauss_newton"
     min_track_length: int = 2              # points with fewer usable observations left out
 
     def validate(self) -> None:
@@ -96,6 +100,9 @@ class CeresBatchConfig:
             raise ConfigError(f"loss_scale_px must be positive, found {self.loss_scale_px}")
         if self.far_point_rounds < 0:
             raise ConfigError(f"far_point_rounds must be >= 0, found {self.far_point_rounds}")
+        if self.far_point_resolve not in ("gauss_newton", "ceres"):
+            raise ConfigError("far_point_resolve must be 'gauss_newton' or 'ceres', found "
+                              f"{self.far_point_resolve!r}")
         if self.max_iterations < 1:
             raise ConfigError(f"max_iterations must be >= 1, found {self.max_iterations}")
         self.handover_options().validate()
@@ -336,7 +343,7 @@ def _sym3_inverse(H: np.ndarray) -> np.ndarray:
 
 
 def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
-                           damping) -> np.ndarray:
+                           damping, res=None):
     """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
     (n, n) of whitened per-observation Jacobians.
 
@@ -350,6 +357,11 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     (n, Q, 3) gets the image's products ``L_o^T J_o`` in one scatter (a point is seen at most
     once per image after the hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then ``S -= (B H^-1) B^T``, one
     (n, 3Q) x (3Q, n) GEMM.
+
+    With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
+    ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
+    and ``point_step(dc) -> (Q,3) = -H^-1 (J_p^T r + B^T dc)``, the back-substitution of a
+    Gauss-Newton step ``S dc = -g``.
     """
     O, _, W = Lo.shape
     # global column of every local column (-1: not variable)
@@ -384,6 +396,14 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
         # the hand-over leaves out duplicates in an image; if any remain, scatter with add.at
         key = image[order][mp].astype(np.int64) * Q + ps[mp]
         unique_in_image = np.unique(key).size == key.size
+    if res is not None:
+        rs = res[order]
+        g = np.zeros(n)
+        gp = np.zeros((Q, 3))
+        if Q:
+            JtR = np.einsum("oki,ok->oi", Js[mp], rs[mp])
+            gp = np.stack([np.bincount(ps[mp], weights=JtR[:, k], minlength=Q)
+                           for k in range(3)], axis=1)
     for s0, e0 in zip(bounds[:-1], bounds[1:]):
         cj = cols[order[s0]]
         loc = np.flatnonzero(cj >= 0)
@@ -392,6 +412,8 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
         Li = Ls[s0:e0][:, :, loc]               # (Oi, 2, w)
         G = Li.reshape(-1, loc.size).T @ Li.reshape(-1, loc.size)
         S[np.ix_(cj[loc], cj[loc])] += G
+        if res is not None:
+            g[cj[loc]] += Li.reshape(-1, loc.size).T @ rs[s0:e0].reshape(-1)
         if Q:
             v = mp[s0:e0]
             K = np.matmul(Li[v].transpose(0, 2, 1), Js[s0:e0][v])     # (Oi, w, 3)
@@ -401,24 +423,61 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
                 Bf[at] += K.ravel()
             else:
                 np.add.at(Bf, at, K.ravel())
+    Bq = B.transpose(1, 0, 2)                              # (Q, n, 3) view
+    BH = np.matmul(Bq, Hinv) if Q else np.zeros((0, n, 3))
     if Q:
-        Bq = B.transpose(1, 0, 2)                          # (Q, n, 3) view
-        S -= np.tensordot(np.matmul(Bq, Hinv), Bq, axes=([0, 2], [0, 2]))
-    return S
+        S -= np.tensordot(BH, Bq, axes=([0, 2], [0, 2]))
+    if res is None:
+        return S
+    g = g - np.einsum("qni,qi->n", BH, gp)
+
+    def point_step(dc: np.ndarray) -> np.ndarray:
+        if not Q:
+            return np.zeros((0, 3))
+        return -np.einsum("qij,qj->qi", Hinv, gp + np.einsum("qni,n->qi", Bq, dc))
+
+    return S, g, point_step
 
 
-def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-                     scale_cam: int | None) -> tuple[np.ndarray, list, list]:
-    """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
-    Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
-    cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
-    by the Schur complement (damped like COLMAP's), far points constant. Robust loss as Ceres
-    applies it to Jacobians (``sqrt(rho')`` scaling; its second-order term is used only where
-    rho'' > 0, never for the supported robust losses). Unit pixel sigma: the caller scales.
+def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np.ndarray]:
+    """Ceres' robust loss of squared residual norms `sq` (O,) px^2: (rho(sq), rho'(sq))."""
+    if cfg.loss == "trivial":
+        return sq, np.ones_like(sq)
+    c2 = float(cfg.loss_scale_px) ** 2
+    if cfg.loss == "cauchy":
+        return c2 * np.log1p(sq / c2), 1.0 / (1.0 + sq / c2)
+    if cfg.loss == "huber":
+        r = np.sqrt(np.maximum(sq, 1e-300))
+        big = sq > c2
+        return (np.where(big, 2.0 * np.sqrt(c2) * r - c2, sq),
+                np.where(big, np.sqrt(c2) / r, 1.0))
+    root = np.sqrt(1.0 + sq / c2)          # soft_l1
+    return 2.0 * c2 * (root - 1.0), 1.0 / root
 
-    Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
-    entries) or None, cam_from_rig (6,6) per camera or None).
-    """
+
+@dataclass
+class _Linearization:
+    """The calibrating BA linearised at one estimate, points eliminated (see `_linearize`)."""
+    S: np.ndarray                  # (n, n) reduced normal matrix (unit pixel sigma)
+    var_frames: list               # frame indices of the 6-blocks at 6 * k
+    frame_col: np.ndarray          # (F,) first column of a frame's block, -1 if constant
+    sensor_col: np.ndarray         # (C,) first column of a cam_from_rig block, -1 if constant
+    intr: list                     # per camera (first column, variable param indices)
+    var_points: np.ndarray         # (Q,) model rows of the variable (Euclidean) points
+    cost: float                    # 0.5 sum rho(|r|^2), Ceres' cost of this estimate
+    g: np.ndarray | None = None    # (n,) reduced gradient
+    point_step: object = None      # dc (n,) -> (Q, 3) back-substituted point step
+
+
+def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+               scale_cam: int | None, gradient: bool = False) -> _Linearization:
+    """Whitened Jacobians of every used observation (mvba's analytic camera Jacobians, mvba's
+    tangents: frame poses and cam_from_rig [omega, v] left perturbations, intrinsics additive in
+    mvba's parameter order, Euclidean points), reduced to the pose/rig/intrinsics system by the
+    Schur complement of the points; far points constant; robust loss applied as Ceres does
+    (``sqrt(rho')`` on residuals and Jacobians; its second-order term only where rho'' > 0, never
+    for the supported losses). `gradient`: also the reduced gradient and the point
+    back-substitution of a Gauss-Newton step."""
     rig = model.rig
     C = len(rig)
     F = model.num_frames
@@ -477,16 +536,7 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
         if vidx[c].size:
             Lo[a:b, :, 12:12 + len(vidx[c])] = Jp[:, :, vidx[c]]
     sq = np.sum(res ** 2, axis=1)
-    if cfg.loss == "trivial":
-        rho1 = np.ones(O)
-    else:
-        c2 = float(cfg.loss_scale_px) ** 2
-        if cfg.loss == "cauchy":
-            rho1 = 1.0 / (1.0 + sq / c2)
-        elif cfg.loss == "huber":
-            rho1 = np.where(sq > c2, np.sqrt(c2 / np.maximum(sq, 1e-300)), 1.0)
-        else:  # soft_l1
-            rho1 = 1.0 / np.sqrt(1.0 + sq / c2)
+    rho, rho1 = _robust_rho(sq, cfg)
     wsq = np.sqrt(rho1)[:, None, None]
 
     JRc = Jray @ cam_R[oc]                                      # (O,2,3)
@@ -498,38 +548,110 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Lo[:, :, 6:9] = np.cross(Xc[:, None, :], Jray)
     Lo[:, :, 9:12] = Jray * h[:, :, None]
     Lo *= wsq
-    S = _reduced_normal_matrix(Lo, JRc @ Rf * wsq, of * C + oc,
-                               np.where(fk[of] >= 0, 6 * fk[of], -1), sk[oc],
-                               [(ioff[c], vidx[c].size) for c in range(C)], oc,
-                               pq[op], Q, n, float(cfg.covariance_damping))
+    out = _reduced_normal_matrix(Lo, JRc @ Rf * wsq, of * C + oc,
+                                 np.where(fk[of] >= 0, 6 * fk[of], -1), sk[oc],
+                                 [(ioff[c], vidx[c].size) for c in range(C)], oc,
+                                 pq[op], Q, n, float(cfg.covariance_damping),
+                                 res=res * wsq[:, :, 0] if gradient else None)
+    S, g, step = out if gradient else (out, None, None)
+    return _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
+                          sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
+                          var_points=var_pts, cost=float(0.5 * np.sum(rho)), g=g,
+                          point_step=step)
+
+
+def _covariance_from(lin: _Linearization, model) -> tuple[np.ndarray, list, list]:
+    """(pose_cov (F,6,6), intrinsics (P,P) per camera or None, cam_from_rig (6,6) or None) of
+    unit pixel sigma from the reduced normal matrix of `lin`."""
     try:
-        L = np.linalg.cholesky(0.5 * (S + S.T))
+        L = np.linalg.cholesky(0.5 * (lin.S + lin.S.T))
         Linv = np.linalg.inv(L)
         cov = Linv.T @ Linv
     except np.linalg.LinAlgError:
         raise EstimationError("covariance: the reduced normal matrix is not positive definite "
                               "(a gauge freedom or degenerate block)") from None
-    pose_cov = np.full((F, 6, 6), np.nan)
-    for f in var_frames:
-        o = 6 * fk[f]
+    pose_cov = np.full((model.num_frames, 6, 6), np.nan)
+    for f in lin.var_frames:
+        o = lin.frame_col[f]
         pose_cov[f] = cov[o:o + 6, o:o + 6]
+    C = len(model.rig)
     intr = [None] * C
     rigc = [None] * C
     for c in range(C):
-        P_ = len(rig.cameras[c].camera.params)
-        if vidx[c].size:
+        P_ = len(model.rig.cameras[c].camera.params)
+        o, vi = lin.intr[c]
+        if vi.size:
             full = np.zeros((P_, P_))
-            o = ioff[c]
-            full[np.ix_(vidx[c], vidx[c])] = cov[o:o + len(vidx[c]), o:o + len(vidx[c])]
+            full[np.ix_(vi, vi)] = cov[o:o + vi.size, o:o + vi.size]
             intr[c] = full
-        if sk[c] >= 0:
-            o = sk[c]
+        if lin.sensor_col[c] >= 0:
+            o = lin.sensor_col[c]
             rigc[c] = cov[o:o + 6, o:o + 6]
     return pose_cov, intr, rigc
 
 
-def _residual_sigma0(model, handover: Handover) -> dict:
-    """Reprojection residuals (pixels) of the used observations with mvba's camera models."""
+def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+                     scale_cam: int | None) -> tuple[np.ndarray, list, list]:
+    """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
+    Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
+    cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
+    by the Schur complement (damped like COLMAP's), far points constant (`_linearize`). Unit
+    pixel sigma: the caller scales.
+
+    Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
+    entries) or None, cam_from_rig (6,6) per camera or None).
+    """
+    return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam), model)
+
+
+def gauss_newton_step(model, lin: _Linearization):
+    """`model` moved by one Gauss-Newton step of the linearisation `lin` (with gradient):
+    ``S dc = -g`` for poses / cam_from_rig / intrinsics, points back-substituted. Poses and
+    cam_from_rig are updated on the left (``T' = exp([omega, v]) T``), intrinsics additively,
+    variable points in Euclidean coordinates; far points and everything constant unchanged.
+    Returns (new model, dc (n,))."""
+    from mvba.geometry.pose import se3_exp
+
+    try:
+        dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
+    except np.linalg.LinAlgError:
+        raise EstimationError("Gauss-Newton step: the reduced normal matrix is singular (a "
+                              "gauge freedom or degenerate block)") from None
+    R = model.rig_from_world_R.copy()
+    t = model.rig_from_world_t.copy()
+    fr = np.asarray(lin.var_frames, dtype=int)
+    if fr.size:
+        xi = np.stack([dc[lin.frame_col[f]:lin.frame_col[f] + 6] for f in fr])
+        dR, dt = se3_exp(xi)
+        R[fr] = dR @ R[fr]
+        t[fr] = np.einsum("nab,nb->na", dR, t[fr]) + dt
+    rig = model.rig
+    for c in range(len(rig)):
+        rc = rig.cameras[c]
+        changes = {}
+        o, vi = lin.intr[c]
+        if vi.size:
+            p = np.array(rc.camera.params, dtype=float)
+            p[vi] += dc[o:o + vi.size]
+            changes["camera"] = rc.camera.with_params(p)
+        if lin.sensor_col[c] >= 0:
+            o = lin.sensor_col[c]
+            changes["cam_from_rig"] = Rigid3.exp(dc[o:o + 6]) @ rc.cam_from_rig
+        if changes:
+            rig = rig.replace_camera(c, **changes)
+    X = model.points.copy()
+    rows = lin.var_points
+    if rows.size:
+        E = X[rows, :3] / X[rows, 3:] + lin.point_step(dc)
+        Xn = np.concatenate([E, np.ones((rows.size, 1))], axis=1)
+        X[rows] = Xn / np.linalg.norm(Xn, axis=1, keepdims=True)
+    return replace(model, rig=rig, rig_from_world_R=R, rig_from_world_t=t, points=X,
+                   point_cov=None, pose_cov=None), dc
+
+
+def _residuals(model, handover: Handover) -> np.ndarray:
+    """(O_used, 2) reprojection residuals (pixels, NaN where not projectable) of the used
+    observations with mvba's camera models, in the order of ``handover.obs_used``."""
     rig = model.rig
     used = handover.obs_used
     of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
@@ -546,6 +668,22 @@ def _residual_sigma0(model, handover: Handover) -> dict:
         Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
         pix, _ = rig.cameras[c].camera.project(Xc)
         res[m] = pix - px[m]
+    return res
+
+
+def robust_cost(model, handover: Handover, cfg: "CeresBatchConfig") -> float:
+    """Ceres' cost ``0.5 sum rho(|r|^2)`` of the used observations (far points where `model`
+    has them: a point at infinity as a direction)."""
+    res = _residuals(model, handover)
+    sq = np.sum(res ** 2, axis=1)
+    if not np.all(np.isfinite(sq)):
+        return math.inf
+    return float(0.5 * np.sum(_robust_rho(sq, cfg)[0]))
+
+
+def _residual_sigma0(model, handover: Handover) -> dict:
+    """Reprojection residuals (pixels) of the used observations with mvba's camera models."""
+    res = _residuals(model, handover)
     r = np.linalg.norm(res, axis=1)
     r = r[np.isfinite(r)]
     if r.size == 0:
@@ -591,31 +729,62 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     n_far = int(np.count_nonzero(handover.far[handover.points]))
     n_sphere = int(np.count_nonzero((handover.far & model.at_infinity())[handover.points]))
     far_moves = []
+    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
+    backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    gauss_newton = cfg.far_point_resolve == "gauss_newton" and backend == "numpy"
+    current = None      # the estimate after a Gauss-Newton round (None: `rec` holds it)
+    lin_reuse = None    # linearisation of the last Gauss-Newton step (its S: the covariance)
+    t_gn = 0.0
     for r in range(1 + (cfg.far_point_rounds if n_sphere else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
-            current = read_back(model, handover, rec)
-            rows, dirs, sig = far_directions(current, handover, with_sigma=True)
-            old = current.points[rows, :3] / np.linalg.norm(current.points[rows, :3], axis=1,
-                                                            keepdims=True)
+            base = current if current is not None else read_back(model, handover, rec)
+            rows, dirs, sig = far_directions(base, handover, with_sigma=True)
+            old = base.points[rows, :3] / np.linalg.norm(base.points[rows, :3], axis=1,
+                                                         keepdims=True)
             ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
             move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
             far_moves.append(move)
+            pts = base.points.copy()
+            pts[rows] = np.concatenate([dirs, np.zeros((len(rows), 1))], axis=1)
+            base = replace(base, points=pts)
             for p, d in zip(rows.tolist(), dirs):
                 rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
             if move < cfg.far_point_resolve_sigma:
+                if current is not None:
+                    current, lin_reuse = base, None
                 break           # directions updated, but they hardly moved: no re-solve
+            if gauss_newton:
+                t4 = time.perf_counter()
+                with blas_threads(1):
+                    lin = _linearize(base, handover, cfg, datum, scale_cam, gradient=True)
+                    stepped, _ = gauss_newton_step(base, lin)
+                cost = robust_cost(stepped, handover, cfg)
+                t_gn += time.perf_counter() - t4
+                if cost < lin.cost:
+                    current, lin_reuse = stepped, lin
+                    rounds.append({"method": "gauss_newton", "iterations": 1,
+                                   "initial_cost": lin.cost, "final_cost": cost})
+                    continue
+                logger.info("Gauss-Newton re-solve did not lower the cost (%.6g -> %.6g): "
+                            "Ceres re-solve", lin.cost, cost)
+                if current is not None:     # rec no longer holds the estimate: stop here
+                    current, lin_reuse = base, None
+                    break
         with native_output_captured(log_path) as captured:
             if r == 0:      # the re-solve reuses the problem: the held far points are constant
                 ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)   # blocks,
             summary = ba.solve()            # read from rec's memory, updated in place above
         log_parts += captured
         cs = summary.ceres_summary
-        rounds.append({"iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
+        rounds.append({"method": "ceres",
+                       "iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
                        "initial_cost": float(cs.initial_cost),
                        "final_cost": float(cs.final_cost)})
         if not summary.is_solution_usable():
             raise EstimationError(f"Ceres batch adjustment failed: {cs.message}")
     times["solve_s"] = time.perf_counter() - t1
+    if t_gn:
+        times["gauss_newton_s"] = t_gn
 
     # ---- covariances
     C = len(model.rig)
@@ -625,7 +794,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     rig_cov: list = [None] * C
     cov_info = {"estimated": False}
     t2 = time.perf_counter()
-    refined = read_back(model, handover, rec)
+    refined = current if current is not None else read_back(model, handover, rec)
     times["read_back_s"] = time.perf_counter() - t2
     resid = _residual_sigma0(refined, handover)
     # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
@@ -639,15 +808,17 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     if cfg.refine_cam_from_rig:
         n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
     redundancy = n_obs - n_unknowns
-    s0_post = float(math.sqrt(2.0 * cs.final_cost / redundancy)) if redundancy > 0 else None
-    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
-    backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    final_cost = float(rounds[-1]["final_cost"])
+    s0_post = float(math.sqrt(2.0 * final_cost / redundancy)) if redundancy > 0 else None
     if cfg.covariance and backend == "numpy":
         t3 = time.perf_counter()
         s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
         try:
             with blas_threads(1):   # small dense algebra: extra BLAS threads only spin
-                pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
+                if lin_reuse is not None:   # S of the Gauss-Newton step, one step before
+                    pc_, ic_, rc_ = _covariance_from(lin_reuse, refined)
+                else:
+                    pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
             s2 = s0 * s0
             pose_cov = pc_ * s2
             pose_cov[datum] = 0.0
@@ -735,7 +906,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         "far_points_held": n_far,
         "far_direction_moves_rms_sigma": far_moves,
         "initial_cost": float(rounds[0]["initial_cost"]),
-        "final_cost": float(cs.final_cost),
+        "final_cost": final_cost,
+        "far_point_resolve": "gauss_newton" if gauss_newton else "ceres",
         "num_residuals": int(cs.num_residuals),
         "num_threads_used": int(cs.num_threads_used),
         "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
