@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import os
+import signal
 import sys
 from typing import Callable, Iterator
 
@@ -20,25 +22,80 @@ def run_stage(group: click.Group) -> None:
     """Run the click group. Every failure the user can act on ends in ONE line on stderr:
     `MvbaError` -> 'mvba: error: ...', exit 1; a usage error (unknown option, bad choice,
     missing argument) -> 'mvba: error: ...; see 'mvba CMD --help'', exit 2; Ctrl-C -> 'mvba:
-    interrupted; ...', exit 130. Anything else is a bug and keeps its traceback."""
+    interrupted; ...', exit 130 (also when it arrives while another message is printed).
+    Anything else is a bug and keeps its traceback.
+
+    The line goes to the stderr the process started with: descriptors 1 and 2 are saved first
+    and put back before it is printed (a native library's output may have been redirected
+    into a log file when the failure or the interrupt arrived, `mvba.io.colmap`).
+    """
+    std = _save_std_fds()
+    try:
+        try:
+            code = _run(group, std)
+        except KeyboardInterrupt:
+            code = _interrupted(std)
+    finally:
+        for fd in std:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+    sys.exit(code)
+
+
+def _run(group: click.Group, std: tuple[int, ...]) -> int:
+    """Run `group`; the exit code, after printing the one line of a failure."""
     from mvba.errors import MvbaError
 
     try:
         rc = group.main(standalone_mode=False, prog_name="mvba")
     except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo(INTERRUPTED, err=True)
-        sys.exit(130)
+        return _interrupted(std)
     except click.UsageError as e:
         hint = f"; see '{e.ctx.command_path} --help'" if e.ctx is not None else ""
-        click.echo(f"mvba: error: {_one_line(e.format_message()).rstrip('.')}{hint}", err=True)
-        sys.exit(e.exit_code)
+        _say(std, f"mvba: error: {_one_line(e.format_message()).rstrip('.')}{hint}")
+        return e.exit_code
     except click.ClickException as e:
-        click.echo(f"mvba: error: {_one_line(e.format_message())}", err=True)
-        sys.exit(e.exit_code)
+        _say(std, f"mvba: error: {_one_line(e.format_message())}")
+        return e.exit_code
     except MvbaError as e:
-        click.echo(f"mvba: error: {_one_line(e)}", err=True)
-        sys.exit(1)
-    sys.exit(rc if isinstance(rc, int) else 0)
+        _say(std, f"mvba: error: {_one_line(e)}")
+        return 1
+    return rc if isinstance(rc, int) else 0
+
+
+def _interrupted(std: tuple[int, ...]) -> int:
+    """Print the interrupt line (a further Ctrl-C ignored meanwhile); 130. A Ctrl-C after it
+    ends the process at once (the system's default action: no traceback, no second line)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        _say(std, INTERRUPTED)
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+    return 130
+
+
+def _save_std_fds() -> tuple[int, ...]:
+    """Duplicates of descriptors 1 and 2 as the process started ((), when they are closed)."""
+    try:
+        out = os.dup(1)
+    except OSError:
+        return ()
+    try:
+        return out, os.dup(2)
+    except OSError:
+        os.close(out)
+        return ()
+
+
+def _say(std: tuple[int, ...], line: str) -> None:
+    """`line` on stderr, with descriptors 1 and 2 put back to `std` first."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    for fd, saved in zip((1, 2), std):
+        with contextlib.suppress(OSError):
+            os.dup2(saved, fd)
+    click.echo(line, err=True)
 
 
 @contextlib.contextmanager

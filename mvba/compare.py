@@ -24,8 +24,9 @@ Ceres log) and ``reference/`` (pycolmap's database, model and log). They are all
 one hidden staging folder ``<ws>/.compare.XXXX.partial/`` and published together at the end
 (`mvba.io.atomic.publish`: SIGINT deferred, the previous run's outputs moved away first,
 ``comparison.json`` moved in last), so an interrupt, a failure or a full disk leaves the
-previous complete outputs (or none) and no temporary entry. The incremental result
-(``model.npz``) is never modified.
+previous complete outputs (or none) and no temporary entry; what a run killed outright
+(SIGKILL) left is rolled back and removed by the next run (`mvba.io.atomic.recover`). The
+incremental result (``model.npz``) is never modified.
 
 `export(workspace, fmt, out, ...)` writes a workspace's model as COLMAP (binary / text), PLY,
 JSON or TUM.
@@ -288,13 +289,14 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     A failing solution (Ceres, the mvba batch, pycolmap's reference) is recorded in the JSON
     with its one-line reason; the stage fails only when nothing could be compared.
     """
-    from mvba.io.atomic import atomic_write_text, publish, staging_dir
+    from mvba.io.atomic import atomic_write_text, publish, recover, staging_dir
 
     cfg = config or CompareConfig()
     cfg.validate()
     ws = Path(workspace)
     out_json = ws / "comparison.json"
     model = load_workspace(ws)
+    recover(ws, "compare")      # a run killed mid-publish: its previous outputs back first
     if out_json.exists() and not overwrite:
         logger.info("%s exists; compare-batch skipped (pass --overwrite to redo)", out_json)
         return out_json

@@ -1,6 +1,7 @@
 """The `mvba calibrate` stage: images of a board -> rig.yaml, calibration_report.json, plots."""
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import time
@@ -12,11 +13,14 @@ from mvba.calibration.pipeline import calibrate_detections, detect_board
 from mvba.calibration.report import (build_report, plot_coverage, plot_names, plot_residuals,
                                      plot_view_rms)
 from mvba.calibration.target import load_target
-from mvba.io.atomic import atomic_write_bytes, atomic_write_text
+from mvba.errors import DiskFullError, OutputError
+from mvba.io.atomic import (atomic_write_bytes, atomic_write_text, check_writable, publish,
+                            recover, staging_dir)
 
 logger = logging.getLogger(__name__)
 
 REPORT_NAME = "calibration_report.json"
+STAGING_NAME = "calibrate"      # the staging folder OUT_DIR/.calibrate.XXXX.partial/
 
 
 def output_paths(out_path: str | Path, plots: bool = True) -> dict[str, Path]:
@@ -35,10 +39,19 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     images_dir holds one folder per camera with the same frame names (`detect.list_images`),
     target_path a board description (`target.load_target`). If rig.yaml exists and not
     `overwrite`, nothing is recomputed and the existing paths are returned. Bad input raises an
-    `MvbaError` subclass before anything is written; rig.yaml is written last, so its presence
-    means a finished calibration.
+    `MvbaError` subclass before anything is written.
+
+    The outputs are published as one unit (`mvba.io.atomic.staging_dir` + `publish`, as
+    compare-batch does): written into ``OUT_DIR/.calibrate.XXXX.partial/`` and moved beside
+    rig.yaml together, rig.yaml (the done marker) last; every previous output of that name
+    (the plots too, also when this run makes none) is replaced with them. An interrupt or a
+    full disk leaves the previous complete outputs or none, never a mix.
     """
     paths = output_paths(out_path, config.plots)
+    out = Path(out_path)
+    folder = out.parent if str(out.parent) else Path(".")
+    if folder.is_dir():
+        recover(folder, STAGING_NAME)   # a run killed mid-publish: previous outputs back first
     if paths["rig"].exists() and not overwrite:
         logger.info("%s exists; calibration skipped (overwrite=True recomputes it)",
                     paths["rig"])
@@ -46,6 +59,7 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     t0 = time.perf_counter()
     target = load_target(target_path)
     images = list_images(images_dir)
+    check_writable(out, overwrite=True)     # read-only or full: one line before the work
     logger.info("%d cameras (%s), %d frames, %d images", len(images.camera_names),
                 ", ".join(images.camera_names), len(images.frame_names), images.num_images)
     det, det_info = detect_board(images, target, config, progress=progress)
@@ -63,8 +77,31 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     report["outputs"] = {k: str(p.name) for k, p in paths.items()}
     for w in report["warnings"]:
         logger.warning("%s", w)
-    for k, data in blobs.items():
-        atomic_write_bytes(paths[k], data)
-    atomic_write_text(paths["report"], json.dumps(report, indent=2) + "\n")
-    result.rig.save(paths["rig"])
+    _check_folder(folder)
+    with staging_dir(folder, STAGING_NAME) as stage:
+        for k, data in blobs.items():
+            atomic_write_bytes(stage / paths[k].name, data)
+        atomic_write_text(stage / paths["report"].name, json.dumps(report, indent=2) + "\n")
+        result.rig.save(stage / paths["rig"].name)
+        publish(stage, folder, unit_names(out))
     return paths
+
+
+def unit_names(out_path: str | Path) -> list[str]:
+    """The names `calibrate` publishes as one unit beside rig.yaml: every plot (made or not),
+    the report, rig.yaml last (its presence marks a finished calibration)."""
+    out = Path(out_path)
+    return [p.name for p in plot_names(out).values()] + [REPORT_NAME, out.name]
+
+
+def _check_folder(folder: Path) -> None:
+    """Create the output folder (parents too); `OutputError` (one line) when impossible."""
+    if folder.is_dir():
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFullError(folder) from None
+        raise OutputError(f"{folder}: cannot create output folder ({e.strerror}); choose a "
+                          "writable location") from None

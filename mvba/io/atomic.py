@@ -110,7 +110,8 @@ def check_writable(path: str | Path, overwrite: bool = False) -> Path:
         raise OutputError(f"{parent}: cannot create output folder (a file of that name "
                           "exists); choose another output path")
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=parent))
+        with sigint_deferred():     # an interrupt in between would leave the probe behind
+            os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=parent))
     except OSError as e:
         raise _write_error(path, e) from None
     return path
