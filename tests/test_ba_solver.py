@@ -385,3 +385,42 @@ def test_relinearisation_threshold_trades_work_for_accuracy():
     n_t = sum(s.relinearized_variables for s in tight.history)
     n_l = sum(s.relinearized_variables for s in loose.history)
     assert n_t > 2 * n_l
+
+
+def _with_lone_ray_point(ba, k: int, pb):
+    """A copy of `ba` plus a point 0.3 m in front of camera 0 of pose k with two rays of that
+    camera: one 3 sigma off, one pointing away from it (rejected: behind), so that the point has
+    a single active ray and is switched off (a corrupted track after its other rays' rejection)."""
+    b = ba.copy()
+    R, t = b.pose_estimates()
+    Rcw = pb["Rc"][0] @ R[k]
+    tcw = pb["Rc"][0] @ t[k] + pb["tc"][0]
+    X = -Rcw.T @ tcw + 0.3 * Rcw.T @ np.array([0.0, 0.0, 1.0])
+    i = b.add_points(from_euclidean(X[None]), -R[k].T @ t[k])
+    rays = np.array([[3 * SIGMA, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    b.add_factors(np.full(2, k), np.zeros(2, int), np.repeat(i, 2), rays, SIGMA)
+    return b, int(i[0])
+
+
+@pytest.mark.parametrize("mode", ["incremental", "batch"])
+def test_switched_off_point_pulls_no_pose(mode):
+    """A point switched off (one active ray left) must drop out of the pose sums H_pp, g_p as
+    well as of the Schur complement: its ray would otherwise tie its pose to a point position
+    nothing estimates any more (fault_clean, 10 % outlier tracks: 1.7 vs 0.29 cm ATE)."""
+    pb = _problem(seed=4, n_poses=6, n_points=150)
+    ba, _ = _incremental(pb)
+    b, i = _with_lone_ray_point(ba, 3, pb)
+    runs = []
+    for s in (ba.copy(), b):
+        if mode == "batch":
+            s.solve_batch()
+        else:
+            for _ in range(3):
+                s.update()
+        runs.append(s.pose_estimates())
+    assert not b.point_active()[i] and b.factor_active()[-2:].tolist() == [True, False]
+    (R0, t0), (R1, t1) = runs
+    np.testing.assert_allclose(_centres(R1, t1), _centres(R0, t0), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(R1, R0, rtol=0, atol=1e-10)
+    # the ray is not counted either (relinearisation threshold: RMS over a pose's rays)
+    assert b.poses.nf[3] == ba.poses.nf[3]

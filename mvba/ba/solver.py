@@ -30,7 +30,9 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
 Robust loss: IRLS weights of the configured kernel, evaluated when a factor is (re)linearised;
 factors whose whitened residual exceeds `reject_sigma` (or whose point is behind the ray) are
 switched off at that linearisation (they may come back at a later one). A point whose active
-factors no longer fix it (fewer than two rays, or H_ll singular) is switched off as a whole.
+factors no longer fix it (fewer than two rays, or H_ll singular) is switched off as a whole:
+its remaining rays leave the Schur complement *and* the pose sums H_pp, g_p (`_sync_pose_sums`),
+else each would tie its pose to a point position that nothing estimates any more.
 """
 from __future__ import annotations
 
@@ -199,7 +201,7 @@ class RayBundleAdjuster:
             "w": ((), float, 0.0), "e": ((2,), float, 0.0), "Ap": ((2, 6), float, 0.0),
             "Al": ((2, 3), float, 0.0), "B": ((6, 3), float, 0.0),
             "in_schur": ((), bool, False), "linearized": ((), bool, False),
-            "looks": ((), np.int64, 0)})
+            "looks": ((), np.int64, 0), "in_pose": ((), bool, False)})
         self._W = np.zeros((0, 0))        # sum of point Schur contributions, (6K, 6K)
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
         self._pending_factors = 0
@@ -348,15 +350,18 @@ class RayBundleAdjuster:
 
     # ------------------------------------------------------------------ linearisation
     def _linearize(self, idx: np.ndarray) -> None:
-        """(Re)linearise factors `idx` at theta; update their pose sums H_pp, g_p."""
+        """(Re)linearise factors `idx` at theta. Their old pose-sum contributions (H_pp, g_p)
+        are removed here; the new ones are added by `_refresh_points` of their points, which
+        decides whether the point is active (a factor of an inactive point pulls no pose)."""
         if len(idx) == 0:
             return
         f, p, q = self.factors, self.poses, self.points
         kf = f.kf[idx]
         # remove the old contributions of factors linearised before
-        old = idx[f.linearized[idx]]
+        old = idx[f.in_pose[idx]]
         if len(old):
             self._pose_sums(old, sign=-1.0)
+            f.in_pose[old] = False
         R = p.R[kf]
         t = p.t[kf] + (R @ q.A[f.pt[idx]][:, :, None])[:, :, 0]     # rig_from_anchor
         lin = linearize_rays(q.X[f.pt[idx]], R, t, self.cam_R[f.cam[idx]],
@@ -378,7 +383,6 @@ class RayBundleAdjuster:
         f.active[idx] = ok
         f.linearized[idx] = True
         f.looks[idx] += 1
-        self._pose_sums(idx, sign=1.0)
 
     def _pose_sums(self, idx: np.ndarray, sign: float) -> None:
         f, p = self.factors, self.poses
@@ -392,6 +396,24 @@ class RayBundleAdjuster:
         p.g[uk] += sign * _scatter_sum(inv, g, len(uk))
         p.nf[uk] += int(sign) * np.bincount(inv, weights=f.active[idx], minlength=len(uk)
                                             ).astype(np.int64)
+
+    def _sync_pose_sums(self, fid: np.ndarray) -> None:
+        """Factors `fid` contribute to the pose sums H_pp, g_p exactly when they and their point
+        are active. A factor of a point switched off (fewer than two active rays, or H_ll
+        singular) must not stay in H_pp: it would act as a ray to a *fixed* point, a stiff prior
+        on its pose at a position nothing estimates any more (measured on fault_clean with 10 %
+        outlier tracks: one such ray, 0.3 m from keyframe 1, held the whole trajectory 1.7 cm
+        off the optimum of the other 9,613 rays)."""
+        f, q = self.factors, self.points
+        want = f.active[fid] & q.active[f.pt[fid]]
+        drop = fid[f.in_pose[fid] & ~want]
+        add = fid[~f.in_pose[fid] & want]
+        if len(drop):
+            self._pose_sums(drop, sign=-1.0)
+            f.in_pose[drop] = False
+        if len(add):
+            self._pose_sums(add, sign=1.0)
+            f.in_pose[add] = True
 
     # ------------------------------------------------------------------ Schur complement
     def _factors_of_points(self, pts_mask: np.ndarray) -> np.ndarray:
@@ -429,6 +451,7 @@ class RayBundleAdjuster:
         q.z[pts] = (Linv @ gl[:, :, None])[:, :, 0]
         q.nf[pts] = nf
         q.active[pts] = good
+        self._sync_pose_sums(fid)
         # new B blocks of all factors of these points (zero for inactive factors / points)
         Hpl = _wAtA(f.w[fid], f.Ap[fid], f.Al[fid])
         B = Hpl @ np.swapaxes(q.Linv[f.pt[fid]], 1, 2)
@@ -692,6 +715,7 @@ class RayBundleAdjuster:
         p.g[:p.n] = 0.0
         p.nf[:p.n] = 0
         f.linearized[:F] = False
+        f.in_pose[:F] = False
         f.in_schur[:F] = False
         q.in_schur[:q.n] = False
         self._W[:] = 0.0
