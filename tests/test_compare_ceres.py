@@ -247,8 +247,11 @@ def test_numpy_and_pycolmap_covariances_agree():
     experimental_custom_poses workaround) and mvba's numpy Schur complement."""
     est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
     for loss in ("trivial", "cauchy"):
-        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))
+        # the same estimate for both: the far-point re-solve by Ceres (the pycolmap backend's)
+        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy",
+                                                  far_point_resolve="ceres"))
         b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap"))
+        assert a.summary["far_point_resolve"] == b.summary["far_point_resolve"] == "ceres"
         assert a.summary["covariance"]["backend"].startswith("numpy")
         assert b.summary["covariance"]["backend"].startswith("pycolmap")
         kf = est.keyframes[1:]
@@ -409,3 +412,114 @@ def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
                                np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n,
                                damping)
     np.testing.assert_allclose(S, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_reduced_gradient_and_point_step_equal_the_dense_gauss_newton_step(duplicates):
+    """`_reduced_normal_matrix(..., res=r)`: the reduced gradient and the back-substituted point
+    step give the same Gauss-Newton step as solving the full dense (damped) normal equations."""
+    from mvba.ba.colmap_batch import _reduced_normal_matrix
+
+    rng = np.random.default_rng(7)
+    F, C, Q, k = 4, 2, 9, 2
+    fcol = {1: 0, 2: 6, 3: 12}
+    scol = {1: 18}
+    intr = [(24, k), (24 + k, k)]
+    n = 24 + 2 * k
+    obs = [(f, c, p) for f in range(F) for c in range(C) for p in range(Q) if rng.random() < 0.8]
+    obs += [(f, c, -1) for f in range(F) for c in range(C)]
+    if duplicates:
+        obs.append(obs[5])
+    obs.sort(key=lambda o: (o[1], o[0]))
+    of, oc, op = (np.array([o[i] for o in obs]) for i in range(3))
+    O, W = len(obs), 12 + k
+    Lo = rng.normal(size=(O, 2, W))
+    Jpt = rng.normal(size=(O, 2, 3))
+    r = rng.normal(size=(O, 2))
+    J = np.zeros((2 * O, n + 3 * Q))
+    for o in range(O):
+        rr = slice(2 * o, 2 * o + 2)
+        if of[o] in fcol:
+            J[rr, fcol[of[o]]:fcol[of[o]] + 6] += Lo[o, :, 0:6]
+        if oc[o] in scol:
+            J[rr, scol[oc[o]]:scol[oc[o]] + 6] += Lo[o, :, 6:12]
+        J[rr, intr[oc[o]][0]:intr[oc[o]][0] + k] += Lo[o, :, 12:12 + k]
+        if op[o] >= 0:
+            J[rr, n + 3 * op[o]:n + 3 * op[o] + 3] += Jpt[o]
+    damping = 1e-8
+    N = J.T @ J + np.diag(np.r_[np.zeros(n), np.full(3 * Q, damping)])
+    ref = -np.linalg.solve(N, J.T @ r.reshape(-1))
+    S, g, point_step = _reduced_normal_matrix(
+        Lo, Jpt, of * C + oc, np.array([fcol.get(f, -1) for f in of]),
+        np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n, damping, res=r)
+    dc = -np.linalg.solve(S, g)
+    np.testing.assert_allclose(dc, ref[:n], rtol=1e-7, atol=1e-9 * np.abs(ref).max())
+    np.testing.assert_allclose(point_step(dc), ref[n:].reshape(Q, 3), rtol=1e-7,
+                               atol=1e-9 * np.abs(ref).max())
+
+
+def _sigma_diffs(a, b):
+    """Max |a - b| / sigma_b over keyframe poses (rotation, translation), intrinsics and
+    cam_from_rig; max relative difference of their sigmas."""
+    out = {"pose": 0.0, "intrinsics": 0.0, "rig": 0.0, "sigma": 0.0}
+    for f in a.model.keyframes[1:]:
+        pa = Rigid3.from_matrix(np.c_[a.model.rig_from_world_R[f], a.model.rig_from_world_t[f]])
+        pb = Rigid3.from_matrix(np.c_[b.model.rig_from_world_R[f], b.model.rig_from_world_t[f]])
+        s = np.sqrt(np.diag(b.pose_cov[f]))
+        out["pose"] = max(out["pose"], np.abs(pb.local(pa) / s).max())
+        out["sigma"] = max(out["sigma"], np.abs(np.sqrt(np.diag(a.pose_cov[f])) / s - 1).max())
+    for c in range(len(a.model.rig)):
+        ca, cb_ = a.model.rig.cameras[c], b.model.rig.cameras[c]
+        if b.intrinsics_cov[c] is not None:
+            s = np.sqrt(np.diag(b.intrinsics_cov[c]))
+            m = s > 0
+            d = (np.asarray(ca.camera.params) - np.asarray(cb_.camera.params))[m] / s[m]
+            out["intrinsics"] = max(out["intrinsics"], np.abs(d).max())
+            sa = np.sqrt(np.diag(a.intrinsics_cov[c]))[m]
+            out["sigma"] = max(out["sigma"], np.abs(sa / s[m] - 1).max())
+        if b.cam_from_rig_cov[c] is not None:
+            s = np.sqrt(np.diag(b.cam_from_rig_cov[c]))
+            d = cb_.cam_from_rig.local(ca.cam_from_rig) / s
+            out["rig"] = max(out["rig"], np.abs(d).max())
+            sa = np.sqrt(np.diag(a.cam_from_rig_cov[c]))
+            out["sigma"] = max(out["sigma"], np.abs(sa / s - 1).max())
+    return out
+
+
+def test_gauss_newton_re_solve_matches_the_ceres_re_solve():
+    """The far-point re-solve as one Gauss-Newton step (default) ends where a second Ceres solve
+    ends, within the solver's own tolerance, at the same cost; its covariance (the step's
+    normal matrix, one step before the end) has the same sigmas."""
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    gn = run_ceres_batch(est, CeresBatchConfig())
+    ce = run_ceres_batch(est, CeresBatchConfig(far_point_resolve="ceres"))
+    assert gn.summary["far_point_resolve"] == "gauss_newton"
+    assert [r["method"] for r in gn.summary["rounds"]] == ["ceres", "gauss_newton"]
+    assert [r["method"] for r in ce.summary["rounds"]] == ["ceres", "ceres"]
+    assert gn.summary["far_direction_moves_rms_sigma"][0] > 0.5      # the re-solve ran
+    d = _sigma_diffs(gn, ce)
+    # measured: poses 0.07, intrinsics 0.15, rig 0.14 sigma; sigmas 0.4 %
+    assert d["pose"] < 0.2 and d["intrinsics"] < 0.3 and d["rig"] < 0.3, d
+    assert d["sigma"] < 0.01, d
+    c_gn, c_ce = gn.summary["final_cost"], ce.summary["final_cost"]
+    assert abs(c_gn - c_ce) < 1e-3 * c_ce, (c_gn, c_ce)
+    assert gn.summary["rounds"][1]["final_cost"] < gn.summary["rounds"][1]["initial_cost"]
+
+
+def test_gauss_newton_step_that_does_not_lower_the_cost_falls_back_to_ceres(monkeypatch):
+    import mvba.ba.colmap_batch as cbm
+
+    def bad_step(model, lin):
+        moved, dc = real(model, lin)
+        R = moved.rig_from_world_R.copy()
+        R[model.keyframes[1:]] = R[model.keyframes[1:]] @ Rigid3.exp(
+            [0.05, 0, 0, 0, 0, 0]).rotation_matrix
+        return replace(moved, rig_from_world_R=R), dc
+
+    real = cbm.gauss_newton_step
+    monkeypatch.setattr(cbm, "gauss_newton_step", bad_step)
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    res = run_ceres_batch(est, CeresBatchConfig())
+    assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
+    ce = run_ceres_batch(est, CeresBatchConfig(far_point_resolve="ceres"))
+    np.testing.assert_allclose(res.model.rig_from_world_t, ce.model.rig_from_world_t, atol=1e-9)

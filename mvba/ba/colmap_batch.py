@@ -364,8 +364,9 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     Gauss-Newton step ``S dc = -g``.
     """
     O, _, W = Lo.shape
-    # global column of every local column (-1: not variable)
-    cols = np.full((O, W), -1, dtype=np.int64)
+    # global column of every local column; n (a trash row/column, dropped at the end) where
+    # the block is not variable, so that every image is handled with full-width slices
+    cols = np.full((O, W), n, dtype=np.int64)
     mf = frame_col >= 0
     cols[mf, 0:6] = frame_col[mf, None] + np.arange(6)
     ms = sensor_col >= 0
@@ -373,63 +374,71 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     for c, (o0, k) in enumerate(intr):
         m = cam == c
         cols[m, 12:12 + k] = o0 + np.arange(k)
-    S = np.zeros((n, n))
+    S = np.zeros((n + 1, n + 1))
     bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-    if len(bounds) - 1 == len(np.unique(image)):    # each image already contiguous
-        order = np.arange(O)
-        Ls, Js, ps = Lo, Jpt, point
+    runs = image[bounds[:-1]]
+    if np.unique(runs).size == runs.size:           # each image already contiguous
+        order = None
+        Ls, Js, ps, cs = Lo, Jpt, point, cols
     else:
         order = np.argsort(image, kind="stable")
         srt = image[order]
         bounds = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1], True])
-        Ls, Js, ps = Lo[order], Jpt[order], point[order]   # each image a contiguous slice
+        Ls, Js, ps, cs = Lo[order], Jpt[order], point[order], cols[order]   # images contiguous
     mp = ps >= 0
     Q = int(Q) if np.any(mp) else 0
-    B = np.zeros((n, Q, 3))                     # J_c^T J_p, per point a (n, 3) block
-    Bf = B.reshape(-1)
+    B = np.zeros((Q, n, 3))                     # J_c^T J_p, per point a (n, 3) block
     if Q:
         Jm = Js[mp]
-        JtJ = np.matmul(Jm.transpose(0, 2, 1), Jm).reshape(-1, 9)
-        H = np.stack([np.bincount(ps[mp], weights=JtJ[:, k], minlength=Q) for k in range(9)],
-                     axis=1).reshape(Q, 3, 3)
+        pm = ps[mp]
+        H = np.empty((Q, 3, 3))
+        for a in range(3):                      # symmetric: 6 sums over the observations
+            for b in range(a, 3):
+                H[:, a, b] = H[:, b, a] = np.bincount(
+                    pm, weights=Jm[:, 0, a] * Jm[:, 0, b] + Jm[:, 1, a] * Jm[:, 1, b],
+                    minlength=Q)
         Hinv = _sym3_inverse(H + damping * np.eye(3))
         # the hand-over leaves out duplicates in an image; if any remain, scatter with add.at
-        key = image[order][mp].astype(np.int64) * Q + ps[mp]
-        unique_in_image = np.unique(key).size == key.size
+        key = np.sort((image if order is None else image[order])[mp].astype(np.int64) * Q + pm)
+        unique_in_image = not np.any(key[1:] == key[:-1])
     if res is not None:
-        rs = res[order]
-        g = np.zeros(n)
+        rs = res if order is None else res[order]
+        g = np.zeros(n + 1)
         gp = np.zeros((Q, 3))
         if Q:
-            JtR = np.einsum("oki,ok->oi", Js[mp], rs[mp])
-            gp = np.stack([np.bincount(ps[mp], weights=JtR[:, k], minlength=Q)
+            JtR = Jm[:, 0, :] * rs[mp][:, 0:1] + Jm[:, 1, :] * rs[mp][:, 1:2]
+            gp = np.stack([np.bincount(pm, weights=JtR[:, k], minlength=Q)
                            for k in range(3)], axis=1)
     for s0, e0 in zip(bounds[:-1], bounds[1:]):
-        cj = cols[order[s0]]
-        loc = np.flatnonzero(cj >= 0)
-        if not loc.size:
+        cj = cs[s0]
+        if np.all(cj == n):
             continue
-        Li = Ls[s0:e0][:, :, loc]               # (Oi, 2, w)
-        G = Li.reshape(-1, loc.size).T @ Li.reshape(-1, loc.size)
-        S[np.ix_(cj[loc], cj[loc])] += G
+        Li = Ls[s0:e0].reshape(-1, W)           # (2 Oi, W) view
+        S[np.ix_(cj, cj)] += Li.T @ Li          # repeated trash indices: only the trash is lost
         if res is not None:
-            g[cj[loc]] += Li.reshape(-1, loc.size).T @ rs[s0:e0].reshape(-1)
+            g[cj] += Li.T @ rs[s0:e0].reshape(-1)
         if Q:
-            v = mp[s0:e0]
-            K = np.matmul(Li[v].transpose(0, 2, 1), Js[s0:e0][v])     # (Oi, w, 3)
-            at = (cj[loc][None, :, None] * (3 * Q) + 3 * ps[s0:e0][v][:, None, None] +
-                  np.arange(3)).ravel()
-            if unique_in_image:     # no repeated index: a plain fancy-index add is exact
-                Bf[at] += K.ravel()
-            else:
-                np.add.at(Bf, at, K.ravel())
-    Bq = B.transpose(1, 0, 2)                              # (Q, n, 3) view
+            v = slice(s0, e0) if np.all(mp[s0:e0]) else s0 + np.flatnonzero(mp[s0:e0])
+            Lv, Jv, pv = Ls[v], Js[v], ps[v]
+            for a, b in ((0, 6), (6, 12), (12, W)):     # frame, cam_from_rig, intrinsics
+                k = int(np.count_nonzero(cj[a:b] != n))   # variable ones come first
+                if not k:
+                    continue
+                K = Lv[:, 0, a:a + k, None] * Jv[:, 0, None, :] + \
+                    Lv[:, 1, a:a + k, None] * Jv[:, 1, None, :]      # (Oi, k, 3) L^T J
+                blk = (pv, slice(cj[a], cj[a] + k))
+                if unique_in_image:     # no repeated point in the image: a plain add is exact
+                    B[blk] += K
+                else:
+                    np.add.at(B, blk, K)
+    S = S[:n, :n]
+    Bq = B
     BH = np.matmul(Bq, Hinv) if Q else np.zeros((0, n, 3))
     if Q:
         S -= np.tensordot(BH, Bq, axes=([0, 2], [0, 2]))
     if res is None:
         return S
-    g = g - np.einsum("qni,qi->n", BH, gp)
+    g = g[:n] - np.einsum("qni,qi->n", BH, gp)
 
     def point_step(dc: np.ndarray) -> np.ndarray:
         if not Q:
