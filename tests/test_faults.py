@@ -543,14 +543,12 @@ def test_outlier_tracks_rejected_and_accuracy_kept(clean, outliers):
         assert rep["evaluation"]["ate_rmse_m"] < 0.0015 * path_m
 
 
-@pytest.mark.xfail(strict=True, reason="mvba reconstruct: for 2 of 3 corruptions the outliers "
-                   "that survive (<= 8 of 10k rays, <= 4 points) cost accuracy: ATE 0.94 / 1.69 cm "
-                   "vs 0.11 / 0.29 cm with the same tracks removed (8x, 6x); seed 1: identical")
 @slow
 def test_outlier_tracks_cost_no_more_than_removing_them(outliers):
+    # was 1.00, 8.1, 5.9: a switched-off outlier point's last ray stayed in the BA's pose sums
     ratios = [r["report"]["evaluation"]["ate_rmse_m"] / r["control"]["evaluation"]["ate_rmse_m"]
               for r in outliers]
-    assert max(ratios) <= 1.5, ratios                          # measured 1.00, 8.1, 5.9
+    assert max(ratios) <= 1.5, ratios                          # measured 1.00, 1.00, 1.00
 
 
 # ============================================================================ 5. pure rotation
