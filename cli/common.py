@@ -43,24 +43,46 @@ def run_stage(group: click.Group) -> None:
 
 
 def _run(group: click.Group, std: tuple[int, ...]) -> int:
-    """Run `group`; the exit code, after printing the one line of a failure."""
+    """Run `group`; the exit code, after printing the one line of a failure.
+
+    An exception raised while a Ctrl-C was being handled (cleanup code that the interrupt left
+    in a broken state, e.g. numpy's `savez` closing a zip whose member is still open) counts
+    as the interrupt: the interrupt is its cause.
+    """
     from mvba.errors import MvbaError
 
     try:
         rc = group.main(standalone_mode=False, prog_name="mvba")
-    except (click.exceptions.Abort, KeyboardInterrupt):
-        return _interrupted(std)
-    except click.UsageError as e:
-        hint = f"; see '{e.ctx.command_path} --help'" if e.ctx is not None else ""
-        _say(std, f"mvba: error: {_one_line(e.format_message()).rstrip('.')}{hint}")
-        return e.exit_code
-    except click.ClickException as e:
-        _say(std, f"mvba: error: {_one_line(e.format_message())}")
-        return e.exit_code
-    except MvbaError as e:
-        _say(std, f"mvba: error: {_one_line(e)}")
-        return 1
+    except BaseException as e:  # noqa: BLE001 - mapped below, anything else re-raised
+        if isinstance(e, click.exceptions.Abort) or _during_interrupt(e):
+            return _interrupted(std)
+        if isinstance(e, click.UsageError):
+            hint = f"; see '{e.ctx.command_path} --help'" if e.ctx is not None else ""
+            _say(std, f"mvba: error: {_one_line(e.format_message()).rstrip('.')}{hint}")
+            return e.exit_code
+        if isinstance(e, click.ClickException):
+            _say(std, f"mvba: error: {_one_line(e.format_message())}")
+            return e.exit_code
+        if isinstance(e, MvbaError):
+            _say(std, f"mvba: error: {_one_line(e)}")
+            return 1
+        raise
     return rc if isinstance(rc, int) else 0
+
+
+def _during_interrupt(e: BaseException) -> bool:
+    """True when `e` is a KeyboardInterrupt or was raised while one was handled (anywhere in
+    its chain of causes and contexts)."""
+    todo, seen = [e], set()
+    while todo:
+        x = todo.pop()
+        if x is None or id(x) in seen:
+            continue
+        if isinstance(x, KeyboardInterrupt):
+            return True
+        seen.add(id(x))
+        todo += [x.__cause__, x.__context__]
+    return False
 
 
 def _interrupted(std: tuple[int, ...]) -> int:

@@ -15,12 +15,10 @@ its reconstruction (`mvba reconstruct`, 3 s), copied into each case's folder.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import io
 import json
-import logging
 import shutil
 import subprocess
 import sys
@@ -30,13 +28,13 @@ from typing import Callable
 import numpy as np
 import pytest
 
+from _cli import REPO, run_cli, snapshot
 from mvba.model import SparseModel
 from mvba.reconstruction import ReconstructConfig, reconstruct
 from mvba.rig import Rig
 from mvba.synthetic.observations import ObservationConfig, simulate_observations
 from mvba.tracking.store import load_tracks
 
-REPO = Path(__file__).resolve().parents[1]
 THIS = "tests/test_bad_inputs_stages.py"
 UNWRITABLE = "/proc/mvba-no-such-dir/out"     # mkdtemp fails there even for root
 
@@ -352,42 +350,6 @@ def _compared(tmp: Path, d: Data) -> Path:
 
 
 # =============================================================================== harness
-def run_cli(argv: list[str]) -> tuple[int, str]:
-    """`mvba ARGV` in-process through the real entry point: (exit code, stderr).
-
-    Log records of mvba (warnings and above, as the CLI prints them) go to the same stderr.
-    """
-    from cli.main import main
-
-    err = io.StringIO()
-    handler = logging.StreamHandler(err)
-    handler.setLevel(logging.WARNING)
-    log = logging.getLogger("mvba")
-    old_argv = sys.argv
-    sys.argv = ["mvba", *argv]
-    log.addHandler(handler)
-    try:
-        with contextlib.redirect_stderr(err):
-            try:
-                main()
-                code = 0
-            except SystemExit as e:
-                code = e.code
-    finally:
-        sys.argv = old_argv
-        log.removeHandler(handler)
-    return code, err.getvalue()
-
-
-def snapshot(root: Path) -> dict[str, str]:
-    """{relative path: sha256 of the file, or 'dir'} of everything under `root` (hidden too)."""
-    out = {}
-    for p in sorted(root.rglob("*")):
-        rel = str(p.relative_to(root))
-        out[rel] = "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
-
-
 def _documented() -> dict[str, str]:
     from test_fuzz_readers import doc_messages
 

@@ -26,11 +26,9 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "sample_data"
+from _cli import SAMPLE, message_lines, run_cli, run_process, snapshot, temp_entries
+
 FULL = re.compile(r"^mvba: error: disk full while writing (?P<x>\S+): free space and re-run$")
-LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
-TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)(\..*)?$")
 
 
 # =============================================================================== harness
@@ -68,10 +66,8 @@ def tiny_fs(tmp_path):
     fs.close()
 
 
-def mvba(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from cli.main import main; main()",
-                           *map(str, argv)], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+def mvba(*argv, timeout: float = 600) -> subprocess.CompletedProcess:
+    return run_process(list(argv), timeout=timeout)
 
 
 def assert_disk_full(r: subprocess.CompletedProcess, output: Path, row: str | None = None,
@@ -85,7 +81,7 @@ def assert_disk_full(r: subprocess.CompletedProcess, output: Path, row: str | No
     assert "Traceback" not in r.stderr, r.stderr[-3000:]
     # the stage's own log records before the failure (calibrate warns about correlated
     # parameters) are not part of the error; the error is one line
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not LOG_RECORD.match(ln)]
+    lines = message_lines(r.stderr)
     assert len(lines) == 1, r.stderr[-3000:]
     m = FULL.match(lines[0])
     assert m, r.stderr
@@ -99,16 +95,6 @@ def assert_disk_full(r: subprocess.CompletedProcess, output: Path, row: str | No
             line = line.replace(k, v)
         assert doc_messages().get(row) == line, (row, line)
     return x
-
-
-def snapshot(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): "dir" if p.is_dir() else
-            hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))}
-
-
-def temp_entries(root: Path, allowed: tuple[str, ...] = ()) -> list[str]:
-    return [str(p.relative_to(root)) for p in root.rglob(".*")
-            if TEMP_ENTRY.match(p.name) and not set(p.relative_to(root).parts) & set(allowed)]
 
 
 def du(path: Path) -> int:
@@ -240,8 +226,6 @@ def _disk_full_after(budget: int):
 
 
 def _run_cli(argv: list[str]) -> tuple[int, str]:
-    from test_bad_inputs_stages import run_cli
-
     return run_cli([str(a) for a in argv])
 
 
@@ -300,3 +284,38 @@ def test_atomic_write_on_a_full_disk_keeps_the_previous_file(tmp_path, monkeypat
             atomic.atomic_write_text(tmp / "model.txt", "x" * 100)
     assert e.value.path == tmp_path / "ws" / "model.txt"
     assert [x.name for x in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_simulated_full_disk_in_calibrate_keeps_every_previous_output(tmp_path, monkeypatch):
+    """The disk fills while calibrate writes its report, after the plots: with --overwrite
+    onto a complete calibration every output stays byte-identical (they are published as one
+    unit), on a first run nothing is written; one line naming the report."""
+    import mvba.io.atomic as atomic
+    from test_calibration_cli import NX, NY, SQ, write_set
+
+    images = write_set(tmp_path / "imgs", range(8), range(8), n_frames=8)
+    target = tmp_path / "board.yaml"
+    target.write_text(f"type: chessboard\ninner_corners: [{NX}, {NY}]\nsquare_size: {SQ}\n")
+    out = tmp_path / "out" / "rig.yaml"
+    argv = [str(a) for a in ["calibrate", images, "--target", target, "--model", "PINHOLE", "--out", out, "-q"]]
+    real = atomic._write_file
+
+    def full_at_the_report(f, data: bytes) -> None:
+        if data.startswith(b"{"):              # the JSON report (plots: PNG, rig: YAML)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(f, data)
+
+    monkeypatch.setattr(atomic, "_write_file", full_at_the_report)
+    expected = (f"mvba: error: disk full while writing {out.parent / 'calibration_report.json'}"
+                ": free space and re-run")
+    rc, err = run_cli(argv, warnings=False)
+    assert rc == 1 and message_lines(err) == [expected], err
+    assert not out.parent.exists() or not any(out.parent.iterdir())
+    monkeypatch.setattr(atomic, "_write_file", real)
+    rc, err = run_cli(argv, warnings=False)
+    assert rc == 0, err
+    before = snapshot(tmp_path)
+    monkeypatch.setattr(atomic, "_write_file", full_at_the_report)
+    rc, err = run_cli(argv + ["--overwrite"], warnings=False)
+    assert rc == 1 and message_lines(err) == [expected], err
+    assert snapshot(tmp_path) == before and not temp_entries(tmp_path)

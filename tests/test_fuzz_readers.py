@@ -25,7 +25,6 @@ takes 1-3.5 s.
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import importlib
@@ -34,7 +33,6 @@ import math
 import os
 import pickle
 import re
-import sys
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -48,6 +46,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from _cli import run_cli
 from mvba.cameras import camera_from_colmap
 from mvba.config import load_config, override, to_dict
 from mvba.errors import MvbaError
@@ -1032,24 +1031,6 @@ def test_bad_input_message(tmp_path, case_id, what, reader, build):
 
 # =============================================================================== CLI cases
 
-def run_cli(argv: list[str]) -> tuple[int, str]:
-    """Run `mvba ARGV` in-process through the real entry point: (exit code, stderr)."""
-    from cli.main import main
-
-    old, err = sys.argv, io.StringIO()
-    sys.argv = ["mvba", *argv]
-    try:
-        with contextlib.redirect_stderr(err):
-            try:
-                main()
-                code = 0
-            except SystemExit as e:
-                code = e.code
-    finally:
-        sys.argv = old
-    return code, err.getvalue()
-
-
 def _sim_config(tmp: Path, extra: str = "") -> str:
     small = ("kind: sequence\nframes: 2\nrig: {preset: mono1, width: 94, height: 60}\n"
              "world: {ground_size: 64, facade_size: 64, sky_size: 64, mountain_texture_width: 64, "
@@ -1122,7 +1103,7 @@ CLI_CASES = [  # (id, bad input, argv builder)
 
 
 def cli_message(argv: Callable[[Path], list[str]], tmp: Path) -> tuple[int, str]:
-    code, err = run_cli(argv(tmp))
+    code, err = run_cli(argv(tmp), warnings=False)
     return code, err.strip().replace(str(tmp), "<tmp>")
 
 

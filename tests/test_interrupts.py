@@ -18,7 +18,6 @@ would not have been mid-stage). Timings on 2 shared cores: about 2-3 minutes for
 from __future__ import annotations
 
 import hashlib
-import re
 import shutil
 import signal
 import subprocess
@@ -29,34 +28,20 @@ from typing import Callable
 
 import pytest
 
+from _cli import REPO, SAMPLE, message_lines, snapshot, spawn, temp_entries
+from _cli import run_process as run
+
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "sample_data"
 INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not written"
-LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
-TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)$|^\..*\.(partial|tmp|old|probe)\.")
 
 
 # =============================================================================== harness
-def _spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
-    err = open(err_path, "w")
-    # SIGINT back to its default in the child, as in a terminal: a test run started in the
-    # background by a non-interactive shell inherits SIGINT ignored, and so would mvba
-    return subprocess.Popen([sys.executable, "-c", "from cli.main import main; main()", *argv],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True,
-                            preexec_fn=_default_sigint)
-
-
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300
               ) -> tuple[int, str]:
     """Run `mvba ARGV`, send SIGINT as soon as `ready()` holds; (exit code, stderr)."""
     err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
-    p = _spawn(argv, err_path)
+    p = spawn(argv, err_path)
     t0 = time.monotonic()
     try:
         while not ready():
@@ -77,28 +62,10 @@ def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: fl
     return rc, text
 
 
-def run(argv: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from cli.main import main; main()", *argv],
-                          cwd=REPO, capture_output=True, text=True, timeout=timeout)
-
-
 def assert_interrupted(rc: int, err: str) -> None:
     assert "Traceback" not in err, err
-    lines = [ln for ln in err.splitlines() if ln.strip() and not LOG_RECORD.match(ln)]
-    assert lines == [INTERRUPTED], err[-3000:]
+    assert message_lines(err) == [INTERRUPTED], err[-3000:]
     assert rc == 130, (rc, err[-3000:])
-
-
-def temp_entries(root: Path, allowed: tuple[str, ...] = ()) -> list[str]:
-    """Temporary names of mvba.io.atomic (and others) anywhere under `root`."""
-    return [str(p.relative_to(root)) for p in root.rglob(".*")
-            if TEMP_ENTRY.match(p.name) and p.name not in allowed
-            and not any(a in p.relative_to(root).parts for a in allowed)]
-
-
-def snapshot(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): "dir" if p.is_dir() else
-            hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))}
 
 
 def partial_of(path: Path) -> Callable[[], bool]:
@@ -360,3 +327,233 @@ def test_calibrate_interrupted(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (out / "rig.yaml").is_file()
     assert not temp_entries(tmp_path)
+
+
+# =============================================================================== the deferral
+def test_sigint_deferred_holds_while_other_threads_run():
+    """`mvba.io.atomic.sigint_deferred` with other threads alive (as OpenBLAS's, OpenCV's and
+    the pools' always are): a SIGINT sent inside the block arrives right after it. Blocking
+    SIGINT in the main thread's mask (the former implementation) did not defer it: the kernel
+    handed the signal to another thread and CPython raised KeyboardInterrupt inside the block
+    (20 of 20 times in a process with numpy imported)."""
+    import os
+    import threading
+
+    from mvba.io.atomic import sigint_deferred
+
+    stop = threading.Event()
+    workers = [threading.Thread(target=stop.wait, daemon=True) for _ in range(3)]
+    for w in workers:
+        w.start()
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        for _ in range(20):
+            where = []
+            with pytest.raises(KeyboardInterrupt):
+                with sigint_deferred():
+                    with sigint_deferred():         # nested: the outermost block delivers
+                        os.kill(os.getpid(), signal.SIGINT)
+                        t0 = time.monotonic()
+                        while time.monotonic() - t0 < 0.01:
+                            pass                    # a signal not deferred is raised here
+                        where.append("inner block finished")
+                    where.append("outer block finished")
+                time.sleep(0.05)                    # delivered before this at the latest
+            assert where == ["inner block finished", "outer block finished"]
+            assert signal.getsignal(signal.SIGINT) is handler
+    finally:
+        stop.set()
+
+
+def test_interrupt_line_reaches_the_original_stderr_when_descriptors_are_swapped(tmp_path):
+    """The CI failure (exit 130, empty stderr): a Ctrl-C arriving while a native library's
+    output is redirected into a log (`mvba.io.colmap.native_output_captured`, if its restore
+    never runs) still gives the one line on the stderr the process started with."""
+    log = tmp_path / "native.log"
+    script = f"""
+import os, click
+from cli.common import run_stage
+
+@click.command()
+def cmd():
+    fd = os.open({str(log)!r}, os.O_WRONLY | os.O_CREAT)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    raise KeyboardInterrupt
+
+run_stage(cmd)
+"""
+    r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert_interrupted(r.returncode, r.stderr)
+    assert r.stderr == INTERRUPTED + "\n"
+    assert INTERRUPTED not in log.read_text()     # (click's own blank line went there)
+
+
+# =============================================================================== killed outright
+KILL_IN_PUBLISH = """
+import os, signal, sys
+from pathlib import Path
+import mvba.io.atomic as atomic
+from mvba.compare import CompareConfig, compare_batch
+
+kill_at = sys.argv[2]             # the number of the rename inside publish, or "after"
+real_publish, real_replace = atomic.publish, os.replace
+calls = []
+
+def replace(src, dst):
+    calls.append(dst)
+    if str(len(calls)) == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real_replace(src, dst)
+
+def publish(stage, folder, names):
+    atomic.os.replace = replace
+    out = real_publish(stage, folder, names)
+    if kill_at == "after":        # published, the staging folder not yet removed
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+atomic.publish = publish
+compare_batch(CompareConfig(reference=False), Path(sys.argv[1]), overwrite=True)
+"""
+
+
+@pytest.mark.parametrize("previous, kill_at", [(True, "2"), (True, "12"), (True, "after"),
+                                                (False, "3")])
+def test_compare_batch_killed_during_its_swap_is_recovered_by_the_next_run(
+        tmp_path, small_workspace, previous, kill_at):
+    """SIGKILL (no `finally` runs) while compare-batch moves its outputs into the workspace:
+    after the first rename (the previous comparison.json moved away, the other previous
+    outputs still in place), before the new comparison.json (the previous outputs away, every
+    other new output in), after the swap (the staging folder with the previous outputs still
+    there); and a first run killed half-way (two of its outputs in). The next run puts the previous complete outputs back (or
+    removes the new ones), or keeps the complete new result, and removes the staging folder;
+    without --overwrite it then skips the finished stage."""
+    from mvba.compare import CompareConfig, compare_batch
+
+    ws = small_workspace
+    if previous:
+        compare_batch(CompareConfig(reference=False), ws)
+    before = snapshot(ws)
+    script = tmp_path / "kill_in_publish.py"
+    script.write_text(KILL_IN_PUBLISH)
+    r = subprocess.run([sys.executable, str(script), str(ws), kill_at], cwd=REPO,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == -signal.SIGKILL, (r.returncode, r.stderr[-3000:])
+    left = list(ws.glob(".compare.*.partial"))
+    assert len(left) == 1 and (left[0] / ".previous").is_dir(), left   # what a kill leaves
+    if kill_at != "after":          # killed inside the swap: no comparison.json in place
+        assert not (ws / "comparison.json").exists()
+    if kill_at == "12":             # every new output moved in but the done marker
+        assert sorted(p.name for p in left[0].iterdir()) == [".previous", ".publish.json",
+                                                              "comparison.json"]
+    after_kill = snapshot(ws)
+    if not previous:                # a first run: the moved-in outputs taken out again
+        from mvba.io.atomic import recover
+
+        assert recover(ws, "compare") == [left[0].name]
+        assert snapshot(ws) == before
+    r = run(["compare-batch", str(ws), "--no-reference", "--quiet"])
+    assert r.returncode == 0, r.stderr
+    assert not temp_entries(ws) and not list(ws.glob(".compare.*"))
+    if kill_at == "after":          # the new result was complete: kept, and the run skipped
+        assert snapshot(ws) == {k: v for k, v in after_kill.items()
+                                if not k.startswith(left[0].name)} != before
+    elif previous:                  # the previous complete outputs back, and the run skipped
+        assert snapshot(ws) == before
+    else:                           # nothing was there: the re-run computed the result
+        assert (ws / "comparison.json").is_file() and (ws / "batch_ceres").is_dir()
+
+
+# =============================================================================== calibrate's unit
+@pytest.fixture()
+def drawn_set(tmp_path):
+    """A small drawn two-camera chessboard set (tests/test_calibration_cli.py) and its target."""
+    from test_calibration_cli import NX, NY, SQ, write_set
+
+    target = tmp_path / "board.yaml"
+    target.write_text(f"type: chessboard\ninner_corners: [{NX}, {NY}]\nsquare_size: {SQ}\n")
+    return write_set(tmp_path / "imgs", range(8), range(8), n_frames=8), target
+
+
+def test_calibrate_outputs_are_published_as_one_unit(tmp_path, drawn_set, monkeypatch):
+    """Ctrl-C after the plots were written, while the report is (the former stage wrote the
+    plots beside rig.yaml one by one, then the report, then rig.yaml: an interrupt in between
+    left new plots beside the previous report and rig.yaml): with --overwrite onto a complete
+    calibration every output stays byte-identical; on a first run nothing is there. Then a
+    complete run replaces them all, and a previous plot this run does not make is gone."""
+    import mvba.calibration.stage as stage
+    from mvba.calibration import CalibrationConfig
+
+    images, target = drawn_set
+    out = tmp_path / "out" / "rig.yaml"
+    cfg = CalibrationConfig(model="PINHOLE")
+    real_write_text = stage.atomic_write_text
+
+    def interrupted_report(path, text):
+        assert sorted(p.name for p in Path(path).parent.glob("calibration_*.png")) == [
+            "calibration_coverage.png", "calibration_residuals.png",
+            "calibration_view_rms.png"]          # the plots are written already
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stage, "atomic_write_text", interrupted_report)
+    with pytest.raises(KeyboardInterrupt):
+        stage.calibrate(cfg, images, target, out)
+    assert not out.parent.exists() or not any(out.parent.iterdir())
+    monkeypatch.setattr(stage, "atomic_write_text", real_write_text)
+    paths = stage.calibrate(cfg, images, target, out)
+    assert sorted(p.name for p in out.parent.iterdir()) == sorted(
+        p.name for p in paths.values())
+    before = snapshot(tmp_path)
+    monkeypatch.setattr(stage, "atomic_write_text", interrupted_report)
+    with pytest.raises(KeyboardInterrupt):
+        stage.calibrate(cfg, images, target, out, overwrite=True)
+    assert snapshot(tmp_path) == before and not temp_entries(tmp_path)
+    monkeypatch.setattr(stage, "atomic_write_text", real_write_text)
+    stage.calibrate(CalibrationConfig(model="PINHOLE", plots=False), images, target, out,
+                    overwrite=True)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["calibration_report.json",
+                                                            "rig.yaml"]
+    assert not temp_entries(tmp_path)
+
+
+def test_recover_leaves_a_staging_folder_in_use_alone(tmp_path):
+    """Another run's `recover` does not touch a staging folder whose process is alive (it
+    holds the folder's lock); once that run ended, nothing is left to recover."""
+    import mvba.io.atomic as atomic
+
+    folder = tmp_path / "ws"
+    folder.mkdir()
+    with atomic.staging_dir(folder, "unit") as stage:
+        (stage / "done.json").write_text("new")
+        assert atomic.recover(folder, "unit") == []
+        assert stage.is_dir() and (stage / "done.json").is_file()
+        atomic.publish(stage, folder, ["done.json"])
+    assert atomic.recover(folder, "unit") == []
+    assert sorted(p.name for p in folder.iterdir()) == ["done.json"]
+
+
+def test_an_error_raised_while_the_interrupt_is_handled_is_the_interrupt(tmp_path):
+    """Seen in `mvba track` (its checkpoint's `np.savez`): the Ctrl-C arrived inside zipfile's
+    `open`, and numpy's `finally: zipf.close()` then raised ValueError ("Can't close the ZIP
+    file while there is an open writing handle"), which replaced the KeyboardInterrupt: a
+    traceback and exit 1. An exception whose context is the interrupt is the interrupt."""
+    script = """
+import io, zipfile, click
+from cli.common import run_stage
+
+@click.command()
+def cmd():
+    z = zipfile.ZipFile(io.BytesIO(), "w")
+    z.open("member.npy", "w")
+    try:
+        raise KeyboardInterrupt
+    finally:
+        z.close()       # ValueError: an open writing handle
+
+run_stage(cmd)
+"""
+    r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert_interrupted(r.returncode, r.stderr)
