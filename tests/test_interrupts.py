@@ -296,8 +296,9 @@ def test_track_interrupted_resumes(tmp_path):
     argv = ["-v", "track", str(seq), "--rig", str(seq / "rig.yaml"), "--out", str(out),
             "--config", str(cfg), "--quiet"]
     partial = out / ".tracks.partial"
-    rc, err = interrupt(argv, lambda: partial.is_dir() and any(partial.glob("chunk_*")),
-                        tmp_path)
+    # a complete checkpoint: state.json is written last (after the chunk and state.npz); a
+    # chunk alone (the former sign) is not resumable, and the re-run then started over
+    rc, err = interrupt(argv, lambda: (partial / "state.json").is_file(), tmp_path)
     assert_interrupted(rc, err)
     assert not (out / "tracks.npz").exists()
     assert not temp_entries(tmp_path, allowed=(".tracks.partial",))
