@@ -5,7 +5,8 @@ The problem: a synthetic 4-camera 185-deg fisheye rig (`mvba.evaluation.syntheti
 ~100k ray observations, 10% points at infinity, an "incremental" estimate off by ~1 cm.
 
 - **mvba batch step** = `run_ceres_batch`: hand-over (SparseModel -> pycolmap), Ceres solve(s)
-  (far points held, one re-estimation round by default), covariances of poses, intrinsics and
+  (far points held; after one re-estimation of their directions, by default one Gauss-Newton
+  step on the reduced system instead of a second Ceres solve, if they moved), covariances of poses, intrinsics and
   cam_from_rig, read-back -- everything `compare-batch` pays for the calibrating BA.
 - **bare pycolmap BA** = only `create_default_ceres_bundle_adjuster(...).solve()` on the same,
   already built Reconstruction with the same options and gauge (one solve, nothing else); and,
@@ -35,6 +36,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--far-rounds", type=int, default=None,
                     help="override CeresBatchConfig.far_point_rounds")
+    ap.add_argument("--resolve", choices=("gauss_newton", "ceres"), default=None,
+                    help="override CeresBatchConfig.far_point_resolve")
     ap.add_argument("--no-covariance", action="store_true")
     ap.add_argument("--backend", choices=("pycolmap", "numpy"), default=None,
                     help="override CeresBatchConfig.covariance_backend")
@@ -69,6 +72,8 @@ def main() -> int:
     cfg = CeresBatchConfig()
     if args.far_rounds is not None:
         cfg.far_point_rounds = args.far_rounds
+    if args.resolve:
+        cfg.far_point_resolve = args.resolve
     if args.no_covariance:
         cfg.covariance = False
     if args.backend:
@@ -76,28 +81,32 @@ def main() -> int:
     import os
 
     load0 = os.getloadavg()[0]
-    print(f"covariance backend: {cfg.covariance_backend if cfg.covariance else 'off'}")
+    print(f"covariance backend: {cfg.covariance_backend if cfg.covariance else 'off'}, far-point "
+          f"re-solve: {cfg.far_point_resolve} ({cfg.far_point_rounds} round(s))")
     print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
           f"{len(model.points)} points ({int(model.at_infinity().sum())} at infinity), "
           f"{len(model.obs_frame)} observations")
     mvba_t, bare_t, bare_default_t = [], [], []
+    mvba_cpu, bare_cpu = [], []
     parts = None
     for r in range(args.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = run_ceres_batch(model, cfg)
         mvba_t.append(time.perf_counter() - t0)
+        mvba_cpu.append(time.process_time() - c0)
         if parts is None or mvba_t[-1] == min(mvba_t):
             parts = res.summary["times"]
-            iters = res.summary["iterations"]
+            iters = [f"{r['method']} {r['iterations']}" for r in res.summary["rounds"]]
         # bare: same reconstruction, same options and gauge, one solve, nothing else
         ho = to_colmap(model, cfg.handover_options())
         opts = bundle_adjustment_options(cfg, len(ho.frames))
         bcfg = bundle_adjustment_config(ho, int(ho.frames[0]), scale_camera_index(model.rig))
         with native_output_captured():
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             ba = pycolmap.create_default_ceres_bundle_adjuster(opts, bcfg, ho.reconstruction)
             s = ba.solve()
             bare_t.append(time.perf_counter() - t1)
+            bare_cpu.append(time.process_time() - c1)
         bare_iters = s.ceres_summary.num_successful_steps + s.ceres_summary.num_unsuccessful_steps
         # for the record: pycolmap's bundle_adjustment() with COLMAP's default options
         ho2 = to_colmap(model, cfg.handover_options())
@@ -110,18 +119,22 @@ def main() -> int:
                 ho2, int(ho2.frames[0]), scale_camera_index(model.rig)), ho2.reconstruction)
             ba2.solve()
             bare_default_t.append(time.perf_counter() - t2)
-        print(f"  run {r + 1}: mvba batch step {mvba_t[-1]:.2f} s, bare pycolmap BA "
-              f"{bare_t[-1]:.2f} s, pycolmap defaults {bare_default_t[-1]:.2f} s")
+        print(f"  run {r + 1}: mvba batch step {mvba_t[-1]:.2f} s (CPU {mvba_cpu[-1]:.2f}), "
+              f"bare pycolmap BA {bare_t[-1]:.2f} s (CPU {bare_cpu[-1]:.2f}), pycolmap defaults "
+              f"{bare_default_t[-1]:.2f} s")
     m, b, d = min(mvba_t), min(bare_t), min(bare_default_t)
     ratios = np.array(mvba_t) / np.array(bare_t)       # per run: measured back to back
-    print("\nmvba batch step (best of %d): %.2f s  [%s], %d Ceres iterations" % (
-        args.repeat, m, ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), iters))
+    print("\nmvba batch step (best of %d): %.2f s  [%s], rounds: %s" % (
+        args.repeat, m, ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), ", ".join(iters)))
     print("bare pycolmap BA (same options, one solve): %.2f s, %d iterations" % (b, bare_iters))
     print("pycolmap BA with COLMAP's default solver options: %.2f s" % d)
     print("RATIO mvba batch step / bare pycolmap BA (same solver options) = %.2f "
           "(best of each; target <= 1.2)" % (m / b))
     print("RATIO per run (same run, back to back): min %.2f, median %.2f, max %.2f" % (
         ratios.min(), np.median(ratios), ratios.max()))
+    cr = np.array(mvba_cpu) / np.array(bare_cpu)
+    print("RATIO of CPU times (process time, all threads; less sensitive to load) per run: "
+          "min %.2f, median %.2f, max %.2f" % (cr.min(), np.median(cr), cr.max()))
     print("RATIO mvba batch step / bare pycolmap BA (COLMAP's default solver options) = %.2f"
           % (m / d))
     print("load average (1 min) at start %.1f, at end %.1f (2 cores: ratios are noisy above 2)"

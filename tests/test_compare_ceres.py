@@ -268,15 +268,22 @@ def test_numpy_and_pycolmap_covariances_agree():
 
 
 def test_far_re_solve_skipped_when_directions_hardly_move():
+    """With the Ceres re-solve, a second solve runs only if the far directions moved by more
+    than far_point_resolve_sigma; with the Gauss-Newton round (default) the step always runs
+    (the first Ceres solve stops at a looser tolerance and the step finishes it)."""
     est, _ = make_sparse_model(seed=4, num_frames=6, num_points=300, frac_at_infinity=0.3)
-    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6))
+    gn = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6))
+    assert [r["method"] for r in gn.summary["rounds"]] == ["ceres", "gauss_newton"]
+    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6,
+                                                far_point_resolve="ceres"))
     assert len(res.summary["rounds"]) == 1
     assert len(res.summary["far_direction_moves_rms_sigma"]) == 1
     inf = est.at_infinity()
     # the directions were still re-estimated (conditioned on the refined block)
     assert np.max(np.abs(res.model.points[inf] - est.points[inf])) > 1e-5
-    forced = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=0.0))
-    assert len(forced.summary["rounds"]) == 2
+    forced = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=0.0,
+                                                   far_point_resolve="ceres"))
+    assert [r["method"] for r in forced.summary["rounds"]] == ["ceres", "ceres"]
 
 
 def _exact_model(seed: int = 5, num_far: int = 40, num_finite_as_inf: int = 60):
@@ -522,4 +529,8 @@ def test_gauss_newton_step_that_does_not_lower_the_cost_falls_back_to_ceres(monk
     res = run_ceres_batch(est, CeresBatchConfig())
     assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
     ce = run_ceres_batch(est, CeresBatchConfig(far_point_resolve="ceres"))
-    np.testing.assert_allclose(res.model.rig_from_world_t, ce.model.rig_from_world_t, atol=1e-9)
+    # the fallback re-solves at the full tolerance: the same end as two Ceres solves
+    assert abs(res.summary["final_cost"] - ce.summary["final_cost"]) < 1e-5 * ce.summary[
+        "final_cost"]
+    d = _sigma_diffs(res, ce)
+    assert max(d["pose"], d["intrinsics"], d["rig"]) < 0.2, d      # measured 0.06

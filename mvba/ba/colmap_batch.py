@@ -93,6 +93,9 @@ class CeresBatchConfig:
     # reduced system the numpy covariance builds anyway ("gauss_newton"; needs the numpy backend
     # and a metric-baseline gauge, else Ceres), or a second Ceres solve ("ceres")
     far_point_resolve: Literal["gauss_newton", "ceres"] = "gauss_newton"
+    # with "gauss_newton": Ceres stops at this relative cost decrease, then every one of the
+    # `far_point_rounds` takes one Gauss-Newton step (also when the directions hardly moved)
+    gauss_newton_ceres_tolerance: float = 1e-4
     min_track_length: int = 2              # points with fewer usable observations left out
 
     def validate(self) -> None:
@@ -253,6 +256,14 @@ def bundle_adjustment_options(cfg: CeresBatchConfig, num_frames: int | None = No
     o.ceres.solver_options = so
     o.ceres.min_num_residuals_for_cpu_multi_threading = 1 if cfg.num_threads != 1 else 10 ** 9
     return o
+
+
+def _set_function_tolerance(options, tol: float) -> None:
+    """Set Ceres' function tolerance of pycolmap BundleAdjustmentOptions (the binding returns a
+    copy of solver_options: set it back)."""
+    so = options.ceres.solver_options
+    so.function_tolerance = float(tol)
+    options.ceres.solver_options = so
 
 
 def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
@@ -731,37 +742,40 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
 
     t1 = time.perf_counter()
+    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
+    backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    gauss_newton = (cfg.far_point_resolve == "gauss_newton" and backend == "numpy"
+                    and cfg.far_point_rounds > 0)
     options = bundle_adjustment_options(cfg, len(frames))
+    if gauss_newton:    # Ceres stops earlier; the Gauss-Newton round(s) finish the solve
+        _set_function_tolerance(options, cfg.gauss_newton_ceres_tolerance)
+    rebuild = False
     ba_cfg = bundle_adjustment_config(handover, datum, scale_cam)
     log_parts = []
     rounds = []
     n_far = int(np.count_nonzero(handover.far[handover.points]))
     n_sphere = int(np.count_nonzero((handover.far & model.at_infinity())[handover.points]))
     far_moves = []
-    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
-    backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
-    gauss_newton = cfg.far_point_resolve == "gauss_newton" and backend == "numpy"
     current = None      # the estimate after a Gauss-Newton round (None: `rec` holds it)
     lin_reuse = None    # linearisation of the last Gauss-Newton step (its S: the covariance)
     t_gn = 0.0
-    for r in range(1 + (cfg.far_point_rounds if n_sphere else 0)):
+    for r in range(1 + (cfg.far_point_rounds if n_sphere or gauss_newton else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
             base = current if current is not None else read_back(model, handover, rec)
-            rows, dirs, sig = far_directions(base, handover, with_sigma=True)
-            old = base.points[rows, :3] / np.linalg.norm(base.points[rows, :3], axis=1,
-                                                         keepdims=True)
-            ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
-            move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
-            far_moves.append(move)
-            pts = base.points.copy()
-            pts[rows] = np.concatenate([dirs, np.zeros((len(rows), 1))], axis=1)
-            base = replace(base, points=pts)
-            for p, d in zip(rows.tolist(), dirs):
-                rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
-            if move < cfg.far_point_resolve_sigma:
-                if current is not None:
-                    current, lin_reuse = base, None
-                break           # directions updated, but they hardly moved: no re-solve
+            if n_sphere:
+                rows, dirs, sig = far_directions(base, handover, with_sigma=True)
+                old = base.points[rows, :3] / np.linalg.norm(base.points[rows, :3], axis=1,
+                                                             keepdims=True)
+                ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
+                move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
+                far_moves.append(move)
+                pts = base.points.copy()
+                pts[rows] = np.concatenate([dirs, np.zeros((len(rows), 1))], axis=1)
+                base = replace(base, points=pts)
+                for p, d in zip(rows.tolist(), dirs):
+                    rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
+                if move < cfg.far_point_resolve_sigma and not gauss_newton:
+                    break       # directions updated, but they hardly moved: no re-solve
             if gauss_newton:
                 t4 = time.perf_counter()
                 with blas_threads(1):
@@ -779,10 +793,13 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                 if current is not None:     # rec no longer holds the estimate: stop here
                     current, lin_reuse = base, None
                     break
+                _set_function_tolerance(options, cfg.function_tolerance)
+                rebuild = True
         with native_output_captured(log_path) as captured:
-            if r == 0:      # the re-solve reuses the problem: the held far points are constant
+            if r == 0 or rebuild:   # a re-solve reuses the problem: the held far points
                 ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)   # blocks,
-            summary = ba.solve()            # read from rec's memory, updated in place above
+                rebuild = False     # (constant) read from rec's memory, updated in place
+            summary = ba.solve()
         log_parts += captured
         cs = summary.ceres_summary
         rounds.append({"method": "ceres",
