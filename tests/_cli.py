@@ -67,7 +67,9 @@ def run_process(argv: list[str], timeout: float = 600) -> subprocess.CompletedPr
 
 
 def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
-    """Start `mvba ARGV` with stderr into `err_path` (stdout discarded).
+    """Start `mvba ARGV` with stderr into `err_path` (stdout discarded), in a process group of
+    its own (its pid is the group's id: `os.killpg(p.pid, SIGINT)` is a terminal's Ctrl-C,
+    which reaches mvba's worker processes too).
 
     SIGINT back to its default in the child, as in a terminal: a test run started in the
     background by a non-interactive shell inherits SIGINT ignored, and so would mvba.
@@ -75,7 +77,8 @@ def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
     err = open(err_path, "w")
     try:
         return subprocess.Popen([*ENTRY, *map(str, argv)], cwd=REPO, stdout=subprocess.DEVNULL,
-                                stderr=err, text=True, preexec_fn=_default_sigint)
+                                stderr=err, text=True, preexec_fn=_default_sigint,
+                                start_new_session=True)
     finally:
         err.close()                 # the child has its own copy
 

@@ -17,7 +17,9 @@ would not have been mid-stage). Timings on 2 shared cores: about 2-3 minutes for
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import os
 import shutil
 import signal
 import subprocess
@@ -39,7 +41,8 @@ INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not writ
 # =============================================================================== harness
 def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300
               ) -> tuple[int, str]:
-    """Run `mvba ARGV`, send SIGINT as soon as `ready()` holds; (exit code, stderr)."""
+    """Run `mvba ARGV`, send SIGINT to its process group as soon as `ready()` holds; (exit
+    code, stderr)."""
     err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
     p = spawn(argv, err_path)
     t0 = time.monotonic()
@@ -51,12 +54,12 @@ def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: fl
             if time.monotonic() - t0 > timeout:
                 pytest.fail(f"no sign of progress within {timeout} s")
             time.sleep(0.005)
-        p.send_signal(signal.SIGINT)
+        os.killpg(p.pid, signal.SIGINT)        # as a terminal's Ctrl-C: the whole group
         rc = p.wait(timeout=timeout)
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)    # what is left of it (worker processes)
+        p.wait()
     text = err_path.read_text()
     err_path.unlink()
     return rc, text
@@ -337,7 +340,6 @@ def test_sigint_deferred_holds_while_other_threads_run():
     SIGINT in the main thread's mask (the former implementation) did not defer it: the kernel
     handed the signal to another thread and CPython raised KeyboardInterrupt inside the block
     (20 of 20 times in a process with numpy imported)."""
-    import os
     import threading
 
     from mvba.io.atomic import sigint_deferred
