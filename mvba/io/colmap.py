@@ -572,6 +572,7 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
     # Ctrl-C deferred that way arrives inside the `try`, so the descriptors are always restored.
     saved: tuple[int, int] | None = None
     sink = None
+    start = 0
     try:
         with sigint_deferred():
             with contextlib.suppress(OSError):  # no usable descriptors: nothing to capture
@@ -584,28 +585,34 @@ def native_output_captured(log_path: str | Path | None = None) -> Iterator[list[
                 os.dup2(sink.fileno(), 2)
         yield captured
     finally:
-        if saved is not None:
-            with sigint_deferred():
-                if libc is not None:
-                    with contextlib.suppress(Exception):
-                        libc.fflush(None)
-                for s in (sys.stdout, sys.stderr):
-                    with contextlib.suppress(Exception):
-                        s.flush()
-                os.dup2(saved[0], 1)
-                os.dup2(saved[1], 2)
-                os.close(saved[0])
-                os.close(saved[1])
-        if sink is not None:
-            sink.flush()
-            if log_path is not None:
-                sink.close()
-                with open(log_path, "rb") as f:
-                    f.seek(start)
-                    text = f.read().decode("utf-8", errors="replace")
-            else:
-                sink.seek(start)
-                text = sink.read().decode("utf-8", errors="replace")
-                sink.close()
-            captured.append(text)
+        with sigint_deferred():         # restored and closed completely, then a Ctrl-C
+            _restore_native_output(saved, sink, log_path, start, libc, captured)
+
+
+def _restore_native_output(saved, sink, log_path, start, libc, captured: list[str]) -> None:
+    """The end of `native_output_captured`: flush, put descriptors 1 and 2 back, close the
+    sink and append its text (from offset `start`) to `captured`."""
+    if saved is not None:
+        if libc is not None:
+            with contextlib.suppress(Exception):
+                libc.fflush(None)
+        for s in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                s.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        os.close(saved[0])
+        os.close(saved[1])
+    if sink is not None:
+        sink.flush()
+        if log_path is not None:
+            sink.close()
+            with open(log_path, "rb") as f:
+                f.seek(start)
+                text = f.read().decode("utf-8", errors="replace")
+        else:
+            sink.seek(start)
+            text = sink.read().decode("utf-8", errors="replace")
+            sink.close()
+        captured.append(text)
 
