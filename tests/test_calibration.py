@@ -43,6 +43,27 @@ def test_target_files(tmp_path):
     assert not target_from_dict({**CHESS, "inner_corners": [7, 7]}).orientation_unique
     # render-only keys of mvba simulate's target files are accepted
     target_from_dict({**CHESS, "margin": 1, "px_per_square": 40})
+    # marker ids from first_marker (boards of a ChArUco room use disjoint ranges)
+    assert list(c.marker_ids()) == list(range(17)) and c.num_markers == 17
+    c2 = target_from_dict({**CHARUCO, "first_marker": 40})
+    assert list(c2.charuco_board().getIds().ravel()) == list(range(40, 57))
+    np.testing.assert_array_equal(c2.object_points(), c.object_points())
+
+
+def test_charuco_target_files_are_valid(repo_root):
+    """Every ChArUco file in configs/targets loads in both stages (calibrate, simulate) and its
+    markers fit into its dictionary; the 10x7 board has as many corners as the 9x6 chessboard."""
+    from mvba.synthetic.boards import load_target as load_render_target
+
+    files = sorted((repo_root / "configs" / "targets").glob("charuco*.yaml"))
+    assert {p.stem for p in files} >= {"charuco", "charuco_10x7", "charuco_12x9",
+                                       "charuco_room0"}
+    for p in files:
+        t = load_target(p)
+        load_render_target(p)
+        assert t.type == "charuco" and 0.7 <= t.marker_size / t.square_size <= 0.75 or \
+            p.stem == "charuco", p
+    assert load_target(repo_root / "configs/targets/charuco_10x7.yaml").num_corners == 54
 
 
 @pytest.mark.parametrize("data, message", [
@@ -53,6 +74,8 @@ def test_target_files(tmp_path):
     ({**CHARUCO, "dictionary": "DICT_FOO"}, "'dictionary' must name an OpenCV ArUco"),
     ({**CHARUCO, "marker_size": 0.2}, "'marker_size' (0.2) must be smaller"),
     ({**CHARUCO, "squares": [12, 12], "dictionary": "DICT_4X4_50"}, "needs 72 markers"),
+    ({**CHARUCO, "first_marker": 90}, "needs ids 90..106, DICT_5X5_100 has only 100"),
+    ({**CHARUCO, "first_marker": -1}, "'first_marker' must be an integer >= 0"),
 ])
 def test_target_errors_name_the_key(data, message):
     with pytest.raises(ConfigError, match=None) as e:
@@ -530,6 +553,89 @@ def test_board_set_rejects_patterns_that_fit_into_each_other():
     assert np.array_equal(np.bincount(bs.board_of()), [54, 56])
     with pytest.raises(ConfigError, match="must all be chessboards"):
         BoardSet((a, target_from_dict(CHARUCO, "d.yaml")))
+
+
+def test_board_set_of_charuco_boards_needs_disjoint_marker_ids():
+    from mvba.calibration.multiboard import BoardSet
+
+    a = target_from_dict(CHARUCO, "a.yaml")                          # ids 0..16
+    b = target_from_dict({**CHARUCO, "first_marker": 10}, "b.yaml")
+    with pytest.raises(ConfigError, match=r"use the same marker ids \(10..16\).*first_marker: 17"):
+        BoardSet((a, b))
+    # DICT_5X5_50 shares its codes with DICT_5X5_100: the same ids clash there too
+    with pytest.raises(ConfigError, match="same marker ids"):
+        BoardSet((a, target_from_dict({**CHARUCO, "dictionary": "DICT_5X5_50"}, "e.yaml")))
+    c = target_from_dict({**CHARUCO, "first_marker": 17}, "c.yaml")
+    d = target_from_dict({**CHARUCO, "dictionary": "DICT_4X4_50"}, "d.yaml")   # other codes
+    bs = BoardSet((a, c, d))
+    assert bs.type == "charuco" and list(bs.offsets) == [0, 24, 48, 72]
+
+
+def test_charuco_boards_with_other_ids_are_not_confused():
+    """A board drawn with markers 35.. is found by its own target and not by a target with
+    markers 0.. (the detector matches marker ids), so boards of a room are told apart."""
+    import cv2
+
+    from mvba.calibration.detect import detect_charuco
+    from mvba.synthetic.boards import make_board
+
+    spec = {"type": "charuco", "squares": [10, 7], "square_size": 0.08, "marker_size": 0.06,
+            "dictionary": "DICT_4X4_250", "px_per_square": 32}
+    img = make_board({**spec, "first_marker": 35}).image
+    img = cv2.copyMakeBorder(img, 20, 20, 20, 20, cv2.BORDER_CONSTANT, value=128)
+    spec.pop("px_per_square")
+    own = target_from_dict({**spec, "first_marker": 35})
+    ids, _, _ = detect_charuco(img, own, 3)
+    assert len(ids) == 54
+    for first in (0, 70):
+        ids, _, how = detect_charuco(img, target_from_dict({**spec, "first_marker": first}), 3)
+        assert len(ids) == 0 and how.startswith("board not found"), first
+
+
+def _small_charuco_image(square_px: int, seed: int):
+    """The 10x7 board (configs/targets/charuco_10x7.yaml) drawn with `square_px` pixel
+    squares (area-averaged), seen in perspective, blurred (0.5 px) and noisy (1 grey level);
+    returns the image and the true corner pixels by id."""
+    import cv2
+
+    from mvba.synthetic.boards import make_board
+
+    b = make_board({"type": "charuco", "squares": [10, 7], "square_size": 0.08,
+                    "marker_size": 0.06, "dictionary": "DICT_4X4_50", "px_per_square": 64})
+    s = square_px / 64.0
+    small = cv2.resize(b.image.astype(np.float32), None, fx=s, fy=s,
+                       interpolation=cv2.INTER_AREA)
+    H = np.array([[1.0, 0.1, 40], [-0.05, 0.9, 30], [0.0004, 0.0002, 1]])
+    img = cv2.warpPerspective(small, H, (12 * square_px + 80, 9 * square_px + 60),
+                              flags=cv2.INTER_LINEAR, borderValue=128)
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(img, (0, 0), 0.5) + rng.normal(0, 1.0, img.shape)
+    uv = (b.corners[:, :2] - [b.x0, b.y0]) / b.texel - 0.5        # texel centres
+    truth = cv2.perspectiveTransform(((uv + 0.5) * s - 0.5).reshape(-1, 1, 2), H)
+    return np.clip(img, 0, 255).astype(np.uint8), truth.reshape(-1, 2)
+
+
+@pytest.mark.parametrize("square_px", [13, 14])
+def test_charuco_markers_of_few_pixels_decode_in_the_enlarged_image(square_px):
+    """Squares of 13-14 px (markers of 10 px, 1.6 px per bit, as a 0.8 m board 1 m from a
+    152 px/rad fisheye): the ArUco detector on the image itself finds few corners (measured
+    5 / 5 of 54), on the 2x enlarged image 4-8x more (20 / 41), and these are at the true
+    pixels (median 0.19 / 0.15 px, max 0.28 / 0.27 px) after refinement in the original
+    image."""
+    from mvba.calibration.detect import detect_charuco
+
+    tg = load_target_10x7()
+    img, truth = _small_charuco_image(square_px, square_px)
+    n1 = len(detect_charuco(img, tg, 5, upscale=1)[0])
+    ids, px, _ = detect_charuco(img, tg, 5, upscale=2)
+    assert len(ids) >= 18 and len(ids) >= 3 * n1
+    err = np.linalg.norm(px - truth[ids], axis=1)
+    assert 0.05 < np.median(err) < 0.3 and err.max() < 0.5
+
+
+def load_target_10x7():
+    return target_from_dict({"type": "charuco", "squares": [10, 7], "square_size": 0.08,
+                             "marker_size": 0.06, "dictionary": "DICT_4X4_50"})
 
 
 def test_room_board_never_seen_with_another_is_a_clear_error():

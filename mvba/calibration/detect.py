@@ -141,10 +141,11 @@ def _nearest_distance(px: np.ndarray) -> np.ndarray:
 
 
 def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
-                   spacing_factor: float = 0.3) -> np.ndarray:
+                   spacing_factor: float = 0.3, max_move: float = 1.0) -> np.ndarray:
     """`cv2.cornerSubPix` with a half window of min(max_half_window, spacing_factor x
     nearest-corner distance) per corner (at least 2 px), so that no window reaches a
-    neighbouring corner (or, on ChArUco boards, the marker inside a square)."""
+    neighbouring corner (or, on ChArUco boards, the marker inside a square). A corner that the
+    refinement moves by more than max_move x its half window keeps its input position."""
     import cv2
 
     if max_half_window <= 0 or len(px) < 2:
@@ -161,7 +162,8 @@ def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
     # cornerSubPix can run off to another corner in a blurred or clipped region: keep the
     # original estimate where the refinement moved a corner by more than its window.
     moved = np.linalg.norm(out - px, axis=1)
-    out[moved > half] = px[moved > half]
+    back = moved > max_move * half
+    out[back] = px[back]
     return out.astype(np.float64)
 
 
@@ -285,10 +287,24 @@ def detect_chessboard(gray: np.ndarray, target: Target, subpix: int, fallback: s
 # +0.012..+0.064 px with OpenCV's own refinement (docs/calibration.md).
 CHARUCO_SPACING_FACTOR = 0.15
 
+# On small, obliquely seen squares the white gap between a ChArUco corner and the markers is
+# 1-2 px and cornerSubPix can slide onto a marker edge (0.4-0.8 px off) from a detector estimate
+# that was within 0.2 px. A ChArUco corner moved by more than this fraction of its half window
+# keeps the detector's estimate: on the rendered stereo2 set (60 frames, 10x7 board) the 95th
+# percentile error falls from 0.475 to 0.345 px, the median stays 0.094 px (docs/calibration.md).
+CHARUCO_MAX_MOVE = 0.2
 
-def detect_charuco(gray: np.ndarray, target: Target, subpix: int
-                   ) -> tuple[np.ndarray, np.ndarray, str]:
-    """(ids (K,), pixels (K, 2), how) of the ChArUco corners found."""
+# The ArUco detector runs on the image enlarged by this factor (bicubic): markers of 6-10 px
+# (1-2 px per bit) are decoded there but not in the original. Measured on a rendered stereo2
+# set (60 frames, 10x7 board, docs/calibration.md): 116 views / 4609 corners against 80 / 2959,
+# none of them mislabelled; the corners are refined in the original image either way.
+CHARUCO_UPSCALE = 2
+
+
+def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
+                   upscale: int = CHARUCO_UPSCALE) -> tuple[np.ndarray, np.ndarray, str]:
+    """(ids (K,), pixels (K, 2), how) of the ChArUco corners found (the detector on the image
+    enlarged `upscale` times, corners refined in `gray`)."""
     import cv2
 
     params = cv2.aruco.DetectorParameters()
@@ -296,13 +312,16 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int
     cparams = cv2.aruco.CharucoParameters()
     cparams.tryRefineMarkers = True
     det = cv2.aruco.CharucoDetector(target.charuco_board(), cparams, params)
-    cc, ci, _, mi = det.detectBoard(gray)
+    big = gray if upscale <= 1 else cv2.resize(gray, None, fx=upscale, fy=upscale,
+                                               interpolation=cv2.INTER_CUBIC)
+    cc, ci, _, mi = det.detectBoard(big)
     if ci is None or len(ci) == 0:
         n = 0 if mi is None else len(mi)
         return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n} markers)"
     ids = ci.ravel().astype(int)
-    px = cc.reshape(-1, 2).astype(np.float64)
-    px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR)
+    # pixel centres: x_big = upscale * (x + 0.5) - 0.5
+    px = (cc.reshape(-1, 2).astype(np.float64) + 0.5) / max(upscale, 1) - 0.5
+    px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE)
     order = np.argsort(ids)
     return ids[order], px[order], "charuco"
 
@@ -407,7 +426,8 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
         return np.zeros(0, int), np.zeros((0, 2)), "board not found"
     ids = np.array(sorted(best))
     px = np.array([best[k][1] for k in ids])
-    return ids, refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR), "charuco virtual views"
+    return ids, refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE), \
+        "charuco virtual views"
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:

@@ -5,7 +5,9 @@ A `BoardSet` numbers the corners of board b after those of boards 0..b-1, so tha
 `Detections.corner_id` stays one integer per corner and `board_of[corner_id]` gives the board.
 Chessboards are told apart by their inner-corner counts only: no board may contain another's
 pattern (in either orientation), otherwise the finder of the smaller one could lock onto a part of
-the larger one. ChArUco boards would need disjoint marker ids (not supported here).
+the larger one. ChArUco boards are told apart by their marker ids: boards whose dictionaries share
+codes (the same marker bits, e.g. DICT_4X4_50 and DICT_4X4_250) need disjoint id ranges
+(`first_marker`). A set is all chessboards or all ChArUco boards.
 
 The calibration models the boards as static relative to each other (`board0_from_board[b]`,
 see `mvba.calibration.bundle`): a rig turned inside a room of fixed boards, or one rigid target
@@ -22,6 +24,26 @@ from mvba.calibration.target import Target
 from mvba.errors import ConfigError
 
 
+def _family(dictionary: str) -> str:
+    """Dictionaries sharing codes: DICT_4X4_50/100/250/1000 are prefixes of one another."""
+    parts = dictionary.split("_")
+    return "_".join(parts[:2]) if len(parts) == 3 and "X" in parts[1] else dictionary
+
+
+def _check_charuco(targets) -> None:
+    for i, a in enumerate(targets):
+        for j, b in enumerate(targets[:i]):
+            if _family(a.dictionary) != _family(b.dictionary):
+                continue
+            ra, rb = a.marker_ids(), b.marker_ids()
+            if ra.start < rb.stop and rb.start < ra.stop:
+                raise ConfigError(
+                    f"boards {j} ({b.describe()}) and {i} ({a.describe()}) use the same marker "
+                    f"ids ({max(ra.start, rb.start)}..{min(ra.stop, rb.stop) - 1}), so the "
+                    "detector cannot tell them apart; give each board its own range with "
+                    f"first_marker (e.g. first_marker: {rb.stop} for board {i})")
+
+
 def _contains(big: tuple[int, int], small: tuple[int, int]) -> bool:
     """True if an `small` corner grid fits into a `big` one (either orientation)."""
     return (small[0] <= big[0] and small[1] <= big[1]) or (small[0] <= big[1]
@@ -30,16 +52,23 @@ def _contains(big: tuple[int, int], small: tuple[int, int]) -> bool:
 
 @dataclass(frozen=True)
 class BoardSet:
-    """Distinct chessboards; duck-types the parts of `Target` that calibration uses."""
+    """Distinct chessboards, or ChArUco boards with distinct marker ids; duck-types the parts
+    of `Target` that calibration uses."""
     targets: tuple[Target, ...]
 
     def __post_init__(self) -> None:
         if not self.targets:
             raise ConfigError("a board set needs at least one target")
+        kind = self.targets[0].type
         for t in self.targets:
-            if t.type != "chessboard":
-                raise ConfigError(f"{t.source}: several boards must all be chessboards (told "
-                                  f"apart by their corner counts), found {t.type}")
+            if t.type != kind:
+                raise ConfigError(f"{t.source}: the boards of a set must all be chessboards "
+                                  f"(told apart by their corner counts) or all ChArUco boards "
+                                  f"(told apart by their marker ids); board 0 is a {kind}, "
+                                  f"this one a {t.type}")
+        if kind == "charuco":
+            _check_charuco(self.targets)
+            return
         for i, a in enumerate(self.targets):
             for j, b in enumerate(self.targets):
                 if i != j and _contains(a.inner_corners, b.inner_corners):
@@ -50,7 +79,7 @@ class BoardSet:
 
     @property
     def type(self) -> str:
-        return "chessboard"
+        return self.targets[0].type
 
     @property
     def source(self) -> str:

@@ -7,6 +7,8 @@ Format (DESIGN.md §4)::
     square_size: 0.12           # metres (the unit of every calibrated translation)
     # charuco only: squares: [7, 5], marker_size: 0.09, dictionary: DICT_5X5_100,
     #               legacy_pattern: false (OpenCV < 4.6 layout for boards with an even row count)
+    #               first_marker: 0 (marker ids first_marker .. first_marker + n - 1; boards of a
+    #               calibration room use disjoint ranges)
 
 Board frame: x along a row of corners (index i), y along a column (index j), z = x cross y, the
 board plane is z = 0. Corner ids are ``j * nx + i``. For a chessboard corner (i, j) sits at
@@ -28,7 +30,8 @@ from mvba.errors import ConfigError
 _COMMON_KEYS = {"type", "square_size", "margin", "px_per_square"}
 _KEYS = {
     "chessboard": _COMMON_KEYS | {"inner_corners"},
-    "charuco": _COMMON_KEYS | {"squares", "marker_size", "dictionary", "legacy_pattern"},
+    "charuco": _COMMON_KEYS | {"squares", "marker_size", "dictionary", "legacy_pattern",
+                               "first_marker"},
 }
 
 
@@ -41,6 +44,7 @@ class Target:
     marker_size: float = 0.0           # charuco: edge of one ArUco marker (metres)
     dictionary: str = ""               # charuco: OpenCV predefined dictionary name
     legacy_pattern: bool = False       # charuco: OpenCV's pre-4.6 layout
+    first_marker: int = 0              # charuco: id of the first marker (ids are consecutive)
     source: str = "<target>"           # file it was read from (for messages)
 
     @property
@@ -80,15 +84,26 @@ class Target:
         import cv2
 
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        board = cv2.aruco.CharucoBoard(self.squares, self.square_size, self.marker_size, d)
+        board = cv2.aruco.CharucoBoard(self.squares, self.square_size, self.marker_size, d,
+                                       np.asarray(self.marker_ids(), np.int32))
         if self.legacy_pattern:
             board.setLegacyPattern(True)
         return board
 
+    @property
+    def num_markers(self) -> int:
+        """ArUco markers of a ChArUco board (in the white squares), 0 for a chessboard."""
+        return (self.squares[0] * self.squares[1]) // 2 if self.type == "charuco" else 0
+
+    def marker_ids(self) -> range:
+        """Dictionary ids of the markers of a ChArUco board (consecutive from first_marker)."""
+        return range(self.first_marker, self.first_marker + self.num_markers)
+
     def describe(self) -> str:
         if self.type == "charuco":
+            ids = f", markers {self.first_marker}.." if self.first_marker else ""
             return (f"ChArUco {self.squares[0]}x{self.squares[1]} squares of "
-                    f"{self.square_size * 1000:g} mm, {self.dictionary}")
+                    f"{self.square_size * 1000:g} mm, {self.dictionary}{ids}")
         return (f"chessboard {self.inner_corners[0]}x{self.inner_corners[1]} inner corners, "
                 f"{self.square_size * 1000:g} mm squares")
 
@@ -145,13 +160,19 @@ def target_from_dict(data, source: str = "<target>") -> Target:
     legacy = data.get("legacy_pattern", False)
     if not isinstance(legacy, bool):
         raise ConfigError(f"{source}: 'legacy_pattern' must be true or false, found {legacy!r}")
+    first = data.get("first_marker", 0)
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ConfigError(f"{source}: 'first_marker' must be an integer >= 0 (the id of the "
+                          f"board's first marker), found {first!r}")
     target = Target("charuco", square, (squares[0] - 1, squares[1] - 1), marker, dictionary,
-                    legacy, source=source)
-    n_markers = (squares[0] * squares[1]) // 2
+                    legacy, int(first), source=source)
+    n_markers = target.num_markers
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
-    if n_markers > d.bytesList.shape[0]:
+    if first + n_markers > d.bytesList.shape[0]:
+        ids = f"ids {first}..{first + n_markers - 1}" if first else f"{n_markers} markers"
         raise ConfigError(f"{source}: a {squares[0]}x{squares[1]} ChArUco board needs "
-                          f"{n_markers} markers, {dictionary} has only {d.bytesList.shape[0]}")
+                          f"{ids}, {dictionary} has only {d.bytesList.shape[0]}; use a larger "
+                          "dictionary (e.g. DICT_4X4_250)")
     return target
 
 

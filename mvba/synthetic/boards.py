@@ -5,7 +5,8 @@ Target description (DESIGN.md §4)::
     type: chessboard            # or: charuco
     inner_corners: [9, 6]       # chessboard: corners per row, per column
     square_size: 0.08           # metres
-    # charuco only: squares: [7, 5], marker_size: 0.06, dictionary: DICT_5X5_100
+    # charuco only: squares: [7, 5], marker_size: 0.06, dictionary: DICT_5X5_100,
+    #               first_marker: 0 (marker ids first_marker.. : boards of a room use disjoint ids)
 
 The board frame is the frame of OpenCV's object points (x right and y down along the printed
 pattern, z into the board; the pattern faces the z < 0 side):
@@ -29,6 +30,7 @@ from mvba.errors import ConfigError
 
 _TARGET_KEYS = {"chessboard": {"type", "inner_corners", "square_size"},
                 "charuco": {"type", "squares", "square_size", "marker_size", "dictionary"}}
+_OPTIONAL_KEYS = {"chessboard": set(), "charuco": {"first_marker"}}
 _RENDER_KEYS = {"margin", "px_per_square"}
 
 
@@ -45,7 +47,7 @@ def validate_target(data, source: str = "<target>") -> dict:
     kind = data.get("type")
     if kind not in _TARGET_KEYS:
         raise ConfigError(f"{source}: 'type' must be 'chessboard' or 'charuco', found {kind!r}")
-    known = _TARGET_KEYS[kind] | _RENDER_KEYS
+    known = _TARGET_KEYS[kind] | _OPTIONAL_KEYS[kind] | _RENDER_KEYS
     for k in data:
         if k not in known:
             raise ConfigError(f"{source}: unknown key '{k}' for a {kind} target "
@@ -73,6 +75,11 @@ def validate_target(data, source: str = "<target>") -> dict:
         if not hasattr(cv2.aruco, str(data["dictionary"])):
             raise ConfigError(f"{source}: unknown ArUco dictionary {data['dictionary']!r} "
                               "(e.g. DICT_5X5_100)")
+        first = data.get("first_marker", 0)
+        if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+            raise ConfigError(f"{source}: 'first_marker' must be an integer >= 0, "
+                              f"found {first!r}")
+        out["first_marker"] = int(first)
     out.setdefault("margin", 1)
     out.setdefault("px_per_square", 128)
     m, p = out["margin"], out["px_per_square"]
@@ -84,10 +91,13 @@ def validate_target(data, source: str = "<target>") -> dict:
 
 
 def charuco_board(spec: dict) -> "cv2.aruco.CharucoBoard":
-    """The OpenCV CharucoBoard of a charuco target description."""
+    """The OpenCV CharucoBoard of a charuco target description (marker ids from
+    `first_marker`, default 0)."""
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec["dictionary"]))
     sx, sy = spec["squares"]
-    return cv2.aruco.CharucoBoard((sx, sy), spec["square_size"], spec["marker_size"], d)
+    first = int(spec.get("first_marker", 0))
+    ids = np.arange(first, first + (sx * sy) // 2, dtype=np.int32)
+    return cv2.aruco.CharucoBoard((sx, sy), spec["square_size"], spec["marker_size"], d, ids)
 
 
 def make_board(spec: dict):

@@ -304,12 +304,15 @@ def room_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: int
     return R_out, t_out
 
 
-def exact_corner_detections(config, noise_px: float = 0.0, seed: int = 0):
+def exact_corner_detections(config, noise_px: float = 0.0, seed: int = 0,
+                            min_corners: int = 8):
     """The corners a calibration config (`mvba simulate`, kind: calibration) would show, from
     the truth instead of images: exact pixels plus Gaussian noise of `noise_px` (px, per
     coordinate), for judging a calibration design in seconds (docs/calibration.md).
 
-    A view counts when the whole board is visible (as the chessboard finders need). Returns
+    A chessboard view counts when the whole board is visible (as the chessboard finders need);
+    a ChArUco view (corners identified one by one) with its visible corners when at least
+    `min_corners` are visible (an upper bound: every visible corner decoded). Returns
     (detections (`mvba.calibration.detect.Detections`, global corner ids), the target (a
     `Target`, or a `BoardSet` for a room), the true rig).
     """
@@ -340,10 +343,14 @@ def exact_corner_detections(config, noise_px: float = 0.0, seed: int = 0):
             w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
         for j in range(B):
             px, vis = corner_truth(w, rig, traj.R[0], traj.t[0], j)
-            for c in np.flatnonzero(vis.all(axis=1)):
-                K = vis.shape[1]
-                parts.append((np.full(K, c), np.full(K, f), offsets[j] + np.arange(K),
-                              px[c] + rng.normal(scale=noise_px, size=(K, 2))))
+            if targets[j].type == "charuco":
+                seen = vis.sum(axis=1) >= min_corners
+            else:
+                seen = vis.all(axis=1)
+            for c in np.flatnonzero(seen):
+                k = np.flatnonzero(vis[c])
+                parts.append((np.full(len(k), c), np.full(len(k), f), offsets[j] + k,
+                              px[c, k] + rng.normal(scale=noise_px, size=(len(k), 2))))
                 found[c, f] = True
     cam, frm, cid, pix = (np.concatenate(a) for a in zip(*parts))
     det = Detections(rig.names, [f"{f:06d}" for f in range(F)],
