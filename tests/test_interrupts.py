@@ -560,3 +560,49 @@ run_stage(cmd)
     r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
                        timeout=120)
     assert_interrupted(r.returncode, r.stderr)
+
+
+@pytest.mark.parametrize("at_call", [1, 2, 3, 4])
+def test_native_output_captured_restores_the_descriptors_whatever_the_ctrl_c(tmp_path,
+                                                                            monkeypatch, at_call):
+    """A Ctrl-C arriving at any of the four descriptor swaps of
+    `mvba.io.colmap.native_output_captured` (two in, two back; another thread alive, as
+    OpenBLAS's always is) is delivered after the swap, and descriptors 1 and 2 point where
+    they did before; the log holds only what was written while it was in place."""
+    import os
+    import threading
+
+    import mvba.io.colmap as colmap
+
+    def where(fd: int) -> tuple[int, int]:
+        st = os.fstat(fd)
+        return st.st_dev, st.st_ino
+
+    stop = threading.Event()
+    threading.Thread(target=stop.wait, daemon=True).start()
+    before = (where(1), where(2))
+    real, calls = os.dup2, []
+
+    def dup2(a, b, *args):
+        calls.append(b)
+        if len(calls) == at_call:
+            os.kill(os.getpid(), signal.SIGINT)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.01:
+                pass                            # a signal not deferred is raised here
+        return real(a, b, *args)
+
+    log = tmp_path / "native.log"
+    monkeypatch.setattr(colmap.os, "dup2", dup2)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with colmap.native_output_captured(log):
+                os.write(1, b"native output\n")
+                time.sleep(0.05)
+            time.sleep(0.05)
+    finally:
+        monkeypatch.setattr(colmap.os, "dup2", real)
+        stop.set()
+    assert (where(1), where(2)) == before
+    assert len(calls) == 4                      # every swap ran
+    assert log.read_bytes() == (b"" if at_call <= 2 else b"native output\n")
