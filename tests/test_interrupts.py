@@ -606,3 +606,36 @@ def test_native_output_captured_restores_the_descriptors_whatever_the_ctrl_c(tmp
     assert (where(1), where(2)) == before
     assert len(calls) == 4                      # every swap ran
     assert log.read_bytes() == (b"" if at_call <= 2 else b"native output\n")
+
+
+def test_calibrate_rolls_back_a_publish_killed_half_way(tmp_path):
+    """What a calibrate killed inside its swap leaves (the staging folder with its journal,
+    the previous report and rig.yaml in `.previous/`, one new plot already beside them) is
+    rolled back by the next `calibrate`: the previous outputs are back byte for byte and the
+    finished calibration is skipped (the inputs are not even read)."""
+    import json
+
+    from mvba.calibration import CalibrationConfig
+    from mvba.calibration.stage import calibrate, unit_names
+
+    out = tmp_path / "out" / "rig.yaml"
+    out.parent.mkdir()
+    previous = {"calibration_residuals.png": b"old plot", "calibration_report.json": b"{}",
+                "rig.yaml": b"cameras: []\n"}
+    for n, data in previous.items():
+        (out.parent / n).write_bytes(data)
+    before = snapshot(tmp_path)
+    stage = out.parent / ".calibrate.k1ll3d.partial"
+    (stage / ".previous").mkdir(parents=True)
+    names = unit_names(out)
+    (stage / ".publish.json").write_text(json.dumps({"names": names, "new": names}))
+    for n in ("rig.yaml", "calibration_report.json", "calibration_residuals.png"):
+        os.replace(out.parent / n, stage / ".previous" / n)     # the previous ones away
+    (out.parent / "calibration_coverage.png").write_bytes(b"new plot")  # a new one moved in
+    for n in ("calibration_residuals.png", "calibration_view_rms.png",
+              "calibration_report.json", "rig.yaml"):
+        (stage / n).write_bytes(b"new")                         # the rest not yet
+    paths = calibrate(CalibrationConfig(), tmp_path / "no-images", tmp_path / "no-target.yaml",
+                      out)
+    assert paths["rig"] == out
+    assert snapshot(tmp_path) == before and not temp_entries(tmp_path)
