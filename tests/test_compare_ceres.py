@@ -534,3 +534,57 @@ def test_gauss_newton_step_that_does_not_lower_the_cost_falls_back_to_ceres(monk
         "final_cost"]
     d = _sigma_diffs(res, ce)
     assert max(d["pose"], d["intrinsics"], d["rig"]) < 0.2, d      # measured 0.06
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_outlier_rejection_removes_moderate_outliers_and_helps(seed):
+    """3% of the observations 2 px off (10 sigma; the 1.5 px Cauchy loss still gives them 0.36
+    weight): the 5-robust-sigma rejection before the Gauss-Newton step removes exactly those,
+    and intrinsics and rig come out nearer the truth than without it."""
+    from dataclasses import replace as dc_replace
+
+    est, truth = make_sparse_model(seed=seed, **GOOD)
+    rng = np.random.default_rng(seed)
+    bad = rng.random(len(est.obs_pixel)) < 0.03
+    ang = rng.uniform(0, 2 * np.pi, bad.sum())
+    px = est.obs_pixel.copy()
+    px[bad] += 2.0 * np.c_[np.cos(ang), np.sin(ang)]
+    est = dc_replace(est, obs_pixel=px)
+    errs = {}
+    for k in (0.0, 5.0):
+        r = run_ceres_batch(est, CeresBatchConfig(reject_sigma=k))
+        e = []
+        for c in range(len(est.rig)):
+            s = np.sqrt(np.diag(r.intrinsics_cov[c]))
+            m = s > 0
+            e += list((np.asarray(r.model.rig.cameras[c].camera.params) -
+                       np.asarray(truth.rig.cameras[c].camera.params))[m] / s[m])
+        rig_mm = sum(np.linalg.norm(np.asarray(a.cam_from_rig.translation) -
+                                    np.asarray(b.cam_from_rig.translation)) * 1e3
+                     for a, b in zip(r.model.rig.cameras, truth.rig.cameras))
+        errs[k] = (float(np.sqrt(np.mean(np.square(e)))), rig_mm)
+        rejected = r.handover.obs_used & ~r.obs_used
+        if k:
+            info = r.summary["outlier_rejection"]
+            assert info["rejected"] == int(rejected.sum())
+            assert 0.15 < info["robust_sigma_px"] < 0.25          # the 0.2 px noise
+            corrupted = bad & r.handover.obs_used
+            # measured: all corrupted ones rejected, 0 and 3 clean ones
+            assert (rejected & corrupted).sum() >= 0.98 * corrupted.sum()
+            assert (rejected & ~corrupted).sum() <= 0.01 * corrupted.sum()
+        else:
+            assert r.summary["outlier_rejection"] == "none" and not rejected.any()
+    # measured: intrinsics error/sigma RMS 1.53 -> 1.45 and 1.40 -> 1.19; rig 3.1 -> 2.8 and
+    # 3.0 -> 1.6 mm (sum over the cameras)
+    assert errs[5.0][0] < errs[0.0][0] and errs[5.0][1] < errs[0.0][1], errs
+
+
+def test_outlier_rejection_floor_keeps_noise_free_observations():
+    """Noise-free pixels: the robust sigma is ~0, the floor (0.2 of the a-priori sigma) keeps
+    every observation."""
+    model, _, _ = _exact_model()
+    res = run_ceres_batch(model, CeresBatchConfig(covariance=False))
+    info = res.summary["outlier_rejection"]
+    assert info["robust_sigma_px"] < 1e-3 and info["rejected"] == 0, info
+    assert info["threshold_px"] == pytest.approx(0.2 * min(rc.pixel_sigma
+                                                           for rc in model.rig.cameras))

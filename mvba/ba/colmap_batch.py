@@ -96,6 +96,12 @@ class CeresBatchConfig:
     # with "gauss_newton": Ceres stops at this relative cost decrease, then every one of the
     # `far_point_rounds` takes one Gauss-Newton step (also when the directions hardly moved)
     gauss_newton_ceres_tolerance: float = 1e-4
+    # with "gauss_newton": before the first step, observations whose residual is more than this
+    # many robust sigmas (1.4826 MAD of the residual components after the Ceres solve) are
+    # rejected (the step then solves without them); 0: none
+    reject_sigma: float = 5.0
+    # ... but never below this fraction of the a-priori pixel sigma (noise-free data)
+    reject_floor: float = 0.2
     min_track_length: int = 2              # points with fewer usable observations left out
 
     def validate(self) -> None:
@@ -103,6 +109,9 @@ class CeresBatchConfig:
             raise ConfigError(f"loss_scale_px must be positive, found {self.loss_scale_px}")
         if self.far_point_rounds < 0:
             raise ConfigError(f"far_point_rounds must be >= 0, found {self.far_point_rounds}")
+        if self.reject_sigma < 0 or self.reject_floor < 0:
+            raise ConfigError("reject_sigma and reject_floor must be >= 0 (0: off), found "
+                              f"{self.reject_sigma}, {self.reject_floor}")
         if self.far_point_resolve not in ("gauss_newton", "ceres"):
             raise ConfigError("far_point_resolve must be 'gauss_newton' or 'ceres', found "
                               f"{self.far_point_resolve!r}")
@@ -129,6 +138,7 @@ class CeresBatchResult:
     pose_cov: np.ndarray                   # (F,6,6) NaN where not estimated; datum frame zeros
     summary: dict = field(default_factory=dict)
     log: str = ""                          # captured native output
+    obs_used: np.ndarray | None = None     # (O,) bool: used in the end (after any rejection)
 
     def calibration_changes(self) -> list[dict]:
         """Per camera: intrinsics before/after/change/sigma, cam_from_rig change (mm, gon)."""
@@ -326,7 +336,9 @@ def far_directions(model, handover: Handover, with_sigma: bool = False):
     np.add.at(acc, op, world)
     d = acc[rows]
     n = np.linalg.norm(d, axis=1, keepdims=True)
-    d = d / np.where(n > 0, n, 1.0)
+    X0 = model.points[rows, :3]       # no observation left: keep the direction it has
+    d = np.where(n > 0, d / np.where(n > 0, n, 1.0),
+                 X0 / np.linalg.norm(X0, axis=1, keepdims=True))
     if not with_sigma:
         return rows, d
     cnt = np.bincount(op, minlength=len(model.points))[rows]
@@ -714,6 +726,34 @@ def _residual_sigma0(model, handover: Handover) -> dict:
             "max_px": float(np.max(r)), "n": int(r.size)}
 
 
+def reject_outliers(model, handover: Handover, k: float, min_track_length: int = 2,
+                    floor_px: float = 0.0):
+    """(Handover with fewer used observations, info): the used observations whose residual
+    norm exceeds `k` robust sigmas (sigma = 1.4826 MAD of all residual components, pixels) are
+    no longer used, nor are those of points left with fewer than `min_track_length` (or, for
+    held far points, 1) of them. The threshold is at least `floor_px`. `info`: sigma,
+    threshold (px), counts."""
+    res = _residuals(model, handover)
+    comp = res[np.all(np.isfinite(res), axis=1)].ravel()
+    sigma = float(1.4826 * np.median(np.abs(comp))) if comp.size else 0.0
+    thr = max(k * sigma, float(floor_px))
+    used = np.flatnonzero(handover.obs_used)
+    r = np.linalg.norm(res, axis=1)
+    keep = np.isfinite(r) & (r <= thr)
+    mask = handover.obs_used.copy()
+    mask[used[~keep]] = False
+    n_out = int(np.count_nonzero(~keep))
+    cnt = np.bincount(model.obs_point[mask], minlength=len(model.points))
+    need = np.where(handover.far, 1, int(min_track_length))
+    short = mask & (cnt[model.obs_point] < need[model.obs_point])
+    mask[short] = False
+    per_cam = np.bincount(model.obs_camera[mask], minlength=len(model.rig)).tolist()
+    info = {"robust_sigma_px": sigma, "threshold_px": thr, "rejected": n_out,
+            "track_too_short": int(np.count_nonzero(short)),
+            "rejected_fraction": n_out / max(used.size, 1)}
+    return replace(handover, obs_used=mask, used_per_camera=per_cam), info
+
+
 # ---------------------------------------------------------------------------- main entry
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
@@ -759,11 +799,17 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     current = None      # the estimate after a Gauss-Newton round (None: `rec` holds it)
     lin_reuse = None    # linearisation of the last Gauss-Newton step (its S: the covariance)
     t_gn = 0.0
+    work = handover     # the used observations (fewer after an outlier rejection)
+    reject_info = None
     for r in range(1 + (cfg.far_point_rounds if n_sphere or gauss_newton else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
             base = current if current is not None else read_back(model, handover, rec)
+            if gauss_newton and r == 1 and cfg.reject_sigma > 0:
+                floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
+                work, reject_info = reject_outliers(base, handover, cfg.reject_sigma,
+                                                    cfg.min_track_length, floor)
             if n_sphere:
-                rows, dirs, sig = far_directions(base, handover, with_sigma=True)
+                rows, dirs, sig = far_directions(base, work, with_sigma=True)
                 old = base.points[rows, :3] / np.linalg.norm(base.points[rows, :3], axis=1,
                                                              keepdims=True)
                 ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
@@ -779,9 +825,9 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             if gauss_newton:
                 t4 = time.perf_counter()
                 with blas_threads(1):
-                    lin = _linearize(base, handover, cfg, datum, scale_cam, gradient=True)
+                    lin = _linearize(base, work, cfg, datum, scale_cam, gradient=True)
                     stepped, _ = gauss_newton_step(base, lin)
-                cost = robust_cost(stepped, handover, cfg)
+                cost = robust_cost(stepped, work, cfg)
                 t_gn += time.perf_counter() - t4
                 if cost < lin.cost:
                     current, lin_reuse = stepped, lin
@@ -793,6 +839,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                 if current is not None:     # rec no longer holds the estimate: stop here
                     current, lin_reuse = base, None
                     break
+                work, reject_info = handover, None    # Ceres holds every observation
                 _set_function_tolerance(options, cfg.function_tolerance)
                 rebuild = True
         with native_output_captured(log_path) as captured:
@@ -822,10 +869,10 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     t2 = time.perf_counter()
     refined = current if current is not None else read_back(model, handover, rec)
     times["read_back_s"] = time.perf_counter() - t2
-    resid = _residual_sigma0(refined, handover)
+    resid = _residual_sigma0(refined, work)
     # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
     ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
-    n_used = np.array(handover.used_per_camera, float)
+    n_used = np.array(work.used_per_camera, float)
     s0_prior = float(np.sqrt(np.sum(n_used * ps ** 2) / max(n_used.sum(), 1)))
     n_obs = 2 * int(n_used.sum())
     n_unknowns = 6 * (len(frames) - 1) + 3 * (len(handover.points) - n_far)
@@ -844,7 +891,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                 if lin_reuse is not None:   # S of the Gauss-Newton step, one step before
                     pc_, ic_, rc_ = _covariance_from(lin_reuse, refined)
                 else:
-                    pc_, ic_, rc_ = covariance_numpy(refined, handover, cfg, datum, scale_cam)
+                    pc_, ic_, rc_ = covariance_numpy(refined, work, cfg, datum, scale_cam)
             s2 = s0 * s0
             pose_cov = pc_ * s2
             pose_cov[datum] = 0.0
@@ -934,6 +981,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         "initial_cost": float(rounds[0]["initial_cost"]),
         "final_cost": final_cost,
         "far_point_resolve": "gauss_newton" if gauss_newton else "ceres",
+        "outlier_rejection": reject_info if reject_info is not None else "none",
         "num_residuals": int(cs.num_residuals),
         "num_threads_used": int(cs.num_threads_used),
         "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
@@ -958,4 +1006,5 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     refined.meta["ceres_batch"] = {k: v for k, v in result_summary.items() if k != "handover"}
     return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
                             intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
-                            pose_cov=pose_cov, summary=result_summary, log="".join(log_parts))
+                            pose_cov=pose_cov, summary=result_summary, log="".join(log_parts),
+                            obs_used=work.obs_used)
