@@ -30,16 +30,45 @@ def run_stage(group: click.Group) -> None:
     into a log file when the failure or the interrupt arrived, `mvba.io.colmap`).
     """
     std = _save_std_fds()
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = _redeliver_interrupt
     try:
         try:
             code = _run(group, std)
+            if code == 0:   # done, outputs complete: a Ctrl-C while Python shuts down (it
+                _ignore_sigint()    # resets its handler then) would kill it silently
         except KeyboardInterrupt:
             code = _interrupted(std)
     finally:
+        sys.unraisablehook = previous_hook
         for fd in std:
             with contextlib.suppress(OSError):
                 os.close(fd)
     sys.exit(code)
+
+
+def _redeliver_interrupt(unraisable) -> None:
+    """`sys.unraisablehook`: a Ctrl-C whose KeyboardInterrupt was raised inside a `__del__` or
+    a weakref callback (seen in importlib's module-lock callback), where Python only prints
+    "Exception ignored in ..." and goes on, is delivered again a millisecond later (SIGALRM),
+    once the callback has returned: raised at once it would land in this hook, itself a place
+    whose exceptions Python drops. Anything else goes to the default hook."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and hasattr(signal, "setitimer"):
+        try:
+            signal.signal(signal.SIGALRM, _deliver_sigint)
+            signal.setitimer(signal.ITIMER_REAL, 0.001)
+            return
+        except ValueError:                          # not the main thread
+            pass
+    sys.__unraisablehook__(unraisable)
+
+
+def _deliver_sigint(signum, frame) -> None:
+    """SIGALRM handler of `_redeliver_interrupt`: what a SIGINT arriving now would do (the
+    current SIGINT handler: KeyboardInterrupt, or recorded inside `sigint_deferred`)."""
+    handler = signal.getsignal(signal.SIGINT)
+    if callable(handler):
+        handler(signal.SIGINT, frame)
 
 
 def _run(group: click.Group, std: tuple[int, ...]) -> int:

@@ -5,12 +5,28 @@ the library lazily inside their function body so that `mvba --help` stays instan
 """
 from __future__ import annotations
 
-import logging
+import os
+import signal
 import sys
 
-import click
 
-from cli.common import run_stage
+def _interrupted_while_starting(signum, frame) -> None:
+    """SIGINT while this module is imported (click and the commands, about 0.1 s; nothing is
+    written yet): the one line and exit 130 at once (a KeyboardInterrupt there has no handler
+    and would end in a traceback)."""
+    os.write(2, b"mvba: interrupted; outputs of the interrupted stage were not written\n")
+    os._exit(130)
+
+
+_sigint_before_import = signal.getsignal(signal.SIGINT)
+if _sigint_before_import is signal.default_int_handler:   # (not when ignored or owned)
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
+
+import logging  # noqa: E402
+
+import click  # noqa: E402
+
+from cli.common import run_stage  # noqa: E402
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -41,6 +57,8 @@ def _register() -> None:
 
 
 _register()
+if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:
+    signal.signal(signal.SIGINT, _sigint_before_import)     # imported: as before
 
 
 def main() -> None:

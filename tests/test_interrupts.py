@@ -639,3 +639,36 @@ def test_calibrate_rolls_back_a_publish_killed_half_way(tmp_path):
                       out)
     assert paths["rig"] == out
     assert snapshot(tmp_path) == before and not temp_entries(tmp_path)
+
+
+def test_a_ctrl_c_inside_a_weakref_callback_is_not_lost(tmp_path):
+    """Seen in `mvba reconstruct`: the KeyboardInterrupt of a Ctrl-C was raised inside
+    importlib's module-lock weakref callback, where Python prints "Exception ignored in ..."
+    with a traceback and goes on as if nothing happened. The CLI delivers it again: exit 130,
+    the one line, and the command stops."""
+    script = """
+import time, weakref, click
+from cli.common import run_stage
+
+class Obj:
+    pass
+
+def callback(ref):
+    raise KeyboardInterrupt            # as a Ctrl-C handled inside the callback
+
+@click.command()
+def cmd():
+    o = Obj()
+    r = weakref.ref(o, callback)
+    del o                              # the callback runs, its exception is 'unraisable'
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2:
+        pass
+    print("went on after the Ctrl-C")
+
+run_stage(cmd)
+"""
+    r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert_interrupted(r.returncode, r.stderr)
+    assert "went on" not in r.stdout
