@@ -1,10 +1,13 @@
-"""ChArUco corner accuracy on a small rendered set (stereo2 rig, 6x4 ChArUco, 16 frames, the
-exact corner pixels in truth/corners.npz): detection + refinement against the truth, and the
-calibration it gives.
+"""ChArUco calibration on a rendered set (stereo2 rig, the 10x7 board of
+configs/targets/charuco_10x7.yaml, 60 frames, the exact corner pixels in truth/corners.npz):
+detection + refinement against the truth, and the calibration it gives against issue 3's
+targets (focal <= 0.05 %, principal point <= 0.1 px, cam_from_rig <= 0.01 deg, <= 0.5 mm).
 
-Numbers measured on this set (docs/calibration.md, "Detection"): the bounds are two-sided
-windows around them, so that a change of the refinement in either direction shows."""
+Numbers measured on this set (docs/calibration.md, "ChArUco"): the bounds are two-sided
+windows around them, so that a change of the detection in either direction shows."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -14,24 +17,25 @@ from mvba.calibration.detect import list_images, read_gray, refine_corners
 from mvba.calibration.pipeline import calibrate_detections, detect_board
 from mvba.calibration.target import load_target
 from mvba.config import override
+from mvba.geometry import so3_log
 from mvba.rig import Rig
 from mvba.synthetic import load_simulate_config, simulate
 
 pytestmark = pytest.mark.slow
 
-FRAMES = 16
+FRAMES = 60
 
 
 @pytest.fixture(scope="module")
 def charuco_set(tmp_path_factory):
     cfg = override(load_simulate_config("sample_calib"), {
-        "frames": FRAMES, "seed": 7, "rig.preset": "stereo2", "calibration.target": "charuco",
-        "calibration.min_visible_fraction": 0.6})
+        "frames": FRAMES, "seed": 7, "rig.preset": "stereo2",
+        "calibration.target": "charuco_10x7", "calibration.min_visible_fraction": 0.6})
     data = simulate(cfg, tmp_path_factory.mktemp("charuco") / "set")
     target = load_target(data / "truth" / "target.yaml")
     images = list_images(data)
-    det, _ = detect_board(images, target, CalibrationConfig())
-    return data, images, target, det
+    det, info = detect_board(images, target, CalibrationConfig())
+    return data, images, target, det, info
 
 
 def _errors(data, det, pixel):
@@ -48,20 +52,21 @@ def _errors(data, det, pixel):
 
 
 def test_charuco_corners_against_truth(charuco_set):
-    data, _, _, det = charuco_set
+    data, _, _, det, info = charuco_set
     err, radial = _errors(data, det, det.pixel)
-    assert 300 <= len(err) <= 420                       # measured 360 corners in 24 views
-    assert 0.045 <= np.median(err) <= 0.075             # measured 0.058 px
-    assert 0.12 <= np.percentile(err, 95) <= 0.25       # measured 0.174 px
-    assert -0.01 <= np.mean(radial) <= 0.025            # measured +0.006 px
+    assert 4400 <= len(err) <= 5400                      # measured 4919 corners in 117 views
+    assert 105 <= det.found.sum() <= 120                 # of 120 images
+    assert info["charuco_views"] >= 100                  # measured 116 in the fisheye images
+    assert 0.07 <= np.median(err) <= 0.12                # measured 0.096 px
+    assert 0.25 <= np.percentile(err, 95) <= 0.45        # measured 0.359 px
+    assert -0.01 <= np.mean(radial) <= 0.03              # measured +0.009 px
 
 
 def test_narrow_window_beats_the_wide_one(charuco_set):
     """The corners of the same views, refined from the truth + 0.3 px noise with half windows
     of 0.15 (used) and 0.3 x the corner spacing: the wide window reaches the markers and is
-    worse and biased outwards (measured median 0.058 vs 0.092 px, mean radial error +0.006 vs
-    +0.042 px)."""
-    data, images, _, det = charuco_set
+    worse and biased outwards."""
+    data, images, _, det, _ = charuco_set
     tr = np.load(data / "truth" / "corners.npz")
     truth = tr["pixels"][det.frame, det.camera, det.corner_id]
     rng = np.random.default_rng(0)
@@ -78,16 +83,27 @@ def test_narrow_window_beats_the_wide_one(charuco_set):
     assert abs(np.mean(r15)) < 0.5 * np.mean(r30)
 
 
-def test_charuco_calibration_against_truth(charuco_set):
-    data, _, target, det = charuco_set
+def test_charuco_calibration_meets_the_targets(charuco_set):
+    """Measured: focal 0.006 / 0.029 %, principal point 0.044 / 0.047 px, cam_from_rig
+    0.0044 deg / 0.08 mm, 19 corners beyond 90 deg; the reported focal sigma 0.039 %."""
+    data, _, target, det, _ = charuco_set
     res = calibrate_detections(det, target, CalibrationConfig())
     truth = Rig.load(data / "rig.yaml")
-    for a, b in zip(truth.cameras, res.rig.cameras):
+    sol = res.solution
+    for c, (a, b) in enumerate(zip(truth.cameras, res.rig.cameras)):
         focal = 100 * np.abs(b.camera.params[:2] / a.camera.params[:2] - 1).max()
         pp = np.abs(b.camera.params[2:4] - a.camera.params[2:4]).max()
-        # measured 0.096 / 0.111 % and 0.22 / 0.14 px: 16 frames of a 15-corner board do not
-        # determine the focal length better (docs/calibration.md: exact corners + 0.06 px
-        # noise give 0.01-0.12 % on the 60-frame set)
-        assert 0.02 <= focal <= 0.3, a.name
-        assert 0.04 <= pp <= 0.5, a.name
-    assert 330 <= len(res.obs) <= 400                   # measured 357 corners used
+        assert focal <= 0.05 and pp <= 0.1, a.name
+        k = sol.param_names.index(f"{a.name}.fx")
+        sd = 100 * math.sqrt(sol.covariance[k, k]) / b.camera.params[0]
+        assert 0.025 <= sd <= 0.055, a.name
+    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
+    t0 = truth.cameras[0].cam_from_rig.translation
+    Ra = truth.cameras[1].cam_from_rig.rotation_matrix @ R0.T
+    ta = truth.cameras[1].cam_from_rig.translation - Ra @ t0
+    est = res.rig.cameras[1].cam_from_rig
+    assert math.degrees(np.linalg.norm(so3_log(est.rotation_matrix @ Ra.T))) <= 0.01
+    assert 1000 * np.linalg.norm(est.translation - ta) <= 0.5
+    beyond = int(np.sum(res.ray_angle_deg > 90))
+    assert 8 <= beyond <= 40                             # measured 19
+    assert 4300 <= len(res.obs) <= 5200                  # measured 4776 corners used
