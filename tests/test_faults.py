@@ -783,12 +783,12 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
     assert err < 0.1, err                                      # measured 0.027 deg
 
 
-@pytest.mark.xfail(strict=True, reason="tracks (mvba.tracking) vs mvba.ba.colmap_batch's 1.5 px "
-                   "Cauchy loss: on fault_clean with the true rig the calibrating batch moves "
-                   "cam2/cam3 by 12-13 mm across their optical axes (0.6-0.9 a-priori sigma per "
-                   "axis), scale 0.992; the hand-over itself is unbiased (noise-free: < 1e-6), a "
-                   "start at the truth with the real pixels ends there too, and without the 2.9% "
-                   "observations > 0.5 px off the truth it is 6 mm")
+@pytest.mark.xfail(strict=True, reason="tracks (mvba.tracking): on fault_clean with the true rig "
+                   "the calibrating batch moves cam2/cam3 by 10.2-10.6 mm (14.7-15.6 mm before "
+                   "mvba.ba.colmap_batch rejected the 3% observations > 5 robust sigmas), scale "
+                   "0.9947 (0.9927); the hand-over itself is unbiased (noise-free: < 1e-6); "
+                   "rejecting 1-10% of the observations (8-3 sigmas) or whole tracks leaves 10-11 "
+                   "mm: the rest is not in identifiable outliers")
 @slow
 def test_calibrating_batch_keeps_the_true_rig(clean, work):
     from mvba.compare import CompareConfig, compare_batch
