@@ -47,6 +47,11 @@ def run_stage(group: click.Group) -> None:
     sys.exit(code)
 
 
+def _ignore_sigint() -> None:
+    with contextlib.suppress(ValueError):          # not the main thread: nothing to do
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _redeliver_interrupt(unraisable) -> None:
     """`sys.unraisablehook`: a Ctrl-C whose KeyboardInterrupt was raised inside a `__del__` or
     a weakref callback (seen in importlib's module-lock callback), where Python only prints
