@@ -27,6 +27,13 @@ re-solves their directions are re-estimated from the refined poses and rig (norm
 the observed world rays, the ML direction for isotropic ray noise), so they still orient the
 block, as the paper's points at infinity do, without being frozen at the incremental values.
 
+**Finishing step** (``far_point_resolve: gauss_newton``, default, numpy backend): Ceres stops at
+a relative cost decrease of ``gauss_newton_ceres_tolerance``; then the far directions are
+re-estimated, observations more than ``reject_sigma`` robust sigmas off are rejected, and one
+Gauss-Newton step on the point-eliminated system (`_linearize`, `gauss_newton_step`) finishes the
+solve instead of a second Ceres solve; its normal matrix gives the covariance. A step that does
+not lower the robust cost is discarded for a Ceres re-solve with every observation.
+
 **Covariances.** pycolmap's estimator refuses rigs (it asks every image to be its frame's
 reference sensor); the documented workaround is ``experimental_custom_poses``: one pose block per
 frame (its 7-vector ``rig_from_world``, keyed by the frame's first image). The covariance is
