@@ -588,3 +588,17 @@ def test_outlier_rejection_floor_keeps_noise_free_observations():
     assert info["robust_sigma_px"] < 1e-3 and info["rejected"] == 0, info
     assert info["threshold_px"] == pytest.approx(0.2 * min(rc.pixel_sigma
                                                            for rc in model.rig.cameras))
+
+
+def test_singular_gauss_newton_system_falls_back_to_ceres(monkeypatch):
+    import mvba.ba.colmap_batch as cbm
+
+    def singular(model, lin):
+        raise EstimationError("Gauss-Newton step: the reduced normal matrix is singular")
+
+    monkeypatch.setattr(cbm, "gauss_newton_step", singular)
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    res = run_ceres_batch(est, CeresBatchConfig())
+    assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
+    assert res.summary["outlier_rejection"] == "none"      # Ceres used every observation
+    assert res.summary["covariance"]["estimated"]

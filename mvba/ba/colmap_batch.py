@@ -831,18 +831,22 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     break       # directions updated, but they hardly moved: no re-solve
             if gauss_newton:
                 t4 = time.perf_counter()
-                with blas_threads(1):
-                    lin = _linearize(base, work, cfg, datum, scale_cam, gradient=True)
-                    stepped, _ = gauss_newton_step(base, lin)
-                cost = robust_cost(stepped, work, cfg)
+                try:
+                    with blas_threads(1):
+                        lin = _linearize(base, work, cfg, datum, scale_cam, gradient=True)
+                        stepped, _ = gauss_newton_step(base, lin)
+                    cost = robust_cost(stepped, work, cfg)
+                except (EstimationError, np.linalg.LinAlgError) as e:     # singular system
+                    logger.info("Gauss-Newton re-solve failed (%s)", e)
+                    lin, cost = None, math.inf
                 t_gn += time.perf_counter() - t4
-                if cost < lin.cost:
+                if lin is not None and cost < lin.cost:
                     current, lin_reuse = stepped, lin
                     rounds.append({"method": "gauss_newton", "iterations": 1,
                                    "initial_cost": lin.cost, "final_cost": cost})
                     continue
-                logger.info("Gauss-Newton re-solve did not lower the cost (%.6g -> %.6g): "
-                            "Ceres re-solve", lin.cost, cost)
+                logger.info("Gauss-Newton re-solve did not lower the cost (%s -> %s): "
+                            "Ceres re-solve", lin.cost if lin is not None else "-", cost)
                 if current is not None:     # rec no longer holds the estimate: stop here
                     current, lin_reuse = base, None
                     break
