@@ -150,3 +150,65 @@ def test_room_report_lists_boards_and_detections(room_run):
     # cameras see more than one board in many images: a view (camera, frame) holds corners of
     # several boards
     assert det["views"] > det["images_with_a_board"]
+
+
+# ---------------------------------------------------------------------------- ChArUco room
+CHARUCO_ROOM_FRAMES = 12
+# measured on the 12-frame room: focal <= 0.078 %, principal point <= 0.035 px, cam_from_rig
+# <= 0.0137 deg and <= 0.15 mm (backward pair included), 44 corners beyond 90 deg, 4840 used;
+# bounds about 2.5-3x (12 frames are a fifth of the preset's 60, where all targets are met)
+FOCAL_MAX, PP_MAX, ROT_MAX_DEG, T_MAX_MM = 0.002, 0.1, 0.04, 0.5
+BEYOND_90 = (20, 90)
+
+
+@pytest.fixture(scope="module")
+def charuco_room_run(tmp_path_factory):
+    """A 12-frame version of configs/simulate/calib_uav4_charuco_room.yaml (four 10x7 ChArUco
+    boards with disjoint marker ids), rendered, detected and calibrated through the stage."""
+    from mvba.config import override
+    from mvba.synthetic.stage import load_simulate_config, simulate
+
+    root = tmp_path_factory.mktemp("croom")
+    data = root / "set"
+    simulate(override(load_simulate_config("calib_uav4_charuco_room"),
+                      {"frames": CHARUCO_ROOM_FRAMES}), data)
+    cfg = CalibrationConfig(extra_targets=[str(data / "truth" / f"target_board{j}.yaml")
+                                           for j in (1, 2, 3)], plots=False)
+    paths = calibrate(cfg, data, data / "truth" / "target.yaml", root / "out" / "rig.yaml")
+    return data, paths
+
+
+def test_charuco_room_calibration_against_truth(charuco_room_run):
+    """Every board is found by its own marker ids, and the backward pair is tied to the
+    forward one through the board layout (errors within 4 sigma). Measured: see
+    CHARUCO_ROOM_FRAMES; the 60-frame room meets all of issue 3's targets (docs/calibration.md)."""
+    data, paths = charuco_room_run
+    truth = Rig.load(data / "rig.yaml")
+    est = Rig.load(paths["rig"])
+    rep = json.loads(paths["report"].read_text())
+    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
+    t0 = truth.cameras[0].cam_from_rig.translation
+    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
+        pa, pb = a.camera.params, b.camera.params
+        assert np.abs(pb[:2] / pa[:2] - 1).max() < FOCAL_MAX, a.name
+        assert np.abs(pb[2:4] - pa[2:4]).max() < PP_MAX, a.name
+        if k == 0:
+            continue
+        Ra = a.cam_from_rig.rotation_matrix @ R0.T
+        ta = a.cam_from_rig.translation - Ra @ t0
+        e_rot = so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)
+        e_t = b.cam_from_rig.translation - ta
+        assert math.degrees(np.linalg.norm(e_rot)) < ROT_MAX_DEG, a.name
+        assert 1000 * np.linalg.norm(e_t) < T_MAX_MM, a.name
+        cr = rep["cameras"][k]["cam_from_rig"]
+        s_rot = np.radians(cr["sigma_rotation_deg"])
+        assert np.all(np.abs(e_rot) < 4 * s_rot + 1e-7), a.name
+    s = rep["summary"]
+    assert s["frames_used"] == CHARUCO_ROOM_FRAMES and s["rejected_views"] <= 2
+    assert BEYOND_90[0] <= s["corners_beyond_90deg"] <= BEYOND_90[1]
+    assert [b["target"] for b in rep["boards"]] == [
+        f"ChArUco 10x7 squares of 80 mm, DICT_4X4_250{ids}"
+        for ids in ("", ", markers 35..", ", markers 70..", ", markers 105..")]
+    for b in rep["boards"]:
+        assert b["corners_used"] > 500
+    assert 4000 <= s["corners_used"] <= 5600
