@@ -66,5 +66,6 @@ frame_rate: 20.0  # Hz for timestamps when the sequence has no timestamps.txt (v
 allow_missing_frames: false  # cameras with different frame names: error (False) or gaps in frame_status (True)
 checkpoint_every: 200  # frame sets between checkpoints of the resumable partial output
 preview_every: 10  # with --preview: one picture every N frame sets
-threads: 2  # worker threads for per-camera work (OpenCV releases the GIL)
+processes: 2  # worker processes, each tracking whole stereo pairs (rig split at pairs; 1 = all in this process; same result)
+threads: 2  # worker threads for per-camera work in this process (with processes: 1 or a rig that does not split)
 seed: 0  # seed of every random choice (MSAC samples)

@@ -153,7 +153,8 @@ class TrackConfig:
     allow_missing_frames: bool = False        # cameras with different frame names: error (False) or gaps in frame_status (True)
     checkpoint_every: int = 200               # frame sets between checkpoints of the resumable partial output
     preview_every: int = 10                   # with --preview: one picture every N frame sets
-    threads: int = 2                          # worker threads for per-camera work (OpenCV releases the GIL)
+    processes: int = 2                        # worker processes, each tracking whole stereo pairs (rig split at pairs; 1 = all in this process; same result)
+    threads: int = 2                          # worker threads for per-camera work in this process (with processes: 1 or a rig that does not split)
     seed: int = 0                             # seed of every random choice (MSAC samples)
 
     def validate(self) -> None:
@@ -161,6 +162,8 @@ class TrackConfig:
             raise ConfigError("'checkpoint_every' and 'preview_every' must be >= 1")
         if self.threads < 1:
             raise ConfigError("'threads' must be >= 1")
+        if self.processes < 1:
+            raise ConfigError(f"'processes' must be >= 1, found {self.processes}")
         if self.frame_rate <= 0:
             raise ConfigError("'frame_rate' must be positive")
 

@@ -3,6 +3,8 @@
     track(config, sequence_dir, rig_path, out_dir, overwrite=False, progress=None) -> Path
 
 Streaming: images are read a few frame sets ahead by a background thread and dropped after use.
+With `processes` > 1 and a rig that splits at its stereo pairs, the tracking runs in worker
+processes (`mvba.tracking.parallel`, same result) one frame set ahead of this loop.
 Finished observations are appended to numbered chunk files in `<out>/.tracks.partial/`; every
 `checkpoint_every` frame sets the tracker's state (live features, last images, look-back window,
 statistics so far) is written there too, atomically and after the chunks it refers to. A re-run
@@ -17,6 +19,7 @@ import json
 import logging
 import shutil
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +30,7 @@ from mvba.io.atomic import atomic_write_bytes, atomic_write_text
 from mvba.io.images import open_sequence
 from mvba.rig import Rig
 from mvba.tracking.config import TrackConfig
+from mvba.tracking.parallel import ProcessRigTracker, split_rig
 from mvba.tracking.store import (FRAME_MISSING, FRAME_OK, ROW_COLUMNS, load_tracks,
                                  rig_fingerprint, write_tracks_streaming)
 from mvba.tracking.tracker import STAT_KEYS, RigTracker
@@ -36,7 +40,20 @@ logger = logging.getLogger(__name__)
 PARTIAL = ".tracks.partial"
 _MAX_GAP_RECORDS = 2000
 # settings that do not change the result (excluded from the run fingerprint)
-_NEUTRAL_KEYS = ("threads", "checkpoint_every", "preview_every")
+_NEUTRAL_KEYS = ("threads", "processes", "checkpoint_every", "preview_every")
+
+
+def make_tracker(cfg: TrackConfig, rig, parallel: bool = True):
+    """The tracker of a rig: `ProcessRigTracker` when `parallel`, `cfg.processes` > 1 and the
+    rig splits at its stereo pairs into more than one part, else `RigTracker` in this process
+    (with `cfg.threads` threads). Both give the same result."""
+    R, t = rig.cam_from_rig_arrays()
+    cams = [c.camera for c in rig.cameras]
+    if parallel and cfg.processes > 1 and \
+            len(split_rig(len(rig), rig.stereo_pairs, cfg.processes)) > 1:
+        return ProcessRigTracker(cams, R, t, rig.stereo_pairs, cfg, seed=cfg.seed,
+                                 processes=cfg.processes, camera_names=rig.names)
+    return RigTracker(cams, R, t, rig.stereo_pairs, cfg, seed=cfg.seed)
 
 
 def run_fingerprint(cfg: TrackConfig, rig, camera_names, frame_names) -> str:
@@ -149,9 +166,6 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         raise OutputError(f"{out_dir}: cannot create the output folder ({e.strerror}); "
                           "choose a writable --out") from None
 
-    R, t = rig.cam_from_rig_arrays()
-    tracker = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg,
-                         seed=cfg.seed)
     per_frame = {k: [] for k in STAT_KEYS + ("model",)}
     status = np.zeros((F, C), np.int8)
     gaps: list[dict] = []
@@ -164,7 +178,6 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         gaps = meta["gaps"]
         elapsed = float(meta.get("seconds", 0.0))
         status[:start] = np.asarray(meta["status"], np.int8).reshape(start, C)
-        tracker.load_state_dict(arrays)
         logger.info("resuming %s at frame set %d of %d", sequence_dir, start, F)
     for stale in sorted(partial.folder.glob("chunk_*.npz")):
         if int(stale.stem.split("_")[1]) >= n_chunks:
@@ -190,20 +203,48 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
             "per_frame": per_frame, "gaps": gaps, "status": status[:next_frame].tolist(),
             "seconds": elapsed + (time.perf_counter() - t_start)})
 
-    preview = None
-    if preview_dir is not None:
-        from mvba.tracking.preview import PreviewWriter
-
-        preview = PreviewWriter(Path(preview_dir), rig, tracker)
     stop = F if max_frames is None else min(F, start + max_frames)
-    t_start = time.perf_counter()
-    frames = seq.frames(start)
-    it = progress(frames, total=F - start, desc="track") if progress else frames
+    pending: deque = deque()             # frame sets submitted to the tracker, not yet collected
+
+    def collect() -> None:
+        """Record the statistics of the oldest submitted frame set (in frame order)."""
+        i, images, missing = pending.popleft()
+        st = tracker.collect()
+        for g in missing:
+            if len(gaps) < _MAX_GAP_RECORDS:
+                gaps.append(g)
+        status[i] = st["status"]
+        for k in per_frame:
+            per_frame[k].append(st[k])
+        for c in range(C):
+            if st["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
+                    len(gaps) < _MAX_GAP_RECORDS:
+                gaps.append({"frame": i, "camera": rig.names[c], "status": int(st["status"][c]),
+                             "reason": st["image_check"][c]})
+        if preview is not None and i % cfg.preview_every == 0:
+            preview.write(i, images)
+
+    def drain() -> None:
+        while pending:
+            collect()
+
+    # the tracker (worker processes, if any) starts before the image reader thread
+    tracker = make_tracker(cfg, rig, parallel=preview_dir is None)
+    frames = it = preview = None
     try:
+        if resumed is not None:
+            tracker.load_state_dict(resumed[1])
+        if preview_dir is not None:
+            from mvba.tracking.preview import PreviewWriter
+
+            preview = PreviewWriter(Path(preview_dir), rig, tracker)
+        t_start = time.perf_counter()
+        frames = seq.frames(start)
+        it = progress(frames, total=F - start, desc="track") if progress else frames
         for i, cam_frames in it:
             if i >= stop:
                 break
-            images = []
+            images, missing = [], []
             for c, fr in enumerate(cam_frames):
                 img, problem = fr.image, fr.problem
                 if img is not None and [img.shape[1], img.shape[0]] != sizes[c]:
@@ -218,22 +259,17 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
                 if problem is not None:
                     logger.warning("frame set %d: %s", i, problem)
                 images.append(img)
-                if img is None and len(gaps) < _MAX_GAP_RECORDS:
-                    gaps.append({"frame": i, "camera": rig.names[c], "status": FRAME_MISSING,
-                                 "reason": problem})
-            st = tracker.process(i, images)
-            status[i] = st["status"]
-            for k in per_frame:
-                per_frame[k].append(st[k])
-            for c in range(C):
-                if st["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
-                        len(gaps) < _MAX_GAP_RECORDS:
-                    gaps.append({"frame": i, "camera": rig.names[c], "status": int(st["status"][c]),
-                                 "reason": st["image_check"][c]})
-            if preview is not None and i % cfg.preview_every == 0:
-                preview.write(i, images)
+                if img is None:
+                    missing.append({"frame": i, "camera": rig.names[c],
+                                    "status": FRAME_MISSING, "reason": problem})
+            tracker.submit(i, images)
+            pending.append((i, images if preview is not None else None, missing))
+            while len(pending) > tracker.lookahead:
+                collect()
             if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:
+                drain()
                 checkpoint(i + 1)
+        drain()
         if stop < F:
             checkpoint(stop)
             logger.info("stopped after frame set %d of %d (partial output kept)", stop, F)
@@ -258,7 +294,8 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     finally:
         if it is not frames and hasattr(it, "close"):
             it.close()
-        frames.close()
+        if frames is not None:
+            frames.close()
         tracker.close()
     shutil.rmtree(partial.folder, ignore_errors=True)
     atomic_write_text(out_dir / "track_report.json", json.dumps(

@@ -135,12 +135,22 @@ class RigTracker:
     """Tracks features through a rig's image sequence (see the module docstring)."""
 
     def __init__(self, cameras: list, cam_from_rig_R: np.ndarray, cam_from_rig_t: np.ndarray,
-                 stereo_pairs: list[tuple[int, int]], cfg, seed: int = 0):
+                 stereo_pairs: list[tuple[int, int]], cfg, seed: int = 0,
+                 cam_index: list[int] | None = None, pair_bits: list[int] | None = None):
+        """cam_index: the rig index of each of `cameras` (default 0..C-1) and pair_bits: the
+        rig's index of each stereo pair (default 0..P-1), for a tracker of part of a rig
+        (`mvba.tracking.parallel`): random seeds and association bits then stay those of the
+        whole rig's tracker, so that the parts together give its exact result."""
         self.cameras = cameras
         self.C = len(cameras)
         self.cfg = cfg
         self.seed = seed
         self.pairs = [tuple(p) for p in stereo_pairs]
+        self.cam_index = list(range(self.C)) if cam_index is None else [int(c) for c in cam_index]
+        self.pair_bits = list(range(len(self.pairs))) if pair_bits is None else \
+            [int(b) for b in pair_bits]
+        #: (camera, first id, count) of every id block allocated since `take_allocations()`
+        self.allocations: list[tuple[int, int, int]] = []
         self.geo = [PairGeometry.from_rig(cam_from_rig_R[a], cam_from_rig_t[a],
                                           cam_from_rig_R[b], cam_from_rig_t[b])
                     for a, b in self.pairs]
@@ -171,12 +181,30 @@ class RigTracker:
         self.window: deque[FrameObs] = deque()
         self.next_id = 0
         self._committed: list[tuple] = []
+        self._results: deque[dict] = deque()     # statistics of submitted frame sets
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
             if threads > 1 else None
+
+    # ------------------------------------------------------------------ pipelined use
+    #: frame sets a caller may `submit` ahead of `collect` (0: process at once, in this thread)
+    lookahead = 0
+
+    def submit(self, t: int, images: list) -> None:
+        """`process(t, images)` now, its statistics kept for `collect()` (the interface of
+        `mvba.tracking.parallel.ProcessRigTracker`, which works ahead in other processes)."""
+        self._results.append(self.process(t, images))
+
+    def collect(self) -> dict:
+        """Statistics of the oldest submitted frame set."""
+        return self._results.popleft()
+
+    @property
+    def pending(self) -> int:
+        return len(self._results)
 
     # ------------------------------------------------------------------ helpers
     def close(self) -> None:
@@ -190,10 +218,16 @@ class RigTracker:
             return [fn(i) for i in items]
         return list(self._pool.map(fn, items))
 
-    def _new_ids(self, n: int) -> np.ndarray:
+    def _new_ids(self, n: int, cam: int) -> np.ndarray:
         ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.allocations.append((cam, self.next_id, n))
         self.next_id += n
         return ids
+
+    def take_allocations(self) -> list[tuple[int, int, int]]:
+        """The id blocks (camera, first id, count) allocated since the last call, in order."""
+        out, self.allocations = self.allocations, []
+        return out
 
     def _feature_cols(self, fimg: np.ndarray, pts: np.ndarray) -> dict:
         """Template columns (A, tmpl, tgrad, G) of new features at pts in float image."""
@@ -378,7 +412,7 @@ class RigTracker:
                                                   return_indices=True)
             if len(common) < oc.min_tracks:
                 continue
-            rng = np.random.default_rng([self.seed, t, c, t - ref.frame])
+            rng = np.random.default_rng([self.seed, t, self.cam_index[c], t - ref.frame])
             scale = 0.5 * (self.ray_scale(c, ref.pix[c][i_ref]) + self.ray_scale(c, st.pts[i_cur]))
             res = check_two_view(ref.rays[c][i_ref].astype(np.float64), rays[i_cur], scale, oc,
                                  rng)
@@ -396,7 +430,7 @@ class RigTracker:
                 i2 = np.searchsorted(mid.ids[c], common)
                 order = np.argsort(st.ids)
                 i3 = order[np.searchsorted(st.ids[order], common)]
-                rng = np.random.default_rng([self.seed, t, c, 3])
+                rng = np.random.default_rng([self.seed, t, self.cam_index[c], 3])
                 scale = 0.5 * (self.ray_scale(c, r1.pix[c][i1]) + self.ray_scale(c, st.pts[i3]))
                 keep, info = check_three_view(r1.rays[c][i1].astype(np.float64),
                                               mid.rays[c][i2].astype(np.float64), rays[i3],
@@ -513,7 +547,7 @@ class RigTracker:
             st = self.state[c]
             n = len(new)
             if n:
-                st.append(pts=new, ids=self._new_ids(n), born=np.full(n, t),
+                st.append(pts=new, ids=self._new_ids(n, c), born=np.full(n, t),
                           assoc=np.zeros(n), tried=np.full(n, -(10 ** 6)), quality=np.ones(n),
                           **self._feature_cols(fimg[c], new))
                 rays_now[c] = np.concatenate([rays_now[c],
@@ -583,7 +617,7 @@ class RigTracker:
 
         `rays_now[dst]` is kept in step with the features of `dst` (moved and added ones)."""
         cfg = self.cfg.association
-        bit = np.int32(1 << p)
+        bit = np.int32(1 << self.pair_bits[p])
         sa, sb = self.state[src], self.state[dst]
         free = (sa.assoc & bit) == 0
         new = free & (sa.born == t)

@@ -1,0 +1,410 @@
+"""Process-level parallelism of `mvba track`: the rig split at its stereo pairs.
+
+Cameras interact only through stereo association, so the connected components of the rig's
+stereo-pair graph (a camera in no pair is a component of its own) can be tracked independently.
+`ProcessRigTracker` gives every worker process whole components (`split_rig`) and runs one
+`RigTracker` over their cameras there; the GIL is then no longer shared and the wall time per
+frame set is about the largest worker's CPU time. Only small things cross between processes:
+the worker's images in (pickled through a pipe), and out the frame's statistics, the id blocks
+it allocated and the observations it committed (a few thousand rows).
+
+Exact result: every worker's tracker gets the rig's camera indices (the MSAC random seeds) and
+pair indices (the association bits); track ids are allocated per worker in blocks and renumbered
+by the main process in the order one whole-rig `RigTracker` allocates them (per frame set, by
+camera). Observations, statistics and checkpoints (`state_dict`) are therefore those of
+`RigTracker` over the whole rig, element by element (tests/test_tracking_parallel.py), and a
+checkpoint of either can be resumed by the other.
+
+Interface (as `RigTracker`): `process(t, images) -> stats`, or pipelined `submit(t, images)` ...
+`collect() -> stats` of the oldest submitted frame set; `pop_committed()`, `flush()`,
+`state_dict()`, `load_state_dict(d)`, `close()`, `next_id`, `usable`. Errors raised in a
+worker are raised again in the main process (same type and message: an `MvbaError` stays one
+line); a worker that dies is an `MvbaError`. Workers ignore SIGINT: Ctrl-C reaches the main
+process, whose `close()` ends them.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import pickle
+import re
+import signal
+import traceback
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from mvba.errors import MvbaError
+
+logger = logging.getLogger(__name__)
+
+_CAM_KEY = re.compile(r"^cam(\d+)_(.+)$")
+_WIN_KEY = re.compile(r"^win(\d+)_(\d+)_(.+)$")
+
+
+def camera_groups(n_cameras: int, stereo_pairs) -> list[list[int]]:
+    """Connected components of the stereo-pair graph: lists of camera indices (sorted), ordered
+    by their first camera. A camera in no pair is a group of its own."""
+    parent = list(range(n_cameras))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in stereo_pairs:
+        ra, rb = root(int(a)), root(int(b))
+        parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for c in range(n_cameras):
+        groups.setdefault(root(c), []).append(c)
+    return sorted(groups.values(), key=lambda g: g[0])
+
+
+def split_rig(n_cameras: int, stereo_pairs, processes: int) -> list[list[int]]:
+    """Cameras of each worker (sorted lists): the `camera_groups` spread over at most
+    `processes` workers, largest group first onto the worker with the fewest cameras
+    (deterministic). One list means: no split (run in this process)."""
+    groups = camera_groups(n_cameras, stereo_pairs)
+    n = max(1, min(int(processes), len(groups)))
+    parts: list[list[int]] = [[] for _ in range(n)]
+    for g in sorted(groups, key=lambda g: (-len(g), g[0])):
+        k = min(range(n), key=lambda w: (len(parts[w]), w))
+        parts[k].extend(g)
+    parts = [sorted(p) for p in parts if p]
+    return sorted(parts, key=lambda p: p[0])
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """exc if it survives pickling, else a RuntimeError with its type and message."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+def _worker_main(fd: int) -> None:
+    """A worker process: one `RigTracker` over its cameras, driven by messages on socket fd."""
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the main process' business
+    conn = Connection(fd)
+    try:
+        _serve(conn)
+    except (EOFError, OSError):                       # the main process is gone
+        pass
+
+
+def _serve(conn) -> None:
+    cameras, R, t, pairs, cfg, seed, cam_index, pair_bits = conn.recv()
+    try:
+        import cv2
+
+        from mvba.tracking.tracker import RigTracker
+
+        cv2.setNumThreads(1)                          # the workers already fill the cores
+        tracker = RigTracker(cameras, R, t, pairs, cfg, seed=seed, cam_index=cam_index,
+                             pair_bits=pair_bits)
+        conn.send(("ok", tracker.usable))
+    except BaseException as e:                        # noqa: BLE001 (reported to the main)
+        conn.send(("error", _portable(e), traceback.format_exc()))
+        return
+    while True:
+        msg = conn.recv()
+        op = msg[0]
+        try:
+            if op == "process":
+                st = tracker.process(msg[1], msg[2])
+                reply = (st, tracker.take_allocations(), tracker.pop_committed())
+            elif op == "flush":
+                tracker.flush()
+                reply = tracker.pop_committed()
+            elif op == "state":
+                reply = tracker.state_dict()
+            elif op == "load":
+                tracker.load_state_dict(msg[1])
+                reply = None
+            elif op == "cpu":
+                tms = os.times()
+                reply = tms.user + tms.system
+            else:                                     # "stop"
+                tracker.close()
+                conn.send(("ok", None))
+                return
+            conn.send(("ok", reply))
+        except (EOFError, OSError):
+            raise
+        except BaseException as e:                    # noqa: BLE001
+            conn.send(("error", _portable(e), traceback.format_exc()))
+
+
+def _start_worker(spec: tuple):
+    """Start a worker: a fresh `python -c` in its own process group (a terminal's Ctrl-C reaches
+    only the main process), connected by a socket pair; returns (Popen, Connection).
+
+    Not `multiprocessing`'s fork: a fork of a process whose OpenCV thread pool has run can hang
+    in the child's first OpenCV call (seen here); not its spawn/forkserver either: they import
+    the caller's main script again. The import costs ~0.25 s CPU per worker."""
+    import socket
+    import subprocess
+    import sys
+    from multiprocessing.connection import Connection
+
+    import mvba
+
+    ours, theirs = socket.socketpair()
+    env = dict(os.environ)
+    root = str(Path(mvba.__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    code = ("import sys; from mvba.tracking.parallel import _worker_main; "
+            "_worker_main(int(sys.argv[1]))")
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", code, str(theirs.fileno())],
+                                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                env=env, process_group=0)
+    finally:
+        theirs.close()
+    conn = Connection(ours.detach())
+    conn.send(spec)
+    return proc, conn
+
+
+class ProcessRigTracker:
+    """`RigTracker` over a rig split at its stereo pairs into worker processes (module doc)."""
+
+    #: frame sets a caller may `submit` ahead of `collect` (the workers never wait for it)
+    lookahead = 1
+
+    def __init__(self, cameras: list, cam_from_rig_R: np.ndarray, cam_from_rig_t: np.ndarray,
+                 stereo_pairs, cfg, seed: int = 0, processes: int = 2,
+                 camera_names: list[str] | None = None):
+        self.C = len(cameras)
+        self.cfg = cfg
+        pairs = [tuple(int(v) for v in p) for p in stereo_pairs]
+        self.parts = split_rig(self.C, pairs, processes)
+        names = camera_names or [f"camera {c}" for c in range(self.C)]
+        self._part_names = [", ".join(names[c] for c in p) for p in self.parts]
+        wcfg = copy.deepcopy(cfg)
+        wcfg.threads = 1
+        self._conns, self._procs = [], []
+        self._busy = [0] * len(self.parts)            # replies each worker still owes
+        self._cam_arrays = [np.asarray(p, np.int16) for p in self.parts]
+        try:
+            for w, cams in enumerate(self.parts):
+                local = {c: i for i, c in enumerate(cams)}
+                wpairs = [(local[a], local[b]) for a, b in pairs if a in local and b in local]
+                bits = [p for p, (a, b) in enumerate(pairs) if a in local and b in local]
+                proc, conn = _start_worker(([cameras[c] for c in cams],
+                                            np.asarray(cam_from_rig_R)[cams],
+                                            np.asarray(cam_from_rig_t)[cams], wpairs, wcfg,
+                                            seed, cams, bits))
+                self._conns.append(conn)
+                self._procs.append(proc)
+                self._busy[w] += 1
+            self.usable: list = [None] * self.C
+            for w, cams in enumerate(self.parts):
+                for lc, u in enumerate(self._recv(w)):
+                    self.usable[cams[lc]] = u
+        except BaseException:
+            self.close()
+            raise
+        self.next_id = 0
+        self._reset_blocks()
+        self._pending: deque[int] = deque()
+        self._committed: list[dict] = []
+
+    # ------------------------------------------------------------------ messaging
+    def _send(self, w: int, msg: tuple) -> None:
+        try:
+            self._conns[w].send(msg)
+        except (BrokenPipeError, EOFError, OSError):
+            self._died(w)
+        self._busy[w] += 1
+
+    def _recv(self, w: int):
+        try:
+            reply = self._conns[w].recv()
+        except (EOFError, OSError):
+            self._died(w)
+        self._busy[w] -= 1
+        if reply[0] == "error":
+            logger.debug("tracking worker %d (%s) failed:\n%s", w, self._part_names[w], reply[2])
+            raise reply[1]
+        return reply[1]
+
+    def _died(self, w: int):
+        try:
+            code = self._procs[w].wait(timeout=1.0)
+        except Exception:                             # still running: no answer on its socket
+            code = None
+        raise MvbaError(f"tracking worker for {self._part_names[w]} stopped unexpectedly "
+                        f"(exit code {code}); re-run the same command (it resumes "
+                        "from the last checkpoint), or set 'processes: 1' to track in one "
+                        "process")
+
+    def _ask(self, msg: tuple) -> list:
+        """Send msg to every worker, then gather their replies (the workers run in parallel)."""
+        for w in range(len(self.parts)):
+            self._send(w, msg)
+        return [self._recv(w) for w in range(len(self.parts))]
+
+    # ------------------------------------------------------------------ track ids
+    def _reset_blocks(self) -> None:
+        """Per worker: id blocks (first local id, first rig id), sorted; below the first
+        allocated block, local ids are the rig's (what a checkpoint holds)."""
+        self._blocks = [([0], [0]) for _ in self.parts]
+
+    def _allocate(self, allocations: list[list[tuple[int, int, int]]]) -> None:
+        """Rig ids for this frame set's id blocks, in rig camera order (as `RigTracker`)."""
+        rows = sorted((int(self.parts[w][lc]), w, start, n)
+                      for w, al in enumerate(allocations) for lc, start, n in al)
+        for _, w, start, n in rows:
+            self._blocks[w][0].append(int(start))
+            self._blocks[w][1].append(self.next_id)
+            self.next_id += int(n)
+
+    def _to_rig_ids(self, w: int, ids: np.ndarray) -> np.ndarray:
+        local, rig = (np.asarray(v, np.int64) for v in self._blocks[w])
+        k = np.searchsorted(local, ids, side="right") - 1
+        return (rig[k] + (np.asarray(ids, np.int64) - local[k])).astype(np.int64)
+
+    def _merge_rows(self, parts: list) -> None:
+        """Committed rows of the workers -> rig ids and cameras, (frame, camera) order."""
+        rows = []
+        for w, r in enumerate(parts):
+            if r is None:
+                continue
+            r = dict(r)
+            r["track_id"] = self._to_rig_ids(w, r["track_id"])
+            r["camera"] = self._cam_arrays[w][r["camera"]]
+            rows.append(r)
+        if not rows:
+            return
+        merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+        if len(rows) > 1:
+            key = merged["frame"].astype(np.int64) * self.C + merged["camera"]
+            order = np.argsort(key, kind="stable")
+            merged = {k: v[order] for k, v in merged.items()}
+        self._committed.append(merged)
+
+    # ------------------------------------------------------------------ tracking
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def submit(self, t: int, images: list) -> None:
+        """Hand frame set t (images[c]: (H, W) uint8 or None) to the workers; returns at once."""
+        for w, cams in enumerate(self.parts):
+            self._send(w, ("process", int(t), [images[c] for c in cams]))
+        self._pending.append(int(t))
+
+    def collect(self) -> dict:
+        """Statistics of the oldest submitted frame set (waits for it); as `RigTracker.process`."""
+        self._pending.popleft()
+        replies = [self._recv(w) for w in range(len(self.parts))]
+        stats: dict = {}
+        for w, (st, _, _) in enumerate(replies):
+            for k, v in st.items():
+                col = stats.setdefault(k, [None] * self.C)
+                for lc, c in enumerate(self.parts[w]):
+                    col[c] = v[lc]
+        self._allocate([r[1] for r in replies])
+        self._merge_rows([r[2] for r in replies])
+        return stats
+
+    def process(self, t: int, images: list) -> dict:
+        """Advance to frame set t (no frame set may be pending) and return its statistics."""
+        self.submit(t, images)
+        return self.collect()
+
+    def pop_committed(self) -> dict | None:
+        """Committed observations since the last call (rig ids), as `RigTracker.pop_committed`."""
+        if not self._committed:
+            return None
+        rows, self._committed = self._committed, []
+        return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+
+    def flush(self) -> None:
+        """End of sequence: commit the look-back window (after every pending frame set)."""
+        self._need_idle("flush")
+        self._merge_rows(self._ask(("flush",)))
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU seconds of the worker processes so far."""
+        self._need_idle("cpu_seconds")
+        return float(sum(self._ask(("cpu",))))
+
+    def _need_idle(self, what: str) -> None:
+        if self._pending:
+            raise RuntimeError(f"{what}: {len(self._pending)} frame sets not collected")
+
+    # ------------------------------------------------------------------ resume
+    def state_dict(self) -> dict:
+        """The whole rig's tracker state, exactly as `RigTracker.state_dict` would give it."""
+        self._need_idle("state_dict")
+        d: dict = {"next_id": np.array(self.next_id), "C": np.array(self.C)}
+        frames = None
+        for w, sd in enumerate(self._ask(("state",))):
+            cams = self.parts[w]
+            if frames is not None and not np.array_equal(frames, sd["window_frames"]):
+                raise RuntimeError("tracking workers hold different look-back windows")
+            frames = sd["window_frames"]
+            for k, v in sd.items():
+                m, n = _CAM_KEY.match(k), _WIN_KEY.match(k)
+                if m:
+                    key, name = f"cam{cams[int(m.group(1))]}_{m.group(2)}", m.group(2)
+                elif n:
+                    key = f"win{n.group(1)}_{cams[int(n.group(2))]}_{n.group(3)}"
+                    name = n.group(3)
+                else:
+                    continue
+                d[key] = self._to_rig_ids(w, v) if name == "ids" else v
+        d["window_frames"] = frames
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        """Continue from a `state_dict` (of this class or of `RigTracker` over the same rig)."""
+        self._need_idle("load_state_dict")
+        if int(d["C"]) != self.C:
+            raise ValueError("checkpoint is for another number of cameras")
+        for w, cams in enumerate(self.parts):
+            local = {c: i for i, c in enumerate(cams)}
+            sub = {"next_id": d["next_id"], "C": np.array(len(cams)),
+                   "window_frames": d["window_frames"]}
+            for k, v in d.items():
+                m, n = _CAM_KEY.match(k), _WIN_KEY.match(k)
+                if m and int(m.group(1)) in local:
+                    sub[f"cam{local[int(m.group(1))]}_{m.group(2)}"] = v
+                elif n and int(n.group(2)) in local:
+                    sub[f"win{n.group(1)}_{local[int(n.group(2))]}_{n.group(3)}"] = v
+            self._send(w, ("load", sub))
+        for w in range(len(self.parts)):
+            self._recv(w)
+        self.next_id = int(d["next_id"])
+        self._reset_blocks()
+
+    def close(self) -> None:
+        """Stop the workers (at once when they are busy, e.g. after Ctrl-C)."""
+        import subprocess
+
+        for w, proc in enumerate(self._procs):
+            conn = self._conns[w]
+            try:
+                if proc.poll() is None and self._busy[w] == 0:
+                    conn.send(("stop",))
+                    if conn.poll(5.0):
+                        conn.recv()
+            except (EOFError, OSError):
+                pass
+            conn.close()                              # an idle worker ends on EOF too
+            try:
+                proc.wait(timeout=2.0 if self._busy[w] == 0 else 0.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self._procs, self._conns = [], []
+        self._pending = deque()
