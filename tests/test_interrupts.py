@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
+import math
 import os
 import shutil
 import signal
@@ -672,3 +674,93 @@ run_stage(cmd)
                        timeout=120)
     assert_interrupted(r.returncode, r.stderr)
     assert "went on" not in r.stdout
+
+
+# =============================================================================== random moments
+def _interrupt_after(argv: list[str], ready: Callable[[], bool], delay: float, tmp: Path,
+                     timeout: float = 300) -> tuple[int, str, float]:
+    """As `interrupt`, the Ctrl-C `delay` seconds after `ready()` (none when the process ends
+    before); (exit code, stderr, seconds from `ready()` to the end)."""
+    t_ready = []
+
+    def later() -> bool:
+        if not t_ready and ready():
+            t_ready.append(time.monotonic())
+        return bool(t_ready) and time.monotonic() - t_ready[0] >= delay
+
+    err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
+    p = spawn(argv, err_path)
+    t0 = time.monotonic()
+    try:
+        while not later():
+            if p.poll() is not None:
+                if not t_ready:
+                    pytest.fail(f"mvba {' '.join(argv)} ended (exit {p.returncode}) before the "
+                                f"sign of progress: {err_path.read_text()[-2000:]}")
+                break                           # finished within the delay: no Ctrl-C
+            if time.monotonic() - t0 > timeout:
+                pytest.fail(f"no sign of progress within {timeout} s")
+            time.sleep(0.002)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+        rc = p.wait(timeout=timeout)
+        t_end = time.monotonic()
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    text = err_path.read_text()
+    err_path.unlink()
+    return rc, text, t_end - t_ready[0]
+
+
+@pytest.mark.parametrize("kind", ["export", "compare-batch"])
+def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_path, kind,
+                                                                          big_workspace):
+    """Ctrl-C at seeded random moments from the first sign of progress to past the end of
+    the run (the computation, the writing, the swap, the clean-up, Python's shutdown; the span
+    is measured by a first, uninterrupted run, so that it follows the machine's load): every
+    run ends either interrupted (exit 130, the one line, the previous result byte-identical)
+    or finished (exit 0, no line, the complete new result); never anything else, never a
+    temporary entry left."""
+    import random
+
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    if kind == "export":
+        ws, out = big_workspace, tmp_path / "model"
+        argv = ["export", str(ws), "--format", "colmap", "--out", str(out)]
+        ready, runs = partial_of(out), 8
+        watched = tmp_path
+    else:
+        est, _ = make_sparse_model(seed=7, num_frames=8, num_points=500, rig_radius=0.6,
+                                   pixel_sigma=0.3)
+        ws = est.save(tmp_path / "ws")
+        argv = ["compare-batch", str(ws), "--no-reference", "--quiet"]
+        ready, runs = (lambda: any(ws.glob(".compare.*.partial/ceres.log"))), 5
+        watched = ws
+    # the first run, not interrupted: how long it works after the sign (on this machine now)
+    rc, err, span = _interrupt_after(argv, ready, math.inf, tmp_path)
+    assert rc == 0, err
+    rng = random.Random(20261212)
+    outcomes = []
+    for i in range(runs):                       # one moment in each 1/runs of the span
+        before = snapshot(watched)
+        delay = 1.2 * span * (i + rng.random()) / runs
+        rc, err, _ = _interrupt_after(argv + ["--overwrite"], ready, delay, tmp_path)
+        assert not temp_entries(tmp_path), temp_entries(tmp_path)
+        if rc == 0:                             # finished before the Ctrl-C took effect
+            assert "Traceback" not in err and not message_lines(err), err[-3000:]
+            if kind == "export":
+                assert sorted(p.name for p in out.iterdir()) == [
+                    "cameras.bin", "frames.bin", "images.bin", "points3D.bin", "rigs.bin"]
+            else:
+                assert (ws / "comparison.json").is_file() and (ws / "batch_ceres").is_dir()
+                assert json.loads((ws / "comparison.json").read_text())["format"] == \
+                    "mvba-comparison"
+            outcomes.append("finished")
+        else:
+            assert_interrupted(rc, err)
+            assert snapshot(watched) == before
+            outcomes.append("interrupted")
+    assert "interrupted" in outcomes, (outcomes, span)  # the moments did reach into the run
