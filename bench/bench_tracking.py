@@ -6,7 +6,12 @@ played forwards and backwards ("ping-pong", so the motion stays continuous) up t
 frame sets and tracked with the default config (detection, KLT + forward-backward + template
 refinement, ray MSAC, three-view test, stereo association of both pairs):
 
-- `tracker`: `RigTracker.process` on images already in memory;
+- `tracker`: the default tracker on images already in memory: `ProcessRigTracker` (one worker
+             process per stereo pair, `processes: 2`), pipelined (`submit`/`collect`); its CPU
+             time is that of all processes (main + workers, user + sys), its start-up (worker
+             processes, field-of-view masks) is timed apart;
+- `threaded`: `RigTracker` in this process with `threads` threads (the tracker before
+             `processes`), same frames, same run; its observations must be identical;
 - `stage`:   the full `track()` stage on the same frames read from PNG files (symlinks), with
              decoding, checkpoints and the final write;
 - reference, measured in the same run on the same frames: bare `cv2.calcOpticalFlowPyrLK`
@@ -18,7 +23,8 @@ Memory (`--memory`): the stage runs in fresh subprocesses on ping-pong sequences
 1800 frame sets (rendering 1,800 frames takes long; the 40 rendered frames are looped) and each
 prints its peak RSS.
 
-    .venv/bin/python bench/bench_tracking.py [--frames 200] [--threads 2] [--memory]
+    .venv/bin/python bench/bench_tracking.py [--frames 200] [--threads 2] [--processes 2]
+                                             [--memory]
 """
 from __future__ import annotations
 
@@ -41,6 +47,7 @@ sys.path.insert(0, str(REPO))
 from mvba.rig import Rig  # noqa: E402
 from mvba.tracking import load_tracks, track  # noqa: E402
 from mvba.tracking.config import TrackConfig  # noqa: E402
+from mvba.tracking.parallel import ProcessRigTracker  # noqa: E402
 from mvba.tracking.tracker import RigTracker  # noqa: E402
 
 
@@ -61,7 +68,25 @@ def looped_sequence(src: Path, rig: Rig, n: int, dst: Path) -> Path:
     return dst
 
 
-def bench_speed(src: Path, n: int, threads: int) -> dict:
+def _run(tracker, imgs, order) -> tuple[list, list]:
+    """Track the frame sets (pipelined as far as the tracker allows): (features per frame set,
+    committed row chunks)."""
+    feats, rows = [], []
+    for i, k in enumerate(order):
+        tracker.submit(i, imgs[k])
+        while tracker.pending > tracker.lookahead:
+            feats.append(tracker.collect()["features"])
+            r = tracker.pop_committed()
+            if r is not None:
+                rows.append(r)
+    while tracker.pending:
+        feats.append(tracker.collect()["features"])
+    tracker.flush()
+    rows.append(tracker.pop_committed())
+    return feats, rows
+
+
+def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     rig = Rig.load(src / "rig.yaml")
     names = sorted(p.stem for p in (src / rig.names[0]).glob("*.png"))
     imgs = [[cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE) for c in rig.names]
@@ -69,8 +94,9 @@ def bench_speed(src: Path, n: int, threads: int) -> dict:
     order = ping_pong(len(imgs), n)
     cfg = TrackConfig()
     cfg.threads = threads
+    cfg.processes = processes
     R, t = rig.cam_from_rig_arrays()
-    tracker = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    cams = [c.camera for c in rig.cameras]
     kc = cfg.klt
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, kc.max_iterations, kc.epsilon)
 
@@ -89,16 +115,31 @@ def bench_speed(src: Path, n: int, threads: int) -> dict:
 
     # the reference runs before and after the tracker (the machine's load drifts)
     ref1 = reference(250)
-    feats = []
+    # the default tracker: worker processes
     w0, c0 = time.perf_counter(), time.process_time()
-    for i, k in enumerate(order):
-        st = tracker.process(i, imgs[k])
-        feats.append(st["features"])
-        tracker.pop_committed()
-    t_tracker, cpu_tracker = time.perf_counter() - w0, time.process_time() - c0
+    tracker = ProcessRigTracker(cams, R, t, rig.stereo_pairs, cfg, processes=processes)
+    t_start, cpu_start = time.perf_counter() - w0, time.process_time() - c0
+    cpu_start += tracker.cpu_seconds()
+    wk0 = tracker.worker_clocks()
+    w0, c0 = time.perf_counter(), time.process_time()
+    feats, rows_p = _run(tracker, imgs, order)
+    t_tracker, cpu_main = time.perf_counter() - w0, time.process_time() - c0
+    wk1 = tracker.worker_clocks()
     tracker.close()
+    cpu_workers = [b[0] - a[0] for a, b in zip(wk0, wk1)]
+    waited = [b[1] - a[1] for a, b in zip(wk0, wk1)]
+    cpu_tracker = cpu_main + sum(cpu_workers)
+    # the threaded tracker in this process, same frames
+    thr = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
+    w0, c0 = time.perf_counter(), time.process_time()
+    _, rows_t = _run(thr, imgs, order)
+    t_thr, cpu_thr = time.perf_counter() - w0, time.process_time() - c0
+    thr.close()
+    cat = [{k: np.concatenate([r[k] for r in rows if r is not None]) for k in rows[0]}
+           for rows in (rows_p, rows_t)]
+    identical = all(np.array_equal(cat[0][k], cat[1][k]) for k in cat[0])
     # CPU time by step, in a second pass with the (slightly costly) step clocks on
-    prof = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    prof = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
     prof.profile = True
     for i, k in enumerate(order[:min(n, 80)]):
         prof.process(i, imgs[k])
@@ -114,13 +155,23 @@ def bench_speed(src: Path, n: int, threads: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
         t0 = time.perf_counter()
-        out = track({"threads": threads}, seq, None, Path(tmp) / "out")
+        out = track({"threads": threads, "processes": processes}, seq, None,
+                    Path(tmp) / "out")
         t_stage = time.perf_counter() - t0
         s = load_tracks(out).stats["summary"]
     return {"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
                                                            rig.cameras[0].camera.height],
-            "threads": threads, "points_per_camera": n_pts,
+            "threads": threads, "processes": processes, "points_per_camera": n_pts,
             "tracker_fps": n / t_tracker, "stage_fps": n / t_stage,
+            "tracker_start_seconds": t_start, "tracker_start_cpu_seconds": cpu_start,
+            "tracker_fps_with_start": n / (t_tracker + t_start),
+            "worker_cpu_ms_per_frame_set": [round(1e3 * c / n, 2) for c in cpu_workers],
+            "worker_waited_fraction": [round(w / t_tracker, 3) for w in waited],
+            "main_cpu_ms_per_frame_set": 1e3 * cpu_main / n,
+            "threaded_fps": n / t_thr, "threaded_cpu_seconds_per_frame_set": cpu_thr / n,
+            "threaded_over_reference": (n / t_thr) / ((n - 1) / t_ref),
+            "identical_to_threaded": bool(identical),
+            "observations": int(len(cat[0]["frame"])),
             "reference_lk_fps": (n - 1) / t_ref,
             "reference_lk_fps_before": (n - 1) / ref1[0],
             "tracker_over_reference": (n / t_tracker) / ((n - 1) / t_ref),
@@ -132,7 +183,9 @@ def bench_speed(src: Path, n: int, threads: int) -> dict:
             "mean_occupied_cells": s["mean_occupied_cells"], "usable_cells": s["usable_cells"]}
 
 
-def bench_memory(src: Path, lengths: list[int], threads: int) -> list[dict]:
+def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
+                 ) -> list[dict]:
+    """Peak RSS of the main process and of the largest worker process (RUSAGE_CHILDREN)."""
     rig = Rig.load(src / "rig.yaml")
     rows = []
     for n in lengths:
@@ -141,12 +194,14 @@ def bench_memory(src: Path, lengths: list[int], threads: int) -> list[dict]:
             code = ("import json, resource, sys, time; sys.path.insert(0, %r);"
                     "from mvba.tracking import track, load_tracks;"
                     "t0 = time.perf_counter();"
-                    "p = track({'threads': %d}, %r, None, %r);"
+                    "p = track({'threads': %d, 'processes': %d}, %r, None, %r);"
                     "dt = time.perf_counter() - t0;"
                     "n = load_tracks(p).stats['summary']['observations'];"
                     "print(json.dumps({'peak_rss_mb': resource.getrusage("
-                    "resource.RUSAGE_SELF).ru_maxrss / 1024, 'seconds': dt, "
-                    "'observations': n}))") % (str(REPO), threads, str(seq), str(Path(tmp) / "o"))
+                    "resource.RUSAGE_SELF).ru_maxrss / 1024, 'worker_peak_rss_mb': "
+                    "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, "
+                    "'seconds': dt, 'observations': n}))") % (
+                str(REPO), threads, processes, str(seq), str(Path(tmp) / "o"))
             r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                check=True)
             row = json.loads(r.stdout.strip().splitlines()[-1])
@@ -160,33 +215,46 @@ def main() -> None:
     ap.add_argument("--sequence", type=Path, default=REPO / "sample_data" / "uav")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} cores, load average {load0:.1f} "
           f"(other processes slow both the tracker and the reference)")
-    r = bench_speed(args.sequence, args.frames, args.threads)
+    r = bench_speed(args.sequence, args.frames, args.threads, args.processes)
     print(f"{r['cameras']} cameras {r['image'][0]}x{r['image'][1]}, {r['frame_sets']} frame "
-          f"sets, {r['points_per_camera']} features per camera, threads={r['threads']}, "
+          f"sets, {r['points_per_camera']} features per camera, processes="
+          f"{r['processes']}, threads={r['threads']}, "
           f"{r['new_associations_per_frame']:.1f} new associations per frame set")
-    print(f"tracker (images in memory)   {r['tracker_fps']:7.1f} frame sets/s")
+    print(f"tracker (images in memory)   {r['tracker_fps']:7.1f} frame sets/s   (worker "
+          f"processes; {r['tracker_fps_with_start']:.1f}/s with the start-up of "
+          f"{r['tracker_start_seconds']:.2f} s, {r['tracker_start_cpu_seconds']:.2f} s CPU)")
+    print(f"   workers: CPU {r['worker_cpu_ms_per_frame_set']} ms per frame set, waiting "
+          f"for work {r['worker_waited_fraction']} of the time; main process CPU "
+          f"{r['main_cpu_ms_per_frame_set']:.1f} ms per frame set")
+    print(f"threaded tracker (one proc.) {r['threaded_fps']:7.1f} frame sets/s, CPU "
+          f"{1e3 * r['threaded_cpu_seconds_per_frame_set']:.1f} ms per frame set; ratio to "
+          f"the reference {r['threaded_over_reference']:.3f}; observations identical to the "
+          f"worker processes': {r['identical_to_threaded']} ({r['observations']})")
     print(f"stage (PNG decode + write)   {r['stage_fps']:7.1f} frame sets/s")
     print(f"reference: bare forward LK   {r['reference_lk_fps']:7.1f} frame sets/s")
     print(f"   (reference before the tracker: {r['reference_lk_fps_before']:.1f} frame sets/s)")
     print(f"ratio tracker / reference    {r['tracker_over_reference']:7.3f}   (wall clock)")
     print(f"CPU time per frame set: tracker {1e3 * r['tracker_cpu_seconds_per_frame_set']:.1f} "
-          f"ms (all threads), reference {1e3 * r['reference_cpu_seconds_per_frame_set']:.1f} "
+          f"ms (all processes), reference {1e3 * r['reference_cpu_seconds_per_frame_set']:.1f} "
           f"ms; ratio {r['cpu_ratio']:.3f} (CPU time does not count other processes: the "
           f"steadier number on a shared machine)")
     print("CPU ms per frame set by step: " + ", ".join(
         f"{k} {v:.1f}" for k, v in r["cpu_ms_per_frame_set_by_step"].items()))
-    cpu_fps = 2.0 / r['tracker_cpu_seconds_per_frame_set']
-    print(f"=> on 2 idle cores at most {cpu_fps:.1f} frame sets/s (CPU time / 2; the "
-          f"tracker's own parallelism is per camera)")
+    cpu_fps = 1e3 / max(max(r['worker_cpu_ms_per_frame_set']),
+                        1e3 * r['tracker_cpu_seconds_per_frame_set'] / 2)
+    print(f"=> on 2 idle cores at most {cpu_fps:.1f} frame sets/s (the busier worker's CPU "
+          f"time per frame set, or all CPU time / 2)")
     if args.memory:
-        for row in bench_memory(args.sequence, [200, 1800], args.threads):
+        for row in bench_memory(args.sequence, [200, 1800], args.threads, args.processes):
             print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS {row['peak_rss_mb']:7.1f} MB"
-                  f"  ({row['observations']} observations, {row['seconds']:.0f} s)")
+                  f" main, {row['worker_peak_rss_mb']:7.1f} MB largest worker  "
+                  f"({row['observations']} observations, {row['seconds']:.0f} s)")
     r["load_average_before_after"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
     print(f"load average before / after: {load0:.1f} / {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} cores")

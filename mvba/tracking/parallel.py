@@ -100,9 +100,12 @@ def _worker_main(fd: int) -> None:
 
 
 def _serve(conn) -> None:
-    cameras, R, t, pairs, cfg, seed, cam_index, pair_bits = conn.recv()
+    cameras, R, t, pairs, cfg, seed, cam_index, pair_bits, ring = conn.recv()
     try:
         import cv2
+
+        if ring is not None:                          # (sizes, slots, fd) of the image ring
+            ring = _ImageRing(*ring)
 
         from mvba.tracking.tracker import RigTracker
 
@@ -113,12 +116,18 @@ def _serve(conn) -> None:
     except BaseException as e:                        # noqa: BLE001 (reported to the main)
         conn.send(("error", _portable(e), traceback.format_exc()))
         return
+    import time
+
+    waited = 0.0                                      # wall seconds spent waiting for work
     while True:
+        w0 = time.perf_counter()
         msg = conn.recv()
+        waited += time.perf_counter() - w0
         op = msg[0]
         try:
             if op == "process":
-                st = tracker.process(msg[1], msg[2])
+                images = msg[3] if ring is None else ring.get(msg[2], msg[3])
+                st = tracker.process(msg[1], images)
                 reply = (st, tracker.take_allocations(), tracker.pop_committed())
             elif op == "flush":
                 tracker.flush()
@@ -130,7 +139,7 @@ def _serve(conn) -> None:
                 reply = None
             elif op == "cpu":
                 tms = os.times()
-                reply = tms.user + tms.system
+                reply = (tms.user + tms.system, waited)
             else:                                     # "stop"
                 tracker.close()
                 conn.send(("ok", None))
@@ -142,7 +151,63 @@ def _serve(conn) -> None:
             conn.send(("error", _portable(e), traceback.format_exc()))
 
 
-def _start_worker(spec: tuple):
+class _ImageRing:
+    """A worker's images of `slots` frame sets in shared memory (a Linux memfd that the worker
+    maps too): a frame set crosses as a slot number instead of ~0.4 MB per image through the
+    socket, so sending never waits for a busy worker. Frame set t uses slot t % slots; the
+    caller keeps at most slots - 1 frame sets uncollected, so a slot is rewritten only after the
+    worker has copied it out. Without memfd (not Linux), images go through the socket."""
+
+    def __init__(self, sizes: list[tuple[int, int]], slots: int, fd: int | None = None):
+        import mmap
+
+        self.sizes = [(int(h), int(w)) for h, w in sizes]
+        self.slots = int(slots)
+        self.offsets = np.concatenate([[0], np.cumsum([h * w for h, w in self.sizes])])
+        self.slot_bytes = int(self.offsets[-1])
+        total = max(1, self.slot_bytes * self.slots)
+        if fd is None:
+            fd = os.memfd_create("mvba-track-images", 0)
+            os.ftruncate(fd, total)
+        self.fd = fd
+        self.buf = mmap.mmap(fd, total)
+
+    @classmethod
+    def create(cls, sizes, slots: int):
+        """A new ring, or None where shared memory is not available."""
+        if not hasattr(os, "memfd_create"):
+            return None
+        try:
+            return cls(sizes, slots)
+        except OSError:
+            return None
+
+    def _view(self, slot: int, k: int) -> np.ndarray:
+        h, w = self.sizes[k]
+        return np.ndarray((h, w), np.uint8, buffer=self.buf,
+                          offset=slot * self.slot_bytes + int(self.offsets[k]))
+
+    def put(self, slot: int, images: list) -> list:
+        """Write images (H, W) uint8 into the slot; returns what the message carries per image:
+        None (missing), True (in the slot) or the image itself (another shape or type)."""
+        out = []
+        for k, img in enumerate(images):
+            if img is None:
+                out.append(None)
+            elif isinstance(img, np.ndarray) and img.dtype == np.uint8 and \
+                    img.shape == self.sizes[k]:
+                np.copyto(self._view(slot, k), img)
+                out.append(True)
+            else:
+                out.append(img)
+        return out
+
+    def get(self, slot: int, carried: list) -> list:
+        """The images of a message (copies: the tracker keeps the last image)."""
+        return [self._view(slot, k).copy() if c is True else c for k, c in enumerate(carried)]
+
+
+def _start_worker(spec: tuple, pass_fds: tuple = ()):
     """Start a worker: a fresh `python -c` in its own process group (a terminal's Ctrl-C reaches
     only the main process), connected by a socket pair; returns (Popen, Connection).
 
@@ -164,7 +229,7 @@ def _start_worker(spec: tuple):
             "_worker_main(int(sys.argv[1]))")
     try:
         proc = subprocess.Popen([sys.executable, "-c", code, str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                pass_fds=(theirs.fileno(),) + tuple(pass_fds), stdin=subprocess.DEVNULL,
                                 env=env, process_group=0)
     finally:
         theirs.close()
@@ -176,8 +241,9 @@ def _start_worker(spec: tuple):
 class ProcessRigTracker:
     """`RigTracker` over a rig split at its stereo pairs into worker processes (module doc)."""
 
-    #: frame sets a caller may `submit` ahead of `collect` (the workers never wait for it)
-    lookahead = 1
+    #: frame sets a caller may `submit` ahead of `collect`: a worker that is faster on some
+    #: frame sets runs ahead instead of waiting for the other one
+    lookahead = 3
 
     def __init__(self, cameras: list, cam_from_rig_R: np.ndarray, cam_from_rig_t: np.ndarray,
                  stereo_pairs, cfg, seed: int = 0, processes: int = 2,
@@ -193,15 +259,20 @@ class ProcessRigTracker:
         self._conns, self._procs = [], []
         self._busy = [0] * len(self.parts)            # replies each worker still owes
         self._cam_arrays = [np.asarray(p, np.int16) for p in self.parts]
+        self._rings: list = []
         try:
             for w, cams in enumerate(self.parts):
                 local = {c: i for i, c in enumerate(cams)}
                 wpairs = [(local[a], local[b]) for a, b in pairs if a in local and b in local]
                 bits = [p for p, (a, b) in enumerate(pairs) if a in local and b in local]
-                proc, conn = _start_worker(([cameras[c] for c in cams],
-                                            np.asarray(cam_from_rig_R)[cams],
-                                            np.asarray(cam_from_rig_t)[cams], wpairs, wcfg,
-                                            seed, cams, bits))
+                sizes = [(cameras[c].height, cameras[c].width) for c in cams]
+                ring = _ImageRing.create(sizes, self.lookahead + 2)
+                self._rings.append(ring)
+                proc, conn = _start_worker(
+                    ([cameras[c] for c in cams], np.asarray(cam_from_rig_R)[cams],
+                     np.asarray(cam_from_rig_t)[cams], wpairs, wcfg, seed, cams, bits,
+                     None if ring is None else (sizes, ring.slots, ring.fd)),
+                    pass_fds=() if ring is None else (ring.fd,))
                 self._conns.append(conn)
                 self._procs.append(proc)
                 self._busy[w] += 1
@@ -298,8 +369,12 @@ class ProcessRigTracker:
 
     def submit(self, t: int, images: list) -> None:
         """Hand frame set t (images[c]: (H, W) uint8 or None) to the workers; returns at once."""
+        if len(self._pending) > self.lookahead:
+            raise RuntimeError(f"submit: more than {self.lookahead} frame sets not collected")
         for w, cams in enumerate(self.parts):
-            self._send(w, ("process", int(t), [images[c] for c in cams]))
+            ring, mine = self._rings[w], [images[c] for c in cams]
+            slot = int(t) % ring.slots if ring is not None else 0
+            self._send(w, ("process", int(t), slot, mine if ring is None else ring.put(slot, mine)))
         self._pending.append(int(t))
 
     def collect(self) -> dict:
@@ -334,9 +409,13 @@ class ProcessRigTracker:
         self._merge_rows(self._ask(("flush",)))
 
     def cpu_seconds(self) -> float:
-        """User + system CPU seconds of the worker processes so far."""
-        self._need_idle("cpu_seconds")
-        return float(sum(self._ask(("cpu",))))
+        """User + system CPU seconds of the worker processes so far (all workers)."""
+        return float(sum(c for c, _ in self.worker_clocks()))
+
+    def worker_clocks(self) -> list[tuple[float, float]]:
+        """Per worker: (CPU seconds so far, wall seconds it waited for work)."""
+        self._need_idle("worker_clocks")
+        return [tuple(v) for v in self._ask(("cpu",))]
 
     def _need_idle(self, what: str) -> None:
         if self._pending:
@@ -408,3 +487,8 @@ class ProcessRigTracker:
                 proc.wait()
         self._procs, self._conns = [], []
         self._pending = deque()
+        for ring in self._rings:
+            if ring is not None:
+                ring.buf.close()
+                os.close(ring.fd)
+        self._rings = []
