@@ -428,10 +428,40 @@ def test_blur_reconstruction_within_bounds(blur, clean):
     assert ev["ate_rmse_m"] < 0.10                             # measured 1.5-5.5 cm
     from mvba.model import SparseModel
 
-    pos, ang = _datum_errors(SparseModel.load(blur["ws"]), *_truth(blur["seq"]))
-    # measured: a constant 0.52-0.54 gon offset between the first keyframe (map
-    # initialisation) and every later frame set (clean: 0.005 gon), see docs/faults.md
-    assert np.nanmax(ang) < 1.0                                # measured 0.66-0.77 gon
+    model = SparseModel.load(blur["ws"])
+    R_gt, t_gt = _truth(blur["seq"])
+    pos, ang = _datum_errors(model, R_gt, t_gt)
+    # the first keyframe's images are not of its mid-exposure (true) pose: frame set 0 lies on a
+    # spline knot of the loop where the bank angle peaks with a kink, both halves of the exposure
+    # bank less, and the image is the mean over a folded path (docs/faults.md, scenario 2).
+    # The datum inherits that offset; against the exposure-mean orientation nothing is left but
+    # drift.
+    R_mean = _exposure_mean_rig_from_world(blur["seq"])
+    offset0 = _rot_angle_gon(R_mean[0], R_gt[0])               # 0.539 gon (frame set 1: 0.011)
+    assert abs(np.median(ang[1:6]) - offset0) < 0.1, (ang[1:6], offset0)   # measured 0.52-0.57
+    _, ang_mean = _datum_errors(model, R_mean, t_gt)
+    assert np.nanmax(ang_mean) < 0.4                           # measured 0.26 gon (clean 0.03)
+
+
+def _rot_angle_gon(Ra, Rb) -> float:
+    return math.acos(np.clip((np.trace(Ra @ Rb.T) - 1) / 2, -1, 1)) * GON
+
+
+def _exposure_mean_rig_from_world(seq: Path) -> np.ndarray:
+    """rig_from_world R (F,3,3) of the mean orientation over each frame set's exposure (the
+    chordal mean of the sub-exposure poses of the simulator's blur): what a blurred image shows."""
+    from mvba.synthetic import make_trajectory
+    from mvba.synthetic.faults import FaultPlan
+
+    cfg = load_simulate_config(str(seq / "truth" / "simulate.yaml"))
+    traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+    plan = FaultPlan(cfg.faults, cfg.frames, Rig.load(seq / "rig.yaml").names, cfg.rate_hz)
+    out = np.empty((cfg.frames, 3, 3))
+    for f in range(cfg.frames):
+        Rs, _ = traj.world_from_rig_at(plan.sub_times(f))     # world_from_rig
+        U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
+        out[f] = (U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt).T
+    return out
 
 
 # ============================================================================ 3. dropped frames
