@@ -24,4 +24,5 @@ correlation_warning: 0.95      # warn for parameter pairs with |rho| above this
 max_ray_angle_deg: null        # FOV written to rig.yaml (null: image border, <= widest corner + 5 deg)
 plots: true                    # write calibration_*.png next to rig.yaml
 extra_targets: []              # calibration room: target files of the boards besides --target
-#                                (distinct chessboards, told apart by corner counts), docs/calibration.md
+#                                (distinct chessboards, told apart by corner counts, or ChArUco
+#                                boards with disjoint marker ids), docs/calibration.md

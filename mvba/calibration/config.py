@@ -36,8 +36,9 @@ class CalibrationConfig:
     max_ray_angle_deg: Optional[float] = None  # FOV written to rig.yaml (None: see docs)
     plots: bool = True                         # write the PNG plots next to rig.yaml
     extra_targets: list[str] = field(default_factory=list)  # calibration room: target files
-    #   of the boards besides --target (chessboards told apart by their corner counts; the
-    #   boards must stand still relative to each other), docs/calibration.md
+    #   of the boards besides --target (chessboards told apart by their corner counts, or
+    #   ChArUco boards with disjoint marker ids; the boards must stand still relative to each
+    #   other), docs/calibration.md
 
     def validate(self) -> None:
         for name, m in [("model", self.model), *[(f"camera_models.{k}", v)
