@@ -764,3 +764,25 @@ def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_p
             assert snapshot(watched) == before
             outcomes.append("interrupted")
     assert "interrupted" in outcomes, (outcomes, span)  # the moments did reach into the run
+
+
+def test_atomic_dir_puts_back_the_previous_result_a_killed_swap_left_aside(tmp_path):
+    """Killed (SIGKILL) inside `atomic_dir`'s swap, between "previous result moved aside to
+    .NAME.old" and "new one moved in": the next `atomic_dir` on that path puts the previous
+    result back first (so it exists again, and without overwrite is kept); with the result in
+    place a stale .NAME.old is removed."""
+    import mvba.io.atomic as atomic
+    from mvba.errors import OutputError
+
+    ws = tmp_path / "ws"
+    (tmp_path / ".ws.old").mkdir()
+    (tmp_path / ".ws.old" / "model.npz").write_text("previous")
+    before = {"ws": "dir", "ws/model.npz": snapshot(tmp_path)[".ws.old/model.npz"]}
+    with pytest.raises(OutputError, match="output already exists"):
+        with atomic.atomic_dir(ws):
+            pass
+    assert snapshot(tmp_path) == before
+    (tmp_path / ".ws.old").mkdir()
+    with atomic.atomic_dir(ws, overwrite=True) as tmp:
+        (tmp / "model.npz").write_text("new")
+    assert (ws / "model.npz").read_text() == "new" and not temp_entries(tmp_path)

@@ -258,12 +258,17 @@ def _recover_swap(path: Path) -> None:
     if not os.path.lexists(old):
         return
     with sigint_deferred():
-        if not os.path.lexists(path):
-            logger.warning("%s: put back the previous result that an interrupted run left "
-                           "aside as %s", path, old.name)
-            os.replace(old, path)
-        else:
+        if os.path.lexists(path):
             shutil.rmtree(old, ignore_errors=True)
+            return
+        logger.warning("%s: put back the previous result that an interrupted run left aside "
+                       "as %s", path, old.name)
+        try:
+            os.replace(old, path)
+        except OSError as e:
+            raise OutputError(f"{old}: cannot put back the previous result an interrupted "
+                              f"run left ({e.strerror}); rename it to {path.name} by "
+                              "hand") from None
 
 
 def _rmtree(tmp: Path | None) -> None:
