@@ -61,10 +61,17 @@ class InitConfig:
     relative_pose_min_parallax_deg: float = 2.0  # rig without stereo pairs: median parallax needed
     relative_pose_min_tracks: int = 40    # rig without stereo pairs: tracks common to both frames
     max_iterations: int = 30              # LM iterations that converge the initial map
+    new_segments: bool = True             # map lost for good (no mapped track seen again): start
+    #                                       a new map (segment) from stereo pairs; the model holds
+    #                                       the largest segment, report.json every segment
+    segment_min_frames: int = 5           # a new segment with fewer registered frame sets: dropped
 
     def validate(self) -> None:
         if self.search_frames < 1:
             raise ConfigError(f"init.search_frames must be >= 1, found {self.search_frames}")
+        if self.segment_min_frames < 1:
+            raise ConfigError(f"init.segment_min_frames must be >= 1, found "
+                              f"{self.segment_min_frames}")
         for name in ("min_points", "min_finite_points"):
             if getattr(self, name) < 3:
                 raise ConfigError(f"init.{name} must be >= 3, found {getattr(self, name)}")
@@ -142,6 +149,9 @@ class ReconstructionResult:
     solver: RayBundleAdjuster | None = None
     solver_point_track_ids: np.ndarray | None = None   # (solver points,) track id of each
     solver_factor_rows: np.ndarray | None = None       # (solver factors,) row of tracks (sorted)
+    segments: list[dict] = field(default_factory=list)  # map segments (report.json "segments")
+    segment_models: list[SparseModel | None] = field(default_factory=list)  # per segment (None:
+    #                                                     the model itself)
 
 
 # ============================================================================ helpers
@@ -207,8 +217,10 @@ class _Pipeline:
     """State of one incremental reconstruction (see the module docstring)."""
 
     def __init__(self, tracks: Tracks, rig: Rig, cfg: ReconstructConfig, rays: np.ndarray,
-                 sigma: np.ndarray):
+                 sigma: np.ndarray, start: int = 0):
         self.cfg = cfg
+        self.start = start          # frame range of this map segment: [start, end)
+        self.end = tracks.num_frames
         self.tracks = tracks
         self.rig = rig
         self.F = tracks.num_frames
@@ -239,6 +251,9 @@ class _Pipeline:
         self.entered_at_infinity = np.zeros(0, bool)   # per BA point: intersected at infinity
         self.raw = None          # (frame, R, t) of the last raw resection
         self.motion = None       # (frame, dR, dt): rig_f_from_rig_{f-1} between raw resections
+        # last frame set each track is seen in (a map no mapped track reaches again is lost)
+        self.last_seen = np.full(T, -1, np.int64)
+        np.maximum.at(self.last_seen, self.tix, tracks.frame.astype(np.int64))
 
     # ------------------------------------------------------------------ small utilities
     def rows(self, f: int) -> np.ndarray:
@@ -247,6 +262,12 @@ class _Pipeline:
     def warn(self, msg: str) -> None:
         logger.warning(msg)
         self.warnings.append(msg)
+
+    def map_lost_for_good(self, f: int) -> bool:
+        """True when no track with a map point is seen at frame set f or later: the map cannot
+        be reached again (new points need a registered keyframe, which needs mapped tracks)."""
+        mapped = self.point_of >= 0
+        return not np.any(self.last_seen[mapped] >= f)
 
     def _refresh_points(self) -> None:
         # the solver's estimate may lie slightly "beyond infinity" (Xh < 0 within its noise);
@@ -281,15 +302,18 @@ class _Pipeline:
         return np.sqrt(np.maximum(var, 0.0))
 
     # ------------------------------------------------------------------ initialisation
-    def initialise(self) -> int:
-        """Create the map; returns the frame of the first keyframe."""
+    def initialise(self, frames: range | None = None) -> int:
+        """Create the map at the first usable frame set of `frames` (default: the first
+        `init.search_frames`); returns the frame of the first keyframe."""
         from mvba.estimation.intersection import REJECTED, intersect_rays
 
         cfg = self.cfg.init
         if not self.rig.stereo_pairs:
             return self._initialise_relative_pose()
+        if frames is None:
+            frames = range(min(self.F, cfg.search_frames))
         best = (-1, -1, -1, -1)    # (intersecting, finite, stereo tracks, first frame set)
-        for f in range(min(self.F, cfg.search_frames)):
+        for f in frames:
             rows = self.rows(f)
             sel = []
             for a, b in self.rig.stereo_pairs:
@@ -669,7 +693,7 @@ class _Pipeline:
         for f, k in kf_of.items():
             self.R[f], self.t[f] = kR[k], kt[k]
         n = 0
-        for f in range(self.F):
+        for f in range(self.start, self.end):
             if f in kf_of:
                 continue
             info = self.frame_info[f]
@@ -703,33 +727,23 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
     if rays is None:
         rays = _observation_rays(tracks, rig, recompute=False)
     sigma = _observation_sigma(tracks, rig)
-    P = _Pipeline(tracks, rig, cfg, rays, sigma)
-    f0 = P.initialise()
-    frames = range(f0 + 1, P.F)
+    P0 = _Pipeline(tracks, rig, cfg, rays, sigma)
+    f0 = P0.initialise()
+    frames = range(f0 + 1, P0.F)
     it = progress(frames, total=len(frames), desc="reconstruct") if progress else frames
     t_loop = time.perf_counter()
-    for f in it:
-        P.process_frame(f)
+    segs = _incremental_segments(P0, it, tracks, rig, cfg, rays, sigma)
     t_inc = time.perf_counter() - t_loop
+    R_online, t_online = P0.ba.pose_estimates()
+    flushes = [_flush(S, cfg) for S in segs]
+    kept = [k for k, S in enumerate(segs)
+            if k == 0 or _n_registered(S) >= cfg.init.segment_min_frames]
+    main = max(kept, key=lambda k: (_n_registered(segs[k]), -k))
+    P = segs[main]
     solver = P.ba
-    # the estimate after the last keyframe lags one step (its re-linearisations are pending):
-    # finish with updates without new factors until nothing is re-linearised (as one calls
-    # iSAM2's update() again at the end); the online state is kept for the report
-    R_online, t_online = solver.pose_estimates()
-    flush = []
-    online_threshold = solver.opt.relin_threshold
-    solver.opt.relin_threshold = min(online_threshold, cfg.final_relin_threshold)
-    try:
-        for i in range(cfg.final_updates):
-            st = solver.update(robust_recheck=True)
-            flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
-                              affected_points=st.affected_points))
-            if st.relinearized_variables == 0:
-                break
-    finally:
-        solver.opt.relin_threshold = online_threshold
-    if flush:
-        P._refresh_points()
+    flush = flushes[main]
+    if main != 0:
+        R_online, t_online = solver.pose_estimates()
     timing = {"incremental_loop_s": t_inc,
               "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats)),
               "final_updates": flush}
@@ -761,13 +775,10 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
                      per_keyframe_rotation_gon=dang.tolist())
         timing["batch_s"] = bst.time_s
     t0 = time.perf_counter()
-    if cfg.refine_frames:
-        P.refine_frames()
-    else:
-        kR, kt = solver.pose_estimates()
-        for k, f in enumerate(P.kf_frames):
-            P.R[f], P.t[f] = kR[k], kt[k]
+    for k in kept:
+        _final_poses(segs[k], cfg)
     timing["refine_frames_s"] = time.perf_counter() - t0
+    segments, segment_models, frame_stats = _merge_segments(segs, kept, main, cfg)
     registered = np.array([fi["registered"] for fi in P.frame_info])
     frac = registered.mean()
     if frac < cfg.min_registered_fraction:
@@ -790,18 +801,144 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
                   points_finite_to_infinity=extra["finite_to_infinity"],
                   tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
                   update_time_median_s=float(np.median(times)) if len(times) else None,
-                  update_time_max_s=float(np.max(times)) if len(times) else None)
-    frame_stats = P.frame_info
+                  update_time_max_s=float(np.max(times)) if len(times) else None,
+                  segments=len(kept), registered_in_other_segments=int(sum(
+                      s["registered"] for s in segments if s["kept"] and not s["in_model"])))
     for fi in frame_stats:
         fi.setdefault("keyframe", -1)
+    warnings = [w for S in segs for w in S.warnings]
     if registered.sum() < P.F:
-        P.warn(f"{P.F - int(registered.sum())} of {P.F} frame sets not registered")
+        msg = f"{P.F - int(registered.sum())} of {P.F} frame sets not registered"
+        if counts["registered_in_other_segments"]:
+            msg += (f" in the model ({counts['registered_in_other_segments']} of them in other "
+                    "map segments, report.json 'segments')")
+        logger.warning(msg)
+        warnings.append(msg)
     return ReconstructionResult(
-        model=model, keyframe_stats=P.kf_stats, frame_stats=frame_stats, warnings=P.warnings,
+        model=model, keyframe_stats=P.kf_stats, frame_stats=frame_stats, warnings=warnings,
         counts=counts, batch=batch, batch_poses=batch_poses, point_at_infinity=extra["at_inf"],
         point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
         scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
-        solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"])
+        solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"],
+        segments=segments, segment_models=segment_models)
+
+
+# ============================================================================ map segments
+def _n_registered(P: _Pipeline) -> int:
+    return sum(P.frame_info[f]["registered"] for f in range(P.start, P.end))
+
+
+def _incremental_segments(P0: _Pipeline, frames, tracks: Tracks, rig: Rig,
+                          cfg: ReconstructConfig, rays: np.ndarray, sigma: np.ndarray
+                          ) -> list[_Pipeline]:
+    """Process `frames` incrementally. When the current map is lost for good (a frame set not
+    registered and no track with a map point seen from it on) and `init.new_segments`, a new
+    map is initialised from the stereo pairs of each following frame set until one succeeds:
+    a new segment (own pipeline and gauge) that owns the frame sets from there on."""
+    segs = [P0]
+    lost_at = None
+    for f in frames:
+        cur = segs[-1]
+        cur.process_frame(f)
+        if cur.frame_info[f]["registered"] or not cfg.init.new_segments \
+                or not rig.stereo_pairs or not cur.map_lost_for_good(f):
+            continue
+        if lost_at is None:
+            lost_at = f
+            logger.info("frame set %d: no track of the map is seen again (map lost); trying "
+                        "to start a new map", f)
+        nxt = _Pipeline(tracks, rig, cfg, rays, sigma, start=f)
+        try:
+            nxt.initialise(range(f, f + 1))
+        except EstimationError:
+            cur.frame_info[f]["new_map"] = "no stereo map here"
+            continue
+        cur.end = f
+        segs.append(nxt)
+        lost_at = None
+        logger.info("new map segment %d started at frame set %d", len(segs) - 1, f)
+    return segs
+
+
+def _flush(P: _Pipeline, cfg: ReconstructConfig) -> list[dict]:
+    """The estimate after the last keyframe lags one step (its re-linearisations are pending):
+    updates without new factors until nothing is re-linearised (as one calls iSAM2's update()
+    again at the end)."""
+    solver = P.ba
+    flush = []
+    online_threshold = solver.opt.relin_threshold
+    solver.opt.relin_threshold = min(online_threshold, cfg.final_relin_threshold)
+    try:
+        for i in range(cfg.final_updates):
+            st = solver.update(robust_recheck=True)
+            flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
+                              affected_points=st.affected_points))
+            if st.relinearized_variables == 0:
+                break
+    finally:
+        solver.opt.relin_threshold = online_threshold
+    if flush:
+        P._refresh_points()
+    return flush
+
+
+def _final_poses(P: _Pipeline, cfg: ReconstructConfig) -> None:
+    """Keyframe poses from the solver; non-keyframes re-resected against the final map."""
+    if cfg.refine_frames:
+        P.refine_frames()
+    else:
+        kR, kt = P.ba.pose_estimates()
+        for k, f in enumerate(P.kf_frames):
+            P.R[f], P.t[f] = kR[k], kt[k]
+
+
+def _merge_segments(segs: list[_Pipeline], kept: list[int], main: int, cfg: ReconstructConfig
+                    ) -> tuple[list[dict], list, list[dict]]:
+    """Per-segment summaries, per-segment models (None for the model's own segment and for
+    dropped ones) and the frame stats of every frame set from the segment owning it. Frame
+    sets registered in another segment than the model's are `registered: false` with a reason
+    (their poses are in another datum) and `segment_registered: true`."""
+    from mvba.geometry import matrix_to_quat
+
+    frame_stats: list[dict] = []
+    segments, models = [], []
+    for k, S in enumerate(segs):
+        reg = [f for f in range(S.start, S.end) if S.frame_info[f]["registered"]]
+        entry = dict(segment=k, first_frame=S.start, last_frame=S.end - 1,
+                     init_frame=int(S.kf_frames[0]), registered=len(reg),
+                     keyframes=len(S.kf_frames), points=int(S.ba.num_points),
+                     kept=k in kept, in_model=k == main,
+                     world_frame=f"rig frame of frame set {int(S.kf_frames[0])}")
+        model = None
+        if k in kept and k != main:
+            model, _ = _build_model(S, cfg)
+            q = matrix_to_quat(np.swapaxes(S.R[reg], 1, 2))             # world_from_rig
+            c = -np.einsum("fji,fj->fi", S.R[reg], S.t[reg])
+            entry["world_from_rig"] = [[int(f), *map(float, c[i]), *map(float, q[i])]
+                                       for i, f in enumerate(reg)]
+            entry["world_from_rig_columns"] = "frame, tx, ty, tz, qw, qx, qy, qz"
+        segments.append(entry)
+        models.append(model)
+        for f in range(S.start, S.end):
+            info = S.frame_info[f]
+            info["segment"] = k
+            if info["registered"] and k != main:
+                why = (f"registered in map segment {k}, which the model (segment {main}) does "
+                       "not connect to" if k in kept else
+                       f"map segment {k} dropped ({len(reg)} registered frame sets < "
+                       f"init.segment_min_frames {cfg.init.segment_min_frames})")
+                info.update(registered=False, segment_registered=True, reason=why)
+                if "keyframe" in info:      # a keyframe of that segment, not of the model
+                    info["segment_keyframe"] = info.pop("keyframe")
+            frame_stats.append(info)
+    if len(segs) > 1:
+        for e in segments[1:]:
+            segs[0].warn(f"map lost before frame set {e['first_frame']}; new map segment "
+                         f"{e['segment']} from frame set {e['init_frame']} ({e['registered']} "
+                         f"frame sets registered" + ("" if e["kept"] else ", dropped") + ")")
+        segs[0].warn(f"the model holds map segment {main} (frame sets {segments[main]['first_frame']}"
+                     f"..{segments[main]['last_frame']}); report.json 'segments' has the others")
+    return segments, models, frame_stats
 
 
 def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dict]:
@@ -1006,6 +1143,10 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
     evaluation = None
     if gt is not None:
         evaluation = evaluate_against_groundtruth(result.model, *gt, result.scale_arbitrary)
+        for seg, seg_model in zip(result.segments, result.segment_models):
+            if seg_model is not None:       # another map segment: its own alignment
+                seg["evaluation"] = evaluate_against_groundtruth(seg_model, *gt,
+                                                                 result.scale_arbitrary)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         write_outputs(result, tmp, cfg, evaluation=evaluation, groundtruth=gt,
                       inputs=dict(tracks=str(tracks_path), rig=str(rig_path),
@@ -1072,6 +1213,7 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
         stage="reconstruct", inputs=inputs or {}, counts=result.counts,
         scale_arbitrary=result.scale_arbitrary, warnings=result.warnings,
         timing=result.timing, batch=result.batch, evaluation=evaluation, points_ply=ply,
+        segments=result.segments,
         keyframes=result.keyframe_stats, frames=result.frame_stats, config=to_dict(cfg))
     out["report"] = atomic_write_text(folder / "report.json",
                                       json.dumps(report, indent=1, default=_json_default))

@@ -343,6 +343,80 @@ def test_too_few_registered_frame_sets_writes_nothing(tmp_path):
     assert not (tmp_path / "ws").exists()
 
 
+def _tracks_lost_between(tracks, lost: range) -> Tracks:
+    """Every track cut at `lost`: nothing observed in those frame sets, new track ids after them
+    (as a KLT tracker without descriptors gives after a fog bank)."""
+    keep = np.flatnonzero(~np.isin(tracks.frame, list(lost)))
+    out = tracks.select(keep)
+    after = out.frame >= lost.stop
+    out.track_id = np.where(after, out.track_id + 10 ** 6, out.track_id)
+    return out
+
+
+@pytest.mark.parametrize("cut, main", [(range(45, 50), 0), (range(30, 35), 1)])
+def test_new_map_segment_after_total_track_loss(cut, main):
+    """All tracks lost for 5 frame sets: a new map from the stereo pairs after the loss (own
+    gauge); the model holds the larger segment, the other one is reported with its poses."""
+    seq = simulate_observations(ObservationConfig(frames=90, seed=11))
+    tracks = _tracks_lost_between(seq.tracks, cut)
+    res = run_reconstruction(tracks, seq.rig, ReconstructConfig(batch=False))
+    segs = res.segments
+    assert [(s["first_frame"], s["init_frame"], s["kept"]) for s in segs] == \
+        [(0, 0, True), (cut.stop, cut.stop, True)]      # the lost frame sets: segment 0
+    assert [s["in_model"] for s in segs] == [main == 0, main == 1]
+    assert segs[0]["registered"] == cut.start and segs[1]["registered"] == 90 - cut.stop
+    frames = np.arange(90)
+    in_main = frames < cut.start if main == 0 else frames >= cut.stop
+    np.testing.assert_array_equal(res.model.registered, in_main)
+    assert res.model.keyframes[0] == (0 if main == 0 else cut.stop)
+    other = 1 - main
+    for f in frames[~in_main]:
+        fi = res.frame_stats[f]
+        assert not fi["registered"] and fi["reason"] and fi["segment"] == (other if f not in cut
+                                                                           else 0)
+        assert fi.get("segment_registered", False) == (f not in cut)
+    assert res.counts["registered_in_other_segments"] == segs[other]["registered"]
+    assert any("new map segment 1" in w for w in res.warnings)
+    # each segment is right in its own datum (SE(3)-aligned: < 1 cm on 2-3.5 m)
+    seg_model = res.segment_models[other]
+    assert res.segment_models[main] is None and seg_model.keyframes[0] == segs[other]["init_frame"]
+    from mvba.reconstruction import evaluate_against_groundtruth
+
+    for m in (res.model, seg_model):
+        ev = evaluate_against_groundtruth(m, *seq.rig_from_world())
+        # measured 3.6-4.7 mm; 14 mm for the map started at 35, as a run on those tracks alone
+        assert 1e-5 < ev["ate_rmse_m"] < 0.006 * ev["path_length_m"], ev["ate_rmse_m"]
+    # the new segment is exactly the reconstruction of the tracks from its first frame set on
+    start = segs[1]["init_frame"]
+    alone = run_reconstruction(tracks.select(np.flatnonzero(tracks.frame >= start)), seq.rig,
+                               load_config(ReconstructConfig, {
+                                   "batch": False, "min_registered_fraction": 0.0,
+                                   "init": {"search_frames": 90}}, source="test"))
+    seg1 = res.model if main == 1 else seg_model
+    np.testing.assert_array_equal(alone.model.registered, seg1.registered)
+    np.testing.assert_allclose(alone.model.rig_from_world_t[start:],
+                               seg1.rig_from_world_t[start:], atol=1e-9)
+    rows = np.asarray(segs[other]["world_from_rig"])
+    np.testing.assert_array_equal(rows[:, 0], frames[seg_model.registered])
+    np.testing.assert_allclose(rows[:, 1:4], seg_model.world_from_rig_positions()[
+        seg_model.registered], atol=1e-12)
+
+
+def test_no_new_map_segment_when_switched_off_or_map_reachable():
+    seq = simulate_observations(ObservationConfig(frames=90, seed=11))
+    tracks = _tracks_lost_between(seq.tracks, range(45, 50))
+    cfg = ReconstructConfig(batch=False)
+    cfg.init.new_segments = False
+    res = run_reconstruction(tracks, seq.rig, cfg)
+    assert len(res.segments) == 1 and res.counts["registered"] == 45
+    assert all(fi["reason"] == "too few mapped tracks" for fi in res.frame_stats[45:])
+    # the same gap with the track ids kept (tracks resume after it): the old map re-localises
+    keep = np.flatnonzero(~np.isin(seq.tracks.frame, list(range(45, 50))))
+    res = run_reconstruction(seq.tracks.select(keep), seq.rig, ReconstructConfig(batch=False))
+    assert len(res.segments) == 1 and res.counts["registered"] == 85
+    assert res.frame_stats[50]["method"] == "ransac+irls"
+
+
 def test_empty_tracks_is_an_input_error():
     seq = simulate_observations(ObservationConfig(frames=20, seed=12))
     empty = seq.tracks.select(np.zeros(0, np.int64))
