@@ -709,10 +709,47 @@ def test_fog_no_crash_no_invented_poses(fog):
 
 
 @slow
+def test_fog_new_map_segment_after_the_bank(fog):
+    """No mapped track comes back after the fog bank (KLT has no descriptors: new track ids),
+    so reconstruct starts a new map from the stereo pairs once the images clear: a second
+    segment in its own datum, reported in report.json; the model keeps the first one."""
+    tr = load_tracks(fog["tracks"])
+    assert not np.intersect1d(tr.track_id[tr.frame <= 35], tr.track_id[tr.frame >= 44]).size
+    rep = fog["report_all"]
+    segs = [s for s in rep["segments"] if s["kept"]]
+    assert [s["in_model"] for s in segs] == [True, False]
+    first, second = segs
+    assert (first["first_frame"], first["registered"]) == (0, 33)
+    # 35 and 44 (27 m visibility ramps) start maps whose tracks all end there: dropped
+    assert 44 <= second["init_frame"] <= 46 and second["last_frame"] == 53    # measured 45
+    assert second["registered"] >= 53 - second["init_frame"]                  # measured 9 of 9
+    frames = rep["frames"]
+    for f in range(second["init_frame"], 54):
+        assert not frames[f]["registered"] and frames[f]["segment_registered"]
+        assert "segment" in frames[f]["reason"]
+    from mvba.model import SparseModel
+
+    model = SparseModel.load(fog["ws_all"])
+    assert model.registered.sum() == 33 and not model.registered[35:].any()
+    ev = second["evaluation"]
+    assert ev["ate_rmse_m"] < 0.01 and ev["rotation_max_gon"] < 0.1     # measured 2.1 mm, 0.024
+    # in the segment's own datum (world = rig frame of its first frame set): no alignment
+    rows = np.asarray(second["world_from_rig"])
+    f = rows[:, 0].astype(int)
+    R_gt, t_gt = _truth(fog["seq"])
+    c_gt = _centres(R_gt, t_gt)
+    k0 = second["init_frame"]
+    assert f[0] == k0 and np.allclose(rows[0, 1:], [0, 0, 0, 1, 0, 0, 0], atol=1e-12)
+    c_true_in_k0 = (c_gt[f] - c_gt[k0]) @ R_gt[k0].T                   # rig frame of k0
+    err = np.linalg.norm(rows[:, 1:4] - c_true_in_k0, axis=1)
+    assert err.max() < 0.015, err                          # measured 7.5 mm over 1.2 m
+
+
+@slow
 def test_fog_bridged_by_relocalisation_when_flagged(fog_checked):
     """With the texture test seeing the fog: tracks pause over the 2-frame white-out, the first
     frame set after it is re-localised by gP3P RANSAC; after the 8-frame fog bank every track
-    is gone and the rest of the flight is reported unregistered (no new map is started)."""
+    is gone and the rest of the flight is not in the model (a new map segment, reported apart)."""
     tr = load_tracks(fog_checked["tracks"])
     vis = _fog_frames(fog_checked["seq"])
     whiteout = sorted(f for f, v in vis.items() if v == 0)
