@@ -592,6 +592,29 @@ def test_charuco_boards_with_other_ids_are_not_confused():
         assert len(ids) == 0 and how.startswith("board not found"), first
 
 
+def test_charuco_board_set_is_detected_in_one_pass():
+    """Two boards with markers 0.. and 35.. in one image: `detect_charuco` with the board set
+    finds both with global corner ids (board 1's after board 0's 54) and the same pixels as
+    the one-board detection of each."""
+    import cv2
+
+    from mvba.calibration.detect import detect_charuco
+    from mvba.calibration.multiboard import BoardSet
+    from mvba.synthetic.boards import make_board
+
+    spec = {"type": "charuco", "squares": [10, 7], "square_size": 0.08, "marker_size": 0.06,
+            "dictionary": "DICT_4X4_250"}
+    imgs = [make_board({**spec, "first_marker": f, "px_per_square": 32}).image for f in (0, 35)]
+    img = cv2.copyMakeBorder(np.hstack(imgs), 20, 20, 20, 20, cv2.BORDER_CONSTANT, value=128)
+    targets = [target_from_dict({**spec, "first_marker": f}) for f in (0, 35)]
+    ids, px, how = detect_charuco(img, BoardSet(tuple(targets)), 3)
+    assert how == "charuco" and np.array_equal(ids, np.arange(108))
+    for b, t in enumerate(targets):
+        ids_b, px_b, _ = detect_charuco(img, t, 3)
+        assert np.array_equal(ids_b, np.arange(54))
+        np.testing.assert_allclose(px[54 * b:54 * (b + 1)], px_b, atol=1e-9)
+
+
 def _small_charuco_image(square_px: int, seed: int):
     """The 10x7 board (configs/targets/charuco_10x7.yaml) drawn with `square_px` pixel
     squares (area-averaged), seen in perspective, blurred (0.5 px) and noisy (1 grey level);

@@ -307,13 +307,11 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
     enlarged `upscale` times, corners refined in `gray`)."""
     import cv2
 
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    cparams = cv2.aruco.CharucoParameters()
-    cparams.tryRefineMarkers = True
+    if hasattr(target, "targets"):                   # a BoardSet (calibration room)
+        return _detect_charuco_set(gray, target, subpix, upscale)
+    params, cparams = _charuco_parameters()
     det = cv2.aruco.CharucoDetector(target.charuco_board(), cparams, params)
-    big = gray if upscale <= 1 else cv2.resize(gray, None, fx=upscale, fy=upscale,
-                                               interpolation=cv2.INTER_CUBIC)
+    big = _enlarged(gray, upscale)
     cc, ci, _, mi = det.detectBoard(big)
     if ci is None or len(ci) == 0:
         n = 0 if mi is None else len(mi)
@@ -322,6 +320,67 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
     # pixel centres: x_big = upscale * (x + 0.5) - 0.5
     px = (cc.reshape(-1, 2).astype(np.float64) + 0.5) / max(upscale, 1) - 0.5
     px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE)
+    order = np.argsort(ids)
+    return ids[order], px[order], "charuco"
+
+
+def _charuco_parameters():
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    cparams = cv2.aruco.CharucoParameters()
+    cparams.tryRefineMarkers = True
+    return params, cparams
+
+
+def _enlarged(gray: np.ndarray, upscale: int) -> np.ndarray:
+    import cv2
+
+    return gray if upscale <= 1 else cv2.resize(gray, None, fx=upscale, fy=upscale,
+                                                interpolation=cv2.INTER_CUBIC)
+
+
+def _detect_charuco_set(gray: np.ndarray, boards, subpix: int, upscale: int
+                        ) -> tuple[np.ndarray, np.ndarray, str]:
+    """ChArUco boards of a `BoardSet` in one image, with global corner ids (board b's after
+    boards 0..b-1). The markers are detected once per dictionary (not once per board); then,
+    per board, as `cv2.aruco.CharucoDetector.detectBoard` does for one board: markers the board
+    layout predicts are recovered from the rejected candidates (`refineDetectedMarkers`) and
+    the corners interpolated from the board's markers and refined (`refine_corners`)."""
+    import cv2
+
+    params, cparams = _charuco_parameters()
+    big = _enlarged(gray, upscale)
+    markers: dict = {}
+    ids_out, px_out = [], []
+    n_markers = 0
+    for b, t in enumerate(boards.targets):
+        board = t.charuco_board()
+        if t.dictionary not in markers:
+            ad = cv2.aruco.ArucoDetector(board.getDictionary(), params)
+            markers[t.dictionary] = ad.detectMarkers(big)
+        mc, mi, rej = markers[t.dictionary]
+        if mi is None or len(mi) == 0:
+            continue
+        mine = np.isin(mi.ravel(), np.asarray(t.marker_ids()))
+        n_markers += int(mine.sum())
+        if not mine.any():
+            continue
+        ad = cv2.aruco.ArucoDetector(board.getDictionary(), params)
+        mc_b, mi_b, _, _ = ad.refineDetectedMarkers(big, board, tuple(c.copy() for c in mc),
+                                                    mi.copy(), tuple(r.copy() for r in rej))
+        cd = cv2.aruco.CharucoDetector(board, cparams, params)
+        cc, ci, _, _ = cd.detectBoard(big, markerCorners=mc_b, markerIds=mi_b)
+        if ci is None or len(ci) == 0:
+            continue
+        px = (cc.reshape(-1, 2).astype(np.float64) + 0.5) / max(upscale, 1) - 0.5
+        ids_out.append(ci.ravel().astype(int) + int(boards.offsets[b]))
+        px_out.append(refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR,
+                                     CHARUCO_MAX_MOVE))
+    if not ids_out:
+        return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n_markers} markers)"
+    ids, px = np.concatenate(ids_out), np.concatenate(px_out)
     order = np.argsort(ids)
     return ids[order], px[order], "charuco"
 

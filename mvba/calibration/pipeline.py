@@ -570,8 +570,19 @@ def _detect_boards(images: ImageSet, boards: BoardSet, cfg: CalibrationConfig, p
                    ) -> tuple[Detections, dict]:
     """Every board of a calibration room detected on its own (`detect_board` per board); the
     corner ids of board b follow those of board b-1 (`BoardSet`)."""
-    parts, infos = [], []
     one = dataclasses.replace(cfg, extra_targets=[])
+    if boards.type == "charuco":
+        # markers are detected once per image for all boards (`detect._detect_charuco_set`)
+        common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
+                      workers=cfg.workers, progress=progress)
+        det, info = _detect_charuco(images, boards, one, common)
+        det = _drop_small_board_views(det, boards, cfg.min_corners)
+        info["views"] = int(len(np.unique((det.camera * len(det.frame_names) + det.frame)
+                                          * boards.num_boards + boards.board_of()[det.corner_id])))
+        info["images_with_a_board"] = int(det.found.sum())
+        info["boards"] = [{"target": t.describe()} for t in boards.targets]
+        return det, info
+    parts, infos = [], []
     for t in boards.targets:
         d, i = detect_board(images, t, one, progress)
         parts.append(d)
@@ -587,6 +598,17 @@ def _detect_boards(images: ImageSet, boards: BoardSet, cfg: CalibrationConfig, p
         info["timings_s"] = {k: round(sum(i.get("timings_s", {}).get(k, 0.0) for i in infos), 2)
                              for k in ("classic_s", "prediction_s", "virtual_s", "sb_s")}
     return det, info
+
+
+def _drop_small_board_views(det: Detections, boards: BoardSet, min_corners: int) -> Detections:
+    """Remove the corners of a board seen in an image with fewer than `min_corners` corners
+    (as the one-board detection does per board)."""
+    if not len(det.camera):
+        return det
+    key = (det.camera * len(det.frame_names) + det.frame) * boards.num_boards \
+        + boards.board_of()[det.corner_id]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    return det.select(cnt[inv] >= min_corners)
 
 
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
