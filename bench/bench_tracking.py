@@ -252,8 +252,9 @@ def main() -> None:
           f"time per frame set, or all CPU time / 2)")
     if args.memory:
         for row in bench_memory(args.sequence, [200, 1800], args.threads, args.processes):
-            print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS {row['peak_rss_mb']:7.1f} MB"
-                  f" main, {row['worker_peak_rss_mb']:7.1f} MB largest worker  "
+            print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS "
+                  f"{row['peak_rss_mb']:7.1f} MB main, {row['worker_peak_rss_mb']:7.1f} MB "
+                  f"largest worker  "
                   f"({row['observations']} observations, {row['seconds']:.0f} s)")
     r["load_average_before_after"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
     print(f"load average before / after: {load0:.1f} / {os.getloadavg()[0]:.1f} on "

@@ -167,7 +167,7 @@ class _ImageRing:
         self.slot_bytes = int(self.offsets[-1])
         total = max(1, self.slot_bytes * self.slots)
         if fd is None:
-            fd = os.memfd_create("mvba-track-images", 0)
+            fd = os.memfd_create("mvba-track-images", os.MFD_CLOEXEC)   # (passed on by fd)
             os.ftruncate(fd, total)
         self.fd = fd
         self.buf = mmap.mmap(fd, total)
@@ -229,8 +229,8 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
             "_worker_main(int(sys.argv[1]))")
     try:
         proc = subprocess.Popen([sys.executable, "-c", code, str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),) + tuple(pass_fds), stdin=subprocess.DEVNULL,
-                                env=env, process_group=0)
+                                pass_fds=(theirs.fileno(),) + tuple(pass_fds),
+                                stdin=subprocess.DEVNULL, env=env, process_group=0)
     finally:
         theirs.close()
     conn = Connection(ours.detach())

@@ -1,0 +1,234 @@
+"""Worker processes per stereo-pair group (`mvba.tracking.parallel`): the rig split at its pairs,
+exactly the threaded tracker's result (observations, ids, statistics, checkpoints), checkpoints
+interchangeable, the stage resumable, worker errors and deaths reported, no process left."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mvba.errors import MvbaError
+from mvba.tracking import load_tracks, track
+from mvba.tracking.config import TrackConfig
+from mvba.tracking.parallel import ProcessRigTracker, camera_groups, split_rig
+from mvba.tracking.stage import make_tracker
+from mvba.tracking.tracker import RigTracker
+from test_tracking_helpers import MiniWorld, trajectory, yaw_rig
+
+N = 16
+
+
+def _children() -> set[int]:
+    """Pids of this process' live children (Linux /proc)."""
+    out: set[int] = set()
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        text = (task / "children").read_text().split()
+        out.update(int(p) for p in text)
+    return out
+
+
+@pytest.fixture(scope="module")
+def quad():
+    """16 frame sets of a 4-camera rig with two stereo pairs (376x240 fisheyes), in memory; in
+    cam2 frame 5 is missing and frames 8-9 of cam1 are black."""
+    world = MiniWorld(4)
+    rig = yaw_rig(376, 240, yaw_deg=60, baseline=0.25, n_pairs=2)
+    poses = trajectory(N, speed=0.05, yaw_rate=0.012, wobble=0.02)
+    frames = [[world.render(c.camera, p @ c.cam_from_rig.inverse()) for c in rig.cameras]
+              for p in poses]
+    clean = [list(f) for f in frames]
+    frames = [list(f) for f in frames]
+    frames[5][2] = None
+    for i in (8, 9):
+        frames[i][1] = np.zeros_like(frames[i][1])
+    cfg = TrackConfig()
+    cfg.outliers.long_gap = 8          # commits, long and three-view checks within 16 frames
+    return rig, frames, cfg, clean
+
+
+def _make(kind, rig, cfg, pairs=None):
+    R, t = rig.cam_from_rig_arrays()
+    pairs = rig.stereo_pairs if pairs is None else pairs
+    cams = [c.camera for c in rig.cameras]
+    if kind == "threads":
+        return RigTracker(cams, R, t, pairs, cfg)
+    return ProcessRigTracker(cams, R, t, pairs, cfg, processes=2, camera_names=rig.names)
+
+
+def _run(tracker, frames, start=0):
+    """(per-frame statistics, committed rows) of frames start.. (pipelined when possible)."""
+    stats, rows = [], []
+    for i, imgs in enumerate(frames, start):
+        tracker.submit(i, imgs)
+        while tracker.pending > tracker.lookahead:
+            stats.append(tracker.collect())
+    while tracker.pending:
+        stats.append(tracker.collect())
+    rows.append(tracker.pop_committed())
+    return stats, rows
+
+
+def _cat(rows):
+    rows = [r for r in rows if r is not None]
+    return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+
+
+def test_split_rig_keeps_pairs_whole_and_balances_cameras():
+    assert camera_groups(5, [(0, 1), (2, 3)]) == [[0, 1], [2, 3], [4]]
+    assert camera_groups(4, [(1, 2), (0, 1)]) == [[0, 1, 2], [3]]        # a chain of pairs
+    assert camera_groups(3, []) == [[0], [1], [2]]
+    assert split_rig(4, [(0, 1), (2, 3)], 2) == [[0, 1], [2, 3]]
+    assert split_rig(4, [(0, 1), (2, 3)], 8) == [[0, 1], [2, 3]]          # no more than groups
+    assert split_rig(4, [(0, 1), (2, 3)], 1) == [[0, 1, 2, 3]]
+    assert split_rig(5, [(0, 1), (2, 3)], 2) == [[0, 1, 4], [2, 3]]       # a camera in no pair
+    assert split_rig(4, [(0, 1), (1, 2)], 2) == [[0, 1, 2], [3]]
+    assert split_rig(2, [(0, 1)], 2) == [[0, 1]]                          # nothing to split
+
+
+@pytest.mark.parametrize("pairs", [None, [(0, 1)]], ids=["two_pairs", "cameras_in_no_pair"])
+def test_worker_processes_give_the_threaded_result_exactly(quad, pairs):
+    """Same observations (rows, order, ids), statistics and checkpoint state as one
+    `RigTracker`, with a missing and a dark image in the sequence; ids unique across parts."""
+    rig, frames, cfg, _ = quad
+    a = _make("threads", rig, cfg, pairs)
+    before = _children()
+    b = _make("processes", rig, cfg, pairs)
+    assert len(_children() - before) == 2 and b.parts == [[0, 1], [2, 3]]
+    try:
+        sa, ra = _run(a, frames)
+        sb, rb = _run(b, frames)
+        assert sa == sb
+        state_a, state_b = a.state_dict(), b.state_dict()
+        assert sorted(state_a) == sorted(state_b)
+        for k in state_a:
+            assert np.array_equal(state_a[k], state_b[k]), k
+        a.flush()
+        b.flush()
+        ra.append(a.pop_committed())
+        rb.append(b.pop_committed())
+        fa, fb = _cat(ra), _cat(rb)
+        for k in fa:
+            assert fa[k].dtype == fb[k].dtype and np.array_equal(fa[k], fb[k]), k
+        assert b.next_id == a.next_id
+        assert all(np.array_equal(u, v) for u, v in zip(a.usable, b.usable))
+        assert len(fa["frame"]) > 2000 and set(np.unique(fa["camera"])) == {0, 1, 2, 3}
+        left = np.isin(fa["camera"], [0, 1])
+        assert not np.intersect1d(fa["track_id"][left], fa["track_id"][~left]).size
+        assoc_23 = sum(s["new_associations"][2] + s["new_associations"][3] for s in sb)
+        assert (assoc_23 == 0) if pairs else (assoc_23 > 0)
+        assert sb[5]["status"][2] == 1 and sb[8]["status"][1] == 2         # missing, dark
+    finally:
+        a.close()
+        b.close()
+    assert _children() <= before
+
+
+def test_a_checkpoint_of_either_tracker_resumes_in_the_other(quad):
+    rig, frames, cfg, _ = quad
+    full = _make("threads", rig, cfg)
+    _, rows = _run(full, frames)
+    full.flush()
+    rows.append(full.pop_committed())
+    full.close()
+    expected = _cat(rows)
+    for first, second in (("threads", "processes"), ("processes", "threads")):
+        t1 = _make(first, rig, cfg)
+        _, part1 = _run(t1, frames[:7])
+        state = {k: np.array(v) for k, v in t1.state_dict().items()}
+        t1.close()
+        t2 = _make(second, rig, cfg)
+        try:
+            t2.load_state_dict(state)
+            _, part2 = _run(t2, frames[7:], 7)
+            t2.flush()
+            part2.append(t2.pop_committed())
+        finally:
+            t2.close()
+        got = _cat(part1 + part2)
+        for k in expected:
+            assert np.array_equal(expected[k], got[k]), (first, second, k)
+
+
+def test_a_worker_error_is_the_error_of_the_threaded_tracker(quad):
+    """A bad image (float64) fails in the worker with the exception one process raises."""
+    rig, frames, cfg, _ = quad
+    bad = [list(f) for f in frames[:2]]
+    bad[1][3] = bad[1][3].astype(np.float64)
+    errors = []
+    for kind in ("threads", "processes"):
+        tr = _make(kind, rig, cfg)
+        try:
+            tr.process(0, bad[0])
+            with pytest.raises(Exception) as e:
+                tr.process(1, bad[1])
+            errors.append((type(e.value), str(e.value)))
+        finally:
+            tr.close()
+    assert errors[0] == errors[1] and errors[0][0] is cv2.error
+
+
+def test_a_worker_that_dies_is_one_clear_error_and_nothing_is_left(quad):
+    rig, frames, cfg, _ = quad
+    before = _children()
+    tr = _make("processes", rig, cfg)
+    try:
+        tr.process(0, frames[0])
+        tr._procs[1].kill()
+        tr._procs[1].wait()
+        with pytest.raises(MvbaError, match=r"tracking worker for cam2, cam3 stopped "
+                                            r"unexpectedly \(exit code -9\).*processes: 1"):
+            tr.process(1, frames[1])
+    finally:
+        tr.close()
+    assert _children() <= before
+
+
+@pytest.mark.slow
+def test_stage_uses_workers_and_resumes_to_the_one_process_result(quad, tmp_path):
+    """`mvba track` with worker processes (default) equals `processes: 1`, also when resumed
+    from a checkpoint made by the other and after Ctrl-C; no worker survives the stage."""
+    rig, _, _, clean = quad
+    root = tmp_path / "seq"
+    for c, cam in enumerate(rig.names):
+        (root / cam).mkdir(parents=True)
+        for i, f in enumerate(clean):
+            cv2.imwrite(str(root / cam / f"{i:06d}.png"), f[c])
+    rig.save(root / "rig.yaml")
+    quick = {"checkpoint_every": 5, "outliers": {"long_gap": 8}}
+    assert isinstance(make_tracker(TrackConfig(), rig), ProcessRigTracker)
+    one = load_tracks(track(dict(quick, processes=1), root, None, tmp_path / "one"))
+    before = _children()
+    two = load_tracks(track(quick, root, None, tmp_path / "two"))
+    cols = ("frame", "camera", "track_id", "pixel", "ray", "quality", "frame_status")
+    for k in cols:
+        assert np.array_equal(getattr(one, k), getattr(two, k)), k
+    for k in ("per_frame", "gaps", "run_fingerprint"):
+        assert one.stats[k] == two.stats[k], k
+    assert one.stats["summary"]["tracks"] == two.stats["summary"]["tracks"]
+    # a checkpoint of one process, continued by the workers
+    out = tmp_path / "r"
+    track(dict(quick, processes=1), root, None, out, max_frames=7)
+    resumed = load_tracks(track(quick, root, None, out))
+    for k in cols:
+        assert np.array_equal(getattr(one, k), getattr(resumed, k)), k
+
+    # Ctrl-C while the workers run: no tracks file, checkpoint intact, workers gone
+    def interrupt_after(k):
+        def progress(iterable, total=None, desc=""):
+            for i, item in enumerate(iterable):
+                if i == k:
+                    raise KeyboardInterrupt
+                yield item
+        return progress
+
+    out = tmp_path / "c"
+    with pytest.raises(KeyboardInterrupt):
+        track(quick, root, None, out, progress=interrupt_after(12))
+    assert not (out / "tracks.npz").exists() and (out / ".tracks.partial" / "state.npz").is_file()
+    assert _children() <= before
+    resumed = load_tracks(track(dict(quick, processes=1), root, None, out))
+    for k in cols:
+        assert np.array_equal(getattr(one, k), getattr(resumed, k)), k
