@@ -263,6 +263,13 @@ class _Pipeline:
         logger.warning(msg)
         self.warnings.append(msg)
 
+    def stereo_tracks(self, f: int) -> int:
+        """Number of tracks seen by both cameras of a stereo pair in frame set f."""
+        rows = self.rows(f)
+        return sum(len(np.intersect1d(self.tix[rows[self.cam[rows] == a]],
+                                      self.tix[rows[self.cam[rows] == b]]))
+                   for a, b in self.rig.stereo_pairs)
+
     def map_lost_for_good(self, f: int) -> bool:
         """True when no track with a map point is seen at frame set f or later: the map cannot
         be reached again (new points need a registered keyframe, which needs mapped tracks)."""
@@ -847,6 +854,9 @@ def _incremental_segments(P0: _Pipeline, frames, tracks: Tracks, rig: Rig,
             lost_at = f
             logger.info("frame set %d: no track of the map is seen again (map lost); trying "
                         "to start a new map", f)
+        if cur.stereo_tracks(f) < cfg.init.min_points:      # cheap test before a new pipeline
+            cur.frame_info[f]["new_map"] = "too few stereo-associated tracks"
+            continue
         nxt = _Pipeline(tracks, rig, cfg, rays, sigma, start=f)
         try:
             nxt.initialise(range(f, f + 1))
