@@ -14,7 +14,11 @@ The pipeline of Schneider, Läbe & Förstner (2013) on a tracks file (DESIGN.md 
    (`mvba.estimation.intersection`, homogeneous: far points stay points at infinity); a point
    needs two rays from distinct centres (two keyframes, or a stereo pair).
 5. **Incremental bundle adjustment** after each keyframe (`mvba.ba.RayBundleAdjuster`).
-6. At the end: every non-keyframe is resected again against the final map, the batch mode of the
+6. **Map segments**: when the map is lost for good (a frame set not registered and no track with
+   a map point seen from it on), a new map is initialised from the stereo pairs of the next
+   frame set that has enough of them: a new segment with its own solver and gauge. The model
+   holds the segment with most registered frame sets; report.json lists every segment.
+7. At the end: every non-keyframe is resected again against the final map, the batch mode of the
    same solver is run on the same factors (incremental vs batch), covariances are computed and
    the outputs of DESIGN.md §4 are written atomically.
 
