@@ -25,6 +25,10 @@ ceres:
   triangulate_at_infinity: true   # points at infinity whose rays meet: free finite points
   far_point_rounds: 1             # re-estimate far directions and re-solve this many times
   far_point_resolve_sigma: 0.5    # re-solve only if the directions moved more (RMS, sigmas)
+  far_point_resolve: gauss_newton # gauss_newton (one step on the reduced system after Ceres) | ceres (second solve)
+  gauss_newton_ceres_tolerance: 1.0e-04  # gauss_newton: Ceres stops at this relative cost decrease
+  reject_sigma: 5.0               # gauss_newton: observations this many robust sigmas off are left out (0: off)
+  reject_floor: 0.2               # ... never below this fraction of the a-priori pixel sigma
   min_track_length: 2             # points with fewer usable observations are left out
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images
