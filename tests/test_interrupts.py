@@ -12,8 +12,17 @@ sends SIGINT and requires:
   documented exception is `mvba track`'s resumable checkpoint folder `.tracks.partial/`;
 - re-running the same command completes normally.
 
-A process that finished before the sign of progress was seen fails the test (the interrupt
-would not have been mid-stage). Timings on 2 shared cores: about 2-3 minutes for the file.
+The SIGINT goes to the process group, as a terminal's Ctrl-C does. A process that finished
+before the sign of progress was seen fails the test (the interrupt would not have been
+mid-stage); a sign must mean the state the test needs (the tracker's checkpoint is complete
+once state.json is there, not at its first chunk).
+
+Also here: Ctrl-C at seeded random moments of export and compare-batch (interrupted with the
+previous result, or finished with the new one); the races found by stressing these tests
+(SIGINT deferral with other threads alive, descriptors left swapped, an error raised while
+the interrupt is handled, a KeyboardInterrupt lost in a weakref callback), each pinned by a
+small deterministic test; SIGKILL during compare-batch's swap and calibrate's, recovered by
+the next run; calibrate's outputs published as one unit.
 """
 from __future__ import annotations
 
