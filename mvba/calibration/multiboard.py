@@ -1,5 +1,6 @@
 """Several distinct boards (a calibration room): one corner-id space over all boards and the
-detection of every board in every image.
+detection of every board in every image (ChArUco: markers detected once per image for all
+boards, `mvba.calibration.detect._detect_charuco_set`).
 
 A `BoardSet` numbers the corners of board b after those of boards 0..b-1, so that
 `Detections.corner_id` stays one integer per corner and `board_of[corner_id]` gives the board.
