@@ -11,7 +11,16 @@ Format (DESIGN.md §4)::
         max_ray_angle_deg: 97.5
         cam_from_rig: {rotation_wxyz: [1, 0, 0, 0], translation: [0, 0, 0]}   # metres
         pixel_sigma: 0.5
+        sigma:                    # OPTIONAL a-priori std of this calibration (mvba calibrate)
+          params: [sfx, sfy, scx, scy, sk1, sk2, sk3, sk4]   # params order/units; null: unknown
+          cam_from_rig: {rotation: [sx, sy, sz], translation: [sx, sy, sz]}   # rad; metres
     stereo_pairs: [[cam0, cam1], [cam2, cam3]]
+
+`sigma` (`CalibrationSigma`): standard deviations of the calibrated values, used as a-priori
+observations by compare-batch's calibrating bundle adjustment. ``rotation``: std of the three
+components of ``log(R R_calib^T)`` (rad, axis-angle of a left rotation, camera frame);
+``translation``: std of the three components of cam_from_rig's translation (m, camera frame).
+A file without `sigma` is valid (no a-priori precision known).
 """
 from __future__ import annotations
 
@@ -28,10 +37,69 @@ from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 
 _CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg",
-                "cam_from_rig", "pixel_sigma"}
+                "cam_from_rig", "pixel_sigma", "sigma"}
+_SIGMA_KEYS = {"params", "cam_from_rig"}
+_SIGMA_POSE_KEYS = {"rotation", "translation"}
 _POSE_KEYS = {"rotation_wxyz", "translation"}
 _RIG_KEYS = {"cameras", "stereo_pairs"}
 _MAX_IMAGE_SIDE = 100_000  # pixels; larger sizes are typos (and overflow image-sized arrays)
+
+
+@dataclass(frozen=True)
+class CalibrationSigma:
+    """A-priori standard deviations of one camera's calibration (rig.yaml `sigma:` block).
+
+    `params` (P,): std of each intrinsic parameter, in the camera's params order and units
+    (pixels for focal lengths and principal point); NaN: not known (no prior on it).
+    `rotation` (3,) rad: std of the components of ``log(R R_calib^T)`` (left, camera frame).
+    `translation` (3,) m: std of the components of cam_from_rig's translation (camera frame).
+    Every given value is finite and > 0.
+    """
+    params: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def __post_init__(self) -> None:
+        for k, n in (("params", None), ("rotation", 3), ("translation", 3)):
+            v = np.asarray(getattr(self, k), dtype=float).reshape(-1).copy()
+            if n is not None and v.size != n:
+                raise ConfigError(f"sigma.{k} must have {n} values, found {v.size}")
+            known = v[~np.isnan(v)]
+            if k != "params" and known.size != v.size:
+                raise ConfigError(f"sigma.{k} must not contain unknown (null/NaN) values")
+            if not np.all(np.isfinite(known) & (known > 0)):
+                raise ConfigError(f"sigma.{k} must be finite and positive, found "
+                                  f"{short_repr(v.tolist())}")
+            v.setflags(write=False)
+            object.__setattr__(self, k, v)
+
+    @classmethod
+    def from_covariance(cls, params_cov, cam_from_rig_cov, cam_from_rig: Rigid3,
+                        fixed=()) -> "CalibrationSigma":
+        """What `mvba calibrate` passes: `params_cov` (P,P) of the intrinsics (params order,
+        params' units), `cam_from_rig_cov` (6,6) of the left perturbation ``[omega, v]`` of
+        `cam_from_rig` (``T' = exp([omega, v]) T``; rad, m) and that pose. The translation std
+        is that of ``t' = exp(omega) t + v``, i.e. of ``v - [t]x omega`` to first order.
+        `fixed`: indices of parameters that were not estimated (std NaN: no prior)."""
+        P = np.asarray(params_cov, dtype=float)
+        Cp = np.asarray(cam_from_rig_cov, dtype=float)
+        if P.ndim != 2 or P.shape[0] != P.shape[1] or Cp.shape != (6, 6):
+            raise ConfigError(f"calibration covariance must be (P,P) and (6,6), found "
+                              f"{P.shape} and {Cp.shape}")
+        sp = np.sqrt(np.clip(np.diag(P), 0.0, None))
+        sp[list(fixed)] = np.nan
+        sp[sp == 0] = np.nan
+        t = np.asarray(cam_from_rig.translation, dtype=float)
+        J = np.zeros((3, 6))
+        J[:, :3] = -np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        J[:, 3:] = np.eye(3)
+        st = np.sqrt(np.clip(np.diag(J @ Cp @ J.T), 0.0, None))
+        return cls(sp, np.sqrt(np.clip(np.diag(Cp)[:3], 0.0, None)), st)
+
+    def to_dict(self) -> dict:
+        return {"params": [None if np.isnan(v) else float(v) for v in self.params],
+                "cam_from_rig": {"rotation": [float(v) for v in self.rotation],
+                                 "translation": [float(v) for v in self.translation]}}
 
 
 @dataclass(frozen=True)
@@ -41,6 +109,13 @@ class RigCamera:
     camera: CameraModel       # intrinsics: pixel <-> ray
     cam_from_rig: Rigid3      # pose of the rig frame in the camera frame (metres)
     pixel_sigma: float = 0.5  # std of a measured image point (pixels)
+    sigma: CalibrationSigma | None = None   # a-priori precision of the calibration, if known
+
+    def __post_init__(self) -> None:
+        if self.sigma is not None and len(self.sigma.params) != len(self.camera.params):
+            raise ConfigError(f"camera {self.name}: sigma.params has {len(self.sigma.params)} "
+                              f"values, the {self.camera.model_name} model "
+                              f"{len(self.camera.params)} params")
 
 
 @dataclass
@@ -85,8 +160,13 @@ class Rig:
         cams[index] = RigCamera(
             name=changes.get("name", old.name), camera=changes.get("camera", old.camera),
             cam_from_rig=changes.get("cam_from_rig", old.cam_from_rig),
-            pixel_sigma=changes.get("pixel_sigma", old.pixel_sigma))
+            pixel_sigma=changes.get("pixel_sigma", old.pixel_sigma),
+            sigma=changes.get("sigma", old.sigma))
         return Rig(cams, list(self.stereo_pairs))
+
+    def has_sigma(self) -> bool:
+        """True if every camera carries an a-priori `sigma` block."""
+        return all(c.sigma is not None for c in self.cameras)
 
     # ---------------------------------------------------------------- I/O
     def to_dict(self) -> dict:
@@ -105,6 +185,8 @@ class Rig:
                 },
                 "pixel_sigma": float(c.pixel_sigma),
             })
+            if c.sigma is not None:
+                cams[-1]["sigma"] = c.sigma.to_dict()
         pairs = [[self.cameras[a].name, self.cameras[b].name] for a, b in self.stereo_pairs]
         return {"cameras": cams, "stereo_pairs": pairs}
 
@@ -233,5 +315,50 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     sigma = finite_float(sigma, source, f"{key}.pixel_sigma")
     if sigma <= 0:
         raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
+    calib_sigma = _sigma_from_dict(data["sigma"], len(camera.params), camera.model_name,
+                                   source, f"{key}.sigma") if "sigma" in data else None
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
-                     pixel_sigma=sigma)
+                     pixel_sigma=sigma, sigma=calib_sigma)
+
+
+def _positive(value, n: int, source: str, key: str, allow_null: bool) -> np.ndarray:
+    """`n` finite positive numbers (None -> NaN where `allow_null`) of `value`, or ConfigError."""
+    what = "positive numbers" + (" or null" if allow_null else "")
+    if not isinstance(value, (list, tuple)) or len(value) != n or not all(
+            (v is None and allow_null) or
+            (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in value):
+        raise ConfigError(f"{source}: '{key}' must be a list of {n} {what} (standard "
+                          f"deviations), found {short_repr(value)}")
+    arr = np.array([np.nan if v is None else float(v) for v in value])
+    known = arr[~np.isnan(arr)]
+    if not np.all(np.isfinite(known) & (known > 0)):
+        raise ConfigError(f"{source}: '{key}' must be {what} (standard deviations), found "
+                          f"{short_repr(value)}")
+    return arr
+
+
+def _sigma_from_dict(data, num_params: int, model: str, source: str,
+                     key: str) -> CalibrationSigma:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: '{key}' must be a mapping with params and cam_from_rig "
+                          f"(standard deviations), found {short_repr(data)}")
+    _reject_unknown(data, _SIGMA_KEYS, source, f"{key}.")
+    for required in ("params", "cam_from_rig"):
+        if required not in data:
+            raise ConfigError(f"{source}: '{key}.{required}' is missing (a sigma block gives "
+                              "both params and cam_from_rig)")
+    if not isinstance(data["params"], (list, tuple)) or len(data["params"]) != num_params:
+        raise ConfigError(f"{source}: '{key}.params' must have one std per parameter of "
+                          f"{model} ({num_params}), found {short_repr(data['params'])}")
+    sp = _positive(data["params"], num_params, source, f"{key}.params", allow_null=True)
+    pose = data["cam_from_rig"]
+    if not isinstance(pose, dict):
+        raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping with rotation (rad) "
+                          f"and translation (m), found {short_repr(pose)}")
+    _reject_unknown(pose, _SIGMA_POSE_KEYS, source, f"{key}.cam_from_rig.")
+    for required in ("rotation", "translation"):
+        if required not in pose:
+            raise ConfigError(f"{source}: '{key}.cam_from_rig.{required}' is missing")
+    sr = _positive(pose["rotation"], 3, source, f"{key}.cam_from_rig.rotation", False)
+    st = _positive(pose["translation"], 3, source, f"{key}.cam_from_rig.translation", False)
+    return CalibrationSigma(sp, sr, st)

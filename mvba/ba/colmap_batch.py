@@ -110,6 +110,16 @@ class CeresBatchConfig:
     # ... but never below this fraction of the a-priori pixel sigma (noise-free data)
     reject_floor: float = 0.2
     min_track_length: int = 2              # points with fewer usable observations left out
+    # with "gauss_newton": further steps while one lowers the cost by more than
+    # `gauss_newton_ceres_tolerance` (relative), at most this many steps per round
+    gauss_newton_max_steps: int = 5
+    # a-priori observations of the calibration in the Gauss-Newton steps and the covariance:
+    # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
+    rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
+    # a camera's prior group (its intrinsics, or its cam_from_rig) whose largest normalised
+    # prior residual |w| (Baarda) exceeds this is flagged (the data contradict the calibration)
+    rig_prior_flag: float = 4.0
+    rig_prior_drop_flagged: bool = True    # flagged groups lose their prior, the block re-solved
 
     def validate(self) -> None:
         if self.loss_scale_px <= 0:
@@ -124,6 +134,14 @@ class CeresBatchConfig:
                               f"{self.far_point_resolve!r}")
         if self.max_iterations < 1:
             raise ConfigError(f"max_iterations must be >= 1, found {self.max_iterations}")
+        if self.gauss_newton_max_steps < 1:
+            raise ConfigError("gauss_newton_max_steps must be >= 1, found "
+                              f"{self.gauss_newton_max_steps}")
+        if self.rig_prior not in ("rig_yaml", "none"):
+            raise ConfigError("rig_prior must be 'rig_yaml' (the sigma blocks of rig.yaml) or "
+                              f"'none', found {self.rig_prior!r}")
+        if not self.rig_prior_flag > 0:
+            raise ConfigError(f"rig_prior_flag must be > 0, found {self.rig_prior_flag}")
         self.handover_options().validate()
 
     def handover_options(self) -> HandoverOptions:
@@ -495,6 +513,68 @@ def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np
 
 
 @dataclass
+class RigPrior:
+    """A-priori observations of the calibration (rig.yaml `sigma` blocks) for the Gauss-Newton
+    steps: per camera the calibrated values (`rig`, the rig handed over) and their std.
+
+    Residuals, in pixel units so that they add to the reprojection cost:
+    intrinsics ``s0 (p - p_calib) / sigma_p``; cam_from_rig rotation
+    ``s0 log(R R_calib^T) / sigma_rot`` (rad, camera frame) and translation
+    ``s0 (t - t_calib) / sigma_t`` (m). `s0` (px): the a-priori pixel sigma of the data, so that
+    ``S^-1 s0^2`` is the covariance of data and prior. `active[c]` = (intrinsics, cam_from_rig):
+    which groups still carry their prior (a flagged group can be dropped).
+    """
+    rig: object                    # Rig: the calibrated values (centre of the prior)
+    s0: float                      # px
+    active: list                   # per camera [bool intrinsics, bool cam_from_rig]
+
+    @classmethod
+    def from_rig(cls, rig, s0: float) -> "RigPrior | None":
+        """The prior of every camera with a `sigma` block; None if no camera has one."""
+        if not any(rc.sigma is not None for rc in rig.cameras):
+            return None
+        return cls(rig, float(s0), [[rc.sigma is not None] * 2 for rc in rig.cameras])
+
+    def terms(self, rig, c: int, vi: np.ndarray, rig_variable: bool):
+        """Prior residuals and Jacobians of camera `c` at the estimate `rig`:
+        (r_i (k,), J_i (k,) diagonal w.r.t. the variable intrinsics `vi` (NaN sigma: 0),
+        r_p (6,), J_p (6,6) w.r.t. the left perturbation [omega, v] of cam_from_rig) or None
+        for a group without prior (or not variable)."""
+        from mvba.geometry import so3_left_jacobian_inverse, so3_log
+
+        sig = self.rig.cameras[c].sigma
+        out_i = out_p = None
+        if sig is not None and self.active[c][0] and vi.size:
+            sp = sig.params[vi]
+            w = np.where(np.isnan(sp), 0.0, self.s0 / np.where(np.isnan(sp), 1.0, sp))
+            d = np.asarray(rig.cameras[c].camera.params)[vi] - \
+                np.asarray(self.rig.cameras[c].camera.params)[vi]
+            out_i = (w * d, w)
+        if sig is not None and self.active[c][1] and rig_variable:
+            cur, ref = rig.cameras[c].cam_from_rig, self.rig.cameras[c].cam_from_rig
+            e = so3_log(cur.rotation_matrix @ ref.rotation_matrix.T)
+            t = np.asarray(cur.translation)
+            J = np.zeros((6, 6))
+            J[:3, :3] = so3_left_jacobian_inverse(e)
+            J[3:, :3] = -skew(t)       # t' = exp(omega) t + v
+            J[3:, 3:] = np.eye(3)
+            wp = self.s0 / np.r_[sig.rotation, sig.translation]
+            r = wp * np.r_[e, t - np.asarray(ref.translation)]
+            out_p = (r, wp[:, None] * J)
+        return out_i, out_p
+
+    def cost(self, rig, lin) -> float:
+        """0.5 sum of the squared prior residuals at `rig` (the groups variable in `lin`)."""
+        total = 0.0
+        for c in range(len(rig)):
+            ti, tp = self.terms(rig, c, lin.intr[c][1], lin.sensor_col[c] >= 0)
+            for t in (ti, tp):
+                if t is not None:
+                    total += 0.5 * float(np.sum(t[0] ** 2))
+        return total
+
+
+@dataclass
 class _Linearization:
     """The calibrating BA linearised at one estimate, points eliminated (see `_linearize`)."""
     S: np.ndarray                  # (n, n) reduced normal matrix (unit pixel sigma)
@@ -506,17 +586,20 @@ class _Linearization:
     cost: float                    # 0.5 sum rho(|r|^2), Ceres' cost of this estimate
     g: np.ndarray | None = None    # (n,) reduced gradient
     point_step: object = None      # dc (n,) -> (Q, 3) back-substituted point step
+    prior_cost: float = 0.0        # the part of `cost` from the calibration prior
 
 
 def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-               scale_cam: int | None, gradient: bool = False) -> _Linearization:
+               scale_cam: int | None, gradient: bool = False,
+               prior: RigPrior | None = None) -> _Linearization:
     """Whitened Jacobians of every used observation (mvba's analytic camera Jacobians, mvba's
     tangents: frame poses and cam_from_rig [omega, v] left perturbations, intrinsics additive in
     mvba's parameter order, Euclidean points), reduced to the pose/rig/intrinsics system by the
     Schur complement of the points; far points constant; robust loss applied as Ceres does
     (``sqrt(rho')`` on residuals and Jacobians; its second-order term only where rho'' > 0, never
     for the supported losses). `gradient`: also the reduced gradient and the point
-    back-substitution of a Gauss-Newton step."""
+    back-substitution of a Gauss-Newton step. `prior`: the calibration's a-priori observations
+    are added to ``S``, ``g`` and the cost (`RigPrior`)."""
     rig = model.rig
     C = len(rig)
     F = model.num_frames
@@ -593,10 +676,35 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                                  pq[op], Q, n, float(cfg.covariance_damping),
                                  res=res * wsq[:, :, 0] if gradient else None)
     S, g, step = out if gradient else (out, None, None)
-    return _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
-                          sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
-                          var_points=var_pts, cost=float(0.5 * np.sum(rho)), g=g,
-                          point_step=step)
+    lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
+                         sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
+                         var_points=var_pts, cost=float(0.5 * np.sum(rho)), g=g,
+                         point_step=step)
+    if prior is not None:
+        _add_prior(lin, rig, prior)
+    return lin
+
+
+def _add_prior(lin: _Linearization, rig, prior: RigPrior) -> None:
+    """Add the prior's ``J^T J`` to ``lin.S``, ``J^T r`` to ``lin.g`` and its cost (in place).
+    ``g`` of the point-eliminated system gets the prior unchanged: the prior does not involve
+    points, so the back-substitution is the same."""
+    for c in range(len(rig)):
+        o, vi = lin.intr[c]
+        ti, tp = prior.terms(rig, c, vi, lin.sensor_col[c] >= 0)
+        if ti is not None:
+            idx = o + np.arange(vi.size)
+            lin.S[idx, idx] += ti[1] ** 2
+            if lin.g is not None:
+                lin.g[idx] += ti[1] * ti[0]
+            lin.prior_cost += 0.5 * float(np.sum(ti[0] ** 2))
+        if tp is not None:
+            o = lin.sensor_col[c]
+            lin.S[o:o + 6, o:o + 6] += tp[1].T @ tp[1]
+            if lin.g is not None:
+                lin.g[o:o + 6] += tp[1].T @ tp[0]
+            lin.prior_cost += 0.5 * float(np.sum(tp[0] ** 2))
+    lin.cost += lin.prior_cost
 
 
 def _covariance_from(lin: _Linearization, model) -> tuple[np.ndarray, list, list]:
@@ -630,7 +738,8 @@ def _covariance_from(lin: _Linearization, model) -> tuple[np.ndarray, list, list
 
 
 def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-                     scale_cam: int | None) -> tuple[np.ndarray, list, list]:
+                     scale_cam: int | None,
+                     prior: RigPrior | None = None) -> tuple[np.ndarray, list, list]:
     """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
     Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
     cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
@@ -640,7 +749,8 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
     entries) or None, cam_from_rig (6,6) per camera or None).
     """
-    return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam), model)
+    return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam, prior=prior),
+                            model)
 
 
 def gauss_newton_step(model, lin: _Linearization):
@@ -761,6 +871,133 @@ def reject_outliers(model, handover: Handover, k: float, min_track_length: int =
     return replace(handover, obs_used=mask, used_per_camera=per_cam), info
 
 
+def prior_tests(prior: RigPrior, rig, intr_cov: list, rig_cov: list, s0: float) -> list[dict]:
+    """Per camera and prior group: how far the batch moved each calibrated value.
+
+    `rig`: the estimate; `intr_cov` (P,P) / `rig_cov` (6,6) [omega, v] per camera: its
+    covariance of unit pixel sigma (scaled here by `s0`^2). For every parameter with a prior:
+    change ``x - x_calib`` (params' units; rotation rad as ``log(R R_calib^T)``; translation m),
+    ``change / sigma_prior``, ``change / sigma_post`` and Baarda's normalised residual of the
+    a-priori observation ``w = change / sqrt(sigma_prior^2 - sigma_post^2)`` while the prior is
+    in the adjustment (``/ sqrt(sigma_prior^2 + sigma_post^2)`` once it was dropped: then the
+    estimate is the data's alone). ``max_abs_w`` per group; None where not estimated."""
+    from mvba.geometry import so3_left_jacobian_inverse, so3_log
+
+    out = []
+    for c, ref in enumerate(prior.rig.cameras):
+        sig = ref.sigma
+        entry = {"camera": ref.name, "intrinsics": None, "cam_from_rig": None}
+        out.append(entry)
+        if sig is None:
+            continue
+        groups = []
+        if intr_cov[c] is not None:
+            d = np.asarray(rig.cameras[c].camera.params) - np.asarray(ref.camera.params)
+            vi = np.flatnonzero(np.diag(intr_cov[c]) > 0)
+            groups.append(("intrinsics", 0, [ref.camera.param_names[i] for i in vi], d[vi],
+                           sig.params[vi], np.diag(intr_cov[c])[vi]))
+        if rig_cov[c] is not None:
+            cur = rig.cameras[c].cam_from_rig
+            e = so3_log(cur.rotation_matrix @ ref.cam_from_rig.rotation_matrix.T)
+            J = np.zeros((6, 6))
+            J[:3, :3] = so3_left_jacobian_inverse(e)
+            J[3:, :3] = -skew(np.asarray(cur.translation))
+            J[3:, 3:] = np.eye(3)
+            d = np.r_[e, np.asarray(cur.translation) - np.asarray(ref.cam_from_rig.translation)]
+            groups.append(("cam_from_rig", 1, ["rx", "ry", "rz", "tx", "ty", "tz"], d,
+                           np.r_[sig.rotation, sig.translation], np.diag(J @ rig_cov[c] @ J.T)))
+        for name, g, names, d, sp, var in groups:
+            known = ~np.isnan(sp)
+            active = bool(prior.active[c][g])
+            sp_, d_ = sp[known], d[known]
+            post = s0 * np.sqrt(np.clip(var[known], 0.0, None))
+            denom = np.sqrt(np.maximum(sp_ ** 2 - post ** 2, 1e-6 * sp_ ** 2)) if active \
+                else np.sqrt(sp_ ** 2 + post ** 2)
+            w = d_ / denom
+            entry[name] = {
+                "params": [n for n, k in zip(names, known) if k],
+                "change": d_.tolist(), "sigma_prior": sp_.tolist(), "sigma_post": post.tolist(),
+                "change_over_sigma_prior": (d_ / sp_).tolist(),
+                "change_over_sigma_post": (d_ / np.maximum(post, 1e-300)).tolist(),
+                "w": w.tolist(), "max_abs_w": float(np.max(np.abs(w))) if w.size else 0.0,
+                "prior": "applied" if active else "dropped (flagged)"}
+    return out
+
+
+def _gauss_newton_iterate(base, work: Handover, cfg: CeresBatchConfig, datum: int,
+                          scale_cam: int | None, prior: RigPrior | None):
+    """Gauss-Newton steps on the point-eliminated system from `base` (with the calibration
+    `prior`, if any): a step is kept if it lowers the cost (robust reprojection + prior);
+    steps continue while the last one lowered it by more than `gauss_newton_ceres_tolerance`
+    (relative), at most `gauss_newton_max_steps`.
+
+    Returns (model, lin of the last kept step (its S: the covariance one step before the end),
+    initial cost, final cost, steps kept); lin None (and the model `base`) if the first step
+    fails or does not lower the cost."""
+    model, kept, cost0, cost, last = base, 0, None, math.inf, None
+    for _ in range(cfg.gauss_newton_max_steps):
+        try:
+            with blas_threads(1):
+                lin = _linearize(model, work, cfg, datum, scale_cam, gradient=True,
+                                 prior=prior)
+                stepped, _ = gauss_newton_step(model, lin)
+            new = robust_cost(stepped, work, cfg)
+            if prior is not None and math.isfinite(new):
+                new += prior.cost(stepped.rig, lin)
+        except (EstimationError, np.linalg.LinAlgError) as e:     # singular system
+            logger.info("Gauss-Newton step failed (%s)", e)
+            break
+        if cost0 is None:
+            cost0 = lin.cost
+        if not new < lin.cost:
+            break
+        model, last, cost, kept = stepped, lin, new, kept + 1
+        if lin.cost - new <= cfg.gauss_newton_ceres_tolerance * lin.cost:
+            break
+    if last is None:
+        return base, None, cost0, cost, 0
+    return model, last, cost0, cost, kept
+
+
+def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchConfig,
+                datum: int, scale_cam: int | None, rounds: list, info: dict):
+    """Test the calibration prior against the data (`prior_tests`); while a group's
+    max |w| exceeds `rig_prior_flag` and `rig_prior_drop_flagged`, drop the prior of the
+    group with the largest |w| (one at a time: data snooping) and take Gauss-Newton steps
+    again. Returns (model, lin, info with the tests, flagged and dropped groups)."""
+    info = dict(info, flag_threshold=cfg.rig_prior_flag, dropped=[], flagged=[])
+    for _ in range(2 * len(prior.rig) + 1):
+        with blas_threads(1):
+            _, ic_, rc_ = _covariance_from(lin, current)
+        tests = prior_tests(prior, current.rig, ic_, rc_, prior.s0)
+        worst = None
+        flagged = []
+        for c, t in enumerate(tests):
+            for g, name in enumerate(("intrinsics", "cam_from_rig")):
+                grp = t[name]
+                if grp is None or grp["max_abs_w"] <= cfg.rig_prior_flag:
+                    continue
+                flagged.append(f"{t['camera']}.{name}")
+                if prior.active[c][g] and (worst is None or grp["max_abs_w"] > worst[2]):
+                    worst = (c, g, grp["max_abs_w"])
+        info["tests"], info["flagged"] = tests, flagged
+        if worst is None or not cfg.rig_prior_drop_flagged:
+            break
+        c, g, w = worst
+        prior.active[c][g] = False
+        info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
+        logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
+        stepped, new_lin, cost0, cost, steps = _gauss_newton_iterate(
+            current, work, cfg, datum, scale_cam, prior)
+        if new_lin is None:
+            info["status"] += "; the re-solve after dropping did not lower the cost"
+            break
+        current, lin = stepped, new_lin
+        rounds.append({"method": "gauss_newton", "iterations": steps, "initial_cost": cost0,
+                       "final_cost": cost, "after_dropping": info["dropped"][-1]})
+    return current, lin, info
+
+
 # ---------------------------------------------------------------------------- main entry
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
@@ -808,6 +1045,22 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     t_gn = 0.0
     work = handover     # the used observations (fewer after an outlier rejection)
     reject_info = None
+    # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
+    ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
+    n_handed = np.array(handover.used_per_camera, float)
+    s0_handed = float(np.sqrt(np.sum(n_handed * ps ** 2) / max(n_handed.sum(), 1)))
+    prior, prior_status = None, "none (rig_prior: none)"
+    if cfg.rig_prior == "rig_yaml":
+        if not any(rc.sigma is not None for rc in model.rig.cameras):
+            prior_status = "none (rig.yaml has no sigma blocks)"
+        elif not gauss_newton:
+            prior_status = ("not applied: needs far_point_resolve gauss_newton, the numpy "
+                            "covariance backend and a metric-baseline gauge")
+        else:
+            prior = RigPrior.from_rig(model.rig, s0_handed)
+            prior_status = "rig_yaml: " + ", ".join(
+                f"{rc.name} {'sigma' if rc.sigma is not None else 'none'}"
+                for rc in model.rig.cameras)
     for r in range(1 + (cfg.far_point_rounds if n_sphere or gauss_newton else 0)):
         if r > 0:   # re-estimate the far directions from the refined block, then re-solve
             base = current if current is not None else read_back(model, handover, rec)
@@ -831,22 +1084,16 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     break       # directions updated, but they hardly moved: no re-solve
             if gauss_newton:
                 t4 = time.perf_counter()
-                try:
-                    with blas_threads(1):
-                        lin = _linearize(base, work, cfg, datum, scale_cam, gradient=True)
-                        stepped, _ = gauss_newton_step(base, lin)
-                    cost = robust_cost(stepped, work, cfg)
-                except (EstimationError, np.linalg.LinAlgError) as e:     # singular system
-                    logger.info("Gauss-Newton re-solve failed (%s)", e)
-                    lin, cost = None, math.inf
+                stepped, lin, cost0, cost, steps = _gauss_newton_iterate(
+                    base, work, cfg, datum, scale_cam, prior)
                 t_gn += time.perf_counter() - t4
-                if lin is not None and cost < lin.cost:
+                if lin is not None:
                     current, lin_reuse = stepped, lin
-                    rounds.append({"method": "gauss_newton", "iterations": 1,
-                                   "initial_cost": lin.cost, "final_cost": cost})
+                    rounds.append({"method": "gauss_newton", "iterations": steps,
+                                   "initial_cost": cost0, "final_cost": cost})
                     continue
                 logger.info("Gauss-Newton re-solve did not lower the cost (%s -> %s): "
-                            "Ceres re-solve", lin.cost if lin is not None else "-", cost)
+                            "Ceres re-solve", cost0, cost)
                 if current is not None:     # rec no longer holds the estimate: stop here
                     current, lin_reuse = base, None
                     break
@@ -866,6 +1113,14 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                        "final_cost": float(cs.final_cost)})
         if not summary.is_solution_usable():
             raise EstimationError(f"Ceres batch adjustment failed: {cs.message}")
+    prior_info = {"status": prior_status}
+    if prior is not None and lin_reuse is None:
+        prior_info["status"] = ("not applied: the Gauss-Newton step failed, Ceres' solution "
+                                "(without the prior) is the result")
+        prior = None
+    elif prior is not None:
+        current, lin_reuse, prior_info = _test_prior(prior, current, lin_reuse, work, cfg,
+                                                     datum, scale_cam, rounds, prior_info)
     times["solve_s"] = time.perf_counter() - t1
     if t_gn:
         times["gauss_newton_s"] = t_gn
@@ -881,8 +1136,6 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     refined = current if current is not None else read_back(model, handover, rec)
     times["read_back_s"] = time.perf_counter() - t2
     resid = _residual_sigma0(refined, work)
-    # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
-    ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
     n_used = np.array(work.used_per_camera, float)
     s0_prior = float(np.sqrt(np.sum(n_used * ps ** 2) / max(n_used.sum(), 1)))
     n_obs = 2 * int(n_used.sum())
@@ -891,7 +1144,15 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         n_unknowns += len(_variable_param_indices(cfg, rc.camera))
     if cfg.refine_cam_from_rig:
         n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
-    redundancy = n_obs - n_unknowns
+    n_prior = 0
+    if prior is not None and lin_reuse is not None:
+        for c in range(C):
+            ti, tp = prior.terms(refined.rig, c, lin_reuse.intr[c][1],
+                                 lin_reuse.sensor_col[c] >= 0)
+            n_prior += (int(np.count_nonzero(ti[1])) if ti is not None else 0) + \
+                (6 if tp is not None else 0)
+        prior_info["prior_observations"] = n_prior
+    redundancy = n_obs + n_prior - n_unknowns
     final_cost = float(rounds[-1]["final_cost"])
     s0_post = float(math.sqrt(2.0 * final_cost / redundancy)) if redundancy > 0 else None
     if cfg.covariance and backend == "numpy":
@@ -902,7 +1163,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                 if lin_reuse is not None:   # S of the Gauss-Newton step, one step before
                     pc_, ic_, rc_ = _covariance_from(lin_reuse, refined)
                 else:
-                    pc_, ic_, rc_ = covariance_numpy(refined, work, cfg, datum, scale_cam)
+                    pc_, ic_, rc_ = covariance_numpy(refined, work, cfg, datum, scale_cam,
+                                                     prior)
             s2 = s0 * s0
             pose_cov = pc_ * s2
             pose_cov[datum] = 0.0
@@ -993,6 +1255,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         "final_cost": final_cost,
         "far_point_resolve": "gauss_newton" if gauss_newton else "ceres",
         "outlier_rejection": reject_info if reject_info is not None else "none",
+        "rig_prior": prior_info,
         "num_residuals": int(cs.num_residuals),
         "num_threads_used": int(cs.num_threads_used),
         "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
