@@ -9,6 +9,13 @@ frames: 40
 rate_hz: 14.0
 rig:
   preset: uav4              # 752 x 480 fisheyes, two stereo pairs
+  # rig.yaml gets the a-priori sigma of a realistic calibration (the measured accuracy of the
+  # uav4 room calibration, docs/calibration.md): compare-batch uses it as the calibration prior
+  calibration_sigma: true
+  sigma_focal_rel: 1.5e-4         # fx, fy: 0.015 %
+  sigma_principal_point_px: 0.02  # cx, cy
+  sigma_rotation_deg: 0.004       # cam_from_rig rotation, per component
+  sigma_translation_mm: 0.25      # cam_from_rig translation, per component
 trajectory:
   type: loop
   speed: 6.0

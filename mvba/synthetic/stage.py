@@ -65,6 +65,15 @@ class RigSpec:
     width: int | None = None             # image width override (intrinsics scaled)
     height: int | None = None            # image height override (intrinsics scaled)
     pixel_sigma: float = 0.5             # std of a measured image point written to rig.yaml
+    # write the a-priori precision of a realistic calibration into rig.yaml (`sigma` blocks, used
+    # as the calibration prior by compare-batch); values: the measured accuracy of the uav4
+    # room calibration (docs/calibration.md: focal <= 0.016 %, principal point <= 0.019 px,
+    # cam_from_rig <= 0.0039 deg / 0.24 mm); distortion / extra parameters: no std (null)
+    calibration_sigma: bool = False
+    sigma_focal_rel: float = 1.5e-4      # std of fx, fy relative to their value
+    sigma_principal_point_px: float = 0.02   # std of cx, cy (px)
+    sigma_rotation_deg: float = 0.004    # std of each cam_from_rig rotation component (deg)
+    sigma_translation_mm: float = 0.25   # std of each cam_from_rig translation component (mm)
 
     def validate(self) -> None:
         if self.file is None and self.preset not in PRESETS:
@@ -78,6 +87,10 @@ class RigSpec:
             raise ConfigError("rig.width and rig.height must be given together")
         if self.pixel_sigma <= 0:
             raise ConfigError(f"rig.pixel_sigma must be positive, found {self.pixel_sigma}")
+        for k in ("sigma_focal_rel", "sigma_principal_point_px", "sigma_rotation_deg",
+                  "sigma_translation_mm"):
+            if not getattr(self, k) > 0:
+                raise ConfigError(f"rig.{k} must be positive, found {getattr(self, k)}")
 
 
 @dataclass
@@ -144,6 +157,10 @@ def config_text(config: SimulateConfig) -> str:
         d.pop("faults", None)
     if not config.trajectory.rotate_in_place:
         d["trajectory"].pop("rotate_in_place", None)
+    if not config.rig.calibration_sigma:            # no sigma written: its keys are unused
+        for key in ("calibration_sigma", "sigma_focal_rel", "sigma_principal_point_px",
+                    "sigma_rotation_deg", "sigma_translation_mm"):
+            d["rig"].pop(key, None)
     if not config.calibration.room_boards:          # no calibration room: its keys are unused
         for key in ("room_boards", "room_target", "room_tilt_deg", "room_shift"):
             d["calibration"].pop(key, None)
@@ -209,8 +226,24 @@ def build_rig(cfg: SimulateConfig) -> Rig:
         rig = Rig.load(cfg.rig.file)
         if cfg.rig.width is not None:
             rig = scale_rig(rig, cfg.rig.width, cfg.rig.height)
-        return rig
-    return rig_preset(cfg.rig.preset, cfg.rig.width, cfg.rig.height, cfg.rig.pixel_sigma)
+    else:
+        rig = rig_preset(cfg.rig.preset, cfg.rig.width, cfg.rig.height, cfg.rig.pixel_sigma)
+    return with_calibration_sigma(rig, cfg.rig) if cfg.rig.calibration_sigma else rig
+
+
+def with_calibration_sigma(rig: Rig, spec: RigSpec) -> Rig:
+    """`rig` with a `sigma` block per camera from `spec` (focal relative, principal point px,
+    cam_from_rig deg / mm; distortion / extra parameters: unknown)."""
+    from mvba.rig import CalibrationSigma
+
+    for c, rc in enumerate(rig.cameras):
+        p = np.full(len(rc.camera.params), np.nan)
+        p[0:2] = spec.sigma_focal_rel * np.abs(np.asarray(rc.camera.params[0:2], dtype=float))
+        p[2:4] = spec.sigma_principal_point_px
+        sig = CalibrationSigma(p, np.full(3, math.radians(spec.sigma_rotation_deg)),
+                               np.full(3, spec.sigma_translation_mm * 1e-3))
+        rig = rig.replace_camera(c, sigma=sig)
+    return rig
 
 
 def build_scene(cfg: SimulateConfig) -> tuple[Rig, Trajectory, World, dict | None]:
