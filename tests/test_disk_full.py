@@ -297,7 +297,8 @@ def test_simulated_full_disk_in_calibrate_keeps_every_previous_output(tmp_path, 
     target = tmp_path / "board.yaml"
     target.write_text(f"type: chessboard\ninner_corners: [{NX}, {NY}]\nsquare_size: {SQ}\n")
     out = tmp_path / "out" / "rig.yaml"
-    argv = [str(a) for a in ["calibrate", images, "--target", target, "--model", "PINHOLE", "--out", out, "-q"]]
+    argv = [str(a) for a in ["calibrate", images, "--target", target, "--model", "PINHOLE",
+                             "--out", out, "-q"]]
     real = atomic._write_file
 
     def full_at_the_report(f, data: bytes) -> None:

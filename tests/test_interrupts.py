@@ -273,7 +273,9 @@ def test_publish_replaces_the_whole_previous_result(tmp_path):
 # =============================================================================== export
 @pytest.fixture(scope="module")
 def big_workspace(tmp_path_factory) -> Path:
-    """A model large enough (1.6 s to write as COLMAP) to be caught while it is written."""
+    """A model large enough to be caught while it is written: as COLMAP text its folder is
+    written for about 1.0 s (binary: 0.08 s, too short a window on a loaded machine: the test
+    process may not run again before it closed; measured at load 13)."""
     pytest.importorskip("pycolmap")
     from mvba.evaluation.synthetic_model import make_sparse_model
 
@@ -282,10 +284,10 @@ def big_workspace(tmp_path_factory) -> Path:
 
 
 def test_export_interrupted(tmp_path, big_workspace):
-    """COLMAP export (its folder is written for about a second); the file formats are written
-    in one atomic_write_bytes (milliseconds), covered by tests/test_atomic.py."""
+    """COLMAP text export (its folder is written for about a second); the file formats are
+    written in one atomic_write_bytes (milliseconds), covered by tests/test_atomic.py."""
     out = tmp_path / "model"
-    argv = ["export", str(big_workspace), "--format", "colmap", "--out", str(out)]
+    argv = ["export", str(big_workspace), "--format", "colmap-text", "--out", str(out)]
     ready = partial_of(out)
     rc, err = interrupt(argv, ready, tmp_path)
     assert_interrupted(rc, err)
@@ -441,9 +443,10 @@ def test_compare_batch_killed_during_its_swap_is_recovered_by_the_next_run(
     after the first rename (the previous comparison.json moved away, the other previous
     outputs still in place), before the new comparison.json (the previous outputs away, every
     other new output in), after the swap (the staging folder with the previous outputs still
-    there); and a first run killed half-way (two of its outputs in). The next run puts the previous complete outputs back (or
-    removes the new ones), or keeps the complete new result, and removes the staging folder;
-    without --overwrite it then skips the finished stage."""
+    there); and a first run killed half-way (two of its outputs in). The next run puts the
+    previous complete outputs back (or removes the new ones), or keeps the complete new
+    result, and removes the staging folder; without --overwrite it then skips the finished
+    stage."""
     from mvba.compare import CompareConfig, compare_batch
 
     ws = small_workspace
@@ -738,7 +741,7 @@ def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_p
 
     if kind == "export":
         ws, out = big_workspace, tmp_path / "model"
-        argv = ["export", str(ws), "--format", "colmap", "--out", str(out)]
+        argv = ["export", str(ws), "--format", "colmap-text", "--out", str(out)]
         ready, runs = partial_of(out), 8
         watched = tmp_path
     else:
@@ -762,7 +765,7 @@ def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_p
             assert "Traceback" not in err and not message_lines(err), err[-3000:]
             if kind == "export":
                 assert sorted(p.name for p in out.iterdir()) == [
-                    "cameras.bin", "frames.bin", "images.bin", "points3D.bin", "rigs.bin"]
+                    "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
             else:
                 assert (ws / "comparison.json").is_file() and (ws / "batch_ceres").is_dir()
                 assert json.loads((ws / "comparison.json").read_text())["format"] == \
