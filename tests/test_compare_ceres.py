@@ -602,3 +602,115 @@ def test_singular_gauss_newton_system_falls_back_to_ceres(monkeypatch):
     assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
     assert res.summary["outlier_rejection"] == "none"      # Ceres used every observation
     assert res.summary["covariance"]["estimated"]
+
+
+# ---------------------------------------------------------------------------- calibration prior
+def _with_sigma(rig, focal_rel=1.5e-4, pp=0.02, rot=np.radians(0.004), trans=0.25e-3):
+    from mvba.rig import CalibrationSigma
+
+    for c, rc in enumerate(rig.cameras):
+        p = np.full(len(rc.camera.params), np.nan)
+        p[0:2] = focal_rel * np.asarray(rc.camera.params[0:2])
+        p[2:4] = pp
+        rig = rig.replace_camera(c, sigma=CalibrationSigma(p, np.full(3, rot), np.full(3, trans)))
+    return rig
+
+
+def test_prior_jacobian_against_finite_differences():
+    """RigPrior.terms: residuals s0 (x - x_calib) / sigma and their Jacobians w.r.t. the
+    Gauss-Newton updates (intrinsics additive, cam_from_rig T' = exp([omega, v]) T)."""
+    from mvba.ba.colmap_batch import RigPrior
+
+    est, truth = make_sparse_model(seed=3, num_frames=3, num_points=50)
+    prior = RigPrior.from_rig(_with_sigma(truth.rig), 0.5)
+    vi = np.arange(8)
+    rig = est.rig.replace_camera(2, cam_from_rig=Rigid3.exp([0.01, -0.02, 0.005, 0.01, 0, -0.02])
+                                 @ est.rig.cameras[2].cam_from_rig)
+    ti, tp = prior.terms(rig, 2, vi, True)
+    assert np.all(np.isnan(prior.rig.cameras[2].sigma.params[4:])) and np.all(ti[1][4:] == 0)
+    eps = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        moved = rig.replace_camera(2, cam_from_rig=Rigid3.exp(d) @ rig.cameras[2].cam_from_rig)
+        num = (prior.terms(moved, 2, vi, True)[1][0] - tp[0]) / eps
+        np.testing.assert_allclose(num, tp[1][:, k], rtol=1e-4, atol=1e-3 * np.abs(tp[1]).max())
+    p = np.array(rig.cameras[2].camera.params)
+    p[0] += 1e-3
+    moved = rig.replace_camera(2, camera=rig.cameras[2].camera.with_params(p))
+    assert abs((prior.terms(moved, 2, vi, True)[0][0][0] - ti[0][0]) / 1e-3 - ti[1][0]) < 1e-6
+    assert prior.terms(rig, 0, vi, False)[1] is None      # a held cam_from_rig: no prior term
+
+
+@pytest.fixture(scope="module")
+def prior_runs():
+    """The same problem started from the true calibration: without and with its prior."""
+    est, truth = make_sparse_model(seed=0, **GOOD)
+    start = replace(est, rig=_with_sigma(truth.rig, focal_rel=2e-4, pp=0.03,
+                                         rot=np.radians(0.005), trans=0.3e-3))
+    free = run_ceres_batch(start, CeresBatchConfig(rig_prior="none"))
+    with_prior = run_ceres_batch(start, CeresBatchConfig())
+    return start, truth, free, with_prior
+
+
+def test_prior_holds_the_calibration_and_narrows_its_sigma(prior_runs):
+    start, truth, free, res = prior_runs
+    assert free.summary["rig_prior"]["status"] == "none (rig_prior: none)"
+    info = res.summary["rig_prior"]
+    assert info["status"].startswith("rig_yaml") and not info["flagged"], info
+    assert info["prior_observations"] == 4 * 4 + 6 * 2        # fx fy cx cy x 4, 2 free rigs
+    m, mf = res.model, free.model
+    chi2 = chi2_free = 0.0
+    for c, t in enumerate(info["tests"]):
+        ti = t["intrinsics"]
+        sp, post = np.array(ti["sigma_prior"]), np.array(ti["sigma_post"])
+        s_free = np.sqrt(np.diag(free.intrinsics_cov[c]))[:4]
+        # data + prior: narrower than either (correlated parameters' priors narrow it further)
+        assert np.all(post < sp) and np.all(post < s_free), (post, sp, s_free)
+        # the prior pulls: the change is well within its sigma and smaller than without it
+        assert np.all(np.abs(ti["change_over_sigma_prior"]) < 3.0), ti
+        d_free = (np.asarray(mf.rig.cameras[c].camera.params) -
+                  start.rig.cameras[c].camera.params)[:4]
+        chi2 += float(np.sum(np.square(ti["change_over_sigma_prior"])))
+        chi2_free += float(np.sum((d_free / sp) ** 2))
+        np.testing.assert_allclose(ti["change"], (np.asarray(m.rig.cameras[c].camera.params)
+                                                  - start.rig.cameras[c].camera.params)[:4])
+    assert chi2 < 0.5 * chi2_free, (chi2, chi2_free)          # measured 3.0 vs 33.3 (16 values)
+    # every Gauss-Newton round lowered its cost (prior included)
+    for r in res.summary["rounds"][1:]:
+        assert r["method"] == "gauss_newton" and r["final_cost"] < r["initial_cost"]
+
+
+def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
+    """rig.yaml says a refined camera's cam_from_rig is right to 0.004 deg, but it is 1 deg off:
+    Baarda's |w| of that prior flags it; it is dropped and the data recover the truth. Kept
+    (rig_prior_drop_flagged false), the estimate stays near the wrong value."""
+    from mvba.synthetic.faults import perturb_rig
+
+    est, truth = make_sparse_model(seed=0, **GOOD)
+    c = [k for k in range(len(truth.rig)) if k not in (0, scale_camera_index(truth.rig))][0]
+    bad = perturb_rig(_with_sigma(truth.rig), c, 1.0)
+    start = replace(est, rig=bad)
+    res = run_ceres_batch(start, CeresBatchConfig())
+    info = res.summary["rig_prior"]
+    name = truth.rig.cameras[c].name
+    assert info["dropped"] == [f"{name}.cam_from_rig"], info["dropped"]
+    grp = info["tests"][c]["cam_from_rig"]
+    assert grp["prior"] == "dropped (flagged)" and grp["max_abs_w"] > 50
+    err = np.degrees(res.model.rig.cameras[c].cam_from_rig.angle_to(truth.rig.cameras[c].cam_from_rig))
+    assert err < 0.01, err
+    kept = run_ceres_batch(start, CeresBatchConfig(rig_prior_drop_flagged=False))
+    ki = kept.summary["rig_prior"]
+    assert f"{name}.cam_from_rig" in ki["flagged"] and not ki["dropped"]
+    err_kept = np.degrees(kept.model.rig.cameras[c].cam_from_rig.angle_to(
+        truth.rig.cameras[c].cam_from_rig))
+    assert err_kept > 0.5, err_kept
+
+
+def test_prior_config_errors():
+    with pytest.raises(ConfigError, match="rig_prior must be"):
+        CeresBatchConfig(rig_prior="calib").validate()
+    with pytest.raises(ConfigError, match="rig_prior_flag must be > 0"):
+        CeresBatchConfig(rig_prior_flag=0).validate()
+    with pytest.raises(ConfigError, match="gauss_newton_max_steps must be >= 1"):
+        CeresBatchConfig(gauss_newton_max_steps=0).validate()
