@@ -826,6 +826,9 @@ def test_rig_off_detected_by_calibrating_batch(rig_off):
     refined = SparseModel.load(rig_off["ws"] / "batch_ceres").rig.cameras[2].cam_from_rig
     err = math.degrees(refined.angle_to(rig_off["true_rig"].cameras[2].cam_from_rig))
     assert err < 0.6 * ANGLE, err                              # measured 0.37 deg
+    # the calibration prior (rig.yaml sigma, 0.004 deg) is tested and cam2's is rejected first
+    prior = rig_off["comparison"]["solutions"]["ceres_batch"]["rig_prior"]
+    assert prior["dropped"][:1] == ["cam2.cam_from_rig"], prior["dropped"]
 
 
 @slow
@@ -841,7 +844,11 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
     perturb_rig(true_rig, "cam2", ANGLE).save(ws / "rig.yaml")
     cfg = CompareConfig()
     cfg.reference = False
-    ch = _changes(json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text()))
+    comp = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+    ch = _changes(comp)
+    # rig.yaml's prior (0.004 deg) is off by 1 deg for cam2: flagged (|w| 59), dropped, re-solved
+    prior = comp["solutions"]["ceres_batch"]["rig_prior"]
+    assert prior["dropped"] == ["cam2.cam_from_rig"], prior["dropped"]
     change = ch["cam2"]["cam_from_rig_rotation_change_gon"] / GON      # rad
     assert 0.9 < math.degrees(change) / ANGLE < 1.1, change    # measured 0.98
     assert ch["cam3"]["cam_from_rig_rotation_change_gon"] < 0.05      # measured 0.0095 gon
@@ -850,12 +857,6 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
     assert err < 0.1, err                                      # measured 0.027 deg
 
 
-@pytest.mark.xfail(strict=True, reason="tracks (mvba.tracking): on fault_clean with the true rig "
-                   "the calibrating batch moves cam2/cam3 by 10.2-10.6 mm (14.7-15.6 mm before "
-                   "mvba.ba.colmap_batch rejected the 3% observations > 5 robust sigmas), scale "
-                   "0.9947 (0.9927); the hand-over itself is unbiased (noise-free: < 1e-6); "
-                   "rejecting 1-10% of the observations (8-3 sigmas) or whole tracks leaves 10-11 "
-                   "mm: the rest is not in identifiable outliers")
 @slow
 def test_calibrating_batch_keeps_the_true_rig(clean, work):
     from mvba.compare import CompareConfig, compare_batch
@@ -866,7 +867,14 @@ def test_calibrating_batch_keeps_the_true_rig(clean, work):
     cfg.reference = False
     comp = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
     ch = _changes(comp)
+    # prior: the sigma blocks fault_clean's rig.yaml has (rig.calibration_sigma: the measured
+    # room-calibration accuracy, focal 0.015 %, pp 0.02 px, 0.004 deg, 0.25 mm, distortion none);
+    # without it cam2/cam3 moved 10.2-10.6 mm (scale 0.9947)
+    prior = comp["solutions"]["ceres_batch"]["rig_prior"]
+    assert prior["status"].startswith("rig_yaml") and not prior["flagged"], prior["status"]
     for cam in ("cam2", "cam3"):
-        assert np.linalg.norm(ch[cam]["cam_from_rig_translation_change_mm"]) < 10.0
+        assert np.linalg.norm(ch[cam]["cam_from_rig_translation_change_mm"]) < 1.0  # measured 0.004
+    for t in prior["tests"]:                  # intrinsics within their prior sigma
+        assert np.all(np.abs(t["intrinsics"]["change_over_sigma_prior"]) < 1.0), t  # <= 0.17
     scale = comp["ground_truth"]["ceres_batch"]["keyframes"]["ate_sim3"]["scale"]
-    assert abs(scale - 1.0) < 0.01
+    assert abs(scale - 1.0) < 0.01   # measured 0.9959: not from the rig (all held: 0.9966)
