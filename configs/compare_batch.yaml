@@ -30,6 +30,10 @@ ceres:
   reject_sigma: 5.0               # gauss_newton: observations this many robust sigmas off are left out (0: off)
   reject_floor: 0.2               # ... never below this fraction of the a-priori pixel sigma
   min_track_length: 2             # points with fewer usable observations are left out
+  gauss_newton_max_steps: 5       # gauss_newton: more steps while one lowers the cost by > gauss_newton_ceres_tolerance
+  rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as a-priori observations, none without) | none
+  rig_prior_flag: 4.0             # a prior group (a camera's intrinsics / cam_from_rig) with max |w| above is flagged
+  rig_prior_drop_flagged: true    # flagged groups lose their prior (largest |w| first) and the block is re-solved
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images
 reference_pipeline:
