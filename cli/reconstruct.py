@@ -55,6 +55,15 @@ def _summary(path) -> str:
     if e.get("ate_rmse_m") is not None:
         lines.append(f"  vs ground truth ({e['align']}): ATE rmse {100 * e['ate_rmse_m']:.2f} cm = "
                      f"{e['ate_rmse_percent_of_path']:.3f}% of {e['path_length_m']:.0f} m")
+    segs = rep.get("segments") or []
+    if len(segs) > 1:
+        main = next((s for s in segs if s.get("in_model")), segs[0])
+        lines.append(f"  {len(segs)} map segments (map lost, new map started): the model holds "
+                     f"segment {main['segment']} (frame sets {main['first_frame']}.."
+                     f"{main['last_frame']}); " + ", ".join(
+                         f"segment {s['segment']}: {s['registered']} registered"
+                         + ("" if s.get("kept") else " (dropped)")
+                         for s in segs if not s.get("in_model")))
     if rep.get("scale_arbitrary"):
         lines.append("  WARNING: scale is arbitrary (rig without stereo pairs)")
     for w in rep.get("warnings", [])[:5]:

@@ -14,6 +14,8 @@ init:  # map initialisation
   relative_pose_min_parallax_deg: 2.0  # rig without stereo pairs: median parallax needed
   relative_pose_min_tracks: 40  # rig without stereo pairs: tracks common to both frames
   max_iterations: 30  # LM iterations that converge the initial map
+  new_segments: true  # map lost for good (no mapped track seen again): start a new map (segment) from stereo pairs; the model holds the largest segment, report.json every segment
+  segment_min_frames: 5  # a new segment with fewer registered frame sets: dropped
 resection:  # per frame set
   kernel: huber  # robust IRLS kernel
   outlier_k: 3.5  # rays off by more than this many sigma are eliminated

@@ -483,3 +483,17 @@ def test_config_file_matches_defaults_and_rejects_unknown_keys(tmp_path):
         load_config(ReconstructConfig, {"keyframes": {"min_distance": -1.0}})
     with pytest.raises(ConfigError):
         load_config(ReconstructConfig, {"ba": {"robust_kernel": "l1"}})
+
+
+def test_cli_summary_names_the_map_segments(tmp_path):
+    """The CLI summary says that the map was lost, which segment the model holds and what became
+    of the others."""
+    seq = simulate_observations(ObservationConfig(frames=90, seed=11))
+    _tracks_lost_between(seq.tracks, range(30, 35)).save(tmp_path / "tracks.npz")
+    seq.rig.save(tmp_path / "rig.yaml")
+    r = _cli("reconstruct", str(tmp_path / "tracks.npz"), "--rig", str(tmp_path / "rig.yaml"),
+             "--out", str(tmp_path / "ws"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    line = [ln for ln in r.stdout.splitlines() if "map segments (" in ln]
+    assert line == ["  2 map segments (map lost, new map started): the model holds segment 1 "
+                    "(frame sets 35..89); segment 0: 30 registered"], r.stdout
