@@ -185,7 +185,9 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
 
 def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
                  ) -> list[dict]:
-    """Peak RSS of the main process and of the largest worker process (RUSAGE_CHILDREN)."""
+    """Peak RSS of the stage's main process and of its largest worker process
+    (RUSAGE_CHILDREN), taken before the result is loaded to count its observations (loading
+    1.87 M rows of 1,800 frame sets takes ~70 MB, which the earlier figures included)."""
     rig = Rig.load(src / "rig.yaml")
     rows = []
     for n in lengths:
@@ -196,10 +198,10 @@ def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
                     "t0 = time.perf_counter();"
                     "p = track({'threads': %d, 'processes': %d}, %r, None, %r);"
                     "dt = time.perf_counter() - t0;"
+                    "rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024;"
+                    "wrss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024;"
                     "n = load_tracks(p).stats['summary']['observations'];"
-                    "print(json.dumps({'peak_rss_mb': resource.getrusage("
-                    "resource.RUSAGE_SELF).ru_maxrss / 1024, 'worker_peak_rss_mb': "
-                    "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, "
+                    "print(json.dumps({'peak_rss_mb': rss, 'worker_peak_rss_mb': wrss, "
                     "'seconds': dt, 'observations': n}))") % (
                 str(REPO), threads, processes, str(seq), str(Path(tmp) / "o"))
             r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
