@@ -1,7 +1,7 @@
 """Benchmark of `mvba calibrate` on a rendered 4-camera, 100-frame chessboard set.
 
     .venv/bin/python bench/bench_calibrate.py [--images DIR] [--frames 100] [--runs 3]
-        [--rig uav4|stereo2] [--target chessboard|charuco] [--seed 7]
+        [--rig uav4|stereo2] [--target chessboard|charuco_10x7|charuco] [--seed 7]
 
 Without --images the set is rendered once with `mvba simulate` into bench/results/ (git-ignored;
 a few minutes) from a copy of configs/simulate/sample_calib.yaml with the rig preset, target,
@@ -46,7 +46,7 @@ def render_set(frames: int, out: Path, rig: str = "uav4", target: str = "chessbo
     cfg["seed"] = seed
     cfg["rig"]["preset"] = rig
     cfg["calibration"]["target"] = target
-    if target == "charuco":
+    if target.startswith("charuco"):
         cfg["calibration"]["min_visible_fraction"] = 0.6
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
@@ -154,7 +154,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--rig", default="uav4", help="rig preset of mvba simulate")
-    ap.add_argument("--target", default="chessboard", help="chessboard or charuco")
+    ap.add_argument("--target", default="chessboard",
+                    help="chessboard, charuco_10x7 (recommended ChArUco board), charuco (old 6x4)")
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
 
