@@ -6,7 +6,9 @@ The problem: a synthetic 4-camera 185-deg fisheye rig (`mvba.evaluation.syntheti
 
 - **mvba batch step** = `run_ceres_batch`: hand-over (SparseModel -> pycolmap), Ceres solve(s)
   (far points held; after one re-estimation of their directions, by default one Gauss-Newton
-  step on the reduced system instead of a second Ceres solve, if they moved), covariances of poses, intrinsics and
+  step on the reduced system instead of a second Ceres solve, if they moved; further steps
+  while one lowers the cost by more than gauss_newton_ceres_tolerance; with --prior the
+  calibration's a-priori observations in them), covariances of poses, intrinsics and
   cam_from_rig, read-back -- everything `compare-batch` pays for the calibrating BA.
 - **bare pycolmap BA** = only `create_default_ceres_bundle_adjuster(...).solve()` on the same,
   already built Reconstruction with the same options and gauge (one solve, nothing else); and,
@@ -18,6 +20,7 @@ compared (the machine may be shared), and the per-run ratios (min, median). Prin
 and the ratios.
 
     .venv/bin/python bench/bench_batch.py [--frames 30] [--points 4000] [--repeat 3]
+        [--gn-max-steps 1] [--prior]
 """
 from __future__ import annotations
 
@@ -45,6 +48,14 @@ def main() -> int:
     ap.add_argument("--intrinsics-noise", type=float, default=0.1,
                     help="px std of the initial intrinsics error (an incremental solution "
                          "starts from a calibration)")
+    ap.add_argument("--gn-max-steps", type=int, default=None,
+                    help="override CeresBatchConfig.gauss_newton_max_steps (1: one step, the "
+                         "behaviour before the steps were iterated)")
+    ap.add_argument("--prior", action="store_true",
+                    help="give the rig sigma blocks centred on the start, with the std of the "
+                         "start's own errors (intrinsics --intrinsics-noise px on fx fy cx cy, "
+                         "cam_from_rig 5e-4 rad / 2 mm): the calibration prior in the "
+                         "Gauss-Newton steps and the covariance")
     ap.add_argument("--independent-far", action="store_true",
                     help="keep far directions perturbed independently of the poses")
     args = ap.parse_args()
@@ -78,11 +89,23 @@ def main() -> int:
         cfg.covariance = False
     if args.backend:
         cfg.covariance_backend = args.backend
+    if args.gn_max_steps is not None:
+        cfg.gauss_newton_max_steps = args.gn_max_steps
+    if args.prior:      # consistent with the start's errors (make_sparse_model's noise)
+        from mvba.rig import CalibrationSigma
+
+        for c, rc in enumerate(model.rig.cameras):
+            p = np.full(len(rc.camera.params), np.nan)
+            p[:4] = args.intrinsics_noise
+            model.rig = model.rig.replace_camera(c, sigma=CalibrationSigma(
+                p, np.full(3, 5e-4), np.full(3, 2e-3)))
     import os
 
     load0 = os.getloadavg()[0]
     print(f"covariance backend: {cfg.covariance_backend if cfg.covariance else 'off'}, far-point "
-          f"re-solve: {cfg.far_point_resolve} ({cfg.far_point_rounds} round(s))")
+          f"re-solve: {cfg.far_point_resolve} ({cfg.far_point_rounds} round(s), at most "
+          f"{cfg.gauss_newton_max_steps} Gauss-Newton steps), calibration prior: "
+          f"{'rig sigma blocks' if args.prior else 'none'}")
     print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
           f"{len(model.points)} points ({int(model.at_infinity().sum())} at infinity), "
           f"{len(model.obs_frame)} observations")

@@ -110,8 +110,9 @@ class CeresBatchConfig:
     # ... but never below this fraction of the a-priori pixel sigma (noise-free data)
     reject_floor: float = 0.2
     min_track_length: int = 2              # points with fewer usable observations left out
-    # with "gauss_newton": further steps while one lowers the cost by more than
-    # `gauss_newton_ceres_tolerance` (relative), at most this many steps per round
+    # with "gauss_newton" and a calibration prior: further steps while a step's actual and
+    # predicted cost decrease differ by more than `gauss_newton_ceres_tolerance` (relative),
+    # at most this many steps per round
     gauss_newton_max_steps: int = 5
     # a-priori observations of the calibration in the Gauss-Newton steps and the covariance:
     # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
@@ -928,19 +929,25 @@ def _gauss_newton_iterate(base, work: Handover, cfg: CeresBatchConfig, datum: in
                           scale_cam: int | None, prior: RigPrior | None):
     """Gauss-Newton steps on the point-eliminated system from `base` (with the calibration
     `prior`, if any): a step is kept if it lowers the cost (robust reprojection + prior);
-    steps continue while the last one lowered it by more than `gauss_newton_ceres_tolerance`
-    (relative), at most `gauss_newton_max_steps`.
+    with a prior, steps continue while the last one's actual cost decrease differs from the
+    decrease its quadratic model predicted by more than `gauss_newton_ceres_tolerance` of the
+    cost (the model was not accurate over the step), at most `gauss_newton_max_steps`.
+
+    Without a prior one step (Ceres has converged on the same problem but for the rejected
+    observations and the re-estimated far directions; a second step costs another
+    linearisation for a small gain, see docs/compare_batch.md).
 
     Returns (model, lin of the last kept step (its S: the covariance one step before the end),
-    initial cost, final cost, steps kept); lin None (and the model `base`) if the first step
-    fails or does not lower the cost."""
+    initial cost, cost after each kept step); lin None (and the model `base`, costs [the
+    rejected step's cost]) if the first step fails or does not lower the cost."""
     model, kept, cost0, cost, last = base, 0, None, math.inf, None
-    for _ in range(cfg.gauss_newton_max_steps):
+    costs = []
+    for _ in range(cfg.gauss_newton_max_steps if prior is not None else 1):
         try:
             with blas_threads(1):
                 lin = _linearize(model, work, cfg, datum, scale_cam, gradient=True,
                                  prior=prior)
-                stepped, _ = gauss_newton_step(model, lin)
+                stepped, dc = gauss_newton_step(model, lin)
             new = robust_cost(stepped, work, cfg)
             if prior is not None and math.isfinite(new):
                 new += prior.cost(stepped.rig, lin)
@@ -952,11 +959,16 @@ def _gauss_newton_iterate(base, work: Handover, cfg: CeresBatchConfig, datum: in
         if not new < lin.cost:
             break
         model, last, cost, kept = stepped, lin, new, kept + 1
-        if lin.cost - new <= cfg.gauss_newton_ceres_tolerance * lin.cost:
+        costs.append(new)
+        # the quadratic model's predicted decrease 0.5 g^T S^-1 g vs the actual one: where
+        # they agree to the tolerance, the step ended at the model's minimum and the gradient
+        # left is of the size of their mismatch: another step would gain about as little
+        predicted = -float(lin.g @ dc + 0.5 * dc @ (lin.S @ dc))
+        if abs(predicted - (lin.cost - new)) <= cfg.gauss_newton_ceres_tolerance * lin.cost:
             break
     if last is None:
-        return base, None, cost0, cost, 0
-    return model, last, cost0, cost, kept
+        return base, None, cost0, [cost]
+    return model, last, cost0, costs
 
 
 def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchConfig,
@@ -987,14 +999,15 @@ def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchCo
         prior.active[c][g] = False
         info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
         logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
-        stepped, new_lin, cost0, cost, steps = _gauss_newton_iterate(
+        stepped, new_lin, cost0, costs = _gauss_newton_iterate(
             current, work, cfg, datum, scale_cam, prior)
         if new_lin is None:
             info["status"] += "; the re-solve after dropping did not lower the cost"
             break
         current, lin = stepped, new_lin
-        rounds.append({"method": "gauss_newton", "iterations": steps, "initial_cost": cost0,
-                       "final_cost": cost, "after_dropping": info["dropped"][-1]})
+        rounds.append({"method": "gauss_newton", "iterations": len(costs),
+                       "initial_cost": cost0, "final_cost": costs[-1], "step_costs": costs,
+                       "after_dropping": info["dropped"][-1]})
     return current, lin, info
 
 
@@ -1084,13 +1097,15 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     break       # directions updated, but they hardly moved: no re-solve
             if gauss_newton:
                 t4 = time.perf_counter()
-                stepped, lin, cost0, cost, steps = _gauss_newton_iterate(
+                stepped, lin, cost0, costs = _gauss_newton_iterate(
                     base, work, cfg, datum, scale_cam, prior)
+                cost = costs[-1]
                 t_gn += time.perf_counter() - t4
                 if lin is not None:
                     current, lin_reuse = stepped, lin
-                    rounds.append({"method": "gauss_newton", "iterations": steps,
-                                   "initial_cost": cost0, "final_cost": cost})
+                    rounds.append({"method": "gauss_newton", "iterations": len(costs),
+                                   "initial_cost": cost0, "final_cost": cost,
+                                   "step_costs": costs})
                     continue
                 logger.info("Gauss-Newton re-solve did not lower the cost (%s -> %s): "
                             "Ceres re-solve", cost0, cost)
