@@ -34,6 +34,14 @@ Gauss-Newton step on the point-eliminated system (`_linearize`, `gauss_newton_st
 solve instead of a second Ceres solve; its normal matrix gives the covariance. A step that does
 not lower the robust cost is discarded for a Ceres re-solve with every observation.
 
+**Calibration prior** (``rig_prior: rig_yaml``): the rig's optional ``sigma`` blocks
+(`mvba.rig.CalibrationSigma`) enter the Gauss-Newton steps and the covariance as a-priori
+observations ``s0 (x - x_calib) / sigma`` of intrinsics and cam_from_rig (`RigPrior`); the
+steps are then iterated to convergence, the prior is tested per parameter (`prior_tests`:
+Baarda's normalised residual ``w``) and a group contradicted by the data (max |w| >
+``rig_prior_flag``) loses its prior, one at a time, before the block is re-solved
+(docs/compare_batch.md §6b).
+
 **Covariances.** pycolmap's estimator refuses rigs (it asks every image to be its frame's
 reference sensor); the documented workaround is ``experimental_custom_poses``: one pose block per
 frame (its 7-vector ``rig_from_world``, keyed by the frame's first image). The covariance is
@@ -66,7 +74,7 @@ from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame
 logger = logging.getLogger(__name__)
 
 __all__ = ["CeresBatchConfig", "CeresBatchResult", "run_ceres_batch", "scale_camera_index",
-           "ceres_to_left_jacobian", "adjoint"]
+           "ceres_to_left_jacobian", "adjoint", "RigPrior", "prior_tests"]
 
 
 @dataclass
