@@ -139,7 +139,9 @@ def expect_clean(read: Callable, path: Path, mention: Path | None = None):
         msg = str(e)
         assert msg, "empty error message"
         assert "\n" not in msg, f"message is not one line: {msg!r}"
-        assert len(msg) < 600, f"message too long ({len(msg)} chars): {msg[:200]!r}..."
+        # the longest legitimate message lists every key of a config section (compare-batch's
+        # `ceres` has 30+, ~650 characters with a long path): the bound catches runaway ones
+        assert len(msg) < 1000, f"message too long ({len(msg)} chars): {msg[:200]!r}..."
         name = str(mention or path)
         assert name in msg, f"message does not name {name}: {msg!r}"
         return None
@@ -1024,7 +1026,7 @@ def doc_row(case_id: str, what: str, msg: str, test: str = "test_bad_input_messa
 @pytest.mark.parametrize("case_id, what, reader, build", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_message(tmp_path, case_id, what, reader, build):
     msg = case_message(reader, build, tmp_path)
-    assert "\n" not in msg and len(msg) < 600, msg
+    assert "\n" not in msg and len(msg) < 1000, msg
     assert "<tmp>" in msg, f"{case_id}: the message does not name the file: {msg}"
     _check_documented(case_id, msg)
 

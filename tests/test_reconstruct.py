@@ -149,7 +149,7 @@ def test_update_report_fields(clean):
                     "affected_points", "affected_poses", "backsubstituted_points"):
             assert key in k
     assert all(k["new_factors"] > 0 for k in ks)
-    assert all(0 < k["update_time_s"] < 5 for k in ks)
+    assert all(k["update_time_s"] > 0 for k in ks)       # speed: bench/bench_reconstruct.py
     assert sum(k["relinearized_variables"] for k in ks[1:]) > 0
     fs = [f for f in res.frame_stats if f.get("method") not in (None, "init")]
     it = np.array([f["iterations"] for f in fs])
