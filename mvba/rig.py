@@ -13,7 +13,7 @@ Format (DESIGN.md §4)::
         pixel_sigma: 0.5
         sigma:                    # OPTIONAL a-priori std of this calibration (mvba calibrate)
           params: [sfx, sfy, scx, scy, sk1, sk2, sk3, sk4]   # params order/units; null: unknown
-          cam_from_rig: {rotation: [sx, sy, sz], translation: [sx, sy, sz]}   # rad; metres
+          cam_from_rig: {rotation: [sx, sy, sz], translation: [sx, sy, sz]}   # rad; m; null: unknown
     stereo_pairs: [[cam0, cam1], [cam2, cam3]]
 
 `sigma` (`CalibrationSigma`): standard deviations of the calibrated values, used as a-priori
@@ -50,10 +50,11 @@ class CalibrationSigma:
     """A-priori standard deviations of one camera's calibration (rig.yaml `sigma:` block).
 
     `params` (P,): std of each intrinsic parameter, in the camera's params order and units
-    (pixels for focal lengths and principal point); NaN: not known (no prior on it).
+    (pixels for focal lengths and principal point).
     `rotation` (3,) rad: std of the components of ``log(R R_calib^T)`` (left, camera frame).
     `translation` (3,) m: std of the components of cam_from_rig's translation (camera frame).
-    Every given value is finite and > 0.
+    NaN (``null`` in rig.yaml): not known, no prior on that value (e.g. a camera whose
+    cam_from_rig calibrate held). Every given value is finite and > 0.
     """
     params: np.ndarray
     rotation: np.ndarray
@@ -65,8 +66,6 @@ class CalibrationSigma:
             if n is not None and v.size != n:
                 raise ConfigError(f"sigma.{k} must have {n} values, found {v.size}")
             known = v[~np.isnan(v)]
-            if k != "params" and known.size != v.size:
-                raise ConfigError(f"sigma.{k} must not contain unknown (null/NaN) values")
             if not np.all(np.isfinite(known) & (known > 0)):
                 raise ConfigError(f"sigma.{k} must be finite and positive, found "
                                   f"{short_repr(v.tolist())}")
@@ -88,18 +87,24 @@ class CalibrationSigma:
                               f"{P.shape} and {Cp.shape}")
         sp = np.sqrt(np.clip(np.diag(P), 0.0, None))
         sp[list(fixed)] = np.nan
-        sp[sp == 0] = np.nan
+        sp[sp == 0] = np.nan       # not estimated: unknown
         t = np.asarray(cam_from_rig.translation, dtype=float)
         J = np.zeros((3, 6))
         J[:, :3] = -np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
         J[:, 3:] = np.eye(3)
         st = np.sqrt(np.clip(np.diag(J @ Cp @ J.T), 0.0, None))
-        return cls(sp, np.sqrt(np.clip(np.diag(Cp)[:3], 0.0, None)), st)
+        sr = np.sqrt(np.clip(np.diag(Cp)[:3], 0.0, None))
+        sr[sr == 0] = np.nan       # a held pose (e.g. the reference camera): unknown
+        st[st == 0] = np.nan
+        return cls(sp, sr, st)
 
     def to_dict(self) -> dict:
-        return {"params": [None if np.isnan(v) else float(v) for v in self.params],
-                "cam_from_rig": {"rotation": [float(v) for v in self.rotation],
-                                 "translation": [float(v) for v in self.translation]}}
+        def out(a):
+            return [None if np.isnan(v) else float(v) for v in a]
+
+        return {"params": out(self.params),
+                "cam_from_rig": {"rotation": out(self.rotation),
+                                 "translation": out(self.translation)}}
 
 
 @dataclass(frozen=True)
@@ -359,6 +364,6 @@ def _sigma_from_dict(data, num_params: int, model: str, source: str,
     for required in ("rotation", "translation"):
         if required not in pose:
             raise ConfigError(f"{source}: '{key}.cam_from_rig.{required}' is missing")
-    sr = _positive(pose["rotation"], 3, source, f"{key}.cam_from_rig.rotation", False)
-    st = _positive(pose["translation"], 3, source, f"{key}.cam_from_rig.translation", False)
+    sr = _positive(pose["rotation"], 3, source, f"{key}.cam_from_rig.rotation", True)
+    st = _positive(pose["translation"], 3, source, f"{key}.cam_from_rig.translation", True)
     return CalibrationSigma(sp, sr, st)

@@ -640,6 +640,15 @@ def test_prior_jacobian_against_finite_differences():
     moved = rig.replace_camera(2, camera=rig.cameras[2].camera.with_params(p))
     assert abs((prior.terms(moved, 2, vi, True)[0][0][0] - ti[0][0]) / 1e-3 - ti[1][0]) < 1e-6
     assert prior.terms(rig, 0, vi, False)[1] is None      # a held cam_from_rig: no prior term
+    # unknown (NaN) rotation std: those rows carry nothing, the translation rows stay
+    from mvba.rig import CalibrationSigma
+
+    sig = prior.rig.cameras[2].sigma
+    half = RigPrior.from_rig(prior.rig.replace_camera(2, sigma=CalibrationSigma(
+        sig.params, [np.nan] * 3, sig.translation)), 0.5)
+    r, Jp = half.terms(rig, 2, vi, True)[1]
+    assert np.all(r[:3] == 0) and np.all(Jp[:3] == 0)
+    np.testing.assert_array_equal(r[3:], tp[0][3:])
 
 
 @pytest.fixture(scope="module")

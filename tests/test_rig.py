@@ -86,8 +86,8 @@ def make_sigma_rig() -> Rig:
         p = np.r_[0.03, 0.031, 0.02, 0.021, np.full(4, np.nan)]
         if c == 1:
             p[4:] = [1e-4, 2e-4, 3e-4, 4e-4]
-        rig = rig.replace_camera(c, sigma=CalibrationSigma(p, [7e-5, 8e-5, 9e-5],
-                                                           [2.5e-4, 2.6e-4, 2.7e-4]))
+        rot = [np.nan] * 3 if c == 0 else [7e-5, 8e-5, 9e-5]     # camera 0: held by calibrate
+        rig = rig.replace_camera(c, sigma=CalibrationSigma(p, rot, [2.5e-4, 2.6e-4, 2.7e-4]))
     return rig
 
 
@@ -117,8 +117,10 @@ def test_sigma_round_trip_and_old_files_stay_valid(tmp_path):
     (lambda s: s.update(params=[0.1] * 7 + [-1]), "must be positive numbers or null"),
     (lambda s: s.update(params=[0.1] * 7 + ["x"]), "must be a list of 8 positive numbers"),
     (lambda s: s["cam_from_rig"].update(rotation=[1e-4, 1e-4]), "rotation' must be a list of 3"),
-    (lambda s: s["cam_from_rig"].update(translation=[1e-4, None, 1e-4]),
-     "translation' must be a list of 3 positive numbers (standard"),
+    (lambda s: s["cam_from_rig"].update(translation=[1e-4, "x", 1e-4]),
+     "translation' must be a list of 3 positive numbers or null (standard"),
+    (lambda s: s["cam_from_rig"].update(translation=[1e-4, 0.0, 1e-4]),
+     "translation' must be positive numbers or null"),
     (lambda s: s["cam_from_rig"].update(translation=[1e-4, float("inf"), 1e-4]),
      "must be positive numbers"),
     (lambda s: s["cam_from_rig"].pop("rotation"), "cam_from_rig.rotation' is missing"),
@@ -161,6 +163,10 @@ def test_sigma_from_covariance():
     xi = rng.multivariate_normal(np.zeros(6), Cp, size=20000)
     t = np.array([(Rigid3.exp(x) @ pose).translation for x in xi[:4000]])
     np.testing.assert_allclose(s.translation, t.std(axis=0), rtol=0.06)
+    # a held pose (zero covariance, e.g. calibrate's reference camera): unknown, written as null
+    held = CalibrationSigma.from_covariance(P, np.zeros((6, 6)), pose)
+    assert np.all(np.isnan(held.rotation)) and np.all(np.isnan(held.translation))
+    assert held.to_dict()["cam_from_rig"] == {"rotation": [None] * 3, "translation": [None] * 3}
     with pytest.raises(ConfigError, match="must be"):
         CalibrationSigma.from_covariance(P[:3], Cp[:5], pose)
     with pytest.raises(ConfigError, match="camera cam0: sigma.params has 3 values"):

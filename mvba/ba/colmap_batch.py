@@ -546,8 +546,8 @@ class RigPrior:
 
     def terms(self, rig, c: int, vi: np.ndarray, rig_variable: bool):
         """Prior residuals and Jacobians of camera `c` at the estimate `rig`:
-        (r_i (k,), J_i (k,) diagonal w.r.t. the variable intrinsics `vi` (NaN sigma: 0),
-        r_p (6,), J_p (6,6) w.r.t. the left perturbation [omega, v] of cam_from_rig) or None
+        (r_i (k,), J_i (k,) diagonal w.r.t. the variable intrinsics `vi`, r_p (6,), J_p (6,6)
+        w.r.t. the left perturbation [omega, v] of cam_from_rig; rows of NaN sigmas zero) or None
         for a group without prior (or not variable)."""
         from mvba.geometry import so3_left_jacobian_inverse, so3_log
 
@@ -567,7 +567,8 @@ class RigPrior:
             J[:3, :3] = so3_left_jacobian_inverse(e)
             J[3:, :3] = -skew(t)       # t' = exp(omega) t + v
             J[3:, 3:] = np.eye(3)
-            wp = self.s0 / np.r_[sig.rotation, sig.translation]
+            sp = np.r_[sig.rotation, sig.translation]
+            wp = np.where(np.isnan(sp), 0.0, self.s0 / np.where(np.isnan(sp), 1.0, sp))
             r = wp * np.r_[e, t - np.asarray(ref.translation)]
             out_p = (r, wp[:, None] * J)
         return out_i, out_p
@@ -1173,7 +1174,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             ti, tp = prior.terms(refined.rig, c, lin_reuse.intr[c][1],
                                  lin_reuse.sensor_col[c] >= 0)
             n_prior += (int(np.count_nonzero(ti[1])) if ti is not None else 0) + \
-                (6 if tp is not None else 0)
+                (int(np.count_nonzero(np.any(tp[1] != 0, axis=1))) if tp is not None else 0)
         prior_info["prior_observations"] = n_prior
     redundancy = n_obs + n_prior - n_unknowns
     final_cost = float(rounds[-1]["final_cost"])
