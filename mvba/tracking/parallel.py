@@ -112,6 +112,7 @@ def _serve(conn) -> None:
         cv2.setNumThreads(1)                          # the workers already fill the cores
         tracker = RigTracker(cameras, R, t, pairs, cfg, seed=seed, cam_index=cam_index,
                              pair_bits=pair_bits)
+        tracker.allocations = []                      # record the id blocks for the main
         conn.send(("ok", tracker.usable))
     except BaseException as e:                        # noqa: BLE001 (reported to the main)
         conn.send(("error", _portable(e), traceback.format_exc()))

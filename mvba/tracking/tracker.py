@@ -149,8 +149,9 @@ class RigTracker:
         self.cam_index = list(range(self.C)) if cam_index is None else [int(c) for c in cam_index]
         self.pair_bits = list(range(len(self.pairs))) if pair_bits is None else \
             [int(b) for b in pair_bits]
-        #: (camera, first id, count) of every id block allocated since `take_allocations()`
-        self.allocations: list[tuple[int, int, int]] = []
+        #: a list: (camera, first id, count) of every id block allocated since
+        #: `take_allocations()` is recorded (a worker of `mvba.tracking.parallel`); None: not
+        self.allocations: list[tuple[int, int, int]] | None = None
         self.geo = [PairGeometry.from_rig(cam_from_rig_R[a], cam_from_rig_t[a],
                                           cam_from_rig_R[b], cam_from_rig_t[b])
                     for a, b in self.pairs]
@@ -220,13 +221,16 @@ class RigTracker:
 
     def _new_ids(self, n: int, cam: int) -> np.ndarray:
         ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
-        self.allocations.append((cam, self.next_id, n))
+        if self.allocations is not None:
+            self.allocations.append((cam, self.next_id, n))
         self.next_id += n
         return ids
 
     def take_allocations(self) -> list[tuple[int, int, int]]:
         """The id blocks (camera, first id, count) allocated since the last call, in order."""
-        out, self.allocations = self.allocations, []
+        out = self.allocations or []
+        if self.allocations is not None:
+            self.allocations = []
         return out
 
     def _feature_cols(self, fimg: np.ndarray, pts: np.ndarray) -> dict:
