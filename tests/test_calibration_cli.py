@@ -108,6 +108,19 @@ def test_two_camera_set_end_to_end(tmp_path, target):
     assert {v["camera"] for v in rep["views"]} == {"cam0", "cam1"}
     assert rep["cameras"][1]["sigma"]["fx"] > 0
     assert rep["cameras"][1]["cam_from_rig"]["sigma_rotation_deg"][0] > 0
+    # rig.yaml carries the same a-priori precision (compare-batch's calibration prior); the
+    # reference camera's pose was held: unknown
+    for c, rc in zip(rep["cameras"], rig.cameras):
+        np.testing.assert_allclose(rc.sigma.params, [c["sigma"][n] for n in
+                                                     rc.camera.param_names], rtol=1e-9)
+        if c["cam_from_rig"].get("fixed"):
+            assert np.isnan(rc.sigma.rotation).all() and np.isnan(rc.sigma.translation).all()
+        else:
+            np.testing.assert_allclose(np.degrees(rc.sigma.rotation),
+                                       c["cam_from_rig"]["sigma_rotation_deg"], rtol=1e-9)
+            np.testing.assert_allclose(1e3 * rc.sigma.translation,
+                                       c["cam_from_rig"]["sigma_translation_mm"], rtol=1e-9)
+    assert rig.cameras[0].sigma is not None and rig.cameras[1].sigma is not None
     for name in ("residuals", "coverage", "view_rms"):
         png = out.parent / f"calibration_{name}.png"
         img = cv2.imread(str(png))

@@ -46,6 +46,16 @@ def test_sample_calibration_against_truth(sample_run):
         rot = math.degrees(np.linalg.norm(so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)))
         assert rot < 0.15, a.name
         assert np.linalg.norm(b.cam_from_rig.translation - ta) < 0.002, a.name   # 2 mm
+    # rig.yaml's sigma block is honest: errors against the truth in units of it (measured
+    # 0.03-1.5 over the 4 x 14 values; 3 would be a sigma too small by 2x)
+    for a, b in zip(truth.cameras, est.cameras):
+        Ra = a.cam_from_rig.rotation_matrix @ R0.T
+        ta = a.cam_from_rig.translation - Ra @ t0
+        z = np.concatenate([(b.camera.params[:4] - a.camera.params[:4]) / b.sigma.params[:4],
+                            so3_log(b.cam_from_rig.rotation_matrix @ Ra.T) / b.sigma.rotation,
+                            (b.cam_from_rig.translation - ta) / b.sigma.translation])
+        z = z[np.isfinite(z)]
+        assert len(z) == (4 if b.name == "cam0" else 10) and np.abs(z).max() < 3.5, (b.name, z)
     # the front pair (cam0, cam1) shares many views: tighter
     R1 = truth.cameras[1].cam_from_rig.rotation_matrix @ R0.T
     rot1 = math.degrees(np.linalg.norm(so3_log(est.cameras[1].cam_from_rig.rotation_matrix

@@ -27,7 +27,7 @@ from mvba.calibration.target import Target
 from mvba.cameras import CameraModel, ray_angle
 from mvba.errors import ConfigError, EstimationError, InputError, MvbaError
 from mvba.geometry import Rigid3, matrix_to_quat
-from mvba.rig import Rig, RigCamera
+from mvba.rig import CalibrationSigma, Rig, RigCamera
 
 logger = logging.getLogger(__name__)
 
@@ -321,7 +321,8 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         mra = _max_ray_angle(cam, angles[o.camera == c], cfg.max_ray_angle_deg)
         cam = cam.__class__(cam.width, cam.height, cam.params, mra)
         q = matrix_to_quat(state.cam_R[c])
-        rig_cams.append(RigCamera(names[c], cam, Rigid3(q, state.cam_t[c]), cfg.rig_pixel_sigma))
+        rig_cams.append(RigCamera(names[c], cam, Rigid3(q, state.cam_t[c]), cfg.rig_pixel_sigma,
+                                  sigma=_calibration_sigma(sol, names[c], cam)))
     rig = Rig(rig_cams, _stereo_pairs(state, names))
     rows_used = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
     return CalibrationResult(
@@ -416,6 +417,27 @@ def _max_ray_angle(cam: CameraModel, observed_deg: np.ndarray, requested: float 
     border_max = float(np.max(ray_angle(rays))) if len(rays) else cam.model_angle_limit
     obs_max = math.radians(float(np.max(observed_deg))) if len(observed_deg) else border_max
     return float(min(border_max, obs_max + math.radians(5.0), cam.model_angle_limit))
+
+
+def _calibration_sigma(sol, name: str, cam) -> CalibrationSigma | None:
+    """rig.yaml's `sigma` block of camera `name` from the bundle's covariance (variance factor
+    applied): std of every intrinsic (params order) and of cam_from_rig's left rotation
+    perturbation omega (rad) and additive translation v (m), the bundle's own tangent
+    (``R <- exp(omega) R``, ``t <- t + v``). Parameters the bundle held (the reference camera's
+    pose, fixed intrinsics) are unknown (NaN)."""
+    if sol.covariance is None:
+        return None
+    sd = np.sqrt(np.maximum(np.diag(sol.covariance), 0.0))
+    index = {n: i for i, n in enumerate(sol.param_names)}
+
+    def std(key: str) -> float:
+        i = index.get(f"{name}.{key}")
+        return float(sd[i]) if i is not None and sd[i] > 0 else float("nan")
+
+    return CalibrationSigma(
+        params=np.array([std(n) for n in cam.param_names]),
+        rotation=np.array([std(f"cam_from_rig.{k}") for k in ("rx", "ry", "rz")]),
+        translation=np.array([std(f"cam_from_rig.{k}") for k in ("tx", "ty", "tz")]))
 
 
 def _stereo_pairs(state: RigState, names: list[str]) -> list[tuple[int, int]]:
