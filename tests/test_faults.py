@@ -857,15 +857,21 @@ def test_rig_off_recovered_from_a_good_model(clean, work):
     assert err < 0.1, err                                      # measured 0.027 deg
 
 
-@slow
-def test_calibrating_batch_keeps_the_true_rig(clean, work):
+@pytest.fixture(scope="module")
+def true_rig_batch(clean, work) -> dict:
+    """comparison.json of compare-batch on fault_clean's reconstruction with the true rig."""
     from mvba.compare import CompareConfig, compare_batch
 
     ws = work / "fault_clean" / "rec_true_rig_batch"
     shutil.copytree(clean["ws"], ws)
     cfg = CompareConfig()
     cfg.reference = False
-    comp = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+    return json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+
+
+@slow
+def test_calibrating_batch_keeps_the_true_rig(true_rig_batch):
+    comp = true_rig_batch
     ch = _changes(comp)
     # prior: the sigma blocks fault_clean's rig.yaml has (rig.calibration_sigma: the measured
     # room-calibration accuracy, focal 0.015 %, pp 0.02 px, 0.004 deg, 0.25 mm, distortion none);
@@ -878,3 +884,17 @@ def test_calibrating_batch_keeps_the_true_rig(clean, work):
         assert np.all(np.abs(t["intrinsics"]["change_over_sigma_prior"]) < 1.0), t  # <= 0.17
     scale = comp["ground_truth"]["ceres_batch"]["keyframes"]["ate_sim3"]["scale"]
     assert abs(scale - 1.0) < 0.01   # measured 0.9959: not from the rig (all held: 0.9966)
+
+
+@slow
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 6: the Ceres calibrating batch moves fault_clean's scale by 0.35 % (Sim3 scale 0.9959 "
+    "vs the incremental 0.9994 and mvba's own ray batch 0.9994): not from the rig (all held: "
+    "0.9966), nor the robust loss (trivial: 0.9957), nor the >88 deg cut (80 deg: 0.9954); the "
+    "5-sigma rejection costs 0.14 % (off: 0.9973); the far-point handling matters most (no "
+    "far-point round: 0.9927)"))
+def test_calibrating_batch_keeps_the_scale(true_rig_batch):
+    gt = true_rig_batch["ground_truth"]
+    inc = gt["incremental"]["keyframes"]["ate_sim3"]["scale"]
+    scale = gt["ceres_batch"]["keyframes"]["ate_sim3"]["scale"]
+    assert abs(scale / inc - 1.0) < 0.001, (scale, inc)
