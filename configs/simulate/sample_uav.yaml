@@ -7,6 +7,13 @@ frames: 40
 rate_hz: 14.0
 rig:
   preset: uav4
+  # rig.yaml carries the a-priori precision of a calibration room (docs/calibration.md): the
+  # calibrating batch of compare-batch uses it as a prior (docs/compare_batch.md §6b)
+  calibration_sigma: true
+  sigma_focal_rel: 1.5e-4         # fx, fy: 0.015 %
+  sigma_principal_point_px: 0.02  # cx, cy
+  sigma_rotation_deg: 0.004       # cam_from_rig rotation, per component
+  sigma_translation_mm: 0.25      # cam_from_rig translation, per component
 trajectory:
   type: loop
   speed: 2.0

@@ -8,6 +8,11 @@ rig:
   width: null
   height: null
   pixel_sigma: 0.5
+  calibration_sigma: true
+  sigma_focal_rel: 0.00015
+  sigma_principal_point_px: 0.02
+  sigma_rotation_deg: 0.004
+  sigma_translation_mm: 0.25
 world:
   ground_texel: 0.03
   ground_size: 2048
