@@ -410,10 +410,12 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
     constant); `damping` d added to every point block (as COLMAP's estimator does).
     One pass over the images (an image's observations share their columns and are contiguous
-    after one sort): the direct part ``L_i^T L_i`` is one GEMM per image, and ``B = J_c^T J_p``
-    (n, Q, 3) gets the image's products ``L_o^T J_o`` in one scatter (a point is seen at most
-    once per image after the hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then ``S -= (B H^-1) B^T``, one
-    (n, 3Q) x (3Q, n) GEMM.
+    after one sort; its global columns are looked up once, from its first observation): the
+    direct part ``L_i^T L_i`` is one GEMM per image, and ``B^T = J_p^T J_c`` (Q, 3, n) gets the
+    image's products ``J_o^T L_o`` in one scatter (a point is seen at most once per image after
+    the hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then
+    ``S -= B H^-1 B^T`` as one (n, 3Q) x (3Q, n) GEMM on views of (Q,3,n) arrays (no copies).
+    Memory: two (Q,3,n) arrays, nothing of size observations x n.
 
     With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
     ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
@@ -421,30 +423,33 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
     Gauss-Newton step ``S dc = -g``.
     """
     O, _, W = Lo.shape
-    # global column of every local column; n (a trash row/column, dropped at the end) where
-    # the block is not variable, so that every image is handled with full-width slices
-    cols = np.full((O, W), n, dtype=np.int64)
-    mf = frame_col >= 0
-    cols[mf, 0:6] = frame_col[mf, None] + np.arange(6)
-    ms = sensor_col >= 0
-    cols[ms, 6:12] = sensor_col[ms, None] + np.arange(6)
-    for c, (o0, k) in enumerate(intr):
-        m = cam == c
-        cols[m, 12:12 + k] = o0 + np.arange(k)
     S = np.zeros((n + 1, n + 1))
     bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
     runs = image[bounds[:-1]]
     if np.unique(runs).size == runs.size:           # each image already contiguous
         order = None
-        Ls, Js, ps, cs = Lo, Jpt, point, cols
+        Ls, Js, ps = Lo, Jpt, point
+        first = bounds[:-1]
     else:
         order = np.argsort(image, kind="stable")
         srt = image[order]
         bounds = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1], True])
-        Ls, Js, ps, cs = Lo[order], Jpt[order], point[order], cols[order]   # images contiguous
+        Ls, Js, ps = Lo[order], Jpt[order], point[order]   # images contiguous
+        first = order[bounds[:-1]]
+    # global column of every local column of each image (from its first observation); n (a
+    # trash row/column, dropped at the end) where the block is not variable, so that every
+    # image is handled with full-width slices
+    cs = np.full((first.size, W), n, dtype=np.int64)
+    fc, sc, cc = frame_col[first], sensor_col[first], cam[first]
+    mf = fc >= 0
+    cs[mf, 0:6] = fc[mf, None] + np.arange(6)
+    ms = sc >= 0
+    cs[ms, 6:12] = sc[ms, None] + np.arange(6)
+    for c, (o0, k) in enumerate(intr):
+        cs[cc == c, 12:12 + k] = o0 + np.arange(k)
     mp = ps >= 0
     Q = int(Q) if np.any(mp) else 0
-    B = np.zeros((Q, n, 3))                     # J_c^T J_p, per point a (n, 3) block
+    Bt = np.zeros((Q, 3, n))                    # J_p^T J_c, per point a (3, n) block
     if Q:
         Jm = Js[mp]
         pm = ps[mp]
@@ -466,8 +471,8 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
             JtR = Jm[:, 0, :] * rs[mp][:, 0:1] + Jm[:, 1, :] * rs[mp][:, 1:2]
             gp = np.stack([np.bincount(pm, weights=JtR[:, k], minlength=Q)
                            for k in range(3)], axis=1)
-    for s0, e0 in zip(bounds[:-1], bounds[1:]):
-        cj = cs[s0]
+    for i, (s0, e0) in enumerate(zip(bounds[:-1], bounds[1:])):
+        cj = cs[i]
         if np.all(cj == n):
             continue
         Li = Ls[s0:e0].reshape(-1, W)           # (2 Oi, W) view
@@ -481,26 +486,29 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
                 k = int(np.count_nonzero(cj[a:b] != n))   # variable ones come first
                 if not k:
                     continue
-                K = Lv[:, 0, a:a + k, None] * Jv[:, 0, None, :] + \
-                    Lv[:, 1, a:a + k, None] * Jv[:, 1, None, :]      # (Oi, k, 3) L^T J
-                blk = (pv, slice(cj[a], cj[a] + k))
+                K = Jv[:, 0, :, None] * Lv[:, 0, None, a:a + k] + \
+                    Jv[:, 1, :, None] * Lv[:, 1, None, a:a + k]      # (Oi, 3, k) J^T L
+                blk = (pv, slice(None), slice(cj[a], cj[a] + k))
                 if unique_in_image:     # no repeated point in the image: a plain add is exact
-                    B[blk] += K
+                    Bt[blk] += K
                 else:
-                    np.add.at(B, blk, K)
+                    np.add.at(Bt, blk, K)
     S = S[:n, :n]
-    Bq = B
-    BH = np.matmul(Bq, Hinv) if Q else np.zeros((0, n, 3))
+    A = Bt.reshape(3 * Q, n)                    # B^T (3Q, n), a view
     if Q:
-        S -= np.tensordot(BH, Bq, axes=([0, 2], [0, 2]))
+        HB = np.matmul(Hinv, Bt).reshape(3 * Q, n)     # H^-1 B^T (3Q, n)
+        S -= A.T @ HB
     if res is None:
         return S
-    g = g[:n] - np.einsum("qni,qi->n", BH, gp)
+    if Q:
+        g = g[:n] - HB.T @ gp.reshape(-1)
+    else:
+        g = g[:n]
 
     def point_step(dc: np.ndarray) -> np.ndarray:
         if not Q:
             return np.zeros((0, 3))
-        return -np.einsum("qij,qj->qi", Hinv, gp + np.einsum("qni,n->qi", Bq, dc))
+        return -np.einsum("qij,qj->qi", Hinv, gp + (A @ dc).reshape(Q, 3))
 
     return S, g, point_step
 
