@@ -399,89 +399,71 @@ def _sym3_inverse(H: np.ndarray) -> np.ndarray:
     return inv / det[:, None, None]
 
 
-def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
-                           damping, res=None):
-    """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
-    (n, n) of whitened per-observation Jacobians.
+class _PointSchur:
+    """Accumulates the points-eliminated normal equations over chunks of whole images (see
+    `_reduced_normal_matrix`): ``J_c^T J_c`` (and ``J_c^T r``) per image, the point blocks
+    ``H_p = J_p^T J_p`` (Q,3,3), ``J_p^T r`` (Q,3) and ``B^T = J_p^T J_c`` (Q,3,n); `finish`
+    eliminates the points. Memory: two (Q,3,n) arrays plus what one chunk holds, so the
+    linearisation never holds an observations x W Jacobian of the whole block."""
 
-    `Lo` (O,2,W) local Jacobians [frame pose 0:6 | cam_from_rig 6:12 | intrinsics 12:12+k] and
-    `Jpt` (O,2,3) w.r.t. the Euclidean point; `image` (O,) image key; `frame_col`, `sensor_col`
-    (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
-    per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
-    constant); `damping` d added to every point block (as COLMAP's estimator does).
-    One pass over the images (an image's observations share their columns and are contiguous
-    after one sort; its global columns are looked up once, from its first observation): the
-    direct part ``L_i^T L_i`` is one GEMM per image, and ``B^T = J_p^T J_c`` (Q, 3, n) gets the
-    image's products ``J_o^T L_o`` in one scatter (a point is seen at most once per image after
-    the hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then
-    ``S -= B H^-1 B^T`` as one (n, 3Q) x (3Q, n) GEMM on views of (Q,3,n) arrays (no copies).
-    Memory: two (Q,3,n) arrays, nothing of size observations x n.
+    def __init__(self, n: int, Q: int, intr, damping: float, gradient: bool):
+        self.n, self.Q, self.intr, self.damping = int(n), int(Q), intr, float(damping)
+        self.S = np.zeros((n + 1, n + 1))      # row/column n: trash of the constant blocks
+        self.g = np.zeros(n + 1) if gradient else None
+        self.H = np.zeros((Q, 3, 3))
+        self.gp = np.zeros((Q, 3))
+        self.Bt = np.zeros((Q, 3, n))           # J_p^T J_c, per point a (3, n) block
+        self.any_point = False
 
-    With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
-    ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
-    and ``point_step(dc) -> (Q,3) = -H^-1 (J_p^T r + B^T dc)``, the back-substitution of a
-    Gauss-Newton step ``S dc = -g``.
-    """
-    O, _, W = Lo.shape
-    S = np.zeros((n + 1, n + 1))
-    bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-    runs = image[bounds[:-1]]
-    if np.unique(runs).size == runs.size:           # each image already contiguous
-        order = None
-        Ls, Js, ps = Lo, Jpt, point
+    def add(self, Lo, Jpt, image, frame_col, sensor_col, cam, point, res=None) -> None:
+        """Add observations whose images (keys `image` (m,)) are contiguous and complete (an
+        image is never split between two calls). Arguments as `_reduced_normal_matrix`'s."""
+        n, Q, S, g, Bt = self.n, self.Q, self.S, self.g, self.Bt
+        W = Lo.shape[2]
+        bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
         first = bounds[:-1]
-    else:
-        order = np.argsort(image, kind="stable")
-        srt = image[order]
-        bounds = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1], True])
-        Ls, Js, ps = Lo[order], Jpt[order], point[order]   # images contiguous
-        first = order[bounds[:-1]]
-    # global column of every local column of each image (from its first observation); n (a
-    # trash row/column, dropped at the end) where the block is not variable, so that every
-    # image is handled with full-width slices
-    cs = np.full((first.size, W), n, dtype=np.int64)
-    fc, sc, cc = frame_col[first], sensor_col[first], cam[first]
-    mf = fc >= 0
-    cs[mf, 0:6] = fc[mf, None] + np.arange(6)
-    ms = sc >= 0
-    cs[ms, 6:12] = sc[ms, None] + np.arange(6)
-    for c, (o0, k) in enumerate(intr):
-        cs[cc == c, 12:12 + k] = o0 + np.arange(k)
-    mp = ps >= 0
-    Q = int(Q) if np.any(mp) else 0
-    Bt = np.zeros((Q, 3, n))                    # J_p^T J_c, per point a (3, n) block
-    if Q:
-        Jm = Js[mp]
-        pm = ps[mp]
-        H = np.empty((Q, 3, 3))
-        for a in range(3):                      # symmetric: 6 sums over the observations
-            for b in range(a, 3):
-                H[:, a, b] = H[:, b, a] = np.bincount(
-                    pm, weights=Jm[:, 0, a] * Jm[:, 0, b] + Jm[:, 1, a] * Jm[:, 1, b],
-                    minlength=Q)
-        Hinv = _sym3_inverse(H + damping * np.eye(3))
-        # the hand-over leaves out duplicates in an image; if any remain, scatter with add.at
-        key = np.sort((image if order is None else image[order])[mp].astype(np.int64) * Q + pm)
-        unique_in_image = not np.any(key[1:] == key[:-1])
-    if res is not None:
-        rs = res if order is None else res[order]
-        g = np.zeros(n + 1)
-        gp = np.zeros((Q, 3))
-        if Q:
-            JtR = Jm[:, 0, :] * rs[mp][:, 0:1] + Jm[:, 1, :] * rs[mp][:, 1:2]
-            gp = np.stack([np.bincount(pm, weights=JtR[:, k], minlength=Q)
-                           for k in range(3)], axis=1)
-    for i, (s0, e0) in enumerate(zip(bounds[:-1], bounds[1:])):
-        cj = cs[i]
-        if np.all(cj == n):
-            continue
-        Li = Ls[s0:e0].reshape(-1, W)           # (2 Oi, W) view
-        S[np.ix_(cj, cj)] += Li.T @ Li          # repeated trash indices: only the trash is lost
-        if res is not None:
-            g[cj] += Li.T @ rs[s0:e0].reshape(-1)
-        if Q:
+        # global column of every local column of each image (from its first observation); n
+        # (the trash) where the block is not variable: every image has full-width slices
+        cs = np.full((first.size, W), n, dtype=np.int64)
+        fc, sc, cc = frame_col[first], sensor_col[first], cam[first]
+        mf = fc >= 0
+        cs[mf, 0:6] = fc[mf, None] + np.arange(6)
+        ms = sc >= 0
+        cs[ms, 6:12] = sc[ms, None] + np.arange(6)
+        for c, (o0, k) in enumerate(self.intr):
+            cs[cc == c, 12:12 + k] = o0 + np.arange(k)
+        mp = point >= 0
+        has_points = bool(Q) and bool(np.any(mp))
+        if has_points:
+            self.any_point = True
+            Jm = Jpt[mp]
+            pm = point[mp]
+            for a in range(3):                      # symmetric: 6 sums over the observations
+                for b in range(a, 3):
+                    w = np.bincount(pm, weights=Jm[:, 0, a] * Jm[:, 0, b] +
+                                    Jm[:, 1, a] * Jm[:, 1, b], minlength=Q)
+                    self.H[:, a, b] += w
+                    if b != a:
+                        self.H[:, b, a] += w
+            # the hand-over leaves out duplicates in an image; if any remain, np.add.at
+            key = np.sort(image[mp].astype(np.int64) * Q + pm)
+            unique_in_image = not np.any(key[1:] == key[:-1])
+            if res is not None:
+                JtR = Jm[:, 0, :] * res[mp][:, 0:1] + Jm[:, 1, :] * res[mp][:, 1:2]
+                for k in range(3):
+                    self.gp[:, k] += np.bincount(pm, weights=JtR[:, k], minlength=Q)
+        for i, (s0, e0) in enumerate(zip(bounds[:-1], bounds[1:])):
+            cj = cs[i]
+            if np.all(cj == n):
+                continue
+            Li = Lo[s0:e0].reshape(-1, W)           # (2 Oi, W) view
+            S[np.ix_(cj, cj)] += Li.T @ Li          # repeated trash indices: only trash lost
+            if res is not None:
+                g[cj] += Li.T @ res[s0:e0].reshape(-1)
+            if not has_points:
+                continue
             v = slice(s0, e0) if np.all(mp[s0:e0]) else s0 + np.flatnonzero(mp[s0:e0])
-            Lv, Jv, pv = Ls[v], Js[v], ps[v]
+            Lv, Jv, pv = Lo[v], Jpt[v], point[v]
             for a, b in ((0, 6), (6, 12), (12, W)):     # frame, cam_from_rig, intrinsics
                 k = int(np.count_nonzero(cj[a:b] != n))   # variable ones come first
                 if not k:
@@ -493,24 +475,62 @@ def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, poi
                     Bt[blk] += K
                 else:
                     np.add.at(Bt, blk, K)
-    S = S[:n, :n]
-    A = Bt.reshape(3 * Q, n)                    # B^T (3Q, n), a view
-    if Q:
-        HB = np.matmul(Hinv, Bt).reshape(3 * Q, n)     # H^-1 B^T (3Q, n)
-        S -= A.T @ HB
-    if res is None:
-        return S
-    if Q:
-        g = g[:n] - HB.T @ gp.reshape(-1)
-    else:
-        g = g[:n]
 
-    def point_step(dc: np.ndarray) -> np.ndarray:
-        if not Q:
-            return np.zeros((0, 3))
-        return -np.einsum("qij,qj->qi", Hinv, gp + (A @ dc).reshape(Q, 3))
+    def finish(self):
+        """S (n, n); with a gradient (S, g (n,), point_step) -- see `_reduced_normal_matrix`."""
+        n = self.n
+        Q = self.Q if self.any_point else 0
+        S = self.S[:n, :n]
+        if Q:
+            Hinv = _sym3_inverse(self.H + self.damping * np.eye(3))
+            A = self.Bt.reshape(3 * Q, n)               # B^T (3Q, n), a view
+            HB = np.matmul(Hinv, self.Bt).reshape(3 * Q, n)    # H^-1 B^T (3Q, n)
+            S -= A.T @ HB
+        if self.g is None:
+            return S
+        g = self.g[:n] - HB.T @ self.gp.reshape(-1) if Q else self.g[:n]
+        gp = self.gp
 
-    return S, g, point_step
+        def point_step(dc: np.ndarray) -> np.ndarray:
+            if not Q:
+                return np.zeros((0, 3))
+            return -np.einsum("qij,qj->qi", Hinv, gp + (A @ dc).reshape(Q, 3))
+
+        return S, g, point_step
+
+
+def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
+                           damping, res=None):
+    """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
+    (n, n) of whitened per-observation Jacobians.
+
+    `Lo` (O,2,W) local Jacobians [frame pose 0:6 | cam_from_rig 6:12 | intrinsics 12:12+k] and
+    `Jpt` (O,2,3) w.r.t. the Euclidean point; `image` (O,) image key; `frame_col`, `sensor_col`
+    (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
+    per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
+    constant); `damping` d added to every point block (as COLMAP's estimator does).
+    One pass over the images (`_PointSchur`; an image's observations share their columns and
+    are contiguous after one sort; its global columns are looked up once): the direct part
+    ``L_i^T L_i`` is one GEMM per image, and ``B^T = J_p^T J_c`` (Q, 3, n) gets the image's
+    products ``J_o^T L_o`` in one scatter (a point is seen at most once per image after the
+    hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then
+    ``S -= B H^-1 B^T`` as one (n, 3Q) x (3Q, n) GEMM on views of (Q,3,n) arrays (no copies).
+
+    With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
+    ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
+    and ``point_step(dc) -> (Q,3) = -H^-1 (J_p^T r + B^T dc)``, the back-substitution of a
+    Gauss-Newton step ``S dc = -g``.
+    """
+    bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
+    runs = image[bounds[:-1]]
+    if np.unique(runs).size != runs.size:           # images not contiguous: sort once
+        order = np.argsort(image, kind="stable")
+        Lo, Jpt, image, point = Lo[order], Jpt[order], image[order], point[order]
+        frame_col, sensor_col, cam = frame_col[order], sensor_col[order], cam[order]
+        res = None if res is None else res[order]
+    acc = _PointSchur(n, Q, intr, damping, res is not None)
+    acc.add(Lo, Jpt, image, frame_col, sensor_col, cam, point, res)
+    return acc.finish()
 
 
 def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np.ndarray]:
@@ -607,6 +627,62 @@ class _Linearization:
     prior_cost: float = 0.0        # the part of `cost` from the calibration prior
 
 
+_CHUNK_OBS = 1 << 15    # observations linearised at once (whole images): ~10 MB of Jacobians
+
+
+def _image_chunks(of: np.ndarray, a: int, b: int, size: int) -> list[tuple[int, int]]:
+    """Split the slice a:b of one camera's observations (sorted by frame `of`) into chunks of
+    whole images (frame, camera) of about `size` observations (an image larger than `size`
+    is one chunk)."""
+    if a == b:
+        return []
+    starts = a + np.flatnonzero(np.r_[True, of[a + 1:b] != of[a:b - 1]])
+    cuts = [a]
+    for s in starts[1:].tolist():
+        if s - cuts[-1] >= size:
+            cuts.append(s)
+    cuts.append(b)
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def _linearize_chunk(acc: "_PointSchur", model, c: int, vi: np.ndarray, W: int,
+                     cam_R: np.ndarray, cam_t: np.ndarray, cfg: "CeresBatchConfig",
+                     of, op, px, frame_col, sensor_col: int, point, gradient: bool) -> float:
+    """Whitened Jacobians of observations (m,) of camera `c` (whole images; frame `of`, point
+    `op`, pixel `px` (m,2)) added to `acc`; returns their sum of rho(|r|^2) (px^2).
+
+    Per observation a local dense Jacobian L_o = [pose (6) | cam_from_rig (6) | intrinsics
+    `vi`] (m,2,W) (blocks that are not variable are filled too: their columns are trash in
+    `acc`); frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c =
+    [-[Xc]x | h I]; j^T [v]x = (j x v)^T."""
+    m = len(of)
+    X = model.points[op]
+    finite = X[:, 3] > 0           # far finite points too (held at their own distance)
+    Xf = np.where(finite[:, None], X / np.where(finite, X[:, 3], 1.0)[:, None],
+                  np.concatenate([X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True),
+                                  np.zeros((m, 1))], axis=1))
+    h = Xf[:, 3:]
+    Rf = model.rig_from_world_R[of]
+    Xr = np.einsum("nab,nb->na", Rf, Xf[:, :3]) + h * model.rig_from_world_t[of]
+    Xc = np.einsum("ab,nb->na", cam_R, Xr) + h * cam_t
+    Lo = np.zeros((m, 2, W))
+    pix, _, Jray, Jp = model.rig.cameras[c].camera.project_with_jacobians(Xc)
+    res = pix - px
+    if vi.size:
+        Lo[:, :, 12:12 + vi.size] = Jp[:, :, vi]
+    rho, rho1 = _robust_rho(np.sum(res ** 2, axis=1), cfg)
+    wsq = np.sqrt(rho1)[:, None, None]
+    JRc = Jray @ cam_R                                          # (m,2,3)
+    Lo[:, :, 0:3] = np.cross(Xr[:, None, :], JRc)
+    Lo[:, :, 3:6] = JRc * h[:, :, None]
+    Lo[:, :, 6:9] = np.cross(Xc[:, None, :], Jray)
+    Lo[:, :, 9:12] = Jray * h[:, :, None]
+    Lo *= wsq
+    acc.add(Lo, JRc @ Rf * wsq, of, frame_col, np.full(m, sensor_col), np.full(m, c), point,
+            res * wsq[:, :, 0] if gradient else None)
+    return float(np.sum(rho))
+
+
 def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                scale_cam: int | None, gradient: bool = False,
                prior: RigPrior | None = None) -> _Linearization:
@@ -626,7 +702,6 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
     of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
     px = model.obs_pixel[used]
-    O = len(of)
     cam_bounds = np.searchsorted(oc, np.arange(C + 1))
     var_frames = [int(f) for f in handover.frames if int(f) != datum]
     fk = np.full(F, -1)
@@ -649,54 +724,24 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     pq[var_pts] = np.arange(len(var_pts))
     Q = len(var_pts)
 
-    X = model.points[op]
-    finite = X[:, 3] > 0           # far finite points too (held at their own distance)
-    Xf = np.where(finite[:, None], X / np.where(finite, X[:, 3], 1.0)[:, None],
-                  np.concatenate([X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True),
-                                  np.zeros((O, 1))], axis=1))
-    h = Xf[:, 3:]
-    Rf = model.rig_from_world_R[of]
-    Xr = np.einsum("nab,nb->na", Rf, Xf[:, :3]) + h * model.rig_from_world_t[of]
     cam_R, cam_t = rig.cam_from_rig_arrays()
-    Xc = np.einsum("nab,nb->na", cam_R[oc], Xr) + h * cam_t[oc]
-    # per observation a local dense Jacobian L_o = [pose (6) | cam_from_rig (6) | intrinsics]
-    # (zero where a block is not variable); one image (frame, camera) shares its columns, so
-    # J_a^T J_a is summed per image with one GEMM each and scattered as a few dense blocks
+    frame_col = np.where(fk[of] >= 0, 6 * fk[of], -1)
+    point = pq[op]
     kmax = max([len(v) for v in vidx] + [0])
     W = 12 + kmax
-    Lo = np.zeros((O, 2, W))
-    Jray = np.zeros((O, 2, 3))
-    res = np.zeros((O, 2))
+    acc = _PointSchur(n, Q, [(ioff[c], vidx[c].size) for c in range(C)],
+                      float(cfg.covariance_damping), gradient)
+    rho_sum = 0.0
     for c in range(C):
-        a, b = cam_bounds[c], cam_bounds[c + 1]
-        if a == b:
-            continue
-        pix, _, Jray[a:b], Jp = rig.cameras[c].camera.project_with_jacobians(Xc[a:b])
-        res[a:b] = pix - px[a:b]
-        if vidx[c].size:
-            Lo[a:b, :, 12:12 + len(vidx[c])] = Jp[:, :, vidx[c]]
-    sq = np.sum(res ** 2, axis=1)
-    rho, rho1 = _robust_rho(sq, cfg)
-    wsq = np.sqrt(rho1)[:, None, None]
-
-    JRc = Jray @ cam_R[oc]                                      # (O,2,3)
-    # frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c = [-[Xc]x | h I];
-    # j^T [v]x = (j x v)^T. Blocks that are not variable are filled too (their columns are
-    # not used: -1 below)
-    Lo[:, :, 0:3] = np.cross(Xr[:, None, :], JRc)
-    Lo[:, :, 3:6] = JRc * h[:, :, None]
-    Lo[:, :, 6:9] = np.cross(Xc[:, None, :], Jray)
-    Lo[:, :, 9:12] = Jray * h[:, :, None]
-    Lo *= wsq
-    out = _reduced_normal_matrix(Lo, JRc @ Rf * wsq, of * C + oc,
-                                 np.where(fk[of] >= 0, 6 * fk[of], -1), sk[oc],
-                                 [(ioff[c], vidx[c].size) for c in range(C)], oc,
-                                 pq[op], Q, n, float(cfg.covariance_damping),
-                                 res=res * wsq[:, :, 0] if gradient else None)
+        for a, b in _image_chunks(of, cam_bounds[c], cam_bounds[c + 1], _CHUNK_OBS):
+            rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
+                                        of[a:b], op[a:b], px[a:b], frame_col[a:b],
+                                        sk[c], point[a:b], gradient)
+    out = acc.finish()
     S, g, step = out if gradient else (out, None, None)
     lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
                          sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
-                         var_points=var_pts, cost=float(0.5 * np.sum(rho)), g=g,
+                         var_points=var_pts, cost=float(0.5 * rho_sum), g=g,
                          point_step=step)
     if prior is not None:
         _add_prior(lin, rig, prior)
