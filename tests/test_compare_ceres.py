@@ -493,6 +493,32 @@ def _sigma_diffs(a, b):
     return out
 
 
+def test_chunked_linearisation_equals_one_chunk(monkeypatch):
+    """`_linearize` accumulates chunks of whole images (`_CHUNK_OBS`): with chunks of a few
+    images (point blocks, gradients and J_c^T J_p summed over many chunks) S, g, the cost and
+    the point step are those of one chunk per camera, to rounding."""
+    import mvba.ba.colmap_batch as cbm
+    from mvba.io.colmap import to_colmap
+
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    ho = to_colmap(est)
+    cfg = CeresBatchConfig()
+    datum, scale = int(ho.frames[0]), cbm.scale_camera_index(est.rig)
+    one = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    calls = []
+    add = cbm._PointSchur.add
+    monkeypatch.setattr(cbm._PointSchur, "add", lambda self, *a: calls.append(1) or add(self, *a))
+    monkeypatch.setattr(cbm, "_CHUNK_OBS", 50)
+    many = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    assert len(calls) > 4 * len(est.rig), len(calls)        # the chunking really happened
+    np.testing.assert_allclose(many.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
+    np.testing.assert_allclose(many.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())
+    assert many.cost == pytest.approx(one.cost, rel=1e-12)
+    dc = -np.linalg.solve(one.S, one.g)
+    ref = one.point_step(dc)
+    np.testing.assert_allclose(many.point_step(dc), ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
 def test_gauss_newton_re_solve_matches_the_ceres_re_solve():
     """The far-point re-solve as one Gauss-Newton step (default) ends where a second Ceres solve
     ends, within the solver's own tolerance, at the same cost; its covariance (the step's
