@@ -43,8 +43,21 @@ import pytest
 
 from _cli import REPO, SAMPLE, message_lines, snapshot, spawn, temp_entries
 from _cli import run_process as run
+from _cli import _default_sigint
 
 pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(autouse=True)
+def _sigint_as_in_a_terminal():
+    """Python's own SIGINT handler for the in-process tests, as in a terminal: a test run
+    started in the background by a non-interactive shell (CI) inherits SIGINT ignored, and
+    then no KeyboardInterrupt would ever be raised."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not written"
 
@@ -400,7 +413,7 @@ def cmd():
 run_stage(cmd)
 """
     r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
-                       timeout=120)
+                       timeout=120, preexec_fn=_default_sigint)
     assert_interrupted(r.returncode, r.stderr)
     assert r.stderr == INTERRUPTED + "\n"
     assert INTERRUPTED not in log.read_text()     # (click's own blank line went there)
@@ -572,7 +585,7 @@ def cmd():
 run_stage(cmd)
 """
     r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
-                       timeout=120)
+                       timeout=120, preexec_fn=_default_sigint)
     assert_interrupted(r.returncode, r.stderr)
 
 
@@ -683,7 +696,7 @@ def cmd():
 run_stage(cmd)
 """
     r = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True,
-                       timeout=120)
+                       timeout=120, preexec_fn=_default_sigint)
     assert_interrupted(r.returncode, r.stderr)
     assert "went on" not in r.stdout
 
