@@ -20,6 +20,17 @@ from mvba.rig import Rig
 pytestmark = pytest.mark.slow
 
 
+def cam_from_rig_errors(truth: Rig, est: Rig, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) rotation error (rad, camera frame) and (3,) translation error (m) of the estimated
+    cam_from_rig of camera `k` against the truth re-expressed in the calibration's rig frame
+    (camera 0's)."""
+    T0 = truth.cameras[0].cam_from_rig
+    Ra = truth.cameras[k].cam_from_rig.rotation_matrix @ T0.rotation_matrix.T
+    ta = truth.cameras[k].cam_from_rig.translation - Ra @ T0.translation
+    b = est.cameras[k].cam_from_rig
+    return so3_log(b.rotation_matrix @ Ra.T), b.translation - ta
+
+
 @pytest.fixture(scope="module")
 def sample_run(tmp_path_factory, repo_root):
     data = repo_root / "sample_data" / "calib"
@@ -35,32 +46,21 @@ def test_sample_calibration_against_truth(sample_run):
     truth = Rig.load(data / "rig.yaml")
     est = Rig.load(paths["rig"])
     assert est.names == truth.names
-    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
-    t0 = truth.cameras[0].cam_from_rig.translation
-    for a, b in zip(truth.cameras, est.cameras):
+    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
         pa, pb = a.camera.params, b.camera.params
         assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.0015, a.name         # 0.15 % focal
         assert np.abs(pb[2:4] - pa[2:4]).max() < 0.3, a.name               # principal point
-        Ra = a.cam_from_rig.rotation_matrix @ R0.T                         # rig frame = cam0
-        ta = a.cam_from_rig.translation - Ra @ t0
-        rot = math.degrees(np.linalg.norm(so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)))
-        assert rot < 0.15, a.name
-        assert np.linalg.norm(b.cam_from_rig.translation - ta) < 0.002, a.name   # 2 mm
-    # rig.yaml's sigma block is honest: errors against the truth in units of it (measured
-    # 0.03-1.5 over the 4 x 14 values; 3 would be a sigma too small by 2x)
-    for a, b in zip(truth.cameras, est.cameras):
-        Ra = a.cam_from_rig.rotation_matrix @ R0.T
-        ta = a.cam_from_rig.translation - Ra @ t0
-        z = np.concatenate([(b.camera.params[:4] - a.camera.params[:4]) / b.sigma.params[:4],
-                            so3_log(b.cam_from_rig.rotation_matrix @ Ra.T) / b.sigma.rotation,
-                            (b.cam_from_rig.translation - ta) / b.sigma.translation])
+        e_rot, e_t = cam_from_rig_errors(truth, est, k)
+        assert math.degrees(np.linalg.norm(e_rot)) < 0.15, a.name
+        assert np.linalg.norm(e_t) < 0.002, a.name                         # 2 mm
+        # rig.yaml's sigma block is honest: errors against the truth in units of it (measured
+        # 0.03-1.5 over the 4 x 14 values; 3 would be a sigma too small by 2x)
+        z = np.concatenate([(pb[:4] - pa[:4]) / b.sigma.params[:4],
+                            e_rot / b.sigma.rotation, e_t / b.sigma.translation])
         z = z[np.isfinite(z)]
-        assert len(z) == (4 if b.name == "cam0" else 10) and np.abs(z).max() < 3.5, (b.name, z)
+        assert len(z) == (4 if k == 0 else 10) and np.abs(z).max() < 3.5, (b.name, z)
     # the front pair (cam0, cam1) shares many views: tighter
-    R1 = truth.cameras[1].cam_from_rig.rotation_matrix @ R0.T
-    rot1 = math.degrees(np.linalg.norm(so3_log(est.cameras[1].cam_from_rig.rotation_matrix
-                                               @ R1.T)))
-    assert rot1 < 0.03
+    assert math.degrees(np.linalg.norm(cam_from_rig_errors(truth, est, 1)[0])) < 0.03
 
 
 def test_sample_report_is_complete_and_plausible(sample_run):
@@ -116,18 +116,13 @@ def test_room_calibration_against_truth(room_run):
     truth = Rig.load(data / "rig.yaml")
     est = Rig.load(paths["rig"])
     rep = json.loads(paths["report"].read_text())
-    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
-    t0 = truth.cameras[0].cam_from_rig.translation
     for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
         pa, pb = a.camera.params, b.camera.params
         assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.0008, a.name           # 0.08 %
         assert np.abs(pb[2:4] - pa[2:4]).max() < 0.15, a.name
         if k == 0:
             continue
-        Ra = a.cam_from_rig.rotation_matrix @ R0.T
-        ta = a.cam_from_rig.translation - Ra @ t0
-        e_rot = so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)
-        e_t = b.cam_from_rig.translation - ta
+        e_rot, e_t = cam_from_rig_errors(truth, est, k)
         assert math.degrees(np.linalg.norm(e_rot)) < 0.04, a.name
         assert 1000 * np.linalg.norm(e_t) < 0.8, a.name
         cr = rep["cameras"][k]["cam_from_rig"]
@@ -196,18 +191,13 @@ def test_charuco_room_calibration_against_truth(charuco_room_run):
     truth = Rig.load(data / "rig.yaml")
     est = Rig.load(paths["rig"])
     rep = json.loads(paths["report"].read_text())
-    R0 = truth.cameras[0].cam_from_rig.rotation_matrix
-    t0 = truth.cameras[0].cam_from_rig.translation
     for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
         pa, pb = a.camera.params, b.camera.params
         assert np.abs(pb[:2] / pa[:2] - 1).max() < FOCAL_MAX, a.name
         assert np.abs(pb[2:4] - pa[2:4]).max() < PP_MAX, a.name
         if k == 0:
             continue
-        Ra = a.cam_from_rig.rotation_matrix @ R0.T
-        ta = a.cam_from_rig.translation - Ra @ t0
-        e_rot = so3_log(b.cam_from_rig.rotation_matrix @ Ra.T)
-        e_t = b.cam_from_rig.translation - ta
+        e_rot, e_t = cam_from_rig_errors(truth, est, k)
         assert math.degrees(np.linalg.norm(e_rot)) < ROT_MAX_DEG, a.name
         assert 1000 * np.linalg.norm(e_t) < T_MAX_MM, a.name
         cr = rep["cameras"][k]["cam_from_rig"]

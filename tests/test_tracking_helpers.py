@@ -223,3 +223,14 @@ def test_world_cast_and_render_agree():
     rig = yaw_rig(128, 96)
     img = world.render(rig.cameras[0].camera, trajectory(1)[0] @ rig.cameras[0].cam_from_rig.inverse())
     assert img.shape == (96, 128) and 60 < img[rig.cameras[0].camera.valid_mask()].mean() < 200
+
+
+def interrupting_progress(k: int):
+    """A `progress=` wrapper for `mvba.tracking.track` that raises KeyboardInterrupt (as a
+    Ctrl-C would) when the k-th item is requested."""
+    def progress(iterable, total=None, desc=""):
+        for i, item in enumerate(iterable):
+            if i == k:
+                raise KeyboardInterrupt
+            yield item
+    return progress

@@ -16,7 +16,7 @@ from mvba.tracking.config import TrackConfig
 from mvba.tracking.parallel import ProcessRigTracker, camera_groups, split_rig
 from mvba.tracking.stage import make_tracker
 from mvba.tracking.tracker import RigTracker
-from test_tracking_helpers import MiniWorld, trajectory, yaw_rig
+from test_tracking_helpers import MiniWorld, interrupting_progress, trajectory, yaw_rig
 
 N = 16
 
@@ -216,17 +216,9 @@ def test_stage_uses_workers_and_resumes_to_the_one_process_result(quad, tmp_path
         assert np.array_equal(getattr(one, k), getattr(resumed, k)), k
 
     # Ctrl-C while the workers run: no tracks file, checkpoint intact, workers gone
-    def interrupt_after(k):
-        def progress(iterable, total=None, desc=""):
-            for i, item in enumerate(iterable):
-                if i == k:
-                    raise KeyboardInterrupt
-                yield item
-        return progress
-
     out = tmp_path / "c"
     with pytest.raises(KeyboardInterrupt):
-        track(quick, root, None, out, progress=interrupt_after(12))
+        track(quick, root, None, out, progress=interrupting_progress(12))
     assert not (out / "tracks.npz").exists() and (out / ".tracks.partial" / "state.npz").is_file()
     assert _children() <= before
     resumed = load_tracks(track(dict(quick, processes=1), root, None, out))

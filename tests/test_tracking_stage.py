@@ -15,7 +15,8 @@ from mvba.errors import InputError, OutputError
 from mvba.rig import Rig
 from mvba.tracking import check_tracks_match_rig, load_tracks, track
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
-from test_tracking_helpers import MiniWorld, trajectory, true_pixels, write_sequence, yaw_rig
+from test_tracking_helpers import (MiniWorld, interrupting_progress, trajectory, true_pixels,
+                                   write_sequence, yaw_rig)
 
 N_FRAMES = 24
 QUICK = {"checkpoint_every": 7, "outliers": {"long_gap": 8}}
@@ -310,17 +311,9 @@ def test_crash_mid_run_leaves_a_valid_checkpoint(mini_seq, mini_run, tmp_path):
     root = mini_seq[0]
     _, _, full = mini_run
 
-    def interrupt_after(k):
-        def progress(iterable, total=None, desc=""):
-            for i, item in enumerate(iterable):
-                if i == k:
-                    raise KeyboardInterrupt
-                yield item
-        return progress
-
     out = tmp_path / "c"
     with pytest.raises(KeyboardInterrupt):
-        track(QUICK, root, None, out, progress=interrupt_after(12))
+        track(QUICK, root, None, out, progress=interrupting_progress(12))
     assert not (out / "tracks.npz").exists()
     import json
 
