@@ -264,6 +264,26 @@ def _traj_errors(R_est, t_est, R_gt, t_gt, rpe_delta: int) -> dict:
     return out
 
 
+def _scale_error(traj: dict, summary: dict) -> dict:
+    """The block's scale error against the truth (relative: estimate / truth - 1, from the Sim3
+    alignment of the keyframe centres) and divided by the propagated trajectory-scale sigma."""
+    sig = (summary.get("covariance") or {}).get("trajectory_scale_sigma")
+    if traj.get("status") != "ok":
+        return {"status": "not available", "reason": traj.get("reason", "no trajectory errors")}
+    err = 1.0 / traj["ate_sim3"]["scale"] - 1.0
+    out = {"status": "ok", "relative": err}
+    if isinstance(sig, dict):
+        out["sigma_relative"] = sig["relative"]
+        out["over_sigma"] = err / sig["relative"] if sig["relative"] > 0 else None
+        a = sig.get("relative_a_posteriori")
+        out["sigma_relative_a_posteriori"] = a
+        out["over_sigma_a_posteriori"] = err / a if a else None
+    else:
+        out["sigma_relative"] = None
+        out["reason"] = str(sig) if sig is not None else "covariance not estimated"
+    return out
+
+
 def _deviation_entry(model, R_b, t_b, cov_b, sigma_from: str) -> dict:
     from mvba.evaluation.metrics import deviations, summarize
 
@@ -443,6 +463,9 @@ def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path 
             if name in ("incremental", "pycolmap_reference"):
                 gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, gt[0], gt[1],
                                                                 cfg.rpe_delta)
+        if "ceres_batch" in gt_entry and ceres_res is not None:
+            gt_entry["ceres_batch"]["scale_error"] = _scale_error(
+                gt_entry["ceres_batch"]["keyframes"], ceres_res.summary)
     # ---- outputs
     written: list[str] = []
     if ceres_res is not None and cfg.write_models:

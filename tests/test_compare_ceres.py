@@ -10,7 +10,8 @@ import pytest
 pycolmap = pytest.importorskip("pycolmap")
 
 from mvba.ba.colmap_batch import (CeresBatchConfig, adjoint, ceres_to_left_jacobian,  # noqa: E402
-                                  run_ceres_batch, scale_camera_index)
+                                  run_ceres_batch, scale_camera_index,
+                                  trajectory_scale_gradient)
 from mvba.errors import ConfigError, EstimationError  # noqa: E402
 from mvba.evaluation.metrics import ate, centres, position_sigma  # noqa: E402
 from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
@@ -141,7 +142,7 @@ def test_metric_scale_comes_from_the_rig_not_the_initial_guess():
 def test_covariance_conventions_monte_carlo():
     """Same geometry, independent pixel noise: the spread of the estimates matches the reported
     covariance, which pins Ceres' quaternion tangent (rotation = 2 delta) and the frame change."""
-    zs_rot, zs_pos = [], []
+    zs_rot, zs_pos, zs_scale = [], [], []
     for seed in range(8):
         est, truth = make_sparse_model(seed=100 + seed, num_frames=6, num_points=350,
                                        frac_at_infinity=0.0, perturb=False)
@@ -160,11 +161,52 @@ def test_covariance_conventions_monte_carlo():
                 [tru.rig_from_world_R[f], tru.rig_from_world_t[f][:, None]])).inverse()).log()
             zs_rot.append(e[:3] / np.sqrt(np.diag(C)[:3]))
             zs_pos.append(e[3:] / np.sqrt(np.diag(C)[3:]))
+        kf = m.keyframes
+        s = ate(centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf]),
+                centres(tru.rig_from_world_R[kf], tru.rig_from_world_t[kf]), "sim3")["scale"]
+        sig = res.summary["covariance"]["trajectory_scale_sigma"]["relative"]
+        zs_scale.append((1.0 / s - 1.0) / sig)
     r = float(np.sqrt(np.mean(np.square(zs_rot))))
     p = float(np.sqrt(np.mean(np.square(zs_pos))))
     # a factor 2 error in the rotation tangent would give 0.5 or 2
     assert 0.6 < r < 1.5, r
     assert 0.6 < p < 1.5, p
+    # the trajectory scale's sigma (joint covariance of all poses): 8 draws, RMS of z within
+    # the chi2_8 98 % window [0.55, 1.39] widened a little; measured 0.94
+    zs = float(np.sqrt(np.mean(np.square(zs_scale))))
+    assert 0.5 < zs < 1.5, (zs, zs_scale)
+
+
+def test_trajectory_scale_gradient_against_finite_differences():
+    """d(ds/s)/dv of `trajectory_scale_gradient` against central differences of the RMS centre
+    distance, with the left perturbation of rig_from_world; held frames have no entries."""
+    from mvba.geometry.pose import se3_exp
+
+    est, _ = make_sparse_model(seed=3, num_frames=5, num_points=50)
+    frames = np.arange(est.num_frames)
+    col = np.array([-1, 0, 6, 12, 18])             # frame 0 held
+    g = trajectory_scale_gradient(est, col, frames)
+    assert g.shape == (24,)
+
+    def scale(m):
+        c = -np.einsum("nba,nb->na", m.rig_from_world_R, m.rig_from_world_t)
+        return np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, axis=1)))
+
+    s0, h = scale(est), 1e-6
+    num = np.zeros(24)
+    for f in range(1, 5):
+        for j in range(6):
+            d = []
+            for sgn in (1, -1):
+                xi = np.zeros(6)
+                xi[j] = sgn * h
+                dR, dt = se3_exp(xi[None])
+                R, t = est.rig_from_world_R.copy(), est.rig_from_world_t.copy()
+                R[f], t[f] = dR[0] @ R[f], dR[0] @ t[f] + dt[0]
+                d.append(scale(replace(est, rig_from_world_R=R, rig_from_world_t=t)))
+            num[col[f] + j] = (d[0] - d[1]) / (2 * h) / s0
+    np.testing.assert_allclose(g, num, atol=1e-7 * np.abs(num).max())
+    assert np.abs(g).max() > 0
 
 
 def _ideal(model, truth):

@@ -74,7 +74,8 @@ from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame
 logger = logging.getLogger(__name__)
 
 __all__ = ["CeresBatchConfig", "CeresBatchResult", "run_ceres_batch", "scale_camera_index",
-           "ceres_to_left_jacobian", "adjoint", "RigPrior", "prior_tests"]
+           "ceres_to_left_jacobian", "adjoint", "RigPrior", "prior_tests",
+           "trajectory_scale_gradient"]
 
 
 @dataclass
@@ -770,9 +771,43 @@ def _add_prior(lin: _Linearization, rig, prior: RigPrior) -> None:
     lin.cost += lin.prior_cost
 
 
-def _covariance_from(lin: _Linearization, model) -> tuple[np.ndarray, list, list]:
-    """(pose_cov (F,6,6), intrinsics (P,P) per camera or None, cam_from_rig (6,6) or None) of
-    unit pixel sigma from the reduced normal matrix of `lin`."""
+def trajectory_scale_gradient(model, frame_col: np.ndarray, frames) -> np.ndarray:
+    """(n,) gradient of the relative trajectory scale w.r.t. the reduced unknowns.
+
+    The scale of a block of frame sets is ``s = sqrt(mean |c_i - c_mean|^2)`` over the rig
+    centres ``c_i = -R_i^T t_i`` (world, m) of `frames` (held ones included); to first order its
+    relative change ``ds / s = sum_i (c_i - c_mean) . dc_i / sum_i |c_i - c_mean|^2`` is the
+    change of the Sim3 (Umeyama) scale against any reference the block is close to. With mvba's
+    left perturbation ``[omega, v]`` of rig_from_world, ``dc_i = -R_i^T v_i``. Entries of frames
+    without a block (``frame_col < 0``: held) are zero; the sign of the gradient is immaterial
+    for the variance ``g^T Cov g``."""
+    frames = np.asarray(frames, dtype=int)
+    R, t = model.rig_from_world_R[frames], model.rig_from_world_t[frames]
+    c = -np.einsum("nba,nb->na", R, t)
+    d = c - c.mean(axis=0)
+    den = float(np.sum(d * d))
+    g = np.zeros(int(frame_col.max()) + 6 if np.any(frame_col >= 0) else 0)
+    if den <= 0 or g.size == 0:
+        return g
+    for k, f in enumerate(frames.tolist()):
+        o = int(frame_col[f])
+        if o >= 0:
+            g[o + 3:o + 6] = -(R[k] @ d[k]) / den     # d(ds/s)/dv_i = -R_i d_i / den
+    return g
+
+
+@dataclass
+class _Covariance:
+    """Unit-pixel-sigma covariances from a reduced normal matrix (`_covariance_from`)."""
+    pose: np.ndarray        # (F, 6, 6) of [omega, v] of rig_from_world, NaN where held
+    intrinsics: list        # per camera (P, P) (zeros on fixed entries) or None
+    cam_from_rig: list      # per camera (6, 6) of [omega, v] or None
+    scale_var: float        # variance of the relative trajectory scale (ds / s)^2
+
+
+def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
+    """Unit-pixel-sigma covariances from the reduced normal matrix of `lin`; the trajectory
+    scale (`trajectory_scale_gradient`) over `frames` (default: the variable ones)."""
     try:
         L = np.linalg.cholesky(0.5 * (lin.S + lin.S.T))
         Linv = np.linalg.inv(L)
@@ -797,23 +832,26 @@ def _covariance_from(lin: _Linearization, model) -> tuple[np.ndarray, list, list
         if lin.sensor_col[c] >= 0:
             o = lin.sensor_col[c]
             rigc[c] = cov[o:o + 6, o:o + 6]
-    return pose_cov, intr, rigc
+    g = trajectory_scale_gradient(model, lin.frame_col,
+                                  lin.var_frames if frames is None else frames)
+    g = np.pad(g, (0, cov.shape[0] - g.size))
+    return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g))
 
 
 def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                      scale_cam: int | None,
-                     prior: RigPrior | None = None) -> tuple[np.ndarray, list, list]:
+                     prior: RigPrior | None = None, frames=None) -> _Covariance:
     """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
     Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
     cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
     by the Schur complement (damped like COLMAP's), far points constant (`_linearize`). Unit
     pixel sigma: the caller scales.
 
-    Returns (pose_cov (F,6,6) NaN where not variable, intrinsics (P,P) per camera (zeros on fixed
-    entries) or None, cam_from_rig (6,6) per camera or None).
+    Returns a `_Covariance` (poses, intrinsics, cam_from_rig, the trajectory scale over
+    `frames`).
     """
     return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam, prior=prior),
-                            model)
+                            model, frames)
 
 
 def gauss_newton_step(model, lin: _Linearization):
@@ -1042,8 +1080,8 @@ def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchCo
     info = dict(info, flag_threshold=cfg.rig_prior_flag, dropped=[], flagged=[])
     for _ in range(2 * len(prior.rig) + 1):
         with blas_threads(1):
-            _, ic_, rc_ = _covariance_from(lin, current)
-        tests = prior_tests(prior, current.rig, ic_, rc_, prior.s0)
+            cv = _covariance_from(lin, current)
+        tests = prior_tests(prior, current.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
         worst = None
         flagged = []
         for c, t in enumerate(tests):
@@ -1238,15 +1276,21 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         try:
             with blas_threads(1):   # small dense algebra: extra BLAS threads only spin
                 if lin_reuse is not None:   # S of the Gauss-Newton step, one step before
-                    pc_, ic_, rc_ = _covariance_from(lin_reuse, refined)
+                    cv = _covariance_from(lin_reuse, refined, frames)
                 else:
-                    pc_, ic_, rc_ = covariance_numpy(refined, work, cfg, datum, scale_cam,
-                                                     prior)
+                    cv = covariance_numpy(refined, work, cfg, datum, scale_cam, prior, frames)
             s2 = s0 * s0
-            pose_cov = pc_ * s2
+            pose_cov = cv.pose * s2
             pose_cov[datum] = 0.0
-            intr_cov = [None if x is None else x * s2 for x in ic_]
-            rig_cov = [None if x is None else x * s2 for x in rc_]
+            intr_cov = [None if x is None else x * s2 for x in cv.intrinsics]
+            rig_cov = [None if x is None else x * s2 for x in cv.cam_from_rig]
+            cov_info["trajectory_scale_sigma"] = {
+                "relative": s0 * math.sqrt(cv.scale_var),
+                "relative_a_posteriori": (s0_post * math.sqrt(cv.scale_var)
+                                          if s0_post is not None else None),
+                "definition": "sigma of ds/s, s = RMS distance of the handed-over frame sets' "
+                              "rig centres from their mean (first order: the Sim3 scale "
+                              "against any reference)"}
             cov_info.update(estimated=True, sigma0_px=s0, variance_factor=cfg.variance_factor,
                             backend="numpy (mvba camera Jacobians, Schur complement)")
         except EstimationError as e:
@@ -1283,7 +1327,9 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         else:
             cov_info.update(estimated=True, sigma0_px=s0,
                             variance_factor=cfg.variance_factor,
-                            backend="pycolmap estimate_ba_covariance (experimental_custom_poses)")
+                            backend="pycolmap estimate_ba_covariance (experimental_custom_poses)",
+                            trajectory_scale_sigma="not available: pycolmap's estimator gives "
+                            "marginal pose blocks only (the numpy backend gives it)")
             s2 = s0 * s0
             A = colmap_rig_frame_offset(model.rig)
             Ad = adjoint(A.inverse())
