@@ -791,3 +791,25 @@ def test_prior_config_errors():
         CeresBatchConfig(rig_prior_flag=0).validate()
     with pytest.raises(ConfigError, match="gauss_newton_max_steps must be >= 1"):
         CeresBatchConfig(gauss_newton_max_steps=0).validate()
+
+
+def test_refined_rig_carries_its_posterior_sigma(prior_runs):
+    """The refined rig's sigma blocks: the batch's covariance where it estimated (narrower
+    than the prior it started from), the input's values where it held (reference camera 0 and
+    the scale camera's cam_from_rig)."""
+    start, _, free, res = prior_runs
+    scale_cam = scale_camera_index(start.rig)
+    for c, rc in enumerate(res.model.rig.cameras):
+        sig, before = rc.sigma, start.rig.cameras[c].sigma
+        np.testing.assert_allclose(sig.params, np.sqrt(np.diag(res.intrinsics_cov[c])))
+        assert np.all(sig.params[:4] < before.params[:4])
+        if c in (0, scale_cam):
+            np.testing.assert_array_equal(sig.rotation, before.rotation)
+            np.testing.assert_array_equal(sig.translation, before.translation)
+        else:
+            assert np.all(sig.rotation < before.rotation)
+            Cp = res.cam_from_rig_cov[c]
+            np.testing.assert_allclose(sig.rotation, np.sqrt(np.diag(Cp)[:3]))
+    # without a prior the data alone: wider than with it
+    for c, rc in enumerate(free.model.rig.cameras):
+        assert np.all(rc.sigma.params[:4] > res.model.rig.cameras[c].sigma.params[:4])

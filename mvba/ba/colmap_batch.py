@@ -75,7 +75,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["CeresBatchConfig", "CeresBatchResult", "run_ceres_batch", "scale_camera_index",
            "ceres_to_left_jacobian", "adjoint", "RigPrior", "prior_tests",
-           "trajectory_scale_gradient"]
+           "trajectory_scale_gradient", "posterior_sigma"]
 
 
 @dataclass
@@ -1112,6 +1112,27 @@ def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchCo
 
 
 # ---------------------------------------------------------------------------- main entry
+def posterior_sigma(rig, rig_before, intr_cov: list, rig_cov: list):
+    """`rig` with every camera's `sigma` block (`mvba.rig.CalibrationSigma`) set from the
+    batch's covariance (`intr_cov` (P,P), `rig_cov` (6,6) [omega, v] per camera, variance factor
+    applied); what the batch held (fixed intrinsics, the reference and the scale camera's
+    cam_from_rig) keeps the value of `rig_before`'s block (NaN: unknown)."""
+    from mvba.rig import CalibrationSigma
+
+    for c, rc in enumerate(rig.cameras):
+        P = len(rc.camera.params)
+        new = CalibrationSigma.from_covariance(
+            intr_cov[c] if intr_cov[c] is not None else np.zeros((P, P)),
+            rig_cov[c] if rig_cov[c] is not None else np.zeros((6, 6)), rc.cam_from_rig)
+        old = rig_before.cameras[c].sigma
+        if old is not None:
+            new = CalibrationSigma(*(np.where(np.isnan(a), b, a) for a, b in (
+                (new.params, old.params), (new.rotation, old.rotation),
+                (new.translation, old.translation))))
+        rig = rig.replace_camera(c, sigma=new)
+    return rig
+
+
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
     """Calibrating batch BA of a SparseModel through pycolmap; returns the refined model with
@@ -1359,6 +1380,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     rig_cov[c] = s2 * J @ np.asarray(Cs) @ J.T
         times["covariance_s"] = time.perf_counter() - t3
     refined.pose_cov = pose_cov if cov_info["estimated"] else None
+    if cov_info["estimated"]:
+        refined = replace(refined, rig=posterior_sigma(refined.rig, model.rig, intr_cov, rig_cov))
     times["total_s"] = time.perf_counter() - t0
 
     held = {model.rig.cameras[0].name: "reference sensor (defines the COLMAP rig frame)"}
