@@ -38,8 +38,8 @@ from mvba.geometry import Rigid3
 
 _CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg",
                 "cam_from_rig", "pixel_sigma", "sigma"}
-_SIGMA_KEYS = {"params", "cam_from_rig"}
-_SIGMA_POSE_KEYS = {"rotation", "translation"}
+_SIGMA_KEYS = ("params", "cam_from_rig")          # in the order a missing one is named
+_SIGMA_POSE_KEYS = ("rotation", "translation")
 _POSE_KEYS = {"rotation_wxyz", "translation"}
 _RIG_KEYS = {"cameras", "stereo_pairs"}
 _MAX_IMAGE_SIDE = 100_000  # pixels; larger sizes are typos (and overflow image-sized arrays)
@@ -342,28 +342,31 @@ def _positive(value, n: int, source: str, key: str, allow_null: bool) -> np.ndar
     return arr
 
 
+def _checked_mapping(data, keys, source: str, key: str, what: str, missing_hint: str = ""):
+    """`data` as a mapping with every one of `keys` and no other key, else a one-line
+    ConfigError naming `key` (`what`: what the mapping holds; `missing_hint`: why a key is
+    needed)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: '{key}' must be a mapping with {what}, found "
+                          f"{short_repr(data)}")
+    _reject_unknown(data, keys, source, f"{key}.")
+    for required in keys:
+        if required not in data:
+            raise ConfigError(f"{source}: '{key}.{required}' is missing{missing_hint}")
+    return data
+
+
 def _sigma_from_dict(data, num_params: int, model: str, source: str,
                      key: str) -> CalibrationSigma:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: '{key}' must be a mapping with params and cam_from_rig "
-                          f"(standard deviations), found {short_repr(data)}")
-    _reject_unknown(data, _SIGMA_KEYS, source, f"{key}.")
-    for required in ("params", "cam_from_rig"):
-        if required not in data:
-            raise ConfigError(f"{source}: '{key}.{required}' is missing (a sigma block gives "
-                              "both params and cam_from_rig)")
+    _checked_mapping(data, _SIGMA_KEYS, source, key,
+                     "params and cam_from_rig (standard deviations)",
+                     " (a sigma block gives both params and cam_from_rig)")
     if not isinstance(data["params"], (list, tuple)) or len(data["params"]) != num_params:
         raise ConfigError(f"{source}: '{key}.params' must have one std per parameter of "
                           f"{model} ({num_params}), found {short_repr(data['params'])}")
     sp = _positive(data["params"], num_params, source, f"{key}.params", allow_null=True)
-    pose = data["cam_from_rig"]
-    if not isinstance(pose, dict):
-        raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping with rotation (rad) "
-                          f"and translation (m), found {short_repr(pose)}")
-    _reject_unknown(pose, _SIGMA_POSE_KEYS, source, f"{key}.cam_from_rig.")
-    for required in ("rotation", "translation"):
-        if required not in pose:
-            raise ConfigError(f"{source}: '{key}.cam_from_rig.{required}' is missing")
+    pose = _checked_mapping(data["cam_from_rig"], _SIGMA_POSE_KEYS, source, f"{key}.cam_from_rig",
+                            "rotation (rad) and translation (m)")
     sr = _positive(pose["rotation"], 3, source, f"{key}.cam_from_rig.rotation", True)
     st = _positive(pose["translation"], 3, source, f"{key}.cam_from_rig.translation", True)
     return CalibrationSigma(sp, sr, st)
