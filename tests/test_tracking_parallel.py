@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mvba.errors import MvbaError
+from mvba.errors import InputError, MvbaError
+from mvba.rig import Rig
 from mvba.tracking import load_tracks, track
 from mvba.tracking.config import TrackConfig
 from mvba.tracking.parallel import ProcessRigTracker, camera_groups, split_rig
@@ -224,3 +225,69 @@ def test_stage_uses_workers_and_resumes_to_the_one_process_result(quad, tmp_path
     resumed = load_tracks(track(dict(quick, processes=1), root, None, out))
     for k in cols:
         assert np.array_equal(getattr(one, k), getattr(resumed, k)), k
+
+
+def _write_quad(root: Path, rig, frames) -> Path:
+    for c, cam in enumerate(rig.names):
+        (root / cam).mkdir(parents=True)
+        for i, f in enumerate(frames):
+            cv2.imwrite(str(root / cam / f"{i:06d}.png"), f[c])
+    rig.save(root / "rig.yaml")
+    return root
+
+
+@pytest.mark.slow
+def test_workers_decode_their_images_with_the_one_process_result(quad, tmp_path, monkeypatch,
+                                                                 caplog):
+    """The workers read their own cameras' images (the main process decodes none): missing,
+    unreadable, dark and wrongly sized images give the same tracks, gaps, warnings and errors
+    as `processes: 1`."""
+    rig, _, _, clean = quad
+    root = _write_quad(tmp_path / "seq", rig, clean)
+    (root / "cam2" / "000005.png").unlink()                            # missing
+    for i in (8, 9):                                                   # dark
+        cv2.imwrite(str(root / "cam1" / f"{i:06d}.png"), np.zeros((240, 376), np.uint8))
+    (root / "cam3" / "000011.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")   # unreadable
+    cv2.imwrite(str(root / "cam0" / "000013.png"), np.full((200, 300), 99, np.uint8))  # size
+    quick = {"checkpoint_every": 5, "outliers": {"long_gap": 8}, "allow_missing_frames": True}
+    with caplog.at_level("WARNING", logger="mvba.tracking.stage"):
+        one = load_tracks(track(dict(quick, processes=1), root, None, tmp_path / "one"))
+    warned_one = sorted(r.getMessage() for r in caplog.records)
+    caplog.clear()
+
+    import mvba.io.images
+
+    def no_decoding_here(*a, **k):
+        raise AssertionError("the main process decoded an image")
+
+    monkeypatch.setattr(mvba.io.images.cv2, "imread", no_decoding_here)
+    with caplog.at_level("WARNING", logger="mvba.tracking.stage"):
+        two = load_tracks(track(quick, root, None, tmp_path / "two"))
+    assert sorted(r.getMessage() for r in caplog.records) == warned_one
+    for k in ("frame", "camera", "track_id", "pixel", "ray", "quality", "frame_status"):
+        assert np.array_equal(getattr(one, k), getattr(two, k)), k
+    for k in ("per_frame", "gaps", "run_fingerprint"):
+        assert one.stats[k] == two.stats[k], k
+    st = two.frame_status
+    assert st[5, 2] == st[11, 3] == st[13, 0] == 1 and st[8, 1] == st[9, 1] == 2
+    assert (st != 0).sum() == 5
+    reasons = {(g["frame"], g["camera"]): g["reason"] for g in two.stats["gaps"]}
+    assert "000011.png: cannot be decoded" in reasons[(11, "cam3")]
+    assert reasons[(13, "cam0")] == "cam0/000013: image is 300x200, the rig's cam0 is 376x240"
+    monkeypatch.undo()
+    # a first image of the wrong size: the same one-line error, for the first such camera
+    # (cam1 and cam2; with pairs cam0-cam2 and cam1-cam3, cam2 is in the first worker), and
+    # no tracks file
+    for c in (1, 2):
+        cv2.imwrite(str(root / rig.names[c] / "000000.png"), np.full((200, 300), 99, np.uint8))
+    crossed = Rig(rig.cameras, [(0, 2), (1, 3)])
+    crossed.save(tmp_path / "crossed.yaml")
+    assert split_rig(4, crossed.stereo_pairs, 2) == [[0, 2], [1, 3]]
+    errors = []
+    for n in (1, 2):
+        with pytest.raises(InputError) as e:
+            track(dict(quick, processes=n), root, tmp_path / "crossed.yaml", tmp_path / f"bad{n}")
+        assert not (tmp_path / f"bad{n}" / "tracks.npz").exists()
+        errors.append(str(e.value))
+    assert errors[0] == errors[1] == ("cam1/000000: image is 300x200, the rig's cam1 is "
+                                      "376x240; pass the rig.yaml of this camera (--rig)")

@@ -120,36 +120,100 @@ def _serve(conn) -> None:
     import time
 
     waited = 0.0                                      # wall seconds spent waiting for work
-    while True:
-        w0 = time.perf_counter()
-        msg = conn.recv()
-        waited += time.perf_counter() - w0
-        op = msg[0]
-        try:
-            if op == "process":
-                images = msg[3] if ring is None else ring.get(msg[2], msg[3])
-                st = tracker.process(msg[1], images)
-                reply = (st, tracker.take_allocations(), tracker.pop_committed())
-            elif op == "flush":
-                tracker.flush()
-                reply = tracker.pop_committed()
-            elif op == "state":
-                reply = tracker.state_dict()
-            elif op == "load":
-                tracker.load_state_dict(msg[1])
-                reply = None
-            elif op == "cpu":
-                tms = os.times()
-                reply = (tms.user + tms.system, waited)
-            else:                                     # "stop"
-                tracker.close()
-                conn.send(("ok", None))
-                return
+    reader = None                                     # _Reader of this worker's cameras
+    try:
+        while True:
+            w0 = time.perf_counter()
+            msg = conn.recv()
+            waited += time.perf_counter() - w0
+            if msg[0] == "open":
+                if reader is not None:
+                    reader.close()
+                reader = None
+            try:
+                reply = _handle(msg, tracker, ring, reader, waited)
+            except (EOFError, OSError):
+                raise
+            except _Fatal as f:                       # a bad input of one camera
+                conn.send(("fatal", f.camera, _portable(f.error)))
+                continue
+            except BaseException as e:                # noqa: BLE001
+                conn.send(("error", _portable(e), traceback.format_exc()))
+                continue
+            if msg[0] == "open":
+                reader, reply = reply, None
             conn.send(("ok", reply))
-        except (EOFError, OSError):
-            raise
-        except BaseException as e:                    # noqa: BLE001
-            conn.send(("error", _portable(e), traceback.format_exc()))
+            if msg[0] == "stop":
+                return
+    finally:
+        if reader is not None:
+            reader.close()
+
+
+class _Fatal(Exception):
+    """A worker's bad input: error (an `MvbaError`) of the rig's camera `camera`."""
+
+    def __init__(self, camera: int, error: BaseException):
+        super().__init__(str(error))
+        self.camera, self.error = camera, error
+
+
+class _Reader:
+    """A worker's reading of its cameras' images: `mvba.io.images.Sequence.frames` over them
+    (its background thread decodes at most `prefetch` frame sets ahead of the tracker), checked
+    as the stage checks them (`mvba.tracking.stage.read_frame_set`)."""
+
+    def __init__(self, seq, start: int, sizes: list, cam_index: list[int]):
+        self.seq, self.sizes, self.cam_index = seq, sizes, cam_index
+        self.seen = [start > 0] * len(sizes)          # as the stage's seen_size
+        self.frames = seq.frames(start)
+
+    def read(self, t: int) -> tuple[list, list]:
+        """(images, problems) of frame set t (the next one); raises _Fatal for a bad input."""
+        from mvba.tracking.stage import read_frame_set
+
+        i, frames = next(self.frames, (None, None))
+        if i != t:
+            raise RuntimeError(f"tracking worker: asked for frame set {t}, read {i}")
+        images, problems, fatal = read_frame_set(frames, self.seq.camera_names, self.sizes,
+                                                 self.seen, self.seq.frame_names[t])
+        if fatal is not None:
+            raise _Fatal(self.cam_index[fatal[0]], fatal[1])
+        return images, problems
+
+    def close(self) -> None:
+        self.frames.close()
+
+
+def _handle(msg: tuple, tracker, ring, reader, waited: float):
+    """A worker's reply to one message (see `_serve`)."""
+    op = msg[0]
+    if op in ("process", "read"):
+        if op == "read":
+            if reader is None:
+                raise RuntimeError("tracking worker: 'read' before 'open'")
+            images, problems = reader.read(msg[1])
+        else:
+            images = msg[3] if ring is None else ring.get(msg[2], msg[3])
+        st = tracker.process(msg[1], images)
+        if op == "read":
+            st["read_problem"] = problems
+        return st, tracker.take_allocations(), tracker.pop_committed()
+    if op == "open":                                  # (sequence of my cameras, start, sizes)
+        return _Reader(msg[1], msg[2], msg[3], tracker.cam_index)
+    if op == "flush":
+        tracker.flush()
+        return tracker.pop_committed()
+    if op == "state":
+        return tracker.state_dict()
+    if op == "load":
+        tracker.load_state_dict(msg[1])
+        return None
+    if op == "cpu":
+        tms = os.times()
+        return tms.user + tms.system, waited
+    tracker.close()                                   # "stop"
+    return None
 
 
 class _ImageRing:
@@ -298,11 +362,21 @@ class ProcessRigTracker:
         self._busy[w] += 1
 
     def _recv(self, w: int):
+        return self._unwrap(w, self._recv_raw(w))
+
+    def _recv_raw(self, w: int) -> tuple:
+        """Worker w's next message: ("ok", reply), ("error", exception, traceback) or ("fatal",
+        rig camera, exception)."""
         try:
             reply = self._conns[w].recv()
         except (EOFError, OSError):
             self._died(w)
         self._busy[w] -= 1
+        return reply
+
+    def _unwrap(self, w: int, reply: tuple):
+        if reply[0] == "fatal":
+            raise reply[2]
         if reply[0] == "error":
             logger.debug("tracking worker %d (%s) failed:\n%s", w, self._part_names[w], reply[2])
             raise reply[1]
@@ -378,10 +452,41 @@ class ProcessRigTracker:
             self._send(w, ("process", int(t), slot, mine if ring is None else ring.put(slot, mine)))
         self._pending.append(int(t))
 
+    def read_from(self, seq, start: int, sizes: list) -> None:
+        """Let every worker decode its own cameras' images of `seq` (an
+        `mvba.io.images.Sequence` of the rig's cameras) from frame set `start` on, checked
+        against the rig's `sizes` ([width, height] per camera) as `mvba.tracking.stage` checks
+        them; then `submit_next(t)` for t = start, start + 1, ... instead of `submit`."""
+        from mvba.io.images import Sequence
+
+        self._need_idle("read_from")
+        for w, cams in enumerate(self.parts):
+            mine = Sequence(seq.root, [seq.camera_names[c] for c in cams],
+                            [seq.sources[c] for c in cams], seq.frame_names, seq.timestamps,
+                            seq.prefetch)
+            self._send(w, ("open", mine, int(start), [list(sizes[c]) for c in cams]))
+        for w in range(len(self.parts)):
+            self._recv(w)
+
+    def submit_next(self, t: int) -> None:
+        """Frame set t, read by the workers (`read_from`); returns at once. Its `collect()`
+        statistics hold `read_problem` too: per camera None or why its image is missing (an
+        image of the wrong size raises the stage's `InputError` there, for the first camera)."""
+        if len(self._pending) > self.lookahead:
+            raise RuntimeError(f"submit: more than {self.lookahead} frame sets not collected")
+        for w in range(len(self.parts)):
+            self._send(w, ("read", int(t)))
+        self._pending.append(int(t))
+
     def collect(self) -> dict:
-        """Statistics of the oldest submitted frame set (waits for it); as `RigTracker.process`."""
+        """Statistics of the oldest submitted frame set (waits for it); as `RigTracker.process`.
+        A bad input of several workers' cameras is raised for the first camera."""
         self._pending.popleft()
-        replies = [self._recv(w) for w in range(len(self.parts))]
+        raw = [self._recv_raw(w) for w in range(len(self.parts))]
+        fatal = sorted((r[1], w) for w, r in enumerate(raw) if r[0] == "fatal")
+        if fatal:
+            raise raw[fatal[0][1]][2]
+        replies = [self._unwrap(w, r) for w, r in enumerate(raw)]
         stats: dict = {}
         for w, (st, _, _) in enumerate(replies):
             for k, v in st.items():

@@ -210,6 +210,8 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         """Record the statistics of the oldest submitted frame set (in frame order)."""
         i, images, missing = pending.popleft()
         st = tracker.collect()
+        if missing is None:          # read by the workers: their problems come back with st
+            missing = _missing_records(i, rig.names, st["read_problem"])
         for g in missing:
             if len(gaps) < _MAX_GAP_RECORDS:
                 gaps.append(g)
@@ -230,6 +232,7 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
 
     # the tracker (worker processes, if any) starts before the image reader thread
     tracker = make_tracker(cfg, rig, parallel=preview_dir is None)
+    in_workers = isinstance(tracker, ProcessRigTracker)
     frames = it = preview = None
     try:
         if resumed is not None:
@@ -239,31 +242,30 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
 
             preview = PreviewWriter(Path(preview_dir), rig, tracker)
         t_start = time.perf_counter()
-        frames = seq.frames(start)
+        if in_workers:               # every worker decodes the images of its own cameras
+            tracker.read_from(seq, start, sizes)
+            frames = range(start, F)
+        else:                        # one reader thread of this process decodes them all
+            frames = seq.frames(start)
         it = progress(frames, total=F - start, desc="track") if progress else frames
-        for i, cam_frames in it:
-            if i >= stop:
-                break
-            images, missing = [], []
-            for c, fr in enumerate(cam_frames):
-                img, problem = fr.image, fr.problem
-                if img is not None and [img.shape[1], img.shape[0]] != sizes[c]:
-                    msg = (f"{rig.names[c]}/{seq.frame_names[i]}: image is "
-                           f"{img.shape[1]}x{img.shape[0]}, the rig's {rig.names[c]} is "
-                           f"{sizes[c][0]}x{sizes[c][1]}")
-                    if not seen_size[c]:
-                        raise InputError(f"{msg}; pass the rig.yaml of this camera (--rig)")
-                    img, problem = None, msg
-                if img is not None:
-                    seen_size[c] = True
-                if problem is not None:
-                    logger.warning("frame set %d: %s", i, problem)
-                images.append(img)
-                if img is None:
-                    missing.append({"frame": i, "camera": rig.names[c],
-                                    "status": FRAME_MISSING, "reason": problem})
-            tracker.submit(i, images)
-            pending.append((i, images if preview is not None else None, missing))
+        for item in it:
+            if in_workers:
+                i = item
+                if i >= stop:
+                    break
+                tracker.submit_next(i)
+                pending.append((i, None, None))
+            else:
+                i, cam_frames = item
+                if i >= stop:
+                    break
+                images, problems, fatal = read_frame_set(cam_frames, rig.names, sizes,
+                                                         seen_size, seq.frame_names[i])
+                if fatal is not None:
+                    raise fatal[1]
+                tracker.submit(i, images)
+                pending.append((i, images if preview is not None else None,
+                                _missing_records(i, rig.names, problems)))
             while len(pending) > tracker.lookahead:
                 collect()
             if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:
@@ -294,13 +296,52 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     finally:
         if it is not frames and hasattr(it, "close"):
             it.close()
-        if frames is not None:
+        if hasattr(frames, "close"):
             frames.close()
         tracker.close()
     shutil.rmtree(partial.folder, ignore_errors=True)
     atomic_write_text(out_dir / "track_report.json", json.dumps(
         {k: stats[k] for k in ("summary", "image_sizes", "run_fingerprint")}, indent=2))
     return out_path
+
+
+def read_frame_set(frames: list, names: list[str], sizes: list, seen: list[bool],
+                   frame_name: str) -> tuple[list, list, tuple | None]:
+    """The images of one frame set as the tracker takes them, from `mvba.io.images` frames.
+
+    frames: one `Frame` per camera; names, sizes ([width, height] px) and seen (updated: has
+    the camera given an image of the rig's size yet) of the same cameras. An image whose size
+    is not the rig's becomes missing, with its reason, unless it is the camera's first image:
+    then `fatal` is (k, InputError) for the first such camera k (the caller raises it).
+    Returns (images, problems, fatal): images[k] (H, W) uint8 or None, problems[k] why it is
+    None (str) or None. Used by the stage and by the worker processes that decode images.
+    """
+    images, problems = [], []
+    for k, fr in enumerate(frames):
+        img, problem = fr.image, fr.problem
+        if img is not None and [img.shape[1], img.shape[0]] != list(sizes[k]):
+            msg = (f"{names[k]}/{frame_name}: image is {img.shape[1]}x{img.shape[0]}, the "
+                   f"rig's {names[k]} is {sizes[k][0]}x{sizes[k][1]}")
+            if not seen[k]:
+                return images, problems, (k, InputError(
+                    f"{msg}; pass the rig.yaml of this camera (--rig)"))
+            img, problem = None, msg
+        if img is not None:
+            seen[k] = True
+        images.append(img)
+        problems.append(None if img is not None else (problem or "no image"))
+    return images, problems, None
+
+
+def _missing_records(i: int, names: list[str], problems: list) -> list[dict]:
+    """Gap records (`stats['gaps']`) of frame set i's missing images; logs each problem."""
+    out = []
+    for c, problem in enumerate(problems):
+        if problem is not None:
+            logger.warning("frame set %d: %s", i, problem)
+            out.append({"frame": i, "camera": names[c], "status": FRAME_MISSING,
+                        "reason": problem})
+    return out
 
 
 #: a frame set whose time step exceeds this multiple of the median step follows a time gap
