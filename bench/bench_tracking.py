@@ -13,7 +13,9 @@ refinement, ray MSAC, three-view test, stereo association of both pairs):
 - `threaded`: `RigTracker` in this process with `threads` threads (the tracker before
              `processes`), same frames, same run; its observations must be identical;
 - `stage`:   the full `track()` stage on the same frames read from PNG files (symlinks), with
-             decoding, checkpoints and the final write;
+             start-up, decoding (in the worker processes, each its own cameras), checkpoints
+             and the final write; also its tracking loop alone (the tracks file's
+             `frame_sets_per_second`) and the CPU time of the main process and of the workers;
 - reference, measured in the same run on the same frames: bare `cv2.calcOpticalFlowPyrLK`
   (one forward call per camera and frame set, as many points as the tracker has, same window
   and pyramid). The ratio tracker / reference is the machine-independent number: the load of
@@ -154,15 +156,22 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     # the whole stage from PNG files
     with tempfile.TemporaryDirectory() as tmp:
         seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
+        k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         out = track({"threads": threads, "processes": processes}, seq, None,
                     Path(tmp) / "out")
-        t_stage = time.perf_counter() - t0
+        t_stage, cpu_stage_main = time.perf_counter() - t0, time.process_time() - c0
+        k1 = resource.getrusage(resource.RUSAGE_CHILDREN)       # the workers (ended, waited)
+        cpu_stage_workers = (k1.ru_utime + k1.ru_stime) - (k0.ru_utime + k0.ru_stime)
         s = load_tracks(out).stats["summary"]
     return {"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
                                                            rig.cameras[0].camera.height],
             "threads": threads, "processes": processes, "points_per_camera": n_pts,
             "tracker_fps": n / t_tracker, "stage_fps": n / t_stage,
+            "stage_loop_fps": s["frame_sets_per_second"],
+            "stage_main_cpu_ms_per_frame_set": 1e3 * cpu_stage_main / n,
+            "stage_workers_cpu_ms_per_frame_set": 1e3 * cpu_stage_workers / n,
+            "stage_over_tracker": (n / t_stage) / (n / t_tracker),
             "tracker_start_seconds": t_start, "tracker_start_cpu_seconds": cpu_start,
             "tracker_fps_with_start": n / (t_tracker + t_start),
             "worker_cpu_ms_per_frame_set": [round(1e3 * c / n, 2) for c in cpu_workers],
@@ -238,7 +247,11 @@ def main() -> None:
           f"{1e3 * r['threaded_cpu_seconds_per_frame_set']:.1f} ms per frame set; ratio to "
           f"the reference {r['threaded_over_reference']:.3f}; observations identical to the "
           f"worker processes': {r['identical_to_threaded']} ({r['observations']})")
-    print(f"stage (PNG decode + write)   {r['stage_fps']:7.1f} frame sets/s")
+    print(f"stage (PNG decode + write)   {r['stage_fps']:7.1f} frame sets/s   (ratio to the "
+          f"tracker {r['stage_over_tracker']:.3f}; {r['stage_loop_fps']:.1f}/s without start-up "
+          f"and final write; CPU per frame set: main process "
+          f"{r['stage_main_cpu_ms_per_frame_set']:.1f} ms, workers "
+          f"{r['stage_workers_cpu_ms_per_frame_set']:.1f} ms, start-up included)")
     print(f"reference: bare forward LK   {r['reference_lk_fps']:7.1f} frame sets/s")
     print(f"   (reference before the tracker: {r['reference_lk_fps_before']:.1f} frame sets/s)")
     print(f"ratio tracker / reference    {r['tracker_over_reference']:7.3f}   (wall clock)")

@@ -5,8 +5,10 @@ stereo-pair graph (a camera in no pair is a component of its own) can be tracked
 `ProcessRigTracker` gives every worker process whole components (`split_rig`) and runs one
 `RigTracker` over their cameras there; the GIL is then no longer shared and the wall time per
 frame set is about the largest worker's CPU time. Only small things cross between processes:
-the worker's images in (pickled through a pipe), and out the frame's statistics, the id blocks
-it allocated and the observations it committed (a few thousand rows).
+in, the frame set's number (`read_from` + `submit_next`: the worker decodes its own cameras'
+images, as `mvba track` does) or its images (`submit`: through a shared-memory ring), and out
+the frame's statistics, the id blocks it allocated and the observations it committed (a few
+thousand rows).
 
 Exact result: every worker's tracker gets the rig's camera indices (the MSAC random seeds) and
 pair indices (the association bits); track ids are allocated per worker in blocks and renumbered
@@ -16,7 +18,8 @@ camera). Observations, statistics and checkpoints (`state_dict`) are therefore t
 checkpoint of either can be resumed by the other.
 
 Interface (as `RigTracker`): `process(t, images) -> stats`, or pipelined `submit(t, images)` ...
-`collect() -> stats` of the oldest submitted frame set; `pop_committed()`, `flush()`,
+`collect() -> stats` of the oldest submitted frame set (or `read_from(seq, start, sizes)`, then
+`submit_next(t)` ... `collect()`, the workers reading the images); `pop_committed()`, `flush()`,
 `state_dict()`, `load_state_dict(d)`, `close()`, `next_id`, `usable`. Errors raised in a
 worker are raised again in the main process (same type and message: an `MvbaError` stays one
 line); a worker that dies is an `MvbaError`. Workers ignore SIGINT: Ctrl-C reaches the main

@@ -4,7 +4,9 @@
 
 Streaming: images are read a few frame sets ahead by a background thread and dropped after use.
 With `processes` > 1 and a rig that splits at its stereo pairs, the tracking runs in worker
-processes (`mvba.tracking.parallel`, same result) one frame set ahead of this loop.
+processes (`mvba.tracking.parallel`, same result) up to `lookahead` frame sets ahead of this
+loop, and every worker reads and decodes its own cameras' images (its own reader thread,
+checked by `read_frame_set` as here): this process decodes none and sends frame numbers only.
 Finished observations are appended to numbered chunk files in `<out>/.tracks.partial/`; every
 `checkpoint_every` frame sets the tracker's state (live features, last images, look-back window,
 statistics so far) is written there too, atomically and after the chunks it refers to. A re-run
@@ -230,7 +232,7 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         while pending:
             collect()
 
-    # the tracker (worker processes, if any) starts before the image reader thread
+    # the tracker (worker processes, if any) starts before any image reader thread
     tracker = make_tracker(cfg, rig, parallel=preview_dir is None)
     in_workers = isinstance(tracker, ProcessRigTracker)
     frames = it = preview = None
