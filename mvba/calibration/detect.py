@@ -319,9 +319,150 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
     ids = ci.ravel().astype(int)
     # pixel centres: x_big = upscale * (x + 0.5) - 0.5
     px = (cc.reshape(-1, 2).astype(np.float64) + 0.5) / max(upscale, 1) - 0.5
-    px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE)
+    px = _refine_charuco(gray, ids, px, target, subpix)
     order = np.argsort(ids)
     return ids[order], px[order], "charuco"
+
+
+# Edge-band refinement of ChArUco corners (`refine_charuco_edges`): the band around each of
+# the two board edges through a corner is EDGE_BAND_HALF_WIDTH px wide on either side and
+# reaches EDGE_BAND_LENGTH x the distance to the nearest grid neighbour along the edge (from
+# EDGE_BAND_MIN_T px off the corner); a corner it moves by more than EDGE_MAX_MOVE px keeps
+# its cornerSubPix estimate. Measured on rendered stereo2 sets (60 frames, 10x7 board, seeds
+# 1-8, docs/calibration.md "ChArUco corners"): see the values chosen there.
+EDGE_BAND_HALF_WIDTH = 1.25
+EDGE_BAND_LENGTH = 0.3
+EDGE_BAND_MIN_T = 0.5
+EDGE_MAX_MOVE = 1.0
+EDGE_ITERATIONS = 3
+
+
+def grid_neighbours(grid: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) row index of the (+1, -1) grid neighbour of each corner along i (axis 0) and
+    j (axis 1), -1 where that neighbour is not among the n corners; grid (n, 2) integer (i, j)."""
+    key = {(int(a), int(b)): k for k, (a, b) in enumerate(grid)}
+    nb = np.full((len(grid), 2, 2), -1)
+    for k, (i, j) in enumerate(grid):
+        for a, (di, dj) in enumerate(((1, 0), (0, 1))):
+            nb[k, a, 0] = key.get((int(i) + di, int(j) + dj), -1)
+            nb[k, a, 1] = key.get((int(i) - di, int(j) - dj), -1)
+    return nb
+
+
+def _edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray):
+    """Local frame of one board edge through corners q (m, 2): unit direction u and normal n
+    (m, 2), the distance s (m,) to the nearest neighbour along it, and the coefficients b, c
+    (m,) of the edge's offset h(t) = b t + c t^2 from the line (q, u), a parabola through both
+    neighbours (c = 0 with one). Pn (n + 1, 2) are the neighbour pixels (last row NaN)."""
+    vp, vm = Pn[nbp] - q, Pn[nbm] - q
+    hp, hm = np.isfinite(vp[:, 0]), np.isfinite(vm[:, 0])
+    vp0, vm0 = np.nan_to_num(vp), np.nan_to_num(vm)
+    chord = np.where((hp & hm)[:, None], vp0 - vm0, np.where(hp[:, None], vp0, -vm0))
+    u = chord / np.linalg.norm(chord, axis=1, keepdims=True)
+    n = np.stack([-u[:, 1], u[:, 0]], -1)
+    s = np.minimum(np.where(hp, np.linalg.norm(vp0, axis=1), np.inf),
+                   np.where(hm, np.linalg.norm(vm0, axis=1), np.inf))
+    tp, xp = np.sum(vp0 * u, 1), np.sum(vp0 * n, 1)
+    tm, xm = np.sum(vm0 * u, 1), np.sum(vm0 * n, 1)
+    den = tp * tm * (tm - tp)
+    two = hp & hm & (np.abs(den) > 1e-9)
+    d = np.where(two, den, 1.0)
+    b = np.where(two, (xp * tm ** 2 - xm * tp ** 2) / d, 0.0)
+    c = np.where(two, (xm * tp - xp * tm) / d, 0.0)
+    return u, n, s, b, c
+
+
+def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
+                         half_width: float = EDGE_BAND_HALF_WIDTH,
+                         length: float = EDGE_BAND_LENGTH, min_t: float = EDGE_BAND_MIN_T,
+                         iterations: int = EDGE_ITERATIONS, max_move: float = EDGE_MAX_MOVE
+                         ) -> np.ndarray:
+    """ChArUco corners px (n, 2) of one view (board grid indices grid (n, 2)) refined on the
+    two board edges through each corner instead of a square window.
+
+    cornerSubPix's condition g^T (p - q) = 0 is kept only for pixels p in a band of
+    +-half_width px around each edge, from min_t px to length x the neighbour distance along
+    it (3x3 Sobel gradient g; per half-edge only pixels whose gradient is within 45 deg of the
+    edge normal and has the half-edge's dominant sign). The squares' edges are curved in a
+    fisheye image: each edge is modelled by the parabola through the corner and its two grid
+    neighbours, the pixels are moved onto the straight line and g replaced by its component
+    along the line's normal; then q is the least-squares intersection of the two lines
+    (iterated). The markers inside the white squares, which a square window reaches on
+    squares of 7-15 px (1/8 square from the corner), lie off the bands and their edges have
+    the opposite gradient sign. Corners without a neighbour along both grid axes, without two
+    edge directions, or moved by more than max_move px keep their position."""
+    import cv2
+
+    out = px.astype(np.float64).copy()
+    nb = grid_neighbours(grid) if len(px) > 1 else np.full((len(px), 2, 2), -1)
+    idx = np.flatnonzero(np.all((nb >= 0).any(2), 1))
+    if not len(idx):
+        return out
+    g32 = gray.astype(np.float32)
+    gx = cv2.Sobel(g32, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(g32, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    H, W = gray.shape
+    Pn = np.vstack([out, np.full((1, 2), np.nan)])      # neighbours: the input positions
+    q = out[idx].copy()
+    ok = np.ones(len(idx), bool)
+    for _ in range(iterations):
+        A = np.zeros((len(idx), 2, 2))
+        rhs = np.zeros((len(idx), 2))
+        for a in (0, 1):
+            u, n, s, b, c = _edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1])
+            R = int(np.ceil(length * np.max(s))) + int(np.ceil(half_width)) + 1
+            o = np.arange(-R, R + 1)
+            off = np.stack(np.meshgrid(o, o), -1).reshape(-1, 2)                 # (K, 2)
+            p = np.round(q)[:, None, :] + off[None]                              # (m, K, 2)
+            xi = np.clip(p[..., 0], 0, W - 1).astype(int)
+            yi = np.clip(p[..., 1], 0, H - 1).astype(int)
+            g = np.stack([gx[yi, xi], gy[yi, xi]], -1).astype(np.float64)
+            t = np.einsum("mki,mi->mk", p - q[:, None, :], u)
+            pc = p - (b[:, None] * t + c[:, None] * t * t)[..., None] * n[:, None, :]
+            h = np.einsum("mki,mi->mk", pc - q[:, None, :], n)
+            gn = np.einsum("mki,mi->mk", g, n)
+            band = (np.abs(h) <= half_width) & (np.abs(t) >= min_t) \
+                & (np.abs(t) <= length * s[:, None]) \
+                & (np.abs(gn) > 0.7 * np.linalg.norm(g, axis=-1))
+            for side in (1.0, -1.0):
+                sb = band & (np.sign(t) == side)
+                sign = np.sign(np.sum(np.where(sb, gn, 0.0), 1))[:, None]
+                w = np.where(sb & (gn * sign > 0), gn * gn, 0.0)                # (m, K)
+                A += np.einsum("mk,mi,mj->mij", w, n, n)
+                rhs += np.einsum("mk,mi,mkj,mj->mi", w, n, pc, n)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] ** 2
+        good = det > 1e-6 * np.maximum(A[:, 0, 0] + A[:, 1, 1], 1e-12) ** 2
+        ok &= good
+        Ad = np.where(good[:, None, None], A, np.eye(2))
+        q = np.where(good[:, None], np.linalg.solve(Ad, np.where(good[:, None], rhs, q)[..., None]
+                                                    )[..., 0], q)
+    ok &= np.linalg.norm(q - out[idx], axis=1) <= max_move
+    out[idx[ok]] = q[ok]
+    return out
+
+
+def _refine_charuco(gray: np.ndarray, ids: np.ndarray, px: np.ndarray, target: Target,
+                    subpix: int) -> np.ndarray:
+    """ChArUco corners px (n, 2) with board ids `ids` (n,) refined in `gray`: cornerSubPix
+    (`refine_corners`, narrow window), then on the board edges (`refine_charuco_edges`)."""
+    if subpix <= 0:
+        return px
+    px = refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE)
+    return refine_charuco_edges(gray, px, _board_grid(target, ids))
+
+
+def _board_grid(target, ids: np.ndarray) -> np.ndarray:
+    """(n, 2) grid index (i, j) of corner ids (n,) of a Target, or of a BoardSet (global ids;
+    board b's i is offset by 1000 b, so that no corner neighbours one of another board)."""
+    if not hasattr(target, "targets"):
+        return target.grid_index()[ids]
+    b = target.board_of()[ids]
+    local = ids - target.offsets[b]
+    grid = np.zeros((len(ids), 2), int)
+    for k, t in enumerate(target.targets):
+        m = b == k
+        grid[m] = t.grid_index()[local[m]] + np.array([1000 * k, 0])
+    return grid
 
 
 def _charuco_parameters():
@@ -376,8 +517,7 @@ def _detect_charuco_set(gray: np.ndarray, boards, subpix: int, upscale: int
             continue
         px = (cc.reshape(-1, 2).astype(np.float64) + 0.5) / max(upscale, 1) - 0.5
         ids_out.append(ci.ravel().astype(int) + int(boards.offsets[b]))
-        px_out.append(refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR,
-                                     CHARUCO_MAX_MOVE))
+        px_out.append(_refine_charuco(gray, ci.ravel().astype(int), px, t, subpix))
     if not ids_out:
         return np.zeros(0, int), np.zeros((0, 2)), f"board not found ({n_markers} markers)"
     ids, px = np.concatenate(ids_out), np.concatenate(px_out)
@@ -485,8 +625,7 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
         return np.zeros(0, int), np.zeros((0, 2)), "board not found"
     ids = np.array(sorted(best))
     px = np.array([best[k][1] for k in ids])
-    return ids, refine_corners(gray, px, subpix, CHARUCO_SPACING_FACTOR, CHARUCO_MAX_MOVE), \
-        "charuco virtual views"
+    return ids, _refine_charuco(gray, ids, px, target, subpix), "charuco virtual views"
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
