@@ -50,4 +50,10 @@ def _summary(path) -> str:
         e = (gt.get(name) or {}).get("keyframes") or {}
         if e.get("status") == "ok":
             lines.append(f"  ATE (keyframes, SE3) {name:20s} {100 * e['ate_se3']['rmse']:.2f} cm")
+    se = (gt.get("ceres_batch") or {}).get("scale_error") or {}
+    if se.get("status") == "ok" and se.get("sigma_relative"):
+        post = se.get("sigma_relative_a_posteriori")
+        lines.append(f"  scale error (ceres_batch vs truth) {100 * se['relative']:+.3f} %, sigma "
+                     f"{100 * se['sigma_relative']:.3f} % a priori"
+                     + (f", {100 * post:.3f} % a posteriori" if post else ""))
     return "\n".join(lines)

@@ -195,6 +195,26 @@ def test_cli_export_and_compare(workspace, tmp_path):
     assert "ceres_batch" in r.output and "ATE" in r.output
 
 
+def test_cli_summary_states_the_scale_error_and_its_sigma(workspace, tmp_path):
+    import shutil
+
+    from cli.main import cli
+
+    ws = tmp_path / "ws"
+    shutil.copytree(workspace["ws"], ws)
+    r = CliRunner().invoke(cli, ["compare-batch", str(ws), "--sequence", str(workspace["seq"]),
+                                 "--no-reference", "--quiet"], standalone_mode=False)
+    assert r.exit_code == 0, r.output
+    se = json.loads((ws / "comparison.json").read_text())["ground_truth"]["ceres_batch"][
+        "scale_error"]
+    assert se["status"] == "ok" and se["sigma_relative"] > 0
+    assert abs(se["over_sigma"]) < 4.0, se            # a synthetic block: consistent with it
+    line = [x for x in r.output.splitlines() if x.strip().startswith("scale error")]
+    assert line == [f"  scale error (ceres_batch vs truth) {100 * se['relative']:+.3f} %, sigma "
+                    f"{100 * se['sigma_relative']:.3f} % a priori, "
+                    f"{100 * se['sigma_relative_a_posteriori']:.3f} % a posteriori"], r.output
+
+
 def test_cli_errors_are_one_line(tmp_path):
     import subprocess
     import sys
