@@ -52,3 +52,50 @@ def test_unwritable_location_is_a_clear_error(tmp_path):
     with pytest.raises(OutputError, match="cannot create output folder"):
         with atomic_dir(blocker / "ws"):
             pass
+
+
+def test_partial_folder_of_a_killed_run_is_removed_by_the_next_one(tmp_path):
+    """A process killed (SIGKILL: no cleanup runs) while writing into `atomic_dir`'s
+    temporary folder leaves `.out.XXXXXXXX.partial`; the next `atomic_dir(out)` removes it.
+    The folder of a live writer (flock held) is left alone, and so is a staging folder of
+    `staging_dir` (its journal: `recover` owns it) and another output's temporary folder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from mvba.io import atomic
+
+    out = tmp_path / "out"
+    script = ("import sys, time\nfrom mvba.io.atomic import atomic_dir\n"
+              "with atomic_dir(sys.argv[1]) as tmp:\n"
+              "    (tmp / 'half.bin').write_bytes(b'x' * 1000)\n"
+              "    print(tmp, flush=True)\n"
+              "    time.sleep(60)\n")
+    p = subprocess.Popen([sys.executable, "-c", script, str(out)], stdout=subprocess.PIPE,
+                         text=True)
+    try:
+        live = Path(p.stdout.readline().strip())
+        assert live.is_dir() and live.parent == tmp_path
+        with atomic.atomic_dir(tmp_path / "other"):       # a live writer's folder: kept
+            pass
+        with atomic.atomic_dir(out, overwrite=True) as tmp2:
+            (tmp2 / "a").write_text("1")
+        assert live.is_dir()                              # held by the live process
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    staging = tmp_path / f".out.{'s' * 8}.partial"        # looks like one, but has a journal
+    staging.mkdir()
+    (staging / atomic.JOURNAL).write_text("{}")
+    foreign = tmp_path / ".out.b.abcdefgh.partial"        # the temporary folder of `out.b`
+    foreign.mkdir()
+    time.sleep(0.05)
+    with atomic.atomic_dir(out, overwrite=True) as tmp3:
+        (tmp3 / "a").write_text("2")
+    assert not live.exists()
+    assert staging.is_dir() and foreign.is_dir()
+    assert (out / "a").read_text() == "2"

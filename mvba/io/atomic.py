@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -209,15 +211,17 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """
     path = Path(path)
     _recover_swap(path)
+    _remove_stale_partials(path)
     if path.exists() and not overwrite:
         raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
                           "or choose another output path")
     _check_parent(path)
-    tmp = None
+    tmp = lock = None
     try:
         with sigint_deferred():     # created and named at once: an interrupt cannot leave it
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial",
                                         dir=path.parent))
+            lock = _lock(tmp)       # held while this process lives: not stale for others
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
         yield tmp
         if _disk_full_after_writing(tmp):
@@ -232,6 +236,19 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     except BaseException:
         _rmtree(tmp)
         raise
+    finally:
+        _unlock(lock)
+
+
+def _remove_stale_partials(path: Path) -> None:
+    """Remove the ``.NAME.*.partial`` folders of `atomic_dir(path)` that a killed run (SIGKILL,
+    power cut: its cleanup never ran) left and no live process holds (`_held`)."""
+    name = re.compile(rf"\.{re.escape(path.name)}\.[a-z0-9_]{{8}}\.partial")  # mkdtemp's
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.partial"):
+        if (name.fullmatch(tmp.name) and tmp.is_dir() and not tmp.is_symlink()
+                and not (tmp / JOURNAL).exists() and not _held(tmp)):   # not a staging_dir
+            _rmtree(tmp)
+            logger.warning("%s: removed %s left by an interrupted run", path.parent, tmp.name)
 
 
 def _swap_in(tmp: Path, path: Path) -> None:
