@@ -643,8 +643,8 @@ def test_charuco_markers_of_few_pixels_decode_in_the_enlarged_image(square_px):
     """Squares of 13-14 px (markers of 10 px, 1.6 px per bit, as a 0.8 m board 1 m from a
     152 px/rad fisheye): the ArUco detector on the image itself finds few corners (measured
     5 / 5 of 54), on the 2x enlarged image 4-8x more (20 / 41), and these are at the true
-    pixels (median 0.19 / 0.15 px, max 0.28 / 0.27 px) after refinement in the original
-    image."""
+    pixels (median 0.060 / 0.049 px, max 0.20 / 0.15 px; cornerSubPix alone, before the edge
+    refinement: 0.19 / 0.15, max 0.28 / 0.27) after refinement in the original image."""
     from mvba.calibration.detect import detect_charuco
 
     tg = load_target_10x7()
@@ -653,7 +653,33 @@ def test_charuco_markers_of_few_pixels_decode_in_the_enlarged_image(square_px):
     ids, px, _ = detect_charuco(img, tg, 5, upscale=2)
     assert len(ids) >= 18 and len(ids) >= 3 * n1
     err = np.linalg.norm(px - truth[ids], axis=1)
-    assert 0.05 < np.median(err) < 0.3 and err.max() < 0.5
+    assert 0.02 < np.median(err) < 0.1 and err.max() < 0.3
+
+
+@pytest.mark.parametrize("square_px", [14, 20, 30])
+def test_charuco_edge_refinement_beats_cornersubpix(square_px):
+    """The same perspective board, corners started at the truth + 0.2 px noise: cornerSubPix
+    with the narrow ChArUco window, then `refine_charuco_edges` from its result. Measured
+    (median / max px): 14 px squares 0.158 / 0.273 -> 0.051 / 0.111, 20 px 0.154 / 0.232 ->
+    0.046 / 0.096, 30 px 0.163 / 0.377 -> 0.044 / 0.081. A corner without a grid neighbour along both
+    axes keeps its input position."""
+    from mvba.calibration.detect import (CHARUCO_SPACING_FACTOR, refine_charuco_edges,
+                                         refine_corners)
+
+    tg = load_target_10x7()
+    img, truth = _small_charuco_image(square_px, square_px)
+    rng = np.random.default_rng(1)
+    start = truth + rng.normal(0.0, 0.2, truth.shape)
+    sub = refine_corners(img, start, 5, CHARUCO_SPACING_FACTOR)
+    edge = refine_charuco_edges(img, sub, tg.grid_index())
+    e_sub = np.linalg.norm(sub - truth, axis=1)
+    e_edge = np.linalg.norm(edge - truth, axis=1)
+    assert np.median(e_edge) < 0.5 * np.median(e_sub)
+    assert e_edge.max() < 0.2 and e_edge.max() < 0.7 * e_sub.max()
+    # corners 0 and 1: neighbours along i only; corner 11 (i = 2, j = 1): none; all unchanged
+    keep = np.array([0, 1, 11])
+    out = refine_charuco_edges(img, sub[keep], tg.grid_index()[keep])
+    np.testing.assert_array_equal(out, sub[keep])
 
 
 def load_target_10x7():
