@@ -329,10 +329,13 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
 # reaches EDGE_BAND_LENGTH x the distance to the nearest grid neighbour along the edge (from
 # EDGE_BAND_MIN_T px off the corner); a corner it moves by more than EDGE_MAX_MOVE px keeps
 # its cornerSubPix estimate. Measured on rendered stereo2 sets (60 frames, 10x7 board, seeds
-# 1-8, docs/calibration.md "ChArUco corners"): see the values chosen there.
+# 1-8, docs/calibration.md "ChArUco corners, seeds 1-8"): corner error median 0.085-0.102 ->
+# 0.036-0.040 px, 95th percentile 0.35-0.37 -> 0.12-0.13 px; longer bands (0.45 x) are less
+# noisy but more biased inwards (focal errors up to 0.09 %), narrower ones (+-1 px) noisier.
 EDGE_BAND_HALF_WIDTH = 1.25
 EDGE_BAND_LENGTH = 0.3
 EDGE_BAND_MIN_T = 0.5
+EDGE_BAND_MAX_PX = 20.0      # cap of the band length (px): bounds the work on large squares
 EDGE_MAX_MOVE = 1.0
 EDGE_ITERATIONS = 3
 
@@ -382,8 +385,8 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
 
     cornerSubPix's condition g^T (p - q) = 0 is kept only for pixels p in a band of
     +-half_width px around each edge, from min_t px to length x the neighbour distance along
-    it (3x3 Sobel gradient g; per half-edge only pixels whose gradient is within 45 deg of the
-    edge normal and has the half-edge's dominant sign). The squares' edges are curved in a
+    it (at most EDGE_BAND_MAX_PX; 3x3 Sobel gradient g; per half-edge only pixels whose
+    gradient is within 45 deg of the edge normal and has the half-edge's dominant sign). The squares' edges are curved in a
     fisheye image: each edge is modelled by the parabola through the corner and its two grid
     neighbours, the pixels are moved onto the straight line and g replaced by its component
     along the line's normal; then q is the least-squares intersection of the two lines
@@ -410,7 +413,8 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
         rhs = np.zeros((len(idx), 2))
         for a in (0, 1):
             u, n, s, b, c = _edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1])
-            R = int(np.ceil(length * np.max(s))) + int(np.ceil(half_width)) + 1
+            tmax = np.minimum(length * s, EDGE_BAND_MAX_PX)                       # (m,)
+            R = int(np.ceil(np.max(tmax))) + int(np.ceil(half_width)) + 1
             o = np.arange(-R, R + 1)
             off = np.stack(np.meshgrid(o, o), -1).reshape(-1, 2)                 # (K, 2)
             p = np.round(q)[:, None, :] + off[None]                              # (m, K, 2)
@@ -422,7 +426,7 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
             h = np.einsum("mki,mi->mk", pc - q[:, None, :], n)
             gn = np.einsum("mki,mi->mk", g, n)
             band = (np.abs(h) <= half_width) & (np.abs(t) >= min_t) \
-                & (np.abs(t) <= length * s[:, None]) \
+                & (np.abs(t) <= tmax[:, None]) \
                 & (np.abs(gn) > 0.7 * np.linalg.norm(g, axis=-1))
             for side in (1.0, -1.0):
                 sb = band & (np.sign(t) == side)
