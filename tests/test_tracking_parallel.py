@@ -291,3 +291,28 @@ def test_workers_decode_their_images_with_the_one_process_result(quad, tmp_path,
         errors.append(str(e.value))
     assert errors[0] == errors[1] == ("cam1/000000: image is 300x200, the rig's cam1 is "
                                       "376x240; pass the rig.yaml of this camera (--rig)")
+
+
+@pytest.mark.slow
+def test_workers_read_videos_and_resume_mid_video(quad, tmp_path):
+    """One video per camera: the workers decode them (seeking to the checkpoint's frame set on
+    resume) and give the `processes: 1` result."""
+    rig, _, _, clean = quad
+    root = tmp_path / "vid"
+    root.mkdir()
+    for c, cam in enumerate(rig.names):
+        vw = cv2.VideoWriter(str(root / f"{cam}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 20.0,
+                             (376, 240), False)
+        for f in clean:
+            vw.write(f[c])
+        vw.release()
+    rig.save(root / "rig.yaml")
+    quick = {"checkpoint_every": 5, "outliers": {"long_gap": 8}}
+    one = load_tracks(track(dict(quick, processes=1), root, None, tmp_path / "one"))
+    out = tmp_path / "two"
+    track(quick, root, None, out, max_frames=7)                  # checkpoint at frame set 7
+    two = load_tracks(track(quick, root, None, out))
+    assert len(one) > 2000 and one.num_frames == N
+    for k in ("frame", "camera", "track_id", "pixel", "ray", "quality", "frame_status"):
+        assert np.array_equal(getattr(one, k), getattr(two, k)), k
+    assert one.stats["per_frame"] == two.stats["per_frame"]
