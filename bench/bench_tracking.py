@@ -194,9 +194,12 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
 
 def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
                  ) -> list[dict]:
-    """Peak RSS of the stage's main process and of its largest worker process
-    (RUSAGE_CHILDREN), taken before the result is loaded to count its observations (loading
-    1.87 M rows of 1,800 frame sets takes ~70 MB, which the earlier figures included)."""
+    """Peak RSS of the stage's main process (VmHWM of /proc/self/status: its own address
+    space; `ru_maxrss` is not, Linux carries the RSS peak of the process that spawned it over
+    the exec, here the bench process' ~230 MB) and of its largest worker process
+    (RUSAGE_CHILDREN; at least the main process' RSS when it started them, ~55 MB), taken
+    before the result is loaded to count its observations (loading 1.87 M rows of 1,800 frame
+    sets takes ~70 MB, which the earlier figures included). Linux only."""
     rig = Rig.load(src / "rig.yaml")
     rows = []
     for n in lengths:
@@ -207,7 +210,8 @@ def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
                     "t0 = time.perf_counter();"
                     "p = track({'threads': %d, 'processes': %d}, %r, None, %r);"
                     "dt = time.perf_counter() - t0;"
-                    "rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024;"
+                    "st = open('/proc/self/status').read().split('VmHWM:')[1].split();"
+                    "rss = int(st[0]) / 1024;"
                     "wrss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024;"
                     "n = load_tracks(p).stats['summary']['observations'];"
                     "print(json.dumps({'peak_rss_mb': rss, 'worker_peak_rss_mb': wrss, "
