@@ -682,6 +682,54 @@ def test_charuco_edge_refinement_beats_cornersubpix(square_px):
     np.testing.assert_array_equal(out, sub[keep])
 
 
+@pytest.mark.xfail(strict=True, reason="issue 3 (h3): the corners on the border of the visible "
+                   "grid are refined on a straight chord; the fix (second neighbour, "
+                   "/tmp/h3/h3_fix.patch) is not landed: it moves 3 of seeds 1-8 worse on "
+                   "rotation (docs/calibration.md)")
+@pytest.mark.parametrize("angle_deg", [30, 70, 85])
+def test_charuco_edge_model_at_the_border_of_the_grid(angle_deg):
+    """The edge model of `refine_charuco_edges` against the exact image of a board line (80 mm
+    squares, 0.8 m away, through the stereo2 fisheye camera): a corner with neighbours on both
+    sides gets the parabola through them; a corner with a neighbour on one side only (the
+    border of the visible grid, ~half the corners of a 10x7 board) gets the parabola through
+    its neighbour and the second neighbour beyond it. The straight chord used now misses the
+    curve by 0.09 / 0.25 / 0.34 px within the band (0.3 x spacing) at 30 / 70 / 85 deg and
+    pulls those corners inwards (docs/calibration.md). Measured max error with the second
+    neighbour: <= 0.0003 px two-sided, <= 0.0007 px one-sided."""
+    from mvba.calibration.detect import _edge_frame
+    from mvba.cameras import camera_from_colmap
+
+    cam = camera_from_colmap("OPENCV_FISHEYE", 752, 480,
+                             [152.0, 152.0, 376.3, 238.9, -0.015, 0.002, -0.0006, 5e-5])
+    a = math.radians(angle_deg)
+    p0 = np.array([math.sin(a), 0.0, math.cos(a)]) * 0.8
+    d = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    pix, _ = cam.project(p0 + np.arange(-1, 3)[:, None] * 0.08 * d)     # tau = -1, 0, 1, 2
+    dense, _ = cam.project(p0 + np.linspace(-0.08, 0.08, 2001)[:, None] * d)
+    q = pix[1:2]
+    pn = np.vstack([pix, np.full((1, 2), np.nan)])
+    none = np.array([len(pix)])
+
+    def model_error(*nbs):
+        u, n, s, b, c = _edge_frame(q, pn, *nbs)
+        t, h = (dense - q[0]) @ u[0], (dense - q[0]) @ n[0]
+        band = np.abs(t) <= 0.3 * s[0]
+        return np.abs(b[0] * t[band] + c[0] * t[band] ** 2 - h[band]).max()
+
+    assert model_error(np.array([2]), np.array([0])) < 0.002                # two-sided
+    straight = model_error(np.array([2]), none)                             # one-sided, chord
+    assert straight > 0.05
+    assert model_error(np.array([2]), none, np.array([3]), none) < 0.003   # + second neighbour
+    # the mirror case: the neighbours on the -u side only
+    u0 = pix[2] - pix[0]
+    mirror = np.vstack([pix[::-1], np.full((1, 2), np.nan)])              # tau = 2, 1, 0, -1
+    u, n, s, b, c = _edge_frame(q, mirror, none, np.array([1]), none, np.array([0]))
+    assert np.dot(u[0], u0) < 0                                            # u from the chord
+    t, h = (dense - q[0]) @ u[0], (dense - q[0]) @ n[0]
+    band = np.abs(t) <= 0.3 * s[0]
+    assert np.abs(b[0] * t[band] + c[0] * t[band] ** 2 - h[band]).max() < 0.003
+
+
 def load_target_10x7():
     return target_from_dict({"type": "charuco", "squares": [10, 7], "square_size": 0.08,
                              "marker_size": 0.06, "dictionary": "DICT_4X4_50"})
