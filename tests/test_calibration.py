@@ -682,19 +682,15 @@ def test_charuco_edge_refinement_beats_cornersubpix(square_px):
     np.testing.assert_array_equal(out, sub[keep])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 3 (h3): the corners on the border of the visible "
-                   "grid are refined on a straight chord; the fix (second neighbour, "
-                   "/tmp/h3/h3_fix.patch) is not landed: it moves 3 of seeds 1-8 worse on "
-                   "rotation (docs/calibration.md)")
 @pytest.mark.parametrize("angle_deg", [30, 70, 85])
 def test_charuco_edge_model_at_the_border_of_the_grid(angle_deg):
     """The edge model of `refine_charuco_edges` against the exact image of a board line (80 mm
     squares, 0.8 m away, through the stereo2 fisheye camera): a corner with neighbours on both
     sides gets the parabola through them; a corner with a neighbour on one side only (the
     border of the visible grid, ~half the corners of a 10x7 board) gets the parabola through
-    its neighbour and the second neighbour beyond it. The straight chord used now misses the
+    its neighbour and the second neighbour beyond it. The straight chord used before missed the
     curve by 0.09 / 0.25 / 0.34 px within the band (0.3 x spacing) at 30 / 70 / 85 deg and
-    pulls those corners inwards (docs/calibration.md). Measured max error with the second
+    pulled those corners inwards (docs/calibration.md). Measured max error with the second
     neighbour: <= 0.0003 px two-sided, <= 0.0007 px one-sided."""
     from mvba.calibration.detect import _edge_frame
     from mvba.cameras import camera_from_colmap

@@ -330,8 +330,12 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
 # EDGE_BAND_MIN_T px off the corner); a corner it moves by more than EDGE_MAX_MOVE px keeps
 # its cornerSubPix estimate. Measured on rendered stereo2 sets (60 frames, 10x7 board, seeds
 # 1-8, docs/calibration.md "ChArUco corners, seeds 1-8"): corner error median 0.085-0.102 ->
-# 0.036-0.040 px, 95th percentile 0.35-0.37 -> 0.12-0.13 px; longer bands (0.45 x) are less
-# noisy but more biased inwards (focal errors up to 0.09 %), narrower ones (+-1 px) noisier.
+# 0.034-0.037 px, 95th percentile 0.35-0.37 -> 0.12-0.14 px; narrower bands (+-1 px) are
+# noisier. The corners on the border of the visible grid (one neighbour along an axis, ~half of
+# a 10x7 board's) take the curve through their neighbour and the second neighbour: a straight
+# chord there missed the curved edge by up to 0.1-0.3 px within the band and pulled the corners
+# inwards (mean radial error -0.002 .. -0.017 px, focal -0.01 .. -0.07 %; now -0.001 .. -0.002
+# px, focal -0.031 .. +0.015 %).
 EDGE_BAND_HALF_WIDTH = 1.25
 EDGE_BAND_LENGTH = 0.3
 EDGE_BAND_MIN_T = 0.5
@@ -340,23 +344,28 @@ EDGE_MAX_MOVE = 1.0
 EDGE_ITERATIONS = 3
 
 
-def grid_neighbours(grid: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) row index of the (+1, -1) grid neighbour of each corner along i (axis 0) and
-    j (axis 1), -1 where that neighbour is not among the n corners; grid (n, 2) integer (i, j)."""
+def grid_neighbours(grid: np.ndarray, step: int = 1) -> np.ndarray:
+    """(n, 2, 2) row index of the (+step, -step) grid neighbour of each corner along i (axis 0)
+    and j (axis 1), -1 where that neighbour is not among the n corners; grid (n, 2) integer
+    (i, j)."""
     key = {(int(a), int(b)): k for k, (a, b) in enumerate(grid)}
     nb = np.full((len(grid), 2, 2), -1)
     for k, (i, j) in enumerate(grid):
-        for a, (di, dj) in enumerate(((1, 0), (0, 1))):
+        for a, (di, dj) in enumerate(((step, 0), (0, step))):
             nb[k, a, 0] = key.get((int(i) + di, int(j) + dj), -1)
             nb[k, a, 1] = key.get((int(i) - di, int(j) - dj), -1)
     return nb
 
 
-def _edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray):
+def _edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray,
+                nbp2: np.ndarray | None = None, nbm2: np.ndarray | None = None):
     """Local frame of one board edge through corners q (m, 2): unit direction u and normal n
     (m, 2), the distance s (m,) to the nearest neighbour along it, and the coefficients b, c
-    (m,) of the edge's offset h(t) = b t + c t^2 from the line (q, u), a parabola through both
-    neighbours (c = 0 with one). Pn (n + 1, 2) are the neighbour pixels (last row NaN)."""
+    (m,) of the edge's offset h(t) = b t + c t^2 from the line (q, u): the parabola through
+    both neighbours nbp, nbm (m,) or, where one of them is missing (a corner on the border of
+    the visible grid), through the other one and the second neighbour nbp2 / nbm2 beyond it on
+    the same side; c = 0 with a single neighbour. Pn (n + 1, 2) are the neighbour pixels (last
+    row NaN, the index of a missing neighbour)."""
     vp, vm = Pn[nbp] - q, Pn[nbm] - q
     hp, hm = np.isfinite(vp[:, 0]), np.isfinite(vm[:, 0])
     vp0, vm0 = np.nan_to_num(vp), np.nan_to_num(vm)
@@ -365,6 +374,16 @@ def _edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray)
     n = np.stack([-u[:, 1], u[:, 0]], -1)
     s = np.minimum(np.where(hp, np.linalg.norm(vp0, axis=1), np.inf),
                    np.where(hm, np.linalg.norm(vm0, axis=1), np.inf))
+    if nbp2 is not None and nbm2 is not None:
+        # one-sided corners: the second neighbour on the present side stands in for the
+        # missing one (the parabola is then extrapolated onto the other half-edge)
+        vp2, vm2 = Pn[nbp2] - q, Pn[nbm2] - q
+        use_p2 = hp & ~hm & np.isfinite(vp2[:, 0])
+        use_m2 = hm & ~hp & np.isfinite(vm2[:, 0])
+        vm0 = np.where(use_p2[:, None], vp2, vm0)
+        vp0 = np.where(use_m2[:, None], vm2, vp0)
+        hp, hm = hp | use_m2, hm | use_p2
+        vp0, vm0 = np.nan_to_num(vp0), np.nan_to_num(vm0)
     tp, xp = np.sum(vp0 * u, 1), np.sum(vp0 * n, 1)
     tm, xm = np.sum(vm0 * u, 1), np.sum(vm0 * n, 1)
     den = tp * tm * (tm - tp)
@@ -388,7 +407,8 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
     it (at most EDGE_BAND_MAX_PX; 3x3 Sobel gradient g; per half-edge only pixels whose
     gradient is within 45 deg of the edge normal and has the half-edge's dominant sign). The squares' edges are curved in a
     fisheye image: each edge is modelled by the parabola through the corner and its two grid
-    neighbours, the pixels are moved onto the straight line and g replaced by its component
+    neighbours (a corner with a neighbour on one side only: that neighbour and the second one
+    beyond it; a single neighbour: a straight line), the pixels are moved onto the straight line and g replaced by its component
     along the line's normal; then q is the least-squares intersection of the two lines
     (iterated). The markers inside the white squares, which a square window reaches on
     squares of 7-15 px (1/8 square from the corner), lie off the bands and their edges have
@@ -398,6 +418,7 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
 
     out = px.astype(np.float64).copy()
     nb = grid_neighbours(grid) if len(px) > 1 else np.full((len(px), 2, 2), -1)
+    nb2 = grid_neighbours(grid, 2) if len(px) > 1 else np.full((len(px), 2, 2), -1)
     idx = np.flatnonzero(np.all((nb >= 0).any(2), 1))
     if not len(idx):
         return out
@@ -412,7 +433,8 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
         A = np.zeros((len(idx), 2, 2))
         rhs = np.zeros((len(idx), 2))
         for a in (0, 1):
-            u, n, s, b, c = _edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1])
+            u, n, s, b, c = _edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1],
+                                        nb2[idx, a, 0], nb2[idx, a, 1])
             tmax = np.minimum(length * s, EDGE_BAND_MAX_PX)                       # (m,)
             R = int(np.ceil(np.max(tmax))) + int(np.ceil(half_width)) + 1
             o = np.arange(-R, R + 1)
