@@ -4,8 +4,8 @@ detection + refinement against the truth, and the calibration it gives against i
 targets (focal <= 0.05 %, principal point <= 0.1 px, cam_from_rig <= 0.01 deg, <= 0.5 mm).
 
 The set is rendered with `seed: 3`: of seeds 1-8 (docs/calibration.md, "ChArUco corners") the
-one with the largest cam_from_rig error before the one-sided edge model (0.0077 deg; 0.0060 deg
-with it, every seed meeting every target). Numbers measured on this set: the bounds are
+one with the largest cam_from_rig error before the one-sided edge model (0.0077 deg; with it
+and 0.45 x bands 0.0036 deg, every seed meeting every target). Numbers measured on this set: the bounds are
 two-sided windows around them, so that a change of the detection in either direction shows."""
 from __future__ import annotations
 
@@ -60,13 +60,13 @@ def test_charuco_corners_against_truth(charuco_set):
     err, radial = _errors(data, det, det.pixel)
     # cornerSubPix alone (before the edge refinement): 4906 corners, median 0.098 px, 95th
     # percentile 0.354 px, mean radial +0.008 px
-    assert 4400 <= len(err) <= 5400                      # measured 4921 corners in 116 views
+    assert 4400 <= len(err) <= 5400                      # measured 4920 corners in 116 views
     assert 105 <= det.found.sum() <= 120                 # of 120 images
     assert info["charuco_views"] >= 100                  # measured 114 in the fisheye images
-    assert 0.026 <= np.median(err) <= 0.048              # measured 0.035 px
-    assert 0.09 <= np.percentile(err, 95) <= 0.16        # measured 0.122 px
+    assert 0.019 <= np.median(err) <= 0.036              # measured 0.026 px (0.3 x: 0.035)
+    assert 0.075 <= np.percentile(err, 95) <= 0.14       # measured 0.103 px (0.3 x: 0.122)
     # the straight one-sided edges gave -0.006 px (seeds 1-8: -0.002 .. -0.017 px by angle)
-    assert -0.004 <= np.mean(radial) <= 0.002            # measured -0.0013 px
+    assert -0.005 <= np.mean(radial) <= 0.001            # measured -0.0022 px
 
 
 def test_narrow_window_beats_the_wide_one(charuco_set):
@@ -114,10 +114,11 @@ def test_edge_refinement_beats_cornersubpix(charuco_set):
 
 
 def test_charuco_calibration_meets_the_targets(charuco_set):
-    """Measured: focal 0.011 / 0.028 % (fx -0.008 / -0.022 %), principal point 0.021 / 0.007
-    px, cam_from_rig 0.0060 deg / 0.05 mm, 25 corners beyond 90 deg; the reported focal sigma
-    0.013 / 0.014 % (straight one-sided edges: focal 0.025 / 0.041 %, 0.0077 deg; before the
-    edge refinement: 0.0060 deg, focal sigma 0.034 / 0.036 %)."""
+    """Measured: focal 0.003 / 0.013 % (fx -0.003 / -0.013 %), principal point 0.014 / 0.015
+    px, cam_from_rig 0.0036 deg / 0.03 mm, 25 corners beyond 90 deg; the reported focal sigma
+    0.011 / 0.012 % (0.3 x bands: focal 0.011 / 0.028 %, 0.0060 deg; straight one-sided edges:
+    focal 0.025 / 0.041 %, 0.0077 deg; before the edge refinement: 0.0060 deg, focal sigma
+    0.034 / 0.036 %)."""
     data, _, target, det, _ = charuco_set
     res = calibrate_detections(det, target, CalibrationConfig())
     truth = Rig.load(data / "rig.yaml")
@@ -138,4 +139,4 @@ def test_charuco_calibration_meets_the_targets(charuco_set):
     assert 1000 * np.linalg.norm(est.translation - ta) <= 0.5
     beyond = int(np.sum(res.ray_angle_deg > 90))
     assert 8 <= beyond <= 40                             # measured 25
-    assert 4300 <= len(res.obs) <= 5200                  # measured 4868 corners used
+    assert 4300 <= len(res.obs) <= 5200                  # measured 4875 corners used

@@ -329,15 +329,17 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
 # reaches EDGE_BAND_LENGTH x the distance to the nearest grid neighbour along the edge (from
 # EDGE_BAND_MIN_T px off the corner); a corner it moves by more than EDGE_MAX_MOVE px keeps
 # its cornerSubPix estimate. Measured on rendered stereo2 sets (60 frames, 10x7 board, seeds
-# 1-8, docs/calibration.md "ChArUco corners, seeds 1-8"): corner error median 0.085-0.102 ->
-# 0.034-0.037 px, 95th percentile 0.35-0.37 -> 0.12-0.14 px; narrower bands (+-1 px) are
-# noisier. The corners on the border of the visible grid (one neighbour along an axis, ~half of
-# a 10x7 board's) take the curve through their neighbour and the second neighbour: a straight
-# chord there missed the curved edge by up to 0.1-0.3 px within the band and pulled the corners
-# inwards (mean radial error -0.002 .. -0.017 px, focal -0.01 .. -0.07 %; now -0.001 .. -0.002
-# px, focal -0.031 .. +0.015 %).
+# 1-8, docs/calibration.md "ChArUco corners, seeds 1-8"): corner error median 0.085-0.102 px
+# (cornerSubPix) -> 0.026 px over the seeds' 39,900 corners, 95th percentile 0.35-0.37 -> 0.10
+# px; narrower bands (+-1 px) are noisier. The corners on the border of the visible grid (one
+# neighbour along an axis, ~half of a 10x7 board's) take the curve through their neighbour and
+# the second neighbour: a straight chord there missed the curved edge by up to 0.1-0.3 px
+# within the band and pulled the corners inwards, the more the longer the band (mean radial
+# error -0.002 .. -0.017 px, focal -0.01 .. -0.07 % at 0.3 x, up to -0.09 % at 0.45 x). With
+# the curve the bias is gone (-0.001 .. -0.003 px) and the longer band 0.45 x is the better one
+# (0.3 x: median 0.035 px, rotation max 0.0060 deg; 0.45 x: 0.026 px, 0.0040 deg).
 EDGE_BAND_HALF_WIDTH = 1.25
-EDGE_BAND_LENGTH = 0.3
+EDGE_BAND_LENGTH = 0.45
 EDGE_BAND_MIN_T = 0.5
 EDGE_BAND_MAX_PX = 20.0      # cap of the band length (px): bounds the work on large squares
 EDGE_MAX_MOVE = 1.0
