@@ -53,7 +53,10 @@ add, so the 6x6 blocks are mapped to mvba's ``[omega, v]`` left perturbation
 mvba's (the adjoint of ``rig_from_cam0``). The default backend (``covariance_backend: numpy``,
 `covariance_numpy`) computes the same quantity from mvba's analytic camera Jacobians, directly in
 mvba's tangents (agrees to < 1e-5 relative, less time); pycolmap's estimator is the other choice
-and is used for the one-camera ``TWO_CAMS_FROM_WORLD`` gauge.
+and is used for the one-camera ``TWO_CAMS_FROM_WORLD`` gauge. From the *joint* covariance the
+numpy backend also gives the sigma of the block's scale (`trajectory_scale_gradient`:
+``covariance.trajectory_scale_sigma``), and the refined rig carries the posterior sigma blocks
+of the calibration (`posterior_sigma`).
 """
 from __future__ import annotations
 
@@ -779,8 +782,7 @@ def trajectory_scale_gradient(model, frame_col: np.ndarray, frames) -> np.ndarra
     relative change ``ds / s = sum_i (c_i - c_mean) . dc_i / sum_i |c_i - c_mean|^2`` is the
     change of the Sim3 (Umeyama) scale against any reference the block is close to. With mvba's
     left perturbation ``[omega, v]`` of rig_from_world, ``dc_i = -R_i^T v_i``. Entries of frames
-    without a block (``frame_col < 0``: held) are zero; the sign of the gradient is immaterial
-    for the variance ``g^T Cov g``."""
+    without a block (``frame_col < 0``: held) are zero."""
     frames = np.asarray(frames, dtype=int)
     R, t = model.rig_from_world_R[frames], model.rig_from_world_t[frames]
     c = -np.einsum("nba,nb->na", R, t)
