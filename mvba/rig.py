@@ -250,7 +250,7 @@ class Rig:
         return cls(cameras, pairs)
 
 
-def _reject_unknown(data: dict, known: set[str], source: str, prefix: str) -> None:
+def _reject_unknown(data: dict, known, source: str, prefix: str) -> None:
     for k in data:
         if k not in known:
             raise ConfigError(f"{source}: unknown key '{prefix}{k}' (known keys: "

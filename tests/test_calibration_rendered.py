@@ -31,6 +31,34 @@ def cam_from_rig_errors(truth: Rig, est: Rig, k: int) -> tuple[np.ndarray, np.nd
     return so3_log(b.rotation_matrix @ Ra.T), b.translation - ta
 
 
+def room_against_truth(paths, data, focal_max: float, pp_max: float, rot_max_deg: float,
+                       t_max_mm: float) -> tuple[dict, list]:
+    """The calibrated rig of a room run against the truth: focal (relative), principal point
+    (px), cam_from_rig rotation (deg) and translation (mm) below their bounds, and every
+    rotation component within 4 of its reported sigma. Returns (report, [(e_rot, e_t, s_rot,
+    s_t) per camera 1..]) for further checks (rad, m)."""
+    truth = Rig.load(data / "rig.yaml")
+    est = Rig.load(paths["rig"])
+    rep = json.loads(paths["report"].read_text())
+    errors = []
+    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
+        pa, pb = a.camera.params, b.camera.params
+        assert np.abs(pb[:2] / pa[:2] - 1).max() < focal_max, a.name
+        assert np.abs(pb[2:4] - pa[2:4]).max() < pp_max, a.name
+        if k == 0:
+            continue
+        e_rot, e_t = cam_from_rig_errors(truth, est, k)
+        assert math.degrees(np.linalg.norm(e_rot)) < rot_max_deg, a.name
+        assert 1000 * np.linalg.norm(e_t) < t_max_mm, a.name
+        cr = rep["cameras"][k]["cam_from_rig"]
+        s_rot = np.radians(cr["sigma_rotation_deg"])
+        s_t = np.array(cr["sigma_translation_mm"]) / 1000
+        # camera-frame rotation error vs its sigma (the report's axes are the camera's)
+        assert np.all(np.abs(e_rot) < 4 * s_rot + 1e-7), a.name
+        errors.append((e_rot, e_t, s_rot, s_t))
+    return rep, errors
+
+
 @pytest.fixture(scope="module")
 def sample_run(tmp_path_factory, repo_root):
     data = repo_root / "sample_data" / "calib"
@@ -113,26 +141,11 @@ def test_room_calibration_against_truth(room_run):
     in a window around the measured ones (a model that ignored the board layout or
     mis-weighted the corners would move them)."""
     data, paths = room_run
-    truth = Rig.load(data / "rig.yaml")
-    est = Rig.load(paths["rig"])
-    rep = json.loads(paths["report"].read_text())
-    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
-        pa, pb = a.camera.params, b.camera.params
-        assert np.abs(pb[:2] / pa[:2] - 1).max() < 0.0008, a.name           # 0.08 %
-        assert np.abs(pb[2:4] - pa[2:4]).max() < 0.15, a.name
-        if k == 0:
-            continue
-        e_rot, e_t = cam_from_rig_errors(truth, est, k)
-        assert math.degrees(np.linalg.norm(e_rot)) < 0.04, a.name
-        assert 1000 * np.linalg.norm(e_t) < 0.8, a.name
-        cr = rep["cameras"][k]["cam_from_rig"]
-        s_rot = np.radians(cr["sigma_rotation_deg"])
-        s_t = np.array(cr["sigma_translation_mm"]) / 1000
-        assert 0.004 < math.degrees(np.linalg.norm(s_rot)) < 0.03, a.name
-        assert 0.1 < 1000 * np.linalg.norm(s_t) < 0.8, a.name
-        # camera-frame rotation error vs its sigma (the report's axes are the camera's)
-        assert np.all(np.abs(e_rot) < 4 * s_rot + 1e-7), a.name
-        assert np.all(np.abs(e_t) < 4 * s_t + 1e-7), a.name
+    _, errors = room_against_truth(paths, data, 0.0008, 0.15, 0.04, 0.8)  # focal 0.08 %
+    for e_rot, e_t, s_rot, s_t in errors:
+        assert 0.004 < math.degrees(np.linalg.norm(s_rot)) < 0.03
+        assert 0.1 < 1000 * np.linalg.norm(s_t) < 0.8
+        assert np.all(np.abs(e_t) < 4 * s_t + 1e-7)
 
 
 def test_room_report_lists_boards_and_detections(room_run):
@@ -188,21 +201,7 @@ def test_charuco_room_calibration_against_truth(charuco_room_run):
     forward one through the board layout (errors within 4 sigma). Measured: see
     CHARUCO_ROOM_FRAMES; the 60-frame room meets all of issue 3's targets (docs/calibration.md)."""
     data, paths = charuco_room_run
-    truth = Rig.load(data / "rig.yaml")
-    est = Rig.load(paths["rig"])
-    rep = json.loads(paths["report"].read_text())
-    for k, (a, b) in enumerate(zip(truth.cameras, est.cameras)):
-        pa, pb = a.camera.params, b.camera.params
-        assert np.abs(pb[:2] / pa[:2] - 1).max() < FOCAL_MAX, a.name
-        assert np.abs(pb[2:4] - pa[2:4]).max() < PP_MAX, a.name
-        if k == 0:
-            continue
-        e_rot, e_t = cam_from_rig_errors(truth, est, k)
-        assert math.degrees(np.linalg.norm(e_rot)) < ROT_MAX_DEG, a.name
-        assert 1000 * np.linalg.norm(e_t) < T_MAX_MM, a.name
-        cr = rep["cameras"][k]["cam_from_rig"]
-        s_rot = np.radians(cr["sigma_rotation_deg"])
-        assert np.all(np.abs(e_rot) < 4 * s_rot + 1e-7), a.name
+    rep, _ = room_against_truth(paths, data, FOCAL_MAX, PP_MAX, ROT_MAX_DEG, T_MAX_MM)
     s = rep["summary"]
     assert s["frames_used"] == CHARUCO_ROOM_FRAMES and s["rejected_views"] <= 2
     assert BEYOND_90[0] <= s["corners_beyond_90deg"] <= BEYOND_90[1]

@@ -419,25 +419,24 @@ def test_noise_free_handover_stays_at_truth():
           f"{max(d_old.values()):.1e}, 100 km sphere {max(d_sphere.values()):.1e})")
 
 
-@pytest.mark.parametrize("duplicates", [False, True])
-def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
-    """`_reduced_normal_matrix` (per-image GEMMs, scatter of J_c^T J_p, closed-form point
-    inverses) against the Schur complement of an explicitly assembled dense Jacobian; with a
-    point seen twice in one image the scatter must still add both observations."""
-    from mvba.ba.colmap_batch import _reduced_normal_matrix
-
-    rng = np.random.default_rng(3)
-    F, C, Q, k = 4, 2, 7, 3
-    # columns: frames 1..3 variable (6 each), sensor of camera 1 (6), intrinsics k per camera
+def _random_block(seed: int, Q: int, k: int, p_seen: float, duplicate: int | None):
+    """A random reduced-system problem and its dense Jacobian: 4 frames (1..3 variable, 6
+    columns each), 2 cameras (camera 1's sensor variable), k intrinsics per camera, Q points
+    seen with probability p_seen plus one constant (far) point per image, observation
+    `duplicate` repeated (a point seen twice in one image) unless None. Observations are
+    camera-major, as covariance_numpy sorts them."""
+    rng = np.random.default_rng(seed)
+    F, C = 4, 2
     fcol = {1: 0, 2: 6, 3: 12}
     scol = {1: 18}
     intr = [(24, k), (24 + k, k)]
     n = 24 + 2 * k
-    obs = [(f, c, p) for f in range(F) for c in range(C) for p in range(Q) if rng.random() < 0.7]
-    obs += [(f, c, -1) for f in range(F) for c in range(C)]          # a constant (far) point
-    if duplicates:
-        obs.append(obs[3])
-    obs.sort(key=lambda o: (o[1], o[0]))            # camera-major, as covariance_numpy sorts
+    obs = [(f, c, p) for f in range(F) for c in range(C) for p in range(Q)
+           if rng.random() < p_seen]
+    obs += [(f, c, -1) for f in range(F) for c in range(C)]
+    if duplicate is not None:
+        obs.append(obs[duplicate])
+    obs.sort(key=lambda o: (o[1], o[0]))
     of, oc, op = (np.array([o[i] for o in obs]) for i in range(3))
     O, W = len(obs), 12 + k
     Lo = rng.normal(size=(O, 2, W))
@@ -452,14 +451,25 @@ def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
         J[r, intr[oc[o]][0]:intr[oc[o]][0] + k] += Lo[o, :, 12:12 + k]
         if op[o] >= 0:
             J[r, n + 3 * op[o]:n + 3 * op[o] + 3] += Jpt[o]
+    args = (Lo, Jpt, of * C + oc, np.array([fcol.get(f, -1) for f in of]),
+            np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n)
+    return rng, J, n, args
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
+    """`_reduced_normal_matrix` (per-image GEMMs, scatter of J_c^T J_p, closed-form point
+    inverses) against the Schur complement of an explicitly assembled dense Jacobian; with a
+    point seen twice in one image the scatter must still add both observations."""
+    from mvba.ba.colmap_batch import _reduced_normal_matrix
+
+    Q = 7
+    _, J, n, args = _random_block(3, Q, 3, 0.7, 3 if duplicates else None)
     N = J.T @ J
     damping = 1e-8
     Npp = N[n:, n:] + damping * np.eye(3 * Q)
     ref = N[:n, :n] - N[:n, n:] @ np.linalg.solve(Npp, N[n:, :n])
-    S = _reduced_normal_matrix(Lo, Jpt, of * C + oc,
-                               np.array([fcol.get(f, -1) for f in of]),
-                               np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n,
-                               damping)
+    S = _reduced_normal_matrix(*args, damping)
     np.testing.assert_allclose(S, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
@@ -469,38 +479,13 @@ def test_reduced_gradient_and_point_step_equal_the_dense_gauss_newton_step(dupli
     step give the same Gauss-Newton step as solving the full dense (damped) normal equations."""
     from mvba.ba.colmap_batch import _reduced_normal_matrix
 
-    rng = np.random.default_rng(7)
-    F, C, Q, k = 4, 2, 9, 2
-    fcol = {1: 0, 2: 6, 3: 12}
-    scol = {1: 18}
-    intr = [(24, k), (24 + k, k)]
-    n = 24 + 2 * k
-    obs = [(f, c, p) for f in range(F) for c in range(C) for p in range(Q) if rng.random() < 0.8]
-    obs += [(f, c, -1) for f in range(F) for c in range(C)]
-    if duplicates:
-        obs.append(obs[5])
-    obs.sort(key=lambda o: (o[1], o[0]))
-    of, oc, op = (np.array([o[i] for o in obs]) for i in range(3))
-    O, W = len(obs), 12 + k
-    Lo = rng.normal(size=(O, 2, W))
-    Jpt = rng.normal(size=(O, 2, 3))
-    r = rng.normal(size=(O, 2))
-    J = np.zeros((2 * O, n + 3 * Q))
-    for o in range(O):
-        rr = slice(2 * o, 2 * o + 2)
-        if of[o] in fcol:
-            J[rr, fcol[of[o]]:fcol[of[o]] + 6] += Lo[o, :, 0:6]
-        if oc[o] in scol:
-            J[rr, scol[oc[o]]:scol[oc[o]] + 6] += Lo[o, :, 6:12]
-        J[rr, intr[oc[o]][0]:intr[oc[o]][0] + k] += Lo[o, :, 12:12 + k]
-        if op[o] >= 0:
-            J[rr, n + 3 * op[o]:n + 3 * op[o] + 3] += Jpt[o]
+    Q = 9
+    rng, J, n, args = _random_block(7, Q, 2, 0.8, 5 if duplicates else None)
+    r = rng.normal(size=(J.shape[0] // 2, 2))
     damping = 1e-8
     N = J.T @ J + np.diag(np.r_[np.zeros(n), np.full(3 * Q, damping)])
     ref = -np.linalg.solve(N, J.T @ r.reshape(-1))
-    S, g, point_step = _reduced_normal_matrix(
-        Lo, Jpt, of * C + oc, np.array([fcol.get(f, -1) for f in of]),
-        np.array([scol.get(c, -1) for c in oc]), intr, oc, op, Q, n, damping, res=r)
+    S, g, point_step = _reduced_normal_matrix(*args, damping, res=r)
     dc = -np.linalg.solve(S, g)
     np.testing.assert_allclose(dc, ref[:n], rtol=1e-7, atol=1e-9 * np.abs(ref).max())
     np.testing.assert_allclose(point_step(dc), ref[n:].reshape(Q, 3), rtol=1e-7,

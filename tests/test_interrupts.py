@@ -67,26 +67,46 @@ def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: fl
               ) -> tuple[int, str]:
     """Run `mvba ARGV`, send SIGINT to its process group as soon as `ready()` holds; (exit
     code, stderr)."""
+    rc, text, _ = _interrupt_after(argv, ready, 0.0, tmp, timeout)
+    return rc, text
+
+
+def _interrupt_after(argv: list[str], ready: Callable[[], bool], delay: float, tmp: Path,
+                     timeout: float = 300) -> tuple[int, str, float]:
+    """Run `mvba ARGV`; SIGINT to its process group (as a terminal's Ctrl-C) `delay` seconds
+    after `ready()` holds (none when the process ends before); (exit code, stderr, seconds
+    from `ready()` to the end). A process that ends before `ready()` fails the test."""
+    t_ready = []
+
+    def later() -> bool:
+        if not t_ready and ready():
+            t_ready.append(time.monotonic())
+        return bool(t_ready) and time.monotonic() - t_ready[0] >= delay
+
     err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
     p = spawn(argv, err_path)
     t0 = time.monotonic()
     try:
-        while not ready():
+        while not later():
             if p.poll() is not None:
-                pytest.fail(f"mvba {' '.join(argv)} ended (exit {p.returncode}) before the sign "
-                            f"of progress: {err_path.read_text()[-2000:]}")
+                if not t_ready:
+                    pytest.fail(f"mvba {' '.join(argv)} ended (exit {p.returncode}) before the "
+                                f"sign of progress: {err_path.read_text()[-2000:]}")
+                break                           # finished within the delay: no Ctrl-C
             if time.monotonic() - t0 > timeout:
                 pytest.fail(f"no sign of progress within {timeout} s")
-            time.sleep(0.005)
-        os.killpg(p.pid, signal.SIGINT)        # as a terminal's Ctrl-C: the whole group
+            time.sleep(0.002)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
         rc = p.wait(timeout=timeout)
+        t_end = time.monotonic()
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)    # what is left of it (worker processes)
         p.wait()
     text = err_path.read_text()
     err_path.unlink()
-    return rc, text
+    return rc, text, t_end - t_ready[0]
 
 
 def assert_interrupted(rc: int, err: str) -> None:
@@ -702,43 +722,6 @@ run_stage(cmd)
 
 
 # =============================================================================== random moments
-def _interrupt_after(argv: list[str], ready: Callable[[], bool], delay: float, tmp: Path,
-                     timeout: float = 300) -> tuple[int, str, float]:
-    """As `interrupt`, the Ctrl-C `delay` seconds after `ready()` (none when the process ends
-    before); (exit code, stderr, seconds from `ready()` to the end)."""
-    t_ready = []
-
-    def later() -> bool:
-        if not t_ready and ready():
-            t_ready.append(time.monotonic())
-        return bool(t_ready) and time.monotonic() - t_ready[0] >= delay
-
-    err_path = tmp / f"stderr_{time.monotonic_ns()}.txt"
-    p = spawn(argv, err_path)
-    t0 = time.monotonic()
-    try:
-        while not later():
-            if p.poll() is not None:
-                if not t_ready:
-                    pytest.fail(f"mvba {' '.join(argv)} ended (exit {p.returncode}) before the "
-                                f"sign of progress: {err_path.read_text()[-2000:]}")
-                break                           # finished within the delay: no Ctrl-C
-            if time.monotonic() - t0 > timeout:
-                pytest.fail(f"no sign of progress within {timeout} s")
-            time.sleep(0.002)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-        rc = p.wait(timeout=timeout)
-        t_end = time.monotonic()
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(p.pid, signal.SIGKILL)
-        p.wait()
-    text = err_path.read_text()
-    err_path.unlink()
-    return rc, text, t_end - t_ready[0]
-
-
 @pytest.mark.parametrize("kind", ["export", "compare-batch"])
 def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_path, kind,
                                                                           big_workspace):
