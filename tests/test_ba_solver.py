@@ -201,9 +201,9 @@ def test_incremental_schur_complement_equals_rebuild_from_scratch():
     pb = _problem(seed=2)
     ba, _ = _incremental(pb, flush=0)
     K = ba.num_poses
-    W, v = ba._W[:6 * K, :6 * K].copy(), ba._v[:6 * K].copy()
+    W, v = ba._sys.dense(), ba._v[:6 * K].copy()
     b = ba.copy()
-    b._W[:] = 0.0
+    b._sys.reset()
     b._v[:] = 0.0
     q, f = b.points, b.factors
     q.in_schur[:q.n] = False
@@ -212,7 +212,7 @@ def test_incremental_schur_complement_equals_rebuild_from_scratch():
     old = b._refresh_points(pts)
     b._schur_update(pts, *old, q.z[pts].copy(), np.zeros(q.n, bool))
     assert np.abs(W).max() > 1.0
-    np.testing.assert_allclose(b._W[:6 * K, :6 * K], W, atol=1e-12 * np.abs(W).max())
+    np.testing.assert_allclose(b._sys.dense(), W, atol=1e-12 * np.abs(W).max())
     np.testing.assert_allclose(b._v[:6 * K], v, atol=1e-12 * np.abs(v).max())
 
 
@@ -424,3 +424,173 @@ def test_switched_off_point_pulls_no_pose(mode):
     np.testing.assert_allclose(R1, R0, rtol=0, atol=1e-10)
     # the ray is not counted either (relinearisation threshold: RMS over a pose's rays)
     assert b.poses.nf[3] == ba.poses.nf[3]
+
+
+# ------------------------------------------------------------------------- sparse solve
+def _banded_problem(n_poses=36, n_points=700, seed=5, outlier_frac=0.0, revisit=False):
+    """`_problem` along a longer path with each point seen from a window of keyframes near it
+    (a banded reduced camera system); `revisit`: some points are seen again much later (long
+    tracks connecting distant keyframes, as on a loop)."""
+    pb = _problem(n_poses=n_poses, n_points=n_points, seed=seed, outlier_frac=outlier_frac)
+    rng = np.random.default_rng(seed + 100)
+    P = len(pb["X"])
+    x = np.where(pb["X"][:, 3] > 0, pb["X"][:, 0] / np.maximum(pb["X"][:, 3], 1e-12),
+                 rng.uniform(0, n_poses, P))
+    lo = np.clip(np.round(x).astype(int) - rng.integers(1, 4, P), 0, n_poses - 2)
+    hi = lo + rng.integers(2, 7, P)
+    keep = (pb["kf"] >= lo[pb["pt"]]) & (pb["kf"] <= hi[pb["pt"]])
+    if revisit:
+        back = rng.random(P) < 0.05
+        keep |= back[pb["pt"]] & (pb["kf"] >= n_poses - 4)
+    for k in ("kf", "cam", "pt", "rays", "bad"):
+        pb[k] = pb[k][keep]
+    return pb
+
+
+def _assert_sparse_equals_dense(ba):
+    dp = ba._solve_poses(exact=True)
+    ref = ba._solve_poses_dense()
+    assert np.abs(ref).max() > 0
+    np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("revisit", [False, True])
+def test_sparse_solve_equals_dense_solve(revisit):
+    """After every incremental update of a banded problem with a second fixed pose, the scale
+    prior and rejected factors, the profile Cholesky (partial re-factorisation, chunks of 4
+    keyframes) gives the dense Cholesky solution to 1e-9 relative."""
+    pb = _banded_problem(outlier_frac=0.03, revisit=revisit)
+    rng = np.random.default_rng(3)
+    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(profile_chunk=4))
+    K = len(pb["R"])
+    added = np.full(len(pb["X"]), -1)
+    checked = 0
+    for k in range(K):
+        xi = np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)] if k else np.zeros(6)
+        dR, dt = se3_exp(xi)
+        ba.add_pose(dR @ pb["R"][k], dR @ pb["t"][k] + dt, fixed=(k in (0, 7)))
+        if k == 2:
+            c = _centres(pb["R"], pb["t"])
+            ba.set_scale_prior(2, float(np.linalg.norm(c[2] - c[0])), 0.01)
+        seen = np.flatnonzero(pb["kf"] <= k)
+        counts = np.bincount(pb["pt"][seen], minlength=len(pb["X"]))
+        new = np.flatnonzero((counts >= 2) & (added < 0))
+        if len(new):
+            X = pb["X"][new].copy()
+            fin = X[:, 3] > 0
+            X[fin, :3] += rng.normal(0, 0.02, (fin.sum(), 3)) * X[fin, 3:]
+            Rk, tk = ba.pose_estimates()
+            added[new] = ba.add_points(X, -Rk[k].T @ tk[k])
+        rows = np.flatnonzero((added[pb["pt"]] >= 0) & (
+            (pb["kf"] == k) | np.isin(pb["pt"], new) & (pb["kf"] < k)))
+        ba.add_factors(pb["kf"][rows], pb["cam"][rows], added[pb["pt"][rows]],
+                       pb["rays"][rows], SIGMA)
+        ba.update()
+        if k >= 3:
+            _assert_sparse_equals_dense(ba)
+            checked += 1
+    assert checked == K - 3
+    assert np.count_nonzero(~ba.factor_active()) > 0           # rejected factors present
+    # the system is sparse: the envelope holds far fewer blocks than the dense triangle
+    assert ba._sys.used - ba._sys.garbage < 0.6 * K * (K + 1) / 2
+    # batch (damped, full re-factorisations) on the same system
+    b = ba.copy()
+    b.solve_batch()
+    _assert_sparse_equals_dense(b)
+
+
+def _random_profile_step(pc, rng, n_max, width):
+    """Random update of a ProfileCholesky: new rows, blocks added to random recent pairs and
+    now and then to a distant pair (envelope growth)."""
+    if pc.n < n_max and rng.random() < 0.5:
+        pc.grow(pc.n + int(rng.integers(1, 4)))
+    n = pc.n
+    lo = max(0, n - int(rng.integers(3, 3 * width)))
+    m = int(rng.integers(1, 6))
+    rows = np.sort(rng.choice(np.arange(lo, n), size=min(m, n - lo), replace=False))
+    if rng.random() < 0.15:
+        rows = np.unique(np.r_[rows, rng.integers(0, n)])
+    G = rng.normal(size=(6 * len(rows), 4))
+    G = (G @ G.T).reshape(len(rows), 6, len(rows), 6).transpose(0, 2, 1, 3)
+    ii, jj = np.tril_indices(len(rows))
+    pc.add_blocks(rows[ii], rows[jj], -G[ii, jj])         # W -= G: A = D - W gets + G
+
+
+def test_partial_refactorisation_equals_full():
+    """After random sequences of updates (new rows, changed blocks, grown envelopes, changed
+    fixed rows and right-hand sides) the partially re-factorised profile Cholesky equals a full
+    factorisation of the same matrix and its solution the dense one (1e-9 relative)."""
+    from mvba.ba._blas import blas_threads
+    from mvba.ba.profile import ProfileCholesky
+
+    with blas_threads(1):
+        _random_refactorisation_sequences(ProfileCholesky)
+
+
+def _random_refactorisation_sequences(ProfileCholesky):
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
+        pc.grow(3)
+        D = np.zeros((0, 6, 6))
+        fixed = np.zeros(0, bool)
+        rhs = np.zeros((0, 6))
+        partial_rows = []
+        for step in range(60):
+            _random_profile_step(pc, rng, 45, 5)
+            n = pc.n
+            while len(D) < n:
+                M = rng.normal(size=(6, 6))
+                D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
+                fixed = np.r_[fixed, rng.random() < 0.05]
+                rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
+            if rng.random() < 0.3:
+                rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
+            if rng.random() < 0.05:
+                fixed[int(rng.integers(1, n))] ^= True
+            fixed[0] = True
+            x = pc.solve(D, rhs, fixed)
+            if n >= 30:
+                partial_rows.append(pc.last_refactor_rows / n)
+            full = ProfileCholesky(chunk=pc.chunk)
+            full.grow(n)
+            full.first, full.off = pc.first.copy(), pc.off.copy()
+            full.used, full.W = pc.used, pc.W.copy()
+            full.L = np.zeros_like(pc.L)
+            xf = full.solve(D, rhs, fixed)
+            lens = np.arange(n) - pc.first + 1
+            idx = full._ranges(pc.off, lens)
+            scale = np.abs(full.L[idx]).max()
+            np.testing.assert_allclose(pc.L[idx], full.L[idx], rtol=0, atol=1e-9 * scale)
+            free = np.flatnonzero(~fixed)
+            rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+            A = pc.dense(D)[np.ix_(rows, rows)]
+            ref = np.linalg.solve(A, rhs[free].reshape(-1))
+            np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
+                                       atol=1e-9 * np.abs(ref).max())
+            np.testing.assert_array_equal(x[fixed], 0.0)
+        # the partial path was taken: most updates re-factorised a part only
+        assert np.median(partial_rows) < 0.6
+
+
+def test_pose_wildfire_stops_early_and_stays_close():
+    """With a back-substitution threshold the solve touches fewer rows and its solution
+    differs from the exact one by little (in sigma units of the poses' rays)."""
+    pb = _banded_problem(n_poses=40, seed=6)
+    ba, _ = _incremental(pb, SolverOptions(profile_chunk=4, pose_wildfire_threshold=1e-3),
+                         flush=0)
+    ex = ba._solve_poses(exact=True)
+    # one new factor at the last keyframe: a small change at the end of the system
+    f = ba.factors
+    j = int(np.flatnonzero(f.kf[:f.n] == ba.num_poses - 1)[0])
+    ba.add_factors(f.kf[j:j + 1], f.cam[j:j + 1], f.pt[j:j + 1], f.ray[j:j + 1], SIGMA)
+    ba.update()
+    approx = ba.poses.dp[:ba.num_poses].copy()
+    exact = ba._solve_poses(exact=True)
+    assert ba._sys.last_backsub_rows == ba.num_poses
+    p = ba.poses
+    from mvba.ba.solver import _quadratic_norm
+
+    d = _quadratic_norm(approx - exact, p.H[:p.n], p.nf[:p.n])
+    assert d.max() < 5e-3, d.max()
+    assert not np.allclose(ex, exact, rtol=0, atol=1e-12)

@@ -46,6 +46,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from mvba.ba._blas import blas_threads
+from mvba.ba.profile import ProfileCholesky
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import null_space, se3_exp
@@ -70,6 +71,8 @@ class SolverOptions:
     batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
     schur_bucket: int = 8                 # points grouped by first/last keyframe // this for the Schur GEMMs
     blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
+    pose_wildfire_threshold: float = 0.0  # stop the pose back-substitution below this change (sigma)
+    profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
 
 
 @dataclass
@@ -202,7 +205,8 @@ class RayBundleAdjuster:
             "Al": ((2, 3), float, 0.0), "B": ((6, 3), float, 0.0),
             "in_schur": ((), bool, False), "linearized": ((), bool, False),
             "looks": ((), np.int64, 0), "in_pose": ((), bool, False)})
-        self._W = np.zeros((0, 0))        # sum of point Schur contributions, (6K, 6K)
+        # sum of point Schur contributions W (6K x 6K, block profile) and its factorisation
+        self._sys = ProfileCholesky(self.opt.profile_chunk)
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
         self._pending_factors = 0
         self._pending_points = 0
@@ -249,14 +253,10 @@ class RayBundleAdjuster:
         self.poses.t[k] = rig_from_world_t
         self.poses.fixed[k] = (k == 0) if fixed is None else bool(fixed)
         K = self.poses.n
-        if 6 * K > self._W.shape[0]:
-            cap = max(6 * K, 2 * self._W.shape[0], 60)
-            W = np.zeros((cap, cap))
-            n = self._W.shape[0]
-            W[:n, :n] = self._W
-            self._W = W
-            v = np.zeros(cap)
-            v[:n] = self._v
+        self._sys.grow(K)
+        if 6 * K > len(self._v):
+            v = np.zeros(max(6 * K, 2 * len(self._v), 60))
+            v[:len(self._v)] = self._v
             self._v = v
         return k
 
@@ -519,17 +519,19 @@ class RayBundleAdjuster:
         ncols = 0
         for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
-            lo = int(kmin[sel].min())
-            hi = int(kmax[sel].max()) + 1
-            touched[lo:hi] = True
-            nb, npt = hi - lo, len(sel)
+            npt = len(sel)
+            # the keyframes these points touch (rows of the GEMM; not the whole window)
+            tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]]
+                                           for sd in side_data]))
+            touched[tk] = True
+            nb = len(tk)
             M4 = np.zeros((nb, 6, 2 * npt, 3))
             zvec = np.zeros(2 * 3 * npt)
             for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
                 a0, a1 = starts[b_i], starts[b_i + 1]
                 if a1 <= a0:
                     continue
-                M4[pk[a0:a1] - lo, :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
+                M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
                 zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
                     np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
             M = M4.reshape(6 * nb, 6 * npt)
@@ -537,52 +539,67 @@ class RayBundleAdjuster:
             Ms[:, 3 * npt:] *= -1.0
             ncols += 3 * npt
             # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
-            self._W[6 * lo:6 * hi, 6 * lo:6 * hi] -= Ms @ M.T
-            self._v[6 * lo:6 * hi] -= Ms @ zvec
+            G = (Ms @ M.T).reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)
+            ii, jj = np.tril_indices(nb)
+            self._sys.add_blocks(tk[ii], tk[jj], -G[ii, jj])
+            rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
+            self._v[rows] -= Ms @ zvec
         return int(touched.sum()), ncols
 
     # ------------------------------------------------------------------ solve
+    def _system_terms(self, damping: float = 0.0):
+        """(D (K, 6, 6), rhs (K, 6)): the per-pose diagonal terms H_pp (Marquardt damping
+        `damping`) with the scale prior, and the right-hand side -g_p + sum B z; the reduced
+        camera system is S = diag(D) - W over the free poses."""
+        p = self.poses
+        K = p.n
+        D = p.H[:K].copy()
+        if damping > 0:
+            D += damping * np.einsum("nii->ni", D)[:, :, None] * np.eye(6)
+        rhs = -p.g[:K] + self._v[:6 * K].reshape(K, 6)
+        sp_terms = self._scale_prior_terms(p.R[:K], p.t[:K])
+        if sp_terms is not None and not p.fixed[sp_terms[0]]:
+            k, r, J = sp_terms
+            # linear model at theta: r + J dp_k
+            D[k] += np.outer(J, J)
+            rhs[k] -= J * r
+        return D, rhs
+
     def _reduced_system(self, damping: float = 0.0):
-        """(S, rhs, free): the reduced camera system over the free poses (Marquardt damping
-        `damping` on the pose blocks), with the scale prior when one is set."""
+        """(S, rhs, free): the dense reduced camera system over the free poses (reference for
+        tests and benchmarks; the solver itself uses the block profile)."""
         p = self.poses
         K = p.n
         free = np.flatnonzero(~p.fixed[:K])
         rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-        S = -self._W[np.ix_(rows, rows)]
-        Hb = p.H[free]
-        if damping > 0:
-            Hb = Hb + damping * np.einsum("nii->ni", Hb)[:, :, None] * np.eye(6)
-        idx = np.arange(len(free))
-        S6 = S.reshape(len(free), 6, len(free), 6)
-        S6[idx, :, idx, :] += Hb
-        rhs = (-p.g[free] + self._v[rows].reshape(-1, 6)).reshape(-1)
-        sp_terms = self._scale_prior_terms(p.R[:K], p.t[:K])
-        if sp_terms is not None and not p.fixed[sp_terms[0]]:
-            k, r, J = sp_terms
-            j = int(np.searchsorted(free, k))
-            # linear model at theta: r + J dp_k
-            S6[j, :, j, :] += np.outer(J, J)
-            rhs[6 * j:6 * j + 6] -= J * r
-        return S, rhs, free
+        D, rhs = self._system_terms(damping)
+        S = self._sys.dense(D)[np.ix_(rows, rows)]
+        return S, rhs[free].reshape(-1), free
 
-    def _solve_poses(self, damping: float = 0.0) -> np.ndarray:
-        """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0."""
+    def _solve_poses_dense(self, damping: float = 0.0) -> np.ndarray:
+        """The dense Cholesky solve of the reduced camera system (reference), (K, 6)."""
         K = self.poses.n
         dp = np.zeros((K, 6))
-        if not np.any(~self.poses.fixed[:K]):
-            return dp
         S, rhs, free = self._reduced_system(damping)
-        try:
-            c = sla.cho_factor(S, lower=True, check_finite=False)
-            x = sla.cho_solve(c, rhs, check_finite=False)
-        except np.linalg.LinAlgError:
-            # not positive definite (a weakly constrained pose): tiny Levenberg damping
-            d = np.abs(np.diag(S)).mean() * 1e-9 + 1e-12
-            logger.debug("reduced system not positive definite; damping %.3g", d)
-            x = sla.solve(S + d * np.eye(len(S)), rhs, assume_a="sym", check_finite=False)
-        dp[free] = x.reshape(-1, 6)
+        if len(free):
+            dp[free] = sla.cho_solve(sla.cho_factor(S, lower=True), rhs).reshape(-1, 6)
         return dp
+
+    def _solve_poses(self, damping: float = 0.0, exact: bool = False) -> np.ndarray:
+        """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0.
+        Partial re-factorisation of the block profile; the back substitution stops below
+        `pose_wildfire_threshold` (sigma) unless `exact`."""
+        p = self.poses
+        K = p.n
+        if not np.any(~p.fixed[:K]):
+            return np.zeros((K, 6))
+        D, rhs = self._system_terms(damping)
+        thr = 0.0 if exact else self.opt.pose_wildfire_threshold
+
+        def change(rows, dx):
+            return _quadratic_norm(dx, p.H[rows], p.nf[rows])
+
+        return self._sys.solve(D, rhs, p.fixed[:K], change, thr)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -718,7 +735,7 @@ class RayBundleAdjuster:
         f.in_pose[:F] = False
         f.in_schur[:F] = False
         q.in_schur[:q.n] = False
-        self._W[:] = 0.0
+        self._sys.reset()
         self._v[:] = 0.0
         self._linearize(np.arange(F))
         pts = np.arange(q.n)
@@ -806,7 +823,7 @@ class RayBundleAdjuster:
         """LM step with Marquardt damping lam * diag(H) on poses and points (rebuilt Schur)."""
         f, p, q = self.factors, self.poses, self.points
         if lam <= 0:
-            dp = self._solve_poses()
+            dp = self._solve_poses(exact=True)
             saved = p.dp[:p.n].copy()
             p.dp[:p.n] = dp
             self._back_substitute(np.arange(q.n))
@@ -815,7 +832,7 @@ class RayBundleAdjuster:
             return dp, dl
         # damped point blocks change the Schur complement: recompute it with damped H_ll
         saved_H = q.H[:q.n].copy()
-        Wsave, vsave = self._W.copy(), self._v.copy()
+        Wsave, vsave = self._sys.state(), self._v.copy()
         Bsave = f.B[:f.n].copy()
         zsave = q.z[:q.n].copy()
         Lsave = q.Linv[:q.n].copy()
@@ -823,13 +840,13 @@ class RayBundleAdjuster:
         fis_save = f.in_schur[:f.n].copy()
         qis_save = q.in_schur[:q.n].copy()
         try:
-            self._W[:] = 0.0
+            self._sys.reset()
             self._v[:] = 0.0
             self._refresh_points_damped(lam)
             pts = np.arange(q.n)
             self._schur_update(pts, np.zeros(0, np.int64), np.zeros((0, 6, 3)),
                                np.zeros((q.n, 3)), np.zeros(q.n, bool))
-            dp = self._solve_poses(damping=lam)
+            dp = self._solve_poses(damping=lam, exact=True)
             saved = p.dp[:p.n].copy()
             p.dp[:p.n] = dp
             self._back_substitute(pts)
@@ -838,7 +855,8 @@ class RayBundleAdjuster:
             q.dl[:q.n] = 0.0
         finally:
             q.H[:q.n] = saved_H
-            self._W[:], self._v[:] = Wsave, vsave
+            self._sys.restore(Wsave)
+            self._v[:] = vsave
             f.B[:f.n] = Bsave
             q.z[:q.n] = zsave
             q.Linv[:q.n] = Lsave
@@ -875,14 +893,13 @@ class RayBundleAdjuster:
         p, q, f = self.poses, self.points, self.factors
         K, P, F = p.n, q.n, f.n
         with blas_threads(self.opt.blas_threads):
-            S, _, free = self._reduced_system()
-            rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-            ii = np.arange(len(free))
-            Sinv_free = sla.cho_solve(sla.cho_factor(S, lower=True), np.eye(len(S)))
-            Sinv = np.zeros((6 * K, 6 * K))
-            Sinv[np.ix_(rows, rows)] = Sinv_free
+            free = np.flatnonzero(~p.fixed[:K])
             pose_cov = np.zeros((K, 6, 6))
-            pose_cov[free] = Sinv_free.reshape(len(free), 6, len(free), 6)[ii, :, ii, :]
+            if len(free):
+                D, rhs = self._system_terms()
+                self._sys.solve(D, rhs, p.fixed[:K])      # factor at the current state
+                self._sys.inverse_envelope()
+                pose_cov[free] = self._sys.inverse_blocks(free, free)
             # point marginal: H^-1 + Linv^T (B_i^T Sinv B_i) Linv, with B_i the (6K x 3) column
             act = np.flatnonzero(f.in_schur[:F])
             pt = f.pt[act]
@@ -893,7 +910,6 @@ class RayBundleAdjuster:
             pt, kf, Bf = pt[order], kf[order], Bf[order]
             starts = np.flatnonzero(np.r_[True, pt[1:] != pt[:-1]])
             ends = np.r_[starts[1:], len(pt)]
-            Sblk = Sinv.reshape(K, 6, K, 6)
             extra = np.zeros((P, 3, 3))
             counts = ends - starts
             for m in np.unique(counts):
@@ -901,7 +917,9 @@ class RayBundleAdjuster:
                 ids = sel[:, None] + np.arange(m)                   # (n, m)
                 kk = kf[ids]
                 Bm = Bf[ids]                                        # (n, m, 6, 3)
-                Sm = Sblk[kk[:, :, None], :, kk[:, None, :], :]     # (n, m, m, 6, 6)
+                ka = np.broadcast_to(kk[:, :, None], (len(sel), m, m)).reshape(-1)
+                kb = np.broadcast_to(kk[:, None, :], (len(sel), m, m)).reshape(-1)
+                Sm = self._sys.inverse_blocks(ka, kb).reshape(len(sel), m, m, 6, 6)
                 extra[pt[sel]] = np.einsum("naic,nabij,nbjd->ncd", Bm, Sm, Bm)
             Linv = q.Linv[:P]
             Hinv = np.swapaxes(Linv, 1, 2) @ Linv

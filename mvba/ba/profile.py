@@ -1,0 +1,370 @@
+"""Block-profile (envelope) Cholesky of the reduced camera system, with partial re-factorisation.
+
+The reduced camera system of `RayBundleAdjuster` has one 6x6 block per pair of keyframes that
+observe a common point. Keyframes are ordered as they come (recent ones last, iSAM's order), so
+row ``i`` of the lower triangle is non-zero only from its *first* co-visible keyframe
+``first[i]`` to the diagonal: a profile (envelope). Cholesky keeps the envelope (no fill outside
+it), so the factor ``L`` is stored in the same layout as the matrix.
+
+Partial re-factorisation: the columns ``< j0`` of ``L`` depend only on the columns ``< j0`` of
+the matrix; when an update changes blocks in rows and columns ``>= j0`` only, rows ``>= j0`` of
+``L`` are recomputed and the rest kept (iSAM's "variables after the first changed one"). The
+forward solution ``y = L^-1 rhs`` is cached the same way. The back substitution runs from the
+last row towards the first and stops (iSAM2's wildfire) once the rows that reach further back
+changed their solution by less than a threshold (0: the exact full back substitution).
+
+Rows are processed in chunks of `chunk` block rows as dense BLAS-3 problems:
+``X = S[c, F:a] L[F:a, F:a]^-T``, ``L[c, c] = chol(S[c, c] - X X^T)`` with ``F`` the first
+column any row of chunk ``c = [a, b)`` reaches. Marginal covariances come from the block
+Takahashi recurrence on the same envelope (`inverse_envelope`).
+
+Storage: block ``(i, j)``, ``first[i] <= j <= i``, at ``off[i] + j - first[i]`` of a flat
+``(n, 6, 6)`` array; a row whose envelope grows is moved to the end (the hole is reclaimed by
+`_compact`).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import scipy.linalg as sla
+
+__all__ = ["ProfileCholesky"]
+
+B = 6   # block size (pose dimension)
+
+
+class ProfileCholesky:
+    """Symmetric block matrix ``A = diag(D) - W`` (W in a lower block profile, D per-row 6x6
+    blocks given at solve time) with its cached, partially re-factorised Cholesky factor.
+
+    Rows flagged `fixed` at solve time are excluded (identity rows, zero solution)."""
+
+    def __init__(self, chunk: int = 32):
+        self.chunk = int(chunk)
+        self.n = 0
+        self.first = np.zeros(0, np.int64)
+        self.off = np.zeros(0, np.int64)
+        self.W = np.zeros((0, B, B))
+        self.L = np.zeros((0, B, B))
+        self.Z = None                      # inverse on the envelope (after `inverse_envelope`)
+        self.used = 0
+        self.garbage = 0
+        self.dirty = 0                     # first row whose factor row is out of date
+        self.D = np.zeros((0, B, B))       # diagonal terms of the last factorisation
+        self.fixed = np.zeros(0, bool)
+        self.rhs = np.zeros((0, B))        # right-hand side of the cached forward solution
+        self.y = np.zeros((0, B))          # cached L^-1 rhs
+        self.x = np.zeros((0, B))          # last solution
+        self.last_refactor_rows = 0        # rows re-factorised by the last `solve`
+        self.last_backsub_rows = 0         # rows back-substituted by the last `solve`
+
+    # ------------------------------------------------------------------ storage
+    def _reserve(self, extra: int) -> None:
+        need = self.used + extra
+        if need <= len(self.W):
+            return
+        cap = max(need, 2 * len(self.W), 256)
+        for name in ("W", "L"):
+            old = getattr(self, name)
+            new = np.zeros((cap, B, B))
+            new[:self.used] = old[:self.used]
+            setattr(self, name, new)
+
+    def grow(self, n: int) -> None:
+        """Append rows until there are `n` (each with only its diagonal block)."""
+        k = n - self.n
+        if k <= 0:
+            return
+        self._reserve(k)
+        self.first = np.r_[self.first, np.arange(self.n, n)]
+        self.off = np.r_[self.off, self.used + np.arange(k)]
+        self.W[self.used:self.used + k] = 0.0
+        self.L[self.used:self.used + k] = 0.0
+        self.used += k
+        for name in ("D", "rhs", "y", "x"):
+            old = getattr(self, name)
+            setattr(self, name, np.concatenate([old, np.zeros((k,) + old.shape[1:])]))
+        self.fixed = np.r_[self.fixed, np.zeros(k, bool)]
+        self.dirty = min(self.dirty, self.n)
+        self.n = n
+
+    def _extend(self, rows: np.ndarray, new_first: np.ndarray) -> None:
+        """Grow the envelope of `rows` (unique) to start at `new_first` (< current first)."""
+        lens = rows - new_first + 1
+        self._reserve(int(lens.sum()))
+        for r, f0, m in zip(rows.tolist(), new_first.tolist(), lens.tolist()):
+            o, f = self.off[r], self.first[r]
+            k = r - f + 1
+            s = self.used
+            self.W[s:s + m] = 0.0
+            self.L[s:s + m] = 0.0
+            self.W[s + f - f0:s + m] = self.W[o:o + k]
+            self.L[s + f - f0:s + m] = self.L[o:o + k]
+            self.off[r], self.first[r] = s, f0
+            self.used += m
+            self.garbage += k
+        if self.garbage > self.used // 2:
+            self._compact()
+
+    def _compact(self) -> None:
+        lens = np.arange(self.n) - self.first + 1
+        src = self._ranges(self.off, lens)
+        self.W[:len(src)] = self.W[src]
+        self.L[:len(src)] = self.L[src]
+        self.off = np.r_[0, np.cumsum(lens)[:-1]].astype(np.int64)
+        self.used = len(src)
+        self.garbage = 0
+
+    @staticmethod
+    def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+        """Concatenation of arange(s, s + m) for every (s, m)."""
+        tot = int(lens.sum())
+        if tot == 0:
+            return np.zeros(0, np.int64)
+        base = np.repeat(starts - np.r_[0, np.cumsum(lens)[:-1]], lens)
+        return base + np.arange(tot)
+
+    def add_blocks(self, i: np.ndarray, j: np.ndarray, blocks: np.ndarray) -> None:
+        """W[i, j] += blocks (n, 6, 6) for pairs i >= j (unique pairs; for i == j the full
+        symmetric block). Grows envelopes as needed and marks the factor out of date."""
+        if len(i) == 0:
+            return
+        need = np.full(self.n, np.iinfo(np.int64).max)
+        np.minimum.at(need, i, j)
+        grow = np.flatnonzero(need < self.first)
+        if len(grow):
+            self._extend(grow, need[grow])
+        idx = self.off[i] + j - self.first[i]
+        self.W[idx] += blocks
+        self.dirty = min(self.dirty, int(j.min()))
+
+    def reset(self) -> None:
+        """W <- 0 (envelopes kept); the factor is out of date."""
+        self.W[:self.used] = 0.0
+        self.dirty = 0
+
+    def state(self) -> tuple:
+        return (self.first.copy(), self.off.copy(), self.W[:self.used].copy(), self.used,
+                self.garbage)
+
+    def restore(self, s: tuple) -> None:
+        first, off, W, used, garbage = s
+        self.first, self.off, self.used, self.garbage = first.copy(), off.copy(), used, garbage
+        self._reserve(0)
+        self.W[:used] = W
+        self.dirty = 0
+
+    # ------------------------------------------------------------------ dense gathers
+    def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None
+                ) -> np.ndarray:
+        """Dense lower part of rows a..c-1, columns F..c-1 of `arr` ((c-a)*6, (c-F)*6)."""
+        rows = np.arange(a, c)
+        lo = np.maximum(self.first[a:c], F)
+        cnt = rows - lo + 1
+        ri = np.repeat(rows, cnt)
+        cj = self._ranges(lo, cnt)
+        D = np.zeros((c - a, c - F, B, B))
+        D[ri - a, cj - F] = arr[self.off[ri] + cj - self.first[ri]]
+        if fixed is not None:
+            D[fixed[a:c], :] = 0.0
+            D[:, fixed[F:c]] = 0.0
+        return D.transpose(0, 2, 1, 3).reshape((c - a) * B, (c - F) * B)
+
+    def _scatter_L(self, a: int, c: int, F: int, dense: np.ndarray) -> None:
+        rows = np.arange(a, c)
+        lo = np.maximum(self.first[a:c], F)
+        cnt = rows - lo + 1
+        ri = np.repeat(rows, cnt)
+        cj = self._ranges(lo, cnt)
+        D = dense.reshape(c - a, B, c - F, B).transpose(0, 2, 1, 3)
+        self.L[self.off[ri] + cj - self.first[ri]] = D[ri - a, cj - F]
+
+    def dense(self, D: np.ndarray | None = None) -> np.ndarray:
+        """The full symmetric matrix diag(D) - W (tests, small problems)."""
+        A = -self._gather(self.W, 0, self.n, 0, None)
+        A = np.tril(A) + np.tril(A, -1).T
+        if D is not None:
+            for r in range(self.n):
+                A[B * r:B * r + B, B * r:B * r + B] += D[r]
+        return A
+
+    # ------------------------------------------------------------------ factor and solve
+    def _chunk_matrix(self, a: int, c: int, F: int) -> np.ndarray:
+        """Rows a..c-1, columns F..c-1 of A = diag(D) - W (fixed rows: identity)."""
+        S = -self._gather(self.W, a, c, F, self.fixed)
+        m = c - a
+        S6 = S.reshape(m, B, c - F, B)
+        k = np.arange(m)
+        S6[k, :, k + a - F, :] += np.where(self.fixed[a:c, None, None], np.eye(B), self.D[a:c])
+        return S
+
+    def _refactor(self, j0: int) -> None:
+        """Rows j0.. of L (and of the forward solution y) from rows < j0."""
+        for a in range(j0, self.n, self.chunk):
+            c = min(a + self.chunk, self.n)
+            F = int(self.first[a:c].min())
+            S = self._chunk_matrix(a, c, F)
+            w = (a - F) * B
+            C = S[:, w:]
+            C = np.tril(C) + np.tril(C, -1).T
+            rhs = self.rhs[a:c].reshape(-1).copy()
+            rhs[np.repeat(self.fixed[a:c], B)] = 0.0
+            if w:
+                Lw = self._gather(self.L, F, a, F, None)
+                X = sla.solve_triangular(Lw, S[:, :w].T, lower=True, check_finite=False).T
+                C -= X @ X.T
+                rhs -= X @ self.y[F:a].reshape(-1)
+            try:
+                Lc = np.linalg.cholesky(C)
+            except np.linalg.LinAlgError:
+                # not positive definite (a weakly constrained pose): tiny Levenberg damping
+                d = np.abs(np.diag(C)).mean() * 1e-9 + 1e-12
+                Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
+            self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
+                                               check_finite=False).reshape(-1, B)
+            self._scatter_L(a, c, F, np.hstack([X, Lc]) if w else Lc)
+
+    def _back_substitute(self, change: Callable | None, threshold: float) -> int:
+        """x = L^-T y from the last row down; stops early (wildfire) once every row reaching
+        below the current boundary changed by <= threshold. Returns the rows processed."""
+        n = self.n
+        x = self.x
+        z = np.zeros((n, B))
+        moved = np.zeros(n)
+        c = n
+        # chunk boundaries aligned to the factorisation's
+        starts = list(range(0, n, self.chunk))
+        for a in reversed(starts):
+            c_end = min(a + self.chunk, n)
+            F = int(self.first[a:c_end].min())
+            Ld = self._gather(self.L, a, c_end, F, None)
+            w = (a - F) * B
+            xc = sla.solve_triangular(Ld[:, w:], (self.y[a:c_end] - z[a:c_end]).reshape(-1),
+                                      lower=True, trans="T", check_finite=False)
+            xc = xc.reshape(-1, B)
+            xc[self.fixed[a:c_end]] = 0.0
+            if change is not None:
+                moved[a:c_end] = change(np.arange(a, c_end), xc - x[a:c_end])
+            x[a:c_end] = xc
+            if w:
+                z[F:a] += (Ld[:, :w].T @ xc.reshape(-1)).reshape(-1, B)
+            c = a
+            if change is not None and threshold > 0 and a <= self.dirty_solve:
+                reach = np.flatnonzero(self.first[a:] < a) + a
+                if len(reach) == 0 or moved[reach].max() <= threshold:
+                    break
+        return n - c
+
+    def solve(self, D: np.ndarray, rhs: np.ndarray, fixed: np.ndarray,
+              change: Callable | None = None, threshold: float = 0.0) -> np.ndarray:
+        """Solve (diag(D) - W) x = rhs over the non-fixed rows; returns x (n, 6) (0 for fixed).
+
+        Rows of L before the first changed row (of W, D, fixed or rhs) are reused.
+        `change(rows, dx) -> (len(rows),)`: how much a row's solution moved (e.g. in sigma);
+        the back substitution stops when the rows reaching further back moved <= `threshold`
+        (0: exact)."""
+        n = self.n
+        D = np.asarray(D, float).reshape(n, B, B)
+        rhs = np.asarray(rhs, float).reshape(n, B)
+        fixed = np.asarray(fixed, bool).reshape(n)
+        j0 = min(self.dirty, n)
+        for new, old in ((D, self.D), (fixed, self.fixed)):
+            diff = np.flatnonzero((new != old).reshape(n, -1).any(axis=1))
+            if len(diff):
+                j0 = min(j0, int(diff[0]))
+        jr = np.flatnonzero((rhs != self.rhs).any(axis=1))
+        jr = int(jr[0]) if len(jr) else n
+        self.D[:] = D
+        self.fixed[:] = fixed
+        self.rhs[:] = rhs
+        self.Z = None
+        jy = min(j0, jr)
+        self.dirty_solve = jy
+        a0 = (jy // self.chunk) * self.chunk
+        if j0 < n or jr < n:
+            # chunks aligned to multiples of `chunk`: the factor rows a0.. are recomputed
+            # (those in a0..j0 unchanged, recomputed for alignment)
+            self._refactor(a0)
+        self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
+        self.dirty = n
+        self.last_backsub_rows = self._back_substitute(change, threshold)
+        return self.x.copy()
+
+    # ------------------------------------------------------------------ inverse
+    def inverse_envelope(self) -> None:
+        """Z = A^-1 on the envelope (block Takahashi recurrence over chunks from the end):
+        for chunk c and the rows N after it that reach into it,
+        Z[N, c] = -Z[N, N] L[N, c] L[c, c]^-1 and
+        Z[c, c] = L[c, c]^-T L[c, c]^-1 - Z[N, c]^T L[N, c] L[c, c]^-1. Fixed rows: 0.
+        Requires a current factorisation (`solve` called after the last change)."""
+        n = self.n
+        Z = np.zeros_like(self.L)
+        bounds = list(range(0, n, self.chunk)) + [n]
+        for bi in range(len(bounds) - 2, -1, -1):
+            a, c = bounds[bi], bounds[bi + 1]
+            Lcc = self._gather(self.L, a, c, a, None)
+            Linv = sla.solve_triangular(Lcc, np.eye(len(Lcc)), lower=True, check_finite=False)
+            N = np.flatnonzero(self.first[c:] < c) + c
+            Zcc = Linv.T @ Linv
+            if len(N):
+                LN = self._rows_cols(self.L, N, a, c)                # (|N|*6, (c-a)*6)
+                ZNN = self._sym_sub(Z, N)
+                ZNc = -(ZNN @ LN) @ Linv
+                Zcc = Zcc - ZNc.T @ LN @ Linv
+                self._put_rows_cols(Z, N, a, c, ZNc)
+            Zcc = 0.5 * (Zcc + Zcc.T)
+            self._put_rows_cols(Z, np.arange(a, c), a, c, Zcc, lower_only=True)
+        fx = np.flatnonzero(self.fixed)
+        if len(fx):
+            self._zero_fixed(Z, fx)
+        self.Z = Z
+
+    def _pairs_index(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat index of block (max, min) of each pair and whether it is inside the envelope."""
+        hi, lo = np.maximum(i, j), np.minimum(i, j)
+        inside = lo >= self.first[hi]
+        return self.off[hi] + lo - self.first[hi], inside
+
+    def _rows_cols(self, arr, rows, a, c) -> np.ndarray:
+        ri = np.repeat(rows, c - a)
+        cj = np.tile(np.arange(a, c), len(rows))
+        idx, inside = self._pairs_index(ri, cj)
+        blk = np.where(inside[:, None, None], arr[np.where(inside, idx, 0)], 0.0)
+        return blk.reshape(len(rows), c - a, B, B).transpose(0, 2, 1, 3).reshape(
+            len(rows) * B, (c - a) * B)
+
+    def _put_rows_cols(self, arr, rows, a, c, dense, lower_only=False) -> None:
+        ri = np.repeat(rows, c - a)
+        cj = np.tile(np.arange(a, c), len(rows))
+        D = dense.reshape(len(rows), B, c - a, B).transpose(0, 2, 1, 3).reshape(-1, B, B)
+        keep = (cj >= self.first[ri]) & (cj <= ri)
+        idx = self.off[ri] + cj - self.first[ri]
+        arr[idx[keep]] = D[keep]
+
+    def _sym_sub(self, arr, rows) -> np.ndarray:
+        """Dense symmetric submatrix arr[rows, rows] (pairs inside the envelope)."""
+        m = len(rows)
+        ii, jj = np.meshgrid(np.arange(m), np.arange(m), indexing="ij")
+        ri, cj = rows[ii.ravel()], rows[jj.ravel()]
+        idx, inside = self._pairs_index(ri, cj)
+        blk = arr[np.where(inside, idx, 0)]
+        blk = np.where((ri >= cj)[:, None, None], blk, np.swapaxes(blk, 1, 2))
+        blk[~inside] = 0.0
+        return blk.reshape(m, m, B, B).transpose(0, 2, 1, 3).reshape(m * B, m * B)
+
+    def _zero_fixed(self, Z, fx) -> None:
+        lens = np.arange(self.n) - self.first + 1
+        ri = np.repeat(np.arange(self.n), lens)
+        cj = self._ranges(self.first, lens)
+        bad = self.fixed[ri] | self.fixed[cj]
+        Z[(self.off[ri] + cj - self.first[ri])[bad]] = 0.0
+
+    def inverse_blocks(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Blocks A^-1[i, j] (n, 6, 6) for pairs inside the envelope (`inverse_envelope`
+        first)."""
+        idx, inside = self._pairs_index(i, j)
+        if not np.all(inside):
+            raise ValueError("inverse_blocks: a pair outside the envelope was asked for")
+        blk = self.Z[idx]
+        return np.where((i >= j)[:, None, None], blk, np.swapaxes(blk, 1, 2))
