@@ -239,8 +239,12 @@ class _Pipeline:
         self.fails = np.zeros(T, np.int8)
         self.Rc, self.tc, self.c_rig = _centres_rig(rig)
         self.ba = RayBundleAdjuster(self.Rc, self.tc, cfg.ba)
-        self.Xw = np.zeros((0, 4))                         # current world points of the BA
-        self.pt_active = np.zeros(0, bool)
+        # the solver's points as the pipeline uses them (views of growable buffers)
+        self._pt_buf = {"Xw": np.zeros((0, 4)), "Xl": np.zeros((0, 4)),
+                        "anchor": np.zeros((0, 3)), "Cl": np.zeros((0, 3, 3)),
+                        "pt_active": np.zeros(0, bool)}
+        for name, buf in self._pt_buf.items():
+            setattr(self, name, buf)
         self.factor_rows: list[np.ndarray] = []           # tracks row of every BA factor
         self.kf_frames: list[int] = []
         self.pend_rows = np.zeros(0, np.int64)             # pending keyframe observations
@@ -281,22 +285,38 @@ class _Pipeline:
         return not np.any(self.last_seen[mapped] >= f)
 
     def _refresh_points(self) -> None:
+        """Copy the solver's point estimates, anchors, conditional covariances and activity
+        into the pipeline's arrays: only the points the solver changed since the last call
+        (all of them after a batch solve)."""
+        ba = self.ba
+        ids = ba.take_changed_points()
+        n = ba.num_points
+        if ids is None or len(self.Xw) == 0:
+            ids = np.arange(n)
+        old = len(self.Xw)
+        if n > old:
+            for name, buf in self._pt_buf.items():
+                if len(buf) < n:       # capacity doubling: O(1) amortised per new point
+                    new = np.zeros((max(n, 2 * len(buf)),) + buf.shape[1:], buf.dtype)
+                    new[:old] = buf[:old]
+                    self._pt_buf[name] = buf = new
+                setattr(self, name, buf[:n])
+            self.anchor[old:n] = ba.points.A[old:n]
         # the solver's estimate may lie slightly "beyond infinity" (Xh < 0 within its noise);
         # other modules take DESIGN's Xh >= 0 convention (and flip X -> -X, the antipodal
         # direction): hand them the constrained estimate at infinity, [X0 / |X0|, 0]
-        Xw = self.ba.point_estimates()
-        Xl = self.ba.point_estimates(local=True)
+        Xw = ba.point_estimates(ids=ids)
+        Xl = ba.point_estimates(local=True, ids=ids)
         neg = Xw[:, 3] < 0
         # at infinity the direction is the one from the anchor (X0 of the local point), not
         # X0 + A Xh of the world point, which is off by |A| |Xh|
         Xw[neg] = np.concatenate([Xl[neg, :3] / np.linalg.norm(Xl[neg, :3], axis=1,
                                                                 keepdims=True),
                                   np.zeros((int(neg.sum()), 1))], axis=1)
-        self.Xw = Xw
-        self.Xl = self.ba.point_estimates(local=True)
-        self.anchor = self.ba.point_anchors()
-        self.Cl = self.ba.point_conditional_covariances()
-        self.pt_active = self.ba.point_active()
+        self.Xw[ids] = Xw
+        self.Xl[ids] = Xl
+        self.Cl[ids] = ba.point_conditional_covariances(ids)
+        self.pt_active[ids] = ba.points.active[ids]
 
     def _point_sigma(self, pts: np.ndarray, rows: np.ndarray, R: np.ndarray,
                      t: np.ndarray) -> np.ndarray:

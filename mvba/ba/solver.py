@@ -46,6 +46,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from mvba.ba._blas import blas_threads
+from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
@@ -210,6 +211,15 @@ class RayBundleAdjuster:
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
         self._pending_factors = 0
         self._pending_points = 0
+        # factor ids by point and by pose; factors not linearised yet; factors linearised once
+        # (their second look is due); points whose delta changed since the last relinearisation
+        # check; points whose estimate changed since `take_changed_points`
+        self._by_point = FactorIndex()
+        self._by_pose = FactorIndex()
+        self._unlinearized: list[np.ndarray] = []
+        self._looks1 = np.zeros(0, np.int64)
+        self._dl_changed: list[np.ndarray] = []
+        self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self.history: list[UpdateStats] = []
 
@@ -278,6 +288,7 @@ class RayBundleAdjuster:
         self.points.X[s] = Xl / np.linalg.norm(Xl, axis=1, keepdims=True)
         self.points.A[s] = A
         self._pending_points += len(X)
+        self._note_changed(np.arange(s.start, s.stop))
         return np.arange(s.start, s.stop)
 
     def add_factors(self, kf: np.ndarray, cam: np.ndarray, pt: np.ndarray, rays: np.ndarray,
@@ -299,7 +310,26 @@ class RayBundleAdjuster:
         f.looks[s] = 0
         f.in_schur[s] = False
         self._pending_factors += n
-        return np.arange(s.start, s.stop)
+        ids = np.arange(s.start, s.stop)
+        self._by_point.add(f.pt[s], ids)
+        self._by_pose.add(f.kf[s], ids)
+        self._unlinearized.append(ids)
+        return ids
+
+    def _note_changed(self, pts: np.ndarray | None) -> None:
+        if pts is None:
+            self._changed = None
+        elif self._changed is not None:
+            self._changed.append(np.asarray(pts, np.int64))
+
+    def take_changed_points(self) -> np.ndarray | None:
+        """Ids of the points whose estimate, conditional covariance or activity may have
+        changed since the last call (sorted), or None for "all" (after a batch solve)."""
+        ch = self._changed
+        self._changed = []
+        if ch is None:
+            return None
+        return np.unique(np.concatenate(ch)) if ch else np.zeros(0, np.int64)
 
     # ------------------------------------------------------------------ estimates
     def pose_estimates(self) -> tuple[np.ndarray, np.ndarray]:
@@ -311,26 +341,28 @@ class RayBundleAdjuster:
         t = (dR @ p.t[:n, :, None])[..., 0] + dt
         return R, t
 
-    def point_estimates(self, local: bool = False) -> np.ndarray:
+    def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
         """Current homogeneous world points (P, 4), unit norm (sign as estimated: Xh may be
-        slightly negative for points at infinity). `local=True`: in their anchor frames."""
+        slightly negative for points at infinity). `local=True`: in their anchor frames.
+        `ids`: only these points (n, 4)."""
         q = self.points
-        n = q.n
-        if n == 0:
+        ids = np.arange(q.n) if ids is None else np.asarray(ids, np.int64)
+        if len(ids) == 0:
             return np.zeros((0, 4))
-        X = q.X[:n] + (null_space(q.X[:n]) @ q.dl[:n, :, None])[..., 0]
+        X = q.X[ids] + (null_space(q.X[ids]) @ q.dl[ids][:, :, None])[..., 0]
         X /= np.linalg.norm(X, axis=1, keepdims=True)
-        return X if local else self._to_world(X)
+        return X if local else self._to_world(X, ids)
 
-    def _to_world(self, Xl: np.ndarray) -> np.ndarray:
-        A = self.points.A[:len(Xl)]
+    def _to_world(self, Xl: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
+        A = self.points.A[:len(Xl)] if ids is None else self.points.A[ids]
         Xw = np.concatenate([Xl[:, :3] + A * Xl[:, 3:], Xl[:, 3:]], axis=1)
         return Xw / np.linalg.norm(Xw, axis=1, keepdims=True)
 
-    def point_conditional_covariances(self) -> np.ndarray:
+    def point_conditional_covariances(self, ids: np.ndarray | None = None) -> np.ndarray:
         """(P, 3, 3) covariances of the points' local reduced coordinates given the poses
-        (H_ll^-1 at the current linearisation; zero for inactive points). Cheap (cached)."""
-        L = self.points.Linv[:self.points.n]
+        (H_ll^-1 at the current linearisation; zero for inactive points). Cheap (cached).
+        `ids`: only these points."""
+        L = self.points.Linv[:self.points.n] if ids is None else self.points.Linv[ids]
         return np.swapaxes(L, 1, 2) @ L
 
     def point_anchors(self) -> np.ndarray:
@@ -383,6 +415,8 @@ class RayBundleAdjuster:
         f.active[idx] = ok
         f.linearized[idx] = True
         f.looks[idx] += 1
+        keep = self._looks1[~np.isin(self._looks1, idx)] if len(self._looks1) else self._looks1
+        self._looks1 = np.union1d(keep, idx[f.looks[idx] == 1])
 
     def _pose_sums(self, idx: np.ndarray, sign: float) -> None:
         f, p = self.factors, self.poses
@@ -416,17 +450,15 @@ class RayBundleAdjuster:
             f.in_pose[add] = True
 
     # ------------------------------------------------------------------ Schur complement
-    def _factors_of_points(self, pts_mask: np.ndarray) -> np.ndarray:
-        f = self.factors
-        return np.flatnonzero(pts_mask[f.pt[:f.n]])
+    def _factors_of_points(self, pts: np.ndarray) -> np.ndarray:
+        """Sorted ids of all factors of points `pts` (sorted, unique)."""
+        return self._by_point.of(pts)
 
     def _refresh_points(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Recompute H_ll, g_l, factorisation and B blocks of points `pts`; returns
         (old factor ids in the Schur complement, their old B blocks), for removal."""
         f, q = self.factors, self.points
-        mask = np.zeros(q.n, bool)
-        mask[pts] = True
-        fid = self._factors_of_points(mask)
+        fid = self._factors_of_points(pts)
         old_ids = fid[f.in_schur[fid]]
         old_B = f.B[old_ids].copy()
         # per-point sums over active factors
@@ -468,9 +500,7 @@ class RayBundleAdjuster:
         `old_ids` with their cached blocks `old_B`, point vectors `old_z` where `old_pts_ok`),
         add the current ones. Returns (pose blocks touched, GEMM columns)."""
         f, q = self.factors, self.points
-        mask = np.zeros(q.n, bool)
-        mask[pts] = True
-        new_ids = self._factors_of_points(mask)
+        new_ids = self._factors_of_points(pts)
         new_ids = new_ids[f.in_schur[new_ids]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
@@ -605,9 +635,9 @@ class RayBundleAdjuster:
         f, q, p = self.factors, self.points, self.poses
         if len(pts) == 0:
             return
-        mask = np.zeros(q.n, bool)
-        mask[pts] = True
-        fid = self._factors_of_points(mask)
+        self._dl_changed.append(np.asarray(pts, np.int64))
+        self._note_changed(pts)
+        fid = self._factors_of_points(pts)
         fid = fid[f.in_schur[fid]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
@@ -651,41 +681,44 @@ class RayBundleAdjuster:
         K, P, F = p.n, q.n, f.n
         tm = st.times
         t0 = time.perf_counter()
-        # 1. variables to re-linearise (from the current delta)
+        # 1. variables to re-linearise (from the current delta); points: only those whose
+        # delta or H_ll changed since the last check (the others were below the threshold)
         rp = (~p.fixed[:K]) & (_quadratic_norm(p.dp[:K], p.H[:K], p.nf[:K])
                                > self.opt.relin_threshold)
-        rl = q.active[:P] & (_quadratic_norm(q.dl[:P], q.H[:P], q.nf[:P])
-                             > self.opt.relin_threshold)
-        if np.any(rp):
-            dR, dt = se3_exp(p.dp[:K][rp])
-            p.R[:K][rp] = _orthonormalize(dR @ p.R[:K][rp])
-            p.t[:K][rp] = (dR @ p.t[:K][rp][:, :, None])[:, :, 0] + dt
-            p.dp[:K][rp] = 0.0
-            p.dp_ref[:K][rp] = 0.0
-        if np.any(rl):
-            X = q.X[:P][rl]
-            X = X + (null_space(X) @ q.dl[:P][rl][:, :, None])[:, :, 0]
-            q.X[:P][rl] = X / np.linalg.norm(X, axis=1, keepdims=True)
-            q.dl[:P][rl] = 0.0
-        st.relinearized_poses += int(rp.sum())
-        st.relinearized_points += int(rl.sum())
-        # 2. factors to (re)linearise
-        redo = np.zeros(F, bool)
-        redo |= ~f.linearized[:F]
-        nnew = int(redo.sum())
-        redo |= rp[f.kf[:F]] | rl[f.pt[:F]]
-        redo |= f.looks[:F] == 1            # second look at last update's new factors
+        cand = np.unique(np.concatenate(self._dl_changed)) if self._dl_changed else \
+            np.zeros(0, np.int64)
+        self._dl_changed = []
+        cand = cand[q.active[cand]]
+        rl = cand[_quadratic_norm(q.dl[cand], q.H[cand], q.nf[cand]) > self.opt.relin_threshold]
+        rp_ids = np.flatnonzero(rp)
+        if len(rp_ids):
+            dR, dt = se3_exp(p.dp[rp_ids])
+            p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
+            p.t[rp_ids] = (dR @ p.t[rp_ids][:, :, None])[:, :, 0] + dt
+            p.dp[rp_ids] = 0.0
+            p.dp_ref[rp_ids] = 0.0
+        if len(rl):
+            X = q.X[rl]
+            X = X + (null_space(X) @ q.dl[rl][:, :, None])[:, :, 0]
+            q.X[rl] = X / np.linalg.norm(X, axis=1, keepdims=True)
+            q.dl[rl] = 0.0
+        st.relinearized_poses += len(rp_ids)
+        st.relinearized_points += len(rl)
+        # 2. factors to (re)linearise: new ones, those of re-linearised variables, the second
+        # look at the last update's new factors (and, when finishing, the down-weighted ones)
+        parts = list(self._unlinearized) + [self._by_pose.of(rp_ids), self._by_point.of(rl),
+                                            self._looks1]
+        self._unlinearized = []
+        nnew = int(sum(len(u) for u in parts[:-3]))
         if robust_recheck:
-            redo |= f.linearized[:F] & (f.w[:F] < 1.0)
-        idx = np.flatnonzero(redo)
+            parts.append(np.flatnonzero(f.linearized[:F] & (f.w[:F] < 1.0)))
+        idx = np.unique(np.concatenate(parts))
         st.relinearized_factors += len(idx) - nnew
         t1 = time.perf_counter()
         self._linearize(idx)
         t2 = time.perf_counter()
         # 3. affected points: those with changed factors
-        pmask = np.zeros(P, bool)
-        pmask[f.pt[idx]] = True
-        pts = np.flatnonzero(pmask)
+        pts = np.unique(f.pt[idx])
         old_z = q.z[pts].copy()
         old_ok = q.in_schur[pts].copy()
         old_ids, old_B = self._refresh_points(pts)
@@ -702,10 +735,9 @@ class RayBundleAdjuster:
         marked = change > self.opt.wildfire_threshold
         p.dp[:K] = dp_new
         p.dp_ref[:K][marked] = dp_new[marked]
-        bmask = pmask.copy()
+        bs = pts
         if np.any(marked):
-            bmask[f.pt[:F][marked[f.kf[:F]]]] = True
-        bs = np.flatnonzero(bmask)
+            bs = np.union1d(pts, f.pt[self._by_pose.of(np.flatnonzero(marked))])
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
@@ -738,6 +770,7 @@ class RayBundleAdjuster:
         self._sys.reset()
         self._v[:] = 0.0
         self._linearize(np.arange(F))
+        self._unlinearized = []
         pts = np.arange(q.n)
         old_z = q.z[pts].copy()
         old_ok = q.in_schur[pts].copy()
@@ -778,6 +811,7 @@ class RayBundleAdjuster:
         st = BatchStats()
         p, q, f = self.poses, self.points, self.factors
         lam = 1e-6
+        self._note_changed(None)
         with blas_threads(self.opt.blas_threads):
             self._fold_delta()
             self._rebuild_all()
