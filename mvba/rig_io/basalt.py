@@ -4,8 +4,8 @@
 
     {"value0": {
         "T_imu_cam": [{"px": .., "py": .., "pz": .., "qx": .., "qy": .., "qz": .., "qw": ..}, ...],
-        "intrinsics": [{"camera_type": "kb4",
-                        "intrinsics": {"fx": .., "fy": .., "cx": .., "cy": .., "k1": .., ...}}, ...],
+        "intrinsics": [{"camera_type": "kb4", "intrinsics": {"fx": .., "fy": .., "cx": ..,
+                                                             "cy": .., "k1": .., ...}}, ...],
         "resolution": [[752, 480], ...],
         "calib_accel_bias": [9], "calib_gyro_bias": [12], "imu_update_rate": .., ...}}
 

@@ -23,6 +23,6 @@ def export_camera(rc: RigCamera, written: pj.ForeignCamera, fmt: str,
     origin = pj.ForeignCamera(f"mvba {cam.model_name}", cam.width, cam.height,
                               tuple(float(v) for v in cam.params[:4]), pj.mvba_projector(cam),
                               cam.model_angle_limit)
-    mx, rms, n = pj.conversion_error(origin, written.project, min(fov, domain))
+    mx, rms, n = pj.conversion_error(origin, written.project, min(fov, domain), cam)
     return pj.Conversion(rc.name, f"mvba {rc.camera.model_name}", written.label,
                          exact, mx, rms, math.degrees(min(fov, domain)), n, tuple(notes))

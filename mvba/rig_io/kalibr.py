@@ -1,4 +1,5 @@
-"""Kalibr's camchain.yaml (kalibr_calibrate_cameras; camchain-imucam.yaml of kalibr_calibrate_imu_camera).
+"""Kalibr's camchain.yaml (kalibr_calibrate_cameras; camchain-imucam.yaml of
+kalibr_calibrate_imu_camera).
 
 One mapping per camera, keys ``cam0, cam1, ...``::
 
@@ -6,7 +7,8 @@ One mapping per camera, keys ``cam0, cam1, ...``::
       camera_model: pinhole          # pinhole | omni | ds | eucm
       intrinsics: [fu, fv, pu, pv]   # omni: [xi, fu, fv, pu, pv]; ds: [xi, alpha, fu, fv, pu, pv];
                                      # eucm: [alpha, beta, fu, fv, pu, pv]
-      distortion_model: equidistant  # radtan [k1, k2, r1, r2] | equidistant [k1..k4] | fov [w] | none
+      distortion_model: equidistant  # radtan [k1, k2, r1, r2] | equidistant [k1..k4] | fov [w]
+                                     # | none
       distortion_coeffs: [k1, k2, k3, k4]
       resolution: [752, 480]
       cam_overlaps: [1]

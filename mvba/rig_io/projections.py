@@ -246,10 +246,33 @@ def image_rays(cam: ForeignCamera, fov: float, grid: tuple[int, int]) -> np.ndar
     return rays[valid & _in_image(pix, cam.width, cam.height)]
 
 
-def conversion_error(cam: ForeignCamera, target: Projector, fov: float
-                     ) -> tuple[float, float, int]:
-    """(max, RMS) pixel distance between `cam` and `target` over the evaluation grid, rays."""
+def pixel_rays(camera: CameraModel, fov: float) -> np.ndarray:
+    """Rays of `camera` through a grid of its pixels (every ~1/160 of the image side) and
+    along the image border (pixel edges, 1 px apart), within `fov` of the axis."""
+    w, h = camera.width, camera.height
+    step = max(w, h) / 160.0
+    gx, gy = np.meshgrid(np.arange(0.0, w, step), np.arange(0.0, h, step))
+    xs, ys = np.linspace(-0.5, w - 0.5, w + 1), np.linspace(-0.5, h - 0.5, h + 1)
+    left, right, top, bottom = np.full(h + 1, -0.5), np.full(h + 1, w - 0.5), \
+        np.full(w + 1, -0.5), np.full(w + 1, h - 0.5)
+    border = np.concatenate([np.stack([xs, top], 1), np.stack([xs, bottom], 1),
+                             np.stack([left, ys], 1), np.stack([right, ys], 1)])
+    px = np.concatenate([np.stack([gx.ravel(), gy.ravel()], 1), border])
+    rays, valid = camera.unproject_with_validity(px)
+    angle = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
+    return rays[valid & (angle <= fov)]
+
+
+def conversion_error(cam: ForeignCamera, target: Projector, fov: float,
+                     camera: CameraModel | None = None) -> tuple[float, float, int]:
+    """(max, RMS) pixel distance between `cam` and `target`, rays: over the rays within `fov`
+    of a grid in angle and azimuth that `cam` projects into the image, and (with `camera`, the
+    mvba side of the conversion) over the rays of `camera`'s pixel grid and image border."""
     rays = image_rays(cam, fov, _EVAL_GRID)
+    if camera is not None:
+        extra = pixel_rays(camera, fov)
+        src, ok = cam.project(extra)
+        rays = np.concatenate([rays, extra[ok & _in_image(src, cam.width, cam.height)]])
     src, _ = cam.project(rays)
     dst, _ = target(rays)
     err = np.linalg.norm(dst - src, axis=1)
@@ -325,7 +348,8 @@ def convert_camera(cam: ForeignCamera, name: str, max_ray_angle: float | None = 
             mvba_cam, exact = model_class(m)(cam.width, cam.height, cam.exact[1]), True
         else:
             mvba_cam, exact = fit_model(cam, m, min(fov, domain)), False
-        mx, rms, n = conversion_error(cam, mvba_projector(mvba_cam), min(fov, domain))
+        mx, rms, n = conversion_error(cam, mvba_projector(mvba_cam), min(fov, domain),
+                                       mvba_cam)
         if best is None or mx < best[1]:
             best = (mvba_cam, mx, rms, n, exact)
     mvba_cam, mx, rms, n, exact = best
