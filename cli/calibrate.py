@@ -25,7 +25,15 @@ def _parse_models(values: tuple[str, ...]) -> tuple[str | None, dict[str, str]]:
     return default, per_camera
 
 
-@click.command("calibrate")
+EPILOG = """\b
+Examples:
+  mvba calibrate sample_data/calib --target sample_data/calib/truth/target.yaml --out calib/rig.yaml
+  mvba calibrate my_images --target configs/targets/chessboard.yaml --model EUCM --model \\
+      cam2=OPENCV_FISHEYE --out rig.yaml
+"""
+
+
+@click.command("calibrate", epilog=EPILOG)
 @click.argument("images_dir", type=click.Path(file_okay=False, path_type=str))
 @click.option("--target", "target", required=True, type=click.Path(dir_okay=False),
               help="Board description YAML (e.g. configs/targets/chessboard.yaml).")

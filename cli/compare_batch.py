@@ -8,7 +8,13 @@ import click
 from cli.common import common_options, disk_full_is_an_error, progress
 
 
-@click.command("compare-batch")
+EPILOG = """\b
+Examples:
+  mvba compare-batch ws --no-reference
+"""
+
+
+@click.command("compare-batch", epilog=EPILOG)
 @click.argument("workspace", type=click.Path(file_okay=False))
 @click.option("--sequence", "sequence", type=click.Path(file_okay=False), default=None,
               help="Sequence folder (images, groundtruth.txt); default: from report.json.")

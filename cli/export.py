@@ -8,7 +8,14 @@ from cli.common import common_options, disk_full_is_an_error
 FORMATS = ("colmap", "colmap-text", "ply", "json", "tum")
 
 
-@click.command("export")
+EPILOG = """\b
+Examples:
+  mvba export ws --format colmap --out ws/colmap_model
+  mvba export ws --format tum --out trajectory.txt
+"""
+
+
+@click.command("export", epilog=EPILOG)
 @click.argument("workspace", type=click.Path(file_okay=False))
 @click.option("--format", "fmt", type=click.Choice(FORMATS), required=True,
               help="colmap / colmap-text: a COLMAP sparse model folder (pycolmap-readable); "

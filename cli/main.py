@@ -29,16 +29,63 @@ import click  # noqa: E402
 from cli.common import run_stage  # noqa: E402
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+EPILOG = """\b
+Examples:
+  mvba run                          # every stage on the bundled sample_data/
+  mvba track sample_data/uav --out tracks -v
+  mvba rig import camchain.yaml --format kalibr --out rig.yaml
+  mvba COMMAND --help               # each command's options and examples
+
+-v / -q work before or after the command (mvba -v track ... = mvba track ... -v).
+"""
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]}, epilog=EPILOG)
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Less log output (errors only).")
 @click.version_option(package_name="mvba")
-def cli(verbose: int) -> None:
+def cli(verbose: int, quiet: bool) -> None:
     """mvba: calibration, tracking and incremental bundle adjustment for multi-camera
     fisheye rigs, with points at infinity."""
-    level = logging.WARNING - 10 * min(verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
+    _set_log_level(verbose, quiet)
+
+
+def _set_log_level(verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet and not verbose else logging.WARNING - 10 * min(verbose, 2)
+    logging.getLogger().setLevel(min(level, logging.WARNING))
     logging.getLogger("mvba").setLevel(level)
+
+
+def _verbose_after_command(ctx: click.Context, param: click.Parameter, value: int) -> int:
+    """`-v` given after the command: added to the group's count (`mvba -v track -v` = -vv)."""
+    if value:
+        root = ctx.find_root()
+        _set_log_level(root.params.get("verbose", 0) + value, False)
+    return value
+
+
+def _quiet_after_command(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+    if value and not ctx.find_root().params.get("verbose"):
+        _set_log_level(0, True)
+    return value
+
+
+def _accept_verbosity(command: click.Command) -> None:
+    """Give `command` (and a group's subcommands) `-v` and, where it has no -q of its own,
+    `-q`, both handled like the group's (a command's own --quiet keeps its meaning)."""
+    opts = {o for p in command.params for o in getattr(p, "opts", [])}
+    if "-v" not in opts:
+        command.params.append(click.Option(
+            ["-v", "--verbose"], count=True, expose_value=False, callback=_verbose_after_command,
+            help="More log output (-v info, -vv debug); also accepted before the command."))
+    if "-q" not in opts:
+        command.params.append(click.Option(
+            ["-q", "--quiet"], is_flag=True, expose_value=False, callback=_quiet_after_command,
+            help="Less log output (errors only)."))
+    for sub in getattr(command, "commands", {}).values():
+        _accept_verbosity(sub)
 
 
 def _register() -> None:
@@ -53,6 +100,7 @@ def _register() -> None:
         module = importlib.import_module(f"cli.{mod}")
         command = getattr(module, "command", None)
         if isinstance(command, click.Command):
+            _accept_verbosity(command)
             cli.add_command(command)
 
 

@@ -9,7 +9,14 @@ import click
 from cli.common import common_options, disk_full_is_an_error, progress
 
 
-@click.command("reconstruct")
+EPILOG = """\b
+Examples:
+  mvba reconstruct tracks --rig sample_data/uav/rig.yaml --groundtruth \\
+      sample_data/uav/groundtruth.txt --out ws
+"""
+
+
+@click.command("reconstruct", epilog=EPILOG)
 @click.argument("tracks", type=click.Path())
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False), required=True,
               help="rig.yaml the tracks were made with.")

@@ -34,7 +34,16 @@ def _pairs(value: str | None) -> tuple[tuple[str, str], ...] | None:
     return tuple(out)
 
 
-@click.group("rig", context_settings={"help_option_names": ["-h", "--help"]})
+GROUP_EPILOG = """\b
+Examples:
+  mvba rig import camchain.yaml --format kalibr --out rig.yaml
+  mvba rig export rig.yaml --format basalt --out calibration.json
+  mvba rig import --help
+"""
+
+
+@click.group("rig", context_settings={"help_option_names": ["-h", "--help"]},
+             epilog=GROUP_EPILOG)
 def command() -> None:
     """Bring a calibrated rig in from other tools, or hand mvba's rig.yaml to them.
 

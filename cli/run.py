@@ -6,7 +6,14 @@ import click
 from cli.common import disk_full_is_an_error, progress
 
 
-@click.command("run")
+EPILOG = """\b
+Examples:
+  mvba run --out mvba_out
+  mvba run my_sequence --calib my_calib --target board.yaml --out out
+"""
+
+
+@click.command("run", epilog=EPILOG)
 @click.argument("sequence", required=False, type=click.Path(file_okay=False))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="mvba_out",
               show_default=True, help="Output folder (one subfolder per stage).")

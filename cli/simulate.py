@@ -8,7 +8,13 @@ import click
 from cli.common import common_options, disk_full_is_an_error, progress
 
 
-@click.command("simulate")
+EPILOG = """\b
+Examples:
+  mvba simulate sample_uav sim_seq --frames 40 --seed 1
+"""
+
+
+@click.command("simulate", epilog=EPILOG)
 @click.argument("config", metavar="CONFIG")
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option("--frames", type=int, default=None, help="Number of frame sets (overrides CONFIG).")

@@ -6,7 +6,14 @@ import click
 from cli.common import common_options, disk_full_is_an_error, progress
 
 
-@click.command("track")
+EPILOG = """\b
+Examples:
+  mvba track sample_data/uav --out tracks
+  mvba track my_sequence --rig rig.yaml --out tracks --preview previews
+"""
+
+
+@click.command("track", epilog=EPILOG)
 @click.argument("sequence", type=click.Path(file_okay=False))
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None,
               help="rig.yaml (default: SEQUENCE/rig.yaml).")

@@ -449,3 +449,50 @@ def test_kalibr_import_reconstructs_the_sample_like_the_true_rig(tmp_path):
         ate[name] = ev["ate_rmse_m"]
     assert 0 < ate["true"] < 0.01
     assert abs(ate["imported"] - ate["true"]) < 0.05 * ate["true"], ate
+
+
+# ----------------------------------------------------------------------- every --help, -v / -q
+def _all_commands(command, path=()):
+    import click
+
+    yield path, command
+    if isinstance(command, click.Group):
+        for name, sub in command.commands.items():
+            yield from _all_commands(sub, path + (name,))
+
+
+def test_every_help_has_an_example_and_takes_v_and_q_after_the_command():
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    for path, _ in _all_commands(cli):
+        result = CliRunner().invoke(cli, [*path, "--help"])
+        assert result.exit_code == 0, path
+        assert "Examples:" in result.output and "\n    mvba " in result.output, path
+        assert "-v, --verbose" in result.output and "-q, --quiet" in result.output, path
+
+
+@pytest.mark.parametrize("argv, level", [
+    ("rig export R -v", "INFO"), ("-v rig export R", "INFO"), ("-v rig export R -v", "DEBUG"),
+    ("rig export R -vv", "DEBUG"), ("-q rig export R", "ERROR"), ("rig -q export R", "ERROR"),
+    ("rig export R", "WARNING")])
+def test_verbosity_before_or_after_the_command(tmp_path, argv, level):
+    """`-v` anywhere; `-q` of a command without a -q of its own (the group `rig`) lowers the
+    log level like the top-level -q (rig export's own -q prints only the paths)."""
+    import logging
+
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    log = logging.getLogger("mvba")
+    old = log.level
+    args = [str(SAMPLE / "rig.yaml") if a == "R" else a for a in argv.split()]
+    try:
+        result = CliRunner().invoke(cli, [*args, "--format", "basalt", "--out",
+                                          str(tmp_path / "c.json")])
+        assert result.exit_code == 0, result.output
+        assert logging.getLevelName(log.level) == level
+    finally:
+        log.setLevel(old)
