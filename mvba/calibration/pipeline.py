@@ -123,11 +123,14 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     if ref < 0:
         raise ConfigError(f"reference_camera '{cfg.reference_camera}' is not one of "
                           f"{', '.join(names)}")
-    if C > 1 and not target.orientation_unique:
+    symmetric = C > 1 and not target.orientation_unique      # labels made consistent below
+    if symmetric and (target.inner_corners[0] == target.inner_corners[1]
+                      or cfg.extra_targets):
         raise ConfigError(f"{target.source}: a chessboard with {target.inner_corners[0]}x"
                           f"{target.inner_corners[1]} inner corners looks the same turned by "
-                          "180 degrees, so two cameras cannot agree on its corner labels; use "
-                          "one even and one odd count (e.g. 9x6) or a ChArUco board")
+                          f"{'90' if target.inner_corners[0] == target.inner_corners[1] else '180'}"
+                          " degrees; mvba resolves 180-degree turns of a single rectangular "
+                          "board only: use different counts (e.g. 9x6 or 8x6) or a ChArUco board")
     obj_all = target.object_points()
     bof = board_of(target)                      # several boards: board of every corner id
     B = 1 if bof is None else len(np.unique(bof))
@@ -214,6 +217,10 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     t_init = time.perf_counter()
 
     # ------------------------------------------------------------ rig initialisation
+    half_turns = None
+    if symmetric:
+        det, views, cam_from_board_R, cam_from_board_t, half_turns = _consistent_labels(
+            det, views, target, cam_from_board_R, cam_from_board_t, C, ref, names)
     sub_R = sub_t = None
     board_edges: list = []
     if B > 1:
@@ -332,10 +339,33 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         initial={"cameras": init_info,
                  "rig_edges": [{"from": names[a], "to": names[b], "shared_frames": n,
                                 "inliers": i} for a, b, n, i in edges],
-                 **({"board_edges": board_edges} if B > 1 else {})},
+                 **({"board_edges": board_edges} if B > 1 else {}),
+                 **({"half_turns": half_turns} if half_turns else {})},
         timings={"initialisation_s": t_init - t0, "adjustment_s": t_ba - t_init},
         corners_rejected={names[c]: int(corners_rejected[c]) for c in range(C)},
         warnings=warnings)
+
+
+def _consistent_labels(det: Detections, views: dict, target: Target, cam_from_board_R: dict,
+                       cam_from_board_t: dict, C: int, ref: int, names: list[str]):
+    """Views of a half-turn symmetric chessboard relabelled so that all cameras agree in every
+    frame (`mvba.calibration.symmetric`): (detections, views, poses, report entry)."""
+    from dataclasses import replace
+
+    from mvba.calibration.symmetric import flipped_ids, resolve_half_turns
+
+    turns, cam_from_board_R, cam_from_board_t = resolve_half_turns(
+        cam_from_board_R, cam_from_board_t, target, C, ref)
+    corner_id = det.corner_id.copy()
+    for key in turns.flipped:
+        corner_id[views[key]] = flipped_ids(target, corner_id[views[key]])
+    det = replace(det, corner_id=corner_id)
+    views = _group(det.camera, det.frame, det.corner_id)
+    info = {"views_relabelled": len(turns.flipped),
+            "pairs": [{"from": names[a], "to": names[b], "consistent_frames": k,
+                       "shared_frames": n} for (a, b), (k, n) in turns.pair_support.items()]}
+    logger.info("symmetric board: %d views relabelled by a half turn", len(turns.flipped))
+    return det, views, cam_from_board_R, cam_from_board_t, info
 
 
 def _group(camera: np.ndarray, frame: np.ndarray, corner_id: np.ndarray) -> dict:

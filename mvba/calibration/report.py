@@ -170,6 +170,8 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
         "rejected_views": result.rejected,
         "board_not_found": not_found,
         "rig_initialisation": result.initial.get("rig_edges", []),
+        **({"half_turns": result.initial["half_turns"]} if "half_turns" in result.initial
+           else {}),
         "stereo_pairs": [[result.rig.cameras[a].name, result.rig.cameras[b].name]
                          for a, b in result.rig.stereo_pairs],
         "warnings": warnings,

@@ -1,0 +1,157 @@
+"""Boards people own: chessboards that look the same turned by 180 degrees (8x6) for rigs, with
+corner labels made consistent from geometry (mvba.calibration.symmetric)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mvba.calibration import CalibrationConfig
+from mvba.calibration.pipeline import calibrate_detections
+from mvba.calibration.symmetric import flipped_ids, half_turn
+from mvba.calibration.synthetic import four_camera_rig, simulate_observations, stereo_rig
+from mvba.calibration.target import target_from_dict
+from mvba.errors import ConfigError, EstimationError
+
+BOARD_8x6 = {"type": "chessboard", "inner_corners": [8, 6], "square_size": 0.1}
+BOARD_9x6 = {"type": "chessboard", "inner_corners": [9, 6], "square_size": 0.1}
+
+
+def _turn_labels(det, target, fraction: float, seed: int):
+    """Each view's labels turned by 180 degrees with probability `fraction` (what a detector
+    does on a symmetric board); returns the set of turned views."""
+    rng = np.random.default_rng(seed)
+    cid = det.corner_id.copy()
+    turned = set()
+    for c, f in sorted(set(zip(det.camera.tolist(), det.frame.tolist()))):
+        if rng.random() < fraction:
+            m = (det.camera == c) & (det.frame == f)
+            cid[m] = flipped_ids(target, cid[m])
+            turned.add((c, f))
+    det.corner_id = cid
+    return turned
+
+
+def _errors(res, syn) -> list[dict]:
+    out = []
+    for c, cam in enumerate(syn.cameras):
+        dR = res.state.cam_R[c] @ syn.cam_from_rig_R[c].T
+        out.append({"focal_pct": float(100 * np.abs(res.state.cameras[c].params[:2]
+                                                    / cam.params[:2] - 1).max()),
+                    "rot_deg": float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2,
+                                                                  -1, 1)))),
+                    "t_mm": float(1000 * np.linalg.norm(res.state.cam_t[c]
+                                                        - syn.cam_from_rig_t[c]))})
+    return out
+
+
+def test_half_turn_maps_corner_k_to_its_opposite():
+    tg = target_from_dict(BOARD_8x6)
+    R, t = half_turn(tg)
+    obj = tg.object_points()
+    np.testing.assert_allclose(obj @ R.T + t, obj[flipped_ids(tg, np.arange(tg.num_corners))],
+                               atol=1e-12)
+    assert not tg.orientation_unique and target_from_dict(BOARD_9x6).orientation_unique
+
+
+@pytest.mark.parametrize("rig", ["stereo", "four"])
+def test_noise_free_symmetric_board_with_random_labels_is_exact(rig):
+    tg = target_from_dict(BOARD_8x6)
+    cams, R, t = stereo_rig() if rig == "stereo" else four_camera_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=0.0, seed=3)
+    turned = _turn_labels(syn.detections, tg, 0.5, seed=1)
+    assert len(turned) > 5
+    res = calibrate_detections(syn.detections, tg, CalibrationConfig())
+    for e in _errors(res, syn):
+        assert e["focal_pct"] < 1e-8 and e["rot_deg"] < 1e-7 and e["t_mm"] < 1e-6, e
+    assert np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1))) < 1e-7
+    assert not res.rejected
+    info = res.initial["half_turns"]
+    assert all(p["consistent_frames"] == p["shared_frames"] for p in info["pairs"])
+
+
+@pytest.mark.parametrize("rig", ["stereo", pytest.param("four", marks=pytest.mark.slow)])
+def test_noisy_symmetric_board_is_as_accurate_as_the_9x6_board(rig):
+    """Same rig, views and noise: 8x6 with random labels vs 9x6 (48 vs 54 corners a view)."""
+    sigma = 0.3
+    errs = {}
+    for name, board in (("9x6", BOARD_9x6), ("8x6", BOARD_8x6)):
+        tg = target_from_dict(board)
+        cams, R, t = stereo_rig() if rig == "stereo" else four_camera_rig()
+        syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=sigma, seed=3)
+        if name == "8x6":
+            _turn_labels(syn.detections, tg, 0.5, seed=2)
+        res = calibrate_detections(syn.detections, tg, CalibrationConfig(loss="none"))
+        rms = np.sqrt(np.mean(np.sum(res.pixel_residual ** 2, 1)))
+        assert 0.9 * sigma * math.sqrt(2) < rms < 1.1 * sigma * math.sqrt(2), name
+        assert not res.rejected, name
+        errs[name] = _errors(res, syn)
+    for e8, e9 in zip(errs["8x6"], errs["9x6"]):
+        # tied to the truth (two-sided where the 9x6 errors are not ~0) and to the 9x6 board
+        assert e8["focal_pct"] < max(2.5 * e9["focal_pct"], 0.1), (e8, e9)
+        assert e8["rot_deg"] < max(2.5 * e9["rot_deg"], 0.05), (e8, e9)
+        assert e8["t_mm"] < max(2.5 * e9["t_mm"], 1.0), (e8, e9)
+
+
+def test_one_shared_frame_cannot_resolve_the_labels():
+    tg = target_from_dict(BOARD_8x6)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=12, pixel_sigma=0.1, seed=4)
+    det = syn.detections
+    both = [f for f in range(12) if det.found[0, f] and det.found[1, f]]
+    assert len(both) >= 2
+    drop = np.isin(det.frame, both[1:]) & (det.camera == 1)      # keep one shared frame
+    det = det.select(~drop)
+    with pytest.raises(EstimationError, match="only one frame"):
+        calibrate_detections(det, tg, CalibrationConfig())
+
+
+def test_square_symmetric_board_is_still_refused_for_rigs():
+    tg = target_from_dict({"type": "chessboard", "inner_corners": [7, 7], "square_size": 0.1})
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=8, pixel_sigma=0.1, seed=5)
+    with pytest.raises(ConfigError, match="90 degrees"):
+        calibrate_detections(syn.detections, tg, CalibrationConfig())
+
+
+def _render_and_calibrate(tmp_path, target: str, frames: int) -> dict:
+    from mvba.calibration.stage import calibrate
+    from mvba.config import override
+    from mvba.rig import Rig
+    from mvba.synthetic.stage import load_simulate_config, simulate
+
+    from tests._cli import REPO
+
+    out = tmp_path / target
+    cfg = override(load_simulate_config("sample_calib"),
+                   {"frames": frames, "rig.preset": "stereo2", "calibration.target": target})
+    simulate(cfg, out)
+    calibrate(CalibrationConfig(), out, REPO / "configs" / "targets" / f"{target}.yaml",
+              tmp_path / f"{target}_cal" / "rig.yaml")
+    truth, est = Rig.load(out / "rig.yaml"), Rig.load(tmp_path / f"{target}_cal" / "rig.yaml")
+    rep = json.loads((tmp_path / f"{target}_cal" / "calibration_report.json").read_text())
+    rel_t = truth.cameras[1].cam_from_rig @ truth.cameras[0].cam_from_rig.inverse()
+    rel_e = est.cameras[1].cam_from_rig @ est.cameras[0].cam_from_rig.inverse()
+    return {"focal_pct": max(100 * abs(e.camera.params[0] / t.camera.params[0] - 1)
+                             for e, t in zip(est.cameras, truth.cameras)),
+            "pp_px": max(float(np.abs(e.camera.params[2:4] - t.camera.params[2:4]).max())
+                         for e, t in zip(est.cameras, truth.cameras)),
+            "rot_deg": math.degrees(rel_t.angle_to(rel_e)),
+            "t_mm": 1000 * rel_t.distance_to(rel_e),
+            "rms_px": rep["summary"]["rms_px"], "views": rep["summary"]["views_used"],
+            "rejected": rep["summary"]["rejected_views"]}
+
+
+@pytest.mark.slow
+def test_rendered_8x6_calibrates_the_stereo_rig_like_the_9x6(tmp_path):
+    """`mvba simulate` renders the same 16 stereo views with each board; both calibrate the
+    rig to the same windows around the truth (measured: docs/calibration.md "Boards")."""
+    r9 = _render_and_calibrate(tmp_path, "chessboard", 16)
+    r8 = _render_and_calibrate(tmp_path, "chessboard_8x6", 16)
+    for r in (r9, r8):
+        assert r["focal_pct"] < 0.15 and r["pp_px"] < 0.3, r
+        assert r["rot_deg"] < 0.03 and r["t_mm"] < 0.5, r
+        assert r["views"] >= 30 and r["rejected"] == 0, r
+    assert r8["rms_px"] < 1.2 * r9["rms_px"], (r8, r9)
