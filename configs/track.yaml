@@ -4,6 +4,7 @@
 detect:  # detection and bucketing
   grid: [12, 8]  # buckets across x down (cells span the whole image)
   max_per_cell: 3  # feature cap per bucket (spreads features over the circle)
+  max_features: 0  # feature budget per camera, bounds the cost per frame on dense texture (0 = one per 1000 image pixels, at least 1.25 x grid cells x max_per_cell: 360 for 752x480)
   quality_level: 0.002  # goodFeaturesToTrack quality, relative to the image's best corner
   min_distance_px: 8.0  # minimum distance between features (new and existing)
   block_size: 5  # Shi-Tomasi structure-tensor window (px)

@@ -35,6 +35,10 @@ _REGISTRY: dict[str, type["CameraModel"]] = {}
 
 # Leading-dimension batches of pixels processed at once by valid_mask (bounds memory).
 _MASK_CHUNK_ROWS = 256
+# valid_mask's fast path: rays sampled on the boundary cone, and the half width (px) of the
+# band around the projected boundary where every pixel is tested exactly
+_MASK_BOUNDARY_SAMPLES = 2048
+_MASK_BAND_PX = 3
 
 
 class CameraConfigError(ConfigError, ValueError):
@@ -279,7 +283,20 @@ class CameraModel(ABC):
         return (u >= -0.5) & (u <= self._width - 0.5) & (v >= -0.5) & (v <= self._height - 0.5)
 
     def valid_mask(self) -> np.ndarray:
-        """(height, width) bool: pixel centres whose unprojected ray is within `max_ray_angle`."""
+        """(height, width) bool: pixel centres whose unprojected ray is within `max_ray_angle`.
+
+        Fast path: the boundary of the field of view is the projection of the cone of rays at
+        `max_ray_angle` (one closed curve around the principal point); the mask is that curve
+        filled, and every pixel within `_MASK_BAND_PX` of it is decided by the exact per-pixel
+        test (`unproject_with_validity`), so the result equals `valid_mask_exact()`. The fast
+        mask is checked against the exact test on a grid of every 8th pixel; a model whose
+        field of view is not such a curve (a fold, a curve leaving the finite plane) gets the
+        exact mask."""
+        fast = self._valid_mask_from_boundary()
+        return fast if fast is not None else self.valid_mask_exact()
+
+    def valid_mask_exact(self) -> np.ndarray:
+        """`valid_mask` by unprojecting every pixel centre (~0.2 s for 752 x 480)."""
         mask = np.empty((self._height, self._width), dtype=bool)
         cols = np.arange(self._width, dtype=np.float64)
         for r0 in range(0, self._height, _MASK_CHUNK_ROWS):
@@ -287,6 +304,42 @@ class CameraModel(ABC):
             uu, vv = np.meshgrid(cols, rows)
             _, valid = self.unproject_with_validity(np.stack([uu, vv], axis=-1))
             mask[r0:r0 + len(rows)] = valid
+        return mask
+
+    def _valid_mask_from_boundary(self) -> np.ndarray | None:
+        """The fast path of `valid_mask` (None where it does not apply)."""
+        import cv2
+
+        H, W = self._height, self._width
+        theta = self._max_ray_angle
+        phi = np.linspace(0.0, 2.0 * math.pi, _MASK_BOUNDARY_SAMPLES, endpoint=False)
+        rays = np.stack([math.sin(theta) * np.cos(phi), math.sin(theta) * np.sin(phi),
+                         np.full_like(phi, math.cos(theta))], axis=1)
+        with np.errstate(all="ignore"):
+            pix, _, _ = self._project(rays, False)
+            centre, _, _ = self._project(np.array([[0.0, 0.0, 1.0]]), False)
+        lim = 4.0 * (W + H)
+        if not (np.all(np.isfinite(pix)) and np.all(np.isfinite(centre))) \
+                or np.abs(pix).max() > lim:
+            return None
+        scale = 16
+        poly = np.rint(pix * scale).astype(np.int32)[None]
+        fill = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(fill, poly, 1, lineType=cv2.LINE_8, shift=4)
+        band = np.zeros((H, W), np.uint8)
+        cv2.polylines(band, poly, True, 1, thickness=2 * _MASK_BAND_PX + 1,
+                      lineType=cv2.LINE_8, shift=4)
+        mask = fill.astype(bool)
+        vv, uu = np.nonzero(band)
+        if len(uu):
+            _, ok = self.unproject_with_validity(np.stack([uu, vv], -1).astype(np.float64))
+            mask[vv, uu] = ok
+        ys, xs = np.arange(0, H, 8), np.arange(0, W, 8)
+        gu, gv = np.meshgrid(xs.astype(np.float64), ys.astype(np.float64))
+        _, ok = self.unproject_with_validity(np.stack([gu, gv], -1))
+        if not np.array_equal(ok, mask[::8, ::8]):
+            logger.debug("%s: field-of-view boundary test disagrees; exact mask", self.model_name)
+            return None
         return mask
 
     # ----------------------------------------------------------------- parameters, I/O

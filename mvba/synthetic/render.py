@@ -14,6 +14,7 @@ the sensor noise is added after them, as in a camera.
 """
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -292,6 +293,30 @@ def _cached_rays(camera) -> CameraRays:
             _RAY_CACHE.clear()
         cr = _RAY_CACHE[key] = CameraRays(camera)
     return cr
+
+
+def retextured(world: World, images: dict) -> World:
+    """A copy of `world` (same geometry, same truth) whose textures `images` are replaced:
+    {"ground": image, "roof": image, "crate": image, "facade": [image, ...]} with uint8 grey
+    images (e.g. `textures.photo_texture` or `textures.texture_from_image` of a photograph);
+    a facade list may be shorter than the world's four. Sizes may differ from the originals
+    (texture coordinates are in metres through the world's texel sizes, so a texture of
+    another size is a tile of another period)."""
+    tex = world.tex
+    known = {"ground", "roof", "crate", "facade"}
+    if set(images) - known:
+        raise ValueError(f"retextured: unknown textures {sorted(set(images) - known)}; "
+                         f"expected some of {sorted(known)}")
+    by_index = {}
+    for name, img in images.items():
+        if name == "facade":
+            for k, im in enumerate(list(img)[:len(tex["facade"])]):
+                by_index[tex["facade"][k]] = im
+        else:
+            by_index[tex[name]] = img
+    out = copy.copy(world)
+    out.atlas = world.atlas.with_replaced(by_index)
+    return out
 
 
 def render_frame_set(world: World, rig: Rig, rig_from_world, **kwargs) -> list[np.ndarray]:

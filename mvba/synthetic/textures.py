@@ -244,6 +244,65 @@ def plain_texture(rng: np.random.Generator, size: int, level: float = 120.0) -> 
     return _to_u8(level + 10 * fbm_noise(rng, size, size, beta=2.0, min_period=2))
 
 
+def photo_texture(rng: np.random.Generator, size: int, min_radius: float = 3.0,
+                  max_radius: float | None = None, coverage: float = 4.0) -> np.ndarray:
+    """A photograph-like periodic texture (size, size): the *dead-leaves* model of natural
+    images (Matheron; Lee, Mumford & Huang 2001), i.e. occluding random shapes (ellipses and
+    polygons) whose radii follow p(r) ~ r^-3 between `min_radius` and `max_radius` texels (a
+    scale-invariant, edge- and corner-rich image at every scale, like a photograph of
+    clutter), each with its own grey level and an internal shading, plus fine grain.
+    `coverage`: total shape area / texture area (4 covers ~98 % of the texture)."""
+    r_max = float(max_radius or size / 8)
+    a, b = float(min_radius), r_max
+    mean_area = math.pi * math.log(b / a) / (0.5 * (a ** -2 - b ** -2))
+    n = int(coverage * size * size / mean_area)
+    u = rng.uniform(0.0, 1.0, n)
+    radii = (a ** -2 - u * (a ** -2 - b ** -2)) ** -0.5          # inverse CDF of r^-3
+    order = np.argsort(-radii)                                   # large first: small on top
+    img = np.full((size, size), 128.0, np.float32)
+    for r in radii[order]:
+        cx, cy = rng.uniform(0, size, 2)
+        value = float(np.clip(rng.normal(128.0, 55.0), 5.0, 250.0))
+        if rng.uniform() < 0.5:
+            k = int(rng.integers(3, 7))
+            ang = np.sort(rng.uniform(0, 2 * math.pi, k))
+            rr = r * rng.uniform(0.5, 1.0, k)
+            pts = np.stack([cx + rr * np.cos(ang), cy + rr * np.sin(ang)], axis=1)
+        else:
+            ang = rng.uniform(0, 2 * math.pi)
+            t = np.linspace(0, 2 * math.pi, max(8, min(64, int(2 * r))), endpoint=False)
+            e = rng.uniform(0.35, 1.0)
+            x, y = r * np.cos(t), e * r * np.sin(t)
+            pts = np.stack([cx + x * math.cos(ang) - y * math.sin(ang),
+                            cy + x * math.sin(ang) + y * math.cos(ang)], axis=1)
+        _fill_poly_wrapped(img, pts, value)
+    shading = fbm_noise(rng, size, size, beta=2.5, min_period=8)
+    grain = fbm_noise(rng, size, size, beta=1.0, min_period=2)
+    img = img * (1.0 + 0.12 * shading) + 7.0 * grain
+    return _to_u8(img)
+
+
+def texture_from_image(path, size: tuple[int, int] | int) -> np.ndarray:
+    """A grey uint8 texture of `size` (width, height) or (size, size) texels from an image
+    file (any format OpenCV reads; colour becomes grey, 16-bit is scaled to 8 bits), resized
+    with area filtering. The texture tiles periodically: a photograph's opposite edges then
+    meet at a visible seam, as in a real tiled texture."""
+    from mvba.errors import InputError
+
+    w, h = (size, size) if isinstance(size, int) else size
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{path}: cannot read the texture image (expected a PNG/JPEG/... "
+                         f"file OpenCV reads); pass an image file")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) / 257.0)
+    img = np.asarray(img, np.float32)
+    return _to_u8(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if
+                             img.shape[1] >= w else cv2.INTER_CUBIC))
+
+
 # ----------------------------------------------------------------------------- atlas
 
 @dataclass
@@ -275,6 +334,18 @@ class MipAtlas:
         self._texs.append(_Tex(levels, wrap_u, wrap_v))
         self.atlas = None
         return len(self._texs) - 1
+
+    def with_replaced(self, images: dict[int, np.ndarray]) -> "MipAtlas":
+        """A new, built atlas with textures `images` {index: uint8 image} in place of those
+        indices (same wrap modes; the other textures shared)."""
+        out = MipAtlas(self.max_width)
+        for ti, t in enumerate(self._texs):
+            if ti in images:
+                out.add(images[ti], t.wrap_u, t.wrap_v)
+            else:
+                out._texs.append(t)
+        out.build()
+        return out
 
     def size(self, tex: int) -> tuple[int, int]:
         """(width, height) of level 0 of texture `tex`."""

@@ -15,6 +15,7 @@ class DetectConfig:
     """Shi-Tomasi detection with bucketing inside the camera's valid field of view."""
     grid: tuple[int, int] = (12, 8)           # buckets across x down (cells span the whole image)
     max_per_cell: int = 3                     # feature cap per bucket (spreads features over the circle)
+    max_features: int = 0                     # feature budget per camera, bounds the cost per frame on dense texture (0 = one per 1000 image pixels, at least 1.25 x grid cells x max_per_cell: 360 for 752x480)
     quality_level: float = 0.002              # goodFeaturesToTrack quality, relative to the image's best corner
     min_distance_px: float = 8.0              # minimum distance between features (new and existing)
     block_size: int = 5                       # Shi-Tomasi structure-tensor window (px)
@@ -32,6 +33,9 @@ class DetectConfig:
             raise ConfigError("'detect.quality_level' must be in (0, 1)")
         if self.block_size < 3 or self.block_size % 2 == 0:
             raise ConfigError("'detect.block_size' must be an odd integer >= 3")
+        if self.max_features < 0:
+            raise ConfigError(f"'detect.max_features' must be >= 0 (0 = from the image size), "
+                              f"found {self.max_features}")
         if self.redetect_every < 1:
             raise ConfigError("'detect.redetect_every' must be >= 1")
 

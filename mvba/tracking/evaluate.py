@@ -192,6 +192,8 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
     def frac(x, tol):
         return float(np.mean(x < tol)) if len(x) else float("nan")
 
+    bias = _track_bias(tracks, pix, valid, uid, first, first_cam_of=tracks.camera[first])
+
     cams = {}
     for c, cam in enumerate(rig.cameras):
         m = tracks.camera == c
@@ -202,7 +204,9 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
         "within_tol": frac(err, tol_px),
         "tol_px": tol_px,
         "occluder_radius_px": occluder_radius_px,
+        "within_0_3px": frac(err, 0.3),
         "median_error_px": float(np.median(err)) if len(err) else float("nan"),
+        "track_bias": bias,
         "p95_error_px": float(np.percentile(err, 95)) if len(err) else float("nan"),
         "at_infinity": {"tracks": int(inf_track.sum()), "observations": int(inf_obs.sum()),
                         "within_tol": frac(err[inf_obs], tol_px),
@@ -225,3 +229,30 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
         if len(per_cam_track) else 0.0,
         "per_camera": cams,
     }
+
+
+def _track_bias(tracks, truth_pix: np.ndarray, valid: np.ndarray, uid: np.ndarray,
+                first: np.ndarray, first_cam_of: np.ndarray, min_obs: int = 5) -> dict:
+    """The constant part of the error along tracks: per (track, camera) with at least `min_obs`
+    valid observations (the track's very first one, error 0 by definition, left out), the
+    length (px) of the mean error vector; medians and 90th percentiles over them, for the
+    track's first camera and for the cameras it was associated into."""
+    keep = valid.copy()
+    keep[first] = False
+    e = (tracks.pixel.astype(np.float64) - truth_pix)[keep]
+    ti = np.searchsorted(uid, tracks.track_id[keep])
+    cam = tracks.camera[keep].astype(np.int64)
+    key = ti * 64 + cam
+    ukey, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    mean = np.stack([np.bincount(inv, e[:, k], len(ukey)) for k in (0, 1)], 1) / cnt[:, None]
+    norm = np.linalg.norm(mean, axis=1)
+    ok = cnt >= min_obs
+    is_first = (ukey % 64) == first_cam_of[ukey // 64]
+    out = {"min_obs": min_obs}
+    for name, sel in (("all", ok), ("first_camera", ok & is_first),
+                      ("associated_camera", ok & ~is_first)):
+        v = norm[sel]
+        out[name] = {"tracks": int(sel.sum()),
+                     "median_px": float(np.median(v)) if len(v) else float("nan"),
+                     "p90_px": float(np.percentile(v, 90)) if len(v) else float("nan")}
+    return out

@@ -1,6 +1,7 @@
 """Per-camera primitives: field-of-view masks, bucketed Shi-Tomasi detection, KLT with FB check."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -60,41 +61,80 @@ class Grid:
         return out
 
 
+def feature_budget(width: int, height: int, cfg) -> int:
+    """Features a camera keeps at most: `cfg.max_features`, or when 0 the larger of one per
+    `PIXELS_PER_FEATURE` pixels and 1.25 x the grid's capacity (cells x `max_per_cell`: room
+    for the features the stereo association adds); 360 for 752 x 480 and smaller images."""
+    if cfg.max_features > 0:
+        return int(cfg.max_features)
+    cells = int(cfg.grid[0]) * int(cfg.grid[1])
+    return max(int(math.ceil(1.25 * cells * cfg.max_per_cell)),
+               int(width * height) // PIXELS_PER_FEATURE)
+
+
+#: image pixels per feature of the default feature budget (`detect.max_features: 0`)
+PIXELS_PER_FEATURE = 1000
+
+
+def block_discs(mask: np.ndarray, pts: np.ndarray, radius: int) -> None:
+    """Zero `mask` (H, W) uint8 in place within `radius` px of the points (N, 2): one
+    dilation of the points' pixels by a disc (cost independent of N)."""
+    H, W = mask.shape
+    if not len(pts):
+        return
+    xy = np.rint(pts).astype(np.int64)
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+    if not inside.any():
+        return
+    seeds = np.zeros((H, W), np.uint8)
+    seeds[xy[inside, 1], xy[inside, 0]] = 255
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
+    mask[cv2.dilate(seeds, disc) > 0] = 0
+
+
 def detect_bucketed(image: np.ndarray, mask: np.ndarray, existing: np.ndarray, grid: Grid,
-                    cfg) -> np.ndarray:
+                    cfg, budget: int | None = None) -> np.ndarray:
     """New Shi-Tomasi corners (K, 2) float32 filling under-populated grid cells.
 
     Existing features (N, 2) block a disc of `min_distance_px` and count toward their cell's cap
     of `max_per_cell`; cells already full are masked out before detection. Corners are taken in
-    order of corner strength, at most the remaining capacity of each cell.
+    order of corner strength, at most the remaining capacity of each cell and, with `budget`,
+    at most `budget - N` in all (the strongest).
     """
     counts = np.bincount(grid.cell_of(existing), minlength=grid.n) if len(existing) else \
         np.zeros(grid.n, np.int64)
     need = np.maximum(cfg.max_per_cell - counts, 0)
-    if not need.any():
+    room = int(need.sum()) if budget is None else min(int(need.sum()), budget - len(existing))
+    if room <= 0:
         return np.zeros((0, 2), np.float32)
     m = mask.copy()
     for i in np.flatnonzero(need == 0):
         x0, y0, x1, y1 = grid.cell_box(int(i))
         m[y0:y1, x0:x1] = 0
-    r = max(1, int(round(cfg.min_distance_px)))
-    for x, y in np.rint(existing).astype(np.int64):
-        cv2.circle(m, (int(x), int(y)), r, 0, -1)
+    block_discs(m, existing, max(1, int(round(cfg.min_distance_px))))
     if not m.any():
         return np.zeros((0, 2), np.float32)
-    corners = cv2.goodFeaturesToTrack(image, maxCorners=0, qualityLevel=cfg.quality_level,
-                                      minDistance=cfg.min_distance_px, mask=m,
+    # only the bounding box of the allowed pixels (plus the corner operator's reach) is
+    # searched: the same corners as on the whole image, at the cost of the open cells only
+    x, y, w, h = cv2.boundingRect(m)
+    pad = cfg.block_size // 2 + 2
+    x0, y0 = max(x - pad, 0), max(y - pad, 0)
+    x1, y1 = min(x + w + pad, m.shape[1]), min(y + h + pad, m.shape[0])
+    corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(image[y0:y1, x0:x1]), maxCorners=0,
+                                      qualityLevel=cfg.quality_level,
+                                      minDistance=cfg.min_distance_px,
+                                      mask=np.ascontiguousarray(m[y0:y1, x0:x1]),
                                       blockSize=cfg.block_size)
     if corners is None or len(corners) == 0:
         return np.zeros((0, 2), np.float32)
-    corners = corners.reshape(-1, 2).astype(np.float32)
+    corners = corners.reshape(-1, 2).astype(np.float32) + np.float32([x0, y0])
     cell = grid.cell_of(corners)
     order = np.argsort(cell, kind="stable")      # stable: strength order kept inside each cell
     cs = cell[order]
     first = np.searchsorted(cs, cs, side="left")
     rank = np.arange(len(cs)) - first
-    keep = order[rank < need[cs]]
-    return corners[np.sort(keep)]
+    keep = np.sort(order[rank < need[cs]])[:room]    # corners come strongest first
+    return corners[keep]
 
 
 #: forward motion (px) below which the backward pass needs only 2 pyramid levels

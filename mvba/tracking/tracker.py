@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair
-from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
+from mvba.tracking.klt import (Grid, feature_budget, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
                                make_templates, quadrant_masks, quadrant_shifts, refine_affine,
                                template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
@@ -172,6 +172,7 @@ class RigTracker:
         self._texture_masks: list = [None] * len(cameras)   # (mask they belong to, small, rows)
         self._seen = [None] * len(cameras)                 # per camera: max of the blurred images
         self.grids = [Grid(c.width, c.height, *cfg.detect.grid) for c in cameras]
+        self.budgets = [feature_budget(c.width, c.height, cfg.detect) for c in cameras]
         self.usable = [g.usable_cells(m) for g, m in zip(self.grids, self.fov_masks)]
         self._sigma_maps = [_ray_scale_map(c, m > 0) for c, m in zip(cameras, self.fov_masks)]
         tp = cfg.klt.template_px
@@ -543,7 +544,8 @@ class RigTracker:
             if not due:
                 return None
             with self._clock(c, "detect"):
-                return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d)
+                return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d,
+                                       self.budgets[c])
 
         for c, new in enumerate(self._map(detect_camera, range(C))):
             if new is None:
@@ -637,78 +639,39 @@ class RigTracker:
         hits = np.flatnonzero(m.ok)
         if not len(hits):
             return 0
-        made = 0
-        moved: list[int] = []
-        moved_a: list[int] = []
-        new_pix, new_ids, new_q = [], [], []
-        ids_b = set(sb.ids.tolist())
-        ids_a = set(sa.ids.tolist())
-        free_b = (sb.assoc & bit) == 0
-        grid_b = self.grids[dst]
-        cell_count = np.bincount(grid_b.cell_of(sb.pts), minlength=grid_b.n) if len(sb) else \
-            np.zeros(grid_b.n, np.int64)
-        cell_cap = 2 * self.cfg.detect.max_per_cell
-        for h in hits:
-            i = cand[h]
-            q = m.pixel_b[h]
-            d = np.linalg.norm(sb.pts - q, axis=1) if len(sb) else np.zeros(0)
-            d = np.where(free_b, d, np.inf)
-            j = int(np.argmin(d)) if len(d) else -1
-            if j >= 0 and d[j] <= cfg.merge_radius_px:
-                if sb.born[j] == t and sa.ids[i] not in ids_b:          # new partner adopts
-                    ids_b.discard(int(sb.ids[j]))
-                    sb.ids[j] = sa.ids[i]
-                    ids_b.add(int(sa.ids[i]))
-                    sb.pts[j] = q
-                    sb.quality[j] = m.ncc[h]
-                    moved.append(j)
-                elif sa.born[i] == t and sb.ids[j] not in ids_a:        # new query adopts
-                    # ... and moves to where the partner's feature maps (local warp inverse)
-                    try:
-                        shift = np.linalg.solve(m.warp[h], sb.pts[j] - q)
-                    except np.linalg.LinAlgError:
-                        continue
-                    p_new = sa.pts[i] + shift
-                    if not in_mask(self.masks[src], p_new[None])[0]:
-                        continue
-                    ids_a.discard(int(sa.ids[i]))
-                    sa.ids[i] = sb.ids[j]
-                    ids_a.add(int(sb.ids[j]))
-                    sa.pts[i] = p_new
-                    moved_a.append(i)
-                else:          # two tracks with histories: left apart (ids are never rewritten)
-                    continue
-                sb.assoc[j] |= bit
-                free_b[j] = False
-            else:
-                cell = int(grid_b.cell_of(q[None])[0])
-                if sa.ids[i] in ids_b or cell_count[cell] >= cell_cap:
-                    continue
-                cell_count[cell] += 1
-                new_pix.append(q)
-                new_ids.append(sa.ids[i])
-                new_q.append(m.ncc[h])
-                ids_b.add(int(sa.ids[i]))
-            sa.assoc[i] |= bit
-            made += 1
-        if moved_a:
+        plan = _plan_matches(sa, sb, (sb.assoc & bit) == 0, cand[hits], m.pixel_b[hits],
+                             m.warp[hits], t, cfg.merge_radius_px, self.grids[dst],
+                             2 * self.cfg.detect.max_per_cell, self.budgets[dst] - len(sb),
+                             self.masks[src])
+        ia, q, ncc, j = cand[hits], m.pixel_b[hits], m.ncc[hits], plan.partner
+        adopt_b, adopt_a, new = plan.adopt_b, plan.adopt_a, plan.new
+        moved, moved_a = j[adopt_b], ia[adopt_a]
+        ids_a_old = sa.ids[ia]
+        sb.ids[moved] = ids_a_old[adopt_b]                     # new partner adopts the query
+        sb.pts[moved] = q[adopt_b]
+        sb.quality[moved] = ncc[adopt_b]
+        sa.ids[moved_a] = sb.ids[j[adopt_a]]                   # new query adopts the partner
+        sa.pts[moved_a] = plan.moved_a_pix
+        sb.assoc[j[adopt_a | adopt_b]] |= bit
+        sa.assoc[ia[adopt_a | adopt_b | new]] |= bit
+        if len(moved_a):
             rays_now[src][moved_a] = self.cameras[src].unproject(
                 sa.pts[moved_a].astype(np.float64))
             for k, v in self._feature_cols(fimg[src], sa.pts[moved_a]).items():
                 getattr(sa, k)[moved_a] = v
-        if moved:   # merged partners moved to the refined match: rays and templates follow
+        if len(moved):   # merged partners moved to the refined match: rays and templates follow
             rays_now[dst][moved] = self.cameras[dst].unproject(sb.pts[moved].astype(np.float64))
             for k, v in self._feature_cols(fimg[dst], sb.pts[moved]).items():
                 getattr(sb, k)[moved] = v
-        if new_pix:
-            n = len(new_pix)
-            pix = np.asarray(new_pix, np.float32)
-            sb.append(pts=pix, ids=np.asarray(new_ids), born=np.full(n, t),
-                      assoc=np.full(n, bit), tried=np.full(n, t), quality=np.asarray(new_q),
+        n = int(new.sum())
+        if n:
+            pix = q[new].astype(np.float32)
+            sb.append(pts=pix, ids=ids_a_old[new], born=np.full(n, t),
+                      assoc=np.full(n, bit), tried=np.full(n, t), quality=ncc[new],
                       **self._feature_cols(fimg[dst], pix))
             rays_now[dst] = np.concatenate([rays_now[dst],
                                             self.cameras[dst].unproject(pix.astype(np.float64))])
-        return made
+        return int((adopt_a | adopt_b | new).sum())
 
     # ------------------------------------------------------------------ output
     def _commit(self, obs: FrameObs) -> None:
@@ -836,3 +799,81 @@ def _ray_scale_map(camera, mask: np.ndarray, step: int = 8) -> tuple[np.ndarray,
     finite = np.isfinite(s) & (s > 0)
     fill = float(np.median(s[finite])) if finite.any() else 1e-3
     return np.where(finite, s, fill), step
+
+
+@dataclass
+class _MatchPlan:
+    """What `RigTracker._associate` does with each left-right consistent match (H,)."""
+    partner: np.ndarray       # (H,) nearest free feature of B (index; -1: none)
+    adopt_b: np.ndarray       # (H,) bool: B's new feature takes the query's id and the match
+    adopt_a: np.ndarray       # (H,) bool: A's new feature takes the partner's id and moves
+    moved_a_pix: np.ndarray   # (adopt_a.sum(), 2) where those A features move
+    new: np.ndarray           # (H,) bool: a new feature of B at the match, with the query's id
+
+
+def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
+                  q: np.ndarray, warp: np.ndarray, t: int, merge_radius: float, grid_b: Grid,
+                  cell_cap: int, room: int, mask_a: np.ndarray) -> _MatchPlan:
+    """Decide, for all matches at once, how features `ia` of A matched at pixels q (H, 2) of
+    B (local warps pixel_a -> pixel_b (H, 2, 2)) join B's features (no loop over matches).
+
+    A match within `merge_radius` of a feature of B not yet associated in this pair
+    (`free_b`) joins it; each such feature joins at most one match, the closest. If that
+    feature is new (born at t), it takes the query's id and moves to the match; else if the
+    query is new, the query takes the partner's id and moves to where the partner maps back
+    (local warp inverse; not outside `mask_a`); two tracks with histories stay apart (ids are
+    never rewritten). A match far from every free feature of B starts a new feature there,
+    unless its id is already in B, its grid cell holds `cell_cap` features, or B's feature
+    budget has no `room` left (in the order of the matches).
+    """
+    H = len(ia)
+    none = np.zeros(H, bool)
+    partner = np.full(H, -1, np.int64)
+    near = none.copy()
+    if len(sb) and free_b.any():
+        d2 = ((q[:, None, :] - sb.pts[None].astype(np.float64)) ** 2).sum(axis=2)
+        d2[:, ~free_b] = np.inf
+        partner = np.argmin(d2, axis=1)
+        dist = np.sqrt(d2[np.arange(H), partner])
+        near = dist <= merge_radius
+        # each partner joins its closest match only
+        order = np.lexsort((np.arange(H), dist, partner))
+        lead = np.r_[True, partner[order][1:] != partner[order][:-1]]
+        claim = np.zeros(H, bool)
+        claim[order[lead]] = True
+        claim &= near
+    else:
+        claim = none
+    j = np.where(partner >= 0, partner, 0)
+    ids_a = sa.ids[ia]
+    in_b = np.isin(ids_a, sb.ids)
+    adopt_b = claim & (sb.born[j] == t) & ~in_b if len(sb) else none
+    adopt_a = claim & ~adopt_b & (sa.born[ia] == t) & ~np.isin(sb.ids[j], sa.ids) \
+        if len(sb) else none
+    moved_pix = np.zeros((0, 2))
+    if adopt_a.any():
+        k = np.flatnonzero(adopt_a)
+        W = warp[k].astype(np.float64)
+        det = W[:, 0, 0] * W[:, 1, 1] - W[:, 0, 1] * W[:, 1, 0]
+        r = sb.pts[j[k]].astype(np.float64) - q[k]
+        safe = np.where(np.abs(det) > 1e-12, det, 1.0)
+        shift = np.stack([W[:, 1, 1] * r[:, 0] - W[:, 0, 1] * r[:, 1],
+                          -W[:, 1, 0] * r[:, 0] + W[:, 0, 0] * r[:, 1]], axis=1) / safe[:, None]
+        p_new = sa.pts[ia[k]].astype(np.float64) + shift
+        ok = (np.abs(det) > 1e-12) & in_mask(mask_a, p_new)
+        adopt_a[k[~ok]] = False
+        moved_pix = p_new[ok]
+    new = ~near & ~in_b
+    if new.any():
+        cells = grid_b.cell_of(q[new])
+        count = np.bincount(grid_b.cell_of(sb.pts), minlength=grid_b.n) if len(sb) else \
+            np.zeros(grid_b.n, np.int64)
+        order = np.argsort(cells, kind="stable")
+        cs = cells[order]
+        rank = np.empty(len(cs), np.int64)
+        rank[order] = np.arange(len(cs)) - np.searchsorted(cs, cs, side="left")
+        fits = rank < cell_cap - count[cells]
+        fits &= np.cumsum(fits) <= max(room, 0)
+        k = np.flatnonzero(new)
+        new[k[~fits]] = False
+    return _MatchPlan(partner, adopt_b, adopt_a, moved_pix, new)
