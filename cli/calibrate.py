@@ -58,7 +58,9 @@ def command(images_dir, target, models, out, config_path, overwrite, quiet):
     from mvba.calibration import CalibrationConfig
     from mvba.calibration.stage import calibrate, output_paths
     from mvba.config import load_config, override
+    from mvba.io.manifest import check_output_path
 
+    check_output_path(out, replaced=False)      # "" is a mistake, not "."
     default_model, per_camera = _parse_models(models)
     cfg = load_config(CalibrationConfig, config_path) if config_path else CalibrationConfig()
     cfg = override(cfg, {"model": default_model,

@@ -21,18 +21,21 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
     """Export the model of an mvba workspace DIR (model.npz + rig.yaml; also DIR/batch_ceres)."""
     from pathlib import Path
 
-    from mvba.compare import ExportConfig, export
+    from mvba.compare import ExportConfig, export, export_kind
     from mvba.config import load_config
     from mvba.errors import OutputError
     from mvba.io.atomic import check_not_over_inputs, check_writable
+    from mvba.io.manifest import check_output_path
+
+    check_output_path(out)             # "", "." or a parent: before any work
 
     cfg = load_config(ExportConfig, config_path)
     ws = Path(workspace)
     check_not_over_inputs(out, {"model": ws / "model.npz", "rig": ws / "rig.yaml"})
-    check_writable(out, overwrite)
     if not fmt.startswith("colmap") and Path(out).is_dir():
         raise OutputError(f"{out}: is a folder, format {fmt} writes a file; pass a file path "
                           "to --out")
+    check_writable(out, overwrite, kind=export_kind(fmt))
     with disk_full_is_an_error(out):
         path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
     msg = f"exported {fmt} -> {path}"

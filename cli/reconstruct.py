@@ -25,8 +25,10 @@ def command(tracks: str, rig_path: str, out_dir: str, groundtruth: str | None,
     resection of every frame set, keyframes, forward intersection and incremental bundle
     adjustment. Writes DIR atomically; an existing workspace is kept unless --overwrite."""
     from mvba.config import load_config
+    from mvba.io.manifest import check_output_path
     from mvba.reconstruction import ReconstructConfig, reconstruct
 
+    check_output_path(out_dir)             # "", "." or a parent: before any work
     cfg = load_config(ReconstructConfig, config_path)
     with disk_full_is_an_error(out_dir):
         path = reconstruct(cfg, tracks, rig_path, out_dir, groundtruth=groundtruth,

@@ -22,8 +22,10 @@ def command(config: str, out: str, frames: int | None, seed: int | None,
     sample_uav, sample_calib); --config FILE overrides some of its keys.
     """
     from mvba.config import override
+    from mvba.io.manifest import check_output_path
     from mvba.synthetic.stage import load_simulate_config, simulate
 
+    check_output_path(out)             # "", "." or a parent: before any work
     cfg = load_simulate_config(config, extra=config_path)
     cfg = override(cfg, {"frames": frames, "seed": seed})
     with disk_full_is_an_error(out):

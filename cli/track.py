@@ -19,8 +19,10 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     """Track features through SEQUENCE (one image folder or video per camera) and associate
     them across the rig's stereo pairs; writes OUT/tracks.npz (resumable: a re-run continues)."""
     from mvba.config import load_config
+    from mvba.io.manifest import check_output_path
     from mvba.tracking import TrackConfig, track
 
+    check_output_path(out_dir, replaced=False)      # "" is a mistake, not "."
     cfg = load_config(TrackConfig, config_path)
 
     def bar(iterable, total=None, desc=""):

@@ -545,6 +545,11 @@ class ExportConfig:
             raise ConfigError(f"ply_far_radius must be >= 0, found {self.ply_far_radius}")
 
 
+def export_kind(fmt: str) -> str:
+    """The output kind (`mvba.io.manifest`) of export format `fmt`."""
+    return "colmap" if fmt.startswith("colmap") else {"ply": "ply", "json": "json"}.get(fmt, "tum")
+
+
 def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfig | None = None,
            overwrite: bool = False) -> tuple[Path, dict]:
     """Write a workspace's model as `fmt` (one of EXPORT_FORMATS) to `out`; returns the path and
@@ -564,8 +569,8 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
     check_not_over_inputs(out, {"model": ws / "model.npz", "rig": ws / "rig.yaml"})
     model = load_workspace(ws)
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise OutputError(f"{out}: output already exists; pass --overwrite to replace it")
+    from mvba.io.atomic import check_writable       # issue 14: never replace what mvba
+    check_writable(out, overwrite, kind=export_kind(fmt))   # did not write
     if fmt in ("colmap", "colmap-text"):
         opt = HandoverOptions(frames=cfg.frames, far_point_radius=cfg.far_point_radius,
                               far_point_distance=cfg.far_point_distance,

@@ -1137,10 +1137,19 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
                          "whose images show texture")
     same = check_tracks_match_rig(tracks, rig, source=str(tracks_path))
     gt = _load_groundtruth(Path(groundtruth), tracks) if groundtruth is not None else None
-    if not overwrite and (out_dir / "report.json").is_file() and (out_dir / "model.npz").is_file():
-        logger.info("%s: reconstruction exists; skipped (pass --overwrite to redo)", out_dir)
+    # --- issue 14 hook (safety): reuse only a workspace of these inputs and this config
+    from mvba.io.manifest import fingerprint, reuse_existing
+    tracks_file = Path(tracks_path) / "tracks.npz" if Path(tracks_path).is_dir() else tracks_path
+    fp_inputs = {"tracks": tracks_file, "rig": rig_path}
+    if groundtruth is not None:         # (a re-run without it may reuse a result made with it)
+        fp_inputs["groundtruth"] = groundtruth
+    fp = fingerprint(fp_inputs, cfg)
+    if reuse_existing(out_dir, "workspace", fp, overwrite):
+        logger.info("%s: reconstruction of these inputs exists; skipped (pass --overwrite to "
+                    "redo)", out_dir)
         return out_dir
-    check_writable(out_dir, overwrite)      # fail before the (long) computation, not after it
+    check_writable(out_dir, overwrite, kind="workspace")    # fail before the computation
+    # --- end of hook
     rays = None
     warnings = []
     if not same:
@@ -1161,7 +1170,7 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
             if seg_model is not None:       # another map segment: its own alignment
                 seg["evaluation"] = evaluate_against_groundtruth(seg_model, *gt,
                                                                  result.scale_arbitrary)
-    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+    with atomic_dir(out_dir, overwrite=overwrite, kind="workspace", fingerprint=fp) as tmp:
         write_outputs(result, tmp, cfg, evaluation=evaluation, groundtruth=gt,
                       inputs=dict(tracks=str(tracks_path), rig=str(rig_path),
                                   groundtruth=None if groundtruth is None else str(groundtruth)))

@@ -26,7 +26,7 @@ ENTRY = [sys.executable, "-c", "from cli.main import main; main()"]
 # a log record as the CLI prints it (`logging.basicConfig` format of cli/main.py)
 LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
 # temporary names of mvba.io.atomic: .NAME.XXXX.partial, .NAME.XXXX.tmp, .NAME.old, .probe
-TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe)(\..*)?$")
+TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe|lock)(\..*)?$")
 
 
 def run_cli(argv: list[str], warnings: bool = True) -> tuple[int, str]:

@@ -20,7 +20,7 @@ def test_atomic_dir_success_and_refusal(tmp_path):
             pass
     with atomic_dir(out, overwrite=True) as tmp:
         (tmp / "b.txt").write_text("2")
-    assert sorted(os.listdir(out)) == ["b.txt"]
+    assert sorted(os.listdir(out)) == [".mvba-output.json", "b.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["ws"]
 
 
@@ -57,7 +57,8 @@ def test_unwritable_location_is_a_clear_error(tmp_path):
 def test_partial_folder_of_a_killed_run_is_removed_by_the_next_one(tmp_path):
     """A process killed (SIGKILL: no cleanup runs) while writing into `atomic_dir`'s
     temporary folder leaves `.out.XXXXXXXX.partial`; the next `atomic_dir(out)` removes it.
-    The folder of a live writer (flock held) is left alone, and so is a staging folder of
+    A second writer of `out` while the first lives is refused (the output lock); the folder
+    of a live writer (flock held) is left alone, and so is a staging folder of
     `staging_dir` (its journal: `recover` owns it) and another output's temporary folder."""
     import signal
     import subprocess
@@ -80,8 +81,9 @@ def test_partial_folder_of_a_killed_run_is_removed_by_the_next_one(tmp_path):
         assert live.is_dir() and live.parent == tmp_path
         with atomic.atomic_dir(tmp_path / "other"):       # a live writer's folder: kept
             pass
-        with atomic.atomic_dir(out, overwrite=True) as tmp2:
-            (tmp2 / "a").write_text("1")
+        with pytest.raises(OutputError, match="another mvba run is writing this output"):
+            with atomic.atomic_dir(out, overwrite=True):  # a second writer of out: refused
+                pass
         assert live.is_dir()                              # held by the live process
         p.send_signal(signal.SIGKILL)
         p.wait(timeout=10)

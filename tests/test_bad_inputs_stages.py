@@ -144,7 +144,7 @@ def _exp(ws: Path, fmt: str = "tum", out: str | Path | None = None, *extra: str)
 def _exported(tmp: Path, d: Data) -> Path:
     """A workspace with an earlier complete export beside it (tmp/export.txt)."""
     ws = _ws(tmp, d)
-    _write(tmp / "export.txt", "# an earlier complete export\n")
+    _write(tmp / "export.txt", "# mvba export of ws: an earlier complete export\n")
     return ws
 
 
@@ -437,7 +437,7 @@ def test_reference_failure_keeps_the_incremental_result(tmp_path, data):
     # the reason names the log where it was published, not the staging folder it was written to
     assert f"see {ws / 'reference' / 'colmap_reference.log'}" in ref["error"], ref
     assert (ws / "reference" / "colmap_reference.log").stat().st_size > 0
-    assert not list(ws.glob(".*")), sorted(ws.glob(".*"))
+    assert [p.name for p in ws.glob(".*")] == [".mvba-output.json"], sorted(ws.glob(".*"))
     assert d["solutions"]["incremental"]["status"] == "ok"
     assert d["solutions"]["ceres_batch"]["status"] == "ok"
     assert {n: hashlib.sha256((ws / n).read_bytes()).hexdigest() for n in kept} == kept

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from cli.main import cli
 from mvba.geometry import so3_exp
 from mvba.rig import Rig
+from mvba.errors import OutputError
 
 NX, NY, SQ = 9, 6, 0.03
 K = np.array([[420.0, 0, 319.5], [0, 420.0, 239.5], [0, 0, 1]])
@@ -127,8 +128,12 @@ def test_two_camera_set_end_to_end(tmp_path, target):
         assert img is not None and img.shape[0] > 300 and img.std() > 5
     # a second run skips the finished calibration unless --overwrite
     mtime = out.stat().st_mtime_ns
-    res = run(["calibrate", str(imgs), "--target", str(target), "--out", str(out)])
+    res = run(["calibrate", str(imgs), "--target", str(target), "--model", "PINHOLE",
+               "--model", "cam1=OPENCV", "--out", str(out)])
     assert res.exit_code == 0 and "skipped" in res.output and out.stat().st_mtime_ns == mtime
+    # another config (other camera models): not reused, the reason given (issue 14)
+    with pytest.raises(OutputError, match=r"not reused \(its inputs differ: another config\)"):
+        run(["calibrate", str(imgs), "--target", str(target), "--out", str(out)])
 
 
 def _assert_one_line_error(res, out_dir, *fragments):

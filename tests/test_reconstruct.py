@@ -181,7 +181,7 @@ def test_stage_writes_every_output(workspace):
     for n in ("model.npz", "rig.yaml", "trajectory.txt", "points.ply", "points_at_infinity.json",
               "report.json", "trajectory.png", "timing.png", "deviations.png"):
         assert n in names, n
-    assert not [n for n in names if n.startswith(".")]       # no temporary leftovers
+    assert [n for n in names if n.startswith(".")] == [".mvba-output.json"]   # no leftovers
     for png in ("trajectory.png", "timing.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert (out / png).stat().st_size > 10_000
@@ -229,8 +229,8 @@ def test_stage_skips_finished_work_and_overwrites(workspace, tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     (other / "keep.txt").write_text("x")
-    with pytest.raises(OutputError, match="--overwrite"):
-        reconstruct(None, paths["tracks"], paths["rig"], other)
+    with pytest.raises(OutputError, match="mvba never replaces what it did not write"):
+        reconstruct(None, paths["tracks"], paths["rig"], other, overwrite=True)
     assert (other / "keep.txt").is_file()
 
 

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from mvba.calibration.config import CalibrationConfig
-from mvba.calibration.detect import list_images
+from mvba.calibration.detect import IMAGE_SUFFIXES, list_images
 from mvba.calibration.pipeline import calibrate_detections, detect_board
 from mvba.calibration.report import (build_report, plot_coverage, plot_names, plot_residuals,
                                      plot_view_rms)
@@ -52,10 +52,19 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     folder = out.parent if str(out.parent) else Path(".")
     if folder.is_dir():
         recover(folder, STAGING_NAME)   # a run killed mid-publish: previous outputs back first
-    if paths["rig"].exists() and not overwrite:
+    # --- issue 14 hook (safety): reuse only a calibration of these images, board and config;
+    # never replace a file of the unit that mvba did not write
+    from mvba.io.manifest import calibration_reusable, check_unit_replaceable, fingerprint
+    from mvba.io.manifest import folder_fingerprint
+    fp = fingerprint({"images": folder_fingerprint(images_dir, IMAGE_SUFFIXES),
+                      "target": target_path}, config)
+    if paths["rig"].exists() and calibration_reusable(paths["rig"], paths["report"], fp,
+                                                      overwrite):
         logger.info("%s exists; calibration skipped (overwrite=True recomputes it)",
                     paths["rig"])
         return {k: p for k, p in paths.items() if p.exists()}
+    check_unit_replaceable(folder, unit_names(out))
+    # --- end of hook
     t0 = time.perf_counter()
     target = load_target(target_path)
     images = list_images(images_dir)
@@ -75,6 +84,7 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
         blobs["view_rms"] = plot_view_rms(result, det, report)
     report["timings_s"]["total"] = round(time.perf_counter() - t0, 3)
     report["outputs"] = {k: str(p.name) for k, p in paths.items()}
+    report["written_by"], report["fingerprint"] = "mvba", fp     # issue 14 hook (safety)
     for w in report["warnings"]:
         logger.warning("%s", w)
     _check_folder(folder)

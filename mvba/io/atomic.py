@@ -24,6 +24,8 @@ from pathlib import Path
 from typing import Iterator
 
 from mvba.errors import DiskFullError, OutputError
+from mvba.io.manifest import (MARKER, check_output_path, check_replaceable, exists_error,
+                              file_kind, marker_text)
 
 try:
     import fcntl
@@ -93,18 +95,23 @@ def _check_parent(path: Path) -> None:
         raise OutputError(f"{parent}: output folder is not writable; choose a writable location")
 
 
-def check_writable(path: str | Path, overwrite: bool = False) -> Path:
+def check_writable(path: str | Path, overwrite: bool = False, kind: str | None = None) -> Path:
     """Fail early (before a long computation) when `path` cannot be written later.
 
-    Raises `OutputError` when `path` exists and `overwrite` is False, when a parent of it is a
+    Raises `OutputError` when `path` is empty or the current folder (`check_output_path`),
+    when `path` exists and `overwrite` is False, when it exists and is not an mvba output of
+    `kind` (`mvba.io.manifest.check_replaceable`; None: the file kind from its name), when a
+    parent of it is a
     file, or when a temporary entry cannot be created in its nearest existing parent folder (a
     read-only or full file system; `os.access` alone is not trusted: it says yes to root).
     Creates nothing and leaves nothing behind. Returns `path`.
     """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
-                          "or choose another output path")
+    path = check_output_path(path)
+    if os.path.lexists(path):
+        kind = kind or ("output" if path.is_dir() else file_kind(path))
+        if not overwrite:
+            raise exists_error(path, kind)
+        check_replaceable(path, kind)
     parent = Path(os.path.abspath(path)).parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
@@ -125,7 +132,7 @@ def check_not_over_inputs(out: str | Path, inputs: dict[str, str | Path]) -> Non
     Writing `out` (replacing it with --overwrite) would delete that input. An output *inside*
     an input's folder (`seq/ws`, `ws/colmap`) is fine. `inputs`: {role: path}.
     """
-    o = Path(out).resolve()
+    o = check_output_path(out).resolve()
     for role, p in inputs.items():
         q = Path(p).resolve()
         if q == o or o in q.parents:
@@ -202,20 +209,34 @@ def _map_inner_path(e: DiskFullError, tmp: Path, path: Path) -> DiskFullError:
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
+def atomic_dir(path: str | Path, overwrite: bool = False, kind: str = "output",
+               fingerprint: dict | None = None) -> Iterator[Path]:
     """Yield a temporary sibling folder; on success it replaces `path` in one rename.
 
-    Raises `OutputError` when `path` exists and `overwrite` is False. On any exception the
-    temporary folder is removed and `path` is untouched. A previous result left aside by a
-    killed swap (``.NAME.old`` without ``NAME``) is put back first.
+    Raises `OutputError` when `path` is empty or the current folder, when `path` exists and
+    `overwrite` is False, when it exists and is not an mvba output of `kind` (marker or known
+    layout: `mvba.io.manifest`), or when another process is writing it (`output_lock`). The
+    marker ``.mvba-output.json`` (`kind`, `fingerprint`, the top-level files' sizes and hashes)
+    is written last into the folder. On any exception the temporary folder is removed and
+    `path` is untouched. A previous result left aside by a killed swap (``.NAME.old`` without
+    ``NAME``) is put back first.
     """
-    path = Path(path)
-    _recover_swap(path)
-    _remove_stale_partials(path)
-    if path.exists() and not overwrite:
-        raise OutputError(f"{path}: output already exists; pass --overwrite to replace it "
-                          "or choose another output path")
+    path = check_output_path(path)
     _check_parent(path)
+    with output_lock(path):
+        _recover_swap(path)
+        _remove_stale_partials(path)
+        if os.path.lexists(path):
+            if not overwrite:
+                raise exists_error(path, kind)
+            check_replaceable(path, kind)
+        with _atomic_dir_locked(path, kind, fingerprint) as tmp:
+            yield tmp
+
+
+@contextlib.contextmanager
+def _atomic_dir_locked(path: Path, kind: str, fingerprint: dict | None) -> Iterator[Path]:
+    """The body of `atomic_dir` (checks done, lock held)."""
     tmp = lock = None
     try:
         with sigint_deferred():     # created and named at once: an interrupt cannot leave it
@@ -224,6 +245,11 @@ def atomic_dir(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
             lock = _lock(tmp)       # held while this process lives: not stale for others
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
         yield tmp
+        files = sorted(e.name for e in tmp.iterdir() if e.is_file() and e.name != MARKER)
+        try:
+            atomic_write_text(tmp / MARKER, marker_text(kind, tmp, fingerprint, files))
+        except DiskFullError:
+            raise DiskFullError(tmp) from None      # reported for the output, not the marker
         if _disk_full_after_writing(tmp):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         _swap_in(tmp, path)
@@ -311,6 +337,52 @@ def _lock(folder: Path) -> int | None:
         os.close(fd)
         return None
     return fd
+
+
+@contextlib.contextmanager
+def output_lock(path: str | Path) -> Iterator[None]:
+    """Hold ``.NAME.lock`` beside the output `path` while it is written: a second mvba run
+    writing the same output gets a one-line `OutputError` at once instead of interleaving.
+
+    The lock is an flock (released by the kernel if the process dies, also by SIGKILL); the
+    lock file is removed on exit. Without flock (not POSIX) this is a no-op.
+    """
+    path = Path(path)
+    if fcntl is None:
+        yield
+        return
+    lock_path = path.with_name(f".{path.name}.lock")
+    fd = None
+    try:
+        for _ in range(20):     # the file may be unlinked by its holder right after we open it
+            with sigint_deferred():
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                fd = None
+                raise OutputError(f"{path}: another mvba run is writing this output (lock "
+                                  f"{lock_path.name} held); wait for it to finish or choose "
+                                  "another output path") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
+            except OSError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+            fd = None
+    except OSError as e:
+        raise _write_error(path, e) from None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            with sigint_deferred():
+                with contextlib.suppress(OSError):
+                    os.unlink(lock_path)
+                os.close(fd)
 
 
 def _held(folder: Path) -> bool:

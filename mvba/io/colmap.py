@@ -526,7 +526,7 @@ def write_colmap(model, folder: str | Path, text: bool = False,
     ho = to_colmap(model, opt)
     from mvba.io.atomic import atomic_dir
 
-    with atomic_dir(folder, overwrite=overwrite) as tmp:
+    with atomic_dir(folder, overwrite=overwrite, kind="colmap") as tmp:
         try:
             if text:
                 ho.reconstruction.write_text(str(tmp))

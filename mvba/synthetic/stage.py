@@ -292,11 +292,11 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
                 and (out_dir / "groundtruth.txt").is_file():
             logger.info("%s is up to date (same config); nothing to do", out_dir)
             return out_dir
-        raise OutputError(f"{out_dir}: output already exists; pass --overwrite to replace it "
-                          "or choose another output path")
+        from mvba.io.manifest import exists_error   # (issue 14: no --overwrite hint for a
+        raise exists_error(out_dir, "sequence")     # folder mvba did not write)
     from mvba.io.atomic import check_writable
 
-    check_writable(out_dir, overwrite=True)   # before the scene is built, not after rendering
+    check_writable(out_dir, overwrite=True, kind="sequence")   # before the scene is built
     rig, traj, world, target = build_scene(config)
     F = len(traj)
     C = len(rig)
@@ -337,7 +337,7 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
         png += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
     blur_stats: dict = {}
     try:
-        with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:
             truth = tmp / "truth"
             truth.mkdir()
             rig.save(tmp / "rig.yaml")
