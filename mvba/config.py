@@ -46,11 +46,57 @@ class _StrictLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+MAX_YAML_BYTES = 10_000_000      # a rig.yaml or stage config is a few kB
+MAX_YAML_VALUES = 1_000_000     # values after expanding aliases (a YAML "billion laughs" bomb)
+
+
 def read_yaml(path: str | Path) -> Any:
-    """Parse a YAML file; a missing, unreadable or malformed file is a `ConfigError`."""
+    """Parse a YAML file; a missing, unreadable, malformed or oversized file is a `ConfigError`.
+
+    Bounded work: at most `MAX_YAML_BYTES` bytes, and at most `MAX_YAML_VALUES` values once
+    aliases are expanded (`_check_expanded_size`; an alias bomb is refused, not expanded).
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found; expected a YAML file at this path")
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config file ({e})") from None
+    if size > MAX_YAML_BYTES:
+        raise ConfigError(f"{path}: YAML file of {size / 1e6:.1f} MB, mvba reads at most "
+                          f"{MAX_YAML_BYTES / 1e6:.0f} MB (a rig.yaml or config is a few kB); "
+                          "pass the right file")
+    data = _parse_yaml(path)
+    _check_expanded_size(data, path)
+    return data
+
+
+def _check_expanded_size(data: Any, path: Path) -> None:
+    """`ConfigError` when `data` holds more than `MAX_YAML_VALUES` values counting every
+    alias expansion (a reference cycle, `&a [*a]`, counts once). Stops at the limit."""
+    budget = MAX_YAML_VALUES
+    on_path: set[int] = set()
+    leave = object()                    # marks the end of a container's elements on the stack
+    stack: list[Any] = [data]
+    containers = (dict, list, set)      # what safe_load builds
+    while stack:
+        v = stack.pop()
+        if v is leave:
+            on_path.discard(stack.pop())
+            continue
+        budget -= 1
+        if budget < 0:
+            raise ConfigError(f"{path}: YAML expands to more than {MAX_YAML_VALUES:,} values "
+                              "(aliases `*name` repeated inside each other); fix the file")
+        if type(v) in containers and id(v) not in on_path:
+            on_path.add(id(v))
+            stack += (id(v), leave)
+            stack.extend(v.values() if type(v) is dict else v)
+
+
+def _parse_yaml(path: Path) -> Any:
+    """`yaml.load` with `_StrictLoader`; every failure a one-line `ConfigError`."""
     try:
         with path.open("r", encoding="utf-8") as f:
             return yaml.load(f, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader
@@ -82,10 +128,66 @@ def _yaml_problem(e: yaml.YAMLError) -> str:
     return problem
 
 
+class _Enough(Exception):
+    pass
+
+
 def short_repr(value: Any, limit: int = 80) -> str:
-    """`repr(value)` cut to `limit` characters, for error messages on arbitrary input."""
-    text = repr(value)
+    """`repr(value)` cut to `limit` characters, for error messages on arbitrary input.
+
+    Bounded work: containers are written element by element and the writing stops once past
+    `limit` (never `repr()` of a whole value, which a YAML alias bomb makes astronomically
+    long); the text is the same as `repr(value)`'s first characters.
+    """
+    parts: list[str] = []
+    size = 0
+
+    def emit(s: str) -> None:
+        nonlocal size
+        parts.append(s)
+        size += len(s)
+        if size > limit:
+            raise _Enough
+
+    def walk(v: Any, on_path: frozenset) -> None:
+        if type(v) in (list, tuple, dict, set, frozenset):
+            if id(v) in on_path:                      # a reference cycle, as repr() shows it
+                emit("[...]" if isinstance(v, list) else "{...}" if isinstance(v, dict)
+                     else "(...)")
+                return
+            _walk_container(v, on_path | {id(v)}, emit, walk)
+        else:
+            emit(repr(v))
+
+    try:
+        walk(value, frozenset())
+    except _Enough:
+        pass
+    text = "".join(parts)
     return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _walk_container(v, on_path: frozenset, emit, walk) -> None:
+    """The repr() text of list/tuple/dict/set `v`, its elements through `walk`."""
+    if isinstance(v, dict):
+        emit("{")
+        for i, (k, x) in enumerate(v.items()):
+            emit(", " if i else "")
+            walk(k, on_path)
+            emit(": ")
+            walk(x, on_path)
+        emit("}")
+        return
+    if isinstance(v, (set, frozenset)) and not v:
+        emit(f"{type(v).__name__}()")
+        return
+    open_, close = {list: "[]", tuple: "()", set: "{}", frozenset: "{}"}[type(v)]
+    emit("frozenset(" + open_ if type(v) is frozenset else open_)
+    for i, x in enumerate(v):
+        emit(", " if i else "")
+        walk(x, on_path)
+    emit("," if type(v) is tuple and len(v) == 1 else "")
+    emit(close + (")" if type(v) is frozenset else ""))
 
 
 def load_config(cls: type[T], data: str | Path | dict | None, source: str | None = None) -> T:

@@ -1037,19 +1037,16 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
 # ============================================================================ the stage
 def _load_groundtruth(path: Path, tracks: Tracks):
     """(F, 3, 3), (F, 3) rig_from_world of the ground truth per frame set (NaN where missing)."""
-    from mvba.io.tum import associate, read_tum
+    from mvba.io.tum import match_groundtruth, read_tum
 
     gt = read_tum(path)
     F = tracks.num_frames
-    if len(gt) == F:
-        idx = np.arange(F)
-    else:
-        dt = np.median(np.diff(tracks.timestamps)) if F > 1 else 1.0
-        idx = associate(tracks.timestamps, gt.timestamps, max_dt=0.5 * dt)
-    if np.count_nonzero(idx >= 0) < 3:
-        raise InputError(f"{path}: ground truth matches only {int(np.count_nonzero(idx >= 0))} "
-                         f"of {F} frame sets (by count or timestamp); pass the groundtruth.txt "
-                         "of this sequence")
+    # issue 14 hook (safety): by timestamp only (never by count); coverage logged
+    idx, cov = match_groundtruth(gt, tracks.timestamps, str(path))
+    if cov["matched"] < F:
+        logger.warning("%s: ground truth covers %d of %d frame sets (by timestamp within %.1f "
+                       "ms); the others are not evaluated", path, cov["matched"], F,
+                       1e3 * cov["tolerance_s"])
     R, t = gt.rig_from_world()
     Rg = np.full((F, 3, 3), np.nan)
     tg = np.full((F, 3), np.nan)

@@ -121,14 +121,32 @@ CASES: list[tuple[str, str, Callable[[Path, Data], list[str]]]] = [
      lambda t, d: _recf(t, d, out=_ws(t, d), tracks=_tracks_subset(
          t, d, "fewer.npz", lambda tr: tr.track_id % 10 != 0))),
     ("out-reconstruct-other-config", "the workspace, re-run with another `--config`",
-     lambda t, d: _recf(t, d, "--config", str(_write(t / "c.yaml", FAST + "resection: {min_inliers: 13}\n")),
-                       out=_ws(t, d))),
+     lambda t, d: _recf(t, d, "--config", str(_write(t / "c.yaml", FAST + "resection: "
+                                                     "{min_inliers: 13}\n")), out=_ws(t, d))),
     ("out-reconstruct-truncated-model", "the workspace with model.npz cut in half",
      lambda t, d: _recf(t, d, out=_truncated_model_ws(t, d))),
+    ("gt-other-time-span", "`--groundtruth` with as many poses as frame sets, 100 s later "
+     "(was matched by count)",
+     lambda t, d: _recf(t, d, "--groundtruth", str(_shifted_gt(t, d, 100.0)))),
+    ("gt-half-covered", "`--groundtruth` covering the last 40 % of the frame sets",
+     lambda t, d: _recf(t, d, "--groundtruth", str(_shifted_gt(t, d, 0.0, keep=0.4)))),
     ("out-reconstruct-legacy-workspace", "a workspace of an earlier mvba (no marker), no "
      "`--overwrite`",
      lambda t, d: _recf(t, d, out=_legacy_ws(t, d))),
 ]
+
+
+def _shifted_gt(tmp: Path, d: Data, dt: float, keep: float = 1.0) -> Path:
+    """The sequence's groundtruth.txt with every timestamp + `dt` s (only the last `keep` of
+    its lines)."""
+    lines = [ln for ln in (d.seq / "groundtruth.txt").read_text().splitlines()
+             if ln.strip() and not ln.startswith("#")]
+    lines = lines[int(round(len(lines) * (1 - keep))):]
+    out = []
+    for ln in lines:
+        v = ln.split()
+        out.append(" ".join([f"{float(v[0]) + dt:.6f}", *v[1:]]))
+    return _write(tmp / "gt_shifted.txt", "\n".join(out) + "\n")
 
 
 def _with_out(argv: list[str], out: str) -> list[str]:
@@ -169,9 +187,29 @@ def test_output_case(tmp_path, data, monkeypatch, case_id, what, build):
 def test_doc_rows_of_this_file_have_cases():
     from test_fuzz_readers import doc_tests
 
-    ours = {c[0] for c in CASES}
+    ours = {c[0] for c in CASES} | {"out-track-two-runs"}
     stale = [k for k, t in doc_tests().items() if THIS in t and k not in ours]
     assert not stale, f"rows without a case in {THIS}: {stale}"
+
+
+def test_second_track_run_on_the_same_out_is_refused(tmp_path, monkeypatch):
+    """While one run writes --out (its lock held), a second `mvba track` on the same --out
+    fails at once with one line, and leaves the first run's files alone."""
+    from test_fuzz_readers import doc_messages
+
+    from _cli import SAMPLE
+    from mvba.io.atomic import output_lock
+
+    out = tmp_path / "tracks"
+    out.mkdir()
+    with output_lock(out / "tracks.npz"):
+        before = snapshot(tmp_path)
+        rc, err = run_cli(["track", str(SAMPLE / "uav"), "--out", str(out), "--quiet"])
+        assert snapshot(tmp_path) == before
+    line = err.strip().replace(str(tmp_path), "<tmp>")
+    assert rc == 1 and "\n" not in line, err
+    assert doc_messages()["out-track-two-runs"] == line, line
+    assert not (out / ".tracks.npz.lock").exists()       # removed by its holder
 
 
 # ------------------------------------------------------------------ what --overwrite does

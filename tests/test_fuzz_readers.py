@@ -366,7 +366,38 @@ HOSTILE_YAML = [  # (id, what, text): given to Rig.load and load_config, message
     ("double-bom", "two byte-order marks", "\ufeff\ufeffcameras: []\n"),
     ("list-key", "a list as a mapping key", "? [a, b]\n: 1\n"),
     ("mapping-key", "a mapping as a mapping key", "? {a: 1}\n: 1\n"),
+    # issue 14: bounded work (each answered in well under a second, test_hostile_yaml_is_fast)
+    ("alias-bomb", "a \"billion laughs\": 9 levels of 10 aliases (10^10 values expanded)",
+     "a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n"
+     + "".join(f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]\n" for i in range(1, 10))
+     + "cameras: *a9\n"),
+    ("alias-bomb-in-value", "the same bomb as a camera's `params`",
+     "b0: &b0 [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]\n"
+     + "".join(f"b{i}: &b{i} [{', '.join([f'*b{i - 1}'] * 10)}]\n" for i in range(1, 10))
+     + "cameras: [{name: cam0, model: PINHOLE, width: 10, height: 10, params: *b9}]\n"),
+    ("too-large", "an 11 MB file (a long comment)",
+     "cameras: []\n#" + "x" * 11_000_000 + "\n"),
 ]
+
+
+@pytest.mark.parametrize("key", ["alias-bomb", "alias-bomb-in-value", "too-large"])
+def test_hostile_yaml_is_fast(tmp_path, key):
+    """The alias bombs and the oversized file are refused in bounded time by both readers
+    (before issue 14: hours for the bomb, 43 s for a 60 MB rig.yaml)."""
+    import time
+
+    from mvba.config import load_config
+    from mvba.errors import MvbaError
+    from mvba.rig import Rig
+
+    text = dict((k, t) for k, _, t in HOSTILE_YAML)[key]
+    p = tmp_path / "x.yaml"
+    p.write_text(text, encoding="utf-8")
+    for read in (Rig.load, lambda q: load_config(FuzzConfig, q)):
+        t0 = time.perf_counter()
+        with pytest.raises(MvbaError):
+            read(p)
+        assert time.perf_counter() - t0 < 2.0
 
 
 # =============================================================================== Rig.load

@@ -342,7 +342,8 @@ def _sniff_file(path: Path, kind: str) -> bool:
 def _json_is_mvba(data: dict) -> bool:
     fmt = data.get("format")
     return ((isinstance(fmt, str) and fmt.startswith("mvba")) or data.get("written_by") == "mvba"
-            or {"summary", "config", "target", "cameras"} <= data.keys())  # calibration report
+            or {"summary", "config", "target", "cameras"} <= data.keys()   # calibration report
+            or {"summary", "run_fingerprint"} <= data.keys())              # track report
 
 
 def file_kind(path: str | Path) -> str:

@@ -130,3 +130,33 @@ def associate(t_query, t_ref, max_dt: float = 0.02) -> np.ndarray:
     best = np.where(np.abs(trs[lo] - tq) <= np.abs(trs[hi] - tq), lo, hi)
     idx = order[best]
     return np.where(np.abs(tr[idx] - tq) <= max_dt, idx, -1)
+
+
+MIN_GROUNDTRUTH_COVERAGE = 0.5     # fewer frame sets matched by timestamp: not this sequence
+
+
+def match_groundtruth(gt: Trajectory, timestamps: np.ndarray, source: str
+                      ) -> tuple[np.ndarray, dict]:
+    """Match ground-truth poses to frame sets by timestamp (never by count).
+
+    timestamps: (F,) seconds of the frame sets. The tolerance is half the median frame step
+    (0.02 s for a single frame set). Returns (idx (F,) into `gt`, -1 where unmatched,
+    coverage {matched, frame_sets, tolerance_s}). `InputError` when fewer than 3 or fewer than
+    `MIN_GROUNDTRUTH_COVERAGE` of the frame sets match (a truth of another time span).
+    """
+    t = np.asarray(timestamps, float).reshape(-1)
+    F = len(t)
+    steps = np.diff(t)
+    steps = steps[np.isfinite(steps) & (steps > 0)]
+    tol = 0.5 * float(np.median(steps)) if steps.size else 0.02
+    idx = associate(t, gt.timestamps, max_dt=tol)
+    n = int(np.count_nonzero(idx >= 0))
+    coverage = {"matched": n, "frame_sets": F, "tolerance_s": tol}
+    if n < 3 or n < MIN_GROUNDTRUTH_COVERAGE * F:
+        span = (f"[{gt.timestamps.min():.3f}, {gt.timestamps.max():.3f}] s" if len(gt)
+                else "no poses")
+        raise InputError(f"{source}: ground truth matches only {n} of {F} frame sets by "
+                         f"timestamp (within {1e3 * tol:.1f} ms; truth spans {span}, the frame "
+                         f"sets [{t.min():.3f}, {t.max():.3f}] s); pass the groundtruth.txt of "
+                         "this sequence")
+    return idx, coverage

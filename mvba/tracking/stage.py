@@ -28,8 +28,9 @@ import numpy as np
 
 from mvba.config import load_config, to_dict
 from mvba.errors import InputError, OutputError
-from mvba.io.atomic import atomic_write_bytes, atomic_write_text
+from mvba.io.atomic import atomic_write_bytes, atomic_write_text, output_lock
 from mvba.io.images import open_sequence
+from mvba.io.manifest import check_replaceable, file_kind
 from mvba.rig import Rig
 from mvba.tracking.config import TrackConfig
 from mvba.tracking.parallel import ProcessRigTracker, split_rig
@@ -146,6 +147,8 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names)
     out_path = out_dir / "tracks.npz"
 
+    for own in (out_path, out_dir / "track_report.json"):   # issue 14 hook (safety): never
+        check_replaceable(own, file_kind(own))              # replace what mvba did not write
     if out_path.exists() and not overwrite:
         try:
             old = load_tracks(out_path)
@@ -159,6 +162,24 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         raise OutputError(f"{out_path}: exists (made from other inputs or settings); pass "
                           "--overwrite to replace it or choose another --out")
 
+    # --- issue 14 hook (safety): one writer per --out (a second run fails at once instead of
+    # writing into the same .tracks.partial)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot create the output folder ({e.strerror}); "
+                          "choose a writable --out") from None
+    with output_lock(out_path):
+        return _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress,
+                             preview_dir, max_frames)
+
+
+def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress, preview_dir,
+                  max_frames) -> Path:
+    """The body of `track` once the inputs are checked and the output is locked."""
+    F, C = len(seq), len(rig)
+    out_path = out_dir / "tracks.npz"
+    # --- end of hook
     partial = _Partial(out_dir / PARTIAL)
     if overwrite and partial.folder.exists():
         shutil.rmtree(partial.folder)
