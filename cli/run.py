@@ -11,8 +11,8 @@ from cli.common import disk_full_is_an_error, progress
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="mvba_out",
               show_default=True, help="Output folder (one subfolder per stage).")
 @click.option("--calib", "calibration_dir", type=click.Path(file_okay=False), default=None,
-              help="Calibration image set to calibrate first (default for the sample: "
-                   "sample_data/calib).")
+              help="Calibration image set to calibrate first; its rig is the rig of the "
+                   "later stages (default for the sample: sample_data/calib).")
 @click.option("--target", "target_path", type=click.Path(dir_okay=False), default=None,
               help="Board description of the calibration set (default: CALIB/truth/target.yaml).")
 @click.option("--no-calibrate", is_flag=True, help="Skip the calibration stage.")
@@ -27,9 +27,12 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
             no_reference, config_path, overwrite, quiet):
     """Run calibrate -> track -> reconstruct -> compare-batch on SEQUENCE (default: the
     bundled sample_data/uav with its calibration set sample_data/calib) and print where the
-    results are. Finished stages are reused unless --overwrite."""
+    results are. The rig it calibrates is the rig of the later stages (without --calib or
+    with --no-calibrate: SEQUENCE/rig.yaml); with ground truth it prints the errors, the
+    trajectories compared in the frame both rigs share (camera 0 where they differ).
+    Finished stages are reused unless --overwrite."""
     from mvba.config import load_config, override
-    from mvba.pipeline import RunConfig, run_all
+    from mvba.pipeline import RunConfig, run_all, run_summary
 
     cfg = load_config(RunConfig, config_path)
     cfg = override(cfg, {"calibrate": False if no_calibrate else None,
@@ -43,6 +46,9 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
         click.echo(f"{stage:>14}: {path}")
 
     with disk_full_is_an_error(out_dir):
-        run_all(sequence, out_dir, calibration_dir=calibration_dir, target_path=target_path,
-                config=cfg, overwrite=overwrite, progress=bar, on_stage=report)
+        results = run_all(sequence, out_dir, calibration_dir=calibration_dir,
+                          target_path=target_path, config=cfg, overwrite=overwrite,
+                          progress=bar, on_stage=report)
+    for line in run_summary(results):
+        click.echo(line)
     click.echo(f"results are in {out_dir}/")

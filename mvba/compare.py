@@ -456,13 +456,18 @@ def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path 
     # ---- ground truth
     gt, gt_src = _groundtruth(model, seq, cfg.groundtruth_max_dt)
     gt_entry: dict = {"available": gt is not None, "source": gt_src}
-    if gt is not None:
+    if gt is not None:      # compared in the frame both share (camera 0 if the rigs differ)
+        from mvba.evaluation.frames import groundtruth_frame
+        gt_frame = groundtruth_frame(gt_src, model.rig)
+        gt_entry["frame"] = gt_frame.to_dict()
         for name, (R, t) in poses.items():
+            f = gt_frame.for_estimate_rig(ceres_res.model.rig) if name == "ceres_batch" \
+                else gt_frame
+            (R, t), (Rg, tg) = f.map_estimate(R, t), f.map_truth(*gt)
             gt_entry[name] = {
-                "keyframes": _traj_errors(R[kf], t[kf], gt[0][kf], gt[1][kf], cfg.rpe_delta)}
+                "keyframes": _traj_errors(R[kf], t[kf], Rg[kf], tg[kf], cfg.rpe_delta)}
             if name in ("incremental", "pycolmap_reference"):
-                gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, gt[0], gt[1],
-                                                                cfg.rpe_delta)
+                gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, Rg, tg, cfg.rpe_delta)
         if "ceres_batch" in gt_entry and ceres_res is not None:
             gt_entry["ceres_batch"]["scale_error"] = _scale_error(
                 gt_entry["ceres_batch"]["keyframes"], ceres_res.summary)
@@ -488,7 +493,7 @@ def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path 
                                            {k: v["_dev"] for k, v in devs.items()}))
         traj = {}
         if gt is not None:
-            traj["ground_truth"] = centres(*gt)
+            traj["ground_truth"] = centres(*gt_frame.truth_in_estimate_rig(*gt))
         for name, (R, t) in poses.items():
             c = centres(R, t)
             if name == "pycolmap_reference" and "aligned_to_mvba" in \

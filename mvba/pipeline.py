@@ -2,9 +2,12 @@
 
 calibrate (on a calibration set, when one is given) -> track -> reconstruct -> COLMAP export of
 the incremental model (`<workspace>/colmap/`, all registered frame sets) -> compare-batch.
-The sequence is tracked with its own `rig.yaml` (for the sample: the true rig), so that the
-trajectory is expressed in the rig frame of its `groundtruth.txt`; the calibration result is
-compared with that rig camera by camera (`calibration/calibration_vs_rig.json`).
+The rig it calibrated is the rig of every later stage (`stage_rig`); without a calibration the
+sequence's own `rig.yaml`. The calibration is compared with the calibration set's rig.yaml (for
+the sample: the true rig) camera by camera (`calibration/calibration_vs_rig.json`); reconstruct
+and compare-batch evaluate against `groundtruth.txt` in the frame both rigs share (camera 0 when
+the rig frames differ: `mvba.evaluation.frames`). `run_summary` gives the lines `mvba run`
+prints.
 """
 from __future__ import annotations
 
@@ -62,10 +65,12 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     if not sequence_dir.is_dir():
         raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
                          "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
+    calibrating = calibration_dir is not None and cfg.calibrate
     rig_path = sequence_dir / "rig.yaml"
-    if not rig_path.is_file():
+    if not calibrating and not rig_path.is_file():
         raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
-                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`) "
+                         "or calibrates it with --calib CALIBRATION_SET")
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
     from mvba.compare import CompareConfig
@@ -76,13 +81,15 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     notify = on_stage or (lambda name, path: None)
     results: dict[str, Path] = {}
 
-    if calibration_dir is not None and cfg.calibrate:
+    if calibrating:
         calibration_dir = Path(calibration_dir)
         target = Path(target_path) if target_path else calibration_dir / "truth" / "target.yaml"
         if not target.is_file():
             raise InputError(f"{target}: target description not found; pass --target "
                              "configs/targets/<board>.yaml for the calibration set")
         ccfg = load_config(CalibrationConfig, cfg.calibrate_config)
+        if target_path is None:
+            ccfg = with_room_boards(ccfg, target)
         paths = calibrate(ccfg, calibration_dir, target, out_dir / "calibration" / "rig.yaml",
                           overwrite=overwrite, progress=progress)
         results["calibrate"] = paths["rig"]
@@ -91,6 +98,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
             results["calibration_check"] = compare_rigs(
                 paths["rig"], reference_rig, out_dir / "calibration" / "calibration_vs_rig.json")
         notify("calibrate", paths["rig"])
+    rig_path = stage_rig(results, sequence_dir)
 
     tracks_path = track(track_cfg, sequence_dir, rig_path,
                         out_dir / "tracks", overwrite=overwrite, progress=progress)
@@ -121,7 +129,89 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         results["compare-batch"] = compare_batch(cmp_cfg, workspace, sequence_dir=sequence_dir,
                                                  overwrite=overwrite, progress=progress)
         notify("compare-batch", results["compare-batch"])
+        check = batch_calibration_check(results, sequence_dir, out_dir)
+        if check is not None:
+            results["batch_calibration_check"] = check
     return results
+
+
+def batch_calibration_check(results: dict[str, Path], sequence_dir: Path,
+                            out_dir: Path) -> Path | None:
+    """The calibrating batch's refined rig against the sequence's own rig.yaml (for the sample:
+    the true rig), when `mvba run` calibrated the rig it used ->
+    `calibration/batch_calibration_vs_rig.json`; None when there is nothing to compare."""
+    batch_rig = Path(results["reconstruct"]) / "batch_ceres" / "rig.yaml"
+    reference = sequence_dir / "rig.yaml"
+    if "calibrate" not in results or not batch_rig.is_file() or not reference.is_file():
+        return None
+    return compare_rigs(batch_rig, reference,
+                        out_dir / "calibration" / "batch_calibration_vs_rig.json")
+
+
+def _worst(rows: list[dict], key: str) -> float:
+    vals = [max(np.atleast_1d(r[key])) for r in rows if r.get(key) is not None]
+    return float(max(vals)) if vals else float("nan")
+
+
+def _rig_check_line(title: str, path: Path) -> str:
+    rows = json.loads(Path(path).read_text(encoding="utf-8"))["cameras"]
+    others = rows[1:]                   # camera 0 is the rig frame
+    return (f"{title}: cam_from_cam0 rotation <= {_worst(others, 'rotation_error_deg'):.4f} deg,"
+            f" translation <= {_worst(others, 'translation_error_mm'):.2f} mm, focal <= "
+            f"{_worst(rows, 'focal_error_percent'):.3f} %, principal point <= "
+            f"{_worst(rows, 'principal_point_error_px'):.3f} px")
+
+
+def run_summary(results: dict[str, Path]) -> list[str]:
+    """One line per result against the truth that `mvba run` can state (calibration vs the
+    calibration set's rig, trajectories vs groundtruth.txt in their shared frame)."""
+    lines = []
+    if "calibration_check" in results:
+        lines.append(_rig_check_line("calibration vs rig.yaml", results["calibration_check"]))
+    report = Path(results.get("reconstruct", "")) / "report.json"
+    ev = json.loads(report.read_text(encoding="utf-8")).get("evaluation") \
+        if report.is_file() else None
+    if ev and ev.get("ate_rmse_m") is not None:
+        frame = (ev.get("frame") or {}).get("name", "rig")
+        lines.append(f"reconstruct vs ground truth ({frame} trajectory, {ev['align']}): ATE "
+                     f"{100 * ev['ate_rmse_m']:.2f} cm = {ev['ate_rmse_percent_of_path']:.3f} % "
+                     f"of {ev['path_length_m']:.1f} m, {ev['frames']} frame sets")
+    comparison = results.get("compare-batch")
+    gt = json.loads(Path(comparison).read_text(encoding="utf-8")).get("ground_truth", {}) \
+        if comparison and Path(comparison).is_file() else {}
+    kf = (gt.get("ceres_batch") or {}).get("keyframes") or {}
+    if kf.get("status") == "ok":
+        frame = (gt.get("frame") or {}).get("name", "rig")
+        scale = 1.0 / kf["ate_sim3"]["scale"] - 1.0
+        lines.append(f"Ceres batch vs ground truth ({frame} trajectory, keyframes): ATE "
+                     f"{100 * kf['ate_se3']['rmse']:.2f} cm = "
+                     f"{100 * kf['ate_se3']['rmse'] / kf['path_length_m']:.3f} % of "
+                     f"{kf['path_length_m']:.1f} m, scale error {100 * scale:+.3f} %")
+    if "batch_calibration_check" in results:
+        lines.append(_rig_check_line("Ceres batch rig vs rig.yaml",
+                                     results["batch_calibration_check"]))
+    return lines
+
+
+def stage_rig(results: dict[str, Path], sequence_dir: Path) -> Path:
+    """The rig of track, reconstruct and compare-batch: the one `mvba run` calibrated
+    (`results["calibrate"]`), else the sequence's own rig.yaml."""
+    return Path(results["calibrate"]) if "calibrate" in results else sequence_dir / "rig.yaml"
+
+
+def with_room_boards(ccfg, target: Path):
+    """A calibration room rendered by `mvba simulate` (the sample's): the other boards
+    (`target_board<j>.yaml` beside `target`) as `extra_targets`, unless the config lists some."""
+    if ccfg.extra_targets:
+        return ccfg
+    import dataclasses
+    import re
+
+    boards = sorted(target.parent.glob(f"{target.stem}_board*.yaml"),
+                    key=lambda p: int(re.sub(r"\D", "", p.stem.rsplit("_board", 1)[1]) or 0))
+    if not boards:
+        return ccfg
+    return dataclasses.replace(ccfg, extra_targets=[str(p) for p in boards])
 
 
 def compare_rigs(estimated_path: str | Path, reference_path: str | Path,
@@ -130,7 +220,9 @@ def compare_rigs(estimated_path: str | Path, reference_path: str | Path,
 
     Both rigs are expressed relative to their first camera (a calibration's rig frame is its
     reference camera), so `cam_i_from_cam0` is compared: rotation angle (deg) and translation
-    (mm); intrinsics: focal length (relative, %) and principal point (px).
+    (mm); intrinsics: focal length (relative, %) and principal point (px). Where the estimate's
+    rig frame is its camera 0 and it has a `sigma` block, the errors per axis are also divided
+    by that sigma (`rotation_over_sigma`, `translation_over_sigma`, `focal_over_sigma`).
     """
     from mvba.io.atomic import atomic_write_text
     from mvba.rig import Rig
@@ -146,14 +238,41 @@ def compare_rigs(estimated_path: str | Path, reference_path: str | Path,
         rel_e = ce.cam_from_rig @ e0_inv
         rel_r = cr.cam_from_rig @ r0_inv
         pe, pr = np.asarray(ce.camera.params), np.asarray(cr.camera.params)
+        d_rot = (rel_e @ rel_r.inverse()).log()[:3]       # left, camera axes (rad)
+        d_t = rel_e.translation - rel_r.translation
         row = {"camera": ce.name, "model": ce.camera.model_name,
                "rotation_error_deg": math.degrees(rel_e.angle_to(rel_r)),
-               "translation_error_mm": 1000 * float(np.linalg.norm(rel_e.translation
-                                                                    - rel_r.translation))}
+               "rotation_error_axes_deg": np.degrees(d_rot).tolist(),
+               "translation_error_mm": 1000 * float(np.linalg.norm(d_t)),
+               "translation_error_axes_mm": (1000 * d_t).tolist()}
         if ce.camera.model_name == cr.camera.model_name:
             row["focal_error_percent"] = [100 * float(abs(pe[i] / pr[i] - 1)) for i in (0, 1)]
+            row["focal_error_signed_percent"] = [100 * float(pe[i] / pr[i] - 1) for i in (0, 1)]
             row["principal_point_error_px"] = [float(abs(pe[i] - pr[i])) for i in (2, 3)]
+        row.update(_over_sigma(ce, est.cameras[0], d_rot, d_t, pe - pr
+                               if ce.camera.model_name == cr.camera.model_name else None))
         rows.append(row)
     return atomic_write_text(out_path, json.dumps({"estimated": str(estimated_path),
                                                    "reference": str(reference_path),
                                                    "cameras": rows}, indent=2))
+
+
+def _over_sigma(cam, cam0, d_rot: np.ndarray, d_t: np.ndarray, d_params) -> dict:
+    """Errors divided by the estimate's own sigma block (rig frame = its camera 0 only: then
+    cam_from_rig's sigma is that of cam_i_from_cam0); {} where that does not hold."""
+    frame_is_cam0 = cam0.cam_from_rig.allclose(cam0.cam_from_rig.identity(), angle_tol=1e-12,
+                                               atol=1e-12)
+    if cam.sigma is None or not frame_is_cam0:
+        return {}
+    sg = cam.sigma
+    out = {}
+    with np.errstate(invalid="ignore", divide="ignore"):
+        if np.all(np.isfinite(sg.rotation)):
+            out["rotation_sigma_deg"] = np.degrees(sg.rotation).tolist()
+            out["rotation_over_sigma"] = (d_rot / sg.rotation).tolist()
+            out["translation_sigma_mm"] = (1000 * sg.translation).tolist()
+            out["translation_over_sigma"] = (d_t / sg.translation).tolist()
+        if d_params is not None and np.all(np.isfinite(sg.params[:2])):
+            out["focal_sigma_px"] = sg.params[:2].tolist()
+            out["focal_over_sigma"] = (np.asarray(d_params)[:2] / sg.params[:2]).tolist()
+    return out

@@ -1067,17 +1067,24 @@ def orientation_alignment(R_est_wr: np.ndarray, R_ref_wr: np.ndarray) -> np.ndar
 
 
 def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.ndarray,
-                                 scale_arbitrary: bool = False) -> dict:
+                                 scale_arbitrary: bool = False, frame=None) -> dict:
     """ATE (SE(3) alignment; Sim(3) when the scale is arbitrary) of all registered frame sets
     and of the keyframes, relative to the path length; rotation errors after aligning the
-    orientations (`orientation_alignment`)."""
-    from mvba.evaluation.metrics import ate
+    orientations (`orientation_alignment`). `frame` (`mvba.evaluation.frames.EvaluationFrame`,
+    None: the rig frames are the same) maps both trajectories into the frame they share."""
+    from mvba.evaluation.metrics import ate, centres
 
+    R_est, t_est = model.rig_from_world_R, model.rig_from_world_t
+    if frame is not None:
+        R_est, t_est = frame.map_estimate(R_est, t_est)
+        R_gt, t_gt = frame.map_truth(R_gt, t_gt)
     ok = model.registered & np.all(np.isfinite(t_gt), axis=1)
-    c_est = model.world_from_rig_positions()
+    c_est = centres(R_est, t_est)
     c_gt = -np.einsum("fji,fj->fi", R_gt, t_gt)
     align = "sim3" if scale_arbitrary else "se3"
     out = {"align": align, "frames": int(ok.sum())}
+    if frame is not None:
+        out["frame"] = frame.to_dict()
     if ok.sum() < 3:
         return out
     a = ate(c_est[ok], c_gt[ok], align=align)
@@ -1087,7 +1094,7 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
     # rotation errors in the datum of orientations: the rotation mapping the estimated rig
     # orientations best onto the true ones (the SE(3) alignment's rotation is fitted to positions;
     # on a short, straight path its roll about the path is undetermined)
-    R_wr = np.swapaxes(model.rig_from_world_R[ok], 1, 2)
+    R_wr = np.swapaxes(R_est[ok], 1, 2)
     R_wr_gt = np.swapaxes(R_gt[ok], 1, 2)
     Ro = orientation_alignment(R_wr, R_wr_gt)
     rot = _rot_angle(Ro @ R_wr, R_wr_gt) * GON_PER_RAD
@@ -1137,6 +1144,9 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
                          "whose images show texture")
     same = check_tracks_match_rig(tracks, rig, source=str(tracks_path))
     gt = _load_groundtruth(Path(groundtruth), tracks) if groundtruth is not None else None
+    if gt is not None:              # the frame estimate and truth share (camera 0 if need be)
+        from mvba.evaluation.frames import groundtruth_frame
+        gt_frame = groundtruth_frame(groundtruth, rig)
     if not overwrite and (out_dir / "report.json").is_file() and (out_dir / "model.npz").is_file():
         logger.info("%s: reconstruction exists; skipped (pass --overwrite to redo)", out_dir)
         return out_dir
@@ -1156,13 +1166,16 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
     result.warnings[:0] = warnings
     evaluation = None
     if gt is not None:
-        evaluation = evaluate_against_groundtruth(result.model, *gt, result.scale_arbitrary)
+        evaluation = evaluate_against_groundtruth(result.model, *gt, result.scale_arbitrary,
+                                                  frame=gt_frame)
         for seg, seg_model in zip(result.segments, result.segment_models):
             if seg_model is not None:       # another map segment: its own alignment
                 seg["evaluation"] = evaluate_against_groundtruth(seg_model, *gt,
-                                                                 result.scale_arbitrary)
+                                                                 result.scale_arbitrary,
+                                                                 frame=gt_frame)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         write_outputs(result, tmp, cfg, evaluation=evaluation, groundtruth=gt,
+                      gt_frame=gt_frame if gt is not None else None,
                       inputs=dict(tracks=str(tracks_path), rig=str(rig_path),
                                   groundtruth=None if groundtruth is None else str(groundtruth)))
     return out_dir
@@ -1182,8 +1195,8 @@ def _json_default(o):
 
 
 def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructConfig,
-                  evaluation: dict | None = None, groundtruth=None, inputs: dict | None = None
-                  ) -> dict[str, Path]:
+                  evaluation: dict | None = None, groundtruth=None, inputs: dict | None = None,
+                  gt_frame=None) -> dict[str, Path]:
     """Write the workspace files of DESIGN.md §4 into `folder` (an atomic_dir temp folder)."""
     from mvba.io.atomic import atomic_write_text
     from mvba.io.tum import Trajectory, write_tum
@@ -1232,14 +1245,15 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
     out["report"] = atomic_write_text(folder / "report.json",
                                       json.dumps(report, indent=1, default=_json_default))
     if cfg.plots:
-        out.update(write_plots(result, folder, evaluation, groundtruth))
+        out.update(write_plots(result, folder, evaluation, groundtruth, gt_frame))
     return out
 
 
 def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | None,
-                groundtruth) -> dict[str, Path]:
-    """trajectory.png (vs ground truth when given), timing.png (Fig. 18 of the paper),
-    deviations.png (incremental vs batch per keyframe)."""
+                groundtruth, gt_frame=None) -> dict[str, Path]:
+    """trajectory.png (vs ground truth when given, in `gt_frame`: see
+    `evaluate_against_groundtruth`), timing.png (Fig. 18 of the paper), deviations.png
+    (incremental vs batch per keyframe)."""
     import io
 
     import matplotlib
@@ -1264,6 +1278,11 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         al = evaluation["alignment"]
         ca = al["scale"] * c @ np.asarray(al["R"]).T + np.asarray(al["t"])
         Rg, tg = groundtruth
+        if gt_frame is not None:
+            from mvba.evaluation.metrics import centres
+            c = centres(*gt_frame.map_estimate(model.rig_from_world_R, model.rig_from_world_t))
+            ca = al["scale"] * c @ np.asarray(al["R"]).T + np.asarray(al["t"])
+            Rg, tg = gt_frame.map_truth(Rg, tg)
         cg = -np.einsum("fji,fj->fi", Rg, tg)
         ax.plot(cg[:, 0], cg[:, 1], "k-", lw=2, alpha=0.4, label="ground truth")
         ax.plot(ca[reg, 0], ca[reg, 1], "b-", lw=1, label="mvba (aligned)")
