@@ -1,6 +1,6 @@
 kind: calibration
 seed: 1
-frames: 21
+frames: 23
 rate_hz: 2.0
 rig:
   preset: uav4
@@ -59,15 +59,55 @@ trajectory:
   - 1.8
   yaw_deg: 0.0
 calibration:
-  target: chessboard
+  target: charuco_room0
   margin: 1
   distance:
-  - 0.5
-  - 1.3
+  - 0.6
+  - 1.6
   max_tilt_deg: 40.0
   max_off_axis_deg: 95.0
   shared_every: 3
   min_visible_fraction: 1.0
+  room_boards:
+  - type: charuco
+    squares:
+    - 10
+    - 7
+    square_size: 0.08
+    marker_size: 0.06
+    dictionary: DICT_4X4_250
+    first_marker: 35
+    azimuth_deg: 90.0
+    elevation_deg: 5.0
+    distance: 0.9
+  - type: charuco
+    squares:
+    - 10
+    - 7
+    square_size: 0.08
+    marker_size: 0.06
+    dictionary: DICT_4X4_250
+    first_marker: 70
+    azimuth_deg: 180.0
+    elevation_deg: -35.0
+    distance: 0.8
+  - type: charuco
+    squares:
+    - 10
+    - 7
+    square_size: 0.08
+    marker_size: 0.06
+    dictionary: DICT_4X4_250
+    first_marker: 105
+    azimuth_deg: 270.0
+    elevation_deg: 5.0
+    distance: 0.9
+  room_target:
+  - 0.0
+  - -35.0
+  - 0.8
+  room_tilt_deg: 20.0
+  room_shift: 0.15
 render:
   noise_sigma: 1.0
   vignetting: 0.15

@@ -1,3 +1,6 @@
-type: chessboard
-inner_corners: [9, 6]
-square_size: 0.05
+type: charuco
+squares: [10, 7]
+square_size: 0.08
+marker_size: 0.06
+dictionary: DICT_4X4_250
+first_marker: 0

@@ -164,8 +164,35 @@ boxes:
   texture: 3
   u_offset: 3.8530572893901804
 boards:
-- type: chessboard
-  inner_corners: [9, 6]
-  square_size: 0.05
+- type: charuco
+  squares: [10, 7]
+  square_size: 0.08
+  marker_size: 0.06
+  dictionary: DICT_4X4_250
+  first_marker: 0
+  margin: 1
+  px_per_square: 128
+- type: charuco
+  squares: [10, 7]
+  square_size: 0.08
+  marker_size: 0.06
+  dictionary: DICT_4X4_250
+  first_marker: 35
+  margin: 1
+  px_per_square: 128
+- type: charuco
+  squares: [10, 7]
+  square_size: 0.08
+  marker_size: 0.06
+  dictionary: DICT_4X4_250
+  first_marker: 70
+  margin: 1
+  px_per_square: 128
+- type: charuco
+  squares: [10, 7]
+  square_size: 0.08
+  marker_size: 0.06
+  dictionary: DICT_4X4_250
+  first_marker: 105
   margin: 1
   px_per_square: 128
