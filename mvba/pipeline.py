@@ -69,8 +69,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     rig_path = sequence_dir / "rig.yaml"
     if not calibrating and not rig_path.is_file():
         raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
-                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`) "
-                         "or calibrates it with --calib CALIBRATION_SET")
+                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
     from mvba.compare import CompareConfig

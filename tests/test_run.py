@@ -1,4 +1,5 @@
-"""`mvba run` on the bundled sample: every stage chained, results checked against ground truth."""
+"""`mvba run` on the bundled sample: every stage chained with the rig it calibrated, results
+checked against the ground truth (windows: docs/calibration.md, "The sample calibration set")."""
 from __future__ import annotations
 
 import json
@@ -6,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -13,43 +15,99 @@ from cli.main import cli
 
 SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
 
+# Measured on sample_data/calib (23 frame sets of the ChArUco room, seed 1) and on seeds 2, 3
+# of the same config (worst camera per set; cam_from_rig of cam1..3 in cam0's frame):
+# rotation 0.0072 / 0.0029 / 0.0025 deg, translation 0.098 / 0.152 / 0.108 mm, focal 0.010 /
+# 0.013 / 0.006 %, principal point 0.018 / 0.009 / 0.009 px; errors over calibrate's own sigma,
+# RMS per set: rotation 1.96 / 1.05 / 1.06, translation 1.65 / 1.40 / 1.15. The windows hold the
+# spread of the three sets; their upper ends are issue 3's targets where those are tighter.
+ROT_DEG = (0.0015, 0.010)            # worst camera's cam_from_cam0 rotation error
+ROT_CAM_DEG = 0.010                  # every camera
+TRANS_MM = (0.04, 0.30)              # worst camera's translation error
+FOCAL_PERCENT = (0.003, 0.03)        # worst focal length error
+PP_PX = (0.004, 0.04)                # worst principal point error
+Z_RMS = (0.5, 3.0)                   # RMS of the errors over the reported sigma
+# reconstruct with that rig, camera 0's trajectory against the truth: ATE 0.080 cm = 0.0140 %
+# of 5.70 m (40 frame sets), Sim(3) scale error +0.027 %; with the true rig 0.0xx % (below)
+ATE_PERCENT = (0.004, 0.05)          # issue 12's target: <= 0.1 %
+SCALE_ERROR_PERCENT = 0.1            # |Sim(3) scale - 1|; issue 12's target: <= 0.2 %
 
-@pytest.mark.slow
-def test_mvba_run_on_sample_data(tmp_path):
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory):
     if not (SAMPLE_DATA / "uav" / "rig.yaml").is_file():
         pytest.fail("sample_data/uav is missing: the bundled sample must be in the repository")
-    out = tmp_path / "run"
+    out = tmp_path_factory.mktemp("run") / "run"
     result = CliRunner().invoke(cli, ["run", "--out", str(out), "--no-reference", "--quiet"])
     assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def _worst(rows, key):
+    return max(max(np.atleast_1d(r[key])) for r in rows)
+
+
+@pytest.mark.slow
+def test_mvba_run_on_sample_data(sample_run):
+    out, output = sample_run
     for stage in ("calibrate", "track", "reconstruct", "export", "compare-batch"):
-        assert f"{stage}:" in result.output
-    assert f"results are in {out}" in result.output
-
-    # calibration of the sample calibration set vs the rig it was rendered with
-    calib = json.loads((out / "calibration" / "calibration_vs_rig.json").read_text())
-    for cam in calib["cameras"]:
-        assert max(cam["focal_error_percent"]) < 1.0, cam
-        assert max(cam["principal_point_error_px"]) < 1.5, cam
-
-    # reconstruction: a pose for >= 95% of frame sets, ATE a small fraction of the path
-    report = json.loads((out / "reconstruction" / "report.json").read_text())
-    ev = report["evaluation"]
-    assert ev["frames"] >= 0.95 * 40
-    assert 0 < ev["ate_rmse_m"] < 0.05
-    assert 0 < ev["ate_rmse_percent_of_path"] < 1.0
-    assert len(report["keyframes"]) >= 4
-
+        assert f"{stage}:" in output
+    assert f"results are in {out}" in output
+    assert "reconstruct vs ground truth (cam0 trajectory" in output
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(out / "reconstruction" / "colmap"))
     assert rec.num_reg_images() >= 0.95 * 40 * 4 and rec.num_points3D() > 100
-
-    comparison = json.loads((out / "reconstruction" / "comparison.json").read_text())
-    assert comparison  # content is checked in tests/test_compare_stage.py
-
     # a second run reuses every finished stage
     again = CliRunner().invoke(cli, ["run", "--out", str(out), "--no-reference", "--quiet"])
     assert again.exit_code == 0, again.output
+
+
+@pytest.mark.slow
+def test_mvba_run_calibration_against_truth(sample_run):
+    """The calibration room of sample_data/calib against the rig it was rendered with."""
+    out, _ = sample_run
+    calib = json.loads((out / "calibration" / "calibration_vs_rig.json").read_text())
+    rows, others = calib["cameras"], calib["cameras"][1:]
+    assert ROT_DEG[0] <= _worst(others, "rotation_error_deg") <= ROT_DEG[1], others
+    assert all(r["rotation_error_deg"] <= ROT_CAM_DEG for r in others), others
+    assert TRANS_MM[0] <= _worst(others, "translation_error_mm") <= TRANS_MM[1], others
+    assert FOCAL_PERCENT[0] <= _worst(rows, "focal_error_percent") <= FOCAL_PERCENT[1], rows
+    assert PP_PX[0] <= _worst(rows, "principal_point_error_px") <= PP_PX[1], rows
+    for key in ("rotation_over_sigma", "translation_over_sigma"):
+        z = np.array([r[key] for r in others]).ravel()
+        assert Z_RMS[0] <= np.sqrt(np.mean(z ** 2)) <= Z_RMS[1], (key, z)
+
+
+@pytest.mark.slow
+def test_mvba_run_uses_its_calibration_and_evaluates_in_camera_0(sample_run):
+    """Track, reconstruct and compare-batch ran with the calibrated rig (rig frame = cam0), so
+    the trajectories are compared with the truth as camera 0's trajectory, in both stages."""
+    out, _ = sample_run
+    report = json.loads((out / "reconstruction" / "report.json").read_text())
+    assert report["inputs"]["rig"] == str(out / "calibration" / "rig.yaml")
+    from mvba.rig import Rig
+    from mvba.tracking import load_tracks
+    from mvba.tracking.store import rig_fingerprint
+
+    tracks = load_tracks(out / "tracks" / "tracks.npz")
+    calibrated = Rig.load(out / "calibration" / "rig.yaml")
+    assert tracks.rig_fingerprint == rig_fingerprint(calibrated)
+    assert tracks.rig_fingerprint != rig_fingerprint(Rig.load(SAMPLE_DATA / "uav" / "rig.yaml"))
+    ev = report["evaluation"]
+    assert ev["frame"]["kind"] == "camera" and ev["frame"]["name"] == "cam0"
+    assert ev["frames"] == 40 and len(report["keyframes"]) >= 4
+    assert ATE_PERCENT[0] <= ev["ate_rmse_percent_of_path"] <= ATE_PERCENT[1], ev
+    comparison = json.loads((out / "reconstruction" / "comparison.json").read_text())
+    gt = comparison["ground_truth"]
+    assert gt["frame"]["kind"] == "camera"
+    inc = gt["incremental"]["all_frame_sets"]
+    # the same frame, frame sets and alignment as report.json: the same ATE
+    assert inc["ate_se3"]["rmse"] == pytest.approx(ev["ate_rmse_m"], rel=1e-9)
+    assert abs(1.0 / inc["ate_sim3"]["scale"] - 1.0) <= SCALE_ERROR_PERCENT / 100, inc
+    assert gt["ceres_batch"]["keyframes"]["status"] == "ok"
+    check = json.loads((out / "calibration" / "batch_calibration_vs_rig.json").read_text())
+    assert [r["camera"] for r in check["cameras"]] == ["cam0", "cam1", "cam2", "cam3"]
 
 
 def test_mvba_run_missing_sequence(tmp_path):
@@ -60,3 +118,58 @@ def test_mvba_run_missing_sequence(tmp_path):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "sequence folder not found" in lines[0], p.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_with_room_boards_lists_the_rendered_boards_in_order(tmp_path):
+    from mvba.calibration import CalibrationConfig
+    from mvba.pipeline import with_room_boards
+
+    target = tmp_path / "target.yaml"
+    for name in ("target.yaml", "target_board2.yaml", "target_board10.yaml",
+                 "target_board1.yaml", "other_board3.yaml"):
+        (tmp_path / name).write_text("type: chessboard\n")
+    cfg = with_room_boards(CalibrationConfig(), target)
+    assert cfg.extra_targets == [str(tmp_path / f"target_board{j}.yaml") for j in (1, 2, 10)]
+    given = CalibrationConfig(extra_targets=["mine.yaml"])
+    assert with_room_boards(given, target).extra_targets == ["mine.yaml"]
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    assert with_room_boards(CalibrationConfig(), alone / "t.yaml").extra_targets == []
+
+
+def test_stage_rig_is_the_calibrated_rig_when_there_is_one(tmp_path):
+    from mvba.pipeline import stage_rig
+
+    assert stage_rig({"calibrate": tmp_path / "c" / "rig.yaml"}, tmp_path) == \
+        tmp_path / "c" / "rig.yaml"
+    assert stage_rig({}, tmp_path) == tmp_path / "rig.yaml"
+
+
+def test_compare_rigs_errors_over_sigma_of_a_perturbed_rig(tmp_path):
+    """A rig in camera 0's frame with a sigma block, cam1 rotated by 2 sigma about x and moved
+    by -3 sigma along z: compare_rigs reports those errors and ratios per axis."""
+    from mvba.geometry.pose import Rigid3
+    from mvba.pipeline import compare_rigs
+    from mvba.rig import CalibrationSigma
+    from mvba.synthetic.rigs import rig_preset
+
+    truth = rig_preset("stereo2")
+    r0 = truth.cameras[0].cam_from_rig.inverse()
+    est = truth
+    for i, cam in enumerate(truth.cameras):
+        est = est.replace_camera(i, cam_from_rig=cam.cam_from_rig @ r0)
+    sig = CalibrationSigma(np.full(8, 0.02), np.full(3, 1e-4), np.full(3, 2e-4))
+    c1 = est.cameras[1]
+    moved = Rigid3.exp([2e-4, 0, 0, 0, 0, 0]) @ c1.cam_from_rig
+    moved = Rigid3(moved.rotation_wxyz, c1.cam_from_rig.translation + [0, 0, -6e-4])
+    est = est.replace_camera(1, cam_from_rig=moved, sigma=sig)
+    truth.save(tmp_path / "truth.yaml")
+    est.save(tmp_path / "est.yaml")
+    rows = json.loads(compare_rigs(tmp_path / "est.yaml", tmp_path / "truth.yaml",
+                                   tmp_path / "c.json").read_text())["cameras"]
+    r = rows[1]
+    assert r["rotation_over_sigma"] == pytest.approx([2, 0, 0], abs=1e-3)
+    assert r["translation_over_sigma"] == pytest.approx([0, 0, -3], abs=1e-3)
+    assert r["translation_error_mm"] == pytest.approx(0.6, abs=1e-4)
+    assert r["focal_over_sigma"] == pytest.approx([0, 0], abs=1e-9)
+    assert "rotation_over_sigma" not in rows[0]          # camera 0: no sigma block
