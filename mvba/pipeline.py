@@ -206,11 +206,12 @@ def with_room_boards(ccfg, target: Path):
     import dataclasses
     import re
 
-    boards = sorted(target.parent.glob(f"{target.stem}_board*.yaml"),
-                    key=lambda p: int(re.sub(r"\D", "", p.stem.rsplit("_board", 1)[1]) or 0))
-    if not boards:
+    name = re.compile(re.escape(target.stem) + r"_board(\d+)\.yaml")
+    found = [(int(m.group(1)), p) for p in target.parent.glob(f"{target.stem}_board*.yaml")
+             if (m := name.fullmatch(p.name))]
+    if not found:
         return ccfg
-    return dataclasses.replace(ccfg, extra_targets=[str(p) for p in boards])
+    return dataclasses.replace(ccfg, extra_targets=[str(p) for _, p in sorted(found)])
 
 
 def compare_rigs(estimated_path: str | Path, reference_path: str | Path,

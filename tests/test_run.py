@@ -28,7 +28,7 @@ FOCAL_PERCENT = (0.003, 0.03)        # worst focal length error
 PP_PX = (0.004, 0.04)                # worst principal point error
 Z_RMS = (0.5, 3.0)                   # RMS of the errors over the reported sigma
 # reconstruct with that rig, camera 0's trajectory against the truth: ATE 0.080 cm = 0.0140 %
-# of 5.70 m (40 frame sets), Sim(3) scale error +0.027 %; with the true rig 0.0xx % (below)
+# of 5.70 m (40 frame sets), Sim(3) scale error +0.027 % (with the true rig: 0.026 %, +0.078 %)
 ATE_PERCENT = (0.004, 0.05)          # issue 12's target: <= 0.1 %
 SCALE_ERROR_PERCENT = 0.1            # |Sim(3) scale - 1|; issue 12's target: <= 0.2 %
 
@@ -110,6 +110,27 @@ def test_mvba_run_uses_its_calibration_and_evaluates_in_camera_0(sample_run):
     assert [r["camera"] for r in check["cameras"]] == ["cam0", "cam1", "cam2", "cam3"]
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 12 items 1-2: main's Ceres batch drops the prior "
+                   "of cam2's cam_from_rig (Baarda w on a parameter the flight does not "
+                   "determine) and its translation drifts 0.94 mm: ATE 0.079 %, scale +0.23 % "
+                   "(docs/calibration.md, 'The sample calibration set'); remove this mark when "
+                   "the batch meets the targets")
+def test_mvba_run_compare_batch_meets_issue_12_targets(sample_run):
+    """Issue 12's targets after compare-batch with the user's own calibration: camera-0 ATE
+    <= 0.05 % of the path, scale error <= 0.2 %, refined relative rotations within 0.01 deg
+    and 2 sigma (the batch's own) of the truth."""
+    out, _ = sample_run
+    comparison = json.loads((out / "reconstruction" / "comparison.json").read_text())
+    kf = comparison["ground_truth"]["ceres_batch"]["keyframes"]
+    assert kf["ate_se3"]["rmse"] / kf["path_length_m"] <= 0.05 / 100, kf["ate_se3"]
+    assert abs(1.0 / kf["ate_sim3"]["scale"] - 1.0) <= 0.2 / 100, kf["ate_sim3"]
+    rows = json.loads((out / "calibration" / "batch_calibration_vs_rig.json").read_text())
+    for r in rows["cameras"][1:]:
+        assert r["rotation_error_deg"] <= 0.01, r
+        assert np.all(np.abs(r["rotation_over_sigma"]) <= 2), r
+
+
 def test_mvba_run_missing_sequence(tmp_path):
     p = subprocess.run([sys.executable, "-c", "from cli.main import main; main()", "run",
                         str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
@@ -126,7 +147,7 @@ def test_with_room_boards_lists_the_rendered_boards_in_order(tmp_path):
 
     target = tmp_path / "target.yaml"
     for name in ("target.yaml", "target_board2.yaml", "target_board10.yaml",
-                 "target_board1.yaml", "other_board3.yaml"):
+                 "target_board1.yaml", "other_board3.yaml", "target_board4x.yaml"):
         (tmp_path / name).write_text("type: chessboard\n")
     cfg = with_room_boards(CalibrationConfig(), target)
     assert cfg.extra_targets == [str(tmp_path / f"target_board{j}.yaml") for j in (1, 2, 10)]
