@@ -57,6 +57,26 @@ def full_step_seconds(solver) -> float:
     return time.perf_counter() - t0
 
 
+def solve_references(solver, dense_max_keyframes: int = 1500) -> dict:
+    """Seconds of one solve of the final reduced camera system: the dense Cholesky of the whole
+    6K x 6K system (the solver before issue 13; skipped above `dense_max_keyframes`) and a full
+    re-factorisation of the block profile (an update re-factorises only its trailing part)."""
+    from mvba.ba._blas import blas_threads
+
+    out = {}
+    with blas_threads(solver.opt.blas_threads):
+        if solver.num_poses <= dense_max_keyframes:
+            t0 = time.perf_counter()
+            solver._solve_poses_dense()
+            out["dense_solve_s"] = time.perf_counter() - t0
+        s = solver.copy()
+        s._sys.dirty = 0
+        t0 = time.perf_counter()
+        s._solve_poses(exact=True)
+        out["profile_full_solve_s"] = time.perf_counter() - t0
+    return out
+
+
 def run_case(frames: int, outliers: float, seed: int, work: Path, overrides=None) -> dict:
     cfg = ObservationConfig(frames=frames, seed=seed, outlier_fraction=outliers)
     t0 = time.perf_counter()
@@ -91,14 +111,12 @@ def run_case(frames: int, outliers: float, seed: int, work: Path, overrides=None
     third = max(1, len(ts) // 3)
     b = rep["batch"]
     t_full = full_step_seconds(res.solver)
-    return dict(
+    ref = solve_references(res.solver)
+    return dict(**ref, **_thirds(ts), peak_rss_mb=_rss_mb(),
         frames=frames, outlier_fraction=outliers, simulate_s=t_sim, stage_s=t_stage,
         observations=len(seq.tracks), path_length_m=ev["path_length_m"],
         keyframes=len(ts), counts=rep["counts"], timing=rep["timing"],
-        update_median_s=float(np.median(ts)), update_max_s=float(ts.max()),
         update_p90_s=float(np.percentile(ts, 90)),
-        # growth after the warm-up (the first ~20 keyframes fill the map): last vs middle third
-        update_growth=float(np.median(ts[-third:]) / np.median(ts[third:2 * third])),
         update_warmup_ratio=float(np.median(ts[:third]) / np.median(ts[third:2 * third])),
         update_times_s=ts.tolist(),
         affected_points=[k["affected_points"] for k in rep["keyframes"]],
@@ -118,6 +136,167 @@ def run_case(frames: int, outliers: float, seed: int, work: Path, overrides=None
         rejected_factors=rep["counts"]["rejected_factors"])
 
 
+def _rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
+                    dense_reference: bool, batch: bool, overrides=None) -> dict:
+    """The incremental solver alone on a keyframe-level sequence (no tracker, no resection):
+    per keyframe its pose (the estimate of the previous keyframe moved by the true relative
+    motion and 1 cm / 1 mrad noise), points of landmarks seen from two keyframes (truth moved
+    into the current estimate's datum, 2 % depth noise), all rays of mapped landmarks, one
+    `update`."""
+    from mvba.ba.solver import RayBundleAdjuster, SolverOptions
+    from mvba.geometry import se3_exp
+    from mvba.synthetic.observations import (KeyframeSequenceConfig,
+                                             simulate_keyframe_observations)
+
+    t0 = time.perf_counter()
+    seq = simulate_keyframe_observations(KeyframeSequenceConfig(
+        keyframes=keyframes, pattern=pattern, seed=seed, reidentify=reidentify))
+    t_sim = time.perf_counter() - t0
+    rng = np.random.default_rng(seed + 1)
+    Rc, tc = seq.rig.cam_from_rig_arrays()
+    opt = SolverOptions(**dict(overrides or {}))
+    ba = RayBundleAdjuster(Rc, tc, opt)
+    Rt, tt = seq.rig_from_world_R, seq.rig_from_world_t
+    K, P = len(Rt), len(seq.landmarks)
+    order = np.argsort(seq.kf, kind="stable")
+    starts = np.searchsorted(seq.kf[order], np.arange(K + 1))
+    point = np.full(P, -1, np.int64)
+    pend: list[np.ndarray] = []                 # observations of landmarks not mapped yet
+    times, rss = [], []
+    for k in range(K):
+        if k == 0:
+            R, t = Rt[0], tt[0]
+        else:   # previous estimate moved by the true relative motion, plus noise
+            Rp, tp = ba.pose_estimates()
+            dR = Rt[k] @ Rt[k - 1].T
+            dt = tt[k] - dR @ tt[k - 1]
+            nR, nt = se3_exp(np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)])
+            R, t = nR @ dR @ Rp[-1], nR @ (dR @ tp[-1] + dt) + nt
+        ba.add_pose(R, t)
+        rows = order[starts[k]:starts[k + 1]]
+        pend.append(rows[point[seq.landmark[rows]] < 0])
+        allp = np.concatenate(pend)
+        lm = seq.landmark[allp]
+        nkf = np.bincount(lm, minlength=P)
+        # landmarks seen from >= 2 keyframes (distinct rows of distinct keyframes)
+        first_kf = np.full(P, K, np.int64)
+        np.minimum.at(first_kf, lm, seq.kf[allp])
+        new = np.flatnonzero((nkf >= 2) & (first_kf < k) & (point < 0))
+        if len(new):
+            Xt = seq.landmarks[new]
+            # the truth in the datum of the current estimate (rig k), with 2 % depth noise
+            Re, te = R, t
+            Xc = np.concatenate([Xt[:, :3] @ Rt[k].T + Xt[:, 3:] * tt[k], Xt[:, 3:]], axis=1)
+            Xc[:, :3] *= (1 + rng.normal(0, 0.02, len(new)))[:, None] ** (Xt[:, 3:] > 0)
+            Xw = np.concatenate([(Xc[:, :3] - Xc[:, 3:] * te) @ Re, Xc[:, 3:]], axis=1)
+            point[new] = ba.add_points(Xw / np.linalg.norm(Xw, axis=1, keepdims=True),
+                                       -Re.T @ te)
+        use = allp[point[seq.landmark[allp]] >= 0]
+        mapped_now = rows[point[seq.landmark[rows]] >= 0]
+        use = np.union1d(use, mapped_now)
+        pend = [allp[point[seq.landmark[allp]] < 0]]
+        ba.add_factors(seq.kf[use], seq.cam[use], point[seq.landmark[use]], seq.ray[use],
+                       opt_sigma(seq))
+        st = ba.update()
+        times.append(st.time_s)
+        rss.append(_rss_mb())
+    out = dict(keyframes=K, pattern=pattern, reidentify=reidentify, simulate_s=t_sim,
+               factors=ba.num_factors, points=ba.num_points, path_length_m=seq.path_length,
+               update_times_s=times, rss_mb=rss, peak_rss_mb=max(rss))
+    out.update(_thirds(np.asarray(times)))
+    R, t = ba.pose_estimates()
+    out["ate"] = _keyframe_ate(R, t, Rt, tt)
+    if dense_reference:
+        from mvba.ba._blas import blas_threads
+
+        with blas_threads(opt.blas_threads):
+            t0 = time.perf_counter()
+            ba._solve_poses_dense()
+            out["dense_solve_s"] = time.perf_counter() - t0
+            ba._sys.dirty = 0
+            t0 = time.perf_counter()
+            ba._solve_poses(exact=True)
+            out["profile_full_solve_s"] = time.perf_counter() - t0
+    if batch:
+        b = ba.copy()
+        bst = b.solve_batch()
+        Rb, tb = b.pose_estimates()
+        cb, ci = _centres(Rb, tb), _centres(R, t)
+        out.update(batch_s=bst.time_s, batch_iterations=bst.iterations,
+                   inc_vs_batch_mm=1e3 * float(np.linalg.norm(cb - ci, axis=1).max()),
+                   batch_ate=_keyframe_ate(Rb, tb, Rt, tt))
+        out["peak_rss_mb"] = _rss_mb()
+    return out
+
+
+def opt_sigma(seq) -> float:
+    return 2e-3
+
+
+def _centres(R, t):
+    return -np.einsum("kji,kj->ki", R, t)
+
+
+def _keyframe_ate(R, t, Rt, tt) -> dict:
+    from mvba.evaluation.metrics import ate
+
+    a = ate(_centres(R, t), _centres(Rt, tt), align="se3")
+    path = float(np.sum(np.linalg.norm(np.diff(_centres(Rt, tt), axis=0), axis=1)))
+    return dict(rmse_m=a["rmse"], percent=100 * a["rmse"] / path)
+
+
+def _thirds(ts: np.ndarray) -> dict:
+    """Median and max update time per third of the run and the growth last / middle third."""
+    n = len(ts)
+    third = max(1, n // 3)
+    parts = [ts[:third], ts[third:2 * third], ts[2 * third:]]
+    return dict(update_median_s=float(np.median(ts)), update_max_s=float(ts.max()),
+                thirds_median_s=[float(np.median(p)) for p in parts],
+                thirds_max_s=[float(p.max()) for p in parts],
+                update_growth=float(np.median(parts[2]) / np.median(parts[1])))
+
+
+def print_solver_case(c: dict) -> None:
+    ms = lambda s: 1e3 * s   # noqa: E731
+    big = c["keyframes"] >= 3000
+    med_t, max_t = (0.050, 0.500) if big else (0.030, 0.300)
+    if c["pattern"] != "line":
+        med_t, max_t = (None, 1.0)
+    print(f"\nsolver only: {c['keyframes']} keyframes ({c['pattern']}, re-identified "
+          f"landmarks: {c['reidentify']}), {c['factors']} rays, {c['points']} points, path "
+          f"{c['path_length_m']:.0f} m, simulated in {c['simulate_s']:.0f} s")
+    print("  update per third: median " + " / ".join(f"{ms(v):.1f}" for v in c["thirds_median_s"])
+          + " ms, max " + " / ".join(f"{ms(v):.0f}" for v in c["thirds_max_s"]) + " ms")
+    rows = [("update median", f"{ms(c['update_median_s']):.1f} ms",
+             f"<= {ms(med_t):.0f} ms" if med_t else "information",
+             med_t is None or c["update_median_s"] <= med_t),
+            ("update max", f"{ms(c['update_max_s']):.0f} ms", f"<= {ms(max_t):.0f} ms",
+             c["update_max_s"] <= max_t),
+            ("wall-time growth (median last / middle third)", f"{c['update_growth']:.2f}x",
+             "<= 1.25", c["update_growth"] <= 1.25),
+            ("peak RSS", f"{c['peak_rss_mb']:.0f} MB", "<= 4096 MB", c["peak_rss_mb"] <= 4096),
+            ("keyframe ATE (SE3) / path", f"{c['ate']['percent']:.4f} % "
+             f"({100 * c['ate']['rmse_m']:.2f} cm)", "<= 0.05 %", c["ate"]["percent"] <= 0.05)]
+    if "batch_s" in c:
+        rows.append(("inc vs batch (max over keyframes)", f"{c['inc_vs_batch_mm']:.2f} mm",
+                     "<= 10 mm", c["inc_vs_batch_mm"] <= 10))
+    w = max(len(r[0]) for r in rows)
+    for name, val, target, ok in rows:
+        print(f"  {name:<{w}}  {val:>26}  target {target:<18} {verdict(ok)}")
+    if "dense_solve_s" in c:
+        print(f"  reference at the end: dense Cholesky solve {ms(c['dense_solve_s']):.0f} ms, "
+              f"full profile re-factorisation + solve {ms(c['profile_full_solve_s']):.0f} ms")
+    if "batch_s" in c:
+        print(f"  batch LM on the same system: {c['batch_s']:.1f} s "
+              f"({c['batch_iterations']} iterations), ATE {c['batch_ate']['percent']:.4f} %")
+
+
 def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
@@ -130,6 +309,14 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. --set ba.relin_threshold=1.0 (repeatable)")
+    ap.add_argument("--keyframes", type=int, default=0,
+                    help="solver-only case on a keyframe-level sequence of this many keyframes")
+    ap.add_argument("--pattern", default="line", choices=["line", "lawnmower", "loop"])
+    ap.add_argument("--reidentify", action="store_true",
+                    help="solver-only: a landmark seen again keeps its point (revisits)")
+    ap.add_argument("--dense-reference", action="store_true",
+                    help="solver-only: time the dense solve of the final system too")
+    ap.add_argument("--batch", action="store_true", help="solver-only: batch LM at the end")
     a = ap.parse_args()
     import yaml
 
@@ -138,6 +325,13 @@ def main() -> int:
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} {load[1]:.1f} "
           f"{load[2]:.1f}; BLAS single-threaded in the solver")
+    if a.keyframes:
+        c = run_solver_case(a.keyframes, a.pattern, a.seed, a.reidentify, a.dense_reference,
+                            a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()})
+        print_solver_case(c)
+        (a.out / f"solver_{a.pattern}_{a.keyframes}.json").write_text(
+            json.dumps(c, indent=1, default=float))
+        return 0
     results = {}
     with tempfile.TemporaryDirectory() as td:
         results["clean"] = run_case(a.frames, 0.0, a.seed, Path(td) / "clean", overrides)
@@ -147,17 +341,22 @@ def main() -> int:
     c = results["clean"]
     ev = c["evaluation"]
     ms = lambda s: 1e3 * s   # noqa: E731
+    # paper scale (issue 5) / flight scale (issue 13: 1,000 keyframes, 18,000 frame sets)
+    med_t, max_t, stage_t = (0.1, 0.5, 180.0) if c["frames"] < 9000 else (0.03, 0.3, 600.0)
     print(f"\nclean: {c['frames']} frame sets, {c['observations']} observations, "
           f"{c['keyframes']} keyframes, {c['counts']['points']} points "
           f"({c['counts']['points_at_infinity']} at infinity), path {c['path_length_m']:.1f} m")
     rows = [
-        ("update median", f"{ms(c['update_median_s']):.1f} ms", "<= 100 ms",
-         c["update_median_s"] <= 0.1),
-        ("update max", f"{ms(c['update_max_s']):.1f} ms", "<= 500 ms", c["update_max_s"] <= 0.5),
-        ("work growth (affected points, last/middle third)", f"{c['work_growth']:.2f}x",
-         "no growth (~1x)", c["work_growth"] < 1.25),
-        ("  (wall-time ratio, noisy under load)", f"{c['update_growth']:.2f}x", "information", True),
-        ("whole stage", f"{c['stage_s']:.1f} s", "<= 180 s", c["stage_s"] <= 180),
+        ("update median", f"{ms(c['update_median_s']):.1f} ms", f"<= {ms(med_t):.0f} ms",
+         c["update_median_s"] <= med_t),
+        ("update max", f"{ms(c['update_max_s']):.1f} ms", f"<= {ms(max_t):.0f} ms",
+         c["update_max_s"] <= max_t),
+        ("wall-time growth (median, last/middle third)", f"{c['update_growth']:.2f}x",
+         "<= 1.25", c["update_growth"] <= 1.25),
+        ("  (work: affected points, same ratio)", f"{c['work_growth']:.2f}x", "information",
+         True),
+        ("peak RSS", f"{c['peak_rss_mb']:.0f} MB", "<= 4096 MB", c["peak_rss_mb"] <= 4096),
+        ("whole stage", f"{c['stage_s']:.1f} s", f"<= {stage_t:.0f} s", c["stage_s"] <= stage_t),
         ("inc vs batch position", f"{c['inc_vs_batch_mm']:.2f} mm", "<= 10 mm",
          c["inc_vs_batch_mm"] <= 10),
         ("inc vs batch rotation", f"{c['inc_vs_batch_mgon']:.2f} mgon", "<= 20 mgon",
@@ -183,9 +382,14 @@ def main() -> int:
                   f"{o['inc_vs_batch_mgon']:.2f} mgon", "<= 10 mm, 20 mgon",
                   o["inc_vs_batch_mm"] <= 10 and o["inc_vs_batch_mgon"] <= 20)]
     w = max(len(r[0]) for r in rows)
+    print("  update per third: median " + " / ".join(f"{ms(v):.1f}" for v in c["thirds_median_s"])
+          + " ms, max " + " / ".join(f"{ms(v):.0f}" for v in c["thirds_max_s"]) + " ms")
     for name, val, target, ok in rows:
         print(f"  {name:<{w}}  {val:>26}  target {target:<18} {verdict(ok)}")
     print("\nreferences measured in the same run (same factors, same solver):")
+    if "dense_solve_s" in c:
+        print(f"  dense Cholesky of the final reduced camera system: {ms(c['dense_solve_s']):.0f}"
+              f" ms; full profile re-factorisation + solve {ms(c['profile_full_solve_s']):.0f} ms")
     print(f"  batch LM of all variables: {c['batch_s']:.2f} s ({c['batch_iterations']} iterations)"
           f" -> median incremental update = 1/{c['batch_s'] / c['update_median_s']:.0f} of it")
     print(f"  one full Gauss-Newton step (re-linearise all, all points' Schur, solve): "

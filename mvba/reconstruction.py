@@ -321,11 +321,12 @@ class _Pipeline:
     def _point_sigma(self, pts: np.ndarray, rows: np.ndarray, R: np.ndarray,
                      t: np.ndarray) -> np.ndarray:
         """Angular std (N,) of the predicted rays of points `pts` seen in `rows` at pose (R, t)
-        due to the points' own uncertainty (isotropic part of J C J^T)."""
+        ((3, 3), (3,) or one per row (N, 3, 3), (N, 3)) due to the points' own uncertainty
+        (isotropic part of J C J^T)."""
         from mvba.estimation.residuals import linearize_rays
 
         Rn = np.broadcast_to(R, (len(pts), 3, 3))
-        tl = t + self.anchor[pts] @ R.T                           # rig_from_anchor
+        tl = t + (Rn @ self.anchor[pts][:, :, None])[:, :, 0]    # rig_from_anchor
         L = linearize_rays(self.Xl[pts], Rn, tl, self.Rc[self.cam[rows]],
                            self.tc[self.cam[rows]], self.ray[rows], 1.0)
         D = L.d_point
@@ -717,32 +718,80 @@ class _Pipeline:
             phase_times_ms={kk: round(v * 1e3, 3) for kk, v in st.times.items()}))
 
     # ------------------------------------------------------------------ the end
-    def refine_frames(self) -> int:
-        """Resect every registered non-keyframe (and retry failed ones) against the final map."""
+    def refine_frames(self, batch: int = 256) -> int:
+        """Resect every registered non-keyframe (and retry failed ones) against the final map:
+        the registered ones from their own pose, `batch` frame sets per vectorised IRLS
+        (`refine_rig_poses`; RANSAC for those it fails), then the unregistered ones one by one
+        from the previous frame set's pose."""
         kR, kt = self.ba.pose_estimates()
         kf_of = {f: k for k, f in enumerate(self.kf_frames)}
         for f, k in kf_of.items():
             self.R[f], self.t[f] = kR[k], kt[k]
+        todo = [f for f in range(self.start, self.end) if f not in kf_of]
+        registered = [f for f in todo if self.frame_info[f]["registered"]]
         n = 0
-        for f in range(self.start, self.end):
-            if f in kf_of:
+        for i in range(0, len(registered), batch):
+            for f, res in self._refine_batch(registered[i:i + batch]):
+                n += self._apply_final_resection(f, res)
+        for f in todo:
+            if self.frame_info[f]["registered"]:
                 continue
-            info = self.frame_info[f]
-            prior = (self.R[f], self.t[f]) if info["registered"] else None
-            if prior is None and f > 0 and self.frame_info[f - 1]["registered"]:
+            prior = None
+            if f > 0 and self.frame_info[f - 1]["registered"]:
                 prior = (self.R[f - 1], self.t[f - 1])
-            res, rows, _ = self.resect(f, prior)
-            if res is not None and res.success:
-                if not info["registered"]:
-                    info["recovered_at_end"] = True
-                self.R[f], self.t[f] = res.rig_from_world_R, res.rig_from_world_t
-                info.update(registered=True, final_inliers=res.n_inliers,
-                            final_iterations=int(res.iterations))
-                n += 1
-            elif info["registered"]:
-                # keep the online pose, moved with its keyframe's correction
-                info["final_resection_failed"] = res.reason if res is not None else "too few"
+            n += self._apply_final_resection(f, self.resect(f, prior)[0])
         return n
+
+    def _refine_batch(self, frames: list[int]):
+        """(frame, result) of the final resection of registered frame sets from their poses."""
+        from mvba.estimation.resection import refine_rig_poses
+
+        c = self.cfg.resection
+        rows_l, pts_l, fr_l, use = [], [], [], []
+        for f in frames:
+            rows = self.rows(f)
+            pts = self.point_of[self.tix[rows]]
+            m = pts >= 0
+            m[m] &= self.pt_active[pts[m]]
+            if np.count_nonzero(m) < max(c.min_inliers, 3):
+                continue                      # as `resect`: too few mapped tracks
+            rows_l.append(rows[m])
+            pts_l.append(pts[m])
+            fr_l.append(np.full(int(m.sum()), len(use)))
+            use.append(f)
+        out = [(f, None) for f in frames if f not in set(use)]
+        if not use:
+            return out
+        rows, pts, fr = np.concatenate(rows_l), np.concatenate(pts_l), np.concatenate(fr_l)
+        fa = np.asarray(use)
+        sig = self.sigma[rows]
+        if self.cfg.point_uncertainty:
+            sig = np.sqrt(sig ** 2 + self._point_sigma(pts, rows, self.R[fa][fr],
+                                                       self.t[fa][fr]) ** 2)
+        results = refine_rig_poses(self.Xw[pts], self.ray[rows], self.cam[rows],
+                                   (self.Rc, self.tc), fr, self.R[fa], self.t[fa], sig,
+                                   kernel=c.kernel, outlier_k=c.outlier_k,
+                                   max_iterations=c.max_iterations, min_inliers=c.min_inliers,
+                                   min_inlier_ratio=c.min_inlier_ratio, max_sigma0=c.max_sigma0)
+        for f, res in zip(use, results):
+            if not res.success:               # as `resect`: gP3P RANSAC after a failure
+                res = self.resect(f, (self.R[f], self.t[f]))[0]
+            out.append((f, res))
+        return out
+
+    def _apply_final_resection(self, f: int, res) -> int:
+        info = self.frame_info[f]
+        if res is not None and res.success:
+            if not info["registered"]:
+                info["recovered_at_end"] = True
+            self.R[f], self.t[f] = res.rig_from_world_R, res.rig_from_world_t
+            info.update(registered=True, final_inliers=res.n_inliers,
+                        final_iterations=int(res.iterations))
+            return 1
+        if info["registered"]:
+            # keep the online pose, moved with its keyframe's correction
+            info["final_resection_failed"] = res.reason if res is not None else "too few"
+        return 0
 
 
 def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | None = None,

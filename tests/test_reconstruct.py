@@ -497,3 +497,49 @@ def test_cli_summary_names_the_map_segments(tmp_path):
     line = [ln for ln in r.stdout.splitlines() if "map segments (" in ln]
     assert line == ["  2 map segments (map lost, new map started): the model holds segment 1 "
                     "(frame sets 35..89); segment 0: 30 registered"], r.stdout
+
+
+def test_batched_resection_equals_one_by_one():
+    """`refine_rig_poses` (the final re-resection, vectorised over frame sets) takes the same
+    decisions and gives the same poses as `refine_rig_pose` frame set by frame set, with
+    outliers, points at infinity, a frame set with too few rays and one that cannot converge."""
+    from mvba.estimation.resection import refine_rig_pose, refine_rig_poses
+    from mvba.geometry import from_direction, from_euclidean, null_space, se3_exp
+    from mvba.synthetic.rigs import rig_preset
+
+    rng = np.random.default_rng(4)
+    Rc, tc = rig_preset("uav4").cam_from_rig_arrays()
+    Xs, rays, cams, frs, sig, pR, pt_, truth = [], [], [], [], [], [], [], []
+    for m in range(12):
+        R, t = se3_exp(np.r_[rng.normal(0, 0.3, 3), rng.normal(0, 2, 3)])
+        n = 2 if m == 5 else int(rng.integers(20, 80))
+        P = rng.normal(0, 8, (n, 3))
+        X = np.vstack([from_euclidean(P[: n - n // 5]), from_direction(P[n - n // 5:])])
+        c = rng.integers(0, len(Rc), n)
+        d = (Rc[c] @ (X[:, :3] @ R.T + X[:, 3:] * t)[:, :, None])[:, :, 0] + X[:, 3:] * tc[c]
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        s = 2e-3 * (1 + rng.random(n))
+        u = u + (null_space(u) @ (rng.normal(0, 1, (n, 2, 1)) * s[:, None, None]))[:, :, 0]
+        bad = rng.random(n) < 0.1
+        u[bad] += rng.normal(0, 0.2, (bad.sum(), 3))
+        dR, dt = se3_exp(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.05, 3)] *
+                         (30 if m == 7 else 1))
+        Xs.append(X), rays.append(u), cams.append(c), frs.append(np.full(n, m)), sig.append(s)
+        pR.append(dR @ R), pt_.append(dR @ t + dt), truth.append((R, t))
+    kw = dict(kernel="huber", max_iterations=4, outlier_k=3.5, min_inliers=6)
+    many = refine_rig_poses(np.vstack(Xs), np.vstack(rays), np.concatenate(cams), (Rc, tc),
+                            np.concatenate(frs), np.array(pR), np.array(pt_),
+                            np.concatenate(sig), **kw)
+    ok = 0
+    for m, res in enumerate(many):
+        one = refine_rig_pose(Xs[m], rays[m], cams[m], (Rc, tc), (pR[m], pt_[m]), sig[m], **kw)
+        assert (res.success, res.reason, res.iterations) == (one.success, one.reason,
+                                                           one.iterations)
+        np.testing.assert_array_equal(res.inliers, one.inliers)
+        np.testing.assert_allclose(res.rig_from_world_R, one.rig_from_world_R, atol=1e-12)
+        np.testing.assert_allclose(res.rig_from_world_t, one.rig_from_world_t, atol=1e-10)
+        if one.success:
+            np.testing.assert_allclose(res.sigma0, one.sigma0, rtol=1e-9)
+            np.testing.assert_allclose(res.cov, one.cov, rtol=1e-7, atol=1e-14)
+            ok += 1
+    assert ok == 10 and not many[5].success and "not converged" in many[7].reason

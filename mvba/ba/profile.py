@@ -137,7 +137,10 @@ class ProfileCholesky:
             self._extend(grow, need[grow])
         idx = self.off[i] + j - self.first[i]
         self.W[idx] += blocks
-        self.dirty = min(self.dirty, int(j.min()))
+        # blocks in rows or columns of fixed rows (as of the last solve) do not enter A
+        live = ~(self.fixed[i] | self.fixed[j])
+        if np.any(live):
+            self.dirty = min(self.dirty, int(j[live].min()))
 
     def reset(self) -> None:
         """W <- 0 (envelopes kept); the factor is out of date."""
@@ -269,11 +272,12 @@ class ProfileCholesky:
         rhs = np.asarray(rhs, float).reshape(n, B)
         fixed = np.asarray(fixed, bool).reshape(n)
         j0 = min(self.dirty, n)
+        both = fixed & self.fixed                  # D and rhs of fixed rows do not enter
         for new, old in ((D, self.D), (fixed, self.fixed)):
-            diff = np.flatnonzero((new != old).reshape(n, -1).any(axis=1))
+            diff = np.flatnonzero((new != old).reshape(n, -1).any(axis=1) & ~both)
             if len(diff):
                 j0 = min(j0, int(diff[0]))
-        jr = np.flatnonzero((rhs != self.rhs).any(axis=1))
+        jr = np.flatnonzero((rhs != self.rhs).any(axis=1) & ~both)
         jr = int(jr[0]) if len(jr) else n
         self.D[:] = D
         self.fixed[:] = fixed

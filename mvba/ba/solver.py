@@ -72,8 +72,9 @@ class SolverOptions:
     batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
     schur_bucket: int = 8                 # points grouped by first/last keyframe // this for the Schur GEMMs
     blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
-    pose_wildfire_threshold: float = 0.0  # stop the pose back-substitution below this change (sigma)
+    pose_wildfire_threshold: float = 1e-3  # stop the pose back-substitution below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
+    reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
 
 
 @dataclass
@@ -612,7 +613,13 @@ class RayBundleAdjuster:
         dp = np.zeros((K, 6))
         S, rhs, free = self._reduced_system(damping)
         if len(free):
-            dp[free] = sla.cho_solve(sla.cho_factor(S, lower=True), rhs).reshape(-1, 6)
+            try:
+                c = sla.cho_factor(S, lower=True, check_finite=False)
+                dp[free] = sla.cho_solve(c, rhs, check_finite=False).reshape(-1, 6)
+            except np.linalg.LinAlgError:
+                d = np.abs(np.diag(S)).mean() * 1e-9 + 1e-12
+                dp[free] = sla.solve(S + d * np.eye(len(S)), rhs, assume_a="sym",
+                                     check_finite=False).reshape(-1, 6)
         return dp
 
     def _solve_poses(self, damping: float = 0.0, exact: bool = False) -> np.ndarray:
@@ -623,6 +630,8 @@ class RayBundleAdjuster:
         K = p.n
         if not np.any(~p.fixed[:K]):
             return np.zeros((K, 6))
+        if self.opt.reduced_system == "dense":
+            return self._solve_poses_dense(damping)
         D, rhs = self._system_terms(damping)
         thr = 0.0 if exact else self.opt.pose_wildfire_threshold
 

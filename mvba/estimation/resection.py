@@ -28,7 +28,7 @@ from mvba.estimation.residuals import angular_error, linearize_rays
 from mvba.estimation.robust import msac_cost, ransac_iterations, robust_weight
 from mvba.geometry.pose import Rigid3, se3_exp
 
-__all__ = ["ResectionResult", "resect_rig", "refine_rig_pose", "ransac_rig_pose"]
+__all__ = ["ResectionResult", "resect_rig", "refine_rig_pose", "refine_rig_poses", "ransac_rig_pose"]
 
 log = logging.getLogger(__name__)
 
@@ -303,3 +303,152 @@ def resect_rig(X, rays, camera, cam_from_rig, sigma=1e-3, prior=None, *,
         log.debug("resection from the prior failed (%s); trying gP3P RANSAC", res.reason)
     return ransac_rig_pose(X, rays, camera, cam_from_rig, sigma, seed=seed,
                            **(ransac_kwargs or {}), refine_options=refine_kwargs)
+
+
+# --------------------------------------------------------------------------- many frame sets
+def _segment_sum(values: np.ndarray, starts: np.ndarray, n: int) -> np.ndarray:
+    """Sums of consecutive row groups of `values` (N, ...) starting at `starts` (M,), N = n."""
+    out = np.zeros((len(starts),) + values.shape[1:])
+    nonempty = np.r_[starts[1:], n] > starts
+    if n:
+        out[nonempty] = np.add.reduceat(values, starts[nonempty], axis=0)
+    return out
+
+
+def _solve_6x6(H: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """xi = -(H + 1e-12 tr(H) I)^-1 g per frame set; (xi (M, 6), ok (M,))."""
+    A = H + 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+    try:
+        return -np.linalg.solve(A, g[:, :, None])[:, :, 0], np.ones(len(H), bool)
+    except np.linalg.LinAlgError:
+        xi, ok = np.zeros((len(H), 6)), np.ones(len(H), bool)
+        for m in range(len(H)):
+            try:
+                xi[m] = -np.linalg.solve(A[m], g[m])
+            except np.linalg.LinAlgError:
+                ok[m] = False
+        return xi, ok
+
+
+def refine_rig_poses(X, rays, camera, cam_from_rig, frame, prior_R, prior_t, sigma=1e-3, *,
+                     kernel: str = "cauchy", kernel_k: float | None = None,
+                     max_iterations: int = 10, outlier_k: float = 3.5, update_tol: float = 1.0,
+                     min_inliers: int = 6, min_inlier_ratio: float = 0.2,
+                     max_sigma0: float = 3.0, settle_q: float = 3.0) -> list[ResectionResult]:
+    """`refine_rig_pose` of many frame sets at once (the same IRLS and decisions, vectorised
+    over frame sets). frame (N,) frame-set index 0..M-1 of every observation, non-decreasing;
+    prior_R (M, 3, 3), prior_t (M, 3). Returns one `ResectionResult` per frame set."""
+    X, rays, cam, Rc, tc, s = _inputs(X, rays, camera, cam_from_rig, sigma)
+    frame = np.asarray(frame, np.int64).reshape(-1)
+    M = len(prior_R)
+    starts = np.searchsorted(frame, np.arange(M))
+    counts = np.diff(np.r_[starts, len(frame)])
+    R = np.array(prior_R, float).reshape(M, 3, 3)
+    t = np.array(prior_t, float).reshape(M, 3)
+    active = np.ones(len(X), bool)
+    robust = np.full(M, kernel != "none")
+    live = counts >= 3                        # frame sets still iterating
+    conv = np.zeros(M, bool)
+    its = np.zeros(M, np.int64)
+    reason = np.array(["ok"] * M, dtype=object)
+    reason[counts < 3] = "too few observations"
+    Rci, tci = Rc[cam], tc[cam]
+    for it in range(1, max_iterations + 1):
+        fs = np.flatnonzero(live)
+        if len(fs) == 0:
+            break
+        obs = np.flatnonzero(live[frame])
+        fo = frame[obs]
+        st = np.searchsorted(fo, fs)
+        ml_step = ~robust[fs]
+        L = linearize_rays(X[obs], R[fo], t[fo], Rci[obs], tci[obs], rays[obs], s[obs],
+                           with_point=False)
+        w = (active[obs] & (L.cos_angle > 0)).astype(float)
+        rob = robust[fo]
+        w[rob] *= robust_weight(np.linalg.norm(L.residual[rob], axis=1), kernel, kernel_k)
+        A = L.d_pose
+        H = _segment_sum((np.swapaxes(A, 1, 2) * w[:, None, None]) @ A, st, len(obs))
+        g = _segment_sum(w[:, None] * np.einsum("nki,nk->ni", A, L.residual), st, len(obs))
+        xi, ok = _solve_6x6(H, g)
+        its[fs] = it
+        bad = fs[~ok]
+        live[bad] = False
+        reason[bad] = "singular normal equations"
+        dR, dt = se3_exp(xi)
+        R[fs[ok]] = (dR @ R[fs])[ok]
+        t[fs[ok]] = ((dR @ t[fs][:, :, None])[:, :, 0] + dt)[ok]
+        q = np.sqrt(np.maximum(np.einsum("mi,mij,mj->m", xi, H, xi), 0.0) / 6.0)
+        tiny = np.linalg.norm(xi, axis=1) < 1e-13
+        robust[fs] &= ~(q < settle_q) & ~tiny
+        ml = ok & ~robust[fs]
+        if np.any(ml):
+            fm = fs[ml]
+            om = np.flatnonzero(np.isin(frame, fm))
+            err = _errors_many(X[om], rays[om], Rci[om], tci[om], s[om], R[frame[om]],
+                               t[frame[om]])
+            new_active = err < outlier_k
+            flips = np.zeros(M, bool)
+            flips[frame[om[new_active != active[om]]]] = True
+            active[om] = new_active
+            done = fm[ml_step[ml] & ((q[ml] < update_tol) | tiny[ml]) & ~flips[fm]]
+            conv[done] = True
+            live[done] = False
+    # not converged: the last iterate's active set, as `_irls`
+    nc = np.flatnonzero(live)
+    if len(nc):
+        om = np.flatnonzero(np.isin(frame, nc))
+        active[om] = _errors_many(X[om], rays[om], Rci[om], tci[om], s[om], R[frame[om]],
+                                  t[frame[om]]) < outlier_k
+        reason[nc] = f"not converged in {max_iterations} iterations"
+    return _finish_many(X, rays, cam, Rc, tc, s, R, t, frame, starts, counts, active, its,
+                        conv, reason, min_inliers=min_inliers,
+                        min_inlier_ratio=min_inlier_ratio, max_sigma0=max_sigma0)
+
+
+def _errors_many(X, rays, Rci, tci, s, R, t):
+    """Angular error / sigma (N,) with a pose per observation."""
+    d = (Rci @ ((R @ X[:, :3, None])[..., 0] + X[:, 3:] * t)[..., None])[..., 0] \
+        + X[:, 3:] * tci
+    return angular_error(rays, d) / s
+
+
+def _finish_many(X, rays, cam, Rc, tc, s, R, t, frame, starts, counts, inl, its, conv, reason,
+                 *, min_inliers, min_inlier_ratio, max_sigma0) -> list[ResectionResult]:
+    """`_finish` per frame set, vectorised."""
+    M = len(R)
+    L = linearize_rays(X, R[frame], t[frame], Rc[cam], tc[cam], rays, s, with_point=False)
+    w = inl.astype(float)
+    n_in = _segment_sum(w, starts, len(X)).astype(np.int64)
+    rss = _segment_sum(w * np.sum(L.residual ** 2, axis=1), starts, len(X))
+    red = 2 * n_in - 6
+    sigma0 = np.where(red > 0, np.sqrt(rss / np.maximum(red, 1)), np.nan)
+    A = L.d_pose
+    H = _segment_sum((np.swapaxes(A, 1, 2) * w[:, None, None]) @ A, starts, len(X))
+    ev = np.linalg.eigvalsh(H)
+    good = ev[:, 0] > 1e-12 * np.maximum(ev[:, -1], 1e-300)
+    cov = np.full((M, 6, 6), np.nan)
+    if np.any(good):
+        cov[good] = np.linalg.inv(H[good])
+    fin = _segment_sum((inl & (X[:, 3] > 1e-12)).astype(float), starts, len(X))
+    out = []
+    for m in range(M):
+        a, b = starts[m], starts[m] + counts[m]
+        if counts[m] < 3:
+            out.append(ResectionResult(R[m], t[m], np.zeros(counts[m], bool), 0, float("nan"),
+                                       False, f"too few observations ({counts[m]})"))
+            continue
+        success, why = bool(conv[m]), str(reason[m])
+        if success and n_in[m] < min_inliers:
+            success, why = False, f"too few inliers ({n_in[m]} < {min_inliers})"
+        if success and not good[m]:
+            success, why = False, ("pose not observable (degenerate geometry"
+                                   + (", no finite points" if fin[m] == 0 else "") + ")")
+        if success and not sigma0[m] <= max_sigma0:
+            success, why = False, (f"sigma0 {sigma0[m]:.3g} above {max_sigma0:g} (wrong pose "
+                                   "or sigma)")
+        if success and n_in[m] < min_inlier_ratio * counts[m]:
+            success, why = False, (f"inlier ratio {n_in[m] / counts[m]:.2f} below "
+                                   f"{min_inlier_ratio:g}")
+        out.append(ResectionResult(R[m].copy(), t[m].copy(), inl[a:b].copy(), int(its[m]),
+                                   float(sigma0[m]), success, why, cov[m]))
+    return out

@@ -34,13 +34,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mvba.errors import ConfigError
-from mvba.geometry import from_direction, from_euclidean, matrix_to_quat
+from mvba.geometry import from_direction, from_euclidean, matrix_to_quat, null_space
 from mvba.rig import Rig
 from mvba.synthetic.rigs import rig_preset
 from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
 from mvba.tracking.store import Tracks, rig_fingerprint
 
-__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations", "evaluate_against_truth"]
+__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations", "evaluate_against_truth",
+           "KeyframeSequenceConfig", "KeyframeSequence", "simulate_keyframe_observations"]
 
 
 @dataclass
@@ -387,3 +388,158 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
                finite_position_median_m=float(np.median(np.linalg.norm(P_est - P_true, axis=1)))
                if fin.any() else None)
     return out
+
+
+# ----------------------------------------------------------------------------- keyframe level
+@dataclass
+class KeyframeSequenceConfig:
+    """A keyframe-level sequence (no frame sets, no tracker): rays of a rig at keyframes every
+    `spacing` metres along a flight, for benchmarks of the bundle adjuster at flight scale."""
+    keyframes: int = 1000                  # number of keyframes
+    spacing: float = 1.0                   # metres between keyframes
+    pattern: str = "line"                  # "line", "lawnmower" (lanes revisit their neighbours'
+    #                                        landmarks) or "loop" (the same loop flown again)
+    lane_length: float = 150.0             # lawnmower: lane length (m); lanes 25 m apart
+    loop_size: tuple[float, float] = (60.0, 40.0)   # loop: extent x, y (m)
+    features_per_camera: int = 150         # tracks kept per camera
+    track_survival: float = 0.91           # per keyframe (0.995 per frame set, ~18 per keyframe)
+    reidentify: bool = True                # a finite landmark seen again gets its old point
+    #                                        (long tracks connect distant keyframes on revisits)
+    ray_sigma: float = 2e-3                # angular noise per ray (rad)
+    scene: ObservationConfig = field(default_factory=ObservationConfig)  # landmarks, rig, range
+    seed: int = 0
+
+
+@dataclass
+class KeyframeSequence:
+    """Truth and observations of `simulate_keyframe_observations`."""
+    rig: Rig
+    rig_from_world_R: np.ndarray           # (K, 3, 3) truth
+    rig_from_world_t: np.ndarray           # (K, 3)
+    landmarks: np.ndarray                  # (L, 4) homogeneous world points (truth)
+    kf: np.ndarray                         # (N,) keyframe of each ray
+    cam: np.ndarray                        # (N,) camera
+    landmark: np.ndarray                   # (N,) landmark (= point id of the track)
+    ray: np.ndarray                        # (N, 3) noisy unit rays (camera frame)
+
+    @property
+    def path_length(self) -> float:
+        c = -np.einsum("kji,kj->ki", self.rig_from_world_R, self.rig_from_world_t)
+        return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+
+
+def _keyframe_trajectory(cfg: KeyframeSequenceConfig) -> Trajectory:
+    length = cfg.keyframes * cfg.spacing
+    spec = TrajectorySpec(type="line", size=(length + 10.0, 1.0))
+    if cfg.pattern == "lawnmower":
+        lanes = max(2, int(math.ceil(length / (cfg.lane_length + 40.0))) + 1)
+        spec = TrajectorySpec(type="lawnmower", size=(cfg.lane_length, 25.0 * (lanes - 1)),
+                              lanes=lanes)
+    elif cfg.pattern == "loop":
+        spec = TrajectorySpec(type="loop", size=cfg.loop_size)
+    elif cfg.pattern != "line":
+        raise ConfigError(f"pattern must be line, lawnmower or loop, found {cfg.pattern!r}")
+    rate = spec.speed / cfg.spacing                 # one "frame set" per keyframe
+    return make_trajectory(spec, cfg.keyframes, rate)
+
+
+def simulate_keyframe_observations(cfg: KeyframeSequenceConfig | None = None) -> KeyframeSequence:
+    """Rays at keyframes: landmarks as `simulate_observations` (facades, ground, at infinity),
+    visibility by range, facing and field of view; each camera keeps `features_per_camera`
+    tracks that survive a keyframe with `track_survival`; stereo partners share a landmark.
+    With `reidentify` a finite landmark detected again keeps its point id (as a tracker with
+    place recognition would); points at infinity get a new id whenever re-detected."""
+    from scipy.spatial import cKDTree
+
+    cfg = cfg or KeyframeSequenceConfig()
+    sc = cfg.scene
+    rng = np.random.default_rng(cfg.seed)
+    rig = rig_preset(sc.rig, pixel_sigma=max(sc.pixel_noise, 0.05))
+    traj = _keyframe_trajectory(cfg)
+    X, normals, kind = _landmarks(sc, traj, rng)
+    finite = kind != 2
+    Pf = X[:, :3] / np.where(finite, X[:, 3], 1.0)[:, None]
+    fin_ids = np.flatnonzero(finite)
+    tree = cKDTree(Pf[fin_ids])
+    inf_ids = np.flatnonzero(~finite)
+    Rc, tc = rig.cam_from_rig_arrays()
+    C = len(rig)
+    partner = {}
+    for a, b in rig.stereo_pairs:
+        partner[a], partner[b] = b, a
+    L = len(X)
+    last_id = np.full(L, -1, np.int64)              # last point id of each landmark
+    next_id = 0
+    tracked = [np.zeros(0, np.int64) for _ in range(C)]   # landmarks tracked per camera
+    track_id = [np.zeros(0, np.int64) for _ in range(C)]  # their point ids
+    out_kf, out_cam, out_pt, out_ray, out_lm = [], [], [], [], []
+    for k in range(cfg.keyframes):
+        Rw, pw = traj.R[k], traj.t[k]
+        R_rw = Rw.T
+        t_rw = -R_rw @ pw
+        cand = np.r_[fin_ids[tree.query_ball_point(pw, sc.max_range)], inf_ids]
+        Xc = X[cand]
+        vis = np.zeros((C, len(cand)), bool)
+        dirs = np.zeros((C, len(cand), 3))
+        for c in range(C):
+            cam = rig.cameras[c].camera
+            d = (Xc[:, :3] @ R_rw.T + Xc[:, 3:] * t_rw) @ Rc[c].T + Xc[:, 3:] * tc[c]
+            px, valid = cam.project(d)
+            valid &= cam.in_image(px)
+            centre = Rw @ (-Rc[c].T @ tc[c]) + pw
+            dist = np.linalg.norm(Pf[cand] - centre, axis=1)
+            facing = np.einsum("ij,ij->i", normals[cand], centre - Pf[cand]) > 0.15 * dist
+            ok = np.where(finite[cand], (dist <= sc.max_range) & (facing | (kind[cand] == 1)),
+                          True)
+            vis[c] = valid & ok
+            dirs[c] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        lut = np.full(L, -1, np.int64)
+        lut[cand] = np.arange(len(cand))
+        for c in range(C):
+            tr, ids = tracked[c], track_id[c]
+            keep = (lut[tr] >= 0)
+            keep[keep] = vis[c, lut[tr[keep]]]
+            keep &= rng.random(len(tr)) < cfg.track_survival
+            tr, ids = tr[keep], ids[keep]
+            need = cfg.features_per_camera - len(tr)
+            free = np.flatnonzero(vis[c])
+            free = free[~np.isin(cand[free], tr)]
+            if need > 0 and len(free):
+                new = cand[rng.choice(free, size=min(need, len(free)), replace=False)]
+                # a new track gets a new point, unless its landmark is re-identified
+                nid = next_id + np.arange(len(new))
+                next_id += len(new)
+                if cfg.reidentify:
+                    known = finite[new] & (last_id[new] >= 0)
+                    nid[known] = last_id[new[known]]
+                    last_id[new[finite[new]]] = nid[finite[new]]
+                tr, ids = np.r_[tr, new], np.r_[ids, nid]
+                if c in partner:       # stereo association at detection: the same point
+                    b = partner[c]
+                    sel = vis[b, lut[new]] & ~np.isin(new, tracked[b]) \
+                        & (rng.random(len(new)) < sc.stereo_association)
+                    tracked[b] = np.r_[tracked[b], new[sel]]
+                    track_id[b] = np.r_[track_id[b], nid[sel]]
+            tracked[c], track_id[c] = tr, ids
+        for c in range(C):
+            tr = tracked[c]
+            u = dirs[c, lut[tr]]
+            noise = (null_space(u) @ rng.normal(0, cfg.ray_sigma, (len(tr), 2, 1)))[:, :, 0]
+            m = u + noise
+            out_kf.append(np.full(len(tr), k))
+            out_cam.append(np.full(len(tr), c))
+            out_pt.append(track_id[c].copy())
+            out_lm.append(tr)
+            out_ray.append(m / np.linalg.norm(m, axis=1, keepdims=True))
+    pt = np.concatenate(out_pt)
+    # point ids -> landmarks (a landmark at infinity may own several point ids)
+    uid, inv = np.unique(pt, return_inverse=True)
+    lm = np.concatenate(out_lm)
+    lm_of = np.zeros(len(uid), np.int64)
+    lm_of[inv] = lm
+    R_rw = np.swapaxes(traj.R, 1, 2)
+    return KeyframeSequence(rig=rig, rig_from_world_R=R_rw,
+                            rig_from_world_t=-(R_rw @ traj.t[:, :, None])[:, :, 0],
+                            landmarks=X[lm_of], kf=np.concatenate(out_kf),
+                            cam=np.concatenate(out_cam), landmark=inv.astype(np.int64),
+                            ray=np.concatenate(out_ray))
