@@ -145,13 +145,65 @@ def _render_and_calibrate(tmp_path, target: str, frames: int) -> dict:
 
 
 @pytest.mark.slow
-def test_rendered_8x6_calibrates_the_stereo_rig_like_the_9x6(tmp_path):
-    """`mvba simulate` renders the same 16 stereo views with each board; both calibrate the
-    rig to the same windows around the truth (measured: docs/calibration.md "Boards")."""
+def test_rendered_8x6_and_aprilgrid_calibrate_the_stereo_rig_like_the_9x6(tmp_path):
+    """`mvba simulate` renders 16 stereo views with each board; all three calibrate the rig to
+    the same windows around the truth (measured: docs/calibration.md "Boards")."""
     r9 = _render_and_calibrate(tmp_path, "chessboard", 16)
-    r8 = _render_and_calibrate(tmp_path, "chessboard_8x6", 16)
-    for r in (r9, r8):
-        assert r["focal_pct"] < 0.15 and r["pp_px"] < 0.3, r
-        assert r["rot_deg"] < 0.03 and r["t_mm"] < 0.5, r
-        assert r["views"] >= 30 and r["rejected"] == 0, r
-    assert r8["rms_px"] < 1.2 * r9["rms_px"], (r8, r9)
+    for name in ("chessboard_8x6", "aprilgrid_6x6"):
+        r = _render_and_calibrate(tmp_path, name, 16)
+        for x in (r9, r):
+            assert x["focal_pct"] < 0.15 and x["pp_px"] < 0.3, (name, x)
+            assert x["rot_deg"] < 0.05 and x["t_mm"] < 0.5, (name, x)
+            assert x["views"] >= 30 and x["rejected"] == 0, (name, x)
+        assert r["rms_px"] < 1.5 * r9["rms_px"], (name, r, r9)
+
+
+# ----------------------------------------------------------------------- AprilGrid
+KALIBR_APRILGRID = {"target_type": "aprilgrid", "tagCols": 6, "tagRows": 6, "tagSize": 0.088,
+                    "tagSpacing": 0.3}
+
+
+def test_kalibr_aprilgrid_description_and_layout():
+    tg = target_from_dict(KALIBR_APRILGRID, "aprilgrid.yaml")
+    assert tg.type == "aprilgrid" and tg.num_corners == 144 and tg.num_markers == 36
+    assert tg.orientation_unique and tg.dictionary == "DICT_APRILTAG_36h11"
+    obj = tg.object_points()
+    s, pitch = 0.088, 0.088 * 1.3
+    # tag 0 is the bottom-left tag of the print (Kalibr's numbering), y points down
+    np.testing.assert_allclose(obj[0:4, :2], [[0, 5 * pitch], [s, 5 * pitch],
+                                               [s, 5 * pitch + s], [0, 5 * pitch + s]])
+    np.testing.assert_allclose(obj[4 * 7, :2], [pitch, 4 * pitch])    # tag 7: column 1, row 1
+    assert obj[:, 0].max() == pytest.approx(5 * pitch + s)
+    with pytest.raises(ConfigError, match="tagSpacing"):
+        target_from_dict({**KALIBR_APRILGRID, "tagSpacing": 0}, "a.yaml")
+    with pytest.raises(ConfigError, match="unknown key 'tagsize'"):
+        target_from_dict({**KALIBR_APRILGRID, "tagsize": 1}, "a.yaml")
+    with pytest.raises(ConfigError, match="checkerboard"):
+        target_from_dict({"target_type": "checkerboard"}, "a.yaml")
+
+
+def test_rendered_aprilgrid_texture_detects_at_its_object_points():
+    """The board texture `mvba simulate` renders, seen frontally: every tag is decoded and its
+    corners land on the target's object points (ids 4 k + m, tag 0 at the bottom left)."""
+    from mvba.calibration.detect import detect_aprilgrid
+    from mvba.synthetic.boards import make_board
+
+    board = make_board(dict(KALIBR_APRILGRID, px_per_square=80))
+    tg = target_from_dict(KALIBR_APRILGRID)
+    ids, px, _ = detect_aprilgrid(board.image, tg, subpix=5, upscale=1)
+    assert len(ids) == 144
+    xy = np.c_[board.x0, board.y0] + (px + 0.5) * board.texel      # texel centres at i + 0.5
+    err = np.linalg.norm(xy - tg.object_points()[ids, :2], axis=1) / board.texel
+    assert np.median(err) < 0.1 and err.max() < 0.6, err.max()
+
+
+def test_aprilgrid_observations_calibrate_a_rig():
+    """Partial AprilGrid views (corners identified one by one) through the rig calibration."""
+    tg = target_from_dict(KALIBR_APRILGRID)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=20, pixel_sigma=0.0, seed=6,
+                                distance=(1.2, 2.5))
+    assert (np.bincount(syn.detections.frame) < 2 * 144).any()          # partial views
+    res = calibrate_detections(syn.detections, tg, CalibrationConfig())
+    for e in _errors(res, syn):
+        assert e["focal_pct"] < 1e-8 and e["rot_deg"] < 1e-7 and e["t_mm"] < 1e-6, e

@@ -324,6 +324,72 @@ def detect_charuco(gray: np.ndarray, target: Target, subpix: int,
     return ids[order], px[order], "charuco"
 
 
+# cornerSubPix half window of AprilGrid tag corners, x the tag's edge in pixels: the window
+# stays inside the tag's 2-bit border (0.2 of its edge) and the gap's black square (0.3),
+# where the corner is a saddle; wider windows reach the code bits (measured on a rendered
+# stereo2 set: 0.05 px median error at 0.18 x 17 px, 3 px off at 0.3 x).
+APRILGRID_WINDOW_FACTOR = 0.18
+APRILGRID_UPSCALE = 3
+
+
+def _aprilgrid_parameters():
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.markerBorderBits = 2                      # Kalibr's tags: 2-bit black border
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE   # refined as saddles below
+    return params
+
+
+def detect_aprilgrid(gray: np.ndarray, target: Target, subpix: int,
+                     upscale: int = APRILGRID_UPSCALE) -> tuple[np.ndarray, np.ndarray, str]:
+    """(ids (K,), pixels (K, 2), how) of the AprilGrid tag corners found: tag36h11 markers
+    (OpenCV's detector on the image enlarged `upscale` times), corner id 4 (tag - first) + m,
+    refined in `gray` as saddles of the tag and the gap square (`refine_corners`)."""
+    import cv2
+
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
+    mc, mi, _ = cv2.aruco.ArucoDetector(d, _aprilgrid_parameters()).detectMarkers(
+        _enlarged(gray, upscale))
+    if mi is None or len(mi) == 0:
+        return np.zeros(0, int), np.zeros((0, 2)), "board not found (0 tags)"
+    tag = mi.ravel().astype(int) - target.first_marker
+    mine = (tag >= 0) & (tag < target.num_markers)
+    if not mine.any():
+        return np.zeros(0, int), np.zeros((0, 2)), "board not found (no tag of the grid)"
+    ids = (4 * tag[mine][:, None] + np.arange(4)).ravel()
+    quads = np.stack([mc[i].reshape(4, 2) for i in np.flatnonzero(mine)]).astype(np.float64)
+    quads = (quads + 0.5) / max(upscale, 1) - 0.5
+    edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+    px, edge = quads.reshape(-1, 2), np.repeat(edge, 4)
+    ids, first = np.unique(ids, return_index=True)     # a tag decoded twice: keep one
+    px, kept = refine_tag_corners(gray, px[first], edge[first], subpix)
+    return ids[kept], px[kept], "aprilgrid"
+
+
+def refine_tag_corners(gray: np.ndarray, px: np.ndarray, edge: np.ndarray, subpix: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """AprilGrid corners px (n, 2) refined as saddles (`edge` (n,): their tag's edge, px):
+    (refined pixels, kept (n,) bool). A corner that cornerSubPix moves by more than its half
+    window is dropped: the tag's quad was off there (e.g. a contour merged with a gap square)
+    and the detector's corner is ~0.5 px off even where it is right."""
+    import cv2
+
+    if subpix <= 0:
+        return px, np.ones(len(px), bool)
+    half = np.clip(np.floor(APRILGRID_WINDOW_FACTOR * np.asarray(edge, float)), 2,
+                   subpix).astype(int)
+    out = px.astype(np.float32).copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
+    for w in np.unique(half):
+        sel = half == w
+        pts = out[sel].reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit)
+        out[sel] = pts.reshape(-1, 2)
+    kept = np.linalg.norm(out - px, axis=1) <= half
+    return out.astype(np.float64), kept
+
+
 # Edge-band refinement of ChArUco corners (`refine_charuco_edges`): the band around each of
 # the two board edges through a corner is EDGE_BAND_HALF_WIDTH px wide on either side and
 # reaches EDGE_BAND_LENGTH x the distance to the nearest grid neighbour along the edge (from
@@ -638,7 +704,8 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
     for v in views:
         img = cv2.remap(gray, v.map_x, v.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=128)
-        ids, pv, _ = detect_charuco(img, target, 0)
+        ids, pv, _ = (detect_aprilgrid if target.type == "aprilgrid" else detect_charuco)(
+            img, target, 0)
         if not len(ids):
             continue
         rays = np.c_[(pv - v.K[:2, 2]) / v.K[0, 0], np.ones(len(pv))] @ v.cam_from_view.T
@@ -653,7 +720,24 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
         return np.zeros(0, int), np.zeros((0, 2)), "board not found"
     ids = np.array(sorted(best))
     px = np.array([best[k][1] for k in ids])
+    if target.type == "aprilgrid":
+        px, kept = _refine_grid_corners(gray, ids, px, subpix)
+        return ids[kept], px[kept], "aprilgrid virtual views"
     return ids, _refine_charuco(gray, ids, px, target, subpix), "charuco virtual views"
+
+
+def _refine_grid_corners(gray, ids, px, subpix: int) -> tuple[np.ndarray, np.ndarray]:
+    """AprilGrid corners refined with their tag's edge measured from the tag's other corners
+    found (or, for a lone corner, the median edge of the view)."""
+    tag = ids // 4
+    edge = np.full(len(ids), np.nan)
+    for k in np.unique(tag):
+        m = np.flatnonzero(tag == k)
+        if len(m) > 1:
+            d = np.linalg.norm(px[m][:, None] - px[m][None], axis=2)
+            edge[m] = np.min(d + np.eye(len(m)) * 1e9, axis=1)   # a side (not the diagonal)
+    edge[np.isnan(edge)] = np.nanmedian(edge) if np.isfinite(edge).any() else 10.0
+    return refine_tag_corners(gray, px, edge, subpix)
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
@@ -664,13 +748,15 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
         return None, np.zeros(0, int), np.zeros((0, 2)), str(e)
     size = (gray.shape[1], gray.shape[0])
     if isinstance(roi, tuple) and len(roi) == 2 and roi[0] == "virtual":
-        if target.type == "charuco":
+        if target.type in ("charuco", "aprilgrid"):
             ids, px, how = detect_charuco_virtual(gray, target, roi[1][0], roi[1][1], subpix)
         else:
             ids, px, how = detect_chessboard_virtual(gray, target, roi[1][0], roi[1][1],
                                                      subpix)
     elif target.type == "charuco":
         ids, px, how = detect_charuco(gray, target, subpix)
+    elif target.type == "aprilgrid":
+        ids, px, how = detect_aprilgrid(gray, target, subpix)
     else:
         ids, px, how = detect_chessboard(gray, target, subpix, fallback, classic, roi)
     return size, ids, px, how

@@ -682,7 +682,7 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
         return _detect_boards(images, target, cfg, progress)
     common = dict(subpix_half_window=cfg.subpix_half_window, min_corners=cfg.min_corners,
                   workers=cfg.workers, progress=progress)
-    if target.type == "charuco":
+    if target.type in ("charuco", "aprilgrid"):      # corners identified one by one
         return _detect_charuco(images, target, cfg, common)
     if cfg.chessboard_fallback == "none":
         det = detect_corners(images, target, fallback="none", **common)

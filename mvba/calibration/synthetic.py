@@ -89,7 +89,7 @@ def simulate_observations(target: Target, cameras: list[CameraModel], cam_R: np.
     rng = np.random.default_rng(seed)
     obj = target.object_points()
     centre = obj.mean(axis=0)
-    partial = target.type == "charuco" if partial is None else partial
+    partial = target.type in ("charuco", "aprilgrid") if partial is None else partial
     C = len(cameras)
     rig_from_cam_R = np.swapaxes(cam_R, 1, 2)
     rig_centres = -np.einsum("cij,cj->ci", rig_from_cam_R, cam_t)

@@ -10,6 +10,24 @@ Format (DESIGN.md §4)::
     #               first_marker: 0 (marker ids first_marker .. first_marker + n - 1; boards of a
     #               calibration room use disjoint ranges)
 
+or Kalibr's AprilGrid description (its YAML as Kalibr reads it)::
+
+    target_type: 'aprilgrid'
+    tagCols: 6                  # tags per row
+    tagRows: 6                  # tags per column
+    tagSize: 0.088              # edge of a tag's black square (metres)
+    tagSpacing: 0.3             # gap between tags / tagSize
+    codeOffset: 0               # optional: id of the first tag (Kalibr's default 0)
+
+AprilGrid: AprilTag 36h11 tags with a 2-bit black border (Kalibr's `blackTagBorder: 2`), tag
+id k in column k % tagCols, row k // tagCols counted from the *bottom* of the printed grid (as
+Kalibr numbers them), small black squares in the gaps at the tag corners (Kalibr's print), so
+that every tag corner is a saddle. Corner id ``4 k + m``, m = 0..3 the tag's top-left,
+top-right, bottom-right, bottom-left corner (OpenCV's marker corner order); board frame origin
+at the top-left corner of the top-left tag, x right, y down (corner (i, j) of the 2 tagCols x
+2 tagRows grid of tag corners at ``(i // 2 (1 + spacing) + i % 2, j // 2 (1 + spacing) +
+j % 2) * tagSize``).
+
 Board frame: x along a row of corners (index i), y along a column (index j), z = x cross y, the
 board plane is z = 0. Corner ids are ``j * nx + i``. For a chessboard corner (i, j) sits at
 ``(i * s, j * s, 0)``; for ChArUco the board frame is OpenCV's (first inner corner at (s, s)).
@@ -28,6 +46,9 @@ from mvba.errors import ConfigError
 # margin / px_per_square only shape the board texture that `mvba simulate` renders; accepted
 # so that one target file serves both stages.
 _COMMON_KEYS = {"type", "square_size", "margin", "px_per_square"}
+_APRILGRID_KEYS = {"target_type", "tagCols", "tagRows", "tagSize", "tagSpacing", "codeOffset",
+                   "margin", "px_per_square"}
+APRILGRID_DICTIONARY = "DICT_APRILTAG_36h11"
 _KEYS = {
     "chessboard": _COMMON_KEYS | {"inner_corners"},
     "charuco": _COMMON_KEYS | {"squares", "marker_size", "dictionary", "legacy_pattern",
@@ -38,14 +59,20 @@ _KEYS = {
 @dataclass(frozen=True)
 class Target:
     """A planar calibration board."""
-    type: str                          # "chessboard" or "charuco"
+    type: str                          # "chessboard", "charuco" or "aprilgrid"
     square_size: float                 # edge of one square (metres)
     inner_corners: tuple[int, int]     # inner corners per row (nx), per column (ny)
     marker_size: float = 0.0           # charuco: edge of one ArUco marker (metres)
     dictionary: str = ""               # charuco: OpenCV predefined dictionary name
     legacy_pattern: bool = False       # charuco: OpenCV's pre-4.6 layout
-    first_marker: int = 0              # charuco: id of the first marker (ids are consecutive)
+    first_marker: int = 0              # charuco/aprilgrid: id of the first marker (consecutive)
     source: str = "<target>"           # file it was read from (for messages)
+    tag_spacing: float = 0.0           # aprilgrid: gap between tags / tag size
+
+    @property
+    def tags(self) -> tuple[int, int]:
+        """aprilgrid: (tag columns, tag rows)."""
+        return self.inner_corners[0] // 2, self.inner_corners[1] // 2
 
     @property
     def num_corners(self) -> int:
@@ -59,6 +86,11 @@ class Target:
         """(num_corners, 3) corner positions in the board frame (metres), indexed by corner id."""
         if self.type == "charuco":
             return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64)
+        if self.type == "aprilgrid":
+            i, j = self.grid_index().T
+            pitch = 1.0 + self.tag_spacing
+            xy = np.stack([i // 2 * pitch + i % 2, j // 2 * pitch + j % 2], 1) * self.square_size
+            return np.c_[xy, np.zeros(len(xy))]
         nx, ny = self.inner_corners
         j, i = np.mgrid[0:ny, 0:nx]
         pts = np.stack([i.ravel() * self.square_size, j.ravel() * self.square_size,
@@ -69,13 +101,20 @@ class Target:
         """(num_corners, 2) integer (i, j) of each corner id."""
         nx, ny = self.inner_corners
         ids = np.arange(nx * ny)
+        if self.type == "aprilgrid":          # tag k = ids // 4, corner m = ids % 4
+            cols, rows = self.tags
+            k, m = ids // 4, ids % 4
+            top = rows - 1 - k // cols         # tag row from the top (Kalibr counts from below)
+            i = 2 * (k % cols) + (m == 1) + (m == 2)
+            j = 2 * top + (m >= 2)
+            return np.stack([i, j], axis=1)
         return np.stack([ids % nx, ids // nx], axis=1)
 
     @property
     def orientation_unique(self) -> bool:
         """False for chessboards whose colour pattern is symmetric under a 180 degree turn
         (nx + ny even): two cameras may then label the same board differently."""
-        if self.type == "charuco":
+        if self.type in ("charuco", "aprilgrid"):
             return True
         return (self.inner_corners[0] + self.inner_corners[1]) % 2 == 1
 
@@ -93,6 +132,8 @@ class Target:
     @property
     def num_markers(self) -> int:
         """ArUco markers of a ChArUco board (in the white squares), 0 for a chessboard."""
+        if self.type == "aprilgrid":
+            return self.tags[0] * self.tags[1]
         return (self.squares[0] * self.squares[1]) // 2 if self.type == "charuco" else 0
 
     def marker_ids(self) -> range:
@@ -100,6 +141,11 @@ class Target:
         return range(self.first_marker, self.first_marker + self.num_markers)
 
     def describe(self) -> str:
+        if self.type == "aprilgrid":
+            ids = f", tags {self.first_marker}.." if self.first_marker else ""
+            return (f"AprilGrid {self.tags[0]}x{self.tags[1]} tags of "
+                    f"{self.square_size * 1000:g} mm, spacing {self.tag_spacing:g}, "
+                    f"tag36h11{ids}")
         if self.type == "charuco":
             ids = f", markers {self.first_marker}.." if self.first_marker else ""
             return (f"ChArUco {self.squares[0]}x{self.squares[1]} squares of "
@@ -134,6 +180,8 @@ def target_from_dict(data, source: str = "<target>") -> Target:
     """Validate a target mapping; unknown keys and bad values are `ConfigError`s naming them."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: a target file must be a mapping with a 'type' key")
+    if "target_type" in data:
+        return _aprilgrid_from_dict(data, source)
     kind = data.get("type")
     if kind not in _KEYS:
         raise ConfigError(f"{source}: 'type' must be 'chessboard' or 'charuco', found {kind!r}")
@@ -174,6 +222,45 @@ def target_from_dict(data, source: str = "<target>") -> Target:
                           f"{ids}, {dictionary} has only {d.bytesList.shape[0]}; use a larger "
                           "dictionary (e.g. DICT_4X4_250)")
     return target
+
+
+def _aprilgrid_from_dict(data: dict, source: str) -> Target:
+    """Kalibr's AprilGrid description (`target_type: aprilgrid`; Kalibr's checkerboard and
+    circlegrid descriptions: use mvba's `type: chessboard`)."""
+    import cv2
+
+    if data["target_type"] != "aprilgrid":
+        raise ConfigError(f"{source}: 'target_type' {data['target_type']!r} is not read by mvba "
+                          "(it reads Kalibr's 'aprilgrid'; for a checkerboard write type: "
+                          "chessboard, inner_corners, square_size)")
+    for k in data:
+        if k not in _APRILGRID_KEYS:
+            raise ConfigError(f"{source}: unknown key '{k}' for an aprilgrid target (known "
+                              f"keys: {', '.join(sorted(_APRILGRID_KEYS))}); check its spelling")
+    cols, rows = (_int_pair({"tags": [data.get("tagCols"), data.get("tagRows")]}, "tags",
+                            source, 1) if "tagCols" in data and "tagRows" in data else
+                  _missing(source, "tagCols" if "tagCols" not in data else "tagRows"))
+    size = _positive(data, "tagSize", source)
+    spacing = data.get("tagSpacing")
+    if isinstance(spacing, bool) or not isinstance(spacing, (int, float)) or \
+            not 0 < spacing < 10:
+        raise ConfigError(f"{source}: 'tagSpacing' must be the gap between tags over tagSize "
+                          f"(a number in (0, 10), e.g. 0.3), found {spacing!r}")
+    first = data.get("codeOffset", 0)
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ConfigError(f"{source}: 'codeOffset' must be an integer >= 0, found {first!r}")
+    n = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, APRILGRID_DICTIONARY)) \
+        .bytesList.shape[0]
+    if first + cols * rows > n:
+        raise ConfigError(f"{source}: {cols}x{rows} tags from id {first} need ids up to "
+                          f"{first + cols * rows - 1}; tag36h11 has {n}")
+    return Target("aprilgrid", size, (2 * cols, 2 * rows), size, APRILGRID_DICTIONARY, False,
+                  int(first), source=source, tag_spacing=float(spacing))
+
+
+def _missing(source: str, key: str):
+    raise ConfigError(f"{source}: '{key}' is missing (Kalibr's aprilgrid needs tagCols, "
+                      "tagRows, tagSize, tagSpacing)")
 
 
 def load_target(path: str | Path) -> Target:

@@ -44,6 +44,8 @@ def validate_target(data, source: str = "<target>") -> dict:
     """Check a target description dict (also accepts `margin`, `px_per_square`)."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: a target description must be a mapping with 'type'")
+    if "target_type" in data:
+        return _validate_aprilgrid(data, source)
     kind = data.get("type")
     if kind not in _TARGET_KEYS:
         raise ConfigError(f"{source}: 'type' must be 'chessboard' or 'charuco', found {kind!r}")
@@ -90,6 +92,47 @@ def validate_target(data, source: str = "<target>") -> dict:
     return out
 
 
+def _validate_aprilgrid(data: dict, source: str) -> dict:
+    """Kalibr's AprilGrid description (checked by `mvba.calibration.target`) plus `margin`
+    (white border, in tags; default 1) and `px_per_square` (texels per tag, default 160): a
+    multiple of 10 (a tag36h11 with a 2-bit border is 10 cells wide) with tagSpacing x
+    px_per_square a whole number of texels (the gaps are drawn exactly)."""
+    from mvba.calibration.target import target_from_dict
+
+    target_from_dict(data, source)
+    out = dict(data)
+    out.setdefault("margin", 1)
+    out.setdefault("px_per_square", 160)
+    m, p = out["margin"], out["px_per_square"]
+    if isinstance(m, bool) or not isinstance(m, int) or m < 0:
+        raise ConfigError(f"{source}: 'margin' must be an integer >= 0 (tags), found {m!r}")
+    if isinstance(p, bool) or not isinstance(p, int) or p < 20 or p % 10 or \
+            abs(out["tagSpacing"] * p - round(out["tagSpacing"] * p)) > 1e-9:
+        raise ConfigError(f"{source}: 'px_per_square' (texels per tag) must be a multiple of 10 "
+                          f"with tagSpacing x px_per_square whole, found {p!r}")
+    return out
+
+
+def _aprilgrid_texture(spec: dict) -> tuple[np.ndarray, int]:
+    """(texture, texels from the texture's edge to the board origin) of an AprilGrid: tags
+    with a 2-bit border, a black square of the gap's size at every tag corner."""
+    cols, rows, P = spec["tagCols"], spec["tagRows"], spec["px_per_square"]
+    g = int(round(spec["tagSpacing"] * P))
+    pitch = P + g
+    off = g + spec["margin"] * P
+    img = np.full((rows * pitch - g + 2 * off, cols * pitch - g + 2 * off), 255, np.uint8)
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    first = int(spec.get("codeOffset", 0))
+    for k in range(cols * rows):
+        x0, y0 = off + (k % cols) * pitch, off + (rows - 1 - k // cols) * pitch
+        img[y0:y0 + P, x0:x0 + P] = cv2.aruco.generateImageMarker(d, first + k, P, borderBits=2)
+    for j in range(rows + 1):
+        for i in range(cols + 1):
+            x0, y0 = off + i * pitch - g, off + j * pitch - g
+            img[y0:y0 + g, x0:x0 + g] = 0
+    return img, off
+
+
 def charuco_board(spec: dict) -> "cv2.aruco.CharucoBoard":
     """The OpenCV CharucoBoard of a charuco target description (marker ids from
     `first_marker`, default 0)."""
@@ -105,6 +148,17 @@ def make_board(spec: dict):
     from mvba.synthetic.world import Board
 
     spec = validate_target(spec)
+    if "target_type" in spec:
+        from mvba.calibration.target import target_from_dict
+
+        tg = target_from_dict({k: v for k, v in spec.items() if k not in _RENDER_KEYS})
+        img, off = _aprilgrid_texture(spec)
+        texel = tg.square_size / spec["px_per_square"]
+        img = (20 + img.astype(np.float32) * (215.0 / 255.0)).round().astype(np.uint8)
+        corners = tg.object_points()
+        return Board(spec=spec, x0=-off * texel, y0=-off * texel, width=img.shape[1] * texel,
+                     height=img.shape[0] * texel, texel=texel, image=img, corners=corners,
+                     corner_ids=np.arange(len(corners)))
     s = spec["square_size"]
     m = spec["margin"]
     P = spec["px_per_square"]

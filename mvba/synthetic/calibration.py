@@ -343,7 +343,7 @@ def exact_corner_detections(config, noise_px: float = 0.0, seed: int = 0,
             w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
         for j in range(B):
             px, vis = corner_truth(w, rig, traj.R[0], traj.t[0], j)
-            if targets[j].type == "charuco":
+            if targets[j].type in ("charuco", "aprilgrid"):
                 seen = vis.sum(axis=1) >= min_corners
             else:
                 seen = vis.all(axis=1)
