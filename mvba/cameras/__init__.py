@@ -20,8 +20,10 @@ from mvba.cameras.eucm import EUCM
 from mvba.cameras.opencv import OpenCV
 from mvba.cameras.opencv_fisheye import OpenCVFisheye
 from mvba.cameras.pinhole import Pinhole
+from mvba.cameras.double_sphere import DoubleSphere  # registered after the COLMAP models
 
-#: COLMAP names of the supported models.
+#: COLMAP names of the supported models (DOUBLE_SPHERE, mvba's own name for the double sphere
+#: model of rigs imported from Basalt or Kalibr, is registered too but not a COLMAP model).
 MODEL_NAMES: tuple[str, ...] = (OpenCVFisheye.model_name, EUCM.model_name, Pinhole.model_name,
                                 OpenCV.model_name)
 
@@ -47,6 +49,6 @@ def camera_from_colmap(model: str, width: int, height: int, params: Any,
 
 
 __all__ = [
-    "CameraConfigError", "CameraModel", "EUCM", "MODEL_NAMES", "OpenCV", "OpenCVFisheye",
+    "CameraConfigError", "CameraModel", "DoubleSphere", "EUCM", "MODEL_NAMES", "OpenCV", "OpenCVFisheye",
     "Pinhole", "camera_from_colmap", "camera_from_dict", "ray_angle",
 ]
