@@ -4,7 +4,7 @@ from __future__ import annotations
 import click
 
 FORMATS = ("kalibr", "basalt", "colmap", "ros")
-MODELS = ("OPENCV_FISHEYE", "EUCM", "PINHOLE", "OPENCV")
+MODELS = ("OPENCV_FISHEYE", "EUCM", "PINHOLE", "OPENCV", "DOUBLE_SPHERE")
 
 IMPORT_EPILOG = """\b
 Examples:

@@ -237,6 +237,16 @@ def test_basalt_euroc_double_sphere(tmp_path):
     assert all(50 < c.fov_deg < 65 for c in res.conversions)
 
 
+def test_double_sphere_is_exact_when_asked_for(tmp_path):
+    path = _write(tmp_path / "euroc_ds_calib.json", BASALT_EUROC_DS)
+    res = import_rig("basalt", [path], ImportOptions(model="DOUBLE_SPHERE"))
+    for rc, conv in zip(res.rig.cameras, res.conversions):
+        assert conv.exact and conv.max_px < 1e-9 and rc.camera.model_name == "DOUBLE_SPHERE"
+    v = BASALT_EUROC_DS["value0"]["intrinsics"][0]["intrinsics"]
+    np.testing.assert_array_equal(res.rig.cameras[0].camera.params,
+                                  [v[k] for k in ("fx", "fy", "cx", "cy", "xi", "alpha")])
+
+
 def test_basalt_kb4_is_exact_past_90_degrees(tmp_path):
     data = json.loads(json.dumps(BASALT_EUROC_DS))
     data["value0"]["intrinsics"] = [{"camera_type": "kb4", "intrinsics": {
@@ -345,7 +355,9 @@ def _mixed_rig() -> Rig:
             camera_from_colmap("PINHOLE", 640, 480, [400, 400, 320, 240]),
             camera_from_colmap("OPENCV_FISHEYE", 640, 480, [180, 180, 320, 240, 0.01, -0.002,
                                                             0.0005, -5e-05],
-                               max_ray_angle=math.radians(85))]
+                               max_ray_angle=math.radians(85)),
+            camera_from_colmap("DOUBLE_SPHERE", 640, 480, [150, 150.3, 319, 241, 0.3, 0.6],
+                               max_ray_angle=math.radians(100))]
     poses = [Rigid3.exp(np.concatenate([rng.normal(0, 0.5, 3), rng.normal(0, 0.2, 3)]))
              for _ in cams]
     return Rig([RigCamera(f"c{i}", c, p) for i, (c, p) in enumerate(zip(cams, poses))],
@@ -373,13 +385,16 @@ def test_round_trip_within_the_reported_error(tmp_path, fmt, which):
     rig = Rig.load(SAMPLE / "rig.yaml") if which == "sample" else _mixed_rig()
     if fmt == "ros":
         from mvba.rig_io import subset
-        rig = subset(rig, rig.names[:2])
+        rig = subset(rig, rig.names[:2] if which == "sample" else ["c0", "c4"])
     out = tmp_path / ("ros" if fmt == "ros" else "rig_config.json" if fmt == "colmap"
                       else "calib.json" if fmt == "basalt" else "camchain.yaml")
     report = export_rig(rig, fmt, out)
     paths = [out / f"{n}.yaml" for n in rig.names] if fmt == "ros" else [out]
-    back = import_rig(fmt, paths, colmap_cameras=tmp_path / "cameras.txt").rig
-    tol = 1e-9 + max(c.max_px for c in report.conversions)
+    imported = import_rig(fmt, paths, colmap_cameras=tmp_path / "cameras.txt")
+    back = imported.rig
+    # both conversions reported (export, then import: a double sphere is fitted by default)
+    tol = 1e-9 + max(a.max_px + b.max_px for a, b in zip(report.conversions,
+                                                         imported.conversions))
     _compare(rig, back, 1.05 * tol, same_frame=fmt in ("kalibr", "basalt"))
     if fmt in ("kalibr", "basalt", "colmap"):
         assert back.names == [f"cam{i}" for i in range(len(rig))] or back.names == rig.names
@@ -387,6 +402,11 @@ def test_round_trip_within_the_reported_error(tmp_path, fmt, which):
         assert back.stereo_pairs == rig.stereo_pairs
     if fmt == "ros" and which == "mixed":
         assert not report.conversions[0].exact and report.conversions[0].max_px < 0.5  # EUCM
+    if which == "mixed":      # the double sphere: exact in Kalibr and Basalt, else fitted
+        k = 1 if fmt == "ros" else 4
+        ds = report.conversions[k]
+        assert ds.exact == (fmt in ("kalibr", "basalt")) and ds.max_px < 0.5, ds
+        assert imported.conversions[k].max_px < 0.5
 
 
 # ----------------------------------------------------------------------- CLI

@@ -70,6 +70,7 @@ def foreign_camera(entry, size, source: str, key: str) -> pj.ForeignCamera:
     if kind == "ds":
         return pj.ForeignCamera(label, w, h, f, pj.double_sphere(*f, v["xi"], v["alpha"]),
                                 pj.double_sphere_domain(v["xi"], v["alpha"]),
+                                exact=("DOUBLE_SPHERE", f + (v["xi"], v["alpha"])),
                                 fit_models=("EUCM", "OPENCV_FISHEYE"))
     if kind in ("eucm", "ucm"):
         params = f + (v["alpha"], v.get("beta", 1.0))
@@ -148,11 +149,11 @@ def read(path: str | Path, options: ImportOptions = ImportOptions()) -> RigConve
 
 # ----------------------------------------------------------------------------- export
 def entry_for(camera) -> dict:
-    """Basalt's description of an mvba camera (exact for all four mvba models)."""
+    """Basalt's description of an mvba camera (exact for every mvba model)."""
     p = [float(v) for v in camera.params]
     base = dict(zip(("fx", "fy", "cx", "cy"), p[:4]))
     kind = {"OPENCV_FISHEYE": "kb4", "EUCM": "eucm", "PINHOLE": "pinhole",
-            "OPENCV": "pinhole-radtan8"}.get(camera.model_name)
+            "OPENCV": "pinhole-radtan8", "DOUBLE_SPHERE": "ds"}.get(camera.model_name)
     if kind is None:
         raise ConfigError(f"Basalt has no model for mvba's {camera.model_name}")
     extra = p[4:]

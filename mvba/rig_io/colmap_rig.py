@@ -199,11 +199,13 @@ def colmap_params(camera) -> list[float]:
 
 def write(rig: Rig, path: str | Path) -> tuple[str, str, RigConversion]:
     """(rig_config.json text, cameras.txt text, report) for `rig`; the rig frame becomes the
-    first camera's (COLMAP's reference sensor)."""
+    first camera's (COLMAP's reference sensor). A DOUBLE_SPHERE camera (no COLMAP model) is
+    fitted with OPENCV_FISHEYE."""
     ref_from_rig = rig.cameras[0].cam_from_rig
     entries, lines, convs = [], [], []
     for i, rc in enumerate(rig.cameras):
-        model, params = rc.camera.model_name, colmap_params(rc.camera)
+        cam = pj.in_models(rc.camera, rc.name, tuple(_NUM_PARAMS))
+        model, params = cam.model_name, colmap_params(cam)
         entry = {"image_prefix": f"{rc.name}/"}
         if i == 0:
             entry["ref_sensor"] = True
@@ -217,7 +219,7 @@ def write(rig: Rig, path: str | Path) -> tuple[str, str, RigConversion]:
         lines.append(f"{i + 1} {model} {rc.camera.width} {rc.camera.height} "
                      + " ".join(repr(v) for v in params))
         back = foreign_camera(model, rc.camera.width, rc.camera.height, params, str(path))
-        convs.append(export_camera(rc, back, "COLMAP"))
+        convs.append(export_camera(rc, back, "COLMAP", exact=cam is rc.camera))
     cameras_txt = ("# Camera list with one line of data per camera:\n"
                    "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
                    f"# Number of cameras: {len(lines)}\n" + "\n".join(lines) + "\n")

@@ -97,6 +97,7 @@ def _camera(model, dist, intr, k, w, h, label) -> pj.ForeignCamera:
         xi, alpha, f = intr[0], intr[1], tuple(intr[2:])
         return pj.ForeignCamera(label, w, h, f, pj.double_sphere(*f, xi, alpha),
                                 pj.double_sphere_domain(xi, alpha),
+                                exact=("DOUBLE_SPHERE", f + (xi, alpha)),
                                 fit_models=("EUCM", "OPENCV_FISHEYE"))
     alpha, beta, f = intr[0], intr[1], tuple(intr[2:])
     return pj.ForeignCamera(label, w, h, f, pj.mvba_projector(_eucm(w, h, f, alpha, beta)),
@@ -180,7 +181,7 @@ def _overlap_pairs(entries, keys, source) -> list[tuple[int, int]]:
 
 # ----------------------------------------------------------------------------- export
 def entry_for(camera) -> dict:
-    """Kalibr's description of an mvba camera model (exact for all four mvba models)."""
+    """Kalibr's description of an mvba camera model (exact for every mvba model)."""
     p = [float(v) for v in camera.params]
     f = p[:4]
     if camera.model_name == "OPENCV_FISHEYE":
@@ -194,6 +195,9 @@ def entry_for(camera) -> dict:
                 "distortion_coeffs": []}
     if camera.model_name == "EUCM":
         return {"camera_model": "eucm", "intrinsics": p[4:6] + f, "distortion_model": "none",
+                "distortion_coeffs": []}
+    if camera.model_name == "DOUBLE_SPHERE":
+        return {"camera_model": "ds", "intrinsics": p[4:6] + f, "distortion_model": "none",
                 "distortion_coeffs": []}
     raise ConfigError(f"Kalibr has no model for mvba's {camera.model_name}")
 

@@ -18,7 +18,8 @@ Models here (r, theta: radius and angle of the ray; m = (x, y) / z):
 - ``fov`` (Devernay-Faugeras; Kalibr fov, COLMAP FOV, Basalt fov): r_d = atan2(2 r tan(w/2), z) / w.
 - ``omni`` (Mei's unified model, Kalibr omni with radtan): m = (x, y) / (z + xi |X|).
 - ``ds`` (double sphere, Usenko et al. 3DV 2018): d1 = |X|, d2 = |(x, y, xi d1 + z)|,
-  m = (x, y) / (alpha d2 + (1 - alpha)(xi d1 + z)).
+  m = (x, y) / (alpha d2 + (1 - alpha)(xi d1 + z)); mvba's DOUBLE_SPHERE exactly, used when
+  asked for (``--model DOUBLE_SPHERE``), else fitted with a COLMAP model.
 - ``eucm``: mvba's EUCM; ``ucm`` (Basalt) = EUCM with beta = 1.
 """
 from __future__ import annotations
@@ -283,7 +284,8 @@ def conversion_error(cam: ForeignCamera, target: Projector, fov: float,
 # ----------------------------------------------------------------------------- fitting
 def _initial_params(model: str, focal) -> np.ndarray:
     fx, fy, cx, cy = focal
-    extra = {"EUCM": [0.5, 1.0], "PINHOLE": []}.get(model, [0.0] * 4)
+    extra = {"EUCM": [0.5, 1.0], "DOUBLE_SPHERE": [0.0, 0.5], "PINHOLE": []}.get(model,
+                                                                                [0.0] * 4)
     return np.array([fx, fy, cx, cy] + extra, dtype=float)
 
 
@@ -301,6 +303,8 @@ def fit_model(cam: ForeignCamera, model: str, fov: float) -> CameraModel:
     upper = -lower
     if model == "EUCM":
         lower[4:], upper[4:] = [0.0, 1e-6], [1.0, np.inf]
+    if model == "DOUBLE_SPHERE":
+        lower[4:], upper[4:] = [-1.0, 0.0], [1.0, 1.0]
 
     def camera(p):
         return cls(cam.width, cam.height, p)
@@ -363,10 +367,23 @@ def convert_camera(cam: ForeignCamera, name: str, max_ray_angle: float | None = 
     return final, conv
 
 
+def in_models(camera: CameraModel, name: str, models: tuple[str, ...]) -> CameraModel:
+    """`camera` itself if its model is one of `models` (a format's), else OPENCV_FISHEYE
+    fitted to it over its field of view (the caller reports the error against `camera`)."""
+    if camera.model_name in models:
+        return camera
+    fc = foreign_from_mvba(camera, f"mvba {camera.model_name}")
+    return convert_camera(fc, name, camera.max_ray_angle, "OPENCV_FISHEYE")[0]
+
+
 def _candidates(cam: ForeignCamera, model: str | None) -> tuple[str, ...]:
+    """The forced model; else the exact one if it is a COLMAP model (the double sphere is
+    not: COLMAP export and compare-batch need one), else the models to fit."""
+    from mvba.cameras import MODEL_NAMES
+
     if model is not None:
         model_class(model)            # unknown name: CameraConfigError listing the models
         return (model,)
-    if cam.exact is not None:
+    if cam.exact is not None and (cam.exact[0] in MODEL_NAMES or not cam.fit_models):
         return (cam.exact[0],)
     return cam.fit_models

@@ -164,17 +164,14 @@ def _pair_rectification(left: RigCamera, right: RigCamera):
 
 def write(rig: Rig, folder: str | Path) -> tuple[dict[str, str], RigConversion]:
     """{file name: camera_info text} for a rig of one camera or a stereo pair, and the report.
-    Cameras whose model ROS lacks (EUCM) are fitted with equidistant (Kannala-Brandt)."""
+    Cameras whose model ROS lacks (EUCM, DOUBLE_SPHERE) are fitted with equidistant
+    (Kannala-Brandt)."""
     if len(rig) > 2:
         raise ConfigError(f"ros: the rig has {len(rig)} cameras; camera_info holds one camera "
                           "or a stereo pair: pass --cameras A,B (or export kalibr/basalt)")
     cams, convs = [], []
     for rc in rig.cameras:
-        cam, exact = rc.camera, rc.camera.model_name != "EUCM"
-        if not exact:
-            fc = pj.foreign_from_mvba(rc.camera, f"mvba {rc.camera.model_name}")
-            cam, _ = pj.convert_camera(fc, rc.name, rc.camera.max_ray_angle, "OPENCV_FISHEYE")
-        cams.append(cam)
+        cams.append(pj.in_models(rc.camera, rc.name, ("OPENCV_FISHEYE", "OPENCV", "PINHOLE")))
     Rs = [np.eye(3)] * len(rig)
     Ts = [0.0] * len(rig)
     if len(rig) == 2:
