@@ -146,6 +146,9 @@ class SparseModel:
                                  f"{rerun} (or pass the rig.yaml it was made with)")
         if not (np.all(np.isfinite(a["points"])) and np.all(np.isfinite(a["obs_pixel"]))):
             raise InputError(f"{path}: non-finite points or observed pixels; {rerun}")
+        from mvba.io.validate import check_model_arrays     # issue 14 hook (safety)
+
+        check_model_arrays(a, path, rerun)
         try:
             meta = json.loads(str(a["meta_json"]))
         except ValueError as e:

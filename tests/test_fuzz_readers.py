@@ -84,7 +84,8 @@ def make_tracks() -> Tracks:
     camera = rng.integers(0, C, n)
     ray = rng.normal(size=(n, 3))
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    return Tracks(frame, camera, rng.integers(0, 10, n), rng.uniform(0, 480, (n, 2)), ray,
+    ids = rng.integers(0, 10, n) + 10 * np.arange(n)    # no (frame, camera, track) twice
+    return Tracks(frame, camera, ids, rng.uniform(0, 480, (n, 2)), ray,
                   rng.uniform(0, 1, n), ["cam0", "cam1"], [f"{f:06d}" for f in range(F)],
                   np.arange(F) / 20.0, "0123456789abcdef", None,
                   {"image_sizes": [[752, 480], [752, 480]]}).sorted()
@@ -811,6 +812,46 @@ def _with(key, index, value):
     return edit
 
 
+def _duplicate_row(d: dict) -> None:
+    for k in ("frame", "camera", "track_id"):
+        a = np.array(d[k])
+        a[1] = a[0]
+        d[k] = a
+
+
+def _zip_bomb(path: Path) -> Path:
+    """A tracks.npz whose `ray.npy` member expands to 100 MB of zeros (about 0.1 MB on disk)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for k, v in TRACKS_ARRAYS.items():
+            if k == "ray":
+                continue
+            with z.open(f"{k}.npy", "w") as f:
+                np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
+        with z.open("ray.npy", "w", force_zip64=True) as f:
+            n = 100_000_000 // 12
+            np.lib.format.write_array_header_2_0(
+                f, {"descr": "<f4", "fortran_order": False, "shape": (n, 3)})
+            block = bytes(12 * 100_000)
+            for _ in range(n // 100_000):
+                f.write(block)
+            f.write(bytes(12 * (n % 100_000)))
+    return path
+
+
+def _lying_header(path: Path, arrays: dict) -> Path:
+    """An npz whose `frame.npy` header declares 10^12 rows (numpy would allocate them)."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for k, v in arrays.items():
+            with z.open(f"{k}.npy", "w") as f:
+                if k == "frame":
+                    np.lib.format.write_array_header_2_0(
+                        f, {"descr": "<i4", "fortran_order": False, "shape": (10 ** 12,)})
+                    f.write(np.asarray(v, "<i4").tobytes())
+                else:
+                    np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
+    return path
+
+
 def _flip_in_member(blob: bytes, member: str) -> bytes:
     """`blob` (a zip) with one byte of `member`'s compressed data inverted."""
     info = zipfile.ZipFile(io.BytesIO(blob)).getinfo(member)
@@ -1001,6 +1042,29 @@ CASES = [
      _model_npz(_set("frame_names", np.array("x")))),
     ("model-meta-not-json", "`meta_json = '{'`", LOAD_MODEL,
      _model_npz(_set("meta_json", np.array("{")))),
+    # issue 14: values validated, work bounded
+    ("tracks-timestamps-nan", "a NaN timestamp", LOAD_TRACKS,
+     _tracks_npz(_with("timestamps", 1, np.nan))),
+    ("tracks-timestamps-decreasing", "timestamps 0, 0.05, 0, 0.15", LOAD_TRACKS,
+     _tracks_npz(_with("timestamps", 2, 0.0))),
+    ("tracks-duplicate-observation", "row 1 the same (frame, camera, track) as row 0",
+     LOAD_TRACKS, _tracks_npz(_duplicate_row)),
+    ("tracks-quality-nan", "a NaN quality", LOAD_TRACKS, _tracks_npz(_with("quality", 3, np.nan))),
+    ("tracks-quality-range", "quality 7", LOAD_TRACKS, _tracks_npz(_with("quality", 3, 7.0))),
+    ("tracks-zero-ray", "a zero-length ray (was a traceback in `intersect_rays`)", LOAD_TRACKS,
+     _tracks_npz(_with("ray", slice(6, 9), 0.0))),
+    ("tracks-zip-bomb", "a 0.1 MB npz whose `ray.npy` expands to 100 MB (was loaded: 2 GB of "
+     "RAM for a 2 MB file)", LOAD_TRACKS, lambda tmp: _zip_bomb(tmp / "tracks.npz")),
+    ("tracks-lying-header", "`frame.npy` declaring 10^12 rows, holding 24",
+     LOAD_TRACKS, lambda tmp: _lying_header(tmp / "tracks.npz", TRACKS_ARRAYS)),
+    ("model-rotation-nan", "a registered frame set with a NaN rotation (reached the COLMAP "
+     "export)", LOAD_MODEL, _model_npz(_with("rig_from_world_R", 0, np.nan))),
+    ("model-not-rotation", "a pose rotation 2 I", LOAD_MODEL,
+     _model_npz(_with("rig_from_world_R", slice(0, 9), np.array([2, 0, 0, 0, 2, 0, 0, 0, 2.])))),
+    ("model-point-zero", "a point [0, 0, 0, 0] (was a traceback in export json)", LOAD_MODEL,
+     _model_npz(_with("points", slice(4, 8), 0.0))),
+    ("model-timestamps-decreasing", "model timestamps not increasing", LOAD_MODEL,
+     _model_npz(_with("timestamps", 1, -1.0))),
 ]
 
 CASES += [(f"rig-yaml-{k}", what, LOAD_RIG, _rig_text(text)) for k, what, text in HOSTILE_YAML]

@@ -391,8 +391,11 @@ def test_streaming_writer_equals_tracks_save(tmp_path):
     rng = np.random.default_rng(0)
     n = 1000
     frame = np.sort(rng.integers(0, 10, n))
-    t = Tracks(frame, rng.integers(0, 4, n), rng.integers(0, 100, n), rng.random((n, 2)),
-               rng.random((n, 3)), rng.random(n), ["a", "b", "c", "d"],
+    cam, ids, px, ray = (rng.integers(0, 4, n), rng.integers(0, 100, n), rng.random((n, 2)),
+                         rng.random((n, 3)))
+    ids += 100 * np.arange(n)                        # a valid file: no observation twice,
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)   # unit rays (issue 14: both checked)
+    t = Tracks(frame, cam, ids, px, ray, rng.random(n), ["a", "b", "c", "d"],
                [f"{i:06d}" for i in range(10)], np.arange(10.0), "fp", None, {"x": [1, 2]})
     t.save(tmp_path / "a.npz")
     chunks = []

@@ -158,6 +158,9 @@ def read_npz(path: Path, what: str, rerun: str) -> dict[str, np.ndarray]:
         found = ("an empty file" if not head else "a single .npy array"
                  if head == b"\x93NUMPY" else f"a file starting with {head!r}")
         raise InputError(f"{path}: expected a {what} (an .npz archive), found {found}; {rerun}")
+    from mvba.io.validate import check_npz_sizes
+
+    check_npz_sizes(path, what, rerun)     # a zip bomb or a lying .npy header: before loading
     try:  # our own handle: numpy leaks it when the archive is damaged
         with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -241,6 +244,7 @@ def load_tracks(path: str | Path) -> Tracks:
         raise InputError(f"{path}: track ids beyond the int64 range; re-run `mvba track`")
     if not (np.all(np.isfinite(cols["pixel"])) and np.all(np.isfinite(cols["ray"]))):
         raise InputError(f"{path}: tracks file holds non-finite pixels or rays; {rerun}")
+    _check_rows(cols, path, rerun)
     status = None
     if "frame_status" in data:
         status = npz_field(data, "frame_status", "iu", (F, C), path, rerun)
@@ -258,6 +262,18 @@ def load_tracks(path: str | Path) -> Tracks:
     return Tracks(cols["frame"], cols["camera"], cols["track_id"], cols["pixel"], cols["ray"],
                   cols["quality"], camera_names, frame_names, cols["timestamps"],
                   str(cols["rig_fingerprint"]), status, stats)
+
+
+def _check_rows(cols: dict, path: Path, rerun: str) -> None:
+    """Values of the tracks columns: timestamps finite and increasing, unit rays, qualities in
+    [0, 1], no observation twice (issue 14)."""
+    from mvba.io.validate import (check_quality, check_timestamps, check_unique_observations,
+                                  check_unit_rays)
+
+    check_timestamps(np.asarray(cols["timestamps"], float), path, "tracks file", rerun)
+    check_unit_rays(cols["ray"], path, rerun)
+    check_quality(cols["quality"], path, rerun)
+    check_unique_observations(cols["frame"], cols["camera"], cols["track_id"], path, rerun)
 
 
 def check_tracks_match_rig(tracks: Tracks, rig, source: str = "tracks") -> bool:
