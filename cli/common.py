@@ -12,6 +12,38 @@ import click
 
 
 INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not written"
+TERMINATED = "mvba: terminated ({name}); outputs of the interrupted stage were not written"
+# SIGTERM and SIGHUP are handled as Ctrl-C (the same cleanup), with exit code 128 + signal
+_STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+_received: list[int] = []      # the stop signals delivered to this process, in order
+_main_pid: list[int] = []
+
+
+def _stop_as_interrupt(signum, frame) -> None:
+    """SIGTERM / SIGHUP handler: remember the signal and do what a Ctrl-C does now (the
+    current SIGINT handler: KeyboardInterrupt, or recorded inside `sigint_deferred`, so a
+    rename in progress completes first; KeyboardInterrupt when SIGINT is ignored). In a
+    forked child (a worker process) the signal's default action, as if no handler were set:
+    `multiprocessing` stops its workers with SIGTERM."""
+    if not _main_pid or os.getpid() != _main_pid[0]:
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+        return
+    _received.append(signum)
+    handler = signal.getsignal(signal.SIGINT)
+    if callable(handler):
+        handler(signal.SIGINT, frame)
+    else:
+        raise KeyboardInterrupt
+
+
+def _handle_stop_signals() -> None:
+    """Install `_stop_as_interrupt` for SIGTERM and SIGHUP (main thread, not when ignored)."""
+    _main_pid[:] = [os.getpid()]
+    for s in _STOP_SIGNALS:
+        with contextlib.suppress(ValueError, OSError):
+            if signal.getsignal(s) is not signal.SIG_IGN:
+                signal.signal(s, _stop_as_interrupt)
 
 
 def _one_line(text: str) -> str:
@@ -30,6 +62,7 @@ def run_stage(group: click.Group) -> None:
     into a log file when the failure or the interrupt arrived, `mvba.io.colmap`).
     """
     std = _save_std_fds()
+    _handle_stop_signals()
     previous_hook = sys.unraisablehook
     sys.unraisablehook = _redeliver_interrupt
     try:
@@ -49,7 +82,8 @@ def run_stage(group: click.Group) -> None:
 
 def _ignore_sigint() -> None:
     with contextlib.suppress(ValueError):          # not the main thread: nothing to do
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for s in (signal.SIGINT, *_STOP_SIGNALS):
+            signal.signal(s, signal.SIG_IGN)
 
 
 def _redeliver_interrupt(unraisable) -> None:
@@ -120,14 +154,20 @@ def _during_interrupt(e: BaseException) -> bool:
 
 
 def _interrupted(std: tuple[int, ...]) -> int:
-    """Print the interrupt line (a further Ctrl-C ignored meanwhile); 130. A Ctrl-C after it
-    ends the process at once (the system's default action: no traceback, no second line)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """Print the interrupt line (further signals ignored meanwhile); 130 for Ctrl-C, 128 + N
+    for SIGTERM / SIGHUP (143 / 129). A signal after it ends the process at once (the
+    system's default action: no traceback, no second line)."""
+    stops = (signal.SIGINT, *_STOP_SIGNALS)
+    for s in stops:
+        signal.signal(s, signal.SIG_IGN)
+    signum = _received[0] if _received else signal.SIGINT
     try:
-        _say(std, INTERRUPTED)
+        _say(std, INTERRUPTED if signum == signal.SIGINT
+             else TERMINATED.format(name=signal.Signals(signum).name))
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-    return 130
+        for s in stops:
+            signal.signal(s, signal.SIG_DFL)
+    return 128 + int(signum)
 
 
 def _save_std_fds() -> tuple[int, ...]:

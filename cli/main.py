@@ -14,13 +14,20 @@ def _interrupted_while_starting(signum, frame) -> None:
     """SIGINT while this module is imported (click and the commands, about 0.1 s; nothing is
     written yet): the one line and exit 130 at once (a KeyboardInterrupt there has no handler
     and would end in a traceback)."""
-    os.write(2, b"mvba: interrupted; outputs of the interrupted stage were not written\n")
-    os._exit(130)
+    what = "interrupted" if signum == signal.SIGINT else \
+        f"terminated ({signal.Signals(signum).name})"
+    os.write(2, f"mvba: {what}; outputs of the interrupted stage were not written\n".encode())
+    os._exit(128 + signum)
 
 
 _sigint_before_import = signal.getsignal(signal.SIGINT)
 if _sigint_before_import is signal.default_int_handler:   # (not when ignored or owned)
     signal.signal(signal.SIGINT, _interrupted_while_starting)
+_STOPS = [getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n)]
+_stops_before_import = {s: signal.getsignal(s) for s in _STOPS}
+for _s, _h in _stops_before_import.items():       # SIGTERM / SIGHUP while importing: the same
+    if _h is signal.SIG_DFL:
+        signal.signal(_s, _interrupted_while_starting)
 
 import logging  # noqa: E402
 
@@ -59,6 +66,9 @@ def _register() -> None:
 _register()
 if signal.getsignal(signal.SIGINT) is _interrupted_while_starting:
     signal.signal(signal.SIGINT, _sigint_before_import)     # imported: as before
+for _s, _h in _stops_before_import.items():
+    if signal.getsignal(_s) is _interrupted_while_starting:
+        signal.signal(_s, _h)
 
 
 def main() -> None:

@@ -63,16 +63,17 @@ INTERRUPTED = "mvba: interrupted; outputs of the interrupted stage were not writ
 
 
 # =============================================================================== harness
-def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300
-              ) -> tuple[int, str]:
-    """Run `mvba ARGV`, send SIGINT to its process group as soon as `ready()` holds; (exit
-    code, stderr)."""
-    rc, text, _ = _interrupt_after(argv, ready, 0.0, tmp, timeout)
+def interrupt(argv: list[str], ready: Callable[[], bool], tmp: Path, timeout: float = 300,
+              signum: int = signal.SIGINT) -> tuple[int, str]:
+    """Run `mvba ARGV`, send SIGINT (or `signum`) to its process group as soon as `ready()`
+    holds; (exit code, stderr)."""
+    rc, text, _ = _interrupt_after(argv, ready, 0.0, tmp, timeout, signum)
     return rc, text
 
 
 def _interrupt_after(argv: list[str], ready: Callable[[], bool], delay: float, tmp: Path,
-                     timeout: float = 300) -> tuple[int, str, float]:
+                     timeout: float = 300, signum: int = signal.SIGINT
+                     ) -> tuple[int, str, float]:
     """Run `mvba ARGV`; SIGINT to its process group (as a terminal's Ctrl-C) `delay` seconds
     after `ready()` holds (none when the process ends before); (exit code, stderr, seconds
     from `ready()` to the end). A process that ends before `ready()` fails the test."""
@@ -97,7 +98,7 @@ def _interrupt_after(argv: list[str], ready: Callable[[], bool], delay: float, t
                 pytest.fail(f"no sign of progress within {timeout} s")
             time.sleep(0.002)
         if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
+            os.killpg(p.pid, signum)
         rc = p.wait(timeout=timeout)
         t_end = time.monotonic()
     finally:
@@ -155,6 +156,41 @@ def test_reconstruct_interrupted_mid_computation_and_mid_write(tmp_path, flight)
     assert_interrupted(rc, err)
     assert snapshot(out) == before
     assert not temp_entries(tmp_path)
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)],
+                         ids=["SIGTERM", "SIGHUP"])
+def test_reconstruct_terminated_like_interrupted(tmp_path, flight, signum, code):
+    """SIGTERM and SIGHUP (issue 14: a hidden .ws.XXXX.partial was left and nothing printed)
+    are handled as Ctrl-C: one line naming the signal, exit 128 + N, nothing half-written,
+    the previous workspace kept."""
+    out = tmp_path / "ws"
+    argv = ["-v", "reconstruct", str(flight["tracks"]), "--rig", str(flight["rig"]),
+            "--out", str(out), "--quiet"]
+    line = (f"mvba: terminated ({signal.Signals(signum).name}); outputs of the interrupted "
+            "stage were not written")
+    rc, err = interrupt(argv, log_line(tmp_path, "map initialised"), tmp_path, signum=signum)
+    assert "Traceback" not in err and message_lines(err) == [line] and rc == code, (rc, err)
+    assert not out.exists() and not temp_entries(tmp_path)
+    assert run(argv).returncode == 0
+    before = snapshot(out)
+    rc, err = interrupt(argv + ["--overwrite"], partial_of(out), tmp_path, signum=signum)
+    assert message_lines(err) == [line] and rc == code, (rc, err)
+    assert snapshot(out) == before and not temp_entries(tmp_path)
+
+
+def test_track_workers_stop_on_sigterm(tmp_path):
+    """A SIGTERM to the whole process group of a `mvba track` with worker processes: the
+    workers end (their default action), the main process prints the one line, exit 143."""
+    out = tmp_path / "tracks"
+    cfg = tmp_path / "track.yaml"
+    cfg.write_text("processes: 2\n")
+    argv = ["track", str(SAMPLE / "uav"), "--out", str(out), "--config", str(cfg), "--quiet"]
+    rc, err = interrupt(argv, lambda: (out / ".tracks.partial").is_dir(), tmp_path,
+                        signum=signal.SIGTERM)
+    assert "Traceback" not in err, err
+    assert rc == 143 and message_lines(err) == [
+        "mvba: terminated (SIGTERM); outputs of the interrupted stage were not written"], err
 
 
 # =============================================================================== compare-batch
