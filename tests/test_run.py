@@ -27,10 +27,11 @@ TRANS_MM = (0.04, 0.30)              # worst camera's translation error
 FOCAL_PERCENT = (0.003, 0.03)        # worst focal length error
 PP_PX = (0.004, 0.04)                # worst principal point error
 Z_RMS = (0.5, 3.0)                   # RMS of the errors over the reported sigma
-# reconstruct with that rig, camera 0's trajectory against the truth: ATE 0.080 cm = 0.0140 %
-# of 5.70 m (40 frame sets), Sim(3) scale error +0.027 % (with the true rig: 0.026 %, +0.078 %)
-ATE_PERCENT = (0.004, 0.05)          # issue 12's target: <= 0.1 %
-SCALE_ERROR_PERCENT = 0.1            # |Sim(3) scale - 1|; issue 12's target: <= 0.2 %
+# reconstruct with that rig, camera 0's trajectory against the truth (40 frame sets, 5.70 m):
+# ATE 0.014 %, Sim(3) scale error +0.027 %; with the rigs of seeds 2, 3 and of a 25-frame room
+# 0.031 / 0.034 / 0.054 %, +0.097 / -0.108 / +0.179 %; with the true rig 0.026 %, +0.078 %
+ATE_PERCENT = (0.005, 0.06)          # issue 12's target: <= 0.1 %
+SCALE_ERROR_PERCENT = 0.2            # |Sim(3) scale - 1|: issue 12's target, the spread's max
 
 
 @pytest.fixture(scope="module")
