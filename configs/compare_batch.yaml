@@ -19,21 +19,18 @@ ceres:
   covariance_backend: numpy       # numpy (mvba, default) | pycolmap (estimate_ba_covariance)
   covariance_damping: 1.0e-08     # damping of the point blocks in the Schur complement
   frames: keyframes               # keyframes | registered (frame sets handed to COLMAP)
-  max_ray_angle_deg: 88.0         # observations farther off the axis are left out (COLMAP x/z)
-  far_point_distance: 1000.0      # m: finite points beyond are held where they are
-  far_point_radius: 10000000.0    # m: points at infinity are placed on this sphere and held
+  max_ray_angle_deg: 88.0         # rays farther off the axis: mvba's camera model in Ceres (past 90 deg)
+  far_point_distance: 1000.0      # m: finite points beyond are optimised as directions (on their sphere)
+  far_point_radius: 1000000000000.0  # m: points at infinity lie on this sphere (directions)
   triangulate_at_infinity: true   # points at infinity whose rays meet: free finite points
-  far_point_rounds: 1             # re-estimate far directions and re-solve this many times
-  far_point_resolve_sigma: 0.5    # re-solve only if the directions moved more (RMS, sigmas)
-  far_point_resolve: gauss_newton # gauss_newton (one step on the reduced system after Ceres) | ceres (second solve)
-  gauss_newton_ceres_tolerance: 1.0e-04  # gauss_newton: Ceres stops at this relative cost decrease
-  reject_sigma: 5.0               # gauss_newton: observations this many robust sigmas off are left out (0: off)
+  reject_sigma: 0.0               # > 0: observations this many robust sigmas off are rejected (counted), Ceres re-solves
   reject_floor: 0.2               # ... never below this fraction of the a-priori pixel sigma
   min_track_length: 2             # points with fewer usable observations are left out
-  gauss_newton_max_steps: 5       # gauss_newton: more steps while one lowers the cost by > gauss_newton_ceres_tolerance
-  rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as a-priori observations, none without) | none
+  rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as residual blocks in Ceres, none without) | none
+  determined_ratio: 0.7071        # determined: a-posteriori sigma <= this x the prior's sigma
+  hold_undetermined: true         # parameters with a prior the data do not determine are held (else: estimated with the prior)
   rig_prior_flag: 4.0             # a prior group (a camera's intrinsics / cam_from_rig) with max |w| above is flagged
-  rig_prior_drop_flagged: true    # flagged groups lose their prior (largest |w| first) and the block is re-solved
+  rig_prior_drop_flagged: true    # flagged groups lose their prior (largest |w| first) and Ceres re-solves
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images
 reference_pipeline:

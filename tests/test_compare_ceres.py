@@ -247,14 +247,13 @@ def test_ceres_jacobian_and_adjoint_against_finite_differences():
     np.testing.assert_allclose(lhs, adjoint(A) @ xi, atol=1e-12)
 
 
-def test_far_points_held_then_reestimated_and_kept_at_infinity():
+def test_far_points_are_refined_as_directions_and_kept_at_infinity():
+    """Points at infinity are variables of the Ceres problem (directions on a sphere), not held:
+    their directions move toward the truth and come back exactly at infinity."""
     # directions of points at infinity off by ~10 mrad (point_noise / 20), rays 3.4 mrad
     est, truth = make_sparse_model(seed=4, num_frames=8, num_points=600, frac_at_infinity=0.3,
                                    point_noise=0.2)
-    held = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_rounds=0))
-    inf0 = est.at_infinity()
-    np.testing.assert_allclose(held.model.points[inf0], est.points[inf0], atol=1e-9)
-    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_rounds=1))
+    res = run_ceres_batch(est, CeresBatchConfig(covariance=False))
     m = res.model
     inf = truth.points[:, 3] == 0
     assert inf.sum() > 50
@@ -266,10 +265,120 @@ def test_far_points_held_then_reestimated_and_kept_at_infinity():
     after = np.median(ang(m.points[inf]))
     assert after < 0.3 * before, (before, after)
     assert after > 1e-5                 # a noisy estimate, not the truth copied
-    assert res.summary["far_points_held"] == int(inf.sum())
-    assert len(res.summary["rounds"]) == 2
-    # COLMAP residuals of far points never fell behind a camera: all residuals small
+    assert res.summary["far_points_as_directions"] == int(inf.sum())
+    assert [r["method"] for r in res.summary["rounds"]] == ["ceres"]
+    assert res.summary["termination"] == "CONVERGENCE"
+    # no residual fell behind a camera or beyond the model: all residuals small
     assert res.summary["residuals_after"]["max_px"] < 10
+
+
+def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
+    """One Ceres problem, its converged solution returned: numpy's robust cost of the returned
+    model (mvba's camera models, every used observation incl. the wide rays, far points as
+    directions) plus the prior equals Ceres' final cost; the rays beyond 90 deg are in it."""
+    from mvba.ba.colmap_batch import robust_cost
+
+    est, truth = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    start = replace(est, rig=_with_sigma(truth.rig))
+    for cfg in (CeresBatchConfig(rig_prior="none"), CeresBatchConfig()):
+        res = run_ceres_batch(start, cfg)
+        s = res.summary
+        cost = robust_cost(res.model, res.handover, cfg)
+        if s["rig_prior"].get("prior_observations"):
+            from mvba.ba.colmap_batch import RigPrior, _linearize
+
+            prior = RigPrior.from_rig(start.rig, s["sigma0_a_priori_px"])
+            for c, t in enumerate(s["rig_prior"]["tests"]):
+                for g in (0, 1):
+                    grp = t[("intrinsics", "cam_from_rig")[g]]
+                    prior.active[c][g] = grp is None or grp["prior"] == "applied"
+            held = s["self_calibration"]["held"]
+            assert not held, held             # loose enough to be determined here
+            lin = _linearize(res.model, res.handover, cfg, s["datum_frame"],
+                             scale_camera_index(start.rig), prior=prior)
+            cost += lin.prior_cost
+        assert abs(cost - s["final_cost"]) < 1e-9 * s["final_cost"], (cost, s["final_cost"])
+        ho = s["handover"]
+        assert ho["observations_used_beyond_90deg"] > 50          # the 185 deg rig
+        assert sum(ho["observations_wide"].values()) >= ho["observations_used_beyond_90deg"]
+        assert s["wide_observations_not_in_problem"] == 0
+        left = {k: v for k, v in ho["observations_left_out_total"].items() if v}
+        # only observed rays beyond the model's own range (92.5 deg) stay out, counted
+        assert set(left) <= {"ray_beyond_camera_model"}, left
+
+
+def test_wide_ray_and_prior_costs_against_finite_differences():
+    """WideRayCost (mvba's camera model on pycolmap's blocks) and SensorPriorCost: analytic
+    Jacobians against central differences in the tangent space of the quaternion blocks
+    (q' = exp(delta) q, what Ceres' quaternion manifold applies) and of the Euclidean ones."""
+    import pyceres  # noqa: F401
+
+    from mvba.ba.ceres_terms import (SensorPriorCost, WideRayCost, _CameraCache,
+                                     quat_matrix)
+
+    est, _ = make_sparse_model(seed=3, num_frames=3, num_points=50)
+    rng = np.random.default_rng(0)
+
+    def quat(R):
+        w, x, y, z = Rigid3.from_matrix(np.c_[R, np.zeros(3)]).rotation_wxyz
+        return np.array([x, y, z, w])
+
+    def plus(block, k, eps):     # tangent step k of a 7-vector [q, t] block, or additive
+        b = block.copy()
+        if len(block) == 7 and k < 3:
+            d = np.zeros(3)
+            d[k] = eps
+            R = Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @ quat_matrix(block[:4])
+            b[:4] = quat(R)
+        else:
+            b[k + (1 if len(block) == 7 else 0)] += eps
+        return b
+
+    def check(cost, blocks, nres):
+        r = np.zeros(nres)
+        J = [np.zeros(nres * len(b)) for b in blocks]
+        assert cost.Evaluate(blocks, r, J)
+        for i, b in enumerate(blocks):
+            Ja = J[i].reshape(nres, len(b))
+            ntan = len(b) - 1 if len(b) == 7 else len(b)
+            for k in range(ntan):
+                rp, rm = np.zeros(nres), np.zeros(nres)
+                eps = 1e-6 * max(1.0, np.abs(b).max())
+                cost.Evaluate([plus(b, k, eps) if j == i else bb for j, bb in enumerate(blocks)],
+                              rp, None)
+                cost.Evaluate([plus(b, k, -eps) if j == i else bb for j, bb in enumerate(blocks)],
+                              rm, None)
+                num = (rp - rm) / (2 * eps)
+                if len(b) == 7 and k < 3:          # tangent direction: J_ambient @ dq/d delta
+                    q = b[:4]
+                    d = np.zeros(3)
+                    d[k] = 1e-7
+                    dq = (quat(Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @
+                               quat_matrix(q)) - q) / 1e-7
+                    ana = Ja[:, :4] @ dq
+                else:
+                    ana = Ja[:, k + (1 if len(b) == 7 else 0)]
+                np.testing.assert_allclose(ana, num, rtol=1e-5, atol=1e-6 * np.abs(num).max()
+                                           + 1e-9)
+
+    cam = est.rig.cameras[2].camera
+    for angle in (60.0, 91.0):                    # within COLMAP's reach and beyond 90 deg
+        a = np.radians(angle)
+        Xc = np.array([np.sin(a), 0.3 * np.sin(a), np.cos(a)]) * 4.0
+        pose_R = Rigid3.exp(rng.normal(size=6) * 0.3)
+        sens_R = Rigid3.exp(rng.normal(size=6) * 0.3)
+        Xw = (pose_R.inverse() @ sens_R.inverse()).apply(Xc[None])[0]
+        pose = np.r_[quat(pose_R.rotation_matrix), pose_R.translation]
+        sens = np.r_[quat(sens_R.rotation_matrix), sens_R.translation]
+        pix, _ = cam.project(Xc[None])
+        cost = WideRayCost(_CameraCache(cam), pix[0] + 0.5 + 0.3, sens)
+        check(cost, [Xw.copy(), pose, sens, cam.colmap_params()], 2)
+    A = Rigid3.exp(rng.normal(size=6) * 0.2)
+    calib = Rigid3.exp(rng.normal(size=6) * 0.2)
+    S = Rigid3.exp(rng.normal(size=6) * 0.01) @ calib @ A.inverse()
+    cost = SensorPriorCost(A.rotation_matrix, A.translation, calib.rotation_matrix,
+                           calib.translation, np.array([3.0, 2.0, 1.0, 5.0, 6.0, 7.0]))
+    check(cost, [np.r_[quat(S.rotation_matrix), S.translation]], 6)
 
 
 def test_bad_inputs():
@@ -284,16 +393,38 @@ def test_bad_inputs():
         run_ceres_batch(est, CeresBatchConfig(datum_frame=99))
 
 
+def _colmap_holdable(model, max_angle_deg: float = 88.0):
+    """The model without points at infinity and without observations whose observed or
+    predicted ray is beyond `max_angle_deg`: what a plain pycolmap problem holds."""
+    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
+    ok = ~model.at_infinity()[op]
+    cam_R, cam_t = model.rig.cam_from_rig_arrays()
+    X = model.points[op]
+    Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
+        X[:, 3:] * model.rig_from_world_t[of]
+
+    def ang(v):
+        return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
+
+    for c, rc in enumerate(model.rig.cameras):
+        m = oc == c
+        ok[m] &= (ang(rc.camera.unproject(model.obs_pixel[m])) <= max_angle_deg) & \
+            (ang(Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]) <= max_angle_deg)
+    return replace(model, obs_frame=of[ok], obs_camera=oc[ok], obs_point=op[ok],
+                   obs_pixel=model.obs_pixel[ok])
+
+
 def test_numpy_and_pycolmap_covariances_agree():
     """Two independent implementations of the same covariance: pycolmap's estimator (with the
-    experimental_custom_poses workaround) and mvba's numpy Schur complement."""
-    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
+    experimental_custom_poses workaround) and mvba's numpy Schur complement, on a problem
+    pycolmap's estimator holds entirely (no wide rays, no far points)."""
+    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400, frac_at_infinity=0.0)
+    est = _colmap_holdable(est)
     for loss in ("trivial", "cauchy"):
-        # the same estimate for both: the far-point re-solve by Ceres (the pycolmap backend's)
-        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy",
-                                                  far_point_resolve="ceres"))
+        # the same estimate for both (one Ceres solve), covariances at it
+        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))
         b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap"))
-        assert a.summary["far_point_resolve"] == b.summary["far_point_resolve"] == "ceres"
+        assert a.summary["wide_observations"] == a.summary["far_points_as_directions"] == 0
         assert a.summary["covariance"]["backend"].startswith("numpy")
         assert b.summary["covariance"]["backend"].startswith("pycolmap")
         kf = est.keyframes[1:]
@@ -307,25 +438,6 @@ def test_numpy_and_pycolmap_covariances_agree():
                 if x is not None:
                     np.testing.assert_allclose(np.sqrt(np.diag(x)), np.sqrt(np.diag(y)),
                                                rtol=2e-5)
-
-
-def test_far_re_solve_skipped_when_directions_hardly_move():
-    """With the Ceres re-solve, a second solve runs only if the far directions moved by more
-    than far_point_resolve_sigma; with the Gauss-Newton round (default) the step always runs
-    (the first Ceres solve stops at a looser tolerance and the step finishes it)."""
-    est, _ = make_sparse_model(seed=4, num_frames=6, num_points=300, frac_at_infinity=0.3)
-    gn = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6))
-    assert [r["method"] for r in gn.summary["rounds"]] == ["ceres", "gauss_newton"]
-    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=1e6,
-                                                far_point_resolve="ceres"))
-    assert len(res.summary["rounds"]) == 1
-    assert len(res.summary["far_direction_moves_rms_sigma"]) == 1
-    inf = est.at_infinity()
-    # the directions were still re-estimated (conditioned on the refined block)
-    assert np.max(np.abs(res.model.points[inf] - est.points[inf])) > 1e-5
-    forced = run_ceres_batch(est, CeresBatchConfig(covariance=False, far_point_resolve_sigma=0.0,
-                                                   far_point_resolve="ceres"))
-    assert [r["method"] for r in forced.summary["rounds"]] == ["ceres", "ceres"]
 
 
 def _exact_model(seed: int = 5, num_far: int = 40, num_finite_as_inf: int = 60):
@@ -401,6 +513,7 @@ def test_noise_free_handover_stays_at_truth():
     ho = res.summary["handover"]
     assert ho["points_at_infinity_handed_over_finite"] == len(as_inf)
     assert ho["far_points_held"] >= 40 + 80           # the mountains and the true ones
+    assert res.summary["far_points_as_directions"] == ho["far_points_held"]
     d = _distance_from_truth(res, model, truth)
     assert max(d.values()) < 1e-6, d
     # the points at infinity with parallax came back as finite points, at their true place
@@ -546,54 +659,11 @@ def test_chunked_linearisation_equals_one_chunk(monkeypatch):
     np.testing.assert_allclose(many.point_step(dc), ref, rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
-def test_gauss_newton_re_solve_matches_the_ceres_re_solve():
-    """The far-point re-solve as one Gauss-Newton step (default) ends where a second Ceres solve
-    ends, within the solver's own tolerance, at the same cost; its covariance (the step's
-    normal matrix, one step before the end) has the same sigmas."""
-    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
-    gn = run_ceres_batch(est, CeresBatchConfig())
-    ce = run_ceres_batch(est, CeresBatchConfig(far_point_resolve="ceres"))
-    assert gn.summary["far_point_resolve"] == "gauss_newton"
-    assert [r["method"] for r in gn.summary["rounds"]] == ["ceres", "gauss_newton"]
-    assert [r["method"] for r in ce.summary["rounds"]] == ["ceres", "ceres"]
-    assert gn.summary["far_direction_moves_rms_sigma"][0] > 0.5      # the re-solve ran
-    d = _sigma_diffs(gn, ce)
-    # measured: poses 0.07, intrinsics 0.15, rig 0.14 sigma; sigmas 0.4 %
-    assert d["pose"] < 0.2 and d["intrinsics"] < 0.3 and d["rig"] < 0.3, d
-    assert d["sigma"] < 0.01, d
-    c_gn, c_ce = gn.summary["final_cost"], ce.summary["final_cost"]
-    assert abs(c_gn - c_ce) < 1e-3 * c_ce, (c_gn, c_ce)
-    assert gn.summary["rounds"][1]["final_cost"] < gn.summary["rounds"][1]["initial_cost"]
-
-
-def test_gauss_newton_step_that_does_not_lower_the_cost_falls_back_to_ceres(monkeypatch):
-    import mvba.ba.colmap_batch as cbm
-
-    def bad_step(model, lin):
-        moved, dc = real(model, lin)
-        R = moved.rig_from_world_R.copy()
-        R[model.keyframes[1:]] = R[model.keyframes[1:]] @ Rigid3.exp(
-            [0.05, 0, 0, 0, 0, 0]).rotation_matrix
-        return replace(moved, rig_from_world_R=R), dc
-
-    real = cbm.gauss_newton_step
-    monkeypatch.setattr(cbm, "gauss_newton_step", bad_step)
-    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
-    res = run_ceres_batch(est, CeresBatchConfig())
-    assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
-    ce = run_ceres_batch(est, CeresBatchConfig(far_point_resolve="ceres"))
-    # the fallback re-solves at the full tolerance: the same end as two Ceres solves
-    assert abs(res.summary["final_cost"] - ce.summary["final_cost"]) < 1e-5 * ce.summary[
-        "final_cost"]
-    d = _sigma_diffs(res, ce)
-    assert max(d["pose"], d["intrinsics"], d["rig"]) < 0.2, d      # measured 0.06
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_outlier_rejection_removes_moderate_outliers_and_helps(seed):
     """3% of the observations 2 px off (10 sigma; the 1.5 px Cauchy loss still gives them 0.36
-    weight): the 5-robust-sigma rejection before the Gauss-Newton step removes exactly those,
-    and intrinsics and rig come out nearer the truth than without it."""
+    weight): the 5-robust-sigma rejection after the Ceres solve removes exactly those (counted
+    as rejected_as_outlier) and Ceres re-solves; intrinsics and rig come out nearer the truth."""
     from dataclasses import replace as dc_replace
 
     est, truth = make_sparse_model(seed=seed, **GOOD)
@@ -616,12 +686,15 @@ def test_outlier_rejection_removes_moderate_outliers_and_helps(seed):
                                     np.asarray(b.cam_from_rig.translation)) * 1e3
                      for a, b in zip(r.model.rig.cameras, truth.rig.cameras))
         errs[k] = (float(np.sqrt(np.mean(np.square(e)))), rig_mm)
-        rejected = r.handover.obs_used & ~r.obs_used
+        rejected = r.obs_rejected
         if k:
             info = r.summary["outlier_rejection"]
             assert info["rejected"] == int(rejected.sum())
+            assert sum(r.summary["handover"]["observations_left_out"]["rejected_as_outlier"]
+                       .values()) == int(rejected.sum())
+            assert [x["method"] for x in r.summary["rounds"]] == ["ceres", "ceres"]
             assert 0.15 < info["robust_sigma_px"] < 0.25          # the 0.2 px noise
-            corrupted = bad & r.handover.obs_used
+            corrupted = bad & (r.handover.obs_used | rejected)
             # measured: all corrupted ones rejected, 0 and 3 clean ones
             assert (rejected & corrupted).sum() >= 0.98 * corrupted.sum()
             assert (rejected & ~corrupted).sum() <= 0.01 * corrupted.sum()
@@ -636,25 +709,11 @@ def test_outlier_rejection_floor_keeps_noise_free_observations():
     """Noise-free pixels: the robust sigma is ~0, the floor (0.2 of the a-priori sigma) keeps
     every observation."""
     model, _, _ = _exact_model()
-    res = run_ceres_batch(model, CeresBatchConfig(covariance=False))
+    res = run_ceres_batch(model, CeresBatchConfig(covariance=False, reject_sigma=5.0))
     info = res.summary["outlier_rejection"]
     assert info["robust_sigma_px"] < 1e-3 and info["rejected"] == 0, info
     assert info["threshold_px"] == pytest.approx(0.2 * min(rc.pixel_sigma
                                                            for rc in model.rig.cameras))
-
-
-def test_singular_gauss_newton_system_falls_back_to_ceres(monkeypatch):
-    import mvba.ba.colmap_batch as cbm
-
-    def singular(model, lin):
-        raise EstimationError("Gauss-Newton step: the reduced normal matrix is singular")
-
-    monkeypatch.setattr(cbm, "gauss_newton_step", singular)
-    est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400)
-    res = run_ceres_batch(est, CeresBatchConfig())
-    assert [r["method"] for r in res.summary["rounds"]] == ["ceres", "ceres"]
-    assert res.summary["outlier_rejection"] == "none"      # Ceres used every observation
-    assert res.summary["covariance"]["estimated"]
 
 
 # ---------------------------------------------------------------------------- calibration prior
@@ -738,9 +797,9 @@ def test_prior_holds_the_calibration_and_narrows_its_sigma(prior_runs):
         np.testing.assert_allclose(ti["change"], (np.asarray(m.rig.cameras[c].camera.params)
                                                   - start.rig.cameras[c].camera.params)[:4])
     assert chi2 < 0.5 * chi2_free, (chi2, chi2_free)          # measured 3.0 vs 33.3 (16 values)
-    # every Gauss-Newton round lowered its cost (prior included)
-    for r in res.summary["rounds"][1:]:
-        assert r["method"] == "gauss_newton" and r["final_cost"] < r["initial_cost"]
+    # one Ceres solve of reprojections and prior, converged
+    assert [r["method"] for r in res.summary["rounds"]] == ["ceres"]
+    assert res.summary["termination"] == "CONVERGENCE"
 
 
 def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
@@ -774,8 +833,8 @@ def test_prior_config_errors():
         CeresBatchConfig(rig_prior="calib").validate()
     with pytest.raises(ConfigError, match="rig_prior_flag must be > 0"):
         CeresBatchConfig(rig_prior_flag=0).validate()
-    with pytest.raises(ConfigError, match="gauss_newton_max_steps must be >= 1"):
-        CeresBatchConfig(gauss_newton_max_steps=0).validate()
+    with pytest.raises(ConfigError, match="determined_ratio must be in"):
+        CeresBatchConfig(determined_ratio=0).validate()
 
 
 def test_refined_rig_carries_its_posterior_sigma(prior_runs):
@@ -798,3 +857,84 @@ def test_refined_rig_carries_its_posterior_sigma(prior_runs):
     # without a prior the data alone: wider than with it
     for c, rc in enumerate(free.model.rig.cameras):
         assert np.all(rc.sigma.params[:4] > res.model.rig.cameras[c].sigma.params[:4])
+
+
+# ---------------------------------------------------------------------------- rendered flight
+def _perturb_pair(rig, names, angle_deg: float, shift_m: float, axis=(0.3, 1.0, 0.2),
+                  direction=(1.0, -0.5, 0.4)):
+    """`rig` with the cameras `names` (the backward pair) rotated by `angle_deg` about `axis`
+    through their centres and shifted by `shift_m` along `direction` (camera frame), and a
+    sigma block that admits it: rotation sigma = the angle, translation sigma = the shift (per
+    component), the intrinsics' sigma as before."""
+    from mvba.rig import CalibrationSigma
+    from mvba.synthetic.faults import perturb_rig
+
+    d = np.asarray(direction, float) / np.linalg.norm(direction) * shift_m
+    for name in names:
+        rig = perturb_rig(rig, name, angle_deg, axis)
+        c = rig.index(name)
+        T = rig.cameras[c].cam_from_rig
+        rig = rig.replace_camera(c, cam_from_rig=Rigid3(T.rotation_wxyz,
+                                                       np.asarray(T.translation) + d))
+        sig = rig.cameras[c].sigma
+        rig = rig.replace_camera(c, sigma=CalibrationSigma(
+            sig.params, np.full(3, np.radians(angle_deg)), np.full(3, shift_m)))
+    return rig
+
+
+@pytest.mark.slow
+def test_perturbed_backward_pair_recovered_on_a_rendered_flight(tmp_path):
+    """fault_clean (rendered, 40 frame sets, the true rig for track and reconstruct), then
+    compare-batch with rig.yaml's backward pair (cam2, cam3) rotated by 0.05 deg and shifted
+    by 2 mm, given with sigma blocks that admit it (0.05 deg, 2 mm): the Ceres batch recovers
+    the rotations to <= 0.01 deg and states, per translation component, whether the data
+    determine it; its a-posteriori sigma covers the error it is left with."""
+    import json
+    import shutil
+
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.model import SparseModel
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+    from mvba.rig import Rig
+    from mvba.synthetic import load_simulate_config, simulate
+    from mvba.tracking import TrackConfig, track
+
+    seq = simulate(load_simulate_config("fault_clean"), tmp_path / "seq")
+    tracks = track(TrackConfig(), seq, seq / "rig.yaml", tmp_path / "tracks")
+    ws = reconstruct(ReconstructConfig(), tracks, seq / "rig.yaml", tmp_path / "rec",
+                     groundtruth=seq / "groundtruth.txt")
+    true_rig = Rig.load(seq / "rig.yaml")
+    off = _perturb_pair(true_rig, ("cam2", "cam3"), 0.05, 2e-3)
+    work = tmp_path / "rec_off"
+    shutil.copytree(ws, work)
+    off.save(work / "rig.yaml")
+    cfg = CompareConfig()
+    cfg.reference = False
+    comp = json.loads(compare_batch(cfg, work, sequence_dir=seq).read_text())
+    cb = comp["solutions"]["ceres_batch"]
+    assert cb["status"] == "ok" and cb["termination"] == "CONVERGENCE", cb.get("message")
+    ho = cb["handover"]
+    assert sum(ho["observations_left_out_total"].values()) == 0, ho["observations_left_out_total"]
+    assert ho["observations_used_beyond_90deg"] > 0
+    refined = SparseModel.load(work / "batch_ceres").rig
+    params = cb["self_calibration"]["parameters"]
+    errors = {}
+    for name in ("cam2", "cam3"):
+        c = true_rig.index(name)
+        est, tru = refined.cameras[c].cam_from_rig, true_rig.cameras[c].cam_from_rig
+        err_deg = np.degrees(est.angle_to(tru))
+        start_deg = np.degrees(off.cameras[c].cam_from_rig.angle_to(tru))
+        assert 0.045 < start_deg < 0.055
+        assert err_deg <= 0.01, (name, err_deg)
+        mine = {e["param"]: e for e in params if e["camera"] == name
+                and e["group"] == "cam_from_rig"}
+        assert set(mine) == {"rx", "ry", "rz", "tx", "ty", "tz"}, mine
+        assert all(mine[p]["determined"] for p in ("rx", "ry", "rz")), mine
+        dt = np.asarray(est.translation) - np.asarray(tru.translation)
+        errors[name] = (err_deg, dt)
+        for k, p in enumerate(("tx", "ty", "tz")):
+            e = mine[p]
+            assert e["determined"] in (True, False)
+            # honest: the stated a-posteriori sigma covers the translation error left
+            assert abs(dt[k]) < 4.0 * e["sigma_post"], (name, p, dt[k], e)
+    print({k: (round(v[0], 5), np.round(v[1] * 1e3, 3).tolist()) for k, v in errors.items()})

@@ -1,8 +1,30 @@
-"""Calibrating batch bundle adjustment through Ceres (pycolmap), with covariances.
+"""Calibrating batch bundle adjustment through Ceres (pycolmap + pyceres), with covariances.
 
-Refines intrinsics, ``cam_from_rig`` (camera 0 is the reference sensor), every handed-over frame
-pose and every point, with a robust loss, on the observations that COLMAP can hold
-(`mvba.io.colmap.to_colmap` says which are left out and why).
+**One Ceres problem, solved to convergence; its solution is the answer** (`_CeresProblem`):
+pycolmap's default bundle adjuster builds the reprojection residuals of the tracked
+observations (COLMAP's C++ costs and camera models) and mvba adds, to the same
+``pyceres.Problem`` (`mvba.ba.ceres_terms`):
+
+- the observations beyond ``max_ray_angle_deg`` (COLMAP projects through x/z: none past
+  90 deg), projected with mvba's camera model (`WideRayCost`, same blocks and robust loss);
+- far points (at infinity, or beyond ``far_point_distance``) as variables on spheres about the
+  handed-over origin (the centre of the rig positions): `SphereManifold`, i.e. directions
+  (points at infinity on the ``far_point_radius`` sphere, far finite points at their distance);
+- the calibration prior (rig.yaml's optional ``sigma`` blocks, ``rig_prior: rig_yaml``) as
+  residual blocks ``s0 (x - x_calib) / sigma`` of intrinsics and cam_from_rig (`RigPrior`).
+
+``pyceres.solve`` runs Ceres (it releases the GIL, so Ceres' threads may call the Python
+costs). Ceres' final cost is the reported cost. numpy linearises at Ceres' final state for the
+covariance (`_linearize`, the same residuals with mvba's analytic Jacobians; the estimate is not
+changed). With a prior, it is tested per parameter (`prior_tests`: Baarda's normalised residual
+``w``); a group contradicted by the data (max |w| > ``rig_prior_flag``) loses its residual block,
+one at a time, and Ceres re-solves.
+
+**Self-calibration** (`mvba.ba.calibration_report`): per calibration parameter the
+a-posteriori sigma against the prior's and its largest correlation; a parameter with a prior
+is determined where ``sigma_post <= determined_ratio * sigma_prior``. With
+``hold_undetermined`` the parameters the data do not determine at the incremental solution are
+held at their calibrated values (intrinsics one by one, a cam_from_rig as a whole).
 
 **Gauge.** Seven degrees of freedom are not observable: position and orientation of the whole
 block (6) and -- because the rig is refined -- its scale (1). They are fixed by holding
@@ -20,48 +42,23 @@ COLMAP's ``TWO_CAMS_FROM_WORLD`` gauge is not used: it fixes the distance betwee
 its initial value and so takes the scale from the initial guess, not from the rig. With a single
 camera there is no baseline; then that gauge is the only choice and the result says so.
 
-**Far points** (at infinity, or beyond ``far_point_distance``) are placed on a sphere of
-``far_point_radius`` and held constant in each Ceres solve (as variables Ceres carries them
-through infinity to where COLMAP's residuals are silently zero); between ``far_point_rounds``
-re-solves their directions are re-estimated from the refined poses and rig (normalised mean of
-the observed world rays, the ML direction for isotropic ray noise), so they still orient the
-block, as the paper's points at infinity do, without being frozen at the incremental values.
-
-**Finishing step** (``far_point_resolve: gauss_newton``, default, numpy backend): Ceres stops at
-a relative cost decrease of ``gauss_newton_ceres_tolerance``; then the far directions are
-re-estimated, observations more than ``reject_sigma`` robust sigmas off are rejected, and one
-Gauss-Newton step on the point-eliminated system (`_linearize`, `gauss_newton_step`) finishes the
-solve instead of a second Ceres solve; its normal matrix gives the covariance. A step that does
-not lower the robust cost is discarded for a Ceres re-solve with every observation.
-
-**Calibration prior** (``rig_prior: rig_yaml``): the rig's optional ``sigma`` blocks
-(`mvba.rig.CalibrationSigma`) enter the Gauss-Newton steps and the covariance as a-priori
-observations ``s0 (x - x_calib) / sigma`` of intrinsics and cam_from_rig (`RigPrior`); the
-steps are then iterated to convergence, the prior is tested per parameter (`prior_tests`:
-Baarda's normalised residual ``w``) and a group contradicted by the data (max |w| >
-``rig_prior_flag``) loses its prior, one at a time, before the block is re-solved
-(docs/compare_batch.md §6b).
-
-**Covariances.** pycolmap's estimator refuses rigs (it asks every image to be its frame's
-reference sensor); the documented workaround is ``experimental_custom_poses``: one pose block per
-frame (its 7-vector ``rig_from_world``, keyed by the frame's first image). The covariance is
-``sigma0^2 (J^T J)^-1`` at the solution, points eliminated by the Schur complement, marginal over
-all other parameters; sigma0 is the a-priori pixel sigma of the rig (or, configurable, the
-a-posteriori one). Ceres' quaternion tangent ``delta`` rotates by ``2 |delta|`` and translations
-add, so the 6x6 blocks are mapped to mvba's ``[omega, v]`` left perturbation
-(``omega = 2 delta_q``, ``v = delta_t + [t]x omega``) and from COLMAP's rig frame (camera 0) to
-mvba's (the adjoint of ``rig_from_cam0``). The default backend (``covariance_backend: numpy``,
-`covariance_numpy`) computes the same quantity from mvba's analytic camera Jacobians, directly in
-mvba's tangents (agrees to < 1e-5 relative, less time); pycolmap's estimator is the other choice
-and is used for the one-camera ``TWO_CAMS_FROM_WORLD`` gauge. From the *joint* covariance the
-numpy backend also gives the sigma of the block's scale (`trajectory_scale_gradient`:
-``covariance.trajectory_scale_sigma``), and the refined rig carries the posterior sigma blocks
-of the calibration (`posterior_sigma`).
+**Covariances.** ``sigma0^2 (J^T J)^-1`` at the solution, points eliminated by the Schur
+complement (far points in their 2-D tangent), marginal over all other parameters; sigma0 is
+the a-priori pixel sigma of the rig (or, configurable, the a-posteriori one). The default
+backend (``covariance_backend: numpy``) computes it from mvba's analytic camera Jacobians in
+mvba's tangents ``[omega, v]`` (left perturbations); pycolmap's estimator
+(``experimental_custom_poses``: one pose block per frame) is the other choice and is used for
+the one-camera ``TWO_CAMS_FROM_WORLD`` gauge; Ceres' quaternion tangent ``delta`` rotates by
+``2 |delta|``, so its blocks are mapped by ``omega = 2 delta_q``, ``v = delta_t + [t]x omega``
+and the adjoint of ``rig_from_cam0``. The numpy backend also gives the sigma of the block's
+scale (`trajectory_scale_gradient`), and the refined rig carries the posterior sigma blocks of
+the calibration (`posterior_sigma`).
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -69,6 +66,7 @@ from typing import Literal
 import numpy as np
 
 from mvba.ba._blas import blas_threads
+from mvba.ba.calibration_report import determinacy
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import Rigid3, skew
 from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
@@ -102,59 +100,49 @@ class CeresBatchConfig:
     covariance_backend: Literal["pycolmap", "numpy"] = "numpy"  # who computes it
     covariance_damping: float = 1e-8       # damping of the point blocks in the Schur complement
     frames: Literal["keyframes", "registered"] = "keyframes"  # frame sets handed over
-    max_ray_angle_deg: float = 88.0        # observations beyond this angle are left out (x/z)
-    far_point_distance: float = 1.0e3      # m: finite points beyond are handled as far points
-    far_point_radius: float = 1.0e7        # m: points at infinity are placed on this sphere
+    # rays farther off the axis than this are projected with mvba's camera model in Python
+    # costs (COLMAP's models project through x/z); up to the camera's own range, beyond 90 deg
+    max_ray_angle_deg: float = 88.0
+    far_point_distance: float = 1.0e3      # m: finite points beyond are optimised as directions
+    far_point_radius: float = 1.0e12       # m: points at infinity lie on this sphere (directions)
     triangulate_at_infinity: bool = True   # points at infinity with parallax: free finite points
-    far_point_rounds: int = 1              # re-estimations of far directions (+ re-solve)
-    far_point_resolve_sigma: float = 0.5   # re-solve only if they moved by more (RMS, sigmas)
-    # how the block is re-solved after the far directions moved: one Gauss-Newton step on the
-    # reduced system the numpy covariance builds anyway ("gauss_newton"; needs the numpy backend
-    # and a metric-baseline gauge, else Ceres), or a second Ceres solve ("ceres")
-    far_point_resolve: Literal["gauss_newton", "ceres"] = "gauss_newton"
-    # with "gauss_newton": Ceres stops at this relative cost decrease, then every one of the
-    # `far_point_rounds` takes one Gauss-Newton step (also when the directions hardly moved)
-    gauss_newton_ceres_tolerance: float = 1e-4
-    # with "gauss_newton": before the first step, observations whose residual is more than this
-    # many robust sigmas (1.4826 MAD of the residual components after the Ceres solve) are
-    # rejected (the step then solves without them); 0: none
-    reject_sigma: float = 5.0
+    # after the solve, observations more than this many robust sigmas (1.4826 MAD of the
+    # residual components) off are rejected (counted) and Ceres re-solves; 0: off (default)
+    reject_sigma: float = 0.0
     # ... but never below this fraction of the a-priori pixel sigma (noise-free data)
     reject_floor: float = 0.2
     min_track_length: int = 2              # points with fewer usable observations left out
-    # with "gauss_newton" and a calibration prior: further steps while a step's actual and
-    # predicted cost decrease differ by more than `gauss_newton_ceres_tolerance` (relative),
-    # at most this many steps per round
-    gauss_newton_max_steps: int = 5
-    # a-priori observations of the calibration in the Gauss-Newton steps and the covariance:
+    # a-priori observations of the calibration as residual blocks of the Ceres problem:
     # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
     rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
+    # a calibration parameter with a prior is "determined" by the data where its a-posteriori
+    # sigma (data + prior) is at most this fraction of the prior's (1/sqrt(2): the data carry at
+    # least as much information as the prior)
+    determined_ratio: float = 0.7071
+    # parameters with a prior that the data do not determine (at the incremental solution) are
+    # held at their calibrated values; false: estimated with their prior
+    hold_undetermined: bool = True
     # a camera's prior group (its intrinsics, or its cam_from_rig) whose largest normalised
     # prior residual |w| (Baarda) exceeds this is flagged (the data contradict the calibration)
     rig_prior_flag: float = 4.0
-    rig_prior_drop_flagged: bool = True    # flagged groups lose their prior, the block re-solved
+    rig_prior_drop_flagged: bool = True    # flagged groups lose their prior, Ceres re-solves
 
     def validate(self) -> None:
         if self.loss_scale_px <= 0:
             raise ConfigError(f"loss_scale_px must be positive, found {self.loss_scale_px}")
-        if self.far_point_rounds < 0:
-            raise ConfigError(f"far_point_rounds must be >= 0, found {self.far_point_rounds}")
         if self.reject_sigma < 0 or self.reject_floor < 0:
             raise ConfigError("reject_sigma and reject_floor must be >= 0 (0: off), found "
                               f"{self.reject_sigma}, {self.reject_floor}")
-        if self.far_point_resolve not in ("gauss_newton", "ceres"):
-            raise ConfigError("far_point_resolve must be 'gauss_newton' or 'ceres', found "
-                              f"{self.far_point_resolve!r}")
         if self.max_iterations < 1:
             raise ConfigError(f"max_iterations must be >= 1, found {self.max_iterations}")
-        if self.gauss_newton_max_steps < 1:
-            raise ConfigError("gauss_newton_max_steps must be >= 1, found "
-                              f"{self.gauss_newton_max_steps}")
         if self.rig_prior not in ("rig_yaml", "none"):
             raise ConfigError("rig_prior must be 'rig_yaml' (the sigma blocks of rig.yaml) or "
                               f"'none', found {self.rig_prior!r}")
         if not self.rig_prior_flag > 0:
             raise ConfigError(f"rig_prior_flag must be > 0, found {self.rig_prior_flag}")
+        if not 0 < self.determined_ratio <= 1:
+            raise ConfigError(f"determined_ratio must be in (0, 1], found "
+                              f"{self.determined_ratio}")
         self.handover_options().validate()
 
     def handover_options(self) -> HandoverOptions:
@@ -162,7 +150,8 @@ class CeresBatchConfig:
                                far_point_distance=self.far_point_distance,
                                far_point_radius=self.far_point_radius,
                                min_track_length=self.min_track_length,
-                               triangulate_at_infinity=self.triangulate_at_infinity)
+                               triangulate_at_infinity=self.triangulate_at_infinity,
+                               wide_rays="separate", world_origin="centre")
 
 
 @dataclass
@@ -177,6 +166,7 @@ class CeresBatchResult:
     summary: dict = field(default_factory=dict)
     log: str = ""                          # captured native output
     obs_used: np.ndarray | None = None     # (O,) bool: used in the end (after any rejection)
+    obs_rejected: np.ndarray | None = None  # (O,) bool: rejected as outliers (reject_sigma)
 
     def calibration_changes(self) -> list[dict]:
         """Per camera: intrinsics before/after/change/sigma, cam_from_rig change (mm, gon)."""
@@ -315,16 +305,14 @@ def _set_function_tolerance(options, tol: float) -> None:
 
 
 def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
-    """pycolmap.BundleAdjustmentConfig: all images; one frame, the scale camera and the far
-    points constant."""
+    """pycolmap.BundleAdjustmentConfig: all images; one frame and the scale camera constant
+    (far points are variable: `_CeresProblem` puts them on spheres)."""
     import pycolmap as pc
 
     rec = handover.reconstruction
     cfg = pc.BundleAdjustmentConfig()
     for iid in rec.images:
         cfg.add_image(iid)
-    for p in handover.points[handover.far[handover.points]]:
-        cfg.add_constant_point(int(p) + 1)
     cfg.set_constant_rig_from_world_pose(int(datum_frame) + 1)
     if scale_camera is None:
         cfg.fix_gauge(pc.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
@@ -651,14 +639,16 @@ def _image_chunks(of: np.ndarray, a: int, b: int, size: int) -> list[tuple[int, 
 
 def _linearize_chunk(acc: "_PointSchur", model, c: int, vi: np.ndarray, W: int,
                      cam_R: np.ndarray, cam_t: np.ndarray, cfg: "CeresBatchConfig",
-                     of, op, px, frame_col, sensor_col: int, point, gradient: bool) -> float:
+                     of, op, px, frame_col, sensor_col: int, point, gradient: bool,
+                     tangent: np.ndarray) -> float:
     """Whitened Jacobians of observations (m,) of camera `c` (whole images; frame `of`, point
     `op`, pixel `px` (m,2)) added to `acc`; returns their sum of rho(|r|^2) (px^2).
 
     Per observation a local dense Jacobian L_o = [pose (6) | cam_from_rig (6) | intrinsics
     `vi`] (m,2,W) (blocks that are not variable are filled too: their columns are trash in
     `acc`); frame pose: dXc/dxi_f = R_c [-[Xr]x | h I]; cam_from_rig: dXc/dxi_c =
-    [-[Xc]x | h I]; j^T [v]x = (j x v)^T."""
+    [-[Xc]x | h I]; j^T [v]x = (j x v)^T. The point Jacobian is w.r.t. the point's own
+    parametrisation: ``d pixel / d X @ tangent`` (`tangent` (m,3,3), see `_point_tangents`)."""
     m = len(of)
     X = model.points[op]
     finite = X[:, 3] > 0           # far finite points too (held at their own distance)
@@ -682,14 +672,55 @@ def _linearize_chunk(acc: "_PointSchur", model, c: int, vi: np.ndarray, W: int,
     Lo[:, :, 6:9] = np.cross(Xc[:, None, :], Jray)
     Lo[:, :, 9:12] = Jray * h[:, :, None]
     Lo *= wsq
-    acc.add(Lo, JRc @ Rf * wsq, of, frame_col, np.full(m, sensor_col), np.full(m, c), point,
+    acc.add(Lo, (JRc @ Rf) @ tangent * wsq, of, frame_col, np.full(m, sensor_col),
+            np.full(m, c), point,
             res * wsq[:, :, 0] if gradient else None)
     return float(np.sum(rho))
 
 
+def _point_tangents(model, handover: Handover, rows: np.ndarray) -> np.ndarray:
+    """(n,3,3) Jacobian of each point of `rows` w.r.t. its parameters in the Ceres problem:
+    identity for an ordinary point; for a far point (a direction on a sphere,
+    `Handover.far`) ``[rho b1 | rho b2 | 0]`` -- b1, b2 orthonormal, perpendicular to its
+    direction d, rho its sphere's radius (the distance from the handed-over origin for a far
+    finite point; 1 for a point at infinity, whose Jacobian is w.r.t. d itself). The null third
+    column leaves that point block with a zero row and column: the Schur complement's damping
+    keeps it invertible and it adds nothing to the reduced system."""
+    T = np.broadcast_to(np.eye(3), (len(rows), 3, 3)).copy()
+    far = handover.far[rows]
+    if not np.any(far):
+        return T
+    X = model.points[rows[far]]
+    inf = X[:, 3] <= 0
+    rel = np.where(inf[:, None], X[:, :3],
+                   X[:, :3] / np.where(inf, 1.0, X[:, 3])[:, None] - handover.origin)
+    rho = np.where(inf, 1.0, np.linalg.norm(rel, axis=1))
+    d = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    a = np.where(np.abs(d[:, :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+    b1 = np.cross(d, a)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    b2 = np.cross(d, b1)
+    Tf = np.zeros((len(d), 3, 3))
+    Tf[:, :, 0] = rho[:, None] * b1
+    Tf[:, :, 1] = rho[:, None] * b2
+    T[far] = Tf
+    return T
+
+
+@dataclass
+class _Holds:
+    """Calibration parameters held at their calibrated values (not determined by the data)."""
+    params: list                   # per camera: param indices held (beyond the config's)
+    sensors: set                   # cameras whose cam_from_rig is held (beyond 0 / scale)
+
+    @classmethod
+    def none(cls, C: int) -> "_Holds":
+        return cls([np.zeros(0, int) for _ in range(C)], set())
+
+
 def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                scale_cam: int | None, gradient: bool = False,
-               prior: RigPrior | None = None) -> _Linearization:
+               prior: RigPrior | None = None, holds: _Holds | None = None) -> _Linearization:
     """Whitened Jacobians of every used observation (mvba's analytic camera Jacobians, mvba's
     tangents: frame poses and cam_from_rig [omega, v] left perturbations, intrinsics additive in
     mvba's parameter order, Euclidean points), reduced to the pose/rig/intrinsics system by the
@@ -697,7 +728,8 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     (``sqrt(rho')`` on residuals and Jacobians; its second-order term only where rho'' > 0, never
     for the supported losses). `gradient`: also the reduced gradient and the point
     back-substitution of a Gauss-Newton step. `prior`: the calibration's a-priori observations
-    are added to ``S``, ``g`` and the cost (`RigPrior`)."""
+    are added to ``S``, ``g`` and the cost (`RigPrior`). Far points are variable directions
+    (`_point_tangents`), as in the Ceres problem; `holds`: calibration parameters held."""
     rig = model.rig
     C = len(rig)
     F = model.num_frames
@@ -712,18 +744,20 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     fk[var_frames] = np.arange(len(var_frames))
     n = 6 * len(var_frames)
     sk = np.full(C, -1)
+    holds = holds or _Holds.none(C)
     if cfg.refine_cam_from_rig:
-        sens = [c for c in range(1, C) if c != scale_cam]
+        sens = [c for c in range(1, C) if c != scale_cam and c not in holds.sensors]
         for j, c in enumerate(sens):
             sk[c] = n + 6 * j
         n += 6 * len(sens)
-    vidx = [_variable_param_indices(cfg, rc.camera) for rc in rig.cameras]
+    vidx = [np.setdiff1d(_variable_param_indices(cfg, rc.camera), holds.params[c])
+            for c, rc in enumerate(rig.cameras)]
     ioff = []
     for c in range(C):
         ioff.append(n)
         n += len(vidx[c])
-    far = handover.far
-    var_pts = handover.points[~far[handover.points]]
+    var_pts = handover.points
+    Tq = np.concatenate([_point_tangents(model, handover, var_pts), np.eye(3)[None]])
     pq = np.full(len(model.points), -1)
     pq[var_pts] = np.arange(len(var_pts))
     Q = len(var_pts)
@@ -740,7 +774,7 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
         for a, b in _image_chunks(of, cam_bounds[c], cam_bounds[c + 1], _CHUNK_OBS):
             rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
                                         of[a:b], op[a:b], px[a:b], frame_col[a:b],
-                                        sk[c], point[a:b], gradient)
+                                        sk[c], point[a:b], gradient, Tq[point[a:b]])
     out = acc.finish()
     S, g, step = out if gradient else (out, None, None)
     lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
@@ -805,6 +839,7 @@ class _Covariance:
     intrinsics: list        # per camera (P, P) (zeros on fixed entries) or None
     cam_from_rig: list      # per camera (6, 6) of [omega, v] or None
     scale_var: float        # variance of the relative trajectory scale (ds / s)^2
+    full: np.ndarray | None = None   # (n, n) the whole unit-sigma covariance of the reduced system
 
 
 def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
@@ -837,7 +872,7 @@ def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
     g = trajectory_scale_gradient(model, lin.frame_col,
                                   lin.var_frames if frames is None else frames)
     g = np.pad(g, (0, cov.shape[0] - g.size))
-    return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g))
+    return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g), cov)
 
 
 def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
@@ -854,51 +889,6 @@ def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: 
     """
     return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam, prior=prior),
                             model, frames)
-
-
-def gauss_newton_step(model, lin: _Linearization):
-    """`model` moved by one Gauss-Newton step of the linearisation `lin` (with gradient):
-    ``S dc = -g`` for poses / cam_from_rig / intrinsics, points back-substituted. Poses and
-    cam_from_rig are updated on the left (``T' = exp([omega, v]) T``), intrinsics additively,
-    variable points in Euclidean coordinates; far points and everything constant unchanged.
-    Returns (new model, dc (n,))."""
-    from mvba.geometry.pose import se3_exp
-
-    try:
-        dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
-    except np.linalg.LinAlgError:
-        raise EstimationError("Gauss-Newton step: the reduced normal matrix is singular (a "
-                              "gauge freedom or degenerate block)") from None
-    R = model.rig_from_world_R.copy()
-    t = model.rig_from_world_t.copy()
-    fr = np.asarray(lin.var_frames, dtype=int)
-    if fr.size:
-        xi = np.stack([dc[lin.frame_col[f]:lin.frame_col[f] + 6] for f in fr])
-        dR, dt = se3_exp(xi)
-        R[fr] = dR @ R[fr]
-        t[fr] = np.einsum("nab,nb->na", dR, t[fr]) + dt
-    rig = model.rig
-    for c in range(len(rig)):
-        rc = rig.cameras[c]
-        changes = {}
-        o, vi = lin.intr[c]
-        if vi.size:
-            p = np.array(rc.camera.params, dtype=float)
-            p[vi] += dc[o:o + vi.size]
-            changes["camera"] = rc.camera.with_params(p)
-        if lin.sensor_col[c] >= 0:
-            o = lin.sensor_col[c]
-            changes["cam_from_rig"] = Rigid3.exp(dc[o:o + 6]) @ rc.cam_from_rig
-        if changes:
-            rig = rig.replace_camera(c, **changes)
-    X = model.points.copy()
-    rows = lin.var_points
-    if rows.size:
-        E = X[rows, :3] / X[rows, 3:] + lin.point_step(dc)
-        Xn = np.concatenate([E, np.ones((rows.size, 1))], axis=1)
-        X[rows] = Xn / np.linalg.norm(Xn, axis=1, keepdims=True)
-    return replace(model, rig=rig, rig_from_world_R=R, rig_from_world_t=t, points=X,
-                   point_cov=None, pose_cov=None), dc
 
 
 def _residuals(model, handover: Handover) -> np.ndarray:
@@ -1027,92 +1017,6 @@ def prior_tests(prior: RigPrior, rig, intr_cov: list, rig_cov: list, s0: float) 
     return out
 
 
-def _gauss_newton_iterate(base, work: Handover, cfg: CeresBatchConfig, datum: int,
-                          scale_cam: int | None, prior: RigPrior | None):
-    """Gauss-Newton steps on the point-eliminated system from `base` (with the calibration
-    `prior`, if any): a step is kept if it lowers the cost (robust reprojection + prior);
-    with a prior, steps continue while the last one's actual cost decrease differs from the
-    decrease its quadratic model predicted by more than `gauss_newton_ceres_tolerance` of the
-    cost (the model was not accurate over the step), at most `gauss_newton_max_steps`.
-
-    Without a prior one step (Ceres has converged on the same problem but for the rejected
-    observations and the re-estimated far directions; a second step costs another
-    linearisation for a small gain, see docs/compare_batch.md).
-
-    Returns (model, lin of the last kept step (its S: the covariance one step before the end),
-    initial cost, cost after each kept step); lin None (and the model `base`, costs [the
-    rejected step's cost]) if the first step fails or does not lower the cost."""
-    model, kept, cost0, cost, last = base, 0, None, math.inf, None
-    costs = []
-    for _ in range(cfg.gauss_newton_max_steps if prior is not None else 1):
-        try:
-            with blas_threads(1):
-                lin = _linearize(model, work, cfg, datum, scale_cam, gradient=True,
-                                 prior=prior)
-                stepped, dc = gauss_newton_step(model, lin)
-            new = robust_cost(stepped, work, cfg)
-            if prior is not None and math.isfinite(new):
-                new += prior.cost(stepped.rig, lin)
-        except (EstimationError, np.linalg.LinAlgError) as e:     # singular system
-            logger.info("Gauss-Newton step failed (%s)", e)
-            break
-        if cost0 is None:
-            cost0 = lin.cost
-        if not new < lin.cost:
-            break
-        model, last, cost, kept = stepped, lin, new, kept + 1
-        costs.append(new)
-        # the quadratic model's predicted decrease 0.5 g^T S^-1 g vs the actual one: where
-        # they agree to the tolerance, the step ended at the model's minimum and the gradient
-        # left is of the size of their mismatch: another step would gain about as little
-        predicted = -float(lin.g @ dc + 0.5 * dc @ (lin.S @ dc))
-        if abs(predicted - (lin.cost - new)) <= cfg.gauss_newton_ceres_tolerance * lin.cost:
-            break
-    if last is None:
-        return base, None, cost0, [cost]
-    return model, last, cost0, costs
-
-
-def _test_prior(prior: RigPrior, current, lin, work: Handover, cfg: CeresBatchConfig,
-                datum: int, scale_cam: int | None, rounds: list, info: dict):
-    """Test the calibration prior against the data (`prior_tests`); while a group's
-    max |w| exceeds `rig_prior_flag` and `rig_prior_drop_flagged`, drop the prior of the
-    group with the largest |w| (one at a time: data snooping) and take Gauss-Newton steps
-    again. Returns (model, lin, info with the tests, flagged and dropped groups)."""
-    info = dict(info, flag_threshold=cfg.rig_prior_flag, dropped=[], flagged=[])
-    for _ in range(2 * len(prior.rig) + 1):
-        with blas_threads(1):
-            cv = _covariance_from(lin, current)
-        tests = prior_tests(prior, current.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
-        worst = None
-        flagged = []
-        for c, t in enumerate(tests):
-            for g, name in enumerate(("intrinsics", "cam_from_rig")):
-                grp = t[name]
-                if grp is None or grp["max_abs_w"] <= cfg.rig_prior_flag:
-                    continue
-                flagged.append(f"{t['camera']}.{name}")
-                if prior.active[c][g] and (worst is None or grp["max_abs_w"] > worst[2]):
-                    worst = (c, g, grp["max_abs_w"])
-        info["tests"], info["flagged"] = tests, flagged
-        if worst is None or not cfg.rig_prior_drop_flagged:
-            break
-        c, g, w = worst
-        prior.active[c][g] = False
-        info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
-        logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
-        stepped, new_lin, cost0, costs = _gauss_newton_iterate(
-            current, work, cfg, datum, scale_cam, prior)
-        if new_lin is None:
-            info["status"] += "; the re-solve after dropping did not lower the cost"
-            break
-        current, lin = stepped, new_lin
-        rounds.append({"method": "gauss_newton", "iterations": len(costs),
-                       "initial_cost": cost0, "final_cost": costs[-1], "step_costs": costs,
-                       "after_dropping": info["dropped"][-1]})
-    return current, lin, info
-
-
 # ---------------------------------------------------------------------------- main entry
 def posterior_sigma(rig, rig_before, intr_cov: list, rig_cov: list):
     """`rig` with every camera's `sigma` block (`mvba.rig.CalibrationSigma`) set from the
@@ -1135,21 +1039,280 @@ def posterior_sigma(rig, rig_before, intr_cov: list, rig_cov: list):
     return rig
 
 
+
+
+# ---------------------------------------------------------------------------- the Ceres problem
+class _CeresProblem:
+    """pycolmap's bundle adjuster for the tracked observations plus mvba's residual blocks in
+    the same `pyceres.Problem` (`mvba.ba.ceres_terms`): far points on spheres
+    (`SphereManifold`: directions), the wide observations (`WideRayCost`), the calibration prior
+    (`IntrinsicsPriorCost`, `SensorPriorCost`); calibration parameters in `holds` constant.
+    The Python objects added to the problem are kept here: it does not own them."""
+
+    def __init__(self, model, handover: Handover, cfg: CeresBatchConfig, datum: int,
+                 scale_cam: int | None, prior: RigPrior | None, holds: _Holds):
+        import pycolmap as pc
+        import pyceres
+
+        from mvba.ba.ceres_terms import _CameraCache
+
+        self.pc, self.pyceres = pc, pyceres
+        self.model, self.handover, self.cfg = model, handover, cfg
+        self.rec = rec = handover.reconstruction
+        self.options = bundle_adjustment_options(cfg, len(handover.frames))
+        self.ba = pc.create_default_ceres_bundle_adjuster(
+            self.options, bundle_adjustment_config(handover, datum, scale_cam), rec)
+        self.problem = self.ba.problem
+        self.keep: list = []                   # Python objects the problem points to
+        self.prior_blocks: dict = {}           # (camera, group) -> residual block
+        self.caches = [_CameraCache(rc.camera) for rc in model.rig.cameras]
+        self.scale_cam, self.datum = scale_cam, datum
+        self._set_far_manifolds()
+        self.wide_left_out = self._add_wide_rays()
+        self._hold(holds)
+        if prior is not None:
+            self._add_prior(prior, holds)
+
+    # -- blocks
+    def _camera_params(self, c: int):
+        return self.rec.cameras[c + 1].params
+
+    def _sensor(self, c: int):
+        """The sensor_from_rig block of camera c (None: camera 0 or not in the problem)."""
+        if c == 0:
+            return None
+        return self.rec.rigs[1].non_ref_sensors[_sensor(self.pc, c)].params
+
+    def _set_far_manifolds(self) -> None:
+        ho, P = self.handover, self.problem
+        for p in ho.points[ho.far[ho.points]].tolist():
+            xyz = self.rec.points3D[p + 1].xyz
+            if P.has_parameter_block(xyz):
+                self._sphere(xyz)
+
+    def _sphere(self, xyz) -> None:
+        m = self.pyceres.SphereManifold(3)
+        self.keep.append(m)
+        self.problem.set_manifold(xyz, m)
+
+    def _add_wide_rays(self) -> int:
+        """A `WideRayCost` per wide observation; returns how many could not be added (their
+        frame, sensor or camera block is not in the problem: no tracked observation there)."""
+        from mvba.ba.ceres_terms import WideRayCost
+
+        ho, model, P = self.handover, self.model, self.problem
+        if ho.obs_wide is None or not np.any(ho.obs_wide):
+            return 0
+        loss = _pyceres_loss(self.pyceres, self.cfg)
+        self.keep.append(loss)
+        sensors = self.rec.rigs[1].non_ref_sensors
+        skipped = 0
+        for o in np.flatnonzero(ho.obs_wide).tolist():
+            f, c, p = int(model.obs_frame[o]), int(model.obs_camera[o]), int(model.obs_point[o])
+            pose = self.rec.frames[f + 1].rig_from_world.params
+            cam = self._camera_params(c)
+            sens = None
+            if c > 0:
+                s = sensors[_sensor(self.pc, c)]
+                sens = s.params if P.has_parameter_block(s.params) else (
+                    from_colmap_rigid(s).rotation_matrix, np.asarray(s.translation, float))
+            if not (P.has_parameter_block(pose) and P.has_parameter_block(cam)):
+                skipped += 1
+                continue
+            xyz = self.rec.points3D[p + 1].xyz
+            new_point = not P.has_parameter_block(xyz)
+            cost = WideRayCost(self.caches[c], model.obs_pixel[o] + 0.5, sens)
+            self.keep.append(cost)
+            blocks = [xyz, pose] + ([sens] if cost.has_sensor else []) + [cam]
+            P.add_residual_block(cost, loss, blocks)
+            if new_point and ho.far[p]:
+                self._sphere(xyz)
+        return skipped
+
+    def _hold(self, holds: _Holds) -> None:
+        """Hold the parameters of `holds` (SubsetManifold over the config's variable ones)."""
+        P = self.problem
+        for c, idx in enumerate(holds.params):
+            cam = self._camera_params(c)
+            if not idx.size or not P.has_parameter_block(cam):
+                continue
+            var = np.setdiff1d(_variable_param_indices(self.cfg, self.model.rig.cameras[c].camera),
+                               idx)
+            if var.size == 0:
+                P.set_parameter_block_constant(cam)
+                continue
+            const = np.setdiff1d(np.arange(len(cam)), var)
+            m = self.pyceres.SubsetManifold(len(cam), const.tolist())
+            self.keep.append(m)
+            P.set_manifold(cam, m)
+        for c in holds.sensors:
+            s = self._sensor(c)
+            if s is not None and P.has_parameter_block(s):
+                P.set_parameter_block_constant(s)
+
+    def _add_prior(self, prior: RigPrior, holds: _Holds) -> None:
+        """The prior's residual blocks of every camera with a `sigma` block, for the parameters
+        that are variable (not held by the config, the gauge or `holds`)."""
+        from mvba.ba.ceres_terms import IntrinsicsPriorCost, SensorPriorCost
+
+        P = self.problem
+        A = colmap_rig_frame_offset(self.model.rig)
+        for c, ref in enumerate(prior.rig.cameras):
+            sig = ref.sigma
+            if sig is None:
+                continue
+            cam = self._camera_params(c)
+            vi = np.setdiff1d(_variable_param_indices(self.cfg, ref.camera), holds.params[c])
+            vi = vi[~np.isnan(sig.params[vi])]
+            if prior.active[c][0] and vi.size and P.has_parameter_block(cam):
+                cost = IntrinsicsPriorCost(ref.camera.colmap_params(), vi,
+                                           prior.s0 / sig.params[vi])
+                self.keep.append(cost)
+                self.prior_blocks[(c, 0)] = P.add_residual_block(cost, None, [cam])
+            s = self._sensor(c)
+            if (prior.active[c][1] and s is not None and P.has_parameter_block(s)
+                    and not P.is_parameter_block_constant(s)):
+                sp = np.r_[sig.rotation, sig.translation]
+                w = np.where(np.isnan(sp), 0.0, prior.s0 / np.where(np.isnan(sp), 1.0, sp))
+                if not np.any(w):
+                    continue
+                cost = SensorPriorCost(A.rotation_matrix, np.asarray(A.translation),
+                                       ref.cam_from_rig.rotation_matrix,
+                                       np.asarray(ref.cam_from_rig.translation), w)
+                self.keep.append(cost)
+                self.prior_blocks[(c, 1)] = P.add_residual_block(cost, None, [s])
+
+    def drop_prior(self, c: int, group: int) -> None:
+        blk = self.prior_blocks.pop((c, group), None)
+        if blk is not None:
+            self.problem.remove_residual_block(blk)
+
+    def solve(self, log_path, log_parts: list):
+        """Ceres on the whole problem (`pyceres.solve`: it releases the GIL, so Ceres' threads
+        can evaluate the Python costs; pycolmap's own solve keeps the GIL and would deadlock)."""
+        so = ceres_solver_options(self.options, len(self.handover.frames), self.cfg)
+        summary = self.pyceres.SolverSummary()
+        with native_output_captured(log_path) as captured:
+            self.pyceres.solve(so, self.problem, summary)
+        log_parts += captured
+        if not summary.IsSolutionUsable():
+            raise EstimationError(f"Ceres batch adjustment failed: {summary.message}")
+        return summary
+
+
+def ceres_solver_options(ba_options, num_frames: int, cfg: CeresBatchConfig):
+    """pyceres.SolverOptions equal to what pycolmap's adjuster would use with `ba_options`
+    (every solver option copied by name) and the linear solver chosen by the number of
+    frames (`bundle_adjustment_options`; beyond `dense_schur_max_frames`: SPARSE_SCHUR)."""
+    import pyceres
+
+    src = ba_options.ceres.solver_options
+    so = pyceres.SolverOptions()
+    for name in dir(so):
+        if name.startswith("_") or name in ("callbacks", "summary") or not hasattr(src, name):
+            continue
+        v = getattr(src, name)
+        if callable(v):
+            continue
+        enum = getattr(pyceres, type(v).__name__, None)
+        setattr(so, name, enum.__members__[v.name] if hasattr(v, "name") and enum else v)
+    if num_frames > cfg.dense_schur_max_frames:
+        so.linear_solver_type = pyceres.LinearSolverType.SPARSE_SCHUR
+    else:
+        so.linear_solver_type = pyceres.LinearSolverType.DENSE_SCHUR
+    if so.num_threads < 1:
+        so.num_threads = os.cpu_count() or 1
+    so.minimizer_progress_to_stdout = False
+    so.logging_type = pyceres.LoggingType.SILENT
+    return so
+
+
+def _pyceres_loss(pyceres, cfg: CeresBatchConfig):
+    """The robust loss of the config as a pyceres loss (the one pycolmap uses)."""
+    scale = float(cfg.loss_scale_px)
+    return {"trivial": lambda: pyceres.TrivialLoss(), "huber": lambda: pyceres.HuberLoss(scale),
+            "cauchy": lambda: pyceres.CauchyLoss(scale),
+            "soft_l1": lambda: pyceres.SoftLOneLoss(scale)}[cfg.loss]()
+
+
+# ---------------------------------------------------------------------------- main entry
+def _holds_from(report: list[dict], rig) -> _Holds:
+    """Parameters with a prior that the data do not determine: intrinsics one by one; a
+    cam_from_rig only as a whole (pycolmap's pose block is held entirely or not at all) when
+    none of its six components with a prior is determined and all six have one."""
+    holds = _Holds.none(len(rig))
+    for c, rc in enumerate(rig.cameras):
+        mine = [e for e in report if e["camera"] == rc.name]
+        idx = [list(rc.camera.param_names).index(e["param"]) for e in mine
+               if e["group"] == "intrinsics" and e["determined"] is False]
+        holds.params[c] = np.array(sorted(idx), dtype=int)
+        rig_e = [e for e in mine if e["group"] == "cam_from_rig"]
+        if len(rig_e) == 6 and all(e["determined"] is False for e in rig_e):
+            holds.sensors.add(c)
+    return holds
+
+
+def _a_priori_sigma0(model, counts) -> float:
+    """Observation-weighted RMS of the cameras' pixel_sigma (px)."""
+    ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
+    n = np.asarray(counts, float)
+    return float(np.sqrt(np.sum(n * ps ** 2) / max(n.sum(), 1)))
+
+
+def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model, handover,
+                            cfg: CeresBatchConfig, datum: int, scale_cam, holds: _Holds,
+                            log_path, log_parts: list, rounds: list):
+    """Ceres solves; with a prior, its tests (`prior_tests`) and, while a group is flagged
+    (max |w| > rig_prior_flag) and `rig_prior_drop_flagged`, the group with the largest |w|
+    loses its residual block and Ceres re-solves (one group at a time: data snooping).
+    Returns (refined model, last Ceres summary, linearisation at the end, prior info)."""
+    info: dict = {"flag_threshold": cfg.rig_prior_flag, "dropped": [], "flagged": []}
+    while True:
+        cs = prob.solve(log_path, log_parts)
+        rounds.append({"method": "ceres",
+                       "iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
+                       "initial_cost": float(cs.initial_cost), "final_cost": float(cs.final_cost),
+                       **({"after_dropping": info["dropped"][-1]} if info["dropped"] else {})})
+        refined = read_back(model, handover, prob.rec)
+        with blas_threads(1):
+            lin = _linearize(refined, handover, cfg, datum, scale_cam, prior=prior, holds=holds)
+            cv = _covariance_from(lin, refined) if prior is not None else None
+        if prior is None:
+            return refined, cs, lin, info
+        tests = prior_tests(prior, refined.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
+        worst, flagged = None, []
+        for c, t in enumerate(tests):
+            for g, name in enumerate(("intrinsics", "cam_from_rig")):
+                grp = t[name]
+                if grp is None or grp["max_abs_w"] <= cfg.rig_prior_flag:
+                    continue
+                flagged.append(f"{t['camera']}.{name}")
+                if prior.active[c][g] and (worst is None or grp["max_abs_w"] > worst[2]):
+                    worst = (c, g, grp["max_abs_w"])
+        info["tests"], info["flagged"] = tests, flagged
+        if worst is None or not cfg.rig_prior_drop_flagged:
+            return refined, cs, lin, info
+        c, g, w = worst
+        prior.active[c][g] = False
+        prob.drop_prior(c, g)
+        info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
+        logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
+
+
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
-    """Calibrating batch BA of a SparseModel through pycolmap; returns the refined model with
-    covariances (see the module docstring for the gauge and the covariance conventions).
+    """Calibrating batch BA of a SparseModel: one Ceres problem (pycolmap's adjuster plus
+    mvba's residual blocks, `_CeresProblem`) solved to convergence; its solution is the result
+    and Ceres' final cost the reported cost. numpy computes the covariance at that solution.
+    See the module docstring for the gauge and the conventions.
 
     Raises `EstimationError` when Ceres fails or there is nothing to adjust.
     """
-    import pycolmap as pc
-
     cfg = config or CeresBatchConfig()
     cfg.validate()
-    times = {}
+    times: dict = {}
     t0 = time.perf_counter()
     handover = to_colmap(model, cfg.handover_options())
-    rec = handover.reconstruction
     times["handover_s"] = time.perf_counter() - t0
     if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
         raise EstimationError("no observation could be handed to COLMAP (all left out: "
@@ -1160,153 +1323,120 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
                           f"(handed over: {frames.tolist()[:10]}...)")
     scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
-
-    t1 = time.perf_counter()
     # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
-    gauss_newton = (cfg.far_point_resolve == "gauss_newton" and backend == "numpy"
-                    and cfg.far_point_rounds > 0)
-    options = bundle_adjustment_options(cfg, len(frames))
-    if gauss_newton:    # Ceres stops earlier; the Gauss-Newton round(s) finish the solve
-        _set_function_tolerance(options, cfg.gauss_newton_ceres_tolerance)
-    rebuild = False
-    ba_cfg = bundle_adjustment_config(handover, datum, scale_cam)
-    log_parts = []
-    rounds = []
-    n_far = int(np.count_nonzero(handover.far[handover.points]))
-    n_sphere = int(np.count_nonzero((handover.far & model.at_infinity())[handover.points]))
-    far_moves = []
-    current = None      # the estimate after a Gauss-Newton round (None: `rec` holds it)
-    lin_reuse = None    # linearisation of the last Gauss-Newton step (its S: the covariance)
-    t_gn = 0.0
-    work = handover     # the used observations (fewer after an outlier rejection)
-    reject_info = None
-    # a-priori sigma: observation-weighted RMS of the cameras' pixel_sigma
-    ps = np.array([rc.pixel_sigma for rc in model.rig.cameras])
-    n_handed = np.array(handover.used_per_camera, float)
-    s0_handed = float(np.sqrt(np.sum(n_handed * ps ** 2) / max(n_handed.sum(), 1)))
-    prior, prior_status = None, "none (rig_prior: none)"
-    if cfg.rig_prior == "rig_yaml":
-        if not any(rc.sigma is not None for rc in model.rig.cameras):
-            prior_status = "none (rig.yaml has no sigma blocks)"
-        elif not gauss_newton:
-            prior_status = ("not applied: needs far_point_resolve gauss_newton, the numpy "
-                            "covariance backend and a metric-baseline gauge")
-        else:
-            prior = RigPrior.from_rig(model.rig, s0_handed)
-            prior_status = "rig_yaml: " + ", ".join(
-                f"{rc.name} {'sigma' if rc.sigma is not None else 'none'}"
-                for rc in model.rig.cameras)
-    for r in range(1 + (cfg.far_point_rounds if n_sphere or gauss_newton else 0)):
-        if r > 0:   # re-estimate the far directions from the refined block, then re-solve
-            base = current if current is not None else read_back(model, handover, rec)
-            if gauss_newton and r == 1 and cfg.reject_sigma > 0:
-                floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
-                work, reject_info = reject_outliers(base, handover, cfg.reject_sigma,
-                                                    cfg.min_track_length, floor)
-            if n_sphere:
-                rows, dirs, sig = far_directions(base, work, with_sigma=True)
-                old = base.points[rows, :3] / np.linalg.norm(base.points[rows, :3], axis=1,
-                                                             keepdims=True)
-                ang = np.arccos(np.clip(np.sum(old * dirs, axis=1), -1.0, 1.0))
-                move = float(np.sqrt(np.mean((ang / np.maximum(sig, 1e-12)) ** 2)))
-                far_moves.append(move)
-                pts = base.points.copy()
-                pts[rows] = np.concatenate([dirs, np.zeros((len(rows), 1))], axis=1)
-                base = replace(base, points=pts)
-                for p, d in zip(rows.tolist(), dirs):
-                    rec.points3D[p + 1].xyz = handover.centre + handover.radius * d
-                if move < cfg.far_point_resolve_sigma and not gauss_newton:
-                    break       # directions updated, but they hardly moved: no re-solve
-            if gauss_newton:
-                t4 = time.perf_counter()
-                stepped, lin, cost0, costs = _gauss_newton_iterate(
-                    base, work, cfg, datum, scale_cam, prior)
-                cost = costs[-1]
-                t_gn += time.perf_counter() - t4
-                if lin is not None:
-                    current, lin_reuse = stepped, lin
-                    rounds.append({"method": "gauss_newton", "iterations": len(costs),
-                                   "initial_cost": cost0, "final_cost": cost,
-                                   "step_costs": costs})
-                    continue
-                logger.info("Gauss-Newton re-solve did not lower the cost (%s -> %s): "
-                            "Ceres re-solve", cost0, cost)
-                if current is not None:     # rec no longer holds the estimate: stop here
-                    current, lin_reuse = base, None
-                    break
-                work, reject_info = handover, None    # Ceres holds every observation
-                _set_function_tolerance(options, cfg.function_tolerance)
-                rebuild = True
-        with native_output_captured(log_path) as captured:
-            if r == 0 or rebuild:   # a re-solve reuses the problem: the held far points
-                ba = pc.create_default_ceres_bundle_adjuster(options, ba_cfg, rec)   # blocks,
-                rebuild = False     # (constant) read from rec's memory, updated in place
-            summary = ba.solve()
-        log_parts += captured
-        cs = summary.ceres_summary
-        rounds.append({"method": "ceres",
-                       "iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
-                       "initial_cost": float(cs.initial_cost),
-                       "final_cost": float(cs.final_cost)})
-        if not summary.is_solution_usable():
-            raise EstimationError(f"Ceres batch adjustment failed: {cs.message}")
-    prior_info = {"status": prior_status}
-    if prior is not None and lin_reuse is None:
-        prior_info["status"] = ("not applied: the Gauss-Newton step failed, Ceres' solution "
-                                "(without the prior) is the result")
-        prior = None
-    elif prior is not None:
-        current, lin_reuse, prior_info = _test_prior(prior, current, lin_reuse, work, cfg,
-                                                     datum, scale_cam, rounds, prior_info)
-    times["solve_s"] = time.perf_counter() - t1
-    if t_gn:
-        times["gauss_newton_s"] = t_gn
-
-    # ---- covariances
+    s0_handed = _a_priori_sigma0(model, handover.used_per_camera)
+    prior, prior_status = _make_prior(model, cfg, scale_cam, s0_handed)
     C = len(model.rig)
-    F = model.num_frames
+    holds, start_report = _Holds.none(C), None
+    t1 = time.perf_counter()
+    if prior is not None and cfg.hold_undetermined:
+        with blas_threads(1):
+            lin0 = _linearize(model, handover, cfg, datum, scale_cam, prior=prior)
+            cv0 = _covariance_from(lin0, model)
+        start_report = determinacy(lin0, cv0.full, model.rig, prior, s0_handed,
+                                   cfg.determined_ratio)
+        holds = _holds_from(start_report, model.rig)
+        times["determinacy_s"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    log_parts: list = []
+    rounds: list = []
+    prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
+    refined, cs, lin, prior_info = _solve_with_prior_tests(
+        prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
+    reject_info = "none"
+    rejected = np.zeros(len(model.obs_frame), bool)
+    if cfg.reject_sigma > 0:
+        floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
+        worked, reject_info = reject_outliers(refined, handover, cfg.reject_sigma,
+                                              cfg.min_track_length, floor)
+        if reject_info["rejected"]:
+            rejected = handover.obs_used & ~worked.obs_used
+            handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
+            prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
+            refined, cs, lin, prior_info = _solve_with_prior_tests(
+                prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
+                log_parts, rounds)
+    times["solve_s"] = time.perf_counter() - t2
+    prior_info["status"] = prior_status
+    if prior is not None:
+        prior_info["prior_observations"] = _prior_observation_count(prior, refined.rig, lin)
+    cov_result = _covariances(refined, model, handover, prob, lin, cfg, backend, datum,
+                              scale_cam, frames, cs, times, log_path, log_parts, prior,
+                              prior_info, rounds)
+    refined, pose_cov, intr_cov, rig_cov, cov_info, stats = cov_result
+    calib = _calibration_report(lin, cov_info, refined.rig, prior, holds, start_report, cfg)
+    times["total_s"] = time.perf_counter() - t0
+    summary = _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, datum,
+                       scale_cam, stats, cov_info, calib, times)
+    refined.meta = dict(model.meta)
+    refined.meta["ceres_batch"] = {k: v for k, v in summary.items() if k != "handover"}
+    return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
+                            intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
+                            pose_cov=pose_cov, summary=summary, log="".join(log_parts),
+                            obs_used=handover.obs_used, obs_rejected=rejected)
+
+
+def _make_prior(model, cfg: CeresBatchConfig, scale_cam, s0: float):
+    """(RigPrior or None, status string) of the config and the rig's sigma blocks."""
+    if cfg.rig_prior != "rig_yaml":
+        return None, "none (rig_prior: none)"
+    if not any(rc.sigma is not None for rc in model.rig.cameras):
+        return None, "none (rig.yaml has no sigma blocks)"
+    if scale_cam is None:
+        return None, "not applied: a one-camera rig has no metric-baseline gauge"
+    status = "rig_yaml: " + ", ".join(f"{rc.name} {'sigma' if rc.sigma is not None else 'none'}"
+                                      for rc in model.rig.cameras)
+    return RigPrior.from_rig(model.rig, s0), status
+
+
+def _prior_observation_count(prior: RigPrior, rig, lin: _Linearization) -> int:
+    n = 0
+    for c in range(len(rig)):
+        ti, tp = prior.terms(rig, c, lin.intr[c][1], lin.sensor_col[c] >= 0)
+        n += (int(np.count_nonzero(ti[1])) if ti is not None else 0) + \
+            (int(np.count_nonzero(np.any(tp[1] != 0, axis=1))) if tp is not None else 0)
+    return n
+
+
+def _unknowns(lin: _Linearization, handover: Handover) -> int:
+    """Unknowns of the problem: the reduced system's plus 3 per point (2 per far point)."""
+    far = handover.far[handover.points]
+    return int(lin.S.shape[0] + 3 * np.count_nonzero(~far) + 2 * np.count_nonzero(far))
+
+
+def _covariances(refined, model, handover, prob, lin, cfg, backend, datum, scale_cam, frames,
+                 cs, times, log_path, log_parts, prior, prior_info, rounds):
+    """Covariances at Ceres' solution (numpy: `_covariance_from` of the final linearisation;
+    or pycolmap's estimator) and the fit statistics. Returns (refined with pose_cov and the
+    posterior sigma blocks, pose_cov, intr_cov, rig_cov, cov_info, stats)."""
+    import pycolmap as pc
+
+    C, F = len(model.rig), model.num_frames
     pose_cov = np.full((F, 6, 6), np.nan)
     intr_cov: list = [None] * C
     rig_cov: list = [None] * C
-    cov_info = {"estimated": False}
-    t2 = time.perf_counter()
-    refined = current if current is not None else read_back(model, handover, rec)
-    times["read_back_s"] = time.perf_counter() - t2
-    resid = _residual_sigma0(refined, work)
-    n_used = np.array(work.used_per_camera, float)
-    s0_prior = float(np.sqrt(np.sum(n_used * ps ** 2) / max(n_used.sum(), 1)))
-    n_obs = 2 * int(n_used.sum())
-    n_unknowns = 6 * (len(frames) - 1) + 3 * (len(handover.points) - n_far)
-    for rc in model.rig.cameras:
-        n_unknowns += len(_variable_param_indices(cfg, rc.camera))
-    if cfg.refine_cam_from_rig:
-        n_unknowns += 6 * max(C - 1 - (1 if scale_cam is not None else 0), 0)
-    n_prior = 0
-    if prior is not None and lin_reuse is not None:
-        for c in range(C):
-            ti, tp = prior.terms(refined.rig, c, lin_reuse.intr[c][1],
-                                 lin_reuse.sensor_col[c] >= 0)
-            n_prior += (int(np.count_nonzero(ti[1])) if ti is not None else 0) + \
-                (int(np.count_nonzero(np.any(tp[1] != 0, axis=1))) if tp is not None else 0)
-        prior_info["prior_observations"] = n_prior
-    redundancy = n_obs + n_prior - n_unknowns
-    final_cost = float(rounds[-1]["final_cost"])
+    cov_info: dict = {"estimated": False}
+    resid = _residual_sigma0(refined, handover)
+    s0_prior = _a_priori_sigma0(model, handover.used_per_camera)
+    n_obs = 2 * int(sum(handover.used_per_camera))
+    n_prior = prior_info.get("prior_observations", 0) if prior is not None else 0
+    redundancy = n_obs + n_prior - _unknowns(lin, handover)
+    final_cost = float(cs.final_cost)
     s0_post = float(math.sqrt(2.0 * final_cost / redundancy)) if redundancy > 0 else None
+    s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
+    t3 = time.perf_counter()
     if cfg.covariance and backend == "numpy":
-        t3 = time.perf_counter()
-        s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
         try:
             with blas_threads(1):   # small dense algebra: extra BLAS threads only spin
-                if lin_reuse is not None:   # S of the Gauss-Newton step, one step before
-                    cv = _covariance_from(lin_reuse, refined, frames)
-                else:
-                    cv = covariance_numpy(refined, work, cfg, datum, scale_cam, prior, frames)
+                cv = _covariance_from(lin, refined, frames)
             s2 = s0 * s0
             pose_cov = cv.pose * s2
             pose_cov[datum] = 0.0
             intr_cov = [None if x is None else x * s2 for x in cv.intrinsics]
             rig_cov = [None if x is None else x * s2 for x in cv.cam_from_rig]
+            cov_info["full_unit"] = cv.full
             cov_info["trajectory_scale_sigma"] = {
                 "relative": s0 * math.sqrt(cv.scale_var),
                 "relative_a_posteriori": (s0_post * math.sqrt(cv.scale_var)
@@ -1315,95 +1445,171 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                               "rig centres from their mean (first order: the Sim3 scale "
                               "against any reference)"}
             cov_info.update(estimated=True, sigma0_px=s0, variance_factor=cfg.variance_factor,
-                            backend="numpy (mvba camera Jacobians, Schur complement)")
+                            backend="numpy (mvba camera Jacobians at Ceres' solution, Schur "
+                                    "complement)")
         except EstimationError as e:
             cov_info["error"] = str(e)
             logger.warning("covariance: %s", e)
-        times["covariance_s"] = time.perf_counter() - t3
     elif cfg.covariance:
-        t3 = time.perf_counter()
-        s0 = s0_prior if cfg.variance_factor == "a_priori" or s0_post is None else s0_post
-        copt = pc.BACovarianceOptions()
-        copt.params = pc.BACovarianceOptionsParams.ALL
-        copt.damping = float(cfg.covariance_damping)
-        custom = []
-        var_frames = [int(f) for f in frames if int(f) != datum]
-        for f in var_frames:
-            pp = pc.ExperimentalPoseParam()
-            pp.image_id = int(f) * C + 1
-            # the frame's 7-vector pose block [qx qy qz qw tx ty tz]; the binding takes the
-            # block's start address through a view of its first 4 values
-            pp.cam_from_world = rec.frames[f + 1].rig_from_world.params[:4]
-            custom.append(pp)
-        copt.experimental_custom_poses = custom
-        with native_output_captured(log_path) as captured:
-            try:
-                bac = pc.estimate_ba_covariance(copt, rec, ba)
-            except Exception as e:  # pycolmap raises ValueError/RuntimeError on check failures
-                bac = None
-                cov_info["error"] = f"{type(e).__name__}: {e}"
-        log_parts += captured
-        if bac is None:
-            cov_info.setdefault("error", "pycolmap covariance estimation failed (the problem "
-                                "is rank deficient: a gauge freedom or a degenerate block)")
-            logger.warning("covariance: %s", cov_info["error"])
-        else:
-            cov_info.update(estimated=True, sigma0_px=s0,
-                            variance_factor=cfg.variance_factor,
-                            backend="pycolmap estimate_ba_covariance (experimental_custom_poses)",
-                            trajectory_scale_sigma="not available: pycolmap's estimator gives "
-                            "marginal pose blocks only (the numpy backend gives it)")
-            s2 = s0 * s0
-            A = colmap_rig_frame_offset(model.rig)
-            Ad = adjoint(A.inverse())
-            for f in var_frames:
-                Cq = bac.get_cam_cov_from_world(int(f) * C + 1)
-                if Cq is None or np.shape(Cq) != (6, 6):
-                    continue
-                pose_c = from_colmap_rigid(rec.frames[f + 1].rig_from_world)
-                J = Ad @ ceres_to_left_jacobian(pose_c.translation)
-                pose_cov[f] = s2 * J @ np.asarray(Cq) @ J.T
-            pose_cov[datum] = 0.0
-            sensors = rec.rigs[1].non_ref_sensors
-            for c in range(C):
-                cam = rec.cameras[c + 1]
-                vi = _variable_param_indices(cfg, model.rig.cameras[c].camera)
-                Ci = bac.get_other_params_cov(cam.params) if vi.size else None
-                if Ci is not None and np.shape(Ci) == (vi.size, vi.size):
-                    full = np.zeros((len(cam.params), len(cam.params)))
-                    full[np.ix_(vi, vi)] = s2 * np.asarray(Ci)
-                    intr_cov[c] = full
-                if c == 0 or c == scale_cam or not cfg.refine_cam_from_rig:
-                    continue
-                sp = sensors[_sensor(pc, c)]
-                Cs = bac.get_other_params_cov(sp.params)
-                if Cs is not None and np.shape(Cs) == (6, 6):
-                    J = ceres_to_left_jacobian(np.asarray(sp.translation))
-                    rig_cov[c] = s2 * J @ np.asarray(Cs) @ J.T
-        times["covariance_s"] = time.perf_counter() - t3
+        pose_cov, intr_cov, rig_cov = _pycolmap_covariance(
+            pc, model, prob, cfg, frames, datum, scale_cam, s0, cov_info, log_path, log_parts)
+    times["covariance_s"] = time.perf_counter() - t3
     refined.pose_cov = pose_cov if cov_info["estimated"] else None
     if cov_info["estimated"]:
         refined = replace(refined, rig=posterior_sigma(refined.rig, model.rig, intr_cov, rig_cov))
-    times["total_s"] = time.perf_counter() - t0
+    stats = {"sigma0_a_priori_px": s0_prior, "sigma0_a_posteriori_px": s0_post,
+             "redundancy": int(redundancy), "residuals_after": resid,
+             "final_cost": final_cost}
+    return refined, pose_cov, intr_cov, rig_cov, cov_info, stats
 
+
+def _pycolmap_covariance(pc, model, prob, cfg, frames, datum, scale_cam, s0, cov_info,
+                         log_path, log_parts):
+    """pycolmap's estimate_ba_covariance at the solution (experimental_custom_poses: one pose
+    block per frame), mapped to mvba's tangents. It runs on a plain pycolmap problem of the
+    solved reconstruction (its estimator needs the standard BA structure): the tracked
+    observations only, far points constant -- stated in `cov_info`. Returns (pose_cov,
+    intr_cov, rig_cov)."""
+    C, F = len(model.rig), model.num_frames
+    rec = prob.rec
+    ho = prob.handover
+    bcfg = bundle_adjustment_config(ho, datum, scale_cam)
+    for p in ho.points[ho.far[ho.points]].tolist():
+        if rec.points3D[p + 1].track.length() > 0:
+            bcfg.add_constant_point(p + 1)
+    plain = pc.create_default_ceres_bundle_adjuster(prob.options, bcfg, rec)
+    n_wide = int(np.count_nonzero(ho.obs_wide)) if ho.obs_wide is not None else 0
+    cov_info["pycolmap_problem"] = (f"tracked observations only ({n_wide} wide observations "
+                                    "left out), far points held: approximate where those exist")
+    pose_cov = np.full((F, 6, 6), np.nan)
+    intr_cov: list = [None] * C
+    rig_cov: list = [None] * C
+    copt = pc.BACovarianceOptions()
+    copt.params = pc.BACovarianceOptionsParams.ALL
+    copt.damping = float(cfg.covariance_damping)
+    custom = []
+    var_frames = [int(f) for f in frames if int(f) != datum]
+    for f in var_frames:
+        pp = pc.ExperimentalPoseParam()
+        pp.image_id = int(f) * C + 1
+        # the frame's 7-vector pose block [qx qy qz qw tx ty tz]; the binding takes the
+        # block's start address through a view of its first 4 values
+        pp.cam_from_world = rec.frames[f + 1].rig_from_world.params[:4]
+        custom.append(pp)
+    copt.experimental_custom_poses = custom
+    with native_output_captured(log_path) as captured:
+        try:
+            bac = pc.estimate_ba_covariance(copt, rec, plain)
+        except Exception as e:  # pycolmap raises ValueError/RuntimeError on check failures
+            bac = None
+            cov_info["error"] = f"{type(e).__name__}: {e}"
+    log_parts += captured
+    if bac is None:
+        cov_info.setdefault("error", "pycolmap covariance estimation failed (the problem "
+                            "is rank deficient: a gauge freedom or a degenerate block)")
+        logger.warning("covariance: %s", cov_info["error"])
+        return pose_cov, intr_cov, rig_cov
+    cov_info.update(estimated=True, sigma0_px=s0, variance_factor=cfg.variance_factor,
+                    backend="pycolmap estimate_ba_covariance (experimental_custom_poses)",
+                    trajectory_scale_sigma="not available: pycolmap's estimator gives "
+                    "marginal pose blocks only (the numpy backend gives it)")
+    s2 = s0 * s0
+    A = colmap_rig_frame_offset(model.rig)
+    Ad = adjoint(A.inverse())
+    for f in var_frames:
+        Cq = bac.get_cam_cov_from_world(int(f) * C + 1)
+        if Cq is None or np.shape(Cq) != (6, 6):
+            continue
+        pose_c = from_colmap_rigid(rec.frames[f + 1].rig_from_world)
+        J = Ad @ ceres_to_left_jacobian(pose_c.translation)
+        pose_cov[f] = s2 * J @ np.asarray(Cq) @ J.T
+    pose_cov[datum] = 0.0
+    sensors = rec.rigs[1].non_ref_sensors
+    for c in range(C):
+        cam = rec.cameras[c + 1]
+        vi = _variable_param_indices(cfg, model.rig.cameras[c].camera)
+        Ci = bac.get_other_params_cov(cam.params) if vi.size else None
+        if Ci is not None and np.shape(Ci) == (vi.size, vi.size):
+            full = np.zeros((len(cam.params), len(cam.params)))
+            full[np.ix_(vi, vi)] = s2 * np.asarray(Ci)
+            intr_cov[c] = full
+        if c == 0 or c == scale_cam or not cfg.refine_cam_from_rig:
+            continue
+        sp = sensors[_sensor(pc, c)]
+        Cs = bac.get_other_params_cov(sp.params)
+        if Cs is not None and np.shape(Cs) == (6, 6):
+            J = ceres_to_left_jacobian(np.asarray(sp.translation))
+            rig_cov[c] = s2 * J @ np.asarray(Cs) @ J.T
+    return pose_cov, intr_cov, rig_cov
+
+
+def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, cfg) -> dict:
+    """comparison.json's self-calibration section: per calibration parameter whether the data
+    determine it (at the end: the final covariance; held ones: the check at the start)."""
+    out = {"determined_ratio": cfg.determined_ratio,
+           "rule": "determined: a-posteriori sigma (data + prior) <= determined_ratio x the "
+                   "prior's sigma (the data carry at least as much information as the prior)",
+           "hold_undetermined": cfg.hold_undetermined, "parameters": [], "held": []}
+    if cov_info.get("full_unit") is None:
+        out["status"] = "not available (no numpy covariance)"
+        return out
+    final = determinacy(lin, cov_info.pop("full_unit"), rig, prior, cov_info["sigma0_px"],
+                        cfg.determined_ratio)
+    for e in final:
+        e["status"] = "estimated"
+        if e["determined"] is False:
+            e["status"] = "estimated with its prior (not determined by the data"
+            e["status"] += "; cam_from_rig is held only as a whole)" \
+                if e["group"] == "cam_from_rig" else ")"
+        elif e["determined"] is None:
+            e["status"] = "estimated from the data alone (no prior)"
+    out["parameters"] = final
+    for c, rc in enumerate(rig.cameras):
+        names = [rc.camera.param_names[i] for i in holds.params[c].tolist()]
+        if c in holds.sensors:
+            names += [f"{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        for n in names:
+            grp = "cam_from_rig" if n in ("rx", "ry", "rz", "tx", "ty", "tz") and \
+                c in holds.sensors else "intrinsics"
+            at_start = next((e for e in (start_report or []) if e["camera"] == rc.name
+                             and e["param"] == n and e["group"] == grp), None)
+            out["held"].append({"camera": rc.name, "group": grp, "param": n,
+                                "status": "held at the calibration (not determined by the "
+                                          "data at the incremental solution)",
+                                "sigma_ratio_at_start": at_start and at_start["sigma_ratio"],
+                                "sigma_prior": at_start and at_start["sigma_prior"]})
+    out["status"] = "ok"
+    return out
+
+
+def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, datum,
+             scale_cam, stats, cov_info, calib, times) -> dict:
     held = {model.rig.cameras[0].name: "reference sensor (defines the COLMAP rig frame)"}
     if scale_cam is not None:
         held[model.rig.cameras[scale_cam].name] = "scale camera (metric baseline held)"
     if not cfg.refine_cam_from_rig:
         for rc in model.rig.cameras[1:]:
             held.setdefault(rc.name, "cam_from_rig not refined (config)")
-    result_summary = {
+    for e in calib.get("held", []):
+        if e["group"] == "cam_from_rig":
+            held.setdefault(e["camera"], "not determined by the data (calibration held)")
+    n_far = int(np.count_nonzero(handover.far[handover.points]))
+    return {
+        "solver": "ceres (pycolmap's adjuster + mvba's residual blocks, one problem)",
         "termination": str(cs.termination_type).split(".")[-1],
         "message": cs.message,
         "iterations": int(sum(r["iterations"] for r in rounds)),
         "rounds": rounds,
-        "far_points_held": n_far,
-        "far_direction_moves_rms_sigma": far_moves,
+        "far_points_as_directions": n_far,
+        "wide_observations": int(np.count_nonzero(handover.obs_wide))
+        if handover.obs_wide is not None else 0,
+        "wide_observations_not_in_problem": int(prob.wide_left_out),
         "initial_cost": float(rounds[0]["initial_cost"]),
-        "final_cost": final_cost,
-        "far_point_resolve": "gauss_newton" if gauss_newton else "ceres",
-        "outlier_rejection": reject_info if reject_info is not None else "none",
+        "final_cost": stats["final_cost"],
+        "cost": "Ceres' final cost 0.5 sum rho(|r|^2) of reprojections (px) and prior",
+        "outlier_rejection": reject_info,
         "rig_prior": prior_info,
+        "self_calibration": calib,
         "num_residuals": int(cs.num_residuals),
         "num_threads_used": int(cs.num_threads_used),
         "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
@@ -1416,17 +1622,11 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         "scale_camera": model.rig.cameras[scale_cam].name if scale_cam is not None else None,
         "held_cameras": held,
         "loss": cfg.loss, "loss_scale_px": cfg.loss_scale_px,
-        "sigma0_a_priori_px": s0_prior,
-        "sigma0_a_posteriori_px": s0_post,
-        "redundancy": int(redundancy),
-        "residuals_after": resid,
+        "sigma0_a_priori_px": stats["sigma0_a_priori_px"],
+        "sigma0_a_posteriori_px": stats["sigma0_a_posteriori_px"],
+        "redundancy": stats["redundancy"],
+        "residuals_after": stats["residuals_after"],
         "covariance": cov_info,
         "handover": handover.report(),
         "times": times,
     }
-    refined.meta = dict(model.meta)
-    refined.meta["ceres_batch"] = {k: v for k, v in result_summary.items() if k != "handover"}
-    return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
-                            intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
-                            pose_cov=pose_cov, summary=result_summary, log="".join(log_parts),
-                            obs_used=work.obs_used)

@@ -74,6 +74,10 @@ LEFT_OUT_REASONS = (
     "predicted_beyond_colmap_limit",  # the point, as estimated, lies beyond that angle
     "duplicate_in_image",             # second observation of one point in one image
     "track_too_short",                # fewer than min_track_length usable observations left
+    "ray_beyond_camera_model",        # wide_rays "separate": observed ray beyond the camera's range
+    "predicted_beyond_camera_model",  # wide_rays "separate": the estimate beyond the model's
+                                      # one-to-one range (`model_angle_limit`)
+    "rejected_as_outlier",            # the caller's `exclude` (a rejection step)
 )
 
 
@@ -87,6 +91,13 @@ class HandoverOptions:
     min_track_length: int = 2           # points with fewer usable observations are left out
     image_ext: str = ".png"             # suffix of image names "<camera>/<frame><ext>"
     triangulate_at_infinity: bool = False  # hand over points at infinity with parallax as finite
+    # observations beyond max_ray_angle_deg: "leave_out" (counted; COLMAP files) or "separate":
+    # used, kept out of the reconstruction's tracks (`Handover.obs_wide`) for a solver that
+    # projects them with mvba's camera model (the batch BA), if that model's range holds them
+    wide_rays: Literal["leave_out", "separate"] = "leave_out"
+    # world of the reconstruction: "model" (mvba's) or "centre" (shifted by `Handover.origin`,
+    # the centre of the handed-over rig positions: far points then lie on spheres about it)
+    world_origin: Literal["model", "centre"] = "model"
 
     def validate(self) -> None:
         from mvba.errors import ConfigError
@@ -99,6 +110,12 @@ class HandoverOptions:
                               f"{self.far_point_distance}, {self.far_point_radius}")
         if self.min_track_length < 1:
             raise ConfigError(f"min_track_length must be >= 1, found {self.min_track_length}")
+        if self.wide_rays not in ("leave_out", "separate"):
+            raise ConfigError(f"wide_rays must be 'leave_out' or 'separate', found "
+                              f"{self.wide_rays!r}")
+        if self.world_origin not in ("model", "centre"):
+            raise ConfigError(f"world_origin must be 'model' or 'centre', found "
+                              f"{self.world_origin!r}")
 
 
 @dataclass
@@ -118,6 +135,10 @@ class Handover:
     camera_names: list[str]
     options: HandoverOptions = field(default_factory=HandoverOptions)
     triangulated: np.ndarray | None = None  # (P,) bool: at infinity, handed over finite (free)
+    obs_wide: np.ndarray | None = None    # (O,) bool: used, beyond the COLMAP limit, not in tracks
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # model world = rec + origin
+    obs_ray_angle_deg: np.ndarray | None = None  # (O,) observed ray angle off the axis (NaN: none)
+    obs_camera: np.ndarray | None = None  # (O,) camera of each observation
 
     @property
     def num_cameras(self) -> int:
@@ -147,7 +168,24 @@ class Handover:
             "observations_used_total": int(sum(self.used_per_camera)),
             "observations_left_out": left,
             "observations_left_out_total": total_left,
+            "wide_rays": self.options.wide_rays,
+            "observations_wide": dict(zip(self.camera_names, map(int, self.wide_per_camera()))),
+            "observations_used_beyond_90deg": self.used_beyond(90.0),
         }
+
+    def wide_per_camera(self) -> list[int]:
+        """Used observations beyond the COLMAP limit (wide_rays "separate"), per camera."""
+        if self.obs_wide is None:
+            return [0] * self.num_cameras
+        return np.bincount(self.obs_camera[self.obs_wide],
+                           minlength=self.num_cameras).astype(int).tolist()
+
+    def used_beyond(self, angle_deg: float) -> int:
+        """Used observations whose observed ray is more than `angle_deg` off the axis."""
+        if self.obs_ray_angle_deg is None:
+            return 0
+        with np.errstate(invalid="ignore"):
+            return int(np.count_nonzero(self.obs_used & (self.obs_ray_angle_deg > angle_deg)))
 
 
 # ---------------------------------------------------------------------------- conversions
@@ -212,11 +250,14 @@ def _ray_angle_deg(rays: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- to COLMAP
-def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
+def to_colmap(model, options: HandoverOptions | None = None,
+              exclude: np.ndarray | None = None) -> Handover:
     """Hand a `SparseModel` to pycolmap (see the module docstring for every decision).
 
-    Raises `InputError` when no frame set is registered. Observations that cannot be used are
-    counted, never silently dropped (`Handover.left_out`, `Handover.report()`).
+    `exclude` (O,) bool: observations the caller leaves out (counted as
+    ``rejected_as_outlier``). Raises `InputError` when no frame set is registered. Observations
+    that cannot be used are counted, never silently dropped (`Handover.left_out`,
+    `Handover.report()`).
     """
     pc = _pycolmap()
     opt = options or HandoverOptions()
@@ -255,6 +296,7 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
         Y = X[:, :3] / X[:, 3:4]
     beyond = finite_pt & ~at_inf & (np.linalg.norm(Y - centre, axis=1) > opt.far_point_distance)
     direction = _unit(np.where(finite_pt[:, None], X[:, :3], 1.0))
+    origin = centre.copy() if opt.world_origin == "centre" else np.zeros(3)
     Y = np.where(at_inf[:, None], centre + R_far * direction, Y)
 
     # ---- observations: checks in the order of LEFT_OUT_REASONS
@@ -281,7 +323,12 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
         if np.any(m):
             rays[m] = rig.cameras[c].camera.unproject(px[m])
     obs_angle[reason < 0] = _ray_angle_deg(rays[reason < 0])
-    mark(obs_angle > limit, 3)
+    separate = opt.wide_rays == "separate"
+    cam_limit = np.array([np.degrees(rc.camera.max_ray_angle) for rc in rig.cameras])
+    if separate:    # beyond the COLMAP limit: solved with mvba's model, within its range
+        mark(~(obs_angle <= cam_limit[oc]), 7)
+    else:
+        mark(obs_angle > limit, 3)
     triangulated = np.zeros(P, bool)
     if opt.triangulate_at_infinity and np.any(at_inf):
         rows, Yt = triangulate_points_at_infinity(model, reason < 0, rays, centre,
@@ -297,7 +344,15 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
         # camera c from cam0 = cam_from_rig[c] @ A^-1
         S = rig.cameras[c].cam_from_rig @ A.inverse()
         pred_angle[m] = _ray_angle_deg(Xr @ S.rotation_matrix.T + S.translation)
-    mark(~(pred_angle <= limit), 4)
+    if separate:    # the estimate may lie a little past the field of view: within the
+        # model's one-to-one range its formula still holds it (the observation is inside)
+        model_limit = np.array([np.degrees(rc.camera.model_angle_limit)
+                                for rc in rig.cameras])
+        mark(~(pred_angle <= model_limit[oc]), 8)
+    else:
+        mark(~(pred_angle <= limit), 4)
+    if exclude is not None:
+        mark(np.asarray(exclude, bool), 9)
     # duplicates: same (frame, camera, point) among the still-usable ones
     ok = np.flatnonzero(reason < 0)
     if ok.size:
@@ -311,6 +366,11 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     counts = np.bincount(op[ok], minlength=P)
     mark(counts[op] < opt.min_track_length, 6)
     used = reason < 0
+    wide = used & ((obs_angle > limit) | (pred_angle > limit)) if separate else np.zeros(O, bool)
+    if separate:    # COLMAP needs >= 2 track elements: a point left with one is wide entirely
+        n_track = np.bincount(op[used & ~wide], minlength=P)
+        wide |= used & (n_track[op] == 1)
+    in_tracks = used & ~wide
 
     left_out = {r: np.bincount(oc[reason == k], minlength=C).astype(int).tolist()
                 for k, r in enumerate(LEFT_OUT_REASONS)}
@@ -325,7 +385,7 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
 
     image_id = np.where(used, of * C + oc + 1, 0)
     point2D_idx = np.full(O, -1, dtype=np.int64)
-    u_idx = np.flatnonzero(used)
+    u_idx = np.flatnonzero(in_tracks)
     order = u_idx[np.lexsort((op[u_idx], image_id[u_idx]))]
     img_sorted = image_id[order]
     starts = np.flatnonzero(np.r_[True, img_sorted[1:] != img_sorted[:-1]]) if order.size else \
@@ -341,7 +401,8 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
     ext = opt.image_ext
     for f in frames:
         fr = pc.Frame(frame_id=int(f) + 1, rig_id=1)
-        fr.rig_from_world = pc.Rigid3d(pc.Rotation3d(Rc[f]), tc[f])
+        # X_cam0 = Rc (Y' + origin) + tc: the shifted world's translation is tc + Rc origin
+        fr.rig_from_world = pc.Rigid3d(pc.Rotation3d(Rc[f]), tc[f] + Rc[f] @ origin)
         for c in range(C):
             fr.add_data_id(pc.data_t(sensor_id=_sensor(pc, c), id=int(f) * C + c + 1))
         rec.add_frame(fr)
@@ -358,7 +419,7 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
             im.frame_id = int(f) + 1
             rec.add_image(im)
 
-    pts_used = np.flatnonzero(np.bincount(op[used], minlength=P) > 0)
+    pts_used = np.flatnonzero(np.bincount(op[used], minlength=P) > 0)   # wide ones too
     by_point = u_idx[np.argsort(op[u_idx], kind="stable")]
     p_sorted = op[by_point]
     p_starts = np.searchsorted(p_sorted, pts_used)
@@ -370,13 +431,15 @@ def to_colmap(model, options: HandoverOptions | None = None) -> Handover:
         add = tr.add_element
         for o in by_point[s:e].tolist():
             add(iids[o], kidx[o])
-        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p], track=tr))
+        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p] - origin, track=tr))
 
     return Handover(reconstruction=rec, frames=frames, points=pts_used, far=far, centre=centre,
                     radius=R_far, obs_used=used, obs_image_id=image_id,
                     obs_point2D_idx=point2D_idx, left_out=left_out,
                     used_per_camera=used_per_camera, camera_names=list(names), options=opt,
-                    triangulated=triangulated)
+                    triangulated=triangulated, obs_wide=wide, origin=origin,
+                    obs_ray_angle_deg=np.where(np.isfinite(obs_angle), obs_angle, np.nan),
+                    obs_camera=oc.copy())
 
 
 def triangulate_points_at_infinity(model, usable: np.ndarray, rays: np.ndarray,
@@ -480,13 +543,15 @@ def read_back(model, handover: Handover, rec=None):
     A_inv = colmap_rig_frame_offset(model.rig).inverse()
     R = model.rig_from_world_R.copy()
     t = model.rig_from_world_t.copy()
+    o = np.asarray(handover.origin, float)
     for f in handover.frames:
         fr = rec.frames[int(f) + 1]
         pose = A_inv @ from_colmap_rigid(fr.rig_from_world)
-        R[f], t[f] = pose.rotation_matrix, pose.translation
+        # shifted world: X_rig = R (X - o) + t' = R X + (t' - R o)
+        R[f], t[f] = pose.rotation_matrix, pose.translation - pose.rotation_matrix @ o
     X = model.points.copy()
     if len(handover.points):
-        Y = np.array([rec.points3D[int(p) + 1].xyz for p in handover.points])
+        Y = np.array([rec.points3D[int(p) + 1].xyz for p in handover.points]) + o
         rel = Y - handover.centre
         far = handover.far[handover.points]
         was_inf = model.at_infinity()[handover.points]

@@ -1,0 +1,229 @@
+"""Residual blocks that mvba adds to the Ceres problem of pycolmap's bundle adjuster.
+
+pycolmap builds the reprojection residuals of every observation in the reconstruction's tracks
+(its C++ cost functions, COLMAP's camera models: x/z projection, so rays within
+`HandoverOptions.max_ray_angle_deg` only). In the same `pyceres.Problem` mvba adds
+
+- `WideRayCost`: one observation beyond that limit (up to and beyond 90 deg), projected with
+  mvba's own camera model (which holds the whole field of view), on the same parameter blocks
+  (point, frame's ``rig_from_world``, camera's ``sensor_from_rig``, camera parameters);
+- `IntrinsicsPriorCost`, `SensorPriorCost`: the calibration prior (rig.yaml's ``sigma`` blocks)
+  as a-priori observations ``s0 (x - x_calib) / sigma`` (pixel units, like the reprojections).
+
+Parameter blocks are pycolmap's: a point ``xyz`` (3), a pose ``[qx qy qz qw tx ty tz]`` (7,
+quaternion manifold: ``q' = exp(delta) q`` on the left), camera parameters in COLMAP's pixel
+convention. Jacobians are analytic w.r.t. the ambient parameters: for a quaternion the left
+rotation increment ``omega = G(q) dq`` (`quaternion_left_jacobian`) on the tangent space.
+Python costs are evaluated per call (~10-30 us); only the few wide observations and the priors
+use them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyceres
+
+__all__ = ["quaternion_left_jacobian", "quat_matrix", "WideRayCost", "IntrinsicsPriorCost",
+           "SensorPriorCost"]
+
+
+def quat_matrix(q) -> np.ndarray:
+    """Rotation matrix (3,3) of a unit quaternion ``[x, y, z, w]`` (COLMAP/Eigen order)."""
+    x, y, z, w = (float(v) for v in q)
+    n = 1.0 / (x * x + y * y + z * z + w * w)
+    x2, y2, z2 = 2 * x * n, 2 * y * n, 2 * z * n
+    return np.array([
+        [1 - y * y2 - z * z2, x * y2 - w * z2, x * z2 + w * y2],
+        [x * y2 + w * z2, 1 - x * x2 - z * z2, y * z2 - w * x2],
+        [x * z2 - w * y2, y * z2 + w * x2, 1 - x * x2 - y * y2]])
+
+
+def quaternion_left_jacobian(q) -> np.ndarray:
+    """G (3,4): the left rotation increment ``omega`` (``R' = exp(omega) R``) of a change ``dq``
+    of the unit quaternion ``q = [x, y, z, w]`` tangent to the unit sphere:
+    ``omega = 2 vec(dq q*) = 2 (w I + [v]x) dq_v - 2 v dq_w`` (G q = 0)."""
+    x, y, z, w = (2.0 * float(v) for v in q)
+    return np.array([[w, -z, y, -x], [z, w, -x, -y], [-y, x, w, -z]])
+
+
+def _skew(v) -> np.ndarray:
+    x, y, z = (float(a) for a in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+class _CameraCache:
+    """mvba camera of one rig camera at the current COLMAP-convention parameters (rebuilt only
+    when they change: all wide observations of a camera share one evaluation point)."""
+
+    def __init__(self, camera):
+        self.camera = camera
+        self.key = camera.colmap_params().tobytes()
+
+    def at(self, colmap_params: np.ndarray):
+        key = colmap_params.tobytes()
+        if key != self.key:
+            self.camera = type(self.camera).from_colmap_params(
+                self.camera.width, self.camera.height, np.array(colmap_params),
+                self.camera.max_ray_angle)
+            self.key = key
+        return self.camera
+
+
+def fisheye_scalar(params, X):
+    """OPENCV_FISHEYE projection of one ray `X` (3, camera frame) away from the optical axis
+    (sin theta > 1e-3), in plain floats (the numpy model costs ~0.3 ms per call, this ~20 us):
+    (pixel (2,) mvba convention, d pixel / d ray (2,3), d pixel / d params (2,8)); the same
+    formulas as `mvba.cameras.OpenCVFisheye` (checked against it in the tests). None near the
+    axis."""
+    fx, fy, cx, cy, k1, k2, k3, k4 = (float(v) for v in params)
+    x, y, z = (float(v) for v in X)
+    rho = math.hypot(x, y)
+    R = math.sqrt(rho * rho + z * z)
+    sin_t = rho / R
+    if sin_t < 1e-3:
+        return None
+    cos_t = z / R
+    th = math.atan2(rho, z)
+    t2 = th * th
+    P = 1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
+    dP = k1 + t2 * (2.0 * k2 + t2 * (3.0 * k3 + t2 * (4.0 * k4)))
+    S = th / sin_t
+    m = P * S / R
+    A = (cos_t - S) / (sin_t * sin_t)
+    h = (P * A + 2.0 * dP * cos_t * S * S) / (R * R * R)
+    mz = -(P + 2.0 * t2 * dP) / (R * R)
+    pix = np.array([fx * m * x + cx, fy * m * y + cy])
+    Jr = np.array([[fx * (m + h * x * x), fx * h * x * y, fx * mz * x],
+                   [fy * h * x * y, fy * (m + h * y * y), fy * mz * y]])
+    base = S / R
+    a, b = fx * x * base, fy * y * base
+    t4 = t2 * t2
+    Jp = np.array([[m * x, 0.0, 1.0, 0.0, a * t2, a * t4, a * t4 * t2, a * t4 * t4],
+                   [0.0, m * y, 0.0, 1.0, b * t2, b * t4, b * t4 * t2, b * t4 * t4]])
+    return pix, Jr, Jp
+
+
+class WideRayCost(pyceres.CostFunction):
+    """Reprojection residual (2,) of one observation with mvba's camera model.
+
+    Parameter blocks: point ``xyz`` (3), frame ``rig_from_world`` (7), [``sensor_from_rig`` (7)
+    unless `sensor` is None (camera 0, the reference sensor: identity) or constant (`sensor` a
+    (R, t) tuple: the held scale camera)], camera parameters (P, COLMAP convention).
+    Residual = projection - keypoint (both in COLMAP's pixel convention). Returns False (the
+    step is rejected) where the model's formula gives no finite pixel."""
+
+    def __init__(self, cache: _CameraCache, keypoint: np.ndarray, sensor):
+        pyceres.CostFunction.__init__(self)
+        self.cache = cache
+        self.kp = np.asarray(keypoint, float)
+        self.sensor_const = sensor if isinstance(sensor, tuple) else None
+        self.has_sensor = sensor is not None and self.sensor_const is None
+        self.fisheye = cache.camera.model_name == "OPENCV_FISHEYE"
+        P = len(cache.camera.params)
+        self.set_num_residuals(2)
+        self.set_parameter_block_sizes([3, 7] + ([7] if self.has_sensor else []) + [P])
+
+    def Evaluate(self, parameters, residuals, jacobians):
+        X, pose = parameters[0], parameters[1]
+        cam_p = parameters[-1]
+        Rf = quat_matrix(pose[:4])
+        RX = Rf @ X
+        Xr = RX + pose[4:]
+        if self.has_sensor:
+            s = parameters[2]
+            Rs, ts = quat_matrix(s[:4]), s[4:]
+        elif self.sensor_const is not None:
+            Rs, ts = self.sensor_const
+        else:
+            Rs, ts = np.eye(3), np.zeros(3)
+        RsXr = Rs @ Xr
+        Xc = RsXr + ts
+        # the model's formula, also slightly past its range (a step may carry a point there;
+        # its observation lies within it): continuous, unlike COLMAP's zero residual
+        fast = None
+        if self.fisheye:
+            p = np.array(cam_p)
+            p[2:4] -= 0.5                          # COLMAP -> mvba principal point
+            fast = fisheye_scalar(p, Xc)
+        if fast is not None:
+            pix, J, Jp = fast
+        else:
+            pix, Jray, Jpar = self.cache.at(cam_p)._project(Xc[None], True)
+            pix, J, Jp = pix[0], Jray[0], Jpar[0]
+        if not np.all(np.isfinite(pix)):
+            return False
+        residuals[:] = pix + 0.5 - self.kp        # mvba pixel + 0.5 = COLMAP pixel
+        if jacobians is not None:                  # J (2,3): d pixel / d Xc
+            JRs = J @ Rs
+            jacobians[0][:] = (JRs @ Rf).ravel()
+            Jpose = np.empty((2, 7))
+            Jpose[:, :4] = (-JRs @ _skew(RX)) @ quaternion_left_jacobian(pose[:4])
+            Jpose[:, 4:] = JRs
+            jacobians[1][:] = Jpose.ravel()
+            if self.has_sensor:
+                Js = np.empty((2, 7))
+                Js[:, :4] = (-J @ _skew(RsXr)) @ quaternion_left_jacobian(s[:4])
+                Js[:, 4:] = J
+                jacobians[2][:] = Js.ravel()
+            jacobians[-1][:] = Jp.ravel()
+        return True
+
+
+class IntrinsicsPriorCost(pyceres.CostFunction):
+    """A-priori observations of a camera's parameters: ``w_i (p_i - p_calib_i)`` (k,) for the
+    k parameters `idx` with a prior; ``w_i = s0 / sigma_i`` (pixel units). Block: the camera
+    parameters (P, COLMAP convention; differences do not depend on it)."""
+
+    def __init__(self, centre: np.ndarray, idx: np.ndarray, weight: np.ndarray):
+        pyceres.CostFunction.__init__(self)
+        self.centre = np.asarray(centre, float)
+        self.idx = np.asarray(idx, int)
+        self.w = np.asarray(weight, float)
+        self.set_num_residuals(len(self.idx))
+        self.set_parameter_block_sizes([len(self.centre)])
+
+    def Evaluate(self, parameters, residuals, jacobians):
+        p = parameters[0]
+        residuals[:] = self.w * (p[self.idx] - self.centre[self.idx])
+        if jacobians is not None:
+            J = np.zeros((len(self.idx), len(self.centre)))
+            J[np.arange(len(self.idx)), self.idx] = self.w
+            jacobians[0][:] = J.ravel()
+        return True
+
+
+class SensorPriorCost(pyceres.CostFunction):
+    """A-priori observation of a camera's ``cam_from_rig`` (mvba's rig frame) through the
+    ``sensor_from_rig`` block S (7) of COLMAP's rig (camera 0's frame):
+    ``cam_from_rig = S @ A`` with ``A = cam0_from_rig`` held. Residuals (6,), pixel units:
+    ``w_rot * log(R R_calib^T)`` (rad, camera frame) and ``w_t * (t - t_calib)`` (m) of
+    cam_from_rig ``(R, t) = (R_S R_A, R_S t_A + t_S)``; rows with weight 0 have no prior."""
+
+    def __init__(self, A_R: np.ndarray, A_t: np.ndarray, calib_R: np.ndarray,
+                 calib_t: np.ndarray, weight: np.ndarray):
+        pyceres.CostFunction.__init__(self)
+        self.A_R, self.A_t = np.asarray(A_R, float), np.asarray(A_t, float)
+        self.cR, self.ct = np.asarray(calib_R, float), np.asarray(calib_t, float)
+        self.w = np.asarray(weight, float)
+        self.set_num_residuals(6)
+        self.set_parameter_block_sizes([7])
+
+    def Evaluate(self, parameters, residuals, jacobians):
+        from mvba.geometry import so3_left_jacobian_inverse, so3_log
+
+        s = parameters[0]
+        Rs = quat_matrix(s[:4])
+        R = Rs @ self.A_R
+        RtA = Rs @ self.A_t
+        e = so3_log(R @ self.cR.T)
+        residuals[:3] = self.w[:3] * e
+        residuals[3:] = self.w[3:] * (RtA + s[4:] - self.ct)
+        if jacobians is not None:
+            G = quaternion_left_jacobian(s[:4])
+            J = np.zeros((6, 7))
+            J[:3, :4] = self.w[:3, None] * (so3_left_jacobian_inverse(e) @ G)
+            J[3:, :4] = self.w[3:, None] * (-_skew(RtA) @ G)
+            J[3:, 4:] = np.diag(self.w[3:])
+            jacobians[0][:] = J.ravel()
+        return True
