@@ -70,14 +70,11 @@ class _CameraCache:
         return self.camera
 
 
-def fisheye_scalar(params, X):
-    """OPENCV_FISHEYE projection of one ray `X` (3, camera frame) away from the optical axis
-    (sin theta > 1e-3), in plain floats (the numpy model costs ~0.3 ms per call, this ~20 us):
-    (pixel (2,) mvba convention, d pixel / d ray (2,3), d pixel / d params (2,8)); the same
-    formulas as `mvba.cameras.OpenCVFisheye` (checked against it in the tests). None near the
-    axis."""
-    fx, fy, cx, cy, k1, k2, k3, k4 = (float(v) for v in params)
-    x, y, z = (float(v) for v in X)
+def _fisheye(p, x: float, y: float, z: float):
+    """OPENCV_FISHEYE in plain floats (`p`: 8 floats, mvba convention) of a ray away from the
+    axis: (u, v, d pixel / d ray rows (2 x 3), d pixel / d params rows (2 x 8)) or None where
+    sin theta < 1e-3."""
+    fx, fy, cx, cy, k1, k2, k3, k4 = p
     rho = math.hypot(x, y)
     R = math.sqrt(rho * rho + z * z)
     sin_t = rho / R
@@ -90,18 +87,63 @@ def fisheye_scalar(params, X):
     dP = k1 + t2 * (2.0 * k2 + t2 * (3.0 * k3 + t2 * (4.0 * k4)))
     S = th / sin_t
     m = P * S / R
-    A = (cos_t - S) / (sin_t * sin_t)
-    h = (P * A + 2.0 * dP * cos_t * S * S) / (R * R * R)
+    h = (P * (cos_t - S) / (sin_t * sin_t) + 2.0 * dP * cos_t * S * S) / (R * R * R)
     mz = -(P + 2.0 * t2 * dP) / (R * R)
-    pix = np.array([fx * m * x + cx, fy * m * y + cy])
-    Jr = np.array([[fx * (m + h * x * x), fx * h * x * y, fx * mz * x],
-                   [fy * h * x * y, fy * (m + h * y * y), fy * mz * y]])
     base = S / R
     a, b = fx * x * base, fy * y * base
     t4 = t2 * t2
-    Jp = np.array([[m * x, 0.0, 1.0, 0.0, a * t2, a * t4, a * t4 * t2, a * t4 * t4],
-                   [0.0, m * y, 0.0, 1.0, b * t2, b * t4, b * t4 * t2, b * t4 * t4]])
-    return pix, Jr, Jp
+    return (fx * m * x + cx, fy * m * y + cy,
+            ((fx * (m + h * x * x), fx * h * x * y, fx * mz * x),
+             (fy * h * x * y, fy * (m + h * y * y), fy * mz * y)),
+            ((m * x, 0.0, 1.0, 0.0, a * t2, a * t4, a * t4 * t2, a * t4 * t4),
+             (0.0, m * y, 0.0, 1.0, b * t2, b * t4, b * t4 * t2, b * t4 * t4)))
+
+
+def fisheye_scalar(params, X):
+    """`_fisheye` as arrays: (pixel (2,), d pixel / d ray (2,3), d pixel / d params (2,8)) of one
+    ray `X` (3,), the same formulas as `mvba.cameras.OpenCVFisheye` (the tests compare them);
+    None near the axis."""
+    out = _fisheye([float(v) for v in params], *(float(v) for v in X))
+    if out is None:
+        return None
+    return np.array(out[:2]), np.array(out[2]), np.array(out[3])
+
+
+def _qmat(q):
+    """Rotation matrix rows of a quaternion ``(x, y, z, w)`` (floats, normalised here)."""
+    x, y, z, w = q
+    n = 1.0 / (x * x + y * y + z * z + w * w)
+    x2, y2, z2 = 2 * x * n, 2 * y * n, 2 * z * n
+    return ((1 - y * y2 - z * z2, x * y2 - w * z2, x * z2 + w * y2),
+            (x * y2 + w * z2, 1 - x * x2 - z * z2, y * z2 - w * x2),
+            (x * z2 - w * y2, y * z2 + w * x2, 1 - x * x2 - y * y2))
+
+
+def _mv(R, v):
+    return (R[0][0] * v[0] + R[0][1] * v[1] + R[0][2] * v[2],
+            R[1][0] * v[0] + R[1][1] * v[1] + R[1][2] * v[2],
+            R[2][0] * v[0] + R[2][1] * v[1] + R[2][2] * v[2])
+
+
+def _vm(a, R):
+    """Row vector a (3) times R (3x3 rows)."""
+    return (a[0] * R[0][0] + a[1] * R[1][0] + a[2] * R[2][0],
+            a[0] * R[0][1] + a[1] * R[1][1] + a[2] * R[2][1],
+            a[0] * R[0][2] + a[1] * R[1][2] + a[2] * R[2][2])
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _times_G(a, q):
+    """Row a (3) times `quaternion_left_jacobian(q)` (3x4)."""
+    x, y, z, w = q
+    return (2 * (a[0] * w + a[1] * z - a[2] * y), 2 * (-a[0] * z + a[1] * w + a[2] * x),
+            2 * (a[0] * y - a[1] * x + a[2] * w), -2 * (a[0] * x + a[1] * y + a[2] * z))
+
+
+_I3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
 class WideRayCost(pyceres.CostFunction):
@@ -111,62 +153,69 @@ class WideRayCost(pyceres.CostFunction):
     unless `sensor` is None (camera 0, the reference sensor: identity) or constant (`sensor` a
     (R, t) tuple: the held scale camera)], camera parameters (P, COLMAP convention).
     Residual = projection - keypoint (both in COLMAP's pixel convention). Returns False (the
-    step is rejected) where the model's formula gives no finite pixel."""
+    step is rejected) where the model's formula gives no finite pixel. The geometry is plain
+    float arithmetic (a call costs ~40 us; with numpy 3x3 algebra it was ~200 us)."""
 
     def __init__(self, cache: _CameraCache, keypoint: np.ndarray, sensor):
         pyceres.CostFunction.__init__(self)
         self.cache = cache
-        self.kp = np.asarray(keypoint, float)
-        self.sensor_const = sensor if isinstance(sensor, tuple) else None
+        self.kp = tuple(float(v) for v in keypoint)
+        self.sensor_const = None
+        if isinstance(sensor, tuple):
+            R, t = sensor
+            self.sensor_const = (tuple(tuple(float(v) for v in r) for r in R),
+                                 tuple(float(v) for v in t))
         self.has_sensor = sensor is not None and self.sensor_const is None
         self.fisheye = cache.camera.model_name == "OPENCV_FISHEYE"
         P = len(cache.camera.params)
         self.set_num_residuals(2)
         self.set_parameter_block_sizes([3, 7] + ([7] if self.has_sensor else []) + [P])
 
+    def _project(self, cam_p, Xc):
+        """(u, v, d pixel / d Xc rows, d pixel / d params rows) in mvba's pixel convention."""
+        if self.fisheye:
+            p = cam_p.tolist()
+            p[2] -= 0.5                            # COLMAP -> mvba principal point
+            p[3] -= 0.5
+            out = _fisheye(p, *Xc)
+            if out is not None:
+                return out
+        pix, Jray, Jpar = self.cache.at(cam_p)._project(np.array([Xc]), True)
+        return pix[0, 0], pix[0, 1], Jray[0].tolist(), Jpar[0].tolist()
+
     def Evaluate(self, parameters, residuals, jacobians):
-        X, pose = parameters[0], parameters[1]
-        cam_p = parameters[-1]
-        Rf = quat_matrix(pose[:4])
-        RX = Rf @ X
-        Xr = RX + pose[4:]
+        X, pose = parameters[0].tolist(), parameters[1].tolist()
+        qf, tf = pose[:4], pose[4:]
+        Rf = _qmat(qf)
+        RX = _mv(Rf, X)
+        Xr = (RX[0] + tf[0], RX[1] + tf[1], RX[2] + tf[2])
         if self.has_sensor:
-            s = parameters[2]
-            Rs, ts = quat_matrix(s[:4]), s[4:]
+            s = parameters[2].tolist()
+            qs, ts = s[:4], s[4:]
+            Rs = _qmat(qs)
         elif self.sensor_const is not None:
             Rs, ts = self.sensor_const
         else:
-            Rs, ts = np.eye(3), np.zeros(3)
-        RsXr = Rs @ Xr
-        Xc = RsXr + ts
+            Rs, ts = _I3, (0.0, 0.0, 0.0)
+        RsXr = _mv(Rs, Xr)
+        Xc = (RsXr[0] + ts[0], RsXr[1] + ts[1], RsXr[2] + ts[2])
         # the model's formula, also slightly past its range (a step may carry a point there;
         # its observation lies within it): continuous, unlike COLMAP's zero residual
-        fast = None
-        if self.fisheye:
-            p = np.array(cam_p)
-            p[2:4] -= 0.5                          # COLMAP -> mvba principal point
-            fast = fisheye_scalar(p, Xc)
-        if fast is not None:
-            pix, J, Jp = fast
-        else:
-            pix, Jray, Jpar = self.cache.at(cam_p)._project(Xc[None], True)
-            pix, J, Jp = pix[0], Jray[0], Jpar[0]
-        if not np.all(np.isfinite(pix)):
+        u, v, J, Jp = self._project(parameters[-1], Xc)
+        if not (math.isfinite(u) and math.isfinite(v)):
             return False
-        residuals[:] = pix + 0.5 - self.kp        # mvba pixel + 0.5 = COLMAP pixel
-        if jacobians is not None:                  # J (2,3): d pixel / d Xc
-            JRs = J @ Rs
-            jacobians[0][:] = (JRs @ Rf).ravel()
-            Jpose = np.empty((2, 7))
-            Jpose[:, :4] = (-JRs @ _skew(RX)) @ quaternion_left_jacobian(pose[:4])
-            Jpose[:, 4:] = JRs
-            jacobians[1][:] = Jpose.ravel()
-            if self.has_sensor:
-                Js = np.empty((2, 7))
-                Js[:, :4] = (-J @ _skew(RsXr)) @ quaternion_left_jacobian(s[:4])
-                Js[:, 4:] = J
-                jacobians[2][:] = Js.ravel()
-            jacobians[-1][:] = Jp.ravel()
+        residuals[0] = u + 0.5 - self.kp[0]        # mvba pixel + 0.5 = COLMAP pixel
+        residuals[1] = v + 0.5 - self.kp[1]
+        if jacobians is None:
+            return True
+        JRs = (_vm(J[0], Rs), _vm(J[1], Rs))       # d pixel / d Xr
+        jacobians[0][:] = _vm(JRs[0], Rf) + _vm(JRs[1], Rf)
+        jacobians[1][:] = (_times_G(_cross(RX, JRs[0]), qf) + JRs[0] +
+                           _times_G(_cross(RX, JRs[1]), qf) + JRs[1])
+        if self.has_sensor:
+            jacobians[2][:] = (_times_G(_cross(RsXr, J[0]), qs) + tuple(J[0]) +
+                               _times_G(_cross(RsXr, J[1]), qs) + tuple(J[1]))
+        jacobians[-1][:] = tuple(Jp[0]) + tuple(Jp[1])
         return True
 
 

@@ -115,6 +115,9 @@ class CeresBatchConfig:
     # a-priori observations of the calibration as residual blocks of the Ceres problem:
     # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
     rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
+    # the pixel sigma that weighs the prior against the reprojections: "a_posteriori" (the
+    # robust sigma of the residuals at the start: the data's own noise) or "a_priori" (rig.yaml)
+    prior_pixel_sigma: Literal["a_posteriori", "a_priori"] = "a_posteriori"
     # a calibration parameter with a prior is "determined" by the data where its a-posteriori
     # sigma (data + prior) is at most this fraction of the prior's (1/sqrt(2): the data carry at
     # least as much information as the prior)
@@ -140,6 +143,9 @@ class CeresBatchConfig:
                               f"'none', found {self.rig_prior!r}")
         if not self.rig_prior_flag > 0:
             raise ConfigError(f"rig_prior_flag must be > 0, found {self.rig_prior_flag}")
+        if self.prior_pixel_sigma not in ("a_posteriori", "a_priori"):
+            raise ConfigError("prior_pixel_sigma must be 'a_posteriori' or 'a_priori', found "
+                              f"{self.prior_pixel_sigma!r}")
         if not 0 < self.determined_ratio <= 1:
             raise ConfigError(f"determined_ratio must be in (0, 1], found "
                               f"{self.determined_ratio}")
@@ -1325,16 +1331,17 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
     # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
-    s0_handed = _a_priori_sigma0(model, handover.used_per_camera)
-    prior, prior_status = _make_prior(model, cfg, scale_cam, s0_handed)
+    start = read_back(model, handover)    # as handed over (triangulated points finite)
+    s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
+    prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)
     C = len(model.rig)
     holds, start_report = _Holds.none(C), None
     t1 = time.perf_counter()
     if prior is not None and cfg.hold_undetermined:
         with blas_threads(1):
-            lin0 = _linearize(model, handover, cfg, datum, scale_cam, prior=prior)
-            cv0 = _covariance_from(lin0, model)
-        start_report = determinacy(lin0, cv0.full, model.rig, prior, s0_handed,
+            lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
+            cv0 = _covariance_from(lin0, start)
+        start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
                                    cfg.determined_ratio)
         holds = _holds_from(start_report, model.rig)
         times["determinacy_s"] = time.perf_counter() - t1
@@ -1361,6 +1368,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     times["solve_s"] = time.perf_counter() - t2
     prior_info["status"] = prior_status
     if prior is not None:
+        prior_info["pixel_sigma_px"] = prior.s0
+        prior_info["pixel_sigma_source"] = s0_source
         prior_info["prior_observations"] = _prior_observation_count(prior, refined.rig, lin)
     cov_result = _covariances(refined, model, handover, prob, lin, cfg, backend, datum,
                               scale_cam, frames, cs, times, log_path, log_parts, prior,
@@ -1376,6 +1385,22 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                             intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
                             pose_cov=pose_cov, summary=summary, log="".join(log_parts),
                             obs_used=handover.obs_used, obs_rejected=rejected)
+
+
+def _prior_pixel_sigma(model, start, handover: Handover, cfg: CeresBatchConfig):
+    """(s0 px, source): the pixel sigma that weighs the calibration prior against the
+    reprojections (prior residual ``s0 (x - x_calib) / sigma``). ``a_posteriori`` (default):
+    the robust sigma (1.4826 MAD of the residual components) of the hand-over state, i.e. the
+    data's own noise (variance component of the observations; rig.yaml's pixel_sigma, e.g.
+    0.5 px against the tracker's ~0.05-0.1 px, would weigh the flight 25-100x too low);
+    ``a_priori``: rig.yaml's pixel_sigma."""
+    s_apriori = _a_priori_sigma0(model, handover.used_per_camera)
+    if cfg.prior_pixel_sigma == "a_priori":
+        return s_apriori, "a_priori (rig.yaml pixel_sigma)"
+    r = _residual_sigma0(start, handover).get("robust_sigma_px")
+    if r is None or not np.isfinite(r):
+        return s_apriori, "a_priori (no residuals to estimate it)"
+    return max(float(r), 1e-3), "a_posteriori (robust sigma of the residuals at the start)"
 
 
 def _make_prior(model, cfg: CeresBatchConfig, scale_cam, s0: float):
@@ -1553,7 +1578,8 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
     if cov_info.get("full_unit") is None:
         out["status"] = "not available (no numpy covariance)"
         return out
-    final = determinacy(lin, cov_info.pop("full_unit"), rig, prior, cov_info["sigma0_px"],
+    s0 = prior.s0 if prior is not None else cov_info["sigma0_px"]
+    final = determinacy(lin, cov_info.pop("full_unit"), rig, prior, s0,
                         cfg.determined_ratio)
     for e in final:
         e["status"] = "estimated"
