@@ -7,7 +7,8 @@ computed with; every other output (COLMAP, PLY, TUM, JSON) is derived from it.
 Conventions: frames are the frame sets of the sequence (index f, 0-based); poses are
 `rig_from_world` (x_rig = R x_world + t), NaN where a frame set was not registered; points are
 homogeneous `(P, 4)`, spherically normalised with `Xh >= 0` (`Xh = 0`: at infinity);
-observations are those used in the bundle adjustment (keyframes), one row per (frame, camera, point).
+observations are those used in the bundle adjustment (keyframes), one row per
+(frame, camera, point).
 """
 from __future__ import annotations
 

@@ -661,8 +661,8 @@ def test_charuco_edge_refinement_beats_cornersubpix(square_px):
     """The same perspective board, corners started at the truth + 0.2 px noise: cornerSubPix
     with the narrow ChArUco window, then `refine_charuco_edges` from its result. Measured
     (median / max px): 14 px squares 0.158 / 0.273 -> 0.051 / 0.111, 20 px 0.154 / 0.232 ->
-    0.046 / 0.096, 30 px 0.163 / 0.377 -> 0.044 / 0.081. A corner without a grid neighbour along both
-    axes keeps its input position."""
+    0.046 / 0.096, 30 px 0.163 / 0.377 -> 0.044 / 0.081. A corner without a grid neighbour along
+    both axes keeps its input position."""
     from mvba.calibration.detect import (CHARUCO_SPACING_FACTOR, refine_charuco_edges,
                                          refine_corners)
 

@@ -5,8 +5,9 @@ targets (focal <= 0.05 %, principal point <= 0.1 px, cam_from_rig <= 0.01 deg, <
 
 The set is rendered with `seed: 3`: of seeds 1-8 (docs/calibration.md, "ChArUco corners") the
 one with the largest cam_from_rig error before the one-sided edge model (0.0077 deg; with it
-and 0.45 x bands 0.0036 deg, every seed meeting every target). Numbers measured on this set: the bounds are
-two-sided windows around them, so that a change of the detection in either direction shows."""
+and 0.45 x bands 0.0036 deg, every seed meeting every target). Numbers measured on this set: the
+bounds are two-sided windows around them, so that a change of the detection in either direction
+shows."""
 from __future__ import annotations
 
 import math
@@ -123,7 +124,7 @@ def test_charuco_calibration_meets_the_targets(charuco_set):
     res = calibrate_detections(det, target, CalibrationConfig())
     truth = Rig.load(data / "rig.yaml")
     sol = res.solution
-    for c, (a, b) in enumerate(zip(truth.cameras, res.rig.cameras)):
+    for _c, (a, b) in enumerate(zip(truth.cameras, res.rig.cameras)):
         focal = 100 * np.abs(b.camera.params[:2] / a.camera.params[:2] - 1).max()
         pp = np.abs(b.camera.params[2:4] - a.camera.params[2:4]).max()
         assert focal <= 0.05 and pp <= 0.1, a.name

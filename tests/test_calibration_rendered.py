@@ -144,7 +144,7 @@ def test_room_calibration_against_truth(room_run):
     mis-weighted the corners would move them)."""
     data, paths = room_run
     _, errors = room_against_truth(paths, data, 0.0008, 0.15, 0.04, 0.8)  # focal 0.08 %
-    for e_rot, e_t, s_rot, s_t in errors:
+    for _e_rot, e_t, s_rot, s_t in errors:
         assert 0.004 < math.degrees(np.linalg.norm(s_rot)) < 0.03
         assert 0.1 < 1000 * np.linalg.norm(s_t) < 0.8
         assert np.all(np.abs(e_t) < 4 * s_t + 1e-7)

@@ -189,7 +189,7 @@ def test_residual_invariant_to_point_scale_and_broadcasting(jacobian_case):
 # =========================================================================== robust
 def test_robust_weights_and_losses():
     u = np.linspace(-12, 12, 2001)
-    for w, rho, k in [(huber_weight, huber_rho, 1.345), (cauchy_weight, cauchy_rho, 2.3849),
+    for w, rho, _k in [(huber_weight, huber_rho, 1.345), (cauchy_weight, cauchy_rho, 2.3849),
                       (tukey_weight, tukey_rho, 4.6851)]:
         ww = w(u)
         assert np.all(ww <= 1.0) and np.all(ww >= 0.0)
@@ -429,7 +429,7 @@ def test_resection_noise_free_converges_fast(resection_case):
     rng, Rc, tc, R, t, X = resection_case
     pid, cam, m, d = observe(X, R, t, Rc, tc, 0.0, rng)
     assert np.mean(d[:, 2] < 0) > 0.1                          # rays beyond 90 deg in use
-    for k in range(5):
+    for _k in range(5):
         R0, t0 = perturb(R, t, rng, 2.0, 0.3)
         res = refine_rig_pose(X[pid], m, cam, (Rc, tc), (R0, t0), 1e-3)
         rot, pos = pose_errors(res.rig_from_world_R, res.rig_from_world_t, R, t)

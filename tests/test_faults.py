@@ -88,14 +88,16 @@ def test_fault_plan_masks():
         "blur": {"exposure": 0.5, "samples": 4, "start": 25}}})
     plan = FaultPlan(cfg.faults, 30, ["cam0", "cam1"], 10.0)
     assert np.flatnonzero(plan.dark_level[:, 1] < 1).tolist() == [5, 6, 7, 8, 9]
-    assert np.all(plan.dark_level[5:10, 1] == np.float32(0.2)) and np.all(plan.dark_level[:, 0] == 1)
+    assert np.all(plan.dark_level[5:10, 1] == np.float32(0.2))
+    assert np.all(plan.dark_level[:, 0] == 1)
     assert plan.kept.tolist() == [f for f in range(30) if f not in (10, 11, 12)]
     assert np.flatnonzero(plan.missing[:, 0]).tolist() == [10, 11, 12, 20]
     assert np.flatnonzero(plan.missing[:, 1]).tolist() == [10, 11, 12]
     vis = plan.visibility
     assert np.flatnonzero(np.isfinite(vis)).tolist() == [13, 14, 15, 16, 17, 18]
     assert vis[15] == vis[16] == 0.0
-    assert vis[14] == vis[17] and vis[13] == vis[18] and 1.0 < vis[14] < vis[13] < CLEAR_VISIBILITY_M
+    assert vis[14] == vis[17] and vis[13] == vis[18]
+    assert 1.0 < vis[14] < vis[13] < CLEAR_VISIBILITY_M
     np.testing.assert_allclose([vis[14], vis[13]], [20000 ** (1 / 3), 20000 ** (2 / 3)])
     assert np.flatnonzero(plan.blurred).tolist() == list(range(25, 30))
     st = plan.sub_times(26)

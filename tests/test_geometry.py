@@ -28,6 +28,11 @@ from mvba.geometry import rotation as rot
 SEED = 20130904
 HYP = settings(max_examples=150, deadline=None, derandomize=True)
 
+
+def _not_small(r: float):
+    """Hypothesis filter: vectors longer than r."""
+    return lambda v: np.linalg.norm(v) > r
+
 # angles where branches switch or precision is at risk
 TINY_ANGLES = [0.0, 1e-300, 1e-16, 1e-12, 1e-8, 1e-6, 9.9e-5, 1e-4, 1.01e-4, 1e-2, 0.4999, 0.5001]
 NEAR_PI_OFFSETS = [1e-12, 1e-10, 1e-8, 1e-6, 1e-4, 1e-2]
@@ -86,7 +91,8 @@ class TestConventions:
         c = np.cos(np.pi / 4)
         R = quat_to_matrix([c, 0.0, 0.0, c])                      # +90 deg about z, w first
         np.testing.assert_allclose(R @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-15)
-        np.testing.assert_allclose(so3_exp([0, 0, np.pi / 2]) @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-15)
+        np.testing.assert_allclose(so3_exp([0, 0, np.pi / 2]) @ [1.0, 0, 0], [0, 1.0, 0],
+                                   atol=1e-15)
 
     def test_product_composes_like_matrices(self):
         rng = np.random.default_rng(SEED)
@@ -180,7 +186,8 @@ class TestSO3ExpLog:
         off = rng.choice(NEAR_PI_OFFSETS, size=(3000, 1))
         w = axes * (np.pi - off)
         w2 = so3_log(so3_exp(w))
-        np.testing.assert_allclose(np.linalg.norm(w2, axis=-1), np.pi - off[:, 0], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(np.linalg.norm(w2, axis=-1), np.pi - off[:, 0], rtol=0,
+                                   atol=1e-14)
         assert np.abs(w2 - w).max() < 1e-14
 
     def test_log_at_exactly_pi(self):
@@ -325,7 +332,8 @@ class TestSE3ExpLog:
         small = np.linalg.norm(xi, axis=1) < 1e-3
         small &= np.linalg.norm(xi, axis=1) > 0
         assert small.sum() > 100
-        assert (np.linalg.norm(xi2 - xi, axis=1)[small] / np.linalg.norm(xi[small], axis=1)).max() < 1e-12
+        rel = np.linalg.norm(xi2 - xi, axis=1)[small] / np.linalg.norm(xi[small], axis=1)
+        assert rel.max() < 1e-12
 
     def test_rigid3_log_exp_round_trip(self):
         xi = self._twists(np.random.default_rng(SEED + 2), 300, 100, 100)
@@ -366,7 +374,8 @@ class TestRigid3GroupLaws:
         p = random_pose(rng)
         x = rng.normal(size=(10, 3))
         np.testing.assert_allclose(p.apply(x), x @ p.rotation_matrix.T + p.translation, atol=1e-14)
-        np.testing.assert_allclose(p.apply(x[0]), p.rotation_matrix @ x[0] + p.translation, atol=1e-14)
+        np.testing.assert_allclose(p.apply(x[0]), p.rotation_matrix @ x[0] + p.translation,
+                                   atol=1e-14)
         np.testing.assert_allclose(p.rotate(x), x @ p.rotation_matrix.T, atol=1e-14)
         np.testing.assert_allclose(p.apply(x.reshape(2, 5, 3)).reshape(10, 3), p.apply(x), atol=0)
 
@@ -380,14 +389,15 @@ class TestRigid3GroupLaws:
             assert (a.inverse() @ a).allclose(e, angle_tol=1e-14, atol=1e-13)
             assert (a @ e).allclose(a, angle_tol=1e-15, atol=0)
             assert (e @ a).allclose(a, angle_tol=1e-15, atol=0)
-            assert (a @ b).inverse().allclose(b.inverse() @ a.inverse(), angle_tol=1e-14, atol=1e-12)
+            assert (a @ b).inverse().allclose(b.inverse() @ a.inverse(), angle_tol=1e-14,
+                                              atol=1e-12)
             x = rng.normal(size=(5, 3))
             np.testing.assert_allclose(a.inverse().apply(a.apply(x)), x, atol=1e-12)
 
     @HYP
-    @given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda v: np.linalg.norm(v) > 0.1),
+    @given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(_not_small(0.1)),
            st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3),
-           st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda v: np.linalg.norm(v) > 0.1),
+           st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(_not_small(0.1)),
            st.lists(st.floats(-1e3, 1e3), min_size=3, max_size=3))
     def test_group_laws_hypothesis(self, q1, t1, q2, t2):
         a = Rigid3(quat_normalize(q1), t1)
@@ -500,7 +510,8 @@ class TestRigid3Value:
         mirror[:3, 0] *= -1
         nan = M.copy()
         nan[0, 3] = np.nan
-        for bad, msg in [(bad_row, "last row"), (scaled, "not a rotation"), (mirror, "not a rotation"),
+        for bad, msg in [(bad_row, "last row"), (scaled, "not a rotation"),
+                         (mirror, "not a rotation"),
                          (nan, "finite"), (M[:3, :3], r"\(3, 4\) or \(4, 4\)"), ("abc", "numeric")]:
             with pytest.raises(ValueError, match=msg):
                 Rigid3.from_matrix(bad)
@@ -529,7 +540,8 @@ class TestRigid3Value:
         rng = np.random.default_rng(SEED + 5)
         for _ in range(200):
             a, b = random_pose(rng), random_pose(rng)
-            xi = np.concatenate([random_axes(rng, 1)[0] * rng.uniform(2.5, 3.14), rng.normal(size=3)])
+            xi = np.concatenate([random_axes(rng, 1)[0] * rng.uniform(2.5, 3.14),
+                                 rng.normal(size=3)])
             for p in (a @ b, a.inverse(), Rigid3.exp(xi), a.retract(xi),
                       Rigid3.from_matrix(a.matrix())):
                 assert p.rotation_wxyz[0] >= 0.0
@@ -568,7 +580,8 @@ class TestRigid3Value:
         assert copy.deepcopy(p) == p
         r = eval(repr(p), {"Rigid3": Rigid3})
         assert r.allclose(p, angle_tol=1e-15, atol=0)
-        assert repr(Rigid3()) == "Rigid3(rotation_wxyz=[1.0, 0.0, 0.0, 0.0], translation=[0.0, 0.0, 0.0])"
+        assert repr(Rigid3()) == ("Rigid3(rotation_wxyz=[1.0, 0.0, 0.0, 0.0], "
+                                  "translation=[0.0, 0.0, 0.0])")
 
     def test_allclose_tolerances(self):
         p = random_pose(np.random.default_rng(SEED + 4))
@@ -673,10 +686,12 @@ class TestSphere:
     def test_retract_keeps_unit_norm_and_moves_in_the_tangent(self, n):
         rng = np.random.default_rng(SEED + 30 + n)
         x = sphere_samples(rng, n, 3000)
-        dx = rng.normal(size=(len(x), n - 1)) * rng.choice([0.0, 1e-9, 1e-3, 0.5, 3.0], size=(len(x), 1))
+        dx = rng.normal(size=(len(x), n - 1)) * rng.choice([0.0, 1e-9, 1e-3, 0.5, 3.0],
+                                                            size=(len(x), 1))
         y = sphere.retract(x, dx)
         np.testing.assert_allclose(np.linalg.norm(y, axis=-1), 1.0, atol=2e-16)
-        np.testing.assert_allclose(sphere.retract(x, np.zeros((len(x), n - 1))), x, rtol=0, atol=5e-16)
+        np.testing.assert_allclose(sphere.retract(x, np.zeros((len(x), n - 1))), x, rtol=0,
+                                   atol=5e-16)
         expected = x + (null_space(x) @ dx[..., None])[..., 0]
         np.testing.assert_allclose(y, unit(expected), atol=1e-15)
 
@@ -712,7 +727,8 @@ class TestSphere:
         dx = rng.normal(size=(7, n - 1)) * 0.1
         y = sphere.retract(x, dx)
         assert y.shape == (7, n)
-        np.testing.assert_allclose(sphere.reduce(x, y), sphere.reduce(np.tile(x, (7, 1)), y), atol=0)
+        np.testing.assert_allclose(sphere.reduce(x, y), sphere.reduce(np.tile(x, (7, 1)), y),
+                                   atol=0)
         assert null_space(np.tile(x, (2, 3, 1))).shape == (2, 3, n, n - 1)
         with pytest.raises(ValueError, match="zero"):
             null_space(np.zeros(n))
@@ -727,7 +743,7 @@ class TestSphere:
 
 
 @HYP
-@given(st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4).filter(lambda v: np.linalg.norm(v) > 1e-3),
+@given(st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4).filter(_not_small(1e-3)),
        st.lists(st.floats(-0.1, 0.1), min_size=3, max_size=3))
 def test_sphere_properties_hypothesis(x, dx):
     x, dx = np.array(x), np.array(dx)
@@ -818,7 +834,8 @@ class TestHomogeneous:
     (quat_normalize, np.zeros((3, 3))), (quat_to_matrix, [1.0, 0, 0]),
     (matrix_to_quat, np.eye(4)), (so3_exp, np.zeros(4)), (so3_log, np.zeros(3)),
     (skew, np.zeros(2)), (quat_log, np.zeros(4)), (quat_to_matrix, np.zeros(4)),
-    (quat_normalize, np.zeros(4)), (so3_exp, [np.nan, 0, 0]), (matrix_to_quat, np.full((3, 3), np.inf)),
+    (quat_normalize, np.zeros(4)), (so3_exp, [np.nan, 0, 0]),
+    (matrix_to_quat, np.full((3, 3), np.inf)),
 ])
 def test_rotation_input_validation(fn, bad):
     with pytest.raises(ValueError):

@@ -262,7 +262,7 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     name_to_frame = {n: i for i, n in enumerate(model.frame_names)}
     cam_index = {n: c for c, n in enumerate(rig.names)}
     best_cam = np.full(F, C)
-    for iid, im in rec.images.items():
+    for _iid, im in rec.images.items():
         if not im.has_pose:
             continue
         folder, stem = split_image_name(im.name)

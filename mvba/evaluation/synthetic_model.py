@@ -73,7 +73,8 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
                       step: float = 1.0, keyframe_every: int = 1, outlier_frac: float = 0.0,
                       pose_noise: tuple[float, float] = (2e-4, 0.01),
                       point_noise: float = 0.02, intrinsics_noise: float = 0.5,
-                      rig_noise: tuple[float, float] = (5e-4, 0.002), scale_camera: int | None = None,
+                      rig_noise: tuple[float, float] = (5e-4, 0.002),
+                      scale_camera: int | None = None,
                       perturb: bool = True, rig_radius: float = 0.25
                       ) -> tuple[SparseModel, SyntheticTruth]:
     """A noisy SparseModel and its truth. Observations exist for keyframes only.
@@ -81,7 +82,8 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
     `pose_noise` = (rad, m) std of the pose perturbations, `point_noise` m (finite points; the
     direction of points at infinity is perturbed by point_noise / 20 rad), `intrinsics_noise`
     pixels on fx, fy, cx, cy, `rig_noise` (rad, m) on cam_from_rig of cameras other than 0 and
-    `scale_camera` (None: the one the batch step holds, `scale_camera_index`). `outlier_frac` of the observations get a gross error of 20-50 px.
+    `scale_camera` (None: the one the batch step holds, `scale_camera_index`). `outlier_frac` of
+    the observations get a gross error of 20-50 px.
     """
     rng = np.random.default_rng(seed)
     rig = make_rig(num_cameras, model=model, pixel_sigma=pixel_sigma, radius=rig_radius)

@@ -13,7 +13,8 @@ def as_array(x, trailing: tuple[int, ...], name: str, *, finite: bool = True) ->
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__} ({exc})") from None
+        raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__} "
+                         f"({exc})") from None
     k = len(trailing)
     if a.ndim < k or a.shape[a.ndim - k:] != tuple(trailing):
         want = "(..., " + ", ".join(str(t) for t in trailing) + ")"
@@ -28,7 +29,8 @@ def as_vectors(x, name: str, *, finite: bool = True, min_dim: int = 1) -> np.nda
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__} ({exc})") from None
+        raise ValueError(f"{name}: expected a numeric array, got {type(x).__name__} "
+                         f"({exc})") from None
     if a.ndim < 1 or a.shape[-1] < min_dim:
         raise ValueError(f"{name}: expected an array of shape (..., n) with n >= {min_dim}, "
                          f"got shape {a.shape}")

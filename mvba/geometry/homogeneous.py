@@ -44,7 +44,9 @@ def to_euclidean(X) -> np.ndarray:
 
 
 def from_direction(d) -> np.ndarray:
-    """Point(s) at infinity (..., 4) ``[d / |d|, 0]`` in direction d (..., 3). ValueError if d = 0."""
+    """Point(s) at infinity (..., 4) ``[d / |d|, 0]`` in direction d (..., 3).
+
+    ValueError if d = 0."""
     d = as_array(d, (3,), "from_direction(d)")
     u = safe_unit(d, "from_direction(d)")[0]
     return np.concatenate([u, np.zeros(d.shape[:-1] + (1,))], axis=-1)

@@ -35,7 +35,8 @@ def se3_exp(xi) -> tuple[np.ndarray, np.ndarray]:
 
 
 def se3_log(R, t) -> np.ndarray:
-    """SE(3) logarithm of (R (..., 3, 3), t (..., 3)) -> xi (..., 6) = [omega, v], ``|omega| <= pi``.
+    """SE(3) logarithm of (R (..., 3, 3), t (..., 3)) -> xi (..., 6) = [omega, v],
+    ``|omega| <= pi``.
 
     ``v = V^-1 t`` with ``V^-1 = I - K/2 + (1/t^2 - (1+cos t)/(2 t sin t)) K^2``.
     """
@@ -148,7 +149,8 @@ class Rigid3:
 
     @classmethod
     def exp(cls, xi) -> "Rigid3":
-        """Pose of the twist ``xi = [omega (rad), v (m)]`` (6,): rotation exp(omega), t = Jl(omega) v."""
+        """Pose of the twist ``xi = [omega (rad), v (m)]`` (6,): rotation exp(omega),
+        t = Jl(omega) v."""
         xi = as_array(xi, (6,), "Rigid3.exp(xi)")
         if xi.shape != (6,):
             raise ValueError(f"Rigid3.exp(xi): expected shape (6,), got {xi.shape}")

@@ -82,7 +82,9 @@ def _coef_d(t: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- quaternions
 def quat_normalize(q) -> np.ndarray:
-    """Unit quaternion(s) ``q / |q|`` (..., 4); the sign is kept. ValueError on a zero quaternion."""
+    """Unit quaternion(s) ``q / |q|`` (..., 4); the sign is kept.
+
+    ValueError on a zero quaternion."""
     q = as_array(q, (4,), "quat_normalize(q)")
     return safe_unit(q, "quat_normalize(q)")[0]
 
@@ -131,7 +133,8 @@ def quat_to_matrix(q) -> np.ndarray:
 
 
 def matrix_to_quat(R) -> np.ndarray:
-    """Unit quaternion(s) ``[w, x, y, z]`` (..., 4) with ``w >= 0`` of rotation matrices (..., 3, 3).
+    """Unit quaternion(s) ``[w, x, y, z]`` (..., 4) with ``w >= 0`` of rotation matrices
+    (..., 3, 3).
 
     Shepperd/Markley: of the four candidate columns ``4 q_i q`` (i = w, x, y, z) the one with the
     largest diagonal entry is normalised, so accuracy is uniform (near identity and near pi).
@@ -192,7 +195,8 @@ def so3_exp(omega) -> np.ndarray:
 
 
 def quat_exp(omega) -> np.ndarray:
-    """Unit quaternion (..., 4) ``[cos(t/2), sin(t/2) omega / t]`` of rotation vector(s) (..., 3)."""
+    """Unit quaternion (..., 4) ``[cos(t/2), sin(t/2) omega / t]`` of rotation vector(s)
+    (..., 3)."""
     omega = as_array(omega, (3,), "quat_exp(omega)")
     t = _angle(omega)
     half_sinc = 0.5 * _coef_a(0.5 * t)                            # sin(t/2) / t

@@ -150,8 +150,8 @@ class SimulateConfig:
 
 def config_text(config: SimulateConfig) -> str:
     """The resolved config as YAML (truth/simulate.yaml). Sections that are off (no faults, no
-    rotate-in-place segments, no calibration room) are left out, so that folders written before these options
-    existed still count as up to date."""
+    rotate-in-place segments, no calibration room) are left out, so that folders written before
+    these options existed still count as up to date."""
     d = to_dict(config)
     if not config.faults.active:
         d.pop("faults", None)

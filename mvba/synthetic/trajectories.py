@@ -30,7 +30,8 @@ from mvba.geometry import Rigid3, matrix_to_quat
 @dataclass
 class RotateInPlace:
     """A stop on the path with a pure rotation (rig centre constant) of the rig."""
-    start: int = 0                       # first frame set of the hold (rig centre constant from here)
+    # first frame set of the hold (rig centre constant from here)
+    start: int = 0
     frames: int = 20                     # frame sets of the hold (the rotation happens inside it)
     yaw_deg: float = 90.0                # yaw turned during the hold (kept afterwards), degrees
     ramp_frames: int = 7                 # frame sets of deceleration before / acceleration after
@@ -73,13 +74,13 @@ class TrajectorySpec:
             raise ConfigError("trajectory.altitude_amplitude must be in [0, altitude), found "
                               f"{self.altitude_amplitude}")
         if self.altitude_period <= 0:
-            raise ConfigError(f"trajectory.altitude_period must be positive")
+            raise ConfigError("trajectory.altitude_period must be positive")
         if min(self.size) <= 0:
             raise ConfigError(f"trajectory.size must be positive, found {list(self.size)}")
         if self.lanes < 2 and self.type == "lawnmower":
             raise ConfigError(f"trajectory.lanes must be >= 2, found {self.lanes}")
         if self.position[2] < 0.3:
-            raise ConfigError(f"trajectory.position must be >= 0.3 m above ground")
+            raise ConfigError("trajectory.position must be >= 0.3 m above ground")
         last_end = -math.inf
         for seg in self.rotate_in_place:
             seg.validate()

@@ -140,7 +140,8 @@ class Board:
 # ----------------------------------------------------------------------------- world
 
 class World:
-    """A static scene plus optional boards; cast rays with `cast`, render with `mvba.synthetic.render`.
+    """A static scene plus optional boards; cast rays with `cast`, render with
+    `mvba.synthetic.render`.
 
     Build with `build_world(spec, seed, ...)`, `World.from_description(desc)` or
     `mvba.synthetic.load_world(seq_dir)`.
@@ -570,7 +571,8 @@ def _sphere_candidates(o, d, centres, radii) -> list[np.ndarray]:
         proj = (w * d).sum(axis=-1) if o.ndim == 2 else _dot(d, w)
         ww = (w * w).sum(axis=-1)
         dist2 = ww - proj * proj
-        out.append(np.flatnonzero((dist2 <= (r * 1.001 + 1e-6) ** 2) & ((proj > -r) | (ww <= r * r))))
+        near = dist2 <= (r * 1.001 + 1e-6) ** 2
+        out.append(np.flatnonzero(near & ((proj > -r) | (ww <= r * r))))
     return out
 
 
