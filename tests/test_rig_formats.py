@@ -516,3 +516,66 @@ def test_verbosity_before_or_after_the_command(tmp_path, argv, level):
         assert logging.getLevelName(log.level) == level
     finally:
         log.setLevel(old)
+
+
+# ----------------------------------------------------------------------- mutated files
+def _mutations(data, rng, n: int):
+    """`n` copies of `data` with one value replaced or one key removed somewhere."""
+    import copy
+
+    bad_values = [None, "x", [], {}, -1, 0, 1e308, True, [1, 2], [[1, 2], [3]], float("nan")]
+    paths = []
+
+    def walk(node, path):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                paths.append(path + (k,))
+                walk(v, path + (k,))
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                paths.append(path + (i,))
+                walk(v, path + (i,))
+
+    walk(data, ())
+    for _ in range(n):
+        d = copy.deepcopy(data)
+        path = paths[rng.integers(len(paths))]
+        parent = d
+        for k in path[:-1]:
+            parent = parent[k]
+        if isinstance(parent, dict) and rng.random() < 0.3:
+            del parent[path[-1]]
+        else:
+            parent[path[-1]] = bad_values[rng.integers(len(bad_values))]
+        yield d
+
+
+@pytest.mark.parametrize("fmt", ["kalibr", "basalt", "colmap", "ros"])
+def test_mutated_files_import_or_fail_in_one_line(tmp_path, fmt):
+    """Every mutation of a valid file either imports or is one ConfigError line naming the
+    file; no other exception."""
+    from mvba.errors import MvbaError
+
+    from mvba.rig_io import subset
+
+    rig = subset(Rig.load(SAMPLE / "rig.yaml"), ["cam0", "cam1"])
+    out = tmp_path / ("ros" if fmt == "ros" else "rig_config.json" if fmt == "colmap"
+                      else "calib.json" if fmt == "basalt" else "camchain.yaml")
+    export_rig(rig, fmt, out)
+    files = [out / "cam0.yaml", out / "cam1.yaml"] if fmt == "ros" else [out]
+    rng = np.random.default_rng(12)
+    imported = 0
+    originals = [json.loads(f.read_text()) if f.suffix == ".json" else yaml.safe_load(f.read_text())
+                 for f in files]
+    for trial in range(25):
+        which = int(rng.integers(len(files)))
+        data = next(_mutations(originals[which], rng, 1))
+        target = tmp_path / f"m{trial}{files[which].suffix}"
+        target.write_text(json.dumps(data) if target.suffix == ".json" else yaml.safe_dump(data))
+        paths = [target if i == which else f for i, f in enumerate(files)]
+        try:
+            import_rig(fmt, paths, colmap_cameras=tmp_path / "cameras.txt")
+            imported += 1
+        except MvbaError as e:
+            assert "\n" not in str(e) and str(e).strip(), (trial, data)
+    assert 0 < imported < 25          # some mutations are harmless (names, unused fields)

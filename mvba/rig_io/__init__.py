@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from mvba.errors import ConfigError
 from mvba.rig import Rig
 from mvba.rig_io._common import ImportOptions, RigConversion
@@ -23,6 +25,12 @@ FORMATS = ("kalibr", "basalt", "colmap", "ros")
 def import_rig(fmt: str, paths: list[str | Path], options: ImportOptions = ImportOptions(),
                colmap_cameras: str | Path | None = None) -> RigConversion:
     """Read a rig in format `fmt` from `paths` (ros: one or two files; others: one)."""
+    # foreign projections are evaluated past their domains too (inf/NaN there, masked)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _import_rig(fmt, paths, options, colmap_cameras)
+
+
+def _import_rig(fmt, paths, options, colmap_cameras) -> RigConversion:
     from mvba.rig_io import basalt, colmap_rig, kalibr, ros
 
     if fmt not in FORMATS:
@@ -49,9 +57,13 @@ def render_rig(rig: Rig, fmt: str, out: str | Path) -> tuple[dict[Path, str], Ri
     """The files (path -> text) that export `rig` in format `fmt` to `out`, and the report.
     kalibr/basalt: the file `out`; colmap: `out` (rig config) and cameras.txt beside it;
     ros: `out` is a folder with <camera>.yaml per camera."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _render_rig(rig, fmt, Path(out))
+
+
+def _render_rig(rig: Rig, fmt: str, out: Path) -> tuple[dict[Path, str], RigConversion]:
     from mvba.rig_io import basalt, colmap_rig, kalibr, ros
 
-    out = Path(out)
     if fmt == "kalibr":
         text, rep = kalibr.write(rig, out)
         return {out: text}, rep

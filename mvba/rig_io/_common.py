@@ -38,13 +38,28 @@ class ImportOptions:
     pixel_sigma: float = 0.5
 
 
+def _text_number_hint(value) -> str:
+    """A hint when a YAML 1.1 reader took a number such as 1e-05 (no dot) for text."""
+    items = value if isinstance(value, (list, tuple)) else [value]
+    for v in items:
+        if isinstance(v, str):
+            try:
+                float(v)
+            except ValueError:
+                continue
+            return (f" ({v!r} is text: YAML 1.1 reads exponents without a dot as strings; "
+                    "write e.g. 1.0e-05)")
+    return ""
+
+
 def numbers(value, n: int | None, source: str, key: str) -> list[float]:
     """`value` as a list of `n` finite numbers, else a ConfigError naming file and key."""
     ok = isinstance(value, (list, tuple)) and all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
     if not ok or (n is not None and len(value) != n):
         want = f"{n} numbers" if n is not None else "a list of numbers"
-        raise ConfigError(f"{source}: '{key}' must be {want}, found {short_repr(value)}")
+        raise ConfigError(f"{source}: '{key}' must be {want}, found {short_repr(value)}"
+                          + _text_number_hint(value))
     out = [float(v) for v in value]
     if not all(math.isfinite(v) for v in out):
         raise ConfigError(f"{source}: '{key}' contains a non-finite number: {short_repr(value)}")
@@ -52,7 +67,12 @@ def numbers(value, n: int | None, source: str, key: str) -> list[float]:
 
 
 def number(value, source: str, key: str) -> float:
-    return numbers([value] if not isinstance(value, list) else value, 1, source, key)[0]
+    """`value` as one finite number, else a ConfigError naming file and key."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not math.isfinite(float(value)):
+        raise ConfigError(f"{source}: '{key}' must be a finite number, found "
+                          f"{short_repr(value)}" + _text_number_hint(value))
+    return float(value)
 
 
 def mapping(value, source: str, key: str, required=()) -> dict:
@@ -84,7 +104,8 @@ def pose_from_matrix(value, source: str, key: str) -> Rigid3:
         raise ConfigError(f"{source}: '{key}' last row must be [0, 0, 0, 1], found "
                           f"{M[3].tolist()}")
     try:
-        return Rigid3.from_matrix(M, atol=1e-5)
+        with np.errstate(over="ignore", invalid="ignore"):
+            return Rigid3.from_matrix(M, atol=1e-5)
     except ValueError as e:
         raise ConfigError(f"{source}: '{key}' is not a rigid transformation ({e})") from None
 

@@ -51,7 +51,7 @@ def foreign_camera(entry, size, source: str, key: str) -> pj.ForeignCamera:
     """The Basalt camera of one ``intrinsics`` entry and its resolution."""
     mapping(entry, source, key, ("camera_type", "intrinsics"))
     kind = entry["camera_type"]
-    if kind not in _FIELDS:
+    if not isinstance(kind, str) or kind not in _FIELDS:
         raise ConfigError(f"{source}: '{key}.camera_type' is {short_repr(kind)}; mvba reads "
                           f"Basalt's {', '.join(_FIELDS)}")
     values = mapping(entry["intrinsics"], source, f"{key}.intrinsics",

@@ -44,7 +44,7 @@ _CAMERA_KEYS = {"image_prefix", "ref_sensor", "cam_from_rig_rotation",
 def foreign_camera(model: str, width: int, height: int, params, label_src: str
                    ) -> pj.ForeignCamera:
     """The COLMAP camera `model` with `params` in COLMAP's pixel convention."""
-    if model not in _NUM_PARAMS:
+    if not isinstance(model, str) or model not in _NUM_PARAMS:
         raise ConfigError(f"{label_src}: COLMAP model {short_repr(model)} is not read by mvba "
                           f"(it reads {', '.join(_NUM_PARAMS)})")
     p = numbers(params, _NUM_PARAMS[model], label_src, f"{model} params")

@@ -49,10 +49,10 @@ def foreign_camera(entry: dict, source: str, key: str) -> pj.ForeignCamera:
     mapping(entry, source, key, ("camera_model", "intrinsics", "resolution"))
     model = entry["camera_model"]
     dist = entry.get("distortion_model", "none")
-    if model not in _INTRINSICS:
+    if not isinstance(model, str) or model not in _INTRINSICS:
         raise ConfigError(f"{source}: '{key}.camera_model' is {short_repr(model)}; Kalibr's "
                           f"models are {', '.join(_INTRINSICS)}")
-    if dist not in _DISTORTION:
+    if not isinstance(dist, str) or dist not in _DISTORTION:
         raise ConfigError(f"{source}: '{key}.distortion_model' is {short_repr(dist)}; Kalibr's "
                           f"are {', '.join(_DISTORTION)}")
     intr = numbers(entry["intrinsics"], _INTRINSICS[model], source, f"{key}.intrinsics")

@@ -57,7 +57,7 @@ def foreign_camera(data: dict, source: str) -> pj.ForeignCamera:
         raise ConfigError(f"{source}: 'camera_matrix' must be [fx, 0, cx, 0, fy, cy, 0, 0, 1] "
                           f"(no skew), found {K.ravel().tolist()}")
     model = data["distortion_model"]
-    if model not in _DISTORTION:
+    if not isinstance(model, str) or model not in _DISTORTION:
         raise ConfigError(f"{source}: 'distortion_model' is {short_repr(model)}; mvba reads "
                           f"{', '.join(_DISTORTION)}")
     d = mapping(data["distortion_coefficients"], source, "distortion_coefficients", ("data",))
