@@ -15,7 +15,6 @@ the views are then relabelled so that their rig_from_board agree with the first 
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,26 +81,35 @@ def resolve_half_turns(cam_from_board_R: dict, cam_from_board_t: dict, target: T
     and the poses with those views turned (``cam_from_board H``); `EstimationError` when a
     camera shares fewer than two frames with the cameras before it (one frame cannot tell the
     labellings apart)."""
-    Hr, Ht = half_turn(target)
     nx, ny = target.inner_corners
     scale = target.square_size * float(np.hypot(nx - 1, ny - 1))
     by_frame: dict[int, list[int]] = {}
     for (c, f) in cam_from_board_R:
         by_frame.setdefault(f, []).append(c)
+    rig_R, rig_t, support = _chain_cameras(cam_from_board_R, cam_from_board_t, by_frame,
+                                           target, reference, scale)
+    flipped, R_out, t_out = _relabel_frames(cam_from_board_R, cam_from_board_t, by_frame,
+                                            target, rig_R, rig_t, scale)
+    return HalfTurns(frozenset(flipped), support), R_out, t_out
+
+
+def _chain_cameras(R: dict, t: dict, by_frame: dict, target: Target, reference: int,
+                   scale: float):
+    """cam_from_rig of every camera reachable from `reference` (rig frame), chained along the
+    pairs with most shared frames with the half turns resolved per pair; and the support
+    {(a, b): (consistent frames, shared frames)}."""
+    Hr, Ht = half_turn(target)
     shared: dict[tuple[int, int], list[int]] = {}
     for f, cams in by_frame.items():
         for a in cams:
             for b in cams:
                 if a != b:
                     shared.setdefault((a, b), []).append(f)
-    rig_R = {reference: np.eye(3)}
-    rig_t = {reference: np.zeros(3)}
-    support = {}
-    queue = deque([reference])
-    while queue:
+    rig_R, rig_t, support = {reference: np.eye(3)}, {reference: np.zeros(3)}, {}
+    while True:
         cands = [(len(fr), a, b) for (a, b), fr in shared.items() if a in rig_R and b not in rig_R]
         if not cands:
-            break
+            return rig_R, rig_t, support
         n, a, b = max(cands)
         if n < 2:
             raise EstimationError(
@@ -109,34 +117,37 @@ def resolve_half_turns(cam_from_board_R: dict, cam_from_board_t: dict, target: T
                 f"{b} shares only one frame with camera {a}: the corner labels cannot be made "
                 "consistent; add frames where both see the board, or use a board with one even "
                 "and one odd inner-corner count (e.g. 9x6) or a ChArUco board")
-        choice, Rab, tab = _pair(a, b, shared[(a, b)], cam_from_board_R, cam_from_board_t, Hr,
-                                 Ht, scale)
+        choice, Rab, tab = _pair(a, b, shared[(a, b)], R, t, Hr, Ht, scale)
         support[(a, b)] = (len(choice), n)
         rig_R[b] = Rab @ rig_R[a]
         rig_t[b] = Rab @ rig_t[a] + tab
-        queue.append(b)
-    flipped = set()
-    R_out, t_out = dict(cam_from_board_R), dict(cam_from_board_t)
+
+
+def _relabel_frames(R: dict, t: dict, by_frame: dict, target: Target, rig_R: dict, rig_t: dict,
+                    scale: float):
+    """In every frame, the views whose rig_from_board agrees with the first camera's only
+    after a half turn: (those views, the poses with them turned)."""
+    Hr, Ht = half_turn(target)
+    flipped, R_out, t_out = set(), dict(R), dict(t)
+
+    def rig_from_board(c, f, d):
+        Rc = R[(c, f)] @ (Hr if d else np.eye(3))
+        tc = t[(c, f)] + (R[(c, f)] @ Ht if d else 0.0)
+        return rig_R[c].T @ Rc, rig_R[c].T @ (tc - rig_t[c])
+
     for f, cams in by_frame.items():
         cams = [c for c in sorted(cams) if c in rig_R]
         if len(cams) < 2:
             continue
-        a = cams[0]
-
-        def rig_from_board(c, d):
-            R = cam_from_board_R[(c, f)] @ (Hr if d else np.eye(3))
-            t = cam_from_board_t[(c, f)] + (cam_from_board_R[(c, f)] @ Ht if d else 0.0)
-            return rig_R[c].T @ R, rig_R[c].T @ (t - rig_t[c])
-
-        Ra, ta = rig_from_board(a, 0)
+        Ra, ta = rig_from_board(cams[0], f, 0)
         for c in cams[1:]:
             err = []
             for d in (0, 1):
-                Rc, tc = rig_from_board(c, d)
+                Rc, tc = rig_from_board(c, f, d)
                 ang = np.arccos(np.clip((np.trace(Ra.T @ Rc) - 1) / 2, -1, 1))
                 err.append(ang + np.linalg.norm(ta - tc) / scale)
             if err[1] < err[0]:
                 flipped.add((c, f))
-                R_out[(c, f)] = cam_from_board_R[(c, f)] @ Hr
-                t_out[(c, f)] = cam_from_board_t[(c, f)] + cam_from_board_R[(c, f)] @ Ht
-    return HalfTurns(frozenset(flipped), support), R_out, t_out
+                R_out[(c, f)] = R[(c, f)] @ Hr
+                t_out[(c, f)] = t[(c, f)] + R[(c, f)] @ Ht
+    return flipped, R_out, t_out

@@ -37,6 +37,7 @@ from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 from mvba.rig import Rig, RigCamera
 from mvba.rig_io import projections as pj
+from mvba.rig_io.export import export_camera
 from mvba.rig_io._common import (ImportOptions, RigConversion, convert_all, image_size, mapping,
                                  matrix_rows, numbers, pair_indices, pose_from_matrix)
 
@@ -203,9 +204,7 @@ def entry_for(camera) -> dict:
 
 
 def write(rig: Rig, path: str | Path) -> tuple[str, RigConversion]:
-    """The camchain.yaml text for `rig` and the conversion report (see `export_report`)."""
-    from mvba.rig_io.export import export_camera
-
+    """The camchain.yaml text for `rig` and the conversion report."""
     out, convs = {}, []
     for i, rc in enumerate(rig.cameras):
         entry = entry_for(rc.camera)
