@@ -81,7 +81,10 @@ def import_command(files, fmt, out, colmap_cameras, max_ray_angle_deg, model, st
     from mvba.io.atomic import check_not_over_inputs, check_writable
     from mvba.rig_io import ImportOptions, import_rig
 
-    check_not_over_inputs(out, {f"file {i}": f for i, f in enumerate(files)})
+    inputs = {f"file {i}": f for i, f in enumerate(files)}
+    if colmap_cameras:
+        inputs["cameras"] = colmap_cameras
+    check_not_over_inputs(out, inputs)
     check_writable(out, overwrite)
     opts = ImportOptions(
         max_ray_angle=None if max_ray_angle_deg is None else math.radians(max_ray_angle_deg),
