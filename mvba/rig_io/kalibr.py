@@ -37,6 +37,7 @@ from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 from mvba.rig import Rig, RigCamera
 from mvba.rig_io import projections as pj
+from mvba.rig_io.export import export_camera
 from mvba.rig_io._common import (ImportOptions, RigConversion, convert_all, image_size, mapping,
                                  matrix_rows, numbers, pair_indices, pose_from_matrix)
 
@@ -49,10 +50,10 @@ def foreign_camera(entry: dict, source: str, key: str) -> pj.ForeignCamera:
     mapping(entry, source, key, ("camera_model", "intrinsics", "resolution"))
     model = entry["camera_model"]
     dist = entry.get("distortion_model", "none")
-    if model not in _INTRINSICS:
+    if not isinstance(model, str) or model not in _INTRINSICS:
         raise ConfigError(f"{source}: '{key}.camera_model' is {short_repr(model)}; Kalibr's "
                           f"models are {', '.join(_INTRINSICS)}")
-    if dist not in _DISTORTION:
+    if not isinstance(dist, str) or dist not in _DISTORTION:
         raise ConfigError(f"{source}: '{key}.distortion_model' is {short_repr(dist)}; Kalibr's "
                           f"are {', '.join(_DISTORTION)}")
     intr = numbers(entry["intrinsics"], _INTRINSICS[model], source, f"{key}.intrinsics")
@@ -203,9 +204,7 @@ def entry_for(camera) -> dict:
 
 
 def write(rig: Rig, path: str | Path) -> tuple[str, RigConversion]:
-    """The camchain.yaml text for `rig` and the conversion report (see `export_report`)."""
-    from mvba.rig_io.export import export_camera
-
+    """The camchain.yaml text for `rig` and the conversion report."""
     out, convs = {}, []
     for i, rc in enumerate(rig.cameras):
         entry = entry_for(rc.camera)
