@@ -18,12 +18,14 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
   fixed step in S^3 coordinates whose metric meaning depends on the point's distance.
 - **Points eliminated by Schur complement.** Per point, ``H_ll`` (3x3) is factorised and the
   blocks ``B_f = H_pl,f H_ll^-1/2`` are cached per factor; the reduced camera system
-  ``S = H_pp - sum_i H_pl,i H_ll,i^-1 H_lp,i`` (6K x 6K, K keyframes) is kept up to date by
+  ``S = H_pp - sum_i H_pl,i H_ll,i^-1 H_lp,i`` (K x K blocks of 6x6) is kept up to date by
   removing the old and adding the new contribution of the *affected* points only (points with
   new or re-linearised factors), as dense GEMMs over the few pose rows those points touch.
-- **Solve and back-substitution.** S (small, dense) is Cholesky-factorised each update; the point
-  updates are back-substituted only for affected points and for points seen by poses whose update
-  changed by more than `wildfire_threshold` (iSAM2's "wildfire" rule).
+- **Solve and back-substitution.** S is kept as a block profile (co-visible keyframe pairs only,
+  keyframes in the order they come) whose Cholesky factor is re-factorised from the first changed
+  row on (`mvba.ba.profile`); the pose back-substitution stops below `pose_wildfire_threshold`;
+  the point updates are back-substituted only for affected points and for points seen by poses
+  whose update changed by more than `wildfire_threshold` (iSAM2's "wildfire" rule).
 - **Batch mode** (`solve_batch`): Levenberg-Marquardt over all variables, all factors re-linearised
   every iteration, same factors, kernel, Schur machinery and gauge — for like-for-like comparison.
 
@@ -72,7 +74,7 @@ class SolverOptions:
     batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
     schur_bucket: int = 8                 # points grouped by first/last keyframe // this for the Schur GEMMs
     blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
-    pose_wildfire_threshold: float = 1e-3  # stop the pose back-substitution below this change (sigma)
+    pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
 

@@ -28,7 +28,8 @@ from mvba.estimation.residuals import angular_error, linearize_rays
 from mvba.estimation.robust import msac_cost, ransac_iterations, robust_weight
 from mvba.geometry.pose import Rigid3, se3_exp
 
-__all__ = ["ResectionResult", "resect_rig", "refine_rig_pose", "refine_rig_poses", "ransac_rig_pose"]
+__all__ = ["ResectionResult", "resect_rig", "refine_rig_pose", "refine_rig_poses",
+           "ransac_rig_pose"]
 
 log = logging.getLogger(__name__)
 
