@@ -285,6 +285,9 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{source}: '{key}.name' must be a non-empty string, "
                           f"found {short_repr(name)}")
+    if name in (".", "..") or any(ch in name for ch in "/\\\0"):
+        raise ConfigError(f"{source}: '{key}.name' must be a plain folder name (the camera's "
+                          f"images are read from SEQUENCE/NAME), found {short_repr(name, 40)}")
     key = f"{key}({name if name.isprintable() and len(name) <= 40 else short_repr(name, 40)})"
     for dim in ("width", "height"):
         v = data[dim]
@@ -304,6 +307,7 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
                                     max_ray_angle=max_angle)
     except ValueError as e:
         raise ConfigError(f"{source}: '{key}': {e}") from None
+    _check_field_of_view(camera, source, key)
     pose = data.get("cam_from_rig", {"rotation_wxyz": [1, 0, 0, 0], "translation": [0, 0, 0]})
     if not isinstance(pose, dict):
         raise ConfigError(f"{source}: '{key}.cam_from_rig' must be a mapping with "
@@ -324,6 +328,34 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
                                    source, f"{key}.sigma") if "sigma" in data else None
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
                      pixel_sigma=sigma, sigma=calib_sigma)
+
+
+MIN_FIELD_OF_VIEW_DEG = 1.0     # the whole image within a smaller cone: absurd intrinsics
+
+
+def _check_field_of_view(camera, source: str, key: str, n: int = 24) -> None:
+    """`ConfigError` when the camera model leaves no pixel of an n x n grid over the image with
+    a valid ray (cx far outside, fx ~ 0, max_ray_angle_deg ~ 0: the camera would be masked out
+    entirely and every image read as "dark"), or maps the whole image into less than
+    `MIN_FIELD_OF_VIEW_DEG` around the optical axis (k1 = 1e6)."""
+    w, h = camera.width, camera.height
+    u = (np.arange(n) + 0.5) / n * w - 0.5
+    v = (np.arange(n) + 0.5) / n * h - 0.5
+    grid = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
+    rays, valid = camera.unproject_with_validity(grid)
+    params = ", ".join(f"{p} {x:.4g}" for p, x in zip(camera.param_names, camera.params))
+    limit = math.degrees(camera.max_ray_angle)
+    if not valid.any():
+        raise ConfigError(f"{source}: '{key}': no pixel of the {w} x {h} image has a ray within "
+                          f"the field of view (max_ray_angle_deg {limit:.4g}; {params}); the "
+                          "camera would see nothing: check its intrinsics")
+    with np.errstate(invalid="ignore"):
+        angle = np.degrees(np.arccos(np.clip(rays[valid][:, 2], -1.0, 1.0)))
+    if np.nanmax(angle) < MIN_FIELD_OF_VIEW_DEG:
+        raise ConfigError(f"{source}: '{key}': the whole {w} x {h} image lies within "
+                          f"{np.nanmax(angle):.3g} deg of the optical axis (expected a field "
+                          f"of view of at least {MIN_FIELD_OF_VIEW_DEG:g} deg; {params}): "
+                          "check its intrinsics")
 
 
 def _positive(value, n: int, source: str, key: str, allow_null: bool) -> np.ndarray:

@@ -39,8 +39,46 @@ def natural_key(name: str) -> tuple:
                  for p in re.split(r"(\d+)", name) if p != "")
 
 
-def to_gray8(image: np.ndarray) -> np.ndarray:
-    """Any OpenCV-decoded image (grey/BGR/BGRA, 8/16-bit or float) as (H, W) uint8 grey."""
+def png_significant_bits(path: str | Path) -> int | None:
+    """The bit depth a PNG's `sBIT` chunk declares (the largest over its colour channels), or
+    None (not a PNG, no sBIT before the image data, unreadable). Reads the chunk headers only."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                return None
+            for _ in range(64):                     # sBIT comes before PLTE and IDAT
+                head = f.read(8)
+                if len(head) < 8:
+                    return None
+                length, kind = int.from_bytes(head[:4], "big"), head[4:]
+                if kind == b"sBIT":
+                    data = f.read(min(length, 4))
+                    channels = data[:3] if len(data) >= 3 else data[:1]
+                    bits = max(channels) if channels else 0
+                    return bits if 1 <= bits <= 16 else None
+                if kind in (b"IDAT", b"IEND"):
+                    return None
+                f.seek(length + 4, 1)               # the data and its CRC
+    except OSError:
+        return None
+    return None
+
+
+def _bits_in_use(image: np.ndarray) -> int:
+    """The bit depth a 16-bit image's values fit (10, 12, 14 or 16; 8 at least): 12-bit
+    sensor data stored right-aligned in 16-bit PNGs reads 0..4095."""
+    hi = int(image.max()) if image.size else 0
+    bits = max(8, int(hi).bit_length())
+    return min(16, bits + (bits % 2))
+
+
+def to_gray8(image: np.ndarray, bits: int | None = None) -> np.ndarray:
+    """Any OpenCV-decoded image (grey/BGR/BGRA, 8/16-bit or float) as (H, W) uint8 grey.
+
+    A 16-bit image is scaled from its real bit depth: `bits` (a PNG's sBIT,
+    `png_significant_bits`) when given, else the depth its values fit (`_bits_in_use`; a
+    12-bit image is shifted by 4, not 8, so it does not read as "dark").
+    """
     if image.ndim == 3:
         if image.shape[2] == 1:
             image = image[:, :, 0]
@@ -51,7 +89,8 @@ def to_gray8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint8:
         return np.ascontiguousarray(image)
     if image.dtype == np.uint16:
-        return (image >> 8).astype(np.uint8)
+        depth = bits if bits is not None and 8 <= bits <= 16 else _bits_in_use(image)
+        return np.minimum(image >> (depth - 8), 255).astype(np.uint8)
     img = image.astype(np.float64)
     hi = float(np.nanmax(img)) if img.size else 1.0
     scale = 255.0 if hi <= 1.0 else 1.0
@@ -99,7 +138,8 @@ class _FolderSource:
             if img is None or img.size == 0:
                 yield Frame(None, f"{path}: {err}")
             else:
-                yield Frame(to_gray8(img))
+                bits = png_significant_bits(path) if img.dtype == np.uint16 else None
+                yield Frame(to_gray8(img, bits))
 
 
 class _VideoSource:
