@@ -23,6 +23,8 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     from mvba.tracking import TrackConfig, track
 
     check_output_path(out_dir, replaced=False)      # "" is a mistake, not "."
+    if preview_dir is not None:
+        _check_preview(preview_dir, sequence)
     cfg = load_config(TrackConfig, config_path)
 
     def bar(iterable, total=None, desc=""):
@@ -44,3 +46,24 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     if s.get("time_gaps"):
         click.echo(f"time gaps: {s['time_gaps']} (frame sets missing from the timestamps; "
                    "see stats['gaps'], kind time_gap)")
+
+
+def _check_preview(preview_dir: str, sequence: str) -> None:
+    """--preview: writable, and not inside SEQUENCE (its PNGs would be read as images by the
+    next `mvba track`); one line before any work (issue 14)."""
+    from pathlib import Path
+
+    from mvba.errors import OutputError
+    from mvba.io.atomic import check_writable
+    from mvba.io.manifest import check_output_path
+
+    check_output_path(preview_dir, replaced=False)
+    p, seq = Path(preview_dir).resolve(), Path(sequence).resolve()
+    if p == seq or seq in p.parents:
+        raise OutputError(f"{preview_dir}: --preview is inside the sequence folder {sequence}; "
+                          "its pictures would be read as images by the next `mvba track`: "
+                          "choose a folder outside it")
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{preview_dir}: --preview exists and is not a folder; choose a "
+                          "folder")
+    check_writable(p / ".mvba-preview" if p.is_dir() else p, overwrite=False)

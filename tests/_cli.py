@@ -14,6 +14,7 @@ import contextlib
 import hashlib
 import io
 import logging
+import os
 import re
 import signal
 import subprocess
@@ -93,9 +94,13 @@ def message_lines(stderr: str) -> list[str]:
 
 
 def snapshot(root: Path) -> dict[str, str]:
-    """{relative path: sha256 of the file, or 'dir'} of everything under `root` (hidden too)."""
-    return {str(p.relative_to(root)): "dir" if p.is_dir() else
-            hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))}
+    """{relative path: sha256 of the file, 'dir', or 'link -> TARGET'} of everything under
+    `root` (hidden too; symbolic links not followed)."""
+    def entry(p: Path) -> str:
+        if p.is_symlink():
+            return f"link -> {os.readlink(p)}"
+        return "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+    return {str(p.relative_to(root)): entry(p) for p in sorted(root.rglob("*"))}
 
 
 def temp_entries(root: Path, allowed: tuple[str, ...] = ()) -> list[str]:

@@ -14,9 +14,10 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import pytest
 
-from _cli import run_cli, snapshot
+from _cli import SAMPLE, run_cli, snapshot
 from test_bad_inputs_stages import (Data, _copy, _rec, _tracks_subset, _truncate, _write, _ws,
                                     make_data)
 
@@ -130,6 +131,25 @@ CASES: list[tuple[str, str, Callable[[Path, Data], list[str]]]] = [
      lambda t, d: _recf(t, d, "--groundtruth", str(_shifted_gt(t, d, 100.0)))),
     ("gt-half-covered", "`--groundtruth` covering the last 40 % of the frame sets",
      lambda t, d: _recf(t, d, "--groundtruth", str(_shifted_gt(t, d, 0.0, keep=0.4)))),
+    # ------------------------------------------------------------ tracebacks and unclear cases
+    ("track-cam0-symlink-loop", "SEQUENCE/cam0 a symbolic link to itself (was \"no image "
+     "folder\")", lambda t, d: _track(_small_seq(t, cam0=lambda p: os.symlink("cam0", p)))),
+    ("track-cam0-plain-file", "SEQUENCE/cam0 a plain file",
+     lambda t, d: _track(_small_seq(t, cam0=lambda p: p.write_text("x")))),
+    ("track-preview-into-camera-folder", "`--preview SEQUENCE/cam0` (its PNGs broke the next "
+     "track)", lambda t, d: _track(_small_seq(t), "--preview", str(t / "seq2" / "cam0"))),
+    ("track-preview-not-writable", "`--preview` where no folder can be created (was a "
+     "traceback)", lambda t, d: _track(_small_seq(t), "--preview", "/proc/mvba-no-such-dir/p")),
+    ("calib-no-board", "calibration images showing no board (was an IndexError)",
+     lambda t, d: _calibrate(_noise_set(t), d)),
+    ("calib-inner-corners-huge", "target `inner_corners: [1000000, 1000000]` (was a "
+     "MemoryError of 14.6 TiB)",
+     lambda t, d: _calibrate(_noise_set(t), d, _write(t / "t.yaml", (
+         (SAMPLE_CALIB / "truth" / "target.yaml").read_text().replace(
+             "inner_corners: [9, 6]", "inner_corners: [1000000, 1000000]"))))),
+    ("out-reconstruct-damaged-report", "the workspace with report.json overwritten by `{oops` "
+     "(was a traceback printing the summary)",
+     lambda t, d: _recf(t, d, out=_edited(_ws(t, d), "report.json", "{oops"))),
     ("out-reconstruct-legacy-workspace", "a workspace of an earlier mvba (no marker), no "
      "`--overwrite`",
      lambda t, d: _recf(t, d, out=_legacy_ws(t, d))),
@@ -147,6 +167,52 @@ def _shifted_gt(tmp: Path, d: Data, dt: float, keep: float = 1.0) -> Path:
         v = ln.split()
         out.append(" ".join([f"{float(v[0]) + dt:.6f}", *v[1:]]))
     return _write(tmp / "gt_shifted.txt", "\n".join(out) + "\n")
+
+
+SAMPLE_CALIB = SAMPLE / "calib"
+
+
+def _small_seq(tmp: Path, cam0: Callable[[Path], None] | None = None) -> Path:
+    """2 frame sets of the sample flight (cam0 made by `cam0(path)` when given)."""
+    seq = tmp / "seq2"
+    seq.mkdir()
+    _copy(SAMPLE / "uav" / "rig.yaml", seq / "rig.yaml")
+    for cam in ("cam0", "cam1", "cam2", "cam3"):
+        if cam == "cam0" and cam0 is not None:
+            cam0(seq / cam)
+            continue
+        (seq / cam).mkdir()
+        for name in ("000000.png", "000001.png"):
+            _copy(SAMPLE / "uav" / cam / name, seq / cam / name)
+    return seq
+
+
+def _track(seq: Path, *extra: str) -> list[str]:
+    return ["track", str(seq), "--out", str(seq.parent / "tracks"), "--quiet", *extra]
+
+
+def _noise_set(tmp: Path) -> Path:
+    """2 cameras x 3 frames of noise (no board anywhere)."""
+    import cv2
+
+    for c in ("cam0", "cam1"):
+        (tmp / "imgs" / c).mkdir(parents=True)
+        for i in range(3):
+            rng = np.random.default_rng(i)
+            cv2.imwrite(str(tmp / "imgs" / c / f"{i:06d}.png"),
+                        (rng.random((240, 320)) * 255).astype(np.uint8))
+    return tmp / "imgs"
+
+
+def _calibrate(images: Path, d: Data, target: Path | None = None) -> list[str]:
+    return ["calibrate", str(images), "--target", str(target or SAMPLE_CALIB / "truth" /
+                                                      "target.yaml"),
+            "--out", str(images.parent / "calib" / "rig.yaml"), "--quiet"]
+
+
+def _edited(ws: Path, name: str, text: str) -> Path:
+    _write(ws / name, text)
+    return ws
 
 
 def _with_out(argv: list[str], out: str) -> list[str]:
@@ -197,7 +263,6 @@ def test_second_track_run_on_the_same_out_is_refused(tmp_path, monkeypatch):
     fails at once with one line, and leaves the first run's files alone."""
     from test_fuzz_readers import doc_messages
 
-    from _cli import SAMPLE
     from mvba.io.atomic import output_lock
 
     out = tmp_path / "tracks"
@@ -210,6 +275,17 @@ def test_second_track_run_on_the_same_out_is_refused(tmp_path, monkeypatch):
     assert rc == 1 and "\n" not in line, err
     assert doc_messages()["out-track-two-runs"] == line, line
     assert not (out / ".tracks.npz.lock").exists()       # removed by its holder
+
+
+def test_track_checkpoint_state_that_is_not_an_object_starts_over(tmp_path):
+    """`.tracks.partial/state.json` holding `[]` (was a traceback): a warning, the tracking
+    starts over and completes."""
+    seq = _small_seq(tmp_path)
+    partial = _write(tmp_path / "tracks" / ".tracks.partial" / "state.json", "[]")
+    rc, err = run_cli(_track(seq))
+    assert rc == 0 and "Traceback" not in err, err
+    assert "unreadable checkpoint" in err and (tmp_path / "tracks" / "tracks.npz").is_file()
+    assert not partial.exists()
 
 
 # ------------------------------------------------------------------ what --overwrite does

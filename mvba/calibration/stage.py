@@ -13,7 +13,7 @@ from mvba.calibration.pipeline import calibrate_detections, detect_board
 from mvba.calibration.report import (build_report, plot_coverage, plot_names, plot_residuals,
                                      plot_view_rms)
 from mvba.calibration.target import load_target
-from mvba.errors import DiskFullError, OutputError
+from mvba.errors import DiskFullError, InputError, OutputError
 from mvba.io.atomic import (atomic_write_bytes, atomic_write_text, check_writable, publish,
                             recover, staging_dir)
 
@@ -72,6 +72,10 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     logger.info("%d cameras (%s), %d frames, %d images", len(images.camera_names),
                 ", ".join(images.camera_names), len(images.frame_names), images.num_images)
     det, det_info = detect_board(images, target, config, progress=progress)
+    if len(det.camera) == 0:            # issue 14 hook (safety): was an IndexError
+        raise InputError(f"{images_dir}: the board was found in none of the "
+                         f"{images.num_images} images ({target.describe()}); check --target "
+                         "(board type, corner counts) and that the images show the board")
     t_det = time.perf_counter()
     result = calibrate_detections(det, target, config, progress=progress)
     result.timings = {"detection_s": t_det - t0, **result.timings}

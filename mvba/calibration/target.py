@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.config import read_yaml
+from mvba.config import read_yaml, short_repr
 from mvba.errors import ConfigError
 
 # margin / px_per_square only shape the board texture that `mvba simulate` renders; accepted
@@ -118,7 +118,13 @@ def _int_pair(data: dict, key: str, source: str, minimum: int) -> tuple[int, int
         raise ConfigError(f"{source}: '{key}' must be a pair of integers, found {v!r}")
     if min(v) < minimum:
         raise ConfigError(f"{source}: '{key}' must be at least {minimum} each, found {v!r}")
+    if max(v) > _MAX_BOARD_SIDE:        # issue 14: [1000000, 1000000] asked for 14.6 TiB
+        raise ConfigError(f"{source}: '{key}' must be at most {_MAX_BOARD_SIDE} each, found "
+                          f"{short_repr(v)}; check the board description")
     return int(v[0]), int(v[1])
+
+
+_MAX_BOARD_SIDE = 1000
 
 
 def _positive(data: dict, key: str, source: str) -> float:

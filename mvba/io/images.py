@@ -15,6 +15,7 @@ images scaled to 8 bits. Missing folders, inconsistent frame names and bad times
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import re
 import threading
@@ -273,6 +274,13 @@ def find_camera_source(root: Path, name: str):
         for cand in (root / f"{name}{suffix}", root / f"{name}{suffix.upper()}"):
             if cand.is_file():
                 return _VideoSource(cand)
+    if folder.is_symlink():
+        raise InputError(f"{folder}: the image folder of camera {name} is a symbolic link that "
+                         f"cannot be followed (to {os.readlink(folder)}: a loop or a missing "
+                         "target); point it at the camera's image folder")
+    if os.path.lexists(folder):
+        raise InputError(f"{folder}: expected the image folder of camera {name}, found a "
+                         "file; put the camera's images into a folder of that name")
     others = sorted(p.name for p in root.iterdir() if p.is_dir() or
                     p.suffix.lower() in VIDEO_SUFFIXES) if root.is_dir() else []
     raise InputError(f"{root}: no image folder '{name}/' or video '{name}.mp4' for camera "

@@ -101,6 +101,11 @@ class _Partial:
             return None
         try:
             meta = json.loads((self.folder / "state.json").read_text())
+            if not isinstance(meta, dict) or not all(     # issue 14 hook (safety): `[]` etc.
+                    isinstance(meta.get(k), t) for k, t in (
+                        ("next_frame", int), ("chunks", int), ("serial", int),
+                        ("per_frame", dict), ("gaps", list), ("status", list))):
+                raise ValueError("state.json is not a checkpoint of `mvba track`")
             if meta.get("fingerprint") != fingerprint:
                 logger.warning("%s: checkpoint of another run (inputs or settings changed); "
                                "starting over", self.folder)
@@ -115,7 +120,7 @@ class _Partial:
                 if not self.chunk_path(i).is_file():
                     logger.warning("%s: chunk %d missing; starting over", self.folder, i)
                     return None
-        except (OSError, ValueError, KeyError) as e:
+        except (OSError, ValueError, KeyError, TypeError) as e:
             logger.warning("%s: unreadable checkpoint (%s); starting over", self.folder, e)
             return None
         return meta, arrays
