@@ -46,6 +46,10 @@ def cli(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
     logging.getLogger("mvba").setLevel(level)
+    # Python warnings of the libraries (numpy's RuntimeWarning on a NaN mean, ...) are log
+    # records shown with -vv only: with fewer, stderr holds mvba's own lines (issue 14)
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
 
 
 def _register() -> None:

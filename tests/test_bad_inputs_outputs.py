@@ -288,6 +288,38 @@ def test_track_checkpoint_state_that_is_not_an_object_starts_over(tmp_path):
     assert not partial.exists()
 
 
+def test_library_warnings_are_shown_with_vv_only(tmp_path, data, monkeypatch):
+    """A numpy RuntimeWarning raised inside a command (compare-batch and export printed
+    them) is not on stderr by default; with -vv it is a log record."""
+    import warnings
+
+    import mvba.compare
+
+    def noisy_export(workspace, fmt, out, cfg=None, overwrite=False):
+        np.mean(np.array([]))                       # RuntimeWarning: Mean of empty slice
+        return Path(out), {}
+
+    monkeypatch.setattr(mvba.compare, "export", noisy_export)
+    ws = _ws(tmp_path, data)
+    import io
+    import logging
+
+    seen = io.StringIO()
+    handler = logging.StreamHandler(seen)
+    logging.getLogger("py.warnings").addHandler(handler)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            rc, err = run_cli(_exp(ws, "tum", tmp_path / "a.txt"))
+            assert rc == 0 and "RuntimeWarning" not in err and "Mean of empty" not in err, err
+            assert "Mean of empty slice" not in seen.getvalue()
+            rc, err = run_cli(["-vv", *_exp(ws, "tum", tmp_path / "b.txt")])
+            assert rc == 0 and "Mean of empty slice" in seen.getvalue(), err
+    finally:
+        logging.getLogger("py.warnings").removeHandler(handler)
+        logging.captureWarnings(False)
+
+
 # ------------------------------------------------------------------ what --overwrite does
 def test_overwrite_recomputes_a_stale_workspace_and_reuses_a_fresh_one(tmp_path, data):
     """With --overwrite the workspace of other tracks is recomputed (its marker records the new

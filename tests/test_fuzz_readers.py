@@ -29,6 +29,7 @@ import copy
 import dataclasses
 import importlib
 import io
+import json
 import math
 import os
 import pickle
@@ -649,6 +650,135 @@ def test_fuzz_tracks_bytes(data):
 def test_fuzz_tracks_arrays(blob):
     with tempfile.TemporaryDirectory() as tmp:
         expect_clean(_read_tracks, _write(Path(tmp), "tracks.npz", blob))
+
+
+# ---------------------------------------------------------- issue 14: markers, TUM, PNG depth
+def _marker_folder(tmp: Path, marker: bytes) -> Path:
+    """A workspace-like folder: two output files and the marker bytes given."""
+    ws = tmp / "ws"
+    ws.mkdir()
+    (ws / "model.npz").write_bytes(b"m" * 10)
+    (ws / "report.json").write_text("{}")
+    (ws / ".mvba-output.json").write_bytes(marker)
+    return ws
+
+
+def _valid_marker() -> bytes:
+    from mvba.io.manifest import fingerprint, marker_text
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = Path(tmp)
+        (ws / "model.npz").write_bytes(b"m" * 10)
+        (ws / "report.json").write_text("{}")
+        fp = fingerprint({"tracks": ws / "model.npz"}, {"a": 1})
+        return marker_text("workspace", ws, fp, ["model.npz", "report.json"]).encode()
+
+
+MARKER_BYTES = _valid_marker()
+
+
+def _read_marker_like_a_stage(ws: Path):
+    """What a stage does with an existing output: ownership, then reuse."""
+    from mvba.io.manifest import fingerprint, folder_kind, replaceable, reuse_problem
+
+    kind = folder_kind(ws)
+    ok = replaceable(ws, "workspace")
+    why = reuse_problem(ws, "workspace", fingerprint({"tracks": ws / "model.npz"}, {"a": 1}))
+    assert kind in (None, "workspace", "sequence", "colmap") or isinstance(kind, str)
+    assert isinstance(ok, bool) and (why is None or isinstance(why, str))
+    return why
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_output_marker(data):
+    """Damaged, truncated or hostile .mvba-output.json: the ownership and reuse checks answer
+    (never raise); the valid marker is reused."""
+    blob = data.draw(damaged_bytes(MARKER_BYTES))
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = _marker_folder(Path(tmp), blob)
+        why = expect_clean(_read_marker_like_a_stage, ws)
+        if blob == MARKER_BYTES:
+            assert why is None
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_marker_json_trees(data):
+    """Markers that are valid JSON of the wrong shape (types swapped, outputs naming other
+    paths): answered, never raised, never reused unless intact."""
+    tree = json.loads(MARKER_BYTES)
+    tree = data.draw(mutated_tree(tree))
+    with tempfile.TemporaryDirectory() as tmp:
+        ws = _marker_folder(Path(tmp), json.dumps(tree, default=str).encode())
+        expect_clean(_read_marker_like_a_stage, ws)
+
+
+def _gt_text() -> bytes:
+    lines = [f"{0.05 * i:.6f} {i * 0.1:.3f} 0 1.5 0 0 0 1" for i in range(40)]
+    return ("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n").encode()
+
+
+GT_BYTES = _gt_text()
+
+
+def _read_and_match_gt(path: Path):
+    from mvba.io.tum import match_groundtruth, read_tum
+
+    gt = read_tum(path)
+    idx, cov = match_groundtruth(gt, np.arange(40) * 0.05, str(path))
+    assert idx.shape == (40,) and cov["matched"] == int((idx >= 0).sum()) >= 3
+    return idx
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_groundtruth(data):
+    """A damaged groundtruth.txt: read and matched by timestamp, or one InputError."""
+    blob = data.draw(damaged_bytes(GT_BYTES))
+    with tempfile.TemporaryDirectory() as tmp:
+        expect_clean(_read_and_match_gt, _write(Path(tmp), "groundtruth.txt", blob))
+
+
+def _png16() -> bytes:
+    import struct
+    import zlib
+
+    import cv2
+
+    img = (np.arange(64 * 48, dtype=np.uint16).reshape(48, 64) * 13) % 4096
+    ok, png = cv2.imencode(".png", img)
+    png = png.tobytes()
+    body = b"sBIT" + bytes([12])
+    chunk = struct.pack(">I", 1) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    return png[:33] + chunk + png[33:]
+
+
+PNG16_BYTES = _png16()
+
+
+def _read_png(path: Path):
+    """`mvba.io.images`' way to read a frame: decoded, bit depth from sBIT, 8-bit grey."""
+    import cv2
+
+    from mvba.io.images import png_significant_bits, to_gray8
+
+    bits = png_significant_bits(path)
+    assert bits is None or 1 <= bits <= 16
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is not None and img.size:
+        g = to_gray8(img, bits if img.dtype == np.uint16 else None)
+        assert g.dtype == np.uint8 and g.ndim == 2
+    return bits
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_png_bit_depth(data):
+    """Damaged 16-bit PNGs with an sBIT chunk: the bit depth is read or None, never raised."""
+    blob = data.draw(damaged_bytes(PNG16_BYTES))
+    with tempfile.TemporaryDirectory() as tmp:
+        expect_clean(_read_png, _write(Path(tmp), "000000.png", blob))
 
 
 def _not_an_npz() -> dict[str, tuple[str, bytes]]:

@@ -101,6 +101,9 @@ def fingerprint_changes(old: dict | None, new: dict) -> list[str]:
         before = old_in.get(role)
         if entry is None and before is None:
             continue
+        if before is not None and not isinstance(before, dict):
+            reasons.append(f"{role}: damaged record")
+            continue
         if entry is None or before is None:
             reasons.append(f"{role} {'now given' if before is None else 'now absent'}")
         elif entry.get("sha256") != before.get("sha256"):
@@ -280,10 +283,13 @@ def reuse_problem(folder: str | Path, kind: str, fp: dict) -> str | None:
         return "its inputs differ: " + ", ".join(reasons)
     outputs = m.get("outputs") if isinstance(m.get("outputs"), dict) else {}
     for name, entry in sorted(outputs.items()):
+        if not isinstance(name, str) or not name or "/" in name or "\\" in name \
+                or name.startswith(".") or "\0" in name:
+            return f"its marker {MARKER} is damaged (output name {name!r:.40})"
         p = folder / name
         if not p.is_file():
             return f"{name} is missing"
-        if not isinstance(entry, dict) or p.stat().st_size != entry.get("size") \
+        if not isinstance(entry, dict) or p.is_symlink() or p.stat().st_size != entry.get("size") \
                 or file_sha256(p) != entry.get("sha256"):
             return f"{name} changed since it was written (damaged or edited)"
     return None
