@@ -48,6 +48,7 @@ def cli(verbose: int) -> None:
     logging.getLogger("mvba").setLevel(level)
     # Python warnings of the libraries (numpy's RuntimeWarning on a NaN mean, ...) are log
     # records shown with -vv only: with fewer, stderr holds mvba's own lines (issue 14)
+    logging.captureWarnings(False)      # (in-process re-runs: capture from this point on)
     logging.captureWarnings(True)
     logging.getLogger("py.warnings").setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
 

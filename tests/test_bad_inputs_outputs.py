@@ -394,3 +394,33 @@ def test_marker_kinds_and_sniffing(tmp_path):
     assert manifest.fingerprint_changes(a, b) == [f"other t {tmp_path / 't2'}"]
     assert manifest.fingerprint_changes(a, c) == ["another config"]
     shutil.rmtree(f.parent)
+
+
+def test_calibration_is_reused_only_for_the_same_images(tmp_path):
+    """`mvba run --calib OTHER` kept the old calibration: `calibrate` now compares the images'
+    fingerprint recorded in calibration_report.json (the unit test of its reuse decision)."""
+    from mvba.errors import OutputError
+    from mvba.io.manifest import calibration_reusable, fingerprint, folder_fingerprint
+
+    def images(name: str, content: bytes) -> Path:
+        _write(tmp_path / name / "cam0" / "000000.png", content)
+        return tmp_path / name
+
+    a, b = images("a", b"one"), images("b", b"two")
+    fp_a = fingerprint({"images": folder_fingerprint(a, (".png",))}, {"x": 1})
+    fp_b = fingerprint({"images": folder_fingerprint(b, (".png",))}, {"x": 1})
+    out = tmp_path / "calib"
+    rig = _copy(SAMPLE_CALIB / "rig.yaml", _write(out / "rig.yaml", "").parent / "rig.yaml")
+    report = _write(out / "calibration_report.json",
+                    json.dumps({"written_by": "mvba", "fingerprint": fp_a}))
+    assert calibration_reusable(rig, report, fp_a, overwrite=False)
+    assert not calibration_reusable(rig, report, fp_a, overwrite=True)
+    with pytest.raises(OutputError, match=r"not reused \(its inputs differ: other images "):
+        calibration_reusable(rig, report, fp_b, overwrite=False)
+    assert not calibration_reusable(rig, report, fp_b, overwrite=True)      # recomputed
+    _write(report, "{oops")
+    with pytest.raises(OutputError, match="calibration_report.json is missing or damaged"):
+        calibration_reusable(rig, report, fp_a, overwrite=False)
+    _write(rig, "my own notes\n")                   # not a rig mvba wrote: never replaced
+    with pytest.raises(OutputError, match="never replaces what it did not write"):
+        calibration_reusable(rig, report, fp_a, overwrite=True)
