@@ -63,6 +63,11 @@ def _set_log_level(verbose: int, quiet: bool) -> None:
     level = logging.ERROR if quiet and not verbose else logging.WARNING - 10 * min(verbose, 2)
     logging.getLogger().setLevel(min(level, logging.WARNING))
     logging.getLogger("mvba").setLevel(level)
+    # Python warnings of the libraries (numpy's RuntimeWarning on a NaN mean, ...) are log
+    # records shown with -vv only: with fewer, stderr holds mvba's own lines (issue 14)
+    logging.captureWarnings(False)      # (in-process re-runs: capture from this point on)
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
 
 
 def _verbose_after_command(ctx: click.Context, param: click.Parameter, value: int) -> int:
