@@ -1,10 +1,14 @@
-"""Benchmark of `mvba track`: frame sets per second (4 cameras, 752x480, with association) and
-peak memory against sequence length.
+"""Benchmark of `mvba track`: frame sets per second (4 cameras, 752x480, with association),
+accuracy against the renderer's truth, and peak memory against sequence length.
 
-Speed. The bundled `sample_data/uav` (40 frame sets of the 4-camera uav4 rig, 752x480) is
-played forwards and backwards ("ping-pong", so the motion stays continuous) up to `--frames`
-frame sets and tracked with the default config (detection, KLT + forward-backward + template
-refinement, ray MSAC, three-view test, stereo association of both pairs):
+Scenes (`--scene`): `uav`, the bundled `sample_data/uav` (40 frame sets of the 4-camera uav4
+rig, 752x480), and `textured`, the same world, trajectory and rig with every ground, facade,
+roof and crate texture replaced by a photograph-like dead-leaves texture of the original size
+(`textures.photo_texture`: occluding random shapes with radii ~ r^-3, edges and corners at
+every scale; rendered once, ~25 s, into `--textured-dir` or a temporary folder; nothing is
+downloaded). Each is played forwards and backwards ("ping-pong", so the motion stays
+continuous) up to `--frames` frame sets and tracked with the default config (detection, KLT +
+forward-backward + template refinement, ray MSAC, three-view test, stereo association):
 
 - `tracker`: the default tracker on images already in memory: `ProcessRigTracker` (one worker
              process per stereo pair, `processes: 2`), pipelined (`submit`/`collect`); its CPU
@@ -12,21 +16,29 @@ refinement, ray MSAC, three-view test, stereo association of both pairs):
              processes, field-of-view masks) is timed apart;
 - `threaded`: `RigTracker` in this process with `threads` threads (the tracker before
              `processes`), same frames, same run; its observations must be identical;
+- CPU per frame set per step: a third pass with the step clocks on (`RigTracker.profile`);
 - `stage`:   the full `track()` stage on the same frames read from PNG files (symlinks), with
              start-up, decoding (in the worker processes, each its own cameras), checkpoints
              and the final write; also its tracking loop alone (the tracks file's
              `frame_sets_per_second`) and the CPU time of the main process and of the workers;
-- reference, measured in the same run on the same frames: bare `cv2.calcOpticalFlowPyrLK`
-  (one forward call per camera and frame set, as many points as the tracker has, same window
-  and pyramid). The ratio tracker / reference is the machine-independent number: the load of
-  the machine (printed) changes both.
+             the PNG decoding alone (CPU per frame set) is timed apart;
+- `whole process`: `mvba track` as a fresh Python process on the 40 rendered frame sets as
+             they are (imports, start-up, decoding, tracking, writing), run twice (the first
+             fills the byte-code cache), and the accuracy of its tracks against the truth
+             (`mvba.tracking.evaluate`: share within 0.3 / 1 px, per-track bias, association
+             precision at 1 / 2 px and recall);
+- reference, measured in the same run on the same frames: a bare forward-backward
+  `cv2.calcOpticalFlowPyrLK` loop (forward, then backward from the result, per camera and
+  frame set, as many points as the tracker has, same window, pyramid and stop criteria). The
+  ratio tracker / reference is the machine-independent number: the load of the machine
+  (printed) changes both.
 
 Memory (`--memory`): the stage runs in fresh subprocesses on ping-pong sequences of 200 and
 1800 frame sets (rendering 1,800 frames takes long; the 40 rendered frames are looped) and each
 prints its peak RSS.
 
-    .venv/bin/python bench/bench_tracking.py [--frames 200] [--threads 2] [--processes 2]
-                                             [--memory]
+    .venv/bin/python bench/bench_tracking.py [--frames 200] [--scene both|uav|textured]
+        [--textured-dir DIR] [--threads 2] [--processes 2] [--memory]
 """
 from __future__ import annotations
 
@@ -34,6 +46,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -103,17 +116,27 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, kc.max_iterations, kc.epsilon)
 
     def reference(n_pts: int) -> tuple[float, float]:
-        """Bare forward LK over the same frames: (wall s, CPU s)."""
+        """Bare forward-backward LK over the same frames: (wall s, CPU s). As many points per
+        camera as the tracker has, same window, pyramid and stop criteria; the backward pass
+        starts from the forward result (as the tracker's)."""
         pts = [cv2.goodFeaturesToTrack(imgs[0][c], n_pts, 0.001, 5).astype(np.float32)
                for c in range(len(rig))]
+        lk = dict(winSize=(kc.window_px,) * 2, maxLevel=kc.levels, criteria=crit)
         w0, c0 = time.perf_counter(), time.process_time()
         for i in range(1, n):
             a, b = imgs[order[i - 1]], imgs[order[i]]
             for c in range(len(rig)):
-                cv2.calcOpticalFlowPyrLK(a[c], b[c], pts[c], None,
-                                         winSize=(kc.window_px,) * 2, maxLevel=kc.levels,
-                                         criteria=crit)
+                p1, _, _ = cv2.calcOpticalFlowPyrLK(a[c], b[c], pts[c], None, **lk)
+                cv2.calcOpticalFlowPyrLK(b[c], a[c], p1, None, **lk)
         return time.perf_counter() - w0, time.process_time() - c0
+
+    def decode_cpu() -> float:
+        """CPU s per frame set of decoding the PNG files (all cameras, once each)."""
+        c0 = time.process_time()
+        for nm in names:
+            for c in rig.names:
+                cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE)
+        return (time.process_time() - c0) / len(names)
 
     # the reference runs before and after the tracker (the machine's load drifts)
     ref1 = reference(250)
@@ -150,6 +173,7 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     steps = {k: v / min(n, 80) for k, v in sorted(prof.timing.items(), key=lambda kv: -kv[1])}
     n_pts = int(np.mean(feats))
     ref2 = reference(n_pts)
+    t_decode = decode_cpu()
     t_ref = ref2[0]
     cpu_ref = ref2[1]
 
@@ -164,7 +188,10 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
         k1 = resource.getrusage(resource.RUSAGE_CHILDREN)       # the workers (ended, waited)
         cpu_stage_workers = (k1.ru_utime + k1.ru_stime) - (k0.ru_utime + k0.ru_stime)
         s = load_tracks(out).stats["summary"]
-    return {"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
+    sample = bench_sample(src, processes)
+    return {"sample_40": sample, "decode_cpu_ms_per_frame_set": 1e3 * t_decode,
+            "observations_per_frame_set": len(cat[0]["frame"]) / n,
+"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
                                                            rig.cameras[0].camera.height],
             "threads": threads, "processes": processes, "points_per_camera": n_pts,
             "tracker_fps": n / t_tracker, "stage_fps": n / t_stage,
@@ -190,6 +217,85 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
             "cpu_ms_per_frame_set_by_step": {k: round(1e3 * v, 2) for k, v in steps.items()},
             "new_associations_per_frame": float(np.sum(s["new_associations"]) / 2 / n),
             "mean_occupied_cells": s["mean_occupied_cells"], "usable_cells": s["usable_cells"]}
+
+
+def bench_sample(seq: Path, processes: int) -> dict:
+    """The whole `mvba track` process (a fresh Python process: imports, start-up, decoding,
+    tracking, writing) on a rendered sequence as it is (40 frame sets), then its accuracy
+    against the renderer's truth (`mvba.tracking.evaluate`)."""
+    from mvba.tracking.evaluate import evaluate_tracks
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "track.yaml"
+        cfg.write_text(f"processes: {processes}\n")
+        code = ("import sys; sys.path.insert(0, %r); from cli.main import main; "
+                "sys.argv = ['mvba', 'track', %r, '--out', %r, '--quiet', '--config', %r]; "
+                "main()") % (str(REPO), str(seq), str(Path(tmp) / "out"), str(cfg))
+        runs = []
+        for _ in range(2):           # the first one fills the byte-code cache (cold start)
+            shutil.rmtree(Path(tmp) / "out", ignore_errors=True)
+            k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            w0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+            wall = time.perf_counter() - w0
+            k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            runs.append((wall, (k1.ru_utime + k1.ru_stime) - (k0.ru_utime + k0.ru_stime)))
+        tracks = load_tracks(Path(tmp) / "out")
+        ev = evaluate_tracks(tracks, seq)
+    F = int(tracks.frame_status.shape[0])
+    (wall0, _), (wall, cpu) = runs
+    b = ev["track_bias"]
+    return {"frame_sets": F, "process_fps": F / wall, "process_seconds": wall,
+            "process_fps_cold": F / wall0,
+            "process_cpu_ms_per_frame_set": 1e3 * cpu / F,
+            "observations_per_frame_set": ev["observations"] / F,
+            "within_1px": ev["within_tol"], "within_0_3px": ev["within_0_3px"],
+            "median_error_px": ev["median_error_px"], "p95_error_px": ev["p95_error_px"],
+            "association_precision_2px": ev["association_precision"],
+            "association_precision_1px": ev["association_precision_1px"],
+            "association_recall": ev["association_recall"],
+            "track_bias_median_px": b["all"]["median_px"],
+            "track_bias_median_px_first_camera": b["first_camera"]["median_px"],
+            "track_bias_median_px_associated_camera": b["associated_camera"]["median_px"]}
+
+
+def textured_sequence(dst: Path, src: Path = REPO / "sample_data" / "uav", seed: int = 7
+                      ) -> Path:
+    """The richly textured scene: `src`'s world, trajectory and rig (40 frame sets, 4 x 752 x
+    480) with every ground, facade, roof and crate texture replaced by a photograph-like
+    dead-leaves texture of the original size (2048^2 ground, 512^2 facades;
+    `textures.photo_texture`), rendered with the same noise and vignetting as `mvba simulate`.
+    The truth folder is `src`'s (same geometry), so `evaluate_tracks` works on it. Kept in
+    `dst` (rendered once, ~25 s)."""
+    from mvba.io.tum import read_tum
+    from mvba.synthetic import textures as tx
+    from mvba.synthetic.render import Renderer, retextured
+    from mvba.synthetic.stage import load_world
+
+    done = dst / ".complete"
+    if done.is_file() and done.read_text() == str(seed):
+        return dst
+    world = load_world(src)
+    rng = np.random.default_rng(seed)
+    images = {"ground": tx.photo_texture(rng, 2048), "roof": tx.photo_texture(rng, 512),
+              "crate": tx.photo_texture(rng, 256),
+              "facade": [tx.photo_texture(rng, 512) for _ in range(4)]}
+    rig = Rig.load(src / "truth" / "rig.yaml")
+    traj = read_tum(src / "groundtruth.txt")
+    renderer = Renderer(retextured(world, images), rig, noise_sigma=1.0, vignetting=0.15,
+                        threads=2, seed=0)
+    for name in rig.names:
+        (dst / name).mkdir(parents=True, exist_ok=True)
+    R, t = traj.world_from_rig_R, traj.positions
+    for f in range(len(R)):
+        for name, img in zip(rig.names, renderer.render((R[f].T, -R[f].T @ t[f]), frame=f)):
+            cv2.imwrite(str(dst / name / f"{f:06d}.png"), img)
+    renderer.close()
+    for name in ("rig.yaml", "timestamps.txt", "groundtruth.txt"):
+        shutil.copy(src / name, dst / name)
+    shutil.copytree(src / "truth", dst / "truth", dirs_exist_ok=True)
+    done.write_text(str(seed))
+    return dst
 
 
 def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
@@ -225,20 +331,10 @@ def bench_memory(src: Path, lengths: list[int], threads: int, processes: int = 2
     return rows
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sequence", type=Path, default=REPO / "sample_data" / "uav")
-    ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--processes", type=int, default=2)
-    ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
-    args = ap.parse_args()
-    load0 = os.getloadavg()[0]
-    print(f"machine: {os.cpu_count()} cores, load average {load0:.1f} "
-          f"(other processes slow both the tracker and the reference)")
-    r = bench_speed(args.sequence, args.frames, args.threads, args.processes)
+def print_speed(r: dict) -> None:
     print(f"{r['cameras']} cameras {r['image'][0]}x{r['image'][1]}, {r['frame_sets']} frame "
-          f"sets, {r['points_per_camera']} features per camera, processes="
+          f"sets, {r['points_per_camera']} features per camera, "
+          f"{r['observations_per_frame_set']:.0f} observations per frame set, processes="
           f"{r['processes']}, threads={r['threads']}, "
           f"{r['new_associations_per_frame']:.1f} new associations per frame set")
     print(f"tracker (images in memory)   {r['tracker_fps']:7.1f} frame sets/s   (worker "
@@ -255,9 +351,10 @@ def main() -> None:
           f"tracker {r['stage_over_tracker']:.3f}; {r['stage_loop_fps']:.1f}/s without start-up "
           f"and final write; CPU per frame set: main process "
           f"{r['stage_main_cpu_ms_per_frame_set']:.1f} ms, workers "
-          f"{r['stage_workers_cpu_ms_per_frame_set']:.1f} ms, start-up included)")
-    print(f"reference: bare forward LK   {r['reference_lk_fps']:7.1f} frame sets/s")
-    print(f"   (reference before the tracker: {r['reference_lk_fps_before']:.1f} frame sets/s)")
+          f"{r['stage_workers_cpu_ms_per_frame_set']:.1f} ms, start-up included; PNG decoding "
+          f"alone {r['decode_cpu_ms_per_frame_set']:.1f} ms)")
+    print(f"reference: bare FB-LK loop   {r['reference_lk_fps']:7.1f} frame sets/s "
+          f"(before the tracker: {r['reference_lk_fps_before']:.1f})")
     print(f"ratio tracker / reference    {r['tracker_over_reference']:7.3f}   (wall clock)")
     print(f"CPU time per frame set: tracker {1e3 * r['tracker_cpu_seconds_per_frame_set']:.1f} "
           f"ms (all processes), reference {1e3 * r['reference_cpu_seconds_per_frame_set']:.1f} "
@@ -269,16 +366,68 @@ def main() -> None:
                         1e3 * r['tracker_cpu_seconds_per_frame_set'] / 2)
     print(f"=> on 2 idle cores at most {cpu_fps:.1f} frame sets/s (the busier worker's CPU "
           f"time per frame set, or all CPU time / 2)")
+    a = r["sample_40"]
+    print(f"whole process on the {a['frame_sets']} rendered frame sets: {a['process_fps']:.1f} "
+          f"frame sets/s ({a['process_seconds']:.2f} s, CPU {a['process_cpu_ms_per_frame_set']:.1f}"
+          f" ms per frame set, all included; {a['process_fps_cold']:.1f}/s at the first, cold "
+          f"start); {a['observations_per_frame_set']:.0f} "
+          f"observations per frame set")
+    print(f"   accuracy: {100 * a['within_0_3px']:.1f} % within 0.3 px, "
+          f"{100 * a['within_1px']:.2f} % within 1 px, median {a['median_error_px']:.3f} px, "
+          f"p95 {a['p95_error_px']:.3f} px; per-track bias median "
+          f"{a['track_bias_median_px']:.3f} px (first camera {a['track_bias_median_px_first_camera']:.3f},"
+          f" associated {a['track_bias_median_px_associated_camera']:.3f}); association "
+          f"precision {100 * a['association_precision_1px']:.2f} % at 1 px, "
+          f"{100 * a['association_precision_2px']:.2f} % at 2 px, recall "
+          f"{100 * a['association_recall']:.1f} %")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sequence", type=Path, default=REPO / "sample_data" / "uav")
+    ap.add_argument("--scene", choices=("uav", "textured", "both"), default="both",
+                    help="the bundled sequence (--sequence), the richly textured one, or both")
+    ap.add_argument("--textured-dir", type=Path, default=None,
+                    help="folder for the rendered textured scene (kept; default: temporary)")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
+    args = ap.parse_args()
+    pycache = None
+    if os.environ.pop("PYTHONDONTWRITEBYTECODE", None):
+        # worker processes and the whole-process runs would compile every module at each
+        # start (~1 s CPU here); a user's Python caches the byte code: so do they, elsewhere
+        pycache = tempfile.TemporaryDirectory(prefix="mvba_pycache_")
+        os.environ["PYTHONPYCACHEPREFIX"] = pycache.name
+        print(f"(PYTHONDONTWRITEBYTECODE was set: child processes cache byte code in "
+              f"{pycache.name})")
+    load0 = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} cores, load average {load0:.1f} "
+          f"(other processes slow both the tracker and the reference)")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        scenes = []
+        if args.scene in ("uav", "both"):
+            scenes.append(("uav", args.sequence))
+        if args.scene in ("textured", "both"):
+            scenes.append(("textured", textured_sequence(args.textured_dir or Path(tmp) / "tex")))
+        for name, seq in scenes:
+            print(f"--- scene {name}: {seq}")
+            r = bench_speed(seq, args.frames, args.threads, args.processes)
+            print_speed(r)
+            r["load_average_after"] = round(os.getloadavg()[0], 2)
+            results[name] = r
     if args.memory:
         for row in bench_memory(args.sequence, [200, 1800], args.threads, args.processes):
             print(f"memory: {row['frame_sets']:5d} frame sets  peak RSS "
                   f"{row['peak_rss_mb']:7.1f} MB main, {row['worker_peak_rss_mb']:7.1f} MB "
                   f"largest worker  "
                   f"({row['observations']} observations, {row['seconds']:.0f} s)")
-    r["load_average_before_after"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
+    results["load_average_before_after"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
     print(f"load average before / after: {load0:.1f} / {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} cores")
-    print(json.dumps(r))
+    print(json.dumps(results))
 
 
 if __name__ == "__main__":

@@ -85,16 +85,9 @@ def test_block_discs_matches_drawn_circles():
     inside = (xy[:, 0] >= 0) & (xy[:, 0] < 200) & (xy[:, 1] >= 0) & (xy[:, 1] < 150)
     assert inside.sum() > 40
     b = np.full((150, 200), 255, np.uint8)
-    for x, y in xy[inside]:
+    for x, y in xy[inside]:             # (points off the image: no feature can be there)
         cv2.circle(b, (int(x), int(y)), 8, 0, -1)
-    # (discs of points off the image are not blocked: their features cannot be there.) The
-    # two digital discs differ only on their rims
-    yy, xx = np.mgrid[:150, :200]
-    d = np.min(np.hypot(xx[..., None] - xy[inside, 0], yy[..., None] - xy[inside, 1]), axis=2)
-    diff = a != b
-    assert np.all(np.abs(d[diff] - 8) <= 1.0)
-    assert np.array_equal(a[d <= 7] == 0, np.ones((d <= 7).sum(), bool))
-    assert np.all(a[d >= 9] == 255)
+    np.testing.assert_array_equal(a, b)
 
 
 def test_detection_keeps_the_budget_and_the_cells():
@@ -128,35 +121,79 @@ def _state(pts, ids, born):
 
 
 def test_association_plan_cases():
+    from mvba.tracking.tracker import _plan_in_order
+
     t = 10
     # A: features 0..4 (ids 100..104); 0-2 born now, 3-4 old
     sa = _state([[50, 50], [60, 60], [70, 70], [80, 80], [90, 90]], [100, 101, 102, 103, 104],
                 [t, t, t, 3, 3])
-    # B: a new feature near match 0, an old one near match 1 and match 3, one far away,
-    # and one already holding id 104
+    # B: a new feature near match 0, an old one near match 1, two far away, and one already
+    # holding id 104
     sb = _state([[20, 20], [40, 41], [150, 150], [300, 200], [5, 5]], [200, 201, 202, 203, 104],
                 [t, 4, 4, 4, 4])
     q = np.array([[20.5, 20.0],     # 0 -> B0 (new): B0 adopts id 100
                   [40.0, 40.0],     # 1 (new) -> B1 (old): A1 adopts id 201, moves
                   [100.0, 100.0],   # 2: far from all: a new feature of B with id 102
-                  [41.2, 40.0],     # 3 (old) -> B1 too, but farther than match 1: skipped
+                  [240.0, 40.0],    # 3 (old): far from all: a new feature with id 103
                   [200.0, 120.0]])  # 4: id 104 already in B: nothing
     ia = np.arange(5)
     warp = np.broadcast_to(2 * np.eye(2), (5, 2, 2))
     free_b = np.ones(5, bool)
     grid = Grid(320, 240, 12, 8)
-    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10,
-                         np.full((240, 320), 255, np.uint8))
-    assert plan.adopt_b.tolist() == [True, False, False, False, False]
+    mask = np.full((240, 320), 255, np.uint8)
+    for plan in (_plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask),
+                 _plan_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)):
+        assert plan.adopt_b.tolist() == [True, False, False, False, False]
+        assert plan.adopt_a.tolist() == [False, True, False, False, False]
+        assert plan.new.tolist() == [False, False, True, True, False]
+        assert plan.partner[0] == 0 and plan.partner[1] == 1
+        # A1 moves by warp^-1 (B1 - q1) = (0, 1) / 2
+        np.testing.assert_allclose(plan.moved_a_pix, [[60.0, 60.5]])
+    # the budget: room for one new feature only (the first in order)
+    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 1, mask)
+    assert plan.new.tolist() == [False, False, True, False, False] and plan.adopt_b[0]
+    # a second match wanting B1 (match 3 moved next to it): decided in order; B1 is taken
+    # by match 1, so match 3 (no other free feature within 2 px) starts a new feature
+    q[3] = [41.2, 40.0]
+    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)
     assert plan.adopt_a.tolist() == [False, True, False, False, False]
-    assert plan.new.tolist() == [False, False, True, False, False]
-    assert plan.partner[0] == 0 and plan.partner[1] == 1
-    # A1 moves by warp^-1 (B1 - q1) = (0, 1) / 2
-    np.testing.assert_allclose(plan.moved_a_pix, [[60.0, 60.5]])
-    # no room left in B's budget: no new feature
-    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 0,
-                         np.full((240, 320), 255, np.uint8))
-    assert not plan.new.any() and plan.adopt_b[0]
+    assert plan.new.tolist() == [False, False, True, True, False]
+
+
+def test_association_plan_vectorised_equals_in_order():
+    from mvba.tracking.tracker import _plan_in_order
+
+    rng = np.random.default_rng(11)
+    grid = Grid(320, 240, 12, 8)
+    mask = np.full((240, 320), 255, np.uint8)
+    mask[:, :20] = 0
+    t, merged, started = 7, 0, 0
+    for _ in range(200):
+        na, nb = rng.integers(5, 40), rng.integers(0, 40)
+        H = int(rng.integers(1, min(20, na) + 1))
+        sa = _state(rng.uniform(0, 320, (na, 2)), rng.permutation(1000)[:na],
+                    rng.choice([t, 2], na))
+        shared = min(nb - nb // 2, na)                   # ids B shares with A
+        ids_b = np.r_[rng.permutation(np.arange(1000, 2000))[:nb - shared],
+                      rng.choice(sa.ids, shared, replace=False)]
+        sb = _state(rng.uniform(0, 320, (nb, 2)) * [1, 0.75], ids_b, rng.choice([t, 2], nb))
+        ia = rng.choice(na, H, replace=False)
+        q = np.where(rng.uniform(size=(H, 1)) < 0.6,
+                     sb.pts[rng.integers(0, max(nb, 1), H)] + rng.normal(0, 1.0, (H, 2))
+                     if nb else rng.uniform(0, 240, (H, 2)), rng.uniform(0, 240, (H, 2)))
+        warp = np.eye(2) + rng.normal(0, 0.2, (H, 2, 2))
+        free_b = rng.uniform(size=nb) < 0.8
+        room = int(rng.integers(0, 30))
+        a = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
+        b = _plan_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
+        for k in ("adopt_b", "adopt_a", "new"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        np.testing.assert_allclose(a.moved_a_pix, b.moved_a_pix, atol=1e-9)
+        used = a.adopt_a | a.adopt_b
+        np.testing.assert_array_equal(a.partner[used], b.partner[used])
+        merged += int(used.sum())
+        started += int(a.new.sum())
+    assert merged > 150 and started > 150          # both kinds of decision were exercised
 
 
 def test_photo_texture_and_retextured_world():

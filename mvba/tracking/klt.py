@@ -77,8 +77,9 @@ PIXELS_PER_FEATURE = 1000
 
 
 def block_discs(mask: np.ndarray, pts: np.ndarray, radius: int) -> None:
-    """Zero `mask` (H, W) uint8 in place within `radius` px of the points (N, 2): one
-    dilation of the points' pixels by a disc (cost independent of N)."""
+    """Zero `mask` (H, W) uint8 in place within `radius` px of the points (N, 2) inside the
+    image: one dilation of the points' pixels by the disc `cv2.circle` draws (the same pixels
+    as one filled circle per point, at a cost independent of N)."""
     H, W = mask.shape
     if not len(pts):
         return
@@ -88,7 +89,8 @@ def block_discs(mask: np.ndarray, pts: np.ndarray, radius: int) -> None:
         return
     seeds = np.zeros((H, W), np.uint8)
     seeds[xy[inside, 1], xy[inside, 0]] = 255
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
+    disc = np.zeros((2 * radius + 1,) * 2, np.uint8)     # the disc cv2.circle draws
+    cv2.circle(disc, (radius, radius), radius, 1, -1)
     mask[cv2.dilate(seeds, disc) > 0] = 0
 
 

@@ -818,7 +818,8 @@ def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray
     B (local warps pixel_a -> pixel_b (H, 2, 2)) join B's features (no loop over matches).
 
     A match within `merge_radius` of a feature of B not yet associated in this pair
-    (`free_b`) joins it; each such feature joins at most one match, the closest. If that
+    (`free_b`) joins it (when two matches want the same feature, `_plan_in_order` decides
+    them one by one: the first in order that joins takes it). If that
     feature is new (born at t), it takes the query's id and moves to the match; else if the
     query is new, the query takes the partner's id and moves to where the partner maps back
     (local warp inverse; not outside `mask_a`); two tracks with histories stay apart (ids are
@@ -836,12 +837,15 @@ def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray
         partner = np.argmin(d2, axis=1)
         dist = np.sqrt(d2[np.arange(H), partner])
         near = dist <= merge_radius
-        # each partner joins its closest match only
-        order = np.lexsort((np.arange(H), dist, partner))
-        lead = np.r_[True, partner[order][1:] != partner[order][:-1]]
-        claim = np.zeros(H, bool)
-        claim[order[lead]] = True
-        claim &= near
+        if len(np.unique(partner[near])) < int(near.sum()) or \
+                np.isin(sb.ids[partner[near]], sa.ids).any():
+            # two matches want one partner (rare: features of A 8 px apart mapping within
+            # 4 px), or a partner's id is in A too (through a third camera): decided match
+            # by match, as they come (a later match takes its next free feature, or a new
+            # one; an id given away is free again)
+            return _plan_in_order(sa, sb, free_b, ia, q, warp, t, merge_radius, grid_b,
+                                  cell_cap, room, mask_a)
+        claim = near
     else:
         claim = none
     j = np.where(partner >= 0, partner, 0)
@@ -877,3 +881,55 @@ def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray
         k = np.flatnonzero(new)
         new[k[~fits]] = False
     return _MatchPlan(partner, adopt_b, adopt_a, moved_pix, new)
+
+
+def _plan_in_order(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
+                   q: np.ndarray, warp: np.ndarray, t: int, merge_radius: float, grid_b: Grid,
+                   cell_cap: int, room: int, mask_a: np.ndarray) -> _MatchPlan:
+    """`_plan_matches`, one match after the other (for the rare calls where two matches want
+    one feature of B: a feature taken by an earlier match is no longer free for later ones)."""
+    H = len(ia)
+    free = free_b.copy()
+    ids_b = set(sb.ids.tolist())
+    ids_a = set(sa.ids.tolist())
+    count = np.bincount(grid_b.cell_of(sb.pts), minlength=grid_b.n) if len(sb) else \
+        np.zeros(grid_b.n, np.int64)
+    partner = np.full(H, -1, np.int64)
+    adopt_b, adopt_a, new = np.zeros(H, bool), np.zeros(H, bool), np.zeros(H, bool)
+    moved_pix = []
+    pts_b = sb.pts.astype(np.float64)
+    for h in range(H):
+        i, qh = ia[h], q[h]
+        d = np.where(free, np.linalg.norm(pts_b - qh, axis=1), np.inf) if len(sb) else \
+            np.zeros(0)
+        j = int(np.argmin(d)) if len(d) else -1
+        partner[h] = j
+        if j >= 0 and d[j] <= merge_radius:
+            if sb.born[j] == t and int(sa.ids[i]) not in ids_b:
+                ids_b.discard(int(sb.ids[j]))
+                ids_b.add(int(sa.ids[i]))
+                adopt_b[h] = True
+            elif sa.born[i] == t and int(sb.ids[j]) not in ids_a:
+                try:
+                    p_new = sa.pts[i] + np.linalg.solve(warp[h], pts_b[j] - qh)
+                except np.linalg.LinAlgError:
+                    continue
+                if not in_mask(mask_a, p_new[None])[0]:
+                    continue
+                ids_a.discard(int(sa.ids[i]))
+                ids_a.add(int(sb.ids[j]))
+                adopt_a[h] = True
+                moved_pix.append(p_new)
+            else:
+                continue
+            free[j] = False
+        else:
+            cell = int(grid_b.cell_of(qh[None])[0])
+            if int(sa.ids[i]) in ids_b or count[cell] >= cell_cap or room <= 0:
+                continue
+            count[cell] += 1
+            room -= 1
+            ids_b.add(int(sa.ids[i]))
+            new[h] = True
+    return _MatchPlan(partner, adopt_b, adopt_a, np.asarray(moved_pix, np.float64).reshape(-1, 2),
+                      new)
