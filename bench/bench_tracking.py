@@ -267,14 +267,14 @@ def textured_sequence(dst: Path, src: Path = REPO / "sample_data" / "uav", seed:
     `textures.photo_texture`), rendered with the same noise and vignetting as `mvba simulate`.
     The truth folder is `src`'s (same geometry), so `evaluate_tracks` works on it. Kept in
     `dst` (rendered once, ~25 s)."""
+    done = dst / ".complete"
+    if done.is_file() and done.read_text() == str(seed):
+        return dst
     from mvba.io.tum import read_tum
     from mvba.synthetic import textures as tx
     from mvba.synthetic.render import Renderer, retextured
     from mvba.synthetic.stage import load_world
 
-    done = dst / ".complete"
-    if done.is_file() and done.read_text() == str(seed):
-        return dst
     world = load_world(src)
     rng = np.random.default_rng(seed)
     images = {"ground": tx.photo_texture(rng, 2048), "roof": tx.photo_texture(rng, 512),
