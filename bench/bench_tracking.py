@@ -121,7 +121,7 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
         starts from the forward result (as the tracker's)."""
         pts = [cv2.goodFeaturesToTrack(imgs[0][c], n_pts, 0.001, 5).astype(np.float32)
                for c in range(len(rig))]
-        lk = dict(winSize=(kc.window_px,) * 2, maxLevel=kc.levels, criteria=crit)
+        lk = {"winSize": (kc.window_px,) * 2, "maxLevel": kc.levels, "criteria": crit}
         w0, c0 = time.perf_counter(), time.process_time()
         for i in range(1, n):
             a, b = imgs[order[i - 1]], imgs[order[i]]
@@ -375,8 +375,9 @@ def print_speed(r: dict) -> None:
     print(f"   accuracy: {100 * a['within_0_3px']:.1f} % within 0.3 px, "
           f"{100 * a['within_1px']:.2f} % within 1 px, median {a['median_error_px']:.3f} px, "
           f"p95 {a['p95_error_px']:.3f} px; per-track bias median "
-          f"{a['track_bias_median_px']:.3f} px (first camera {a['track_bias_median_px_first_camera']:.3f},"
-          f" associated {a['track_bias_median_px_associated_camera']:.3f}); association "
+          f"{a['track_bias_median_px']:.3f} px (first camera "
+          f"{a['track_bias_median_px_first_camera']:.3f}, associated "
+          f"{a['track_bias_median_px_associated_camera']:.3f}); association "
           f"precision {100 * a['association_precision_1px']:.2f} % at 1 px, "
           f"{100 * a['association_precision_2px']:.2f} % at 2 px, recall "
           f"{100 * a['association_recall']:.1f} %")

@@ -51,9 +51,10 @@ def test_fast_valid_mask_equals_the_per_pixel_test(model):
 
 
 def test_fast_valid_mask_is_fast_on_the_uav_cameras():
+    import time
+
     from mvba.rig import Rig
 
-    import time
     rig = Rig.load("sample_data/uav/rig.yaml")
     cam = rig.cameras[0].camera
     t0 = time.process_time()

@@ -37,7 +37,8 @@ import cv2
 import numpy as np
 
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair
-from mvba.tracking.klt import (Grid, feature_budget, detect_bucketed, fov_mask, in_mask, klt_forward_backward,
+from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
+                               klt_forward_backward,
                                make_templates, quadrant_masks, quadrant_shifts, refine_affine,
                                template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
