@@ -27,7 +27,7 @@ ceres:
   reject_floor: 0.2               # ... never below this fraction of the a-priori pixel sigma
   min_track_length: 2             # points with fewer usable observations are left out
   rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as residual blocks in Ceres, none without) | none
-  prior_pixel_sigma: a_posteriori # pixel sigma weighing prior vs reprojections: a_posteriori (robust sigma of the residuals) | a_priori (rig.yaml)
+  prior_pixel_sigma: a_priori     # pixel sigma weighing prior vs reprojections: a_priori (rig.yaml) | a_posteriori (robust sigma of the residuals)
   determined_ratio: 0.7071        # determined: a-posteriori sigma <= this x the prior's sigma
   hold_undetermined: true         # parameters with a prior the data do not determine are held (else: estimated with the prior)
   rig_prior_flag: 4.0             # a prior group (a camera's intrinsics / cam_from_rig) with max |w| above is flagged

@@ -115,9 +115,9 @@ class CeresBatchConfig:
     # a-priori observations of the calibration as residual blocks of the Ceres problem:
     # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
     rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
-    # the pixel sigma that weighs the prior against the reprojections: "a_posteriori" (the
-    # robust sigma of the residuals at the start: the data's own noise) or "a_priori" (rig.yaml)
-    prior_pixel_sigma: Literal["a_posteriori", "a_priori"] = "a_posteriori"
+    # the pixel sigma that weighs the prior against the reprojections: "a_priori" (rig.yaml's
+    # pixel_sigma) or "a_posteriori" (the robust sigma of the residuals at the start)
+    prior_pixel_sigma: Literal["a_priori", "a_posteriori"] = "a_priori"
     # a calibration parameter with a prior is "determined" by the data where its a-posteriori
     # sigma (data + prior) is at most this fraction of the prior's (1/sqrt(2): the data carry at
     # least as much information as the prior)
@@ -1280,9 +1280,11 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                        "initial_cost": float(cs.initial_cost), "final_cost": float(cs.final_cost),
                        **({"after_dropping": info["dropped"][-1]} if info["dropped"] else {})})
         refined = read_back(model, handover, prob.rec)
-        with blas_threads(1):
+        t = time.perf_counter()
+        with blas_threads(1):   # the covariance's linearisation at Ceres' solution
             lin = _linearize(refined, handover, cfg, datum, scale_cam, prior=prior, holds=holds)
             cv = _covariance_from(lin, refined) if prior is not None else None
+        info["linearize_s"] = info.get("linearize_s", 0.0) + time.perf_counter() - t
         if prior is None:
             return refined, cs, lin, info
         tests = prior_tests(prior, refined.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
@@ -1365,7 +1367,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             refined, cs, lin, prior_info = _solve_with_prior_tests(
                 prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
                 log_parts, rounds)
-    times["solve_s"] = time.perf_counter() - t2
+    times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
+    times["solve_s"] = time.perf_counter() - t2 - times["linearize_s"]
     prior_info["status"] = prior_status
     if prior is not None:
         prior_info["pixel_sigma_px"] = prior.s0
@@ -1389,11 +1392,11 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
 
 def _prior_pixel_sigma(model, start, handover: Handover, cfg: CeresBatchConfig):
     """(s0 px, source): the pixel sigma that weighs the calibration prior against the
-    reprojections (prior residual ``s0 (x - x_calib) / sigma``). ``a_posteriori`` (default):
-    the robust sigma (1.4826 MAD of the residual components) of the hand-over state, i.e. the
-    data's own noise (variance component of the observations; rig.yaml's pixel_sigma, e.g.
-    0.5 px against the tracker's ~0.05-0.1 px, would weigh the flight 25-100x too low);
-    ``a_priori``: rig.yaml's pixel_sigma."""
+    reprojections (prior residual ``s0 (x - x_calib) / sigma``). ``a_priori`` (default):
+    rig.yaml's pixel_sigma; ``a_posteriori``: the robust sigma (1.4826 MAD of the residual
+    components) of the hand-over state -- the data's white-noise level, which on rendered
+    flights is 10x below rig.yaml's 0.5 px but ignores the tracks' correlated errors: there the
+    prior tests flag a true calibration (docs/compare_batch.md section 6d)."""
     s_apriori = _a_priori_sigma0(model, handover.used_per_camera)
     if cfg.prior_pixel_sigma == "a_priori":
         return s_apriori, "a_priori (rig.yaml pixel_sigma)"
@@ -1583,7 +1586,11 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
                         cfg.determined_ratio)
     for e in final:
         e["status"] = "estimated"
-        if e["determined"] is False:
+        c = rig.index(e["camera"])
+        g = 0 if e["group"] == "intrinsics" else 1
+        if prior is not None and e["sigma_prior"] is not None and not prior.active[c][g]:
+            e["status"] = "estimated from the data alone (its prior was dropped: flagged)"
+        elif e["determined"] is False:
             e["status"] = "estimated with its prior (not determined by the data"
             e["status"] += "; cam_from_rig is held only as a whole)" \
                 if e["group"] == "cam_from_rig" else ")"
