@@ -1265,13 +1265,53 @@ def _a_priori_sigma0(model, counts) -> float:
     return float(np.sqrt(np.sum(n * ps ** 2) / max(n.sum(), 1)))
 
 
+def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
+                      holds: _Holds) -> dict:
+    """Tests of the held calibration groups: one Gauss-Newton step from Ceres' solution with
+    them free (their prior included, `_linearize(gradient=True)`) predicts where the data
+    would take them; `prior_tests` at that point. Returns {(camera, group): test entry} of the
+    groups with a held parameter (group 0 intrinsics, 1 cam_from_rig)."""
+    held = {(c, 0) for c, idx in enumerate(holds.params) if idx.size} | \
+        {(c, 1) for c in holds.sensors}
+    if not held:
+        return {}
+    with blas_threads(1):
+        lin = _linearize(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior)
+        try:
+            dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
+            cv = _covariance_from(lin, refined)
+        except (np.linalg.LinAlgError, EstimationError):
+            return {}
+    rig = refined.rig
+    for c, g in held:
+        rc = rig.cameras[c]
+        if g == 0:
+            o, vi = lin.intr[c]
+            p = np.array(rc.camera.params, dtype=float)
+            p[vi] += dc[o:o + vi.size]
+            rig = rig.replace_camera(c, camera=rc.camera.with_params(p))
+        elif lin.sensor_col[c] >= 0:
+            o = lin.sensor_col[c]
+            rig = rig.replace_camera(c, cam_from_rig=Rigid3.exp(dc[o:o + 6]) @ rc.cam_from_rig)
+    tests = prior_tests(prior, rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
+    out = {}
+    for c, g in held:
+        t = tests[c][("intrinsics", "cam_from_rig")[g]]
+        if t is not None:
+            out[(c, g)] = dict(t, prior="held (not determined); tested by one Gauss-Newton "
+                                        "step with it free")
+    return out
+
+
 def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model, handover,
                             cfg: CeresBatchConfig, datum: int, scale_cam, holds: _Holds,
                             log_path, log_parts: list, rounds: list):
-    """Ceres solves; with a prior, its tests (`prior_tests`) and, while a group is flagged
-    (max |w| > rig_prior_flag) and `rig_prior_drop_flagged`, the group with the largest |w|
-    loses its residual block and Ceres re-solves (one group at a time: data snooping).
-    Returns (refined model, last Ceres summary, linearisation at the end, prior info)."""
+    """Ceres solves; with a prior, its tests (`prior_tests`; held groups by
+    `_held_group_tests`) and, while a group is flagged (max |w| > rig_prior_flag) and
+    `rig_prior_drop_flagged`, the group with the largest |w| loses its prior (its residual
+    block; a held group is freed without it) and Ceres re-solves (one group at a time: data
+    snooping). Returns (problem, refined model, last Ceres summary, linearisation at the end,
+    prior info)."""
     info: dict = {"flag_threshold": cfg.rig_prior_flag, "dropped": [], "flagged": []}
     while True:
         cs = prob.solve(log_path, log_parts)
@@ -1286,8 +1326,11 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
             cv = _covariance_from(lin, refined) if prior is not None else None
         info["linearize_s"] = info.get("linearize_s", 0.0) + time.perf_counter() - t
         if prior is None:
-            return refined, cs, lin, info
+            return prob, refined, cs, lin, info
         tests = prior_tests(prior, refined.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
+        for (c, g), t in _held_group_tests(refined, handover, cfg, datum, scale_cam, prior,
+                                           holds).items():
+            tests[c][("intrinsics", "cam_from_rig")[g]] = t
         worst, flagged = None, []
         for c, t in enumerate(tests):
             for g, name in enumerate(("intrinsics", "cam_from_rig")):
@@ -1299,12 +1342,19 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                     worst = (c, g, grp["max_abs_w"])
         info["tests"], info["flagged"] = tests, flagged
         if worst is None or not cfg.rig_prior_drop_flagged:
-            return refined, cs, lin, info
+            return prob, refined, cs, lin, info
         c, g, w = worst
         prior.active[c][g] = False
-        prob.drop_prior(c, g)
         info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
         logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
+        if (g == 0 and holds.params[c].size) or (g == 1 and c in holds.sensors):
+            if g == 0:          # free the held group (without its prior): a new problem
+                holds.params[c] = np.zeros(0, int)
+            else:
+                holds.sensors.discard(c)
+            prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
+        else:
+            prob.drop_prior(c, g)
 
 
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
@@ -1352,7 +1402,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     log_parts: list = []
     rounds: list = []
     prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
-    refined, cs, lin, prior_info = _solve_with_prior_tests(
+    prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
         prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
     reject_info = "none"
     rejected = np.zeros(len(model.obs_frame), bool)
@@ -1364,7 +1414,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             rejected = handover.obs_used & ~worked.obs_used
             handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
             prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
-            refined, cs, lin, prior_info = _solve_with_prior_tests(
+            prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
                 prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
                 log_parts, rounds)
     times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
