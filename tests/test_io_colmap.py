@@ -275,3 +275,40 @@ def test_native_output_is_captured(capfd):
     out, err = capfd.readouterr()
     assert "native" not in out and "native" not in err
     assert "native stdout line" in captured[0] and "native stderr line" in captured[0]
+
+
+def test_batch_handover_wide_rays_and_shifted_world_round_trip(model):
+    """The batch's hand-over (`wide_rays: separate`, `world_origin: centre`): every observation
+    is used -- tracked, or wide (beyond 88 deg, for mvba's camera model) -- or counted; no
+    point keeps a single track element; the reconstruction's world is shifted by the centre of
+    the rig positions, and reading back restores mvba's world exactly."""
+    opt = HandoverOptions(wide_rays="separate", world_origin="centre", far_point_radius=1e12)
+    ho = to_colmap(model, opt)
+    rec = ho.reconstruction
+    left = sum(sum(v) for v in ho.left_out.values())
+    assert int(ho.obs_used.sum()) + left == len(model.obs_frame)
+    assert ho.obs_wide.sum() > 0 and not np.any(ho.obs_wide & ~ho.obs_used)
+    assert ho.report()["observations_used_beyond_90deg"] > 0
+    tracked = sum(im.num_points3D for im in rec.images.values())
+    assert tracked == int((ho.obs_used & ~ho.obs_wide).sum())
+    assert all(p.track.length() != 1 for p in rec.points3D.values())
+    # the old export hand-over leaves the same observations out instead (counted)
+    old = to_colmap(model)
+    assert old.left_out["ray_beyond_colmap_limit"] != [0] * len(model.rig)
+    assert np.linalg.norm(ho.origin) > 0.1
+    np.testing.assert_allclose(ho.origin, ho.centre)
+    f = int(ho.frames[1])
+    Rc = np.asarray(rec.frames[f + 1].rig_from_world.rotation.matrix())
+    t_old = np.asarray(old.reconstruction.frames[f + 1].rig_from_world.translation)
+    np.testing.assert_allclose(np.asarray(rec.frames[f + 1].rig_from_world.translation),
+                               t_old + Rc @ ho.origin, atol=1e-9)
+    back = read_back(model, ho)
+    np.testing.assert_allclose(back.rig_from_world_t[ho.frames],
+                               model.rig_from_world_t[ho.frames], atol=1e-9)
+    inf = model.at_infinity()
+    np.testing.assert_array_equal(back.at_infinity(), inf)
+    np.testing.assert_allclose(back.points[ho.points], model.points[ho.points], atol=1e-9)
+    # points at infinity on the 1e12 m sphere about the origin
+    rows = ho.points[inf[ho.points]]
+    r = np.linalg.norm([rec.points3D[int(p) + 1].xyz for p in rows], axis=1)
+    np.testing.assert_allclose(r, 1e12, rtol=1e-12)

@@ -29,12 +29,16 @@ how (docs/compare_batch.md has the reasoning):
 - **Far points**: points at infinity (``Xh ~ 0``) are placed on the sphere of radius
   ``far_point_radius`` around the centre of the handed-over rig positions in their direction;
   finite points farther than ``far_point_distance`` from that centre stay where they are. Both
-  are flagged (`Handover.far`). A bundle adjustment must hold them constant
-  (`mvba.ba.colmap_batch` does, and re-estimates the directions of the points at infinity between
-  rounds): as Euclidean variables their depth is unobservable, Ceres' steps carry them through
-  infinity to the antipode, where COLMAP's x/z projection puts them behind the cameras and their
-  residuals silently become zero. Reading back, a far point keeps its kind: a point at infinity
-  gets the (refined) direction and ``Xh = 0``, a far finite point its position.
+  are flagged (`Handover.far`). As Euclidean variables their depth is unobservable (Ceres'
+  steps carried them through infinity to the antipode, where COLMAP's x/z projection puts them
+  behind the cameras and their residuals silently become zero): `mvba.ba.colmap_batch` makes
+  them directions (a sphere manifold about the handed-over origin, ``world_origin:
+  "centre"``). Reading back, a far point keeps its kind: a point at infinity gets the
+  (refined) direction and ``Xh = 0``, a far finite point its position.
+- **Wide rays** (``wide_rays: "separate"``, the batch BA): observations beyond
+  ``max_ray_angle_deg`` are used but kept out of the tracks (`Handover.obs_wide`) for a solver
+  that projects them with mvba's camera model; only those beyond that model's range are left
+  out. ``"leave_out"`` (exports) leaves them all out, counted.
 - **Observations left out** are counted per camera and reason (`LEFT_OUT_REASONS`); every
   observation is either used or counted under exactly one reason (the first that applies).
 """
