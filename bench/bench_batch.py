@@ -45,12 +45,14 @@ def restricted(model, max_angle_deg: float):
     X = model.points[op]
     Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
         X[:, 3:] * model.rig_from_world_t[of]
+
+    def ang(v):
+        return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
+
     for c, rc in enumerate(model.rig.cameras):
         m = oc == c
         rays = rc.camera.unproject(model.obs_pixel[m])
         Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
-        ang = lambda v: np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1),  # noqa
-                                                     -1, 1)))
         ok[m] &= (ang(rays) <= max_angle_deg) & (ang(Xc) <= max_angle_deg)
     counts = {"observations_removed": int((~ok).sum()),
               "points_at_infinity_removed": int((~keep_pt).sum())}

@@ -302,14 +302,6 @@ def bundle_adjustment_options(cfg: CeresBatchConfig, num_frames: int | None = No
     return o
 
 
-def _set_function_tolerance(options, tol: float) -> None:
-    """Set Ceres' function tolerance of pycolmap BundleAdjustmentOptions (the binding returns a
-    copy of solver_options: set it back)."""
-    so = options.ceres.solver_options
-    so.function_tolerance = float(tol)
-    options.ceres.solver_options = so
-
-
 def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
     """pycolmap.BundleAdjustmentConfig: all images; one frame and the scale camera constant
     (far points are variable: `_CeresProblem` puts them on spheres)."""
@@ -341,44 +333,6 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     if cfg.refine_extra_params:
         idx += list(tmp.extra_params_idxs())
     return np.array(sorted(idx), dtype=int)
-
-
-def far_directions(model, handover: Handover, with_sigma: bool = False):
-    """(rows, unit directions (n, 3)[, sigma (n,) rad]): far points re-estimated from their used
-    observations as the normalised mean of the observed rays rotated into the world (model's
-    poses and rig); sigma = RMS ray sigma / sqrt(number of rays)."""
-    on_sphere = handover.far & model.at_infinity()
-    rows = handover.points[on_sphere[handover.points]]
-    if rows.size == 0:
-        return (rows, np.zeros((0, 3)), np.zeros(0)) if with_sigma else (rows, np.zeros((0, 3)))
-    sel = handover.obs_used & on_sphere[model.obs_point]
-    of, oc, op = model.obs_frame[sel], model.obs_camera[sel], model.obs_point[sel]
-    rays = np.zeros((sel.sum(), 3))
-    s2 = np.zeros(sel.sum())
-    cam_R, _ = model.rig.cam_from_rig_arrays()
-    for c in range(len(model.rig)):
-        m = oc == c
-        if np.any(m):
-            rc = model.rig.cameras[c]
-            rays[m] = rc.camera.unproject(model.obs_pixel[sel][m]) @ cam_R[c]
-            if with_sigma:
-                s2[m] = rc.camera.ray_sigma(model.obs_pixel[sel][m], rc.pixel_sigma) ** 2
-    world = np.einsum("nba,nb->na", model.rig_from_world_R[of], rays)   # R^T ray
-    acc = np.zeros((len(model.points), 3))
-    np.add.at(acc, op, world)
-    d = acc[rows]
-    n = np.linalg.norm(d, axis=1, keepdims=True)
-    X0 = model.points[rows, :3]       # no observation left: keep the direction it has
-    d = np.where(n > 0, d / np.where(n > 0, n, 1.0),
-                 X0 / np.linalg.norm(X0, axis=1, keepdims=True))
-    if not with_sigma:
-        return rows, d
-    cnt = np.bincount(op, minlength=len(model.points))[rows]
-    ss = np.bincount(op, weights=np.where(np.isfinite(s2), s2, 0.0),
-                     minlength=len(model.points))[rows]
-    sig = np.sqrt(ss / np.maximum(cnt, 1)) / np.sqrt(np.maximum(cnt, 1))
-    return rows, d, sig
-
 
 
 def _sym3_inverse(H: np.ndarray) -> np.ndarray:
@@ -879,22 +833,6 @@ def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
                                   lin.var_frames if frames is None else frames)
     g = np.pad(g, (0, cov.shape[0] - g.size))
     return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g), cov)
-
-
-def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-                     scale_cam: int | None,
-                     prior: RigPrior | None = None, frames=None) -> _Covariance:
-    """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
-    Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
-    cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
-    by the Schur complement (damped like COLMAP's), far points constant (`_linearize`). Unit
-    pixel sigma: the caller scales.
-
-    Returns a `_Covariance` (poses, intrinsics, cam_from_rig, the trajectory scale over
-    `frames`).
-    """
-    return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam, prior=prior),
-                            model, frames)
 
 
 def _residuals(model, handover: Handover) -> np.ndarray:
@@ -1647,20 +1585,18 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
         elif e["determined"] is None:
             e["status"] = "estimated from the data alone (no prior)"
     out["parameters"] = final
+    start = {(e["camera"], e["group"], e["param"]): e for e in (start_report or [])}
     for c, rc in enumerate(rig.cameras):
-        names = [rc.camera.param_names[i] for i in holds.params[c].tolist()]
+        held = [("intrinsics", rc.camera.param_names[i]) for i in holds.params[c].tolist()]
         if c in holds.sensors:
-            names += [f"{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
-        for n in names:
-            grp = "cam_from_rig" if n in ("rx", "ry", "rz", "tx", "ty", "tz") and \
-                c in holds.sensors else "intrinsics"
-            at_start = next((e for e in (start_report or []) if e["camera"] == rc.name
-                             and e["param"] == n and e["group"] == grp), None)
-            out["held"].append({"camera": rc.name, "group": grp, "param": n,
+            held += [("cam_from_rig", n) for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        for grp, name in held:
+            e0 = start.get((rc.name, grp, name), {})
+            out["held"].append({"camera": rc.name, "group": grp, "param": name,
                                 "status": "held at the calibration (not determined by the "
                                           "data at the incremental solution)",
-                                "sigma_ratio_at_start": at_start and at_start["sigma_ratio"],
-                                "sigma_prior": at_start and at_start["sigma_prior"]})
+                                "sigma_ratio_at_start": e0.get("sigma_ratio"),
+                                "sigma_prior": e0.get("sigma_prior")})
     out["status"] = "ok"
     return out
 
