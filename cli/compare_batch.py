@@ -94,6 +94,10 @@ def _ceres_lines(cb: dict) -> list[str]:
         if held:
             lines.append(f"    held at the calibration (not determined at the start): "
                          f"{' '.join(held)}")
+        dropped = (cb.get("rig_prior") or {}).get("dropped") or []
+        if dropped:
+            lines.append(f"    prior dropped (contradicted by the data, |w| > "
+                         f"{cb['rig_prior']['flag_threshold']:g}): {' '.join(dropped)}")
         free = [e for e in params if e.get("sigma_prior") is None]
         if free:
             lines.append(f"    {len(free)} parameters without a prior estimated from the data "

@@ -215,6 +215,48 @@ def test_cli_summary_states_the_scale_error_and_its_sigma(workspace, tmp_path):
                     f"{100 * se['sigma_relative_a_posteriori']:.3f} % a posteriori"], r.output
 
 
+def test_cli_summary_states_cost_observations_and_self_calibration(workspace, tmp_path):
+    """The CLI summary of compare-batch: Ceres' final cost (the one in comparison.json), the
+    observations used / beyond 90 deg / left out, and per camera which calibration parameters
+    the data determine (here with sigma blocks added to the workspace's rig.yaml)."""
+    import shutil
+
+    from cli.main import cli
+    from mvba.rig import CalibrationSigma, Rig
+
+    ws = tmp_path / "ws"
+    shutil.copytree(workspace["ws"], ws)
+    rig = Rig.load(ws / "rig.yaml")
+    for c, rc in enumerate(rig.cameras):      # loose on cam_from_rig, tight on the focal
+        p = np.full(len(rc.camera.params), np.nan)
+        p[:2] = 1e-5 * np.asarray(rc.camera.params[:2])
+        rig = rig.replace_camera(c, sigma=CalibrationSigma(p, np.full(3, 0.01), np.full(3, 0.05)))
+    rig.save(ws / "rig.yaml")
+    r = CliRunner().invoke(cli, ["compare-batch", str(ws), "--sequence", str(workspace["seq"]),
+                                 "--no-reference", "--quiet", "--overwrite"],
+                           standalone_mode=False)
+    assert r.exit_code == 0, r.output
+    cb = json.loads((ws / "comparison.json").read_text())["solutions"]["ceres_batch"]
+    out = r.output
+    assert f"final cost {cb['final_cost']:.6g} (Ceres" in out, out
+    ho = cb["handover"]
+    assert f"observations used {ho['observations_used_total']} " in out
+    assert f"{ho['observations_used_beyond_90deg']} beyond 90 deg" in out
+    sc = cb["self_calibration"]
+    assert sc["status"] == "ok" and "self-calibration (determined" in out, out
+    with_prior = [e for e in sc["parameters"] if e["sigma_prior"] is not None]
+    assert any(e["group"] == "cam_from_rig" and e["determined"] for e in with_prior)
+    for e in with_prior:        # each with its verdict and ratio
+        line = next(x for x in out.splitlines() if x.strip().startswith(
+            f"{e['camera']} {e['group']}:"))
+        assert f"{e['param']} ({e['sigma_ratio']:.2f})" in line, (e, line)
+    # the synthetic workspace's intrinsics are ~0.5 px off its rig.yaml: the 1e-5 focal prior
+    # is contradicted, flagged and dropped, and the summary says so
+    dropped = cb["rig_prior"]["dropped"]
+    assert dropped and all(d.endswith(".intrinsics") for d in dropped), dropped
+    assert "prior dropped" in out and all(d in out for d in dropped), out
+
+
 def test_cli_errors_are_one_line(tmp_path):
     import subprocess
     import sys

@@ -198,6 +198,7 @@ class CeresBatchResult:
                 "cam_from_rig_translation_change_mm": [float(v * 1e3) for v in dt],
                 "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * 200 / math.pi),
                 "cam_from_rig_held": self.summary.get("held_cameras", {}).get(a.name, ""),
+                "self_calibration": self._determinacy_of(a.name),
             }
             if pc is not None:
                 st = np.sqrt(np.clip(np.diag(pc), 0, None))
@@ -209,6 +210,24 @@ class CeresBatchResult:
                 entry["cam_from_rig_translation_change_over_sigma"] = [
                     float(x / s) if s > 0 else None for x, s in zip(v, st[3:])]
             out.append(entry)
+        return out
+
+
+    def _determinacy_of(self, camera: str) -> dict:
+        """{"group.param": "determined (0.31)" | "not determined (0.92): ..." | "held ..."}
+        of one camera, from the summary's self-calibration report."""
+        sc = self.summary.get("self_calibration") or {}
+        out = {}
+        for e in sc.get("parameters", []):
+            if e["camera"] == camera and e["sigma_prior"] is not None:
+                verdict = "determined" if e["determined"] else "not determined"
+                out[f"{e['group']}.{e['param']}"] = (f"{verdict} ({e['sigma_ratio']:.2f}): "
+                                                     f"{e['status']}")
+        for e in sc.get("held", []):
+            if e["camera"] == camera:
+                r = e.get("sigma_ratio_at_start")
+                out[f"{e['group']}.{e['param']}"] = ("held, not determined" +
+                                                     (f" ({r:.2f})" if r is not None else ""))
         return out
 
 
