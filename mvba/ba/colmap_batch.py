@@ -56,9 +56,12 @@ the calibration (`posterior_sigma`).
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -1155,12 +1158,42 @@ class _CeresProblem:
         can evaluate the Python costs; pycolmap's own solve keeps the GIL and would deadlock)."""
         so = ceres_solver_options(self.options, len(self.handover.frames), self.cfg)
         summary = self.pyceres.SolverSummary()
-        with native_output_captured(log_path) as captured:
-            self.pyceres.solve(so, self.problem, summary)
+        with _ctrl_c_stops_ceres(self.pyceres, so) as interrupted:
+            with native_output_captured(log_path) as captured:
+                self.pyceres.solve(so, self.problem, summary)
         log_parts += captured
+        if interrupted:
+            raise KeyboardInterrupt
         if not summary.IsSolutionUsable():
             raise EstimationError(f"Ceres batch adjustment failed: {summary.message}")
         return summary
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops_ceres(pyceres, solver_options):
+    """While Ceres runs (GIL released, its threads calling the Python costs), SIGINT only
+    records itself; an iteration callback then aborts the solve at the end of the iteration,
+    and the caller raises KeyboardInterrupt once Ceres has returned (a KeyboardInterrupt inside
+    a cost evaluated on the main thread left Ceres' workers running into the interpreter's
+    teardown: SIGSEGV). Yields the list that receives the signal. Main thread only."""
+    pending: list = []
+    if threading.current_thread() is not threading.main_thread():
+        yield pending
+        return
+
+    class _Abort(pyceres.IterationCallback):
+        def __call__(self, summary):
+            return (pyceres.CallbackReturnType.SOLVER_ABORT if pending
+                    else pyceres.CallbackReturnType.SOLVER_CONTINUE)
+
+    cb = _Abort()
+    solver_options.callbacks = [cb]
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield pending
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def ceres_solver_options(ba_options, num_frames: int, cfg: CeresBatchConfig):
