@@ -56,9 +56,12 @@ the calibration (`posterior_sigma`).
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -115,9 +118,9 @@ class CeresBatchConfig:
     # a-priori observations of the calibration as residual blocks of the Ceres problem:
     # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
     rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
-    # the pixel sigma that weighs the prior against the reprojections: "a_posteriori" (the
-    # robust sigma of the residuals at the start: the data's own noise) or "a_priori" (rig.yaml)
-    prior_pixel_sigma: Literal["a_posteriori", "a_priori"] = "a_posteriori"
+    # the pixel sigma that weighs the prior against the reprojections: "a_priori" (rig.yaml's
+    # pixel_sigma) or "a_posteriori" (the robust sigma of the residuals at the start)
+    prior_pixel_sigma: Literal["a_priori", "a_posteriori"] = "a_priori"
     # a calibration parameter with a prior is "determined" by the data where its a-posteriori
     # sigma (data + prior) is at most this fraction of the prior's (1/sqrt(2): the data carry at
     # least as much information as the prior)
@@ -198,6 +201,7 @@ class CeresBatchResult:
                 "cam_from_rig_translation_change_mm": [float(v * 1e3) for v in dt],
                 "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * 200 / math.pi),
                 "cam_from_rig_held": self.summary.get("held_cameras", {}).get(a.name, ""),
+                "self_calibration": self._determinacy_of(a.name),
             }
             if pc is not None:
                 st = np.sqrt(np.clip(np.diag(pc), 0, None))
@@ -209,6 +213,24 @@ class CeresBatchResult:
                 entry["cam_from_rig_translation_change_over_sigma"] = [
                     float(x / s) if s > 0 else None for x, s in zip(v, st[3:])]
             out.append(entry)
+        return out
+
+
+    def _determinacy_of(self, camera: str) -> dict:
+        """{"group.param": "determined (0.31)" | "not determined (0.92): ..." | "held ..."}
+        of one camera, from the summary's self-calibration report."""
+        sc = self.summary.get("self_calibration") or {}
+        out = {}
+        for e in sc.get("parameters", []):
+            if e["camera"] == camera and e["sigma_prior"] is not None:
+                verdict = "determined" if e["determined"] else "not determined"
+                out[f"{e['group']}.{e['param']}"] = (f"{verdict} ({e['sigma_ratio']:.2f}): "
+                                                     f"{e['status']}")
+        for e in sc.get("held", []):
+            if e["camera"] == camera:
+                r = e.get("sigma_ratio_at_start")
+                out[f"{e['group']}.{e['param']}"] = ("held, not determined" +
+                                                     (f" ({r:.2f})" if r is not None else ""))
         return out
 
 
@@ -302,14 +324,6 @@ def bundle_adjustment_options(cfg: CeresBatchConfig, num_frames: int | None = No
     return o
 
 
-def _set_function_tolerance(options, tol: float) -> None:
-    """Set Ceres' function tolerance of pycolmap BundleAdjustmentOptions (the binding returns a
-    copy of solver_options: set it back)."""
-    so = options.ceres.solver_options
-    so.function_tolerance = float(tol)
-    options.ceres.solver_options = so
-
-
 def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
     """pycolmap.BundleAdjustmentConfig: all images; one frame and the scale camera constant
     (far points are variable: `_CeresProblem` puts them on spheres)."""
@@ -341,44 +355,6 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     if cfg.refine_extra_params:
         idx += list(tmp.extra_params_idxs())
     return np.array(sorted(idx), dtype=int)
-
-
-def far_directions(model, handover: Handover, with_sigma: bool = False):
-    """(rows, unit directions (n, 3)[, sigma (n,) rad]): far points re-estimated from their used
-    observations as the normalised mean of the observed rays rotated into the world (model's
-    poses and rig); sigma = RMS ray sigma / sqrt(number of rays)."""
-    on_sphere = handover.far & model.at_infinity()
-    rows = handover.points[on_sphere[handover.points]]
-    if rows.size == 0:
-        return (rows, np.zeros((0, 3)), np.zeros(0)) if with_sigma else (rows, np.zeros((0, 3)))
-    sel = handover.obs_used & on_sphere[model.obs_point]
-    of, oc, op = model.obs_frame[sel], model.obs_camera[sel], model.obs_point[sel]
-    rays = np.zeros((sel.sum(), 3))
-    s2 = np.zeros(sel.sum())
-    cam_R, _ = model.rig.cam_from_rig_arrays()
-    for c in range(len(model.rig)):
-        m = oc == c
-        if np.any(m):
-            rc = model.rig.cameras[c]
-            rays[m] = rc.camera.unproject(model.obs_pixel[sel][m]) @ cam_R[c]
-            if with_sigma:
-                s2[m] = rc.camera.ray_sigma(model.obs_pixel[sel][m], rc.pixel_sigma) ** 2
-    world = np.einsum("nba,nb->na", model.rig_from_world_R[of], rays)   # R^T ray
-    acc = np.zeros((len(model.points), 3))
-    np.add.at(acc, op, world)
-    d = acc[rows]
-    n = np.linalg.norm(d, axis=1, keepdims=True)
-    X0 = model.points[rows, :3]       # no observation left: keep the direction it has
-    d = np.where(n > 0, d / np.where(n > 0, n, 1.0),
-                 X0 / np.linalg.norm(X0, axis=1, keepdims=True))
-    if not with_sigma:
-        return rows, d
-    cnt = np.bincount(op, minlength=len(model.points))[rows]
-    ss = np.bincount(op, weights=np.where(np.isfinite(s2), s2, 0.0),
-                     minlength=len(model.points))[rows]
-    sig = np.sqrt(ss / np.maximum(cnt, 1)) / np.sqrt(np.maximum(cnt, 1))
-    return rows, d, sig
-
 
 
 def _sym3_inverse(H: np.ndarray) -> np.ndarray:
@@ -881,22 +857,6 @@ def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
     return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g), cov)
 
 
-def covariance_numpy(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-                     scale_cam: int | None,
-                     prior: RigPrior | None = None, frames=None) -> _Covariance:
-    """The same covariance as pycolmap's estimator, computed in numpy with mvba's analytic camera
-    Jacobians, directly in mvba's tangents (no conversion): frame poses [omega, v] (left),
-    cam_from_rig [omega, v] (left), intrinsics (variable entries), Euclidean points eliminated
-    by the Schur complement (damped like COLMAP's), far points constant (`_linearize`). Unit
-    pixel sigma: the caller scales.
-
-    Returns a `_Covariance` (poses, intrinsics, cam_from_rig, the trajectory scale over
-    `frames`).
-    """
-    return _covariance_from(_linearize(model, handover, cfg, datum, scale_cam, prior=prior),
-                            model, frames)
-
-
 def _residuals(model, handover: Handover) -> np.ndarray:
     """(O_used, 2) reprojection residuals (pixels, NaN where not projectable) of the used
     observations with mvba's camera models, in the order of ``handover.obs_used``."""
@@ -1198,12 +1158,42 @@ class _CeresProblem:
         can evaluate the Python costs; pycolmap's own solve keeps the GIL and would deadlock)."""
         so = ceres_solver_options(self.options, len(self.handover.frames), self.cfg)
         summary = self.pyceres.SolverSummary()
-        with native_output_captured(log_path) as captured:
-            self.pyceres.solve(so, self.problem, summary)
+        with _ctrl_c_stops_ceres(self.pyceres, so) as interrupted:
+            with native_output_captured(log_path) as captured:
+                self.pyceres.solve(so, self.problem, summary)
         log_parts += captured
+        if interrupted:
+            raise KeyboardInterrupt
         if not summary.IsSolutionUsable():
             raise EstimationError(f"Ceres batch adjustment failed: {summary.message}")
         return summary
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops_ceres(pyceres, solver_options):
+    """While Ceres runs (GIL released, its threads calling the Python costs), SIGINT only
+    records itself; an iteration callback then aborts the solve at the end of the iteration,
+    and the caller raises KeyboardInterrupt once Ceres has returned (a KeyboardInterrupt inside
+    a cost evaluated on the main thread left Ceres' workers running into the interpreter's
+    teardown: SIGSEGV). Yields the list that receives the signal. Main thread only."""
+    pending: list = []
+    if threading.current_thread() is not threading.main_thread():
+        yield pending
+        return
+
+    class _Abort(pyceres.IterationCallback):
+        def __call__(self, summary):
+            return (pyceres.CallbackReturnType.SOLVER_ABORT if pending
+                    else pyceres.CallbackReturnType.SOLVER_CONTINUE)
+
+    cb = _Abort()
+    solver_options.callbacks = [cb]
+    old = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield pending
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def ceres_solver_options(ba_options, num_frames: int, cfg: CeresBatchConfig):
@@ -1265,13 +1255,53 @@ def _a_priori_sigma0(model, counts) -> float:
     return float(np.sqrt(np.sum(n * ps ** 2) / max(n.sum(), 1)))
 
 
+def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
+                      holds: _Holds) -> dict:
+    """Tests of the held calibration groups: one Gauss-Newton step from Ceres' solution with
+    them free (their prior included, `_linearize(gradient=True)`) predicts where the data
+    would take them; `prior_tests` at that point. Returns {(camera, group): test entry} of the
+    groups with a held parameter (group 0 intrinsics, 1 cam_from_rig)."""
+    held = {(c, 0) for c, idx in enumerate(holds.params) if idx.size} | \
+        {(c, 1) for c in holds.sensors}
+    if not held:
+        return {}
+    with blas_threads(1):
+        lin = _linearize(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior)
+        try:
+            dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
+            cv = _covariance_from(lin, refined)
+        except (np.linalg.LinAlgError, EstimationError):
+            return {}
+    rig = refined.rig
+    for c, g in held:
+        rc = rig.cameras[c]
+        if g == 0:
+            o, vi = lin.intr[c]
+            p = np.array(rc.camera.params, dtype=float)
+            p[vi] += dc[o:o + vi.size]
+            rig = rig.replace_camera(c, camera=rc.camera.with_params(p))
+        elif lin.sensor_col[c] >= 0:
+            o = lin.sensor_col[c]
+            rig = rig.replace_camera(c, cam_from_rig=Rigid3.exp(dc[o:o + 6]) @ rc.cam_from_rig)
+    tests = prior_tests(prior, rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
+    out = {}
+    for c, g in held:
+        t = tests[c][("intrinsics", "cam_from_rig")[g]]
+        if t is not None:
+            out[(c, g)] = dict(t, prior="held (not determined); tested by one Gauss-Newton "
+                                        "step with it free")
+    return out
+
+
 def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model, handover,
                             cfg: CeresBatchConfig, datum: int, scale_cam, holds: _Holds,
                             log_path, log_parts: list, rounds: list):
-    """Ceres solves; with a prior, its tests (`prior_tests`) and, while a group is flagged
-    (max |w| > rig_prior_flag) and `rig_prior_drop_flagged`, the group with the largest |w|
-    loses its residual block and Ceres re-solves (one group at a time: data snooping).
-    Returns (refined model, last Ceres summary, linearisation at the end, prior info)."""
+    """Ceres solves; with a prior, its tests (`prior_tests`; held groups by
+    `_held_group_tests`) and, while a group is flagged (max |w| > rig_prior_flag) and
+    `rig_prior_drop_flagged`, the group with the largest |w| loses its prior (its residual
+    block; a held group is freed without it) and Ceres re-solves (one group at a time: data
+    snooping). Returns (problem, refined model, last Ceres summary, linearisation at the end,
+    prior info)."""
     info: dict = {"flag_threshold": cfg.rig_prior_flag, "dropped": [], "flagged": []}
     while True:
         cs = prob.solve(log_path, log_parts)
@@ -1280,12 +1310,17 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                        "initial_cost": float(cs.initial_cost), "final_cost": float(cs.final_cost),
                        **({"after_dropping": info["dropped"][-1]} if info["dropped"] else {})})
         refined = read_back(model, handover, prob.rec)
-        with blas_threads(1):
+        t = time.perf_counter()
+        with blas_threads(1):   # the covariance's linearisation at Ceres' solution
             lin = _linearize(refined, handover, cfg, datum, scale_cam, prior=prior, holds=holds)
             cv = _covariance_from(lin, refined) if prior is not None else None
+        info["linearize_s"] = info.get("linearize_s", 0.0) + time.perf_counter() - t
         if prior is None:
-            return refined, cs, lin, info
+            return prob, refined, cs, lin, info
         tests = prior_tests(prior, refined.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
+        for (c, g), t in _held_group_tests(refined, handover, cfg, datum, scale_cam, prior,
+                                           holds).items():
+            tests[c][("intrinsics", "cam_from_rig")[g]] = t
         worst, flagged = None, []
         for c, t in enumerate(tests):
             for g, name in enumerate(("intrinsics", "cam_from_rig")):
@@ -1297,12 +1332,19 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                     worst = (c, g, grp["max_abs_w"])
         info["tests"], info["flagged"] = tests, flagged
         if worst is None or not cfg.rig_prior_drop_flagged:
-            return refined, cs, lin, info
+            return prob, refined, cs, lin, info
         c, g, w = worst
         prior.active[c][g] = False
-        prob.drop_prior(c, g)
         info["dropped"].append(f"{tests[c]['camera']}.{('intrinsics', 'cam_from_rig')[g]}")
         logger.info("rig prior of %s flagged (max |w| %.1f): dropped", info["dropped"][-1], w)
+        if (g == 0 and holds.params[c].size) or (g == 1 and c in holds.sensors):
+            if g == 0:          # free the held group (without its prior): a new problem
+                holds.params[c] = np.zeros(0, int)
+            else:
+                holds.sensors.discard(c)
+            prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
+        else:
+            prob.drop_prior(c, g)
 
 
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
@@ -1350,7 +1392,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     log_parts: list = []
     rounds: list = []
     prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
-    refined, cs, lin, prior_info = _solve_with_prior_tests(
+    prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
         prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
     reject_info = "none"
     rejected = np.zeros(len(model.obs_frame), bool)
@@ -1362,10 +1404,11 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
             rejected = handover.obs_used & ~worked.obs_used
             handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
             prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
-            refined, cs, lin, prior_info = _solve_with_prior_tests(
+            prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
                 prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
                 log_parts, rounds)
-    times["solve_s"] = time.perf_counter() - t2
+    times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
+    times["solve_s"] = time.perf_counter() - t2 - times["linearize_s"]
     prior_info["status"] = prior_status
     if prior is not None:
         prior_info["pixel_sigma_px"] = prior.s0
@@ -1389,11 +1432,11 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
 
 def _prior_pixel_sigma(model, start, handover: Handover, cfg: CeresBatchConfig):
     """(s0 px, source): the pixel sigma that weighs the calibration prior against the
-    reprojections (prior residual ``s0 (x - x_calib) / sigma``). ``a_posteriori`` (default):
-    the robust sigma (1.4826 MAD of the residual components) of the hand-over state, i.e. the
-    data's own noise (variance component of the observations; rig.yaml's pixel_sigma, e.g.
-    0.5 px against the tracker's ~0.05-0.1 px, would weigh the flight 25-100x too low);
-    ``a_priori``: rig.yaml's pixel_sigma."""
+    reprojections (prior residual ``s0 (x - x_calib) / sigma``). ``a_priori`` (default):
+    rig.yaml's pixel_sigma; ``a_posteriori``: the robust sigma (1.4826 MAD of the residual
+    components) of the hand-over state -- the data's white-noise level, which on rendered
+    flights is 10x below rig.yaml's 0.5 px but ignores the tracks' correlated errors: there the
+    prior tests flag a true calibration (docs/compare_batch.md section 6d)."""
     s_apriori = _a_priori_sigma0(model, handover.used_per_camera)
     if cfg.prior_pixel_sigma == "a_priori":
         return s_apriori, "a_priori (rig.yaml pixel_sigma)"
@@ -1583,27 +1626,29 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
                         cfg.determined_ratio)
     for e in final:
         e["status"] = "estimated"
-        if e["determined"] is False:
+        c = rig.index(e["camera"])
+        g = 0 if e["group"] == "intrinsics" else 1
+        if prior is not None and e["sigma_prior"] is not None and not prior.active[c][g]:
+            e["status"] = "estimated from the data alone (its prior was dropped: flagged)"
+        elif e["determined"] is False:
             e["status"] = "estimated with its prior (not determined by the data"
             e["status"] += "; cam_from_rig is held only as a whole)" \
                 if e["group"] == "cam_from_rig" else ")"
         elif e["determined"] is None:
             e["status"] = "estimated from the data alone (no prior)"
     out["parameters"] = final
+    start = {(e["camera"], e["group"], e["param"]): e for e in (start_report or [])}
     for c, rc in enumerate(rig.cameras):
-        names = [rc.camera.param_names[i] for i in holds.params[c].tolist()]
+        held = [("intrinsics", rc.camera.param_names[i]) for i in holds.params[c].tolist()]
         if c in holds.sensors:
-            names += [f"{n}" for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
-        for n in names:
-            grp = "cam_from_rig" if n in ("rx", "ry", "rz", "tx", "ty", "tz") and \
-                c in holds.sensors else "intrinsics"
-            at_start = next((e for e in (start_report or []) if e["camera"] == rc.name
-                             and e["param"] == n and e["group"] == grp), None)
-            out["held"].append({"camera": rc.name, "group": grp, "param": n,
+            held += [("cam_from_rig", n) for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
+        for grp, name in held:
+            e0 = start.get((rc.name, grp, name), {})
+            out["held"].append({"camera": rc.name, "group": grp, "param": name,
                                 "status": "held at the calibration (not determined by the "
                                           "data at the incremental solution)",
-                                "sigma_ratio_at_start": at_start and at_start["sigma_ratio"],
-                                "sigma_prior": at_start and at_start["sigma_prior"]})
+                                "sigma_ratio_at_start": e0.get("sigma_ratio"),
+                                "sigma_prior": e0.get("sigma_prior")})
     out["status"] = "ok"
     return out
 
