@@ -473,12 +473,12 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
     cornerSubPix's condition g^T (p - q) = 0 is kept only for pixels p in a band of
     +-half_width px around each edge, from min_t px to length x the neighbour distance along
     it (at most EDGE_BAND_MAX_PX; 3x3 Sobel gradient g; per half-edge only pixels whose
-    gradient is within 45 deg of the edge normal and has the half-edge's dominant sign). The squares' edges are curved in a
-    fisheye image: each edge is modelled by the parabola through the corner and its two grid
-    neighbours (a corner with a neighbour on one side only: that neighbour and the second one
-    beyond it; a single neighbour: a straight line), the pixels are moved onto the straight line and g replaced by its component
-    along the line's normal; then q is the least-squares intersection of the two lines
-    (iterated). The markers inside the white squares, which a square window reaches on
+    gradient is within 45 deg of the edge normal and has the half-edge's dominant sign). The
+    squares' edges are curved in a fisheye image: each edge is modelled by the parabola
+    through the corner and its two grid neighbours (a corner with a neighbour on one side only:
+    that neighbour and the second one beyond it; a single neighbour: a straight line), the
+    pixels are moved onto the straight line and g replaced by its component along the line's
+    normal; then q is the least-squares intersection of the two lines (iterated). The markers inside the white squares, which a square window reaches on
     squares of 7-15 px (1/8 square from the corner), lie off the bands and their edges have
     the opposite gradient sign. Corners without a neighbour along both grid axes, without two
     edge directions, or moved by more than max_move px keep their position."""

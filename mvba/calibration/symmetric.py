@@ -60,7 +60,7 @@ def _pair(a, b, frames, R, t, Hr, Ht, scale):
             Rr = Rb @ R[(a, f)].T
             cand[(f, d)] = (Rr, tb - Rr @ t[(a, f)])
     best = None
-    for key, (Rc, tc) in cand.items():
+    for _key, (Rc, tc) in cand.items():
         choice = {}
         for f in frames:
             ok = [d for d in (0, 1) if _agree(Rc, tc, *cand[(f, d)], scale)]

@@ -96,7 +96,7 @@ def read(paths: list[str | Path], options: ImportOptions = ImportOptions()) -> R
                           "right), or use kalibr/basalt for a larger rig")
     datas = [mapping(read_yaml(p), str(p), "") for p in paths]
     names = []
-    for i, (p, d) in enumerate(zip(paths, datas)):
+    for i, (_p, d) in enumerate(zip(paths, datas)):
         n = d.get("camera_name")
         names.append(n if isinstance(n, str) and n and n.isprintable() else f"cam{i}")
     if len(set(names)) != len(names):

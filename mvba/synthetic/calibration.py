@@ -191,7 +191,7 @@ def board_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: in
             targets = (cam_cycle % C,)
             cam_cycle += 1
         found = False
-        for attempt in range(4000):
+        for _attempt in range(4000):
             if shared:
                 a, b = targets
                 # a direction between the two axes, jittered
