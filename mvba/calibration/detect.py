@@ -479,9 +479,10 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
     that neighbour and the second one beyond it; a single neighbour: a straight line), the
     pixels are moved onto the straight line and g replaced by its component along the line's
     normal; then q is the least-squares intersection of the two lines (iterated). The markers
-    inside the white squares, which a square window reaches on squares of 7-15 px (1/8 square from the corner), lie off the bands and their edges have
-    the opposite gradient sign. Corners without a neighbour along both grid axes, without two
-    edge directions, or moved by more than max_move px keep their position."""
+    inside the white squares, which a square window reaches on squares of 7-15 px (1/8 square
+    from the corner), lie off the bands and their edges have the opposite gradient sign.
+    Corners without a neighbour along both grid axes, without two edge directions, or moved by
+    more than max_move px keep their position."""
     import cv2
 
     out = px.astype(np.float64).copy()
