@@ -34,9 +34,11 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
             no_reference, config_path, overwrite, quiet):
     """Run calibrate -> track -> reconstruct -> compare-batch on SEQUENCE (default: the
     bundled sample_data/uav with its calibration set sample_data/calib) and print where the
-    results are. The rig it calibrates is the rig of the later stages (without --calib or
-    with --no-calibrate: SEQUENCE/rig.yaml); with ground truth it prints the errors, the
-    trajectories compared in the frame both rigs share (camera 0 where they differ).
+    results are, then a quality table (also in OUT/run_summary.json): each figure with what
+    it means, its threshold and a verdict (good / check / bad). The rig it calibrates is the
+    rig of the later stages (without --calib or with --no-calibrate: SEQUENCE/rig.yaml); with
+    ground truth the table has the errors, the trajectories compared in the frame both rigs
+    share (camera 0 where they differ).
     Finished stages are reused unless --overwrite."""
     from mvba.config import load_config, override
     from mvba.pipeline import RunConfig, run_all, run_summary
@@ -56,6 +58,6 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
         results = run_all(sequence, out_dir, calibration_dir=calibration_dir,
                           target_path=target_path, config=cfg, overwrite=overwrite,
                           progress=bar, on_stage=report)
-    for line in run_summary(results):
-        click.echo(line)
-    click.echo(f"results are in {out_dir}/")
+        summary = run_summary(results, out_dir)
+    click.echo(str(summary))
+    click.echo(f"results are in {out_dir}/ (look at them: mvba view {out_dir})")

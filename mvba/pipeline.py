@@ -6,21 +6,25 @@ The rig it calibrated is the rig of every later stage (`stage_rig`); without a c
 sequence's own `rig.yaml`. The calibration is compared with the calibration set's rig.yaml (for
 the sample: the true rig) camera by camera (`calibration/calibration_vs_rig.json`); reconstruct
 and compare-batch evaluate against `groundtruth.txt` in the frame both rigs share (camera 0 when
-the rig frames differ: `mvba.evaluation.frames`). `run_summary` gives the lines `mvba run`
-prints.
+the rig frames differ: `mvba.evaluation.frames`). `run_summary` gives the quality table
+`mvba run` prints and writes to `run_summary.json` (`mvba.quality`).
 """
 from __future__ import annotations
 
 import json
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mvba.errors import InputError
+
+if TYPE_CHECKING:
+    from mvba.quality import RunQuality
 
 logger = logging.getLogger(__name__)
 
@@ -147,49 +151,18 @@ def batch_calibration_check(results: dict[str, Path], sequence_dir: Path,
                         out_dir / "calibration" / "batch_calibration_vs_rig.json")
 
 
-def _worst(rows: list[dict], key: str) -> float:
-    vals = [max(np.atleast_1d(r[key])) for r in rows if r.get(key) is not None]
-    return float(max(vals)) if vals else float("nan")
+def run_summary(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
+    """The quality table of a finished run (`mvba.quality.RunQuality`: every figure with its
+    meaning and verdict), also written to `<out_dir>/run_summary.json`; `str()` of it is what
+    `mvba run` prints."""
+    from mvba.io.manifest import check_replaceable
+    from mvba.quality import run_quality
 
-
-def _rig_check_line(title: str, path: Path) -> str:
-    rows = json.loads(Path(path).read_text(encoding="utf-8"))["cameras"]
-    others = rows[1:]                   # camera 0 is the rig frame
-    return (f"{title}: cam_from_cam0 rotation <= {_worst(others, 'rotation_error_deg'):.4f} deg,"
-            f" translation <= {_worst(others, 'translation_error_mm'):.2f} mm, focal <= "
-            f"{_worst(rows, 'focal_error_percent'):.3f} %, principal point <= "
-            f"{_worst(rows, 'principal_point_error_px'):.3f} px")
-
-
-def run_summary(results: dict[str, Path]) -> list[str]:
-    """One line per result against the truth that `mvba run` can state (calibration vs the
-    calibration set's rig, trajectories vs groundtruth.txt in their shared frame)."""
-    lines = []
-    if "calibration_check" in results:
-        lines.append(_rig_check_line("calibration vs rig.yaml", results["calibration_check"]))
-    report = Path(results.get("reconstruct", "")) / "report.json"
-    ev = json.loads(report.read_text(encoding="utf-8")).get("evaluation") \
-        if report.is_file() else None
-    if ev and ev.get("ate_rmse_m") is not None:
-        frame = (ev.get("frame") or {}).get("name", "rig")
-        lines.append(f"reconstruct vs ground truth ({frame} trajectory, {ev['align']}): ATE "
-                     f"{100 * ev['ate_rmse_m']:.2f} cm = {ev['ate_rmse_percent_of_path']:.3f} % "
-                     f"of {ev['path_length_m']:.1f} m, {ev['frames']} frame sets")
-    comparison = results.get("compare-batch")
-    gt = json.loads(Path(comparison).read_text(encoding="utf-8")).get("ground_truth", {}) \
-        if comparison and Path(comparison).is_file() else {}
-    kf = (gt.get("ceres_batch") or {}).get("keyframes") or {}
-    if kf.get("status") == "ok":
-        frame = (gt.get("frame") or {}).get("name", "rig")
-        scale = 1.0 / kf["ate_sim3"]["scale"] - 1.0
-        lines.append(f"Ceres batch vs ground truth ({frame} trajectory, keyframes): ATE "
-                     f"{100 * kf['ate_se3']['rmse']:.2f} cm = "
-                     f"{100 * kf['ate_se3']['rmse'] / kf['path_length_m']:.3f} % of "
-                     f"{kf['path_length_m']:.1f} m, scale error {100 * scale:+.3f} %")
-    if "batch_calibration_check" in results:
-        lines.append(_rig_check_line("Ceres batch rig vs rig.yaml",
-                                     results["batch_calibration_check"]))
-    return lines
+    summary = run_quality(results, out_dir)
+    path = Path(out_dir) / "run_summary.json"
+    check_replaceable(path, "json")
+    summary.save(path)
+    return summary
 
 
 def stage_rig(results: dict[str, Path], sequence_dir: Path) -> Path:

@@ -195,3 +195,125 @@ def test_compare_rigs_errors_over_sigma_of_a_perturbed_rig(tmp_path):
     assert r["translation_error_mm"] == pytest.approx(0.6, abs=1e-4)
     assert r["focal_over_sigma"] == pytest.approx([0, 0], abs=1e-9)
     assert "rotation_over_sigma" not in rows[0]          # camera 0: no sigma block
+
+
+# ------------------------------------------------------------------ the quality table
+def _projected_model(seed: int = 0):
+    """A SparseModel on the sample rig: 3 frame sets, 40 finite points and 10 at infinity,
+    every observation the exact projection of its point (valid rays only)."""
+    from mvba.geometry.pose import Rigid3
+    from mvba.model import SparseModel
+    from mvba.quality import reprojection_errors
+    from mvba.rig import Rig
+
+    rng = np.random.default_rng(seed)
+    rig = Rig.load(SAMPLE_DATA / "uav" / "rig.yaml")
+    F = 3
+    poses = [Rigid3.exp(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.3, 3)]) for _ in range(F)]
+    X = np.c_[rng.normal(0, 4, (50, 3)), np.ones(50)]
+    X[40:, 3] = 0.0                                               # directions only
+    X /= np.linalg.norm(X, axis=1, keepdims=True)
+    of, oc, op = [a.ravel() for a in np.meshgrid(range(F), range(len(rig)), range(50),
+                                                 indexing="ij")]
+    model = SparseModel(rig, [f"{i:06d}" for i in range(F)], np.arange(F) * 0.1,
+                        np.stack([p.rotation_matrix for p in poses]),
+                        np.stack([p.translation for p in poses]), np.arange(F),
+                        np.arange(50), X, of, oc, op, np.zeros((len(of), 2)))
+    # measured pixel = projection by the camera model, computed one observation at a time
+    pix = np.full((len(of), 2), np.nan)
+    for o in range(len(of)):
+        cam_from_world = rig.cameras[oc[o]].cam_from_rig @ poses[of[o]]
+        ray = cam_from_world.apply_homogeneous(X[op[o]])[:3]
+        p, ok = rig.cameras[oc[o]].camera.project(ray)
+        pix[o] = p if ok else np.nan
+    keep = np.all(np.isfinite(pix), axis=1)
+    model = SparseModel(rig, model.frame_names, model.timestamps, model.rig_from_world_R,
+                        model.rig_from_world_t, model.keyframes, model.point_ids, X,
+                        of[keep], oc[keep], op[keep], pix[keep])
+    assert np.all(np.isfinite(reprojection_errors(model)))
+    return model
+
+
+def test_reprojection_errors_zero_for_exact_and_known_offsets():
+    """Exact projections (points at infinity by rotation only) -> 0 px; each observation moved
+    by a random offset -> exactly its length."""
+    from mvba.quality import reprojection_errors
+
+    for seed in range(3):
+        model = _projected_model(seed)
+        assert model.obs_point.size > 100 and np.any(model.points[model.obs_point, 3] == 0)
+        assert np.max(reprojection_errors(model)) < 1e-9
+        off = np.random.default_rng(seed).normal(0, 2, model.obs_pixel.shape)
+        model.obs_pixel = model.obs_pixel + off
+        assert reprojection_errors(model) == pytest.approx(np.linalg.norm(off, axis=1),
+                                                            abs=1e-9)
+
+
+def test_correlation_kinds():
+    from mvba.quality import correlation_kind
+
+    assert correlation_kind("cam3.k3", "cam3.k4") == "one camera's distortion"
+    assert correlation_kind("cam0.fx", "cam0.fy") == "fx ~ fy"
+    assert correlation_kind("board1.board0_from_board.rx",
+                            "board3.board0_from_board.ty") == "board poses"
+    for a, b in (("cam0.k1", "cam1.k1"), ("cam0.cx", "cam0.k1"),
+                 ("cam1.cam_from_rig.tx", "cam1.fx"), ("cam0.fx", "cam1.fx")):
+        assert correlation_kind(a, b) == "structural", (a, b)
+
+
+def test_grade_and_table_text():
+    from mvba.quality import RunQuality, grade
+
+    assert [grade(v, 1, 3) for v in (0.5, 1.0, 2.0, 3.5, None, float("nan"))] == \
+        ["good", "good", "check", "bad", "check", "check"]
+    q = RunQuality("out")
+    q.add("truth", "ATE", 0.2, "%", "0.2 %", "check", "meaning of the ATE")
+    q.add("calibrate", "RMS", 0.1, "px", "0.1 px", "good", "meaning of the RMS")
+    assert q.worst == "check"
+    text = str(q).splitlines()
+    assert "overall: check" in text[0]
+    assert "GOOD" in text[1] and "calibrate: RMS" in text[1]     # stages in pipeline order
+    assert "CHECK" in text[3] and text[4].strip() == "meaning of the ATE"
+    d = q.to_dict()
+    assert d["overall"] == "check" and [f["name"] for f in d["figures"]] == ["RMS", "ATE"]
+    with pytest.raises(ValueError):
+        q.add("truth", "x", 1, "", "1", "fine", "")
+
+
+def test_run_summary_refuses_a_foreign_file(tmp_path):
+    from mvba.errors import OutputError
+    from mvba.pipeline import run_summary
+
+    (tmp_path / "run_summary.json").write_text('{"mine": 1}\n')
+    with pytest.raises(OutputError, match="not written by mvba"):
+        run_summary({}, tmp_path)
+    assert (tmp_path / "run_summary.json").read_text() == '{"mine": 1}\n'
+
+
+@pytest.mark.slow
+def test_mvba_run_prints_and_writes_the_quality_table(sample_run):
+    """The table's figures are those of the stage files (ATE, counts), each with a verdict and
+    a stated threshold; on the sample every figure is within its threshold."""
+    out, output = sample_run
+    summary = json.loads((out / "run_summary.json").read_text())
+    assert summary["format"] == "mvba-run-summary"
+    figs = {f"{f['stage']}: {f['name']}": f for f in summary["figures"]}
+    report = json.loads((out / "reconstruction" / "report.json").read_text())
+    n, ev = report["counts"], report["evaluation"]
+    assert figs["reconstruct: frame sets registered"]["text"].startswith(
+        f"{n['registered']} of {n['frames']}")
+    assert figs["reconstruct: points"]["text"] == \
+        f"{n['points'] - n['points_at_infinity']} finite, {n['points_at_infinity']} at infinity"
+    ate = figs["truth: reconstruct vs ground truth (cam0 trajectory)"]
+    assert ate["value"] == pytest.approx(ev["ate_rmse_percent_of_path"])
+    assert 0.0 < figs["reconstruct: reprojection RMS"]["value"] < 1.0
+    for key in ("calibrate: reprojection RMS", "calibrate: parameter correlations",
+                "calibrate: calibration sigma (worst)",
+                "compare-batch: incremental vs Ceres batch (calibrating)",
+                "compare-batch: Ceres batch reprojection RMS"):
+        assert key in figs, sorted(figs)
+    for f in summary["figures"]:
+        assert f["verdict"] in ("good", "info"), f
+        assert f["verdict"] == "info" or "good" in f["meaning"], f
+    assert "quality summary (overall: good" in output
+    assert "parameter correlations" in output and "harmless" in output
