@@ -121,17 +121,28 @@ def run_quality(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
     """The quality table of a run from its stage outputs (`run_all`'s result)."""
     out_dir = Path(out_dir)
     q = RunQuality(str(out_dir), outputs={k: str(v) for k, v in results.items()})
+    sections = []
     if "calibrate" in results:
-        calibration_figures(q, Path(results["calibrate"]).parent, out_dir)
+        sections.append((calibration_figures, Path(results["calibrate"]).parent))
     if "calibration_check" in results:
-        rig_check_figures(q, "calibrate", Path(results["calibration_check"]), out_dir)
+        sections.append((lambda q_, p, o: rig_check_figures(q_, "calibrate", p, o),
+                         Path(results["calibration_check"])))
     if "reconstruct" in results:
-        reconstruction_figures(q, Path(results["reconstruct"]), out_dir)
-        truth_figures(q, Path(results["reconstruct"]), out_dir)
+        sections += [(reconstruction_figures, Path(results["reconstruct"])),
+                     (truth_figures, Path(results["reconstruct"]))]
     if results.get("compare-batch"):
-        comparison_figures(q, Path(results["compare-batch"]), out_dir)
+        sections.append((comparison_figures, Path(results["compare-batch"])))
     if "batch_calibration_check" in results:
-        rig_check_figures(q, "compare-batch", Path(results["batch_calibration_check"]), out_dir)
+        sections.append((lambda q_, p, o: rig_check_figures(q_, "compare-batch", p, o),
+                         Path(results["batch_calibration_check"])))
+    for figures, path in sections:
+        try:
+            figures(q, path, out_dir)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            # a file of another mvba version: say so in the table rather than fail the run
+            q.add("truth" if "check" in path.name else "reconstruct", f"figures of {path.name}",
+                  None, "", "not read", "check", f"{path}: unexpected content ({exc!r}); "
+                  "re-run the stage with --overwrite", _rel(path, out_dir))
     return q
 
 
@@ -346,10 +357,14 @@ def truth_figures(q: RunQuality, workspace: Path, out_dir: Path) -> None:
           "0.1 % of the path length, check <= 1 %, bad above", src)
     if ev.get("rotation_rmse_gon") is not None:
         g = ev["rotation_rmse_gon"]
+        d = ev.get("se3_vs_orientation_alignment_gon")
         q.add("truth", "reconstruct rotation error", g, "gon", gon_deg(g), grade(g, 0.1, 1.0),
-              "RMS rotation angle of R_est R_true^T with the rotation of that alignment "
-              "applied (report.json's definition; evo_ape -r angle_deg aligns differently "
-              "and reports degrees); good <= 0.1 gon, check <= 1 gon", src)
+              "RMS rotation angle vs the truth after the rotation that maps the estimated "
+              "orientations best onto the true ones (report.json's definition). evo_ape -r "
+              "angle_deg uses the SE(3) alignment fitted to the positions instead"
+              + (f", whose rotation differs from it by {gon_deg(d)} here" if d is not None
+                 else "") + " (a short straight path leaves its roll free); good <= 0.1 gon, "
+              "check <= 1 gon", src)
 
 
 # ---------------------------------------------------------------- compare-batch
@@ -409,8 +424,8 @@ def _ceres_figures(q: RunQuality, ceres: dict, changes: list[dict], src: str) ->
               f"after the calibrating batch, outliers removed; sigma0 {s0:.3f} px a posteriori "
               f"vs {s0_prior} px assumed (below: the covariances are conservative); good <= "
               "0.5 px, check <= 1.5 px", src)
-    out = ceres.get("outlier_rejection") or {}
-    if out.get("rejected_fraction") is not None:
+    out = ceres.get("outlier_rejection")
+    if isinstance(out, dict) and out.get("rejected_fraction") is not None:
         share = 100 * out["rejected_fraction"]
         q.add("compare-batch", "batch outliers", share, "%",
               f"{out['rejected']} ({share:.1f} %) beyond {out['threshold_px']:.3f} px",
