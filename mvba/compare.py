@@ -503,13 +503,17 @@ def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path 
             if name in ("ceres_batch", "mvba_batch"):
                 c = np.where(np.isin(np.arange(len(c)), kf)[:, None], c, np.nan)
             traj[name] = c
+        frame = "workspace world frame (rig frame of the first keyframe)"
         if gt is not None and "incremental" in gt_entry and \
                 gt_entry["incremental"]["all_frame_sets"].get("status") == "ok":
-            # draw the ground truth in mvba's frame: inverse of the SE3 alignment mvba -> gt
+            # every solution in the ground truth's world, as trajectory.png: the incremental
+            # solution's SE3 alignment mvba -> gt (the batches share its datum)
             al = gt_entry["incremental"]["all_frame_sets"]["ate_se3"]["alignment"]
             Ra, ta = np.asarray(al["R"]), np.asarray(al["t"])
-            traj["ground_truth"] = (traj["ground_truth"] - ta) @ Ra
-        plots.append(P.plot_trajectories(stage / "compare_trajectory.png", traj))
+            traj = {k: v if k == "ground_truth" else v @ Ra.T + ta for k, v in traj.items()}
+            frame = ("groundtruth.txt's world frame (every solution moved by the incremental "
+                     "one's SE(3) alignment)")
+        plots.append(P.plot_trajectories(stage / "compare_trajectory.png", traj, frame=frame))
         if calib_changes:
             plots.append(P.plot_calibration(stage / "compare_calibration.png", calib_changes))
         plots.append(P.plot_timings(stage / "compare_timings.png",

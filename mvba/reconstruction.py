@@ -1366,7 +1366,8 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         err = np.linalg.norm(ca - cg, axis=1)
         axes[1].plot(np.flatnonzero(reg), 100 * err[reg], "b-")
         axes[1].set_ylabel("position error after alignment (cm)")
-        axes[1].set_title(f"ATE rmse {100 * evaluation['ate_rmse_m']:.2f} cm = "
+        axes[1].set_title("position error per frame set; ATE rmse "
+                          f"{100 * evaluation['ate_rmse_m']:.2f} cm = "
                           f"{evaluation['ate_rmse_percent_of_path']:.3f}% of "
                           f"{evaluation['path_length_m']:.0f} m")
     else:
@@ -1375,13 +1376,20 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         ax.plot(c[kf, 0], c[kf, 1], "r.", ms=4, label="keyframes")
         axes[1].plot(np.flatnonzero(reg), c[reg, 2], "b-")
         axes[1].set_ylabel("z (m)")
+        axes[1].set_title("height z per frame set")
     axes[1].set_xlabel("frame set")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.axis("equal")
     ax.legend()
-    ax.set_title("rig trajectory (top view)")
-    fig.tight_layout()
+    aligned = groundtruth is not None and evaluation and "alignment" in evaluation
+    where = (f"{(evaluation.get('frame') or {}).get('name', 'rig')} centre in groundtruth.txt's "
+             "world frame (SE(3)-aligned)" if aligned else "rig centre in the workspace world "
+             "frame (rig frame of the first keyframe)")
+    ax.set_title(f"trajectory, top view\n{where}", fontsize=9)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.text(0.005, 0.005, "source: model.npz, report.json 'evaluation'; positions in m",
+             fontsize=7, color="0.35")
     out["trajectory_png"] = save(fig, "trajectory.png")
     ks = result.keyframe_stats
     if ks:
@@ -1389,7 +1397,8 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
         axes[0].plot(k, [1e3 * s["update_time_s"] for s in ks], "b.-", ms=3)
         axes[0].set_ylabel("update time (ms)")
-        axes[0].set_title("incremental BA per keyframe (cf. paper Fig. 18)")
+        axes[0].set_title("incremental BA per keyframe (cf. Schneider, Läbe & Förstner 2013, "
+                          "ISPRS UAV-g, Fig. 18)", fontsize=9)
         axes[1].plot(k, [s["relinearized_variables"] for s in ks], "g.-", ms=3,
                      label="re-linearised variables")
         axes[1].plot(k, [s["affected_points"] for s in ks], "c.-", ms=2, alpha=0.6,
@@ -1412,8 +1421,9 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
                  label="rotation (mgon)")
         ax.set_xlabel("keyframe")
         ax.set_ylabel("position deviation (mm)", color="b")
-        ax2.set_ylabel("rotation deviation (mgon)", color="r")
-        ax.set_title("incremental vs batch solution")
+        ax2.set_ylabel("rotation deviation (mgon; 1 mgon = 0.9 mdeg)", color="r")
+        ax.set_title("incremental vs batch solution (same rig), per keyframe; rig centre, "
+                     "workspace world frame; source: report.json 'batch'", fontsize=9)
         fig.tight_layout()
         out["deviations_png"] = save(fig, "deviations.png")
     return out

@@ -259,10 +259,16 @@ def plot_residuals(result: CalibrationResult) -> bytes:
                       angles="xy", scale_units="xy", scale=1, cmap="viridis", width=0.0025,
                       clim=(0, max(p95, 1e-6)))
         fig.colorbar(q, ax=ax, fraction=0.035, pad=0.02).set_label("residual (px)", fontsize=8)
+        ref_px = _nice(max(p95, 1e-6))        # reference arrow: a round length near the p95
+        ax.quiverkey(q, 0.04, 0.05, ref_px * scale, f"= {ref_px:g} px residual (drawn x{scale:g})",
+                     labelpos="E", coordinates="axes", color="k", fontproperties={"size": 7})
+        ax.set_xlabel("x (px)", fontsize=7)
+        ax.set_ylabel("y (px)", fontsize=7)
         ax.legend(loc="lower right", fontsize=7)
     for k in range(C, rows * cols):
         axes.flat[k].axis("off")
-    fig.suptitle("Reprojection residuals (predicted - measured corner)", fontsize=11)
+    fig.suptitle("Reprojection residuals (predicted - measured corner), image pixels; "
+                 "source: calibration_report.json's adjustment", fontsize=11)
     fig.tight_layout()
     return _save(fig)
 
