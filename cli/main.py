@@ -41,6 +41,7 @@ Examples:
   mvba run                          # every stage on the bundled sample_data/
   mvba track sample_data/uav --out tracks -v
   mvba rig import camchain.yaml --format kalibr --out rig.yaml
+  mvba view mvba_out --save run.rrd  # the result as a rerun recording (or the viewer)
   mvba COMMAND --help               # each command's options and examples
 
 -v / -q work before or after the command (mvba -v track ... = mvba track ... -v).
