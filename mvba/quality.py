@@ -211,7 +211,8 @@ def calibration_figures(q: RunQuality, folder: Path, out_dir: Path) -> None:
                "between board poses are harmless: the data fix their joint effect on the "
                "projection (read no coefficient alone, do not extrapolate beyond the covered "
                "ray angles). A pair with the principal point, cam_from_rig or across cameras "
-               "means weak geometry: check, add views")
+               "means weak geometry (more, more varied views). good: only harmless pairs; "
+               "check: any other pair")
     if structural:
         meaning += f" (here: {structural[0]['a']} ~ {structural[0]['b']})"
     q.add("calibrate", "parameter correlations", len(corr), "pairs", text,
@@ -402,7 +403,9 @@ def comparison_figures(q: RunQuality, path: Path, out_dir: Path) -> None:
         q.add("truth", f"Ceres batch vs ground truth ({frame} trajectory, keyframes)", pct,
               "% of path", f"ATE {100 * kf['ate_se3']['rmse']:.2f} cm = {pct:.3f} % of "
               f"{kf['path_length_m']:.1f} m", grade(pct, 0.1, 1.0),
-              "as the reconstruct ATE, for the calibrating batch's keyframes", src)
+              "RMS position error of the calibrating batch's keyframes after an SE(3) "
+              "alignment to groundtruth.txt; good <= 0.1 % of the path length, check <= 1 %",
+              src)
     se = gt.get("scale_error") or {}
     if se.get("status") == "ok":
         z = abs(se["over_sigma"])
