@@ -138,9 +138,12 @@ def run_quality(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
     for figures, path in sections:
         try:
             figures(q, path, out_dir)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
+        except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:
             # a file of another mvba version: say so in the table rather than fail the run
-            q.add("truth" if "check" in path.name else "reconstruct", f"figures of {path.name}",
+            stage = ("truth" if path.name.endswith("_vs_rig.json") else "compare-batch"
+                     if path.name == "comparison.json" else "calibrate"
+                     if path.name == "calibration" else "reconstruct")
+            q.add(stage, f"figures of {path.name}",
                   None, "", "not read", "check", f"{path}: unexpected content ({exc!r}); "
                   "re-run the stage with --overwrite", _rel(path, out_dir))
     return q

@@ -10,7 +10,8 @@ keyframe, metres; every camera in OpenCV axes x right, y down, z forward, as mvb
 - ``world/trajectory``: the registered rig centres as one line strip, ``world/keyframes``: the
   keyframes' rig centres (static);
 - ``world/keyframe/<k>/<camera>``: each keyframe's camera frusta, world_from_cam + a pinhole of
-  the camera's fx, fy, cx, cy (fisheye cameras drawn as their pinhole core) (static);
+  the camera's fx, fy, cx, cy (fisheye cameras drawn as their pinhole core; no images, so the
+  half-pixel difference of pixel conventions does not matter) (static);
 - ``world/points``: finite points, coloured by their number of BA observations (viridis, dark:
   2, bright: most) (static);
 - ``world/sky``: points at infinity as directions, on a sphere around the rig centroid of
@@ -222,8 +223,12 @@ def write_recording(scene: ViewScene, save: str | Path | None = None,
     try:
         log_scene(rec, scene)
         rec.flush()
-    finally:
+    except BaseException:
         rec.disconnect()
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        raise
+    rec.disconnect()
     if tmp is None:
         return None
     try:

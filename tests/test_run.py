@@ -317,3 +317,24 @@ def test_mvba_run_prints_and_writes_the_quality_table(sample_run):
         assert f["verdict"] == "info" or "good" in f["meaning"], f
     assert "quality summary (overall: good" in output
     assert "parameter correlations" in output and "harmless" in output
+
+
+def test_quality_table_of_a_partial_run_reads_what_is_there(tmp_path):
+    """A workspace without ground truth and a comparison.json of unexpected content: the rows
+    that can be read, and a 'check' row naming the file that could not (no exception)."""
+    from mvba.quality import run_quality
+
+    model = _projected_model(1)
+    ws = model.save(tmp_path / "reconstruction")
+    (ws / "report.json").write_text(json.dumps({"counts": {
+        "frames": 3, "registered": 3, "segments": 1, "keyframes": 3,
+        "points": 50, "points_at_infinity": 10}}))
+    (ws / "comparison.json").write_text(json.dumps({"incremental_vs_batch": {"x": 1}}))
+    q = run_quality({"reconstruct": ws, "compare-batch": ws / "comparison.json"}, tmp_path)
+    figs = {f.name: f for f in q.figures}
+    assert figs["frame sets registered"].verdict == "good"
+    assert figs["points"].text == "40 finite, 10 at infinity"
+    assert figs["reprojection RMS"].value < 1e-9                  # exact projections
+    bad = figs["figures of comparison.json"]
+    assert bad.verdict == "check" and "unexpected content" in bad.meaning
+    assert q.worst == "check" and not any(f.stage == "truth" for f in q.figures)
