@@ -1410,7 +1410,8 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         axes[2].set_xlabel("keyframe")
         for a in axes:
             a.grid(alpha=0.3)
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        fig.text(0.005, 0.005, "source: report.json 'keyframes'", fontsize=7, color="0.35")
         out["timing_png"] = save(fig, "timing.png")
     if result.batch:
         b = result.batch

@@ -306,7 +306,8 @@ def plot_coverage(result: CalibrationResult) -> bytes:
         ax.legend(loc="lower right", fontsize=7)
     for k in range(C, rows * cols):
         axes.flat[k].axis("off")
-    fig.suptitle("Coverage of the images by the corners used", fontsize=11)
+    fig.suptitle("Coverage of the images by the corners used, image pixels; source: "
+                 "calibration_report.json's adjustment", fontsize=11)
     fig.tight_layout()
     return _save(fig)
 
@@ -345,7 +346,8 @@ def plot_view_rms(result: CalibrationResult, det: Detections, report: dict) -> b
         ax.set_ylim(0, top * 1.05)
         ax.legend(loc="upper right", fontsize=7, ncol=3)
     axes[-1, 0].set_xlabel("frame index", fontsize=8)
-    fig.suptitle("Reprojection RMS per view (camera, frame)", fontsize=11)
+    fig.suptitle("Reprojection RMS per view (camera, frame), px; source: "
+                 "calibration_report.json 'views' and 'rejected_views'", fontsize=11)
     fig.tight_layout()
     return _save(fig)
 
