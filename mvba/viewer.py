@@ -18,7 +18,8 @@ keyframe, metres; every camera in OpenCV axes x right, y down, z forward, as mvb
   radius `sky_radius` (the radius of points.ply's far sphere) (static);
 - timeline ``frame_set``: ``world/rig`` (world_from_rig) with ``world/rig/<camera>`` frusta per
   registered frame set, and ``status`` (a text line per frame set: registered by which method
-  with how many inliers, keyframe or not, or why not registered).
+  with how many inliers, keyframe or not, or why not registered), ``status/inliers`` (the
+  inliers as a time series).
 """
 from __future__ import annotations
 
@@ -55,6 +56,7 @@ class ViewScene:
     sky_centre: np.ndarray               # (3,) centre of the sky sphere
     sky_radius: float                    # m
     status: list[str]                    # (F,) one line per frame set
+    inliers: np.ndarray                  # (F,) resection inliers (report.json), NaN: unknown
     world_frame: str = "rig frame of the first keyframe"
 
     @property
@@ -110,7 +112,7 @@ def load_scene(workspace: str | Path) -> ViewScene:
         points=X[fin, :3] / X[fin, 3:4], point_observations=counts[fin],
         sky_directions=sky / np.linalg.norm(sky, axis=1, keepdims=True),
         sky_centre=centre, sky_radius=float(radius),
-        status=frame_status(model, report),
+        status=frame_status(model, report), inliers=frame_inliers(model, report),
         world_frame=segs[0].get("world_frame") or "rig frame of the first keyframe")
 
 
@@ -137,6 +139,17 @@ def frame_status(model, report: dict) -> list[str]:
         else:
             why = r.get("reason") or r.get("error") or r.get("method")
             out.append(head + "not registered" + (f" ({why})" if why else ""))
+    return out
+
+
+def frame_inliers(model, report: dict) -> np.ndarray:
+    """(F,) inliers of each frame set's registration from report.json's 'frames' (NaN where
+    not given or not registered)."""
+    out = np.full(model.num_frames, np.nan)
+    for r in report.get("frames") or []:
+        f = r.get("frame") if isinstance(r, dict) else None
+        if isinstance(f, int) and 0 <= f < len(out) and isinstance(r.get("inliers"), int):
+            out[f] = r["inliers"] if model.registered[f] else np.nan
     return out
 
 
@@ -180,6 +193,8 @@ def log_scene(rec, scene: ViewScene) -> None:
     for f, line in enumerate(scene.status):
         rec.set_time("frame_set", sequence=f)
         rec.log("status", rr.TextLog(line, level="INFO" if reg[f] else "WARN"))
+        if np.isfinite(scene.inliers[f]):
+            rec.log("status/inliers", rr.Scalars(float(scene.inliers[f])))
         if reg[f]:
             _log_rig(rec, "world/rig", scene, f, static=False)
 

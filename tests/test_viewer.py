@@ -46,10 +46,15 @@ def _rows(rec: dict, entity: str, column: str) -> list:
 
 
 def test_recording_holds_the_workspace(tmp_path):
+    import json
+
     from mvba.model import SparseModel
     from mvba.viewer import load_scene, read_recording, write_recording
 
     ws = _workspace(tmp_path / "ws")
+    (ws / "report.json").write_text(json.dumps({"frames": [
+        {"frame": f, "registered": f != 3, "method": "irls", "inliers": 100 + f}
+        for f in range(5)]}))
     model = SparseModel.load(ws)
     scene = load_scene(ws)
     path = write_recording(scene, save=tmp_path / "v.rrd")
@@ -91,6 +96,10 @@ def test_recording_holds_the_workspace(tmp_path):
     status = [s[0] for s in _rows(rec, "/status", "TextLog:text")]
     assert len(status) == 5 and "keyframe 1" in status[2] and "not registered" in status[3]
     assert _rows(rec, "/status", "TextLog:level")[3] == ["WARN"]
+    assert "registered (irls, 102 inliers), keyframe 1" in status[2]
+    assert _rows(rec, "/status/inliers", "frame_set") == [0, 1, 2, 4]
+    assert [v[0] for v in _rows(rec, "/status/inliers", "Scalars:scalars")] == \
+        [100, 101, 102, 104]
 
 
 def _pose(rec: dict, entity: str, row: int = 0):
