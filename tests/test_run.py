@@ -338,3 +338,29 @@ def test_quality_table_of_a_partial_run_reads_what_is_there(tmp_path):
     bad = figs["figures of comparison.json"]
     assert bad.verdict == "check" and "unexpected content" in bad.meaning
     assert q.worst == "check" and not any(f.stage == "truth" for f in q.figures)
+
+
+@pytest.mark.slow
+def test_mvba_view_of_the_sample_run_holds_its_counts(sample_run, tmp_path):
+    """`mvba view OUT --save` on the sample run: as many finite points, sky directions and
+    status lines as report.json counts, a frustum per keyframe and camera."""
+    pytest.importorskip("rerun")
+    from mvba.viewer import read_recording
+
+    out, _ = sample_run
+    rrd = tmp_path / "run.rrd"
+    r = CliRunner().invoke(cli, ["view", str(out), "--save", str(rrd)])
+    assert r.exit_code == 0, r.output
+    n = json.loads((out / "reconstruction" / "report.json").read_text())["counts"]
+    rec = read_recording(rrd)
+
+    def rows(entity, column):
+        return [v for b in rec[entity] for v in b.column(column).to_pylist()]
+
+    assert len(rows("/world/points", "Points3D:positions")[0]) == \
+        n["points"] - n["points_at_infinity"]
+    assert len(rows("/world/sky", "Points3D:positions")[0]) == n["points_at_infinity"]
+    assert len(rows("/status", "TextLog:text")) == n["frames"]
+    assert len(rows("/world/rig", "frame_set")) == n["registered"]
+    cams = [e for e in rec if e.startswith("/world/keyframe/") and e.count("/") == 4]
+    assert len(cams) == 4 * n["keyframes"]
