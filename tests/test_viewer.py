@@ -80,7 +80,7 @@ def test_recording_holds_the_workspace(tmp_path):
     # keyframe frusta: world_from_rig (parent) @ rig_from_cam (child) = (cam_from_world)^-1
     for k, f in enumerate([0, 2, 4]):
         parent = _pose(rec, f"/world/keyframe/{k}")
-        for c, rc in enumerate(model.rig.cameras):
+        for rc in model.rig.cameras:
             child = _pose(rec, f"/world/keyframe/{k}/{rc.name}")
             expect = (rc.cam_from_rig @ model.rig_from_world(f)).inverse()
             got = parent @ child

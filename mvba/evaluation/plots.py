@@ -217,7 +217,7 @@ def plot_timings(path: Path, timings: dict[str, float],
     fig, ax = plt.subplots(figsize=(9, 0.7 * len(bars) + 2.6))
     cmap = plt.get_cmap("tab20")
     k = 0
-    for i, (stage, parts) in enumerate(bars):
+    for i, (_, parts) in enumerate(bars):
         left = 0.0
         for name, v in parts:
             single = len(parts) == 1
