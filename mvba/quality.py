@@ -113,7 +113,10 @@ def _rel(path: Path, out_dir: Path) -> str:
 
 
 def gon_deg(gon: float) -> str:
-    """'0.0059 gon (0.0053 deg)': gon with degrees beside (400 gon = 360 deg)."""
+    """'0.0059 gon (0.0053 deg)' or, below 0.01 gon, '0.029 mgon (0.026 mdeg)': gon with
+    degrees beside (400 gon = 360 deg)."""
+    if abs(gon) < 0.01:
+        return f"{1e3 * gon:.3f} mgon ({0.9e3 * gon:.3f} mdeg)"
     return f"{gon:.4f} gon ({0.9 * gon:.4f} deg)"
 
 

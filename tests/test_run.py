@@ -262,7 +262,10 @@ def test_correlation_kinds():
 
 
 def test_grade_and_table_text():
-    from mvba.quality import RunQuality, grade
+    from mvba.quality import RunQuality, gon_deg, grade
+
+    assert gon_deg(0.059) == "0.0590 gon (0.0531 deg)"
+    assert gon_deg(2.9e-5) == "0.029 mgon (0.026 mdeg)"
 
     assert [grade(v, 1, 3) for v in (0.5, 1.0, 2.0, 3.5, None, float("nan"))] == \
         ["good", "good", "check", "bad", "check", "check"]
