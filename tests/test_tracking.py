@@ -7,7 +7,7 @@ import pytest
 
 from mvba.config import load_config, to_dict
 from mvba.errors import ConfigError
-from mvba.geometry import Rigid3, so3_exp
+from mvba.geometry import so3_exp
 from mvba.tracking import Tracks, load_tracks, write_tracks_streaming
 from mvba.tracking.config import OutlierConfig, TrackConfig
 from mvba.tracking.klt import (Grid, detect_bucketed, fov_mask, make_templates, quadrant_masks,
@@ -116,7 +116,8 @@ def test_check_two_view_tiny_baseline_kills_no_good_track():
 
 
 def test_check_three_view_catches_a_point_sliding_along_its_epipolar_line():
-    """A track whose depth drifts keeps every two-view constraint of (1,3) but is no static point."""
+    """A track whose depth drifts keeps every two-view constraint of (1,3) but is no static
+    point."""
     rng = np.random.default_rng(4)
     X = _scene(rng, behind=0.2)
     sigma = 1 / 300

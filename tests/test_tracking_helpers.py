@@ -221,7 +221,8 @@ def test_world_cast_and_render_agree():
     P = X[1, :3] / X[1, 3]
     assert abs(P[2] - world.ground_z) < 1e-9
     rig = yaw_rig(128, 96)
-    img = world.render(rig.cameras[0].camera, trajectory(1)[0] @ rig.cameras[0].cam_from_rig.inverse())
+    world_from_cam0 = trajectory(1)[0] @ rig.cameras[0].cam_from_rig.inverse()
+    img = world.render(rig.cameras[0].camera, world_from_cam0)
     assert img.shape == (96, 128) and 60 < img[rig.cameras[0].camera.valid_mask()].mean() < 200
 
 

@@ -58,7 +58,7 @@ def test_folder_and_video_cameras_stream_the_same_frames(tmp_path):
     # starting in the middle (resume) gives the same images, with or without prefetching
     late = list(open_sequence(tmp_path, ["cam0", "cam1"], prefetch=0).frames(start=5))
     assert [i for i, _ in late] == [5, 6, 7]
-    for (i, a), (j, b) in zip(late, got[5:]):
+    for (_i, a), (_j, b) in zip(late, got[5:]):
         assert np.array_equal(a[0].image, b[0].image) and np.array_equal(a[1].image, b[1].image)
 
 

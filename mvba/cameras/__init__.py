@@ -49,6 +49,7 @@ def camera_from_colmap(model: str, width: int, height: int, params: Any,
 
 
 __all__ = [
-    "CameraConfigError", "CameraModel", "DoubleSphere", "EUCM", "MODEL_NAMES", "OpenCV", "OpenCVFisheye",
+    "CameraConfigError", "CameraModel", "DoubleSphere", "EUCM", "MODEL_NAMES", "OpenCV",
+    "OpenCVFisheye",
     "Pinhole", "camera_from_colmap", "camera_from_dict", "ray_angle",
 ]

@@ -15,7 +15,6 @@ the sensor noise is added after them, as in a camera.
 from __future__ import annotations
 
 import copy
-import math
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass

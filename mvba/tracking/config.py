@@ -14,15 +14,22 @@ from mvba.errors import ConfigError
 class DetectConfig:
     """Shi-Tomasi detection with bucketing inside the camera's valid field of view."""
     grid: tuple[int, int] = (12, 8)           # buckets across x down (cells span the whole image)
-    max_per_cell: int = 3                     # feature cap per bucket (spreads features over the circle)
-    max_features: int = 0                     # feature budget per camera, bounds the cost per frame on dense texture (0 = one per 1000 image pixels, at least 1.25 x grid cells x max_per_cell: 360 for 752x480)
-    quality_level: float = 0.002              # goodFeaturesToTrack quality, relative to the image's best corner
+    # feature cap per bucket (spreads features over the circle)
+    max_per_cell: int = 3
+    # feature budget per camera, bounds the cost per frame on dense texture (0 = one per 1000 image
+    # pixels, at least 1.25 x grid cells x max_per_cell: 360 for 752x480)
+    max_features: int = 0
+    # goodFeaturesToTrack quality, relative to the image's best corner
+    quality_level: float = 0.002
     min_distance_px: float = 8.0              # minimum distance between features (new and existing)
     block_size: int = 5                       # Shi-Tomasi structure-tensor window (px)
     mask_erosion_px: int = 8                  # features stay this far inside the valid-FOV mask
-    border_level: float = 12.0                # ... and inside the image area that was ever brighter than this grey level (a lens' black border; 0 = off)
+    # ... and inside the image area that was ever brighter than this grey level (a lens' black
+    # border; 0 = off)
+    border_level: float = 12.0
     redetect_every: int = 4                   # detect in empty buckets at least every N frames
-    redetect_below: float = 0.85              # ... or when the feature count fell below this fraction of the last count after detection
+    # ... or when the feature count fell below this fraction of the last count after detection
+    redetect_below: float = 0.85
 
     def validate(self) -> None:
         if self.grid[0] < 1 or self.grid[1] < 1:
@@ -47,18 +54,31 @@ class KLTConfig:
     levels: int = 3                           # pyramid levels above the base image
     max_iterations: int = 10                  # LK iterations per level
     epsilon: float = 0.02                     # LK stop when the update is below this (px)
-    min_eigenvalue: float = 1e-4              # LK drops points whose gradient matrix is weaker (cv2 minEigThreshold)
+    # LK drops points whose gradient matrix is weaker (cv2 minEigThreshold)
+    min_eigenvalue: float = 1e-4
     fb_threshold_px: float = 0.5              # forward-backward error above which a track ends (px)
-    template_px: int = 11                     # affine refinement against the feature's first patch: template side (odd px; 0 = off)
-    template_iterations: int = 2              # inverse-compositional Gauss-Newton iterations per refinement
-    template_every: int = 2                   # refine (and test) against the template every N frames (between: KLT only; no drift builds up)
-    template_sigma_px: float = 0.0            # Gaussian weighting of the template around the feature (px; 0 = uniform)
-    template_min_ncc: float = 0.8             # a track whose patch no longer matches its template (NCC) ends
-    template_max_shift_px: float = 1.5        # ... or whose refinement moves it further from the KLT result
-    reanchor_scale: float = 1.6               # the template is re-taken when its affine scale leaves [1/s, s]
-    split_threshold_px: float = 0.3           # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
-    drop_back_frames: int = 16                # a track ended by the template tests also loses its observations of the last N frames (<= outliers.long_gap)
-    max_gap_frames: int = 2                   # missing/dark frames a camera may skip and keep its tracks
+    # affine refinement against the feature's first patch: template side (odd px; 0 = off)
+    template_px: int = 11
+    # inverse-compositional Gauss-Newton iterations per refinement
+    template_iterations: int = 2
+    # refine (and test) against the template every N frames (between: KLT only; no drift builds up)
+    template_every: int = 2
+    # Gaussian weighting of the template around the feature (px; 0 = uniform)
+    template_sigma_px: float = 0.0
+    # a track whose patch no longer matches its template (NCC) ends
+    template_min_ncc: float = 0.8
+    # ... or whose refinement moves it further from the KLT result
+    template_max_shift_px: float = 1.5
+    # the template is re-taken when its affine scale leaves [1/s, s]
+    reanchor_scale: float = 1.6
+    # a track ends when a template quadrant alone would move this far (patch across an occluding
+    # edge; 0 = off)
+    split_threshold_px: float = 0.3
+    # a track ended by the template tests also loses its observations of the last N frames (<=
+    # outliers.long_gap)
+    drop_back_frames: int = 16
+    # missing/dark frames a camera may skip and keep its tracks
+    max_gap_frames: int = 2
 
     def validate(self) -> None:
         if self.window_px < 5 or self.window_px % 2 == 0:
@@ -81,17 +101,26 @@ class OutlierConfig:
     enabled: bool = True                      # run the check (off: keep every KLT track)
     frame_gap: int = 4                        # short check: reference frame t - frame_gap ...
     short_every: int = 2                      # ... on every N-th frame that has no long check
-    long_gap: int = 16                        # long check (catches slowly sliding tracks, e.g. on occlusion edges): reference t - long_gap
-    long_every: int = 4                       # ... run every N frames; observations are final only after long_gap frames
-    three_view: bool = True                   # long check also with frame t - long_gap/2: one static point must explain all three rays
-    three_view_threshold_px: float = 2.0      # largest residual of the three-ray triangulation (px units)
-    threshold_px: float = 1.5                 # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
-    rotation_threshold_px: float = 4.0        # threshold when the baseline is too small for E (rotation-only model)
-    min_parallax_px: float = 1.5              # below this 80th-percentile parallax the motion counts as pure rotation
+    # long check (catches slowly sliding tracks, e.g. on occlusion edges): reference t - long_gap
+    long_gap: int = 16
+    # ... run every N frames; observations are final only after long_gap frames
+    long_every: int = 4
+    # long check also with frame t - long_gap/2: one static point must explain all three rays
+    three_view: bool = True
+    # largest residual of the three-ray triangulation (px units)
+    three_view_threshold_px: float = 2.0
+    # MSAC inlier threshold (Sampson angle on the sphere, in pixel units of the ray sigma)
+    threshold_px: float = 1.5
+    # threshold when the baseline is too small for E (rotation-only model)
+    rotation_threshold_px: float = 4.0
+    # below this 80th-percentile parallax the motion counts as pure rotation
+    min_parallax_px: float = 1.5
     min_tracks: int = 12                      # fewer common tracks: skip the check this frame
-    min_inlier_ratio: float = 0.5             # a best model explaining fewer tracks is not trusted (no rejection)
+    # a best model explaining fewer tracks is not trusted (no rejection)
+    min_inlier_ratio: float = 0.5
     max_hypotheses: int = 256                 # MSAC hypothesis budget (drawn in vectorised batches)
-    batch: int = 32                           # hypotheses scored per batch (early stop by the RANSAC bound)
+    # hypotheses scored per batch (early stop by the RANSAC bound)
+    batch: int = 32
     confidence: float = 0.999                 # RANSAC termination confidence
 
     def validate(self) -> None:
@@ -112,19 +141,30 @@ class OutlierConfig:
 class AssociationConfig:
     """Cross-camera association along the epipolar curve of each stereo pair."""
     enabled: bool = True                      # associate features between the rig's stereo pairs
-    min_depth_m: float = 0.5                  # nearest point searched (the curve runs from here to infinity)
-    sample_step_px: float = 1.0               # spacing of NCC samples along the curve (px, partner image)
+    # nearest point searched (the curve runs from here to infinity)
+    min_depth_m: float = 0.5
+    # spacing of NCC samples along the curve (px, partner image)
+    sample_step_px: float = 1.0
     max_samples: int = 640                    # cap on samples per curve
-    patch_px: int = 7                         # NCC patch side (odd, px), warped by the local ray-to-ray map
-    refine_px: int = 11                       # template side of the affine sub-pixel refinement (odd, px)
-    ncc_threshold: float = 0.85               # minimum normalised cross-correlation of the best sample
-    uniqueness: float = 0.6                   # (1 - best) <= uniqueness * (1 - second best away from the peak)
+    # NCC patch side (odd, px), warped by the local ray-to-ray map
+    patch_px: int = 7
+    # template side of the affine sub-pixel refinement (odd, px)
+    refine_px: int = 11
+    # minimum normalised cross-correlation of the best sample
+    ncc_threshold: float = 0.85
+    # (1 - best) <= uniqueness * (1 - second best away from the peak)
+    uniqueness: float = 0.6
     peak_exclusion_px: float = 3.0            # samples this close to the best are not 'second best'
-    lr_threshold_px: float = 1.5              # left-right check: the back-search must land this close to the start
-    merge_radius_px: float = 2.0              # a match this close to a partner feature joins that feature
-    min_texture: float = 4.0                  # patch standard deviation (grey levels) below which no search is made
-    epipolar_threshold_px: float = 2.0        # associated pairs drifting off the calibrated epipolar curve are split
-    retry_every: int = 10                     # unassociated older features are searched again after N frames (on detection frames)
+    # left-right check: the back-search must land this close to the start
+    lr_threshold_px: float = 1.5
+    # a match this close to a partner feature joins that feature
+    merge_radius_px: float = 2.0
+    # patch standard deviation (grey levels) below which no search is made
+    min_texture: float = 4.0
+    # associated pairs drifting off the calibrated epipolar curve are split
+    epipolar_threshold_px: float = 2.0
+    # unassociated older features are searched again after N frames (on detection frames)
+    retry_every: int = 10
     max_per_pair: int = 150                   # search budget per pair and direction per frame
 
     def validate(self) -> None:
@@ -151,14 +191,23 @@ class TrackConfig:
     klt: KLTConfig = field(default_factory=KLTConfig)                     # frame-to-frame tracking
     outliers: OutlierConfig = field(default_factory=OutlierConfig)        # ray-based MSAC rejection
     association: AssociationConfig = field(default_factory=AssociationConfig)  # stereo association
-    dark_mean: float = 10.0                   # an image whose valid area has a lower mean grey level is 'dark'
-    dark_std: float = 3.0                     # ... or a lower standard deviation ('textureless'); its tracks pause
-    frame_rate: float = 20.0                  # Hz for timestamps when the sequence has no timestamps.txt (videos use their own rate)
-    allow_missing_frames: bool = False        # cameras with different frame names: error (False) or gaps in frame_status (True)
-    checkpoint_every: int = 200               # frame sets between checkpoints of the resumable partial output
+    # an image whose valid area has a lower mean grey level is 'dark'
+    dark_mean: float = 10.0
+    # ... or a lower standard deviation ('textureless'); its tracks pause
+    dark_std: float = 3.0
+    # Hz for timestamps when the sequence has no timestamps.txt (videos use their own rate)
+    frame_rate: float = 20.0
+    # cameras with different frame names: error (False) or gaps in frame_status (True)
+    allow_missing_frames: bool = False
+    # frame sets between checkpoints of the resumable partial output
+    checkpoint_every: int = 200
     preview_every: int = 10                   # with --preview: one picture every N frame sets
-    processes: int = 2                        # worker processes, each tracking whole stereo pairs (rig split at pairs; 1 = all in this process; same result)
-    threads: int = 2                          # worker threads for per-camera work in this process (with processes: 1 or a rig that does not split)
+    # worker processes, each tracking whole stereo pairs (rig split at pairs; 1 = all in this
+    # process; same result)
+    processes: int = 2
+    # worker threads for per-camera work in this process (with processes: 1 or a rig that does not
+    # split)
+    threads: int = 2
     seed: int = 0                             # seed of every random choice (MSAC samples)
 
     def validate(self) -> None:

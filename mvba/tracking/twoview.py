@@ -51,7 +51,8 @@ def sampson_sphere(E: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def rotation_kabsch(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+def rotation_kabsch(f1: np.ndarray, f2: np.ndarray,
+                    weights: np.ndarray | None = None) -> np.ndarray:
     """Rotations (..., 3, 3) minimising sum |f2 - R f1|^2 over rays (..., k, 3), k >= 2."""
     w = 1.0 if weights is None else weights[..., :, None]
     M = np.swapaxes(f2 * w, -1, -2) @ f1                 # sum f2 f1^T
@@ -78,7 +79,7 @@ class TwoViewResult:
     parallax_px: float       # 80th percentile of the rotation-compensated motion (px units)
     inlier_ratio: float      # fraction of correspondences the chosen model explains
     hypotheses: int          # hypotheses scored
-    E: np.ndarray | None = None   # the essential matrix when model == 'E' 
+    E: np.ndarray | None = None   # the essential matrix when model == 'E'
 
 
 def _msac(residual_fn, fit_fn, n: int, k: int, thr: float, rng: np.random.Generator,
