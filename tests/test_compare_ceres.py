@@ -657,6 +657,17 @@ def test_chunked_linearisation_equals_one_chunk(monkeypatch):
     dc = -np.linalg.solve(one.S, one.g)
     ref = one.point_step(dc)
     np.testing.assert_allclose(many.point_step(dc), ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    # points eliminated in groups (`_GROUP_BYTES`: the memory bound of B^T): the same system
+    n = one.S.shape[0]
+    monkeypatch.setattr(cbm, "_GROUP_BYTES", 24 * n * 37)         # 37 points per group
+    calls.clear()
+    grouped = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    assert len(one.var_points) > 5 * 37
+    np.testing.assert_allclose(grouped.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
+    np.testing.assert_allclose(grouped.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())
+    assert grouped.cost == pytest.approx(one.cost, rel=1e-12)
+    np.testing.assert_allclose(grouped.point_step(dc), ref, rtol=0,
+                               atol=1e-9 * np.abs(ref).max())
 
 
 @pytest.mark.parametrize("seed", [0, 1])

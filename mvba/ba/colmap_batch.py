@@ -602,6 +602,7 @@ class _Linearization:
 
 
 _CHUNK_OBS = 1 << 15    # observations linearised at once (whole images): ~10 MB of Jacobians
+_GROUP_BYTES = 1 << 28  # points eliminated together: their B^T (q, 3, n) within ~256 MB
 
 
 def _image_chunks(of: np.ndarray, a: int, b: int, size: int) -> list[tuple[int, int]]:
@@ -749,16 +750,38 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     point = pq[op]
     kmax = max([len(v) for v in vidx] + [0])
     W = 12 + kmax
-    acc = _PointSchur(n, Q, [(ioff[c], vidx[c].size) for c in range(C)],
-                      float(cfg.covariance_damping), gradient)
+    intr = [(ioff[c], vidx[c].size) for c in range(C)]
+    # points in groups whose B^T (q, 3, n) stays within _GROUP_BYTES: each group's point part
+    # is eliminated on its own (memory; the result is the same sum)
+    per = max(1, int(_GROUP_BYTES // (24 * max(n, 1))))
+    S = np.zeros((n, n))
+    g = np.zeros(n) if gradient else None
+    steps = []
     rho_sum = 0.0
-    for c in range(C):
-        for a, b in _image_chunks(of, cam_bounds[c], cam_bounds[c + 1], _CHUNK_OBS):
-            rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
-                                        of[a:b], op[a:b], px[a:b], frame_col[a:b],
-                                        sk[c], point[a:b], gradient, Tq[point[a:b]])
-    out = acc.finish()
-    S, g, step = out if gradient else (out, None, None)
+    for q0 in range(0, max(Q, 1), per):
+        q1 = min(q0 + per, Q)
+        mine = (point >= q0) & (point < q1) | ((point < 0) if q0 == 0 else False)
+        loc = np.where(point >= 0, point - q0, -1)[mine]
+        oc_g, of_g = oc[mine], of[mine]
+        bounds = np.searchsorted(oc_g, np.arange(C + 1))
+        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient)
+        for c in range(C):
+            for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
+                sl = np.flatnonzero(mine)[a:b]
+                rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
+                                            of[sl], op[sl], px[sl], frame_col[sl], sk[c],
+                                            loc[a:b], gradient, Tq[point[sl]])
+        out = acc.finish()
+        if gradient:
+            S += out[0]
+            g += out[1]
+            steps.append(out[2])
+        else:
+            S += out
+    step = None
+    if gradient:
+        def step(dc: np.ndarray) -> np.ndarray:
+            return np.concatenate([st(dc) for st in steps]) if steps else np.zeros((0, 3))
     lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
                          sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
                          var_points=var_pts, cost=float(0.5 * rho_sum), g=g,
