@@ -143,7 +143,8 @@ def _rss_mb() -> float:
 
 
 def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
-                    dense_reference: bool, batch: bool, overrides=None) -> dict:
+                    dense_reference: bool, batch: bool, overrides=None,
+                    progress: Path | None = None) -> dict:
     """The incremental solver alone on a keyframe-level sequence (no tracker, no resection):
     per keyframe its pose (the estimate of the previous keyframe moved by the true relative
     motion and 1 cm / 1 mrad noise), points of landmarks seen from two keyframes (truth moved
@@ -206,6 +207,9 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
         st = ba.update()
         times.append(st.time_s)
         rss.append(_rss_mb())
+        if progress is not None and (k + 1) % 100 == 0:   # partial results of long runs
+            progress.write_text(json.dumps(dict(keyframes_done=k + 1, update_times_s=times,
+                                                rss_mb=rss, simulate_s=t_sim)))
     out = dict(keyframes=K, pattern=pattern, reidentify=reidentify, simulate_s=t_sim,
                factors=ba.num_factors, points=ba.num_points, path_length_m=seq.path_length,
                update_times_s=times, rss_mb=rss, peak_rss_mb=max(rss))
@@ -327,7 +331,8 @@ def main() -> int:
           f"{load[2]:.1f}; BLAS single-threaded in the solver")
     if a.keyframes:
         c = run_solver_case(a.keyframes, a.pattern, a.seed, a.reidentify, a.dense_reference,
-                            a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()})
+                            a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()},
+                            progress=a.out / f"solver_{a.pattern}_{a.keyframes}_progress.json")
         print_solver_case(c)
         (a.out / f"solver_{a.pattern}_{a.keyframes}.json").write_text(
             json.dumps(c, indent=1, default=float))
