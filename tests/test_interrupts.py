@@ -695,16 +695,22 @@ def test_calibrate_rolls_back_a_publish_killed_half_way(tmp_path):
     """What a calibrate killed inside its swap leaves (the staging folder with its journal,
     the previous report and rig.yaml in `.previous/`, one new plot already beside them) is
     rolled back by the next `calibrate`: the previous outputs are back byte for byte and the
-    finished calibration is skipped (the inputs are not even read)."""
+    finished calibration is skipped (the inputs are not even read; its report records their
+    fingerprint, issue 14)."""
     import json
 
     from mvba.calibration import CalibrationConfig
+    from mvba.calibration.detect import IMAGE_SUFFIXES
     from mvba.calibration.stage import calibrate, unit_names
+    from mvba.io.manifest import fingerprint, folder_fingerprint
 
     out = tmp_path / "out" / "rig.yaml"
     out.parent.mkdir()
-    previous = {"calibration_residuals.png": b"old plot", "calibration_report.json": b"{}",
-                "rig.yaml": b"cameras: []\n"}
+    fp = fingerprint({"images": folder_fingerprint(tmp_path / "no-images", IMAGE_SUFFIXES),
+                      "target": tmp_path / "no-target.yaml"}, CalibrationConfig())
+    previous = {"calibration_residuals.png": b"old plot",
+                "calibration_report.json": json.dumps({"fingerprint": fp}).encode(),
+                "rig.yaml": (SAMPLE / "calib" / "rig.yaml").read_bytes()}
     for n, data in previous.items():
         (out.parent / n).write_bytes(data)
     before = snapshot(tmp_path)
@@ -797,7 +803,8 @@ def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_p
             assert "Traceback" not in err and not message_lines(err), err[-3000:]
             if kind == "export":
                 assert sorted(p.name for p in out.iterdir()) == [
-                    "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
+                    ".mvba-output.json", "cameras.txt", "frames.txt", "images.txt",
+                    "points3D.txt", "rigs.txt"]
             else:
                 assert (ws / "comparison.json").is_file() and (ws / "batch_ceres").is_dir()
                 assert json.loads((ws / "comparison.json").read_text())["format"] == \
@@ -818,10 +825,14 @@ def test_atomic_dir_puts_back_the_previous_result_a_killed_swap_left_aside(tmp_p
     import mvba.io.atomic as atomic
     from mvba.errors import OutputError
 
+    from mvba.io.manifest import MARKER, marker_text
+
     ws = tmp_path / "ws"
     (tmp_path / ".ws.old").mkdir()
     (tmp_path / ".ws.old" / "model.npz").write_text("previous")
-    before = {"ws": "dir", "ws/model.npz": snapshot(tmp_path)[".ws.old/model.npz"]}
+    (tmp_path / ".ws.old" / MARKER).write_text(marker_text("output", tmp_path / ".ws.old"))
+    before = {"ws": "dir", "ws/model.npz": snapshot(tmp_path)[".ws.old/model.npz"],
+              f"ws/{MARKER}": snapshot(tmp_path)[f".ws.old/{MARKER}"]}
     with pytest.raises(OutputError, match="output already exists"):
         with atomic.atomic_dir(ws):
             pass
