@@ -40,10 +40,19 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
     ground truth the table has the errors, the trajectories compared in the frame both rigs
     share (camera 0 where they differ).
     Finished stages are reused unless --overwrite."""
+    from pathlib import Path
+
     from mvba.config import load_config, override
+    from mvba.errors import ConfigError
     from mvba.pipeline import RunConfig, run_all, run_summary
 
+    if no_calibrate and (calibration_dir or target_path):
+        given = "--calib" if calibration_dir else "--target"
+        raise ConfigError(f"{given} names a calibration set but --no-calibrate skips the "
+                          "calibration; drop one of the two")
     cfg = load_config(RunConfig, config_path)
+    if config_path:                 # stage configs named in the file are relative to it
+        cfg = cfg.relative_to(Path(config_path).parent)
     cfg = override(cfg, {"calibrate": False if no_calibrate else None,
                          "compare_batch": False if no_compare else None,
                          "reference": False if no_reference else None})

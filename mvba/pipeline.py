@@ -15,7 +15,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -43,6 +43,13 @@ class RunConfig:
     reconstruct_config: str | None = None   # YAML for the reconstruct stage
     calibrate_config: str | None = None     # YAML for the calibrate stage
     compare_config: str | None = None       # YAML for the compare-batch stage
+
+    def relative_to(self, base: str | Path) -> RunConfig:
+        """This config with its relative stage-config paths taken from folder `base` (the
+        folder of the run config file that names them), not from the current folder."""
+        fields = ("track_config", "reconstruct_config", "calibrate_config", "compare_config")
+        return replace(self, **{f: str(Path(base) / getattr(self, f)) for f in fields
+                                if getattr(self, f) and not Path(getattr(self, f)).is_absolute()})
 
 
 def run_all(sequence_dir: str | Path | None, out_dir: str | Path,

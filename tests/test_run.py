@@ -367,3 +367,30 @@ def test_mvba_view_of_the_sample_run_holds_its_counts(sample_run, tmp_path):
     assert len(rows("/world/rig", "frame_set")) == n["registered"]
     cams = [e for e in rec if e.startswith("/world/keyframe/") and e.count("/") == 4]
     assert len(cams) == 4 * n["keyframes"]
+
+
+def test_mvba_run_refuses_a_calibration_set_it_would_skip(tmp_path):
+    """--calib (or --target) with --no-calibrate would be silently ignored: one line, exit 1,
+    nothing written."""
+    from _cli import message_lines, run_cli
+
+    for extra in (["--calib", str(tmp_path)], ["--target", str(tmp_path / "board.yaml")]):
+        code, err = run_cli(["run", "--no-calibrate", *extra, "--out", str(tmp_path / "o")])
+        lines = message_lines(err)
+        assert code == 1 and len(lines) == 1, err
+        assert "--no-calibrate skips the calibration" in lines[0] and extra[0] in lines[0]
+        assert not (tmp_path / "o").exists()
+
+
+def test_run_config_paths_are_relative_to_the_config_file(tmp_path):
+    from mvba.config import load_config
+    from mvba.pipeline import RunConfig
+
+    folder = tmp_path / "cfgs"
+    folder.mkdir()
+    (folder / "run.yaml").write_text("track_config: track.yaml\n"
+                                     f"compare_config: {tmp_path / 'abs.yaml'}\n")
+    cfg = load_config(RunConfig, folder / "run.yaml").relative_to(folder)
+    assert cfg.track_config == str(folder / "track.yaml")
+    assert cfg.compare_config == str(tmp_path / "abs.yaml")      # absolute paths kept
+    assert cfg.reconstruct_config is None and cfg.calibrate_config is None
