@@ -46,7 +46,7 @@ def command(sequence, rig_path, out_dir, preview_dir, config_path, overwrite, qu
     s = t.stats.get("summary", {})
     click.echo(f"{path}: {len(t)} observations of {s.get('tracks', '?')} tracks in "
                f"{t.num_frames} frame sets ({s.get('frame_sets_per_second', '?')} frame sets/s)")
-    gaps = [int(v) for v in s.get("frames_missing", [])] + [int(v) for v in s.get("frames_dark", [])]
+    gaps = [int(v) for key in ("frames_missing", "frames_dark") for v in s.get(key, [])]
     if any(gaps):
         click.echo(f"gaps: missing {s.get('frames_missing')}, dark {s.get('frames_dark')} "
                    f"frames per camera (see stats['gaps'])")

@@ -245,8 +245,8 @@ def _build(cls: type, data: Any, source: str, prefix: str) -> Any:
     if unknown:
         known = ", ".join(sorted(fields))
         raise ConfigError(
-            f"{source}: unknown config key '{printable(f'{prefix}{unknown[0]}')}' (known keys: {known}); "
-            "check its spelling")
+            f"{source}: unknown config key '{printable(f'{prefix}{unknown[0]}')}' "
+            f"(known keys: {known}); check its spelling")
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():

@@ -13,7 +13,8 @@ Format (DESIGN.md §4)::
         pixel_sigma: 0.5
         sigma:                    # OPTIONAL a-priori std of this calibration (mvba calibrate)
           params: [sfx, sfy, scx, scy, sk1, sk2, sk3, sk4]   # params order/units; null: unknown
-          cam_from_rig: {rotation: [sx, sy, sz], translation: [sx, sy, sz]}   # rad; m; null: unknown
+          # rad; m; null: unknown
+          cam_from_rig: {rotation: [sx, sy, sz], translation: [sx, sy, sz]}
     stereo_pairs: [[cam0, cam1], [cam2, cam3]]
 
 `sigma` (`CalibrationSigma`): standard deviations of the calibrated values, used as a-priori

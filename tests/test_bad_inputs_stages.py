@@ -373,7 +373,8 @@ def test_stage_bad_input(tmp_path, data, case_id, what, code, build):
     assert line.startswith("mvba: error: ") and "\n" not in line, f"not one line: {err!r}"
     assert snapshot(tmp_path) == before, "the failed command wrote or changed files"
     documented = _documented()
-    assert case_id in documented, f"add this row to docs/bad_inputs.md:\n{_doc_row(case_id, what, line)}"
+    row = _doc_row(case_id, what, line)
+    assert case_id in documented, f"add this row to docs/bad_inputs.md:\n{row}"
     assert documented[case_id] == line, (f"{case_id}: bad_inputs.md says\n  {documented[case_id]}"
                                          f"\nthe CLI says\n  {line}")
 
@@ -503,7 +504,8 @@ def test_compare_batch_on_a_read_only_workspace_fails_before_the_work(tmp_path, 
     assert snapshot(tmp_path) == before
 
 
-if __name__ == "__main__":  # print the doc rows of every case: python tests/test_bad_inputs_stages.py
+# print the doc rows of every case: python tests/test_bad_inputs_stages.py
+if __name__ == "__main__":
     import tempfile
 
     with tempfile.TemporaryDirectory() as root:

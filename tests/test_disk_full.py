@@ -10,8 +10,8 @@ Two ways to fill the disk:
 
 Required: exit code 1, exactly one error line on stderr `mvba: error: disk full while writing
 X: free space and re-run` (X the output being written; log records of the stage's work before
-it, such as calibrate's correlation warning, are allowed), and the output absent or byte-identical to the
-previous complete result; no temporary entries left.
+it, such as calibrate's correlation warning, are allowed), and the output absent or
+byte-identical to the previous complete result; no temporary entries left.
 """
 from __future__ import annotations
 

@@ -124,7 +124,8 @@ def test_sigma_round_trip_and_old_files_stay_valid(tmp_path):
     (lambda s: s["cam_from_rig"].update(translation=[1e-4, float("inf"), 1e-4]),
      "must be positive numbers"),
     (lambda s: s["cam_from_rig"].pop("rotation"), "cam_from_rig.rotation' is missing"),
-    (lambda s: s["cam_from_rig"].update(scale=1), "unknown key 'cameras[0](cam0).sigma.cam_from_rig.scale'"),
+    (lambda s: s["cam_from_rig"].update(scale=1),
+     "unknown key 'cameras[0](cam0).sigma.cam_from_rig.scale'"),
     (lambda s: s.update(cam_from_rig=[1, 2]), "must be a mapping with rotation (rad)"),
 ])
 def test_bad_sigma_blocks(tmp_path, edit, fragment):

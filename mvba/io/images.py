@@ -341,8 +341,9 @@ def open_sequence(root: str | Path, camera_names: list[str], frame_rate: float =
     else:
         counts = ", ".join(f"{n}: {len(s.names)}" for n, s in zip(camera_names, sources))
         detail = ""
-        for name, s, src in zip(camera_names[1:], sets[1:], sources[1:]):
-            only0, only1 = sorted(sets[0] - s, key=natural_key), sorted(s - sets[0], key=natural_key)
+        for s, src in zip(sets[1:], sources[1:]):
+            only0 = sorted(sets[0] - s, key=natural_key)
+            only1 = sorted(s - sets[0], key=natural_key)
             if only0 or only1:
                 detail = (f"; {src.describe()} lacks {only0[0]}" if only0 else
                           f"; {src.describe()} has {only1[0]} that {camera_names[0]} lacks")

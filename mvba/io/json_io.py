@@ -148,7 +148,8 @@ def model_to_json_dict(model) -> dict:
         "conventions": {
             "pose": "rig_from_world: x_rig = R x_world + t; quaternion [w, x, y, z]",
             "world_position": "rig centre in the world, metres",
-            "sigma_rotation_gon": "std of the left perturbation omega (rig axes); 400 gon = 360 deg",
+            "sigma_rotation_gon": ("std of the left perturbation omega (rig axes); "
+                                   "400 gon = 360 deg"),
             "pixels": "mvba convention: centre of the top-left pixel at (0, 0)",
         },
         "rig": model.rig.to_dict(),

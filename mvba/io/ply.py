@@ -17,7 +17,8 @@ import numpy as np
 
 from mvba.errors import InputError
 
-__all__ = ["point_cloud_arrays", "encode_ply", "write_ply", "read_ply", "auto_far_radius", "FAR_COLOUR"]
+__all__ = ["point_cloud_arrays", "encode_ply", "write_ply", "read_ply", "auto_far_radius",
+           "FAR_COLOUR"]
 
 FAR_COLOUR = (110, 170, 255)
 

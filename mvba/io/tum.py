@@ -105,7 +105,8 @@ def read_tum(path: str | Path) -> Trajectory:
             raise InputError(f"{path}:{no}: non-finite value; {_FIX}")
         n = np.linalg.norm(vals[4:8])
         if abs(n - 1.0) > 1e-3:
-            raise InputError(f"{path}:{no}: quaternion norm {n:.6g}, expected a unit quaternion; {_FIX}")
+            raise InputError(f"{path}:{no}: quaternion norm {n:.6g}, expected a unit "
+                             f"quaternion; {_FIX}")
         rows.append(vals)
     if not rows:
         raise InputError(f"{path}: no poses in trajectory file; {_FIX}")

@@ -148,7 +148,6 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         raise OutputError(f"{out_dir}: exists and is not a folder; choose an output folder")
     seq = open_sequence(sequence_dir, rig.names, frame_rate=cfg.frame_rate,
                         allow_missing_frames=cfg.allow_missing_frames)
-    F, C = len(seq), len(rig)
     fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names)
     out_path = out_dir / "tracks.npz"
 
