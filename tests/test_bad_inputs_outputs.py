@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from _cli import SAMPLE, run_cli, snapshot
+from _cli import REPO, SAMPLE, run_cli, snapshot
 from test_bad_inputs_stages import (Data, _copy, _rec, _tracks_subset, _truncate, _write, _ws,
                                     make_data)
 
@@ -145,7 +145,7 @@ CASES: list[tuple[str, str, Callable[[Path, Data], list[str]]]] = [
     ("calib-inner-corners-huge", "target `inner_corners: [1000000, 1000000]` (was a "
      "MemoryError of 14.6 TiB)",
      lambda t, d: _calibrate(_noise_set(t), d, _write(t / "t.yaml", (
-         (SAMPLE_CALIB / "truth" / "target.yaml").read_text().replace(
+         CHESSBOARD.read_text().replace(
              "inner_corners: [9, 6]", "inner_corners: [1000000, 1000000]"))))),
     ("out-reconstruct-damaged-report", "the workspace with report.json overwritten by `{oops` "
      "(was a traceback printing the summary)",
@@ -170,6 +170,7 @@ def _shifted_gt(tmp: Path, d: Data, dt: float, keep: float = 1.0) -> Path:
 
 
 SAMPLE_CALIB = SAMPLE / "calib"
+CHESSBOARD = REPO / "configs" / "targets" / "chessboard.yaml"     # a 9x6 board, 50 mm squares
 
 
 def _small_seq(tmp: Path, cam0: Callable[[Path], None] | None = None) -> Path:
@@ -205,8 +206,7 @@ def _noise_set(tmp: Path) -> Path:
 
 
 def _calibrate(images: Path, d: Data, target: Path | None = None) -> list[str]:
-    return ["calibrate", str(images), "--target", str(target or SAMPLE_CALIB / "truth" /
-                                                      "target.yaml"),
+    return ["calibrate", str(images), "--target", str(target or CHESSBOARD),
             "--out", str(images.parent / "calib" / "rig.yaml"), "--quiet"]
 
 
