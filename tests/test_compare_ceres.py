@@ -32,12 +32,14 @@ def test_intrinsics_and_rig_recovered_within_sigma(solved):
     m = res.model
     z = []
     for c in range(len(m.rig)):
-        d = np.asarray(m.rig.cameras[c].camera.params) - np.asarray(truth.rig.cameras[c].camera.params)
+        d = (np.asarray(m.rig.cameras[c].camera.params)
+             - np.asarray(truth.rig.cameras[c].camera.params))
         sig = np.sqrt(np.diag(res.intrinsics_cov[c]))
         assert np.all(sig > 0)
         z.append(d / sig)
         # and the BA really moved them: the input was off by ~0.5 px
-        d0 = np.asarray(est.rig.cameras[c].camera.params) - np.asarray(truth.rig.cameras[c].camera.params)
+        d0 = (np.asarray(est.rig.cameras[c].camera.params)
+              - np.asarray(truth.rig.cameras[c].camera.params))
         assert np.abs(d0[:4]).max() > 5 * np.abs(d[:4]).max()
     z = np.concatenate(z)
     rms = float(np.sqrt(np.mean(z ** 2)))
@@ -829,7 +831,8 @@ def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
     assert info["dropped"] == [f"{name}.cam_from_rig"], info["dropped"]
     grp = info["tests"][c]["cam_from_rig"]
     assert grp["prior"] == "dropped (flagged)" and grp["max_abs_w"] > 50
-    err = np.degrees(res.model.rig.cameras[c].cam_from_rig.angle_to(truth.rig.cameras[c].cam_from_rig))
+    err = np.degrees(res.model.rig.cameras[c].cam_from_rig.angle_to(
+        truth.rig.cameras[c].cam_from_rig))
     assert err < 0.01, err
     kept = run_ceres_batch(start, CeresBatchConfig(rig_prior_drop_flagged=False))
     ki = kept.summary["rig_prior"]

@@ -721,7 +721,6 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
     of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
     px = model.obs_pixel[used]
-    cam_bounds = np.searchsorted(oc, np.arange(C + 1))
     var_frames = [int(f) for f in handover.frames if int(f) != datum]
     fk = np.full(F, -1)
     fk[var_frames] = np.arange(len(var_frames))

@@ -578,7 +578,7 @@ def split_image_name(name: str) -> tuple[str, str]:
 def image_poses(rec) -> dict[str, Rigid3]:
     """cam_from_world of every registered image of any reconstruction, by image name."""
     out = {}
-    for iid, im in rec.images.items():
+    for im in rec.images.values():
         if not im.has_pose:
             continue
         out[im.name] = from_colmap_rigid(im.cam_from_world())
