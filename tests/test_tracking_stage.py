@@ -2,6 +2,7 @@
 points at infinity, association, coverage, determinism, resume, re-runs, bad inputs, CLI."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -150,6 +151,28 @@ def test_same_result_with_one_thread_and_rerun_is_skipped(mini_seq, mini_run, tm
         track(dict(cfg, seed=5), root, None, tmp_path / "a")               # other settings
     track(dict(cfg, seed=5), root, None, tmp_path / "a", overwrite=True)
     assert load_tracks(p1).stats["config"]["seed"] == 5
+
+
+def test_tracks_of_changed_images_or_timestamps_are_not_reused(mini_seq, tmp_path):
+    """A re-run reuses tracks.npz only while the images (names, sizes, modification times)
+    and the timestamps are those it was made from (issue 14: never reuse a result whose
+    inputs changed; the frame names alone were the same)."""
+    root = tmp_path / "seq"
+    shutil.copytree(mini_seq[0], root)
+    out = tmp_path / "o"
+    cfg = dict(QUICK, threads=1)
+    p = track(cfg, root, None, out)
+    assert track(cfg, root, None, out) == p                                # unchanged: reused
+    img = root / "cam1" / sorted(os.listdir(root / "cam1"))[5]
+    cv2.imwrite(str(img), 255 - cv2.imread(str(img), cv2.IMREAD_UNCHANGED))  # other content
+    with pytest.raises(OutputError, match="made from other inputs"):
+        track(cfg, root, None, out)
+    track(cfg, root, None, out, overwrite=True)
+    assert track(cfg, root, None, out) == p                                # fresh again
+    times = np.arange(N_FRAMES) / 20.0 + 100.0                           # other timestamps
+    (root / "timestamps.txt").write_text("".join(f"{v:.6f}\n" for v in times))
+    with pytest.raises(OutputError, match="made from other inputs"):
+        track(cfg, root, None, out)
 
 
 def test_interrupted_run_resumes_to_the_same_tracks(mini_seq, mini_run, tmp_path):

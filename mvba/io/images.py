@@ -124,6 +124,14 @@ class _FolderSource:
     def describe(self) -> str:
         return f"{self.folder}/"
 
+    def content_stamp(self) -> list:
+        """[name, size, mtime_ns] of every image: what a re-run compares to decide reuse."""
+        out = []
+        for name in self.names:
+            st = self.files[name].stat()
+            out.append([self.files[name].name, st.st_size, st.st_mtime_ns])
+        return out
+
     def reader(self, names: list[str], start: int) -> Iterator[Frame]:
         for name in names[start:]:
             path = self.files.get(name)
@@ -164,6 +172,11 @@ class _VideoSource:
 
     def describe(self) -> str:
         return str(self.path)
+
+    def content_stamp(self) -> list:
+        """[name, size, mtime_ns] of the video file."""
+        st = self.path.stat()
+        return [[self.path.name, st.st_size, st.st_mtime_ns]]
 
     def reader(self, names: list[str], start: int) -> Iterator[Frame]:
         index = {n: i for i, n in enumerate(self.names)}
@@ -212,6 +225,11 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.frame_names)
+
+    def content_stamp(self) -> list:
+        """Per camera the [name, size, mtime_ns] of its image files, and the timestamps: a
+        result made from this sequence is reused only while these are unchanged."""
+        return [[s.content_stamp() for s in self.sources], self.timestamps.tolist()]
 
     def frames(self, start: int = 0) -> Iterator[tuple[int, list[Frame]]]:
         """Yield `(index, [Frame per camera])` from frame set `start` on.

@@ -59,8 +59,10 @@ def make_tracker(cfg: TrackConfig, rig, parallel: bool = True):
     return RigTracker(cams, R, t, rig.stereo_pairs, cfg, seed=cfg.seed)
 
 
-def run_fingerprint(cfg: TrackConfig, rig, camera_names, frame_names) -> str:
-    """Hash of everything the tracks depend on: settings, rig, cameras and frame names."""
+def run_fingerprint(cfg: TrackConfig, rig, camera_names, frame_names,
+                    content_stamp: list | None = None) -> str:
+    """Hash of everything the tracks depend on: settings, rig, cameras, frame names and the
+    images' names, sizes and modification times and the timestamps (`Sequence.content_stamp`)."""
     d = to_dict(cfg)
     for k in _NEUTRAL_KEYS:
         d.pop(k, None)
@@ -68,6 +70,8 @@ def run_fingerprint(cfg: TrackConfig, rig, camera_names, frame_names) -> str:
     h.update(json.dumps(d, sort_keys=True).encode())
     h.update(rig_fingerprint(rig).encode())
     h.update(json.dumps([list(camera_names), list(frame_names)]).encode())
+    if content_stamp is not None:
+        h.update(json.dumps(content_stamp).encode())
     return h.hexdigest()[:16]
 
 
@@ -148,7 +152,7 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         raise OutputError(f"{out_dir}: exists and is not a folder; choose an output folder")
     seq = open_sequence(sequence_dir, rig.names, frame_rate=cfg.frame_rate,
                         allow_missing_frames=cfg.allow_missing_frames)
-    fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names)
+    fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names, seq.content_stamp())
     out_path = out_dir / "tracks.npz"
 
     for own in (out_path, out_dir / "track_report.json"):   # issue 14 hook (safety): never
