@@ -42,8 +42,11 @@ Examples:
                    "for one camera as cam2=EUCM; repeatable. Default: OPENCV_FISHEYE.")
 @click.option("--out", "out", required=True, type=click.Path(dir_okay=False),
               help="rig.yaml to write; calibration_report.json and the plots go beside it.")
+@click.option("--cameras", "cameras", default=None, metavar="CAM0,CAM1,...",
+              help="Camera folders of IMAGES_DIR to calibrate, in rig order (default: every "
+                   "sub-folder holding images; an empty sub-folder is then an error).")
 @common_options
-def command(images_dir, target, models, out, config_path, overwrite, quiet):
+def command(images_dir, target, models, out, cameras, config_path, overwrite, quiet):
     """Calibrate a camera rig (intrinsics and cam_from_rig) from board images.
 
     IMAGES_DIR holds one folder per camera; the same file name in two folders means the same
@@ -74,6 +77,9 @@ def command(images_dir, target, models, out, config_path, overwrite, quiet):
     cfg = override(cfg, {"model": default_model,
                          "camera_models": {**cfg.camera_models, **per_camera} if per_camera
                          else None}, source="--model")
+    if cameras is not None:
+        names = [c.strip() for c in cameras.split(",") if c.strip()]
+        cfg = override(cfg, {"cameras": names}, source="--cameras")
     existed = output_paths(out, cfg.plots)["rig"].exists() and not overwrite
 
     def bar(it, total=None, desc=""):

@@ -2,6 +2,7 @@
 # equal). Copy, edit and pass with --config; command-line options (--model) win over the file.
 model: OPENCV_FISHEYE          # camera model of every camera: OPENCV_FISHEYE, EUCM, PINHOLE, OPENCV
 camera_models: {}              # per-camera overrides, e.g. {cam2: EUCM} (same as --model cam2=EUCM)
+cameras: []                    # camera folders of IMAGES_DIR in rig order ([]: every sub-folder with images; same as --cameras)
 reference_camera: null         # camera whose frame is the rig frame (null: the first folder)
 fix_params: []                 # parameters held constant: "k4" (every camera) or "cam1.k4"
 pixel_sigma: 0.3               # prior std of a detected corner (px); weights the ray residuals

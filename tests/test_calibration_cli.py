@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 
 from cli.main import cli
+from mvba.errors import InputError, OutputError
 from mvba.geometry import so3_exp
 from mvba.rig import Rig
-from mvba.errors import OutputError
 
 NX, NY, SQ = 9, 6, 0.03
 K = np.array([[420.0, 0, 319.5], [0, 420.0, 239.5], [0, 0, 1]])
@@ -219,3 +219,28 @@ def test_unknown_camera_in_model_override(tmp_path, target, invoke):
     res = _Res(invoke(["calibrate", str(imgs), "--target", str(target), "--model", "cam7=EUCM",
                        "--out", str(out / "rig.yaml")]))
     _assert_one_line_error(res, out, "camera_models names camera 'cam7'", "cam0, cam1")
+
+
+def test_calibrate_names_an_empty_camera_folder_and_takes_only_the_listed_cameras(tmp_path):
+    """An empty camera folder was dropped silently and any image sub-folder was taken for a
+    camera (issue 14): now the empty folder is an error, and --cameras picks the folders."""
+    from _cli import message_lines, run_cli
+
+    from mvba.calibration.detect import list_images
+
+    root = tmp_path / "imgs"
+    for cam in ("cam0", "cam1", "preview"):
+        (root / cam).mkdir(parents=True)
+        for i in range(2):
+            (root / cam / f"{i:06d}.png").write_bytes(b"")
+    (root / "cam2").mkdir()
+    code, err = run_cli(["calibrate", str(root), "--target", "configs/targets/chessboard.yaml",
+                         "--out", str(tmp_path / "o" / "rig.yaml")])
+    lines = message_lines(err)
+    assert code == 1 and len(lines) == 1 and "cam2: empty folder" in lines[0], err
+    assert not (tmp_path / "o").exists()
+    assert list_images(root, ["cam1", "cam0"]).camera_names == ["cam1", "cam0"]
+    with pytest.raises(InputError, match="cam3.*no such folder"):
+        list_images(root, ["cam0", "cam3"])
+    (root / "cam2").rmdir()
+    assert list_images(root).camera_names == ["cam0", "cam1", "preview"]   # all image folders

@@ -14,6 +14,8 @@ class CalibrationConfig:
     """Rig calibration from images of a planar board."""
     model: str = "OPENCV_FISHEYE"              # camera model of every camera (COLMAP name)
     camera_models: dict = field(default_factory=dict)  # per-camera overrides {cam2: EUCM}
+    # camera folders of IMAGES_DIR to calibrate, in rig order ([]: every sub-folder with images)
+    cameras: list[str] = field(default_factory=list)
     reference_camera: Optional[str] = None     # camera whose frame is the rig frame (None: first)
     fix_params: list[str] = field(default_factory=list)  # held constant: "k4" or "cam1.k4"
     pixel_sigma: float = 0.3                   # prior std of a detected corner (px); weights rays

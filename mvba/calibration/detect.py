@@ -88,16 +88,41 @@ def _natural_key(name: str):
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", name)]
 
 
-def list_images(images_dir: str | Path) -> ImageSet:
-    """Find the camera folders and frames of a calibration set; `InputError` if there are none."""
+def _camera_folders(root: Path, cameras: list[str] | None) -> list[tuple[str, list[Path]]]:
+    """(name, image files) of the camera folders: `cameras` in that order, else every
+    sub-folder holding images. An empty sub-folder, or a named camera without a folder of
+    images, is an `InputError` (a camera is never dropped silently)."""
+    if cameras:
+        out = []
+        for name in cameras:
+            d = root / name
+            files = _image_files(d) if d.is_dir() else []
+            if not files:
+                raise InputError(f"{d}: expected the images of camera {name} (it is listed in "
+                                 "cameras), found " + ("no images" if d.is_dir() else
+                                                       "no such folder")
+                                 + "; fix the list or add the images")
+            out.append((name, files))
+        return out
+    subdirs = sorted((d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")),
+                     key=lambda d: _natural_key(d.name))
+    found = [(d.name, f) for d in subdirs if (f := _image_files(d))]
+    for d in subdirs if found else []:      # none with images: the caller says so
+        if not any(not p.name.startswith(".") for p in d.iterdir()):
+            raise InputError(f"{d}: empty folder among the camera folders of {root}; add the "
+                             "camera's images, remove the folder, or list the cameras to "
+                             "calibrate (--cameras cam0,cam1,...)")
+    return found
+
+
+def list_images(images_dir: str | Path, cameras: list[str] | None = None) -> ImageSet:
+    """Find the camera folders and frames of a calibration set (`cameras`: those folders in
+    that order; default every sub-folder with images); `InputError` if there are none."""
     root = Path(images_dir)
     if not root.is_dir():
         raise InputError(f"{root}: calibration image folder not found; expected IMAGES_DIR/cam0/"
                          "*.png, IMAGES_DIR/cam1/*.png, ... (one folder per camera)")
-    subdirs = sorted((d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")),
-                     key=lambda d: _natural_key(d.name))
-    per_camera = [(d.name, _image_files(d)) for d in subdirs]
-    per_camera = [(n, f) for n, f in per_camera if f]
+    per_camera = _camera_folders(root, cameras)
     if not per_camera:
         direct = _image_files(root)
         if not direct:

@@ -67,7 +67,7 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     # --- end of hook
     t0 = time.perf_counter()
     target = load_target(target_path)
-    images = list_images(images_dir)
+    images = list_images(images_dir, config.cameras)
     check_writable(out, overwrite=True)     # read-only or full: one line before the work
     logger.info("%d cameras (%s), %d frames, %d images", len(images.camera_names),
                 ", ".join(images.camera_names), len(images.frame_names), images.num_images)
