@@ -65,6 +65,8 @@ dark_mean: 10.0  # an image whose valid area has a lower mean grey level is 'dar
 dark_std: 3.0  # ... or a lower standard deviation ('textureless'); its tracks pause
 frame_rate: 20.0  # Hz for timestamps when the sequence has no timestamps.txt (videos use their own rate)
 allow_missing_frames: false  # cameras with different frame names: error (False) or gaps in frame_status (True)
+bag_topics: {}  # a ROS bag as the sequence: camera -> image topic (default: the one topic naming the camera)
+bag_sync_tolerance: null  # seconds between header stamps of one frame set (null: a quarter of the median frame period)
 checkpoint_every: 200  # frame sets between checkpoints of the resumable partial output
 preview_every: 10  # with --preview: one picture every N frame sets
 processes: 2  # worker processes, each tracking whole stereo pairs (rig split at pairs; 1 = all in this process; same result)

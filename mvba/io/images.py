@@ -314,18 +314,29 @@ def read_timestamps(path: Path, n: int) -> np.ndarray:
 
 
 def open_sequence(root: str | Path, camera_names: list[str], frame_rate: float = 20.0,
-                  allow_missing_frames: bool = False, prefetch: int = 2) -> Sequence:
+                  allow_missing_frames: bool = False, prefetch: int = 2,
+                  bag_topics: dict[str, str] | None = None,
+                  bag_sync_tolerance: float | None = None) -> Sequence:
     """Open the sequence at `root` for cameras `camera_names` (rig order).
 
-    Every camera must hold the same frame names; otherwise `InputError` naming the first
-    difference, unless `allow_missing_frames` (then frame sets are the union and absent images
-    are reported as missing frames).
+    `root` is a folder (one image folder or video per camera) or a ROS bag (`mvba.io.rosbag`:
+    one image topic per camera, `bag_topics` {camera: topic}; frame sets by header stamp
+    within `bag_sync_tolerance` seconds). Every camera must hold the same frame names;
+    otherwise `InputError` naming the first difference, unless `allow_missing_frames` (then
+    frame sets are the union and absent images are reported as missing frames).
     """
+    from mvba.io import rosbag
+
     root = Path(root)
-    if not root.is_dir():
+    bag_times = None
+    if rosbag.is_bag(root):
+        bag = rosbag.open_bag(root, list(camera_names), bag_topics, bag_sync_tolerance)
+        sources, bag_times = bag.sources, bag.times
+    elif not root.is_dir():
         raise InputError(f"{root}: sequence folder not found; pass a folder with one image "
                          "folder (or video) per camera")
-    sources = [find_camera_source(root, name) for name in camera_names]
+    else:
+        sources = [find_camera_source(root, name) for name in camera_names]
     names0 = sources[0].names
     if not names0:
         raise InputError(f"{sources[0].describe()}: no images ({', '.join(IMAGE_SUFFIXES)})")
@@ -352,7 +363,9 @@ def open_sequence(root: str | Path, camera_names: list[str], frame_rate: float =
                          "camera needs the same frame names (set allow_missing_frames: true "
                          "to track with gaps)")
     ts_path = root / "timestamps.txt"
-    if ts_path.is_file():
+    if bag_times is not None:
+        timestamps = np.array([bag_times[n] for n in frame_names], np.float64)
+    elif ts_path.is_file():
         timestamps = read_timestamps(ts_path, len(frame_names))
     else:
         fps = next((s.fps for s in sources if s.fps), None) or frame_rate

@@ -199,6 +199,10 @@ class TrackConfig:
     frame_rate: float = 20.0
     # cameras with different frame names: error (False) or gaps in frame_status (True)
     allow_missing_frames: bool = False
+    # a ROS bag as the sequence: camera -> image topic (default: the one topic naming the camera)
+    bag_topics: dict[str, str] = field(default_factory=dict)
+    # seconds between header stamps of one frame set (null: a quarter of the median frame period)
+    bag_sync_tolerance: float | None = None
     # frame sets between checkpoints of the resumable partial output
     checkpoint_every: int = 200
     preview_every: int = 10                   # with --preview: one picture every N frame sets
@@ -219,6 +223,10 @@ class TrackConfig:
             raise ConfigError(f"'processes' must be >= 1, found {self.processes}")
         if self.frame_rate <= 0:
             raise ConfigError("'frame_rate' must be positive")
+        if self.bag_sync_tolerance is not None and self.bag_sync_tolerance <= 0:
+            raise ConfigError("'bag_sync_tolerance' must be positive (seconds) or null")
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in self.bag_topics.items()):
+            raise ConfigError("'bag_topics' must map camera names to topic names")
 
 
 def defaults_yaml() -> str:

@@ -147,7 +147,8 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{out_dir}: exists and is not a folder; choose an output folder")
     seq = open_sequence(sequence_dir, rig.names, frame_rate=cfg.frame_rate,
-                        allow_missing_frames=cfg.allow_missing_frames)
+                        allow_missing_frames=cfg.allow_missing_frames,
+                        bag_topics=cfg.bag_topics, bag_sync_tolerance=cfg.bag_sync_tolerance)
     fp = run_fingerprint(cfg, rig, rig.names, seq.frame_names)
     out_path = out_dir / "tracks.npz"
 

@@ -1,0 +1,258 @@
+"""ROS 1 and ROS 2 bags as image sequences (issue 16; read with the `rosbags` package).
+
+    bag = open_bag("run.bag", ["cam0", "cam1"], topics={"cam0": "/cam0/image_raw"})
+    bag.sources        # one source per camera, the kind `open_sequence` takes from folders
+    bag.times          # {frame set name: seconds}
+
+A bag is a ROS 1 `.bag` file or a ROS 2 bag folder (its `metadata.yaml`; sqlite3 or mcap).
+Each camera reads one topic of `sensor_msgs/Image` (mono8, mono16, 8UC1, 16UC1, bgr8, rgb8,
+bgra8, rgba8) or `sensor_msgs/CompressedImage` (png, jpeg). Frame sets are formed from the
+header stamps: an image joins the current set when its stamp is within `tolerance` seconds of
+the set's first stamp and its camera is not in the set yet (default tolerance: a quarter of the
+median frame period). The set's time is the mean of its stamps. A camera absent from a set is a
+missing frame, as a missing image in a folder sequence is (see `allow_missing_frames`).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from mvba.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+RAW_ENCODINGS = {   # encoding: (dtype, channels, cv2 conversion to BGR or None)
+    "mono8": (np.uint8, 1, None), "8UC1": (np.uint8, 1, None),
+    "mono16": (np.uint16, 1, None), "16UC1": (np.uint16, 1, None),
+    "bgr8": (np.uint8, 3, None), "8UC3": (np.uint8, 3, None),
+    "rgb8": (np.uint8, 3, cv2.COLOR_RGB2BGR),
+    "bgra8": (np.uint8, 4, None), "rgba8": (np.uint8, 4, cv2.COLOR_RGBA2BGRA),
+}
+COMPRESSED_FORMATS = ("png", "jpeg", "jpg")
+DEFAULT_TOLERANCE_OF_PERIOD = 0.25
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ROS 1 bag file (`.bag`) or a ROS 2 bag folder (holding `metadata.yaml`)."""
+    p = Path(path)
+    return (p.is_file() and p.suffix.lower() == ".bag") or (p / "metadata.yaml").is_file()
+
+
+def parse_topics(text: str) -> dict[str, str]:
+    """`cam0=/cam0/image_raw,cam1=/cam1/image_raw` -> {camera: topic}; `InputError` if malformed."""
+    out: dict[str, str] = {}
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        cam, sep, topic = item.partition("=")
+        if not sep or not cam.strip() or not topic.strip():
+            raise InputError(f"--topics: expected CAMERA=TOPIC items separated by commas "
+                             f"(cam0=/cam0/image_raw,...), found {item!r}")
+        out[cam.strip()] = topic.strip()
+    return out
+
+
+@dataclass
+class BagIndex:
+    """What `open_bag` found: one source per camera and the time of every frame set."""
+    sources: list
+    times: dict[str, float]   # frame set name -> seconds (mean header stamp)
+
+
+def _frame_of(msg, msgtype: str, where: str):
+    """(H, W[, C]) image of a message, uint8/uint16 (BGR order for colour); `InputError`."""
+    from mvba.io.images import Frame, to_gray8
+
+    if msgtype.endswith("CompressedImage"):
+        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None or img.size == 0:
+            return Frame(None, f"{where}: the {msg.format} image cannot be decoded")
+        return Frame(to_gray8(img))
+    dtype, channels, conversion = RAW_ENCODINGS[msg.encoding]
+    itemsize = np.dtype(dtype).itemsize
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    row = msg.width * channels * itemsize
+    if msg.step < row or len(data) < msg.step * msg.height or msg.height * msg.width == 0:
+        return Frame(None, f"{where}: {len(data)} bytes for a {msg.width}x{msg.height} "
+                           f"{msg.encoding} image with step {msg.step}")
+    rows = data[:msg.step * msg.height].reshape(msg.height, msg.step)[:, :row]
+    dt = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
+    img = np.ascontiguousarray(rows).view(dt).astype(dtype)
+    img = img.reshape(msg.height, msg.width, channels) if channels > 1 else \
+        img.reshape(msg.height, msg.width)
+    if conversion is not None:
+        img = cv2.cvtColor(img, conversion)
+    return Frame(to_gray8(img))
+
+
+def _check_encoding(msg, msgtype: str, where: str) -> None:
+    if msgtype.endswith("CompressedImage"):
+        fmt = str(msg.format).lower()
+        if not any(f in fmt for f in COMPRESSED_FORMATS):
+            raise InputError(f"{where}: unknown compressed image format {msg.format!r} "
+                             f"(expected {', '.join(COMPRESSED_FORMATS)}); recompress the "
+                             "topic as png or jpeg")
+    elif msg.encoding not in RAW_ENCODINGS:
+        raise InputError(f"{where}: unknown image encoding {msg.encoding!r} (expected one of "
+                         f"{', '.join(RAW_ENCODINGS)}); convert the topic (e.g. debayer it)")
+
+
+def _reader(path: Path):
+    """An open `rosbags` AnyReader of `path`; `InputError` when it is not a readable bag."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.typesys import Stores, get_typestore
+
+    reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    try:
+        reader.open()
+    except (AnyReaderError, OSError, ValueError, KeyError, AssertionError) as e:
+        kind = "ROS 1 bag (.bag)" if path.is_file() else "ROS 2 bag folder (metadata.yaml)"
+        detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputError(f"{path}: not a readable {kind} ({detail}); pass a bag written by "
+                         "rosbag/ros2 bag record, or a folder of images per camera") from None
+    return reader
+
+
+def _choose_topics(reader, path: Path, camera_names: list[str],
+                   topics: dict[str, str]) -> dict[str, str]:
+    """Camera -> topic: `topics` where given, else the one image topic naming the camera."""
+    images = {c.topic: c.msgtype for c in reader.connections if c.msgtype in IMAGE_TYPES}
+    listed = ", ".join(sorted(images)) or "none"
+    unknown = sorted(set(topics) - set(camera_names))
+    if unknown:
+        raise InputError(f"{path}: topics given for {', '.join(unknown)}, which the rig does not "
+                         f"have (cameras: {', '.join(camera_names)})")
+    chosen = {}
+    for cam in camera_names:
+        if cam in topics:
+            topic = topics[cam]
+            if topic not in images:
+                raise InputError(f"{path}: no image topic {topic} for camera {cam} (image "
+                                 f"topics: {listed}); fix --topics / bag_topics")
+        else:
+            cands = [t for t in images if cam in t.strip("/").split("/")]
+            if len(cands) != 1:
+                raise InputError(f"{path}: {len(cands)} image topics name camera {cam} "
+                                 f"(image topics: {listed}); say which with --topics "
+                                 f"{cam}=TOPIC,... (or bag_topics in the track config)")
+            topic = cands[0]
+        chosen[cam] = topic
+    return chosen
+
+
+def _header_stamps(reader, path: Path, topic: str) -> np.ndarray:
+    """(N,) int64 header stamps (ns) of `topic`'s messages in bag order; checks encodings."""
+    conns = [c for c in reader.connections if c.topic == topic]
+    stamps = []
+    for i, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
+        msg = reader.deserialize(raw, conn.msgtype)
+        _check_encoding(msg, conn.msgtype, f"{path}:{topic} message {i}")
+        stamps.append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
+    stamps = np.asarray(stamps, np.int64)
+    if len(stamps) == 0:
+        raise InputError(f"{path}: topic {topic} holds no messages")
+    back = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(back):
+        raise InputError(f"{path}:{topic}: header stamps do not increase at message "
+                         f"{back[0] + 1}; re-record or reorder the topic by header stamp")
+    return stamps
+
+
+def group_stamps(stamps: list[np.ndarray], tolerance_s: float | None):
+    """Frame sets from per-camera stamps (ns): (S,) mean stamp per set and, per camera, (S,)
+    message index in that set or -1 (missing)."""
+    periods = [np.median(np.diff(s)) for s in stamps if len(s) > 1]
+    period = float(np.median(periods)) if periods else 1e9
+    tol = (tolerance_s * 1e9 if tolerance_s is not None
+           else DEFAULT_TOLERANCE_OF_PERIOD * period)
+    events = sorted((int(t), cam, i) for cam, s in enumerate(stamps) for i, t in enumerate(s))
+    sets: list[dict[int, tuple[int, int]]] = []
+    first = None
+    for t, cam, i in events:
+        if not sets or t - first > tol or cam in sets[-1]:
+            sets.append({})
+            first = t
+        sets[-1][cam] = (i, t)
+    means = np.array([np.mean([t for _, t in s.values()]) for s in sets], np.float64)
+    index = [np.array([s[c][0] if c in s else -1 for s in sets], np.int64)
+             for c in range(len(stamps))]
+    return means, index, tol
+
+
+def open_bag(path: str | Path, camera_names: list[str], topics: dict[str, str] | None = None,
+             tolerance_s: float | None = None) -> BagIndex:
+    """Index the bag at `path` for cameras `camera_names` (rig order); see the module
+    docstring. `InputError` for a non-bag, a missing topic, an unknown encoding."""
+    path = Path(path)
+    reader = _reader(path)
+    try:
+        chosen = _choose_topics(reader, path, camera_names, dict(topics or {}))
+        stamps = [_header_stamps(reader, path, chosen[c]) for c in camera_names]
+    finally:
+        reader.close()
+    means, index, tol = group_stamps(stamps, tolerance_s)
+    names = [f"{i:06d}" for i in range(len(means))]
+    sources = [_TopicSource(path, chosen[c], {names[s]: int(k) for s, k in enumerate(idx)
+                                              if k >= 0})
+               for c, idx in zip(camera_names, index)]
+    for cam, src, s in zip(camera_names, sources, stamps):
+        if len(src.names) < len(s):
+            logger.warning("%s: %d images of camera %s share a frame set with another of its "
+                           "images (tolerance %.3g s); the later ones are extra frame sets",
+                           src.describe(), len(s) - len(src.names), cam, tol / 1e9)
+    logger.info("%s: %d frame sets from %s (tolerance %.3g s)", path, len(names),
+                ", ".join(chosen.values()), tol / 1e9)
+    return BagIndex(sources, dict(zip(names, (means / 1e9).tolist())))
+
+
+class _TopicSource:
+    """One camera's topic of a bag; frame sets named by index, looked up like a folder's stems."""
+
+    def __init__(self, path: Path, topic: str, message_of: dict[str, int]):
+        self.path, self.topic, self.message_of = path, topic, message_of
+        self.names = list(message_of)
+        self.fps = None
+
+    def describe(self) -> str:
+        return f"{self.path}:{self.topic}"
+
+    def reader(self, names: list[str], start: int) -> Iterator:
+        from mvba.io.images import Frame
+
+        reader = _reader(self.path)
+        try:
+            conns = [c for c in reader.connections if c.topic == self.topic]
+            messages = enumerate(reader.messages(connections=conns))
+            for name in names[start:]:
+                want = self.message_of.get(name)
+                if want is None:
+                    yield Frame(None, f"{self.describe()}: no image in frame set {name} "
+                                      "(dropped)")
+                    continue
+                item = next((m for i, m in messages if i == want), None)
+                if item is None:
+                    yield Frame(None, f"{self.describe()}: message {want} not found")
+                    continue
+                yield _decode(reader, item, f"{self.describe()} message {want}")
+        finally:
+            reader.close()
+
+
+def _decode(reader, item, where: str):
+    """The `Frame` of one bag message `(connection, time, raw)`; a problem instead of raising."""
+    from rosbags.highlevel import AnyReaderError
+
+    from mvba.io.images import Frame
+
+    conn, _, raw = item
+    try:
+        msg = reader.deserialize(raw, conn.msgtype)
+    except AnyReaderError as e:
+        return Frame(None, f"{where}: cannot be deserialised ({e})")
+    return _frame_of(msg, conn.msgtype, where)

@@ -1,0 +1,199 @@
+"""ROS bags as `mvba track` input (issue 16 item 2): a ROS 2 and a ROS 1 bag written with the
+rosbags writer from sample_data/uav's images (four topics: mono8, rgb8, png CompressedImage,
+12-bit mono16; one dropped frame; stamp jitter) track exactly like the same images as folders;
+bad bags are one-line errors."""
+from __future__ import annotations
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from _cli import SAMPLE, message_lines, run_cli
+from mvba.errors import InputError
+from mvba.io.images import open_sequence
+from mvba.io.rosbag import group_stamps, parse_topics
+from mvba.tracking import load_tracks
+from mvba.tracking.store import FRAME_MISSING, FRAME_OK
+
+UAV = SAMPLE / "uav"
+CAMS = ["cam0", "cam1", "cam2", "cam3"]
+N_SETS = 8
+DROPPED = (2, 5)                    # camera 2 has no image in frame set 5
+PERIOD_NS = 71_428_571              # 14 Hz, as sample_data/uav
+JITTER_NS = (0, 1_000_000, -700_000, 2_500_000)   # per camera; well inside the tolerance
+ENCODING = {"cam0": "mono8", "cam1": "rgb8", "cam2": "png", "cam3": "mono16"}
+
+
+def _grey(cam: str, i: int) -> np.ndarray:
+    return cv2.imread(str(UAV / cam / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+
+
+def _message(ts, cam: str, i: int, stamp_ns: int, ros1: bool, encoding: str | None = None):
+    """The sensor_msgs message of camera `cam`'s image `i` in typestore `ts`."""
+    t = ts.types
+    time = t["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+    header = (t["std_msgs/msg/Header"](seq=i, stamp=time, frame_id=cam) if ros1 else
+              t["std_msgs/msg/Header"](stamp=time, frame_id=cam))
+    enc = encoding or ENCODING[cam]
+    if enc == "png":
+        data = np.frombuffer((UAV / cam / f"{i:06d}.png").read_bytes(), np.uint8)
+        return "sensor_msgs/msg/CompressedImage", t["sensor_msgs/msg/CompressedImage"](
+            header=header, format="png", data=data)
+    img = _grey(cam, i)
+    if enc == "rgb8":
+        img = np.dstack([img, img, img])
+    elif enc == "mono16":
+        img = img.astype(np.uint16) << 4           # 12-bit sensor data in 16-bit words
+    h, w = img.shape[:2]
+    data = np.frombuffer(img.tobytes(), np.uint8)
+    return "sensor_msgs/msg/Image", t["sensor_msgs/msg/Image"](
+        header=header, height=h, width=w, encoding=enc, is_bigendian=0,
+        step=w * (img.shape[2] if img.ndim == 3 else 1) * img.itemsize, data=data)
+
+
+def write_bag(path, ros1: bool, cams=CAMS, n_sets=N_SETS, dropped=DROPPED, encoding=None):
+    """A bag with one image topic `/<cam>/image_raw` per camera; returns the set stamps (ns)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    if ros1:
+        from rosbags.rosbag1 import Writer
+        writer = Writer(path)
+    else:
+        from rosbags.rosbag2 import Writer
+        writer = Writer(path, version=9)
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    with writer:
+        conns = {}
+        for cam in cams:
+            msgtype, _ = _message(ts, cam, 0, 0, ros1, encoding)
+            conns[cam] = writer.add_connection(f"/{cam}/image_raw", msgtype, typestore=ts)
+        for i in range(n_sets):
+            for c, cam in enumerate(cams):
+                if (c, i) == dropped:
+                    continue
+                stamp = 10**9 + i * PERIOD_NS + JITTER_NS[c]
+                msgtype, msg = _message(ts, cam, i, stamp, ros1, encoding)
+                writer.write(conns[cam], stamp + 3_000_000, serialize(msg, msgtype))
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bags")
+    write_bag(root / "ros2", ros1=False)
+    write_bag(root / "run.bag", ros1=True)
+    return root
+
+
+def _folder_copy(root, timestamps):
+    """The same images as a folder sequence, the dropped one removed."""
+    seq = root / "folders"
+    for c, cam in enumerate(CAMS):
+        (seq / cam).mkdir(parents=True)
+        for i in range(N_SETS):
+            if (c, i) != DROPPED:
+                shutil.copy(UAV / cam / f"{i:06d}.png", seq / cam / f"{i:06d}.png")
+    (seq / "timestamps.txt").write_text("".join(f"{float(t)!r}\n" for t in timestamps))
+    return seq
+
+
+def test_bag_frames_are_the_folder_images_and_the_dropped_frame_is_missing(bags):
+    seqs = [open_sequence(bags / name, CAMS, allow_missing_frames=True, prefetch=p)
+            for name, p in (("ros2", 2), ("run.bag", 0))]
+    want_t = (10**9 + np.arange(N_SETS) * PERIOD_NS) / 1e9
+    n_in = np.array([4] * N_SETS)
+    n_in[DROPPED[1]] = 3
+    jitter = np.array([np.mean([j for c, j in enumerate(JITTER_NS) if (c, i) != DROPPED])
+                       for i in range(N_SETS)]) / 1e9
+    for seq in seqs:
+        assert len(seq) == N_SETS
+        np.testing.assert_allclose(seq.timestamps, want_t + jitter, atol=1e-9)
+        for i, frames in seq.frames():
+            for c, f in enumerate(frames):
+                if (c, i) == DROPPED:
+                    assert f.image is None and "dropped" in f.problem
+                else:                 # mono8, rgb8, png and 12-bit mono16 all read exactly
+                    assert f.problem is None
+                    np.testing.assert_array_equal(f.image, _grey(CAMS[c], i))
+    with pytest.raises(InputError, match=r"cameras hold different frames \(cam0: 8, cam1: 8, "
+                                         r"cam2: 7, cam3: 8\)"):
+        open_sequence(bags / "ros2", CAMS)
+
+
+def test_group_stamps_tolerance_drops_and_duplicates():
+    p = 100_000_000
+    cam0 = np.arange(6) * p
+    cam1 = np.delete(np.arange(6) * p + 3_000_000, 2)        # drops set 2, 3 ms late
+    means, index, tol = group_stamps([cam0, cam1], None)
+    assert tol == pytest.approx(0.25 * p)
+    assert len(means) == 6 and list(index[1]) == [0, 1, -1, 2, 3, 4]
+    assert means[0] == pytest.approx(1_500_000) and means[2] == pytest.approx(2 * p)
+    means, index, _ = group_stamps([cam0, cam1], 0.001)       # 1 ms: nothing pairs up
+    assert len(means) == 11
+    means, index, _ = group_stamps([np.array([0, 10, p])], None)  # two images in one window
+    assert list(index[0]) == [0, 1, 2]
+
+
+@pytest.mark.slow
+def test_track_on_a_bag_equals_track_on_the_folders(bags, tmp_path):
+    cfg = tmp_path / "track.yaml"
+    cfg.write_text("allow_missing_frames: true\nprocesses: 1\n")
+    rig = str(UAV / "rig.yaml")
+    times = open_sequence(bags / "ros2", CAMS, allow_missing_frames=True).timestamps
+    folders = _folder_copy(tmp_path, times)
+    outs = {}
+    for name, seq, extra in (("folders", folders, []), ("ros2", bags / "ros2", []),
+                             ("ros1", bags / "run.bag",
+                              ["--topics", ",".join(f"{c}=/{c}/image_raw" for c in CAMS)])):
+        outs[name] = tmp_path / f"out_{name}"
+        code, err = run_cli(["track", str(seq), "--rig", rig, "--out", str(outs[name]),
+                             "--config", str(cfg), "-q", *extra])
+        assert code == 0, err
+    ref = np.load(outs["folders"] / "tracks.npz")
+    for name in ("ros2", "ros1"):
+        got = np.load(outs[name] / "tracks.npz")
+        assert set(got.files) == set(ref.files) and len(ref["frame"]) > 1000
+        for key in ref.files:
+            if key == "stats_json":                 # holds paths and run times
+                continue
+            np.testing.assert_array_equal(got[key], ref[key], err_msg=f"{name}: {key}")
+        t = load_tracks(outs[name] / "tracks.npz")
+        assert t.frame_status[DROPPED[1], DROPPED[0]] == FRAME_MISSING
+        assert (t.frame_status == FRAME_OK).sum() == 4 * N_SETS - 1
+        assert not np.any((t.frame == DROPPED[1]) & (t.camera == DROPPED[0]))
+
+
+def _error(argv) -> str:
+    code, err = run_cli(argv)
+    lines = message_lines(err)
+    assert code == 1 and len(lines) == 1, err
+    return lines[0]
+
+
+def test_bad_bags_are_one_line_errors(bags, tmp_path):
+    rig = str(UAV / "rig.yaml")
+    out = str(tmp_path / "out")
+    line = _error(["track", str(bags / "ros2"), "--rig", rig, "--out", out,
+                   "--topics", "cam0=/nope"])
+    assert "no image topic /nope for camera cam0" in line and "/cam1/image_raw" in line
+    assert "not a readable ROS 1 bag" in _error(
+        ["track", str(_write(tmp_path / "junk.bag", b"not a bag")), "--rig", rig, "--out", out])
+    (tmp_path / "junk2").mkdir()
+    (tmp_path / "junk2" / "metadata.yaml").write_text("rosbag2_bagfile_information: 3\n")
+    assert "not a readable ROS 2 bag folder" in _error(
+        ["track", str(tmp_path / "junk2"), "--rig", rig, "--out", out])
+    write_bag(tmp_path / "bayer", ros1=False, n_sets=2, encoding="bayer_rggb8")
+    line = _error(["track", str(tmp_path / "bayer"), "--rig", rig, "--out", out])
+    assert "unknown image encoding 'bayer_rggb8'" in line
+    line = _error(["track", str(bags / "ros2"), "--rig", rig, "--out", out,
+                   "--topics", "cam0"])
+    assert "expected CAMERA=TOPIC" in line
+    assert not (tmp_path / "out").exists()
+    assert parse_topics(" cam0=/a , cam1=/b/c,") == {"cam0": "/a", "cam1": "/b/c"}
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
