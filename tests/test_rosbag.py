@@ -165,35 +165,82 @@ def test_track_on_a_bag_equals_track_on_the_folders(bags, tmp_path):
         assert not np.any((t.frame == DROPPED[1]) & (t.camera == DROPPED[0]))
 
 
-def _error(argv) -> str:
-    code, err = run_cli(argv)
+BAD_BAGS = [   # id in docs/bad_inputs.md, what to build under <tmp>, extra arguments
+    ("bag-missing-topic", "ros2", ["--topics", "cam0=/nope"]),
+    ("bag-not-a-bag", "junk.bag", []),
+    ("bag-bad-metadata", "junk2", []),
+    ("bag-unknown-encoding", "bayer", []),
+    ("bag-topics-malformed", "ros2", ["--topics", "cam0"]),
+    ("bag-topics-unknown-camera", "ros2", ["--topics", "cam9=/cam0/image_raw"]),
+]
+
+
+def _build(tmp, what):
+    if what == "ros2":
+        write_bag(tmp / what, ros1=False, n_sets=2)
+    elif what == "bayer":
+        write_bag(tmp / what, ros1=False, n_sets=2, encoding="bayer_rggb8")
+    elif what == "junk.bag":
+        (tmp / what).write_bytes(b"not a bag")
+    else:
+        (tmp / what).mkdir()
+        (tmp / what / "metadata.yaml").write_text("rosbag2_bagfile_information: 3\n")
+    return tmp / what
+
+
+@pytest.mark.parametrize("case_id, what, extra", BAD_BAGS, ids=[c[0] for c in BAD_BAGS])
+def test_bad_bags_are_one_line_errors(case_id, what, extra, tmp_path):
+    from test_fuzz_readers import doc_messages
+
+    before = sorted(p.name for p in tmp_path.iterdir())
+    seq = _build(tmp_path, what)
+    code, err = run_cli(["track", str(seq), "--rig", str(UAV / "rig.yaml"),
+                         "--out", str(tmp_path / "out"), *extra])
     lines = message_lines(err)
     assert code == 1 and len(lines) == 1, err
-    return lines[0]
+    assert lines[0].replace(str(tmp_path), "<tmp>") == doc_messages()[case_id]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + [what])  # no --out
 
 
-def test_bad_bags_are_one_line_errors(bags, tmp_path):
-    rig = str(UAV / "rig.yaml")
-    out = str(tmp_path / "out")
-    line = _error(["track", str(bags / "ros2"), "--rig", rig, "--out", out,
-                   "--topics", "cam0=/nope"])
-    assert "no image topic /nope for camera cam0" in line and "/cam1/image_raw" in line
-    assert "not a readable ROS 1 bag" in _error(
-        ["track", str(_write(tmp_path / "junk.bag", b"not a bag")), "--rig", rig, "--out", out])
-    (tmp_path / "junk2").mkdir()
-    (tmp_path / "junk2" / "metadata.yaml").write_text("rosbag2_bagfile_information: 3\n")
-    assert "not a readable ROS 2 bag folder" in _error(
-        ["track", str(tmp_path / "junk2"), "--rig", rig, "--out", out])
-    write_bag(tmp_path / "bayer", ros1=False, n_sets=2, encoding="bayer_rggb8")
-    line = _error(["track", str(tmp_path / "bayer"), "--rig", rig, "--out", out])
-    assert "unknown image encoding 'bayer_rggb8'" in line
-    line = _error(["track", str(bags / "ros2"), "--rig", rig, "--out", out,
-                   "--topics", "cam0"])
-    assert "expected CAMERA=TOPIC" in line
-    assert not (tmp_path / "out").exists()
+def test_parse_topics():
     assert parse_topics(" cam0=/a , cam1=/b/c,") == {"cam0": "/a", "cam1": "/b/c"}
+    with pytest.raises(InputError, match="expected CAMERA=TOPIC"):
+        parse_topics("cam0=")
 
 
-def _write(path, data: bytes):
-    path.write_bytes(data)
-    return path
+def test_raw_encodings_padding_big_endian_and_jpeg():
+    from types import SimpleNamespace
+
+    from mvba.io.rosbag import _frame_of
+
+    grey = _grey("cam1", 3)
+    h, w = grey.shape
+    bgr = np.dstack([grey, (grey // 2), 255 - grey])
+
+    def raw(img, enc, big=False, pad=0):
+        rows = img.astype(img.dtype.newbyteorder(">" if big else "<")).reshape(h, -1).view(
+            np.uint8)
+        rows = np.hstack([rows, np.zeros((h, pad), np.uint8)])
+        return SimpleNamespace(encoding=enc, height=h, width=w, is_bigendian=int(big),
+                               step=rows.shape[1], data=rows.ravel())
+
+    def frame(msg, kind="sensor_msgs/msg/Image"):
+        f = _frame_of(msg, kind, "t")
+        assert f.problem is None
+        return f.image
+
+    want = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    np.testing.assert_array_equal(frame(raw(bgr, "bgr8", pad=6)), want)
+    np.testing.assert_array_equal(frame(raw(bgr[:, :, ::-1].copy(), "rgb8")), want)
+    twelve = grey.astype(np.uint16) << 4
+    twelve[0, 0] = 4095                                  # 12 bits in use: shifted by 4
+    got = frame(raw(twelve, "mono16", big=True, pad=2))
+    np.testing.assert_array_equal(got[1:], grey[1:])
+    ok, jpg = cv2.imencode(".jpg", grey)
+    msg = SimpleNamespace(format="mono8; jpeg compressed", data=jpg.ravel())
+    np.testing.assert_array_equal(frame(msg, "sensor_msgs/msg/CompressedImage"),
+                                  cv2.imdecode(jpg, cv2.IMREAD_UNCHANGED))
+    short = raw(grey, "mono8")
+    short.data = short.data[:-10]
+    assert "bytes for a 752x480 mono8 image" in _frame_of(short, "sensor_msgs/msg/Image",
+                                                          "t").problem

@@ -113,7 +113,7 @@ def _reader(path: Path):
         reader.open()
     except (AnyReaderError, OSError, ValueError, KeyError, AssertionError) as e:
         kind = "ROS 1 bag (.bag)" if path.is_file() else "ROS 2 bag folder (metadata.yaml)"
-        detail = str(e).splitlines()[0] if str(e) else type(e).__name__
+        detail = str(e).splitlines()[0].rstrip(".") if str(e) else type(e).__name__
         raise InputError(f"{path}: not a readable {kind} ({detail}); pass a bag written by "
                          "rosbag/ros2 bag record, or a folder of images per camera") from None
     return reader
@@ -127,7 +127,7 @@ def _choose_topics(reader, path: Path, camera_names: list[str],
     unknown = sorted(set(topics) - set(camera_names))
     if unknown:
         raise InputError(f"{path}: topics given for {', '.join(unknown)}, which the rig does not "
-                         f"have (cameras: {', '.join(camera_names)})")
+                         f"have (cameras: {', '.join(camera_names)}); use the rig's camera names")
     chosen = {}
     for cam in camera_names:
         if cam in topics:
