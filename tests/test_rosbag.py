@@ -53,8 +53,9 @@ def _message(ts, cam: str, i: int, stamp_ns: int, ros1: bool, encoding: str | No
         step=w * (img.shape[2] if img.ndim == 3 else 1) * img.itemsize, data=data)
 
 
-def write_bag(path, ros1: bool, cams=CAMS, n_sets=N_SETS, dropped=DROPPED, encoding=None):
-    """A bag with one image topic `/<cam>/image_raw` per camera; returns the set stamps (ns)."""
+def write_bag(path, ros1: bool, cams=CAMS, n_sets=N_SETS, dropped=DROPPED, encoding=None,
+              mcap=False):
+    """A bag with one image topic `/<cam>/image_raw` per camera (ROS 2: sqlite3 or mcap)."""
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -62,8 +63,9 @@ def write_bag(path, ros1: bool, cams=CAMS, n_sets=N_SETS, dropped=DROPPED, encod
         from rosbags.rosbag1 import Writer
         writer = Writer(path)
     else:
-        from rosbags.rosbag2 import Writer
-        writer = Writer(path, version=9)
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        writer = Writer(path, version=9,
+                        storage_plugin=StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3)
     serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     with writer:
         conns = {}
@@ -84,6 +86,7 @@ def bags(tmp_path_factory):
     root = tmp_path_factory.mktemp("bags")
     write_bag(root / "ros2", ros1=False)
     write_bag(root / "run.bag", ros1=True)
+    write_bag(root / "mcap", ros1=False, mcap=True)
     return root
 
 
@@ -101,7 +104,7 @@ def _folder_copy(root, timestamps):
 
 def test_bag_frames_are_the_folder_images_and_the_dropped_frame_is_missing(bags):
     seqs = [open_sequence(bags / name, CAMS, allow_missing_frames=True, prefetch=p)
-            for name, p in (("ros2", 2), ("run.bag", 0))]
+            for name, p in (("ros2", 2), ("run.bag", 0), ("mcap", 1))]
     want_t = (10**9 + np.arange(N_SETS) * PERIOD_NS) / 1e9
     n_in = np.array([4] * N_SETS)
     n_in[DROPPED[1]] = 3
