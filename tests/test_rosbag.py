@@ -247,3 +247,32 @@ def test_raw_encodings_padding_big_endian_and_jpeg():
     short.data = short.data[:-10]
     assert "bytes for a 752x480 mono8 image" in _frame_of(short, "sensor_msgs/msg/Image",
                                                           "t").problem
+
+
+@pytest.mark.parametrize("name, data", [("run.bag", "run.bag"), ("ros2", "ros2/ros2.db3"),
+                                        ("mcap", "mcap/mcap.mcap")])
+def test_damaged_bags_are_input_errors_or_missing_frames(bags, name, data, tmp_path):
+    """Truncated bags and bags with flipped bytes: an `InputError` or frames with a problem,
+    never another exception (a traceback)."""
+    rng = np.random.default_rng(7)
+    whole = (bags / data).read_bytes()
+    outcomes = []
+    for k in range(12):
+        dst = tmp_path / str(k) / name
+        if (bags / name).is_dir():
+            shutil.copytree(bags / name, dst)
+        else:
+            dst.parent.mkdir()
+            shutil.copy(bags / name, dst)
+        b = bytearray(whole[:int(len(whole) * (0.2 + 0.15 * k))] if k < 5 else whole)
+        for pos in (rng.integers(0, len(b), 20 if k < 9 else 2000) if k >= 5 else ()):
+            b[pos] ^= 0xFF
+        (dst.parent / data).write_bytes(bytes(b))
+        try:
+            seq = open_sequence(dst, CAMS, allow_missing_frames=True, prefetch=0)
+            problems = [f.problem for _, fs in seq.frames() for f in fs if f.problem]
+            outcomes.append(f"read, {len(problems)} problems")
+        except InputError as e:
+            assert "\n" not in str(e) and str(dst) in str(e)
+            outcomes.append("InputError")
+    assert outcomes[:5] == ["InputError"] * 5               # every truncation found at open

@@ -103,15 +103,39 @@ def _check_encoding(msg, msgtype: str, where: str) -> None:
                          f"{', '.join(RAW_ENCODINGS)}); convert the topic (e.g. debayer it)")
 
 
+def _bag_errors() -> tuple:
+    """The exceptions `rosbags` raises on damaged bags."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+    from rosbags.serde import SerdeError
+
+    import sqlite3
+
+    try:
+        import apsw                     # rosbags' sqlite3 storage uses apsw where installed
+        storage: tuple = (apsw.Error, sqlite3.Error)
+    except ImportError:                 # pragma: no cover
+        storage = (sqlite3.Error,)
+    return (AnyReaderError, Reader1Error, Reader2Error, SerdeError, OSError, ValueError,
+            KeyError, IndexError, AssertionError, *storage)
+
+
+def _damaged(path: Path, e: BaseException) -> InputError:
+    detail = str(e).splitlines()[0].rstrip(".") if str(e) else type(e).__name__
+    return InputError(f"{path}: damaged bag ({detail}); re-record it or repair it (rosbag "
+                      "reindex / ros2 bag reindex)")
+
+
 def _reader(path: Path):
     """An open `rosbags` AnyReader of `path`; `InputError` when it is not a readable bag."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
     try:
         reader.open()
-    except (AnyReaderError, OSError, ValueError, KeyError, AssertionError) as e:
+    except _bag_errors() as e:
         kind = "ROS 1 bag (.bag)" if path.is_file() else "ROS 2 bag folder (metadata.yaml)"
         detail = str(e).splitlines()[0].rstrip(".") if str(e) else type(e).__name__
         raise InputError(f"{path}: not a readable {kind} ({detail}); pass a bag written by "
@@ -194,6 +218,8 @@ def open_bag(path: str | Path, camera_names: list[str], topics: dict[str, str] |
     try:
         chosen = _choose_topics(reader, path, camera_names, dict(topics or {}))
         stamps = [_header_stamps(reader, path, chosen[c]) for c in camera_names]
+    except _bag_errors() as e:
+        raise _damaged(path, e) from None
     finally:
         reader.close()
     means, index, tol = group_stamps(stamps, tolerance_s)
@@ -235,7 +261,10 @@ class _TopicSource:
                     yield Frame(None, f"{self.describe()}: no image in frame set {name} "
                                       "(dropped)")
                     continue
-                item = next((m for i, m in messages if i == want), None)
+                try:
+                    item = next((m for i, m in messages if i == want), None)
+                except _bag_errors() as e:
+                    raise _damaged(self.path, e) from None
                 if item is None:
                     yield Frame(None, f"{self.describe()}: message {want} not found")
                     continue
