@@ -276,3 +276,22 @@ def test_damaged_bags_are_input_errors_or_missing_frames(bags, name, data, tmp_p
             assert "\n" not in str(e) and str(dst) in str(e)
             outcomes.append("InputError")
     assert outcomes[:5] == ["InputError"] * 5               # every truncation found at open
+
+
+def test_compressed_16_bit_png_uses_its_sbit_like_a_folder_png():
+    """A dark 12-bit image in a 16-bit PNG: without sBIT its values (< 2048) read as 11 -> 12
+    bits in use; with sBIT 16 it is not brightened, with sBIT 12 it is shifted by 4 — the
+    same as `open_sequence` reads the file from a folder."""
+    from types import SimpleNamespace
+
+    from mvba.io.rosbag import _frame_of
+    from test_bad_inputs_images import _with_sbit
+
+    grey = _grey("cam0", 0)
+    dark = (grey // 2).astype(np.uint16) << 4
+    ok, png = cv2.imencode(".png", dark)
+    for bits, want in ((16, grey // 2 >> 4), (12, grey // 2)):
+        data = _with_sbit(png.tobytes(), bits)
+        msg = SimpleNamespace(format="png", data=np.frombuffer(data, np.uint8))
+        f = _frame_of(msg, "sensor_msgs/msg/CompressedImage", "t")
+        np.testing.assert_array_equal(f.image, want)

@@ -40,11 +40,14 @@ def natural_key(name: str) -> tuple:
                  for p in re.split(r"(\d+)", name) if p != "")
 
 
-def png_significant_bits(path: str | Path) -> int | None:
+def png_significant_bits(path: str | Path | bytes) -> int | None:
     """The bit depth a PNG's `sBIT` chunk declares (the largest over its colour channels), or
-    None (not a PNG, no sBIT before the image data, unreadable). Reads the chunk headers only."""
+    None (not a PNG, no sBIT before the image data, unreadable). Reads the chunk headers only.
+    `path` may also be the PNG's bytes (a ROS CompressedImage)."""
+    import io
+
     try:
-        with open(path, "rb") as f:
+        with io.BytesIO(path) if isinstance(path, bytes) else open(path, "rb") as f:
             if f.read(8) != b"\x89PNG\r\n\x1a\n":
                 return None
             for _ in range(64):                     # sBIT comes before PLTE and IDAT

@@ -67,13 +67,15 @@ class BagIndex:
 
 def _frame_of(msg, msgtype: str, where: str):
     """(H, W[, C]) image of a message, uint8/uint16 (BGR order for colour); `InputError`."""
-    from mvba.io.images import Frame, to_gray8
+    from mvba.io.images import Frame, png_significant_bits, to_gray8
 
     if msgtype.endswith("CompressedImage"):
-        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_UNCHANGED)
+        data = bytes(msg.data)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or img.size == 0:
             return Frame(None, f"{where}: the {msg.format} image cannot be decoded")
-        return Frame(to_gray8(img))
+        bits = png_significant_bits(data) if img.dtype == np.uint16 else None
+        return Frame(to_gray8(img, bits))       # a 16-bit PNG's sBIT as in a folder
     dtype, channels, conversion = RAW_ENCODINGS[msg.encoding]
     itemsize = np.dtype(dtype).itemsize
     data = np.frombuffer(bytes(msg.data), np.uint8)
