@@ -295,3 +295,32 @@ def test_compressed_16_bit_png_uses_its_sbit_like_a_folder_png():
         msg = SimpleNamespace(format="png", data=np.frombuffer(data, np.uint8))
         f = _frame_of(msg, "sensor_msgs/msg/CompressedImage", "t")
         np.testing.assert_array_equal(f.image, want)
+
+
+def test_a_dark_frame_of_a_12_bit_topic_keeps_the_topic_depth(tmp_path):
+    """mono16 topic of 12-bit data whose second image is dark (values < 512): it is scaled by
+    the topic's depth (12 bits: >> 4), not brightened by its own (10 bits: >> 2)."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    t = ts.types
+    grey = _grey("cam0", 0)
+    images = [grey, grey // 8, grey]
+    with Writer(tmp_path / "b", version=9) as writer:
+        conn = writer.add_connection("/cam0/image_raw", "sensor_msgs/msg/Image", typestore=ts)
+        for i, img in enumerate(images):
+            stamp = t["builtin_interfaces/msg/Time"](sec=1, nanosec=i * PERIOD_NS)
+            words = img.astype(np.uint16) << 4
+            msg = t["sensor_msgs/msg/Image"](
+                header=t["std_msgs/msg/Header"](stamp=stamp, frame_id="cam0"),
+                height=words.shape[0], width=words.shape[1], encoding="mono16",
+                is_bigendian=0, step=2 * words.shape[1],
+                data=np.frombuffer(words.tobytes(), np.uint8))
+            writer.write(conn, 10**9 + i * PERIOD_NS,
+                         ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+    assert int(grey.max()) >= 128 and int((grey // 8).max()) < 32      # 12 vs 10 bits in use
+    seq = open_sequence(tmp_path / "b", ["cam0"])
+    got = [fs[0].image for _, fs in seq.frames()]
+    for g, want in zip(got, images):
+        np.testing.assert_array_equal(g, want)

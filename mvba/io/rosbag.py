@@ -65,8 +65,9 @@ class BagIndex:
     times: dict[str, float]   # frame set name -> seconds (mean header stamp)
 
 
-def _frame_of(msg, msgtype: str, where: str):
-    """(H, W[, C]) image of a message, uint8/uint16 (BGR order for colour); `InputError`."""
+def _frame_of(msg, msgtype: str, where: str, bits: int | None = None):
+    """The `Frame` (grey uint8) of an image message; `bits`: the bit depth of a 16-bit raw
+    topic (`_topic_bits`; None: the depth this image's values fit, as `to_gray8`)."""
     from mvba.io.images import Frame, png_significant_bits, to_gray8
 
     if msgtype.endswith("CompressedImage"):
@@ -90,7 +91,7 @@ def _frame_of(msg, msgtype: str, where: str):
         img.reshape(msg.height, msg.width)
     if conversion is not None:
         img = cv2.cvtColor(img, conversion)
-    return Frame(to_gray8(img))
+    return Frame(to_gray8(img, bits))
 
 
 def _check_encoding(msg, msgtype: str, where: str) -> None:
@@ -172,14 +173,19 @@ def _choose_topics(reader, path: Path, camera_names: list[str],
     return chosen
 
 
-def _header_stamps(reader, path: Path, topic: str) -> np.ndarray:
-    """(N,) int64 header stamps (ns) of `topic`'s messages in bag order; checks encodings."""
+def _header_stamps(reader, path: Path, topic: str) -> tuple[np.ndarray, int | None]:
+    """(N,) int64 header stamps (ns) of `topic`'s messages in bag order and the topic's bit
+    depth (`_topic_bits`); checks every message's encoding."""
     conns = [c for c in reader.connections if c.topic == topic]
-    stamps = []
+    stamps, high = [], -1
     for i, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
         msg = reader.deserialize(raw, conn.msgtype)
         _check_encoding(msg, conn.msgtype, f"{path}:{topic} message {i}")
         stamps.append(int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec))
+        if not conn.msgtype.endswith("CompressedImage") and msg.encoding in ("mono16", "16UC1"):
+            words = np.frombuffer(bytes(msg.data)[:len(msg.data) // 2 * 2],
+                                  ">u2" if msg.is_bigendian else "<u2")
+            high = max(high, int(words.max()) if words.size else 0)
     stamps = np.asarray(stamps, np.int64)
     if len(stamps) == 0:
         raise InputError(f"{path}: topic {topic} holds no messages")
@@ -187,7 +193,17 @@ def _header_stamps(reader, path: Path, topic: str) -> np.ndarray:
     if len(back):
         raise InputError(f"{path}:{topic}: header stamps do not increase at message "
                          f"{back[0] + 1}; re-record or reorder the topic by header stamp")
-    return stamps
+    return stamps, _topic_bits(high)
+
+
+def _topic_bits(high: int) -> int | None:
+    """A 16-bit raw topic's bit depth from its largest value over all messages (10, 12, 14 or
+    16, as `_bits_in_use` per image): one depth for the topic, so a dark frame of a 12-bit
+    camera is not brightened. None for 8-bit topics (`high` < 0)."""
+    if high < 0:
+        return None
+    bits = max(8, high.bit_length())
+    return min(16, bits + (bits % 2))
 
 
 def group_stamps(stamps: list[np.ndarray], tolerance_s: float | None):
@@ -219,7 +235,7 @@ def open_bag(path: str | Path, camera_names: list[str], topics: dict[str, str] |
     reader = _reader(path)
     try:
         chosen = _choose_topics(reader, path, camera_names, dict(topics or {}))
-        stamps = [_header_stamps(reader, path, chosen[c]) for c in camera_names]
+        stamps, bits = zip(*(_header_stamps(reader, path, chosen[c]) for c in camera_names))
     except _bag_errors() as e:
         raise _damaged(path, e) from None
     finally:
@@ -227,8 +243,8 @@ def open_bag(path: str | Path, camera_names: list[str], topics: dict[str, str] |
     means, index, tol = group_stamps(stamps, tolerance_s)
     names = [f"{i:06d}" for i in range(len(means))]
     sources = [_TopicSource(path, chosen[c], {names[s]: int(k) for s, k in enumerate(idx)
-                                              if k >= 0})
-               for c, idx in zip(camera_names, index)]
+                                              if k >= 0}, b)
+               for c, idx, b in zip(camera_names, index, bits)]
     for cam, src, s in zip(camera_names, sources, stamps):
         if len(src.names) < len(s):
             logger.warning("%s: %d images of camera %s share a frame set with another of its "
@@ -242,8 +258,8 @@ def open_bag(path: str | Path, camera_names: list[str], topics: dict[str, str] |
 class _TopicSource:
     """One camera's topic of a bag; frame sets named by index, looked up like a folder's stems."""
 
-    def __init__(self, path: Path, topic: str, message_of: dict[str, int]):
-        self.path, self.topic, self.message_of = path, topic, message_of
+    def __init__(self, path: Path, topic: str, message_of: dict[str, int], bits: int | None):
+        self.path, self.topic, self.message_of, self.bits = path, topic, message_of, bits
         self.names = list(message_of)
         self.fps = None
 
@@ -270,12 +286,12 @@ class _TopicSource:
                 if item is None:
                     yield Frame(None, f"{self.describe()}: message {want} not found")
                     continue
-                yield _decode(reader, item, f"{self.describe()} message {want}")
+                yield _decode(reader, item, f"{self.describe()} message {want}", self.bits)
         finally:
             reader.close()
 
 
-def _decode(reader, item, where: str):
+def _decode(reader, item, where: str, bits: int | None):
     """The `Frame` of one bag message `(connection, time, raw)`; a problem instead of raising."""
     from rosbags.highlevel import AnyReaderError
 
@@ -286,4 +302,4 @@ def _decode(reader, item, where: str):
         msg = reader.deserialize(raw, conn.msgtype)
     except AnyReaderError as e:
         return Frame(None, f"{where}: cannot be deserialised ({e})")
-    return _frame_of(msg, conn.msgtype, where)
+    return _frame_of(msg, conn.msgtype, where, bits)
