@@ -543,15 +543,21 @@ def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path 
 class ExportConfig:
     """Configuration of `mvba export`."""
     frames: Literal["registered", "keyframes"] = "registered"  # COLMAP: frame sets written
-    far_point_radius: float = 1.0e5        # COLMAP: far points placed on this sphere (m)
+    # COLMAP: far points and points at infinity "leave_out" (not in the model; listed in
+    # far_points.json) or "sphere" (on the far_point_radius sphere, ids in far_points.json)
+    far_points: Literal["leave_out", "sphere"] = "leave_out"
+    far_point_radius: float = 1.0e5        # COLMAP "sphere": far points placed on it (m)
     far_point_distance: float = 1.0e3      # COLMAP: finite points beyond are far points (m)
     max_ray_angle_deg: float = 88.0        # COLMAP: observations beyond are left out
     ply_far_radius: float = 0.0            # PLY: sphere of far points (m); 0: automatic
     ply_binary: bool = True                # PLY: binary (else ASCII)
 
     def validate(self) -> None:
+        from mvba.io.colmap import ExportOptions
+
         if self.ply_far_radius < 0:
             raise ConfigError(f"ply_far_radius must be >= 0, found {self.ply_far_radius}")
+        ExportOptions(far_points=self.far_points).validate()
 
 
 def export_kind(fmt: str) -> str:
@@ -567,7 +573,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
     `OutputError` before anything is written when `out` is the workspace's model.npz or
     rig.yaml or a folder holding them (with `overwrite` it would replace the workspace)."""
     from mvba.io.atomic import check_not_over_inputs
-    from mvba.io.colmap import HandoverOptions, write_colmap
+    from mvba.io.colmap import ExportOptions, HandoverOptions, write_colmap
 
     cfg = config or ExportConfig()
     cfg.validate()
@@ -585,7 +591,8 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
                               far_point_distance=cfg.far_point_distance,
                               max_ray_angle_deg=cfg.max_ray_angle_deg)
         info = write_colmap(model, out, text=(fmt == "colmap-text"), options=opt,
-                            overwrite=overwrite)
+                            overwrite=overwrite,
+                            export=ExportOptions(far_points=cfg.far_points))
         return out, info
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; format {fmt} writes a file")

@@ -67,6 +67,7 @@ __all__ = [
     "HandoverOptions", "Handover", "LEFT_OUT_REASONS", "to_colmap", "read_back",
     "to_colmap_rigid", "from_colmap_rigid", "rig_to_colmap", "write_colmap", "read_colmap",
     "image_poses", "split_image_name", "native_output_captured", "colmap_rig_frame_offset",
+    "ExportOptions", "FAR_POINTS_SIDECAR", "finish_export",
 ]
 
 #: Why an observation was not handed to COLMAP, in the order the checks are applied.
@@ -585,15 +586,132 @@ def image_poses(rec) -> dict[str, Rigid3]:
     return out
 
 
+# ---------------------------------------------------------------------------- export
+#: Sidecar of a COLMAP export: the far points and points at infinity, where and why.
+FAR_POINTS_SIDECAR = "far_points.json"
+
+FAR_POINTS_WHY = (
+    "COLMAP has no points at infinity, and a far point's depth is unobservable: a viewer that "
+    "fits the view to such points shows the map as a dot. 'at_infinity': the model holds only a "
+    "direction (Xh = 0); 'far_finite': farther than far_point_distance_m from the centre of the "
+    "exported rig positions.")
+
+KEYFRAME_OBSERVATIONS_NOTE = (
+    "model.npz keeps the observations of keyframes only (those the bundle adjustment used); "
+    "the other registered frame sets are exported with their poses and images without "
+    "keypoints: their tracked features are not stored in the model, and none are invented.")
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What a COLMAP export (`mvba export`) adds to the hand-over (`finish_export`).
+
+    ``far_points``: "leave_out" (default) removes far points and points at infinity from the
+    model and lists them in the sidecar `FAR_POINTS_SIDECAR`; "sphere" keeps them on the sphere
+    of `HandoverOptions.far_point_radius` (coloured `mvba.io.ply.FAR_COLOUR`) and lists their
+    point3D ids in the sidecar. Every written point gets points.ply's colour and its mean
+    reprojection error (`pycolmap.Reconstruction.update_point_3d_errors`)."""
+    far_points: Literal["leave_out", "sphere"] = "leave_out"
+
+    def validate(self) -> None:
+        from mvba.errors import ConfigError
+
+        if self.far_points not in ("leave_out", "sphere"):
+            raise ConfigError(f"far_points must be 'leave_out' or 'sphere', found "
+                              f"{self.far_points!r}")
+
+
+def _far_point_records(model, ho: Handover) -> list[dict]:
+    """One JSON record per handed-over far point: id, kind, world direction, distance."""
+    rows = ho.points[ho.far[ho.points]] if len(ho.points) else np.zeros(0, int)
+    X = model.points[rows]
+    inf = model.at_infinity()[rows]
+    rel = np.where(inf[:, None], X[:, :3], X[:, :3] / np.where(inf, 1.0, X[:, 3])[:, None]
+                   - ho.centre)
+    unit = _unit(rel)
+    rec = ho.reconstruction
+    out = []
+    for k, p in enumerate(rows.tolist()):
+        pt = rec.points3D[p + 1]
+        out.append({"point3D_id": p + 1, "track_id": int(model.point_ids[p]),
+                    "kind": "at_infinity" if inf[k] else "far_finite",
+                    "direction_world": [float(v) for v in unit[k]],
+                    "distance_m": None if inf[k] else float(np.linalg.norm(rel[k])),
+                    "observations": int(pt.track.length()),
+                    "xyz_on_sphere": [float(v) for v in pt.xyz]})
+    return out
+
+
+def _colour_points(model, rec) -> None:
+    """Give every point3D its colour in points.ply (`mvba.io.ply.point_cloud_arrays`)."""
+    from mvba.io.ply import point_cloud_arrays
+
+    _, col, _, rows = point_cloud_arrays(model)
+    by_row = dict(zip(rows.tolist(), col))
+    for pid in rec.point3D_ids():
+        rec.points3D[pid].color = by_row[int(pid) - 1]
+
+
+def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dict]:
+    """Make `ho.reconstruction` a model COLMAP's tools show truthfully; returns (summary
+    additions, sidecar JSON). Far points are removed or kept flagged (`ExportOptions`), then
+    colours and per-point mean reprojection errors are filled."""
+    export.validate()
+    rec = ho.reconstruction
+    far = _far_point_records(model, ho)
+    obs_far = sum(r["observations"] for r in far)
+    if export.far_points == "leave_out":
+        for r in far:
+            rec.delete_point3D(r["point3D_id"])
+            del r["xyz_on_sphere"]
+    _colour_points(model, rec)
+    rec.update_point_3d_errors()
+    kept = export.far_points == "sphere"
+    n_inf = sum(r["kind"] == "at_infinity" for r in far)
+    no_kp = sum(im.num_points2D() == 0 for im in rec.images.values())
+    kf = np.zeros(model.num_frames, bool)
+    kf[model.keyframes] = True
+    summary = {
+        "far_points": export.far_points, "far_points_sidecar": FAR_POINTS_SIDECAR,
+        "far_points_at_infinity": int(n_inf), "far_points_finite": int(len(far) - n_inf),
+        ("far_points_on_sphere" if kept else "far_points_left_out"): len(far),
+        "observations_of_far_points_left_out": 0 if kept else int(obs_far),
+        "points_written": int(rec.num_points3D()),
+        "observations_written": int(rec.compute_num_observations()),
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "colours": "as points.ply (mvba.io.ply: grey by height, far points light blue)",
+        "images_without_keypoints": int(no_kp),
+        "frames_without_observations": int(np.count_nonzero(
+            ~kf[ho.frames])),
+        "observations_note": KEYFRAME_OBSERVATIONS_NOTE,
+    }
+    sidecar = {"format": "mvba-far-points", "version": 1, "why": FAR_POINTS_WHY,
+               "mode": export.far_points,
+               "in_colmap_model": kept, "centre_world": [float(v) for v in ho.centre],
+               "far_point_distance_m": float(ho.options.far_point_distance),
+               "far_point_radius_m": float(ho.radius) if kept else None, "points": far}
+    return summary, sidecar
+
+
 # ---------------------------------------------------------------------------- files
 def write_colmap(model, folder: str | Path, text: bool = False,
-                 options: HandoverOptions | None = None, overwrite: bool = False) -> dict:
+                 options: HandoverOptions | None = None, overwrite: bool = False,
+                 export: ExportOptions | None = None) -> dict:
     """Write the model as a COLMAP sparse model (binary ``*.bin`` or text ``*.txt``: cameras,
     images, points3D, rigs, frames) into `folder`, atomically. Returns `Handover.report()`.
-    Default frames: every registered frame set (the full trajectory)."""
+    Default frames: every registered frame set (the full trajectory). With `export`
+    (`mvba export`): far points per `ExportOptions`, colours, errors and the sidecar
+    `FAR_POINTS_SIDECAR`, the summary extended (`finish_export`)."""
+    import json
+
     opt = options or HandoverOptions(frames="registered")
     ho = to_colmap(model, opt)
-    from mvba.io.atomic import atomic_dir
+    report = ho.report()
+    sidecar = None
+    if export is not None:
+        extra, sidecar = finish_export(model, ho, export)
+        report.update(extra)
+    from mvba.io.atomic import atomic_dir, atomic_write_text
 
     with atomic_dir(folder, overwrite=overwrite, kind="colmap") as tmp:
         try:
@@ -603,7 +721,9 @@ def write_colmap(model, folder: str | Path, text: bool = False,
                 ho.reconstruction.write_binary(str(tmp))
         except Exception as e:  # pycolmap raises RuntimeError/ValueError variants
             raise OutputError(f"{folder}: pycolmap could not write the model ({e})") from None
-    return ho.report()
+        if sidecar is not None:
+            atomic_write_text(tmp / FAR_POINTS_SIDECAR, json.dumps(sidecar, indent=1) + "\n")
+    return report
 
 
 def read_colmap(folder: str | Path):
