@@ -312,3 +312,103 @@ def test_batch_handover_wide_rays_and_shifted_world_round_trip(model):
     rows = ho.points[inf[ho.points]]
     r = np.linalg.norm([rec.points3D[int(p) + 1].xyz for p in rows], axis=1)
     np.testing.assert_allclose(r, 1e12, rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------- mvba export
+def _export_workspace(model, tmp_path):
+    """A workspace like the sample's with one finite point moved 5 km out (a far finite one)."""
+    X = model.points.copy()
+    fin = np.flatnonzero(~model.at_infinity())
+    centre = model.world_from_rig_positions()[model.registered].mean(axis=0)
+    r = int(fin[0])
+    Y = X[r, :3] / X[r, 3]
+    Xn = np.r_[centre + 5.0e3 * (Y - centre) / np.linalg.norm(Y - centre), 1.0]
+    X[r] = Xn / np.linalg.norm(Xn)
+    m = replace(model, points=X)
+    ws = tmp_path / "ws"
+    m.save(ws)
+    return m, ws, r, centre
+
+
+def _mvba_mean_error(model, rec) -> tuple[float, dict]:
+    """COLMAP's mean reprojection error (mean over points of each point's mean pixel error),
+    recomputed with mvba's camera models and model poses from the written keypoints."""
+    C = len(model.rig)
+    per_point = {}
+    for pid in rec.point3D_ids():
+        pt = rec.points3D[pid]
+        errs = []
+        for el in pt.track.elements:
+            f, c = divmod(el.image_id - 1, C)
+            kp = np.asarray(rec.images[el.image_id].points2D[el.point2D_idx].xy) - 0.5
+            X_cam = (model.rig.cameras[c].cam_from_rig @ model.rig_from_world(f)).apply(
+                np.asarray(pt.xyz)[None])
+            px, _ = model.rig.cameras[c].camera.project(X_cam)
+            errs.append(np.linalg.norm(px[0] - kp))
+        per_point[int(pid)] = float(np.mean(errs))
+    return float(np.mean(list(per_point.values()))), per_point
+
+
+@pytest.mark.parametrize("fmt", ["colmap", "colmap-text"])
+def test_export_is_truthful_in_pycolmap(model, tmp_path, fmt):
+    """Issue 16 item 6: errors filled (pycolmap's mean = mvba's), no unflagged far point,
+    points.ply's colours, far points and points at infinity in the sidecar, counts stated."""
+    import json
+
+    from mvba.compare import ExportConfig, export
+    from mvba.io.colmap import FAR_POINTS_SIDECAR
+    from mvba.io.ply import point_cloud_arrays, read_ply, write_ply
+
+    m, ws, r_far, centre = _export_workspace(model, tmp_path)
+    ply = tmp_path / "points.ply"
+    write_ply(m, ply)
+    _, ply_col, _ = read_ply(ply)
+    rows = point_cloud_arrays(m)[3]
+    ply_colour = {int(p) + 1: np.asarray(ply_col[k]) for k, p in enumerate(rows)}
+    n_inf = int(m.at_infinity().sum())
+    bound = 1.0e3
+    for mode in ("leave_out", "sphere"):
+        out = tmp_path / f"{fmt}_{mode}"
+        _, info = export(ws, fmt, out, ExportConfig(far_points=mode, far_point_radius=2.0e4,
+                                                    far_point_distance=bound))
+        rec = read_colmap(out)
+        side = json.loads((out / FAR_POINTS_SIDECAR).read_text())
+        flagged = {p["point3D_id"] for p in side["points"]}
+        kinds = {p["point3D_id"]: p["kind"] for p in side["points"]}
+        assert kinds[r_far + 1] == "far_finite" and abs(
+            next(p for p in side["points"] if p["point3D_id"] == r_far + 1)["distance_m"]
+            - 5.0e3) < 1e-6
+        assert sum(k == "at_infinity" for k in kinds.values()) == n_inf > 0
+        assert info["far_points_at_infinity"] == n_inf and info["far_points_finite"] == 1
+        # errors: every point has one; pycolmap's mean = mvba's own within 1e-6 px
+        errors = {int(p): rec.points3D[p].error for p in rec.point3D_ids()}
+        assert min(errors.values()) >= 0.0
+        mean_mvba, per_point = _mvba_mean_error(m, rec)
+        assert 0.1 < mean_mvba < 100.0
+        assert abs(rec.compute_mean_reprojection_error() - mean_mvba) < 1e-6
+        assert abs(info["mean_reprojection_error_px"] - mean_mvba) < 1e-6
+        assert max(abs(errors[p] - e) for p, e in per_point.items()) < 1e-6
+        # no point beyond the bound unless flagged; flagged ones on the chosen sphere
+        dist = {int(p): np.linalg.norm(rec.points3D[p].xyz - centre) for p in rec.point3D_ids()}
+        beyond = {p for p, d in dist.items() if d > bound}
+        if mode == "leave_out":
+            assert not beyond and not (flagged & set(dist)) and side["in_colmap_model"] is False
+            assert info["far_points_left_out"] == len(flagged) == n_inf + 1
+            assert rec.num_points3D() == info["points_written"] == \
+                info["points_handed_over"] - len(flagged)
+        else:
+            assert beyond == flagged and len(flagged) == n_inf + 1
+            np.testing.assert_allclose([dist[p] for p in flagged], 2.0e4, rtol=1e-9)
+            assert info["far_points_on_sphere"] == len(flagged)
+        # colours: non-zero and those of points.ply
+        for p in rec.point3D_ids():
+            col = np.asarray(rec.points3D[p].color)
+            assert col.min() > 0
+            np.testing.assert_array_equal(col, ply_colour[int(p)])
+        # keyframe-only observations said plainly, counted
+        assert info["observations_written"] == rec.compute_num_observations()
+        no_kp = sum(im.num_points2D() == 0 for im in rec.images.values())
+        non_kf = len(set(np.flatnonzero(m.registered)) - set(m.keyframes.tolist()))
+        assert info["images_without_keypoints"] == no_kp == non_kf * len(m.rig) > 0
+        assert info["frames_without_observations"] == non_kf
+        assert "keyframes only" in info["observations_note"]

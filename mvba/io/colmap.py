@@ -607,8 +607,9 @@ class ExportOptions:
     """What a COLMAP export (`mvba export`) adds to the hand-over (`finish_export`).
 
     ``far_points``: "leave_out" (default) removes far points and points at infinity from the
-    model and lists them in the sidecar `FAR_POINTS_SIDECAR`; "sphere" keeps them on the sphere
-    of `HandoverOptions.far_point_radius` (coloured `mvba.io.ply.FAR_COLOUR`) and lists their
+    model and lists them in the sidecar `FAR_POINTS_SIDECAR`; "sphere" puts them (far finite
+    points too, in their direction from the centre) on the sphere of
+    `HandoverOptions.far_point_radius` (coloured `mvba.io.ply.FAR_COLOUR`) and lists their
     point3D ids in the sidecar. Every written point gets points.ply's colour and its mean
     reprojection error (`pycolmap.Reconstruction.update_point_3d_errors`)."""
     far_points: Literal["leave_out", "sphere"] = "leave_out"
@@ -638,7 +639,7 @@ def _far_point_records(model, ho: Handover) -> list[dict]:
                     "direction_world": [float(v) for v in unit[k]],
                     "distance_m": None if inf[k] else float(np.linalg.norm(rel[k])),
                     "observations": int(pt.track.length()),
-                    "xyz_on_sphere": [float(v) for v in pt.xyz]})
+                    "xyz_on_sphere": [float(v) for v in ho.centre + ho.radius * unit[k]]})
     return out
 
 
@@ -660,10 +661,12 @@ def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dic
     rec = ho.reconstruction
     far = _far_point_records(model, ho)
     obs_far = sum(r["observations"] for r in far)
-    if export.far_points == "leave_out":
-        for r in far:
+    for r in far:       # on the sphere (far finite ones too), or out of the model
+        if export.far_points == "leave_out":
             rec.delete_point3D(r["point3D_id"])
             del r["xyz_on_sphere"]
+        else:
+            rec.points3D[r["point3D_id"]].xyz = np.asarray(r["xyz_on_sphere"]) - ho.origin
     _colour_points(model, rec)
     rec.update_point_3d_errors()
     kept = export.far_points == "sphere"
@@ -681,8 +684,7 @@ def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dic
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "colours": "as points.ply (mvba.io.ply: grey by height, far points light blue)",
         "images_without_keypoints": int(no_kp),
-        "frames_without_observations": int(np.count_nonzero(
-            ~kf[ho.frames])),
+        "frames_without_observations": int(np.count_nonzero(~kf[ho.frames])),
         "observations_note": KEYFRAME_OBSERVATIONS_NOTE,
     }
     sidecar = {"format": "mvba-far-points", "version": 1, "why": FAR_POINTS_WHY,
