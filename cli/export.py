@@ -52,4 +52,13 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
                 f"{info['observations_used_total']} observations; {left} left out: "
                 + ", ".join(f"{k} {v}" for k, v in info["observations_left_out_total"].items()
                             if v) + ")")
+        if "far_points" in info:
+            where = ("left out, listed in" if info["far_points"] == "leave_out"
+                     else "on the sphere, flagged in")
+            msg += (f"; mean reprojection error {info['mean_reprojection_error_px']:.3f} px; "
+                    f"{info['far_points_at_infinity']} points at infinity and "
+                    f"{info['far_points_finite']} far points {where} "
+                    f"{info['far_points_sidecar']}; {info['frames_without_observations']} "
+                    "non-keyframe frame sets have poses but no keypoints (model.npz keeps "
+                    "keyframe observations only)")
     click.echo(msg)

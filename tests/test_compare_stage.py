@@ -155,7 +155,10 @@ def test_export_every_format(workspace, tmp_path, fmt):
 
         rec = pycolmap.Reconstruction(str(path))
         assert rec.num_frames() == int(est.registered.sum())
-        assert rec.num_points3D() == info["points_handed_over"]
+        # far points and points at infinity are left out (listed in far_points.json)
+        assert rec.num_points3D() == info["points_written"] == \
+            info["points_handed_over"] - info["far_points_left_out"]
+        assert info["far_points_left_out"] == int(est.at_infinity().sum()) > 0
     elif fmt == "ply":
         import open3d as o3d
 
