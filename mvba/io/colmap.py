@@ -56,7 +56,7 @@ from typing import Iterator, Literal
 
 import numpy as np
 
-from mvba.errors import InputError, OutputError
+from mvba.errors import DiskFullError, InputError, OutputError
 from mvba.geometry import Rigid3
 from mvba.io.atomic import sigint_deferred
 from mvba.rig import Rig, RigCamera
@@ -723,8 +723,11 @@ def write_colmap(model, folder: str | Path, text: bool = False,
                 ho.reconstruction.write_binary(str(tmp))
         except Exception as e:  # pycolmap raises RuntimeError/ValueError variants
             raise OutputError(f"{folder}: pycolmap could not write the model ({e})") from None
-        if sidecar is not None:
-            atomic_write_text(tmp / FAR_POINTS_SIDECAR, json.dumps(sidecar, indent=1) + "\n")
+        if sidecar is not None:     # a full disk is reported for the model, as for its files
+            try:
+                atomic_write_text(tmp / FAR_POINTS_SIDECAR, json.dumps(sidecar, indent=1) + "\n")
+            except DiskFullError:
+                raise DiskFullError(tmp) from None
     return report
 
 
