@@ -803,8 +803,8 @@ def test_ctrl_c_at_random_moments_gives_the_previous_result_or_the_new_one(tmp_p
             assert "Traceback" not in err and not message_lines(err), err[-3000:]
             if kind == "export":
                 assert sorted(p.name for p in out.iterdir()) == [
-                    ".mvba-output.json", "cameras.txt", "frames.txt", "images.txt",
-                    "points3D.txt", "rigs.txt"]
+                    ".mvba-output.json", "cameras.txt", "far_points.json", "frames.txt",
+                    "images.txt", "points3D.txt", "rigs.txt"]
             else:
                 assert (ws / "comparison.json").is_file() and (ws / "batch_ceres").is_dir()
                 assert json.loads((ws / "comparison.json").read_text())["format"] == \
