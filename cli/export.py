@@ -48,8 +48,10 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
     msg = f"exported {fmt} -> {path}"
     if fmt.startswith("colmap"):
         left = sum(info["observations_left_out_total"].values())
-        msg += (f" ({info['frames_handed_over']} frames, {info['points_handed_over']} points, "
-                f"{info['observations_used_total']} observations; {left} left out: "
+        points = info.get("points_written", info["points_handed_over"])
+        obs = info.get("observations_written", info["observations_used_total"])
+        msg += (f" ({info['frames_handed_over']} frames, {points} points, "
+                f"{obs} observations; {left} left out: "
                 + ", ".join(f"{k} {v}" for k, v in info["observations_left_out_total"].items()
                             if v) + ")")
         if "far_points" in info:
@@ -58,7 +60,10 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
             msg += (f"; mean reprojection error {info['mean_reprojection_error_px']:.3f} px; "
                     f"{info['far_points_at_infinity']} points at infinity and "
                     f"{info['far_points_finite']} far points {where} "
-                    f"{info['far_points_sidecar']}; {info['frames_without_observations']} "
+                    f"{info['far_points_sidecar']}"
+                    + (f" (their {info['observations_of_far_points_left_out']} observations "
+                       "out too)" if info["far_points"] == "leave_out" else "") + "; "
+                    f"{info['frames_without_observations']} "
                     "non-keyframe frame sets have poses but no keypoints (model.npz keeps "
                     "keyframe observations only)")
     click.echo(msg)
