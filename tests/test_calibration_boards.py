@@ -125,7 +125,7 @@ def _render_and_calibrate(tmp_path, target: str, frames: int) -> dict:
     from tests._cli import REPO
 
     out = tmp_path / target
-    cfg = override(load_simulate_config("sample_calib"),
+    cfg = override(load_simulate_config("calib_chessboard"),
                    {"frames": frames, "rig.preset": "stereo2", "calibration.target": target})
     simulate(cfg, out)
     calibrate(CalibrationConfig(), out, REPO / "configs" / "targets" / f"{target}.yaml",

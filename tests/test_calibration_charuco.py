@@ -33,7 +33,7 @@ SEED = 3
 
 @pytest.fixture(scope="module")
 def charuco_set(tmp_path_factory):
-    cfg = override(load_simulate_config("sample_calib"), {
+    cfg = override(load_simulate_config("calib_chessboard"), {
         "frames": FRAMES, "seed": SEED, "rig.preset": "stereo2",
         "calibration.target": "charuco_10x7", "calibration.min_visible_fraction": 0.6})
     data = simulate(cfg, tmp_path_factory.mktemp("charuco") / "set")
