@@ -42,6 +42,9 @@ ba:  # incremental/batch BA
   batch_tolerance: 1.0e-10  # batch stops when the relative cost decrease is below this
   schur_bucket: 8  # points grouped by first/last keyframe // this for the Schur GEMMs
   blas_threads: 1  # BLAS threads for the dense algebra (None: library default)
+  pose_wildfire_threshold: 0.001  # pose back-substitution stops below this change (sigma)
+  profile_chunk: 32  # keyframes per dense chunk of the profile Cholesky
+  reduced_system: profile  # profile (block profile, partial re-factorisation) or dense (reference)
 ba_gate_sigma: 12.0  # rays farther from their prediction (Mahalanobis) skip the BA
 final_updates: 3  # extra incremental updates (no new factors) at the end
 final_relin_threshold: 0.2  # ... with this re-linearisation threshold (sigma)

@@ -22,7 +22,8 @@ class KeyframeConfig:
     """When a frame set becomes a keyframe (any criterion suffices)."""
     min_distance: float = 1.0             # rig moved at least this far since the last keyframe (m)
     min_rotation_deg: float = 15.0        # or turned at least this much (degrees)
-    min_mapped_tracks: int = 40           # or fewer mapped tracks than this are still seen (inliers)
+    # or fewer mapped tracks than this are still seen (inliers)
+    min_mapped_tracks: int = 40
     min_mapped_fraction: float = 0.3      # or fewer than this fraction of the last keyframe's count
     max_frames: int = 0                   # or this many frame sets passed (0: no limit)
 

@@ -110,7 +110,8 @@ class ReconstructConfig:
     resection: ResectionConfig = field(default_factory=ResectionConfig)  # per frame set
     intersection: IntersectionConfig = field(default_factory=IntersectionConfig)  # new points
     ba: SolverOptions = field(default_factory=SolverOptions)            # incremental/batch BA
-    ba_gate_sigma: float = 12.0           # rays farther from their prediction (Mahalanobis) skip the BA
+    # rays farther from their prediction (Mahalanobis) skip the BA
+    ba_gate_sigma: float = 12.0
     final_updates: int = 3                # extra incremental updates (no new factors) at the end
     final_relin_threshold: float = 0.2    # ... with this re-linearisation threshold (sigma)
     batch: bool = True                    # also run the batch mode of the solver (inc vs batch)
@@ -376,7 +377,8 @@ class _Pipeline:
                                       inliers=int(ok.sum()), iterations=0)
             keep = ok[local]
             self._add_new_points(ut[ok], res.X[ok], np.zeros(3), sel[keep],
-                                 np.full(int(keep.sum()), k), np.searchsorted(ut[ok], self.tix[sel[keep]]))
+                                 np.full(int(keep.sum()), k),
+                                 np.searchsorted(ut[ok], self.tix[sel[keep]]))
             # the frame's other rows become pending observations of keyframe 0
             rest = rows[self.state[self.tix[rows]] == 0]
             self._add_pending(rest, k)
@@ -952,7 +954,7 @@ def _flush(P: _Pipeline, cfg: ReconstructConfig) -> list[dict]:
     online_threshold = solver.opt.relin_threshold
     solver.opt.relin_threshold = min(online_threshold, cfg.final_relin_threshold)
     try:
-        for i in range(cfg.final_updates):
+        for _ in range(cfg.final_updates):
             st = solver.update(robust_recheck=True)
             flush.append(dict(time_s=st.time_s, relinearized_variables=st.relinearized_variables,
                               affected_points=st.affected_points))
@@ -1019,8 +1021,9 @@ def _merge_segments(segs: list[_Pipeline], kept: list[int], main: int, cfg: Reco
             segs[0].warn(f"map lost before frame set {e['first_frame']}; new map segment "
                          f"{e['segment']} from frame set {e['init_frame']} ({e['registered']} "
                          f"frame sets registered" + ("" if e["kept"] else ", dropped") + ")")
-        segs[0].warn(f"the model holds map segment {main} (frame sets {segments[main]['first_frame']}"
-                     f"..{segments[main]['last_frame']}); report.json 'segments' has the others")
+        seg = segments[main]
+        segs[0].warn(f"the model holds map segment {main} (frame sets {seg['first_frame']}"
+                     f"..{seg['last_frame']}); report.json 'segments' has the others")
     return segments, models, frame_stats
 
 
@@ -1083,12 +1086,11 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
                 point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
                                      "at infinity (|Xh| <= infinity_k sigma)",
                 points_at_infinity=int(at_inf[keep].sum()))
+    registered = np.array([fi["registered"] for fi in P.frame_info])
     model = SparseModel(
         rig=P.rig, frame_names=list(P.tracks.frame_names), timestamps=P.tracks.timestamps,
-        rig_from_world_R=np.where(np.array([fi["registered"] for fi in P.frame_info])[:, None, None],
-                                  P.R, np.nan),
-        rig_from_world_t=np.where(np.array([fi["registered"] for fi in P.frame_info])[:, None],
-                                  P.t, np.nan),
+        rig_from_world_R=np.where(registered[:, None, None], P.R, np.nan),
+        rig_from_world_t=np.where(registered[:, None], P.t, np.nan),
         keyframes=kf_frames, point_ids=track_of_point[rows_out], points=Xw[rows_out],
         obs_frame=kf_frames[f.kf[:f.n][fa]], obs_camera=f.cam[:f.n][fa],
         obs_point=new_index[f.pt[:f.n][fa]], obs_pixel=P.tracks.pixel[factor_rows[fa]],

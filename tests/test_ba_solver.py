@@ -45,7 +45,8 @@ def _problem(n_poses=8, n_points=250, frac_inf=0.15, seed=0, outlier_frac=0.0):
     R, t = _poses(n_poses, seed=seed)
     n_inf = int(frac_inf * n_points)
     P = np.column_stack([rng.uniform(-5, 5 + n_poses, n_points - n_inf),
-                         rng.choice([-1, 1], n_points - n_inf) * rng.uniform(4, 12, n_points - n_inf),
+                         rng.choice([-1, 1], n_points - n_inf)
+                         * rng.uniform(4, 12, n_points - n_inf),
                          rng.uniform(-2, 8, n_points - n_inf)])
     d = rng.normal(size=(n_inf, 3))
     d[:, 2] = np.abs(d[:, 2]) + 0.2
@@ -536,7 +537,7 @@ def _random_refactorisation_sequences(ProfileCholesky):
         fixed = np.zeros(0, bool)
         rhs = np.zeros((0, 6))
         partial_rows = []
-        for step in range(60):
+        for _ in range(60):
             _random_profile_step(pc, rng, 45, 5)
             n = pc.n
             while len(D) < n:
@@ -557,7 +558,7 @@ def _random_refactorisation_sequences(ProfileCholesky):
             full.first, full.off = pc.first.copy(), pc.off.copy()
             full.used, full.W = pc.used, pc.W.copy()
             full.L = np.zeros_like(pc.L)
-            xf = full.solve(D, rhs, fixed)
+            full.solve(D, rhs, fixed)
             lens = np.arange(n) - pc.first + 1
             idx = full._ranges(pc.off, lens)
             scale = np.abs(full.L[idx]).max()

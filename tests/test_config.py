@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import pytest
+from conftest import REPO
 
 from mvba.config import load_config, override, to_dict
 from mvba.errors import ConfigError
@@ -67,3 +68,13 @@ def test_override_and_roundtrip():
     assert load_config(Outer, to_dict(cfg)) == cfg
     with pytest.raises(ConfigError, match="unknown config key 'inner.nope'"):
         override(Outer(), {"inner.nope": 1})
+
+
+def test_track_defaults_file_is_what_its_generator_writes():
+    """configs/track.yaml is generated from mvba/tracking/config.py (field comments at the end
+    of a field's line or on the lines above it): the two never drift apart."""
+    from mvba.tracking.config import defaults_yaml
+
+    text = (REPO / "configs" / "track.yaml").read_text(encoding="utf-8")
+    assert defaults_yaml() == text, ("regenerate: python -m mvba.tracking.config > "
+                                     "configs/track.yaml")

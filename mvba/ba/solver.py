@@ -1,4 +1,5 @@
-"""Ray bundle adjustment of a camera rig with homogeneous points: incremental (iSAM2-style) and batch.
+"""Ray bundle adjustment of a camera rig with homogeneous points: incremental (iSAM2-style) and
+batch.
 
 Unknowns: keyframe rig poses ``rig_from_world`` (SE(3), left perturbation ``xi = [omega, v]``,
 as `Rigid3.retract`) and homogeneous points ``X`` on S^3 (reduced coordinates ``dx`` (3,), as
@@ -62,18 +63,28 @@ __all__ = ["SolverOptions", "RayBundleAdjuster", "UpdateStats", "BatchStats"]
 @dataclass
 class SolverOptions:
     """Numerical options of the ray bundle adjuster (part of the reconstruct config)."""
-    robust_kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"  # IRLS kernel on whitened ray residuals
-    robust_k: float = 4.0                 # kernel constant (sigma; inliers (Rayleigh) stay at weight 1)
-    reject_sigma: float = 8.0             # factors with |residual| above this many sigma are switched off
+    # IRLS kernel on whitened ray residuals
+    robust_kernel: Literal["huber", "cauchy", "tukey", "none"] = "huber"
+    # kernel constant (sigma; inliers (Rayleigh) stay at weight 1)
+    robust_k: float = 4.0
+    # factors with |residual| above this many sigma are switched off
+    reject_sigma: float = 8.0
     readmit_sigma: float = 4.0            # a switched-off factor comes back below this many sigma
-    relin_threshold: float = 0.5          # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
-    wildfire_threshold: float = 0.05      # back-substitute points of poses whose update changed by > this (sigma)
-    max_iterations_per_update: int = 1    # re-linearise + solve rounds per incremental update (iSAM2: 1)
-    min_point_conditioning: float = 1e-12  # H_ll eigenvalue ratio below which a point is singular (off)
+    # re-linearise a variable when delta moves its rays by > this (sigma, RMS)
+    relin_threshold: float = 0.5
+    # back-substitute points of poses whose update changed by > this (sigma)
+    wildfire_threshold: float = 0.05
+    # re-linearise + solve rounds per incremental update (iSAM2: 1)
+    max_iterations_per_update: int = 1
+    # H_ll eigenvalue ratio below which a point is singular (off)
+    min_point_conditioning: float = 1e-12
     batch_max_iterations: int = 50        # Levenberg-Marquardt iterations of the batch mode
-    batch_tolerance: float = 1e-10        # batch stops when the relative cost decrease is below this
-    schur_bucket: int = 8                 # points grouped by first/last keyframe // this for the Schur GEMMs
-    blas_threads: int | None = 1          # BLAS threads for the dense algebra (None: library default)
+    # batch stops when the relative cost decrease is below this
+    batch_tolerance: float = 1e-10
+    # points grouped by first/last keyframe // this for the Schur GEMMs
+    schur_bucket: int = 8
+    # BLAS threads for the dense algebra (None: library default)
+    blas_threads: int | None = 1
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
@@ -181,7 +192,8 @@ class RayBundleAdjuster:
 
     Parameters
     ----------
-    cam_from_rig_R : (C, 3, 3) rotations and `cam_from_rig_t` (C, 3) translations (m) of the cameras.
+    cam_from_rig_R : (C, 3, 3) rotations and `cam_from_rig_t` (C, 3) translations (m) of the
+        cameras.
     options : SolverOptions.
 
     Usage: `add_pose` / `add_points` / `add_factors`, then `update()` once per keyframe; read
@@ -199,7 +211,8 @@ class RayBundleAdjuster:
             "dp_ref": ((6,), float, 0.0), "H": ((6, 6), float, 0.0), "g": ((6,), float, 0.0),
             "nf": ((), np.int64, 0), "fixed": ((), bool, False)})
         self.points = _Grow({
-            "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0), "H": ((3, 3), float, 0.0),
+            "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0),
+            "H": ((3, 3), float, 0.0),
             "g": ((3,), float, 0.0), "Linv": ((3, 3), float, 0.0), "z": ((3,), float, 0.0),
             "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False)})
         self.factors = _Grow({
@@ -259,7 +272,8 @@ class RayBundleAdjuster:
 
     def add_pose(self, rig_from_world_R: np.ndarray, rig_from_world_t: np.ndarray,
                  fixed: bool | None = None) -> int:
-        """Add a keyframe pose (initial value); the first pose is fixed (gauge). Returns its index."""
+        """Add a keyframe pose (initial value); the first pose is fixed (gauge). Returns its
+        index."""
         k = self.poses.n
         self.poses.append(1)
         self.poses.R[k] = rig_from_world_R
@@ -475,8 +489,8 @@ class RayBundleAdjuster:
         gl = _scatter_sum(la, _wAte(w, Al, f.e[act]), len(pts))
         nf = np.bincount(la, minlength=len(pts))
         lam, V = np.linalg.eigh(Hll)
-        good = (nf >= 2) & (lam[:, 0] > self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)) \
-            & (lam[:, 2] > 0)
+        floor = self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)
+        good = (nf >= 2) & (lam[:, 0] > floor) & (lam[:, 2] > 0)
         lam_safe = np.where(good[:, None], lam, 1.0)
         Linv = np.swapaxes(V, 1, 2) / np.sqrt(lam_safe)[:, :, None]      # Linv^T Linv = H^-1
         Linv[~good] = 0.0
@@ -543,7 +557,7 @@ class RayBundleAdjuster:
             col[sel] = np.arange(len(sel))
             bucket_of[sel] = b_i
         side_data = []
-        for sgn, pk, pl, Bp, zz, ok in sides:
+        for _sgn, pk, pl, Bp, zz, ok in sides:
             bo = bucket_of[pl]
             o = np.argsort(bo, kind="stable")
             side_data.append((pk[o], pl[o], Bp[o], np.searchsorted(bo[o], np.arange(nbk + 1)),
@@ -689,7 +703,7 @@ class RayBundleAdjuster:
 
     def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False) -> None:
         f, p, q = self.factors, self.poses, self.points
-        K, P, F = p.n, q.n, f.n
+        K, F = p.n, f.n
         tm = st.times
         t0 = time.perf_counter()
         # 1. variables to re-linearise (from the current delta); points: only those whose

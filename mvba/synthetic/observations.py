@@ -40,8 +40,9 @@ from mvba.synthetic.rigs import rig_preset
 from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
 from mvba.tracking.store import Tracks, rig_fingerprint
 
-__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations", "evaluate_against_truth",
-           "KeyframeSequenceConfig", "KeyframeSequence", "simulate_keyframe_observations"]
+__all__ = ["ObservationConfig", "SyntheticSequence", "simulate_observations",
+           "evaluate_against_truth", "KeyframeSequenceConfig", "KeyframeSequence",
+           "simulate_keyframe_observations"]
 
 
 @dataclass
@@ -72,7 +73,8 @@ class ObservationConfig:
         if self.frames < 2:
             raise ConfigError(f"frames must be >= 2, found {self.frames}")
         if not 0.0 <= self.infinity_fraction < 1.0:
-            raise ConfigError(f"infinity_fraction must be in [0, 1), found {self.infinity_fraction}")
+            raise ConfigError("infinity_fraction must be in [0, 1), found "
+                              f"{self.infinity_fraction}")
         if not 0.0 <= self.outlier_fraction < 1.0:
             raise ConfigError(f"outlier_fraction must be in [0, 1), found {self.outlier_fraction}")
         if not 0.0 < self.track_survival <= 1.0:

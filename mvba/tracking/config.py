@@ -240,16 +240,26 @@ def defaults_yaml() -> str:
 
     src = Path(__file__).read_text(encoding="utf-8").splitlines()
     comments: dict[tuple[str, str], str] = {}
-    cls = None
+    cls, above = None, []           # a field's comment: at the end of its line or above it
     for line in src:
         m = re.match(r"class (\w+)", line)
         if m:
             cls = m.group(1)
+        c = re.match(r"    # (.*)$", line)
+        if c:
+            above.append(c.group(1))
+            continue
         m = re.match(r"    (\w+): [^=]+= .*?#\s*(.*)$", line)
+        f = re.match(r"    (\w+): [^=]+= ", line)
         if m and cls:
             comments[(cls, m.group(1))] = m.group(2)
+        elif f and cls and above:
+            comments[(cls, f.group(1))] = " ".join(above)
+        above = []
 
     def fmt(v) -> str:
+        if v is None:
+            return "null"
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, (list, tuple)):
