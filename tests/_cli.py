@@ -27,6 +27,9 @@ ENTRY = [sys.executable, "-c", "from cli.main import main; main()"]
 # a log record as the CLI prints it (`logging.basicConfig` format of cli/main.py)
 LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING) [\w.]+: ")
 # temporary names of mvba.io.atomic: .NAME.XXXX.partial, .NAME.XXXX.tmp, .NAME.old, .probe
+# what a terminal delivers to mvba: the CLI handles these, an in-process run changes them
+_STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
+                      if hasattr(signal, n))
 TEMP_ENTRY = re.compile(r"^\..*\.(partial|tmp|old|probe|lock)(\..*)?$")
 
 
@@ -34,8 +37,9 @@ def run_cli(argv: list[str], warnings: bool = True) -> tuple[int, str]:
     """`mvba ARGV` in-process through the real entry point: (exit code, stderr).
 
     With `warnings`, mvba's log records of level WARNING and above (as the CLI prints them) go
-    to the same stderr. The SIGINT handler is put back afterwards (the CLI's interrupt path
-    changes it).
+    to the same stderr. The SIGINT, SIGTERM and SIGHUP handlers are put back afterwards (the
+    CLI installs its own, and ignores them once a command has succeeded: a child process
+    started later would inherit them ignored).
     """
     from cli.main import main
 
@@ -43,7 +47,8 @@ def run_cli(argv: list[str], warnings: bool = True) -> tuple[int, str]:
     handler = logging.StreamHandler(err)
     handler.setLevel(logging.WARNING)
     log = logging.getLogger("mvba")
-    old_argv, old_sigint = sys.argv, signal.getsignal(signal.SIGINT)
+    old_argv = sys.argv
+    old_handlers = {s: signal.getsignal(s) for s in _STOP_SIGNALS}
     sys.argv = ["mvba", *map(str, argv)]
     if warnings:
         log.addHandler(handler)
@@ -57,7 +62,8 @@ def run_cli(argv: list[str], warnings: bool = True) -> tuple[int, str]:
     finally:
         sys.argv = old_argv
         log.removeHandler(handler)
-        signal.signal(signal.SIGINT, old_sigint)
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
     return code, err.getvalue()
 
 
@@ -72,8 +78,9 @@ def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
     its own (its pid is the group's id: `os.killpg(p.pid, SIGINT)` is a terminal's Ctrl-C,
     which reaches mvba's worker processes too).
 
-    SIGINT back to its default in the child, as in a terminal: a test run started in the
-    background by a non-interactive shell inherits SIGINT ignored, and so would mvba.
+    SIGINT, SIGTERM and SIGHUP back to their defaults in the child, as in a terminal: a test
+    run started in the background by a non-interactive shell inherits SIGINT ignored, and an
+    in-process CLI run before may have left the others ignored; so would mvba.
     """
     err = open(err_path, "w")
     try:
@@ -85,7 +92,9 @@ def spawn(argv: list[str], err_path: Path) -> subprocess.Popen:
 
 
 def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    """Child-process set-up: SIGINT, SIGTERM and SIGHUP at their defaults, as in a terminal."""
+    for s in _STOP_SIGNALS:
+        signal.signal(s, signal.SIG_DFL)
 
 
 def message_lines(stderr: str) -> list[str]:
