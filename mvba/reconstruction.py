@@ -1245,6 +1245,9 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
     if gt is not None:
         evaluation = evaluate_against_groundtruth(result.model, *gt, result.scale_arbitrary,
                                                   frame=gt_frame)
+        matched = np.isfinite(gt[1]).all(axis=1)        # matched by timestamp (NaN: no truth)
+        evaluation["groundtruth_coverage"] = {"matched_frame_sets": int(matched.sum()),
+                                              "frame_sets": int(len(matched))}
         for seg, seg_model in zip(result.segments, result.segment_models):
             if seg_model is not None:       # another map segment: its own alignment
                 seg["evaluation"] = evaluate_against_groundtruth(seg_model, *gt,

@@ -215,6 +215,8 @@ def test_stage_outputs_are_readable_and_agree(workspace):
     assert all(p["sigma_direction_mrad"] > 0 for p in pinf["points"])
     ev = rep["evaluation"]
     assert ev["align"] == "se3" and 0 < ev["ate_rmse_percent_of_path"] < 0.2
+    assert ev["groundtruth_coverage"] == {"matched_frame_sets": m.num_frames,
+                                          "frame_sets": m.num_frames}
     assert rep["scale_arbitrary"] is False
     assert len(rep["keyframes"]) == len(m.keyframes) and len(rep["frames"]) == m.num_frames
     assert Rig.load(out / "rig.yaml").names == seq.rig.names
