@@ -112,11 +112,12 @@ def test_mvba_run_uses_its_calibration_and_evaluates_in_camera_0(sample_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 12 items 1-2: main's Ceres batch drops the prior "
-                   "of cam2's cam_from_rig (Baarda w on a parameter the flight does not "
-                   "determine) and its translation drifts 0.94 mm: ATE 0.079 %, scale +0.23 % "
-                   "(docs/calibration.md, 'The sample calibration set'); remove this mark when "
-                   "the batch meets the targets")
+@pytest.mark.xfail(strict=True, reason="issue 12: the Ceres batch meets ATE (0.017 %) and scale "
+                   "(-0.030 %) but holds the rotations the 6-keyframe flight does not determine "
+                   "at the calibration, whose sigma is ~1.4x optimistic on the room set: "
+                   "cam1/cam2/cam3 rotation about x 2.3 / 2.4 / 4.5 sigma off the truth "
+                   "(0.0033 / 0.0045 / 0.0072 deg); remove this mark when they are within 2 "
+                   "sigma")
 def test_mvba_run_compare_batch_meets_issue_12_targets(sample_run):
     """Issue 12's targets after compare-batch with the user's own calibration: camera-0 ATE
     <= 0.05 % of the path, scale error <= 0.2 %, refined relative rotations within 0.01 deg
