@@ -61,18 +61,23 @@ def run_stage(group: click.Group) -> None:
     and put back before it is printed (a native library's output may have been redirected
     into a log file when the failure or the interrupt arrived, `mvba.io.colmap`).
     """
+    from mvba.io.atomic import hold_after_commit
+
     std = _save_std_fds()
     _handle_stop_signals()
     previous_hook = sys.unraisablehook
     sys.unraisablehook = _redeliver_interrupt
+    hold_after_commit(True)     # a Ctrl-C after the outputs are published: the run finishes
     try:
         try:
             code = _run(group, std)
             if code == 0:   # done, outputs complete: a Ctrl-C while Python shuts down (it
-                _ignore_sigint()    # resets its handler then) would kill it silently
+                hold_after_commit(False)    # resets its handler then) would kill it silently
+                _ignore_sigint()
         except KeyboardInterrupt:
             code = _interrupted(std)
     finally:
+        hold_after_commit(False)
         sys.unraisablehook = previous_hook
         for fd in std:
             with contextlib.suppress(OSError):

@@ -84,6 +84,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
     from mvba.compare import CompareConfig
+    from mvba.io.atomic import release_held_interrupt
 
     track_cfg = load_config(TrackConfig, cfg.track_config)
     rec_cfg = load_config(ReconstructConfig, cfg.reconstruct_config)
@@ -110,11 +111,13 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         notify("calibrate", paths["rig"])
     rig_path = stage_rig(results, sequence_dir)
 
+    release_held_interrupt()     # a Ctrl-C since the last stage's commit
     tracks_path = track(track_cfg, sequence_dir, rig_path,
                         out_dir / "tracks", overwrite=overwrite, progress=progress)
     results["track"] = tracks_path
     notify("track", tracks_path)
 
+    release_held_interrupt()     # a Ctrl-C since the last stage's commit
     groundtruth = sequence_dir / "groundtruth.txt"
     workspace = reconstruct(rec_cfg, tracks_path,
                             rig_path, out_dir / "reconstruction",
@@ -125,6 +128,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
 
     from mvba.compare import export
 
+    release_held_interrupt()     # a Ctrl-C since the last stage's commit
     colmap_dir = Path(workspace) / "colmap"
     if overwrite or not colmap_dir.is_dir():
         export(workspace, "colmap", colmap_dir, overwrite=True)
@@ -134,6 +138,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     if cfg.compare_batch:
         from mvba.compare import compare_batch
 
+        release_held_interrupt()     # a Ctrl-C since the last stage's commit
         if not cfg.reference:
             cmp_cfg.reference = False
         results["compare-batch"] = compare_batch(cmp_cfg, workspace, sequence_dir=sequence_dir,

@@ -450,6 +450,55 @@ def test_sigint_deferred_holds_while_other_threads_run():
         stop.set()
 
 
+def test_ctrl_c_after_the_publication_is_held_not_reported_as_nothing_written(tmp_path):
+    """The CI failure of compare-batch: a Ctrl-C that arrived while `publish` swapped the new
+    outputs in (or while the staging folder was removed after it) was delivered after the
+    swap, so the command exited 130 ("outputs ... were not written") with the new result in
+    place. With `hold_after_commit` (the CLI's setting) the signal is held from the commit on
+    and dropped when the command ends, or delivered by `release_held_interrupt` (the next
+    stage of `mvba run`); before the commit it interrupts and nothing is published."""
+    from mvba.io.atomic import (hold_after_commit, publish, release_held_interrupt,
+                                staging_dir, sigint_deferred)
+
+    handler = signal.getsignal(signal.SIGINT)
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    (ws / "result.json").write_text("previous")
+    hold_after_commit(True)
+    try:
+        with staging_dir(ws, "t") as stage:         # Ctrl-C during the clean-up after publish
+            (stage / "result.json").write_text("new")
+            publish(stage, ws, ["result.json"])
+            with sigint_deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)                        # not raised: held
+        assert (ws / "result.json").read_text() == "new"
+        assert signal.getsignal(signal.SIGINT) is not handler   # the recorder holds it
+        with pytest.raises(KeyboardInterrupt):
+            release_held_interrupt()                # the next stage: interrupted at its start
+        assert signal.getsignal(signal.SIGINT) is handler
+        with pytest.raises(KeyboardInterrupt):      # before the commit: interrupted, unchanged
+            with staging_dir(ws, "t") as stage:
+                (stage / "result.json").write_text("newer")
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+                publish(stage, ws, ["result.json"])
+        assert (ws / "result.json").read_text() == "new"
+        with staging_dir(ws, "t") as stage:         # held, then dropped when the command ends
+            (stage / "result.json").write_text("newest")
+            publish(stage, ws, ["result.json"])
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+        hold_after_commit(False)
+        assert signal.getsignal(signal.SIGINT) is handler
+        release_held_interrupt()                    # nothing held any more
+        assert (ws / "result.json").read_text() == "newest"
+        assert sorted(p.name for p in ws.iterdir()) == ["result.json"]
+    finally:
+        hold_after_commit(False)
+        signal.signal(signal.SIGINT, handler)
+
+
 def test_interrupt_line_reaches_the_original_stderr_when_descriptors_are_swapped(tmp_path):
     """The CI failure (exit 130, empty stderr): a Ctrl-C arriving while a native library's
     output is redirected into a log (`mvba.io.colmap.native_output_captured`, if its restore

@@ -70,13 +70,74 @@ def sigint_deferred() -> Iterator[None]:
         yield
         return
     pending: list[int] = []
-    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    signal.signal(signal.SIGINT, _recorder(pending))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
-        if pending:
-            old(signal.SIGINT, None)
+        if _hold.active and not getattr(old, "records_sigint", False):    # the outermost block
+            _hold.start(old, pending)       # after a commit: held on (`hold_after_commit`)
+        else:
+            signal.signal(signal.SIGINT, old)
+            if pending:
+                old(signal.SIGINT, None)
+
+
+def _recorder(pending: list[int]):
+    """A SIGINT handler that only appends the signal to `pending`."""
+    def record(signum, frame):
+        pending.append(signum)
+    record.records_sigint = True
+    return record
+
+
+class _Hold:
+    """A Ctrl-C held from a stage's commit (its outputs published as one unit) on: the stage
+    has finished, so the interrupt may no longer undo it or claim nothing was written."""
+
+    def __init__(self):
+        self.enabled = False        # set by the CLI (`hold_after_commit`)
+        self.active = False         # a commit happened; the recorder is (or will be) installed
+        self.previous = None        # the SIGINT handler to put back on `release`
+        self.pending: list[int] = []
+
+    def commit(self) -> None:
+        if self.enabled and threading.current_thread() is threading.main_thread():
+            self.active = True
+
+    def start(self, previous, pending: list[int]) -> None:
+        self.previous = previous
+        self.pending = list(pending)
+        signal.signal(signal.SIGINT, _recorder(self.pending))
+
+    def release(self, deliver: bool) -> None:
+        if not self.active:
+            return
+        self.active = False
+        if self.previous is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.previous)
+            if deliver and self.pending:
+                self.previous(signal.SIGINT, None)
+        self.previous, self.pending = None, []
+
+
+_hold = _Hold()
+
+
+def hold_after_commit(enabled: bool = True) -> None:
+    """For a command-line process: once a stage has published its outputs (`publish`,
+    `atomic_dir`), a Ctrl-C (or SIGTERM/SIGHUP routed to it) is held instead of delivered, so
+    the command finishes with exit 0 and the new result, or goes on to `release_held_interrupt`
+    (the next stage of a pipeline). Disabling drops a held interrupt and restores the handler.
+    A library caller without it gets the KeyboardInterrupt right after the publication."""
+    if not enabled:
+        _hold.release(deliver=False)
+    _hold.enabled = enabled
+
+
+def release_held_interrupt() -> None:
+    """Between two stages of one command: deliver a Ctrl-C held since the previous stage's
+    commit (KeyboardInterrupt by default: the next stage is the interrupted one)."""
+    _hold.release(deliver=True)
 
 
 def _check_parent(path: Path) -> None:
@@ -282,6 +343,7 @@ def _swap_in(tmp: Path, path: Path) -> None:
     with sigint_deferred():
         if not path.exists():
             os.replace(tmp, path)
+            _hold.commit()
             return
         old = path.with_name(f".{path.name}.old")
         shutil.rmtree(old, ignore_errors=True)
@@ -291,6 +353,7 @@ def _swap_in(tmp: Path, path: Path) -> None:
         except OSError:
             os.replace(old, path)           # put the previous result back
             raise
+        _hold.commit()
         shutil.rmtree(old, ignore_errors=True)
 
 
@@ -524,6 +587,7 @@ def publish(stage: Path, folder: Path, names: list[str]) -> list[str]:
                 if os.path.lexists(stage / n):
                     os.replace(stage / n, folder / n)
                     new.append(n)
+            _hold.commit()
         except OSError as e:
             for n in reversed(new):
                 os.replace(folder / n, stage / n)
