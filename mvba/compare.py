@@ -346,196 +346,242 @@ def _relocate(o, stage: Path, ws: Path):
     return o
 
 
+@dataclass
+class _Solved:
+    """What the solution steps of compare-batch produced, filled in step by step."""
+    solutions: dict[str, dict]            # comparison.json "solutions"
+    poses: dict[str, tuple]               # name -> rig_from_world (F,3,3), (F,3)
+    timings: dict[str, float | None]      # comparison.json "timings_s"
+    devs: dict[str, dict] = field(default_factory=dict)   # incremental minus batch, keyframes
+    calib_changes: dict | None = None     # Ceres batch: refined minus input calibration
+    ceres_res: object | None = None       # mvba.ba.colmap_batch.CeresBatchResult
+
+
 def _compare_staged(cfg: CompareConfig, model, ws: Path, stage: Path, seq: Path | None,
                     report: dict | None, progress: Callable | None) -> dict:
     """Run the solutions and comparisons; write their outputs (batch_ceres/, reference/, the
     plots; names as in the workspace) into the staging folder `stage`; return the content of
     comparison.json (paths still inside `stage`)."""
-    from mvba.ba.colmap_batch import run_ceres_batch
-    from mvba.evaluation.metrics import centres
-
     t_stage = time.perf_counter()
     steps = ["ceres batch", "mvba batch", "reference", "comparisons"]
     it = progress(steps, total=len(steps), desc="compare-batch") if progress else steps
-    solutions: dict[str, dict] = {"incremental": {
-        "status": "ok", "frames_registered": int(model.registered.sum()),
-        "keyframes": int(len(model.keyframes)), "points": int(len(model.points)),
-        "points_at_infinity": int(model.at_infinity().sum()),
-        "observations": int(len(model.obs_frame)),
-        "has_pose_covariance": model.pose_cov is not None}}
-    poses: dict[str, tuple] = {"incremental": (model.rig_from_world_R, model.rig_from_world_t)}
-    kf = model.keyframes
-    devs: dict[str, dict] = {}
-    timings: dict[str, float | None] = {}
-    timings["track_s"] = _tracks_seconds(report)
-    timings["reconstruct_s"] = ((report or {}).get("timing") or {}).get("total_s")
-    calib_changes = None
-    ceres_res = None
-    ref_res = None
+    s = _Solved(
+        solutions={"incremental": _incremental_summary(model)},
+        poses={"incremental": (model.rig_from_world_R, model.rig_from_world_t)},
+        timings={"track_s": _tracks_seconds(report),
+                 "reconstruct_s": ((report or {}).get("timing") or {}).get("total_s")})
     for step in it:
         if step == "ceres batch":
-            try:
-                ceres_res = run_ceres_batch(model, cfg.ceres,
-                                            log_path=stage / "ceres.log"
-                                            if cfg.write_models else None)
-                s = dict(ceres_res.summary)
-                solutions["ceres_batch"] = {"status": "ok", **s}
-                m = ceres_res.model
-                poses["ceres_batch"] = (m.rig_from_world_R, m.rig_from_world_t)
-                cov = m.pose_cov[kf] if m.pose_cov is not None else None
-                devs["ceres_batch"] = _deviation_entry(
-                    model, m.rig_from_world_R[kf], m.rig_from_world_t[kf], cov,
-                    "Ceres batch covariance (pycolmap, a-priori sigma0)" if cov is not None
-                    else "none (covariance not available)")
-                calib_changes = ceres_res.calibration_changes()
-                for k, v in s["times"].items():
-                    timings[f"ceres_batch_{k}"] = v
-            except MvbaError as e:
-                solutions["ceres_batch"] = {"status": "failed", "error": str(e)}
-                logger.warning("Ceres batch failed: %s", e)
+            _solve_ceres_batch(s, cfg, model, stage)
         elif step == "mvba batch":
-            if not cfg.mvba_batch:
-                solutions["mvba_batch"] = {"status": "not run", "reason": "disabled in config"}
-                continue
-            try:
-                mb = mvba_batch(model)
-            except ImportError as e:
-                solutions["mvba_batch"] = {"status": "not available",
-                                           "reason": f"mvba.ba.solver batch mode missing ({e})"}
-                continue
-            except (MvbaError, np.linalg.LinAlgError, ValueError) as e:
-                solutions["mvba_batch"] = {"status": "failed", "error": str(e)}
-                continue
-            solutions["mvba_batch"] = {"status": "ok", "solver": "mvba.ba.RayBundleAdjuster."
-                                       "solve_batch (rig fixed)", "stats": mb["stats"],
-                                       "times": mb["times"]}
-            Rf = model.rig_from_world_R.copy()
-            tf = model.rig_from_world_t.copy()
-            Rf[kf], tf[kf] = mb["R"], mb["t"]
-            poses["mvba_batch"] = (Rf, tf)
-            devs["mvba_batch"] = _deviation_entry(model, mb["R"], mb["t"], mb["pose_cov"],
-                                                  "mvba batch covariance (ray solver)")
-            timings["mvba_batch_s"] = mb["times"]["total_s"]
+            _solve_mvba_batch(s, cfg, model)
         elif step == "reference":
-            if not cfg.reference:
-                solutions["pycolmap_reference"] = {"status": "not run",
-                                                   "reason": "disabled (--no-reference)"}
-                continue
-            if seq is None:
-                solutions["pycolmap_reference"] = {
-                    "status": "not available",
-                    "reason": "no sequence folder known; pass --sequence SEQ"}
-                continue
-            from mvba.evaluation.reference import run_reference
-
-            try:
-                ref_res = run_reference(model, seq, stage / "reference", cfg.reference_pipeline)
-            except MvbaError as e:
-                solutions["pycolmap_reference"] = {"status": "failed", "error": str(e)}
-                logger.warning("pycolmap reference failed: %s", _relocate(str(e), stage, ws))
-                continue
-            solutions["pycolmap_reference"] = {"status": "ok", **ref_res.summary()}
-            for k, v in ref_res.times.items():
-                timings[f"reference_{k}"] = v
-            # aligned to mvba's frame (Sim3 on common frame sets), as the trajectory plot shows
-            from mvba.evaluation.alignment import umeyama
-            from mvba.evaluation.metrics import ate
-            both = ref_res.registered & model.registered
-            if both.sum() >= 3:
-                cr = centres(ref_res.rig_from_world_R[both], ref_res.rig_from_world_t[both])
-                ci = centres(model.rig_from_world_R[both], model.rig_from_world_t[both])
-                try:
-                    solutions["pycolmap_reference"]["vs_incremental"] = {
-                        "sim3": ate(cr, ci, "sim3"), "se3": ate(cr, ci, "se3")}
-                    sim = umeyama(cr, ci, with_scale=True)
-                    solutions["pycolmap_reference"]["aligned_to_mvba"] = sim.to_dict()
-                except MvbaError as e:
-                    solutions["pycolmap_reference"]["vs_incremental"] = {"error": str(e)}
-            poses["pycolmap_reference"] = (ref_res.rig_from_world_R, ref_res.rig_from_world_t)
-
-    # ---- ground truth
-    gt, gt_src = _groundtruth(model, seq, cfg.groundtruth_max_dt)
-    gt_entry: dict = {"available": gt is not None, "source": gt_src}
-    if gt is not None:      # compared in the frame both share (camera 0 if the rigs differ)
-        from mvba.evaluation.frames import groundtruth_frame
-        gt_frame = groundtruth_frame(gt_src, model.rig)
-        gt_entry["frame"] = gt_frame.to_dict()
-        for name, (R, t) in poses.items():
-            f = gt_frame.for_estimate_rig(ceres_res.model.rig) if name == "ceres_batch" \
-                else gt_frame
-            (R, t), (Rg, tg) = f.map_estimate(R, t), f.map_truth(*gt)
-            gt_entry[name] = {
-                "keyframes": _traj_errors(R[kf], t[kf], Rg[kf], tg[kf], cfg.rpe_delta)}
-            if name in ("incremental", "pycolmap_reference"):
-                gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, Rg, tg, cfg.rpe_delta)
-        if "ceres_batch" in gt_entry and ceres_res is not None:
-            gt_entry["ceres_batch"]["scale_error"] = _scale_error(
-                gt_entry["ceres_batch"]["keyframes"], ceres_res.summary)
-    # ---- outputs
-    written: list[str] = []
-    if ceres_res is not None and cfg.write_models:
-        from mvba.io.colmap import write_colmap
-
-        out = stage / "batch_ceres"
-        out.mkdir()
-        ceres_res.model.save(out)
-        write_colmap(ceres_res.model, out / "colmap")
-        if (stage / "ceres.log").exists():
-            (stage / "ceres.log").replace(out / "ceres.log")
-        written.append(str(ws / "batch_ceres"))
-    timings["compare_total_s"] = time.perf_counter() - t_stage
-    plots = []
-    if cfg.plots:
-        from mvba.evaluation import plots as P
-
-        if devs:
-            plots.append(P.plot_deviations(stage / "compare_deviations.png", kf,
-                                           {k: v["_dev"] for k, v in devs.items()}))
-        traj = {}
-        if gt is not None:
-            traj["ground_truth"] = centres(*gt_frame.truth_in_estimate_rig(*gt))
-        for name, (R, t) in poses.items():
-            c = centres(R, t)
-            if name == "pycolmap_reference" and "aligned_to_mvba" in \
-                    solutions["pycolmap_reference"]:
-                a = solutions["pycolmap_reference"]["aligned_to_mvba"]
-                c = a["scale"] * c @ np.asarray(a["R"]).T + np.asarray(a["t"])
-            if name in ("ceres_batch", "mvba_batch"):
-                c = np.where(np.isin(np.arange(len(c)), kf)[:, None], c, np.nan)
-            traj[name] = c
-        frame = "workspace world frame (rig frame of the first keyframe)"
-        if gt is not None and "incremental" in gt_entry and \
-                gt_entry["incremental"]["all_frame_sets"].get("status") == "ok":
-            # every solution in the ground truth's world, as trajectory.png: the incremental
-            # solution's SE3 alignment mvba -> gt (the batches share its datum)
-            al = gt_entry["incremental"]["all_frame_sets"]["ate_se3"]["alignment"]
-            Ra, ta = np.asarray(al["R"]), np.asarray(al["t"])
-            traj = {k: v if k == "ground_truth" else v @ Ra.T + ta for k, v in traj.items()}
-            frame = ("groundtruth.txt's world frame (every solution moved by the incremental "
-                     "one's SE(3) alignment)")
-        plots.append(P.plot_trajectories(stage / "compare_trajectory.png", traj, frame=frame))
-        if calib_changes:
-            plots.append(P.plot_calibration(stage / "compare_calibration.png", calib_changes))
-        plots.append(P.plot_timings(stage / "compare_timings.png",
-                                    {k: v for k, v in timings.items() if v is not None}))
-    for d in devs.values():
+            _solve_reference(s, cfg, model, seq, ws, stage)
+    gt, gt_frame, gt_entry = _groundtruth_entry(s, cfg, model, seq)
+    written = _write_ceres_models(s, cfg, ws, stage)
+    s.timings["compare_total_s"] = time.perf_counter() - t_stage
+    plots = _compare_plots(s, model, stage, gt, gt_frame, gt_entry) if cfg.plots else []
+    for d in s.devs.values():
         d.pop("_dev", None)
-    if not any(s.get("status") == "ok" for k, s in solutions.items() if k != "incremental"):
-        reasons = "; ".join(f"{k}: {s.get('error') or s.get('reason')}"
-                            for k, s in solutions.items() if k != "incremental")
+    if not any(v.get("status") == "ok" for k, v in s.solutions.items() if k != "incremental"):
+        reasons = "; ".join(f"{k}: {v.get('error') or v.get('reason')}"
+                            for k, v in s.solutions.items() if k != "incremental")
         logger.warning("compare-batch: no batch or reference solution (%s)", reasons)
     return {
         "format": COMPARISON_FORMAT, "version": COMPARISON_VERSION,
         "workspace": str(ws), "sequence": str(seq) if seq else None,
-        "solutions": solutions,
-        "incremental_vs_batch": devs,
+        "solutions": s.solutions,
+        "incremental_vs_batch": s.devs,
         "ground_truth": gt_entry,
-        "calibration_changes": calib_changes,
-        "timings_s": timings,
+        "calibration_changes": s.calib_changes,
+        "timings_s": s.timings,
         "units": {"positions": "m", "rotations": "gon (400 gon = 360 deg)",
                   "rpe_rotation": "deg", "pixels": "mvba convention"},
         "outputs": {"plots": [str(p) for p in plots], "models": written},
     }
+
+
+def _incremental_summary(model) -> dict:
+    return {"status": "ok", "frames_registered": int(model.registered.sum()),
+            "keyframes": int(len(model.keyframes)), "points": int(len(model.points)),
+            "points_at_infinity": int(model.at_infinity().sum()),
+            "observations": int(len(model.obs_frame)),
+            "has_pose_covariance": model.pose_cov is not None}
+
+
+def _solve_ceres_batch(s: _Solved, cfg: CompareConfig, model, stage: Path) -> None:
+    """The calibrating Ceres batch (`mvba.ba.colmap_batch`); a failure is recorded, not raised."""
+    from mvba.ba.colmap_batch import run_ceres_batch
+
+    kf = model.keyframes
+    try:
+        ceres_res = run_ceres_batch(model, cfg.ceres,
+                                    log_path=stage / "ceres.log" if cfg.write_models else None)
+        s.ceres_res = ceres_res
+        summary = dict(ceres_res.summary)
+        s.solutions["ceres_batch"] = {"status": "ok", **summary}
+        m = ceres_res.model
+        s.poses["ceres_batch"] = (m.rig_from_world_R, m.rig_from_world_t)
+        cov = m.pose_cov[kf] if m.pose_cov is not None else None
+        s.devs["ceres_batch"] = _deviation_entry(
+            model, m.rig_from_world_R[kf], m.rig_from_world_t[kf], cov,
+            "Ceres batch covariance (pycolmap, a-priori sigma0)" if cov is not None
+            else "none (covariance not available)")
+        s.calib_changes = ceres_res.calibration_changes()
+        for k, v in summary["times"].items():
+            s.timings[f"ceres_batch_{k}"] = v
+    except MvbaError as e:
+        s.solutions["ceres_batch"] = {"status": "failed", "error": str(e)}
+        logger.warning("Ceres batch failed: %s", e)
+
+
+def _solve_mvba_batch(s: _Solved, cfg: CompareConfig, model) -> None:
+    """The batch mode of mvba's own ray solver (rig fixed), unless disabled."""
+    if not cfg.mvba_batch:
+        s.solutions["mvba_batch"] = {"status": "not run", "reason": "disabled in config"}
+        return
+    try:
+        mb = mvba_batch(model)
+    except ImportError as e:
+        s.solutions["mvba_batch"] = {"status": "not available",
+                                     "reason": f"mvba.ba.solver batch mode missing ({e})"}
+        return
+    except (MvbaError, np.linalg.LinAlgError, ValueError) as e:
+        s.solutions["mvba_batch"] = {"status": "failed", "error": str(e)}
+        return
+    s.solutions["mvba_batch"] = {"status": "ok", "solver": "mvba.ba.RayBundleAdjuster."
+                                 "solve_batch (rig fixed)", "stats": mb["stats"],
+                                 "times": mb["times"]}
+    kf = model.keyframes
+    Rf = model.rig_from_world_R.copy()
+    tf = model.rig_from_world_t.copy()
+    Rf[kf], tf[kf] = mb["R"], mb["t"]
+    s.poses["mvba_batch"] = (Rf, tf)
+    s.devs["mvba_batch"] = _deviation_entry(model, mb["R"], mb["t"], mb["pose_cov"],
+                                            "mvba batch covariance (ray solver)")
+    s.timings["mvba_batch_s"] = mb["times"]["total_s"]
+
+
+def _solve_reference(s: _Solved, cfg: CompareConfig, model, seq: Path | None, ws: Path,
+                     stage: Path) -> None:
+    """pycolmap's own SIFT reconstruction of the sequence, aligned to the incremental one."""
+    from mvba.evaluation.metrics import centres
+
+    if not cfg.reference:
+        s.solutions["pycolmap_reference"] = {"status": "not run",
+                                             "reason": "disabled (--no-reference)"}
+        return
+    if seq is None:
+        s.solutions["pycolmap_reference"] = {
+            "status": "not available",
+            "reason": "no sequence folder known; pass --sequence SEQ"}
+        return
+    from mvba.evaluation.reference import run_reference
+
+    try:
+        ref_res = run_reference(model, seq, stage / "reference", cfg.reference_pipeline)
+    except MvbaError as e:
+        s.solutions["pycolmap_reference"] = {"status": "failed", "error": str(e)}
+        logger.warning("pycolmap reference failed: %s", _relocate(str(e), stage, ws))
+        return
+    entry = s.solutions["pycolmap_reference"] = {"status": "ok", **ref_res.summary()}
+    for k, v in ref_res.times.items():
+        s.timings[f"reference_{k}"] = v
+    # aligned to mvba's frame (Sim3 on common frame sets), as the trajectory plot shows
+    from mvba.evaluation.alignment import umeyama
+    from mvba.evaluation.metrics import ate
+    both = ref_res.registered & model.registered
+    if both.sum() >= 3:
+        cr = centres(ref_res.rig_from_world_R[both], ref_res.rig_from_world_t[both])
+        ci = centres(model.rig_from_world_R[both], model.rig_from_world_t[both])
+        try:
+            entry["vs_incremental"] = {"sim3": ate(cr, ci, "sim3"), "se3": ate(cr, ci, "se3")}
+            sim = umeyama(cr, ci, with_scale=True)
+            entry["aligned_to_mvba"] = sim.to_dict()
+        except MvbaError as e:
+            entry["vs_incremental"] = {"error": str(e)}
+    s.poses["pycolmap_reference"] = (ref_res.rig_from_world_R, ref_res.rig_from_world_t)
+
+
+def _groundtruth_entry(s: _Solved, cfg: CompareConfig, model, seq: Path | None):
+    """(truth rig_from_world or None, its GroundTruthFrame or None, comparison.json
+    "ground_truth"): every solution's errors in the frame both rigs share (camera 0 if the
+    rigs differ)."""
+    kf = model.keyframes
+    gt, gt_src = _groundtruth(model, seq, cfg.groundtruth_max_dt)
+    gt_entry: dict = {"available": gt is not None, "source": gt_src}
+    if gt is None:
+        return None, None, gt_entry
+    from mvba.evaluation.frames import groundtruth_frame
+    gt_frame = groundtruth_frame(gt_src, model.rig)
+    gt_entry["frame"] = gt_frame.to_dict()
+    for name, (R, t) in s.poses.items():
+        f = gt_frame.for_estimate_rig(s.ceres_res.model.rig) if name == "ceres_batch" \
+            else gt_frame
+        (R, t), (Rg, tg) = f.map_estimate(R, t), f.map_truth(*gt)
+        gt_entry[name] = {
+            "keyframes": _traj_errors(R[kf], t[kf], Rg[kf], tg[kf], cfg.rpe_delta)}
+        if name in ("incremental", "pycolmap_reference"):
+            gt_entry[name]["all_frame_sets"] = _traj_errors(R, t, Rg, tg, cfg.rpe_delta)
+    if "ceres_batch" in gt_entry and s.ceres_res is not None:
+        gt_entry["ceres_batch"]["scale_error"] = _scale_error(
+            gt_entry["ceres_batch"]["keyframes"], s.ceres_res.summary)
+    return gt, gt_frame, gt_entry
+
+
+def _write_ceres_models(s: _Solved, cfg: CompareConfig, ws: Path, stage: Path) -> list[str]:
+    """batch_ceres/: the refined SparseModel, its COLMAP model and the Ceres log."""
+    if s.ceres_res is None or not cfg.write_models:
+        return []
+    from mvba.io.colmap import write_colmap
+
+    out = stage / "batch_ceres"
+    out.mkdir()
+    s.ceres_res.model.save(out)
+    write_colmap(s.ceres_res.model, out / "colmap")
+    if (stage / "ceres.log").exists():
+        (stage / "ceres.log").replace(out / "ceres.log")
+    return [str(ws / "batch_ceres")]
+
+
+def _compare_plots(s: _Solved, model, stage: Path, gt, gt_frame, gt_entry: dict) -> list[Path]:
+    """compare_deviations/_trajectory/_calibration/_timings.png in `stage`."""
+    from mvba.evaluation import plots as P
+    from mvba.evaluation.metrics import centres
+
+    kf = model.keyframes
+    plots = []
+    if s.devs:
+        plots.append(P.plot_deviations(stage / "compare_deviations.png", kf,
+                                       {k: v["_dev"] for k, v in s.devs.items()}))
+    traj = {}
+    if gt is not None:
+        traj["ground_truth"] = centres(*gt_frame.truth_in_estimate_rig(*gt))
+    for name, (R, t) in s.poses.items():
+        c = centres(R, t)
+        if name == "pycolmap_reference" and "aligned_to_mvba" in \
+                s.solutions["pycolmap_reference"]:
+            a = s.solutions["pycolmap_reference"]["aligned_to_mvba"]
+            c = a["scale"] * c @ np.asarray(a["R"]).T + np.asarray(a["t"])
+        if name in ("ceres_batch", "mvba_batch"):
+            c = np.where(np.isin(np.arange(len(c)), kf)[:, None], c, np.nan)
+        traj[name] = c
+    frame = "workspace world frame (rig frame of the first keyframe)"
+    if gt is not None and "incremental" in gt_entry and \
+            gt_entry["incremental"]["all_frame_sets"].get("status") == "ok":
+        # every solution in the ground truth's world, as trajectory.png: the incremental
+        # solution's SE3 alignment mvba -> gt (the batches share its datum)
+        al = gt_entry["incremental"]["all_frame_sets"]["ate_se3"]["alignment"]
+        Ra, ta = np.asarray(al["R"]), np.asarray(al["t"])
+        traj = {k: v if k == "ground_truth" else v @ Ra.T + ta for k, v in traj.items()}
+        frame = ("groundtruth.txt's world frame (every solution moved by the incremental "
+                 "one's SE(3) alignment)")
+    plots.append(P.plot_trajectories(stage / "compare_trajectory.png", traj, frame=frame))
+    if s.calib_changes:
+        plots.append(P.plot_calibration(stage / "compare_calibration.png", s.calib_changes))
+    plots.append(P.plot_timings(stage / "compare_timings.png",
+                                {k: v for k, v in s.timings.items() if v is not None}))
+    return plots
 
 
 # ============================================================================ export

@@ -62,53 +62,26 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     `sequence_dir` None means the bundled sample (and then its calibration set, unless
     `calibration_dir` is given).
     """
-    from mvba.calibration import CalibrationConfig, calibrate
+    from mvba.compare import CompareConfig, export
     from mvba.config import load_config
+    from mvba.io.atomic import release_held_interrupt
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.tracking import TrackConfig, track
 
     cfg = config or RunConfig()
-    if sequence_dir is None:
-        sequence_dir = SAMPLE_SEQUENCE
-        if calibration_dir is None and cfg.calibrate:
-            calibration_dir = SAMPLE_CALIBRATION
-    sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
-    if not sequence_dir.is_dir():
-        raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
-                         "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
-    calibrating = calibration_dir is not None and cfg.calibrate
-    rig_path = sequence_dir / "rig.yaml"
-    if not calibrating and not rig_path.is_file():
-        raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
-                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+    sequence_dir, calibration_dir = _run_inputs(sequence_dir, calibration_dir, cfg)
+    out_dir = Path(out_dir)
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
-    from mvba.compare import CompareConfig
-    from mvba.io.atomic import release_held_interrupt
-
     track_cfg = load_config(TrackConfig, cfg.track_config)
     rec_cfg = load_config(ReconstructConfig, cfg.reconstruct_config)
     cmp_cfg = load_config(CompareConfig, cfg.compare_config) if cfg.compare_batch else None
     notify = on_stage or (lambda name, path: None)
     results: dict[str, Path] = {}
 
-    if calibrating:
-        calibration_dir = Path(calibration_dir)
-        target = Path(target_path) if target_path else calibration_dir / "truth" / "target.yaml"
-        if not target.is_file():
-            raise InputError(f"{target}: target description not found; pass --target "
-                             "configs/targets/<board>.yaml for the calibration set")
-        ccfg = load_config(CalibrationConfig, cfg.calibrate_config)
-        if target_path is None:
-            ccfg = with_room_boards(ccfg, target)
-        paths = calibrate(ccfg, calibration_dir, target, out_dir / "calibration" / "rig.yaml",
-                          overwrite=overwrite, progress=progress)
-        results["calibrate"] = paths["rig"]
-        reference_rig = calibration_dir / "rig.yaml"
-        if reference_rig.is_file():
-            results["calibration_check"] = compare_rigs(
-                paths["rig"], reference_rig, out_dir / "calibration" / "calibration_vs_rig.json")
-        notify("calibrate", paths["rig"])
+    if calibration_dir is not None:
+        _run_calibrate(cfg, calibration_dir, target_path, out_dir, overwrite, progress, results)
+        notify("calibrate", results["calibrate"])
     rig_path = stage_rig(results, sequence_dir)
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
@@ -125,8 +98,6 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
                             overwrite=overwrite, progress=progress)
     results["reconstruct"] = workspace
     notify("reconstruct", workspace)
-
-    from mvba.compare import export
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     colmap_dir = Path(workspace) / "colmap"
@@ -148,6 +119,50 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         if check is not None:
             results["batch_calibration_check"] = check
     return results
+
+
+def _run_inputs(sequence_dir: str | Path | None, calibration_dir: str | Path | None,
+                cfg: RunConfig) -> tuple[Path, Path | None]:
+    """(sequence folder, calibration folder or None when not calibrating): the bundled sample
+    when `sequence_dir` is None; InputError for a missing folder or rig."""
+    if sequence_dir is None:
+        sequence_dir = SAMPLE_SEQUENCE
+        if calibration_dir is None and cfg.calibrate:
+            calibration_dir = SAMPLE_CALIBRATION
+    sequence_dir = Path(sequence_dir)
+    if not sequence_dir.is_dir():
+        raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
+                         "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
+    calibrating = calibration_dir is not None and cfg.calibrate
+    rig_path = sequence_dir / "rig.yaml"
+    if not calibrating and not rig_path.is_file():
+        raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
+                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+    return sequence_dir, Path(calibration_dir) if calibrating else None
+
+
+def _run_calibrate(cfg: RunConfig, calibration_dir: Path, target_path: str | Path | None,
+                   out_dir: Path, overwrite: bool, progress: Callable | None,
+                   results: dict[str, Path]) -> None:
+    """The calibrate stage -> results["calibrate"] (rig.yaml) and, when the calibration set has
+    a rig.yaml, results["calibration_check"] (calibration_vs_rig.json)."""
+    from mvba.calibration import CalibrationConfig, calibrate
+    from mvba.config import load_config
+
+    target = Path(target_path) if target_path else calibration_dir / "truth" / "target.yaml"
+    if not target.is_file():
+        raise InputError(f"{target}: target description not found; pass --target "
+                         "configs/targets/<board>.yaml for the calibration set")
+    ccfg = load_config(CalibrationConfig, cfg.calibrate_config)
+    if target_path is None:
+        ccfg = with_room_boards(ccfg, target)
+    paths = calibrate(ccfg, calibration_dir, target, out_dir / "calibration" / "rig.yaml",
+                      overwrite=overwrite, progress=progress)
+    results["calibrate"] = paths["rig"]
+    reference_rig = calibration_dir / "rig.yaml"
+    if reference_rig.is_file():
+        results["calibration_check"] = compare_rigs(
+            paths["rig"], reference_rig, out_dir / "calibration" / "calibration_vs_rig.json")
 
 
 def batch_calibration_check(results: dict[str, Path], sequence_dir: Path,

@@ -401,7 +401,7 @@ class _Pipeline:
             "cross-camera association, or raise init.search_frames")
 
     def _initialise_relative_pose(self) -> int:
-        from mvba.estimation.intersection import REJECTED, intersect_rays
+        from mvba.estimation.intersection import REJECTED
         from mvba.estimation.relative_pose import relative_pose
 
         cfg = self.cfg.init
@@ -413,15 +413,9 @@ class _Pipeline:
         window = range(first + 1, min(self.F, first + 1 + 4 * cfg.search_frames))
         for f1 in window:
             r1 = self.rows(f1)
-            best_c, best_n = -1, 0
-            for c in range(len(self.rig)):
-                n = len(np.intersect1d(self.tix[r0[self.cam[r0] == c]],
-                                       self.tix[r1[self.cam[r1] == c]]))
-                if n > best_n:
-                    best_c, best_n = c, n
-            if best_n < cfg.relative_pose_min_tracks:
+            c, n_common = self._best_shared_camera(r0, r1)
+            if n_common < cfg.relative_pose_min_tracks:
                 continue
-            c = best_c
             a, b = r0[self.cam[r0] == c], r1[self.cam[r1] == c]
             common, ia, ib = np.intersect1d(self.tix[a], self.tix[b], return_indices=True)
             # median parallax of the rotation-compensated rays is unknown before the pose; test
@@ -439,58 +433,88 @@ class _Pipeline:
             Rc, tc = self.Rc[c], self.tc[c]
             R1 = Rc.T @ Rcc @ Rc
             t1 = Rc.T @ (Rcc @ tc + tcc - tc)
-            # intersect every track common to both frame sets (all cameras)
-            rows = np.concatenate([r0, r1])
-            both = np.intersect1d(self.tix[r0], self.tix[r1])
-            rows = rows[np.isin(self.tix[rows], both)]
-            ut, local = np.unique(self.tix[rows], return_inverse=True)
-            isf1 = rows >= self.off[f1]
-            Rr = np.where(isf1[:, None, None], R1[None], np.eye(3)[None])
-            tr = np.where(isf1[:, None], t1[None], 0.0)
-            centres, dirs = _world_rays(Rr, tr, self.Rc, self.c_rig, self.cam[rows],
-                                        self.ray[rows])
-            ir = intersect_rays(local, centres, dirs, self.sigma[rows], n_points=len(ut),
-                                max_normalized_error=self.cfg.intersection.max_normalized_error,
-                                infinity_k=self.cfg.intersection.infinity_k)
+            rows, ut, local, ir = self._intersect_two_frame_sets(r0, r1, f1, R1, t1)
             ok = ir.status != REJECTED
             if ok.sum() < cfg.min_points or np.count_nonzero(ir.finite) < cfg.min_finite_points:
                 continue
-            k0 = self.ba.add_pose(np.eye(3), np.zeros(3))
-            k1 = self.ba.add_pose(R1, t1)
-            self.kf_frames += [first, f1]
-            for f, (R, t) in ((first, (np.eye(3), np.zeros(3))), (f1, (R1, t1))):
-                self.R[f], self.t[f] = R, t
-                self.frame_info[f].update(registered=True, keyframe=len(self.kf_frames) - 1,
-                                          method="relative_pose", inliers=int(ok.sum()),
-                                          iterations=res.iterations)
-            keep = ok[local]
-            kr = rows[keep]
-            self._add_new_points(ut[ok], ir.X[ok], np.zeros(3), kr,
-                                 np.where(kr >= self.off[f1], k1, k0),
-                                 np.searchsorted(ut[ok], self.tix[kr]))
-            self._add_pending(r0[self.state[self.tix[r0]] == 0], k0)
-            self._add_pending(r1[self.state[self.tix[r1]] == 0], k1)
-            # the scale gauge: a prior on the first baseline (central rigs have no scale
-            # information at all; for rigs without overlap the camera offsets make it
-            # observable only through rotation x offset, far too weakly to solve for:
-            # measured, the LM then drifts to 4x the true baseline)
-            self.ba.set_scale_prior(k1, float(np.linalg.norm(R1.T @ t1)), 1e-4)
-            self.scale_arbitrary = True
-            self.warn(f"rig has no stereo pairs: map initialised from a two-view relative pose "
-                      f"(frame sets {first}, {f1}, camera {self.rig.names[c]}); the scale is "
-                      "arbitrary (first baseline = 1 unit)")
-            self._converge_initial_map()
-            st = self.ba.update()
-            self._refresh_points()
-            self._record_keyframe(first, k0, st, reason="init")
-            self._record_keyframe(f1, k1, st, reason="init")
-            self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[r1]] == 1))
+            self._start_map_from_two_frame_sets(first, f1, r0, r1, R1, t1, c, rows, ut, local,
+                                                ir, res.iterations)
             return f1
         raise EstimationError(
             f"rig has no stereo pairs and no two-view relative pose could be estimated from "
             f"frame set {first} and the next {len(window)} frame sets ({tried} tried; "
             f"need {cfg.relative_pose_min_tracks} common tracks and "
             f"{cfg.relative_pose_min_parallax_deg} deg parallax)")
+
+    def _best_shared_camera(self, r0: np.ndarray, r1: np.ndarray) -> tuple[int, int]:
+        """The camera with most tracks seen in both row sets, and that number (-1, 0: none)."""
+        best_c, best_n = -1, 0
+        for c in range(len(self.rig)):
+            n = len(np.intersect1d(self.tix[r0[self.cam[r0] == c]],
+                                   self.tix[r1[self.cam[r1] == c]]))
+            if n > best_n:
+                best_c, best_n = c, n
+        return best_c, best_n
+
+    def _intersect_two_frame_sets(self, r0: np.ndarray, r1: np.ndarray, f1: int,
+                                  R1: np.ndarray, t1: np.ndarray):
+        """Intersect every track common to rows r0 (pose identity) and r1 (frame set f1, pose
+        R1, t1), all cameras: (rows used, their track indices ut, row -> ut index, result)."""
+        from mvba.estimation.intersection import intersect_rays
+
+        rows = np.concatenate([r0, r1])
+        both = np.intersect1d(self.tix[r0], self.tix[r1])
+        rows = rows[np.isin(self.tix[rows], both)]
+        ut, local = np.unique(self.tix[rows], return_inverse=True)
+        isf1 = rows >= self.off[f1]
+        Rr = np.where(isf1[:, None, None], R1[None], np.eye(3)[None])
+        tr = np.where(isf1[:, None], t1[None], 0.0)
+        centres, dirs = _world_rays(Rr, tr, self.Rc, self.c_rig, self.cam[rows],
+                                    self.ray[rows])
+        ir = intersect_rays(local, centres, dirs, self.sigma[rows], n_points=len(ut),
+                            max_normalized_error=self.cfg.intersection.max_normalized_error,
+                            infinity_k=self.cfg.intersection.infinity_k)
+        return rows, ut, local, ir
+
+    def _start_map_from_two_frame_sets(self, first: int, f1: int, r0: np.ndarray,
+                                       r1: np.ndarray, R1: np.ndarray, t1: np.ndarray, c: int,
+                                       rows: np.ndarray, ut: np.ndarray, local: np.ndarray, ir,
+                                       iterations: int) -> None:
+        """The map of a rig without stereo pairs: keyframes `first` (identity) and f1 (R1, t1),
+        the accepted intersections as points, a scale prior on the baseline, converged."""
+        from mvba.estimation.intersection import REJECTED
+
+        ok = ir.status != REJECTED
+        k0 = self.ba.add_pose(np.eye(3), np.zeros(3))
+        k1 = self.ba.add_pose(R1, t1)
+        self.kf_frames += [first, f1]
+        for f, (R, t) in ((first, (np.eye(3), np.zeros(3))), (f1, (R1, t1))):
+            self.R[f], self.t[f] = R, t
+            self.frame_info[f].update(registered=True, keyframe=len(self.kf_frames) - 1,
+                                      method="relative_pose", inliers=int(ok.sum()),
+                                      iterations=iterations)
+        keep = ok[local]
+        kr = rows[keep]
+        self._add_new_points(ut[ok], ir.X[ok], np.zeros(3), kr,
+                             np.where(kr >= self.off[f1], k1, k0),
+                             np.searchsorted(ut[ok], self.tix[kr]))
+        self._add_pending(r0[self.state[self.tix[r0]] == 0], k0)
+        self._add_pending(r1[self.state[self.tix[r1]] == 0], k1)
+        # the scale gauge: a prior on the first baseline (central rigs have no scale
+        # information at all; for rigs without overlap the camera offsets make it
+        # observable only through rotation x offset, far too weakly to solve for:
+        # measured, the LM then drifts to 4x the true baseline)
+        self.ba.set_scale_prior(k1, float(np.linalg.norm(R1.T @ t1)), 1e-4)
+        self.scale_arbitrary = True
+        self.warn(f"rig has no stereo pairs: map initialised from a two-view relative pose "
+                  f"(frame sets {first}, {f1}, camera {self.rig.names[c]}); the scale is "
+                  "arbitrary (first baseline = 1 unit)")
+        self._converge_initial_map()
+        st = self.ba.update()
+        self._refresh_points()
+        self._record_keyframe(first, k0, st, reason="init")
+        self._record_keyframe(f1, k1, st, reason="init")
+        self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[r1]] == 1))
 
     def _converge_initial_map(self) -> None:
         """Solve the initial map to convergence (batch LM of the same solver: a few hundred
@@ -823,44 +847,69 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
     main = max(kept, key=lambda k: (_n_registered(segs[k]), -k))
     P = segs[main]
     solver = P.ba
-    flush = flushes[main]
     if main != 0:
         R_online, t_online = solver.pose_estimates()
     timing = {"incremental_loop_s": t_inc,
               "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats)),
-              "final_updates": flush}
-    # batch mode of the same solver on the same factors
-    batch = None
-    batch_poses = None
-    R_inc, t_inc_ = solver.pose_estimates()
-    if cfg.batch:
-        b = solver.copy()
-        bst = b.solve_batch()
-        Rb, tb = b.pose_estimates()
-        batch_poses = (Rb, tb)
-        dpos = np.linalg.norm(-np.einsum("kji,kj->ki", R_inc, t_inc_)
-                              + np.einsum("kji,kj->ki", Rb, tb), axis=1)
-        dang = _rot_angle(R_inc, Rb) * GON_PER_RAD
-        dpos_on = np.linalg.norm(-np.einsum("kji,kj->ki", R_online, t_online)
-                                 + np.einsum("kji,kj->ki", Rb, tb), axis=1)
-        dang_on = _rot_angle(R_online, Rb) * GON_PER_RAD
-        batch = dict(time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
-                     online_max_position_deviation_m=float(dpos_on.max()),
-                     online_max_rotation_deviation_gon=float(dang_on.max()),
-                     initial_cost=bst.initial_cost, final_cost=bst.final_cost,
-                     incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
-                     max_position_deviation_m=float(dpos.max()),
-                     rms_position_deviation_m=float(np.sqrt(np.mean(dpos ** 2))),
-                     max_rotation_deviation_gon=float(dang.max()),
-                     rms_rotation_deviation_gon=float(np.sqrt(np.mean(dang ** 2))),
-                     per_keyframe_position_m=dpos.tolist(),
-                     per_keyframe_rotation_gon=dang.tolist())
-        timing["batch_s"] = bst.time_s
+              "final_updates": flushes[main]}
+    batch, batch_poses = (_batch_comparison(solver, R_online, t_online, timing) if cfg.batch
+                          else (None, None))
     t0 = time.perf_counter()
     for k in kept:
         _final_poses(segs[k], cfg)
     timing["refine_frames_s"] = time.perf_counter() - t0
     segments, segment_models, frame_stats = _merge_segments(segs, kept, main, cfg)
+    registered = _registered_or_raise(P, cfg)
+    t0 = time.perf_counter()
+    model, extra = _build_model(P, cfg)
+    timing["model_s"] = time.perf_counter() - t0
+    timing["total_s"] = time.perf_counter() - t_start
+    counts = _result_counts(P, model, extra, registered, kept, segments)
+    for fi in frame_stats:
+        fi.setdefault("keyframe", -1)
+    warnings = _result_warnings(segs, P, registered, counts)
+    return ReconstructionResult(
+        model=model, keyframe_stats=P.kf_stats, frame_stats=frame_stats, warnings=warnings,
+        counts=counts, batch=batch, batch_poses=batch_poses, point_at_infinity=extra["at_inf"],
+        point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
+        scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
+        solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"],
+        segments=segments, segment_models=segment_models)
+
+
+def _batch_comparison(solver: RayBundleAdjuster, R_online: np.ndarray, t_online: np.ndarray,
+                      timing: dict) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
+    """Batch mode of the same solver on the same factors (a copy; `solver` is unchanged): the
+    report.json "batch" summary with the incremental (and online) vs batch deviations per
+    keyframe, and the batch's keyframe poses. Adds `batch_s` to `timing`."""
+    R_inc, t_inc = solver.pose_estimates()
+    b = solver.copy()
+    bst = b.solve_batch()
+    Rb, tb = b.pose_estimates()
+    dpos = np.linalg.norm(-np.einsum("kji,kj->ki", R_inc, t_inc)
+                          + np.einsum("kji,kj->ki", Rb, tb), axis=1)
+    dang = _rot_angle(R_inc, Rb) * GON_PER_RAD
+    dpos_on = np.linalg.norm(-np.einsum("kji,kj->ki", R_online, t_online)
+                             + np.einsum("kji,kj->ki", Rb, tb), axis=1)
+    dang_on = _rot_angle(R_online, Rb) * GON_PER_RAD
+    batch = dict(time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
+                 online_max_position_deviation_m=float(dpos_on.max()),
+                 online_max_rotation_deviation_gon=float(dang_on.max()),
+                 initial_cost=bst.initial_cost, final_cost=bst.final_cost,
+                 incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
+                 max_position_deviation_m=float(dpos.max()),
+                 rms_position_deviation_m=float(np.sqrt(np.mean(dpos ** 2))),
+                 max_rotation_deviation_gon=float(dang.max()),
+                 rms_rotation_deviation_gon=float(np.sqrt(np.mean(dang ** 2))),
+                 per_keyframe_position_m=dpos.tolist(),
+                 per_keyframe_rotation_gon=dang.tolist())
+    timing["batch_s"] = bst.time_s
+    return batch, (Rb, tb)
+
+
+def _registered_or_raise(P: _Pipeline, cfg: ReconstructConfig) -> np.ndarray:
+    """(F,) bool: frame sets registered in the model's segment; EstimationError below
+    `min_registered_fraction` (no model is written)."""
     registered = np.array([fi["registered"] for fi in P.frame_info])
     frac = registered.mean()
     if frac < cfg.min_registered_fraction:
@@ -868,26 +917,32 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
             f"only {registered.sum()} of {P.F} frame sets ({100 * frac:.0f}%) could be "
             f"registered (min_registered_fraction {cfg.min_registered_fraction}); tracking was "
             "lost — no model written")
-    t0 = time.perf_counter()
-    model, extra = _build_model(P, cfg)
-    timing["model_s"] = time.perf_counter() - t0
-    timing["total_s"] = time.perf_counter() - t_start
+    return registered
+
+
+def _result_counts(P: _Pipeline, model: SparseModel, extra: dict, registered: np.ndarray,
+                   kept: list[int], segments: list[dict]) -> dict:
+    """report.json "counts": frame sets, keyframes, points, factors, update times, segments."""
+    solver = P.ba
     times = np.array([s["update_time_s"] for s in P.kf_stats])
-    counts = dict(frames=P.F, registered=int(registered.sum()), keyframes=len(P.kf_frames),
-                  points=int(len(model.points)), points_at_infinity=int(extra["at_inf"].sum()),
-                  observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
-                  rejected_factors=int(np.count_nonzero(~solver.factor_active())),
-                  dropped_points=int(extra["dropped"]),
-                  points_entered_at_infinity=extra["entered_at_infinity"],
-                  points_promoted_to_finite=extra["promoted_to_finite"],
-                  points_finite_to_infinity=extra["finite_to_infinity"],
-                  tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
-                  update_time_median_s=float(np.median(times)) if len(times) else None,
-                  update_time_max_s=float(np.max(times)) if len(times) else None,
-                  segments=len(kept), registered_in_other_segments=int(sum(
-                      s["registered"] for s in segments if s["kept"] and not s["in_model"])))
-    for fi in frame_stats:
-        fi.setdefault("keyframe", -1)
+    return dict(frames=P.F, registered=int(registered.sum()), keyframes=len(P.kf_frames),
+                points=int(len(model.points)), points_at_infinity=int(extra["at_inf"].sum()),
+                observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
+                rejected_factors=int(np.count_nonzero(~solver.factor_active())),
+                dropped_points=int(extra["dropped"]),
+                points_entered_at_infinity=extra["entered_at_infinity"],
+                points_promoted_to_finite=extra["promoted_to_finite"],
+                points_finite_to_infinity=extra["finite_to_infinity"],
+                tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
+                update_time_median_s=float(np.median(times)) if len(times) else None,
+                update_time_max_s=float(np.max(times)) if len(times) else None,
+                segments=len(kept), registered_in_other_segments=int(sum(
+                    s["registered"] for s in segments if s["kept"] and not s["in_model"])))
+
+
+def _result_warnings(segs: list[_Pipeline], P: _Pipeline, registered: np.ndarray,
+                     counts: dict) -> list[str]:
+    """Every segment's warnings, plus one (also logged) when frame sets are not registered."""
     warnings = [w for S in segs for w in S.warnings]
     if registered.sum() < P.F:
         msg = f"{P.F - int(registered.sum())} of {P.F} frame sets not registered"
@@ -896,13 +951,7 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
                     "map segments, report.json 'segments')")
         logger.warning(msg)
         warnings.append(msg)
-    return ReconstructionResult(
-        model=model, keyframe_stats=P.kf_stats, frame_stats=frame_stats, warnings=warnings,
-        counts=counts, batch=batch, batch_poses=batch_poses, point_at_infinity=extra["at_inf"],
-        point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
-        scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
-        solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"],
-        segments=segments, segment_models=segment_models)
+    return warnings
 
 
 # ============================================================================ map segments
@@ -1348,8 +1397,18 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
         plt.close(fig)
         return atomic_write_bytes(folder / name, buf.getvalue())
 
-    out = {}
-    model = result.model
+    out = {"trajectory_png": save(_plot_trajectory(plt, result.model, evaluation, groundtruth,
+                                                   gt_frame), "trajectory.png")}
+    if result.keyframe_stats:
+        out["timing_png"] = save(_plot_timing(plt, result.keyframe_stats), "timing.png")
+    if result.batch:
+        out["deviations_png"] = save(_plot_deviations(plt, result.batch), "deviations.png")
+    return out
+
+
+def _plot_trajectory(plt, model: SparseModel, evaluation: dict | None, groundtruth, gt_frame):
+    """Top view of the rig centres (aligned to the ground truth when given) and, beside it, the
+    position error (or the height) per frame set."""
     reg = model.registered
     c = model.world_from_rig_positions()
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
@@ -1395,41 +1454,44 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.text(0.005, 0.005, "source: model.npz, report.json 'evaluation'; positions in m",
              fontsize=7, color="0.35")
-    out["trajectory_png"] = save(fig, "trajectory.png")
-    ks = result.keyframe_stats
-    if ks:
-        k = np.arange(len(ks))
-        fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-        axes[0].plot(k, [1e3 * s["update_time_s"] for s in ks], "b.-", ms=3)
-        axes[0].set_ylabel("update time (ms)")
-        axes[0].set_title("incremental BA per keyframe (cf. Schneider, Läbe & Förstner 2013, "
-                          "ISPRS UAV-g, Fig. 18)", fontsize=9)
-        axes[1].plot(k, [s["relinearized_variables"] for s in ks], "g.-", ms=3,
-                     label="re-linearised variables")
-        axes[1].plot(k, [s["affected_points"] for s in ks], "c.-", ms=2, alpha=0.6,
-                     label="affected points")
-        axes[1].legend(fontsize=8)
-        axes[1].set_ylabel("variables")
-        axes[2].plot(k, [s["new_factors"] for s in ks], "r.-", ms=3)
-        axes[2].set_ylabel("new factors")
-        axes[2].set_xlabel("keyframe")
-        for a in axes:
-            a.grid(alpha=0.3)
-        fig.tight_layout(rect=(0, 0.03, 1, 1))
-        fig.text(0.005, 0.005, "source: report.json 'keyframes'", fontsize=7, color="0.35")
-        out["timing_png"] = save(fig, "timing.png")
-    if result.batch:
-        b = result.batch
-        fig, ax = plt.subplots(figsize=(8, 4))
-        ax.plot(1e3 * np.asarray(b["per_keyframe_position_m"]), "b.-", ms=3, label="position (mm)")
-        ax2 = ax.twinx()
-        ax2.plot(1e3 * np.asarray(b["per_keyframe_rotation_gon"]), "r.-", ms=3,
-                 label="rotation (mgon)")
-        ax.set_xlabel("keyframe")
-        ax.set_ylabel("position deviation (mm)", color="b")
-        ax2.set_ylabel("rotation deviation (mgon; 1 mgon = 0.9 mdeg)", color="r")
-        ax.set_title("incremental vs batch solution (same rig), per keyframe; rig centre, "
-                     "workspace world frame; source: report.json 'batch'", fontsize=9)
-        fig.tight_layout()
-        out["deviations_png"] = save(fig, "deviations.png")
-    return out
+    return fig
+
+
+def _plot_timing(plt, ks: list[dict]):
+    """Update time, re-linearised variables and new factors per keyframe (the paper's Fig. 18)."""
+    k = np.arange(len(ks))
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    axes[0].plot(k, [1e3 * s["update_time_s"] for s in ks], "b.-", ms=3)
+    axes[0].set_ylabel("update time (ms)")
+    axes[0].set_title("incremental BA per keyframe (cf. Schneider, Läbe & Förstner 2013, "
+                      "ISPRS UAV-g, Fig. 18)", fontsize=9)
+    axes[1].plot(k, [s["relinearized_variables"] for s in ks], "g.-", ms=3,
+                 label="re-linearised variables")
+    axes[1].plot(k, [s["affected_points"] for s in ks], "c.-", ms=2, alpha=0.6,
+                 label="affected points")
+    axes[1].legend(fontsize=8)
+    axes[1].set_ylabel("variables")
+    axes[2].plot(k, [s["new_factors"] for s in ks], "r.-", ms=3)
+    axes[2].set_ylabel("new factors")
+    axes[2].set_xlabel("keyframe")
+    for a in axes:
+        a.grid(alpha=0.3)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.text(0.005, 0.005, "source: report.json 'keyframes'", fontsize=7, color="0.35")
+    return fig
+
+
+def _plot_deviations(plt, b: dict):
+    """Incremental vs batch position and rotation deviation per keyframe."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(1e3 * np.asarray(b["per_keyframe_position_m"]), "b.-", ms=3, label="position (mm)")
+    ax2 = ax.twinx()
+    ax2.plot(1e3 * np.asarray(b["per_keyframe_rotation_gon"]), "r.-", ms=3,
+             label="rotation (mgon)")
+    ax.set_xlabel("keyframe")
+    ax.set_ylabel("position deviation (mm)", color="b")
+    ax2.set_ylabel("rotation deviation (mgon; 1 mgon = 0.9 mdeg)", color="r")
+    ax.set_title("incremental vs batch solution (same rig), per keyframe; rig centre, "
+                 "workspace world frame; source: report.json 'batch'", fontsize=9)
+    fig.tight_layout()
+    return fig

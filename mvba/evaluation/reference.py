@@ -135,7 +135,49 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rig = model.rig
-    C = len(rig)
+    use, names = _reference_images(model, sequence_dir, cfg)
+    log_path = out_dir / "colmap_reference.log"
+    log_path.write_text("", encoding="utf-8")
+    db_path = out_dir / "database.db"
+    if db_path.exists():
+        db_path.unlink()
+    times = {}
+    pc.set_random_seed(int(cfg.seed))
+
+    t0 = time.perf_counter()
+    _extract_features(pc, cfg, rig, db_path, sequence_dir, names, log_path)
+    times["extract_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    if cfg.use_rig:
+        _apply_rig(pc, rig, db_path, log_path)
+    _match(pc, cfg, db_path, log_path)
+    times["match_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    sparse = out_dir / "sparse"
+    sparse.mkdir(exist_ok=True)
+    recs = _incremental_mapping(pc, cfg, rig, db_path, sequence_dir, sparse, log_path)
+    times["map_s"] = time.perf_counter() - t2
+    times["total_s"] = times["extract_s"] + times["match_s"] + times["map_s"]
+    if not recs:
+        raise EstimationError(f"pycolmap registered no images of {len(names)} (no initial pair "
+                              f"found); see {log_path}")
+    best_id, rec = max(recs.items(), key=lambda kv: kv[1].num_reg_images())
+    R, t, reg = _rig_poses(model, rec)
+    if reg.sum() < 2:
+        raise EstimationError(f"pycolmap registered only {int(reg.sum())} frame set(s) of "
+                              f"{int(use.sum())}; see {log_path}")
+    model_path = sparse / str(best_id)
+    return ReferenceResult(
+        rig_from_world_R=R, rig_from_world_t=t, registered=reg, num_images=len(names),
+        num_registered_images=int(rec.num_reg_images()), num_points=int(rec.num_points3D()),
+        mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
+        num_models=len(recs), times=times, model_path=str(model_path), log_path=str(log_path))
+
+
+def _reference_images(model, sequence_dir: Path, cfg: ReferenceConfig
+                      ) -> tuple[np.ndarray, list[str]]:
+    """(F,) bool frame sets used, and their image names (sorted, relative to the sequence)."""
+    rig = model.rig
     F = model.num_frames
     if cfg.frames == "keyframes":
         use = np.zeros(F, bool)
@@ -148,17 +190,12 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
         raise InputError(f"{sequence_dir}: no images of the model's frame sets found "
                          f"(expected {rig.names[0]}/{model.frame_names[0]}.png ...); the "
                          "reference needs image folders (not videos)")
-    names = sorted(images.values())
-    log_path = out_dir / "colmap_reference.log"
-    log_path.write_text("", encoding="utf-8")
-    db_path = out_dir / "database.db"
-    if db_path.exists():
-        db_path.unlink()
-    times = {}
-    pc.set_random_seed(int(cfg.seed))
+    return use, sorted(images.values())
 
-    # -- 1. SIFT
-    t0 = time.perf_counter()
+
+def _extract_features(pc, cfg: ReferenceConfig, rig, db_path: Path, sequence_dir: Path,
+                      names: list[str], log_path: Path) -> None:
+    """1. SIFT, one camera per folder (started at camera 0's calibration)."""
     reader = pc.ImageReaderOptions()
     reader.camera_model = rig.cameras[0].camera.model_name
     reader.camera_params = ",".join(f"{v:.10g}" for v in rig.cameras[0].camera.colmap_params())
@@ -173,35 +210,37 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     except Exception as e:
         raise EstimationError(f"pycolmap feature extraction failed ({e}); see {log_path}") \
             from None
-    times["extract_s"] = time.perf_counter() - t0
 
-    # -- 2. rig configuration (calibrated intrinsics and cam_from_rig)
-    t1 = time.perf_counter()
-    if cfg.use_rig:
-        rc_list = []
-        A_inv = colmap_rig_frame_offset(rig).inverse()
-        for c, rcam in enumerate(rig.cameras):
-            r = pc.RigConfigCamera()
-            r.image_prefix = f"{rcam.name}/"
-            r.ref_sensor = c == 0
-            if c > 0:
-                r.cam_from_rig = to_colmap_rigid(rcam.cam_from_rig @ A_inv)
-            r.camera = pc.Camera(camera_id=c + 1, model=rcam.camera.model_name,
-                                 width=int(rcam.camera.width), height=int(rcam.camera.height),
-                                 params=rcam.camera.colmap_params())
-            r.camera.has_prior_focal_length = True
-            rc_list.append(r)
-        rcfg = pc.RigConfig()
-        rcfg.cameras = rc_list
-        try:
-            with native_output_captured(log_path):
-                with pc.Database.open(str(db_path)) as db:
-                    pc.apply_rig_config([rcfg], db)
-        except Exception as e:
-            raise EstimationError(f"pycolmap could not apply the rig configuration ({e}); "
-                                  f"see {log_path}") from None
 
-    # -- 3. matching
+def _apply_rig(pc, rig, db_path: Path, log_path: Path) -> None:
+    """2. The rig configuration: calibrated intrinsics and cam_from_rig, camera 0 the
+    reference sensor."""
+    rc_list = []
+    A_inv = colmap_rig_frame_offset(rig).inverse()
+    for c, rcam in enumerate(rig.cameras):
+        r = pc.RigConfigCamera()
+        r.image_prefix = f"{rcam.name}/"
+        r.ref_sensor = c == 0
+        if c > 0:
+            r.cam_from_rig = to_colmap_rigid(rcam.cam_from_rig @ A_inv)
+        r.camera = pc.Camera(camera_id=c + 1, model=rcam.camera.model_name,
+                             width=int(rcam.camera.width), height=int(rcam.camera.height),
+                             params=rcam.camera.colmap_params())
+        r.camera.has_prior_focal_length = True
+        rc_list.append(r)
+    rcfg = pc.RigConfig()
+    rcfg.cameras = rc_list
+    try:
+        with native_output_captured(log_path):
+            with pc.Database.open(str(db_path)) as db:
+                pc.apply_rig_config([rcfg], db)
+    except Exception as e:
+        raise EstimationError(f"pycolmap could not apply the rig configuration ({e}); "
+                              f"see {log_path}") from None
+
+
+def _match(pc, cfg: ReferenceConfig, db_path: Path, log_path: Path) -> None:
+    """3. Matching: sequential (with rig expansion) or exhaustive."""
     mopt = pc.FeatureMatchingOptions()
     mopt.num_threads = int(cfg.num_threads)
     try:
@@ -216,10 +255,10 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
                                     device=pc.Device.cpu)
     except Exception as e:
         raise EstimationError(f"pycolmap matching failed ({e}); see {log_path}") from None
-    times["match_s"] = time.perf_counter() - t1
 
-    # -- 4. incremental mapping
-    t2 = time.perf_counter()
+
+def _mapping_options(pc, cfg: ReferenceConfig, rig):
+    """pycolmap.IncrementalPipelineOptions from the config (extra-parameter bound automatic)."""
     opts = pc.IncrementalPipelineOptions()
     opts.num_threads = int(cfg.num_threads)
     opts.random_seed = int(cfg.seed)
@@ -240,22 +279,27 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     tri = opts.triangulation
     tri.max_extra_param = mx
     opts.triangulation = tri
-    sparse = out_dir / "sparse"
-    sparse.mkdir(exist_ok=True)
+    return opts
+
+
+def _incremental_mapping(pc, cfg: ReferenceConfig, rig, db_path: Path, sequence_dir: Path,
+                         sparse: Path, log_path: Path) -> dict:
+    """4. Incremental mapping into `sparse`: {model id: pycolmap.Reconstruction}."""
+    opts = _mapping_options(pc, cfg, rig)
     try:
         with native_output_captured(log_path):
-            recs = pc.incremental_mapping(str(db_path), str(sequence_dir), str(sparse), opts)
+            return pc.incremental_mapping(str(db_path), str(sequence_dir), str(sparse), opts)
     except Exception as e:
         raise EstimationError(f"pycolmap incremental mapping failed ({e}); see {log_path}") \
             from None
-    times["map_s"] = time.perf_counter() - t2
-    times["total_s"] = times["extract_s"] + times["match_s"] + times["map_s"]
-    if not recs:
-        raise EstimationError(f"pycolmap registered no images of {len(names)} (no initial pair "
-                              f"found); see {log_path}")
-    best_id, rec = max(recs.items(), key=lambda kv: kv[1].num_reg_images())
 
-    # -- poses in mvba's convention: rig_from_world = cam_from_rig[c]^-1 @ cam_from_world
+
+def _rig_poses(model, rec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rig_from_world (F,3,3), (F,3) (NaN where not registered) and (F,) registered, from the
+    lowest-index registered camera of each frame set:
+    rig_from_world = cam_from_rig[c]^-1 @ cam_from_world."""
+    rig = model.rig
+    C, F = len(rig), model.num_frames
     R = np.full((F, 3, 3), np.nan)
     t = np.full((F, 3), np.nan)
     reg = np.zeros(F, bool)
@@ -274,12 +318,4 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
         R[f], t[f] = pose.rotation_matrix, pose.translation
         reg[f] = True
         best_cam[f] = c
-    if reg.sum() < 2:
-        raise EstimationError(f"pycolmap registered only {int(reg.sum())} frame set(s) of "
-                              f"{int(use.sum())}; see {log_path}")
-    model_path = sparse / str(best_id)
-    return ReferenceResult(
-        rig_from_world_R=R, rig_from_world_t=t, registered=reg, num_images=len(names),
-        num_registered_images=int(rec.num_reg_images()), num_points=int(rec.num_points3D()),
-        mean_reprojection_error_px=float(rec.compute_mean_reprojection_error()),
-        num_models=len(recs), times=times, model_path=str(model_path), log_path=str(log_path))
+    return R, t, reg

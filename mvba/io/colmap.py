@@ -268,7 +268,36 @@ def to_colmap(model, options: HandoverOptions | None = None,
     opt = options or HandoverOptions()
     opt.validate()
     rig: Rig = model.rig
-    C = len(rig)
+    sel = _frames_handed_over(model, opt)
+    frames = np.flatnonzero(sel)
+    # COLMAP rig frame = camera 0
+    A = colmap_rig_frame_offset(rig)                      # cam0_from_rig
+    Rc = A.rotation_matrix @ model.rig_from_world_R        # (F,3,3) cam0_from_world
+    tc = model.rig_from_world_t @ A.rotation_matrix.T + A.translation
+    pts = _handover_points(model, frames, opt)
+    obs = _screen_observations(model, opt, sel, pts, Rc, tc, A, exclude)
+    # ---- build the reconstruction
+    rec = pc.Reconstruction()
+    cams, prig = rig_to_colmap(rig)
+    for cam in cams:
+        rec.add_camera(cam)
+    rec.add_rig(prig)
+    kp = _keypoint_slots(model, obs)
+    _add_frames_and_images(pc, rec, model, frames, Rc, tc, pts.origin, kp, opt.image_ext)
+    pts_used = _add_points3D(pc, rec, model, pts, obs, kp)
+    return Handover(reconstruction=rec, frames=frames, points=pts_used, far=obs.far,
+                    centre=pts.centre, radius=pts.radius, obs_used=obs.used,
+                    obs_image_id=kp.image_id, obs_point2D_idx=kp.point2D_idx,
+                    left_out=obs.left_out, used_per_camera=obs.used_per_camera,
+                    camera_names=list(rig.names), options=opt, triangulated=obs.triangulated,
+                    obs_wide=obs.wide, origin=pts.origin,
+                    obs_ray_angle_deg=np.where(np.isfinite(obs.ray_angle_deg), obs.ray_angle_deg,
+                                               np.nan),
+                    obs_camera=model.obs_camera.copy())
+
+
+def _frames_handed_over(model, opt: HandoverOptions) -> np.ndarray:
+    """(F,) bool: the registered frame sets (or keyframes) handed over; InputError if none."""
     F = model.num_frames
     registered = model.registered
     if not np.any(registered):
@@ -280,19 +309,26 @@ def to_colmap(model, options: HandoverOptions | None = None,
         sel &= registered
     else:
         sel = registered.copy()
-    frames = np.flatnonzero(sel)
-    if frames.size == 0:
+    if not np.any(sel):
         raise InputError("model has no registered keyframe; nothing to hand to COLMAP")
+    return sel
 
-    # COLMAP rig frame = camera 0
-    A = colmap_rig_frame_offset(rig)                      # cam0_from_rig
-    Rc = A.rotation_matrix @ model.rig_from_world_R        # (F,3,3) cam0_from_world
-    tc = model.rig_from_world_t @ A.rotation_matrix.T + A.translation
-    cam_R, cam_t = rig.cam_from_rig_arrays()
 
-    # ---- points: Euclidean positions, far points on the sphere
+@dataclass
+class _HandoverPoints:
+    """The model's points as COLMAP gets them (mvba's world, metres)."""
+    Y: np.ndarray            # (P, 3) Euclidean positions; points at infinity on the far sphere
+    centre: np.ndarray       # (3,) centre of the handed-over rig positions (far-point sphere)
+    radius: float            # far-point sphere radius
+    origin: np.ndarray       # (3,) world origin of the reconstruction in mvba's world
+    finite: np.ndarray       # (P,) bool: a finite, non-zero homogeneous vector
+    at_inf: np.ndarray       # (P,) bool: finite and at infinity (Xh = 0)
+    beyond: np.ndarray       # (P,) bool: Euclidean but beyond far_point_distance
+
+
+def _handover_points(model, frames: np.ndarray, opt: HandoverOptions) -> _HandoverPoints:
+    """Euclidean positions, far points on the sphere."""
     X = model.points
-    P = len(X)
     centre = model.world_from_rig_positions()[frames].mean(axis=0)
     R_far = float(opt.far_point_radius)
     finite_pt = np.all(np.isfinite(X), axis=1) & (np.linalg.norm(X, axis=1) > 0)
@@ -303,8 +339,36 @@ def to_colmap(model, options: HandoverOptions | None = None,
     direction = _unit(np.where(finite_pt[:, None], X[:, :3], 1.0))
     origin = centre.copy() if opt.world_origin == "centre" else np.zeros(3)
     Y = np.where(at_inf[:, None], centre + R_far * direction, Y)
+    return _HandoverPoints(Y=Y, centre=centre, radius=R_far, origin=origin, finite=finite_pt,
+                           at_inf=at_inf, beyond=beyond)
 
-    # ---- observations: checks in the order of LEFT_OUT_REASONS
+
+@dataclass
+class _ScreenedObservations:
+    """Which observations are handed over, and why the others are not."""
+    reason: np.ndarray         # (O,) index into LEFT_OUT_REASONS, -1: used
+    used: np.ndarray           # (O,) bool
+    wide: np.ndarray           # (O,) bool: used, beyond the COLMAP limit, kept out of tracks
+    in_tracks: np.ndarray      # (O,) bool: used and in the reconstruction's tracks
+    ray_angle_deg: np.ndarray  # (O,) observed ray angle off the axis (inf: not computed)
+    triangulated: np.ndarray   # (P,) bool: at infinity, handed over as a finite point
+    far: np.ndarray            # (P,) bool: handed over as a far point (held)
+    left_out: dict[str, list[int]]   # reason -> per-camera counts
+    used_per_camera: list[int]
+
+
+def _mark(reason: np.ndarray, mask: np.ndarray, k: int) -> None:
+    """Give the still-used observations in `mask` the reason `k` (first reason wins)."""
+    reason[(reason < 0) & mask] = k
+
+
+def _screen_observations(model, opt: HandoverOptions, sel: np.ndarray, pts: _HandoverPoints,
+                         Rc: np.ndarray, tc: np.ndarray, A: Rigid3,
+                         exclude: np.ndarray | None) -> _ScreenedObservations:
+    """The checks in the order of LEFT_OUT_REASONS (may place points at infinity with parallax
+    at a finite position in `pts.Y`: `triangulate_at_infinity`)."""
+    rig: Rig = model.rig
+    C, F, P = len(rig), model.num_frames, len(model.points)
     O = len(model.obs_frame)
     of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
     if O and (of.min() < 0 or of.max() >= F or oc.min() < 0 or oc.max() >= C
@@ -312,36 +376,70 @@ def to_colmap(model, options: HandoverOptions | None = None,
         raise InputError("model observations refer to frames, cameras or points that do not "
                          "exist; the model file is inconsistent, re-run `mvba reconstruct`")
     reason = np.full(O, -1, dtype=np.int64)              # -1: used
-
-    def mark(mask, k):
-        reason[(reason < 0) & mask] = k
-
-    mark(~sel[of], 0)
-    mark(~finite_pt[op], 1)
-    mark(~np.all(np.isfinite(px), axis=1), 2)
+    _mark(reason, ~sel[of], 0)
+    _mark(reason, ~pts.finite[op], 1)
+    _mark(reason, ~np.all(np.isfinite(px), axis=1), 2)
     limit = float(opt.max_ray_angle_deg)
-    obs_angle = np.full(O, np.inf)
-    pred_angle = np.full(O, np.inf)
-    rays = np.zeros((O, 3))
-    for c in range(C):
+    separate = opt.wide_rays == "separate"
+    rays, obs_angle = _observed_rays(rig, oc, px, reason)
+    if separate:    # beyond the COLMAP limit: solved with mvba's model, within its range
+        cam_limit = np.array([np.degrees(rc.camera.max_ray_angle) for rc in rig.cameras])
+        _mark(reason, ~(obs_angle <= cam_limit[oc]), 7)
+    else:
+        _mark(reason, obs_angle > limit, 3)
+    triangulated = np.zeros(P, bool)
+    if opt.triangulate_at_infinity and np.any(pts.at_inf):
+        rows, Yt = triangulate_points_at_infinity(model, reason < 0, rays, pts.centre,
+                                                  opt.far_point_distance)
+        triangulated[rows] = True
+        pts.Y[rows] = Yt
+    far = (pts.at_inf & ~triangulated) | pts.beyond
+    pred_angle = _predicted_ray_angles(model, pts.Y, Rc, tc, A, reason)
+    if separate:    # the estimate may lie a little past the field of view: within the
+        # model's one-to-one range its formula still holds it (the observation is inside)
+        model_limit = np.array([np.degrees(rc.camera.model_angle_limit)
+                                for rc in rig.cameras])
+        _mark(reason, ~(pred_angle <= model_limit[oc]), 8)
+    else:
+        _mark(reason, ~(pred_angle <= limit), 4)
+    if exclude is not None:
+        _mark(reason, np.asarray(exclude, bool), 9)
+    _mark_duplicates_and_short_tracks(reason, of, oc, op, C, P, opt.min_track_length)
+    used = reason < 0
+    wide = used & ((obs_angle > limit) | (pred_angle > limit)) if separate else np.zeros(O, bool)
+    if separate:    # COLMAP needs >= 2 track elements: a point left with one is wide entirely
+        n_track = np.bincount(op[used & ~wide], minlength=P)
+        wide |= used & (n_track[op] == 1)
+    left_out = {r: np.bincount(oc[reason == k], minlength=C).astype(int).tolist()
+                for k, r in enumerate(LEFT_OUT_REASONS)}
+    return _ScreenedObservations(
+        reason=reason, used=used, wide=wide, in_tracks=used & ~wide, ray_angle_deg=obs_angle,
+        triangulated=triangulated, far=far, left_out=left_out,
+        used_per_camera=np.bincount(oc[used], minlength=C).astype(int).tolist())
+
+
+def _observed_rays(rig: Rig, oc: np.ndarray, px: np.ndarray, reason: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Unprojected camera rays (O, 3) of the still-used observations (zero elsewhere) and their
+    angle off the axis (O,) in degrees (inf elsewhere)."""
+    obs_angle = np.full(len(oc), np.inf)
+    rays = np.zeros((len(oc), 3))
+    for c in range(len(rig)):
         m = (oc == c) & (reason < 0)
         if np.any(m):
             rays[m] = rig.cameras[c].camera.unproject(px[m])
     obs_angle[reason < 0] = _ray_angle_deg(rays[reason < 0])
-    separate = opt.wide_rays == "separate"
-    cam_limit = np.array([np.degrees(rc.camera.max_ray_angle) for rc in rig.cameras])
-    if separate:    # beyond the COLMAP limit: solved with mvba's model, within its range
-        mark(~(obs_angle <= cam_limit[oc]), 7)
-    else:
-        mark(obs_angle > limit, 3)
-    triangulated = np.zeros(P, bool)
-    if opt.triangulate_at_infinity and np.any(at_inf):
-        rows, Yt = triangulate_points_at_infinity(model, reason < 0, rays, centre,
-                                                  opt.far_point_distance)
-        triangulated[rows] = True
-        Y[rows] = Yt
-    far = (at_inf & ~triangulated) | beyond
-    for c in range(C):
+    return rays, obs_angle
+
+
+def _predicted_ray_angles(model, Y: np.ndarray, Rc: np.ndarray, tc: np.ndarray, A: Rigid3,
+                          reason: np.ndarray) -> np.ndarray:
+    """(O,) angle off the axis (deg) of each still-used observation's point as estimated, in
+    its camera (inf elsewhere). Rc, tc: cam0_from_world per frame set; A: cam0_from_rig."""
+    rig: Rig = model.rig
+    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
+    pred_angle = np.full(len(of), np.inf)
+    for c in range(len(rig)):
         m = (oc == c) & (reason < 0)
         if not np.any(m):
             continue
@@ -349,16 +447,13 @@ def to_colmap(model, options: HandoverOptions | None = None,
         # camera c from cam0 = cam_from_rig[c] @ A^-1
         S = rig.cameras[c].cam_from_rig @ A.inverse()
         pred_angle[m] = _ray_angle_deg(Xr @ S.rotation_matrix.T + S.translation)
-    if separate:    # the estimate may lie a little past the field of view: within the
-        # model's one-to-one range its formula still holds it (the observation is inside)
-        model_limit = np.array([np.degrees(rc.camera.model_angle_limit)
-                                for rc in rig.cameras])
-        mark(~(pred_angle <= model_limit[oc]), 8)
-    else:
-        mark(~(pred_angle <= limit), 4)
-    if exclude is not None:
-        mark(np.asarray(exclude, bool), 9)
-    # duplicates: same (frame, camera, point) among the still-usable ones
+    return pred_angle
+
+
+def _mark_duplicates_and_short_tracks(reason: np.ndarray, of: np.ndarray, oc: np.ndarray,
+                                      op: np.ndarray, C: int, P: int, min_track: int) -> None:
+    """Reason 5 for a second observation of one point in one image, then 6 for points left
+    with fewer than `min_track` usable observations."""
     ok = np.flatnonzero(reason < 0)
     if ok.size:
         key = (of[ok] * C + oc[ok]) * (P + 1) + op[ok]
@@ -366,44 +461,45 @@ def to_colmap(model, options: HandoverOptions | None = None,
         dup = np.ones(ok.size, bool)
         dup[first] = False
         reason[ok[dup]] = 5
-    # track length
-    ok = reason < 0
-    counts = np.bincount(op[ok], minlength=P)
-    mark(counts[op] < opt.min_track_length, 6)
-    used = reason < 0
-    wide = used & ((obs_angle > limit) | (pred_angle > limit)) if separate else np.zeros(O, bool)
-    if separate:    # COLMAP needs >= 2 track elements: a point left with one is wide entirely
-        n_track = np.bincount(op[used & ~wide], minlength=P)
-        wide |= used & (n_track[op] == 1)
-    in_tracks = used & ~wide
+    counts = np.bincount(op[reason < 0], minlength=P)
+    _mark(reason, counts[op] < min_track, 6)
 
-    left_out = {r: np.bincount(oc[reason == k], minlength=C).astype(int).tolist()
-                for k, r in enumerate(LEFT_OUT_REASONS)}
-    used_per_camera = np.bincount(oc[used], minlength=C).astype(int).tolist()
 
-    # ---- build the reconstruction
-    rec = pc.Reconstruction()
-    cams, prig = rig_to_colmap(rig)
-    for cam in cams:
-        rec.add_camera(cam)
-    rec.add_rig(prig)
+@dataclass
+class _KeypointSlots:
+    """Where each observation goes: image and keypoint index, and the keypoints per image."""
+    image_id: np.ndarray       # (O,) COLMAP image id f * C + c + 1 (0 where not used)
+    point2D_idx: np.ndarray    # (O,) keypoint index in its image (-1 where not in tracks)
+    order: np.ndarray          # observations in tracks, sorted by image then point
+    bounds: dict[int, tuple[int, int]]   # image id -> slice of `order`
+    in_tracks: np.ndarray      # (n,) indices of the observations in tracks (unsorted)
 
-    image_id = np.where(used, of * C + oc + 1, 0)
-    point2D_idx = np.full(O, -1, dtype=np.int64)
-    u_idx = np.flatnonzero(in_tracks)
+
+def _keypoint_slots(model, obs: _ScreenedObservations) -> _KeypointSlots:
+    C = len(model.rig)
+    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
+    image_id = np.where(obs.used, of * C + oc + 1, 0)
+    point2D_idx = np.full(len(of), -1, dtype=np.int64)
+    u_idx = np.flatnonzero(obs.in_tracks)
     order = u_idx[np.lexsort((op[u_idx], image_id[u_idx]))]
     img_sorted = image_id[order]
     starts = np.flatnonzero(np.r_[True, img_sorted[1:] != img_sorted[:-1]]) if order.size else \
         np.zeros(0, int)
     rank = np.arange(order.size) - np.repeat(starts, np.diff(np.r_[starts, order.size]))
     point2D_idx[order] = rank
-    kp = px + 0.5                                            # COLMAP pixel convention
     bounds = {}
     for s, e in zip(starts, np.r_[starts[1:], order.size]):
         bounds[int(img_sorted[s])] = (s, e)
+    return _KeypointSlots(image_id=image_id, point2D_idx=point2D_idx, order=order,
+                          bounds=bounds, in_tracks=u_idx)
 
-    names = rig.names
-    ext = opt.image_ext
+
+def _add_frames_and_images(pc, rec, model, frames: np.ndarray, Rc: np.ndarray, tc: np.ndarray,
+                           origin: np.ndarray, kp: _KeypointSlots, ext: str) -> None:
+    """One pycolmap Frame per frame set handed over, one Image per camera with its keypoints."""
+    C = len(model.rig)
+    names = model.rig.names
+    pixels = model.obs_pixel + 0.5                           # COLMAP pixel convention
     for f in frames:
         fr = pc.Frame(frame_id=int(f) + 1, rig_id=1)
         # X_cam0 = Rc (Y' + origin) + tc: the shifted world's translation is tc + Rc origin
@@ -414,37 +510,37 @@ def to_colmap(model, options: HandoverOptions | None = None,
         for c in range(C):
             iid = int(f) * C + c + 1
             name = f"{names[c]}/{model.frame_names[f]}{ext}"
-            if iid in bounds:
-                s, e = bounds[iid]
+            if iid in kp.bounds:
+                s, e = kp.bounds[iid]
                 # the keypoints overload builds all Point2D in C++ (vectorised)
-                im = pc.Image(name=name, keypoints=np.ascontiguousarray(kp[order[s:e]]),
+                im = pc.Image(name=name, keypoints=np.ascontiguousarray(pixels[kp.order[s:e]]),
                               camera_id=c + 1, image_id=iid)
             else:
                 im = pc.Image(name=name, camera_id=c + 1, image_id=iid)
             im.frame_id = int(f) + 1
             rec.add_image(im)
 
-    pts_used = np.flatnonzero(np.bincount(op[used], minlength=P) > 0)   # wide ones too
-    by_point = u_idx[np.argsort(op[u_idx], kind="stable")]
+
+def _add_points3D(pc, rec, model, pts: _HandoverPoints, obs: _ScreenedObservations,
+                  kp: _KeypointSlots) -> np.ndarray:
+    """One Point3D (id = row + 1) per point with a used observation (wide ones too), tracks of
+    the observations in tracks. Returns those rows of model.points."""
+    op = model.obs_point
+    P = len(model.points)
+    pts_used = np.flatnonzero(np.bincount(op[obs.used], minlength=P) > 0)   # wide ones too
+    by_point = kp.in_tracks[np.argsort(op[kp.in_tracks], kind="stable")]
     p_sorted = op[by_point]
     p_starts = np.searchsorted(p_sorted, pts_used)
     p_ends = np.searchsorted(p_sorted, pts_used, side="right")
-    iids = image_id.tolist()
-    kidx = point2D_idx.tolist()
+    iids = kp.image_id.tolist()
+    kidx = kp.point2D_idx.tolist()
     for p, s, e in zip(pts_used.tolist(), p_starts.tolist(), p_ends.tolist()):
         tr = pc.Track()
         add = tr.add_element
         for o in by_point[s:e].tolist():
             add(iids[o], kidx[o])
-        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=Y[p] - origin, track=tr))
-
-    return Handover(reconstruction=rec, frames=frames, points=pts_used, far=far, centre=centre,
-                    radius=R_far, obs_used=used, obs_image_id=image_id,
-                    obs_point2D_idx=point2D_idx, left_out=left_out,
-                    used_per_camera=used_per_camera, camera_names=list(names), options=opt,
-                    triangulated=triangulated, obs_wide=wide, origin=origin,
-                    obs_ray_angle_deg=np.where(np.isfinite(obs_angle), obs_angle, np.nan),
-                    obs_camera=oc.copy())
+        rec.add_point3D_with_id(p + 1, pc.Point3D(xyz=pts.Y[p] - pts.origin, track=tr))
+    return pts_used
 
 
 def triangulate_points_at_infinity(model, usable: np.ndarray, rays: np.ndarray,
