@@ -288,23 +288,8 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     ML estimate with Xh ~ 0 (whose X0 direction, seen from the world origin, is off by up to
     |camera offset| * Xh). Cost: O(M) vectorised numpy, no loop over points.
     """
-    pidx = np.asarray(point_index)
-    if pidx.ndim != 1 or not np.issubdtype(pidx.dtype, np.integer):
-        raise ValueError(f"point_index: expected a 1-D integer array, got {pidx.dtype} "
-                         f"{pidx.shape}")
+    pidx, C, D, S, N = _checked_rays(point_index, centers, directions, sigma, n_points)
     M = len(pidx)
-    C = np.asarray(centers, dtype=np.float64).reshape(M, 3)
-    D = np.asarray(directions, dtype=np.float64).reshape(M, 3)
-    S = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (M,)).copy()
-    if not (np.isfinite(C).all() and np.isfinite(D).all() and np.all(S > 0)):
-        raise ValueError("intersect_rays: centers/directions must be finite and sigma > 0")
-    if M and pidx.min() < 0:
-        raise ValueError("point_index: negative index")
-    N = int(n_points) if n_points is not None else (int(pidx.max()) + 1 if M else 0)
-    if M and pidx.max() >= N:
-        raise ValueError(f"point_index: index {int(pidx.max())} >= n_points {N}")
-    D = D / np.linalg.norm(D, axis=1, keepdims=True)
-
     X_out = np.full((N, 4), np.nan)
     cov_out = np.full((N, 3, 3), np.nan)
     par_out = np.zeros(N)
@@ -321,19 +306,72 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     order = np.argsort(pidx, kind="stable")
     ps = pidx[order]
     uniq, starts, counts = np.unique(ps, return_index=True, return_counts=True)
-    K = len(uniq)
-    seg = np.repeat(np.arange(K), counts)
+    seg = np.repeat(np.arange(len(uniq)), counts)
     sg = _Segments(seg, starts, counts)
     c, d, s = C[order], D[order], S[order]
 
-    # ---- local frames
+    cbar, scale, one_centre, cl = _local_frames(c, seg, sg)
+    Xl = _linear_solution(cl, d, s, seg, sg)
+    Xl, it_used = _gauss_newton_s3(Xl, cl, d, s, seg, sg, (counts >= 2) & ~one_centre,
+                                   iterations)
+    ev, st = _classify(Xl, scale, cbar, c, d, s, seg, sg, one_centre, iterations, infinity_k,
+                       snap_to_infinity)
+    degenerate = ev["degenerate"]
+    rs = np.full(len(uniq), _OK, np.int8)
+    rs[ev["maxerr"] > max_normalized_error] = _RESIDUAL
+    rs[ev["behind"] | ev["behind_significantly"]] = _BEHIND
+    rs[degenerate] = _DEGENERATE
+    rs[counts < max(min_rays, 2)] = _FEW
+    st = np.where(rs != _OK, REJECTED, st).astype(np.int8)
+
+    X_out[uniq] = ev["Xw"]
+    cov_out[uniq] = np.where(degenerate[:, None, None], np.nan, ev["cov"])
+    par_out[uniq] = _parallax(d, seg, starts, counts)
+    status[uniq] = st
+    reason[uniq] = rs
+    s0_out[uniq] = ev["sigma0"]
+    err_out[order] = ev["err"]
+    return IntersectionResult(X_out, cov_out, par_out, status, reason, nr_out, s0_out,
+                              err_out, it_used)
+
+
+def _checked_rays(point_index, centers, directions, sigma, n_points):
+    """(point_index (M,), centres (M,3), unit directions (M,3), sigma (M,), N) as float64;
+    ValueError for bad shapes, values or indices."""
+    pidx = np.asarray(point_index)
+    if pidx.ndim != 1 or not np.issubdtype(pidx.dtype, np.integer):
+        raise ValueError(f"point_index: expected a 1-D integer array, got {pidx.dtype} "
+                         f"{pidx.shape}")
+    M = len(pidx)
+    C = np.asarray(centers, dtype=np.float64).reshape(M, 3)
+    D = np.asarray(directions, dtype=np.float64).reshape(M, 3)
+    S = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (M,)).copy()
+    if not (np.isfinite(C).all() and np.isfinite(D).all() and np.all(S > 0)):
+        raise ValueError("intersect_rays: centers/directions must be finite and sigma > 0")
+    if M and pidx.min() < 0:
+        raise ValueError("point_index: negative index")
+    N = int(n_points) if n_points is not None else (int(pidx.max()) + 1 if M else 0)
+    if M and pidx.max() >= N:
+        raise ValueError(f"point_index: index {int(pidx.max())} >= n_points {N}")
+    D = D / np.linalg.norm(D, axis=1, keepdims=True)
+    return pidx, C, D, S, N
+
+
+def _local_frames(c, seg, sg):
+    """Step 1: per point the mean centre cbar (K,3), the rms spread `scale` (K,) (1 where all
+    rays share one centre: `one_centre` (K,) bool) and the centres in that frame (M,3)."""
+    counts = sg.counts
     cbar = _segsum(c, sg) / counts[:, None]
     spread = np.sqrt(_segsum(np.sum((c - cbar[seg]) ** 2, axis=1), sg) / counts)
     one_centre = ~(spread > 1e-9 * (1.0 + np.linalg.norm(cbar, axis=1)))   # no depth at all
     scale = np.where(one_centre, 1.0, spread)
     cl = (c - cbar[seg]) / scale[seg, None]
+    return cbar, scale, one_centre, cl
 
-    # ---- linear solution
+
+def _linear_solution(cl, d, s, seg, sg):
+    """Step 2: the smallest eigenvector (K,4) of sum_i P_i^T P_i / s_i^2, in front of the
+    majority of rays."""
     # sum_i P_i^T P_i / s_i^2 with P_i = J(m_i)^T [I | -c_i]: J J^T = I - m m^T, i.e. the normal
     # matrix of a "residual" with n = 0, q = m and |e| = 1
     A4 = _normal_eq(np.zeros_like(d), np.ones(len(d)), d, s, cl, sg)[0]
@@ -341,17 +379,19 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     Xl = V[:, :, 0]
     front = np.sum(d * (Xl[seg, :3] - Xl[seg, 3:] * cl), axis=1)
     vote = _segsum(np.sign(front), sg) + 1e-3 * np.sign(_segsum(front, sg))
-    Xl = np.where(vote[:, None] < 0, -Xl, Xl)
+    return np.where(vote[:, None] < 0, -Xl, Xl)
 
-    # ---- Gauss–Newton on S^3 (local frame), per-point step halving
+
+def _gauss_newton_s3(Xl, cl, d, s, seg, sg, active, iterations):
+    """Step 3: Gauss–Newton on S^3 (local frame) for the `active` points, per-point step
+    halving. Returns (Xl, iterations used)."""
     cost = _cost(Xl, cl, d, s, seg, sg)
     it_used = 0
-    active = (counts >= 2) & ~one_centre
     for it in range(iterations):
         H, g, _ = _point_normal_eq(Xl, cl, d, s, seg, sg)
         dx = -_solve_sym(H, g)
         dx[~active] = 0.0
-        step = np.ones(K)
+        step = np.ones(sg.K)
         Jl = null_space(Xl)
         for _ in range(8):
             Xn = Xl + (Jl @ (dx * step[:, None])[..., None])[..., 0]
@@ -367,8 +407,15 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
         it_used = it + 1
         if np.max(np.abs(dx * step[:, None]) * ok[:, None], initial=0.0) < 1e-11:
             break
+    return Xl, it_used
 
-    # ---- classification on the unconstrained solution: Xh significantly > 0 -> finite; < 0 ->
+
+def _classify(Xl, scale, cbar, c, d, s, seg, sg, one_centre, iterations, infinity_k,
+              snap_to_infinity):
+    """Step 4: (the `_evaluate` dict of the final world points, plus "behind_significantly";
+    status FINITE / AT_INFINITY (K,) before the rejection checks)."""
+    counts = sg.counts
+    # classification on the unconstrained solution: Xh significantly > 0 -> finite; < 0 ->
     # the rays' intersection lies behind them; else at infinity. Then diverging rays
     # (Xh < 0, "beyond infinity") and, with snap_to_infinity, every point at infinity are
     # constrained to Xh = 0 with the direction re-estimated on S^2.
@@ -381,20 +428,5 @@ def intersect_rays(point_index, centers, directions, sigma=1e-3, *, n_points: in
     if constrain.any():
         Xl = _constrain_to_infinity(Xl, constrain, seg, sg, d, s, iterations)
         ev = _evaluate(Xl, scale, cbar, c, d, s, seg, sg, counts, one_centre)
-    Xw, degenerate, cov, err = ev["Xw"], ev["degenerate"], ev["cov"], ev["err"]
-    rs = np.full(K, _OK, np.int8)
-    rs[ev["maxerr"] > max_normalized_error] = _RESIDUAL
-    rs[ev["behind"] | behind_sig] = _BEHIND
-    rs[degenerate] = _DEGENERATE
-    rs[counts < max(min_rays, 2)] = _FEW
-    st = np.where(rs != _OK, REJECTED, st).astype(np.int8)
-
-    X_out[uniq] = Xw
-    cov_out[uniq] = np.where(degenerate[:, None, None], np.nan, cov)
-    par_out[uniq] = _parallax(d, seg, starts, counts)
-    status[uniq] = st
-    reason[uniq] = rs
-    s0_out[uniq] = ev["sigma0"]
-    err_out[order] = err
-    return IntersectionResult(X_out, cov_out, par_out, status, reason, nr_out, s0_out,
-                              err_out, it_used)
+    ev["behind_significantly"] = behind_sig
+    return ev, st

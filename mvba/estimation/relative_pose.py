@@ -223,44 +223,8 @@ def relative_pose(rays1, rays2, sigma=1e-3, *, solver: str = "5point", threshold
     if N < max(k, min_inliers):
         return RelativePoseResult(np.eye(3), np.array([1.0, 0, 0]), np.zeros(N, bool), 0, 0,
                                   np.nan, np.nan, False, f"too few correspondences ({N})")
-    rng = np.random.default_rng(seed)
-    thr2 = threshold_k ** 2
-    best_cost, best = np.inf, None
-    needed, drawn = min_iterations, 0
-    chunk = max(1, int(1_000_000 // N))
-    while drawn < min(max(needed, min_iterations), max_iterations):
-        idx = np.argsort(rng.random((batch, N)), axis=1)[:, :k] if N <= 64 else \
-            rng.integers(0, N, size=(batch, k))
-        srt = np.sort(idx, axis=1)
-        idx = idx[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
-        drawn += batch
-        if len(idx) == 0:
-            continue
-        E = _five_point(f1[idx], f2[idx]) if k == 5 else _eight_point(f1[idx], f2[idx])
-        if len(E) == 0:
-            continue
-        # the Sampson cost is the same for the four poses of an E and cheirality can only add to
-        # it: prune every E whose cheirality-free cost is not below the best (exact pruning)
-        E = E / np.linalg.norm(E, axis=(1, 2), keepdims=True) * np.sqrt(2.0)
-        keep = np.zeros(len(E), bool)
-        for a in range(0, len(E), chunk):
-            e2 = (_sampson_e(E[a:a + chunk], f1, f2) / s) ** 2
-            keep[a:a + chunk] = msac_cost(e2, thr2) < best_cost
-        if not keep.any():
-            continue
-        Rh, th = decompose_essential(E[keep])
-        Rh, th = Rh.reshape(-1, 3, 3), th.reshape(-1, 3)
-        for a in range(0, len(Rh), chunk):
-            Rb, tb = Rh[a:a + chunk], th[a:a + chunk]
-            e, u = sampson_errors(Rb, tb, f1, f2)
-            e2 = (e / s) ** 2
-            e2 = np.where(_in_front(u, f2, tb, s), e2, thr2)
-            cost = msac_cost(e2, thr2)
-            j = int(np.argmin(cost))
-            if cost[j] < best_cost:
-                best_cost, best = cost[j], (Rb[j], tb[j])
-                ratio = np.count_nonzero(e2[j] < thr2) / N
-                needed = ransac_iterations(ratio, k, confidence, min_iterations, max_iterations)
+    best, drawn = _msac(f1, f2, s, k, threshold_k ** 2, np.random.default_rng(seed),
+                        confidence, min_iterations, max_iterations, batch)
     if best is None:
         return RelativePoseResult(np.eye(3), np.array([1.0, 0, 0]), np.zeros(N, bool), 0, drawn,
                                   np.nan, np.nan, False, "no hypothesis (degenerate samples)")
@@ -285,3 +249,58 @@ def relative_pose(rays1, rays2, sigma=1e-3, *, solver: str = "5point", threshold
         success, reason = False, (f"median parallax {np.degrees(med_par):.3g} deg below "
                                   f"{np.degrees(min_parallax):.3g} deg (near pure rotation)")
     return RelativePoseResult(R, t, inl, it, drawn, sigma0, med_par, success, reason)
+
+
+def _msac(f1, f2, s, k: int, thr2: float, rng, confidence: float, min_iterations: int,
+          max_iterations: int, batch: int):
+    """Adaptive MSAC over batches of k-point samples: ((R, t) of the lowest cost or None,
+    samples drawn)."""
+    N = len(f1)
+    best_cost, best = np.inf, None
+    needed, drawn = min_iterations, 0
+    chunk = max(1, int(1_000_000 // N))
+    while drawn < min(max(needed, min_iterations), max_iterations):
+        idx = np.argsort(rng.random((batch, N)), axis=1)[:, :k] if N <= 64 else \
+            rng.integers(0, N, size=(batch, k))
+        srt = np.sort(idx, axis=1)
+        idx = idx[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
+        drawn += batch
+        if len(idx) == 0:
+            continue
+        E = _five_point(f1[idx], f2[idx]) if k == 5 else _eight_point(f1[idx], f2[idx])
+        if len(E) == 0:
+            continue
+        found = _best_pose_of_essentials(E, f1, f2, s, thr2, best_cost, chunk)
+        if found is not None:
+            best_cost, best, ratio = found
+            needed = ransac_iterations(ratio, k, confidence, min_iterations, max_iterations)
+    return best, drawn
+
+
+def _best_pose_of_essentials(E, f1, f2, s, thr2: float, best_cost: float, chunk: int):
+    """The pose with the lowest MSAC cost (cheirality included) among the four of each
+    essential matrix in E (L, 3, 3), if below `best_cost`: (cost, (R, t), inlier ratio) or None."""
+    N = len(f1)
+    # the Sampson cost is the same for the four poses of an E and cheirality can only add to
+    # it: prune every E whose cheirality-free cost is not below the best (exact pruning)
+    E = E / np.linalg.norm(E, axis=(1, 2), keepdims=True) * np.sqrt(2.0)
+    keep = np.zeros(len(E), bool)
+    for a in range(0, len(E), chunk):
+        e2 = (_sampson_e(E[a:a + chunk], f1, f2) / s) ** 2
+        keep[a:a + chunk] = msac_cost(e2, thr2) < best_cost
+    if not keep.any():
+        return None
+    Rh, th = decompose_essential(E[keep])
+    Rh, th = Rh.reshape(-1, 3, 3), th.reshape(-1, 3)
+    found = None
+    for a in range(0, len(Rh), chunk):
+        Rb, tb = Rh[a:a + chunk], th[a:a + chunk]
+        e, u = sampson_errors(Rb, tb, f1, f2)
+        e2 = (e / s) ** 2
+        e2 = np.where(_in_front(u, f2, tb, s), e2, thr2)
+        cost = msac_cost(e2, thr2)
+        j = int(np.argmin(cost))
+        if cost[j] < best_cost:
+            best_cost = cost[j]
+            found = (cost[j], (Rb[j], tb[j]), np.count_nonzero(e2[j] < thr2) / N)
+    return found
