@@ -88,50 +88,16 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
     rng = np.random.default_rng(seed)
     rig = make_rig(num_cameras, model=model, pixel_sigma=pixel_sigma, radius=rig_radius)
     F = num_frames
-    # trajectory: forward along x with a gentle S-curve, slight height changes
-    R = np.empty((F, 3, 3)); t = np.empty((F, 3))
-    for f in range(F):
-        yaw = 0.25 * np.sin(f / max(F - 1, 1) * np.pi)
-        c = np.array([step * f, 2.0 * np.sin(f / max(F - 1, 1) * np.pi), 0.1 * np.sin(f)])
-        R_wr = so3_exp(np.array([0.01 * np.sin(f), 0.01 * np.cos(f), yaw]))
-        R[f] = R_wr.T
-        t[f] = -R_wr.T @ c
-    length = step * (F - 1)
-    n_inf = int(round(frac_at_infinity * num_points))
-    n_fin = num_points - n_inf
-    # finite points: in a band 4..30 m around the path, heights -2..8 m
-    along = rng.uniform(-10, length + 10, n_fin)
-    ang = rng.uniform(0, 2 * np.pi, n_fin)
-    dist = rng.uniform(4, 30, n_fin)
-    P_fin = np.stack([along + dist * np.cos(ang) * 0.3, dist * np.sin(ang),
-                      rng.uniform(-2, 8, n_fin)], axis=1)
-    d = rng.normal(size=(n_inf, 3)); d[:, 2] = np.abs(d[:, 2]) + 0.05
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    X_true = np.concatenate([normalize_homogeneous(np.c_[P_fin, np.ones(n_fin)]),
-                             np.c_[d, np.zeros(n_inf)]], axis=0)
-    P = len(X_true)
+    R, t = _s_curve_flight(F, step)
+    X_true = _points_around_path(rng, num_points, frac_at_infinity, step * (F - 1))
     keyframes = np.arange(0, F, keyframe_every)
-    cam_R, cam_t = rig.cam_from_rig_arrays()
-    obs_f, obs_c, obs_p, obs_px = [], [], [], []
-    for f in keyframes:
-        Xr = X_true[:, :3] @ R[f].T + X_true[:, 3:] * t[f]
-        for c in range(num_cameras):
-            Xc = Xr @ cam_R[c].T + X_true[:, 3:] * cam_t[c]
-            cam = rig.cameras[c].camera
-            pix, valid = cam.project(Xc)
-            fin = X_true[:, 3] > 0
-            depth = np.where(fin, np.linalg.norm(Xc, axis=1) / np.where(fin, X_true[:, 3], 1), 1e9)
-            valid &= cam.in_image(pix) & (depth > 1.0)
-            idx = np.flatnonzero(valid)
-            obs_f.append(np.full(idx.size, f)); obs_c.append(np.full(idx.size, c))
-            obs_p.append(idx); obs_px.append(pix[idx] + rng.normal(0, pixel_sigma, (idx.size, 2)))
-    obs_f = np.concatenate(obs_f); obs_c = np.concatenate(obs_c)
-    obs_p = np.concatenate(obs_p); obs_px = np.concatenate(obs_px)
+    obs_f, obs_c, obs_p, obs_px = _observe(rig, R, t, X_true, keyframes, rng, pixel_sigma)
     if outlier_frac > 0:
         k = rng.random(len(obs_f)) < outlier_frac
         e = rng.uniform(20, 50, (k.sum(), 1)) * _unit2(rng.normal(size=(k.sum(), 2)))
         obs_px[k] += e
     # keep points with >= 2 observations
+    P = len(X_true)
     cnt = np.bincount(obs_p, minlength=P)
     keep_pt = np.flatnonzero(cnt >= 2)
     remap = np.full(P, -1); remap[keep_pt] = np.arange(keep_pt.size)
@@ -149,26 +115,8 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
 
         scale_camera = scale_camera_index(rig)
     if perturb:
-        cams = []
-        for c, rc in enumerate(rig.cameras):
-            p = np.array(rc.camera.params)
-            p[:4] += rng.normal(0, intrinsics_noise, 4)
-            cam = rc.camera.with_params(p)
-            pose = rc.cam_from_rig
-            if c not in (0, scale_camera):
-                pose = _perturb_pose(pose, rng, *rig_noise)
-            cams.append(RigCamera(rc.name, cam, pose, rc.pixel_sigma))
-        est_rig = Rig(cams, list(rig.stereo_pairs))
-        for f in range(1, F):
-            pose = _perturb_pose(Rigid3.from_matrix(np.hstack([R[f], t[f][:, None]])), rng,
-                                 *pose_noise)
-            R_est[f], t_est[f] = pose.rotation_matrix, pose.translation
-        fin = X_true[:, 3] > 1e-12
-        E = X_true[fin, :3] / X_true[fin, 3:]
-        E += rng.normal(0, point_noise, E.shape)
-        X_est[fin] = normalize_homogeneous(np.c_[E, np.ones(len(E))])
-        dd = X_true[~fin, :3] + rng.normal(0, point_noise / 20, ((~fin).sum(), 3))
-        X_est[~fin] = np.c_[dd / np.linalg.norm(dd, axis=1, keepdims=True), np.zeros(len(dd))]
+        est_rig = _perturbed_rig(rig, rng, intrinsics_noise, rig_noise, scale_camera)
+        _perturb_estimate(R_est, t_est, X_est, rng, pose_noise, point_noise)
     est = SparseModel(
         rig=est_rig, frame_names=[f"{f:06d}" for f in range(F)],
         timestamps=np.arange(F) * 0.1, rig_from_world_R=R_est, rig_from_world_t=t_est,
@@ -176,6 +124,89 @@ def make_sparse_model(seed: int = 0, num_cameras: int = 4, num_frames: int = 20,
         obs_frame=obs_f, obs_camera=obs_c, obs_point=obs_p, obs_pixel=obs_px,
         meta={"synthetic": {"seed": seed, "pixel_sigma": pixel_sigma}})
     return est, truth
+
+
+def _s_curve_flight(F: int, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """rig_from_world (F,3,3), (F,3): forward along x with a gentle S-curve, slight height
+    changes, `step` m per frame set."""
+    R = np.empty((F, 3, 3)); t = np.empty((F, 3))
+    for f in range(F):
+        yaw = 0.25 * np.sin(f / max(F - 1, 1) * np.pi)
+        c = np.array([step * f, 2.0 * np.sin(f / max(F - 1, 1) * np.pi), 0.1 * np.sin(f)])
+        R_wr = so3_exp(np.array([0.01 * np.sin(f), 0.01 * np.cos(f), yaw]))
+        R[f] = R_wr.T
+        t[f] = -R_wr.T @ c
+    return R, t
+
+
+def _points_around_path(rng, num_points: int, frac_at_infinity: float, length: float
+                        ) -> np.ndarray:
+    """(P, 4) homogeneous points: finite ones in a band 4..30 m around the path at heights
+    -2..8 m, then points at infinity above the horizon."""
+    n_inf = int(round(frac_at_infinity * num_points))
+    n_fin = num_points - n_inf
+    along = rng.uniform(-10, length + 10, n_fin)
+    ang = rng.uniform(0, 2 * np.pi, n_fin)
+    dist = rng.uniform(4, 30, n_fin)
+    P_fin = np.stack([along + dist * np.cos(ang) * 0.3, dist * np.sin(ang),
+                      rng.uniform(-2, 8, n_fin)], axis=1)
+    d = rng.normal(size=(n_inf, 3)); d[:, 2] = np.abs(d[:, 2]) + 0.05
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.concatenate([normalize_homogeneous(np.c_[P_fin, np.ones(n_fin)]),
+                           np.c_[d, np.zeros(n_inf)]], axis=0)
+
+
+def _observe(rig: Rig, R, t, X_true, keyframes, rng, pixel_sigma: float):
+    """(frame, camera, point, noisy pixel (N, 2)) of every point in an image at a keyframe,
+    finite points more than 1 m away."""
+    cam_R, cam_t = rig.cam_from_rig_arrays()
+    obs_f, obs_c, obs_p, obs_px = [], [], [], []
+    for f in keyframes:
+        Xr = X_true[:, :3] @ R[f].T + X_true[:, 3:] * t[f]
+        for c in range(len(rig)):
+            Xc = Xr @ cam_R[c].T + X_true[:, 3:] * cam_t[c]
+            cam = rig.cameras[c].camera
+            pix, valid = cam.project(Xc)
+            fin = X_true[:, 3] > 0
+            depth = np.where(fin, np.linalg.norm(Xc, axis=1) / np.where(fin, X_true[:, 3], 1), 1e9)
+            valid &= cam.in_image(pix) & (depth > 1.0)
+            idx = np.flatnonzero(valid)
+            obs_f.append(np.full(idx.size, f)); obs_c.append(np.full(idx.size, c))
+            obs_p.append(idx); obs_px.append(pix[idx] + rng.normal(0, pixel_sigma, (idx.size, 2)))
+    return (np.concatenate(obs_f), np.concatenate(obs_c), np.concatenate(obs_p),
+            np.concatenate(obs_px))
+
+
+def _perturbed_rig(rig: Rig, rng, intrinsics_noise: float, rig_noise: tuple[float, float],
+                   scale_camera: int) -> Rig:
+    """The rig with fx, fy, cx, cy perturbed (px) and cam_from_rig of the cameras other than 0
+    and `scale_camera` perturbed (rad, m)."""
+    cams = []
+    for c, rc in enumerate(rig.cameras):
+        p = np.array(rc.camera.params)
+        p[:4] += rng.normal(0, intrinsics_noise, 4)
+        cam = rc.camera.with_params(p)
+        pose = rc.cam_from_rig
+        if c not in (0, scale_camera):
+            pose = _perturb_pose(pose, rng, *rig_noise)
+        cams.append(RigCamera(rc.name, cam, pose, rc.pixel_sigma))
+    return Rig(cams, list(rig.stereo_pairs))
+
+
+def _perturb_estimate(R_est, t_est, X_est, rng, pose_noise: tuple[float, float],
+                      point_noise: float) -> None:
+    """Perturb (in place) every pose but the first and the points (finite: position; at
+    infinity: direction, by point_noise / 20 rad)."""
+    for f in range(1, len(R_est)):
+        pose = _perturb_pose(Rigid3.from_matrix(np.hstack([R_est[f], t_est[f][:, None]])), rng,
+                             *pose_noise)
+        R_est[f], t_est[f] = pose.rotation_matrix, pose.translation
+    fin = X_est[:, 3] > 1e-12
+    E = X_est[fin, :3] / X_est[fin, 3:]
+    E += rng.normal(0, point_noise, E.shape)
+    X_est[fin] = normalize_homogeneous(np.c_[E, np.ones(len(E))])
+    dd = X_est[~fin, :3] + rng.normal(0, point_noise / 20, ((~fin).sum(), 3))
+    X_est[~fin] = np.c_[dd / np.linalg.norm(dd, axis=1, keepdims=True), np.zeros(len(dd))]
 
 
 def _unit2(v: np.ndarray) -> np.ndarray:

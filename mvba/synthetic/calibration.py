@@ -153,17 +153,39 @@ def board_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: in
     """
     spec.validate()
     rng = np.random.default_rng([int(seed), 77])
-    board = world.boards[0]
     centres = _cam_centres(rig, R_wr, t_wr)
     C = len(rig)
-    mid = np.array([board.x0 + board.width / 2, board.y0 + board.height / 2, 0.0])
-    outline = np.array([[board.x0, board.y0, 0], [board.x0 + board.width, board.y0, 0],
-                        [board.x0, board.y0 + board.height, 0],
-                        [board.x0 + board.width, board.y0 + board.height, 0]])
+    cross = _overlapping_camera_pairs(rig, centres)
+    R_out = np.zeros((n_views, 3, 3))
+    t_out = np.zeros((n_views, 3))
+    aimed = np.full((n_views, 2), -1, np.int64)
+    cam_cycle = 0
+    cross_cycle = 0
+    for v in range(n_views):
+        shared = bool(cross) and spec.shared_every > 0 and v % spec.shared_every == \
+            spec.shared_every - 1
+        if shared:
+            targets = cross[cross_cycle % len(cross)]
+            cross_cycle += 1
+        else:
+            targets = (cam_cycle % C,)
+            cam_cycle += 1
+        placed = _place_board(world, rig, R_wr, t_wr, centres, targets, shared, spec, rng)
+        if placed is None:
+            raise ConfigError(f"calibration: could not place the board for view {v} (cameras "
+                              f"{list(targets)}); widen calibration.distance or lower "
+                              "min_visible_fraction")
+        R_out[v], t_out[v] = placed
+        aimed[v, :len(targets)] = targets
+    return R_out, t_out, aimed
+
+
+def _overlapping_camera_pairs(rig: Rig, centres) -> list[tuple[int, int]]:
+    """Camera pairs (a, b) from different stereo pairs whose fields of view overlap."""
+    C = len(rig)
     pair_of = {}
     for p, (a, b) in enumerate(rig.stereo_pairs):
         pair_of[a] = pair_of[b] = p
-    # camera pairs (a, b) from different stereo pairs whose fields of view overlap
     cross = []
     for a in range(C):
         for b in range(a + 1, C):
@@ -174,72 +196,68 @@ def board_poses(world, rig: Rig, R_wr: np.ndarray, t_wr: np.ndarray, n_views: in
             fb = rig.cameras[b].camera.max_ray_angle
             if ang < fa + fb - math.radians(10):
                 cross.append((a, b))
-    R_out = np.zeros((n_views, 3, 3))
-    t_out = np.zeros((n_views, 3))
-    aimed = np.full((n_views, 2), -1, np.int64)
+    return cross
+
+
+def _place_board(world, rig: Rig, R_wr, t_wr, centres, targets, shared: bool,
+                 spec: CalibrationSpec, rng):
+    """Board 0's world_from_board (Rb, tb) seen by the `targets` cameras with the required
+    fraction of corners, above the ground and clear of the rig; None after 4000 attempts."""
+    board = world.boards[0]
+    mid = np.array([board.x0 + board.width / 2, board.y0 + board.height / 2, 0.0])
+    outline = np.array([[board.x0, board.y0, 0], [board.x0 + board.width, board.y0, 0],
+                        [board.x0, board.y0 + board.height, 0],
+                        [board.x0 + board.width, board.y0 + board.height, 0]])
     tilt_max = math.radians(spec.max_tilt_deg)
-    cam_cycle = 0
-    cross_cycle = 0
     lo, hi = spec.distance
-    for v in range(n_views):
-        shared = bool(cross) and spec.shared_every > 0 and v % spec.shared_every == \
-            spec.shared_every - 1
-        if shared:
-            targets = cross[cross_cycle % len(cross)]
-            cross_cycle += 1
-        else:
-            targets = (cam_cycle % C,)
-            cam_cycle += 1
-        found = False
-        for _attempt in range(4000):
-            if shared:
-                a, b = targets
-                # a direction between the two axes, jittered
-                dirn = centres[a][1] + centres[b][1]
-                if np.linalg.norm(dirn) < 1e-6:
-                    dirn = np.cross(centres[a][1], rng.normal(size=3))
-                dirn /= np.linalg.norm(dirn)
-                dirn = so3_exp(rng.normal(scale=0.35, size=3)) @ dirn
-                origin = 0.5 * (centres[a][0] + centres[b][0])
-            else:
-                c = targets[0]
-                origin, axis = centres[c]
-                fov = min(rig.cameras[c].camera.max_ray_angle,
-                          math.radians(spec.max_off_axis_deg))
-                # off-axis angle: uniform in solid angle-ish, biased to use the whole FOV
-                th = fov * math.sqrt(rng.uniform(0, 1))
-                ph = rng.uniform(0, 2 * math.pi)
-                basis = _orthonormal(axis)
-                dirn = basis @ np.array([math.sin(th) * math.cos(ph),
-                                         math.sin(th) * math.sin(ph), math.cos(th)])
-            dist = rng.uniform(lo, hi)
-            centre = origin + dist * dirn
-            # board z (into the board) points away from the viewer: z ~ dirn, then tilt
-            Rb = _orthonormal(dirn)
-            Rb = Rb @ _rot_z(rng.uniform(-math.pi, math.pi))
-            tilt_axis = rng.normal(size=2)
-            tilt_axis = np.r_[tilt_axis / np.linalg.norm(tilt_axis), 0.0]
-            Rb = Rb @ so3_exp(tilt_axis * rng.uniform(0, tilt_max))
-            tb = centre - Rb @ mid
-            corners_w = outline @ Rb.T + tb
-            if corners_w[:, 2].min() < 0.05:
-                continue
-            if np.min(np.linalg.norm(corners_w - t_wr, axis=1)) < 0.35 or \
-                    np.linalg.norm(centre - t_wr) < 0.45:
-                continue
-            w = world.with_board_pose(0, Rb, tb)
-            _, vis = corner_truth(w, rig, R_wr, t_wr)
-            frac = vis[list(targets)].mean(axis=1)
-            if np.all(frac >= spec.min_visible_fraction - 1e-9):
-                found = True
-                break
-        if not found:
-            raise ConfigError(f"calibration: could not place the board for view {v} (cameras "
-                              f"{list(targets)}); widen calibration.distance or lower "
-                              "min_visible_fraction")
-        R_out[v], t_out[v] = Rb, tb
-        aimed[v, :len(targets)] = targets
-    return R_out, t_out, aimed
+    for _attempt in range(4000):
+        origin, dirn = _view_direction(rig, centres, targets, shared, spec, rng)
+        dist = rng.uniform(lo, hi)
+        centre = origin + dist * dirn
+        # board z (into the board) points away from the viewer: z ~ dirn, then tilt
+        Rb = _orthonormal(dirn)
+        Rb = Rb @ _rot_z(rng.uniform(-math.pi, math.pi))
+        tilt_axis = rng.normal(size=2)
+        tilt_axis = np.r_[tilt_axis / np.linalg.norm(tilt_axis), 0.0]
+        Rb = Rb @ so3_exp(tilt_axis * rng.uniform(0, tilt_max))
+        tb = centre - Rb @ mid
+        corners_w = outline @ Rb.T + tb
+        if corners_w[:, 2].min() < 0.05:
+            continue
+        if np.min(np.linalg.norm(corners_w - t_wr, axis=1)) < 0.35 or \
+                np.linalg.norm(centre - t_wr) < 0.45:
+            continue
+        w = world.with_board_pose(0, Rb, tb)
+        _, vis = corner_truth(w, rig, R_wr, t_wr)
+        frac = vis[list(targets)].mean(axis=1)
+        if np.all(frac >= spec.min_visible_fraction - 1e-9):
+            return Rb, tb
+    return None
+
+
+def _view_direction(rig: Rig, centres, targets, shared: bool, spec: CalibrationSpec, rng):
+    """(origin, unit direction) in the world towards which the board centre is placed: between
+    the two cameras' axes (jittered) for a shared view, else at a random off-axis angle within
+    the camera's field of view."""
+    if shared:
+        a, b = targets
+        # a direction between the two axes, jittered
+        dirn = centres[a][1] + centres[b][1]
+        if np.linalg.norm(dirn) < 1e-6:
+            dirn = np.cross(centres[a][1], rng.normal(size=3))
+        dirn /= np.linalg.norm(dirn)
+        dirn = so3_exp(rng.normal(scale=0.35, size=3)) @ dirn
+        return 0.5 * (centres[a][0] + centres[b][0]), dirn
+    c = targets[0]
+    origin, axis = centres[c]
+    fov = min(rig.cameras[c].camera.max_ray_angle, math.radians(spec.max_off_axis_deg))
+    # off-axis angle: uniform in solid angle-ish, biased to use the whole FOV
+    th = fov * math.sqrt(rng.uniform(0, 1))
+    ph = rng.uniform(0, 2 * math.pi)
+    basis = _orthonormal(axis)
+    dirn = basis @ np.array([math.sin(th) * math.cos(ph),
+                             math.sin(th) * math.sin(ph), math.cos(th)])
+    return origin, dirn
 
 
 def _rot_z(a: float) -> np.ndarray:

@@ -192,37 +192,77 @@ def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequ
     rig = rig_preset(cfg.rig, pixel_sigma=max(cfg.pixel_noise, 0.05))
     traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
     X, normals, kind = _landmarks(cfg, traj, rng)
-    L = len(X)
-    C = len(rig)
-    Rc, tc = rig.cam_from_rig_arrays()
+    frame, camera, tid, px_true, track_landmark = _simulate_tracks(cfg, rig, traj, X, normals,
+                                                                   kind, rng)
+    px = px_true + rng.normal(0.0, cfg.pixel_noise, px_true.shape)
+    px_noisy = px.copy()
+    out_ids, outlier_type = _add_gross_outliers(cfg, px, frame, camera, tid,
+                                                len(track_landmark), rng)
+    rays, keep = _unproject_noisy(rig, camera, px, px_true)
+    offset = np.linalg.norm(px - px_noisy, axis=1)
+    frame, camera, tid, px, rays = frame[keep], camera[keep], tid[keep], px[keep], rays[keep]
+    offset = offset[keep]
+    order = np.lexsort((tid, camera, frame))
+    tracks = Tracks(frame=frame, camera=camera, track_id=tid, pixel=px, ray=rays,
+                    quality=np.ones(len(frame)), camera_names=rig.names,
+                    frame_names=[f"{i:06d}" for i in range(cfg.frames)],
+                    timestamps=traj.timestamps, rig_fingerprint=rig_fingerprint(rig),
+                    stats={"image_sizes": [[c.camera.width, c.camera.height]
+                                           for c in rig.cameras],
+                           "source": "mvba.synthetic.observations",
+                           "seed": cfg.seed}).select(order)
+    return SyntheticSequence(rig=rig, tracks=tracks, trajectory=traj, landmarks=X,
+                             landmark_kind=kind, track_landmark=track_landmark,
+                             outlier_tracks=out_ids.astype(np.int64), outlier_type=outlier_type,
+                             gross_offset_px=offset[order])
+
+
+def _stereo_partner(rig: Rig) -> dict[int, int]:
     partner = {}
     for a, b in rig.stereo_pairs:
         partner[a], partner[b] = b, a
+    return partner
+
+
+def _visible(rig: Rig, Rc, tc, c: int, X, normals, kind, Pf, Rw, pw, max_range: float):
+    """Camera c (cam_from_rig Rc[c], tc[c]) at rig pose world_from_rig (Rw, pw): (visible (L,)
+    bool, pixels (L, 2), camera-frame directions (L, 3)) of landmarks X (L, 4): in the image,
+    and for finite ones within `max_range` and on a facade facing the camera (ground points:
+    any direction)."""
+    finite = kind != 2
+    R_rw = Rw.T
+    t_rw = -R_rw @ pw
+    cam = rig.cameras[c].camera
+    d = (X[:, :3] @ R_rw.T + X[:, 3:] * t_rw) @ Rc[c].T + X[:, 3:] * tc[c]
+    px, valid = cam.project(d)
+    valid &= cam.in_image(px)
+    centre = Rw @ (-Rc[c].T @ tc[c]) + pw   # camera centre in the world
+    dist = np.linalg.norm(Pf - centre, axis=1)
+    facing = np.einsum("ij,ij->i", normals, centre - Pf) > 0.15 * dist
+    ok = np.where(finite, (dist <= max_range) & (facing | (kind == 1)), True)
+    return valid & ok, px, d
+
+
+def _simulate_tracks(cfg: ObservationConfig, rig: Rig, traj: Trajectory, X, normals, kind, rng):
+    """The tracker model per frame set: tracks survive or are lost, new detections fill the
+    budget, stereo partners are associated. Returns per observation (frame, camera, track id,
+    true pixel (N, 2)) and the landmark of each track id."""
+    L, C = len(X), len(rig)
+    Rc, tc = rig.cam_from_rig_arrays()
+    partner = _stereo_partner(rig)
     finite = kind != 2
     Pf = X[:, :3] / np.where(finite, X[:, 3], 1.0)[:, None]
-
     # per camera: landmark -> track id currently tracked (-1 none)
     active = np.full((C, L), -1, np.int64)
     next_id = 0
     track_lm: list[int] = []
-    rows_f, rows_c, rows_t, rows_px, rows_true = [], [], [], [], []
+    rows_f, rows_c, rows_t, rows_px = [], [], [], []
     for f in range(cfg.frames):
-        Rw, pw = traj.R[f], traj.t[f]                  # world_from_rig
-        R_rw = Rw.T
-        t_rw = -R_rw @ pw
         vis = np.zeros((C, L), bool)
         pix = np.zeros((C, L, 2))
         for c in range(C):
-            cam = rig.cameras[c].camera
-            d = (X[:, :3] @ R_rw.T + X[:, 3:] * t_rw) @ Rc[c].T + X[:, 3:] * tc[c]
-            px, valid = cam.project(d)
-            valid &= cam.in_image(px)
-            centre = Rw @ (-Rc[c].T @ tc[c]) + pw   # camera centre in the world
-            dist = np.linalg.norm(Pf - centre, axis=1)
-            facing = np.einsum("ij,ij->i", normals, centre - Pf) > 0.15 * dist
-            ok = np.where(finite, (dist <= cfg.max_range) & (facing | (kind == 1)), True)
-            vis[c] = valid & ok
-            pix[c] = px
+            vis[c], pix[c], _ = _visible(rig, Rc, tc, c, X, normals, kind, Pf, traj.R[f],
+                                         traj.t[f], cfg.max_range)
         # continue tracks
         for c in range(C):
             tr = active[c] >= 0
@@ -253,68 +293,55 @@ def simulate_observations(cfg: ObservationConfig | None = None) -> SyntheticSequ
             rows_c.append(np.full(len(lm), c))
             rows_t.append(active[c, lm])
             rows_px.append(pix[c, lm])
-            rows_true.append(lm)
-    frame = np.concatenate(rows_f)
-    camera = np.concatenate(rows_c)
-    tid = np.concatenate(rows_t)
-    px_true = np.concatenate(rows_px)
-    track_landmark = np.asarray(track_lm, np.int64)
-    px = px_true + rng.normal(0.0, cfg.pixel_noise, px_true.shape)
-    px_noisy = px.copy()
+    return (np.concatenate(rows_f), np.concatenate(rows_c), np.concatenate(rows_t),
+            np.concatenate(rows_px), np.asarray(track_lm, np.int64))
 
-    # gross outliers
+
+def _add_gross_outliers(cfg: ObservationConfig, px, frame, camera, tid, T: int, rng):
+    """Offset the pixels `px` (in place) of `outlier_fraction` of the T tracks: jump, drift or
+    (stereo tracks) one camera's observations. Returns (outlier track ids, id -> kind)."""
     outlier_type: dict[int, str] = {}
-    T = len(track_landmark)
     n_out = int(round(cfg.outlier_fraction * T))
     out_ids = np.sort(rng.choice(T, size=n_out, replace=False)) if n_out else np.zeros(0, int)
-    if n_out:
-        order = np.argsort(tid, kind="stable")
-        starts = np.searchsorted(tid[order], out_ids, side="left")
-        ends = np.searchsorted(tid[order], out_ids, side="right")
-        for t_id, a, b in zip(out_ids, starts, ends):
-            rows = order[a:b]
-            cams = np.unique(camera[rows])
-            kind_o = rng.choice(["jump", "drift", "stereo"] if len(cams) > 1 else ["jump", "drift"])
-            ang = rng.uniform(0, 2 * math.pi)
-            u = np.array([math.cos(ang), math.sin(ang)])
-            fr = frame[rows]
-            if kind_o == "stereo":
-                sel = rows[camera[rows] == rng.choice(cams)]
-                px[sel] += rng.uniform(5, 20) * u
+    if not n_out:
+        return out_ids, outlier_type
+    order = np.argsort(tid, kind="stable")
+    starts = np.searchsorted(tid[order], out_ids, side="left")
+    ends = np.searchsorted(tid[order], out_ids, side="right")
+    for t_id, a, b in zip(out_ids, starts, ends):
+        rows = order[a:b]
+        cams = np.unique(camera[rows])
+        kind_o = rng.choice(["jump", "drift", "stereo"] if len(cams) > 1 else ["jump", "drift"])
+        ang = rng.uniform(0, 2 * math.pi)
+        u = np.array([math.cos(ang), math.sin(ang)])
+        fr = frame[rows]
+        if kind_o == "stereo":
+            sel = rows[camera[rows] == rng.choice(cams)]
+            px[sel] += rng.uniform(5, 20) * u
+        else:
+            f0 = rng.integers(fr.min(), fr.max() + 1)
+            sel = rows[fr >= f0]
+            if kind_o == "jump":
+                px[sel] += rng.uniform(4, 25) * u
             else:
-                f0 = rng.integers(fr.min(), fr.max() + 1)
-                sel = rows[fr >= f0]
-                if kind_o == "jump":
-                    px[sel] += rng.uniform(4, 25) * u
-                else:
-                    px[sel] += (rng.uniform(0.3, 1.5) * (frame[sel] - f0 + 1))[:, None] * u
-            outlier_type[int(t_id)] = str(kind_o)
+                px[sel] += (rng.uniform(0.3, 1.5) * (frame[sel] - f0 + 1))[:, None] * u
+        outlier_type[int(t_id)] = str(kind_o)
+    return out_ids, outlier_type
 
-    rays = np.zeros((len(frame), 3))
-    keep = np.ones(len(frame), bool)
-    for c in range(C):
+
+def _unproject_noisy(rig: Rig, camera, px, px_true):
+    """Rays (N, 3) of the noisy pixels, and keep (N,) bool: False where noise pushed a pixel out
+    of the image (its ray is then the true pixel's)."""
+    rays = np.zeros((len(camera), 3))
+    keep = np.ones(len(camera), bool)
+    for c in range(len(rig)):
         m = camera == c
         cam = rig.cameras[c].camera
         inside = cam.in_image(px[m])
         r = cam.unproject(np.where(inside[:, None], px[m], px_true[m]))
         rays[m] = r
         keep[np.flatnonzero(m)[~inside]] = False       # noise pushed it out of the image
-    offset = np.linalg.norm(px - px_noisy, axis=1)
-    frame, camera, tid, px, rays = frame[keep], camera[keep], tid[keep], px[keep], rays[keep]
-    offset = offset[keep]
-    order = np.lexsort((tid, camera, frame))
-    tracks = Tracks(frame=frame, camera=camera, track_id=tid, pixel=px, ray=rays,
-                    quality=np.ones(len(frame)), camera_names=rig.names,
-                    frame_names=[f"{i:06d}" for i in range(cfg.frames)],
-                    timestamps=traj.timestamps, rig_fingerprint=rig_fingerprint(rig),
-                    stats={"image_sizes": [[c.camera.width, c.camera.height]
-                                           for c in rig.cameras],
-                           "source": "mvba.synthetic.observations",
-                           "seed": cfg.seed}).select(order)
-    return SyntheticSequence(rig=rig, tracks=tracks, trajectory=traj, landmarks=X,
-                             landmark_kind=kind, track_landmark=track_landmark,
-                             outlier_tracks=out_ids.astype(np.int64), outlier_type=outlier_type,
-                             gross_offset_px=offset[order])
+    return rays, keep
 
 
 def groundtruth_quaternions(traj: Trajectory) -> np.ndarray:
@@ -466,71 +493,33 @@ def simulate_keyframe_observations(cfg: KeyframeSequenceConfig | None = None) ->
     inf_ids = np.flatnonzero(~finite)
     Rc, tc = rig.cam_from_rig_arrays()
     C = len(rig)
-    partner = {}
-    for a, b in rig.stereo_pairs:
-        partner[a], partner[b] = b, a
+    partner = _stereo_partner(rig)
     L = len(X)
-    last_id = np.full(L, -1, np.int64)              # last point id of each landmark
-    next_id = 0
-    tracked = [np.zeros(0, np.int64) for _ in range(C)]   # landmarks tracked per camera
-    track_id = [np.zeros(0, np.int64) for _ in range(C)]  # their point ids
+    st = _KeyframeTracks(last_id=np.full(L, -1, np.int64),
+                         tracked=[np.zeros(0, np.int64) for _ in range(C)],
+                         track_id=[np.zeros(0, np.int64) for _ in range(C)])
     out_kf, out_cam, out_pt, out_ray, out_lm = [], [], [], [], []
     for k in range(cfg.keyframes):
         Rw, pw = traj.R[k], traj.t[k]
-        R_rw = Rw.T
-        t_rw = -R_rw @ pw
         cand = np.r_[fin_ids[tree.query_ball_point(pw, sc.max_range)], inf_ids]
-        Xc = X[cand]
+        Xc, Nc, Kc, Pc = X[cand], normals[cand], kind[cand], Pf[cand]
         vis = np.zeros((C, len(cand)), bool)
         dirs = np.zeros((C, len(cand), 3))
         for c in range(C):
-            cam = rig.cameras[c].camera
-            d = (Xc[:, :3] @ R_rw.T + Xc[:, 3:] * t_rw) @ Rc[c].T + Xc[:, 3:] * tc[c]
-            px, valid = cam.project(d)
-            valid &= cam.in_image(px)
-            centre = Rw @ (-Rc[c].T @ tc[c]) + pw
-            dist = np.linalg.norm(Pf[cand] - centre, axis=1)
-            facing = np.einsum("ij,ij->i", normals[cand], centre - Pf[cand]) > 0.15 * dist
-            ok = np.where(finite[cand], (dist <= sc.max_range) & (facing | (kind[cand] == 1)),
-                          True)
-            vis[c] = valid & ok
+            vis[c], _, d = _visible(rig, Rc, tc, c, Xc, Nc, Kc, Pc, Rw, pw, sc.max_range)
             dirs[c] = d / np.linalg.norm(d, axis=1, keepdims=True)
         lut = np.full(L, -1, np.int64)
         lut[cand] = np.arange(len(cand))
         for c in range(C):
-            tr, ids = tracked[c], track_id[c]
-            keep = (lut[tr] >= 0)
-            keep[keep] = vis[c, lut[tr[keep]]]
-            keep &= rng.random(len(tr)) < cfg.track_survival
-            tr, ids = tr[keep], ids[keep]
-            need = cfg.features_per_camera - len(tr)
-            free = np.flatnonzero(vis[c])
-            free = free[~np.isin(cand[free], tr)]
-            if need > 0 and len(free):
-                new = cand[rng.choice(free, size=min(need, len(free)), replace=False)]
-                # a new track gets a new point, unless its landmark is re-identified
-                nid = next_id + np.arange(len(new))
-                next_id += len(new)
-                if cfg.reidentify:
-                    known = finite[new] & (last_id[new] >= 0)
-                    nid[known] = last_id[new[known]]
-                    last_id[new[finite[new]]] = nid[finite[new]]
-                tr, ids = np.r_[tr, new], np.r_[ids, nid]
-                if c in partner:       # stereo association at detection: the same point
-                    b = partner[c]
-                    sel = vis[b, lut[new]] & ~np.isin(new, tracked[b]) \
-                        & (rng.random(len(new)) < sc.stereo_association)
-                    tracked[b] = np.r_[tracked[b], new[sel]]
-                    track_id[b] = np.r_[track_id[b], nid[sel]]
-            tracked[c], track_id[c] = tr, ids
+            _update_keyframe_tracks(st, cfg, c, partner.get(c), cand, lut, vis, finite, rng)
         for c in range(C):
-            tr = tracked[c]
+            tr = st.tracked[c]
             u = dirs[c, lut[tr]]
             noise = (null_space(u) @ rng.normal(0, cfg.ray_sigma, (len(tr), 2, 1)))[:, :, 0]
             m = u + noise
             out_kf.append(np.full(len(tr), k))
             out_cam.append(np.full(len(tr), c))
-            out_pt.append(track_id[c].copy())
+            out_pt.append(st.track_id[c].copy())
             out_lm.append(tr)
             out_ray.append(m / np.linalg.norm(m, axis=1, keepdims=True))
     pt = np.concatenate(out_pt)
@@ -545,3 +534,44 @@ def simulate_keyframe_observations(cfg: KeyframeSequenceConfig | None = None) ->
                             landmarks=X[lm_of], kf=np.concatenate(out_kf),
                             cam=np.concatenate(out_cam), landmark=inv.astype(np.int64),
                             ray=np.concatenate(out_ray))
+
+
+@dataclass
+class _KeyframeTracks:
+    """The tracker state of `simulate_keyframe_observations`."""
+    last_id: np.ndarray               # (L,) last point id of each landmark (-1: none)
+    tracked: list[np.ndarray]         # per camera: landmarks tracked
+    track_id: list[np.ndarray]        # per camera: their point ids
+    next_id: int = 0
+
+
+def _update_keyframe_tracks(st: _KeyframeTracks, cfg: KeyframeSequenceConfig, c: int,
+                            partner: int | None, cand, lut, vis, finite, rng) -> None:
+    """Camera c at one keyframe: its tracks survive while visible (with `track_survival`), new
+    detections among the visible candidates fill the budget (re-identified or new point ids),
+    the stereo partner shares some of them."""
+    tr, ids = st.tracked[c], st.track_id[c]
+    keep = (lut[tr] >= 0)
+    keep[keep] = vis[c, lut[tr[keep]]]
+    keep &= rng.random(len(tr)) < cfg.track_survival
+    tr, ids = tr[keep], ids[keep]
+    need = cfg.features_per_camera - len(tr)
+    free = np.flatnonzero(vis[c])
+    free = free[~np.isin(cand[free], tr)]
+    if need > 0 and len(free):
+        new = cand[rng.choice(free, size=min(need, len(free)), replace=False)]
+        # a new track gets a new point, unless its landmark is re-identified
+        nid = st.next_id + np.arange(len(new))
+        st.next_id += len(new)
+        if cfg.reidentify:
+            known = finite[new] & (st.last_id[new] >= 0)
+            nid[known] = st.last_id[new[known]]
+            st.last_id[new[finite[new]]] = nid[finite[new]]
+        tr, ids = np.r_[tr, new], np.r_[ids, nid]
+        if partner is not None:       # stereo association at detection: the same point
+            b = partner
+            sel = vis[b, lut[new]] & ~np.isin(new, st.tracked[b]) \
+                & (rng.random(len(new)) < cfg.scene.stereo_association)
+            st.tracked[b] = np.r_[st.tracked[b], new[sel]]
+            st.track_id[b] = np.r_[st.track_id[b], nid[sel]]
+    st.tracked[c], st.track_id[c] = tr, ids

@@ -297,6 +297,61 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     from mvba.io.atomic import check_writable
 
     check_writable(out_dir, overwrite=True, kind="sequence")   # before the scene is built
+    sc = _scene(config)
+    rend = config.render
+    renderer = Renderer(sc.world, sc.rig, noise_sigma=rend.noise_sigma,
+                        vignetting=rend.vignetting, supersample_edges=rend.supersample_edges,
+                        anisotropy=rend.anisotropy, threads=rend.threads, seed=config.seed)
+    blur_stats: dict = {}
+    try:
+        with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:
+            _write_sequence_files(tmp, sc, config)
+            picker, corners = _render_frames(tmp, sc, config, renderer, progress, blur_stats)
+            _write_landmarks(tmp / "truth", sc, renderer, picker)
+            if sc.plan is not None:
+                info = sc.plan.truth(sc.rig.names, [f"{f:06d}" for f in sc.kept])
+                info["config"] = to_dict(config.faults)
+                info["blur_px"] = {
+                    "description": "per blurred frame set and camera: median, 95th percentile "
+                                   "and max blur length (px) of the valid pixels",
+                    "frames": blur_stats}
+                atomic_write_text(tmp / "truth" / "faults.json", json.dumps(info, indent=1))
+            if sc.calib:
+                _write_board_truth(tmp / "truth", sc, *corners)
+            atomic_write_text(tmp / "truth" / "README.md", _TRUTH_README)
+            atomic_write_text(tmp / "truth" / "simulate.yaml", cfg_text)
+    finally:
+        renderer.close()
+    return out_dir
+
+
+@dataclass
+class _Scene:
+    """What `simulate` renders: the scene, the frame sets written and the boards' poses."""
+    rig: Rig
+    traj: Trajectory
+    world: World
+    target: dict | None
+    plan: FaultPlan | None
+    kept: np.ndarray                # (F',) frame sets written
+    kept_index: np.ndarray          # (F,) index into kept, -1 for a dropped frame set
+    missing: np.ndarray             # (F, C) bool: image not written
+    calib: bool                     # a calibration set (boards posed per frame set)
+    R_wb: np.ndarray | None = None  # (F, B, 3, 3) world_from_board per frame set
+    t_wb: np.ndarray | None = None  # (F, B, 3)
+    aimed: np.ndarray | None = None  # (F, 2) cameras each view was aimed at (-1: none)
+
+    def posed(self, f: int) -> World:
+        """The world of frame f (every board at its pose)."""
+        if not self.calib:
+            return self.world
+        w = self.world
+        for j in range(len(self.world.boards)):
+            w = w.with_board_pose(j, self.R_wb[f, j], self.t_wb[f, j])
+        return w
+
+
+def _scene(config: SimulateConfig) -> _Scene:
     rig, traj, world, target = build_scene(config)
     F = len(traj)
     C = len(rig)
@@ -307,141 +362,144 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     kept_index = np.full(F, -1, np.int64)
     kept_index[kept] = np.arange(len(kept))
     missing = plan.missing if plan is not None else np.zeros((F, C), bool)
+    sc = _Scene(rig=rig, traj=traj, world=world, target=target, plan=plan, kept=kept,
+                kept_index=kept_index, missing=missing, calib=calib)
     if calib and config.calibration.is_room:
-        R_wb, t_wb = room_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
-                                config.seed)                        # (F, B, 3, 3), (F, B, 3)
-        aimed = np.full((F, 2), -1, np.int64)
+        sc.R_wb, sc.t_wb = room_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
+                                      config.seed)                  # (F, B, 3, 3), (F, B, 3)
+        sc.aimed = np.full((F, 2), -1, np.int64)
     elif calib:
-        R_wb, t_wb, aimed = board_poses(world, rig, traj.R[0], traj.t[0], F, config.calibration,
-                                        config.seed)
-        R_wb, t_wb = R_wb[:, None], t_wb[:, None]
-    B = len(world.boards)
+        R_wb, t_wb, sc.aimed = board_poses(world, rig, traj.R[0], traj.t[0], F,
+                                           config.calibration, config.seed)
+        sc.R_wb, sc.t_wb = R_wb[:, None], t_wb[:, None]
+    return sc
 
-    def posed(f: int):
-        """The world of frame f (every board at its pose)."""
-        if not calib:
-            return world
-        w = world
-        for j in range(B):
-            w = w.with_board_pose(j, R_wb[f, j], t_wb[f, j])
-        return w
-    rend = config.render
-    renderer = Renderer(world, rig, noise_sigma=rend.noise_sigma, vignetting=rend.vignetting,
-                        supersample_edges=rend.supersample_edges, anisotropy=rend.anisotropy,
-                        threads=rend.threads, seed=config.seed)
-    sample = set(kept[sample_frame_indices(len(kept), config.landmarks)].tolist())
-    static_max = FIRST_OBJECT + world.n_boxes
-    picker = LandmarkPicker(config.landmarks, len(sample), C, static_max)
+
+def _write_sequence_files(tmp: Path, sc: _Scene, config: SimulateConfig) -> None:
+    """rig.yaml, the camera folders, timestamps.txt, groundtruth.txt and truth/ (rig.yaml,
+    world.yaml, target files)."""
+    rig, traj, world = sc.rig, sc.traj, sc.world
+    truth = tmp / "truth"
+    truth.mkdir()
+    rig.save(tmp / "rig.yaml")
+    rig.save(truth / "rig.yaml")         # the true rig, also kept beside the truth
+    for rc in rig.cameras:
+        (tmp / rc.name).mkdir()
+    atomic_write_text(tmp / "timestamps.txt",
+                      "".join(f"{traj.timestamps[f]:.6f}\n" for f in sc.kept))
+    atomic_write_text(tmp / "groundtruth.txt", traj.tum_text() if len(sc.kept) == len(traj)
+                      else _tum_subset(traj, sc.kept))
+    desc = world.description()
+    atomic_write_text(truth / "world.yaml",
+                      "# scene description for mvba.synthetic.load_world (seed + boxes "
+                      "+ spec); boards are posed per frame by board_poses.txt\n"
+                      + yaml.safe_dump(desc, sort_keys=False, default_flow_style=None,
+                                       width=100))
+    if sc.calib:
+        pub = {k: v for k, v in sc.target.items() if k not in ("margin", "px_per_square")}
+        atomic_write_text(truth / "target.yaml", yaml.safe_dump(pub, sort_keys=False,
+                                                                default_flow_style=None))
+        for j, extra in enumerate(config.calibration.room_board_targets(), start=1):
+            atomic_write_text(truth / f"target_board{j}.yaml",
+                              yaml.safe_dump(extra, sort_keys=False, default_flow_style=None))
+
+
+def _png_params(rend: RenderSpec) -> list[int]:
     png = [cv2.IMWRITE_PNG_COMPRESSION, int(rend.png_compression)]
     if rend.png_compression >= 6:       # smallest files: zlib 'filtered' strategy
         png += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
-    blur_stats: dict = {}
-    try:
-        with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:
-            truth = tmp / "truth"
-            truth.mkdir()
-            rig.save(tmp / "rig.yaml")
-            rig.save(truth / "rig.yaml")         # the true rig, also kept beside the truth
-            for rc in rig.cameras:
-                (tmp / rc.name).mkdir()
-            atomic_write_text(tmp / "timestamps.txt",
-                              "".join(f"{traj.timestamps[f]:.6f}\n" for f in kept))
-            atomic_write_text(tmp / "groundtruth.txt", traj.tum_text() if len(kept) == F
-                              else _tum_subset(traj, kept))
-            desc = world.description()
-            atomic_write_text(truth / "world.yaml",
-                              "# scene description for mvba.synthetic.load_world (seed + boxes "
-                              "+ spec); boards are posed per frame by board_poses.txt\n"
-                              + yaml.safe_dump(desc, sort_keys=False, default_flow_style=None,
-                                               width=100))
-            if calib:
-                pub = {k: v for k, v in target.items() if k not in ("margin", "px_per_square")}
-                atomic_write_text(truth / "target.yaml", yaml.safe_dump(pub, sort_keys=False,
-                                                                        default_flow_style=None))
-                for j, extra in enumerate(config.calibration.room_board_targets(), start=1):
-                    atomic_write_text(truth / f"target_board{j}.yaml",
-                                      yaml.safe_dump(extra, sort_keys=False,
-                                                     default_flow_style=None))
-                K = sum(len(b.corners) for b in world.boards)
-                corner_px = np.zeros((F, C, K, 2))
-                corner_vis = np.zeros((F, C, K), bool)
-            for f in progress(range(F), total=F, desc="simulate"):
-                if kept_index[f] < 0:
-                    continue                      # frame set dropped by every camera
-                R_wr, t_wr = traj.R[f], traj.t[f]
-                w_f = posed(f)
-                want = f in sample
-                rig_from_world = (R_wr.T, -R_wr.T @ t_wr)
-                if plan is None:
-                    res = renderer.render(rig_from_world, frame=f, world=w_f, return_hits=want)
-                    images, hits = res if want else (res, None)
-                    clean = images
-                else:
-                    vals, hits = renderer.render_radiance(rig_from_world, w_f)
-                    clean = renderer.finish(vals, f) if want else None
-                    vals = _apply_faults(plan, f, vals, hits, renderer, traj, w_f, blur_stats)
-                    images = renderer.finish(vals, f)
-                for c, (rc, img) in enumerate(zip(rig.cameras, images)):
-                    if missing[f, c]:
-                        continue
-                    path = tmp / rc.name / f"{f:06d}.png"
-                    if not cv2.imwrite(str(path), img, png):
-                        raise OutputError(f"{path}: cannot write image")
-                if want:
-                    poses = renderer.camera_poses(rig_from_world)
-                    for c, rc in enumerate(rig.cameras):
-                        picker.add(int(kept_index[f]), c, rc.camera, clean[c], hits[c],
-                                   poses[c][0], poses[c][1], w_f)
-                if calib:
-                    truth_b = [corner_truth(w_f, rig, R_wr, t_wr, j) for j in range(B)]
-                    corner_px[f] = np.concatenate([p for p, _ in truth_b], axis=1)
-                    corner_vis[f] = np.concatenate([v for _, v in truth_b], axis=1)
-            lm = picker.result()
-            vis = np.zeros((len(lm["X"]), len(kept), C), bool)
-            for i, f in enumerate(kept):
-                R_wr, t_wr = traj.R[f], traj.t[f]
-                w_f = posed(f)
-                poses = renderer.camera_poses((R_wr.T, -R_wr.T @ t_wr))
-                for c, rc in enumerate(rig.cameras):
-                    vis[:, i, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera,
-                                              *poses[c])
-            np.savez_compressed(truth / "landmarks.npz", visible=vis, **lm)
-            if plan is not None:
-                info = plan.truth(rig.names, [f"{f:06d}" for f in kept])
-                info["config"] = to_dict(config.faults)
-                info["blur_px"] = {
-                    "description": "per blurred frame set and camera: median, 95th percentile "
-                                   "and max blur length (px) of the valid pixels",
-                    "frames": blur_stats}
-                atomic_write_text(truth / "faults.json", json.dumps(info, indent=1))
-            if calib:
-                for j in range(B):
-                    lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame "
-                             "= OpenCV object-point frame of the target)"]
-                    lines += [_tum_line(traj.timestamps[f], R_wb[f, j], t_wb[f, j])
-                              for f in range(F)]
-                    atomic_write_text(truth / ("board_poses.txt" if j == 0 else
-                                               f"board{j}_poses.txt"), "\n".join(lines) + "\n")
-                # board_from_rig per view and board (the rig is static, but keep it general)
-                R_br = np.einsum("fbji,fjk->fbik", R_wb, traj.R)
-                t_br = np.einsum("fbji,fbj->fbi", R_wb, traj.t[:, None] - t_wb)
-                extra = {} if B == 1 else {
-                    "board": np.concatenate([np.full(len(b.corners), j)
-                                             for j, b in enumerate(world.boards)]),
-                    "board_from_rig_R_all": R_br, "board_from_rig_t_all": t_br}
-                np.savez_compressed(truth / "corners.npz",
-                                    object_points=np.concatenate([b.corners
-                                                                  for b in world.boards]),
-                                    ids=np.concatenate([b.corner_ids for b in world.boards]),
-                                    pixels=corner_px, visible=corner_vis,
-                                    aimed_cameras=aimed, board_from_rig_R=R_br[:, 0],
-                                    board_from_rig_t=t_br[:, 0],
-                                    camera_names=np.array(rig.names), **extra)
-            atomic_write_text(truth / "README.md", _TRUTH_README)
-            atomic_write_text(truth / "simulate.yaml", cfg_text)
-    finally:
-        renderer.close()
-    return out_dir
+    return png
+
+
+def _render_frames(tmp: Path, sc: _Scene, config: SimulateConfig, renderer: Renderer,
+                   progress: Callable, blur_stats: dict):
+    """Render and write every kept frame set's images; pick the landmarks on the sampled
+    frame sets; calibration sets: the true corner pixels. Returns (the LandmarkPicker,
+    (corner pixels (F, C, K, 2), visible (F, C, K)) or None)."""
+    rig, traj, world, plan = sc.rig, sc.traj, sc.world, sc.plan
+    F, C, B = len(traj), len(rig), len(world.boards)
+    sample = set(sc.kept[sample_frame_indices(len(sc.kept), config.landmarks)].tolist())
+    picker = LandmarkPicker(config.landmarks, len(sample), C, FIRST_OBJECT + world.n_boxes)
+    png = _png_params(config.render)
+    corners = None
+    if sc.calib:
+        K = sum(len(b.corners) for b in world.boards)
+        corners = (np.zeros((F, C, K, 2)), np.zeros((F, C, K), bool))
+    for f in progress(range(F), total=F, desc="simulate"):
+        if sc.kept_index[f] < 0:
+            continue                      # frame set dropped by every camera
+        R_wr, t_wr = traj.R[f], traj.t[f]
+        w_f = sc.posed(f)
+        want = f in sample
+        rig_from_world = (R_wr.T, -R_wr.T @ t_wr)
+        if plan is None:
+            res = renderer.render(rig_from_world, frame=f, world=w_f, return_hits=want)
+            images, hits = res if want else (res, None)
+            clean = images
+        else:
+            vals, hits = renderer.render_radiance(rig_from_world, w_f)
+            clean = renderer.finish(vals, f) if want else None
+            vals = _apply_faults(plan, f, vals, hits, renderer, traj, w_f, blur_stats)
+            images = renderer.finish(vals, f)
+        for c, (rc, img) in enumerate(zip(rig.cameras, images)):
+            if sc.missing[f, c]:
+                continue
+            path = tmp / rc.name / f"{f:06d}.png"
+            if not cv2.imwrite(str(path), img, png):
+                raise OutputError(f"{path}: cannot write image")
+        if want:
+            poses = renderer.camera_poses(rig_from_world)
+            for c, rc in enumerate(rig.cameras):
+                picker.add(int(sc.kept_index[f]), c, rc.camera, clean[c], hits[c],
+                           poses[c][0], poses[c][1], w_f)
+        if sc.calib:
+            truth_b = [corner_truth(w_f, rig, R_wr, t_wr, j) for j in range(B)]
+            corners[0][f] = np.concatenate([p for p, _ in truth_b], axis=1)
+            corners[1][f] = np.concatenate([v for _, v in truth_b], axis=1)
+    return picker, corners
+
+
+def _write_landmarks(truth: Path, sc: _Scene, renderer: Renderer, picker: LandmarkPicker
+                     ) -> None:
+    """truth/landmarks.npz: the picked landmarks and their visibility in every kept frame set."""
+    lm = picker.result()
+    vis = np.zeros((len(lm["X"]), len(sc.kept), len(sc.rig)), bool)
+    for i, f in enumerate(sc.kept):
+        R_wr, t_wr = sc.traj.R[f], sc.traj.t[f]
+        w_f = sc.posed(f)
+        poses = renderer.camera_poses((R_wr.T, -R_wr.T @ t_wr))
+        for c, rc in enumerate(sc.rig.cameras):
+            vis[:, i, c] = visibility(w_f, lm["X"], lm["surface_id"], rc.camera, *poses[c])
+    np.savez_compressed(truth / "landmarks.npz", visible=vis, **lm)
+
+
+def _write_board_truth(truth: Path, sc: _Scene, corner_px: np.ndarray,
+                       corner_vis: np.ndarray) -> None:
+    """Calibration sets: board_poses.txt (board<j>_poses.txt) and corners.npz."""
+    traj, world = sc.traj, sc.world
+    R_wb, t_wb = sc.R_wb, sc.t_wb
+    B = len(world.boards)
+    for j in range(B):
+        lines = ["# timestamp tx ty tz qx qy qz qw  (world_from_board; board frame "
+                 "= OpenCV object-point frame of the target)"]
+        lines += [_tum_line(traj.timestamps[f], R_wb[f, j], t_wb[f, j])
+                  for f in range(len(traj))]
+        atomic_write_text(truth / ("board_poses.txt" if j == 0 else
+                                   f"board{j}_poses.txt"), "\n".join(lines) + "\n")
+    # board_from_rig per view and board (the rig is static, but keep it general)
+    R_br = np.einsum("fbji,fjk->fbik", R_wb, traj.R)
+    t_br = np.einsum("fbji,fbj->fbi", R_wb, traj.t[:, None] - t_wb)
+    extra = {} if B == 1 else {
+        "board": np.concatenate([np.full(len(b.corners), j)
+                                 for j, b in enumerate(world.boards)]),
+        "board_from_rig_R_all": R_br, "board_from_rig_t_all": t_br}
+    np.savez_compressed(truth / "corners.npz",
+                        object_points=np.concatenate([b.corners for b in world.boards]),
+                        ids=np.concatenate([b.corner_ids for b in world.boards]),
+                        pixels=corner_px, visible=corner_vis,
+                        aimed_cameras=sc.aimed, board_from_rig_R=R_br[:, 0],
+                        board_from_rig_t=t_br[:, 0],
+                        camera_names=np.array(sc.rig.names), **extra)
 
 
 def _tum_subset(traj: Trajectory, frames: np.ndarray) -> str:

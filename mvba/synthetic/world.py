@@ -410,117 +410,145 @@ class World:
         `pixel_angle` (N,) is the angular size of the pixel (rad); the texture footprint is
         distance * pixel_angle / |cos(incidence)|^anisotropy (0 = isotropic, 1 = the long axis).
         """
+        tx = _Texels(o, d, hit, pixel_angle, anisotropy)
+        surf = hit.surface
+        for idx, shade_kind in ((np.flatnonzero(surf == SKY), self._shade_sky),
+                                (np.flatnonzero(surf == GROUND), self._shade_ground),
+                                (np.flatnonzero(surf == MOUNTAINS), self._shade_mountains),
+                                (np.flatnonzero((surf >= FIRST_OBJECT)
+                                                & (surf < FIRST_OBJECT + len(self.boxes))),
+                                 self._shade_boxes)):
+            if idx.size:
+                shade_kind(tx, idx)
+        for j in range(len(self.boards)):
+            idx = np.flatnonzero(surf == self.board_surface_id(j))
+            if idx.size:
+                self._shade_board(tx, idx, j)
+        vals = self.atlas.sample(tx.tex, tx.u, tx.v, tx.lod)
+        return vals * tx.shade
+
+    def _shade_sky(self, tx: "_Texels", idx: np.ndarray) -> None:
+        f32 = np.float32
+        dd = tx.d[idx].astype(f32)
+        th = np.arccos(np.clip(dd[:, 2], -1, 1))
+        rxy = np.maximum(np.hypot(dd[:, 0], dd[:, 1]), f32(1e-9))
+        w, _ = self.atlas.size(self.tex["sky"])
+        k = f32(w / 2) / f32(self.sky_theta_max)
+        s = k * th / rxy
+        tx.tex[idx] = self.tex["sky"]
+        tx.u[idx] = f32(w / 2) + s * dd[:, 0]
+        tx.v[idx] = f32(w / 2) + s * dd[:, 1]
+        tx.lod[idx] = np.log2(np.maximum(tx.pixel_angle[idx] * k, f32(1e-6)))
+
+    def _shade_ground(self, tx: "_Texels", idx: np.ndarray) -> None:
+        f32 = np.float32
+        amb = f32(self.ambient)
+        P = tx.points(idx)
+        texel = self.spec["ground_texel"]
+        tx.tex[idx] = self.tex["ground"]
+        tx.u[idx] = P[:, 0] / f32(texel)
+        tx.v[idx] = -P[:, 1] / f32(texel)
+        tx.lod[idx] = tx.footprint(idx, tx.d[idx, 2].astype(f32), texel)
+        macro = (f32(1) + f32(0.10) * np.sin(P[:, 0] * f32(0.173) + f32(0.5))
+                 * np.sin(P[:, 1] * f32(0.131) + f32(1.3))
+                 + f32(0.06) * np.sin((P[:, 0] + P[:, 1]) * f32(0.061)))
+        sun = self.sun.astype(f32)
+        tx.shade[idx] = (amb + (1 - amb) * max(float(sun[2]), 0.0)) * macro
+
+    def _shade_mountains(self, tx: "_Texels", idx: np.ndarray) -> None:
+        f32 = np.float32
+        d = tx.d
+        P = tx.points(idx)
+        w, h = self.atlas.size(self.tex["mountain"])
+        phi = np.arctan2(P[:, 1], P[:, 0])
+        tx.tex[idx] = self.tex["mountain"]
+        tx.u[idx] = np.mod(phi * f32(w / (2 * math.pi)), f32(w))
+        tx.v[idx] = f32(self.mountain_rows) - P[:, 2] / f32(self.mountain_texel)
+        cosang = (P[:, 0] * d[idx, 0] + P[:, 1] * d[idx, 1]) / np.hypot(P[:, 0], P[:, 1])
+        tx.lod[idx] = tx.footprint(idx, cosang.astype(f32), self.mountain_texel)
+        tx.shade[idx] = 1.0
+
+    def _shade_boxes(self, tx: "_Texels", idx: np.ndarray) -> None:
+        f32 = np.float32
+        amb = f32(self.ambient)
+        surf = tx.hit.surface
+        bi = surf[idx] - FIRST_OBJECT
+        fc = tx.hit.face[idx].astype(np.int64)
+        P = tx.points(idx)
+        c = self.box_cos[bi].astype(f32)
+        s = self.box_sin[bi].astype(f32)
+        px = P[:, 0] - self.box_c[bi, 0].astype(f32)
+        py = P[:, 1] - self.box_c[bi, 1].astype(f32)
+        qx = c * px + s * py
+        qy = -s * px + c * py
+        texel = self.box_texel[bi].astype(f32)
+        uoff = self.box_uoff[bi].astype(f32)
+        hx = self.box_h[bi, 0].astype(f32)
+        hy = self.box_h[bi, 1].astype(f32)
+        # walls: u runs around the box, v = -z
+        uu = np.select([fc == 0, fc == 2, fc == 1, fc == 3],
+                       [qy, hx - qx + 2 * hy, hy - qy + 2 * hy + 2 * hx,
+                        qx + 4 * hy + 2 * hx], qx)
+        wall = fc < 4
+        tx.u[idx] = np.where(wall, uu + uoff, qx) / texel
+        tx.v[idx] = np.where(wall, -P[:, 2], qy) / texel
+        tx.tex[idx] = np.where(wall, self.box_wall_tex[bi], self.box_roof_tex[bi])
+        nl = _BOX_NORMALS[fc].astype(f32)
+        nw = np.stack([c * nl[:, 0] - s * nl[:, 1], s * nl[:, 0] + c * nl[:, 1], nl[:, 2]],
+                      axis=1)
+        cosang = (nw * tx.d[idx].astype(f32)).sum(axis=1)
+        tx.lod[idx] = np.log2(np.maximum(
+            tx.hit.t[idx].astype(f32) * tx.pixel_angle[idx]
+            / np.maximum(np.abs(cosang), f32(0.03)) ** f32(tx.anisotropy) / texel, f32(1e-6)))
+        sun = self.sun.astype(f32)
+        tx.shade[idx] = amb + (1 - amb) * np.maximum(_dot(nw, sun), 0)
+
+    def _shade_board(self, tx: "_Texels", idx: np.ndarray, j: int) -> None:
+        f32 = np.float32
+        b = self.boards[j]
+        P = tx.points(idx) - b.t.astype(f32)
+        R = b.R.astype(f32)
+        bu = _dot(P, R[:, 0])
+        bv = _dot(P, R[:, 1])
+        front = tx.hit.face[idx] == 0
+        tx.tex[idx] = np.where(front, self.tex["board"][j], self.tex["board_back"])
+        tx.u[idx] = (bu - f32(b.x0)) / f32(b.texel)
+        tx.v[idx] = (bv - f32(b.y0)) / f32(b.texel)
+        cosang = _dot(tx.d[idx].astype(f32), R[:, 2])
+        tx.lod[idx] = tx.footprint(idx, cosang, b.texel)
+        nrm = np.where(front[:, None], -R[:, 2], R[:, 2])
+        sun = self.sun.astype(f32)
+        tx.shade[idx] = f32(0.8) + f32(0.2) * np.maximum(_dot(nrm, sun), 0)
+
+
+class _Texels:
+    """Per ray of `World.shade`: the texture, its coordinates (u, v), the level of detail and
+    the shading factor, filled surface kind by surface kind."""
+
+    def __init__(self, o: np.ndarray, d: np.ndarray, hit: "Hit", pixel_angle: np.ndarray,
+                 anisotropy: float):
         n = d.shape[0]
         f32 = np.float32
-        tex = np.zeros(n, np.int32)
-        u = np.zeros(n, f32)
-        v = np.zeros(n, f32)
-        lod = np.zeros(n, f32)
-        shade = np.ones(n, f32)
-        surf = hit.surface
-        single = o.ndim == 1
-        sun = self.sun.astype(f32)
-        amb = f32(self.ambient)
+        self.o, self.d, self.hit, self.pixel_angle = o, d, hit, pixel_angle
+        self.anisotropy = anisotropy
+        self.single = o.ndim == 1
+        self.tex = np.zeros(n, np.int32)
+        self.u = np.zeros(n, f32)
+        self.v = np.zeros(n, f32)
+        self.lod = np.zeros(n, f32)
+        self.shade = np.ones(n, f32)
 
-        def pts(idx):
-            oo = o if single else o[idx]
-            return (oo + hit.t[idx, None] * d[idx]).astype(f32)
+    def points(self, idx: np.ndarray) -> np.ndarray:
+        """World hit points (n, 3) float32 of rays idx."""
+        oo = self.o if self.single else self.o[idx]
+        return (oo + self.hit.t[idx, None] * self.d[idx]).astype(np.float32)
 
-        def foot(idx, cosang, texel):
-            cosang = np.maximum(np.abs(cosang), f32(0.03)) ** f32(anisotropy)
-            fp = hit.t[idx].astype(f32) * pixel_angle[idx] / cosang
-            return np.log2(np.maximum(fp / f32(texel), f32(1e-6)))
-
-        # sky
-        idx = np.flatnonzero(surf == SKY)
-        if idx.size:
-            dd = d[idx].astype(f32)
-            th = np.arccos(np.clip(dd[:, 2], -1, 1))
-            rxy = np.maximum(np.hypot(dd[:, 0], dd[:, 1]), f32(1e-9))
-            w, _ = self.atlas.size(self.tex["sky"])
-            k = f32(w / 2) / f32(self.sky_theta_max)
-            s = k * th / rxy
-            tex[idx] = self.tex["sky"]
-            u[idx] = f32(w / 2) + s * dd[:, 0]
-            v[idx] = f32(w / 2) + s * dd[:, 1]
-            lod[idx] = np.log2(np.maximum(pixel_angle[idx] * k, f32(1e-6)))
-        # ground
-        idx = np.flatnonzero(surf == GROUND)
-        if idx.size:
-            P = pts(idx)
-            texel = self.spec["ground_texel"]
-            tex[idx] = self.tex["ground"]
-            u[idx] = P[:, 0] / f32(texel)
-            v[idx] = -P[:, 1] / f32(texel)
-            lod[idx] = foot(idx, d[idx, 2].astype(f32), texel)
-            macro = (f32(1) + f32(0.10) * np.sin(P[:, 0] * f32(0.173) + f32(0.5))
-                     * np.sin(P[:, 1] * f32(0.131) + f32(1.3))
-                     + f32(0.06) * np.sin((P[:, 0] + P[:, 1]) * f32(0.061)))
-            shade[idx] = (amb + (1 - amb) * max(float(sun[2]), 0.0)) * macro
-        # mountains
-        idx = np.flatnonzero(surf == MOUNTAINS)
-        if idx.size:
-            P = pts(idx)
-            w, h = self.atlas.size(self.tex["mountain"])
-            phi = np.arctan2(P[:, 1], P[:, 0])
-            tex[idx] = self.tex["mountain"]
-            u[idx] = np.mod(phi * f32(w / (2 * math.pi)), f32(w))
-            v[idx] = f32(self.mountain_rows) - P[:, 2] / f32(self.mountain_texel)
-            cosang = (P[:, 0] * d[idx, 0] + P[:, 1] * d[idx, 1]) / np.hypot(P[:, 0], P[:, 1])
-            lod[idx] = foot(idx, cosang.astype(f32), self.mountain_texel)
-            shade[idx] = 1.0
-        # boxes
-        nb = len(self.boxes)
-        idx = np.flatnonzero((surf >= FIRST_OBJECT) & (surf < FIRST_OBJECT + nb))
-        if idx.size:
-            bi = surf[idx] - FIRST_OBJECT
-            fc = hit.face[idx].astype(np.int64)
-            P = pts(idx)
-            c = self.box_cos[bi].astype(f32)
-            s = self.box_sin[bi].astype(f32)
-            px = P[:, 0] - self.box_c[bi, 0].astype(f32)
-            py = P[:, 1] - self.box_c[bi, 1].astype(f32)
-            qx = c * px + s * py
-            qy = -s * px + c * py
-            texel = self.box_texel[bi].astype(f32)
-            uoff = self.box_uoff[bi].astype(f32)
-            hx = self.box_h[bi, 0].astype(f32)
-            hy = self.box_h[bi, 1].astype(f32)
-            # walls: u runs around the box, v = -z
-            uu = np.select([fc == 0, fc == 2, fc == 1, fc == 3],
-                           [qy, hx - qx + 2 * hy, hy - qy + 2 * hy + 2 * hx,
-                            qx + 4 * hy + 2 * hx], qx)
-            wall = fc < 4
-            u[idx] = np.where(wall, uu + uoff, qx) / texel
-            v[idx] = np.where(wall, -P[:, 2], qy) / texel
-            tex[idx] = np.where(wall, self.box_wall_tex[bi], self.box_roof_tex[bi])
-            nl = _BOX_NORMALS[fc].astype(f32)
-            nw = np.stack([c * nl[:, 0] - s * nl[:, 1], s * nl[:, 0] + c * nl[:, 1], nl[:, 2]],
-                          axis=1)
-            cosang = (nw * d[idx].astype(f32)).sum(axis=1)
-            lod[idx] = np.log2(np.maximum(
-                hit.t[idx].astype(f32) * pixel_angle[idx]
-                / np.maximum(np.abs(cosang), f32(0.03)) ** f32(anisotropy) / texel, f32(1e-6)))
-            shade[idx] = amb + (1 - amb) * np.maximum(_dot(nw, sun), 0)
-        # boards
-        for j, b in enumerate(self.boards):
-            idx = np.flatnonzero(surf == self.board_surface_id(j))
-            if idx.size == 0:
-                continue
-            P = pts(idx) - b.t.astype(f32)
-            R = b.R.astype(f32)
-            bu = _dot(P, R[:, 0])
-            bv = _dot(P, R[:, 1])
-            front = hit.face[idx] == 0
-            tex[idx] = np.where(front, self.tex["board"][j], self.tex["board_back"])
-            u[idx] = (bu - f32(b.x0)) / f32(b.texel)
-            v[idx] = (bv - f32(b.y0)) / f32(b.texel)
-            cosang = _dot(d[idx].astype(f32), R[:, 2])
-            lod[idx] = foot(idx, cosang, b.texel)
-            nrm = np.where(front[:, None], -R[:, 2], R[:, 2])
-            shade[idx] = f32(0.8) + f32(0.2) * np.maximum(_dot(nrm, sun), 0)
-        vals = self.atlas.sample(tex, u, v, lod)
-        return vals * shade
+    def footprint(self, idx: np.ndarray, cosang: np.ndarray, texel) -> np.ndarray:
+        """log2 of the texture footprint of rays idx in texels."""
+        f32 = np.float32
+        cosang = np.maximum(np.abs(cosang), f32(0.03)) ** f32(self.anisotropy)
+        fp = self.hit.t[idx].astype(f32) * self.pixel_angle[idx] / cosang
+        return np.log2(np.maximum(fp / f32(texel), f32(1e-6)))
 
 
 @dataclass
