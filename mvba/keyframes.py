@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvba.errors import ConfigError
+from mvba.geometry import rotation_angle
 
 __all__ = ["KeyframeConfig", "KeyframeDecision", "keyframe_decision"]
 
@@ -67,7 +68,7 @@ def keyframe_decision(cfg: KeyframeConfig, last_R: np.ndarray, last_t: np.ndarra
     """
     d = float(np.linalg.norm(_centre(R, t) - _centre(last_R, last_t)))
     dR = R @ last_R.T
-    ang = math.degrees(math.acos(float(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0))))
+    ang = math.degrees(float(rotation_angle(dR)))
     reason = ""
     if d >= cfg.min_distance:
         reason = "distance"

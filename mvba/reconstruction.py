@@ -1,6 +1,6 @@
 """`mvba reconstruct`: keyframes and incremental bundle adjustment with points at infinity.
 
-The pipeline of Schneider, Läbe & Förstner (2013) on a tracks file (DESIGN.md §1):
+The pipeline of Schneider, Läbe & Förstner (2013) on a tracks file (docs/incremental_ba.md):
 
 1. **Map initialisation** by forward intersection of the stereo-associated rays (a track id seen
    by both cameras of a stereo pair) in the first usable frame set; the rig is metric, so is the
@@ -20,7 +20,7 @@ The pipeline of Schneider, Läbe & Förstner (2013) on a tracks file (DESIGN.md 
    holds the segment with most registered frame sets; report.json lists every segment.
 7. At the end: every non-keyframe is resected again against the final map, the batch mode of the
    same solver is run on the same factors (incremental vs batch), covariances are computed and
-   the outputs of DESIGN.md §4 are written atomically.
+   the outputs of docs/formats.md §5 are written atomically.
 
 `run_reconstruction(tracks, rig, config)` is the in-memory core (tests and the benchmark feed it
 synthetic tracks directly); `reconstruct(config, tracks_path, rig_path, out_dir, ...)` is the
@@ -41,6 +41,7 @@ import numpy as np
 from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 from mvba.config import to_dict
 from mvba.errors import ConfigError, EstimationError, InputError
+from mvba.geometry import GON_PER_RAD, orthonormalize, rotation_angle
 from mvba.keyframes import KeyframeConfig, keyframe_decision
 from mvba.model import SparseModel
 from mvba.rig import Rig
@@ -51,8 +52,6 @@ logger = logging.getLogger(__name__)
 __all__ = ["ReconstructConfig", "InitConfig", "ResectionConfig", "IntersectionConfig",
            "ReconstructionResult", "run_reconstruction", "reconstruct",
            "evaluate_against_groundtruth", "orientation_alignment", "write_outputs"]
-
-GON_PER_RAD = 200.0 / math.pi
 
 
 # ============================================================================ configuration
@@ -176,24 +175,13 @@ def _world_rays(R: np.ndarray, t: np.ndarray, Rc: np.ndarray, c_rig: np.ndarray,
     return centres, dirs
 
 
-def _orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation (SVD projection): products of rotations accumulate rounding errors, and
-    the constant-velocity chain R_f R_{f-1}^T R_f multiplies them by ~3 per frame set (measured:
-    visible mrad-level "rotations" after 30 frame sets without this)."""
-    U, _, Vt = np.linalg.svd(R)
-    D = np.ones(R.shape[:-1])
-    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[..., None, :]) @ Vt
-
-
 def _rig_centre(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return -R.T @ t
 
 
 def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    dR = Ra @ np.swapaxes(Rb, -1, -2)
-    c = (np.trace(dR, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(c, -1.0, 1.0))
+    """Angle(s) (rad) between rotations Ra and Rb (..., 3, 3)."""
+    return rotation_angle(Ra @ np.swapaxes(Rb, -1, -2))
 
 
 def _observation_sigma(tracks: Tracks, rig: Rig) -> np.ndarray:
@@ -681,7 +669,7 @@ class _Pipeline:
         # the motion comes from the raw resections of f-2 and f-1 (same map); the pose of f-1
         # may since have been corrected by the BA (keyframe), so apply the motion to it
         _, dR, dt = self.motion
-        return _orthonormalize(dR @ R1), dR @ t1 + dt
+        return orthonormalize(dR @ R1), dR @ t1 + dt
 
     def process_frame(self, f: int) -> None:
         prior = self._predict(f)
@@ -693,9 +681,9 @@ class _Pipeline:
             info.update(registered=False,
                         reason="too few mapped tracks" if res is None else res.reason)
             return
-        self.R[f], self.t[f] = _orthonormalize(res.rig_from_world_R), res.rig_from_world_t
+        self.R[f], self.t[f] = orthonormalize(res.rig_from_world_R), res.rig_from_world_t
         if self.raw is not None and self.raw[0] == f - 1:
-            dR = _orthonormalize(self.R[f] @ self.raw[1].T)   # rig_f_from_rig_{f-1}
+            dR = orthonormalize(self.R[f] @ self.raw[1].T)   # rig_f_from_rig_{f-1}
             self.motion = (f, dR, self.t[f] - dR @ self.raw[2])
         else:
             self.motion = None
@@ -1235,7 +1223,7 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
 def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_path: str | Path,
                 out_dir: str | Path, groundtruth: str | Path | None = None,
                 overwrite: bool = False, progress: Callable | None = None) -> Path:
-    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir` (DESIGN.md §4).
+    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir` (docs/formats.md §5).
 
     Writes (atomically, all or nothing) model.npz + rig.yaml (SparseModel), trajectory.txt,
     points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
@@ -1326,7 +1314,7 @@ def _json_default(o):
 def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructConfig,
                   evaluation: dict | None = None, groundtruth=None, inputs: dict | None = None,
                   gt_frame=None) -> dict[str, Path]:
-    """Write the workspace files of DESIGN.md §4 into `folder` (an atomic_dir temp folder)."""
+    """Write the workspace files of docs/formats.md §5 into `folder` (an atomic_dir temp folder)."""
     from mvba.io.atomic import atomic_write_text
     from mvba.io.tum import Trajectory, write_tum
 

@@ -199,6 +199,35 @@ class TestSO3ExpLog:
                           np.linalg.norm(w2 + axes * np.pi, axis=-1)).max() < 1e-13
         assert np.abs(so3_exp(w2) - R).max() < 1e-14
 
+    def test_rotation_angle_is_accurate_at_every_angle_10k(self):
+        # the atan2 form: |error| ~1e-16 rad near 0 and near pi, where arccos of the trace
+        # loses up to ~1e-8 rad (near 0) and ~1e-9 rad (near pi)
+        w = rotvec_samples(np.random.default_rng(SEED + 11))
+        R = so3_exp(w)
+        t = np.linalg.norm(w, axis=-1)
+        err = np.abs(rot.rotation_angle(R) - t)
+        assert err.max() < 2e-15
+        arccos = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+        assert np.abs(arccos - t).max() > 1e-9            # the form it replaces is worse
+        np.testing.assert_array_equal(rot.rotation_angle(R.reshape(2, -1, 3, 3)).ravel(),
+                                      rot.rotation_angle(R))
+        assert np.isnan(rot.rotation_angle(np.full((3, 3), np.nan)))
+
+    def test_orthonormalize_is_the_nearest_rotation(self):
+        rng = np.random.default_rng(SEED + 12)
+        R = so3_exp(random_axes(rng, 500) * rng.uniform(0, np.pi, (500, 1)))
+        noisy = R + 1e-6 * rng.normal(size=R.shape)
+        Q = rot.orthonormalize(noisy)
+        np.testing.assert_allclose(Q @ np.swapaxes(Q, 1, 2), np.broadcast_to(np.eye(3), Q.shape),
+                                   atol=4e-15)
+        np.testing.assert_allclose(np.linalg.det(Q), 1.0, atol=1e-14)
+        assert np.abs(Q - R).max() < 1e-5                 # within the perturbation
+        # nearest in the Frobenius norm: no rotation R' = Q exp(d) with small d is nearer
+        best = np.linalg.norm(noisy - Q, axis=(1, 2))
+        for d in random_axes(rng, 20) * 1e-7:
+            assert np.all(np.linalg.norm(noisy - Q @ so3_exp(d), axis=(1, 2)) > best)
+        np.testing.assert_array_equal(rot.orthonormalize(R[3]), rot.orthonormalize(R)[3])
+
     def test_log_returns_shortest_rotation(self):
         axes = random_axes(np.random.default_rng(SEED + 4), 200)
         w = axes * 4.0                                               # > pi: wraps to 4 - 2 pi

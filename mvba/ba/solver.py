@@ -54,6 +54,7 @@ from mvba.ba.profile import ProfileCholesky
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import null_space, se3_exp
+from mvba.geometry import orthonormalize as _orthonormalize
 
 logger = logging.getLogger(__name__)
 
@@ -142,14 +143,6 @@ def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
 def _wAte(w: np.ndarray, A: np.ndarray, e: np.ndarray) -> np.ndarray:
     """sum_a w A[:, a, :] e[:, a]: (n, 2, i), (n, 2) -> (n, i)."""
     return w[:, None] * (A[:, 0, :] * e[:, 0:1] + A[:, 1, :] * e[:, 1:2])
-
-
-def _orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Nearest rotations (SVD): repeated re-linearisation composes rotations (rounding drift)."""
-    U, _, Vt = np.linalg.svd(R)
-    D = np.ones(R.shape[:-1])
-    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[..., None, :]) @ Vt
 
 
 def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:

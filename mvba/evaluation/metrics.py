@@ -10,11 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from mvba.evaluation.alignment import align_positions
+from mvba.geometry import GON_PER_RAD
 
 __all__ = ["GON_PER_RAD", "centres", "rotation_angle", "rotation_log", "ate", "rpe",
            "deviations", "position_sigma", "summarize"]
-
-GON_PER_RAD = 200.0 / np.pi
 
 
 def centres(R_rw: np.ndarray, t_rw: np.ndarray) -> np.ndarray:

@@ -13,9 +13,10 @@ from mvba.geometry.homogeneous import (
 )
 from mvba.geometry.pose import Rigid3, se3_exp, se3_log
 from mvba.geometry.rotation import (
-    matrix_to_quat, quat_conjugate, quat_exp, quat_log, quat_multiply, quat_normalize,
-    quat_to_matrix, skew, so3_exp, so3_left_jacobian, so3_left_jacobian_inverse, so3_log,
-    so3_right_jacobian, so3_right_jacobian_inverse,
+    GON_PER_RAD, matrix_to_quat, orthonormalize, quat_conjugate, quat_exp, quat_log,
+    quat_multiply, quat_normalize, quat_to_matrix, rotation_angle, skew, so3_exp,
+    so3_left_jacobian, so3_left_jacobian_inverse, so3_log, so3_right_jacobian,
+    so3_right_jacobian_inverse,
 )
 from mvba.geometry.sphere import null_space
 from mvba.geometry.sphere import normalize as sphere_normalize
@@ -28,6 +29,7 @@ __all__ = [
     "so3_exp", "so3_log", "quat_exp", "quat_log", "skew",
     "so3_right_jacobian", "so3_left_jacobian",
     "so3_right_jacobian_inverse", "so3_left_jacobian_inverse",
+    "GON_PER_RAD", "rotation_angle", "orthonormalize",
     "Rigid3", "se3_exp", "se3_log",
     "null_space", "sphere_retract", "sphere_reduce", "sphere_normalize",
     "normalize_homogeneous", "from_euclidean", "to_euclidean", "from_direction", "is_at_infinity",

@@ -23,7 +23,11 @@ __all__ = [
     "so3_exp", "so3_log", "quat_exp", "quat_log", "skew",
     "so3_right_jacobian", "so3_left_jacobian",
     "so3_right_jacobian_inverse", "so3_left_jacobian_inverse",
+    "GON_PER_RAD", "rotation_angle", "orthonormalize",
 ]
+
+#: gon per radian (400 gon = 360 deg): rotation errors are stated in gon as in the paper
+GON_PER_RAD = 200.0 / np.pi
 
 # Below these angles the closed forms lose digits (or divide by zero); the truncated Taylor
 # series used instead are exact to double precision there (next term < 1e-16 relative).
@@ -155,6 +159,32 @@ def matrix_to_quat(R) -> np.ndarray:
     q = np.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def rotation_angle(R) -> np.ndarray:
+    """Rotation angle(s) (...,) in [0, pi] rad of rotation matrices (..., 3, 3).
+
+    ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)``: accurate to ~1e-16 rad at every angle, where
+    ``arccos((tr R - 1) / 2)`` loses ~1e-8 rad near 0. NaN entries give NaN (no ValueError).
+    For the angle between two rotations: ``rotation_angle(Ra @ Rb^T)``.
+    """
+    R = as_array(R, (3, 3), "rotation_angle(R)", finite=False)
+    s = 0.5 * np.sqrt((R[..., 2, 1] - R[..., 1, 2]) ** 2 + (R[..., 0, 2] - R[..., 2, 0]) ** 2
+                      + (R[..., 1, 0] - R[..., 0, 1]) ** 2)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(s, c)
+
+
+def orthonormalize(R) -> np.ndarray:
+    """Nearest rotation(s) (..., 3, 3) of (..., 3, 3) matrices (SVD projection, det +1).
+
+    Products of rotations accumulate rounding errors (chains of relative motions, repeated
+    re-linearisation): project them back. NaN entries give NaN (no ValueError)."""
+    R = as_array(R, (3, 3), "orthonormalize(R)", finite=False)
+    U, _, Vt = np.linalg.svd(R)
+    D = np.ones(R.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
 
 
 # --------------------------------------------------------------------------- exp / log

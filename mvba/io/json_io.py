@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.geometry import matrix_to_quat, null_space
+from mvba.geometry import GON_PER_RAD, matrix_to_quat, null_space
 
 __all__ = ["model_to_json_dict", "points_at_infinity_dict", "write_model_json",
            "write_points_at_infinity_json", "point_uncertainties"]
 
 JSON_FORMAT = "mvba-sparse-json"
 JSON_VERSION = 1
-_GON = 200.0 / math.pi
 
 
 def _f(v) -> float | None:
@@ -95,7 +94,7 @@ def _pose_sigmas(model) -> tuple[np.ndarray, np.ndarray]:
 
 
 def points_at_infinity_dict(model) -> dict:
-    """The ``points_at_infinity.json`` content (DESIGN.md §4): directions and uncertainty."""
+    """The ``points_at_infinity.json`` content (docs/formats.md §5): directions and uncertainty."""
     unc = point_uncertainties(model)
     inf = np.flatnonzero(model.at_infinity() & np.all(np.isfinite(model.points), axis=1))
     items = []
@@ -131,7 +130,7 @@ def model_to_json_dict(model) -> dict:
             e["world_position"] = _l(pos[f])
             if np.all(np.isfinite(sp[f])):
                 e["sigma_position_m"] = _l(sp[f])
-                e["sigma_rotation_gon"] = _l(sr[f] * _GON)
+                e["sigma_rotation_gon"] = _l(sr[f] * GON_PER_RAD)
         frames.append(e)
     unc = point_uncertainties(model)
     X = model.points

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mvba.errors import ConfigError
-from mvba.geometry import from_direction, from_euclidean, matrix_to_quat, null_space
+from mvba.geometry import (GON_PER_RAD, from_direction, from_euclidean, matrix_to_quat,
+                           null_space, rotation_angle)
 from mvba.rig import Rig
 from mvba.synthetic.rigs import rig_preset
 from mvba.synthetic.trajectories import Trajectory, TrajectorySpec, make_trajectory
@@ -380,7 +381,7 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
     U, _, Vt = np.linalg.svd(M)
     Ro = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     dR = (Ro @ R_wr) @ R_gt[reg]
-    rot = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)) * 200 / math.pi
+    rot = rotation_angle(dR) * GON_PER_RAD
     out = dict(registered_fraction=float(reg.mean()), path_length_m=path, align=align,
                scale=s, ate_rmse_m=a["rmse"], ate_max_m=a["max"],
                ate_rmse_percent=100 * a["rmse"] / path, ate_max_percent=100 * a["max"] / path,
@@ -412,8 +413,7 @@ def evaluate_against_truth(model, seq: SyntheticSequence, scale_arbitrary: bool 
                inf_direction_median_rad=float(np.median(ang)) if len(ang) else None,
                inf_direction_p90_rad=float(np.percentile(ang, 90)) if len(ang) else None,
                inf_direction_median_rad_se3=float(np.median(ang_se3)) if len(ang) else None,
-               orientation_vs_se3_alignment_mrad=float(1e3 * np.arccos(np.clip(
-                   (np.trace(Ro @ Ra.T) - 1) / 2, -1, 1))),
+               orientation_vs_se3_alignment_mrad=float(1e3 * rotation_angle(Ro @ Ra.T)),
                finite_position_median_m=float(np.median(np.linalg.norm(P_est - P_true, axis=1)))
                if fin.any() else None)
     return out
