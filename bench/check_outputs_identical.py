@@ -2,7 +2,7 @@
 git revision and write the sha256 of every output file; compare two such manifests.
 
     .venv/bin/python bench/check_outputs_identical.py run REV --out DIR [--no-reference]
-    .venv/bin/python bench/check_outputs_identical.py hash DIR           # an existing mvba_out
+    .venv/bin/python bench/check_outputs_identical.py hash DIR [--src SRC]  # an existing mvba_out
     .venv/bin/python bench/check_outputs_identical.py compare A.json B.json
 
 `run` exports REV (`git archive`, so uncommitted edits and later checkouts cannot leak in) into
@@ -15,7 +15,9 @@ is normalised, never a whole output file skipped:
 - .npz: numpy stamps each member with the wall clock; the hash is over the members' names,
   dtypes, shapes and bytes.
 - text files (.txt, .yaml, .log, ...): the run's folders replaced; *.log files are not hashed
-  (they carry wall-clock times and durations on every line): they are listed as "<log>".
+  (they carry wall-clock times and durations on every line): they are listed as "<log>";
+- the two plots of measured times (`TIMING_PLOTS`: reconstruct's per-keyframe update times,
+  compare-batch's stage times) are listed as "<timing plot>"; every other plot is hashed.
 Exit status of `compare`: 0 when identical, 1 otherwise (the differing files are printed).
 """
 from __future__ import annotations
@@ -37,6 +39,7 @@ TIME_KEY = re.compile(
     r"(.*_)?(time|times|timing|timings|seconds|elapsed|duration|wall|cpu|created|modified|"
     r"mtime|mtime_ns|date|datetime|started|finished|load|load_average|rss_mb|peak_rss_mb)"
     r"|.*_(s|ms|sec)|t_.*")
+TIMING_PLOTS = {"timing.png", "compare_timings.png"}
 TEXT_SUFFIXES = {".txt", ".yaml", ".yml", ".csv", ".md", ".log", ".ply_header"}
 
 
@@ -68,6 +71,8 @@ def file_digest(path: Path, subst) -> str:
     suffix = path.suffix.lower()
     if suffix == ".log":
         return "<log>"
+    if path.name in TIMING_PLOTS:
+        return "<timing plot>"
     if suffix == ".npz":
         return _npz_digest(path)
     data = path.read_bytes()
@@ -131,6 +136,7 @@ def main() -> int:
     r.add_argument("--no-reference", action="store_true")
     h = sub.add_parser("hash")
     h.add_argument("folder", type=Path)
+    h.add_argument("--src", type=Path, default=None, help="the source folder the run used")
     c = sub.add_parser("compare")
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
@@ -141,7 +147,7 @@ def main() -> int:
         print("\n".join(diff) if diff else "identical")
         return 1 if diff else 0
     if args.cmd == "hash":
-        manifest = hash_tree(args.folder)
+        manifest = hash_tree(args.folder, args.src)
         target = Path(str(args.folder).rstrip("/") + ".manifest.json")
     else:
         rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", args.rev], check=True,
