@@ -1,6 +1,6 @@
 """A camera rig: cameras, their `cam_from_rig` poses, stereo pairs and image noise; `rig.yaml` I/O.
 
-Format (DESIGN.md §4)::
+Format (docs/formats.md §3)::
 
     cameras:
       - name: cam0

@@ -313,7 +313,7 @@ def test_opencv_fisheye_past_90_degrees_matches_the_formula():
 
 
 def test_colmap_half_pixel_convention_is_pinned():
-    """mvba: centre of the top-left pixel = (0, 0); COLMAP: (0.5, 0.5). DESIGN.md §3."""
+    """mvba: centre of the top-left pixel = (0, 0); COLMAP: (0.5, 0.5). docs/formats.md §1."""
     pycolmap = pytest.importorskip("pycolmap")
     cam = camera_from_colmap("OPENCV_FISHEYE", W, H, [190.0, 190.0, 375.5, 239.5] + KB_K)
     # the principal point of a perfectly centred lens is the image centre in both conventions

@@ -3,7 +3,7 @@
 Sky texture at infinity (equirectangular, points with Xh = 0) and a textured ground plane
 z = ground_z (world z up), rendered through any mvba camera model with 2x2 supersampling. Its
 `cast(origins, dirs)` is the exact ground truth of what a pixel sees, like `World.cast` of the
-project's renderer. A sequence writer produces the DESIGN.md §4 layout.
+project's renderer. A sequence writer produces the docs/formats.md §2 layout.
 """
 from __future__ import annotations
 

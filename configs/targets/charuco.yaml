@@ -1,4 +1,4 @@
-# ChArUco target (cv2.aruco.CharucoBoard, DESIGN.md §4 "Target description"). Markers are large
+# ChArUco target (cv2.aruco.CharucoBoard, docs/formats.md §4). Markers are large
 # (4x4 bits, 10.5 cm) so that they decode in 752x480 fisheye images (~150 px/rad) up to ~1.3 m.
 type: charuco
 squares: [6, 4]             # squares per row, per column

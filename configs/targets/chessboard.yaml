@@ -1,4 +1,4 @@
-# Chessboard target (DESIGN.md §4 "Target description"); rendered by `mvba simulate`
+# Chessboard target (docs/formats.md §4); rendered by `mvba simulate`
 # (configs/simulate/*calib*.yaml) and read by `mvba calibrate --target`.
 type: chessboard
 inner_corners: [9, 6]       # corners per row, per column (cv2.findChessboardCorners patternSize)

@@ -1,6 +1,6 @@
 """The abstract camera model: pixel <-> unit ray in the camera frame, with Jacobians.
 
-Conventions (DESIGN.md §3, docs/architecture.md "mvba.cameras"):
+Conventions (docs/formats.md §1, docs/architecture.md "mvba.cameras"):
 
 - **Pixels** use the mvba/OpenCV convention: the centre of the top-left pixel is (0, 0), so the
   image covers [-0.5, width - 0.5] x [-0.5, height - 0.5]. `params` hold the principal point in
@@ -362,7 +362,7 @@ class CameraModel(ABC):
         return cls(width, height, p, max_ray_angle)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-Python description, the camera part of a rig.yaml entry (DESIGN.md §4)."""
+        """Plain-Python description, the camera part of a rig.yaml entry (docs/formats.md §3)."""
         return {
             "model": self.model_name,
             "width": self._width,

@@ -2,7 +2,7 @@
 
 Each point p is observed by rays i with camera centre ``C_i`` (world, m) and unit direction
 ``m_i`` (world). The estimate is the homogeneous point ``X = [X0, Xh]`` on S^3 minimising
-``sum_i |J(m_i)^T N(X0 - Xh C_i)|^2 / sigma_i^2`` — the ray residual of DESIGN.md §1 (and of
+``sum_i |J(m_i)^T N(X0 - Xh C_i)|^2 / sigma_i^2`` — the ray residual of docs/formats.md §1 (and of
 `mvba.estimation.residuals`) written in the world frame, where it has the same value up to a
 rotation of each tangent basis (isotropic sigma).
 

@@ -1,4 +1,4 @@
-"""The ray residual of a multi-camera rig (DESIGN.md §1) and its analytic Jacobians.
+"""The ray residual of a multi-camera rig (docs/formats.md §1) and its analytic Jacobians.
 
 Shared by resection, forward intersection and bundle adjustment, so it is kept small and exact.
 

@@ -1,4 +1,4 @@
-"""Reading image sequences: one image folder or one video per camera (DESIGN.md §4).
+"""Reading image sequences: one image folder or one video per camera (docs/formats.md §2).
 
     seq = open_sequence("seq", ["cam0", "cam1"], frame_rate=20.0)
     for index, frames in seq.frames(start=0):     # streams; never holds more than a few sets

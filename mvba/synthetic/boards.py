@@ -1,6 +1,6 @@
 """Calibration targets: target descriptions (configs/targets/*.yaml) and their board textures.
 
-Target description (DESIGN.md §4)::
+Target description (docs/formats.md §4)::
 
     type: chessboard            # or: charuco
     inner_corners: [9, 6]       # chessboard: corners per row, per column

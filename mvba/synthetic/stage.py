@@ -1,6 +1,6 @@
 """The `mvba simulate` stage: render a rig sequence or a calibration set with ground truth.
 
-Output (DESIGN.md §4 "Sequence input", plus `truth/`)::
+Output (docs/formats.md §2, the sequence layout, plus `truth/`)::
 
     <out>/rig.yaml                 the true rig
     <out>/cam0/000000.png ...      grey uint8 images, black outside the field of view
