@@ -1223,7 +1223,8 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
 def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_path: str | Path,
                 out_dir: str | Path, groundtruth: str | Path | None = None,
                 overwrite: bool = False, progress: Callable | None = None) -> Path:
-    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir` (docs/formats.md §5).
+    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir`
+    (docs/formats.md §5).
 
     Writes (atomically, all or nothing) model.npz + rig.yaml (SparseModel), trajectory.txt,
     points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete

@@ -573,16 +573,16 @@ def test_relative_pose_noise_outliers_wide_rays(solver):
 
 
 def test_relative_pose_sampson_jacobian_matches_central_differences():
-    from mvba.estimation.relative_pose import _sampson_jacobian
+    from mvba.estimation.relative_pose import sampson_jacobian
     rng = np.random.default_rng(SEED + 11)
     f1, f2, R, t, _, wide = _two_views(rng, 200, 1e-2)
     assert wide.any()
-    e, A = _sampson_jacobian(R, t, f1, f2)
+    e, A = sampson_jacobian(R, t, f1, f2)
     np.testing.assert_allclose(e, sampson_errors(R, t, f1, f2)[0], atol=1e-15)
 
     def f(x):
         t2 = t + sphere.null_space(t) @ x[3:]
-        return _sampson_jacobian(so3_exp(x[:3]) @ R, t2 / np.linalg.norm(t2), f1, f2)[0]
+        return sampson_jacobian(so3_exp(x[:3]) @ R, t2 / np.linalg.norm(t2), f1, f2)[0]
     An = _numeric_jacobian(f, 5)
     rel = np.linalg.norm(An - A, axis=1) / np.linalg.norm(A, axis=1)
     assert rel.max() < 1e-6, rel.max()

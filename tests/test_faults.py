@@ -362,7 +362,7 @@ def test_blur_reproject_agrees_with_subframe_renders():
     (mean of renders at 24 sub-exposure poses), on small images of a fast flight."""
     from mvba.synthetic import Renderer, build_scene
     from mvba.synthetic.faults import FaultPlan
-    from mvba.synthetic.stage import _apply_faults
+    from mvba.synthetic.stage import apply_faults
 
     cfg = load_config(SimulateConfig, {
         "frames": 6, "seed": 5, "rig": {"width": 282, "height": 180},
@@ -377,9 +377,9 @@ def test_blur_reproject_agrees_with_subframe_renders():
     R, t = traj.R[f], traj.t[f]
     sharp, hits = r.render_radiance((R.T, -R.T @ t))
     stats = {}
-    fast = _apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, stats)
+    fast = apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, stats)
     plan.spec.blur.method, plan.spec.blur.samples = "render", 24
-    exact = _apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, {})
+    exact = apply_faults(plan, f, [v.copy() for v in sharp], hits, r, traj, world, {})
     r.close()
     assert 3.0 < np.mean([s[0] for s in stats[f]]) < 9.0       # median blur (px), measured 5.6
     for c in range(len(rig)):

@@ -398,7 +398,7 @@ def test_uav_paper_trajectory_length():
 
 def test_all_presets_load_and_keep_obstacles_clear_of_the_path():
     from mvba.synthetic.stage import load_simulate_config
-    from mvba.synthetic.world import _dist_path_to_box, generate_boxes
+    from mvba.synthetic.world import distance_path_to_box, generate_boxes
 
     names = sorted(p.stem for p in (REPO / "configs/simulate").glob("*.yaml"))
     assert {"uav4_paper", "sample_uav", "sample_calib"} <= set(names)
@@ -409,7 +409,8 @@ def test_all_presets_load_and_keep_obstacles_clear_of_the_path():
         assert len(boxes) >= cfg.world.n_buildings // 2, name
         for b in boxes:
             clear = cfg.world.clearance if b.kind == "building" else cfg.world.object_clearance
-            d = _dist_path_to_box(traj.t[:, :2], b.center, b.half_size, math.radians(b.yaw_deg))
+            d = distance_path_to_box(traj.t[:, :2], b.center, b.half_size,
+                                     math.radians(b.yaw_deg))
             assert d >= clear - 1e-9, (name, b)
 
 

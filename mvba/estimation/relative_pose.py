@@ -28,8 +28,8 @@ from mvba.estimation.robust import msac_cost, ransac_iterations, robust_weight
 from mvba.geometry.rotation import skew, so3_exp
 from mvba.geometry.sphere import null_space
 
-__all__ = ["RelativePoseResult", "relative_pose", "sampson_errors", "decompose_essential",
-           "essential_from_pose"]
+__all__ = ["RelativePoseResult", "relative_pose", "sampson_errors", "sampson_jacobian",
+           "decompose_essential", "essential_from_pose"]
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,7 @@ def _five_point(f1, f2):
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
 
 
-def _sampson_jacobian(R, t, f1, f2):
+def sampson_jacobian(R, t, f1, f2):
     """Sampson residuals e (N,) (rad) and their analytic derivatives (N, 5) w.r.t.
     ``R <- exp(omega) R`` (3) and ``t <- N(t + J(t) delta)`` (2), for unit t."""
     u = f1 @ R.T
@@ -175,7 +175,7 @@ def _refine(R, t, f1, f2, s, inl, *, threshold_k, max_iterations):
     """Cauchy-weighted Gauss–Newton on the Sampson residuals (5 DoF)."""
     it = 0
     for it in range(1, max_iterations + 1):
-        e, A = _sampson_jacobian(R, t, f1, f2)
+        e, A = sampson_jacobian(R, t, f1, f2)
         r = e / s
         A = A / s[:, None]
         w = robust_weight(r, "cauchy") * inl

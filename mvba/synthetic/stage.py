@@ -439,7 +439,7 @@ def _render_frames(tmp: Path, sc: _Scene, config: SimulateConfig, renderer: Rend
         else:
             vals, hits = renderer.render_radiance(rig_from_world, w_f)
             clean = renderer.finish(vals, f) if want else None
-            vals = _apply_faults(plan, f, vals, hits, renderer, traj, w_f, blur_stats)
+            vals = apply_faults(plan, f, vals, hits, renderer, traj, w_f, blur_stats)
             images = renderer.finish(vals, f)
         for c, (rc, img) in enumerate(zip(rig.cameras, images)):
             if sc.missing[f, c]:
@@ -508,7 +508,7 @@ def _tum_subset(traj: Trajectory, frames: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _apply_faults(plan: FaultPlan, f: int, vals: list, hits: list, renderer: Renderer,
+def apply_faults(plan: FaultPlan, f: int, vals: list, hits: list, renderer: Renderer,
                   traj: Trajectory, world: World, blur_stats: dict) -> list:
     """Radiance of frame set f after motion blur, fog and dark cameras (in this order: the
     exposure integrates the fogged scene, a dark camera receives less of it)."""

@@ -649,7 +649,7 @@ def _textures(seed: int, spec_json: str, boards_json: str) -> dict:
             "mountain_rows": rows, "sky_theta_max": theta_max}
 
 
-def _dist_path_to_box(path_xy: np.ndarray, c, half, yaw) -> float:
+def distance_path_to_box(path_xy: np.ndarray, c, half, yaw) -> float:
     cs, sn = math.cos(yaw), math.sin(yaw)
     p = path_xy - np.asarray(c)
     qx = cs * p[:, 0] + sn * p[:, 1]
@@ -683,7 +683,7 @@ def generate_boxes(spec: WorldSpec, seed: int, path_xy: np.ndarray | None) -> li
                 continue
             half = rng.uniform(size[0], size[1], 2) / 2
             yaw = float(rng.choice([0.0, 90.0]) + rng.normal(0, 12.0))
-            if _dist_path_to_box(path_xy, c, half, math.radians(yaw)) < clearance:
+            if distance_path_to_box(path_xy, c, half, math.radians(yaw)) < clearance:
                 continue
             rc = float(np.hypot(*half))
             if any(np.linalg.norm(c - cc) < rc + rr + 1.0 for cc, rr in circles):
