@@ -1,0 +1,161 @@
+"""Georeferencing (issue 18): the ENU frame against PROJ, GNSS files, interpolation, the
+simulated fixes and the geographic exports."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyproj
+import pytest
+
+from mvba.errors import ConfigError, InputError
+from mvba.geo import LocalTangentFrame, format_gnss, read_gnss
+from mvba.geo.export import crs_table_text, geojson_text, kml_text
+from mvba.synthetic.gnss import GnssSpec, simulate_gnss
+
+
+def _random_points(rng, n, frame: LocalTangentFrame, radius_m: float) -> np.ndarray:
+    """(n, 3) WGS84 lat, lon, height of points within `radius_m` of the frame's origin."""
+    enu = rng.uniform(-radius_m, radius_m, size=(n, 3)) * [1, 1, 0.05]
+    return frame.crs_from_enu(enu)
+
+
+def test_enu_agrees_with_proj_topocentric_over_random_origins_and_points():
+    """mvba's ENU (ECEF through pyproj, rotation in numpy) against PROJ's own topocentric
+    conversion, 2,000 points within 20 km of 20 random origins: equal to 1e-6 m."""
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for _ in range(20):
+        f = LocalTangentFrame(rng.uniform(-80, 80), rng.uniform(-180, 180), rng.uniform(-50, 3000))
+        llh = np.c_[f.lat_deg + rng.uniform(-0.18, 0.18, 100),
+                    f.lon_deg + rng.uniform(-0.18, 0.18, 100), rng.uniform(-100, 5000, 100)]
+        topo = pyproj.Transformer.from_pipeline(
+            f"+proj=pipeline +step +proj=cart +ellps=WGS84 +step +proj=topocentric "
+            f"+ellps=WGS84 +lat_0={f.lat_deg!r} +lon_0={f.lon_deg!r} +h_0={f.height_m!r}")
+        ref = np.stack(topo.transform(llh[:, 1], llh[:, 0], llh[:, 2]), axis=-1)
+        worst = max(worst, np.abs(f.enu_from_crs(llh) - ref).max())
+    assert worst < 1e-6, worst
+
+
+def test_enu_round_trips_geodetic_and_projected_crs():
+    """ENU -> CRS -> ENU over 5,000 random points within 10 km: WGS84 to 1e-7 m, UTM 32N
+    (EPSG:25832) to 1e-6 m; the origin maps to 0 and 1 m north of it to (0, 1, 0)."""
+    rng = np.random.default_rng(2)
+    f = LocalTangentFrame(48.137, 11.575, 520.0)
+    enu = rng.uniform(-1e4, 1e4, size=(5000, 3)) * [1, 1, 0.1]
+    for crs, tol in (("EPSG:4979", 1e-7), ("EPSG:25832", 1e-6)):
+        back = f.enu_from_crs(f.crs_from_enu(enu, crs), crs)
+        assert np.abs(back - enu).max() < tol, crs
+    assert np.abs(f.enu_from_crs([[48.137, 11.575, 520.0]])).max() < 1e-9
+    north = f.crs_from_enu([[0.0, 1.0, 0.0]])
+    assert np.abs(f.enu_from_crs(north) - [0, 1, 0]).max() < 1e-8    # ECEF ~6e6 m in float64
+    assert north[0, 0] > 48.137 and abs(north[0, 1] - 11.575) < 1e-12
+
+
+def test_gnss_file_round_trip_and_interpolation(tmp_path):
+    """format_gnss -> read_gnss gives the ENU positions back (to the file's 1e-10 deg, ~1e-5
+    m); `at` interpolates a straight flight exactly, leaves dropouts and times outside the
+    fixes without a position, applies the time offset."""
+    f = LocalTangentFrame(-33.9, 151.2, 40.0)
+    ts = 100.0 + np.arange(50) * 0.1
+    enu = np.c_[2.0 * (ts - 100), -1.0 * (ts - 100), 30 + 0 * ts]
+    ts = np.delete(ts, np.arange(20, 30))               # a 1.1 s dropout
+    enu = np.delete(enu, np.arange(20, 30), axis=0)
+    sig = np.tile([0.02, 0.02, 0.04], (len(ts), 1))
+    path = tmp_path / "gnss.csv"
+    path.write_text(format_gnss(ts, f.crs_from_enu(enu), sig))
+    g = read_gnss(path, origin=f)
+    assert np.abs(g.enu - enu).max() < 2e-5 and np.allclose(g.sigma_enu, sig)
+    query = np.array([100.05, 101.0, 102.5, 102.95, 99.0, 200.0, 104.9])
+    p, s, valid = g.at(query, max_gap_s=0.25)
+    assert valid.tolist() == [True, True, False, False, False, False, True]
+    want = np.c_[2.0 * (query - 100), -1.0 * (query - 100), 30 + 0 * query]
+    assert np.abs(p[valid] - want[valid]).max() < 2e-5
+    p2, _, v2 = g.at(query + 0.5, max_gap_s=0.25, time_offset_s=0.5)
+    assert v2.tolist() == valid.tolist() and np.abs(p2[valid] - p[valid]).max() < 1e-9
+    assert np.isnan(p[~valid]).all() and np.isnan(s[~valid]).all()
+    g0 = read_gnss(path)                                # default origin: the first fix
+    assert np.abs(g0.enu[0]).max() < 1e-6
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("timestamp,lat,lon\n1,48,11\n2,48,11\n", "lacks the position columns"),
+    ("time,lat,lon,height\n1,48,11,5\n2,48,11,5\n", "lacks 'timestamp'"),
+    ("timestamp,lat,lon,height\n1,148,11,5\n2,48,11,5\n", "lat and lon swapped"),
+    ("timestamp,lat,lon,height\n2,48,11,5\n1,48,11,5\n", "strictly increasing"),
+    ("timestamp,lat,lon,height\n1,48,11,nan\n2,48,11,5\n", "not finite"),
+    ("timestamp,lat,lon,height,sigma_h,sigma_v\n1,48,11,5,0,1\n2,48,11,5,1,1\n", "expected > 0"),
+    ("timestamp,x,y,z\n1,690000,5330000,5\n2,690000,5330000,5\n", "without a '# crs"),
+    ("timestamp,lat,lon,height\n1,48,11,5\n", "at least two fixes"),
+    ("timestamp,lat,lon,height\n1,48,11\n2,48,11,5\n", "3 fields, the header has 4"),
+    ("timestamp,lat,lon,height\n1,48,eleven,5\n2,48,11,5\n", "expected numbers"),
+])
+def test_bad_gnss_files_give_one_line(tmp_path, text, expect):
+    path = tmp_path / "gnss.csv"
+    path.write_text(text)
+    with pytest.raises(InputError) as e:
+        read_gnss(path)
+    assert expect in str(e.value) and "\n" not in str(e.value)
+
+
+def test_projected_gnss_file_and_unknown_crs(tmp_path):
+    """x,y,z in UTM 32N with a '# crs:' line: the same ENU as the WGS84 file of the same
+    points; an unknown CRS is a one-line ConfigError."""
+    f = LocalTangentFrame(48.137, 11.575, 520.0)
+    enu = np.array([[0.0, 0, 0], [10, 5, 1], [20, 10, 2]])
+    utm = f.crs_from_enu(enu, "EPSG:25832")
+    rows = "\n".join(f"{k},{x:.4f},{y:.4f},{z:.4f}" for k, (x, y, z) in enumerate(utm))
+    path = tmp_path / "gnss.csv"
+    path.write_text(f"# crs: EPSG:25832\ntimestamp,x,y,z\n{rows}\n")
+    assert np.abs(read_gnss(path, origin=f).enu - enu).max() < 1e-3
+    path.write_text(f"# crs: EPSG:999999\ntimestamp,x,y,z\n{rows}\n")
+    with pytest.raises(ConfigError, match="unknown coordinate reference system"):
+        read_gnss(path)
+
+
+def test_simulated_gnss_statistics():
+    """10,000 fixes of a straight flight: the noise std within 5 % of sigma per axis, the
+    outlier share and sizes as asked, dropouts empty, the lever arm rotated by the rig."""
+    spec = GnssSpec(enabled=True, rate_hz=10.0, sigma_h=0.02, sigma_v=0.04,
+                    antenna_in_rig=[0.0, 0.0, 0.1], bias=[0.01, -0.02, 0.03],
+                    outlier_fraction=0.05, outlier_m=[1.0, 5.0], dropouts=[[100.0, 103.0]])
+    yaw = np.pi / 2                                       # rig x axis points north
+
+    def motion(times):
+        R = np.tile(np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0],
+                              [0, 0, 1.0]]), (len(times), 1, 1))
+        return R, np.c_[0 * times, 5.0 * times, 20 + 0 * times]
+
+    fixes = simulate_gnss(spec, motion, 0.0, 1003.0, np.random.default_rng(4))
+    ts = fixes.timestamps
+    assert 10030 - 31 <= len(ts) <= 10030 - 29          # 1003 s at 10 Hz less the 3 s gap
+    assert not ((ts > 100.0) & (ts < 103.0)).any()
+    assert np.abs(np.diff(ts) - 0.1)[np.diff(ts) < 1].max() < 1e-9
+    assert np.allclose(fixes.enu_true, np.c_[0 * ts, 5.0 * ts, 20.1 + 0 * ts])
+    err = fixes.enu - fixes.enu_true - spec.bias
+    good = ~fixes.outlier
+    std = err[good].std(axis=0)
+    assert np.all(np.abs(std / [0.02, 0.02, 0.04] - 1) < 0.05), std
+    assert 0.04 < fixes.outlier.mean() < 0.06
+    size = np.linalg.norm(err[fixes.outlier], axis=1)
+    assert size.min() > 0.8 and size.max() < 5.2
+    with pytest.raises(ConfigError, match="outlier_m"):
+        GnssSpec(outlier_m=[5.0, 1.0]).validate()
+
+
+def test_geographic_exports():
+    """GeoJSON: [lon, lat, ellipsoidal height] that map back to the ENU path; KML: lon,lat
+    pairs clamped to the ground; the CRS table maps back too."""
+    f = LocalTangentFrame(48.137, 11.575, 520.0)
+    enu = np.c_[np.linspace(0, 100, 11), np.linspace(0, -50, 11), np.full(11, 30.0)]
+    ts = np.arange(11) * 0.5
+    doc = json.loads(geojson_text(f, enu, ts))
+    coords = np.array(doc["features"][0]["geometry"]["coordinates"])
+    back = f.enu_from_crs(coords[:, [1, 0, 2]])
+    assert np.abs(back - enu).max() < 1e-3
+    assert doc["features"][0]["properties"]["timestamps"] == ts.tolist()
+    kml = kml_text(f, enu)
+    assert "<coordinates>11.5750000000,48.1370000000 " in kml and "clampToGround" in kml
+    table = crs_table_text(f, enu, ts, "EPSG:25832")
+    xyz = np.loadtxt(table.splitlines())[:, 1:]
+    assert np.abs(f.enu_from_crs(xyz, "EPSG:25832") - enu).max() < 1e-3
