@@ -159,3 +159,68 @@ def test_geographic_exports():
     table = crs_table_text(f, enu, ts, "EPSG:25832")
     xyz = np.loadtxt(table.splitlines())[:, 1:]
     assert np.abs(f.enu_from_crs(xyz, "EPSG:25832") - enu).max() < 1e-3
+
+
+def test_gnss_prior_cost_jacobian_against_finite_differences():
+    """`GnssPriorCost` on 200 random poses and lever arms: the residual is w (p - g) / sigma
+    with p = R^T (a - t), and the analytic Jacobian (ambient quaternion and translation)
+    equals central differences to 1e-6 relative."""
+    from mvba.ba.ceres_terms import quat_matrix
+    from mvba.geo.priors import GnssPriorCost
+
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = np.r_[q, rng.normal(scale=20, size=3)]
+        a, g = rng.normal(scale=0.3, size=3), rng.normal(scale=20, size=3)
+        sigma, w = rng.uniform(0.01, 0.05, 3), rng.uniform(0.3, 2.0)
+        cost = GnssPriorCost(a, g, sigma, w)
+        res, jac = np.zeros(3), [np.zeros(21)]
+        assert cost.Evaluate([x.copy()], res, jac)
+        R = quat_matrix(q)
+        assert np.allclose(res, w * (R.T @ (a - x[4:]) - g) / sigma, atol=1e-9)
+        J = jac[0].reshape(3, 7)
+        h = 1e-6
+        for k in range(7):
+            d = np.zeros(7)
+            d[k] = h
+            rp, rm = np.zeros(3), np.zeros(3)
+            cost.Evaluate([x + d], rp, None)
+            cost.Evaluate([x - d], rm, None)
+            fd = (rp - rm) / (2 * h)
+            worst = max(worst, np.abs(fd - J[:, k]).max() / max(1.0, np.abs(fd).max()))
+    assert worst < 1e-6, worst
+
+
+def test_robust_alignment_to_gnss_recovers_the_frame_and_flags_outliers():
+    """A curved 300-fix flight in a random map frame, fixes with 2 cm / 4 cm noise and 5 %
+    outliers of 1-5 m: the alignment (Huber IRLS, 5-sigma rejection) recovers enu_from_map
+    to 5 mm and its rotation within 4 sigma, flags every outlier and keeps >= 99 % of the
+    good fixes."""
+    from mvba.evaluation.alignment import Similarity
+    from mvba.geo.priors import align_to_gnss
+    from mvba.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(6)
+    s = np.linspace(0, 1, 300)
+    enu = np.c_[200 * np.sin(2 * s), 150 * (1 - np.cos(2 * s)), 40 + 5 * np.sin(9 * s)]
+    true = Similarity(1.0, so3_exp(rng.normal(size=3)), rng.normal(scale=100, size=3))
+    inv_R = true.R.T
+    map_pts = (enu - true.t) @ inv_R.T                    # map_from_enu applied
+    sig = np.tile([0.02, 0.02, 0.04], (len(s), 1))
+    fixes = enu + rng.normal(size=enu.shape) * sig
+    out = rng.random(len(s)) < 0.05
+    d = rng.normal(size=(out.sum(), 3))
+    fixes[out] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1, 5, (out.sum(), 1))
+    al = align_to_gnss(map_pts, fixes, sig)
+    assert np.abs(al.enu_from_map.apply(map_pts) - enu).max() < 5e-3
+    # the rotation error against its sigma from the inliers' information (centred positions)
+    xc = enu[~out] - enu[~out].mean(0)
+    X = np.array([[[0, -z, y], [z, 0, -x], [-y, x, 0]] for x, y, z in xc])
+    H = np.einsum("kai,ka,kaj->ij", X, 1.0 / sig[~out] ** 2, X)
+    omega = so3_log(al.enu_from_map.R @ true.R.T)
+    assert np.all(np.abs(omega) < 4 * np.sqrt(np.diag(np.linalg.inv(H)))), omega
+    assert not al.inlier[out].any() and al.inlier[~out].mean() >= 0.99
+    assert 0.02 < al.rms_m < 0.06
