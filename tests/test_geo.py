@@ -224,3 +224,91 @@ def test_robust_alignment_to_gnss_recovers_the_frame_and_flags_outliers():
     assert np.all(np.abs(omega) < 4 * np.sqrt(np.diag(np.linalg.inv(H)))), omega
     assert not al.inlier[out].any() and al.inlier[~out].mean() >= 0.99
     assert 0.02 < al.rms_m < 0.06
+
+
+def _georeferenced_case(tmp_path, outlier_frac: float = 0.05):
+    """A sparse model (make_sparse_model: poses noisy by 2e-4 rad / 1 cm) saved as a workspace
+    in a random map frame, and gnss.csv of its true antenna path (the truth's world = ENU at
+    Munich) with 2 cm / 4 cm noise and `outlier_frac` outliers of 1-5 m."""
+    from mvba.evaluation.alignment import Similarity
+    from mvba.evaluation.synthetic_model import make_sparse_model
+    from mvba.geo.priors import antenna_positions
+    from mvba.geo.transform import model_in_frame
+    from mvba.geometry import so3_exp
+
+    rng = np.random.default_rng(8)
+    est, truth = make_sparse_model(seed=3, num_frames=40, num_points=300, step=2.0)
+    map_from_world = Similarity(1.0, so3_exp(rng.normal(size=3)), rng.normal(scale=50, size=3))
+    ws = model_in_frame(est, map_from_world).save(tmp_path / "ws")
+    antenna = np.array([0.05, -0.02, 0.12])
+    true_ant = antenna_positions(truth.rig_from_world_R, truth.rig_from_world_t, antenna)
+    sig = np.tile([0.02, 0.02, 0.04], (len(true_ant), 1))
+    fixes = true_ant + rng.normal(size=true_ant.shape) * sig
+    out = rng.random(len(fixes)) < outlier_frac
+    d = rng.normal(size=(out.sum(), 3))
+    fixes[out] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1, 5, (out.sum(), 1))
+    frame = LocalTangentFrame(48.137, 11.575, 520.0)
+    (tmp_path / "gnss.csv").write_text(format_gnss(est.timestamps, frame.crs_from_enu(fixes),
+                                                   sig))
+    return ws, est, truth, antenna, out
+
+
+def test_georeference_puts_the_model_in_enu_within_its_pose_noise(tmp_path):
+    """`mvba georeference` on the case above: the rig centres in ENU (no alignment to the
+    truth) are as close to the truth as the best rigid alignment of the estimate allows
+    (RMS between 1.0x and 1.5x that optimum), the outliers are flagged, the Sim(3) scale is
+    within 0.2 % of 1, and the outputs load (model, GeoJSON, CRS table)."""
+    from mvba.evaluation.alignment import umeyama
+    from mvba.io.tum import read_tum
+    from mvba.model import SparseModel
+    from tests._cli import run_cli
+
+    ws, est, truth, antenna, out = _georeferenced_case(tmp_path)
+    rc, err = run_cli(["georeference", str(ws), "--gnss", str(tmp_path / "gnss.csv"),
+                       "--antenna", ",".join(map(str, antenna)), "--crs", "EPSG:25832"])
+    assert rc == 0, err
+    geo = ws / "georeferenced"
+    rep = json.loads((geo / "georeference.json").read_text())
+    c_true = -np.einsum("fba,fb->fa", truth.rig_from_world_R, truth.rig_from_world_t)
+    traj = read_tum(geo / "trajectory_enu.txt")
+    o = rep["enu_origin"]                               # the first fix: into the truth's ENU
+    origin = LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+    c_geo = LocalTangentFrame(48.137, 11.575, 520.0).enu_from_crs(
+        origin.crs_from_enu(traj.positions))
+    err_geo = np.sqrt(np.mean(np.sum((c_geo - c_true) ** 2, axis=1)))
+    c_est = -np.einsum("fba,fb->fa", est.rig_from_world_R, est.rig_from_world_t)
+    best = umeyama(c_est, c_true, with_scale=False)
+    err_best = np.sqrt(np.mean(np.sum((best.apply(c_est) - c_true) ** 2, axis=1)))
+    assert err_best <= err_geo <= 1.5 * err_best, (err_geo, err_best)
+    assert rep["outliers"]["count"] == int(out.sum())
+    assert sorted(rep["outliers"]["timestamps"]) == sorted(est.timestamps[out].tolist())
+    assert abs(rep["sim3_scale"] - 1) < 2e-3
+    model = SparseModel.load(geo)
+    assert np.allclose(-np.einsum("fba,fb->fa", model.rig_from_world_R, model.rig_from_world_t),
+                       traj.positions, atol=1e-6)
+    coords = json.loads((geo / "flight_path.geojson").read_text())["features"][0]
+    assert len(coords["geometry"]["coordinates"]) == len(traj)
+    assert (geo / "trajectory_epsg25832.txt").is_file() and (geo / "flight_path.kml").is_file()
+    rc, err = run_cli(["georeference", str(ws), "--gnss", str(tmp_path / "gnss.csv")])
+    assert rc == 1 and "already exists; pass --overwrite" in err
+
+
+def test_georeference_bad_inputs_one_line(tmp_path):
+    """A GNSS file on another clock, a bad --antenna, an unknown CRS: one line, exit 1 or 2,
+    nothing written."""
+    from tests._cli import run_cli
+
+    ws, *_ = _georeferenced_case(tmp_path, outlier_frac=0.0)
+    text = (tmp_path / "gnss.csv").read_text().splitlines()
+    shifted = text[:2] + [f"{float(r.split(',')[0]) + 1000:.9f}," + r.split(",", 1)[1]
+                          for r in text[2:]]
+    (tmp_path / "late.csv").write_text("\n".join(shifted) + "\n")
+    cases = [(["--gnss", str(tmp_path / "late.csv")], 1, "pass --time-offset"),
+             (["--gnss", str(tmp_path / "gnss.csv"), "--antenna", "1,2"], 2, "three numbers"),
+             (["--gnss", str(tmp_path / "gnss.csv"), "--crs", "EPSG:999999"], 1,
+              "unknown coordinate reference system")]
+    for extra, code, words in cases:
+        rc, err = run_cli(["georeference", str(ws), *extra])
+        assert rc == code and words in err, err
+        assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
+        assert not (ws / "georeferenced").exists()

@@ -45,7 +45,8 @@ _COLMAP = {f"{n}.{e}" for n in ("cameras", "images", "points3D", "rigs", "frames
 _SEQUENCE = {"rig.yaml", "timestamps.txt", "groundtruth.txt", "truth"}
 KIND_WORDS = {"workspace": "an mvba workspace (`mvba reconstruct`)",
               "sequence": "an mvba sequence (`mvba simulate`)",
-              "colmap": "an mvba COLMAP export (`mvba export --format colmap`)"}
+              "colmap": "an mvba COLMAP export (`mvba export --format colmap`)",
+              "georeference": "an mvba georeferenced model (`mvba georeference`)"}
 _REQUIRED = {"workspace": {"model.npz", "report.json"}, "colmap": {"cameras", "images"},
              "sequence": {"rig.yaml", "timestamps.txt", "truth"}}
 
