@@ -312,3 +312,29 @@ def test_georeference_bad_inputs_one_line(tmp_path):
         assert rc == code and words in err, err
         assert len([ln for ln in err.splitlines() if ln.strip()]) == 1, err
         assert not (ws / "georeferenced").exists()
+
+
+def test_point_covariance_map_against_finite_differences():
+    """`point_covariance_map`: A = d reduce(Y, H retract(X, dx)) / d dx at 0 for 1,000 random
+    homogeneous points (a tenth at infinity) and a random rigid H: central differences agree
+    to 1e-6 relative."""
+    from mvba.geo.transform import point_covariance_map
+    from mvba.geometry import so3_exp
+    from mvba.geometry.homogeneous import normalize_homogeneous
+    from mvba.geometry.sphere import reduce, retract
+
+    rng = np.random.default_rng(9)
+    X = np.c_[rng.normal(scale=30, size=(1000, 3)), np.where(rng.random(1000) < 0.1, 0.0, 1.0)]
+    X = normalize_homogeneous(X)
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = so3_exp(rng.normal(size=3)), rng.normal(scale=40, size=3)
+    A = point_covariance_map(X, H)
+    Y = normalize_homogeneous(X @ H.T)
+    h = 1e-6
+    for k in range(3):
+        d = np.zeros((len(X), 3))
+        d[:, k] = h
+        plus = reduce(Y, retract(X, d) @ H.T)
+        minus = reduce(Y, retract(X, -d) @ H.T)
+        fd = (plus - minus) / (2 * h)
+        assert (np.abs(fd - A[:, :, k]) / np.maximum(1.0, np.abs(fd))).max() < 1e-6
