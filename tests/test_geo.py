@@ -338,3 +338,34 @@ def test_point_covariance_map_against_finite_differences():
         minus = reduce(Y, retract(X, -d) @ H.T)
         fd = (plus - minus) / (2 * h)
         assert (np.abs(fd - A[:, :, k]) / np.maximum(1.0, np.abs(fd))).max() < 1e-6
+
+
+def test_simulate_writes_gnss_of_the_true_antenna_path(tmp_path):
+    """`mvba simulate` with `gnss.enabled`: gnss.csv reads back (mvba.geo.read_gnss) and,
+    interpolated at the frame sets' times, lies within 5 sigma of the true rig centre plus
+    the rotated lever arm; truth/gnss_truth.csv holds the true positions; the config without
+    a gnss section writes no gnss.csv (sample folders stay up to date)."""
+    from mvba.config import load_config
+    from mvba.io.tum import read_tum
+    from mvba.synthetic import SimulateConfig, simulate
+
+    tiny = {"frames": 8, "seed": 11, "rig": {"width": 188, "height": 120},
+            "world": {"ground_size": 512, "sky_size": 512, "facade_size": 256,
+                      "mountain_texture_width": 1024},
+            "trajectory": {"speed": 2.0}, "landmarks": {"count": 50, "sample_frames": 1},
+            "render": {"threads": 1},
+            "gnss": {"enabled": True, "rate_hz": 20.0, "antenna_in_rig": [0.1, 0.0, 0.2]}}
+    seq = simulate(load_config(SimulateConfig, tiny, source="test"), tmp_path / "seq")
+    g = read_gnss(seq / "gnss.csv", origin=LocalTangentFrame(48.137, 11.575, 520.0))
+    gt = read_tum(seq / "groundtruth.txt")
+    enu, sigma, valid = g.at(gt.timestamps, max_gap_s=0.11)
+    assert valid[1:-1].all()
+    want = gt.positions + np.einsum("fab,b->fa", gt.world_from_rig_R, [0.1, 0.0, 0.2])
+    z = np.abs(enu[valid] - want[valid]) / sigma[valid]
+    assert z.max() < 5 and 0.3 < np.sqrt(np.mean(z**2)) < 1.7     # noise of sigma, no bias
+    truth = np.loadtxt(seq / "truth" / "gnss_truth.csv", delimiter=",", skiprows=2)
+    assert np.allclose(truth[:, 0], g.timestamps) and (truth[:, 4] == 0).all()
+    tiny.pop("gnss")
+    seq2 = simulate(load_config(SimulateConfig, tiny, source="test"), tmp_path / "seq2")
+    assert not (seq2 / "gnss.csv").exists()
+    assert "gnss" not in (seq2 / "truth" / "simulate.yaml").read_text()

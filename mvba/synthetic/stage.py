@@ -41,6 +41,7 @@ from mvba.io.atomic import atomic_dir, atomic_write_text
 from mvba.rig import Rig
 from mvba.synthetic.boards import load_target, validate_target
 from mvba.synthetic.calibration import CalibrationSpec, board_poses, corner_truth, room_poses
+from mvba.synthetic.gnss import GnssSpec
 from mvba.synthetic.faults import FaultPlan, FaultSpec, apply_fog, blur_lengths_render, \
     blur_reproject
 from mvba.synthetic.landmarks import (LandmarkPicker, LandmarkSpec, sample_frame_indices,
@@ -131,6 +132,7 @@ class SimulateConfig:
     render: RenderSpec = field(default_factory=RenderSpec)
     landmarks: LandmarkSpec = field(default_factory=LandmarkSpec)
     faults: FaultSpec = field(default_factory=FaultSpec)    # fault scenarios (docs/faults.md)
+    gnss: GnssSpec = field(default_factory=GnssSpec)    # GNSS fixes (docs/georeferencing.md)
 
     def validate(self) -> None:
         if self.frames < 1:
@@ -138,7 +140,7 @@ class SimulateConfig:
         if not self.rate_hz > 0:
             raise ConfigError(f"rate_hz must be positive, found {self.rate_hz}")
         for part in (self.rig, self.world, self.trajectory, self.calibration, self.render,
-                     self.landmarks, self.faults):
+                     self.landmarks, self.faults, self.gnss):
             part.validate()
         if self.kind == "calibration" and self.trajectory.type != "static":
             raise ConfigError("a calibration set needs trajectory.type: static (the board "
@@ -155,6 +157,8 @@ def config_text(config: SimulateConfig) -> str:
     d = to_dict(config)
     if not config.faults.active:
         d.pop("faults", None)
+    if not config.gnss.enabled:
+        d.pop("gnss", None)
     if not config.trajectory.rotate_in_place:
         d["trajectory"].pop("rotate_in_place", None)
     if not config.rig.calibration_sigma:            # no sigma written: its keys are unused
@@ -306,6 +310,8 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     try:
         with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:
             _write_sequence_files(tmp, sc, config)
+            if config.gnss.enabled:
+                _write_gnss(tmp, sc, config)
             picker, corners = _render_frames(tmp, sc, config, renderer, progress, blur_stats)
             _write_landmarks(tmp / "truth", sc, renderer, picker)
             if sc.plan is not None:
@@ -402,6 +408,26 @@ def _write_sequence_files(tmp: Path, sc: _Scene, config: SimulateConfig) -> None
         for j, extra in enumerate(config.calibration.room_board_targets(), start=1):
             atomic_write_text(truth / f"target_board{j}.yaml",
                               yaml.safe_dump(extra, sort_keys=False, default_flow_style=None))
+
+
+def _write_gnss(tmp: Path, sc: _Scene, config: SimulateConfig) -> None:
+    """gnss.csv (the fixes, WGS84) and truth/gnss_truth.csv (true antenna positions in the
+    world = ENU frame at `gnss.origin`, and which fixes are outliers)."""
+    from mvba.geo import LocalTangentFrame, format_gnss
+    from mvba.synthetic.gnss import simulate_gnss
+
+    spec, ts = config.gnss, sc.traj.timestamps
+    fixes = simulate_gnss(spec, sc.traj.world_from_rig_at, float(ts[0]), float(ts[-1]),
+                          np.random.default_rng([config.seed, 18]))     # its own stream
+    frame = LocalTangentFrame(*map(float, spec.origin))
+    atomic_write_text(tmp / "gnss.csv", format_gnss(fixes.timestamps,
+                                                    frame.crs_from_enu(fixes.enu),
+                                                    fixes.sigma_enu))
+    rows = [f"{t:.9f},{x:.6f},{y:.6f},{z:.6f},{int(o)}"
+            for t, (x, y, z), o in zip(fixes.timestamps, fixes.enu_true, fixes.outlier)]
+    atomic_write_text(tmp / "truth" / "gnss_truth.csv",
+                      "# true antenna positions, world frame = ENU at gnss.origin (m)\n"
+                      "timestamp,east,north,up,outlier\n" + "\n".join(rows) + "\n")
 
 
 def _png_params(rend: RenderSpec) -> list[int]:
