@@ -9,6 +9,7 @@ from cli.common import disk_full_is_an_error
 EPILOG = """\b
 Examples:
   mvba georeference ws --gnss gnss.csv --antenna 0,0,0.10 --crs EPSG:25832
+  mvba georeference ws --gnss-images flight/cam0
   mvba export ws/georeferenced --format colmap --out ws/georeferenced/colmap
 """
 
@@ -25,9 +26,12 @@ def _vector3(ctx, param, value: str) -> tuple[float, float, float]:
 
 @click.command("georeference", epilog=EPILOG)
 @click.argument("workspace", type=click.Path(file_okay=False))
-@click.option("--gnss", "gnss_path", type=click.Path(dir_okay=False), required=True,
+@click.option("--gnss", "gnss_path", type=click.Path(dir_okay=False), default=None,
               help="CSV of GNSS fixes: timestamp,lat,lon,height[,sigma_e,sigma_n,sigma_u] "
                    "(WGS84) or timestamp,x,y,z with a '# crs: EPSG:N' line.")
+@click.option("--gnss-images", "gnss_images", type=click.Path(file_okay=False), default=None,
+              help="Instead of --gnss: a camera folder whose JPEG/TIFF images carry EXIF GPS "
+                   "tags (heights above sea level).")
 @click.option("--antenna", "antenna", default="0,0,0", callback=_vector3, show_default=True,
               help="Antenna position in the rig frame X,Y,Z (m): the lever arm.")
 @click.option("--time-offset", "time_offset", type=float, default=0.0, show_default=True,
@@ -38,8 +42,9 @@ def _vector3(ctx, param, value: str) -> tuple[float, float, float]:
               help="Folder to write (default WORKSPACE/georeferenced).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress output.")
-def command(workspace: str, gnss_path: str, antenna, time_offset: float, crs: str | None,
-            out: str | None, overwrite: bool, quiet: bool) -> None:
+def command(workspace: str, gnss_path: str | None, gnss_images: str | None, antenna,
+            time_offset: float, crs: str | None, out: str | None, overwrite: bool,
+            quiet: bool) -> None:
     """Georeference the model of WORKSPACE (an `mvba reconstruct` output) with GNSS fixes of
     the antenna: a robust rigid alignment (Huber weights, 5-sigma outlier rejection) of the
     antenna's path to the fixes; writes the model (ENU), trajectory_enu.txt,
@@ -53,5 +58,6 @@ def command(workspace: str, gnss_path: str, antenna, time_offset: float, crs: st
     check_output_path(target)
     with disk_full_is_an_error(target):
         result = georeference(workspace, gnss_path, target, antenna_in_rig=antenna,
-                              time_offset_s=time_offset, crs=crs, overwrite=overwrite)
+                              time_offset_s=time_offset, crs=crs, overwrite=overwrite,
+                              gnss_images=gnss_images)
     click.echo(str(result))

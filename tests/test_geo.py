@@ -369,3 +369,48 @@ def test_simulate_writes_gnss_of_the_true_antenna_path(tmp_path):
     seq2 = simulate(load_config(SimulateConfig, tiny, source="test"), tmp_path / "seq2")
     assert not (seq2 / "gnss.csv").exists()
     assert "gnss" not in (seq2 / "truth" / "simulate.yaml").read_text()
+
+
+def test_georeference_from_exif_gps_of_the_images(tmp_path):
+    """JPEGs named as the frame sets with EXIF GPS (written by Pillow: degrees/minutes/seconds
+    rationals, altitude, GPSHPositioningError): `mvba georeference --gnss-images` uses them
+    as fixes at the frame sets' times, the rig centres land within 3 cm of the truth; images
+    without GPS are skipped, and a folder with fewer than three is a one-line error."""
+    from PIL import Image
+
+    from mvba.geo.priors import antenna_positions
+    from mvba.io.tum import read_tum
+    from tests._cli import run_cli
+
+    ws, est, truth, antenna, _ = _georeferenced_case(tmp_path, outlier_frac=0.0)
+    rng = np.random.default_rng(10)
+    frame = LocalTangentFrame(48.137, 11.575, 520.0)
+    ant = antenna_positions(truth.rig_from_world_R, truth.rig_from_world_t, antenna)
+    llh = frame.crs_from_enu(ant + rng.normal(size=ant.shape) * [0.01, 0.01, 0.02])
+    cam = tmp_path / "cam0"
+    cam.mkdir()
+    pixels = np.zeros((8, 8, 3), np.uint8)
+    for k, (name, (la, lo, h)) in enumerate(zip(est.frame_names, llh)):
+        exif = Image.Exif()
+        if k != 5:                                      # one image without a position
+            dms = lambda v: (float(int(v)), float(int(v * 60 % 60)), v * 3600 % 60)  # noqa: E731
+            exif[0x8825] = {1: "N", 2: dms(la), 3: "E", 4: dms(lo), 5: b"\x00",
+                            6: float(h), 31: 0.02}
+        Image.fromarray(pixels).save(cam / f"{name}.jpg", exif=exif)
+    rc, err = run_cli(["georeference", str(ws), "--gnss-images", str(cam), "--antenna",
+                       ",".join(map(str, antenna))])
+    assert rc == 0, err
+    rep = json.loads((ws / "georeferenced" / "georeference.json").read_text())
+    assert rep["fixes_in_file"] == len(est.frame_names) - 1     # frame 5: interpolated
+    assert rep["frame_sets_with_fix"] == len(est.frame_names)
+    o = rep["enu_origin"]
+    traj = read_tum(ws / "georeferenced" / "trajectory_enu.txt")
+    c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+                           .crs_from_enu(traj.positions))
+    c_true = -np.einsum("fba,fb->fa", truth.rig_from_world_R, truth.rig_from_world_t)
+    assert np.sqrt(np.mean(np.sum((c - c_true) ** 2, axis=1))) < 0.03
+    for p in sorted(cam.iterdir())[2:]:
+        p.unlink()
+    rc, err = run_cli(["georeference", str(ws), "--gnss-images", str(cam), "--out",
+                       str(tmp_path / "geo2")])
+    assert rc == 1 and "carry an EXIF GPS position" in err and len(err.strip().splitlines()) == 1

@@ -82,12 +82,14 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
             "priors_in_adjustment": False}
 
 
-def georeference(workspace: str | Path, gnss_path: str | Path, out: str | Path | None = None,
-                 antenna_in_rig=(0.0, 0.0, 0.0), time_offset_s: float = 0.0,
-                 crs: str | None = None, max_gap_s: float | None = None,
-                 overwrite: bool = False) -> GeoreferenceResult:
-    """Georeference the model of `workspace` with the fixes of `gnss_path` into `out`
-    (default ``workspace/georeferenced``; module docstring)."""
+def georeference(workspace: str | Path, gnss_path: str | Path | None,
+                 out: str | Path | None = None, antenna_in_rig=(0.0, 0.0, 0.0),
+                 time_offset_s: float = 0.0, crs: str | None = None,
+                 max_gap_s: float | None = None, overwrite: bool = False,
+                 gnss_images: str | Path | None = None) -> GeoreferenceResult:
+    """Georeference the model of `workspace` with the fixes of `gnss_path` (gnss.csv) or of
+    the EXIF GPS tags of the images in `gnss_images` (a camera folder) into `out` (default
+    ``workspace/georeferenced``; module docstring)."""
     from mvba.compare import load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs
@@ -99,8 +101,16 @@ def georeference(workspace: str | Path, gnss_path: str | Path, out: str | Path |
     if crs is not None:
         check_crs(crs)
     check_writable(out, overwrite, kind="georeference")
+    if (gnss_path is None) == (gnss_images is None):
+        raise InputError("georeference: give the GNSS fixes as a gnss.csv (--gnss) or as the "
+                         "EXIF GPS tags of a camera folder (--gnss-images), exactly one")
     model = load_workspace(ws)
-    gnss = read_gnss(gnss_path)
+    if gnss_path is not None:
+        gnss = read_gnss(gnss_path)
+    else:
+        from mvba.geo.exif import gnss_from_images
+
+        gnss = gnss_from_images(gnss_images, model.frame_names, model.timestamps)
     frames, fixes, sigma = _matched_fixes(model, gnss, time_offset_s, max_gap_s)
     ant = antenna_positions(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
                             antenna_in_rig)
