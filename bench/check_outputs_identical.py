@@ -2,18 +2,25 @@
 git revision and write the sha256 of every output file; compare two such manifests.
 
     .venv/bin/python bench/check_outputs_identical.py run REV --out DIR [--no-reference]
+        [--threads]
     .venv/bin/python bench/check_outputs_identical.py hash DIR [--src SRC]  # an existing mvba_out
     .venv/bin/python bench/check_outputs_identical.py compare A.json B.json
 
 `run` exports REV (`git archive`, so uncommitted edits and later checkouts cannot leak in) into
 DIR/src, runs `mvba run --out DIR/mvba_out` there with that source first on PYTHONPATH and writes
-DIR/manifest.json: {relative path: sha256}. Only what legitimately varies from one run to the next
-is normalised, never a whole output file skipped:
+DIR/manifest.json: {relative path: sha256}. The calibrating Ceres batch and pycolmap's reference
+run single-threaded (a run config DIR/check_run.yaml): multi-threaded, they are not reproducible
+from run to run (measured on the sample: Ceres batch values differ at 1e-12 relative, pycolmap's
+trajectory by cm), everything else is; `--threads` keeps the defaults. Only what legitimately
+varies from one run to the next is normalised, never a whole output file skipped:
 - JSON (report.json, run_summary.json, the .mvba-output.json markers, ...): values under keys
-  that name a time or a duration (`timing`, `*_s`, `seconds`, `created`, `mtime`, ...) are
-  replaced by "<time>", and the run's folders by "<out>" / "<src>"; then hashed canonically.
+  that name a time, a duration or a rate (`timing`, `*_s`, `seconds`, `mtime`, `*per_second`,
+  ...) are replaced by "<time>"; fingerprints (`*fingerprint*`, `config_sha256`: hashes of
+  configs that name the run's folders and of inputs' mtimes) by "<fingerprint>"; the run's
+  folders by "<out>" / "<src>"; then hashed canonically.
 - .npz: numpy stamps each member with the wall clock; the hash is over the members' names,
-  dtypes, shapes and bytes.
+  dtypes, shapes and bytes, a JSON text member (`*_json`, e.g. tracks.npz's stats) normalised
+  as above.
 - text files (.txt, .yaml, .log, ...): the run's folders replaced; *.log files are not hashed
   (they carry wall-clock times and durations on every line): they are listed as "<log>";
 - the two plots of measured times (`TIMING_PLOTS`: reconstruct's per-keyframe update times,
@@ -38,15 +45,17 @@ REPO = Path(__file__).resolve().parents[1]
 TIME_KEY = re.compile(
     r"(.*_)?(time|times|timing|timings|seconds|elapsed|duration|wall|cpu|created|modified|"
     r"mtime|mtime_ns|date|datetime|started|finished|load|load_average|rss_mb|peak_rss_mb)"
-    r"|.*_(s|ms|sec)|t_.*")
+    r"|.*_(s|ms|sec)|t_.*|.*per_second.*|fps|.*_fps")
+FINGERPRINT_KEY = re.compile(r".*fingerprint.*|config_sha256")
 TIMING_PLOTS = {"timing.png", "compare_timings.png"}
 TEXT_SUFFIXES = {".txt", ".yaml", ".yml", ".csv", ".md", ".log", ".ply_header"}
 
 
 def _normalise_json(value, subst):
     if isinstance(value, dict):
-        return {k: ("<time>" if TIME_KEY.fullmatch(k.lower()) else _normalise_json(v, subst))
-                for k, v in value.items()}
+        return {k: ("<time>" if TIME_KEY.fullmatch(k.lower()) else
+                    "<fingerprint>" if FINGERPRINT_KEY.fullmatch(k.lower()) else
+                    _normalise_json(v, subst)) for k, v in value.items()}
     if isinstance(value, list):
         return [_normalise_json(v, subst) for v in value]
     if isinstance(value, str):
@@ -54,13 +63,16 @@ def _normalise_json(value, subst):
     return value
 
 
-def _npz_digest(path: Path) -> str:
+def _npz_digest(path: Path, subst) -> str:
     import numpy as np
 
     h = hashlib.sha256()
     with zipfile.ZipFile(path) as z:
         for name in sorted(z.namelist()):
             arr = np.load(io.BytesIO(z.read(name)), allow_pickle=False)
+            if name.endswith("_json.npy") and arr.ndim == 0:
+                text = json.dumps(_normalise_json(json.loads(str(arr)), subst), sort_keys=True)
+                arr = np.array(text)
             h.update(f"{name}|{arr.dtype.str}|{arr.shape}|".encode())
             h.update(np.ascontiguousarray(arr).tobytes())
     return h.hexdigest()
@@ -74,7 +86,7 @@ def file_digest(path: Path, subst) -> str:
     if path.name in TIMING_PLOTS:
         return "<timing plot>"
     if suffix == ".npz":
-        return _npz_digest(path)
+        return _npz_digest(path, subst)
     data = path.read_bytes()
     if suffix == ".json":
         doc = _normalise_json(json.loads(data), subst)
@@ -100,7 +112,16 @@ def hash_tree(out: Path, src: Path | None = None) -> dict[str, str]:
             for p in sorted(out.rglob("*")) if p.is_file()}
 
 
-def run_revision(rev: str, work: Path, extra: list[str]) -> dict[str, str]:
+def _single_thread_config(work: Path) -> Path:
+    """A run config whose compare-batch runs Ceres and pycolmap on one thread."""
+    compare = work / "check_compare.yaml"
+    compare.write_text("ceres: {num_threads: 1}\nreference_pipeline: {num_threads: 1}\n")
+    run = work / "check_run.yaml"
+    run.write_text(f"compare_config: {compare.resolve()}\n")
+    return run
+
+
+def run_revision(rev: str, work: Path, extra: list[str], threads: bool) -> dict[str, str]:
     """Export `rev` into work/src, run `mvba run` there into work/mvba_out, hash the outputs."""
     src, out = work / "src", work / "mvba_out"
     if out.exists():
@@ -110,6 +131,8 @@ def run_revision(rev: str, work: Path, extra: list[str]) -> dict[str, str]:
                              capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(src)], input=archive, check=True)
     env = dict(os.environ, PYTHONPATH=str(src))
+    if not threads:
+        extra = [*extra, "--config", str(_single_thread_config(work))]
     cmd = [sys.executable, "-c", "from cli.main import main; main()", "run", "--out", str(out),
            "-q", *extra]
     with open(work / "run.log", "w") as log:
@@ -134,6 +157,8 @@ def main() -> int:
     r.add_argument("rev")
     r.add_argument("--out", required=True, type=Path)
     r.add_argument("--no-reference", action="store_true")
+    r.add_argument("--threads", action="store_true",
+                   help="Ceres and pycolmap multi-threaded (not reproducible run to run)")
     h = sub.add_parser("hash")
     h.add_argument("folder", type=Path)
     h.add_argument("--src", type=Path, default=None, help="the source folder the run used")
@@ -153,7 +178,7 @@ def main() -> int:
         rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", args.rev], check=True,
                              capture_output=True, text=True).stdout.strip()
         extra = ["--no-reference"] if args.no_reference else []
-        manifest = run_revision(rev, args.out, extra)
+        manifest = run_revision(rev, args.out, extra, args.threads)
         manifest["<revision>"] = rev
         target = args.out / "manifest.json"
     target.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
