@@ -251,6 +251,7 @@ def _match(pc, cfg: ReferenceConfig, db_path: Path, log_path: Path) -> None:
                 po = pc.SequentialPairingOptions()
                 po.overlap = int(cfg.overlap)
                 po.expand_rig_images = bool(cfg.use_rig)
+                po.loop_detection = False            # (pycolmap's default) no vocabulary tree
                 pc.match_sequential(str(db_path), matching_options=mopt, pairing_options=po,
                                     device=pc.Device.cpu)
     except Exception as e:
