@@ -56,11 +56,15 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
             calibration_dir: str | Path | None = None, target_path: str | Path | None = None,
             config: RunConfig | None = None, overwrite: bool = False,
             progress: Callable | None = None,
-            on_stage: Callable[[str, Path], None] | None = None) -> dict[str, Path]:
+            on_stage: Callable[[str, Path], None] | None = None,
+            rig_path: str | Path | None = None,
+            topics: dict[str, str] | None = None) -> dict[str, Path]:
     """Run all stages; returns {stage: output path}. `on_stage(name, path)` after each stage.
 
     `sequence_dir` None means the bundled sample (and then its calibration set, unless
-    `calibration_dir` is given).
+    `calibration_dir` is given); it may be a ROS 1 .bag or ROS 2 bag folder (`mvba.io.rosbag`;
+    `topics` {camera: topic} as track's bag_topics). `rig_path` (default SEQUENCE/rig.yaml) is
+    the rig when nothing is calibrated.
     """
     from mvba.calibration import CalibrationConfig, calibrate
     from mvba.config import load_config
@@ -73,20 +77,18 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         if calibration_dir is None and cfg.calibrate:
             calibration_dir = SAMPLE_CALIBRATION
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
-    if not sequence_dir.is_dir():
-        raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
-                         "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
+    from mvba.io.rosbag import check_run_inputs
     calibrating = calibration_dir is not None and cfg.calibrate
-    rig_path = sequence_dir / "rig.yaml"
-    if not calibrating and not rig_path.is_file():
-        raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
-                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+    bag = check_run_inputs(sequence_dir, rig_path, calibrating)    # a folder or a ROS bag
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
     from mvba.compare import CompareConfig
     from mvba.io.atomic import release_held_interrupt
 
     track_cfg = load_config(TrackConfig, cfg.track_config)
+    if topics:
+        from mvba.config import override
+        track_cfg = override(track_cfg, {"bag_topics": dict(topics)}, source="--topics")
     rec_cfg = load_config(ReconstructConfig, cfg.reconstruct_config)
     cmp_cfg = load_config(CompareConfig, cfg.compare_config) if cfg.compare_batch else None
     notify = on_stage or (lambda name, path: None)
@@ -109,7 +111,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
             results["calibration_check"] = compare_rigs(
                 paths["rig"], reference_rig, out_dir / "calibration" / "calibration_vs_rig.json")
         notify("calibrate", paths["rig"])
-    rig_path = stage_rig(results, sequence_dir)
+    rig_path = stage_rig(results, sequence_dir, rig_path)
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     tracks_path = track(track_cfg, sequence_dir, rig_path,
@@ -141,7 +143,8 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         release_held_interrupt()     # a Ctrl-C since the last stage's commit
         if not cfg.reference:
             cmp_cfg.reference = False
-        results["compare-batch"] = compare_batch(cmp_cfg, workspace, sequence_dir=sequence_dir,
+        results["compare-batch"] = compare_batch(cmp_cfg, workspace,
+                                                 sequence_dir=None if bag else sequence_dir,
                                                  overwrite=overwrite, progress=progress)
         notify("compare-batch", results["compare-batch"])
         check = batch_calibration_check(results, sequence_dir, out_dir)
@@ -177,10 +180,13 @@ def run_summary(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
     return summary
 
 
-def stage_rig(results: dict[str, Path], sequence_dir: Path) -> Path:
+def stage_rig(results: dict[str, Path], sequence_dir: Path,
+              rig_path: str | Path | None = None) -> Path:
     """The rig of track, reconstruct and compare-batch: the one `mvba run` calibrated
-    (`results["calibrate"]`), else the sequence's own rig.yaml."""
-    return Path(results["calibrate"]) if "calibrate" in results else sequence_dir / "rig.yaml"
+    (`results["calibrate"]`), else `rig_path` (--rig), else the sequence's own rig.yaml."""
+    if "calibrate" in results:
+        return Path(results["calibrate"])
+    return Path(rig_path) if rig_path is not None else sequence_dir / "rig.yaml"
 
 
 def with_room_boards(ccfg, target: Path):

@@ -141,6 +141,11 @@ def test_group_stamps_tolerance_drops_and_duplicates():
 
 @pytest.mark.slow
 def test_track_on_a_bag_equals_track_on_the_folders(bags, tmp_path):
+    _track_bags_and_folders(bags, tmp_path)
+
+
+def _track_bags_and_folders(bags, tmp_path):
+    """`mvba track` on the folders and on both bags: the same tracks; returns the folders'."""
     cfg = tmp_path / "track.yaml"
     cfg.write_text("allow_missing_frames: true\nprocesses: 1\n")
     rig = str(UAV / "rig.yaml")
@@ -166,6 +171,48 @@ def test_track_on_a_bag_equals_track_on_the_folders(bags, tmp_path):
         assert t.frame_status[DROPPED[1], DROPPED[0]] == FRAME_MISSING
         assert (t.frame_status == FRAME_OK).sum() == 4 * N_SETS - 1
         assert not np.any((t.frame == DROPPED[1]) & (t.camera == DROPPED[0]))
+    return ref
+
+
+@pytest.mark.slow
+def test_mvba_run_on_a_ros1_bag_tracks_and_reconstructs_like_track(bags, tmp_path):
+    """`mvba run BAG --rig --topics` (issue 16): the same tracks as `mvba track` on the
+    folders, then a reconstruction and a COLMAP export; no compare-batch here (no images)."""
+    (tmp_path / "track").mkdir()
+    ref = _track_bags_and_folders(bags, tmp_path / "track")
+    (tmp_path / "track.yaml").write_text("allow_missing_frames: true\nprocesses: 1\n")
+    (tmp_path / "run.yaml").write_text("track_config: track.yaml\n")
+    code, err = run_cli(["run", str(bags / "run.bag"), "--rig", str(UAV / "rig.yaml"),
+                         "--topics", ",".join(f"{c}=/{c}/image_raw" for c in CAMS),
+                         "--out", str(tmp_path / "out"), "--config", str(tmp_path / "run.yaml"),
+                         "--no-compare", "-q"])
+    assert code == 0, err
+    got = np.load(tmp_path / "out" / "tracks" / "tracks.npz")
+    for key in ref.files:
+        if key != "stats_json":
+            np.testing.assert_array_equal(got[key], ref[key], err_msg=key)
+    assert (tmp_path / "out" / "reconstruction" / "colmap" / "points3D.bin").is_file()
+
+
+@pytest.mark.parametrize("extra, expected", [
+    ([], "<tmp>/run.bag: a ROS bag holds no rig.yaml; pass --rig RIG.yaml or --calib "
+         "CALIBRATION_SET to calibrate one first"),
+    (["--rig", "<tmp>/nope.yaml"], "<tmp>/nope.yaml: rig file not found; pass --rig a "
+     "rig.yaml (written by `mvba calibrate`, `mvba rig import` or `mvba simulate`)"),
+    (["--rig", "<tmp>/nope.yaml", "--calib", "<tmp>"],
+     "--rig names the rig but --calib calibrates one; drop one of the two"),
+    (["--topics", "cam0"], "--topics: expected CAMERA=TOPIC items separated by commas "
+     "(cam0=/cam0/image_raw,...), found 'cam0'"),
+])
+def test_mvba_run_bag_errors_before_any_work(extra, expected, tmp_path):
+    (tmp_path / "run.bag").write_bytes(b"not read before the rig is known")
+    args = [a.replace("<tmp>", str(tmp_path)) for a in extra]
+    code, err = run_cli(["run", str(tmp_path / "run.bag"), "--out", str(tmp_path / "out"),
+                         "--no-compare", *args])
+    lines = message_lines(err)
+    assert code == 1 and len(lines) == 1, err
+    assert lines[0].replace(str(tmp_path), "<tmp>") == "mvba: error: " + expected
+    assert not (tmp_path / "out").exists()
 
 
 BAD_BAGS = [   # id in docs/bad_inputs.md, what to build under <tmp>, extra arguments

@@ -44,6 +44,29 @@ def is_bag(path: str | Path) -> bool:
     return (p.is_file() and p.suffix.lower() == ".bag") or (p / "metadata.yaml").is_file()
 
 
+def check_run_inputs(sequence: Path, rig_path: str | Path | None, calibrating: bool) -> bool:
+    """`mvba run`'s SEQUENCE (a folder or a ROS bag) and rig checked before any work: True for a
+    bag. `InputError` (one line) when SEQUENCE is neither, or when no rig is known (not
+    calibrating, and neither `rig_path` nor SEQUENCE/rig.yaml; a bag has no rig.yaml)."""
+    bag = is_bag(sequence)
+    if not bag and not sequence.is_dir():
+        raise InputError(f"{sequence}: sequence folder not found; expected a folder with "
+                         "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
+    if calibrating:
+        return bag
+    rig = Path(rig_path) if rig_path is not None else sequence / "rig.yaml"
+    if rig_path is not None and not rig.is_file():
+        raise InputError(f"{rig}: rig file not found; pass --rig a rig.yaml (written by "
+                         "`mvba calibrate`, `mvba rig import` or `mvba simulate`)")
+    if bag and not rig.is_file():
+        raise InputError(f"{sequence}: a ROS bag holds no rig.yaml; pass --rig RIG.yaml or "
+                         "--calib CALIBRATION_SET to calibrate one first")
+    if not rig.is_file():
+        raise InputError(f"{rig}: rig file not found; `mvba run` reads the rig from "
+                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
+    return bag
+
+
 def parse_topics(text: str) -> dict[str, str]:
     """`cam0=/cam0/image_raw,cam1=/cam1/image_raw` -> {camera: topic}; `InputError` if malformed."""
     out: dict[str, str] = {}
