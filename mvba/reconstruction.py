@@ -1192,6 +1192,7 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
     points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
     workspace is kept unless `overwrite`. Returns `out_dir`.
     """
+    from mvba.evaluation.metrics import evo_of_model
     from mvba.io.atomic import atomic_dir, check_not_over_inputs, check_writable
     from mvba.tracking.store import check_tracks_match_rig, load_tracks
 
@@ -1248,6 +1249,7 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
         matched = np.isfinite(gt[1]).all(axis=1)        # matched by timestamp (NaN: no truth)
         evaluation["groundtruth_coverage"] = {"matched_frame_sets": int(matched.sum()),
                                               "frame_sets": int(len(matched))}
+        evaluation["evo"] = evo_of_model(result.model, groundtruth, result.scale_arbitrary)
         for seg, seg_model in zip(result.segments, result.segment_models):
             if seg_model is not None:       # another map segment: its own alignment
                 seg["evaluation"] = evaluate_against_groundtruth(seg_model, *gt,

@@ -12,7 +12,10 @@ import numpy as np
 from mvba.evaluation.alignment import align_positions
 
 __all__ = ["GON_PER_RAD", "centres", "rotation_angle", "rotation_log", "ate", "rpe",
-           "deviations", "position_sigma", "summarize"]
+           "deviations", "position_sigma", "summarize", "evo_trajectory", "evo_errors",
+           "evo_of_model", "EVO_MAX_DIFF_S"]
+
+EVO_MAX_DIFF_S = 0.01       # evo's default --t_max_diff for associating stamps (seconds)
 
 GON_PER_RAD = 200.0 / np.pi
 
@@ -148,3 +151,86 @@ def summarize(dev: dict) -> dict:
                     "rms": float(np.sqrt(np.mean(a ** 2))) if a.size else None,
                     "n": int(a.size)}
     return out
+
+
+def evo_trajectory(timestamps: np.ndarray, R_rw: np.ndarray, t_rw: np.ndarray):
+    """An `evo.core.trajectory.PoseTrajectory3D` of world_from_rig poses (what trajectory.txt
+    holds) from rig_from_world rotations (K, 3, 3), translations (K, 3) and times (K,) s."""
+    from evo.core.trajectory import PoseTrajectory3D
+    from scipy.spatial.transform import Rotation
+
+    R_wr = np.swapaxes(np.asarray(R_rw, float), 1, 2)
+    xyzw = Rotation.from_matrix(R_wr).as_quat()
+    return PoseTrajectory3D(positions_xyz=centres(R_rw, t_rw),
+                            orientations_quat_wxyz=xyzw[:, [3, 0, 1, 2]],
+                            timestamps=np.asarray(timestamps, float))
+
+
+def evo_errors(est, groundtruth, correct_scale: bool = False,
+               max_diff: float = EVO_MAX_DIFF_S) -> dict:
+    """APE and RPE computed by evo itself (`evo.core.metrics`), as a user gets them from
+    ``evo_ape tum GT EST -a [-s] -r trans_part|angle_deg`` and ``evo_rpe tum GT EST [-a -s]
+    -r trans_part|angle_deg --delta 1 --delta_unit f``: `est` a PoseTrajectory3D (or a TUM
+    file), `groundtruth` a TUM file (or a PoseTrajectory3D); stamps associated within
+    `max_diff` s; Umeyama SE(3) alignment of the positions (Sim(3) with `correct_scale`).
+    Returns {"ape": {"trans_m", "angle_deg"}, "rpe": {...}, "pairs", "commands"}, each with
+    evo's rmse, mean, median, max, std. APE's rotation is the angle of
+    ``Q_i^-1 S P_i`` after the position alignment S (not the orientation-aligned one)."""
+    import copy
+
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    def load(x):
+        return file_interface.read_tum_trajectory_file(str(x)) if not hasattr(x, "poses_se3") \
+            else copy.deepcopy(x)
+
+    ref, est = sync.associate_trajectories(load(groundtruth), load(est),
+                                         max_diff=max_diff)
+    out = {"pairs": int(ref.num_poses), "max_diff_s": max_diff,
+           "align": "sim3" if correct_scale else "se3"}
+    if ref.num_poses < 3:
+        return {**out, "status": f"only {ref.num_poses} poses associated"}
+    rel = {"trans_m": metrics.PoseRelation.translation_part,
+           "angle_deg": metrics.PoseRelation.rotation_angle_deg}
+    # RPE with -a -s: evo aligns before the relative errors (SE(3) alignment changes nothing)
+    aligned = copy.deepcopy(est)
+    aligned.align(ref, correct_scale=correct_scale)
+    for name, metric in (("ape", metrics.APE), ("rpe", metrics.RPE)):
+        out[name] = {}
+        for key, relation in rel.items():
+            m = metric(relation) if name == "ape" else metric(
+                relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
+            m.process_data((ref, aligned))
+            out[name][key] = {k: float(v) for k, v in m.get_all_statistics().items()
+                              if k in ("rmse", "mean", "median", "max", "std")}
+    flags = "-a -s" if correct_scale else "-a"
+    out["commands"] = [f"evo_ape tum GT EST {flags} -r {r}" for r in ("trans_part", "angle_deg")]
+    out["commands"] += [f"evo_rpe tum GT EST {flags} -r {r} --delta 1 --delta_unit f"
+                        for r in ("trans_part", "angle_deg")]
+    out["status"] = "ok"
+    return out
+
+
+EVO_NOTE = ("computed by evo on trajectory.txt's poses (world_from_rig of every registered frame "
+            "set) and the ground truth file, as the commands say; APE angle_deg is the angle of "
+            "Q_i^-1 S P_i after the Umeyama alignment S of the positions, so it holds S's "
+            "rotation error (large on a short straight path); rotation_rmse_gon above is "
+            "mvba's: after the orientation alignment, in gon")
+
+
+def evo_of_model(model, groundtruth, scale_arbitrary: bool) -> dict:
+    """report.json's `evaluation.evo`: `evo_errors` of a SparseModel's registered poses (what
+    trajectory.txt holds) against the TUM file `groundtruth` (None: not available)."""
+    if groundtruth is None:
+        return {"status": "no ground truth file"}
+    reg = np.asarray(model.registered, bool)
+    est = evo_trajectory(model.timestamps[reg], model.rig_from_world_R[reg],
+                         model.rig_from_world_t[reg])
+    from evo import EvoException
+
+    try:
+        out = evo_errors(est, groundtruth, correct_scale=scale_arbitrary)
+    except EvoException as e:       # a file mvba reads that evo does not: say so, go on
+        return {"status": f"evo cannot compute it: {str(e).splitlines()[0]}"}
+    return {**out, "note": EVO_NOTE}
