@@ -551,6 +551,7 @@ class ExportConfig:
     max_ray_angle_deg: float = 88.0        # COLMAP: observations beyond are left out
     ply_far_radius: float = 0.0            # PLY: sphere of far points (m); 0: automatic
     ply_binary: bool = True                # PLY: binary (else ASCII)
+    images: str | None = None              # COLMAP: sequence whose images colour the points
 
     def validate(self) -> None:
         from mvba.io.colmap import ExportOptions
@@ -592,7 +593,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
                               max_ray_angle_deg=cfg.max_ray_angle_deg)
         info = write_colmap(model, out, text=(fmt == "colmap-text"), options=opt,
                             overwrite=overwrite,
-                            export=ExportOptions(far_points=cfg.far_points))
+                            export=ExportOptions(far_points=cfg.far_points, images=cfg.images))
         return out, info
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; format {fmt} writes a file")

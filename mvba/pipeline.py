@@ -128,12 +128,13 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     results["reconstruct"] = workspace
     notify("reconstruct", workspace)
 
-    from mvba.compare import export
+    from mvba.compare import ExportConfig, export
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     colmap_dir = Path(workspace) / "colmap"
     if overwrite or not colmap_dir.is_dir():
-        export(workspace, "colmap", colmap_dir, overwrite=True)
+        export(workspace, "colmap", colmap_dir, ExportConfig(images=str(sequence_dir)),
+               overwrite=True)
     results["export"] = colmap_dir
     notify("export", colmap_dir)
 

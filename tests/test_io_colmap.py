@@ -412,3 +412,41 @@ def test_export_is_truthful_in_pycolmap(model, tmp_path, fmt):
         assert info["images_without_keypoints"] == no_kp == non_kf * len(m.rig) > 0
         assert info["frames_without_observations"] == non_kf
         assert "keyframes only" in info["observations_note"]
+
+
+def test_export_colours_points_from_the_images(model, tmp_path):
+    """Issue 16 item 6: with the sequence's images, each point3D's colour is the median of the
+    image pixels under its observations (a per-point loop as reference); points no image
+    colours keep points.ply's."""
+    import cv2
+
+    from mvba.compare import ExportConfig, export
+
+    m, ws, _, _ = _export_workspace(model, tmp_path)
+    rng = np.random.default_rng(5)
+    seq = tmp_path / "seq"
+    imgs = {}
+    for c, rc in enumerate(m.rig.cameras):
+        (seq / rc.name).mkdir(parents=True)
+        for f, name in enumerate(m.frame_names):
+            img = rng.integers(1, 256, (rc.camera.height, rc.camera.width, 3), dtype=np.uint8)
+            cv2.imwrite(str(seq / rc.name / f"{name}.png"), img[:, :, ::-1])     # RGB on disk
+            imgs[f, c] = img
+    out = tmp_path / "colmap"
+    _, info = export(ws, "colmap", out, ExportConfig(images=str(seq)))
+    assert info["colours"].startswith(f"from the images in {seq}")
+    rec = read_colmap(out)
+    checked = 0
+    for pid in rec.point3D_ids():
+        sel = np.flatnonzero(m.obs_point == int(pid) - 1)
+        vals = []
+        for o in sel:
+            x, y = np.rint(m.obs_pixel[o]).astype(int)
+            img = imgs[int(m.obs_frame[o]), int(m.obs_camera[o])]
+            if 0 <= x < img.shape[1] and 0 <= y < img.shape[0]:
+                vals.append(img[y, x])
+        if vals:
+            want = np.rint(np.median(np.array(vals, float), axis=0)).astype(np.uint8)
+            np.testing.assert_array_equal(np.asarray(rec.points3D[pid].color), want)
+            checked += 1
+    assert checked == rec.num_points3D() > 100

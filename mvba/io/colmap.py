@@ -610,9 +610,11 @@ class ExportOptions:
     model and lists them in the sidecar `FAR_POINTS_SIDECAR`; "sphere" puts them (far finite
     points too, in their direction from the centre) on the sphere of
     `HandoverOptions.far_point_radius` (coloured `mvba.io.ply.FAR_COLOUR`) and lists their
-    point3D ids in the sidecar. Every written point gets points.ply's colour and its mean
-    reprojection error (`pycolmap.Reconstruction.update_point_3d_errors`)."""
+    point3D ids in the sidecar. Every written point gets its colour (from the images of
+    ``images``, the sequence, when given: `image_point_colours`; else points.ply's) and its
+    mean reprojection error (`pycolmap.Reconstruction.update_point_3d_errors`)."""
     far_points: Literal["leave_out", "sphere"] = "leave_out"
+    images: str | None = None    # the sequence (folder, video, bag): colours from its images
 
     def validate(self) -> None:
         from mvba.errors import ConfigError
@@ -643,14 +645,86 @@ def _far_point_records(model, ho: Handover) -> list[dict]:
     return out
 
 
-def _colour_points(model, rec) -> None:
-    """Give every point3D its colour in points.ply (`mvba.io.ply.point_cloud_arrays`)."""
+def _colour_points(model, rec, images: str | Path | None = None) -> str:
+    """Give every point3D its colour: the median over its observations of the images' pixels
+    (`image_point_colours`) when `images` (the sequence) is given, else (and for points no
+    image gives a colour, e.g. far points) points.ply's (`mvba.io.ply.point_cloud_arrays`).
+    Returns what the summary says about the colours."""
     from mvba.io.ply import point_cloud_arrays
 
     _, col, _, rows = point_cloud_arrays(model)
     by_row = dict(zip(rows.tolist(), col))
+    how = "as points.ply (mvba.io.ply: grey by height, far points light blue)"
+    if images is not None:
+        rgb, seen = image_point_colours(model, images)
+        by_row.update({int(r): rgb[r] for r in np.flatnonzero(seen)})
+        how = (f"from the images in {images}: median over each point's observations in the "
+               f"keyframe images ({int(seen.sum())} of {len(seen)} points); the others as "
+               "points.ply (grey by height, far points light blue)")
     for pid in rec.point3D_ids():
         rec.points3D[pid].color = by_row[int(pid) - 1]
+    return how
+
+
+def _keyframe_image(sources, c: int, name: str, colour: bool) -> np.ndarray | None:
+    """Camera c's image `name` as (H, W, 3) uint8 RGB (a grey image repeated), None if absent:
+    colour image files are read in colour, other sources (videos, bags) as `open_sequence`
+    reads them (grey)."""
+    import cv2
+
+    src = sources[c]
+    path = getattr(src, "files", {}).get(name)
+    if path is not None and colour:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        return None if img is None else img[:, :, ::-1]
+    frame = next(iter(src.reader([name], 0)), None)
+    if frame is None or frame.image is None:
+        return None
+    return np.repeat(frame.image[:, :, None], 3, axis=2)
+
+
+def image_point_colours(model, images: str | Path, topics: dict | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """(colours (P, 3) uint8 RGB, seen (P,) bool) of the model's points from the sequence
+    `images` (folder, video or ROS bag, read by `mvba.io.images.open_sequence`): per point the
+    median of the pixels (nearest) under its observations in the keyframe images."""
+    from mvba.io.images import open_sequence
+
+    seq = open_sequence(images, model.rig.names, allow_missing_frames=True, bag_topics=topics)
+    P = len(model.points)
+    vals, pts = [], []
+    pairs = np.unique(np.c_[model.obs_frame, model.obs_camera], axis=0)
+    for f, c in pairs.tolist():
+        img = _keyframe_image(seq.sources, c, model.frame_names[f], colour=True)
+        if img is None:
+            continue
+        sel = np.flatnonzero((model.obs_frame == f) & (model.obs_camera == c))
+        xy = np.rint(model.obs_pixel[sel]).astype(int)
+        inside = (xy[:, 0] >= 0) & (xy[:, 1] >= 0) & (xy[:, 0] < img.shape[1]) \
+            & (xy[:, 1] < img.shape[0])
+        vals.append(img[xy[inside, 1], xy[inside, 0]])
+        pts.append(model.obs_point[sel[inside]])
+    rgb = np.zeros((P, 3), np.uint8)
+    if not vals:
+        return rgb, np.zeros(P, bool)
+    return _median_by_point(np.concatenate(pts), np.concatenate(vals), P)
+
+
+def _median_by_point(point: np.ndarray, values: np.ndarray, P: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point median (P, 3) uint8 of `values` (n, 3) grouped by `point` (n,) (the mean of
+    the two middle values for an even count, rounded), and which points have any value."""
+    count = np.bincount(point, minlength=P)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    seen = count > 0
+    lo = start[seen] + (count[seen] - 1) // 2
+    hi = start[seen] + count[seen] // 2
+    out = np.zeros((P, 3), np.uint8)
+    for ch in range(3):
+        order = np.lexsort((values[:, ch], point))
+        v = values[order, ch].astype(np.float64)
+        out[seen, ch] = np.rint((v[lo] + v[hi]) / 2).astype(np.uint8)
+    return out, seen
 
 
 def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dict]:
@@ -667,7 +741,7 @@ def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dic
             del r["xyz_on_sphere"]
         else:
             rec.points3D[r["point3D_id"]].xyz = np.asarray(r["xyz_on_sphere"]) - ho.origin
-    _colour_points(model, rec)
+    colours = _colour_points(model, rec, export.images)
     rec.update_point_3d_errors()
     kept = export.far_points == "sphere"
     n_inf = sum(r["kind"] == "at_infinity" for r in far)
@@ -682,7 +756,7 @@ def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dic
         "points_written": int(rec.num_points3D()),
         "observations_written": int(rec.compute_num_observations()),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
-        "colours": "as points.ply (mvba.io.ply: grey by height, far points light blue)",
+        "colours": colours,
         "images_without_keypoints": int(no_kp),
         "frames_without_observations": int(np.count_nonzero(~kf[ho.frames])),
         "observations_note": KEYFRAME_OBSERVATIONS_NOTE,
