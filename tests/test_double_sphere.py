@@ -79,3 +79,30 @@ def test_agrees_with_the_readers_double_sphere_formula():
     rays = _rays(np.random.default_rng(2), 5000, cam.max_ray_angle)
     ref, _ = pj.double_sphere(*WIDE_DS)(rays)
     assert np.abs(cam.project(rays)[0] - ref).max() < 1e-10
+
+
+def test_double_sphere_rig_gets_a_one_line_error_at_the_colmap_handover(tmp_path):
+    """DOUBLE_SPHERE is not a COLMAP model: the COLMAP export and the Ceres batch (whose first
+    step is the hand-over; compare-batch records it as failed and goes on) say so in one line,
+    with what to do, before anything is written."""
+    from dataclasses import replace
+
+    from mvba.ba.colmap_batch import run_ceres_batch
+    from mvba.errors import InputError
+    from mvba.evaluation.synthetic_model import make_sparse_model
+    from mvba.io.colmap import write_colmap
+    from mvba.rig import Rig
+
+    est, _ = make_sparse_model(seed=3, num_frames=4, num_points=100, keyframe_every=2)
+    cams = [replace(rc, camera=camera_from_colmap("DOUBLE_SPHERE", rc.camera.width,
+                                                  rc.camera.height, WIDE_DS))
+            if c == 1 else rc for c, rc in enumerate(est.rig.cameras)]
+    m = replace(est, rig=Rig(cams, est.rig.stereo_pairs))
+    want = ("cam1: the DOUBLE_SPHERE camera model is not a COLMAP model, so this rig cannot be "
+            "handed to COLMAP or its Ceres batch; re-import the calibration with `mvba rig "
+            "import FILE --format F --model EUCM --out rig.yaml`")
+    for call in (lambda: write_colmap(m, tmp_path / "colmap"), lambda: run_ceres_batch(m)):
+        with pytest.raises(InputError) as e:
+            call()
+        assert str(e.value).startswith(want) and "\n" not in str(e.value)
+    assert not (tmp_path / "colmap").exists()

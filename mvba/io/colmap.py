@@ -65,7 +65,8 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "HandoverOptions", "Handover", "LEFT_OUT_REASONS", "to_colmap", "read_back",
-    "to_colmap_rigid", "from_colmap_rigid", "rig_to_colmap", "write_colmap", "read_colmap",
+    "to_colmap_rigid", "from_colmap_rigid", "rig_to_colmap", "check_colmap_models",
+    "write_colmap", "read_colmap",
     "image_poses", "split_image_name", "native_output_captured", "colmap_rig_frame_offset",
     "ExportOptions", "FAR_POINTS_SIDECAR", "finish_export",
 ]
@@ -226,9 +227,26 @@ def _sensor(pc, camera_index: int):
     return pc.sensor_t(type=pc.SensorType.CAMERA, id=int(camera_index) + 1)
 
 
-def rig_to_colmap(rig: Rig):
-    """(cameras, pycolmap.Rig) of an mvba rig: camera ids c + 1, reference sensor camera 0."""
+def check_colmap_models(rig: Rig) -> None:
+    """`InputError` (one line) when a camera's model is not one of COLMAP's (DOUBLE_SPHERE):
+    the rig cannot be handed to COLMAP or Ceres (pycolmap's cost functions) as it is."""
     pc = _pycolmap()
+    known = {m for m in dir(pc.CameraModelId) if m.isupper() and m != "INVALID"}
+    for rc in rig.cameras:
+        name = rc.camera.model_name
+        if name not in known:
+            raise InputError(
+                f"{rc.name}: the {name} camera model is not a COLMAP model, so this rig cannot "
+                "be handed to COLMAP or its Ceres batch; re-import the calibration with "
+                "`mvba rig import FILE --format F --model EUCM --out rig.yaml` (COLMAP's EUCM; "
+                "it reports the conversion error in px) and reconstruct with that rig")
+
+
+def rig_to_colmap(rig: Rig):
+    """(cameras, pycolmap.Rig) of an mvba rig: camera ids c + 1, reference sensor camera 0;
+    `InputError` for a camera model COLMAP lacks (`check_colmap_models`)."""
+    pc = _pycolmap()
+    check_colmap_models(rig)
     cams = []
     for c, rc in enumerate(rig.cameras):
         cam = rc.camera
