@@ -601,7 +601,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
         from mvba.io.ply import write_ply
 
         info = write_ply(model, out, far_radius=cfg.ply_far_radius or None,
-                         binary=cfg.ply_binary)
+                         binary=cfg.ply_binary, images=cfg.images)
         return out, info
     if fmt == "json":
         from mvba.io.json_io import write_model_json

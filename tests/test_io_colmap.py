@@ -436,7 +436,7 @@ def test_export_colours_points_from_the_images(model, tmp_path):
     _, info = export(ws, "colmap", out, ExportConfig(images=str(seq)))
     assert info["colours"].startswith(f"from the images in {seq}")
     rec = read_colmap(out)
-    checked = 0
+    checked, colour = 0, {}
     for pid in rec.point3D_ids():
         sel = np.flatnonzero(m.obs_point == int(pid) - 1)
         vals = []
@@ -448,5 +448,18 @@ def test_export_colours_points_from_the_images(model, tmp_path):
         if vals:
             want = np.rint(np.median(np.array(vals, float), axis=0)).astype(np.uint8)
             np.testing.assert_array_equal(np.asarray(rec.points3D[pid].color), want)
+            colour[int(pid) - 1] = want
             checked += 1
     assert checked == rec.num_points3D() > 100
+    # `mvba export --format ply` with the images: the same colours off the far sphere
+    from mvba.io.ply import FAR_COLOUR, point_cloud_arrays, read_ply
+
+    _, info = export(ws, "ply", tmp_path / "p.ply", ExportConfig(images=str(seq)))
+    _, col, far = read_ply(tmp_path / "p.ply")
+    rows = point_cloud_arrays(m)[3]
+    assert info["coloured_from_images"] == int((far == 0).sum()) > 100
+    for k, r in enumerate(rows.tolist()):
+        if far[k]:
+            np.testing.assert_array_equal(col[k], FAR_COLOUR)
+        elif r in colour:
+            np.testing.assert_array_equal(col[k], colour[r])

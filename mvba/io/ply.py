@@ -7,7 +7,8 @@ the centre go on the sphere too)
 (default: twice the 98th-percentile distance of the finite points from that centre, at least
 10 m, so the sphere frames the map in a viewer; the radius used is returned and reported).
 Every vertex carries ``red green blue`` (uchar; far points light blue, finite points grey by
-height) and a ``far`` flag (uchar, 1 on the sphere), so a viewer can hide or colour them.
+height, or their images' colour when `write_ply` is given the sequence) and a ``far`` flag
+(uchar, 1 on the sphere), so a viewer can hide or colour them.
 """
 from __future__ import annotations
 
@@ -94,18 +95,31 @@ def encode_ply(pos: np.ndarray, col: np.ndarray, far: np.ndarray, binary: bool =
 
 
 def write_ply(model, path: str | Path, far_radius: float | None = None,
-              far_distance: float | None = None, binary: bool = True) -> dict:
+              far_distance: float | None = None, binary: bool = True,
+              images: str | Path | None = None) -> dict:
     """Write the sparse map as PLY atomically (through `mvba.io.atomic`, so a full disk is a
-    one-line `DiskFullError`); returns counts (finite, far, radius)."""
+    one-line `DiskFullError`); returns counts (finite, far, radius). With `images` (the
+    sequence) the points off the sphere take their colour from the images
+    (`mvba.io.colmap.image_point_colours`: median over their keyframe observations)."""
     from mvba.io.atomic import atomic_write_bytes
 
     if far_radius is None:
         far_radius = auto_far_radius(model)
-    pos, col, far, _ = point_cloud_arrays(model, far_radius, far_distance)
+    pos, col, far, rows = point_cloud_arrays(model, far_radius, far_distance)
+    if images is not None:
+        from mvba.io.colmap import image_point_colours
+
+        rgb, seen = image_point_colours(model, images)
+        use = seen[rows] & (far == 0)
+        col[use] = rgb[rows[use]]
+        coloured = int(use.sum())
     atomic_write_bytes(path, encode_ply(pos.astype(np.float64), col, far, binary=binary))
-    return {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
+    info = {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
             "far_on_sphere": int(far.sum()), "far_radius_m": float(far_radius),
             "far_distance_m": None if far_distance is None else float(far_distance)}
+    if images is not None:
+        info["coloured_from_images"] = coloured
+    return info
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
