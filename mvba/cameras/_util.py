@@ -110,3 +110,15 @@ def first_nonpositive(dfun: Callable[[np.ndarray], np.ndarray], upper: float,
         else:
             hi = mid
     return lo
+
+
+def unified_alpha_weight(alpha: float) -> float:
+    """w = alpha / (1 - alpha) for alpha <= 0.5, else (1 - alpha) / alpha: the term of the
+    unified models' projection domain (EUCM, double sphere; alpha in [0, 1))."""
+    return alpha / (1.0 - alpha) if alpha <= 0.5 else (1.0 - alpha) / alpha
+
+
+def check_alpha(model: str, alpha: float, error: type) -> None:
+    """`error` (a CameraConfigError) unless the unified models' alpha lies in [0, 1]."""
+    if not 0.0 <= alpha <= 1.0:
+        raise error(f"{model}: alpha must lie in [0, 1], got {alpha!r}")

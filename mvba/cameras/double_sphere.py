@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from mvba.cameras._util import check_alpha, unified_alpha_weight
 from mvba.cameras.base import CameraConfigError, CameraModel
 
 
@@ -32,8 +33,7 @@ class DoubleSphere(CameraModel):
     def _check_params(self, params):
         super()._check_params(params)
         xi, alpha = params[4], params[5]
-        if not 0.0 <= alpha <= 1.0:
-            raise CameraConfigError(f"DOUBLE_SPHERE: alpha must lie in [0, 1], got {alpha!r}")
+        check_alpha("DOUBLE_SPHERE", alpha, CameraConfigError)
         if not -1.0 <= xi <= 1.0:
             raise CameraConfigError(f"DOUBLE_SPHERE: xi must lie in [-1, 1], got {xi!r}")
 
@@ -41,7 +41,7 @@ class DoubleSphere(CameraModel):
         xi, alpha = self._params[4], self._params[5]
         if alpha >= 1.0:
             return 0.0 if xi <= -1.0 else math.pi
-        w1 = alpha / (1.0 - alpha) if alpha <= 0.5 else (1.0 - alpha) / alpha
+        w1 = unified_alpha_weight(alpha)
         w2 = (w1 + xi) / math.sqrt(max(2.0 * w1 * xi + xi * xi + 1.0, 1e-300))
         return math.acos(max(-1.0, min(1.0, -w2)))
 

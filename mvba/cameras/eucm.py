@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from mvba.cameras._util import check_alpha, unified_alpha_weight
 from mvba.cameras.base import CameraConfigError, CameraModel
 
 
@@ -35,14 +36,13 @@ class EUCM(CameraModel):
     def _check_params(self, params):
         super()._check_params(params)
         alpha, beta = params[4], params[5]
-        if not 0.0 <= alpha <= 1.0:
-            raise CameraConfigError(f"EUCM: alpha must lie in [0, 1], got {alpha!r}")
+        check_alpha("EUCM", alpha, CameraConfigError)
         if not beta > 0.0:
             raise CameraConfigError(f"EUCM: beta must be positive, got {beta!r}")
 
     def _model_angle_limit(self) -> float:
         alpha, beta = self._params[4], self._params[5]
-        w = alpha / (1.0 - alpha) if alpha <= 0.5 else (1.0 - alpha) / alpha
+        w = unified_alpha_weight(alpha)
         if w <= 0.0:
             return math.pi / 2.0
         return math.pi - math.atan(math.sqrt(max(1.0 - w * w, 0.0)) / (w * math.sqrt(beta)))
