@@ -597,6 +597,7 @@ class ExportConfig:
     max_ray_angle_deg: float = 88.0        # COLMAP: observations beyond are left out
     ply_far_radius: float = 0.0            # PLY: sphere of far points (m); 0: automatic
     ply_binary: bool = True                # PLY: binary (else ASCII)
+    images: str | None = None              # COLMAP: sequence whose images colour the points
 
     def validate(self) -> None:
         from mvba.io.colmap import ExportOptions
@@ -638,7 +639,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
                               max_ray_angle_deg=cfg.max_ray_angle_deg)
         info = write_colmap(model, out, text=(fmt == "colmap-text"), options=opt,
                             overwrite=overwrite,
-                            export=ExportOptions(far_points=cfg.far_points))
+                            export=ExportOptions(far_points=cfg.far_points, images=cfg.images))
         return out, info
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; format {fmt} writes a file")
@@ -646,7 +647,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
         from mvba.io.ply import write_ply
 
         info = write_ply(model, out, far_radius=cfg.ply_far_radius or None,
-                         binary=cfg.ply_binary)
+                         binary=cfg.ply_binary, images=cfg.images)
         return out, info
     if fmt == "json":
         from mvba.io.json_io import write_model_json

@@ -56,24 +56,32 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
             calibration_dir: str | Path | None = None, target_path: str | Path | None = None,
             config: RunConfig | None = None, overwrite: bool = False,
             progress: Callable | None = None,
-            on_stage: Callable[[str, Path], None] | None = None) -> dict[str, Path]:
+            on_stage: Callable[[str, Path], None] | None = None,
+            rig_path: str | Path | None = None,
+            topics: dict[str, str] | None = None) -> dict[str, Path]:
     """Run all stages; returns {stage: output path}. `on_stage(name, path)` after each stage.
 
     `sequence_dir` None means the bundled sample (and then its calibration set, unless
-    `calibration_dir` is given).
+    `calibration_dir` is given); it may be a ROS 1 .bag or ROS 2 bag folder (`mvba.io.rosbag`;
+    `topics` {camera: topic} as track's bag_topics). `rig_path` (default SEQUENCE/rig.yaml) is
+    the rig when nothing is calibrated.
     """
-    from mvba.compare import CompareConfig, export
+    from mvba.compare import CompareConfig, ExportConfig, export
     from mvba.config import load_config
     from mvba.io.atomic import release_held_interrupt
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.tracking import TrackConfig, track
 
     cfg = config or RunConfig()
-    sequence_dir, calibration_dir = _run_inputs(sequence_dir, calibration_dir, cfg)
+    sequence_dir, calibration_dir, bag = _run_inputs(sequence_dir, calibration_dir, cfg,
+                                                     rig_path)
     out_dir = Path(out_dir)
     # every stage's config is read before the first stage runs: a typo fails in a second,
     # not after tracking
     track_cfg = load_config(TrackConfig, cfg.track_config)
+    if topics:
+        from mvba.config import override
+        track_cfg = override(track_cfg, {"bag_topics": dict(topics)}, source="--topics")
     rec_cfg = load_config(ReconstructConfig, cfg.reconstruct_config)
     cmp_cfg = load_config(CompareConfig, cfg.compare_config) if cfg.compare_batch else None
     notify = on_stage or (lambda name, path: None)
@@ -82,7 +90,7 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     if calibration_dir is not None:
         _run_calibrate(cfg, calibration_dir, target_path, out_dir, overwrite, progress, results)
         notify("calibrate", results["calibrate"])
-    rig_path = stage_rig(results, sequence_dir)
+    rig_path = stage_rig(results, sequence_dir, rig_path)
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     tracks_path = track(track_cfg, sequence_dir, rig_path,
@@ -102,7 +110,8 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     colmap_dir = Path(workspace) / "colmap"
     if overwrite or not colmap_dir.is_dir():
-        export(workspace, "colmap", colmap_dir, overwrite=True)
+        export(workspace, "colmap", colmap_dir, ExportConfig(images=str(sequence_dir)),
+               overwrite=True)
     results["export"] = colmap_dir
     notify("export", colmap_dir)
 
@@ -112,7 +121,8 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
         release_held_interrupt()     # a Ctrl-C since the last stage's commit
         if not cfg.reference:
             cmp_cfg.reference = False
-        results["compare-batch"] = compare_batch(cmp_cfg, workspace, sequence_dir=sequence_dir,
+        results["compare-batch"] = compare_batch(cmp_cfg, workspace,
+                                                 sequence_dir=None if bag else sequence_dir,
                                                  overwrite=overwrite, progress=progress)
         notify("compare-batch", results["compare-batch"])
         check = batch_calibration_check(results, sequence_dir, out_dir)
@@ -122,23 +132,20 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
 
 
 def _run_inputs(sequence_dir: str | Path | None, calibration_dir: str | Path | None,
-                cfg: RunConfig) -> tuple[Path, Path | None]:
-    """(sequence folder, calibration folder or None when not calibrating): the bundled sample
-    when `sequence_dir` is None; InputError for a missing folder or rig."""
+                cfg: RunConfig, rig_path: str | Path | None) -> tuple[Path, Path | None, bool]:
+    """(sequence folder or ROS bag, calibration folder or None when not calibrating, whether
+    the sequence is a bag): the bundled sample when `sequence_dir` is None; InputError for a
+    missing sequence or rig (`mvba.io.rosbag.check_run_inputs`)."""
+    from mvba.io.rosbag import check_run_inputs
+
     if sequence_dir is None:
         sequence_dir = SAMPLE_SEQUENCE
         if calibration_dir is None and cfg.calibrate:
             calibration_dir = SAMPLE_CALIBRATION
     sequence_dir = Path(sequence_dir)
-    if not sequence_dir.is_dir():
-        raise InputError(f"{sequence_dir}: sequence folder not found; expected a folder with "
-                         "one image folder per camera (cam0/, cam1/, ...) and rig.yaml")
     calibrating = calibration_dir is not None and cfg.calibrate
-    rig_path = sequence_dir / "rig.yaml"
-    if not calibrating and not rig_path.is_file():
-        raise InputError(f"{rig_path}: rig file not found; `mvba run` reads the rig from "
-                         "SEQUENCE/rig.yaml (written by `mvba calibrate` or `mvba simulate`)")
-    return sequence_dir, Path(calibration_dir) if calibrating else None
+    bag = check_run_inputs(sequence_dir, rig_path, calibrating)    # a folder or a ROS bag
+    return sequence_dir, Path(calibration_dir) if calibrating else None, bag
 
 
 def _run_calibrate(cfg: RunConfig, calibration_dir: Path, target_path: str | Path | None,
@@ -192,10 +199,13 @@ def run_summary(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
     return summary
 
 
-def stage_rig(results: dict[str, Path], sequence_dir: Path) -> Path:
+def stage_rig(results: dict[str, Path], sequence_dir: Path,
+              rig_path: str | Path | None = None) -> Path:
     """The rig of track, reconstruct and compare-batch: the one `mvba run` calibrated
-    (`results["calibrate"]`), else the sequence's own rig.yaml."""
-    return Path(results["calibrate"]) if "calibrate" in results else sequence_dir / "rig.yaml"
+    (`results["calibrate"]`), else `rig_path` (--rig), else the sequence's own rig.yaml."""
+    if "calibrate" in results:
+        return Path(results["calibrate"])
+    return Path(rig_path) if rig_path is not None else sequence_dir / "rig.yaml"
 
 
 def with_room_boards(ccfg, target: Path):
