@@ -50,7 +50,7 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def run_stage(group: click.Group) -> None:
+def run_stage(group: click.Group, entry_point: bool = False) -> None:
     """Run the click group. Every failure the user can act on ends in ONE line on stderr:
     `MvbaError` -> 'mvba: error: ...', exit 1; a usage error (unknown option, bad choice,
     missing argument) -> 'mvba: error: ...; see 'mvba CMD --help'', exit 2; Ctrl-C -> 'mvba:
@@ -59,26 +59,36 @@ def run_stage(group: click.Group) -> None:
 
     The line goes to the stderr the process started with: descriptors 1 and 2 are saved first
     and put back before it is printed (a native library's output may have been redirected
-    into a log file when the failure or the interrupt arrived, `mvba.io.colmap`).
+    into a log file when the failure or the interrupt arrived, `mvba.io.colmap`). The outputs
+    the command writes are locked until it ends (`mvba.io.atomic.command_locks`).
+
+    `entry_point`: the command is the process (the console script, `cli.main.main` called
+    from `__main__`): after a success SIGINT, SIGTERM and SIGHUP are ignored for the rest of
+    the process (its shutdown), and after an interrupt they keep the system's default action.
+    Otherwise (a library or test caller) the handlers are put back as they were.
     """
-    from mvba.io.atomic import hold_after_commit
+    from mvba.io.atomic import command_locks, hold_after_commit
 
     std = _save_std_fds()
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, *_STOP_SIGNALS)}
     _handle_stop_signals()
     previous_hook = sys.unraisablehook
     sys.unraisablehook = _redeliver_interrupt
     hold_after_commit(True)     # a Ctrl-C after the outputs are published: the run finishes
     try:
         try:
-            code = _run(group, std)
-            if code == 0:   # done, outputs complete: a Ctrl-C while Python shuts down (it
-                hold_after_commit(False)    # resets its handler then) would kill it silently
-                _ignore_sigint()
+            with command_locks():
+                code = _run(group, std)
+            if code == 0 and entry_point:   # done, outputs complete: a Ctrl-C while Python
+                hold_after_commit(False)    # shuts down (it resets its handler then) would
+                _ignore_sigint()            # kill it silently
         except KeyboardInterrupt:
             code = _interrupted(std)
     finally:
         hold_after_commit(False)
         sys.unraisablehook = previous_hook
+        if not entry_point:
+            _restore_handlers(handlers)
         for fd in std:
             with contextlib.suppress(OSError):
                 os.close(fd)
@@ -89,6 +99,14 @@ def _ignore_sigint() -> None:
     with contextlib.suppress(ValueError):          # not the main thread: nothing to do
         for s in (signal.SIGINT, *_STOP_SIGNALS):
             signal.signal(s, signal.SIG_IGN)
+
+
+def _restore_handlers(handlers: dict) -> None:
+    """Put back the signal handlers `handlers` ({signal: handler}) of an in-process caller."""
+    with contextlib.suppress(ValueError, OSError, TypeError):   # (not the main thread)
+        for s, h in handlers.items():
+            if h is not None:                       # None: not installed from Python
+                signal.signal(s, h)
 
 
 def _redeliver_interrupt(unraisable) -> None:

@@ -127,7 +127,7 @@ for _s, _h in _stops_before_import.items():
 
 def main() -> None:
     """Console-script entry: domain errors -> one line + exit 1; usage errors -> exit 2."""
-    run_stage(cli)
+    run_stage(cli, entry_point=sys._getframe(1).f_globals.get("__name__") == "__main__")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
 
     from mvba.config import load_config, override
     from mvba.errors import ConfigError
+    from mvba.io.atomic import lock_for_command
     from mvba.pipeline import RunConfig, run_all, run_summary
 
     if no_calibrate and (calibration_dir or target_path):
@@ -63,6 +64,7 @@ def command(sequence, out_dir, calibration_dir, target_path, no_calibrate, no_co
     def report(stage, path):
         click.echo(f"{stage:>14}: {path}")
 
+    lock_for_command(out_dir)       # issue 14: a second run on this --out fails at once
     with disk_full_is_an_error(out_dir):
         results = run_all(sequence, out_dir, calibration_dir=calibration_dir,
                           target_path=target_path, config=cfg, overwrite=overwrite,

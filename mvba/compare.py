@@ -303,34 +303,47 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
                   progress: Callable | None = None) -> Path:
     """Run the batch adjustments and comparisons of a workspace; returns comparison.json.
 
-    Skipped (returns the existing file) when comparison.json exists and `overwrite` is False.
+    Skipped (returns the existing file) when comparison.json exists, records the fingerprint
+    of this run's inputs and config, and `overwrite` is False (`OutputError` with the reason
+    when it differs, without `overwrite`).
     With `overwrite`, every output of the previous run (`OUTPUTS`, also those this run does not
     produce) is replaced as one unit; nothing changes in the workspace before that swap.
-    A failing solution (Ceres, the mvba batch, pycolmap's reference) is recorded in the JSON
-    with its one-line reason; the stage fails only when nothing could be compared.
+    The workspace is locked meanwhile (`output_lock`: a second compare-batch, or a
+    reconstruct into it, fails at once). A failing solution (Ceres, the mvba batch,
+    pycolmap's reference) is recorded in the JSON with its one-line reason; the stage fails
+    only when nothing could be compared.
     """
-    from mvba.io.atomic import atomic_write_text, publish, recover, staging_dir
+    from mvba.io.atomic import atomic_write_text, output_lock, publish, recover, staging_dir
+    from mvba.io.manifest import check_replaceable, fingerprint, recorded_reusable
 
     cfg = config or CompareConfig()
     cfg.validate()
     ws = Path(workspace)
     out_json = ws / "comparison.json"
     model = load_workspace(ws)
-    recover(ws, "compare")      # a run killed mid-publish: its previous outputs back first
-    if out_json.exists() and not overwrite:
-        logger.info("%s exists; compare-batch skipped (pass --overwrite to redo)", out_json)
-        return out_json
-    seq_from_report, report = _sequence_from_report(ws)
-    seq = Path(sequence_dir) if sequence_dir is not None else seq_from_report
-    if seq is not None and not seq.is_dir():
-        raise InputError(f"{seq}: sequence folder not found; pass --sequence SEQ, the folder "
-                         "with the images and groundtruth.txt")
-    with staging_dir(ws, "compare") as stage:
-        result = _compare_staged(cfg, model, ws, stage, seq, report, progress)
-        atomic_write_text(stage / "comparison.json",
-                          json.dumps(_relocate(_clean(result), stage, ws), indent=1,
-                                     allow_nan=False))
-        publish(stage, ws, list(OUTPUTS))
+    with output_lock(ws):
+        recover(ws, "compare")      # a run killed mid-publish: its previous outputs back first
+        seq_from_report, report = _sequence_from_report(ws)
+        seq = Path(sequence_dir) if sequence_dir is not None else seq_from_report
+        if seq is not None and not seq.is_dir():
+            raise InputError(f"{seq}: sequence folder not found; pass --sequence SEQ, the "
+                             "folder with the images and groundtruth.txt")
+        # issue 14: reused only when made from this model, rig, ground truth and config
+        fp = fingerprint({"model": ws / "model.npz", "rig": ws / "rig.yaml",
+                          "groundtruth": seq / "groundtruth.txt" if seq is not None else None},
+                         cfg)
+        if out_json.exists():
+            check_replaceable(out_json, "json")
+            if recorded_reusable(out_json, out_json, fp, overwrite, "comparison"):
+                logger.info("%s: comparison of these inputs exists; compare-batch skipped "
+                            "(pass --overwrite to redo)", out_json)
+                return out_json
+        with staging_dir(ws, "compare") as stage:
+            result = _compare_staged(cfg, model, ws, stage, seq, report, progress)
+            doc = {**_relocate(_clean(result), stage, ws), "fingerprint": fp}
+            atomic_write_text(stage / "comparison.json",
+                              json.dumps(doc, indent=1, allow_nan=False))
+            publish(stage, ws, list(OUTPUTS))
     return out_json
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Callable
 
@@ -263,14 +265,20 @@ def test_second_track_run_on_the_same_out_is_refused(tmp_path, monkeypatch):
     fails at once with one line, and leaves the first run's files alone."""
     from test_fuzz_readers import doc_messages
 
-    from mvba.io.atomic import output_lock
-
     out = tmp_path / "tracks"
     out.mkdir()
-    with output_lock(out / "tracks.npz"):
+    script = ("import sys\nfrom mvba.io.atomic import output_lock\n"
+              "with output_lock(sys.argv[1]):\n"
+              "    print('ready', flush=True)\n    sys.stdin.readline()\n")
+    holder = subprocess.Popen([sys.executable, "-c", script, str(out / "tracks.npz")],
+                              cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:                                # another process writes --out (holds its lock)
+        assert holder.stdout.readline().strip() == "ready"
         before = snapshot(tmp_path)
         rc, err = run_cli(["track", str(SAMPLE / "uav"), "--out", str(out), "--quiet"])
         assert snapshot(tmp_path) == before
+    finally:
+        holder.communicate("done\n", timeout=60)      # the holder finishes: its lock removed
     line = err.strip().replace(str(tmp_path), "<tmp>")
     assert rc == 1 and "\n" not in line, err
     assert doc_messages()["out-track-two-runs"] == line, line

@@ -14,8 +14,8 @@ from mvba.calibration.report import (build_report, plot_coverage, plot_names, pl
                                      plot_view_rms)
 from mvba.calibration.target import load_target
 from mvba.errors import DiskFullError, InputError, OutputError
-from mvba.io.atomic import (atomic_write_bytes, atomic_write_text, check_writable, publish,
-                            recover, staging_dir)
+from mvba.io.atomic import (atomic_write_bytes, atomic_write_text, check_writable,
+                            output_lock, publish, recover, staging_dir)
 
 logger = logging.getLogger(__name__)
 
@@ -92,8 +92,8 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     for w in report["warnings"]:
         logger.warning("%s", w)
     _check_folder(folder)
-    with staging_dir(folder, STAGING_NAME) as stage:
-        for k, data in blobs.items():
+    with output_lock(out), staging_dir(folder, STAGING_NAME) as stage:   # (a CLI run holds
+        for k, data in blobs.items():               # the lock since `check_writable`)
             atomic_write_bytes(stage / paths[k].name, data)
         atomic_write_text(stage / paths["report"].name, json.dumps(report, indent=2) + "\n")
         result.rig.save(stage / paths["rig"].name)

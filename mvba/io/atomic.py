@@ -162,10 +162,12 @@ def check_writable(path: str | Path, overwrite: bool = False, kind: str | None =
     Raises `OutputError` when `path` is empty or the current folder (`check_output_path`),
     when `path` exists and `overwrite` is False, when it exists and is not an mvba output of
     `kind` (`mvba.io.manifest.check_replaceable`; None: the file kind from its name), when a
-    parent of it is a
-    file, or when a temporary entry cannot be created in its nearest existing parent folder (a
-    read-only or full file system; `os.access` alone is not trusted: it says yes to root).
-    Creates nothing and leaves nothing behind. Returns `path`.
+    parent of it is a file, when a temporary entry cannot be created in its nearest existing
+    parent folder (a read-only or full file system; `os.access` alone is not trusted: it says
+    yes to root), or when another process is writing `path` (its lock). Inside a command
+    (`command_locks`) the output's lock is then taken until the command ends
+    (`lock_for_command`: a second run fails here, not after its computation); otherwise it
+    creates nothing and leaves nothing behind. Returns `path`.
     """
     path = check_output_path(path)
     if os.path.lexists(path):
@@ -184,6 +186,7 @@ def check_writable(path: str | Path, overwrite: bool = False, kind: str | None =
             os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=parent))
     except OSError as e:
         raise _write_error(path, e) from None
+    lock_for_command(path)
     return path
 
 
@@ -402,50 +405,209 @@ def _lock(folder: Path) -> int | None:
     return fd
 
 
+LOCK_TEXT = "mvba output lock"   # the first words of every lock file mvba writes
+
+
+class _Locks:
+    """The output locks this process holds, and those kept until the command ends."""
+
+    def __init__(self):
+        self.held: dict[str, list] = {}     # {lock path: [fd, users, kept for the command]}
+        self.command: list[str] | None = None   # lock paths kept (`command_locks`), or None
+        self.made: list[Path] = []          # folders created to hold a command's locks
+
+
+_locks = _Locks()
+
+
+def _lock_path(path: Path) -> Path | None:
+    """``.NAME.lock`` beside `path` (absolute); None for the file system root."""
+    path = Path(os.path.abspath(path))
+    return path.with_name(f".{path.name}.lock") if path.name else None
+
+
+def _busy(path: Path, lock_path: Path) -> OutputError:
+    return OutputError(f"{path}: another mvba run is writing this output (lock "
+                       f"{lock_path.name} held); wait for it to finish or choose another "
+                       "output path")
+
+
+def _is_mvba_lock(fd: int) -> bool:
+    """True when the open lock file `fd` is empty or written by mvba (`LOCK_TEXT`)."""
+    head = os.pread(fd, len(LOCK_TEXT), 0)
+    return not head or head == LOCK_TEXT.encode()
+
+
+def _acquire(path: Path) -> str:
+    """Take the flock of ``.NAME.lock`` beside `path` (or count one more user of it when this
+    process holds it already); returns its key for `_release`. `OutputError` when another
+    process holds it or the file cannot be created."""
+    lock_path = _lock_path(path)
+    key = str(lock_path)
+    if key in _locks.held:
+        _locks.held[key][1] += 1
+        return key
+    fd = None
+    try:
+        for _ in range(20):     # the file may be unlinked by its holder right after we open it
+            with sigint_deferred():
+                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0),
+                             0o666 & ~_umask())
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                raise _busy(path, lock_path) from None
+            if _same_file(fd, lock_path):
+                break
+            os.close(fd)
+            fd = None
+        if fd is None:
+            raise OSError(errno.EAGAIN, "the lock file keeps being replaced")
+        if not _is_mvba_lock(fd):
+            os.close(fd)
+            raise OutputError(f"{lock_path}: exists and was not written by mvba (mvba "
+                              f"locks {path.name} with a file of that name); move it away")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{LOCK_TEXT}: pid {os.getpid()} writes {path.name}\n".encode(), 0)
+    except OSError as e:
+        raise _write_error(path, e) from None
+    _locks.held[key] = [fd, 1, False]
+    return key
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    """True when the open descriptor `fd` is the file at `path` (not unlinked or replaced)."""
+    try:
+        a, b = os.fstat(fd), os.stat(path, follow_symlinks=False)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _release(key: str) -> None:
+    """One user less of the lock `key`; the last one removes the file and closes it (unless
+    the lock is kept for the command)."""
+    entry = _locks.held[key]
+    entry[1] -= 1
+    if entry[1] > 0 or entry[2]:
+        return
+    del _locks.held[key]
+    with sigint_deferred():
+        with contextlib.suppress(OSError):
+            os.unlink(key)                  # still ours: only its holder replaces it
+        os.close(entry[0])
+
+
 @contextlib.contextmanager
 def output_lock(path: str | Path) -> Iterator[None]:
     """Hold ``.NAME.lock`` beside the output `path` while it is written: a second mvba run
     writing the same output gets a one-line `OutputError` at once instead of interleaving.
 
-    The lock is an flock (released by the kernel if the process dies, also by SIGKILL); the
-    lock file is removed on exit. Without flock (not POSIX) this is a no-op.
+    The lock is an flock (released by the kernel if the process dies, also by SIGKILL; the
+    file such a run leaves is removed by the next run: `check_no_writer`); the lock file
+    (text "mvba output lock: pid N ...") is removed on exit. Re-entrant within a process
+    (a stage's write inside the command that locked its output). Without flock (not POSIX)
+    this is a no-op.
     """
-    path = Path(path)
-    if fcntl is None:
+    if fcntl is None or _lock_path(Path(path)) is None:
         yield
         return
-    lock_path = path.with_name(f".{path.name}.lock")
-    fd = None
-    try:
-        for _ in range(20):     # the file may be unlinked by its holder right after we open it
-            with sigint_deferred():
-                fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                os.close(fd)
-                fd = None
-                raise OutputError(f"{path}: another mvba run is writing this output (lock "
-                                  f"{lock_path.name} held); wait for it to finish or choose "
-                                  "another output path") from None
-            try:
-                same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
-            except OSError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-            fd = None
-    except OSError as e:
-        raise _write_error(path, e) from None
+    key = _acquire(Path(path))
     try:
         yield
     finally:
-        if fd is not None:
-            with sigint_deferred():
-                with contextlib.suppress(OSError):
-                    os.unlink(lock_path)
-                os.close(fd)
+        _release(key)
+
+
+def check_no_writer(path: str | Path) -> None:
+    """`OutputError` when another live process is writing the output `path` (holds its lock);
+    a lock file no live process holds (its run was killed: SIGKILL, power cut) is removed.
+
+    Safe against a live writer: the file is removed only while this process holds its flock
+    and it is still the file at that path, and a writer re-checks after its flock that the
+    file it locked is still the one at the path (`_acquire`). A file that is not an mvba
+    lock (`LOCK_TEXT`, or empty) is left alone.
+    """
+    path = Path(path)
+    lock_path = _lock_path(path)
+    if fcntl is None or lock_path is None or str(lock_path) in _locks.held:
+        return                              # (no locks here, or this process is the writer)
+    try:
+        fd = os.open(lock_path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return                              # no lock (or not readable: the writer says so)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise _busy(path, lock_path) from None
+        if _same_file(fd, lock_path) and _is_mvba_lock(fd):
+            with sigint_deferred(), contextlib.suppress(OSError):
+                os.unlink(lock_path)
+            logger.info("%s: removed the lock %s left by an interrupted run", path.parent,
+                        lock_path.name)
+    finally:
+        os.close(fd)                        # also releases the flock just taken
+
+
+@contextlib.contextmanager
+def command_locks() -> Iterator[None]:
+    """For one command (the CLI's `run_stage`): the output locks `lock_for_command` takes
+    are held until the block ends, so that a second run writing the same output fails at
+    the start, not after its computation. Folders created to hold them are removed at the
+    end when still empty (the command failed before writing)."""
+    if _locks.command is not None:          # nested: the outer command holds them
+        yield
+        return
+    _locks.command = []
+    try:
+        yield
+    finally:
+        keys, _locks.command = _locks.command, None
+        made, _locks.made = _locks.made, []
+        for key in reversed(keys):
+            _locks.held[key][2] = False
+            _locks.held[key][1] += 1        # (released as one user)
+            _release(key)
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+
+
+def lock_for_command(path: str | Path) -> None:
+    """Lock the output `path` until the command ends (inside `command_locks`; its missing
+    parent folders are created for the lock file). Outside a command only check that no
+    other process writes it (`check_no_writer`). `OutputError` when another process does."""
+    path = check_output_path(path, replaced=False)     # (checks `check_no_writer` too)
+    if fcntl is None or _locks.command is None or _lock_path(path) is None:
+        return
+    key = str(_lock_path(path))
+    if key in _locks.held and _locks.held[key][2]:
+        return                              # kept already
+    _make_parents(path)
+    key = _acquire(path)
+    _locks.held[key][2] = True
+    _locks.held[key][1] -= 1                # kept by the command, not by a user
+    _locks.command.append(key)
+
+
+def _make_parents(path: Path) -> None:
+    """Create the missing parent folders of `path` (noted for `command_locks` to remove them
+    when still empty); `OutputError` when impossible."""
+    missing = []
+    parent = Path(os.path.abspath(path)).parent
+    while not parent.exists() and parent != parent.parent:
+        missing.append(parent)
+        parent = parent.parent
+    for folder in reversed(missing):
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise _write_error(path, e) from None
+        _locks.made.append(folder)
 
 
 def _held(folder: Path) -> bool:

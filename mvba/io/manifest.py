@@ -235,7 +235,11 @@ def refusal(path: str | Path, kind: str) -> OutputError:
 
 
 def check_replaceable(path: str | Path, kind: str) -> None:
-    """`OutputError` (one line) unless `replaceable(path, kind)`."""
+    """`OutputError` (one line) unless `replaceable(path, kind)`, or when another process is
+    writing `path` (a lock a killed run left is removed: `mvba.io.atomic.check_no_writer`)."""
+    from mvba.io.atomic import check_no_writer
+
+    check_no_writer(path)
     if not replaceable(path, kind):
         raise refusal(path, kind)
 
@@ -252,18 +256,23 @@ def exists_error(path: str | Path, kind: str) -> OutputError:
 def check_output_path(path: str | Path, replaced: bool = True) -> Path:
     """`OutputError` when the output path is empty, or (`replaced`: the output replaces what is
     at the path) the current folder, the file system root or a folder holding the current
-    folder (writing it would replace the user's work)."""
+    folder (writing it would replace the user's work), or when another process is writing it
+    (a lock a killed run left is removed: `mvba.io.atomic.check_no_writer`)."""
+    from mvba.io.atomic import check_no_writer
+
     text = str(path)
     if not text.strip():
         raise OutputError("output path is empty (\"\"); pass --out NEW_FOLDER_OR_FILE")
     p = Path(path)
     if not replaced:
+        check_no_writer(p)
         return p
     resolved = Path(os.path.abspath(p))
     cwd = Path(os.getcwd())
     if resolved == cwd or resolved in cwd.parents or resolved == Path(resolved.anchor):
         raise OutputError(f"{path}: output path is the current folder or holds it; mvba writes "
                           "an output as a new entry: pass --out NEW_FOLDER_OR_FILE")
+    check_no_writer(p)
     return p
 
 
@@ -376,14 +385,19 @@ def reuse_existing(path: str | Path, kind: str, fp: dict, overwrite: bool) -> bo
     if not os.path.lexists(path):
         return False
     check_replaceable(path, kind)
-    why = reuse_problem(path, kind, fp)
+    return _reuse_decision(path, reuse_problem(path, kind, fp), overwrite, "output")
+
+
+def _reuse_decision(path: Path, why: str | None, overwrite: bool, what: str) -> bool:
+    """True (reuse `path`) when there is no reason `why` against it and not `overwrite`;
+    False with `overwrite` (the reason logged); else the `OutputError` naming the reason."""
     if overwrite:
         if why is not None:
             logger.info("%s: recomputed (%s)", path, why)
         return False
     if why is None:
         return True
-    raise OutputError(f"{path}: existing output not reused ({why}); pass --overwrite to "
+    raise OutputError(f"{path}: existing {what} not reused ({why}); pass --overwrite to "
                       "recompute it or choose another output path")
 
 
@@ -415,20 +429,20 @@ def calibration_reusable(rig_path: Path, report_path: Path, fp: dict, overwrite:
     """`reuse_existing` for the unit of `mvba calibrate` (rig.yaml + its report beside it,
     whose "fingerprint" key records the inputs)."""
     check_replaceable(rig_path, "yaml")
+    return recorded_reusable(rig_path, report_path, fp, overwrite, "calibration")
+
+
+def recorded_reusable(path: Path, record: Path, fp: dict, overwrite: bool, what: str) -> bool:
+    """`reuse_existing` for an output `path` whose fingerprint is the "fingerprint" key of the
+    JSON file `record` (calibration_report.json, comparison.json); `what` names it in the
+    refusal ("existing WHAT not reused (...)")."""
     why = None
     try:
-        report = json.loads(report_path.read_text(encoding="utf-8"))
-        old = report.get("fingerprint") if isinstance(report, dict) else None
+        data = json.loads(record.read_text(encoding="utf-8"))
+        old = data.get("fingerprint") if isinstance(data, dict) else None
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-        old, why = None, f"{report_path.name} is missing or damaged"
+        old, why = None, f"{record.name} is missing or damaged"
     if why is None:
         changes = fingerprint_changes(old, fp)
         why = "its inputs differ: " + ", ".join(changes) if changes else None
-    if overwrite:
-        if why is not None:
-            logger.info("%s: recomputed (%s)", rig_path, why)
-        return False
-    if why is None:
-        return True
-    raise OutputError(f"{rig_path}: existing calibration not reused ({why}); pass --overwrite "
-                      "to recompute it or choose another output path")
+    return _reuse_decision(path, why, overwrite, what)
