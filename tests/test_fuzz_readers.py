@@ -1207,6 +1207,11 @@ CASES = [
      _model_npz(_with("points", slice(4, 8), 0.0))),
     ("model-timestamps-decreasing", "model timestamps not increasing", LOAD_MODEL,
      _model_npz(_with("timestamps", 1, -1.0))),
+    ("model-position-partly-nan", "one NaN coordinate in a frame set's position (was taken as "
+     "not registered: left out of the COLMAP export, exit 0)", LOAD_MODEL,
+     _model_npz(_with("rig_from_world_t", 3, np.nan))),
+    ("model-keyframe-unregistered", "a keyframe without a pose (NaN position)", LOAD_MODEL,
+     _model_npz(_with("rig_from_world_t", slice(0, 3), np.nan))),
 ]
 
 CASES += [(f"rig-yaml-{k}", what, LOAD_RIG, _rig_text(text)) for k, what, text in HOSTILE_YAML]

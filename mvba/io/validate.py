@@ -150,11 +150,29 @@ def check_homogeneous_points(points: np.ndarray, path: Path, rerun: str) -> None
                          f"needs a direction; {bad.size} such); {rerun}")
 
 
+def check_positions(t: np.ndarray, keyframes: np.ndarray, path: Path, rerun: str) -> np.ndarray:
+    """(F, 3) positions: each finite (registered) or all NaN (not registered), every keyframe
+    registered; returns the (F,) registered mask."""
+    finite = np.isfinite(t)
+    registered = finite.all(axis=1)
+    partly = np.flatnonzero(finite.any(axis=1) & ~registered)
+    if partly.size:
+        f = int(partly[0])
+        raise InputError(f"{path}: the pose of frame set {f} has a partly non-finite position "
+                         f"{np.round(t[f], 6).tolist()} (expected 3 numbers, or NaN for a frame "
+                         f"set not registered; {partly.size} such); {rerun}")
+    lost = [int(k) for k in keyframes.reshape(-1) if not registered[int(k)]]
+    if lost:
+        raise InputError(f"{path}: keyframe {lost[0]} has no pose (NaN position; {len(lost)} "
+                         f"such); {rerun}")
+    return registered
+
+
 def check_model_arrays(a: dict, path: Path, rerun: str) -> None:
     """The checks of model.npz beyond shapes and index ranges: timestamps, rotations of the
     registered frame sets (finite positions), homogeneous points."""
     check_timestamps(np.asarray(a["timestamps"], float), path, "model", rerun)
     t = np.asarray(a["rig_from_world_t"], float)
-    registered = np.all(np.isfinite(t), axis=1)
+    registered = check_positions(t, np.asarray(a["keyframes"]), path, rerun)
     check_rotations(np.asarray(a["rig_from_world_R"], float), registered, path, rerun)
     check_homogeneous_points(np.asarray(a["points"], float), path, rerun)
