@@ -314,7 +314,7 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     only when nothing could be compared.
     """
     from mvba.io.atomic import atomic_write_text, output_lock, publish, recover, staging_dir
-    from mvba.io.manifest import check_replaceable, fingerprint, recorded_reusable
+    from mvba.io.manifest import fingerprint, recorded_reusable
 
     cfg = config or CompareConfig()
     cfg.validate()
@@ -328,12 +328,13 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
         if seq is not None and not seq.is_dir():
             raise InputError(f"{seq}: sequence folder not found; pass --sequence SEQ, the "
                              "folder with the images and groundtruth.txt")
-        # issue 14: reused only when made from this model, rig, ground truth and config
-        fp = fingerprint({"model": ws / "model.npz", "rig": ws / "rig.yaml",
-                          "groundtruth": seq / "groundtruth.txt" if seq is not None else None},
-                         cfg)
-        if out_json.exists():
-            check_replaceable(out_json, "json")
+        # issue 14: reused only when made from this model, rig, ground truth and config (a
+        # re-run without a sequence may reuse a comparison made with one, as in reconstruct)
+        fp_inputs = {"model": ws / "model.npz", "rig": ws / "rig.yaml"}
+        if seq is not None:
+            fp_inputs["groundtruth"] = seq / "groundtruth.txt"
+        fp = fingerprint(fp_inputs, cfg)
+        if out_json.exists():       # (in an mvba workspace: replaced with --overwrite)
             if recorded_reusable(out_json, out_json, fp, overwrite, "comparison"):
                 logger.info("%s: comparison of these inputs exists; compare-batch skipped "
                             "(pass --overwrite to redo)", out_json)

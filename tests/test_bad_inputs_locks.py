@@ -186,7 +186,7 @@ def test_a_second_run_on_the_same_output_fails_at_once(tmp_path, data, monkeypat
 def test_doc_rows_of_this_file_have_cases():
     from test_fuzz_readers import doc_tests
 
-    ours = {c[0] for c in TWO_RUNS}
+    ours = {c[0] for c in TWO_RUNS} | {c[0] for c in COMPARE_CASES}
     stale = [k for k, t in doc_tests().items() if THIS in t and k not in ours]
     assert not stale, f"rows without a case in {THIS}: {stale}"
 
@@ -307,3 +307,61 @@ def test_in_process_cli_leaves_the_signal_handlers_as_they_were():
     assert r.returncode == 0, r.stderr
     ignored = int(signal.SIG_IGN)
     assert r.stdout.strip().splitlines()[-1] == f"{ignored} {ignored}"     # SIG_IGN
+
+
+# ================================================================ compare-batch's fingerprint
+COMPARE_CASES = [
+    ("out-compare-other-config", "`mvba compare-batch WS --config OTHER` where WS holds a "
+     "comparison made with another config (was silently reused)",
+     lambda ws: ["--config", str(_write(ws.parent / "other.yaml", "plots: false\n"))]),
+    ("out-compare-other-model", "the workspace's model.npz replaced since the comparison "
+     "was made (was reused)", None),
+    ("out-compare-damaged", "comparison.json overwritten by `{oops` (was a traceback printing "
+     "the summary)", None),
+]
+
+
+def test_compare_batch_reuses_only_a_comparison_of_the_same_inputs(tmp_path):
+    """comparison.json records the fingerprint of compare-batch's inputs (model.npz, rig.yaml,
+    groundtruth.txt) and config: the same re-run reuses it (exit 0, unchanged), another config,
+    another model or a damaged file is refused with the reason (exit 1, one documented line,
+    nothing changed), and --overwrite recomputes."""
+    pytest.importorskip("pycolmap")
+    from test_fuzz_readers import doc_messages
+
+    from _cli import snapshot
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    est, _ = make_sparse_model(seed=7, num_frames=8, num_points=300, rig_radius=0.6,
+                               pixel_sigma=0.3)
+    ws = est.save(tmp_path / "ws")
+    argv = ["compare-batch", str(ws), "--no-reference", "--quiet"]
+    compare_batch(CompareConfig(reference=False), ws)
+    before = snapshot(tmp_path)
+    rc, err = run_cli(argv)
+    assert rc == 0 and snapshot(tmp_path) == before, err            # reused
+    documented = doc_messages()
+    for case_id, what, extra in COMPARE_CASES:
+        saved = {n: (ws / n).read_bytes() for n in ("model.npz", "comparison.json")}
+        if case_id == "out-compare-other-model":
+            other, _ = make_sparse_model(seed=8, num_frames=8, num_points=300, rig_radius=0.6,
+                                         pixel_sigma=0.3)
+            other.save(tmp_path / "other")
+            (ws / "model.npz").write_bytes((tmp_path / "other" / "model.npz").read_bytes())
+        if case_id == "out-compare-damaged":
+            _write(ws / "comparison.json", "{oops")
+        argv_case = argv + (extra(ws) if extra else [])
+        before = snapshot(tmp_path)
+        rc, err = run_cli(argv_case)
+        line = err.strip().replace(str(tmp_path), "<tmp>")
+        assert rc == 1 and "\n" not in line and "Traceback" not in err, err
+        assert snapshot(tmp_path) == before
+        assert documented.get(case_id) == line, \
+            f"docs/bad_inputs.md should hold:\n| `{case_id}` | {what} | `` {line} `` | " \
+            f"`{THIS}::test_compare_batch_reuses_only_a_comparison_of_the_same_inputs` |"
+        for n, data in saved.items():
+            (ws / n).write_bytes(data)
+    rc, err = run_cli(argv + ["--overwrite", "--config",
+                              str(_write(tmp_path / "other.yaml", "plots: false\n"))])
+    assert rc == 0, err
