@@ -206,7 +206,7 @@ def test_cli_summary_states_the_scale_error_and_its_sigma(workspace, tmp_path):
     ws = tmp_path / "ws"
     shutil.copytree(workspace["ws"], ws)
     r = CliRunner().invoke(cli, ["compare-batch", str(ws), "--sequence", str(workspace["seq"]),
-                                 "--no-reference", "--quiet"], standalone_mode=False)
+                                 "--no-reference", "--quiet", "--overwrite"], standalone_mode=False)
     assert r.exit_code == 0, r.output
     se = json.loads((ws / "comparison.json").read_text())["ground_truth"]["ceres_batch"][
         "scale_error"]

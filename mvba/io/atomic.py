@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import signal
+import stat
 import tempfile
 import threading
 from pathlib import Path
@@ -538,6 +539,8 @@ def check_no_writer(path: str | Path) -> None:
     except OSError:
         return                              # no lock (or not readable: the writer says so)
     try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return                          # a folder of that name: not a lock of mvba
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
