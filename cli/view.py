@@ -29,6 +29,7 @@ def command(workspace: str, save: str | None, spawn: bool, overwrite: bool) -> N
     from pathlib import Path
 
     from mvba.errors import InputError, OutputError
+    from mvba.io.atomic import lock_for_command
     from mvba.viewer import load_scene, recording_is_mvba, workspace_of, write_recording
 
     ws = workspace_of(workspace)                 # a wrong folder fails first
@@ -46,6 +47,7 @@ def command(workspace: str, save: str | None, spawn: bool, overwrite: bool) -> N
                 "; pass --overwrite to replace it" if recording_is_mvba(path) else
                 " and was not written by mvba view; mvba never replaces what it did not "
                 "write: choose another file"))
+        lock_for_command(path)          # issue 14: a second run on this file fails at once
     scene = load_scene(ws)
     with disk_full_is_an_error(save or "."):
         written = write_recording(scene, save=save, spawn=spawn)

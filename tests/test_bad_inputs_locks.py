@@ -126,6 +126,9 @@ TWO_RUNS = [
                    "--quiet", "--overwrite"]),
     ("lock-run", "a second `mvba run` on the `--out` of a running one",
      _run, "mvba.pipeline.run_all", _run),
+    ("lock-view", "a second `mvba view --save` on the file a first one records",
+     lambda t, d: ["view", str(_ws(t, d)), "--save", str(t / "run.rrd")],
+     "mvba.viewer.write_recording", lambda t, d: None),
 ]
 
 
