@@ -1385,3 +1385,72 @@ if __name__ == "__main__":  # print the doc's table rows for every case of this 
             code, line = cli_message(argv, Path(d) / case_id)
             print(doc_row(case_id, what, line if code == 1 else f"EXIT {code}: {line}",
                           "test_cli_bad_input"))
+
+
+# ================================================= more readers (issue 14: "every reader")
+def _target_bytes(name: str) -> bytes:
+    return (REPO / "configs" / "targets" / name).read_bytes()
+
+
+TARGET_BYTES = [_target_bytes(n) for n in ("chessboard.yaml", "charuco.yaml",
+                                           "aprilgrid_6x6.yaml")]
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_target_yaml(data):
+    """A damaged board description (`--target`): a `Target` with positive sizes and finite
+    corner coordinates, or one `MvbaError` naming the file."""
+    from mvba.calibration.target import load_target
+
+    blob = data.draw(damaged_bytes(data.draw(st.sampled_from(TARGET_BYTES))))
+    with tempfile.TemporaryDirectory() as tmp:
+        t = expect_clean(load_target, _write(Path(tmp), "target.yaml", blob))
+    if t is not None:
+        assert t.describe()
+
+
+def _timestamps_text() -> bytes:
+    return "".join(f"{0.1 * i:.6f}\n" for i in range(20)).encode()
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_timestamps(data):
+    """A damaged timestamps.txt of 20 frame sets: 20 finite times, or one `InputError`."""
+    from mvba.io.images import read_timestamps
+
+    blob = data.draw(damaged_bytes(_timestamps_text()))
+    with tempfile.TemporaryDirectory() as tmp:
+        ts = expect_clean(lambda p: read_timestamps(p, 20), _write(Path(tmp), "timestamps.txt",
+                                                                     blob))
+    if ts is not None:
+        assert ts.shape == (20,)
+
+
+def _rig_file(fmt: str) -> tuple[str, bytes]:
+    """The file of `make_rig()` exported as `fmt` (name, bytes)."""
+    from mvba.rig_io import export_rig
+
+    name = {"kalibr": "camchain.yaml", "basalt": "calibration.json"}[fmt]
+    with tempfile.TemporaryDirectory() as tmp:
+        export_rig(make_rig(), fmt, Path(tmp) / name)
+        return name, (Path(tmp) / name).read_bytes()
+
+
+RIG_FILES = {fmt: _rig_file(fmt) for fmt in ("kalibr", "basalt")}
+
+
+@settings(FUZZ, max_examples=100)
+@given(st.data(), st.sampled_from(sorted(RIG_FILES)))
+def test_fuzz_rig_import(data, fmt):
+    """A damaged Kalibr camchain or Basalt calibration (`mvba rig import`): a usable rig
+    (`check_rig`), or one `MvbaError` naming the file."""
+    from mvba.rig_io import import_rig
+
+    name, valid = RIG_FILES[fmt]
+    blob = data.draw(damaged_bytes(valid))
+    with tempfile.TemporaryDirectory() as tmp:
+        result = expect_clean(lambda p: import_rig(fmt, [p]), _write(Path(tmp), name, blob))
+    if result is not None:
+        check_rig(result.rig)
