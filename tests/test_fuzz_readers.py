@@ -1428,7 +1428,7 @@ def test_fuzz_timestamps(data):
         assert ts.shape == (20,)
 
 
-def _rig_file(fmt: str) -> tuple[str, bytes]:
+def _exported_rig_file(fmt: str) -> tuple[str, bytes]:
     """The file of `make_rig()` exported as `fmt` (name, bytes)."""
     from mvba.rig_io import export_rig
 
@@ -1438,7 +1438,7 @@ def _rig_file(fmt: str) -> tuple[str, bytes]:
         return name, (Path(tmp) / name).read_bytes()
 
 
-RIG_FILES = {fmt: _rig_file(fmt) for fmt in ("kalibr", "basalt")}
+RIG_FILES = {fmt: _exported_rig_file(fmt) for fmt in ("kalibr", "basalt")}
 
 
 @settings(FUZZ, max_examples=100)
