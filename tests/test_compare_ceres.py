@@ -576,7 +576,7 @@ def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
     """`_reduced_normal_matrix` (per-image GEMMs, scatter of J_c^T J_p, closed-form point
     inverses) against the Schur complement of an explicitly assembled dense Jacobian; with a
     point seen twice in one image the scatter must still add both observations."""
-    from mvba.ba.colmap_batch import _reduced_normal_matrix
+    from mvba.ba.schur import reduced_normal_matrix as _reduced_normal_matrix
 
     Q = 7
     _, J, n, args = _random_block(3, Q, 3, 0.7, 3 if duplicates else None)
@@ -592,7 +592,7 @@ def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
 def test_reduced_gradient_and_point_step_equal_the_dense_gauss_newton_step(duplicates):
     """`_reduced_normal_matrix(..., res=r)`: the reduced gradient and the back-substituted point
     step give the same Gauss-Newton step as solving the full dense (damped) normal equations."""
-    from mvba.ba.colmap_batch import _reduced_normal_matrix
+    from mvba.ba.schur import reduced_normal_matrix as _reduced_normal_matrix
 
     Q = 9
     rng, J, n, args = _random_block(7, Q, 2, 0.8, 5 if duplicates else None)

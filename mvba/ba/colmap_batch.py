@@ -70,6 +70,9 @@ import numpy as np
 
 from mvba.ba._blas import blas_threads
 from mvba.ba.calibration_report import determinacy
+from mvba.ba.covariance import covariance_from as _covariance_from
+from mvba.ba.covariance import trajectory_scale_gradient
+from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import Rigid3, skew
 from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
@@ -357,156 +360,6 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     return np.array(sorted(idx), dtype=int)
 
 
-def _sym3_inverse(H: np.ndarray) -> np.ndarray:
-    """Inverses (N,3,3) of symmetric positive definite 3x3 matrices (N,3,3), closed form
-    (adjugate / determinant; no per-matrix LAPACK call)."""
-    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
-    A = d * f - e * e
-    B = c * e - b * f
-    Cc = b * e - c * d
-    det = a * A + b * B + c * Cc
-    inv = np.empty_like(H)
-    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = A, B, Cc
-    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, a * f - c * c, b * c - a * e
-    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = Cc, b * c - a * e, a * d - b * b
-    return inv / det[:, None, None]
-
-
-class _PointSchur:
-    """Accumulates the points-eliminated normal equations over chunks of whole images (see
-    `_reduced_normal_matrix`): ``J_c^T J_c`` (and ``J_c^T r``) per image, the point blocks
-    ``H_p = J_p^T J_p`` (Q,3,3), ``J_p^T r`` (Q,3) and ``B^T = J_p^T J_c`` (Q,3,n); `finish`
-    eliminates the points. Memory: two (Q,3,n) arrays plus what one chunk holds, so the
-    linearisation never holds an observations x W Jacobian of the whole block."""
-
-    def __init__(self, n: int, Q: int, intr, damping: float, gradient: bool):
-        self.n, self.Q, self.intr, self.damping = int(n), int(Q), intr, float(damping)
-        self.S = np.zeros((n + 1, n + 1))      # row/column n: trash of the constant blocks
-        self.g = np.zeros(n + 1) if gradient else None
-        self.H = np.zeros((Q, 3, 3))
-        self.gp = np.zeros((Q, 3))
-        self.Bt = np.zeros((Q, 3, n))           # J_p^T J_c, per point a (3, n) block
-        self.any_point = False
-
-    def add(self, Lo, Jpt, image, frame_col, sensor_col, cam, point, res=None) -> None:
-        """Add observations whose images (keys `image` (m,)) are contiguous and complete (an
-        image is never split between two calls). Arguments as `_reduced_normal_matrix`'s."""
-        n, Q, S, g, Bt = self.n, self.Q, self.S, self.g, self.Bt
-        W = Lo.shape[2]
-        bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-        first = bounds[:-1]
-        # global column of every local column of each image (from its first observation); n
-        # (the trash) where the block is not variable: every image has full-width slices
-        cs = np.full((first.size, W), n, dtype=np.int64)
-        fc, sc, cc = frame_col[first], sensor_col[first], cam[first]
-        mf = fc >= 0
-        cs[mf, 0:6] = fc[mf, None] + np.arange(6)
-        ms = sc >= 0
-        cs[ms, 6:12] = sc[ms, None] + np.arange(6)
-        for c, (o0, k) in enumerate(self.intr):
-            cs[cc == c, 12:12 + k] = o0 + np.arange(k)
-        mp = point >= 0
-        has_points = bool(Q) and bool(np.any(mp))
-        if has_points:
-            self.any_point = True
-            Jm = Jpt[mp]
-            pm = point[mp]
-            for a in range(3):                      # symmetric: 6 sums over the observations
-                for b in range(a, 3):
-                    w = np.bincount(pm, weights=Jm[:, 0, a] * Jm[:, 0, b] +
-                                    Jm[:, 1, a] * Jm[:, 1, b], minlength=Q)
-                    self.H[:, a, b] += w
-                    if b != a:
-                        self.H[:, b, a] += w
-            # the hand-over leaves out duplicates in an image; if any remain, np.add.at
-            key = np.sort(image[mp].astype(np.int64) * Q + pm)
-            unique_in_image = not np.any(key[1:] == key[:-1])
-            if res is not None:
-                JtR = Jm[:, 0, :] * res[mp][:, 0:1] + Jm[:, 1, :] * res[mp][:, 1:2]
-                for k in range(3):
-                    self.gp[:, k] += np.bincount(pm, weights=JtR[:, k], minlength=Q)
-        for i, (s0, e0) in enumerate(zip(bounds[:-1], bounds[1:])):
-            cj = cs[i]
-            if np.all(cj == n):
-                continue
-            Li = Lo[s0:e0].reshape(-1, W)           # (2 Oi, W) view
-            S[np.ix_(cj, cj)] += Li.T @ Li          # repeated trash indices: only trash lost
-            if res is not None:
-                g[cj] += Li.T @ res[s0:e0].reshape(-1)
-            if not has_points:
-                continue
-            v = slice(s0, e0) if np.all(mp[s0:e0]) else s0 + np.flatnonzero(mp[s0:e0])
-            Lv, Jv, pv = Lo[v], Jpt[v], point[v]
-            for a, b in ((0, 6), (6, 12), (12, W)):     # frame, cam_from_rig, intrinsics
-                k = int(np.count_nonzero(cj[a:b] != n))   # variable ones come first
-                if not k:
-                    continue
-                K = Jv[:, 0, :, None] * Lv[:, 0, None, a:a + k] + \
-                    Jv[:, 1, :, None] * Lv[:, 1, None, a:a + k]      # (Oi, 3, k) J^T L
-                blk = (pv, slice(None), slice(cj[a], cj[a] + k))
-                if unique_in_image:     # no repeated point in the image: a plain add is exact
-                    Bt[blk] += K
-                else:
-                    np.add.at(Bt, blk, K)
-
-    def finish(self):
-        """S (n, n); with a gradient (S, g (n,), point_step) -- see `_reduced_normal_matrix`."""
-        n = self.n
-        Q = self.Q if self.any_point else 0
-        S = self.S[:n, :n]
-        if Q:
-            Hinv = _sym3_inverse(self.H + self.damping * np.eye(3))
-            A = self.Bt.reshape(3 * Q, n)               # B^T (3Q, n), a view
-            HB = np.matmul(Hinv, self.Bt).reshape(3 * Q, n)    # H^-1 B^T (3Q, n)
-            S -= A.T @ HB
-        if self.g is None:
-            return S
-        g = self.g[:n] - HB.T @ self.gp.reshape(-1) if Q else self.g[:n]
-        gp = self.gp
-
-        def point_step(dc: np.ndarray) -> np.ndarray:
-            if not Q:
-                return np.zeros((0, 3))
-            return -np.einsum("qij,qj->qi", Hinv, gp + (A @ dc).reshape(Q, 3))
-
-        return S, g, point_step
-
-
-def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
-                           damping, res=None):
-    """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
-    (n, n) of whitened per-observation Jacobians.
-
-    `Lo` (O,2,W) local Jacobians [frame pose 0:6 | cam_from_rig 6:12 | intrinsics 12:12+k] and
-    `Jpt` (O,2,3) w.r.t. the Euclidean point; `image` (O,) image key; `frame_col`, `sensor_col`
-    (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
-    per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
-    constant); `damping` d added to every point block (as COLMAP's estimator does).
-    One pass over the images (`_PointSchur`; an image's observations share their columns and
-    are contiguous after one sort; its global columns are looked up once): the direct part
-    ``L_i^T L_i`` is one GEMM per image, and ``B^T = J_p^T J_c`` (Q, 3, n) gets the image's
-    products ``J_o^T L_o`` in one scatter (a point is seen at most once per image after the
-    hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then
-    ``S -= B H^-1 B^T`` as one (n, 3Q) x (3Q, n) GEMM on views of (Q,3,n) arrays (no copies).
-
-    With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
-    ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
-    and ``point_step(dc) -> (Q,3) = -H^-1 (J_p^T r + B^T dc)``, the back-substitution of a
-    Gauss-Newton step ``S dc = -g``.
-    """
-    bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-    runs = image[bounds[:-1]]
-    if np.unique(runs).size != runs.size:           # images not contiguous: sort once
-        order = np.argsort(image, kind="stable")
-        Lo, Jpt, image, point = Lo[order], Jpt[order], image[order], point[order]
-        frame_col, sensor_col, cam = frame_col[order], sensor_col[order], cam[order]
-        res = None if res is None else res[order]
-    acc = _PointSchur(n, Q, intr, damping, res is not None)
-    acc.add(Lo, Jpt, image, frame_col, sensor_col, cam, point, res)
-    return acc.finish()
-
-
 def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np.ndarray]:
     """Ceres' robust loss of squared residual norms `sq` (O,) px^2: (rho(sq), rho'(sq))."""
     if cfg.loss == "trivial":
@@ -763,7 +616,8 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
         loc = np.where(point >= 0, point - q0, -1)[mine]
         oc_g, of_g = oc[mine], of[mine]
         bounds = np.searchsorted(oc_g, np.arange(C + 1))
-        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient)
+        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient,
+                          6 * len(var_frames))
         for c in range(C):
             for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
                 sl = np.flatnonzero(mine)[a:b]
@@ -810,73 +664,6 @@ def _add_prior(lin: _Linearization, rig, prior: RigPrior) -> None:
                 lin.g[o:o + 6] += tp[1].T @ tp[0]
             lin.prior_cost += 0.5 * float(np.sum(tp[0] ** 2))
     lin.cost += lin.prior_cost
-
-
-def trajectory_scale_gradient(model, frame_col: np.ndarray, frames) -> np.ndarray:
-    """(n,) gradient of the relative trajectory scale w.r.t. the reduced unknowns.
-
-    The scale of a block of frame sets is ``s = sqrt(mean |c_i - c_mean|^2)`` over the rig
-    centres ``c_i = -R_i^T t_i`` (world, m) of `frames` (held ones included); to first order its
-    relative change ``ds / s = sum_i (c_i - c_mean) . dc_i / sum_i |c_i - c_mean|^2`` is the
-    change of the Sim3 (Umeyama) scale against any reference the block is close to. With mvba's
-    left perturbation ``[omega, v]`` of rig_from_world, ``dc_i = -R_i^T v_i``. Entries of frames
-    without a block (``frame_col < 0``: held) are zero."""
-    frames = np.asarray(frames, dtype=int)
-    R, t = model.rig_from_world_R[frames], model.rig_from_world_t[frames]
-    c = -np.einsum("nba,nb->na", R, t)
-    d = c - c.mean(axis=0)
-    den = float(np.sum(d * d))
-    g = np.zeros(int(frame_col.max()) + 6 if np.any(frame_col >= 0) else 0)
-    if den <= 0 or g.size == 0:
-        return g
-    for k, f in enumerate(frames.tolist()):
-        o = int(frame_col[f])
-        if o >= 0:
-            g[o + 3:o + 6] = -(R[k] @ d[k]) / den     # d(ds/s)/dv_i = -R_i d_i / den
-    return g
-
-
-@dataclass
-class _Covariance:
-    """Unit-pixel-sigma covariances from a reduced normal matrix (`_covariance_from`)."""
-    pose: np.ndarray        # (F, 6, 6) of [omega, v] of rig_from_world, NaN where held
-    intrinsics: list        # per camera (P, P) (zeros on fixed entries) or None
-    cam_from_rig: list      # per camera (6, 6) of [omega, v] or None
-    scale_var: float        # variance of the relative trajectory scale (ds / s)^2
-    full: np.ndarray | None = None   # (n, n) the whole unit-sigma covariance of the reduced system
-
-
-def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
-    """Unit-pixel-sigma covariances from the reduced normal matrix of `lin`; the trajectory
-    scale (`trajectory_scale_gradient`) over `frames` (default: the variable ones)."""
-    try:
-        L = np.linalg.cholesky(0.5 * (lin.S + lin.S.T))
-        Linv = np.linalg.inv(L)
-        cov = Linv.T @ Linv
-    except np.linalg.LinAlgError:
-        raise EstimationError("covariance: the reduced normal matrix is not positive definite "
-                              "(a gauge freedom or degenerate block)") from None
-    pose_cov = np.full((model.num_frames, 6, 6), np.nan)
-    for f in lin.var_frames:
-        o = lin.frame_col[f]
-        pose_cov[f] = cov[o:o + 6, o:o + 6]
-    C = len(model.rig)
-    intr = [None] * C
-    rigc = [None] * C
-    for c in range(C):
-        P_ = len(model.rig.cameras[c].camera.params)
-        o, vi = lin.intr[c]
-        if vi.size:
-            full = np.zeros((P_, P_))
-            full[np.ix_(vi, vi)] = cov[o:o + vi.size, o:o + vi.size]
-            intr[c] = full
-        if lin.sensor_col[c] >= 0:
-            o = lin.sensor_col[c]
-            rigc[c] = cov[o:o + 6, o:o + 6]
-    g = trajectory_scale_gradient(model, lin.frame_col,
-                                  lin.var_frames if frames is None else frames)
-    g = np.pad(g, (0, cov.shape[0] - g.size))
-    return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g), cov)
 
 
 def _residuals(model, handover: Handover) -> np.ndarray:
