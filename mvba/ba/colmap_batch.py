@@ -75,7 +75,7 @@ from mvba.ba.covariance import trajectory_scale_gradient
 from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import Rigid3, skew
-from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
+from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
                             from_colmap_rigid, native_output_captured, read_back, to_colmap)
 
 logger = logging.getLogger(__name__)
@@ -287,6 +287,12 @@ def scale_camera_index(rig, name: str = "") -> int | None:
     if base[c] <= 1e-9:
         return None
     return c
+
+
+def _sensor(pc, camera_index: int):
+    """COLMAP's sensor id of rig camera `camera_index` (camera ids are c + 1, as
+    `mvba.io.colmap.rig_to_colmap` builds the rig)."""
+    return pc.sensor_t(type=pc.SensorType.CAMERA, id=int(camera_index) + 1)
 
 
 def _loss_type(pc, name: str):
@@ -554,6 +560,95 @@ class _Holds:
         return cls([np.zeros(0, int) for _ in range(C)], set())
 
 
+@dataclass
+class _Columns:
+    """Column layout of the reduced system: frame poses (6 each) first, then the variable
+    cam_from_rig blocks (6 each), then each camera's variable intrinsics."""
+    var_frames: list               # frame indices of the 6-blocks at 6 * k
+    frame_of: np.ndarray           # (F,) k of a frame's block, -1 if constant
+    sensor_col: np.ndarray         # (C,) first column of a cam_from_rig block, -1 if constant
+    intr_idx: list                 # per camera: variable param indices
+    intr_col: list                 # per camera: first column of its intrinsics
+    n: int                         # number of columns
+
+
+def _columns(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+             scale_cam: int | None, holds: _Holds) -> _Columns:
+    """The reduced system's columns: every handed-over frame but the datum, cam_from_rig of
+    the cameras other than 0, the scale camera and held ones, the variable intrinsics."""
+    C, F = len(model.rig), model.num_frames
+    var_frames = [int(f) for f in handover.frames if int(f) != datum]
+    fk = np.full(F, -1)
+    fk[var_frames] = np.arange(len(var_frames))
+    n = 6 * len(var_frames)
+    sk = np.full(C, -1)
+    if cfg.refine_cam_from_rig:
+        sens = [c for c in range(1, C) if c != scale_cam and c not in holds.sensors]
+        for j, c in enumerate(sens):
+            sk[c] = n + 6 * j
+        n += 6 * len(sens)
+    vidx = [np.setdiff1d(_variable_param_indices(cfg, rc.camera), holds.params[c])
+            for c, rc in enumerate(model.rig.cameras)]
+    ioff = []
+    for c in range(C):
+        ioff.append(n)
+        n += len(vidx[c])
+    return _Columns(var_frames, fk, sk, vidx, ioff, n)
+
+
+def _eliminate_points(model, handover: Handover, cfg: "CeresBatchConfig", cols: _Columns,
+                      gradient: bool):
+    """Linearise every used observation (`_linearize_chunk`, chunks of whole images) and
+    eliminate the points (`PointSchur`), in groups of points whose calibration part of B^T
+    stays within `_GROUP_BYTES`. Returns (S (n,n), g (n,) or None, point steps per group,
+    sum of rho(|r|^2))."""
+    C = len(model.rig)
+    n = cols.n
+    used = np.flatnonzero(handover.obs_used)
+    # camera-major, then frame: each camera and each image (frame, camera) a contiguous slice
+    used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
+    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
+    px = model.obs_pixel[used]
+    var_pts = handover.points
+    Tq = np.concatenate([_point_tangents(model, handover, var_pts), np.eye(3)[None]])
+    pq = np.full(len(model.points), -1)
+    pq[var_pts] = np.arange(len(var_pts))
+    Q = len(var_pts)
+    cam_R, cam_t = model.rig.cam_from_rig_arrays()
+    frame_col = np.where(cols.frame_of[of] >= 0, 6 * cols.frame_of[of], -1)
+    point = pq[op]
+    W = 12 + max([len(v) for v in cols.intr_idx] + [0])
+    intr = [(cols.intr_col[c], cols.intr_idx[c].size) for c in range(C)]
+    nf = 6 * len(cols.var_frames)
+    per = max(1, int(_GROUP_BYTES // (24 * max(n, 1))))
+    S = np.zeros((n, n))
+    g = np.zeros(n) if gradient else None
+    steps = []
+    rho_sum = 0.0
+    for q0 in range(0, max(Q, 1), per):
+        q1 = min(q0 + per, Q)
+        mine = (point >= q0) & (point < q1) | ((point < 0) if q0 == 0 else False)
+        loc = np.where(point >= 0, point - q0, -1)[mine]
+        of_g = of[mine]
+        bounds = np.searchsorted(oc[mine], np.arange(C + 1))
+        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient, nf)
+        for c in range(C):
+            for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
+                sl = np.flatnonzero(mine)[a:b]
+                rho_sum += _linearize_chunk(acc, model, c, cols.intr_idx[c], W, cam_R[c],
+                                            cam_t[c], cfg, of[sl], op[sl], px[sl],
+                                            frame_col[sl], cols.sensor_col[c], loc[a:b],
+                                            gradient, Tq[point[sl]])
+        out = acc.finish()
+        if gradient:
+            S += out[0]
+            g += out[1]
+            steps.append(out[2])
+        else:
+            S += out
+    return S, g, steps, rho_sum
+
+
 def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                scale_cam: int | None, gradient: bool = False,
                prior: RigPrior | None = None, holds: _Holds | None = None) -> _Linearization:
@@ -566,81 +661,21 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     back-substitution of a Gauss-Newton step. `prior`: the calibration's a-priori observations
     are added to ``S``, ``g`` and the cost (`RigPrior`). Far points are variable directions
     (`_point_tangents`), as in the Ceres problem; `holds`: calibration parameters held."""
-    rig = model.rig
-    C = len(rig)
-    F = model.num_frames
-    used = np.flatnonzero(handover.obs_used)
-    # camera-major, then frame: each camera and each image (frame, camera) a contiguous slice
-    used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
-    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
-    px = model.obs_pixel[used]
-    var_frames = [int(f) for f in handover.frames if int(f) != datum]
-    fk = np.full(F, -1)
-    fk[var_frames] = np.arange(len(var_frames))
-    n = 6 * len(var_frames)
-    sk = np.full(C, -1)
-    holds = holds or _Holds.none(C)
-    if cfg.refine_cam_from_rig:
-        sens = [c for c in range(1, C) if c != scale_cam and c not in holds.sensors]
-        for j, c in enumerate(sens):
-            sk[c] = n + 6 * j
-        n += 6 * len(sens)
-    vidx = [np.setdiff1d(_variable_param_indices(cfg, rc.camera), holds.params[c])
-            for c, rc in enumerate(rig.cameras)]
-    ioff = []
-    for c in range(C):
-        ioff.append(n)
-        n += len(vidx[c])
-    var_pts = handover.points
-    Tq = np.concatenate([_point_tangents(model, handover, var_pts), np.eye(3)[None]])
-    pq = np.full(len(model.points), -1)
-    pq[var_pts] = np.arange(len(var_pts))
-    Q = len(var_pts)
-
-    cam_R, cam_t = rig.cam_from_rig_arrays()
-    frame_col = np.where(fk[of] >= 0, 6 * fk[of], -1)
-    point = pq[op]
-    kmax = max([len(v) for v in vidx] + [0])
-    W = 12 + kmax
-    intr = [(ioff[c], vidx[c].size) for c in range(C)]
-    # points in groups whose B^T (q, 3, n) stays within _GROUP_BYTES: each group's point part
-    # is eliminated on its own (memory; the result is the same sum)
-    per = max(1, int(_GROUP_BYTES // (24 * max(n, 1))))
-    S = np.zeros((n, n))
-    g = np.zeros(n) if gradient else None
-    steps = []
-    rho_sum = 0.0
-    for q0 in range(0, max(Q, 1), per):
-        q1 = min(q0 + per, Q)
-        mine = (point >= q0) & (point < q1) | ((point < 0) if q0 == 0 else False)
-        loc = np.where(point >= 0, point - q0, -1)[mine]
-        oc_g, of_g = oc[mine], of[mine]
-        bounds = np.searchsorted(oc_g, np.arange(C + 1))
-        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient,
-                          6 * len(var_frames))
-        for c in range(C):
-            for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
-                sl = np.flatnonzero(mine)[a:b]
-                rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
-                                            of[sl], op[sl], px[sl], frame_col[sl], sk[c],
-                                            loc[a:b], gradient, Tq[point[sl]])
-        out = acc.finish()
-        if gradient:
-            S += out[0]
-            g += out[1]
-            steps.append(out[2])
-        else:
-            S += out
+    C = len(model.rig)
+    cols = _columns(model, handover, cfg, datum, scale_cam, holds or _Holds.none(C))
+    S, g, steps, rho_sum = _eliminate_points(model, handover, cfg, cols, gradient)
     step = None
     if gradient:
         def step(dc: np.ndarray) -> np.ndarray:
             return np.concatenate([st(dc) for st in steps]) if steps else np.zeros((0, 3))
-    lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
-                         sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
-                         var_points=var_pts, cost=float(0.5 * rho_sum), g=g,
+    lin = _Linearization(S=S, var_frames=cols.var_frames,
+                         frame_col=np.where(cols.frame_of >= 0, 6 * cols.frame_of, -1),
+                         sensor_col=cols.sensor_col,
+                         intr=[(cols.intr_col[c], cols.intr_idx[c]) for c in range(C)],
+                         var_points=handover.points, cost=float(0.5 * rho_sum), g=g,
                          point_step=step)
     if prior is not None:
-        _add_prior(lin, rig, prior)
+        _add_prior(lin, model.rig, prior)
     return lin
 
 
@@ -1156,6 +1191,59 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
             prob.drop_prior(c, g)
 
 
+def _handover_and_gauge(model, cfg: CeresBatchConfig, times: dict):
+    """(handover, datum frame, scale camera) of the model and the config (errors for an empty
+    hand-over or a datum frame not handed over)."""
+    t0 = time.perf_counter()
+    handover = to_colmap(model, cfg.handover_options())
+    times["handover_s"] = time.perf_counter() - t0
+    if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
+        raise EstimationError("no observation could be handed to COLMAP (all left out: "
+                              f"{handover.report()['observations_left_out_total']})")
+    frames = handover.frames
+    datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
+    if datum not in set(frames.tolist()):
+        raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
+                          f"(handed over: {frames.tolist()[:10]}...)")
+    return handover, datum, scale_camera_index(model.rig, cfg.scale_camera)
+
+
+def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times):
+    """(holds, determinacy report at the incremental solution): with a prior and
+    `hold_undetermined`, the parameters the data do not determine there are held."""
+    C = len(model.rig)
+    if prior is None or not cfg.hold_undetermined:
+        return _Holds.none(C), None
+    t1 = time.perf_counter()
+    with blas_threads(1):
+        lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
+        cv0 = _covariance_from(lin0, start)
+    start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
+                               cfg.determined_ratio)
+    times["determinacy_s"] = time.perf_counter() - t1
+    return _holds_from(start_report, model.rig), start_report
+
+
+def _reject_and_resolve(model, refined, handover, cfg, datum, scale_cam, prior, holds, state,
+                        log_path, log_parts, rounds):
+    """With `reject_sigma`: reject the outliers of Ceres' solution (`reject_outliers`), hand
+    over again without them and re-solve. `state` = (prob, refined, cs, lin, prior_info).
+    Returns (handover, state, rejection info, rejected (O,) bool)."""
+    rejected = np.zeros(len(model.obs_frame), bool)
+    if cfg.reject_sigma <= 0:
+        return handover, state, "none", rejected
+    floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
+    worked, reject_info = reject_outliers(refined, handover, cfg.reject_sigma,
+                                          cfg.min_track_length, floor)
+    if reject_info["rejected"]:
+        rejected = handover.obs_used & ~worked.obs_used
+        handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
+        prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
+        state = _solve_with_prior_tests(prob, prior, model, handover, cfg, datum, scale_cam,
+                                        holds, log_path, log_parts, rounds)
+    return handover, state, reject_info, rejected
+
+
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
     """Calibrating batch BA of a SparseModel: one Ceres problem (pycolmap's adjuster plus
@@ -1169,53 +1257,25 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     cfg.validate()
     times: dict = {}
     t0 = time.perf_counter()
-    handover = to_colmap(model, cfg.handover_options())
-    times["handover_s"] = time.perf_counter() - t0
-    if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
-        raise EstimationError("no observation could be handed to COLMAP (all left out: "
-                              f"{handover.report()['observations_left_out_total']})")
+    handover, datum, scale_cam = _handover_and_gauge(model, cfg, times)
     frames = handover.frames
-    datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
-    if datum not in set(frames.tolist()):
-        raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
-                          f"(handed over: {frames.tolist()[:10]}...)")
-    scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
     # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
     start = read_back(model, handover)    # as handed over (triangulated points finite)
     s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
     prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)
-    C = len(model.rig)
-    holds, start_report = _Holds.none(C), None
-    t1 = time.perf_counter()
-    if prior is not None and cfg.hold_undetermined:
-        with blas_threads(1):
-            lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
-            cv0 = _covariance_from(lin0, start)
-        start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
-                                   cfg.determined_ratio)
-        holds = _holds_from(start_report, model.rig)
-        times["determinacy_s"] = time.perf_counter() - t1
-
+    holds, start_report = _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior,
+                                          times)
     t2 = time.perf_counter()
     log_parts: list = []
     rounds: list = []
     prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
-    prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
+    state = _solve_with_prior_tests(
         prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
-    reject_info = "none"
-    rejected = np.zeros(len(model.obs_frame), bool)
-    if cfg.reject_sigma > 0:
-        floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
-        worked, reject_info = reject_outliers(refined, handover, cfg.reject_sigma,
-                                              cfg.min_track_length, floor)
-        if reject_info["rejected"]:
-            rejected = handover.obs_used & ~worked.obs_used
-            handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
-            prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
-            prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
-                prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
-                log_parts, rounds)
+    handover, state, reject_info, rejected = _reject_and_resolve(
+        model, state[1], handover, cfg, datum, scale_cam, prior, holds, state, log_path,
+        log_parts, rounds)
+    prob, refined, cs, lin, prior_info = state
     times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
     times["solve_s"] = time.perf_counter() - t2 - times["linearize_s"]
     prior_info["status"] = prior_status
