@@ -9,7 +9,7 @@ ceres:
   loss_scale_px: 1.5              # pixels where the robust loss starts to bend
   max_iterations: 100             # Ceres iterations per solve
   gradient_tolerance: 1.0e-10     # Ceres gradient tolerance
-  function_tolerance: 1.0e-06     # Ceres relative cost decrease tolerance
+  function_tolerance: 1.0e-09     # Ceres relative cost decrease tolerance
   dense_schur_max_frames: 300     # DENSE_SCHUR up to this many frames (rig poses)
   num_threads: -1                 # -1: all cores
   datum_frame: -1                 # frame set held constant; -1: the first keyframe

@@ -977,3 +977,78 @@ def test_perturbed_backward_pair_reported_honestly(perturbed_flight):
 def test_perturbed_backward_pair_rotation_within_a_hundredth_degree(perturbed_flight):
     for name, err in perturbed_flight["errors"].items():
         assert err["rotation_deg"] <= 0.01, (name, err)
+
+
+def test_covariance_blocks_equal_the_dense_inverse():
+    """`covariance_from` forms only the reported blocks from L^-1 (LAPACK's triangular inverse):
+    the frames' 6x6 blocks, intrinsics, cam_from_rig, the calibration block with its
+    correlations and the scale variance equal those of the dense inverse of S."""
+    from types import SimpleNamespace
+
+    from mvba.ba.covariance import covariance_from, trajectory_scale_gradient
+
+    est, _ = make_sparse_model(seed=2, num_frames=5, num_points=50)
+    rng = np.random.default_rng(4)
+    var_frames = [1, 2, 3, 4]
+    frame_col = np.array([-1, 0, 6, 12, 18])
+    P = len(est.rig.cameras[0].camera.params)
+    intr = [(30 + 3 * c, np.array([0, 2, 5])) for c in range(len(est.rig))]
+    n = 30 + 3 * len(est.rig)
+    A = rng.normal(size=(n, 2 * n))
+    S = A @ A.T
+    lin = SimpleNamespace(S=S, var_frames=var_frames, frame_col=frame_col,
+                          sensor_col=np.array([-1, 24] + [-1] * (len(est.rig) - 2)), intr=intr)
+    cv = covariance_from(lin, est)
+    ref = np.linalg.inv(S)
+    tol = dict(rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    for f in var_frames:
+        o = frame_col[f]
+        np.testing.assert_allclose(cv.pose[f], ref[o:o + 6, o:o + 6], **tol)
+    assert np.all(np.isnan(cv.pose[0]))
+    np.testing.assert_allclose(cv.cam_from_rig[1], ref[24:30, 24:30], **tol)
+    assert cv.cam_from_rig[0] is None
+    for c, (o, vi) in enumerate(intr):
+        full = np.zeros((P, P))
+        full[np.ix_(vi, vi)] = ref[o:o + 3, o:o + 3]
+        np.testing.assert_allclose(cv.intrinsics[c], full, **tol)
+    np.testing.assert_allclose(cv.full[24:, 24:], ref[24:, 24:], **tol)
+    g = trajectory_scale_gradient(est, frame_col, var_frames)
+    g = np.pad(g, (0, n - g.size))
+    assert cv.scale_var == pytest.approx(g @ ref @ g, rel=1e-9)
+
+
+def test_flat_fisheye_wide_ray_evaluation_equals_the_general_one():
+    """`WideRayCost._evaluate_fisheye` (one flat function) gives the residuals and Jacobians of
+    the general path (`_evaluate_any`: `_fisheye` and the helpers) on random rays from 30 to
+    100 deg, for a variable, a constant and no sensor block."""
+    from mvba.ba.ceres_terms import WideRayCost, _CameraCache
+
+    est, _ = make_sparse_model(seed=3, num_frames=3, num_points=50)
+    cam = est.rig.cameras[1].camera
+    assert cam.model_name == "OPENCV_FISHEYE"
+    rng = np.random.default_rng(8)
+    checked = 0
+    for _ in range(40):
+        a, b = np.radians(rng.uniform(30, 100)), rng.uniform(0, 2 * np.pi)
+        Xw = np.array([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)]) * 5
+        pose = np.r_[rng.normal(size=4), rng.normal(size=3) * 0.1]
+        pose[:4] /= np.linalg.norm(pose[:4]) * rng.uniform(0.9, 1.1)    # not quite unit
+        sens = np.r_[rng.normal(size=4) * [0.05, 0.05, 0.05, 1], rng.normal(size=3) * 0.1]
+        sens[:4] /= np.linalg.norm(sens[:4])
+        R = Rigid3.exp(rng.normal(size=6) * 0.05)
+        for sensor in (sens, (R.rotation_matrix, np.asarray(R.translation)), None):
+            cost = WideRayCost(_CameraCache(cam), rng.uniform(0, 500, 2), sensor)
+            blocks = [Xw, pose] + ([sens] if cost.has_sensor else []) + [cam.colmap_params()]
+            out = []
+            for f in (cost._evaluate_any, cost._evaluate_fisheye):
+                r = np.zeros(2)
+                J = [np.zeros(2 * len(x)) for x in blocks]
+                ok = f(blocks, r, J)
+                out.append((ok, r, J))
+            assert out[0][0] == out[1][0]
+            if out[0][0]:
+                checked += 1
+                np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-13, atol=1e-10)
+                for Ja, Jb in zip(out[0][2], out[1][2]):
+                    np.testing.assert_allclose(Jb, Ja, rtol=1e-12, atol=1e-9)
+    assert checked > 100

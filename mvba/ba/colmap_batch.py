@@ -97,7 +97,7 @@ class CeresBatchConfig:
     loss_scale_px: float = 1.5             # pixels where the robust loss starts to bend
     max_iterations: int = 100              # Ceres iterations
     gradient_tolerance: float = 1e-10      # Ceres gradient tolerance (COLMAP default 1e-4)
-    function_tolerance: float = 1e-6       # Ceres relative cost decrease tolerance
+    function_tolerance: float = 1e-9       # Ceres relative cost decrease (docs/compare_batch.md)
     dense_schur_max_frames: int = 300      # DENSE_SCHUR up to this many frames, else sparse
     num_threads: int = -1                  # Ceres threads (-1: all cores)
     datum_frame: int = -1                  # frame set held constant; -1: the first keyframe
