@@ -190,20 +190,22 @@ class WideRayCost(pyceres.CostFunction):
                 return out
         return self._evaluate_any(parameters, residuals, jacobians)
 
-    def _evaluate_fisheye(self, parameters, residuals, jacobians):
-        """`_evaluate_any` for OPENCV_FISHEYE in one flat function (the same formulas: frame,
-        sensor, `_fisheye`, `_times_G` inlined; ~2x faster per call). None near the axis."""
+    def _camera_point(self, parameters):
+        """Flat-float frame and sensor transforms of the point: (Xc, RX = Rf X, Rf rows,
+        RsXr = Rs Xr, Rs rows, frame quaternion, sensor quaternion or None)."""
         x0, x1, x2 = parameters[0].tolist()
         qx, qy, qz, qw, tx, ty, tz = parameters[1].tolist()
         n = 1.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
         a2, b2, c2 = 2 * qx * n, 2 * qy * n, 2 * qz * n
-        f00, f01, f02 = 1 - qy * b2 - qz * c2, qx * b2 - qw * c2, qx * c2 + qw * b2
-        f10, f11, f12 = qx * b2 + qw * c2, 1 - qx * a2 - qz * c2, qy * c2 - qw * a2
-        f20, f21, f22 = qx * c2 - qw * b2, qy * c2 + qw * a2, 1 - qx * a2 - qy * b2
+        Rf = ((1 - qy * b2 - qz * c2, qx * b2 - qw * c2, qx * c2 + qw * b2),
+              (qx * b2 + qw * c2, 1 - qx * a2 - qz * c2, qy * c2 - qw * a2),
+              (qx * c2 - qw * b2, qy * c2 + qw * a2, 1 - qx * a2 - qy * b2))
+        (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = Rf
         R0 = f00 * x0 + f01 * x1 + f02 * x2            # RX = Rf X
         R1 = f10 * x0 + f11 * x1 + f12 * x2
         R2 = f20 * x0 + f21 * x1 + f22 * x2
         y0, y1, y2 = R0 + tx, R1 + ty, R2 + tz          # Xr
+        qs = None
         if self.has_sensor:
             sx, sy, sz, sw, u0, u1, u2 = parameters[2].tolist()
             n = 1.0 / (sx * sx + sy * sy + sz * sz + sw * sw)
@@ -211,6 +213,7 @@ class WideRayCost(pyceres.CostFunction):
             Rs = ((1 - sy * b2 - sz * c2, sx * b2 - sw * c2, sx * c2 + sw * b2),
                   (sx * b2 + sw * c2, 1 - sx * a2 - sz * c2, sy * c2 - sw * a2),
                   (sx * c2 - sw * b2, sy * c2 + sw * a2, 1 - sx * a2 - sy * b2))
+            qs = (sx, sy, sz, sw)
         elif self.sensor_const is not None:
             Rs, (u0, u1, u2) = self.sensor_const
         else:
@@ -219,7 +222,14 @@ class WideRayCost(pyceres.CostFunction):
         z0 = s00 * y0 + s01 * y1 + s02 * y2              # Rs Xr
         z1 = s10 * y0 + s11 * y1 + s12 * y2
         z2 = s20 * y0 + s21 * y1 + s22 * y2
-        x, y, z = z0 + u0, z1 + u1, z2 + u2               # Xc
+        return ((z0 + u0, z1 + u1, z2 + u2), (R0, R1, R2), Rf, (z0, z1, z2), Rs,
+                (qx, qy, qz, qw), qs)
+
+    def _evaluate_fisheye(self, parameters, residuals, jacobians):
+        """`_evaluate_any` for OPENCV_FISHEYE in flat floats (the same formulas: frame and
+        sensor in `_camera_point`, `_fisheye` and `_times_G` inlined; ~25 % less CPU per
+        call). None near the axis."""
+        (x, y, z), (R0, R1, R2), Rf, (z0, z1, z2), Rs, qf, qs = self._camera_point(parameters)
         fx, fy, cx, cy, k1, k2, k3, k4 = parameters[-1].tolist()
         rho = math.hypot(x, y)
         Rn = math.sqrt(rho * rho + z * z)
@@ -246,6 +256,8 @@ class WideRayCost(pyceres.CostFunction):
         hxy = h * x * y
         j00, j01, j02 = fx * (m + h * x * x), fx * hxy, fx * mz * x     # d pixel / d Xc
         j10, j11, j12 = fy * hxy, fy * (m + h * y * y), fy * mz * y
+        (s00, s01, s02), (s10, s11, s12), (s20, s21, s22) = Rs
+        (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = Rf
         # d pixel / d Xr = J Rs (rows)
         a0 = j00 * s00 + j01 * s10 + j02 * s20
         a1 = j00 * s01 + j01 * s11 + j02 * s21
@@ -259,15 +271,14 @@ class WideRayCost(pyceres.CostFunction):
                                b0 * f01 + b1 * f11 + b2_ * f21, b0 * f02 + b1 * f12 + b2_ * f22)
         if jacobians[1] is not None:
             jacobians[1][:] = (_times_G((R1 * a2_ - R2 * a1, R2 * a0 - R0 * a2_,
-                                         R0 * a1 - R1 * a0), (qx, qy, qz, qw)) + (a0, a1, a2_) +
+                                         R0 * a1 - R1 * a0), qf) + (a0, a1, a2_) +
                                _times_G((R1 * b2_ - R2 * b1, R2 * b0 - R0 * b2_,
-                                         R0 * b1 - R1 * b0), (qx, qy, qz, qw)) + (b0, b1, b2_))
-        if self.has_sensor and jacobians[2] is not None:
-            q = (sx, sy, sz, sw)
+                                         R0 * b1 - R1 * b0), qf) + (b0, b1, b2_))
+        if qs is not None and jacobians[2] is not None:
             jacobians[2][:] = (_times_G((z1 * j02 - z2 * j01, z2 * j00 - z0 * j02,
-                                         z0 * j01 - z1 * j00), q) + (j00, j01, j02) +
+                                         z0 * j01 - z1 * j00), qs) + (j00, j01, j02) +
                                _times_G((z1 * j12 - z2 * j11, z2 * j10 - z0 * j12,
-                                         z0 * j11 - z1 * j10), q) + (j10, j11, j12))
+                                         z0 * j11 - z1 * j10), qs) + (j10, j11, j12))
         if jacobians[-1] is not None:
             base = S / Rn
             ax, by = fx * x * base, fy * y * base
