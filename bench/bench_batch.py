@@ -84,42 +84,18 @@ def parameter_differences(model, res, ho, rec) -> dict:
             "cam_from_rig_mm": 1e3 * dt}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--points", type=int, default=4000)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--intrinsics-noise", type=float, default=0.1,
-                    help="px std of the initial intrinsics error (an incremental solution "
-                         "starts from a calibration)")
-    ap.add_argument("--no-covariance", action="store_true")
-    ap.add_argument("--full", action="store_true",
-                    help="also time mvba's batch on the unrestricted model (for the record)")
-    args = ap.parse_args()
-
-    import numpy as np
+def timed_runs(model, cfg, repeat: int):
+    """`repeat` alternated runs of mvba's batch and the bare pycolmap BA on `model`; prints one
+    line per run. Returns (mvba wall, bare wall, mvba CPU, bare CPU lists, last mvba result,
+    parameter differences, relative cost difference) of the last run."""
     import pycolmap
 
-    from mvba.ba.colmap_batch import (CeresBatchConfig, bundle_adjustment_config,
-                                      bundle_adjustment_options, run_ceres_batch,
-                                      scale_camera_index)
-    from mvba.evaluation.synthetic_model import make_sparse_model
+    from mvba.ba.colmap_batch import (bundle_adjustment_config, bundle_adjustment_options,
+                                      run_ceres_batch, scale_camera_index)
     from mvba.io.colmap import native_output_captured, to_colmap
 
-    full, _ = make_sparse_model(seed=args.seed, num_frames=args.frames,
-                                num_points=args.points, intrinsics_noise=args.intrinsics_noise)
-    cfg = CeresBatchConfig(rig_prior="none", covariance=not args.no_covariance)
-    model, removed = restricted(full, cfg.max_ray_angle_deg)
-    load0 = os.getloadavg()[0]
-    print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
-          f"{len(model.points)} points, {len(model.obs_frame)} observations (of the full "
-          f"model: {removed['observations_removed']} beyond {cfg.max_ray_angle_deg} deg or of "
-          f"the {removed['points_at_infinity_removed']} points at infinity removed); Ceres "
-          f"function_tolerance {cfg.function_tolerance:g}, gradient_tolerance "
-          f"{cfg.gradient_tolerance:g}, max {cfg.max_iterations} iterations for both")
     mvba_t, bare_t, mvba_cpu, bare_cpu = [], [], [], []
-    for r in range(args.repeat):
+    for r in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
         res = run_ceres_batch(model, cfg)
         mvba_t.append(time.perf_counter() - t0)
@@ -143,6 +119,41 @@ def main() -> int:
               f"BA {bare_t[-1]:.2f} s (CPU {bare_cpu[-1]:.2f}), "
               f"{bs.num_successful_steps + bs.num_unsuccessful_steps} iterations, final cost "
               f"{bs.final_cost:.10g}; relative cost difference {rel:.1e}")
+    return mvba_t, bare_t, mvba_cpu, bare_cpu, res, diff, rel
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--points", type=int, default=4000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--intrinsics-noise", type=float, default=0.1,
+                    help="px std of the initial intrinsics error (an incremental solution "
+                         "starts from a calibration)")
+    ap.add_argument("--no-covariance", action="store_true")
+    ap.add_argument("--full", action="store_true",
+                    help="also time mvba's batch on the unrestricted model (for the record)")
+    args = ap.parse_args()
+
+    import numpy as np
+
+    from mvba.ba.colmap_batch import CeresBatchConfig, run_ceres_batch
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    full, _ = make_sparse_model(seed=args.seed, num_frames=args.frames,
+                                num_points=args.points, intrinsics_noise=args.intrinsics_noise)
+    cfg = CeresBatchConfig(rig_prior="none", covariance=not args.no_covariance)
+    model, removed = restricted(full, cfg.max_ray_angle_deg)
+    load0 = os.getloadavg()[0]
+    print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
+          f"{len(model.points)} points, {len(model.obs_frame)} observations (of the full "
+          f"model: {removed['observations_removed']} beyond {cfg.max_ray_angle_deg} deg or of "
+          f"the {removed['points_at_infinity_removed']} points at infinity removed); Ceres "
+          f"function_tolerance {cfg.function_tolerance:g}, gradient_tolerance "
+          f"{cfg.gradient_tolerance:g}, max {cfg.max_iterations} iterations for both")
+    mvba_t, bare_t, mvba_cpu, bare_cpu, res, diff, rel = timed_runs(model, cfg, args.repeat)
+    s = res.summary
     print(f"parameter differences mvba - bare: poses {diff['pose_mm']:.2e} mm / "
           f"{diff['pose_mgon']:.2e} mgon, intrinsics {diff['intrinsics_px']:.2e} px, "
           f"cam_from_rig {diff['cam_from_rig_mm']:.2e} mm")
