@@ -571,12 +571,18 @@ def _random_block(seed: int, Q: int, k: int, p_seen: float, duplicate: int | Non
     return rng, J, n, args
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("duplicates", [False, True])
-def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
-    """`_reduced_normal_matrix` (per-image GEMMs, scatter of J_c^T J_p, closed-form point
+def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates, sparse, monkeypatch):
+    """`_reduced_normal_matrix` (per-image GEMMs, the point parts of B^T, closed-form point
     inverses) against the Schur complement of an explicitly assembled dense Jacobian; with a
-    point seen twice in one image the scatter must still add both observations."""
+    point seen twice in one image both observations must count; the frame products dense and
+    (`_DENSE_BYTES` 0) sparse."""
+    import mvba.ba.schur as schur
     from mvba.ba.schur import reduced_normal_matrix as _reduced_normal_matrix
+
+    if sparse:
+        monkeypatch.setattr(schur, "_DENSE_BYTES", 0)
 
     Q = 7
     _, J, n, args = _random_block(3, Q, 3, 0.7, 3 if duplicates else None)
@@ -588,11 +594,18 @@ def test_reduced_normal_matrix_equals_dense_schur_complement(duplicates):
     np.testing.assert_allclose(S, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("duplicates", [False, True])
-def test_reduced_gradient_and_point_step_equal_the_dense_gauss_newton_step(duplicates):
+def test_reduced_gradient_and_point_step_equal_the_dense_gauss_newton_step(duplicates, sparse,
+                                                                         monkeypatch):
     """`_reduced_normal_matrix(..., res=r)`: the reduced gradient and the back-substituted point
-    step give the same Gauss-Newton step as solving the full dense (damped) normal equations."""
+    step give the same Gauss-Newton step as solving the full dense (damped) normal equations
+    (frame products dense and sparse)."""
+    import mvba.ba.schur as schur
     from mvba.ba.schur import reduced_normal_matrix as _reduced_normal_matrix
+
+    if sparse:
+        monkeypatch.setattr(schur, "_DENSE_BYTES", 0)
 
     Q = 9
     rng, J, n, args = _random_block(7, Q, 2, 0.8, 5 if duplicates else None)
@@ -653,6 +666,11 @@ def test_chunked_linearisation_equals_one_chunk(monkeypatch):
     monkeypatch.setattr(cbm, "_CHUNK_OBS", 50)
     many = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
     assert len(calls) > 4 * len(est.rig), len(calls)        # the chunking really happened
+    import mvba.ba.schur as schur
+    monkeypatch.setattr(schur, "_DENSE_BYTES", 0)           # frame products sparse: the same
+    sparse = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    np.testing.assert_allclose(sparse.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
+    np.testing.assert_allclose(sparse.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())
     np.testing.assert_allclose(many.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
     np.testing.assert_allclose(many.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())
     assert many.cost == pytest.approx(one.cost, rel=1e-12)

@@ -21,6 +21,8 @@ import numpy as np
 
 __all__ = ["PointSchur", "reduced_normal_matrix", "sym3_inverse"]
 
+_DENSE_BYTES = 1 << 27          # largest dense (3Q, nf) frame part of B^T (128 MB)
+
 
 
 def sym3_inverse(H: np.ndarray) -> np.ndarray:
@@ -37,6 +39,14 @@ def sym3_inverse(H: np.ndarray) -> np.ndarray:
     inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, a * f - c * c, b * c - a * e
     inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = Cc, b * c - a * e, a * d - b * b
     return inv / det[:, None, None]
+
+
+def _dense_is_cheaper(nf: int, Q: int, pairs: float) -> bool:
+    """Whether the frame part of B^T (3Q, nf) is better multiplied dense (BLAS GEMM, 2 nf^2 3Q
+    flops) than sparse (scipy, ~108 multiply-adds per (point, frame, frame) triple, each ~30x
+    a BLAS flop): dense for few frames seen by every point, sparse for long flights; never
+    denser than `_DENSE_BYTES`."""
+    return 3 * Q * nf * 8 <= _DENSE_BYTES and 2.0 * nf * nf * 3 * Q <= 30 * 108 * pairs
 
 
 def _segment_sums(keys: np.ndarray, values: np.ndarray):
@@ -131,8 +141,10 @@ class PointSchur:
             cols += list(range(o0 - nf, o0 - nf + k))
             if not slots:
                 continue
-            order = np.argsort(pm[mc], kind="stable")
-            up, sums = _segment_sums(pm[mc][order], K[mc][order][:, :, slots])
+            idx = np.flatnonzero(mc)
+            idx = idx[np.argsort(pm[idx], kind="stable")]
+            up, sums = _segment_sums(pm[idx], K[idx[:, None, None], np.arange(3)[None, :, None],
+                                                np.array(slots)[None, None, :]])
             self.Bc[up[:, None, None], np.arange(3)[None, :, None],
                     np.array(cols)[None, None, :]] += sums
 
@@ -175,7 +187,8 @@ class PointSchur:
     def _frame_parts(self, S, op, ocol, K, Hinv, HBc) -> None:
         """S[frame rows, *] -= U^T H^-1 [U | B_c] with U (3Q, nf) the sparse frame part of
         B^T: per point and frame that sees it, a 3x6 block (its observations in that frame's
-        cameras summed). Two sparse products (scipy): frame x frame, frame x calibration."""
+        cameras summed). Two products, frame x frame and frame x calibration: scipy sparse, or
+        dense where that is cheaper (`_dense_is_cheaper`)."""
         import scipy.sparse as sp
 
         nf, Q = self.nf, self.Q
@@ -187,10 +200,18 @@ class PointSchur:
         up, uf = ukey // NF, ukey % NF
         rows = np.broadcast_to((3 * up)[:, None, None] + np.arange(3)[None, :, None], U.shape)
         cols = np.broadcast_to((6 * uf)[:, None, None] + np.arange(6)[None, None, :], U.shape)
-        Usp = sp.csr_matrix((U.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * Q, nf))
         HU = np.matmul(Hinv[up], U)                 # (u, 3, 6)
-        HUsp = sp.csr_matrix((HU.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * Q, nf))
-        S[:nf, :nf] -= (Usp.T @ HUsp).toarray()
+        pairs = float(np.sum(np.bincount(up, minlength=Q).astype(float) ** 2))
+        if _dense_is_cheaper(nf, Q, pairs):
+            Usp = np.zeros((3 * Q, nf))
+            Usp[rows, cols] = U                     # (point, frame) unique: no sums needed
+            HUsp = np.zeros((3 * Q, nf))
+            HUsp[rows, cols] = HU
+            S[:nf, :nf] -= Usp.T @ HUsp
+        else:
+            Usp = sp.csr_matrix((U.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * Q, nf))
+            HUsp = sp.csr_matrix((HU.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * Q, nf))
+            S[:nf, :nf] -= (Usp.T @ HUsp).toarray()
         if nf < self.n:
             block = Usp.T @ HBc.reshape(3 * Q, self.n - nf)       # (nf, nc)
             S[:nf, nf:] -= block
