@@ -70,9 +70,13 @@ import numpy as np
 
 from mvba.ba._blas import blas_threads
 from mvba.ba.calibration_report import determinacy
+from mvba.ba.covariance import covariance_from as _covariance_from
+from mvba.ba.rig_prior import RigPrior, prior_tests
+from mvba.ba.covariance import trajectory_scale_gradient
+from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import Rigid3, skew
-from mvba.io.colmap import (Handover, HandoverOptions, _sensor, colmap_rig_frame_offset,
+from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
                             from_colmap_rigid, native_output_captured, read_back, to_colmap)
 
 logger = logging.getLogger(__name__)
@@ -93,7 +97,7 @@ class CeresBatchConfig:
     loss_scale_px: float = 1.5             # pixels where the robust loss starts to bend
     max_iterations: int = 100              # Ceres iterations
     gradient_tolerance: float = 1e-10      # Ceres gradient tolerance (COLMAP default 1e-4)
-    function_tolerance: float = 1e-6       # Ceres relative cost decrease tolerance
+    function_tolerance: float = 1e-9       # Ceres relative cost decrease (docs/compare_batch.md)
     dense_schur_max_frames: int = 300      # DENSE_SCHUR up to this many frames, else sparse
     num_threads: int = -1                  # Ceres threads (-1: all cores)
     datum_frame: int = -1                  # frame set held constant; -1: the first keyframe
@@ -286,6 +290,12 @@ def scale_camera_index(rig, name: str = "") -> int | None:
     return c
 
 
+def _sensor(pc, camera_index: int):
+    """COLMAP's sensor id of rig camera `camera_index` (camera ids are c + 1, as
+    `mvba.io.colmap.rig_to_colmap` builds the rig)."""
+    return pc.sensor_t(type=pc.SensorType.CAMERA, id=int(camera_index) + 1)
+
+
 def _loss_type(pc, name: str):
     return {"trivial": pc.LossFunctionType.TRIVIAL, "huber": pc.LossFunctionType.HUBER,
             "cauchy": pc.LossFunctionType.CAUCHY,
@@ -357,156 +367,6 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     return np.array(sorted(idx), dtype=int)
 
 
-def _sym3_inverse(H: np.ndarray) -> np.ndarray:
-    """Inverses (N,3,3) of symmetric positive definite 3x3 matrices (N,3,3), closed form
-    (adjugate / determinant; no per-matrix LAPACK call)."""
-    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
-    A = d * f - e * e
-    B = c * e - b * f
-    Cc = b * e - c * d
-    det = a * A + b * B + c * Cc
-    inv = np.empty_like(H)
-    inv[:, 0, 0], inv[:, 0, 1], inv[:, 0, 2] = A, B, Cc
-    inv[:, 1, 0], inv[:, 1, 1], inv[:, 1, 2] = B, a * f - c * c, b * c - a * e
-    inv[:, 2, 0], inv[:, 2, 1], inv[:, 2, 2] = Cc, b * c - a * e, a * d - b * b
-    return inv / det[:, None, None]
-
-
-class _PointSchur:
-    """Accumulates the points-eliminated normal equations over chunks of whole images (see
-    `_reduced_normal_matrix`): ``J_c^T J_c`` (and ``J_c^T r``) per image, the point blocks
-    ``H_p = J_p^T J_p`` (Q,3,3), ``J_p^T r`` (Q,3) and ``B^T = J_p^T J_c`` (Q,3,n); `finish`
-    eliminates the points. Memory: two (Q,3,n) arrays plus what one chunk holds, so the
-    linearisation never holds an observations x W Jacobian of the whole block."""
-
-    def __init__(self, n: int, Q: int, intr, damping: float, gradient: bool):
-        self.n, self.Q, self.intr, self.damping = int(n), int(Q), intr, float(damping)
-        self.S = np.zeros((n + 1, n + 1))      # row/column n: trash of the constant blocks
-        self.g = np.zeros(n + 1) if gradient else None
-        self.H = np.zeros((Q, 3, 3))
-        self.gp = np.zeros((Q, 3))
-        self.Bt = np.zeros((Q, 3, n))           # J_p^T J_c, per point a (3, n) block
-        self.any_point = False
-
-    def add(self, Lo, Jpt, image, frame_col, sensor_col, cam, point, res=None) -> None:
-        """Add observations whose images (keys `image` (m,)) are contiguous and complete (an
-        image is never split between two calls). Arguments as `_reduced_normal_matrix`'s."""
-        n, Q, S, g, Bt = self.n, self.Q, self.S, self.g, self.Bt
-        W = Lo.shape[2]
-        bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-        first = bounds[:-1]
-        # global column of every local column of each image (from its first observation); n
-        # (the trash) where the block is not variable: every image has full-width slices
-        cs = np.full((first.size, W), n, dtype=np.int64)
-        fc, sc, cc = frame_col[first], sensor_col[first], cam[first]
-        mf = fc >= 0
-        cs[mf, 0:6] = fc[mf, None] + np.arange(6)
-        ms = sc >= 0
-        cs[ms, 6:12] = sc[ms, None] + np.arange(6)
-        for c, (o0, k) in enumerate(self.intr):
-            cs[cc == c, 12:12 + k] = o0 + np.arange(k)
-        mp = point >= 0
-        has_points = bool(Q) and bool(np.any(mp))
-        if has_points:
-            self.any_point = True
-            Jm = Jpt[mp]
-            pm = point[mp]
-            for a in range(3):                      # symmetric: 6 sums over the observations
-                for b in range(a, 3):
-                    w = np.bincount(pm, weights=Jm[:, 0, a] * Jm[:, 0, b] +
-                                    Jm[:, 1, a] * Jm[:, 1, b], minlength=Q)
-                    self.H[:, a, b] += w
-                    if b != a:
-                        self.H[:, b, a] += w
-            # the hand-over leaves out duplicates in an image; if any remain, np.add.at
-            key = np.sort(image[mp].astype(np.int64) * Q + pm)
-            unique_in_image = not np.any(key[1:] == key[:-1])
-            if res is not None:
-                JtR = Jm[:, 0, :] * res[mp][:, 0:1] + Jm[:, 1, :] * res[mp][:, 1:2]
-                for k in range(3):
-                    self.gp[:, k] += np.bincount(pm, weights=JtR[:, k], minlength=Q)
-        for i, (s0, e0) in enumerate(zip(bounds[:-1], bounds[1:])):
-            cj = cs[i]
-            if np.all(cj == n):
-                continue
-            Li = Lo[s0:e0].reshape(-1, W)           # (2 Oi, W) view
-            S[np.ix_(cj, cj)] += Li.T @ Li          # repeated trash indices: only trash lost
-            if res is not None:
-                g[cj] += Li.T @ res[s0:e0].reshape(-1)
-            if not has_points:
-                continue
-            v = slice(s0, e0) if np.all(mp[s0:e0]) else s0 + np.flatnonzero(mp[s0:e0])
-            Lv, Jv, pv = Lo[v], Jpt[v], point[v]
-            for a, b in ((0, 6), (6, 12), (12, W)):     # frame, cam_from_rig, intrinsics
-                k = int(np.count_nonzero(cj[a:b] != n))   # variable ones come first
-                if not k:
-                    continue
-                K = Jv[:, 0, :, None] * Lv[:, 0, None, a:a + k] + \
-                    Jv[:, 1, :, None] * Lv[:, 1, None, a:a + k]      # (Oi, 3, k) J^T L
-                blk = (pv, slice(None), slice(cj[a], cj[a] + k))
-                if unique_in_image:     # no repeated point in the image: a plain add is exact
-                    Bt[blk] += K
-                else:
-                    np.add.at(Bt, blk, K)
-
-    def finish(self):
-        """S (n, n); with a gradient (S, g (n,), point_step) -- see `_reduced_normal_matrix`."""
-        n = self.n
-        Q = self.Q if self.any_point else 0
-        S = self.S[:n, :n]
-        if Q:
-            Hinv = _sym3_inverse(self.H + self.damping * np.eye(3))
-            A = self.Bt.reshape(3 * Q, n)               # B^T (3Q, n), a view
-            HB = np.matmul(Hinv, self.Bt).reshape(3 * Q, n)    # H^-1 B^T (3Q, n)
-            S -= A.T @ HB
-        if self.g is None:
-            return S
-        g = self.g[:n] - HB.T @ self.gp.reshape(-1) if Q else self.g[:n]
-        gp = self.gp
-
-        def point_step(dc: np.ndarray) -> np.ndarray:
-            if not Q:
-                return np.zeros((0, 3))
-            return -np.einsum("qij,qj->qi", Hinv, gp + (A @ dc).reshape(Q, 3))
-
-        return S, g, point_step
-
-
-def _reduced_normal_matrix(Lo, Jpt, image, frame_col, sensor_col, intr, cam, point, Q, n,
-                           damping, res=None):
-    """Points-eliminated normal matrix ``S = J_c^T J_c - J_c^T J_p (J_p^T J_p + d I)^-1 J_p^T J_c``
-    (n, n) of whitened per-observation Jacobians.
-
-    `Lo` (O,2,W) local Jacobians [frame pose 0:6 | cam_from_rig 6:12 | intrinsics 12:12+k] and
-    `Jpt` (O,2,3) w.r.t. the Euclidean point; `image` (O,) image key; `frame_col`, `sensor_col`
-    (O,) first global column of the observation's pose / sensor block (-1: constant); `intr`
-    per camera (first column, count); `cam` (O,); `point` (O,) variable point index (-1:
-    constant); `damping` d added to every point block (as COLMAP's estimator does).
-    One pass over the images (`_PointSchur`; an image's observations share their columns and
-    are contiguous after one sort; its global columns are looked up once): the direct part
-    ``L_i^T L_i`` is one GEMM per image, and ``B^T = J_p^T J_c`` (Q, 3, n) gets the image's
-    products ``J_o^T L_o`` in one scatter (a point is seen at most once per image after the
-    hand-over; checked, else ``np.add.at``). ``H_p^-1`` in closed form (Q,3,3); then
-    ``S -= B H^-1 B^T`` as one (n, 3Q) x (3Q, n) GEMM on views of (Q,3,n) arrays (no copies).
-
-    With `res` (O,2) whitened residuals (same order and weighting as `Lo`) it returns
-    ``(S, g, point_step)`` instead: the reduced gradient ``g = J_c^T r - B H^-1 J_p^T r`` (n,)
-    and ``point_step(dc) -> (Q,3) = -H^-1 (J_p^T r + B^T dc)``, the back-substitution of a
-    Gauss-Newton step ``S dc = -g``.
-    """
-    bounds = np.flatnonzero(np.r_[True, image[1:] != image[:-1], True])
-    runs = image[bounds[:-1]]
-    if np.unique(runs).size != runs.size:           # images not contiguous: sort once
-        order = np.argsort(image, kind="stable")
-        Lo, Jpt, image, point = Lo[order], Jpt[order], image[order], point[order]
-        frame_col, sensor_col, cam = frame_col[order], sensor_col[order], cam[order]
-        res = None if res is None else res[order]
-    acc = _PointSchur(n, Q, intr, damping, res is not None)
-    acc.add(Lo, Jpt, image, frame_col, sensor_col, cam, point, res)
-    return acc.finish()
-
-
 def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np.ndarray]:
     """Ceres' robust loss of squared residual norms `sq` (O,) px^2: (rho(sq), rho'(sq))."""
     if cfg.loss == "trivial":
@@ -521,69 +381,6 @@ def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np
                 np.where(big, np.sqrt(c2) / r, 1.0))
     root = np.sqrt(1.0 + sq / c2)          # soft_l1
     return 2.0 * c2 * (root - 1.0), 1.0 / root
-
-
-@dataclass
-class RigPrior:
-    """A-priori observations of the calibration (rig.yaml `sigma` blocks) for the Gauss-Newton
-    steps: per camera the calibrated values (`rig`, the rig handed over) and their std.
-
-    Residuals, in pixel units so that they add to the reprojection cost:
-    intrinsics ``s0 (p - p_calib) / sigma_p``; cam_from_rig rotation
-    ``s0 log(R R_calib^T) / sigma_rot`` (rad, camera frame) and translation
-    ``s0 (t - t_calib) / sigma_t`` (m). `s0` (px): the a-priori pixel sigma of the data, so that
-    ``S^-1 s0^2`` is the covariance of data and prior. `active[c]` = (intrinsics, cam_from_rig):
-    which groups still carry their prior (a flagged group can be dropped).
-    """
-    rig: object                    # Rig: the calibrated values (centre of the prior)
-    s0: float                      # px
-    active: list                   # per camera [bool intrinsics, bool cam_from_rig]
-
-    @classmethod
-    def from_rig(cls, rig, s0: float) -> "RigPrior | None":
-        """The prior of every camera with a `sigma` block; None if no camera has one."""
-        if not any(rc.sigma is not None for rc in rig.cameras):
-            return None
-        return cls(rig, float(s0), [[rc.sigma is not None] * 2 for rc in rig.cameras])
-
-    def terms(self, rig, c: int, vi: np.ndarray, rig_variable: bool):
-        """Prior residuals and Jacobians of camera `c` at the estimate `rig`:
-        (r_i (k,), J_i (k,) diagonal w.r.t. the variable intrinsics `vi`, r_p (6,), J_p (6,6)
-        w.r.t. the left perturbation [omega, v] of cam_from_rig; rows of NaN sigmas zero) or None
-        for a group without prior (or not variable)."""
-        from mvba.geometry import so3_left_jacobian_inverse, so3_log
-
-        sig = self.rig.cameras[c].sigma
-        out_i = out_p = None
-        if sig is not None and self.active[c][0] and vi.size:
-            sp = sig.params[vi]
-            w = np.where(np.isnan(sp), 0.0, self.s0 / np.where(np.isnan(sp), 1.0, sp))
-            d = np.asarray(rig.cameras[c].camera.params)[vi] - \
-                np.asarray(self.rig.cameras[c].camera.params)[vi]
-            out_i = (w * d, w)
-        if sig is not None and self.active[c][1] and rig_variable:
-            cur, ref = rig.cameras[c].cam_from_rig, self.rig.cameras[c].cam_from_rig
-            e = so3_log(cur.rotation_matrix @ ref.rotation_matrix.T)
-            t = np.asarray(cur.translation)
-            J = np.zeros((6, 6))
-            J[:3, :3] = so3_left_jacobian_inverse(e)
-            J[3:, :3] = -skew(t)       # t' = exp(omega) t + v
-            J[3:, 3:] = np.eye(3)
-            sp = np.r_[sig.rotation, sig.translation]
-            wp = np.where(np.isnan(sp), 0.0, self.s0 / np.where(np.isnan(sp), 1.0, sp))
-            r = wp * np.r_[e, t - np.asarray(ref.translation)]
-            out_p = (r, wp[:, None] * J)
-        return out_i, out_p
-
-    def cost(self, rig, lin) -> float:
-        """0.5 sum of the squared prior residuals at `rig` (the groups variable in `lin`)."""
-        total = 0.0
-        for c in range(len(rig)):
-            ti, tp = self.terms(rig, c, lin.intr[c][1], lin.sensor_col[c] >= 0)
-            for t in (ti, tp):
-                if t is not None:
-                    total += 0.5 * float(np.sum(t[0] ** 2))
-        return total
 
 
 @dataclass
@@ -701,6 +498,95 @@ class _Holds:
         return cls([np.zeros(0, int) for _ in range(C)], set())
 
 
+@dataclass
+class _Columns:
+    """Column layout of the reduced system: frame poses (6 each) first, then the variable
+    cam_from_rig blocks (6 each), then each camera's variable intrinsics."""
+    var_frames: list               # frame indices of the 6-blocks at 6 * k
+    frame_of: np.ndarray           # (F,) k of a frame's block, -1 if constant
+    sensor_col: np.ndarray         # (C,) first column of a cam_from_rig block, -1 if constant
+    intr_idx: list                 # per camera: variable param indices
+    intr_col: list                 # per camera: first column of its intrinsics
+    n: int                         # number of columns
+
+
+def _columns(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+             scale_cam: int | None, holds: _Holds) -> _Columns:
+    """The reduced system's columns: every handed-over frame but the datum, cam_from_rig of
+    the cameras other than 0, the scale camera and held ones, the variable intrinsics."""
+    C, F = len(model.rig), model.num_frames
+    var_frames = [int(f) for f in handover.frames if int(f) != datum]
+    fk = np.full(F, -1)
+    fk[var_frames] = np.arange(len(var_frames))
+    n = 6 * len(var_frames)
+    sk = np.full(C, -1)
+    if cfg.refine_cam_from_rig:
+        sens = [c for c in range(1, C) if c != scale_cam and c not in holds.sensors]
+        for j, c in enumerate(sens):
+            sk[c] = n + 6 * j
+        n += 6 * len(sens)
+    vidx = [np.setdiff1d(_variable_param_indices(cfg, rc.camera), holds.params[c])
+            for c, rc in enumerate(model.rig.cameras)]
+    ioff = []
+    for c in range(C):
+        ioff.append(n)
+        n += len(vidx[c])
+    return _Columns(var_frames, fk, sk, vidx, ioff, n)
+
+
+def _eliminate_points(model, handover: Handover, cfg: "CeresBatchConfig", cols: _Columns,
+                      gradient: bool):
+    """Linearise every used observation (`_linearize_chunk`, chunks of whole images) and
+    eliminate the points (`PointSchur`), in groups of points whose calibration part of B^T
+    stays within `_GROUP_BYTES`. Returns (S (n,n), g (n,) or None, point steps per group,
+    sum of rho(|r|^2))."""
+    C = len(model.rig)
+    n = cols.n
+    used = np.flatnonzero(handover.obs_used)
+    # camera-major, then frame: each camera and each image (frame, camera) a contiguous slice
+    used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
+    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
+    px = model.obs_pixel[used]
+    var_pts = handover.points
+    Tq = np.concatenate([_point_tangents(model, handover, var_pts), np.eye(3)[None]])
+    pq = np.full(len(model.points), -1)
+    pq[var_pts] = np.arange(len(var_pts))
+    Q = len(var_pts)
+    cam_R, cam_t = model.rig.cam_from_rig_arrays()
+    frame_col = np.where(cols.frame_of[of] >= 0, 6 * cols.frame_of[of], -1)
+    point = pq[op]
+    W = 12 + max([len(v) for v in cols.intr_idx] + [0])
+    intr = [(cols.intr_col[c], cols.intr_idx[c].size) for c in range(C)]
+    nf = 6 * len(cols.var_frames)
+    per = max(1, int(_GROUP_BYTES // (24 * max(n, 1))))
+    S = np.zeros((n, n))
+    g = np.zeros(n) if gradient else None
+    steps = []
+    rho_sum = 0.0
+    for q0 in range(0, max(Q, 1), per):
+        q1 = min(q0 + per, Q)
+        mine = (point >= q0) & (point < q1) | ((point < 0) if q0 == 0 else False)
+        loc = np.where(point >= 0, point - q0, -1)[mine]
+        of_g = of[mine]
+        bounds = np.searchsorted(oc[mine], np.arange(C + 1))
+        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient, nf)
+        for c in range(C):
+            for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
+                sl = np.flatnonzero(mine)[a:b]
+                rho_sum += _linearize_chunk(acc, model, c, cols.intr_idx[c], W, cam_R[c],
+                                            cam_t[c], cfg, of[sl], op[sl], px[sl],
+                                            frame_col[sl], cols.sensor_col[c], loc[a:b],
+                                            gradient, Tq[point[sl]])
+        out = acc.finish()
+        if gradient:
+            S += out[0]
+            g += out[1]
+            steps.append(out[2])
+        else:
+            S += out
+    return S, g, steps, rho_sum
+
+
 def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                scale_cam: int | None, gradient: bool = False,
                prior: RigPrior | None = None, holds: _Holds | None = None) -> _Linearization:
@@ -713,80 +599,21 @@ def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
     back-substitution of a Gauss-Newton step. `prior`: the calibration's a-priori observations
     are added to ``S``, ``g`` and the cost (`RigPrior`). Far points are variable directions
     (`_point_tangents`), as in the Ceres problem; `holds`: calibration parameters held."""
-    rig = model.rig
-    C = len(rig)
-    F = model.num_frames
-    used = np.flatnonzero(handover.obs_used)
-    # camera-major, then frame: each camera and each image (frame, camera) a contiguous slice
-    used = used[np.lexsort((model.obs_frame[used], model.obs_camera[used]))]
-    of, oc, op = model.obs_frame[used], model.obs_camera[used], model.obs_point[used]
-    px = model.obs_pixel[used]
-    var_frames = [int(f) for f in handover.frames if int(f) != datum]
-    fk = np.full(F, -1)
-    fk[var_frames] = np.arange(len(var_frames))
-    n = 6 * len(var_frames)
-    sk = np.full(C, -1)
-    holds = holds or _Holds.none(C)
-    if cfg.refine_cam_from_rig:
-        sens = [c for c in range(1, C) if c != scale_cam and c not in holds.sensors]
-        for j, c in enumerate(sens):
-            sk[c] = n + 6 * j
-        n += 6 * len(sens)
-    vidx = [np.setdiff1d(_variable_param_indices(cfg, rc.camera), holds.params[c])
-            for c, rc in enumerate(rig.cameras)]
-    ioff = []
-    for c in range(C):
-        ioff.append(n)
-        n += len(vidx[c])
-    var_pts = handover.points
-    Tq = np.concatenate([_point_tangents(model, handover, var_pts), np.eye(3)[None]])
-    pq = np.full(len(model.points), -1)
-    pq[var_pts] = np.arange(len(var_pts))
-    Q = len(var_pts)
-
-    cam_R, cam_t = rig.cam_from_rig_arrays()
-    frame_col = np.where(fk[of] >= 0, 6 * fk[of], -1)
-    point = pq[op]
-    kmax = max([len(v) for v in vidx] + [0])
-    W = 12 + kmax
-    intr = [(ioff[c], vidx[c].size) for c in range(C)]
-    # points in groups whose B^T (q, 3, n) stays within _GROUP_BYTES: each group's point part
-    # is eliminated on its own (memory; the result is the same sum)
-    per = max(1, int(_GROUP_BYTES // (24 * max(n, 1))))
-    S = np.zeros((n, n))
-    g = np.zeros(n) if gradient else None
-    steps = []
-    rho_sum = 0.0
-    for q0 in range(0, max(Q, 1), per):
-        q1 = min(q0 + per, Q)
-        mine = (point >= q0) & (point < q1) | ((point < 0) if q0 == 0 else False)
-        loc = np.where(point >= 0, point - q0, -1)[mine]
-        oc_g, of_g = oc[mine], of[mine]
-        bounds = np.searchsorted(oc_g, np.arange(C + 1))
-        acc = _PointSchur(n, q1 - q0, intr, float(cfg.covariance_damping), gradient)
-        for c in range(C):
-            for a, b in _image_chunks(of_g, bounds[c], bounds[c + 1], _CHUNK_OBS):
-                sl = np.flatnonzero(mine)[a:b]
-                rho_sum += _linearize_chunk(acc, model, c, vidx[c], W, cam_R[c], cam_t[c], cfg,
-                                            of[sl], op[sl], px[sl], frame_col[sl], sk[c],
-                                            loc[a:b], gradient, Tq[point[sl]])
-        out = acc.finish()
-        if gradient:
-            S += out[0]
-            g += out[1]
-            steps.append(out[2])
-        else:
-            S += out
+    C = len(model.rig)
+    cols = _columns(model, handover, cfg, datum, scale_cam, holds or _Holds.none(C))
+    S, g, steps, rho_sum = _eliminate_points(model, handover, cfg, cols, gradient)
     step = None
     if gradient:
         def step(dc: np.ndarray) -> np.ndarray:
             return np.concatenate([st(dc) for st in steps]) if steps else np.zeros((0, 3))
-    lin = _Linearization(S=S, var_frames=var_frames, frame_col=np.where(fk >= 0, 6 * fk, -1),
-                         sensor_col=sk, intr=[(ioff[c], vidx[c]) for c in range(C)],
-                         var_points=var_pts, cost=float(0.5 * rho_sum), g=g,
+    lin = _Linearization(S=S, var_frames=cols.var_frames,
+                         frame_col=np.where(cols.frame_of >= 0, 6 * cols.frame_of, -1),
+                         sensor_col=cols.sensor_col,
+                         intr=[(cols.intr_col[c], cols.intr_idx[c]) for c in range(C)],
+                         var_points=handover.points, cost=float(0.5 * rho_sum), g=g,
                          point_step=step)
     if prior is not None:
-        _add_prior(lin, rig, prior)
+        _add_prior(lin, model.rig, prior)
     return lin
 
 
@@ -810,73 +637,6 @@ def _add_prior(lin: _Linearization, rig, prior: RigPrior) -> None:
                 lin.g[o:o + 6] += tp[1].T @ tp[0]
             lin.prior_cost += 0.5 * float(np.sum(tp[0] ** 2))
     lin.cost += lin.prior_cost
-
-
-def trajectory_scale_gradient(model, frame_col: np.ndarray, frames) -> np.ndarray:
-    """(n,) gradient of the relative trajectory scale w.r.t. the reduced unknowns.
-
-    The scale of a block of frame sets is ``s = sqrt(mean |c_i - c_mean|^2)`` over the rig
-    centres ``c_i = -R_i^T t_i`` (world, m) of `frames` (held ones included); to first order its
-    relative change ``ds / s = sum_i (c_i - c_mean) . dc_i / sum_i |c_i - c_mean|^2`` is the
-    change of the Sim3 (Umeyama) scale against any reference the block is close to. With mvba's
-    left perturbation ``[omega, v]`` of rig_from_world, ``dc_i = -R_i^T v_i``. Entries of frames
-    without a block (``frame_col < 0``: held) are zero."""
-    frames = np.asarray(frames, dtype=int)
-    R, t = model.rig_from_world_R[frames], model.rig_from_world_t[frames]
-    c = -np.einsum("nba,nb->na", R, t)
-    d = c - c.mean(axis=0)
-    den = float(np.sum(d * d))
-    g = np.zeros(int(frame_col.max()) + 6 if np.any(frame_col >= 0) else 0)
-    if den <= 0 or g.size == 0:
-        return g
-    for k, f in enumerate(frames.tolist()):
-        o = int(frame_col[f])
-        if o >= 0:
-            g[o + 3:o + 6] = -(R[k] @ d[k]) / den     # d(ds/s)/dv_i = -R_i d_i / den
-    return g
-
-
-@dataclass
-class _Covariance:
-    """Unit-pixel-sigma covariances from a reduced normal matrix (`_covariance_from`)."""
-    pose: np.ndarray        # (F, 6, 6) of [omega, v] of rig_from_world, NaN where held
-    intrinsics: list        # per camera (P, P) (zeros on fixed entries) or None
-    cam_from_rig: list      # per camera (6, 6) of [omega, v] or None
-    scale_var: float        # variance of the relative trajectory scale (ds / s)^2
-    full: np.ndarray | None = None   # (n, n) the whole unit-sigma covariance of the reduced system
-
-
-def _covariance_from(lin: _Linearization, model, frames=None) -> _Covariance:
-    """Unit-pixel-sigma covariances from the reduced normal matrix of `lin`; the trajectory
-    scale (`trajectory_scale_gradient`) over `frames` (default: the variable ones)."""
-    try:
-        L = np.linalg.cholesky(0.5 * (lin.S + lin.S.T))
-        Linv = np.linalg.inv(L)
-        cov = Linv.T @ Linv
-    except np.linalg.LinAlgError:
-        raise EstimationError("covariance: the reduced normal matrix is not positive definite "
-                              "(a gauge freedom or degenerate block)") from None
-    pose_cov = np.full((model.num_frames, 6, 6), np.nan)
-    for f in lin.var_frames:
-        o = lin.frame_col[f]
-        pose_cov[f] = cov[o:o + 6, o:o + 6]
-    C = len(model.rig)
-    intr = [None] * C
-    rigc = [None] * C
-    for c in range(C):
-        P_ = len(model.rig.cameras[c].camera.params)
-        o, vi = lin.intr[c]
-        if vi.size:
-            full = np.zeros((P_, P_))
-            full[np.ix_(vi, vi)] = cov[o:o + vi.size, o:o + vi.size]
-            intr[c] = full
-        if lin.sensor_col[c] >= 0:
-            o = lin.sensor_col[c]
-            rigc[c] = cov[o:o + 6, o:o + 6]
-    g = trajectory_scale_gradient(model, lin.frame_col,
-                                  lin.var_frames if frames is None else frames)
-    g = np.pad(g, (0, cov.shape[0] - g.size))
-    return _Covariance(pose_cov, intr, rigc, float(g @ cov @ g), cov)
 
 
 def _residuals(model, handover: Handover) -> np.ndarray:
@@ -950,59 +710,6 @@ def reject_outliers(model, handover: Handover, k: float, min_track_length: int =
             "track_too_short": int(np.count_nonzero(short)),
             "rejected_fraction": n_out / max(used.size, 1)}
     return replace(handover, obs_used=mask, used_per_camera=per_cam), info
-
-
-def prior_tests(prior: RigPrior, rig, intr_cov: list, rig_cov: list, s0: float) -> list[dict]:
-    """Per camera and prior group: how far the batch moved each calibrated value.
-
-    `rig`: the estimate; `intr_cov` (P,P) / `rig_cov` (6,6) [omega, v] per camera: its
-    covariance of unit pixel sigma (scaled here by `s0`^2). For every parameter with a prior:
-    change ``x - x_calib`` (params' units; rotation rad as ``log(R R_calib^T)``; translation m),
-    ``change / sigma_prior``, ``change / sigma_post`` and Baarda's normalised residual of the
-    a-priori observation ``w = change / sqrt(sigma_prior^2 - sigma_post^2)`` while the prior is
-    in the adjustment (``/ sqrt(sigma_prior^2 + sigma_post^2)`` once it was dropped: then the
-    estimate is the data's alone). ``max_abs_w`` per group; None where not estimated."""
-    from mvba.geometry import so3_left_jacobian_inverse, so3_log
-
-    out = []
-    for c, ref in enumerate(prior.rig.cameras):
-        sig = ref.sigma
-        entry = {"camera": ref.name, "intrinsics": None, "cam_from_rig": None}
-        out.append(entry)
-        if sig is None:
-            continue
-        groups = []
-        if intr_cov[c] is not None:
-            d = np.asarray(rig.cameras[c].camera.params) - np.asarray(ref.camera.params)
-            vi = np.flatnonzero(np.diag(intr_cov[c]) > 0)
-            groups.append(("intrinsics", 0, [ref.camera.param_names[i] for i in vi], d[vi],
-                           sig.params[vi], np.diag(intr_cov[c])[vi]))
-        if rig_cov[c] is not None:
-            cur = rig.cameras[c].cam_from_rig
-            e = so3_log(cur.rotation_matrix @ ref.cam_from_rig.rotation_matrix.T)
-            J = np.zeros((6, 6))
-            J[:3, :3] = so3_left_jacobian_inverse(e)
-            J[3:, :3] = -skew(np.asarray(cur.translation))
-            J[3:, 3:] = np.eye(3)
-            d = np.r_[e, np.asarray(cur.translation) - np.asarray(ref.cam_from_rig.translation)]
-            groups.append(("cam_from_rig", 1, ["rx", "ry", "rz", "tx", "ty", "tz"], d,
-                           np.r_[sig.rotation, sig.translation], np.diag(J @ rig_cov[c] @ J.T)))
-        for name, g, names, d, sp, var in groups:
-            known = ~np.isnan(sp)
-            active = bool(prior.active[c][g])
-            sp_, d_ = sp[known], d[known]
-            post = s0 * np.sqrt(np.clip(var[known], 0.0, None))
-            denom = np.sqrt(np.maximum(sp_ ** 2 - post ** 2, 1e-6 * sp_ ** 2)) if active \
-                else np.sqrt(sp_ ** 2 + post ** 2)
-            w = d_ / denom
-            entry[name] = {
-                "params": [n for n, k in zip(names, known) if k],
-                "change": d_.tolist(), "sigma_prior": sp_.tolist(), "sigma_post": post.tolist(),
-                "change_over_sigma_prior": (d_ / sp_).tolist(),
-                "change_over_sigma_post": (d_ / np.maximum(post, 1e-300)).tolist(),
-                "w": w.tolist(), "max_abs_w": float(np.max(np.abs(w))) if w.size else 0.0,
-                "prior": "applied" if active else "dropped (flagged)"}
-    return out
 
 
 # ---------------------------------------------------------------------------- main entry
@@ -1369,6 +1076,59 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
             prob.drop_prior(c, g)
 
 
+def _handover_and_gauge(model, cfg: CeresBatchConfig, times: dict):
+    """(handover, datum frame, scale camera) of the model and the config (errors for an empty
+    hand-over or a datum frame not handed over)."""
+    t0 = time.perf_counter()
+    handover = to_colmap(model, cfg.handover_options())
+    times["handover_s"] = time.perf_counter() - t0
+    if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
+        raise EstimationError("no observation could be handed to COLMAP (all left out: "
+                              f"{handover.report()['observations_left_out_total']})")
+    frames = handover.frames
+    datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
+    if datum not in set(frames.tolist()):
+        raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
+                          f"(handed over: {frames.tolist()[:10]}...)")
+    return handover, datum, scale_camera_index(model.rig, cfg.scale_camera)
+
+
+def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times):
+    """(holds, determinacy report at the incremental solution): with a prior and
+    `hold_undetermined`, the parameters the data do not determine there are held."""
+    C = len(model.rig)
+    if prior is None or not cfg.hold_undetermined:
+        return _Holds.none(C), None
+    t1 = time.perf_counter()
+    with blas_threads(1):
+        lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
+        cv0 = _covariance_from(lin0, start)
+    start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
+                               cfg.determined_ratio)
+    times["determinacy_s"] = time.perf_counter() - t1
+    return _holds_from(start_report, model.rig), start_report
+
+
+def _reject_and_resolve(model, refined, handover, cfg, datum, scale_cam, prior, holds, state,
+                        log_path, log_parts, rounds):
+    """With `reject_sigma`: reject the outliers of Ceres' solution (`reject_outliers`), hand
+    over again without them and re-solve. `state` = (prob, refined, cs, lin, prior_info).
+    Returns (handover, state, rejection info, rejected (O,) bool)."""
+    rejected = np.zeros(len(model.obs_frame), bool)
+    if cfg.reject_sigma <= 0:
+        return handover, state, "none", rejected
+    floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
+    worked, reject_info = reject_outliers(refined, handover, cfg.reject_sigma,
+                                          cfg.min_track_length, floor)
+    if reject_info["rejected"]:
+        rejected = handover.obs_used & ~worked.obs_used
+        handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
+        prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
+        state = _solve_with_prior_tests(prob, prior, model, handover, cfg, datum, scale_cam,
+                                        holds, log_path, log_parts, rounds)
+    return handover, state, reject_info, rejected
+
+
 def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                     log_path=None) -> CeresBatchResult:
     """Calibrating batch BA of a SparseModel: one Ceres problem (pycolmap's adjuster plus
@@ -1382,53 +1142,25 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     cfg.validate()
     times: dict = {}
     t0 = time.perf_counter()
-    handover = to_colmap(model, cfg.handover_options())
-    times["handover_s"] = time.perf_counter() - t0
-    if len(handover.points) == 0 or sum(handover.used_per_camera) == 0:
-        raise EstimationError("no observation could be handed to COLMAP (all left out: "
-                              f"{handover.report()['observations_left_out_total']})")
+    handover, datum, scale_cam = _handover_and_gauge(model, cfg, times)
     frames = handover.frames
-    datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
-    if datum not in set(frames.tolist()):
-        raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
-                          f"(handed over: {frames.tolist()[:10]}...)")
-    scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
     # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
     start = read_back(model, handover)    # as handed over (triangulated points finite)
     s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
     prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)
-    C = len(model.rig)
-    holds, start_report = _Holds.none(C), None
-    t1 = time.perf_counter()
-    if prior is not None and cfg.hold_undetermined:
-        with blas_threads(1):
-            lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
-            cv0 = _covariance_from(lin0, start)
-        start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
-                                   cfg.determined_ratio)
-        holds = _holds_from(start_report, model.rig)
-        times["determinacy_s"] = time.perf_counter() - t1
-
+    holds, start_report = _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior,
+                                          times)
     t2 = time.perf_counter()
     log_parts: list = []
     rounds: list = []
     prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
-    prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
+    state = _solve_with_prior_tests(
         prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
-    reject_info = "none"
-    rejected = np.zeros(len(model.obs_frame), bool)
-    if cfg.reject_sigma > 0:
-        floor = cfg.reject_floor * min(rc.pixel_sigma for rc in model.rig.cameras)
-        worked, reject_info = reject_outliers(refined, handover, cfg.reject_sigma,
-                                              cfg.min_track_length, floor)
-        if reject_info["rejected"]:
-            rejected = handover.obs_used & ~worked.obs_used
-            handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
-            prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
-            prob, refined, cs, lin, prior_info = _solve_with_prior_tests(
-                prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path,
-                log_parts, rounds)
+    handover, state, reject_info, rejected = _reject_and_resolve(
+        model, state[1], handover, cfg, datum, scale_cam, prior, holds, state, log_path,
+        log_parts, rounds)
+    prob, refined, cs, lin, prior_info = state
     times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
     times["solve_s"] = time.perf_counter() - t2 - times["linearize_s"]
     prior_info["status"] = prior_status
