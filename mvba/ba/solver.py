@@ -519,28 +519,46 @@ class RayBundleAdjuster:
         f, q = self.factors, self.points
         new_ids = self._factors_of_points(pts)
         new_ids = new_ids[f.in_schur[new_ids]]
-        local = np.full(q.n, -1, np.int64)
-        local[pts] = np.arange(len(pts))
         if len(old_ids) + len(new_ids) == 0:
             return 0, 0
-        # blocks summed per (pose, point) pair (stereo rays of one keyframe share a pair)
+        sides = self._schur_sides(pts, ((old_ids, old_B, old_z, old_pts_ok),
+                                        (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
+        used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
+        touched = np.zeros(self.poses.n, bool)
+        ncols = 0
+        for b_i in range(len(bounds) - 1):
+            sel = used[bounds[b_i]:bounds[b_i + 1]]
+            ncols += self._schur_bucket(b_i, sel, side_data, col, touched)
+        return int(touched.sum()), ncols
+
+    def _schur_sides(self, pts: np.ndarray, sides_in: tuple) -> list[tuple]:
+        """Per side (old, new) of a Schur update: the (pose, point) pairs with their B blocks
+        summed (stereo rays of one keyframe share a pair): (pose ids, local point ids (index
+        into `pts`), blocks (n, 6, 3), point vectors z (len(pts), 3), point in the complement)."""
+        f, q = self.factors, self.points
+        local = np.full(q.n, -1, np.int64)
+        local[pts] = np.arange(len(pts))
         P = q.n
         sides = []
-        for sgn, ids, Bf, zz, ok in ((1.0, old_ids, old_B, old_z, old_pts_ok),
-                                     (-1.0, new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])):
+        for ids, Bf, zz, ok in sides_in:
             key = f.kf[ids] * P + f.pt[ids]
             uk, inv = np.unique(key, return_inverse=True)
-            sides.append((sgn, uk // P, local[uk % P], _scatter_sum(inv, Bf, len(uk)), zz, ok))
-        # bucket points by (first, last) pose they touch, so that each dense GEMM spans only a
-        # short window of pose rows (long-lived points get their own buckets)
-        lp = np.concatenate([sides[0][2], sides[1][2]])
-        kk = np.concatenate([sides[0][1], sides[1][1]])
+            sides.append((uk // P, local[uk % P], _scatter_sum(inv, Bf, len(uk)), zz, ok))
+        return sides
+
+    def _schur_buckets(self, npts: int, sides: list[tuple]) -> tuple:
+        """Bucket points by the (first, last) pose they touch, so that each dense GEMM spans
+        only a short window of pose rows (long-lived points get their own buckets). Returns
+        (points in bucket order, bucket bounds into it, per side (pose ids, local point ids,
+        blocks, bucket starts, z, ok) sorted by bucket, each point's column in its bucket)."""
+        lp = np.concatenate([sides[0][1], sides[1][1]])
+        kk = np.concatenate([sides[0][0], sides[1][0]])
         o = np.lexsort((kk, lp))
         lp, kk = lp[o], kk[o]
         st_ = np.flatnonzero(np.r_[True, lp[1:] != lp[:-1]])
         used = lp[st_]
-        kmin = np.zeros(len(pts), np.int64)
-        kmax = np.zeros(len(pts), np.int64)
+        kmin = np.zeros(npts, np.int64)
+        kmax = np.zeros(npts, np.int64)
         kmin[used] = kk[st_]
         kmax[used] = kk[np.r_[st_[1:], len(kk)] - 1]
         K = self.poses.n
@@ -550,48 +568,48 @@ class RayBundleAdjuster:
         used, key = used[order], key[order]
         bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
         nbk = len(bounds) - 1
-        col = np.full(len(pts), -1, np.int64)
-        bucket_of = np.full(len(pts), -1, np.int64)
+        col = np.full(npts, -1, np.int64)
+        bucket_of = np.full(npts, -1, np.int64)
         for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
             col[sel] = np.arange(len(sel))
             bucket_of[sel] = b_i
         side_data = []
-        for _sgn, pk, pl, Bp, zz, ok in sides:
+        for pk, pl, Bp, zz, ok in sides:
             bo = bucket_of[pl]
             o = np.argsort(bo, kind="stable")
             side_data.append((pk[o], pl[o], Bp[o], np.searchsorted(bo[o], np.arange(nbk + 1)),
                               zz, ok))
-        touched = np.zeros(K, bool)
-        ncols = 0
-        for b_i in range(nbk):
-            sel = used[bounds[b_i]:bounds[b_i + 1]]
-            npt = len(sel)
-            # the keyframes these points touch (rows of the GEMM; not the whole window)
-            tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]]
-                                           for sd in side_data]))
-            touched[tk] = True
-            nb = len(tk)
-            M4 = np.zeros((nb, 6, 2 * npt, 3))
-            zvec = np.zeros(2 * 3 * npt)
-            for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
-                a0, a1 = starts[b_i], starts[b_i + 1]
-                if a1 <= a0:
-                    continue
-                M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
-                zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
-                    np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
-            M = M4.reshape(6 * nb, 6 * npt)
-            Ms = M.copy()
-            Ms[:, 3 * npt:] *= -1.0
-            ncols += 3 * npt
-            # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
-            G = (Ms @ M.T).reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)
-            ii, jj = np.tril_indices(nb)
-            self._sys.add_blocks(tk[ii], tk[jj], -G[ii, jj])
-            rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
-            self._v[rows] -= Ms @ zvec
-        return int(touched.sum()), ncols
+        return used, bounds, side_data, col
+
+    def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
+                      col: np.ndarray, touched: np.ndarray) -> int:
+        """Add bucket `b_i` (points `sel`) to W and v: one dense GEMM over the keyframes its
+        points touch. Marks them in `touched`; returns the GEMM columns per side."""
+        npt = len(sel)
+        # the keyframes these points touch (rows of the GEMM; not the whole window)
+        tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]] for sd in side_data]))
+        touched[tk] = True
+        nb = len(tk)
+        M4 = np.zeros((nb, 6, 2 * npt, 3))
+        zvec = np.zeros(2 * 3 * npt)
+        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+            a0, a1 = starts[b_i], starts[b_i + 1]
+            if a1 <= a0:
+                continue
+            M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
+            zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
+                np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
+        M = M4.reshape(6 * nb, 6 * npt)
+        Ms = M.copy()
+        Ms[:, 3 * npt:] *= -1.0
+        # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
+        G = (Ms @ M.T).reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)
+        ii, jj = np.tril_indices(nb)
+        self._sys.add_blocks(tk[ii], tk[jj], -G[ii, jj])
+        rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
+        self._v[rows] -= Ms @ zvec
+        return 3 * npt
 
     # ------------------------------------------------------------------ solve
     def _system_terms(self, damping: float = 0.0):
