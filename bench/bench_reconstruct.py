@@ -169,7 +169,7 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
     starts = np.searchsorted(seq.kf[order], np.arange(K + 1))
     point = np.full(P, -1, np.int64)
     pend: list[np.ndarray] = []                 # observations of landmarks not mapped yet
-    times, rss = [], []
+    times, cpu, rss = [], [], []
     for k in range(K):
         if k == 0:
             R, t = Rt[0], tt[0]
@@ -204,16 +204,19 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
         pend = [allp[point[seq.landmark[allp]] < 0]]
         ba.add_factors(seq.kf[use], seq.cam[use], point[seq.landmark[use]], seq.ray[use],
                        opt_sigma(seq))
+        c0 = time.process_time()
         st = ba.update()
+        cpu.append(time.process_time() - c0)
         times.append(st.time_s)
         rss.append(_rss_mb())
         if progress is not None and (k + 1) % 100 == 0:   # partial results of long runs
             progress.write_text(json.dumps(dict(keyframes_done=k + 1, update_times_s=times,
-                                                rss_mb=rss, simulate_s=t_sim)))
+                                                cpu_s=cpu, rss_mb=rss, simulate_s=t_sim)))
     out = dict(keyframes=K, pattern=pattern, reidentify=reidentify, simulate_s=t_sim,
                factors=ba.num_factors, points=ba.num_points, path_length_m=seq.path_length,
                update_times_s=times, rss_mb=rss, peak_rss_mb=max(rss))
     out.update(_thirds(np.asarray(times)))
+    out.update(_cpu_and_phases(np.asarray(cpu), ba.history))
     R, t = ba.pose_estimates()
     out["ate"] = _keyframe_ate(R, t, Rt, tt)
     if dense_reference:
@@ -255,6 +258,22 @@ def _keyframe_ate(R, t, Rt, tt) -> dict:
     return dict(rmse_m=a["rmse"], percent=100 * a["rmse"] / path)
 
 
+def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
+    """CPU seconds of each update (this process only: less sensitive to the load of a shared
+    machine than wall time) and the phase split of the last third (median per phase, s)."""
+    n = len(cpu)
+    third = max(1, n // 3)
+    parts = [cpu[:third], cpu[third:2 * third], cpu[2 * third:]]
+    last = history[-(n - 2 * third):]
+    names = sorted({k for h in last for k in h.times})
+    return dict(update_cpu_s=cpu.tolist(), cpu_median_s=float(np.median(cpu)),
+                cpu_max_s=float(cpu.max()),
+                cpu_thirds_median_s=[float(np.median(p)) for p in parts],
+                cpu_thirds_max_s=[float(p.max()) for p in parts],
+                phases_last_third_median_s={k: float(np.median([h.times.get(k, 0.0)
+                                                                for h in last])) for k in names})
+
+
 def _thirds(ts: np.ndarray) -> dict:
     """Median and max update time per third of the run and the growth last / middle third."""
     n = len(ts)
@@ -277,6 +296,11 @@ def print_solver_case(c: dict) -> None:
           f"{c['path_length_m']:.0f} m, simulated in {c['simulate_s']:.0f} s")
     print("  update per third: median " + " / ".join(f"{ms(v):.1f}" for v in c["thirds_median_s"])
           + " ms, max " + " / ".join(f"{ms(v):.0f}" for v in c["thirds_max_s"]) + " ms")
+    print("  CPU time per update (this process) per third: median "
+          + " / ".join(f"{ms(v):.1f}" for v in c["cpu_thirds_median_s"]) + " ms, max "
+          + " / ".join(f"{ms(v):.0f}" for v in c["cpu_thirds_max_s"]) + " ms")
+    print("  phases, last third (median ms): " + ", ".join(
+        f"{k} {ms(v):.1f}" for k, v in c["phases_last_third_median_s"].items()))
     rows = [("update median", f"{ms(c['update_median_s']):.1f} ms",
              f"<= {ms(med_t):.0f} ms" if med_t else "information",
              med_t is None or c["update_median_s"] <= med_t),

@@ -130,10 +130,11 @@ class ProfileCholesky:
         symmetric block). Grows envelopes as needed and marks the factor out of date."""
         if len(i) == 0:
             return
-        need = np.full(self.n, np.iinfo(np.int64).max)
-        np.minimum.at(need, i, j)
-        grow = np.flatnonzero(need < self.first)
-        if len(grow):
+        out = j < self.first[i]
+        if np.any(out):
+            need = np.full(self.n, np.iinfo(np.int64).max)
+            np.minimum.at(need, i[out], j[out])
+            grow = np.flatnonzero(need < self.first)
             self._extend(grow, need[grow])
         idx = self.off[i] + j - self.first[i]
         self.W[idx] += blocks

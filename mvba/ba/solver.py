@@ -39,6 +39,7 @@ else each would tie its pose to a point position that nothing estimates any more
 """
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ from typing import Literal
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.linalg.blas import dsyrk
 
 from mvba.ba._blas import blas_threads
 from mvba.ba.index import FactorIndex
@@ -131,6 +133,15 @@ def _scatter_sum(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
         return np.zeros(shape)
     M = sp.csr_matrix((np.ones(n), (index, np.arange(n))), shape=(size, n))
     return np.asarray(M @ values.reshape(n, -1)).reshape(shape)
+
+
+@functools.lru_cache(maxsize=512)
+def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`np.tril_indices(n)`, cached (read-only)."""
+    ii, jj = np.tril_indices(n)
+    ii.flags.writeable = False
+    jj.flags.writeable = False
+    return ii, jj
 
 
 def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -584,31 +595,36 @@ class RayBundleAdjuster:
 
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
                       col: np.ndarray, touched: np.ndarray) -> int:
-        """Add bucket `b_i` (points `sel`) to W and v: one dense GEMM over the keyframes its
-        points touch. Marks them in `touched`; returns the GEMM columns per side."""
+        """Add bucket `b_i` (points `sel`) to W and v: per side a dense rank-3n update (SYRK,
+        lower triangle only) over the keyframes its points touch. Marks them in `touched`;
+        returns the GEMM columns per side."""
         npt = len(sel)
         # the keyframes these points touch (rows of the GEMM; not the whole window)
         tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]] for sd in side_data]))
         touched[tk] = True
         nb = len(tk)
-        M4 = np.zeros((nb, 6, 2 * npt, 3))
-        zvec = np.zeros(2 * 3 * npt)
+        rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
+        C = None
         for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
             a0, a1 = starts[b_i], starts[b_i + 1]
             if a1 <= a0:
                 continue
-            M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
-            zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
-                np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
-        M = M4.reshape(6 * nb, 6 * npt)
-        Ms = M.copy()
-        Ms[:, 3 * npt:] *= -1.0
-        # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
-        G = (Ms @ M.T).reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)
-        ii, jj = np.tril_indices(nb)
-        self._sys.add_blocks(tk[ii], tk[jj], -G[ii, jj])
-        rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
-        self._v[rows] -= Ms @ zvec
+            M4 = np.zeros((nb, 6, npt, 3))
+            M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]], :] = Bp[a0:a1]
+            M = M4.reshape(6 * nb, 3 * npt)
+            z = np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
+            # W = sum of point contributions B B^T: the old side removed, the new one added;
+            # v = sum B z likewise (side 0: old, side 1: new)
+            sgn = 1.0 if side else -1.0
+            C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
+                if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
+            self._v[rows] += sgn * (M @ z)
+        if C is not None:
+            C = np.tril(C)
+            C += np.tril(C, -1).T
+            ii, jj = _tril_pairs(nb)
+            self._sys.add_blocks(tk[ii], tk[jj],
+                                 C.reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)[ii, jj])
         return 3 * npt
 
     # ------------------------------------------------------------------ solve
@@ -684,8 +700,8 @@ class RayBundleAdjuster:
         fid = fid[f.in_schur[fid]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
-        s = _scatter_sum(local[f.pt[fid]],
-                         np.sum(f.B[fid] * p.dp[f.kf[fid]][:, :, None], axis=1), len(pts))
+        Btdp = (np.swapaxes(f.B[fid], 1, 2) @ p.dp[f.kf[fid]][:, :, None])[:, :, 0]
+        s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
         q.dl[pts] = dl
