@@ -595,3 +595,49 @@ def test_pose_wildfire_stops_early_and_stays_close():
     d = _quadratic_norm(approx - exact, p.H[:p.n], p.nf[:p.n])
     assert d.max() < 5e-3, d.max()
     assert not np.allclose(ex, exact, rtol=0, atol=1e-12)
+
+
+def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
+    """Forced stale-factor solves (only the trailing rows re-factorised, CG preconditioned
+    with the partly stale factor) reach the dense solution to their tolerance after random
+    update sequences (information added to old rows: the shifted-preconditioner path); a
+    direct solve after them re-factorises the stale rows and equals a full factorisation."""
+    from mvba.ba._blas import blas_threads
+    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+
+    pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0, block_cost=0.5)
+    used = 0
+    with blas_threads(1):
+        for seed in range(3):
+            rng = np.random.default_rng(10 + seed)
+            pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
+            pc.grow(3)
+            D, fixed, rhs = np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros((0, 6))
+            for step in range(50):
+                _random_profile_step(pc, rng, 40, 5)
+                n = pc.n
+                while len(D) < n:
+                    M = rng.normal(size=(6, 6))
+                    D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
+                    fixed = np.r_[fixed, False]
+                    rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
+                rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
+                fixed[0] = True
+                direct = step % 7 == 6
+                x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
+                used += pc.last_pcg_iterations > 0
+                free = np.flatnonzero(~fixed)
+                rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+                A = pc.dense(D)[np.ix_(rows, rows)]
+                ref = np.linalg.solve(A, rhs[free].reshape(-1))
+                e = x[free].reshape(-1) - ref
+                # the stopping test r^T M^-1 r estimates e^T A e up to the spread of M^-1 A
+                assert np.sqrt(e @ A @ e) <= 1e-8, (seed, step)
+                np.testing.assert_array_equal(x[fixed], 0.0)
+                if direct:      # the stale rows were re-factorised: L is a full factorisation
+                    np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
+                                               atol=1e-9 * np.abs(ref).max())
+                    Lref = np.linalg.cholesky(A)
+                    L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
+                    np.testing.assert_allclose(L, Lref, rtol=0, atol=1e-9 * np.abs(Lref).max())
+    assert used >= 60           # the stale path was taken in most of the 150 solves

@@ -24,14 +24,29 @@ Storage: block ``(i, j)``, ``first[i] <= j <= i``, at ``off[i] + j - first[i]`` 
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["ProfileCholesky"]
+__all__ = ["ProfileCholesky", "StaleFactorPCG"]
 
 B = 6   # block size (pose dimension)
+
+
+@dataclass(frozen=True)
+class StaleFactorPCG:
+    """When to solve by CG preconditioned with a partly stale factor instead of
+    re-factorising (`ProfileCholesky.solve`)."""
+    tolerance: float = 1e-3          # stop at sqrt(r^T M^-1 r) <= this: the energy norm of
+    #                                  the error sqrt(e^T A e) (sigma units of the whitened
+    #                                  system) up to the spread of the eigenvalues of M^-1 A
+    max_iterations: int = 30         # not converged: re-factorise and solve directly
+    cost_ratio: float = 2.0          # use PCG when re-factorising costs more than this times it
+    block_cost: float = 12.0         # PCG cost per envelope block in units of one block row
+    #                                  squared of the re-factorisation (~8 iterations x 4 passes
+    #                                  of 6x6 block products vs 216-flop block rows)
 
 
 class ProfileCholesky:
@@ -58,6 +73,8 @@ class ProfileCholesky:
         self.x = np.zeros((0, B))          # last solution
         self.last_refactor_rows = 0        # rows re-factorised by the last `solve`
         self.last_backsub_rows = 0         # rows back-substituted by the last `solve`
+        self.last_pcg_iterations = 0       # PCG iterations of the last `solve` (0: direct)
+        self.factored = 0                  # rows that have a factor row (stale or not)
 
     # ------------------------------------------------------------------ storage
     def _reserve(self, extra: int) -> None:
@@ -147,6 +164,7 @@ class ProfileCholesky:
         """W <- 0 (envelopes kept); the factor is out of date."""
         self.W[:self.used] = 0.0
         self.dirty = 0
+        self.factored = 0
 
     def state(self) -> tuple:
         return (self.first.copy(), self.off.copy(), self.W[:self.used].copy(), self.used,
@@ -158,6 +176,7 @@ class ProfileCholesky:
         self._reserve(0)
         self.W[:used] = W
         self.dirty = 0
+        self.factored = 0                  # L does not match the restored layout
 
     # ------------------------------------------------------------------ dense gathers
     def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None
@@ -203,8 +222,9 @@ class ProfileCholesky:
         S6[k, :, k + a - F, :] += np.where(self.fixed[a:c, None, None], np.eye(B), self.D[a:c])
         return S
 
-    def _refactor(self, j0: int) -> None:
-        """Rows j0.. of L (and of the forward solution y) from rows < j0."""
+    def _refactor(self, j0: int, shift: bool = False) -> None:
+        """Rows j0.. of L (and of the forward solution y) from rows < j0. `shift`: make a
+        chunk that is not positive definite so by a diagonal shift (preconditioner only)."""
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
@@ -222,9 +242,15 @@ class ProfileCholesky:
             try:
                 Lc = np.linalg.cholesky(C)
             except np.linalg.LinAlgError:
-                # not positive definite (a weakly constrained pose): tiny Levenberg damping
-                d = np.abs(np.diag(C)).mean() * 1e-9 + 1e-12
-                Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
+                if shift:
+                    # a preconditioner only (stale leading rows): shift to positive definite
+                    lam = float(np.linalg.eigvalsh(C)[0])
+                    d = max(-lam, 0.0) * 1.5 + np.abs(np.diag(C)).mean() * 1e-6 + 1e-12
+                    Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
+                else:
+                    # not positive definite (a weakly constrained pose): tiny Levenberg damping
+                    d = np.abs(np.diag(C)).mean() * 1e-9 + 1e-12
+                    Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
             self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
                                                check_finite=False).reshape(-1, B)
             self._scatter_L(a, c, F, np.hstack([X, Lc]) if w else Lc)
@@ -261,13 +287,17 @@ class ProfileCholesky:
         return n - c
 
     def solve(self, D: np.ndarray, rhs: np.ndarray, fixed: np.ndarray,
-              change: Callable | None = None, threshold: float = 0.0) -> np.ndarray:
+              change: Callable | None = None, threshold: float = 0.0,
+              pcg: "StaleFactorPCG | None" = None) -> np.ndarray:
         """Solve (diag(D) - W) x = rhs over the non-fixed rows; returns x (n, 6) (0 for fixed).
 
         Rows of L before the first changed row (of W, D, fixed or rhs) are reused.
         `change(rows, dx) -> (len(rows),)`: how much a row's solution moved (e.g. in sigma);
         the back substitution stops when the rows reaching further back moved <= `threshold`
-        (0: exact)."""
+        (0: exact). `pcg`: when re-factorising from the first changed row would cost more
+        than `pcg.cost_ratio` times a preconditioned CG solve, only the trailing rows are
+        re-factorised and the system is solved by CG preconditioned with the partly stale
+        factor, to `pcg.tolerance` (see `_solve_stale`); None: always the direct solve."""
         n = self.n
         D = np.asarray(D, float).reshape(n, B, B)
         rhs = np.asarray(rhs, float).reshape(n, B)
@@ -280,6 +310,13 @@ class ProfileCholesky:
                 j0 = min(j0, int(diff[0]))
         jr = np.flatnonzero((rhs != self.rhs).any(axis=1) & ~both)
         jr = int(jr[0]) if len(jr) else n
+        self.last_pcg_iterations = 0
+        if pcg is not None and j0 < n and np.array_equal(fixed, self.fixed):
+            s = self._stale_split(j0, pcg)
+            if s > j0:
+                x = self._solve_stale(s, j0, D, rhs, fixed, pcg)
+                if x is not None:
+                    return x
         self.D[:] = D
         self.fixed[:] = fixed
         self.rhs[:] = rhs
@@ -293,8 +330,122 @@ class ProfileCholesky:
             self._refactor(a0)
         self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
         self.dirty = n
+        self.factored = n
         self.last_backsub_rows = self._back_substitute(change, threshold)
         return self.x.copy()
+
+    # ------------------------------------------------------------------ stale factor + PCG
+    def _refactor_cost(self) -> np.ndarray:
+        """Suffix sums of the re-factorisation cost per row (~ its envelope length squared),
+        (n + 1,): cost[j] is the cost of re-factorising rows j..n-1."""
+        span = (np.arange(self.n) - self.first + 1).astype(float)
+        return np.r_[np.cumsum((span ** 2)[::-1])[::-1], 0.0]
+
+    def _stale_split(self, j0: int, pcg: "StaleFactorPCG") -> int:
+        """First row to re-factorise when the rows j0..s-1 are left stale (s == j0: direct).
+        The trailing rows s.. (all rows without a factor row among them) are the longest tail
+        whose re-factorisation costs at most one PCG solve's estimate."""
+        cost = self._refactor_cost()
+        envelope = float(np.sum(np.arange(self.n) - self.first + 1))
+        pcg_cost = pcg.block_cost * envelope
+        if cost[j0] <= pcg.cost_ratio * pcg_cost:
+            return j0
+        s = int(np.searchsorted(-cost, -pcg_cost))        # first row with cost[s] <= pcg_cost
+        return max(j0, min(s, self.factored))
+
+    def _solve_stale(self, s: int, j0: int, D, rhs, fixed, pcg: "StaleFactorPCG"):
+        """Re-factorise rows s.. only (rows < s keep their stale factor rows: L L^T = A except
+        in the leading block, which is the matrix of the last full factorisation there) and
+        solve A x = rhs by CG preconditioned with L L^T, from the last solution. Returns x,
+        or None when CG did not converge within `pcg.max_iterations` (then solve directly)."""
+        n = self.n
+        self.D[s:] = D[s:]
+        self.rhs[s:] = rhs[s:]
+        self.Z = None
+        self._refactor(s, shift=True)
+        self.factored = n
+        self.dirty = j0                   # rows j0..s-1 are stale: re-factorised later
+        self.last_refactor_rows = n - s
+        chunks = self._dense_chunks(D, fixed)
+        x = self.x.copy()
+        x[fixed] = 0.0
+        r = rhs - self._apply(chunks, x, D, fixed)
+        r[fixed] = 0.0
+        z = self._precondition(chunks, r, fixed)
+        p_ = z.copy()
+        rz = float(np.vdot(r, z))
+        tol2 = pcg.tolerance ** 2
+        for it in range(pcg.max_iterations + 1):
+            if rz <= tol2:
+                self.last_pcg_iterations = it
+                self.last_backsub_rows = n
+                self.x[:] = x
+                return x.copy()
+            if it == pcg.max_iterations:
+                break
+            Ap = self._apply(chunks, p_, D, fixed)
+            alpha = rz / float(np.vdot(p_, Ap))
+            x += alpha * p_
+            r -= alpha * Ap
+            z = self._precondition(chunks, r, fixed)
+            rz_new = float(np.vdot(r, z))
+            p_ = z + (rz_new / rz) * p_
+            rz = rz_new
+        self.last_pcg_iterations = pcg.max_iterations
+        return None
+
+    def _dense_chunks(self, D, fixed) -> list[tuple]:
+        """Per chunk (a, c, F): the rows a..c-1, columns F..a-1 of A = diag(D) - W, the
+        symmetric diagonal part A[a:c, a:c], and the dense factor rows L[a:c, F:c]."""
+        out = []
+        for a in range(0, self.n, self.chunk):
+            c = min(a + self.chunk, self.n)
+            F = int(self.first[a:c].min())
+            Wd = self._gather(self.W, a, c, F, fixed)
+            w = (a - F) * B
+            Cd = -Wd[:, w:]
+            Cd = np.tril(Cd) + np.tril(Cd, -1).T
+            k = np.arange(c - a)
+            C6 = Cd.reshape(c - a, B, c - a, B)
+            C6[k, :, k, :] += np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
+            out.append((a, c, F, -Wd[:, :w], Cd, self._gather(self.L, a, c, F, None)))
+        return out
+
+    @staticmethod
+    def _apply(chunks, x, D, fixed) -> np.ndarray:
+        """A x (n, 6) with A = diag(D) - W (fixed rows and columns: identity)."""
+        y = np.zeros_like(x)
+        xf = x.reshape(-1)
+        yf = y.reshape(-1)
+        for a, c, F, Aw, Cd, _ in chunks:
+            yf[a * B:c * B] += Cd @ xf[a * B:c * B]
+            if Aw.shape[1]:
+                yf[a * B:c * B] += Aw @ xf[F * B:a * B]
+                yf[F * B:a * B] += Aw.T @ xf[a * B:c * B]
+        return y
+
+    @staticmethod
+    def _precondition(chunks, r, fixed) -> np.ndarray:
+        """(L L^T)^-1 r (n, 6): forward then backward substitution over the dense chunks."""
+        n = len(r)
+        y = np.zeros(n * B)
+        rf = r.reshape(-1)
+        for a, c, F, _, _, Ld in chunks:
+            w = (a - F) * B
+            b = rf[a * B:c * B] - (Ld[:, :w] @ y[F * B:a * B] if w else 0.0)
+            y[a * B:c * B] = sla.solve_triangular(Ld[:, w:], b, lower=True, check_finite=False)
+        x = np.zeros(n * B)
+        z = np.zeros(n * B)
+        for a, c, F, _, _, Ld in reversed(chunks):
+            w = (a - F) * B
+            xc = sla.solve_triangular(Ld[:, w:], y[a * B:c * B] - z[a * B:c * B], lower=True,
+                                      trans="T", check_finite=False)
+            x[a * B:c * B] = xc
+            if w:
+                z[F * B:a * B] += Ld[:, :w].T @ xc
+        x = x.reshape(n, B)
+        x[fixed] = 0.0
+        return x
 
     # ------------------------------------------------------------------ inverse
     def inverse_envelope(self) -> None:

@@ -52,7 +52,7 @@ from scipy.linalg.blas import dsyrk
 
 from mvba.ba._blas import blas_threads
 from mvba.ba.index import FactorIndex
-from mvba.ba.profile import ProfileCholesky
+from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import null_space, se3_exp
@@ -90,6 +90,10 @@ class SolverOptions:
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
+    # incremental solves: when re-factorising from the first changed row costs more than a
+    # CG solve, re-factorise the trailing rows only and solve by CG preconditioned with the
+    # partly stale factor, to this energy-norm tolerance (sigma); 0: always the direct solve
+    pcg_tolerance: float = 1e-3
 
 
 @dataclass
@@ -107,6 +111,8 @@ class UpdateStats:
     rejected_factors: int = 0             # factors switched off (robust rejection), total
     inactive_points: int = 0              # points not constrained by their active factors, total
     iterations: int = 0                   # re-linearise + solve rounds
+    refactored_rows: int = 0              # rows of the reduced system re-factorised
+    pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
     times: dict = field(default_factory=dict)  # seconds per phase
 
     @property
@@ -620,11 +626,15 @@ class RayBundleAdjuster:
                 if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
             self._v[rows] += sgn * (M @ z)
         if C is not None:
-            C = np.tril(C)
-            C += np.tril(C, -1).T
+            # blocks (i >= j) from the lower triangle; the diagonal blocks made symmetric
             ii, jj = _tril_pairs(nb)
-            self._sys.add_blocks(tk[ii], tk[jj],
-                                 C.reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)[ii, jj])
+            # (C is in Fortran order: C.T is a C-ordered view, block (i, j) of C is block (j, i)
+            # of C.T transposed; no copy of C)
+            G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
+            d = np.flatnonzero(ii == jj)
+            Gd = np.tril(G[d])
+            G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
+            self._sys.add_blocks(tk[ii], tk[jj], G)
         return 3 * npt
 
     # ------------------------------------------------------------------ solve
@@ -684,11 +694,13 @@ class RayBundleAdjuster:
             return self._solve_poses_dense(damping)
         D, rhs = self._system_terms(damping)
         thr = 0.0 if exact else self.opt.pose_wildfire_threshold
+        pcg = None if exact or self.opt.pcg_tolerance <= 0 else \
+            StaleFactorPCG(tolerance=self.opt.pcg_tolerance)
 
         def change(rows, dx):
             return _quadratic_norm(dx, p.H[rows], p.nf[rows])
 
-        return self._sys.solve(D, rhs, p.fixed[:K], change, thr)
+        return self._sys.solve(D, rhs, p.fixed[:K], change, thr, pcg)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -788,6 +800,8 @@ class RayBundleAdjuster:
         t4 = time.perf_counter()
         # 4. solve the reduced camera system
         dp_new = self._solve_poses()
+        st.refactored_rows += self._sys.last_refactor_rows
+        st.pcg_iterations += self._sys.last_pcg_iterations
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
         change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
