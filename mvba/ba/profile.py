@@ -43,10 +43,11 @@ class StaleFactorPCG:
     #                                  the error sqrt(e^T A e) (sigma units of the whitened
     #                                  system) up to the spread of the eigenvalues of M^-1 A
     max_iterations: int = 30         # not converged: re-factorise and solve directly
-    cost_ratio: float = 2.0          # use PCG when re-factorising costs more than this times it
-    block_cost: float = 12.0         # PCG cost per envelope block in units of one block row
-    #                                  squared of the re-factorisation (~8 iterations x 4 passes
-    #                                  of 6x6 block products vs 216-flop block rows)
+    cost_ratio: float = 1.5          # use PCG when re-factorising costs more than this times it
+    block_cost: float = 80.0         # PCG cost per envelope block in units of one block row
+    #                                  squared of the re-factorisation (measured: a dense 230-
+    #                                  keyframe loop 2x faster by PCG, a 300-keyframe line
+    #                                  re-linearisation burst 0.8x; docs/incremental_ba.md)
 
 
 class ProfileCholesky:
