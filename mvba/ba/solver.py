@@ -90,9 +90,7 @@ class SolverOptions:
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
-    # incremental solves: when re-factorising from the first changed row costs more than a
-    # CG solve, re-factorise the trailing rows only and solve by CG preconditioned with the
-    # partly stale factor, to this energy-norm tolerance (sigma); 0: always the direct solve
+    # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off
     pcg_tolerance: float = 1e-3
 
 
