@@ -39,6 +39,7 @@ else each would tie its pose to a point position that nothing estimates any more
 """
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -47,10 +48,11 @@ from typing import Literal
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.linalg.blas import dsyrk
 
 from mvba.ba._blas import blas_threads
 from mvba.ba.index import FactorIndex
-from mvba.ba.profile import ProfileCholesky
+from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import null_space, se3_exp
@@ -89,6 +91,8 @@ class SolverOptions:
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
+    # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off
+    pcg_tolerance: float = 1e-3
 
 
 @dataclass
@@ -106,6 +110,8 @@ class UpdateStats:
     rejected_factors: int = 0             # factors switched off (robust rejection), total
     inactive_points: int = 0              # points not constrained by their active factors, total
     iterations: int = 0                   # re-linearise + solve rounds
+    refactored_rows: int = 0              # rows of the reduced system re-factorised
+    pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
     times: dict = field(default_factory=dict)  # seconds per phase
 
     @property
@@ -132,6 +138,15 @@ def _scatter_sum(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
         return np.zeros(shape)
     M = sp.csr_matrix((np.ones(n), (index, np.arange(n))), shape=(size, n))
     return np.asarray(M @ values.reshape(n, -1)).reshape(shape)
+
+
+@functools.lru_cache(maxsize=512)
+def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """`np.tril_indices(n)`, cached (read-only)."""
+    ii, jj = np.tril_indices(n)
+    ii.flags.writeable = False
+    jj.flags.writeable = False
+    return ii, jj
 
 
 def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -512,28 +527,46 @@ class RayBundleAdjuster:
         f, q = self.factors, self.points
         new_ids = self._factors_of_points(pts)
         new_ids = new_ids[f.in_schur[new_ids]]
-        local = np.full(q.n, -1, np.int64)
-        local[pts] = np.arange(len(pts))
         if len(old_ids) + len(new_ids) == 0:
             return 0, 0
-        # blocks summed per (pose, point) pair (stereo rays of one keyframe share a pair)
+        sides = self._schur_sides(pts, ((old_ids, old_B, old_z, old_pts_ok),
+                                        (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
+        used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
+        touched = np.zeros(self.poses.n, bool)
+        ncols = 0
+        for b_i in range(len(bounds) - 1):
+            sel = used[bounds[b_i]:bounds[b_i + 1]]
+            ncols += self._schur_bucket(b_i, sel, side_data, col, touched)
+        return int(touched.sum()), ncols
+
+    def _schur_sides(self, pts: np.ndarray, sides_in: tuple) -> list[tuple]:
+        """Per side (old, new) of a Schur update: the (pose, point) pairs with their B blocks
+        summed (stereo rays of one keyframe share a pair): (pose ids, local point ids (index
+        into `pts`), blocks (n, 6, 3), point vectors z (len(pts), 3), point in the complement)."""
+        f, q = self.factors, self.points
+        local = np.full(q.n, -1, np.int64)
+        local[pts] = np.arange(len(pts))
         P = q.n
         sides = []
-        for sgn, ids, Bf, zz, ok in ((1.0, old_ids, old_B, old_z, old_pts_ok),
-                                     (-1.0, new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])):
+        for ids, Bf, zz, ok in sides_in:
             key = f.kf[ids] * P + f.pt[ids]
             uk, inv = np.unique(key, return_inverse=True)
-            sides.append((sgn, uk // P, local[uk % P], _scatter_sum(inv, Bf, len(uk)), zz, ok))
-        # bucket points by (first, last) pose they touch, so that each dense GEMM spans only a
-        # short window of pose rows (long-lived points get their own buckets)
-        lp = np.concatenate([sides[0][2], sides[1][2]])
-        kk = np.concatenate([sides[0][1], sides[1][1]])
+            sides.append((uk // P, local[uk % P], _scatter_sum(inv, Bf, len(uk)), zz, ok))
+        return sides
+
+    def _schur_buckets(self, npts: int, sides: list[tuple]) -> tuple:
+        """Bucket points by the (first, last) pose they touch, so that each dense GEMM spans
+        only a short window of pose rows (long-lived points get their own buckets). Returns
+        (points in bucket order, bucket bounds into it, per side (pose ids, local point ids,
+        blocks, bucket starts, z, ok) sorted by bucket, each point's column in its bucket)."""
+        lp = np.concatenate([sides[0][1], sides[1][1]])
+        kk = np.concatenate([sides[0][0], sides[1][0]])
         o = np.lexsort((kk, lp))
         lp, kk = lp[o], kk[o]
         st_ = np.flatnonzero(np.r_[True, lp[1:] != lp[:-1]])
         used = lp[st_]
-        kmin = np.zeros(len(pts), np.int64)
-        kmax = np.zeros(len(pts), np.int64)
+        kmin = np.zeros(npts, np.int64)
+        kmax = np.zeros(npts, np.int64)
         kmin[used] = kk[st_]
         kmax[used] = kk[np.r_[st_[1:], len(kk)] - 1]
         K = self.poses.n
@@ -543,48 +576,57 @@ class RayBundleAdjuster:
         used, key = used[order], key[order]
         bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
         nbk = len(bounds) - 1
-        col = np.full(len(pts), -1, np.int64)
-        bucket_of = np.full(len(pts), -1, np.int64)
+        col = np.full(npts, -1, np.int64)
+        bucket_of = np.full(npts, -1, np.int64)
         for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
             col[sel] = np.arange(len(sel))
             bucket_of[sel] = b_i
         side_data = []
-        for _sgn, pk, pl, Bp, zz, ok in sides:
+        for pk, pl, Bp, zz, ok in sides:
             bo = bucket_of[pl]
             o = np.argsort(bo, kind="stable")
             side_data.append((pk[o], pl[o], Bp[o], np.searchsorted(bo[o], np.arange(nbk + 1)),
                               zz, ok))
-        touched = np.zeros(K, bool)
-        ncols = 0
-        for b_i in range(nbk):
-            sel = used[bounds[b_i]:bounds[b_i + 1]]
-            npt = len(sel)
-            # the keyframes these points touch (rows of the GEMM; not the whole window)
-            tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]]
-                                           for sd in side_data]))
-            touched[tk] = True
-            nb = len(tk)
-            M4 = np.zeros((nb, 6, 2 * npt, 3))
-            zvec = np.zeros(2 * 3 * npt)
-            for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
-                a0, a1 = starts[b_i], starts[b_i + 1]
-                if a1 <= a0:
-                    continue
-                M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]] + side * npt, :] = Bp[a0:a1]
-                zvec[side * 3 * npt:(side + 1) * 3 * npt] = \
-                    np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
-            M = M4.reshape(6 * nb, 6 * npt)
-            Ms = M.copy()
-            Ms[:, 3 * npt:] *= -1.0
-            ncols += 3 * npt
-            # W = sum of point contributions: Ms M^T = B_old B_old^T - B_new B_new^T
-            G = (Ms @ M.T).reshape(nb, 6, nb, 6).transpose(0, 2, 1, 3)
-            ii, jj = np.tril_indices(nb)
-            self._sys.add_blocks(tk[ii], tk[jj], -G[ii, jj])
-            rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
-            self._v[rows] -= Ms @ zvec
-        return int(touched.sum()), ncols
+        return used, bounds, side_data, col
+
+    def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
+                      col: np.ndarray, touched: np.ndarray) -> int:
+        """Add bucket `b_i` (points `sel`) to W and v: per side a dense rank-3n update (SYRK,
+        lower triangle only) over the keyframes its points touch. Marks them in `touched`;
+        returns the GEMM columns per side."""
+        npt = len(sel)
+        # the keyframes these points touch (rows of the GEMM; not the whole window)
+        tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]] for sd in side_data]))
+        touched[tk] = True
+        nb = len(tk)
+        rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
+        C = None
+        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+            a0, a1 = starts[b_i], starts[b_i + 1]
+            if a1 <= a0:
+                continue
+            M4 = np.zeros((nb, 6, npt, 3))
+            M4[np.searchsorted(tk, pk[a0:a1]), :, col[pl[a0:a1]], :] = Bp[a0:a1]
+            M = M4.reshape(6 * nb, 3 * npt)
+            z = np.where(ok[sel][:, None], zz[sel], 0.0).reshape(-1)
+            # W = sum of point contributions B B^T: the old side removed, the new one added;
+            # v = sum B z likewise (side 0: old, side 1: new)
+            sgn = 1.0 if side else -1.0
+            C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
+                if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
+            self._v[rows] += sgn * (M @ z)
+        if C is not None:
+            # blocks (i >= j) from the lower triangle; the diagonal blocks made symmetric
+            ii, jj = _tril_pairs(nb)
+            # (C is in Fortran order: C.T is a C-ordered view, block (i, j) of C is block (j, i)
+            # of C.T transposed; no copy of C)
+            G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
+            d = np.flatnonzero(ii == jj)
+            Gd = np.tril(G[d])
+            G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
+            self._sys.add_blocks(tk[ii], tk[jj], G)
+        return 3 * npt
 
     # ------------------------------------------------------------------ solve
     def _system_terms(self, damping: float = 0.0):
@@ -643,11 +685,13 @@ class RayBundleAdjuster:
             return self._solve_poses_dense(damping)
         D, rhs = self._system_terms(damping)
         thr = 0.0 if exact else self.opt.pose_wildfire_threshold
+        pcg = None if exact or self.opt.pcg_tolerance <= 0 else \
+            StaleFactorPCG(tolerance=self.opt.pcg_tolerance)
 
         def change(rows, dx):
             return _quadratic_norm(dx, p.H[rows], p.nf[rows])
 
-        return self._sys.solve(D, rhs, p.fixed[:K], change, thr)
+        return self._sys.solve(D, rhs, p.fixed[:K], change, thr, pcg)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -659,8 +703,8 @@ class RayBundleAdjuster:
         fid = fid[f.in_schur[fid]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
-        s = _scatter_sum(local[f.pt[fid]],
-                         np.sum(f.B[fid] * p.dp[f.kf[fid]][:, :, None], axis=1), len(pts))
+        Btdp = (np.swapaxes(f.B[fid], 1, 2) @ p.dp[f.kf[fid]][:, :, None])[:, :, 0]
+        s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
         q.dl[pts] = dl
@@ -747,6 +791,8 @@ class RayBundleAdjuster:
         t4 = time.perf_counter()
         # 4. solve the reduced camera system
         dp_new = self._solve_poses()
+        st.refactored_rows += self._sys.last_refactor_rows
+        st.pcg_iterations += self._sys.last_pcg_iterations
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
         change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
