@@ -74,6 +74,9 @@ class KLTConfig:
     # a track ends when a template quadrant alone would move this far (patch across an occluding
     # edge; 0 = off)
     split_threshold_px: float = 0.3
+    # a track ends when its template NCC falls this far below the best it had since the
+    # template was taken (a patch sliding along an occluding edge; 0 = off)
+    ncc_drop_max: float = 0.0
     # a track ended by the template tests also loses its observations of the last N frames (<=
     # outliers.long_gap)
     drop_back_frames: int = 16
@@ -93,6 +96,8 @@ class KLTConfig:
             raise ConfigError("'klt.template_px' must be 0 (off) or an odd integer >= 5")
         if self.reanchor_scale <= 1.0:
             raise ConfigError("'klt.reanchor_scale' must be > 1")
+        if not 0.0 <= self.ncc_drop_max < 2.0:
+            raise ConfigError("'klt.ncc_drop_max' must be in [0, 2) (0 = off)")
 
 
 @dataclass

@@ -47,18 +47,17 @@ from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphe
 logger = logging.getLogger(__name__)
 
 _FEATURE_KEYS = ("pts", "ids", "born", "assoc", "tried", "quality", "A", "tmpl", "tgrad",
-                 "G")
+                 "G", "peak")
 _DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int32,
            "tried": np.int32, "quality": np.float32, "A": np.float32, "tmpl": np.float32,
-           "tgrad": np.float32, "G": np.float32}
+           "tgrad": np.float32, "G": np.float32, "peak": np.float32}
 
 #: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
 _NO_CLOCK = nullcontext()
 
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
-             "msac_rejected", "slide_rejected", "new", "associated", "new_associations",
-             "epipolar_split",
-             "occupied_cells", "reanchored")
+             "ncc_drop_rejected", "msac_rejected", "slide_rejected", "new", "associated",
+             "new_associations", "epipolar_split", "occupied_cells", "reanchored")
 
 
 class CamState:
@@ -67,7 +66,8 @@ class CamState:
     Per feature: pixel `pts`, track id `ids`, frame `born`, `assoc` (bit p: associated in stereo
     pair p), `tried` (frame of the last association search), `quality`, and for the drift-free
     refinement the affine part `A` of the template warp, the normalised template `tmpl`, its
-    gradient `tgrad` and the Gauss-Newton update operator `G` (6 x K).
+    gradient `tgrad`, the Gauss-Newton update operator `G` (6 x K) and `peak`, the highest
+    template NCC since the template was taken (-1 before its first refinement).
     """
 
     def __init__(self, K: int):
@@ -81,6 +81,7 @@ class CamState:
         self.tmpl = np.zeros((0, K), np.float32)
         self.tgrad = np.zeros((0, K, 2), np.float32)
         self.G = np.zeros((0, 6, K), np.float32)
+        self.peak = np.zeros(0, np.float32)
         self.prev: np.ndarray | None = None   # last good image (uint8)
         self.gap = 0                          # consecutive missing/dark frames
         self.last_detect = -(10 ** 9)         # frame of the last detection
@@ -94,9 +95,12 @@ class CamState:
             setattr(self, k, getattr(self, k)[mask])
 
     def append(self, **cols) -> None:
+        """Add features: one array per `_FEATURE_KEYS` entry (`peak` may be left out: -1)."""
+        n = len(cols["pts"])
         for k in _FEATURE_KEYS:
             old = getattr(self, k)
-            setattr(self, k, np.concatenate([old, np.asarray(cols[k], _DTYPES[k]).reshape(
+            v = cols[k] if k in cols or k != "peak" else np.full(n, -1.0)
+            setattr(self, k, np.concatenate([old, np.asarray(v, _DTYPES[k]).reshape(
                 (-1,) + old.shape[1:])]))
 
     def clear(self) -> None:
@@ -244,7 +248,7 @@ class RigTracker:
             K = len(self.offs)
             tmpl, grad, G = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, K))
         return {"A": np.broadcast_to(np.eye(2), (n, 2, 2)), "tmpl": tmpl, "tgrad": grad,
-                "G": G}
+                "G": G, "peak": np.full(n, -1.0)}
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -388,6 +392,11 @@ class RigTracker:
             split = fine & (qs > kc.split_threshold_px)
             stats["split_rejected"][c] = int(split.sum())
             fine &= ~split
+        if kc.ncc_drop_max > 0:
+            st.peak = np.maximum(st.peak, np.where(fine, ncc, -1.0)).astype(np.float32)
+            drop = fine & (st.peak - ncc > kc.ncc_drop_max)
+            stats["ncc_drop_rejected"][c] = int(drop.sum())
+            fine &= ~drop
         st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
         st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
         st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
@@ -455,13 +464,28 @@ class RigTracker:
 
         Returns this frame's statistics: `status` (C,) and every `STAT_KEYS` entry (C,).
         """
-        cfg = self.cfg
         C = self.C
         stats = {k: [0] * C for k in STAT_KEYS}
         stats["status"] = [FRAME_OK] * C
         stats["image_check"] = ["ok"] * C
         stats["model"] = ["-"] * C
-        oc = cfg.outliers
+        checks, mid = self._due_checks(t)
+        rays_now: list = [None] * C
+        fimg: list = [None] * C
+        self._map(lambda c: self._track_camera(c, t, images[c], checks, mid, stats, fimg,
+                                               rays_now), range(C))
+        ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
+        self._split_off_curve(ok_cam, rays_now, stats)
+        self._detect(t, images, fimg, ok_cam, rays_now, stats)
+        if self.cfg.association.enabled and self.pairs:
+            self._associate_pairs(t, fimg, ok_cam, rays_now, stats)
+        self._record(t, images, ok_cam, rays_now, stats)
+        return stats
+
+    def _due_checks(self, t: int) -> tuple[list, FrameObs | None]:
+        """The window entries the ray checks of frame `t` use: (two-view references, middle
+        frame of the three-view test or None)."""
+        oc = self.cfg.outliers
         K, L = oc.frame_gap, oc.long_gap
         long_now = t % oc.long_every == 0 and L > K and self._entry(t - L) is not None
         short_now = t % oc.short_every == 0 and not (long_now and oc.three_view)
@@ -471,47 +495,49 @@ class RigTracker:
         checks = [r for r in checks if r is not None]
         # with three_view the long check is the three-view test (its two-view parts included)
         mid = self._entry(t - L // 2) if (long_now and oc.three_view and L >= 2) else None
-        rays_now: list = [None] * C
-        fimg: list = [None] * C
+        return checks, mid
 
-        def track_camera(c: int) -> None:
-            img = images[c]
-            small = None
-            if img is not None:
-                fimg[c] = img.astype(np.float32)
-                small = cv2.resize(fimg[c], (img.shape[1] // 4, img.shape[0] // 4),
-                                   interpolation=cv2.INTER_AREA)
-            status, stats["image_check"][c] = self._image_status(c, img, fimg[c], small)
-            stats["status"][c] = status
-            st = self.state[c]
-            if status != FRAME_OK:
-                st.gap += 1
-                if st.gap > cfg.klt.max_gap_frames and (len(st) or st.prev is not None):
-                    st.clear()
-                return
-            st.gap = 0
-            self._update_mask(c, img, small)
-            if st.prev is None:
+    def _track_camera(self, c: int, t: int, img, checks: list, mid, stats: dict, fimg: list,
+                      rays_now: list) -> None:
+        """Camera c's image check, KLT, refinement, rays and ray checks of frame t (fills
+        `fimg[c]`, the float image, and `rays_now[c]`, the rays of its surviving features)."""
+        cfg = self.cfg
+        small = None
+        if img is not None:
+            fimg[c] = img.astype(np.float32)
+            small = cv2.resize(fimg[c], (img.shape[1] // 4, img.shape[0] // 4),
+                               interpolation=cv2.INTER_AREA)
+        status, stats["image_check"][c] = self._image_status(c, img, fimg[c], small)
+        stats["status"][c] = status
+        st = self.state[c]
+        if status != FRAME_OK:
+            st.gap += 1
+            if st.gap > cfg.klt.max_gap_frames and (len(st) or st.prev is not None):
                 st.clear()
-            elif len(st):
-                with self._clock(c, "klt"):
-                    good = self._klt_step(c, img, stats)
-                if cfg.klt.template_px and t % cfg.klt.template_every == 0:
-                    with self._clock(c, "refine"):
-                        self._refine_step(c, t, fimg[c], stats, good)
-                else:
-                    st.keep(good)
-                stats["tracked"][c] = len(st)
-            with self._clock(c, "rays"):
-                rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
-                    np.zeros((0, 3))
-            with self._clock(c, "checks"):
-                rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
+            return
+        st.gap = 0
+        self._update_mask(c, img, small)
+        if st.prev is None:
+            st.clear()
+        elif len(st):
+            with self._clock(c, "klt"):
+                good = self._klt_step(c, img, stats)
+            if cfg.klt.template_px and t % cfg.klt.template_every == 0:
+                with self._clock(c, "refine"):
+                    self._refine_step(c, t, fimg[c], stats, good)
+            else:
+                st.keep(good)
+            stats["tracked"][c] = len(st)
+        with self._clock(c, "rays"):
+            rays = self.cameras[c].unproject(st.pts.astype(np.float64)) if len(st) else \
+                np.zeros((0, 3))
+        with self._clock(c, "checks"):
+            rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
 
-        self._map(track_camera, range(C))
-        ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
-
-        # associated features drifting off the calibrated epipolar curve are split
+    def _split_off_curve(self, ok_cam: list, rays_now: list, stats: dict) -> None:
+        """Associated features drifting off the calibrated epipolar curve are split (the
+        younger feature of the pair ends)."""
+        cfg = self.cfg
         for p, (a, b) in enumerate(self.pairs):
             if not (ok_cam[a] and ok_cam[b]) or not cfg.association.enabled:
                 continue
@@ -534,12 +560,15 @@ class RigTracker:
                         rays_now[cam] = rays_now[cam][~rows]
                         st.keep(~rows)
 
-        # detection in under-populated cells (threads detect; ids are allocated in camera order)
+    def _detect(self, t: int, images: list, fimg: list, ok_cam: list, rays_now: list,
+                stats: dict) -> None:
+        """Detection in under-populated cells (threads detect; ids are allocated in camera
+        order)."""
         def detect_camera(c: int):
             st = self.state[c]
             if not ok_cam[c]:
                 return None
-            d = cfg.detect
+            d = self.cfg.detect
             due = (t - st.last_detect >= d.redetect_every or
                    len(st) < d.redetect_below * st.count_after_detect or st.prev is None)
             if not due:
@@ -548,7 +577,7 @@ class RigTracker:
                 return detect_bucketed(images[c], self.masks[c], st.pts, self.grids[c], d,
                                        self.budgets[c])
 
-        for c, new in enumerate(self._map(detect_camera, range(C))):
+        for c, new in enumerate(self._map(detect_camera, range(self.C))):
             if new is None:
                 continue
             st = self.state[c]
@@ -563,26 +592,31 @@ class RigTracker:
             st.last_detect = t
             st.count_after_detect = len(st)
 
-        # stereo association; pairs without a common camera run in parallel (rounds)
-        if cfg.association.enabled and self.pairs:
-            def associate(p: int) -> list[tuple[int, int, int]]:
-                a, b = self.pairs[p]
-                if not (ok_cam[a] and ok_cam[b]):
-                    return []
-                with self._clock(a, "associate"):
-                    return [(src, dst, self._associate(t, p, src, dst, geo, fimg, rays_now))
-                            for src, dst, geo in ((a, b, self.geo[p]),
-                                                  (b, a, self.geo[p].inverse()))]
+    def _associate_pairs(self, t: int, fimg: list, ok_cam: list, rays_now: list,
+                         stats: dict) -> None:
+        """Stereo association; pairs without a common camera run in parallel (rounds)."""
+        def associate(p: int) -> list[tuple[int, int, int]]:
+            a, b = self.pairs[p]
+            if not (ok_cam[a] and ok_cam[b]):
+                return []
+            with self._clock(a, "associate"):
+                return [(src, dst, self._associate(t, p, src, dst, geo, fimg, rays_now))
+                        for src, dst, geo in ((a, b, self.geo[p]),
+                                              (b, a, self.geo[p].inverse()))]
 
-            for rnd in self._pair_rounds:
-                for done in self._map(associate, rnd):
-                    for src, dst, made in done:
-                        stats["new_associations"][src] += made
-                        stats["new_associations"][dst] += made
+        for rnd in self._pair_rounds:
+            for done in self._map(associate, rnd):
+                for src, dst, made in done:
+                    stats["new_associations"][src] += made
+                    stats["new_associations"][dst] += made
 
-        # record this frame, commit what is older than the look-back window
+    def _record(self, t: int, images: list, ok_cam: list, rays_now: list,
+                stats: dict) -> None:
+        """Record frame t's observations in the window; commit what is older than the
+        look-back window."""
+        oc = self.cfg.outliers
         obs = FrameObs(t, [], [], [], [])
-        for c in range(C):
+        for c in range(self.C):
             st = self.state[c]
             if ok_cam[c] and len(st):
                 order = np.argsort(st.ids, kind="stable")
@@ -603,10 +637,10 @@ class RigTracker:
                     cells = np.unique(self.grids[c].cell_of(st.pts))
                     stats["occupied_cells"][c] = int(len(cells))
         self.window.append(obs)
+        K, L = oc.frame_gap, oc.long_gap
         keep_back = max(K, L if oc.long_gap > K else K)
         while self.window and self.window[0].frame <= t - keep_back:
             self._commit(self.window.popleft())
-        return stats
 
     def _entry(self, frame: int) -> FrameObs | None:
         """The window's observations of `frame` (None if not held)."""
