@@ -26,8 +26,9 @@ klt:  # frame-to-frame tracking
   template_min_ncc: 0.8  # a track whose patch no longer matches its template (NCC) ends
   template_max_shift_px: 1.5  # ... or whose refinement moves it further from the KLT result
   reanchor_scale: 1.6  # the template is re-taken when its affine scale leaves [1/s, s]
-  split_threshold_px: 0.3  # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
-  ncc_drop_max: 0.0  # a track ends when its template NCC falls this far below the best it had since the template was taken (a patch sliding along an occluding edge; 0 = off)
+  split_threshold_px: 0.35  # a track ends when a template quadrant alone would move this far (patch across an occluding edge; 0 = off)
+  ncc_drop_max: 0.03  # a track ends when its template NCC falls this far below the best it had since the template was taken (a patch sliding along an occluding edge; 0 = off) ...
+  ncc_drop_split_px: 0.2  # ... while a template quadrant alone would move more than this (px)
   drop_back_frames: 16  # a track ended by the template tests also loses its observations of the last N frames (<= outliers.long_gap)
   max_gap_frames: 2  # missing/dark frames a camera may skip and keep its tracks
 outliers:  # ray-based MSAC rejection

@@ -432,3 +432,43 @@ def test_streaming_writer_on_a_full_disk_raises_disk_full_and_leaves_nothing(tmp
     with pytest.raises(DiskFullError, match="disk full while writing .*tracks.npz"):
         write_tracks_streaming(out, [chunk], ["a"], ["000000"], np.zeros(1), "fp")
     assert list(tmp_path.iterdir()) == []                      # no tracks.npz, no temp file
+
+
+
+def test_sliding_patch_loses_ncc_and_quadrant_agreement_over_frames():
+    """A corner 2 px right of a box edge, on a background that slides behind the box: its
+    patch lags behind the background (it slides relative to the point its centre saw), its
+    template NCC falls below its best while a quadrant disagrees, and the NCC-drop test
+    (`klt.ncc_drop_max` with `ncc_drop_split_px`) ends it, which the quadrant test alone
+    (`split_threshold_px`) does not; one surface under the same motion never fires."""
+    import cv2
+
+    bg, fg = _textured(1), _textured(2) * 0.3 + 90
+    offs = template_offsets(11)
+    quads = quadrant_masks(offs)
+    kc = TrackConfig().klt
+
+    def scene(bg_shift, box):
+        M = np.float32([[1, 0, bg_shift], [0, 1, 0]])
+        img = cv2.warpAffine(bg, M, (bg.shape[1], bg.shape[0]))
+        if box:
+            img[:, :60] = fg[:, :60]                    # the box, its edge at x = 60
+        return img
+
+    pts = np.array([[62.0, 60.0]])
+    fired, split_max, error = {}, {}, {}
+    for box in (False, True):
+        tm, gr, hi, _ = make_templates(scene(0, box), pts, offs)
+        c, A, peak, fired[box], split_max[box] = pts.copy(), np.eye(2)[None], -1.0, None, 0.0
+        for k in range(1, 11):                          # the background slides 0.25 px/frame
+            c, A, ncc, resid = refine_affine(scene(0.25 * k, box), c, A, tm, hi, offs, 4,
+                                             return_residual=True)
+            qs = quadrant_shifts(gr, resid, quads).max()
+            split_max[box] = max(split_max[box], qs)
+            if peak - ncc[0] > kc.ncc_drop_max and qs > kc.ncc_drop_split_px:
+                fired[box], error[box] = k, abs(c[0, 0] - (62.0 + 0.25 * k))
+                break
+            peak = max(peak, ncc[0])
+    assert fired[False] is None and split_max[False] < 0.1
+    assert fired[True] is not None and error[True] > 0.3     # it had slid when it ended
+    assert split_max[True] < kc.split_threshold_px           # the quadrant test misses it

@@ -313,8 +313,10 @@ def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
         pytest.skip("sample_data/uav is not there")
     t = load_tracks(track(None, seq, None, tmp_path / "out"))
     r = evaluate_tracks(t, seq)
-    assert r["observations"] > 20000
-    assert r["within_tol"] >= 0.98                                 # <= 1 px of the true point
+    assert r["observations"] > 29000      # 30,303 before the NCC-drop test, 29,940 with it
+    assert r["within_tol"] >= 0.99                                 # <= 1 px of the true point
+    assert r["within_0_3px"] >= 0.95                               # issue 15's target
+    assert r["association_precision_1px"] >= 0.995
     assert 0.01 < r["median_error_px"] < 0.2
     assert r["association_precision"] >= 0.99                     # <= 2 px
     assert 0.7 <= r["association_recall"] <= 1.0

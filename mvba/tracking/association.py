@@ -167,6 +167,18 @@ def _warp_from_projections(pb: np.ndarray, h: float = 1.0) -> np.ndarray:
     return J
 
 
+@dataclass
+class _CurveSamples:
+    """The dense samples of every feature's epipolar curve in B (T samples in all, ragged:
+    feature `feat` (T,), `n` (M,) per feature starting at `start` (M,))."""
+    feat: np.ndarray
+    n: np.ndarray
+    start: np.ndarray
+    pix: np.ndarray         # (T, 2) pixel in B
+    valid: np.ndarray       # (T,) bool
+    J: np.ndarray           # (T, 2, 2) local affine map A -> B at the sample's inverse depth
+
+
 def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGeometry,
                  pix_a: np.ndarray, mask_b: np.ndarray, cfg, refine: bool = True,
                  coarse: int = 32, warp_every: int = 4) -> SearchResult:
@@ -181,9 +193,25 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     if M == 0:
         return res
     offs = patch_offsets(cfg.patch_px)
-    K = len(offs)
     ref, ref_std = _normalise(sample_bilinear(img_a, pix_a[:, None, :] + offs[None]))
-    textured = ref_std >= cfg.min_texture
+    cs = _curve_samples(cam_a, cam_b, geo, pix_a, mask_b, ref_std >= cfg.min_texture, cfg,
+                        coarse, warp_every)
+    res.samples = len(cs.feat)
+    if res.samples == 0:
+        return res
+    ncc = _score_samples(img_b, cs, ref, offs, cfg)
+    best_idx, ok = _best_per_feature(ncc, cs, cfg, res)
+    if refine and ok.any():
+        _refine_matches(img_a, img_b, pix_a, mask_b, cs, best_idx, ok, cfg, res)
+    res.ok = ok
+    return res
+
+
+def _curve_samples(cam_a, cam_b, geo: PairGeometry, pix_a: np.ndarray, mask_b: np.ndarray,
+                   textured: np.ndarray, cfg, coarse: int, warp_every: int) -> _CurveSamples:
+    """Steps 1-2 of the search: the curves sampled coarsely in inverse depth, their pixel
+    lengths, and the dense resampling every `sample_step_px` with the local warps."""
+    M = len(pix_a)
     # the features' rays and those of their 4 neighbours (local warps) in one call
     allpix = np.concatenate([pix_a, (pix_a[:, None, :] + _NEIGHBOURS).reshape(-1, 2)])
     allrays = cam_a.unproject(allpix)
@@ -215,13 +243,13 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     n = np.where(has, np.clip(np.ceil(length / cfg.sample_step_px).astype(int) + 1, 1,
                               cfg.max_samples), 0)
     T = int(n.sum())
-    res.samples = T
-    if T == 0:
-        return res
-
-    # 2. dense, ragged resampling by arc length: inverse depth of every sample
     feat = np.repeat(np.arange(M), n)
     start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    if T == 0:
+        return _CurveSamples(feat, n, start, np.zeros((0, 2)), np.zeros(0, bool),
+                             np.zeros((0, 2, 2)))
+
+    # 2. dense, ragged resampling by arc length: inverse depth of every sample
     k = np.arange(T) - start[feat]
     denom = np.maximum(n[feat] - 1, 1)
     s_t = lo[feat] + (hi - lo)[feat] * (k / denom)
@@ -237,23 +265,37 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     pix, valid = cam_b.project(Rr[feat] + rho[:, None] * geo.t_ba)
     valid &= _in_mask(mask_b, pix)
 
-    # 3. local warps (at every warp_every-th coarse sample, interpolated linearly in rho: the
-    #    warp changes slowly along the curve) and NCC of warped patches
+    # local warps at every warp_every-th coarse sample, interpolated linearly in rho (the
+    # warp changes slowly along the curve)
     seg = np.clip(np.searchsorted(rho_c[kw], rho, side="right") - 1, 0, len(kw) - 2)
     r0, r1 = rho_c[kw][seg], rho_c[kw][seg + 1]
     u = np.clip((rho - r0) / np.where(r1 > r0, r1 - r0, 1.0), 0.0, 1.0)
     J = Jw[feat, seg] * (1 - u)[:, None, None] + Jw[feat, seg + 1] * u[:, None, None]
     J = np.where(np.isfinite(J), J, 0.0)
+    return _CurveSamples(feat, n, start, pix, valid, J)
+
+
+def _score_samples(img_b: np.ndarray, cs: _CurveSamples, ref: np.ndarray, offs: np.ndarray,
+                   cfg) -> np.ndarray:
+    """Step 3: NCC (T,) of A's normalised patches `ref` (M, K) with B's patches warped by the
+    local maps at every sample (-2 where invalid or textureless)."""
+    K = len(offs)
     # sampling maps (T, K) = [J | pix] [offset; 1] (one GEMM per coordinate, float32)
     B = np.concatenate([offs.T, np.ones((1, K))]).astype(np.float32)        # (3, K)
-    pfin = np.where(np.isfinite(pix), pix, -1e4)
-    mx = np.concatenate([J[:, 0], pfin[:, :1]], axis=1).astype(np.float32) @ B
-    my = np.concatenate([J[:, 1], pfin[:, 1:]], axis=1).astype(np.float32) @ B
+    pfin = np.where(np.isfinite(cs.pix), cs.pix, -1e4)
+    mx = np.concatenate([cs.J[:, 0], pfin[:, :1]], axis=1).astype(np.float32) @ B
+    my = np.concatenate([cs.J[:, 1], pfin[:, 1:]], axis=1).astype(np.float32) @ B
     cand, cand_std = _normalise(_sample_maps(img_b, mx, my))
-    ncc = (cand * ref[feat]).sum(axis=1)
-    ncc = np.where(valid & (cand_std >= 0.5 * cfg.min_texture), ncc, -2.0)
+    ncc = (cand * ref[cs.feat]).sum(axis=1)
+    return np.where(cs.valid & (cand_std >= 0.5 * cfg.min_texture), ncc, -2.0)
 
-    # 4. best and second best per feature (ragged)
+
+def _best_per_feature(ncc: np.ndarray, cs: _CurveSamples, cfg, res: SearchResult
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Step 4: best and second best sample per feature (ragged); fills `res` (ncc, second,
+    pixel, warp) and returns (index of the best sample (M,), match found (M,) bool)."""
+    n, start, feat, pix = cs.n, cs.start, cs.feat, cs.pix
+    T = len(feat)
     order = np.lexsort((-ncc, feat))
     safe_start = np.minimum(start, T - 1)
     best_idx = np.where(n > 0, order[safe_start], 0)
@@ -266,22 +308,27 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     res.ncc[:] = best
     res.second[:] = second
     res.pixel[:] = np.where(ok[:, None], pix[best_idx], np.nan)
-    res.warp[:] = np.where((n > 0)[:, None, None], J[best_idx], np.eye(2))
-    if refine and ok.any():
-        idx = np.flatnonzero(ok)
-        offs_r = template_offsets(cfg.refine_px)
-        tm, gr, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
-        start_px = pix[best_idx[idx]]
-        p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, J[best_idx[idx]], tm, hi,
-                                              offs_r, iterations=10)
-        good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
-                & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
-        res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)
-        res.ncc[idx] = np.where(good, ncc_ref, res.ncc[idx])
-        res.warp[idx] = np.where(good[:, None, None], A_ref, res.warp[idx])
-        ok[idx] &= good
-    res.ok = ok
-    return res
+    res.warp[:] = np.where((n > 0)[:, None, None], cs.J[best_idx], np.eye(2))
+    return best_idx, ok
+
+
+def _refine_matches(img_a: np.ndarray, img_b: np.ndarray, pix_a: np.ndarray,
+                    mask_b: np.ndarray, cs: _CurveSamples, best_idx: np.ndarray,
+                    ok: np.ndarray, cfg, res: SearchResult) -> None:
+    """Sub-pixel step: affine inverse-compositional alignment of A's `refine_px` patch in B
+    from the best sample and its warp; updates `res` and `ok` (in place) of the matches."""
+    idx = np.flatnonzero(ok)
+    offs_r = template_offsets(cfg.refine_px)
+    tm, _, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
+    start_px = cs.pix[best_idx[idx]]
+    p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, cs.J[best_idx[idx]], tm, hi, offs_r,
+                                          iterations=10)
+    good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
+            & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
+    res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)
+    res.ncc[idx] = np.where(good, ncc_ref, res.ncc[idx])
+    res.warp[idx] = np.where(good[:, None, None], A_ref, res.warp[idx])
+    ok[idx] &= good
 
 
 @dataclass

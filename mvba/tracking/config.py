@@ -73,10 +73,12 @@ class KLTConfig:
     reanchor_scale: float = 1.6
     # a track ends when a template quadrant alone would move this far (patch across an occluding
     # edge; 0 = off)
-    split_threshold_px: float = 0.3
+    split_threshold_px: float = 0.35
     # a track ends when its template NCC falls this far below the best it had since the
-    # template was taken (a patch sliding along an occluding edge; 0 = off)
-    ncc_drop_max: float = 0.0
+    # template was taken (a patch sliding along an occluding edge; 0 = off) ...
+    ncc_drop_max: float = 0.03
+    # ... while a template quadrant alone would move more than this (px)
+    ncc_drop_split_px: float = 0.2
     # a track ended by the template tests also loses its observations of the last N frames (<=
     # outliers.long_gap)
     drop_back_frames: int = 16

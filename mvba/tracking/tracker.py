@@ -385,16 +385,19 @@ class RigTracker:
                 & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
         stats["drift_rejected"][c] = int((good & ~fine).sum())
         fine &= good
-        if kc.split_threshold_px > 0:
+        if kc.split_threshold_px > 0 or kc.ncc_drop_max > 0:
             qs = quadrant_shifts(st.tgrad, resid, self.quads).max(axis=1)
             if self.debug_hook is not None:
                 self.debug_hook("split", t, c, st.ids, qs)
+        if kc.split_threshold_px > 0:
             split = fine & (qs > kc.split_threshold_px)
             stats["split_rejected"][c] = int(split.sum())
             fine &= ~split
         if kc.ncc_drop_max > 0:
+            # sliding at an occluding edge: the NCC falls from its best AND the quadrants
+            # disagree (either alone is common on good tracks: perspective, light, noise)
             st.peak = np.maximum(st.peak, np.where(fine, ncc, -1.0)).astype(np.float32)
-            drop = fine & (st.peak - ncc > kc.ncc_drop_max)
+            drop = fine & (st.peak - ncc > kc.ncc_drop_max) & (qs > kc.ncc_drop_split_px)
             stats["ncc_drop_rejected"][c] = int(drop.sum())
             fine &= ~drop
         st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
