@@ -147,47 +147,9 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
     assoc_rows = firsts[tracks.camera[firsts] != first_cam]
     a_err = err[assoc_rows]
 
-    # recall over stereo pairs, both directions, sampled
-    rng = np.random.default_rng(seed)
-    masks = [fov_mask(c.camera, erosion_px) for c in rig.cameras]
-    rec_hit, rec_tot, rec_inf_hit, rec_inf_tot = 0, 0, 0, 0
-    frame_cam = tracks.frame.astype(np.int64) * 64 + tracks.camera
-    obs_key = set()
-    if len(tracks):
-        obs_key = np.unique(tracks.track_id * (64 * (int(tracks.frame.max()) + 1)) + frame_cam)
-    for a, b in rig.stereo_pairs:
-        for src, dst in ((a, b), (b, a)):
-            rows = np.flatnonzero(tracks.camera == src)
-            if len(rows) > max_recall_samples:
-                rows = np.sort(rng.choice(rows, max_recall_samples, replace=False))
-            if not len(rows):
-                continue
-            dst_cam = np.full(len(rows), dst)
-            p, v, _ = project_points(Xobs[rows], tracks.frame[rows], dst_cam, rig, Rw, tw)
-            v &= in_mask(masks[dst], p)
-            cand = rows[v]
-            vis = visible_from(Xobs[cand], tracks.frame[cand], np.full(len(cand), dst), rig,
-                               Rw, tw, world)
-            cand = cand[vis]
-            want = tracks.track_id[cand] * (64 * (int(tracks.frame.max()) + 1)) + \
-                tracks.frame[cand].astype(np.int64) * 64 + dst
-            hit = np.isin(want, obs_key)
-            rec_hit += int(hit.sum())
-            rec_tot += len(cand)
-            rec_inf_hit += int(hit[inf_obs[cand]].sum())
-            rec_inf_tot += int(inf_obs[cand].sum())
-
-    per_track = np.bincount(np.searchsorted(uid, tracks.track_id), minlength=len(uid))
-    per_cam_track = np.diff(np.r_[0, np.flatnonzero(np.r_[k[1:] != k[:-1], True]) + 1]) \
-        if len(k) else np.zeros(0)
-    span = np.zeros(len(uid))
-    if len(uid):
-        idx = np.searchsorted(uid, tracks.track_id)
-        lo = np.full(len(uid), np.iinfo(np.int64).max)
-        hi = np.full(len(uid), -1)
-        np.minimum.at(lo, idx, tracks.frame)
-        np.maximum.at(hi, idx, tracks.frame)
-        span = hi - lo + 1
+    rec_hit, rec_tot, rec_inf_hit, rec_inf_tot = _association_recall(
+        tracks, Xobs, inf_obs, rig, Rw, tw, world, erosion_px, max_recall_samples, seed)
+    per_track, per_cam_track, span = _track_lengths(tracks, uid, k)
 
     def frac(x, tol):
         return float(np.mean(x < tol)) if len(x) else float("nan")
@@ -229,6 +191,62 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
         if len(per_cam_track) else 0.0,
         "per_camera": cams,
     }
+
+
+def _association_recall(tracks, Xobs: np.ndarray, inf_obs: np.ndarray, rig: Rig, Rw, tw, world,
+                        erosion_px: int, max_recall_samples: int, seed: int
+                        ) -> tuple[int, int, int, int]:
+    """Recall over the stereo pairs, both directions, sampled: (hits, candidates, hits at
+    infinity, candidates at infinity). A candidate is an observation in A whose true point
+    `Xobs` (N, 4) is in B's usable field of view and not occluded; a hit, one whose track is
+    also observed in B at that frame."""
+    rng = np.random.default_rng(seed)
+    masks = [fov_mask(c.camera, erosion_px) for c in rig.cameras]
+    rec_hit, rec_tot, rec_inf_hit, rec_inf_tot = 0, 0, 0, 0
+    frame_cam = tracks.frame.astype(np.int64) * 64 + tracks.camera
+    obs_key = set()
+    if len(tracks):
+        obs_key = np.unique(tracks.track_id * (64 * (int(tracks.frame.max()) + 1)) + frame_cam)
+    for a, b in rig.stereo_pairs:
+        for src, dst in ((a, b), (b, a)):
+            rows = np.flatnonzero(tracks.camera == src)
+            if len(rows) > max_recall_samples:
+                rows = np.sort(rng.choice(rows, max_recall_samples, replace=False))
+            if not len(rows):
+                continue
+            dst_cam = np.full(len(rows), dst)
+            p, v, _ = project_points(Xobs[rows], tracks.frame[rows], dst_cam, rig, Rw, tw)
+            v &= in_mask(masks[dst], p)
+            cand = rows[v]
+            vis = visible_from(Xobs[cand], tracks.frame[cand], np.full(len(cand), dst), rig,
+                               Rw, tw, world)
+            cand = cand[vis]
+            want = tracks.track_id[cand] * (64 * (int(tracks.frame.max()) + 1)) + \
+                tracks.frame[cand].astype(np.int64) * 64 + dst
+            hit = np.isin(want, obs_key)
+            rec_hit += int(hit.sum())
+            rec_tot += len(cand)
+            rec_inf_hit += int(hit[inf_obs[cand]].sum())
+            rec_inf_tot += int(inf_obs[cand].sum())
+    return rec_hit, rec_tot, rec_inf_hit, rec_inf_tot
+
+
+def _track_lengths(tracks, uid: np.ndarray, k: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Observations per track (T,), per (track, camera) run of the sorted keys `k`, and frames
+    spanned per track (T,)."""
+    per_track = np.bincount(np.searchsorted(uid, tracks.track_id), minlength=len(uid))
+    per_cam_track = np.diff(np.r_[0, np.flatnonzero(np.r_[k[1:] != k[:-1], True]) + 1]) \
+        if len(k) else np.zeros(0)
+    span = np.zeros(len(uid))
+    if len(uid):
+        idx = np.searchsorted(uid, tracks.track_id)
+        lo = np.full(len(uid), np.iinfo(np.int64).max)
+        hi = np.full(len(uid), -1)
+        np.minimum.at(lo, idx, tracks.frame)
+        np.maximum.at(hi, idx, tracks.frame)
+        span = hi - lo + 1
+    return per_track, per_cam_track, span
 
 
 def _track_bias(tracks, truth_pix: np.ndarray, valid: np.ndarray, uid: np.ndarray,
