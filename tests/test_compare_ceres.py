@@ -970,10 +970,13 @@ def test_perturbed_backward_pair_reported_honestly(perturbed_flight):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 12 target not met on this 40-frame flight: "
-                   "rotations end 0.033 / 0.036 deg from the truth (a-priori weighting; with "
-                   "prior_pixel_sigma a_posteriori 0.023 / 0.028 deg); the flight's own "
-                   "minimum (rig_prior none) is 0.026 / 0.032 deg off: the tracks' correlated "
-                   "errors (docs/compare_batch.md 6d)")
+                   "rotations end 0.033 / 0.036 deg from the truth. Measured "
+                   "(docs/compare_batch.md 6e): from exact observations the batch recovers "
+                   "0.0008 deg without the prior (so solver, gauge and far points are not the "
+                   "limit) and 0.022 deg with it (at the a-priori 0.5 px the flight determines "
+                   "each axis as well as the 0.05 deg prior); from the tracks the data's own "
+                   "minimum is 0.026 / 0.032 deg off (correlated track errors; robust rejection, "
+                   "a_posteriori weighting: >= 0.015 deg)")
 def test_perturbed_backward_pair_rotation_within_a_hundredth_degree(perturbed_flight):
     for name, err in perturbed_flight["errors"].items():
         assert err["rotation_deg"] <= 0.01, (name, err)
