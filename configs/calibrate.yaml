@@ -14,6 +14,7 @@ workers: 0                     # detection threads (0: one per core)
 weighting: covariance          # ray residual whitening: covariance (2x2) or isotropic (scalar)
 loss: huber                    # robust kernel: huber, cauchy or none
 loss_scale: 3.0                # kernel width in robust std of the whitened residuals
+covariance: sandwich           # sigma of the result: sandwich (from the residuals, per corner) or white
 outlier_view_factor: 4.0       # views with RMS > factor x median RMS ...
 outlier_view_min_px: 1.0       # ... and above this many pixels are rejected
 outlier_corner_factor: 5.0     # corners with error > factor x robust std ...

@@ -286,6 +286,84 @@ def test_noisy_observations_agree_with_their_standard_deviations():
     assert np.sum(res.ray_angle_deg > 90) > 10
 
 
+def test_sandwich_covariance_equals_its_dense_definition():
+    """The sandwich covariance of the globals (board poses eliminated by the Schur complement)
+    equals H^-1 (sum_i J_i^T psi_i psi_i^T J_i) H^-1 of the full dense problem, psi_i the
+    residual scaled by (I - h_i)^-1/2 with h_i the 2x2 block of the hat matrix."""
+    import scipy.sparse as sp
+
+    ba, st, _ = _small_problem("OPENCV_FISHEYE", "covariance")
+    ba.covariance_model = "sandwich"
+    ba.loss = "huber"
+    sol = ba.adjust(st, covariance=True, max_iterations=3, threshold=1.5)
+    assert sol.covariance_model == "sandwich"
+    r, rows, cols, vals, Jb = ba.linearize(sol.state)
+    w = sol.robust_weight
+    N, G, T = len(r), ba.G, ba.T
+    Jg = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                       shape=(2 * N, G)).toarray()
+    Jbd = np.zeros((2 * N, 6 * T))
+    for k in range(2):
+        Jbd[(2 * np.arange(N) + k)[:, None], (6 * ba.obs.view)[:, None] + np.arange(6)] = Jb[:, k]
+    J = np.hstack([Jg, Jbd]).reshape(N, 2, -1)
+    H_inv = np.linalg.inv(np.einsum("n,nip,niq->pq", w, J, J))
+    h = w[:, None, None] * np.einsum("nip,pq,njq->nij", J, H_inv, J)
+    psi = np.stack([scipy_sqrtm_inv(np.eye(2) - h[i]) @ (w[i] * r[i]) for i in range(N)])
+    phi = np.einsum("nip,ni->np", J, psi)
+    dense = (H_inv @ phi.T @ phi @ H_inv)[:G, :G]
+    np.testing.assert_allclose(sol.covariance, dense, rtol=1e-6, atol=1e-12 * np.abs(dense).max())
+    np.testing.assert_allclose(sol.covariance_white, sol.variance_factor * H_inv[:G, :G],
+                               rtol=1e-6, atol=1e-12 * np.abs(H_inv).max())
+
+
+def scipy_sqrtm_inv(a: np.ndarray) -> np.ndarray:
+    ev, U = np.linalg.eigh(0.5 * (a + a.T))
+    return (U / np.sqrt(ev)) @ U.T
+
+
+def _errors_over_sigma(rim_power: float | None, draws: int) -> tuple[float, float]:
+    """Pooled RMS of (error / sigma) of every global parameter over noise draws, with the white
+    and the sandwich covariance: stereo rig, 12 board poses, the adjustment started at the
+    truth; corner noise 0.3 px, or 0.05 + 0.6 (angle / 90 deg)^p px (rim_power = p)."""
+    tg = target_from_dict(CHESS)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=12, pixel_sigma=0.0, seed=0)
+    d = syn.detections
+    ang = np.zeros(len(d.pixel))
+    for c, cam in enumerate(cams):
+        m = d.camera == c
+        ang[m] = np.degrees(np.arccos(np.clip(cam.unproject(d.pixel[m])[:, 2], -1, 1)))
+    sigma = 0.3 if rim_power is None else 0.05 + 0.6 * (ang / 90.0) ** rim_power
+    truth = RigState(list(cams), R, t, syn.rig_from_board_R, syn.rig_from_board_t)
+    zw, zs = [], []
+    for k in range(draws):
+        rng = np.random.default_rng(100 + k)
+        pix = d.pixel + rng.normal(size=d.pixel.shape) * np.reshape(sigma, (-1, 1))
+        obs = Observations(d.camera, d.frame, tg.object_points()[d.corner_id], pix)
+        ba = CalibratingBA(obs, truth, pixel_sigma=0.3, loss="none",
+                           covariance_model="sandwich")
+        sol = ba.adjust(truth.copy(), covariance=True)
+        st = sol.state
+        err = np.r_[st.cameras[0].params - cams[0].params, st.cameras[1].params - cams[1].params,
+                    so3_log(st.cam_R[1] @ R[1].T), st.cam_t[1] - t[1]]
+        zw.append(err / np.sqrt(np.diag(sol.covariance_white)))
+        zs.append(err / np.sqrt(np.diag(sol.covariance)))
+    return float(np.sqrt(np.mean(np.square(zw)))), float(np.sqrt(np.mean(np.square(zs))))
+
+
+@pytest.mark.slow
+def test_sandwich_sigma_is_honest_where_the_noise_grows_towards_the_rim():
+    """Corner noise that grows towards the image circle, where corners weigh most for the
+    relative pose and the distortion: the white covariance (one noise level, the variance
+    factor) is optimistic, the sandwich is not; with white noise both agree (8 draws each,
+    22 parameters; measured white / sandwich 1.73 / 1.08 at the rim, 0.92 / 0.92 with
+    white noise; docs/calibration.md)."""
+    white, sandwich = _errors_over_sigma(6.0, 8)
+    assert 0.8 < sandwich < 1.15 and white > 1.08 * sandwich, (white, sandwich)
+    white, sandwich = _errors_over_sigma(None, 4)
+    assert 0.7 < sandwich < 1.3 and abs(white / sandwich - 1) < 0.08, (white, sandwich)
+
+
 def test_focal_is_unbiased_over_seeds():
     """A ray residual weighted by a fixed angular sigma overestimates f by ~0.3% here; the
     covariance weighting must not (mean error over seeds well inside its standard error)."""

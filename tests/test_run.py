@@ -18,8 +18,9 @@ SAMPLE_DATA = Path(__file__).resolve().parents[1] / "sample_data"
 # Measured on sample_data/calib (23 frame sets of the ChArUco room, seed 1) and on seeds 2, 3
 # of the same config (worst camera per set; cam_from_rig of cam1..3 in cam0's frame):
 # rotation 0.0072 / 0.0029 / 0.0025 deg, translation 0.098 / 0.152 / 0.108 mm, focal 0.010 /
-# 0.013 / 0.006 %, principal point 0.018 / 0.009 / 0.009 px; errors over calibrate's own sigma,
-# RMS per set: rotation 1.96 / 1.05 / 1.06, translation 1.65 / 1.40 / 1.15. The windows hold the
+# 0.013 / 0.006 %, principal point 0.018 / 0.009 / 0.009 px; errors over calibrate's own sigma
+# (the sandwich covariance), RMS per set: rotation 1.62 / 0.89 / 0.86, translation 1.39 / 1.32 /
+# 1.15 (white covariance: 1.96 / 1.05 / 1.06, 1.65 / 1.40 / 1.15). The windows hold the
 # spread of the three sets; their upper ends are issue 3's targets where those are tighter.
 ROT_DEG = (0.0015, 0.010)            # worst camera's cam_from_cam0 rotation error
 ROT_CAM_DEG = 0.010                  # every camera
@@ -113,11 +114,12 @@ def test_mvba_run_uses_its_calibration_and_evaluates_in_camera_0(sample_run):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 12: the Ceres batch meets ATE (0.017 %) and scale "
-                   "(-0.030 %) but holds the rotations the 6-keyframe flight does not determine "
-                   "at the calibration, whose sigma is ~1.4x optimistic on the room set: "
-                   "cam1/cam2/cam3 rotation about x 2.3 / 2.4 / 4.5 sigma off the truth "
-                   "(0.0033 / 0.0045 / 0.0072 deg); remove this mark when they are within 2 "
-                   "sigma")
+                   "(-0.029 %) but holds the rotations the 6-keyframe flight does not determine "
+                   "at the calibration: cam1/cam2/cam3 about x -1.8 / +2.1 / +3.7 sigma of "
+                   "calibrate's sandwich sigma (white sigma: 2.3 / 2.4 / 4.5), 0.0033 / 0.0045 "
+                   "/ 0.0072 deg; the common tilt of camera 0 by the corners' heavy-tailed, "
+                   "rim-weighted errors, not a bias (docs/calibration.md, 'Honest sigma'); "
+                   "remove this mark when they are within 2 sigma")
 def test_mvba_run_compare_batch_meets_issue_12_targets(sample_run):
     """Issue 12's targets after compare-batch with the user's own calibration: camera-0 ATE
     <= 0.05 % of the path, scale error <= 0.2 %, refined relative rotations within 0.01 deg

@@ -113,6 +113,8 @@ class Solution:
     param_names: list[str] = field(default_factory=list)   # free global parameters
     covariance: np.ndarray | None = None                    # (G, G) of the free globals
     residual: np.ndarray | None = None                      # (N, 2) whitened ray residuals
+    covariance_model: str = "white"                         # how `covariance` was computed
+    covariance_white: np.ndarray | None = None              # (G, G) variance_factor (J^T W J)^-1
 
 
 # ---------------------------------------------------------------------------- robust loss
@@ -144,8 +146,13 @@ class CalibratingBA:
                  pixel_sigma: np.ndarray | float = 0.5, fixed: list[np.ndarray] | None = None,
                  fixed_poses: tuple[int, ...] = (), loss: str = "huber",
                  loss_scale: float = 3.0, camera_names: list[str] | None = None,
-                 weighting: str = "covariance", weight_derivative: bool = True) -> None:
+                 weighting: str = "covariance", weight_derivative: bool = True,
+                 covariance_model: str = "white") -> None:
         self.obs = obs
+        if covariance_model not in ("white", "sandwich"):
+            raise ValueError(f"covariance_model must be 'white' or 'sandwich', got "
+                             f"{covariance_model!r}")
+        self.covariance_model = covariance_model
         C = len(state.cameras)
         self.C, self.T = C, len(state.board_R)
         self.reference = reference
@@ -475,8 +482,39 @@ class CalibratingBA:
         sol = Solution(state, cost, it, converged, var, w, list(self.param_names), residual=r)
         if covariance:
             Hgg, Hgb, D, gg, gb = self._normal_equations(r, rows, cols, vals, Jb, w)
-            sol.covariance = var * self._global_inverse(Hgg, Hgb, D)
+            S_inv = self._global_inverse(Hgg, Hgb, D)
+            sol.covariance_white = var * S_inv
+            sol.covariance, sol.covariance_model = sol.covariance_white, "white"
+            if self.covariance_model == "sandwich" and self.G:
+                sol.covariance = self._sandwich(r, rows, cols, vals, Jb, w, Hgb, D, S_inv)
+                sol.covariance_model = "sandwich"
         return sol
+
+    def _sandwich(self, r, rows, cols, vals, Jb, w, Hgb, D, S_inv) -> np.ndarray:
+        """Heteroscedasticity-consistent covariance of the globals (HC2, per observation):
+        ``S^-1 (sum_i Jr_i^T psi_i psi_i^T Jr_i) S^-1`` with ``psi_i = (I - h_i)^-1/2 w_i r_i``
+        the robust residual scaled by its 2x2 leverage block ``h_i``, and ``Jr_i = Jg_i -
+        Jb_i D_t^-1 Hbg_t`` the observation's global Jacobian with its board pose eliminated
+        (``S`` the Schur complement, ``S_inv`` its inverse). Unlike ``sigma0^2 S^-1`` it does
+        not assume one noise level for every corner: corners whose errors are larger than
+        the average where they weigh most make it wider (docs/calibration.md)."""
+        N, T, G = len(r), self.T, self.G
+        rr = np.concatenate(rows) if rows else np.zeros(0, int)
+        Jg = sp.csr_matrix((np.concatenate(vals) if rows else np.zeros(0),
+                            (rr, np.concatenate(cols) if rows else np.zeros(0, int))),
+                           shape=(2 * N, G)).toarray().reshape(N, 2, G)
+        D_inv = np.linalg.pinv(D)                                           # (T, 6, 6)
+        E = D_inv @ Hgb.T.toarray().reshape(T, 6, G)                        # D^-1 Hbg
+        view = self.obs.view
+        Jr = Jg - Jb @ E[view]                                              # (N, 2, G)
+        h = (np.einsum("nip,njp->nij", Jr @ S_inv, Jr)
+             + np.einsum("nip,njp->nij", Jb @ D_inv[view], Jb)) * w[:, None, None]
+        ev, U = np.linalg.eigh(np.eye(2)[None] - 0.5 * (h + np.swapaxes(h, 1, 2)))
+        scale = np.einsum("nij,nj,nkj->nik", U, 1.0 / np.sqrt(np.clip(ev, 1e-3, None)), U)
+        psi = np.einsum("nij,nj->ni", scale, w[:, None] * r)
+        phi = np.einsum("nip,ni->np", Jr, psi)                              # (N, G)
+        cov = S_inv @ (phi.T @ phi) @ S_inv
+        return 0.5 * (cov + cov.T)
 
     def _global_inverse(self, Hgg, Hgb, D) -> np.ndarray:
         """(J^T W J)^-1 restricted to the global parameters: the inverse Schur complement."""

@@ -27,6 +27,9 @@ class CalibrationConfig:
     weighting: Literal["covariance", "isotropic"] = "covariance"  # ray residual weight (docs)
     loss: Literal["huber", "cauchy", "none"] = "huber"   # robust kernel of the adjustment
     loss_scale: float = 3.0                    # kernel width in robust std of the residuals
+    # covariance of the result: "sandwich" (per-corner heteroscedasticity-consistent, from the
+    # residuals) or "white" (variance factor x (J^T W J)^-1: one noise level for every corner)
+    covariance: Literal["sandwich", "white"] = "sandwich"
     outlier_view_factor: float = 4.0           # reject views with RMS > factor x median RMS ...
     outlier_view_min_px: float = 1.0           # ... and above this many pixels
     outlier_corner_factor: float = 5.0         # drop corners with error > factor x robust std
@@ -63,6 +66,9 @@ class CalibrationConfig:
                               f"found {self.max_ray_angle_deg}")
         if not all(isinstance(p, str) and p for p in self.extra_targets):
             raise ConfigError("'extra_targets' must be a list of target file paths")
+        if self.covariance not in ("sandwich", "white"):
+            raise ConfigError(f"'covariance' must be 'sandwich' or 'white', found "
+                              f"{self.covariance!r}")
         if not 0 < self.correlation_warning < 1:
             raise ConfigError("'correlation_warning' must lie in (0, 1)")
 

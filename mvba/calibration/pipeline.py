@@ -75,7 +75,8 @@ def _fixed_masks(cfg: CalibrationConfig, names: list[str], cams: list[CameraMode
 def _problem(o, state, ref, cfg, fixed, names, exact: bool = True) -> CalibratingBA:
     return CalibratingBA(o, state, reference=ref, pixel_sigma=cfg.pixel_sigma, fixed=fixed,
                          loss=cfg.loss, loss_scale=cfg.loss_scale, weighting=cfg.weighting,
-                         camera_names=names, weight_derivative=exact)
+                         camera_names=names, weight_derivative=exact,
+                         covariance_model=cfg.covariance)
 
 
 def _view_rms(res_px: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
@@ -450,8 +451,9 @@ def _max_ray_angle(cam: CameraModel, observed_deg: np.ndarray, requested: float 
 
 
 def _calibration_sigma(sol, name: str, cam) -> CalibrationSigma | None:
-    """rig.yaml's `sigma` block of camera `name` from the bundle's covariance (variance factor
-    applied): std of every intrinsic (params order) and of cam_from_rig's left rotation
+    """rig.yaml's `sigma` block of camera `name` from the bundle's covariance (`Solution.
+    covariance`: the sandwich or the white one, `CalibrationConfig.covariance`): std of every
+    intrinsic (params order) and of cam_from_rig's left rotation
     perturbation omega (rad) and additive translation v (m), the bundle's own tangent
     (``R <- exp(omega) R``, ``t <- t + v``). Parameters the bundle held (the reference camera's
     pose, fixed intrinsics) are unknown (NaN)."""

@@ -82,6 +82,21 @@ def board_table(result: CalibrationResult, boards: BoardSet, sd: np.ndarray,
     return out
 
 
+def covariance_summary(sol) -> dict:
+    """How the reported sigmas were computed, and their ratio to the white-noise sigmas
+    (variance factor x (J^T W J)^-1) over the free global parameters."""
+    out = {"model": sol.covariance_model}
+    if sol.covariance is None or sol.covariance_white is None or not len(sol.covariance):
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(sol.covariance) / np.diag(sol.covariance_white))
+    ratio = ratio[np.isfinite(ratio)]
+    if len(ratio):
+        out["sigma_over_white"] = {"median": float(np.median(ratio)),
+                                   "min": float(ratio.min()), "max": float(ratio.max())}
+    return out
+
+
 def build_report(result: CalibrationResult, det: Detections, target: Target,
                  cfg: CalibrationConfig, images_dir: Path | None = None) -> dict:
     """The content of calibration_report.json (see docs/calibration.md)."""
@@ -164,6 +179,7 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
             "corner_noise_px_estimate": float(cfg.pixel_sigma * math.sqrt(sol.variance_factor)),
             "robust_loss": cfg.loss,
             "downweighted_corners": int(np.sum(w < 0.999)),
+            "covariance": covariance_summary(sol),
         },
         "correlations": corr,
         "views": views,
