@@ -271,31 +271,7 @@ class CalibratingBA:
             if not self.weight_derivative:
                 self._append_block(rows, cols, vals, row0[idx], fcols, Ji)
                 continue
-            # dL/dtheta (the model has no second derivatives): central differences, h = 1e-6
-            # relative, with u moved along its analytic du/dtheta (the O(h^2) error of that
-            # cancels in the central difference); one-sided at a border of the domain.
-            p0 = np.array(cam.params, float)
-            for j, k in enumerate(free):
-                h = 1e-6 * max(abs(p0[k]), 1.0)
-                Lpm = []
-                for sgn in (1.0, -1.0):
-                    p1 = p0.copy()
-                    p1[k] += sgn * h
-                    try:
-                        cam1 = cam.with_params(p1)
-                    except ValueError:
-                        Lpm.append(None)
-                        continue
-                    u1 = u + sgn * h * du_dth[:, :, j]
-                    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
-                    Lpm.append(self._weights(cam1, u1, c))
-                if Lpm[0] is not None and Lpm[1] is not None:
-                    dL = (Lpm[0] - Lpm[1]) / (2 * h)
-                elif Lpm[0] is not None:
-                    dL = (Lpm[0] - L) / h
-                else:
-                    dL = (L - Lpm[1]) / h
-                Ji[:, :, j] += np.einsum("nij,nj->ni", dL, r)
+            self._add_weight_derivative(Ji, cam, c, u, du_dth, free, L, r)
             self._append_block(rows, cols, vals, row0[idx], fcols, Ji)
         # cam_from_rig (left perturbation in the camera frame)
         has_pose = self.pose_col[obs.camera] >= 0
@@ -325,6 +301,34 @@ class CalibratingBA:
             cols.append(np.broadcast_to(cc, rr.shape).ravel())
             vals.append(Js.ravel())
         return rw, rows, cols, vals, Jb
+
+    def _add_weight_derivative(self, Ji, cam, c, u, du_dth, free, L, r) -> None:
+        """Ji (n, 2, p) += dL/dtheta r for the free intrinsics of camera c. The model has no
+        second derivatives: central differences, h = 1e-6 relative, with u (n, 3) moved along
+        its analytic du/dtheta (n, 3, p) (the O(h^2) error of that cancels in the central
+        difference); one-sided at a border of the domain."""
+        p0 = np.array(cam.params, float)
+        for j, k in enumerate(free):
+            h = 1e-6 * max(abs(p0[k]), 1.0)
+            Lpm = []
+            for sgn in (1.0, -1.0):
+                p1 = p0.copy()
+                p1[k] += sgn * h
+                try:
+                    cam1 = cam.with_params(p1)
+                except ValueError:
+                    Lpm.append(None)
+                    continue
+                u1 = u + sgn * h * du_dth[:, :, j]
+                u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+                Lpm.append(self._weights(cam1, u1, c))
+            if Lpm[0] is not None and Lpm[1] is not None:
+                dL = (Lpm[0] - Lpm[1]) / (2 * h)
+            elif Lpm[0] is not None:
+                dL = (Lpm[0] - L) / h
+            else:
+                dL = (L - Lpm[1]) / h
+            Ji[:, :, j] += np.einsum("nij,nj->ni", dL, r)
 
     @staticmethod
     def _append_block(rows, cols, vals, row0, fcols, J):

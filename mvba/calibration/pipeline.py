@@ -108,11 +108,22 @@ def _connected(pairs_frames: dict[int, set[int]], C: int, ref: int) -> set[int]:
     return seen
 
 
-def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig,
-                         progress=None) -> CalibrationResult:
-    """Calibrate the rig from detected corners (see the module docstring)."""
-    t0 = time.perf_counter()
-    target = with_extra_targets(target, cfg.extra_targets)
+@dataclass
+class _Layout:
+    """The detections grouped for the calibration (`_layout`)."""
+    names: list[str]             # camera names
+    ref: int                     # reference camera (its frame is the rig frame)
+    symmetric: bool              # board labels must be made consistent (`_consistent_labels`)
+    obj_all: np.ndarray          # (K, 3) object points of every corner id
+    B: int                       # number of boards
+    det_board: np.ndarray        # (N,) board of every detection
+    views: dict                  # (camera, frame) -> detection rows
+    bviews: dict                 # (camera, frame * B + board) -> detection rows
+
+
+def _layout(det: Detections, target, cfg: CalibrationConfig) -> _Layout:
+    """Check the config against the detections and group the corners by view (camera, frame)
+    and by board view (camera, frame * B + board)."""
     names = det.camera_names
     C = len(names)
     for k in cfg.camera_models:
@@ -132,101 +143,98 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                           f"{'90' if target.inner_corners[0] == target.inner_corners[1] else '180'}"
                           " degrees; mvba resolves 180-degree turns of a single rectangular "
                           "board only: use different counts (e.g. 9x6 or 8x6) or a ChArUco board")
-    obj_all = target.object_points()
     bof = board_of(target)                      # several boards: board of every corner id
     B = 1 if bof is None else len(np.unique(bof))
     det_board = np.zeros(len(det.camera), int) if bof is None else bof[det.corner_id]
-    rejected: list[dict] = []
-    warnings: list[str] = []
-
-    # group corners by view (camera, frame) once, and by board view (camera, frame * B + board)
     views = _group(det.camera, det.frame, det.corner_id)
     bviews = views if B == 1 else _group(det.camera, det.frame * B + det_board, det.corner_id)
-
     for c in range(C):
         if not any(k[0] == c for k in views):
             n_img = int(det.images[c].sum())
             raise InputError(f"{names[c]}: the board ({target.describe()}) was not found in any "
                              f"of its {n_img} images; check the --target file and that the "
                              "board is visible and sharp")
+    return _Layout(names, ref, symmetric, target.object_points(), B, det_board, views, bviews)
 
-    # ------------------------------------------------------------ per-camera initialisation
-    cams: list[CameraModel] = []
-    cam_from_board_R: dict = {}
-    cam_from_board_t: dict = {}
-    init_info = {}
-    steps = range(C) if progress is None else progress(range(C), total=C,
-                                                         desc="initialise cameras")
-    for c in steps:
-        W, H = det.image_sizes[c]
-        model = cfg.model_of(names[c])
-        fr = sorted(f for (cc, f) in bviews if cc == c)      # f * B + board
-        pix = [det.pixel[bviews[(c, f)]] for f in fr]
-        objs = [obj_all[det.corner_id[bviews[(c, f)]]] for f in fr]
-        try:
-            cam, generic_rms = initial_intrinsics(model, W, H, pix, objs)
-        except EstimationError as e:
-            raise EstimationError(f"{names[c]}: intrinsics initialisation failed ({e})") from None
-        R, t, ok, _ = view_poses(cam, pix, objs)
-        for v in np.flatnonzero(~ok):
-            rejected.append({"camera": names[c], "frame": det.frame_names[fr[v] // B],
-                             **({"board": fr[v] % B} if B > 1 else {}),
-                             "stage": "initialisation", "reason": "board pose not found"})
-        keep = np.flatnonzero(ok)
-        if len(keep) == 0:
-            raise EstimationError(f"{names[c]}: no board pose could be initialised")
-        # single-camera adjustment (intrinsics + cam_from_board), with view rejection
-        vidx = list(keep)
-        fixed = _fixed_masks(cfg, [names[c]], [cam], names)
-        state = RigState([cam], np.eye(3)[None], np.zeros((1, 3)), R[keep], t[keep])
-        for rnd in range(cfg.max_rejection_rounds + 1):
-            o = Observations(
-                np.zeros(sum(len(pix[v]) for v in vidx), int),
-                np.concatenate([np.full(len(pix[v]), i) for i, v in enumerate(vidx)]),
-                np.concatenate([objs[v] for v in vidx]),
-                np.concatenate([pix[v] for v in vidx]))
-            ba = _problem(o, state, 0, cfg, fixed, [names[c]], exact=False)
-            sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
-            state = sol.state
-            rms = _view_rms(pixel_residuals(state, o), o.view, len(vidx))
-            bad, thr = _outlier_views(rms, cfg)
-            if not bad.any() or rnd == cfg.max_rejection_rounds or bad.all():
-                break
-            for i in np.flatnonzero(bad):
-                rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]] // B],
-                                 **({"board": fr[vidx[i]] % B} if B > 1 else {}),
-                                 "stage": "camera", "rms_px": float(rms[i]),
-                                 "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
-                                           f"({cfg.outlier_view_factor:g} x median)"})
-            keepi = np.flatnonzero(~bad)
-            vidx = [vidx[i] for i in keepi]
-            state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keepi],
-                             state.board_t[keepi])
-        cams.append(state.cameras[0])
-        for i, v in enumerate(vidx):
-            cam_from_board_R[(c, fr[v])] = state.board_R[i]
-            cam_from_board_t[(c, fr[v])] = state.board_t[i]
-        res = pixel_residuals(state, o)
-        init_info[names[c]] = {
-            "model": model, "generic_focal_rms_px": float(generic_rms),
-            "views": len(vidx),
+
+def _initialise_camera(c: int, det: Detections, lay: _Layout, cfg: CalibrationConfig,
+                       rejected: list[dict]) -> tuple[CameraModel, dict, dict, dict]:
+    """Camera c alone: generic intrinsics, board poses by the ray DLT, then the single-camera
+    adjustment (intrinsics + cam_from_board) with view rejection (rejected views are appended
+    to `rejected`). Returns (camera, cam_from_board R and t keyed (c, frame * B + board), the
+    initialisation summary)."""
+    names, B, obj_all, bviews = lay.names, lay.B, lay.obj_all, lay.bviews
+    W, H = det.image_sizes[c]
+    model = cfg.model_of(names[c])
+    fr = sorted(f for (cc, f) in bviews if cc == c)      # f * B + board
+    pix = [det.pixel[bviews[(c, f)]] for f in fr]
+    objs = [obj_all[det.corner_id[bviews[(c, f)]]] for f in fr]
+    try:
+        cam, generic_rms = initial_intrinsics(model, W, H, pix, objs)
+    except EstimationError as e:
+        raise EstimationError(f"{names[c]}: intrinsics initialisation failed ({e})") from None
+    R, t, ok, _ = view_poses(cam, pix, objs)
+    for v in np.flatnonzero(~ok):
+        rejected.append({"camera": names[c], "frame": det.frame_names[fr[v] // B],
+                         **({"board": fr[v] % B} if B > 1 else {}),
+                         "stage": "initialisation", "reason": "board pose not found"})
+    keep = np.flatnonzero(ok)
+    if len(keep) == 0:
+        raise EstimationError(f"{names[c]}: no board pose could be initialised")
+    vidx = list(keep)
+    fixed = _fixed_masks(cfg, [names[c]], [cam], names)
+    state = RigState([cam], np.eye(3)[None], np.zeros((1, 3)), R[keep], t[keep])
+    for rnd in range(cfg.max_rejection_rounds + 1):
+        o = Observations(
+            np.zeros(sum(len(pix[v]) for v in vidx), int),
+            np.concatenate([np.full(len(pix[v]), i) for i, v in enumerate(vidx)]),
+            np.concatenate([objs[v] for v in vidx]),
+            np.concatenate([pix[v] for v in vidx]))
+        ba = _problem(o, state, 0, cfg, fixed, [names[c]], exact=False)
+        sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
+        state = sol.state
+        rms = _view_rms(pixel_residuals(state, o), o.view, len(vidx))
+        bad, thr = _outlier_views(rms, cfg)
+        if not bad.any() or rnd == cfg.max_rejection_rounds or bad.all():
+            break
+        for i in np.flatnonzero(bad):
+            rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]] // B],
+                             **({"board": fr[vidx[i]] % B} if B > 1 else {}),
+                             "stage": "camera", "rms_px": float(rms[i]),
+                             "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
+                                       f"({cfg.outlier_view_factor:g} x median)"})
+        keepi = np.flatnonzero(~bad)
+        vidx = [vidx[i] for i in keepi]
+        state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keepi],
+                         state.board_t[keepi])
+    Rd = {(c, fr[v]): state.board_R[i] for i, v in enumerate(vidx)}
+    td = {(c, fr[v]): state.board_t[i] for i, v in enumerate(vidx)}
+    res = pixel_residuals(state, o)
+    info = {"model": model, "generic_focal_rms_px": float(generic_rms), "views": len(vidx),
             "rms_px": float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))),
-            "params": [float(p) for p in state.cameras[0].params],
-        }
-        logger.info("%s: single-camera %s calibration RMS %.3f px over %d views", names[c],
-                    model, init_info[names[c]]["rms_px"], len(vidx))
-    t_init = time.perf_counter()
+            "params": [float(p) for p in state.cameras[0].params]}
+    logger.info("%s: single-camera %s calibration RMS %.3f px over %d views", names[c],
+                model, info["rms_px"], len(vidx))
+    return state.cameras[0], Rd, td, info
 
-    # ------------------------------------------------------------ rig initialisation
+
+def _initialise_rig(det: Detections, lay: _Layout, target, cams: list[CameraModel],
+                    cam_from_board_R: dict, cam_from_board_t: dict):
+    """Rig initialisation from the single-camera board poses: consistent labels (symmetric
+    boards), the board layout (rooms), cam_from_rig along the spanning tree, rig_from_board
+    per instant. Returns (det, views (both relabelled where needed), the (camera, frame) views
+    in use, the initial RigState, frame -> board pose index, rig edges, board edges,
+    half turns)."""
+    C, ref, names, views = len(lay.names), lay.ref, lay.names, lay.views
     half_turns = None
-    if symmetric:
+    if lay.symmetric:
         det, views, cam_from_board_R, cam_from_board_t, half_turns = _consistent_labels(
             det, views, target, cam_from_board_R, cam_from_board_t, C, ref, names)
     sub_R = sub_t = None
     board_edges: list = []
-    if B > 1:
+    if lay.B > 1:
         sub_R, sub_t, board_edges, cam_from_board_R, cam_from_board_t = _initial_boards(
-            cam_from_board_R, cam_from_board_t, B, target)
+            cam_from_board_R, cam_from_board_t, lay.B, target)
     cam_R, cam_t, edges = initial_rig(cam_from_board_R, cam_from_board_t, C, ref, names)
     frames = sorted({f for (_, f) in cam_from_board_R})
     frame_pos = {f: i for i, f in enumerate(frames)}
@@ -241,13 +249,66 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         else:
             Rm, tm = Rs[0], ts[0]
         board_R[frame_pos[f]], board_t[frame_pos[f]] = Rm, tm
+    state = RigState(cams, cam_R, cam_t, board_R, board_t, sub_R, sub_t)
+    return (det, views, sorted(cam_from_board_R), state, frame_pos, edges, board_edges,
+            half_turns)
 
-    # ------------------------------------------------------------ rig adjustment
-    used = sorted(cam_from_board_R)             # (camera, frame) views still in use
+
+def _remove_outliers(det: Detections, views: dict, cfg: CalibrationConfig, names: list[str],
+                     state: RigState, o: Observations, used: list, fr_used: list,
+                     corner_ok: np.ndarray, corners_rejected: np.ndarray,
+                     rejected: list[dict]) -> tuple[list, bool]:
+    """After a rig adjustment: views far worse than the others (wrong detection, blur) and
+    single corners far off in the remaining views (a mislocated corner). Updates `corner_ok`,
+    `corners_rejected` and `rejected`; returns (the views kept, whether anything was
+    removed)."""
+    res = pixel_residuals(state, o)
+    vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
+    okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
+    pos = np.searchsorted(vkey, okey)
+    rms = _view_rms(res, pos, len(used))
+    bad, thr = _outlier_views(rms, cfg)
+    for i in np.flatnonzero(bad):
+        c, f = used[i]
+        rejected.append({"camera": names[c], "frame": det.frame_names[f], "stage": "rig",
+                         "rms_px": float(rms[i]),
+                         "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
+                                   f"({cfg.outlier_view_factor:g} x median)"})
+    nrm = np.linalg.norm(res, axis=1)
+    bad_corner = np.zeros(len(o), bool)
+    for c in range(len(names)):
+        m = (o.camera == c) & ~bad[pos]
+        if m.any():
+            s_c = np.median(nrm[m]) / 1.1774        # robust std of one coordinate
+            bad_corner |= m & (nrm > max(cfg.outlier_corner_factor * s_c,
+                                         cfg.outlier_corner_min_px))
+    rows = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
+    corner_ok[rows[bad_corner]] = False
+    np.add.at(corners_rejected, o.camera[bad_corner], 1)
+    new_used = []
+    for i, k in enumerate(used):
+        if bad[i]:
+            continue
+        if int(corner_ok[views[k]].sum()) < cfg.min_corners:
+            rejected.append({"camera": names[k[0]], "frame": det.frame_names[k[1]],
+                             "stage": "rig", "rms_px": float(rms[i]),
+                             "reason": "fewer than min_corners corners left after "
+                                       "removing outlier corners"})
+            continue
+        new_used.append(k)
+    return new_used, bool(bad.any() or bad_corner.any())
+
+
+def _adjust_rig(det: Detections, views: dict, lay: _Layout, cfg: CalibrationConfig,
+                state: RigState, used: list, frame_pos: dict, rejected: list[dict]):
+    """The calibrating bundle adjustment of the whole rig, repeated after removing outlier
+    views and corners (at most `max_rejection_rounds`). Returns (state, solution, its
+    observations, the views used, the frames used, corner_ok (N,), corners rejected per
+    camera)."""
+    names, C = lay.names, len(lay.names)
     corner_ok = np.ones(len(det.camera), bool)  # detections not rejected as outliers
     corners_rejected = np.zeros(C, int)
-    state = RigState(cams, cam_R, cam_t, board_R, board_t, sub_R, sub_t)
-    fixed = _fixed_masks(cfg, names, cams)
+    fixed = _fixed_masks(cfg, names, state.cameras)
     for rnd in range(cfg.max_rejection_rounds + 1):
         fr_used = sorted({f for (_, f) in used})
         fpos = {f: i for i, f in enumerate(fr_used)}
@@ -256,8 +317,8 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         o = Observations(det.camera[rows],
                          np.concatenate([np.full(len(s), fpos[f]) for s, (_, f) in
                                          zip(sel, used)]),
-                         obj_all[det.corner_id[rows]], det.pixel[rows],
-                         None if B == 1 else det_board[rows])
+                         lay.obj_all[det.corner_id[rows]], det.pixel[rows],
+                         None if lay.B == 1 else lay.det_board[rows])
         # keep the board poses of the frames still in use
         keep_idx = np.array([frame_pos[f] for f in fr_used])
         state = state.with_boards(state.board_R[keep_idx], state.board_t[keep_idx])
@@ -265,78 +326,78 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
         by_frame: dict[int, set[int]] = {}
         for (c, f) in used:
             by_frame.setdefault(f, set()).add(c)
-        conn = _connected(by_frame, C, ref)
+        conn = _connected(by_frame, C, lay.ref)
         lost = [names[c] for c in range(C) if c not in conn]
         if lost:
             raise EstimationError(
                 f"after rejecting outlier views, camera(s) {', '.join(lost)} no longer share a "
-                f"frame with {names[ref]} or a camera connected to it; cam_from_rig is "
+                f"frame with {names[lay.ref]} or a camera connected to it; cam_from_rig is "
                 "undetermined (add frames where it sees the board together with another camera)")
-        ba = _problem(o, state, ref, cfg, fixed, names)
+        ba = _problem(o, state, lay.ref, cfg, fixed, names)
         sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
                         covariance=True)
         state = sol.state
         if rnd == cfg.max_rejection_rounds:
             break
-        res = pixel_residuals(state, o)
-        # 1. views far worse than the others (wrong detection, blur)
-        vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
-        okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
-        pos = np.searchsorted(vkey, okey)
-        rms = _view_rms(res, pos, len(used))
-        bad, thr = _outlier_views(rms, cfg)
-        for i in np.flatnonzero(bad):
-            c, f = used[i]
-            rejected.append({"camera": names[c], "frame": det.frame_names[f], "stage": "rig",
-                             "rms_px": float(rms[i]),
-                             "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
-                                       f"({cfg.outlier_view_factor:g} x median)"})
-        # 2. single corners far off in the remaining views (a mislocated corner)
-        nrm = np.linalg.norm(res, axis=1)
-        bad_corner = np.zeros(len(o), bool)
-        for c in range(C):
-            m = (o.camera == c) & ~bad[pos]
-            if m.any():
-                s_c = np.median(nrm[m]) / 1.1774        # robust std of one coordinate
-                bad_corner |= m & (nrm > max(cfg.outlier_corner_factor * s_c,
-                                             cfg.outlier_corner_min_px))
-        corner_ok[rows[bad_corner]] = False
-        np.add.at(corners_rejected, o.camera[bad_corner], 1)
-        new_used = []
-        for i, k in enumerate(used):
-            if bad[i]:
-                continue
-            if int(corner_ok[views[k]].sum()) < cfg.min_corners:
-                rejected.append({"camera": names[k[0]], "frame": det.frame_names[k[1]],
-                                 "stage": "rig", "rms_px": float(rms[i]),
-                                 "reason": "fewer than min_corners corners left after "
-                                           "removing outlier corners"})
-                continue
-            new_used.append(k)
-        if not bad.any() and not bad_corner.any():
+        new_used, removed = _remove_outliers(det, views, cfg, names, state, o, used, fr_used,
+                                             corner_ok, corners_rejected, rejected)
+        if not removed:
             break
         used = new_used
-    t_ba = time.perf_counter()
+    return state, sol, o, used, fr_used, corner_ok, corners_rejected
 
-    res_px = pixel_residuals(state, o)
+
+def _rig_of(state: RigState, sol: Solution, o: Observations, names: list[str],
+            cfg: CalibrationConfig) -> tuple[Rig, np.ndarray]:
+    """rig.yaml's rig (field of view, sigma blocks, stereo pairs) and the observed ray angle
+    of every observation (deg)."""
     angles = np.empty(len(o))
-    for c in range(C):
+    for c in range(len(names)):
         idx = np.flatnonzero(o.camera == c)
         angles[idx] = np.degrees(ray_angle(state.cameras[c].unproject(o.pixel[idx])))
     rig_cams = []
-    for c in range(C):
+    for c in range(len(names)):
         cam = state.cameras[c]
         mra = _max_ray_angle(cam, angles[o.camera == c], cfg.max_ray_angle_deg)
         cam = cam.__class__(cam.width, cam.height, cam.params, mra)
         q = matrix_to_quat(state.cam_R[c])
         rig_cams.append(RigCamera(names[c], cam, Rigid3(q, state.cam_t[c]), cfg.rig_pixel_sigma,
                                   sigma=_calibration_sigma(sol, names[c], cam)))
-    rig = Rig(rig_cams, _stereo_pairs(state, names))
+    return Rig(rig_cams, _stereo_pairs(state, names)), angles
+
+
+def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig,
+                         progress=None) -> CalibrationResult:
+    """Calibrate the rig from detected corners (see the module docstring)."""
+    t0 = time.perf_counter()
+    target = with_extra_targets(target, cfg.extra_targets)
+    lay = _layout(det, target, cfg)
+    names, C, B = lay.names, len(lay.names), lay.B
+    rejected: list[dict] = []
+    cams: list[CameraModel] = []
+    cam_from_board_R: dict = {}
+    cam_from_board_t: dict = {}
+    init_info = {}
+    steps = range(C) if progress is None else progress(range(C), total=C,
+                                                         desc="initialise cameras")
+    for c in steps:
+        cam, Rd, td, init_info[names[c]] = _initialise_camera(c, det, lay, cfg, rejected)
+        cams.append(cam)
+        cam_from_board_R.update(Rd)
+        cam_from_board_t.update(td)
+    t_init = time.perf_counter()
+    det, views, used, state, frame_pos, edges, board_edges, half_turns = _initialise_rig(
+        det, lay, target, cams, cam_from_board_R, cam_from_board_t)
+    state, sol, o, used, fr_used, corner_ok, corners_rejected = _adjust_rig(
+        det, views, lay, cfg, state, used, frame_pos, rejected)
+    t_ba = time.perf_counter()
+    rig, angles = _rig_of(state, sol, o, names, cfg)
     rows_used = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
     return CalibrationResult(
         rig=rig, state=state, obs=o, obs_frame=np.array(fr_used)[o.view],
-        obs_corner=det.corner_id[rows_used], frames=np.array(fr_used), pixel_residual=res_px,
-        ray_angle_deg=angles, solution=sol, rejected=rejected,
+        obs_corner=det.corner_id[rows_used], frames=np.array(fr_used),
+        pixel_residual=pixel_residuals(state, o), ray_angle_deg=angles, solution=sol,
+        rejected=rejected,
         initial={"cameras": init_info,
                  "rig_edges": [{"from": names[a], "to": names[b], "shared_frames": n,
                                 "inliers": i} for a, b, n, i in edges],
@@ -344,7 +405,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
                  **({"half_turns": half_turns} if half_turns else {})},
         timings={"initialisation_s": t_init - t0, "adjustment_s": t_ba - t_init},
         corners_rejected={names[c]: int(corners_rejected[c]) for c in range(C)},
-        warnings=warnings)
+        warnings=[])
 
 
 def _consistent_labels(det: Detections, views: dict, target: Target, cam_from_board_R: dict,

@@ -97,16 +97,12 @@ def covariance_summary(sol) -> dict:
     return out
 
 
-def build_report(result: CalibrationResult, det: Detections, target: Target,
-                 cfg: CalibrationConfig, images_dir: Path | None = None) -> dict:
-    """The content of calibration_report.json (see docs/calibration.md)."""
-    sol = result.solution
-    names = det.camera_names
+def camera_table(result: CalibrationResult, det: Detections, views: list[dict],
+                 sd: np.ndarray, pindex: dict) -> list[dict]:
+    """calibration_report.json's `cameras`: per camera its parameters with sigma, cam_from_rig
+    with sigma, RMS, images, views and corners used (`sd`: std of the free globals, `pindex`:
+    their index by name)."""
     o = result.obs
-    cov = sol.covariance
-    sd = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else np.zeros(0)
-    pindex = {n: i for i, n in enumerate(sol.param_names)}
-    views = view_table(result, det)
     cameras = []
     for c, rc in enumerate(result.rig.cameras):
         sel = o.camera == c
@@ -142,6 +138,20 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
             "max_corner_angle_deg": float(ang.max()) if len(ang) else None,
             "initialisation": result.initial.get("cameras", {}).get(rc.name, {}),
         })
+    return cameras
+
+
+def build_report(result: CalibrationResult, det: Detections, target: Target,
+                 cfg: CalibrationConfig, images_dir: Path | None = None) -> dict:
+    """The content of calibration_report.json (see docs/calibration.md)."""
+    sol = result.solution
+    names = det.camera_names
+    o = result.obs
+    cov = sol.covariance
+    sd = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else np.zeros(0)
+    pindex = {n: i for i, n in enumerate(sol.param_names)}
+    views = view_table(result, det)
+    cameras = camera_table(result, det, views, sd, pindex)
     not_found = [{"camera": names[c], "frame": det.frame_names[f], "reason": why}
                  for (c, f), why in sorted(det.status.items()) if not det.found[c, f]]
     corr = correlated_pairs(sol.param_names, cov, cfg.correlation_warning)

@@ -73,6 +73,58 @@ def stereo_rig(model: str = "OPENCV_FISHEYE") -> tuple[list[CameraModel], np.nda
     return cams, np.stack([np.eye(3), R1]), np.stack([np.zeros(3), t1])
 
 
+def _random_board_pose(rng, rig_from_cam_R: np.ndarray, rig_centres: np.ndarray,
+                       centre: np.ndarray, distance: tuple[float, float], wide_angles: bool
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """rig_from_board (R (3, 3), t (3,)) of a board in a random direction of a random camera
+    (up to 100 degrees off its axis, 70 without `wide_angles`), at a random distance, its
+    printed side facing that camera and tilted at random."""
+    c0 = rng.integers(len(rig_centres))
+    lim = math.radians(100.0 if wide_angles else 70.0)
+    th = math.acos(1 - rng.random() * (1 - math.cos(lim)))
+    ph = rng.random() * 2 * math.pi
+    dir_c = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
+    dist = rng.uniform(*distance)
+    pos_rig = rig_from_cam_R[c0] @ (dir_c * dist) + rig_centres[c0]
+    # board z axis points away from the viewer (the printed side faces the rig), tilted
+    view_dir = pos_rig - rig_centres[c0]
+    z = view_dir / np.linalg.norm(view_dir)
+    tilt = so3_exp(rng.normal(scale=0.45, size=3))
+    z = tilt @ z
+    x = np.cross(rng.normal(size=3), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)                     # rig_from_board rotation
+    return R, pos_rig - R @ centre
+
+
+def _seen_corners(pts_rig: np.ndarray, R: np.ndarray, t: np.ndarray, cameras, cam_R, cam_t,
+                  rig_centres: np.ndarray, partial: bool, min_corners: int) -> list:
+    """Per camera that sees the board (printed side, field of view, image with a 2 px margin;
+    all corners, or >= min_corners when `partial`): (camera, corner ids (k,), pixels (k, 2))."""
+    rows = []
+    for c, cam in enumerate(cameras):
+        pc = pts_rig @ cam_R[c].T + cam_t[c]
+        cam_pos_board = R.T @ (rig_centres[c] - t)       # viewer must be on the -z side
+        if cam_pos_board[2] >= -0.05:
+            continue
+        px, valid = cam.project(pc)
+        inside = valid & cam.in_image(px)
+        # keep a margin of 2 px so that noise does not push corners off the image
+        inside &= (px[:, 0] > 1.5) & (px[:, 0] < cam.width - 2.5) & (px[:, 1] > 1.5) \
+            & (px[:, 1] < cam.height - 2.5)
+        if partial:
+            keep = np.flatnonzero(inside)
+            if len(keep) < min_corners:
+                continue
+        else:
+            if not inside.all():
+                continue
+            keep = np.arange(len(pts_rig))
+        rows.append((c, keep, px[keep]))
+    return rows
+
+
 def simulate_observations(target: Target, cameras: list[CameraModel], cam_R: np.ndarray,
                           cam_t: np.ndarray, num_frames: int = 60, pixel_sigma: float = 0.3,
                           seed: int = 0, distance: tuple[float, float] = (0.8, 2.0),
@@ -100,48 +152,11 @@ def simulate_observations(target: Target, cameras: list[CameraModel], cam_R: np.
     attempts = 0
     while f < num_frames and attempts < 200 * num_frames:
         attempts += 1
-        c0 = rng.integers(C)
-        # a direction in camera c0's frame, up to 100 degrees off its axis
-        lim = math.radians(100.0 if wide_angles else 70.0)
-        th = math.acos(1 - rng.random() * (1 - math.cos(lim)))
-        ph = rng.random() * 2 * math.pi
-        dir_c = np.array([math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)])
-        dist = rng.uniform(*distance)
-        pos_rig = rig_from_cam_R[c0] @ (dir_c * dist) + rig_centres[c0]
-        # board z axis points away from the viewer (the printed side faces the rig), tilted
-        view_dir = pos_rig - rig_centres[c0]
-        z = view_dir / np.linalg.norm(view_dir)
-        tilt = so3_exp(rng.normal(scale=0.45, size=3))
-        z = tilt @ z
-        x = np.cross(rng.normal(size=3), z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        R = np.stack([x, y, z], axis=1)                     # rig_from_board rotation
-        t = pos_rig - R @ centre
-        pts_rig = obj @ R.T + t
-        any_seen = False
-        rows = []
-        for c, cam in enumerate(cameras):
-            pc = pts_rig @ cam_R[c].T + cam_t[c]
-            cam_pos_board = R.T @ (rig_centres[c] - t)       # viewer must be on the -z side
-            if cam_pos_board[2] >= -0.05:
-                continue
-            px, valid = cam.project(pc)
-            inside = valid & cam.in_image(px)
-            # keep a margin of 2 px so that noise does not push corners off the image
-            inside &= (px[:, 0] > 1.5) & (px[:, 0] < cam.width - 2.5) & (px[:, 1] > 1.5) \
-                & (px[:, 1] < cam.height - 2.5)
-            if partial:
-                keep = np.flatnonzero(inside)
-                if len(keep) < min_corners:
-                    continue
-            else:
-                if not inside.all():
-                    continue
-                keep = np.arange(len(obj))
-            rows.append((c, keep, px[keep]))
-            any_seen = True
-        if not any_seen:
+        R, t = _random_board_pose(rng, rig_from_cam_R, rig_centres, centre, distance,
+                                  wide_angles)
+        rows = _seen_corners(obj @ R.T + t, R, t, cameras, cam_R, cam_t, rig_centres, partial,
+                             min_corners)
+        if not rows:
             continue
         for c, keep, px in rows:
             noisy = px + rng.normal(scale=pixel_sigma, size=px.shape)
