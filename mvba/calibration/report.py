@@ -82,16 +82,27 @@ def board_table(result: CalibrationResult, boards: BoardSet, sd: np.ndarray,
     return out
 
 
-def build_report(result: CalibrationResult, det: Detections, target: Target,
-                 cfg: CalibrationConfig, images_dir: Path | None = None) -> dict:
-    """The content of calibration_report.json (see docs/calibration.md)."""
-    sol = result.solution
-    names = det.camera_names
+def covariance_summary(sol) -> dict:
+    """How the reported sigmas were computed, and their ratio to the white-noise sigmas
+    (variance factor x (J^T W J)^-1) over the free global parameters."""
+    out = {"model": sol.covariance_model}
+    if sol.covariance is None or sol.covariance_white is None or not len(sol.covariance):
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(np.diag(sol.covariance) / np.diag(sol.covariance_white))
+    ratio = ratio[np.isfinite(ratio)]
+    if len(ratio):
+        out["sigma_over_white"] = {"median": float(np.median(ratio)),
+                                   "min": float(ratio.min()), "max": float(ratio.max())}
+    return out
+
+
+def camera_table(result: CalibrationResult, det: Detections, views: list[dict],
+                 sd: np.ndarray, pindex: dict) -> list[dict]:
+    """calibration_report.json's `cameras`: per camera its parameters with sigma, cam_from_rig
+    with sigma, RMS, images, views and corners used (`sd`: std of the free globals, `pindex`:
+    their index by name)."""
     o = result.obs
-    cov = sol.covariance
-    sd = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else np.zeros(0)
-    pindex = {n: i for i, n in enumerate(sol.param_names)}
-    views = view_table(result, det)
     cameras = []
     for c, rc in enumerate(result.rig.cameras):
         sel = o.camera == c
@@ -127,6 +138,20 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
             "max_corner_angle_deg": float(ang.max()) if len(ang) else None,
             "initialisation": result.initial.get("cameras", {}).get(rc.name, {}),
         })
+    return cameras
+
+
+def build_report(result: CalibrationResult, det: Detections, target: Target,
+                 cfg: CalibrationConfig, images_dir: Path | None = None) -> dict:
+    """The content of calibration_report.json (see docs/calibration.md)."""
+    sol = result.solution
+    names = det.camera_names
+    o = result.obs
+    cov = sol.covariance
+    sd = np.sqrt(np.maximum(np.diag(cov), 0)) if cov is not None else np.zeros(0)
+    pindex = {n: i for i, n in enumerate(sol.param_names)}
+    views = view_table(result, det)
+    cameras = camera_table(result, det, views, sd, pindex)
     not_found = [{"camera": names[c], "frame": det.frame_names[f], "reason": why}
                  for (c, f), why in sorted(det.status.items()) if not det.found[c, f]]
     corr = correlated_pairs(sol.param_names, cov, cfg.correlation_warning)
@@ -164,6 +189,7 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
             "corner_noise_px_estimate": float(cfg.pixel_sigma * math.sqrt(sol.variance_factor)),
             "robust_loss": cfg.loss,
             "downweighted_corners": int(np.sum(w < 0.999)),
+            "covariance": covariance_summary(sol),
         },
         "correlations": corr,
         "views": views,
