@@ -726,6 +726,45 @@ def _drop_small_board_views(det: Detections, boards: BoardSet, min_corners: int)
     return det.select(cnt[inv] >= min_corners)
 
 
+def _virtual_jobs(det: Detections, todo: set, visible: dict, models: dict,
+                  tried_virtual: set, views_of: dict) -> dict:
+    """`detect_corners` jobs of the classic finder in virtual perspective views, (camera,
+    frame) -> ("virtual", (model, views)): the two views facing the board where it is predicted
+    (`visible`: its image region), all of them in frames nobody found it in; wide-angle cameras
+    only (a pinhole view of a pinhole image gains nothing), each view once (`tried_virtual`).
+    `views_of` caches each camera's virtual views."""
+    virt = {}
+    for (c, f) in sorted(todo):
+        if c not in models or (c, f) in tried_virtual or not _wide_angle(models[c]):
+            continue
+        if c not in views_of:
+            views_of[c] = virtual_views(models[c])
+        vs = views_of[c]
+        if (c, f) in visible:
+            x0, y0, x1, y1 = visible[(c, f)]
+            ray = models[c].unproject(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]))[0]
+            score = [v.cam_from_view[:, 2] @ ray for v in vs]
+            vs = [vs[i] for i in np.argsort(score)[::-1][:2]]
+        elif det.found[:, f].any():
+            continue
+        virt[(c, f)] = ("virtual", (models[c], vs))
+    return virt
+
+
+def _sb_jobs(det: Detections, todo: set, visible: dict, rnd: int, fallback: str) -> dict:
+    """`detect_corners` jobs of findChessboardCornersSB, (camera, frame) -> image region or
+    None (whole image): the predicted regions not found yet, and whole images of frames nobody
+    saw the board in (round 1; every unpredicted view in round 2 with sb_exhaustive)."""
+    only = {k: r for k, r in visible.items() if not det.found[k]}
+    for (c, f) in todo - set(visible):
+        if det.found[c, f]:
+            continue
+        if (rnd == 1 and not det.found[:, f].any()) or \
+                (rnd == 2 and fallback == "sb_exhaustive"):
+            only[(c, f)] = None
+    return only
+
+
 def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progress=None
                  ) -> tuple[Detections, dict]:
     """Detect the board in all images; returns the detections and a summary.
@@ -771,22 +810,7 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
         searched |= invisible
         # (a) the classic finder in perspective views rendered from the fisheye image: the two
         # views facing the predicted board, or all of them in frames nobody found it in
-        virt = {}
-        for (c, f) in sorted(todo - invisible):
-            # only for wide-angle cameras: a pinhole view of a pinhole image gains nothing
-            if c not in models or (c, f) in tried_virtual or not _wide_angle(models[c]):
-                continue
-            if c not in views_of:
-                views_of[c] = virtual_views(models[c])
-            vs = views_of[c]
-            if (c, f) in visible:
-                x0, y0, x1, y1 = visible[(c, f)]
-                ray = models[c].unproject(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]))[0]
-                score = [v.cam_from_view[:, 2] @ ray for v in vs]
-                vs = [vs[i] for i in np.argsort(score)[::-1][:2]]
-            elif det.found[:, f].any():
-                continue
-            virt[(c, f)] = ("virtual", (models[c], vs))
+        virt = _virtual_jobs(det, todo - invisible, visible, models, tried_virtual, views_of)
         if virt:
             tried_virtual |= set(virt)
             info["virtual_searched"] = info.get("virtual_searched", 0) + len(virt)
@@ -798,13 +822,7 @@ def detect_board(images: ImageSet, target: Target, cfg: CalibrationConfig, progr
                 (det2.found & ~det.found).sum())
             det = merge_detections(det, det2)
         # (b) SB on predicted regions and on whole images of frames nobody saw the board in
-        only = {k: r for k, r in visible.items() if not det.found[k]}
-        for (c, f) in todo - invisible - set(visible):
-            if det.found[c, f]:
-                continue
-            if (rnd == 1 and not det.found[:, f].any()) or \
-                    (rnd == 2 and cfg.chessboard_fallback == "sb_exhaustive"):
-                only[(c, f)] = None
+        only = _sb_jobs(det, todo - invisible, visible, rnd, cfg.chessboard_fallback)
         searched |= {k for k in todo if det.found[k]}
         if not only:
             continue
