@@ -788,30 +788,13 @@ def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, s
     return size, ids, px, how
 
 
-def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int = 5,
-                   min_corners: int = 6, workers: int = 0, fallback: str = "sb",
-                   classic: bool = True, only: dict | None = None, progress=None,
-                   desc: str = "detect corners") -> Detections:
-    """Detect the board in every image (in `workers` threads; 0 = one per core).
-
-    `only` restricts detection to {(camera, frame): roi or None} (other images count as
-    "not searched"); a roi ("virtual", (camera model, views)) searches virtual perspective
-    views instead (`detect_chessboard_virtual`). Raises `InputError` for unreadable images
-    and for images of different sizes within one camera. A view with fewer than
-    `min_corners` corners counts as "board not found".
-    """
-    jobs, keys = [], []
-    for c, row in enumerate(images.paths):
-        for f, p in enumerate(row):
-            if p is not None and (only is None or (c, f) in only):
-                roi = None if only is None else only[(c, f)]
-                jobs.append((str(p), target, subpix_half_window, fallback, classic, roi))
-                keys.append((c, f))
+def _run_jobs(jobs: list, workers: int, progress, desc: str) -> list:
+    """`_detect_one` of every job, in order, in `workers` threads (0: one per core). Threads,
+    not processes: OpenCV releases the GIL in imread and the finders, and threads avoid
+    fork-after-threads deadlocks and process start-up. OpenCV's own pool is limited to one
+    thread meanwhile (restored afterwards) so that workers do not oversubscribe cores."""
     n_workers = workers if workers > 0 else (os.cpu_count() or 1)
     n_workers = max(1, min(n_workers, len(jobs)))
-    # Threads, not processes: OpenCV releases the GIL in imread and the finders, and threads
-    # avoid fork-after-threads deadlocks and process start-up. OpenCV's own pool is limited to
-    # one thread meanwhile (restored afterwards) so that workers do not oversubscribe cores.
     import cv2
 
     cv_threads = cv2.getNumThreads()
@@ -832,7 +815,29 @@ def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int 
         if pool is not None:
             pool.shutdown(cancel_futures=True)
         cv2.setNumThreads(cv_threads)
+    return results
 
+
+def detect_corners(images: ImageSet, target: Target, *, subpix_half_window: int = 5,
+                   min_corners: int = 6, workers: int = 0, fallback: str = "sb",
+                   classic: bool = True, only: dict | None = None, progress=None,
+                   desc: str = "detect corners") -> Detections:
+    """Detect the board in every image (in `workers` threads; 0 = one per core).
+
+    `only` restricts detection to {(camera, frame): roi or None} (other images count as
+    "not searched"); a roi ("virtual", (camera model, views)) searches virtual perspective
+    views instead (`detect_chessboard_virtual`). Raises `InputError` for unreadable images
+    and for images of different sizes within one camera. A view with fewer than
+    `min_corners` corners counts as "board not found".
+    """
+    jobs, keys = [], []
+    for c, row in enumerate(images.paths):
+        for f, p in enumerate(row):
+            if p is not None and (only is None or (c, f) in only):
+                roi = None if only is None else only[(c, f)]
+                jobs.append((str(p), target, subpix_half_window, fallback, classic, roi))
+                keys.append((c, f))
+    results = _run_jobs(jobs, workers, progress, desc)
     C, F = len(images.camera_names), len(images.frame_names)
     sizes: list[dict[tuple[int, int], list[str]]] = [dict() for _ in range(C)]
     cam, frm, cid, pix = [], [], [], []
