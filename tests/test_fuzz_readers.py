@@ -1454,3 +1454,119 @@ def test_fuzz_rig_import(data, fmt):
         result = expect_clean(lambda p: import_rig(fmt, [p]), _write(Path(tmp), name, blob))
     if result is not None:
         check_rig(result.rig)
+
+
+def _exported_rig_files(fmt: str) -> dict[str, bytes]:
+    """The files `export_rig(make_rig(), fmt)` writes: COLMAP rig_config.json + cameras.txt,
+    ROS one camera_info YAML per camera ({name: bytes})."""
+    from mvba.rig_io import export_rig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / ("ros" if fmt == "ros" else "rig_config.json")
+        export_rig(make_rig(), fmt, out)
+        folder = out if fmt == "ros" else out.parent
+        return {p.name: p.read_bytes() for p in sorted(folder.iterdir())
+                if p.is_file() and not p.name.startswith(".")}      # not the output marker
+
+
+FOREIGN_RIG_FILES = {fmt: _exported_rig_files(fmt) for fmt in ("colmap", "ros")}
+
+
+@settings(FUZZ, max_examples=100)
+@given(st.data(), st.sampled_from(sorted(FOREIGN_RIG_FILES)))
+def test_fuzz_rig_import_colmap_and_ros(data, fmt):
+    """A damaged COLMAP rig (rig_config.json or its cameras.txt) or ROS camera_info file
+    (`mvba rig import --format colmap|ros`): a usable rig, or one `MvbaError` naming a file."""
+    from mvba.rig_io import import_rig
+
+    files = dict(FOREIGN_RIG_FILES[fmt])
+    damaged = data.draw(st.sampled_from(sorted(files)))
+    files[damaged] = data.draw(damaged_bytes(files[damaged]))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, blob in files.items():
+            _write(Path(tmp), name, blob)
+        if fmt == "ros":
+            paths = [Path(tmp) / n for n in sorted(files)]
+            read = lambda p: import_rig("ros", paths)                       # noqa: E731
+        else:
+            read = lambda p: import_rig("colmap", [p],                      # noqa: E731
+                                        colmap_cameras=Path(tmp) / "cameras.txt")
+        result = expect_clean(read, Path(tmp) / damaged)
+    if result is not None:
+        check_rig(result.rig)
+
+
+def _gnss_text() -> bytes:
+    from mvba.geo import LocalTangentFrame, format_gnss
+
+    ts = 100.0 + 0.1 * np.arange(12)
+    enu = np.c_[np.arange(12.0), 0.5 * np.arange(12.0), np.full(12, 30.0)]
+    llh = LocalTangentFrame(48.137, 11.575, 520.0).crs_from_enu(enu)
+    return format_gnss(ts, llh, np.tile([0.02, 0.02, 0.04], (12, 1))).encode()
+
+
+GNSS_BYTES = _gnss_text()
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_gnss_csv(data):
+    """A damaged gnss.csv (`mvba georeference --gnss`): fixes with finite ENU positions,
+    positive sigmas and increasing times, or one `MvbaError` naming the file."""
+    from mvba.geo import read_gnss
+
+    blob = data.draw(damaged_bytes(GNSS_BYTES))
+    with tempfile.TemporaryDirectory() as tmp:
+        g = expect_clean(read_gnss, _write(Path(tmp), "gnss.csv", blob))
+    if g is not None:
+        assert np.isfinite(g.enu).all() and (g.sigma_enu > 0).all()
+        assert (np.diff(g.timestamps) > 0).all()
+
+
+def _ros1_bag_bytes() -> bytes:
+    """A ROS 1 bag of two cameras' mono8 images (3 frame sets of 16 x 12 px)."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    t = ts.types
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "run.bag"
+        with Writer(path) as writer:
+            conns = {c: writer.add_connection(f"/{c}/image_raw", "sensor_msgs/msg/Image",
+                                              typestore=ts) for c in ("cam0", "cam1")}
+            for i in range(3):
+                for k, (cam, conn) in enumerate(conns.items()):
+                    stamp = 10**9 + i * 10**8
+                    header = t["std_msgs/msg/Header"](
+                        seq=i, stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=i * 10**8),
+                        frame_id=cam)
+                    img = np.full((12, 16), 40 * i + k, np.uint8)
+                    msg = t["sensor_msgs/msg/Image"](header=header, height=12, width=16,
+                                                     encoding="mono8", is_bigendian=0,
+                                                     step=16, data=img.ravel())
+                    writer.write(conn, stamp, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
+        return path.read_bytes()
+
+
+BAG_BYTES = _ros1_bag_bytes()
+
+
+@settings(FUZZ, max_examples=60)
+@given(st.data())
+def test_fuzz_ros1_bag(data):
+    """A damaged ROS 1 bag (`mvba track` / `mvba run` SEQUENCE): its frame sets with images
+    of the stated size, or one `MvbaError` naming the bag; never another exception."""
+    from mvba.io.images import open_sequence
+
+    blob = data.draw(damaged_bytes(BAG_BYTES))
+
+    def read(path):
+        seq = open_sequence(path, ["cam0", "cam1"], allow_missing_frames=True, prefetch=0)
+        for _, frames in seq.frames():
+            for f in frames:
+                assert f.image is None or f.image.shape[:2] == (12, 16)
+        return seq
+
+    with tempfile.TemporaryDirectory() as tmp:
+        expect_clean(read, _write(Path(tmp), "run.bag", blob))
