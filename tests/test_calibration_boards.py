@@ -207,3 +207,50 @@ def test_aprilgrid_observations_calibrate_a_rig():
     res = calibrate_detections(syn.detections, tg, CalibrationConfig())
     for e in _errors(res, syn):
         assert e["focal_pct"] < 1e-8 and e["rot_deg"] < 1e-7 and e["t_mm"] < 1e-6, e
+
+
+def _warped_aprilgrid(seed: int):
+    """The rendered AprilGrid texture seen through a homography at ~20 px per tag, area
+    sampled, blurred, grey noise 1.0: (image, true corner pixels (144, 2) by corner id)."""
+    import cv2
+
+    from mvba.synthetic.boards import make_board
+
+    board = make_board(dict(KALIBR_APRILGRID, px_per_square=80))
+    tg = target_from_dict(KALIBR_APRILGRID)
+    tex = (tg.object_points()[:, :2] - [board.x0, board.y0]) / board.texel - 0.5   # texel px
+    rng = np.random.default_rng(seed)
+    h, w = board.image.shape
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    dst = np.float32([[40, 30], [250, 50], [240, 260], [30, 240]]) + rng.uniform(-8, 8, (4, 2))
+    H = cv2.getPerspectiveTransform(src, dst.astype(np.float32))
+    big = cv2.warpPerspective(board.image, np.diag([4.0, 4.0, 1.0]) @ H, (1200, 1200),
+                              flags=cv2.INTER_AREA, borderValue=255)
+    img = cv2.resize(big, (300, 300), interpolation=cv2.INTER_AREA).astype(np.float64)
+    img = cv2.GaussianBlur(img, (0, 0), 0.6) + rng.normal(0, 1.0, img.shape)
+    p = np.c_[tex, np.ones(len(tex))] @ H.T
+    # pixel centres: warped x_big = 4 H(x); resized x = (x_big + 0.5) / 4 - 0.5
+    return np.clip(img, 0, 255).astype(np.uint8), p[:, :2] / p[:, 2:] + 0.125 - 0.5
+
+
+def test_tag_saddles_beat_the_square_window_on_tag_corners():
+    """~20 px tags, corners started 0.3 px off: the saddle that leaves out the tag's interior
+    (mvba.calibration.aprilgrid) lands closer to the truth than cornerSubPix's window that
+    must stay inside the tag's border (measured on rendered sets: docs/calibration.md)."""
+    from mvba.calibration.aprilgrid import refine_tag_saddles
+    from mvba.calibration.detect import refine_tag_corners
+
+    med = {"window": [], "saddle": []}
+    for seed in range(4):
+        img, truth = _warped_aprilgrid(seed)
+        rng = np.random.default_rng(seed)
+        quads = truth.reshape(36, 4, 2) + rng.uniform(-0.3, 0.3, (36, 4, 2))
+        edge = np.repeat(np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(1), 4)
+        px_w, kept_w = refine_tag_corners(img, quads.reshape(-1, 2), edge, 5)
+        q, kept_s = refine_tag_saddles(img, quads)
+        assert kept_w.mean() > 0.95 and kept_s.mean() > 0.95
+        med["window"].append(np.median(np.linalg.norm(px_w - truth, axis=1)[kept_w]))
+        med["saddle"].append(np.median(np.linalg.norm(q.reshape(-1, 2) - truth,
+                                                      axis=1)[kept_s.ravel()]))
+    window, saddle = np.median(med["window"]), np.median(med["saddle"])
+    assert saddle < 0.8 * window and saddle < 0.06, med

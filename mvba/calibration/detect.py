@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mvba.calibration.aprilgrid import refine_tag_saddles, refine_whole_tags
 from mvba.calibration.target import Target
 from mvba.errors import InputError
 
@@ -370,7 +371,8 @@ def detect_aprilgrid(gray: np.ndarray, target: Target, subpix: int,
                      upscale: int = APRILGRID_UPSCALE) -> tuple[np.ndarray, np.ndarray, str]:
     """(ids (K,), pixels (K, 2), how) of the AprilGrid tag corners found: tag36h11 markers
     (OpenCV's detector on the image enlarged `upscale` times), corner id 4 (tag - first) + m,
-    refined in `gray` as saddles of the tag and the gap square (`refine_corners`)."""
+    refined in `gray` as saddles of the tag and the gap square that leave out the tag's
+    interior (`mvba.calibration.aprilgrid.refine_tag_saddles`)."""
     import cv2
 
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.dictionary))
@@ -385,10 +387,11 @@ def detect_aprilgrid(gray: np.ndarray, target: Target, subpix: int,
     ids = (4 * tag[mine][:, None] + np.arange(4)).ravel()
     quads = np.stack([mc[i].reshape(4, 2) for i in np.flatnonzero(mine)]).astype(np.float64)
     quads = (quads + 0.5) / max(upscale, 1) - 0.5
-    edge = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
-    px, edge = quads.reshape(-1, 2), np.repeat(edge, 4)
     ids, first = np.unique(ids, return_index=True)     # a tag decoded twice: keep one
-    px, kept = refine_tag_corners(gray, px[first], edge[first], subpix)
+    if subpix <= 0:
+        return ids, quads.reshape(-1, 2)[first], "aprilgrid"
+    q, ok = refine_tag_saddles(gray, quads)
+    px, kept = q.reshape(-1, 2)[first], ok.reshape(-1)[first]
     return ids[kept], px[kept], "aprilgrid"
 
 
@@ -753,8 +756,9 @@ def detect_charuco_virtual(gray: np.ndarray, target: Target, cam, views: list[Vi
 
 
 def _refine_grid_corners(gray, ids, px, subpix: int) -> tuple[np.ndarray, np.ndarray]:
-    """AprilGrid corners refined with their tag's edge measured from the tag's other corners
-    found (or, for a lone corner, the median edge of the view)."""
+    """AprilGrid corners refined: those of tags found whole as saddles leaving out the tag's
+    interior (`refine_whole_tags`), the others by cornerSubPix with their tag's edge measured
+    from the tag's other corners found (or, for a lone corner, the median edge of the view)."""
     tag = ids // 4
     edge = np.full(len(ids), np.nan)
     for k in np.unique(tag):
@@ -763,7 +767,11 @@ def _refine_grid_corners(gray, ids, px, subpix: int) -> tuple[np.ndarray, np.nda
             d = np.linalg.norm(px[m][:, None] - px[m][None], axis=2)
             edge[m] = np.min(d + np.eye(len(m)) * 1e9, axis=1)   # a side (not the diagonal)
     edge[np.isnan(edge)] = np.nanmedian(edge) if np.isfinite(edge).any() else 10.0
-    return refine_tag_corners(gray, px, edge, subpix)
+    if subpix <= 0:
+        return px, np.ones(len(px), bool)
+    q, done, whole = refine_whole_tags(gray, ids, px)    # mvba.calibration.aprilgrid
+    rest, kept = refine_tag_corners(gray, px, edge, subpix)
+    return np.where(whole[:, None], q, rest), np.where(whole, done, kept)
 
 
 def _detect_one(args) -> tuple[tuple[int, int] | None, np.ndarray, np.ndarray, str]:
