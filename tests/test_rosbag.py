@@ -194,24 +194,23 @@ def test_mvba_run_on_a_ros1_bag_tracks_and_reconstructs_like_track(bags, tmp_pat
     assert (tmp_path / "out" / "reconstruction" / "colmap" / "points3D.bin").is_file()
 
 
-@pytest.mark.parametrize("extra, expected", [
-    ([], "<tmp>/run.bag: a ROS bag holds no rig.yaml; pass --rig RIG.yaml or --calib "
-         "CALIBRATION_SET to calibrate one first"),
-    (["--rig", "<tmp>/nope.yaml"], "<tmp>/nope.yaml: rig file not found; pass --rig a "
-     "rig.yaml (written by `mvba calibrate`, `mvba rig import` or `mvba simulate`)"),
-    (["--rig", "<tmp>/nope.yaml", "--calib", "<tmp>"],
-     "--rig names the rig but --calib calibrates one; drop one of the two"),
-    (["--topics", "cam0"], "--topics: expected CAMERA=TOPIC items separated by commas "
-     "(cam0=/cam0/image_raw,...), found 'cam0'"),
+@pytest.mark.parametrize("case_id, extra", [
+    ("cli-run-bag-without-rig", []),
+    ("cli-run-rig-missing", ["--rig", "<tmp>/nope.yaml"]),
+    ("cli-run-rig-and-calib", ["--rig", "<tmp>/nope.yaml", "--calib", "<tmp>"]),
+    ("cli-run-topics-malformed", ["--topics", "cam0"]),
 ])
-def test_mvba_run_bag_errors_before_any_work(extra, expected, tmp_path):
+def test_mvba_run_bag_errors_before_any_work(case_id, extra, tmp_path):
+    """`mvba run` with a ROS bag: the rows of docs/bad_inputs.md, one line, nothing written."""
+    from test_fuzz_readers import doc_messages
+
     (tmp_path / "run.bag").write_bytes(b"not read before the rig is known")
     args = [a.replace("<tmp>", str(tmp_path)) for a in extra]
     code, err = run_cli(["run", str(tmp_path / "run.bag"), "--out", str(tmp_path / "out"),
                          "--no-compare", *args])
     lines = message_lines(err)
     assert code == 1 and len(lines) == 1, err
-    assert lines[0].replace(str(tmp_path), "<tmp>") == "mvba: error: " + expected
+    assert lines[0].replace(str(tmp_path), "<tmp>") == doc_messages()[case_id]
     assert not (tmp_path / "out").exists()
 
 
