@@ -463,3 +463,21 @@ def test_export_colours_points_from_the_images(model, tmp_path):
             np.testing.assert_array_equal(col[k], FAR_COLOUR)
         elif r in colour:
             np.testing.assert_array_equal(col[k], colour[r])
+
+
+def test_export_colours_fall_back_when_the_images_cannot_be_read(model, tmp_path):
+    """A sequence that cannot be opened (here: no camera folders) does not fail the export:
+    the points keep points.ply's colours and the summary says why not from the images."""
+    from mvba.compare import ExportConfig, export
+    from mvba.io.ply import point_cloud_arrays
+
+    m, ws, _, _ = _export_workspace(model, tmp_path)
+    (tmp_path / "empty").mkdir()
+    _, info = export(ws, "colmap", tmp_path / "colmap", ExportConfig(images=str(tmp_path /
+                                                                                "empty")))
+    assert "not from the images" in info["colours"] and "cam0" in info["colours"]
+    rec = read_colmap(tmp_path / "colmap")
+    _, col, _, rows = point_cloud_arrays(m)
+    by_row = dict(zip(rows.tolist(), col))
+    for pid in rec.point3D_ids():
+        np.testing.assert_array_equal(np.asarray(rec.points3D[pid].color), by_row[int(pid) - 1])

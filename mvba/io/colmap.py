@@ -674,11 +674,17 @@ def _colour_points(model, rec, images: str | Path | None = None) -> str:
     by_row = dict(zip(rows.tolist(), col))
     how = "as points.ply (mvba.io.ply: grey by height, far points light blue)"
     if images is not None:
-        rgb, seen = image_point_colours(model, images)
-        by_row.update({int(r): rgb[r] for r in np.flatnonzero(seen)})
-        how = (f"from the images in {images}: median over each point's observations in the "
-               f"keyframe images ({int(seen.sum())} of {len(seen)} points); the others as "
-               "points.ply (grey by height, far points light blue)")
+        from mvba.errors import MvbaError
+
+        try:
+            rgb, seen = image_point_colours(model, images)
+            by_row.update({int(r): rgb[r] for r in np.flatnonzero(seen)})
+            how = (f"from the images in {images}: median over each point's observations in "
+                   f"the keyframe images ({int(seen.sum())} of {len(seen)} points); the others "
+                   "as points.ply (grey by height, far points light blue)")
+        except MvbaError as e:      # colours are not worth failing an export: say why not
+            logger.warning("points not coloured from the images: %s", e)
+            how = f"{how}; not from the images ({e})"
     for pid in rec.point3D_ids():
         rec.points3D[pid].color = by_row[int(pid) - 1]
     return how
