@@ -7,3 +7,5 @@ far_point_distance: 1000.0  # m: COLMAP: finite points farther than this from th
 max_ray_angle_deg: 88.0     # COLMAP: observations farther off the optical axis are left out (COLMAP projects through x/z)
 ply_far_radius: 0.0         # PLY: sphere of far points (m); 0: automatic
 ply_binary: true            # PLY: binary (else ASCII)
+images: null                # COLMAP and PLY: the sequence (folder, video, ROS bag) whose images colour the points (median over each point's keyframe observations); null: grey by height
+bag_topics: null            # with a ROS bag as images: {cam0: /cam0/image_raw, ...} (as track's bag_topics)

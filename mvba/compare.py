@@ -552,6 +552,7 @@ class ExportConfig:
     ply_far_radius: float = 0.0            # PLY: sphere of far points (m); 0: automatic
     ply_binary: bool = True                # PLY: binary (else ASCII)
     images: str | None = None              # COLMAP: sequence whose images colour the points
+    bag_topics: dict | None = None         # with a ROS bag as images: {camera: topic}
 
     def validate(self) -> None:
         from mvba.io.colmap import ExportOptions
@@ -593,7 +594,8 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
                               max_ray_angle_deg=cfg.max_ray_angle_deg)
         info = write_colmap(model, out, text=(fmt == "colmap-text"), options=opt,
                             overwrite=overwrite,
-                            export=ExportOptions(far_points=cfg.far_points, images=cfg.images))
+                            export=ExportOptions(far_points=cfg.far_points, images=cfg.images,
+                                                 bag_topics=cfg.bag_topics))
         return out, info
     if out.is_dir():
         raise OutputError(f"{out}: is a folder; format {fmt} writes a file")
@@ -601,7 +603,7 @@ def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfi
         from mvba.io.ply import write_ply
 
         info = write_ply(model, out, far_radius=cfg.ply_far_radius or None,
-                         binary=cfg.ply_binary, images=cfg.images)
+                         binary=cfg.ply_binary, images=cfg.images, bag_topics=cfg.bag_topics)
         return out, info
     if fmt == "json":
         from mvba.io.json_io import write_model_json

@@ -633,6 +633,7 @@ class ExportOptions:
     mean reprojection error (`pycolmap.Reconstruction.update_point_3d_errors`)."""
     far_points: Literal["leave_out", "sphere"] = "leave_out"
     images: str | None = None    # the sequence (folder, video, bag): colours from its images
+    bag_topics: dict | None = None   # with a bag: {camera: topic}, as track's bag_topics
 
     def validate(self) -> None:
         from mvba.errors import ConfigError
@@ -663,7 +664,8 @@ def _far_point_records(model, ho: Handover) -> list[dict]:
     return out
 
 
-def _colour_points(model, rec, images: str | Path | None = None) -> str:
+def _colour_points(model, rec, images: str | Path | None = None,
+                   topics: dict | None = None) -> str:
     """Give every point3D its colour: the median over its observations of the images' pixels
     (`image_point_colours`) when `images` (the sequence) is given, else (and for points no
     image gives a colour, e.g. far points) points.ply's (`mvba.io.ply.point_cloud_arrays`).
@@ -677,7 +679,7 @@ def _colour_points(model, rec, images: str | Path | None = None) -> str:
         from mvba.errors import MvbaError
 
         try:
-            rgb, seen = image_point_colours(model, images)
+            rgb, seen = image_point_colours(model, images, topics)
             by_row.update({int(r): rgb[r] for r in np.flatnonzero(seen)})
             how = (f"from the images in {images}: median over each point's observations in "
                    f"the keyframe images ({int(seen.sum())} of {len(seen)} points); the others "
@@ -765,7 +767,7 @@ def finish_export(model, ho: Handover, export: ExportOptions) -> tuple[dict, dic
             del r["xyz_on_sphere"]
         else:
             rec.points3D[r["point3D_id"]].xyz = np.asarray(r["xyz_on_sphere"]) - ho.origin
-    colours = _colour_points(model, rec, export.images)
+    colours = _colour_points(model, rec, export.images, export.bag_topics)
     rec.update_point_3d_errors()
     kept = export.far_points == "sphere"
     n_inf = sum(r["kind"] == "at_infinity" for r in far)

@@ -96,7 +96,7 @@ def encode_ply(pos: np.ndarray, col: np.ndarray, far: np.ndarray, binary: bool =
 
 def write_ply(model, path: str | Path, far_radius: float | None = None,
               far_distance: float | None = None, binary: bool = True,
-              images: str | Path | None = None) -> dict:
+              images: str | Path | None = None, bag_topics: dict | None = None) -> dict:
     """Write the sparse map as PLY atomically (through `mvba.io.atomic`, so a full disk is a
     one-line `DiskFullError`); returns counts (finite, far, radius). With `images` (the
     sequence) the points off the sphere take their colour from the images
@@ -109,7 +109,7 @@ def write_ply(model, path: str | Path, far_radius: float | None = None,
     if images is not None:
         from mvba.io.colmap import image_point_colours
 
-        rgb, seen = image_point_colours(model, images)
+        rgb, seen = image_point_colours(model, images, bag_topics)
         use = seen[rows] & (far == 0)
         col[use] = rgb[rows[use]]
         coloured = int(use.sum())
