@@ -17,7 +17,9 @@ varies from one run to the next is normalised, never a whole output file skipped
   that name a time, a duration or a rate (`timing`, `*_s`, `seconds`, `mtime`, `*per_second`,
   ...) are replaced by "<time>"; fingerprints (`*fingerprint*`, `config_sha256`: hashes of
   configs that name the run's folders and of inputs' mtimes) by "<fingerprint>"; the run's
-  folders by "<out>" / "<src>"; then hashed canonically.
+  folders by "<out>" / "<src>"; then hashed canonically. In the `.mvba-output.json` markers
+  the recorded size and sha256 of each output are left out (every output is hashed itself,
+  and those of report.json and the timing plot carry times).
 - .npz: numpy stamps each member with the wall clock; the hash is over the members' names,
   dtypes, shapes and bytes, a JSON text member (`*_json`, e.g. tracks.npz's stats) normalised
   as above.
@@ -90,6 +92,8 @@ def file_digest(path: Path, subst) -> str:
     data = path.read_bytes()
     if suffix == ".json":
         doc = _normalise_json(json.loads(data), subst)
+        if path.name == ".mvba-output.json" and isinstance(doc.get("outputs"), dict):
+            doc["outputs"] = sorted(doc["outputs"])       # the names only
         data = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
     elif suffix in TEXT_SUFFIXES:
         data = subst(data.decode("utf-8", errors="surrogateescape")).encode(
