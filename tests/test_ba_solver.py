@@ -641,3 +641,21 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
                     L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
                     np.testing.assert_allclose(L, Lref, rtol=0, atol=1e-9 * np.abs(Lref).max())
     assert used >= 60           # the stale path was taken in most of the 150 solves
+
+
+def test_covariances_with_only_the_gauge_pose():
+    """A map of one keyframe (every pose fixed, as in a short sequence with a single keyframe):
+    `covariances` gives zero pose covariance and the points' own blocks, equal to the dense
+    inverse of their normal matrix (it failed: the envelope inverse was never computed)."""
+    pb = _problem(seed=6, n_poses=1, n_points=120)
+    ba, _ = _incremental(pb)
+    pose_cov, point_cov = ba.covariances()
+    np.testing.assert_array_equal(pose_cov, 0.0)
+    f, q = ba.factors, ba.points
+    act = np.flatnonzero(f.in_schur[:f.n])
+    good = np.flatnonzero(q.active[:q.n])
+    assert len(good) > 20
+    for i in good[:30]:
+        rows = act[f.pt[act] == i]
+        H = sum(f.w[j] * f.Al[j].T @ f.Al[j] for j in rows)
+        np.testing.assert_allclose(point_cov[i], np.linalg.inv(H), rtol=1e-6)

@@ -1010,7 +1010,8 @@ class RayBundleAdjuster:
             ends = np.r_[starts[1:], len(pt)]
             extra = np.zeros((P, 3, 3))
             counts = ends - starts
-            for m in np.unique(counts):
+            # no free pose (a single keyframe): the points' marginal is their own block
+            for m in (np.unique(counts) if len(free) and len(act) else []):
                 sel = starts[counts == m]
                 ids = sel[:, None] + np.arange(m)                   # (n, m)
                 kk = kf[ids]
