@@ -801,16 +801,17 @@ class _CeresProblem:
         loss = _pyceres_loss(self.pyceres, self.cfg)
         self.keep.append(loss)
         sensors = self.rec.rigs[1].non_ref_sensors
+        sensor_of = [None] * len(model.rig)     # per camera: its block, or (R, t) if constant
+        for c in range(1, len(model.rig)):
+            sp = sensors[_sensor(self.pc, c)]
+            sensor_of[c] = sp.params if P.has_parameter_block(sp.params) else (
+                from_colmap_rigid(sp).rotation_matrix, np.asarray(sp.translation, float))
         skipped = 0
         for o in np.flatnonzero(ho.obs_wide).tolist():
             f, c, p = int(model.obs_frame[o]), int(model.obs_camera[o]), int(model.obs_point[o])
             pose = self.rec.frames[f + 1].rig_from_world.params
             cam = self._camera_params(c)
-            sens = None
-            if c > 0:
-                s = sensors[_sensor(self.pc, c)]
-                sens = s.params if P.has_parameter_block(s.params) else (
-                    from_colmap_rigid(s).rotation_matrix, np.asarray(s.translation, float))
+            sens = sensor_of[c]
             if not (P.has_parameter_block(pose) and P.has_parameter_block(cam)):
                 skipped += 1
                 continue
