@@ -43,6 +43,7 @@ class StaleFactorPCG:
     #                                  the error sqrt(e^T A e) (sigma units of the whitened
     #                                  system) up to the spread of the eigenvalues of M^-1 A
     max_iterations: int = 30         # not converged: re-factorise and solve directly
+    refresh_iterations: int = 8      # more CG iterations than this: the next solve is direct
     cost_ratio: float = 1.5          # use PCG when re-factorising costs more than this times it
     block_cost: float = 80.0         # PCG cost per envelope block in units of one block row
     #                                  squared of the re-factorisation (measured: a dense 230-
@@ -76,6 +77,7 @@ class ProfileCholesky:
         self.last_backsub_rows = 0         # rows back-substituted by the last `solve`
         self.last_pcg_iterations = 0       # PCG iterations of the last `solve` (0: direct)
         self.factored = 0                  # rows that have a factor row (stale or not)
+        self.refresh = False               # the stale factor needed many CG iterations: refresh
 
     # ------------------------------------------------------------------ storage
     def _reserve(self, extra: int) -> None:
@@ -312,7 +314,7 @@ class ProfileCholesky:
         jr = np.flatnonzero((rhs != self.rhs).any(axis=1) & ~both)
         jr = int(jr[0]) if len(jr) else n
         self.last_pcg_iterations = 0
-        if pcg is not None and j0 < n and np.array_equal(fixed, self.fixed):
+        if pcg is not None and j0 < n and not self.refresh and np.array_equal(fixed, self.fixed):
             s = self._stale_split(j0, pcg)
             if s > j0:
                 x = self._solve_stale(s, j0, D, rhs, fixed, pcg)
@@ -332,6 +334,7 @@ class ProfileCholesky:
         self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
         self.dirty = n
         self.factored = n
+        self.refresh = False
         self.last_backsub_rows = self._back_substitute(change, threshold)
         return self.x.copy()
 
@@ -379,6 +382,9 @@ class ProfileCholesky:
         for it in range(pcg.max_iterations + 1):
             if rz <= tol2:
                 self.last_pcg_iterations = it
+                # the stale rows drift further from A with every update: once CG needs many
+                # iterations, the next solve re-factorises them (amortised refresh)
+                self.refresh = it > pcg.refresh_iterations
                 self.last_backsub_rows = n
                 self.x[:] = x
                 return x.copy()
