@@ -91,7 +91,8 @@ class SolverOptions:
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
     # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off
-    pcg_tolerance: float = 1e-3
+    # (off by default: no gain measured on the 300-keyframe revisiting loop)
+    pcg_tolerance: float = 0.0
 
 
 @dataclass
