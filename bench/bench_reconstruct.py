@@ -190,14 +190,7 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
         np.minimum.at(first_kf, lm, seq.kf[allp])
         new = np.flatnonzero((nkf >= 2) & (first_kf < k) & (point < 0))
         if len(new):
-            Xt = seq.landmarks[new]
-            # the truth in the datum of the current estimate (rig k), with 2 % depth noise
-            Re, te = R, t
-            Xc = np.concatenate([Xt[:, :3] @ Rt[k].T + Xt[:, 3:] * tt[k], Xt[:, 3:]], axis=1)
-            Xc[:, :3] *= (1 + rng.normal(0, 0.02, len(new)))[:, None] ** (Xt[:, 3:] > 0)
-            Xw = np.concatenate([(Xc[:, :3] - Xc[:, 3:] * te) @ Re, Xc[:, 3:]], axis=1)
-            point[new] = ba.add_points(Xw / np.linalg.norm(Xw, axis=1, keepdims=True),
-                                       -Re.T @ te)
+            point[new] = _add_points_from_truth(ba, seq.landmarks[new], Rt[k], tt[k], R, t, rng)
         use = allp[point[seq.landmark[allp]] >= 0]
         mapped_now = rows[point[seq.landmark[rows]] >= 0]
         use = np.union1d(use, mapped_now)
@@ -220,26 +213,50 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
     R, t = ba.pose_estimates()
     out["ate"] = _keyframe_ate(R, t, Rt, tt)
     if dense_reference:
-        from mvba.ba._blas import blas_threads
-
-        with blas_threads(opt.blas_threads):
-            t0 = time.perf_counter()
-            ba._solve_poses_dense()
-            out["dense_solve_s"] = time.perf_counter() - t0
-            ba._sys.dirty = 0
-            t0 = time.perf_counter()
-            ba._solve_poses(exact=True)
-            out["profile_full_solve_s"] = time.perf_counter() - t0
+        out.update(_final_solve_references(ba, opt))
     if batch:
-        b = ba.copy()
-        bst = b.solve_batch()
-        Rb, tb = b.pose_estimates()
-        cb, ci = _centres(Rb, tb), _centres(R, t)
-        out.update(batch_s=bst.time_s, batch_iterations=bst.iterations,
-                   inc_vs_batch_mm=1e3 * float(np.linalg.norm(cb - ci, axis=1).max()),
-                   batch_ate=_keyframe_ate(Rb, tb, Rt, tt))
-        out["peak_rss_mb"] = _rss_mb()
+        out.update(_batch_reference(ba, R, t, Rt, tt))
     return out
+
+
+def _add_points_from_truth(ba, Xt, Rk, tk, Re, te, rng) -> np.ndarray:
+    """Add landmarks `Xt` (n, 4) as points: the truth in the datum of the current estimate
+    (Re, te) of keyframe k (truth Rk, tk), finite ones with 2 % depth noise; anchored at the
+    estimate's centre. Returns the point ids."""
+    # the truth in the datum of the current estimate (rig k), with 2 % depth noise
+    Xc = np.concatenate([Xt[:, :3] @ Rk.T + Xt[:, 3:] * tk, Xt[:, 3:]], axis=1)
+    Xc[:, :3] *= (1 + rng.normal(0, 0.02, len(Xt)))[:, None] ** (Xt[:, 3:] > 0)
+    Xw = np.concatenate([(Xc[:, :3] - Xc[:, 3:] * te) @ Re, Xc[:, 3:]], axis=1)
+    return ba.add_points(Xw / np.linalg.norm(Xw, axis=1, keepdims=True), -Re.T @ te)
+
+
+def _final_solve_references(ba, opt) -> dict:
+    """Seconds of the dense Cholesky solve and of a full profile re-factorisation + solve of the
+    final reduced system (solver-only case)."""
+    from mvba.ba._blas import blas_threads
+
+    out = {}
+    with blas_threads(opt.blas_threads):
+        t0 = time.perf_counter()
+        ba._solve_poses_dense()
+        out["dense_solve_s"] = time.perf_counter() - t0
+        ba._sys.dirty = 0
+        t0 = time.perf_counter()
+        ba._solve_poses(exact=True)
+        out["profile_full_solve_s"] = time.perf_counter() - t0
+    return out
+
+
+def _batch_reference(ba, R, t, Rt, tt) -> dict:
+    """The batch LM of a copy of the final incremental state: time, iterations, incremental vs
+    batch (max centre distance, mm), the batch's keyframe ATE, peak RSS after it."""
+    b = ba.copy()
+    bst = b.solve_batch()
+    Rb, tb = b.pose_estimates()
+    cb, ci = _centres(Rb, tb), _centres(R, t)
+    return dict(batch_s=bst.time_s, batch_iterations=bst.iterations,
+                inc_vs_batch_mm=1e3 * float(np.linalg.norm(cb - ci, axis=1).max()),
+                batch_ate=_keyframe_ate(Rb, tb, Rt, tt), peak_rss_mb=_rss_mb())
 
 
 def opt_sigma(seq) -> float:
