@@ -472,3 +472,32 @@ def test_sliding_patch_loses_ncc_and_quadrant_agreement_over_frames():
     assert fired[False] is None and split_max[False] < 0.1
     assert fired[True] is not None and error[True] > 0.3     # it had slid when it ended
     assert split_max[True] < kc.split_threshold_px           # the quadrant test misses it
+
+
+def test_template_alignment_has_no_subpixel_phase_bias():
+    """Frames shifted by random sub-pixel amounts against a template taken on whole pixels:
+    the per-track mean error (the constant offset every later observation of a track
+    shares) stays small. Bilinear sampling fails this (its blur depends on the sub-pixel
+    phase); `klt._sample_maps` samples bicubically."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    scene = _textured(4, 240, 320)
+    pts = cv2.goodFeaturesToTrack(scene.astype(np.uint8), 80, 0.01, 8, blockSize=5)
+    pts = pts.reshape(-1, 2).astype(np.float64)
+    pts = pts[np.all((pts > 20) & (pts < np.array([300, 220])), axis=1)]
+    offs = template_offsets(11)
+    tm, _, G, _ = make_templates(scene + rng.normal(0, 1, scene.shape).astype(np.float32), pts,
+                                 offs)
+    err = []
+    for _ in range(16):
+        d = rng.uniform(-3, 3, 2)
+        M = np.float32([[1, 0, d[0]], [0, 1, d[1]]])
+        img = cv2.warpAffine(scene, M, scene.shape[::-1], flags=cv2.INTER_LANCZOS4)
+        img += rng.normal(0, 1, img.shape).astype(np.float32)
+        c, _, _ = refine_affine(img, pts + d, np.broadcast_to(np.eye(2), (len(pts), 2, 2)), tm,
+                                G, offs, 6)
+        err.append(c - (pts + d))
+    offset = np.linalg.norm(np.mean(err, axis=0), axis=1)
+    assert len(pts) >= 30
+    assert np.median(offset) < 0.017 and np.percentile(offset, 90) < 0.03   # bilinear: 0.021, 0.036
