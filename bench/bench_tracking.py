@@ -101,6 +101,80 @@ def _run(tracker, imgs, order) -> tuple[list, list]:
     return feats, rows
 
 
+def _reference_fb_lk(imgs: list, order: list[int], n: int, n_pts: int, kc
+                     ) -> tuple[float, float]:
+    """Bare forward-backward LK over the same frames: (wall s, CPU s). As many points per
+    camera as the tracker has, same window, pyramid and stop criteria; the backward pass
+    starts from the forward result (as the tracker's)."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, kc.max_iterations, kc.epsilon)
+    C = len(imgs[0])
+    pts = [cv2.goodFeaturesToTrack(imgs[0][c], n_pts, 0.001, 5).astype(np.float32)
+           for c in range(C)]
+    lk = {"winSize": (kc.window_px,) * 2, "maxLevel": kc.levels, "criteria": crit}
+    w0, c0 = time.perf_counter(), time.process_time()
+    for i in range(1, n):
+        a, b = imgs[order[i - 1]], imgs[order[i]]
+        for c in range(C):
+            p1, _, _ = cv2.calcOpticalFlowPyrLK(a[c], b[c], pts[c], None, **lk)
+            cv2.calcOpticalFlowPyrLK(b[c], a[c], p1, None, **lk)
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def _decode_cpu(src: Path, rig: Rig, names: list[str]) -> float:
+    """CPU s per frame set of decoding the PNG files (all cameras, once each)."""
+    c0 = time.process_time()
+    for nm in names:
+        for c in rig.names:
+            cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE)
+    return (time.process_time() - c0) / len(names)
+
+
+def _time_process_tracker(cams, R, t, rig: Rig, cfg, processes: int, imgs, order) -> dict:
+    """The default tracker (worker processes) on the images in memory: start-up and loop wall
+    and CPU times (main process and each worker), features per frame set and the rows."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    tracker = ProcessRigTracker(cams, R, t, rig.stereo_pairs, cfg, processes=processes)
+    t_start, cpu_start = time.perf_counter() - w0, time.process_time() - c0
+    cpu_start += tracker.cpu_seconds()
+    wk0 = tracker.worker_clocks()
+    w0, c0 = time.perf_counter(), time.process_time()
+    feats, rows = _run(tracker, imgs, order)
+    t_tracker, cpu_main = time.perf_counter() - w0, time.process_time() - c0
+    wk1 = tracker.worker_clocks()
+    tracker.close()
+    return {"t_start": t_start, "cpu_start": cpu_start, "t_tracker": t_tracker,
+            "cpu_main": cpu_main, "cpu_workers": [b[0] - a[0] for a, b in zip(wk0, wk1)],
+            "waited": [b[1] - a[1] for a, b in zip(wk0, wk1)], "feats": feats, "rows": rows}
+
+
+def _step_profile(cams, R, t, rig: Rig, cfg, imgs, order, n: int) -> dict[str, float]:
+    """CPU s per frame set by step, in a pass with the (slightly costly) step clocks on."""
+    prof = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
+    prof.profile = True
+    for i, k in enumerate(order[:min(n, 80)]):
+        prof.process(i, imgs[k])
+        prof.pop_committed()
+    prof.close()
+    return {k: v / min(n, 80) for k, v in sorted(prof.timing.items(), key=lambda kv: -kv[1])}
+
+
+def _time_stage(src: Path, rig: Rig, n: int, threads: int, processes: int
+                ) -> tuple[float, float, float, dict]:
+    """The whole stage from PNG files: (wall s, main process CPU s, workers' CPU s, the
+    tracks' summary)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
+        t0, c0 = time.perf_counter(), time.process_time()
+        k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        out = track({"threads": threads, "processes": processes}, seq, None,
+                    Path(tmp) / "out")
+        t_stage, cpu_stage_main = time.perf_counter() - t0, time.process_time() - c0
+        k1 = resource.getrusage(resource.RUSAGE_CHILDREN)       # the workers (ended, waited)
+        cpu_stage_workers = (k1.ru_utime + k1.ru_stime) - (k0.ru_utime + k0.ru_stime)
+        s = load_tracks(out).stats["summary"]
+    return t_stage, cpu_stage_main, cpu_stage_workers, s
+
+
 def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     rig = Rig.load(src / "rig.yaml")
     names = sorted(p.stem for p in (src / rig.names[0]).glob("*.png"))
@@ -112,48 +186,12 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     cfg.processes = processes
     R, t = rig.cam_from_rig_arrays()
     cams = [c.camera for c in rig.cameras]
-    kc = cfg.klt
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, kc.max_iterations, kc.epsilon)
-
-    def reference(n_pts: int) -> tuple[float, float]:
-        """Bare forward-backward LK over the same frames: (wall s, CPU s). As many points per
-        camera as the tracker has, same window, pyramid and stop criteria; the backward pass
-        starts from the forward result (as the tracker's)."""
-        pts = [cv2.goodFeaturesToTrack(imgs[0][c], n_pts, 0.001, 5).astype(np.float32)
-               for c in range(len(rig))]
-        lk = {"winSize": (kc.window_px,) * 2, "maxLevel": kc.levels, "criteria": crit}
-        w0, c0 = time.perf_counter(), time.process_time()
-        for i in range(1, n):
-            a, b = imgs[order[i - 1]], imgs[order[i]]
-            for c in range(len(rig)):
-                p1, _, _ = cv2.calcOpticalFlowPyrLK(a[c], b[c], pts[c], None, **lk)
-                cv2.calcOpticalFlowPyrLK(b[c], a[c], p1, None, **lk)
-        return time.perf_counter() - w0, time.process_time() - c0
-
-    def decode_cpu() -> float:
-        """CPU s per frame set of decoding the PNG files (all cameras, once each)."""
-        c0 = time.process_time()
-        for nm in names:
-            for c in rig.names:
-                cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE)
-        return (time.process_time() - c0) / len(names)
 
     # the reference runs before and after the tracker (the machine's load drifts)
-    ref1 = reference(250)
-    # the default tracker: worker processes
-    w0, c0 = time.perf_counter(), time.process_time()
-    tracker = ProcessRigTracker(cams, R, t, rig.stereo_pairs, cfg, processes=processes)
-    t_start, cpu_start = time.perf_counter() - w0, time.process_time() - c0
-    cpu_start += tracker.cpu_seconds()
-    wk0 = tracker.worker_clocks()
-    w0, c0 = time.perf_counter(), time.process_time()
-    feats, rows_p = _run(tracker, imgs, order)
-    t_tracker, cpu_main = time.perf_counter() - w0, time.process_time() - c0
-    wk1 = tracker.worker_clocks()
-    tracker.close()
-    cpu_workers = [b[0] - a[0] for a, b in zip(wk0, wk1)]
-    waited = [b[1] - a[1] for a, b in zip(wk0, wk1)]
-    cpu_tracker = cpu_main + sum(cpu_workers)
+    ref1 = _reference_fb_lk(imgs, order, n, 250, cfg.klt)
+    pt = _time_process_tracker(cams, R, t, rig, cfg, processes, imgs, order)
+    t_tracker, cpu_workers = pt["t_tracker"], pt["cpu_workers"]
+    cpu_tracker = pt["cpu_main"] + sum(cpu_workers)
     # the threaded tracker in this process, same frames
     thr = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
     w0, c0 = time.perf_counter(), time.process_time()
@@ -161,37 +199,18 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
     t_thr, cpu_thr = time.perf_counter() - w0, time.process_time() - c0
     thr.close()
     cat = [{k: np.concatenate([r[k] for r in rows if r is not None]) for k in rows[0]}
-           for rows in (rows_p, rows_t)]
+           for rows in (pt["rows"], rows_t)]
     identical = all(np.array_equal(cat[0][k], cat[1][k]) for k in cat[0])
-    # CPU time by step, in a second pass with the (slightly costly) step clocks on
-    prof = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
-    prof.profile = True
-    for i, k in enumerate(order[:min(n, 80)]):
-        prof.process(i, imgs[k])
-        prof.pop_committed()
-    prof.close()
-    steps = {k: v / min(n, 80) for k, v in sorted(prof.timing.items(), key=lambda kv: -kv[1])}
-    n_pts = int(np.mean(feats))
-    ref2 = reference(n_pts)
-    t_decode = decode_cpu()
-    t_ref = ref2[0]
-    cpu_ref = ref2[1]
-
-    # the whole stage from PNG files
-    with tempfile.TemporaryDirectory() as tmp:
-        seq = looped_sequence(src, rig, n, Path(tmp) / "seq")
-        t0, c0 = time.perf_counter(), time.process_time()
-        k0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        out = track({"threads": threads, "processes": processes}, seq, None,
-                    Path(tmp) / "out")
-        t_stage, cpu_stage_main = time.perf_counter() - t0, time.process_time() - c0
-        k1 = resource.getrusage(resource.RUSAGE_CHILDREN)       # the workers (ended, waited)
-        cpu_stage_workers = (k1.ru_utime + k1.ru_stime) - (k0.ru_utime + k0.ru_stime)
-        s = load_tracks(out).stats["summary"]
+    steps = _step_profile(cams, R, t, rig, cfg, imgs, order, n)
+    n_pts = int(np.mean(pt["feats"]))
+    t_ref, cpu_ref = _reference_fb_lk(imgs, order, n, n_pts, cfg.klt)
+    t_decode = _decode_cpu(src, rig, names)
+    t_stage, cpu_stage_main, cpu_stage_workers, s = _time_stage(src, rig, n, threads,
+                                                                processes)
     sample = bench_sample(src, processes)
     return {"sample_40": sample, "decode_cpu_ms_per_frame_set": 1e3 * t_decode,
             "observations_per_frame_set": len(cat[0]["frame"]) / n,
-"frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
+            "frame_sets": n, "cameras": len(rig), "image": [rig.cameras[0].camera.width,
                                                            rig.cameras[0].camera.height],
             "threads": threads, "processes": processes, "points_per_camera": n_pts,
             "tracker_fps": n / t_tracker, "stage_fps": n / t_stage,
@@ -199,11 +218,11 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
             "stage_main_cpu_ms_per_frame_set": 1e3 * cpu_stage_main / n,
             "stage_workers_cpu_ms_per_frame_set": 1e3 * cpu_stage_workers / n,
             "stage_over_tracker": (n / t_stage) / (n / t_tracker),
-            "tracker_start_seconds": t_start, "tracker_start_cpu_seconds": cpu_start,
-            "tracker_fps_with_start": n / (t_tracker + t_start),
+            "tracker_start_seconds": pt["t_start"], "tracker_start_cpu_seconds": pt["cpu_start"],
+            "tracker_fps_with_start": n / (t_tracker + pt["t_start"]),
             "worker_cpu_ms_per_frame_set": [round(1e3 * c / n, 2) for c in cpu_workers],
-            "worker_waited_fraction": [round(w / t_tracker, 3) for w in waited],
-            "main_cpu_ms_per_frame_set": 1e3 * cpu_main / n,
+            "worker_waited_fraction": [round(w / t_tracker, 3) for w in pt["waited"]],
+            "main_cpu_ms_per_frame_set": 1e3 * pt["cpu_main"] / n,
             "threaded_fps": n / t_thr, "threaded_cpu_seconds_per_frame_set": cpu_thr / n,
             "threaded_over_reference": (n / t_thr) / ((n - 1) / t_ref),
             "identical_to_threaded": bool(identical),
