@@ -5,8 +5,9 @@
 1. per camera (threads): dark/missing check; pyramidal LK forward and backward (tracks failing
    LK, leaving the eroded field-of-view mask or with a forward-backward error above the
    threshold end); affine inverse-compositional alignment of every track with its *first* patch
-   (drift-free positions), which also ends tracks whose patch no longer matches (NCC) or whose
-   template quadrants disagree (a patch across an occluding edge); rays of the survivors;
+   (drift-free positions), which also ends tracks whose patch no longer matches (NCC), whose
+   template quadrants disagree (a patch across an occluding edge) or whose NCC falls below its
+   best while a quadrant disagrees (a patch sliding along such an edge); rays of the survivors;
    ray checks: on most frames a two-view MSAC (`twoview.check_two_view`) against frame t - K
    (K = outliers.frame_gap), every `long_every` frames the three-view test against t - L and
    t - L/2 (L = outliers.long_gap) for tracks sliding along their epipolar lines. Rejected
