@@ -5,7 +5,7 @@ Unknowns: keyframe rig poses ``rig_from_world`` (SE(3), left perturbation ``xi =
 as `Rigid3.retract`) and homogeneous points ``X`` on S^3 (reduced coordinates ``dx`` (3,), as
 `mvba.geometry.sphere.retract`; points at infinity are ordinary points with ``Xh ~ 0``).
 ``cam_from_rig`` is fixed. One factor per ray observation: the whitened 2-vector
-``J(m)^T N(d) / sigma`` of `mvba.estimation.residuals` (DESIGN.md §1). Gauge: pose 0 fixed.
+``J(m)^T N(d) / sigma`` of `mvba.estimation.residuals` (docs/formats.md §1). Gauge: pose 0 fixed.
 
 Design (docs/incremental_ba.md gives the reasons and the numbers):
 

@@ -15,7 +15,7 @@ Unknowns (left-perturbed on the manifold; tangent order rotation then translatio
 Observation: a board corner X (board frame) seen by camera c at instant t at pixel x. The
 observed ray is ``u = unproject_c(x)`` (it moves with the intrinsics), the predicted direction
 ``d = cam_from_rig[c] * rig_from_board[t] * board0_from_board[b] * X`` (one board: the last
-factor is the identity); the residual is DESIGN.md §1's 2-vector ``r = J(u)^T N(d)``
+factor is the identity); the residual is docs/formats.md §1's 2-vector ``r = J(u)^T N(d)``
 (reduced coordinates of the prediction in the tangent plane of the observed ray), divided by
 the ray's angular standard deviation ``sigma_c(x)`` propagated from the pixel noise through the
 camera model. Rays more than 90 degrees off the axis count like all others.

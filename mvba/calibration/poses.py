@@ -34,7 +34,7 @@ def tangent_basis(u: np.ndarray) -> np.ndarray:
 
 
 def reduced_residual(u: np.ndarray, d: np.ndarray, jacobians: bool = True):
-    """Ray residual of DESIGN.md §1: the predicted direction N(d) in the tangent plane of the
+    """Ray residual of docs/formats.md §1: the predicted direction N(d) in the tangent plane of the
     observed unit ray u, r = J(u)^T N(d) (N, 2).
 
     Returns r, and with `jacobians` dr/dd (N, 2, 3) and dr/du (N, 2, 3) (u varying on the sphere;

@@ -1,6 +1,6 @@
 """Calibration targets: chessboard and ChArUco boards, read from `configs/targets/*.yaml`.
 
-Format (DESIGN.md §4)::
+Format (docs/formats.md §4)::
 
     type: chessboard            # or: charuco
     inner_corners: [9, 6]       # chessboard: inner corners per row, per column
