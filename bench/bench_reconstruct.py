@@ -346,7 +346,7 @@ def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def main() -> int:
+def _arguments():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=1800)
     ap.add_argument("--seed", type=int, default=1)
@@ -362,36 +362,20 @@ def main() -> int:
     ap.add_argument("--dense-reference", action="store_true",
                     help="solver-only: time the dense solve of the final system too")
     ap.add_argument("--batch", action="store_true", help="solver-only: batch LM at the end")
-    a = ap.parse_args()
-    import yaml
+    return ap.parse_args()
 
-    overrides = {kv.split("=", 1)[0]: yaml.safe_load(kv.split("=", 1)[1]) for kv in a.set}
-    a.out.mkdir(parents=True, exist_ok=True)
-    load = os.getloadavg()
-    print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} {load[1]:.1f} "
-          f"{load[2]:.1f}; BLAS single-threaded in the solver")
-    if a.keyframes:
-        c = run_solver_case(a.keyframes, a.pattern, a.seed, a.reidentify, a.dense_reference,
-                            a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()},
-                            progress=a.out / f"solver_{a.pattern}_{a.keyframes}_progress.json")
-        print_solver_case(c)
-        (a.out / f"solver_{a.pattern}_{a.keyframes}.json").write_text(
-            json.dumps(c, indent=1, default=float))
-        return 0
-    results = {}
-    with tempfile.TemporaryDirectory() as td:
-        results["clean"] = run_case(a.frames, 0.0, a.seed, Path(td) / "clean", overrides)
-        if not a.no_outliers:
-            results["outliers"] = run_case(a.frames, 0.10, a.seed, Path(td) / "outliers",
-                                           overrides)
+
+def _ms(s):
+    return 1e3 * s
+
+
+def _target_rows(results: dict) -> list[tuple[str, str, str, bool]]:
+    """(figure, value, target, met) of the clean run (and the outlier run's ratios)."""
     c = results["clean"]
     ev = c["evaluation"]
-    ms = lambda s: 1e3 * s   # noqa: E731
+    ms = _ms
     # paper scale (issue 5) / flight scale (issue 13: 1,000 keyframes, 18,000 frame sets)
     med_t, max_t, stage_t = (0.1, 0.5, 180.0) if c["frames"] < 9000 else (0.03, 0.3, 600.0)
-    print(f"\nclean: {c['frames']} frame sets, {c['observations']} observations, "
-          f"{c['keyframes']} keyframes, {c['counts']['points']} points "
-          f"({c['counts']['points_at_infinity']} at infinity), path {c['path_length_m']:.1f} m")
     rows = [
         ("update median", f"{ms(c['update_median_s']):.1f} ms", f"<= {ms(med_t):.0f} ms",
          c["update_median_s"] <= med_t),
@@ -427,6 +411,16 @@ def main() -> int:
                  ("10% outlier tracks: inc vs batch", f"{o['inc_vs_batch_mm']:.2f} mm, "
                   f"{o['inc_vs_batch_mgon']:.2f} mgon", "<= 10 mm, 20 mgon",
                   o["inc_vs_batch_mm"] <= 10 and o["inc_vs_batch_mgon"] <= 20)]
+    return rows
+
+
+def _print_results(results: dict) -> None:
+    c = results["clean"]
+    ms = _ms
+    print(f"\nclean: {c['frames']} frame sets, {c['observations']} observations, "
+          f"{c['keyframes']} keyframes, {c['counts']['points']} points "
+          f"({c['counts']['points_at_infinity']} at infinity), path {c['path_length_m']:.1f} m")
+    rows = _target_rows(results)
     w = max(len(r[0]) for r in rows)
     print("  update per third: median " + " / ".join(f"{ms(v):.1f}" for v in c["thirds_median_s"])
           + " ms, max " + " / ".join(f"{ms(v):.0f}" for v in c["thirds_max_s"]) + " ms")
@@ -451,7 +445,11 @@ def main() -> int:
     print(f"  stage time split: loop {t['incremental_loop_s']:.1f} s (BA updates "
           f"{t['ba_updates_s']:.1f} s), batch {t.get('batch_s', 0):.1f} s, refine frames "
           f"{t['refine_frames_s']:.1f} s, model/covariances {t['model_s']:.1f} s")
-    (a.out / "summary.json").write_text(json.dumps(results, indent=1, default=float))
+
+
+def _plot(results: dict, out: Path) -> None:
+    c = results["clean"]
+    ms = _ms
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -474,12 +472,39 @@ def main() -> int:
         ax[2].set_ylabel("new factors")
         ax[2].set_xlabel("keyframe")
         fig.tight_layout()
-        fig.savefig(a.out / "bench_update_times.png", dpi=110)
-        print(f"\nwrote {a.out / 'summary.json'} and {a.out / 'bench_update_times.png'}")
+        fig.savefig(out / "bench_update_times.png", dpi=110)
+        print(f"\nwrote {out / 'summary.json'} and {out / 'bench_update_times.png'}")
     except Exception as e:  # noqa: BLE001 - the numbers above are the result
         print(f"(plot not written: {e})")
-    return 0
 
+
+def main() -> int:
+    a = _arguments()
+    import yaml
+
+    overrides = {kv.split("=", 1)[0]: yaml.safe_load(kv.split("=", 1)[1]) for kv in a.set}
+    a.out.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} {load[1]:.1f} "
+          f"{load[2]:.1f}; BLAS single-threaded in the solver")
+    if a.keyframes:
+        c = run_solver_case(a.keyframes, a.pattern, a.seed, a.reidentify, a.dense_reference,
+                            a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()},
+                            progress=a.out / f"solver_{a.pattern}_{a.keyframes}_progress.json")
+        print_solver_case(c)
+        (a.out / f"solver_{a.pattern}_{a.keyframes}.json").write_text(
+            json.dumps(c, indent=1, default=float))
+        return 0
+    results = {}
+    with tempfile.TemporaryDirectory() as td:
+        results["clean"] = run_case(a.frames, 0.0, a.seed, Path(td) / "clean", overrides)
+        if not a.no_outliers:
+            results["outliers"] = run_case(a.frames, 0.10, a.seed, Path(td) / "outliers",
+                                           overrides)
+    _print_results(results)
+    (a.out / "summary.json").write_text(json.dumps(results, indent=1, default=float))
+    _plot(results, a.out)
+    return 0
 
 if __name__ == "__main__":
     sys.exit(main())
