@@ -75,7 +75,7 @@ from mvba.ba.rig_prior import RigPrior, prior_tests
 from mvba.ba.covariance import trajectory_scale_gradient
 from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
-from mvba.geometry import Rigid3, skew
+from mvba.geometry import GON_PER_RAD, Rigid3, skew
 from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
                             from_colmap_rigid, native_output_captured, read_back, to_colmap)
 
@@ -203,13 +203,13 @@ class CeresBatchResult:
                 "change_over_sigma": [None if not (np.isfinite(s) and s > 0) else float(x / s)
                                       for x, s in zip(d, sig)],
                 "cam_from_rig_translation_change_mm": [float(v * 1e3) for v in dt],
-                "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * 200 / math.pi),
+                "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * GON_PER_RAD),
                 "cam_from_rig_held": self.summary.get("held_cameras", {}).get(a.name, ""),
                 "self_calibration": self._determinacy_of(a.name),
             }
             if pc is not None:
                 st = np.sqrt(np.clip(np.diag(pc), 0, None))
-                entry["cam_from_rig_sigma_rotation_gon"] = [float(v * 200 / math.pi)
+                entry["cam_from_rig_sigma_rotation_gon"] = [float(v * GON_PER_RAD)
                                                             for v in st[:3]]
                 entry["cam_from_rig_sigma_translation_mm"] = [float(v * 1e3) for v in st[3:]]
                 # translation change in the camera frame vs its sigma (left perturbation v)

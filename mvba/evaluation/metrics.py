@@ -33,15 +33,10 @@ def rotation_log(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Angles (K,) in rad of rotation matrices (K, 3, 3)."""
-    R = np.asarray(R, float).reshape(-1, 3, 3)
-    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    # arccos is ill-conditioned near 0: use the rotation vector norm there
-    ang = np.arccos(np.clip(c, -1.0, 1.0))
-    small = ang < 1e-3
-    if np.any(small):
-        ang[small] = np.linalg.norm(rotation_log(R[small]), axis=1)
-    return ang
+    """Angles (K,) in rad of rotation matrices (K, 3, 3) (`mvba.geometry.rotation_angle`)."""
+    from mvba.geometry import rotation_angle as angle
+
+    return angle(np.asarray(R, float).reshape(-1, 3, 3))
 
 
 def _stats(err: np.ndarray) -> dict:
