@@ -37,6 +37,7 @@ import re
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
+from datetime import timedelta
 from pathlib import Path
 from typing import Callable, Literal, Optional
 
@@ -59,7 +60,10 @@ from mvba.tracking import Tracks, check_tracks_match_rig, load_tracks, rig_finge
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "bad_inputs.md"
 
-FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
+# fixed seed (derandomize), a fixed number of inputs per test and a time budget per input: a
+# reader that takes 20 s over one input (a hang, a bomb) fails the test instead of stalling CI
+FUZZ = settings(max_examples=150, deadline=timedelta(seconds=20), derandomize=True,
+                database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.filter_too_much])
 
