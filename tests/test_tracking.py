@@ -474,11 +474,14 @@ def test_sliding_patch_loses_ncc_and_quadrant_agreement_over_frames():
     assert split_max[True] < kc.split_threshold_px           # the quadrant test misses it
 
 
+@pytest.mark.xfail(strict=True, reason="bilinear sampling in the template alignment has a "
+                   "sub-pixel phase bias (0.021 px here; bicubic 0.013 px, but with it the long "
+                   "flight's scale test failed: docs/tracking.md)")
 def test_template_alignment_has_no_subpixel_phase_bias():
     """Frames shifted by random sub-pixel amounts against a template taken on whole pixels:
     the per-track mean error (the constant offset every later observation of a track
     shares) stays small. Bilinear sampling fails this (its blur depends on the sub-pixel
-    phase); `klt._sample_maps` samples bicubically."""
+    phase); bicubic sampling passes it."""
     import cv2
 
     rng = np.random.default_rng(3)

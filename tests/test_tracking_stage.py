@@ -313,7 +313,7 @@ def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
         pytest.skip("sample_data/uav is not there")
     t = load_tracks(track(None, seq, None, tmp_path / "out"))
     r = evaluate_tracks(t, seq)
-    assert r["observations"] > 29000      # 30,303 at c66dbac, 30,772 with bicubic + NCC drop
+    assert r["observations"] > 29000      # 30,303 at c66dbac, 29,940 with the NCC-drop test
     assert r["within_tol"] >= 0.99                                 # <= 1 px of the true point
     assert r["within_0_3px"] >= 0.95                               # issue 15's target
     assert r["association_precision_1px"] >= 0.995

@@ -204,22 +204,10 @@ def template_offsets(patch_px: int) -> np.ndarray:
 
 
 def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-    """Bicubic samples (float32, same shape) of a float32 image at float32 maps mx, my (m, K).
+    """Bilinear samples (float32, same shape) of a float32 image at float32 maps mx, my (m, K)."""
+    from mvba.tracking.association import _sample_maps as sample_maps
 
-    Bicubic, not bilinear: bilinear interpolation blurs by an amount that depends on the
-    sub-pixel phase, which biases every alignment of a later frame against a template taken
-    at another phase (measured in docs/tracking.md, sixth session)."""
-    from mvba.tracking.association import _REMAP_ROWS
-
-    if mx.shape[0] == 0 or mx.shape[1] == 0:
-        return np.zeros(mx.shape, np.float32)
-    out = np.empty(mx.shape, np.float32)
-    for r0 in range(0, mx.shape[0], _REMAP_ROWS):        # cv2.remap: < 32767 rows per call
-        r1 = min(r0 + _REMAP_ROWS, mx.shape[0])
-        out[r0:r1] = cv2.remap(image, np.ascontiguousarray(mx[r0:r1]),
-                               np.ascontiguousarray(my[r0:r1]), cv2.INTER_CUBIC,
-                               borderMode=cv2.BORDER_REPLICATE)
-    return out
+    return sample_maps(image, mx, my)
 
 
 def template_weights(offs: np.ndarray, sigma: float) -> np.ndarray | None:
