@@ -1527,43 +1527,56 @@ def test_fuzz_gnss_csv(data):
         assert (np.diff(g.timestamps) > 0).all()
 
 
-def _ros1_bag_bytes() -> bytes:
-    """A ROS 1 bag of two cameras' mono8 images (3 frame sets of 16 x 12 px)."""
-    from rosbags.rosbag1 import Writer
+def _bag_files(ros1: bool) -> dict[str, bytes]:
+    """A ROS 1 bag (one file) or a ROS 2 bag (a folder: metadata.yaml + sqlite3 database) of two
+    cameras' mono8 images (3 frame sets of 16 x 12 px): {file name: bytes}."""
     from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     t = ts.types
+    serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "run.bag"
-        with Writer(path) as writer:
+        path = Path(tmp) / ("run.bag" if ros1 else "run")
+        if ros1:
+            from rosbags.rosbag1 import Writer
+            writer = Writer(path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+            writer = Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3)
+        with writer:
             conns = {c: writer.add_connection(f"/{c}/image_raw", "sensor_msgs/msg/Image",
                                               typestore=ts) for c in ("cam0", "cam1")}
             for i in range(3):
                 for k, (cam, conn) in enumerate(conns.items()):
                     stamp = 10**9 + i * 10**8
-                    header = t["std_msgs/msg/Header"](
-                        seq=i, stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=i * 10**8),
-                        frame_id=cam)
+                    stamp_msg = t["builtin_interfaces/msg/Time"](sec=1, nanosec=i * 10**8)
+                    header = (t["std_msgs/msg/Header"](seq=i, stamp=stamp_msg, frame_id=cam)
+                              if ros1 else t["std_msgs/msg/Header"](stamp=stamp_msg,
+                                                                    frame_id=cam))
                     img = np.full((12, 16), 40 * i + k, np.uint8)
                     msg = t["sensor_msgs/msg/Image"](header=header, height=12, width=16,
                                                      encoding="mono8", is_bigendian=0,
                                                      step=16, data=img.ravel())
-                    writer.write(conn, stamp, ts.serialize_ros1(msg, "sensor_msgs/msg/Image"))
-        return path.read_bytes()
+                    writer.write(conn, stamp, serialize(msg, "sensor_msgs/msg/Image"))
+        if ros1:
+            return {path.name: path.read_bytes()}
+        return {p.name: p.read_bytes() for p in sorted(path.iterdir())}
 
 
-BAG_BYTES = _ros1_bag_bytes()
+BAG_FILES = {"ros1": _bag_files(ros1=True), "ros2": _bag_files(ros1=False)}
 
 
 @settings(FUZZ, max_examples=60)
-@given(st.data())
-def test_fuzz_ros1_bag(data):
-    """A damaged ROS 1 bag (`mvba track` / `mvba run` SEQUENCE): its frame sets with images
-    of the stated size, or one `MvbaError` naming the bag; never another exception."""
+@given(st.data(), st.sampled_from(sorted(BAG_FILES)))
+def test_fuzz_ros_bags(data, kind):
+    """A damaged ROS 1 bag, or a ROS 2 bag folder with a damaged metadata.yaml or database
+    (`mvba track` / `mvba run` SEQUENCE): its frame sets with images of the stated size, or one
+    `MvbaError` naming the bag; never another exception."""
     from mvba.io.images import open_sequence
 
-    blob = data.draw(damaged_bytes(BAG_BYTES))
+    files = dict(BAG_FILES[kind])
+    damaged = data.draw(st.sampled_from(sorted(files)))
+    files[damaged] = data.draw(damaged_bytes(files[damaged]))
 
     def read(path):
         seq = open_sequence(path, ["cam0", "cam1"], allow_missing_frames=True, prefetch=0)
@@ -1573,4 +1586,11 @@ def test_fuzz_ros1_bag(data):
         return seq
 
     with tempfile.TemporaryDirectory() as tmp:
-        expect_clean(read, _write(Path(tmp), "run.bag", blob))
+        if kind == "ros1":
+            bag = _write(Path(tmp), "run.bag", files["run.bag"])
+        else:
+            bag = Path(tmp) / "run"
+            bag.mkdir()
+            for name, blob in files.items():
+                _write(bag, name, blob)
+        expect_clean(read, bag)
