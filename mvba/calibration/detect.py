@@ -166,18 +166,12 @@ def _nearest_distance(px: np.ndarray) -> np.ndarray:
     return np.sqrt(d2.min(axis=1))
 
 
-def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
-                   spacing_factor: float = 0.3, max_move: float = 1.0) -> np.ndarray:
-    """`cv2.cornerSubPix` with a half window of min(max_half_window, spacing_factor x
-    nearest-corner distance) per corner (at least 2 px), so that no window reaches a
-    neighbouring corner (or, on ChArUco boards, the marker inside a square). A corner that the
-    refinement moves by more than max_move x its half window keeps its input position."""
+
+def _subpix_by_window(gray: np.ndarray, px: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """cv2.cornerSubPix of corners px (N, 2) with per-corner half windows `half` (N,) px, one
+    call per window size; (N, 2) float32."""
     import cv2
 
-    if max_half_window <= 0 or len(px) < 2:
-        return px
-    half = np.clip(np.floor(spacing_factor * _nearest_distance(px)), 2,
-                   max_half_window).astype(int)
     out = px.astype(np.float32).copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
     for w in np.unique(half):
@@ -185,6 +179,20 @@ def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
         pts = out[sel].reshape(-1, 1, 2).copy()
         cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit)
         out[sel] = pts.reshape(-1, 2)
+    return out
+
+def refine_corners(gray: np.ndarray, px: np.ndarray, max_half_window: int,
+                   spacing_factor: float = 0.3, max_move: float = 1.0) -> np.ndarray:
+    """`cv2.cornerSubPix` with a half window of min(max_half_window, spacing_factor x
+    nearest-corner distance) per corner (at least 2 px), so that no window reaches a
+    neighbouring corner (or, on ChArUco boards, the marker inside a square). A corner that the
+    refinement moves by more than max_move x its half window keeps its input position."""
+
+    if max_half_window <= 0 or len(px) < 2:
+        return px
+    half = np.clip(np.floor(spacing_factor * _nearest_distance(px)), 2,
+                   max_half_window).astype(int)
+    out = _subpix_by_window(gray, px, half)
     # cornerSubPix can run off to another corner in a blurred or clipped region: keep the
     # original estimate where the refinement moved a corner by more than its window.
     moved = np.linalg.norm(out - px, axis=1)
@@ -401,19 +409,12 @@ def refine_tag_corners(gray: np.ndarray, px: np.ndarray, edge: np.ndarray, subpi
     (refined pixels, kept (n,) bool). A corner that cornerSubPix moves by more than its half
     window is dropped: the tag's quad was off there (e.g. a contour merged with a gap square)
     and the detector's corner is ~0.5 px off even where it is right."""
-    import cv2
 
     if subpix <= 0:
         return px, np.ones(len(px), bool)
     half = np.clip(np.floor(APRILGRID_WINDOW_FACTOR * np.asarray(edge, float)), 2,
                    subpix).astype(int)
-    out = px.astype(np.float32).copy()
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
-    for w in np.unique(half):
-        sel = half == w
-        pts = out[sel].reshape(-1, 1, 2).copy()
-        cv2.cornerSubPix(gray, pts, (int(w), int(w)), (-1, -1), crit)
-        out[sel] = pts.reshape(-1, 2)
+    out = _subpix_by_window(gray, px, half)
     kept = np.linalg.norm(out - px, axis=1) <= half
     return out.astype(np.float64), kept
 

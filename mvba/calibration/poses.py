@@ -179,6 +179,18 @@ def robust_average_pose(Rs: np.ndarray, ts: np.ndarray
     return R, t, inl
 
 
+
+def shared_views(by_frame: dict[int, list[int]]) -> dict[tuple[int, int], list[int]]:
+    """{(a, b): frames where cameras a and b both see the board} (both orders) from
+    {frame: cameras seeing it}."""
+    shared: dict[tuple[int, int], list[int]] = {}
+    for f, cams in by_frame.items():
+        for a in cams:
+            for b in cams:
+                if a != b:
+                    shared.setdefault((a, b), []).append(f)
+    return shared
+
 def initial_rig(cam_from_board_R: dict, cam_from_board_t: dict, num_cameras: int,
                 reference: int, camera_names: list[str]):
     """cam_from_rig (rig frame = reference camera) from views that pairs of cameras share.
@@ -193,12 +205,7 @@ def initial_rig(cam_from_board_R: dict, cam_from_board_t: dict, num_cameras: int
     by_frame: dict[int, list[int]] = {}
     for (c, f) in cam_from_board_R:
         by_frame.setdefault(f, []).append(c)
-    shared: dict[tuple[int, int], list[int]] = {}
-    for f, cams in by_frame.items():
-        for a in cams:
-            for b in cams:
-                if a != b:
-                    shared.setdefault((a, b), []).append(f)
+    shared = shared_views(by_frame)
     R_out = np.zeros((num_cameras, 3, 3))
     t_out = np.zeros((num_cameras, 3))
     R_out[reference] = np.eye(3)

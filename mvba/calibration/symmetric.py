@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mvba.calibration.poses import robust_average_pose
+from mvba.calibration.poses import robust_average_pose, shared_views
 from mvba.calibration.target import Target
 from mvba.errors import EstimationError
 
@@ -99,12 +99,7 @@ def _chain_cameras(R: dict, t: dict, by_frame: dict, target: Target, reference: 
     pairs with most shared frames with the half turns resolved per pair; and the support
     {(a, b): (consistent frames, shared frames)}."""
     Hr, Ht = half_turn(target)
-    shared: dict[tuple[int, int], list[int]] = {}
-    for f, cams in by_frame.items():
-        for a in cams:
-            for b in cams:
-                if a != b:
-                    shared.setdefault((a, b), []).append(f)
+    shared = shared_views(by_frame)
     rig_R, rig_t, support = {reference: np.eye(3)}, {reference: np.zeros(3)}, {}
     while True:
         cands = [(len(fr), a, b) for (a, b), fr in shared.items() if a in rig_R and b not in rig_R]
