@@ -166,7 +166,6 @@ def _nearest_distance(px: np.ndarray) -> np.ndarray:
     return np.sqrt(d2.min(axis=1))
 
 
-
 def _subpix_by_window(gray: np.ndarray, px: np.ndarray, half: np.ndarray) -> np.ndarray:
     """cv2.cornerSubPix of corners px (N, 2) with per-corner half windows `half` (N,) px, one
     call per window size; (N, 2) float32."""

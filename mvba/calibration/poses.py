@@ -179,7 +179,6 @@ def robust_average_pose(Rs: np.ndarray, ts: np.ndarray
     return R, t, inl
 
 
-
 def shared_views(by_frame: dict[int, list[int]]) -> dict[tuple[int, int], list[int]]:
     """{(a, b): frames where cameras a and b both see the board} (both orders) from
     {frame: cameras seeing it}."""
