@@ -122,3 +122,27 @@ def check_alpha(model: str, alpha: float, error: type) -> None:
     """`error` (a CameraConfigError) unless the unified models' alpha lies in [0, 1]."""
     if not 0.0 <= alpha <= 1.0:
         raise error(f"{model}: alpha must lie in [0, 1], got {alpha!r}")
+
+
+def unified_jacobians(fx: float, fy: float, x: np.ndarray, y: np.ndarray, inv: np.ndarray,
+                      dden_dray: np.ndarray, dden_dparams: tuple[np.ndarray, np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of the unified models' pixel ``(fx x / den + cx, fy y / den + cy)``: d pixel /
+    d ray (n, 2, 3) and d pixel / d [fx, fy, cx, cy, p4, p5] (n, 2, 6), from ``inv = 1 / den``
+    (n,), d den / d ray (n, 3) and d den / d (p4, p5) (two (n,) arrays)."""
+    n = len(x)
+    inv2 = inv * inv
+    d_ray = np.empty((n, 2, 3))
+    d_ray[:, 0, :] = -(fx * x * inv2)[:, None] * dden_dray
+    d_ray[:, 1, :] = -(fy * y * inv2)[:, None] * dden_dray
+    d_ray[:, 0, 0] += fx * inv
+    d_ray[:, 1, 1] += fy * inv
+    d_par = np.zeros((n, 2, 6))
+    d_par[:, 0, 0] = x * inv
+    d_par[:, 1, 1] = y * inv
+    d_par[:, 0, 2] = 1.0
+    d_par[:, 1, 3] = 1.0
+    for j, dd in ((4, dden_dparams[0]), (5, dden_dparams[1])):
+        d_par[:, 0, j] = -fx * x * inv2 * dd
+        d_par[:, 1, j] = -fy * y * inv2 * dd
+    return d_ray, d_par

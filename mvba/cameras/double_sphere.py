@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from mvba.cameras._util import check_alpha, unified_alpha_weight
+from mvba.cameras._util import check_alpha, unified_alpha_weight, unified_jacobians
 from mvba.cameras.base import CameraConfigError, CameraModel
 
 
@@ -62,22 +62,8 @@ class DoubleSphere(CameraModel):
         dzs[:, 2] += 1.0                                          # d zs / d ray
         dd2 = (np.stack([x, y, np.zeros(n)], -1) + zs[:, None] * dzs) / d2[:, None]
         dden = alpha * dd2 + (1.0 - alpha) * dzs                  # d den / d ray (n, 3)
-        inv2 = inv * inv
-        d_ray = np.empty((n, 2, 3))
-        d_ray[:, 0, :] = -(fx * x * inv2)[:, None] * dden
-        d_ray[:, 1, :] = -(fy * y * inv2)[:, None] * dden
-        d_ray[:, 0, 0] += fx * inv
-        d_ray[:, 1, 1] += fy * inv
-        d_par = np.zeros((n, 2, 6))
-        d_par[:, 0, 0] = x * inv
-        d_par[:, 1, 1] = y * inv
-        d_par[:, 0, 2] = 1.0
-        d_par[:, 1, 3] = 1.0
-        dden_dxi = alpha * zs * d1 / d2 + (1.0 - alpha) * d1
-        dden_dalpha = d2 - zs
-        for j, dd in ((4, dden_dxi), (5, dden_dalpha)):
-            d_par[:, 0, j] = -fx * x * inv2 * dd
-            d_par[:, 1, j] = -fy * y * inv2 * dd
+        d_ray, d_par = unified_jacobians(
+            fx, fy, x, y, inv, dden, (alpha * zs * d1 / d2 + (1.0 - alpha) * d1, d2 - zs))
         return pix, d_ray, d_par
 
     def _unproject(self, pixels):

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from mvba.cameras._util import check_alpha, unified_alpha_weight
+from mvba.cameras._util import check_alpha, unified_alpha_weight, unified_jacobians
 from mvba.cameras.base import CameraConfigError, CameraModel
 
 
@@ -57,26 +57,10 @@ class EUCM(CameraModel):
         pix = np.stack([fx * x * inv + cx, fy * y * inv + cy], axis=-1)
         if not jacobians:
             return pix, None, None
-        n = len(rays)
         dD = np.stack([alpha * beta * x / d, alpha * beta * y / d,
                        alpha * z / d + (1.0 - alpha)], axis=-1)       # (n, 3)
-        inv2 = inv * inv
-        d_ray = np.empty((n, 2, 3))
-        d_ray[:, 0, :] = -(fx * x * inv2)[:, None] * dD
-        d_ray[:, 1, :] = -(fy * y * inv2)[:, None] * dD
-        d_ray[:, 0, 0] += fx * inv
-        d_ray[:, 1, 1] += fy * inv
-        d_par = np.zeros((n, 2, 6))
-        d_par[:, 0, 0] = x * inv
-        d_par[:, 1, 1] = y * inv
-        d_par[:, 0, 2] = 1.0
-        d_par[:, 1, 3] = 1.0
-        dD_dalpha = d - z
-        dD_dbeta = alpha * r2 / (2.0 * d)
-        d_par[:, 0, 4] = -fx * x * inv2 * dD_dalpha
-        d_par[:, 1, 4] = -fy * y * inv2 * dD_dalpha
-        d_par[:, 0, 5] = -fx * x * inv2 * dD_dbeta
-        d_par[:, 1, 5] = -fy * y * inv2 * dD_dbeta
+        d_ray, d_par = unified_jacobians(fx, fy, x, y, inv, dD,
+                                         (d - z, alpha * r2 / (2.0 * d)))   # d D / d alpha, beta
         return pix, d_ray, d_par
 
     def _unproject(self, pixels):
