@@ -27,37 +27,9 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def restricted(model, max_angle_deg: float):
-    """The model without points at infinity and without observations beyond `max_angle_deg`
-    (observed or predicted): the part a bare pycolmap BA holds. Returns (model, counts)."""
-    import numpy as np
-
-    keep_pt = ~model.at_infinity()
-    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
-    ok = keep_pt[op].copy()
-    cam_R, cam_t = model.rig.cam_from_rig_arrays()
-    X = model.points[op]
-    Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
-        X[:, 3:] * model.rig_from_world_t[of]
-
-    def ang(v):
-        return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
-
-    for c, rc in enumerate(model.rig.cameras):
-        m = oc == c
-        rays = rc.camera.unproject(model.obs_pixel[m])
-        Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
-        ok[m] &= (ang(rays) <= max_angle_deg) & (ang(Xc) <= max_angle_deg)
-    counts = {"observations_removed": int((~ok).sum()),
-              "points_at_infinity_removed": int((~keep_pt).sum())}
-    return replace(model, obs_frame=of[ok], obs_camera=oc[ok], obs_point=op[ok],
-                   obs_pixel=model.obs_pixel[ok]), counts
 
 
 def parameter_differences(model, res, ho, rec) -> dict:
@@ -144,7 +116,9 @@ def main() -> int:
     full, _ = make_sparse_model(seed=args.seed, num_frames=args.frames,
                                 num_points=args.points, intrinsics_noise=args.intrinsics_noise)
     cfg = CeresBatchConfig(rig_prior="none", covariance=not args.no_covariance)
-    model, removed = restricted(full, cfg.max_ray_angle_deg)
+    from mvba.evaluation.synthetic_model import colmap_holdable
+
+    model, removed = colmap_holdable(full, cfg.max_ray_angle_deg)
     load0 = os.getloadavg()[0]
     print(f"problem: {len(model.rig)} cameras, {len(model.keyframes)} keyframes, "
           f"{len(model.points)} points, {len(model.obs_frame)} observations (of the full "

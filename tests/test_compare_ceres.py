@@ -14,7 +14,7 @@ from mvba.ba.colmap_batch import (CeresBatchConfig, adjoint, ceres_to_left_jacob
                                   trajectory_scale_gradient)
 from mvba.errors import ConfigError, EstimationError  # noqa: E402
 from mvba.evaluation.metrics import ate, centres, position_sigma  # noqa: E402
-from mvba.evaluation.synthetic_model import make_sparse_model  # noqa: E402
+from mvba.evaluation.synthetic_model import colmap_holdable, make_sparse_model  # noqa: E402
 from mvba.geometry import Rigid3  # noqa: E402
 
 # a well-conditioned rig (2 m baselines, 0.2 px): the scale is determined to ~0.03%
@@ -395,33 +395,12 @@ def test_bad_inputs():
         run_ceres_batch(est, CeresBatchConfig(datum_frame=99))
 
 
-def _colmap_holdable(model, max_angle_deg: float = 88.0):
-    """The model without points at infinity and without observations whose observed or
-    predicted ray is beyond `max_angle_deg`: what a plain pycolmap problem holds."""
-    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
-    ok = ~model.at_infinity()[op]
-    cam_R, cam_t = model.rig.cam_from_rig_arrays()
-    X = model.points[op]
-    Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
-        X[:, 3:] * model.rig_from_world_t[of]
-
-    def ang(v):
-        return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
-
-    for c, rc in enumerate(model.rig.cameras):
-        m = oc == c
-        ok[m] &= (ang(rc.camera.unproject(model.obs_pixel[m])) <= max_angle_deg) & \
-            (ang(Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]) <= max_angle_deg)
-    return replace(model, obs_frame=of[ok], obs_camera=oc[ok], obs_point=op[ok],
-                   obs_pixel=model.obs_pixel[ok])
-
-
 def test_numpy_and_pycolmap_covariances_agree():
     """Two independent implementations of the same covariance: pycolmap's estimator (with the
     experimental_custom_poses workaround) and mvba's numpy Schur complement, on a problem
     pycolmap's estimator holds entirely (no wide rays, no far points)."""
     est, _ = make_sparse_model(seed=11, num_frames=6, num_points=400, frac_at_infinity=0.0)
-    est = _colmap_holdable(est)
+    est, _ = colmap_holdable(est)
     for loss in ("trivial", "cauchy"):
         # the same estimate for both (one Ceres solve), covariances at it
         a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))

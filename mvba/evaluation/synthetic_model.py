@@ -9,7 +9,7 @@ baseline), which stay exact, as the incremental solver's datum and the calibrati
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,7 +18,7 @@ from mvba.geometry import Rigid3, normalize_homogeneous, so3_exp
 from mvba.model import SparseModel
 from mvba.rig import Rig, RigCamera
 
-__all__ = ["SyntheticTruth", "make_rig", "make_sparse_model"]
+__all__ = ["SyntheticTruth", "make_rig", "make_sparse_model", "colmap_holdable"]
 
 
 @dataclass
@@ -211,3 +211,30 @@ def _perturb_estimate(R_est, t_est, X_est, rng, pose_noise: tuple[float, float],
 
 def _unit2(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def colmap_holdable(model: SparseModel, max_angle_deg: float = 88.0
+                    ) -> tuple[SparseModel, dict]:
+    """The model without points at infinity and without observations whose observed or
+    predicted ray is beyond `max_angle_deg` from the optical axis: the part a bare pycolmap BA
+    holds (its x/z camera models). Returns (model, counts of what was removed)."""
+    keep_pt = ~model.at_infinity()
+    of, oc, op = model.obs_frame, model.obs_camera, model.obs_point
+    ok = keep_pt[op].copy()
+    cam_R, cam_t = model.rig.cam_from_rig_arrays()
+    X = model.points[op]
+    Xr = np.einsum("nab,nb->na", model.rig_from_world_R[of], X[:, :3]) + \
+        X[:, 3:] * model.rig_from_world_t[of]
+
+    def angle_deg(v):
+        return np.degrees(np.arccos(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1, 1)))
+
+    for c, rc in enumerate(model.rig.cameras):
+        m = oc == c
+        rays = rc.camera.unproject(model.obs_pixel[m])
+        Xc = Xr[m] @ cam_R[c].T + X[m, 3:] * cam_t[c]
+        ok[m] &= (angle_deg(rays) <= max_angle_deg) & (angle_deg(Xc) <= max_angle_deg)
+    counts = {"observations_removed": int((~ok).sum()),
+              "points_at_infinity_removed": int((~keep_pt).sum())}
+    return replace(model, obs_frame=of[ok], obs_camera=oc[ok], obs_point=op[ok],
+                   obs_pixel=model.obs_pixel[ok]), counts
