@@ -22,6 +22,7 @@ import logging
 import shutil
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -183,12 +184,20 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
                              preview_dir, max_frames)
 
 
-def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress, preview_dir,
-                  max_frames) -> Path:
-    """The body of `track` once the inputs are checked and the output is locked."""
-    F, C = len(seq), len(rig)
-    out_path = out_dir / "tracks.npz"
-    # --- end of hook
+@dataclass
+class _RunState:
+    """What a track run carries from frame set to frame set (and into a checkpoint)."""
+    per_frame: dict
+    status: np.ndarray              # (F, C) int8 frame status per camera
+    gaps: list
+    start: int = 0                  # first frame set of this run (> 0 when resumed)
+    n_chunks: int = 0               # committed row chunks in the partial folder
+    serial: int = 0                 # checkpoint counter
+    elapsed: float = 0.0            # tracking seconds of the earlier runs
+
+
+def _open_partial(out_dir: Path, overwrite: bool) -> _Partial:
+    """The resumable partial folder (emptied first with `overwrite`)."""
     partial = _Partial(out_dir / PARTIAL)
     if overwrite and partial.folder.exists():
         shutil.rmtree(partial.folder)
@@ -197,71 +206,135 @@ def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress,
     except OSError as e:
         raise OutputError(f"{out_dir}: cannot create the output folder ({e.strerror}); "
                           "choose a writable --out") from None
+    return partial
 
-    per_frame = {k: [] for k in STAT_KEYS + ("model",)}
-    status = np.zeros((F, C), np.int8)
-    gaps: list[dict] = []
-    start, n_chunks, serial, elapsed = 0, 0, 0, 0.0
+
+def _start_state(partial: _Partial, fp: dict, seq, C: int, sequence_dir):
+    """(run state, the checkpoint resumed or None): a fresh state, or the one of an earlier
+    run of the same inputs; chunks of a later checkpoint than the state are removed."""
+    F = len(seq)
+    st = _RunState({k: [] for k in STAT_KEYS + ("model",)}, np.zeros((F, C), np.int8), [])
     resumed = partial.read(fp)
     if resumed is not None:
-        meta, arrays = resumed
-        start, n_chunks, serial = int(meta["next_frame"]), int(meta["chunks"]), int(meta["serial"])
-        per_frame = meta["per_frame"]
-        gaps = meta["gaps"]
-        elapsed = float(meta.get("seconds", 0.0))
-        status[:start] = np.asarray(meta["status"], np.int8).reshape(start, C)
-        logger.info("resuming %s at frame set %d of %d", sequence_dir, start, F)
+        meta = resumed[0]
+        st.start, st.n_chunks = int(meta["next_frame"]), int(meta["chunks"])
+        st.serial, st.per_frame, st.gaps = int(meta["serial"]), meta["per_frame"], meta["gaps"]
+        st.elapsed = float(meta.get("seconds", 0.0))
+        st.status[:st.start] = np.asarray(meta["status"], np.int8).reshape(st.start, C)
+        logger.info("resuming %s at frame set %d of %d", sequence_dir, st.start, F)
     for stale in sorted(partial.folder.glob("chunk_*.npz")):
-        if int(stale.stem.split("_")[1]) >= n_chunks:
+        if int(stale.stem.split("_")[1]) >= st.n_chunks:
             stale.unlink()
-    sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
-    seen_size = [start > 0] * C
-    if start == 0:
-        gaps.extend(time_gaps(seq.timestamps))
-        for g in gaps:
+    if st.start == 0:
+        st.gaps.extend(time_gaps(seq.timestamps))
+        for g in st.gaps:
             logger.warning("frame set %d: %s", g["frame"], g["reason"])
+    return st, resumed
 
-    def checkpoint(next_frame: int) -> None:
-        nonlocal n_chunks, serial
-        rows = tracker.pop_committed()
-        if rows is not None:
-            partial.write_chunk(n_chunks, rows)
-            n_chunks += 1
-        serial += 1
-        arrays = tracker.state_dict()
-        arrays["_state_serial"] = np.array(serial)
-        partial.write_state(arrays, {
-            "fingerprint": fp, "next_frame": next_frame, "chunks": n_chunks, "serial": serial,
-            "per_frame": per_frame, "gaps": gaps, "status": status[:next_frame].tolist(),
-            "seconds": elapsed + (time.perf_counter() - t_start)})
 
-    stop = F if max_frames is None else min(F, start + max_frames)
+def _write_result(cfg, rig, seq, fp, tracker, partial: _Partial, st: _RunState, sizes,
+                  out_path: Path) -> dict:
+    """tracks.npz from the committed chunks and the tracker's last rows; returns its stats."""
+    rows = tracker.pop_committed()
+    chunks: list = [partial.chunk_path(k) for k in range(st.n_chunks)]
+    if rows is not None:
+        chunks.append(rows)
+    seen = np.zeros(max(tracker.next_id, 1), bool)
+    n_obs = 0
+    for ch in chunks:
+        ids = _column(ch, "track_id")
+        seen[ids] = True
+        n_obs += len(ids)
+    stats = _summary(cfg, rig, st.per_frame, st.status, st.gaps, sizes, tracker, fp,
+                     st.elapsed, len(seq))
+    stats["summary"]["tracks"] = int(seen.sum())
+    stats["summary"]["observations"] = int(n_obs)
+    write_tracks_streaming(out_path, chunks, rig.names, seq.frame_names, seq.timestamps,
+                           rig_fingerprint(rig), st.status, stats)
+    return stats
+
+
+def _checkpoint(st: _RunState, partial: _Partial, tracker, fp: dict, next_frame: int,
+                t_start: float) -> None:
+    """Commit the tracker's finished rows as a chunk and save its state (resumable here)."""
+    rows = tracker.pop_committed()
+    if rows is not None:
+        partial.write_chunk(st.n_chunks, rows)
+        st.n_chunks += 1
+    st.serial += 1
+    arrays = tracker.state_dict()
+    arrays["_state_serial"] = np.array(st.serial)
+    partial.write_state(arrays, {
+        "fingerprint": fp, "next_frame": next_frame, "chunks": st.n_chunks,
+        "serial": st.serial, "per_frame": st.per_frame, "gaps": st.gaps,
+        "status": st.status[:next_frame].tolist(),
+        "seconds": st.elapsed + (time.perf_counter() - t_start)})
+
+
+def _collect(st: _RunState, pending: deque, tracker, rig, cfg, preview) -> None:
+    """Record the statistics of the oldest submitted frame set (in frame order)."""
+    i, images, missing = pending.popleft()
+    out = tracker.collect()
+    if missing is None:          # read by the workers: their problems come back with out
+        missing = _missing_records(i, rig.names, out["read_problem"])
+    for g in missing:
+        if len(st.gaps) < _MAX_GAP_RECORDS:
+            st.gaps.append(g)
+    st.status[i] = out["status"]
+    for k in st.per_frame:
+        st.per_frame[k].append(out[k])
+    for c in range(len(rig)):
+        if out["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
+                len(st.gaps) < _MAX_GAP_RECORDS:
+            st.gaps.append({"frame": i, "camera": rig.names[c], "status": int(out["status"][c]),
+                            "reason": out["image_check"][c]})
+    if preview is not None and i % cfg.preview_every == 0:
+        preview.write(i, images)
+
+
+def _feed(cfg, rig, seq, st: _RunState, partial: _Partial, tracker, fp: dict, frames,
+          in_workers: bool, stop: int, sizes, preview, t_start: float) -> None:
+    """Submit the frame sets of `frames` up to `stop` to the tracker, collect their results in
+    order (at most `tracker.lookahead` in flight) and checkpoint every `checkpoint_every`."""
+    F = len(seq)
     pending: deque = deque()             # frame sets submitted to the tracker, not yet collected
+    seen_size = [st.start > 0] * len(rig)
+    for item in frames:
+        if in_workers:
+            i = item
+            if i >= stop:
+                break
+            tracker.submit_next(i)
+            pending.append((i, None, None))
+        else:
+            i, cam_frames = item
+            if i >= stop:
+                break
+            images, problems, fatal = read_frame_set(cam_frames, rig.names, sizes,
+                                                     seen_size, seq.frame_names[i])
+            if fatal is not None:
+                raise fatal[1]
+            tracker.submit(i, images)
+            pending.append((i, images if preview is not None else None,
+                            _missing_records(i, rig.names, problems)))
+        while len(pending) > tracker.lookahead:
+            _collect(st, pending, tracker, rig, cfg, preview)
+        if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:
+            while pending:
+                _collect(st, pending, tracker, rig, cfg, preview)
+            _checkpoint(st, partial, tracker, fp, i + 1, t_start)
+    while pending:
+        _collect(st, pending, tracker, rig, cfg, preview)
 
-    def collect() -> None:
-        """Record the statistics of the oldest submitted frame set (in frame order)."""
-        i, images, missing = pending.popleft()
-        st = tracker.collect()
-        if missing is None:          # read by the workers: their problems come back with st
-            missing = _missing_records(i, rig.names, st["read_problem"])
-        for g in missing:
-            if len(gaps) < _MAX_GAP_RECORDS:
-                gaps.append(g)
-        status[i] = st["status"]
-        for k in per_frame:
-            per_frame[k].append(st[k])
-        for c in range(C):
-            if st["status"][c] not in (FRAME_OK, FRAME_MISSING) and \
-                    len(gaps) < _MAX_GAP_RECORDS:
-                gaps.append({"frame": i, "camera": rig.names[c], "status": int(st["status"][c]),
-                             "reason": st["image_check"][c]})
-        if preview is not None and i % cfg.preview_every == 0:
-            preview.write(i, images)
 
-    def drain() -> None:
-        while pending:
-            collect()
-
+def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress, preview_dir,
+                  max_frames) -> Path:
+    """The body of `track` once the inputs are checked and the output is locked."""
+    F, C = len(seq), len(rig)
+    partial = _open_partial(out_dir, overwrite)
+    st, resumed = _start_state(partial, fp, seq, C, sequence_dir)
+    sizes = [[c.camera.width, c.camera.height] for c in rig.cameras]
+    stop = F if max_frames is None else min(F, st.start + max_frames)
     # the tracker (worker processes, if any) starts before any image reader thread
     tracker = make_tracker(cfg, rig, parallel=preview_dir is None)
     in_workers = isinstance(tracker, ProcessRigTracker)
@@ -275,56 +348,21 @@ def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress,
             preview = PreviewWriter(Path(preview_dir), rig, tracker)
         t_start = time.perf_counter()
         if in_workers:               # every worker decodes the images of its own cameras
-            tracker.read_from(seq, start, sizes)
-            frames = range(start, F)
+            tracker.read_from(seq, st.start, sizes)
+            frames = range(st.start, F)
         else:                        # one reader thread of this process decodes them all
-            frames = seq.frames(start)
-        it = progress(frames, total=F - start, desc="track") if progress else frames
-        for item in it:
-            if in_workers:
-                i = item
-                if i >= stop:
-                    break
-                tracker.submit_next(i)
-                pending.append((i, None, None))
-            else:
-                i, cam_frames = item
-                if i >= stop:
-                    break
-                images, problems, fatal = read_frame_set(cam_frames, rig.names, sizes,
-                                                         seen_size, seq.frame_names[i])
-                if fatal is not None:
-                    raise fatal[1]
-                tracker.submit(i, images)
-                pending.append((i, images if preview is not None else None,
-                                _missing_records(i, rig.names, problems)))
-            while len(pending) > tracker.lookahead:
-                collect()
-            if (i + 1) % cfg.checkpoint_every == 0 and i + 1 < F:
-                drain()
-                checkpoint(i + 1)
-        drain()
+            frames = seq.frames(st.start)
+        it = progress(frames, total=F - st.start, desc="track") if progress else frames
+        _feed(cfg, rig, seq, st, partial, tracker, fp, it, in_workers, stop, sizes, preview,
+              t_start)
         if stop < F:
-            checkpoint(stop)
+            _checkpoint(st, partial, tracker, fp, stop, t_start)
             logger.info("stopped after frame set %d of %d (partial output kept)", stop, F)
             return partial.folder
         tracker.flush()
-        elapsed += time.perf_counter() - t_start
-        rows = tracker.pop_committed()
-        chunks: list = [partial.chunk_path(k) for k in range(n_chunks)]
-        if rows is not None:
-            chunks.append(rows)
-        seen = np.zeros(max(tracker.next_id, 1), bool)
-        n_obs = 0
-        for ch in chunks:
-            ids = _column(ch, "track_id")
-            seen[ids] = True
-            n_obs += len(ids)
-        stats = _summary(cfg, rig, per_frame, status, gaps, sizes, tracker, fp, elapsed, F)
-        stats["summary"]["tracks"] = int(seen.sum())
-        stats["summary"]["observations"] = int(n_obs)
-        write_tracks_streaming(out_path, chunks, rig.names, seq.frame_names, seq.timestamps,
-                               rig_fingerprint(rig), status, stats)
+        st.elapsed += time.perf_counter() - t_start
+        stats = _write_result(cfg, rig, seq, fp, tracker, partial, st, sizes,
+                              out_dir / "tracks.npz")
     finally:
         if it is not frames and hasattr(it, "close"):
             it.close()
@@ -334,7 +372,7 @@ def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress,
     shutil.rmtree(partial.folder, ignore_errors=True)
     atomic_write_text(out_dir / "track_report.json", json.dumps(
         {k: stats[k] for k in ("summary", "image_sizes", "run_fingerprint")}, indent=2))
-    return out_path
+    return out_dir / "tracks.npz"
 
 
 def read_frame_set(frames: list, names: list[str], sizes: list, seen: list[bool],
