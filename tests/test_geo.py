@@ -414,3 +414,77 @@ def test_georeference_from_exif_gps_of_the_images(tmp_path):
     rc, err = run_cli(["georeference", str(ws), "--gnss-images", str(cam), "--out",
                        str(tmp_path / "geo2")])
     assert rc == 1 and "carry an EXIF GPS position" in err and len(err.strip().splitlines()) == 1
+
+
+def test_rotation_sigma_of_the_alignment_against_monte_carlo():
+    """The worst-axis rotation sigma of a rigid GNSS alignment equals the spread of the
+    alignment's rotation over 300 noise draws (within 15 %), for a well-spread and a
+    nearly straight path; collinear fixes give inf (their roll about the line is free)."""
+    from mvba.geo.priors import align_to_gnss, rotation_sigma_deg
+    from mvba.geometry import so3_log
+
+    rng = np.random.default_rng(11)
+    for shape in ([20.0, 10.0, 3.0], [5.0, 0.3, 0.1]):
+        p = rng.normal(size=(40, 3)) * shape
+        sig = np.tile([0.02, 0.02, 0.04], (40, 1))
+        omegas = [so3_log(align_to_gnss(p, p + rng.normal(size=p.shape) * sig, sig)
+                          .enu_from_map.R) for _ in range(300)]
+        mc = np.degrees(np.sqrt(np.linalg.eigvalsh(np.cov(np.array(omegas).T))[-1]))
+        assert 0.85 < rotation_sigma_deg(p, sig) / mc < 1.15, (shape, mc)
+    line = np.c_[np.linspace(0, 5, 30), np.zeros((30, 2))]
+    assert rotation_sigma_deg(line, np.full((30, 3), 0.02)) == float("inf")
+
+
+def test_georeference_joins_map_segments_through_the_fixes(tmp_path):
+    """A flight split by a gap into two map segments, each in its own random datum (the
+    model holds frame sets 0-14, report.json's segments frame sets 25-39): both land in the
+    one ENU frame, each as close to the truth as the best rigid alignment of that segment
+    allows (RMS within 1.0-1.6x), and the gap is reported (frame sets 15-24)."""
+    from mvba.evaluation.alignment import Similarity, umeyama
+    from mvba.geometry import matrix_to_quat, so3_exp
+    from mvba.io.tum import read_tum
+    from mvba.model import SparseModel
+    from tests._cli import run_cli
+
+    ws, est, truth, antenna, _ = _georeferenced_case(tmp_path, outlier_frac=0.0)
+    model = SparseModel.load(ws)
+    second = np.arange(25, 40)
+    R2, t2 = model.rig_from_world_R[second], model.rig_from_world_t[second]
+    model.rig_from_world_R[15:] = np.nan
+    model.rig_from_world_t[15:] = np.nan
+    model.keyframes = model.keyframes[model.keyframes < 15]
+    keep = model.obs_frame < 15
+    model.obs_frame, model.obs_camera = model.obs_frame[keep], model.obs_camera[keep]
+    model.obs_point, model.obs_pixel = model.obs_point[keep], model.obs_pixel[keep]
+    model.save(ws)
+    other = Similarity(1.0, so3_exp([0.3, -1.2, 2.0]), np.array([7.0, -3.0, 11.0]))
+    R_wr, c = other.apply_world_from_rig(np.swapaxes(R2, 1, 2),
+                                         -np.einsum("fba,fb->fa", R2, t2))
+    q = matrix_to_quat(R_wr)
+    rows = [[int(f), *c[i], *q[i]] for i, f in enumerate(second)]
+    (ws / "report.json").write_text(json.dumps({"segments": [
+        {"segment": 0, "kept": True, "in_model": True},
+        {"segment": 1, "kept": True, "in_model": False, "world_from_rig": rows}]}))
+    rc, err = run_cli(["georeference", str(ws), "--gnss", str(tmp_path / "gnss.csv"),
+                       "--antenna", ",".join(map(str, antenna))])
+    assert rc == 0, err
+    geo = ws / "georeferenced"
+    rep = json.loads((geo / "georeference.json").read_text())
+    assert rep["segments_joined"] == 2 and rep["other_segments"][0]["georeferenced"]
+    (gap,) = rep["gaps"]
+    assert (gap["last_frame"], gap["first_frame"], gap["frame_sets_unregistered"]) == (14, 25, 10)
+    assert gap["duration_s"] == pytest.approx(est.timestamps[25] - est.timestamps[14])
+    traj = read_tum(geo / "trajectory_enu.txt")
+    assert np.allclose(traj.timestamps, est.timestamps[np.r_[0:15, 25:40]])
+    o = rep["enu_origin"]
+    c_geo = LocalTangentFrame(48.137, 11.575, 520.0).enu_from_crs(
+        LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"]).crs_from_enu(
+            traj.positions))
+    c_true = -np.einsum("fba,fb->fa", truth.rig_from_world_R, truth.rig_from_world_t)
+    c_est = -np.einsum("fba,fb->fa", est.rig_from_world_R, est.rig_from_world_t)
+    for rows_geo, frames in ((slice(0, 15), np.arange(15)), (slice(15, 30), second)):
+        err_geo = np.sqrt(np.mean(np.sum((c_geo[rows_geo] - c_true[frames]) ** 2, axis=1)))
+        best = umeyama(c_est[frames], c_true[frames], with_scale=False)
+        err_best = np.sqrt(np.mean(np.sum((best.apply(c_est[frames]) - c_true[frames]) ** 2,
+                                          axis=1)))
+        assert err_best <= err_geo <= 1.6 * err_best, (err_geo, err_best)

@@ -18,7 +18,10 @@ from mvba.errors import EstimationError
 from mvba.evaluation.alignment import Similarity
 from mvba.geometry import skew
 
-__all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "GnssPriorCost"]
+__all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "rotation_sigma_deg",
+           "GnssPriorCost"]
+
+ORIENTATION_SIGMA_MAX_DEG = 0.1
 
 
 def antenna_positions(rig_from_world_R, rig_from_world_t, antenna_in_rig) -> np.ndarray:
@@ -36,6 +39,13 @@ class GnssAlignment:
     inlier: np.ndarray          # (K,) bool
     normalised: np.ndarray      # (K,) |residual / sigma| after the alignment
     rms_m: float                # RMS of the inliers' residuals (m)
+    rotation_sigma_deg: float = float("nan")   # std of the worst-determined rotation axis
+
+    @property
+    def orientation_determined(self) -> bool:
+        """Whether the fixes fix the map's orientation to 0.1 deg (not so for a short or
+        straight path: its roll about the path is free)."""
+        return bool(self.rotation_sigma_deg <= ORIENTATION_SIGMA_MAX_DEG)
 
 
 def _weighted_umeyama(src, dst, w, with_scale: bool) -> Similarity:
@@ -82,7 +92,25 @@ def align_to_gnss(map_antenna, enu_fixes, sigma_enu, with_scale: bool = False,
     r = np.linalg.norm(res / sig, axis=1) / np.sqrt(3)
     keep = r <= reject_k
     rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
-    return GnssAlignment(sim, keep, r, rms)
+    return GnssAlignment(sim, keep, r, rms, rotation_sigma_deg(sim.apply(src[keep]),
+                                                               sig[keep]))
+
+
+def rotation_sigma_deg(enu_antenna: np.ndarray, sigma_enu: np.ndarray) -> float:
+    """Std (deg) of the worst-determined axis of a rigid alignment's rotation to fixes at
+    `enu_antenna` (K, 3) with one-sigma (K, 3): the largest eigenvalue of the inverse of the
+    rotation's information ``sum_k [q_k]x^T S_k^-1 [q_k]x`` with the translation eliminated
+    (Schur complement). inf when an axis is not determined at all (collinear fixes)."""
+    q = np.asarray(enu_antenna, float)
+    w = 1.0 / np.asarray(sigma_enu, float) ** 2                     # (K, 3) diagonal S^-1
+    J = -skew(q)                                                     # d residual / d omega
+    H_ww = np.einsum("kji,kj,kjl->il", J, w, J)
+    H_tw = np.einsum("kj,kjl->jl", w, J)                             # translation x rotation
+    info = H_ww - H_tw.T @ (H_tw / np.sum(w, axis=0)[:, None])
+    ev = np.linalg.eigvalsh(0.5 * (info + info.T))
+    if ev[0] <= 1e-12 * max(ev[-1], 1e-300):
+        return float("inf")
+    return float(np.degrees(np.sqrt(1.0 / ev[0])))
 
 
 class GnssPriorCost(pyceres.CostFunction):

@@ -8,14 +8,17 @@ adjustments: docs/georeferencing.md). Steps:
 2. the antenna's positions in the map frame (lever arm ``antenna_in_rig``);
 3. ``enu_from_map`` by Huber-reweighted Umeyama with 5-sigma rejection (`align_to_gnss`),
    plus a Sim(3) fit whose scale checks the stereo baselines' metric scale;
-4. write the folder: the model in ENU (model.npz + rig.yaml: a workspace `mvba export` reads),
-   trajectory_enu.txt (TUM), flight_path.geojson / .kml, trajectory_<crs>.txt, georeference.json.
+4. the other kept map segments of report.json, each aligned to the fixes on its own
+   (`mvba.geo.segments`): every segment's frame sets in the one ENU frame, the gaps reported;
+5. write the folder: the model in ENU (model.npz + rig.yaml: a workspace `mvba export` reads),
+   trajectory_enu.txt (TUM, every georeferenced segment), flight_path.geojson / .kml,
+   trajectory_<crs>.txt, georeference.json.
 """
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,7 @@ from mvba.errors import InputError
 from mvba.geo.export import write_flight_path
 from mvba.geo.gnss import GnssTrack, read_gnss
 from mvba.geo.priors import GnssAlignment, align_to_gnss, antenna_positions
+from mvba.geo.segments import align_segment, gaps_between, segment_poses_from_report
 from mvba.geo.transform import model_in_frame
 
 logger = logging.getLogger(__name__)
@@ -39,18 +43,28 @@ class GeoreferenceResult:
     outliers: int               # of them rejected (beyond 5 sigma after the alignment)
     rms_m: float                # RMS residual of the kept fixes (m)
     sim3_scale: float           # scale of a Sim(3) fit (1 = the map's metric scale agrees)
+    segments_joined: int = 1    # map segments in the ENU frame (the model's and the others)
+    gaps: list = field(default_factory=list)    # per gap between them (georeference.json)
+    weak_orientation: list = field(default_factory=list)   # (segment, rotation sigma deg)
 
     def __str__(self) -> str:
-        return (f"georeferenced -> {self.folder} ({self.fixes_used} frame sets with GNSS, "
+        text = (f"georeferenced -> {self.folder} ({self.fixes_used} frame sets with GNSS, "
                 f"{self.outliers} outliers rejected; residual RMS {100 * self.rms_m:.1f} cm; "
                 f"map scale vs GNSS {100 * (self.sim3_scale - 1):+.3f} %)")
+        if self.segments_joined > 1:
+            text += (f"; {self.segments_joined} map segments in one frame across "
+                     + ", ".join(f"a gap of {g['duration_s']:.1f} s ({g['frame_sets_unregistered']}"
+                                 " frame sets)" for g in self.gaps))
+        for k, sd in self.weak_orientation:
+            text += (f"\nwarning: the fixes do not fix the orientation of map segment {k} "
+                     f"(worst axis sigma {sd:.2g} deg: a short or straight path leaves its roll "
+                     "about the path free); its positions are georeferenced, its map is not")
+        return text
 
 
-def _matched_fixes(model, gnss: GnssTrack, time_offset_s: float, max_gap_s: float | None):
+def _matched_fixes(model, gnss: GnssTrack, time_offset_s: float, max_gap_s: float):
     """(frame indices (M,), fixes (M, 3), sigma (M, 3)) of the registered frame sets with a
-    fix interpolated within `max_gap_s` (default: 2.5 times the median fix spacing)."""
-    if max_gap_s is None:
-        max_gap_s = 2.5 * float(np.median(np.diff(gnss.timestamps)))
+    fix interpolated within `max_gap_s`."""
     frames = np.flatnonzero(model.registered)
     enu, sigma, valid = gnss.at(model.timestamps[frames], max_gap_s, time_offset_s)
     if valid.sum() < 3:
@@ -78,8 +92,30 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
                          "timestamps": model.timestamps[frames[~al.inlier]].tolist(),
                          "rule": "|residual / sigma| / sqrt(3) > 5 after the alignment"},
             "residual_rms_m": al.rms_m,
+            "rotation_sigma_deg": al.rotation_sigma_deg,
+            "orientation_determined": al.orientation_determined,
             "residual_normalised_median": float(np.median(al.normalised)),
             "priors_in_adjustment": False}
+
+
+def _other_segments(ws: Path, model, gnss, antenna, max_gap_s, time_offset_s):
+    """(georeferenced segments, rig poses in ENU per segment, report rows) of the kept map
+    segments of report.json outside the model."""
+    from mvba.compare import _read_json
+
+    segs = segment_poses_from_report(_read_json(ws / "report.json"), len(model.timestamps))
+    done, rows = [], []
+    for seg in segs:
+        g = align_segment(seg, model.timestamps, gnss, antenna, max_gap_s, time_offset_s)
+        rows.append(g.to_dict())
+        if g.alignment is None:
+            logger.warning("map segment %d not georeferenced: %s", g.segment, g.reason)
+            continue
+        e = g.alignment.enu_from_map                 # rigid: x_enu = R_e x_map + t_e
+        R = seg.rig_from_world_R @ e.R.T             # rig_from_enu = rig_from_map map_from_enu
+        t = seg.rig_from_world_t - np.einsum("fab,b->fa", R, e.t)
+        done.append((seg.segment, seg.frames, R, t))
+    return done, rows
 
 
 def georeference(workspace: str | Path, gnss_path: str | Path | None,
@@ -89,12 +125,13 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                  gnss_images: str | Path | None = None) -> GeoreferenceResult:
     """Georeference the model of `workspace` with the fixes of `gnss_path` (gnss.csv) or of
     the EXIF GPS tags of the images in `gnss_images` (a camera folder) into `out` (default
-    ``workspace/georeferenced``; module docstring)."""
+    ``workspace/georeferenced``; module docstring). `max_gap_s`: the longest fix spacing
+    interpolated over (default 2.5 times the median spacing)."""
     from mvba.compare import load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs
     from mvba.io.atomic import atomic_dir, atomic_write_text, check_writable
-    from mvba.io.tum import Trajectory, format_tum
+    from mvba.io.tum import format_tum
 
     ws = Path(workspace)
     out = Path(out) if out is not None else ws / "georeferenced"
@@ -111,6 +148,8 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
         from mvba.geo.exif import gnss_from_images
 
         gnss = gnss_from_images(gnss_images, model.frame_names, model.timestamps)
+    if max_gap_s is None:
+        max_gap_s = 2.5 * float(np.median(np.diff(gnss.timestamps)))
     frames, fixes, sigma = _matched_fixes(model, gnss, time_offset_s, max_gap_s)
     ant = antenna_positions(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
                             antenna_in_rig)
@@ -118,16 +157,51 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     sim3 = umeyama(ant[al.inlier], fixes[al.inlier], with_scale=True)
     enu_model = model_in_frame(model, al.enu_from_map)
     reg = np.flatnonzero(enu_model.registered)
-    traj = Trajectory.from_rig_from_world(enu_model.timestamps[reg],
-                                          enu_model.rig_from_world_R[reg],
-                                          enu_model.rig_from_world_t[reg])
+    others, segment_rows = _other_segments(ws, model, gnss, antenna_in_rig, max_gap_s,
+                                           time_offset_s)
+    parts = [(_model_segment(ws), reg, enu_model.rig_from_world_R[reg],
+              enu_model.rig_from_world_t[reg])] + others
+    traj = _joined_trajectory(parts, model.timestamps)
+    gaps = gaps_between([(k, f, _centres(R, t)) for k, f, R, t in parts], model.timestamps,
+                        gnss, time_offset_s)
+    report = _report(gnss, frames, al, sim3, antenna_in_rig, time_offset_s, crs, model)
+    report.update(segments_joined=len(parts), other_segments=segment_rows, gaps=gaps)
     with atomic_dir(out, overwrite=overwrite, kind="georeference") as tmp:
         enu_model.save(tmp)                         # model.npz and rig.yaml
         atomic_write_text(tmp / "trajectory_enu.txt", format_tum(
             traj, "world_from_rig in the local ENU frame of georeference.json (x east, "
-                  "y north, z up, m)"))
+                  "y north, z up, m)" + ("; every georeferenced map segment" if len(parts) > 1
+                                        else "")))
         write_flight_path(tmp, gnss.frame, traj.positions, traj.timestamps, crs)
-        atomic_write_text(tmp / "georeference.json", json.dumps(
-            _report(gnss, frames, al, sim3, antenna_in_rig, time_offset_s, crs, model),
-            indent=1) + "\n")
-    return GeoreferenceResult(out, len(frames), int((~al.inlier).sum()), al.rms_m, sim3.scale)
+        atomic_write_text(tmp / "georeference.json", json.dumps(report, indent=1) + "\n")
+    weak = [(parts[0][0], al.rotation_sigma_deg)] if not al.orientation_determined else []
+    weak += [(r["segment"], r["rotation_sigma_deg"]) for r in segment_rows
+             if r["georeferenced"] and not r["orientation_determined"]]
+    return GeoreferenceResult(out, len(frames), int((~al.inlier).sum()), al.rms_m, sim3.scale,
+                              len(parts), gaps, weak)
+
+
+def _centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(F, 3) rig centres of rig_from_world poses (F, 3, 3), (F, 3)."""
+    return -np.einsum("fba,fb->fa", R, t)
+
+
+def _model_segment(ws: Path) -> int:
+    """The segment number of the model (report.json's ``in_model`` one; 0 without segments)."""
+    from mvba.compare import _read_json
+
+    for s in (_read_json(ws / "report.json") or {}).get("segments", []) or []:
+        if isinstance(s, dict) and s.get("in_model"):
+            return int(s.get("segment", 0))
+    return 0
+
+
+def _joined_trajectory(parts, timestamps: np.ndarray):
+    """One TUM trajectory of every segment's frame sets (in time order)."""
+    from mvba.io.tum import Trajectory
+
+    f = np.concatenate([p[1] for p in parts])
+    order = np.argsort(f, kind="stable")
+    R = np.concatenate([p[2] for p in parts])[order]
+    t = np.concatenate([p[3] for p in parts])[order]
+    return Trajectory.from_rig_from_world(timestamps[f[order]], R, t)
