@@ -354,7 +354,8 @@ def test_simulate_writes_gnss_of_the_true_antenna_path(tmp_path):
                       "mountain_texture_width": 1024},
             "trajectory": {"speed": 2.0}, "landmarks": {"count": 50, "sample_frames": 1},
             "render": {"threads": 1},
-            "gnss": {"enabled": True, "rate_hz": 20.0, "antenna_in_rig": [0.1, 0.0, 0.2]}}
+            "gnss": {"enabled": True, "rate_hz": 20.0, "antenna_in_rig": [0.1, 0.0, 0.2],
+                     "attitude": True, "sigma_attitude_deg": 0.05}}
     seq = simulate(load_config(SimulateConfig, tiny, source="test"), tmp_path / "seq")
     g = read_gnss(seq / "gnss.csv", origin=LocalTangentFrame(48.137, 11.575, 520.0))
     gt = read_tum(seq / "groundtruth.txt")
@@ -363,6 +364,12 @@ def test_simulate_writes_gnss_of_the_true_antenna_path(tmp_path):
     want = gt.positions + np.einsum("fab,b->fa", gt.world_from_rig_R, [0.1, 0.0, 0.2])
     z = np.abs(enu[valid] - want[valid]) / sigma[valid]
     assert z.max() < 5 and 0.3 < np.sqrt(np.mean(z**2)) < 1.7     # noise of sigma, no bias
+    from mvba.geometry import so3_log
+
+    att, sig_att, ok = g.attitude_at(gt.timestamps, max_gap_s=0.11)    # INS attitude: the
+    assert (ok == valid).all()                                        # rig's, within noise
+    za = so3_log(np.swapaxes(gt.world_from_rig_R[ok], 1, 2) @ att[ok]) / sig_att[ok, None]
+    assert np.abs(za).max() < 5 and 0.3 < np.sqrt(np.mean(za**2)) < 1.7
     truth = np.loadtxt(seq / "truth" / "gnss_truth.csv", delimiter=",", skiprows=2)
     assert np.allclose(truth[:, 0], g.timestamps) and (truth[:, 4] == 0).all()
     tiny.pop("gnss")
@@ -488,3 +495,76 @@ def test_georeference_joins_map_segments_through_the_fixes(tmp_path):
         err_best = np.sqrt(np.mean(np.sum((best.apply(c_est[frames]) - c_true[frames]) ** 2,
                                           axis=1)))
         assert err_best <= err_geo <= 1.6 * err_best, (err_geo, err_best)
+
+
+def test_ins_attitude_columns_in_both_conventions(tmp_path):
+    """gnss.csv attitude columns: REP-103 roll,pitch,yaw (ENU) and aerospace
+    roll,pitch,heading (NED, body forward-right-down) read to the same rotations (roll equal,
+    pitch negated, yaw = 90 deg - heading); angles round-trip through `attitude_angles` over
+    1,000 random rotations; attitudes far from the origin carry the change of the local ENU
+    frame (1 km east of the origin: 1.57e-4 rad of tilt and 1.75e-4 rad of meridian
+    convergence, 2.35e-4 rad in all); bad attitude rows are one-line errors."""
+    from mvba.geo.gnss import attitude_angles, attitude_matrix
+    from mvba.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(2)
+    R = so3_exp(rng.normal(size=(1000, 3)))
+    assert np.abs(attitude_matrix(*attitude_angles(R).T) - R).max() < 1e-12
+    r, p, y = attitude_angles(R[:5]).T
+    frame = LocalTangentFrame(48.137, 11.575, 520.0)
+    llh = frame.crs_from_enu(np.c_[np.linspace(0, 1000, 5), np.zeros(5), np.zeros(5)])
+    head = "timestamp,lat,lon,height,roll,pitch,"
+    rows = [f"{k}.0,{la:.10f},{lo:.10f},{h:.4f}" for k, (la, lo, h) in enumerate(llh)]
+    a = tmp_path / "a.csv"
+    a.write_text(head + "yaw,sigma_att\n" + "".join(
+        f"{row},{r[k]},{p[k]},{y[k]},0.02\n" for k, row in enumerate(rows)))
+    b = tmp_path / "b.csv"
+    b.write_text(head + "heading\n" + "".join(
+        f"{row},{r[k]},{-p[k]},{90 - y[k]}\n" for k, row in enumerate(rows)))
+    ga, gb = read_gnss(a), read_gnss(b)
+    assert np.abs(ga.enu_from_rig_R - gb.enu_from_rig_R).max() < 1e-9
+    assert np.allclose(ga.sigma_att_rad, np.radians(0.02))
+    assert np.allclose(gb.sigma_att_rad, np.radians(0.1))                  # the default
+    conv = np.linalg.norm(so3_log(ga.enu_from_rig_R @ np.swapaxes(R[:5], 1, 2)), axis=1)
+    assert conv[0] < 1e-12 and 2.2e-4 < conv[-1] < 2.5e-4, conv     # 1 km / (R cos(lat))
+    c = tmp_path / "c.csv"
+    c.write_text(head + "yaw\n" + f"{rows[0]},0,95,0\n{rows[1]},0,0,0\n")
+    with pytest.raises(InputError, match=r"fix 1 .*\|pitch\| <= 90"):
+        read_gnss(c)
+    c.write_text("timestamp,lat,lon,height,roll,yaw\n" + f"{rows[0]},0,0\n{rows[1]},0,0\n")
+    with pytest.raises(InputError, match="roll,pitch,yaw"):
+        read_gnss(c)
+
+
+def test_alignment_with_ins_attitude_fixes_a_straight_segment():
+    """A straight 5 m segment (positions alone leave its roll free): with INS attitudes of
+    0.05 deg and 5 % attitude outliers of 2-5 deg, the alignment's rotation error over 300 draws
+    has the spread its rotation sigma predicts (within 20 %), never beyond 5 sigma, and the
+    outliers are flagged."""
+    from mvba.geo.priors import align_to_gnss_ins
+    from mvba.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(3)
+    K = 30
+    s = np.linspace(0, 5, K)
+    enu_from_rig = so3_exp(rng.normal(scale=0.05, size=(K, 3)))
+    enu_ant = np.c_[s, 0.01 * s, np.full(K, 8.0)]
+    map_from_enu = so3_exp(rng.normal(size=3))
+    map_ant = enu_ant @ map_from_enu.T + rng.normal(scale=20, size=3)
+    sig, sa = np.tile([0.02, 0.02, 0.04], (K, 1)), np.full(K, np.radians(0.05))
+    errs, flagged, predicted = [], [], None
+    for _ in range(300):
+        att = so3_exp(rng.normal(size=(K, 3)) * sa[:, None]) @ enu_from_rig
+        out = rng.random(K) < 0.05
+        d = rng.normal(size=(out.sum(), 3))
+        d *= np.radians(rng.uniform(2, 5, (len(d), 1))) / np.linalg.norm(d, axis=1, keepdims=True)
+        att[out] = so3_exp(d) @ att[out]
+        al = align_to_gnss_ins(map_ant, enu_ant + rng.normal(size=(K, 3)) * sig, sig,
+                               map_from_enu @ enu_from_rig, att, sa)
+        errs.append(so3_log(al.enu_from_map.R @ map_from_enu))
+        flagged.append(bool((~al.attitude_inlier[out]).all()) and al.attitude_inlier[~out].all())
+        predicted = al.rotation_sigma_deg
+    errs = np.degrees(np.array(errs))
+    spread = np.sqrt(np.linalg.eigvalsh(np.cov(errs.T))[-1])
+    assert 0.8 < predicted / spread < 1.2, (predicted, spread)
+    assert np.abs(errs).max() < 5 * predicted and all(flagged)

@@ -43,13 +43,14 @@ def crs_transformer(source: str, target: str):
     return pyproj.Transformer.from_crs(check_crs(source), check_crs(target), always_xy=True)
 
 
-def _enu_from_ecef_rotation(lat_deg: float, lon_deg: float) -> np.ndarray:
-    """(3, 3) rotation whose rows are the east, north and up unit vectors in ECEF."""
+def _enu_from_ecef_rotation(lat_deg, lon_deg) -> np.ndarray:
+    """(..., 3, 3) rotation(s) whose rows are the east, north and up unit vectors in ECEF."""
     phi, lam = np.radians(lat_deg), np.radians(lon_deg)
     sp, cp, sl, cl = np.sin(phi), np.cos(phi), np.sin(lam), np.cos(lam)
-    return np.array([[-sl, cl, 0.0],
-                     [-sp * cl, -sp * sl, cp],
-                     [cp * cl, cp * sl, sp]])
+    zero = np.zeros_like(sp)
+    return np.stack([np.stack([-sl, cl, zero], -1),
+                     np.stack([-sp * cl, -sp * sl, cp], -1),
+                     np.stack([cp * cl, cp * sl, sp], -1)], -2)
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,12 @@ class LocalTangentFrame:
         a, b, h = crs_transformer(ECEF_CRS, crs).transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
         out = np.stack([a, b, h], axis=-1)
         return out[:, [1, 0, 2]] if _is_geographic(crs) else out
+
+    def enu_from_local_enu_R(self, lat_deg, lon_deg) -> np.ndarray:
+        """(N, 3, 3) rotations from the local ENU frames at WGS84 positions (N,) to this
+        frame's ENU (tilt and meridian convergence, ~2.4e-4 rad at 1 km east at 48 deg lat)."""
+        local = _enu_from_ecef_rotation(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
+        return self.enu_from_ecef_R @ np.swapaxes(local, -1, -2)
 
     def to_dict(self) -> dict:
         return {"crs": GEODETIC_CRS, "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,

@@ -7,7 +7,12 @@ header. Columns (comma separated, any order, extra columns ignored):
 - ``timestamp``: seconds, on the clock of the sequence's ``timestamps.txt``;
 - either ``lat,lon,height`` (WGS84 degrees, ellipsoidal height m, EPSG:4979) or ``x,y,z``
   in the ``crs`` (e.g. UTM easting, northing, height);
-- optional ``sigma_e,sigma_n,sigma_u`` or ``sigma_h,sigma_v`` (one sigma, metres).
+- optional ``sigma_e,sigma_n,sigma_u`` or ``sigma_h,sigma_v`` (one sigma, metres);
+- optional INS attitude of the rig frame, degrees: ``roll,pitch,yaw`` of the rig (x forward,
+  y left, z up) in the local ENU frame (ROS REP-103: ``R = Rz(yaw) Ry(pitch) Rx(roll)``, yaw
+  counter-clockwise from east) or ``roll,pitch,heading`` in the aerospace convention (body
+  x forward, y right, z down in north-east-down, heading clockwise from north); optional
+  ``sigma_att`` (one sigma per axis, degrees; default 0.1).
 """
 from __future__ import annotations
 
@@ -20,7 +25,12 @@ import numpy as np
 from mvba.errors import InputError
 from mvba.geo.frames import GEODETIC_CRS, LocalTangentFrame, check_crs
 
-__all__ = ["GnssTrack", "read_gnss", "format_gnss", "MAX_GNSS_BYTES"]
+__all__ = ["GnssTrack", "read_gnss", "format_gnss", "attitude_matrix", "attitude_angles",
+           "MAX_GNSS_BYTES"]
+
+DEFAULT_SIGMA_ATT_DEG = 0.1
+_ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_FRD_FROM_FLU = np.diag([1.0, -1.0, -1.0])
 
 MAX_GNSS_BYTES = 512 * 2**20        # 512 MiB: ~10 h at 100 Hz; larger files are refused
 
@@ -33,9 +43,32 @@ class GnssTrack:
     sigma_enu: np.ndarray       # (N, 3) one-sigma of east, north, up, m
     frame: LocalTangentFrame
     crs: str                    # the CRS the file gave the positions in
+    enu_from_rig_R: np.ndarray | None = None    # (N, 3, 3) INS attitude in `frame`'s ENU
+    sigma_att_rad: np.ndarray | None = None     # (N,) its one-sigma per axis (rad)
 
     def __len__(self) -> int:
         return len(self.timestamps)
+
+    def attitude_at(self, timestamps, max_gap_s: float, time_offset_s: float = 0.0):
+        """INS attitudes at `timestamps` (M,) s, interpolated on SO(3) between the two fixes
+        around each time as `at` does for positions. Returns (enu_from_rig (M, 3, 3), sigma
+        (M,) rad, valid (M,)); all invalid without attitude columns."""
+        from mvba.geometry import so3_exp, so3_log
+
+        t = np.asarray(timestamps, float).reshape(-1)
+        if self.enu_from_rig_R is None:
+            return np.full((len(t), 3, 3), np.nan), np.full(len(t), np.nan), np.zeros(len(t),
+                                                                                      bool)
+        _, _, valid = self.at(t, max_gap_s, time_offset_s)
+        ts = self.timestamps + time_offset_s
+        j = np.clip(np.searchsorted(ts, t, side="right"), 1, len(ts) - 1)
+        i = j - 1
+        w = np.clip((t - ts[i]) / (ts[j] - ts[i]), 0.0, 1.0)[:, None]
+        Ri, Rj = self.enu_from_rig_R[i], self.enu_from_rig_R[j]
+        R = Ri @ so3_exp(w * so3_log(np.swapaxes(Ri, 1, 2) @ Rj))
+        sigma = np.maximum(self.sigma_att_rad[i], self.sigma_att_rad[j])
+        R[~valid] = np.nan
+        return R, np.where(valid, sigma, np.nan), valid
 
     def at(self, timestamps, max_gap_s: float, time_offset_s: float = 0.0):
         """Antenna positions at `timestamps` (M,) s, linearly interpolated between the two
@@ -86,20 +119,84 @@ def read_gnss(path: str | Path, default_sigma_enu=(0.02, 0.02, 0.04),
     xyz = rows[:, [cols[n] for n in names]]
     sigma = _sigmas(path, rows, cols, default_sigma_enu)
     _check_values(path, t, xyz, sigma, geographic, first_line)
+    llh = xyz if geographic else _to_geodetic(xyz, crs)
     if origin is None:
-        lat0, lon0, h0 = (xyz[0] if geographic else _to_geodetic(xyz[:1], crs)[0])
-        origin = LocalTangentFrame(float(lat0), float(lon0), float(h0))
-    return GnssTrack(t, origin.enu_from_crs(xyz, crs), sigma, origin, crs)
+        origin = LocalTangentFrame(*map(float, llh[0]))
+    att, sigma_att = _attitudes(path, rows, cols, origin, llh, first_line)
+    return GnssTrack(t, origin.enu_from_crs(xyz, crs), sigma, origin, crs, att, sigma_att)
 
 
-def format_gnss(timestamps, lat_lon_height, sigma_enu) -> str:
-    """The ``gnss.csv`` text of WGS84 fixes: (N,) s, (N, 3) deg/deg/m, (N, 3) m."""
+def attitude_matrix(roll_deg, pitch_deg, yaw_deg, aerospace: bool = False) -> np.ndarray:
+    """(N, 3, 3) local_enu_from_rig of INS angles (N,) in degrees: REP-103 (ENU, rig x
+    forward y left z up: ``Rz(yaw) Ry(pitch) Rx(roll)``) or, `aerospace`, roll/pitch/heading
+    of a forward-right-down body in north-east-down, converted to the rig frame."""
+    r, p, y = (np.radians(np.asarray(a, float)).reshape(-1) for a in (roll_deg, pitch_deg,
+                                                                     yaw_deg))
+
+    def axis(a, k):
+        c, s = np.cos(a), np.sin(a)
+        R = np.zeros((len(a), 3, 3))
+        i, j = [(1, 2), (2, 0), (0, 1)][k]
+        R[:, k, k] = 1.0
+        R[:, i, i], R[:, j, j], R[:, i, j], R[:, j, i] = c, c, -s, s
+        return R
+
+    R = axis(y, 2) @ axis(p, 1) @ axis(r, 0)
+    return _ENU_FROM_NED @ R @ _FRD_FROM_FLU if aerospace else R
+
+
+def _attitudes(path: Path, rows: np.ndarray, cols: dict, origin: LocalTangentFrame,
+               llh: np.ndarray, first_line: int):
+    """(enu_from_rig (N, 3, 3) in `origin`'s ENU, sigma (N,) rad) or (None, None)."""
+    aero = {"roll", "pitch", "heading"} <= cols.keys()
+    if not aero and not {"roll", "pitch", "yaw"} <= cols.keys():
+        if {"roll", "pitch", "yaw", "heading"} & cols.keys():
+            raise InputError(f"{path}: attitude columns need roll,pitch,yaw (ENU, REP-103) or "
+                             "roll,pitch,heading (NED, aerospace); found "
+                             f"{sorted({'roll', 'pitch', 'yaw', 'heading'} & cols.keys())}")
+        return None, None
+    ang = rows[:, [cols["roll"], cols["pitch"], cols["heading" if aero else "yaw"]]]
+    sig = (rows[:, cols["sigma_att"]] if "sigma_att" in cols
+           else np.full(len(rows), DEFAULT_SIGMA_ATT_DEG))
+    bad = ~(np.isfinite(ang).all(axis=1) & np.isfinite(sig) & (sig > 0)
+            & (np.abs(ang[:, 1]) <= 90))
+    for k in np.flatnonzero(bad)[:1]:
+        raise InputError(f"{path}: fix {k + 1} (from line {first_line}): attitude "
+                         f"{ang[k].tolist()} deg, sigma_att {sig[k]!r}: expected finite angles, "
+                         "|pitch| <= 90 and sigma_att > 0 (deg); fix or remove the line")
+    local = attitude_matrix(ang[:, 0], ang[:, 1], ang[:, 2], aerospace=aero)
+    return origin.enu_from_local_enu_R(llh[:, 0], llh[:, 1]) @ local, np.radians(sig)
+
+
+def format_gnss(timestamps, lat_lon_height, sigma_enu, attitude_rpy_deg=None,
+                sigma_att_deg=None) -> str:
+    """The ``gnss.csv`` text of WGS84 fixes: (N,) s, (N, 3) deg/deg/m, (N, 3) m; with INS
+    attitudes (N, 3) roll, pitch, yaw (deg, REP-103) and their sigma (N,) deg."""
     out = io.StringIO()
     out.write("# mvba GNSS fixes of the antenna; WGS84 (EPSG:4979), ellipsoidal height\n")
-    out.write("timestamp,lat,lon,height,sigma_e,sigma_n,sigma_u\n")
-    for ts, (la, lo, h), (se, sn, su) in zip(timestamps, lat_lon_height, sigma_enu):
-        out.write(f"{ts:.9f},{la:.10f},{lo:.10f},{h:.4f},{se:.4f},{sn:.4f},{su:.4f}\n")
+    att = attitude_rpy_deg is not None
+    if att:
+        out.write("# attitude: roll,pitch,yaw of the rig in the local ENU frame (deg, REP-103)\n")
+    out.write("timestamp,lat,lon,height,sigma_e,sigma_n,sigma_u"
+              + (",roll,pitch,yaw,sigma_att" if att else "") + "\n")
+    for k, (ts, (la, lo, h), (se, sn, su)) in enumerate(zip(timestamps, lat_lon_height,
+                                                             sigma_enu)):
+        out.write(f"{ts:.9f},{la:.10f},{lo:.10f},{h:.4f},{se:.4f},{sn:.4f},{su:.4f}")
+        if att:
+            r, p, y = attitude_rpy_deg[k]
+            out.write(f",{r:.6f},{p:.6f},{y:.6f},{sigma_att_deg[k]:.6f}")
+        out.write("\n")
     return out.getvalue()
+
+
+def attitude_angles(local_enu_from_rig: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw (deg, REP-103) of rotations (N, 3, 3): the inverse of
+    `attitude_matrix` (pitch within +-90 deg)."""
+    R = np.asarray(local_enu_from_rig, float).reshape(-1, 3, 3)
+    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+    pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    return np.degrees(np.stack([roll, pitch, yaw], axis=1))
 
 
 def _read_text(path: Path) -> str:

@@ -16,10 +16,10 @@ import pyceres
 from mvba.ba.ceres_terms import quat_matrix, quaternion_left_jacobian
 from mvba.errors import EstimationError
 from mvba.evaluation.alignment import Similarity
-from mvba.geometry import skew
+from mvba.geometry import skew, so3_exp, so3_log
 
-__all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "rotation_sigma_deg",
-           "GnssPriorCost"]
+__all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "align_to_gnss_ins",
+           "rotation_sigma_deg", "GnssPriorCost"]
 
 ORIENTATION_SIGMA_MAX_DEG = 0.1
 
@@ -40,6 +40,7 @@ class GnssAlignment:
     normalised: np.ndarray      # (K,) |residual / sigma| after the alignment
     rms_m: float                # RMS of the inliers' residuals (m)
     rotation_sigma_deg: float = float("nan")   # std of the worst-determined rotation axis
+    attitude_inlier: np.ndarray | None = None  # (K,) bool of the INS attitudes used, or None
 
     @property
     def orientation_determined(self) -> bool:
@@ -96,17 +97,67 @@ def align_to_gnss(map_antenna, enu_fixes, sigma_enu, with_scale: bool = False,
                                                                sig[keep]))
 
 
-def rotation_sigma_deg(enu_antenna: np.ndarray, sigma_enu: np.ndarray) -> float:
+def align_to_gnss_ins(map_antenna, enu_fixes, sigma_enu, map_from_rig_R, enu_from_rig_R,
+                      sigma_att_rad, huber_k: float = 2.0, reject_k: float = 5.0,
+                      iterations: int = 30) -> GnssAlignment:
+    """Rigid enu_from_map from antenna positions and fixes (K, 3) as `align_to_gnss`, plus
+    INS attitudes: the rig's map_from_rig (K, 3, 3) and the INS's enu_from_rig (K, 3, 3) with
+    one-sigma per axis (K,) rad; residuals ``log(R_e map_from_rig enu_from_rig^T) / sigma``.
+    Gauss-Newton from the attitudes' medoid (of up to 200), Huber weights and `reject_k`
+    rejection on both kinds of residual (normalised by sqrt(3)). The attitudes fix the
+    rotation where the path does not (a short or straight segment)."""
+    p, g = np.asarray(map_antenna, float), np.asarray(enu_fixes, float)
+    sig, Rm = np.asarray(sigma_enu, float), np.asarray(map_from_rig_R, float)
+    Ro, sa = np.asarray(enu_from_rig_R, float), np.asarray(sigma_att_rad, float)
+    R = _rotation_medoid(Ro @ np.swapaxes(Rm, 1, 2))              # robust start: outliers
+    wp, wa = 1.0 / sig**2, 1.0 / sa**2
+    t = np.sum(wp * (g - p @ R.T), axis=0) / np.sum(wp, axis=0)
+    for _ in range(iterations):
+        r_p, r_a = p @ R.T + t - g, so3_log(R @ Rm @ np.swapaxes(Ro, 1, 2))
+        n_p = np.linalg.norm(r_p / sig, axis=1) / np.sqrt(3)
+        n_a = np.linalg.norm(r_a, axis=1) / sa / np.sqrt(3)
+        hp, ha = (np.where(n <= huber_k, 1.0, huber_k / np.maximum(n, 1e-300)) * (n <= reject_k)
+                  for n in (n_p, n_a))
+        J = np.concatenate([-skew(p @ R.T), np.broadcast_to(np.eye(3), (len(p), 3, 3))], 2)
+        W = (hp[:, None] * wp)                                        # (K, 3)
+        H = np.einsum("kai,ka,kaj->ij", J, W, J)
+        H[:3, :3] += np.sum(ha * wa) * np.eye(3)
+        b = np.einsum("kai,ka,ka->i", J, W, r_p)
+        b[:3] += np.sum((ha * wa)[:, None] * r_a, axis=0)
+        x = -np.linalg.solve(H, b)
+        R, t = so3_exp(x[:3]) @ R, t + x[3:]
+        if np.abs(x[:3]).max() < 1e-12 and np.abs(x[3:]).max() < 1e-9:
+            break
+    res = p @ R.T + t - g
+    r = np.linalg.norm(res / sig, axis=1) / np.sqrt(3)
+    keep, keep_a = r <= reject_k, n_a <= reject_k
+    rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
+    info_att = float(np.sum(wa[keep_a]))
+    return GnssAlignment(Similarity(1.0, R, t), keep, r, rms,
+                         rotation_sigma_deg(p[keep] @ R.T + t, sig[keep], info_att), keep_a)
+
+
+def _rotation_medoid(E: np.ndarray, max_samples: int = 200) -> np.ndarray:
+    """The rotation of E (K, 3, 3) (of an even subsample of at most `max_samples`) with the
+    least summed angle to the others: a start that gross attitude errors do not move."""
+    E = E[np.linspace(0, len(E) - 1, min(len(E), max_samples)).astype(int)]
+    cos = (np.einsum("iab,jab->ij", E, E) - 1.0) / 2.0               # trace(E_i^T E_j)
+    return E[int(np.argmin(np.arccos(np.clip(cos, -1.0, 1.0)).sum(axis=1)))]
+
+
+def rotation_sigma_deg(enu_antenna: np.ndarray, sigma_enu: np.ndarray,
+                       attitude_information: float = 0.0) -> float:
     """Std (deg) of the worst-determined axis of a rigid alignment's rotation to fixes at
     `enu_antenna` (K, 3) with one-sigma (K, 3): the largest eigenvalue of the inverse of the
     rotation's information ``sum_k [q_k]x^T S_k^-1 [q_k]x`` with the translation eliminated
-    (Schur complement). inf when an axis is not determined at all (collinear fixes)."""
+    (Schur complement), plus `attitude_information` x I (sum of 1 / sigma_att^2, rad^-2, of
+    INS attitudes). inf when an axis is not determined at all (collinear fixes)."""
     q = np.asarray(enu_antenna, float)
     w = 1.0 / np.asarray(sigma_enu, float) ** 2                     # (K, 3) diagonal S^-1
     J = -skew(q)                                                     # d residual / d omega
     H_ww = np.einsum("kji,kj,kjl->il", J, w, J)
     H_tw = np.einsum("kj,kjl->jl", w, J)                             # translation x rotation
-    info = H_ww - H_tw.T @ (H_tw / np.sum(w, axis=0)[:, None])
+    info = H_ww - H_tw.T @ (H_tw / np.sum(w, axis=0)[:, None]) + attitude_information * np.eye(3)
     ev = np.linalg.eigvalsh(0.5 * (info + info.T))
     if ev[0] <= 1e-12 * max(ev[-1], 1e-300):
         return float("inf")

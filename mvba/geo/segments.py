@@ -15,10 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvba.errors import InputError
-from mvba.geo.priors import GnssAlignment, align_to_gnss, antenna_positions
+from mvba.geo.priors import GnssAlignment, align_to_gnss, align_to_gnss_ins, antenna_positions
 from mvba.geometry import quat_to_matrix
 
-__all__ = ["SegmentPoses", "segment_poses_from_report", "align_segment", "gaps_between"]
+__all__ = ["SegmentPoses", "segment_poses_from_report", "align_segment", "align_poses",
+           "gaps_between"]
 
 MIN_SEGMENT_FIXES = 3           # fewer fixes cannot fix a rigid transform
 
@@ -84,7 +85,9 @@ class SegmentGeoreference:
             d.update(enu_from_segment=al.enu_from_map.to_dict(),
                      outliers=int((~al.inlier).sum()), residual_rms_m=al.rms_m,
                      rotation_sigma_deg=al.rotation_sigma_deg,
-                     orientation_determined=al.orientation_determined)
+                     orientation_determined=al.orientation_determined,
+                     attitudes_used=(None if al.attitude_inlier is None
+                                     else int(al.attitude_inlier.sum())))
         return d
 
 
@@ -98,10 +101,22 @@ def align_segment(seg: SegmentPoses, timestamps: np.ndarray, gnss, antenna_in_ri
         return SegmentGeoreference(seg.segment, seg.frames, None, n,
                                    f"{n} of {len(seg.frames)} frame sets have a GNSS fix "
                                    f"(at least {MIN_SEGMENT_FIXES} needed)")
-    ant = antenna_positions(seg.rig_from_world_R[valid], seg.rig_from_world_t[valid],
-                            antenna_in_rig)
-    return SegmentGeoreference(seg.segment, seg.frames, align_to_gnss(ant, enu[valid],
-                                                                      sigma[valid]), n)
+    al = align_poses(seg.rig_from_world_R[valid], seg.rig_from_world_t[valid],
+                     timestamps[seg.frames][valid], enu[valid], sigma[valid], gnss,
+                     antenna_in_rig, max_gap_s, time_offset_s)
+    return SegmentGeoreference(seg.segment, seg.frames, al, n)
+
+
+def align_poses(rig_from_world_R, rig_from_world_t, timestamps, enu, sigma, gnss,
+                antenna_in_rig, max_gap_s: float, time_offset_s: float) -> GnssAlignment:
+    """enu_from_map of poses (K, 3, 3), (K, 3) at `timestamps` (K,) with fixes `enu`, `sigma`
+    (K, 3) interpolated there: with the INS attitudes of `gnss` where it has them."""
+    ant = antenna_positions(rig_from_world_R, rig_from_world_t, antenna_in_rig)
+    att, sig_att, valid = gnss.attitude_at(timestamps, max_gap_s, time_offset_s)
+    if not valid.all():
+        return align_to_gnss(ant, enu, sigma)
+    return align_to_gnss_ins(ant, enu, sigma, np.swapaxes(rig_from_world_R, 1, 2), att,
+                             sig_att)
 
 
 def gaps_between(parts: list[tuple[int, np.ndarray, np.ndarray]], timestamps: np.ndarray,

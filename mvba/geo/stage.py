@@ -6,7 +6,8 @@ adjustments: docs/georeferencing.md). Steps:
 
 1. read the fixes (`mvba.geo.gnss`), interpolate them at the registered frame sets' times;
 2. the antenna's positions in the map frame (lever arm ``antenna_in_rig``);
-3. ``enu_from_map`` by Huber-reweighted Umeyama with 5-sigma rejection (`align_to_gnss`),
+3. ``enu_from_map`` by Huber-reweighted Umeyama with 5-sigma rejection (`align_to_gnss`;
+   with INS attitude columns, Gauss-Newton on positions and attitudes, `align_to_gnss_ins`),
    plus a Sim(3) fit whose scale checks the stereo baselines' metric scale;
 4. the other kept map segments of report.json, each aligned to the fixes on its own
    (`mvba.geo.segments`): every segment's frame sets in the one ENU frame, the gaps reported;
@@ -26,8 +27,9 @@ import numpy as np
 from mvba.errors import InputError
 from mvba.geo.export import write_flight_path
 from mvba.geo.gnss import GnssTrack, read_gnss
-from mvba.geo.priors import GnssAlignment, align_to_gnss, antenna_positions
-from mvba.geo.segments import align_segment, gaps_between, segment_poses_from_report
+from mvba.geo.priors import GnssAlignment, antenna_positions
+from mvba.geo.segments import (align_poses, align_segment, gaps_between,
+                               segment_poses_from_report)
 from mvba.geo.transform import model_in_frame
 
 logger = logging.getLogger(__name__)
@@ -94,6 +96,10 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
             "residual_rms_m": al.rms_m,
             "rotation_sigma_deg": al.rotation_sigma_deg,
             "orientation_determined": al.orientation_determined,
+            "ins_attitudes_used": (None if al.attitude_inlier is None
+                                   else int(al.attitude_inlier.sum())),
+            "ins_attitude_outliers": (None if al.attitude_inlier is None
+                                      else int((~al.attitude_inlier).sum())),
             "residual_normalised_median": float(np.median(al.normalised)),
             "priors_in_adjustment": False}
 
@@ -153,7 +159,9 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     frames, fixes, sigma = _matched_fixes(model, gnss, time_offset_s, max_gap_s)
     ant = antenna_positions(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
                             antenna_in_rig)
-    al = align_to_gnss(ant, fixes, sigma)
+    al = align_poses(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
+                     model.timestamps[frames], fixes, sigma, gnss, antenna_in_rig, max_gap_s,
+                     time_offset_s)
     sim3 = umeyama(ant[al.inlier], fixes[al.inlier], with_scale=True)
     enu_model = model_in_frame(model, al.enu_from_map)
     reg = np.flatnonzero(enu_model.registered)

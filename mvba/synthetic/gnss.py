@@ -5,7 +5,9 @@ The simulated world frame is taken as the local ENU frame (x east, y north, z up
 ``p = t_world_from_rig + R_world_from_rig @ antenna_in_rig``, sampled at `rate_hz` on the
 GNSS clock (its own epochs, not the frame sets'), plus white noise of (sigma_h, sigma_h,
 sigma_v), a constant `bias` and, for a fraction of the fixes, an outlier of `outlier_m`
-metres in a random direction. Fixes inside a `dropouts` interval are missing.
+metres in a random direction. Fixes inside a `dropouts` interval are missing. With
+`attitude`, each fix also carries the INS attitude of the rig (world_from_rig rotated by white
+noise of `sigma_attitude_deg` per axis; outliers of `attitude_outlier_deg` for the same share).
 """
 from __future__ import annotations
 
@@ -32,6 +34,9 @@ class GnssSpec:
     outlier_m: list = field(default_factory=lambda: [1.0, 5.0])  # its size range (m)
     # [start, end] seconds from the first frame set: no fixes inside (fog, a tunnel)
     dropouts: list = field(default_factory=list)
+    attitude: bool = False               # also write INS attitudes (roll, pitch, yaw)
+    sigma_attitude_deg: float = 0.05     # their std per axis (deg)
+    attitude_outlier_deg: list = field(default_factory=lambda: [2.0, 10.0])  # outlier sizes
 
     def validate(self) -> None:
         def bad(what: str) -> ConfigError:
@@ -52,6 +57,12 @@ class GnssSpec:
         lo, hi = (list(self.outlier_m) + [None, None])[:2]
         if len(self.outlier_m) != 2 or not 0 < lo <= hi:
             raise bad(f"outlier_m {self.outlier_m}: expected [min, max] metres, 0 < min <= max")
+        if not self.sigma_attitude_deg > 0:
+            raise bad("sigma_attitude_deg must be > 0 (deg)")
+        lo, hi = (list(self.attitude_outlier_deg) + [None, None])[:2]
+        if len(self.attitude_outlier_deg) != 2 or not 0 < lo <= hi:
+            raise bad(f"attitude_outlier_deg {self.attitude_outlier_deg}: expected [min, max] "
+                      "degrees, 0 < min <= max")
         for d in self.dropouts:
             if len(d) != 2 or not d[0] < d[1]:
                 raise bad(f"dropouts {self.dropouts}: expected [[start, end], ...] seconds")
@@ -65,6 +76,8 @@ class GnssFixes:
     enu_true: np.ndarray            # (N, 3) true antenna positions
     sigma_enu: np.ndarray           # (N, 3) the std the file states
     outlier: np.ndarray             # (N,) bool: a gross error was added
+    world_from_rig_R: np.ndarray | None = None       # (N, 3, 3) measured INS attitude
+    world_from_rig_R_true: np.ndarray | None = None  # (N, 3, 3)
 
 
 def simulate_gnss(spec: GnssSpec, world_from_rig_at, t_start: float, t_end: float,
@@ -85,4 +98,12 @@ def simulate_gnss(spec: GnssSpec, world_from_rig_at, t_start: float, t_end: floa
     d = rng.normal(size=(int(outlier.sum()), 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     meas[outlier] += d * rng.uniform(*spec.outlier_m, size=(len(d), 1))
-    return GnssFixes(ts, meas, true, sigma, outlier)
+    if not spec.attitude:
+        return GnssFixes(ts, meas, true, sigma, outlier)
+    from mvba.geometry import so3_exp
+
+    noise = rng.normal(size=(len(ts), 3)) * np.radians(spec.sigma_attitude_deg)
+    d = rng.normal(size=(int(outlier.sum()), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    noise[outlier] = d * np.radians(rng.uniform(*spec.attitude_outlier_deg, size=(len(d), 1)))
+    return GnssFixes(ts, meas, true, sigma, outlier, so3_exp(noise) @ R, R)
