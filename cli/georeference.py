@@ -10,6 +10,7 @@ EPILOG = """\b
 Examples:
   mvba georeference ws --gnss gnss.csv --antenna 0,0,0.10 --crs EPSG:25832
   mvba georeference ws --gnss-images flight/cam0
+  mvba georeference ws --gnss gnss.csv --antenna 0,0,0.10 --adjust
   mvba export ws/georeferenced --format colmap --out ws/georeferenced/colmap
 """
 
@@ -40,11 +41,14 @@ def _vector3(ctx, param, value: str) -> tuple[float, float, float]:
               help="Also write the trajectory in this CRS (e.g. EPSG:25832).")
 @click.option("--out", "out", type=click.Path(file_okay=False), default=None,
               help="Folder to write (default WORKSPACE/georeferenced).")
+@click.option("--adjust", is_flag=True,
+              help="Then bundle-adjust the map with the fixes as position priors (Ceres; the "
+                   "calibration held, the datum from the fixes).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress output.")
 def command(workspace: str, gnss_path: str | None, gnss_images: str | None, antenna,
-            time_offset: float, crs: str | None, out: str | None, overwrite: bool,
-            quiet: bool) -> None:
+            time_offset: float, crs: str | None, out: str | None, adjust: bool,
+            overwrite: bool, quiet: bool) -> None:
     """Georeference the model of WORKSPACE (an `mvba reconstruct` output) with GNSS fixes of
     the antenna: a robust rigid alignment (Huber weights, 5-sigma outlier rejection) of the
     antenna's path to the fixes; writes the model (ENU), trajectory_enu.txt,
@@ -59,5 +63,5 @@ def command(workspace: str, gnss_path: str | None, gnss_images: str | None, ante
     with disk_full_is_an_error(target):
         result = georeference(workspace, gnss_path, target, antenna_in_rig=antenna,
                               time_offset_s=time_offset, crs=crs, overwrite=overwrite,
-                              gnss_images=gnss_images)
+                              gnss_images=gnss_images, adjust=adjust)
     click.echo(str(result))

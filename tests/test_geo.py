@@ -226,10 +226,11 @@ def test_robust_alignment_to_gnss_recovers_the_frame_and_flags_outliers():
     assert 0.02 < al.rms_m < 0.06
 
 
-def _georeferenced_case(tmp_path, outlier_frac: float = 0.05):
+def _georeferenced_case(tmp_path, outlier_frac: float = 0.05, calibration_known: bool = False):
     """A sparse model (make_sparse_model: poses noisy by 2e-4 rad / 1 cm) saved as a workspace
     in a random map frame, and gnss.csv of its true antenna path (the truth's world = ENU at
-    Munich) with 2 cm / 4 cm noise and `outlier_frac` outliers of 1-5 m."""
+    Munich) with 2 cm / 4 cm noise and `outlier_frac` outliers of 1-5 m. `calibration_known`:
+    the model's rig is the true one (else perturbed as make_sparse_model does)."""
     from mvba.evaluation.alignment import Similarity
     from mvba.evaluation.synthetic_model import make_sparse_model
     from mvba.geo.priors import antenna_positions
@@ -237,7 +238,9 @@ def _georeferenced_case(tmp_path, outlier_frac: float = 0.05):
     from mvba.geometry import so3_exp
 
     rng = np.random.default_rng(8)
-    est, truth = make_sparse_model(seed=3, num_frames=40, num_points=300, step=2.0)
+    est, truth = make_sparse_model(seed=3, num_frames=40, num_points=300, step=2.0,
+                                   **(dict(intrinsics_noise=0.0, rig_noise=(0.0, 0.0))
+                                      if calibration_known else {}))
     map_from_world = Similarity(1.0, so3_exp(rng.normal(size=3)), rng.normal(scale=50, size=3))
     ws = model_in_frame(est, map_from_world).save(tmp_path / "ws")
     antenna = np.array([0.05, -0.02, 0.12])
@@ -568,3 +571,34 @@ def test_alignment_with_ins_attitude_fixes_a_straight_segment():
     spread = np.sqrt(np.linalg.eigvalsh(np.cov(errs.T))[-1])
     assert 0.8 < predicted / spread < 1.2, (predicted, spread)
     assert np.abs(errs).max() < 5 * predicted and all(flagged)
+
+
+def test_georeference_adjust_puts_the_fixes_into_the_bundle_adjustment(tmp_path):
+    """`--adjust`: the model of the case above with the true calibration (poses noisy by 1 cm
+    / 2e-4 rad, points by 2 cm, reprojections of the truth with 0.5 px noise) bundle-adjusted with the fixes as position priors and no frame
+    held: the keyframe centres land closer to the truth than the rigid alignment puts them
+    (at most 0.7x its RMS, 2.07 -> 1.25 cm measured; within 0.5-2x the 0.8 cm the fixes give
+    the datum) without any alignment to the truth; the outliers of the rigid step
+    carry no prior."""
+    from mvba.io.tum import read_tum
+    from tests._cli import run_cli
+
+    ws, est, truth, antenna, out = _georeferenced_case(tmp_path, calibration_known=True)
+    errs = {}
+    for flag in ([], ["--adjust"]):
+        rc, err = run_cli(["georeference", str(ws), "--gnss", str(tmp_path / "gnss.csv"),
+                           "--antenna", ",".join(map(str, antenna)), "--overwrite", *flag])
+        assert rc == 0, err
+        geo = ws / "georeferenced"
+        rep = json.loads((geo / "georeference.json").read_text())
+        o = rep["enu_origin"]
+        traj = read_tum(geo / "trajectory_enu.txt")
+        c_geo = LocalTangentFrame(48.137, 11.575, 520.0).enu_from_crs(
+            LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"]).crs_from_enu(
+                traj.positions))
+        c_true = -np.einsum("fba,fb->fa", truth.rig_from_world_R, truth.rig_from_world_t)
+        errs[bool(flag)] = np.sqrt(np.mean(np.sum((c_geo - c_true) ** 2, axis=1)))
+        assert rep["priors_in_adjustment"] is bool(flag)
+    assert rep["frame_sets_with_prior"] == len(est.keyframes) - int(out[est.keyframes].sum())
+    # the datum floor: 38 fixes of 2/2/4 cm fix the mean position to 0.8 cm (3D, 1 sigma)
+    assert errs[True] <= 0.7 * errs[False] and 0.004 < errs[True] < 0.016, errs

@@ -334,16 +334,19 @@ def bundle_adjustment_options(cfg: CeresBatchConfig, num_frames: int | None = No
     return o
 
 
-def bundle_adjustment_config(handover: Handover, datum_frame: int, scale_camera: int | None):
-    """pycolmap.BundleAdjustmentConfig: all images; one frame and the scale camera constant
-    (far points are variable: `_CeresProblem` puts them on spheres)."""
+def bundle_adjustment_config(handover: Handover, datum_frame: int | None,
+                             scale_camera: int | None):
+    """pycolmap.BundleAdjustmentConfig: all images; one frame (none: `datum_frame` None, the
+    datum then comes from priors, e.g. GNSS) and the scale camera constant (far points are
+    variable: `_CeresProblem` puts them on spheres)."""
     import pycolmap as pc
 
     rec = handover.reconstruction
     cfg = pc.BundleAdjustmentConfig()
     for iid in rec.images:
         cfg.add_image(iid)
-    cfg.set_constant_rig_from_world_pose(int(datum_frame) + 1)
+    if datum_frame is not None:
+        cfg.set_constant_rig_from_world_pose(int(datum_frame) + 1)
     if scale_camera is None:
         cfg.fix_gauge(pc.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     else:

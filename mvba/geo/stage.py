@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.errors import InputError
+from mvba.errors import EstimationError, InputError
 from mvba.geo.export import write_flight_path
 from mvba.geo.gnss import GnssTrack, read_gnss
 from mvba.geo.priors import GnssAlignment, antenna_positions
@@ -33,6 +33,8 @@ from mvba.geo.segments import (align_poses, align_segment, gaps_between,
 from mvba.geo.transform import model_in_frame
 
 logger = logging.getLogger(__name__)
+
+ADJUST_ORIENTATION_SIGMA_MAX_DEG = 1.0   # --adjust holds no frame: the fixes must fix the roll
 
 __all__ = ["GeoreferenceResult", "georeference"]
 
@@ -48,6 +50,7 @@ class GeoreferenceResult:
     segments_joined: int = 1    # map segments in the ENU frame (the model's and the others)
     gaps: list = field(default_factory=list)    # per gap between them (georeference.json)
     weak_orientation: list = field(default_factory=list)   # (segment, rotation sigma deg)
+    adjustment: dict | None = None  # the bundle adjustment with the priors (--adjust)
 
     def __str__(self) -> str:
         text = (f"georeferenced -> {self.folder} ({self.fixes_used} frame sets with GNSS, "
@@ -57,6 +60,11 @@ class GeoreferenceResult:
             text += (f"; {self.segments_joined} map segments in one frame across "
                      + ", ".join(f"a gap of {g['duration_s']:.1f} s ({g['frame_sets_unregistered']}"
                                  " frame sets)" for g in self.gaps))
+        if self.adjustment is not None:
+            a = self.adjustment
+            text += (f"; adjusted with {a['frame_sets_with_prior']} keyframe priors: residual "
+                     f"RMS {100 * (a['residual_rms_after_adjustment_m'] or 0):.1f} cm, "
+                     f"{a['outliers_after_adjustment']} beyond 5 sigma")
         for k, sd in self.weak_orientation:
             text += (f"\nwarning: the fixes do not fix the orientation of map segment {k} "
                      f"(worst axis sigma {sd:.2g} deg: a short or straight path leaves its roll "
@@ -128,11 +136,13 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                  out: str | Path | None = None, antenna_in_rig=(0.0, 0.0, 0.0),
                  time_offset_s: float = 0.0, crs: str | None = None,
                  max_gap_s: float | None = None, overwrite: bool = False,
-                 gnss_images: str | Path | None = None) -> GeoreferenceResult:
+                 gnss_images: str | Path | None = None,
+                 adjust: bool = False) -> GeoreferenceResult:
     """Georeference the model of `workspace` with the fixes of `gnss_path` (gnss.csv) or of
     the EXIF GPS tags of the images in `gnss_images` (a camera folder) into `out` (default
     ``workspace/georeferenced``; module docstring). `max_gap_s`: the longest fix spacing
-    interpolated over (default 2.5 times the median spacing)."""
+    interpolated over (default 2.5 times the median spacing). `adjust`: then a bundle
+    adjustment with the fixes as position priors (`mvba.geo.adjust`)."""
     from mvba.compare import load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs
@@ -164,6 +174,15 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                      time_offset_s)
     sim3 = umeyama(ant[al.inlier], fixes[al.inlier], with_scale=True)
     enu_model = model_in_frame(model, al.enu_from_map)
+    adjustment = None
+    if adjust:
+        from mvba.geo.adjust import adjust_with_gnss
+
+        _check_orientation_for_adjust(ant, al, sigma)
+        keep = al.inlier
+        adjustment = adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep],
+                                      antenna_in_rig)
+        enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
     others, segment_rows = _other_segments(ws, model, gnss, antenna_in_rig, max_gap_s,
                                            time_offset_s)
@@ -174,6 +193,8 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                         gnss, time_offset_s)
     report = _report(gnss, frames, al, sim3, antenna_in_rig, time_offset_s, crs, model)
     report.update(segments_joined=len(parts), other_segments=segment_rows, gaps=gaps)
+    if adjustment is not None:
+        report.update(adjustment.to_dict())
     with atomic_dir(out, overwrite=overwrite, kind="georeference") as tmp:
         enu_model.save(tmp)                         # model.npz and rig.yaml
         atomic_write_text(tmp / "trajectory_enu.txt", format_tum(
@@ -186,7 +207,22 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     weak += [(r["segment"], r["rotation_sigma_deg"]) for r in segment_rows
              if r["georeferenced"] and not r["orientation_determined"]]
     return GeoreferenceResult(out, len(frames), int((~al.inlier).sum()), al.rms_m, sim3.scale,
-                              len(parts), gaps, weak)
+                              len(parts), gaps, weak,
+                              None if adjustment is None else adjustment.to_dict())
+
+
+def _check_orientation_for_adjust(ant: np.ndarray, al: GnssAlignment, sigma) -> None:
+    """The adjustment has no frame held: the fixes' positions alone must fix the orientation
+    (the attitudes are not yet priors of the adjustment)."""
+    from mvba.geo.priors import rotation_sigma_deg
+
+    sd = rotation_sigma_deg(al.enu_from_map.apply(ant[al.inlier]), sigma[al.inlier])
+    if not sd <= ADJUST_ORIENTATION_SIGMA_MAX_DEG:
+        raise EstimationError(f"georeference --adjust: the fixes' positions determine the "
+                              f"map's orientation to {sd:.2g} deg only (expected <= "
+                              f"{ADJUST_ORIENTATION_SIGMA_MAX_DEG} deg: a short or straight "
+                              "path leaves the adjustment a free roll); georeference without "
+                              "--adjust")
 
 
 def _centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:

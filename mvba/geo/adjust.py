@@ -1,0 +1,156 @@
+"""GNSS position priors inside a Ceres bundle adjustment of a georeferenced model.
+
+`mvba georeference --adjust`: the model, already rigidly aligned to the fixes (in ENU), is
+handed to COLMAP/Ceres as compare-batch's problem is (`mvba.ba.colmap_batch._CeresProblem`:
+tracked reprojections, wide rays, far points and points at infinity as directions) with **no
+frame held**: the datum comes from the fixes. One `GnssPriorCost` per handed-over frame set
+with a fix, ``s0 (p - g) / sigma`` (s0 the a-priori pixel sigma of camera 0, so that prior and
+reprojections share the pixels' scale), under a Huber loss at 3 sigma. The scale keeps the
+stereo baselines (the scale camera's cam_from_rig held); the calibration is held (this adjusts
+the map to the fixes, it does not re-calibrate). Fixes beyond 5 sigma after the solve are
+reported as outliers.
+
+Only keyframes carry observations in a workspace's model, so only the keyframes are adjusted
+and carry priors (a prior on a frame set without observations would only move that pose). The
+other registered frame sets get the correction of the keyframes around them, interpolated in
+time (`carry_corrections`).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mvba.errors import EstimationError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["GnssAdjustment", "adjust_with_gnss", "carry_corrections"]
+
+HUBER_SIGMA = 3.0               # the prior's Huber loss bends at this many sigma
+OUTLIER_SIGMA = 5.0             # |r / sigma| / sqrt(3) beyond: reported as an outlier
+
+
+@dataclass
+class GnssAdjustment:
+    """The adjusted model (ENU) and what the solve did."""
+    model: object                   # SparseModel in ENU, adjusted (no covariances)
+    frames: np.ndarray              # (M,) frame sets with a prior
+    residual_enu_m: np.ndarray      # (M, 3) antenna minus fix after the solve
+    outlier: np.ndarray             # (M,) bool
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    seconds: float
+
+    def to_dict(self) -> dict:
+        keep = ~self.outlier
+        return {"priors_in_adjustment": True, "frame_sets_with_prior": int(len(self.frames)),
+                "outliers_after_adjustment": int(self.outlier.sum()),
+                "residual_rms_after_adjustment_m": float(np.sqrt(np.mean(np.sum(
+                    self.residual_enu_m[keep] ** 2, axis=1)))) if keep.any() else None,
+                "ceres": {"initial_cost": self.initial_cost, "final_cost": self.final_cost,
+                          "iterations": self.iterations, "seconds": self.seconds},
+                "calibration": "held", "pose_covariance": "not computed"}
+
+
+def _config():
+    from mvba.ba.colmap_batch import CeresBatchConfig
+
+    return CeresBatchConfig(refine_focal_length=False, refine_principal_point=False,
+                            refine_extra_params=False, refine_cam_from_rig=False,
+                            covariance=False, rig_prior="none", frames="keyframes")
+
+
+def _add_priors(prob, model, handover, fixes: dict, antenna_in_rig) -> list[int]:
+    """A GnssPriorCost per handed-over frame set in `fixes` (frame -> (enu (3,), sigma (3,)));
+    returns the frames given a prior."""
+    from mvba.geo.priors import GnssPriorCost
+    from mvba.io.colmap import colmap_rig_frame_offset
+
+    a = colmap_rig_frame_offset(model.rig).apply(np.asarray(antenna_in_rig, float)[None])[0]
+    s0 = float(model.rig.cameras[0].pixel_sigma)
+    loss = prob.pyceres.HuberLoss(HUBER_SIGMA * s0)
+    prob.keep.append(loss)
+    used = []
+    for f in handover.frames.tolist():
+        if f not in fixes:
+            continue
+        g, sig = fixes[f]
+        cost = GnssPriorCost(a, g - handover.origin, sig, weight=s0)
+        prob.keep.append(cost)
+        prob.problem.add_residual_block(cost, loss,
+                                        [prob.rec.frames[f + 1].rig_from_world.params])
+        used.append(f)
+    return used
+
+
+def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.ndarray,
+                     antenna_in_rig, log_path=None) -> GnssAdjustment:
+    """Bundle-adjust `model_enu` (a SparseModel in ENU) with position priors: fixes `enu`
+    (M, 3) of one-sigma `sigma` (M, 3) at frame sets `frames` (M,) (module docstring)."""
+    from mvba.ba.colmap_batch import _CeresProblem, _Holds, scale_camera_index
+    from mvba.geo.priors import antenna_positions
+    from mvba.io.colmap import read_back, to_colmap
+
+    t0 = time.perf_counter()
+    cfg = _config()
+    handover = to_colmap(model_enu, cfg.handover_options())
+    scale_cam = scale_camera_index(model_enu.rig, cfg.scale_camera)
+    if scale_cam is None:
+        raise EstimationError("georeference --adjust needs a rig with a stereo pair (its "
+                              "baseline keeps the metric scale against the fixes)")
+    prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
+                         _Holds.none(len(model_enu.rig)))
+    fixes = {int(f): (enu[k], sigma[k]) for k, f in enumerate(frames)}
+    used = _add_priors(prob, model_enu, handover, fixes, antenna_in_rig)
+    if len(used) < 3:
+        raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
+                              "a GNSS fix (at least 3 needed to fix the datum)")
+    summary = prob.solve(log_path, [])
+    refined = carry_corrections(model_enu, read_back(model_enu, handover),
+                                np.asarray(handover.frames, np.int64))
+    used = np.asarray(used, np.int64)
+    ant = antenna_positions(refined.rig_from_world_R[used], refined.rig_from_world_t[used],
+                            antenna_in_rig)
+    g = np.array([fixes[f][0] for f in used.tolist()])
+    s = np.array([fixes[f][1] for f in used.tolist()])
+    res = ant - g
+    out = np.linalg.norm(res / s, axis=1) / np.sqrt(3) > OUTLIER_SIGMA
+    return GnssAdjustment(refined, used, res, out, float(summary.initial_cost),
+                          float(summary.final_cost), int(summary.num_successful_steps
+                                                         + summary.num_unsuccessful_steps),
+                          time.perf_counter() - t0)
+
+
+def carry_corrections(before, after, adjusted: np.ndarray):
+    """`after` with every registered frame set outside `adjusted` (frame indices, increasing)
+    moved by the world-side correction ``C = world_from_rig_after world_from_rig_before^-1``
+    of the adjusted frame sets around it, interpolated in time (rotation on SO(3), translation
+    linearly; the nearest one beyond the ends)."""
+    from mvba.geometry import so3_exp, so3_log
+
+    Rb, tb = before.rig_from_world_R, before.rig_from_world_t
+    Ra, ta = after.rig_from_world_R, after.rig_from_world_t
+    # C = world_from_rig_after o rig_from_world_before: x_after = C_R x_before + C_t
+    C_R = np.swapaxes(Ra[adjusted], 1, 2) @ Rb[adjusted]
+    C_t = np.einsum("kba,kb->ka", Ra[adjusted], tb[adjusted] - ta[adjusted])
+    others = np.setdiff1d(np.flatnonzero(before.registered), adjusted)
+    if len(others) == 0 or len(adjusted) == 0:
+        return after
+    t_k, t_f = before.timestamps[adjusted], before.timestamps[others]
+    j = np.clip(np.searchsorted(t_k, t_f), 1, max(len(t_k) - 1, 1))
+    i = j - 1
+    if len(t_k) == 1:
+        i = j = np.zeros(len(t_f), np.int64)
+    w = np.where(j > i, np.clip((t_f - t_k[i]) / np.maximum(t_k[j] - t_k[i], 1e-12), 0, 1), 0)
+    R_c = C_R[i] @ so3_exp(w[:, None] * so3_log(np.swapaxes(C_R[i], 1, 2) @ C_R[j]))
+    t_c = (1 - w)[:, None] * C_t[i] + w[:, None] * C_t[j]
+    # rig_from_world_after = rig_from_world_before C^-1
+    R_new = Rb[others] @ np.swapaxes(R_c, 1, 2)
+    t_new = tb[others] - np.einsum("fab,fb->fa", R_new, t_c)
+    after.rig_from_world_R[others] = R_new
+    after.rig_from_world_t[others] = t_new
+    return after
