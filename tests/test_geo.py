@@ -194,6 +194,41 @@ def test_gnss_prior_cost_jacobian_against_finite_differences():
     assert worst < 1e-6, worst
 
 
+def test_attitude_prior_cost_against_its_definition_and_finite_differences():
+    """`AttitudePriorCost` on 200 random poses, rig offsets and INS attitudes up to 20 deg
+    off: the residual is w log(enu_from_rig^T world_from_rig) / sigma with world_from_rig =
+    R^T cam0_from_rig, and the analytic Jacobian equals central differences to 1e-6."""
+    from mvba.ba.ceres_terms import quat_matrix
+    from mvba.geo.priors import AttitudePriorCost
+    from mvba.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(9)
+    worst = 0.0
+    for _ in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        x = np.r_[q, rng.normal(scale=20, size=3)]
+        A = so3_exp(rng.normal(size=3))
+        world_from_rig = quat_matrix(q).T @ A
+        obs = world_from_rig @ so3_exp(rng.normal(size=3) * np.radians(rng.uniform(0, 20)))
+        sigma, w = np.radians(rng.uniform(0.01, 0.5)), rng.uniform(0.3, 2.0)
+        cost = AttitudePriorCost(A, obs, sigma, w)
+        res, jac = np.zeros(3), [np.zeros(21)]
+        assert cost.Evaluate([x.copy()], res, jac)
+        assert np.allclose(res, w * so3_log(obs.T @ world_from_rig) / sigma, atol=1e-9)
+        J = jac[0].reshape(3, 7)
+        h = 1e-7
+        for k in range(7):
+            d = np.zeros(7)
+            d[k] = h
+            rp, rm = np.zeros(3), np.zeros(3)
+            cost.Evaluate([x + d], rp, None)
+            cost.Evaluate([x - d], rm, None)
+            fd = (rp - rm) / (2 * h)
+            worst = max(worst, np.abs(fd - J[:, k]).max() / max(1.0, np.abs(fd).max()))
+    assert worst < 1e-6, worst
+
+
 def test_robust_alignment_to_gnss_recovers_the_frame_and_flags_outliers():
     """A curved 300-fix flight in a random map frame, fixes with 2 cm / 4 cm noise and 5 %
     outliers of 1-5 m: the alignment (Huber IRLS, 5-sigma rejection) recovers enu_from_map

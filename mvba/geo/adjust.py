@@ -40,6 +40,7 @@ class GnssAdjustment:
     frames: np.ndarray              # (M,) frame sets with a prior
     residual_enu_m: np.ndarray      # (M, 3) antenna minus fix after the solve
     outlier: np.ndarray             # (M,) bool
+    attitude_priors: int            # frame sets with an INS attitude prior
     initial_cost: float
     final_cost: float
     iterations: int
@@ -48,6 +49,7 @@ class GnssAdjustment:
     def to_dict(self) -> dict:
         keep = ~self.outlier
         return {"priors_in_adjustment": True, "frame_sets_with_prior": int(len(self.frames)),
+                "frame_sets_with_attitude_prior": self.attitude_priors,
                 "outliers_after_adjustment": int(self.outlier.sum()),
                 "residual_rms_after_adjustment_m": float(np.sqrt(np.mean(np.sum(
                     self.residual_enu_m[keep] ** 2, axis=1)))) if keep.any() else None,
@@ -64,33 +66,42 @@ def _config():
                             covariance=False, rig_prior="none", frames="keyframes")
 
 
-def _add_priors(prob, model, handover, fixes: dict, antenna_in_rig) -> list[int]:
-    """A GnssPriorCost per handed-over frame set in `fixes` (frame -> (enu (3,), sigma (3,)));
-    returns the frames given a prior."""
-    from mvba.geo.priors import GnssPriorCost
+def _add_priors(prob, model, handover, fixes: dict, antenna_in_rig,
+                attitudes: dict | None = None) -> list[int]:
+    """A GnssPriorCost per handed-over frame set in `fixes` (frame -> (enu (3,), sigma (3,)))
+    and an AttitudePriorCost per one in `attitudes` (frame -> (enu_from_rig (3, 3), sigma
+    rad)); returns the frames given a position prior."""
+    from mvba.geo.priors import AttitudePriorCost, GnssPriorCost
     from mvba.io.colmap import colmap_rig_frame_offset
 
-    a = colmap_rig_frame_offset(model.rig).apply(np.asarray(antenna_in_rig, float)[None])[0]
+    cam0_from_rig = colmap_rig_frame_offset(model.rig)
+    a = cam0_from_rig.apply(np.asarray(antenna_in_rig, float)[None])[0]
     s0 = float(model.rig.cameras[0].pixel_sigma)
     loss = prob.pyceres.HuberLoss(HUBER_SIGMA * s0)
     prob.keep.append(loss)
     used = []
     for f in handover.frames.tolist():
-        if f not in fixes:
-            continue
-        g, sig = fixes[f]
-        cost = GnssPriorCost(a, g - handover.origin, sig, weight=s0)
-        prob.keep.append(cost)
-        prob.problem.add_residual_block(cost, loss,
-                                        [prob.rec.frames[f + 1].rig_from_world.params])
-        used.append(f)
+        block = [prob.rec.frames[f + 1].rig_from_world.params]
+        costs = []
+        if f in fixes:
+            g, sig = fixes[f]
+            costs.append(GnssPriorCost(a, g - handover.origin, sig, weight=s0))
+            used.append(f)
+        if attitudes and f in attitudes:
+            R, sig_att = attitudes[f]
+            costs.append(AttitudePriorCost(cam0_from_rig.rotation_matrix, R, sig_att, s0))
+        for cost in costs:
+            prob.keep.append(cost)
+            prob.problem.add_residual_block(cost, loss, block)
     return used
 
 
 def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.ndarray,
-                     antenna_in_rig, log_path=None) -> GnssAdjustment:
+                     antenna_in_rig, attitudes: dict | None = None,
+                     log_path=None) -> GnssAdjustment:
     """Bundle-adjust `model_enu` (a SparseModel in ENU) with position priors: fixes `enu`
-    (M, 3) of one-sigma `sigma` (M, 3) at frame sets `frames` (M,) (module docstring)."""
+    (M, 3) of one-sigma `sigma` (M, 3) at frame sets `frames` (M,), and INS attitude priors
+    `attitudes` (frame -> (enu_from_rig (3, 3), sigma rad)) (module docstring)."""
     from mvba.ba.colmap_batch import _CeresProblem, _Holds, scale_camera_index
     from mvba.geo.priors import antenna_positions
     from mvba.io.colmap import read_back, to_colmap
@@ -105,11 +116,12 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
     fixes = {int(f): (enu[k], sigma[k]) for k, f in enumerate(frames)}
-    used = _add_priors(prob, model_enu, handover, fixes, antenna_in_rig)
+    used = _add_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
     if len(used) < 3:
         raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
                               "a GNSS fix (at least 3 needed to fix the datum)")
     summary = prob.solve(log_path, [])
+    n_att = sum(1 for f in handover.frames.tolist() if attitudes and f in attitudes)
     refined = carry_corrections(model_enu, read_back(model_enu, handover),
                                 np.asarray(handover.frames, np.int64))
     used = np.asarray(used, np.int64)
@@ -119,7 +131,7 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     s = np.array([fixes[f][1] for f in used.tolist()])
     res = ant - g
     out = np.linalg.norm(res / s, axis=1) / np.sqrt(3) > OUTLIER_SIGMA
-    return GnssAdjustment(refined, used, res, out, float(summary.initial_cost),
+    return GnssAdjustment(refined, used, res, out, n_att, float(summary.initial_cost),
                           float(summary.final_cost), int(summary.num_successful_steps
                                                          + summary.num_unsuccessful_steps),
                           time.perf_counter() - t0)

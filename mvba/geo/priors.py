@@ -190,3 +190,31 @@ class GnssPriorCost(pyceres.CostFunction):
             J[:, 4:] = -self.w[:, None] * R.T
             jacobians[0][:] = J.ravel()
         return True
+
+
+class AttitudePriorCost(pyceres.CostFunction):
+    """The INS attitude prior ``w log(enu_from_rig_obs^T world_from_rig) / sigma`` (3,) on one
+    frame pose block of pycolmap (``[qx qy qz qw tx ty tz]``, camera 0's frame:
+    ``world_from_rig = R^T cam0_from_rig``, R the block's rotation). With ``R' = exp(omega) R``
+    the residual moves by ``-Jr^-1(r) cam0_from_rig_R^T omega`` (the right Jacobian's inverse)."""
+
+    def __init__(self, cam0_from_rig_R, enu_from_rig, sigma_rad: float, weight: float = 1.0):
+        pyceres.CostFunction.__init__(self)
+        self.A = np.asarray(cam0_from_rig_R, float).reshape(3, 3)
+        self.obs_T = np.asarray(enu_from_rig, float).reshape(3, 3).T
+        self.w = float(weight) / float(sigma_rad)
+        self.set_num_residuals(3)
+        self.set_parameter_block_sizes([7])
+
+    def Evaluate(self, parameters, residuals, jacobians):
+        from mvba.geometry import so3_log, so3_right_jacobian_inverse
+
+        q = parameters[0][:4]
+        r = so3_log(self.obs_T @ quat_matrix(q).T @ self.A)
+        residuals[:] = self.w * r
+        if jacobians is not None:
+            J = np.zeros((3, 7))
+            J[:, :4] = -self.w * (so3_right_jacobian_inverse(r) @ self.A.T
+                                  @ quaternion_left_jacobian(q))
+            jacobians[0][:] = J.ravel()
+        return True

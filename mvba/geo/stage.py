@@ -178,10 +178,12 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     if adjust:
         from mvba.geo.adjust import adjust_with_gnss
 
-        _check_orientation_for_adjust(ant, al, sigma)
         keep = al.inlier
+        attitudes = _attitude_priors(gnss, model, frames, al, max_gap_s, time_offset_s)
+        if attitudes is None:
+            _check_orientation_for_adjust(ant, al, sigma)
         adjustment = adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep],
-                                      antenna_in_rig)
+                                      antenna_in_rig, attitudes)
         enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
     others, segment_rows = _other_segments(ws, model, gnss, antenna_in_rig, max_gap_s,
@@ -211,9 +213,19 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                               None if adjustment is None else adjustment.to_dict())
 
 
+def _attitude_priors(gnss, model, frames, al: GnssAlignment, max_gap_s, time_offset_s):
+    """frame -> (enu_from_rig (3, 3), sigma rad) of the INS attitudes the alignment kept, or
+    None without attitudes."""
+    if al.attitude_inlier is None:
+        return None
+    R, sig, valid = gnss.attitude_at(model.timestamps[frames], max_gap_s, time_offset_s)
+    ok = valid & al.attitude_inlier
+    return {int(f): (R[k], float(sig[k])) for k, f in enumerate(frames) if ok[k]}
+
+
 def _check_orientation_for_adjust(ant: np.ndarray, al: GnssAlignment, sigma) -> None:
-    """The adjustment has no frame held: the fixes' positions alone must fix the orientation
-    (the attitudes are not yet priors of the adjustment)."""
+    """The adjustment has no frame held: without INS attitudes the fixes' positions must fix
+    the orientation."""
     from mvba.geo.priors import rotation_sigma_deg
 
     sd = rotation_sigma_deg(al.enu_from_map.apply(ant[al.inlier]), sigma[al.inlier])
