@@ -15,8 +15,8 @@ from mvba.estimation import (
     AT_INFINITY, FINITE, REJECT_BEHIND, REJECT_REASONS, REJECT_RESIDUAL, REJECTED, angular_error,
     cauchy_rho, cauchy_weight, huber_rho, huber_weight, intersect_rays, linearize_rays, msac_cost,
     predict_directions, ransac_iterations, ransac_rig_pose, rays_in_world, ray_residuals,
-    refine_rig_pose, relative_pose, resect_rig, robust_weight, sampson_errors, solve_gp3p,
-    tukey_rho, tukey_weight,
+    refine_rig_pose, relative_pose, resect_rig, robust_rho, robust_weight, sampson_errors,
+    solve_gp3p, squared_loss, tukey_rho, tukey_weight,
 )
 from mvba.geometry import Rigid3, se3_exp, so3_exp, so3_log, sphere
 
@@ -205,6 +205,35 @@ def test_robust_weights_and_losses():
     np.testing.assert_allclose(robust_weight([5.0], "none"), [1.0])
     with pytest.raises(ValueError, match="kernel"):
         robust_weight([1.0], "welsch")
+
+
+def test_squared_loss_is_ceres_convention_of_the_kernels():
+    """squared_loss (Ceres: rho(s) of s = |r|^2, the calibrating and the Ceres batch BA) and
+    robust_rho / robust_weight (IRLS on u = |r| / sigma) are one loss: 2 rho(u) = rho_s(u^2),
+    w(u) = rho_s'(u^2); rho_s' against central differences; the closed forms at the width."""
+    rng = np.random.default_rng(3)
+    u = np.concatenate([rng.uniform(0, 12, 4000), [0.0, 1e-6]])
+    for loss, c in [("huber", 1.7), ("cauchy", 2.3849), ("huber", 1.345), ("cauchy", 0.4)]:
+        rho_s, w_s = squared_loss(u * u, loss, c)
+        np.testing.assert_allclose(rho_s, 2.0 * robust_rho(u, loss, c), rtol=1e-14, atol=1e-300)
+        np.testing.assert_allclose(w_s, robust_weight(u, loss, c), rtol=1e-14)
+    s = np.exp(rng.uniform(-6, 5, 3000))
+    for loss in ("huber", "cauchy", "soft_l1"):
+        h = 1e-6 * s
+        rho_s, w_s = squared_loss(s, loss, 1.5)
+        fd = (squared_loss(s + h, loss, 1.5)[0] - squared_loss(s - h, loss, 1.5)[0]) / (2 * h)
+        away = np.abs(s - 2.25) > 1e-3                      # Huber's kink at s = c^2
+        np.testing.assert_allclose(w_s[away], fd[away], rtol=1e-6)
+        np.testing.assert_allclose(squared_loss(np.array([1e-8]), loss, 1.5)[0], 1e-8, rtol=1e-6)
+    c = 1.5
+    np.testing.assert_allclose(squared_loss(np.array([9.0]), "huber", c)[0], 2 * c * 3 - c * c)
+    np.testing.assert_allclose(squared_loss(np.array([c * c]), "cauchy", c)[1], 0.5)
+    np.testing.assert_allclose(squared_loss(np.array([3 * c * c]), "soft_l1", c)[1], 0.5)
+    for loss, scale in [("none", 1.0), ("trivial", 1.0), ("huber", np.inf)]:
+        rho_s, w_s = squared_loss(s, loss, scale)
+        assert np.array_equal(rho_s, s) and np.all(w_s == 1.0)
+    with pytest.raises(ValueError, match="robust loss"):
+        squared_loss(s, "welsch", 1.0)
 
 
 def test_msac_and_ransac_iterations():

@@ -75,6 +75,7 @@ from mvba.ba.rig_prior import RigPrior, prior_tests
 from mvba.ba.covariance import trajectory_scale_gradient
 from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
+from mvba.estimation.robust import squared_loss
 from mvba.geometry import GON_PER_RAD, Rigid3, skew
 from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
                             from_colmap_rigid, native_output_captured, read_back, to_colmap)
@@ -367,22 +368,6 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     return np.array(sorted(idx), dtype=int)
 
 
-def _robust_rho(sq: np.ndarray, cfg: "CeresBatchConfig") -> tuple[np.ndarray, np.ndarray]:
-    """Ceres' robust loss of squared residual norms `sq` (O,) px^2: (rho(sq), rho'(sq))."""
-    if cfg.loss == "trivial":
-        return sq, np.ones_like(sq)
-    c2 = float(cfg.loss_scale_px) ** 2
-    if cfg.loss == "cauchy":
-        return c2 * np.log1p(sq / c2), 1.0 / (1.0 + sq / c2)
-    if cfg.loss == "huber":
-        r = np.sqrt(np.maximum(sq, 1e-300))
-        big = sq > c2
-        return (np.where(big, 2.0 * np.sqrt(c2) * r - c2, sq),
-                np.where(big, np.sqrt(c2) / r, 1.0))
-    root = np.sqrt(1.0 + sq / c2)          # soft_l1
-    return 2.0 * c2 * (root - 1.0), 1.0 / root
-
-
 @dataclass
 class _Linearization:
     """The calibrating BA linearised at one estimate, points eliminated (see `_linearize`)."""
@@ -444,7 +429,7 @@ def _linearize_chunk(acc: "_PointSchur", model, c: int, vi: np.ndarray, W: int,
     res = pix - px
     if vi.size:
         Lo[:, :, 12:12 + vi.size] = Jp[:, :, vi]
-    rho, rho1 = _robust_rho(np.sum(res ** 2, axis=1), cfg)
+    rho, rho1 = squared_loss(np.sum(res ** 2, axis=1), cfg.loss, cfg.loss_scale_px)
     wsq = np.sqrt(rho1)[:, None, None]
     JRc = Jray @ cam_R                                          # (m,2,3)
     Lo[:, :, 0:3] = np.cross(Xr[:, None, :], JRc)
@@ -668,7 +653,7 @@ def robust_cost(model, handover: Handover, cfg: "CeresBatchConfig") -> float:
     sq = np.sum(res ** 2, axis=1)
     if not np.all(np.isfinite(sq)):
         return math.inf
-    return float(0.5 * np.sum(_robust_rho(sq, cfg)[0]))
+    return float(0.5 * np.sum(squared_loss(sq, cfg.loss, cfg.loss_scale_px)[0]))
 
 
 def _residual_sigma0(model, handover: Handover) -> dict:

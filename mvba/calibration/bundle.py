@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from mvba.calibration.poses import reduced_residual, skew_batch, tangent_basis
 from mvba.cameras import CameraModel
 from mvba.errors import EstimationError
+from mvba.estimation.robust import squared_loss
 from mvba.geometry import so3_exp
 
 logger = logging.getLogger(__name__)
@@ -115,23 +116,6 @@ class Solution:
     residual: np.ndarray | None = None                      # (N, 2) whitened ray residuals
     covariance_model: str = "white"                         # how `covariance` was computed
     covariance_white: np.ndarray | None = None              # (G, G) variance_factor (J^T W J)^-1
-
-
-# ---------------------------------------------------------------------------- robust loss
-def robust_rho(s: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """rho(s) and rho'(s) for squared residual norms s; rho(s) ~ s near 0."""
-    if loss == "none" or not np.isfinite(c):
-        return s, np.ones_like(s)
-    c2 = c * c
-    if loss == "huber":
-        root = np.sqrt(s)
-        inl = s <= c2
-        rho = np.where(inl, s, 2.0 * c * root - c2)
-        w = np.where(inl, 1.0, c / np.maximum(root, 1e-300))
-        return rho, w
-    if loss == "cauchy":
-        return c2 * np.log1p(s / c2), 1.0 / (1.0 + s / c2)
-    raise ValueError(f"unknown robust loss {loss!r}")
 
 
 # ---------------------------------------------------------------------------- the problem
@@ -432,7 +416,7 @@ class CalibratingBA:
             s = np.sum(r * r, axis=1)
             if not np.all(np.isfinite(s)):
                 return math.inf
-            return float(np.sum(robust_rho(s, self.loss, c)[0]))
+            return float(np.sum(squared_loss(s, self.loss, c)[0]))
 
         cost = cost_of(state)
         if not math.isfinite(cost):
@@ -442,7 +426,7 @@ class CalibratingBA:
         for it in range(1, max_iterations + 1):
             r, rows, cols, vals, Jb = self.linearize(state)
             s = np.sum(r * r, axis=1)
-            _, w = robust_rho(s, self.loss, c)
+            _, w = squared_loss(s, self.loss, c)
             Hgg, Hgb, D, gg, gb = self._normal_equations(r, rows, cols, vals, Jb, w)
             accepted = False
             for _ in range(30):
@@ -480,7 +464,7 @@ class CalibratingBA:
                 break
         r, rows, cols, vals, Jb = self.linearize(state)
         s = np.sum(r * r, axis=1)
-        _, w = robust_rho(s, self.loss, c)
+        _, w = squared_loss(s, self.loss, c)
         dof = max(2 * len(self.obs) - self.n_params, 1)
         var = float(np.sum(w * s) / dof)
         sol = Solution(state, cost, it, converged, var, w, list(self.param_names), residual=r)

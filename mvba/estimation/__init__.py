@@ -20,7 +20,7 @@ from mvba.estimation.residuals import (
 )
 from mvba.estimation.robust import (
     KERNELS, cauchy_rho, cauchy_weight, huber_rho, huber_weight, inlier_mask, mad_sigma,
-    msac_cost, ransac_iterations, robust_rho, robust_weight, tukey_rho, tukey_weight,
+    msac_cost, ransac_iterations, robust_rho, robust_weight, squared_loss, tukey_rho, tukey_weight,
 )
 
 __all__ = [
@@ -29,7 +29,7 @@ __all__ = [
     # robust
     "huber_weight", "cauchy_weight", "tukey_weight", "huber_rho", "cauchy_rho", "tukey_rho",
     "robust_weight", "robust_rho", "KERNELS", "msac_cost", "inlier_mask", "ransac_iterations",
-    "mad_sigma",
+    "mad_sigma", "squared_loss",
     # intersection
     "intersect_rays", "IntersectionResult", "rays_in_world", "FINITE", "AT_INFINITY", "REJECTED",
     "REJECT_REASONS", "REJECT_NONE", "REJECT_FEW_RAYS", "REJECT_DEGENERATE", "REJECT_BEHIND",

@@ -4,6 +4,11 @@ All functions take *normalised* residuals ``u`` (residual / sigma; for a 2-vecto
 the norm of the whitened vector), any shape, and work elementwise. Kernels follow the usual
 M-estimator convention: ``rho(u) ~ u^2 / 2`` near zero, weight ``w(u) = rho'(u) / u`` for IRLS
 (``w = 1`` near zero). Default tuning constants give 95% efficiency under Gaussian noise.
+
+`squared_loss` is the same family in Ceres' convention, on *squared* residual norms
+``s = |r|^2`` (the calibrating BA and the Ceres batch): ``rho(s) ~ s`` near zero and
+``rho'(s)`` is the IRLS weight, so ``2 robust_rho(u) = rho(u^2)`` and
+``robust_weight(u) = rho'(u^2)`` (tests/test_estimation.py checks both to 1e-14).
 """
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ import numpy as np
 
 __all__ = ["huber_weight", "cauchy_weight", "tukey_weight", "huber_rho", "cauchy_rho",
            "tukey_rho", "robust_weight", "robust_rho", "KERNELS", "msac_cost", "inlier_mask",
-           "ransac_iterations", "mad_sigma"]
+           "ransac_iterations", "mad_sigma", "squared_loss", "SQUARED_LOSSES"]
 
 HUBER_K = 1.345
 CAUCHY_C = 2.3849
@@ -90,6 +95,30 @@ def robust_rho(u, kernel: str = "huber", k: float | None = None) -> np.ndarray:
     """Loss rho(u) of the named kernel (see `robust_weight`)."""
     _, rho, k0 = _kernel(kernel)
     return rho(u) if k0 is None else rho(u, k0 if k is None else k)
+
+
+#: the names `squared_loss` knows ("none" and "trivial" are the same: no robust loss)
+SQUARED_LOSSES = ("none", "trivial", "huber", "cauchy", "soft_l1")
+
+
+def squared_loss(s: np.ndarray, loss: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ceres' robust loss of squared residual norms `s` (any shape), width `scale` in the
+    residual's unit: ``(rho(s), rho'(s))`` with ``rho(s) ~ s`` near 0 (Ceres' HuberLoss,
+    CauchyLoss, SoftLOneLoss; "none" / "trivial" or an infinite `scale`: ``(s, 1)``)."""
+    if loss in ("none", "trivial") or not np.isfinite(scale):
+        return s, np.ones_like(s)
+    c = float(scale)
+    c2 = c * c
+    if loss == "huber":
+        root = np.sqrt(np.maximum(s, 1e-300))
+        big = s > c2
+        return np.where(big, 2.0 * c * root - c2, s), np.where(big, c / root, 1.0)
+    if loss == "cauchy":
+        return c2 * np.log1p(s / c2), 1.0 / (1.0 + s / c2)
+    if loss == "soft_l1":
+        root = np.sqrt(1.0 + s / c2)
+        return 2.0 * c2 * (root - 1.0), 1.0 / root
+    raise ValueError(f"robust loss must be one of {list(SQUARED_LOSSES)}, got {loss!r}")
 
 
 def msac_cost(err2, threshold2) -> np.ndarray:
