@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -46,13 +47,30 @@ def main() -> int:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="mvba_bench_"))
     work.mkdir(parents=True, exist_ok=True)
     seq = Path(args.sequence) if args.sequence else _render(args, work)
+    load = {"before": os.getloadavg()}
+    c0 = _cpu_s()
     model, mvba_times = _run_mvba(seq, work)
+    mvba_times["cpu_s"] = _cpu_s() - c0
+    load["after_mvba"] = os.getloadavg()
+    c1 = _cpu_s()
     ref_cfg, ref, ref_error, t_colmap = _run_pycolmap(model, seq, work, args)
+    cpu_colmap = _cpu_s() - c1
+    load["after_pycolmap"] = os.getloadavg()
     res = _results(args, seq, model, mvba_times, ref_cfg, ref, ref_error, t_colmap, work)
+    res["pycolmap"]["cpu_s"] = cpu_colmap
+    res["cpu_ratio_pycolmap_over_mvba"] = cpu_colmap / mvba_times["cpu_s"]
+    res["load_average_1_5_15"] = load
     (work / "bench_pipeline_vs_colmap.json").write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
     _print_table(res, ref, ref_error)
     return 0
+
+
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and of its finished children (the tracking
+    workers), every thread counted."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _render(args, work: Path) -> Path:
@@ -182,8 +200,10 @@ def _print_table(res: dict, ref, ref_error) -> None:
         print(f"(pycolmap's mapping was stopped at its max_runtime_s = "
               f"{p['stopped_at_max_runtime_s']} s before registering every frame set: the ratio "
               "is a lower bound)")
-    print(f"RATIO pycolmap / mvba = {res['speed_ratio_pycolmap_over_mvba']:.1f}x "
-          "(target >= 20x)")
+    print(f"RATIO pycolmap / mvba = {res['speed_ratio_pycolmap_over_mvba']:.1f}x wall, "
+          f"{res['cpu_ratio_pycolmap_over_mvba']:.1f}x CPU (mvba {m['cpu_s']:.1f} s, pycolmap "
+          f"{p['cpu_s']:.1f} s; target >= 20x); load average (1, 5, 15 min) "
+          f"{res['load_average_1_5_15']}")
 
 
 if __name__ == "__main__":
