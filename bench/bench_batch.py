@@ -73,7 +73,7 @@ def timed_runs(model, cfg, repeat: int):
         mvba_t.append(time.perf_counter() - t0)
         mvba_cpu.append(time.process_time() - c0)
         s = res.summary
-        assert s["wide_observations"] == 0 and s["far_points_as_directions"] == 0
+        assert s.wide_observations == 0 and s.far_points_as_directions == 0
         # bare: same reconstruction, same options and gauge, one solve, nothing else
         ho = to_colmap(model, cfg.handover_options())
         opts = bundle_adjustment_options(cfg, len(ho.frames))
@@ -132,7 +132,7 @@ def main() -> int:
           f"{diff['pose_mgon']:.2e} mgon, intrinsics {diff['intrinsics_px']:.2e} px, "
           f"cam_from_rig {diff['cam_from_rig_mm']:.2e} mm")
     print("mvba batch parts (last run): " + ", ".join(f"{k} {v:.2f}"
-                                                      for k, v in s["times"].items()))
+                                                      for k, v in s.times.items()))
     ratios = np.array(mvba_t) / np.array(bare_t)
     print("EQUAL COST: relative difference %.1e (target <= 1e-6)" % rel)
     print("RATIO mvba batch / bare pycolmap BA = %.2f (best of each; target <= 1.2)"
@@ -147,10 +147,10 @@ def main() -> int:
         fr = run_ceres_batch(full, cfg)
         fs = fr.summary
         print(f"full model (for the record): {time.perf_counter() - t0:.2f} s, "
-              f"{fs['iterations']} iterations, {fs['wide_observations']} wide observations "
-              f"({fs['handover']['observations_used_beyond_90deg']} beyond 90 deg), "
-              f"{fs['far_points_as_directions']} directions; parts " +
-              ", ".join(f"{k} {v:.2f}" for k, v in fs["times"].items()))
+              f"{fs.iterations} iterations, {fs.wide_observations} wide observations "
+              f"({fs.handover['observations_used_beyond_90deg']} beyond 90 deg), "
+              f"{fs.far_points_as_directions} directions; parts " +
+              ", ".join(f"{k} {v:.2f}" for k, v in fs.times.items()))
     print("load average (1 min) at start %.1f, at end %.1f (2 cores: ratios are noisy above 2)"
           % (load0, os.getloadavg()[0]))
     return 0

@@ -48,7 +48,9 @@ def _summary(path) -> str:
         lines.append(f"  {name:20s} {st}{': ' + extra if extra and st != 'ok' else ''}")
     cb = d["solutions"].get("ceres_batch") or {}
     if cb.get("status") == "ok":
-        lines += _ceres_lines(cb)
+        from mvba.results import CeresBatchSummary
+
+        lines += [f"  {x}" for x in str(CeresBatchSummary.from_dict(cb)).splitlines()]
     for name, dev in (d.get("incremental_vs_batch") or {}).items():
         sm = dev["summary"]
         pos = max((sm[k]["max_abs"] or 0.0) for k in ("dx", "dy", "dz"))
@@ -66,49 +68,3 @@ def _summary(path) -> str:
                      f"{100 * se['sigma_relative']:.3f} % a priori"
                      + (f", {100 * post:.3f} % a posteriori" if post else ""))
     return "\n".join(lines)
-
-
-def _ceres_lines(cb: dict) -> list[str]:
-    """Ceres batch: final cost, observations used / left out, the self-calibration."""
-    ho = cb["handover"]
-    left = sum(ho["observations_left_out_total"].values())
-    wide = sum(ho.get("observations_wide", {}).values())
-    lines = [f"  ceres batch: final cost {cb['final_cost']:.6g} (Ceres, {cb['iterations']} "
-             f"iterations, {cb['termination']}); observations used "
-             f"{ho['observations_used_total']} ({wide} beyond {ho['max_ray_angle_deg']:g} deg "
-             f"by mvba's camera model, {ho.get('observations_used_beyond_90deg', 0)} beyond "
-             f"90 deg), left out {left}"
-             + (": " + ", ".join(f"{k} {v}" for k, v in ho["observations_left_out_total"].items()
-                                 if v) if left else "")]
-    sc = cb.get("self_calibration") or {}
-    params = sc.get("parameters") or []
-    with_prior = [e for e in params if e.get("sigma_prior") is not None]
-    if sc.get("status") == "ok" and (with_prior or sc.get("held")):
-        lines.append(f"  self-calibration (determined: sigma_post <= {sc['determined_ratio']:.2f}"
-                     " x sigma_prior; ratio in brackets):")
-        groups: dict = {}
-        for e in with_prior:
-            groups.setdefault((e["camera"], e["group"]), []).append(e)
-        for (cam, grp), es in groups.items():
-            det = [f"{e['param']} ({e['sigma_ratio']:.2f})" for e in es if e["determined"]]
-            und = [f"{e['param']} ({e['sigma_ratio']:.2f})" for e in es if not e["determined"]]
-            lines.append(f"    {cam} {grp}: determined {' '.join(det) or '-'}; not determined "
-                         f"(estimated with the prior) {' '.join(und) or '-'}")
-        held = [f"{e['camera']}.{e['param']}"
-                + (f" ({e['sigma_ratio_at_start']:.2f})" if e.get("sigma_ratio_at_start")
-                   is not None else "") for e in sc.get("held", [])]
-        if held:
-            lines.append(f"    held at the calibration (not determined at the start): "
-                         f"{' '.join(held)}")
-        dropped = (cb.get("rig_prior") or {}).get("dropped") or []
-        if dropped:
-            lines.append(f"    prior dropped (contradicted by the data, |w| > "
-                         f"{cb['rig_prior']['flag_threshold']:g}): {' '.join(dropped)}")
-        free = [e for e in params if e.get("sigma_prior") is None]
-        if free:
-            lines.append(f"    {len(free)} parameters without a prior estimated from the data "
-                         "alone (sigmas in comparison.json)")
-    elif sc.get("status") == "ok":
-        lines.append("  self-calibration: no calibration prior (rig.yaml has no sigma blocks): "
-                     "every refined parameter estimated from the data alone")
-    return lines

@@ -44,7 +44,7 @@ def command(workspace: str, fmt: str, out: str, config_path: str | None, overwri
                           "to --out")
     check_writable(out, overwrite, kind=export_kind(fmt))
     with disk_full_is_an_error(out):
-        path, info = export(workspace, fmt, out, cfg, overwrite=overwrite)
+        path, info = export(cfg, workspace, fmt, out, overwrite=overwrite)
     msg = f"exported {fmt} -> {path}"
     if fmt.startswith("colmap"):
         left = sum(info["observations_left_out_total"].values())

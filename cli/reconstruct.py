@@ -48,20 +48,13 @@ def _summary(path) -> str:
     import json
     from pathlib import Path
 
+    from mvba.results import BatchComparison, ReconstructionCounts
+
     rep = json.loads((Path(path) / "report.json").read_text(encoding="utf-8"))
-    c = rep["counts"]
-    lines = [f"reconstruction -> {path}",
-             f"  {c['registered']}/{c['frames']} frame sets registered, "
-             f"{c['keyframes']} keyframes, "
-             f"{c['points']} points ({c['points_at_infinity']} at infinity)"]
-    if c.get("update_time_median_s") is not None:
-        lines.append(f"  incremental BA per keyframe: median {1e3 * c['update_time_median_s']:.0f} "
-                     f"ms, max {1e3 * c['update_time_max_s']:.0f} ms")
-    b = rep.get("batch")
-    if b:
-        lines.append(f"  incremental vs batch: max {1e3 * b['max_position_deviation_m']:.2f} mm, "
-                     f"{1e3 * b['max_rotation_deviation_gon']:.2f} mgon "
-                     f"(batch {b['time_s']:.1f} s)")
+    lines = [f"reconstruction -> {path}"]
+    lines += [f"  {x}" for x in str(ReconstructionCounts.from_dict(rep["counts"])).splitlines()]
+    if rep.get("batch"):
+        lines.append(f"  {BatchComparison.from_dict(rep['batch'])}")
     e = rep.get("evaluation") or {}
     if e.get("ate_rmse_m") is not None:
         lines.append(f"  vs ground truth ({e['align']}): ATE rmse {100 * e['ate_rmse_m']:.2f} cm = "

@@ -57,19 +57,9 @@ def command(sequence, rig_path, out_dir, preview_dir, topics, config_path, overw
     with disk_full_is_an_error(out_dir):
         path = track(cfg, sequence, rig_path, out_dir, overwrite=overwrite, progress=bar,
                      preview_dir=preview_dir)
-    from mvba.tracking import load_tracks
+    from mvba.results import TrackSummary
 
-    t = load_tracks(path)
-    s = t.stats.get("summary", {})
-    click.echo(f"{path}: {len(t)} observations of {s.get('tracks', '?')} tracks in "
-               f"{t.num_frames} frame sets ({s.get('frame_sets_per_second', '?')} frame sets/s)")
-    gaps = [int(v) for key in ("frames_missing", "frames_dark") for v in s.get(key, [])]
-    if any(gaps):
-        click.echo(f"gaps: missing {s.get('frames_missing')}, dark {s.get('frames_dark')} "
-                   f"frames per camera (see stats['gaps'])")
-    if s.get("time_gaps"):
-        click.echo(f"time gaps: {s['time_gaps']} (frame sets missing from the timestamps; "
-                   "see stats['gaps'], kind time_gap)")
+    click.echo(f"{path}: {TrackSummary.load(path)}")
 
 
 def _check_preview(preview_dir: str, sequence: str) -> None:

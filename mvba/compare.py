@@ -28,8 +28,8 @@ previous complete outputs (or none) and no temporary entry; what a run killed ou
 (SIGKILL) left is rolled back and removed by the next run (`mvba.io.atomic.recover`). The
 incremental result (``model.npz``) is never modified.
 
-`export(workspace, fmt, out, ...)` writes a workspace's model as COLMAP (binary / text), PLY,
-JSON or TUM.
+`export(config, workspace, fmt, out, ...)` writes a workspace's model as COLMAP (binary / text),
+PLY, JSON or TUM.
 """
 from __future__ import annotations
 
@@ -44,8 +44,10 @@ from typing import Callable, Literal
 import numpy as np
 
 from mvba.ba.colmap_batch import CeresBatchConfig
+from mvba.config import load_config
 from mvba.errors import ConfigError, InputError, MvbaError, OutputError
 from mvba.evaluation.reference import ReferenceConfig
+from mvba.results import CeresBatchSummary
 
 logger = logging.getLogger(__name__)
 
@@ -264,10 +266,10 @@ def _traj_errors(R_est, t_est, R_gt, t_gt, rpe_delta: int) -> dict:
     return out
 
 
-def _scale_error(traj: dict, summary: dict) -> dict:
+def _scale_error(traj: dict, summary: CeresBatchSummary) -> dict:
     """The block's scale error against the truth (relative: estimate / truth - 1, from the Sim3
     alignment of the keyframe centres) and divided by the propagated trajectory-scale sigma."""
-    sig = (summary.get("covariance") or {}).get("trajectory_scale_sigma")
+    sig = (summary.covariance or {}).get("trajectory_scale_sigma")
     if traj.get("status") != "ok":
         return {"status": "not available", "reason": traj.get("reason", "no trajectory errors")}
     err = 1.0 / traj["ate_sim3"]["scale"] - 1.0
@@ -298,7 +300,7 @@ def _deviation_entry(model, R_b, t_b, cov_b, sigma_from: str) -> dict:
             "_dev": dev}
 
 
-def compare_batch(config: CompareConfig | None, workspace: str | Path,
+def compare_batch(config: CompareConfig | dict | str | Path | None, workspace: str | Path,
                   sequence_dir: str | Path | None = None, overwrite: bool = False,
                   progress: Callable | None = None) -> Path:
     """Run the batch adjustments and comparisons of a workspace; returns comparison.json.
@@ -311,12 +313,13 @@ def compare_batch(config: CompareConfig | None, workspace: str | Path,
     The workspace is locked meanwhile (`output_lock`: a second compare-batch, or a
     reconstruct into it, fails at once). A failing solution (Ceres, the mvba batch,
     pycolmap's reference) is recorded in the JSON with its one-line reason; the stage fails
-    only when nothing could be compared.
+    only when nothing could be compared. `config`: a `CompareConfig`, a mapping, a YAML path or
+    None (defaults), as every stage function takes.
     """
     from mvba.io.atomic import atomic_write_text, output_lock, publish, recover, staging_dir
     from mvba.io.manifest import fingerprint, recorded_reusable
 
-    cfg = config or CompareConfig()
+    cfg = config if isinstance(config, CompareConfig) else load_config(CompareConfig, config)
     cfg.validate()
     ws = Path(workspace)
     out_json = ws / "comparison.json"
@@ -432,7 +435,7 @@ def _solve_ceres_batch(s: _Solved, cfg: CompareConfig, model, stage: Path) -> No
         ceres_res = run_ceres_batch(model, cfg.ceres,
                                     log_path=stage / "ceres.log" if cfg.write_models else None)
         s.ceres_res = ceres_res
-        summary = dict(ceres_res.summary)
+        summary = ceres_res.summary.to_dict()
         s.solutions["ceres_batch"] = {"status": "ok", **summary}
         m = ceres_res.model
         s.poses["ceres_batch"] = (m.rig_from_world_R, m.rig_from_world_t)
@@ -627,17 +630,18 @@ def export_kind(fmt: str) -> str:
     return "colmap" if fmt.startswith("colmap") else {"ply": "ply", "json": "json"}.get(fmt, "tum")
 
 
-def export(workspace: str | Path, fmt: str, out: str | Path, config: ExportConfig | None = None,
-           overwrite: bool = False) -> tuple[Path, dict]:
+def export(config: ExportConfig | dict | str | Path | None, workspace: str | Path, fmt: str,
+           out: str | Path, overwrite: bool = False) -> tuple[Path, dict]:
     """Write a workspace's model as `fmt` (one of EXPORT_FORMATS) to `out`; returns the path and
-    counts (for COLMAP: what was handed over and left out, per camera).
+    counts (for COLMAP: what was handed over and left out, per camera). `config`: an
+    `ExportConfig`, a mapping, a YAML path or None (defaults), as every stage function takes.
 
     `OutputError` before anything is written when `out` is the workspace's model.npz or
     rig.yaml or a folder holding them (with `overwrite` it would replace the workspace)."""
     from mvba.io.atomic import check_not_over_inputs
     from mvba.io.colmap import ExportOptions, HandoverOptions, write_colmap
 
-    cfg = config or ExportConfig()
+    cfg = config if isinstance(config, ExportConfig) else load_config(ExportConfig, config)
     cfg.validate()
     if fmt not in EXPORT_FORMATS:
         raise ConfigError(f"unknown export format {fmt!r}; choose one of "

@@ -110,9 +110,8 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     colmap_dir = Path(workspace) / "colmap"
     if overwrite or not colmap_dir.is_dir():
-        export(workspace, "colmap", colmap_dir,
-               ExportConfig(images=str(sequence_dir), bag_topics=track_cfg.bag_topics or None),
-               overwrite=True)
+        export(ExportConfig(images=str(sequence_dir), bag_topics=track_cfg.bag_topics or None),
+               workspace, "colmap", colmap_dir, overwrite=True)
     results["export"] = colmap_dir
     notify("export", colmap_dir)
 

@@ -39,11 +39,12 @@ from typing import Callable, Literal
 import numpy as np
 
 from mvba.ba.solver import RayBundleAdjuster, SolverOptions
-from mvba.config import to_dict
+from mvba.config import load_config, to_dict
 from mvba.errors import ConfigError, EstimationError, InputError
 from mvba.geometry import GON_PER_RAD, orthonormalize, rotation_angle
 from mvba.keyframes import KeyframeConfig, keyframe_decision
 from mvba.model import SparseModel
+from mvba.results import BatchComparison, ReconstructionCounts, ReconstructionTiming
 from mvba.rig import Rig
 from mvba.tracking.store import Tracks
 
@@ -142,14 +143,14 @@ class ReconstructionResult:
     keyframe_stats: list[dict]            # per keyframe: frame, timings, counts
     frame_stats: list[dict]               # per frame set: registered, inliers, iterations, ...
     warnings: list[str]
-    counts: dict
-    batch: dict | None                    # batch solve summary and incremental-vs-batch deviations
+    counts: ReconstructionCounts
+    batch: BatchComparison | None         # batch solve and incremental-vs-batch deviations
     batch_poses: tuple[np.ndarray, np.ndarray] | None   # keyframe rig_from_world of the batch
     point_at_infinity: np.ndarray         # (P,) bool, rows of model.points
     point_sigma_dir: np.ndarray           # (P,) angular std of the point direction (rad)
     point_xh_ratio: np.ndarray            # (P,) |Xh| / sigma(Xh) in the anchor frame
     scale_arbitrary: bool
-    timing: dict
+    timing: ReconstructionTiming
     solver: RayBundleAdjuster | None = None
     solver_point_track_ids: np.ndarray | None = None   # (solver points,) track id of each
     solver_factor_rows: np.ndarray | None = None       # (solver factors,) row of tracks (sorted)
@@ -837,21 +838,22 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
     solver = P.ba
     if main != 0:
         R_online, t_online = solver.pose_estimates()
-    timing = {"incremental_loop_s": t_inc,
-              "ba_updates_s": float(sum(s["update_time_s"] for s in P.kf_stats)),
-              "final_updates": flushes[main]}
-    batch, batch_poses = (_batch_comparison(solver, R_online, t_online, timing) if cfg.batch
+    batch, batch_poses = (_batch_comparison(solver, R_online, t_online) if cfg.batch
                           else (None, None))
     t0 = time.perf_counter()
     for k in kept:
         _final_poses(segs[k], cfg)
-    timing["refine_frames_s"] = time.perf_counter() - t0
+    t_refine = time.perf_counter() - t0
     segments, segment_models, frame_stats = _merge_segments(segs, kept, main, cfg)
     registered = _registered_or_raise(P, cfg)
     t0 = time.perf_counter()
     model, extra = _build_model(P, cfg)
-    timing["model_s"] = time.perf_counter() - t0
-    timing["total_s"] = time.perf_counter() - t_start
+    timing = ReconstructionTiming(
+        incremental_loop_s=t_inc,
+        ba_updates_s=float(sum(s["update_time_s"] for s in P.kf_stats)),
+        final_updates=flushes[main], batch_s=batch.time_s if batch is not None else None,
+        refine_frames_s=t_refine, model_s=time.perf_counter() - t0,
+        total_s=time.perf_counter() - t_start)
     counts = _result_counts(P, model, extra, registered, kept, segments)
     for fi in frame_stats:
         fi.setdefault("keyframe", -1)
@@ -865,11 +867,11 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
         segments=segments, segment_models=segment_models)
 
 
-def _batch_comparison(solver: RayBundleAdjuster, R_online: np.ndarray, t_online: np.ndarray,
-                      timing: dict) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
+def _batch_comparison(solver: RayBundleAdjuster, R_online: np.ndarray, t_online: np.ndarray
+                      ) -> tuple[BatchComparison, tuple[np.ndarray, np.ndarray]]:
     """Batch mode of the same solver on the same factors (a copy; `solver` is unchanged): the
-    report.json "batch" summary with the incremental (and online) vs batch deviations per
-    keyframe, and the batch's keyframe poses. Adds `batch_s` to `timing`."""
+    batch solve with the incremental (and online) vs batch deviations per keyframe, and the
+    batch's keyframe poses."""
     R_inc, t_inc = solver.pose_estimates()
     b = solver.copy()
     bst = b.solve_batch()
@@ -880,18 +882,18 @@ def _batch_comparison(solver: RayBundleAdjuster, R_online: np.ndarray, t_online:
     dpos_on = np.linalg.norm(-np.einsum("kji,kj->ki", R_online, t_online)
                              + np.einsum("kji,kj->ki", Rb, tb), axis=1)
     dang_on = _rot_angle(R_online, Rb) * GON_PER_RAD
-    batch = dict(time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
-                 online_max_position_deviation_m=float(dpos_on.max()),
-                 online_max_rotation_deviation_gon=float(dang_on.max()),
-                 initial_cost=bst.initial_cost, final_cost=bst.final_cost,
-                 incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
-                 max_position_deviation_m=float(dpos.max()),
-                 rms_position_deviation_m=float(np.sqrt(np.mean(dpos ** 2))),
-                 max_rotation_deviation_gon=float(dang.max()),
-                 rms_rotation_deviation_gon=float(np.sqrt(np.mean(dang ** 2))),
-                 per_keyframe_position_m=dpos.tolist(),
-                 per_keyframe_rotation_gon=dang.tolist())
-    timing["batch_s"] = bst.time_s
+    batch = BatchComparison(
+        time_s=bst.time_s, iterations=bst.iterations, converged=bst.converged,
+        online_max_position_deviation_m=float(dpos_on.max()),
+        online_max_rotation_deviation_gon=float(dang_on.max()),
+        initial_cost=bst.initial_cost, final_cost=bst.final_cost,
+        incremental_cost=solver.cost(), rejected_factors=bst.rejected_factors,
+        max_position_deviation_m=float(dpos.max()),
+        rms_position_deviation_m=float(np.sqrt(np.mean(dpos ** 2))),
+        max_rotation_deviation_gon=float(dang.max()),
+        rms_rotation_deviation_gon=float(np.sqrt(np.mean(dang ** 2))),
+        per_keyframe_position_m=dpos.tolist(),
+        per_keyframe_rotation_gon=dang.tolist())
     return batch, (Rb, tb)
 
 
@@ -909,33 +911,34 @@ def _registered_or_raise(P: _Pipeline, cfg: ReconstructConfig) -> np.ndarray:
 
 
 def _result_counts(P: _Pipeline, model: SparseModel, extra: dict, registered: np.ndarray,
-                   kept: list[int], segments: list[dict]) -> dict:
-    """report.json "counts": frame sets, keyframes, points, factors, update times, segments."""
+                   kept: list[int], segments: list[dict]) -> ReconstructionCounts:
+    """Frame sets, keyframes, points, factors, update times, segments."""
     solver = P.ba
     times = np.array([s["update_time_s"] for s in P.kf_stats])
-    return dict(frames=P.F, registered=int(registered.sum()), keyframes=len(P.kf_frames),
-                points=int(len(model.points)), points_at_infinity=int(extra["at_inf"].sum()),
-                observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
-                rejected_factors=int(np.count_nonzero(~solver.factor_active())),
-                dropped_points=int(extra["dropped"]),
-                points_entered_at_infinity=extra["entered_at_infinity"],
-                points_promoted_to_finite=extra["promoted_to_finite"],
-                points_finite_to_infinity=extra["finite_to_infinity"],
-                tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
-                update_time_median_s=float(np.median(times)) if len(times) else None,
-                update_time_max_s=float(np.max(times)) if len(times) else None,
-                segments=len(kept), registered_in_other_segments=int(sum(
-                    s["registered"] for s in segments if s["kept"] and not s["in_model"])))
+    return ReconstructionCounts(
+        frames=P.F, registered=int(registered.sum()), keyframes=len(P.kf_frames),
+        points=int(len(model.points)), points_at_infinity=int(extra["at_inf"].sum()),
+        observations=int(len(model.obs_frame)), ba_factors=int(solver.num_factors),
+        rejected_factors=int(np.count_nonzero(~solver.factor_active())),
+        dropped_points=int(extra["dropped"]),
+        points_entered_at_infinity=extra["entered_at_infinity"],
+        points_promoted_to_finite=extra["promoted_to_finite"],
+        points_finite_to_infinity=extra["finite_to_infinity"],
+        tracks=int(len(P.uid)), bad_tracks=int(np.count_nonzero(P.state == 2)),
+        update_time_median_s=float(np.median(times)) if len(times) else None,
+        update_time_max_s=float(np.max(times)) if len(times) else None,
+        segments=len(kept), registered_in_other_segments=int(sum(
+            s["registered"] for s in segments if s["kept"] and not s["in_model"])))
 
 
 def _result_warnings(segs: list[_Pipeline], P: _Pipeline, registered: np.ndarray,
-                     counts: dict) -> list[str]:
+                     counts: ReconstructionCounts) -> list[str]:
     """Every segment's warnings, plus one (also logged) when frame sets are not registered."""
     warnings = [w for S in segs for w in S.warnings]
     if registered.sum() < P.F:
         msg = f"{P.F - int(registered.sum())} of {P.F} frame sets not registered"
-        if counts["registered_in_other_segments"]:
-            msg += (f" in the model ({counts['registered_in_other_segments']} of them in other "
+        if counts.registered_in_other_segments:
+            msg += (f" in the model ({counts.registered_in_other_segments} of them in other "
                     "map segments, report.json 'segments')")
         logger.warning(msg)
         warnings.append(msg)
@@ -1220,7 +1223,8 @@ def evaluate_against_groundtruth(model: SparseModel, R_gt: np.ndarray, t_gt: np.
     return out
 
 
-def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_path: str | Path,
+def reconstruct(config: ReconstructConfig | dict | str | Path | None, tracks_path: str | Path,
+                rig_path: str | Path,
                 out_dir: str | Path, groundtruth: str | Path | None = None,
                 overwrite: bool = False, progress: Callable | None = None) -> Path:
     """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir`
@@ -1228,13 +1232,15 @@ def reconstruct(config: ReconstructConfig | None, tracks_path: str | Path, rig_p
 
     Writes (atomically, all or nothing) model.npz + rig.yaml (SparseModel), trajectory.txt,
     points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
-    workspace is kept unless `overwrite`. Returns `out_dir`.
+    workspace is kept unless `overwrite`. Returns `out_dir`. `config`: a `ReconstructConfig`,
+    a mapping, a YAML path or None (defaults), as every stage function takes.
     """
     from mvba.evaluation.metrics import evo_of_model
     from mvba.io.atomic import atomic_dir, check_not_over_inputs, check_writable
     from mvba.tracking.store import check_tracks_match_rig, load_tracks
 
-    cfg = config or ReconstructConfig()
+    cfg = config if isinstance(config, ReconstructConfig) else load_config(ReconstructConfig,
+                                                                            config)
     cfg.validate()
     out_dir = Path(out_dir)
     inputs = {"tracks": Path(tracks_path), "rig": Path(rig_path)}
@@ -1357,9 +1363,11 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
                         count=len(pinf), points=pinf), indent=1, default=_json_default))
     # report
     report = dict(
-        stage="reconstruct", inputs=inputs or {}, counts=result.counts,
+        stage="reconstruct", inputs=inputs or {}, counts=result.counts.to_dict(),
         scale_arbitrary=result.scale_arbitrary, warnings=result.warnings,
-        timing=result.timing, batch=result.batch, evaluation=evaluation, points_ply=ply,
+        timing=result.timing.to_dict(),
+        batch=result.batch.to_dict() if result.batch is not None else None,
+        evaluation=evaluation, points_ply=ply,
         segments=result.segments,
         keyframes=result.keyframe_stats, frames=result.frame_stats, config=to_dict(cfg))
     out["report"] = atomic_write_text(folder / "report.json",
@@ -1392,7 +1400,7 @@ def write_plots(result: ReconstructionResult, folder: Path, evaluation: dict | N
                                                    gt_frame), "trajectory.png")}
     if result.keyframe_stats:
         out["timing_png"] = save(_plot_timing(plt, result.keyframe_stats), "timing.png")
-    if result.batch:
+    if result.batch is not None:
         out["deviations_png"] = save(_plot_deviations(plt, result.batch), "deviations.png")
     return out
 
@@ -1472,12 +1480,12 @@ def _plot_timing(plt, ks: list[dict]):
     return fig
 
 
-def _plot_deviations(plt, b: dict):
+def _plot_deviations(plt, b: BatchComparison):
     """Incremental vs batch position and rotation deviation per keyframe."""
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(1e3 * np.asarray(b["per_keyframe_position_m"]), "b.-", ms=3, label="position (mm)")
+    ax.plot(1e3 * np.asarray(b.per_keyframe_position_m), "b.-", ms=3, label="position (mm)")
     ax2 = ax.twinx()
-    ax2.plot(1e3 * np.asarray(b["per_keyframe_rotation_gon"]), "r.-", ms=3,
+    ax2.plot(1e3 * np.asarray(b.per_keyframe_rotation_gon), "r.-", ms=3,
              label="rotation (mgon)")
     ax.set_xlabel("keyframe")
     ax.set_ylabel("position deviation (mm)", color="b")

@@ -457,7 +457,7 @@ def test_export_library_refuses_its_own_workspace(tmp_path, data, fmt, target):
     out = ws if target == "." else ws / target
     before = snapshot(tmp_path)
     with pytest.raises(OutputError) as e:
-        export(ws, fmt, out, overwrite=True)
+        export(None, ws, fmt, out, overwrite=True)
     assert snapshot(tmp_path) == before
     held = ws / "model.npz" if target in (".", "model.npz") else ws / "rig.yaml"
     role = "model" if held.name == "model.npz" else "rig"

@@ -166,7 +166,7 @@ def test_covariance_conventions_monte_carlo():
         kf = m.keyframes
         s = ate(centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf]),
                 centres(tru.rig_from_world_R[kf], tru.rig_from_world_t[kf]), "sim3")["scale"]
-        sig = res.summary["covariance"]["trajectory_scale_sigma"]["relative"]
+        sig = res.summary.covariance["trajectory_scale_sigma"]["relative"]
         zs_scale.append((1.0 / s - 1.0) / sig)
     r = float(np.sqrt(np.mean(np.square(zs_rot))))
     p = float(np.sqrt(np.mean(np.square(zs_pos))))
@@ -267,11 +267,11 @@ def test_far_points_are_refined_as_directions_and_kept_at_infinity():
     after = np.median(ang(m.points[inf]))
     assert after < 0.3 * before, (before, after)
     assert after > 1e-5                 # a noisy estimate, not the truth copied
-    assert res.summary["far_points_as_directions"] == int(inf.sum())
-    assert [r["method"] for r in res.summary["rounds"]] == ["ceres"]
-    assert res.summary["termination"] == "CONVERGENCE"
+    assert res.summary.far_points_as_directions == int(inf.sum())
+    assert [r["method"] for r in res.summary.rounds] == ["ceres"]
+    assert res.summary.termination == "CONVERGENCE"
     # no residual fell behind a camera or beyond the model: all residuals small
-    assert res.summary["residuals_after"]["max_px"] < 10
+    assert res.summary.residuals_after["max_px"] < 10
 
 
 def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
@@ -286,24 +286,24 @@ def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
         res = run_ceres_batch(start, cfg)
         s = res.summary
         cost = robust_cost(res.model, res.handover, cfg)
-        if s["rig_prior"].get("prior_observations"):
+        if s.rig_prior.get("prior_observations"):
             from mvba.ba.colmap_batch import RigPrior, _linearize
 
-            prior = RigPrior.from_rig(start.rig, s["sigma0_a_priori_px"])
-            for c, t in enumerate(s["rig_prior"]["tests"]):
+            prior = RigPrior.from_rig(start.rig, s.sigma0_a_priori_px)
+            for c, t in enumerate(s.rig_prior["tests"]):
                 for g in (0, 1):
                     grp = t[("intrinsics", "cam_from_rig")[g]]
                     prior.active[c][g] = grp is None or grp["prior"] == "applied"
-            held = s["self_calibration"]["held"]
+            held = s.self_calibration["held"]
             assert not held, held             # loose enough to be determined here
-            lin = _linearize(res.model, res.handover, cfg, s["datum_frame"],
+            lin = _linearize(res.model, res.handover, cfg, s.datum_frame,
                              scale_camera_index(start.rig), prior=prior)
             cost += lin.prior_cost
-        assert abs(cost - s["final_cost"]) < 1e-9 * s["final_cost"], (cost, s["final_cost"])
-        ho = s["handover"]
+        assert abs(cost - s.final_cost) < 1e-9 * s.final_cost, (cost, s.final_cost)
+        ho = s.handover
         assert ho["observations_used_beyond_90deg"] > 50          # the 185 deg rig
         assert sum(ho["observations_wide"].values()) >= ho["observations_used_beyond_90deg"]
-        assert s["wide_observations_not_in_problem"] == 0
+        assert s.wide_observations_not_in_problem == 0
         left = {k: v for k, v in ho["observations_left_out_total"].items() if v}
         # only observed rays beyond the model's own range (92.5 deg) stay out, counted
         assert set(left) <= {"ray_beyond_camera_model"}, left
@@ -315,7 +315,7 @@ def test_wide_ray_and_prior_costs_against_finite_differences():
     (q' = exp(delta) q, what Ceres' quaternion manifold applies) and of the Euclidean ones."""
     import pyceres  # noqa: F401
 
-    from mvba.ba.ceres_terms import (SensorPriorCost, WideRayCost, _CameraCache,
+    from mvba.ba.ceres_terms import (SensorPriorCost, WideRayCost, CameraCache,
                                      quat_matrix)
 
     est, _ = make_sparse_model(seed=3, num_frames=3, num_points=50)
@@ -373,7 +373,7 @@ def test_wide_ray_and_prior_costs_against_finite_differences():
         pose = np.r_[quat(pose_R.rotation_matrix), pose_R.translation]
         sens = np.r_[quat(sens_R.rotation_matrix), sens_R.translation]
         pix, _ = cam.project(Xc[None])
-        cost = WideRayCost(_CameraCache(cam), pix[0] + 0.5 + 0.3, sens)
+        cost = WideRayCost(CameraCache(cam), pix[0] + 0.5 + 0.3, sens)
         check(cost, [Xw.copy(), pose, sens, cam.colmap_params()], 2)
     A = Rigid3.exp(rng.normal(size=6) * 0.2)
     calib = Rigid3.exp(rng.normal(size=6) * 0.2)
@@ -405,9 +405,9 @@ def test_numpy_and_pycolmap_covariances_agree():
         # the same estimate for both (one Ceres solve), covariances at it
         a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))
         b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap"))
-        assert a.summary["wide_observations"] == a.summary["far_points_as_directions"] == 0
-        assert a.summary["covariance"]["backend"].startswith("numpy")
-        assert b.summary["covariance"]["backend"].startswith("pycolmap")
+        assert a.summary.wide_observations == a.summary.far_points_as_directions == 0
+        assert a.summary.covariance["backend"].startswith("numpy")
+        assert b.summary.covariance["backend"].startswith("pycolmap")
         kf = est.keyframes[1:]
         # measured: 1.2e-6 relative (poses), 9e-7 (sigmas); the bench problem: < 7e-6
         np.testing.assert_allclose(a.pose_cov[kf], b.pose_cov[kf], rtol=2e-5,
@@ -491,10 +491,10 @@ def test_noise_free_handover_stays_at_truth():
     the rear cameras by 45 mm and the scale by -3.5 %)."""
     model, truth, as_inf = _exact_model()
     res = run_ceres_batch(model, CeresBatchConfig(covariance=False))
-    ho = res.summary["handover"]
+    ho = res.summary.handover
     assert ho["points_at_infinity_handed_over_finite"] == len(as_inf)
     assert ho["far_points_held"] >= 40 + 80           # the mountains and the true ones
-    assert res.summary["far_points_as_directions"] == ho["far_points_held"]
+    assert res.summary.far_points_as_directions == ho["far_points_held"]
     d = _distance_from_truth(res, model, truth)
     assert max(d.values()) < 1e-6, d
     # the points at infinity with parallax came back as finite points, at their true place
@@ -698,18 +698,18 @@ def test_outlier_rejection_removes_moderate_outliers_and_helps(seed):
         errs[k] = (float(np.sqrt(np.mean(np.square(e)))), rig_mm)
         rejected = r.obs_rejected
         if k:
-            info = r.summary["outlier_rejection"]
+            info = r.summary.outlier_rejection
             assert info["rejected"] == int(rejected.sum())
-            assert sum(r.summary["handover"]["observations_left_out"]["rejected_as_outlier"]
+            assert sum(r.summary.handover["observations_left_out"]["rejected_as_outlier"]
                        .values()) == int(rejected.sum())
-            assert [x["method"] for x in r.summary["rounds"]] == ["ceres", "ceres"]
+            assert [x["method"] for x in r.summary.rounds] == ["ceres", "ceres"]
             assert 0.15 < info["robust_sigma_px"] < 0.25          # the 0.2 px noise
             corrupted = bad & (r.handover.obs_used | rejected)
             # measured: all corrupted ones rejected, 0 and 3 clean ones
             assert (rejected & corrupted).sum() >= 0.98 * corrupted.sum()
             assert (rejected & ~corrupted).sum() <= 0.01 * corrupted.sum()
         else:
-            assert r.summary["outlier_rejection"] == "none" and not rejected.any()
+            assert r.summary.outlier_rejection == "none" and not rejected.any()
     # measured: intrinsics error/sigma RMS 1.53 -> 1.45 and 1.40 -> 1.19; rig 3.1 -> 2.8 and
     # 3.0 -> 1.6 mm (sum over the cameras)
     assert errs[5.0][0] < errs[0.0][0] and errs[5.0][1] < errs[0.0][1], errs
@@ -720,7 +720,7 @@ def test_outlier_rejection_floor_keeps_noise_free_observations():
     every observation."""
     model, _, _ = _exact_model()
     res = run_ceres_batch(model, CeresBatchConfig(covariance=False, reject_sigma=5.0))
-    info = res.summary["outlier_rejection"]
+    info = res.summary.outlier_rejection
     assert info["robust_sigma_px"] < 1e-3 and info["rejected"] == 0, info
     assert info["threshold_px"] == pytest.approx(0.2 * min(rc.pixel_sigma
                                                            for rc in model.rig.cameras))
@@ -786,8 +786,8 @@ def prior_runs():
 
 def test_prior_holds_the_calibration_and_narrows_its_sigma(prior_runs):
     start, truth, free, res = prior_runs
-    assert free.summary["rig_prior"]["status"] == "none (rig_prior: none)"
-    info = res.summary["rig_prior"]
+    assert free.summary.rig_prior["status"] == "none (rig_prior: none)"
+    info = res.summary.rig_prior
     assert info["status"].startswith("rig_yaml") and not info["flagged"], info
     assert info["prior_observations"] == 4 * 4 + 6 * 2        # fx fy cx cy x 4, 2 free rigs
     m, mf = res.model, free.model
@@ -808,8 +808,8 @@ def test_prior_holds_the_calibration_and_narrows_its_sigma(prior_runs):
                                                   - start.rig.cameras[c].camera.params)[:4])
     assert chi2 < 0.5 * chi2_free, (chi2, chi2_free)          # measured 3.0 vs 33.3 (16 values)
     # one Ceres solve of reprojections and prior, converged
-    assert [r["method"] for r in res.summary["rounds"]] == ["ceres"]
-    assert res.summary["termination"] == "CONVERGENCE"
+    assert [r["method"] for r in res.summary.rounds] == ["ceres"]
+    assert res.summary.termination == "CONVERGENCE"
 
 
 def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
@@ -823,7 +823,7 @@ def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
     bad = perturb_rig(_with_sigma(truth.rig), c, 1.0)
     start = replace(est, rig=bad)
     res = run_ceres_batch(start, CeresBatchConfig())
-    info = res.summary["rig_prior"]
+    info = res.summary.rig_prior
     name = truth.rig.cameras[c].name
     assert info["dropped"] == [f"{name}.cam_from_rig"], info["dropped"]
     grp = info["tests"][c]["cam_from_rig"]
@@ -832,7 +832,7 @@ def test_prior_of_a_wrong_calibration_is_flagged_dropped_and_recovered():
         truth.rig.cameras[c].cam_from_rig))
     assert err < 0.01, err
     kept = run_ceres_batch(start, CeresBatchConfig(rig_prior_drop_flagged=False))
-    ki = kept.summary["rig_prior"]
+    ki = kept.summary.rig_prior
     assert f"{name}.cam_from_rig" in ki["flagged"] and not ki["dropped"]
     err_kept = np.degrees(kept.model.rig.cameras[c].cam_from_rig.angle_to(
         truth.rig.cameras[c].cam_from_rig))
@@ -1021,7 +1021,7 @@ def test_flat_fisheye_wide_ray_evaluation_equals_the_general_one():
     """`WideRayCost._evaluate_fisheye` (one flat function) gives the residuals and Jacobians of
     the general path (`_evaluate_any`: `_fisheye` and the helpers) on random rays from 30 to
     100 deg, for a variable, a constant and no sensor block."""
-    from mvba.ba.ceres_terms import WideRayCost, _CameraCache
+    from mvba.ba.ceres_terms import WideRayCost, CameraCache
 
     est, _ = make_sparse_model(seed=3, num_frames=3, num_points=50)
     cam = est.rig.cameras[1].camera
@@ -1037,7 +1037,7 @@ def test_flat_fisheye_wide_ray_evaluation_equals_the_general_one():
         sens[:4] /= np.linalg.norm(sens[:4])
         R = Rigid3.exp(rng.normal(size=6) * 0.05)
         for sensor in (sens, (R.rotation_matrix, np.asarray(R.translation)), None):
-            cost = WideRayCost(_CameraCache(cam), rng.uniform(0, 500, 2), sensor)
+            cost = WideRayCost(CameraCache(cam), rng.uniform(0, 500, 2), sensor)
             blocks = [Xw, pose] + ([sens] if cost.has_sensor else []) + [cam.colmap_params()]
             out = []
             for f in (cost._evaluate_any, cost._evaluate_fisheye):

@@ -148,7 +148,7 @@ def test_bad_workspaces(tmp_path):
 def test_export_every_format(workspace, tmp_path, fmt):
     suffix = {"ply": ".ply", "json": ".json", "tum": ".txt"}.get(fmt, "")
     out = tmp_path / f"out_{fmt}{suffix}"
-    path, info = export(workspace["ws"], fmt, out)
+    path, info = export(None, workspace["ws"], fmt, out)
     est = workspace["est"]
     if fmt.startswith("colmap"):
         import pycolmap
@@ -171,12 +171,12 @@ def test_export_every_format(workspace, tmp_path, fmt):
         np.testing.assert_allclose(t.positions, est.world_from_rig_positions()[est.registered],
                                    atol=1e-8)
     with pytest.raises(OutputError, match="already exists"):
-        export(workspace["ws"], fmt, out)
-    export(workspace["ws"], fmt, out, overwrite=True)
+        export(None, workspace["ws"], fmt, out)
+    export(None, workspace["ws"], fmt, out, overwrite=True)
 
 
 def test_export_of_the_batch_result(workspace, tmp_path):
-    path, _ = export(workspace["ws"] / "batch_ceres", "json", tmp_path / "b.json")
+    path, _ = export(None, workspace["ws"] / "batch_ceres", "json", tmp_path / "b.json")
     d = json.loads(path.read_text())
     assert "sigma_position_m" in d["frames"][1]
 

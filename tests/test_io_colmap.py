@@ -369,8 +369,8 @@ def test_export_is_truthful_in_pycolmap(model, tmp_path, fmt):
     bound = 1.0e3
     for mode in ("leave_out", "sphere"):
         out = tmp_path / f"{fmt}_{mode}"
-        _, info = export(ws, fmt, out, ExportConfig(far_points=mode, far_point_radius=2.0e4,
-                                                    far_point_distance=bound))
+        _, info = export(ExportConfig(far_points=mode, far_point_radius=2.0e4,
+                                      far_point_distance=bound), ws, fmt, out)
         rec = read_colmap(out)
         side = json.loads((out / FAR_POINTS_SIDECAR).read_text())
         flagged = {p["point3D_id"] for p in side["points"]}
@@ -433,7 +433,7 @@ def test_export_colours_points_from_the_images(model, tmp_path):
             cv2.imwrite(str(seq / rc.name / f"{name}.png"), img[:, :, ::-1])     # RGB on disk
             imgs[f, c] = img
     out = tmp_path / "colmap"
-    _, info = export(ws, "colmap", out, ExportConfig(images=str(seq)))
+    _, info = export(ExportConfig(images=str(seq)), ws, "colmap", out)
     assert info["colours"].startswith(f"from the images in {seq}")
     rec = read_colmap(out)
     checked, colour = 0, {}
@@ -454,7 +454,7 @@ def test_export_colours_points_from_the_images(model, tmp_path):
     # `mvba export --format ply` with the images: the same colours off the far sphere
     from mvba.io.ply import FAR_COLOUR, point_cloud_arrays, read_ply
 
-    _, info = export(ws, "ply", tmp_path / "p.ply", ExportConfig(images=str(seq)))
+    _, info = export(ExportConfig(images=str(seq)), ws, "ply", tmp_path / "p.ply")
     _, col, far = read_ply(tmp_path / "p.ply")
     rows = point_cloud_arrays(m)[3]
     assert info["coloured_from_images"] == int((far == 0).sum()) > 100
@@ -473,8 +473,8 @@ def test_export_colours_fall_back_when_the_images_cannot_be_read(model, tmp_path
 
     m, ws, _, _ = _export_workspace(model, tmp_path)
     (tmp_path / "empty").mkdir()
-    _, info = export(ws, "colmap", tmp_path / "colmap", ExportConfig(images=str(tmp_path /
-                                                                                "empty")))
+    _, info = export(ExportConfig(images=str(tmp_path / "empty")), ws, "colmap",
+                     tmp_path / "colmap")
     assert "not from the images" in info["colours"] and "cam0" in info["colours"]
     rec = read_colmap(tmp_path / "colmap")
     _, col, _, rows = point_cloud_arrays(m)

@@ -51,24 +51,58 @@ def test_every_frame_set_registered_and_keyframes_every_metre(clean):
     assert ev["path_length_m"] / 1.3 < len(kf) < ev["path_length_m"] / 0.9 + 2
 
 
+def _sim3_scale(model, seq) -> float:
+    """Scale of the Sim(3) alignment of the registered rig centres onto the true ones."""
+    from mvba.evaluation.metrics import ate
+
+    R_gt, t_gt = seq.rig_from_world()
+    reg = model.registered
+    c_gt = -np.einsum("fji,fj->fi", R_gt, t_gt)
+    return float(ate(model.world_from_rig_positions()[reg], c_gt[reg], align="sim3")["scale"])
+
+
 def test_trajectory_accuracy_window(clean):
-    """ATE (SE(3)) well below 0.1% of the path length, but not zero (noise is 0.3 px)."""
-    _, _, ev = clean
+    """ATE (SE(3)) well below 0.1% of the path length, but not zero (noise is 0.3 px); the
+    metric scale within the spread measured over seeds."""
+    seq, res, ev = clean
     assert 1e-4 < ev["ate_rmse_m"]
     assert ev["ate_rmse_percent"] < 0.1 * 1.5       # short path: ~0.07% measured
     assert ev["keyframe_ate_rmse_m"] < 0.012
     assert 1e-4 < ev["rotation_rmse_gon"] < 0.1
-    assert abs(ev["scale"] - 1.0) < 1e-12            # SE(3): metric from the rig
+    # the metric scale (from the rig's baselines) against the truth: the Sim(3) scale of the
+    # rig centres onto the true ones; seeds 5 / 1 / 2 / 3 / 4: +0.24 / -0.24 / -0.63 / -1.32 /
+    # +0.34 % on this 8.7 m path (20 cm stereo baselines)
+    assert 5e-4 <= abs(_sim3_scale(res.model, seq) - 1.0) <= 0.02
 
 
 def test_incremental_close_to_batch(clean):
     _, res, _ = clean
     b = res.batch
-    assert b["converged"]
-    assert b["max_position_deviation_m"] < 0.01
-    assert b["max_rotation_deviation_gon"] < 0.02
-    assert b["final_cost"] <= b["incremental_cost"] * (1 + 1e-9)
-    assert len(b["per_keyframe_position_m"]) == len(res.model.keyframes)
+    assert b.converged
+    assert b.max_position_deviation_m < 0.01
+    assert b.max_rotation_deviation_gon < 0.02
+    assert b.final_cost <= b.incremental_cost * (1 + 1e-9)
+    assert len(b.per_keyframe_position_m) == len(res.model.keyframes)
+
+
+def test_typed_results_round_trip_through_report_json(clean):
+    """counts / timing / batch: to_dict is the JSON object (fields in order), from_dict reads it
+    back equal, str() is the CLI's summary with the numbers in their units."""
+    import json
+
+    from mvba.results import BatchComparison, ReconstructionCounts, ReconstructionTiming
+
+    _, res, _ = clean
+    for obj, cls in [(res.counts, ReconstructionCounts), (res.batch, BatchComparison),
+                     (res.timing, ReconstructionTiming)]:
+        d = json.loads(json.dumps(obj.to_dict()))
+        assert list(d) == [k for k in obj.__dataclass_fields__ if k in d]
+        assert cls.from_dict(d) == obj
+    assert res.timing.batch_s == res.batch.time_s and "batch_s" in res.timing.to_dict()
+    c, b = res.counts, res.batch
+    assert str(c).startswith(f"{c.registered}/{c.frames} frame sets registered, "
+                             f"{c.keyframes} keyframes, {c.points} points")
+    assert f"max {1e3 * b.max_position_deviation_m:.2f} mm" in str(b)
 
 
 def test_points_at_infinity(clean):
@@ -85,9 +119,9 @@ def test_points_at_infinity(clean):
     # far points enter at infinity (stereo baseline 20 cm) and some become finite as the
     # baseline grows; counts are consistent
     c = res.counts
-    assert c["points_entered_at_infinity"] > c["points_promoted_to_finite"] > 0
-    assert c["points_entered_at_infinity"] - c["points_promoted_to_finite"] + \
-        c["points_finite_to_infinity"] == c["points_at_infinity"]
+    assert c.points_entered_at_infinity > c.points_promoted_to_finite > 0
+    assert c.points_entered_at_infinity - c.points_promoted_to_finite + \
+        c.points_finite_to_infinity == c.points_at_infinity
     # their uncertainty is stated and plausible (sigma 2 mrad per ray, several rays)
     s = res.point_sigma_dir[inf]
     assert np.all(np.isfinite(s)) and 1e-5 < np.median(s) < 3e-3
@@ -113,7 +147,7 @@ def test_ten_percent_outlier_tracks(clean, dirty):
     assert ev["registered_fraction"] >= 0.95
     assert ev["ate_rmse_m"] <= 1.5 * ev0["ate_rmse_m"] + 1e-3
     assert ev["rotation_rmse_gon"] <= 1.5 * ev0["rotation_rmse_gon"] + 5e-3
-    assert res.batch["max_position_deviation_m"] < 0.01
+    assert res.batch.max_position_deviation_m < 0.01
     # gross observations (> 3 px, i.e. > 10 sigma) at keyframes mostly never reach the BA (the
     # innovation gate and the intersection checks stop them) ...
     t = seq.tracks
@@ -377,7 +411,7 @@ def test_new_map_segment_after_total_track_loss(cut, main):
         assert not fi["registered"] and fi["reason"] and fi["segment"] == (other if f not in cut
                                                                            else 0)
         assert fi.get("segment_registered", False) == (f not in cut)
-    assert res.counts["registered_in_other_segments"] == segs[other]["registered"]
+    assert res.counts.registered_in_other_segments == segs[other]["registered"]
     assert any("new map segment 1" in w for w in res.warnings)
     # each segment is right in its own datum (SE(3)-aligned: < 1 cm on 2-3.5 m)
     seg_model = res.segment_models[other]
@@ -410,12 +444,12 @@ def test_no_new_map_segment_when_switched_off_or_map_reachable():
     cfg = ReconstructConfig(batch=False)
     cfg.init.new_segments = False
     res = run_reconstruction(tracks, seq.rig, cfg)
-    assert len(res.segments) == 1 and res.counts["registered"] == 45
+    assert len(res.segments) == 1 and res.counts.registered == 45
     assert all(fi["reason"] == "too few mapped tracks" for fi in res.frame_stats[45:])
     # the same gap with the track ids kept (tracks resume after it): the old map re-localises
     keep = np.flatnonzero(~np.isin(seq.tracks.frame, list(range(45, 50))))
     res = run_reconstruction(seq.tracks.select(keep), seq.rig, ReconstructConfig(batch=False))
-    assert len(res.segments) == 1 and res.counts["registered"] == 85
+    assert len(res.segments) == 1 and res.counts.registered == 85
     assert res.frame_stats[50]["method"] == "ransac+irls"
 
 

@@ -108,8 +108,8 @@ def test_600_frame_sets_accuracy_and_flat_update_cost():
     assert ev["registered_fraction"] >= 0.95
     assert 5e-4 < ev["ate_rmse_m"] and ev["ate_rmse_percent"] < 0.1
     assert ev["inf_direction_median_rad"] < 1.5e-3
-    assert res.batch["max_position_deviation_m"] < 0.01
-    assert res.batch["max_rotation_deviation_gon"] < 0.02
+    assert res.batch.max_position_deviation_m < 0.01
+    assert res.batch.max_rotation_deviation_gon < 0.02
     ks = res.keyframe_stats
     # work per update (not wall time, which depends on the machine's load): affected points
     # after the warm-up do not grow with the number of keyframes

@@ -24,8 +24,8 @@ import math
 import numpy as np
 import pyceres
 
-__all__ = ["quaternion_left_jacobian", "quat_matrix", "WideRayCost", "IntrinsicsPriorCost",
-           "SensorPriorCost"]
+__all__ = ["quaternion_left_jacobian", "quat_matrix", "CameraCache", "WideRayCost",
+           "IntrinsicsPriorCost", "SensorPriorCost"]
 
 
 def quat_matrix(q) -> np.ndarray:
@@ -52,7 +52,7 @@ def _skew(v) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-class _CameraCache:
+class CameraCache:
     """mvba camera of one rig camera at the current COLMAP-convention parameters (rebuilt only
     when they change: all wide observations of a camera share one evaluation point)."""
 
@@ -156,7 +156,7 @@ class WideRayCost(pyceres.CostFunction):
     step is rejected) where the model's formula gives no finite pixel. The geometry is plain
     float arithmetic (a call costs ~40 us; with numpy 3x3 algebra it was ~200 us)."""
 
-    def __init__(self, cache: _CameraCache, keypoint: np.ndarray, sensor):
+    def __init__(self, cache: CameraCache, keypoint: np.ndarray, sensor):
         pyceres.CostFunction.__init__(self)
         self.cache = cache
         self.kp = tuple(float(v) for v in keypoint)

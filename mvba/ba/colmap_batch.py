@@ -63,7 +63,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -77,6 +77,7 @@ from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
 from mvba.estimation.robust import squared_loss
 from mvba.geometry import GON_PER_RAD, Rigid3, skew
+from mvba.results import CeresBatchSummary
 from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
                             from_colmap_rigid, native_output_captured, read_back, to_colmap)
 
@@ -177,7 +178,7 @@ class CeresBatchResult:
     intrinsics_cov: list                   # per camera (P,P) in mvba param order, or None
     cam_from_rig_cov: list                 # per camera (6,6) of [omega, v] (left), or None
     pose_cov: np.ndarray                   # (F,6,6) NaN where not estimated; datum frame zeros
-    summary: dict = field(default_factory=dict)
+    summary: CeresBatchSummary
     log: str = ""                          # captured native output
     obs_used: np.ndarray | None = None     # (O,) bool: used in the end (after any rejection)
     obs_rejected: np.ndarray | None = None  # (O,) bool: rejected as outliers (reject_sigma)
@@ -205,7 +206,7 @@ class CeresBatchResult:
                                       for x, s in zip(d, sig)],
                 "cam_from_rig_translation_change_mm": [float(v * 1e3) for v in dt],
                 "cam_from_rig_rotation_change_gon": float(np.linalg.norm(omega) * GON_PER_RAD),
-                "cam_from_rig_held": self.summary.get("held_cameras", {}).get(a.name, ""),
+                "cam_from_rig_held": self.summary.held_cameras.get(a.name, ""),
                 "self_calibration": self._determinacy_of(a.name),
             }
             if pc is not None:
@@ -224,7 +225,7 @@ class CeresBatchResult:
     def _determinacy_of(self, camera: str) -> dict:
         """{"group.param": "determined (0.31)" | "not determined (0.92): ..." | "held ..."}
         of one camera, from the summary's self-calibration report."""
-        sc = self.summary.get("self_calibration") or {}
+        sc = self.summary.self_calibration or {}
         out = {}
         for e in sc.get("parameters", []):
             if e["camera"] == camera and e["sigma_prior"] is not None:
@@ -734,7 +735,7 @@ class _CeresProblem:
         import pycolmap as pc
         import pyceres
 
-        from mvba.ba.ceres_terms import _CameraCache
+        from mvba.ba.ceres_terms import CameraCache
 
         self.pc, self.pyceres = pc, pyceres
         self.model, self.handover, self.cfg = model, handover, cfg
@@ -745,7 +746,7 @@ class _CeresProblem:
         self.problem = self.ba.problem
         self.keep: list = []                   # Python objects the problem points to
         self.prior_blocks: dict = {}           # (camera, group) -> residual block
-        self.caches = [_CameraCache(rc.camera) for rc in model.rig.cameras]
+        self.caches = [CameraCache(rc.camera) for rc in model.rig.cameras]
         self.scale_cam, self.datum = scale_cam, datum
         self._set_far_manifolds()
         self.wide_left_out = self._add_wide_rays()
@@ -1163,7 +1164,8 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     summary = _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, datum,
                        scale_cam, stats, cov_info, calib, times)
     refined.meta = dict(model.meta)
-    refined.meta["ceres_batch"] = {k: v for k, v in summary.items() if k != "handover"}
+    refined.meta["ceres_batch"] = {k: v for k, v in summary.to_dict().items()
+                                   if k != "handover"}
     return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
                             intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
                             pose_cov=pose_cov, summary=summary, log="".join(log_parts),
@@ -1394,7 +1396,7 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
 
 
 def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, datum,
-             scale_cam, stats, cov_info, calib, times) -> dict:
+             scale_cam, stats, cov_info, calib, times) -> CeresBatchSummary:
     held = {model.rig.cameras[0].name: "reference sensor (defines the COLMAP rig frame)"}
     if scale_cam is not None:
         held[model.rig.cameras[scale_cam].name] = "scale camera (metric baseline held)"
@@ -1405,39 +1407,39 @@ def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, da
         if e["group"] == "cam_from_rig":
             held.setdefault(e["camera"], "not determined by the data (calibration held)")
     n_far = int(np.count_nonzero(handover.far[handover.points]))
-    return {
-        "solver": "ceres (pycolmap's adjuster + mvba's residual blocks, one problem)",
-        "termination": str(cs.termination_type).split(".")[-1],
-        "message": cs.message,
-        "iterations": int(sum(r["iterations"] for r in rounds)),
-        "rounds": rounds,
-        "far_points_as_directions": n_far,
-        "wide_observations": int(np.count_nonzero(handover.obs_wide))
+    return CeresBatchSummary(
+        solver="ceres (pycolmap's adjuster + mvba's residual blocks, one problem)",
+        termination=str(cs.termination_type).split(".")[-1],
+        message=cs.message,
+        iterations=int(sum(r["iterations"] for r in rounds)),
+        rounds=rounds,
+        far_points_as_directions=n_far,
+        wide_observations=int(np.count_nonzero(handover.obs_wide))
         if handover.obs_wide is not None else 0,
-        "wide_observations_not_in_problem": int(prob.wide_left_out),
-        "initial_cost": float(rounds[0]["initial_cost"]),
-        "final_cost": stats["final_cost"],
-        "cost": "Ceres' final cost 0.5 sum rho(|r|^2) of reprojections (px) and prior",
-        "outlier_rejection": reject_info,
-        "rig_prior": prior_info,
-        "self_calibration": calib,
-        "num_residuals": int(cs.num_residuals),
-        "num_threads_used": int(cs.num_threads_used),
-        "linear_solver": str(cs.linear_solver_type_used).split(".")[-1],
-        "datum_frame": datum,
-        "datum_frame_name": model.frame_names[datum],
-        "gauge": ("first keyframe held + cam_from_rig of "
-                  f"{model.rig.cameras[scale_cam].name} held (metric baseline)")
+        wide_observations_not_in_problem=int(prob.wide_left_out),
+        initial_cost=float(rounds[0]["initial_cost"]),
+        final_cost=stats["final_cost"],
+        cost="Ceres' final cost 0.5 sum rho(|r|^2) of reprojections (px) and prior",
+        outlier_rejection=reject_info,
+        rig_prior=prior_info,
+        self_calibration=calib,
+        num_residuals=int(cs.num_residuals),
+        num_threads_used=int(cs.num_threads_used),
+        linear_solver=str(cs.linear_solver_type_used).split(".")[-1],
+        datum_frame=datum,
+        datum_frame_name=model.frame_names[datum],
+        gauge=("first keyframe held + cam_from_rig of "
+               f"{model.rig.cameras[scale_cam].name} held (metric baseline)")
         if scale_cam is not None else
         "TWO_CAMS_FROM_WORLD (single camera: scale from the initial guess)",
-        "scale_camera": model.rig.cameras[scale_cam].name if scale_cam is not None else None,
-        "held_cameras": held,
-        "loss": cfg.loss, "loss_scale_px": cfg.loss_scale_px,
-        "sigma0_a_priori_px": stats["sigma0_a_priori_px"],
-        "sigma0_a_posteriori_px": stats["sigma0_a_posteriori_px"],
-        "redundancy": stats["redundancy"],
-        "residuals_after": stats["residuals_after"],
-        "covariance": cov_info,
-        "handover": handover.report(),
-        "times": times,
-    }
+        scale_camera=model.rig.cameras[scale_cam].name if scale_cam is not None else None,
+        held_cameras=held,
+        loss=cfg.loss, loss_scale_px=cfg.loss_scale_px,
+        sigma0_a_priori_px=stats["sigma0_a_priori_px"],
+        sigma0_a_posteriori_px=stats["sigma0_a_posteriori_px"],
+        redundancy=stats["redundancy"],
+        residuals_after=stats["residuals_after"],
+        covariance=cov_info,
+        handover=handover.report(),
+        times=times,
+    )
