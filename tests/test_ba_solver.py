@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from mvba.ba.solver import RayBundleAdjuster, SolverOptions, _wAtA, _wAte
+from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 from mvba.estimation.residuals import ray_residuals
 from mvba.geometry import Rigid3, from_direction, from_euclidean, null_space, se3_exp, so3_exp
 from mvba.synthetic.rigs import rig_preset
@@ -107,13 +107,40 @@ def _incremental(pb, opts=None, seed=1, flush=3):
     return ba, added
 
 
-# ------------------------------------------------------------------------- small kernels
-def test_block_products_match_einsum():
-    rng = np.random.default_rng(0)
-    A, B, e, w = rng.normal(size=(50, 2, 6)), rng.normal(size=(50, 2, 3)), rng.normal(
-        size=(50, 2)), rng.random(50)
-    np.testing.assert_allclose(_wAtA(w, A, B), np.einsum("n,nai,naj->nij", w, A, B), atol=1e-13)
-    np.testing.assert_allclose(_wAte(w, A, e), np.einsum("n,nai,na->ni", w, A, e), atol=1e-13)
+# ------------------------------------------------------------------------- normal equations
+def _dense_normal_equations(b):
+    """H (n, n) and g (n,) = sum_j w_j A_j^T [H | e_j] over the factors in the Schur system,
+    assembled factor by factor from their 2-row Jacobians (pose 0 is the gauge), and the mask
+    of the unknowns of active points."""
+    f, q = b.factors, b.points
+    K, P = b.num_poses, q.n
+    n = 6 * (K - 1) + 3 * P
+    H, g = np.zeros((n, n)), np.zeros(n)
+    for j in np.flatnonzero(f.in_schur[:f.n]):
+        A = np.zeros((2, n))
+        k = f.kf[j]
+        if k > 0:
+            A[:, 6 * (k - 1):6 * k] = f.Ap[j]
+        A[:, 6 * (K - 1) + 3 * f.pt[j]:6 * (K - 1) + 3 * f.pt[j] + 3] = f.Al[j]
+        H += f.w[j] * A.T @ A
+        g += f.w[j] * A.T @ f.e[j]
+    return H, g, np.r_[np.ones(6 * (K - 1), bool), np.repeat(q.active[:P], 3)]
+
+
+def test_gauss_newton_step_equals_dense_normal_equations():
+    """The solver's weighted block products (2-row blocks, batched) and Schur elimination give
+    the Gauss-Newton step of the dense normal equations H dx = -g built factor by factor."""
+    pb = _problem(seed=4, n_poses=5, n_points=80)
+    ba, _ = _incremental(pb)
+    b = ba.copy()
+    b._fold_delta()
+    b._rebuild_all()
+    dp, dl = b._damped_solution(0.0)
+    H, g, keep = _dense_normal_equations(b)
+    x = np.linalg.solve(H[np.ix_(keep, keep)], -g[keep])
+    step = np.r_[dp[1:].ravel(), dl.ravel()][keep]
+    assert np.all(dp[0] == 0.0)
+    np.testing.assert_allclose(step, x, rtol=0, atol=1e-10 * np.abs(x).max())
 
 
 # ------------------------------------------------------------------------- Jacobians
@@ -590,9 +617,8 @@ def test_pose_wildfire_stops_early_and_stays_close():
     exact = ba._solve_poses(exact=True)
     assert ba._sys.last_backsub_rows == ba.num_poses
     p = ba.poses
-    from mvba.ba.solver import _quadratic_norm
-
-    d = _quadratic_norm(approx - exact, p.H[:p.n], p.nf[:p.n])
+    dd = approx - exact                 # RMS shift of each pose's rays in sigma units
+    d = np.sqrt(np.einsum("ni,nij,nj->n", dd, p.H[:p.n], dd) / np.maximum(p.nf[:p.n], 1))
     assert d.max() < 5e-3, d.max()
     assert not np.allclose(ex, exact, rtol=0, atol=1e-12)
 

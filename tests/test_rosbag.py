@@ -257,42 +257,66 @@ def test_parse_topics():
         parse_topics("cam0=")
 
 
-def test_raw_encodings_padding_big_endian_and_jpeg():
-    from types import SimpleNamespace
+def _frames_of_bag(path, messages):
+    """The frames `open_sequence` reads from a ROS 2 bag whose one camera topic `/cam0/image`
+    holds `messages` (msgtype, field dict), one per frame set."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
 
-    from mvba.io.rosbag import _frame_of
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    t = ts.types
+    with Writer(path, version=9) as writer:
+        conn = writer.add_connection("/cam0/image", messages[0][0], typestore=ts)
+        for i, (msgtype, fields) in enumerate(messages):
+            stamp = 10**9 + i * PERIOD_NS
+            header = t["std_msgs/msg/Header"](
+                stamp=t["builtin_interfaces/msg/Time"](sec=stamp // 10**9,
+                                                       nanosec=stamp % 10**9), frame_id="cam0")
+            msg = t[msgtype](header=header, **fields)
+            writer.write(conn, stamp, ts.serialize_cdr(msg, msgtype))
+    seq = open_sequence(path, ["cam0"], allow_missing_frames=True, prefetch=0)
+    return [fs[0] for _, fs in seq.frames()]
 
+
+def _raw(img, enc, big=False, pad=0):
+    """sensor_msgs/Image fields of `img` as `enc`, big-endian words, `pad` bytes per row."""
+    h, w = img.shape[:2]
+    rows = img.astype(img.dtype.newbyteorder(">" if big else "<")).reshape(h, -1).view(np.uint8)
+    rows = np.hstack([rows, np.zeros((h, pad), np.uint8)])
+    return "sensor_msgs/msg/Image", dict(encoding=enc, height=h, width=w, is_bigendian=int(big),
+                                         step=rows.shape[1], data=rows.ravel())
+
+
+def _compressed(fmt, data):
+    return "sensor_msgs/msg/CompressedImage", dict(format=fmt, data=np.frombuffer(data, np.uint8))
+
+
+def test_raw_encodings_padding_big_endian_and_jpeg(tmp_path):
+    """What `open_sequence` reads from bags of bgr8 / rgb8 with row padding, 12-bit mono16
+    big-endian, a jpeg CompressedImage and a too short mono8 message (a frame problem)."""
     grey = _grey("cam1", 3)
-    h, w = grey.shape
     bgr = np.dstack([grey, (grey // 2), 255 - grey])
 
-    def raw(img, enc, big=False, pad=0):
-        rows = img.astype(img.dtype.newbyteorder(">" if big else "<")).reshape(h, -1).view(
-            np.uint8)
-        rows = np.hstack([rows, np.zeros((h, pad), np.uint8)])
-        return SimpleNamespace(encoding=enc, height=h, width=w, is_bigendian=int(big),
-                               step=rows.shape[1], data=rows.ravel())
-
-    def frame(msg, kind="sensor_msgs/msg/Image"):
-        f = _frame_of(msg, kind, "t")
-        assert f.problem is None
+    def frame(name, msg):
+        f = _frames_of_bag(tmp_path / name, [msg])[0]
+        assert f.problem is None, f.problem
         return f.image
 
     want = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-    np.testing.assert_array_equal(frame(raw(bgr, "bgr8", pad=6)), want)
-    np.testing.assert_array_equal(frame(raw(bgr[:, :, ::-1].copy(), "rgb8")), want)
+    np.testing.assert_array_equal(frame("bgr", _raw(bgr, "bgr8", pad=6)), want)
+    np.testing.assert_array_equal(frame("rgb", _raw(bgr[:, :, ::-1].copy(), "rgb8")), want)
     twelve = grey.astype(np.uint16) << 4
     twelve[0, 0] = 4095                                  # 12 bits in use: shifted by 4
-    got = frame(raw(twelve, "mono16", big=True, pad=2))
+    got = frame("mono16", _raw(twelve, "mono16", big=True, pad=2))
     np.testing.assert_array_equal(got[1:], grey[1:])
     ok, jpg = cv2.imencode(".jpg", grey)
-    msg = SimpleNamespace(format="mono8; jpeg compressed", data=jpg.ravel())
-    np.testing.assert_array_equal(frame(msg, "sensor_msgs/msg/CompressedImage"),
+    np.testing.assert_array_equal(frame("jpeg", _compressed("mono8; jpeg compressed",
+                                                            jpg.tobytes())),
                                   cv2.imdecode(jpg, cv2.IMREAD_UNCHANGED))
-    short = raw(grey, "mono8")
-    short.data = short.data[:-10]
-    assert "bytes for a 752x480 mono8 image" in _frame_of(short, "sensor_msgs/msg/Image",
-                                                          "t").problem
+    msgtype, short = _raw(grey, "mono8")
+    short["data"] = short["data"][:-10]
+    f = _frames_of_bag(tmp_path / "short", [(msgtype, short)])[0]
+    assert f.image is None and "bytes for a 752x480 mono8 image" in f.problem
 
 
 @pytest.mark.parametrize("name, data", [("run.bag", "run.bag"), ("ros2", "ros2/ros2.db3"),
@@ -324,13 +348,10 @@ def test_damaged_bags_are_input_errors_or_missing_frames(bags, name, data, tmp_p
     assert outcomes[:5] == ["InputError"] * 5               # every truncation found at open
 
 
-def test_compressed_16_bit_png_uses_its_sbit_like_a_folder_png():
+def test_compressed_16_bit_png_uses_its_sbit_like_a_folder_png(tmp_path):
     """A dark 12-bit image in a 16-bit PNG: without sBIT its values (< 2048) read as 11 -> 12
     bits in use; with sBIT 16 it is not brightened, with sBIT 12 it is shifted by 4 — the
     same as `open_sequence` reads the file from a folder."""
-    from types import SimpleNamespace
-
-    from mvba.io.rosbag import _frame_of
     from test_bad_inputs_images import _with_sbit
 
     grey = _grey("cam0", 0)
@@ -338,8 +359,7 @@ def test_compressed_16_bit_png_uses_its_sbit_like_a_folder_png():
     ok, png = cv2.imencode(".png", dark)
     for bits, want in ((16, grey // 2 >> 4), (12, grey // 2)):
         data = _with_sbit(png.tobytes(), bits)
-        msg = SimpleNamespace(format="png", data=np.frombuffer(data, np.uint8))
-        f = _frame_of(msg, "sensor_msgs/msg/CompressedImage", "t")
+        f = _frames_of_bag(tmp_path / str(bits), [_compressed("png", data)])[0]
         np.testing.assert_array_equal(f.image, want)
 
 
