@@ -614,8 +614,7 @@ def test_georeference_adjust_puts_the_fixes_into_the_bundle_adjustment(tmp_path)
     with the fixes as position priors and no frame held: the keyframe centres land closer to
     the truth than the rigid alignment puts them (at most 0.7x its RMS, 2.07 -> 1.25 cm
     measured; within 0.5-2x the 0.8 cm the fixes give the datum) without any alignment to
-    the truth; the outliers of the rigid step
-    carry no prior."""
+    the truth; the outliers of the rigid step carry no prior."""
     from mvba.io.tum import read_tum
     from tests._cli import run_cli
 
