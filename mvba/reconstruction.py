@@ -1227,14 +1227,11 @@ def reconstruct(config: ReconstructConfig | dict | str | Path | None, tracks_pat
                 rig_path: str | Path,
                 out_dir: str | Path, groundtruth: str | Path | None = None,
                 overwrite: bool = False, progress: Callable | None = None) -> Path:
-    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir`
-    (docs/formats.md §5).
-
-    Writes (atomically, all or nothing) model.npz + rig.yaml (SparseModel), trajectory.txt,
-    points.ply, points_at_infinity.json, report.json and PNG plots. An existing complete
-    workspace is kept unless `overwrite`. Returns `out_dir`. `config`: a `ReconstructConfig`,
-    a mapping, a YAML path or None (defaults), as every stage function takes.
-    """
+    """Stage function of `mvba reconstruct`: tracks + rig -> workspace `out_dir` (returned);
+    `config` a `ReconstructConfig`, mapping, YAML path or None. Writes (atomically, all or
+    nothing) the files of docs/formats.md §5: model.npz + rig.yaml (SparseModel), trajectory.txt,
+    points.ply, points_at_infinity.json, report.json and PNG plots; an existing complete
+    workspace is kept unless `overwrite`."""
     from mvba.evaluation.metrics import evo_of_model
     from mvba.io.atomic import atomic_dir, check_not_over_inputs, check_writable
     from mvba.tracking.store import check_tracks_match_rig, load_tracks
