@@ -12,7 +12,7 @@ from cli.common import common_options, disk_full_is_an_error, progress
 EPILOG = """\b
 Examples:
   mvba reconstruct tracks --rig sample_data/uav/rig.yaml --groundtruth \\
-      sample_data/uav/groundtruth.txt --out ws
+      sample_data/uav/groundtruth.txt --images sample_data/uav --out ws
 """
 
 
@@ -24,9 +24,12 @@ Examples:
               help="Workspace folder to write (model.npz, trajectory.txt, points.ply, ...).")
 @click.option("--groundtruth", "groundtruth", type=click.Path(dir_okay=False), default=None,
               help="TUM file (world_from_rig per frame set) to evaluate against.")
+@click.option("--images", "images", type=click.Path(), default=None,
+              help="The sequence (folder, video or bag) the tracks were made from: points.ply "
+                   "takes its colours from its images (else grey by height).")
 @common_options
 def command(tracks: str, rig_path: str, out_dir: str, groundtruth: str | None,
-            config_path: str | None, overwrite: bool, quiet: bool) -> None:
+            images: str | None, config_path: str | None, overwrite: bool, quiet: bool) -> None:
     """Reconstruct rig poses and a sparse map (points may lie at infinity) from TRACKS (a
     tracks.npz or the folder of `mvba track`): map initialisation from stereo rays, robust
     resection of every frame set, keyframes, forward intersection and incremental bundle
@@ -37,6 +40,8 @@ def command(tracks: str, rig_path: str, out_dir: str, groundtruth: str | None,
 
     check_output_path(out_dir)             # "", "." or a parent: before any work
     cfg = load_config(ReconstructConfig, config_path)
+    if images is not None:
+        cfg.images = images
     with disk_full_is_an_error(out_dir):
         path = reconstruct(cfg, tracks, rig_path, out_dir, groundtruth=groundtruth,
                            overwrite=overwrite,

@@ -56,5 +56,7 @@ point_uncertainty: true  # resection: ray sigma includes the point's uncertainty
 min_registered_fraction: 0.5  # fewer registered frame sets: fail, write nothing
 infinity_k: 3.0  # output: point at infinity if |Xh| <= k sigma(Xh)
 far_sphere_radius: null  # points.ply: far points on this sphere (m; None: auto)
+images: null  # points.ply coloured from this sequence's images (mvba run sets it)
+bag_topics: null  # ... a ROS bag's {camera: topic}
 plots: true  # write PNG plots
 seed: 0  # seed of every random choice (RANSAC)

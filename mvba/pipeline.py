@@ -100,6 +100,8 @@ def run_all(sequence_dir: str | Path | None, out_dir: str | Path,
 
     release_held_interrupt()     # a Ctrl-C since the last stage's commit
     groundtruth = sequence_dir / "groundtruth.txt"
+    rec_cfg = replace(rec_cfg, images=rec_cfg.images or str(sequence_dir),  # points.ply colours
+                      bag_topics=rec_cfg.bag_topics or track_cfg.bag_topics or None)
     workspace = reconstruct(rec_cfg, tracks_path,
                             rig_path, out_dir / "reconstruction",
                             groundtruth=groundtruth if groundtruth.is_file() else None,

@@ -120,6 +120,8 @@ class ReconstructConfig:
     min_registered_fraction: float = 0.5  # fewer registered frame sets: fail, write nothing
     infinity_k: float = 3.0               # output: point at infinity if |Xh| <= k sigma(Xh)
     far_sphere_radius: float | None = None  # points.ply: far points on this sphere (m; None: auto)
+    images: str | None = None             # points.ply coloured from this sequence's images
+    bag_topics: dict | None = None        # ... a ROS bag's {camera: topic}
     plots: bool = True                    # write PNG plots
     seed: int = 0                         # seed of every random choice (RANSAC)
 
@@ -1336,7 +1338,8 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
 
     X = model.points
     inf = result.point_at_infinity
-    ply = write_ply(model, folder / "points.ply", far_radius=cfg.far_sphere_radius)
+    ply = write_ply(model, folder / "points.ply", far_radius=cfg.far_sphere_radius,
+                    images=cfg.images, bag_topics=cfg.bag_topics)     # issue 16: colours
     out["points"] = folder / "points.ply"
     cnt = np.bincount(model.obs_point, minlength=len(X))
     pinf = []

@@ -12,8 +12,9 @@ keyframe, metres; every camera in OpenCV axes x right, y down, z forward, as mvb
 - ``world/keyframe/<k>/<camera>``: each keyframe's camera frusta, world_from_cam + a pinhole of
   the camera's fx, fy, cx, cy (fisheye cameras drawn as their pinhole core; no images, so the
   half-pixel difference of pixel conventions does not matter) (static);
-- ``world/points``: finite points, coloured by their number of BA observations (viridis, dark:
-  2, bright: most) (static);
+- ``world/points``: finite points in their images' colour (points.ply's, where `mvba
+  reconstruct` coloured it from the sequence), else by their number of BA observations
+  (viridis, dark: 2, bright: most) (static);
 - ``world/sky``: points at infinity as directions, on a sphere around the rig centroid of
   radius `sky_radius` (the radius of points.ply's far sphere) (static);
 - timeline ``frame_set``: ``world/rig`` (world_from_rig) with ``world/rig/<camera>`` frusta per
@@ -52,6 +53,7 @@ class ViewScene:
     image_sizes: np.ndarray              # (C, 2) width, height (px)
     points: np.ndarray                   # (N, 3) finite points
     point_observations: np.ndarray       # (N,) BA observations of each finite point
+    point_colours: np.ndarray | None     # (N, 3) uint8 RGB from the images (points.ply), or None
     sky_directions: np.ndarray           # (M, 3) unit directions of the points at infinity
     sky_centre: np.ndarray               # (3,) centre of the sky sphere
     sky_radius: float                    # m
@@ -110,10 +112,36 @@ def load_scene(workspace: str | Path) -> ViewScene:
         intrinsics=np.array([np.asarray(c.params, float)[:4] for c in cams]),
         image_sizes=np.array([[c.width, c.height] for c in cams]),
         points=X[fin, :3] / X[fin, 3:4], point_observations=counts[fin],
+        point_colours=image_colours(ws, report, X[fin, :3] / X[fin, 3:4], ok, inf),
         sky_directions=sky / np.linalg.norm(sky, axis=1, keepdims=True),
         sky_centre=centre, sky_radius=float(radius),
         status=frame_status(model, report), inliers=frame_inliers(model, report),
         world_frame=segs[0].get("world_frame") or "rig frame of the first keyframe")
+
+
+def image_colours(ws: Path, report: dict, points: np.ndarray, ok: np.ndarray,
+                  inf: np.ndarray) -> np.ndarray | None:
+    """(N, 3) uint8 colours of the finite `points` (N, 3) from the workspace's points.ply when
+    report.json says `mvba reconstruct` coloured it from the images, else None. points.ply
+    holds every point with finite coordinates (`ok` (P,) bool) in model order, those at
+    infinity (`inf`) on its far sphere; a file that does not match the model is not used."""
+    info = report.get("points_ply") or {}
+    if not info.get("coloured_from_images") or not (ws / "points.ply").is_file():
+        return None
+    from mvba.io.ply import read_ply
+
+    try:
+        pos, col, far = read_ply(ws / "points.ply")
+    except InputError:
+        return None
+    if col is None or far is None or len(pos) != int(ok.sum()):
+        return None
+    on = far.astype(bool) == inf[ok]
+    near = (far == 0)
+    if not on.all() or not np.allclose(pos[near], points, rtol=1e-9, atol=1e-9):
+        return None
+    col = np.asarray(col)
+    return (col[near] if col.dtype == np.uint8 else np.rint(255 * col[near])).astype(np.uint8)
 
 
 def _report(ws: Path) -> dict:
@@ -184,8 +212,9 @@ def log_scene(rec, scene: ViewScene) -> None:
                                            radii=0.3 * scene.frustum_size), static=True)
     for k, f in enumerate(kf):
         _log_rig(rec, f"world/keyframe/{k}", scene, int(f), static=True)
-    rec.log("world/points", rr.Points3D(scene.points,
-                                        colors=_colours_by_count(scene.point_observations),
+    colours = scene.point_colours if scene.point_colours is not None else \
+        _colours_by_count(scene.point_observations)
+    rec.log("world/points", rr.Points3D(scene.points, colors=colours,
                                         radii=0.1 * scene.frustum_size), static=True)
     sky = scene.sky_centre + scene.sky_radius * scene.sky_directions
     rec.log("world/sky", rr.Points3D(sky, colors=SKY_COLOUR,

@@ -545,3 +545,37 @@ def test_batched_resection_equals_one_by_one():
             np.testing.assert_allclose(res.cov, one.cov, rtol=1e-7, atol=1e-14)
             ok += 1
     assert ok == 10 and not many[5].success and "not converged" in many[7].reason
+
+
+def test_points_ply_coloured_from_the_images(workspace, tmp_path):
+    """With the sequence's images (`images`, as `mvba run` and `--images` pass them) the
+    workspace's points.ply takes the images' colours (the median of the pixels under each
+    point's keyframe observations, as the COLMAP export) and report.json says how many;
+    without them it stays grey by height (the workspace fixture)."""
+    import cv2
+
+    from mvba.io.colmap import image_point_colours
+    from mvba.io.ply import point_cloud_arrays, read_ply
+
+    seq, paths, out = workspace
+    _, grey, far0 = read_ply(out / "points.ply")
+    assert np.all(grey[far0 == 0, 0] == grey[far0 == 0, 1])
+    m = SparseModel.load(out)
+    images = tmp_path / "images"
+    rng = np.random.default_rng(2)
+    for rc in m.rig.cameras:
+        (images / rc.name).mkdir(parents=True)
+        for f in m.keyframes.tolist():         # only keyframes carry observations
+            img = rng.integers(0, 256, (rc.camera.height, rc.camera.width, 3), np.uint8)
+            cv2.imwrite(str(images / rc.name / f"{m.frame_names[f]}.png"), img)
+    ws = reconstruct(ReconstructConfig(images=str(images), plots=False), paths["tracks"],
+                     paths["rig"], tmp_path / "ws")
+    m2 = SparseModel.load(ws)
+    pos, col, far = read_ply(ws / "points.ply")
+    rgb, seen = image_point_colours(m2, images)
+    rows = point_cloud_arrays(m2)[3]
+    use = seen[rows] & (far == 0)
+    rep = json.loads((ws / "report.json").read_text())
+    assert rep["points_ply"]["coloured_from_images"] == int(use.sum()) > 100
+    np.testing.assert_array_equal(col[use], rgb[rows[use]])
+    assert np.mean(col[use, 0] != col[use, 1]) > 0.9            # not grey

@@ -135,3 +135,45 @@ def test_mvba_view_cli_saves_refuses_and_replaces_its_own(tmp_path, monkeypatch)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     r = run.invoke(cli, ["view", str(ws)])
     assert r.exit_code == 1 and "no display" in str(r.exception)
+
+
+def test_points_take_the_image_colours_of_points_ply(tmp_path):
+    """Where `mvba reconstruct` coloured points.ply from the sequence's images (report.json
+    says so), `mvba view` draws the finite points in those colours (the median of the image
+    pixels under their observations); a points.ply that does not match the model is not used
+    (observation-count colours)."""
+    import json
+
+    import cv2
+
+    from mvba.io.colmap import image_point_colours
+    from mvba.io.ply import write_ply
+    from mvba.model import SparseModel
+    from mvba.viewer import _colours_by_count, load_scene, read_recording, write_recording
+
+    ws = _workspace(tmp_path / "ws")
+    model = SparseModel.load(ws)
+    rng = np.random.default_rng(3)
+    seq = tmp_path / "seq"
+    for rc in model.rig.cameras:
+        (seq / rc.name).mkdir(parents=True)
+        for name in model.frame_names:
+            img = rng.integers(1, 256, (rc.camera.height, rc.camera.width, 3), dtype=np.uint8)
+            cv2.imwrite(str(seq / rc.name / f"{name}.png"), img)
+    info = write_ply(model, ws / "points.ply", images=seq)
+    assert info["coloured_from_images"] == 30
+    (ws / "report.json").write_text(json.dumps({"points_ply": info}))
+    scene = load_scene(ws)
+    rgb, seen = image_point_colours(model, seq)
+    assert seen[:30].all()
+    np.testing.assert_array_equal(scene.point_colours, rgb[:30])
+    rec = read_recording(write_recording(scene, save=tmp_path / "v.rrd"))
+    packed = np.array(_rows(rec, "/world/points", "Points3D:colors")[0], np.uint64)
+    want = (rgb[:30].astype(np.uint64) << np.array([24, 16, 8], np.uint64)).sum(1) + 255
+    np.testing.assert_array_equal(packed, want)                 # RGBA, alpha 255
+    # a points.ply of another model (one point fewer): not used
+    other = SparseModel.load(ws)
+    other.points = other.points[1:]
+    write_ply(other, ws / "points.ply", images=None)
+    assert load_scene(ws).point_colours is None
+    assert not np.array_equal(_colours_by_count(scene.point_observations), rgb[:30])

@@ -100,26 +100,40 @@ def write_ply(model, path: str | Path, far_radius: float | None = None,
     """Write the sparse map as PLY atomically (through `mvba.io.atomic`, so a full disk is a
     one-line `DiskFullError`); returns counts (finite, far, radius). With `images` (the
     sequence) the points off the sphere take their colour from the images
-    (`mvba.io.colmap.image_point_colours`: median over their keyframe observations)."""
+    (`mvba.io.colmap.image_point_colours`: median over their keyframe observations); images
+    that cannot be read leave the grey colours (a warning, and ``info["colours_not_from_images"]``
+    says why: colours are not worth failing the output)."""
     from mvba.io.atomic import atomic_write_bytes
 
     if far_radius is None:
         far_radius = auto_far_radius(model)
     pos, col, far, rows = point_cloud_arrays(model, far_radius, far_distance)
-    if images is not None:
-        from mvba.io.colmap import image_point_colours
-
-        rgb, seen = image_point_colours(model, images, bag_topics)
-        use = seen[rows] & (far == 0)
-        col[use] = rgb[rows[use]]
-        coloured = int(use.sum())
-    atomic_write_bytes(path, encode_ply(pos.astype(np.float64), col, far, binary=binary))
     info = {"points": int(len(pos)), "finite": int(len(pos) - far.sum()),
             "far_on_sphere": int(far.sum()), "far_radius_m": float(far_radius),
             "far_distance_m": None if far_distance is None else float(far_distance)}
     if images is not None:
-        info["coloured_from_images"] = coloured
+        info.update(_colour_from_images(model, col, far, rows, images, bag_topics))
+    atomic_write_bytes(path, encode_ply(pos.astype(np.float64), col, far, binary=binary))
     return info
+
+
+def _colour_from_images(model, col: np.ndarray, far: np.ndarray, rows: np.ndarray, images,
+                        bag_topics: dict | None) -> dict:
+    """Set `col` (N, 3) of the vertices off the sphere (rows into model.points) that the
+    sequence's images colour; returns the PLY info's colour entries."""
+    import logging
+
+    from mvba.errors import MvbaError
+    from mvba.io.colmap import image_point_colours
+
+    try:
+        rgb, seen = image_point_colours(model, images, bag_topics)
+    except MvbaError as e:
+        logging.getLogger(__name__).warning("points.ply not coloured from the images: %s", e)
+        return {"coloured_from_images": 0, "colours_not_from_images": str(e)}
+    use = seen[rows] & (far == 0)
+    col[use] = rgb[rows[use]]
+    return {"coloured_from_images": int(use.sum()), "images": str(images)}
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
