@@ -544,15 +544,20 @@ def _groundtruth_entry(s: _Solved, cfg: CompareConfig, model, seq: Path | None):
 
 
 def _write_ceres_models(s: _Solved, cfg: CompareConfig, ws: Path, stage: Path) -> list[str]:
-    """batch_ceres/: the refined SparseModel, its COLMAP model and the Ceres log."""
+    """batch_ceres/: the refined SparseModel, its COLMAP model (not for a rig with a camera
+    model COLMAP lacks: the Ceres entry says so) and the Ceres log."""
     if s.ceres_res is None or not cfg.write_models:
         return []
-    from mvba.io.colmap import write_colmap
+    from mvba.io.colmap import stand_in_cameras, write_colmap
 
     out = stage / "batch_ceres"
     out.mkdir()
     s.ceres_res.model.save(out)
-    write_colmap(s.ceres_res.model, out / "colmap")
+    if stand_in_cameras(s.ceres_res.model.rig).any():
+        s.solutions["ceres_batch"]["colmap_model"] = (
+            "not written: COLMAP has no model of the rig's DOUBLE_SPHERE camera(s)")
+    else:
+        write_colmap(s.ceres_res.model, out / "colmap")
     if (stage / "ceres.log").exists():
         (stage / "ceres.log").replace(out / "ceres.log")
     return [str(ws / "batch_ceres")]

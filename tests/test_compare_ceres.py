@@ -309,78 +309,118 @@ def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
         assert set(left) <= {"ray_beyond_camera_model"}, left
 
 
+def _quat(R):
+    w, x, y, z = Rigid3.from_matrix(np.c_[R, np.zeros(3)]).rotation_wxyz
+    return np.array([x, y, z, w])
+
+
+def _plus(block, k, eps):
+    """Tangent step k of a 7-vector [q, t] block (q' = exp(delta) q), or additive."""
+    from mvba.ba.ceres_terms import quat_matrix
+
+    b = block.copy()
+    if len(block) == 7 and k < 3:
+        d = np.zeros(3)
+        d[k] = eps
+        b[:4] = _quat(Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @ quat_matrix(block[:4]))
+    else:
+        b[k + (1 if len(block) == 7 else 0)] += eps
+    return b
+
+
+def _check_cost_fd(cost, blocks, nres):
+    """A pyceres cost's analytic Jacobians against central differences in the tangent space of
+    the quaternion blocks (what Ceres' quaternion manifold applies) and of the Euclidean ones."""
+    from mvba.ba.ceres_terms import quat_matrix
+
+    r = np.zeros(nres)
+    J = [np.zeros(nres * len(b)) for b in blocks]
+    assert cost.Evaluate(blocks, r, J)
+    for i, b in enumerate(blocks):
+        Ja = J[i].reshape(nres, len(b))
+        ntan = len(b) - 1 if len(b) == 7 else len(b)
+        for k in range(ntan):
+            rp, rm = np.zeros(nres), np.zeros(nres)
+            eps = 1e-6 * max(1.0, np.abs(b).max())
+            cost.Evaluate([_plus(b, k, eps) if j == i else bb for j, bb in enumerate(blocks)],
+                          rp, None)
+            cost.Evaluate([_plus(b, k, -eps) if j == i else bb for j, bb in enumerate(blocks)],
+                          rm, None)
+            num = (rp - rm) / (2 * eps)
+            if len(b) == 7 and k < 3:          # tangent direction: J_ambient @ dq/d delta
+                q = b[:4]
+                d = np.zeros(3)
+                d[k] = 1e-7
+                dq = (_quat(Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @
+                            quat_matrix(q)) - q) / 1e-7
+                ana = Ja[:, :4] @ dq
+            else:
+                ana = Ja[:, k + (1 if len(b) == 7 else 0)]
+            np.testing.assert_allclose(ana, num, rtol=1e-5, atol=1e-6 * np.abs(num).max()
+                                       + 1e-9)
+
+
+def _wide_ray_blocks(cam, angle_deg: float, rng):
+    """(cost, blocks) of a WideRayCost of `cam` whose point lies `angle_deg` off the axis,
+    frame and sensor poses random, the keypoint 0.3 px off the projection."""
+    from mvba.ba.ceres_terms import WideRayCost, _CameraCache
+
+    a = np.radians(angle_deg)
+    Xc = np.array([np.sin(a), 0.3 * np.sin(a), np.cos(a)]) * 4.0
+    pose_R = Rigid3.exp(rng.normal(size=6) * 0.3)
+    sens_R = Rigid3.exp(rng.normal(size=6) * 0.3)
+    Xw = (pose_R.inverse() @ sens_R.inverse()).apply(Xc[None])[0]
+    pose = np.r_[_quat(pose_R.rotation_matrix), pose_R.translation]
+    sens = np.r_[_quat(sens_R.rotation_matrix), sens_R.translation]
+    pix, _ = cam.project(Xc[None])
+    cost = WideRayCost(_CameraCache(cam), pix[0] + 0.5 + 0.3, sens)
+    return cost, [Xw.copy(), pose, sens, cam.colmap_params()]
+
+
 def test_wide_ray_and_prior_costs_against_finite_differences():
     """WideRayCost (mvba's camera model on pycolmap's blocks) and SensorPriorCost: analytic
     Jacobians against central differences in the tangent space of the quaternion blocks
     (q' = exp(delta) q, what Ceres' quaternion manifold applies) and of the Euclidean ones."""
     import pyceres  # noqa: F401
 
-    from mvba.ba.ceres_terms import (SensorPriorCost, WideRayCost, _CameraCache,
-                                     quat_matrix)
+    from mvba.ba.ceres_terms import SensorPriorCost
 
     est, _ = make_sparse_model(seed=3, num_frames=3, num_points=50)
     rng = np.random.default_rng(0)
-
-    def quat(R):
-        w, x, y, z = Rigid3.from_matrix(np.c_[R, np.zeros(3)]).rotation_wxyz
-        return np.array([x, y, z, w])
-
-    def plus(block, k, eps):     # tangent step k of a 7-vector [q, t] block, or additive
-        b = block.copy()
-        if len(block) == 7 and k < 3:
-            d = np.zeros(3)
-            d[k] = eps
-            R = Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @ quat_matrix(block[:4])
-            b[:4] = quat(R)
-        else:
-            b[k + (1 if len(block) == 7 else 0)] += eps
-        return b
-
-    def check(cost, blocks, nres):
-        r = np.zeros(nres)
-        J = [np.zeros(nres * len(b)) for b in blocks]
-        assert cost.Evaluate(blocks, r, J)
-        for i, b in enumerate(blocks):
-            Ja = J[i].reshape(nres, len(b))
-            ntan = len(b) - 1 if len(b) == 7 else len(b)
-            for k in range(ntan):
-                rp, rm = np.zeros(nres), np.zeros(nres)
-                eps = 1e-6 * max(1.0, np.abs(b).max())
-                cost.Evaluate([plus(b, k, eps) if j == i else bb for j, bb in enumerate(blocks)],
-                              rp, None)
-                cost.Evaluate([plus(b, k, -eps) if j == i else bb for j, bb in enumerate(blocks)],
-                              rm, None)
-                num = (rp - rm) / (2 * eps)
-                if len(b) == 7 and k < 3:          # tangent direction: J_ambient @ dq/d delta
-                    q = b[:4]
-                    d = np.zeros(3)
-                    d[k] = 1e-7
-                    dq = (quat(Rigid3.exp(np.r_[d, 0, 0, 0]).rotation_matrix @
-                               quat_matrix(q)) - q) / 1e-7
-                    ana = Ja[:, :4] @ dq
-                else:
-                    ana = Ja[:, k + (1 if len(b) == 7 else 0)]
-                np.testing.assert_allclose(ana, num, rtol=1e-5, atol=1e-6 * np.abs(num).max()
-                                           + 1e-9)
-
     cam = est.rig.cameras[2].camera
     for angle in (60.0, 91.0):                    # within COLMAP's reach and beyond 90 deg
-        a = np.radians(angle)
-        Xc = np.array([np.sin(a), 0.3 * np.sin(a), np.cos(a)]) * 4.0
-        pose_R = Rigid3.exp(rng.normal(size=6) * 0.3)
-        sens_R = Rigid3.exp(rng.normal(size=6) * 0.3)
-        Xw = (pose_R.inverse() @ sens_R.inverse()).apply(Xc[None])[0]
-        pose = np.r_[quat(pose_R.rotation_matrix), pose_R.translation]
-        sens = np.r_[quat(sens_R.rotation_matrix), sens_R.translation]
-        pix, _ = cam.project(Xc[None])
-        cost = WideRayCost(_CameraCache(cam), pix[0] + 0.5 + 0.3, sens)
-        check(cost, [Xw.copy(), pose, sens, cam.colmap_params()], 2)
+        _check_cost_fd(*_wide_ray_blocks(cam, angle, rng), 2)
     A = Rigid3.exp(rng.normal(size=6) * 0.2)
     calib = Rigid3.exp(rng.normal(size=6) * 0.2)
     S = Rigid3.exp(rng.normal(size=6) * 0.01) @ calib @ A.inverse()
     cost = SensorPriorCost(A.rotation_matrix, A.translation, calib.rotation_matrix,
                            calib.translation, np.array([3.0, 2.0, 1.0, 5.0, 6.0, 7.0]))
-    check(cost, [np.r_[quat(S.rotation_matrix), S.translation]], 6)
+    _check_cost_fd(cost, [np.r_[_quat(S.rotation_matrix), S.translation]], 6)
+
+
+def test_double_sphere_wide_ray_cost_against_finite_differences():
+    """A DOUBLE_SPHERE camera's observations (all of them `WideRayCost`s, the model has no
+    COLMAP counterpart): Jacobians w.r.t. point, frame, sensor and the six intrinsics against
+    central differences, from the axis to 120 deg off it; the flat projection
+    (`double_sphere_scalar`) equals the model's (`mvba.cameras.DoubleSphere`)."""
+    from mvba.ba.ceres_terms import double_sphere_scalar
+    from mvba.evaluation.synthetic_model import make_rig
+
+    cam = make_rig(model="DOUBLE_SPHERE").cameras[1].camera
+    rng = np.random.default_rng(4)
+    for angle in (5.0, 45.0, 89.0, 95.0, 120.0):
+        cost, blocks = _wide_ray_blocks(cam, angle, rng)
+        assert cost.double_sphere
+        _check_cost_fd(cost, blocks, 2)
+    rays = rng.normal(size=(300, 3))
+    rays[:, 2] = np.abs(rays[:, 2])
+    pix, ok, J_ray, J_par = cam.project_with_jacobians(rays)
+    assert ok.all()
+    for k in range(len(rays)):
+        u, Jr, Jp = double_sphere_scalar(cam.params, rays[k])
+        np.testing.assert_allclose(u, pix[k], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Jr, J_ray[k], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(Jp, J_par[k], rtol=1e-10, atol=1e-10)
 
 
 def test_bad_inputs():

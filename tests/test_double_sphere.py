@@ -81,28 +81,113 @@ def test_agrees_with_the_readers_double_sphere_formula():
     assert np.abs(cam.project(rays)[0] - ref).max() < 1e-10
 
 
-def test_double_sphere_rig_gets_a_one_line_error_at_the_colmap_handover(tmp_path):
-    """DOUBLE_SPHERE is not a COLMAP model: the COLMAP export and the Ceres batch (whose first
-    step is the hand-over; compare-batch records it as failed and goes on) say so in one line,
-    with what to do, before anything is written."""
+def _ds_model(camera: int | None = 1, **kw):
+    """make_sparse_model's estimate (and truth) with DOUBLE_SPHERE cameras: all of them
+    (`camera` None, make_rig's DS rig) or only `camera` (its WIDE_DS intrinsics, the
+    observations then not of that camera's truth: for the hand-over tests only)."""
     from dataclasses import replace
 
-    from mvba.ba.colmap_batch import run_ceres_batch
-    from mvba.errors import InputError
     from mvba.evaluation.synthetic_model import make_sparse_model
-    from mvba.io.colmap import write_colmap
     from mvba.rig import Rig
 
-    est, _ = make_sparse_model(seed=3, num_frames=4, num_points=100, keyframe_every=2)
+    if camera is None:
+        return make_sparse_model(model="DOUBLE_SPHERE", **kw)
+    est, truth = make_sparse_model(**kw)
     cams = [replace(rc, camera=camera_from_colmap("DOUBLE_SPHERE", rc.camera.width,
                                                   rc.camera.height, WIDE_DS))
-            if c == 1 else rc for c, rc in enumerate(est.rig.cameras)]
-    m = replace(est, rig=Rig(cams, est.rig.stereo_pairs))
+            if c == camera else rc for c, rc in enumerate(est.rig.cameras)]
+    return replace(est, rig=Rig(cams, est.rig.stereo_pairs)), truth
+
+
+def test_double_sphere_rig_gets_a_one_line_error_where_colmap_must_hold_it(tmp_path):
+    """DOUBLE_SPHERE is not a COLMAP model: the COLMAP export (and COLMAP's own pipeline, the
+    reference of compare-batch) say so in one line, with what to do, before anything is
+    written."""
+    from mvba.errors import InputError
+    from mvba.io.colmap import write_colmap
+
+    m, _ = _ds_model(seed=3, num_frames=4, num_points=100, keyframe_every=2)
     want = ("cam1: the DOUBLE_SPHERE camera model is not a COLMAP model, so this rig cannot be "
-            "handed to COLMAP or its Ceres batch; re-import the calibration with `mvba rig "
-            "import FILE --format F --model EUCM --out rig.yaml`")
-    for call in (lambda: write_colmap(m, tmp_path / "colmap"), lambda: run_ceres_batch(m)):
-        with pytest.raises(InputError) as e:
-            call()
-        assert str(e.value).startswith(want) and "\n" not in str(e.value)
+            "written as a COLMAP model or reconstructed by COLMAP (compare-batch's Ceres batch "
+            "takes it); for COLMAP re-import the calibration with `mvba rig import FILE "
+            "--format F --model EUCM --out rig.yaml`")
+    with pytest.raises(InputError) as e:
+        write_colmap(m, tmp_path / "colmap")
+    assert str(e.value).startswith(want) and "\n" not in str(e.value)
     assert not (tmp_path / "colmap").exists()
+
+
+def test_double_sphere_camera_in_the_ceres_batch_handover_and_cost():
+    """The batch hand-over gives a DOUBLE_SPHERE camera COLMAP's EUCM as a parameter container
+    (same six parameters); every observation of it is projected by mvba's model
+    (`obs_wide`); pycolmap's stand-in residuals are gone from the Ceres problem: Ceres' final
+    cost is numpy's cost of the returned model with mvba's double sphere, the other cameras'
+    through COLMAP's costs; the refined rig is double sphere again."""
+    from mvba.ba.colmap_batch import CeresBatchConfig, robust_cost, run_ceres_batch
+    from mvba.io.colmap import read_back, to_colmap
+
+    m, _ = _ds_model(seed=11, num_frames=6, num_points=400)
+    cfg = CeresBatchConfig(rig_prior="none")
+    ho = to_colmap(m, cfg.handover_options())
+    rec = ho.reconstruction
+    assert rec.cameras[2].model_name == "EUCM"
+    np.testing.assert_allclose(rec.cameras[2].params, m.rig.cameras[1].camera.colmap_params())
+    ds = ho.obs_used & (m.obs_camera == 1)
+    assert ds.sum() > 500 and np.all(ho.obs_wide[ds])
+    assert np.all(ho.obs_point2D_idx[ds] >= 0)              # in the tracks (stand-in blocks)
+    assert read_back(m, ho).rig.cameras[1].camera.model_name == "DOUBLE_SPHERE"
+    res = run_ceres_batch(m, cfg)
+    s = res.summary
+    cost = robust_cost(res.model, res.handover, cfg)
+    assert abs(cost - s["final_cost"]) < 1e-9 * s["final_cost"], (cost, s["final_cost"])
+    assert s["wide_observations_not_in_problem"] == 0
+    assert res.model.rig.cameras[1].camera.model_name == "DOUBLE_SPHERE"
+    moved = np.abs(res.model.rig.cameras[1].camera.params - m.rig.cameras[1].camera.params)
+    assert moved[:4].max() > 0.05                           # its intrinsics were refined
+    assert res.intrinsics_cov[1] is not None and np.all(np.diag(res.intrinsics_cov[1]) > 0)
+
+
+def _recovery(model: str) -> dict:
+    """The Ceres batch of compare-batch on make_sparse_model's rig of `model` cameras (12 key
+    frames, 2 m baselines, 0.2 px): errors against the truth in sigmas."""
+    from mvba.ba.colmap_batch import CeresBatchConfig, run_ceres_batch, scale_camera_index
+    from mvba.evaluation.metrics import ate, centres
+    from mvba.evaluation.synthetic_model import make_sparse_model
+
+    est, truth = make_sparse_model(seed=0, model=model, num_frames=12, num_points=1000,
+                                   rig_radius=1.0, pixel_sigma=0.2)
+    res = run_ceres_batch(est, CeresBatchConfig())
+    m = res.model
+    z, z0 = [], []
+    for c in range(len(m.rig)):
+        p_t = np.asarray(truth.rig.cameras[c].camera.params)
+        sig = np.sqrt(np.diag(res.intrinsics_cov[c]))
+        z.append((np.asarray(m.rig.cameras[c].camera.params) - p_t) / sig)
+        z0.append((np.asarray(est.rig.cameras[c].camera.params) - p_t)[:4] / sig[:4])
+    held = {0, scale_camera_index(est.rig)}
+    zr = [(m.rig.cameras[c].cam_from_rig @ truth.rig.cameras[c].cam_from_rig.inverse()).log()
+          / np.sqrt(np.diag(res.cam_from_rig_cov[c])) for c in range(len(m.rig)) if c not in held]
+    kf = m.keyframes
+    a = ate(centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf]),
+            centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf]), "sim3")
+    return {"z": np.concatenate(z), "z_input": np.concatenate(z0), "z_rig": np.concatenate(zr),
+            "scale": a["scale"], "ate_m": a["rmse"], "summary": res.summary,
+            "wide": sum(res.summary["handover"]["observations_wide"].values()),
+            "used": res.summary["handover"]["observations_used_total"]}
+
+
+@pytest.mark.slow
+def test_double_sphere_rig_is_recovered_by_the_ceres_batch_like_a_kb_rig():
+    """Basalt's default model through compare-batch's Ceres batch: a rig of four DOUBLE_SPHERE
+    cameras (every observation a Python cost) recovers intrinsics, cam_from_rig, scale and
+    trajectory within the windows of the same rig with OPENCV_FISHEYE (KB) cameras
+    (docs/compare_batch.md "DOUBLE_SPHERE")."""
+    kb, ds = _recovery("OPENCV_FISHEYE"), _recovery("DOUBLE_SPHERE")
+    assert ds["wide"] == ds["used"] > 10000 and kb["wide"] < kb["used"] / 2
+    for r in (kb, ds):
+        rms = float(np.sqrt(np.mean(r["z"] ** 2)))
+        assert 0.4 < rms < 1.8 and np.abs(r["z"]).max() < 4.5, r["z"]
+        assert np.abs(r["z_input"]).max() > 5 * np.abs(r["z"][:4]).max()   # really moved
+        assert np.abs(r["z_rig"]).max() < 4.5, r["z_rig"]
+        assert abs(r["scale"] - 1.0) < 1e-3
+    assert 0.5 < ds["ate_m"] / kb["ate_m"] < 2.0, (ds["ate_m"], kb["ate_m"])

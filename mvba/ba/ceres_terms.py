@@ -25,7 +25,7 @@ import numpy as np
 import pyceres
 
 __all__ = ["quaternion_left_jacobian", "quat_matrix", "WideRayCost", "IntrinsicsPriorCost",
-           "SensorPriorCost"]
+           "SensorPriorCost", "fisheye_scalar", "double_sphere_scalar"]
 
 
 def quat_matrix(q) -> np.ndarray:
@@ -109,6 +109,44 @@ def fisheye_scalar(params, X):
     return np.array(out[:2]), np.array(out[2]), np.array(out[3])
 
 
+def _double_sphere(p, x: float, y: float, z: float):
+    """DOUBLE_SPHERE in plain floats (`p`: fx fy cx cy xi alpha, mvba convention; formulas of
+    `mvba.cameras.DoubleSphere`): (u, v, d pixel / d ray rows (2 x 3), d pixel / d params rows
+    (2 x 6)), or None where the denominator is not positive (outside the model's domain)."""
+    fx, fy, cx, cy, xi, alpha = p
+    d1 = math.sqrt(x * x + y * y + z * z)
+    zs = xi * d1 + z
+    d2 = math.sqrt(x * x + y * y + zs * zs)
+    den = alpha * d2 + (1.0 - alpha) * zs
+    if not den > 0.0:
+        return None
+    inv = 1.0 / den
+    mx, my = x * inv, y * inv
+    k = xi / d1
+    dzx, dzy, dzz = k * x, k * y, k * z + 1.0                 # d zs / d ray
+    a1 = alpha / d2
+    dx = a1 * (x + zs * dzx) + (1.0 - alpha) * dzx            # d den / d ray
+    dy = a1 * (y + zs * dzy) + (1.0 - alpha) * dzy
+    dz = a1 * zs * dzz + (1.0 - alpha) * dzz
+    ux, vy = fx * inv, fy * inv
+    d_xi = alpha * zs * d1 / d2 + (1.0 - alpha) * d1          # d den / d xi
+    d_al = d2 - zs                                            # d den / d alpha
+    return (fx * mx + cx, fy * my + cy,
+            ((ux - fx * mx * inv * dx, -fx * mx * inv * dy, -fx * mx * inv * dz),
+             (-fy * my * inv * dx, vy - fy * my * inv * dy, -fy * my * inv * dz)),
+            ((mx, 0.0, 1.0, 0.0, -fx * mx * inv * d_xi, -fx * mx * inv * d_al),
+             (0.0, my, 0.0, 1.0, -fy * my * inv * d_xi, -fy * my * inv * d_al)))
+
+
+def double_sphere_scalar(params, X):
+    """`_double_sphere` as arrays: (pixel (2,), d pixel / d ray (2,3), d pixel / d params (2,6))
+    of one ray `X` (3,); None outside the domain (the tests compare it with the model)."""
+    out = _double_sphere([float(v) for v in params], *(float(v) for v in X))
+    if out is None:
+        return None
+    return np.array(out[:2]), np.array(out[2]), np.array(out[3])
+
+
 def _qmat(q):
     """Rotation matrix rows of a quaternion ``(x, y, z, w)`` (floats, normalised here)."""
     x, y, z, w = q
@@ -167,6 +205,7 @@ class WideRayCost(pyceres.CostFunction):
                                  tuple(float(v) for v in t))
         self.has_sensor = sensor is not None and self.sensor_const is None
         self.fisheye = cache.camera.model_name == "OPENCV_FISHEYE"
+        self.double_sphere = cache.camera.model_name == "DOUBLE_SPHERE"
         P = len(cache.camera.params)
         self.set_num_residuals(2)
         self.set_parameter_block_sizes([3, 7] + ([7] if self.has_sensor else []) + [P])
@@ -180,6 +219,12 @@ class WideRayCost(pyceres.CostFunction):
             out = _fisheye(p, *Xc)
             if out is not None:
                 return out
+        if self.double_sphere:                     # (no COLMAP model: every observation here)
+            p = cam_p.tolist()
+            p[2] -= 0.5
+            p[3] -= 0.5
+            out = _double_sphere(p, *Xc)
+            return out if out is not None else (math.nan, math.nan, None, None)
         pix, Jray, Jpar = self.cache.at(cam_p)._project(np.array([Xc]), True)
         return pix[0, 0], pix[0, 1], Jray[0].tolist(), Jpar[0].tolist()
 

@@ -76,8 +76,9 @@ from mvba.ba.covariance import trajectory_scale_gradient
 from mvba.ba.schur import PointSchur as _PointSchur
 from mvba.errors import ConfigError, EstimationError
 from mvba.geometry import GON_PER_RAD, Rigid3, skew
-from mvba.io.colmap import (Handover, HandoverOptions, colmap_rig_frame_offset,
-                            from_colmap_rigid, native_output_captured, read_back, to_colmap)
+from mvba.io.colmap import (Handover, HandoverOptions, colmap_model_name,
+                            colmap_rig_frame_offset, from_colmap_rigid, native_output_captured,
+                            read_back, stand_in_cameras, to_colmap)
 
 logger = logging.getLogger(__name__)
 
@@ -355,7 +356,7 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
     """Indices of the refined intrinsics, in COLMAP/mvba order (what pycolmap keeps variable)."""
     import pycolmap as pc
 
-    tmp = pc.Camera(camera_id=1, model=camera.model_name, width=int(camera.width),
+    tmp = pc.Camera(camera_id=1, model=colmap_model_name(camera), width=int(camera.width),
                     height=int(camera.height), params=np.asarray(camera.colmap_params()))
     idx = []
     if cfg.refine_focal_length:
@@ -762,6 +763,7 @@ class _CeresProblem:
         self.prior_blocks: dict = {}           # (camera, group) -> residual block
         self.caches = [_CameraCache(rc.camera) for rc in model.rig.cameras]
         self.scale_cam, self.datum = scale_cam, datum
+        self._drop_stand_in_residuals()
         self._set_far_manifolds()
         self.wide_left_out = self._add_wide_rays()
         self._hold(holds)
@@ -777,6 +779,27 @@ class _CeresProblem:
         if c == 0:
             return None
         return self.rec.rigs[1].non_ref_sensors[_sensor(self.pc, c)].params
+
+    def _drop_stand_in_residuals(self) -> None:
+        """A camera COLMAP lacks (`mvba.io.colmap.COLMAP_STAND_IN`): pycolmap's residual blocks
+        of its stand-in model go (removing the camera's block removes every residual on it;
+        the frame, sensor and point blocks they made stay), the block comes back with the
+        config's variable parameters; `_add_wide_rays` adds mvba's costs of its observations."""
+        P = self.problem
+        for c in np.flatnonzero(stand_in_cameras(self.model.rig)).tolist():
+            cam = self._camera_params(c)
+            if not P.has_parameter_block(cam):
+                continue
+            P.remove_parameter_block(cam)
+            P.add_parameter_block(cam, len(cam))
+            var = _variable_param_indices(self.cfg, self.model.rig.cameras[c].camera)
+            if var.size == 0:
+                P.set_parameter_block_constant(cam)
+            elif var.size < len(cam):
+                m = self.pyceres.SubsetManifold(len(cam),
+                                                np.setdiff1d(np.arange(len(cam)), var).tolist())
+                self.keep.append(m)
+                P.set_manifold(cam, m)
 
     def _set_far_manifolds(self) -> None:
         ho, P = self.handover, self.problem
@@ -1147,6 +1170,10 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     frames = handover.frames
     # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    if backend == "pycolmap" and stand_in_cameras(model.rig).any():
+        raise ConfigError("the pycolmap covariance backend (also the one of a one-camera rig) "
+                          "would project a DOUBLE_SPHERE camera with its COLMAP stand-in; "
+                          "use covariance_backend: numpy with a rig of two or more cameras")
     start = read_back(model, handover)    # as handed over (triangulated points finite)
     s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
     prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)

@@ -23,8 +23,8 @@ from typing import Literal
 import numpy as np
 
 from mvba.errors import ConfigError, EstimationError, InputError
-from mvba.io.colmap import (colmap_rig_frame_offset, from_colmap_rigid, native_output_captured,
-                            split_image_name, to_colmap_rigid)
+from mvba.io.colmap import (check_colmap_models, colmap_rig_frame_offset, from_colmap_rigid,
+                            native_output_captured, split_image_name, to_colmap_rigid)
 
 logger = logging.getLogger(__name__)
 
@@ -135,6 +135,7 @@ def run_reference(model, sequence_dir: str | Path, out_dir: str | Path,
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rig = model.rig
+    check_colmap_models(rig)        # COLMAP's own pipeline: no stand-in (DOUBLE_SPHERE)
     use, names = _reference_images(model, sequence_dir, cfg)
     log_path = out_dir / "colmap_reference.log"
     log_path.write_text("", encoding="utf-8")

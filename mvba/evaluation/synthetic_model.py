@@ -50,6 +50,10 @@ def make_rig(num_cameras: int = 4, model: str = "OPENCV_FISHEYE", width: int = 6
         elif model == "EUCM":
             # EUCM: r = f * tan-like; choose alpha, beta for ~185 deg within the image
             params = [f * 0.6, f * 0.6, (width - 1) / 2 + 1.5, (height - 1) / 2 - 1.0, 0.6, 1.1]
+        elif model == "DOUBLE_SPHERE":
+            # Basalt's default model; xi, alpha of a 195-degree lens, 185 deg within the image
+            params = [1.33 * f, 1.33 * f * 1.001, (width - 1) / 2 + 1.5, (height - 1) / 2 - 1.0,
+                      0.45, 0.58]
         elif model in ("PINHOLE",):
             params = [300.0, 300.0, (width - 1) / 2, (height - 1) / 2]
         else:

@@ -39,6 +39,13 @@ how (docs/compare_batch.md has the reasoning):
   ``max_ray_angle_deg`` are used but kept out of the tracks (`Handover.obs_wide`) for a solver
   that projects them with mvba's camera model; only those beyond that model's range are left
   out. ``"leave_out"`` (exports) leaves them all out, counted.
+- **Camera models COLMAP lacks** (DOUBLE_SPHERE): COLMAP files cannot hold them (a one-line
+  `InputError`). The batch BA (``wide_rays: "separate"``) hands such a camera over as a COLMAP
+  camera of a stand-in model with the same parameters in the same order (`COLMAP_STAND_IN`:
+  EUCM, fx fy cx cy + 2), a parameter container only: every observation of that camera is in
+  `Handover.obs_wide` (projected with mvba's model) and also in the tracks, so that pycolmap's
+  adjuster makes the camera's, sensor's and frames' parameter blocks; `mvba.ba.colmap_batch`
+  removes the stand-in's residual blocks from the Ceres problem before adding mvba's.
 - **Observations left out** are counted per camera and reason (`LEFT_OUT_REASONS`); every
   observation is either used or counted under exactly one reason (the first that applies).
 """
@@ -68,7 +75,8 @@ __all__ = [
     "to_colmap_rigid", "from_colmap_rigid", "rig_to_colmap", "check_colmap_models",
     "write_colmap", "read_colmap",
     "image_poses", "split_image_name", "native_output_captured", "colmap_rig_frame_offset",
-    "ExportOptions", "FAR_POINTS_SIDECAR", "finish_export",
+    "ExportOptions", "FAR_POINTS_SIDECAR", "finish_export", "COLMAP_STAND_IN",
+    "stand_in_cameras", "colmap_model_name",
 ]
 
 #: Why an observation was not handed to COLMAP, in the order the checks are applied.
@@ -141,7 +149,8 @@ class Handover:
     camera_names: list[str]
     options: HandoverOptions = field(default_factory=HandoverOptions)
     triangulated: np.ndarray | None = None  # (P,) bool: at infinity, handed over finite (free)
-    obs_wide: np.ndarray | None = None    # (O,) bool: used, beyond the COLMAP limit, not in tracks
+    obs_wide: np.ndarray | None = None    # (O,) bool: used, projected by mvba (beyond the COLMAP
+    # limit: not in tracks; of a camera COLMAP lacks: in tracks too, `COLMAP_STAND_IN`)
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # model world = rec + origin
     obs_ray_angle_deg: np.ndarray | None = None  # (O,) observed ray angle off the axis (NaN: none)
     obs_camera: np.ndarray | None = None  # (O,) camera of each observation
@@ -227,9 +236,26 @@ def _sensor(pc, camera_index: int):
     return pc.sensor_t(type=pc.SensorType.CAMERA, id=int(camera_index) + 1)
 
 
+#: COLMAP model that carries the parameters of a model COLMAP lacks in the batch BA (same count
+#: and order; its projection is never used: module docstring, "Camera models COLMAP lacks").
+COLMAP_STAND_IN = {"DOUBLE_SPHERE": "EUCM"}
+
+
+def stand_in_cameras(rig: Rig) -> np.ndarray:
+    """(C,) bool: cameras whose model COLMAP lacks and that have a `COLMAP_STAND_IN`."""
+    return np.array([rc.camera.model_name in COLMAP_STAND_IN for rc in rig.cameras], bool)
+
+
+def colmap_model_name(camera, stand_in: bool = True) -> str:
+    """COLMAP's name of the camera's model (its `COLMAP_STAND_IN` where COLMAP lacks it)."""
+    name = camera.model_name
+    return COLMAP_STAND_IN.get(name, name) if stand_in else name
+
+
 def check_colmap_models(rig: Rig) -> None:
     """`InputError` (one line) when a camera's model is not one of COLMAP's (DOUBLE_SPHERE):
-    the rig cannot be handed to COLMAP or Ceres (pycolmap's cost functions) as it is."""
+    the rig cannot be written as a COLMAP model or reconstructed by COLMAP (the Ceres batch
+    takes it through `COLMAP_STAND_IN`)."""
     pc = _pycolmap()
     known = {m for m in dir(pc.CameraModelId) if m.isupper() and m != "INVALID"}
     for rc in rig.cameras:
@@ -237,20 +263,24 @@ def check_colmap_models(rig: Rig) -> None:
         if name not in known:
             raise InputError(
                 f"{rc.name}: the {name} camera model is not a COLMAP model, so this rig cannot "
-                "be handed to COLMAP or its Ceres batch; re-import the calibration with "
-                "`mvba rig import FILE --format F --model EUCM --out rig.yaml` (COLMAP's EUCM; "
-                "it reports the conversion error in px) and reconstruct with that rig")
+                "be written as a COLMAP model or reconstructed by COLMAP (compare-batch's Ceres "
+                "batch takes it); for COLMAP re-import the calibration with `mvba rig import "
+                "FILE --format F --model EUCM --out rig.yaml` (COLMAP's EUCM; it reports the "
+                "conversion error in px) and reconstruct with that rig")
 
 
-def rig_to_colmap(rig: Rig):
+def rig_to_colmap(rig: Rig, stand_in: bool = False):
     """(cameras, pycolmap.Rig) of an mvba rig: camera ids c + 1, reference sensor camera 0;
-    `InputError` for a camera model COLMAP lacks (`check_colmap_models`)."""
+    `InputError` for a camera model COLMAP lacks (`check_colmap_models`), unless `stand_in`
+    (the batch BA): then its `COLMAP_STAND_IN` carries the parameters."""
     pc = _pycolmap()
-    check_colmap_models(rig)
+    if not stand_in:
+        check_colmap_models(rig)
     cams = []
     for c, rc in enumerate(rig.cameras):
         cam = rc.camera
-        cams.append(pc.Camera(camera_id=c + 1, model=cam.model_name, width=int(cam.width),
+        cams.append(pc.Camera(camera_id=c + 1, model=colmap_model_name(cam, stand_in),
+                              width=int(cam.width),
                               height=int(cam.height),
                               params=np.asarray(cam.colmap_params(), float)))
     prig = pc.Rig(rig_id=1)
@@ -296,7 +326,7 @@ def to_colmap(model, options: HandoverOptions | None = None,
     obs = _screen_observations(model, opt, sel, pts, Rc, tc, A, exclude)
     # ---- build the reconstruction
     rec = pc.Reconstruction()
-    cams, prig = rig_to_colmap(rig)
+    cams, prig = rig_to_colmap(rig, stand_in=opt.wide_rays == "separate")
     for cam in cams:
         rec.add_camera(cam)
     rec.add_rig(prig)
@@ -425,13 +455,16 @@ def _screen_observations(model, opt: HandoverOptions, sel: np.ndarray, pts: _Han
     _mark_duplicates_and_short_tracks(reason, of, oc, op, C, P, opt.min_track_length)
     used = reason < 0
     wide = used & ((obs_angle > limit) | (pred_angle > limit)) if separate else np.zeros(O, bool)
+    stand_in = stand_in_cameras(rig)[oc] & used if separate else np.zeros(O, bool)
+    wide |= stand_in                # a camera COLMAP lacks: every observation projected by mvba
     if separate:    # COLMAP needs >= 2 track elements: a point left with one is wide entirely
         n_track = np.bincount(op[used & ~wide], minlength=P)
         wide |= used & (n_track[op] == 1)
     left_out = {r: np.bincount(oc[reason == k], minlength=C).astype(int).tolist()
                 for k, r in enumerate(LEFT_OUT_REASONS)}
     return _ScreenedObservations(
-        reason=reason, used=used, wide=wide, in_tracks=used & ~wide, ray_angle_deg=obs_angle,
+        reason=reason, used=used, wide=wide, in_tracks=used & (~wide | stand_in),
+        ray_angle_deg=obs_angle,
         triangulated=triangulated, far=far, left_out=left_out,
         used_per_camera=np.bincount(oc[used], minlength=C).astype(int).tolist())
 
@@ -627,7 +660,7 @@ def triangulate_points_at_infinity(model, usable: np.ndarray, rays: np.ndarray,
 def _camera_from_colmap_camera(old, pcam):
     """mvba camera of the same model with pycolmap's (COLMAP-convention) parameters."""
     cam = old.camera
-    if pcam.model_name != cam.model_name:
+    if pcam.model_name not in (cam.model_name, COLMAP_STAND_IN.get(cam.model_name)):
         raise InputError(f"COLMAP camera {pcam.camera_id} has model {pcam.model_name}, "
                          f"the rig has {cam.model_name}")
     return type(cam).from_colmap_params(cam.width, cam.height, np.asarray(pcam.params, float),
