@@ -191,3 +191,33 @@ def test_double_sphere_rig_is_recovered_by_the_ceres_batch_like_a_kb_rig():
         assert np.abs(r["z_rig"]).max() < 4.5, r["z_rig"]
         assert abs(r["scale"] - 1.0) < 1e-3
     assert 0.5 < ds["ate_m"] / kb["ate_m"] < 2.0, (ds["ate_m"], kb["ate_m"])
+
+
+def test_compare_batch_stage_on_a_double_sphere_workspace(tmp_path):
+    """`compare_batch` on a workspace whose rig is all DOUBLE_SPHERE: the Ceres batch and
+    mvba's batch run, the calibrating Ceres batch lands nearer the truth than the perturbed
+    input (as for KB, tests/test_compare_stage.py); batch_ceres/ holds the refined model but no
+    COLMAP files (their absence explained)."""
+    import json
+
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.io.tum import Trajectory, write_tum
+
+    est, truth = _ds_model(None, seed=7, num_frames=8, num_points=500, rig_radius=0.6,
+                           pixel_sigma=0.3)
+    ws, seq = tmp_path / "ws", tmp_path / "seq"
+    est.save(ws)
+    seq.mkdir()
+    write_tum(seq / "groundtruth.txt", Trajectory.from_rig_from_world(
+        est.timestamps, truth.rig_from_world_R, truth.rig_from_world_t))
+    d = json.loads(compare_batch(CompareConfig(reference=False), ws, sequence_dir=seq)
+                   .read_text())
+    sol = d["solutions"]
+    assert sol["ceres_batch"]["status"] == "ok" and sol["mvba_batch"]["status"] == "ok"
+    assert "DOUBLE_SPHERE" in sol["ceres_batch"]["colmap_model"]
+    assert (ws / "batch_ceres" / "model.npz").is_file()
+    assert not (ws / "batch_ceres" / "colmap").exists()
+    gt = d["ground_truth"]
+    inc = gt["incremental"]["keyframes"]["ate_se3"]["rmse"]
+    assert 0.0002 < gt["ceres_batch"]["keyframes"]["ate_se3"]["rmse"] < inc < 0.05
+    assert 0.99 < gt["ceres_batch"]["keyframes"]["ate_sim3"]["scale"] < 1.01
