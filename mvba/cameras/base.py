@@ -275,6 +275,44 @@ class CameraModel(ABC):
             raise ValueError(f"pixel_sigma of shape {sig.shape} does not broadcast to the pixels' "
                              f"leading shape {lead}") from None
 
+    def ray_sqrt_information(self, pixels: Any, pixel_sigma: Any,
+                             basis: Any = None) -> np.ndarray:
+        """Square-root information W (..., 2, 2) of the ray unprojected from `pixels` (..., 2).
+
+        With isotropic pixel noise of std `pixel_sigma` (scalar or broadcastable to the leading
+        shape), the ray's tangent-plane covariance in the orthonormal basis B (..., 3, 2) of
+        the unit ray n is Sigma = pixel_sigma^2 (J_t^T J_t)^-1, J_t = (d_pixel / d_ray) B;
+        returned is W = J_t / pixel_sigma (W^T W = Sigma^-1; a tangent-plane ray offset dr
+        moves the pixel by ~ pixel_sigma W dr). B defaults to `mvba.geometry.null_space(n)`,
+        the basis of `mvba.estimation.residuals`; a given B must be orthonormal and orthogonal
+        to n. `ray_sigma` is sqrt(trace(Sigma) / 2) of the same Sigma. All zeros (no
+        information) where `ray_sigma` is inf: no ray in the model's domain, or singular.
+        """
+        from mvba.geometry.sphere import null_space
+
+        sig = np.asarray(pixel_sigma, dtype=np.float64)
+        if not np.all(np.isfinite(sig)) or np.any(sig <= 0.0):
+            raise ValueError(f"pixel_sigma must be positive and finite, got {pixel_sigma!r}")
+        arr = _as_float_array(pixels, 2, "pixels")
+        lead = arr.shape[:-1]
+        flat = arr.reshape(-1, 2)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            rays, has = self._unproject(flat)
+            _, J, _ = self._project(rays, True)
+        if basis is None:
+            B = null_space(np.where(has[:, None], rays, np.array([0.0, 0.0, 1.0])))
+        else:
+            B = np.broadcast_to(_as_float_array(basis, 2, "basis"), lead + (3, 2)).reshape(-1, 3, 2)
+        Jt = J @ B                                                       # (n, 2, 2)
+        det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
+        good = has & np.all(np.isfinite(Jt), axis=(1, 2)) & (det != 0.0)
+        Jt = np.where(good[:, None, None], Jt, 0.0).reshape(lead + (2, 2))
+        try:
+            return Jt / np.broadcast_to(sig, lead)[..., None, None]
+        except ValueError:
+            raise ValueError(f"pixel_sigma of shape {sig.shape} does not broadcast to the pixels' "
+                             f"leading shape {lead}") from None
+
     # ----------------------------------------------------------------- image domain
     def in_image(self, pixels: Any) -> np.ndarray:
         """True where a pixel (..., 2) lies on the image: -0.5 <= u <= W - 0.5, same for v."""

@@ -8,12 +8,16 @@ of the rig at frame set t::
     Y = R X0 + t Xh                       # rig frame (R, t = rig_from_world)
     d = R_c Y + t_c Xh                    # camera frame (R_c, t_c = cam_from_rig), a direction
     r = J(m)^T N(d) / sigma               # (2,) whitened residual
+    r = W J(m)^T N(d)                     # or: whitened by a 2x2 square-root information W
 
 with ``m`` the observed unit ray (camera frame), ``J(m) = mvba.geometry.null_space(m)`` (3, 2) the
 tangent basis of S^2 at ``m``, ``N`` the normalisation and ``sigma`` the ray's angular standard
-deviation (rad). ``|r| * sigma = sin(angle(m, d))``. The residual is blind to the antipode
-(``d = -m`` also gives ``r = 0``): callers must check ``cos_angle > 0`` (point in front along the
-ray) — see `linearize_rays` — or score with `angular_error`.
+deviation (rad). ``|r| * sigma = sin(angle(m, d))``. ``W`` (2, 2), ``W^T W = Sigma^-1``, whitens
+with the full (anisotropic) tangent-plane covariance ``Sigma`` of the ray in the basis ``J(m)``
+(`CameraModel.ray_sqrt_information`); ``sigma`` is the special case ``W = I / sigma``.
+The residual is blind to the antipode (``d = -m`` also gives ``r = 0``): callers must check
+``cos_angle > 0`` (point in front along the ray) — see `linearize_rays` — or score with
+`angular_error`.
 
 Perturbations (all first order at zero, consistent with ``Rigid3.retract`` and
 ``mvba.geometry.sphere.retract``):
@@ -25,7 +29,7 @@ Perturbations (all first order at zero, consistent with ``Rigid3.retract`` and
 - camera, left, in the camera frame: ``cam_from_rig <- exp(eta) @ cam_from_rig``  ->  ``d_cam``.
 
 Array arguments broadcast: rotations (3, 3) or (N, 3, 3), translations (3,) or (N, 3), sigma a
-scalar or (N,). Units: metres, radians.
+scalar or (N,), sqrt_information (N, 2, 2) or (2, 2). Units: metres, radians.
 """
 from __future__ import annotations
 
@@ -81,23 +85,36 @@ def angular_error(rays, directions) -> np.ndarray:
     return np.arctan2(np.linalg.norm(np.cross(m, d), axis=-1), np.sum(m * d, axis=-1))
 
 
+def _whiten(v: np.ndarray, sigma, sqrt_information) -> np.ndarray:
+    """Rows (..., 2, k) whitened: W @ v with W = `sqrt_information` (..., 2, 2), or v / sigma
+    (scalar or (...,)) when it is None (the scalar path keeps its exact arithmetic)."""
+    if sqrt_information is None:
+        return v / np.asarray(sigma, dtype=np.float64)[..., None, None]
+    W = np.asarray(sqrt_information, dtype=np.float64)
+    if W.shape[-2:] != (2, 2):
+        raise ValueError(f"sqrt_information: expected shape (N, 2, 2), got {W.shape}")
+    return W @ v
+
+
 def ray_residuals(X, rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_from_rig_t,
-                  rays, sigma=1.0) -> np.ndarray:
-    """Whitened ray residuals r (N, 2) = J(m)^T N(d) / sigma (see the module docstring).
+                  rays, sigma=1.0, *, sqrt_information=None) -> np.ndarray:
+    """Whitened ray residuals r (N, 2) = W J(m)^T N(d) (see the module docstring).
 
     X (N, 4) homogeneous world points; rays (N, 3) observed unit rays in the camera frame; sigma
-    angular std (rad), scalar or (N,). Rotations/translations broadcast ((3, 3) or (N, 3, 3)).
+    angular std (rad), scalar or (N,) (W = I / sigma); or sqrt_information W (N, 2, 2) in the
+    basis J(m), which then replaces sigma. Rotations/translations broadcast ((3, 3) or
+    (N, 3, 3)).
     """
     _, _, d = _forward(X, rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_from_rig_t)
     n = d / np.linalg.norm(d, axis=-1, keepdims=True)
     J = null_space(rays)
     r = (np.swapaxes(J, -1, -2) @ n[..., None])[..., 0]
-    return r / np.asarray(sigma, dtype=np.float64)[..., None]
+    return _whiten(r[..., None], sigma, sqrt_information)[..., 0]
 
 
 @dataclass(frozen=True)
 class RayLinearization:
-    """Residuals and Jacobians of N observations (all whitened by sigma).
+    """Residuals and Jacobians of N observations (all whitened by sigma or W).
 
     residual (N, 2); d_pose (N, 2, 6) w.r.t. the rig pose twist [omega, v]; d_point (N, 2, 3)
     w.r.t. the reduced coordinates of X on S^3 (None if not requested); d_cam (N, 2, 6) w.r.t. the
@@ -113,7 +130,7 @@ class RayLinearization:
 
 def linearize_rays(X, rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_from_rig_t,
                    rays, sigma=1.0, *, with_point: bool = True,
-                   with_cam: bool = False) -> RayLinearization:
+                   with_cam: bool = False, sqrt_information=None) -> RayLinearization:
     """Residuals (N, 2) and analytic Jacobians of the ray model at the given values.
 
     Arguments as `ray_residuals`. Perturbation conventions in the module docstring; Jacobians are
@@ -129,11 +146,16 @@ def linearize_rays(X, rig_from_world_R, rig_from_world_t, cam_from_rig_R, cam_fr
     n = d / nd
     m = np.asarray(rays, dtype=np.float64)
     Jt = np.swapaxes(null_space(m), -1, -2)                            # (N, 2, 3)
-    s = np.asarray(sigma, dtype=np.float64)[..., None]
     r = (Jt @ n[..., None])[..., 0]                                    # (N, 2), unwhitened
     # dr/dd = J^T (I - n n^T) / |d|, whitened
-    A = (Jt - r[..., :, None] * n[..., None, :]) / (nd * s)[..., None]  # (N, 2, 3)
-    r = r / s
+    if sqrt_information is None:
+        s = np.asarray(sigma, dtype=np.float64)[..., None]
+        A = (Jt - r[..., :, None] * n[..., None, :]) / (nd * s)[..., None]  # (N, 2, 3)
+        r = r / s
+    else:
+        A = _whiten((Jt - r[..., :, None] * n[..., None, :]) / nd[..., None], 1.0,
+                    sqrt_information)
+        r = _whiten(r[..., None], 1.0, sqrt_information)[..., 0]
     B = A @ Rc                                                         # dr/dY (N, 2, 3)
     # dY = omega x Y + v Xh  ->  row b: b.(omega x Y) = omega.(Y x b)
     d_omega = np.cross(Y[..., None, :], B)
