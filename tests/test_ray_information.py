@@ -207,3 +207,90 @@ def test_add_factors_takes_exactly_one_weight():
     ba.add_factors([0], [0], [0], ray, 1e-3)
     ba.add_factors([0], [0], [0], ray, sqrt_information=np.diag([1e3, 2e3])[None])
     np.testing.assert_array_equal(ba.factors.W[:2], [np.eye(2) * 1e3, np.diag([1e3, 2e3])])
+
+
+def _small_rig_problem(rng):
+    """Two fisheye cameras 0.2 m apart (scale from the rig), 5 rig poses along 2 m, 80
+    landmarks (20 at infinity), pixel noise 0.3 px: observations (kf, cam, pt, pixel)."""
+    cam = _camera("OPENCV_FISHEYE")
+    Rc = np.stack([np.eye(3), se3_exp(np.r_[0.0, math.pi, 0.0, 0.0, 0.0, 0.0])[0]])
+    tc = np.stack([np.zeros(3), Rc[1] @ -np.array([0.0, 0.0, -0.2])])
+    K = 5
+    R = np.stack([se3_exp(np.r_[rng.normal(0, 0.05, 3), 0, 0, 0])[0] for _ in range(K)])
+    c = np.stack([np.array([0.5 * k, 0.0, 0.0]) for k in range(K)])
+    t = -np.einsum("kij,kj->ki", R, c)
+    Xf = np.c_[rng.uniform(-6, 8, (60, 1)), rng.uniform(-6, 6, (60, 1)),
+               rng.choice([-1, 1], (60, 1)) * rng.uniform(2, 6, (60, 1)), np.ones((60, 1))]
+    Xi = np.c_[sphere.normalize(rng.normal(size=(20, 3))), np.zeros((20, 1))]
+    X = np.r_[Xf, Xi]
+    rows = []
+    for k in range(K):
+        for ci in range(2):
+            d = np.einsum("ij,nj->ni", Rc[ci], np.einsum("ij,nj->ni", R[k], X[:, :3])
+                          + t[k] * X[:, 3:]) + tc[ci] * X[:, 3:]
+            px, ok = cam.project(d)
+            px = px + rng.normal(0, 0.3, px.shape)
+            ok &= cam.in_image(px) & cam.unproject_with_validity(px)[1]
+            rows += [(k, ci, p, *px[p]) for p in np.flatnonzero(ok)]
+    obs = np.array(rows)
+    return cam, Rc, tc, R, t, X, obs
+
+
+def _batch(cam, Rc, tc, R, t, X, obs, weighting, rng):
+    from mvba.ba.solver import SolverOptions
+
+    kf, ci, pt = (obs[:, j].astype(int) for j in range(3))
+    px = obs[:, 3:]
+    ba = RayBundleAdjuster(Rc, tc, SolverOptions(robust_kernel="none"))
+    for k in range(len(R)):           # poses perturbed by ~1 cm / 0.5 mrad, pose 0 held
+        dR, dt = se3_exp(np.r_[rng.normal(0, 5e-4, 3), rng.normal(0, 0.01, 3)] * (k > 0))
+        ba.add_pose(dR @ R[k], dR @ t[k] + dt)
+    ba.add_points(X)
+    rays = cam.unproject(px)
+    if weighting == "W":
+        ba.add_factors(kf, ci, pt, rays, sqrt_information=cam.ray_sqrt_information(px, 0.3))
+    else:
+        ba.add_factors(kf, ci, pt, rays, cam.ray_sigma(px, 0.3))
+    ba.update()
+    st = ba.solve_batch(tolerance=1e-14)
+    return ba, st, (kf, ci, pt, rays, cam.ray_sqrt_information(px, 0.3))
+
+
+def test_solver_minimises_the_cost_whitened_by_w():
+    """The batch with sqrt_information W ends where the gradient of 0.5 sum |W J^T N(d)|^2
+    over the poses vanishes; the isotropic-sigma solution does not (a different minimum)."""
+    rng = np.random.default_rng(21)
+    prob = _small_rig_problem(rng)
+    cam, Rc, tc = prob[:3]
+    assert len(prob[-1]) > 400
+
+    def cost_grad(ba, obs_w):
+        kf, ci, pt, rays, W = obs_w
+        R, t = ba.pose_estimates()
+        X = ba.point_estimates()
+
+        def cost(R, t):
+            r = ray_residuals(X[pt], R[kf], t[kf], Rc[ci], tc[ci], rays, sqrt_information=W)
+            return 0.5 * np.sum(r ** 2)
+        g = []
+        for k in range(1, len(R)):
+            for i in range(6):
+                e = np.zeros(6)
+                e[i] = 1e-7
+                vals = []
+                for sgn in (1.0, -1.0):
+                    dR, dt = se3_exp(sgn * e)
+                    R2, t2 = R.copy(), t.copy()
+                    R2[k], t2[k] = dR @ R[k], dR @ t[k] + dt
+                    vals.append(cost(R2, t2))
+                g.append((vals[0] - vals[1]) / 2e-7)
+        return cost(R, t), np.array(g)
+
+    ba_w, st_w, obs_w = _batch(*prob, "W", np.random.default_rng(1))
+    ba_s, st_s, _ = _batch(*prob, "sigma", np.random.default_rng(1))
+    assert st_w.converged and st_s.converged
+    c_w, g_w = cost_grad(ba_w, obs_w)
+    c_s, g_s = cost_grad(ba_s, obs_w)
+    assert ba_w.cost() == pytest.approx(c_w, rel=1e-9)
+    assert c_w < c_s
+    assert np.abs(g_w).max() < 1e-3 * np.abs(g_s).max()
