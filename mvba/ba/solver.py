@@ -161,9 +161,10 @@ def _wAte(w: np.ndarray, A: np.ndarray, e: np.ndarray) -> np.ndarray:
     return w[:, None] * (A[:, 0, :] * e[:, 0:1] + A[:, 1, :] * e[:, 1:2])
 
 
-def _factor_sqrt_information(n: int, sigma, sqrt_information) -> np.ndarray:
-    """(n, 2, 2) square-root information of n new ray factors from exactly one of an angular
-    std `sigma` (scalar or (n,), rad: W = I / sigma) and `sqrt_information` ((n, 2, 2))."""
+def _factor_weights(n: int, sigma, sqrt_information) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma (n,), W (n, 2, 2)) of n new ray factors from exactly one of an angular std
+    `sigma` (scalar or (n,), rad; W = I / sigma) and `sqrt_information` ((n, 2, 2); sigma
+    NaN: "whitened by W")."""
     if (sigma is None) == (sqrt_information is None):
         raise ValueError("add_factors: give exactly one of sigma and sqrt_information")
     if sqrt_information is not None:
@@ -171,9 +172,9 @@ def _factor_sqrt_information(n: int, sigma, sqrt_information) -> np.ndarray:
         if W.shape != (n, 2, 2):
             raise ValueError(f"add_factors: sqrt_information must have shape ({n}, 2, 2), "
                              f"got {W.shape}")
-        return W
+        return np.full(n, np.nan), W
     sig = np.broadcast_to(np.asarray(sigma, float), (n,))
-    return np.eye(2) / sig[:, None, None]
+    return sig, np.eye(2) / sig[:, None, None]
 
 
 def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -241,7 +242,8 @@ class RayBundleAdjuster:
             "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False)})
         self.factors = _Grow({
             "kf": ((), np.int64, 0), "cam": ((), np.int64, 0), "pt": ((), np.int64, 0),
-            "ray": ((3,), float, 0.0), "W": ((2, 2), float, 0.0), "active": ((), bool, False),
+            "ray": ((3,), float, 0.0), "sigma": ((), float, 1.0), "W": ((2, 2), float, 0.0),
+            "active": ((), bool, False),
             "w": ((), float, 0.0), "e": ((2,), float, 0.0), "Ap": ((2, 6), float, 0.0),
             "Al": ((2, 3), float, 0.0), "B": ((6, 3), float, 0.0),
             "in_schur": ((), bool, False), "linearized": ((), bool, False),
@@ -342,7 +344,7 @@ class RayBundleAdjuster:
         two. They are linearised at the next `update`. Returns their indices."""
         kf = np.asarray(kf, np.int64).reshape(-1)
         n = len(kf)
-        W = _factor_sqrt_information(n, sigma, sqrt_information)
+        sig, W = _factor_weights(n, sigma, sqrt_information)
         s = self.factors.append(n)
         f = self.factors
         f.kf[s] = kf
@@ -350,6 +352,7 @@ class RayBundleAdjuster:
         f.pt[s] = np.asarray(pt, np.int64).reshape(n)
         rays = np.asarray(rays, float).reshape(n, 3)
         f.ray[s] = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        f.sigma[s] = sig
         f.W[s] = W
         f.active[s] = True
         f.linearized[s] = False
@@ -443,7 +446,7 @@ class RayBundleAdjuster:
         R = p.R[kf]
         t = p.t[kf] + (R @ q.A[f.pt[idx]][:, :, None])[:, :, 0]     # rig_from_anchor
         lin = linearize_rays(q.X[f.pt[idx]], R, t, self.cam_R[f.cam[idx]],
-                             self.cam_t[f.cam[idx]], f.ray[idx], sqrt_information=f.W[idx])
+                             self.cam_t[f.cam[idx]], f.ray[idx], **self._weights(idx))
         s = np.linalg.norm(lin.residual, axis=1)
         # hard rejection only from a factor's second linearisation on: at its first one the
         # point may be weakly determined and the new ray is what corrects it (robust weight only)
@@ -463,6 +466,14 @@ class RayBundleAdjuster:
         f.looks[idx] += 1
         keep = self._looks1[~np.isin(self._looks1, idx)] if len(self._looks1) else self._looks1
         self._looks1 = np.union1d(keep, idx[f.looks[idx] == 1])
+
+    def _weights(self, idx: np.ndarray) -> dict:
+        """Whitening of factors `idx` for `linearize_rays` / `ray_residuals`: their scalar
+        sigma when all have one (the exact arithmetic of the scalar path), else W."""
+        f = self.factors
+        if np.any(np.isnan(f.sigma[idx])):
+            return {"sqrt_information": f.W[idx]}
+        return {"sigma": f.sigma[idx]}
 
     def _pose_sums(self, idx: np.ndarray, sign: float) -> None:
         f, p = self.factors, self.poses
@@ -878,7 +889,7 @@ class RayBundleAdjuster:
         Rk = R[f.kf[i]]
         tk = t[f.kf[i]] + (Rk @ self.points.A[f.pt[i]][:, :, None])[:, :, 0]
         r = ray_residuals(X[f.pt[i]], Rk, tk, self.cam_R[f.cam[i]],
-                          self.cam_t[f.cam[i]], f.ray[i], sqrt_information=f.W[i])
+                          self.cam_t[f.cam[i]], f.ray[i], **self._weights(i))
         cost = float(np.sum(robust_rho(np.linalg.norm(r, axis=1), self.opt.robust_kernel,
                                        self.opt.robust_k)))
         sp_terms = self._scale_prior_terms(R, t)
