@@ -275,6 +275,11 @@ def _keyframe_ate(R, t, Rt, tt) -> dict:
     return dict(rmse_m=a["rmse"], percent=100 * a["rmse"] / path)
 
 
+# per-update work counts of `UpdateStats`, printed per third (what grows with the map)
+_COUNTS = ("backsubstituted_points", "relinearized_poses", "relinearized_points",
+           "relinearized_factors", "affected_points", "affected_poses", "refactored_rows")
+
+
 def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
     """CPU seconds of each update (this process only: less sensitive to the load of a shared
     machine than wall time) and the phase split of the last third (median per phase, s)."""
@@ -283,7 +288,12 @@ def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
     parts = [cpu[:third], cpu[third:2 * third], cpu[2 * third:]]
     last = history[-(n - 2 * third):]
     names = sorted({k for h in last for k in h.times})
+    thirds = [history[:third], history[third:2 * third], history[2 * third:n]]
+    counts = {c: [[float(np.median([getattr(h, c) for h in t])), float(max(getattr(h, c)
+                                                                            for h in t))]
+                  for t in thirds] for c in _COUNTS}
     return dict(update_cpu_s=cpu.tolist(), cpu_median_s=float(np.median(cpu)),
+                counts_thirds_median_max=counts,
                 cpu_max_s=float(cpu.max()),
                 cpu_thirds_median_s=[float(np.median(p)) for p in parts],
                 cpu_thirds_max_s=[float(p.max()) for p in parts],
@@ -316,6 +326,9 @@ def print_solver_case(c: dict) -> None:
     print("  CPU time per update (this process) per third: median "
           + " / ".join(f"{ms(v):.1f}" for v in c["cpu_thirds_median_s"]) + " ms, max "
           + " / ".join(f"{ms(v):.0f}" for v in c["cpu_thirds_max_s"]) + " ms")
+    for name, v in c["counts_thirds_median_max"].items():
+        print(f"  {name} per third: median " + " / ".join(f"{m:.0f}" for m, _ in v)
+              + ", max " + " / ".join(f"{x:.0f}" for _, x in v))
     print("  phases, last third (median ms): " + ", ".join(
         f"{k} {ms(v):.1f}" for k, v in c["phases_last_third_median_s"].items()))
     rows = [("update median", f"{ms(c['update_median_s']):.1f} ms",

@@ -659,3 +659,84 @@ def test_covariances_with_only_the_gauge_pose():
         rows = act[f.pt[act] == i]
         H = sum(f.w[j] * f.Al[j].T @ f.Al[j] for j in rows)
         np.testing.assert_allclose(point_cov[i], np.linalg.inv(H), rtol=1e-6)
+
+
+def _common_motion(ba, omega, v):
+    """Deltas (dp (K, 6), dl (P, 3)) that move every pose and point by one rigid world motion
+    G = exp([omega, v]): rig_from_world T_k -> T_k G^-1, points X -> G X."""
+    from mvba.geometry import se3_log
+
+    GR, Gt = se3_exp(np.r_[omega, v])
+    p, q = ba.poses, ba.points
+    K, P = p.n, q.n
+    R, t = p.R[:K], p.t[:K]
+    # exp(dp_k) = T_k G^-1 T_k^-1
+    GiR, Git = GR.T, -GR.T @ Gt
+    MR = R @ GiR @ np.swapaxes(R, 1, 2)
+    Mt = (R @ Git) + t - (MR @ t[:, :, None])[:, :, 0]
+    dp = se3_log(MR, Mt)
+    X, A = q.X[:P], q.A[:P]
+    Xw0 = X[:, :3] + A * X[:, 3:]
+    Xl_new = np.concatenate([Xw0 @ GR.T + X[:, 3:] * (Gt - A), X[:, 3:]], axis=1)
+    dl = (np.swapaxes(null_space(X), 1, 2) @ Xl_new[:, :, None])[:, :, 0] \
+        / np.sum(X * Xl_new, axis=1)[:, None]
+    return dp, dl
+
+
+def test_common_motion_keeps_the_linearisation_and_the_relative_test_skips_it():
+    """A rigid motion of all poses and points together (what a segment far from the gauge
+    does when the chain flexes) leaves every ray residual unchanged, and the cached linear
+    model predicts so (residual change ~0 to second order): the "relative" re-linearisation
+    test re-linearises nothing, while the absolute (iSAM2) test re-linearises every pose."""
+    from mvba.ba.solver import _quadratic_norm
+
+    pb = _banded_problem(n_poses=20, n_points=400, seed=8)
+    ba, _ = _incremental(pb, SolverOptions(relin_test="relative"))
+    ba.solve_batch()                                   # delta 0, all linearised at theta
+    cost0 = ba.cost()
+    dp, dl = _common_motion(ba, np.array([1e-3, -0.7e-3, 1.4e-3]),
+                            np.array([0.014, -0.007, 0.01]))
+    p, q, f = ba.poses, ba.points, ba.factors
+    K, P = p.n, q.n
+    p.dp[:K], q.dl[:P] = dp, dl
+    # the nonlinear problem does not see the motion (the factors see poses relative to points)
+    assert abs(ba.cost() - cost0) < 1e-7 * cost0
+    free = np.flatnonzero(~p.fixed[:K])
+    ap = _quadratic_norm(dp, p.H[:K], p.nf[:K])[free]
+    al = _quadratic_norm(dl, q.H[:P], q.nf[:P])[q.active[:P]]
+    lim = ba.opt.relin_absolute_limit
+    thr = ba.opt.relin_threshold
+    assert ap.min() > thr and ap.max() < lim, (ap.min(), ap.max())   # over the threshold
+    assert np.median(al) > 2 * thr and al.max() < lim, (np.median(al), al.max())
+    # the linear model at theta predicts the (unchanged) residuals to << the threshold
+    rel_p = ba._relative_shift(ba._by_pose.of(free), f.kf, free)
+    pts = np.flatnonzero(q.active[:P])
+    rel_l = ba._relative_shift(ba._by_point.of(pts), f.pt, pts)
+    assert rel_p.max() < 0.02 and rel_l.max() < 0.02, (rel_p.max(), rel_l.max())
+    absolute = ba.copy()
+    absolute.opt = SolverOptions(relin_test="absolute")
+    for s in (ba, absolute):
+        s._dl_changed = [np.arange(P)]
+    rp, rl = ba._relin_variables()
+    assert len(rp) == 0 and len(rl) == 0
+    rp, rl = absolute._relin_variables()
+    assert len(rp) == len(free) and len(rl) > 0.5 * len(pts)
+
+
+def test_relative_relinearisation_close_to_batch():
+    """The incremental solution with the relative re-linearisation test equals the batch
+    within the same windows as the absolute (iSAM2) test, with no more re-linearisation."""
+    pb = _banded_problem(n_poses=36, seed=9)
+    out = {}
+    for mode in ("absolute", "relative"):
+        ba, _ = _incremental(pb, SolverOptions(relin_test=mode))
+        b = ba.copy()
+        assert b.solve_batch().converged
+        Ri, ti = ba.pose_estimates()
+        Rb, tb = b.pose_estimates()
+        dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
+        dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1)
+                                 / 2, -1, 1))
+        assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, (mode, dpos.max())
+        out[mode] = sum(s.relinearized_variables for s in ba.history)
+    assert out["relative"] <= out["absolute"], out

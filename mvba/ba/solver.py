@@ -94,6 +94,12 @@ class SolverOptions:
     # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off
     # (off by default: no gain measured on the 300-keyframe revisiting loop)
     pcg_tolerance: float = 0.0
+    # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
+    # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
+    # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
+    # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
+    relin_test: Literal["absolute", "relative"] = "absolute"
+    relin_absolute_limit: float = 4.0
 
 
 @dataclass
@@ -218,7 +224,9 @@ class RayBundleAdjuster:
         self.poses = _Grow({
             "R": ((3, 3), float, 0.0), "t": ((3,), float, 0.0), "dp": ((6,), float, 0.0),
             "dp_ref": ((6,), float, 0.0), "H": ((6, 6), float, 0.0), "g": ((6,), float, 0.0),
-            "nf": ((), np.int64, 0), "fixed": ((), bool, False)})
+            "nf": ((), np.int64, 0), "fixed": ((), bool, False),
+            # relative re-linearisation test: passed at delta dp_rel (`_relin_variables`)
+            "dp_rel": ((6,), float, 0.0), "rel_ok": ((), bool, False)})
         self.points = _Grow({
             "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0),
             "H": ((3, 3), float, 0.0),
@@ -735,6 +743,67 @@ class RayBundleAdjuster:
         self.history.append(st)
         return st
 
+    def _relin_variables(self) -> tuple[np.ndarray, np.ndarray]:
+        """(poses, points) to re-linearise: delta over `relin_threshold` (sigma, RMS over the
+        variable's rays; points: only those whose delta or H_ll changed since the last check),
+        filtered by the relative test when `relin_test` is "relative"."""
+        p, q = self.poses, self.points
+        K = p.n
+        thr = self.opt.relin_threshold
+        ap = _quadratic_norm(p.dp[:K], p.H[:K], p.nf[:K])
+        rp_ids = np.flatnonzero((~p.fixed[:K]) & (ap > thr))
+        cand = np.unique(np.concatenate(self._dl_changed)) if self._dl_changed else \
+            np.zeros(0, np.int64)
+        self._dl_changed = []
+        cand = cand[q.active[cand]]
+        al = _quadratic_norm(q.dl[cand], q.H[cand], q.nf[cand])
+        rl = cand[al > thr]
+        al = al[al > thr]
+        if self.opt.relin_test == "relative":
+            # variables with new factors are re-linearised as before: a new factor is
+            # linearised at theta (its robust weight decided on that residual), which must
+            # then be close to the estimate the new point was initialised from
+            new = np.concatenate(self._unlinearized) if self._unlinearized else \
+                np.zeros(0, np.int64)
+            f = self.factors
+            lim = self.opt.relin_absolute_limit
+            force = np.isin(rp_ids, f.kf[new]) | (ap[rp_ids] > lim)
+            rp_ids = np.union1d(rp_ids[force],
+                                self._relative_poses(rp_ids[~force], thr))
+            force = np.isin(rl, f.pt[new]) | (al > lim)
+            rel = self._relative_shift(self._by_point.of(rl[~force]), f.pt, rl[~force])
+            rl = np.union1d(rl[force], rl[~force][rel > thr])
+        return rp_ids, rl
+
+    def _relative_poses(self, ids: np.ndarray, thr: float) -> np.ndarray:
+        """The poses `ids` (delta over the threshold) that fail the relative test.
+        A pose that passed it keeps passing until its delta moves by more than
+        `wildfire_threshold` (then its points were back-substituted and it is tested again)."""
+        p = self.poses
+        moved = _quadratic_norm(p.dp[ids] - p.dp_rel[ids], p.H[ids], p.nf[ids])
+        test = ids[~p.rel_ok[ids] | (moved > self.opt.wildfire_threshold)]
+        rel = self._relative_shift(self._by_pose.of(test), self.factors.kf, test)
+        bad = test[rel > thr]
+        ok = test[rel <= thr]
+        p.rel_ok[ok] = True
+        p.dp_rel[ok] = p.dp[ok]
+        return bad
+
+    def _relative_shift(self, fid: np.ndarray, key: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """Per variable `ids` (sorted; `key` the factors' pose or point index): the RMS over its
+        factors `fid` (active ones in the pose sums) of the linear model's residual change
+        |Ap dp + Al dl| (sigma) — the rays' shift relative to the points they see."""
+        f, p, q = self.factors, self.poses, self.points
+        fid = fid[f.in_pose[fid]]
+        if len(ids) == 0:
+            return np.zeros(0)
+        d = (f.Ap[fid] @ p.dp[f.kf[fid]][:, :, None] + f.Al[fid] @ q.dl[f.pt[fid]][:, :, None])
+        e2 = f.w[fid] * np.einsum("nij,nij->n", d, d)
+        loc = np.searchsorted(ids, key[fid])
+        s = np.bincount(loc, weights=e2, minlength=len(ids))
+        n = np.bincount(loc, minlength=len(ids))
+        return np.sqrt(s / np.maximum(n, 1))
+
     def _needs_relin(self) -> np.ndarray:
         p = self.poses
         return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
@@ -746,20 +815,14 @@ class RayBundleAdjuster:
         t0 = time.perf_counter()
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
-        rp = (~p.fixed[:K]) & (_quadratic_norm(p.dp[:K], p.H[:K], p.nf[:K])
-                               > self.opt.relin_threshold)
-        cand = np.unique(np.concatenate(self._dl_changed)) if self._dl_changed else \
-            np.zeros(0, np.int64)
-        self._dl_changed = []
-        cand = cand[q.active[cand]]
-        rl = cand[_quadratic_norm(q.dl[cand], q.H[cand], q.nf[cand]) > self.opt.relin_threshold]
-        rp_ids = np.flatnonzero(rp)
+        rp_ids, rl = self._relin_variables()
         if len(rp_ids):
             dR, dt = se3_exp(p.dp[rp_ids])
             p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
             p.t[rp_ids] = (dR @ p.t[rp_ids][:, :, None])[:, :, 0] + dt
             p.dp[rp_ids] = 0.0
             p.dp_ref[rp_ids] = 0.0
+            p.rel_ok[rp_ids] = False
         if len(rl):
             X = q.X[rl]
             X = X + (null_space(X) @ q.dl[rl][:, :, None])[:, :, 0]
@@ -818,6 +881,7 @@ class RayBundleAdjuster:
         p.R[:p.n], p.t[:p.n] = R, t
         p.dp[:p.n] = 0.0
         p.dp_ref[:p.n] = 0.0
+        p.rel_ok[:p.n] = False
         q.X[:q.n] = self.point_estimates(local=True)
         q.dl[:q.n] = 0.0
 
