@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvba.estimation.robust import msac_cost, ransac_iterations, robust_weight
-from mvba.geometry.rotation import skew, so3_exp
+from mvba.geometry.epipolar import decompose_essential, essential_from_pose
+from mvba.geometry.rotation import so3_exp
 from mvba.geometry.sphere import null_space
 
 __all__ = ["RelativePoseResult", "relative_pose", "sampson_errors", "sampson_jacobian",
@@ -56,24 +57,6 @@ class RelativePoseResult:
     @property
     def n_inliers(self) -> int:
         return int(np.count_nonzero(self.inliers))
-
-
-def essential_from_pose(R, t) -> np.ndarray:
-    """E = [t]x R (..., 3, 3)."""
-    return skew(np.asarray(t, dtype=np.float64)) @ np.asarray(R, dtype=np.float64)
-
-
-def decompose_essential(E):
-    """The four (R, t) of essential matrices E (K, 3, 3) -> R (K, 4, 3, 3), t (K, 4, 3), |t| = 1."""
-    U, _, Vt = np.linalg.svd(E)
-    U = U * np.sign(np.linalg.det(U))[:, None, None]
-    Vt = Vt * np.sign(np.linalg.det(Vt))[:, None, None]
-    W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    R1, R2 = U @ W @ Vt, U @ W.T @ Vt
-    u3 = U[:, :, 2]
-    R = np.stack([R1, R1, R2, R2], axis=1)
-    t = np.stack([u3, -u3, u3, -u3], axis=1)
-    return R, t
 
 
 def sampson_errors(R, t, f1, f2) -> tuple[np.ndarray, np.ndarray]:

@@ -203,7 +203,7 @@ def depths_two_view(R: np.ndarray, t: np.ndarray, f1: np.ndarray, f2: np.ndarray
 
 def pose_from_essential(E: np.ndarray, f1: np.ndarray, f2: np.ndarray):
     """(R, t) with |t| = 1 of the four decompositions of E that puts most points in front."""
-    from mvba.estimation.relative_pose import decompose_essential
+    from mvba.geometry.epipolar import decompose_essential
 
     Rs, ts = decompose_essential(E[None])
     best, best_n = None, -1
