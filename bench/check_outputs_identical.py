@@ -17,7 +17,8 @@ varies from one run to the next is normalised, never a whole output file skipped
   that name a time, a duration or a rate (`timing`, `*_s`, `seconds`, `mtime`, `*per_second`,
   ...) are replaced by "<time>"; fingerprints (`*fingerprint*`, `config_sha256`: hashes of
   configs that name the run's folders and of inputs' mtimes) by "<fingerprint>"; the run's
-  folders by "<out>" / "<src>"; then hashed canonically. In the `.mvba-output.json` markers
+  folders by "<out>" / "<src>"; then hashed compactly with the keys in their order (a
+  refactoring that reorders report.json's keys is a difference). In the `.mvba-output.json` markers
   the recorded size and sha256 of each output are left out (every output is hashed itself,
   and those of report.json and the timing plot carry times).
 - .npz: numpy stamps each member with the wall clock; the hash is over the members' names,
@@ -73,7 +74,7 @@ def _npz_digest(path: Path, subst) -> str:
         for name in sorted(z.namelist()):
             arr = np.load(io.BytesIO(z.read(name)), allow_pickle=False)
             if name.endswith("_json.npy") and arr.ndim == 0:
-                text = json.dumps(_normalise_json(json.loads(str(arr)), subst), sort_keys=True)
+                text = json.dumps(_normalise_json(json.loads(str(arr)), subst))
                 arr = np.array(text)
             h.update(f"{name}|{arr.dtype.str}|{arr.shape}|".encode())
             h.update(np.ascontiguousarray(arr).tobytes())
@@ -94,7 +95,7 @@ def file_digest(path: Path, subst) -> str:
         doc = _normalise_json(json.loads(data), subst)
         if path.name == ".mvba-output.json" and isinstance(doc.get("outputs"), dict):
             doc["outputs"] = sorted(doc["outputs"])       # the names only
-        data = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
+        data = json.dumps(doc, separators=(",", ":")).encode()       # key order counts
     elif suffix in TEXT_SUFFIXES:
         data = subst(data.decode("utf-8", errors="surrogateescape")).encode(
             "utf-8", errors="surrogateescape")
