@@ -70,8 +70,8 @@ def test_trajectory_accuracy_window(clean):
     assert ev["keyframe_ate_rmse_m"] < 0.012
     assert 1e-4 < ev["rotation_rmse_gon"] < 0.1
     # the metric scale (from the rig's baselines) against the truth: the Sim(3) scale of the
-    # rig centres onto the true ones; seeds 5 / 1 / 2 / 3 / 4: +0.24 / -0.24 / -0.63 / -1.32 /
-    # +0.34 % on this 8.7 m path (20 cm stereo baselines)
+    # rig centres onto the true ones; seeds 5 / 1 / 2 / 3 / 4 / 6 / 7 / 8: +0.24 / -0.24 /
+    # -0.63 / -1.32 / +0.34 / +1.35 / +0.68 / +0.72 % on this 8.7 m path (20 cm baselines)
     assert 5e-4 <= abs(_sim3_scale(res.model, seq) - 1.0) <= 0.02
 
 
