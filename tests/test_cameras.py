@@ -207,24 +207,41 @@ def test_near_axis_projection_is_continuous():
             assert abs(angle_between(ray, off_axis(1e-8, phi))) <= 1e-15
 
 
-def test_small_angle_series_agree_with_direct_formulas():
-    """The Taylor branches used near the axis join the closed forms without a step."""
-    from mvba.cameras import _util
-    t = np.linspace(0.01, 0.2, 400)
-    s, c = np.sin(t), np.cos(t)
-    direct_A = (s * c - t) / s**3
-    thr = _util.SERIES_THRESHOLD
-    below = t < thr
-    assert below.any() and (~below).any()
-    np.testing.assert_allclose(_util.cos_minus_theta_over_sin_div_sin2(t, s, c), direct_A,
-                               rtol=1e-10)
-    np.testing.assert_allclose(_util.theta_over_sin(t, s), t / s, rtol=1e-14)
-    np.testing.assert_allclose(_util.sin_over_theta(t), s / t, rtol=1e-14)
-    # the series are what is used below the threshold, and give the limits at 0
-    assert _util.cos_minus_theta_over_sin_div_sin2(np.zeros(1), np.zeros(1), np.ones(1))[0] \
-        == -2.0 / 3.0
-    assert _util.theta_over_sin(np.zeros(1), np.zeros(1))[0] == 1.0
-    assert _util.sin_over_theta(np.zeros(1))[0] == 1.0
+def test_fisheye_near_axis_equals_a_plain_model_by_complex_step():
+    """OPENCV_FISHEYE from 1e-6 to 0.2 rad, across the small-angle series of the pixel
+    (theta / sin theta), the ray Jacobian ((sin cos - theta) / sin^3) and unproject
+    (sin theta / theta): pixels equal a plain arctan implementation to 1e-13, the ray
+    Jacobian its complex-step derivative to 1e-12 (both branches, no step between them), and
+    unproject inverts project to 1e-14 rad; at the axis the series give the limits."""
+    cam = make("OPENCV_FISHEYE")
+    fx, fy, cx, cy, *k = cam.params
+
+    def plain(ray):                 # complex-safe: numpy's arctan and sqrt take complex input
+        x, y, z = ray
+        r = np.sqrt(x * x + y * y)
+        th = np.arctan(r / z)
+        t2 = th * th
+        td = th * (1 + k[0] * t2 + k[1] * t2 ** 2 + k[2] * t2 ** 3 + k[3] * t2 ** 4)
+        return np.array([fx * td * x / r + cx, fy * td * y / r + cy])
+
+    worst = 0.0
+    for theta in np.r_[1e-6, 1e-3, np.linspace(0.01, 0.2, 77)]:
+        for phi in (0.4, -2.0):
+            ray = 1.7 * off_axis(theta, phi)
+            px, valid, d_ray, _ = cam.project_with_jacobians(ray)
+            assert valid
+            ref = plain(ray)
+            np.testing.assert_allclose(px - [cx, cy], ref - [cx, cy], rtol=1e-13)
+            cs = np.stack([plain(ray + 1e-30j * e).imag / 1e-30 for e in np.eye(3)], axis=1)
+            err = np.abs(d_ray - cs).max() / np.abs(cs).max()
+            worst = max(worst, err)
+            assert err <= 1e-12, (theta, err)
+            assert angle_between(cam.unproject(px), ray / 1.7) <= 1e-14
+    print(f"worst relative ray-Jacobian error vs complex step {worst:.1e}")
+    _, _, J, _ = cam.project_with_jacobians([0.0, 0.0, 1.0])      # the series' limits at 0
+    np.testing.assert_array_equal(cam.project([0.0, 0.0, 1.0])[0], [cx, cy])
+    np.testing.assert_allclose(J, [[fx, 0, 0], [0, fy, 0]], rtol=1e-15, atol=1e-13)
+    np.testing.assert_allclose(cam.unproject([cx, cy]), [0.0, 0.0, 1.0], atol=0)
 
 
 # ----------------------------------------------------------------------------- references
