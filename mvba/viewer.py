@@ -193,9 +193,10 @@ def _colours_by_count(counts: np.ndarray) -> np.ndarray:
 
 
 def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    """Quaternions x, y, z, w (rerun's order) of rotations (..., 3, 3)."""
+    from mvba.geometry import matrix_to_quat
 
-    return Rotation.from_matrix(R).as_quat()           # scipy: x, y, z, w
+    return matrix_to_quat(R)[..., [1, 2, 3, 0]]
 
 
 def log_scene(rec, scene: ViewScene) -> None:

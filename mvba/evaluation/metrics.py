@@ -25,11 +25,10 @@ def centres(R_rw: np.ndarray, t_rw: np.ndarray) -> np.ndarray:
 
 
 def rotation_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (K, 3) of rotation matrices (K, 3, 3), robust near 0 and pi."""
-    from scipy.spatial.transform import Rotation
+    """Rotation vectors (K, 3) of rotation matrices (K, 3, 3) (`mvba.geometry.so3_log`)."""
+    from mvba.geometry import so3_log
 
-    R = np.asarray(R, float).reshape(-1, 3, 3)
-    return Rotation.from_matrix(R).as_rotvec()
+    return so3_log(np.asarray(R, float).reshape(-1, 3, 3))
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
@@ -151,12 +150,12 @@ def evo_trajectory(timestamps: np.ndarray, R_rw: np.ndarray, t_rw: np.ndarray):
     """An `evo.core.trajectory.PoseTrajectory3D` of world_from_rig poses (what trajectory.txt
     holds) from rig_from_world rotations (K, 3, 3), translations (K, 3) and times (K,) s."""
     from evo.core.trajectory import PoseTrajectory3D
-    from scipy.spatial.transform import Rotation
+
+    from mvba.geometry import matrix_to_quat
 
     R_wr = np.swapaxes(np.asarray(R_rw, float), 1, 2)
-    xyzw = Rotation.from_matrix(R_wr).as_quat()
     return PoseTrajectory3D(positions_xyz=centres(R_rw, t_rw),
-                            orientations_quat_wxyz=xyzw[:, [3, 0, 1, 2]],
+                            orientations_quat_wxyz=matrix_to_quat(R_wr),
                             timestamps=np.asarray(timestamps, float))
 
 
