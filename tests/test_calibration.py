@@ -770,7 +770,7 @@ def test_charuco_edge_model_at_the_border_of_the_grid(angle_deg):
     curve by 0.09 / 0.25 / 0.34 px within the band (0.3 x spacing) at 30 / 70 / 85 deg and
     pulled those corners inwards (docs/calibration.md). Measured max error with the second
     neighbour: <= 0.0003 px two-sided, <= 0.0007 px one-sided."""
-    from mvba.calibration.detect import _edge_frame
+    from mvba.calibration.detect import edge_frame
     from mvba.cameras import camera_from_colmap
 
     cam = camera_from_colmap("OPENCV_FISHEYE", 752, 480,
@@ -785,7 +785,7 @@ def test_charuco_edge_model_at_the_border_of_the_grid(angle_deg):
     none = np.array([len(pix)])
 
     def model_error(*nbs):
-        u, n, s, b, c = _edge_frame(q, pn, *nbs)
+        u, n, s, b, c = edge_frame(q, pn, *nbs)
         t, h = (dense - q[0]) @ u[0], (dense - q[0]) @ n[0]
         band = np.abs(t) <= 0.3 * s[0]
         return np.abs(b[0] * t[band] + c[0] * t[band] ** 2 - h[band]).max()
@@ -797,7 +797,7 @@ def test_charuco_edge_model_at_the_border_of_the_grid(angle_deg):
     # the mirror case: the neighbours on the -u side only
     u0 = pix[2] - pix[0]
     mirror = np.vstack([pix[::-1], np.full((1, 2), np.nan)])              # tau = 2, 1, 0, -1
-    u, n, s, b, c = _edge_frame(q, mirror, none, np.array([1]), none, np.array([0]))
+    u, n, s, b, c = edge_frame(q, mirror, none, np.array([1]), none, np.array([0]))
     assert np.dot(u[0], u0) < 0                                            # u from the chord
     t, h = (dense - q[0]) @ u[0], (dense - q[0]) @ n[0]
     band = np.abs(t) <= 0.3 * s[0]

@@ -11,7 +11,7 @@ import pytest
 from mvba.cameras import camera_from_colmap
 from mvba.tracking.config import DetectConfig
 from mvba.tracking.klt import Grid, block_discs, detect_bucketed, feature_budget
-from mvba.tracking.tracker import CamState, _plan_matches
+from mvba.tracking.tracker import CamState, plan_matches
 
 
 def _random_camera(rng, model: str):
@@ -122,7 +122,7 @@ def _state(pts, ids, born):
 
 
 def test_association_plan_cases():
-    from mvba.tracking.tracker import _plan_in_order
+    from mvba.tracking.tracker import plan_matches_in_order
 
     t = 10
     # A: features 0..4 (ids 100..104); 0-2 born now, 3-4 old
@@ -142,8 +142,8 @@ def test_association_plan_cases():
     free_b = np.ones(5, bool)
     grid = Grid(320, 240, 12, 8)
     mask = np.full((240, 320), 255, np.uint8)
-    for plan in (_plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask),
-                 _plan_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)):
+    for plan in (plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask),
+                 plan_matches_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)):
         assert plan.adopt_b.tolist() == [True, False, False, False, False]
         assert plan.adopt_a.tolist() == [False, True, False, False, False]
         assert plan.new.tolist() == [False, False, True, True, False]
@@ -151,18 +151,18 @@ def test_association_plan_cases():
         # A1 moves by warp^-1 (B1 - q1) = (0, 1) / 2
         np.testing.assert_allclose(plan.moved_a_pix, [[60.0, 60.5]])
     # the budget: room for one new feature only (the first in order)
-    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 1, mask)
+    plan = plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 1, mask)
     assert plan.new.tolist() == [False, False, True, False, False] and plan.adopt_b[0]
     # a second match wanting B1 (match 3 moved next to it): decided in order; B1 is taken
     # by match 1, so match 3 (no other free feature within 2 px) starts a new feature
     q[3] = [41.2, 40.0]
-    plan = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)
+    plan = plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, 10, mask)
     assert plan.adopt_a.tolist() == [False, True, False, False, False]
     assert plan.new.tolist() == [False, False, True, True, False]
 
 
 def test_association_plan_vectorised_equals_in_order():
-    from mvba.tracking.tracker import _plan_in_order
+    from mvba.tracking.tracker import plan_matches_in_order
 
     rng = np.random.default_rng(11)
     grid = Grid(320, 240, 12, 8)
@@ -185,8 +185,8 @@ def test_association_plan_vectorised_equals_in_order():
         warp = np.eye(2) + rng.normal(0, 0.2, (H, 2, 2))
         free_b = rng.uniform(size=nb) < 0.8
         room = int(rng.integers(0, 30))
-        a = _plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
-        b = _plan_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
+        a = plan_matches(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
+        b = plan_matches_in_order(sa, sb, free_b, ia, q, warp, t, 2.0, grid, 6, room, mask)
         for k in ("adopt_b", "adopt_a", "new"):
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
         np.testing.assert_allclose(a.moved_a_pix, b.moved_a_pix, atol=1e-9)

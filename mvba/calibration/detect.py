@@ -453,7 +453,7 @@ def grid_neighbours(grid: np.ndarray, step: int = 1) -> np.ndarray:
     return nb
 
 
-def _edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray,
+def edge_frame(q: np.ndarray, Pn: np.ndarray, nbp: np.ndarray, nbm: np.ndarray,
                 nbp2: np.ndarray | None = None, nbm2: np.ndarray | None = None):
     """Local frame of one board edge through corners q (m, 2): unit direction u and normal n
     (m, 2), the distance s (m,) to the nearest neighbour along it, and the coefficients b, c
@@ -530,7 +530,7 @@ def refine_charuco_edges(gray: np.ndarray, px: np.ndarray, grid: np.ndarray,
         A = np.zeros((len(idx), 2, 2))
         rhs = np.zeros((len(idx), 2))
         for a in (0, 1):
-            u, n, s, b, c = _edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1],
+            u, n, s, b, c = edge_frame(q, Pn, nb[idx, a, 0], nb[idx, a, 1],
                                         nb2[idx, a, 0], nb2[idx, a, 1])
             tmax = np.minimum(length * s, EDGE_BAND_MAX_PX)                       # (m,)
             R = int(np.ceil(np.max(tmax))) + int(np.ceil(half_width)) + 1

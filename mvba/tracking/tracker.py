@@ -678,7 +678,7 @@ class RigTracker:
         hits = np.flatnonzero(m.ok)
         if not len(hits):
             return 0
-        plan = _plan_matches(sa, sb, (sb.assoc & bit) == 0, cand[hits], m.pixel_b[hits],
+        plan = plan_matches(sa, sb, (sb.assoc & bit) == 0, cand[hits], m.pixel_b[hits],
                              m.warp[hits], t, cfg.merge_radius_px, self.grids[dst],
                              2 * self.cfg.detect.max_per_cell, self.budgets[dst] - len(sb),
                              self.masks[src])
@@ -850,14 +850,14 @@ class _MatchPlan:
     new: np.ndarray           # (H,) bool: a new feature of B at the match, with the query's id
 
 
-def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
+def plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
                   q: np.ndarray, warp: np.ndarray, t: int, merge_radius: float, grid_b: Grid,
                   cell_cap: int, room: int, mask_a: np.ndarray) -> _MatchPlan:
     """Decide, for all matches at once, how features `ia` of A matched at pixels q (H, 2) of
     B (local warps pixel_a -> pixel_b (H, 2, 2)) join B's features (no loop over matches).
 
     A match within `merge_radius` of a feature of B not yet associated in this pair
-    (`free_b`) joins it (when two matches want the same feature, `_plan_in_order` decides
+    (`free_b`) joins it (when two matches want the same feature, `plan_matches_in_order` decides
     them one by one: the first in order that joins takes it). If that
     feature is new (born at t), it takes the query's id and moves to the match; else if the
     query is new, the query takes the partner's id and moves to where the partner maps back
@@ -882,7 +882,7 @@ def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray
             # 4 px), or a partner's id is in A too (through a third camera): decided match
             # by match, as they come (a later match takes its next free feature, or a new
             # one; an id given away is free again)
-            return _plan_in_order(sa, sb, free_b, ia, q, warp, t, merge_radius, grid_b,
+            return plan_matches_in_order(sa, sb, free_b, ia, q, warp, t, merge_radius, grid_b,
                                   cell_cap, room, mask_a)
         claim = near
     else:
@@ -922,10 +922,10 @@ def _plan_matches(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray
     return _MatchPlan(partner, adopt_b, adopt_a, moved_pix, new)
 
 
-def _plan_in_order(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
+def plan_matches_in_order(sa: CamState, sb: CamState, free_b: np.ndarray, ia: np.ndarray,
                    q: np.ndarray, warp: np.ndarray, t: int, merge_radius: float, grid_b: Grid,
                    cell_cap: int, room: int, mask_a: np.ndarray) -> _MatchPlan:
-    """`_plan_matches`, one match after the other (for the rare calls where two matches want
+    """`plan_matches`, one match after the other (for the rare calls where two matches want
     one feature of B: a feature taken by an earlier match is no longer free for later ones)."""
     H = len(ia)
     free = free_b.copy()
