@@ -141,13 +141,15 @@ def _render_and_calibrate(tmp_path, target: str, frames: int) -> dict:
             "rot_deg": math.degrees(rel_t.angle_to(rel_e)),
             "t_mm": 1000 * rel_t.distance_to(rel_e),
             "rms_px": rep["summary"]["rms_px"], "views": rep["summary"]["views_used"],
-            "rejected": rep["summary"]["rejected_views"]}
+            "rejected": rep["summary"]["rejected_views"], "detection": rep["detection"]}
 
 
 @pytest.mark.slow
 def test_rendered_8x6_and_aprilgrid_calibrate_the_stereo_rig_like_the_9x6(tmp_path):
     """`mvba simulate` renders 16 stereo views with each board; all three calibrate the rig to
-    the same windows around the truth (measured: docs/calibration.md "Boards")."""
+    the same windows around the truth (measured: docs/calibration.md "Boards"). The
+    AprilGrid's tags too small to decode (most of them: 2,027 of its 4,608 corners decode) are
+    found from geometry (`_predicted_tags`)."""
     r9 = _render_and_calibrate(tmp_path, "chessboard", 16)
     for name in ("chessboard_8x6", "aprilgrid_6x6"):
         r = _render_and_calibrate(tmp_path, name, 16)
@@ -156,6 +158,10 @@ def test_rendered_8x6_and_aprilgrid_calibrate_the_stereo_rig_like_the_9x6(tmp_pa
             assert x["rot_deg"] < 0.05 and x["t_mm"] < 0.5, (name, x)
             assert x["views"] >= 30 and x["rejected"] == 0, (name, x)
         assert r["rms_px"] < 1.5 * r9["rms_px"], (name, r, r9)
+    det = r["detection"]
+    assert 2000 < det["predicted_tag_corners"] < det["corners"] <= 4608, det
+    assert det["corners"] > 0.9 * 4608 and det["views"] == 32, det
+    assert r["rot_deg"] < 0.02 and r["focal_pct"] < 0.06, r          # seed 1: 0.0040, 0.025
 
 
 # ----------------------------------------------------------------------- AprilGrid

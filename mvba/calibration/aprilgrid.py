@@ -10,7 +10,8 @@ solved without the pixels deeper than `TAG_MARGIN_PX` inside the tag's quadrant 
 of its sides through the corner), on a disc of `SADDLE_RADIUS` x the edge (at least 2 px):
 only the edges of the tag's border, the gap square and the strips. Tags found whole (their
 four corners give the two side directions); a corner of a partial tag keeps cornerSubPix's
-window (`detect.refine_tag_corners`).
+window (`detect.refine_tag_corners`). Tags too small to decode are refined from the corners a
+quick calibration predicts (`mvba.calibration.pipeline._predicted_tags`, `max_move`).
 """
 from __future__ import annotations
 
@@ -36,11 +37,12 @@ def _gradients(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def refine_tag_saddles(gray: np.ndarray, quads: np.ndarray, radius: float = SADDLE_RADIUS,
-                       margin: float = TAG_MARGIN_PX, max_move: float | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       margin: float = TAG_MARGIN_PX, max_move: float | None = None,
+                       min_radius: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Tag corners quads (K, 4, 2) (OpenCV's corner order, pixels) refined as saddles that
-    leave out the tag's interior: (refined (K, 4, 2), kept (K, 4) bool: converged, a
-    well-conditioned system, moved at most the disc's radius or `max_move` px)."""
+    leave out the tag's interior, on discs of `radius` x the edge, at least `min_radius` px:
+    (refined (K, 4, 2), kept (K, 4) bool: converged, a well-conditioned system, moved at most
+    the disc's radius or `max_move` px)."""
     gx, gy = _gradients(gray)
     H, W = gray.shape
     K = len(quads)
@@ -48,7 +50,7 @@ def refine_tag_saddles(gray: np.ndarray, quads: np.ndarray, radius: float = SADD
     a = (np.roll(quads, -1, axis=1) - quads).reshape(-1, 2)      # towards corner m + 1
     b = (np.roll(quads, 1, axis=1) - quads).reshape(-1, 2)       # towards corner m - 1
     edge = 0.5 * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1))
-    R = np.maximum(radius * edge, 2.0)
+    R = np.maximum(radius * edge, min_radius)
     basis = np.linalg.inv(np.stack([a / np.linalg.norm(a, axis=1, keepdims=True),
                                     b / np.linalg.norm(b, axis=1, keepdims=True)], -1))
     r = int(np.ceil(R.max())) + 1

@@ -602,18 +602,14 @@ def _components(found: np.ndarray) -> list[list[int]]:
     return comps
 
 
-def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
-                   candidates: set) -> tuple[dict, set, dict]:
-    """For views (camera, frame) in `candidates` not detected yet: {view: roi} where a quick
-    calibration of the camera's connected component predicts the board, the set of views
-    where it predicts no (usable) board (views it cannot predict are in neither), and the
-    quick calibration's camera model of every camera {camera: CameraModel}."""
+def _quick_calibrations(det: Detections, target: Target, cfg: CalibrationConfig):
+    """Per connected component of cameras (shared views) with a detection: (cameras [c],
+    quick calibration of their detections: no rejection rounds), in order; a component no
+    quick calibration fits is left out (logged)."""
     import dataclasses
 
     quick = dataclasses.replace(cfg, max_rejection_rounds=0, fix_params=[], camera_models={
         k: v for k, v in cfg.camera_models.items()})
-    obj = target.object_points()
-    visible, invisible, models = {}, set(), {}
     for comp in _components(det.found):
         if not det.found[comp].any():
             continue
@@ -626,8 +622,20 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
         except MvbaError as e:
             logger.info("no quick calibration of %s (%s)", ", ".join(names), e)
             continue
+        yield [det.camera_names.index(n) for n in names], pre
+
+
+def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
+                   candidates: set) -> tuple[dict, set, dict]:
+    """For views (camera, frame) in `candidates` not detected yet: {view: roi} where a quick
+    calibration of the camera's connected component predicts the board, the set of views
+    where it predicts no (usable) board (views it cannot predict are in neither), and the
+    quick calibration's camera model of every camera {camera: CameraModel}."""
+    obj = target.object_points()
+    visible, invisible, models = {}, set(), {}
+    for cams, pre in _quick_calibrations(det, target, cfg):
         frames = set(pre.frames.tolist())
-        for ci, c in enumerate(det.camera_names.index(n) for n in names):
+        for ci, c in enumerate(cams):
             models[c] = pre.state.cameras[ci]
             for f in frames:
                 if (c, f) in candidates:
@@ -637,6 +645,71 @@ def _predict_views(det: Detections, target: Target, cfg: CalibrationConfig,
                     else:
                         visible[(c, f)] = roi
     return visible, invisible, models
+
+
+def _predicted_pixels(pre, ci: int, i: int, obj: np.ndarray) -> np.ndarray | None:
+    """(N, 2) pixels of the board corners `obj` in camera ci of the quick calibration `pre`
+    at its board pose i (NaN outside the image or the model), None when the printed side
+    faces away from the camera."""
+    st = pre.state
+    pr = obj @ st.board_R[i].T + st.board_t[i]
+    centre_board = st.board_R[i].T @ (-st.cam_R[ci].T @ st.cam_t[ci] - st.board_t[i])
+    if centre_board[2] >= 0:
+        return None
+    cam = st.cameras[ci]
+    px, valid = cam.project(pr @ st.cam_R[ci].T + st.cam_t[ci])
+    return np.where((valid & cam.in_image(px))[:, None], px, np.nan)
+
+
+# AprilGrid tags too small to decode (~20 % decoded below 14 px per tag on the rendered
+# stereo2 sets, 60 % at 17-20 px; docs/calibration.md "Boards") are found from geometry: a
+# corner refined from its predicted position is kept within this distance of it (px; the
+# quick calibration's predictions of the undecoded corners: p99 0.16 px, max 0.28 px)
+APRILGRID_PREDICTED_MAX_MOVE = 0.5
+
+
+def _predicted_tags(images: ImageSet, det: Detections, target: Target,
+                    cfg: CalibrationConfig) -> tuple[Detections, int]:
+    """`det` plus the AprilGrid tags no decoder found: the quick calibration of the decoded
+    corners predicts every tag of every view whose frame has a board pose; a tag with its
+    four corners in the image and none detected is refined as a saddle quad from there
+    (`refine_tag_saddles`), a corner kept when it converges within
+    `APRILGRID_PREDICTED_MAX_MOVE` px of its prediction. Returns (detections, corners
+    added)."""
+    from mvba.calibration.aprilgrid import refine_tag_saddles
+    from mvba.calibration.detect import read_gray
+
+    obj = target.object_points()
+    F = len(det.frame_names)
+    have = set(((det.camera * F + det.frame) * 100000 + det.corner_id).tolist())
+    cam, frm, cid, pix = [], [], [], []
+    for cams, pre in _quick_calibrations(det, target, cfg):
+        for i, f in enumerate(pre.frames.tolist()):
+            for ci, c in enumerate(cams):
+                path = images.paths[c][f]
+                px = _predicted_pixels(pre, ci, i, obj) if path is not None else None
+                if px is None:
+                    continue
+                ids = (4 * np.arange(target.num_markers)[:, None] + np.arange(4))
+                new = np.array([np.isfinite(px[k]).all() and not any(
+                    (c * F + f) * 100000 + int(j) in have for j in k) for k in ids])
+                if not new.any():
+                    continue
+                q, ok = refine_tag_saddles(read_gray(path), px[ids[new]],
+                                           max_move=APRILGRID_PREDICTED_MAX_MOVE)
+                cid.append(ids[new][ok])
+                pix.append(q[ok])
+                cam.append(np.full(int(ok.sum()), c))
+                frm.append(np.full(int(ok.sum()), f))
+    if not cid:
+        return det, 0
+    cat = np.concatenate
+    extra = Detections(det.camera_names, det.frame_names, det.image_sizes, cat(cam), cat(frm),
+                       cat(cid), cat(pix), det.images, np.zeros_like(det.found),
+                       {k: "aprilgrid tags predicted" for k in zip(cat(cam).tolist(),
+                                                                  cat(frm).tolist())})
+    out = union_detections(det, extra, cfg.min_corners)
+    return out, int(len(out.camera) - len(det.camera))
 
 
 def _detect_charuco(images: ImageSet, target: Target, cfg: CalibrationConfig, common: dict
@@ -668,6 +741,10 @@ def _detect_charuco(images: ImageSet, target: Target, cfg: CalibrationConfig, co
                               desc="detect corners (virtual views)", **common)
         det = union_detections(det, det2, cfg.min_corners)
         info["timings_s"]["virtual_s"] = round(time.perf_counter() - t0, 2)
+    if target.type == "aprilgrid" and cfg.subpix_half_window > 0:
+        t0 = time.perf_counter()
+        det, info["predicted_tag_corners"] = _predicted_tags(images, det, target, cfg)
+        info["timings_s"]["predicted_tags_s"] = round(time.perf_counter() - t0, 2)
     info["views"] = int(det.found.sum())
     info["corners"] = int(len(det.camera))
     return det, info
