@@ -349,7 +349,8 @@ def test_quality_table_of_a_partial_run_reads_what_is_there(tmp_path):
 @pytest.mark.slow
 def test_mvba_view_of_the_sample_run_holds_its_counts(sample_run, tmp_path):
     """`mvba view OUT --save` on the sample run: as many finite points, sky directions and
-    status lines as report.json counts, a frustum per keyframe and camera."""
+    status lines as report.json counts, a frustum per keyframe and camera; the points in the
+    images' colours (`mvba run` colours points.ply from the sequence)."""
     pytest.importorskip("rerun")
     from mvba.viewer import read_recording
 
@@ -357,7 +358,10 @@ def test_mvba_view_of_the_sample_run_holds_its_counts(sample_run, tmp_path):
     rrd = tmp_path / "run.rrd"
     r = CliRunner().invoke(cli, ["view", str(out), "--save", str(rrd)])
     assert r.exit_code == 0, r.output
-    n = json.loads((out / "reconstruction" / "report.json").read_text())["counts"]
+    report = json.loads((out / "reconstruction" / "report.json").read_text())
+    n = report["counts"]
+    assert report["points_ply"]["coloured_from_images"] > 0.9 * (n["points"]
+                                                                 - n["points_at_infinity"])
     rec = read_recording(rrd)
 
     def rows(entity, column):
@@ -366,6 +370,11 @@ def test_mvba_view_of_the_sample_run_holds_its_counts(sample_run, tmp_path):
     assert len(rows("/world/points", "Points3D:positions")[0]) == \
         n["points"] - n["points_at_infinity"]
     assert len(rows("/world/sky", "Points3D:positions")[0]) == n["points_at_infinity"]
+    from mvba.io.ply import read_ply
+
+    _, col, far = read_ply(out / "reconstruction" / "points.ply")
+    rgba = (col[far == 0].astype(np.uint64) << np.array([24, 16, 8], np.uint64)).sum(1) + 255
+    np.testing.assert_array_equal(rows("/world/points", "Points3D:colors")[0], rgba)
     assert len(rows("/status", "TextLog:text")) == n["frames"]
     assert len(rows("/world/rig", "frame_set")) == n["registered"]
     cams = [e for e in rec if e.startswith("/world/keyframe/") and e.count("/") == 4]
