@@ -700,7 +700,7 @@ def test_common_motion_keeps_the_linearisation_and_the_relative_test_skips_it():
     K, P = p.n, q.n
     p.dp[:K], q.dl[:P] = dp, dl
     # the nonlinear problem does not see the motion (the factors see poses relative to points)
-    assert abs(ba.cost() - cost0) < 1e-7 * cost0
+    assert abs(ba.cost() - cost0) < 1e-10 * cost0
     free = np.flatnonzero(~p.fixed[:K])
     ap = _quadratic_norm(dp, p.H[:K], p.nf[:K])[free]
     al = _quadratic_norm(dl, q.H[:P], q.nf[:P])[q.active[:P]]
