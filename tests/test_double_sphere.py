@@ -139,8 +139,8 @@ def test_double_sphere_camera_in_the_ceres_batch_handover_and_cost():
     res = run_ceres_batch(m, cfg)
     s = res.summary
     cost = robust_cost(res.model, res.handover, cfg)
-    assert abs(cost - s["final_cost"]) < 1e-9 * s["final_cost"], (cost, s["final_cost"])
-    assert s["wide_observations_not_in_problem"] == 0
+    assert abs(cost - s.final_cost) < 1e-9 * s.final_cost, (cost, s.final_cost)
+    assert s.wide_observations_not_in_problem == 0
     assert res.model.rig.cameras[1].camera.model_name == "DOUBLE_SPHERE"
     moved = np.abs(res.model.rig.cameras[1].camera.params - m.rig.cameras[1].camera.params)
     assert moved[:4].max() > 0.05                           # its intrinsics were refined
@@ -172,8 +172,8 @@ def _recovery(model: str) -> dict:
             centres(truth.rig_from_world_R[kf], truth.rig_from_world_t[kf]), "sim3")
     return {"z": np.concatenate(z), "z_input": np.concatenate(z0), "z_rig": np.concatenate(zr),
             "scale": a["scale"], "ate_m": a["rmse"], "summary": res.summary,
-            "wide": sum(res.summary["handover"]["observations_wide"].values()),
-            "used": res.summary["handover"]["observations_used_total"]}
+            "wide": sum(res.summary.handover["observations_wide"].values()),
+            "used": res.summary.handover["observations_used_total"]}
 
 
 @pytest.mark.slow
