@@ -46,7 +46,7 @@ def full_step_seconds(solver) -> float:
     rebuild every point's Schur contribution, solve, back-substitute every point."""
     s = solver.copy()
     t0 = time.perf_counter()
-    from mvba.ba._blas import blas_threads
+    from mvba.ba.blas import blas_threads
 
     with blas_threads(s.opt.blas_threads):
         s._fold_delta()
@@ -61,7 +61,7 @@ def solve_references(solver, dense_max_keyframes: int = 1500) -> dict:
     """Seconds of one solve of the final reduced camera system: the dense Cholesky of the whole
     6K x 6K system (the solver before issue 13; skipped above `dense_max_keyframes`) and a full
     re-factorisation of the block profile (an update re-factorises only its trailing part)."""
-    from mvba.ba._blas import blas_threads
+    from mvba.ba.blas import blas_threads
 
     out = {}
     with blas_threads(solver.opt.blas_threads):
@@ -233,7 +233,7 @@ def _add_points_from_truth(ba, Xt, Rk, tk, Re, te, rng) -> np.ndarray:
 def _final_solve_references(ba, opt) -> dict:
     """Seconds of the dense Cholesky solve and of a full profile re-factorisation + solve of the
     final reduced system (solver-only case)."""
-    from mvba.ba._blas import blas_threads
+    from mvba.ba.blas import blas_threads
 
     out = {}
     with blas_threads(opt.blas_threads):

@@ -181,7 +181,7 @@ def frame_inliers(model, report: dict) -> np.ndarray:
     return out
 
 
-def _colours_by_count(counts: np.ndarray) -> np.ndarray:
+def colours_by_count(counts: np.ndarray) -> np.ndarray:
     """(N, 3) uint8 viridis colours of observation counts (2 -> dark, max -> bright)."""
     from matplotlib import colormaps
 
@@ -214,7 +214,7 @@ def log_scene(rec, scene: ViewScene) -> None:
     for k, f in enumerate(kf):
         _log_rig(rec, f"world/keyframe/{k}", scene, int(f), static=True)
     colours = scene.point_colours if scene.point_colours is not None else \
-        _colours_by_count(scene.point_observations)
+        colours_by_count(scene.point_observations)
     rec.log("world/points", rr.Points3D(scene.points, colors=colours,
                                         radii=0.1 * scene.frustum_size), static=True)
     sky = scene.sky_centre + scene.sky_radius * scene.sky_directions

@@ -548,7 +548,7 @@ def test_partial_refactorisation_equals_full():
     """After random sequences of updates (new rows, changed blocks, grown envelopes, changed
     fixed rows and right-hand sides) the partially re-factorised profile Cholesky equals a full
     factorisation of the same matrix and its solution the dense one (1e-9 relative)."""
-    from mvba.ba._blas import blas_threads
+    from mvba.ba.blas import blas_threads
     from mvba.ba.profile import ProfileCholesky
 
     with blas_threads(1):
@@ -628,7 +628,7 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
     with the partly stale factor) reach the dense solution to their tolerance after random
     update sequences (information added to old rows: the shifted-preconditioner path); a
     direct solve after them re-factorises the stale rows and equals a full factorisation."""
-    from mvba.ba._blas import blas_threads
+    from mvba.ba.blas import blas_threads
     from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 
     pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0, block_cost=0.5)
@@ -714,7 +714,8 @@ def test_common_motion_keeps_the_linearisation_and_the_relative_test_skips_it():
     does when the chain flexes) leaves every ray residual unchanged, and the cached linear
     model predicts so (residual change ~0 to second order): the "relative" re-linearisation
     test re-linearises nothing, while the absolute (iSAM2) test re-linearises every pose."""
-    from mvba.ba.solver import _quadratic_norm
+    def rms_shift(d, H, n):                            # the rays' RMS shift in sigma units
+        return np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", d, H, d), 0) / np.maximum(n, 1))
 
     pb = _banded_problem(n_poses=20, n_points=400, seed=8)
     ba, _ = _incremental(pb, SolverOptions(relin_test="relative"))
@@ -728,8 +729,8 @@ def test_common_motion_keeps_the_linearisation_and_the_relative_test_skips_it():
     # the nonlinear problem does not see the motion (the factors see poses relative to points)
     assert abs(ba.cost() - cost0) < 1e-10 * cost0
     free = np.flatnonzero(~p.fixed[:K])
-    ap = _quadratic_norm(dp, p.H[:K], p.nf[:K])[free]
-    al = _quadratic_norm(dl, q.H[:P], q.nf[:P])[q.active[:P]]
+    ap = rms_shift(dp, p.H[:K], p.nf[:K])[free]
+    al = rms_shift(dl, q.H[:P], q.nf[:P])[q.active[:P]]
     lim = ba.opt.relin_absolute_limit
     thr = ba.opt.relin_threshold
     assert ap.min() > thr and ap.max() < lim, (ap.min(), ap.max())   # over the threshold

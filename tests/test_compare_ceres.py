@@ -287,7 +287,7 @@ def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
         s = res.summary
         cost = robust_cost(res.model, res.handover, cfg)
         if s.rig_prior.get("prior_observations"):
-            from mvba.ba.colmap_batch import RigPrior, _linearize
+            from mvba.ba.colmap_batch import RigPrior, linearize_batch
 
             prior = RigPrior.from_rig(start.rig, s.sigma0_a_priori_px)
             for c, t in enumerate(s.rig_prior["tests"]):
@@ -296,7 +296,7 @@ def test_ceres_final_cost_is_the_cost_of_the_returned_estimate():
                     prior.active[c][g] = grp is None or grp["prior"] == "applied"
             held = s.self_calibration["held"]
             assert not held, held             # loose enough to be determined here
-            lin = _linearize(res.model, res.handover, cfg, s.datum_frame,
+            lin = linearize_batch(res.model, res.handover, cfg, s.datum_frame,
                              scale_camera_index(start.rig), prior=prior)
             cost += lin.prior_cost
         assert abs(cost - s.final_cost) < 1e-9 * s.final_cost, (cost, s.final_cost)
@@ -668,7 +668,7 @@ def _sigma_diffs(a, b):
 
 
 def test_chunked_linearisation_equals_one_chunk(monkeypatch):
-    """`_linearize` accumulates chunks of whole images (`_CHUNK_OBS`): with chunks of a few
+    """`linearize_batch` accumulates chunks of whole images (`_CHUNK_OBS`): with chunks of a few
     images (point blocks, gradients and J_c^T J_p summed over many chunks) S, g, the cost and
     the point step are those of one chunk per camera, to rounding."""
     import mvba.ba.colmap_batch as cbm
@@ -678,16 +678,16 @@ def test_chunked_linearisation_equals_one_chunk(monkeypatch):
     ho = to_colmap(est)
     cfg = CeresBatchConfig()
     datum, scale = int(ho.frames[0]), cbm.scale_camera_index(est.rig)
-    one = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    one = cbm.linearize_batch(est, ho, cfg, datum, scale, gradient=True)
     calls = []
     add = cbm._PointSchur.add
     monkeypatch.setattr(cbm._PointSchur, "add", lambda self, *a: calls.append(1) or add(self, *a))
     monkeypatch.setattr(cbm, "_CHUNK_OBS", 50)
-    many = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    many = cbm.linearize_batch(est, ho, cfg, datum, scale, gradient=True)
     assert len(calls) > 4 * len(est.rig), len(calls)        # the chunking really happened
     import mvba.ba.schur as schur
     monkeypatch.setattr(schur, "_DENSE_BYTES", 0)           # frame products sparse: the same
-    sparse = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    sparse = cbm.linearize_batch(est, ho, cfg, datum, scale, gradient=True)
     np.testing.assert_allclose(sparse.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
     np.testing.assert_allclose(sparse.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())
     np.testing.assert_allclose(many.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
@@ -700,7 +700,7 @@ def test_chunked_linearisation_equals_one_chunk(monkeypatch):
     n = one.S.shape[0]
     monkeypatch.setattr(cbm, "_GROUP_BYTES", 24 * n * 37)         # 37 points per group
     calls.clear()
-    grouped = cbm._linearize(est, ho, cfg, datum, scale, gradient=True)
+    grouped = cbm.linearize_batch(est, ho, cfg, datum, scale, gradient=True)
     assert len(one.var_points) > 5 * 37
     np.testing.assert_allclose(grouped.S, one.S, rtol=0, atol=1e-12 * np.abs(one.S).max())
     np.testing.assert_allclose(grouped.g, one.g, rtol=0, atol=1e-12 * np.abs(one.g).max())

@@ -149,7 +149,7 @@ def test_points_take_the_image_colours_of_points_ply(tmp_path):
     from mvba.io.colmap import image_point_colours
     from mvba.io.ply import write_ply
     from mvba.model import SparseModel
-    from mvba.viewer import _colours_by_count, load_scene, read_recording, write_recording
+    from mvba.viewer import colours_by_count, load_scene, read_recording, write_recording
 
     ws = _workspace(tmp_path / "ws")
     model = SparseModel.load(ws)
@@ -176,4 +176,4 @@ def test_points_take_the_image_colours_of_points_ply(tmp_path):
     other.points = other.points[1:]
     write_ply(other, ws / "points.ply", images=None)
     assert load_scene(ws).point_colours is None
-    assert not np.array_equal(_colours_by_count(scene.point_observations), rgb[:30])
+    assert not np.array_equal(colours_by_count(scene.point_observations), rgb[:30])

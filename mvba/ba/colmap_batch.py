@@ -15,10 +15,10 @@ observations (COLMAP's C++ costs and camera models) and mvba adds, to the same
 
 ``pyceres.solve`` runs Ceres (it releases the GIL, so Ceres' threads may call the Python
 costs). Ceres' final cost is the reported cost. numpy linearises at Ceres' final state for the
-covariance (`_linearize`, the same residuals with mvba's analytic Jacobians; the estimate is not
-changed). With a prior, it is tested per parameter (`prior_tests`: Baarda's normalised residual
-``w``); a group contradicted by the data (max |w| > ``rig_prior_flag``) loses its residual block,
-one at a time, and Ceres re-solves.
+covariance (`linearize_batch`, the same residuals with mvba's analytic Jacobians; the estimate
+is not changed). With a prior, it is tested per parameter (`prior_tests`: Baarda's normalised
+residual ``w``); a group contradicted by the data (max |w| > ``rig_prior_flag``) loses its
+residual block, one at a time, and Ceres re-solves.
 
 **Self-calibration** (`mvba.ba.calibration_report`): per calibration parameter the
 a-posteriori sigma against the prior's and its largest correlation; a parameter with a prior
@@ -68,7 +68,7 @@ from typing import Literal
 
 import numpy as np
 
-from mvba.ba._blas import blas_threads
+from mvba.ba.blas import blas_threads
 from mvba.ba.calibration_report import determinacy
 from mvba.ba.covariance import covariance_from as _covariance_from
 from mvba.ba.rig_prior import RigPrior, prior_tests
@@ -375,7 +375,7 @@ def _variable_param_indices(cfg: CeresBatchConfig, camera) -> np.ndarray:
 
 @dataclass
 class _Linearization:
-    """The calibrating BA linearised at one estimate, points eliminated (see `_linearize`)."""
+    """The calibrating BA linearised at one estimate, points eliminated (see `linearize_batch`)."""
     S: np.ndarray                  # (n, n) reduced normal matrix (unit pixel sigma)
     var_frames: list               # frame indices of the 6-blocks at 6 * k
     frame_col: np.ndarray          # (F,) first column of a frame's block, -1 if constant
@@ -577,7 +577,7 @@ def _eliminate_points(model, handover: Handover, cfg: "CeresBatchConfig", cols: 
     return S, g, steps, rho_sum
 
 
-def _linearize(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
+def linearize_batch(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
                scale_cam: int | None, gradient: bool = False,
                prior: RigPrior | None = None, holds: _Holds | None = None) -> _Linearization:
     """Whitened Jacobians of every used observation (mvba's analytic camera Jacobians, mvba's
@@ -1000,7 +1000,7 @@ def _a_priori_sigma0(model, counts) -> float:
 def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
                       holds: _Holds) -> dict:
     """Tests of the held calibration groups: one Gauss-Newton step from Ceres' solution with
-    them free (their prior included, `_linearize(gradient=True)`) predicts where the data
+    them free (their prior included, `linearize_batch(gradient=True)`) predicts where the data
     would take them; `prior_tests` at that point. Returns {(camera, group): test entry} of the
     groups with a held parameter (group 0 intrinsics, 1 cam_from_rig)."""
     held = {(c, 0) for c, idx in enumerate(holds.params) if idx.size} | \
@@ -1008,7 +1008,7 @@ def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
     if not held:
         return {}
     with blas_threads(1):
-        lin = _linearize(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior)
+        lin = linearize_batch(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior)
         try:
             dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
             cv = _covariance_from(lin, refined)
@@ -1054,7 +1054,8 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
         refined = read_back(model, handover, prob.rec)
         t = time.perf_counter()
         with blas_threads(1):   # the covariance's linearisation at Ceres' solution
-            lin = _linearize(refined, handover, cfg, datum, scale_cam, prior=prior, holds=holds)
+            lin = linearize_batch(refined, handover, cfg, datum, scale_cam, prior=prior,
+                                  holds=holds)
             cv = _covariance_from(lin, refined) if prior is not None else None
         info["linearize_s"] = info.get("linearize_s", 0.0) + time.perf_counter() - t
         if prior is None:
@@ -1114,7 +1115,7 @@ def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times)
         return _Holds.none(C), None
     t1 = time.perf_counter()
     with blas_threads(1):
-        lin0 = _linearize(start, handover, cfg, datum, scale_cam, prior=prior)
+        lin0 = linearize_batch(start, handover, cfg, datum, scale_cam, prior=prior)
         cv0 = _covariance_from(lin0, start)
     start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
                                cfg.determined_ratio)

@@ -1,6 +1,6 @@
 """Covariances of the calibrating batch from its points-eliminated normal matrix.
 
-``S`` (n, n) of `mvba.ba.colmap_batch._linearize` (unit pixel sigma; frame poses in columns
+``S`` (n, n) of `mvba.ba.colmap_batch.linearize_batch` (unit pixel sigma; frame poses in columns
 ``0:nf``, 6 each, then the calibration). Only what is reported is formed from the Cholesky
 factor ``S = L L^T`` and ``M = L^-1`` (LAPACK's triangular inverse, ``n^3 / 3``): the frame poses'
 6x6 marginal blocks, the calibration block (cam_from_rig and intrinsics, with their

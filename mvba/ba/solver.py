@@ -50,7 +50,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.linalg.blas import dsyrk
 
-from mvba.ba._blas import blas_threads
+from mvba.ba.blas import blas_threads
 from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 from mvba.estimation.residuals import linearize_rays
