@@ -767,3 +767,77 @@ def test_relative_relinearisation_close_to_batch():
         assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, (mode, dpos.max())
         out[mode] = sum(s.relinearized_variables for s in ba.history)
     assert out["relative"] <= out["absolute"], out
+
+
+def test_position_prior_jacobian_and_a_georeferenced_solve():
+    """GNSS-like position priors on the antenna of every pose: (1) the prior's Jacobian (left
+    perturbation [omega, v] of rig_from_world) equals central differences; (2) after
+    `transform_world` into another frame (pose 0 freed) the cost is unchanged and the
+    estimates are the old ones moved rigidly; (3) with priors of the true antenna path in that
+    frame (2 / 2 / 4 cm noise, 4.9 cm 3D) the incremental and batch solutions land within
+    2.5 cm RMS of the truth there without any alignment, the profile solve equals the dense
+    one with the priors, and a gross prior (5 m off) is down-weighted by the Huber kernel
+    (effect below 1 cm)."""
+    from mvba.geometry import so3_exp
+
+    pb = _banded_problem(n_poses=24, n_points=500, seed=11)
+    ba, _ = _incremental(pb)
+    a = np.array([0.05, -0.02, 0.15])
+    # (1) Jacobian
+    R0, t0 = ba.pose_estimates()
+    ba.add_position_priors(np.arange(3), a, np.zeros((3, 3)), np.tile(np.eye(3) / 0.02, (3, 1, 1)))
+    k, r, J, _ = ba._position_prior_terms(R0, t0)
+    for m in range(3):
+        for c in range(6):
+            e = np.zeros(6)
+            e[c] = 1e-6
+            dR, dt = se3_exp(e)
+            Rp, tp = R0.copy(), t0.copy()
+            Rp[k[m]], tp[k[m]] = dR @ R0[k[m]], dR @ t0[k[m]] + dt
+            dR, dt = se3_exp(-e)
+            Rm, tm = R0.copy(), t0.copy()
+            Rm[k[m]], tm[k[m]] = dR @ R0[k[m]], dR @ t0[k[m]] + dt
+            fd = (ba._position_prior_terms(Rp, tp)[1][m] - ba._position_prior_terms(Rm, tm)[1][m])
+            np.testing.assert_allclose(fd / 2e-6, J[m, :, c], rtol=1e-6, atol=1e-6)
+    # (2) a rigid move of the world
+    Rn, tn = so3_exp(np.array([0.3, -0.2, 1.1])), np.array([12.0, -4.0, 3.0])
+    ba._position_priors = None                                 # the Jacobian check's priors
+    cost0 = ba.cost()
+    ba.transform_world(Rn, tn)
+    assert abs(ba.cost() - cost0) < 1e-9 * cost0
+    R1, t1 = ba.pose_estimates()
+    np.testing.assert_allclose(R1, R0 @ Rn.T, atol=1e-12)
+    np.testing.assert_allclose(t1, t0 - np.einsum("kab,b->ka", R1, tn), atol=1e-9)
+    assert not ba.poses.fixed[:ba.num_poses].any()
+    # (3) priors of the true antenna path in the new frame
+    Rt = pb["R"] @ Rn.T
+    tt = pb["t"] - np.einsum("kab,b->ka", Rt, tn)
+    truth = np.einsum("kba,kb->ka", Rt, a - tt)
+    rng = np.random.default_rng(2)
+    sig = np.array([0.02, 0.02, 0.04])
+    fixes = truth + rng.normal(size=truth.shape) * sig
+    fixes[7] += np.array([3.0, -4.0, 0.0])                     # one gross error
+    K = ba.num_poses
+    ba.add_position_priors(np.arange(K), a, fixes, np.tile(np.diag(1 / sig), (K, 1, 1)))
+    _assert_sparse_equals_dense(ba)
+    for _ in range(4):
+        ba.update()
+    bb = ba.copy()
+    bb.solve_batch()
+    for sol in (ba, bb):
+        R, t = sol.pose_estimates()
+        c = -np.einsum("kba,kb->ka", R, t)
+        c_true = -np.einsum("kba,kb->ka", Rt, tt)
+        err = np.linalg.norm(c - c_true, axis=1)
+        # the fixes' own 3D noise is 4.9 cm RMS: the rays average it down
+        assert err.max() < 0.04, err.max()
+        assert np.sqrt(np.mean(err ** 2)) < 0.025
+    # the gross prior: its pose within 1 cm of the solve without it
+    cc = ba.copy()
+    cc._position_priors = None
+    cc.add_position_priors(np.delete(np.arange(K), 7), a, np.delete(fixes, 7, axis=0),
+                           np.tile(np.diag(1 / sig), (K - 1, 1, 1)))
+    cc.solve_batch()
+    (Ra, ta), (Rb, tb) = bb.pose_estimates(), cc.pose_estimates()
+    d = np.linalg.norm(np.einsum("kba,kb->ka", Ra, ta) - np.einsum("kba,kb->ka", Rb, tb), axis=1)
+    assert d.max() < 0.01, d.max()

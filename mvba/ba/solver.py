@@ -55,7 +55,7 @@ from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
-from mvba.geometry import null_space, se3_exp
+from mvba.geometry import null_space, se3_exp, skew
 from mvba.geometry import orthonormalize as _orthonormalize
 
 logger = logging.getLogger(__name__)
@@ -218,6 +218,16 @@ class _Grow:
         return s
 
 
+@dataclass(frozen=True)
+class _PositionPriors:
+    """Position priors of `RayBundleAdjuster.add_position_priors`."""
+    k: np.ndarray          # (M,) pose indices
+    g: np.ndarray          # (M, 3) world positions of the antenna (m)
+    W: np.ndarray          # (M, 3, 3) square-root information
+    antenna: np.ndarray    # (3,) antenna in the rig frame (m)
+    huber_k: float
+
+
 class RayBundleAdjuster:
     """Incremental / batch ray bundle adjustment of a rig with fixed ``cam_from_rig``.
 
@@ -271,6 +281,7 @@ class RayBundleAdjuster:
         self._dl_changed: list[np.ndarray] = []
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
+        self._position_priors: _PositionPriors | None = None
         self.history: list[UpdateStats] = []
 
     def set_scale_prior(self, k: int, distance: float, sigma: float) -> None:
@@ -290,6 +301,61 @@ class RayBundleAdjuster:
         J = np.zeros(6)
         J[3:] = -(R[k] @ u) / s          # d|c_k - c_0| / dv = -u^T R^T  (left perturbation)
         return k, (dist - d) / s, J
+
+    def add_position_priors(self, k: np.ndarray, antenna_in_rig, position: np.ndarray,
+                            sqrt_information: np.ndarray, huber_k: float = 3.0) -> None:
+        """Priors on the world position of a point fixed on the rig (a GNSS antenna at
+        `antenna_in_rig` (3,) m) at poses `k` (M,): `position` (M, 3) m, whitened by
+        `sqrt_information` (M, 3, 3) (``W^T W = Sigma^-1``); residual ``W (R^T (a - t) - g)``,
+        Huber at `huber_k` sigma. They enter the pose rows of the reduced system (diagonal
+        blocks), so they cost what a pose's own factors cost."""
+        k = np.asarray(k, np.int64).reshape(-1)
+        g = np.asarray(position, float).reshape(len(k), 3)
+        W = np.asarray(sqrt_information, float).reshape(len(k), 3, 3)
+        a = np.asarray(antenna_in_rig, float).reshape(3)
+        old = self._position_priors
+        if old is not None:
+            if not np.allclose(old.antenna, a):
+                raise ValueError("position priors of one solver share one antenna_in_rig")
+            k, g, W = np.r_[old.k, k], np.r_[old.g, g], np.r_[old.W, W]
+        self._position_priors = _PositionPriors(k, g, W, a, float(huber_k))
+
+    def transform_world(self, R: np.ndarray, t: np.ndarray, free_first: bool = True) -> None:
+        """Move the whole problem into a new world frame ``x_new = R x_old + t`` (rigid): poses
+        ``rig_from_new = rig_from_old old_from_new``, anchors ``R A + t``, local points' X0
+        rotated (Xh unchanged); every factor is re-linearised (O(map), once). `free_first`:
+        the gauge pose 0 becomes a variable (the datum then comes from position priors), and
+        the position priors given so far are dropped (they were in the old frame)."""
+        R = np.asarray(R, float).reshape(3, 3)
+        t = np.asarray(t, float).reshape(3)
+        self._fold_delta()
+        p, q = self.poses, self.points
+        K, P = p.n, q.n
+        p.R[:K] = p.R[:K] @ R.T
+        p.t[:K] = p.t[:K] - np.einsum("kab,b->ka", p.R[:K], t)
+        q.A[:P] = q.A[:P] @ R.T + t
+        q.X[:P, :3] = q.X[:P, :3] @ R.T
+        if free_first:
+            p.fixed[:K] = False
+        self._position_priors = None
+        self._scale_prior = None if free_first else self._scale_prior
+        self._rebuild_all()
+        self._changed = None                       # every point estimate changed
+
+    def _position_prior_terms(self, R: np.ndarray, t: np.ndarray):
+        """(k (M,), r (M, 3), J (M, 3, 6), robust weight (M,)) of the position priors at poses
+        (R, t) (J for the left perturbation [omega, v] of rig_from_world), or None."""
+        pp = self._position_priors
+        if pp is None:
+            return None
+        Rk = R[pp.k]
+        RT = np.swapaxes(Rk, 1, 2)
+        r = np.einsum("mij,mj->mi", pp.W, np.einsum("mij,mj->mi", RT, pp.antenna - t[pp.k])
+                      - pp.g)
+        J = np.concatenate([RT @ skew(pp.antenna), -RT], axis=2)      # d p / d [omega, v]
+        J = pp.W @ J
+        w = robust_weight(np.linalg.norm(r, axis=1), "huber", pp.huber_k)
+        return pp.k, r, J, w
 
     # ------------------------------------------------------------------ building the problem
     @property
@@ -685,6 +751,11 @@ class RayBundleAdjuster:
             # linear model at theta: r + J dp_k
             D[k] += np.outer(J, J)
             rhs[k] -= J * r
+        pp_terms = self._position_prior_terms(p.R[:K], p.t[:K])
+        if pp_terms is not None:                      # IRLS weights at theta
+            k, r, J, w = pp_terms
+            np.add.at(D, k, w[:, None, None] * np.einsum("mai,maj->mij", J, J))
+            np.add.at(rhs, k, -w[:, None] * np.einsum("mai,ma->mi", J, r))
         return D, rhs
 
     def _reduced_system(self, damping: float = 0.0):
@@ -959,6 +1030,10 @@ class RayBundleAdjuster:
         sp_terms = self._scale_prior_terms(R, t)
         if sp_terms is not None:
             cost += 0.5 * sp_terms[1] ** 2
+        pp_terms = self._position_prior_terms(R, t)
+        if pp_terms is not None:
+            cost += float(np.sum(robust_rho(np.linalg.norm(pp_terms[1], axis=1), "huber",
+                                            self._position_priors.huber_k)))
         return cost
 
     def solve_batch(self, max_iterations: int | None = None,
