@@ -41,6 +41,7 @@ import numpy as np
 from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 from mvba.config import load_config, to_dict
 from mvba.errors import ConfigError, EstimationError, InputError
+from mvba.geo.incremental import GnssPriorConfig, GnssPriors
 from mvba.geometry import GON_PER_RAD, orthonormalize, rotation_angle
 from mvba.keyframes import KeyframeConfig, keyframe_decision
 from mvba.model import SparseModel
@@ -121,6 +122,8 @@ class ReconstructConfig:
     min_registered_fraction: float = 0.5  # fewer registered frame sets: fail, write nothing
     infinity_k: float = 3.0               # output: point at infinity if |Xh| <= k sigma(Xh)
     far_sphere_radius: float | None = None  # points.ply: far points on this sphere (m; None: auto)
+    # GNSS position priors in the incremental BA (the map then in ENU; docs/georeferencing.md)
+    gnss: GnssPriorConfig = field(default_factory=GnssPriorConfig)
     images: str | None = None             # points.ply coloured from this sequence's images
     bag_topics: dict | None = None        # ... a ROS bag's {camera: topic}
     plots: bool = True                    # write PNG plots
@@ -129,6 +132,7 @@ class ReconstructConfig:
     def validate(self) -> None:
         self.keyframes.validate()
         self.init.validate()
+        self.gnss.validate()
         if not 0.0 <= self.min_registered_fraction <= 1.0:
             raise ConfigError(f"min_registered_fraction must be in [0, 1], found "
                               f"{self.min_registered_fraction}")
@@ -157,6 +161,7 @@ class ReconstructionResult:
     solver_point_track_ids: np.ndarray | None = None   # (solver points,) track id of each
     solver_factor_rows: np.ndarray | None = None       # (solver factors,) row of tracks (sorted)
     segments: list[dict] = field(default_factory=list)  # map segments (report.json "segments")
+    gnss_priors: dict | None = None    # the model segment's GNSS priors (report.json)
     segment_models: list[SparseModel | None] = field(default_factory=list)  # per segment (None:
     #                                                     the model itself)
 
@@ -254,10 +259,25 @@ class _Pipeline:
         # last frame set each track is seen in (a map no mapped track reaches again is lost)
         self.last_seen = np.full(T, -1, np.int64)
         np.maximum.at(self.last_seen, self.tix, tracks.frame.astype(np.int64))
+        self.gnss = GnssPriors(cfg.gnss, tracks.timestamps) if cfg.gnss.path else None
 
     # ------------------------------------------------------------------ small utilities
     def rows(self, f: int) -> np.ndarray:
         return np.arange(self.off[f], self.off[f + 1])
+
+    def transform_world(self, R: np.ndarray, t: np.ndarray) -> None:
+        """The pipeline's poses and points into a new world ``x_new = R x + t`` (after the
+        solver's `transform_world`): registered frame poses, the last raw resection, and
+        every point from the solver."""
+        reg = np.isfinite(self.t[:, 0])
+        self.R[reg] = self.R[reg] @ R.T
+        self.t[reg] = self.t[reg] - np.einsum("fab,b->fa", self.R[reg], t)
+        if self.raw is not None:
+            f, Rr, tr = self.raw
+            Rr = Rr @ R.T
+            self.raw = (f, Rr, tr - Rr @ t)
+        self._refresh_points()
+        self.anchor[:] = self.ba.points.A[:len(self.anchor)]
 
     def warn(self, msg: str) -> None:
         logger.warning(msg)
@@ -711,11 +731,15 @@ class _Pipeline:
         all_rows = self.rows(f)
         self._add_pending(all_rows[self.state[self.tix[all_rows]] == 0], k)
         n_new = self._new_points_at(k, f)
+        if self.gnss is not None:
+            self.gnss.at_keyframe(self, k, f)
         st = self.ba.update()
         self._refresh_points()
         R, t = self.ba.pose_estimates()
         self.R[f], self.t[f] = R[k], t[k]
         self.raw = (f, self.R[f].copy(), self.t[f].copy())   # next motion: in the new map
+        if self.gnss is not None and self.gnss.after_update(self):
+            logger.info("frame set %d: map moved into the ENU frame of the GNSS fixes", f)
         self._record_keyframe(f, k, st, reason=dec.reason, new_points=n_new)
         self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[all_rows]] == 1))
 
@@ -866,7 +890,8 @@ def run_reconstruction(tracks: Tracks, rig: Rig, config: ReconstructConfig | Non
         point_sigma_dir=extra["sigma_dir"], point_xh_ratio=extra["xh_ratio"],
         scale_arbitrary=P.scale_arbitrary, timing=timing, solver=solver,
         solver_point_track_ids=extra["track_of_point"], solver_factor_rows=extra["factor_rows"],
-        segments=segments, segment_models=segment_models)
+        segments=segments, segment_models=segment_models,
+        gnss_priors=P.gnss.report() if P.gnss is not None else None)
 
 
 def _batch_comparison(solver: RayBundleAdjuster, R_online: np.ndarray, t_online: np.ndarray
@@ -1036,6 +1061,10 @@ def _merge_segments(segs: list[_Pipeline], kept: list[int], main: int, cfg: Reco
                      keyframes=len(S.kf_frames), points=int(S.ba.num_points),
                      kept=k in kept, in_model=k == main,
                      world_frame=f"rig frame of frame set {int(S.kf_frames[0])}")
+        if S.gnss is not None:
+            entry["gnss_priors"] = S.gnss.report()
+            if S.gnss.georeferenced_at is not None:
+                entry["world_frame"] = entry["gnss_priors"]["world_frame"]
         model = None
         if k in kept and k != main:
             model, _ = _build_model(S, cfg)
@@ -1368,7 +1397,7 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
         timing=result.timing.to_dict(),
         batch=result.batch.to_dict() if result.batch is not None else None,
         evaluation=evaluation, points_ply=ply,
-        segments=result.segments,
+        segments=result.segments, gnss_priors=result.gnss_priors,
         keyframes=result.keyframe_stats, frames=result.frame_stats, config=to_dict(cfg))
     out["report"] = atomic_write_text(folder / "report.json",
                                       json.dumps(report, indent=1, default=_json_default))

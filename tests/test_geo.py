@@ -637,3 +637,49 @@ def test_georeference_adjust_puts_the_fixes_into_the_bundle_adjustment(tmp_path)
     assert rep["frame_sets_with_prior"] == len(est.keyframes) - int(out[est.keyframes].sum())
     # the datum floor: 38 fixes of 2/2/4 cm fix the mean position to 0.8 cm (3D, 1 sigma)
     assert errs[True] <= 0.7 * errs[False] and 0.004 < errs[True] < 0.016, errs
+
+
+@pytest.mark.slow
+def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
+    """`mvba reconstruct` with `gnss: {path, antenna_in_rig}` on a geometric 600-frame-set
+    flight (35 m, 34 keyframes) with fixes of 2 / 4 cm at 10 Hz and 5 % outliers of 1-5 m:
+    the map is moved into ENU once the fixes fix its orientation, every later keyframe gets a
+    prior, the outliers none; the frame sets are within 2 cm RMS of the truth in ENU without
+    any alignment (measured 1.22 cm, max 2.0 cm; the fixes' datum alone ~0.9 cm), and the
+    trajectory's shape is no worse than without the fixes (SE(3) ATE 0.58 vs 0.78 cm)."""
+    from mvba.geo.incremental import GnssPriorConfig
+    from mvba.io.tum import read_tum
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+    from mvba.synthetic.observations import ObservationConfig, simulate_observations
+    from mvba.synthetic.trajectories import make_trajectory
+
+    cfg = ObservationConfig(frames=600, seed=3)
+    paths = simulate_observations(cfg).write(tmp_path / "seq")
+    traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+    spec = GnssSpec(enabled=True, outlier_fraction=0.05)
+    fx = simulate_gnss(spec, traj.world_from_rig_at, float(traj.timestamps[0]),
+                       float(traj.timestamps[-1]), np.random.default_rng(4))
+    frame = LocalTangentFrame(*spec.origin)
+    (tmp_path / "gnss.csv").write_text(format_gnss(fx.timestamps, frame.crs_from_enu(fx.enu),
+                                                   fx.sigma_enu))
+    reps = {}
+    for name, g in (("plain", GnssPriorConfig()),
+                    ("gnss", GnssPriorConfig(path=str(tmp_path / "gnss.csv"),
+                                             antenna_in_rig=[0.0, 0.0, 0.1]))):
+        ws = reconstruct(ReconstructConfig(gnss=g), paths["tracks"], paths["rig"],
+                         tmp_path / name, groundtruth=paths["groundtruth"])
+        reps[name] = json.loads((ws / "report.json").read_text())
+    gp = reps["gnss"]["gnss_priors"]
+    kf = reps["gnss"]["counts"]["keyframes"]
+    assert reps["plain"]["gnss_priors"] is None and gp["georeferenced"]
+    assert gp["priors"] >= kf - 5 and 1 <= gp["fixes_rejected"] <= 5
+    o = gp["enu_origin"]
+    tr = read_tum(tmp_path / "gnss" / "trajectory.txt")
+    c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+                           .crs_from_enu(tr.positions))
+    gt = read_tum(paths["groundtruth"])
+    idx = np.clip(np.searchsorted(gt.timestamps, tr.timestamps - 1e-5), 0, len(gt) - 1)
+    err = np.linalg.norm(c - gt.positions[idx], axis=1)
+    assert 0.003 < np.sqrt(np.mean(err ** 2)) < 0.02 and err.max() < 0.04, err
+    ate = {k: r["evaluation"]["ate_rmse_m"] for k, r in reps.items()}
+    assert ate["gnss"] <= 1.2 * ate["plain"], ate
