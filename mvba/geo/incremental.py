@@ -35,9 +35,10 @@ class GnssPriorConfig:
     reject_k: float = 5.0                   # a fix this far (sigma) from its pose: no prior
 
     def validate(self) -> None:
-        if len(self.antenna_in_rig) != 3:
-            raise ConfigError(f"gnss.antenna_in_rig: expected [x, y, z] (m), found "
-                              f"{self.antenna_in_rig!r}")
+        a = self.antenna_in_rig
+        if len(a) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                  and np.isfinite(v) for v in a):
+            raise ConfigError(f"gnss.antenna_in_rig: expected [x, y, z] (m), found {a!r}")
         if self.min_keyframes < 3:
             raise ConfigError(f"gnss.min_keyframes must be >= 3, found {self.min_keyframes}")
         for name in ("max_rotation_sigma_deg", "huber_k", "reject_k"):

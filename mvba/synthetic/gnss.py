@@ -42,29 +42,41 @@ class GnssSpec:
         def bad(what: str) -> ConfigError:
             return ConfigError(f"gnss: {what}")
 
-        if len(self.origin) != 3 or not -90 <= float(self.origin[0]) <= 90 \
-                or not -180 <= float(self.origin[1]) <= 180:
+        def numbers(name: str, values, n: int, what: str) -> list[float]:
+            try:
+                out = [float(v) for v in values]
+            except (TypeError, ValueError):
+                out = []
+            if len(out) != n or any(isinstance(v, (bool, str)) for v in values) or \
+                    not all(np.isfinite(out)):
+                raise bad(f"{name} {values!r}: expected {what}")
+            return out
+
+        lat, lon, _ = numbers("origin", self.origin, 3, "[lat deg, lon deg, height m]")
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
             raise bad(f"origin {self.origin}: expected [lat deg, lon deg, height m]")
         if not 0.01 <= self.rate_hz <= 1000:
             raise bad(f"rate_hz {self.rate_hz}: expected 0.01..1000")
         if not (self.sigma_h > 0 and self.sigma_v > 0):
             raise bad("sigma_h and sigma_v must be > 0 (m)")
         for name in ("antenna_in_rig", "bias"):
-            if len(getattr(self, name)) != 3:
-                raise bad(f"{name}: expected 3 values (m)")
+            numbers(name, getattr(self, name), 3, "3 values (m)")
         if not 0 <= self.outlier_fraction < 0.5:
             raise bad(f"outlier_fraction {self.outlier_fraction}: expected 0..0.5")
-        lo, hi = (list(self.outlier_m) + [None, None])[:2]
-        if len(self.outlier_m) != 2 or not 0 < lo <= hi:
+        lo, hi = numbers("outlier_m", self.outlier_m, 2, "[min, max] metres, 0 < min <= max")
+        if not 0 < lo <= hi:
             raise bad(f"outlier_m {self.outlier_m}: expected [min, max] metres, 0 < min <= max")
         if not self.sigma_attitude_deg > 0:
             raise bad("sigma_attitude_deg must be > 0 (deg)")
-        lo, hi = (list(self.attitude_outlier_deg) + [None, None])[:2]
-        if len(self.attitude_outlier_deg) != 2 or not 0 < lo <= hi:
+        lo, hi = numbers("attitude_outlier_deg", self.attitude_outlier_deg, 2,
+                         "[min, max] degrees, 0 < min <= max")
+        if not 0 < lo <= hi:
             raise bad(f"attitude_outlier_deg {self.attitude_outlier_deg}: expected [min, max] "
                       "degrees, 0 < min <= max")
         for d in self.dropouts:
-            if len(d) != 2 or not d[0] < d[1]:
+            a, b = numbers("dropouts", d if isinstance(d, (list, tuple)) else [d], 2,
+                           "[[start, end], ...] seconds")
+            if not a < b:
                 raise bad(f"dropouts {self.dropouts}: expected [[start, end], ...] seconds")
 
 
