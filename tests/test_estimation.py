@@ -19,6 +19,7 @@ from mvba.estimation import (
     solve_gp3p, squared_loss, tukey_rho, tukey_weight,
 )
 from mvba.geometry import Rigid3, se3_exp, so3_exp, so3_log, sphere
+from tests._numeric import numeric_jacobian
 
 SEED = 20130904
 MAX_ANGLE = np.radians(100.0)     # half field of view of the simulated fisheyes
@@ -95,15 +96,6 @@ def make_outliers(rays, frac, rng):
 
 
 # =========================================================================== residuals
-def _numeric_jacobian(f, k, h=1e-6):
-    cols = []
-    for i in range(k):
-        e = np.zeros(k)
-        e[i] = h
-        cols.append((f(e) - f(-e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 @pytest.fixture(scope="module")
 def jacobian_case():
     """Observations of a UAV rig: finite and infinite points, rays beyond 90 deg, small
@@ -144,7 +136,7 @@ def test_ray_jacobians_match_central_differences(jacobian_case, which):
             dR, dt = se3_exp(xi)
             return ray_residuals(X, R, t, dR @ Rc, tc @ dR.T + dt, m, s)
         J, k = L.d_cam, 6
-    Jn = _numeric_jacobian(f, k)
+    Jn = numeric_jacobian(f, k)
     rel = np.linalg.norm(Jn - J, axis=(1, 2)) / np.linalg.norm(J, axis=(1, 2))
     assert rel.max() <= 1e-6, f"{which}: worst relative error {rel.max():.2e}"
     inf = X[:, 3] == 0.0
@@ -612,7 +604,7 @@ def test_relative_pose_sampson_jacobian_matches_central_differences():
     def f(x):
         t2 = t + sphere.null_space(t) @ x[3:]
         return sampson_jacobian(so3_exp(x[:3]) @ R, t2 / np.linalg.norm(t2), f1, f2)[0]
-    An = _numeric_jacobian(f, 5)
+    An = numeric_jacobian(f, 5)
     rel = np.linalg.norm(An - A, axis=1) / np.linalg.norm(A, axis=1)
     assert rel.max() < 1e-6, rel.max()
 

@@ -16,6 +16,7 @@ from mvba.cameras import camera_from_colmap
 from mvba.estimation.residuals import linearize_rays, ray_residuals
 from mvba.geometry import null_space, se3_exp
 from mvba.geometry import sphere
+from tests._numeric import numeric_jacobian
 
 W_IMG, H_IMG = 752, 480
 CAMERAS = {
@@ -131,15 +132,6 @@ def test_whitened_ray_residual_is_the_pixel_residual_in_sigma(name):
     assert np.percentile(err_iso[np.arccos(m[:, 2]) > math.radians(80)], 90) > 0.1
 
 
-def _numeric_jacobian(f, k, h=1e-6):
-    cols = []
-    for i in range(k):
-        e = np.zeros(k)
-        e[i] = h
-        cols.append((f(e) - f(-e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 @pytest.mark.parametrize("which", ["pose", "point", "cam"])
 def test_whitened_jacobians_match_central_differences(which):
     cam = _camera("OPENCV_FISHEYE")
@@ -178,7 +170,7 @@ def test_whitened_jacobians_match_central_differences(which):
             eR, et = se3_exp(xi)
             return ray_residuals(X, R, t, eR @ Rc, eR @ tc + et, m, sqrt_information=W)
         J, k = L.d_cam, 6
-    Jn = _numeric_jacobian(f, k)
+    Jn = numeric_jacobian(f, k)
     nz = np.linalg.norm(J, axis=(1, 2)) > 0
     rel = np.linalg.norm(Jn - J, axis=(1, 2))[nz] / np.linalg.norm(J, axis=(1, 2))[nz]
     assert rel.max() <= 1e-6, f"{which}: worst relative error {rel.max():.2e}"

@@ -75,6 +75,15 @@ def ray_angle(rays: np.ndarray) -> np.ndarray:
     return np.arctan2(np.hypot(rays[..., 0], rays[..., 1]), rays[..., 2])
 
 
+def _per_pixel(sig: np.ndarray, lead: tuple) -> np.ndarray:
+    """`sig` broadcast to the pixels' leading shape (one-line ValueError when it cannot)."""
+    try:
+        return np.broadcast_to(sig, lead)
+    except ValueError:
+        raise ValueError(f"pixel_sigma of shape {sig.shape} does not broadcast to the pixels' "
+                         f"leading shape {lead}") from None
+
+
 class CameraModel(ABC):
     """A central camera: pixel <-> unit ray, valid up to `max_ray_angle` from the optical axis.
 
@@ -255,25 +264,14 @@ class CameraModel(ABC):
         model's domain or the model is singular there; pixels beyond `max_ray_angle` but inside
         the model's domain get the propagated value.
         """
-        sig = np.asarray(pixel_sigma, dtype=np.float64)
-        if not np.all(np.isfinite(sig)) or np.any(sig <= 0.0):
-            raise ValueError(f"pixel_sigma must be positive and finite, got {pixel_sigma!r}")
-        arr = _as_float_array(pixels, 2, "pixels")
-        lead = arr.shape[:-1]
-        flat = arr.reshape(-1, 2)
+        sig, lead, rays, has, J = self._ray_jacobians(pixels, pixel_sigma)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            rays, has = self._unproject(flat)
-            _, J, _ = self._project(rays, True)
             JJt = J @ np.swapaxes(J, -1, -2)
             det = JJt[:, 0, 0] * JJt[:, 1, 1] - JJt[:, 0, 1] * JJt[:, 1, 0]
             frob2 = np.einsum("nij,nij->n", J, J)
             unit = np.sqrt(frob2 / (2.0 * det))
         unit = np.where(has & (det > 0.0) & np.isfinite(unit), unit, np.inf).reshape(lead)
-        try:
-            return unit * np.broadcast_to(sig, lead)
-        except ValueError:
-            raise ValueError(f"pixel_sigma of shape {sig.shape} does not broadcast to the pixels' "
-                             f"leading shape {lead}") from None
+        return unit * _per_pixel(sig, lead)
 
     def ray_sqrt_information(self, pixels: Any, pixel_sigma: Any,
                              basis: Any = None) -> np.ndarray:
@@ -290,15 +288,7 @@ class CameraModel(ABC):
         """
         from mvba.geometry.sphere import null_space
 
-        sig = np.asarray(pixel_sigma, dtype=np.float64)
-        if not np.all(np.isfinite(sig)) or np.any(sig <= 0.0):
-            raise ValueError(f"pixel_sigma must be positive and finite, got {pixel_sigma!r}")
-        arr = _as_float_array(pixels, 2, "pixels")
-        lead = arr.shape[:-1]
-        flat = arr.reshape(-1, 2)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            rays, has = self._unproject(flat)
-            _, J, _ = self._project(rays, True)
+        sig, lead, rays, has, J = self._ray_jacobians(pixels, pixel_sigma)
         if basis is None:
             B = null_space(np.where(has[:, None], rays, np.array([0.0, 0.0, 1.0])))
         else:
@@ -307,11 +297,20 @@ class CameraModel(ABC):
         det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
         good = has & np.all(np.isfinite(Jt), axis=(1, 2)) & (det != 0.0)
         Jt = np.where(good[:, None, None], Jt, 0.0).reshape(lead + (2, 2))
-        try:
-            return Jt / np.broadcast_to(sig, lead)[..., None, None]
-        except ValueError:
-            raise ValueError(f"pixel_sigma of shape {sig.shape} does not broadcast to the pixels' "
-                             f"leading shape {lead}") from None
+        return Jt / _per_pixel(sig, lead)[..., None, None]
+
+    def _ray_jacobians(self, pixels: Any, pixel_sigma: Any):
+        """(checked pixel_sigma, leading shape, rays (n, 3), has ray (n,), d pixel / d ray
+        (n, 2, 3)) of `pixels` (..., 2), flattened: the common part of `ray_sigma` and
+        `ray_sqrt_information`."""
+        sig = np.asarray(pixel_sigma, dtype=np.float64)
+        if not np.all(np.isfinite(sig)) or np.any(sig <= 0.0):
+            raise ValueError(f"pixel_sigma must be positive and finite, got {pixel_sigma!r}")
+        arr = _as_float_array(pixels, 2, "pixels")
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            rays, has = self._unproject(arr.reshape(-1, 2))
+            _, J, _ = self._project(rays, True)
+        return sig, arr.shape[:-1], rays, has, J
 
     # ----------------------------------------------------------------- image domain
     def in_image(self, pixels: Any) -> np.ndarray:
