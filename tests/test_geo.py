@@ -161,6 +161,23 @@ def test_geographic_exports():
     assert np.abs(f.enu_from_crs(xyz, "EPSG:25832") - enu).max() < 1e-3
 
 
+def _fd_error(cost, x: np.ndarray, jac: np.ndarray, h: float) -> float:
+    """Largest difference (relative to max(1, |fd|)) between the analytic Jacobian `jac`
+    (3 x 7, flat) of a pose-block cost at `x` and central differences along each ambient
+    coordinate of the block."""
+    J = jac.reshape(3, 7)
+    worst = 0.0
+    for k in range(7):
+        d = np.zeros(7)
+        d[k] = h
+        rp, rm = np.zeros(3), np.zeros(3)
+        cost.Evaluate([x + d], rp, None)
+        cost.Evaluate([x - d], rm, None)
+        fd = (rp - rm) / (2 * h)
+        worst = max(worst, np.abs(fd - J[:, k]).max() / max(1.0, np.abs(fd).max()))
+    return worst
+
+
 def test_gnss_prior_cost_jacobian_against_finite_differences():
     """`GnssPriorCost` on 200 random poses and lever arms: the residual is w (p - g) / sigma
     with p = R^T (a - t), and the analytic Jacobian (ambient quaternion and translation)
@@ -181,16 +198,7 @@ def test_gnss_prior_cost_jacobian_against_finite_differences():
         assert cost.Evaluate([x.copy()], res, jac)
         R = quat_matrix(q)
         assert np.allclose(res, w * (R.T @ (a - x[4:]) - g) / sigma, atol=1e-9)
-        J = jac[0].reshape(3, 7)
-        h = 1e-6
-        for k in range(7):
-            d = np.zeros(7)
-            d[k] = h
-            rp, rm = np.zeros(3), np.zeros(3)
-            cost.Evaluate([x + d], rp, None)
-            cost.Evaluate([x - d], rm, None)
-            fd = (rp - rm) / (2 * h)
-            worst = max(worst, np.abs(fd - J[:, k]).max() / max(1.0, np.abs(fd).max()))
+        worst = max(worst, _fd_error(cost, x, jac[0], 1e-6))
     assert worst < 1e-6, worst
 
 
@@ -216,16 +224,7 @@ def test_attitude_prior_cost_against_its_definition_and_finite_differences():
         res, jac = np.zeros(3), [np.zeros(21)]
         assert cost.Evaluate([x.copy()], res, jac)
         assert np.allclose(res, w * so3_log(obs.T @ world_from_rig) / sigma, atol=1e-9)
-        J = jac[0].reshape(3, 7)
-        h = 1e-7
-        for k in range(7):
-            d = np.zeros(7)
-            d[k] = h
-            rp, rm = np.zeros(3), np.zeros(3)
-            cost.Evaluate([x + d], rp, None)
-            cost.Evaluate([x - d], rm, None)
-            fd = (rp - rm) / (2 * h)
-            worst = max(worst, np.abs(fd - J[:, k]).max() / max(1.0, np.abs(fd).max()))
+        worst = max(worst, _fd_error(cost, x, jac[0], 1e-7))
     assert worst < 1e-6, worst
 
 

@@ -67,9 +67,9 @@ class GnssPriors:
 
     def _prior(self, P, ks: np.ndarray, frames: np.ndarray) -> None:
         """Priors for keyframes `ks` at frame sets `frames` (those within reject_k sigma)."""
-        R, t = P.ba.pose_estimates()
         from mvba.geo.priors import antenna_positions
 
+        R, t = P.ba.pose_estimates()
         ant = antenna_positions(R[ks], t[ks], self.antenna)
         z = np.linalg.norm((ant - self.enu[frames]) / self.sigma[frames], axis=1) / np.sqrt(3)
         ok = z <= self.cfg.reject_k

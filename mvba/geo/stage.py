@@ -112,12 +112,10 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
             "priors_in_adjustment": False}
 
 
-def _other_segments(ws: Path, model, gnss, antenna, max_gap_s, time_offset_s):
+def _other_segments(report: dict | None, model, gnss, antenna, max_gap_s, time_offset_s):
     """(georeferenced segments, rig poses in ENU per segment, report rows) of the kept map
     segments of report.json outside the model."""
-    from mvba.compare import _read_json
-
-    segs = segment_poses_from_report(_read_json(ws / "report.json"), len(model.timestamps))
+    segs = segment_poses_from_report(report, len(model.timestamps))
     done, rows = [], []
     for seg in segs:
         g = align_segment(seg, model.timestamps, gnss, antenna, max_gap_s, time_offset_s)
@@ -143,7 +141,7 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     ``workspace/georeferenced``; module docstring). `max_gap_s`: the longest fix spacing
     interpolated over (default 2.5 times the median spacing). `adjust`: then a bundle
     adjustment with the fixes as position priors (`mvba.geo.adjust`)."""
-    from mvba.compare import load_workspace
+    from mvba.compare import _read_json, load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs
     from mvba.io.atomic import atomic_dir, atomic_write_text, check_writable
@@ -181,14 +179,15 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
         keep = al.inlier
         attitudes = _attitude_priors(gnss, model, frames, al, max_gap_s, time_offset_s)
         if attitudes is None:
-            _check_orientation_for_adjust(ant, al, sigma)
+            _check_orientation_for_adjust(al)
         adjustment = adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep],
                                       antenna_in_rig, attitudes)
         enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
-    others, segment_rows = _other_segments(ws, model, gnss, antenna_in_rig, max_gap_s,
+    report_json = _read_json(ws / "report.json")
+    others, segment_rows = _other_segments(report_json, model, gnss, antenna_in_rig, max_gap_s,
                                            time_offset_s)
-    parts = [(_model_segment(ws), reg, enu_model.rig_from_world_R[reg],
+    parts = [(_model_segment(report_json), reg, enu_model.rig_from_world_R[reg],
               enu_model.rig_from_world_t[reg])] + others
     traj = _joined_trajectory(parts, model.timestamps)
     gaps = gaps_between([(k, f, _centres(R, t)) for k, f, R, t in parts], model.timestamps,
@@ -223,12 +222,10 @@ def _attitude_priors(gnss, model, frames, al: GnssAlignment, max_gap_s, time_off
     return {int(f): (R[k], float(sig[k])) for k, f in enumerate(frames) if ok[k]}
 
 
-def _check_orientation_for_adjust(ant: np.ndarray, al: GnssAlignment, sigma) -> None:
-    """The adjustment has no frame held: without INS attitudes the fixes' positions must fix
-    the orientation."""
-    from mvba.geo.priors import rotation_sigma_deg
-
-    sd = rotation_sigma_deg(al.enu_from_map.apply(ant[al.inlier]), sigma[al.inlier])
+def _check_orientation_for_adjust(al: GnssAlignment) -> None:
+    """The adjustment has no frame held: without INS attitudes (`al` then from the positions
+    alone) the fixes must fix the orientation."""
+    sd = al.rotation_sigma_deg
     if not sd <= ADJUST_ORIENTATION_SIGMA_MAX_DEG:
         raise EstimationError(f"georeference --adjust: the fixes' positions determine the "
                               f"map's orientation to {sd:.2g} deg only (expected <= "
@@ -242,11 +239,9 @@ def _centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return -np.einsum("fba,fb->fa", R, t)
 
 
-def _model_segment(ws: Path) -> int:
+def _model_segment(report: dict | None) -> int:
     """The segment number of the model (report.json's ``in_model`` one; 0 without segments)."""
-    from mvba.compare import _read_json
-
-    for s in (_read_json(ws / "report.json") or {}).get("segments", []) or []:
+    for s in (report or {}).get("segments", []) or []:
         if isinstance(s, dict) and s.get("in_model"):
             return int(s.get("segment", 0))
     return 0
