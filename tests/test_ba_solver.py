@@ -343,20 +343,10 @@ def test_covariances_equal_dense_inverse():
     b = ba.copy()
     b.solve_batch()
     pose_cov, point_cov = b.covariances()
-    f, q = b.factors, b.points
-    K, P = b.num_poses, q.n
-    act = np.flatnonzero(f.in_schur[:f.n])
+    K, P = b.num_poses, b.points.n
     n = 6 * (K - 1) + 3 * P
-    H = np.zeros((n, n))
-    for j in act:
-        A = np.zeros((2, n))
-        k = f.kf[j]
-        if k > 0:
-            A[:, 6 * (k - 1):6 * k] = f.Ap[j]
-        A[:, 6 * (K - 1) + 3 * f.pt[j]:6 * (K - 1) + 3 * f.pt[j] + 3] = f.Al[j]
-        H += f.w[j] * A.T @ A
-    good = q.active[:P]
-    keep = np.r_[np.ones(6 * (K - 1), bool), np.repeat(good, 3)]
+    H, _, keep = _dense_normal_equations(b)
+    good = b.points.active[:P]
     Hinv = np.zeros((n, n))
     Hinv[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
     for k in range(1, K):

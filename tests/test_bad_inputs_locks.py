@@ -18,8 +18,9 @@ from pathlib import Path
 import pytest
 
 from _cli import REPO, SAMPLE, run_cli, run_process
-from test_bad_inputs_outputs import CHESSBOARD, FAST, SAMPLE_CALIB, _recf, _small_seq, _track
-from test_bad_inputs_stages import Data, _write, _ws, make_data
+from test_bad_inputs_outputs import (CHESSBOARD, SAMPLE_CALIB, _recf, _small_seq, _track,
+                                     make_fast_data)
+from test_bad_inputs_stages import Data, _write, _ws
 
 THIS = "tests/test_bad_inputs_locks.py"
 BUSY = "another mvba run is writing this output"
@@ -28,13 +29,7 @@ BUSY = "another mvba run is writing this output"
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Data:
     """The inputs of tests/test_bad_inputs_outputs.py (`ws` made by the CLI with `FAST`)."""
-    root = tmp_path_factory.mktemp("lock_inputs")
-    d = make_data(root)
-    fast = _write(root / "fast.yaml", FAST)
-    rc, err = run_cli(["reconstruct", str(d.seq / "tracks.npz"), "--rig", str(d.seq / "rig.yaml"),
-                       "--out", str(root / "wsf"), "--config", str(fast), "--quiet"])
-    assert rc == 0, err
-    return Data(d.seq, root / "wsf", d.nostereo)
+    return make_fast_data(tmp_path_factory.mktemp("lock_inputs"))
 
 
 def _second_run_inside(monkeypatch, target: str, argv2: list[str], seen: list) -> None:

@@ -29,16 +29,20 @@ THIS = "tests/test_bad_inputs_outputs.py"
 FAST = "batch: false\nplots: false\n"      # the config of every run here (a few seconds)
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Data:
-    """The inputs of tests/test_bad_inputs_stages.py; `ws` made by the CLI with `FAST`."""
-    root = tmp_path_factory.mktemp("output_inputs")
+def make_fast_data(root: Path) -> Data:
+    """The inputs of tests/test_bad_inputs_stages.py in `root`; `ws` made by the CLI with
+    `FAST`."""
     d = make_data(root)
     fast = _write(root / "fast.yaml", FAST)
     rc, err = run_cli(["reconstruct", str(d.seq / "tracks.npz"), "--rig", str(d.seq / "rig.yaml"),
                        "--out", str(root / "wsf"), "--config", str(fast), "--quiet"])
     assert rc == 0, err
     return Data(d.seq, root / "wsf", d.nostereo)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Data:
+    return make_fast_data(tmp_path_factory.mktemp("output_inputs"))
 
 
 def _recf(tmp: Path, d: Data, *extra: str, **kw) -> list[str]:
