@@ -58,15 +58,18 @@ point_uncertainty: true  # resection: ray sigma includes the point's uncertainty
 min_registered_fraction: 0.5  # fewer registered frame sets: fail, write nothing
 infinity_k: 3.0  # output: point at infinity if |Xh| <= k sigma(Xh)
 far_sphere_radius: null  # points.ply: far points on this sphere (m; None: auto)
-gnss:  # GNSS position priors in the incremental BA (docs/georeferencing.md); path "" = off
+gnss:  # GNSS position (and INS attitude) priors in the incremental BA (docs/georeferencing.md); path "" = off
   path: ""  # gnss.csv of the flight; the map is then in the local ENU frame of its first fix
   antenna_in_rig: [0.0, 0.0, 0.0]  # antenna in the rig frame (m): the lever arm
   time_offset_s: 0.0  # added to the GNSS clock to reach the sequence's
   max_gap_s: null  # longest fix spacing interpolated (null: 2.5 x the median spacing)
   min_keyframes: 5  # keyframes with a fix before the map is moved into ENU
+  min_keyframes_with_attitude: 2  # ... where every fix has an INS attitude
   max_rotation_sigma_deg: 0.5  # ... and the fixes fix its orientation to this
   huber_k: 3.0  # the priors' Huber kernel (sigma)
   reject_k: 5.0  # a fix this far (sigma) from its pose gets no prior
+  use_attitude: true  # INS attitude columns of gnss.csv as attitude priors too
+  all_fixes: true  # every registered frame set's fix, carried to its keyframe (false: keyframes' own)
 images: null  # points.ply coloured from this sequence's images (mvba run sets it)
 bag_topics: null  # ... a ROS bag's {camera: topic}
 plots: true  # write PNG plots

@@ -1017,6 +1017,8 @@ def _flush(P: _Pipeline, cfg: ReconstructConfig) -> list[dict]:
     updates without new factors until nothing is re-linearised (as one calls iSAM2's update()
     again at the end)."""
     solver = P.ba
+    if P.gnss is not None:                      # the fixes after the last keyframe
+        P.gnss.before_flush(P, P.end)
     flush = []
     online_threshold = solver.opt.relin_threshold
     solver.opt.relin_threshold = min(online_threshold, cfg.final_relin_threshold)
@@ -1152,8 +1154,11 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
     F = P.F
     pose_cov = np.full((F, 6, 6), np.nan)
     pose_cov[kf_frames] = pose_cov_k
+    enu = P.gnss is not None and P.gnss.georeferenced_at is not None
     meta = dict(config=to_dict(cfg), scale_arbitrary=P.scale_arbitrary,
-                gauge="first keyframe fixed", world_frame="rig frame of the first keyframe",
+                gauge="GNSS priors (no pose held)" if enu else "first keyframe fixed",
+                world_frame=(P.gnss.report()["world_frame"] if enu
+                             else "rig frame of the first keyframe"),
                 point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
                                      "at infinity (|Xh| <= infinity_k sigma)",
                 points_at_infinity=int(at_inf[keep].sum()))
@@ -1361,9 +1366,10 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
     reg = model.registered
     traj = Trajectory.from_rig_from_world(model.timestamps[reg], model.rig_from_world_R[reg],
                                           model.rig_from_world_t[reg])
+    world = model.meta.get("world_frame", "rig frame of the first keyframe")
     out["trajectory"] = write_tum(folder / "trajectory.txt", traj,
                                   header="mvba reconstruct: world_from_rig of every registered "
-                                         "frame set (world = rig frame of the first keyframe)"
+                                         f"frame set (world = {world})"
                                   + ("; SCALE ARBITRARY" if result.scale_arbitrary else ""))
     # points: finite ones in place, points at infinity on a sphere (mvba.io.ply, open3d)
     from mvba.io.ply import write_ply
@@ -1384,7 +1390,7 @@ def write_outputs(result: ReconstructionResult, folder: Path, cfg: ReconstructCo
                          cov_reduced=np.asarray(model.point_cov[i]).tolist()))
     out["points_at_infinity"] = atomic_write_text(
         folder / "points_at_infinity.json",
-        json.dumps(dict(frame="world (rig frame of the first keyframe)",
+        json.dumps(dict(frame=f"world ({world})",
                         description="directions (unit, world) of points with |Xh| <= "
                                     f"{cfg.infinity_k} sigma(Xh); sigma_direction_mrad: angular "
                                     "std of the direction; cov_reduced: 3x3 covariance in the "
@@ -1477,7 +1483,7 @@ def _plot_trajectory(plt, model: SparseModel, evaluation: dict | None, groundtru
     aligned = groundtruth is not None and evaluation and "alignment" in evaluation
     where = (f"{(evaluation.get('frame') or {}).get('name', 'rig')} centre in groundtruth.txt's "
              "world frame (SE(3)-aligned)" if aligned else "rig centre in the workspace world "
-             "frame (rig frame of the first keyframe)")
+             f"frame ({model.meta.get('world_frame', 'rig frame of the first keyframe')})")
     ax.set_title(f"trajectory, top view\n{where}", fontsize=9)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.text(0.005, 0.005, "source: model.npz, report.json 'evaluation'; positions in m",

@@ -831,3 +831,80 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     (Ra, ta), (Rb, tb) = bb.pose_estimates(), cc.pose_estimates()
     d = np.linalg.norm(np.einsum("kba,kb->ka", Ra, ta) - np.einsum("kba,kb->ka", Rb, tb), axis=1)
     assert d.max() < 0.01, d.max()
+
+
+def _rotation_errors_deg(R, R_true):
+    """(K,) angles (deg) between rotation stacks."""
+    d = R @ np.swapaxes(R_true, 1, 2)
+    return np.degrees(np.arccos(np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+
+
+def test_attitude_prior_jacobian_and_an_oriented_solve():
+    """INS-like attitude priors: (1) the prior's Jacobian (left perturbation of rig_from_world)
+    equals central differences at residuals up to 0.3 rad (where Jl^-1 matters); (2) moved
+    into another world frame (pose 0 freed) with position priors on the antenna and attitude
+    priors of 0.05 deg per axis, the profile solve equals the dense one and every pose's
+    orientation lands closer to the truth than with the position priors alone; (3) a gross
+    attitude (5 deg off) is down-weighted by the Huber kernel: the poses move < 0.005 deg."""
+    from mvba.geometry import so3_exp
+
+    pb = _banded_problem(n_poses=24, n_points=500, seed=11)
+    ba, _ = _incremental(pb)
+    rng = np.random.default_rng(4)
+    # (1) Jacobian at residuals up to 0.3 rad
+    R0, t0 = ba.pose_estimates()
+    obs = np.swapaxes(R0[:3], 1, 2) @ so3_exp(rng.uniform(-0.17, 0.17, (3, 3)))
+    W = np.stack([np.diag(rng.uniform(50, 200, 3)) for _ in range(3)])
+    ba.add_attitude_priors(np.arange(3), obs, W)
+    k, r, J, _ = ba._attitude_prior_terms(R0)
+    assert np.abs(J[:, :, 3:]).max() == 0
+    for m in range(3):
+        for c in range(3):
+            e = np.zeros(3)
+            e[c] = 1e-6
+            Rp, Rm = R0.copy(), R0.copy()
+            Rp[k[m]], Rm[k[m]] = so3_exp(e) @ R0[k[m]], so3_exp(-e) @ R0[k[m]]
+            fd = ba._attitude_prior_terms(Rp)[1][m] - ba._attitude_prior_terms(Rm)[1][m]
+            np.testing.assert_allclose(fd / 2e-6, J[m, :, c], rtol=1e-6, atol=1e-5)
+    ba._attitude_priors = None
+    # (2) in a new world frame: position priors alone, then with attitude priors
+    Rn, tn = so3_exp(np.array([0.3, -0.2, 1.1])), np.array([12.0, -4.0, 3.0])
+    ba.transform_world(Rn, tn)
+    Rt = pb["R"] @ Rn.T
+    tt = pb["t"] - np.einsum("kab,b->ka", Rt, tn)
+    a = np.array([0.05, -0.02, 0.15])
+    K = ba.num_poses
+    sig = np.array([0.02, 0.02, 0.04])
+    fixes = np.einsum("kba,kb->ka", Rt, a - tt) + rng.normal(size=(K, 3)) * sig
+    ba.add_position_priors(np.arange(K), a, fixes, np.tile(np.diag(1 / sig), (K, 1, 1)))
+    pos_only = ba.copy()
+    pos_only.solve_batch()
+    s_att = np.radians(0.05)
+    ins = np.swapaxes(Rt, 1, 2) @ so3_exp(rng.normal(0, s_att, (K, 3)))
+    ba.add_attitude_priors(np.arange(K), ins, np.tile(np.eye(3) / s_att, (K, 1, 1)))
+    _assert_sparse_equals_dense(ba)
+    for _ in range(4):
+        ba.update()
+    with_att = ba.copy()
+    with_att.solve_batch()
+    e_pos = _rotation_errors_deg(pos_only.pose_estimates()[0], Rt)
+    e_ins = _rotation_errors_deg(np.swapaxes(ins, 1, 2), Rt)
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))
+    assert rms(e_pos) > 0.5                 # the roll about the straight path: barely fixed
+    for sol in (ba, with_att):
+        e_att = _rotation_errors_deg(sol.pose_estimates()[0], Rt)
+        # better than the INS alone (0.087 deg RMS) and than the positions alone
+        assert rms(e_att) < 0.7 * rms(e_ins) and e_att.max() < 0.1, (rms(e_att), rms(e_ins))
+    # (3) one gross attitude: bounded influence (vs the same prior with a squared loss)
+    gross = ins.copy()
+    gross[5] = gross[5] @ so3_exp(np.radians([5.0, 0.0, 0.0]))
+    moved = {}
+    for huber_k in (3.0, 1e9):
+        cc = with_att.copy()
+        cc._attitude_priors = None
+        cc.add_attitude_priors(np.arange(K), gross, np.tile(np.eye(3) / s_att, (K, 1, 1)),
+                               huber_k)
+        cc.solve_batch()
+        moved[huber_k] = _rotation_errors_deg(cc.pose_estimates()[0],
+                                              with_att.pose_estimates()[0]).max()
+    assert moved[3.0] < 0.05 * moved[1e9] and moved[3.0] < 0.03, moved

@@ -682,3 +682,69 @@ def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     assert 0.003 < np.sqrt(np.mean(err ** 2)) < 0.02 and err.max() < 0.04, err
     ate = {k: r["evaluation"]["ate_rmse_m"] for k, r in reps.items()}
     assert ate["gnss"] <= 1.2 * ate["plain"], ate
+
+
+@pytest.mark.slow
+def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
+    """`mvba reconstruct` with a gnss.csv carrying INS attitudes (0.05 deg per axis, 5 %
+    outliers of 2-10 deg and 1-5 m) on a geometric 300-frame-set flight (~17 m, nearly
+    straight, 17 keyframes): with the defaults (attitude priors, every registered frame set's
+    fix and attitude carried to its keyframe) the map goes into ENU after 2 keyframes, each
+    kind of prior counts ~every frame set, the outliers none, and the rig's orientation lands
+    closer to the truth than with the keyframes' own fixes and no attitudes (no alignment to
+    the truth in either), and within 0.03 deg RMS (the fused INS: ~0.087 deg / sqrt(17) per
+    keyframe plus the map's own error); positions within 2 cm RMS."""
+    from mvba.geo.gnss import attitude_angles
+    from mvba.geo.incremental import GnssPriorConfig
+    from mvba.io.tum import read_tum
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+    from mvba.synthetic.observations import ObservationConfig, simulate_observations
+    from mvba.synthetic.trajectories import make_trajectory
+
+    cfg = ObservationConfig(frames=300, seed=5)
+    paths = simulate_observations(cfg).write(tmp_path / "seq")
+    traj = make_trajectory(cfg.trajectory, cfg.frames, cfg.rate_hz)
+    spec = GnssSpec(enabled=True, attitude=True, outlier_fraction=0.05)
+    fx = simulate_gnss(spec, traj.world_from_rig_at, float(traj.timestamps[0]),
+                       float(traj.timestamps[-1]), np.random.default_rng(6))
+    frame = LocalTangentFrame(*spec.origin)
+    llh = frame.crs_from_enu(fx.enu)
+    local = np.swapaxes(frame.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
+    rpy = attitude_angles(local @ fx.world_from_rig_R)
+    (tmp_path / "gnss.csv").write_text(format_gnss(fx.timestamps, llh, fx.sigma_enu, rpy,
+                                                   np.full(len(rpy), spec.sigma_attitude_deg)))
+    gt = read_tum(paths["groundtruth"])
+    errors, reports = {}, {}
+    for name, extra in (("keyframe fixes", dict(use_attitude=False, all_fixes=False)),
+                        ("defaults", {})):
+        g = GnssPriorConfig(path=str(tmp_path / "gnss.csv"), antenna_in_rig=[0.0, 0.0, 0.1],
+                            **extra)
+        ws = reconstruct(ReconstructConfig(gnss=g, plots=False), paths["tracks"],
+                         paths["rig"], tmp_path / name.replace(" ", "_"))
+        rep = json.loads((ws / "report.json").read_text())["gnss_priors"]
+        tr = read_tum(ws / "trajectory.txt")
+        o = rep["enu_origin"]
+        c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+                               .crs_from_enu(tr.positions))
+        idx = np.clip(np.searchsorted(gt.timestamps, tr.timestamps - 1e-5), 0, len(gt) - 1)
+        d = np.swapaxes(gt.world_from_rig_R[idx], 1, 2) @ tr.world_from_rig_R
+        ang = np.degrees(np.arccos(np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        pos = np.linalg.norm(c - gt.positions[idx], axis=1)
+        errors[name] = (np.sqrt(np.mean(pos ** 2)), np.sqrt(np.mean(ang ** 2)))
+        reports[name] = rep
+    rep, n_out = reports["defaults"], int(fx.outlier.sum())
+    assert n_out >= 5
+    assert rep["georeferenced"] and rep["georeferenced_after_keyframes"] <= 3
+    assert reports["keyframe fixes"]["attitude_priors"] == 0
+    for kind in ("priors", "attitude_priors"):
+        assert 250 <= rep[kind] <= 300, rep
+    # a frame set's fix is interpolated from the two around it: rejected only where one of
+    # them is an outlier
+    j = np.clip(np.searchsorted(fx.timestamps, gt.timestamps, side="right"), 1,
+                len(fx.timestamps) - 1)
+    hit = set(np.flatnonzero(fx.outlier[j - 1] | fx.outlier[j]).tolist())
+    for kind in ("fixes_rejected", "attitudes_rejected"):
+        assert rep[kind] >= 1 and set(rep[kind + "_frames"]) <= hit, (rep[kind], n_out)
+    (p_kf, a_kf), (p_all, a_all) = errors["keyframe fixes"], errors["defaults"]
+    assert a_all < a_kf and a_all < 0.03, errors
+    assert 0.002 < p_all < 0.02, errors

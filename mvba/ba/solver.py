@@ -55,7 +55,8 @@ from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
-from mvba.geometry import null_space, se3_exp, skew
+from mvba.geometry import (null_space, se3_exp, skew, so3_left_jacobian_inverse,
+                           so3_log)
 from mvba.geometry import orthonormalize as _orthonormalize
 
 logger = logging.getLogger(__name__)
@@ -228,6 +229,15 @@ class _PositionPriors:
     huber_k: float
 
 
+@dataclass(frozen=True)
+class _AttitudePriors:
+    """Attitude priors of `RayBundleAdjuster.add_attitude_priors`."""
+    k: np.ndarray          # (M,) pose indices
+    world_from_rig: np.ndarray  # (M, 3, 3) observed attitudes (an INS)
+    W: np.ndarray          # (M, 3, 3) square-root information (per rad, rig axes)
+    huber_k: float
+
+
 class RayBundleAdjuster:
     """Incremental / batch ray bundle adjustment of a rig with fixed ``cam_from_rig``.
 
@@ -282,6 +292,7 @@ class RayBundleAdjuster:
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self._position_priors: _PositionPriors | None = None
+        self._attitude_priors: _AttitudePriors | None = None
         self.history: list[UpdateStats] = []
 
     def set_scale_prior(self, k: int, distance: float, sigma: float) -> None:
@@ -320,12 +331,28 @@ class RayBundleAdjuster:
             k, g, W = np.r_[old.k, k], np.r_[old.g, g], np.r_[old.W, W]
         self._position_priors = _PositionPriors(k, g, W, a, float(huber_k))
 
+    def add_attitude_priors(self, k: np.ndarray, world_from_rig_R: np.ndarray,
+                            sqrt_information: np.ndarray, huber_k: float = 3.0) -> None:
+        """Priors on the attitude of poses `k` (M,): observed `world_from_rig_R` (M, 3, 3) (an
+        INS, boresight-calibrated to the rig axes), whitened by `sqrt_information` (M, 3, 3)
+        per rad about the rig axes; residual ``W log(rig_from_world world_from_rig_obs)``,
+        Huber at `huber_k` sigma. Like the position priors they enter the pose rows'
+        diagonal blocks."""
+        k = np.asarray(k, np.int64).reshape(-1)
+        Ro = np.asarray(world_from_rig_R, float).reshape(len(k), 3, 3)
+        W = np.asarray(sqrt_information, float).reshape(len(k), 3, 3)
+        old = self._attitude_priors
+        if old is not None:
+            k, Ro, W = np.r_[old.k, k], np.r_[old.world_from_rig, Ro], np.r_[old.W, W]
+        self._attitude_priors = _AttitudePriors(k, Ro, W, float(huber_k))
+
     def transform_world(self, R: np.ndarray, t: np.ndarray, free_first: bool = True) -> None:
         """Move the whole problem into a new world frame ``x_new = R x_old + t`` (rigid): poses
         ``rig_from_new = rig_from_old old_from_new``, anchors ``R A + t``, local points' X0
         rotated (Xh unchanged); every factor is re-linearised (O(map), once). `free_first`:
-        the gauge pose 0 becomes a variable (the datum then comes from position priors), and
-        the position priors given so far are dropped (they were in the old frame)."""
+        the gauge pose 0 becomes a variable (the datum then comes from the pose priors), and
+        the position and attitude priors given so far are dropped (they were in the old
+        frame)."""
         R = np.asarray(R, float).reshape(3, 3)
         t = np.asarray(t, float).reshape(3)
         self._fold_delta()
@@ -338,6 +365,7 @@ class RayBundleAdjuster:
         if free_first:
             p.fixed[:K] = False
         self._position_priors = None
+        self._attitude_priors = None
         self._scale_prior = None if free_first else self._scale_prior
         self._rebuild_all()
         self._changed = None                       # every point estimate changed
@@ -356,6 +384,29 @@ class RayBundleAdjuster:
         J = pp.W @ J
         w = robust_weight(np.linalg.norm(r, axis=1), "huber", pp.huber_k)
         return pp.k, r, J, w
+
+    def _attitude_prior_terms(self, R: np.ndarray):
+        """(k (M,), r (M, 3), J (M, 3, 6), robust weight (M,)) of the attitude priors at the
+        pose rotations R, or None. With ``R' = exp(omega) R`` the residual's rotation
+        ``R R_obs`` turns by exp(omega) on the left: d r / d omega = W Jl^-1(log(R R_obs))."""
+        ap = self._attitude_priors
+        if ap is None:
+            return None
+        e = so3_log(R[ap.k] @ ap.world_from_rig)
+        r = np.einsum("mij,mj->mi", ap.W, e)
+        J = np.zeros((len(ap.k), 3, 6))
+        J[:, :, :3] = ap.W @ so3_left_jacobian_inverse(e)
+        w = robust_weight(np.linalg.norm(r, axis=1), "huber", ap.huber_k)
+        return ap.k, r, J, w
+
+    def _pose_prior_terms(self, R: np.ndarray, t: np.ndarray) -> list[tuple]:
+        """[(k, r, J, w, huber_k)] of the position and attitude priors present at (R, t)."""
+        out = []
+        for pri, terms in ((self._position_priors, lambda: self._position_prior_terms(R, t)),
+                           (self._attitude_priors, lambda: self._attitude_prior_terms(R))):
+            if pri is not None:
+                out.append((*terms(), pri.huber_k))
+        return out
 
     # ------------------------------------------------------------------ building the problem
     @property
@@ -751,9 +802,7 @@ class RayBundleAdjuster:
             # linear model at theta: r + J dp_k
             D[k] += np.outer(J, J)
             rhs[k] -= J * r
-        pp_terms = self._position_prior_terms(p.R[:K], p.t[:K])
-        if pp_terms is not None:                      # IRLS weights at theta
-            k, r, J, w = pp_terms
+        for k, r, J, w, _ in self._pose_prior_terms(p.R[:K], p.t[:K]):   # IRLS at theta
             np.add.at(D, k, w[:, None, None] * np.einsum("mai,maj->mij", J, J))
             np.add.at(rhs, k, -w[:, None] * np.einsum("mai,ma->mi", J, r))
         return D, rhs
@@ -1030,10 +1079,8 @@ class RayBundleAdjuster:
         sp_terms = self._scale_prior_terms(R, t)
         if sp_terms is not None:
             cost += 0.5 * sp_terms[1] ** 2
-        pp_terms = self._position_prior_terms(R, t)
-        if pp_terms is not None:
-            cost += float(np.sum(robust_rho(np.linalg.norm(pp_terms[1], axis=1), "huber",
-                                            self._position_priors.huber_k)))
+        for _, r, _, _, huber_k in self._pose_prior_terms(R, t):
+            cost += float(np.sum(robust_rho(np.linalg.norm(r, axis=1), "huber", huber_k)))
         return cost
 
     def solve_batch(self, max_iterations: int | None = None,
