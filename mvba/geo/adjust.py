@@ -11,7 +11,10 @@ the map to the fixes, it does not re-calibrate). Fixes beyond 5 sigma after the 
 reported as outliers.
 
 Only keyframes carry observations in a workspace's model, so only the keyframes are adjusted
-and carry priors (a prior on a frame set without observations would only move that pose). The
+and carry priors (a prior on a frame set without observations would only move that pose): the
+fixes and attitudes of the registered frame sets after a keyframe (up to the next) are carried
+to it through their poses relative to it and combined into one prior of each kind
+(`mvba.geo.priors.carry_fixes`, `combine_fixes`, ...), as the incremental solver does. The
 other registered frame sets get the correction of the keyframes around them, interpolated in
 time (`carry_corrections`).
 """
@@ -41,6 +44,7 @@ class GnssAdjustment:
     residual_enu_m: np.ndarray      # (M, 3) antenna minus fix after the solve
     outlier: np.ndarray             # (M,) bool
     attitude_priors: int            # frame sets with an INS attitude prior
+    fixes_combined: int             # frame sets whose fixes the priors combine
     initial_cost: float
     final_cost: float
     iterations: int
@@ -50,6 +54,7 @@ class GnssAdjustment:
         keep = ~self.outlier
         return {"priors_in_adjustment": True, "frame_sets_with_prior": int(len(self.frames)),
                 "frame_sets_with_attitude_prior": self.attitude_priors,
+                "fixes_combined_into_priors": self.fixes_combined,
                 "outliers_after_adjustment": int(self.outlier.sum()),
                 "residual_rms_after_adjustment_m": float(np.sqrt(np.mean(np.sum(
                     self.residual_enu_m[keep] ** 2, axis=1)))) if keep.any() else None,
@@ -115,7 +120,9 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
                               "baseline keeps the metric scale against the fixes)")
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
-    fixes = {int(f): (enu[k], sigma[k]) for k, f in enumerate(frames)}
+    fixes, attitudes = _carried_to_keyframes(model_enu, np.asarray(handover.frames, np.int64),
+                                             np.asarray(frames, np.int64), enu, sigma,
+                                             antenna_in_rig, attitudes)
     used = _add_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
     if len(used) < 3:
         raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
@@ -131,10 +138,31 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     s = np.array([fixes[f][1] for f in used.tolist()])
     res = ant - g
     out = np.linalg.norm(res / s, axis=1) / np.sqrt(3) > OUTLIER_SIGMA
-    return GnssAdjustment(refined, used, res, out, n_att, float(summary.initial_cost),
-                          float(summary.final_cost), int(summary.num_successful_steps
-                                                         + summary.num_unsuccessful_steps),
+    steps = int(summary.num_successful_steps + summary.num_unsuccessful_steps)
+    return GnssAdjustment(refined, used, res, out, n_att, len(frames),
+                          float(summary.initial_cost), float(summary.final_cost), steps,
                           time.perf_counter() - t0)
+
+
+def _carried_to_keyframes(model, keyframes: np.ndarray, frames: np.ndarray, enu: np.ndarray,
+                          sigma: np.ndarray, antenna_in_rig, attitudes: dict | None):
+    """(fixes, attitudes) per keyframe (dicts as `_add_priors` takes them): each frame set's
+    fix (`frames` (M,), `enu` (M, 3), `sigma` (M, 3)) and attitude carried to the keyframe at
+    or before it (the first keyframe for earlier ones) and combined."""
+    from mvba.geo.priors import carry_attitudes, carry_fixes, combine_attitudes, combine_fixes
+
+    R, t = model.rig_from_world_R, model.rig_from_world_t
+    owner = keyframes[np.clip(np.searchsorted(keyframes, frames, side="right") - 1, 0, None)]
+    fixes, atts = {}, {}
+    for k in np.unique(owner).tolist():
+        m = owner == k
+        g = carry_fixes(R[frames[m]], t[frames[m]], R[k], t[k], antenna_in_rig, enu[m])
+        fixes[k] = combine_fixes(g, sigma[m])
+        fa = [f for f in frames[m].tolist() if attitudes and f in attitudes]
+        if fa:
+            obs = carry_attitudes(R[fa], R[k], np.array([attitudes[f][0] for f in fa]))
+            atts[k] = combine_attitudes(obs, np.array([attitudes[f][1] for f in fa]), R[k].T)
+    return fixes, (atts if attitudes else None)
 
 
 def carry_corrections(before, after, adjusted: np.ndarray):

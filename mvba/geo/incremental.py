@@ -94,42 +94,35 @@ class GnssPriors:
         relative to the keyframe's (both as registered: ``P.R``/``P.t``). A carried fix
         beyond `reject_k` sigma of keyframe k's prediction is dropped (counted); the rest make
         one information-weighted prior of each kind (position on the antenna, attitude)."""
-        from mvba.geo.priors import antenna_positions
-        from mvba.geometry import so3_exp, so3_log
+        from mvba.geo.priors import (antenna_positions, carry_attitudes, carry_fixes,
+                                     combine_attitudes, combine_fixes)
+        from mvba.geometry import so3_log
 
         fk = int(P.kf_frames[k])
         frames = frames[np.isfinite(P.t[frames, 0])]
         R, t = P.ba.pose_estimates()
-        Rk_reg, tk_reg = P.R[fk], P.t[fk]
-        # positions: g_f - (antenna_f - antenna_k), poses as registered
         fp = frames[self.valid[frames]]
         if len(fp):
-            ant = antenna_positions(P.R[fp], P.t[fp], self.antenna)
-            ant_k = antenna_positions(Rk_reg[None], tk_reg[None], self.antenna)[0]
-            g = self.enu[fp] - (ant - ant_k)
+            g = carry_fixes(P.R[fp], P.t[fp], P.R[fk], P.t[fk], self.antenna, self.enu[fp])
             pred = antenna_positions(R[k][None], t[k][None], self.antenna)[0]
-            ok = np.linalg.norm((g - pred) / self.sigma[fp], axis=1) / np.sqrt(3) \
-                <= self.cfg.reject_k
+            ok = (np.linalg.norm((g - pred) / self.sigma[fp], axis=1) / np.sqrt(3)
+                  <= self.cfg.reject_k)
             self.rejected += fp[~ok].tolist()
             if ok.any():
-                info = np.sum(1.0 / self.sigma[fp[ok]] ** 2, axis=0)           # (3,)
-                mean = np.sum(g[ok] / self.sigma[fp[ok]] ** 2, axis=0) / info
+                mean, sig = combine_fixes(g[ok], self.sigma[fp[ok]])
                 P.ba.add_position_priors(np.array([k]), self.antenna, mean[None],
-                                         np.diag(np.sqrt(info))[None], self.cfg.huber_k)
+                                         np.diag(1.0 / sig)[None], self.cfg.huber_k)
                 self.priors += int(ok.sum())
-        # attitudes: world_from_rig_k = att_f rig_f_from_rig_k
         fa = frames[self.att_valid[frames]]
         if len(fa):
-            obs = self.att[fa] @ P.R[fa] @ Rk_reg.T
-            e = so3_log(R[k] @ obs)                                  # rig-axes residuals
-            ok = np.linalg.norm(e, axis=1) / self.att_sigma[fa] / np.sqrt(3) <= self.cfg.reject_k
+            obs = carry_attitudes(P.R[fa], P.R[fk], self.att[fa])
+            e = np.linalg.norm(so3_log(R[k] @ obs), axis=1) / self.att_sigma[fa] / np.sqrt(3)
+            ok = e <= self.cfg.reject_k
             self.attitudes_rejected += fa[~ok].tolist()
             if ok.any():
-                w = 1.0 / self.att_sigma[fa[ok]] ** 2
-                # weighted mean on SO(3) about keyframe k's estimate (residuals are small)
-                mean = R[k].T @ so3_exp(np.sum(w[:, None] * e[ok], axis=0) / w.sum())
-                P.ba.add_attitude_priors(np.array([k]), mean[None],
-                                         (np.sqrt(w.sum()) * np.eye(3))[None], self.cfg.huber_k)
+                mean, sig = combine_attitudes(obs[ok], self.att_sigma[fa[ok]], R[k].T)
+                P.ba.add_attitude_priors(np.array([k]), mean[None], (np.eye(3) / sig)[None],
+                                         self.cfg.huber_k)
                 self.attitude_priors += int(ok.sum())
 
     def _frames_of(self, P, k: int, end: int) -> np.ndarray:

@@ -19,7 +19,8 @@ from mvba.evaluation.alignment import Similarity
 from mvba.geometry import skew, so3_exp, so3_log
 
 __all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "align_to_gnss_ins",
-           "rotation_sigma_deg", "GnssPriorCost"]
+           "rotation_sigma_deg", "carry_fixes", "carry_attitudes", "combine_fixes",
+           "combine_attitudes", "GnssPriorCost"]
 
 ORIENTATION_SIGMA_MAX_DEG = 0.1
 
@@ -30,6 +31,41 @@ def antenna_positions(rig_from_world_R, rig_from_world_t, antenna_in_rig) -> np.
     t = np.asarray(rig_from_world_t, float).reshape(-1, 3)
     a = np.asarray(antenna_in_rig, float).reshape(3)
     return np.einsum("kba,kb->ka", R, a - t)
+
+
+def carry_fixes(rig_from_world_R, rig_from_world_t, keyframe_R, keyframe_t, antenna_in_rig,
+                enu_fixes) -> np.ndarray:
+    """Fixes (M, 3) of frame sets at poses (M, 3, 3), (M, 3) carried to the keyframe at pose
+    (3, 3), (3,): ``g_f - (antenna_f - antenna_k)``, the antenna displacement from the poses
+    (a fix of the keyframe's antenna, with the fix's own sigma: the displacement's error of
+    ~mm over a keyframe spacing is neglected)."""
+    ant = antenna_positions(rig_from_world_R, rig_from_world_t, antenna_in_rig)
+    ant_k = antenna_positions(np.asarray(keyframe_R)[None], np.asarray(keyframe_t)[None],
+                              antenna_in_rig)[0]
+    return np.asarray(enu_fixes, float) - (ant - ant_k)
+
+
+def carry_attitudes(rig_from_world_R, keyframe_R, enu_from_rig) -> np.ndarray:
+    """INS attitudes (M, 3, 3) of frame sets at rotations (M, 3, 3) carried to the keyframe
+    at rotation (3, 3): ``enu_from_rig_f rig_f_from_world world_from_rig_k``."""
+    return np.asarray(enu_from_rig, float) @ np.asarray(rig_from_world_R) @ keyframe_R.T
+
+
+def combine_fixes(enu_fixes, sigma_enu) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (3,), sigma (3,)): the information-weighted mean of fixes (M, 3) of one point
+    with one-sigma (M, 3), independent errors assumed."""
+    w = 1.0 / np.asarray(sigma_enu, float) ** 2
+    info = w.sum(axis=0)
+    return (w * np.asarray(enu_fixes, float)).sum(axis=0) / info, 1.0 / np.sqrt(info)
+
+
+def combine_attitudes(enu_from_rig, sigma_rad, about) -> tuple[np.ndarray, float]:
+    """(mean (3, 3), sigma rad): the information-weighted mean of attitudes (M, 3, 3) of one
+    rig with one-sigma per axis (M,), on SO(3) about the rotation `about` (3, 3) (one
+    Gauss-Newton step from there: the attitudes are within a few sigma of it)."""
+    w = 1.0 / np.asarray(sigma_rad, float) ** 2
+    e = so3_log(np.asarray(about, float).T @ np.asarray(enu_from_rig, float))   # rig axes
+    return about @ so3_exp((w[:, None] * e).sum(axis=0) / w.sum()), float(1 / np.sqrt(w.sum()))
 
 
 @dataclass(frozen=True)
