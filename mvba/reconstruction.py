@@ -1162,6 +1162,8 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
                 point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
                                      "at infinity (|Xh| <= infinity_k sigma)",
                 points_at_infinity=int(at_inf[keep].sum()))
+    if enu:
+        meta["enu_origin"] = P.gnss.track.frame.to_dict()
     registered = np.array([fi["registered"] for fi in P.frame_info])
     model = SparseModel(
         rig=P.rig, frame_names=list(P.tracks.frame_names), timestamps=P.tracks.timestamps,

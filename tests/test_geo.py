@@ -748,3 +748,42 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     (p_kf, a_kf), (p_all, a_all) = errors["keyframe fixes"], errors["defaults"]
     assert a_all < a_kf and a_all < 0.03, errors
     assert 0.002 < p_all < 0.02, errors
+
+
+def test_colmap_export_of_an_enu_model_carries_its_origin(tmp_path):
+    """`mvba export --format colmap` of a georeferenced model writes georeference.json beside
+    the COLMAP files: `ecef_from_world` maps every exported image's rig centre (read back with
+    pycolmap) to the ECEF position pyproj gives for the same ENU point's WGS84 coordinates
+    (to 1 mm over the 80 m path), its columns are the ellipsoid's east / up at the origin
+    (1e-12); an export of the un-georeferenced workspace has none."""
+    import pycolmap
+
+    from mvba.geo.frames import crs_transformer
+    from tests._cli import run_cli
+
+    ws, est, truth, antenna, out = _georeferenced_case(tmp_path)
+    rc, err = run_cli(["georeference", str(ws), "--gnss", str(tmp_path / "gnss.csv"),
+                       "--antenna", ",".join(map(str, antenna))])
+    assert rc == 0, err
+    for src, name in ((ws / "georeferenced", "geo"), (ws, "plain")):
+        rc, err = run_cli(["export", str(src), "--format", "colmap", "--out",
+                           str(tmp_path / name)])
+        assert rc == 0, err
+    assert not (tmp_path / "plain" / "georeference.json").exists()
+    side = json.loads((tmp_path / "geo" / "georeference.json").read_text())
+    T = np.array(side["ecef_from_world"])
+    o = side["enu_origin"]
+    frame = LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+    rec = pycolmap.Reconstruction(str(tmp_path / "geo"))
+    c = np.array([im.projection_center() for im in rec.images.values()])   # world = ENU
+    assert len(c) >= 20 and np.ptp(c, axis=0).max() > 50
+    llh = frame.crs_from_enu(c)
+    x, y, z = crs_transformer("EPSG:4979", "EPSG:4978").transform(llh[:, 1], llh[:, 0], llh[:, 2])
+    ecef = np.stack([x, y, z], axis=1)
+    np.testing.assert_allclose(c @ T[:3, :3].T + T[:3, 3], ecef, rtol=0, atol=1e-3)
+    assert side["ecef_crs"] == "EPSG:4978"
+    # independently: the columns are east and up of the ellipsoid at the origin
+    la, lo = np.radians(o["lat_deg"]), np.radians(o["lon_deg"])
+    np.testing.assert_allclose(T[:3, 0], [-np.sin(lo), np.cos(lo), 0.0], atol=1e-12)
+    np.testing.assert_allclose(T[:3, 2], [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo),
+                                          np.sin(la)], atol=1e-12)

@@ -8,6 +8,9 @@
   it), so the path is written without heights rather than with heights off by the geoid
   undulation (tens of metres).
 - ``trajectory_<EPSG>.txt``: timestamp and x y z of the rig centre in the user's CRS.
+- ``georeference.json`` beside a COLMAP export of a model in ENU (`georeference_sidecar`): the
+  ENU origin and the 4x4 ``ecef_from_world`` (metres), which COLMAP's own model files cannot
+  hold.
 """
 from __future__ import annotations
 
@@ -19,7 +22,28 @@ import numpy as np
 
 from mvba.geo.frames import GEODETIC_CRS, LocalTangentFrame, _is_geographic, check_crs
 
-__all__ = ["geojson_text", "kml_text", "crs_table_text", "write_flight_path"]
+__all__ = ["geojson_text", "kml_text", "crs_table_text", "write_flight_path",
+           "georeference_sidecar", "GEOREFERENCE_SIDECAR"]
+
+GEOREFERENCE_SIDECAR = "georeference.json"
+
+
+def georeference_sidecar(meta: dict) -> dict | None:
+    """What a COLMAP export of a model whose `meta` has an ``enu_origin`` (a model in the local
+    ENU frame of GNSS fixes: `mvba reconstruct` with `gnss:` priors, `mvba georeference`)
+    writes beside it: the origin and ``ecef_from_world`` (4x4, m; world = that ENU frame, so
+    ``X_ecef = R X_world + t``); None for a model in a rig frame."""
+    o = meta.get("enu_origin")
+    if not isinstance(o, dict):
+        return None
+    frame = LocalTangentFrame(float(o["lat_deg"]), float(o["lon_deg"]), float(o["height_m"]))
+    T = np.eye(4)
+    T[:3, :3] = frame.enu_from_ecef_R.T
+    T[:3, 3] = frame.origin_ecef
+    return {"world_frame": meta.get("world_frame", "local ENU"), "enu_origin": frame.to_dict(),
+            "ecef_from_world": T.tolist(), "ecef_crs": "EPSG:4978",
+            "note": "COLMAP's world frame here is the local ENU frame (x east, y north, z up, "
+                    "m) at enu_origin; X_ecef = ecef_from_world @ [X_world, 1]"}
 
 
 def geojson_text(frame: LocalTangentFrame, enu: np.ndarray, timestamps: np.ndarray,

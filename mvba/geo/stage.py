@@ -196,6 +196,12 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     report.update(segments_joined=len(parts), other_segments=segment_rows, gaps=gaps)
     if adjustment is not None:
         report.update(adjustment.to_dict())
+    enu_model.meta.update(world_frame=f"local ENU at the first fix ({gnss.frame.lat_deg:.9f} "
+                                      f"deg, {gnss.frame.lon_deg:.9f} deg, "
+                                      f"{gnss.frame.height_m:.4f} m)",
+                          enu_origin=gnss.frame.to_dict(),
+                          gauge="GNSS fixes" + (" (adjusted, no pose held)" if adjust
+                                                else " (rigid alignment)"))
     with atomic_dir(out, overwrite=overwrite, kind="georeference") as tmp:
         enu_model.save(tmp)                         # model.npz and rig.yaml
         atomic_write_text(tmp / "trajectory_enu.txt", format_tum(

@@ -932,7 +932,8 @@ def write_colmap(model, folder: str | Path, text: bool = False,
     images, points3D, rigs, frames) into `folder`, atomically. Returns `Handover.report()`.
     Default frames: every registered frame set (the full trajectory). With `export`
     (`mvba export`): far points per `ExportOptions`, colours, errors and the sidecar
-    `FAR_POINTS_SIDECAR`, the summary extended (`finish_export`)."""
+    `FAR_POINTS_SIDECAR`, the summary extended (`finish_export`). A model in ENU (its meta has
+    an ``enu_origin``) gets `mvba.geo.export.GEOREFERENCE_SIDECAR` beside it."""
     import json
 
     opt = options or HandoverOptions(frames="registered")
@@ -942,8 +943,12 @@ def write_colmap(model, folder: str | Path, text: bool = False,
     if export is not None:
         extra, sidecar = finish_export(model, ho, export)
         report.update(extra)
+    from mvba.geo.export import GEOREFERENCE_SIDECAR, georeference_sidecar
     from mvba.io.atomic import atomic_dir, atomic_write_text
 
+    geo = georeference_sidecar(model.meta)
+    if geo is not None:
+        report["georeference_sidecar"] = GEOREFERENCE_SIDECAR
     with atomic_dir(folder, overwrite=overwrite, kind="colmap") as tmp:
         try:
             if text:
@@ -952,9 +957,12 @@ def write_colmap(model, folder: str | Path, text: bool = False,
                 ho.reconstruction.write_binary(str(tmp))
         except Exception as e:  # pycolmap raises RuntimeError/ValueError variants
             raise OutputError(f"{folder}: pycolmap could not write the model ({e})") from None
-        if sidecar is not None:     # a full disk is reported for the model, as for its files
-            try:
-                atomic_write_text(tmp / FAR_POINTS_SIDECAR, json.dumps(sidecar, indent=1) + "\n")
+        sidecars = {FAR_POINTS_SIDECAR: sidecar, GEOREFERENCE_SIDECAR: geo}
+        for name, content in sidecars.items():
+            if content is None:
+                continue
+            try:            # a full disk is reported for the model, as for its files
+                atomic_write_text(tmp / name, json.dumps(content, indent=1) + "\n")
             except DiskFullError:
                 raise DiskFullError(tmp) from None
     return report
