@@ -833,6 +833,10 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     assert d.max() < 0.01, d.max()
 
 
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
 def _rotation_errors_deg(R, R_true):
     """(K,) angles (deg) between rotation stacks."""
     d = R @ np.swapaxes(R_true, 1, 2)
@@ -889,12 +893,11 @@ def test_attitude_prior_jacobian_and_an_oriented_solve():
     with_att.solve_batch()
     e_pos = _rotation_errors_deg(pos_only.pose_estimates()[0], Rt)
     e_ins = _rotation_errors_deg(np.swapaxes(ins, 1, 2), Rt)
-    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))
-    assert rms(e_pos) > 0.5                 # the roll about the straight path: barely fixed
+    assert _rms(e_pos) > 0.5                 # the roll about the straight path: barely fixed
     for sol in (ba, with_att):
         e_att = _rotation_errors_deg(sol.pose_estimates()[0], Rt)
         # better than the INS alone (0.087 deg RMS) and than the positions alone
-        assert rms(e_att) < 0.7 * rms(e_ins) and e_att.max() < 0.1, (rms(e_att), rms(e_ins))
+        assert _rms(e_att) < 0.7 * _rms(e_ins) and e_att.max() < 0.1, (_rms(e_att), _rms(e_ins))
     # (3) one gross attitude: bounded influence (vs the same prior with a squared loss)
     gross = ins.copy()
     gross[5] = gross[5] @ so3_exp(np.radians([5.0, 0.0, 0.0]))

@@ -745,7 +745,7 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     hit = set(np.flatnonzero(fx.outlier[j - 1] | fx.outlier[j]).tolist())
     for kind in ("fixes_rejected", "attitudes_rejected"):
         assert rep[kind] >= 1 and set(rep[kind + "_frames"]) <= hit, (rep[kind], n_out)
-    (p_kf, a_kf), (p_all, a_all) = errors["keyframe fixes"], errors["defaults"]
+    (_, a_kf), (p_all, a_all) = errors["keyframe fixes"], errors["defaults"]
     assert a_all < a_kf and a_all < 0.03, errors
     assert 0.002 < p_all < 0.02, errors
 
