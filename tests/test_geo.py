@@ -642,9 +642,10 @@ def test_georeference_adjust_puts_the_fixes_into_the_bundle_adjustment(tmp_path)
 def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     """`mvba reconstruct` with `gnss: {path, antenna_in_rig}` on a geometric 600-frame-set
     flight (35 m, 34 keyframes) with fixes of 2 / 4 cm at 10 Hz and 5 % outliers of 1-5 m:
-    the map is moved into ENU once the fixes fix its orientation, every later keyframe gets a
-    prior, the outliers none; the frame sets are within 2 cm RMS of the truth in ENU without
-    any alignment (measured 1.22 cm, max 2.0 cm; the fixes' datum alone ~0.9 cm), and the
+    the map is moved into ENU once the fixes fix its orientation, every registered frame set's
+    fix enters (combined into its keyframe's prior), the outliers' none; the frame sets are
+    within 2 cm RMS of the truth in ENU without any alignment (measured 1.22 cm, max 2.0 cm
+    with the keyframes' own fixes only; the fixes' datum alone ~0.9 cm), and the
     trajectory's shape is no worse than without the fixes (SE(3) ATE 0.58 vs 0.78 cm)."""
     from mvba.geo.incremental import GnssPriorConfig
     from mvba.io.tum import read_tum
@@ -671,7 +672,13 @@ def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     gp = reps["gnss"]["gnss_priors"]
     kf = reps["gnss"]["counts"]["keyframes"]
     assert reps["plain"]["gnss_priors"] is None and gp["georeferenced"]
-    assert gp["priors"] >= kf - 5 and 1 <= gp["fixes_rejected"] <= 5
+    # every registered frame set's fix enters (carried to its keyframe); rejected only where
+    # an outlier fix is interpolated
+    j = np.clip(np.searchsorted(fx.timestamps, traj.timestamps, side="right"), 1,
+                len(fx.timestamps) - 1)
+    hit = set(np.flatnonzero(fx.outlier[j - 1] | fx.outlier[j]).tolist())
+    assert kf > 20 and 480 <= gp["priors"] <= 600
+    assert gp["fixes_rejected"] >= 1 and set(gp["fixes_rejected_frames"]) <= hit
     o = gp["enu_origin"]
     tr = read_tum(tmp_path / "gnss" / "trajectory.txt")
     c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
