@@ -127,6 +127,18 @@ def _dense_normal_equations(b):
     return H, g, np.r_[np.ones(6 * (K - 1), bool), np.repeat(q.active[:P], 3)]
 
 
+def _held_kkt(b, H, keep):
+    """The KKT matrix [[H, C^T], [C, 0]] over the unknowns `keep` of the normal matrix H, C the
+    rows ``a^T dl = 0`` (Xh stays 0) of the points held on the plane at infinity."""
+    q, K = b.points, b.num_poses
+    held = np.flatnonzero(q.held[:q.n] & q.active[:q.n])
+    C = np.zeros((len(held), len(H)))
+    for r, i in enumerate(held):
+        C[r, 6 * (K - 1) + 3 * i:6 * (K - 1) + 3 * i + 3] = null_space(q.X[i])[3]
+    C = C[:, keep]
+    return np.block([[H[np.ix_(keep, keep)], C.T], [C, np.zeros((len(held), len(held)))]])
+
+
 def test_gauss_newton_step_equals_dense_normal_equations():
     """The solver's weighted block products (2-row blocks, batched) and Schur elimination give
     the Gauss-Newton step of the dense normal equations H dx = -g built factor by factor."""
@@ -137,7 +149,9 @@ def test_gauss_newton_step_equals_dense_normal_equations():
     b._rebuild_all()
     dp, dl = b._damped_solution(0.0)
     H, g, keep = _dense_normal_equations(b)
-    x = np.linalg.solve(H[np.ix_(keep, keep)], -g[keep])
+    kkt = _held_kkt(b, H, keep)
+    assert len(kkt) > keep.sum()
+    x = np.linalg.solve(kkt, np.r_[-g[keep], np.zeros(len(kkt) - keep.sum())])[:keep.sum()]
     step = np.r_[dp[1:].ravel(), dl.ravel()][keep]
     assert np.all(dp[0] == 0.0)
     np.testing.assert_allclose(step, x, rtol=0, atol=1e-10 * np.abs(x).max())
@@ -237,6 +251,9 @@ def test_incremental_schur_complement_equals_rebuild_from_scratch():
     q.in_schur[:q.n] = False
     f.in_schur[:f.n] = False
     pts = np.arange(q.n)
+    # which points are held on the plane at infinity was decided at each one's last refresh
+    # (at the pose deltas of that time): keep those decisions
+    b._decide_held = lambda pts, act, la: q.held[pts].copy()
     old = b._refresh_points(pts)
     b._schur_update(pts, *old, q.z[pts].copy(), np.zeros(q.n, bool))
     assert np.abs(W).max() > 1.0
@@ -348,7 +365,8 @@ def test_covariances_equal_dense_inverse():
     H, _, keep = _dense_normal_equations(b)
     good = b.points.active[:P]
     Hinv = np.zeros((n, n))
-    Hinv[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
+    # held points (on the plane at infinity): the covariance of the constrained estimate
+    Hinv[np.ix_(keep, keep)] = np.linalg.inv(_held_kkt(b, H, keep))[:keep.sum(), :keep.sum()]
     for k in range(1, K):
         s = slice(6 * (k - 1), 6 * k)
         np.testing.assert_allclose(pose_cov[k], Hinv[s, s], rtol=1e-6,

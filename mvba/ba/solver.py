@@ -189,6 +189,47 @@ def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(q, 0.0) / np.maximum(n, 1))
 
 
+# a point estimate whose homogeneous part (unit vector, its anchor frame) is at most this lies on
+# the plane at infinity: it gets Xh = 0 exactly (1e-14: 1e14 anchor-frame units away)
+_XH_INFINITY = 1e-14
+
+
+def _xh_gradient(X: np.ndarray) -> np.ndarray:
+    """(n, 3): the change of Xh of the retraction ``X + J(X) dl`` per reduced coordinate
+    (the last row of ``J(X) = null_space(X)``; ``-X0`` for unit X with Xh >= 0)."""
+    return null_space(X)[:, 3, :]
+
+
+def _on_plane_at_infinity(X: np.ndarray) -> np.ndarray:
+    """[X0 / |X0|, 0] of homogeneous points (n, 4): their direction (the nearest point of S^3
+    on the plane at infinity)."""
+    d = X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True)
+    return np.concatenate([d, np.zeros((len(X), 1))], axis=1)
+
+
+def _held_inverse_sqrt(H: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Linv (n, 3, 3), eigenvalues (n, 2)) of points held on the plane at infinity: their
+    reduced coordinates restricted to ``a^T dl = 0`` (a (n, 3): `_xh_gradient`, i.e. Xh stays
+    0), ``Linv^T Linv = P (P^T H P)^-1 P^T`` with P (n, 3, 2) an orthonormal basis of that
+    plane; Linv's last row is zero, so ``B = H_pl Linv^T``, ``z = Linv g`` and the
+    back-substituted ``dl = -Linv^T (z + B^T dp)`` all stay in it."""
+    P = null_space(a)
+    PT = np.swapaxes(P, 1, 2)
+    lam, V = np.linalg.eigh(PT @ H @ P)
+    L2 = np.swapaxes(V, 1, 2) / np.sqrt(np.maximum(lam, 1e-300))[:, :, None]
+    Linv = np.zeros((len(H), 3, 3))
+    Linv[:, :2, :] = L2 @ PT
+    return Linv, lam
+
+
+def _multiplier(H: np.ndarray, g: np.ndarray, a: np.ndarray, dl: np.ndarray) -> np.ndarray:
+    """(n,) Lagrange multiplier ``a^T (H dl + g)`` of the constraint ``a^T dl >= 0`` (Xh >= 0)
+    at steps dl (n, 3) on ``a^T dl = 0`` of quadratics with Hessians H (n, 3, 3) and gradients
+    g (n, 3) (a unit for points on the plane at infinity): > 0, the constraint holds the point
+    (its unconstrained optimum lies beyond infinity); < 0, it would move to Xh > 0."""
+    return np.einsum("ni,ni->n", a, (H @ dl[:, :, None])[:, :, 0] + g)
+
+
 class _Grow:
     """A set of equally long numpy arrays with amortised O(1) append (capacity doubling)."""
 
@@ -257,7 +298,9 @@ class RayBundleAdjuster:
             "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0),
             "H": ((3, 3), float, 0.0),
             "g": ((3,), float, 0.0), "Linv": ((3, 3), float, 0.0), "z": ((3,), float, 0.0),
-            "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False)})
+            "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False),
+            # on the plane at infinity (theta's Xh = 0) and held there: 2 dof (`_decide_held`)
+            "held": ((), bool, False)})
         self.factors = _Grow({
             "kf": ((), np.int64, 0), "cam": ((), np.int64, 0), "pt": ((), np.int64, 0),
             "ray": ((3,), float, 0.0), "sigma": ((), float, 1.0), "W": ((2, 2), float, 0.0),
@@ -395,12 +438,13 @@ class RayBundleAdjuster:
         (normalised): S^3 reduced coordinates are well conditioned only near the origin of the
         frame they are taken in (far from it, the weakly determined depth direction mixes X0 and
         Xh and linear steps become very nonlinear). The rig centre of the keyframe that creates
-        a point is a good anchor.
+        a point is a good anchor. A point in front of the cameras has Xh >= 0: one given "beyond
+        infinity" (Xh < 0) enters on the plane at infinity, in the direction ``X0 - A Xh``.
         """
         X = np.asarray(X, float).reshape(-1, 4)
         A = np.zeros((len(X), 3)) if anchor is None else \
             np.broadcast_to(np.asarray(anchor, float), (len(X), 3))
-        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], X[:, 3:]], axis=1)
+        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], np.maximum(X[:, 3:], 0.0)], axis=1)
         s = self.points.append(len(X))
         self.points.X[s] = Xl / np.linalg.norm(Xl, axis=1, keepdims=True)
         self.points.A[s] = A
@@ -465,14 +509,15 @@ class RayBundleAdjuster:
         return R, t
 
     def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
-        """Current homogeneous world points (P, 4), unit norm (sign as estimated: Xh may be
-        slightly negative for points at infinity). `local=True`: in their anchor frames.
-        `ids`: only these points (n, 4)."""
+        """Current homogeneous world points (P, 4), unit norm, Xh >= 0: points held on the plane
+        at infinity (and estimates within `_XH_INFINITY` of it) have Xh = 0 exactly.
+        `local=True`: in their anchor frames. `ids`: only these points (n, 4)."""
         q = self.points
         ids = np.arange(q.n) if ids is None else np.asarray(ids, np.int64)
         if len(ids) == 0:
             return np.zeros((0, 4))
         X = q.X[ids] + (null_space(q.X[ids]) @ q.dl[ids][:, :, None])[..., 0]
+        X[:, 3] = np.where(q.held[ids] | (X[:, 3] <= _XH_INFINITY), 0.0, X[:, 3])
         X /= np.linalg.norm(X, axis=1, keepdims=True)
         return X if local else self._to_world(X, ids)
 
@@ -511,6 +556,9 @@ class RayBundleAdjuster:
         if len(idx) == 0:
             return
         f, p, q = self.factors, self.poses, self.points
+        moved = self._settle_at_infinity(np.unique(f.pt[idx]))
+        if len(moved):                 # their theta moved: every factor of theirs is re-linearised
+            idx = np.union1d(idx, self._by_point.of(moved))
         kf = f.kf[idx]
         # remove the old contributions of factors linearised before
         old = idx[f.in_pose[idx]]
@@ -540,6 +588,69 @@ class RayBundleAdjuster:
         f.looks[idx] += 1
         keep = self._looks1[~np.isin(self._looks1, idx)] if len(self._looks1) else self._looks1
         self._looks1 = np.union1d(keep, idx[f.looks[idx] == 1])
+
+    def _settle_at_infinity(self, pts: np.ndarray) -> np.ndarray:
+        """Keep theta of points `pts` at Xh >= 0 before their factors are linearised: a held
+        point's theta gets Xh = 0 exactly (a re-linearisation step leaves rounding there); a
+        free point whose estimate reached the plane at infinity (a back-substituted step clipped
+        at Xh = 0) is re-linearised there (theta <- estimate, delta <- 0). Returns the latter
+        (their other factors must be re-linearised too)."""
+        q = self.points
+        held = q.held[pts]
+        fix = pts[held & (q.X[pts, 3] != 0.0)]
+        if len(fix):
+            q.X[fix] = _on_plane_at_infinity(q.X[fix])
+        est = self.point_estimates(local=True, ids=pts)
+        move = ~held & (est[:, 3] == 0.0) & ((q.X[pts, 3] != 0.0) | np.any(q.dl[pts] != 0.0,
+                                                                          axis=1))
+        mv = pts[move]
+        if len(mv):
+            q.X[mv] = est[move]
+            q.dl[mv] = 0.0
+            self._note_changed(mv)
+        return mv
+
+    def _decide_held(self, pts: np.ndarray, act: np.ndarray, la: np.ndarray) -> np.ndarray:
+        """Which of points `pts` (their active factors `act` with local point index `la`; H_ll
+        and g_l just summed at theta) are held on the plane at infinity: those whose theta lies
+        on it (Xh = 0) and whose data ask for negative parallax, i.e. the Lagrange multiplier
+        of ``Xh >= 0`` at the point's constrained optimum given the current pose estimates is
+        positive (`_multiplier`). A point with mu <= 0 is free (3 dof) again."""
+        q = self.points
+        held = np.zeros(len(pts), bool)
+        i = np.flatnonzero(q.X[pts, 3] == 0.0)
+        if len(i) == 0:
+            return held
+        sel = np.isin(la, i)
+        g = self._point_gradients(pts, act[sel], la[sel])[i]
+        H = q.H[pts[i]]
+        a = _xh_gradient(q.X[pts[i]])
+        Linv, _ = _held_inverse_sqrt(H, a)
+        dl_c = -(np.swapaxes(Linv, 1, 2) @ (Linv @ g[:, :, None]))[:, :, 0]
+        held[i] = _multiplier(H, g, a, dl_c) > 0.0
+        return held
+
+    def _point_gradients(self, pts: np.ndarray, fid: np.ndarray, la: np.ndarray) -> np.ndarray:
+        """(len(pts), 3): the gradient ``g_l + H_lp dp`` of the points' linearised cost at
+        dl = 0 and the poses' current deltas, over their factors `fid` (local index `la`)."""
+        f, p, q = self.factors, self.poses, self.points
+        dpe = (f.Ap[fid] @ p.dp[f.kf[fid]][:, :, None])[:, :, 0]
+        return q.g[pts] + _scatter_sum(la, _wAte(f.w[fid], f.Al[fid], dpe), len(pts))
+
+    def _due_for_release(self, pts: np.ndarray, dl: np.ndarray) -> np.ndarray:
+        """The held points among `pts` (back-substituted steps `dl`) whose multiplier at the
+        current estimate is negative: the data now ask for positive parallax."""
+        f, q = self.factors, self.points
+        i = np.flatnonzero(q.held[pts] & q.active[pts])
+        if len(i) == 0:
+            return i
+        fid = self._factors_of_points(pts[i])
+        fid = fid[f.in_schur[fid]]
+        local = np.full(q.n, -1, np.int64)
+        local[pts[i]] = np.arange(len(i))
+        g = self._point_gradients(pts[i], fid, local[f.pt[fid]])
+        mu = _multiplier(q.H[pts[i]], g, _xh_gradient(q.X[pts[i]]), dl[i])
+        return pts[i][mu < 0.0]
 
     def _weights(self, idx: np.ndarray) -> dict:
         """Whitening of factors `idx` for `linearize_rays` / `ray_residuals`: their scalar
@@ -602,14 +713,21 @@ class RayBundleAdjuster:
         Hll = _scatter_sum(la, _wAtA(w, Al, Al), len(pts))
         gl = _scatter_sum(la, _wAte(w, Al, f.e[act]), len(pts))
         nf = np.bincount(la, minlength=len(pts))
+        q.H[pts] = Hll
+        q.g[pts] = gl
+        held = self._decide_held(pts, act, la)
+        q.held[pts] = held
         lam, V = np.linalg.eigh(Hll)
         floor = self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)
         good = (nf >= 2) & (lam[:, 0] > floor) & (lam[:, 2] > 0)
         lam_safe = np.where(good[:, None], lam, 1.0)
         Linv = np.swapaxes(V, 1, 2) / np.sqrt(lam_safe)[:, :, None]      # Linv^T Linv = H^-1
+        if np.any(held):               # 2 dof: H^-1 restricted to the plane at infinity
+            Lh, lam2 = _held_inverse_sqrt(Hll[held], _xh_gradient(q.X[pts[held]]))
+            floor2 = self.opt.min_point_conditioning * np.maximum(lam2[:, 1], 1e-300)
+            good[held] = (nf[held] >= 2) & (lam2[:, 0] > floor2) & (lam2[:, 1] > 0)
+            Linv[held] = Lh
         Linv[~good] = 0.0
-        q.H[pts] = Hll
-        q.g[pts] = gl
         q.Linv[pts] = Linv
         q.z[pts] = (Linv @ gl[:, :, None])[:, :, 0]
         q.nf[pts] = nf
@@ -818,7 +936,32 @@ class RayBundleAdjuster:
         s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
+        dl, clipped = self._clip_at_infinity(pts, dl)
         q.dl[pts] = dl
+        # the constraint's active set changes: their factors are due at the next update
+        # (`_settle_at_infinity` moves a clipped point onto the plane, `_decide_held` decides)
+        due = np.union1d(clipped, self._due_for_release(pts, dl))
+        if len(due):
+            self._looks1 = np.union1d(self._looks1, self._by_point.of(due))
+
+    def _clip_at_infinity(self, pts: np.ndarray, dl: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """The point steps `dl` (n, 3) of free points `pts` that would take Xh below 0, moved to
+        Xh = 0 along the point's own metric (the minimum of its conditional quadratic
+        ``(dl - dl0)^T H (dl - dl0)`` on ``Xh + a^T dl = 0``); held points' steps keep Xh = 0
+        by construction. The point is re-linearised on the plane (and held there while its
+        data ask for it) at its next linearisation (`_settle_at_infinity`). Returns (the steps,
+        the clipped points)."""
+        q = self.points
+        X = q.X[pts]
+        a = _xh_gradient(X)
+        xh = X[:, 3] + np.einsum("ni,ni->n", a, dl)
+        neg = np.flatnonzero((xh < 0.0) & q.active[pts] & ~q.held[pts])
+        if len(neg):
+            L = q.Linv[pts[neg]]
+            Ha = (np.swapaxes(L, 1, 2) @ (L @ a[neg][:, :, None]))[:, :, 0]      # H^-1 a
+            dl[neg] -= Ha * (xh[neg] / np.einsum("ni,ni->n", a[neg], Ha))[:, None]
+        return dl, pts[neg]
 
     # ------------------------------------------------------------------ incremental update
     def update(self, robust_recheck: bool = False) -> UpdateStats:
@@ -1142,6 +1285,9 @@ class RayBundleAdjuster:
         good = q.active[:P].copy()
         lam_e, V = np.linalg.eigh(np.where(good[:, None, None], H, np.eye(3)))
         Linv = np.swapaxes(V, 1, 2) / np.sqrt(np.maximum(lam_e, 1e-300))[:, :, None]
+        held = np.flatnonzero(q.held[:P] & good)
+        if len(held):
+            Linv[held] = _held_inverse_sqrt(H[held], _xh_gradient(q.X[held]))[0]
         Linv[~good] = 0.0
         q.Linv[:P] = Linv
         q.z[:P] = (Linv @ q.g[:P, :, None])[:, :, 0]
