@@ -12,18 +12,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mvba.ba.solver import (RayBundleAdjuster, SolverOptions, _held_inverse_sqrt, _multiplier,
-                            _xh_gradient)
+from mvba.ba.solver import (RayBundleAdjuster, SolverOptions, _free_parallax,
+                            _held_inverse_sqrt, _multiplier, _xh_gradient)
 from mvba.estimation.residuals import ray_residuals
 from mvba.geometry import from_direction, null_space, se3_exp
 from tests.test_ba_solver import SIGMA, _centres, _incremental, _poses, _problem, _rig_arrays
 
 
-@pytest.fixture(scope="module", params=[0, 1, 2])
+@pytest.fixture(scope="module", params=[(0, 3.0), (1, 3.0), (2, 3.0), (0, 0.0), (1, 0.0)])
 def solved(request):
-    """A problem with 40 % of its points at infinity: the incremental and the batch solution."""
-    pb = _problem(seed=10 + request.param, n_poses=8, n_points=220, frac_inf=0.4)
-    ba, added = _incremental(pb)
+    """A problem with 40 % of its points at infinity: the incremental and the batch solution,
+    with the default release (any parallax the data ask for) and a 3-sigma threshold."""
+    seed, release = request.param
+    pb = _problem(seed=10 + seed, n_poses=8, n_points=220, frac_inf=0.4)
+    ba, added = _incremental(pb, SolverOptions(infinity_release_sigma=release))
     b = ba.copy()
     st = b.solve_batch()
     return pb, ba, b, st, added
@@ -38,9 +40,16 @@ def test_every_point_keeps_xh_nonnegative(solved):
             assert np.all(X[:, 3] >= 0.0)
             assert np.all(X[held, 3] == 0.0)              # held: exactly on the plane
         assert np.all(q.X[:q.n][held, 3] == 0.0)          # ... and so is their theta
-    # not vacuous: points at infinity with noise want negative parallax about half the time
+    # not vacuous: points at infinity with noise want negative parallax about half the time;
+    # with the 3-sigma release nearly all stay held; finite points 4-12 m away are not held
     inf = (pb["X"][:, 3] == 0) & (added >= 0)
-    assert 0.2 * inf.sum() < b.points.held[:b.points.n].sum() < 0.8 * inf.sum()
+    held = b.points.held[added[inf]]
+    if b.opt.infinity_release_sigma > 0:
+        assert held.mean() > 0.9
+    else:
+        assert 0.2 < held.mean() < 0.8
+    fin = (pb["X"][:, 3] > 0) & (added >= 0)
+    assert b.points.held[added[fin]].mean() < 0.02
 
 
 def test_batch_cost_never_increases_and_ends_at_the_constrained_optimum(solved):
@@ -53,11 +62,18 @@ def test_batch_cost_never_increases_and_ends_at_the_constrained_optimum(solved):
         costs.append(b.cost())
     assert np.all(np.diff(costs) <= 1e-9 * costs[0]), costs
     b.solve_batch()
-    # KKT: held points' multipliers >= 0 at the solution; the Gauss-Newton step vanishes
+    # held points at the solution: the multiplier >= 0 (release at any parallax), or the free
+    # optimum's parallax within the release threshold; the Gauss-Newton step vanishes
     q = b.points
     held = np.flatnonzero(q.held[:q.n] & q.active[:q.n])
-    mu = _multiplier(q.H[held], q.g[held], _xh_gradient(q.X[held]), np.zeros((len(held), 3)))
-    assert len(held) and np.all(mu >= -1e-6 * np.abs(q.g[held]).max())
+    args = (q.H[held], q.g[held], _xh_gradient(q.X[held]), np.zeros((len(held), 3)))
+    assert len(held)
+    k = b.opt.infinity_release_sigma
+    if k > 0:
+        z = _free_parallax(*args)
+        assert np.all(z <= k + 1e-6) and np.any(z > 0.5)
+    else:
+        assert np.all(_multiplier(*args) >= -1e-6 * np.abs(q.g[held]).max())
     dp, dl = b._damped_solution(0.0)
     assert np.abs(dp).max() < 1e-7 and np.abs(dl).max() < 1e-6
     # the constrained solution costs more than the unconstrained one only by the few held dof
@@ -74,7 +90,7 @@ def test_incremental_and_batch_agree_with_the_constraint(solved):
 
 def test_a_point_handed_over_at_infinity_with_parallax_is_freed():
     """A finite point 6 m away, added as its direction [d, 0] from the first pose: its rays
-    from 8 poses 1 m apart ask for positive parallax, the batch frees it and finds it."""
+    from 8 poses 1 m apart ask for a parallax of many sigma, the batch frees it and finds it."""
     Rc, tc = _rig_arrays()
     R, t = _poses(8)
     P = np.array([3.0, 6.0, 1.0])

@@ -100,6 +100,11 @@ class SolverOptions:
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
     relin_test: Literal["absolute", "relative"] = "absolute"
     relin_absolute_limit: float = 4.0
+    # a point held on the plane at infinity (Xh = 0, a direction) is freed when its data ask
+    # for a parallax above this many sigma (the free optimum's Xh / sigma(Xh) given the poses);
+    # 0: as soon as they ask for any (the constraint Xh >= 0 alone). 3 (the classification of
+    # intersection and model) doubled the 501-keyframe flight's ATE (docs/incremental_ba.md)
+    infinity_release_sigma: float = 0.0
 
 
 @dataclass
@@ -228,6 +233,19 @@ def _multiplier(H: np.ndarray, g: np.ndarray, a: np.ndarray, dl: np.ndarray) -> 
     g (n, 3) (a unit for points on the plane at infinity): > 0, the constraint holds the point
     (its unconstrained optimum lies beyond infinity); < 0, it would move to Xh > 0."""
     return np.einsum("ni,ni->n", a, (H @ dl[:, :, None])[:, :, 0] + g)
+
+
+def _free_parallax(H: np.ndarray, g: np.ndarray, a: np.ndarray, dl: np.ndarray) -> np.ndarray:
+    """(n,) Xh / sigma(Xh) of the unconstrained optimum of points held at steps dl (n, 3) on
+    the plane at infinity (`_multiplier`'s arguments): the free step from there is ``-H^-1 mu
+    a``, so ``Xh = -mu a^T H^-1 a`` and ``sigma(Xh) = sqrt(a^T H^-1 a)``; 0 where H is
+    singular."""
+    mu = _multiplier(H, g, a, dl)
+    lam, V = np.linalg.eigh(H)
+    va = np.einsum("nji,nj->ni", V, a)
+    ok = lam[:, 0] > 1e-12 * np.maximum(lam[:, 2], 1e-300)
+    aHa = np.sum(va ** 2 / np.where(ok[:, None], lam, 1.0), axis=1)
+    return np.where(ok, -mu * np.sqrt(aHa), 0.0)
 
 
 class _Grow:
@@ -613,9 +631,9 @@ class RayBundleAdjuster:
     def _decide_held(self, pts: np.ndarray, act: np.ndarray, la: np.ndarray) -> np.ndarray:
         """Which of points `pts` (their active factors `act` with local point index `la`; H_ll
         and g_l just summed at theta) are held on the plane at infinity: those whose theta lies
-        on it (Xh = 0) and whose data ask for negative parallax, i.e. the Lagrange multiplier
-        of ``Xh >= 0`` at the point's constrained optimum given the current pose estimates is
-        positive (`_multiplier`). A point with mu <= 0 is free (3 dof) again."""
+        on it (Xh = 0) unless, given the current pose estimates, their data ask for a parallax
+        of more than `infinity_release_sigma` (`_free_parallax`: the free optimum's Xh / sigma;
+        with 0, any positive parallax, i.e. the constraint's multiplier turning negative)."""
         q = self.points
         held = np.zeros(len(pts), bool)
         i = np.flatnonzero(q.X[pts, 3] == 0.0)
@@ -627,7 +645,7 @@ class RayBundleAdjuster:
         a = _xh_gradient(q.X[pts[i]])
         Linv, _ = _held_inverse_sqrt(H, a)
         dl_c = -(np.swapaxes(Linv, 1, 2) @ (Linv @ g[:, :, None]))[:, :, 0]
-        held[i] = _multiplier(H, g, a, dl_c) > 0.0
+        held[i] = ~(_free_parallax(H, g, a, dl_c) > self.opt.infinity_release_sigma)
         return held
 
     def _point_gradients(self, pts: np.ndarray, fid: np.ndarray, la: np.ndarray) -> np.ndarray:
@@ -638,8 +656,8 @@ class RayBundleAdjuster:
         return q.g[pts] + _scatter_sum(la, _wAte(f.w[fid], f.Al[fid], dpe), len(pts))
 
     def _due_for_release(self, pts: np.ndarray, dl: np.ndarray) -> np.ndarray:
-        """The held points among `pts` (back-substituted steps `dl`) whose multiplier at the
-        current estimate is negative: the data now ask for positive parallax."""
+        """The held points among `pts` (back-substituted steps `dl`) whose data now ask for a
+        parallax above `infinity_release_sigma` at the current estimate (`_free_parallax`)."""
         f, q = self.factors, self.points
         i = np.flatnonzero(q.held[pts] & q.active[pts])
         if len(i) == 0:
@@ -649,8 +667,8 @@ class RayBundleAdjuster:
         local = np.full(q.n, -1, np.int64)
         local[pts[i]] = np.arange(len(i))
         g = self._point_gradients(pts[i], fid, local[f.pt[fid]])
-        mu = _multiplier(q.H[pts[i]], g, _xh_gradient(q.X[pts[i]]), dl[i])
-        return pts[i][mu < 0.0]
+        z = _free_parallax(q.H[pts[i]], g, _xh_gradient(q.X[pts[i]]), dl[i])
+        return pts[i][z > self.opt.infinity_release_sigma]
 
     def _weights(self, idx: np.ndarray) -> dict:
         """Whitening of factors `idx` for `linearize_rays` / `ray_residuals`: their scalar
