@@ -48,6 +48,8 @@ ba:  # incremental/batch BA
   pcg_tolerance: 0.0  # CG with a partly stale factor where cheaper than re-factorising (sigma; e.g. 0.001); 0: off
   relin_test: absolute  # absolute (iSAM2) or relative: skip re-linearising a common motion of poses and points
   relin_absolute_limit: 4.0  # relative test: re-linearise anyway above this delta (sigma, RMS)
+  hold_at_infinity: false  # hold points whose step would take Xh below 0 on the plane at infinity (docs/incremental_ba.md)
+  infinity_release_sigma: 0.0  # ... and free them when their data ask for more parallax than this (sigma)
 ba_gate_sigma: 12.0  # rays farther from their prediction (Mahalanobis) skip the BA
 final_updates: 3  # extra incremental updates (no new factors) at the end
 final_relin_threshold: 0.2  # ... with this re-linearisation threshold (sigma)

@@ -139,18 +139,20 @@ def _held_kkt(b, H, keep):
     return np.block([[H[np.ix_(keep, keep)], C.T], [C, np.zeros((len(held), len(held)))]])
 
 
-def test_gauss_newton_step_equals_dense_normal_equations():
+@pytest.mark.parametrize("hold", [False, True])
+def test_gauss_newton_step_equals_dense_normal_equations(hold):
     """The solver's weighted block products (2-row blocks, batched) and Schur elimination give
-    the Gauss-Newton step of the dense normal equations H dx = -g built factor by factor."""
+    the Gauss-Newton step of the dense normal equations H dx = -g built factor by factor (with
+    `hold_at_infinity`: of the KKT system of the held points' constraints)."""
     pb = _problem(seed=4, n_poses=5, n_points=80)
-    ba, _ = _incremental(pb)
+    ba, _ = _incremental(pb, SolverOptions(hold_at_infinity=hold))
+    assert ba.points.held[:ba.points.n].any() == hold
     b = ba.copy()
     b._fold_delta()
     b._rebuild_all()
     dp, dl = b._damped_solution(0.0)
     H, g, keep = _dense_normal_equations(b)
     kkt = _held_kkt(b, H, keep)
-    assert len(kkt) > keep.sum()
     x = np.linalg.solve(kkt, np.r_[-g[keep], np.zeros(len(kkt) - keep.sum())])[:keep.sum()]
     step = np.r_[dp[1:].ravel(), dl.ravel()][keep]
     assert np.all(dp[0] == 0.0)
@@ -239,9 +241,10 @@ def test_scale_prior_jacobian_vs_central_differences():
 
 
 # ------------------------------------------------------------------------- bookkeeping
-def test_incremental_schur_complement_equals_rebuild_from_scratch():
+@pytest.mark.parametrize("hold", [False, True])
+def test_incremental_schur_complement_equals_rebuild_from_scratch(hold):
     pb = _problem(seed=2)
-    ba, _ = _incremental(pb, flush=0)
+    ba, _ = _incremental(pb, SolverOptions(hold_at_infinity=hold), flush=0)
     K = ba.num_poses
     W, v = ba._sys.dense(), ba._v[:6 * K].copy()
     b = ba.copy()
@@ -352,11 +355,12 @@ def test_points_at_infinity_stay_directions(solved):
     assert np.median(np.linalg.norm(Pe - Pt, axis=1)) < 0.1
 
 
-def test_covariances_equal_dense_inverse():
+@pytest.mark.parametrize("hold", [False, True])
+def test_covariances_equal_dense_inverse(hold):
     """Marginal pose and point covariances from the Schur machinery equal the blocks of the
-    inverse of the full (dense) normal matrix."""
+    inverse of the full (dense) normal matrix (of the KKT system with `hold_at_infinity`)."""
     pb = _problem(seed=4, n_poses=5, n_points=80)
-    ba, _ = _incremental(pb)
+    ba, _ = _incremental(pb, SolverOptions(hold_at_infinity=hold))
     b = ba.copy()
     b.solve_batch()
     pose_cov, point_cov = b.covariances()

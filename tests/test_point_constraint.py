@@ -1,6 +1,7 @@
-"""Points in front of the cameras have Xh >= 0 (mvba/ba/solver.py): a point whose step would take
-Xh below 0 is held on the plane at infinity (a direction, 2 dof) while the constraint's Lagrange
-multiplier is positive and freed when it turns negative.
+"""Points in front of the cameras have Xh >= 0 (mvba/ba/solver.py, `hold_at_infinity`, off by
+default: docs/compare_batch.md 6g): a point whose step would take Xh below 0 is held on the
+plane at infinity (a direction, 2 dof) while the constraint's Lagrange multiplier is positive
+and freed when it turns negative.
 
 Checked over random problems: every estimate keeps Xh >= 0 (held ones exactly 0) in the
 incremental and the batch mode; the batch cost never increases; the batch ends at the KKT point
@@ -25,7 +26,8 @@ def solved(request):
     with the default release (any parallax the data ask for) and a 3-sigma threshold."""
     seed, release = request.param
     pb = _problem(seed=10 + seed, n_poses=8, n_points=220, frac_inf=0.4)
-    ba, added = _incremental(pb, SolverOptions(infinity_release_sigma=release))
+    ba, added = _incremental(pb, SolverOptions(hold_at_infinity=True,
+                                               infinity_release_sigma=release))
     b = ba.copy()
     st = b.solve_batch()
     return pb, ba, b, st, added
@@ -94,7 +96,7 @@ def test_a_point_handed_over_at_infinity_with_parallax_is_freed():
     Rc, tc = _rig_arrays()
     R, t = _poses(8)
     P = np.array([3.0, 6.0, 1.0])
-    ba = RayBundleAdjuster(Rc, tc, SolverOptions())
+    ba = RayBundleAdjuster(Rc, tc, SolverOptions(hold_at_infinity=True))
     for k in range(len(R)):
         ba.add_pose(R[k], t[k], fixed=True)
     ba.add_points(from_direction(P[None]))
@@ -120,7 +122,7 @@ def test_a_point_beyond_infinity_is_held_and_keeps_its_direction():
     R, t = _poses(6)
     d = R[0].T @ Rc[0].T @ np.array([0.3, 0.2, 1.0])      # about camera 0's axis
     d /= np.linalg.norm(d)
-    ba = RayBundleAdjuster(Rc, tc, SolverOptions(robust_kernel="none"))
+    ba = RayBundleAdjuster(Rc, tc, SolverOptions(robust_kernel="none", hold_at_infinity=True))
     for k in range(len(R)):
         ba.add_pose(R[k], t[k], fixed=True)
     ba.add_points(from_direction(d[None]))
@@ -156,7 +158,7 @@ def test_held_point_jacobian_against_central_differences():
     """The held point's reduced coordinates u (2,) enter as dl = P u (P a basis of a^T dl = 0):
     the retraction keeps Xh = 0 exactly and the residual's Jacobian is Al P."""
     pb = _problem(seed=13, n_poses=6, n_points=150, frac_inf=0.5)
-    ba, _ = _incremental(pb)
+    ba, _ = _incremental(pb, SolverOptions(hold_at_infinity=True))
     b = ba.copy()
     b.solve_batch()
     q, f = b.points, b.factors
@@ -186,3 +188,12 @@ def test_held_point_jacobian_against_central_differences():
     np.testing.assert_allclose(C, P @ np.linalg.inv(P.T @ H @ P) @ P.T, rtol=1e-9,
                                atol=1e-12 * np.abs(C).max())
     assert np.abs(C @ a[0]).max() < 1e-9 * np.abs(C).max()
+
+
+def test_off_by_default_points_stay_free_on_s3():
+    """Without `hold_at_infinity` nothing is held and points at infinity may end beyond it."""
+    pb = _problem(seed=10, n_poses=8, n_points=220, frac_inf=0.4)
+    ba, _ = _incremental(pb)
+    ba.solve_batch()
+    assert not ba.points.held[:ba.points.n].any()
+    assert ba.point_estimates()[:, 3].min() < 0.0

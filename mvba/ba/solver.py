@@ -100,10 +100,14 @@ class SolverOptions:
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
     relin_test: Literal["absolute", "relative"] = "absolute"
     relin_absolute_limit: float = 4.0
+    # the constraint Xh >= 0: a point whose step would take Xh below 0 is held on the plane at
+    # infinity (a direction) while its data ask for negative parallax (docs/incremental_ba.md
+    # §2); off by default: over 8 noise seeds it raised the rotation errors by 25 % (RMS)
+    hold_at_infinity: bool = False
     # a point held on the plane at infinity (Xh = 0, a direction) is freed when its data ask
     # for a parallax above this many sigma (the free optimum's Xh / sigma(Xh) given the poses);
-    # 0: as soon as they ask for any (the constraint Xh >= 0 alone). 3 (the classification of
-    # intersection and model) doubled the 501-keyframe flight's ATE (docs/incremental_ba.md)
+    # 0: as soon as they ask for any (the constraint alone). 3 (the classification of
+    # intersection and model) doubled the 501-keyframe flight's ATE (docs/compare_batch.md 6g)
     infinity_release_sigma: float = 0.0
 
 
@@ -462,7 +466,8 @@ class RayBundleAdjuster:
         X = np.asarray(X, float).reshape(-1, 4)
         A = np.zeros((len(X), 3)) if anchor is None else \
             np.broadcast_to(np.asarray(anchor, float), (len(X), 3))
-        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], np.maximum(X[:, 3:], 0.0)], axis=1)
+        Xh = np.maximum(X[:, 3:], 0.0) if self.opt.hold_at_infinity else X[:, 3:]
+        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], Xh], axis=1)
         s = self.points.append(len(X))
         self.points.X[s] = Xl / np.linalg.norm(Xl, axis=1, keepdims=True)
         self.points.A[s] = A
@@ -527,15 +532,17 @@ class RayBundleAdjuster:
         return R, t
 
     def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
-        """Current homogeneous world points (P, 4), unit norm, Xh >= 0: points held on the plane
-        at infinity (and estimates within `_XH_INFINITY` of it) have Xh = 0 exactly.
-        `local=True`: in their anchor frames. `ids`: only these points (n, 4)."""
+        """Current homogeneous world points (P, 4), unit norm. With `hold_at_infinity` Xh >= 0
+        (points held on the plane at infinity, and estimates within `_XH_INFINITY` of it, have
+        Xh = 0 exactly); else the sign as estimated (Xh may be slightly negative for points at
+        infinity). `local=True`: in their anchor frames. `ids`: only these points (n, 4)."""
         q = self.points
         ids = np.arange(q.n) if ids is None else np.asarray(ids, np.int64)
         if len(ids) == 0:
             return np.zeros((0, 4))
         X = q.X[ids] + (null_space(q.X[ids]) @ q.dl[ids][:, :, None])[..., 0]
-        X[:, 3] = np.where(q.held[ids] | (X[:, 3] <= _XH_INFINITY), 0.0, X[:, 3])
+        if self.opt.hold_at_infinity:
+            X[:, 3] = np.where(q.held[ids] | (X[:, 3] <= _XH_INFINITY), 0.0, X[:, 3])
         X /= np.linalg.norm(X, axis=1, keepdims=True)
         return X if local else self._to_world(X, ids)
 
@@ -574,7 +581,8 @@ class RayBundleAdjuster:
         if len(idx) == 0:
             return
         f, p, q = self.factors, self.poses, self.points
-        moved = self._settle_at_infinity(np.unique(f.pt[idx]))
+        moved = self._settle_at_infinity(np.unique(f.pt[idx])) if self.opt.hold_at_infinity \
+            else idx[:0]
         if len(moved):                 # their theta moved: every factor of theirs is re-linearised
             idx = np.union1d(idx, self._by_point.of(moved))
         kf = f.kf[idx]
@@ -733,7 +741,8 @@ class RayBundleAdjuster:
         nf = np.bincount(la, minlength=len(pts))
         q.H[pts] = Hll
         q.g[pts] = gl
-        held = self._decide_held(pts, act, la)
+        held = self._decide_held(pts, act, la) if self.opt.hold_at_infinity else \
+            np.zeros(len(pts), bool)
         q.held[pts] = held
         lam, V = np.linalg.eigh(Hll)
         floor = self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)
@@ -954,6 +963,9 @@ class RayBundleAdjuster:
         s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
+        if not self.opt.hold_at_infinity:
+            q.dl[pts] = dl
+            return
         dl, clipped = self._clip_at_infinity(pts, dl)
         q.dl[pts] = dl
         # the constraint's active set changes: their factors are due at the next update
