@@ -16,7 +16,7 @@ import pytest
 from mvba.ba.solver import (RayBundleAdjuster, SolverOptions, _free_parallax,
                             _held_inverse_sqrt, _multiplier, _xh_gradient)
 from mvba.estimation.residuals import ray_residuals
-from mvba.geometry import from_direction, null_space, se3_exp
+from mvba.geometry import from_direction, null_space
 from tests.test_ba_solver import SIGMA, _centres, _incremental, _poses, _problem, _rig_arrays
 
 

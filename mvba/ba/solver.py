@@ -30,6 +30,11 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
 - **Batch mode** (`solve_batch`): Levenberg-Marquardt over all variables, all factors re-linearised
   every iteration, same factors, kernel, Schur machinery and gauge — for like-for-like comparison.
 
+Points at infinity (option `hold_at_infinity`, off by default): the constraint Xh >= 0 as an
+active set per point: a step that would take Xh below 0 is clipped onto the plane at infinity,
+the point is re-linearised there and held with 2 dof (its H_ll^-1 restricted to the plane) while
+the constraint's Lagrange multiplier is positive, and freed when it turns negative.
+
 Robust loss: IRLS weights of the configured kernel, evaluated when a factor is (re)linearised;
 factors whose whitened residual exceeds `reject_sigma` (or whose point is behind the ray) are
 switched off at that linearisation (they may come back at a later one). A point whose active
