@@ -30,6 +30,11 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
 - **Batch mode** (`solve_batch`): Levenberg-Marquardt over all variables, all factors re-linearised
   every iteration, same factors, kernel, Schur machinery and gauge — for like-for-like comparison.
 
+Points at infinity (option `hold_at_infinity`, off by default): the constraint Xh >= 0 as an
+active set per point: a step that would take Xh below 0 is clipped onto the plane at infinity,
+the point is re-linearised there and held with 2 dof (its H_ll^-1 restricted to the plane) while
+the constraint's Lagrange multiplier is positive, and freed when it turns negative.
+
 Robust loss: IRLS weights of the configured kernel, evaluated when a factor is (re)linearised;
 factors whose whitened residual exceeds `reject_sigma` (or whose point is behind the ray) are
 switched off at that linearisation (they may come back at a later one). A point whose active
@@ -101,6 +106,15 @@ class SolverOptions:
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
     relin_test: Literal["absolute", "relative"] = "absolute"
     relin_absolute_limit: float = 4.0
+    # the constraint Xh >= 0: a point whose step would take Xh below 0 is held on the plane at
+    # infinity (a direction) while its data ask for negative parallax (docs/incremental_ba.md
+    # §2); off by default: over 8 noise seeds it raised the rotation errors by 25 % (RMS)
+    hold_at_infinity: bool = False
+    # a point held on the plane at infinity (Xh = 0, a direction) is freed when its data ask
+    # for a parallax above this many sigma (the free optimum's Xh / sigma(Xh) given the poses);
+    # 0: as soon as they ask for any (the constraint alone). 3 (the classification of
+    # intersection and model) doubled the 501-keyframe flight's ATE (docs/compare_batch.md 6g)
+    infinity_release_sigma: float = 0.0
 
 
 @dataclass
@@ -190,6 +204,60 @@ def _quadratic_norm(d: np.ndarray, H: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(q, 0.0) / np.maximum(n, 1))
 
 
+# a point estimate whose homogeneous part (unit vector, its anchor frame) is at most this lies on
+# the plane at infinity: it gets Xh = 0 exactly (1e-14: 1e14 anchor-frame units away)
+_XH_INFINITY = 1e-14
+
+
+def _xh_gradient(X: np.ndarray) -> np.ndarray:
+    """(n, 3): the change of Xh of the retraction ``X + J(X) dl`` per reduced coordinate
+    (the last row of ``J(X) = null_space(X)``; ``-X0`` for unit X with Xh >= 0)."""
+    return null_space(X)[:, 3, :]
+
+
+def _on_plane_at_infinity(X: np.ndarray) -> np.ndarray:
+    """[X0 / |X0|, 0] of homogeneous points (n, 4): their direction (the nearest point of S^3
+    on the plane at infinity)."""
+    d = X[:, :3] / np.linalg.norm(X[:, :3], axis=1, keepdims=True)
+    return np.concatenate([d, np.zeros((len(X), 1))], axis=1)
+
+
+def _held_inverse_sqrt(H: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Linv (n, 3, 3), eigenvalues (n, 2)) of points held on the plane at infinity: their
+    reduced coordinates restricted to ``a^T dl = 0`` (a (n, 3): `_xh_gradient`, i.e. Xh stays
+    0), ``Linv^T Linv = P (P^T H P)^-1 P^T`` with P (n, 3, 2) an orthonormal basis of that
+    plane; Linv's last row is zero, so ``B = H_pl Linv^T``, ``z = Linv g`` and the
+    back-substituted ``dl = -Linv^T (z + B^T dp)`` all stay in it."""
+    P = null_space(a)
+    PT = np.swapaxes(P, 1, 2)
+    lam, V = np.linalg.eigh(PT @ H @ P)
+    L2 = np.swapaxes(V, 1, 2) / np.sqrt(np.maximum(lam, 1e-300))[:, :, None]
+    Linv = np.zeros((len(H), 3, 3))
+    Linv[:, :2, :] = L2 @ PT
+    return Linv, lam
+
+
+def _multiplier(H: np.ndarray, g: np.ndarray, a: np.ndarray, dl: np.ndarray) -> np.ndarray:
+    """(n,) Lagrange multiplier ``a^T (H dl + g)`` of the constraint ``a^T dl >= 0`` (Xh >= 0)
+    at steps dl (n, 3) on ``a^T dl = 0`` of quadratics with Hessians H (n, 3, 3) and gradients
+    g (n, 3) (a unit for points on the plane at infinity): > 0, the constraint holds the point
+    (its unconstrained optimum lies beyond infinity); < 0, it would move to Xh > 0."""
+    return np.einsum("ni,ni->n", a, (H @ dl[:, :, None])[:, :, 0] + g)
+
+
+def _free_parallax(H: np.ndarray, g: np.ndarray, a: np.ndarray, dl: np.ndarray) -> np.ndarray:
+    """(n,) Xh / sigma(Xh) of the unconstrained optimum of points held at steps dl (n, 3) on
+    the plane at infinity (`_multiplier`'s arguments): the free step from there is ``-H^-1 mu
+    a``, so ``Xh = -mu a^T H^-1 a`` and ``sigma(Xh) = sqrt(a^T H^-1 a)``; 0 where H is
+    singular."""
+    mu = _multiplier(H, g, a, dl)
+    lam, V = np.linalg.eigh(H)
+    va = np.einsum("nji,nj->ni", V, a)
+    ok = lam[:, 0] > 1e-12 * np.maximum(lam[:, 2], 1e-300)
+    aHa = np.sum(va ** 2 / np.where(ok[:, None], lam, 1.0), axis=1)
+    return np.where(ok, -mu * np.sqrt(aHa), 0.0)
+
+
 class _Grow:
     """A set of equally long numpy arrays with amortised O(1) append (capacity doubling)."""
 
@@ -267,7 +335,9 @@ class RayBundleAdjuster:
             "X": ((4,), float, 0.0), "A": ((3,), float, 0.0), "dl": ((3,), float, 0.0),
             "H": ((3, 3), float, 0.0),
             "g": ((3,), float, 0.0), "Linv": ((3, 3), float, 0.0), "z": ((3,), float, 0.0),
-            "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False)})
+            "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False),
+            # on the plane at infinity (theta's Xh = 0) and held there: 2 dof (`_decide_held`)
+            "held": ((), bool, False)})
         self.factors = _Grow({
             "kf": ((), np.int64, 0), "cam": ((), np.int64, 0), "pt": ((), np.int64, 0),
             "ray": ((3,), float, 0.0), "sigma": ((), float, 1.0), "W": ((2, 2), float, 0.0),
@@ -446,12 +516,14 @@ class RayBundleAdjuster:
         (normalised): S^3 reduced coordinates are well conditioned only near the origin of the
         frame they are taken in (far from it, the weakly determined depth direction mixes X0 and
         Xh and linear steps become very nonlinear). The rig centre of the keyframe that creates
-        a point is a good anchor.
+        a point is a good anchor. A point in front of the cameras has Xh >= 0: one given "beyond
+        infinity" (Xh < 0) enters on the plane at infinity, in the direction ``X0 - A Xh``.
         """
         X = np.asarray(X, float).reshape(-1, 4)
         A = np.zeros((len(X), 3)) if anchor is None else \
             np.broadcast_to(np.asarray(anchor, float), (len(X), 3))
-        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], X[:, 3:]], axis=1)
+        Xh = np.maximum(X[:, 3:], 0.0) if self.opt.hold_at_infinity else X[:, 3:]
+        Xl = np.concatenate([X[:, :3] - A * X[:, 3:], Xh], axis=1)
         s = self.points.append(len(X))
         self.points.X[s] = Xl / np.linalg.norm(Xl, axis=1, keepdims=True)
         self.points.A[s] = A
@@ -516,14 +588,17 @@ class RayBundleAdjuster:
         return R, t
 
     def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
-        """Current homogeneous world points (P, 4), unit norm (sign as estimated: Xh may be
-        slightly negative for points at infinity). `local=True`: in their anchor frames.
-        `ids`: only these points (n, 4)."""
+        """Current homogeneous world points (P, 4), unit norm. With `hold_at_infinity` Xh >= 0
+        (points held on the plane at infinity, and estimates within `_XH_INFINITY` of it, have
+        Xh = 0 exactly); else the sign as estimated (Xh may be slightly negative for points at
+        infinity). `local=True`: in their anchor frames. `ids`: only these points (n, 4)."""
         q = self.points
         ids = np.arange(q.n) if ids is None else np.asarray(ids, np.int64)
         if len(ids) == 0:
             return np.zeros((0, 4))
         X = q.X[ids] + (null_space(q.X[ids]) @ q.dl[ids][:, :, None])[..., 0]
+        if self.opt.hold_at_infinity:
+            X[:, 3] = np.where(q.held[ids] | (X[:, 3] <= _XH_INFINITY), 0.0, X[:, 3])
         X /= np.linalg.norm(X, axis=1, keepdims=True)
         return X if local else self._to_world(X, ids)
 
@@ -562,6 +637,10 @@ class RayBundleAdjuster:
         if len(idx) == 0:
             return
         f, p, q = self.factors, self.poses, self.points
+        moved = self._settle_at_infinity(np.unique(f.pt[idx])) if self.opt.hold_at_infinity \
+            else idx[:0]
+        if len(moved):                 # their theta moved: every factor of theirs is re-linearised
+            idx = np.union1d(idx, self._by_point.of(moved))
         kf = f.kf[idx]
         # remove the old contributions of factors linearised before
         old = idx[f.in_pose[idx]]
@@ -591,6 +670,69 @@ class RayBundleAdjuster:
         f.looks[idx] += 1
         keep = self._looks1[~np.isin(self._looks1, idx)] if len(self._looks1) else self._looks1
         self._looks1 = np.union1d(keep, idx[f.looks[idx] == 1])
+
+    def _settle_at_infinity(self, pts: np.ndarray) -> np.ndarray:
+        """Keep theta of points `pts` at Xh >= 0 before their factors are linearised: a held
+        point's theta gets Xh = 0 exactly (a re-linearisation step leaves rounding there); a
+        free point whose estimate reached the plane at infinity (a back-substituted step clipped
+        at Xh = 0) is re-linearised there (theta <- estimate, delta <- 0). Returns the latter
+        (their other factors must be re-linearised too)."""
+        q = self.points
+        held = q.held[pts]
+        fix = pts[held & (q.X[pts, 3] != 0.0)]
+        if len(fix):
+            q.X[fix] = _on_plane_at_infinity(q.X[fix])
+        est = self.point_estimates(local=True, ids=pts)
+        move = ~held & (est[:, 3] == 0.0) & ((q.X[pts, 3] != 0.0) | np.any(q.dl[pts] != 0.0,
+                                                                          axis=1))
+        mv = pts[move]
+        if len(mv):
+            q.X[mv] = est[move]
+            q.dl[mv] = 0.0
+            self._note_changed(mv)
+        return mv
+
+    def _decide_held(self, pts: np.ndarray, act: np.ndarray, la: np.ndarray) -> np.ndarray:
+        """Which of points `pts` (their active factors `act` with local point index `la`; H_ll
+        and g_l just summed at theta) are held on the plane at infinity: those whose theta lies
+        on it (Xh = 0) unless, given the current pose estimates, their data ask for a parallax
+        of more than `infinity_release_sigma` (`_free_parallax`: the free optimum's Xh / sigma;
+        with 0, any positive parallax, i.e. the constraint's multiplier turning negative)."""
+        q = self.points
+        held = np.zeros(len(pts), bool)
+        i = np.flatnonzero(q.X[pts, 3] == 0.0)
+        if len(i) == 0:
+            return held
+        sel = np.isin(la, i)
+        g = self._point_gradients(pts, act[sel], la[sel])[i]
+        H = q.H[pts[i]]
+        a = _xh_gradient(q.X[pts[i]])
+        Linv, _ = _held_inverse_sqrt(H, a)
+        dl_c = -(np.swapaxes(Linv, 1, 2) @ (Linv @ g[:, :, None]))[:, :, 0]
+        held[i] = ~(_free_parallax(H, g, a, dl_c) > self.opt.infinity_release_sigma)
+        return held
+
+    def _point_gradients(self, pts: np.ndarray, fid: np.ndarray, la: np.ndarray) -> np.ndarray:
+        """(len(pts), 3): the gradient ``g_l + H_lp dp`` of the points' linearised cost at
+        dl = 0 and the poses' current deltas, over their factors `fid` (local index `la`)."""
+        f, p, q = self.factors, self.poses, self.points
+        dpe = (f.Ap[fid] @ p.dp[f.kf[fid]][:, :, None])[:, :, 0]
+        return q.g[pts] + _scatter_sum(la, _wAte(f.w[fid], f.Al[fid], dpe), len(pts))
+
+    def _due_for_release(self, pts: np.ndarray, dl: np.ndarray) -> np.ndarray:
+        """The held points among `pts` (back-substituted steps `dl`) whose data now ask for a
+        parallax above `infinity_release_sigma` at the current estimate (`_free_parallax`)."""
+        f, q = self.factors, self.points
+        i = np.flatnonzero(q.held[pts] & q.active[pts])
+        if len(i) == 0:
+            return i
+        fid = self._factors_of_points(pts[i])
+        fid = fid[f.in_schur[fid]]
+        local = np.full(q.n, -1, np.int64)
+        local[pts[i]] = np.arange(len(i))
+        g = self._point_gradients(pts[i], fid, local[f.pt[fid]])
+        z = _free_parallax(q.H[pts[i]], g, _xh_gradient(q.X[pts[i]]), dl[i])
+        return pts[i][z > self.opt.infinity_release_sigma]
 
     def _weights(self, idx: np.ndarray) -> dict:
         """Whitening of factors `idx` for `linearize_rays` / `ray_residuals`: their scalar
@@ -653,14 +795,22 @@ class RayBundleAdjuster:
         Hll = _scatter_sum(la, _wAtA(w, Al, Al), len(pts))
         gl = _scatter_sum(la, _wAte(w, Al, f.e[act]), len(pts))
         nf = np.bincount(la, minlength=len(pts))
+        q.H[pts] = Hll
+        q.g[pts] = gl
+        held = self._decide_held(pts, act, la) if self.opt.hold_at_infinity else \
+            np.zeros(len(pts), bool)
+        q.held[pts] = held
         lam, V = np.linalg.eigh(Hll)
         floor = self.opt.min_point_conditioning * np.maximum(lam[:, 2], 1e-300)
         good = (nf >= 2) & (lam[:, 0] > floor) & (lam[:, 2] > 0)
         lam_safe = np.where(good[:, None], lam, 1.0)
         Linv = np.swapaxes(V, 1, 2) / np.sqrt(lam_safe)[:, :, None]      # Linv^T Linv = H^-1
+        if np.any(held):               # 2 dof: H^-1 restricted to the plane at infinity
+            Lh, lam2 = _held_inverse_sqrt(Hll[held], _xh_gradient(q.X[pts[held]]))
+            floor2 = self.opt.min_point_conditioning * np.maximum(lam2[:, 1], 1e-300)
+            good[held] = (nf[held] >= 2) & (lam2[:, 0] > floor2) & (lam2[:, 1] > 0)
+            Linv[held] = Lh
         Linv[~good] = 0.0
-        q.H[pts] = Hll
-        q.g[pts] = gl
         q.Linv[pts] = Linv
         q.z[pts] = (Linv @ gl[:, :, None])[:, :, 0]
         q.nf[pts] = nf
@@ -867,7 +1017,35 @@ class RayBundleAdjuster:
         s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
+        if not self.opt.hold_at_infinity:
+            q.dl[pts] = dl
+            return
+        dl, clipped = self._clip_at_infinity(pts, dl)
         q.dl[pts] = dl
+        # the constraint's active set changes: their factors are due at the next update
+        # (`_settle_at_infinity` moves a clipped point onto the plane, `_decide_held` decides)
+        due = np.union1d(clipped, self._due_for_release(pts, dl))
+        if len(due):
+            self._looks1 = np.union1d(self._looks1, self._by_point.of(due))
+
+    def _clip_at_infinity(self, pts: np.ndarray, dl: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """The point steps `dl` (n, 3) of free points `pts` that would take Xh below 0, moved to
+        Xh = 0 along the point's own metric (the minimum of its conditional quadratic
+        ``(dl - dl0)^T H (dl - dl0)`` on ``Xh + a^T dl = 0``); held points' steps keep Xh = 0
+        by construction. The point is re-linearised on the plane (and held there while its
+        data ask for it) at its next linearisation (`_settle_at_infinity`). Returns (the steps,
+        the clipped points)."""
+        q = self.points
+        X = q.X[pts]
+        a = _xh_gradient(X)
+        xh = X[:, 3] + np.einsum("ni,ni->n", a, dl)
+        neg = np.flatnonzero((xh < 0.0) & q.active[pts] & ~q.held[pts])
+        if len(neg):
+            L = q.Linv[pts[neg]]
+            Ha = (np.swapaxes(L, 1, 2) @ (L @ a[neg][:, :, None]))[:, :, 0]      # H^-1 a
+            dl[neg] -= Ha * (xh[neg] / np.einsum("ni,ni->n", a[neg], Ha))[:, None]
+        return dl, pts[neg]
 
     # ------------------------------------------------------------------ incremental update
     def update(self, robust_recheck: bool = False) -> UpdateStats:
@@ -1189,6 +1367,9 @@ class RayBundleAdjuster:
         good = q.active[:P].copy()
         lam_e, V = np.linalg.eigh(np.where(good[:, None, None], H, np.eye(3)))
         Linv = np.swapaxes(V, 1, 2) / np.sqrt(np.maximum(lam_e, 1e-300))[:, :, None]
+        held = np.flatnonzero(q.held[:P] & good)
+        if len(held):
+            Linv[held] = _held_inverse_sqrt(H[held], _xh_gradient(q.X[held]))[0]
         Linv[~good] = 0.0
         q.Linv[:P] = Linv
         q.z[:P] = (Linv @ q.g[:P, :, None])[:, :, 0]
