@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -48,6 +49,14 @@ class _StrictLoader(yaml.SafeLoader):
 
 MAX_YAML_BYTES = 10_000_000      # a rig.yaml or stage config is a few kB
 MAX_YAML_VALUES = 1_000_000     # values after expanding aliases (a YAML "billion laughs" bomb)
+
+
+# PyYAML reads YAML 1.1, whose floats need a dot and a signed exponent: ``1e6`` and ``1.0e6``
+# would be strings (and a config then refused as "not a number"); YAML 1.2 and users mean numbers
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
 
 
 def read_yaml(path: str | Path) -> Any:

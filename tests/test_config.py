@@ -78,3 +78,16 @@ def test_track_defaults_file_is_what_its_generator_writes():
     text = (REPO / "configs" / "track.yaml").read_text(encoding="utf-8")
     assert defaults_yaml() == text, ("regenerate: python -m mvba.tracking.config > "
                                      "configs/track.yaml")
+
+
+def test_exponent_floats_without_dot_or_sign_are_numbers(tmp_path):
+    """YAML 1.1 (PyYAML) reads `1e6` and `1.0e6` as strings; mvba's reader takes them as the
+    numbers users mean (YAML 1.2), and leaves everything else as PyYAML reads it."""
+    from mvba.config import read_yaml
+
+    p = tmp_path / "c.yaml"
+    p.write_text("a: 1.0e6\nb: 1e-3\nc: -2.5E+2\nd: 2\ne: 1e6x\nf: '1e6'\ng: 1.5\nh: .5e1\n")
+    d = read_yaml(p)
+    assert d == {"a": 1e6, "b": 1e-3, "c": -250.0, "d": 2, "e": "1e6x", "f": "1e6", "g": 1.5,
+                 "h": 5.0}
+    assert isinstance(d["a"], float) and isinstance(d["d"], int)
