@@ -33,6 +33,7 @@ import os
 import pickle
 import re
 import signal
+import sys
 import traceback
 from collections import deque
 from pathlib import Path
@@ -42,6 +43,11 @@ import numpy as np
 from mvba.errors import MvbaError
 
 logger = logging.getLogger(__name__)
+
+#: environment variables set to 1 in a worker: its numpy's OpenBLAS (and an OpenMP build's
+#: pool) would otherwise start a thread per core whose spinning competes with the other
+#: workers (its OpenCV runs one thread too, `_serve`)
+WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 _CAM_KEY = re.compile(r"^cam(\d+)_(.+)$")
 _WIN_KEY = re.compile(r"^win(\d+)_(\d+)_(.+)$")
@@ -100,6 +106,14 @@ def _worker_main(fd: int) -> None:
         _serve(conn)
     except (EOFError, OSError):                       # the main process is gone
         pass
+    # nothing is left to write: end without the interpreter's teardown of numpy, OpenCV and
+    # the tracker's arrays (~0.1 s per worker, which the main process' close() waits for)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)
 
 
 def _serve(conn) -> None:
@@ -284,7 +298,6 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
     the caller's main script again. The import costs ~0.25 s CPU per worker."""
     import socket
     import subprocess
-    import sys
     from multiprocessing.connection import Connection
 
     import mvba
@@ -293,6 +306,8 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
     env = dict(os.environ)
     root = str(Path(mvba.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    for var in WORKER_THREAD_VARS:        # one BLAS thread: the workers already fill the cores
+        env[var] = "1"
     code = ("import sys; from mvba.tracking.parallel import _worker_main; "
             "_worker_main(int(sys.argv[1]))")
     try:
@@ -579,13 +594,19 @@ class ProcessRigTracker:
         """Stop the workers (at once when they are busy, e.g. after Ctrl-C)."""
         import subprocess
 
+        stopping = []
+        for w, proc in enumerate(self._procs):        # all are told first: they end together
+            try:
+                if proc.poll() is None and self._busy[w] == 0:
+                    self._conns[w].send(("stop",))
+                    stopping.append(w)
+            except (EOFError, OSError):
+                pass
         for w, proc in enumerate(self._procs):
             conn = self._conns[w]
             try:
-                if proc.poll() is None and self._busy[w] == 0:
-                    conn.send(("stop",))
-                    if conn.poll(5.0):
-                        conn.recv()
+                if w in stopping and conn.poll(5.0):
+                    conn.recv()
             except (EOFError, OSError):
                 pass
             conn.close()                              # an idle worker ends on EOF too
