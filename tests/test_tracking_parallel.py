@@ -187,6 +187,24 @@ def test_a_worker_that_dies_is_one_clear_error_and_nothing_is_left(quad):
     assert _children() <= before
 
 
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc (Linux)")
+def test_workers_run_one_blas_thread_and_end_with_exit_code_0(quad):
+    """A worker's environment holds its BLAS pools to one thread (the workers already fill the
+    cores); close() tells all workers to stop and each ends by itself (code 0, not killed)."""
+    rig, frames, cfg, _ = quad
+    tr = _make("processes", rig, cfg)
+    procs = list(tr._procs)
+    try:
+        tr.process(0, frames[0])
+        for p in procs:
+            env = Path(f"/proc/{p.pid}/environ").read_bytes().split(b"\0")
+            for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+                assert f"{var}=1".encode() in env
+    finally:
+        tr.close()
+    assert [p.returncode for p in procs] == [0] * len(procs)
+
+
 @pytest.mark.slow
 def test_stage_uses_workers_and_resumes_to_the_one_process_result(quad, tmp_path):
     """`mvba track` with worker processes (default) equals `processes: 1`, also when resumed
