@@ -205,6 +205,24 @@ def test_workers_run_one_blas_thread_and_end_with_exit_code_0(quad):
     assert [p.returncode for p in procs] == [0] * len(procs)
 
 
+def test_a_worker_imports_the_tracker_but_not_the_stage():
+    """What a worker process imports (its start-up CPU): the tracker and the image reader, not
+    the stage's writers (mvba.tracking's names are imported on first use)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from mvba.tracking.parallel import _worker_main; "
+            "import mvba.tracking.tracker, mvba.io.images; "
+            "print(sorted(m for m in sys.modules if m.startswith('mvba.')))")
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env).stdout
+    assert "'mvba.tracking.tracker'" in out
+    for heavy in ("mvba.tracking.stage", "mvba.io.manifest", "mvba.io.atomic", "mvba.rig"):
+        assert f"'{heavy}'" not in out, out
+
+
 @pytest.mark.slow
 def test_stage_uses_workers_and_resumes_to_the_one_process_result(quad, tmp_path):
     """`mvba track` with worker processes (default) equals `processes: 1`, also when resumed

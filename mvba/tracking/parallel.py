@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvba.errors import MvbaError
+from mvba.errors import InputError, MvbaError
 
 logger = logging.getLogger(__name__)
 
@@ -175,10 +175,38 @@ class _Fatal(Exception):
         self.camera, self.error = camera, error
 
 
+def read_frame_set(frames: list, names: list[str], sizes: list, seen: list[bool],
+                   frame_name: str) -> tuple[list, list, tuple | None]:
+    """The images of one frame set as the tracker takes them, from `mvba.io.images` frames.
+
+    frames: one `Frame` per camera; names, sizes ([width, height] px) and seen (updated: has
+    the camera given an image of the rig's size yet) of the same cameras. An image whose size
+    is not the rig's becomes missing, with its reason, unless it is the camera's first image:
+    then `fatal` is (k, InputError) for the first such camera k (the caller raises it).
+    Returns (images, problems, fatal): images[k] (H, W) uint8 or None, problems[k] why it is
+    None (str) or None. Used by the stage and by the worker processes that decode images.
+    """
+    images, problems = [], []
+    for k, fr in enumerate(frames):
+        img, problem = fr.image, fr.problem
+        if img is not None and [img.shape[1], img.shape[0]] != list(sizes[k]):
+            msg = (f"{names[k]}/{frame_name}: image is {img.shape[1]}x{img.shape[0]}, the "
+                   f"rig's {names[k]} is {sizes[k][0]}x{sizes[k][1]}")
+            if not seen[k]:
+                return images, problems, (k, InputError(
+                    f"{msg}; pass the rig.yaml of this camera (--rig)"))
+            img, problem = None, msg
+        if img is not None:
+            seen[k] = True
+        images.append(img)
+        problems.append(None if img is not None else (problem or "no image"))
+    return images, problems, None
+
+
 class _Reader:
     """A worker's reading of its cameras' images: `mvba.io.images.Sequence.frames` over them
     (its background thread decodes at most `prefetch` frame sets ahead of the tracker), checked
-    as the stage checks them (`mvba.tracking.stage.read_frame_set`)."""
+    as the stage checks them (`read_frame_set`)."""
 
     def __init__(self, seq, start: int, sizes: list, cam_index: list[int]):
         self.seq, self.sizes, self.cam_index = seq, sizes, cam_index
@@ -187,8 +215,6 @@ class _Reader:
 
     def read(self, t: int) -> tuple[list, list]:
         """(images, problems) of frame set t (the next one); raises _Fatal for a bad input."""
-        from mvba.tracking.stage import read_frame_set
-
         i, frames = next(self.frames, (None, None))
         if i != t:
             raise RuntimeError(f"tracking worker: asked for frame set {t}, read {i}")

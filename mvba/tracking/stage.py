@@ -34,7 +34,7 @@ from mvba.io.images import open_sequence
 from mvba.io.manifest import check_replaceable, file_kind
 from mvba.rig import Rig
 from mvba.tracking.config import TrackConfig
-from mvba.tracking.parallel import ProcessRigTracker, split_rig
+from mvba.tracking.parallel import ProcessRigTracker, read_frame_set, split_rig
 from mvba.tracking.store import (FRAME_MISSING, FRAME_OK, ROW_COLUMNS, load_tracks,
                                  rig_fingerprint, write_tracks_streaming)
 from mvba.tracking.tracker import STAT_KEYS, RigTracker
@@ -373,34 +373,6 @@ def _track_locked(cfg, sequence_dir, rig, seq, fp, out_dir, overwrite, progress,
     atomic_write_text(out_dir / "track_report.json", json.dumps(
         {k: stats[k] for k in ("summary", "image_sizes", "run_fingerprint")}, indent=2))
     return out_dir / "tracks.npz"
-
-
-def read_frame_set(frames: list, names: list[str], sizes: list, seen: list[bool],
-                   frame_name: str) -> tuple[list, list, tuple | None]:
-    """The images of one frame set as the tracker takes them, from `mvba.io.images` frames.
-
-    frames: one `Frame` per camera; names, sizes ([width, height] px) and seen (updated: has
-    the camera given an image of the rig's size yet) of the same cameras. An image whose size
-    is not the rig's becomes missing, with its reason, unless it is the camera's first image:
-    then `fatal` is (k, InputError) for the first such camera k (the caller raises it).
-    Returns (images, problems, fatal): images[k] (H, W) uint8 or None, problems[k] why it is
-    None (str) or None. Used by the stage and by the worker processes that decode images.
-    """
-    images, problems = [], []
-    for k, fr in enumerate(frames):
-        img, problem = fr.image, fr.problem
-        if img is not None and [img.shape[1], img.shape[0]] != list(sizes[k]):
-            msg = (f"{names[k]}/{frame_name}: image is {img.shape[1]}x{img.shape[0]}, the "
-                   f"rig's {names[k]} is {sizes[k][0]}x{sizes[k][1]}")
-            if not seen[k]:
-                return images, problems, (k, InputError(
-                    f"{msg}; pass the rig.yaml of this camera (--rig)"))
-            img, problem = None, msg
-        if img is not None:
-            seen[k] = True
-        images.append(img)
-        problems.append(None if img is not None else (problem or "no image"))
-    return images, problems, None
 
 
 def _missing_records(i: int, names: list[str], problems: list) -> list[dict]:
