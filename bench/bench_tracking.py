@@ -39,6 +39,13 @@ prints its peak RSS.
 
     .venv/bin/python bench/bench_tracking.py [--frames 200] [--scene both|uav|textured]
         [--textured-dir DIR] [--threads 2] [--processes 2] [--memory]
+    .venv/bin/python bench/bench_tracking.py --cpu-only [--frames N] [--code DIR]
+
+`--cpu-only`: the CPU per frame set of the tracker alone on `sample_data/uav` (one process with
+`threads: 1` and one OpenCV thread; the worker processes) and a digest of its rows; with
+`--code DIR` the tracker of another checkout (`git worktree add --detach DIR REV`) is timed on
+the same frames, so that runs of two commits can be interleaved (docs/tracking.md, the
+eighth session's bisection).
 """
 from __future__ import annotations
 
@@ -57,7 +64,11 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# --code DIR: import mvba from another checkout (e.g. `git worktree add --detach DIR REV`), to
+# time an older commit's tracker with this script (`--cpu-only`); the data stay this one's
+CODE = Path(sys.argv[sys.argv.index("--code") + 1]).resolve() \
+    if "--code" in sys.argv[:-1] else REPO
+sys.path.insert(0, str(CODE))
 
 from mvba.rig import Rig  # noqa: E402
 from mvba.tracking import load_tracks, track  # noqa: E402
@@ -238,6 +249,49 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
             "mean_occupied_cells": s["mean_occupied_cells"], "usable_cells": s["usable_cells"]}
 
 
+def bench_cpu_only(src: Path, n: int, processes: int) -> dict:
+    """CPU per frame set of the tracker code being imported (`--code`) on fixed frames: the
+    single-process tracker (`threads: 1`, OpenCV one thread) and the worker-process tracker
+    (all processes), with the sha256 of the committed rows (equal rows: equal results)."""
+    import hashlib
+
+    rig = Rig.load(src / "rig.yaml")
+    names = sorted(p.stem for p in (src / rig.names[0]).glob("*.png"))
+    imgs = [[cv2.imread(str(src / c / f"{nm}.png"), cv2.IMREAD_GRAYSCALE) for c in rig.names]
+            for nm in names]
+    order = ping_pong(len(imgs), n)
+    R, t = rig.cam_from_rig_arrays()
+    cams = [c.camera for c in rig.cameras]
+    cfg = TrackConfig()
+    cfg.threads, cfg.processes = 1, processes
+
+    def digest(rows) -> str:
+        rows = [r for r in rows if r is not None]
+        h = hashlib.sha256()
+        for k in sorted(rows[0]):                   # values, whatever the dtypes
+            v = np.concatenate([r[k] for r in rows]).astype(np.float64)
+            h.update(k.encode() + np.ascontiguousarray(v).tobytes())
+        return h.hexdigest()[:16]
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    single = RigTracker(cams, R, t, rig.stereo_pairs, cfg)
+    c0 = time.process_time()
+    _, rows_single = _run(single, imgs, order)
+    cpu_single = time.process_time() - c0
+    single.close()
+    cv2.setNumThreads(threads)
+    pt = _time_process_tracker(cams, R, t, rig, cfg, processes, imgs, order)
+    cpu_workers = pt["cpu_main"] + sum(pt["cpu_workers"])
+    return {"code": str(CODE), "frame_sets": n,
+            "single_process_cpu_ms_per_frame_set": 1e3 * cpu_single / n,
+            "workers_cpu_ms_per_frame_set": 1e3 * cpu_workers / n,
+            "per_worker_cpu_ms_per_frame_set": [round(1e3 * c / n, 2)
+                                                for c in pt["cpu_workers"]],
+            "rows": int(sum(len(r["frame"]) for r in rows_single if r is not None)),
+            "rows_sha256": digest(rows_single), "workers_rows_sha256": digest(pt["rows"])}
+
+
 def bench_sample(seq: Path, processes: int) -> dict:
     """The whole `mvba track` process (a fresh Python process: imports, start-up, decoding,
     tracking, writing) on a rendered sequence as it is (40 frame sets), then its accuracy
@@ -413,7 +467,22 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
+    ap.add_argument("--cpu-only", action="store_true",
+                    help="only the CPU per frame set of the tracker (one process, threads 1; "
+                         "worker processes) and a digest of its rows, on --scene uav")
+    ap.add_argument("--code", type=Path, default=None,
+                    help="import mvba from this checkout (an older commit's worktree)")
     args = ap.parse_args()
+    if args.cpu_only:
+        r = bench_cpu_only(args.sequence, args.frames, args.processes)
+        print(f"{r['code']}: {r['frame_sets']} frame sets, one process "
+              f"{r['single_process_cpu_ms_per_frame_set']:.1f} ms CPU per frame set, worker "
+              f"processes {r['workers_cpu_ms_per_frame_set']:.1f} ms "
+              f"({r['per_worker_cpu_ms_per_frame_set']}), {r['rows']} rows, sha256 "
+              f"{r['rows_sha256']} / {r['workers_rows_sha256']}, load "
+              f"{os.getloadavg()[0]:.1f}")
+        print(json.dumps(r))
+        return
     pycache = None
     if os.environ.pop("PYTHONDONTWRITEBYTECODE", None):
         # worker processes and the whole-process runs would compile every module at each
