@@ -469,7 +469,7 @@ def main() -> None:
     ap.add_argument("--memory", action="store_true", help="also peak RSS at 200 / 1800 frames")
     ap.add_argument("--cpu-only", action="store_true",
                     help="only the CPU per frame set of the tracker (one process, threads 1; "
-                         "worker processes) and a digest of its rows, on --scene uav")
+                         "worker processes) and a digest of its rows, on --sequence")
     ap.add_argument("--code", type=Path, default=None,
                     help="import mvba from this checkout (an older commit's worktree)")
     args = ap.parse_args()
