@@ -33,15 +33,21 @@ import os
 import pickle
 import re
 import signal
+import sys
 import traceback
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 
-from mvba.errors import MvbaError
+from mvba.errors import InputError, MvbaError
 
 logger = logging.getLogger(__name__)
+
+#: environment variables set to 1 in a worker: its numpy's OpenBLAS (and an OpenMP build's
+#: pool) would otherwise start a thread per core whose spinning competes with the other
+#: workers (its OpenCV runs one thread too, `_serve`)
+WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 _CAM_KEY = re.compile(r"^cam(\d+)_(.+)$")
 _WIN_KEY = re.compile(r"^win(\d+)_(\d+)_(.+)$")
@@ -100,6 +106,14 @@ def _worker_main(fd: int) -> None:
         _serve(conn)
     except (EOFError, OSError):                       # the main process is gone
         pass
+    # nothing is left to write: end without the interpreter's teardown of numpy, OpenCV and
+    # the tracker's arrays (~0.1 s per worker, which the main process' close() waits for)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)
 
 
 def _serve(conn) -> None:
@@ -161,10 +175,38 @@ class _Fatal(Exception):
         self.camera, self.error = camera, error
 
 
+def read_frame_set(frames: list, names: list[str], sizes: list, seen: list[bool],
+                   frame_name: str) -> tuple[list, list, tuple | None]:
+    """The images of one frame set as the tracker takes them, from `mvba.io.images` frames.
+
+    frames: one `Frame` per camera; names, sizes ([width, height] px) and seen (updated: has
+    the camera given an image of the rig's size yet) of the same cameras. An image whose size
+    is not the rig's becomes missing, with its reason, unless it is the camera's first image:
+    then `fatal` is (k, InputError) for the first such camera k (the caller raises it).
+    Returns (images, problems, fatal): images[k] (H, W) uint8 or None, problems[k] why it is
+    None (str) or None. Used by the stage and by the worker processes that decode images.
+    """
+    images, problems = [], []
+    for k, fr in enumerate(frames):
+        img, problem = fr.image, fr.problem
+        if img is not None and [img.shape[1], img.shape[0]] != list(sizes[k]):
+            msg = (f"{names[k]}/{frame_name}: image is {img.shape[1]}x{img.shape[0]}, the "
+                   f"rig's {names[k]} is {sizes[k][0]}x{sizes[k][1]}")
+            if not seen[k]:
+                return images, problems, (k, InputError(
+                    f"{msg}; pass the rig.yaml of this camera (--rig)"))
+            img, problem = None, msg
+        if img is not None:
+            seen[k] = True
+        images.append(img)
+        problems.append(None if img is not None else (problem or "no image"))
+    return images, problems, None
+
+
 class _Reader:
     """A worker's reading of its cameras' images: `mvba.io.images.Sequence.frames` over them
     (its background thread decodes at most `prefetch` frame sets ahead of the tracker), checked
-    as the stage checks them (`mvba.tracking.stage.read_frame_set`)."""
+    as the stage checks them (`read_frame_set`)."""
 
     def __init__(self, seq, start: int, sizes: list, cam_index: list[int]):
         self.seq, self.sizes, self.cam_index = seq, sizes, cam_index
@@ -173,8 +215,6 @@ class _Reader:
 
     def read(self, t: int) -> tuple[list, list]:
         """(images, problems) of frame set t (the next one); raises _Fatal for a bad input."""
-        from mvba.tracking.stage import read_frame_set
-
         i, frames = next(self.frames, (None, None))
         if i != t:
             raise RuntimeError(f"tracking worker: asked for frame set {t}, read {i}")
@@ -284,7 +324,6 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
     the caller's main script again. The import costs ~0.25 s CPU per worker."""
     import socket
     import subprocess
-    import sys
     from multiprocessing.connection import Connection
 
     import mvba
@@ -293,6 +332,8 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
     env = dict(os.environ)
     root = str(Path(mvba.__file__).resolve().parents[1])
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    for var in WORKER_THREAD_VARS:        # one BLAS thread: the workers already fill the cores
+        env[var] = "1"
     code = ("import sys; from mvba.tracking.parallel import _worker_main; "
             "_worker_main(int(sys.argv[1]))")
     try:
@@ -579,13 +620,19 @@ class ProcessRigTracker:
         """Stop the workers (at once when they are busy, e.g. after Ctrl-C)."""
         import subprocess
 
+        stopping = []
+        for w, proc in enumerate(self._procs):        # all are told first: they end together
+            try:
+                if proc.poll() is None and self._busy[w] == 0:
+                    self._conns[w].send(("stop",))
+                    stopping.append(w)
+            except (EOFError, OSError):
+                pass
         for w, proc in enumerate(self._procs):
             conn = self._conns[w]
             try:
-                if proc.poll() is None and self._busy[w] == 0:
-                    conn.send(("stop",))
-                    if conn.poll(5.0):
-                        conn.recv()
+                if w in stopping and conn.poll(5.0):
+                    conn.recv()
             except (EOFError, OSError):
                 pass
             conn.close()                              # an idle worker ends on EOF too
