@@ -93,6 +93,51 @@ def _outlier_views(rms: np.ndarray, cfg: CalibrationConfig) -> tuple[np.ndarray,
     return ~ok | (rms > thr), thr
 
 
+@dataclass
+class _Outliers:
+    """Outlier corners and views after an adjustment (`_find_outliers`)."""
+    corner: np.ndarray           # (N,) bool: corner far off in a view that is kept
+    view: np.ndarray             # (V,) bool: view rejected as a whole
+    rms: np.ndarray              # (V,) RMS of all its corners (px)
+    inlier_rms: np.ndarray       # (V,) RMS of its corners that are no outliers (px)
+    n_corners: np.ndarray        # (V,) corners in the view
+    n_outliers: np.ndarray       # (V,) of them outliers
+    threshold: float             # view RMS threshold (px)
+
+    def reason(self, v: int, cfg: CalibrationConfig) -> str:
+        """Why view v was rejected (one line)."""
+        limit = f"{self.threshold:.2f} px ({cfg.outlier_view_factor:g} x median)"
+        k, n = int(self.n_outliers[v]), int(self.n_corners[v])
+        if np.isfinite(self.inlier_rms[v]) and self.inlier_rms[v] > self.threshold:
+            return (f"RMS {self.inlier_rms[v]:.2f} px > {limit}"
+                    + (f" without its {k} outlier corners" if k else ""))
+        return (f"{k} of its {n} corners are outliers (RMS {self.rms[v]:.2f} px; views are "
+                f"rejected above {limit} or with more than half of their corners outliers)")
+
+
+def _find_outliers(res_px: np.ndarray, camera: np.ndarray, view: np.ndarray, n_views: int,
+                   cfg: CalibrationConfig) -> _Outliers:
+    """Corners with error > `outlier_corner_factor` x their camera's robust std and >
+    `outlier_corner_min_px`; then views whose RMS without those corners is > `outlier_view_factor`
+    x the median and > `outlier_view_min_px`, or with more than half of their corners (or all
+    but fewer than `min_corners`) outliers. A single far-off corner costs the corner, not its
+    view. `res_px` (N, 2), `camera`, `view` (N,) per observation."""
+    nrm = np.linalg.norm(res_px, axis=1)
+    bad_corner = np.zeros(len(nrm), bool)
+    for c in np.unique(camera):
+        m = camera == c
+        s_c = np.median(nrm[m]) / 1.1774            # robust std of one coordinate
+        bad_corner |= m & (nrm > max(cfg.outlier_corner_factor * s_c, cfg.outlier_corner_min_px))
+    good = ~bad_corner
+    inlier_rms = _view_rms(res_px[good], view[good], n_views)
+    bad_view, thr = _outlier_views(inlier_rms, cfg)
+    n_all = np.bincount(view, minlength=n_views)
+    n_good = np.bincount(view[good], minlength=n_views)
+    bad_view |= (n_good < 0.5 * n_all) | (n_good < cfg.min_corners)
+    return _Outliers(bad_corner & ~bad_view[view], bad_view, _view_rms(res_px, view, n_views),
+                     inlier_rms, n_all, n_all - n_good, thr)
+
+
 def _connected(pairs_frames: dict[int, set[int]], C: int, ref: int) -> set[int]:
     """Cameras connected to `ref` through shared frames (frames -> set of cameras)."""
     adj = {c: set() for c in range(C)}
@@ -158,17 +203,20 @@ def _layout(det: Detections, target, cfg: CalibrationConfig) -> _Layout:
 
 
 def _initialise_camera(c: int, det: Detections, lay: _Layout, cfg: CalibrationConfig,
-                       rejected: list[dict]) -> tuple[CameraModel, dict, dict, dict]:
+                       rejected: list[dict], corner_ok: np.ndarray
+                       ) -> tuple[CameraModel, dict, dict, dict]:
     """Camera c alone: generic intrinsics, board poses by the ray DLT, then the single-camera
-    adjustment (intrinsics + cam_from_board) with view rejection (rejected views are appended
-    to `rejected`). Returns (camera, cam_from_board R and t keyed (c, frame * B + board), the
-    initialisation summary)."""
+    adjustment (intrinsics + cam_from_board) with outlier rejection (`_camera_adjustment`;
+    rejected views are appended to `rejected`, rejected corners set False in `corner_ok` (N,)).
+    Returns (camera, cam_from_board R and t keyed (c, frame * B + board), the initialisation
+    summary)."""
     names, B, obj_all, bviews = lay.names, lay.B, lay.obj_all, lay.bviews
     W, H = det.image_sizes[c]
     model = cfg.model_of(names[c])
     fr = sorted(f for (cc, f) in bviews if cc == c)      # f * B + board
-    pix = [det.pixel[bviews[(c, f)]] for f in fr]
-    objs = [obj_all[det.corner_id[bviews[(c, f)]]] for f in fr]
+    rows = [bviews[(c, f)] for f in fr]
+    pix = [det.pixel[r] for r in rows]
+    objs = [obj_all[det.corner_id[r]] for r in rows]
     try:
         cam, generic_rms = initial_intrinsics(model, W, H, pix, objs)
     except EstimationError as e:
@@ -181,41 +229,52 @@ def _initialise_camera(c: int, det: Detections, lay: _Layout, cfg: CalibrationCo
     keep = np.flatnonzero(ok)
     if len(keep) == 0:
         raise EstimationError(f"{names[c]}: no board pose could be initialised")
-    vidx = list(keep)
-    fixed = _fixed_masks(cfg, [names[c]], [cam], names)
     state = RigState([cam], np.eye(3)[None], np.zeros((1, 3)), R[keep], t[keep])
-    for rnd in range(cfg.max_rejection_rounds + 1):
-        o = Observations(
-            np.zeros(sum(len(pix[v]) for v in vidx), int),
-            np.concatenate([np.full(len(pix[v]), i) for i, v in enumerate(vidx)]),
-            np.concatenate([objs[v] for v in vidx]),
-            np.concatenate([pix[v] for v in vidx]))
-        ba = _problem(o, state, 0, cfg, fixed, [names[c]], exact=False)
-        sol = ba.adjust(state, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
-        state = sol.state
-        rms = _view_rms(pixel_residuals(state, o), o.view, len(vidx))
-        bad, thr = _outlier_views(rms, cfg)
-        if not bad.any() or rnd == cfg.max_rejection_rounds or bad.all():
-            break
-        for i in np.flatnonzero(bad):
-            rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]] // B],
-                             **({"board": fr[vidx[i]] % B} if B > 1 else {}),
-                             "stage": "camera", "rms_px": float(rms[i]),
-                             "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
-                                       f"({cfg.outlier_view_factor:g} x median)"})
-        keepi = np.flatnonzero(~bad)
-        vidx = [vidx[i] for i in keepi]
-        state = RigState(state.cameras, state.cam_R, state.cam_t, state.board_R[keepi],
-                         state.board_t[keepi])
+    state, vidx, rms_px = _camera_adjustment(c, det, lay, cfg, state, list(keep), rows,
+                                             rejected, corner_ok)
     Rd = {(c, fr[v]): state.board_R[i] for i, v in enumerate(vidx)}
     td = {(c, fr[v]): state.board_t[i] for i, v in enumerate(vidx)}
-    res = pixel_residuals(state, o)
     info = {"model": model, "generic_focal_rms_px": float(generic_rms), "views": len(vidx),
-            "rms_px": float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))),
-            "params": [float(p) for p in state.cameras[0].params]}
+            "rms_px": rms_px, "params": [float(p) for p in state.cameras[0].params]}
     logger.info("%s: single-camera %s calibration RMS %.3f px over %d views", names[c],
                 model, info["rms_px"], len(vidx))
     return state.cameras[0], Rd, td, info
+
+
+def _camera_adjustment(c: int, det: Detections, lay: _Layout, cfg: CalibrationConfig,
+                       state: RigState, vidx: list[int], rows: list[np.ndarray],
+                       rejected: list[dict], corner_ok: np.ndarray
+                       ) -> tuple[RigState, list[int], float]:
+    """Camera c's adjustment (intrinsics + its board poses `state.board_*`, one per view in
+    `vidx`, an index into `rows`: the detection rows of each view), repeated after removing
+    outlier corners and views (`_find_outliers`, at most `max_rejection_rounds`). Returns
+    (state, the views kept, the RMS of the corners used, px)."""
+    names, B, fr = lay.names, lay.B, sorted(f for (cc, f) in lay.bviews if cc == c)
+    fixed = _fixed_masks(cfg, [names[c]], list(state.cameras), names)
+    for rnd in range(cfg.max_rejection_rounds + 1):
+        sel = [rows[v][corner_ok[rows[v]]] for v in vidx]
+        used = np.concatenate(sel)
+        o = Observations(np.zeros(len(used), int),
+                         np.concatenate([np.full(len(s), i) for i, s in enumerate(sel)]),
+                         lay.obj_all[det.corner_id[used]], det.pixel[used])
+        ba = _problem(o, state, 0, cfg, fixed, [names[c]], exact=False)
+        state = ba.adjust(state, max_iterations=cfg.max_iterations,
+                          tolerance=cfg.tolerance).state
+        res = pixel_residuals(state, o)
+        out = _find_outliers(res, o.camera, o.view, len(vidx), cfg)
+        if not (out.view.any() or out.corner.any()) or rnd == cfg.max_rejection_rounds \
+                or out.view.all():
+            break
+        for i in np.flatnonzero(out.view):
+            rejected.append({"camera": names[c], "frame": det.frame_names[fr[vidx[i]] // B],
+                             **({"board": fr[vidx[i]] % B} if B > 1 else {}),
+                             "stage": "camera", "rms_px": float(out.rms[i]),
+                             "reason": out.reason(i, cfg)})
+        corner_ok[used[out.corner]] = False
+        keepi = np.flatnonzero(~out.view)
+        vidx = [vidx[i] for i in keepi]
+        state = state.with_boards(state.board_R[keepi], state.board_t[keepi])
+    return state, vidx, float(np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
 
 
 def _initialise_rig(det: Detections, lay: _Layout, target, cams: list[CameraModel],
@@ -258,56 +317,38 @@ def _remove_outliers(det: Detections, views: dict, cfg: CalibrationConfig, names
                      state: RigState, o: Observations, used: list, fr_used: list,
                      corner_ok: np.ndarray, corners_rejected: np.ndarray,
                      rejected: list[dict]) -> tuple[list, bool]:
-    """After a rig adjustment: views far worse than the others (wrong detection, blur) and
-    single corners far off in the remaining views (a mislocated corner). Updates `corner_ok`,
-    `corners_rejected` and `rejected`; returns (the views kept, whether anything was
-    removed)."""
+    """After a rig adjustment: single corners far off (a mislocated corner) and views far worse
+    than the others without them (wrong detection, blur) (`_find_outliers`). Updates
+    `corner_ok`, `corners_rejected` and `rejected`; returns (the views kept, whether anything
+    was removed)."""
     res = pixel_residuals(state, o)
     vkey = np.array([k[0] * len(det.frame_names) + k[1] for k in used])
     okey = o.camera * len(det.frame_names) + np.array(fr_used)[o.view]
     pos = np.searchsorted(vkey, okey)
-    rms = _view_rms(res, pos, len(used))
-    bad, thr = _outlier_views(rms, cfg)
-    for i in np.flatnonzero(bad):
+    out = _find_outliers(res, o.camera, pos, len(used), cfg)
+    for i in np.flatnonzero(out.view):
         c, f = used[i]
         rejected.append({"camera": names[c], "frame": det.frame_names[f], "stage": "rig",
-                         "rms_px": float(rms[i]),
-                         "reason": f"RMS {rms[i]:.2f} px > {thr:.2f} px "
-                                   f"({cfg.outlier_view_factor:g} x median)"})
-    nrm = np.linalg.norm(res, axis=1)
-    bad_corner = np.zeros(len(o), bool)
-    for c in range(len(names)):
-        m = (o.camera == c) & ~bad[pos]
-        if m.any():
-            s_c = np.median(nrm[m]) / 1.1774        # robust std of one coordinate
-            bad_corner |= m & (nrm > max(cfg.outlier_corner_factor * s_c,
-                                         cfg.outlier_corner_min_px))
+                         "rms_px": float(out.rms[i]), "reason": out.reason(i, cfg)})
     rows = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
-    corner_ok[rows[bad_corner]] = False
-    np.add.at(corners_rejected, o.camera[bad_corner], 1)
-    new_used = []
-    for i, k in enumerate(used):
-        if bad[i]:
-            continue
-        if int(corner_ok[views[k]].sum()) < cfg.min_corners:
-            rejected.append({"camera": names[k[0]], "frame": det.frame_names[k[1]],
-                             "stage": "rig", "rms_px": float(rms[i]),
-                             "reason": "fewer than min_corners corners left after "
-                                       "removing outlier corners"})
-            continue
-        new_used.append(k)
-    return new_used, bool(bad.any() or bad_corner.any())
+    corner_ok[rows[out.corner]] = False
+    np.add.at(corners_rejected, o.camera[out.corner], 1)
+    new_used = [k for i, k in enumerate(used) if not out.view[i]]
+    return new_used, bool(out.view.any() or out.corner.any())
 
 
 def _adjust_rig(det: Detections, views: dict, lay: _Layout, cfg: CalibrationConfig,
-                state: RigState, used: list, frame_pos: dict, rejected: list[dict]):
+                state: RigState, used: list, frame_pos: dict, rejected: list[dict],
+                corner_ok: np.ndarray):
     """The calibrating bundle adjustment of the whole rig, repeated after removing outlier
-    views and corners (at most `max_rejection_rounds`). Returns (state, solution, its
-    observations, the views used, the frames used, corner_ok (N,), corners rejected per
-    camera)."""
+    views and corners (at most `max_rejection_rounds`). `corner_ok` (N,): the detections not
+    rejected as outliers so far (updated). Returns (state, solution, its observations, the
+    views used, the frames used, corner_ok (N,), corners rejected per camera, those rejected
+    by the single-camera adjustments included)."""
     names, C = lay.names, len(lay.names)
-    corner_ok = np.ones(len(det.camera), bool)  # detections not rejected as outliers
     corners_rejected = np.zeros(C, int)
+    used_rows = np.concatenate([views[k] for k in used])
+    np.add.at(corners_rejected, det.camera[used_rows[~corner_ok[used_rows]]], 1)
     fixed = _fixed_masks(cfg, names, state.cameras)
     for rnd in range(cfg.max_rejection_rounds + 1):
         fr_used = sorted({f for (_, f) in used})
@@ -378,10 +419,12 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     cam_from_board_R: dict = {}
     cam_from_board_t: dict = {}
     init_info = {}
+    corner_ok = np.ones(len(det.camera), bool)  # detections not rejected as outliers
     steps = range(C) if progress is None else progress(range(C), total=C,
                                                          desc="initialise cameras")
     for c in steps:
-        cam, Rd, td, init_info[names[c]] = _initialise_camera(c, det, lay, cfg, rejected)
+        cam, Rd, td, init_info[names[c]] = _initialise_camera(c, det, lay, cfg, rejected,
+                                                              corner_ok)
         cams.append(cam)
         cam_from_board_R.update(Rd)
         cam_from_board_t.update(td)
@@ -389,7 +432,7 @@ def calibrate_detections(det: Detections, target: Target, cfg: CalibrationConfig
     det, views, used, state, frame_pos, edges, board_edges, half_turns = _initialise_rig(
         det, lay, target, cams, cam_from_board_R, cam_from_board_t)
     state, sol, o, used, fr_used, corner_ok, corners_rejected = _adjust_rig(
-        det, views, lay, cfg, state, used, frame_pos, rejected)
+        det, views, lay, cfg, state, used, frame_pos, rejected, corner_ok)
     t_ba = time.perf_counter()
     rig, angles = _rig_of(state, sol, o, names, cfg)
     rows_used = np.concatenate([views[k][corner_ok[views[k]]] for k in used])
