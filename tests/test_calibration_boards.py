@@ -95,6 +95,59 @@ def test_noisy_symmetric_board_is_as_accurate_as_the_9x6_board(rig):
         assert e8["t_mm"] < max(2.5 * e9["t_mm"], 1.0), (e8, e9)
 
 
+def _final_labels_vs_truth(res, det_truth) -> dict:
+    """(camera, frame) -> True where a used view's final corner ids are the truth's, False
+    where they are turned by 180 degrees (from the unturned detections `det_truth`: the pixels
+    are not changed by the calibration, so each observation is found by its pixel)."""
+    truth_id = {(int(c), int(f), p.tobytes()): int(k) for c, f, k, p in
+                zip(det_truth.camera, det_truth.frame, det_truth.corner_id, det_truth.pixel)}
+    verdict: dict = {}
+    for c, f, k, p in zip(res.obs.camera, res.obs_frame, res.obs_corner, res.obs.pixel):
+        verdict.setdefault((int(c), int(f)), set()).add(truth_id[(int(c), int(f),
+                                                                  p.tobytes())] == int(k))
+    assert all(len(v) == 1 for v in verdict.values()), "a view is partly turned"
+    return {key: v.pop() for key, v in verdict.items()}
+
+
+@pytest.mark.parametrize("rig", ["stereo", "four"])
+def test_symmetric_board_labels_agree_with_the_truth_in_every_frame(rig):
+    """Every view's labels turned at random (p = 0.5): after the calibration, in every frame
+    all cameras' labels are the truth's or all are turned (the rig_from_board of a frame is
+    free, so only agreement matters), checked view by view against the true ids; the views
+    relabelled are exactly those whose turn differed from the frame's first camera's."""
+    from copy import deepcopy
+
+    tg = target_from_dict(BOARD_8x6)
+    cams, R, t = stereo_rig() if rig == "stereo" else four_camera_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=30, pixel_sigma=0.2, seed=6)
+    det_truth = deepcopy(syn.detections)
+    turned = _turn_labels(syn.detections, tg, 0.5, seed=4)
+    cams_of: dict = {}
+    for c, f in set(zip(det_truth.camera.tolist(), det_truth.frame.tolist())):
+        cams_of.setdefault(f, []).append(c)
+    shared = {f: sorted(cs) for f, cs in cams_of.items() if len(cs) > 1}
+    mixed = [f for f, cs in shared.items() if len({(c, f) in turned for c in cs}) > 1]
+    assert len(mixed) >= 5, "the turned labels must disagree between cameras in many frames"
+    res = calibrate_detections(syn.detections, tg, CalibrationConfig())
+    same = _final_labels_vs_truth(res, det_truth)
+    assert len(same) == len(set(zip(det_truth.camera.tolist(), det_truth.frame.tolist())))
+    for f, cs in shared.items():
+        assert len({same[(c, f)] for c in cs}) == 1, (f, {c: same[(c, f)] for c in cs})
+    # each shared frame's views are relabelled to agree with the first camera's labels
+    expect = sum(((c, f) in turned) != ((cs[0], f) in turned)
+                 for f, cs in shared.items() for c in cs[1:])
+    assert res.initial["half_turns"]["views_relabelled"] == expect
+    # the same rig as from the true labels (the same minimum: labels differ by whole frames)
+    ref = calibrate_detections(det_truth, tg, CalibrationConfig())
+    for a, b in zip(res.state.cameras, ref.state.cameras):
+        np.testing.assert_allclose(a.params, b.params, rtol=1e-7)
+    np.testing.assert_allclose(res.state.cam_R, ref.state.cam_R, atol=1e-9)
+    np.testing.assert_allclose(res.state.cam_t, ref.state.cam_t, atol=1e-9)
+    for cam, true_cam, rc in zip(res.state.cameras, syn.cameras, res.rig.cameras):
+        z = np.abs(cam.params[:4] - true_cam.params[:4]) / rc.sigma.params[:4]
+        assert np.all(z < 4.5), z                  # f, c within their own sigma of the truth
+
+
 def test_one_shared_frame_cannot_resolve_the_labels():
     tg = target_from_dict(BOARD_8x6)
     cams, R, t = stereo_rig()
