@@ -397,6 +397,30 @@ def test_outlier_view_is_rejected_and_reported():
     assert e[1]["focal_pct"] < 0.3 and e[1]["rot_deg"] < 0.1
 
 
+def test_one_far_off_corner_costs_the_corner_not_its_view():
+    """A view with one corner 15 px off (a detector's misplaced corner) keeps its other
+    corners: the corner is removed (single-camera adjustment), the view is used, and the rig
+    is the one calibrated without that corner."""
+    tg = target_from_dict(CHESS)
+    cams, R, t = stereo_rig()
+    syn = simulate_observations(tg, cams, R, t, num_frames=20, pixel_sigma=0.2, seed=9)
+    d = syn.detections
+    rows = []
+    for c, k in ((0, 2), (1, 3), (1, 7)):
+        f = int(np.flatnonzero(d.found[c])[k])
+        rows.append(int(np.flatnonzero((d.camera == c) & (d.frame == f))[17]))
+    clean = d.select(~np.isin(np.arange(len(d.camera)), rows))
+    d.pixel[rows] += [[15.0, -4.0], [-9.0, 12.0], [11.0, 11.0]]
+    res = calibrate_detections(d, tg, CalibrationConfig())
+    assert not res.rejected
+    assert res.corners_rejected == {"cam0": 1, "cam1": 2}
+    assert len(res.obs) == len(clean.camera)
+    ref = calibrate_detections(clean, tg, CalibrationConfig())
+    for a, b in zip(res.state.cameras, ref.state.cameras):
+        np.testing.assert_allclose(a.params, b.params, rtol=1e-6)
+    assert rot_err_deg(res.state.cam_R[1], ref.state.cam_R[1]) < 1e-5
+
+
 def test_camera_without_shared_frames_is_a_clear_error():
     tg = target_from_dict(CHESS)
     cams, R, t = four_camera_rig()
