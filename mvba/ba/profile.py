@@ -78,6 +78,9 @@ class ProfileCholesky:
         self.last_pcg_iterations = 0       # PCG iterations of the last `solve` (0: direct)
         self.factored = 0                  # rows that have a factor row (stale or not)
         self.refresh = False               # the stale factor needed many CG iterations: refresh
+        # dense factor rows per aligned chunk a: (F, end, L[a:end, F:end]) as `_gather` gives
+        # them (entries outside the envelope zero), kept from the last re-factorisation
+        self._chunk_L: dict[int, tuple[int, int, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ storage
     def _reserve(self, extra: int) -> None:
@@ -168,6 +171,7 @@ class ProfileCholesky:
         self.W[:self.used] = 0.0
         self.dirty = 0
         self.factored = 0
+        self._chunk_L = {}
 
     def state(self) -> tuple:
         return (self.first.copy(), self.off.copy(), self.W[:self.used].copy(), self.used,
@@ -180,6 +184,7 @@ class ProfileCholesky:
         self.W[:used] = W
         self.dirty = 0
         self.factored = 0                  # L does not match the restored layout
+        self._chunk_L = {}
 
     # ------------------------------------------------------------------ dense gathers
     def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None
@@ -206,6 +211,41 @@ class ProfileCholesky:
         D = dense.reshape(c - a, B, c - F, B).transpose(0, 2, 1, 3)
         self.L[self.off[ri] + cj - self.first[ri]] = D[ri - a, cj - F]
 
+    def _keep_chunk(self, a: int, c: int, F: int, dense: np.ndarray) -> None:
+        """Cache the dense factor rows a..c-1 (columns F..c-1) of an aligned chunk, with the
+        entries left of each row's envelope set to 0 as `_gather` returns them."""
+        if a % self.chunk:
+            return
+        dense = dense.copy()
+        for r in np.flatnonzero(self.first[a:c] > F):
+            dense[B * r:B * r + B, :(int(self.first[a + r]) - F) * B] = 0.0
+        self._chunk_L[a] = (F, c, dense)
+
+    def _cached_chunk(self, b: int) -> tuple[int, int, np.ndarray] | None:
+        """The cached dense rows of the aligned chunk starting at b, if still valid."""
+        got = self._chunk_L.get(b)
+        if got is None:
+            return None
+        F, c, dense = got
+        if c != min(b + self.chunk, self.n) or F != int(self.first[b:c].min()):
+            return None
+        return got
+
+    def _dense_L(self, r0: int, r1: int, F: int) -> np.ndarray:
+        """L[r0:r1, F:r1] dense (as `_gather(self.L, r0, r1, F, None)`), from the cached chunks
+        where they are valid (r1 aligned to a chunk or the end), else gathered."""
+        out = np.zeros(((r1 - r0) * B, (r1 - F) * B))
+        for b in range((r0 // self.chunk) * self.chunk, r1, self.chunk):
+            got = self._cached_chunk(b)
+            if got is None or got[1] > r1:
+                return self._gather(self.L, r0, r1, F, None)
+            Fb, c, dense = got
+            lo = max(b, r0)
+            f0 = max(Fb, F)
+            out[(lo - r0) * B:(c - r0) * B, (f0 - F) * B:(c - F) * B] = \
+                dense[(lo - b) * B:, (f0 - Fb) * B:]
+        return out
+
     def dense(self, D: np.ndarray | None = None) -> np.ndarray:
         """The full symmetric matrix diag(D) - W (tests, small problems)."""
         A = -self._gather(self.W, 0, self.n, 0, None)
@@ -228,6 +268,8 @@ class ProfileCholesky:
     def _refactor(self, j0: int, shift: bool = False) -> None:
         """Rows j0.. of L (and of the forward solution y) from rows < j0. `shift`: make a
         chunk that is not positive definite so by a diagonal shift (preconditioner only)."""
+        a0 = (j0 // self.chunk) * self.chunk
+        self._chunk_L = {b: v for b, v in self._chunk_L.items() if b < a0}
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
@@ -238,7 +280,7 @@ class ProfileCholesky:
             rhs = self.rhs[a:c].reshape(-1).copy()
             rhs[np.repeat(self.fixed[a:c], B)] = 0.0
             if w:
-                Lw = self._gather(self.L, F, a, F, None)
+                Lw = self._dense_L(F, a, F)
                 X = sla.solve_triangular(Lw, S[:, :w].T, lower=True, check_finite=False).T
                 C -= X @ X.T
                 rhs -= X @ self.y[F:a].reshape(-1)
@@ -256,7 +298,9 @@ class ProfileCholesky:
                     Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
             self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
                                                check_finite=False).reshape(-1, B)
-            self._scatter_L(a, c, F, np.hstack([X, Lc]) if w else Lc)
+            dense = np.hstack([X, Lc]) if w else Lc
+            self._scatter_L(a, c, F, dense)
+            self._keep_chunk(a, c, F, dense)
 
     def _back_substitute(self, change: Callable | None, threshold: float) -> int:
         """x = L^-T y from the last row down; stops early (wildfire) once every row reaching
@@ -271,7 +315,7 @@ class ProfileCholesky:
         for a in reversed(starts):
             c_end = min(a + self.chunk, n)
             F = int(self.first[a:c_end].min())
-            Ld = self._gather(self.L, a, c_end, F, None)
+            Ld = self._dense_L(a, c_end, F)
             w = (a - F) * B
             xc = sla.solve_triangular(Ld[:, w:], (self.y[a:c_end] - z[a:c_end]).reshape(-1),
                                       lower=True, trans="T", check_finite=False)

@@ -100,6 +100,9 @@ class SolverOptions:
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
     relin_test: Literal["absolute", "relative"] = "absolute"
     relin_absolute_limit: float = 4.0
+    # iSAM2's relinearizeSkip: the re-linearisation check runs at every N-th update only (the
+    # others linearise the new factors alone); `update(relinearize=True)` forces it
+    relin_skip: int = 1
 
 
 @dataclass
@@ -821,18 +824,29 @@ class RayBundleAdjuster:
         q.dl[pts] = dl
 
     # ------------------------------------------------------------------ incremental update
-    def update(self, robust_recheck: bool = False) -> UpdateStats:
+    def update(self, robust_recheck: bool = False, relinearize: bool | None = None
+               ) -> UpdateStats:
         """One incremental step: linearise new factors, re-linearise variables whose delta exceeds
         the threshold, update the Schur complement of affected points, solve, back-substitute.
 
         `robust_recheck`: also re-linearise every factor outside the quadratic regime (robust
         weight < 1 or switched off), so that their weights and rejections are decided again at
-        the current estimate, as the batch mode does at every iteration (used when finishing)."""
+        the current estimate, as the batch mode does at every iteration (used when finishing).
+        `relinearize`: run the re-linearisation check (None: at every `relin_skip`-th update,
+        counted as iSAM2 does, and whenever `robust_recheck`)."""
         t_start = time.perf_counter()
         st = UpdateStats(new_factors=self._pending_factors, new_points=self._pending_points)
+        count, skip = len(self.history) + 1, max(1, self.opt.relin_skip)
+        forced = robust_recheck or bool(relinearize)
+        relinearize = forced or (relinearize is None and count % skip == 0)
+        # the wildfire back-substitution of points seen by poses that moved runs before each
+        # check (it tests the points' deltas) and in forced updates; between checks only the
+        # affected points are back-substituted (iSAM2 updates delta lazily, `updateDelta`)
+        wildfire = forced or (count + 1) % skip == 0
         with blas_threads(self.opt.blas_threads):
             for it in range(max(1, self.opt.max_iterations_per_update)):
-                self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0)
+                self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0,
+                           relinearize=relinearize or it > 0, wildfire=wildfire or it > 0)
                 st.iterations += 1
                 if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
                     break
@@ -910,14 +924,16 @@ class RayBundleAdjuster:
         p = self.poses
         return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
 
-    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False) -> None:
+    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
+              relinearize: bool = True, wildfire: bool = True) -> None:
         f, p, q = self.factors, self.poses, self.points
         K, F = p.n, f.n
         tm = st.times
         t0 = time.perf_counter()
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
-        rp_ids, rl = self._relin_variables()
+        rp_ids, rl = self._relin_variables() if relinearize else \
+            (np.zeros(0, np.int64), np.zeros(0, np.int64))
         if len(rp_ids):
             dR, dt = se3_exp(p.dp[rp_ids])
             p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
@@ -961,13 +977,14 @@ class RayBundleAdjuster:
         st.pcg_iterations += self._sys.last_pcg_iterations
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
-        change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
-        marked = change > self.opt.wildfire_threshold
         p.dp[:K] = dp_new
-        p.dp_ref[:K][marked] = dp_new[marked]
         bs = pts
-        if np.any(marked):
-            bs = np.union1d(pts, f.pt[self._by_pose.of(np.flatnonzero(marked))])
+        if wildfire:
+            change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
+            marked = change > self.opt.wildfire_threshold
+            p.dp_ref[:K][marked] = dp_new[marked]
+            if np.any(marked):
+                bs = np.union1d(pts, f.pt[self._by_pose.of(np.flatnonzero(marked))])
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
