@@ -47,6 +47,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 from scipy.linalg.blas import dsyrk
 
 from mvba.ba.blas import blas_threads
@@ -145,13 +146,8 @@ def _scatter_sum(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray
     shape = (size,) + values.shape[1:]
     if n == 0:
         return np.zeros(shape)
-    # one bincount per component: the same sums in the same order as the sparse product
-    # `csr(1, (index, arange)) @ values` (bit for bit), without building the matrix
-    v = values.reshape(n, -1)
-    out = np.empty((size, v.shape[1]))
-    for j in range(v.shape[1]):
-        out[:, j] = np.bincount(index, weights=v[:, j], minlength=size)
-    return out.reshape(shape)
+    M = sp.csr_matrix((np.ones(n), (index, np.arange(n))), shape=(size, n))
+    return np.asarray(M @ values.reshape(n, -1)).reshape(shape)
 
 
 @functools.lru_cache(maxsize=512)
