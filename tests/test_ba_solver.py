@@ -102,7 +102,7 @@ def _incremental(pb, opts=None, seed=1, flush=3):
                        SIGMA)
         ba.update()
     for _ in range(flush):
-        if ba.update().relinearized_variables == 0:
+        if ba.update(relinearize=True).relinearized_variables == 0:
             break
     return ba, added
 
@@ -472,14 +472,17 @@ def _assert_sparse_equals_dense(ba):
     np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize("revisit", [False, True])
-def test_sparse_solve_equals_dense_solve(revisit):
+@pytest.mark.parametrize("revisit,skip", [(False, 1), (True, 1), (False, 3)])
+def test_sparse_solve_equals_dense_solve(revisit, skip):
     """After every incremental update of a banded problem with a second fixed pose, the scale
-    prior and rejected factors, the profile Cholesky (partial re-factorisation, chunks of 4
-    keyframes) gives the dense Cholesky solution to 1e-9 relative."""
+    prior and rejected factors, the profile Cholesky (partial re-factorisation with the factor
+    columns before the first changed row reused, chunks of 4 keyframes) gives the dense
+    Cholesky solution to 1e-9 relative; also when the re-linearisation check runs only at
+    every third update (`relin_skip`, with a budget)."""
     pb = _banded_problem(outlier_frac=0.03, revisit=revisit)
     rng = np.random.default_rng(3)
-    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(profile_chunk=4))
+    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(
+        profile_chunk=4, relin_skip=skip, relin_budget=0 if skip == 1 else 500))
     K = len(pb["R"])
     added = np.full(len(pb["X"]), -1)
     checked = 0
@@ -831,3 +834,51 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     (Ra, ta), (Rb, tb) = bb.pose_estimates(), cc.pose_estimates()
     d = np.linalg.norm(np.einsum("kba,kb->ka", Ra, ta) - np.einsum("kba,kb->ka", Rb, tb), axis=1)
     assert d.max() < 0.01, d.max()
+
+
+@pytest.mark.parametrize("skip,budget", [(4, 0), (4, 400), (1, 400)])
+def test_relin_skip_and_budget_close_to_batch(skip, budget):
+    """iSAM2's relinearizeSkip (the check at every `skip`-th update; the point wildfire before
+    it) and a per-update budget of re-linearised factors: the check runs exactly when
+    scheduled or when the budget left variables over; after the finishing (forced) updates
+    the incremental solution equals the batch within 1 mm / 0.01 gon and the points' deltas
+    equal a full back-substitution to 0.1 sigma (stale by more before it)."""
+    pb = _banded_problem(n_poses=36, seed=9)
+    keep = pb["kf"] < 34                       # the last update (34) is not a check (36)
+    pb = dict(pb, R=pb["R"][:34], t=pb["t"][:34],
+              **{k: pb[k][keep] for k in ("kf", "cam", "pt", "rays", "bad")})
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=skip, relin_budget=budget), flush=0)
+    h = ba.history
+    for i, s in enumerate(h):
+        due = (i + 1) % skip == 0 or (i > 0 and h[i - 1].deferred_variables > 0)
+        assert s.relin_checked == due, i
+        assert s.relinearized_variables == 0 or s.relin_checked
+    if budget:
+        assert any(s.deferred_variables for s in h)
+    stale = _point_staleness(ba)
+    for _ in range(6):
+        if ba.update(relinearize=True).relinearized_variables == 0:
+            break
+    assert _point_staleness(ba) < 0.1
+    if skip > 1:
+        assert stale > 0.2, stale
+    b = ba.copy()
+    assert b.solve_batch().converged
+    Ri, ti = ba.pose_estimates()
+    Rb, tb = b.pose_estimates()
+    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
+    dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1)
+                             / 2, -1, 1))
+    assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, dpos.max()
+
+
+def _point_staleness(ba) -> float:
+    """Max over active points of the RMS ray shift (sigma) between their current delta and
+    the one a full back-substitution from the current pose updates gives."""
+    q = ba.points
+    c = ba.copy()
+    c._back_substitute(np.arange(q.n))
+    d = c.points.dl[:q.n] - q.dl[:q.n]
+    a = q.active[:q.n]
+    return float(np.sqrt(np.einsum("ni,nij,nj->n", d, q.H[:q.n], d)[a]
+                         / np.maximum(q.nf[:q.n][a], 1)).max())

@@ -265,11 +265,14 @@ class ProfileCholesky:
         S6[k, :, k + a - F, :] += np.where(self.fixed[a:c, None, None], np.eye(B), self.D[a:c])
         return S
 
-    def _refactor(self, j0: int, shift: bool = False) -> None:
+    def _refactor(self, j0: int, shift: bool = False, keep: int | None = None) -> None:
         """Rows j0.. of L (and of the forward solution y) from rows < j0. `shift`: make a
-        chunk that is not positive definite so by a diagonal shift (preconditioner only)."""
-        a0 = (j0 // self.chunk) * self.chunk
-        self._chunk_L = {b: v for b, v in self._chunk_L.items() if b < a0}
+        chunk that is not positive definite so by a diagonal shift (preconditioner only).
+        `keep`: the matrix changed in rows and columns >= keep only (W, D; not the fixed
+        rows), so the factor's columns < keep are unchanged in every row and reused."""
+        if j0 % self.chunk:
+            a0 = (j0 // self.chunk) * self.chunk
+            self._chunk_L = {b: v for b, v in self._chunk_L.items() if b < a0}
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
@@ -280,8 +283,7 @@ class ProfileCholesky:
             rhs = self.rhs[a:c].reshape(-1).copy()
             rhs[np.repeat(self.fixed[a:c], B)] = 0.0
             if w:
-                Lw = self._dense_L(F, a, F)
-                X = sla.solve_triangular(Lw, S[:, :w].T, lower=True, check_finite=False).T
+                X = self._left_factor_rows(S[:, :w], a, c, F, keep)
                 C -= X @ X.T
                 rhs -= X @ self.y[F:a].reshape(-1)
             try:
@@ -301,6 +303,26 @@ class ProfileCholesky:
             dense = np.hstack([X, Lc]) if w else Lc
             self._scatter_L(a, c, F, dense)
             self._keep_chunk(a, c, F, dense)
+
+    def _left_factor_rows(self, S_left: np.ndarray, a: int, c: int, F: int,
+                          keep: int | None) -> np.ndarray:
+        """L[a:c, F:a] of a chunk from its matrix rows S[a:c, F:a]: X = S L[F:a, F:a]^-T, the
+        columns < `keep` taken from the current factor (unchanged) and only the others
+        solved for, X_r = (S_r - X_k L[s:a, F:s]^T) L[s:a, s:a]^-T."""
+        s = F if keep is None else min(max(keep, F), a)
+        if s == F:
+            Lw = self._dense_L(F, a, F)
+            return sla.solve_triangular(Lw, S_left.T, lower=True, check_finite=False).T
+        k = (s - F) * B
+        got = self._cached_chunk(a)
+        Xk = got[2][:, (F - got[0]) * B:(F - got[0]) * B + k] if got is not None and \
+            got[0] <= F else self._gather(self.L, a, c, F, None)[:, :k]
+        if s == a:
+            return Xk.copy()
+        Lw = self._dense_L(s, a, F)                 # L[s:a, F:a]
+        R = S_left[:, k:] - Xk @ Lw[:, :k].T
+        Xr = sla.solve_triangular(Lw[:, k:], R.T, lower=True, check_finite=False).T
+        return np.hstack([Xk, Xr])
 
     def _back_substitute(self, change: Callable | None, threshold: float) -> int:
         """x = L^-T y from the last row down; stops early (wildfire) once every row reaching
@@ -358,6 +380,7 @@ class ProfileCholesky:
         jr = np.flatnonzero((rhs != self.rhs).any(axis=1) & ~both)
         jr = int(jr[0]) if len(jr) else n
         self.last_pcg_iterations = 0
+        keep = j0 if np.array_equal(fixed, self.fixed) else None
         if pcg is not None and j0 < n and not self.refresh and np.array_equal(fixed, self.fixed):
             s = self._stale_split(j0, pcg)
             if s > j0:
@@ -374,7 +397,7 @@ class ProfileCholesky:
         if j0 < n or jr < n:
             # chunks aligned to multiples of `chunk`: the factor rows a0.. are recomputed
             # (those in a0..j0 unchanged, recomputed for alignment)
-            self._refactor(a0)
+            self._refactor(a0, keep=keep)
         self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
         self.dirty = n
         self.factored = n

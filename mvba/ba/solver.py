@@ -103,6 +103,10 @@ class SolverOptions:
     # iSAM2's relinearizeSkip: the re-linearisation check runs at every N-th update only (the
     # others linearise the new factors alone); `update(relinearize=True)` forces it
     relin_skip: int = 1
+    # at most this many factors re-linearised per update (0: no limit): the variables most over
+    # the threshold first, the rest at the next update (a burst is spread over updates); not
+    # in forced updates (`update(relinearize=True)`, `robust_recheck`: the finishing flush)
+    relin_budget: int = 0
 
 
 @dataclass
@@ -122,6 +126,8 @@ class UpdateStats:
     iterations: int = 0                   # re-linearise + solve rounds
     refactored_rows: int = 0              # rows of the reduced system re-factorised
     pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
+    relin_checked: bool = False           # the re-linearisation check ran (`relin_skip`)
+    deferred_variables: int = 0           # over the threshold, left for later (`relin_budget`)
     times: dict = field(default_factory=dict)  # seconds per phase
 
     @property
@@ -282,6 +288,7 @@ class RayBundleAdjuster:
         self._unlinearized: list[np.ndarray] = []
         self._looks1 = np.zeros(0, np.int64)
         self._dl_changed: list[np.ndarray] = []
+        self._relin_backlog = False       # the last check left variables over the budget
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self._position_priors: _PositionPriors | None = None
@@ -838,7 +845,8 @@ class RayBundleAdjuster:
         st = UpdateStats(new_factors=self._pending_factors, new_points=self._pending_points)
         count, skip = len(self.history) + 1, max(1, self.opt.relin_skip)
         forced = robust_recheck or bool(relinearize)
-        relinearize = forced or (relinearize is None and count % skip == 0)
+        relinearize = forced or (relinearize is None and (count % skip == 0
+                                                          or self._relin_backlog))
         # the wildfire back-substitution of points seen by poses that moved runs before each
         # check (it tests the points' deltas) and in forced updates; between checks only the
         # affected points are back-substituted (iSAM2 updates delta lazily, `updateDelta`)
@@ -846,7 +854,8 @@ class RayBundleAdjuster:
         with blas_threads(self.opt.blas_threads):
             for it in range(max(1, self.opt.max_iterations_per_update)):
                 self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0,
-                           relinearize=relinearize or it > 0, wildfire=wildfire or it > 0)
+                           relinearize=relinearize or it > 0, wildfire=wildfire or it > 0,
+                           budget=0 if forced else self.opt.relin_budget)
                 st.iterations += 1
                 if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
                     break
@@ -859,10 +868,11 @@ class RayBundleAdjuster:
         self.history.append(st)
         return st
 
-    def _relin_variables(self) -> tuple[np.ndarray, np.ndarray]:
+    def _relin_variables(self, budget: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(poses, points) to re-linearise: delta over `relin_threshold` (sigma, RMS over the
         variable's rays; points: only those whose delta or H_ll changed since the last check),
-        filtered by the relative test when `relin_test` is "relative"."""
+        filtered by the relative test when `relin_test` is "relative"; at most `budget`
+        factors' worth (0: all)."""
         p, q = self.poses, self.points
         K = p.n
         thr = self.opt.relin_threshold
@@ -889,7 +899,30 @@ class RayBundleAdjuster:
             force = np.isin(rl, f.pt[new]) | (al > lim)
             rel = self._relative_shift(self._by_point.of(rl[~force]), f.pt, rl[~force])
             rl = np.union1d(rl[force], rl[~force][rel > thr])
+        if budget > 0:
+            rp_ids, rl = self._within_budget(rp_ids, rl, budget)
         return rp_ids, rl
+
+    def _within_budget(self, rp_ids: np.ndarray, rl: np.ndarray, budget: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The poses and points (sorted) to re-linearise now: by their shift over the
+        threshold (largest first) while their factors fit in `budget` (at least one). The
+        points left out are checked again at the next update (`_relin_backlog`)."""
+        p, q = self.poses, self.points
+        score = np.r_[_quadratic_norm(p.dp[rp_ids], p.H[rp_ids], p.nf[rp_ids]),
+                      _quadratic_norm(q.dl[rl], q.H[rl], q.nf[rl])]
+        cost = np.r_[p.nf[rp_ids], q.nf[rl]]
+        order = np.argsort(-score, kind="stable")
+        keep = np.zeros(len(score), bool)
+        keep[order[np.cumsum(cost[order]) <= budget]] = True
+        if len(order):
+            keep[order[0]] = True
+        kp, kl = keep[:len(rp_ids)], keep[len(rp_ids):]
+        self._relin_backlog = not keep.all()
+        self._deferred = int(np.count_nonzero(~keep))
+        if not kl.all():
+            self._dl_changed.append(rl[~kl])
+        return rp_ids[kp], rl[kl]
 
     def _relative_poses(self, ids: np.ndarray, thr: float) -> np.ndarray:
         """The poses `ids` (delta over the threshold) that fail the relative test.
@@ -924,16 +957,37 @@ class RayBundleAdjuster:
         p = self.poses
         return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
 
+    def _wildfire_points(self) -> np.ndarray:
+        """Points (ids, may repeat) seen by the poses whose update moved by more than
+        `wildfire_threshold` (sigma) since their points were last back-substituted; those
+        poses' reference updates `dp_ref` are set to the current ones."""
+        p, f = self.poses, self.factors
+        K = p.n
+        change = _quadratic_norm(p.dp[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
+        marked = change > self.opt.wildfire_threshold
+        p.dp_ref[:K][marked] = p.dp[:K][marked]
+        if not np.any(marked):
+            return np.zeros(0, np.int64)
+        return f.pt[self._by_pose.of(np.flatnonzero(marked))]
+
     def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
-              relinearize: bool = True, wildfire: bool = True) -> None:
+              relinearize: bool = True, wildfire: bool = True, budget: int = 0) -> None:
         f, p, q = self.factors, self.poses, self.points
         K, F = p.n, f.n
         tm = st.times
         t0 = time.perf_counter()
+        if relinearize and wildfire and self.opt.relin_skip > 1:
+            # a forced check between scheduled ones: the deferred point wildfire first
+            moved = np.unique(self._wildfire_points())
+            self._back_substitute(moved)
+            st.backsubstituted_points += len(moved)
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
-        rp_ids, rl = self._relin_variables() if relinearize else \
+        self._deferred = 0
+        rp_ids, rl = self._relin_variables(budget) if relinearize else \
             (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        st.relin_checked |= relinearize
+        st.deferred_variables += self._deferred
         if len(rp_ids):
             dR, dt = se3_exp(p.dp[rp_ids])
             p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
@@ -980,11 +1034,9 @@ class RayBundleAdjuster:
         p.dp[:K] = dp_new
         bs = pts
         if wildfire:
-            change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
-            marked = change > self.opt.wildfire_threshold
-            p.dp_ref[:K][marked] = dp_new[marked]
-            if np.any(marked):
-                bs = np.union1d(pts, f.pt[self._by_pose.of(np.flatnonzero(marked))])
+            moved = self._wildfire_points()
+            if len(moved):
+                bs = np.union1d(pts, moved)
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
