@@ -277,7 +277,8 @@ def _keyframe_ate(R, t, Rt, tt) -> dict:
 
 # per-update work counts of `UpdateStats`, printed per third (what grows with the map)
 _COUNTS = ("backsubstituted_points", "relinearized_poses", "relinearized_points",
-           "relinearized_factors", "affected_points", "affected_poses", "refactored_rows")
+           "relinearized_factors", "affected_points", "affected_poses", "refactored_rows",
+           "backsubstituted_poses")
 
 
 def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
@@ -292,7 +293,14 @@ def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
     counts = {c: [[float(np.median([getattr(h, c) for h in t])), float(max(getattr(h, c)
                                                                             for h in t))]
                   for t in thirds] for c in _COUNTS}
+    checked = np.array([bool(getattr(h, "relin_checked", True)) for h in history[:n]])
+    split = {name: [float(np.median(cpu[m])), float(cpu[m].max()), int(m.sum())]
+             for name, m in (("checked", checked), ("not_checked", ~checked)) if m.any()}
+    hc = [h for h, m in zip(history[:n], checked) if m]
     return dict(update_cpu_s=cpu.tolist(), cpu_median_s=float(np.median(cpu)),
+                cpu_by_relin_check_median_max_count=split,
+                phases_checked_median_s={k: float(np.median([h.times.get(k, 0.0) for h in hc]))
+                                         for k in names} if hc else {},
                 counts_thirds_median_max=counts,
                 cpu_max_s=float(cpu.max()),
                 cpu_thirds_median_s=[float(np.median(p)) for p in parts],
@@ -326,11 +334,16 @@ def print_solver_case(c: dict) -> None:
     print("  CPU time per update (this process) per third: median "
           + " / ".join(f"{ms(v):.1f}" for v in c["cpu_thirds_median_s"]) + " ms, max "
           + " / ".join(f"{ms(v):.0f}" for v in c["cpu_thirds_max_s"]) + " ms")
+    print("  CPU per update by re-linearisation check: " + "; ".join(
+        f"{k.replace('_', ' ')}: median {ms(m):.1f} ms, max {ms(x):.0f} ms ({n} updates)"
+        for k, (m, x, n) in c["cpu_by_relin_check_median_max_count"].items()))
     for name, v in c["counts_thirds_median_max"].items():
         print(f"  {name} per third: median " + " / ".join(f"{m:.0f}" for m, _ in v)
               + ", max " + " / ".join(f"{x:.0f}" for _, x in v))
     print("  phases, last third (median ms): " + ", ".join(
         f"{k} {ms(v):.1f}" for k, v in c["phases_last_third_median_s"].items()))
+    print("  phases, updates with the re-linearisation check (median ms): " + ", ".join(
+        f"{k} {ms(v):.1f}" for k, v in c["phases_checked_median_s"].items()))
     rows = [("update median", f"{ms(c['update_median_s']):.1f} ms",
              f"<= {ms(med_t):.0f} ms" if med_t else "information",
              med_t is None or c["update_median_s"] <= med_t),

@@ -46,8 +46,10 @@ ba:  # incremental/batch BA
   profile_chunk: 32  # keyframes per dense chunk of the profile Cholesky
   reduced_system: profile  # profile (block profile, partial re-factorisation) or dense (reference)
   pcg_tolerance: 0.0  # CG with a partly stale factor where cheaper than re-factorising (sigma; e.g. 0.001); 0: off
-  relin_test: absolute  # absolute (iSAM2) or relative: skip re-linearising a common motion of poses and points
+  relin_test: relative  # absolute (iSAM2) or relative: skip re-linearising a common motion of poses and points
   relin_absolute_limit: 4.0  # relative test: re-linearise anyway above this delta (sigma, RMS)
+  relin_skip: 10  # iSAM2's relinearizeSkip: the re-linearisation check at every N-th update only
+  relin_budget: 0  # at most this many factors re-linearised per check (0: no limit)
 ba_gate_sigma: 12.0  # rays farther from their prediction (Mahalanobis) skip the BA
 final_updates: 3  # extra incremental updates (no new factors) at the end
 final_relin_threshold: 0.2  # ... with this re-linearisation threshold (sigma)

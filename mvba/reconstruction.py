@@ -632,8 +632,8 @@ class _Pipeline:
             if prior is not None:
                 Rp, tp = prior
             else:
-                Rk, tk = self.ba.pose_estimates()
-                Rp, tp = Rk[-1], tk[-1]
+                Rk, tk = self.ba.pose_estimates(ids=[self.ba.num_poses - 1])
+                Rp, tp = Rk[0], tk[0]
             sig = np.sqrt(sig ** 2 + self._point_sigma(pts, rows, Rp, tp) ** 2)
         kw = dict(kernel=c.kernel, outlier_k=c.outlier_k, max_iterations=c.max_iterations,
                   min_inliers=c.min_inliers, min_inlier_ratio=c.min_inlier_ratio,
@@ -714,9 +714,8 @@ class _Pipeline:
         n_inl = res.n_inliers
         info.update(registered=True, inliers=n_inl, iterations=int(res.iterations),
                     method=res.method, sigma0=float(res.sigma0))
-        kR, kt = self.ba.pose_estimates()
-        last = self.ba.num_poses - 1
-        dec = keyframe_decision(self.cfg.keyframes, kR[last], kt[last], self.R[f], self.t[f],
+        kR, kt = self.ba.pose_estimates(ids=[self.ba.num_poses - 1])   # the last keyframe
+        dec = keyframe_decision(self.cfg.keyframes, kR[0], kt[0], self.R[f], self.t[f],
                                 n_inl, self.mapped_at_last_kf, f - self.kf_frames[-1])
         if not dec.is_keyframe:
             return

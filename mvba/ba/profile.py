@@ -233,7 +233,12 @@ class ProfileCholesky:
 
     def _dense_L(self, r0: int, r1: int, F: int) -> np.ndarray:
         """L[r0:r1, F:r1] dense (as `_gather(self.L, r0, r1, F, None)`), from the cached chunks
-        where they are valid (r1 aligned to a chunk or the end), else gathered."""
+        where they are valid (r1 aligned to a chunk or the end), else gathered. One whole
+        chunk is returned without a copy (read only)."""
+        if r0 % self.chunk == 0 and r1 == min(r0 + self.chunk, self.n):
+            got = self._cached_chunk(r0)
+            if got is not None and got[0] == F:
+                return got[2]
         out = np.zeros(((r1 - r0) * B, (r1 - F) * B))
         for b in range((r0 // self.chunk) * self.chunk, r1, self.chunk):
             got = self._cached_chunk(b)

@@ -98,11 +98,12 @@ class SolverOptions:
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
-    relin_test: Literal["absolute", "relative"] = "absolute"
+    # (docs/incremental_ba.md §3.4: the default since relin_skip)
+    relin_test: Literal["absolute", "relative"] = "relative"
     relin_absolute_limit: float = 4.0
     # iSAM2's relinearizeSkip: the re-linearisation check runs at every N-th update only (the
     # others linearise the new factors alone); `update(relinearize=True)` forces it
-    relin_skip: int = 1
+    relin_skip: int = 10
     # at most this many factors re-linearised per update (0: no limit): the variables most over
     # the threshold first, the rest at the next update (a burst is spread over updates); not
     # in forced updates (`update(relinearize=True)`, `robust_recheck`: the finishing flush)
@@ -125,6 +126,7 @@ class UpdateStats:
     inactive_points: int = 0              # points not constrained by their active factors, total
     iterations: int = 0                   # re-linearise + solve rounds
     refactored_rows: int = 0              # rows of the reduced system re-factorised
+    backsubstituted_poses: int = 0        # rows of the reduced system back-substituted
     pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
     relin_checked: bool = False           # the re-linearisation check ran (`relin_skip`)
     deferred_variables: int = 0           # over the threshold, left for later (`relin_budget`)
@@ -465,13 +467,14 @@ class RayBundleAdjuster:
         return np.unique(np.concatenate(ch)) if ch else np.zeros(0, np.int64)
 
     # ------------------------------------------------------------------ estimates
-    def pose_estimates(self) -> tuple[np.ndarray, np.ndarray]:
-        """Current rig_from_world of every pose: (K, 3, 3), (K, 3) = theta (+) delta."""
+    def pose_estimates(self, ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Current rig_from_world of every pose: (K, 3, 3), (K, 3) = theta (+) delta.
+        `ids`: only these poses (n, 3, 3), (n, 3)."""
         p = self.poses
-        n = p.n
-        dR, dt = se3_exp(p.dp[:n])
-        R = dR @ p.R[:n]
-        t = (dR @ p.t[:n, :, None])[..., 0] + dt
+        ids = slice(0, p.n) if ids is None else np.asarray(ids, np.int64)
+        dR, dt = se3_exp(p.dp[ids])
+        R = dR @ p.R[ids]
+        t = (dR @ p.t[ids][:, :, None])[..., 0] + dt
         return R, t
 
     def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
@@ -1028,6 +1031,7 @@ class RayBundleAdjuster:
         # 4. solve the reduced camera system
         dp_new = self._solve_poses()
         st.refactored_rows += self._sys.last_refactor_rows
+        st.backsubstituted_poses += self._sys.last_backsub_rows
         st.pcg_iterations += self._sys.last_pcg_iterations
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
