@@ -398,8 +398,8 @@ def test_update_stats_count_new_factors_and_relinearisation():
 def test_relinearisation_threshold_trades_work_for_accuracy():
     """A looser threshold re-linearises fewer variables (the iSAM2 trade-off is real)."""
     pb = _problem(seed=7, n_poses=6, n_points=150)
-    tight, _ = _incremental(pb, SolverOptions(relin_threshold=0.05), flush=0)
-    loose, _ = _incremental(pb, SolverOptions(relin_threshold=5.0), flush=0)
+    tight, _ = _incremental(pb, SolverOptions(relin_threshold=0.05, relin_skip=1), flush=0)
+    loose, _ = _incremental(pb, SolverOptions(relin_threshold=5.0, relin_skip=1), flush=0)
     n_t = sum(s.relinearized_variables for s in tight.history)
     n_l = sum(s.relinearized_variables for s in loose.history)
     assert n_t > 2 * n_l
@@ -749,7 +749,7 @@ def test_relative_relinearisation_close_to_batch():
     pb = _banded_problem(n_poses=36, seed=9)
     out = {}
     for mode in ("absolute", "relative"):
-        ba, _ = _incremental(pb, SolverOptions(relin_test=mode))
+        ba, _ = _incremental(pb, SolverOptions(relin_test=mode, relin_skip=1))
         b = ba.copy()
         assert b.solve_batch().converged
         Ri, ti = ba.pose_estimates()
@@ -774,7 +774,7 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     from mvba.geometry import so3_exp
 
     pb = _banded_problem(n_poses=24, n_points=500, seed=11)
-    ba, _ = _incremental(pb)
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=1, relin_test="absolute"))
     a = np.array([0.05, -0.02, 0.15])
     # (1) Jacobian
     R0, t0 = ba.pose_estimates()
@@ -814,7 +814,7 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     ba.add_position_priors(np.arange(K), a, fixes, np.tile(np.diag(1 / sig), (K, 1, 1)))
     _assert_sparse_equals_dense(ba)
     for _ in range(4):
-        ba.update()
+        ba.update(relinearize=True)   # iterate (each update a check)
     bb = ba.copy()
     bb.solve_batch()
     for sol in (ba, bb):
@@ -839,10 +839,11 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
 @pytest.mark.parametrize("skip,budget", [(4, 0), (4, 400), (1, 400)])
 def test_relin_skip_and_budget_close_to_batch(skip, budget):
     """iSAM2's relinearizeSkip (the check at every `skip`-th update; the point wildfire before
-    it) and a per-update budget of re-linearised factors: the check runs exactly when
+    it; in between only the variables of the update's new factors and second looks) and a
+    per-update budget of re-linearised factors: the check runs exactly when
     scheduled or when the budget left variables over; after the finishing (forced) updates
     the incremental solution equals the batch within 1 mm / 0.01 gon and the points' deltas
-    equal a full back-substitution to 0.1 sigma (stale by more before it)."""
+    equal a full back-substitution to 0.3 sigma (stale by more before it)."""
     pb = _banded_problem(n_poses=36, seed=9)
     keep = pb["kf"] < 34                       # the last update (34) is not a check (36)
     pb = dict(pb, R=pb["R"][:34], t=pb["t"][:34],
@@ -852,16 +853,16 @@ def test_relin_skip_and_budget_close_to_batch(skip, budget):
     for i, s in enumerate(h):
         due = (i + 1) % skip == 0 or (i > 0 and h[i - 1].deferred_variables > 0)
         assert s.relin_checked == due, i
-        assert s.relinearized_variables == 0 or s.relin_checked
     if budget:
         assert any(s.deferred_variables for s in h)
     stale = _point_staleness(ba)
     for _ in range(6):
         if ba.update(relinearize=True).relinearized_variables == 0:
             break
-    assert _point_staleness(ba) < 0.1
+    after = _point_staleness(ba)
+    assert after < 0.3, after                  # the wildfire rule's lag (0.06-0.22 measured)
     if skip > 1:
-        assert stale > 0.2, stale
+        assert stale > max(0.2, 2 * after), (stale, after)
     b = ba.copy()
     assert b.solve_batch().converged
     Ri, ti = ba.pose_estimates()

@@ -906,6 +906,25 @@ class RayBundleAdjuster:
             rp_ids, rl = self._within_budget(rp_ids, rl, budget)
         return rp_ids, rl
 
+    def _relin_touched(self) -> tuple[np.ndarray, np.ndarray]:
+        """Between checks (`relin_skip`): the poses and points of this update's new factors and
+        second looks whose delta is over `relin_threshold`. Their factors are linearised at
+        theta and their robust weights and rejections decided on the residual there, so theta
+        must be close to the estimate (else a good ray of a corrected point looks like an
+        outlier at its second look)."""
+        f, p, q = self.factors, self.poses, self.points
+        fid = np.concatenate(list(self._unlinearized) + [self._looks1])
+        if len(fid) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        thr = self.opt.relin_threshold
+        kp = np.unique(f.kf[fid])
+        kp = kp[~p.fixed[kp]]
+        rp = kp[_quadratic_norm(p.dp[kp], p.H[kp], p.nf[kp]) > thr]
+        lp = np.unique(f.pt[fid])
+        lp = lp[q.active[lp]]
+        rl = lp[_quadratic_norm(q.dl[lp], q.H[lp], q.nf[lp]) > thr]
+        return rp, rl
+
     def _within_budget(self, rp_ids: np.ndarray, rl: np.ndarray, budget: int
                        ) -> tuple[np.ndarray, np.ndarray]:
         """The poses and points (sorted) to re-linearise now: by their shift over the
@@ -987,8 +1006,7 @@ class RayBundleAdjuster:
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
         self._deferred = 0
-        rp_ids, rl = self._relin_variables(budget) if relinearize else \
-            (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        rp_ids, rl = self._relin_variables(budget) if relinearize else self._relin_touched()
         st.relin_checked |= relinearize
         st.deferred_variables += self._deferred
         if len(rp_ids):
