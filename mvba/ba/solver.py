@@ -16,7 +16,10 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
 - **Fluid re-linearisation.** A variable is re-linearised (``theta <- theta (+) delta``, its
   factors recomputed) only when ``delta`` moves its rays by more than `relin_threshold` standard
   deviations (RMS over its factors: ``sqrt(delta^T H_vv delta / n)``); a scale-free test, unlike a
-  fixed step in S^3 coordinates whose metric meaning depends on the point's distance.
+  fixed step in S^3 coordinates whose metric meaning depends on the point's distance. As
+  iSAM2's ``relinearizeSkip`` (`relin_skip`), the check runs at every N-th update; in between
+  only the variables of the new factors (and second looks) over the threshold are
+  re-linearised, and the point wildfire is deferred to the update before the next check.
 - **Points eliminated by Schur complement.** Per point, ``H_ll`` (3x3) is factorised and the
   blocks ``B_f = H_pl,f H_ll^-1/2`` are cached per factor; the reduced camera system
   ``S = H_pp - sum_i H_pl,i H_ll,i^-1 H_lp,i`` (K x K blocks of 6x6) is kept up to date by
