@@ -102,7 +102,7 @@ def _incremental(pb, opts=None, seed=1, flush=3):
                        SIGMA)
         ba.update()
     for _ in range(flush):
-        if ba.update().relinearized_variables == 0:
+        if ba.update(relinearize=True).relinearized_variables == 0:
             break
     return ba, added
 
@@ -420,8 +420,8 @@ def test_update_stats_count_new_factors_and_relinearisation():
 def test_relinearisation_threshold_trades_work_for_accuracy():
     """A looser threshold re-linearises fewer variables (the iSAM2 trade-off is real)."""
     pb = _problem(seed=7, n_poses=6, n_points=150)
-    tight, _ = _incremental(pb, SolverOptions(relin_threshold=0.05), flush=0)
-    loose, _ = _incremental(pb, SolverOptions(relin_threshold=5.0), flush=0)
+    tight, _ = _incremental(pb, SolverOptions(relin_threshold=0.05, relin_skip=1), flush=0)
+    loose, _ = _incremental(pb, SolverOptions(relin_threshold=5.0, relin_skip=1), flush=0)
     n_t = sum(s.relinearized_variables for s in tight.history)
     n_l = sum(s.relinearized_variables for s in loose.history)
     assert n_t > 2 * n_l
@@ -494,14 +494,17 @@ def _assert_sparse_equals_dense(ba):
     np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize("revisit", [False, True])
-def test_sparse_solve_equals_dense_solve(revisit):
+@pytest.mark.parametrize("revisit,skip", [(False, 1), (True, 1), (False, 3)])
+def test_sparse_solve_equals_dense_solve(revisit, skip):
     """After every incremental update of a banded problem with a second fixed pose, the scale
-    prior and rejected factors, the profile Cholesky (partial re-factorisation, chunks of 4
-    keyframes) gives the dense Cholesky solution to 1e-9 relative."""
+    prior and rejected factors, the profile Cholesky (partial re-factorisation with the factor
+    columns before the first changed row reused, chunks of 4 keyframes) gives the dense
+    Cholesky solution to 1e-9 relative; also when the re-linearisation check runs only at
+    every third update (`relin_skip`, with a budget)."""
     pb = _banded_problem(outlier_frac=0.03, revisit=revisit)
     rng = np.random.default_rng(3)
-    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(profile_chunk=4))
+    ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(
+        profile_chunk=4, relin_skip=skip, relin_budget=0 if skip == 1 else 500))
     K = len(pb["R"])
     added = np.full(len(pb["X"]), -1)
     checked = 0
@@ -768,7 +771,7 @@ def test_relative_relinearisation_close_to_batch():
     pb = _banded_problem(n_poses=36, seed=9)
     out = {}
     for mode in ("absolute", "relative"):
-        ba, _ = _incremental(pb, SolverOptions(relin_test=mode))
+        ba, _ = _incremental(pb, SolverOptions(relin_test=mode, relin_skip=1))
         b = ba.copy()
         assert b.solve_batch().converged
         Ri, ti = ba.pose_estimates()
@@ -793,7 +796,7 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     from mvba.geometry import so3_exp
 
     pb = _banded_problem(n_poses=24, n_points=500, seed=11)
-    ba, _ = _incremental(pb)
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=1, relin_test="absolute"))
     a = np.array([0.05, -0.02, 0.15])
     # (1) Jacobian
     R0, t0 = ba.pose_estimates()
@@ -833,7 +836,7 @@ def test_position_prior_jacobian_and_a_georeferenced_solve():
     ba.add_position_priors(np.arange(K), a, fixes, np.tile(np.diag(1 / sig), (K, 1, 1)))
     _assert_sparse_equals_dense(ba)
     for _ in range(4):
-        ba.update()
+        ba.update(relinearize=True)   # iterate (each update a check)
     bb = ba.copy()
     bb.solve_batch()
     for sol in (ba, bb):
@@ -933,3 +936,52 @@ def test_attitude_prior_jacobian_and_an_oriented_solve():
         moved[huber_k] = _rotation_errors_deg(cc.pose_estimates()[0],
                                               with_att.pose_estimates()[0]).max()
     assert moved[3.0] < 0.05 * moved[1e9] and moved[3.0] < 0.03, moved
+
+
+@pytest.mark.parametrize("skip,budget", [(4, 0), (4, 400), (1, 400)])
+def test_relin_skip_and_budget_close_to_batch(skip, budget):
+    """iSAM2's relinearizeSkip (the check at every `skip`-th update; the point wildfire before
+    it; in between only the variables of the update's new factors and second looks) and a
+    per-update budget of re-linearised factors: the check runs exactly when
+    scheduled or when the budget left variables over; after the finishing (forced) updates
+    the incremental solution equals the batch within 1 mm / 0.01 gon and the points' deltas
+    equal a full back-substitution to 0.3 sigma (stale by more before it)."""
+    pb = _banded_problem(n_poses=36, seed=9)
+    keep = pb["kf"] < 34                       # the last update (34) is not a check (36)
+    pb = dict(pb, R=pb["R"][:34], t=pb["t"][:34],
+              **{k: pb[k][keep] for k in ("kf", "cam", "pt", "rays", "bad")})
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=skip, relin_budget=budget), flush=0)
+    h = ba.history
+    for i, s in enumerate(h):
+        due = (i + 1) % skip == 0 or (i > 0 and h[i - 1].deferred_variables > 0)
+        assert s.relin_checked == due, i
+    if budget:
+        assert any(s.deferred_variables for s in h)
+    stale = _point_staleness(ba)
+    for _ in range(6):
+        if ba.update(relinearize=True).relinearized_variables == 0:
+            break
+    after = _point_staleness(ba)
+    assert after < 0.3, after                  # the wildfire rule's lag (0.06-0.22 measured)
+    if skip > 1:
+        assert stale > max(0.2, 2 * after), (stale, after)
+    b = ba.copy()
+    assert b.solve_batch().converged
+    Ri, ti = ba.pose_estimates()
+    Rb, tb = b.pose_estimates()
+    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
+    dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1)
+                             / 2, -1, 1))
+    assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, dpos.max()
+
+
+def _point_staleness(ba) -> float:
+    """Max over active points of the RMS ray shift (sigma) between their current delta and
+    the one a full back-substitution from the current pose updates gives."""
+    q = ba.points
+    c = ba.copy()
+    c._back_substitute(np.arange(q.n))
+    d = c.points.dl[:q.n] - q.dl[:q.n]
+    a = q.active[:q.n]
+    return float(np.sqrt(np.einsum("ni,nij,nj->n", d, q.H[:q.n], d)[a]
+                         / np.maximum(q.nf[:q.n][a], 1)).max())

@@ -16,7 +16,10 @@ Design (docs/incremental_ba.md gives the reasons and the numbers):
 - **Fluid re-linearisation.** A variable is re-linearised (``theta <- theta (+) delta``, its
   factors recomputed) only when ``delta`` moves its rays by more than `relin_threshold` standard
   deviations (RMS over its factors: ``sqrt(delta^T H_vv delta / n)``); a scale-free test, unlike a
-  fixed step in S^3 coordinates whose metric meaning depends on the point's distance.
+  fixed step in S^3 coordinates whose metric meaning depends on the point's distance. As
+  iSAM2's ``relinearizeSkip`` (`relin_skip`), the check runs at every N-th update; in between
+  only the variables of the new factors (and second looks) over the threshold are
+  re-linearised, and the point wildfire is deferred to the update before the next check.
 - **Points eliminated by Schur complement.** Per point, ``H_ll`` (3x3) is factorised and the
   blocks ``B_f = H_pl,f H_ll^-1/2`` are cached per factor; the reduced camera system
   ``S = H_pp - sum_i H_pl,i H_ll,i^-1 H_lp,i`` (K x K blocks of 6x6) is kept up to date by
@@ -104,7 +107,8 @@ class SolverOptions:
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
     # points, e.g. a segment about the gauge, leaves the linearisation valid); "absolute": iSAM2
-    relin_test: Literal["absolute", "relative"] = "absolute"
+    # (docs/incremental_ba.md §3.4: the default since relin_skip)
+    relin_test: Literal["absolute", "relative"] = "relative"
     relin_absolute_limit: float = 4.0
     # the constraint Xh >= 0: a point whose step would take Xh below 0 is held on the plane at
     # infinity (a direction) while its data ask for negative parallax (docs/incremental_ba.md
@@ -115,6 +119,13 @@ class SolverOptions:
     # 0: as soon as they ask for any (the constraint alone). 3 (the classification of
     # intersection and model) doubled the 501-keyframe flight's ATE (docs/compare_batch.md 6g)
     infinity_release_sigma: float = 0.0
+    # iSAM2's relinearizeSkip: the re-linearisation check runs at every N-th update only (the
+    # others linearise the new factors alone); `update(relinearize=True)` forces it
+    relin_skip: int = 10
+    # at most this many factors re-linearised per update (0: no limit): the variables most over
+    # the threshold first, the rest at the next update (a burst is spread over updates); not
+    # in forced updates (`update(relinearize=True)`, `robust_recheck`: the finishing flush)
+    relin_budget: int = 0
 
 
 @dataclass
@@ -133,7 +144,10 @@ class UpdateStats:
     inactive_points: int = 0              # points not constrained by their active factors, total
     iterations: int = 0                   # re-linearise + solve rounds
     refactored_rows: int = 0              # rows of the reduced system re-factorised
+    backsubstituted_poses: int = 0        # rows of the reduced system back-substituted
     pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
+    relin_checked: bool = False           # the re-linearisation check ran (`relin_skip`)
+    deferred_variables: int = 0           # over the threshold, left for later (`relin_budget`)
     times: dict = field(default_factory=dict)  # seconds per phase
 
     @property
@@ -359,6 +373,7 @@ class RayBundleAdjuster:
         self._unlinearized: list[np.ndarray] = []
         self._looks1 = np.zeros(0, np.int64)
         self._dl_changed: list[np.ndarray] = []
+        self._relin_backlog = False       # the last check left variables over the budget
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self._position_priors: _PositionPriors | None = None
@@ -578,13 +593,14 @@ class RayBundleAdjuster:
         return np.unique(np.concatenate(ch)) if ch else np.zeros(0, np.int64)
 
     # ------------------------------------------------------------------ estimates
-    def pose_estimates(self) -> tuple[np.ndarray, np.ndarray]:
-        """Current rig_from_world of every pose: (K, 3, 3), (K, 3) = theta (+) delta."""
+    def pose_estimates(self, ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Current rig_from_world of every pose: (K, 3, 3), (K, 3) = theta (+) delta.
+        `ids`: only these poses (n, 3, 3), (n, 3)."""
         p = self.poses
-        n = p.n
-        dR, dt = se3_exp(p.dp[:n])
-        R = dR @ p.R[:n]
-        t = (dR @ p.t[:n, :, None])[..., 0] + dt
+        ids = slice(0, p.n) if ids is None else np.asarray(ids, np.int64)
+        dR, dt = se3_exp(p.dp[ids])
+        R = dR @ p.R[ids]
+        t = (dR @ p.t[ids][:, :, None])[..., 0] + dt
         return R, t
 
     def point_estimates(self, local: bool = False, ids: np.ndarray | None = None) -> np.ndarray:
@@ -1048,18 +1064,31 @@ class RayBundleAdjuster:
         return dl, pts[neg]
 
     # ------------------------------------------------------------------ incremental update
-    def update(self, robust_recheck: bool = False) -> UpdateStats:
+    def update(self, robust_recheck: bool = False, relinearize: bool | None = None
+               ) -> UpdateStats:
         """One incremental step: linearise new factors, re-linearise variables whose delta exceeds
         the threshold, update the Schur complement of affected points, solve, back-substitute.
 
         `robust_recheck`: also re-linearise every factor outside the quadratic regime (robust
         weight < 1 or switched off), so that their weights and rejections are decided again at
-        the current estimate, as the batch mode does at every iteration (used when finishing)."""
+        the current estimate, as the batch mode does at every iteration (used when finishing).
+        `relinearize`: run the re-linearisation check (None: at every `relin_skip`-th update,
+        counted as iSAM2 does, and whenever `robust_recheck`)."""
         t_start = time.perf_counter()
         st = UpdateStats(new_factors=self._pending_factors, new_points=self._pending_points)
+        count, skip = len(self.history) + 1, max(1, self.opt.relin_skip)
+        forced = robust_recheck or bool(relinearize)
+        relinearize = forced or (relinearize is None and (count % skip == 0
+                                                          or self._relin_backlog))
+        # the wildfire back-substitution of points seen by poses that moved runs before each
+        # check (it tests the points' deltas) and in forced updates; between checks only the
+        # affected points are back-substituted (iSAM2 updates delta lazily, `updateDelta`)
+        wildfire = forced or (count + 1) % skip == 0
         with blas_threads(self.opt.blas_threads):
             for it in range(max(1, self.opt.max_iterations_per_update)):
-                self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0)
+                self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0,
+                           relinearize=relinearize or it > 0, wildfire=wildfire or it > 0,
+                           budget=0 if forced else self.opt.relin_budget)
                 st.iterations += 1
                 if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
                     break
@@ -1072,10 +1101,11 @@ class RayBundleAdjuster:
         self.history.append(st)
         return st
 
-    def _relin_variables(self) -> tuple[np.ndarray, np.ndarray]:
+    def _relin_variables(self, budget: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(poses, points) to re-linearise: delta over `relin_threshold` (sigma, RMS over the
         variable's rays; points: only those whose delta or H_ll changed since the last check),
-        filtered by the relative test when `relin_test` is "relative"."""
+        filtered by the relative test when `relin_test` is "relative"; at most `budget`
+        factors' worth (0: all)."""
         p, q = self.poses, self.points
         K = p.n
         thr = self.opt.relin_threshold
@@ -1102,7 +1132,49 @@ class RayBundleAdjuster:
             force = np.isin(rl, f.pt[new]) | (al > lim)
             rel = self._relative_shift(self._by_point.of(rl[~force]), f.pt, rl[~force])
             rl = np.union1d(rl[force], rl[~force][rel > thr])
+        if budget > 0:
+            rp_ids, rl = self._within_budget(rp_ids, rl, budget)
         return rp_ids, rl
+
+    def _relin_touched(self) -> tuple[np.ndarray, np.ndarray]:
+        """Between checks (`relin_skip`): the poses and points of this update's new factors and
+        second looks whose delta is over `relin_threshold`. Their factors are linearised at
+        theta and their robust weights and rejections decided on the residual there, so theta
+        must be close to the estimate (else a good ray of a corrected point looks like an
+        outlier at its second look)."""
+        f, p, q = self.factors, self.poses, self.points
+        fid = np.concatenate(list(self._unlinearized) + [self._looks1])
+        if len(fid) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        thr = self.opt.relin_threshold
+        kp = np.unique(f.kf[fid])
+        kp = kp[~p.fixed[kp]]
+        rp = kp[_quadratic_norm(p.dp[kp], p.H[kp], p.nf[kp]) > thr]
+        lp = np.unique(f.pt[fid])
+        lp = lp[q.active[lp]]
+        rl = lp[_quadratic_norm(q.dl[lp], q.H[lp], q.nf[lp]) > thr]
+        return rp, rl
+
+    def _within_budget(self, rp_ids: np.ndarray, rl: np.ndarray, budget: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """The poses and points (sorted) to re-linearise now: by their shift over the
+        threshold (largest first) while their factors fit in `budget` (at least one). The
+        points left out are checked again at the next update (`_relin_backlog`)."""
+        p, q = self.poses, self.points
+        score = np.r_[_quadratic_norm(p.dp[rp_ids], p.H[rp_ids], p.nf[rp_ids]),
+                      _quadratic_norm(q.dl[rl], q.H[rl], q.nf[rl])]
+        cost = np.r_[p.nf[rp_ids], q.nf[rl]]
+        order = np.argsort(-score, kind="stable")
+        keep = np.zeros(len(score), bool)
+        keep[order[np.cumsum(cost[order]) <= budget]] = True
+        if len(order):
+            keep[order[0]] = True
+        kp, kl = keep[:len(rp_ids)], keep[len(rp_ids):]
+        self._relin_backlog = not keep.all()
+        self._deferred = int(np.count_nonzero(~keep))
+        if not kl.all():
+            self._dl_changed.append(rl[~kl])
+        return rp_ids[kp], rl[kl]
 
     def _relative_poses(self, ids: np.ndarray, thr: float) -> np.ndarray:
         """The poses `ids` (delta over the threshold) that fail the relative test.
@@ -1137,14 +1209,36 @@ class RayBundleAdjuster:
         p = self.poses
         return _quadratic_norm(p.dp[:p.n], p.H[:p.n], p.nf[:p.n]) > self.opt.relin_threshold
 
-    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False) -> None:
+    def _wildfire_points(self) -> np.ndarray:
+        """Points (ids, may repeat) seen by the poses whose update moved by more than
+        `wildfire_threshold` (sigma) since their points were last back-substituted; those
+        poses' reference updates `dp_ref` are set to the current ones."""
+        p, f = self.poses, self.factors
+        K = p.n
+        change = _quadratic_norm(p.dp[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
+        marked = change > self.opt.wildfire_threshold
+        p.dp_ref[:K][marked] = p.dp[:K][marked]
+        if not np.any(marked):
+            return np.zeros(0, np.int64)
+        return f.pt[self._by_pose.of(np.flatnonzero(marked))]
+
+    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
+              relinearize: bool = True, wildfire: bool = True, budget: int = 0) -> None:
         f, p, q = self.factors, self.poses, self.points
         K, F = p.n, f.n
         tm = st.times
         t0 = time.perf_counter()
+        if relinearize and wildfire and self.opt.relin_skip > 1:
+            # a forced check between scheduled ones: the deferred point wildfire first
+            moved = np.unique(self._wildfire_points())
+            self._back_substitute(moved)
+            st.backsubstituted_points += len(moved)
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
-        rp_ids, rl = self._relin_variables()
+        self._deferred = 0
+        rp_ids, rl = self._relin_variables(budget) if relinearize else self._relin_touched()
+        st.relin_checked |= relinearize
+        st.deferred_variables += self._deferred
         if len(rp_ids):
             dR, dt = se3_exp(p.dp[rp_ids])
             p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
@@ -1185,16 +1279,16 @@ class RayBundleAdjuster:
         # 4. solve the reduced camera system
         dp_new = self._solve_poses()
         st.refactored_rows += self._sys.last_refactor_rows
+        st.backsubstituted_poses += self._sys.last_backsub_rows
         st.pcg_iterations += self._sys.last_pcg_iterations
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
-        change = _quadratic_norm(dp_new[:K] - p.dp_ref[:K], p.H[:K], p.nf[:K])
-        marked = change > self.opt.wildfire_threshold
         p.dp[:K] = dp_new
-        p.dp_ref[:K][marked] = dp_new[marked]
         bs = pts
-        if np.any(marked):
-            bs = np.union1d(pts, f.pt[self._by_pose.of(np.flatnonzero(marked))])
+        if wildfire:
+            moved = self._wildfire_points()
+            if len(moved):
+                bs = np.union1d(pts, moved)
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
