@@ -11,7 +11,8 @@ import pytest
 
 from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 from mvba.estimation.residuals import ray_residuals
-from mvba.geometry import Rigid3, from_direction, from_euclidean, null_space, se3_exp, so3_exp
+from mvba.geometry import (Rigid3, from_direction, from_euclidean, null_space, rotation_angle,
+                           se3_exp, so3_exp)
 from mvba.synthetic.rigs import rig_preset
 
 SIGMA = 2e-3
@@ -298,16 +299,11 @@ def test_gauge_first_pose_fixed(solved):
 def test_incremental_close_to_batch(solved):
     pb, ba, b, st, _ = solved
     assert st.converged
-    Ri, ti = ba.pose_estimates()
-    Rb, tb = b.pose_estimates()
-    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
-    dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1) / 2,
-                             -1, 1))
-    assert dpos.max() < 1e-3                       # m
-    assert dang.max() * 200 / math.pi < 1e-2       # gon
+    dpos, dang = _deviation_from(ba, b)
+    assert dpos < 1e-3 and dang < 1e-2             # m, gon
     assert b.cost() <= ba.cost() + 1e-6
     # the batch moved (it is not trivially equal)
-    assert dpos.max() > 1e-9
+    assert dpos > 1e-9
 
 
 def test_batch_matches_truth_within_its_covariance(solved):
@@ -485,6 +481,15 @@ def _banded_problem(n_poses=36, n_points=700, seed=5, outlier_frac=0.0, revisit=
     for k in ("kf", "cam", "pt", "rays", "bad"):
         pb[k] = pb[k][keep]
     return pb
+
+
+def _deviation_from(ba, b) -> tuple[float, float]:
+    """(max centre distance m, max rotation gon) between two solvers' poses."""
+    Ri, ti = ba.pose_estimates()
+    Rb, tb = b.pose_estimates()
+    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
+    dang = rotation_angle(Ri @ np.swapaxes(Rb, 1, 2))
+    return float(dpos.max()), float(dang.max() * 200 / math.pi)
 
 
 def _assert_sparse_equals_dense(ba):
@@ -774,12 +779,8 @@ def test_relative_relinearisation_close_to_batch():
         ba, _ = _incremental(pb, SolverOptions(relin_test=mode, relin_skip=1))
         b = ba.copy()
         assert b.solve_batch().converged
-        Ri, ti = ba.pose_estimates()
-        Rb, tb = b.pose_estimates()
-        dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
-        dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1)
-                                 / 2, -1, 1))
-        assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, (mode, dpos.max())
+        dpos, dang = _deviation_from(ba, b)
+        assert dpos < 1e-3 and dang < 1e-2, (mode, dpos, dang)
         out[mode] = sum(s.relinearized_variables for s in ba.history)
     assert out["relative"] <= out["absolute"], out
 
@@ -864,8 +865,7 @@ def _rms(e: np.ndarray) -> float:
 
 def _rotation_errors_deg(R, R_true):
     """(K,) angles (deg) between rotation stacks."""
-    d = R @ np.swapaxes(R_true, 1, 2)
-    return np.degrees(np.arccos(np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return np.degrees(rotation_angle(R @ np.swapaxes(R_true, 1, 2)))
 
 
 def test_attitude_prior_jacobian_and_an_oriented_solve():
@@ -967,12 +967,8 @@ def test_relin_skip_and_budget_close_to_batch(skip, budget):
         assert stale > max(0.2, 2 * after), (stale, after)
     b = ba.copy()
     assert b.solve_batch().converged
-    Ri, ti = ba.pose_estimates()
-    Rb, tb = b.pose_estimates()
-    dpos = np.linalg.norm(_centres(Ri, ti) - _centres(Rb, tb), axis=1)
-    dang = np.arccos(np.clip((np.trace(Ri @ np.swapaxes(Rb, 1, 2), axis1=1, axis2=2) - 1)
-                             / 2, -1, 1))
-    assert dpos.max() < 1e-3 and dang.max() * 200 / math.pi < 1e-2, dpos.max()
+    dpos, dang = _deviation_from(ba, b)
+    assert dpos < 1e-3 and dang < 1e-2, (dpos, dang)
 
 
 def _point_staleness(ba) -> float:

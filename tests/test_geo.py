@@ -703,6 +703,7 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     keyframe plus the map's own error); positions within 2 cm RMS."""
     from mvba.geo.gnss import attitude_angles
     from mvba.geo.incremental import GnssPriorConfig
+    from mvba.geometry import rotation_angle
     from mvba.io.tum import read_tum
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.synthetic.observations import ObservationConfig, simulate_observations
@@ -734,8 +735,8 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
         c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
                                .crs_from_enu(tr.positions))
         idx = np.clip(np.searchsorted(gt.timestamps, tr.timestamps - 1e-5), 0, len(gt) - 1)
-        d = np.swapaxes(gt.world_from_rig_R[idx], 1, 2) @ tr.world_from_rig_R
-        ang = np.degrees(np.arccos(np.clip((np.trace(d, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        ang = np.degrees(rotation_angle(np.swapaxes(gt.world_from_rig_R[idx], 1, 2)
+                                        @ tr.world_from_rig_R))
         pos = np.linalg.norm(c - gt.positions[idx], axis=1)
         errors[name] = (np.sqrt(np.mean(pos ** 2)), np.sqrt(np.mean(ang ** 2)))
         reports[name] = rep

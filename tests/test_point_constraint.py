@@ -90,26 +90,37 @@ def test_incremental_and_batch_agree_with_the_constraint(solved):
     assert b.cost() <= ba.cost() + 1e-6
 
 
-def test_a_point_handed_over_at_infinity_with_parallax_is_freed():
-    """A finite point 6 m away, added as its direction [d, 0] from the first pose: its rays
-    from 8 poses 1 m apart ask for a parallax of many sigma, the batch frees it and finds it."""
+def _one_point_batch(R, t, X0, seen, options):
+    """A solver with fixed poses (R, t) (K, 3, 3), (K, 3) and one point started at X0 (4,),
+    observed by every camera c of every pose k in the direction of ``seen(k, c)`` (a
+    homogeneous world point (4,)) where that is within ~78 deg of the camera's axis; after one
+    update and the batch. Returns (solver, the poses of its rays (N,))."""
     Rc, tc = _rig_arrays()
-    R, t = _poses(8)
-    P = np.array([3.0, 6.0, 1.0])
-    ba = RayBundleAdjuster(Rc, tc, SolverOptions(hold_at_infinity=True))
+    ba = RayBundleAdjuster(Rc, tc, options)
     for k in range(len(R)):
         ba.add_pose(R[k], t[k], fixed=True)
-    ba.add_points(from_direction(P[None]))
+    ba.add_points(np.asarray(X0, float)[None])
     kf, cam, rays = [], [], []
     for k in range(len(R)):
         for c in range(len(Rc)):
-            u = Rc[c] @ (R[k] @ P + t[k]) + tc[c]
+            Xw = seen(k, c)
+            u = Rc[c] @ (R[k] @ Xw[:3] + t[k] * Xw[3]) + tc[c] * Xw[3]
             if u[2] > 0.2 * np.linalg.norm(u):
                 kf.append(k), cam.append(c), rays.append(u / np.linalg.norm(u))
     assert len(kf) >= 6
     ba.add_factors(kf, cam, np.zeros(len(kf), int), np.array(rays), SIGMA)
     ba.update()
     ba.solve_batch()
+    return ba, np.array(kf)
+
+
+def test_a_point_handed_over_at_infinity_with_parallax_is_freed():
+    """A finite point 6 m away, added as its direction [d, 0] from the first pose: its rays
+    from 8 poses 1 m apart ask for a parallax of many sigma, the batch frees it and finds it."""
+    R, t = _poses(8)
+    P = np.array([3.0, 6.0, 1.0])
+    ba, _ = _one_point_batch(R, t, from_direction(P[None])[0], lambda k, c: np.r_[P, 1.0],
+                             SolverOptions(hold_at_infinity=True))
     X = ba.point_estimates()[0]
     assert not ba.points.held[0]
     np.testing.assert_allclose(X[:3] / X[3], P, atol=1e-6)
@@ -122,23 +133,14 @@ def test_a_point_beyond_infinity_is_held_and_keeps_its_direction():
     R, t = _poses(6)
     d = R[0].T @ Rc[0].T @ np.array([0.3, 0.2, 1.0])      # about camera 0's axis
     d /= np.linalg.norm(d)
-    ba = RayBundleAdjuster(Rc, tc, SolverOptions(robust_kernel="none", hold_at_infinity=True))
-    for k in range(len(R)):
-        ba.add_pose(R[k], t[k], fixed=True)
-    ba.add_points(from_direction(d[None]))
     centres = _centres(R, t)
-    kf, cam, rays = [], [], []
-    for k in range(len(R)):
-        for c in range(len(Rc)):
-            cc = centres[k] + R[k].T @ (-Rc[c].T @ tc[c])        # camera centre, world
-            w = d + cc / 400.0                 # diverging: from a point 400 m behind them
-            u = Rc[c] @ (R[k] @ w)
-            if u[2] > 0.2 * np.linalg.norm(u):
-                kf.append(k), cam.append(c), rays.append(u / np.linalg.norm(u))
-    assert len(kf) >= 6
-    ba.add_factors(kf, cam, np.zeros(len(kf), int), np.array(rays), SIGMA)
-    ba.update()
-    ba.solve_batch()
+
+    def diverging(k, c):                       # from a point 400 m behind the cameras
+        cc = centres[k] + R[k].T @ (-Rc[c].T @ tc[c])        # camera centre, world
+        return np.r_[d + cc / 400.0, 0.0]
+
+    ba, kf = _one_point_batch(R, t, from_direction(d[None])[0], diverging,
+                              SolverOptions(robust_kernel="none", hold_at_infinity=True))
     X = ba.point_estimates()[0]
     assert ba.points.held[0] and X[3] == 0.0
     # its direction: the rays' mean one (they fan out by +-0.5 deg about it)
