@@ -1099,6 +1099,22 @@ def _merge_segments(segs: list[_Pipeline], kept: list[int], main: int, cfg: Reco
     return segments, models, frame_stats
 
 
+def _model_meta(P: _Pipeline, cfg: ReconstructConfig, points_at_infinity: int) -> dict:
+    """model.npz's meta: the config, the gauge and world frame (the ENU frame of the GNSS
+    fixes once the priors moved the map there), the point convention."""
+    enu = P.gnss is not None and P.gnss.georeferenced_at is not None
+    meta = dict(config=to_dict(cfg), scale_arbitrary=P.scale_arbitrary,
+                gauge="GNSS priors (no pose held)" if enu else "first keyframe fixed",
+                world_frame=(P.gnss.track.frame.world_frame_name() if enu
+                             else "rig frame of the first keyframe"),
+                point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
+                                     "at infinity (|Xh| <= infinity_k sigma)",
+                points_at_infinity=points_at_infinity)
+    if enu:
+        meta["enu_origin"] = P.gnss.track.frame.to_dict()
+    return meta
+
+
 def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dict]:
     """SparseModel of the final incremental solution (+ per-point classification)."""
     from mvba.geometry import null_space
@@ -1153,16 +1169,7 @@ def _build_model(P: _Pipeline, cfg: ReconstructConfig) -> tuple[SparseModel, dic
     F = P.F
     pose_cov = np.full((F, 6, 6), np.nan)
     pose_cov[kf_frames] = pose_cov_k
-    enu = P.gnss is not None and P.gnss.georeferenced_at is not None
-    meta = dict(config=to_dict(cfg), scale_arbitrary=P.scale_arbitrary,
-                gauge="GNSS priors (no pose held)" if enu else "first keyframe fixed",
-                world_frame=(P.gnss.report()["world_frame"] if enu
-                             else "rig frame of the first keyframe"),
-                point_representation="homogeneous, |X| = 1; Xh = 0 exactly for points "
-                                     "at infinity (|Xh| <= infinity_k sigma)",
-                points_at_infinity=int(at_inf[keep].sum()))
-    if enu:
-        meta["enu_origin"] = P.gnss.track.frame.to_dict()
+    meta = _model_meta(P, cfg, int(at_inf[keep].sum()))
     registered = np.array([fi["registered"] for fi in P.frame_info])
     model = SparseModel(
         rig=P.rig, frame_names=list(P.tracks.frame_names), timestamps=P.tracks.timestamps,

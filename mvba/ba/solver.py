@@ -487,10 +487,10 @@ class RayBundleAdjuster:
     def _pose_prior_terms(self, R: np.ndarray, t: np.ndarray) -> list[tuple]:
         """[(k, r, J, w, huber_k)] of the position and attitude priors present at (R, t)."""
         out = []
-        for pri, terms in ((self._position_priors, lambda: self._position_prior_terms(R, t)),
-                           (self._attitude_priors, lambda: self._attitude_prior_terms(R))):
-            if pri is not None:
-                out.append((*terms(), pri.huber_k))
+        if self._position_priors is not None:
+            out.append((*self._position_prior_terms(R, t), self._position_priors.huber_k))
+        if self._attitude_priors is not None:
+            out.append((*self._attitude_prior_terms(R), self._attitude_priors.huber_k))
         return out
 
     # ------------------------------------------------------------------ building the problem

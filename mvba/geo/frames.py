@@ -103,6 +103,11 @@ class LocalTangentFrame:
         local = _enu_from_ecef_rotation(np.asarray(lat_deg, float), np.asarray(lon_deg, float))
         return self.enu_from_ecef_R @ np.swapaxes(local, -1, -2)
 
+    def world_frame_name(self) -> str:
+        """How outputs name a world frame that is this ENU frame."""
+        return (f"local ENU at the first fix ({self.lat_deg:.9f} deg, {self.lon_deg:.9f} deg, "
+                f"{self.height_m:.4f} m)")
+
     def to_dict(self) -> dict:
         return {"crs": GEODETIC_CRS, "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,
                 "height_m": self.height_m, "axes": "x east, y north, z up (m)"}

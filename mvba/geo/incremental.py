@@ -53,10 +53,6 @@ class GnssPriorConfig:
         if self.min_keyframes_with_attitude < 1:
             raise ConfigError(f"gnss.min_keyframes_with_attitude must be >= 1, found "
                               f"{self.min_keyframes_with_attitude}")
-        for name in ("use_attitude", "all_fixes"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"gnss.{name}: expected true or false, found "
-                                  f"{getattr(self, name)!r}")
         for name in ("max_rotation_sigma_deg", "huber_k", "reject_k"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"gnss.{name} must be > 0, found {getattr(self, name)}")
@@ -196,11 +192,9 @@ class GnssPriors:
     def report(self) -> dict:
         """report.json's ``gnss_priors`` entry of one segment."""
         return {"georeferenced": self.georeferenced_at is not None,
-                "world_frame": (f"local ENU at the first fix "
-                                f"({self.track.frame.lat_deg:.9f} deg, "
-                                f"{self.track.frame.lon_deg:.9f} deg, "
-                                f"{self.track.frame.height_m:.4f} m)")
-                if self.georeferenced_at is not None else "rig frame of the first keyframe",
+                "world_frame": (self.track.frame.world_frame_name()
+                                if self.georeferenced_at is not None
+                                else "rig frame of the first keyframe"),
                 "enu_origin": self.track.frame.to_dict(),
                 "georeferenced_after_keyframes": self.georeferenced_at,
                 "alignment_rotation_sigma_deg": self.rotation_sigma_deg,

@@ -130,6 +130,20 @@ def _other_segments(report: dict | None, model, gnss, antenna, max_gap_s, time_o
     return done, rows
 
 
+def _adjusted(enu_model, model, gnss, frames, fixes, sigma, al, antenna_in_rig, max_gap_s,
+              time_offset_s):
+    """`--adjust`: the ENU model bundle-adjusted with the fixes (and INS attitudes) the rigid
+    alignment `al` kept as priors (`mvba.geo.adjust.adjust_with_gnss`)."""
+    from mvba.geo.adjust import adjust_with_gnss
+
+    keep = al.inlier
+    attitudes = _attitude_priors(gnss, model, frames, al, max_gap_s, time_offset_s)
+    if attitudes is None:
+        _check_orientation_for_adjust(al)
+    return adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep], antenna_in_rig,
+                            attitudes)
+
+
 def georeference(workspace: str | Path, gnss_path: str | Path | None,
                  out: str | Path | None = None, antenna_in_rig=(0.0, 0.0, 0.0),
                  time_offset_s: float = 0.0, crs: str | None = None,
@@ -174,14 +188,8 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     enu_model = model_in_frame(model, al.enu_from_map)
     adjustment = None
     if adjust:
-        from mvba.geo.adjust import adjust_with_gnss
-
-        keep = al.inlier
-        attitudes = _attitude_priors(gnss, model, frames, al, max_gap_s, time_offset_s)
-        if attitudes is None:
-            _check_orientation_for_adjust(al)
-        adjustment = adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep],
-                                      antenna_in_rig, attitudes)
+        adjustment = _adjusted(enu_model, model, gnss, frames, fixes, sigma, al, antenna_in_rig,
+                               max_gap_s, time_offset_s)
         enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
     report_json = _read_json(ws / "report.json")
@@ -196,9 +204,7 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     report.update(segments_joined=len(parts), other_segments=segment_rows, gaps=gaps)
     if adjustment is not None:
         report.update(adjustment.to_dict())
-    enu_model.meta.update(world_frame=f"local ENU at the first fix ({gnss.frame.lat_deg:.9f} "
-                                      f"deg, {gnss.frame.lon_deg:.9f} deg, "
-                                      f"{gnss.frame.height_m:.4f} m)",
+    enu_model.meta.update(world_frame=gnss.frame.world_frame_name(),
                           enu_origin=gnss.frame.to_dict(),
                           gauge="GNSS fixes" + (" (adjusted, no pose held)" if adjust
                                                 else " (rigid alignment)"))
