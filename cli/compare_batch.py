@@ -61,6 +61,7 @@ def _summary(path) -> str:
         e = (gt.get(name) or {}).get("keyframes") or {}
         if e.get("status") == "ok":
             lines.append(f"  ATE (keyframes, SE3) {name:20s} {100 * e['ate_se3']['rmse']:.2f} cm")
+    lines += _georeference_lines(cb, gt)
     se = (gt.get("ceres_batch") or {}).get("scale_error") or {}
     if se.get("status") == "ok" and se.get("sigma_relative"):
         post = se.get("sigma_relative_a_posteriori")
@@ -68,3 +69,21 @@ def _summary(path) -> str:
                      f"{100 * se['sigma_relative']:.3f} % a priori"
                      + (f", {100 * post:.3f} % a posteriori" if post else ""))
     return "\n".join(lines)
+
+
+def _georeference_lines(cb: dict, gt: dict) -> list[str]:
+    """The Ceres batch's GNSS/INS priors and the absolute errors in ENU (issue 18)."""
+    g = cb.get("georeference")
+    if not g:
+        return []
+    lines = [f"  ceres_batch georeferenced ({g['world_frame']}): {g['position_priors']} "
+             f"position priors ({g['fixes_used']} fixes, {g['fixes_rejected']} rejected), "
+             f"{g['attitude_priors']} attitude priors ({g['attitudes_used']} attitudes, "
+             f"{g['attitudes_rejected']} rejected); no frame set held"]
+    for name in ("incremental", "ceres_batch"):
+        e = ((gt.get(name) or {}).get("absolute_enu") or {}).get("keyframes") or {}
+        if e.get("status") == "ok":
+            lines.append(f"  absolute (keyframes, ENU, no alignment) {name:12s} "
+                         f"{100 * e['position_rms_m']:.2f} cm RMS, "
+                         f"{e['rotation_rms_deg']:.4f} deg RMS")
+    return lines

@@ -444,6 +444,10 @@ def _solve_ceres_batch(s: _Solved, cfg: CompareConfig, model, stage: Path) -> No
             model, m.rig_from_world_R[kf], m.rig_from_world_t[kf], cov,
             "Ceres batch covariance (pycolmap, a-priori sigma0)" if cov is not None
             else "none (covariance not available)")
+        if ceres_res.georeference is not None:      # issue 18: the GNSS/INS priors' report
+            s.solutions["ceres_batch"]["georeference"] = ceres_res.georeference
+            s.devs["ceres_batch"]["datum"] = ("shared ENU frame (both adjusted with the same "
+                                              "GNSS/INS priors; no frame set held)")
         s.calib_changes = ceres_res.calibration_changes()
         for k, v in summary["times"].items():
             s.timings[f"ceres_batch_{k}"] = v
@@ -543,7 +547,39 @@ def _groundtruth_entry(s: _Solved, cfg: CompareConfig, model, seq: Path | None):
     if "ceres_batch" in gt_entry and s.ceres_res is not None:
         gt_entry["ceres_batch"]["scale_error"] = _scale_error(
             gt_entry["ceres_batch"]["keyframes"], s.ceres_res.summary)
+    _absolute_enu_errors(s, model, seq, gt, gt_frame, gt_entry)
     return gt, gt_frame, gt_entry
+
+
+def _absolute_enu_errors(s: _Solved, model, seq: Path | None, gt, gt_frame, gt_entry) -> None:
+    """For a model in ENU (reconstructed with GNSS priors): each solution's errors against the
+    truth in that ENU frame without any alignment (`mvba.geo.batch.absolute_errors`; the
+    truth's geodetic frame from a simulated sequence's truth/simulate.yaml), in
+    ``gt_entry[name]["absolute_enu"]`` (keyframes; the incremental also every frame set)."""
+    from mvba.geo.batch import absolute_errors, truth_enu_frame
+    from mvba.geo.frames import LocalTangentFrame
+
+    o = (model.meta or {}).get("enu_origin")
+    if not o:
+        return
+    truth = truth_enu_frame(seq)
+    if truth is None:
+        gt_entry["absolute_enu"] = {"status": "not available", "reason": "the ground truth's "
+                                    "geodetic frame is unknown (no truth/simulate.yaml with "
+                                    "gnss: in the sequence)"}
+        return
+    frame = LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
+    kf = model.keyframes
+    for name in ("incremental", "ceres_batch"):
+        if name not in s.poses or name not in gt_entry:
+            continue
+        f = gt_frame.for_estimate_rig(s.ceres_res.model.rig) if name == "ceres_batch" \
+            else gt_frame
+        (R, t), (Rg, tg) = f.map_estimate(*s.poses[name]), f.map_truth(*gt)
+        e = {"keyframes": absolute_errors(frame, truth, R[kf], t[kf], Rg[kf], tg[kf])}
+        if name == "incremental":
+            e["all_frame_sets"] = absolute_errors(frame, truth, R, t, Rg, tg)
+        gt_entry[name]["absolute_enu"] = e
 
 
 def _write_ceres_models(s: _Solved, cfg: CompareConfig, ws: Path, stage: Path) -> list[str]:

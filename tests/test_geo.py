@@ -795,3 +795,187 @@ def test_colmap_export_of_an_enu_model_carries_its_origin(tmp_path):
     np.testing.assert_allclose(T[:3, 0], [-np.sin(lo), np.cos(lo), 0.0], atol=1e-12)
     np.testing.assert_allclose(T[:3, 2], [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo),
                                           np.sin(la)], atol=1e-12)
+
+
+def _enu_workspace_case(tmp_path, attitude: bool = False):
+    """`make_sparse_model`'s 40-frame-set flight (poses noisy by 1 cm / 2e-4 rad, calibration
+    perturbed) as `mvba reconstruct` with `gnss:` leaves it: in the ENU frame of the first fix
+    (meta ``enu_origin``, the config's ``gnss``), with gnss.csv of the true antenna path (the
+    truth's world = ENU at Munich), 2 cm / 4 cm noise, 3 outliers of 1-5 m (frames 4, 7, 16)
+    and, with `attitude`, INS attitudes of 0.05 deg. Returns (model, true centres in the
+    model's ENU (F, 3), truth rotations there (F, 3, 3), outlier frames, the truth)."""
+    from mvba.config import to_dict
+    from mvba.evaluation.alignment import umeyama
+    from mvba.evaluation.synthetic_model import make_sparse_model
+    from mvba.geo.gnss import attitude_angles
+    from mvba.geo.incremental import GnssPriorConfig
+    from mvba.geo.priors import antenna_positions
+    from mvba.geo.transform import model_in_frame
+    from mvba.geometry import so3_exp
+
+    rng = np.random.default_rng(8)
+    est, truth = make_sparse_model(seed=3, num_frames=40, num_points=300, step=2.0)
+    antenna = np.array([0.05, -0.02, 0.12])
+    true_ant = antenna_positions(truth.rig_from_world_R, truth.rig_from_world_t, antenna)
+    sig = np.tile([0.02, 0.02, 0.04], (len(true_ant), 1))
+    fixes = true_ant + rng.normal(size=true_ant.shape) * sig
+    out = np.array([4, 7, 16])
+    d = rng.normal(size=(len(out), 3))
+    fixes[out] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1, 5, (3, 1))
+    munich = LocalTangentFrame(48.137, 11.575, 520.0)
+    llh = munich.crs_from_enu(fixes)
+    rpy = sig_att = None
+    if attitude:
+        noise = so3_exp(rng.normal(scale=np.radians(0.05), size=(len(fixes), 3)))
+        local = np.swapaxes(munich.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
+        rpy = attitude_angles(local @ np.swapaxes(truth.rig_from_world_R, 1, 2) @ noise)
+        sig_att = np.full(len(fixes), 0.05)
+    (tmp_path / "gnss.csv").write_text(format_gnss(est.timestamps, llh, sig, rpy, sig_att))
+    f0 = read_gnss(tmp_path / "gnss.csv").frame
+    probe = np.array([[0.0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]])
+    enu0_from_truth = umeyama(probe, f0.enu_from_crs(munich.crs_from_enu(probe)),
+                              with_scale=False)
+    model = model_in_frame(est, enu0_from_truth)
+    gnss = GnssPriorConfig(path=str(tmp_path / "gnss.csv"), antenna_in_rig=antenna.tolist())
+    model.meta = dict(model.meta or {}, world_frame=f0.world_frame_name(),
+                      enu_origin=f0.to_dict(), gauge="GNSS priors (no pose held)",
+                      config={"gnss": to_dict(gnss)})
+    c_true = enu0_from_truth.apply(
+        -np.einsum("fba,fb->fa", truth.rig_from_world_R, truth.rig_from_world_t))
+    R_true = truth.rig_from_world_R @ enu0_from_truth.R.T
+    return model, c_true, R_true, out, truth
+
+
+def _centres(model) -> np.ndarray:
+    return -np.einsum("fba,fb->fa", model.rig_from_world_R, model.rig_from_world_t)
+
+
+def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path):
+    """compare-batch's calibrating Ceres batch on a workspace reconstructed with GNSS priors
+    (the case above): the priors enter and no frame set is held (the first keyframe moves);
+    the keyframe centres land within 0.3-1.6 cm RMS of the truth in ENU without any
+    alignment (1.03 cm measured; the start 1.77 cm; the 37 fixes' datum alone ~0.8 cm), the
+    three outlier fixes are rejected and no other; the covariance (prior rows included) is
+    absolute: the errors are 0.4-2x their sigma. With `gnss_priors: false` the first
+    keyframe is held where it was, as for a workspace without GNSS, bit for bit."""
+    from dataclasses import replace
+
+    from mvba.ba.colmap_batch import CeresBatchConfig, run_ceres_batch
+
+    model, c_true, _, out, _ = _enu_workspace_case(tmp_path)
+    kf = model.keyframes
+    res = run_ceres_batch(model, CeresBatchConfig())
+    geo = res.georeference
+    assert res.summary.datum_frame is None and "GNSS" in res.summary.gauge
+    assert geo["fixes_rejected_frames"] == out.tolist() and geo["position_priors"] == 37
+    assert geo["position_priors_beyond_reject_k"] == 0 and geo["attitude_priors"] == 0
+    c0, c = _centres(model)[kf], _centres(res.model)[kf]
+    assert np.linalg.norm(c[0] - c0[0]) > 1e-3                  # the datum keyframe is free
+    err = np.linalg.norm(c - c_true[kf], axis=1)
+    start = np.sqrt(np.mean(np.linalg.norm(c0 - c_true[kf], axis=1) ** 2))
+    rms = np.sqrt(np.mean(err ** 2))
+    assert 0.003 < rms < 0.016 and rms < 0.8 * start, (rms, start)
+    # absolute sigmas: the centre's covariance is the v block (dc = -R^T v)
+    sigma = np.sqrt(np.trace(res.model.pose_cov[kf][:, 3:, 3:], axis1=1, axis2=2))
+    assert np.all(sigma > 0.002) and 0.4 < np.sqrt(np.mean((err / sigma) ** 2)) < 2.0
+    assert res.model.meta["enu_origin"] == model.meta["enu_origin"]
+    # off: the first keyframe held, the same as the model without its GNSS meta (one thread:
+    # multi-threaded Ceres is not reproducible bit for bit)
+    held = run_ceres_batch(model, CeresBatchConfig(gnss_priors=False, num_threads=1))
+    plain = run_ceres_batch(replace(model, meta={}), CeresBatchConfig(num_threads=1))
+    assert held.georeference is None and held.summary.datum_frame == kf[0]
+    assert np.allclose(held.model.rig_from_world_t[kf[0]], model.rig_from_world_t[kf[0]],
+                       rtol=0, atol=1e-9)           # (the hand-over's origin shift: 1e-15 m)
+    for a, b in ((held.model.rig_from_world_R, plain.model.rig_from_world_R),
+                 (held.model.rig_from_world_t, plain.model.rig_from_world_t),
+                 (held.pose_cov, plain.pose_cov)):
+        assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_batch_gnss_prior_rows_against_finite_differences():
+    """The prior rows of the batch's numpy linearisation (`BatchGnssPriors.terms`): on 100
+    random poses, lever arms, fixes and INS attitudes up to 20 deg off, each residual is its
+    definition (w (R^T (a - t) - g) / sigma; w log(obs^T R^T) / sigma) and its Jacobian in
+    mvba's left tangent [omega, v] of rig_from_world equals central differences of
+    ``exp(xi) T`` to 1e-6 (residuals inside the Huber kernel)."""
+    from types import SimpleNamespace
+
+    from mvba.geo.batch import BatchGnssPriors
+    from mvba.geometry import Rigid3, so3_exp, so3_log
+
+    rng = np.random.default_rng(12)
+    worst = 0.0
+    for _ in range(100):
+        T = Rigid3.exp(np.r_[rng.normal(size=3), rng.normal(scale=20, size=3)])
+        R, t = T.rotation_matrix, np.asarray(T.translation)
+        a = rng.normal(scale=0.3, size=3)
+        sig = rng.uniform(0.01, 0.05, 3)
+        g = R.T @ (a - t) + rng.normal(size=3) * sig
+        obs = R.T @ so3_exp(rng.normal(size=3) * np.radians(rng.uniform(0, 20)))
+        s_att = np.radians(20.0)
+        pri = BatchGnssPriors(None, a, {0: (g, sig)}, {0: (obs, s_att)}, 1e6, 5.0, 0.5, 1, [],
+                              1, [], "")
+
+        def rows(R_, t_, pri=pri):
+            m = SimpleNamespace(rig_from_world_R=R_[None], rig_from_world_t=t_[None])
+            return pri.terms(m, np.array([0]))[0]
+
+        (_, Jp, rp), (_, Ja, ra) = rows(R, t)
+        assert np.allclose(rp, 0.5 * (R.T @ (a - t) - g) / sig, atol=1e-9)
+        assert np.allclose(ra, 0.5 * so3_log(obs.T @ R.T) / s_att, atol=1e-9)
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = 1e-6
+            fd = []
+            for sgn in (1, -1):
+                Tp = Rigid3.exp(sgn * d) @ T
+                fd.append(rows(Tp.rotation_matrix, np.asarray(Tp.translation)))
+            for j, J in ((0, Jp), (1, Ja)):
+                num = (fd[0][j][2] - fd[1][j][2]) / 2e-6
+                worst = max(worst, np.abs(num - J[:, k]).max() / max(1.0, np.abs(num).max()))
+    assert worst < 1e-6, worst
+
+
+def test_compare_batch_reports_the_georeferenced_batch_and_absolute_errors(tmp_path, capsys):
+    """`mvba compare-batch` of the case above with INS attitudes (0.05 deg), the sequence's
+    truth/simulate.yaml naming the truth's ENU origin: comparison.json's Ceres batch says it
+    was georeferenced (40 position and 40 attitude priors, the 3 outlier fixes rejected),
+    and the absolute errors in ENU without alignment are the ones computed here from the
+    truth (to 1e-9), the batch's within 0.3-1.6 cm and 0.002-0.05 deg; the CLI prints them."""
+    from mvba.geometry import matrix_to_quat, so3_log
+    from mvba.io.tum import Trajectory, write_tum
+    from mvba.model import SparseModel
+    from tests._cli import run_cli
+
+    model, c_true, R_true, out, truth = _enu_workspace_case(tmp_path, attitude=True)
+    ws = model.save(tmp_path / "ws")
+    seq = tmp_path / "seq"
+    (seq / "truth").mkdir(parents=True)
+    (seq / "truth" / "simulate.yaml").write_text(
+        "gnss:\n  enabled: true\n  origin: [48.137, 11.575, 520.0]\n")
+    Rw = np.swapaxes(truth.rig_from_world_R, 1, 2)
+    write_tum(seq / "groundtruth.txt", Trajectory(
+        model.timestamps, -np.einsum("fab,fb->fa", Rw, truth.rig_from_world_t),
+        matrix_to_quat(Rw)))
+    (tmp_path / "cmp.yaml").write_text("mvba_batch: false\nreference: false\nplots: false\n")
+    rc, err = run_cli(["compare-batch", str(ws), "--sequence", str(seq), "--config",
+                       str(tmp_path / "cmp.yaml")])
+    assert rc == 0, err
+    text = capsys.readouterr().out
+    doc = json.loads((ws / "comparison.json").read_text())
+    geo = doc["solutions"]["ceres_batch"]["georeference"]
+    assert geo["position_priors"] == 37 and geo["attitude_priors"] == 40
+    assert geo["fixes_rejected_frames"] == out.tolist() and geo["attitudes_rejected"] == 0
+    assert doc["solutions"]["ceres_batch"]["datum_frame"] is None
+    ab = doc["ground_truth"]["ceres_batch"]["absolute_enu"]["keyframes"]
+    bm = SparseModel.load(ws / "batch_ceres")
+    kf = model.keyframes
+    e = np.linalg.norm(_centres(bm)[kf] - c_true[kf], axis=1)
+    ang = np.degrees(np.linalg.norm(so3_log(bm.rig_from_world_R[kf] @ np.swapaxes(
+        R_true[kf], 1, 2)), axis=1))
+    assert abs(ab["position_rms_m"] - np.sqrt(np.mean(e ** 2))) < 1e-9
+    assert abs(ab["rotation_rms_deg"] - np.sqrt(np.mean(ang ** 2))) < 1e-9
+    assert 0.003 < ab["position_rms_m"] < 0.016 and 0.002 < ab["rotation_rms_deg"] < 0.05, ab
+    inc = doc["ground_truth"]["incremental"]["absolute_enu"]["all_frame_sets"]
+    assert inc["status"] == "ok" and inc["n"] == 40
+    assert "ceres_batch georeferenced" in text and "absolute (keyframes, ENU" in text

@@ -139,6 +139,9 @@ class CeresBatchConfig:
     # prior residual |w| (Baarda) exceeds this is flagged (the data contradict the calibration)
     rig_prior_flag: float = 4.0
     rig_prior_drop_flagged: bool = True    # flagged groups lose their prior, Ceres re-solves
+    # a workspace reconstructed with `gnss:` priors (model in ENU): the same GNSS/INS priors
+    # in the batch and no frame set held (mvba.geo.batch); false: the first keyframe held
+    gnss_priors: bool = True
 
     def validate(self) -> None:
         if self.loss_scale_px <= 0:
@@ -183,6 +186,7 @@ class CeresBatchResult:
     log: str = ""                          # captured native output
     obs_used: np.ndarray | None = None     # (O,) bool: used in the end (after any rejection)
     obs_rejected: np.ndarray | None = None  # (O,) bool: rejected as outliers (reject_sigma)
+    georeference: dict | None = None       # the GNSS/INS priors' report (mvba.geo.batch)
 
     def calibration_changes(self) -> list[dict]:
         """Per camera: intrinsics before/after/change/sigma, cam_from_rig change (mm, gon)."""
@@ -577,9 +581,10 @@ def _eliminate_points(model, handover: Handover, cfg: "CeresBatchConfig", cols: 
     return S, g, steps, rho_sum
 
 
-def linearize_batch(model, handover: Handover, cfg: "CeresBatchConfig", datum: int,
-               scale_cam: int | None, gradient: bool = False,
-               prior: RigPrior | None = None, holds: _Holds | None = None) -> _Linearization:
+def linearize_batch(model, handover: Handover, cfg: "CeresBatchConfig", datum: int | None,
+                    scale_cam: int | None, gradient: bool = False,
+                    prior: RigPrior | None = None, holds: _Holds | None = None,
+                    gnss=None) -> _Linearization:
     """Whitened Jacobians of every used observation (mvba's analytic camera Jacobians, mvba's
     tangents: frame poses and cam_from_rig [omega, v] left perturbations, intrinsics additive in
     mvba's parameter order, Euclidean points), reduced to the pose/rig/intrinsics system by the
@@ -588,7 +593,9 @@ def linearize_batch(model, handover: Handover, cfg: "CeresBatchConfig", datum: i
     for the supported losses). `gradient`: also the reduced gradient and the point
     back-substitution of a Gauss-Newton step. `prior`: the calibration's a-priori observations
     are added to ``S``, ``g`` and the cost (`RigPrior`). Far points are variable directions
-    (`_point_tangents`), as in the Ceres problem; `holds`: calibration parameters held."""
+    (`_point_tangents`), as in the Ceres problem; `holds`: calibration parameters held;
+    `gnss` (`mvba.geo.batch.BatchGnssPriors`): the GNSS/INS prior rows on the frame poses
+    (`datum` None: no frame set held)."""
     C = len(model.rig)
     cols = _columns(model, handover, cfg, datum, scale_cam, holds or _Holds.none(C))
     S, g, steps, rho_sum = _eliminate_points(model, handover, cfg, cols, gradient)
@@ -604,6 +611,8 @@ def linearize_batch(model, handover: Handover, cfg: "CeresBatchConfig", datum: i
                          point_step=step)
     if prior is not None:
         _add_prior(lin, model.rig, prior)
+    if gnss is not None:
+        gnss.add_to_linearization(lin, model)
     return lin
 
 
@@ -998,7 +1007,7 @@ def _a_priori_sigma0(model, counts) -> float:
 
 
 def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
-                      holds: _Holds) -> dict:
+                      holds: _Holds, gnss=None) -> dict:
     """Tests of the held calibration groups: one Gauss-Newton step from Ceres' solution with
     them free (their prior included, `linearize_batch(gradient=True)`) predicts where the data
     would take them; `prior_tests` at that point. Returns {(camera, group): test entry} of the
@@ -1008,7 +1017,8 @@ def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
     if not held:
         return {}
     with blas_threads(1):
-        lin = linearize_batch(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior)
+        lin = linearize_batch(refined, handover, cfg, datum, scale_cam, gradient=True, prior=prior,
+                              gnss=gnss)
         try:
             dc = -np.linalg.solve(0.5 * (lin.S + lin.S.T), lin.g)
             cv = _covariance_from(lin, refined)
@@ -1036,8 +1046,8 @@ def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
 
 
 def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model, handover,
-                            cfg: CeresBatchConfig, datum: int, scale_cam, holds: _Holds,
-                            log_path, log_parts: list, rounds: list):
+                            cfg: CeresBatchConfig, datum: int | None, scale_cam, holds: _Holds,
+                            log_path, log_parts: list, rounds: list, gnss=None):
     """Ceres solves; with a prior, its tests (`prior_tests`; held groups by
     `_held_group_tests`) and, while a group is flagged (max |w| > rig_prior_flag) and
     `rig_prior_drop_flagged`, the group with the largest |w| loses its prior (its residual
@@ -1055,14 +1065,14 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
         t = time.perf_counter()
         with blas_threads(1):   # the covariance's linearisation at Ceres' solution
             lin = linearize_batch(refined, handover, cfg, datum, scale_cam, prior=prior,
-                                  holds=holds)
+                                  holds=holds, gnss=gnss)
             cv = _covariance_from(lin, refined) if prior is not None else None
         info["linearize_s"] = info.get("linearize_s", 0.0) + time.perf_counter() - t
         if prior is None:
             return prob, refined, cs, lin, info
         tests = prior_tests(prior, refined.rig, cv.intrinsics, cv.cam_from_rig, prior.s0)
         for (c, g), t in _held_group_tests(refined, handover, cfg, datum, scale_cam, prior,
-                                           holds).items():
+                                           holds, gnss).items():
             tests[c][("intrinsics", "cam_from_rig")[g]] = t
         worst, flagged = None, []
         for c, t in enumerate(tests):
@@ -1085,14 +1095,16 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                 holds.params[c] = np.zeros(0, int)
             else:
                 holds.sensors.discard(c)
-            prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
+            prob = _problem(model, handover, cfg, datum, scale_cam, prior, holds, gnss)
         else:
             prob.drop_prior(c, g)
 
 
 def _handover_and_gauge(model, cfg: CeresBatchConfig, times: dict):
-    """(handover, datum frame, scale camera) of the model and the config (errors for an empty
-    hand-over or a datum frame not handed over)."""
+    """(handover, datum frame, scale camera, GNSS priors) of the model and the config (errors
+    for an empty hand-over or a datum frame not handed over). A model reconstructed with GNSS
+    priors (`mvba.geo.batch`; `gnss_priors`, a rig with a scale camera) gets its priors and no
+    datum frame (None; `datum_frame` is then not used); else GNSS priors None."""
     t0 = time.perf_counter()
     handover = to_colmap(model, cfg.handover_options())
     times["handover_s"] = time.perf_counter() - t0
@@ -1100,14 +1112,49 @@ def _handover_and_gauge(model, cfg: CeresBatchConfig, times: dict):
         raise EstimationError("no observation could be handed to COLMAP (all left out: "
                               f"{handover.report()['observations_left_out_total']})")
     frames = handover.frames
+    scale_cam = scale_camera_index(model.rig, cfg.scale_camera)
+    gnss = _gnss_priors(model, handover, cfg, scale_cam)
+    if gnss is not None:
+        return handover, None, scale_cam, gnss
     datum = int(frames[0]) if cfg.datum_frame < 0 else int(cfg.datum_frame)
     if datum not in set(frames.tolist()):
         raise ConfigError(f"datum_frame {datum} is not a handed-over frame set "
                           f"(handed over: {frames.tolist()[:10]}...)")
-    return handover, datum, scale_camera_index(model.rig, cfg.scale_camera)
+    return handover, datum, scale_cam, None
 
 
-def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times):
+def _gnss_priors(model, handover: Handover, cfg: CeresBatchConfig, scale_cam: int | None):
+    """The GNSS/INS priors of a georeferenced workspace on the handed-over frame sets
+    (`mvba.geo.batch.batch_gnss_priors`, weighted by the a-priori pixel sigma), or None: not
+    georeferenced, `gnss_priors` off, or a one-camera rig (no baseline: the first keyframe is
+    held, as without priors; logged)."""
+    from mvba.geo.batch import batch_gnss_priors, workspace_gnss_config
+
+    if not cfg.gnss_priors or workspace_gnss_config(model) is None:
+        return None
+    if scale_cam is None:
+        logger.warning("Ceres batch: GNSS priors not used (a one-camera rig has no baseline "
+                       "for the scale); the first keyframe is held")
+        return None
+    gnss = batch_gnss_priors(model, np.asarray(handover.frames, np.int64),
+                             _a_priori_sigma0(model, handover.used_per_camera))
+    if gnss is not None and len(gnss.fixes) < 3:
+        raise EstimationError(f"Ceres batch: {len(gnss.fixes)} handed-over frame sets have a "
+                              "GNSS prior (at least 3 fix the datum); set ceres.gnss_priors: "
+                              "false to hold a keyframe instead")
+    return gnss
+
+
+def _problem(model, handover: Handover, cfg: CeresBatchConfig, datum: int | None, scale_cam,
+             prior, holds: _Holds, gnss=None) -> "_CeresProblem":
+    """`_CeresProblem` plus the GNSS/INS priors' residual blocks (`gnss`, or none)."""
+    prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
+    if gnss is not None:
+        gnss.add_to(prob)
+    return prob
+
+
+def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times, gnss=None):
     """(holds, determinacy report at the incremental solution): with a prior and
     `hold_undetermined`, the parameters the data do not determine there are held."""
     C = len(model.rig)
@@ -1115,7 +1162,7 @@ def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times)
         return _Holds.none(C), None
     t1 = time.perf_counter()
     with blas_threads(1):
-        lin0 = linearize_batch(start, handover, cfg, datum, scale_cam, prior=prior)
+        lin0 = linearize_batch(start, handover, cfg, datum, scale_cam, prior=prior, gnss=gnss)
         cv0 = _covariance_from(lin0, start)
     start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
                                cfg.determined_ratio)
@@ -1124,7 +1171,7 @@ def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times)
 
 
 def _reject_and_resolve(model, refined, handover, cfg, datum, scale_cam, prior, holds, state,
-                        log_path, log_parts, rounds):
+                        log_path, log_parts, rounds, gnss=None):
     """With `reject_sigma`: reject the outliers of Ceres' solution (`reject_outliers`), hand
     over again without them and re-solve. `state` = (prob, refined, cs, lin, prior_info).
     Returns (handover, state, rejection info, rejected (O,) bool)."""
@@ -1137,9 +1184,9 @@ def _reject_and_resolve(model, refined, handover, cfg, datum, scale_cam, prior, 
     if reject_info["rejected"]:
         rejected = handover.obs_used & ~worked.obs_used
         handover = to_colmap(refined, cfg.handover_options(), exclude=rejected)
-        prob = _CeresProblem(refined, handover, cfg, datum, scale_cam, prior, holds)
+        prob = _problem(refined, handover, cfg, datum, scale_cam, prior, holds, gnss)
         state = _solve_with_prior_tests(prob, prior, model, handover, cfg, datum, scale_cam,
-                                        holds, log_path, log_parts, rounds)
+                                        holds, log_path, log_parts, rounds, gnss)
     return handover, state, reject_info, rejected
 
 
@@ -1156,10 +1203,13 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     cfg.validate()
     times: dict = {}
     t0 = time.perf_counter()
-    handover, datum, scale_cam = _handover_and_gauge(model, cfg, times)
+    handover, datum, scale_cam, gnss = _handover_and_gauge(model, cfg, times)
     frames = handover.frames
-    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap
+    # numpy models the metric-baseline gauge only; TWO_CAMS_FROM_WORLD (one camera): pycolmap;
+    # the GNSS priors' rows: numpy only
     backend = cfg.covariance_backend if scale_cam is not None else "pycolmap"
+    if gnss is not None:
+        backend = "numpy"
     if backend == "pycolmap" and stand_in_cameras(model.rig).any():
         raise ConfigError("the pycolmap covariance backend (also the one of a one-camera rig) "
                           "would project a DOUBLE_SPHERE camera with its COLMAP stand-in; "
@@ -1168,16 +1218,16 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
     prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)
     holds, start_report = _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior,
-                                          times)
+                                          times, gnss)
     t2 = time.perf_counter()
     log_parts: list = []
     rounds: list = []
-    prob = _CeresProblem(model, handover, cfg, datum, scale_cam, prior, holds)
-    state = _solve_with_prior_tests(
-        prob, prior, model, handover, cfg, datum, scale_cam, holds, log_path, log_parts, rounds)
+    prob = _problem(model, handover, cfg, datum, scale_cam, prior, holds, gnss)
+    state = _solve_with_prior_tests(prob, prior, model, handover, cfg, datum, scale_cam, holds,
+                                    log_path, log_parts, rounds, gnss)
     handover, state, reject_info, rejected = _reject_and_resolve(
         model, state[1], handover, cfg, datum, scale_cam, prior, holds, state, log_path,
-        log_parts, rounds)
+        log_parts, rounds, gnss)
     prob, refined, cs, lin, prior_info = state
     times["linearize_s"] = prior_info.pop("linearize_s", 0.0)
     times["solve_s"] = time.perf_counter() - t2 - times["linearize_s"]
@@ -1188,7 +1238,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
         prior_info["prior_observations"] = _prior_observation_count(prior, refined.rig, lin)
     cov_result = _covariances(refined, model, handover, prob, lin, cfg, backend, datum,
                               scale_cam, frames, cs, times, log_path, log_parts, prior,
-                              prior_info, rounds)
+                              prior_info, rounds, gnss)
     refined, pose_cov, intr_cov, rig_cov, cov_info, stats = cov_result
     calib = _calibration_report(lin, cov_info, refined.rig, prior, holds, start_report, cfg)
     times["total_s"] = time.perf_counter() - t0
@@ -1197,10 +1247,15 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     refined.meta = dict(model.meta)
     refined.meta["ceres_batch"] = {k: v for k, v in summary.to_dict().items()
                                    if k != "handover"}
+    geo = None
+    if gnss is not None:
+        geo = gnss.report(refined)
+        refined.meta["gauge"] = "GNSS/INS priors in the Ceres batch (no frame set held)"
     return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
                             intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,
                             pose_cov=pose_cov, summary=summary, log="".join(log_parts),
-                            obs_used=handover.obs_used, obs_rejected=rejected)
+                            obs_used=handover.obs_used, obs_rejected=rejected,
+                            georeference=geo)
 
 
 def _prior_pixel_sigma(model, start, handover: Handover, cfg: CeresBatchConfig):
@@ -1248,7 +1303,7 @@ def _unknowns(lin: _Linearization, handover: Handover) -> int:
 
 
 def _covariances(refined, model, handover, prob, lin, cfg, backend, datum, scale_cam, frames,
-                 cs, times, log_path, log_parts, prior, prior_info, rounds):
+                 cs, times, log_path, log_parts, prior, prior_info, rounds, gnss=None):
     """Covariances at Ceres' solution (numpy: `_covariance_from` of the final linearisation;
     or pycolmap's estimator) and the fit statistics. Returns (refined with pose_cov and the
     posterior sigma blocks, pose_cov, intr_cov, rig_cov, cov_info, stats)."""
@@ -1263,6 +1318,7 @@ def _covariances(refined, model, handover, prob, lin, cfg, backend, datum, scale
     s0_prior = _a_priori_sigma0(model, handover.used_per_camera)
     n_obs = 2 * int(sum(handover.used_per_camera))
     n_prior = prior_info.get("prior_observations", 0) if prior is not None else 0
+    n_prior += gnss.observations if gnss is not None else 0
     redundancy = n_obs + n_prior - _unknowns(lin, handover)
     final_cost = float(cs.final_cost)
     s0_post = float(math.sqrt(2.0 * final_cost / redundancy)) if redundancy > 0 else None
@@ -1274,7 +1330,8 @@ def _covariances(refined, model, handover, prob, lin, cfg, backend, datum, scale
                 cv = _covariance_from(lin, refined, frames)
             s2 = s0 * s0
             pose_cov = cv.pose * s2
-            pose_cov[datum] = 0.0
+            if datum is not None:
+                pose_cov[datum] = 0.0
             intr_cov = [None if x is None else x * s2 for x in cv.intrinsics]
             rig_cov = [None if x is None else x * s2 for x in cv.cam_from_rig]
             cov_info["full_unit"] = cv.full
@@ -1426,6 +1483,15 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
     return out
 
 
+def _gauge_text(model, datum: int | None, scale_cam: int | None) -> str:
+    if scale_cam is None:
+        return "TWO_CAMS_FROM_WORLD (single camera: scale from the initial guess)"
+    held = (f"cam_from_rig of {model.rig.cameras[scale_cam].name} held (metric baseline)")
+    if datum is None:
+        return "GNSS/INS priors (no frame set held: the datum from the priors) + " + held
+    return "first keyframe held + " + held
+
+
 def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, datum,
              scale_cam, stats, cov_info, calib, times) -> CeresBatchSummary:
     held = {model.rig.cameras[0].name: "reference sensor (defines the COLMAP rig frame)"}
@@ -1458,11 +1524,8 @@ def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, da
         num_threads_used=int(cs.num_threads_used),
         linear_solver=str(cs.linear_solver_type_used).split(".")[-1],
         datum_frame=datum,
-        datum_frame_name=model.frame_names[datum],
-        gauge=("first keyframe held + cam_from_rig of "
-               f"{model.rig.cameras[scale_cam].name} held (metric baseline)")
-        if scale_cam is not None else
-        "TWO_CAMS_FROM_WORLD (single camera: scale from the initial guess)",
+        datum_frame_name=model.frame_names[datum] if datum is not None else None,
+        gauge=_gauge_text(model, datum, scale_cam),
         scale_camera=model.rig.cameras[scale_cam].name if scale_cam is not None else None,
         held_cameras=held,
         loss=cfg.loss, loss_scale_px=cfg.loss_scale_px,

@@ -30,7 +30,8 @@ from mvba.errors import EstimationError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["GnssAdjustment", "adjust_with_gnss", "carry_corrections"]
+__all__ = ["GnssAdjustment", "adjust_with_gnss", "carry_corrections", "add_gnss_priors",
+           "carry_to_keyframes"]
 
 HUBER_SIGMA = 3.0               # the prior's Huber loss bends at this many sigma
 OUTLIER_SIGMA = 5.0             # |r / sigma| / sqrt(3) beyond: reported as an outlier
@@ -71,18 +72,21 @@ def _config():
                             covariance=False, rig_prior="none", frames="keyframes")
 
 
-def _add_priors(prob, model, handover, fixes: dict, antenna_in_rig,
-                attitudes: dict | None = None) -> list[int]:
-    """A GnssPriorCost per handed-over frame set in `fixes` (frame -> (enu (3,), sigma (3,)))
-    and an AttitudePriorCost per one in `attitudes` (frame -> (enu_from_rig (3, 3), sigma
-    rad)); returns the frames given a position prior."""
+def add_gnss_priors(prob, model, handover, fixes: dict, antenna_in_rig,
+                    attitudes: dict | None = None, huber_k: float = HUBER_SIGMA,
+                    s0: float | None = None) -> list[int]:
+    """Into the Ceres problem `prob` (`mvba.ba.colmap_batch._CeresProblem`): a GnssPriorCost
+    per handed-over frame set in `fixes` (frame -> (enu (3,), sigma (3,))) and an
+    AttitudePriorCost per one in `attitudes` (frame -> (enu_from_rig (3, 3), sigma rad)),
+    weighted by the pixel sigma `s0` (None: camera 0's), under a Huber loss at `huber_k`
+    sigma; returns the frames given a position prior."""
     from mvba.geo.priors import AttitudePriorCost, GnssPriorCost
     from mvba.io.colmap import colmap_rig_frame_offset
 
     cam0_from_rig = colmap_rig_frame_offset(model.rig)
     a = cam0_from_rig.apply(np.asarray(antenna_in_rig, float)[None])[0]
-    s0 = float(model.rig.cameras[0].pixel_sigma)
-    loss = prob.pyceres.HuberLoss(HUBER_SIGMA * s0)
+    s0 = float(model.rig.cameras[0].pixel_sigma) if s0 is None else float(s0)
+    loss = prob.pyceres.HuberLoss(huber_k * s0)
     prob.keep.append(loss)
     used = []
     for f in handover.frames.tolist():
@@ -120,10 +124,10 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
                               "baseline keeps the metric scale against the fixes)")
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
-    fixes, attitudes = _carried_to_keyframes(model_enu, np.asarray(handover.frames, np.int64),
-                                             np.asarray(frames, np.int64), enu, sigma,
-                                             antenna_in_rig, attitudes)
-    used = _add_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
+    fixes, attitudes, _, _ = carry_to_keyframes(
+        model_enu, np.asarray(handover.frames, np.int64), np.asarray(frames, np.int64), enu,
+        sigma, antenna_in_rig, attitudes)
+    used = add_gnss_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
     if len(used) < 3:
         raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
                               "a GNSS fix (at least 3 needed to fix the datum)")
@@ -144,25 +148,45 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
                           time.perf_counter() - t0)
 
 
-def _carried_to_keyframes(model, keyframes: np.ndarray, frames: np.ndarray, enu: np.ndarray,
-                          sigma: np.ndarray, antenna_in_rig, attitudes: dict | None):
-    """(fixes, attitudes) per keyframe (dicts as `_add_priors` takes them): each frame set's
-    fix (`frames` (M,), `enu` (M, 3), `sigma` (M, 3)) and attitude carried to the keyframe at
-    or before it (the first keyframe for earlier ones) and combined."""
-    from mvba.geo.priors import carry_attitudes, carry_fixes, combine_attitudes, combine_fixes
+def carry_to_keyframes(model, keyframes: np.ndarray, frames: np.ndarray, enu: np.ndarray,
+                       sigma: np.ndarray, antenna_in_rig, attitudes: dict | None,
+                       reject_k: float | None = None):
+    """(fixes, attitudes, rejected fix frames, rejected attitude frames): per keyframe (dicts
+    as `add_gnss_priors` takes them) each frame set's fix (`frames` (M,), `enu` (M, 3),
+    `sigma` (M, 3)) and attitude (frame -> (enu_from_rig, sigma rad)) carried to the keyframe
+    at or before it (the first keyframe for earlier ones) and combined. With `reject_k`, a
+    carried fix (attitude) more than `reject_k` sigma (normalised by sqrt(3)) from the
+    keyframe's own antenna (rotation) in `model` is left out and listed, as the incremental
+    solver does (`mvba.geo.incremental.GnssPriors`)."""
+    from mvba.geo.priors import (antenna_positions, carry_attitudes, carry_fixes,
+                                 combine_attitudes, combine_fixes)
+    from mvba.geometry import so3_log
 
     R, t = model.rig_from_world_R, model.rig_from_world_t
     owner = keyframes[np.clip(np.searchsorted(keyframes, frames, side="right") - 1, 0, None)]
-    fixes, atts = {}, {}
+    fixes, atts, bad_fix, bad_att = {}, {}, [], []
     for k in np.unique(owner).tolist():
         m = owner == k
         g = carry_fixes(R[frames[m]], t[frames[m]], R[k], t[k], antenna_in_rig, enu[m])
-        fixes[k] = combine_fixes(g, sigma[m])
-        fa = [f for f in frames[m].tolist() if attitudes and f in attitudes]
-        if fa:
-            obs = carry_attitudes(R[fa], R[k], np.array([attitudes[f][0] for f in fa]))
-            atts[k] = combine_attitudes(obs, np.array([attitudes[f][1] for f in fa]), R[k].T)
-    return fixes, (atts if attitudes else None)
+        ok = np.ones(len(g), bool)
+        if reject_k is not None:
+            pred = antenna_positions(R[k][None], t[k][None], antenna_in_rig)[0]
+            ok = np.linalg.norm((g - pred) / sigma[m], axis=1) / np.sqrt(3) <= reject_k
+            bad_fix += frames[m][~ok].tolist()
+        if ok.any():
+            fixes[k] = combine_fixes(g[ok], sigma[m][ok])
+        fa = np.array([f for f in frames[m].tolist() if attitudes and f in attitudes], np.int64)
+        if not len(fa):
+            continue
+        obs = carry_attitudes(R[fa], R[k], np.array([attitudes[f][0] for f in fa.tolist()]))
+        sa = np.array([attitudes[f][1] for f in fa.tolist()])
+        ok = np.ones(len(fa), bool)
+        if reject_k is not None:
+            ok = np.linalg.norm(so3_log(R[k] @ obs), axis=1) / sa / np.sqrt(3) <= reject_k
+            bad_att += fa[~ok].tolist()
+        if ok.any():
+            atts[k] = combine_attitudes(obs[ok], sa[ok], R[k].T)
+    return fixes, (atts if attitudes else None), bad_fix, bad_att
 
 
 def carry_corrections(before, after, adjusted: np.ndarray):
