@@ -16,6 +16,10 @@ Incremental and both batch solutions share their datum (the first keyframe held 
 pose, the metric rig), so their per-keyframe deviations need no alignment (the paper's Fig. 19);
 they are divided by the batch's propagated standard deviations. Against the ground truth and
 for the reference, trajectories are aligned by Umeyama (SE3 and Sim3 both reported).
+A workspace reconstructed with GNSS priors (in ENU) gets them in the Ceres batch too, with no
+frame set held (`mvba.geo.batch`); incremental and Ceres batch then share the ENU frame, and
+where the truth's geodetic frame is known both are also compared with it without alignment
+(``absolute_enu``).
 
 Outputs in the workspace (`OUTPUTS`): ``comparison.json`` (its presence marks the stage as
 done), ``compare_deviations.png``, ``compare_trajectory.png``, ``compare_calibration.png``,

@@ -38,6 +38,10 @@ block (6) and -- because the rig is refined -- its scale (1). They are fixed by 
   pycolmap can only hold a sensor pose as a whole, so that camera's rotation relative to camera 0
   is not refined either (5 of its 6 constraints are real, not gauge; stated in the result).
 
+A workspace reconstructed with GNSS priors (model in ENU; ``gnss_priors``) holds no frame set:
+its GNSS/INS priors (`mvba.geo.batch`) give the datum, the scale camera's baseline the scale;
+the numpy covariance has their rows (absolute sigmas, in ENU).
+
 COLMAP's ``TWO_CAMS_FROM_WORLD`` gauge is not used: it fixes the distance between two frames at
 its initial value and so takes the scale from the initial guess, not from the rig. With a single
 camera there is no baseline; then that gauge is the only choice and the result says so.

@@ -109,7 +109,6 @@ class BatchGnssPriors:
             if lin.g is not None:
                 lin.g[c:c + 6] += J.T @ r
         lin.cost += cost
-        lin.prior_cost += cost
 
     def report(self, model) -> dict:
         """comparison.json's ``georeference`` of the Ceres batch: what entered, the residuals
