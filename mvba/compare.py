@@ -340,6 +340,9 @@ def compare_batch(config: CompareConfig | dict | str | Path | None, workspace: s
         fp_inputs = {"model": ws / "model.npz", "rig": ws / "rig.yaml"}
         if seq is not None:
             fp_inputs["groundtruth"] = seq / "groundtruth.txt"
+        gnss = _gnss_input(model, cfg)
+        if gnss is not None:        # issue 18: the Ceres batch's GNSS/INS priors
+            fp_inputs["gnss"] = gnss
         fp = fingerprint(fp_inputs, cfg)
         if out_json.exists():       # (in an mvba workspace: replaced with --overwrite)
             if recorded_reusable(out_json, out_json, fp, overwrite, "comparison"):
@@ -353,6 +356,15 @@ def compare_batch(config: CompareConfig | dict | str | Path | None, workspace: s
                               json.dumps(doc, indent=1, allow_nan=False))
             publish(stage, ws, list(OUTPUTS))
     return out_json
+
+
+def _gnss_input(model, cfg: CompareConfig) -> Path | None:
+    """The fixes file the Ceres batch takes its priors from (a workspace reconstructed with
+    GNSS priors, `mvba.geo.batch`), or None."""
+    from mvba.geo.batch import workspace_gnss_config
+
+    g = workspace_gnss_config(model) if cfg.ceres.gnss_priors else None
+    return Path(g.path) if g is not None else None
 
 
 def _relocate(o, stage: Path, ws: Path):

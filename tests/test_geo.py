@@ -941,7 +941,8 @@ def test_compare_batch_reports_the_georeferenced_batch_and_absolute_errors(tmp_p
     truth/simulate.yaml naming the truth's ENU origin: comparison.json's Ceres batch says it
     was georeferenced (40 position and 40 attitude priors, the 3 outlier fixes rejected),
     and the absolute errors in ENU without alignment are the ones computed here from the
-    truth (to 1e-9), the batch's within 0.3-1.6 cm and 0.002-0.05 deg; the CLI prints them."""
+    truth (to 1e-9), the batch's within 0.3-1.6 cm and 0.002-0.05 deg; the CLI prints them;
+    the fixes file is an input of the comparison's fingerprint."""
     from mvba.geometry import matrix_to_quat, so3_log
     from mvba.io.tum import Trajectory, write_tum
     from mvba.model import SparseModel
@@ -979,3 +980,9 @@ def test_compare_batch_reports_the_georeferenced_batch_and_absolute_errors(tmp_p
     inc = doc["ground_truth"]["incremental"]["absolute_enu"]["all_frame_sets"]
     assert inc["status"] == "ok" and inc["n"] == 40
     assert "ceres_batch georeferenced" in text and "absolute (keyframes, ENU" in text
+    # the fixes are an input of the comparison: changed, the old one is not reused
+    with open(tmp_path / "gnss.csv", "a") as f:
+        f.write("# edited\n")
+    rc, err = run_cli(["compare-batch", str(ws), "--sequence", str(seq), "--config",
+                       str(tmp_path / "cmp.yaml")])
+    assert rc != 0 and "gnss" in err, err
