@@ -856,7 +856,8 @@ def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path
     the keyframe centres land within 0.3-1.6 cm RMS of the truth in ENU without any
     alignment (1.03 cm measured; the start 1.77 cm; the 37 fixes' datum alone ~0.8 cm), the
     three outlier fixes are rejected and no other; the covariance (prior rows included) is
-    absolute: the errors are 0.4-2x their sigma. With `gnss_priors: false` the first
+    absolute: the errors are 0.4-2x their sigma; Ceres' final cost is numpy's of the
+    reprojections plus the prior rows. With `gnss_priors: false` the first
     keyframe is held where it was, as for a workspace without GNSS, bit for bit."""
     from dataclasses import replace
 
@@ -879,6 +880,17 @@ def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path
     sigma = np.sqrt(np.trace(res.model.pose_cov[kf][:, 3:, 3:], axis1=1, axis2=2))
     assert np.all(sigma > 0.002) and 0.4 < np.sqrt(np.mean((err / sigma) ** 2)) < 2.0
     assert res.model.meta["enu_origin"] == model.meta["enu_origin"]
+    # Ceres' final cost is the reprojections' plus the priors' as numpy evaluates them (the
+    # rows of the covariance: same weights and Huber kernel)
+    from mvba.ba.colmap_batch import _a_priori_sigma0, robust_cost
+    from mvba.geo.batch import batch_gnss_priors
+
+    pri = batch_gnss_priors(model, res.handover.frames,
+                            _a_priori_sigma0(model, res.handover.used_per_camera))
+    rows, prior_cost = pri.terms(res.model, np.zeros(model.num_frames, int))
+    assert len(rows) == 37 and prior_cost > 0
+    cost = robust_cost(res.model, res.handover, CeresBatchConfig()) + prior_cost
+    assert abs(cost - res.summary.final_cost) < 1e-9 * res.summary.final_cost
     # off: the first keyframe held, the same as the model without its GNSS meta (one thread:
     # multi-threaded Ceres is not reproducible bit for bit)
     held = run_ceres_batch(model, CeresBatchConfig(gnss_priors=False, num_threads=1))
