@@ -891,6 +891,11 @@ def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path
     assert len(rows) == 37 and prior_cost > 0
     cost = robust_cost(res.model, res.handover, CeresBatchConfig()) + prior_cost
     assert abs(cost - res.summary.final_cost) < 1e-9 * res.summary.final_cost
+    # the fixes gone: a one-line error naming the file and what to do
+    gone = dict(model.meta, config={"gnss": dict(model.meta["config"]["gnss"],
+                                                 path=str(tmp_path / "nope.csv"))})
+    with pytest.raises(InputError, match=r"nope.csv: not found.*gnss_priors: false"):
+        run_ceres_batch(replace(model, meta=gone), CeresBatchConfig())
     # off: the first keyframe held, the same as the model without its GNSS meta (one thread:
     # multi-threaded Ceres is not reproducible bit for bit)
     held = run_ceres_batch(model, CeresBatchConfig(gnss_priors=False, num_threads=1))
