@@ -308,8 +308,11 @@ class RigTracker:
         seen = self._seen[c]
         if seen is not None and not (small > seen).any():
             return
+        # the mask depends on `seen > level` only: rebuilt when a pixel newly passes the level
+        lit_before = None if seen is None else seen > level
         self._seen[c] = small if seen is None else np.maximum(seen, small)
-        self._mask_from_seen(c)
+        if lit_before is None or (~lit_before & (small > level)).any():
+            self._mask_from_seen(c)
 
     def _mask_from_seen(self, c: int) -> None:
         level = self.cfg.detect.border_level

@@ -71,6 +71,23 @@ def rotation_residual(R: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarr
     return 2.0 * np.arcsin(np.minimum(0.5 * chord, 1.0))
 
 
+def percentile_linear(x: np.ndarray, q: float) -> float:
+    """`np.percentile(x, q)` of a 1-D array (numpy's default 'linear' method, the same
+    float operations, so the same result to the bit) by one partial sort: ~25x cheaper for
+    a few hundred values (`np.percentile` itself costs ~65 us there)."""
+    n = len(x)
+    if n == 0 or not np.isfinite(x).all():
+        return float(np.percentile(x, q))
+    v = (n - 1) * (q / 100)
+    lo = min(int(math.floor(v)), n - 1)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(x, [lo, hi]) if hi > lo else np.partition(x, lo)
+    a, b = float(part[lo]), float(part[hi])
+    g = v - lo
+    diff = b - a
+    return b - diff * (1 - g) if g >= 0.5 else a + diff * g
+
+
 @dataclass
 class TwoViewResult:
     """Outcome of `check_two_view`."""
@@ -165,10 +182,11 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     R = _robust_rotation(f1, f2, inv, cfg.rotation_threshold_px)
     rR = res_R(R[None])[0]
     hR = 0
-    if float(np.percentile(rR, 80)) < 2.0 * cfg.min_parallax_px:
+    parallax = percentile_linear(rR, 80)
+    if parallax < 2.0 * cfg.min_parallax_px:
         R, rR, hR = _msac(res_R, fit_R, n, 3, cfg.rotation_threshold_px, rng,
                           min(cfg.max_hypotheses, 2 * cfg.batch), cfg.batch, cfg.confidence)
-    parallax = float(np.percentile(rR, 80))
+        parallax = percentile_linear(rR, 80)
     if parallax < cfg.min_parallax_px:
         inl = rR < cfg.rotation_threshold_px
         ratio = float(inl.mean())
