@@ -139,11 +139,8 @@ def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarra
 
 
 def patch_offsets(patch_px: int) -> np.ndarray:
-    """(P*P, 2) integer offsets (du, dv) of a square patch centred on 0."""
-    r = patch_px // 2
-    g = np.arange(-r, r + 1, dtype=np.float64)
-    uu, vv = np.meshgrid(g, g)
-    return np.stack([uu.ravel(), vv.ravel()], axis=1)
+    """(P*P, 2) integer offsets (du, dv) of a square patch centred on 0 (read-only, cached)."""
+    return template_offsets(patch_px)
 
 
 def _normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

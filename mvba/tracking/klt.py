@@ -1,6 +1,7 @@
 """Per-camera primitives: field-of-view masks, bucketed Shi-Tomasi detection, KLT with FB check."""
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -197,12 +198,16 @@ def in_mask(mask: np.ndarray, pix: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # drift-free refinement: inverse-compositional affine Lucas-Kanade against the birth template
+@functools.lru_cache(maxsize=16)
 def template_offsets(patch_px: int) -> np.ndarray:
-    """(K, 2) offsets (x, y) of a square template centred on 0 (float64)."""
+    """(K, 2) offsets (x, y) of a square template centred on 0 (float64; one read-only array
+    per size, made once)."""
     r = patch_px // 2
     g = np.arange(-r, r + 1, dtype=np.float64)
     xx, yy = np.meshgrid(g, g)
-    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+    offs = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    offs.setflags(write=False)
+    return offs
 
 
 def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:

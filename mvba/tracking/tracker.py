@@ -192,6 +192,7 @@ class RigTracker:
         self._results: deque[dict] = deque()     # statistics of submitted frame sets
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
+        self._drops: list[list] = [[] for _ in cameras]   # see _drop_recent
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
@@ -259,10 +260,22 @@ class RigTracker:
         return smap[iy, ix]
 
     def _drop_recent(self, cam: int, ids: np.ndarray, after_frame: int) -> None:
-        """Remove observations of track ids in camera `cam` made after `after_frame`."""
+        """Remove observations of track ids in camera `cam` made after `after_frame` (when
+        `_apply_drops(cam)` runs at the end of the camera's step: the tracks have ended, so
+        nothing in between reads them; one pass over the window for all of a frame's ends)."""
+        if len(ids):
+            self._drops[cam].append((ids, after_frame))
+
+    def _apply_drops(self, cam: int) -> None:
+        """Carry out the `_drop_recent` requests of camera `cam`."""
+        requests, self._drops[cam] = self._drops[cam], []
+        if not requests:
+            return
+        first = min(after for _, after in requests)
         for obs in self.window:
-            if obs.frame > after_frame:
-                obs.drop(cam, ids)
+            if obs.frame > first:
+                ids = [i for i, after in requests if obs.frame > after]
+                obs.drop(cam, ids[0] if len(ids) == 1 else np.concatenate(ids))
 
     def _reject(self, cam: int, rows: np.ndarray, after_frame: int) -> int:
         """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
@@ -540,6 +553,7 @@ class RigTracker:
                 np.zeros((0, 3))
         with self._clock(c, "checks"):
             rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
+        self._apply_drops(c)
 
     def _split_off_curve(self, ok_cam: list, rays_now: list, stats: dict) -> None:
         """Associated features drifting off the calibrated epipolar curve are split (the
