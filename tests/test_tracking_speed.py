@@ -45,3 +45,54 @@ def test_essential_8pt_minimal_samples_qr_equals_svd():
     # exact correspondences: the true E explains every ray pair
     E0 = essential_8pt(f1[None, :8], f2[None, :8])[0]
     assert sampson_sphere(E0, f1, f2).max() < 1e-9
+
+
+def _two_views(rng, n=200, noise_px=0.3, sigma=1 / 300):
+    X = rng.normal(size=(n, 3)) * [4.0, 4.0, 2.0] + [0.0, 0.0, 8.0]
+    a = 0.03
+    R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    t = np.array([0.4, 0.05, 0.1])
+    f1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    x2 = X @ R.T + t
+    f2 = x2 / np.linalg.norm(x2, axis=1, keepdims=True)
+    f2 = f2 + rng.normal(size=f2.shape) * noise_px * sigma / np.sqrt(2)
+    f2 /= np.linalg.norm(f2, axis=1, keepdims=True)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return f1, f2, tx @ R, sigma
+
+
+def test_two_view_without_outliers_keeps_all_without_msac(monkeypatch):
+    from mvba.tracking import twoview
+    from mvba.tracking.config import OutlierConfig
+
+    cfg = OutlierConfig()
+    for seed in range(5):
+        f1, f2, E_true, sigma = _two_views(np.random.default_rng(seed))
+        scale = np.full(len(f1), sigma)
+        res = twoview.check_two_view(f1, f2, scale, cfg, np.random.default_rng(0))
+        assert res.model == "E" and res.inliers.all() and res.hypotheses == 1   # no MSAC
+        # its E is the true one to the noise: residuals of the true correspondences < 1 px
+        assert (twoview.sampson_sphere(res.E, f1, f2) / sigma).max() < 0.5 * cfg.threshold_px
+        # and the MSAC, forced, keeps every track too
+        monkeypatch.setattr(twoview, "ALL_INLIER_FRACTION", 0.0)
+        full = twoview.check_two_view(f1, f2, scale, cfg, np.random.default_rng(0))
+        monkeypatch.undo()
+        assert full.model == "E" and full.inliers.all() and full.hypotheses > 1
+
+
+def test_two_view_with_one_outlier_runs_the_msac_and_ends_it():
+    from mvba.tracking import twoview
+    from mvba.tracking.config import OutlierConfig
+
+    cfg = OutlierConfig()
+    rng = np.random.default_rng(11)
+    f1, f2, E_true, sigma = _two_views(rng)
+    # one track ~2 thresholds off its epipolar curve: moved across it in the image
+    g = E_true @ f1[7]
+    across = g - (g @ f2[7]) * f2[7]
+    f2[7] += 4.0 * sigma * across / np.linalg.norm(across)
+    f2[7] /= np.linalg.norm(f2[7])
+    assert twoview.sampson_sphere(E_true, f1[7:8], f2[7:8])[0] / sigma > 2.5
+    res = twoview.check_two_view(f1, f2, np.full(len(f1), sigma), cfg, np.random.default_rng(0))
+    assert res.model == "E" and res.hypotheses > 1                  # the MSAC ran
+    assert not res.inliers[7] and res.inliers.sum() >= len(f1) - 2

@@ -158,6 +158,11 @@ def _robust_rotation(f1, f2, inv_scale, c_px: float, iterations: int = 4) -> np.
     return R
 
 
+#: `check_two_view` keeps every track without an MSAC when the least-squares E of all of them
+#: leaves none beyond this fraction of the threshold
+ALL_INLIER_FRACTION = 0.5
+
+
 def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
                    rng: np.random.Generator) -> TwoViewResult:
     """Which of the correspondences f1[i] <-> f2[i] (unit rays, one camera, two frames) to keep.
@@ -205,6 +210,13 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     def res_E(E):
         return sampson_sphere(E, f1, f2) * inv
 
+    # the common case, no outlier: one least-squares E of all tracks (what the MSAC's local
+    # optimisation ends with) explains every track well inside the threshold. Then no track
+    # is inconsistent with a rigid motion and the MSAC would reject none: skip it
+    E = fit_E(np.arange(n)[None])[0]
+    rE = res_E(E[None])[0]
+    if float(rE.max()) < ALL_INLIER_FRACTION * cfg.threshold_px:
+        return TwoViewResult(keep_all, "E", parallax, 1.0, hR + 1, E)
     E, rE, hE = _msac(res_E, fit_E, n, 8, cfg.threshold_px, rng, cfg.max_hypotheses,
                       cfg.batch, cfg.confidence)
     inl = rE < cfg.threshold_px
