@@ -96,3 +96,30 @@ def test_two_view_with_one_outlier_runs_the_msac_and_ends_it():
     res = twoview.check_two_view(f1, f2, np.full(len(f1), sigma), cfg, np.random.default_rng(0))
     assert res.model == "E" and res.hypotheses > 1                  # the MSAC ran
     assert not res.inliers[7] and res.inliers.sum() >= len(f1) - 2
+
+
+def test_border_mask_is_rebuilt_whenever_it_would_change():
+    """`_update_mask` skips the rebuild unless a pixel newly passes `border_level`: the mask
+    must always equal the one rebuilt from the brightest images seen so far."""
+    from mvba.cameras import camera_from_colmap
+    from mvba.tracking.config import TrackConfig
+    from mvba.tracking.tracker import RigTracker
+
+    W, H = 320, 240
+    cam = camera_from_colmap("OPENCV_FISHEYE", W, H, [110.0, 110.0, 160.0, 120.0, 0, 0, 0, 0],
+                             np.radians(95))
+    tr = RigTracker([cam], np.eye(3)[None], np.zeros((1, 3)), [], TrackConfig())
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:H, :W]
+    r = np.hypot(xx - W / 2, yy - H / 2)
+    changes = 0
+    for k in range(30):
+        lit_radius = 60 + 3 * k if k < 20 else 120       # the lit disc grows, then stays
+        img = np.where(r < lit_radius, rng.integers(40, 200, (H, W)), rng.integers(0, 8, (H, W)))
+        before = tr.masks[0]
+        tr._update_mask(0, img.astype(np.uint8))
+        changes += tr.masks[0] is not before
+        got = tr.masks[0].copy()
+        tr._mask_from_seen(0)
+        assert np.array_equal(got, tr.masks[0]), k
+    assert changes >= 10                                  # the skip was really exercised
