@@ -31,7 +31,8 @@ forward-backward + template refinement, ray MSAC, three-view test, stereo associ
   `cv2.calcOpticalFlowPyrLK` loop (forward, then backward from the result, per camera and
   frame set, as many points as the tracker has, same window, pyramid and stop criteria). The
   ratio tracker / reference is the machine-independent number: the load of the machine
-  (printed) changes both.
+  (printed) changes both. The reference also runs before the tracker (250 points); the CPU
+  ratio to the mean of both runs (`cpu_ratio_bracketed`) follows a load that drifts.
 
 Memory (`--memory`): the stage runs in fresh subprocesses on ping-pong sequences of 200 and
 1800 frame sets (rendering 1,800 frames takes long; the 40 rendered frames are looped) and each
@@ -244,6 +245,10 @@ def bench_speed(src: Path, n: int, threads: int, processes: int = 2) -> dict:
             "tracker_cpu_seconds_per_frame_set": cpu_tracker / n,
             "reference_cpu_seconds_per_frame_set": cpu_ref / (n - 1),
             "cpu_ratio": (cpu_ref / (n - 1)) / (cpu_tracker / n),
+            # the reference's CPU before the tracker (250 points) too: on a loaded machine the
+            # CPU time of the same work drifts between the two; their mean brackets the tracker
+            "reference_cpu_seconds_per_frame_set_before": ref1[1] / (n - 1),
+            "cpu_ratio_bracketed": (0.5 * (ref1[1] + cpu_ref) / (n - 1)) / (cpu_tracker / n),
             "cpu_ms_per_frame_set_by_step": {k: round(1e3 * v, 2) for k, v in steps.items()},
             "new_associations_per_frame": float(np.sum(s["new_associations"]) / 2 / n),
             "mean_occupied_cells": s["mean_occupied_cells"], "usable_cells": s["usable_cells"]}
@@ -432,7 +437,9 @@ def print_speed(r: dict) -> None:
     print(f"CPU time per frame set: tracker {1e3 * r['tracker_cpu_seconds_per_frame_set']:.1f} "
           f"ms (all processes), reference {1e3 * r['reference_cpu_seconds_per_frame_set']:.1f} "
           f"ms; ratio {r['cpu_ratio']:.3f} (CPU time does not count other processes: the "
-          f"steadier number on a shared machine)")
+          f"steadier number on a shared machine); reference before the tracker "
+          f"{1e3 * r['reference_cpu_seconds_per_frame_set_before']:.1f} ms, ratio to the mean "
+          f"of both {r['cpu_ratio_bracketed']:.3f}")
     print("CPU ms per frame set by step: " + ", ".join(
         f"{k} {v:.1f}" for k, v in r["cpu_ms_per_frame_set_by_step"].items()))
     cpu_fps = 1e3 / max(max(r['worker_cpu_ms_per_frame_set']),
