@@ -1,6 +1,7 @@
 """Per-camera primitives: field-of-view masks, bucketed Shi-Tomasi detection, KLT with FB check."""
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -91,7 +92,9 @@ def block_discs(mask: np.ndarray, pts: np.ndarray, radius: int) -> None:
     seeds[xy[inside, 1], xy[inside, 0]] = 255
     disc = np.zeros((2 * radius + 1,) * 2, np.uint8)     # the disc cv2.circle draws
     cv2.circle(disc, (radius, radius), radius, 1, -1)
-    mask[cv2.dilate(seeds, disc) > 0] = 0
+    # the dilated seeds are 0 or 255: AND with their complement zeroes exactly the discs
+    # (4x cheaper than a boolean-mask assignment over the whole image)
+    cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(seeds, disc)), dst=mask)
 
 
 def detect_bucketed(image: np.ndarray, mask: np.ndarray, existing: np.ndarray, grid: Grid,
@@ -195,12 +198,16 @@ def in_mask(mask: np.ndarray, pix: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # drift-free refinement: inverse-compositional affine Lucas-Kanade against the birth template
+@functools.lru_cache(maxsize=16)
 def template_offsets(patch_px: int) -> np.ndarray:
-    """(K, 2) offsets (x, y) of a square template centred on 0 (float64)."""
+    """(K, 2) offsets (x, y) of a square template centred on 0 (float64; one read-only array
+    per size, made once)."""
     r = patch_px // 2
     g = np.arange(-r, r + 1, dtype=np.float64)
     xx, yy = np.meshgrid(g, g)
-    return np.stack([xx.ravel(), yy.ravel()], axis=1)
+    offs = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    offs.setflags(write=False)
+    return offs
 
 
 def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:

@@ -31,6 +31,11 @@ def essential_8pt(f1: np.ndarray, f2: np.ndarray, weights: np.ndarray | None = N
         M = np.swapaxes(A, -1, -2) @ A
         _, V = np.linalg.eigh(M)
         e = V[..., :, 0]
+    elif A.shape[-2] < 9:
+        # minimal samples: a null vector of A is the last column of the complete Q of A^T
+        # (Householder QR, as accurate as the SVD's and ~2.5x cheaper for a batch of 32)
+        Q, _ = np.linalg.qr(np.swapaxes(A, -1, -2), mode="complete")
+        e = Q[..., :, -1]
     else:
         _, _, Vt = np.linalg.svd(A, full_matrices=True)
         e = Vt[..., -1, :]
@@ -69,6 +74,23 @@ def rotation_residual(R: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarr
     d = R @ f1.T - f2.T                                  # (..., 3, N)
     chord = np.sqrt((d * d).sum(-2))
     return 2.0 * np.arcsin(np.minimum(0.5 * chord, 1.0))
+
+
+def percentile_linear(x: np.ndarray, q: float) -> float:
+    """`np.percentile(x, q)` of a 1-D array (numpy's default 'linear' method, the same
+    float operations, so the same result to the bit) by one partial sort: ~25x cheaper for
+    a few hundred values (`np.percentile` itself costs ~65 us there)."""
+    n = len(x)
+    if n == 0 or not np.isfinite(x).all():
+        return float(np.percentile(x, q))
+    v = (n - 1) * (q / 100)
+    lo = min(int(math.floor(v)), n - 1)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(x, [lo, hi]) if hi > lo else np.partition(x, lo)
+    a, b = float(part[lo]), float(part[hi])
+    g = v - lo
+    diff = b - a
+    return b - diff * (1 - g) if g >= 0.5 else a + diff * g
 
 
 @dataclass
@@ -136,6 +158,11 @@ def _robust_rotation(f1, f2, inv_scale, c_px: float, iterations: int = 4) -> np.
     return R
 
 
+#: `check_two_view` keeps every track without an MSAC when the least-squares E of all of them
+#: leaves none beyond this fraction of the threshold
+ALL_INLIER_FRACTION = 0.5
+
+
 def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
                    rng: np.random.Generator) -> TwoViewResult:
     """Which of the correspondences f1[i] <-> f2[i] (unit rays, one camera, two frames) to keep.
@@ -165,10 +192,11 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     R = _robust_rotation(f1, f2, inv, cfg.rotation_threshold_px)
     rR = res_R(R[None])[0]
     hR = 0
-    if float(np.percentile(rR, 80)) < 2.0 * cfg.min_parallax_px:
+    parallax = percentile_linear(rR, 80)
+    if parallax < 2.0 * cfg.min_parallax_px:
         R, rR, hR = _msac(res_R, fit_R, n, 3, cfg.rotation_threshold_px, rng,
                           min(cfg.max_hypotheses, 2 * cfg.batch), cfg.batch, cfg.confidence)
-    parallax = float(np.percentile(rR, 80))
+        parallax = percentile_linear(rR, 80)
     if parallax < cfg.min_parallax_px:
         inl = rR < cfg.rotation_threshold_px
         ratio = float(inl.mean())
@@ -182,6 +210,13 @@ def check_two_view(f1: np.ndarray, f2: np.ndarray, scale: np.ndarray, cfg,
     def res_E(E):
         return sampson_sphere(E, f1, f2) * inv
 
+    # the common case, no outlier: one least-squares E of all tracks (what the MSAC's local
+    # optimisation ends with) explains every track well inside the threshold. Then no track
+    # is inconsistent with a rigid motion and the MSAC would reject none: skip it
+    E = fit_E(np.arange(n)[None])[0]
+    rE = res_E(E[None])[0]
+    if float(rE.max()) < ALL_INLIER_FRACTION * cfg.threshold_px:
+        return TwoViewResult(keep_all, "E", parallax, 1.0, hR + 1, E)
     E, rE, hE = _msac(res_E, fit_E, n, 8, cfg.threshold_px, rng, cfg.max_hypotheses,
                       cfg.batch, cfg.confidence)
     inl = rE < cfg.threshold_px
