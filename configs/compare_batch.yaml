@@ -32,6 +32,7 @@ ceres:
   hold_undetermined: true         # parameters with a prior the data do not determine are held (else: estimated with the prior)
   rig_prior_flag: 4.0             # a prior group (a camera's intrinsics / cam_from_rig) with max |w| above is flagged
   rig_prior_drop_flagged: true    # flagged groups lose their prior (largest |w| first) and Ceres re-solves
+  points_at_infinity: directions   # far points in Ceres: directions (on their sphere) | homogeneous (mvba's (x, w) on S^3, negative parallax representable)
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images
 reference_pipeline:

@@ -78,3 +78,4 @@ images: null  # points.ply coloured from this sequence's images (mvba run sets i
 bag_topics: null  # ... a ROS bag's {camera: topic}
 plots: true  # write PNG plots
 seed: 0  # seed of every random choice (RANSAC)
+ray_weighting: isotropic  # BA ray factors: isotropic (scalar ray_sigma) | exact (the 2x2 square-root information of the pixel noise)

@@ -134,14 +134,16 @@ def _clean(o):
 
 
 # ============================================================================ mvba batch
-def mvba_batch(model, options=None) -> dict:
+def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     """The batch mode of mvba's ray solver on the model's keyframe observations.
 
     Builds a `mvba.ba.RayBundleAdjuster` as the reconstruction does (rays unprojected from the
-    pixels, angular sigma from the pixel sigma, first keyframe fixed, rig fixed, each point
-    anchored at the first keyframe that sees it), runs `solve_batch()` and returns keyframe
-    poses, their covariances and the solver's statistics. Raises ImportError when the solver
-    is not available.
+    pixels, angular sigma from the pixel sigma -- or, with `ray_weighting` "exact", the 2x2
+    square-root information of the pixel noise; None: the reconstruction's
+    ``ray_weighting`` from model.npz's config, else "isotropic" --, first keyframe fixed, rig
+    fixed, each point anchored at the first keyframe that sees it), runs `solve_batch()` and
+    returns keyframe poses, their covariances and the solver's statistics. Raises ImportError
+    when the solver is not available.
     """
     from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 
@@ -154,6 +156,10 @@ def mvba_batch(model, options=None) -> dict:
                                source="model.npz meta.config.ba")
         except MvbaError:
             opts = options or SolverOptions()
+    if ray_weighting is None:
+        meta_cfg = model.meta.get("config")
+        ray_weighting = (meta_cfg.get("ray_weighting", "isotropic")
+                         if isinstance(meta_cfg, dict) else "isotropic")
     rig = model.rig
     cam_R, cam_t = rig.cam_from_rig_arrays()
     kfs = np.asarray(model.keyframes)
@@ -168,11 +174,14 @@ def mvba_batch(model, options=None) -> dict:
     of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
     rays = np.zeros((len(of), 3))
     sig = np.zeros(len(of))
+    W = np.zeros((len(of), 2, 2)) if ray_weighting == "exact" else None
     for c, rc in enumerate(rig.cameras):
         m = oc == c
         if np.any(m):
             rays[m] = rc.camera.unproject(px[m])
             sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
+            if W is not None:
+                W[m] = rc.camera.ray_sqrt_information(px[m], rc.pixel_sigma)
     good = np.isfinite(sig) & (sig > 0)
     of, oc, op, rays, sig = of[good], oc[good], op[good], rays[good], sig[good]
     # anchor: centre of the first keyframe observing the point
@@ -183,7 +192,10 @@ def mvba_batch(model, options=None) -> dict:
     anchors = np.zeros((len(model.points), 3))
     anchors[seen] = centres[kfs[first[seen]]]
     idx = ba.add_points(model.points, anchors)
-    ba.add_factors(kindex[of], oc, idx[op], rays, sig)
+    if W is not None:
+        ba.add_factors(kindex[of], oc, idx[op], rays, sqrt_information=W[good])
+    else:
+        ba.add_factors(kindex[of], oc, idx[op], rays, sig)
     ba.update()                    # linearise once (the batch starts from the model's state)
     t_build = time.perf_counter() - t0
     st = ba.solve_batch()

@@ -128,8 +128,14 @@ class ReconstructConfig:
     bag_topics: dict | None = None        # ... a ROS bag's {camera: topic}
     plots: bool = True                    # write PNG plots
     seed: int = 0                         # seed of every random choice (RANSAC)
+    # weighting of the BA's ray factors: "isotropic" (the scalar ray_sigma) or "exact" (the
+    # 2x2 square-root information of the pixel noise, `CameraModel.ray_sqrt_information`)
+    ray_weighting: Literal["isotropic", "exact"] = "isotropic"
 
     def validate(self) -> None:
+        if self.ray_weighting not in ("isotropic", "exact"):
+            raise ConfigError("ray_weighting must be 'isotropic' or 'exact', found "
+                              f"{self.ray_weighting!r}")
         self.keyframes.validate()
         self.init.validate()
         self.gnss.validate()
@@ -199,6 +205,23 @@ def _observation_sigma(tracks: Tracks, rig: Rig) -> np.ndarray:
         if np.any(m):
             sig[m] = rc.camera.ray_sigma(tracks.pixel[m].astype(float), rc.pixel_sigma)
     return sig
+
+
+def ray_sqrt_information(tracks: Tracks, rig: Rig, rows: np.ndarray,
+                         sigma: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) square-root information of the rays of tracks' `rows` (the exact weighting of
+    the pixel noise, `CameraModel.ray_sqrt_information`); where it has none (zeros, e.g. the
+    model's singular centre) the isotropic ``I / sigma`` of those rows instead."""
+    cam = tracks.camera[rows]
+    px = tracks.pixel[rows].astype(float)
+    W = np.zeros((len(rows), 2, 2))
+    for c, rc in enumerate(rig.cameras):
+        m = cam == c
+        if np.any(m):
+            W[m] = rc.camera.ray_sqrt_information(px[m], rc.pixel_sigma)
+    none = ~np.any(W != 0.0, axis=(1, 2)) & np.isfinite(sigma) & (sigma > 0)
+    W[none] = np.eye(2) / sigma[none, None, None]
+    return W
 
 
 def _observation_rays(tracks: Tracks, rig: Rig, recompute: bool) -> np.ndarray:
@@ -555,7 +578,12 @@ class _Pipeline:
     def _add_factors(self, kfs: np.ndarray, rows: np.ndarray, pts: np.ndarray) -> None:
         if len(rows) == 0:
             return
-        self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows], self.sigma[rows])
+        if self.cfg.ray_weighting == "exact":
+            self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows],
+                                sqrt_information=ray_sqrt_information(
+                                    self.tracks, self.rig, rows, self.sigma[rows]))
+        else:
+            self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows], self.sigma[rows])
         self.factor_rows.append(rows)
 
     def _new_points_at(self, k: int, f: int) -> int:

@@ -25,6 +25,7 @@ import numpy as np
 import pyceres
 
 __all__ = ["quaternion_left_jacobian", "quat_matrix", "CameraCache", "WideRayCost",
+           "HomogeneousRayCost",
            "IntrinsicsPriorCost", "SensorPriorCost", "fisheye_scalar", "double_sphere_scalar"]
 
 
@@ -194,6 +195,8 @@ class WideRayCost(pyceres.CostFunction):
     step is rejected) where the model's formula gives no finite pixel. The geometry is plain
     float arithmetic (a call costs ~40 us; with numpy 3x3 algebra it was ~200 us)."""
 
+    POINT_SIZE = 3                                  # the point block's size
+
     def __init__(self, cache: CameraCache, keypoint: np.ndarray, sensor):
         pyceres.CostFunction.__init__(self)
         self.cache = cache
@@ -208,7 +211,8 @@ class WideRayCost(pyceres.CostFunction):
         self.double_sphere = cache.camera.model_name == "DOUBLE_SPHERE"
         P = len(cache.camera.params)
         self.set_num_residuals(2)
-        self.set_parameter_block_sizes([3, 7] + ([7] if self.has_sensor else []) + [P])
+        self.set_parameter_block_sizes([self.POINT_SIZE, 7] + ([7] if self.has_sensor else [])
+                                       + [P])
 
     def _project(self, cam_p, Xc):
         """(u, v, d pixel / d Xc rows, d pixel / d params rows) in mvba's pixel convention."""
@@ -424,4 +428,59 @@ class SensorPriorCost(pyceres.CostFunction):
             J[3:, :4] = self.w[3:, None] * (-_skew(RtA) @ G)
             J[3:, 4:] = np.diag(self.w[3:])
             jacobians[0][:] = J.ravel()
+        return True
+
+
+class HomogeneousRayCost(WideRayCost):
+    """Reprojection residual (2,) of one observation of a homogeneous point ``(x, w)`` (4,) on
+    the unit sphere S^3 (`pyceres.SphereManifold(4)`), projected with mvba's camera model.
+
+    The camera-frame ray is ``v = R_s (R_f x + t_f w) + t_s w`` (frame ``rig_from_world``
+    (R_f, t_f), sensor ``sensor_from_rig`` (R_s, t_s)): continuous through ``w = 0`` (a point
+    at infinity, direction x), so a point "beyond infinity" (``w < 0``: a small negative
+    parallax) is representable, as in mvba's own solver. Parameter blocks as `WideRayCost`
+    with the point block of size 4. Residual = projection - keypoint (COLMAP pixels)."""
+
+    POINT_SIZE = 4
+
+    def Evaluate(self, parameters, residuals, jacobians):
+        x0, x1, x2, w = parameters[0].tolist()
+        pose = parameters[1].tolist()
+        qf, tf = pose[:4], pose[4:]
+        Rf = _qmat(qf)
+        RX = _mv(Rf, (x0, x1, x2))
+        Xr = (RX[0] + tf[0] * w, RX[1] + tf[1] * w, RX[2] + tf[2] * w)
+        qs = None
+        if self.has_sensor:
+            s = parameters[2].tolist()
+            qs, ts = s[:4], s[4:]
+            Rs = _qmat(qs)
+        elif self.sensor_const is not None:
+            Rs, ts = self.sensor_const
+        else:
+            Rs, ts = _I3, (0.0, 0.0, 0.0)
+        RsXr = _mv(Rs, Xr)
+        Xc = (RsXr[0] + ts[0] * w, RsXr[1] + ts[1] * w, RsXr[2] + ts[2] * w)
+        u, v, J, Jp = self._project(parameters[-1], Xc)
+        if not (math.isfinite(u) and math.isfinite(v)):
+            return False
+        residuals[0] = u + 0.5 - self.kp[0]        # mvba pixel + 0.5 = COLMAP pixel
+        residuals[1] = v + 0.5 - self.kp[1]
+        if jacobians is None:
+            return True
+        JRs = (_vm(J[0], Rs), _vm(J[1], Rs))       # d pixel / d Xr
+        if jacobians[0] is not None:               # d Xc / d (x, w) = [R_s R_f | R_s t_f + t_s]
+            a, b = _vm(JRs[0], Rf), _vm(JRs[1], Rf)
+            da = sum(JRs[0][i] * tf[i] + J[0][i] * ts[i] for i in range(3))
+            db = sum(JRs[1][i] * tf[i] + J[1][i] * ts[i] for i in range(3))
+            jacobians[0][:] = a + (da,) + b + (db,)
+        if jacobians[1] is not None:
+            jacobians[1][:] = (_times_G(_cross(RX, JRs[0]), qf) +
+                               tuple(w * j for j in JRs[0]) +
+                               _times_G(_cross(RX, JRs[1]), qf) + tuple(w * j for j in JRs[1]))
+        if qs is not None and jacobians[2] is not None:
+            jacobians[2][:] = (_times_G(_cross(RsXr, J[0]), qs) + tuple(w * j for j in J[0]) +
+                               _times_G(_cross(RsXr, J[1]), qs) + tuple(w * j for j in J[1]))
+        if jacobians[-1] is not None:
+            jacobians[-1][:] = tuple(Jp[0]) + tuple(Jp[1])
         return True

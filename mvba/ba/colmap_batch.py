@@ -139,6 +139,10 @@ class CeresBatchConfig:
     # prior residual |w| (Baarda) exceeds this is flagged (the data contradict the calibration)
     rig_prior_flag: float = 4.0
     rig_prior_drop_flagged: bool = True    # flagged groups lose their prior, Ceres re-solves
+    # far points (at infinity, or beyond far_point_distance) in the Ceres problem: "directions"
+    # (on their sphere, 2 dof) or "homogeneous" (mvba's point model: (x, w) on S^3, 3 dof, a
+    # negative parallax representable; every observation of them through mvba's camera model)
+    points_at_infinity: Literal["directions", "homogeneous"] = "directions"
 
     def validate(self) -> None:
         if self.loss_scale_px <= 0:
@@ -156,6 +160,12 @@ class CeresBatchConfig:
         if self.prior_pixel_sigma not in ("a_posteriori", "a_priori"):
             raise ConfigError("prior_pixel_sigma must be 'a_posteriori' or 'a_priori', found "
                               f"{self.prior_pixel_sigma!r}")
+        if self.points_at_infinity not in ("directions", "homogeneous"):
+            raise ConfigError("points_at_infinity must be 'directions' or 'homogeneous', found "
+                              f"{self.points_at_infinity!r}")
+        if self.points_at_infinity == "homogeneous" and self.covariance_backend != "numpy":
+            raise ConfigError("points_at_infinity: homogeneous needs covariance_backend: numpy "
+                              "(pycolmap's estimator does not see the homogeneous blocks)")
         if not 0 < self.determined_ratio <= 1:
             raise ConfigError(f"determined_ratio must be in (0, 1], found "
                               f"{self.determined_ratio}")
@@ -752,6 +762,8 @@ class _CeresProblem:
         self.prior_blocks: dict = {}           # (camera, group) -> residual block
         self.caches = [CameraCache(rc.camera) for rc in model.rig.cameras]
         self.scale_cam, self.datum = scale_cam, datum
+        self.homogeneous: dict[int, np.ndarray] = {}   # model row -> its (x, w) block (4,)
+        self.homogeneous_left_out = 0          # their observations not added (no block)
         self._drop_stand_in_residuals()
         self._set_far_manifolds()
         self.wide_left_out = self._add_wide_rays()
@@ -791,6 +803,11 @@ class _CeresProblem:
                 P.set_manifold(cam, m)
 
     def _set_far_manifolds(self) -> None:
+        """Far points as directions on their sphere (`_sphere`), or with ``points_at_infinity:
+        homogeneous`` as homogeneous points (`_add_homogeneous_points`)."""
+        if self.cfg.points_at_infinity == "homogeneous":
+            self._add_homogeneous_points()
+            return
         ho, P = self.handover, self.problem
         for p in ho.points[ho.far[ho.points]].tolist():
             xyz = self.rec.points3D[p + 1].xyz
@@ -802,24 +819,93 @@ class _CeresProblem:
         self.keep.append(m)
         self.problem.set_manifold(xyz, m)
 
-    def _add_wide_rays(self) -> int:
-        """A `WideRayCost` per wide observation; returns how many could not be added (their
-        frame, sensor or camera block is not in the problem: no tracked observation there)."""
-        from mvba.ba.ceres_terms import WideRayCost
-
-        ho, model, P = self.handover, self.model, self.problem
-        if ho.obs_wide is None or not np.any(ho.obs_wide):
-            return 0
-        loss = _pyceres_loss(self.pyceres, self.cfg)
-        self.keep.append(loss)
+    def _sensor_blocks(self) -> list:
+        """Per camera: its sensor_from_rig block, (R, t) if constant, None for camera 0."""
+        P, model = self.problem, self.model
         sensors = self.rec.rigs[1].non_ref_sensors
-        sensor_of = [None] * len(model.rig)     # per camera: its block, or (R, t) if constant
+        sensor_of = [None] * len(model.rig)
         for c in range(1, len(model.rig)):
             sp = sensors[_sensor(self.pc, c)]
             sensor_of[c] = sp.params if P.has_parameter_block(sp.params) else (
                 from_colmap_rigid(sp).rotation_matrix, np.asarray(sp.translation, float))
-        skipped = 0
-        for o in np.flatnonzero(ho.obs_wide).tolist():
+        return sensor_of
+
+    def _add_homogeneous_points(self) -> None:
+        """Each far point as a block ``(x, w)`` (4,) on S^3 (`SphereManifold(4)`) in the
+        reconstruction's world (the model's homogeneous vector with `Handover.origin`
+        subtracted: ``(x - w o, w)``), as mvba's solver holds it: pycolmap's residuals on its
+        xyz go (the block is removed), each used observation of it (tracked or wide) gets a
+        `HomogeneousRayCost`; observations whose frame or camera block is not in the problem
+        are counted in `wide_left_out`."""
+        from mvba.ba.ceres_terms import HomogeneousRayCost
+
+        ho, model, P = self.handover, self.model, self.problem
+        rows = ho.points[ho.far[ho.points]]
+        if rows.size == 0:
+            return
+        if self.scale_cam is None:
+            raise ConfigError("points_at_infinity: homogeneous needs the numpy covariance "
+                              "backend, i.e. a rig of two or more cameras; use 'directions'")
+        X = model.points[rows]
+        H = np.concatenate([X[:, :3] - X[:, 3:] * ho.origin, X[:, 3:]], axis=1)
+        H /= np.linalg.norm(H, axis=1, keepdims=True)
+        for p, h in zip(rows.tolist(), H):
+            xyz = self.rec.points3D[p + 1].xyz
+            if P.has_parameter_block(xyz):
+                P.remove_parameter_block(xyz)      # and pycolmap's residuals on it
+            block = np.ascontiguousarray(h)
+            self.homogeneous[p] = block
+            P.add_parameter_block(block, 4)
+            m = self.pyceres.SphereManifold(4)
+            self.keep.append(m)
+            P.set_manifold(block, m)
+        loss = _pyceres_loss(self.pyceres, self.cfg)
+        self.keep.append(loss)
+        sensor_of = self._sensor_blocks()
+        mine = np.zeros(len(model.points), bool)
+        mine[rows] = True
+        for o in np.flatnonzero(ho.obs_used & mine[model.obs_point]).tolist():
+            f, c, p = int(model.obs_frame[o]), int(model.obs_camera[o]), int(model.obs_point[o])
+            pose = self.rec.frames[f + 1].rig_from_world.params
+            cam = self._camera_params(c)
+            if not (P.has_parameter_block(pose) and P.has_parameter_block(cam)):
+                self.homogeneous_left_out += 1
+                continue
+            cost = HomogeneousRayCost(self.caches[c], model.obs_pixel[o] + 0.5, sensor_of[c])
+            self.keep.append(cost)
+            blocks = [self.homogeneous[p], pose] + ([sensor_of[c]] if cost.has_sensor else [])
+            P.add_residual_block(cost, loss, blocks + [cam])
+
+    def read_back(self, model):
+        """`read_back` of the problem's current state into a copy of `model`; homogeneous
+        points from their blocks (``(x + w o, w)`` normalised: the model's world; ``w`` may be
+        negative, a point beyond infinity as in mvba's solver)."""
+        refined = read_back(model, self.handover, self.rec)
+        if self.homogeneous:
+            rows = np.fromiter(self.homogeneous, dtype=np.int64)
+            H = np.array([self.homogeneous[p] for p in rows.tolist()])
+            X = np.concatenate([H[:, :3] + H[:, 3:] * self.handover.origin, H[:, 3:]], axis=1)
+            refined.points[rows] = X / np.linalg.norm(X, axis=1, keepdims=True)
+        return refined
+
+    def _add_wide_rays(self) -> int:
+        """A `WideRayCost` per wide observation (those of homogeneous points have theirs);
+        returns how many could not be added (their frame, sensor or camera block is not in
+        the problem: no tracked observation there)."""
+        from mvba.ba.ceres_terms import WideRayCost
+
+        ho, model, P = self.handover, self.model, self.problem
+        left = self.homogeneous_left_out
+        if ho.obs_wide is None or not np.any(ho.obs_wide):
+            return left
+        loss = _pyceres_loss(self.pyceres, self.cfg)
+        self.keep.append(loss)
+        sensor_of = self._sensor_blocks()
+        wide = ho.obs_wide.copy()
+        if self.homogeneous:
+            wide &= ~np.isin(model.obs_point, np.fromiter(self.homogeneous, dtype=np.int64))
+        skipped = left
+        for o in np.flatnonzero(wide).tolist():
             f, c, p = int(model.obs_frame[o]), int(model.obs_camera[o]), int(model.obs_point[o])
             pose = self.rec.frames[f + 1].rig_from_world.params
             cam = self._camera_params(c)
@@ -1051,7 +1137,7 @@ def _solve_with_prior_tests(prob: "_CeresProblem", prior: RigPrior | None, model
                        "iterations": int(cs.num_successful_steps + cs.num_unsuccessful_steps),
                        "initial_cost": float(cs.initial_cost), "final_cost": float(cs.final_cost),
                        **({"after_dropping": info["dropped"][-1]} if info["dropped"] else {})})
-        refined = read_back(model, handover, prob.rec)
+        refined = prob.read_back(model)
         t = time.perf_counter()
         with blas_threads(1):   # the covariance's linearisation at Ceres' solution
             lin = linearize_batch(refined, handover, cfg, datum, scale_cam, prior=prior,

@@ -380,7 +380,9 @@ def _handover_points(model, frames: np.ndarray, opt: HandoverOptions) -> _Handov
     centre = model.world_from_rig_positions()[frames].mean(axis=0)
     R_far = float(opt.far_point_radius)
     finite_pt = np.all(np.isfinite(X), axis=1) & (np.linalg.norm(X, axis=1) > 0)
-    at_inf = finite_pt & model.at_infinity()
+    # Xh < 0 (beyond infinity: a small negative parallax, mvba's solver and the homogeneous
+    # Ceres points allow it): handed over at infinity, in the direction of x
+    at_inf = finite_pt & (model.at_infinity() | (X[:, 3] < 0))
     with np.errstate(divide="ignore", invalid="ignore"):
         Y = X[:, :3] / X[:, 3:4]
     beyond = finite_pt & ~at_inf & (np.linalg.norm(Y - centre, axis=1) > opt.far_point_distance)
