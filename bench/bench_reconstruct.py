@@ -144,7 +144,7 @@ def _rss_mb() -> float:
 
 def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
                     dense_reference: bool, batch: bool, overrides=None,
-                    progress: Path | None = None) -> dict:
+                    progress: Path | None = None, ray_weighting: str = "isotropic") -> dict:
     """The incremental solver alone on a keyframe-level sequence (no tracker, no resection):
     per keyframe its pose (the estimate of the previous keyframe moved by the true relative
     motion and 1 cm / 1 mrad noise), points of landmarks seen from two keyframes (truth moved
@@ -195,8 +195,12 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
         mapped_now = rows[point[seq.landmark[rows]] >= 0]
         use = np.union1d(use, mapped_now)
         pend = [allp[point[seq.landmark[allp]] < 0]]
-        ba.add_factors(seq.kf[use], seq.cam[use], point[seq.landmark[use]], seq.ray[use],
-                       opt_sigma(seq))
+        if ray_weighting == "exact":
+            ba.add_factors(seq.kf[use], seq.cam[use], point[seq.landmark[use]], seq.ray[use],
+                           sqrt_information=_exact_weights(seq, use))
+        else:
+            ba.add_factors(seq.kf[use], seq.cam[use], point[seq.landmark[use]], seq.ray[use],
+                           opt_sigma(seq))
         c0 = time.process_time()
         st = ba.update()
         cpu.append(time.process_time() - c0)
@@ -261,6 +265,24 @@ def _batch_reference(ba, R, t, Rt, tt) -> dict:
 
 def opt_sigma(seq) -> float:
     return 2e-3
+
+
+def _exact_weights(seq, rows: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) 2x2 ray weights of `rows` (`CameraModel.ray_sqrt_information` of the ray's
+    pixel in its camera: the fisheye's anisotropy), scaled to the isotropic case's ray sigma
+    `opt_sigma` (``ray_weighting: exact`` of the reconstruction, same noise level)."""
+    W = np.zeros((len(rows), 2, 2))
+    cam = seq.cam[rows]
+    for c, rc in enumerate(seq.rig.cameras):
+        m = cam == c
+        if np.any(m):
+            px, _ = rc.camera.project(seq.ray[rows[m]])
+            Wc = rc.camera.ray_sqrt_information(px, 1.0)
+            sig = rc.camera.ray_sigma(px, 1.0)
+            W[m] = Wc * (sig / opt_sigma(seq))[:, None, None]
+    bad = ~np.all(np.isfinite(W), axis=(1, 2)) | ~np.any(W != 0, axis=(1, 2))
+    W[bad] = np.eye(2) / opt_sigma(seq)
+    return W
 
 
 def _centres(R, t):
@@ -388,6 +410,8 @@ def _arguments():
     ap.add_argument("--dense-reference", action="store_true",
                     help="solver-only: time the dense solve of the final system too")
     ap.add_argument("--batch", action="store_true", help="solver-only: batch LM at the end")
+    ap.add_argument("--ray-weighting", default="isotropic", choices=["isotropic", "exact"],
+                    help="solver-only: ray factors with the scalar sigma or the 2x2 weights")
     return ap.parse_args()
 
 
@@ -516,9 +540,11 @@ def main() -> int:
     if a.keyframes:
         c = run_solver_case(a.keyframes, a.pattern, a.seed, a.reidentify, a.dense_reference,
                             a.batch, {k.split(".", 1)[-1]: v for k, v in overrides.items()},
-                            progress=a.out / f"solver_{a.pattern}_{a.keyframes}_progress.json")
+                            progress=a.out / f"solver_{a.pattern}_{a.keyframes}_progress.json",
+                            ray_weighting=a.ray_weighting)
         print_solver_case(c)
-        (a.out / f"solver_{a.pattern}_{a.keyframes}.json").write_text(
+        tag = "" if a.ray_weighting == "isotropic" else f"_{a.ray_weighting}"
+        (a.out / f"solver_{a.pattern}_{a.keyframes}{tag}.json").write_text(
             json.dumps(c, indent=1, default=float))
         return 0
     results = {}

@@ -204,3 +204,23 @@ def test_points_at_infinity_option_is_checked():
     with pytest.raises(ConfigError, match="homogeneous"):
         CeresBatchConfig(points_at_infinity="homogeneous",
                          covariance_backend="pycolmap").validate()
+
+
+def test_points_beyond_infinity_are_handed_over_at_infinity():
+    """A model point with a small negative Xh (read back from homogeneous points) is handed
+    over at infinity in the direction of its x (not at the antipode -x / |Xh|)."""
+    from dataclasses import replace
+
+    from mvba.io.colmap import HandoverOptions, to_colmap
+
+    est, _ = make_sparse_model(seed=4, num_frames=8, num_points=300, frac_at_infinity=0.3)
+    X = est.points.copy()
+    rows = np.flatnonzero(est.at_infinity())[:20]
+    X[rows, 3] = -1e-5
+    X[rows] /= np.linalg.norm(X[rows], axis=1, keepdims=True)
+    ho = to_colmap(replace(est, points=X), HandoverOptions(world_origin="centre"))
+    assert np.all(ho.far[rows])
+    for p in rows.tolist():
+        Y = np.asarray(ho.reconstruction.points3D[p + 1].xyz)
+        d = Y / np.linalg.norm(Y)
+        assert d @ (X[p, :3] / np.linalg.norm(X[p, :3])) > 1 - 1e-9

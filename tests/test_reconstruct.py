@@ -613,3 +613,38 @@ def test_points_ply_coloured_from_the_images(workspace, tmp_path):
     assert rep["points_ply"]["coloured_from_images"] == int(use.sum()) > 100
     np.testing.assert_array_equal(col[use], rgb[rows[use]])
     assert np.mean(col[use, 0] != col[use, 1]) > 0.9            # not grey
+
+
+def test_exact_ray_weighting_in_the_incremental_and_mvba_batch(clean):
+    """``ray_weighting: exact``: every BA factor carries the 2x2 square-root information of its
+    pixel (`CameraModel.ray_sqrt_information`), the incremental agrees with its own batch as
+    tightly as the isotropic one, the trajectory stays in the isotropic one's window, and
+    `mvba_batch` takes the weighting from the model's config."""
+    from mvba.compare import mvba_batch
+    from mvba.reconstruction import ray_sqrt_information
+
+    seq, iso, ev_iso = clean
+    res = run_reconstruction(seq.tracks, seq.rig, ReconstructConfig(ray_weighting="exact"))
+    ba = res.solver
+    tracks = seq.tracks.sorted()
+    rows = res.solver_factor_rows
+    n = ba.factors.n
+    assert len(rows) == n
+    W = ray_sqrt_information(tracks, seq.rig, rows, np.ones(n))
+    np.testing.assert_allclose(ba.factors.W[:n], W, rtol=1e-12, atol=0)
+    # not the isotropic weights: the fisheye's radial and tangential sigmas differ
+    iso_W = np.eye(2) / iso.solver.factors.sigma[:iso.solver.factors.n, None, None]
+    assert not np.allclose(np.linalg.svd(W, compute_uv=False)[:, 0],
+                           np.linalg.svd(W, compute_uv=False)[:, 1], rtol=1e-3)
+    assert np.allclose(iso.solver.factors.W[:iso.solver.factors.n], iso_W)
+    b = res.batch
+    assert b.converged and b.max_position_deviation_m < 0.01
+    assert b.max_rotation_deviation_gon < 0.02
+    ev = evaluate_against_truth(res.model, seq)
+    assert 0.5 * ev_iso["ate_rmse_m"] <= ev["ate_rmse_m"] <= 1.5 * ev_iso["ate_rmse_m"]
+    assert res.model.meta["config"]["ray_weighting"] == "exact"
+    mb_exact, mb_iso = mvba_batch(res.model), mvba_batch(res.model, ray_weighting="isotropic")
+    dev = np.abs(mb_exact["t"] - mb_iso["t"]).max()
+    assert 1e-6 < dev < 0.01          # a different (close) estimator, not the same solve
+    with pytest.raises(ConfigError, match="ray_weighting"):
+        ReconstructConfig(ray_weighting="anisotropic").validate()
