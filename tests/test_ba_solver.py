@@ -499,17 +499,20 @@ def _assert_sparse_equals_dense(ba):
     np.testing.assert_allclose(dp, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
 
 
-@pytest.mark.parametrize("revisit,skip", [(False, 1), (True, 1), (False, 3)])
-def test_sparse_solve_equals_dense_solve(revisit, skip):
+@pytest.mark.parametrize("revisit,skip,spread", [(False, 1, 0), (True, 1, 0), (False, 3, 0),
+                                                (True, 3, 3000)])
+def test_sparse_solve_equals_dense_solve(revisit, skip, spread):
     """After every incremental update of a banded problem with a second fixed pose, the scale
     prior and rejected factors, the profile Cholesky (partial re-factorisation with the factor
     columns before the first changed row reused, chunks of 4 keyframes) gives the dense
     Cholesky solution to 1e-9 relative; also when the re-linearisation check runs only at
-    every third update (`relin_skip`, with a budget)."""
+    every third update (`relin_skip`, with a budget) and when a check's re-linearisation is
+    spread over the following updates (`relin_spread`)."""
     pb = _banded_problem(outlier_frac=0.03, revisit=revisit)
     rng = np.random.default_rng(3)
     ba = RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(
-        profile_chunk=4, relin_skip=skip, relin_budget=0 if skip == 1 else 500))
+        profile_chunk=4, relin_skip=skip, relin_budget=0 if skip == 1 or spread else 500,
+        relin_spread=spread))
     K = len(pb["R"])
     added = np.full(len(pb["X"]), -1)
     checked = 0
@@ -538,6 +541,8 @@ def test_sparse_solve_equals_dense_solve(revisit, skip):
             _assert_sparse_equals_dense(ba)
             checked += 1
     assert checked == K - 3
+    if spread:
+        assert sum(h.deferred_variables for h in ba.history) > 0
     assert np.count_nonzero(~ba.factor_active()) > 0           # rejected factors present
     # the system is sparse: the envelope holds far fewer blocks than the dense triangle
     assert ba._sys.used - ba._sys.garbage < 0.6 * K * (K + 1) / 2
@@ -938,8 +943,9 @@ def test_attitude_prior_jacobian_and_an_oriented_solve():
     assert moved[3.0] < 0.05 * moved[1e9] and moved[3.0] < 0.03, moved
 
 
-@pytest.mark.parametrize("skip,budget", [(4, 0), (4, 400), (1, 400)])
-def test_relin_skip_and_budget_close_to_batch(skip, budget):
+@pytest.mark.parametrize("skip,budget,spread", [(4, 0, 0), (4, 400, 0), (1, 400, 0),
+                                               (4, 0, 1500)])
+def test_relin_skip_and_budget_close_to_batch(skip, budget, spread):
     """iSAM2's relinearizeSkip (the check at every `skip`-th update; the point wildfire before
     it; in between only the variables of the update's new factors and second looks) and a
     per-update budget of re-linearised factors: the check runs exactly when
@@ -950,12 +956,13 @@ def test_relin_skip_and_budget_close_to_batch(skip, budget):
     keep = pb["kf"] < 34                       # the last update (34) is not a check (36)
     pb = dict(pb, R=pb["R"][:34], t=pb["t"][:34],
               **{k: pb[k][keep] for k in ("kf", "cam", "pt", "rays", "bad")})
-    ba, _ = _incremental(pb, SolverOptions(relin_skip=skip, relin_budget=budget), flush=0)
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=skip, relin_budget=budget,
+                                           relin_spread=spread), flush=0)
     h = ba.history
     for i, s in enumerate(h):
-        due = (i + 1) % skip == 0 or (i > 0 and h[i - 1].deferred_variables > 0)
+        due = (i + 1) % skip == 0 or (budget > 0 and i > 0 and h[i - 1].deferred_variables > 0)
         assert s.relin_checked == due, i
-    if budget:
+    if budget or spread:
         assert any(s.deferred_variables for s in h)
     stale = _point_staleness(ba)
     for _ in range(6):
@@ -969,6 +976,56 @@ def test_relin_skip_and_budget_close_to_batch(skip, budget):
     assert b.solve_batch().converged
     dpos, dang = _deviation_from(ba, b)
     assert dpos < 1e-3 and dang < 1e-2, (dpos, dang)
+
+
+@pytest.mark.parametrize("budget", [1, 2000, 6000, 10**9])
+def test_relin_spread_batches_partition_the_check(budget):
+    """`relin_spread`: a check's selection (poses and points to re-linearise) is cut into
+    batches of contiguous keyframes, newest first, each within the work budget unless it is
+    one keyframe; together they are exactly the selection without spreading, and the following
+    updates re-linearise them one batch each (the queue empties) while the solution stays the
+    dense solve's."""
+    pb = _banded_problem(n_poses=30, seed=4)
+    ba, _ = _incremental(pb, SolverOptions(relin_skip=1), flush=0)
+    rng = np.random.default_rng(2)
+    K = ba.num_poses
+    ba.poses.dp[1:K] += rng.normal(0, 3e-3, (K - 1, 6))          # a burst due everywhere
+    ba._back_substitute(np.arange(ba.num_points))
+    ref = ba.copy()
+    rp, rl = ref._relin_variables(0)
+    assert len(rp) > 5 and len(rl) > 50
+    b = ba.copy()
+    p0, l0 = b._spread(*b._relin_variables(0), budget)
+    batches = [(p0, l0)] + list(b._relin_queue)
+    allp = np.concatenate([x for x, _ in batches])
+    alll = np.concatenate([x for _, x in batches])
+    np.testing.assert_array_equal(np.sort(allp), rp)             # a partition of the selection
+    np.testing.assert_array_equal(np.sort(alll), rl)
+    f = b.factors
+    ranges = []
+    for bp, bl in batches:
+        keys = np.r_[bp, [f.kf[b._by_point.of(np.array([i]))].max() for i in bl]]
+        ranges.append((keys.max(), keys.min()))
+    for (hi0, lo0), (hi1, lo1) in zip(ranges[:-1], ranges[1:]):
+        assert lo0 > hi1                                          # contiguous, newest first
+    if budget >= 10**9:
+        assert len(batches) == 1
+    if budget <= 2000:
+        assert len(batches) > 3
+    assert b._deferred == len(allp) + len(alll) - len(p0) - len(l0)
+    n_queue = len(b._relin_queue)
+    for i in range(n_queue):
+        b.update(relinearize=False)
+        assert len(b._relin_queue) == n_queue - 1 - i
+        _assert_sparse_equals_dense(b)
+    # a check with a non-empty queue tests the queued points again
+    c = ba.copy()
+    c._spread(*c._relin_variables(0), 1)
+    queued = np.concatenate([x for _, x in c._relin_queue])
+    assert len(queued)
+    _, again = c._relin_variables(0)            # nothing else changed: exactly the queued ones
+    np.testing.assert_array_equal(again, np.sort(queued))
+    assert not c._relin_queue
 
 
 def _point_staleness(ba) -> float:

@@ -126,6 +126,11 @@ class SolverOptions:
     # the threshold first, the rest at the next update (a burst is spread over updates); not
     # in forced updates (`update(relinearize=True)`, `robust_recheck`: the finishing flush)
     relin_budget: int = 0
+    # a check's re-linearisation spread over the following updates, newest keyframes first, in
+    # batches of contiguous keyframes of at most this much work each (factor units: the
+    # re-linearised factors + the factors of the points they affect + 60 per re-factorised
+    # row; ~3.5 us each here); 0: all at the check. Not in forced updates (the flush)
+    relin_spread: int = 100000
 
 
 @dataclass
@@ -147,7 +152,7 @@ class UpdateStats:
     backsubstituted_poses: int = 0        # rows of the reduced system back-substituted
     pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
     relin_checked: bool = False           # the re-linearisation check ran (`relin_skip`)
-    deferred_variables: int = 0           # over the threshold, left for later (`relin_budget`)
+    deferred_variables: int = 0           # over the threshold, left for later (budget, spread)
     times: dict = field(default_factory=dict)  # seconds per phase
 
     @property
@@ -351,7 +356,9 @@ class RayBundleAdjuster:
             "g": ((3,), float, 0.0), "Linv": ((3, 3), float, 0.0), "z": ((3,), float, 0.0),
             "nf": ((), np.int64, 0), "active": ((), bool, False), "in_schur": ((), bool, False),
             # on the plane at infinity (theta's Xh = 0) and held there: 2 dof (`_decide_held`)
-            "held": ((), bool, False)})
+            "held": ((), bool, False),
+            # first and last keyframe of the point's factors (`_spread`)
+            "k0": ((), np.int64, np.iinfo(np.int64).max), "k1": ((), np.int64, -1)})
         self.factors = _Grow({
             "kf": ((), np.int64, 0), "cam": ((), np.int64, 0), "pt": ((), np.int64, 0),
             "ray": ((3,), float, 0.0), "sigma": ((), float, 1.0), "W": ((2, 2), float, 0.0),
@@ -374,6 +381,8 @@ class RayBundleAdjuster:
         self._looks1 = np.zeros(0, np.int64)
         self._dl_changed: list[np.ndarray] = []
         self._relin_backlog = False       # the last check left variables over the budget
+        # the batches (poses, points) of the last check still to re-linearise (`relin_spread`)
+        self._relin_queue: list[tuple[np.ndarray, np.ndarray]] = []
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self._position_priors: _PositionPriors | None = None
@@ -574,6 +583,8 @@ class RayBundleAdjuster:
         ids = np.arange(s.start, s.stop)
         self._by_point.add(f.pt[s], ids)
         self._by_pose.add(f.kf[s], ids)
+        np.minimum.at(self.points.k0, f.pt[s], kf)
+        np.maximum.at(self.points.k1, f.pt[s], kf)
         self._unlinearized.append(ids)
         return ids
 
@@ -1088,7 +1099,8 @@ class RayBundleAdjuster:
             for it in range(max(1, self.opt.max_iterations_per_update)):
                 self._step(st, first=(it == 0), robust_recheck=robust_recheck and it == 0,
                            relinearize=relinearize or it > 0, wildfire=wildfire or it > 0,
-                           budget=0 if forced else self.opt.relin_budget)
+                           budget=0 if forced else self.opt.relin_budget,
+                           spread=0 if forced else self.opt.relin_spread)
                 st.iterations += 1
                 if it + 1 < self.opt.max_iterations_per_update and not self._needs_relin().any():
                     break
@@ -1109,6 +1121,9 @@ class RayBundleAdjuster:
         p, q = self.poses, self.points
         K = p.n
         thr = self.opt.relin_threshold
+        # batches of the last check not processed yet: tested again (poses always are)
+        self._dl_changed += [b[1] for b in self._relin_queue]
+        self._relin_queue = []
         ap = _quadratic_norm(p.dp[:K], p.H[:K], p.nf[:K])
         rp_ids = np.flatnonzero((~p.fixed[:K]) & (ap > thr))
         cand = np.unique(np.concatenate(self._dl_changed)) if self._dl_changed else \
@@ -1176,6 +1191,60 @@ class RayBundleAdjuster:
             self._dl_changed.append(rl[~kl])
         return rp_ids[kp], rl[kl]
 
+    def _spread(self, rp_ids: np.ndarray, rl: np.ndarray, budget: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """A check's selection (poses `rp_ids`, points `rl`, sorted) cut into batches of
+        contiguous keyframes (a pose: its index; a point: its newest keyframe), newest first,
+        each of at most `budget` work (`_batch_cuts`; at least one keyframe; the first, done
+        in the check's own update after the selection, half of it). Returns the first batch;
+        the others are queued, one per following update (`_relin_queue`)."""
+        f, q = self.factors, self.points
+        fp = self._by_pose.of(rp_ids)
+        key_l = q.k1[rl]
+        # (keyframe key, affected point) pairs: a pose's points, a point itself
+        kk = np.r_[f.kf[fp], key_l]
+        aff, la = np.unique(np.r_[f.pt[fp], rl], return_inverse=True)
+        own = np.r_[np.ones(len(fp), np.int64), q.nf[rl]]
+        cuts = self._batch_cuts(kk, la, own, q.nf[aff], q.k0[aff], budget)
+        batches = [(rp_ids[(rp_ids <= hi) & (rp_ids >= lo)], rl[(key_l <= hi) & (key_l >= lo)])
+                   for hi, lo in cuts]
+        self._relin_queue = batches[1:]
+        self._deferred = sum(len(a) + len(b) for a, b in batches[1:])
+        return batches[0] if batches else (rp_ids, rl)
+
+    def _batch_cuts(self, kk: np.ndarray, la: np.ndarray, own: np.ndarray,
+                    nf_aff: np.ndarray, first: np.ndarray, budget: int) -> list[tuple[int, int]]:
+        """Keyframe ranges (newest, oldest) of the batches of `_spread`, greedily from the
+        newest key down. Pairs (key `kk`, affected point `la`) with their own linearisation
+        work `own`; a batch's work: `own` summed, plus the factors `nf_aff` of its affected
+        points (each once), plus 60 per row re-factorised (from the oldest `first` keyframe
+        of its affected points); the first batch gets half the budget."""
+        K = self.poses.n
+        if len(kk) == 0:
+            return []
+        o = np.argsort(-kk, kind="stable")
+        kk, la, own = kk[o], la[o], own[o]
+        starts = np.flatnonzero(np.r_[True, kk[1:] != kk[:-1], True])
+        mark = np.full(len(nf_aff), -1, np.int64)
+        cuts, b, work, j0, hi = [], 0, 0, K, None
+        for s, e in zip(starts[:-1], starts[1:]):
+            pts = la[s:e]
+            new = np.unique(pts[mark[pts] != b])
+            add = int(own[s:e].sum()) + int(nf_aff[new].sum())
+            j = min(j0, int(first[new].min())) if len(new) else j0
+            if hi is not None and work + add + 60 * (K - j) > (budget if b else budget // 2):
+                cuts.append((hi, int(kk[s - 1])))
+                b, work, j0, hi = b + 1, 0, K, None
+                new = np.unique(pts)
+                add = int(own[s:e].sum()) + int(nf_aff[new].sum())
+                j = int(first[new].min()) if len(new) else K
+            mark[new] = b
+            work, j0 = work + add, j
+            hi = int(kk[s]) if hi is None else hi
+        if hi is not None:
+            cuts.append((hi, int(kk[-1])))
+        return cuts
+
     def _relative_poses(self, ids: np.ndarray, thr: float) -> np.ndarray:
         """The poses `ids` (delta over the threshold) that fail the relative test.
         A pose that passed it keeps passing until its delta moves by more than
@@ -1198,8 +1267,10 @@ class RayBundleAdjuster:
         fid = fid[f.in_pose[fid]]
         if len(ids) == 0:
             return np.zeros(0)
-        d = (f.Ap[fid] @ p.dp[f.kf[fid]][:, :, None] + f.Al[fid] @ q.dl[f.pt[fid]][:, :, None])
-        e2 = f.w[fid] * np.einsum("nij,nij->n", d, d)
+        # (einsum: ~2x faster than the batched matmul of 2x6 blocks)
+        d = np.einsum("nij,nj->ni", f.Ap[fid], p.dp[f.kf[fid]])
+        d += np.einsum("nij,nj->ni", f.Al[fid], q.dl[f.pt[fid]])
+        e2 = f.w[fid] * np.einsum("ni,ni->n", d, d)
         loc = np.searchsorted(ids, key[fid])
         s = np.bincount(loc, weights=e2, minlength=len(ids))
         n = np.bincount(loc, minlength=len(ids))
@@ -1223,7 +1294,8 @@ class RayBundleAdjuster:
         return f.pt[self._by_pose.of(np.flatnonzero(marked))]
 
     def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
-              relinearize: bool = True, wildfire: bool = True, budget: int = 0) -> None:
+              relinearize: bool = True, wildfire: bool = True, budget: int = 0,
+              spread: int = 0) -> None:
         f, p, q = self.factors, self.poses, self.points
         K, F = p.n, f.n
         tm = st.times
@@ -1236,7 +1308,15 @@ class RayBundleAdjuster:
         # 1. variables to re-linearise (from the current delta); points: only those whose
         # delta or H_ll changed since the last check (the others were below the threshold)
         self._deferred = 0
-        rp_ids, rl = self._relin_variables(budget) if relinearize else self._relin_touched()
+        if relinearize:
+            rp_ids, rl = self._relin_variables(budget)
+            if spread > 0:
+                rp_ids, rl = self._spread(rp_ids, rl, spread)
+        else:
+            rp_ids, rl = self._relin_touched()
+            if self._relin_queue:
+                qp, ql = self._relin_queue.pop(0)
+                rp_ids, rl = np.union1d(rp_ids, qp), np.union1d(rl, ql)
         st.relin_checked |= relinearize
         st.deferred_variables += self._deferred
         if len(rp_ids):
@@ -1298,8 +1378,9 @@ class RayBundleAdjuster:
 
     # ------------------------------------------------------------------ batch mode
     def _fold_delta(self) -> None:
-        """theta <- theta (+) delta for every variable (delta <- 0)."""
+        """theta <- theta (+) delta for every variable (delta <- 0; nothing left queued)."""
         p, q = self.poses, self.points
+        self._relin_queue = []
         R, t = self.pose_estimates()
         p.R[:p.n], p.t[:p.n] = R, t
         p.dp[:p.n] = 0.0
