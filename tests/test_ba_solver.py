@@ -981,8 +981,8 @@ def test_relin_skip_and_budget_close_to_batch(skip, budget, spread):
 @pytest.mark.parametrize("budget", [1, 2000, 6000, 10**9])
 def test_relin_spread_batches_partition_the_check(budget):
     """`relin_spread`: a check's selection (poses and points to re-linearise) is cut into
-    batches of contiguous keyframes, newest first, each within the work budget unless it is
-    one keyframe; together they are exactly the selection without spreading, and the following
+    batches of contiguous keyframes, newest first, more of them for a smaller work budget;
+    together they are exactly the selection without spreading, and the following
     updates re-linearise them one batch each (the queue empties) while the solution stays the
     dense solve's."""
     pb = _banded_problem(n_poses=30, seed=4)
@@ -1006,7 +1006,7 @@ def test_relin_spread_batches_partition_the_check(budget):
     for bp, bl in batches:
         keys = np.r_[bp, [f.kf[b._by_point.of(np.array([i]))].max() for i in bl]]
         ranges.append((keys.max(), keys.min()))
-    for (hi0, lo0), (hi1, lo1) in zip(ranges[:-1], ranges[1:]):
+    for (_, lo0), (hi1, _) in zip(ranges[:-1], ranges[1:]):
         assert lo0 > hi1                                          # contiguous, newest first
     if budget >= 10**9:
         assert len(batches) == 1
