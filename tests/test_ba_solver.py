@@ -983,8 +983,8 @@ def test_relin_spread_batches_partition_the_check(budget):
     """`relin_spread`: a check's selection (poses and points to re-linearise) is cut into
     batches of contiguous keyframes, newest first, more of them for a smaller work budget;
     together they are exactly the selection without spreading, and the following
-    updates re-linearise them one batch each (the queue empties) while the solution stays the
-    dense solve's."""
+    updates re-linearise them one batch each (the queue empties; at most
+    `relin_spread_updates` of them) while the solution stays the dense solve's."""
     pb = _banded_problem(n_poses=30, seed=4)
     ba, _ = _incremental(pb, SolverOptions(relin_skip=1), flush=0)
     rng = np.random.default_rng(2)
@@ -1014,10 +1014,16 @@ def test_relin_spread_batches_partition_the_check(budget):
         assert len(batches) > 3
     assert b._deferred == len(allp) + len(alll) - len(p0) - len(l0)
     n_queue = len(b._relin_queue)
+    capped = b.copy()
+    b.opt.relin_spread_updates = n_queue
     for i in range(n_queue):
         b.update(relinearize=False)
         assert len(b._relin_queue) == n_queue - 1 - i
         _assert_sparse_equals_dense(b)
+    capped.opt.relin_spread_updates = 1            # at most one batch until the next check
+    for _ in range(2):
+        capped.update(relinearize=False)
+    assert len(capped._relin_queue) == max(0, n_queue - 1)
     # a check with a non-empty queue tests the queued points again
     c = ba.copy()
     c._spread(*c._relin_variables(0), 1)

@@ -131,6 +131,9 @@ class SolverOptions:
     # re-linearised factors + the factors of the points they affect + 60 per re-factorised
     # row; ~3.5 us each here); 0: all at the check. Not in forced updates (the flush)
     relin_spread: int = 100000
+    # ... over at most this many following updates; batches left over wait for the next
+    # check, which tests them again (so the spread never fills the whole `relin_skip` cycle)
+    relin_spread_updates: int = 3
 
 
 @dataclass
@@ -383,6 +386,7 @@ class RayBundleAdjuster:
         self._relin_backlog = False       # the last check left variables over the budget
         # the batches (poses, points) of the last check still to re-linearise (`relin_spread`)
         self._relin_queue: list[tuple[np.ndarray, np.ndarray]] = []
+        self._spread_taken = 0            # queued batches taken since the last check
         self._changed: list[np.ndarray] | None = []
         self._scale_prior: tuple[int, float, float] | None = None
         self._position_priors: _PositionPriors | None = None
@@ -1209,6 +1213,7 @@ class RayBundleAdjuster:
         batches = [(rp_ids[(rp_ids <= hi) & (rp_ids >= lo)], rl[(key_l <= hi) & (key_l >= lo)])
                    for hi, lo in cuts]
         self._relin_queue = batches[1:]
+        self._spread_taken = 0
         self._deferred = sum(len(a) + len(b) for a, b in batches[1:])
         return batches[0] if batches else (rp_ids, rl)
 
@@ -1314,7 +1319,8 @@ class RayBundleAdjuster:
                 rp_ids, rl = self._spread(rp_ids, rl, spread)
         else:
             rp_ids, rl = self._relin_touched()
-            if self._relin_queue:
+            if self._relin_queue and self._spread_taken < self.opt.relin_spread_updates:
+                self._spread_taken += 1
                 qp, ql = self._relin_queue.pop(0)
                 rp_ids, rl = np.union1d(rp_ids, qp), np.union1d(rl, ql)
         st.relin_checked |= relinearize
