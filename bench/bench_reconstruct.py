@@ -305,6 +305,7 @@ def _cpu_and_phases(cpu: np.ndarray, history: list) -> dict:
                 cpu_max_s=float(cpu.max()),
                 cpu_thirds_median_s=[float(np.median(p)) for p in parts],
                 cpu_thirds_max_s=[float(p.max()) for p in parts],
+                cpu_growth=float(np.median(parts[2]) / np.median(parts[1])),
                 phases_last_third_median_s={k: float(np.median([h.times.get(k, 0.0)
                                                                 for h in last])) for k in names})
 
@@ -351,6 +352,8 @@ def print_solver_case(c: dict) -> None:
              c["update_max_s"] <= max_t),
             ("wall-time growth (median last / middle third)", f"{c['update_growth']:.2f}x",
              "<= 1.25", c["update_growth"] <= 1.25),
+            ("CPU-time growth (median last / middle third)", f"{c['cpu_growth']:.2f}x",
+             "<= 1.25", c["cpu_growth"] <= 1.25),
             ("peak RSS", f"{c['peak_rss_mb']:.0f} MB", "<= 4096 MB", c["peak_rss_mb"] <= 4096),
             ("keyframe ATE (SE3) / path", f"{c['ate']['percent']:.4f} % "
              f"({100 * c['ate']['rmse_m']:.2f} cm)", "<= 0.05 %", c["ate"]["percent"] <= 0.05)]
