@@ -1044,3 +1044,69 @@ def _point_staleness(ba) -> float:
     a = q.active[:q.n]
     return float(np.sqrt(np.einsum("ni,nij,nj->n", d, q.H[:q.n], d)[a]
                          / np.maximum(q.nf[:q.n][a], 1)).max())
+
+
+# ------------------------------------------------------------------ weak and empty poses
+def test_indefinite_chunk_is_solved_with_the_smallest_sufficient_shift():
+    """A chunk of the reduced system that is indefinite beyond the tiny Levenberg damping (as
+    measured at 3,432 keyframes: smallest eigenvalue -0.21 at a mean diagonal of 1.2e6, where
+    1e-9 x the mean diagonal did not help and the solve raised) is factorised with a shift past
+    its smallest eigenvalue: the solve returns finite values and counts the shifted chunk; a
+    positive definite system is solved exactly with no shift."""
+    from mvba.ba.profile import ProfileCholesky
+
+    rng = np.random.default_rng(4)
+    n = 5
+    M = rng.normal(size=(6 * n, 6 * n))
+    A = M @ M.T * 1e6 / (6 * n)
+    w, V = np.linalg.eigh(A)
+    rhs = rng.normal(size=(n, 6))
+    for lam_min, shifted in ((1e3, 0), (-0.21, 1)):
+        w2 = w.copy()
+        w2[0] = lam_min
+        A2 = (V * w2) @ V.T
+        pc = ProfileCholesky(chunk=8)
+        pc.grow(n)
+        blocks = A2.reshape(n, 6, n, 6).transpose(0, 2, 1, 3)
+        ii, jj = np.tril_indices(n)
+        off = ii != jj
+        pc.add_blocks(ii[off], jj[off], -blocks[ii[off], jj[off]])   # W = -A off the diagonal
+        D = blocks[np.arange(n), np.arange(n)]
+        x = pc.solve(D, rhs, np.zeros(n, bool))
+        assert pc.last_shifted_chunks == shifted
+        assert np.all(np.isfinite(x))
+        if not shifted:
+            np.testing.assert_allclose(x.reshape(-1), np.linalg.solve(A2, rhs.reshape(-1)),
+                                       rtol=1e-9, atol=1e-12)
+        else:   # the shift is bounded: 1.5 |lambda_min| + 1e-9 mean diagonal
+            L = pc._dense_L(0, n, 0)
+            d = np.diag(L @ L.T - A2)
+            assert np.allclose(d, d[0]) and 0 < d[0] <= 1.5 * 0.21 + 1e-9 * np.diag(A2).mean()
+
+
+def test_pose_without_information_gets_no_step():
+    """A keyframe whose rays are all garbage loses them all to the robust rejection; from then
+    on it has no information and is held (step 0), whatever round-off its sums keep (measured
+    at 3,432 keyframes: |H| 9e-9 with no ray left, which gave steps of 1e5-1e6 m), and the
+    other poses keep the accuracy of the clean problem."""
+    pb = _problem(seed=5)
+    rng = np.random.default_rng(3)
+    g = pb["kf"] == 5
+    r = rng.normal(size=(int(g.sum()), 3))
+    pb["rays"][g] = r / np.linalg.norm(r, axis=1)[:, None]
+    ba, _ = _incremental(pb)
+    f, p = ba.factors, ba.poses
+    assert not ba.factor_active()[f.kf[:f.n] == 5].any() and p.nf[5] == 0
+    p.H[5] += 1e-9 * np.eye(6)          # the round-off a long run leaves in emptied sums
+    p.g[5] += 1e-6
+    R0, t0 = ba.pose_estimates()
+    st = ba.update(relinearize=True)
+    R1, t1 = ba.pose_estimates()
+    assert st.held_poses == 1
+    np.testing.assert_array_equal(R1[5], R0[5])
+    np.testing.assert_array_equal(t1[5], t0[5])
+    e = np.linalg.norm(_centres(R1, t1) - _centres(pb["R"], pb["t"]), axis=1)
+    clean, _ = _incremental(_problem(seed=5))
+    ec = np.linalg.norm(_centres(*clean.pose_estimates()) - _centres(pb["R"], pb["t"]), axis=1)
+    others = np.arange(len(e)) != 5
+    assert e[others].max() <= 1.2 * ec[others].max() + 1e-3

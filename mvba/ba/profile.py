@@ -51,6 +51,21 @@ class StaleFactorPCG:
     #                                  re-linearisation burst 0.8x; docs/incremental_ba.md)
 
 
+def _shifted_cholesky(C: np.ndarray, rel: float = 1e-9) -> np.ndarray:
+    """Cholesky factor of C + d I for a chunk C (m, m) of the reduced system that is not
+    numerically positive definite: a pose with fewer active rays than its degrees of freedom,
+    or a direction whose information is below the round-off of the elimination. First the
+    damping d = rel * mean |diag C| (Levenberg, acting on the weak directions only); if that
+    is not enough, the shift past the smallest eigenvalue, d = 1.5 max(-lambda_min, 0) + that."""
+    scale = float(np.abs(np.diag(C)).mean()) * rel + 1e-12
+    eye = np.eye(len(C))
+    try:
+        return np.linalg.cholesky(C + scale * eye)
+    except np.linalg.LinAlgError:
+        lam = float(np.linalg.eigvalsh(C)[0])
+        return np.linalg.cholesky(C + (1.5 * max(-lam, 0.0) + scale) * eye)
+
+
 class ProfileCholesky:
     """Symmetric block matrix ``A = diag(D) - W`` (W in a lower block profile, D per-row 6x6
     blocks given at solve time) with its cached, partially re-factorised Cholesky factor.
@@ -76,6 +91,8 @@ class ProfileCholesky:
         self.last_refactor_rows = 0        # rows re-factorised by the last `solve`
         self.last_backsub_rows = 0         # rows back-substituted by the last `solve`
         self.last_pcg_iterations = 0       # PCG iterations of the last `solve` (0: direct)
+        self.last_shifted_chunks = 0       # chunks of the last `solve` made positive definite
+        #                                    by a diagonal shift (`_shifted_cholesky`)
         self.factored = 0                  # rows that have a factor row (stale or not)
         self.refresh = False               # the stale factor needed many CG iterations: refresh
         # dense factor rows per aligned chunk a: (F, end, L[a:end, F:end]) as `_gather` gives
@@ -294,15 +311,14 @@ class ProfileCholesky:
             try:
                 Lc = np.linalg.cholesky(C)
             except np.linalg.LinAlgError:
+                self.last_shifted_chunks += 1
                 if shift:
                     # a preconditioner only (stale leading rows): shift to positive definite
                     lam = float(np.linalg.eigvalsh(C)[0])
                     d = max(-lam, 0.0) * 1.5 + np.abs(np.diag(C)).mean() * 1e-6 + 1e-12
                     Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
                 else:
-                    # not positive definite (a weakly constrained pose): tiny Levenberg damping
-                    d = np.abs(np.diag(C)).mean() * 1e-9 + 1e-12
-                    Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
+                    Lc = _shifted_cholesky(C)
             self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
                                                check_finite=False).reshape(-1, B)
             dense = np.hstack([X, Lc]) if w else Lc
@@ -385,6 +401,7 @@ class ProfileCholesky:
         jr = np.flatnonzero((rhs != self.rhs).any(axis=1) & ~both)
         jr = int(jr[0]) if len(jr) else n
         self.last_pcg_iterations = 0
+        self.last_shifted_chunks = 0
         keep = j0 if np.array_equal(fixed, self.fixed) else None
         if pcg is not None and j0 < n and not self.refresh and np.array_equal(fixed, self.fixed):
             s = self._stale_split(j0, pcg)

@@ -155,6 +155,10 @@ class UpdateStats:
     refactored_rows: int = 0              # rows of the reduced system re-factorised
     backsubstituted_poses: int = 0        # rows of the reduced system back-substituted
     pcg_iterations: int = 0               # CG iterations with a stale factor (0: direct solve)
+    shifted_chunks: int = 0               # chunks of the reduced system not numerically
+    #                                       positive definite, solved with a diagonal shift
+    held_poses: int = 0                   # free poses without information (no active ray, no
+    #                                       prior): held at their estimate (step 0)
     relin_checked: bool = False           # the re-linearisation check ran (`relin_skip`)
     deferred_variables: int = 0           # over the threshold, left for later (budget, spread)
     times: dict = field(default_factory=dict)  # seconds per phase
@@ -385,6 +389,7 @@ class RayBundleAdjuster:
         self._looks1 = np.zeros(0, np.int64)
         self._dl_changed: list[np.ndarray] = []
         self._relin_backlog = False       # the last check left variables over the budget
+        self._held_poses = 0              # free poses without information at the last solve
         # the batches (poses, points) of the last check still to re-linearise (`relin_spread`)
         self._relin_queue: list[tuple[np.ndarray, np.ndarray]] = []
         self._spread_taken = 0            # queued batches taken since the last check
@@ -969,11 +974,16 @@ class RayBundleAdjuster:
 
     # ------------------------------------------------------------------ solve
     def _system_terms(self, damping: float = 0.0):
-        """(D (K, 6, 6), rhs (K, 6)): the per-pose diagonal terms H_pp (Marquardt damping
-        `damping`) with the scale prior, and the right-hand side -g_p + sum B z; the reduced
-        camera system is S = diag(D) - W over the free poses."""
+        """(D (K, 6, 6), rhs (K, 6), held (K,)): the per-pose diagonal terms H_pp (Marquardt
+        damping `damping`) with the scale prior, the right-hand side -g_p + sum B z, and the
+        poses held out of the solve (step 0): the fixed ones and those without information (no
+        active ray and no prior: their sums hold only round-off, and a step from it would throw
+        the pose anywhere; a pose with a few rays stays in, damped where it is not positive
+        definite, since holding it would make its rays pull their points). The reduced camera
+        system is S = diag(D) - W over the others."""
         p = self.poses
         K = p.n
+        informed = p.nf[:K] > 0
         D = p.H[:K].copy()
         if damping > 0:
             D += damping * np.einsum("nii->ni", D)[:, :, None] * np.eye(6)
@@ -984,19 +994,19 @@ class RayBundleAdjuster:
             # linear model at theta: r + J dp_k
             D[k] += np.outer(J, J)
             rhs[k] -= J * r
+            informed[k] = True
         for k, r, J, w, _ in self._pose_prior_terms(p.R[:K], p.t[:K]):   # IRLS at theta
             np.add.at(D, k, w[:, None, None] * np.einsum("mai,maj->mij", J, J))
             np.add.at(rhs, k, -w[:, None] * np.einsum("mai,ma->mi", J, r))
-        return D, rhs
+            informed[k] = True
+        return D, rhs, p.fixed[:K] | ~informed
 
     def _reduced_system(self, damping: float = 0.0):
         """(S, rhs, free): the dense reduced camera system over the free poses (reference for
         tests and benchmarks; the solver itself uses the block profile)."""
-        p = self.poses
-        K = p.n
-        free = np.flatnonzero(~p.fixed[:K])
+        D, rhs, held = self._system_terms(damping)
+        free = np.flatnonzero(~held)
         rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-        D, rhs = self._system_terms(damping)
         S = self._sys.dense(D)[np.ix_(rows, rows)]
         return S, rhs[free].reshape(-1), free
 
@@ -1025,7 +1035,8 @@ class RayBundleAdjuster:
             return np.zeros((K, 6))
         if self.opt.reduced_system == "dense":
             return self._solve_poses_dense(damping)
-        D, rhs = self._system_terms(damping)
+        D, rhs, held = self._system_terms(damping)
+        self._held_poses = int(np.count_nonzero(held & ~p.fixed[:K]))
         thr = 0.0 if exact else self.opt.pose_wildfire_threshold
         pcg = None if exact or self.opt.pcg_tolerance <= 0 else \
             StaleFactorPCG(tolerance=self.opt.pcg_tolerance)
@@ -1033,7 +1044,7 @@ class RayBundleAdjuster:
         def change(rows, dx):
             return _quadratic_norm(dx, p.H[rows], p.nf[rows])
 
-        return self._sys.solve(D, rhs, p.fixed[:K], change, thr, pcg)
+        return self._sys.solve(D, rhs, held, change, thr, pcg)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -1368,6 +1379,8 @@ class RayBundleAdjuster:
         st.refactored_rows += self._sys.last_refactor_rows
         st.backsubstituted_poses += self._sys.last_backsub_rows
         st.pcg_iterations += self._sys.last_pcg_iterations
+        st.shifted_chunks += self._sys.last_shifted_chunks
+        st.held_poses = self._held_poses
         t5 = time.perf_counter()
         # 5. back-substitution: affected points + points of poses whose update changed
         p.dp[:K] = dp_new
@@ -1575,7 +1588,7 @@ class RayBundleAdjuster:
             free = np.flatnonzero(~p.fixed[:K])
             pose_cov = np.zeros((K, 6, 6))
             if len(free):
-                D, rhs = self._system_terms()
+                D, rhs, _ = self._system_terms()
                 self._sys.solve(D, rhs, p.fixed[:K])      # factor at the current state
                 self._sys.inverse_envelope()
                 pose_cov[free] = self._sys.inverse_blocks(free, free)
