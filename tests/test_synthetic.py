@@ -510,3 +510,21 @@ def test_cli_tiny_run_prints_result(tmp_path):
     assert res.returncode == 0, res.stderr
     assert str(tmp_path / "out") in res.stdout
     assert sorted(p.name for p in (tmp_path / "out" / "cam0").iterdir()) == ["000000.png"]
+
+
+def test_fraction_of_rays_at_infinity_does_not_grow_with_the_flight():
+    """The geometric generators keep `infinity_fraction` of what a view can reach at infinity
+    however long the flight: counted over all finite landmarks of the path (every view sees
+    every direction, but only finite landmarks within max_range), 31.5 % of the rays of a
+    200-keyframe sequence and 81 % of a 2,000-keyframe one were at infinity."""
+    from mvba.synthetic.observations import (KeyframeSequenceConfig,
+                                             simulate_keyframe_observations)
+
+    frac = []
+    for keyframes in (200, 800):
+        s = simulate_keyframe_observations(KeyframeSequenceConfig(
+            keyframes=keyframes, pattern="line", seed=1, reidentify=False))
+        frac.append(float(np.mean(s.landmarks[s.landmark, 3] == 0)))
+    f0 = KeyframeSequenceConfig().scene.infinity_fraction   # of the landmarks within reach
+    assert abs(frac[1] - frac[0]) < 0.03, frac
+    assert 0.5 * f0 < frac[1] < 2.0 * f0, frac

@@ -59,7 +59,8 @@ class ObservationConfig:
     facade_segment: float = 12.0           # length of one facade segment (one offset each)
     ground_density: float = 0.06           # ground landmarks per square metre
     ground_width: float = 25.0             # ground landmarks up to this distance from the path
-    infinity_fraction: float = 0.10        # fraction of landmarks at infinity
+    infinity_fraction: float = 0.10        # fraction at infinity of the landmarks one view
+    #                                        can reach (finite ones within max_range)
     infinity_min_elevation_deg: float = 2.0  # directions at infinity above this elevation
     max_range: float = 35.0                # finite landmarks farther than this are not tracked
     features_per_camera: int = 150         # tracks kept per camera (detections refill to this)
@@ -171,8 +172,13 @@ def _landmarks(cfg: ObservationConfig, traj: Trajectory, rng: np.random.Generato
     kinds.append(np.ones(n, np.int64))
     finite = np.vstack(pts)
     kind = np.concatenate(kinds)
-    # at infinity: uniform over the sphere cap above the minimum elevation
-    n_inf = int(round(cfg.infinity_fraction / (1 - cfg.infinity_fraction) * len(finite)))
+    # at infinity: uniform over the sphere cap above the minimum elevation. Every view sees
+    # them all, but only the finite landmarks within max_range: their number is set by the
+    # finite landmarks one view can reach (a path window of 2 max_range), so that the fraction
+    # of rays at infinity stays `infinity_fraction` however long the flight (counted over all
+    # finite landmarks it grew from 32 % at 200 m to 81 % at 2 km of a keyframe sequence)
+    reach = len(finite) * min(1.0, 2.0 * cfg.max_range / max(total, 1e-9))
+    n_inf = int(round(cfg.infinity_fraction / (1 - cfg.infinity_fraction) * reach))
     zmin = math.sin(math.radians(cfg.infinity_min_elevation_deg))
     z = rng.uniform(zmin, 1.0, n_inf)
     a = rng.uniform(0, 2 * math.pi, n_inf)
