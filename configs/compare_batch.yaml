@@ -26,7 +26,7 @@ ceres:
   reject_sigma: 0.0               # > 0: observations this many robust sigmas off are rejected (counted), Ceres re-solves
   reject_floor: 0.2               # ... never below this fraction of the a-priori pixel sigma
   min_track_length: 2             # points with fewer usable observations are left out
-  rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as residual blocks in Ceres, none without) | none
+  rig_prior: rig_yaml             # rig_yaml (rig.yaml's sigma blocks as residual blocks in Ceres; a rig.yaml without any: precision unknown, calibration held) | none (no prior: free self-calibration from the data alone)
   prior_pixel_sigma: a_priori     # pixel sigma weighing prior vs reprojections: a_priori (rig.yaml) | a_posteriori (robust sigma of the residuals)
   determined_ratio: 0.7071        # determined: a-posteriori sigma <= this x the prior's sigma
   hold_undetermined: true         # parameters with a prior the data do not determine are held (else: estimated with the prior)

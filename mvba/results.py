@@ -212,11 +212,17 @@ class CeresBatchSummary:
         sc = self.self_calibration or {}
         params = sc.get("parameters") or []
         with_prior = [e for e in params if e.get("sigma_prior") is not None]
+        if sc.get("calibration_held"):
+            return [f"self-calibration: none, the calibration held at rig.yaml's values "
+                    f"({len(sc.get('held') or [])} parameters): {sc['calibration_held']} (its "
+                    "sigmas and correlations at the start: comparison.json)"]
         if sc.get("status") != "ok":
             return []
         if not (with_prior or sc.get("held")):
-            return ["self-calibration: no calibration prior (rig.yaml has no sigma blocks): "
-                    "every refined parameter estimated from the data alone"]
+            why = (self.rig_prior or {}).get("status", "none")
+            why = why[6:-1] if why.startswith("none (") else why
+            return [f"self-calibration: no calibration prior ({why}): every refined parameter "
+                    "estimated from the data alone"]
         lines = [f"self-calibration (determined: sigma_post <= {sc['determined_ratio']:.2f}"
                  " x sigma_prior; ratio in brackets):"]
         groups: dict = {}

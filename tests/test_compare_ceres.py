@@ -19,12 +19,15 @@ from mvba.geometry import Rigid3  # noqa: E402
 
 # a well-conditioned rig (2 m baselines, 0.2 px): the scale is determined to ~0.03%
 GOOD = dict(num_frames=12, num_points=1000, rig_radius=1.0, pixel_sigma=0.2)
+# the synthetic models' rig.yaml has no sigma blocks (the batch would hold the calibration):
+# the tests of the calibrating batch ask for the self-calibration from the data alone
+FREE = dict(rig_prior="none")
 
 
 @pytest.fixture(scope="module")
 def solved():
     est, truth = make_sparse_model(seed=0, **GOOD)
-    return est, truth, run_ceres_batch(est, CeresBatchConfig())
+    return est, truth, run_ceres_batch(est, CeresBatchConfig(**FREE))
 
 
 def test_intrinsics_and_rig_recovered_within_sigma(solved):
@@ -112,7 +115,7 @@ def test_metric_scale_comes_from_the_rig_not_the_initial_guess():
     X[fin] = np.c_[E, np.ones(len(E))] / np.linalg.norm(np.c_[E, np.ones(len(E))], axis=1,
                                                         keepdims=True)
     scaled = replace(est, rig_from_world_t=t_sc, points=X)
-    res = run_ceres_batch(scaled, CeresBatchConfig(covariance=False))
+    res = run_ceres_batch(scaled, CeresBatchConfig(covariance=False, **FREE))
     m = res.model
     kf = m.keyframes
     ce = centres(m.rig_from_world_R[kf], m.rig_from_world_t[kf])
@@ -155,7 +158,8 @@ def test_covariance_conventions_monte_carlo():
         rng = np.random.default_rng(seed)
         noisy = replace(base, obs_pixel=base.obs_pixel - (base.obs_pixel - _ideal(base, tru))
                         + rng.normal(0, 0.5, base.obs_pixel.shape))
-        res = run_ceres_batch(noisy, CeresBatchConfig(loss="trivial", refine_cam_from_rig=True))
+        res = run_ceres_batch(noisy, CeresBatchConfig(loss="trivial", refine_cam_from_rig=True,
+                                                       **FREE))
         m = res.model
         for f in m.keyframes[1:]:
             C = m.pose_cov[f]
@@ -255,7 +259,7 @@ def test_far_points_are_refined_as_directions_and_kept_at_infinity():
     # directions of points at infinity off by ~10 mrad (point_noise / 20), rays 3.4 mrad
     est, truth = make_sparse_model(seed=4, num_frames=8, num_points=600, frac_at_infinity=0.3,
                                    point_noise=0.2)
-    res = run_ceres_batch(est, CeresBatchConfig(covariance=False))
+    res = run_ceres_batch(est, CeresBatchConfig(covariance=False, **FREE))
     m = res.model
     inf = truth.points[:, 3] == 0
     assert inf.sum() > 50
@@ -443,8 +447,9 @@ def test_numpy_and_pycolmap_covariances_agree():
     est, _ = colmap_holdable(est)
     for loss in ("trivial", "cauchy"):
         # the same estimate for both (one Ceres solve), covariances at it
-        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy"))
-        b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap"))
+        a = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="numpy", **FREE))
+        b = run_ceres_batch(est, CeresBatchConfig(loss=loss, covariance_backend="pycolmap",
+                                                  **FREE))
         assert a.summary.wide_observations == a.summary.far_points_as_directions == 0
         assert a.summary.covariance["backend"].startswith("numpy")
         assert b.summary.covariance["backend"].startswith("pycolmap")
@@ -530,7 +535,7 @@ def test_noise_free_handover_stays_at_truth():
     which held points at infinity with parallax there and far points on a 100 km sphere, moved
     the rear cameras by 45 mm and the scale by -3.5 %)."""
     model, truth, as_inf = _exact_model()
-    res = run_ceres_batch(model, CeresBatchConfig(covariance=False))
+    res = run_ceres_batch(model, CeresBatchConfig(covariance=False, **FREE))
     ho = res.summary.handover
     assert ho["points_at_infinity_handed_over_finite"] == len(as_inf)
     assert ho["far_points_held"] >= 40 + 80           # the mountains and the true ones
@@ -542,11 +547,12 @@ def test_noise_free_handover_stays_at_truth():
     np.testing.assert_allclose(X[:, :3] / X[:, 3:], truth.points[as_inf, :3] /
                                truth.points[as_inf, 3:], rtol=1e-6, atol=1e-6)
     # contrast: what the old hand-over did with the same model
-    old = run_ceres_batch(model, CeresBatchConfig(covariance=False,
+    old = run_ceres_batch(model, CeresBatchConfig(covariance=False, **FREE,
                                                   triangulate_at_infinity=False))
     d_old = _distance_from_truth(old, model, truth)
     assert max(d_old.values()) > 1e-4, d_old
-    sphere = run_ceres_batch(model, CeresBatchConfig(covariance=False, far_point_radius=1e5))
+    sphere = run_ceres_batch(model, CeresBatchConfig(covariance=False, far_point_radius=1e5,
+                                                     **FREE))
     d_sphere = _distance_from_truth(sphere, model, truth)
     assert max(d_sphere.values()) > 1e-6, d_sphere
     print(f"max relative motion from truth: {max(d.values()):.1e} (old hand-over "
@@ -725,7 +731,7 @@ def test_outlier_rejection_removes_moderate_outliers_and_helps(seed):
     est = dc_replace(est, obs_pixel=px)
     errs = {}
     for k in (0.0, 5.0):
-        r = run_ceres_batch(est, CeresBatchConfig(reject_sigma=k))
+        r = run_ceres_batch(est, CeresBatchConfig(reject_sigma=k, **FREE))
         e = []
         for c in range(len(est.rig)):
             s = np.sqrt(np.diag(r.intrinsics_cov[c]))

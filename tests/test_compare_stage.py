@@ -19,7 +19,11 @@ from mvba.io.tum import Trajectory, read_tum, write_tum  # noqa: E402
 
 
 def _fast_config(**kw) -> CompareConfig:
+    """The workspace's rig.yaml is perturbed (as an incremental solution's calibration is off)
+    and has no sigma blocks: the calibrating batch from the data alone (`rig_prior: none`;
+    the default would hold the calibration, `test_cli_summary_says_the_calibration_is_held`)."""
     cfg = CompareConfig(**kw)
+    cfg.ceres.rig_prior = "none"
     return cfg
 
 
@@ -192,8 +196,10 @@ def test_cli_export_and_compare(workspace, tmp_path):
     r = runner.invoke(cli, ["export", str(workspace["ws"]), "--format", "colmap", "--out",
                             str(tmp_path / "c")], standalone_mode=False)
     assert r.exit_code == 0 and "left out" in r.output, r.output
-    r = runner.invoke(cli, ["compare-batch", str(workspace["ws"]), "--quiet"],
-                      standalone_mode=False)
+    free = tmp_path / "free.yaml"            # the fixture's config: reused, not recomputed
+    free.write_text("ceres:\n  rig_prior: none\n")
+    r = runner.invoke(cli, ["compare-batch", str(workspace["ws"]), "--quiet", "--config",
+                            str(free)], standalone_mode=False)
     assert r.exit_code == 0, r.output
     assert "ceres_batch" in r.output and "ATE" in r.output
 
@@ -205,8 +211,11 @@ def test_cli_summary_states_the_scale_error_and_its_sigma(workspace, tmp_path):
 
     ws = tmp_path / "ws"
     shutil.copytree(workspace["ws"], ws)
+    free = tmp_path / "free.yaml"
+    free.write_text("ceres:\n  rig_prior: none\n")
     r = CliRunner().invoke(cli, ["compare-batch", str(ws), "--sequence", str(workspace["seq"]),
-                                 "--no-reference", "--quiet", "--overwrite"], standalone_mode=False)
+                                 "--no-reference", "--quiet", "--overwrite", "--config",
+                                 str(free)], standalone_mode=False)
     assert r.exit_code == 0, r.output
     se = json.loads((ws / "comparison.json").read_text())["ground_truth"]["ceres_batch"][
         "scale_error"]
@@ -258,6 +267,39 @@ def test_cli_summary_states_cost_observations_and_self_calibration(workspace, tm
     dropped = cb["rig_prior"]["dropped"]
     assert dropped and all(d.endswith(".intrinsics") for d in dropped), dropped
     assert "prior dropped" in out and all(d in out for d in dropped), out
+
+
+def test_cli_summary_says_the_calibration_is_held(workspace, tmp_path):
+    """A rig.yaml without sigma blocks (the default config): the Ceres batch holds every
+    calibration parameter at rig.yaml's values, and comparison.json and the CLI summary say so
+    and why, with the a-posteriori sigma the data alone would give each parameter."""
+    import shutil
+
+    from cli.main import cli
+
+    ws = tmp_path / "ws"
+    shutil.copytree(workspace["ws"], ws)
+    r = CliRunner().invoke(cli, ["compare-batch", str(ws), "--sequence", str(workspace["seq"]),
+                                 "--no-reference", "--quiet", "--overwrite"],
+                           standalone_mode=False)
+    assert r.exit_code == 0, r.output
+    d = json.loads((ws / "comparison.json").read_text())
+    cb = d["solutions"]["ceres_batch"]
+    why = "rig.yaml has no sigma blocks: its precision is unknown"
+    assert cb["rig_prior"]["status"].startswith(f"none ({why}")
+    sc = cb["self_calibration"]
+    assert sc["calibration_held"].startswith(why) and "rig_prior: none" in sc["calibration_held"]
+    est = workspace["est"]
+    n = sum(len(rc.camera.params) for rc in est.rig.cameras) + 6 * (len(est.rig) - 2)
+    assert len(sc["held"]) == n and sc["parameters"] == [], sc
+    for e in sc["held"]:
+        assert why in e["status"] and e["sigma_data_alone_at_start"] > 0, e
+    assert cb["held_cameras"]["cam2"] == f"{why} (calibration held)"
+    for ch in d["calibration_changes"]:            # nothing moved; each says why
+        assert ch["change"] == [0.0] * len(ch["change"])
+        assert set(ch["self_calibration"].values()) == {f"held: {why}"}, ch
+    line = next(x for x in r.output.splitlines() if "self-calibration" in x)
+    assert f"the calibration held at rig.yaml's values ({n} parameters): {why}" in line, line
 
 
 def test_cli_errors_are_one_line(tmp_path):

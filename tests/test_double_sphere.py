@@ -210,8 +210,9 @@ def test_compare_batch_stage_on_a_double_sphere_workspace(tmp_path):
     seq.mkdir()
     write_tum(seq / "groundtruth.txt", Trajectory.from_rig_from_world(
         est.timestamps, truth.rig_from_world_R, truth.rig_from_world_t))
-    d = json.loads(compare_batch(CompareConfig(reference=False), ws, sequence_dir=seq)
-                   .read_text())
+    cfg = CompareConfig(reference=False)
+    cfg.ceres.rig_prior = "none"        # rig.yaml perturbed, no sigma blocks: calibrate
+    d = json.loads(compare_batch(cfg, ws, sequence_dir=seq).read_text())
     sol = d["solutions"]
     assert sol["ceres_batch"]["status"] == "ok" and sol["mvba_batch"]["status"] == "ok"
     assert "DOUBLE_SPHERE" in sol["ceres_batch"]["colmap_model"]

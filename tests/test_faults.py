@@ -889,6 +889,58 @@ def test_calibrating_batch_keeps_the_true_rig(true_rig_batch):
 
 
 @slow
+def test_calibrating_batch_holds_a_calibration_without_sigma_blocks(clean, work):
+    """rig.yaml without sigma blocks (an imported calibration: its precision is unknown): the
+    Ceres batch holds the calibration, says so and why, and is no worse than the incremental
+    solution against the truth; the free self-calibration (`rig_prior: none`, the behaviour
+    before) is not determined by this 14-keyframe flight and is worse. Measured on fault_clean
+    seeds 0-4 (docs/compare_batch.md 6i), keyframe ATE (SE3) incremental / held / free: seed 0
+    2.53 / 2.35 / 4.62 cm (Sim3 0.149 / 0.153 / 0.191 cm)."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.config import override
+
+    why = "rig.yaml has no sigma blocks: its precision is unknown"
+    out = {}
+    for name, ceres in (("held", {}), ("free", {"rig_prior": "none"})):
+        ws = work / "fault_clean" / f"rec_no_sigma_{name}"
+        shutil.copytree(clean["ws"], ws)
+        rig = Rig.load(ws / "rig.yaml")
+        for c in range(len(rig)):
+            rig = rig.replace_camera(c, sigma=None)
+        rig.save(ws / "rig.yaml")
+        cfg = override(CompareConfig(), {"reference": False, "mvba_batch": False,
+                                         "ceres": ceres})
+        out[name] = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+    comp = out["held"]
+    cb = comp["solutions"]["ceres_batch"]
+    assert cb["status"] == "ok" and cb["termination"] == "CONVERGENCE", cb.get("message")
+    assert cb["rig_prior"]["status"].startswith(f"none ({why}")
+    sc = cb["self_calibration"]
+    assert sc["calibration_held"].startswith(why) and sc["parameters"] == []
+    held = {(e["camera"], e["group"]) for e in sc["held"]}
+    assert held == {(c, "intrinsics") for c in ("cam0", "cam1", "cam2", "cam3")} | \
+        {("cam2", "cam_from_rig"), ("cam3", "cam_from_rig")}, held
+    assert all(why in e["status"] and e["sigma_data_alone_at_start"] > 0 for e in sc["held"])
+    for ch in comp["calibration_changes"]:
+        assert ch["change"] == [0.0] * len(ch["change"]), ch["camera"]
+        assert np.linalg.norm(ch["cam_from_rig_translation_change_mm"]) < 1e-9   # round trip
+    from mvba.results import CeresBatchSummary
+
+    text = str(CeresBatchSummary.from_dict({k: v for k, v in cb.items() if k != "status"}))
+    assert f"the calibration held at rig.yaml's values ({len(sc['held'])} parameters): " \
+           f"{why}" in text, text
+    # against the truth: no worse than the incremental (which holds the calibration too)
+    gt = comp["ground_truth"]
+    inc, cer = gt["incremental"]["keyframes"], gt["ceres_batch"]["keyframes"]
+    assert cer["ate_se3"]["rmse"] <= inc["ate_se3"]["rmse"], (cer, inc)  # 2.35 <= 2.53 cm
+    assert abs(cer["ate_sim3"]["scale"] - 1) <= abs(inc["ate_sim3"]["scale"] - 1)  # 0.48, 0.52 %
+    assert cer["ate_sim3"]["rmse"] < 1.1 * inc["ate_sim3"]["rmse"]         # 0.153, 0.149 cm
+    # contrast: the free self-calibration moves the rear pair and the scale (4.62 cm)
+    free = out["free"]["ground_truth"]["ceres_batch"]["keyframes"]["ate_se3"]["rmse"]
+    assert free > 1.5 * inc["ate_se3"]["rmse"], (free, inc["ate_se3"]["rmse"])
+
+
+@slow
 def test_calibrating_batch_scale_error_against_its_sigma(true_rig_batch):
     """fault_clean (40 frame sets, 14 keyframes, 17 m): the block's scale is only determined
     to a few tenths of a percent, and comparison.json says so. Measured over seeds 0-4 of this

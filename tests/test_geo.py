@@ -865,7 +865,8 @@ def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path
 
     model, c_true, _, out, _ = _enu_workspace_case(tmp_path)
     kf = model.keyframes
-    res = run_ceres_batch(model, CeresBatchConfig())
+    free = CeresBatchConfig(rig_prior="none")  # rig.yaml perturbed, no sigma blocks: calibrate
+    res = run_ceres_batch(model, free)
     geo = res.georeference
     assert res.summary.datum_frame is None and "GNSS" in res.summary.gauge
     assert geo["fixes_rejected_frames"] == out.tolist() and geo["position_priors"] == 37
@@ -898,8 +899,8 @@ def test_ceres_batch_takes_the_workspace_gnss_priors_and_holds_no_frame(tmp_path
         run_ceres_batch(replace(model, meta=gone), CeresBatchConfig())
     # off: the first keyframe held, the same as the model without its GNSS meta (one thread:
     # multi-threaded Ceres is not reproducible bit for bit)
-    held = run_ceres_batch(model, CeresBatchConfig(gnss_priors=False, num_threads=1))
-    plain = run_ceres_batch(replace(model, meta={}), CeresBatchConfig(num_threads=1))
+    held = run_ceres_batch(model, replace(free, gnss_priors=False, num_threads=1))
+    plain = run_ceres_batch(replace(model, meta={}), replace(free, num_threads=1))
     assert held.georeference is None and held.summary.datum_frame == kf[0]
     assert np.allclose(held.model.rig_from_world_t[kf[0]], model.rig_from_world_t[kf[0]],
                        rtol=0, atol=1e-9)           # (the hand-over's origin shift: 1e-15 m)
@@ -975,7 +976,8 @@ def test_compare_batch_reports_the_georeferenced_batch_and_absolute_errors(tmp_p
     write_tum(seq / "groundtruth.txt", Trajectory(
         model.timestamps, -np.einsum("fab,fb->fa", Rw, truth.rig_from_world_t),
         matrix_to_quat(Rw)))
-    (tmp_path / "cmp.yaml").write_text("mvba_batch: false\nreference: false\nplots: false\n")
+    (tmp_path / "cmp.yaml").write_text("mvba_batch: false\nreference: false\nplots: false\n"
+                                       "ceres:\n  rig_prior: none\n")   # no sigma blocks
     rc, err = run_cli(["compare-batch", str(ws), "--sequence", str(seq), "--config",
                        str(tmp_path / "cmp.yaml")])
     assert rc == 0, err

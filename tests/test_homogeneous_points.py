@@ -168,7 +168,8 @@ def both_point_models():
                                    point_noise=0.2)
     out = {}
     for kind in ("directions", "homogeneous"):
-        cfg = CeresBatchConfig(covariance=False, points_at_infinity=kind)
+        cfg = CeresBatchConfig(covariance=False, points_at_infinity=kind,
+                               rig_prior="none")     # no sigma blocks: calibrate
         out[kind] = (cfg, run_ceres_batch(est, cfg))
     return est, truth, out
 

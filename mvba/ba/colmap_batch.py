@@ -25,6 +25,12 @@ a-posteriori sigma against the prior's and its largest correlation; a parameter 
 is determined where ``sigma_post <= determined_ratio * sigma_prior``. With
 ``hold_undetermined`` the parameters the data do not determine at the incremental solution are
 held at their calibrated values (intrinsics one by one, a cam_from_rig as a whole).
+**A rig.yaml without sigma blocks** states no precision of its calibration (an imported
+Kalibr/Basalt/COLMAP calibration): with ``rig_prior: rig_yaml`` (default) the whole calibration
+(every refined intrinsic, every refined cam_from_rig) is held at rig.yaml's values and reported
+so, with the a-posteriori sigmas and correlations the data alone would give it at the
+incremental solution; ``rig_prior: none`` asks for the free self-calibration from the data
+alone (docs/compare_batch.md section 6i: on 14-51-keyframe flights it is not determined).
 
 **Gauge.** Seven degrees of freedom are not observable: position and orientation of the whole
 block (6) and -- because the rig is refined -- its scale (1). They are fixed by holding
@@ -127,7 +133,9 @@ class CeresBatchConfig:
     reject_floor: float = 0.2
     min_track_length: int = 2              # points with fewer usable observations left out
     # a-priori observations of the calibration as residual blocks of the Ceres problem:
-    # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none); "none": off
+    # "rig_yaml": the `sigma` blocks of rig.yaml (none where a camera has none; a rig.yaml with
+    # no sigma block at all: its precision is unknown, the calibration is held); "none": no
+    # prior, the calibration is estimated from the data alone (free self-calibration)
     rig_prior: Literal["rig_yaml", "none"] = "rig_yaml"
     # the pixel sigma that weighs the prior against the reprojections: "a_priori" (rig.yaml's
     # pixel_sigma) or "a_posteriori" (the robust sigma of the residuals at the start)
@@ -252,7 +260,9 @@ class CeresBatchResult:
                 out[f"{e['group']}.{e['param']}"] = (f"{verdict} ({e['sigma_ratio']:.2f}): "
                                                      f"{e['status']}")
         for e in sc.get("held", []):
-            if e["camera"] == camera:
+            if e["camera"] == camera and "sigma_data_alone_at_start" in e:
+                out[f"{e['group']}.{e['param']}"] = f"held: {UNKNOWN_PRECISION}"
+            elif e["camera"] == camera:
                 r = e.get("sigma_ratio_at_start")
                 out[f"{e['group']}.{e['param']}"] = ("held, not determined" +
                                                      (f" ({r:.2f})" if r is not None else ""))
@@ -495,11 +505,16 @@ def _point_tangents(model, handover: Handover, rows: np.ndarray) -> np.ndarray:
     return T
 
 
+UNKNOWN_PRECISION = "rig.yaml has no sigma blocks: its precision is unknown"
+
+
 @dataclass
 class _Holds:
-    """Calibration parameters held at their calibrated values (not determined by the data)."""
+    """Calibration parameters held at their calibrated values (not determined by the data, or
+    of unknown precision: `reason`)."""
     params: list                   # per camera: param indices held (beyond the config's)
     sensors: set                   # cameras whose cam_from_rig is held (beyond 0 / scale)
+    reason: str = "not determined by the data at the incremental solution"
 
     @classmethod
     def none(cls, C: int) -> "_Holds":
@@ -1244,10 +1259,54 @@ def _problem(model, handover: Handover, cfg: CeresBatchConfig, datum: int | None
     return prob
 
 
-def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times, gnss=None):
+def _precision_unknown(rig, cfg: CeresBatchConfig) -> bool:
+    """True where the batch holds the whole calibration: ``rig_prior: rig_yaml`` and no camera
+    of `rig` has a sigma block (its precision is unknown)."""
+    return cfg.rig_prior == "rig_yaml" and not any(rc.sigma is not None for rc in rig.cameras)
+
+
+def _hold_calibration(model, cfg: CeresBatchConfig, scale_cam: int | None) -> _Holds:
+    """Every calibration parameter the config refines, held (`UNKNOWN_PRECISION`)."""
+    params = [_variable_param_indices(cfg, rc.camera) for rc in model.rig.cameras]
+    sensors = {c for c in range(1, len(model.rig)) if c != scale_cam} \
+        if cfg.refine_cam_from_rig else set()
+    return _Holds(params, sensors, UNKNOWN_PRECISION)
+
+
+def _data_alone_at_start(start, handover, cfg, datum, scale_cam, s0: float, times,
+                         gnss=None) -> list[dict]:
+    """`determinacy` of the free calibration at the incremental solution, no prior: the
+    a-posteriori sigma (a-priori sigma0 `s0`) and largest correlation the data alone give each
+    parameter ([] where the free problem is singular, or for a one-camera rig: the numpy
+    covariance models the metric-baseline gauge only)."""
+    if scale_cam is None:
+        return []
+    t1 = time.perf_counter()
+    try:
+        with blas_threads(1):
+            lin0 = linearize_batch(start, handover, cfg, datum, scale_cam, gnss=gnss)
+            cv0 = _covariance_from(lin0, start)
+        out = determinacy(lin0, cv0.full, start.rig, None, s0, cfg.determined_ratio)
+    except (np.linalg.LinAlgError, EstimationError) as e:
+        logger.warning("self-calibration at the start (data alone): %s", e)
+        out = []
+    times["determinacy_s"] = time.perf_counter() - t1
+    return out
+
+
+def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times, gnss=None,
+                    s0: float = 0.0):
     """(holds, determinacy report at the incremental solution): with a prior and
-    `hold_undetermined`, the parameters the data do not determine there are held."""
+    `hold_undetermined`, the parameters the data do not determine there are held; without a
+    sigma block in rig.yaml (`_precision_unknown`) the whole calibration is held, the report is
+    the data alone's (`_data_alone_at_start`, a-priori sigma0 `s0`)."""
     C = len(model.rig)
+    if prior is None and _precision_unknown(model.rig, cfg):
+        holds = _hold_calibration(model, cfg, scale_cam)
+        if not (any(p.size for p in holds.params) or holds.sensors):
+            return _Holds.none(C), None         # the config refines nothing
+        return holds, _data_alone_at_start(start, handover, cfg, datum, scale_cam, s0, times,
+                                           gnss)
     if prior is None or not cfg.hold_undetermined:
         return _Holds.none(C), None
     t1 = time.perf_counter()
@@ -1308,7 +1367,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
     s0_prior, s0_source = _prior_pixel_sigma(model, start, handover, cfg)
     prior, prior_status = _make_prior(model, cfg, scale_cam, s0_prior)
     holds, start_report = _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior,
-                                          times, gnss)
+                                          times, gnss, s0_prior)
     t2 = time.perf_counter()
     log_parts: list = []
     rounds: list = []
@@ -1368,8 +1427,8 @@ def _make_prior(model, cfg: CeresBatchConfig, scale_cam, s0: float):
     """(RigPrior or None, status string) of the config and the rig's sigma blocks."""
     if cfg.rig_prior != "rig_yaml":
         return None, "none (rig_prior: none)"
-    if not any(rc.sigma is not None for rc in model.rig.cameras):
-        return None, "none (rig.yaml has no sigma blocks)"
+    if _precision_unknown(model.rig, cfg):
+        return None, f"none ({UNKNOWN_PRECISION}; the calibration is held)"
     if scale_cam is None:
         return None, "not applied: a one-camera rig has no metric-baseline gauge"
     status = "rig_yaml: " + ", ".join(f"{rc.name} {'sigma' if rc.sigma is not None else 'none'}"
@@ -1537,7 +1596,11 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
     out = {"determined_ratio": cfg.determined_ratio,
            "rule": "determined: a-posteriori sigma (data + prior) <= determined_ratio x the "
                    "prior's sigma (the data carry at least as much information as the prior)",
-           "hold_undetermined": cfg.hold_undetermined, "parameters": [], "held": []}
+           "hold_undetermined": cfg.hold_undetermined, "parameters": [],
+           "held": _held_entries(rig, holds, start_report)}
+    if holds.reason == UNKNOWN_PRECISION:
+        out["calibration_held"] = (f"{UNKNOWN_PRECISION}; rig_prior: none estimates the "
+                                   "calibration from the data alone")
     if cov_info.get("full_unit") is None:
         out["status"] = "not available (no numpy covariance)"
         return out
@@ -1557,19 +1620,31 @@ def _calibration_report(lin, cov_info, rig, prior, holds: _Holds, start_report, 
         elif e["determined"] is None:
             e["status"] = "estimated from the data alone (no prior)"
     out["parameters"] = final
+    out["status"] = "ok"
+    return out
+
+
+def _held_entries(rig, holds: _Holds, start_report) -> list[dict]:
+    """The held calibration parameters with the check at the start (`start_report`): the sigma
+    ratio with a prior; of unknown precision, the sigma and largest correlation the data alone
+    give it (cam_from_rig rotation rad, translation m)."""
     start = {(e["camera"], e["group"], e["param"]): e for e in (start_report or [])}
+    unknown = holds.reason == UNKNOWN_PRECISION
+    out = []
     for c, rc in enumerate(rig.cameras):
         held = [("intrinsics", rc.camera.param_names[i]) for i in holds.params[c].tolist()]
         if c in holds.sensors:
             held += [("cam_from_rig", n) for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
         for grp, name in held:
             e0 = start.get((rc.name, grp, name), {})
-            out["held"].append({"camera": rc.name, "group": grp, "param": name,
-                                "status": "held at the calibration (not determined by the "
-                                          "data at the incremental solution)",
-                                "sigma_ratio_at_start": e0.get("sigma_ratio"),
-                                "sigma_prior": e0.get("sigma_prior")})
-    out["status"] = "ok"
+            entry = {"camera": rc.name, "group": grp, "param": name,
+                     "status": f"held at the calibration ({holds.reason})",
+                     "sigma_ratio_at_start": e0.get("sigma_ratio"),
+                     "sigma_prior": e0.get("sigma_prior")}
+            if unknown:
+                entry["sigma_data_alone_at_start"] = e0.get("sigma_post")
+                entry["max_correlation_at_start"] = e0.get("max_correlation")
+            out.append(entry)
     return out
 
 
@@ -1590,9 +1665,10 @@ def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, da
     if not cfg.refine_cam_from_rig:
         for rc in model.rig.cameras[1:]:
             held.setdefault(rc.name, "cam_from_rig not refined (config)")
+    why = UNKNOWN_PRECISION if calib.get("calibration_held") else "not determined by the data"
     for e in calib.get("held", []):
         if e["group"] == "cam_from_rig":
-            held.setdefault(e["camera"], "not determined by the data (calibration held)")
+            held.setdefault(e["camera"], f"{why} (calibration held)")
     n_far = int(np.count_nonzero(handover.far[handover.points]))
     return CeresBatchSummary(
         solver="ceres (pycolmap's adjuster + mvba's residual blocks, one problem)",
