@@ -7,6 +7,7 @@ a reused output) and ``str()`` is the CLI's summary. docs/formats.md §5 lists t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 
@@ -152,6 +153,29 @@ class TrackSummary:
 
 
 # ============================================================================ Ceres batch
+# (group, parameters, label, factor from rad / m / px, unit) of the held calibration's CLI line
+_DATA_ALONE_GROUPS = (("intrinsics", ("fx", "fy"), "fx, fy", 1.0, "px"),
+                      ("intrinsics", ("cx", "cy"), "cx, cy", 1.0, "px"),
+                      ("cam_from_rig", ("rx", "ry", "rz"), "cam_from_rig rotation",
+                       180.0 / math.pi, "deg"),
+                      ("cam_from_rig", ("tx", "ty", "tz"), "translation", 1e3, "mm"))
+
+
+def _data_alone_line(held: list[dict]) -> list[str]:
+    """The range of the a-posteriori sigmas the data alone give the held calibration at the
+    start (focal, principal point, cam_from_rig rotation and translation; [] without any)."""
+    parts = []
+    for group, names, label, k, unit in _DATA_ALONE_GROUPS:
+        v = [k * e["sigma_data_alone_at_start"] for e in held if e["group"] == group
+             and e["param"] in names and e.get("sigma_data_alone_at_start") is not None]
+        if v:
+            parts.append(f"{label} {min(v):.3g}-{max(v):.3g} {unit}")
+    if not parts:
+        return []
+    return ["  the data alone would determine it to (a-posteriori sigma at the start; per "
+            "parameter and correlations in comparison.json): " + ", ".join(parts)]
+
+
 @dataclass
 class CeresBatchSummary:
     """The calibrating Ceres batch BA (`mvba.ba.colmap_batch.run_ceres_batch`): comparison.json
@@ -214,8 +238,8 @@ class CeresBatchSummary:
         with_prior = [e for e in params if e.get("sigma_prior") is not None]
         if sc.get("calibration_held"):
             return [f"self-calibration: none, the calibration held at rig.yaml's values "
-                    f"({len(sc.get('held') or [])} parameters): {sc['calibration_held']} (its "
-                    "sigmas and correlations at the start: comparison.json)"]
+                    f"({len(sc.get('held') or [])} parameters): {sc['calibration_held']}"] + \
+                _data_alone_line(sc.get("held") or [])
         if sc.get("status") != "ok":
             return []
         if not (with_prior or sc.get("held")):

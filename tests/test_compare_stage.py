@@ -300,6 +300,7 @@ def test_cli_summary_says_the_calibration_is_held(workspace, tmp_path):
         assert set(ch["self_calibration"].values()) == {f"held: {why}"}, ch
     line = next(x for x in r.output.splitlines() if "self-calibration" in x)
     assert f"the calibration held at rig.yaml's values ({n} parameters): {why}" in line, line
+    assert "the data alone would determine it to" in r.output and " mm" in r.output, r.output
 
 
 def test_cli_errors_are_one_line(tmp_path):
