@@ -156,7 +156,7 @@ def _recovery(model: str) -> dict:
 
     est, truth = make_sparse_model(seed=0, model=model, num_frames=12, num_points=1000,
                                    rig_radius=1.0, pixel_sigma=0.2)
-    res = run_ceres_batch(est, CeresBatchConfig())
+    res = run_ceres_batch(est, CeresBatchConfig(rig_prior="none"))   # no sigma blocks: free
     m = res.model
     z, z0 = [], []
     for c in range(len(m.rig)):
