@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mvba.errors import ConfigError
 from mvba.geometry import (GON_PER_RAD, from_direction, from_euclidean, matrix_to_quat,
@@ -59,8 +60,8 @@ class ObservationConfig:
     facade_segment: float = 12.0           # length of one facade segment (one offset each)
     ground_density: float = 0.06           # ground landmarks per square metre
     ground_width: float = 25.0             # ground landmarks up to this distance from the path
-    infinity_fraction: float = 0.10        # fraction at infinity of the landmarks one view
-    #                                        can reach (finite ones within max_range)
+    infinity_fraction: float = 0.10        # fraction of landmarks at infinity (keyframe-level
+    #                                        sequences: of those one view can reach)
     infinity_min_elevation_deg: float = 2.0  # directions at infinity above this elevation
     max_range: float = 35.0                # finite landmarks farther than this are not tracked
     features_per_camera: int = 150         # tracks kept per camera (detections refill to this)
@@ -139,7 +140,19 @@ class SyntheticSequence:
 
 
 # ----------------------------------------------------------------------------- landmarks
-def _landmarks(cfg: ObservationConfig, traj: Trajectory, rng: np.random.Generator):
+def _finite_within_reach(xy: np.ndarray, path: np.ndarray, s: np.ndarray, max_range: float,
+                         samples: int = 65) -> float:
+    """Median number of the landmarks `xy` (n, 2) within `max_range` (horizontally) of a point
+    of the path (`path` (m, 2) with arc lengths `s` (m,)), over `samples` points evenly spaced
+    along it: the finite landmarks one view can reach."""
+    u = np.linspace(0.0, s[-1], samples)
+    q = np.column_stack([np.interp(u, s, path[:, 0]), np.interp(u, s, path[:, 1])])
+    tree = cKDTree(xy)
+    return float(np.median([len(i) for i in tree.query_ball_point(q, max_range)]))
+
+
+def _landmarks(cfg: ObservationConfig, traj: Trajectory, rng: np.random.Generator,
+               per_view: bool = False):
     path = np.asarray(traj.path_xy, float)
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s = np.r_[0.0, np.cumsum(seg)]
@@ -173,12 +186,15 @@ def _landmarks(cfg: ObservationConfig, traj: Trajectory, rng: np.random.Generato
     finite = np.vstack(pts)
     kind = np.concatenate(kinds)
     # at infinity: uniform over the sphere cap above the minimum elevation. Every view sees
-    # them all, but only the finite landmarks within max_range: their number is set by the
-    # finite landmarks one view can reach (a path window of 2 max_range), so that the fraction
-    # of rays at infinity stays `infinity_fraction` however long the flight (counted over all
-    # finite landmarks it grew from 32 % at 200 m to 81 % at 2 km of a keyframe sequence)
-    reach = len(finite) * min(1.0, 2.0 * cfg.max_range / max(total, 1e-9))
-    n_inf = int(round(cfg.infinity_fraction / (1 - cfg.infinity_fraction) * reach))
+    # them all, but only the finite landmarks within max_range. `per_view`: their number is
+    # set by the finite landmarks one view can reach, so that the fraction of rays at infinity
+    # stays `infinity_fraction` however long the flight (counted over all finite landmarks of
+    # the path it grew from 32 % at 200 m to 81 % at 2 km of a keyframe-level line); else
+    # over all of them (the frame-level loops, whose views reach 77 % of the landmarks: 12.7 %
+    # of the rays at infinity for 10 %; the scenes the tests' windows were measured on)
+    n_ref = _finite_within_reach(finite[:, :2], path, s, cfg.max_range) if per_view \
+        else len(finite)
+    n_inf = int(round(cfg.infinity_fraction / (1 - cfg.infinity_fraction) * n_ref))
     zmin = math.sin(math.radians(cfg.infinity_min_elevation_deg))
     z = rng.uniform(zmin, 1.0, n_inf)
     a = rng.uniform(0, 2 * math.pi, n_inf)
@@ -484,14 +500,13 @@ def simulate_keyframe_observations(cfg: KeyframeSequenceConfig | None = None) ->
     tracks that survive a keyframe with `track_survival`; stereo partners share a landmark.
     With `reidentify` a finite landmark detected again keeps its point id (as a tracker with
     place recognition would); points at infinity get a new id whenever re-detected."""
-    from scipy.spatial import cKDTree
 
     cfg = cfg or KeyframeSequenceConfig()
     sc = cfg.scene
     rng = np.random.default_rng(cfg.seed)
     rig = rig_preset(sc.rig, pixel_sigma=max(sc.pixel_noise, 0.05))
     traj = _keyframe_trajectory(cfg)
-    X, normals, kind = _landmarks(sc, traj, rng)
+    X, normals, kind = _landmarks(sc, traj, rng, per_view=True)
     finite = kind != 2
     Pf = X[:, :3] / np.where(finite, X[:, 3], 1.0)[:, None]
     fin_ids = np.flatnonzero(finite)
