@@ -52,7 +52,7 @@ ba:  # incremental/batch BA
   infinity_release_sigma: 0.0  # ... and free them when their data ask for more parallax than this (sigma)
   relin_skip: 10  # iSAM2's relinearizeSkip: the re-linearisation check at every N-th update only
   relin_budget: 0  # at most this many factors re-linearised per check (0: no limit)
-  relin_spread: 0  # a check's re-linearisation spread over the next updates, newest keyframes first, at most this much work each (re-linearised + affected points' factors + 60 per re-factorised row); 0: all at once
+  relin_spread: 100000  # a check's re-linearisation spread over the next updates, newest keyframes first, at most this much work each (re-linearised + affected points' factors + 60 per re-factorised row); 0: all at once
   relin_spread_updates: 3  # ... over at most this many following updates (the rest waits for the next check, tested again)
 ba_gate_sigma: 12.0  # rays farther from their prediction (Mahalanobis) skip the BA
 final_updates: 3  # extra incremental updates (no new factors) at the end

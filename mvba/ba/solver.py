@@ -129,9 +129,10 @@ class SolverOptions:
     # a check's re-linearisation spread over the following updates, newest keyframes first, in
     # batches of contiguous keyframes of at most this much work each (factor units: the
     # re-linearised factors + the factors of the points they affect + 60 per re-factorised
-    # row; ~3.5 us each here; e.g. 100,000); 0: all at the check. Not in forced updates (the
-    # flush). Off: it lowered the max 3-4x but raised the median (docs/incremental_ba.md §3.5)
-    relin_spread: int = 0
+    # row; ~3.5 us each here); 0: all at the check. Not in forced updates (the flush). On the
+    # corrected keyframe-level scenes the max 0.30-0.51x, the median +0-11 %, all CPU +3-5 %
+    # (docs/incremental_ba.md §3.5)
+    relin_spread: int = 100_000
     # ... over at most this many following updates; batches left over wait for the next
     # check, which tests them again (so the spread never fills the whole `relin_skip` cycle)
     relin_spread_updates: int = 3
