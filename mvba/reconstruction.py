@@ -274,6 +274,7 @@ class _Pipeline:
         self.frame_info: list[dict] = [dict(frame=f, registered=False) for f in range(self.F)]
         self.kf_stats: list[dict] = []
         self.warnings: list[str] = []
+        self.held_poses_warned = 0        # keyframe poses without rays reported so far
         self.scale_arbitrary = False
         self.mapped_at_last_kf = 0
         self.entered_at_infinity = np.zeros(0, bool)   # per BA point: intersected at infinity
@@ -761,6 +762,7 @@ class _Pipeline:
         if self.gnss is not None:
             self.gnss.at_keyframe(self, k, f)
         st = self.ba.update()
+        self._warn_held_poses(f, st.held_poses)
         self._refresh_points()
         R, t = self.ba.pose_estimates()
         self.R[f], self.t[f] = R[k], t[k]
@@ -769,6 +771,15 @@ class _Pipeline:
             logger.info("frame set %d: map moved into the ENU frame of the GNSS fixes", f)
         self._record_keyframe(f, k, st, reason=dec.reason, new_points=n_new)
         self.mapped_at_last_kf = int(np.count_nonzero(self.state[self.tix[all_rows]] == 1))
+
+    def _warn_held_poses(self, f: int, held: int) -> None:
+        """Warn when more keyframe poses than before have lost every ray (all rejected): the
+        solver holds them at their estimates (`UpdateStats.held_poses`), a sign that the
+        solution diverged there."""
+        if held > self.held_poses_warned:
+            self.warn(f"frame set {f}: {held} keyframe pose(s) without an active ray (all "
+                      "rejected as outliers), held at their estimates: check the trajectory")
+            self.held_poses_warned = held
 
     def _record_keyframe(self, f: int, k: int, st, reason: str, new_points: int | None = None
                          ) -> None:
@@ -782,7 +793,8 @@ class _Pipeline:
             affected_blocks=st.affected_points + st.affected_poses,
             backsubstituted_points=st.backsubstituted_points,
             poses=self.ba.num_poses, points=self.ba.num_points, factors=self.ba.num_factors,
-            rejected_factors=st.rejected_factors,
+            rejected_factors=st.rejected_factors, held_poses=st.held_poses,
+            shifted_chunks=st.shifted_chunks,
             phase_times_ms={kk: round(v * 1e3, 3) for kk, v in st.times.items()}))
 
     # ------------------------------------------------------------------ the end

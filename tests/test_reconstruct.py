@@ -648,3 +648,17 @@ def test_exact_ray_weighting_in_the_incremental_and_mvba_batch(clean):
     assert 1e-6 < dev < 0.01          # a different (close) estimator, not the same solve
     with pytest.raises(ConfigError, match="ray_weighting"):
         ReconstructConfig(ray_weighting="anisotropic").validate()
+
+
+def test_keyframe_poses_that_lost_every_ray_are_warned_once_per_increase():
+    """The solver holds a keyframe pose whose rays were all rejected (`held_poses`); the
+    pipeline says so in its warnings, once per new such pose, not at every keyframe."""
+    from mvba.reconstruction import _Pipeline
+
+    P = object.__new__(_Pipeline)          # only the warning state is needed
+    P.warnings, P.held_poses_warned = [], 0
+    for f, held in ((10, 0), (11, 1), (12, 1), (13, 3), (14, 2)):
+        P._warn_held_poses(f, held)
+    assert len(P.warnings) == 2
+    assert P.warnings[0].startswith("frame set 11: 1 keyframe pose(s) without an active ray")
+    assert P.warnings[1].startswith("frame set 13: 3 keyframe pose(s)")
