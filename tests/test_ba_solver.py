@@ -1087,8 +1087,8 @@ def test_indefinite_chunk_is_solved_with_the_smallest_sufficient_shift():
 def test_pose_without_information_gets_no_step():
     """A keyframe whose rays are all garbage loses them all to the robust rejection; from then
     on it has no information and is held (step 0), whatever round-off its sums keep (measured
-    at 3,432 keyframes: |H| 9e-9 with no ray left, which gave steps of 1e5-1e6 m), and the
-    other poses keep the accuracy of the clean problem."""
+    at 3,432 keyframes: |H| 9e-9 with no ray left; injected here, the old solve turned the
+    pose by ~1 rad), and the other poses keep the accuracy of the clean problem."""
     pb = _problem(seed=5)
     rng = np.random.default_rng(3)
     g = pb["kf"] == 5
