@@ -257,12 +257,16 @@ class CeresBatchSummary:
             und = [f"{e['param']} ({e['sigma_ratio']:.2f})" for e in es if not e["determined"]]
             lines.append(f"  {cam} {grp}: determined {' '.join(det) or '-'}; not determined "
                          f"(estimated with the prior) {' '.join(und) or '-'}")
+        unknown = [e for e in sc.get("held", []) if "sigma_data_alone_at_start" in e]
         held = [f"{e['camera']}.{e['param']}"
                 + (f" ({e['sigma_ratio_at_start']:.2f})" if e.get("sigma_ratio_at_start")
-                   is not None else "") for e in sc.get("held", [])]
+                   is not None else "") for e in sc.get("held", []) if e not in unknown]
         if held:
             lines.append(f"  held at the calibration (not determined at the start): "
                          f"{' '.join(held)}")
+        if unknown:
+            lines.append("  held at the calibration (no sigma block in rig.yaml: precision "
+                         "unknown): " + " ".join(f"{e['camera']}.{e['param']}" for e in unknown))
         dropped = (self.rig_prior or {}).get("dropped") or []
         if dropped:
             lines.append(f"  prior dropped (contradicted by the data, |w| > "

@@ -986,3 +986,37 @@ def test_calibrating_batch_keeps_the_scale_of_a_longer_flight(long_flight):
     inc = gt["incremental"]["keyframes"]["ate_sim3"]["scale"]
     scale = gt["ceres_batch"]["keyframes"]["ate_sim3"]["scale"]
     assert abs(scale / inc - 1.0) < 0.002, (scale, inc)              # measured 0.12 %
+
+
+@slow
+def test_calibrating_batch_holds_the_cameras_without_a_sigma_block(clean, work):
+    """rig.yaml with sigma blocks for some cameras only (cam3's removed): cam3's precision is
+    unknown, so its refined intrinsics and cam_from_rig are held and reported so, while the
+    other cameras are decided by their priors as with a full rig.yaml; the estimate of cam3
+    is rig.yaml's and the trajectory no worse than the incremental solution's."""
+    from mvba.compare import CompareConfig, compare_batch
+    from mvba.config import override
+
+    why = "rig.yaml has no sigma block for this camera: its precision is unknown"
+    ws = work / "fault_clean" / "rec_cam3_no_sigma"
+    shutil.copytree(clean["ws"], ws)
+    rig = Rig.load(ws / "rig.yaml")
+    rig.replace_camera(3, sigma=None).save(ws / "rig.yaml")
+    cfg = override(CompareConfig(), {"reference": False, "mvba_batch": False})
+    comp = json.loads(compare_batch(cfg, ws, sequence_dir=clean["seq"]).read_text())
+    cb = comp["solutions"]["ceres_batch"]
+    assert cb["status"] == "ok", cb.get("message")
+    assert cb["rig_prior"]["status"] == "rig_yaml: cam0 sigma, cam1 sigma, cam2 sigma, cam3 none"
+    sc = cb["self_calibration"]
+    assert "calibration_held" not in sc
+    cam3 = [e for e in sc["held"] if e["camera"] == "cam3"]
+    assert {e["group"] for e in cam3} == {"intrinsics", "cam_from_rig"}
+    assert all(why in e["status"] and e["sigma_data_alone_at_start"] > 0 for e in cam3)
+    assert not [e for e in sc["parameters"] if e["camera"] == "cam3"]
+    assert all(why not in e["status"] for e in sc["held"] if e["camera"] != "cam3")
+    ch = {c["camera"]: c for c in comp["calibration_changes"]}["cam3"]
+    assert ch["change"] == [0.0] * len(ch["change"])
+    assert np.linalg.norm(ch["cam_from_rig_translation_change_mm"]) < 1e-9
+    gt = comp["ground_truth"]
+    inc, cer = gt["incremental"]["keyframes"], gt["ceres_batch"]["keyframes"]
+    assert cer["ate_se3"]["rmse"] <= inc["ate_se3"]["rmse"], (cer, inc)

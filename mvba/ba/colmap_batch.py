@@ -73,7 +73,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -261,7 +261,8 @@ class CeresBatchResult:
                                                      f"{e['status']}")
         for e in sc.get("held", []):
             if e["camera"] == camera and "sigma_data_alone_at_start" in e:
-                out[f"{e['group']}.{e['param']}"] = f"held: {UNKNOWN_PRECISION}"
+                why = UNKNOWN_CAMERA if UNKNOWN_CAMERA in e["status"] else UNKNOWN_PRECISION
+                out[f"{e['group']}.{e['param']}"] = f"held: {why}"
             elif e["camera"] == camera:
                 r = e.get("sigma_ratio_at_start")
                 out[f"{e['group']}.{e['param']}"] = ("held, not determined" +
@@ -506,6 +507,7 @@ def _point_tangents(model, handover: Handover, rows: np.ndarray) -> np.ndarray:
 
 
 UNKNOWN_PRECISION = "rig.yaml has no sigma blocks: its precision is unknown"
+UNKNOWN_CAMERA = "rig.yaml has no sigma block for this camera: its precision is unknown"
 
 
 @dataclass
@@ -515,6 +517,7 @@ class _Holds:
     params: list                   # per camera: param indices held (beyond the config's)
     sensors: set                   # cameras whose cam_from_rig is held (beyond 0 / scale)
     reason: str = "not determined by the data at the incremental solution"
+    unknown: set = field(default_factory=set)   # cameras held whole: precision unknown
 
     @classmethod
     def none(cls, C: int) -> "_Holds":
@@ -1119,6 +1122,7 @@ def _held_group_tests(refined, handover, cfg, datum, scale_cam, prior: RigPrior,
     groups with a held parameter (group 0 intrinsics, 1 cam_from_rig)."""
     held = {(c, 0) for c, idx in enumerate(holds.params) if idx.size} | \
         {(c, 1) for c in holds.sensors}
+    held = {(c, g) for c, g in held if c not in holds.unknown}   # no prior to test against
     if not held:
         return {}
     with blas_threads(1):
@@ -1270,7 +1274,25 @@ def _hold_calibration(model, cfg: CeresBatchConfig, scale_cam: int | None) -> _H
     params = [_variable_param_indices(cfg, rc.camera) for rc in model.rig.cameras]
     sensors = {c for c in range(1, len(model.rig)) if c != scale_cam} \
         if cfg.refine_cam_from_rig else set()
-    return _Holds(params, sensors, UNKNOWN_PRECISION)
+    return _Holds(params, sensors, UNKNOWN_PRECISION, set(range(len(model.rig))))
+
+
+def _hold_cameras_without_sigma(holds: _Holds, model, cfg: CeresBatchConfig,
+                                scale_cam: int | None) -> _Holds:
+    """`holds` plus, where rig.yaml gives sigma blocks for some cameras only, every refined
+    parameter of the cameras without one (`UNKNOWN_CAMERA`: their precision is unknown, as
+    a rig.yaml without any sigma block, `_hold_calibration`)."""
+    if cfg.rig_prior != "rig_yaml":
+        return holds
+    for c, rc in enumerate(model.rig.cameras):
+        if rc.sigma is not None:
+            continue
+        holds.params[c] = np.union1d(holds.params[c], _variable_param_indices(cfg, rc.camera)
+                                     ).astype(int)
+        if cfg.refine_cam_from_rig and c not in (0, scale_cam):
+            holds.sensors.add(c)
+        holds.unknown.add(c)
+    return holds
 
 
 def _data_alone_at_start(start, handover, cfg, datum, scale_cam, s0: float, times,
@@ -1307,8 +1329,10 @@ def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times,
             return _Holds.none(C), None         # the config refines nothing
         return holds, _data_alone_at_start(start, handover, cfg, datum, scale_cam, s0, times,
                                            gnss)
-    if prior is None or not cfg.hold_undetermined:
+    if prior is None:
         return _Holds.none(C), None
+    if not cfg.hold_undetermined:
+        return _hold_cameras_without_sigma(_Holds.none(C), model, cfg, scale_cam), None
     t1 = time.perf_counter()
     with blas_threads(1):
         lin0 = linearize_batch(start, handover, cfg, datum, scale_cam, prior=prior, gnss=gnss)
@@ -1316,7 +1340,9 @@ def _holds_at_start(start, model, handover, cfg, datum, scale_cam, prior, times,
     start_report = determinacy(lin0, cv0.full, model.rig, prior, prior.s0,
                                cfg.determined_ratio)
     times["determinacy_s"] = time.perf_counter() - t1
-    return _holds_from(start_report, model.rig), start_report
+    holds = _hold_cameras_without_sigma(_holds_from(start_report, model.rig), model, cfg,
+                                        scale_cam)
+    return holds, start_report
 
 
 def _reject_and_resolve(model, refined, handover, cfg, datum, scale_cam, prior, holds, state,
@@ -1629,16 +1655,18 @@ def _held_entries(rig, holds: _Holds, start_report) -> list[dict]:
     ratio with a prior; of unknown precision, the sigma and largest correlation the data alone
     give it (cam_from_rig rotation rad, translation m)."""
     start = {(e["camera"], e["group"], e["param"]): e for e in (start_report or [])}
-    unknown = holds.reason == UNKNOWN_PRECISION
     out = []
     for c, rc in enumerate(rig.cameras):
+        unknown = c in holds.unknown
+        reason = holds.reason if holds.reason == UNKNOWN_PRECISION or not unknown \
+            else UNKNOWN_CAMERA
         held = [("intrinsics", rc.camera.param_names[i]) for i in holds.params[c].tolist()]
         if c in holds.sensors:
             held += [("cam_from_rig", n) for n in ("rx", "ry", "rz", "tx", "ty", "tz")]
         for grp, name in held:
             e0 = start.get((rc.name, grp, name), {})
             entry = {"camera": rc.name, "group": grp, "param": name,
-                     "status": f"held at the calibration ({holds.reason})",
+                     "status": f"held at the calibration ({reason})",
                      "sigma_ratio_at_start": e0.get("sigma_ratio"),
                      "sigma_prior": e0.get("sigma_prior")}
             if unknown:
@@ -1668,7 +1696,8 @@ def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, da
     why = UNKNOWN_PRECISION if calib.get("calibration_held") else "not determined by the data"
     for e in calib.get("held", []):
         if e["group"] == "cam_from_rig":
-            held.setdefault(e["camera"], f"{why} (calibration held)")
+            held.setdefault(e["camera"], (UNKNOWN_CAMERA if UNKNOWN_CAMERA in e["status"]
+                                          else why) + " (calibration held)")
     n_far = int(np.count_nonzero(handover.far[handover.points]))
     return CeresBatchSummary(
         solver="ceres (pycolmap's adjuster + mvba's residual blocks, one problem)",
