@@ -336,20 +336,24 @@ class WideRayCost(pyceres.CostFunction):
                                 0.0, m * y, 0.0, 1.0, by * t2, by * t4, by * t4 * t2, by * t4 * t4)
         return True
 
+    def _sensor_pose(self, parameters):
+        """(quaternion or None, R, t) of cam_from_rig: the variable block, the constant one, or
+        the identity (the reference camera). Tuples (the general path; `_camera_point` inlines
+        this for the fisheye fast path)."""
+        if self.has_sensor:
+            s = parameters[2].tolist()
+            return s[:4], _qmat(s[:4]), s[4:]
+        if self.sensor_const is not None:
+            return (None,) + tuple(self.sensor_const)
+        return None, _I3, (0.0, 0.0, 0.0)
+
     def _evaluate_any(self, parameters, residuals, jacobians):
         X, pose = parameters[0].tolist(), parameters[1].tolist()
         qf, tf = pose[:4], pose[4:]
         Rf = _qmat(qf)
         RX = _mv(Rf, X)
         Xr = (RX[0] + tf[0], RX[1] + tf[1], RX[2] + tf[2])
-        if self.has_sensor:
-            s = parameters[2].tolist()
-            qs, ts = s[:4], s[4:]
-            Rs = _qmat(qs)
-        elif self.sensor_const is not None:
-            Rs, ts = self.sensor_const
-        else:
-            Rs, ts = _I3, (0.0, 0.0, 0.0)
+        qs, Rs, ts = self._sensor_pose(parameters)
         RsXr = _mv(Rs, Xr)
         Xc = (RsXr[0] + ts[0], RsXr[1] + ts[1], RsXr[2] + ts[2])
         # the model's formula, also slightly past its range (a step may carry a point there;
@@ -450,15 +454,7 @@ class HomogeneousRayCost(WideRayCost):
         Rf = _qmat(qf)
         RX = _mv(Rf, (x0, x1, x2))
         Xr = (RX[0] + tf[0] * w, RX[1] + tf[1] * w, RX[2] + tf[2] * w)
-        qs = None
-        if self.has_sensor:
-            s = parameters[2].tolist()
-            qs, ts = s[:4], s[4:]
-            Rs = _qmat(qs)
-        elif self.sensor_const is not None:
-            Rs, ts = self.sensor_const
-        else:
-            Rs, ts = _I3, (0.0, 0.0, 0.0)
+        qs, Rs, ts = self._sensor_pose(parameters)
         RsXr = _mv(Rs, Xr)
         Xc = (RsXr[0] + ts[0] * w, RsXr[1] + ts[1] * w, RsXr[2] + ts[2] * w)
         u, v, J, Jp = self._project(parameters[-1], Xc)
