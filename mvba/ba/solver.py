@@ -1311,20 +1311,11 @@ class RayBundleAdjuster:
             return np.zeros(0, np.int64)
         return f.pt[self._by_pose.of(np.flatnonzero(marked))]
 
-    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
-              relinearize: bool = True, wildfire: bool = True, budget: int = 0,
-              spread: int = 0) -> None:
-        f, p, q = self.factors, self.poses, self.points
-        K, F = p.n, f.n
-        tm = st.times
-        t0 = time.perf_counter()
-        if relinearize and wildfire and self.opt.relin_skip > 1:
-            # a forced check between scheduled ones: the deferred point wildfire first
-            moved = np.unique(self._wildfire_points())
-            self._back_substitute(moved)
-            st.backsubstituted_points += len(moved)
-        # 1. variables to re-linearise (from the current delta); points: only those whose
-        # delta or H_ll changed since the last check (the others were below the threshold)
+    def _select_relinearization(self, st: UpdateStats, relinearize: bool, budget: int,
+                                spread: int) -> tuple[np.ndarray, np.ndarray]:
+        """(poses, points) to re-linearise: at a check those over the threshold (from the
+        current delta; points only where delta or H_ll changed since the last check), cut by
+        `budget` / `spread`; between checks the touched ones plus one queued spread batch."""
         self._deferred = 0
         if relinearize:
             rp_ids, rl = self._relin_variables(budget)
@@ -1338,6 +1329,13 @@ class RayBundleAdjuster:
                 rp_ids, rl = np.union1d(rp_ids, qp), np.union1d(rl, ql)
         st.relin_checked |= relinearize
         st.deferred_variables += self._deferred
+        st.relinearized_poses += len(rp_ids)
+        st.relinearized_points += len(rl)
+        return rp_ids, rl
+
+    def _move_linearization_points(self, rp_ids: np.ndarray, rl: np.ndarray) -> None:
+        """theta <- theta (+) delta for poses `rp_ids` and points `rl` (their delta <- 0)."""
+        p, q = self.poses, self.points
         if len(rp_ids):
             dR, dt = se3_exp(p.dp[rp_ids])
             p.R[rp_ids] = _orthonormalize(dR @ p.R[rp_ids])
@@ -1350,10 +1348,14 @@ class RayBundleAdjuster:
             X = X + (null_space(X) @ q.dl[rl][:, :, None])[:, :, 0]
             q.X[rl] = X / np.linalg.norm(X, axis=1, keepdims=True)
             q.dl[rl] = 0.0
-        st.relinearized_poses += len(rp_ids)
-        st.relinearized_points += len(rl)
-        # 2. factors to (re)linearise: new ones, those of re-linearised variables, the second
-        # look at the last update's new factors (and, when finishing, the down-weighted ones)
+
+    def _factors_to_linearize(self, st: UpdateStats, rp_ids: np.ndarray, rl: np.ndarray,
+                              robust_recheck: bool) -> np.ndarray:
+        """Factor ids to (re)linearise: new ones, those of re-linearised variables, the second
+        look at the last update's new factors (and, with `robust_recheck`, the down-weighted
+        ones)."""
+        f = self.factors
+        F = f.n
         parts = list(self._unlinearized) + [self._by_pose.of(rp_ids), self._by_point.of(rl),
                                             self._looks1]
         self._unlinearized = []
@@ -1362,6 +1364,25 @@ class RayBundleAdjuster:
             parts.append(np.flatnonzero(f.linearized[:F] & (f.w[:F] < 1.0)))
         idx = np.unique(np.concatenate(parts))
         st.relinearized_factors += len(idx) - nnew
+        return idx
+
+    def _step(self, st: UpdateStats, first: bool, robust_recheck: bool = False,
+              relinearize: bool = True, wildfire: bool = True, budget: int = 0,
+              spread: int = 0) -> None:
+        f, p, q = self.factors, self.poses, self.points
+        K = p.n
+        tm = st.times
+        t0 = time.perf_counter()
+        if relinearize and wildfire and self.opt.relin_skip > 1:
+            # a forced check between scheduled ones: the deferred point wildfire first
+            moved = np.unique(self._wildfire_points())
+            self._back_substitute(moved)
+            st.backsubstituted_points += len(moved)
+        # 1. variables to re-linearise, their linearisation points moved to the estimate
+        rp_ids, rl = self._select_relinearization(st, relinearize, budget, spread)
+        self._move_linearization_points(rp_ids, rl)
+        # 2. factors to (re)linearise
+        idx = self._factors_to_linearize(st, rp_ids, rl, robust_recheck)
         t1 = time.perf_counter()
         self._linearize(idx)
         t2 = time.perf_counter()
