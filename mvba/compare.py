@@ -178,16 +178,13 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
     rays = np.zeros((len(of), 3))
     sig = np.zeros(len(of))
-    W = np.zeros((len(of), 2, 2)) if ray_weighting == "exact" else None
     for c, rc in enumerate(rig.cameras):
         m = oc == c
         if np.any(m):
             rays[m] = rc.camera.unproject(px[m])
             sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
-            if W is not None:
-                W[m] = rc.camera.ray_sqrt_information(px[m], rc.pixel_sigma)
     good = np.isfinite(sig) & (sig > 0)
-    of, oc, op, rays, sig = of[good], oc[good], op[good], rays[good], sig[good]
+    of, oc, op, px, rays, sig = of[good], oc[good], op[good], px[good], rays[good], sig[good]
     # anchor: centre of the first keyframe observing the point
     centres = model.world_from_rig_positions()
     first = np.full(len(model.points), np.iinfo(np.int64).max)
@@ -196,8 +193,11 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     anchors = np.zeros((len(model.points), 3))
     anchors[seen] = centres[kfs[first[seen]]]
     idx = ba.add_points(model.points, anchors)
-    if W is not None:
-        ba.add_factors(kindex[of], oc, idx[op], rays, sqrt_information=W[good])
+    if ray_weighting == "exact":        # as the reconstruction weighs them
+        from mvba.reconstruction import ray_sqrt_information
+
+        ba.add_factors(kindex[of], oc, idx[op], rays,
+                       sqrt_information=ray_sqrt_information(rig, oc, px, sig))
     else:
         ba.add_factors(kindex[of], oc, idx[op], rays, sig)
     ba.update()                    # linearise once (the batch starts from the model's state)

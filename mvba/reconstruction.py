@@ -207,14 +207,13 @@ def _observation_sigma(tracks: Tracks, rig: Rig) -> np.ndarray:
     return sig
 
 
-def ray_sqrt_information(tracks: Tracks, rig: Rig, rows: np.ndarray,
+def ray_sqrt_information(rig: Rig, cam: np.ndarray, px: np.ndarray,
                          sigma: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) square-root information of the rays of tracks' `rows` (the exact weighting of
-    the pixel noise, `CameraModel.ray_sqrt_information`); where it has none (zeros, e.g. the
-    model's singular centre) the isotropic ``I / sigma`` of those rows instead."""
-    cam = tracks.camera[rows]
-    px = tracks.pixel[rows].astype(float)
-    W = np.zeros((len(rows), 2, 2))
+    """(n, 2, 2) square-root information of the rays of pixels `px` (n, 2) in cameras `cam`
+    (n,) (the exact weighting of the pixel noise, `CameraModel.ray_sqrt_information`); where
+    it has none (zeros, e.g. the model's singular centre) the isotropic ``I / sigma`` (n,)."""
+    px = np.asarray(px, float)
+    W = np.zeros((len(cam), 2, 2))
     for c, rc in enumerate(rig.cameras):
         m = cam == c
         if np.any(m):
@@ -582,7 +581,8 @@ class _Pipeline:
         if self.cfg.ray_weighting == "exact":
             self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows],
                                 sqrt_information=ray_sqrt_information(
-                                    self.tracks, self.rig, rows, self.sigma[rows]))
+                                    self.rig, self.tracks.camera[rows],
+                                    self.tracks.pixel[rows], self.sigma[rows]))
         else:
             self.ba.add_factors(kfs, self.cam[rows], pts, self.ray[rows], self.sigma[rows])
         self.factor_rows.append(rows)

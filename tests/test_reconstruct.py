@@ -630,7 +630,7 @@ def test_exact_ray_weighting_in_the_incremental_and_mvba_batch(clean):
     rows = res.solver_factor_rows
     n = ba.factors.n
     assert len(rows) == n
-    W = ray_sqrt_information(tracks, seq.rig, rows, np.ones(n))
+    W = ray_sqrt_information(seq.rig, tracks.camera[rows], tracks.pixel[rows], np.ones(n))
     np.testing.assert_allclose(ba.factors.W[:n], W, rtol=1e-12, atol=0)
     # not the isotropic weights: the fisheye's radial and tangential sigmas differ
     iso_W = np.eye(2) / iso.solver.factors.sigma[:iso.solver.factors.n, None, None]
