@@ -151,6 +151,7 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
     into the current estimate's datum, 2 % depth noise), all rays of mapped landmarks, one
     `update`."""
     from mvba.ba.solver import RayBundleAdjuster, SolverOptions
+    from mvba.config import load_config
     from mvba.geometry import se3_exp
     from mvba.synthetic.observations import (KeyframeSequenceConfig,
                                              simulate_keyframe_observations)
@@ -161,7 +162,7 @@ def run_solver_case(keyframes: int, pattern: str, seed: int, reidentify: bool,
     t_sim = time.perf_counter() - t0
     rng = np.random.default_rng(seed + 1)
     Rc, tc = seq.rig.cam_from_rig_arrays()
-    opt = SolverOptions(**dict(overrides or {}))
+    opt = load_config(SolverOptions, dict(overrides or {}), source="--set")
     ba = RayBundleAdjuster(Rc, tc, opt)
     Rt, tt = seq.rig_from_world_R, seq.rig_from_world_t
     K, P = len(Rt), len(seq.landmarks)
@@ -533,9 +534,9 @@ def _plot(results: dict, out: Path) -> None:
 
 def main() -> int:
     a = _arguments()
-    import yaml
+    from mvba.config import yaml_value
 
-    overrides = {kv.split("=", 1)[0]: yaml.safe_load(kv.split("=", 1)[1]) for kv in a.set}
+    overrides = {kv.split("=", 1)[0]: yaml_value(kv.split("=", 1)[1]) for kv in a.set}
     a.out.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} {load[1]:.1f} "

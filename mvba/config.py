@@ -59,6 +59,12 @@ _StrictLoader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+def yaml_value(text: str) -> Any:
+    """A value typed on a command line (``KEY=VALUE``), read as a config file's value is:
+    ``1e-3`` a number."""
+    return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader
+
+
 def read_yaml(path: str | Path) -> Any:
     """Parse a YAML file; a missing, unreadable, malformed or oversized file is a `ConfigError`.
 

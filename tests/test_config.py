@@ -91,3 +91,13 @@ def test_exponent_floats_without_dot_or_sign_are_numbers(tmp_path):
     assert d == {"a": 1e6, "b": 1e-3, "c": -250.0, "d": 2, "e": "1e6x", "f": "1e6", "g": 1.5,
                  "h": 5.0}
     assert isinstance(d["a"], float) and isinstance(d["d"], int)
+
+
+def test_command_line_values_are_read_as_config_values():
+    """`KEY=VALUE` of a benchmark's --set: `1e-3` a number as in a config file (it was a string,
+    which SolverOptions then refused)."""
+    from mvba.config import yaml_value
+
+    assert yaml_value("1e-3") == 1e-3 and isinstance(yaml_value("1e-3"), float)
+    assert yaml_value("100000") == 100000 and yaml_value("relative") == "relative"
+    assert yaml_value("[1, 2]") == [1, 2] and yaml_value("true") is True

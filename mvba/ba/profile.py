@@ -504,7 +504,7 @@ class ProfileCholesky:
             k = np.arange(c - a)
             C6 = Cd.reshape(c - a, B, c - a, B)
             C6[k, :, k, :] += np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
-            out.append((a, c, F, -Wd[:, :w], Cd, self._gather(self.L, a, c, F, None)))
+            out.append((a, c, F, -Wd[:, :w], Cd, self._dense_L(a, c, F)))
         return out
 
     @staticmethod
