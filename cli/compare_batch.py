@@ -61,7 +61,7 @@ def _summary(path) -> str:
         e = (gt.get(name) or {}).get("keyframes") or {}
         if e.get("status") == "ok":
             lines.append(f"  ATE (keyframes, SE3) {name:20s} {100 * e['ate_se3']['rmse']:.2f} cm")
-    lines += _georeference_lines(cb, gt)
+    lines += _georeference_lines(d["solutions"], gt)
     se = (gt.get("ceres_batch") or {}).get("scale_error") or {}
     if se.get("status") == "ok" and se.get("sigma_relative"):
         post = se.get("sigma_relative_a_posteriori")
@@ -71,16 +71,21 @@ def _summary(path) -> str:
     return "\n".join(lines)
 
 
-def _georeference_lines(cb: dict, gt: dict) -> list[str]:
-    """The Ceres batch's GNSS/INS priors and the absolute errors in ENU (issue 18)."""
-    g = cb.get("georeference")
-    if not g:
+def _georeference_lines(solutions: dict, gt: dict) -> list[str]:
+    """The batches' GNSS/INS priors and the absolute errors in ENU (issue 18)."""
+    lines = []
+    for name in ("mvba_batch", "ceres_batch"):
+        g = (solutions.get(name) or {}).get("georeference")
+        if g:
+            held = "no keyframe fixed" if name == "mvba_batch" else "no frame set held"
+            lines.append(f"  {name} georeferenced ({g['world_frame']}): "
+                         f"{g['position_priors']} position priors ({g['fixes_used']} fixes, "
+                         f"{g['fixes_rejected']} rejected), {g['attitude_priors']} attitude "
+                         f"priors ({g['attitudes_used']} attitudes, {g['attitudes_rejected']} "
+                         f"rejected); {held}")
+    if not lines:
         return []
-    lines = [f"  ceres_batch georeferenced ({g['world_frame']}): {g['position_priors']} "
-             f"position priors ({g['fixes_used']} fixes, {g['fixes_rejected']} rejected), "
-             f"{g['attitude_priors']} attitude priors ({g['attitudes_used']} attitudes, "
-             f"{g['attitudes_rejected']} rejected); no frame set held"]
-    for name in ("incremental", "ceres_batch"):
+    for name in ("incremental", "mvba_batch", "ceres_batch"):
         e = ((gt.get(name) or {}).get("absolute_enu") or {}).get("keyframes") or {}
         if e.get("status") == "ok":
             lines.append(f"  absolute (keyframes, ENU, no alignment) {name:12s} "

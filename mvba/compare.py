@@ -71,6 +71,7 @@ class CompareConfig:
     """Configuration of `mvba compare-batch` (configs/compare_batch.yaml)."""
     ceres: CeresBatchConfig = field(default_factory=CeresBatchConfig)  # calibrating Ceres BA
     mvba_batch: bool = True                # run the batch mode of mvba's ray solver
+    mvba_batch_gnss_priors: bool = True    # ... with a GNSS workspace's priors, no keyframe fixed
     reference: bool = True                 # run pycolmap's own pipeline on the images
     reference_pipeline: ReferenceConfig = field(default_factory=ReferenceConfig)  # its options
     groundtruth_max_dt: float = 0.02       # s: timestamps matched to groundtruth.txt within this
@@ -138,7 +139,8 @@ def _clean(o):
 
 
 # ============================================================================ mvba batch
-def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
+def mvba_batch(model, options=None, ray_weighting: str | None = None,
+               gnss_priors: bool = True) -> dict:
     """The batch mode of mvba's ray solver on the model's keyframe observations.
 
     Builds a `mvba.ba.RayBundleAdjuster` as the reconstruction does (rays unprojected from the
@@ -148,6 +150,16 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     fixed, each point anchored at the first keyframe that sees it), runs `solve_batch()` and
     returns keyframe poses, their covariances and the solver's statistics. Raises ImportError
     when the solver is not available.
+
+    A model reconstructed with GNSS priors (in ENU: `mvba.geo.batch.workspace_gnss_config`)
+    gets, with `gnss_priors`, the same position (and INS attitude) priors as the Ceres batch
+    (`batch_gnss_priors`: every registered frame set's fix carried to its keyframe, checked
+    at `reject_k`, combined; Huber at `huber_k`) through the solver's prior API, whitened by
+    their sigmas as the incremental solver's, and **no keyframe is fixed**: the datum comes
+    from the priors (the rig, fixed, keeps the scale of its baselines), the pose covariances
+    are absolute, in ENU; the result's ``georeference`` says what entered (None without).
+    Without priors nothing changes (the first keyframe fixed). `InputError` when the fixes
+    file is gone or is no longer the model's (as for the Ceres batch).
     """
     from mvba.ba.solver import RayBundleAdjuster, SolverOptions
 
@@ -170,9 +182,11 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     kindex = np.full(model.num_frames, -1)
     kindex[kfs] = np.arange(len(kfs))
     t0 = time.perf_counter()
+    pri = _mvba_batch_priors(model, kfs) if gnss_priors else None
     ba = RayBundleAdjuster(cam_R, cam_t, opts)
-    for f in kfs:
-        ba.add_pose(model.rig_from_world_R[f], model.rig_from_world_t[f])
+    for f in kfs:     # with priors no keyframe fixed (None: the solver's gauge, pose 0 fixed)
+        ba.add_pose(model.rig_from_world_R[f], model.rig_from_world_t[f],
+                    fixed=False if pri is not None else None)
     of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
     ok = (kindex[of] >= 0) & np.all(np.isfinite(px), axis=1)
     of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
@@ -200,6 +214,8 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
                        sqrt_information=ray_sqrt_information(rig, oc, px, sig))
     else:
         ba.add_factors(kindex[of], oc, idx[op], rays, sig)
+    if pri is not None:
+        _add_mvba_batch_priors(ba, pri, kindex)
     ba.update()                    # linearise once (the batch starts from the model's state)
     t_build = time.perf_counter() - t0
     st = ba.solve_batch()
@@ -207,11 +223,54 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None) -> dict:
     t1 = time.perf_counter()
     pose_cov, _ = ba.covariances()
     t_cov = time.perf_counter() - t1
-    return {"R": R, "t": t, "pose_cov": pose_cov,
+    geo = None
+    if pri is not None:           # what entered and the residuals at the solution
+        from types import SimpleNamespace
+
+        Rf, tf = model.rig_from_world_R.copy(), model.rig_from_world_t.copy()
+        Rf[kfs], tf[kfs] = R, t
+        geo = dict(pri.report(SimpleNamespace(rig_from_world_R=Rf, rig_from_world_t=tf)),
+                   gauge="GNSS priors (no keyframe fixed) + the fixed rig's baselines")
+    return {"R": R, "t": t, "pose_cov": pose_cov, "georeference": geo,
             "stats": {k: (v if not isinstance(v, (np.floating, np.integer)) else v.item())
                       for k, v in vars(st).items() if not k.startswith("_")},
             "times": {"build_s": t_build, "solve_s": float(st.time_s), "covariance_s": t_cov,
                       "total_s": time.perf_counter() - t0}}
+
+
+def _mvba_batch_priors(model, kfs: np.ndarray):
+    """The GNSS/INS priors of a georeferenced model on its keyframes `kfs`
+    (`mvba.geo.batch.batch_gnss_priors`; s0 = 1: the ray solver whitens them by their sigmas),
+    or None (no priors, or none of the fixes kept: the first keyframe is then fixed)."""
+    from mvba.geo.batch import batch_gnss_priors
+
+    pri = batch_gnss_priors(model, np.asarray(kfs, np.int64), 1.0)
+    if pri is None:
+        return None
+    if not pri.fixes:
+        logger.warning("mvba batch: no GNSS fix kept on any keyframe; its first keyframe is "
+                       "fixed as without GNSS")
+        return None
+    return pri
+
+
+def _add_mvba_batch_priors(ba, pri, kindex: np.ndarray) -> None:
+    """`pri`'s combined fixes and attitudes (frame -> (value, sigma)) as the solver's position
+    priors ``diag(1 / sigma)`` on the antenna and attitude priors ``I / sigma``, at the
+    keyframes' pose indices `kindex[frame]`, Huber at `pri.huber_k` -- as the incremental
+    solver adds them (`mvba.geo.incremental.GnssPriors._prior`)."""
+    fr = sorted(pri.fixes)
+    g = np.array([pri.fixes[f][0] for f in fr], float).reshape(-1, 3)
+    s = np.array([pri.fixes[f][1] for f in fr], float).reshape(-1, 3)
+    W = np.zeros((len(fr), 3, 3))
+    W[:, [0, 1, 2], [0, 1, 2]] = 1.0 / s
+    ba.add_position_priors(kindex[np.array(fr, np.int64)], pri.antenna_in_rig, g, W,
+                           pri.huber_k)
+    if pri.attitudes:
+        fa = sorted(pri.attitudes)
+        obs = np.array([pri.attitudes[f][0] for f in fa], float)
+        Wa = np.eye(3)[None] / np.array([pri.attitudes[f][1] for f in fa], float)[:, None, None]
+        ba.add_attitude_priors(kindex[np.array(fa, np.int64)], obs, Wa, pri.huber_k)
 
 
 # ============================================================================ the stage
@@ -490,7 +549,7 @@ def _solve_mvba_batch(s: _Solved, cfg: CompareConfig, model) -> None:
         s.solutions["mvba_batch"] = {"status": "not run", "reason": "disabled in config"}
         return
     try:
-        mb = mvba_batch(model)
+        mb = mvba_batch(model, gnss_priors=cfg.mvba_batch_gnss_priors)
     except ImportError as e:
         s.solutions["mvba_batch"] = {"status": "not available",
                                      "reason": f"mvba.ba.solver batch mode missing ({e})"}
@@ -508,6 +567,11 @@ def _solve_mvba_batch(s: _Solved, cfg: CompareConfig, model) -> None:
     s.poses["mvba_batch"] = (Rf, tf)
     s.devs["mvba_batch"] = _deviation_entry(model, mb["R"], mb["t"], mb["pose_cov"],
                                             "mvba batch covariance (ray solver)")
+    if mb["georeference"] is not None:          # issue 18: the GNSS/INS priors' report
+        s.solutions["mvba_batch"]["georeference"] = mb["georeference"]
+        s.solutions["mvba_batch"]["solver"] += ", GNSS/INS priors, no keyframe fixed"
+        s.devs["mvba_batch"]["datum"] = ("shared ENU frame (both adjusted with the same "
+                                         "GNSS/INS priors; no keyframe fixed)")
     s.timings["mvba_batch_s"] = mb["times"]["total_s"]
 
 
@@ -598,7 +662,7 @@ def _absolute_enu_errors(s: _Solved, model, seq: Path | None, gt, gt_frame, gt_e
         return
     frame = LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
     kf = model.keyframes
-    for name in ("incremental", "ceres_batch"):
+    for name in ("incremental", "mvba_batch", "ceres_batch"):
         if name not in s.poses or name not in gt_entry:
             continue
         f = gt_frame.for_estimate_rig(s.ceres_res.model.rig) if name == "ceres_batch" \
