@@ -35,6 +35,7 @@ ceres:
   gnss_priors: true               # a workspace reconstructed with gnss: priors: the same priors, no frame set held
   points_at_infinity: directions   # far points in Ceres: directions (on their sphere) | homogeneous (mvba's (x, w) on S^3, negative parallax representable)
 mvba_batch: true                  # batch mode of mvba's ray solver (rig fixed)
+mvba_batch_gnss_priors: true      # a workspace reconstructed with gnss: priors: the same priors in mvba's batch, no keyframe fixed
 reference: true                   # pycolmap's own SIFT + matching + mapping on the images
 reference_pipeline:
   matcher: sequential             # sequential | exhaustive
