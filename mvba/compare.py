@@ -17,8 +17,9 @@ pose, the metric rig), so their per-keyframe deviations need no alignment (the p
 they are divided by the batch's propagated standard deviations. Against the ground truth and
 for the reference, trajectories are aligned by Umeyama (SE3 and Sim3 both reported).
 A workspace reconstructed with GNSS priors (in ENU) gets them in the Ceres batch too, with no
-frame set held (`mvba.geo.batch`); incremental and Ceres batch then share the ENU frame, and
-where the truth's geodetic frame is known both are also compared with it without alignment
+frame set held (`mvba.geo.batch`), and in the mvba batch, with no keyframe fixed (`mvba_batch`);
+the incremental solution and both batches then share the ENU frame, and where the truth's
+geodetic frame is known all three are also compared with it without alignment
 (``absolute_enu``).
 
 Outputs in the workspace (`OUTPUTS`): ``comparison.json`` (its presence marks the stage as
