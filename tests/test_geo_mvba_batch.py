@@ -136,3 +136,36 @@ def test_compare_batch_reports_the_georeferenced_mvba_batch(tmp_path, capsys):
     assert "georeference" not in doc["solutions"]["mvba_batch"]
     dev = doc["incremental_vs_batch"]["mvba_batch"]
     assert "ENU" not in dev.get("datum", "")
+
+
+def test_mvba_batch_without_a_kept_fix_holds_its_first_keyframe_and_says_so(tmp_path,
+                                                                            monkeypatch, caplog):
+    """A GNSS workspace where the check rejects every fix (here: the priors' fixes emptied
+    after `batch_gnss_priors`): nothing gives the datum, so the mvba batch holds its first
+    keyframe as without GNSS (bit for bit the `gnss_priors=False` run), reports no
+    georeference and warns once."""
+    import logging
+    from dataclasses import replace as dc_replace
+
+    import mvba.geo.batch as geo_batch
+    from mvba.compare import mvba_batch
+
+    model, _, _, _, truth = _enu_workspace_case(tmp_path, attitude=True)
+    model = replace(model, rig=truth.rig)
+    real = geo_batch.batch_gnss_priors
+
+    def every_fix_rejected(*a, **k):
+        pri = real(*a, **k)
+        return dc_replace(pri, fixes={}, fixes_used=0)
+
+    monkeypatch.setattr(geo_batch, "batch_gnss_priors", every_fix_rejected)
+    with caplog.at_level(logging.WARNING):
+        mb = mvba_batch(model)
+    assert mb["georeference"] is None
+    assert sum("no GNSS fix kept" in r.getMessage() for r in caplog.records) == 1
+    held = mvba_batch(model, gnss_priors=False)
+    for k in ("R", "t", "pose_cov"):
+        assert np.array_equal(mb[k], held[k]), k
+    kf0 = model.keyframes[0]
+    assert np.allclose(mb["R"][0], model.rig_from_world_R[kf0], rtol=0, atol=1e-12)
+    assert np.allclose(mb["t"][0], model.rig_from_world_t[kf0], rtol=0, atol=1e-12)
