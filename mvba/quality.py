@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mvba.calibration.correlations import correlation_kind
+
 VERDICTS = ("good", "check", "bad", "info")
 STAGES = ("calibrate", "track", "reconstruct", "compare-batch", "truth")
 SUMMARY_FORMAT = "mvba-run-summary"
@@ -153,23 +155,6 @@ def run_quality(results: dict[str, Path], out_dir: str | Path) -> RunQuality:
 
 
 # ---------------------------------------------------------------- calibrate
-_DISTORTION = {"k1", "k2", "k3", "k4", "k5", "k6", "p1", "p2", "xi", "alpha"}
-
-
-def correlation_kind(a: str, b: str) -> str:
-    """Which of the harmless kinds a correlated parameter pair (names like 'cam3.k3',
-    'cam0.cam_from_rig.rx', 'board1.board0_from_board.tx') is, or 'structural'."""
-    ca, pa = a.split(".", 1)
-    cb, pb = b.split(".", 1)
-    if ca.startswith("board") and cb.startswith("board"):
-        return "board poses"
-    if ca == cb and pa in _DISTORTION and pb in _DISTORTION:
-        return "one camera's distortion"
-    if ca == cb and {pa, pb} == {"fx", "fy"}:
-        return "fx ~ fy"
-    return "structural"
-
-
 def calibration_figures(q: RunQuality, folder: Path, out_dir: Path) -> None:
     """Rows from calibration/calibration_report.json: RMS, views, sigma, correlations."""
     path = folder / "calibration_report.json"

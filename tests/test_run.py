@@ -264,6 +264,24 @@ def test_correlation_kinds():
         assert correlation_kind(a, b) == "structural", (a, b)
 
 
+def test_calibrate_warns_only_about_correlations_beyond_the_harmless_kinds():
+    """The sample's 23 pairs (distortion coefficients, fx ~ fy, board poses) are listed in the
+    report but not warned about (the quality table grades them good); a pair with the
+    principal point or a cam_from_rig is, naming the strongest such pair."""
+    from mvba.calibration.correlations import correlation_warning
+
+    harmless = [dict(a="cam1.k3", b="cam1.k4", rho=-0.993), dict(a="cam0.fx", b="cam0.fy",
+                rho=0.99), dict(a="board1.board0_from_board.rx",
+                                 b="board2.board0_from_board.ty", rho=0.97)]
+    assert correlation_warning(harmless, 0.95) is None
+    assert correlation_warning([], 0.95) is None
+    weak = [harmless[0], dict(a="cam2.cam_from_rig.tx", b="cam2.cx", rho=0.96), harmless[1],
+            dict(a="cam0.cx", b="cam0.k1", rho=0.955)]
+    msg = correlation_warning(weak, 0.95)
+    assert msg.startswith("2 parameter pairs correlate with |rho| > 0.95 beyond the harmless")
+    assert "cam2.cam_from_rig.tx ~ cam2.cx, rho = 0.960" in msg and "2 more within" in msg
+
+
 def test_grade_and_table_text():
     from mvba.quality import RunQuality, gon_deg, grade
 

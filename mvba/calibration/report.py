@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mvba.calibration.config import CalibrationConfig
+from mvba.calibration.correlations import correlation_warning
 from mvba.calibration.detect import Detections
 from mvba.calibration.multiboard import BoardSet, with_extra_targets
 from mvba.calibration.pipeline import CalibrationResult
@@ -156,10 +157,9 @@ def build_report(result: CalibrationResult, det: Detections, target: Target,
                  for (c, f), why in sorted(det.status.items()) if not det.found[c, f]]
     corr = correlated_pairs(sol.param_names, cov, cfg.correlation_warning)
     warnings = list(result.warnings)
-    if corr:
-        warnings.append(f"{len(corr)} parameter pairs correlate with |rho| > "
-                        f"{cfg.correlation_warning:g} (strongest: {corr[0]['a']} ~ "
-                        f"{corr[0]['b']}, rho = {corr[0]['rho']:.3f}); see 'correlations'")
+    weak = correlation_warning(corr, cfg.correlation_warning)   # harmless kinds: listed only
+    if weak:
+        warnings.append(weak)
     w = sol.robust_weight
     target = with_extra_targets(target, cfg.extra_targets)
     return {
