@@ -63,6 +63,8 @@ association:  # stereo association
   epipolar_threshold_px: 2.0  # associated pairs drifting off the calibrated epipolar curve are split
   retry_every: 10  # unassociated older features are searched again after N frames (on detection frames)
   max_per_pair: 150  # search budget per pair and direction per frame
+  verify_after: 2  # an association is searched again this many frames later (0: never): the older feature's match along its curve farther than verify_threshold_px from its partner cuts the pair
+  verify_threshold_px: 1.0  # cut an association when the later search lands this far from the partner (px)
 dark_mean: 10.0  # an image whose valid area has a lower mean grey level is 'dark'
 dark_std: 3.0  # ... or a lower standard deviation ('textureless'); its tracks pause
 frame_rate: 20.0  # Hz for timestamps when the sequence has no timestamps.txt (videos use their own rate)

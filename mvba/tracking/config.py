@@ -173,6 +173,11 @@ class AssociationConfig:
     # unassociated older features are searched again after N frames (on detection frames)
     retry_every: int = 10
     max_per_pair: int = 150                   # search budget per pair and direction per frame
+    # an association is searched again this many frames later (0: never): the older feature's
+    # match along its curve farther than verify_threshold_px from its partner cuts the pair
+    verify_after: int = 2
+    # cut an association when the later search lands this far from the partner (px)
+    verify_threshold_px: float = 1.0
 
     def validate(self) -> None:
         if self.min_depth_m <= 0:
@@ -189,6 +194,10 @@ class AssociationConfig:
             raise ConfigError("'association.sample_step_px' must be > 0 and max_samples >= 8")
         if self.retry_every < 1:
             raise ConfigError("'association.retry_every' must be >= 1")
+        if self.verify_after < 0:
+            raise ConfigError("'association.verify_after' must be >= 0 (frames; 0: off)")
+        if self.verify_threshold_px <= 0:
+            raise ConfigError("'association.verify_threshold_px' must be positive")
 
 
 @dataclass
@@ -228,6 +237,12 @@ class TrackConfig:
             raise ConfigError("'threads' must be >= 1")
         if self.processes < 1:
             raise ConfigError(f"'processes' must be >= 1, found {self.processes}")
+        if self.association.verify_after >= self.outliers.long_gap:
+            raise ConfigError(
+                f"'association.verify_after' ({self.association.verify_after}) must be below "
+                f"'outliers.long_gap' ({self.outliers.long_gap}): a cut association drops the "
+                "partner's observations since the association, which must still be in the "
+                "look-back window")
         if self.frame_rate <= 0:
             raise ConfigError("'frame_rate' must be positive")
         if self.bag_sync_tolerance is not None and self.bag_sync_tolerance <= 0:

@@ -58,7 +58,8 @@ _NO_CLOCK = nullcontext()
 
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
              "ncc_drop_rejected", "msac_rejected", "slide_rejected", "new", "associated",
-             "new_associations", "epipolar_split", "occupied_cells", "reanchored")
+             "new_associations", "epipolar_split", "occupied_cells", "reanchored",
+             "verify_cut")
 
 
 class CamState:
@@ -496,6 +497,8 @@ class RigTracker:
                                                rays_now), range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
         self._split_off_curve(ok_cam, rays_now, stats)
+        if self.cfg.association.enabled and self.cfg.association.verify_after and self.pairs:
+            self._verify_pairs(t, fimg, ok_cam, rays_now, stats)
         self._detect(t, images, fimg, ok_cam, rays_now, stats)
         if self.cfg.association.enabled and self.pairs:
             self._associate_pairs(t, fimg, ok_cam, rays_now, stats)
@@ -580,6 +583,74 @@ class RigTracker:
                         stats["epipolar_split"][cam] += int(rows.sum())
                         rays_now[cam] = rays_now[cam][~rows]
                         st.keep(~rows)
+
+    def _verify_pairs(self, t: int, fimg: list, ok_cam: list, rays_now: list,
+                      stats: dict) -> None:
+        """Associations made `association.verify_after` frames ago are searched again: the
+        older feature of each pair (the one the association started from, or A on a tie) is
+        matched along its epipolar curve in the other camera (`associate_pair`: the same
+        NCC, uniqueness and left-right tests); a match farther than `verify_threshold_px`
+        from the partner cuts the pair: the younger feature ends and its observations since
+        the association (still in the look-back window) are dropped, so the id is left in the
+        older camera only. No match (occluded, too little texture) leaves the pair as it is.
+        Pairs without a shared camera run in parallel, like the association."""
+        def verify(p: int) -> tuple[int, int, int, int]:
+            a, b = self.pairs[p]
+            if not (ok_cam[a] and ok_cam[b]):
+                return a, b, 0, 0
+            with self._clock(a, "verify"):
+                return (a, b) + self._verify_pair(t, p, fimg, rays_now)
+
+        for rnd in self._pair_rounds:
+            for a, b, cut_a, cut_b in self._map(verify, rnd):
+                stats["verify_cut"][a] += cut_a
+                stats["verify_cut"][b] += cut_b
+
+    def _verify_pair(self, t: int, p: int, fimg: list, rays_now: list) -> tuple[int, int]:
+        """`_verify_pairs` for pair p; returns the features ended in (A, B)."""
+        cfg = self.cfg.association
+        a, b = self.pairs[p]
+        sa, sb = self.state[a], self.state[b]
+        common, ia, ib = np.intersect1d(sa.ids, sb.ids, assume_unique=True,
+                                        return_indices=True)
+        if not len(common):
+            return 0, 0
+        # the younger feature of a pair was born at the association (a new feature of B that
+        # took A's id, a feature started in B, or a new A that took an older B's id)
+        due = np.maximum(sa.born[ia], sb.born[ib]) == t - cfg.verify_after
+        if not due.any():
+            return 0, 0
+        ia, ib = ia[due], ib[due]
+        younger_b = sb.born[ib] >= sa.born[ia]
+        ends = {a: np.zeros(len(sa), bool), b: np.zeros(len(sb), bool)}
+        for src, dst, i_src, i_dst, sel in ((a, b, ia, ib, younger_b),
+                                           (b, a, ib, ia, ~younger_b)):
+            if not sel.any():
+                continue
+            i_src, i_dst = i_src[sel], i_dst[sel]
+            geo = self.geo[p] if src == a else self.geo[p].inverse()
+            s_src, s_dst = self.state[src], self.state[dst]
+            m = associate_pair(fimg[src], fimg[dst], self._search_cams[src],
+                               self._search_cams[dst], geo,
+                               s_src.pts[i_src].astype(np.float64), self.bool_masks[src],
+                               self.bool_masks[dst], cfg)
+            d = np.linalg.norm(m.pixel_b - s_dst.pts[i_dst], axis=1)
+            if self.debug_hook is not None:
+                self.debug_hook("verify", t, dst, s_dst.ids[i_dst], np.where(m.ok, d, np.inf))
+            ends[dst][i_dst[m.ok & (d > cfg.verify_threshold_px)]] = True
+        cut = [0, 0]
+        for k, (cam, rows) in enumerate(ends.items()):
+            if not rows.any():
+                continue
+            # the younger feature's observations since the association go; the older one
+            # keeps the id (and its pair bit: no second partner with the same id)
+            st = self.state[cam]
+            self._drop_recent(cam, st.ids[rows], t - cfg.verify_after - 1)
+            rays_now[cam] = rays_now[cam][~rows]
+            st.keep(~rows)
+            self._apply_drops(cam)
+            cut[k] = int(rows.sum())
+        return cut[0], cut[1]
 
     def _detect(self, t: int, images: list, fimg: list, ok_cam: list, rays_now: list,
                 stats: dict) -> None:
