@@ -178,6 +178,9 @@ class AssociationConfig:
     verify_after: int = 2
     # cut an association when the later search lands this far from the partner (px)
     verify_threshold_px: float = 1.0
+    # a track ended as sliding (its recent observations dropped) also ends a stereo partner
+    # associated after the frame the drop goes back to (and drops all the partner's rows)
+    drop_slid_partners: bool = False
 
     def validate(self) -> None:
         if self.min_depth_m <= 0:

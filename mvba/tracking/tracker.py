@@ -59,7 +59,7 @@ _NO_CLOCK = nullcontext()
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
              "ncc_drop_rejected", "msac_rejected", "slide_rejected", "new", "associated",
              "new_associations", "epipolar_split", "occupied_cells", "reanchored",
-             "verify_cut")
+             "verify_cut", "partner_dropped")
 
 
 class CamState:
@@ -194,6 +194,7 @@ class RigTracker:
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
         self._drops: list[list] = [[] for _ in cameras]   # see _drop_recent
+        self._slid: list[list] = [[] for _ in cameras]    # see _end_partners_of_slid
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
@@ -282,6 +283,7 @@ class RigTracker:
         """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
         st = self.state[cam]
         self._drop_recent(cam, st.ids[rows], after_frame)
+        self._slid[cam].append((st.ids[rows], after_frame))
         st.keep(~rows)
         return int(rows.sum())
 
@@ -425,6 +427,7 @@ class RigTracker:
         back = min(kc.drop_back_frames, self.cfg.outliers.long_gap)
         if back > 0 and (good & ~fine).any():
             self._drop_recent(c, st.ids[good & ~fine], t - back)
+            self._slid[c].append((st.ids[good & ~fine], t - back))
         st.keep(fine)
         # strong deformation: the template is re-taken here (rare; the track goes on)
         s_max, s_min = _singular_values_2x2(st.A.astype(np.float64))
@@ -496,6 +499,7 @@ class RigTracker:
         self._map(lambda c: self._track_camera(c, t, images[c], checks, mid, stats, fimg,
                                                rays_now), range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
+        self._end_partners_of_slid(rays_now, stats)
         self._split_off_curve(ok_cam, rays_now, stats)
         if self.cfg.association.enabled and self.cfg.association.verify_after and self.pairs:
             self._verify_pairs(t, fimg, ok_cam, rays_now, stats)
@@ -557,6 +561,42 @@ class RigTracker:
         with self._clock(c, "checks"):
             rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
         self._apply_drops(c)
+
+    def _end_partners_of_slid(self, rays_now: list, stats: dict) -> None:
+        """A track ended by a test that drops its recent observations (refinement: NCC,
+        shift, quadrant split, NCC drop; ray checks) was sliding since the frame the drop
+        goes back to. A stereo partner associated *after* that frame (the younger feature of
+        the pair, born after it) was matched to an observation now dropped: it ends too and
+        all its observations go, so the id keeps only the observations the tracker still
+        trusts (otherwise the partner would stay associated with the track's older, dropped-
+        past observations of another camera)."""
+        slid, self._slid = self._slid, [[] for _ in range(self.C)]
+        if not (self.cfg.association.enabled and self.cfg.association.drop_slid_partners):
+            return
+        for a, b in self.pairs:
+            for src, dst in ((a, b), (b, a)):
+                if not slid[src]:
+                    continue
+                ids = np.concatenate([i for i, _ in slid[src]])
+                after = np.concatenate([np.full(len(i), f) for i, f in slid[src]])
+                sd = self.state[dst]
+                _, i_dst, i_ids = np.intersect1d(sd.ids, ids, return_indices=True)
+                if not len(i_dst):
+                    continue
+                # the drop went back past the partner's birth = the association (the younger
+                # feature of a pair is born at it); a partner older than that keeps its track
+                sel = sd.born[i_dst] > after[i_ids]
+                if not sel.any():
+                    continue
+                rows = np.zeros(len(sd), bool)
+                rows[i_dst[sel]] = True
+                for born in np.unique(sd.born[rows]):
+                    self._drop_recent(dst, sd.ids[rows & (sd.born == born)], int(born) - 1)
+                if rays_now[dst] is not None:
+                    rays_now[dst] = rays_now[dst][~rows]
+                sd.keep(~rows)
+                self._apply_drops(dst)
+                stats["partner_dropped"][dst] += int(rows.sum())
 
     def _split_off_curve(self, ok_cam: list, rays_now: list, stats: dict) -> None:
         """Associated features drifting off the calibrated epipolar curve are split (the
