@@ -504,3 +504,144 @@ def test_template_alignment_has_no_subpixel_phase_bias():
     offset = np.linalg.norm(np.mean(err, axis=0), axis=1)
     assert len(pts) >= 30
     assert np.median(offset) < 0.017 and np.percentile(offset, 90) < 0.03   # bilinear: 0.021, 0.036
+
+
+# ------------------------------------------------------------------------------- association check
+def _wrong_partner_run(verify_after: int, n_frames: int = 6, shift_px: float = 1.6):
+    """A rendered stereo pair tracked for n_frames; after frame 0 every third stereo partner
+    of camera 1 is moved by shift_px along its epipolar curve (a match on a neighbouring point,
+    as a wrong NCC peak gives: the calibrated epipolar check cannot see it) and re-anchored
+    there, so it tracks the wrong point consistently. Returns (tracker, moved ids, committed
+    rows, ids of the untouched pairs)."""
+    from mvba.tracking.tracker import RigTracker
+
+    world = MiniWorld(5)
+    rig = yaw_rig(376, 240, yaw_deg=60, baseline=0.25)
+    poses = trajectory(n_frames, speed=0.04)
+    frames = [[world.render(c.camera, p @ c.cam_from_rig.inverse()) for c in rig.cameras]
+              for p in poses]
+    cfg = TrackConfig()
+    cfg.threads = 1
+    cfg.association.verify_after = verify_after
+    R, t = rig.cam_from_rig_arrays()
+    tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    tr.process(0, frames[0])
+    sa, sb = tr.state
+    common, ia, ib = np.intersect1d(sa.ids, sb.ids, return_indices=True)
+    assert len(common) >= 30
+    pick = np.arange(len(common)) % 3 == 0
+    geo = tr.geo[0]
+    cam_b = rig.cameras[1].camera
+    ray_a = rig.cameras[0].camera.unproject(sa.pts[ia[pick]].astype(float))
+    ray_b = cam_b.unproject(sb.pts[ib[pick]].astype(float))
+    # the epipolar plane of each pair in B, and the direction along the curve at B's point
+    n = np.cross(geo.t_ba, ray_a @ geo.R_ba.T)
+    along = np.cross(n, ray_b)
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    p0, _ = cam_b.project(ray_b)
+    p1, _ = cam_b.project(ray_b + 1e-3 * along)
+    step = (p1 - p0) / np.linalg.norm(p1 - p0, axis=1, keepdims=True)
+    moved = sb.pts[ib[pick]] + shift_px * step
+    rows = ib[pick]
+    sb.pts[rows] = moved
+    for k, v in tr._feature_cols(frames[0][1].astype(np.float32), moved.astype(np.float32)).items():
+        getattr(sb, k)[rows] = v
+    tr.window[-1].pix[1][np.isin(tr.window[-1].ids[1], common[pick])] = \
+        moved[np.argsort(common[pick])].astype(np.float32)
+    for i in range(1, n_frames):
+        tr.process(i, frames[i])
+    tr.flush()
+    return tr, common[pick], tr.pop_committed(), common[~pick]
+
+
+def test_association_check_cuts_a_partner_on_a_neighbouring_point():
+    """Issue 15's association precision: a partner 1.6 px along the epipolar curve from the
+    true match (the kind of wrong association the rendered sequences show: it passes the
+    calibrated epipolar check on every frame) is cut `verify_after` frames later, with all its
+    observations; the first camera keeps the id; the right associations stay."""
+    tr, moved, rows, kept = _wrong_partner_run(verify_after=2)
+    in_a = np.unique(rows["track_id"][rows["camera"] == 0])
+    in_b = np.unique(rows["track_id"][rows["camera"] == 1])
+    still = np.isin(moved, in_a) & np.isin(moved, in_b)
+    assert still.mean() <= 0.1, (still.sum(), len(moved))        # (almost) all cut ...
+    assert (np.isin(moved, in_a) | np.isin(moved, in_b)).mean() >= 0.8   # ... one camera keeps
+    # consistent state: where a cut partner has no rows, it has no live feature either
+    assert not np.isin(moved[~np.isin(moved, in_a)], tr.state[0].ids).any()
+    assert not np.isin(moved[~np.isin(moved, in_b)], tr.state[1].ids).any()
+    assert (np.isin(kept, in_a) & np.isin(kept, in_b)).mean() >= 0.9    # the right ones stay
+    for st in tr.state:
+        assert st.ids.size == len(np.unique(st.ids))
+    # without the check (the code before) the wrong partners stay associated
+    _, moved0, rows0, _ = _wrong_partner_run(verify_after=0)
+    assert (np.isin(moved0, rows0["track_id"][rows0["camera"] == 0])
+            & np.isin(moved0, rows0["track_id"][rows0["camera"] == 1])).mean() >= 0.8
+
+
+def test_association_check_leaves_a_rendered_sequence_nearly_unchanged():
+    """On correct associations the later search lands on the partner: few cuts."""
+    from mvba.tracking.tracker import RigTracker
+
+    world = MiniWorld(3)
+    rig = yaw_rig(376, 240, yaw_deg=60, baseline=0.25)
+    poses = trajectory(8, speed=0.04)
+    R, t = rig.cam_from_rig_arrays()
+    cfg = TrackConfig()
+    cfg.threads = 1
+    tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    cuts = made = 0
+    for i, p in enumerate(poses):
+        st = tr.process(i, [world.render(c.camera, p @ c.cam_from_rig.inverse())
+                            for c in rig.cameras])
+        cuts += sum(st["verify_cut"])
+        made += st["new_associations"][0]
+    assert made >= 50
+    assert cuts <= 0.03 * made, (cuts, made)
+
+
+def _covered_run(verify_after: int, n_frames: int = 5):
+    """A rendered stereo pair; from frame 1 on, a grey board covers the middle third of camera
+    0's image, so camera 0's tracks there end before their associations are verified.
+    Returns (committed rows, ids associated at frame 0, ids of camera 0 under the board)."""
+    from mvba.tracking.tracker import RigTracker
+
+    world = MiniWorld(5)
+    rig = yaw_rig(376, 240, yaw_deg=60, baseline=0.25)
+    poses = trajectory(n_frames, speed=0.04)
+    frames = [[world.render(c.camera, p @ c.cam_from_rig.inverse()) for c in rig.cameras]
+              for p in poses]
+    for imgs in frames[1:]:
+        imgs[0] = imgs[0].copy()
+        imgs[0][:, 125:250] = 128
+    cfg = TrackConfig()
+    cfg.threads = 1
+    cfg.association.verify_after = verify_after
+    R, t = rig.cam_from_rig_arrays()
+    tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
+    tr.process(0, frames[0])
+    sa, sb = tr.state
+    paired = np.intersect1d(sa.ids, sb.ids)
+    covered = sa.ids[(sa.pts[:, 0] > 135) & (sa.pts[:, 0] < 240)]
+    near = sa.ids[(sa.pts[:, 0] > 110) & (sa.pts[:, 0] < 265)]     # patches the board touches
+    for i in range(1, n_frames):
+        tr.process(i, frames[i])
+    tr.flush()
+    return tr.pop_committed(), paired, covered, near
+
+
+def test_an_association_whose_first_camera_track_ends_before_its_check_is_dropped():
+    """One feature of a pair ends (here: a board covers it in camera 0) before the association
+    can be verified: the pair is not kept (the younger partner's rows go, the older's stay;
+    with `verify_after` 0, the code before, both stay), and pairs outside the board stay
+    associated."""
+    rows, paired, covered, near = _covered_run(verify_after=2)
+    in_a = np.unique(rows["track_id"][rows["camera"] == 0])
+    in_b = np.unique(rows["track_id"][rows["camera"] == 1])
+    lost = np.intersect1d(paired, covered)
+    assert len(lost) >= 10
+    assert not (np.isin(lost, in_a) & np.isin(lost, in_b)).any()  # the younger's rows go ...
+    assert (np.isin(lost, in_a) | np.isin(lost, in_b)).all()       # ... the older's stay
+    outside = np.setdiff1d(paired, near)
+    assert (np.isin(outside, in_a) & np.isin(outside, in_b)).mean() >= 0.9
+    rows0, _, _, _ = _covered_run(verify_after=0)
+    assert (np.isin(lost, rows0["track_id"][rows0["camera"] == 0])
+            & np.isin(lost, rows0["track_id"][rows0["camera"] == 1])).mean() >= 0.8

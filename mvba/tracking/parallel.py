@@ -591,7 +591,11 @@ class ProcessRigTracker:
                     name = n.group(3)
                 else:
                     continue
-                d[key] = self._to_rig_ids(w, v) if name == "ids" else v
+                if name == "ids":
+                    v = self._to_rig_ids(w, v)
+                elif name == "pend" and len(v):     # (track id, frame, pair) rows
+                    v = np.concatenate([self._to_rig_ids(w, v[:, 0])[:, None], v[:, 1:]], 1)
+                d[key] = v
         d["window_frames"] = frames
         return d
 

@@ -59,7 +59,7 @@ _NO_CLOCK = nullcontext()
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
              "ncc_drop_rejected", "msac_rejected", "slide_rejected", "new", "associated",
              "new_associations", "epipolar_split", "occupied_cells", "reanchored",
-             "verify_cut", "partner_dropped")
+             "verify_cut", "unverified_dropped", "partner_dropped")
 
 
 class CamState:
@@ -88,6 +88,9 @@ class CamState:
         self.gap = 0                          # consecutive missing/dark frames
         self.last_detect = -(10 ** 9)         # frame of the last detection
         self.count_after_detect = 0           # features right after it
+        # associations this camera's feature joined as the younger partner, not yet verified:
+        # rows (track id, frame of the association, rig index of the stereo pair)
+        self.pend = np.zeros((0, 3), np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -108,6 +111,12 @@ class CamState:
     def clear(self) -> None:
         self.keep(np.zeros(len(self), bool))
         self.prev = None
+
+    def add_pending(self, ids: np.ndarray, frame: int, pair: int) -> None:
+        if len(ids):
+            rows = np.stack([np.asarray(ids, np.int64), np.full(len(ids), frame, np.int64),
+                             np.full(len(ids), pair, np.int64)], 1)
+            self.pend = np.concatenate([self.pend, rows])
 
 
 @dataclass
@@ -626,71 +635,91 @@ class RigTracker:
 
     def _verify_pairs(self, t: int, fimg: list, ok_cam: list, rays_now: list,
                       stats: dict) -> None:
-        """Associations made `association.verify_after` frames ago are searched again: the
-        older feature of each pair (the one the association started from, or A on a tie) is
-        matched along its epipolar curve in the other camera (`associate_pair`: the same
-        NCC, uniqueness and left-right tests); a match farther than `verify_threshold_px`
-        from the partner cuts the pair: the younger feature ends and its observations since
+        """Associations made `association.verify_after` frames ago are verified: the older
+        feature of each pair is searched along its epipolar curve in the other camera again
+        (`associate_pair`: the same NCC, uniqueness and left-right tests); a match farther than
+        `verify_threshold_px` from the younger partner cuts the pair (`verify_cut`). A pair
+        that cannot be verified because one of its features has ended since is not kept
+        either (`unverified_dropped`). Either way the younger feature ends and its rows since
         the association (still in the look-back window) are dropped, so the id is left in the
-        older camera only. No match (occluded, too little texture) leaves the pair as it is.
-        Pairs without a shared camera run in parallel, like the association."""
-        def verify(p: int) -> tuple[int, int, int, int]:
+        older camera only; no match at all (occlusion, too little texture) leaves the pair as
+        it is. When a camera of the pair has no image, the check waits (at most until the
+        association's frame leaves the window). Pairs without a shared camera run in parallel,
+        like the association."""
+        oc = self.cfg.outliers
+        keep_back = max(oc.frame_gap, oc.long_gap)
+
+        def verify(p: int) -> tuple[int, int, dict]:
             a, b = self.pairs[p]
-            if not (ok_cam[a] and ok_cam[b]):
-                return a, b, 0, 0
             with self._clock(a, "verify"):
-                return (a, b) + self._verify_pair(t, p, fimg, rays_now)
+                return a, b, self._verify_pair(t, p, fimg, ok_cam[a] and ok_cam[b], keep_back,
+                                               rays_now)
 
         for rnd in self._pair_rounds:
-            for a, b, cut_a, cut_b in self._map(verify, rnd):
-                stats["verify_cut"][a] += cut_a
-                stats["verify_cut"][b] += cut_b
+            for a, b, counts in self._map(verify, rnd):
+                for cam, (cut, unverified) in counts.items():
+                    stats["verify_cut"][cam] += cut
+                    stats["unverified_dropped"][cam] += unverified
 
-    def _verify_pair(self, t: int, p: int, fimg: list, rays_now: list) -> tuple[int, int]:
-        """`_verify_pairs` for pair p; returns the features ended in (A, B)."""
+    def _verify_pair(self, t: int, p: int, fimg: list, both_ok: bool, keep_back: int,
+                     rays_now: list) -> dict:
+        """`_verify_pairs` for pair p; returns {camera: (cut, unverified)} of the younger
+        features ended."""
         cfg = self.cfg.association
         a, b = self.pairs[p]
-        sa, sb = self.state[a], self.state[b]
-        common, ia, ib = np.intersect1d(sa.ids, sb.ids, assume_unique=True,
-                                        return_indices=True)
-        if not len(common):
-            return 0, 0
-        # the younger feature of a pair was born at the association (a new feature of B that
-        # took A's id, a feature started in B, or a new A that took an older B's id)
-        due = np.maximum(sa.born[ia], sb.born[ib]) == t - cfg.verify_after
-        if not due.any():
-            return 0, 0
-        ia, ib = ia[due], ib[due]
-        younger_b = sb.born[ib] >= sa.born[ia]
-        ends = {a: np.zeros(len(sa), bool), b: np.zeros(len(sb), bool)}
-        for src, dst, i_src, i_dst, sel in ((a, b, ia, ib, younger_b),
-                                           (b, a, ib, ia, ~younger_b)):
-            if not sel.any():
+        bit = self.pair_bits[p]
+        out = {}
+        for young, old in ((b, a), (a, b)):
+            sy, so = self.state[young], self.state[old]
+            pend = sy.pend
+            mine = pend[:, 2] == bit
+            due = mine & (pend[:, 1] <= t - cfg.verify_after) if both_ok else \
+                mine & (pend[:, 1] <= t - keep_back)
+            if not due.any():
                 continue
-            i_src, i_dst = i_src[sel], i_dst[sel]
-            geo = self.geo[p] if src == a else self.geo[p].inverse()
-            s_src, s_dst = self.state[src], self.state[dst]
-            m = associate_pair(fimg[src], fimg[dst], self._search_cams[src],
-                               self._search_cams[dst], geo,
-                               s_src.pts[i_src].astype(np.float64), self.bool_masks[src],
-                               self.bool_masks[dst], cfg)
-            d = np.linalg.norm(m.pixel_b - s_dst.pts[i_dst], axis=1)
-            if self.debug_hook is not None:
-                self.debug_hook("verify", t, dst, s_dst.ids[i_dst], np.where(m.ok, d, np.inf))
-            ends[dst][i_dst[m.ok & (d > cfg.verify_threshold_px)]] = True
-        cut = [0, 0]
-        for k, (cam, rows) in enumerate(ends.items()):
-            if not rows.any():
+            ids, at = pend[due, 0], pend[due, 1]
+            sy.pend = pend[~due]
+            _, in_y, iy = np.intersect1d(ids, sy.ids, return_indices=True)
+            alive = np.zeros(len(ids), bool)
+            alive[in_y] = True
+            pos_y = np.full(len(ids), -1)
+            pos_y[in_y] = iy
+            _, in_o, io = np.intersect1d(ids, so.ids, return_indices=True)
+            both = np.zeros(len(ids), bool)
+            both[in_o] = True
+            pos_o = np.full(len(ids), -1)
+            pos_o[in_o] = io
+            both &= alive
+            bad = np.zeros(len(ids), bool)
+            if both_ok and both.any():
+                k = np.flatnonzero(both)
+                geo = self.geo[p] if old == a else self.geo[p].inverse()
+                m = associate_pair(fimg[old], fimg[young], self._search_cams[old],
+                                   self._search_cams[young], geo,
+                                   so.pts[pos_o[k]].astype(np.float64), self.bool_masks[old],
+                                   self.bool_masks[young], cfg)
+                d = np.linalg.norm(m.pixel_b - sy.pts[pos_y[k]], axis=1)
+                if self.debug_hook is not None:
+                    self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
+                bad[k] = m.ok & (d > cfg.verify_threshold_px)
+            # not verified: a partner that has ended (or never got the images to be checked)
+            unverified = ~both
+            end = bad | unverified
+            if not end.any():
                 continue
-            # the younger feature's observations since the association go; the older one
-            # keeps the id (and its pair bit: no second partner with the same id)
-            st = self.state[cam]
-            self._drop_recent(cam, st.ids[rows], t - cfg.verify_after - 1)
-            rays_now[cam] = rays_now[cam][~rows]
-            st.keep(~rows)
-            self._apply_drops(cam)
-            cut[k] = int(rows.sum())
-        return cut[0], cut[1]
+            # the younger feature's rows since the association go; the older one keeps the id
+            # (and its pair bit: no second partner with the same id)
+            for f in np.unique(at[end]):
+                self._drop_recent(young, ids[end & (at == f)], int(f) - 1)
+            rows = np.zeros(len(sy), bool)
+            rows[pos_y[end & alive]] = True
+            if rows.any():
+                if rays_now[young] is not None:
+                    rays_now[young] = rays_now[young][~rows]
+                sy.keep(~rows)
+            self._apply_drops(young)
+            out[young] = (int(bad.sum()), int(unverified.sum()))
+        return out
 
     def _detect(self, t: int, images: list, fimg: list, ok_cam: list, rays_now: list,
                 stats: dict) -> None:
@@ -821,6 +850,10 @@ class RigTracker:
         sa.pts[moved_a] = plan.moved_a_pix
         sb.assoc[j[adopt_a | adopt_b]] |= bit
         sa.assoc[ia[adopt_a | adopt_b | new]] |= bit
+        if cfg.verify_after:      # the younger partner of each new pair, to verify later
+            pair = self.pair_bits[p]
+            sb.add_pending(ids_a_old[adopt_b | new], t, pair)
+            sa.add_pending(sa.ids[moved_a], t, pair)
         if len(moved_a):
             rays_now[src][moved_a] = self.cameras[src].unproject(
                 sa.pts[moved_a].astype(np.float64))
@@ -862,7 +895,15 @@ class RigTracker:
         return {k: np.concatenate(v) for k, v in zip(keys, cols)}
 
     def flush(self) -> None:
-        """End of sequence: commit the look-back window."""
+        """End of sequence: commit the look-back window. Associations not verified yet (made
+        in the last `association.verify_after` frames) are not kept: the younger partner's
+        rows since the association are dropped first."""
+        for c, st in enumerate(self.state):
+            if len(st.pend):
+                for f in np.unique(st.pend[:, 1]):
+                    self._drop_recent(c, st.pend[st.pend[:, 1] == f, 0], int(f) - 1)
+                st.pend = np.zeros((0, 3), np.int64)
+                self._apply_drops(c)
         while self.window:
             self._commit(self.window.popleft())
 
@@ -875,6 +916,7 @@ class RigTracker:
                 d[f"cam{c}_{k}"] = getattr(st, k)
             d[f"cam{c}_scalars"] = np.array([st.gap, st.last_detect, st.count_after_detect,
                                              st.prev is not None], np.int64)
+            d[f"cam{c}_pend"] = st.pend
             if self._seen[c] is not None:
                 d[f"cam{c}_seen"] = self._seen[c]
             if st.prev is not None:
@@ -897,6 +939,7 @@ class RigTracker:
                 setattr(st, k, np.asarray(d[f"cam{c}_{k}"], _DTYPES[k]))
             gap, last, cnt, has_prev = (int(v) for v in d[f"cam{c}_scalars"])
             st.gap, st.last_detect, st.count_after_detect = gap, last, cnt
+            st.pend = np.asarray(d.get(f"cam{c}_pend", np.zeros((0, 3))), np.int64).reshape(-1, 3)
             st.prev = np.asarray(d[f"cam{c}_prev"]) if has_prev else None
             self._seen[c] = None
             self.masks[c] = self.fov_masks[c].copy()
