@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mvba.tracking.association import PairGeometry, RayLookup, associate_pair
+from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
                                klt_forward_backward,
                                make_templates, quadrant_masks, quadrant_shifts, refine_affine,
@@ -637,7 +637,8 @@ class RigTracker:
                       stats: dict) -> None:
         """Associations made `association.verify_after` frames ago are verified: the older
         feature of each pair is searched along its epipolar curve in the other camera again
-        (`associate_pair`: the same NCC, uniqueness and left-right tests); a match farther than
+        (`search_curve`: the same NCC, uniqueness and sub-pixel steps; no left-right search,
+        which changed no decision on the bench scenes and cost 40 %); a match farther than
         `verify_threshold_px` from the younger partner cuts the pair (`verify_cut`). A pair
         that cannot be verified because one of its features has ended since is not kept
         either (`unverified_dropped`). Either way the younger feature ends and its rows since
@@ -694,11 +695,11 @@ class RigTracker:
             if both_ok and both.any():
                 k = np.flatnonzero(both)
                 geo = self.geo[p] if old == a else self.geo[p].inverse()
-                m = associate_pair(fimg[old], fimg[young], self._search_cams[old],
-                                   self._search_cams[young], geo,
-                                   so.pts[pos_o[k]].astype(np.float64), self.bool_masks[old],
-                                   self.bool_masks[young], cfg)
-                d = np.linalg.norm(m.pixel_b - sy.pts[pos_y[k]], axis=1)
+                m = search_curve(fimg[old], fimg[young], self._search_cams[old],
+                                 self._search_cams[young], geo,
+                                 so.pts[pos_o[k]].astype(np.float64), self.bool_masks[young],
+                                 cfg)
+                d = np.linalg.norm(m.pixel - sy.pts[pos_y[k]], axis=1)
                 if self.debug_hook is not None:
                     self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
                 bad[k] = m.ok & (d > cfg.verify_threshold_px)
