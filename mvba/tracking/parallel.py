@@ -334,8 +334,10 @@ def _start_worker(spec: tuple, pass_fds: tuple = ()):
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
     for var in WORKER_THREAD_VARS:        # one BLAS thread: the workers already fill the cores
         env[var] = "1"
-    code = ("import sys; from mvba.tracking.parallel import _worker_main; "
-            "_worker_main(int(sys.argv[1]))")
+    # the same mvba as this process: `python -c` puts the working directory first on the path,
+    # which would load another checkout's mvba from there (e.g. the bench's --code runs)
+    code = (f"import sys; sys.path.insert(0, {root!r}); "
+            "from mvba.tracking.parallel import _worker_main; _worker_main(int(sys.argv[1]))")
     try:
         proc = subprocess.Popen([sys.executable, "-c", code, str(theirs.fileno())],
                                 pass_fds=(theirs.fileno(),) + tuple(pass_fds),
