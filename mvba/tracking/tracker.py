@@ -637,9 +637,11 @@ class RigTracker:
                       stats: dict) -> None:
         """Associations made `association.verify_after` frames ago are verified: the older
         feature of each pair is searched along its epipolar curve in the other camera again
-        (`search_curve`: the same NCC, uniqueness and sub-pixel steps; no left-right search,
-        which changed no decision on the bench scenes and cost 40 %); a match farther than
-        `verify_threshold_px` from the younger partner cuts the pair (`verify_cut`). A pair
+        (`search_curve`: the same NCC and uniqueness tests on that frame's images, the best
+        curve sample without the sub-pixel step or the left-right search, which cost 2/3 of
+        the check); a best sample farther than `verify_threshold_px` from the younger partner
+        cuts the pair (`verify_cut`): a match on another point, or a partner that sits off
+        the calibrated curve. A pair
         that cannot be verified because one of its features has ended since is not kept
         either (`unverified_dropped`). Either way the younger feature ends and its rows since
         the association (still in the look-back window) are dropped, so the id is left in the
@@ -698,7 +700,7 @@ class RigTracker:
                 m = search_curve(fimg[old], fimg[young], self._search_cams[old],
                                  self._search_cams[young], geo,
                                  so.pts[pos_o[k]].astype(np.float64), self.bool_masks[young],
-                                 cfg)
+                                 cfg, refine=False)
                 d = np.linalg.norm(m.pixel - sy.pts[pos_y[k]], axis=1)
                 if self.debug_hook is not None:
                     self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
