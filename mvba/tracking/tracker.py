@@ -641,25 +641,24 @@ class RigTracker:
         curve sample without the sub-pixel step or the left-right search, which cost 2/3 of
         the check); a best sample farther than `verify_threshold_px` from the younger partner
         cuts the pair (`verify_cut`): a match on another point, or a partner that sits off
-        the calibrated curve. A pair
-        that cannot be verified because one of its features has ended since is not kept
-        either (`unverified_dropped`). Either way the younger feature ends and its rows since
-        the association (still in the look-back window) are dropped, so the id is left in the
-        older camera only; no match at all (occlusion, too little texture) leaves the pair as
-        it is. When a camera of the pair has no image, the check waits (at most until the
-        association's frame leaves the window). Pairs without a shared camera run in parallel,
-        like the association."""
+        the calibrated curve. A pair that cannot be verified because one of its features has
+        ended since is not kept either (`unverified_dropped`). Either way the younger feature
+        ends and its rows since the association (still in the look-back window) are dropped,
+        so the id is left in the older camera only; no match at all (occlusion, too little
+        texture) leaves the pair as it is. When a camera of the pair has no image, the check
+        waits, at most until the association's frame would leave the window (then the pair is
+        not kept). Pairs without a shared camera run in parallel, like the association."""
         oc = self.cfg.outliers
         keep_back = max(oc.frame_gap, oc.long_gap)
 
-        def verify(p: int) -> tuple[int, int, dict]:
+        def verify(p: int) -> dict:
             a, b = self.pairs[p]
             with self._clock(a, "verify"):
-                return a, b, self._verify_pair(t, p, fimg, ok_cam[a] and ok_cam[b], keep_back,
-                                               rays_now)
+                return self._verify_pair(t, p, fimg, ok_cam[a] and ok_cam[b], keep_back,
+                                         rays_now)
 
         for rnd in self._pair_rounds:
-            for a, b, counts in self._map(verify, rnd):
+            for counts in self._map(verify, rnd):
                 for cam, (cut, unverified) in counts.items():
                     stats["verify_cut"][cam] += cut
                     stats["unverified_dropped"][cam] += unverified
