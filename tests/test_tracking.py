@@ -615,6 +615,7 @@ def _covered_run(verify_after: int, n_frames: int = 5):
     cfg = TrackConfig()
     cfg.threads = 1
     cfg.association.verify_after = verify_after
+    cfg.association.drop_unverified = True
     R, t = rig.cam_from_rig_arrays()
     tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
     tr.process(0, frames[0])
@@ -628,11 +629,11 @@ def _covered_run(verify_after: int, n_frames: int = 5):
     return tr.pop_committed(), paired, covered, near
 
 
-def test_an_association_whose_first_camera_track_ends_before_its_check_is_dropped():
-    """One feature of a pair ends (here: a board covers it in camera 0) before the association
-    can be verified: the pair is not kept (the younger partner's rows go, the older's stay;
-    with `verify_after` 0, the code before, both stay), and pairs outside the board stay
-    associated."""
+def test_drop_unverified_drops_a_pair_whose_first_camera_track_ends_before_its_check():
+    """`association.drop_unverified` (off by default): one feature of a pair ends (here: a
+    board covers it in camera 0) before the association can be verified: the pair is not kept
+    (the younger partner's rows go, the older's stay; with `verify_after` 0, the code before,
+    both stay), and pairs outside the board stay associated."""
     rows, paired, covered, near = _covered_run(verify_after=2)
     in_a = np.unique(rows["track_id"][rows["camera"] == 0])
     in_b = np.unique(rows["track_id"][rows["camera"] == 1])

@@ -178,6 +178,9 @@ class AssociationConfig:
     verify_after: int = 2
     # cut an association when the later search lands this far from the partner (px)
     verify_threshold_px: float = 1.0
+    # ... and drop it when one of its features ended before it could be checked (and at the
+    # end of the sequence): fewer wrong pairs, but far fewer pairs where tracks are short
+    drop_unverified: bool = False
     # a track ended as sliding (its recent observations dropped) also ends a stereo partner
     # associated after the frame the drop goes back to (and drops all the partner's rows)
     drop_slid_partners: bool = False

@@ -705,7 +705,7 @@ class RigTracker:
                     self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
                 bad[k] = m.ok & (d > cfg.verify_threshold_px)
             # not verified: a partner that has ended (or never got the images to be checked)
-            unverified = ~both
+            unverified = ~both if cfg.drop_unverified else np.zeros(len(ids), bool)
             end = bad | unverified
             if not end.any():
                 continue
@@ -901,6 +901,8 @@ class RigTracker:
         in the last `association.verify_after` frames) are not kept: the younger partner's
         rows since the association are dropped first."""
         for c, st in enumerate(self.state):
+            if len(st.pend) and not self.cfg.association.drop_unverified:
+                st.pend = np.zeros((0, 3), np.int64)
             if len(st.pend):
                 for f in np.unique(st.pend[:, 1]):
                     self._drop_recent(c, st.pend[st.pend[:, 1] == f, 0], int(f) - 1)
