@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mvba.tracking.association import PairGeometry, RayLookup, associate_pair
+from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
                                klt_forward_backward,
                                make_templates, quadrant_masks, quadrant_shifts, refine_affine,
@@ -58,7 +58,8 @@ _NO_CLOCK = nullcontext()
 
 STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected", "split_rejected",
              "ncc_drop_rejected", "msac_rejected", "slide_rejected", "new", "associated",
-             "new_associations", "epipolar_split", "occupied_cells", "reanchored")
+             "new_associations", "epipolar_split", "occupied_cells", "reanchored",
+             "verify_cut", "unverified_dropped", "partner_dropped")
 
 
 class CamState:
@@ -87,6 +88,9 @@ class CamState:
         self.gap = 0                          # consecutive missing/dark frames
         self.last_detect = -(10 ** 9)         # frame of the last detection
         self.count_after_detect = 0           # features right after it
+        # associations this camera's feature joined as the younger partner, not yet verified:
+        # rows (track id, frame of the association, rig index of the stereo pair)
+        self.pend = np.zeros((0, 3), np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -107,6 +111,12 @@ class CamState:
     def clear(self) -> None:
         self.keep(np.zeros(len(self), bool))
         self.prev = None
+
+    def add_pending(self, ids: np.ndarray, frame: int, pair: int) -> None:
+        if len(ids):
+            rows = np.stack([np.asarray(ids, np.int64), np.full(len(ids), frame, np.int64),
+                             np.full(len(ids), pair, np.int64)], 1)
+            self.pend = np.concatenate([self.pend, rows])
 
 
 @dataclass
@@ -193,6 +203,7 @@ class RigTracker:
         self.debug_hook = None   # optional callable(name, t, cam, ids, values) for diagnostics
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
         self._drops: list[list] = [[] for _ in cameras]   # see _drop_recent
+        self._slid: list[list] = [[] for _ in cameras]    # see _end_partners_of_slid
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
@@ -281,6 +292,7 @@ class RigTracker:
         """End features `rows` (bool) of camera `cam`; drop their observations after a frame."""
         st = self.state[cam]
         self._drop_recent(cam, st.ids[rows], after_frame)
+        self._slid[cam].append((st.ids[rows], after_frame))
         st.keep(~rows)
         return int(rows.sum())
 
@@ -424,6 +436,7 @@ class RigTracker:
         back = min(kc.drop_back_frames, self.cfg.outliers.long_gap)
         if back > 0 and (good & ~fine).any():
             self._drop_recent(c, st.ids[good & ~fine], t - back)
+            self._slid[c].append((st.ids[good & ~fine], t - back))
         st.keep(fine)
         # strong deformation: the template is re-taken here (rare; the track goes on)
         s_max, s_min = _singular_values_2x2(st.A.astype(np.float64))
@@ -495,7 +508,10 @@ class RigTracker:
         self._map(lambda c: self._track_camera(c, t, images[c], checks, mid, stats, fimg,
                                                rays_now), range(C))
         ok_cam = [stats["status"][c] == FRAME_OK for c in range(C)]
+        self._end_partners_of_slid(rays_now, stats)
         self._split_off_curve(ok_cam, rays_now, stats)
+        if self.cfg.association.enabled and self.cfg.association.verify_after and self.pairs:
+            self._verify_pairs(t, fimg, ok_cam, rays_now, stats)
         self._detect(t, images, fimg, ok_cam, rays_now, stats)
         if self.cfg.association.enabled and self.pairs:
             self._associate_pairs(t, fimg, ok_cam, rays_now, stats)
@@ -555,6 +571,42 @@ class RigTracker:
             rays_now[c] = self._check_step(c, t, rays, checks, mid, stats)
         self._apply_drops(c)
 
+    def _end_partners_of_slid(self, rays_now: list, stats: dict) -> None:
+        """A track ended by a test that drops its recent observations (refinement: NCC,
+        shift, quadrant split, NCC drop; ray checks) was sliding since the frame the drop
+        goes back to. A stereo partner associated *after* that frame (the younger feature of
+        the pair, born after it) was matched to an observation now dropped: it ends too and
+        all its observations go, so the id keeps only the observations the tracker still
+        trusts (otherwise the partner would stay associated with the track's older, dropped-
+        past observations of another camera)."""
+        slid, self._slid = self._slid, [[] for _ in range(self.C)]
+        if not (self.cfg.association.enabled and self.cfg.association.drop_slid_partners):
+            return
+        for a, b in self.pairs:
+            for src, dst in ((a, b), (b, a)):
+                if not slid[src]:
+                    continue
+                ids = np.concatenate([i for i, _ in slid[src]])
+                after = np.concatenate([np.full(len(i), f) for i, f in slid[src]])
+                sd = self.state[dst]
+                _, i_dst, i_ids = np.intersect1d(sd.ids, ids, return_indices=True)
+                if not len(i_dst):
+                    continue
+                # the drop went back past the partner's birth = the association (the younger
+                # feature of a pair is born at it); a partner older than that keeps its track
+                sel = sd.born[i_dst] > after[i_ids]
+                if not sel.any():
+                    continue
+                rows = np.zeros(len(sd), bool)
+                rows[i_dst[sel]] = True
+                for born in np.unique(sd.born[rows]):
+                    self._drop_recent(dst, sd.ids[rows & (sd.born == born)], int(born) - 1)
+                if rays_now[dst] is not None:
+                    rays_now[dst] = rays_now[dst][~rows]
+                sd.keep(~rows)
+                self._apply_drops(dst)
+                stats["partner_dropped"][dst] += int(rows.sum())
+
     def _split_off_curve(self, ok_cam: list, rays_now: list, stats: dict) -> None:
         """Associated features drifting off the calibrated epipolar curve are split (the
         younger feature of the pair ends)."""
@@ -580,6 +632,96 @@ class RigTracker:
                         stats["epipolar_split"][cam] += int(rows.sum())
                         rays_now[cam] = rays_now[cam][~rows]
                         st.keep(~rows)
+
+    def _verify_pairs(self, t: int, fimg: list, ok_cam: list, rays_now: list,
+                      stats: dict) -> None:
+        """Associations made `association.verify_after` frames ago are verified: the older
+        feature of each pair is searched along its epipolar curve in the other camera again
+        (`search_curve`: the same NCC and uniqueness tests on that frame's images, the best
+        curve sample without the sub-pixel step or the left-right search, which cost 2/3 of
+        the check); a best sample farther than `verify_threshold_px` from the younger partner
+        cuts the pair (`verify_cut`): a match on another point, or a partner that sits off
+        the calibrated curve. A pair that cannot be verified because one of its features has
+        ended since is not kept either (`unverified_dropped`). Either way the younger feature
+        ends and its rows since the association (still in the look-back window) are dropped,
+        so the id is left in the older camera only; no match at all (occlusion, too little
+        texture) leaves the pair as it is. When a camera of the pair has no image, the check
+        waits, at most until the association's frame would leave the window (then the pair is
+        not kept). Pairs without a shared camera run in parallel, like the association."""
+        oc = self.cfg.outliers
+        keep_back = max(oc.frame_gap, oc.long_gap)
+
+        def verify(p: int) -> dict:
+            a, b = self.pairs[p]
+            with self._clock(a, "verify"):
+                return self._verify_pair(t, p, fimg, ok_cam[a] and ok_cam[b], keep_back,
+                                         rays_now)
+
+        for rnd in self._pair_rounds:
+            for counts in self._map(verify, rnd):
+                for cam, (cut, unverified) in counts.items():
+                    stats["verify_cut"][cam] += cut
+                    stats["unverified_dropped"][cam] += unverified
+
+    def _verify_pair(self, t: int, p: int, fimg: list, both_ok: bool, keep_back: int,
+                     rays_now: list) -> dict:
+        """`_verify_pairs` for pair p; returns {camera: (cut, unverified)} of the younger
+        features ended."""
+        cfg = self.cfg.association
+        a, b = self.pairs[p]
+        bit = self.pair_bits[p]
+        out = {}
+        for young, old in ((b, a), (a, b)):
+            sy, so = self.state[young], self.state[old]
+            pend = sy.pend
+            mine = pend[:, 2] == bit
+            due = mine & (pend[:, 1] <= t - cfg.verify_after) if both_ok else \
+                mine & (pend[:, 1] <= t - keep_back)
+            if not due.any():
+                continue
+            ids, at = pend[due, 0], pend[due, 1]
+            sy.pend = pend[~due]
+            _, in_y, iy = np.intersect1d(ids, sy.ids, return_indices=True)
+            alive = np.zeros(len(ids), bool)
+            alive[in_y] = True
+            pos_y = np.full(len(ids), -1)
+            pos_y[in_y] = iy
+            _, in_o, io = np.intersect1d(ids, so.ids, return_indices=True)
+            both = np.zeros(len(ids), bool)
+            both[in_o] = True
+            pos_o = np.full(len(ids), -1)
+            pos_o[in_o] = io
+            both &= alive
+            bad = np.zeros(len(ids), bool)
+            if both_ok and both.any():
+                k = np.flatnonzero(both)
+                geo = self.geo[p] if old == a else self.geo[p].inverse()
+                m = search_curve(fimg[old], fimg[young], self._search_cams[old],
+                                 self._search_cams[young], geo,
+                                 so.pts[pos_o[k]].astype(np.float64), self.bool_masks[young],
+                                 cfg, refine=False)
+                d = np.linalg.norm(m.pixel - sy.pts[pos_y[k]], axis=1)
+                if self.debug_hook is not None:
+                    self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
+                bad[k] = m.ok & (d > cfg.verify_threshold_px)
+            # not verified: a partner that has ended (or never got the images to be checked)
+            unverified = ~both if cfg.drop_unverified else np.zeros(len(ids), bool)
+            end = bad | unverified
+            if not end.any():
+                continue
+            # the younger feature's rows since the association go; the older one keeps the id
+            # (and its pair bit: no second partner with the same id)
+            for f in np.unique(at[end]):
+                self._drop_recent(young, ids[end & (at == f)], int(f) - 1)
+            rows = np.zeros(len(sy), bool)
+            rows[pos_y[end & alive]] = True
+            if rows.any():
+                if rays_now[young] is not None:
+                    rays_now[young] = rays_now[young][~rows]
+                sy.keep(~rows)
+            self._apply_drops(young)
+            out[young] = (int(bad.sum()), int(unverified.sum()))
+        return out
 
     def _detect(self, t: int, images: list, fimg: list, ok_cam: list, rays_now: list,
                 stats: dict) -> None:
@@ -710,6 +852,10 @@ class RigTracker:
         sa.pts[moved_a] = plan.moved_a_pix
         sb.assoc[j[adopt_a | adopt_b]] |= bit
         sa.assoc[ia[adopt_a | adopt_b | new]] |= bit
+        if cfg.verify_after:      # the younger partner of each new pair, to verify later
+            pair = self.pair_bits[p]
+            sb.add_pending(ids_a_old[adopt_b | new], t, pair)
+            sa.add_pending(sa.ids[moved_a], t, pair)
         if len(moved_a):
             rays_now[src][moved_a] = self.cameras[src].unproject(
                 sa.pts[moved_a].astype(np.float64))
@@ -751,7 +897,17 @@ class RigTracker:
         return {k: np.concatenate(v) for k, v in zip(keys, cols)}
 
     def flush(self) -> None:
-        """End of sequence: commit the look-back window."""
+        """End of sequence: commit the look-back window. Associations not verified yet (made
+        in the last `association.verify_after` frames) are not kept: the younger partner's
+        rows since the association are dropped first."""
+        for c, st in enumerate(self.state):
+            if len(st.pend) and not self.cfg.association.drop_unverified:
+                st.pend = np.zeros((0, 3), np.int64)
+            if len(st.pend):
+                for f in np.unique(st.pend[:, 1]):
+                    self._drop_recent(c, st.pend[st.pend[:, 1] == f, 0], int(f) - 1)
+                st.pend = np.zeros((0, 3), np.int64)
+                self._apply_drops(c)
         while self.window:
             self._commit(self.window.popleft())
 
@@ -764,6 +920,7 @@ class RigTracker:
                 d[f"cam{c}_{k}"] = getattr(st, k)
             d[f"cam{c}_scalars"] = np.array([st.gap, st.last_detect, st.count_after_detect,
                                              st.prev is not None], np.int64)
+            d[f"cam{c}_pend"] = st.pend
             if self._seen[c] is not None:
                 d[f"cam{c}_seen"] = self._seen[c]
             if st.prev is not None:
@@ -786,6 +943,7 @@ class RigTracker:
                 setattr(st, k, np.asarray(d[f"cam{c}_{k}"], _DTYPES[k]))
             gap, last, cnt, has_prev = (int(v) for v in d[f"cam{c}_scalars"])
             st.gap, st.last_detect, st.count_after_detect = gap, last, cnt
+            st.pend = np.asarray(d.get(f"cam{c}_pend", np.zeros((0, 3))), np.int64).reshape(-1, 3)
             st.prev = np.asarray(d[f"cam{c}_prev"]) if has_prev else None
             self._seen[c] = None
             self.masks[c] = self.fov_masks[c].copy()
