@@ -162,23 +162,10 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None,
     Without priors nothing changes (the first keyframe fixed). `InputError` when the fixes
     file is gone or is no longer the model's (as for the Ceres batch).
     """
-    from mvba.ba.solver import RayBundleAdjuster, SolverOptions
+    from mvba.ba.solver import RayBundleAdjuster
 
-    opts = options or SolverOptions()
-    if isinstance(model.meta.get("config"), dict) and isinstance(model.meta["config"].get("ba"),
-                                                                 dict):
-        try:
-            from mvba.config import load_config
-            opts = load_config(SolverOptions, model.meta["config"]["ba"],
-                               source="model.npz meta.config.ba")
-        except MvbaError:
-            opts = options or SolverOptions()
-    if ray_weighting is None:
-        meta_cfg = model.meta.get("config")
-        ray_weighting = (meta_cfg.get("ray_weighting", "isotropic")
-                         if isinstance(meta_cfg, dict) else "isotropic")
-    rig = model.rig
-    cam_R, cam_t = rig.cam_from_rig_arrays()
+    opts, ray_weighting = _mvba_batch_settings(model, options, ray_weighting)
+    cam_R, cam_t = model.rig.cam_from_rig_arrays()
     kfs = np.asarray(model.keyframes)
     kindex = np.full(model.num_frames, -1)
     kindex[kfs] = np.arange(len(kfs))
@@ -188,33 +175,7 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None,
     for f in kfs:     # with priors no keyframe fixed (None: the solver's gauge, pose 0 fixed)
         ba.add_pose(model.rig_from_world_R[f], model.rig_from_world_t[f],
                     fixed=False if pri is not None else None)
-    of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
-    ok = (kindex[of] >= 0) & np.all(np.isfinite(px), axis=1)
-    of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
-    rays = np.zeros((len(of), 3))
-    sig = np.zeros(len(of))
-    for c, rc in enumerate(rig.cameras):
-        m = oc == c
-        if np.any(m):
-            rays[m] = rc.camera.unproject(px[m])
-            sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
-    good = np.isfinite(sig) & (sig > 0)
-    of, oc, op, px, rays, sig = of[good], oc[good], op[good], px[good], rays[good], sig[good]
-    # anchor: centre of the first keyframe observing the point
-    centres = model.world_from_rig_positions()
-    first = np.full(len(model.points), np.iinfo(np.int64).max)
-    np.minimum.at(first, op, kindex[of])
-    seen = first < np.iinfo(np.int64).max
-    anchors = np.zeros((len(model.points), 3))
-    anchors[seen] = centres[kfs[first[seen]]]
-    idx = ba.add_points(model.points, anchors)
-    if ray_weighting == "exact":        # as the reconstruction weighs them
-        from mvba.reconstruction import ray_sqrt_information
-
-        ba.add_factors(kindex[of], oc, idx[op], rays,
-                       sqrt_information=ray_sqrt_information(rig, oc, px, sig))
-    else:
-        ba.add_factors(kindex[of], oc, idx[op], rays, sig)
+    _add_keyframe_rays(ba, model, kindex, ray_weighting)
     if pri is not None:
         _add_mvba_batch_priors(ba, pri, kindex)
     ba.update()                    # linearise once (the batch starts from the model's state)
@@ -237,6 +198,60 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None,
                       for k, v in vars(st).items() if not k.startswith("_")},
             "times": {"build_s": t_build, "solve_s": float(st.time_s), "covariance_s": t_cov,
                       "total_s": time.perf_counter() - t0}}
+
+
+def _mvba_batch_settings(model, options, ray_weighting: str | None):
+    """(SolverOptions, ray weighting) of the mvba batch: the reconstruction's `ba` options and
+    ``ray_weighting`` from model.npz's config where it has them (else `options` or the
+    defaults, "isotropic"); an explicit `ray_weighting` wins."""
+    from mvba.ba.solver import SolverOptions
+
+    opts = options or SolverOptions()
+    meta_cfg = model.meta.get("config")
+    if isinstance(meta_cfg, dict) and isinstance(meta_cfg.get("ba"), dict):
+        try:
+            from mvba.config import load_config
+            opts = load_config(SolverOptions, meta_cfg["ba"], source="model.npz meta.config.ba")
+        except MvbaError:
+            opts = options or SolverOptions()
+    if ray_weighting is None:
+        ray_weighting = (meta_cfg.get("ray_weighting", "isotropic")
+                         if isinstance(meta_cfg, dict) else "isotropic")
+    return opts, ray_weighting
+
+
+def _add_keyframe_rays(ba, model, kindex: np.ndarray, ray_weighting: str) -> None:
+    """The model's keyframe observations as `ba`'s points and ray factors: rays unprojected
+    from the pixels, angular sigma from the pixel sigma (or, "exact", the 2x2 square-root
+    information of the pixel noise), each point anchored at the centre of the first keyframe
+    that sees it. `kindex` (F,): keyframe pose index of each frame set (-1: none)."""
+    rig, kfs = model.rig, np.asarray(model.keyframes)
+    of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
+    ok = (kindex[of] >= 0) & np.all(np.isfinite(px), axis=1)
+    of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
+    rays = np.zeros((len(of), 3))
+    sig = np.zeros(len(of))
+    for c, rc in enumerate(rig.cameras):
+        m = oc == c
+        if np.any(m):
+            rays[m] = rc.camera.unproject(px[m])
+            sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
+    good = np.isfinite(sig) & (sig > 0)
+    of, oc, op, px, rays, sig = of[good], oc[good], op[good], px[good], rays[good], sig[good]
+    centres = model.world_from_rig_positions()
+    first = np.full(len(model.points), np.iinfo(np.int64).max)
+    np.minimum.at(first, op, kindex[of])
+    seen = first < np.iinfo(np.int64).max
+    anchors = np.zeros((len(model.points), 3))
+    anchors[seen] = centres[kfs[first[seen]]]
+    idx = ba.add_points(model.points, anchors)
+    if ray_weighting == "exact":        # as the reconstruction weighs them
+        from mvba.reconstruction import ray_sqrt_information
+
+        ba.add_factors(kindex[of], oc, idx[op], rays,
+                       sqrt_information=ray_sqrt_information(rig, oc, px, sig))
+    else:
+        ba.add_factors(kindex[of], oc, idx[op], rays, sig)
 
 
 def _mvba_batch_priors(model, kfs: np.ndarray):

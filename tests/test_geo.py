@@ -797,6 +797,25 @@ def test_colmap_export_of_an_enu_model_carries_its_origin(tmp_path):
                                           np.sin(la)], atol=1e-12)
 
 
+def _enu_workspace_and_sequence(tmp_path, model, truth):
+    """(workspace, sequence folder) for compare-batch of `_enu_workspace_case`'s `model`: the
+    model saved, and a sequence whose truth names the rendered ENU origin, with the truth's
+    trajectory as groundtruth.txt."""
+    from mvba.geometry import matrix_to_quat
+    from mvba.io.tum import Trajectory, write_tum
+
+    ws = model.save(tmp_path / "ws")
+    seq = tmp_path / "seq"
+    (seq / "truth").mkdir(parents=True)
+    (seq / "truth" / "simulate.yaml").write_text(
+        "gnss:\n  enabled: true\n  origin: [48.137, 11.575, 520.0]\n")
+    Rw = np.swapaxes(truth.rig_from_world_R, 1, 2)
+    write_tum(seq / "groundtruth.txt", Trajectory(
+        model.timestamps, -np.einsum("fab,fb->fa", Rw, truth.rig_from_world_t),
+        matrix_to_quat(Rw)))
+    return ws, seq
+
+
 def _enu_workspace_case(tmp_path, attitude: bool = False):
     """`make_sparse_model`'s 40-frame-set flight (poses noisy by 1 cm / 2e-4 rad, calibration
     perturbed) as `mvba reconstruct` with `gnss:` leaves it: in the ENU frame of the first fix
@@ -961,21 +980,12 @@ def test_compare_batch_reports_the_georeferenced_batch_and_absolute_errors(tmp_p
     and the absolute errors in ENU without alignment are the ones computed here from the
     truth (to 1e-9), the batch's within 0.3-1.6 cm and 0.002-0.05 deg; the CLI prints them;
     the fixes file is an input of the comparison's fingerprint."""
-    from mvba.geometry import matrix_to_quat, so3_log
-    from mvba.io.tum import Trajectory, write_tum
+    from mvba.geometry import so3_log
     from mvba.model import SparseModel
     from tests._cli import run_cli
 
     model, c_true, R_true, out, truth = _enu_workspace_case(tmp_path, attitude=True)
-    ws = model.save(tmp_path / "ws")
-    seq = tmp_path / "seq"
-    (seq / "truth").mkdir(parents=True)
-    (seq / "truth" / "simulate.yaml").write_text(
-        "gnss:\n  enabled: true\n  origin: [48.137, 11.575, 520.0]\n")
-    Rw = np.swapaxes(truth.rig_from_world_R, 1, 2)
-    write_tum(seq / "groundtruth.txt", Trajectory(
-        model.timestamps, -np.einsum("fab,fb->fa", Rw, truth.rig_from_world_t),
-        matrix_to_quat(Rw)))
+    ws, seq = _enu_workspace_and_sequence(tmp_path, model, truth)
     (tmp_path / "cmp.yaml").write_text("mvba_batch: false\nreference: false\nplots: false\n"
                                        "ceres:\n  rig_prior: none\n")   # no sigma blocks
     rc, err = run_cli(["compare-batch", str(ws), "--sequence", str(seq), "--config",

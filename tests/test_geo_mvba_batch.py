@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from tests.test_geo import _centres, _enu_workspace_case
+from tests.test_geo import _centres, _enu_workspace_and_sequence, _enu_workspace_case
 
 
 def _moved_datum(model):
@@ -89,21 +89,11 @@ def test_compare_batch_reports_the_georeferenced_mvba_batch(tmp_path, capsys):
     `mvba_batch`'s poses and the truth (to 1e-7 m / deg), within 0.3-1.6 cm and 0.005-0.05
     deg; the CLI prints them. `mvba_batch_gnss_priors: false` holds its first keyframe."""
     from mvba.compare import mvba_batch
-    from mvba.geometry import matrix_to_quat
-    from mvba.io.tum import Trajectory, write_tum
     from tests._cli import run_cli
 
     model, c_true, R_true, out, truth = _enu_workspace_case(tmp_path, attitude=True)
     model = replace(model, rig=truth.rig)
-    ws = model.save(tmp_path / "ws")
-    seq = tmp_path / "seq"
-    (seq / "truth").mkdir(parents=True)
-    (seq / "truth" / "simulate.yaml").write_text(
-        "gnss:\n  enabled: true\n  origin: [48.137, 11.575, 520.0]\n")
-    Rw = np.swapaxes(truth.rig_from_world_R, 1, 2)
-    write_tum(seq / "groundtruth.txt", Trajectory(
-        model.timestamps, -np.einsum("fab,fb->fa", Rw, truth.rig_from_world_t),
-        matrix_to_quat(Rw)))
+    ws, seq = _enu_workspace_and_sequence(tmp_path, model, truth)
     base = ("reference: false\nplots: false\nwrite_models: false\n"
             "ceres:\n  rig_prior: none\n")
     (tmp_path / "cmp.yaml").write_text(base)
