@@ -261,8 +261,7 @@ class CeresBatchResult:
                                                      f"{e['status']}")
         for e in sc.get("held", []):
             if e["camera"] == camera and "sigma_data_alone_at_start" in e:
-                why = UNKNOWN_CAMERA if UNKNOWN_CAMERA in e["status"] else UNKNOWN_PRECISION
-                out[f"{e['group']}.{e['param']}"] = f"held: {why}"
+                out[f"{e['group']}.{e['param']}"] = f"held: {e['held_reason']}"
             elif e["camera"] == camera:
                 r = e.get("sigma_ratio_at_start")
                 out[f"{e['group']}.{e['param']}"] = ("held, not determined" +
@@ -1667,6 +1666,7 @@ def _held_entries(rig, holds: _Holds, start_report) -> list[dict]:
             e0 = start.get((rc.name, grp, name), {})
             entry = {"camera": rc.name, "group": grp, "param": name,
                      "status": f"held at the calibration ({reason})",
+                     "held_reason": reason,
                      "sigma_ratio_at_start": e0.get("sigma_ratio"),
                      "sigma_prior": e0.get("sigma_prior")}
             if unknown:
@@ -1696,7 +1696,7 @@ def _summary(model, handover, cfg, cs, rounds, prob, prior_info, reject_info, da
     why = UNKNOWN_PRECISION if calib.get("calibration_held") else "not determined by the data"
     for e in calib.get("held", []):
         if e["group"] == "cam_from_rig":
-            held.setdefault(e["camera"], (UNKNOWN_CAMERA if UNKNOWN_CAMERA in e["status"]
+            held.setdefault(e["camera"], (UNKNOWN_CAMERA if e["held_reason"] == UNKNOWN_CAMERA
                                           else why) + " (calibration held)")
     n_far = int(np.count_nonzero(handover.far[handover.points]))
     return CeresBatchSummary(
