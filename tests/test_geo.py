@@ -642,8 +642,8 @@ def test_georeference_adjust_puts_the_fixes_into_the_bundle_adjustment(tmp_path)
 def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     """`mvba reconstruct` with `gnss: {path, antenna_in_rig}` on a geometric 600-frame-set
     flight (35 m, 34 keyframes) with fixes of 2 / 4 cm at 10 Hz and 5 % outliers of 1-5 m:
-    the map is moved into ENU once the fixes fix its orientation, every registered frame set's
-    fix enters (combined into its keyframe's prior), the outliers' none; the frame sets are
+    the map is moved into ENU once the fixes fix its orientation, every GNSS epoch's fix
+    enters once (combined into its keyframe's prior), the outliers' none; the frame sets are
     within 2 cm RMS of the truth in ENU without any alignment (measured 1.22 cm, max 2.0 cm
     with the keyframes' own fixes only; the fixes' datum alone ~0.9 cm), and the
     trajectory's shape is no worse than without the fixes (SE(3) ATE 0.58 vs 0.78 cm)."""
@@ -672,13 +672,15 @@ def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     gp = reps["gnss"]["gnss_priors"]
     kf = reps["gnss"]["counts"]["keyframes"]
     assert reps["plain"]["gnss_priors"] is None and gp["georeferenced"]
-    # every registered frame set's fix enters (carried to its keyframe); rejected only where
-    # an outlier fix is interpolated
-    j = np.clip(np.searchsorted(fx.timestamps, traj.timestamps, side="right"), 1,
-                len(fx.timestamps) - 1)
-    hit = set(np.flatnonzero(fx.outlier[j - 1] | fx.outlier[j]).tolist())
-    assert kf > 20 and 480 <= gp["priors"] <= 600
-    assert gp["fixes_rejected"] >= 1 and set(gp["fixes_rejected_frames"]) <= hit
+    # every GNSS epoch within the flight enters once (carried to its keyframe), the outliers
+    # rejected (listed by the frame set at or before them)
+    inside = (fx.timestamps >= traj.timestamps[0]) & (fx.timestamps <= traj.timestamps[-1])
+    out = inside & fx.outlier
+    hit = set((np.searchsorted(traj.timestamps, fx.timestamps[out], side="right") - 1).tolist())
+    assert kf > 20 and out.sum() >= 5
+    assert inside.sum() - 3 <= gp["priors"] + gp["fixes_rejected"] <= inside.sum()
+    assert out.sum() - 1 <= gp["fixes_rejected"] <= out.sum() + 1
+    assert set(gp["fixes_rejected_frames"]) <= hit
     o = gp["enu_origin"]
     tr = read_tum(tmp_path / "gnss" / "trajectory.txt")
     c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])
@@ -695,9 +697,9 @@ def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
 def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     """`mvba reconstruct` with a gnss.csv carrying INS attitudes (0.05 deg per axis, 5 %
     outliers of 2-10 deg and 1-5 m) on a geometric 300-frame-set flight (~17 m, nearly
-    straight, 17 keyframes): with the defaults (attitude priors, every registered frame set's
-    fix and attitude carried to its keyframe) the map goes into ENU after 2 keyframes, each
-    kind of prior counts ~every frame set, the outliers none, and the rig's orientation lands
+    straight, 17 keyframes): with the defaults (attitude priors, every GNSS epoch's fix and
+    attitude carried to its keyframe) the map goes into ENU after 2 keyframes, each kind of
+    prior counts every epoch but the outliers, and the rig's orientation lands
     closer to the truth than with the keyframes' own fixes and no attitudes (no alignment to
     the truth in either), and within 0.03 deg RMS (the fused INS: ~0.087 deg / sqrt(17) per
     keyframe plus the map's own error); positions within 2 cm RMS."""
@@ -744,15 +746,15 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     assert n_out >= 5
     assert rep["georeferenced"] and rep["georeferenced_after_keyframes"] <= 3
     assert reports["keyframe fixes"]["attitude_priors"] == 0
-    for kind in ("priors", "attitude_priors"):
-        assert 250 <= rep[kind] <= 300, rep
-    # a frame set's fix is interpolated from the two around it: rejected only where one of
-    # them is an outlier
-    j = np.clip(np.searchsorted(fx.timestamps, gt.timestamps, side="right"), 1,
-                len(fx.timestamps) - 1)
-    hit = set(np.flatnonzero(fx.outlier[j - 1] | fx.outlier[j]).tolist())
-    for kind in ("fixes_rejected", "attitudes_rejected"):
-        assert rep[kind] >= 1 and set(rep[kind + "_frames"]) <= hit, (rep[kind], n_out)
+    # every GNSS epoch within the flight enters once, the outliers rejected (listed by the
+    # frame set at or before them)
+    inside = (fx.timestamps >= gt.timestamps[0]) & (fx.timestamps <= gt.timestamps[-1])
+    out = inside & fx.outlier
+    hit = set((np.searchsorted(gt.timestamps, fx.timestamps[out], side="right") - 1).tolist())
+    for kind, rej in (("priors", "fixes_rejected"), ("attitude_priors", "attitudes_rejected")):
+        assert inside.sum() - 3 <= rep[kind] + rep[rej] <= inside.sum(), rep
+        assert out.sum() - 1 <= rep[rej] <= out.sum() + 1, (rep[rej], out.sum())
+        assert set(rep[rej + "_frames"]) <= hit, (rep[rej + "_frames"], hit)
     (_, a_kf), (p_all, a_all) = errors["keyframe fixes"], errors["defaults"]
     assert a_all < a_kf and a_all < 0.03, errors
     assert 0.002 < p_all < 0.02, errors

@@ -31,7 +31,7 @@ from mvba.errors import EstimationError
 logger = logging.getLogger(__name__)
 
 __all__ = ["GnssAdjustment", "adjust_with_gnss", "carry_corrections", "add_gnss_priors",
-           "carry_to_keyframes"]
+           "carry_to_keyframes", "keyframe_rotation_sigmas"]
 
 HUBER_SIGMA = 3.0               # the prior's Huber loss bends at this many sigma
 OUTLIER_SIGMA = 5.0             # |r / sigma| / sqrt(3) beyond: reported as an outlier
@@ -112,7 +112,7 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     (M, 3) of one-sigma `sigma` (M, 3) at frame sets `frames` (M,), and INS attitude priors
     `attitudes` (frame -> (enu_from_rig (3, 3), sigma rad)) (module docstring)."""
     from mvba.ba.colmap_batch import _CeresProblem, _Holds, scale_camera_index
-    from mvba.geo.priors import antenna_positions
+    from mvba.geo.priors import GnssEpochs, antenna_positions
     from mvba.io.colmap import read_back, to_colmap
 
     t0 = time.perf_counter()
@@ -125,8 +125,8 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
     fixes, attitudes, _, _ = carry_to_keyframes(
-        model_enu, np.asarray(handover.frames, np.int64), np.asarray(frames, np.int64), enu,
-        sigma, antenna_in_rig, attitudes)
+        model_enu, np.asarray(handover.frames, np.int64),
+        GnssEpochs.at_frames(frames, enu, sigma, attitudes), antenna_in_rig)
     used = add_gnss_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
     if len(used) < 3:
         raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
@@ -148,45 +148,95 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
                           time.perf_counter() - t0)
 
 
-def carry_to_keyframes(model, keyframes: np.ndarray, frames: np.ndarray, enu: np.ndarray,
-                       sigma: np.ndarray, antenna_in_rig, attitudes: dict | None,
+def carry_to_keyframes(model, keyframes: np.ndarray, epochs, antenna_in_rig,
                        reject_k: float | None = None):
-    """(fixes, attitudes, rejected fix frames, rejected attitude frames): per keyframe (dicts
-    as `add_gnss_priors` takes them) each frame set's fix (`frames` (M,), `enu` (M, 3),
-    `sigma` (M, 3)) and attitude (frame -> (enu_from_rig, sigma rad)) carried to the keyframe
-    at or before it (the first keyframe for earlier ones) and combined. With `reject_k`, a
-    carried fix (attitude) more than `reject_k` sigma (normalised by sqrt(3)) from the
-    keyframe's own antenna (rotation) in `model` is left out and listed, as the incremental
-    solver does (`mvba.geo.incremental.GnssPriors`)."""
+    """(fixes, attitudes, rejected fix epochs, rejected attitude epochs): per keyframe (dicts
+    as `add_gnss_priors` takes them) the GNSS epochs after it (up to the next keyframe; the
+    first keyframe takes earlier ones; `epochs`: a `mvba.geo.priors.GnssEpochs` of `model`'s
+    frame sets) carried to it through `model`'s poses interpolated to each epoch and
+    combined. With `reject_k`, a carried fix (attitude) more than `reject_k` sigma
+    (normalised by sqrt(3)) from the keyframe's own antenna (rotation) in `model` is left out
+    and listed (indices into `epochs`), as the incremental solver does
+    (`mvba.geo.incremental.GnssPriors`). A carried attitude has the error of the rotation it
+    was carried through: its interpolated frame sets' rotation errors given the map (its own)
+    minus the keyframe's (shared by the keyframe's attitudes), all of the keyframe's rotation
+    sigma given its points (`keyframe_rotation_sigmas`; `combine_attitudes`)."""
     from mvba.geo.priors import (antenna_positions, carry_attitudes, carry_fixes,
-                                 combine_attitudes, combine_fixes)
+                                 carried_rotation_error, combine_attitudes, combine_fixes,
+                                 poses_at)
     from mvba.geometry import so3_log
 
     R, t = model.rig_from_world_R, model.rig_from_world_t
-    owner = keyframes[np.clip(np.searchsorted(keyframes, frames, side="right") - 1, 0, None)]
+    use = np.flatnonzero(epochs.placeable(np.isfinite(t[:, 0])))
+    f0, w = epochs.frame[use], epochs.w[use]
+    Re, te = poses_at(R, t, f0, w)
+    owner = keyframes[np.clip(np.searchsorted(keyframes, f0, side="right") - 1, 0, None)]
     fixes, atts, bad_fix, bad_att = {}, {}, [], []
+    has_fix = np.all(np.isfinite(epochs.enu[use]), axis=1)
+    has_att = np.zeros(len(use), bool) if epochs.att is None else \
+        np.isfinite(epochs.att_sigma[use]) & np.all(np.isfinite(epochs.att[use]), axis=(1, 2))
+    owners = np.unique(owner[has_att])
+    rel_sigma = dict(zip(owners.tolist(), keyframe_rotation_sigmas(model, owners).tolist()))
     for k in np.unique(owner).tolist():
-        m = owner == k
-        g = carry_fixes(R[frames[m]], t[frames[m]], R[k], t[k], antenna_in_rig, enu[m])
-        ok = np.ones(len(g), bool)
-        if reject_k is not None:
-            pred = antenna_positions(R[k][None], t[k][None], antenna_in_rig)[0]
-            ok = np.linalg.norm((g - pred) / sigma[m], axis=1) / np.sqrt(3) <= reject_k
-            bad_fix += frames[m][~ok].tolist()
-        if ok.any():
-            fixes[k] = combine_fixes(g[ok], sigma[m][ok])
-        fa = np.array([f for f in frames[m].tolist() if attitudes and f in attitudes], np.int64)
-        if not len(fa):
+        m = np.flatnonzero((owner == k) & has_fix)
+        if len(m):
+            g = carry_fixes(Re[m], te[m], R[k], t[k], antenna_in_rig, epochs.enu[use[m]])
+            sig = epochs.sigma[use[m]]
+            ok = np.ones(len(m), bool)
+            if reject_k is not None:
+                pred = antenna_positions(R[k][None], t[k][None], antenna_in_rig)[0]
+                ok = np.linalg.norm((g - pred) / sig, axis=1) / np.sqrt(3) <= reject_k
+                bad_fix += use[m[~ok]].tolist()
+            if ok.any():
+                fixes[k] = combine_fixes(g[ok], sig[ok])
+        m = np.flatnonzero((owner == k) & has_att)
+        if not len(m):
             continue
-        obs = carry_attitudes(R[fa], R[k], np.array([attitudes[f][0] for f in fa.tolist()]))
-        sa = np.array([attitudes[f][1] for f in fa.tolist()])
-        ok = np.ones(len(fa), bool)
+        obs = carry_attitudes(Re[m], R[k], epochs.att[use[m]])
+        sa = epochs.att_sigma[use[m]]
+        ok = np.ones(len(m), bool)
         if reject_k is not None:
             ok = np.linalg.norm(so3_log(R[k] @ obs), axis=1) / sa / np.sqrt(3) <= reject_k
-            bad_att += fa[~ok].tolist()
+            bad_att += use[m[~ok]].tolist()
         if ok.any():
-            atts[k] = combine_attitudes(obs[ok], sa[ok], R[k].T)
-    return fixes, (atts if attitudes else None), bad_fix, bad_att
+            shared, own = carried_rotation_error(f0[m], w[m], k)
+            own_sigma = np.where(own > 0, own * rel_sigma[k], 0.0)
+            mean, s = combine_attitudes(obs[ok], np.hypot(sa, own_sigma)[ok], R[k].T,
+                                        shared[ok], rel_sigma[k])
+            if np.isfinite(s):
+                atts[k] = (mean, s)
+    return fixes, (atts if epochs.att is not None else None), bad_fix, bad_att
+
+
+def keyframe_rotation_sigmas(model, frames: np.ndarray) -> np.ndarray:
+    """Rotation std per axis (rad, RMS over the axes; (len(frames),)) of frame sets `frames`
+    of `model` given the model's points: each pose's resection covariance with the points
+    held (`mvba.geo.priors.rotation_sigma_given_points`) from its observations (rays from
+    the pixels, sigma from the pixel sigma, as mvba's batch weighs them); inf where a frame
+    set has fewer than 3 observations."""
+    from mvba.estimation.residuals import linearize_rays
+    from mvba.geo.priors import rotation_information_sigma
+
+    frames = np.asarray(frames, np.int64)
+    row = np.full(model.num_frames, -1)
+    row[frames] = np.arange(len(frames))
+    m = (row[model.obs_frame] >= 0) & np.all(np.isfinite(model.obs_pixel), axis=1)
+    of, oc, px = model.obs_frame[m], model.obs_camera[m], model.obs_pixel[m]
+    rays, sig = np.zeros((len(oc), 3)), np.zeros(len(oc))
+    for c, rc in enumerate(model.rig.cameras):
+        mc = oc == c
+        if np.any(mc):
+            rays[mc] = rc.camera.unproject(px[mc])
+            sig[mc] = rc.camera.ray_sigma(px[mc], rc.pixel_sigma)
+    good = np.isfinite(sig) & (sig > 0)
+    of, oc, rays, sig = of[good], oc[good], rays[good], sig[good]
+    Rc = np.array([rc.cam_from_rig.rotation_matrix for rc in model.rig.cameras])
+    tc = np.array([np.asarray(rc.cam_from_rig.translation, float) for rc in model.rig.cameras])
+    L = linearize_rays(model.points[model.obs_point[m][good]], model.rig_from_world_R[of],
+                       model.rig_from_world_t[of], Rc[oc], tc[oc], rays, sig, with_point=False)
+    H = np.zeros((len(frames), 6, 6))
+    np.add.at(H, row[of], np.swapaxes(L.d_pose, 1, 2) @ L.d_pose)
+    return rotation_information_sigma(H, np.bincount(row[of], minlength=len(frames)))
 
 
 def carry_corrections(before, after, adjusted: np.ndarray):

@@ -169,24 +169,42 @@ def batch_gnss_priors(model, frames: np.ndarray, s0: float) -> BatchGnssPriors |
         raise InputError(f"{path}: its first fix ({track.frame.world_frame_name()}) is not the "
                          f"origin of the model's ENU frame ({frame.world_frame_name()}): the "
                          "file changed since reconstruct; restore it or re-run reconstruct")
+    epochs, n_fix, n_att = _batch_epochs(model, track, cfg, np.asarray(frames, np.int64))
+    antenna = np.asarray(cfg.antenna_in_rig, float)
+    fixes, attitudes, bad_fix, bad_att = carry_to_keyframes(
+        model, np.asarray(frames, np.int64), epochs, antenna, cfg.reject_k)
+    at = epochs.frame
+    return BatchGnssPriors(frame, antenna, fixes, attitudes or {}, float(cfg.huber_k),
+                           float(cfg.reject_k), float(s0), n_fix - len(bad_fix),
+                           at[bad_fix].tolist(), n_att - len(bad_att), at[bad_att].tolist(),
+                           str(path))
+
+
+def _batch_epochs(model, track, cfg, frames: np.ndarray):
+    """(GnssEpochs, epochs with a fix, ... with an attitude) the batch's priors come from: with
+    `all_fixes` every GNSS epoch between registered frame sets (`GnssEpochs.of_track`), else
+    the fixes interpolated at the handed-over frame sets `frames` (the keyframes' own, as
+    reconstruct took them)."""
+    from mvba.geo.priors import GnssEpochs
+
+    reg = np.asarray(model.registered, bool)
+    if cfg.all_fixes:
+        ep = GnssEpochs.of_track(track, model.timestamps, cfg.time_offset_s, cfg.use_attitude)
+        keep = ep.placeable(reg)
+        ep = GnssEpochs(ep.frame[keep], ep.w[keep], ep.enu[keep], ep.sigma[keep],
+                        None if ep.att is None else ep.att[keep],
+                        None if ep.att is None else ep.att_sigma[keep])
+        return ep, len(ep.frame), 0 if ep.att is None else len(ep.frame)
     ts = model.timestamps
     gap = cfg.max_gap_s if cfg.max_gap_s is not None else \
         2.5 * float(np.median(np.diff(track.timestamps)))
     enu, sigma, valid = track.at(ts, gap, cfg.time_offset_s)
     att, att_sigma, att_valid = track.attitude_at(ts, gap, cfg.time_offset_s)
-    reg = np.asarray(model.registered, bool)
-    fr = np.flatnonzero(reg & valid)
-    fa = np.flatnonzero(reg & att_valid) if cfg.use_attitude else np.zeros(0, np.int64)
-    if not cfg.all_fixes:                 # the keyframes' own fixes only, as reconstruct did
-        fr, fa = np.intersect1d(fr, frames), np.intersect1d(fa, frames)
+    fr = np.intersect1d(np.flatnonzero(reg & valid), frames)
+    fa = np.intersect1d(np.flatnonzero(reg & att_valid), frames) if cfg.use_attitude else \
+        np.zeros(0, np.int64)
     atts = {int(f): (att[f], float(att_sigma[f])) for f in fa.tolist()}
-    antenna = np.asarray(cfg.antenna_in_rig, float)
-    fixes, attitudes, bad_fix, bad_att = carry_to_keyframes(
-        model, np.asarray(frames, np.int64), fr, enu[fr], sigma[fr], antenna, atts or None,
-        cfg.reject_k)
-    return BatchGnssPriors(frame, antenna, fixes, attitudes or {}, float(cfg.huber_k),
-                           float(cfg.reject_k), float(s0), int(len(fr) - len(bad_fix)),
-                           bad_fix, int(len(fa) - len(bad_att)), bad_att, str(path))
+    return GnssEpochs.at_frames(fr, enu[fr], sigma[fr], atts or None), len(fr), len(fa)
 
 
 def truth_enu_frame(sequence_dir):

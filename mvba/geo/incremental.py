@@ -63,6 +63,7 @@ class GnssPriors:
 
     def __init__(self, cfg: GnssPriorConfig, timestamps: np.ndarray):
         from mvba.geo.gnss import read_gnss
+        from mvba.geo.priors import GnssEpochs
 
         self.cfg = cfg
         self.track = read_gnss(cfg.path)
@@ -74,6 +75,16 @@ class GnssPriors:
             timestamps, gap, cfg.time_offset_s)
         if not cfg.use_attitude:
             self.att_valid[:] = False
+        # where priors come from: every GNSS epoch (all_fixes), else the fixes interpolated
+        # at the frame sets (the keyframes' own are used)
+        if cfg.all_fixes:
+            self.epochs = GnssEpochs.of_track(self.track, timestamps, cfg.time_offset_s,
+                                              cfg.use_attitude)
+        else:
+            F = len(self.valid)
+            self.epochs = GnssEpochs(np.arange(F), np.zeros(F), self.enu, self.sigma,
+                                     np.where(self.att_valid[:, None, None], self.att, np.nan),
+                                     np.where(self.att_valid, self.att_sigma, np.nan))
         self.antenna = np.asarray(cfg.antenna_in_rig, float)
         self.georeferenced_at: int | None = None     # keyframe count when the map went to ENU
         self.enu_from_map = None
@@ -83,70 +94,80 @@ class GnssPriors:
         self.attitude_priors = 0
         self.attitudes_rejected: list[int] = []      # ... whose attitude got no prior
 
-    def _prior(self, P, k: int, frames: np.ndarray) -> None:
-        """Priors on keyframe `k` (solver pose index) from the fixes and attitudes of frame
-        sets `frames` (the keyframe's own and, with `all_fixes`, the registered frame sets
-        after it up to the next keyframe), each carried to keyframe k through its pose
-        relative to the keyframe's (both as registered: ``P.R``/``P.t``). A carried fix
-        beyond `reject_k` sigma of keyframe k's prediction is dropped (counted); the rest make
-        one information-weighted prior of each kind (position on the antenna, attitude)."""
-        from mvba.geo.priors import (antenna_positions, carry_attitudes, carry_fixes,
-                                     combine_attitudes, combine_fixes)
+    def _prior(self, P, k: int, lo: int, hi: int) -> None:
+        """Priors on keyframe `k` (solver pose index) from the epochs after frame set `lo` up to
+        before `hi` (`GnssEpochs.frame` in [lo, hi); without `all_fixes` the keyframe's own
+        fix only), each carried to keyframe k through the registered poses (``P.R``/``P.t``)
+        interpolated to the epoch relative to the keyframe's. A carried fix beyond `reject_k`
+        sigma of keyframe k's prediction is dropped (counted); the rest make one
+        information-weighted prior of each kind (position on the antenna, attitude; the
+        carried attitudes with the error of the rotation they were carried through, whose
+        sigma is the keyframe's rotation sigma given the map: `combine_attitudes`)."""
+        from mvba.geo.priors import (antenna_positions, carried_rotation_error, carry_attitudes,
+                                     carry_fixes, combine_attitudes, combine_fixes, poses_at)
         from mvba.geometry import so3_log
 
-        fk = int(P.kf_frames[k])
-        frames = frames[np.isfinite(P.t[frames, 0])]
-        R, t = P.ba.pose_estimates()
-        fp = frames[self.valid[frames]]
-        if len(fp):
-            g = carry_fixes(P.R[fp], P.t[fp], P.R[fk], P.t[fk], self.antenna, self.enu[fp])
-            pred = antenna_positions(R[k][None], t[k][None], self.antenna)[0]
-            ok = (np.linalg.norm((g - pred) / self.sigma[fp], axis=1) / np.sqrt(3)
-                  <= self.cfg.reject_k)
-            self.rejected += fp[~ok].tolist()
-            if ok.any():
-                mean, sig = combine_fixes(g[ok], self.sigma[fp[ok]])
-                P.ba.add_position_priors(np.array([k]), self.antenna, mean[None],
-                                         np.diag(1.0 / sig)[None], self.cfg.huber_k)
-                self.priors += int(ok.sum())
-        fa = frames[self.att_valid[frames]]
-        if len(fa):
-            obs = carry_attitudes(P.R[fa], P.R[fk], self.att[fa])
-            e = np.linalg.norm(so3_log(R[k] @ obs), axis=1) / self.att_sigma[fa] / np.sqrt(3)
-            ok = e <= self.cfg.reject_k
-            self.attitudes_rejected += fa[~ok].tolist()
-            if ok.any():
-                mean, sig = combine_attitudes(obs[ok], self.att_sigma[fa[ok]], R[k].T)
-                P.ba.add_attitude_priors(np.array([k]), mean[None], (np.eye(3) / sig)[None],
-                                         self.cfg.huber_k)
-                self.attitude_priors += int(ok.sum())
-
-    def _frames_of(self, P, k: int, end: int) -> np.ndarray:
-        """Frame sets whose fixes go to keyframe `k`: its own, and with `all_fixes` those
-        after it before frame set `end` (the next keyframe's, or the segment's end)."""
-        fk = int(P.kf_frames[k])
+        ep, fk = self.epochs, int(P.kf_frames[k])
         if not self.cfg.all_fixes:
-            return np.array([fk])
-        return np.arange(fk, end)
+            lo, hi = fk, fk + 1
+        i0, i1 = np.searchsorted(ep.frame, [lo, hi])
+        idx = np.arange(i0, i1)
+        idx = idx[ep.placeable(np.isfinite(P.t[:, 0]))[idx]]
+        if not len(idx):
+            return
+        Re, te = poses_at(P.R, P.t, ep.frame[idx], ep.w[idx])
+        R, t = P.ba.pose_estimates()
+        fp = np.flatnonzero(np.all(np.isfinite(ep.enu[idx]), axis=1))
+        if len(fp):
+            g = carry_fixes(Re[fp], te[fp], P.R[fk], P.t[fk], self.antenna, ep.enu[idx[fp]])
+            sig = ep.sigma[idx[fp]]
+            pred = antenna_positions(R[k][None], t[k][None], self.antenna)[0]
+            ok = np.linalg.norm((g - pred) / sig, axis=1) / np.sqrt(3) <= self.cfg.reject_k
+            self.rejected += ep.frame[idx[fp[~ok]]].tolist()
+            if ok.any():
+                mean, s = combine_fixes(g[ok], sig[ok])
+                P.ba.add_position_priors(np.array([k]), self.antenna, mean[None],
+                                         np.diag(1.0 / s)[None], self.cfg.huber_k)
+                self.priors += int(ok.sum())
+        if ep.att is None:
+            return
+        fa = np.flatnonzero(np.isfinite(ep.att_sigma[idx]))
+        if not len(fa):
+            return
+        obs = carry_attitudes(Re[fa], P.R[fk], ep.att[idx[fa]])
+        sa = ep.att_sigma[idx[fa]]
+        e = np.linalg.norm(so3_log(R[k] @ obs), axis=1) / sa / np.sqrt(3)
+        ok = e <= self.cfg.reject_k
+        self.attitudes_rejected += ep.frame[idx[fa[~ok]]].tolist()
+        if not ok.any():
+            return
+        rel = _rotation_sigma_given_map(P, fk)
+        shared, own = carried_rotation_error(ep.frame[idx[fa]], ep.w[idx[fa]], fk)
+        own_sigma = np.where(own > 0, own * rel, 0.0)
+        mean, s = combine_attitudes(obs[ok], np.hypot(sa, own_sigma)[ok], R[k].T, shared[ok],
+                                    rel)
+        if np.isfinite(s):
+            P.ba.add_attitude_priors(np.array([k]), mean[None], (np.eye(3) / s)[None],
+                                     self.cfg.huber_k)
+            self.attitude_priors += int(ok.sum())
 
     def at_keyframe(self, P, k: int, f: int) -> None:
-        """Before keyframe `k`'s (frame set `f`) update, once in ENU: the priors of the frame
-        sets after keyframe k - 1 (on k - 1), and k's own."""
+        """Before keyframe `k`'s (frame set `f`) update, once in ENU: the priors of the epochs
+        after keyframe k - 1 up to the frame set before f (on k - 1), and k's of the epochs
+        since that frame set (its own fix without `all_fixes`)."""
         if self.georeferenced_at is None:
             return
         if k > 0 and self.cfg.all_fixes:
             prev = int(P.kf_frames[k - 1])
-            if f > prev + 1:
-                self._prior(P, k - 1, np.arange(prev + 1, f))
-        self._prior(P, k, np.array([f]))
+            self._prior(P, k - 1, prev, f - 1)
+        self._prior(P, k, f - 1, f)
 
     def before_flush(self, P, end: int) -> None:
-        """Before the final updates: the frame sets after the last keyframe (up to `end`)."""
+        """Before the final updates: the epochs after the last keyframe (up to frame set
+        `end`)."""
         if self.georeferenced_at is None or not self.cfg.all_fixes or not len(P.kf_frames):
             return
-        last = int(P.kf_frames[-1])
-        if end > last + 1:
-            self._prior(P, len(P.kf_frames) - 1, np.arange(last + 1, end))
+        self._prior(P, len(P.kf_frames) - 1, int(P.kf_frames[-1]), end)
 
     def after_update(self, P) -> bool:
         """After an update: put the map into ENU when the fixes allow it (True then)."""
@@ -172,9 +193,11 @@ class GnssPriors:
         P.transform_world(e.R, e.t)
         self.enu_from_map, self.rotation_sigma_deg = e, al.rotation_sigma_deg
         self.georeferenced_at = len(kf)
-        bounds = np.r_[kf, kf[-1] + 1]            # the last keyframe: only its own fix yet
+        # keyframe k: the epochs from the frame set before it to the one before the next
+        # keyframe's (the last keyframe: since the frame set before it, as at_keyframe)
         for k in range(len(kf)):
-            self._prior(P, k, self._frames_of(P, k, int(bounds[k + 1])))
+            self._prior(P, k, int(kf[k]) - 1, int(kf[k + 1]) - 1 if k + 1 < len(kf)
+                        else int(kf[k]))
         return True
 
     def _align(self, P, fr: np.ndarray):
@@ -206,3 +229,19 @@ class GnssPriors:
                 "attitudes_rejected": len(self.attitudes_rejected),
                 "attitudes_rejected_frames": self.attitudes_rejected[:1000],
                 "antenna_in_rig_m": self.antenna.tolist(), "path": self.cfg.path}
+
+
+def _rotation_sigma_given_map(P, f: int) -> float:
+    """Rotation std per axis (rad) of frame set `f` as registered in the reconstruction `P`,
+    given the map points its tracks observe (their current estimates, held): the resection's
+    covariance (`mvba.geo.priors.rotation_sigma_given_points`); inf with fewer than 3."""
+    from mvba.geo.priors import rotation_sigma_given_points
+
+    rows = P.rows(f)
+    pts = P.point_of[P.tix[rows]]
+    m = (pts >= 0) & (pts < len(P.pt_active))     # points of this update: not in the map yet
+    m[m] &= P.pt_active[pts[m]]
+    rows, pts = rows[m], pts[m]
+    cam = P.cam[rows]
+    return rotation_sigma_given_points(P.Xw[pts], P.ray[rows], P.sigma[rows], P.R[f], P.t[f],
+                                       P.Rc[cam], P.tc[cam])

@@ -20,7 +20,9 @@ from mvba.geometry import skew, so3_exp, so3_log
 
 __all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "align_to_gnss_ins",
            "rotation_sigma_deg", "carry_fixes", "carry_attitudes", "combine_fixes",
-           "combine_attitudes", "GnssPriorCost"]
+           "combine_attitudes", "rotation_sigma_given_points", "rotation_information_sigma", "GnssEpochs", "poses_at",
+           "carried_rotation_error",
+           "GnssPriorCost"]
 
 ORIENTATION_SIGMA_MAX_DEG = 0.1
 
@@ -59,13 +61,158 @@ def combine_fixes(enu_fixes, sigma_enu) -> tuple[np.ndarray, np.ndarray]:
     return (w * np.asarray(enu_fixes, float)).sum(axis=0) / info, 1.0 / np.sqrt(info)
 
 
-def combine_attitudes(enu_from_rig, sigma_rad, about) -> tuple[np.ndarray, float]:
-    """(mean (3, 3), sigma rad): the information-weighted mean of attitudes (M, 3, 3) of one
-    rig with one-sigma per axis (M,), on SO(3) about the rotation `about` (3, 3) (one
-    Gauss-Newton step from there: the attitudes are within a few sigma of it)."""
+def combine_attitudes(enu_from_rig, sigma_rad, about, common=None,
+                      common_sigma_rad: float = 0.0) -> tuple[np.ndarray, float]:
+    """(mean (3, 3), sigma rad): the generalised least-squares mean of attitudes (M, 3, 3) of
+    one rig, on SO(3) about the rotation `about` (3, 3) (one Gauss-Newton step from there: the
+    attitudes are within a few sigma of it).
+
+    Each attitude has an error of its own of one-sigma `sigma_rad` (M,) per axis and, with
+    `common` (M,), `common[m]` times an error shared by all of std `common_sigma_rad` per axis:
+    an attitude carried to a keyframe through the rotation between them (`carry_attitudes`)
+    has that rotation's error, the frame set's rotation error given the map (its own) minus
+    the keyframe's (shared; `carry_to_keyframes`). With the covariance ``V = diag(sigma^2) +
+    s^2 c c^T`` the GLS weights are ``V^-1 1 = w - w c s^2 (w.c) / (1 + s^2 (w.c^2))`` and the
+    mean's variance ``1 / (1^T V^-1 1)`` (w = 1 / sigma^2; Sherman-Morrison). An infinite
+    `common_sigma_rad` keeps only the attitudes with ``common == 0`` (sigma inf: none)."""
     w = 1.0 / np.asarray(sigma_rad, float) ** 2
+    c = np.zeros(len(w)) if common is None else np.asarray(common, float)
+    s2 = float(common_sigma_rad) ** 2
+    if not np.isfinite(s2):               # the shared error unknown: those without it only
+        w, s2 = np.where(c != 0, 0.0, w), 0.0
+    wc = w @ c
+    a = w - w * c * (s2 * wc / (1.0 + s2 * (w @ (c * c))))
+    if not a.sum() > 0:
+        return np.asarray(about, float), float("inf")
     e = so3_log(np.asarray(about, float).T @ np.asarray(enu_from_rig, float))   # rig axes
-    return about @ so3_exp((w[:, None] * e).sum(axis=0) / w.sum()), float(1 / np.sqrt(w.sum()))
+    return (about @ so3_exp((a[:, None] * e).sum(axis=0) / a.sum()),
+            float(1.0 / np.sqrt(a.sum())))
+
+
+@dataclass(frozen=True)
+class GnssEpochs:
+    """GNSS fixes (and INS attitudes) at their own epochs, each placed between two frame sets
+    of a sequence: epoch e lies after frame set `frame[e]`, at the fraction `w[e]` of the way
+    to frame set ``frame[e] + 1`` (0: at it). The frame sets' poses are interpolated to the
+    epochs (`poses_at`), not the fixes to the frame sets: each fix then enters once, with
+    its own error, however the camera and receiver rates relate."""
+    frame: np.ndarray                   # (E,) frame set at or before the epoch
+    w: np.ndarray                       # (E,) in [0, 1)
+    enu: np.ndarray                     # (E, 3) antenna position, m; NaN: no fix
+    sigma: np.ndarray                   # (E, 3) its one-sigma, m
+    att: np.ndarray | None = None       # (E, 3, 3) INS enu_from_rig; NaN: none
+    att_sigma: np.ndarray | None = None  # (E,) rad
+
+    @classmethod
+    def at_frames(cls, frames, enu, sigma, attitudes: dict | None = None) -> "GnssEpochs":
+        """Values given at frame sets (`frames` (M,); `attitudes`: frame -> (enu_from_rig,
+        sigma rad)) as epochs at those frame sets."""
+        frames = np.asarray(frames, np.int64)
+        att = att_sigma = None
+        if attitudes:
+            att = np.full((len(frames), 3, 3), np.nan)
+            att_sigma = np.full(len(frames), np.nan)
+            for i, f in enumerate(frames.tolist()):
+                if f in attitudes:
+                    att[i], att_sigma[i] = attitudes[f][0], attitudes[f][1]
+        return cls(frames, np.zeros(len(frames)), np.asarray(enu, float).reshape(-1, 3),
+                   np.asarray(sigma, float).reshape(-1, 3), att, att_sigma)
+
+    @classmethod
+    def of_track(cls, track, frame_times, time_offset_s: float = 0.0,
+                 use_attitude: bool = True) -> "GnssEpochs":
+        """The epochs of a `GnssTrack` within the frame sets' times `frame_times` (F,)
+        (GNSS time + `time_offset_s` = sequence time); epochs before the first frame set or
+        after the last are left out."""
+        tol = 1e-6                            # s: an epoch this close to a frame set is at it
+        t = np.asarray(frame_times, float)
+        te = np.asarray(track.timestamps, float) + time_offset_s
+        f = np.searchsorted(t, te + tol, side="right") - 1
+        at = (f >= 0) & (np.abs(te - t[np.maximum(f, 0)]) <= tol)
+        inside = (f >= 0) & ((f < len(t) - 1) | at)
+        f, te, at = f[inside], te[inside], at[inside]
+        nxt = np.minimum(f + 1, len(t) - 1)
+        span = t[nxt] - t[f]
+        w = np.where(at | ~(span > 0), 0.0,
+                     np.clip((te - t[f]) / np.where(span > 0, span, 1.0), 0.0, 1.0))
+        has_att = use_attitude and track.enu_from_rig_R is not None
+        return cls(f, w, track.enu[inside], track.sigma_enu[inside],
+                   track.enu_from_rig_R[inside] if has_att else None,
+                   track.sigma_att_rad[inside] if has_att else None)
+
+    def placeable(self, registered: np.ndarray) -> np.ndarray:
+        """(E,) bool: the epochs whose frame sets (both, or the one at w = 0) are registered
+        (`registered` (F,) bool)."""
+        reg = np.asarray(registered, bool)
+        nxt = np.minimum(self.frame + 1, len(reg) - 1)
+        return reg[self.frame] & ((self.w == 0) | reg[nxt])
+
+
+def carried_rotation_error(frame, w, keyframe: int) -> tuple[np.ndarray, np.ndarray]:
+    """(shared (E,), own (E,)): coefficients of the rotation error of epochs carried to frame
+    set `keyframe` through poses interpolated between `frame` and ``frame + 1`` at `w` (E,):
+    ``(1 - w) e_f0 + w e_f1 - e_k`` is ``shared`` times the keyframe's error ``-e_k`` plus an
+    error of its own of ``own`` times one frame set's (the frame sets' errors given the map
+    taken independent and alike)."""
+    f0, w = np.asarray(frame, np.int64), np.asarray(w, float)
+    shared = np.where(f0 == keyframe, w, np.where(f0 + 1 == keyframe, 1.0 - w, 1.0))
+    own = np.where(f0 == keyframe, w, np.where(f0 + 1 == keyframe, 1.0 - w,
+                                                 np.hypot(1.0 - w, w)))
+    return shared, own
+
+
+def poses_at(rig_from_world_R, rig_from_world_t, frame, w) -> tuple[np.ndarray, np.ndarray]:
+    """rig_from_world (E, 3, 3), (E, 3) at epochs between frame sets `frame` (E,) and
+    ``frame + 1`` at fractions `w` (E,): the rotation along the geodesic, the centre on the
+    straight line (the poses of frames (F, 3, 3), (F, 3))."""
+    R = np.asarray(rig_from_world_R, float)
+    t = np.asarray(rig_from_world_t, float)
+    f = np.asarray(frame, np.int64)
+    w = np.asarray(w, float)
+    g = np.minimum(f + 1, len(R) - 1)
+    moving = w > 0
+    R0, R1 = R[f], R[np.where(moving, g, f)]
+    Re = so3_exp(w[:, None] * so3_log(R1 @ np.swapaxes(R0, 1, 2))) @ R0
+    c0 = -np.einsum("eba,eb->ea", R0, t[f])
+    c1 = -np.einsum("eba,eb->ea", R1, t[np.where(moving, g, f)])
+    c = (1.0 - w)[:, None] * c0 + w[:, None] * c1
+    return Re, -np.einsum("eab,eb->ea", Re, c)
+
+
+def rotation_sigma_given_points(X, rays, sigma, rig_from_world_R, rig_from_world_t,
+                                cam_from_rig_R, cam_from_rig_t) -> float:
+    """Rotation std per axis (rad, RMS over the axes) of one rig pose (3, 3), (3,) given its
+    points: the resection's covariance with the points held, from its observations' points
+    X (N, 4) homogeneous, rays (N, 3), angular sigma (N,) and their cameras' cam_from_rig
+    (N, 3, 3), (N, 3); inf with fewer than 3 observations or a singular system."""
+    from mvba.estimation.residuals import linearize_rays
+
+    n = len(X)
+    if n < 3:
+        return float("inf")
+    L = linearize_rays(X, np.broadcast_to(rig_from_world_R, (n, 3, 3)),
+                       np.broadcast_to(rig_from_world_t, (n, 3)), cam_from_rig_R,
+                       cam_from_rig_t, rays, sigma, with_point=False)
+    A = L.d_pose.reshape(-1, 6)
+    return float(rotation_information_sigma((A.T @ A)[None], np.array([n]))[0])
+
+
+def rotation_information_sigma(H, counts) -> np.ndarray:
+    """Rotation std per axis (rad, RMS over the axes; (M,)) of poses with information H
+    (M, 6, 6) of [omega, v] from `counts` (M,) observations each; inf below 3 or singular."""
+    H = np.asarray(H, float)
+    out = np.full(len(H), np.inf)
+    ok = np.asarray(counts) >= 3
+    if np.any(ok):
+        d = np.sqrt(np.maximum(np.einsum("mii->mi", H[ok]), 1e-300))      # unit diagonal
+        Hn = H[ok] / d[:, :, None] / d[:, None, :]
+        ev = np.linalg.eigvalsh(Hn)
+        fine = ev[:, 0] > 1e-12 * ev[:, -1]
+        C = np.full(Hn.shape, np.inf)
+        C[fine] = np.linalg.inv(Hn[fine]) / d[fine][:, :, None] / d[fine][:, None, :]
+        tr = np.einsum("mii->m", C[:, :3, :3])
+        out[np.flatnonzero(ok)] = np.where(fine, np.sqrt(np.abs(tr) / 3.0), np.inf)
+    return out
 
 
 @dataclass(frozen=True)
