@@ -112,7 +112,7 @@ class GnssPriors:
             lo, hi = fk, fk + 1
         i0, i1 = np.searchsorted(ep.frame, [lo, hi])
         idx = np.arange(i0, i1)
-        idx = idx[ep.placeable(np.isfinite(P.t[:, 0]))[idx]]
+        idx = idx[ep.placeable(np.isfinite(P.t[:, 0]), idx)]
         if not len(idx):
             return
         Re, te = poses_at(P.R, P.t, ep.frame[idx], ep.w[idx])

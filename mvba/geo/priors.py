@@ -140,12 +140,13 @@ class GnssEpochs:
                    track.enu_from_rig_R[inside] if has_att else None,
                    track.sigma_att_rad[inside] if has_att else None)
 
-    def placeable(self, registered: np.ndarray) -> np.ndarray:
-        """(E,) bool: the epochs whose frame sets (both, or the one at w = 0) are registered
-        (`registered` (F,) bool)."""
+    def placeable(self, registered: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """(E,) bool (or of the epochs `idx`): those whose frame sets (both, or the one at
+        w = 0) are registered (`registered` (F,) bool)."""
         reg = np.asarray(registered, bool)
-        nxt = np.minimum(self.frame + 1, len(reg) - 1)
-        return reg[self.frame] & ((self.w == 0) | reg[nxt])
+        f = self.frame if idx is None else self.frame[idx]
+        w = self.w if idx is None else self.w[idx]
+        return reg[f] & ((w == 0) | reg[np.minimum(f + 1, len(reg) - 1)])
 
 
 def carried_rotation_error(frame, w, keyframe: int) -> tuple[np.ndarray, np.ndarray]:
