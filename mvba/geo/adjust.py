@@ -45,7 +45,7 @@ class GnssAdjustment:
     residual_enu_m: np.ndarray      # (M, 3) antenna minus fix after the solve
     outlier: np.ndarray             # (M,) bool
     attitude_priors: int            # frame sets with an INS attitude prior
-    fixes_combined: int             # frame sets whose fixes the priors combine
+    fixes_combined: int             # GNSS epochs whose fixes the priors combine
     initial_cost: float
     final_cost: float
     iterations: int
@@ -105,14 +105,14 @@ def add_gnss_priors(prob, model, handover, fixes: dict, antenna_in_rig,
     return used
 
 
-def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.ndarray,
-                     antenna_in_rig, attitudes: dict | None = None,
+def adjust_with_gnss(model_enu, epochs, antenna_in_rig, reject_k: float | None = OUTLIER_SIGMA,
                      log_path=None) -> GnssAdjustment:
-    """Bundle-adjust `model_enu` (a SparseModel in ENU) with position priors: fixes `enu`
-    (M, 3) of one-sigma `sigma` (M, 3) at frame sets `frames` (M,), and INS attitude priors
-    `attitudes` (frame -> (enu_from_rig (3, 3), sigma rad)) (module docstring)."""
+    """Bundle-adjust `model_enu` (a SparseModel in ENU) with the GNSS fixes and INS attitudes
+    of `epochs` (a `mvba.geo.priors.GnssEpochs` of its frame sets) as position and attitude
+    priors, each epoch carried to its keyframe and checked there at `reject_k` sigma
+    (`carry_to_keyframes`; module docstring)."""
     from mvba.ba.colmap_batch import _CeresProblem, _Holds, scale_camera_index
-    from mvba.geo.priors import GnssEpochs, antenna_positions
+    from mvba.geo.priors import antenna_positions
     from mvba.io.colmap import read_back, to_colmap
 
     t0 = time.perf_counter()
@@ -124,9 +124,8 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
                               "baseline keeps the metric scale against the fixes)")
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
-    fixes, attitudes, _, _ = carry_to_keyframes(
-        model_enu, np.asarray(handover.frames, np.int64),
-        GnssEpochs.at_frames(frames, enu, sigma, attitudes), antenna_in_rig)
+    fixes, attitudes, bad_fix, _ = carry_to_keyframes(
+        model_enu, np.asarray(handover.frames, np.int64), epochs, antenna_in_rig, reject_k)
     used = add_gnss_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
     if len(used) < 3:
         raise EstimationError(f"georeference --adjust: {len(used)} handed-over frame sets have "
@@ -143,7 +142,9 @@ def adjust_with_gnss(model_enu, frames: np.ndarray, enu: np.ndarray, sigma: np.n
     res = ant - g
     out = np.linalg.norm(res / s, axis=1) / np.sqrt(3) > OUTLIER_SIGMA
     steps = int(summary.num_successful_steps + summary.num_unsuccessful_steps)
-    return GnssAdjustment(refined, used, res, out, n_att, len(frames),
+    n_fixes = int(np.count_nonzero(epochs.placeable(np.isfinite(model_enu.rig_from_world_t[:, 0]))
+                                   & np.all(np.isfinite(epochs.enu), axis=1))) - len(bad_fix)
+    return GnssAdjustment(refined, used, res, out, n_att, n_fixes,
                           float(summary.initial_cost), float(summary.final_cost), steps,
                           time.perf_counter() - t0)
 

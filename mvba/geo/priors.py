@@ -20,9 +20,8 @@ from mvba.geometry import skew, so3_exp, so3_log
 
 __all__ = ["antenna_positions", "GnssAlignment", "align_to_gnss", "align_to_gnss_ins",
            "rotation_sigma_deg", "carry_fixes", "carry_attitudes", "combine_fixes",
-           "combine_attitudes", "rotation_sigma_given_points", "rotation_information_sigma", "GnssEpochs", "poses_at",
-           "carried_rotation_error",
-           "GnssPriorCost"]
+           "combine_attitudes", "rotation_sigma_given_points", "rotation_information_sigma",
+           "GnssEpochs", "poses_at", "carried_rotation_error", "GnssPriorCost"]
 
 ORIENTATION_SIGMA_MAX_DEG = 0.1
 

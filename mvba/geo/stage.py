@@ -130,18 +130,19 @@ def _other_segments(report: dict | None, model, gnss, antenna, max_gap_s, time_o
     return done, rows
 
 
-def _adjusted(enu_model, model, gnss, frames, fixes, sigma, al, antenna_in_rig, max_gap_s,
-              time_offset_s):
-    """`--adjust`: the ENU model bundle-adjusted with the fixes (and INS attitudes) the rigid
-    alignment `al` kept as priors (`mvba.geo.adjust.adjust_with_gnss`)."""
+def _adjusted(enu_model, model, gnss, al, antenna_in_rig, time_offset_s):
+    """`--adjust`: the ENU model bundle-adjusted with every GNSS epoch's fix (and INS
+    attitude, where the alignment used them) as priors, each carried to its keyframe and
+    checked there at 5 sigma (`mvba.geo.adjust.adjust_with_gnss`)."""
     from mvba.geo.adjust import adjust_with_gnss
 
-    keep = al.inlier
-    attitudes = _attitude_priors(gnss, model, frames, al, max_gap_s, time_offset_s)
-    if attitudes is None:
+    from mvba.geo.priors import GnssEpochs
+
+    if al.attitude_inlier is None:
         _check_orientation_for_adjust(al)
-    return adjust_with_gnss(enu_model, frames[keep], fixes[keep], sigma[keep], antenna_in_rig,
-                            attitudes)
+    epochs = GnssEpochs.of_track(gnss, model.timestamps, time_offset_s,
+                                 use_attitude=al.attitude_inlier is not None)
+    return adjust_with_gnss(enu_model, epochs, antenna_in_rig)
 
 
 def georeference(workspace: str | Path, gnss_path: str | Path | None,
@@ -188,8 +189,7 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     enu_model = model_in_frame(model, al.enu_from_map)
     adjustment = None
     if adjust:
-        adjustment = _adjusted(enu_model, model, gnss, frames, fixes, sigma, al, antenna_in_rig,
-                               max_gap_s, time_offset_s)
+        adjustment = _adjusted(enu_model, model, gnss, al, antenna_in_rig, time_offset_s)
         enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
     report_json = _read_json(ws / "report.json")
@@ -222,16 +222,6 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     return GeoreferenceResult(out, len(frames), int((~al.inlier).sum()), al.rms_m, sim3.scale,
                               len(parts), gaps, weak,
                               None if adjustment is None else adjustment.to_dict())
-
-
-def _attitude_priors(gnss, model, frames, al: GnssAlignment, max_gap_s, time_offset_s):
-    """frame -> (enu_from_rig (3, 3), sigma rad) of the INS attitudes the alignment kept, or
-    None without attitudes."""
-    if al.attitude_inlier is None:
-        return None
-    R, sig, valid = gnss.attitude_at(model.timestamps[frames], max_gap_s, time_offset_s)
-    ok = valid & al.attitude_inlier
-    return {int(f): (R[k], float(sig[k])) for k, f in enumerate(frames) if ok[k]}
 
 
 def _check_orientation_for_adjust(al: GnssAlignment) -> None:
