@@ -175,3 +175,23 @@ def test_fixes_enter_at_their_epochs_with_an_honest_sigma():
     assert np.all((ratio > 0.94) & (ratio < 1.06)), ratio
     ratio_frames = np.std(err_frames, axis=0) / np.median(sig_frames, axis=0)
     assert np.all(ratio_frames > 1.1), ratio_frames
+
+
+def test_epochs_across_a_gap_in_the_frame_sets_are_left_out():
+    """Frame sets 0.1 s apart with a 1 s gap between two of them: the epochs inside the gap
+    have no pose to interpolate and are left out, the one at the frame set after it stays;
+    epochs before the first and after the last frame set too."""
+    from types import SimpleNamespace
+
+    from mvba.geo.priors import GnssEpochs
+
+    t_frames = np.r_[np.arange(0.0, 1.0, 0.1), np.arange(2.0, 3.0, 0.1)]
+    t_gnss = np.arange(-0.5, 3.5, 0.05)
+    track = SimpleNamespace(timestamps=t_gnss, enu=np.zeros((len(t_gnss), 3)),
+                            sigma_enu=np.ones((len(t_gnss), 3)), enu_from_rig_R=None,
+                            sigma_att_rad=None)
+    ep = GnssEpochs.of_track(track, t_frames)
+    placed = t_frames[ep.frame] + ep.w * 0.1
+    kept = t_gnss[(t_gnss >= -1e-9) & (t_gnss <= t_frames[-1] + 1e-9)
+                  & ~((t_gnss > 0.9 + 1e-9) & (t_gnss < 2.0 - 1e-9))]
+    np.testing.assert_allclose(placed, kept, atol=1e-9)

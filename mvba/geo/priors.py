@@ -122,7 +122,8 @@ class GnssEpochs:
                  use_attitude: bool = True) -> "GnssEpochs":
         """The epochs of a `GnssTrack` within the frame sets' times `frame_times` (F,)
         (GNSS time + `time_offset_s` = sequence time); epochs before the first frame set or
-        after the last are left out."""
+        after the last, and between frame sets more than 2.5 median spacings apart (no pose
+        to interpolate), are left out."""
         tol = 1e-6                            # s: an epoch this close to a frame set is at it
         t = np.asarray(frame_times, float)
         te = np.asarray(track.timestamps, float) + time_offset_s
@@ -132,6 +133,10 @@ class GnssEpochs:
         f, te, at = f[inside], te[inside], at[inside]
         nxt = np.minimum(f + 1, len(t) - 1)
         span = t[nxt] - t[f]
+        gap = 2.5 * float(np.median(np.diff(t))) if len(t) > 1 else np.inf
+        keep = at | (span <= gap)
+        inside[np.flatnonzero(inside)[~keep]] = False
+        f, te, at, span = f[keep], te[keep], at[keep], span[keep]
         w = np.where(at | ~(span > 0), 0.0,
                      np.clip((te - t[f]) / np.where(span > 0, span, 1.0), 0.0, 1.0))
         has_att = use_attitude and track.enu_from_rig_R is not None
