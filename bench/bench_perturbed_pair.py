@@ -3,10 +3,11 @@
 The user's path, as `tests/test_compare_ceres.py::perturbed_flight` but with `--frames` frame
 sets and noise/world `--seed`: `simulate` (fault_clean) -> `track` -> `reconstruct` with the
 true rig -> rig.yaml's cam2/cam3 rotated by 0.05 deg and shifted by 2 mm, with sigma blocks that
-admit it (`_perturb_pair` of that test) -> `compare_batch` (default CompareConfig,
-`reference: false`). Prints one JSON line: per backward camera the rotation error (deg, total
-and per axis of log(R_est R_true^T)), translation error (mm), sigma_post, sigma_ratio,
-determined, and whether every component is within 3 sigma_post; the stages' times.
+admit it (`mvba.synthetic.faults.misaligned_rig`, as that test) -> `compare_batch` (default
+CompareConfig, `reference: false`). Prints one JSON line: per backward camera the rotation
+error (deg, total and per axis of log(R_est R_true^T)), translation error (mm), sigma_post,
+sigma_ratio, determined, and whether every component is within 3 sigma_post; the stages'
+times.
 
 `--diagnose V1,V2,...` then runs compare-batch (no mvba batch, no plots) on variants of the
 same workspace: `tracks_prior` (the default again), `tracks_none` (`rig_prior: none`: the
@@ -33,7 +34,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
 from mvba.compare import CompareConfig, compare_batch  # noqa: E402
 from mvba.config import override  # noqa: E402
@@ -140,7 +140,7 @@ def main() -> None:
     if a.out is None:
         import tempfile
         a.out = Path(tempfile.mkdtemp(prefix="perturbed_pair_"))
-    from test_compare_ceres import _perturb_pair
+    from mvba.synthetic.faults import misaligned_rig
 
     root = a.out
     t, t0 = {}, time.time()
@@ -155,7 +155,7 @@ def main() -> None:
                     groundtruth=seq / "groundtruth.txt")
     t["reconstruct"], t0 = time.time() - t0, time.time()
     true_rig = Rig.load(seq / "rig.yaml")
-    off = _perturb_pair(true_rig, PAIR, 0.05, 2e-3)
+    off = misaligned_rig(true_rig, PAIR, 0.05, 2e-3)
     work = root / "rec_off"
     if work.exists():
         shutil.rmtree(work)

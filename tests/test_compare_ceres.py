@@ -917,28 +917,6 @@ def test_refined_rig_carries_its_posterior_sigma(prior_runs):
 
 
 # ---------------------------------------------------------------------------- rendered flight
-def _perturb_pair(rig, names, angle_deg: float, shift_m: float, axis=(0.3, 1.0, 0.2),
-                  direction=(1.0, -0.5, 0.4)):
-    """`rig` with the cameras `names` (the backward pair) rotated by `angle_deg` about `axis`
-    through their centres and shifted by `shift_m` along `direction` (camera frame), and a
-    sigma block that admits it: rotation sigma = the angle, translation sigma = the shift (per
-    component), the intrinsics' sigma as before."""
-    from mvba.rig import CalibrationSigma
-    from mvba.synthetic.faults import perturb_rig
-
-    d = np.asarray(direction, float) / np.linalg.norm(direction) * shift_m
-    for name in names:
-        rig = perturb_rig(rig, name, angle_deg, axis)
-        c = rig.index(name)
-        T = rig.cameras[c].cam_from_rig
-        rig = rig.replace_camera(c, cam_from_rig=Rigid3(T.rotation_wxyz,
-                                                       np.asarray(T.translation) + d))
-        sig = rig.cameras[c].sigma
-        rig = rig.replace_camera(c, sigma=CalibrationSigma(
-            sig.params, np.full(3, np.radians(angle_deg)), np.full(3, shift_m)))
-    return rig
-
-
 @pytest.fixture(scope="module")
 def perturbed_flight(tmp_path_factory) -> dict:
     """fault_clean (rendered, 40 frame sets, the true rig for track and reconstruct), then
@@ -952,6 +930,7 @@ def perturbed_flight(tmp_path_factory) -> dict:
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.rig import Rig
     from mvba.synthetic import load_simulate_config, simulate
+    from mvba.synthetic.faults import misaligned_rig
     from mvba.tracking import TrackConfig, track
 
     tmp = tmp_path_factory.mktemp("perturbed")
@@ -960,7 +939,7 @@ def perturbed_flight(tmp_path_factory) -> dict:
     ws = reconstruct(ReconstructConfig(), tracks, seq / "rig.yaml", tmp / "rec",
                      groundtruth=seq / "groundtruth.txt")
     true_rig = Rig.load(seq / "rig.yaml")
-    off = _perturb_pair(true_rig, ("cam2", "cam3"), 0.05, 2e-3)
+    off = misaligned_rig(true_rig, ("cam2", "cam3"), 0.05, 2e-3)
     work = tmp / "rec_off"
     shutil.copytree(ws, work)
     off.save(work / "rig.yaml")
@@ -983,9 +962,9 @@ def test_perturbed_backward_pair_reported_honestly(perturbed_flight):
     """The Ceres batch uses every observation, moves the backward pair's rotations toward the
     truth, reports per cam_from_rig component whether the data determine it, and its
     a-posteriori sigma covers the error it is left with. Measured (a-priori 0.5 px weighting):
-    rotation errors 0.033 / 0.036 deg (start 0.05), ratio sigma_post / sigma_prior 0.29-0.42
-    (determined); translations 1.6 / 1.7 mm off (start 2 mm), ratio 0.84-0.92 (not
-    determined: estimated with the prior)."""
+    rotation errors 0.027 / 0.027 deg (start 0.05; 0.033 / 0.036 before the association
+    check), ratio sigma_post / sigma_prior 0.29-0.42 (determined); translations 1.6 / 2.0 mm
+    off (start 2 mm), ratio 0.85-0.92 (not determined: estimated with the prior)."""
     comp, errors = perturbed_flight["comparison"], perturbed_flight["errors"]
     cb = comp["solutions"]["ceres_batch"]
     assert cb["status"] == "ok" and cb["termination"] == "CONVERGENCE", cb.get("message")
@@ -995,7 +974,7 @@ def test_perturbed_backward_pair_reported_honestly(perturbed_flight):
     params = cb["self_calibration"]["parameters"]
     for name, err in errors.items():
         assert 0.045 < err["start_deg"] < 0.055
-        assert err["rotation_deg"] < 0.8 * err["start_deg"], (name, err)    # measured 0.66
+        assert err["rotation_deg"] < 0.8 * err["start_deg"], (name, err)    # measured 0.54
         mine = {e["param"]: e for e in params if e["camera"] == name
                 and e["group"] == "cam_from_rig"}
         assert set(mine) == {"rx", "ry", "rz", "tx", "ty", "tz"}, mine
@@ -1013,7 +992,9 @@ def test_perturbed_backward_pair_reported_honestly(perturbed_flight):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 12 target not met on this 40-frame flight: "
-                   "rotations end 0.033 / 0.036 deg from the truth. Measured "
+                   "rotations end 0.027 / 0.027 deg from the truth (0.033 / 0.036 before the "
+                   "association check; nor on flights of up to 960 frame sets: a systematic "
+                   "pitch error of the backward cameras, docs/compare_batch.md 6f'). Measured "
                    "(docs/compare_batch.md 6f): from exact observations the batch recovers "
                    "0.0008 deg without the prior (so solver, gauge and far points are not the "
                    "limit) and 0.022 deg with it (at the a-priori 0.5 px the flight determines "

@@ -382,6 +382,28 @@ def perturb_rig(rig, camera: str | int, angle_deg: float = 1.0,
     return rig.replace_camera(k, cam_from_rig=Rigid3(matrix_to_quat(R), t))
 
 
+def misaligned_rig(rig, names, angle_deg: float, shift_m: float, axis=(0.3, 1.0, 0.2),
+                   direction=(1.0, -0.5, 0.4)):
+    """`rig` with the cameras `names` rotated by `angle_deg` about `axis` through their
+    centres (`perturb_rig`) and shifted by `shift_m` along `direction` (camera frame), with a
+    sigma block that admits it: rotation sigma = the angle, translation sigma = the shift (per
+    component), the intrinsics' sigma as before (issue 12's perturbed backward pair)."""
+    from mvba.geometry import Rigid3
+    from mvba.rig import CalibrationSigma
+
+    d = np.asarray(direction, float) / np.linalg.norm(direction) * shift_m
+    for name in names:
+        rig = perturb_rig(rig, name, angle_deg, axis)
+        c = rig.index(name)
+        T = rig.cameras[c].cam_from_rig
+        rig = rig.replace_camera(c, cam_from_rig=Rigid3(T.rotation_wxyz,
+                                                       np.asarray(T.translation) + d))
+        sig = rig.cameras[c].sigma
+        rig = rig.replace_camera(c, sigma=CalibrationSigma(
+            sig.params, np.full(3, np.radians(angle_deg)), np.full(3, shift_m)))
+    return rig
+
+
 __all__ = ["DarkFault", "DropFault", "FogFault", "BlurFault", "FaultSpec", "FaultPlan",
            "apply_fog", "blur_reproject", "pixel_paths", "corrupt_tracks", "perturb_rig",
-           "CLEAR_VISIBILITY_M"]
+           "misaligned_rig", "CLEAR_VISIBILITY_M"]
