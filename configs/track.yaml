@@ -65,7 +65,7 @@ association:  # stereo association
   max_per_pair: 150  # search budget per pair and direction per frame
   verify_after: 2  # an association is searched again this many frames later (0: never): the older feature's match along its curve farther than verify_threshold_px from its partner cuts the pair
   verify_threshold_px: 1.0  # cut an association when the later search lands this far from the partner (px)
-  drop_unverified: false  # ... and drop it when one of its features ended before it could be checked (and at the end of the sequence): fewer wrong pairs, but far fewer pairs where tracks are short
+  drop_unverified: true  # ... and drop it when one of its features ended before it could be checked (and at the end of the sequence), unless it was made on a camera's first image (the start of the sequence or after a gap: nothing earlier to track from, and the map starts there)
   drop_slid_partners: false  # a track ended as sliding (its recent observations dropped) also ends a stereo partner associated after the frame the drop goes back to (and drops all the partner's rows)
 dark_mean: 10.0  # an image whose valid area has a lower mean grey level is 'dark'
 dark_std: 3.0  # ... or a lower standard deviation ('textureless'); its tracks pause

@@ -598,10 +598,15 @@ def test_association_check_leaves_a_rendered_sequence_nearly_unchanged():
     assert cuts <= 0.03 * made, (cuts, made)
 
 
-def _covered_run(verify_after: int, n_frames: int = 5):
-    """A rendered stereo pair; from frame 1 on, a grey board covers the middle third of camera
-    0's image, so camera 0's tracks there end before their associations are verified.
-    Returns (committed rows, ids associated at frame 0, ids of camera 0 under the board)."""
+def _covered_run(verify_after: int, n_frames: int = 6, late: bool = True, **assoc):
+    """A rendered stereo pair; a grey board covers the middle third of camera 0's image, so
+    camera 0's tracks there end before their associations are verified. With `late` (pairs
+    made on later images) frame 0 shows only the left third of both images (no stereo
+    overlap there: no pair), frame 1 the whole images (detection on every frame: the pairs of
+    interest are made at frame 1), the board from frame 2 on; otherwise the pairs are those
+    of frame 0, the cameras' first images, and the board covers from frame 1 on.
+    Returns (committed rows, ids associated at the pairs' frame, ids of camera 0 under the
+    board then, ids whose patches the board touches)."""
     from mvba.tracking.tracker import RigTracker
 
     world = MiniWorld(5)
@@ -609,31 +614,43 @@ def _covered_run(verify_after: int, n_frames: int = 5):
     poses = trajectory(n_frames, speed=0.04)
     frames = [[world.render(c.camera, p @ c.cam_from_rig.inverse()) for c in rig.cameras]
               for p in poses]
-    for imgs in frames[1:]:
+    at = 1 if late else 0                       # the frame the pairs of interest are made
+    if late:
+        for c in range(2):
+            frames[0][c] = frames[0][c].copy()
+            frames[0][c][:, 125:] = 128
+    for imgs in frames[at + 1:]:
         imgs[0] = imgs[0].copy()
         imgs[0][:, 125:250] = 128
     cfg = TrackConfig()
     cfg.threads = 1
     cfg.association.verify_after = verify_after
-    cfg.association.drop_unverified = True
+    for k, v in assoc.items():
+        setattr(cfg.association, k, v)
+    if late:
+        cfg.detect.redetect_every = 1
     R, t = rig.cam_from_rig_arrays()
     tr = RigTracker([c.camera for c in rig.cameras], R, t, rig.stereo_pairs, cfg)
-    tr.process(0, frames[0])
+    for i in range(at + 1):
+        st = tr.process(i, frames[i])
+        if i < at:
+            assert sum(st["new_associations"]) == 0
     sa, sb = tr.state
     paired = np.intersect1d(sa.ids, sb.ids)
     covered = sa.ids[(sa.pts[:, 0] > 135) & (sa.pts[:, 0] < 240)]
     near = sa.ids[(sa.pts[:, 0] > 110) & (sa.pts[:, 0] < 265)]     # patches the board touches
-    for i in range(1, n_frames):
+    for i in range(at + 1, n_frames):
         tr.process(i, frames[i])
     tr.flush()
     return tr.pop_committed(), paired, covered, near
 
 
 def test_drop_unverified_drops_a_pair_whose_first_camera_track_ends_before_its_check():
-    """`association.drop_unverified` (off by default): one feature of a pair ends (here: a
-    board covers it in camera 0) before the association can be verified: the pair is not kept
-    (the younger partner's rows go, the older's stay; with `verify_after` 0, the code before,
-    both stay), and pairs outside the board stay associated."""
+    """`association.drop_unverified` (on by default since issue 15's twelfth session): one
+    feature of a pair ends (here: a board covers it in camera 0) before the association can
+    be verified: the pair is not kept (the younger partner's rows go, the older's stay; with
+    `verify_after` 0, or with the option off, the code before, both stay), and pairs outside
+    the board stay associated. Fails on the code before (the option was off by default)."""
     rows, paired, covered, near = _covered_run(verify_after=2)
     in_a = np.unique(rows["track_id"][rows["camera"] == 0])
     in_b = np.unique(rows["track_id"][rows["camera"] == 1])
@@ -642,7 +659,24 @@ def test_drop_unverified_drops_a_pair_whose_first_camera_track_ends_before_its_c
     assert not (np.isin(lost, in_a) & np.isin(lost, in_b)).any()  # the younger's rows go ...
     assert (np.isin(lost, in_a) | np.isin(lost, in_b)).all()       # ... the older's stay
     outside = np.setdiff1d(paired, near)
-    assert (np.isin(outside, in_a) & np.isin(outside, in_b)).mean() >= 0.9
-    rows0, _, _, _ = _covered_run(verify_after=0)
-    assert (np.isin(lost, rows0["track_id"][rows0["camera"] == 0])
-            & np.isin(lost, rows0["track_id"][rows0["camera"] == 1])).mean() >= 0.8
+    assert len(outside) >= 30
+    assert (np.isin(outside, in_a) & np.isin(outside, in_b)).mean() >= 0.85   # measured 0.92
+    for kw in ({"verify_after": 0}, {"verify_after": 2, "drop_unverified": False}):
+        rows0, _, _, _ = _covered_run(**kw)
+        assert (np.isin(lost, rows0["track_id"][rows0["camera"] == 0])
+                & np.isin(lost, rows0["track_id"][rows0["camera"] == 1])).mean() >= 0.8, kw
+
+
+def test_drop_unverified_keeps_the_pairs_of_a_first_image():
+    """Pairs made on a camera's first image (the start of the sequence, or after a gap) have
+    nothing earlier to be checked against and are where a map starts (on blurred images the
+    map's first stereo points are mostly pairs that end at once: `fault_blur` needs them):
+    they are kept when one of their features ends before the check. The same board as above
+    over the pairs of frame 0: they stay. Fails on the code before (with the option on it
+    dropped them)."""
+    rows, paired, covered, near = _covered_run(verify_after=2, late=False, drop_unverified=True)
+    in_a = np.unique(rows["track_id"][rows["camera"] == 0])
+    in_b = np.unique(rows["track_id"][rows["camera"] == 1])
+    lost = np.intersect1d(paired, covered)
+    assert len(lost) >= 10
+    assert (np.isin(lost, in_a) & np.isin(lost, in_b)).mean() >= 0.9

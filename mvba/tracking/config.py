@@ -179,8 +179,9 @@ class AssociationConfig:
     # cut an association when the later search lands this far from the partner (px)
     verify_threshold_px: float = 1.0
     # ... and drop it when one of its features ended before it could be checked (and at the
-    # end of the sequence): fewer wrong pairs, but far fewer pairs where tracks are short
-    drop_unverified: bool = False
+    # end of the sequence), unless it was made on a camera's first image (the start of the
+    # sequence or after a gap: nothing earlier to track from, and the map starts there)
+    drop_unverified: bool = True
     # a track ended as sliding (its recent observations dropped) also ends a stereo partner
     # associated after the frame the drop goes back to (and drops all the partner's rows)
     drop_slid_partners: bool = False

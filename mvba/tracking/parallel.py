@@ -595,7 +595,7 @@ class ProcessRigTracker:
                     continue
                 if name == "ids":
                     v = self._to_rig_ids(w, v)
-                elif name == "pend" and len(v):     # (track id, frame, pair) rows
+                elif name == "pend" and len(v):     # (track id, frame, pair, first) rows
                     v = np.concatenate([self._to_rig_ids(w, v[:, 0])[:, None], v[:, 1:]], 1)
                 d[key] = v
         d["window_frames"] = frames

@@ -62,6 +62,18 @@ STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected",
              "verify_cut", "unverified_dropped", "partner_dropped")
 
 
+PEND_COLS = 4      # CamState.pend: track id, frame, pair, no earlier image (1/0)
+
+
+def pend_from_state(a) -> np.ndarray:
+    """`CamState.pend` from a checkpoint (one written before the fourth column: 0 there)."""
+    a = np.asarray(a, np.int64)
+    a = a.reshape(-1, a.shape[-1] if a.ndim == 2 else PEND_COLS)
+    if a.shape[1] == PEND_COLS - 1:
+        a = np.concatenate([a, np.zeros((len(a), 1), np.int64)], 1)
+    return a
+
+
 class CamState:
     """Live features of one camera (parallel arrays) and what is needed to track them.
 
@@ -89,8 +101,9 @@ class CamState:
         self.last_detect = -(10 ** 9)         # frame of the last detection
         self.count_after_detect = 0           # features right after it
         # associations this camera's feature joined as the younger partner, not yet verified:
-        # rows (track id, frame of the association, rig index of the stereo pair)
-        self.pend = np.zeros((0, 3), np.int64)
+        # rows (track id, frame of the association, rig index of the stereo pair, 1 if a
+        # camera of the pair had no earlier image then: such a pair is kept unverified)
+        self.pend = np.zeros((0, PEND_COLS), np.int64)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -112,10 +125,11 @@ class CamState:
         self.keep(np.zeros(len(self), bool))
         self.prev = None
 
-    def add_pending(self, ids: np.ndarray, frame: int, pair: int) -> None:
+    def add_pending(self, ids: np.ndarray, frame: int, pair: int, first: bool = False) -> None:
         if len(ids):
             rows = np.stack([np.asarray(ids, np.int64), np.full(len(ids), frame, np.int64),
-                             np.full(len(ids), pair, np.int64)], 1)
+                             np.full(len(ids), pair, np.int64),
+                             np.full(len(ids), int(first), np.int64)], 1)
             self.pend = np.concatenate([self.pend, rows])
 
 
@@ -641,13 +655,16 @@ class RigTracker:
         curve sample without the sub-pixel step or the left-right search, which cost 2/3 of
         the check); a best sample farther than `verify_threshold_px` from the younger partner
         cuts the pair (`verify_cut`): a match on another point, or a partner that sits off
-        the calibrated curve. A pair that cannot be verified because one of its features has
-        ended since is not kept either (`unverified_dropped`). Either way the younger feature
-        ends and its rows since the association (still in the look-back window) are dropped,
-        so the id is left in the older camera only; no match at all (occlusion, too little
-        texture) leaves the pair as it is. When a camera of the pair has no image, the check
-        waits, at most until the association's frame would leave the window (then the pair is
-        not kept). Pairs without a shared camera run in parallel, like the association."""
+        the calibrated curve. With `drop_unverified` (default) a pair that cannot be verified
+        because one of its features has ended since is not kept either
+        (`unverified_dropped`), unless it was made on the first image of one of its cameras
+        (the sequence's start or after a gap: nothing earlier to check it against, and where
+        a map starts; on blurred flights those pairs are the map's first stereo points).
+        Either way the younger feature ends and its rows since the association (still in the
+        look-back window) are dropped, so the id is left in the older camera only; no match
+        at all (occlusion, too little texture) leaves the pair as it is. When a camera of the
+        pair has no image, the check waits, at most until the association's frame would leave
+        the window. Pairs without a shared camera run in parallel, like the association."""
         oc = self.cfg.outliers
         keep_back = max(oc.frame_gap, oc.long_gap)
 
@@ -679,7 +696,7 @@ class RigTracker:
                 mine & (pend[:, 1] <= t - keep_back)
             if not due.any():
                 continue
-            ids, at = pend[due, 0], pend[due, 1]
+            ids, at, first = pend[due, 0], pend[due, 1], pend[due, 3] == 1
             sy.pend = pend[~due]
             _, in_y, iy = np.intersect1d(ids, sy.ids, return_indices=True)
             alive = np.zeros(len(ids), bool)
@@ -704,8 +721,9 @@ class RigTracker:
                 if self.debug_hook is not None:
                     self.debug_hook("verify", t, young, ids[k], np.where(m.ok, d, np.inf))
                 bad[k] = m.ok & (d > cfg.verify_threshold_px)
-            # not verified: a partner that has ended (or never got the images to be checked)
-            unverified = ~both if cfg.drop_unverified else np.zeros(len(ids), bool)
+            # not verified: a partner that has ended (or never got the images to be checked),
+            # unless the pair was made on a first image (nothing earlier: kept unverified)
+            unverified = ~both & ~first if cfg.drop_unverified else np.zeros(len(ids), bool)
             end = bad | unverified
             if not end.any():
                 continue
@@ -853,9 +871,9 @@ class RigTracker:
         sb.assoc[j[adopt_a | adopt_b]] |= bit
         sa.assoc[ia[adopt_a | adopt_b | new]] |= bit
         if cfg.verify_after:      # the younger partner of each new pair, to verify later
-            pair = self.pair_bits[p]
-            sb.add_pending(ids_a_old[adopt_b | new], t, pair)
-            sa.add_pending(sa.ids[moved_a], t, pair)
+            pair, first = self.pair_bits[p], sa.prev is None or sb.prev is None
+            sb.add_pending(ids_a_old[adopt_b | new], t, pair, first)
+            sa.add_pending(sa.ids[moved_a], t, pair, first)
         if len(moved_a):
             rays_now[src][moved_a] = self.cameras[src].unproject(
                 sa.pts[moved_a].astype(np.float64))
@@ -897,16 +915,16 @@ class RigTracker:
         return {k: np.concatenate(v) for k, v in zip(keys, cols)}
 
     def flush(self) -> None:
-        """End of sequence: commit the look-back window. Associations not verified yet (made
-        in the last `association.verify_after` frames) are not kept: the younger partner's
+        """End of sequence: commit the look-back window. With `association.drop_unverified`,
+        associations not verified yet (made in the last `association.verify_after` frames,
+        except those made on a camera's first image) are not kept: the younger partner's
         rows since the association are dropped first."""
         for c, st in enumerate(self.state):
-            if len(st.pend) and not self.cfg.association.drop_unverified:
-                st.pend = np.zeros((0, 3), np.int64)
-            if len(st.pend):
-                for f in np.unique(st.pend[:, 1]):
-                    self._drop_recent(c, st.pend[st.pend[:, 1] == f, 0], int(f) - 1)
-                st.pend = np.zeros((0, 3), np.int64)
+            pend = st.pend[st.pend[:, 3] == 0]        # pairs made on a first image are kept
+            st.pend = np.zeros((0, PEND_COLS), np.int64)
+            if len(pend) and self.cfg.association.drop_unverified:
+                for f in np.unique(pend[:, 1]):
+                    self._drop_recent(c, pend[pend[:, 1] == f, 0], int(f) - 1)
                 self._apply_drops(c)
         while self.window:
             self._commit(self.window.popleft())
@@ -943,7 +961,7 @@ class RigTracker:
                 setattr(st, k, np.asarray(d[f"cam{c}_{k}"], _DTYPES[k]))
             gap, last, cnt, has_prev = (int(v) for v in d[f"cam{c}_scalars"])
             st.gap, st.last_detect, st.count_after_detect = gap, last, cnt
-            st.pend = np.asarray(d.get(f"cam{c}_pend", np.zeros((0, 3))), np.int64).reshape(-1, 3)
+            st.pend = pend_from_state(d.get(f"cam{c}_pend", np.zeros((0, PEND_COLS))))
             st.prev = np.asarray(d[f"cam{c}_prev"]) if has_prev else None
             self._seen[c] = None
             self.masks[c] = self.fov_masks[c].copy()
