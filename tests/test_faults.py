@@ -892,10 +892,12 @@ def test_calibrating_batch_keeps_the_true_rig(true_rig_batch):
 def test_calibrating_batch_holds_a_calibration_without_sigma_blocks(clean, work):
     """rig.yaml without sigma blocks (an imported calibration: its precision is unknown): the
     Ceres batch holds the calibration, says so and why, and is about as good as the
-    incremental solution against the truth (within a quarter: see below); the free self-calibration (`rig_prior: none`, the behaviour
-    before) is not determined by this 14-keyframe flight and is worse. Measured on fault_clean
-    seeds 0-4 (docs/compare_batch.md 6i), keyframe ATE (SE3) incremental / held / free: seed 0
-    2.53 / 2.35 / 4.62 cm (Sim3 0.149 / 0.153 / 0.191 cm)."""
+    incremental solution against the truth (within a quarter: see below); the free
+    self-calibration (`rig_prior: none`, the behaviour before) is not determined by this
+    14-keyframe flight and is worse. Measured on fault_clean seeds 0-4 (docs/compare_batch.md
+    6i, the tracks before `drop_unverified`), keyframe ATE (SE3) incremental / held / free:
+    seed 0 2.53 / 2.35 / 4.62 cm (Sim3 0.149 / 0.153 / 0.191 cm); with today's tracks seed 0
+    1.36 / 1.64 cm incremental / held."""
     from mvba.compare import CompareConfig, compare_batch
     from mvba.config import override
 
