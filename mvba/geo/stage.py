@@ -135,7 +135,6 @@ def _adjusted(enu_model, model, gnss, al, antenna_in_rig, time_offset_s):
     attitude, where the alignment used them) as priors, each carried to its keyframe and
     checked there at 5 sigma (`mvba.geo.adjust.adjust_with_gnss`)."""
     from mvba.geo.adjust import adjust_with_gnss
-
     from mvba.geo.priors import GnssEpochs
 
     if al.attitude_inlier is None:
