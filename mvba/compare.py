@@ -154,7 +154,7 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None,
 
     A model reconstructed with GNSS priors (in ENU: `mvba.geo.batch.workspace_gnss_config`)
     gets, with `gnss_priors`, the same position (and INS attitude) priors as the Ceres batch
-    (`batch_gnss_priors`: every registered frame set's fix carried to its keyframe, checked
+    (`batch_gnss_priors`: every GNSS epoch's fix carried to its keyframe, checked
     at `reject_k`, combined; Huber at `huber_k`) through the solver's prior API, whitened by
     their sigmas as the incremental solver's, and **no keyframe is fixed**: the datum comes
     from the priors (the rig, fixed, keeps the scale of its baselines), the pose covariances

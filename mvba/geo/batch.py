@@ -4,11 +4,12 @@ A workspace reconstructed with `gnss:` priors (its model in the local ENU frame 
 fix: model.npz's meta has ``enu_origin`` and the reconstruct config's ``gnss.path``) is
 adjusted by the batch with the same priors the incremental solver used, and **no frame set
 held**: the datum comes from the priors, the scale from the stereo baseline (the scale
-camera's cam_from_rig held) and the priors. The fixes (and INS attitudes) of gnss.csv are
-interpolated at every registered frame set (`GnssPriorConfig`: time offset, gap), carried to
-the handed-over frame set at or before it through the incremental poses and checked there
-(`reject_k` sigma: rejected and listed), the rest combined into one prior of each kind per
-frame set (`mvba.geo.adjust.carry_to_keyframes`), under a Huber loss at `huber_k` sigma
+camera's cam_from_rig held) and the priors. Every GNSS epoch of gnss.csv (fix and INS
+attitude) between registered frame sets (`GnssPriorConfig`: time offset; `mvba.geo.priors.
+GnssEpochs`) is carried to the handed-over frame set at or before it through the incremental
+poses interpolated to the epoch and checked there (`reject_k` sigma: rejected and listed), the
+rest combined into one prior of each kind per frame set (`mvba.geo.adjust.carry_to_keyframes`;
+the attitudes with the carrying rotation's error), under a Huber loss at `huber_k` sigma
 (`GnssPriorCost`, `AttitudePriorCost`, weighted by the a-priori pixel sigma s0 so that they
 share the reprojections' units). The numpy covariance gets the same rows
 (`add_to_linearization`), so the pose sigmas are absolute, in ENU.
@@ -51,8 +52,8 @@ class BatchGnssPriors:
     huber_k: float
     reject_k: float
     s0: float                      # px: the priors' weight (a-priori pixel sigma)
-    fixes_used: int                # frame sets whose fix entered
-    fixes_rejected: list           # frame sets whose carried fix was rejected
+    fixes_used: int                # GNSS epochs whose fix entered
+    fixes_rejected: list           # the frame set at or before each rejected epoch
     attitudes_used: int
     attitudes_rejected: list
     path: str
