@@ -12,9 +12,10 @@ reported as outliers.
 
 Only keyframes carry observations in a workspace's model, so only the keyframes are adjusted
 and carry priors (a prior on a frame set without observations would only move that pose): the
-fixes and attitudes of the registered frame sets after a keyframe (up to the next) are carried
-to it through their poses relative to it and combined into one prior of each kind
-(`mvba.geo.priors.carry_fixes`, `combine_fixes`, ...), as the incremental solver does. The
+GNSS epochs after a keyframe (up to the next) are carried to it through the registered poses
+interpolated to each epoch, relative to the keyframe's, and combined into one prior of each
+kind (`mvba.geo.priors.GnssEpochs`, `carry_fixes`, `combine_fixes`, ...), as the incremental
+solver does. The
 other registered frame sets get the correction of the keyframes around them, interpolated in
 time (`carry_corrections`).
 """
