@@ -20,9 +20,7 @@ import numpy as np
 
 
 def simulate(out: Path, frames: int, seed: int, outliers: float, sigma_att_deg: float):
-    from mvba.geo import LocalTangentFrame, format_gnss
-    from mvba.geo.gnss import attitude_angles
-    from mvba.synthetic.gnss import GnssSpec, simulate_gnss
+    from mvba.synthetic.gnss import GnssSpec, gnss_csv, simulate_gnss
     from mvba.synthetic.observations import ObservationConfig, simulate_observations
     from mvba.synthetic.trajectories import make_trajectory
 
@@ -33,12 +31,7 @@ def simulate(out: Path, frames: int, seed: int, outliers: float, sigma_att_deg: 
                     sigma_attitude_deg=sigma_att_deg)
     fx = simulate_gnss(spec, traj.world_from_rig_at, float(traj.timestamps[0]),
                        float(traj.timestamps[-1]), np.random.default_rng(seed + 1))
-    frame = LocalTangentFrame(*spec.origin)
-    llh = frame.crs_from_enu(fx.enu)
-    local = np.swapaxes(frame.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
-    rpy = attitude_angles(local @ fx.world_from_rig_R)
-    (out / "gnss.csv").write_text(format_gnss(fx.timestamps, llh, fx.sigma_enu, rpy,
-                                              np.full(len(rpy), spec.sigma_attitude_deg)))
+    (out / "gnss.csv").write_text(gnss_csv(spec, fx))
     return paths
 
 

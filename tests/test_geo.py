@@ -11,7 +11,7 @@ import pytest
 from mvba.errors import ConfigError, InputError
 from mvba.geo import LocalTangentFrame, format_gnss, read_gnss
 from mvba.geo.export import crs_table_text, geojson_text, kml_text
-from mvba.synthetic.gnss import GnssSpec, simulate_gnss
+from mvba.synthetic.gnss import GnssSpec, gnss_csv, simulate_gnss
 
 
 def _random_points(rng, n, frame: LocalTangentFrame, radius_m: float) -> np.ndarray:
@@ -660,8 +660,7 @@ def test_gnss_priors_in_the_incremental_solver_put_the_map_in_enu(tmp_path):
     fx = simulate_gnss(spec, traj.world_from_rig_at, float(traj.timestamps[0]),
                        float(traj.timestamps[-1]), np.random.default_rng(4))
     frame = LocalTangentFrame(*spec.origin)
-    (tmp_path / "gnss.csv").write_text(format_gnss(fx.timestamps, frame.crs_from_enu(fx.enu),
-                                                   fx.sigma_enu))
+    (tmp_path / "gnss.csv").write_text(gnss_csv(spec, fx))
     reps = {}
     for name, g in (("plain", GnssPriorConfig()),
                     ("gnss", GnssPriorConfig(path=str(tmp_path / "gnss.csv"),
@@ -703,7 +702,6 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     closer to the truth than with the keyframes' own fixes and no attitudes (no alignment to
     the truth in either), and within 0.03 deg RMS (the fused INS: ~0.087 deg / sqrt(17) per
     keyframe plus the map's own error); positions within 2 cm RMS."""
-    from mvba.geo.gnss import attitude_angles
     from mvba.geo.incremental import GnssPriorConfig
     from mvba.geometry import rotation_angle
     from mvba.io.tum import read_tum
@@ -718,11 +716,7 @@ def test_ins_attitude_priors_in_the_incremental_solver(tmp_path):
     fx = simulate_gnss(spec, traj.world_from_rig_at, float(traj.timestamps[0]),
                        float(traj.timestamps[-1]), np.random.default_rng(6))
     frame = LocalTangentFrame(*spec.origin)
-    llh = frame.crs_from_enu(fx.enu)
-    local = np.swapaxes(frame.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
-    rpy = attitude_angles(local @ fx.world_from_rig_R)
-    (tmp_path / "gnss.csv").write_text(format_gnss(fx.timestamps, llh, fx.sigma_enu, rpy,
-                                                   np.full(len(rpy), spec.sigma_attitude_deg)))
+    (tmp_path / "gnss.csv").write_text(gnss_csv(spec, fx))
     gt = read_tum(paths["groundtruth"])
     errors, reports = {}, {}
     for name, extra in (("keyframe fixes", dict(use_attitude=False, all_fixes=False)),

@@ -17,7 +17,7 @@ import numpy as np
 
 from mvba.errors import ConfigError
 
-__all__ = ["GnssSpec", "GnssFixes", "simulate_gnss"]
+__all__ = ["GnssSpec", "GnssFixes", "simulate_gnss", "gnss_csv"]
 
 
 @dataclass
@@ -119,3 +119,20 @@ def simulate_gnss(spec: GnssSpec, world_from_rig_at, t_start: float, t_end: floa
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     noise[outlier] = d * np.radians(rng.uniform(*spec.attitude_outlier_deg, size=(len(d), 1)))
     return GnssFixes(ts, meas, true, sigma, outlier, so3_exp(noise) @ R, R)
+
+
+def gnss_csv(spec: GnssSpec, fixes: GnssFixes) -> str:
+    """The ``gnss.csv`` text of simulated `fixes` whose world is the ENU frame at
+    ``spec.origin``: WGS84 positions and, where simulated, the INS roll / pitch / yaw in each
+    fix's own local ENU frame with ``spec.sigma_attitude_deg``."""
+    from mvba.geo import LocalTangentFrame, format_gnss
+    from mvba.geo.gnss import attitude_angles
+
+    frame = LocalTangentFrame(*map(float, spec.origin))
+    llh = frame.crs_from_enu(fixes.enu)
+    rpy = sig_att = None
+    if fixes.world_from_rig_R is not None:          # the world is ENU at the origin: to the
+        local = np.swapaxes(frame.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
+        rpy = attitude_angles(local @ fixes.world_from_rig_R)       # fix's own local ENU
+        sig_att = np.full(len(rpy), spec.sigma_attitude_deg)
+    return format_gnss(fixes.timestamps, llh, fixes.sigma_enu, rpy, sig_att)

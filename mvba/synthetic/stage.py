@@ -413,22 +413,12 @@ def _write_sequence_files(tmp: Path, sc: _Scene, config: SimulateConfig) -> None
 def _write_gnss(tmp: Path, sc: _Scene, config: SimulateConfig) -> None:
     """gnss.csv (the fixes, WGS84) and truth/gnss_truth.csv (true antenna positions in the
     world = ENU frame at `gnss.origin`, and which fixes are outliers)."""
-    from mvba.geo import LocalTangentFrame, format_gnss
-    from mvba.geo.gnss import attitude_angles
-    from mvba.synthetic.gnss import simulate_gnss
+    from mvba.synthetic.gnss import gnss_csv, simulate_gnss
 
     spec, ts = config.gnss, sc.traj.timestamps
     fixes = simulate_gnss(spec, sc.traj.world_from_rig_at, float(ts[0]), float(ts[-1]),
                           np.random.default_rng([config.seed, 18]))     # its own stream
-    frame = LocalTangentFrame(*map(float, spec.origin))
-    llh = frame.crs_from_enu(fixes.enu)
-    rpy = sig_att = None
-    if fixes.world_from_rig_R is not None:          # the world is ENU at the origin: to the
-        local = np.swapaxes(frame.enu_from_local_enu_R(llh[:, 0], llh[:, 1]), 1, 2)
-        rpy = attitude_angles(local @ fixes.world_from_rig_R)       # fix's own local ENU
-        sig_att = np.full(len(rpy), spec.sigma_attitude_deg)
-    atomic_write_text(tmp / "gnss.csv", format_gnss(fixes.timestamps, llh, fixes.sigma_enu,
-                                                    rpy, sig_att))
+    atomic_write_text(tmp / "gnss.csv", gnss_csv(spec, fixes))
     rows = [f"{t:.9f},{x:.6f},{y:.6f},{z:.6f},{int(o)}"
             for t, (x, y, z), o in zip(fixes.timestamps, fixes.enu_true, fixes.outlier)]
     atomic_write_text(tmp / "truth" / "gnss_truth.csv",
