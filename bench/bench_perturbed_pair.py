@@ -80,19 +80,14 @@ def pair_errors(comp: dict, ws: Path, true_rig: Rig) -> dict:
 def exact_tracks(root: Path, seq: Path, true_rig: Rig) -> Path:
     """root/rec_exact: the tracks replaced by the projections of their true points, and
     reconstructed."""
-    from mvba.io.tum import read_tum
-    from mvba.synthetic.stage import load_world
-    from mvba.tracking.evaluate import project_points, true_points
+    from mvba.tracking.evaluate import true_projections
     from mvba.tracking.store import load_tracks
 
     if (root / "rec_exact" / "model.npz").exists():
         return root / "rec_exact"
     tr = load_tracks(root / "tracks")
-    traj = read_tum(seq / "groundtruth.txt")
-    Rw, tw = traj.world_from_rig_R, traj.positions
-    uid, X, _ = true_points(tr, true_rig, Rw, tw, load_world(seq))
-    Xobs = X[np.searchsorted(uid, tr.track_id)]
-    pix, valid, Xc = project_points(Xobs, tr.frame, tr.camera, true_rig, Rw, tw)
+    tp = true_projections(tr, seq, true_rig)
+    pix, valid, Xc = tp.pixel, tp.valid, tp.cam_point
     tr.pixel[valid] = pix[valid].astype(np.float32)
     tr.ray[valid] = (Xc / np.linalg.norm(Xc, axis=1, keepdims=True))[valid].astype(np.float32)
     (root / "tracks_exact").mkdir(exist_ok=True)
@@ -105,18 +100,14 @@ def pixel_errors(root: Path, seq: Path, true_rig: Rig) -> dict:
     """Per camera: the tracks' errors against the projections of their true points (rows < 2 px
     off, not a track's first row), their mean, RMS, and the least-squares k of error = k x the
     true image motion since the previous frame set (a lag of the tracker)."""
-    from mvba.io.tum import read_tum
-    from mvba.synthetic.stage import load_world
-    from mvba.tracking.evaluate import project_points, true_points
+    from mvba.tracking.evaluate import project_points, true_projections
     from mvba.tracking.store import load_tracks
 
     tr = load_tracks(root / "tracks")
-    traj = read_tum(seq / "groundtruth.txt")
-    Rw, tw = traj.world_from_rig_R, traj.positions
-    uid, X, first = true_points(tr, true_rig, Rw, tw, load_world(seq))
-    Xobs = X[np.searchsorted(uid, tr.track_id)]
-    pix, valid, _ = project_points(Xobs, tr.frame, tr.camera, true_rig, Rw, tw)
-    pix0, valid0, _ = project_points(Xobs, np.maximum(tr.frame - 1, 0), tr.camera, true_rig, Rw, tw)
+    tp = true_projections(tr, seq, true_rig)
+    pix, valid, first = tp.pixel, tp.valid, tp.first
+    pix0, valid0, _ = project_points(tp.obs_points, np.maximum(tr.frame - 1, 0), tr.camera,
+                                     true_rig, tp.world_from_rig_R, tp.world_from_rig_t)
     e, flow = tr.pixel - pix, pix - pix0
     ok = valid & valid0 & (tr.frame > 0) & (np.linalg.norm(e, axis=1) < 2)
     ok[first] = False
@@ -125,7 +116,8 @@ def pixel_errors(root: Path, seq: Path, true_rig: Rig) -> dict:
         m = ok & (tr.camera == c)
         out[rc.name] = {"n": int(m.sum()), "mean_px": e[m].mean(0).round(4).tolist(),
                         "rms_px": round(float(np.sqrt((e[m] ** 2).sum(1).mean())), 3),
-                        "median_flow_px": round(float(np.median(np.linalg.norm(flow[m], 1))), 2),
+                        "median_flow_px": round(float(np.median(np.linalg.norm(flow[m],
+                                                                                axis=1))), 2),
                         "lag_k": round(float((e[m] * flow[m]).sum() / (flow[m] ** 2).sum()), 4)}
     return out
 

@@ -24,12 +24,10 @@ AGES = ((0, 0), (1, 3), (4, 8), (9, 16), (17, None))
 
 def main() -> None:
     from mvba.config import override, yaml_value
-    from mvba.io.tum import read_tum
     from mvba.rig import Rig
     from mvba.synthetic import load_simulate_config, simulate
-    from mvba.synthetic.stage import load_world
     from mvba.tracking import TrackConfig, track
-    from mvba.tracking.evaluate import project_points, true_points
+    from mvba.tracking.evaluate import true_projections
     from mvba.tracking.store import load_tracks
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -58,12 +56,9 @@ def main() -> None:
             track(override(TrackConfig(), changes), seq, seq / "rig.yaml", tdir)
         tr = load_tracks(tdir)
         rig = Rig.load(seq / "rig.yaml")
-        traj = read_tum(seq / "groundtruth.txt")
-        uid, X, _ = true_points(tr, rig, traj.world_from_rig_R, traj.positions, load_world(seq))
-        Xo = X[np.searchsorted(uid, tr.track_id)]
-        pix, valid, _ = project_points(Xo, tr.frame, tr.camera, rig, traj.world_from_rig_R,
-                                       traj.positions)
-        err = tr.pixel - pix
+        tp = true_projections(tr, seq, rig)
+        Xo, valid = tp.obs_points, tp.valid
+        err = tr.pixel - tp.pixel
         key = tr.track_id * 64 + tr.camera
         o = np.lexsort((tr.frame, key))
         start = np.r_[True, key[o][1:] != key[o][:-1]]

@@ -15,6 +15,7 @@ Works with any world offering `cast(origins, dirs) -> (X (N,4), surface_id)`.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -116,11 +117,25 @@ def visible_from(X: np.ndarray, frames: np.ndarray, cams: np.ndarray, rig: Rig,
     return np.where(at_inf, hit_inf, hit_dist >= dist * (1 - rel_tol))
 
 
-def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, world=None,
-                    tol_px: float = 1.0, assoc_tol_px: float = 2.0, erosion_px: int = 8,
-                    max_recall_samples: int = 200_000, seed: int = 0,
-                    occluder_radius_px: float = 0.0) -> dict:
-    """Accuracy, association precision/recall, track lengths, coverage (see module docstring)."""
+@dataclass
+class TrueProjections:
+    """Where each observation of `tracks` should be: the projection of its track's true point
+    (`true_points`) through the true poses of a rendered sequence."""
+    track_ids: np.ndarray      # (T,) unique track ids
+    points: np.ndarray         # (T, 4) their true homogeneous world points
+    first: np.ndarray          # (T,) row index of each track's first observation
+    obs_points: np.ndarray     # (N, 4) each observation's true point
+    pixel: np.ndarray          # (N, 2) its projection (NaN where not valid)
+    valid: np.ndarray          # (N,) the projection exists
+    cam_point: np.ndarray      # (N, 3) the point in the observing camera's frame
+    world_from_rig_R: np.ndarray   # (F, 3, 3) the true poses used
+    world_from_rig_t: np.ndarray   # (F, 3)
+
+
+def true_projections(tracks, sequence_dir: str | Path, rig: Rig | None = None, world=None,
+                     occluder_radius_px: float = 0.0) -> TrueProjections:
+    """`TrueProjections` of `tracks` in the rendered sequence `sequence_dir` (its rig.yaml,
+    groundtruth.txt and world unless given)."""
     from mvba.io.tum import read_tum
 
     sequence_dir = Path(sequence_dir)
@@ -133,7 +148,25 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
     Rw, tw = traj.world_from_rig_R, traj.positions
     uid, X, first = true_points(tracks, rig, Rw, tw, world, occluder_radius_px)
     Xobs = X[np.searchsorted(uid, tracks.track_id)]
-    pix, valid, _ = project_points(Xobs, tracks.frame, tracks.camera, rig, Rw, tw)
+    pix, valid, Xc = project_points(Xobs, tracks.frame, tracks.camera, rig, Rw, tw)
+    return TrueProjections(uid, X, first, Xobs, pix, valid, Xc, Rw, tw)
+
+
+def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, world=None,
+                    tol_px: float = 1.0, assoc_tol_px: float = 2.0, erosion_px: int = 8,
+                    max_recall_samples: int = 200_000, seed: int = 0,
+                    occluder_radius_px: float = 0.0) -> dict:
+    """Accuracy, association precision/recall, track lengths, coverage (see module docstring)."""
+    sequence_dir = Path(sequence_dir)
+    rig = rig or Rig.load(sequence_dir / "rig.yaml")
+    if world is None:
+        from mvba.synthetic.stage import load_world
+
+        world = load_world(sequence_dir)
+    tp = true_projections(tracks, sequence_dir, rig, world, occluder_radius_px)
+    uid, X, first, Xobs, pix, valid = tp.track_ids, tp.points, tp.first, tp.obs_points, \
+        tp.pixel, tp.valid
+    Rw, tw = tp.world_from_rig_R, tp.world_from_rig_t
     err = np.where(valid, np.linalg.norm(tracks.pixel - pix, axis=1), np.inf)
     inf_track = X[:, 3] <= 1e-9
     inf_obs = Xobs[:, 3] <= 1e-9
