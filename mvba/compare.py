@@ -187,11 +187,9 @@ def mvba_batch(model, options=None, ray_weighting: str | None = None,
     t_cov = time.perf_counter() - t1
     geo = None
     if pri is not None:           # what entered and the residuals at the solution
-        from types import SimpleNamespace
-
         Rf, tf = model.rig_from_world_R.copy(), model.rig_from_world_t.copy()
         Rf[kfs], tf[kfs] = R, t
-        geo = dict(pri.report(SimpleNamespace(rig_from_world_R=Rf, rig_from_world_t=tf)),
+        geo = dict(pri.report(Rf, tf),
                    gauge="GNSS priors (no keyframe fixed) + the fixed rig's baselines")
     return {"R": R, "t": t, "pose_cov": pose_cov, "georeference": geo,
             "stats": {k: (v if not isinstance(v, (np.floating, np.integer)) else v.item())
@@ -229,13 +227,7 @@ def _add_keyframe_rays(ba, model, kindex: np.ndarray, ray_weighting: str) -> Non
     of, oc, op, px = model.obs_frame, model.obs_camera, model.obs_point, model.obs_pixel
     ok = (kindex[of] >= 0) & np.all(np.isfinite(px), axis=1)
     of, oc, op, px = of[ok], oc[ok], op[ok], px[ok]
-    rays = np.zeros((len(of), 3))
-    sig = np.zeros(len(of))
-    for c, rc in enumerate(rig.cameras):
-        m = oc == c
-        if np.any(m):
-            rays[m] = rc.camera.unproject(px[m])
-            sig[m] = rc.camera.ray_sigma(px[m], rc.pixel_sigma)
+    rays, sig = rig.observation_rays(oc, px)
     good = np.isfinite(sig) & (sig > 0)
     of, oc, op, px, rays, sig = of[good], oc[good], op[good], px[good], rays[good], sig[good]
     centres = model.world_from_rig_positions()

@@ -159,6 +159,19 @@ class Rig:
         t = np.stack([c.cam_from_rig.translation for c in self.cameras])
         return R, t
 
+    def observation_rays(self, camera: np.ndarray, pixel: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """(rays (N, 3), angular sigma (N,) rad) of pixels (N, 2) seen by cameras `camera`
+        (N,): each camera's unprojection and the ray sigma of its `pixel_sigma`."""
+        pixel = np.asarray(pixel, float)
+        rays, sigma = np.zeros((len(pixel), 3)), np.zeros(len(pixel))
+        for c, rc in enumerate(self.cameras):
+            m = camera == c
+            if np.any(m):
+                rays[m] = rc.camera.unproject(pixel[m])
+                sigma[m] = rc.camera.ray_sigma(pixel[m], rc.pixel_sigma)
+        return rays, sigma
+
     def replace_camera(self, index: int, **changes) -> "Rig":
         """A copy of the rig with camera `index` changed (e.g. `camera=..., cam_from_rig=...`)."""
         cams = list(self.cameras)

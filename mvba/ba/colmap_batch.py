@@ -1423,7 +1423,7 @@ def run_ceres_batch(model, config: CeresBatchConfig | None = None,
                                    if k != "handover"}
     geo = None
     if gnss is not None:
-        geo = gnss.report(refined)
+        geo = gnss.report(refined.rig_from_world_R, refined.rig_from_world_t)
         refined.meta["gauge"] = "GNSS/INS priors in the Ceres batch (no frame set held)"
     return CeresBatchResult(model=refined, rig_before=model.rig, handover=handover,
                             intrinsics_cov=intr_cov, cam_from_rig_cov=rig_cov,

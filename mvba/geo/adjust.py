@@ -125,6 +125,7 @@ def adjust_with_gnss(model_enu, epochs, antenna_in_rig, reject_k: float | None =
                               "baseline keeps the metric scale against the fixes)")
     prob = _CeresProblem(model_enu, handover, cfg, None, scale_cam, None,
                          _Holds.none(len(model_enu.rig)))
+    epochs = epochs.placed(np.isfinite(model_enu.rig_from_world_t[:, 0]))
     fixes, attitudes, bad_fix, _ = carry_to_keyframes(
         model_enu, np.asarray(handover.frames, np.int64), epochs, antenna_in_rig, reject_k)
     used = add_gnss_priors(prob, model_enu, handover, fixes, antenna_in_rig, attitudes)
@@ -143,9 +144,7 @@ def adjust_with_gnss(model_enu, epochs, antenna_in_rig, reject_k: float | None =
     res = ant - g
     out = np.linalg.norm(res / s, axis=1) / np.sqrt(3) > OUTLIER_SIGMA
     steps = int(summary.num_successful_steps + summary.num_unsuccessful_steps)
-    n_fixes = int(np.count_nonzero(epochs.placeable(np.isfinite(model_enu.rig_from_world_t[:, 0]))
-                                   & np.all(np.isfinite(epochs.enu), axis=1))) - len(bad_fix)
-    return GnssAdjustment(refined, used, res, out, n_att, n_fixes,
+    return GnssAdjustment(refined, used, res, out, n_att, epochs.fixes - len(bad_fix),
                           float(summary.initial_cost), float(summary.final_cost), steps,
                           time.perf_counter() - t0)
 
@@ -223,17 +222,11 @@ def keyframe_rotation_sigmas(model, frames: np.ndarray) -> np.ndarray:
     row = np.full(model.num_frames, -1)
     row[frames] = np.arange(len(frames))
     m = (row[model.obs_frame] >= 0) & np.all(np.isfinite(model.obs_pixel), axis=1)
-    of, oc, px = model.obs_frame[m], model.obs_camera[m], model.obs_pixel[m]
-    rays, sig = np.zeros((len(oc), 3)), np.zeros(len(oc))
-    for c, rc in enumerate(model.rig.cameras):
-        mc = oc == c
-        if np.any(mc):
-            rays[mc] = rc.camera.unproject(px[mc])
-            sig[mc] = rc.camera.ray_sigma(px[mc], rc.pixel_sigma)
+    of, oc = model.obs_frame[m], model.obs_camera[m]
+    rays, sig = model.rig.observation_rays(oc, model.obs_pixel[m])
     good = np.isfinite(sig) & (sig > 0)
     of, oc, rays, sig = of[good], oc[good], rays[good], sig[good]
-    Rc = np.array([rc.cam_from_rig.rotation_matrix for rc in model.rig.cameras])
-    tc = np.array([np.asarray(rc.cam_from_rig.translation, float) for rc in model.rig.cameras])
+    Rc, tc = model.rig.cam_from_rig_arrays()
     L = linearize_rays(model.points[model.obs_point[m][good]], model.rig_from_world_R[of],
                        model.rig_from_world_t[of], Rc[oc], tc[oc], rays, sig, with_point=False)
     H = np.zeros((len(frames), 6, 6))

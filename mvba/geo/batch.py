@@ -111,9 +111,9 @@ class BatchGnssPriors:
                 lin.g[c:c + 6] += J.T @ r
         lin.cost += cost
 
-    def report(self, model) -> dict:
-        """comparison.json's ``georeference`` of the Ceres batch: what entered, the residuals
-        at `model` (the solution) and the priors beyond `reject_k` sigma there."""
+    def report(self, rig_from_world_R: np.ndarray, rig_from_world_t: np.ndarray) -> dict:
+        """comparison.json's ``georeference`` of a batch: what entered, the residuals at the
+        solution's poses (F, 3, 3), (F, 3) and the priors beyond `reject_k` sigma there."""
         from mvba.geo.priors import antenna_positions
         from mvba.geometry import so3_log
 
@@ -130,7 +130,7 @@ class BatchGnssPriors:
                "attitudes_rejected": len(self.attitudes_rejected),
                "attitudes_rejected_frames": self.attitudes_rejected[:1000]}
         if len(fr):
-            ant = antenna_positions(model.rig_from_world_R[fr], model.rig_from_world_t[fr],
+            ant = antenna_positions(rig_from_world_R[fr], rig_from_world_t[fr],
                                     self.antenna_in_rig)
             g = np.array([self.fixes[f][0] for f in fr.tolist()])
             s = np.array([self.fixes[f][1] for f in fr.tolist()])
@@ -139,7 +139,7 @@ class BatchGnssPriors:
             out["position_priors_beyond_reject_k"] = int(np.count_nonzero(n > self.reject_k))
         if self.attitudes:
             fa = sorted(self.attitudes)
-            ang = [np.linalg.norm(so3_log(self.attitudes[f][0].T @ model.rig_from_world_R[f].T))
+            ang = [np.linalg.norm(so3_log(self.attitudes[f][0].T @ rig_from_world_R[f].T))
                    for f in fa]
             out["attitude_residual_rms_deg"] = float(np.degrees(np.sqrt(np.mean(np.square(ang)))))
         return out
@@ -170,32 +170,27 @@ def batch_gnss_priors(model, frames: np.ndarray, s0: float) -> BatchGnssPriors |
         raise InputError(f"{path}: its first fix ({track.frame.world_frame_name()}) is not the "
                          f"origin of the model's ENU frame ({frame.world_frame_name()}): the "
                          "file changed since reconstruct; restore it or re-run reconstruct")
-    epochs, n_fix, n_att = _batch_epochs(model, track, cfg, np.asarray(frames, np.int64))
+    epochs = _batch_epochs(model, track, cfg, np.asarray(frames, np.int64))
     antenna = np.asarray(cfg.antenna_in_rig, float)
     fixes, attitudes, bad_fix, bad_att = carry_to_keyframes(
         model, np.asarray(frames, np.int64), epochs, antenna, cfg.reject_k)
     at = epochs.frame
     return BatchGnssPriors(frame, antenna, fixes, attitudes or {}, float(cfg.huber_k),
-                           float(cfg.reject_k), float(s0), n_fix - len(bad_fix),
-                           at[bad_fix].tolist(), n_att - len(bad_att), at[bad_att].tolist(),
-                           str(path))
+                           float(cfg.reject_k), float(s0), epochs.fixes - len(bad_fix),
+                           at[bad_fix].tolist(), epochs.attitudes - len(bad_att),
+                           at[bad_att].tolist(), str(path))
 
 
 def _batch_epochs(model, track, cfg, frames: np.ndarray):
-    """(GnssEpochs, epochs with a fix, ... with an attitude) the batch's priors come from: with
-    `all_fixes` every GNSS epoch between registered frame sets (`GnssEpochs.of_track`), else
-    the fixes interpolated at the handed-over frame sets `frames` (the keyframes' own, as
-    reconstruct took them)."""
+    """The GNSS epochs the batch's priors come from: with `all_fixes` every epoch between
+    registered frame sets (`GnssEpochs.of_track`), else the fixes interpolated at the
+    handed-over frame sets `frames` (the keyframes' own, as reconstruct took them)."""
     from mvba.geo.priors import GnssEpochs
 
     reg = np.asarray(model.registered, bool)
     if cfg.all_fixes:
-        ep = GnssEpochs.of_track(track, model.timestamps, cfg.time_offset_s, cfg.use_attitude)
-        keep = ep.placeable(reg)
-        ep = GnssEpochs(ep.frame[keep], ep.w[keep], ep.enu[keep], ep.sigma[keep],
-                        None if ep.att is None else ep.att[keep],
-                        None if ep.att is None else ep.att_sigma[keep])
-        return ep, len(ep.frame), 0 if ep.att is None else len(ep.frame)
+        return GnssEpochs.of_track(track, model.timestamps, cfg.time_offset_s,
+                                   cfg.use_attitude).placed(reg)
     ts = model.timestamps
     gap = cfg.max_gap_s if cfg.max_gap_s is not None else \
         2.5 * float(np.median(np.diff(track.timestamps)))
@@ -205,7 +200,7 @@ def _batch_epochs(model, track, cfg, frames: np.ndarray):
     fa = np.intersect1d(np.flatnonzero(reg & att_valid), frames) if cfg.use_attitude else \
         np.zeros(0, np.int64)
     atts = {int(f): (att[f], float(att_sigma[f])) for f in fa.tolist()}
-    return GnssEpochs.at_frames(fr, enu[fr], sigma[fr], atts or None), len(fr), len(fa)
+    return GnssEpochs.at_frames(fr, enu[fr], sigma[fr], atts or None)
 
 
 def truth_enu_frame(sequence_dir):

@@ -144,6 +144,23 @@ class GnssEpochs:
                    track.enu_from_rig_R[inside] if has_att else None,
                    track.sigma_att_rad[inside] if has_att else None)
 
+    def placed(self, registered: np.ndarray) -> "GnssEpochs":
+        """The epochs whose poses can be interpolated (`placeable`)."""
+        k = self.placeable(registered)
+        return GnssEpochs(self.frame[k], self.w[k], self.enu[k], self.sigma[k],
+                          None if self.att is None else self.att[k],
+                          None if self.att is None else self.att_sigma[k])
+
+    @property
+    def fixes(self) -> int:
+        """Epochs with a fix."""
+        return int(np.count_nonzero(np.all(np.isfinite(self.enu), axis=1)))
+
+    @property
+    def attitudes(self) -> int:
+        """Epochs with an INS attitude."""
+        return 0 if self.att is None else int(np.count_nonzero(np.isfinite(self.att_sigma)))
+
     def placeable(self, registered: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
         """(E,) bool (or of the epochs `idx`): those whose frame sets (both, or the one at
         w = 0) are registered (`registered` (F,) bool)."""
