@@ -288,6 +288,15 @@ class _Pipeline:
     def rows(self, f: int) -> np.ndarray:
         return np.arange(self.off[f], self.off[f + 1])
 
+    def mapped_rows(self, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, points) of frame set `f`'s observations of active map points (the points
+        of the current update, not yet copied from the solver, left out)."""
+        rows = self.rows(f)
+        pts = self.point_of[self.tix[rows]]
+        m = (pts >= 0) & (pts < len(self.pt_active))
+        m[m] &= self.pt_active[pts[m]]
+        return rows[m], pts[m]
+
     def transform_world(self, R: np.ndarray, t: np.ndarray) -> None:
         """The pipeline's poses and points into a new world ``x_new = R x + t`` (after the
         solver's `transform_world`): registered frame poses, the last raw resection, and
@@ -647,11 +656,7 @@ class _Pipeline:
         from mvba.estimation.resection import ransac_rig_pose, refine_rig_pose
 
         c = self.cfg.resection
-        rows = self.rows(f)
-        pts = self.point_of[self.tix[rows]]
-        m = pts >= 0
-        m[m] &= self.pt_active[pts[m]]
-        rows, pts = rows[m], pts[m]
+        rows, pts = self.mapped_rows(f)
         if len(rows) < max(c.min_inliers, 3):
             return None, rows, pts
         X, ray, cam, sig = self.Xw[pts], self.ray[rows], self.cam[rows], self.sigma[rows]
@@ -829,15 +834,12 @@ class _Pipeline:
         c = self.cfg.resection
         rows_l, pts_l, fr_l, use = [], [], [], []
         for f in frames:
-            rows = self.rows(f)
-            pts = self.point_of[self.tix[rows]]
-            m = pts >= 0
-            m[m] &= self.pt_active[pts[m]]
-            if np.count_nonzero(m) < max(c.min_inliers, 3):
+            rows, pts = self.mapped_rows(f)
+            if len(rows) < max(c.min_inliers, 3):
                 continue                      # as `resect`: too few mapped tracks
-            rows_l.append(rows[m])
-            pts_l.append(pts[m])
-            fr_l.append(np.full(int(m.sum()), len(use)))
+            rows_l.append(rows)
+            pts_l.append(pts)
+            fr_l.append(np.full(len(rows), len(use)))
             use.append(f)
         out = [(f, None) for f in frames if f not in set(use)]
         if not use:

@@ -237,11 +237,7 @@ def _rotation_sigma_given_map(P, f: int) -> float:
     covariance (`mvba.geo.priors.rotation_sigma_given_points`); inf with fewer than 3."""
     from mvba.geo.priors import rotation_sigma_given_points
 
-    rows = P.rows(f)
-    pts = P.point_of[P.tix[rows]]
-    m = (pts >= 0) & (pts < len(P.pt_active))     # points of this update: not in the map yet
-    m[m] &= P.pt_active[pts[m]]
-    rows, pts = rows[m], pts[m]
+    rows, pts = P.mapped_rows(f)
     cam = P.cam[rows]
     return rotation_sigma_given_points(P.Xw[pts], P.ray[rows], P.sigma[rows], P.R[f], P.t[f],
                                        P.Rc[cam], P.tc[cam])
