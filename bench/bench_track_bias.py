@@ -37,14 +37,7 @@ def main() -> None:
                     help="a track config value (dotted key), e.g. klt.template_px=15")
     ap.add_argument("--out", type=Path, default=None, help="folder (default: temporary)")
     a = ap.parse_args()
-    changes: dict = {}
-    for kv in a.set:
-        key, _, val = kv.partition("=")
-        *path, last = key.split(".")
-        d = changes
-        for p in path:
-            d = d.setdefault(p, {})
-        d[last] = yaml_value(val)
+    changes = {kv.partition("=")[0]: yaml_value(kv.partition("=")[2]) for kv in a.set}
     with tempfile.TemporaryDirectory() as tmp:
         root = a.out or Path(tmp)
         seq = root / "seq"
