@@ -1313,6 +1313,9 @@ CLI_CASES = [  # (id, bad input, argv builder)
      lambda tmp: ["simulate", _sim_config(tmp, "render: {noise_sigm: 1}\n"), str(tmp / "out")]),
     ("cli-simulate-wrong-type", "`rate_hz: fast` in CONFIG",
      lambda tmp: ["simulate", _sim_config(tmp, "rate_hz: fast\n"), str(tmp / "out")]),
+    ("cli-simulate-bad-supersample", "`render: {supersample: 0}` in CONFIG",
+     lambda tmp: ["simulate", _sim_config(tmp, "render: {supersample: 0}\n"),
+                  str(tmp / "out")]),
     ("cli-simulate-config-option-unknown-key", "`--config extra.yaml` holding `sed: 1`",
      lambda tmp: ["simulate", _sim_config(tmp), str(tmp / "out"), "--config",
                   str(_write(tmp, "extra.yaml", b"sed: 1\n"))]),
@@ -1347,6 +1350,13 @@ CLI_CASES = [  # (id, bad input, argv builder)
     ("cli-track-config-unknown-key", "`--config` holding `max_features: 3`",
      lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
                   "--config", str(_write(tmp, "track.yaml", b"max_features: 3\n"))]),
+    ("cli-track-config-bad-warp", "`--config` holding `klt: {template_warp: perspective}`",
+     lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
+                  "--config", str(_write(tmp, "track.yaml",
+                                         b"klt: {template_warp: perspective}\n"))]),
+    ("cli-track-config-bad-image-blur", "`--config` holding `klt: {image_blur_px: -1}`",
+     lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
+                  "--config", str(_write(tmp, "track.yaml", b"klt: {image_blur_px: -1}\n"))]),
 ]
 
 

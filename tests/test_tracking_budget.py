@@ -11,7 +11,7 @@ import pytest
 from mvba.cameras import camera_from_colmap
 from mvba.tracking.config import DetectConfig
 from mvba.tracking.klt import Grid, block_discs, detect_bucketed, feature_budget
-from mvba.tracking.tracker import CamState, plan_matches
+from mvba.tracking.tracker import CamState, feature_shapes, plan_matches
 
 
 def _random_camera(rng, model: str):
@@ -112,7 +112,7 @@ def test_detection_keeps_the_budget_and_the_cells():
 
 
 def _state(pts, ids, born):
-    st = CamState(4)
+    st = CamState(feature_shapes(4, False, 0))
     n = len(pts)
     st.append(pts=np.asarray(pts, np.float32), ids=np.asarray(ids), born=np.asarray(born),
               assoc=np.zeros(n), tried=np.zeros(n), quality=np.ones(n),

@@ -5,6 +5,9 @@ cached (rays in the camera frame, the angular pixel size, 16x16-pixel tiles with
 for culling). Per frame set the rays are rotated to the world, cast (`World.trace`) and shaded
 with footprint-filtered (trilinear mip-map) textures. Pixels where the surface changes
 (silhouettes, face edges) are re-rendered with 2x2 sub-pixel rays and averaged (anti-aliasing).
+With `supersample` N > 1 every pixel is the mean of N x N rays, each filtered with 1/N of the
+pixel's footprint: the pixel's area integrated as a sensor does (the mip-map's isotropic level
+then only filters a sub-pixel, so its anisotropic error at grazing incidence shrinks N-fold).
 Pixels outside the field of view are black. Optional sensor noise and vignetting.
 
 Image formation is split in two steps: `render_radiance` (scene grey levels of every valid pixel
@@ -104,6 +107,16 @@ class CameraRays:
     def n(self) -> int:
         return self.pix.size
 
+    def grid_rays(self, n: int) -> list[np.ndarray]:
+        """n x n lists of (N, 3) float32 rays through the sub-pixel grid of every ray's pixel
+        (offsets (i + 0.5) / n - 0.5), cached per n."""
+        cache = self.__dict__.setdefault("_grid", {})
+        if n not in cache:
+            offs = (np.arange(n) + 0.5) / n - 0.5
+            cache[n] = [self.camera.unproject(self.uv + [dx, dy]).astype(np.float32)
+                        for dy in offs for dx in offs]
+        return cache[n]
+
     def sub_rays(self, idx: np.ndarray) -> np.ndarray:
         """(4, len(idx), 3) float32 rays through the 2x2 sub-pixel positions of rays `idx`."""
         uv = self.uv[idx]
@@ -127,13 +140,15 @@ class Renderer:
 
     def __init__(self, world: World, rig: Rig, *, noise_sigma: float = 0.0,
                  vignetting: float = 0.0, supersample_edges: bool = True,
-                 anisotropy: float = 0.5, threads: int = 2, seed: int = 0):
+                 anisotropy: float = 0.5, supersample: int = 1, threads: int = 2,
+                 seed: int = 0):
         self.world = world
         self.rig = rig
         self.noise_sigma = float(noise_sigma)
         self.vignetting = float(vignetting)
         self.supersample_edges = bool(supersample_edges)
         self.anisotropy = float(anisotropy)
+        self.supersample = max(1, int(supersample))
         self.threads = max(1, int(threads))
         self.seed = int(seed)
         self.cams = [_cached_rays(c.camera) for c in rig.cameras]
@@ -235,10 +250,24 @@ class Renderer:
         axes_w = rotate_rows(cr.tile_axis, R_cw)
         cand = self._candidates(cr, axes_w, origin)
         hit = world.trace(o32, d, cand)
-        vals = world.shade(o32, d, hit, cr.pixel_angle, self.anisotropy)
-        if self.supersample_edges:
-            self._antialias(cr, R_cw, o32, world, hit, vals, cand)
+        if self.supersample > 1:
+            vals = self._supersampled(cr, R_cw, o32, world, cand)
+        else:
+            vals = world.shade(o32, d, hit, cr.pixel_angle, self.anisotropy)
+            if self.supersample_edges:
+                self._antialias(cr, R_cw, o32, world, hit, vals, cand)
         return vals, CameraHits(cr.pix, origin, d, hit)
+
+    def _supersampled(self, cr: CameraRays, R_cw, o32, world, cand) -> np.ndarray:
+        """Mean radiance of the `supersample`^2 sub-pixel rays of every pixel (the sub-rays
+        lie within the tiles' cones, whose margin is two pixels: the same candidates)."""
+        n = self.supersample
+        pa = cr.pixel_angle / np.float32(n)
+        vals = np.zeros(cr.n, np.float32)
+        for rays in cr.grid_rays(n):
+            d = rotate_rows(rays, R_cw)
+            vals += world.shade(o32, d, world.trace(o32, d, cand), pa, self.anisotropy)
+        return vals / np.float32(n * n)
 
     def _antialias(self, cr: CameraRays, R_cw, o32, world, hit, vals, cand) -> None:
         h, w = cr.shape

@@ -101,6 +101,9 @@ class RenderSpec:
     vignetting: float = 0.15             # brightness loss at the edge of the field of view
     supersample_edges: bool = True       # 2x2 sub-pixel rays where the surface changes
     anisotropy: float = 0.5              # texture footprint: d * pixel_angle / |cos|^anisotropy
+    # N x N rays per pixel, each with 1/N of its footprint (a sensor's area integration; N^2
+    # times the render time; 1: one ray per pixel, edges per supersample_edges)
+    supersample: int = 1
     threads: int = 2                     # cameras rendered in parallel
     png_compression: int = 3             # 0 (fast, large) .. 9 (slow, small)
 
@@ -111,6 +114,9 @@ class RenderSpec:
             raise ConfigError(f"render.vignetting must be in [0, 1), found {self.vignetting}")
         if not 0 <= self.anisotropy <= 1:
             raise ConfigError(f"render.anisotropy must be in [0, 1], found {self.anisotropy}")
+        if not 1 <= self.supersample <= 8:
+            raise ConfigError(f"render.supersample must be in 1..8 (rays per pixel side), "
+                              f"found {self.supersample}")
         if self.threads < 1:
             raise ConfigError(f"render.threads must be >= 1, found {self.threads}")
         if not 0 <= self.png_compression <= 9:
@@ -305,7 +311,8 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     rend = config.render
     renderer = Renderer(sc.world, sc.rig, noise_sigma=rend.noise_sigma,
                         vignetting=rend.vignetting, supersample_edges=rend.supersample_edges,
-                        anisotropy=rend.anisotropy, threads=rend.threads, seed=config.seed)
+                        anisotropy=rend.anisotropy, supersample=rend.supersample,
+                        threads=rend.threads, seed=config.seed)
     blur_stats: dict = {}
     try:
         with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:

@@ -65,6 +65,16 @@ class KLTConfig:
     template_every: int = 2
     # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_sigma_px: float = 0.0
+    # the template's warp: "homography" in the tangent plane of the feature's ray, through the
+    # camera model (exact for a locally planar patch with any lens), or "affine" in pixels
+    # (leaves out the second-order terms: old observations biased, docs/tracking.md)
+    template_warp: str = "affine"
+    # resolution-matched templates: before each refinement the template (kept as its raw first
+    # patch) or the current image is blurred until both have the same blur at the warp's scale
+    # (bilinear sampling and a receding feature blur the current patch; docs/tracking.md)
+    blur_match: bool = True
+    # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`
+    image_blur_px: float = 0.7
     # a track whose patch no longer matches its template (NCC) ends
     template_min_ncc: float = 0.8
     # ... or whose refinement moves it further from the KLT result
@@ -96,6 +106,12 @@ class KLTConfig:
             raise ConfigError("'klt.max_gap_frames' must be >= 0")
         if self.template_px != 0 and (self.template_px < 5 or self.template_px % 2 == 0):
             raise ConfigError("'klt.template_px' must be 0 (off) or an odd integer >= 5")
+        if self.template_warp not in ("affine", "tangent_affine", "homography"):
+            raise ConfigError(f"'klt.template_warp' must be 'affine', 'tangent_affine' or "
+                              f"'homography', found {self.template_warp!r}")
+        if not 0.0 <= self.image_blur_px <= 3.0:
+            raise ConfigError(f"'klt.image_blur_px' must be in [0, 3] px, found "
+                              f"{self.image_blur_px}")
         if self.reanchor_scale <= 1.0:
             raise ConfigError("'klt.reanchor_scale' must be > 1")
         if not 0.0 <= self.ncc_drop_max < 2.0:

@@ -243,13 +243,112 @@ def make_templates(image: np.ndarray, pts: np.ndarray, offs: np.ndarray, damping
     std = np.maximum(T.std(axis=1, keepdims=True), 1e-3)
     Tn = (T - mean) / std
     grad = np.stack([gx, gy], -1) / std[..., None]
-    SD = _steepest_descent(grad, offs)
-    SDw = SD if weights is None else SD * weights[None, :, None]
-    H = np.swapaxes(SDw, 1, 2) @ SD
-    H += damping * np.eye(6) * np.trace(H, axis1=1, axis2=2)[:, None, None] / 6 + 1e-9 * np.eye(6)
-    G = np.linalg.inv(H) @ np.swapaxes(SDw, 1, 2)
+    G = _gn_operator(_steepest_descent(grad, offs), weights, damping)
     return (Tn.astype(np.float32), grad.astype(np.float32), G.astype(np.float32),
             std[:, 0].astype(np.float32))
+
+
+def _gn_operator(SD: np.ndarray, weights: np.ndarray | None, damping: float) -> np.ndarray:
+    """(M, P, K) Gauss-Newton operator H^-1 SD^T W of steepest-descent images SD (M, K, P),
+    damped by `damping` times the mean curvature (the affine parameters' scales are alike)."""
+    P = SD.shape[2]
+    SDw = SD if weights is None else SD * weights[None, :, None]
+    H = np.swapaxes(SDw, 1, 2) @ SD
+    H += damping * np.eye(P) * np.trace(H, axis1=1, axis2=2)[:, None, None] / P \
+        + 1e-9 * np.eye(P)
+    return np.linalg.solve(H, np.swapaxes(SDw, 1, 2))
+
+
+# ---------------------------------------------------------------------------------------------
+# resolution-matched templates (`klt.blur_match`)
+#
+# The template is sampled once, the current patch at every refinement through bilinear
+# interpolation (which blurs: at a uniform sub-pixel phase by a variance of 1/6 px^2 per axis)
+# and at the scale s of the warp (a receding feature is sampled coarser, s < 1). Aligning a
+# sharper patch to a blurrier one moves the estimate of an asymmetric texture's corner (a window
+# sill, a brick row) by a few hundredths of a pixel, one sign per texture orientation, growing
+# with the scale change (docs/tracking.md, "Blur-matched templates"). So each feature keeps its
+# raw first patch, and before a refinement the template is blurred, or the current image is,
+# until both have the same blur in template pixels:
+#     template:  sigma_r^2 + v_T + sigma_t^2
+#     current:   (sigma_r^2 + 1/6 + sigma_c^2) / s^2
+# (sigma_r the image's own blur, `klt.image_blur_px`; v_T the template's own interpolation
+# variance, from its sub-pixel phase); one of sigma_t, sigma_c is 0.
+
+#: raw first patch: the template plus this many pixels on every side for the blur kernel
+RAW_MARGIN = 4
+#: template blur is rebuilt when its sigma changes by this step (px)
+TEMPLATE_SIGMA_STEP = 0.05
+#: the current image is blurred at multiples of this sigma (px)
+IMAGE_SIGMA_STEP = 0.2
+#: bilinear interpolation's mean variance per axis at a uniform sub-pixel phase (px^2)
+INTERPOLATION_VARIANCE = 1.0 / 6.0
+
+
+def raw_patches(image: np.ndarray, pts: np.ndarray, patch_px: int) -> np.ndarray:
+    """(M, S, S) float32 samples of `image` on the integer grid around pts (M, 2),
+    S = patch_px + 2 RAW_MARGIN (the template's grid and a margin)."""
+    r = patch_px // 2 + RAW_MARGIN
+    g = np.arange(-r, r + 1, dtype=np.float64)
+    mx = (pts[:, :1].astype(np.float64) + np.tile(g, len(g))[None]).astype(np.float32)
+    my = (pts[:, 1:].astype(np.float64) + np.repeat(g, len(g))[None]).astype(np.float32)
+    S = len(g)
+    return _sample_maps(image, mx, my).reshape(len(pts), S, S)
+
+
+def phase_variance(pts: np.ndarray) -> np.ndarray:
+    """(M,) bilinear interpolation variance (px^2, mean of x and y) of samples at pts' sub-pixel
+    phase: f (1 - f) per axis (0 at whole pixels, 1/4 half-way)."""
+    f = np.asarray(pts, np.float64) - np.floor(pts)
+    return np.mean(f * (1 - f), axis=1)
+
+
+def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(template sigma, current-image sigma) (M,) px that give both patches the same blur
+    (module notes above); scale2 (M,): the warp's area scale s^2 (current px^2 per template
+    px^2), template_var (M,) its own interpolation variance."""
+    r2 = image_blur ** 2
+    s2 = np.maximum(np.asarray(scale2, np.float64), 1e-6)
+    need = (r2 + INTERPOLATION_VARIANCE) / s2 - r2 - template_var      # template's missing var
+    return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
+
+
+def _blur_matrices(sigma: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
+    """(M, n_out, n_in) 1-D Gaussian blur of sigma (M,) from n_in samples to the centred
+    n_out (normalised rows; sigma ~ 0 picks the sample)."""
+    i = np.arange(n_out)[:, None] - n_out // 2
+    j = np.arange(n_in)[None, :] - n_in // 2
+    s = np.maximum(np.asarray(sigma, np.float64), 1e-3)[:, None, None]
+    k = np.exp(-0.5 * ((i - j)[None] / s) ** 2)
+    return k / k.sum(axis=2, keepdims=True)
+
+
+def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
+                       weights: np.ndarray | None = None, damping: float = 1e-3,
+                       tg: np.ndarray | None = None, J: np.ndarray | None = None):
+    """Templates (as `make_templates`, or `make_tangent_templates` given its tangent
+    coordinates tg (M, K, 2) and d pixel / d g J (M, K, 2, 2)) from raw patches (M, S, S)
+    blurred by sigma (M,) px. Returns (normalised template (M, K), pixel gradient (M, K, 2),
+    G (M, P, K))."""
+    M, S = raw.shape[0], raw.shape[1]
+    r = int(offs[:, 0].max())
+    n = 2 * r + 3                                   # the template and one pixel around it
+    Kb = _blur_matrices(sigma, S, n)
+    b = Kb @ raw.astype(np.float64) @ np.swapaxes(Kb, 1, 2)            # (M, n, n) [y, x]
+    xi = (offs[:, 0] + r + 1).astype(np.int64)
+    yi = (offs[:, 1] + r + 1).astype(np.int64)
+    T = b[:, yi, xi]
+    gx = 0.5 * (b[:, yi, xi + 1] - b[:, yi, xi - 1])    # = the +-0.5 px bilinear difference
+    gy = 0.5 * (b[:, yi + 1, xi] - b[:, yi - 1, xi])
+    mean = T.mean(axis=1, keepdims=True)
+    std = np.maximum(T.std(axis=1, keepdims=True), 1e-3)
+    grad = np.stack([gx, gy], -1) / std[..., None]
+    if tg is None:
+        G = _gn_operator(_steepest_descent(grad, offs), weights, damping)
+    else:
+        G = _tangent_operator(grad, tg, J, weights, damping)
+    return ((T - mean) / std).astype(np.float32), grad.astype(np.float32), G.astype(np.float32)
 
 
 def _steepest_descent(grad: np.ndarray, offs: np.ndarray) -> np.ndarray:
@@ -322,6 +421,14 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
     return c, A, ncc
 
 
+def singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(largest, smallest) singular values of matrices a (N, 2, 2), in closed form."""
+    ss = (a * a).sum(axis=(1, 2))                                # s1^2 + s2^2
+    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]      # +- s1 s2
+    root = np.sqrt(np.maximum(ss * ss - 4.0 * det * det, 0.0))
+    return np.sqrt(0.5 * (ss + root)), np.sqrt(np.maximum(0.5 * (ss - root), 0.0))
+
+
 def quadrant_masks(offs: np.ndarray) -> np.ndarray:
     """(4, K) bool: the template's quadrants (each includes its half of the centre lines)."""
     x, y = offs[:, 0], offs[:, 1]
@@ -355,3 +462,209 @@ def quadrant_shifts(grad: np.ndarray, resid: np.ndarray, quads: np.ndarray,
     dx = (hyy * bx - hxy * by) / det
     dy = (-hxy * bx + hxx * by) / det
     return np.hypot(dx, dy)
+
+
+# ---------------------------------------------------------------------------------------------
+# drift-free refinement through the camera model: a homography in the ray's tangent plane
+#
+# The affine pixel warp of `refine_affine` leaves out the second-order terms of the true warp
+# (the fisheye's changing radial compression across the patch, the ground's perspective): a
+# gradient-weighted fit of the true warp shows they bias old observations by ~0.05 px at track
+# age 17+ (docs/tracking.md, "The template warp in the tangent plane"). Here the template lives
+# in the gnomonic (locally perspective) plane of its first ray; a homography maps that plane to
+# rays of the current camera, which the camera model projects. For a locally planar surface this
+# warp is exact, whatever the lens.
+#
+# Frames: a tangent frame F (3, 3) has columns (s e1, s e2, r0): r0 the unit ray of a pixel,
+# e1 / e2 the unit tangent directions of the image's x / y axes there (orthonormalised), s the
+# angle of one pixel along x, so that tangent coordinates h (F [h; 1] is a ray) are ~pixels.
+# A feature's warp is Hw (3, 3): template tangent coordinates g -> the ray Hw [g; 1] of the
+# current camera (Hw = F of the first pixel when the template is taken).
+
+#: the local map tangent coordinates -> pixels is a cubic fitted on a 5 x 5 stencil of this
+#: half-width (tangent units ~ px); its error over an 11 px patch is below 4e-4 px up to 96 deg
+_STENCIL_HALF = 7.0
+
+
+def tangent_frames(camera, pts: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) tangent frames (columns s e1, s e2, r0) at pixels pts (N, 2)."""
+    p = np.asarray(pts, np.float64)
+    r0 = camera.unproject(p)
+    dx = camera.unproject(p + [0.5, 0.0]) - camera.unproject(p - [0.5, 0.0])
+    e1 = dx - np.sum(dx * r0, axis=1, keepdims=True) * r0
+    s = np.linalg.norm(e1, axis=1)
+    e1 /= np.maximum(s, 1e-12)[:, None]
+    e2 = np.cross(r0, e1)
+    return np.stack([s[:, None] * e1, s[:, None] * e2, r0], axis=2)
+
+
+def _frame_inverse(F: np.ndarray) -> np.ndarray:
+    """Inverse of tangent frames F (N, 3, 3) (orthogonal columns of lengths s, s, 1)."""
+    s2 = np.sum(F[:, :, 0] ** 2, axis=1)
+    inv = np.swapaxes(F, 1, 2).copy()
+    inv[:, :2] /= s2[:, None, None]
+    return inv
+
+
+def _cubic_basis(h: np.ndarray) -> np.ndarray:
+    """(..., 10) monomials of tangent coordinates h (..., 2) up to degree 3."""
+    x, y = h[..., 0], h[..., 1]
+    x2, y2, xy = x * x, y * y, x * y
+    return np.stack([np.ones_like(x), x, y, x2, xy, y2, x2 * x, x2 * y, x * y2, y2 * y], -1)
+
+
+def _cubic_basis_jacobian(h: np.ndarray) -> np.ndarray:
+    """(..., 10, 2) derivatives of `_cubic_basis` w.r.t. h."""
+    x, y = h[..., 0], h[..., 1]
+    o, z = np.ones_like(x), np.zeros_like(x)
+    dx = np.stack([z, o, z, 2 * x, y, z, 3 * x * x, 2 * x * y, y * y, z], -1)
+    dy = np.stack([z, z, o, z, x, 2 * y, z, x * x, 2 * x * y, 3 * y * y], -1)
+    return np.stack([dx, dy], -1)
+
+
+@functools.lru_cache(maxsize=1)
+def _stencil() -> tuple[np.ndarray, np.ndarray]:
+    """(25, 2) stencil of the local maps and the (10, 25) least-squares operator of its cubic."""
+    g = np.linspace(-_STENCIL_HALF, _STENCIL_HALF, 5)
+    st = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    op = np.linalg.pinv(_cubic_basis(st))
+    st.setflags(write=False)
+    op.setflags(write=False)
+    return st, op
+
+
+def local_maps(camera, F: np.ndarray) -> np.ndarray:
+    """(N, 10, 2) cubic coefficients of tangent coordinates -> pixels around frames F (N, 3, 3)
+    (the camera's projection of F [h; 1], fitted on a stencil; `_STENCIL_HALF`)."""
+    st, op = _stencil()
+    rays = F[:, None, :, 2] + st[None, :, :1] * F[:, None, :, 0] + st[None, :, 1:] * F[:, None, :, 1]
+    pix, _ = camera.project(rays.reshape(-1, 3))      # the formula holds just outside the FOV too
+    return np.einsum("bs,nsd->nbd", op, pix.reshape(len(F), len(st), 2))
+
+
+def _apply_maps(Q: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Pixels (N, K, 2) of tangent coordinates h (N, K, 2) through cubic maps Q (N, 10, 2)."""
+    return np.einsum("nkb,nbd->nkd", _cubic_basis(h), Q)
+
+
+def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.ndarray,
+                           damping: float = 1e-3, weights: np.ndarray | None = None):
+    """Templates of features pts (M, 2) for `refine_homography`.
+
+    The template is the image on the pixel grid pts + offs (as `make_templates`); its pixels'
+    tangent coordinates `tg` (M, K, 2) in the frame F (M, 3, 3) of the feature's ray, and the
+    Gauss-Newton operator G (M, 8, K) of the homography in that plane (parameters: the affine
+    six of `make_templates`, then the two projective ones).
+    Returns (normalised template (M, K), its pixel gradient (M, K, 2), G, tg, F, and
+    J = d pixel / d g at the template pixels (M, K, 2, 2)).
+    """
+    tmpl, grad, _, std = make_templates(image, pts, offs, damping, weights)
+    M, K = tmpl.shape
+    F = tangent_frames(camera, pts)
+    px = pts[:, None, :].astype(np.float64) + offs[None]
+    rays = camera.unproject(px.reshape(-1, 2)).reshape(M, K, 3)
+    u = np.einsum("nij,nkj->nki", _frame_inverse(F), rays)
+    tg = u[..., :2] / u[..., 2:]
+    # d pixel / d g at the template pixels through the local cubic of the first frame
+    J = np.einsum("nkbi,nbd->nkdi", _cubic_basis_jacobian(tg), local_maps(camera, F))
+    G = _tangent_operator(grad, tg, J, weights, damping)
+    return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
+
+
+def _tangent_operator(grad: np.ndarray, tg: np.ndarray, J: np.ndarray,
+                      weights: np.ndarray | None, damping: float) -> np.ndarray:
+    """(M, 8, K) Gauss-Newton operator of the tangent-plane homography: the template's pixel
+    gradient (M, K, 2) mapped to tangent coordinates tg (M, K, 2) by J = d pixel / d g
+    (M, K, 2, 2)."""
+    gg = np.einsum("nkdi,nkd->nki", J, grad.astype(np.float64))       # d T / d g
+    x, y = tg[..., 0].astype(np.float64), tg[..., 1].astype(np.float64)
+    gx, gy = gg[..., 0], gg[..., 1]
+    proj = gx * x + gy * y
+    SD = np.stack([gx * x, gy * x, gx * y, gy * y, gx, gy, -proj * x, -proj * y], -1)
+    SDw = SD if weights is None else SD * weights[None, :, None]
+    H = np.swapaxes(SDw, 1, 2) @ SD
+    # damping relative to each parameter's own curvature (the projective ones' is ~x^4 larger
+    # than the translations': a damping by the mean curvature would stall the translations)
+    H += damping * H * np.eye(8) + 1e-9 * np.eye(8)
+    return np.linalg.solve(H, np.swapaxes(SDw, 1, 2))
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) smallest rotations taking unit vectors a (N, 3) to b (N, 3)."""
+    v = np.cross(a, b)
+    c = np.sum(a * b, axis=1)
+    K = np.zeros((len(a), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    f = 1.0 / np.maximum(1.0 + c, 1e-12)
+    return np.eye(3) + K + (K @ K) * f[:, None, None]
+
+
+def warp_scales(camera, Hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(largest, smallest) singular value (N,) of the tangent-plane homography's Jacobian at the
+    template centre, between the tangent coordinates of the template (~ pixels where it was
+    taken) and those of the current centre (~ pixels now): how much the patch has been
+    stretched since the template was taken, the lens' own compression left out."""
+    if not len(Hw):
+        return np.zeros(0), np.zeros(0)
+    pix, _ = camera.project(Hw[:, :, 2])
+    Mt = _frame_inverse(tangent_frames(camera, pix)) @ Hw
+    h0 = Mt[:, :2, 2] / Mt[:, 2:, 2]
+    J = (Mt[:, :2, :2] - h0[:, :, None] * Mt[:, 2:, :2]) / Mt[:, 2:, 2:]
+    return singular_values_2x2(J)
+
+
+def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray,
+                      tmpl: np.ndarray, G: np.ndarray, tg: np.ndarray, iterations: int = 4,
+                      return_residual: bool = False):
+    """Align templates to `image` through the tangent-plane homography, inverse compositional.
+
+    pts (M, 2) start centres (e.g. the frame-to-frame KLT result: the warp Hw (M, 3, 3) is first
+    rotated so that its centre ray passes through them), tmpl / G / tg from
+    `make_tangent_templates`. Returns refined (centres (M, 2), Hw, NCC) and with
+    `return_residual` also the final residual (M, K) of the normalised patches.
+    """
+    M = len(pts)
+    if M == 0:
+        z = np.zeros(0)
+        out = (np.zeros((0, 2)), np.zeros((0, 3, 3)), z)
+        return out + (np.zeros((0, tg.shape[1])),) if return_residual else out
+    Hw = Hw.astype(np.float64)
+    a = Hw[:, :, 2] / np.linalg.norm(Hw[:, :, 2], axis=1, keepdims=True)
+    Hw = _rotation_between(a, camera.unproject(np.asarray(pts, np.float64))) @ Hw
+    F = tangent_frames(camera, pts)
+    Finv = _frame_inverse(F)
+    Q = local_maps(camera, F)
+    g1 = np.concatenate([tg.astype(np.float64), np.ones(tg.shape[:2] + (1,))], -1)   # (M, K, 3)
+    active = np.ones(M, bool)
+
+    def warped(idx):
+        u = np.einsum("nij,nkj->nki", Finv[idx] @ Hw[idx], g1[idx])
+        pix = _apply_maps(Q[idx], u[..., :2] / u[..., 2:])
+        I = _sample_maps(image, np.ascontiguousarray(pix[..., 0], np.float32),
+                         np.ascontiguousarray(pix[..., 1], np.float32))
+        I -= I.mean(axis=1, keepdims=True)
+        I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
+        return I
+
+    for _ in range(iterations):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        e = warped(idx) - tmpl[idx]
+        Gi = G if len(idx) == M else G[idx]
+        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 8)
+        D = np.empty((len(idx), 3, 3))
+        D[:, 0, 0], D[:, 1, 0], D[:, 0, 1], D[:, 1, 1] = 1 + dp[:, 0], dp[:, 1], dp[:, 2], \
+            1 + dp[:, 3]
+        D[:, 0, 2], D[:, 1, 2], D[:, 2, 0], D[:, 2, 1], D[:, 2, 2] = dp[:, 4], dp[:, 5], \
+            dp[:, 6], dp[:, 7], 1.0
+        Hn = Hw[idx] @ np.linalg.inv(D)
+        Hw[idx] = Hn / np.linalg.norm(Hn[:, :, 2], axis=1)[:, None, None]
+        active[idx] = np.abs(dp[:, 4:6]).max(axis=1) >= 0.01
+    I = warped(np.arange(M))
+    ncc = (I * tmpl).mean(axis=1)
+    c, _ = camera.project(Hw[:, :, 2])
+    if return_residual:
+        return c, Hw, ncc, I - tmpl
+    return c, Hw, ncc

@@ -40,18 +40,35 @@ import numpy as np
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
                                klt_forward_backward,
-                               make_templates, quadrant_masks, quadrant_shifts, refine_affine,
+                               make_tangent_templates, make_templates, match_sigmas,
+                               phase_variance, quadrant_masks, quadrant_shifts, raw_patches,
+                               refine_affine, refine_homography, singular_values_2x2,
+                               templates_from_raw, warp_scales, IMAGE_SIGMA_STEP, RAW_MARGIN,
+                               TEMPLATE_SIGMA_STEP,
                                template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
 
 logger = logging.getLogger(__name__)
 
-_FEATURE_KEYS = ("pts", "ids", "born", "assoc", "tried", "quality", "A", "tmpl", "tgrad",
-                 "G", "peak")
+_FEATURE_KEYS = ("pts", "ids", "born", "assoc", "tried", "quality", "A", "H", "tg", "J", "tmpl",
+                 "tgrad", "G", "peak", "raw", "tvar", "tsig")
 _DTYPES = {"pts": np.float32, "ids": np.int64, "born": np.int32, "assoc": np.int32,
-           "tried": np.int32, "quality": np.float32, "A": np.float32, "tmpl": np.float32,
-           "tgrad": np.float32, "G": np.float32, "peak": np.float32}
+           "tried": np.int32, "quality": np.float32, "A": np.float32, "H": np.float64,
+           "tg": np.float32, "J": np.float32, "tmpl": np.float32, "tgrad": np.float32,
+           "G": np.float32, "peak": np.float32, "raw": np.float32, "tvar": np.float32,
+           "tsig": np.float32}
+
+
+def feature_shapes(K: int, homography: bool, raw_px: int) -> dict[str, tuple]:
+    """Per-feature array shapes of `CamState` (after the feature axis): K template pixels, the
+    tangent-plane homography's state when `homography`, raw first patches of raw_px when > 0
+    (`klt.blur_match`); unused keys get empty shapes."""
+    h = homography
+    return {"pts": (2,), "ids": (), "born": (), "assoc": (), "tried": (), "quality": (),
+            "A": (2, 2), "H": (3, 3) if h else (0, 0), "tg": (K if h else 0, 2),
+            "J": (K if h else 0, 2, 2), "tmpl": (K,), "tgrad": (K, 2), "G": (8 if h else 6, K),
+            "peak": (), "raw": (raw_px, raw_px), "tvar": (), "tsig": ()}
 
 #: per-frame, per-camera statistics recorded by the tracker (names of `stats["per_frame"]`)
 _NO_CLOCK = nullcontext()
@@ -79,23 +96,19 @@ class CamState:
 
     Per feature: pixel `pts`, track id `ids`, frame `born`, `assoc` (bit p: associated in stereo
     pair p), `tried` (frame of the last association search), `quality`, and for the drift-free
-    refinement the affine part `A` of the template warp, the normalised template `tmpl`, its
-    gradient `tgrad`, the Gauss-Newton update operator `G` (6 x K) and `peak`, the highest
-    template NCC since the template was taken (-1 before its first refinement).
+    refinement the template warp (`klt.template_warp`): its affine part `A` ("affine"), or the
+    tangent-plane homography `H` (3 x 3: template tangent coordinates -> rays of the camera),
+    the template pixels' tangent coordinates `tg` (K x 2) and d pixel / d tangent `J` (K x 2 x 2)
+    ("homography"; empty for "affine"), the normalised template `tmpl`, its gradient `tgrad`,
+    the Gauss-Newton update operator `G` (P x K; P = 6 affine, 8 homography parameters), `peak`,
+    the highest template NCC since the template was taken (-1 before its first refinement), and
+    for `klt.blur_match` the raw first patch `raw`, its interpolation variance `tvar` and the
+    blur `tsig` the template was built with (px).
     """
 
-    def __init__(self, K: int):
-        self.pts = np.zeros((0, 2), np.float32)
-        self.ids = np.zeros(0, np.int64)
-        self.born = np.zeros(0, np.int32)
-        self.assoc = np.zeros(0, np.int32)
-        self.tried = np.zeros(0, np.int32)
-        self.quality = np.zeros(0, np.float32)
-        self.A = np.zeros((0, 2, 2), np.float32)
-        self.tmpl = np.zeros((0, K), np.float32)
-        self.tgrad = np.zeros((0, K, 2), np.float32)
-        self.G = np.zeros((0, 6, K), np.float32)
-        self.peak = np.zeros(0, np.float32)
+    def __init__(self, shapes: dict[str, tuple]):
+        for k in _FEATURE_KEYS:
+            setattr(self, k, np.zeros((0,) + tuple(shapes[k]), _DTYPES[k]))
         self.prev: np.ndarray | None = None   # last good image (uint8)
         self.gap = 0                          # consecutive missing/dark frames
         self.last_detect = -(10 ** 9)         # frame of the last detection
@@ -113,13 +126,16 @@ class CamState:
             setattr(self, k, getattr(self, k)[mask])
 
     def append(self, **cols) -> None:
-        """Add features: one array per `_FEATURE_KEYS` entry (`peak` may be left out: -1)."""
+        """Add features: one array per `_FEATURE_KEYS` entry (left out: 0, `peak` -1)."""
         n = len(cols["pts"])
         for k in _FEATURE_KEYS:
             old = getattr(self, k)
-            v = cols[k] if k in cols or k != "peak" else np.full(n, -1.0)
-            setattr(self, k, np.concatenate([old, np.asarray(v, _DTYPES[k]).reshape(
-                (-1,) + old.shape[1:])]))
+            v = cols[k] if k in cols else np.full((n,) + old.shape[1:], -1.0 if k == "peak"
+                                                  else 0.0)
+            v = np.asarray(v, _DTYPES[k])
+            v = v.reshape((n,) + old.shape[1:]) if v.size else np.zeros((n,) + old.shape[1:],
+                                                                         _DTYPES[k])
+            setattr(self, k, np.concatenate([old, v]))
 
     def clear(self) -> None:
         self.keep(np.zeros(len(self), bool))
@@ -209,7 +225,11 @@ class RigTracker:
         self.offs = template_offsets(tp) if tp else np.zeros((1, 2))
         self.quads = quadrant_masks(self.offs)
         self.tweights = template_weights(self.offs, cfg.klt.template_sigma_px)
-        self.state = [CamState(len(self.offs)) for _ in cameras]
+        self.homography = bool(tp) and cfg.klt.template_warp == "homography"
+        self.blur_match = bool(tp) and cfg.klt.blur_match
+        self._shapes = feature_shapes(len(self.offs), self.homography,
+                                      tp + 2 * RAW_MARGIN if self.blur_match else 0)
+        self.state = [CamState(self._shapes) for _ in cameras]
         self.window: deque[FrameObs] = deque()
         self.next_id = 0
         self._committed: list[tuple] = []
@@ -266,16 +286,59 @@ class RigTracker:
             self.allocations = []
         return out
 
-    def _feature_cols(self, fimg: np.ndarray, pts: np.ndarray) -> dict:
-        """Template columns (A, tmpl, tgrad, G) of new features at pts in float image."""
+    def _feature_cols(self, c: int, fimg: np.ndarray, pts: np.ndarray) -> dict:
+        """Template columns (A, H, tg, tmpl, tgrad, G) of new features at pts in camera c's
+        float image."""
         n = len(pts)
-        if self.cfg.klt.template_px and n:
-            tmpl, grad, G, _ = make_templates(fimg, pts, self.offs, weights=self.tweights)
+        cols = {k: np.zeros((n,) + self._shapes[k], _DTYPES[k]) for k in
+                ("H", "tg", "J", "tmpl", "tgrad", "G", "raw", "tvar", "tsig")}
+        cols.update(A=np.broadcast_to(np.eye(2), (n, 2, 2)), peak=np.full(n, -1.0))
+        if not (self.cfg.klt.template_px and n):
+            return cols
+        if self.homography:
+            cols["tmpl"], cols["tgrad"], cols["G"], cols["tg"], cols["H"], cols["J"] = \
+                make_tangent_templates(fimg, self.cameras[c], pts, self.offs,
+                                       weights=self.tweights)
+        elif not self.blur_match:
+            cols["tmpl"], cols["tgrad"], cols["G"], _ = make_templates(fimg, pts, self.offs,
+                                                                      weights=self.tweights)
+        if self.blur_match:       # the template as the current image will be sampled (s = 1)
+            cols["raw"] = raw_patches(fimg, pts, self.cfg.klt.template_px)
+            cols["tvar"] = phase_variance(pts)
+            sig, _ = match_sigmas(np.ones(n), cols["tvar"], self.cfg.klt.image_blur_px)
+            cols["tsig"] = np.round(sig / TEMPLATE_SIGMA_STEP) * TEMPLATE_SIGMA_STEP
+            cols["tmpl"], cols["tgrad"], cols["G"] = self._templates_from_raw(
+                cols["raw"], cols["tsig"], cols["tg"], cols["J"])
+        return cols
+
+    def _templates_from_raw(self, raw, sig, tg, J):
+        if self.homography:
+            return templates_from_raw(raw, sig, self.offs, self.tweights, tg=tg, J=J)
+        return templates_from_raw(raw, sig, self.offs, self.tweights)
+
+    def _blur_matched(self, c: int, fimg: np.ndarray) -> tuple[list, np.ndarray]:
+        """`klt.blur_match` before a refinement of camera c: rebuilds the templates whose
+        matching blur changed (in place) and returns the current image blurred at the levels
+        needed (list, level 0 = fimg) with each feature's level (N,)."""
+        st, kc = self.state[c], self.cfg.klt
+        if self.homography:
+            hi, lo = warp_scales(self.cameras[c], st.H)
+            scale2 = hi * lo
         else:
-            K = len(self.offs)
-            tmpl, grad, G = np.zeros((n, K)), np.zeros((n, K, 2)), np.zeros((n, 6, K))
-        return {"A": np.broadcast_to(np.eye(2), (n, 2, 2)), "tmpl": tmpl, "tgrad": grad,
-                "G": G, "peak": np.full(n, -1.0)}
+            A = st.A.astype(np.float64)
+            scale2 = np.abs(A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])
+        sig_t, sig_c = match_sigmas(scale2, st.tvar.astype(np.float64), kc.image_blur_px)
+        q = (np.round(sig_t / TEMPLATE_SIGMA_STEP) * TEMPLATE_SIGMA_STEP).astype(np.float32)
+        redo = np.flatnonzero(np.abs(q - st.tsig) > 1e-6)
+        if len(redo):
+            st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
+                st.raw[redo], q[redo], st.tg[redo], st.J[redo])
+            st.tsig[redo] = q[redo]
+        level = np.rint(sig_c / IMAGE_SIGMA_STEP).astype(np.int64)
+        images = [fimg] + [cv2.GaussianBlur(fimg, (0, 0), float(L * IMAGE_SIGMA_STEP))
+                           if (level == L).any() else None for L in range(1, level.max() + 1)] \
+            if len(level) else [fimg]
+        return images, level
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -417,12 +480,27 @@ class RigTracker:
 
     def _refine_step(self, c: int, t: int, fimg: np.ndarray, stats: dict,
                      good: np.ndarray) -> None:
-        """Affine alignment with each feature's first patch (drift-free position), NCC and
-        quadrant (occluding-edge) tests on the KLT survivors `good`; removes every failed
-        track; re-anchors strongly deformed templates."""
+        """Alignment with each feature's first patch (drift-free position; affine in pixels or
+        a homography in the ray's tangent plane, `klt.template_warp`), NCC and quadrant
+        (occluding-edge) tests on the KLT survivors `good`; removes every failed track;
+        re-anchors strongly deformed templates."""
         st, kc = self.state[c], self.cfg.klt
-        cr, Ar, ncc, resid = refine_affine(fimg, st.pts, st.A, st.tmpl, st.G, self.offs,
-                                           kc.template_iterations, return_residual=True)
+        images, level = self._blur_matched(c, fimg) if self.blur_match else \
+            ([fimg], np.zeros(len(st), np.int64))
+        n = len(st)
+        cr, ncc = np.zeros((n, 2)), np.zeros(n)
+        resid = np.zeros((n, len(self.offs)), np.float32)
+        Wr = np.zeros((n, 3, 3)) if self.homography else np.zeros((n, 2, 2))
+        for L in np.unique(level):         # one call per blur level of the current image
+            i = np.flatnonzero(level == L)
+            if self.homography:
+                cr[i], Wr[i], ncc[i], resid[i] = refine_homography(
+                    images[L], self.cameras[c], st.pts[i], st.H[i], st.tmpl[i], st.G[i],
+                    st.tg[i], kc.template_iterations, return_residual=True)
+            else:
+                cr[i], Wr[i], ncc[i], resid[i] = refine_affine(
+                    images[L], st.pts[i], st.A[i], st.tmpl[i], st.G[i], self.offs,
+                    kc.template_iterations, return_residual=True)
         shift = np.linalg.norm(cr - st.pts, axis=1)
         fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
                 & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
@@ -444,7 +522,10 @@ class RigTracker:
             stats["ncc_drop_rejected"][c] = int(drop.sum())
             fine &= ~drop
         st.pts = np.where(fine[:, None], cr, st.pts).astype(np.float32)
-        st.A = np.where(fine[:, None, None], Ar, st.A).astype(np.float32)
+        if self.homography:
+            st.H = np.where(fine[:, None, None], Wr, st.H)
+        else:
+            st.A = np.where(fine[:, None, None], Wr, st.A).astype(np.float32)
         st.quality = np.minimum(st.quality, np.clip(ncc, 0, 1)).astype(np.float32)
         # a patch that fails now was already sliding before: its recent observations go too
         back = min(kc.drop_back_frames, self.cfg.outliers.long_gap)
@@ -453,10 +534,11 @@ class RigTracker:
             self._slid[c].append((st.ids[good & ~fine], t - back))
         st.keep(fine)
         # strong deformation: the template is re-taken here (rare; the track goes on)
-        s_max, s_min = _singular_values_2x2(st.A.astype(np.float64))
+        s_max, s_min = warp_scales(self.cameras[c], st.H) if self.homography else \
+            singular_values_2x2(st.A.astype(np.float64))
         re = (s_max > kc.reanchor_scale) | (s_min < 1.0 / kc.reanchor_scale)
         if re.any():
-            for k, v in self._feature_cols(fimg, st.pts[re]).items():
+            for k, v in self._feature_cols(c, fimg, st.pts[re]).items():
                 getattr(st, k)[re] = v
             stats["reanchored"][c] = int(re.sum())
 
@@ -766,7 +848,7 @@ class RigTracker:
             if n:
                 st.append(pts=new, ids=self._new_ids(n, c), born=np.full(n, t),
                           assoc=np.zeros(n), tried=np.full(n, -(10 ** 6)), quality=np.ones(n),
-                          **self._feature_cols(fimg[c], new))
+                          **self._feature_cols(c, fimg[c], new))
                 rays_now[c] = np.concatenate([rays_now[c],
                                               self.cameras[c].unproject(new.astype(float))])
             stats["new"][c] = n
@@ -877,18 +959,18 @@ class RigTracker:
         if len(moved_a):
             rays_now[src][moved_a] = self.cameras[src].unproject(
                 sa.pts[moved_a].astype(np.float64))
-            for k, v in self._feature_cols(fimg[src], sa.pts[moved_a]).items():
+            for k, v in self._feature_cols(src, fimg[src], sa.pts[moved_a]).items():
                 getattr(sa, k)[moved_a] = v
         if len(moved):   # merged partners moved to the refined match: rays and templates follow
             rays_now[dst][moved] = self.cameras[dst].unproject(sb.pts[moved].astype(np.float64))
-            for k, v in self._feature_cols(fimg[dst], sb.pts[moved]).items():
+            for k, v in self._feature_cols(dst, fimg[dst], sb.pts[moved]).items():
                 getattr(sb, k)[moved] = v
         n = int(new.sum())
         if n:
             pix = q[new].astype(np.float32)
             sb.append(pts=pix, ids=ids_a_old[new], born=np.full(n, t),
                       assoc=np.full(n, bit), tried=np.full(n, t), quality=ncc[new],
-                      **self._feature_cols(fimg[dst], pix))
+                      **self._feature_cols(dst, fimg[dst], pix))
             rays_now[dst] = np.concatenate([rays_now[dst],
                                             self.cameras[dst].unproject(pix.astype(np.float64))])
         return int((adopt_a | adopt_b | new).sum())
@@ -1011,14 +1093,6 @@ def texture_to_noise(fimg: np.ndarray, small_mask: np.ndarray, row_mask: np.ndar
     d_std = float(cv2.meanStdDev(d, mask=row_mask)[1][0, 0])
     noise = max(d_std / np.sqrt(6.0), 0.3)              # 0.3: 8-bit rounding of clean images
     return lap_std / noise
-
-
-def _singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(largest, smallest) singular values of matrices a (N, 2, 2), in closed form."""
-    ss = (a * a).sum(axis=(1, 2))                                # s1^2 + s2^2
-    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]      # +- s1 s2
-    root = np.sqrt(np.maximum(ss * ss - 4.0 * det * det, 0.0))
-    return np.sqrt(0.5 * (ss + root)), np.sqrt(np.maximum(0.5 * (ss - root), 0.0))
 
 
 def _ray_scale_map(camera, mask: np.ndarray, step: int = 8) -> tuple[np.ndarray, int]:
