@@ -544,7 +544,8 @@ def _wrong_partner_run(verify_after: int, n_frames: int = 6, shift_px: float = 1
     moved = sb.pts[ib[pick]] + shift_px * step
     rows = ib[pick]
     sb.pts[rows] = moved
-    for k, v in tr._feature_cols(frames[0][1].astype(np.float32), moved.astype(np.float32)).items():
+    cols = tr._feature_cols(1, frames[0][1].astype(np.float32), moved.astype(np.float32))
+    for k, v in cols.items():
         getattr(sb, k)[rows] = v
     tr.window[-1].pix[1][np.isin(tr.window[-1].ids[1], common[pick])] = \
         moved[np.argsort(common[pick])].astype(np.float32)

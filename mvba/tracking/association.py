@@ -28,7 +28,9 @@ import cv2
 import numpy as np
 
 from mvba.tracking.klt import in_mask as _in_mask
-from mvba.tracking.klt import make_templates, refine_affine, template_offsets
+from mvba.tracking.klt import (blurred_levels, make_templates, match_sigmas, phase_variance,
+                               quantised_sigma, raw_patches, refine_affine, template_offsets,
+                               templates_from_raw)
 
 _REMAP_ROWS = 30000   # cv2.remap handles maps with fewer than 32767 rows
 
@@ -178,11 +180,14 @@ class _CurveSamples:
 
 def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGeometry,
                  pix_a: np.ndarray, mask_b: np.ndarray, cfg, refine: bool = True,
-                 coarse: int = 32, warp_every: int = 4) -> SearchResult:
+                 coarse: int = 32, warp_every: int = 4,
+                 image_blur_px: float | None = None) -> SearchResult:
     """Best match in B of features `pix_a` (M, 2) of A along their epipolar curves.
 
     `img_a`, `img_b` are float32 grey images; `mask_b` (H, W) bool is where B's patches may be
-    centred (valid field of view, eroded by at least the patch radius).
+    centred (valid field of view, eroded by at least the patch radius). With `image_blur_px`
+    (the images' own blur, px) the sub-pixel step matches the blur of A's patch and B's samples
+    (`mvba.tracking.klt.match_sigmas`, as the tracker's `klt.blur_match`).
     """
     M = len(pix_a)
     res = SearchResult(np.zeros(M, bool), np.full((M, 2), np.nan), np.full(M, -1.0),
@@ -199,7 +204,8 @@ def search_curve(img_a: np.ndarray, img_b: np.ndarray, cam_a, cam_b, geo: PairGe
     ncc = _score_samples(img_b, cs, ref, offs, cfg)
     best_idx, ok = _best_per_feature(ncc, cs, cfg, res)
     if refine and ok.any():
-        _refine_matches(img_a, img_b, pix_a, mask_b, cs, best_idx, ok, cfg, res)
+        _refine_matches(img_a, img_b, pix_a, mask_b, cs, best_idx, ok, cfg, res,
+                        image_blur_px)
     res.ok = ok
     return res
 
@@ -311,15 +317,31 @@ def _best_per_feature(ncc: np.ndarray, cs: _CurveSamples, cfg, res: SearchResult
 
 def _refine_matches(img_a: np.ndarray, img_b: np.ndarray, pix_a: np.ndarray,
                     mask_b: np.ndarray, cs: _CurveSamples, best_idx: np.ndarray,
-                    ok: np.ndarray, cfg, res: SearchResult) -> None:
+                    ok: np.ndarray, cfg, res: SearchResult,
+                    image_blur_px: float | None = None) -> None:
     """Sub-pixel step: affine inverse-compositional alignment of A's `refine_px` patch in B
-    from the best sample and its warp; updates `res` and `ok` (in place) of the matches."""
+    from the best sample and its warp (blur-matched with `image_blur_px`); updates `res` and
+    `ok` (in place) of the matches."""
     idx = np.flatnonzero(ok)
     offs_r = template_offsets(cfg.refine_px)
-    tm, _, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
     start_px = cs.pix[best_idx[idx]]
-    p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, cs.J[best_idx[idx]], tm, hi, offs_r,
-                                          iterations=10)
+    J = cs.J[best_idx[idx]]
+    if image_blur_px is None:
+        tm, _, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
+        images, level = [img_b], np.zeros(len(idx), np.int64)
+    else:
+        pa = pix_a[idx].astype(np.float32)
+        sig_t, sig_c = match_sigmas(np.abs(np.linalg.det(J)), phase_variance(pa),
+                                    image_blur_px)
+        tm, _, hi = templates_from_raw(raw_patches(img_a, pa, cfg.refine_px),
+                                       quantised_sigma(sig_t), offs_r)
+        images, level = blurred_levels(img_b, sig_c)
+    p_ref, A_ref = np.zeros((len(idx), 2)), np.zeros((len(idx), 2, 2))
+    ncc_ref = np.zeros(len(idx))
+    for L in np.unique(level):
+        i = np.flatnonzero(level == L)
+        p_ref[i], A_ref[i], ncc_ref[i] = refine_affine(images[L], start_px[i], J[i], tm[i], hi[i],
+                                                       offs_r, iterations=10)
     good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
             & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
     res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)
@@ -341,9 +363,11 @@ class PairMatches:
 
 
 def associate_pair(img_a, img_b, cam_a, cam_b, geo: PairGeometry, pix_a, mask_a, mask_b,
-                   cfg) -> PairMatches:
-    """Search features of A in B, then check left-right consistency by searching back."""
-    fwd = search_curve(img_a, img_b, cam_a, cam_b, geo, pix_a, mask_b, cfg, refine=True)
+                   cfg, image_blur_px: float | None = None) -> PairMatches:
+    """Search features of A in B, then check left-right consistency by searching back
+    (`image_blur_px`: `search_curve`)."""
+    fwd = search_curve(img_a, img_b, cam_a, cam_b, geo, pix_a, mask_b, cfg, refine=True,
+                       image_blur_px=image_blur_px)
     ok = fwd.ok.copy()
     samples = fwd.samples
     if ok.any():

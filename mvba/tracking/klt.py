@@ -314,6 +314,23 @@ def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
     return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
 
 
+def blurred_levels(image: np.ndarray, sigma: np.ndarray) -> tuple[list, np.ndarray]:
+    """`image` blurred at the multiples of IMAGE_SIGMA_STEP nearest to sigma (M,) px: (list of
+    images by level, None where no feature needs it; level 0 = `image` itself), level (M,)."""
+    level = np.rint(np.asarray(sigma, np.float64) / IMAGE_SIGMA_STEP).astype(np.int64)
+    top = int(level.max()) if len(level) else 0
+    images = [image] + [cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP)
+                        if (level == L).any() else None for L in range(1, top + 1)]
+    return images, level
+
+
+def quantised_sigma(sigma: np.ndarray) -> np.ndarray:
+    """Template blur sigma (M,) rounded to TEMPLATE_SIGMA_STEP (float32), so that templates are
+    rebuilt only when their blur changes by a step."""
+    return (np.round(np.asarray(sigma) / TEMPLATE_SIGMA_STEP) * TEMPLATE_SIGMA_STEP
+            ).astype(np.float32)
+
+
 def _blur_matrices(sigma: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
     """(M, n_out, n_in) 1-D Gaussian blur of sigma (M,) from n_in samples to the centred
     n_out (normalised rows; sigma ~ 0 picks the sample)."""

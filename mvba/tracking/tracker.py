@@ -43,8 +43,8 @@ from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, 
                                make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, raw_patches,
                                refine_affine, refine_homography, singular_values_2x2,
-                               templates_from_raw, warp_scales, IMAGE_SIGMA_STEP, RAW_MARGIN,
-                               TEMPLATE_SIGMA_STEP,
+                               blurred_levels, quantised_sigma, templates_from_raw,
+                               warp_scales, RAW_MARGIN,
                                template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
@@ -306,7 +306,7 @@ class RigTracker:
             cols["raw"] = raw_patches(fimg, pts, self.cfg.klt.template_px)
             cols["tvar"] = phase_variance(pts)
             sig, _ = match_sigmas(np.ones(n), cols["tvar"], self.cfg.klt.image_blur_px)
-            cols["tsig"] = np.round(sig / TEMPLATE_SIGMA_STEP) * TEMPLATE_SIGMA_STEP
+            cols["tsig"] = quantised_sigma(sig)
             cols["tmpl"], cols["tgrad"], cols["G"] = self._templates_from_raw(
                 cols["raw"], cols["tsig"], cols["tg"], cols["J"])
         return cols
@@ -328,17 +328,13 @@ class RigTracker:
             A = st.A.astype(np.float64)
             scale2 = np.abs(A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])
         sig_t, sig_c = match_sigmas(scale2, st.tvar.astype(np.float64), kc.image_blur_px)
-        q = (np.round(sig_t / TEMPLATE_SIGMA_STEP) * TEMPLATE_SIGMA_STEP).astype(np.float32)
+        q = quantised_sigma(sig_t)
         redo = np.flatnonzero(np.abs(q - st.tsig) > 1e-6)
         if len(redo):
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
-        level = np.rint(sig_c / IMAGE_SIGMA_STEP).astype(np.int64)
-        images = [fimg] + [cv2.GaussianBlur(fimg, (0, 0), float(L * IMAGE_SIGMA_STEP))
-                           if (level == L).any() else None for L in range(1, level.max() + 1)] \
-            if len(level) else [fimg]
-        return images, level
+        return blurred_levels(fimg, sig_c)
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -933,7 +929,8 @@ class RigTracker:
         sa.tried[cand] = t
         m = associate_pair(fimg[src], fimg[dst], self._search_cams[src], self._search_cams[dst],
                            geo, sa.pts[cand].astype(np.float64), self.bool_masks[src],
-                           self.bool_masks[dst], cfg)
+                           self.bool_masks[dst], cfg,
+                           self.cfg.klt.image_blur_px if self.blur_match else None)
         hits = np.flatnonzero(m.ok)
         if not len(hits):
             return 0

@@ -1,0 +1,118 @@
+"""Resolution-matched templates (`klt.blur_match`, mvba.tracking.klt).
+
+The template is sampled once; the current patch is sampled through bilinear interpolation
+(which blurs it) and at the warp's scale. Matching the two blurs removes most of the per-track
+constant offset that a sharper template aligned to a blurrier patch shows (docs/tracking.md,
+"Blur-matched templates").
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mvba.tracking.klt import (INTERPOLATION_VARIANCE, make_templates, match_sigmas,
+                               phase_variance, raw_patches, refine_affine, template_offsets,
+                               templates_from_raw)
+from test_tracking import _textured
+
+
+def test_match_sigmas_equalise_the_two_blurs():
+    """Over 5,000 random scales and template phases: both sigmas >= 0, one of them 0, and the
+    template's blur (sigma_r^2 + v_T + sigma_t^2) equals the current patch's in template pixels
+    ((sigma_r^2 + 1/6 + sigma_c^2) / s^2)."""
+    rng = np.random.default_rng(0)
+    s2 = np.exp(rng.uniform(np.log(0.3), np.log(3.0), 5000))
+    vt = rng.uniform(0, 0.25, 5000)
+    for blur in (0.0, 0.5, 0.7, 1.2):
+        st, sc = match_sigmas(s2, vt, blur)
+        assert np.all(st >= 0) and np.all(sc >= 0) and np.all(np.minimum(st, sc) == 0)
+        np.testing.assert_allclose(blur ** 2 + vt + st ** 2,
+                                   (blur ** 2 + INTERPOLATION_VARIANCE + sc ** 2) / s2, rtol=1e-12)
+
+
+def test_phase_variance():
+    pts = np.array([[10.0, 20.0], [10.5, 20.5], [3.25, 7.0]])
+    np.testing.assert_allclose(phase_variance(pts), [0.0, 0.25, 0.5 * 0.25 * 0.75])
+
+
+def test_unblurred_raw_template_equals_the_sampled_one():
+    """sigma 0: the template built from the raw patch has `make_templates`' values at whole and
+    sub-pixel positions, and its gradient and Gauss-Newton operator at whole pixels (between
+    pixels the raw patch's central difference spans 2 px, `make_templates`' 1 px)."""
+    img = _textured(1, 120, 160)
+    pts = np.array([[60.0, 50.0], [90.3, 70.7], [110.0, 40.0]], np.float32)
+    offs = template_offsets(11)
+    tm, gr, G, _ = make_templates(img, pts, offs)
+    tb, gb, Gb = templates_from_raw(raw_patches(img, pts, 11), np.zeros(3), offs)
+    np.testing.assert_allclose(tb, tm, atol=2e-5)
+    whole = [0, 2]
+    np.testing.assert_allclose(gb[whole], gr[whole], atol=2e-5)
+    np.testing.assert_allclose(Gb[whole], G[whole], rtol=2e-3, atol=2e-6)
+
+
+class _Waves:
+    """A sum of plane waves (wavelengths 3-30 px at scale 1) imaged through a Gaussian PSF of
+    `psf` px: exactly, at any zoom s about `c0` and shift d (each wave's amplitude times
+    exp(-(psf / s)^2 |k|^2 / 2)), the image formation the blur matching assumes."""
+
+    def __init__(self, seed=0, n=60, shape=(240, 320), psf=0.7):
+        rng = np.random.default_rng(seed)
+        k = rng.normal(size=(n, 2))
+        self.k = k / np.linalg.norm(k, axis=1, keepdims=True) * \
+            (2 * np.pi / rng.uniform(3, 30, n))[:, None]
+        self.phase = rng.uniform(0, 2 * np.pi, n)
+        self.amp = rng.uniform(5, 12, n)
+        self.shape, self.psf = shape, psf
+        self.c0 = np.array(shape[::-1]) / 2
+
+    def image(self, scale=1.0, d=(0.0, 0.0)):
+        H, W = self.shape
+        y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+        X = (np.stack([x, y], -1) - self.c0 - d) / scale + self.c0
+        a = self.amp * np.exp(-0.5 * (self.psf / scale) ** 2 * (self.k ** 2).sum(1))
+        return (128 + np.sin(X @ self.k.T + self.phase) @ a).astype(np.float32)
+
+
+def _offsets(waves, pts, offs, scale, blur_matched, seed):
+    """Per-track mean error (px) over 12 frames of the scene zoomed by `scale` and shifted by
+    random sub-pixel amounts, sensor noise 1 grey level, against a template of scale 1."""
+    rng = np.random.default_rng(seed)
+    first = waves.image() + rng.normal(0, 1, waves.shape).astype(np.float32)
+    if blur_matched:
+        sig_t, sig_c = match_sigmas(np.full(len(pts), scale ** 2), phase_variance(pts),
+                                    waves.psf)
+        tm, _, G = templates_from_raw(raw_patches(first, pts.astype(np.float32), 11), sig_t, offs)
+    else:
+        tm, _, G, _ = make_templates(first, pts, offs)
+        sig_c = np.zeros(len(pts))
+    err = []
+    for _ in range(12):
+        d = rng.uniform(-3, 3, 2)
+        img = waves.image(scale, d) + rng.normal(0, 1, waves.shape).astype(np.float32)
+        if sig_c.max() > 0:          # one zoom here: one blur of the current image
+            img = cv2.GaussianBlur(img, (0, 0), float(sig_c.mean()))
+        true = scale * (pts - waves.c0) + waves.c0 + d
+        A = np.broadcast_to(scale * np.eye(2), (len(pts), 2, 2))
+        c, _, _ = refine_affine(img, true, A, tm, G, offs, 6)
+        err.append(c - true)
+    return np.linalg.norm(np.mean(err, axis=0), axis=1)
+
+
+def test_blur_matched_templates_cut_the_per_track_offset():
+    """A template taken on whole pixels aligned to sub-pixel-shifted frames at zoom 1, 0.7 (a
+    receding feature: the template is blurred) and 1.4 (an approaching one: the current image
+    is): the blur-matched template's per-track offsets are smaller (median and 90th
+    percentile)."""
+    waves = _Waves(seed=2)
+    scene = waves.image()
+    pts = cv2.goodFeaturesToTrack(np.clip(scene, 0, 255).astype(np.uint8), 80, 0.01, 8,
+                                  blockSize=5).reshape(-1, 2).astype(np.float64)
+    pts = pts[np.all((pts > 60) & (pts < np.array([260, 180])), axis=1)]
+    assert len(pts) >= 20
+    offs = template_offsets(11)
+    for scale in (1.0, 0.7, 1.4):
+        plain = _offsets(waves, pts, offs, scale, False, seed=3)
+        matched = _offsets(waves, pts, offs, scale, True, seed=3)
+        assert np.median(matched) < 0.8 * np.median(plain), (scale, np.median(matched),
+                                                             np.median(plain))
+        assert np.percentile(matched, 90) < np.percentile(plain, 90), scale
