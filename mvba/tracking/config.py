@@ -65,9 +65,10 @@ class KLTConfig:
     template_every: int = 2
     # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_sigma_px: float = 0.0
-    # the template's warp: "homography" in the tangent plane of the feature's ray, through the
-    # camera model (exact for a locally planar patch with any lens), or "affine" in pixels
-    # (leaves out the second-order terms: old observations biased, docs/tracking.md)
+    # the template's warp: "affine" in pixels, or "homography" in the tangent plane of the
+    # feature's ray through the camera model (exact for a locally planar patch with any lens:
+    # no second-order bias on planar ground, but noisier tracks on the rendered flights;
+    # docs/tracking.md, "Blur-matched templates and the tangent-plane warp")
     template_warp: str = "affine"
     # resolution-matched templates: before each refinement the template (kept as its raw first
     # patch) or the current image is blurred until both have the same blur at the warp's scale
