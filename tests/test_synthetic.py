@@ -528,3 +528,29 @@ def test_fraction_of_rays_at_infinity_does_not_grow_with_the_flight():
     f0 = KeyframeSequenceConfig().scene.infinity_fraction   # of the landmarks within reach
     assert abs(frac[1] - frac[0]) < 0.03, frac
     assert 0.5 * f0 < frac[1] < 2.0 * f0, frac
+
+
+def test_supersampled_render_integrates_the_pixel(tiny_seq):
+    """`supersample` N: each pixel the mean of N x N sub-pixel rays. N = 2 stays close to the
+    footprint-filtered one-ray image (the same scene at about the same blur: mean difference
+    2.5 grey levels on this small, detailed image, correlation > 0.98), and its sub-rays go
+    through the pixel's 2 x 2 sub-pixel grid (offsets +-0.25 px)."""
+    world = load_world(tiny_seq)
+    rig = Rig.load(tiny_seq / "rig.yaml")
+    _, R_wr, t_wr = read_tum(tiny_seq / "groundtruth.txt")
+    pose = (R_wr[1].T, -R_wr[1].T @ t_wr[1])
+    one = Renderer(world, rig, threads=1)
+    two = Renderer(world, rig, supersample=2, threads=1)
+    v1, _ = one.render_radiance(pose)
+    v2, _ = two.render_radiance(pose)
+    for a, b in zip(v1, v2):
+        assert a.shape == b.shape
+        assert np.abs(a - b).mean() < 4.0, np.abs(a - b).mean()
+        assert np.corrcoef(a, b)[0, 1] > 0.98
+    cr = two.cams[0]
+    grid = cr.grid_rays(2)
+    assert len(grid) == 4
+    offs = [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)]
+    for rays, off in zip(grid, offs):
+        np.testing.assert_allclose(rays, cr.camera.unproject(cr.uv + off).astype(np.float32),
+                                   atol=1e-7)
