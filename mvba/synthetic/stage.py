@@ -158,8 +158,8 @@ class SimulateConfig:
 
 def config_text(config: SimulateConfig) -> str:
     """The resolved config as YAML (truth/simulate.yaml). Sections that are off (no faults, no
-    rotate-in-place segments, no calibration room) are left out, so that folders written before
-    these options existed still count as up to date."""
+    rotate-in-place segments, no calibration room, no supersampling) are left out, so that
+    folders written before these options existed still count as up to date."""
     d = to_dict(config)
     if not config.faults.active:
         d.pop("faults", None)
@@ -167,6 +167,8 @@ def config_text(config: SimulateConfig) -> str:
         d.pop("gnss", None)
     if not config.trajectory.rotate_in_place:
         d["trajectory"].pop("rotate_in_place", None)
+    if config.render.supersample == 1:              # one ray per pixel, as before the option
+        d["render"].pop("supersample", None)
     if not config.rig.calibration_sigma:            # no sigma written: its keys are unused
         for key in ("calibration_sigma", "sigma_focal_rel", "sigma_principal_point_px",
                     "sigma_rotation_deg", "sigma_translation_mm"):

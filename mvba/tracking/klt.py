@@ -348,7 +348,7 @@ def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
     coordinates tg (M, K, 2) and d pixel / d g J (M, K, 2, 2)) from raw patches (M, S, S)
     blurred by sigma (M,) px. Returns (normalised template (M, K), pixel gradient (M, K, 2),
     G (M, P, K))."""
-    M, S = raw.shape[0], raw.shape[1]
+    S = raw.shape[1]
     r = int(offs[:, 0].max())
     n = 2 * r + 3                                   # the template and one pixel around it
     Kb = _blur_matrices(sigma, S, n)
@@ -554,7 +554,8 @@ def local_maps(camera, F: np.ndarray) -> np.ndarray:
     """(N, 10, 2) cubic coefficients of tangent coordinates -> pixels around frames F (N, 3, 3)
     (the camera's projection of F [h; 1], fitted on a stencil; `_STENCIL_HALF`)."""
     st, op = _stencil()
-    rays = F[:, None, :, 2] + st[None, :, :1] * F[:, None, :, 0] + st[None, :, 1:] * F[:, None, :, 1]
+    rays = (F[:, None, :, 2] + st[None, :, :1] * F[:, None, :, 0]
+            + st[None, :, 1:] * F[:, None, :, 1])
     pix, _ = camera.project(rays.reshape(-1, 3))      # the formula holds just outside the FOV too
     return np.einsum("bs,nsd->nbd", op, pix.reshape(len(F), len(st), 2))
 
