@@ -10,26 +10,24 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mvba.tracking.klt import (INTERPOLATION_VARIANCE, make_templates, match_sigma,
+from mvba.tracking.klt import (INTERPOLATION_VARIANCE, make_templates, match_sigmas,
                                phase_variance, raw_patches, refine_affine, template_offsets,
                                templates_from_raw)
 from test_tracking import _textured
 
 
-def test_match_sigma_equalises_the_two_blurs():
-    """Over 5,000 random scales and template phases: sigma_t >= 0, and where it is > 0 the
+def test_match_sigmas_equalise_the_two_blurs():
+    """Over 5,000 random scales and template phases: both sigmas >= 0, one of them 0, and the
     template's blur (sigma_r^2 + v_T + sigma_t^2) equals the current patch's in template pixels
-    ((sigma_r^2 + 1/6) / s^2); where it is 0 the current patch is the sharper one."""
+    ((sigma_r^2 + 1/6 + sigma_c^2) / s^2)."""
     rng = np.random.default_rng(0)
     s2 = np.exp(rng.uniform(np.log(0.3), np.log(3.0), 5000))
     vt = rng.uniform(0, 0.25, 5000)
     for blur in (0.0, 0.5, 0.7, 1.2):
-        st = match_sigma(s2, vt, blur)
-        cur = (blur ** 2 + INTERPOLATION_VARIANCE) / s2
-        assert np.all(st >= 0)
-        on = st > 0
-        np.testing.assert_allclose((blur ** 2 + vt + st ** 2)[on], cur[on], rtol=1e-12)
-        assert np.all(blur ** 2 + vt[~on] >= cur[~on] - 1e-12)
+        st, sc = match_sigmas(s2, vt, blur)
+        assert np.all(st >= 0) and np.all(sc >= 0) and np.all(np.minimum(st, sc) == 0)
+        np.testing.assert_allclose(blur ** 2 + vt + st ** 2,
+                                   (blur ** 2 + INTERPOLATION_VARIANCE + sc ** 2) / s2, rtol=1e-12)
 
 
 def test_phase_variance():
@@ -81,14 +79,18 @@ def _offsets(waves, pts, offs, scale, blur_matched, seed):
     rng = np.random.default_rng(seed)
     first = waves.image() + rng.normal(0, 1, waves.shape).astype(np.float32)
     if blur_matched:
-        sig = match_sigma(np.full(len(pts), scale ** 2), phase_variance(pts), waves.psf)
-        tm, _, G = templates_from_raw(raw_patches(first, pts.astype(np.float32), 11), sig, offs)
+        sig_t, sig_c = match_sigmas(np.full(len(pts), scale ** 2), phase_variance(pts),
+                                    waves.psf)
+        tm, _, G = templates_from_raw(raw_patches(first, pts.astype(np.float32), 11), sig_t, offs)
     else:
         tm, _, G, _ = make_templates(first, pts, offs)
+        sig_c = np.zeros(len(pts))
     err = []
     for _ in range(12):
         d = rng.uniform(-3, 3, 2)
         img = waves.image(scale, d) + rng.normal(0, 1, waves.shape).astype(np.float32)
+        if sig_c.max() > 0:          # one zoom here: one blur of the current image
+            img = cv2.GaussianBlur(img, (0, 0), float(sig_c.mean()))
         true = scale * (pts - waves.c0) + waves.c0 + d
         A = np.broadcast_to(scale * np.eye(2), (len(pts), 2, 2))
         c, _, _ = refine_affine(img, true, A, tm, G, offs, 6)
@@ -97,12 +99,10 @@ def _offsets(waves, pts, offs, scale, blur_matched, seed):
 
 
 def test_blur_matched_templates_cut_the_per_track_offset():
-    """A template taken on whole pixels aligned to sub-pixel-shifted frames at zoom 1 and 0.7
-    (a receding feature): the blur-matched template's per-track offsets are smaller (median
-    and 90th percentile; measured 0.014-0.021 -> 0.009-0.015 px at 1, 0.042-0.076 -> 0.005 px
-    at 0.7). (An approaching feature, zoom 1.4, is left as it is: blurring the current image
-    there halves its offsets here, 0.016-0.028 -> 0.009-0.012 px, but did not help the rendered
-    flights and hurt the motion-blurred one: docs/tracking.md.)"""
+    """A template taken on whole pixels aligned to sub-pixel-shifted frames at zoom 1, 0.7 (a
+    receding feature: the template is blurred) and 1.4 (an approaching one: the current image
+    is): the blur-matched template's per-track offsets are smaller (median and 90th
+    percentile)."""
     waves = _Waves(seed=2)
     scene = waves.image()
     pts = cv2.goodFeaturesToTrack(np.clip(scene, 0, 255).astype(np.uint8), 80, 0.01, 8,
@@ -110,7 +110,7 @@ def test_blur_matched_templates_cut_the_per_track_offset():
     pts = pts[np.all((pts > 60) & (pts < np.array([260, 180])), axis=1)]
     assert len(pts) >= 20
     offs = template_offsets(11)
-    for scale in (1.0, 0.7):
+    for scale in (1.0, 0.7, 1.4):
         plain = _offsets(waves, pts, offs, scale, False, seed=3)
         matched = _offsets(waves, pts, offs, scale, True, seed=3)
         assert np.median(matched) < 0.8 * np.median(plain), (scale, np.median(matched),

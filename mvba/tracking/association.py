@@ -28,8 +28,9 @@ import cv2
 import numpy as np
 
 from mvba.tracking.klt import in_mask as _in_mask
-from mvba.tracking.klt import (make_templates, match_sigma, phase_variance, quantised_sigma,
-                               raw_patches, refine_affine, template_offsets, templates_from_raw)
+from mvba.tracking.klt import (blurred_levels, make_templates, match_sigmas, phase_variance,
+                               quantised_sigma, raw_patches, refine_affine, template_offsets,
+                               templates_from_raw)
 
 _REMAP_ROWS = 30000   # cv2.remap handles maps with fewer than 32767 rows
 
@@ -327,12 +328,20 @@ def _refine_matches(img_a: np.ndarray, img_b: np.ndarray, pix_a: np.ndarray,
     J = cs.J[best_idx[idx]]
     if image_blur_px is None:
         tm, _, hi, _ = make_templates(img_a, pix_a[idx], offs_r)
+        images, level = [img_b], np.zeros(len(idx), np.int64)
     else:
         pa = pix_a[idx].astype(np.float32)
-        sig = match_sigma(np.abs(np.linalg.det(J)), phase_variance(pa), image_blur_px)
+        sig_t, sig_c = match_sigmas(np.abs(np.linalg.det(J)), phase_variance(pa),
+                                    image_blur_px)
         tm, _, hi = templates_from_raw(raw_patches(img_a, pa, cfg.refine_px),
-                                       quantised_sigma(sig), offs_r)
-    p_ref, A_ref, ncc_ref = refine_affine(img_b, start_px, J, tm, hi, offs_r, iterations=10)
+                                       quantised_sigma(sig_t), offs_r)
+        images, level = blurred_levels(img_b, sig_c)
+    p_ref, A_ref = np.zeros((len(idx), 2)), np.zeros((len(idx), 2, 2))
+    ncc_ref = np.zeros(len(idx))
+    for L in np.unique(level):
+        i = np.flatnonzero(level == L)
+        p_ref[i], A_ref[i], ncc_ref[i] = refine_affine(images[L], start_px[i], J[i], tm[i], hi[i],
+                                                       offs_r, iterations=10)
     good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
             & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
     res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)

@@ -268,18 +268,19 @@ def _gn_operator(SD: np.ndarray, weights: np.ndarray | None, damping: float) -> 
 # sharper patch to a blurrier one moves the estimate of an asymmetric texture's corner (a window
 # sill, a brick row) by a few hundredths of a pixel, one sign per texture orientation, growing
 # with the scale change (docs/tracking.md, "Blur-matched templates"). So each feature keeps its
-# raw first patch, and before a refinement the template is blurred by sigma_t until both have
-# the same blur in template pixels:
-#     template:  sigma_r^2 + v_T + sigma_t^2  =  current:  (sigma_r^2 + 1/6) / s^2
+# raw first patch, and before a refinement the template is blurred, or the current image is,
+# until both have the same blur in template pixels:
+#     template:  sigma_r^2 + v_T + sigma_t^2
+#     current:   (sigma_r^2 + 1/6 + sigma_c^2) / s^2
 # (sigma_r the image's own blur, `klt.image_blur_px`; v_T the template's own interpolation
-# variance, from its sub-pixel phase). Where the current patch is the sharper one (an
-# approaching feature, s^2 > 1 + 1/(6 sigma_r^2)) nothing is blurred: blurring the current
-# image there was measured not to help on the rendered flights and to hurt on blurred ones.
+# variance, from its sub-pixel phase); one of sigma_t, sigma_c is 0.
 
 #: raw first patch: the template plus this many pixels on every side for the blur kernel
 RAW_MARGIN = 4
 #: template blur is rebuilt when its sigma changes by this step (px)
 TEMPLATE_SIGMA_STEP = 0.05
+#: the current image is blurred at multiples of this sigma (px)
+IMAGE_SIGMA_STEP = 0.2
 #: bilinear interpolation's mean variance per axis at a uniform sub-pixel phase (px^2)
 INTERPOLATION_VARIANCE = 1.0 / 6.0
 
@@ -302,14 +303,25 @@ def phase_variance(pts: np.ndarray) -> np.ndarray:
     return np.mean(f * (1 - f), axis=1)
 
 
-def match_sigma(scale2: np.ndarray, template_var: np.ndarray, image_blur: float) -> np.ndarray:
-    """(M,) template blur sigma (px) that gives the template the current patch's blur (module
-    notes above; 0 where the current patch is the sharper one); scale2 (M,): the warp's area
-    scale s^2 (current px^2 per template px^2), template_var (M,) the template's own
-    interpolation variance."""
+def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(template sigma, current-image sigma) (M,) px that give both patches the same blur
+    (module notes above); scale2 (M,): the warp's area scale s^2 (current px^2 per template
+    px^2), template_var (M,) its own interpolation variance."""
     r2 = image_blur ** 2
     s2 = np.maximum(np.asarray(scale2, np.float64), 1e-6)
-    return np.sqrt(np.maximum((r2 + INTERPOLATION_VARIANCE) / s2 - r2 - template_var, 0.0))
+    need = (r2 + INTERPOLATION_VARIANCE) / s2 - r2 - template_var      # template's missing var
+    return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
+
+
+def blurred_levels(image: np.ndarray, sigma: np.ndarray) -> tuple[list, np.ndarray]:
+    """`image` blurred at the multiples of IMAGE_SIGMA_STEP nearest to sigma (M,) px: (list of
+    images by level, None where no feature needs it; level 0 = `image` itself), level (M,)."""
+    level = np.rint(np.asarray(sigma, np.float64) / IMAGE_SIGMA_STEP).astype(np.int64)
+    top = int(level.max()) if len(level) else 0
+    images = [image] + [cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP)
+                        if (level == L).any() else None for L in range(1, top + 1)]
+    return images, level
 
 
 def quantised_sigma(sigma: np.ndarray) -> np.ndarray:

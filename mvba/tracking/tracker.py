@@ -40,10 +40,10 @@ import numpy as np
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
                                klt_forward_backward,
-                               make_tangent_templates, make_templates, match_sigma,
+                               make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, raw_patches,
                                refine_affine, refine_homography, singular_values_2x2,
-                               quantised_sigma, templates_from_raw,
+                               blurred_levels, quantised_sigma, templates_from_raw,
                                warp_scales, RAW_MARGIN,
                                template_offsets, template_weights)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
@@ -305,7 +305,7 @@ class RigTracker:
         if self.blur_match:       # the template as the current image will be sampled (s = 1)
             cols["raw"] = raw_patches(fimg, pts, self.cfg.klt.template_px)
             cols["tvar"] = phase_variance(pts)
-            sig = match_sigma(np.ones(n), cols["tvar"], self.cfg.klt.image_blur_px)
+            sig, _ = match_sigmas(np.ones(n), cols["tvar"], self.cfg.klt.image_blur_px)
             cols["tsig"] = quantised_sigma(sig)
             cols["tmpl"], cols["tgrad"], cols["G"] = self._templates_from_raw(
                 cols["raw"], cols["tsig"], cols["tg"], cols["J"])
@@ -316,9 +316,10 @@ class RigTracker:
             return templates_from_raw(raw, sig, self.offs, self.tweights, tg=tg, J=J)
         return templates_from_raw(raw, sig, self.offs, self.tweights)
 
-    def _blur_match(self, c: int) -> None:
-        """`klt.blur_match` before a refinement of camera c: rebuilds (in place) the templates
-        whose matching blur changed by a step."""
+    def _blur_matched(self, c: int, fimg: np.ndarray) -> tuple[list, np.ndarray]:
+        """`klt.blur_match` before a refinement of camera c: rebuilds the templates whose
+        matching blur changed (in place) and returns the current image blurred at the levels
+        needed (list, level 0 = fimg) with each feature's level (N,)."""
         st, kc = self.state[c], self.cfg.klt
         if self.homography:
             hi, lo = warp_scales(self.cameras[c], st.H)
@@ -326,12 +327,14 @@ class RigTracker:
         else:
             A = st.A.astype(np.float64)
             scale2 = np.abs(A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])
-        q = quantised_sigma(match_sigma(scale2, st.tvar.astype(np.float64), kc.image_blur_px))
+        sig_t, sig_c = match_sigmas(scale2, st.tvar.astype(np.float64), kc.image_blur_px)
+        q = quantised_sigma(sig_t)
         redo = np.flatnonzero(np.abs(q - st.tsig) > 1e-6)
         if len(redo):
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
+        return blurred_levels(fimg, sig_c)
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -478,15 +481,22 @@ class RigTracker:
         (occluding-edge) tests on the KLT survivors `good`; removes every failed track;
         re-anchors strongly deformed templates."""
         st, kc = self.state[c], self.cfg.klt
-        if self.blur_match:
-            self._blur_match(c)
-        if self.homography:
-            cr, Wr, ncc, resid = refine_homography(fimg, self.cameras[c], st.pts, st.H, st.tmpl,
-                                                   st.G, st.tg, kc.template_iterations,
-                                                   return_residual=True)
-        else:
-            cr, Wr, ncc, resid = refine_affine(fimg, st.pts, st.A, st.tmpl, st.G, self.offs,
-                                               kc.template_iterations, return_residual=True)
+        images, level = self._blur_matched(c, fimg) if self.blur_match else \
+            ([fimg], np.zeros(len(st), np.int64))
+        n = len(st)
+        cr, ncc = np.zeros((n, 2)), np.zeros(n)
+        resid = np.zeros((n, len(self.offs)), np.float32)
+        Wr = np.zeros((n, 3, 3)) if self.homography else np.zeros((n, 2, 2))
+        for L in np.unique(level):         # one call per blur level of the current image
+            i = np.flatnonzero(level == L)
+            if self.homography:
+                cr[i], Wr[i], ncc[i], resid[i] = refine_homography(
+                    images[L], self.cameras[c], st.pts[i], st.H[i], st.tmpl[i], st.G[i],
+                    st.tg[i], kc.template_iterations, return_residual=True)
+            else:
+                cr[i], Wr[i], ncc[i], resid[i] = refine_affine(
+                    images[L], st.pts[i], st.A[i], st.tmpl[i], st.G[i], self.offs,
+                    kc.template_iterations, return_residual=True)
         shift = np.linalg.norm(cr - st.pts, axis=1)
         fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
                 & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
