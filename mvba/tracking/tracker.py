@@ -38,14 +38,13 @@ import cv2
 import numpy as np
 
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
-from mvba.tracking.klt import (Grid, detect_bucketed, feature_budget, fov_mask, in_mask,
-                               klt_forward_backward,
+from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed,
+                               feature_budget, fov_mask, in_mask, klt_forward_backward,
                                make_tangent_templates, make_templates, match_sigmas,
-                               phase_variance, quadrant_masks, quadrant_shifts, raw_patches,
-                               refine_affine, refine_homography, singular_values_2x2,
-                               blurred_levels, quantised_sigma, templates_from_raw,
-                               warp_scales, RAW_MARGIN,
-                               template_offsets, template_weights)
+                               phase_variance, quadrant_masks, quadrant_shifts, quantised_sigma,
+                               raw_patches, refine_affine, refine_homography,
+                               singular_values_2x2, template_offsets, template_weights,
+                               templates_from_raw, warp_scales)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
 
@@ -287,8 +286,9 @@ class RigTracker:
         return out
 
     def _feature_cols(self, c: int, fimg: np.ndarray, pts: np.ndarray) -> dict:
-        """Template columns (A, H, tg, tmpl, tgrad, G) of new features at pts in camera c's
-        float image."""
+        """Template columns of new features at pts in camera c's float image: the warp (A, or
+        H, tg, J), the template (tmpl, tgrad, G) and with `klt.blur_match` its raw patch, phase
+        variance and blur (raw, tvar, tsig), built for the current image's blur at s = 1."""
         n = len(pts)
         cols = {k: np.zeros((n,) + self._shapes[k], _DTYPES[k]) for k in
                 ("H", "tg", "J", "tmpl", "tgrad", "G", "raw", "tvar", "tsig")}
@@ -302,7 +302,7 @@ class RigTracker:
         elif not self.blur_match:
             cols["tmpl"], cols["tgrad"], cols["G"], _ = make_templates(fimg, pts, self.offs,
                                                                       weights=self.tweights)
-        if self.blur_match:       # the template as the current image will be sampled (s = 1)
+        if self.blur_match:
             cols["raw"] = raw_patches(fimg, pts, self.cfg.klt.template_px)
             cols["tvar"] = phase_variance(pts)
             sig, _ = match_sigmas(np.ones(n), cols["tvar"], self.cfg.klt.image_blur_px)
@@ -312,6 +312,7 @@ class RigTracker:
         return cols
 
     def _templates_from_raw(self, raw, sig, tg, J):
+        """`templates_from_raw` for this tracker's warp (tg, J used for the homography)."""
         if self.homography:
             return templates_from_raw(raw, sig, self.offs, self.tweights, tg=tg, J=J)
         return templates_from_raw(raw, sig, self.offs, self.tweights)
