@@ -487,10 +487,12 @@ def quadrant_shifts(grad: np.ndarray, resid: np.ndarray, quads: np.ndarray,
 # The affine pixel warp of `refine_affine` leaves out the second-order terms of the true warp
 # (the fisheye's changing radial compression across the patch, the ground's perspective): a
 # gradient-weighted fit of the true warp shows they bias old observations by ~0.05 px at track
-# age 17+ (docs/tracking.md, "The template warp in the tangent plane"). Here the template lives
-# in the gnomonic (locally perspective) plane of its first ray; a homography maps that plane to
-# rays of the current camera, which the camera model projects. For a locally planar surface this
-# warp is exact, whatever the lens.
+# age 17+. Here the template lives in the gnomonic (locally perspective) plane of its first ray;
+# a homography maps that plane to rays of the current camera, which the camera model projects.
+# For a locally planar surface this warp is exact, whatever the lens (on a planar scene it
+# removes the bias; on the rendered flights it does not and is noisier, so it is an option,
+# `klt.template_warp: homography`: docs/tracking.md, "Blur-matched templates and the
+# tangent-plane warp").
 #
 # Frames: a tangent frame F (3, 3) has columns (s e1, s e2, r0): r0 the unit ray of a pixel,
 # e1 / e2 the unit tangent directions of the image's x / y axes there (orthonormalised), s the
