@@ -552,6 +552,64 @@ def test_sparse_solve_equals_dense_solve(revisit, skip, spread):
     _assert_sparse_equals_dense(b)
 
 
+@pytest.mark.parametrize("max_rows", [10, 600])
+def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
+    """The Schur update with buckets summed in dense accumulators before the profile
+    (`schur_merge`; forced here for every bucket of >= 2 keyframes, in groups of at most
+    `max_rows` keyframes) gives the same reduced system (blocks, envelope, v) to rounding as
+    the bucket-by-bucket scatter, after every update of a revisiting banded problem, and the
+    same estimates."""
+    import mvba.ba.solver as solver_mod
+
+    monkeypatch.setattr(solver_mod, "_MERGE_MIN_ROWS", 2)
+    monkeypatch.setattr(solver_mod, "_MERGE_MAX_ROWS", max_rows)
+    flushes = []
+    flush = solver_mod._BlockAccumulator.flush
+    monkeypatch.setattr(solver_mod._BlockAccumulator, "flush",
+                        lambda acc, system: (flushes.append(len(acc.union)),
+                                             flush(acc, system)))
+    pb = _banded_problem(outlier_frac=0.03, revisit=True)
+    rng = np.random.default_rng(3)
+    solvers = [RayBundleAdjuster(pb["Rc"], pb["tc"], SolverOptions(
+        profile_chunk=4, relin_skip=1, schur_merge=m)) for m in (0.0, 1e-3)]
+    K = len(pb["R"])
+    added = np.full(len(pb["X"]), -1)
+    for k in range(K):
+        xi = np.r_[rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)] if k else np.zeros(6)
+        dR, dt = se3_exp(xi)
+        seen = np.flatnonzero(pb["kf"] <= k)
+        counts = np.bincount(pb["pt"][seen], minlength=len(pb["X"]))
+        new = np.flatnonzero((counts >= 2) & (added < 0))
+        X = pb["X"][new].copy()
+        fin = X[:, 3] > 0
+        X[fin, :3] += rng.normal(0, 0.02, (fin.sum(), 3)) * X[fin, 3:]
+        for ba in solvers:
+            ba.add_pose(dR @ pb["R"][k], dR @ pb["t"][k] + dt, fixed=(k == 0))
+            if len(new):
+                Rk, tk = ba.pose_estimates()
+                ids = ba.add_points(X, -Rk[k].T @ tk[k])
+        added[new] = ids if len(new) else added[new]
+        rows = np.flatnonzero((added[pb["pt"]] >= 0) & (
+            (pb["kf"] == k) | np.isin(pb["pt"], new) & (pb["kf"] < k)))
+        for ba in solvers:
+            ba.add_factors(pb["kf"][rows], pb["cam"][rows], added[pb["pt"][rows]],
+                           pb["rays"][rows], SIGMA)
+            ba.update()
+        a, b = solvers
+        np.testing.assert_array_equal(a._sys.first, b._sys.first)
+        Wa, Wb = a._sys.dense(), b._sys.dense()
+        # both are running sums of removed and added contributions: rounding differences
+        # grow with the updates (measured up to 3e-13 / 1.2e-11 of the largest entry)
+        np.testing.assert_allclose(Wb, Wa, rtol=0, atol=1e-11 * np.abs(Wa).max())
+        np.testing.assert_allclose(b._v, a._v, rtol=0, atol=1e-10 * np.abs(a._v).max())
+        assert [h.relinearized_variables for h in b.history] == \
+            [h.relinearized_variables for h in a.history]
+    assert len(flushes) > 0 and (max_rows > 10 or max(flushes) <= 10)
+    (Ra, ta), (Rb, tb) = (s.pose_estimates() for s in solvers)
+    np.testing.assert_allclose(_centres(Rb, tb), _centres(Ra, ta), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(Rb, Ra, rtol=0, atol=1e-11)
+
+
 def _random_profile_step(pc, rng, n_max, width):
     """Random update of a ProfileCholesky: new rows, blocks added to random recent pairs and
     now and then to a distant pair (envelope growth)."""

@@ -97,6 +97,10 @@ class SolverOptions:
     schur_bucket: int = 8
     # BLAS threads for the dense algebra (None: library default)
     blas_threads: int | None = 1
+    # buckets of a Schur update that span nearly the same keyframes (revisits) are summed in
+    # one dense block set before the profile when their blocks sum to more than this many
+    # times their union's (0: never; docs/incremental_ba.md §3.7)
+    schur_merge: float = 1.5
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
@@ -197,6 +201,67 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     ii.flags.writeable = False
     jj.flags.writeable = False
     return ii, jj
+
+
+# `schur_merge`: buckets touching fewer keyframes are always scattered directly (their
+# blocks are few); a group's union of keyframes is at most this many (its dense accumulator
+# (6n)^2 doubles: 104 MB at 600)
+_MERGE_MIN_ROWS = 32
+_MERGE_MAX_ROWS = 600
+
+
+def _lower_blocks(C: np.ndarray, nb: int, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+    """Blocks (ii, jj) (ii >= jj) of the lower triangle of a symmetric (6 nb, 6 nb) matrix
+    `C` in Fortran order (dsyrk's: its upper triangle not referenced), (len(ii), 6, 6), the
+    diagonal blocks made symmetric."""
+    # C.T is a C-ordered view; block (i, j) of C is block (j, i) of C.T transposed: no copy
+    G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
+    d = np.flatnonzero(ii == jj)
+    Gd = np.tril(G[d])
+    G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
+    return G
+
+
+def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [s, e) of consecutive values in `pos` (sorted, unique), as index ranges."""
+    cut = np.flatnonzero(np.diff(pos) != 1) + 1
+    b = np.r_[0, cut, len(pos)]
+    return list(zip(b[:-1].tolist(), b[1:].tolist()))
+
+
+class _BlockAccumulator:
+    """Lower triangles of dense symmetric (6 nb, 6 nb) updates over subsets of the keyframes
+    `union` (sorted), summed in one dense (6 nu, 6 nu) matrix and scattered into the profile
+    once (`flush`): only the block pairs some update spans (the envelope grows as the
+    updates one by one would grow it). The sums differ from adding the blocks one update
+    after the other by rounding only."""
+
+    def __init__(self, union: np.ndarray):
+        self.union = union
+        nu = len(union)
+        self.A = np.zeros((6 * nu, 6 * nu), order="F")
+        self.pairs = np.zeros((nu, nu), bool)     # block pairs spanned (lower triangle)
+
+    def add(self, tk: np.ndarray, C: np.ndarray) -> None:
+        """A[tk, tk] += C (Fortran order; only its lower triangle is used)."""
+        pos = np.searchsorted(self.union, tk)
+        runs = _runs(pos)
+        A = self.A
+        for ra, (sa, ea) in enumerate(runs):
+            pa = int(pos[sa])
+            for sb, eb in runs[:ra + 1]:
+                pb = int(pos[sb])
+                # (a diagonal square's upper triangle is summed too, never read: `flush`
+                # takes blocks on or below the diagonal, their lower triangles)
+                A[6 * pa:6 * pa + 6 * (ea - sa), 6 * pb:6 * pb + 6 * (eb - sb)] += \
+                    C[6 * sa:6 * ea, 6 * sb:6 * eb]
+                self.pairs[pa:pa + ea - sa, pb:pb + eb - sb] = True
+
+    def flush(self, system: ProfileCholesky) -> None:
+        ii, jj = np.nonzero(np.tril(self.pairs))
+        if len(ii):
+            G = _lower_blocks(self.A, len(self.union), ii, jj)
+            system.add_blocks(self.union[ii], self.union[jj], G)
 
 
 def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -877,12 +942,56 @@ class RayBundleAdjuster:
         sides = self._schur_sides(pts, ((old_ids, old_B, old_z, old_pts_ok),
                                         (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
         used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
+        nbk = len(bounds) - 1
+        # the keyframes each bucket's points touch (the rows of its GEMM)
+        tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
+               for b in range(nbk)]
+        group_of = self._schur_groups(tks)
+        accs = {g: _BlockAccumulator(u) for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
         ncols = 0
-        for b_i in range(len(bounds) - 1):
+        for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
-            ncols += self._schur_bucket(b_i, sel, side_data, col, touched)
+            ncols += self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
+                                        accs.get(group_of[0][b_i]))
+        for acc in accs.values():
+            acc.flush(self._sys)
         return int(touched.sum()), ncols
+
+    def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
+        """Buckets whose blocks are better summed in a dense accumulator first
+        (`schur_merge`): on revisits many buckets span nearly the same keyframes, and the
+        blocks they scatter into the profile one by one sum to several times their union.
+        Buckets in their order (by first keyframe) are swept into groups whose union of
+        keyframes stays within `_MERGE_MAX_ROWS`; a group is merged when its buckets' blocks
+        sum to more than `schur_merge` times its union's. Returns (group of each bucket, -1:
+        scattered directly; {group: its union of keyframes})."""
+        group = np.full(len(tks), -1, np.int64)
+        ratio = self.opt.schur_merge
+        if ratio <= 0 or len(tks) < 2:
+            return group, {}
+        cand: list[tuple[list[int], np.ndarray]] = []
+        cur: list[int] = []
+        union = np.zeros(0, np.int64)
+        for b, tk in enumerate(tks):
+            if len(tk) < _MERGE_MIN_ROWS:
+                continue
+            u = np.union1d(union, tk)
+            if cur and len(u) > _MERGE_MAX_ROWS:
+                cand.append((cur, union))
+                cur, u = [], tk
+            cur.append(b)
+            union = u
+        if cur:
+            cand.append((cur, union))
+        unions = {}
+        for members, u in cand:
+            blocks = sum(len(tks[b]) ** 2 for b in members)
+            if len(members) > 1 and blocks > ratio * len(u) ** 2:
+                g = len(unions)
+                group[members] = g
+                unions[g] = u
+        return group, unions
 
     def _schur_sides(self, pts: np.ndarray, sides_in: tuple) -> list[tuple]:
         """Per side (old, new) of a Schur update: the (pose, point) pairs with their B blocks
@@ -936,13 +1045,13 @@ class RayBundleAdjuster:
         return used, bounds, side_data, col
 
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
-                      col: np.ndarray, touched: np.ndarray) -> int:
-        """Add bucket `b_i` (points `sel`) to W and v: per side a dense rank-3n update (SYRK,
-        lower triangle only) over the keyframes its points touch. Marks them in `touched`;
-        returns the GEMM columns per side."""
+                      col: np.ndarray, touched: np.ndarray, tk: np.ndarray,
+                      acc: "_BlockAccumulator | None" = None) -> int:
+        """Add bucket `b_i` (points `sel`, touching keyframes `tk`, sorted) to W and v: per
+        side a dense rank-3n update (SYRK, lower triangle only) over the keyframes its points
+        touch. Its blocks go to `acc` when given (summed there, scattered once), else into
+        the profile. Marks them in `touched`; returns the GEMM columns per side."""
         npt = len(sel)
-        # the keyframes these points touch (rows of the GEMM; not the whole window)
-        tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]] for sd in side_data]))
         touched[tk] = True
         nb = len(tk)
         rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
@@ -961,16 +1070,13 @@ class RayBundleAdjuster:
             C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
                 if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
             self._v[rows] += sgn * (M @ z)
-        if C is not None:
-            # blocks (i >= j) from the lower triangle; the diagonal blocks made symmetric
-            ii, jj = _tril_pairs(nb)
-            # (C is in Fortran order: C.T is a C-ordered view, block (i, j) of C is block (j, i)
-            # of C.T transposed; no copy of C)
-            G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
-            d = np.flatnonzero(ii == jj)
-            Gd = np.tril(G[d])
-            G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
-            self._sys.add_blocks(tk[ii], tk[jj], G)
+        if C is None:
+            return 3 * npt
+        if acc is not None:
+            acc.add(tk, C)
+            return 3 * npt
+        ii, jj = _tril_pairs(nb)
+        self._sys.add_blocks(tk[ii], tk[jj], _lower_blocks(C, nb, ii, jj))
         return 3 * npt
 
     # ------------------------------------------------------------------ solve
