@@ -229,6 +229,33 @@ def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(b[:-1].tolist(), b[1:].tolist()))
 
 
+class _Scratch:
+    """Reused dense work matrices of the Schur update (Fortran order views of flat buffers
+    kept between updates). A fresh (6 nb)^2 SYRK result per bucket costs its page faults and
+    zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x 2,544 rank-27 SYRK into a
+    reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12). Not copied with the solver."""
+
+    def __init__(self):
+        self._buf: dict[str, np.ndarray] = {}
+
+    def matrix(self, name: str, n: int, zero: bool = False) -> np.ndarray:
+        """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`)."""
+        buf = self._buf.get(name)
+        if buf is None or len(buf) < n * n:
+            buf = np.zeros(max(n * n, 2 * len(buf) if buf is not None else 0))
+            self._buf[name] = buf
+        out = buf[:n * n].reshape((n, n), order="F")
+        if zero:
+            out.fill(0.0)
+        return out
+
+    def __deepcopy__(self, memo):
+        return _Scratch()
+
+    def __getstate__(self):
+        return {"_buf": {}}
+
+
 class _BlockAccumulator:
     """Lower triangles of dense symmetric (6 nb, 6 nb) updates over subsets of the keyframes
     `union` (sorted), summed in one dense (6 nu, 6 nu) matrix and scattered into the profile
@@ -236,10 +263,11 @@ class _BlockAccumulator:
     updates one by one would grow it). The sums differ from adding the blocks one update
     after the other by rounding only."""
 
-    def __init__(self, union: np.ndarray):
+    def __init__(self, union: np.ndarray, scratch: _Scratch | None = None):
         self.union = union
         nu = len(union)
-        self.A = np.zeros((6 * nu, 6 * nu), order="F")
+        self.A = scratch.matrix("accumulator", 6 * nu, zero=True) if scratch is not None \
+            else np.zeros((6 * nu, 6 * nu), order="F")
         self.pairs = np.zeros((nu, nu), bool)     # block pairs spanned (lower triangle)
 
     def add(self, tk: np.ndarray, C: np.ndarray) -> None:
@@ -947,16 +975,25 @@ class RayBundleAdjuster:
         tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
                for b in range(nbk)]
         group_of = self._schur_groups(tks)
-        accs = {g: _BlockAccumulator(u) for g, u in group_of[1].items()}
+        scratch = self._scratch()
+        accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
+                for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
         ncols = 0
         for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
             ncols += self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
-                                        accs.get(group_of[0][b_i]))
+                                        accs.get(group_of[0][b_i]), scratch)
         for acc in accs.values():
             acc.flush(self._sys)
         return int(touched.sum()), ncols
+
+    def _scratch(self) -> _Scratch:
+        """The solver's reused work matrices (created on first use: not in copies)."""
+        sc = self.__dict__.get("_scratch_buffers")
+        if sc is None:
+            sc = self._scratch_buffers = _Scratch()
+        return sc
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
         """Buckets whose blocks are better summed in a dense accumulator first
@@ -1046,7 +1083,8 @@ class RayBundleAdjuster:
 
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
                       col: np.ndarray, touched: np.ndarray, tk: np.ndarray,
-                      acc: "_BlockAccumulator | None" = None) -> int:
+                      acc: "_BlockAccumulator | None" = None,
+                      scratch: _Scratch | None = None) -> int:
         """Add bucket `b_i` (points `sel`, touching keyframes `tk`, sorted) to W and v: per
         side a dense rank-3n update (SYRK, lower triangle only) over the keyframes its points
         touch. Its blocks go to `acc` when given (summed there, scattered once), else into
@@ -1067,8 +1105,13 @@ class RayBundleAdjuster:
             # W = sum of point contributions B B^T: the old side removed, the new one added;
             # v = sum B z likewise (side 0: old, side 1: new)
             sgn = 1.0 if side else -1.0
-            C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
-                if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
+            if C is None and scratch is not None:
+                # into the reused work matrix (its upper triangle is left as it was)
+                C = dsyrk(sgn, M.T, c=scratch.matrix("syrk", 6 * nb), beta=0.0, trans=1,
+                          lower=1, overwrite_c=1)
+            else:
+                C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
+                    if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
             self._v[rows] += sgn * (M @ z)
         if C is None:
             return 3 * npt
