@@ -61,6 +61,7 @@ from scipy.linalg.blas import dsyrk
 from mvba.ba.blas import blas_threads
 from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+from mvba.errors import ConfigError
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import (null_space, se3_exp, skew, so3_left_jacobian_inverse,
@@ -140,6 +141,11 @@ class SolverOptions:
     # ... over at most this many following updates; batches left over wait for the next
     # check, which tests them again (so the spread never fills the whole `relin_skip` cycle)
     relin_spread_updates: int = 3
+
+    def validate(self) -> None:
+        if not self.schur_merge >= 0:
+            raise ConfigError(f"ba.schur_merge must be >= 0 (0: never merge), found "
+                              f"{self.schur_merge}")
 
 
 @dataclass
