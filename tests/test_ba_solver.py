@@ -554,11 +554,11 @@ def test_sparse_solve_equals_dense_solve(revisit, skip, spread):
 
 @pytest.mark.parametrize("max_rows", [10, 600])
 def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
-    """The Schur update with buckets summed in dense accumulators before the profile
-    (`schur_merge`; forced here for every bucket of >= 2 keyframes, in groups of at most
-    `max_rows` keyframes) gives the same reduced system (blocks, envelope, v) to rounding as
-    the bucket-by-bucket scatter, after every update of a revisiting banded problem, and the
-    same estimates."""
+    """The Schur update with buckets refined by the coarse bins their points touch and summed
+    in dense accumulators before the profile (`schur_merge`; forced here for every bucket of
+    >= 2 keyframes, in groups of at most `max_rows` keyframes) gives the same reduced system
+    (blocks, v; an envelope no larger) to rounding as the plain bucket-by-bucket scatter,
+    after every update of a revisiting banded problem, and the same estimates."""
     import mvba.ba.solver as solver_mod
 
     monkeypatch.setattr(solver_mod, "_MERGE_MIN_ROWS", 2)
@@ -596,7 +596,9 @@ def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
                            pb["rays"][rows], SIGMA)
             ba.update()
         a, b = solvers
-        np.testing.assert_array_equal(a._sys.first, b._sys.first)
+        # the refined buckets span subsets of the plain ones' keyframes: never a larger
+        # envelope (the plain buckets also add the zero blocks of their unions' pairs)
+        assert np.all(b._sys.first >= a._sys.first)
         Wa, Wb = a._sys.dense(), b._sys.dense()
         # both are running sums of removed and added contributions: rounding differences
         # grow with the updates (measured up to 3e-13 / 1.2e-11 of the largest entry)

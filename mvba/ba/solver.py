@@ -214,6 +214,7 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 # (6n)^2 doubles: 104 MB at 600)
 _MERGE_MIN_ROWS = 32
 _MERGE_MAX_ROWS = 600
+_MERGE_BIN_FACTOR = 4
 
 
 def _lower_blocks(C: np.ndarray, nb: int, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
@@ -1052,8 +1053,9 @@ class RayBundleAdjuster:
         return sides
 
     def _schur_buckets(self, npts: int, sides: list[tuple]) -> tuple:
-        """Bucket points by the (first, last) pose they touch, so that each dense GEMM spans
-        only a short window of pose rows (long-lived points get their own buckets). Returns
+        """Bucket points by the (first, last) pose they touch (and, with `schur_merge`, the
+        coarse bins of all poses they touch), so that each dense GEMM spans only a short
+        window of pose rows (long-lived points get their own buckets). Returns
         (points in bucket order, bucket bounds into it, per side (pose ids, local point ids,
         blocks, bucket starts, z, ok) sorted by bucket, each point's column in its bucket)."""
         lp = np.concatenate([sides[0][1], sides[1][1]])
@@ -1069,6 +1071,17 @@ class RayBundleAdjuster:
         K = self.poses.n
         w = self.opt.schur_bucket
         key = (kmin[used] // w) * (K // w + 1) + kmax[used] // w
+        if self.opt.schur_merge > 0:
+            # refined by the set of coarser bins (4 w keyframes) each point touches: on
+            # revisits a point's keyframes are a few segments, one per pass, and points with
+            # the same first and last keyframe but other passes in between would span the
+            # union of all of them (measured: 12.7x the flops of the points' own blocks)
+            wb = _MERGE_BIN_FACTOR * w
+            bins = np.zeros((npts, K // wb + 1), bool)
+            bins[lp, kk // wb] = True
+            sig = np.c_[key, np.packbits(bins[used], axis=1)]
+            _, key = np.unique(sig, axis=0, return_inverse=True)
+            key = key.reshape(-1)
         order = np.argsort(key, kind="stable")
         used, key = used[order], key[order]
         bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
