@@ -237,30 +237,28 @@ def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
 
 
 class _Scratch:
-    """Reused dense work matrices of the Schur update (Fortran order views of flat buffers
-    kept between updates). A fresh (6 nb)^2 SYRK result per bucket costs its page faults and
+    """Dense work matrices of one Schur update, reused from bucket to bucket (Fortran order
+    views of flat buffers). A fresh (6 nb)^2 SYRK result per bucket costs its page faults and
     zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x 2,544 rank-27 SYRK into a
-    reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12). Not copied with the solver."""
+    reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12). Dropped after the update (kept between
+    updates they raised the 1,200-keyframe lawnmower's peak RSS by 220 MB)."""
 
     def __init__(self):
         self._buf: dict[str, np.ndarray] = {}
 
     def matrix(self, name: str, n: int, zero: bool = False) -> np.ndarray:
-        """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`)."""
+        """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`);
+        `reserve` first for the largest n to allocate once."""
         buf = self._buf.get(name)
         if buf is None or len(buf) < n * n:
-            buf = np.zeros(max(n * n, 2 * len(buf) if buf is not None else 0))
-            self._buf[name] = buf
+            buf = self._buf[name] = np.zeros(n * n)
         out = buf[:n * n].reshape((n, n), order="F")
         if zero:
             out.fill(0.0)
         return out
 
-    def __deepcopy__(self, memo):
-        return _Scratch()
-
-    def __getstate__(self):
-        return {"_buf": {}}
+    def reserve(self, name: str, n: int) -> None:
+        self.matrix(name, n)
 
 
 class _BlockAccumulator:
@@ -982,7 +980,8 @@ class RayBundleAdjuster:
         tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
                for b in range(nbk)]
         group_of = self._schur_groups(tks)
-        scratch = self._scratch()
+        scratch = _Scratch()
+        scratch.reserve("syrk", 6 * max((len(t) for t in tks), default=0))
         accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
                 for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
@@ -994,13 +993,6 @@ class RayBundleAdjuster:
         for acc in accs.values():
             acc.flush(self._sys)
         return int(touched.sum()), ncols
-
-    def _scratch(self) -> _Scratch:
-        """The solver's reused work matrices (created on first use: not in copies)."""
-        sc = self.__dict__.get("_scratch_buffers")
-        if sc is None:
-            sc = self._scratch_buffers = _Scratch()
-        return sc
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
         """Buckets whose blocks are better summed in a dense accumulator first
