@@ -43,6 +43,8 @@ ba:  # incremental/batch BA
   schur_bucket: 8  # points grouped by first/last keyframe // this for the Schur GEMMs
   blas_threads: 1  # BLAS threads for the dense algebra (None: library default)
   schur_merge: 1.5  # Schur buckets summed densely first when their blocks exceed this x their union's (0: never)
+  refactor_threads: 1  # BLAS threads for re-factorisations of >= refactor_threads_rows rows (2: idle 2-core machines only)
+  refactor_threads_rows: 256
   pose_wildfire_threshold: 0.001  # pose back-substitution stops below this change (sigma)
   profile_chunk: 32  # keyframes per dense chunk of the profile Cholesky
   reduced_system: profile  # profile (block profile, partial re-factorisation) or dense (reference)

@@ -612,6 +612,22 @@ def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
     np.testing.assert_allclose(Rb, Ra, rtol=0, atol=1e-11)
 
 
+def test_refactor_threads_equal_one_thread_to_rounding():
+    """`refactor_threads` (two BLAS threads for the re-factorisations of at least
+    `refactor_threads_rows` rows; here every one of >= 8 rows) gives the one-thread
+    estimates to rounding (multi-threaded BLAS sums in another order)."""
+    pb = _banded_problem(outlier_frac=0.03, revisit=True)
+    out = []
+    for threads in (1, 2):
+        ba, _ = _incremental(pb, SolverOptions(profile_chunk=4, refactor_threads=threads,
+                                               refactor_threads_rows=8))
+        assert ba._sys.large_threads == threads
+        out.append(ba.pose_estimates())
+    (Ra, ta), (Rb, tb) = out
+    np.testing.assert_allclose(_centres(Rb, tb), _centres(Ra, ta), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(Rb, Ra, rtol=0, atol=1e-10)
+
+
 def _random_profile_step(pc, rng, n_max, width):
     """Random update of a ProfileCholesky: new rows, blocks added to random recent pairs and
     now and then to a distant pair (envelope growth)."""

@@ -50,12 +50,17 @@ def _find() -> list[tuple[ctypes.CDLL, str, str]]:
 
 
 @contextlib.contextmanager
-def blas_threads(n: int | None) -> Iterator[None]:
-    """Run the block with at most `n` BLAS threads (None: leave unchanged)."""
+def blas_threads(n: int | None, scipy_only: bool = False) -> Iterator[None]:
+    """Run the block with at most `n` BLAS threads (None: leave unchanged). `scipy_only`: set
+    only scipy's bundled OpenBLAS (`scipy.linalg`: triangular solves, LAPACK), numpy's keeps
+    its setting. numpy and scipy each bundle their own OpenBLAS with its own thread pool: with
+    both at 2 threads on 2 cores, the idle pool's worker spins while the other library works,
+    and a re-factorisation of the reduced system ran 1.75x *slower* than on one thread on an
+    otherwise idle machine (docs/incremental_ba.md §3.7)."""
     if n is None:
         yield
         return
-    libs = _find()
+    libs = [x for x in _find() if not scipy_only or "scipy.libs" in x[0]._name]
     old = []
     for lib, set_name, get_name in libs:
         try:

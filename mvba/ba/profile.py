@@ -30,6 +30,8 @@ from typing import Callable
 import numpy as np
 import scipy.linalg as sla
 
+from mvba.ba.blas import blas_threads
+
 __all__ = ["ProfileCholesky", "StaleFactorPCG"]
 
 B = 6   # block size (pose dimension)
@@ -74,6 +76,9 @@ class ProfileCholesky:
 
     def __init__(self, chunk: int = 32):
         self.chunk = int(chunk)
+        # BLAS threads for re-factorisations of at least `large_rows` rows (1: the caller's)
+        self.large_threads = 1
+        self.large_rows = 256
         self.n = 0
         self.first = np.zeros(0, np.int64)
         self.off = np.zeros(0, np.int64)
@@ -419,7 +424,13 @@ class ProfileCholesky:
         if j0 < n or jr < n:
             # chunks aligned to multiples of `chunk`: the factor rows a0.. are recomputed
             # (those in a0..j0 unchanged, recomputed for alignment)
-            self._refactor(a0, keep=keep)
+            if self.large_threads > 1 and n - a0 >= self.large_rows:
+                # scipy's BLAS only (its triangular solves carry most of the flops; with
+                # numpy's pool threaded too the two pools' workers spin against each other)
+                with blas_threads(self.large_threads, scipy_only=True):
+                    self._refactor(a0, keep=keep)
+            else:
+                self._refactor(a0, keep=keep)
         self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
         self.dirty = n
         self.factored = n

@@ -102,6 +102,12 @@ class SolverOptions:
     # one dense block set before the profile when their blocks sum to more than this many
     # times their union's (0: never; docs/incremental_ba.md §3.7)
     schur_merge: float = 1.5
+    # BLAS threads (scipy's) for the re-factorisations of at least `refactor_threads_rows`
+    # rows of the reduced system (1: `blas_threads` throughout). 2 cut such a solve 1.35x on an
+    # otherwise idle 2-core machine and slowed it 1.4-9x with other work on the other core
+    # (docs/incremental_ba.md §3.7): for a dedicated machine only
+    refactor_threads: int = 1
+    refactor_threads_rows: int = 256
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
@@ -146,6 +152,12 @@ class SolverOptions:
         if not self.schur_merge >= 0:
             raise ConfigError(f"ba.schur_merge must be >= 0 (0: never merge), found "
                               f"{self.schur_merge}")
+        if self.refactor_threads < 1:
+            raise ConfigError(f"ba.refactor_threads must be >= 1, found "
+                              f"{self.refactor_threads}")
+        if self.refactor_threads_rows < 1:
+            raise ConfigError(f"ba.refactor_threads_rows must be >= 1, found "
+                              f"{self.refactor_threads_rows}")
 
 
 @dataclass
@@ -476,6 +488,8 @@ class RayBundleAdjuster:
             "looks": ((), np.int64, 0), "in_pose": ((), bool, False)})
         # sum of point Schur contributions W (6K x 6K, block profile) and its factorisation
         self._sys = ProfileCholesky(self.opt.profile_chunk)
+        self._sys.large_threads = self.opt.refactor_threads
+        self._sys.large_rows = self.opt.refactor_threads_rows
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
         self._pending_factors = 0
         self._pending_points = 0
