@@ -98,9 +98,10 @@ class SolverOptions:
     schur_bucket: int = 8
     # BLAS threads for the dense algebra (None: library default)
     blas_threads: int | None = 1
-    # buckets of a Schur update that span nearly the same keyframes (revisits) are summed in
-    # one dense block set before the profile when their blocks sum to more than this many
-    # times their union's (0: never; docs/incremental_ba.md §3.7)
+    # revisits: the Schur buckets are refined by the 32-keyframe bins their points touch, and
+    # buckets that span nearly the same keyframes are summed in one dense block set before the
+    # profile when their blocks sum to more than this many times their union's (0: neither,
+    # the plain (first, last) buckets; docs/incremental_ba.md §3.7)
     schur_merge: float = 1.5
     # BLAS threads (scipy's) for the re-factorisations of at least `refactor_threads_rows`
     # rows of the reduced system (1: `blas_threads` throughout). 2 cut such a solve 1.35x on an
