@@ -227,7 +227,7 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 # (6n)^2 doubles: 104 MB at 600)
 _MERGE_MIN_ROWS = 32
 _MERGE_MAX_ROWS = 600
-_MERGE_BIN_FACTOR = 4
+_MERGE_BIN_FACTOR = 4          # refined buckets: bins of this many `schur_bucket` widths (32)
 
 
 def _lower_blocks(C: np.ndarray, nb: int, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
