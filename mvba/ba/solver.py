@@ -105,7 +105,7 @@ class SolverOptions:
     schur_merge: float = 1.5
     # BLAS threads (scipy's) for the re-factorisations of at least `refactor_threads_rows`
     # rows of the reduced system (1: `blas_threads` throughout). 2 cut such a solve 1.35x on an
-    # otherwise idle 2-core machine and slowed it 1.4-9x with other work on the other core
+    # otherwise idle 2-core machine and slowed it 1.4x with one other process on the other core
     # (docs/incremental_ba.md §3.7): for a dedicated machine only
     refactor_threads: int = 1
     refactor_threads_rows: int = 256
