@@ -61,6 +61,7 @@ from scipy.linalg.blas import dsyrk
 from mvba.ba.blas import blas_threads
 from mvba.ba.index import FactorIndex
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+from mvba.errors import ConfigError
 from mvba.estimation.residuals import linearize_rays
 from mvba.estimation.robust import robust_rho, robust_weight
 from mvba.geometry import (null_space, se3_exp, skew, so3_left_jacobian_inverse,
@@ -97,6 +98,17 @@ class SolverOptions:
     schur_bucket: int = 8
     # BLAS threads for the dense algebra (None: library default)
     blas_threads: int | None = 1
+    # revisits: the Schur buckets are refined by the 32-keyframe bins their points touch, and
+    # buckets that span nearly the same keyframes are summed in one dense block set before the
+    # profile when their blocks sum to more than this many times their union's (0: neither,
+    # the plain (first, last) buckets; docs/incremental_ba.md §3.7)
+    schur_merge: float = 1.5
+    # BLAS threads (scipy's) for the re-factorisations of at least `refactor_threads_rows`
+    # rows of the reduced system (1: `blas_threads` throughout). 2 cut such a solve 1.35x on an
+    # otherwise idle 2-core machine and slowed it 1.4x with one other process on the other core
+    # (docs/incremental_ba.md §3.7): for a dedicated machine only
+    refactor_threads: int = 1
+    refactor_threads_rows: int = 256
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
@@ -136,6 +148,17 @@ class SolverOptions:
     # ... over at most this many following updates; batches left over wait for the next
     # check, which tests them again (so the spread never fills the whole `relin_skip` cycle)
     relin_spread_updates: int = 3
+
+    def validate(self) -> None:
+        if not self.schur_merge >= 0:
+            raise ConfigError(f"ba.schur_merge must be >= 0 (0: never merge), found "
+                              f"{self.schur_merge}")
+        if self.refactor_threads < 1:
+            raise ConfigError(f"ba.refactor_threads must be >= 1, found "
+                              f"{self.refactor_threads}")
+        if self.refactor_threads_rows < 1:
+            raise ConfigError(f"ba.refactor_threads_rows must be >= 1, found "
+                              f"{self.refactor_threads_rows}")
 
 
 @dataclass
@@ -197,6 +220,94 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     ii.flags.writeable = False
     jj.flags.writeable = False
     return ii, jj
+
+
+# `schur_merge`: buckets touching fewer keyframes are always scattered directly (their
+# blocks are few); a group's union of keyframes is at most this many (its dense accumulator
+# (6n)^2 doubles: 104 MB at 600)
+_MERGE_MIN_ROWS = 32
+_MERGE_MAX_ROWS = 600
+_MERGE_BIN_FACTOR = 4          # refined buckets: bins of this many `schur_bucket` widths (32)
+
+
+def _lower_blocks(C: np.ndarray, nb: int, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
+    """Blocks (ii, jj) (ii >= jj) of the lower triangle of a symmetric (6 nb, 6 nb) matrix
+    `C` in Fortran order (dsyrk's: its upper triangle not referenced), (len(ii), 6, 6), the
+    diagonal blocks made symmetric."""
+    # C.T is a C-ordered view; block (i, j) of C is block (j, i) of C.T transposed: no copy
+    G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
+    d = np.flatnonzero(ii == jj)
+    Gd = np.tril(G[d])
+    G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
+    return G
+
+
+def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [s, e) of consecutive values in `pos` (sorted, unique), as index ranges."""
+    cut = np.flatnonzero(np.diff(pos) != 1) + 1
+    b = np.r_[0, cut, len(pos)]
+    return list(zip(b[:-1].tolist(), b[1:].tolist()))
+
+
+class _Scratch:
+    """Dense work matrices of one Schur update, reused from bucket to bucket (Fortran order
+    views of flat buffers). A fresh (6 nb)^2 SYRK result per bucket costs its page faults and
+    zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x 2,544 rank-27 SYRK into a
+    reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12). Dropped after the update (kept between
+    updates they raised the 1,200-keyframe lawnmower's peak RSS by 220 MB)."""
+
+    def __init__(self):
+        self._buf: dict[str, np.ndarray] = {}
+
+    def matrix(self, name: str, n: int, zero: bool = False) -> np.ndarray:
+        """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`);
+        `reserve` first for the largest n to allocate once."""
+        buf = self._buf.get(name)
+        if buf is None or len(buf) < n * n:
+            buf = self._buf[name] = np.zeros(n * n)
+        out = buf[:n * n].reshape((n, n), order="F")
+        if zero:
+            out.fill(0.0)
+        return out
+
+    def reserve(self, name: str, n: int) -> None:
+        self.matrix(name, n)
+
+
+class _BlockAccumulator:
+    """Lower triangles of dense symmetric (6 nb, 6 nb) updates over subsets of the keyframes
+    `union` (sorted), summed in one dense (6 nu, 6 nu) matrix and scattered into the profile
+    once (`flush`): only the block pairs some update spans (the envelope grows as the
+    updates one by one would grow it). The sums differ from adding the blocks one update
+    after the other by rounding only."""
+
+    def __init__(self, union: np.ndarray, scratch: _Scratch | None = None):
+        self.union = union
+        nu = len(union)
+        self.A = scratch.matrix("accumulator", 6 * nu, zero=True) if scratch is not None \
+            else np.zeros((6 * nu, 6 * nu), order="F")
+        self.pairs = np.zeros((nu, nu), bool)     # block pairs spanned (lower triangle)
+
+    def add(self, tk: np.ndarray, C: np.ndarray) -> None:
+        """A[tk, tk] += C (Fortran order; only its lower triangle is used)."""
+        pos = np.searchsorted(self.union, tk)
+        runs = _runs(pos)
+        A = self.A
+        for ra, (sa, ea) in enumerate(runs):
+            pa = int(pos[sa])
+            for sb, eb in runs[:ra + 1]:
+                pb = int(pos[sb])
+                # (a diagonal square's upper triangle is summed too, never read: `flush`
+                # takes blocks on or below the diagonal, their lower triangles)
+                A[6 * pa:6 * pa + 6 * (ea - sa), 6 * pb:6 * pb + 6 * (eb - sb)] += \
+                    C[6 * sa:6 * ea, 6 * sb:6 * eb]
+                self.pairs[pa:pa + ea - sa, pb:pb + eb - sb] = True
+
+    def flush(self, system: ProfileCholesky) -> None:
+        ii, jj = np.nonzero(np.tril(self.pairs))
+        if len(ii):
+            G = _lower_blocks(self.A, len(self.union), ii, jj)
+            system.add_blocks(self.union[ii], self.union[jj], G)
 
 
 def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -378,6 +489,8 @@ class RayBundleAdjuster:
             "looks": ((), np.int64, 0), "in_pose": ((), bool, False)})
         # sum of point Schur contributions W (6K x 6K, block profile) and its factorisation
         self._sys = ProfileCholesky(self.opt.profile_chunk)
+        self._sys.large_threads = self.opt.refactor_threads
+        self._sys.large_rows = self.opt.refactor_threads_rows
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
         self._pending_factors = 0
         self._pending_points = 0
@@ -877,12 +990,59 @@ class RayBundleAdjuster:
         sides = self._schur_sides(pts, ((old_ids, old_B, old_z, old_pts_ok),
                                         (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
         used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
+        nbk = len(bounds) - 1
+        # the keyframes each bucket's points touch (the rows of its GEMM)
+        tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
+               for b in range(nbk)]
+        group_of = self._schur_groups(tks)
+        scratch = _Scratch()
+        scratch.reserve("syrk", 6 * max((len(t) for t in tks), default=0))
+        accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
+                for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
         ncols = 0
-        for b_i in range(len(bounds) - 1):
+        for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
-            ncols += self._schur_bucket(b_i, sel, side_data, col, touched)
+            ncols += self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
+                                        accs.get(group_of[0][b_i]), scratch)
+        for acc in accs.values():
+            acc.flush(self._sys)
         return int(touched.sum()), ncols
+
+    def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
+        """Buckets whose blocks are better summed in a dense accumulator first
+        (`schur_merge`): on revisits many buckets span nearly the same keyframes, and the
+        blocks they scatter into the profile one by one sum to several times their union.
+        Buckets in their order (by first keyframe) are swept into groups whose union of
+        keyframes stays within `_MERGE_MAX_ROWS`; a group is merged when its buckets' blocks
+        sum to more than `schur_merge` times its union's. Returns (group of each bucket, -1:
+        scattered directly; {group: its union of keyframes})."""
+        group = np.full(len(tks), -1, np.int64)
+        ratio = self.opt.schur_merge
+        if ratio <= 0 or len(tks) < 2:
+            return group, {}
+        cand: list[tuple[list[int], np.ndarray]] = []
+        cur: list[int] = []
+        union = np.zeros(0, np.int64)
+        for b, tk in enumerate(tks):
+            if len(tk) < _MERGE_MIN_ROWS:
+                continue
+            u = np.union1d(union, tk)
+            if cur and len(u) > _MERGE_MAX_ROWS:
+                cand.append((cur, union))
+                cur, u = [], tk
+            cur.append(b)
+            union = u
+        if cur:
+            cand.append((cur, union))
+        unions = {}
+        for members, u in cand:
+            blocks = sum(len(tks[b]) ** 2 for b in members)
+            if len(members) > 1 and blocks > ratio * len(u) ** 2:
+                g = len(unions)
+                group[members] = g
+                unions[g] = u
+        return group, unions
 
     def _schur_sides(self, pts: np.ndarray, sides_in: tuple) -> list[tuple]:
         """Per side (old, new) of a Schur update: the (pose, point) pairs with their B blocks
@@ -900,8 +1060,9 @@ class RayBundleAdjuster:
         return sides
 
     def _schur_buckets(self, npts: int, sides: list[tuple]) -> tuple:
-        """Bucket points by the (first, last) pose they touch, so that each dense GEMM spans
-        only a short window of pose rows (long-lived points get their own buckets). Returns
+        """Bucket points by the (first, last) pose they touch (and, with `schur_merge`, the
+        coarse bins of all poses they touch), so that each dense GEMM spans only a short
+        window of pose rows (long-lived points get their own buckets). Returns
         (points in bucket order, bucket bounds into it, per side (pose ids, local point ids,
         blocks, bucket starts, z, ok) sorted by bucket, each point's column in its bucket)."""
         lp = np.concatenate([sides[0][1], sides[1][1]])
@@ -917,6 +1078,17 @@ class RayBundleAdjuster:
         K = self.poses.n
         w = self.opt.schur_bucket
         key = (kmin[used] // w) * (K // w + 1) + kmax[used] // w
+        if self.opt.schur_merge > 0:
+            # refined by the set of coarser bins (4 w keyframes) each point touches: on
+            # revisits a point's keyframes are a few segments, one per pass, and points with
+            # the same first and last keyframe but other passes in between would span the
+            # union of all of them (measured: 12.7x the flops of the points' own blocks)
+            wb = _MERGE_BIN_FACTOR * w
+            bins = np.zeros((npts, K // wb + 1), bool)
+            bins[lp, kk // wb] = True
+            sig = np.c_[key, np.packbits(bins[used], axis=1)]
+            _, key = np.unique(sig, axis=0, return_inverse=True)
+            key = key.reshape(-1)
         order = np.argsort(key, kind="stable")
         used, key = used[order], key[order]
         bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
@@ -936,13 +1108,14 @@ class RayBundleAdjuster:
         return used, bounds, side_data, col
 
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
-                      col: np.ndarray, touched: np.ndarray) -> int:
-        """Add bucket `b_i` (points `sel`) to W and v: per side a dense rank-3n update (SYRK,
-        lower triangle only) over the keyframes its points touch. Marks them in `touched`;
-        returns the GEMM columns per side."""
+                      col: np.ndarray, touched: np.ndarray, tk: np.ndarray,
+                      acc: "_BlockAccumulator | None" = None,
+                      scratch: _Scratch | None = None) -> int:
+        """Add bucket `b_i` (points `sel`, touching keyframes `tk`, sorted) to W and v: per
+        side a dense rank-3n update (SYRK, lower triangle only) over the keyframes its points
+        touch. Its blocks go to `acc` when given (summed there, scattered once), else into
+        the profile. Marks them in `touched`; returns the GEMM columns per side."""
         npt = len(sel)
-        # the keyframes these points touch (rows of the GEMM; not the whole window)
-        tk = np.unique(np.concatenate([sd[0][sd[3][b_i]:sd[3][b_i + 1]] for sd in side_data]))
         touched[tk] = True
         nb = len(tk)
         rows = (6 * tk[:, None] + np.arange(6)).reshape(-1)
@@ -958,19 +1131,21 @@ class RayBundleAdjuster:
             # W = sum of point contributions B B^T: the old side removed, the new one added;
             # v = sum B z likewise (side 0: old, side 1: new)
             sgn = 1.0 if side else -1.0
-            C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
-                if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
+            if C is None and scratch is not None:
+                # into the reused work matrix (its upper triangle is left as it was)
+                C = dsyrk(sgn, M.T, c=scratch.matrix("syrk", 6 * nb), beta=0.0, trans=1,
+                          lower=1, overwrite_c=1)
+            else:
+                C = dsyrk(sgn, M.T, c=C, beta=1.0, trans=1, lower=1, overwrite_c=1) \
+                    if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
             self._v[rows] += sgn * (M @ z)
-        if C is not None:
-            # blocks (i >= j) from the lower triangle; the diagonal blocks made symmetric
-            ii, jj = _tril_pairs(nb)
-            # (C is in Fortran order: C.T is a C-ordered view, block (i, j) of C is block (j, i)
-            # of C.T transposed; no copy of C)
-            G = C.T.reshape(nb, 6, nb, 6).transpose(2, 0, 3, 1)[ii, jj]
-            d = np.flatnonzero(ii == jj)
-            Gd = np.tril(G[d])
-            G[d] = Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
-            self._sys.add_blocks(tk[ii], tk[jj], G)
+        if C is None:
+            return 3 * npt
+        if acc is not None:
+            acc.add(tk, C)
+            return 3 * npt
+        ii, jj = _tril_pairs(nb)
+        self._sys.add_blocks(tk[ii], tk[jj], _lower_blocks(C, nb, ii, jj))
         return 3 * npt
 
     # ------------------------------------------------------------------ solve
