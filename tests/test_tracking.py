@@ -341,7 +341,11 @@ def _run(tracker, frames, start=0):
         tracker.process(i, imgs)
 
 
-def test_tracker_state_round_trip_continues_identically():
+@pytest.mark.parametrize("warp, blur_match", [("affine", True), ("affine", False),
+                                              ("homography", True)])
+def test_tracker_state_round_trip_continues_identically(warp, blur_match):
+    """A checkpoint (`state_dict`) holds every feature column of each template mode (the
+    tangent-plane warp's H, tg, J; blur matching's raw patches and sigmas)."""
     from mvba.tracking.tracker import RigTracker
 
     world = MiniWorld(9)
@@ -351,6 +355,7 @@ def test_tracker_state_round_trip_continues_identically():
               for p in poses]
     cfg = TrackConfig()
     cfg.outliers.long_gap = 4
+    cfg.klt.template_warp, cfg.klt.blur_match = warp, blur_match
     R, t = rig.cam_from_rig_arrays()
 
     def make():
