@@ -217,6 +217,14 @@ def _sample_maps(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarra
     return sample_maps(image, mx, my)
 
 
+def _normalised_rows(I: np.ndarray) -> np.ndarray:
+    """Patches I (M, K) made zero-mean with unit RMS per row, in place (the photometric gain
+    and bias the template alignments remove); returns I."""
+    I -= I.mean(axis=1, keepdims=True)
+    I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
+    return I
+
+
 def template_weights(offs: np.ndarray, sigma: float) -> np.ndarray | None:
     """(K,) Gaussian weights of the template pixels (None for sigma <= 0: uniform)."""
     if sigma <= 0:
@@ -407,10 +415,7 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
         ci, Ai = c[idx], A[idx]
         mx = np.concatenate([Ai[:, 0], ci[:, :1]], axis=1).astype(np.float32) @ B
         my = np.concatenate([Ai[:, 1], ci[:, 1:]], axis=1).astype(np.float32) @ B
-        I = _sample_maps(image, mx, my)
-        I -= I.mean(axis=1, keepdims=True)
-        I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
-        return I
+        return _normalised_rows(_sample_maps(image, mx, my))
 
     for _ in range(iterations):
         idx = np.flatnonzero(active)
@@ -661,11 +666,8 @@ def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray
     def warped(idx):
         u = np.einsum("nij,nkj->nki", Finv[idx] @ Hw[idx], g1[idx])
         pix = _apply_maps(Q[idx], u[..., :2] / u[..., 2:])
-        I = _sample_maps(image, np.ascontiguousarray(pix[..., 0], np.float32),
-                         np.ascontiguousarray(pix[..., 1], np.float32))
-        I -= I.mean(axis=1, keepdims=True)
-        I /= np.maximum(np.sqrt((I * I).mean(axis=1, keepdims=True)), 1e-6)
-        return I
+        return _normalised_rows(_sample_maps(image, np.ascontiguousarray(pix[..., 0], np.float32),
+                                             np.ascontiguousarray(pix[..., 1], np.float32)))
 
     for _ in range(iterations):
         idx = np.flatnonzero(active)
