@@ -30,6 +30,29 @@ def test_match_sigmas_equalise_the_two_blurs():
                                    (blur ** 2 + INTERPOLATION_VARIANCE + sc ** 2) / s2, rtol=1e-12)
 
 
+def test_phase_variance_is_the_variance_of_the_samplers_kernel():
+    """The blur model's interpolation variance is the sampler's own: an impulse sampled with
+    the alignments' bilinear sampler (`_sample_maps`, cv2.remap) at phase f spreads with the
+    variance `phase_variance` gives (f (1 - f)), centred on the sample; over uniform phases
+    its mean is INTERPOLATION_VARIANCE (1/6)."""
+    from mvba.tracking.klt import _sample_maps
+
+    img = np.zeros((3, 41), np.float32)
+    img[1, 20] = 1.0
+    k = np.arange(41, dtype=np.float64)
+    phases = np.arange(64) / 64
+    var = []
+    for f in phases:
+        w = _sample_maps(img, (k + f).astype(np.float32)[None],
+                         np.ones((1, 41), np.float32))[0].astype(np.float64)
+        off = k + f - 20
+        assert abs(w.sum() - 1) < 1e-6 and abs((w * off).sum()) < 1e-6
+        var.append((w * off ** 2).sum())
+    np.testing.assert_allclose(var, phase_variance(np.c_[phases, np.zeros(64)]) * 2,
+                               atol=1e-6)        # phase_variance: the mean of x and y (y = 0)
+    assert abs(np.mean(var) - INTERPOLATION_VARIANCE) < 2e-3
+
+
 def test_phase_variance():
     pts = np.array([[10.0, 20.0], [10.5, 20.5], [3.25, 7.0]])
     np.testing.assert_allclose(phase_variance(pts), [0.0, 0.25, 0.5 * 0.25 * 0.75])

@@ -997,6 +997,8 @@ class RayBundleAdjuster:
         group_of = self._schur_groups(tks)
         scratch = _Scratch()
         scratch.reserve("syrk", 6 * max((len(t) for t in tks), default=0))
+        # all groups' accumulators live through the bucket loop: the scratch holds one
+        # ("accumulator"), the first group's; further groups (rare) allocate their own
         accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
                 for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
