@@ -98,7 +98,11 @@ def command(images_dir, target, models, out, cameras, config_path, overwrite, qu
         click.echo(f"calibrated {s['cameras']} camera(s) from {s['frames_used']} frames: "
                    f"{s['corners_used']} corners ({s['corners_beyond_90deg']} beyond 90 deg), "
                    f"RMS {s['rms_px']:.3f} px, {s['rejected_views']} view(s) rejected")
+        blur = {b["camera"]: b for b in rep.get("image_blur", [])}
         for cam in rep["cameras"]:
+            b = blur.get(cam["name"], {})
+            seen = ("image blur not measured" if b.get("sigma_px") is None else
+                    f"image blur {b['sigma_px']:.2f} px ({b['edges']} board edges)")
             click.echo(f"  {cam['name']}: {cam['model']} RMS {cam['rms_px']:.3f} px, "
-                       f"{cam['views_used']} views")
+                       f"{cam['views_used']} views, {seen}")
     click.echo("wrote " + ", ".join(str(p) for p in paths.values()))

@@ -25,7 +25,7 @@ klt:  # frame-to-frame tracking
   template_sigma_px: 0.0  # Gaussian weighting of the template around the feature (px; 0 = uniform)
   template_warp: affine  # the template's warp: "affine" in pixels, or "homography" in the tangent plane of the feature's ray through the camera model (exact for a locally planar patch with any lens: no second-order bias on planar ground, but noisier tracks on the rendered flights; docs/tracking.md, "Blur-matched templates and the tangent-plane warp")
   blur_match: true  # resolution-matched templates: before each refinement the template (kept as its raw first patch) or the current image is blurred until both have the same blur at the warp's scale (bilinear sampling and a receding feature blur the current patch; docs/tracking.md)
-  image_blur_px: 0.7  # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`
+  image_blur_px: 0.7  # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`, or "rig": the median of the cameras' `image_blur_px` that `mvba calibrate` measured on its boards
   template_min_ncc: 0.8  # a track whose patch no longer matches its template (NCC) ends
   template_max_shift_px: 1.5  # ... or whose refinement moves it further from the KLT result
   reanchor_scale: 1.6  # the template is re-taken when its affine scale leaves [1/s, s]

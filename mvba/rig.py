@@ -25,6 +25,7 @@ A file without `sigma` is valid (no a-priori precision known).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ from mvba.errors import ConfigError
 from mvba.geometry import Rigid3
 
 _CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg",
-                "cam_from_rig", "pixel_sigma", "sigma"}
+                "cam_from_rig", "pixel_sigma", "sigma", "image_blur_px"}
 _SIGMA_KEYS = ("params", "cam_from_rig")          # in the order a missing one is named
 _SIGMA_POSE_KEYS = ("rotation", "translation")
 _POSE_KEYS = {"rotation_wxyz", "translation"}
@@ -116,6 +117,8 @@ class RigCamera:
     cam_from_rig: Rigid3      # pose of the rig frame in the camera frame (metres)
     pixel_sigma: float = 0.5  # std of a measured image point (pixels)
     sigma: CalibrationSigma | None = None   # a-priori precision of the calibration, if known
+    image_blur_px: float | None = None  # the images' own blur (Gaussian sigma, px), measured by
+    #                                     `mvba calibrate` on the board edges; None: not known
 
     def __post_init__(self) -> None:
         if self.sigma is not None and len(self.sigma.params) != len(self.camera.params):
@@ -176,11 +179,7 @@ class Rig:
         """A copy of the rig with camera `index` changed (e.g. `camera=..., cam_from_rig=...`)."""
         cams = list(self.cameras)
         old = cams[index]
-        cams[index] = RigCamera(
-            name=changes.get("name", old.name), camera=changes.get("camera", old.camera),
-            cam_from_rig=changes.get("cam_from_rig", old.cam_from_rig),
-            pixel_sigma=changes.get("pixel_sigma", old.pixel_sigma),
-            sigma=changes.get("sigma", old.sigma))
+        cams[index] = dataclasses.replace(old, **changes)
         return Rig(cams, list(self.stereo_pairs))
 
     def has_sigma(self) -> bool:
@@ -206,6 +205,8 @@ class Rig:
             })
             if c.sigma is not None:
                 cams[-1]["sigma"] = c.sigma.to_dict()
+            if c.image_blur_px is not None:
+                cams[-1]["image_blur_px"] = round(float(c.image_blur_px), 4)
         pairs = [[self.cameras[a].name, self.cameras[b].name] for a, b in self.stereo_pairs]
         return {"cameras": cams, "stereo_pairs": pairs}
 
@@ -340,8 +341,18 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
         raise ConfigError(f"{source}: '{key}.pixel_sigma' must be positive, found {sigma}")
     calib_sigma = _sigma_from_dict(data["sigma"], len(camera.params), camera.model_name,
                                    source, f"{key}.sigma") if "sigma" in data else None
+    blur = data.get("image_blur_px")
+    if blur is not None:
+        blur = finite_float(blur, source, f"{key}.image_blur_px")
+        if not 0 < blur <= MAX_IMAGE_BLUR_PX:
+            raise ConfigError(f"{source}: '{key}.image_blur_px' must be in (0, "
+                              f"{MAX_IMAGE_BLUR_PX:g}] px (the images' blur sigma that mvba "
+                              f"calibrate measures), found {blur}")
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
-                     pixel_sigma=sigma, sigma=calib_sigma)
+                     pixel_sigma=sigma, sigma=calib_sigma, image_blur_px=blur)
+
+
+MAX_IMAGE_BLUR_PX = 3.0         # the tracker's `klt.image_blur_px` range
 
 
 MIN_FIELD_OF_VIEW_DEG = 1.0     # the whole image within a smaller cone: absurd intrinsics

@@ -125,3 +125,34 @@ def test_eucm_on_camodocal_is_close_to_kb4(camodocal):
     assert _rms(eu) < 1.5 * _rms(kb)
     assert np.all(np.abs(eu.rig.cameras[0].camera.params[2:4]
                          - kb.rig.cameras[0].camera.params[2:4]) < 2.0)
+
+
+@pytest.mark.parametrize("case", ["camodocal", "ocamcalib"])
+def test_image_blur_of_real_lenses_is_stable(case, request):
+    """The board-edge blur (`mvba.calibration.blur`) of two real fisheye lenses. No reference
+    blur is shipped with these sets, so the check is consistency: a physical value (between
+    a pixel's own box, 0.29 px, and 2 px), the same from the even and the odd images within
+    0.06 px, and not sharper off-axis than at the centre (a lens's PSF grows off-axis).
+    Measured: CamOdoCal 0.98 px (0.76 within 30 deg, 1.04 at 30-60 deg), OCamCalib 0.61 px
+    (0.57 / 0.65 / 0.72 px at 0-30 / 30-60 / 60-90 deg)."""
+    from mvba.calibration.blur import measure_blur
+    from mvba.calibration.detect import read_gray
+
+    det, target = request.getfixturevalue(case)
+    cam = calibrate_detections(det, target, CalibrationConfig()).rig.cameras[0].camera
+    folder = request.getfixturevalue("shared_data") / {
+        "camodocal": "fisheye185_mono_camodocal/images",
+        "ocamcalib": "fisheye_mono_ocamcalib"}[case]
+    images = list_images(folder)
+
+    def read(c, f):
+        return read_gray(images.paths[c][f])
+
+    (whole,) = measure_blur(read, det, [cam], target)
+    halves = [measure_blur(read, det.select(det.frame % 2 == k), [cam], target)[0]
+              for k in (0, 1)]
+    assert 0.29 < whole.sigma_px < 2.0
+    assert all(h.edges > 100 for h in halves)
+    assert abs(halves[0].sigma_px - halves[1].sigma_px) < 0.06, [h.sigma_px for h in halves]
+    bands = {tuple(b["ray_angle_deg"]): b["sigma_px"] for b in whole.by_ray_angle}
+    assert bands[(30, 60)] >= bands[(0, 30)]

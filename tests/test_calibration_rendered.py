@@ -213,3 +213,21 @@ def test_charuco_room_calibration_against_truth(charuco_room_run):
     for b in rep["boards"]:
         assert b["corners_used"] > 500
     assert 4000 <= s["corners_used"] <= 5600
+
+
+def test_sample_image_blur_in_rig_and_report(sample_run):
+    """calibrate measures each camera's image blur on the boards' edges (rig.yaml's
+    `image_blur_px`, report `image_blur`). The renderer draws a board's squares on whole
+    power-of-two texel blocks, exact at every mip level, and samples them bilinearly: about a
+    pixel's box (0.29 px) and a little more; measured 0.316-0.328 px on all four cameras."""
+    data, paths = sample_run
+    est = Rig.load(paths["rig"])
+    rep = json.loads(paths["report"].read_text())
+    blur = {b["camera"]: b for b in rep["image_blur"]}
+    for cam in est.cameras:
+        b = blur[cam.name]
+        assert cam.image_blur_px == b["sigma_px"]
+        assert 0.29 < cam.image_blur_px < 0.36, cam.name
+        assert b["edges"] > 300 and b["sigma_p25_px"] < b["sigma_px"] < b["sigma_p75_px"]
+    assert max(c.image_blur_px for c in est.cameras) - min(c.image_blur_px
+                                                          for c in est.cameras) < 0.03

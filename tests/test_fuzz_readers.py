@@ -1085,6 +1085,9 @@ CASES = [
     ("rig-pixel-sigma-zero", "`pixel_sigma: 0`", LOAD_RIG, _rig_edit(_cam0(pixel_sigma=0))),
     ("rig-pixel-sigma-string", "`pixel_sigma: half`", LOAD_RIG,
      _rig_edit(_cam0(pixel_sigma="half"))),
+    ("rig-image-blur-zero", "`image_blur_px: 0`", LOAD_RIG, _rig_edit(_cam0(image_blur_px=0))),
+    ("rig-image-blur-string", "`image_blur_px: sharp`", LOAD_RIG,
+     _rig_edit(_cam0(image_blur_px="sharp"))),
     ("rig-duplicate-names", "two cameras named `cam0`", LOAD_RIG,
      _rig_edit(lambda d: d["cameras"][1].update(name="cam0"))),
     ("rig-pair-unknown-camera", "`stereo_pairs: [[cam0, cam9]]`", LOAD_RIG,
@@ -1357,6 +1360,13 @@ CLI_CASES = [  # (id, bad input, argv builder)
     ("cli-track-config-bad-image-blur", "`--config` holding `klt: {image_blur_px: -1}`",
      lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
                   "--config", str(_write(tmp, "track.yaml", b"klt: {image_blur_px: -1}\n"))]),
+    ("cli-track-config-image-blur-word", "`--config` holding `klt: {image_blur_px: auto}`",
+     lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
+                  "--config", str(_write(tmp, "track.yaml", b"klt: {image_blur_px: auto}\n"))]),
+    ("cli-track-image-blur-rig-unmeasured",
+     "`--config` holding `klt: {image_blur_px: rig}` with a rig.yaml without `image_blur_px`",
+     lambda tmp: ["track", _sequence(tmp), "--rig", _rig_file(tmp), "--out", str(tmp / "o"),
+                  "--config", str(_write(tmp, "track.yaml", b"klt: {image_blur_px: rig}\n"))]),
 ]
 
 

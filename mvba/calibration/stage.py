@@ -79,7 +79,9 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
     t_det = time.perf_counter()
     result = calibrate_detections(det, target, config, progress=progress)
     result.timings = {"detection_s": t_det - t0, **result.timings}
+    blur = _measure_blur(result, images, det, target)
     report = build_report(result, det, target, config, images_dir=Path(images_dir))
+    report["image_blur"] = [b.to_dict() for b in blur]
     report["detection"] = det_info
     blobs = {}
     if config.plots:
@@ -99,6 +101,34 @@ def calibrate(config: CalibrationConfig, images_dir: str | Path, target_path: st
         result.rig.save(stage / paths["rig"].name)
         publish(stage, folder, unit_names(out))
     return paths
+
+
+def _measure_blur(result, images, det, target) -> list:
+    """Each calibrated camera's image blur from its board edges (`mvba.calibration.blur`),
+    written into `result.rig` as the cameras' `image_blur_px` (the tracker's
+    `klt.image_blur_px: rig`)."""
+    from mvba.calibration.blur import measure_blur
+    from mvba.calibration.detect import read_gray
+
+    t0 = time.perf_counter()
+    rig = result.rig
+    cams = [rig.cameras[rig.index(n)].camera if n in rig.names else None
+            for n in det.camera_names]
+    column = [images.camera_names.index(n) for n in det.camera_names]
+    row = [images.frame_names.index(n) for n in det.frame_names]
+
+    def read(c: int, f: int):
+        return read_gray(images.paths[column[c]][row[f]])
+
+    blur = measure_blur(read, det, cams, target)
+    for b in blur:
+        if b.sigma_px is not None:
+            rig = rig.replace_camera(rig.index(b.camera), image_blur_px=b.sigma_px)
+        logger.info("%s: image blur %s (%d board edges)", b.camera,
+                    "not measured" if b.sigma_px is None else f"{b.sigma_px:.3f} px", b.edges)
+    result.rig = rig
+    result.timings["image_blur_s"] = time.perf_counter() - t0
+    return blur
 
 
 def unit_names(out_path: str | Path) -> list[str]:

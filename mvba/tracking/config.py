@@ -74,8 +74,9 @@ class KLTConfig:
     # patch) or the current image is blurred until both have the same blur at the warp's scale
     # (bilinear sampling and a receding feature blur the current patch; docs/tracking.md)
     blur_match: bool = True
-    # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`
-    image_blur_px: float = 0.7
+    # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`, or "rig":
+    # the median of the cameras' `image_blur_px` that `mvba calibrate` measured on its boards
+    image_blur_px: float | str = 0.7
     # a track whose patch no longer matches its template (NCC) ends
     template_min_ncc: float = 0.8
     # ... or whose refinement moves it further from the KLT result
@@ -110,7 +111,11 @@ class KLTConfig:
         if self.template_warp not in ("affine", "tangent_affine", "homography"):
             raise ConfigError(f"'klt.template_warp' must be 'affine', 'tangent_affine' or "
                               f"'homography', found {self.template_warp!r}")
-        if not 0.0 <= self.image_blur_px <= 3.0:
+        if isinstance(self.image_blur_px, str):
+            if self.image_blur_px != "rig":
+                raise ConfigError(f"'klt.image_blur_px' must be a number of px in [0, 3] or "
+                                  f"'rig', found {self.image_blur_px!r}")
+        elif not 0.0 <= self.image_blur_px <= 3.0:
             raise ConfigError(f"'klt.image_blur_px' must be in [0, 3] px, found "
                               f"{self.image_blur_px}")
         if self.reanchor_scale <= 1.0:
@@ -273,6 +278,24 @@ class TrackConfig:
             raise ConfigError("'bag_sync_tolerance' must be positive (seconds) or null")
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in self.bag_topics.items()):
             raise ConfigError("'bag_topics' must map camera names to topic names")
+
+
+def resolve_image_blur(cfg: TrackConfig, rig) -> TrackConfig:
+    """`cfg` with `klt.image_blur_px: rig` replaced by the median of the rig's cameras'
+    `image_blur_px` (`ConfigError` if a camera has none); a number is returned unchanged."""
+    import dataclasses
+
+    import numpy as np
+
+    if not isinstance(cfg.klt.image_blur_px, str):
+        return cfg
+    missing = [c.name for c in rig.cameras if c.image_blur_px is None]
+    if missing:
+        raise ConfigError(f"'klt.image_blur_px: rig' needs the image_blur_px that mvba "
+                          f"calibrate writes for every camera of the rig; not measured for "
+                          f"{', '.join(missing)}: recalibrate, or give the blur in px (e.g. 0.7)")
+    blur = float(np.median([c.image_blur_px for c in rig.cameras]))
+    return dataclasses.replace(cfg, klt=dataclasses.replace(cfg.klt, image_blur_px=blur))
 
 
 def defaults_yaml() -> str:

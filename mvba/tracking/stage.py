@@ -33,7 +33,7 @@ from mvba.io.atomic import atomic_write_bytes, atomic_write_text, output_lock
 from mvba.io.images import open_sequence
 from mvba.io.manifest import check_replaceable, file_kind
 from mvba.rig import Rig
-from mvba.tracking.config import TrackConfig
+from mvba.tracking.config import TrackConfig, resolve_image_blur
 from mvba.tracking.parallel import ProcessRigTracker, read_frame_set, split_rig
 from mvba.tracking.store import (FRAME_MISSING, FRAME_OK, ROW_COLUMNS, load_tracks,
                                  rig_fingerprint, write_tracks_streaming)
@@ -51,6 +51,7 @@ def make_tracker(cfg: TrackConfig, rig, parallel: bool = True):
     """The tracker of a rig: `ProcessRigTracker` when `parallel`, `cfg.processes` > 1 and the
     rig splits at its stereo pairs into more than one part, else `RigTracker` in this process
     (with `cfg.threads` threads). Both give the same result."""
+    cfg = resolve_image_blur(cfg, rig)
     R, t = rig.cam_from_rig_arrays()
     cams = [c.camera for c in rig.cameras]
     if parallel and cfg.processes > 1 and \
@@ -148,6 +149,7 @@ def track(config, sequence_dir: str | Path, rig_path: str | Path | None, out_dir
         raise InputError(f"{rig_path}: rig file not found; pass --rig PATH (a rig.yaml from "
                          "`mvba calibrate` or `mvba simulate`)")
     rig = Rig.load(rig_path)
+    cfg = resolve_image_blur(cfg, rig)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{out_dir}: exists and is not a folder; choose an output folder")

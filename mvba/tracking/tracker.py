@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mvba.errors import ConfigError
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed,
                                feature_budget, fov_mask, in_mask, klt_forward_backward,
@@ -186,6 +187,9 @@ class RigTracker:
         rig's index of each stereo pair (default 0..P-1), for a tracker of part of a rig
         (`mvba.tracking.parallel`): random seeds and association bits then stay those of the
         whole rig's tracker, so that the parts together give its exact result."""
+        if isinstance(cfg.klt.image_blur_px, str):
+            raise ConfigError("'klt.image_blur_px: rig' is resolved from the rig before the "
+                              "tracker is made (mvba.tracking.config.resolve_image_blur)")
         self.cameras = cameras
         self.C = len(cameras)
         self.cfg = cfg
