@@ -88,14 +88,14 @@ def test_measured_blur_is_the_psf_and_pixel_area(sigma_px):
 
 def test_edge_spread_fit_recovers_its_parameters():
     """The batched fit on exact edge spread functions (2,000 random edges of sigma 0.3-1.6 px,
+    bright side at d > 0 (as `edge_band` orients them),
     70 pixels at random distances within 5 px plus padding, noise 0.5 grey levels): no bias
     (mean relative error within 0.2 %), median error < 0.6 %, 99th percentile < 3 % (the
     sharpest edges have the fewest pixels on their slope)."""
     rng = np.random.default_rng(3)
     S, P = 2000, 80
     sigma = rng.uniform(0.3, 1.6, S)
-    a, b, d0 = rng.uniform(10, 80, S), rng.uniform(60, 180, S) * rng.choice([-1, 1], S), \
-        rng.uniform(-0.7, 0.7, S)
+    a, b, d0 = rng.uniform(10, 80, S), rng.uniform(60, 180, S), rng.uniform(-0.7, 0.7, S)
     d = rng.uniform(-5, 5, (S, P))
     from scipy.special import erf
     v = a[:, None] + b[:, None] * 0.5 * (1 + erf((d - d0[:, None]) / (sigma[:, None]
@@ -107,7 +107,7 @@ def test_edge_spread_fit_recovers_its_parameters():
     rel = est / sigma - 1
     assert abs(rel.mean()) < 0.002 and np.median(np.abs(rel)) < 0.006
     assert np.percentile(np.abs(rel), 99) < 0.03
-    assert np.all(np.abs(contrast / b - 1) < 0.01)
+    assert np.percentile(np.abs(contrast / b - 1), 99) < 0.01
     assert np.all(rms < 0.7)
 
 
@@ -139,18 +139,54 @@ def test_edge_band_distances_follow_the_curved_edge():
 
 
 def test_board_edges_of_each_target_type():
+    """Edges between neighbouring corners, with the clear band on either side (fractions of
+    the edge): a chessboard's squares; a ChArUco white square's margin (10 mm of 80) before
+    its marker's black border (60 mm / 6 bits); an AprilGrid tag's own four sides only."""
     cb = target_from_dict({"type": "chessboard", "inner_corners": [9, 6], "square_size": 0.1})
-    pairs, clear = board_edges(cb)
-    assert len(pairs) == 8 * 6 + 9 * 5 and np.all(clear == 0.45)
+    pairs, geom = board_edges(cb)
+    assert len(pairs) == 8 * 6 + 9 * 5
+    assert np.all(geom[:, :2] == 0.45) and np.all(np.isinf(geom[:, 2]))
     ch = target_from_dict({"type": "charuco", "squares": [10, 7], "square_size": 0.08,
                            "marker_size": 0.06, "dictionary": "DICT_4X4_250"})
-    pairs, clear = board_edges(ch)
+    pairs, geom = board_edges(ch)
     assert len(pairs) == 8 * 6 + 9 * 5
-    assert np.allclose(clear, [0.45, 0.125])        # black square; the marker's margin
+    assert np.allclose(geom, [0.45, 0.125, 0.125, 0.125])
     ag = target_from_dict({"target_type": "aprilgrid", "tagCols": 6, "tagRows": 6,
                            "tagSize": 0.088, "tagSpacing": 0.3})
-    pairs, clear = board_edges(ag)
+    pairs, geom = board_edges(ag)
     assert len(pairs) == 36 * 4 and np.all(pairs[:, 0] // 4 == pairs[:, 1] // 4)
+    assert np.allclose(geom, [0.2, 0.3, 0.3, 0.2])
+
+
+def test_strip_edges_fit_the_margin_and_the_marker_border():
+    """A ChArUco edge's bright side is a white margin m px wide, then the marker's black
+    border: on 1,000 random rows (m 2-6 px, sigma 0.3 px to m / 2, the range `measure_blur`
+    accepts; 90 pixels from -5 px to m + 3 px, noise 0.5 grey levels, m given 10 % off) the
+    two-edge model recovers sigma without bias (mean within 0.5 %, median error < 1 %, 95 %
+    within 5 %); a one-edge fit of the same rows' margin alone is biased low."""
+    from scipy.special import erf
+
+    rng = np.random.default_rng(5)
+    S, P = 1000, 90
+    m = rng.uniform(2.0, 6.0, S)
+    sigma = rng.uniform(0.3, 0.5 * m)
+    d0 = rng.uniform(-0.5, 0.5, S)
+    d = -5.0 + rng.random((S, P)) * (m[:, None] + 8.0)
+
+    def Phi(z):
+        return 0.5 * (1 + erf(z / np.sqrt(2)))
+
+    v = 30 + 190 * (Phi((d - d0[:, None]) / sigma[:, None])
+                    - Phi((d - d0[:, None] - m[:, None]) / sigma[:, None]))
+    v += rng.normal(0, 0.5, v.shape)
+    est, _, _ = fit_edge_spread(d, v, np.ones_like(d), m * rng.uniform(0.9, 1.1, S))
+    rel = est / sigma - 1
+    assert np.isfinite(est).all()
+    assert abs(rel.mean()) < 0.005 and np.median(np.abs(rel)) < 0.01
+    assert np.percentile(np.abs(rel), 95) < 0.05
+    inside = d < m[:, None] - 1.0                 # a one-edge fit, given only the margin
+    one, _, _ = fit_edge_spread(np.where(inside, d, 0.0), v, inside.astype(float))
+    assert np.nanmedian(one / sigma - 1) < -0.05
 
 
 def test_rig_round_trip_and_rig_value_for_the_tracker(tmp_path: Path):

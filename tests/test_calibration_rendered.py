@@ -219,7 +219,7 @@ def test_sample_image_blur_in_rig_and_report(sample_run):
     """calibrate measures each camera's image blur on the boards' edges (rig.yaml's
     `image_blur_px`, report `image_blur`). The renderer draws a board's squares on whole
     power-of-two texel blocks, exact at every mip level, and samples them bilinearly: about a
-    pixel's box (0.29 px) and a little more; measured 0.316-0.328 px on all four cameras."""
+    pixel's box (0.29 px) and a little more; measured 0.33-0.34 px on all four cameras."""
     data, paths = sample_run
     est = Rig.load(paths["rig"])
     rep = json.loads(paths["report"].read_text())

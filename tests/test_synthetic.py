@@ -554,3 +554,29 @@ def test_supersampled_render_integrates_the_pixel(tiny_seq):
     for rays, off in zip(grid, offs):
         np.testing.assert_allclose(rays, cr.camera.unproject(cr.uv + off).astype(np.float32),
                                    atol=1e-7)
+
+
+def test_lens_psf_blurs_the_radiance_by_its_sigma(tiny_seq):
+    """`render.psf_sigma_px`: a vertical step in the radiance of the first camera's valid
+    pixels, finished with a 0.8 px PSF and no noise: across the step the line spread (the
+    differences of the grey values, row by row) has the PSF's variance, 0.64 px^2 within 0.03,
+    and its mean at the step; the field of view's border is not darkened (normalised
+    convolution: a constant radiance stays constant to 1e-3)."""
+    world = load_world(tiny_seq)
+    rig = Rig.load(tiny_seq / "rig.yaml")
+    ren = Renderer(world, rig, threads=1, psf_sigma_px=0.8)
+    cr = ren.cams[0]
+    x, y = cr.uv[:, 0], cr.uv[:, 1]
+    edge = float(np.median(x)) + 0.5              # between two pixel columns
+    step = np.where(x > edge, 220.0, 20.0).astype(np.float32)
+    img = ren.finish_camera(0, step / ren._gain[0]).astype(float)
+    cols = np.arange(int(edge - 5.5), int(edge + 6.5))
+    rows = np.arange(int(np.median(y)) - 40, int(np.median(y)) + 40)
+    lsf = np.diff(img[np.ix_(rows, cols)], axis=1) / 200.0        # (rows, 12): sums to ~1
+    mid = 0.5 * (cols[1:] + cols[:-1])
+    mean = (lsf * mid).sum(1) / lsf.sum(1)
+    var = (lsf * (mid - mean[:, None]) ** 2).sum(1) / lsf.sum(1)
+    assert np.abs(mean - edge).max() < 0.02
+    assert np.abs(var - 0.64).max() < 0.03, var
+    flat = ren._psf(cr, np.full(len(cr.pix), 100.0, np.float32))
+    assert np.abs(flat - 100.0).max() < 1e-3

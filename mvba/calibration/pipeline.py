@@ -662,9 +662,9 @@ def _quick_calibrations(det: Detections, target: Target, cfg: CalibrationConfig)
             k: v for k, v in quick.camera_models.items() if k in names})
         try:
             pre = calibrate_detections(sub, target, q)
-        except MvbaError as e:
-            logger.info("no quick calibration of %s (%s)", ", ".join(names), e)
-            continue
+        except (MvbaError, np.linalg.LinAlgError) as e:   # (a singular step: the quick
+            logger.info("no quick calibration of %s (%s)", ", ".join(names), e)   # one only
+            continue                                       # predicts where to look)
         yield [det.camera_names.index(n) for n in names], pre
 
 

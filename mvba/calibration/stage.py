@@ -124,8 +124,9 @@ def _measure_blur(result, images, det, target) -> list:
     for b in blur:
         if b.sigma_px is not None:
             rig = rig.replace_camera(rig.index(b.camera), image_blur_px=b.sigma_px)
-        logger.info("%s: image blur %s (%d board edges)", b.camera,
-                    "not measured" if b.sigma_px is None else f"{b.sigma_px:.3f} px", b.edges)
+        logger.info("%s: image blur %s (%d of %d board edges)", b.camera,
+                    f"not measured: {b.reason}" if b.sigma_px is None
+                    else f"{b.sigma_px:.3f} px", b.edges, b.edges_tried)
     result.rig = rig
     result.timings["image_blur_s"] = time.perf_counter() - t0
     return blur

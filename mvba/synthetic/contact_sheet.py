@@ -52,7 +52,7 @@ def render_sheet(config: str = "uav4_paper", frame: int = 300):
     r = cfg.render
     ren = Renderer(world, rig, noise_sigma=r.noise_sigma, vignetting=r.vignetting,
                    supersample_edges=r.supersample_edges, anisotropy=r.anisotropy,
-                   supersample=r.supersample,
+                   supersample=r.supersample, psf_sigma_px=r.psf_sigma_px,
                    threads=r.threads, seed=cfg.seed)
     try:
         images = ren.render(traj.rig_from_world(frame), frame=frame)

@@ -8,7 +8,9 @@ with footprint-filtered (trilinear mip-map) textures. Pixels where the surface c
 With `supersample` N > 1 every pixel is the mean of N x N rays, each filtered with 1/N of the
 pixel's footprint: the pixel's area integrated as a sensor does (the mip-map's isotropic level
 then only filters a sub-pixel, so its anisotropic error at grazing incidence shrinks N-fold).
-Pixels outside the field of view are black. Optional sensor noise and vignetting.
+Pixels outside the field of view are black. Optional sensor noise, vignetting and a Gaussian
+lens PSF (`psf_sigma_px`: the radiance blurred in the image before the noise, normalised over
+the field of view so that its black border does not bleed in).
 
 Image formation is split in two steps: `render_radiance` (scene grey levels of every valid pixel
 and what it sees) and `finish` (vignetting, sensor noise, rounding); the faults of
@@ -22,6 +24,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from mvba.rig import Rig
@@ -141,7 +144,7 @@ class Renderer:
     def __init__(self, world: World, rig: Rig, *, noise_sigma: float = 0.0,
                  vignetting: float = 0.0, supersample_edges: bool = True,
                  anisotropy: float = 0.5, supersample: int = 1, threads: int = 2,
-                 seed: int = 0):
+                 seed: int = 0, psf_sigma_px: float = 0.0):
         self.world = world
         self.rig = rig
         self.noise_sigma = float(noise_sigma)
@@ -149,6 +152,7 @@ class Renderer:
         self.supersample_edges = bool(supersample_edges)
         self.anisotropy = float(anisotropy)
         self.supersample = max(1, int(supersample))
+        self.psf_sigma_px = float(psf_sigma_px)
         self.threads = max(1, int(threads))
         self.seed = int(seed)
         self.cams = [_cached_rays(c.camera) for c in rig.cameras]
@@ -219,12 +223,26 @@ class Renderer:
     def finish_camera(self, k: int, values: np.ndarray, frame: int = 0) -> np.ndarray:
         cr = self.cams[k]
         vals = values * self._gain[k]
+        if self.psf_sigma_px > 0:
+            vals = self._psf(cr, vals)
         if self.noise_sigma > 0:
             rng = np.random.default_rng([self.seed, int(frame), k])
             vals += self.noise_sigma * rng.standard_normal(vals.shape[0], dtype=np.float32)
         img = np.zeros(cr.shape, np.uint8)
         img.reshape(-1)[cr.pix] = np.clip(np.rint(vals), 0, 255).astype(np.uint8)
         return img
+
+    def _psf(self, cr: CameraRays, vals: np.ndarray) -> np.ndarray:
+        """The valid pixels' values blurred by the Gaussian lens PSF (normalised convolution
+        over the field of view)."""
+        img = np.zeros(cr.shape, np.float32)
+        mask = np.zeros(cr.shape, np.float32)
+        img.reshape(-1)[cr.pix] = vals
+        mask.reshape(-1)[cr.pix] = 1.0
+        s = self.psf_sigma_px
+        num = cv2.GaussianBlur(img, (0, 0), s, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.GaussianBlur(mask, (0, 0), s, borderType=cv2.BORDER_CONSTANT)
+        return num.reshape(-1)[cr.pix] / np.maximum(den.reshape(-1)[cr.pix], 1e-6)
 
     # ------------------------------------------------------------------ internals
     def _candidates(self, cr: CameraRays, axes_w: np.ndarray, origin: np.ndarray):

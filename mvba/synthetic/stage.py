@@ -104,6 +104,8 @@ class RenderSpec:
     # N x N rays per pixel, each with 1/N of its footprint (a sensor's area integration; N^2
     # times the render time; 1: one ray per pixel, edges per supersample_edges)
     supersample: int = 1
+    # Gaussian lens PSF applied to the rendered image before the noise (sigma, px; 0: none)
+    psf_sigma_px: float = 0.0
     threads: int = 2                     # cameras rendered in parallel
     png_compression: int = 3             # 0 (fast, large) .. 9 (slow, small)
 
@@ -117,6 +119,9 @@ class RenderSpec:
         if not 1 <= self.supersample <= 8:
             raise ConfigError(f"render.supersample must be in 1..8 (rays per pixel side), "
                               f"found {self.supersample}")
+        if not 0 <= self.psf_sigma_px <= 5:
+            raise ConfigError(f"render.psf_sigma_px must be in [0, 5] px, "
+                              f"found {self.psf_sigma_px}")
         if self.threads < 1:
             raise ConfigError(f"render.threads must be >= 1, found {self.threads}")
         if not 0 <= self.png_compression <= 9:
@@ -158,8 +163,8 @@ class SimulateConfig:
 
 def config_text(config: SimulateConfig) -> str:
     """The resolved config as YAML (truth/simulate.yaml). Sections that are off (no faults, no
-    rotate-in-place segments, no calibration room, no supersampling) are left out, so that
-    folders written before these options existed still count as up to date."""
+    rotate-in-place segments, no calibration room, no supersampling, no lens PSF) are left
+    out, so that folders written before these options existed still count as up to date."""
     d = to_dict(config)
     if not config.faults.active:
         d.pop("faults", None)
@@ -169,6 +174,8 @@ def config_text(config: SimulateConfig) -> str:
         d["trajectory"].pop("rotate_in_place", None)
     if config.render.supersample == 1:              # one ray per pixel, as before the option
         d["render"].pop("supersample", None)
+    if config.render.psf_sigma_px == 0:             # no lens PSF, as before the option
+        d["render"].pop("psf_sigma_px", None)
     if not config.rig.calibration_sigma:            # no sigma written: its keys are unused
         for key in ("calibration_sigma", "sigma_focal_rel", "sigma_principal_point_px",
                     "sigma_rotation_deg", "sigma_translation_mm"):
@@ -314,7 +321,8 @@ def simulate(config: SimulateConfig, out_dir: str | Path, overwrite: bool = Fals
     renderer = Renderer(sc.world, sc.rig, noise_sigma=rend.noise_sigma,
                         vignetting=rend.vignetting, supersample_edges=rend.supersample_edges,
                         anisotropy=rend.anisotropy, supersample=rend.supersample,
-                        threads=rend.threads, seed=config.seed)
+                        threads=rend.threads, seed=config.seed,
+                        psf_sigma_px=rend.psf_sigma_px)
     blur_stats: dict = {}
     try:
         with atomic_dir(out_dir, overwrite=overwrite, kind="sequence") as tmp:
