@@ -5,13 +5,18 @@ Simulates a flight (`ObservationConfig(frames, seed)`: 14 Hz frame sets) with GN
 `gnss:` priors, then runs mvba's batch and (with --ceres) the Ceres batch with the workspace's
 priors. Prints, against the truth in ENU without any alignment (keyframes): position and
 rotation errors, the batches' a-posteriori sigma and error / sigma (honest: ~1), and each
-keyframe's combined priors against the truth (z = error / stated sigma per axis).
+keyframe's combined priors against the truth (z = error / stated sigma per axis), and when
+the incremental solver moved the map into ENU (its robust rigid alignment's rotation sigma).
+With --rigid also the rigid alignments of `mvba georeference` (and `--adjust`) on the same
+flight reconstructed without priors, with the fixes + INS and the fixes alone: every frame set
+against the truth, the epochs (or frame sets) used and rejected, the stated rotation sigma.
 
-    $PY bench/bench_gnss.py [--frames 1800] [--seed 1] [--outliers 0.05] [--ceres]
+    $PY bench/bench_gnss.py [--frames 1800] [--seed 1] [--outliers 0.05] [--ceres] [--rigid]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -94,6 +99,43 @@ class Truth:
                 f"{len(pri.fixes_rejected)} / {len(pri.attitudes_rejected)} rejected")
 
 
+def rigid(out: Path, paths, antenna) -> None:
+    """`mvba georeference` (rigid, then --adjust) of the flight reconstructed without priors,
+    with the fixes + INS and with the fixes alone; every registered frame set against the
+    truth in ENU without any alignment to it."""
+    from mvba.geo.stage import georeference
+    from mvba.geometry import so3_log
+    from mvba.model import SparseModel
+    from mvba.reconstruction import ReconstructConfig, reconstruct
+
+    t0 = time.perf_counter()
+    ws0 = reconstruct(ReconstructConfig(plots=False), paths["tracks"], paths["rig"],
+                      out / "ws_plain")
+    print(f"without priors: reconstructed in {time.perf_counter() - t0:.1f} s")
+    lines = (out / "gnss.csv").read_text().splitlines()
+    pos_only = [ln if ln.startswith("#") else ",".join(ln.split(",")[:7]) for ln in lines
+                if not ln.startswith("# attitude")]
+    (out / "gnss_positions.csv").write_text("\n".join(pos_only) + "\n")
+    for name, csv in (("positions + INS", "gnss.csv"), ("positions", "gnss_positions.csv")):
+        for adjust in (False, True):
+            t1 = time.perf_counter()
+            res = georeference(ws0, out / csv, out / "geo", antenna, overwrite=True,
+                               adjust=adjust)
+            rep = json.loads((out / "geo" / "georeference.json").read_text())
+            m = SparseModel.load(out / "geo")
+            reg = np.flatnonzero(m.registered)
+            truth = Truth(m, paths["groundtruth"])
+            e = so3_log(np.einsum("fba,fbc->fac", truth.R[reg], m.rig_from_world_R[reg]))
+            common = np.degrees(np.linalg.norm(e.mean(axis=0)))
+            err = truth.errors(reg, m.rig_from_world_R[reg], m.rig_from_world_t[reg])
+            print(f"  georeference{' --adjust' if adjust else ''}, {name} "
+                  f"({time.perf_counter() - t1:.1f} s): {err};"
+                  f" common rotation error {common:.4f} deg; {res.fixes_used} used, "
+                  f"{res.outliers} rejected, residual RMS {100 * res.rms_m:.2f} cm, stated "
+                  f"rotation sigma {rep['rotation_sigma_deg']:.4f} deg, INS used "
+                  f"{rep['ins_attitudes_used']}, rejected {rep['ins_attitude_outliers']}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=1800)
@@ -101,6 +143,9 @@ def main() -> None:
     ap.add_argument("--outliers", type=float, default=0.05, help="share of outlier epochs")
     ap.add_argument("--sigma-att", type=float, default=0.05, help="INS sigma per axis (deg)")
     ap.add_argument("--ceres", action="store_true", help="also the Ceres batch")
+    ap.add_argument("--rigid", action="store_true",
+                    help="also mvba georeference (rigid, --adjust) of a reconstruction "
+                         "without priors")
     ap.add_argument("--work", type=Path, default=None, help="folder (default: a temporary one)")
     a = ap.parse_args()
     from mvba.ba.colmap_batch import CeresBatchConfig, run_ceres_batch
@@ -128,6 +173,10 @@ def main() -> None:
         print("incremental:", truth.errors(kf, model.rig_from_world_R[kf],
                                            model.rig_from_world_t[kf]))
         print(" ", truth.prior_z(model, antenna))
+        gp = json.loads((ws / "report.json").read_text()).get("gnss_priors") or {}
+        print(f"  moved into ENU after {gp.get('georeferenced_after_keyframes')} keyframes, "
+              f"alignment rotation sigma {gp.get('alignment_rotation_sigma_deg', float('nan')):.4f}"
+              " deg")
         t3 = time.perf_counter()
         mb = mvba_batch(model)
         print(f"mvba batch ({time.perf_counter() - t3:.1f} s):",
@@ -139,6 +188,8 @@ def main() -> None:
             print(f"Ceres batch ({time.perf_counter() - t4:.1f} s):",
                   truth.errors(kf, m.rig_from_world_R[kf], m.rig_from_world_t[kf],
                                res.pose_cov[kf]))
+        if a.rigid:
+            rigid(out, paths, antenna)
         print("targets (issue 18): positions <= 2 cm RMS, orientation <= 0.01 deg; error / "
               "sigma ~1 (honest)")
 

@@ -445,8 +445,9 @@ def test_georeference_from_exif_gps_of_the_images(tmp_path):
                        ",".join(map(str, antenna))])
     assert rc == 0, err
     rep = json.loads((ws / "georeferenced" / "georeference.json").read_text())
-    assert rep["fixes_in_file"] == len(est.frame_names) - 1     # frame 5: interpolated
-    assert rep["frame_sets_with_fix"] == len(est.frame_names)
+    assert rep["fixes_in_file"] == len(est.frame_names) - 1     # frame 5: none
+    # the count is of GNSS epochs (each fix once, at its own epoch): none is made for frame 5
+    assert rep["frame_sets_with_fix"] == len(est.frame_names) - 1
     o = rep["enu_origin"]
     traj = read_tum(ws / "georeferenced" / "trajectory_enu.txt")
     c = frame.enu_from_crs(LocalTangentFrame(o["lat_deg"], o["lon_deg"], o["height_m"])

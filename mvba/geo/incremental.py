@@ -3,7 +3,9 @@
 A map segment starts in the rig frame of its first keyframe (first pose held: the gauge). As
 soon as `min_keyframes` keyframes have a fix and the fixes fix the map's orientation
 (`max_rotation_sigma_deg`, the worst axis of a rigid alignment, `mvba.geo.priors`), the whole
-problem is moved into the local ENU frame of the fixes by that robust alignment
+problem is moved into the local ENU frame of the fixes by that robust alignment (of the
+registered poses interpolated to every GNSS epoch between them: each fix once, at its own
+epoch, `mvba.geo.segments.epoch_poses`)
 (`RayBundleAdjuster.transform_world`, once: O(map)), the first pose is freed, and every
 keyframe with a fix gets a position prior on its antenna (`add_position_priors`: Huber at
 `huber_k` sigma; a fix beyond `reject_k` sigma of the pose's prediction gets none and is
@@ -67,6 +69,7 @@ class GnssPriors:
 
         self.cfg = cfg
         self.track = read_gnss(cfg.path)
+        self.timestamps = np.asarray(timestamps, float)
         gap = cfg.max_gap_s
         if gap is None:
             gap = 2.5 * float(np.median(np.diff(self.track.timestamps)))
@@ -174,16 +177,16 @@ class GnssPriors:
         if self.georeferenced_at is not None:
             return False
         kf = np.asarray(P.kf_frames, np.int64)
-        has = self.valid[kf]
-        # the alignment from every registered frame set with a fix (resected poses), the
-        # priors on the keyframes
-        fr = np.flatnonzero(np.isfinite(P.t[:, 0]) & self.valid)
-        need = (self.cfg.min_keyframes_with_attitude if self.att_valid[fr].all()
+        has = self.valid[kf]                # keyframes within the fixes' coverage
+        # the alignment from every GNSS epoch between the registered frame sets (resected
+        # poses interpolated to it), the priors on the keyframes
+        pe = self._epoch_poses(P)
+        need = (self.cfg.min_keyframes_with_attitude if pe.with_attitude
                 else self.cfg.min_keyframes)
-        if has.sum() < need or len(fr) < 3:
+        if has.sum() < need or len(pe) < 3:
             return False
         try:
-            al = self._align(P, fr)
+            al = self._align(pe)
         except EstimationError:             # too few fixes agree yet (outliers, short path)
             return False
         if not al.rotation_sigma_deg <= self.cfg.max_rotation_sigma_deg:
@@ -200,17 +203,22 @@ class GnssPriors:
                         else int(kf[k]))
         return True
 
-    def _align(self, P, fr: np.ndarray):
-        """enu_from_map from frame sets `fr` with a fix: the joint position + attitude
-        alignment where all of them have an INS attitude, else positions only."""
-        from mvba.geo.priors import align_to_gnss, align_to_gnss_ins, antenna_positions
+    def _epoch_poses(self, P):
+        """The GNSS epochs between the registered frame sets of `P` with their poses
+        interpolated to each (`mvba.geo.segments.epoch_poses`: every fix once, at its own
+        epoch; the 2.5-median-spacing gap rule on the registered frame sets)."""
+        from mvba.geo.segments import epoch_poses
 
-        ant = antenna_positions(P.R[fr], P.t[fr], self.antenna)
-        if self.att_valid[fr].all():
-            return align_to_gnss_ins(ant, self.enu[fr], self.sigma[fr],
-                                     np.swapaxes(P.R[fr], 1, 2), self.att[fr],
-                                     self.att_sigma[fr])
-        return align_to_gnss(ant, self.enu[fr], self.sigma[fr])
+        reg = np.flatnonzero(np.isfinite(P.t[:, 0]))
+        return epoch_poses(P.R[reg], P.t[reg], self.timestamps[reg], self.track,
+                           self.cfg.time_offset_s, self.cfg.use_attitude)
+
+    def _align(self, pe):
+        """enu_from_map from the epochs `pe`: the joint position + attitude alignment where
+        all of them have an INS attitude, else positions only (`align_poses`)."""
+        from mvba.geo.segments import align_poses
+
+        return align_poses(pe, self.antenna)
 
     def report(self) -> dict:
         """report.json's ``gnss_priors`` entry of one segment."""

@@ -101,6 +101,7 @@ class GnssEpochs:
     sigma: np.ndarray                   # (E, 3) its one-sigma, m
     att: np.ndarray | None = None       # (E, 3, 3) INS enu_from_rig; NaN: none
     att_sigma: np.ndarray | None = None  # (E,) rad
+    time: np.ndarray | None = None      # (E,) the epochs' times on the sequence's clock, s
 
     @classmethod
     def at_frames(cls, frames, enu, sigma, attitudes: dict | None = None) -> "GnssEpochs":
@@ -142,14 +143,15 @@ class GnssEpochs:
         has_att = use_attitude and track.enu_from_rig_R is not None
         return cls(f, w, track.enu[inside], track.sigma_enu[inside],
                    track.enu_from_rig_R[inside] if has_att else None,
-                   track.sigma_att_rad[inside] if has_att else None)
+                   track.sigma_att_rad[inside] if has_att else None, te)
 
     def placed(self, registered: np.ndarray) -> "GnssEpochs":
         """The epochs whose poses can be interpolated (`placeable`)."""
         k = self.placeable(registered)
         return GnssEpochs(self.frame[k], self.w[k], self.enu[k], self.sigma[k],
                           None if self.att is None else self.att[k],
-                          None if self.att is None else self.att_sigma[k])
+                          None if self.att is None else self.att_sigma[k],
+                          None if self.time is None else self.time[k])
 
     @property
     def fixes(self) -> int:

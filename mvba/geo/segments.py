@@ -4,7 +4,8 @@ When a flight loses every track (fog, a turn over water), `mvba reconstruct` sta
 segment with its own datum (its first keyframe); the model holds one segment and report.json's
 ``segments`` the poses of the other kept ones (docs/incremental_ba.md, map segments). Nothing in
 the images relates the segments; the fixes do: each segment's antenna path is aligned to the
-fixes on its own (`mvba.geo.priors.align_to_gnss`), which puts every segment into the one ENU
+fixes on its own (`mvba.geo.priors.align_to_gnss`: the segment's poses interpolated to each
+GNSS epoch, `epoch_poses`), which puts every segment into the one ENU
 frame, and the gaps between them are reported. The segments' maps are not merged (their
 points are not written outside the model's segment).
 """
@@ -15,11 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from mvba.errors import InputError
-from mvba.geo.priors import GnssAlignment, align_to_gnss, align_to_gnss_ins, antenna_positions
+from mvba.geo.priors import (GnssAlignment, GnssEpochs, align_to_gnss, align_to_gnss_ins,
+                             antenna_positions, poses_at)
 from mvba.geometry import quat_to_matrix
 
-__all__ = ["SegmentPoses", "segment_poses_from_report", "align_segment", "align_poses",
-           "gaps_between"]
+__all__ = ["SegmentPoses", "segment_poses_from_report", "EpochPoses", "epoch_poses",
+           "align_segment", "align_poses", "gaps_between"]
 
 MIN_SEGMENT_FIXES = 3           # fewer fixes cannot fix a rigid transform
 
@@ -91,32 +93,70 @@ class SegmentGeoreference:
         return d
 
 
+@dataclass(frozen=True)
+class EpochPoses:
+    """The GNSS epochs within a run of registered frame sets and the poses interpolated to
+    them: every fix (and INS attitude) at its own epoch, once."""
+    epochs: "GnssEpochs"            # frame: index into the poses given (0..F-1)
+    rig_from_world_R: np.ndarray    # (E, 3, 3) at the epochs
+    rig_from_world_t: np.ndarray    # (E, 3)
+
+    def __len__(self) -> int:
+        return len(self.epochs.frame)
+
+    @property
+    def times(self) -> np.ndarray:
+        """(E,) the epochs' times on the sequence's clock (s)."""
+        return self.epochs.time
+
+    @property
+    def with_attitude(self) -> bool:
+        """Whether every epoch has an INS attitude."""
+        ep = self.epochs
+        return ep.att is not None and bool(np.all(np.isfinite(ep.att_sigma)))
+
+
+def epoch_poses(rig_from_world_R, rig_from_world_t, timestamps, gnss, time_offset_s: float,
+                use_attitude: bool = True) -> EpochPoses:
+    """The epochs of the GNSS track `gnss` between the registered frame sets with poses
+    (F, 3, 3), (F, 3) at `timestamps` (F,) s (increasing; GNSS time + `time_offset_s` =
+    sequence time), and those poses interpolated to each epoch (`GnssEpochs.of_track` on
+    these frame sets only, so an epoch over more than 2.5 median spacings of them is left
+    out; `poses_at`)."""
+    R = np.asarray(rig_from_world_R, float).reshape(-1, 3, 3)
+    t = np.asarray(rig_from_world_t, float).reshape(-1, 3)
+    ep = GnssEpochs.of_track(gnss, np.asarray(timestamps, float), time_offset_s, use_attitude)
+    if not len(R):
+        return EpochPoses(ep, np.empty((0, 3, 3)), np.empty((0, 3)))
+    Re, te = poses_at(R, t, ep.frame, ep.w)
+    return EpochPoses(ep, Re, te)
+
+
 def align_segment(seg: SegmentPoses, timestamps: np.ndarray, gnss, antenna_in_rig,
-                  max_gap_s: float, time_offset_s: float) -> SegmentGeoreference:
-    """The robust rigid alignment of one segment's antenna path to the fixes interpolated at
-    its frame sets' `timestamps` (all frame sets, (N,) s)."""
-    enu, sigma, valid = gnss.at(timestamps[seg.frames], max_gap_s, time_offset_s)
-    n = int(valid.sum())
+                  time_offset_s: float, use_attitude: bool = True) -> SegmentGeoreference:
+    """The robust rigid alignment of one segment's antenna path to the GNSS epochs within
+    its registered frame sets (`timestamps`: of all frame sets, (N,) s), the poses
+    interpolated to each epoch (`epoch_poses`); ``fixes_used`` counts epochs."""
+    pe = epoch_poses(seg.rig_from_world_R, seg.rig_from_world_t, timestamps[seg.frames], gnss,
+                     time_offset_s, use_attitude)
+    n = len(pe)
     if n < MIN_SEGMENT_FIXES:
         return SegmentGeoreference(seg.segment, seg.frames, None, n,
-                                   f"{n} of {len(seg.frames)} frame sets have a GNSS fix "
+                                   f"{n} GNSS epochs within its {len(seg.frames)} frame sets "
                                    f"(at least {MIN_SEGMENT_FIXES} needed)")
-    al = align_poses(seg.rig_from_world_R[valid], seg.rig_from_world_t[valid],
-                     timestamps[seg.frames][valid], enu[valid], sigma[valid], gnss,
-                     antenna_in_rig, max_gap_s, time_offset_s)
-    return SegmentGeoreference(seg.segment, seg.frames, al, n)
+    return SegmentGeoreference(seg.segment, seg.frames, align_poses(pe, antenna_in_rig), n)
 
 
-def align_poses(rig_from_world_R, rig_from_world_t, timestamps, enu, sigma, gnss,
-                antenna_in_rig, max_gap_s: float, time_offset_s: float) -> GnssAlignment:
-    """enu_from_map of poses (K, 3, 3), (K, 3) at `timestamps` (K,) with fixes `enu`, `sigma`
-    (K, 3) interpolated there: with the INS attitudes of `gnss` where it has them."""
-    ant = antenna_positions(rig_from_world_R, rig_from_world_t, antenna_in_rig)
-    att, sig_att, valid = gnss.attitude_at(timestamps, max_gap_s, time_offset_s)
-    if not valid.all():
-        return align_to_gnss(ant, enu, sigma)
-    return align_to_gnss_ins(ant, enu, sigma, np.swapaxes(rig_from_world_R, 1, 2), att,
-                             sig_att)
+def align_poses(pe: EpochPoses, antenna_in_rig) -> GnssAlignment:
+    """enu_from_map of the poses at the GNSS epochs `pe` (`epoch_poses`): the antenna at each
+    epoch aligned to that epoch's fix, with the INS attitudes where every epoch has one (the
+    per-epoch `inlier` / `attitude_inlier` of the result are the epochs')."""
+    ep = pe.epochs
+    ant = antenna_positions(pe.rig_from_world_R, pe.rig_from_world_t, antenna_in_rig)
+    if not pe.with_attitude:
+        return align_to_gnss(ant, ep.enu, ep.sigma)
+    return align_to_gnss_ins(ant, ep.enu, ep.sigma, np.swapaxes(pe.rig_from_world_R, 1, 2),
+                             ep.att, ep.att_sigma)
 
 
 def gaps_between(parts: list[tuple[int, np.ndarray, np.ndarray]], timestamps: np.ndarray,

@@ -4,8 +4,10 @@ user CRS, by a robust rigid alignment of the antenna's path to the fixes.
 This is the georeferencing of a finished reconstruction (the priors do not yet enter the
 adjustments: docs/georeferencing.md). Steps:
 
-1. read the fixes (`mvba.geo.gnss`), interpolate them at the registered frame sets' times;
-2. the antenna's positions in the map frame (lever arm ``antenna_in_rig``);
+1. read the fixes (`mvba.geo.gnss`), place every GNSS epoch between the two registered frame
+   sets around it and interpolate their poses to it (`mvba.geo.segments.epoch_poses`: each fix
+   enters once, at its own epoch);
+2. the antenna's positions in the map frame at the epochs (lever arm ``antenna_in_rig``);
 3. ``enu_from_map`` by Huber-reweighted Umeyama with 5-sigma rejection (`align_to_gnss`;
    with INS attitude columns, Gauss-Newton on positions and attitudes, `align_to_gnss_ins`),
    plus a Sim(3) fit whose scale checks the stereo baselines' metric scale;
@@ -28,8 +30,8 @@ from mvba.errors import EstimationError, InputError
 from mvba.geo.export import write_flight_path
 from mvba.geo.gnss import GnssTrack, read_gnss
 from mvba.geo.priors import GnssAlignment, antenna_positions
-from mvba.geo.segments import (align_poses, align_segment, gaps_between,
-                               segment_poses_from_report)
+from mvba.geo.segments import (EpochPoses, align_poses, align_segment, epoch_poses,
+                               gaps_between, segment_poses_from_report)
 from mvba.geo.transform import model_in_frame
 
 logger = logging.getLogger(__name__)
@@ -43,7 +45,7 @@ __all__ = ["GeoreferenceResult", "georeference"]
 class GeoreferenceResult:
     """What `georeference` wrote and measured."""
     folder: Path
-    fixes_used: int             # frame sets with an interpolated fix
+    fixes_used: int             # GNSS epochs within the registered frame sets (each one fix)
     outliers: int               # of them rejected (beyond 5 sigma after the alignment)
     rms_m: float                # RMS residual of the kept fixes (m)
     sim3_scale: float           # scale of a Sim(3) fit (1 = the map's metric scale agrees)
@@ -53,7 +55,7 @@ class GeoreferenceResult:
     adjustment: dict | None = None  # the bundle adjustment with the priors (--adjust)
 
     def __str__(self) -> str:
-        text = (f"georeferenced -> {self.folder} ({self.fixes_used} frame sets with GNSS, "
+        text = (f"georeferenced -> {self.folder} ({self.fixes_used} GNSS epochs, "
                 f"{self.outliers} outliers rejected; residual RMS {100 * self.rms_m:.1f} cm; "
                 f"map scale vs GNSS {100 * (self.sim3_scale - 1):+.3f} %)")
         if self.segments_joined > 1:
@@ -72,22 +74,23 @@ class GeoreferenceResult:
         return text
 
 
-def _matched_fixes(model, gnss: GnssTrack, time_offset_s: float, max_gap_s: float):
-    """(frame indices (M,), fixes (M, 3), sigma (M, 3)) of the registered frame sets with a
-    fix interpolated within `max_gap_s`."""
+def _matched_epochs(model, gnss: GnssTrack, time_offset_s: float) -> EpochPoses:
+    """The GNSS epochs between the model's registered frame sets with the poses interpolated
+    to them (`epoch_poses`; ``epochs.frame`` indexes the registered frame sets)."""
     frames = np.flatnonzero(model.registered)
-    enu, sigma, valid = gnss.at(model.timestamps[frames], max_gap_s, time_offset_s)
-    if valid.sum() < 3:
+    pe = epoch_poses(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
+                     model.timestamps[frames], gnss, time_offset_s)
+    if len(pe) < 3:
         t = model.timestamps[frames]
-        raise InputError(f"GNSS fixes cover {int(valid.sum())} of {len(frames)} registered "
+        raise InputError(f"GNSS fixes: {len(pe)} epochs within the {len(frames)} registered "
                          f"frame sets (frames {t.min():.3f}-{t.max():.3f} s, fixes "
                          f"{gnss.timestamps[0] + time_offset_s:.3f}-"
                          f"{gnss.timestamps[-1] + time_offset_s:.3f} s); expected the same "
                          "clock: check the file or pass --time-offset")
-    return frames[valid], enu[valid], sigma[valid]
+    return pe
 
 
-def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offset_s,
+def _report(gnss: GnssTrack, pe: EpochPoses, al: GnssAlignment, sim3, antenna, time_offset_s,
             crs: str | None, model) -> dict:
     return {"format": "mvba-georeference", "version": 1,
             "enu_origin": gnss.frame.to_dict(),
@@ -97,9 +100,9 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
             "enu_from_map": al.enu_from_map.to_dict(),
             "sim3_scale": sim3.scale,
             "fixes_in_file": len(gnss), "frame_sets_registered": int(model.registered.sum()),
-            "frame_sets_with_fix": int(len(frames)),
+            "frame_sets_with_fix": int(len(pe)),      # GNSS epochs used (the name kept)
             "outliers": {"count": int((~al.inlier).sum()),
-                         "timestamps": model.timestamps[frames[~al.inlier]].tolist(),
+                         "timestamps": pe.times[~al.inlier].tolist(),
                          "rule": "|residual / sigma| / sqrt(3) > 5 after the alignment"},
             "residual_rms_m": al.rms_m,
             "rotation_sigma_deg": al.rotation_sigma_deg,
@@ -112,13 +115,13 @@ def _report(gnss: GnssTrack, frames, al: GnssAlignment, sim3, antenna, time_offs
             "priors_in_adjustment": False}
 
 
-def _other_segments(report: dict | None, model, gnss, antenna, max_gap_s, time_offset_s):
+def _other_segments(report: dict | None, model, gnss, antenna, time_offset_s):
     """(georeferenced segments, rig poses in ENU per segment, report rows) of the kept map
     segments of report.json outside the model."""
     segs = segment_poses_from_report(report, len(model.timestamps))
     done, rows = [], []
     for seg in segs:
-        g = align_segment(seg, model.timestamps, gnss, antenna, max_gap_s, time_offset_s)
+        g = align_segment(seg, model.timestamps, gnss, antenna, time_offset_s)
         rows.append(g.to_dict())
         if g.alignment is None:
             logger.warning("map segment %d not georeferenced: %s", g.segment, g.reason)
@@ -152,9 +155,9 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
                  adjust: bool = False) -> GeoreferenceResult:
     """Georeference the model of `workspace` with the fixes of `gnss_path` (gnss.csv) or of
     the EXIF GPS tags of the images in `gnss_images` (a camera folder) into `out` (default
-    ``workspace/georeferenced``; module docstring). `max_gap_s`: the longest fix spacing
-    interpolated over (default 2.5 times the median spacing). `adjust`: then a bundle
-    adjustment with the fixes as position priors (`mvba.geo.adjust`)."""
+    ``workspace/georeferenced``; module docstring). `max_gap_s`: not used any more (kept for
+    the callers): every fix enters at its own epoch, none is interpolated over a dropout.
+    `adjust`: then a bundle adjustment with the fixes as position priors (`mvba.geo.adjust`)."""
     from mvba.compare import _read_json, load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs
@@ -176,15 +179,10 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
         from mvba.geo.exif import gnss_from_images
 
         gnss = gnss_from_images(gnss_images, model.frame_names, model.timestamps)
-    if max_gap_s is None:
-        max_gap_s = 2.5 * float(np.median(np.diff(gnss.timestamps)))
-    frames, fixes, sigma = _matched_fixes(model, gnss, time_offset_s, max_gap_s)
-    ant = antenna_positions(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
-                            antenna_in_rig)
-    al = align_poses(model.rig_from_world_R[frames], model.rig_from_world_t[frames],
-                     model.timestamps[frames], fixes, sigma, gnss, antenna_in_rig, max_gap_s,
-                     time_offset_s)
-    sim3 = umeyama(ant[al.inlier], fixes[al.inlier], with_scale=True)
+    pe = _matched_epochs(model, gnss, time_offset_s)
+    ant = antenna_positions(pe.rig_from_world_R, pe.rig_from_world_t, antenna_in_rig)
+    al = align_poses(pe, antenna_in_rig)
+    sim3 = umeyama(ant[al.inlier], pe.epochs.enu[al.inlier], with_scale=True)
     enu_model = model_in_frame(model, al.enu_from_map)
     adjustment = None
     if adjust:
@@ -192,14 +190,14 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
         enu_model = adjustment.model
     reg = np.flatnonzero(enu_model.registered)
     report_json = _read_json(ws / "report.json")
-    others, segment_rows = _other_segments(report_json, model, gnss, antenna_in_rig, max_gap_s,
+    others, segment_rows = _other_segments(report_json, model, gnss, antenna_in_rig,
                                            time_offset_s)
     parts = [(_model_segment(report_json), reg, enu_model.rig_from_world_R[reg],
               enu_model.rig_from_world_t[reg])] + others
     traj = _joined_trajectory(parts, model.timestamps)
     gaps = gaps_between([(k, f, _centres(R, t)) for k, f, R, t in parts], model.timestamps,
                         gnss, time_offset_s)
-    report = _report(gnss, frames, al, sim3, antenna_in_rig, time_offset_s, crs, model)
+    report = _report(gnss, pe, al, sim3, antenna_in_rig, time_offset_s, crs, model)
     report.update(segments_joined=len(parts), other_segments=segment_rows, gaps=gaps)
     if adjustment is not None:
         report.update(adjustment.to_dict())
@@ -218,7 +216,7 @@ def georeference(workspace: str | Path, gnss_path: str | Path | None,
     weak = [(parts[0][0], al.rotation_sigma_deg)] if not al.orientation_determined else []
     weak += [(r["segment"], r["rotation_sigma_deg"]) for r in segment_rows
              if r["georeferenced"] and not r["orientation_determined"]]
-    return GeoreferenceResult(out, len(frames), int((~al.inlier).sum()), al.rms_m, sim3.scale,
+    return GeoreferenceResult(out, len(pe), int((~al.inlier).sum()), al.rms_m, sim3.scale,
                               len(parts), gaps, weak,
                               None if adjustment is None else adjustment.to_dict())
 
