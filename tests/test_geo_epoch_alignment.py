@@ -154,7 +154,8 @@ def test_alignment_from_epochs_recovers_enu_from_map_and_rejects_outliers_at_the
 def test_segment_alignment_counts_epochs_and_leaves_out_the_ones_over_a_gap():
     """A segment with 10 unregistered frame sets inside (over 2.5 median spacings): the epochs
     in that gap are left out, every other epoch within the segment enters once
-    (``fixes_used`` counts epochs), and a segment with fewer than 3 epochs is not aligned."""
+    (``fixes_used`` counts epochs), a segment with fewer than 3 epochs is not aligned, and no
+    registered frame set gives no epoch."""
     rng = np.random.default_rng(2)
     k = _case(rng, 0.0, ins=False)
     frames = np.r_[0:100, 110:len(k["tf"])]
@@ -170,3 +171,5 @@ def test_segment_alignment_counts_epochs_and_leaves_out_the_ones_over_a_gap():
     short = SegmentPoses(2, np.arange(3), k["R"][:3], k["t"][:3])
     g = align_segment(short, k["tf"], k["track"], ANTENNA, 0.0)
     assert g.alignment is None and g.fixes_used < 3 and "GNSS epochs" in g.reason
+    assert len(epoch_poses(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0), k["track"],
+                           0.0)) == 0

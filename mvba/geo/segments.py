@@ -125,9 +125,11 @@ def epoch_poses(rig_from_world_R, rig_from_world_t, timestamps, gnss, time_offse
     out; `poses_at`)."""
     R = np.asarray(rig_from_world_R, float).reshape(-1, 3, 3)
     t = np.asarray(rig_from_world_t, float).reshape(-1, 3)
+    if not len(R):                                    # no registered frame set: no epoch
+        none = GnssEpochs(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)),
+                          np.zeros((0, 3)), time=np.zeros(0))
+        return EpochPoses(none, np.empty((0, 3, 3)), np.empty((0, 3)))
     ep = GnssEpochs.of_track(gnss, np.asarray(timestamps, float), time_offset_s, use_attitude)
-    if not len(R):
-        return EpochPoses(ep, np.empty((0, 3, 3)), np.empty((0, 3)))
     Re, te = poses_at(R, t, ep.frame, ep.w)
     return EpochPoses(ep, Re, te)
 
