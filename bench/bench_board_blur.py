@@ -4,8 +4,9 @@ Renders the sample calibration room (`configs/simulate/sample_calib.yaml`, frame
 ..., 21) with the board textures as drawn (squares on whole power-of-two texel blocks: exact
 at every mip level) or rolled by `--shift` texels (edges off the levels' texel grids), and
 fits the edge spread of the board edges seen (`mvba.calibration.blur.measure_blur`, at the
-true corner pixels), optionally through a Gaussian lens PSF (`--psf`, `render.psf_sigma_px`). Shows that the renderer's blur depends on where an edge falls on the mip-map's texel
-grid, i.e. that the boards' 0.32 px is not the blur of its flights' textures
+true corner pixels), optionally through a Gaussian lens PSF (`--psf`,
+`render.psf_sigma_px`). Shows that the renderer's blur depends on where an edge falls on the
+mip-map's texel grid, i.e. that the boards' 0.33 px is not the blur of its flights' textures
 (docs/calibration.md, "The cameras' image blur").
 
     $PY bench/bench_board_blur.py [--shift 0|1|3] [--psf 1.0]

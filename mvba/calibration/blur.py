@@ -7,9 +7,12 @@ between two adjacent corners is a straight edge in the world, so its image is th
 the great-circle arc between the two corners' rays; a pixel at signed distance d from that arc
 reads ``a + b Phi((d - d0) / sigma)`` for a Gaussian blur of sigma (the edge spread function;
 the slanted-edge idea of ISO 12233, here on the raw pixels, not resampled, so no interpolation
-blur enters). Each usable edge (its middle 60 %, pixels within a band that stays on the two
-squares beside it) is fitted on its own (a, b, d0, sigma; clipped pixels left out) and the
-camera's value is the median over its edges.
+blur enters). Each usable edge (the middle of it, at most `MAX_ALONG_PX`; pixels within a band
+that stays on the two squares beside it) is fitted on its own (a, b, d0, sigma; clipped pixels
+left out). Where the white side is a strip (a ChArUco square's margin before its marker's black
+border, an AprilGrid's gap before the next tag) the model is that strip's two edges,
+``a + b (Phi(z1) - Phi(z2))``. The camera's value is the median over its accepted edges
+(docs/calibration.md, "The cameras' image blur").
 
 Cost: O(pixels in the edge bands), one batched Gauss-Newton for all edges of a camera.
 """
@@ -39,7 +42,7 @@ CLIP_LOW, CLIP_HIGH = 2, 253    # pixel values outside are clipped: left out of 
 class EdgeBlur:
     """The blur of one camera measured on its board edges."""
     camera: str
-    sigma_px: float | None          # median sigma over the edges (None: no usable edge)
+    sigma_px: float | None          # median sigma over the edges (None: not measured, `reason`)
     sigma_p25_px: float | None
     sigma_p75_px: float | None
     edges: int                      # edges fitted and accepted
@@ -48,7 +51,9 @@ class EdgeBlur:
     reason: str = ""                # why sigma_px is None
 
     def to_dict(self) -> dict:
-        r = (lambda v: None if v is None else round(float(v), 4))
+        def r(v):
+            return None if v is None else round(float(v), 4)
+
         return {"camera": self.camera, "sigma_px": r(self.sigma_px),
                 "sigma_p25_px": r(self.sigma_p25_px), "sigma_p75_px": r(self.sigma_p75_px),
                 "edges": self.edges, "edges_tried": self.edges_tried,
@@ -162,7 +167,7 @@ def edge_band(image: np.ndarray, camera, pixel_a: np.ndarray, pixel_b: np.ndarra
     return d[keep], v[keep]
 
 
-def _Phi(z):
+def _phi_cdf(z):
     return 0.5 * (1.0 + erf(z / np.sqrt(2.0)))
 
 
@@ -171,7 +176,7 @@ def _model(d, x):
     log sigma, strip width m (z1 = (d - d0) / sigma, z2 = (d - d0 - m) / sigma)."""
     a, b, d0, sigma, m = x[:, :1], x[:, 1:2], x[:, 2:3], np.exp(x[:, 3:4]), x[:, 4:5]
     z1, z2 = (d - d0) / sigma, (d - d0 - m) / sigma
-    return a + b * (_Phi(z1) - _Phi(z2)), z1, z2, sigma
+    return a + b * (_phi_cdf(z1) - _phi_cdf(z2)), z1, z2, sigma
 
 
 def fit_edge_spread(d: np.ndarray, v: np.ndarray, w: np.ndarray,
@@ -205,7 +210,7 @@ def fit_edge_spread(d: np.ndarray, v: np.ndarray, w: np.ndarray,
         f, z1, z2, sigma = _model(d, x)
         p1, p2 = (np.exp(-0.5 * z ** 2) / np.sqrt(2 * np.pi) for z in (z1, z2))
         bb = x[:, 1:2]
-        J = np.stack([np.ones_like(d), _Phi(z1) - _Phi(z2), bb * (p2 - p1) / sigma,
+        J = np.stack([np.ones_like(d), _phi_cdf(z1) - _phi_cdf(z2), bb * (p2 - p1) / sigma,
                       bb * (p2 * z2 - p1 * z1), bb * p2 / sigma], axis=2)   # (S, P, 5)
         J *= free[:, None, :]
         Jw = np.swapaxes(J * w[..., None], 1, 2)                           # (S, 5, P)
@@ -227,7 +232,8 @@ def fit_edge_spread(d: np.ndarray, v: np.ndarray, w: np.ndarray,
             break
     sigma = np.exp(x[:, 3])
     rms = np.sqrt(c / wsum)
-    bad = ~np.isfinite(sigma) | ~np.isfinite(rms) | (has & ((x[:, 4] < 0.5) | (x[:, 4] > 2 * strip)))
+    strip_lost = has & ((x[:, 4] < 0.5) | (x[:, 4] > 2 * strip))     # m ran off: no strip
+    bad = ~np.isfinite(sigma) | ~np.isfinite(rms) | strip_lost
     sigma[bad] = np.nan
     return sigma, x[:, 1], rms
 
