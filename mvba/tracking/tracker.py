@@ -42,7 +42,7 @@ from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed
                                feature_budget, fov_mask, in_mask, klt_forward_backward,
                                make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, quantised_sigma,
-                               raw_patches, refine_affine, refine_homography,
+                               raw_patches, refine_affine_levels, refine_homography,
                                singular_values_2x2, template_offsets, template_weights,
                                templates_from_raw, warp_scales)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
@@ -77,6 +77,9 @@ STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected",
              "new_associations", "epipolar_split", "occupied_cells", "reanchored",
              "verify_cut", "unverified_dropped", "partner_dropped")
 
+
+#: `_blur_matched`: blur levels from this one on are blurred only where they are sampled
+TILED_FROM_LEVEL = 2
 
 PEND_COLS = 4      # CamState.pend: track id, frame, pair, no earlier image (1/0)
 
@@ -237,6 +240,8 @@ class RigTracker:
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
         self._drops: list[list] = [[] for _ in cameras]   # see _drop_recent
         self._slid: list[list] = [[] for _ in cameras]    # see _end_partners_of_slid
+        # per camera: the images of `_blur_matched`'s blur levels, kept from frame to frame
+        self._blur_buffers: list[list] = [[] for _ in cameras]
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
@@ -335,7 +340,10 @@ class RigTracker:
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
-        return blurred_levels(fimg, sig_c)
+        # the affine alignment samples levels >= 2 (few features each) from tiles blurred
+        # where they are sampled (`TiledBlur`); level 1 (most of the blurred features) whole
+        return blurred_levels(fimg, sig_c, self._blur_buffers[c],
+                              tiled_from=None if self.homography else TILED_FROM_LEVEL)
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -488,16 +496,17 @@ class RigTracker:
         cr, ncc = np.zeros((n, 2)), np.zeros(n)
         resid = np.zeros((n, len(self.offs)), np.float32)
         Wr = np.zeros((n, 3, 3)) if self.homography else np.zeros((n, 2, 2))
-        for L in np.unique(level):         # one call per blur level of the current image
-            i = np.flatnonzero(level == L)
-            if self.homography:
+        if self.homography:
+            for L in np.unique(level):     # one call per blur level of the current image
+                i = np.flatnonzero(level == L)
                 cr[i], Wr[i], ncc[i], resid[i] = refine_homography(
                     images[L], self.cameras[c], st.pts[i], st.H[i], st.tmpl[i], st.G[i],
                     st.tg[i], kc.template_iterations, return_residual=True)
-            else:
-                cr[i], Wr[i], ncc[i], resid[i] = refine_affine(
-                    images[L], st.pts[i], st.A[i], st.tmpl[i], st.G[i], self.offs,
-                    kc.template_iterations, return_residual=True)
+        else:
+            # all levels in one alignment (the same results as one call per level)
+            cr[:], Wr[:], ncc[:], resid[:] = refine_affine_levels(
+                images, level, st.pts, st.A, st.tmpl, st.G, self.offs,
+                kc.template_iterations)
         shift = np.linalg.norm(cr - st.pts, axis=1)
         fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
                 & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
