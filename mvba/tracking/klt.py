@@ -604,7 +604,17 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     J = d pixel / d g at the template pixels (M, K, 2, 2)).
     """
     tmpl, grad, _, std = make_templates(image, pts, offs, damping, weights)
-    M, K = tmpl.shape
+    tg, F, J = tangent_geometry(camera, pts, offs)
+    G = _tangent_operator(grad, tg, J, weights, damping)
+    return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
+
+
+def tangent_geometry(camera, pts: np.ndarray, offs: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The template-independent part of `make_tangent_templates`: the template pixels' tangent
+    coordinates tg (M, K, 2), the frames F (M, 3, 3) and J = d pixel / d g (M, K, 2, 2)
+    (float64; `make_tangent_templates` returns tg and J as float32)."""
+    M, K = len(pts), len(offs)
     F = tangent_frames(camera, pts)
     px = pts[:, None, :].astype(np.float64) + offs[None]
     rays = camera.unproject(px.reshape(-1, 2)).reshape(M, K, 3)
@@ -612,8 +622,7 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     tg = u[..., :2] / u[..., 2:]
     # d pixel / d g at the template pixels through the local cubic of the first frame
     J = np.einsum("nkbi,nbd->nkdi", _cubic_basis_jacobian(tg), local_maps(camera, F))
-    G = _tangent_operator(grad, tg, J, weights, damping)
-    return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
+    return tg, F, J
 
 
 def _tangent_operator(grad: np.ndarray, tg: np.ndarray, J: np.ndarray,

@@ -43,8 +43,8 @@ from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed
                                make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, quantised_sigma,
                                raw_patches, refine_affine_levels, refine_homography,
-                               singular_values_2x2, template_offsets, template_weights,
-                               templates_from_raw, warp_scales)
+                               singular_values_2x2, tangent_geometry, template_offsets,
+                               template_weights, templates_from_raw, warp_scales)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
 
@@ -300,7 +300,11 @@ class RigTracker:
         cols.update(A=np.broadcast_to(np.eye(2), (n, 2, 2)), peak=np.full(n, -1.0))
         if not (self.cfg.klt.template_px and n):
             return cols
-        if self.homography:
+        if self.homography and self.blur_match:
+            # the template comes from the raw patch below: only its tangent-plane geometry here
+            tg, cols["H"], J = tangent_geometry(self.cameras[c], pts, self.offs)
+            cols["tg"], cols["J"] = tg.astype(np.float32), J.astype(np.float32)
+        elif self.homography:
             cols["tmpl"], cols["tgrad"], cols["G"], cols["tg"], cols["H"], cols["J"] = \
                 make_tangent_templates(fimg, self.cameras[c], pts, self.offs,
                                        weights=self.tweights)
