@@ -361,12 +361,22 @@ def quantised_sigma(sigma: np.ndarray) -> np.ndarray:
 
 def _blur_matrices(sigma: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
     """(M, n_out, n_in) 1-D Gaussian blur of sigma (M,) from n_in samples to the centred
-    n_out (normalised rows; sigma ~ 0 picks the sample)."""
+    n_out (normalised rows; sigma ~ 0 picks the sample). The sigmas are quantised
+    (`quantised_sigma`): each distinct value's matrix is made once (`_blur_matrix`)."""
+    u, inv = np.unique(np.asarray(sigma, np.float64), return_inverse=True)
+    return np.stack([_blur_matrix(float(v), n_in, n_out) for v in u])[inv.reshape(-1)]
+
+
+@functools.lru_cache(maxsize=256)
+def _blur_matrix(sigma: float, n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) matrix of `_blur_matrices` for one sigma (read-only, cached)."""
     i = np.arange(n_out)[:, None] - n_out // 2
     j = np.arange(n_in)[None, :] - n_in // 2
-    s = np.maximum(np.asarray(sigma, np.float64), 1e-3)[:, None, None]
-    k = np.exp(-0.5 * ((i - j)[None] / s) ** 2)
-    return k / k.sum(axis=2, keepdims=True)
+    s = max(sigma, 1e-3)
+    k = np.exp(-0.5 * ((i - j) / s) ** 2)
+    k = k / k.sum(axis=1, keepdims=True)
+    k.setflags(write=False)
+    return k
 
 
 def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
