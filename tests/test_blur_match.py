@@ -141,40 +141,12 @@ def test_blur_matched_templates_cut_the_per_track_offset():
         assert np.percentile(matched, 90) < np.percentile(plain, 90), scale
 
 
-def test_tiled_blur_has_the_bits_of_the_whole_image_blur():
-    """`TiledBlur` blurs ROIs (x aligned to BLUR_ALIGN, with margins) where it is asked to: in
-    every valid tile the values are those of cv2.GaussianBlur on the whole image, bit for bit,
-    at the levels' sigmas and for rectangles anywhere, also at the image's edges and beyond."""
-    from mvba.tracking.klt import BLUR_TILE, IMAGE_SIGMA_STEP, TiledBlur
-
-    rng = np.random.default_rng(3)
-    img = (rng.random((200, 296)) * 255).astype(np.float32)        # 296: not a tile multiple
-    for L in (1, 2, 3, 5, 8):
-        sigma = L * IMAGE_SIGMA_STEP
-        whole = cv2.GaussianBlur(img, (0, 0), sigma)
-        tb = TiledBlur(img, sigma, np.full_like(img, np.nan))
-        for _ in range(6):                   # several calls: later ones add tiles
-            m = int(rng.integers(1, 12))
-            x0 = rng.integers(0, 296, m)
-            y0 = rng.integers(0, 200, m)
-            x1 = np.minimum(x0 + rng.integers(0, 70, m), 295)
-            y1 = np.minimum(y0 + rng.integers(0, 70, m), 199)
-            tb.ensure(x0, x1, y0, y1)
-            for a, b, c, d in zip(x0, x1, y0, y1):
-                assert np.array_equal(tb.out[c:d + 1, a:b + 1], whole[c:d + 1, a:b + 1])
-        ty, tx = np.nonzero(tb.valid)
-        for i, j in zip(ty, tx):
-            sl = np.s_[i * BLUR_TILE:(i + 1) * BLUR_TILE, j * BLUR_TILE:(j + 1) * BLUR_TILE]
-            assert np.array_equal(tb.out[sl], whole[sl])
-
-
 def test_refine_affine_levels_is_refine_affine_per_level_to_the_bit():
-    """One alignment over all blur levels (`refine_affine_levels`, levels >= 2 on `TiledBlur`
-    tiles) gives the positions, warps, NCC and residuals of one `refine_affine` call per level
-    on the whole blurred images, bit for bit: with single-feature levels (numpy's gemv row),
-    features that leave their first tiles (a start 2.5 px off and a grown warp) and one at the
-    image's edge."""
-    from mvba.tracking.klt import IMAGE_SIGMA_STEP, TiledBlur, refine_affine_levels
+    """One alignment over all blur levels (`refine_affine_levels`) gives the positions, warps,
+    NCC and residuals of one `refine_affine` call per level, bit for bit: with a
+    single-feature level (numpy's gemv row), a start 2.5 px off, a grown warp and a feature at
+    the image's edge, through levels kept in reused buffers (`blurred_levels`)."""
+    from mvba.tracking.klt import IMAGE_SIGMA_STEP, blurred_levels, refine_affine_levels
 
     rng = np.random.default_rng(5)
     img = cv2.GaussianBlur(_textured(2, 240, 320), (0, 0), 0.8)
@@ -190,7 +162,9 @@ def test_refine_affine_levels_is_refine_affine_per_level_to_the_bit():
     level = rng.choice([0, 1, 2, 3, 4], n)
     level[3] = 6                                                     # alone at its level
     whole = [img] + [cv2.GaussianBlur(img, (0, 0), L * IMAGE_SIGMA_STEP) for L in range(1, 7)]
-    tiled = [img, whole[1]] + [TiledBlur(img, L * IMAGE_SIGMA_STEP) for L in range(2, 7)]
+    buffers = [np.full_like(img, np.nan) for _ in range(3)]         # grown to 6 levels
+    kept, kept_level = blurred_levels(img, level * IMAGE_SIGMA_STEP, buffers)
+    assert np.array_equal(kept_level, level) and kept[3] is buffers[2] and len(buffers) == 6
     for iterations in (2, 6):
         want = [np.zeros((n, 2)), np.zeros((n, 2, 2)), np.zeros(n), np.zeros((n, len(offs)))]
         for L in np.unique(level):
@@ -198,7 +172,7 @@ def test_refine_affine_levels_is_refine_affine_per_level_to_the_bit():
             for w, v in zip(want, refine_affine(whole[L], start[i], A[i], tm[i], G[i], offs,
                                                 iterations, return_residual=True)):
                 w[i] = v
-        for images in (whole, tiled):
+        for images in (whole, kept):
             got = refine_affine_levels(images, level, start, A, tm, G, offs, iterations)
             for w, g in zip(want, got):
                 assert np.array_equal(w, g, equal_nan=True)

@@ -322,17 +322,15 @@ def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
     return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
 
 
-def blurred_levels(image: np.ndarray, sigma: np.ndarray, buffers: list | None = None,
-                   tiled_from: int | None = None) -> tuple[list, np.ndarray]:
+def blurred_levels(image: np.ndarray, sigma: np.ndarray, buffers: list | None = None
+                   ) -> tuple[list, np.ndarray]:
     """`image` blurred at the multiples of IMAGE_SIGMA_STEP nearest to sigma (M,) px: (list of
     images by level, None where no feature needs it; level 0 = `image` itself), level (M,).
 
     With `buffers` (a list kept by the caller, grown here) level L is written into
     buffers[L - 1] (valid until the next call with the same list): a fresh image-sized array per
     level and call cost more than the blur itself (its pages are faulted in anew every time:
-    4 levels of 752 x 480 float32 3.9 ms with new arrays, 0.9 ms into kept ones). Levels from
-    `tiled_from` on are `TiledBlur`s (blurred where they are sampled, for
-    `refine_affine_levels`)."""
+    4 levels of 752 x 480 float32 3.9 ms with new arrays, 0.9 ms into kept ones)."""
     level = np.rint(np.asarray(sigma, np.float64) / IMAGE_SIGMA_STEP).astype(np.int64)
     top = int(level.max()) if len(level) else 0
     images = [image] + [None] * top
@@ -346,9 +344,7 @@ def blurred_levels(image: np.ndarray, sigma: np.ndarray, buffers: list | None = 
         out = buffers[L - 1]
         if out is None or out.shape != image.shape or out.dtype != image.dtype:
             out = buffers[L - 1] = np.empty_like(image)
-        images[L] = TiledBlur(image, L * IMAGE_SIGMA_STEP, out) \
-            if tiled_from is not None and L >= tiled_from else \
-            cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP, dst=out)
+        images[L] = cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP, dst=out)
     return images, level
 
 
@@ -743,116 +739,6 @@ def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray
 # per-level calls to the bit. Everything after the sampling is row by row.
 
 
-#: tile size (px) of `TiledBlur`; a multiple of BLUR_ALIGN
-BLUR_TILE = 32
-#: ROIs of a blur start at multiples of this many px in x (SIMD lanes of cv2's row filter)
-BLUR_ALIGN = 16
-#: one cv2.GaussianBlur call costs about as much as blurring this many more pixels
-BLUR_CALL_PX = 16000
-
-
-class TiledBlur:
-    """`image` blurred by sigma (cv2.GaussianBlur, as `blurred_levels`) in the tiles asked for
-    (`ensure`); `out` holds those tiles with the bits of the whole-image blur, the rest is
-    undefined."""
-
-    def __init__(self, image: np.ndarray, sigma: float, out: np.ndarray | None = None):
-        self.image, self.sigma = image, float(sigma)
-        h, w = image.shape[:2]
-        self.out = np.empty_like(image) if out is None else out
-        self.valid = np.zeros((-(-h // BLUR_TILE), -(-w // BLUR_TILE)), bool)
-        self._sum = None                     # 2-D prefix sum of `valid` (None: stale)
-        self.vr = (int(round(self.sigma * 8 + 1)) | 1) // 2 + 1     # kernel radius + 1
-        self.xr = -(-self.vr // BLUR_ALIGN) * BLUR_ALIGN
-
-    def ensure(self, x0, x1, y0, y1) -> None:
-        """Make the pixels [x0, x1] x [y0, y1] (inclusive int arrays (m,), inside the image)
-        valid."""
-        T = BLUR_TILE
-        tx0, tx1, ty0, ty1 = x0 // T, x1 // T, y0 // T, y1 // T
-        if self._sum is not None:
-            S = self._sum
-            n = S[ty1 + 1, tx1 + 1] - S[ty0, tx1 + 1] - S[ty1 + 1, tx0] + S[ty0, tx0]
-            miss = np.flatnonzero(n < (ty1 - ty0 + 1) * (tx1 - tx0 + 1))
-            if not len(miss):
-                return
-            tx0, tx1, ty0, ty1 = tx0[miss], tx1[miss], ty0[miss], ty1[miss]
-        need = np.zeros_like(self.valid)
-        wide = (tx1 - tx0 > 1) | (ty1 - ty0 > 1)
-        if wide.any():                        # rare: a patch grown or far off
-            for k in np.flatnonzero(wide):
-                need[ty0[k]:ty1[k] + 1, tx0[k]:tx1[k] + 1] = True
-            keep = ~wide
-            tx0, tx1, ty0, ty1 = tx0[keep], tx1[keep], ty0[keep], ty1[keep]
-        # rectangles of at most 2 x 2 tiles: their corners are all their tiles
-        need[ty0, tx0] = True
-        need[ty0, tx1] = True
-        need[ty1, tx0] = True
-        need[ty1, tx1] = True
-        need &= ~self.valid
-        if need.any():
-            self._blur(need)
-            self.valid |= need
-        self._sum = np.zeros((need.shape[0] + 1, need.shape[1] + 1), np.int32)
-        np.cumsum(np.cumsum(self.valid, 0, dtype=np.int32), 1, out=self._sum[1:, 1:])
-
-    def _blur(self, need: np.ndarray) -> None:
-        """Blur tiles `need` (and maybe others): per tile row one ROI from its first to its last
-        tile, consecutive rows merged while that costs less; the whole image when the ROIs would
-        cost more (costs in pixels with margins, a call BLUR_CALL_PX)."""
-        T, h, w = BLUR_TILE, self.image.shape[0], self.image.shape[1]
-        vr, xr = self.vr, self.xr
-        rows = np.flatnonzero(need.any(axis=1)).tolist()
-        sub = need[rows]
-        first = sub.argmax(axis=1).tolist()
-        last = (need.shape[1] - 1 - sub[:, ::-1].argmax(axis=1)).tolist()
-        boxes, total = [], 0                    # [ty0, ty1, tx0, tx1] inclusive, cost
-        for ty, a, b in zip(rows, first, last):
-            cost = (T + 2 * vr) * ((b - a + 1) * T + 2 * xr) + BLUR_CALL_PX
-            if boxes and boxes[-1][1] == ty - 1:
-                p = boxes[-1]
-                a2, b2 = min(a, p[2]), max(b, p[3])
-                merged = ((ty - p[0] + 1) * T + 2 * vr) * ((b2 - a2 + 1) * T + 2 * xr) \
-                    + BLUR_CALL_PX
-                if merged <= p[4] + cost:
-                    total += merged - p[4]
-                    boxes[-1] = [p[0], ty, a2, b2, merged]
-                    continue
-            boxes.append([ty, ty, a, b, cost])
-            total += cost
-        if total >= h * w + BLUR_CALL_PX:
-            cv2.GaussianBlur(self.image, (0, 0), self.sigma, dst=self.out)
-            self.valid[:] = True
-            return
-        for ty0, ty1, a, b, _ in boxes:
-            y0, y1 = ty0 * T, min((ty1 + 1) * T, h)
-            Y0, Y1 = max(y0 - vr, 0), min(y1 + vr, h)
-            x0, x1 = a * T, min((b + 1) * T, w)
-            X0, X1 = max(x0 - xr, 0), min(x1 + xr, w)
-            blur = cv2.GaussianBlur(self.image[Y0:Y1, X0:X1], (0, 0), self.sigma)
-            self.out[y0:y1, x0:x1] = blur[y0 - Y0:y1 - Y0, x0 - X0:x1 - X0]
-            self.valid[ty0:ty1 + 1, a:b + 1] = True
-
-    def sample(self, c: np.ndarray, A: np.ndarray, radius: int, mx: np.ndarray,
-               my: np.ndarray) -> np.ndarray:
-        """Bilinear samples at maps mx, my (m, K) = c + A x over a square template of
-        `radius` px (c (m, 2), A (m, 2, 2) float64), after making their taps valid."""
-        h, w = self.image.shape[:2]
-        r = (radius * np.abs(A)).sum(axis=2) + 0.01        # + float32 rounding of the maps
-        # taps floor(x) .. floor(x) + 1, one more for a sampler that rounds to 1/32 px;
-        # clamped to the image as BORDER_REPLICATE does; non-finite: anywhere
-        lo = np.floor(c - r)
-        hi = np.floor(c + r) + 2
-        ok = np.isfinite(lo).all(axis=1) & np.isfinite(hi).all(axis=1)
-        if not ok.all():
-            lo[~ok], hi[~ok] = 0, [w - 1, h - 1]
-        top = np.array([w - 1, h - 1], np.float64)
-        lo = np.clip(lo, 0, top).astype(np.int64)
-        hi = np.clip(hi, 0, top).astype(np.int64)
-        self.ensure(lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1])
-        return _sample_maps(self.out, mx, my)
-
-
 def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.ndarray,
                          tmpl: np.ndarray, G: np.ndarray, offs: np.ndarray,
                          iterations: int = 4):
@@ -865,7 +751,6 @@ def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.n
     if M == 0:
         return c, A, np.zeros(0), np.zeros((0, K))
     B = np.concatenate([offs.T, np.ones((1, K))]).astype(np.float32)   # (3, K)
-    radius = int(np.abs(offs).max())
     levels = [int(L) for L in np.unique(level)]
     active = np.ones(M, bool)
 
@@ -881,9 +766,7 @@ def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.n
             ci, Ai = c[sub], A[sub]
             mx = np.concatenate([Ai[:, 0], ci[:, :1]], axis=1).astype(np.float32) @ B
             my = np.concatenate([Ai[:, 1], ci[:, 1:]], axis=1).astype(np.float32) @ B
-            im = images[L]
-            I[sel] = _normalised_rows(im.sample(ci, Ai, radius, mx, my)
-                                      if isinstance(im, TiledBlur) else _sample_maps(im, mx, my))
+            I[sel] = _normalised_rows(_sample_maps(images[L], mx, my))
         return I
 
     for _ in range(iterations):

@@ -78,9 +78,6 @@ STAT_KEYS = ("features", "tracked", "klt_lost", "fb_rejected", "drift_rejected",
              "verify_cut", "unverified_dropped", "partner_dropped")
 
 
-#: `_blur_matched`: blur levels from this one on are blurred only where they are sampled
-TILED_FROM_LEVEL = 2
-
 PEND_COLS = 4      # CamState.pend: track id, frame, pair, no earlier image (1/0)
 
 
@@ -344,10 +341,7 @@ class RigTracker:
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
-        # the affine alignment samples levels >= 2 (few features each) from tiles blurred
-        # where they are sampled (`TiledBlur`); level 1 (most of the blurred features) whole
-        return blurred_levels(fimg, sig_c, self._blur_buffers[c],
-                              tiled_from=None if self.homography else TILED_FROM_LEVEL)
+        return blurred_levels(fimg, sig_c, self._blur_buffers[c])
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
