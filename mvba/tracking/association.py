@@ -22,28 +22,17 @@ feature in A). All geometry is ray-based; rays past 90 degrees are handled like 
 """
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from mvba.tracking.klt import in_mask as _in_mask
-from mvba.tracking.klt import (blurred_levels, make_templates, match_sigmas, phase_variance,
-                               quantised_sigma, raw_patches, refine_affine_levels,
-                               template_offsets, templates_from_raw)
+from mvba.tracking.klt import (blurred_levels, level_buffers, make_templates, match_sigmas,
+                               phase_variance, quantised_sigma, raw_patches,
+                               refine_affine_levels, template_offsets, templates_from_raw)
 
 _REMAP_ROWS = 30000   # cv2.remap handles maps with fewer than 32767 rows
-_BUFFERS = threading.local()   # per thread: the sub-pixel step's blurred images of B
-
-
-def _level_buffers() -> list:
-    """This thread's kept images for `blurred_levels` (fresh image-sized arrays per call cost
-    more than the blur: their pages are faulted in anew)."""
-    b = getattr(_BUFFERS, "levels", None)
-    if b is None:
-        b = _BUFFERS.levels = []
-    return b
 
 
 @dataclass
@@ -346,7 +335,7 @@ def _refine_matches(img_a: np.ndarray, img_b: np.ndarray, pix_a: np.ndarray,
                                     image_blur_px)
         tm, _, hi = templates_from_raw(raw_patches(img_a, pa, cfg.refine_px),
                                        quantised_sigma(sig_t), offs_r)
-        images, level = blurred_levels(img_b, sig_c, _level_buffers())
+        images, level = blurred_levels(img_b, sig_c, level_buffers())
     # all levels in one alignment: the results of one `refine_affine` call per level
     p_ref, A_ref, ncc_ref, _ = refine_affine_levels(images, level, start_px, J, tm, hi, offs_r,
                                                     iterations=10)

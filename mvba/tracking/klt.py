@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -320,6 +321,19 @@ def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
     s2 = np.maximum(np.asarray(scale2, np.float64), 1e-6)
     need = (r2 + INTERPOLATION_VARIANCE) / s2 - r2 - template_var      # template's missing var
     return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
+
+
+_THREAD = threading.local()
+
+
+def level_buffers() -> list:
+    """This thread's kept images for `blurred_levels` (one list per thread, shared by the
+    tracker's refinement and the association's sub-pixel step, which never hold their levels at
+    the same time)."""
+    b = getattr(_THREAD, "levels", None)
+    if b is None:
+        b = _THREAD.levels = []
+    return b
 
 
 def blurred_levels(image: np.ndarray, sigma: np.ndarray, buffers: list | None = None

@@ -40,7 +40,7 @@ import numpy as np
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed,
                                feature_budget, fov_mask, in_mask, klt_forward_backward,
-                               make_tangent_templates, make_templates, match_sigmas,
+                               level_buffers, make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, quantised_sigma,
                                raw_patches, refine_affine_levels, refine_homography,
                                singular_values_2x2, tangent_geometry, template_offsets,
@@ -237,8 +237,6 @@ class RigTracker:
         self._timing: list[dict[str, float]] = [{} for _ in cameras]
         self._drops: list[list] = [[] for _ in cameras]   # see _drop_recent
         self._slid: list[list] = [[] for _ in cameras]    # see _end_partners_of_slid
-        # per camera: the images of `_blur_matched`'s blur levels, kept from frame to frame
-        self._blur_buffers: list[list] = [[] for _ in cameras]
         self.profile = False     # True: CPU seconds per step in `timing` (costs a little)
         threads = max(1, int(cfg.threads))
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="mvba-track") \
@@ -341,7 +339,7 @@ class RigTracker:
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
-        return blurred_levels(fimg, sig_c, self._blur_buffers[c])
+        return blurred_levels(fimg, sig_c, level_buffers())  # kept images, per thread
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
