@@ -139,3 +139,40 @@ def test_blur_matched_templates_cut_the_per_track_offset():
         assert np.median(matched) < 0.8 * np.median(plain), (scale, np.median(matched),
                                                              np.median(plain))
         assert np.percentile(matched, 90) < np.percentile(plain, 90), scale
+
+
+def test_refine_affine_levels_is_refine_affine_per_level_to_the_bit():
+    """One alignment over all blur levels (`refine_affine_levels`) gives the positions, warps,
+    NCC and residuals of one `refine_affine` call per level, bit for bit: with a
+    single-feature level (numpy's gemv row), a start 2.5 px off, a grown warp and a feature at
+    the image's edge, through levels kept in reused buffers (`blurred_levels`)."""
+    from mvba.tracking.klt import IMAGE_SIGMA_STEP, blurred_levels, refine_affine_levels
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(_textured(2, 240, 320), (0, 0), 0.8)
+    offs = template_offsets(11)
+    n = 40
+    pts = np.column_stack([rng.uniform(8, 312, n), rng.uniform(8, 232, n)]).astype(np.float32)
+    pts[0] = (2.0, 120.0)                                            # at the left edge
+    tm, _, G, _ = make_templates(img, pts, offs)
+    start = (pts + rng.normal(0, 0.8, (n, 2))).astype(np.float32)
+    start[1] += 2.5                                                  # leaves its tiles
+    A = np.broadcast_to(np.eye(2, dtype=np.float32), (n, 2, 2)).copy()
+    A[2] *= 1.5                                                      # a grown warp
+    level = rng.choice([0, 1, 2, 3, 4], n)
+    level[3] = 6                                                     # alone at its level
+    whole = [img] + [cv2.GaussianBlur(img, (0, 0), L * IMAGE_SIGMA_STEP) for L in range(1, 7)]
+    buffers = [np.full_like(img, np.nan) for _ in range(3)]         # grown to 6 levels
+    kept, kept_level = blurred_levels(img, level * IMAGE_SIGMA_STEP, buffers)
+    assert np.array_equal(kept_level, level) and kept[3] is buffers[2] and len(buffers) == 6
+    for iterations in (2, 6):
+        want = [np.zeros((n, 2)), np.zeros((n, 2, 2)), np.zeros(n), np.zeros((n, len(offs)))]
+        for L in np.unique(level):
+            i = np.flatnonzero(level == L)
+            for w, v in zip(want, refine_affine(whole[L], start[i], A[i], tm[i], G[i], offs,
+                                                iterations, return_residual=True)):
+                w[i] = v
+        for images in (whole, kept):
+            got = refine_affine_levels(images, level, start, A, tm, G, offs, iterations)
+            for w, g in zip(want, got):
+                assert np.array_equal(w, g, equal_nan=True)

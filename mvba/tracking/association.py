@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 
 from mvba.tracking.klt import in_mask as _in_mask
-from mvba.tracking.klt import (blurred_levels, make_templates, match_sigmas, phase_variance,
-                               quantised_sigma, raw_patches, refine_affine, template_offsets,
-                               templates_from_raw)
+from mvba.tracking.klt import (blurred_levels, level_buffers, make_templates, match_sigmas,
+                               phase_variance, quantised_sigma, raw_patches,
+                               refine_affine_levels, template_offsets, templates_from_raw)
 
 _REMAP_ROWS = 30000   # cv2.remap handles maps with fewer than 32767 rows
 
@@ -335,13 +335,11 @@ def _refine_matches(img_a: np.ndarray, img_b: np.ndarray, pix_a: np.ndarray,
                                     image_blur_px)
         tm, _, hi = templates_from_raw(raw_patches(img_a, pa, cfg.refine_px),
                                        quantised_sigma(sig_t), offs_r)
-        images, level = blurred_levels(img_b, sig_c)
-    p_ref, A_ref = np.zeros((len(idx), 2)), np.zeros((len(idx), 2, 2))
-    ncc_ref = np.zeros(len(idx))
-    for L in np.unique(level):
-        i = np.flatnonzero(level == L)
-        p_ref[i], A_ref[i], ncc_ref[i] = refine_affine(images[L], start_px[i], J[i], tm[i], hi[i],
-                                                       offs_r, iterations=10)
+        images, level = blurred_levels(img_b, sig_c, level_buffers())
+    # all levels in one alignment: the results of one `refine_affine` call per level
+    p_ref, A_ref, ncc_ref, _ = refine_affine_levels(images, level, start_px, J, tm, hi, offs_r,
+                                                    iterations=10)
+    ncc_ref = ncc_ref.astype(np.float64)
     good = ((np.linalg.norm(p_ref - start_px, axis=1) <= 2.0) & _in_mask(mask_b, p_ref)
             & (ncc_ref >= cfg.ncc_threshold) & np.all(np.isfinite(p_ref), axis=1))
     res.pixel[idx] = np.where(good[:, None], p_ref, np.nan)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -322,13 +323,42 @@ def match_sigmas(scale2: np.ndarray, template_var: np.ndarray, image_blur: float
     return np.sqrt(np.maximum(need, 0.0)), np.sqrt(np.maximum(-need * s2, 0.0))
 
 
-def blurred_levels(image: np.ndarray, sigma: np.ndarray) -> tuple[list, np.ndarray]:
+_THREAD = threading.local()
+
+
+def level_buffers() -> list:
+    """This thread's kept images for `blurred_levels` (one list per thread, shared by the
+    tracker's refinement and the association's sub-pixel step, which never hold their levels at
+    the same time)."""
+    b = getattr(_THREAD, "levels", None)
+    if b is None:
+        b = _THREAD.levels = []
+    return b
+
+
+def blurred_levels(image: np.ndarray, sigma: np.ndarray, buffers: list | None = None
+                   ) -> tuple[list, np.ndarray]:
     """`image` blurred at the multiples of IMAGE_SIGMA_STEP nearest to sigma (M,) px: (list of
-    images by level, None where no feature needs it; level 0 = `image` itself), level (M,)."""
+    images by level, None where no feature needs it; level 0 = `image` itself), level (M,).
+
+    With `buffers` (a list kept by the caller, grown here) level L is written into
+    buffers[L - 1] (valid until the next call with the same list): a fresh image-sized array per
+    level and call cost more than the blur itself (its pages are faulted in anew every time:
+    4 levels of 752 x 480 float32 3.9 ms with new arrays, 0.9 ms into kept ones)."""
     level = np.rint(np.asarray(sigma, np.float64) / IMAGE_SIGMA_STEP).astype(np.int64)
     top = int(level.max()) if len(level) else 0
-    images = [image] + [cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP)
-                        if (level == L).any() else None for L in range(1, top + 1)]
+    images = [image] + [None] * top
+    for L in range(1, top + 1):
+        if not (level == L).any():
+            continue
+        if buffers is None:
+            images[L] = cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP)
+            continue
+        buffers.extend([None] * (L - len(buffers)))
+        out = buffers[L - 1]
+        if out is None or out.shape != image.shape or out.dtype != image.dtype:
+            out = buffers[L - 1] = np.empty_like(image)
+        images[L] = cv2.GaussianBlur(image, (0, 0), L * IMAGE_SIGMA_STEP, dst=out)
     return images, level
 
 
@@ -341,12 +371,22 @@ def quantised_sigma(sigma: np.ndarray) -> np.ndarray:
 
 def _blur_matrices(sigma: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
     """(M, n_out, n_in) 1-D Gaussian blur of sigma (M,) from n_in samples to the centred
-    n_out (normalised rows; sigma ~ 0 picks the sample)."""
+    n_out (normalised rows; sigma ~ 0 picks the sample). The sigmas are quantised
+    (`quantised_sigma`): each distinct value's matrix is made once (`_blur_matrix`)."""
+    u, inv = np.unique(np.asarray(sigma, np.float64), return_inverse=True)
+    return np.stack([_blur_matrix(float(v), n_in, n_out) for v in u])[inv.reshape(-1)]
+
+
+@functools.lru_cache(maxsize=256)
+def _blur_matrix(sigma: float, n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) matrix of `_blur_matrices` for one sigma (read-only, cached)."""
     i = np.arange(n_out)[:, None] - n_out // 2
     j = np.arange(n_in)[None, :] - n_in // 2
-    s = np.maximum(np.asarray(sigma, np.float64), 1e-3)[:, None, None]
-    k = np.exp(-0.5 * ((i - j)[None] / s) ** 2)
-    return k / k.sum(axis=2, keepdims=True)
+    s = max(sigma, 1e-3)
+    k = np.exp(-0.5 * ((i - j) / s) ** 2)
+    k = k / k.sum(axis=1, keepdims=True)
+    k.setflags(write=False)
+    return k
 
 
 def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
@@ -584,7 +624,17 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     J = d pixel / d g at the template pixels (M, K, 2, 2)).
     """
     tmpl, grad, _, std = make_templates(image, pts, offs, damping, weights)
-    M, K = tmpl.shape
+    tg, F, J = tangent_geometry(camera, pts, offs)
+    G = _tangent_operator(grad, tg, J, weights, damping)
+    return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
+
+
+def tangent_geometry(camera, pts: np.ndarray, offs: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The template-independent part of `make_tangent_templates`: the template pixels' tangent
+    coordinates tg (M, K, 2), the frames F (M, 3, 3) and J = d pixel / d g (M, K, 2, 2)
+    (float64; `make_tangent_templates` returns tg and J as float32)."""
+    M, K = len(pts), len(offs)
     F = tangent_frames(camera, pts)
     px = pts[:, None, :].astype(np.float64) + offs[None]
     rays = camera.unproject(px.reshape(-1, 2)).reshape(M, K, 3)
@@ -592,8 +642,7 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     tg = u[..., :2] / u[..., 2:]
     # d pixel / d g at the template pixels through the local cubic of the first frame
     J = np.einsum("nkbi,nbd->nkdi", _cubic_basis_jacobian(tg), local_maps(camera, F))
-    G = _tangent_operator(grad, tg, J, weights, damping)
-    return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
+    return tg, F, J
 
 
 def _tangent_operator(grad: np.ndarray, tg: np.ndarray, J: np.ndarray,
@@ -690,3 +739,68 @@ def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray
     if return_residual:
         return c, Hw, ncc, I - tmpl
     return c, Hw, ncc
+
+
+# ---------------------------------------------------------------------------------------------
+# one alignment over all blur levels
+#
+# `refine_affine_levels` aligns the features of all levels of the current image in one loop
+# (was one `refine_affine` call per level: the loop's per-iteration numpy calls once instead of
+# once per level), each level's features sampled from its image with the maps one
+# `refine_affine` call per level computes: the same rows in the same order go through the
+# float32 map product, because its rows depend on the batch (numpy computes a single row
+# through gemv, with another rounding than a gemm's rows), so the results are those of the
+# per-level calls to the bit. Everything after the sampling is row by row.
+
+
+def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.ndarray,
+                         tmpl: np.ndarray, G: np.ndarray, offs: np.ndarray,
+                         iterations: int = 4):
+    """`refine_affine` with the residual of features at blur levels `level` (M,), each on
+    images[level] (list by level, None where no feature is): the same (c, A, NCC, residual)
+    as one `refine_affine` call per level, in one loop."""
+    c = c.astype(np.float64).copy()
+    A = A.astype(np.float64).copy()
+    M, K = len(c), len(offs)
+    if M == 0:
+        return c, A, np.zeros(0), np.zeros((0, K))
+    B = np.concatenate([offs.T, np.ones((1, K))]).astype(np.float32)   # (3, K)
+    levels = [int(L) for L in np.unique(level)]
+    active = np.ones(M, bool)
+
+    def warped(idx):
+        # per level: the rows of that level's `refine_affine` call, in its order
+        I = np.empty((len(idx), K), np.float32)
+        lv = level[idx] if len(levels) > 1 else None
+        for L in levels:
+            sel = np.flatnonzero(lv == L) if lv is not None else slice(None)
+            sub = idx[sel]
+            if not len(sub):
+                continue
+            ci, Ai = c[sub], A[sub]
+            mx = np.concatenate([Ai[:, 0], ci[:, :1]], axis=1).astype(np.float32) @ B
+            my = np.concatenate([Ai[:, 1], ci[:, 1:]], axis=1).astype(np.float32) @ B
+            I[sel] = _normalised_rows(_sample_maps(images[L], mx, my))
+        return I
+
+    for _ in range(iterations):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        e = warped(idx) - tmpl[idx]
+        Gi = G if len(idx) == M else G[idx]
+        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 6)
+        a11, a21, a12, a22 = 1 + dp[:, 0], dp[:, 1], dp[:, 2], 1 + dp[:, 3]
+        det = a11 * a22 - a12 * a21
+        det = np.where(np.abs(det) > 1e-6, det, 1e-6)
+        inv = np.empty((len(idx), 2, 2))
+        inv[:, 0, 0] = a22 / det
+        inv[:, 0, 1] = -a12 / det
+        inv[:, 1, 0] = -a21 / det
+        inv[:, 1, 1] = a11 / det
+        An = A[idx] @ inv
+        A[idx] = An
+        c[idx] -= (An @ dp[:, 4:6, None])[:, :, 0]
+        active[idx] = np.abs(dp[:, 4:6]).max(axis=1) >= 0.01
+    I = warped(np.arange(M))
+    return c, A, (I * tmpl).mean(axis=1), I - tmpl

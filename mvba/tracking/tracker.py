@@ -41,11 +41,11 @@ from mvba.errors import ConfigError
 from mvba.tracking.association import PairGeometry, RayLookup, associate_pair, search_curve
 from mvba.tracking.klt import (RAW_MARGIN, Grid, blurred_levels, detect_bucketed,
                                feature_budget, fov_mask, in_mask, klt_forward_backward,
-                               make_tangent_templates, make_templates, match_sigmas,
+                               level_buffers, make_tangent_templates, make_templates, match_sigmas,
                                phase_variance, quadrant_masks, quadrant_shifts, quantised_sigma,
-                               raw_patches, refine_affine, refine_homography,
-                               singular_values_2x2, template_offsets, template_weights,
-                               templates_from_raw, warp_scales)
+                               raw_patches, refine_affine_levels, refine_homography,
+                               singular_values_2x2, tangent_geometry, template_offsets,
+                               template_weights, templates_from_raw, warp_scales)
 from mvba.tracking.store import FRAME_DARK, FRAME_MISSING, FRAME_OK
 from mvba.tracking.twoview import check_three_view, check_two_view, sampson_sphere
 
@@ -299,7 +299,11 @@ class RigTracker:
         cols.update(A=np.broadcast_to(np.eye(2), (n, 2, 2)), peak=np.full(n, -1.0))
         if not (self.cfg.klt.template_px and n):
             return cols
-        if self.homography:
+        if self.homography and self.blur_match:
+            # the template comes from the raw patch below: only its tangent-plane geometry here
+            tg, cols["H"], J = tangent_geometry(self.cameras[c], pts, self.offs)
+            cols["tg"], cols["J"] = tg.astype(np.float32), J.astype(np.float32)
+        elif self.homography:
             cols["tmpl"], cols["tgrad"], cols["G"], cols["tg"], cols["H"], cols["J"] = \
                 make_tangent_templates(fimg, self.cameras[c], pts, self.offs,
                                        weights=self.tweights)
@@ -339,7 +343,7 @@ class RigTracker:
             st.tmpl[redo], st.tgrad[redo], st.G[redo] = self._templates_from_raw(
                 st.raw[redo], q[redo], st.tg[redo], st.J[redo])
             st.tsig[redo] = q[redo]
-        return blurred_levels(fimg, sig_c)
+        return blurred_levels(fimg, sig_c, level_buffers())  # kept images, per thread
 
     def ray_scale(self, cam: int, pix: np.ndarray) -> np.ndarray:
         """Angle (rad) subtended by one pixel at pix (N, 2) of camera `cam` (from a lookup map)."""
@@ -492,16 +496,17 @@ class RigTracker:
         cr, ncc = np.zeros((n, 2)), np.zeros(n)
         resid = np.zeros((n, len(self.offs)), np.float32)
         Wr = np.zeros((n, 3, 3)) if self.homography else np.zeros((n, 2, 2))
-        for L in np.unique(level):         # one call per blur level of the current image
-            i = np.flatnonzero(level == L)
-            if self.homography:
+        if self.homography:
+            for L in np.unique(level):     # one call per blur level of the current image
+                i = np.flatnonzero(level == L)
                 cr[i], Wr[i], ncc[i], resid[i] = refine_homography(
                     images[L], self.cameras[c], st.pts[i], st.H[i], st.tmpl[i], st.G[i],
                     st.tg[i], kc.template_iterations, return_residual=True)
-            else:
-                cr[i], Wr[i], ncc[i], resid[i] = refine_affine(
-                    images[L], st.pts[i], st.A[i], st.tmpl[i], st.G[i], self.offs,
-                    kc.template_iterations, return_residual=True)
+        else:
+            # all levels in one alignment (the same results as one call per level)
+            cr[:], Wr[:], ncc[:], resid[:] = refine_affine_levels(
+                images, level, st.pts, st.A, st.tmpl, st.G, self.offs,
+                kc.template_iterations)
         shift = np.linalg.norm(cr - st.pts, axis=1)
         fine = ((ncc >= kc.template_min_ncc) & (shift <= kc.template_max_shift_px)
                 & np.all(np.isfinite(cr), axis=1) & in_mask(self.masks[c], cr))
