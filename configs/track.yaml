@@ -23,7 +23,7 @@ klt:  # frame-to-frame tracking
   template_iterations: 2  # inverse-compositional Gauss-Newton iterations per refinement
   template_every: 2  # refine (and test) against the template every N frames (between: KLT only; no drift builds up)
   template_sigma_px: 0.0  # Gaussian weighting of the template around the feature (px; 0 = uniform)
-  template_warp: affine  # the template's warp: "affine" in pixels, or "homography" in the tangent plane of the feature's ray through the camera model (exact for a locally planar patch with any lens: no second-order bias on planar ground, but noisier tracks on the rendered flights; docs/tracking.md, "Blur-matched templates and the tangent-plane warp")
+  template_warp: affine  # the template's warp: "affine" in pixels, "tangent_affine" (affine in the tangent plane of the feature's ray, through the camera model: the lens' second-order terms taken out, the same six parameters; fault_clean seeds 0-3 Ceres scale error RMS 0.24 -> 0.06 %), or "homography" in that plane (exact for a locally planar patch with any lens: no second-order bias on planar ground, but noisier tracks on the rendered flights; docs/tracking.md, "Blur-matched templates and the tangent-plane warp" and "The forward cameras' radial bias")
   blur_match: true  # resolution-matched templates: before each refinement the template (kept as its raw first patch) or the current image is blurred until both have the same blur at the warp's scale (bilinear sampling and a receding feature blur the current patch; docs/tracking.md)
   image_blur_px: 0.7  # the images' own blur (Gaussian sigma of lens and pixel, px) for `blur_match`
   template_min_ncc: 0.8  # a track whose patch no longer matches its template (NCC) ends

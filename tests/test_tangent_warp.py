@@ -136,6 +136,32 @@ def _render(cam, tex, R, C, ss=3):
     return (img / ss ** 2).reshape(H, W).astype(np.float32)
 
 
+def test_tangent_affine_operator_solves_the_six_affine_parameters_only():
+    """`klt.template_warp: tangent_affine`: the Gauss-Newton operator's projective rows are 0 and
+    its affine rows are the least-squares inverse of the six affine steepest-descent images (a
+    refinement then never changes the warp's projective part)."""
+    from mvba.tracking.klt import _tangent_operator
+
+    cam = fisheye()
+    rng = np.random.default_rng(3)
+    pix = valid_pixels(cam, 50, seed=4)
+    offs = template_offsets(11)
+    img = rng.normal(128, 30, (cam.height, cam.width)).astype(np.float32)
+    _, grad, G8, tg, F, J = make_tangent_templates(img, cam, pix, offs)
+    _, _, G6, tg6, F6, _ = make_tangent_templates(img, cam, pix, offs, projective=False)
+    assert G6.shape == G8.shape
+    np.testing.assert_array_equal(G6[:, 6:], 0.0)
+    np.testing.assert_array_equal(tg6, tg)
+    gg = np.einsum("nkdi,nkd->nki", J.astype(np.float64), grad.astype(np.float64))
+    x, y = tg[..., 0].astype(np.float64), tg[..., 1].astype(np.float64)
+    SD6 = np.stack([gg[..., 0] * x, gg[..., 1] * x, gg[..., 0] * y, gg[..., 1] * y,
+                    gg[..., 0], gg[..., 1]], -1)
+    np.testing.assert_allclose(G6[:, :6].astype(np.float64) @ SD6,
+                               np.broadcast_to(np.eye(6), (len(pix), 6, 6)), atol=5e-3)  # damping 1e-3
+    G = _tangent_operator(grad, tg, J, None, 1e-3, projective=False)
+    np.testing.assert_allclose(G, G6, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_homography_removes_the_affine_warps_bias_on_a_plane():
     """A textured ground plane (pixel-integrated rendering), a fisheye 8 m above it moving 3 m
@@ -164,10 +190,12 @@ def test_homography_removes_the_affine_warps_bias_on_a_plane():
                              20)
     Tt, _, G8, tg, F, _ = make_tangent_templates(I1, cam, p1, offs)
     ch, _, _ = refine_homography(I2, cam, start, F, Tt, G8, tg, 20)
+    _, _, G6, _, _, _ = make_tangent_templates(I1, cam, p1, offs, projective=False)
+    ct, _, _ = refine_homography(I2, cam, start, F, Tt, G6, tg, 20)
     u = q2 - cam.params[2:4]
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     errs = {}
-    for name, c in (("affine", ca), ("homography", ch)):
+    for name, c in (("affine", ca), ("homography", ch), ("tangent_affine", ct)):
         e = c - q2
         good = np.linalg.norm(e, axis=1) < 1
         assert good.mean() > 0.95
@@ -178,3 +206,8 @@ def test_homography_removes_the_affine_warps_bias_on_a_plane():
     assert rad_a < -0.01, errs           # the affine warp's bias is there (inwards)
     assert abs(rad_h) < 0.008 and abs(rad_h) < abs(rad_a) / 3, errs
     assert rms_h < 1.25 * rms_a, errs
+    # the tangent-plane affine warp (`klt.template_warp: tangent_affine`) takes out the lens'
+    # part of the second-order terms (not the plane's perspective): between the two, no noisier
+    rad_t, rms_t = errs["tangent_affine"]
+    assert rad_a < rad_t < -0.002 and abs(rad_t) < 0.75 * abs(rad_a), errs
+    assert rms_t < 1.1 * rms_a, errs

@@ -342,7 +342,7 @@ def _run(tracker, frames, start=0):
 
 
 @pytest.mark.parametrize("warp, blur_match", [("affine", True), ("affine", False),
-                                              ("homography", True)])
+                                              ("homography", True), ("tangent_affine", True)])
 def test_tracker_state_round_trip_continues_identically(warp, blur_match):
     """A checkpoint (`state_dict`) holds every feature column of each template mode (the
     tangent-plane warp's H, tg, J; blur matching's raw patches and sigmas)."""

@@ -65,10 +65,13 @@ class KLTConfig:
     template_every: int = 2
     # Gaussian weighting of the template around the feature (px; 0 = uniform)
     template_sigma_px: float = 0.0
-    # the template's warp: "affine" in pixels, or "homography" in the tangent plane of the
-    # feature's ray through the camera model (exact for a locally planar patch with any lens:
-    # no second-order bias on planar ground, but noisier tracks on the rendered flights;
-    # docs/tracking.md, "Blur-matched templates and the tangent-plane warp")
+    # the template's warp: "affine" in pixels, "tangent_affine" (affine in the tangent plane of
+    # the feature's ray, through the camera model: the lens' second-order terms taken out, the
+    # same six parameters; fault_clean seeds 0-3 Ceres scale error RMS 0.24 -> 0.06 %), or
+    # "homography" in that plane (exact for a locally planar patch with any lens: no
+    # second-order bias on planar ground, but noisier tracks on the rendered flights;
+    # docs/tracking.md, "Blur-matched templates and the tangent-plane warp" and "The forward
+    # cameras' radial bias")
     template_warp: str = "affine"
     # resolution-matched templates: before each refinement the template (kept as its raw first
     # patch) or the current image is blurred until both have the same blur at the warp's scale

@@ -351,11 +351,12 @@ def _blur_matrices(sigma: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
 
 def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
                        weights: np.ndarray | None = None, damping: float = 1e-3,
-                       tg: np.ndarray | None = None, J: np.ndarray | None = None):
+                       tg: np.ndarray | None = None, J: np.ndarray | None = None,
+                       projective: bool = True):
     """Templates (as `make_templates`, or `make_tangent_templates` given its tangent
     coordinates tg (M, K, 2) and d pixel / d g J (M, K, 2, 2)) from raw patches (M, S, S)
     blurred by sigma (M,) px. Returns (normalised template (M, K), pixel gradient (M, K, 2),
-    G (M, P, K))."""
+    G (M, P, K)); `projective` as in `make_tangent_templates`."""
     S = raw.shape[1]
     r = int(offs[:, 0].max())
     n = 2 * r + 3                                   # the template and one pixel around it
@@ -372,7 +373,7 @@ def templates_from_raw(raw: np.ndarray, sigma: np.ndarray, offs: np.ndarray,
     if tg is None:
         G = _gn_operator(_steepest_descent(grad, offs), weights, damping)
     else:
-        G = _tangent_operator(grad, tg, J, weights, damping)
+        G = _tangent_operator(grad, tg, J, weights, damping, projective)
     return ((T - mean) / std).astype(np.float32), grad.astype(np.float32), G.astype(np.float32)
 
 
@@ -573,7 +574,8 @@ def _apply_maps(Q: np.ndarray, h: np.ndarray) -> np.ndarray:
 
 
 def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.ndarray,
-                           damping: float = 1e-3, weights: np.ndarray | None = None):
+                           damping: float = 1e-3, weights: np.ndarray | None = None,
+                           projective: bool = True):
     """Templates of features pts (M, 2) for `refine_homography`.
 
     The template is the image on the pixel grid pts + offs (as `make_templates`); its pixels'
@@ -581,7 +583,9 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     Gauss-Newton operator G (M, 8, K) of the homography in that plane (parameters: the affine
     six of `make_templates`, then the two projective ones).
     Returns (normalised template (M, K), its pixel gradient (M, K, 2), G, tg, F, and
-    J = d pixel / d g at the template pixels (M, K, 2, 2)).
+    J = d pixel / d g at the template pixels (M, K, 2, 2)). With `projective` False the two
+    projective parameters are not estimated (their rows of G are 0): an affine warp in the
+    tangent plane ("tangent_affine"), exact for the lens' part of the warp only.
     """
     tmpl, grad, _, std = make_templates(image, pts, offs, damping, weights)
     M, K = tmpl.shape
@@ -592,15 +596,17 @@ def make_tangent_templates(image: np.ndarray, camera, pts: np.ndarray, offs: np.
     tg = u[..., :2] / u[..., 2:]
     # d pixel / d g at the template pixels through the local cubic of the first frame
     J = np.einsum("nkbi,nbd->nkdi", _cubic_basis_jacobian(tg), local_maps(camera, F))
-    G = _tangent_operator(grad, tg, J, weights, damping)
+    G = _tangent_operator(grad, tg, J, weights, damping, projective)
     return tmpl, grad, G.astype(np.float32), tg.astype(np.float32), F, J.astype(np.float32)
 
 
 def _tangent_operator(grad: np.ndarray, tg: np.ndarray, J: np.ndarray,
-                      weights: np.ndarray | None, damping: float) -> np.ndarray:
+                      weights: np.ndarray | None, damping: float,
+                      projective: bool = True) -> np.ndarray:
     """(M, 8, K) Gauss-Newton operator of the tangent-plane homography: the template's pixel
     gradient (M, K, 2) mapped to tangent coordinates tg (M, K, 2) by J = d pixel / d g
-    (M, K, 2, 2)."""
+    (M, K, 2, 2). Without `projective` only the six affine parameters are solved for (the
+    last two rows are 0)."""
     gg = np.einsum("nkdi,nkd->nki", J, grad.astype(np.float64))       # d T / d g
     x, y = tg[..., 0].astype(np.float64), tg[..., 1].astype(np.float64)
     gx, gy = gg[..., 0], gg[..., 1]
@@ -611,6 +617,10 @@ def _tangent_operator(grad: np.ndarray, tg: np.ndarray, J: np.ndarray,
     # damping relative to each parameter's own curvature (the projective ones' is ~x^4 larger
     # than the translations': a damping by the mean curvature would stall the translations)
     H += damping * H * np.eye(8) + 1e-9 * np.eye(8)
+    if not projective:
+        G = np.zeros(SD.shape[:1] + (8,) + SD.shape[1:2])
+        G[:, :6] = np.linalg.solve(H[:, :6, :6], np.swapaxes(SDw[..., :6], 1, 2))
+        return G
     return np.linalg.solve(H, np.swapaxes(SDw, 1, 2))
 
 

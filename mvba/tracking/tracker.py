@@ -98,8 +98,9 @@ class CamState:
     refinement the template warp (`klt.template_warp`): its affine part `A` ("affine"), or the
     tangent-plane homography `H` (3 x 3: template tangent coordinates -> rays of the camera),
     the template pixels' tangent coordinates `tg` (K x 2) and d pixel / d tangent `J` (K x 2 x 2)
-    ("homography"; empty for "affine"), the normalised template `tmpl`, its gradient `tgrad`,
-    the Gauss-Newton update operator `G` (P x K; P = 6 affine, 8 homography parameters), `peak`,
+    ("homography" and "tangent_affine"; empty for "affine"), the normalised template `tmpl`, its
+    gradient `tgrad`, the Gauss-Newton update operator `G` (P x K; P = 6 affine, 8 homography
+    parameters, "tangent_affine" 8 with the projective rows 0), `peak`,
     the highest template NCC since the template was taken (-1 before its first refinement), and
     for `klt.blur_match` the raw first patch `raw`, its interpolation variance `tvar` and the
     blur `tsig` the template was built with (px).
@@ -224,7 +225,8 @@ class RigTracker:
         self.offs = template_offsets(tp) if tp else np.zeros((1, 2))
         self.quads = quadrant_masks(self.offs)
         self.tweights = template_weights(self.offs, cfg.klt.template_sigma_px)
-        self.homography = bool(tp) and cfg.klt.template_warp == "homography"
+        self.homography = bool(tp) and cfg.klt.template_warp in ("homography", "tangent_affine")
+        self.projective = cfg.klt.template_warp == "homography"    # else affine in the plane
         self.blur_match = bool(tp) and cfg.klt.blur_match
         self._shapes = feature_shapes(len(self.offs), self.homography,
                                       tp + 2 * RAW_MARGIN if self.blur_match else 0)
@@ -298,7 +300,7 @@ class RigTracker:
         if self.homography:
             cols["tmpl"], cols["tgrad"], cols["G"], cols["tg"], cols["H"], cols["J"] = \
                 make_tangent_templates(fimg, self.cameras[c], pts, self.offs,
-                                       weights=self.tweights)
+                                       weights=self.tweights, projective=self.projective)
         elif not self.blur_match:
             cols["tmpl"], cols["tgrad"], cols["G"], _ = make_templates(fimg, pts, self.offs,
                                                                       weights=self.tweights)
@@ -314,7 +316,8 @@ class RigTracker:
     def _templates_from_raw(self, raw, sig, tg, J):
         """`templates_from_raw` for this tracker's warp (tg, J used for the homography)."""
         if self.homography:
-            return templates_from_raw(raw, sig, self.offs, self.tweights, tg=tg, J=J)
+            return templates_from_raw(raw, sig, self.offs, self.tweights, tg=tg, J=J,
+                                      projective=self.projective)
         return templates_from_raw(raw, sig, self.offs, self.tweights)
 
     def _blur_matched(self, c: int, fimg: np.ndarray) -> tuple[list, np.ndarray]:
