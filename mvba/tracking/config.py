@@ -67,7 +67,8 @@ class KLTConfig:
     template_sigma_px: float = 0.0
     # the template's warp: "affine" in pixels, "tangent_affine" (affine in the tangent plane of
     # the feature's ray, through the camera model: the lens' second-order terms taken out, the
-    # same six parameters; fault_clean seeds 0-3 Ceres scale error RMS 0.24 -> 0.06 %), or
+    # same six parameters; 40-frame fault_clean seeds 0-7 Ceres scale error RMS 0.245 -> 0.140
+    # %, the 240-frame perturbed pair mixed; +50-70 % tracker CPU), or
     # "homography" in that plane (exact for a locally planar patch with any lens: no
     # second-order bias on planar ground, but noisier tracks on the rendered flights;
     # docs/tracking.md, "Blur-matched templates and the tangent-plane warp" and "The forward
