@@ -156,8 +156,8 @@ def test_tangent_affine_operator_solves_the_six_affine_parameters_only():
     x, y = tg[..., 0].astype(np.float64), tg[..., 1].astype(np.float64)
     SD6 = np.stack([gg[..., 0] * x, gg[..., 1] * x, gg[..., 0] * y, gg[..., 1] * y,
                     gg[..., 0], gg[..., 1]], -1)
-    np.testing.assert_allclose(G6[:, :6].astype(np.float64) @ SD6,
-                               np.broadcast_to(np.eye(6), (len(pix), 6, 6)), atol=5e-3)  # damping 1e-3
+    np.testing.assert_allclose(G6[:, :6].astype(np.float64) @ SD6,      # (damping 1e-3)
+                               np.broadcast_to(np.eye(6), (len(pix), 6, 6)), atol=5e-3)
     G = _tangent_operator(grad, tg, J, None, 1e-3, projective=False)
     np.testing.assert_allclose(G, G6, rtol=1e-5, atol=1e-6)
 
