@@ -41,6 +41,8 @@ from mvba.geometry import Rigid3
 _CAMERA_KEYS = {"name", "model", "width", "height", "params", "max_ray_angle_deg",
                 "cam_from_rig", "pixel_sigma", "sigma", "image_blur_px"}
 _SIGMA_KEYS = ("params", "cam_from_rig")          # in the order a missing one is named
+MAX_IMAGE_BLUR_PX = 3.0     # image_blur_px's range: the tracker's `klt.image_blur_px` (calibrate's
+#                             edge bands of <= 5 px either side measure at most 2.5)
 _SIGMA_POSE_KEYS = ("rotation", "translation")
 _POSE_KEYS = {"rotation_wxyz", "translation"}
 _RIG_KEYS = {"cameras", "stereo_pairs"}
@@ -350,9 +352,6 @@ def _camera_from_dict(data, source: str, key: str) -> RigCamera:
                               f"calibrate measures), found {blur}")
     return RigCamera(name=name, camera=camera, cam_from_rig=Rigid3(q / q_norm, t),
                      pixel_sigma=sigma, sigma=calib_sigma, image_blur_px=blur)
-
-
-MAX_IMAGE_BLUR_PX = 3.0         # the tracker's `klt.image_blur_px` range
 
 
 MIN_FIELD_OF_VIEW_DEG = 1.0     # the whole image within a smaller cone: absurd intrinsics
