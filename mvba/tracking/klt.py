@@ -440,48 +440,9 @@ def refine_affine(image: np.ndarray, c: np.ndarray, A: np.ndarray, tmpl: np.ndar
     `return_residual` also the final residual (M, K) of the normalised patches.
     Photometric gain and bias are removed by normalising each warped patch.
     """
-    c = c.astype(np.float64).copy()
-    A = A.astype(np.float64).copy()
-    M = len(c)
-    if M == 0:
-        z = np.zeros(0)
-        return (c, A, z, np.zeros((0, len(offs)))) if return_residual else (c, A, z)
-    Tn = tmpl
-    B = np.concatenate([offs.T, np.ones((1, len(offs)))]).astype(np.float32)   # (3, K)
-    active = np.ones(M, bool)
-
-    def warped(idx):
-        # sampling maps (m, K) = [A | c] [x; 1]: one small GEMM per coordinate, contiguous
-        # float32 as cv2.remap wants them
-        ci, Ai = c[idx], A[idx]
-        mx = np.concatenate([Ai[:, 0], ci[:, :1]], axis=1).astype(np.float32) @ B
-        my = np.concatenate([Ai[:, 1], ci[:, 1:]], axis=1).astype(np.float32) @ B
-        return _normalised_rows(_sample_maps(image, mx, my))
-
-    for _ in range(iterations):
-        idx = np.flatnonzero(active)
-        if not len(idx):
-            break
-        e = warped(idx) - Tn[idx]
-        Gi = G if len(idx) == M else G[idx]
-        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 6)
-        a11, a21, a12, a22 = 1 + dp[:, 0], dp[:, 1], dp[:, 2], 1 + dp[:, 3]
-        det = a11 * a22 - a12 * a21
-        det = np.where(np.abs(det) > 1e-6, det, 1e-6)
-        inv = np.empty((len(idx), 2, 2))
-        inv[:, 0, 0] = a22 / det
-        inv[:, 0, 1] = -a12 / det
-        inv[:, 1, 0] = -a21 / det
-        inv[:, 1, 1] = a11 / det
-        An = A[idx] @ inv
-        A[idx] = An
-        c[idx] -= (An @ dp[:, 4:6, None])[:, :, 0]
-        active[idx] = np.abs(dp[:, 4:6]).max(axis=1) >= 0.01
-    I = warped(np.arange(M))
-    ncc = (I * Tn).mean(axis=1)
-    if return_residual:
-        return c, A, ncc, I - Tn
-    return c, A, ncc
+    c, A, ncc, residual = refine_affine_levels([image], np.zeros(len(c), np.int64), c, A,
+                                               tmpl, G, offs, iterations)
+    return (c, A, ncc, residual) if return_residual else (c, A, ncc)
 
 
 def singular_values_2x2(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -766,9 +727,10 @@ def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray
 def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.ndarray,
                          tmpl: np.ndarray, G: np.ndarray, offs: np.ndarray,
                          iterations: int = 4):
-    """`refine_affine` with the residual of features at blur levels `level` (M,), each on
-    images[level] (list by level, None where no feature is): the same (c, A, NCC, residual)
-    as one `refine_affine` call per level, in one loop."""
+    """The inverse-compositional affine alignment of `refine_affine` (which is this with one
+    level) for features at blur levels `level` (M,), each on images[level] (list by level,
+    None where no feature is): (c, A, NCC, residual (M, K)), the rows of each level sampled
+    together in their order, so the bits are those of one single-level call per level."""
     c = c.astype(np.float64).copy()
     A = A.astype(np.float64).copy()
     M, K = len(c), len(offs)
@@ -779,7 +741,8 @@ def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.n
     active = np.ones(M, bool)
 
     def warped(idx):
-        # per level: the rows of that level's `refine_affine` call, in its order
+        # per level, its rows in order: sampling maps (m, K) = [A | c] [x; 1], one small
+        # GEMM per coordinate, contiguous float32 as cv2.remap wants them
         I = np.empty((len(idx), K), np.float32)
         lv = level[idx] if len(levels) > 1 else None
         for L in levels:
