@@ -150,14 +150,15 @@ def _adjusted(enu_model, model, gnss, al, antenna_in_rig, time_offset_s):
 def georeference(workspace: str | Path, gnss_path: str | Path | None,
                  out: str | Path | None = None, antenna_in_rig=(0.0, 0.0, 0.0),
                  time_offset_s: float = 0.0, crs: str | None = None,
-                 max_gap_s: float | None = None, overwrite: bool = False,
+                 overwrite: bool = False,
                  gnss_images: str | Path | None = None,
                  adjust: bool = False) -> GeoreferenceResult:
     """Georeference the model of `workspace` with the fixes of `gnss_path` (gnss.csv) or of
     the EXIF GPS tags of the images in `gnss_images` (a camera folder) into `out` (default
-    ``workspace/georeferenced``; module docstring). `max_gap_s`: not used any more (kept for
-    the callers): every fix enters at its own epoch, none is interpolated over a dropout.
-    `adjust`: then a bundle adjustment with the fixes as position priors (`mvba.geo.adjust`)."""
+    ``workspace/georeferenced``; module docstring). Every fix enters at its own epoch, none
+    is interpolated over a dropout (an epoch over a gap of > 2.5 median frame spacings is left
+    out). `adjust`: then a bundle adjustment with the fixes as position priors
+    (`mvba.geo.adjust`)."""
     from mvba.compare import _read_json, load_workspace
     from mvba.evaluation.alignment import umeyama
     from mvba.geo.frames import check_crs

@@ -288,8 +288,7 @@ def resolve_image_blur(cfg: TrackConfig, rig) -> TrackConfig:
     """`cfg` with `klt.image_blur_px: rig` replaced by the median of the rig's cameras'
     `image_blur_px` (`ConfigError` if a camera has none); a number is returned unchanged."""
     import dataclasses
-
-    import numpy as np
+    import statistics
 
     if not isinstance(cfg.klt.image_blur_px, str):
         return cfg
@@ -298,7 +297,7 @@ def resolve_image_blur(cfg: TrackConfig, rig) -> TrackConfig:
         raise ConfigError(f"'klt.image_blur_px: rig' needs the image_blur_px that mvba "
                           f"calibrate writes for every camera of the rig; not measured for "
                           f"{', '.join(missing)}: recalibrate, or give the blur in px (e.g. 0.7)")
-    blur = float(np.median([c.image_blur_px for c in rig.cameras]))
+    blur = float(statistics.median(c.image_blur_px for c in rig.cameras))
     return dataclasses.replace(cfg, klt=dataclasses.replace(cfg.klt, image_blur_px=blur))
 
 
