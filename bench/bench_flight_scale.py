@@ -60,17 +60,16 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
 
 
 def main() -> None:
-    from mvba.config import yaml_value
+    from _common import add_set_option, set_overrides
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="fault_clean")
     ap.add_argument("--seeds", type=seeds_arg, default=seeds_arg("0-3"), help="e.g. 0-7")
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a track config value (dotted key), e.g. klt.blur_match=false")
+    add_set_option(ap, "klt.blur_match=false")
     ap.add_argument("--out", type=Path, default=None, help="folder (default: temporary)")
     a = ap.parse_args()
-    changes = {kv.partition("=")[0]: yaml_value(kv.partition("=")[2]) for kv in a.set}
+    changes = set_overrides(a.set)
     with tempfile.TemporaryDirectory() as tmp:
         root = a.out or Path(tmp)
         rows = []

@@ -35,7 +35,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import add_set_option, set_overrides  # noqa: E402
 from mvba.reconstruction import ReconstructConfig, reconstruct  # noqa: E402
 from mvba.synthetic.observations import (ObservationConfig, evaluate_against_truth,  # noqa: E402
                                          simulate_observations)
@@ -404,8 +406,7 @@ def _arguments():
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-outliers", action="store_true", help="skip the 10%% outlier run")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="config override, e.g. --set ba.relin_threshold=1.0 (repeatable)")
+    add_set_option(ap, "ba.relin_threshold=1.0")
     ap.add_argument("--keyframes", type=int, default=0,
                     help="solver-only case on a keyframe-level sequence of this many keyframes")
     ap.add_argument("--pattern", default="line", choices=["line", "lawnmower", "loop"])
@@ -534,9 +535,7 @@ def _plot(results: dict, out: Path) -> None:
 
 def main() -> int:
     a = _arguments()
-    from mvba.config import yaml_value
-
-    overrides = {kv.split("=", 1)[0]: yaml_value(kv.split("=", 1)[1]) for kv in a.set}
+    overrides = set_overrides(a.set)
     a.out.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} {load[1]:.1f} "

@@ -23,7 +23,8 @@ AGES = ((0, 0), (1, 3), (4, 8), (9, 16), (17, None))
 
 
 def main() -> None:
-    from mvba.config import override, yaml_value
+    from _common import add_set_option, set_overrides
+    from mvba.config import override
     from mvba.rig import Rig
     from mvba.synthetic import load_simulate_config, simulate
     from mvba.tracking import TrackConfig, track
@@ -33,11 +34,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a track config value (dotted key), e.g. klt.template_px=15")
+    add_set_option(ap, "klt.template_px=15")
     ap.add_argument("--out", type=Path, default=None, help="folder (default: temporary)")
     a = ap.parse_args()
-    changes = {kv.partition("=")[0]: yaml_value(kv.partition("=")[2]) for kv in a.set}
+    changes = set_overrides(a.set)
     with tempfile.TemporaryDirectory() as tmp:
         root = a.out or Path(tmp)
         seq = root / "seq"
