@@ -5,8 +5,10 @@ the default config changed by `--set` (dotted keys, e.g. klt.blur_match=false), 
 with the true rig, `compare_batch` (no reference, no mvba batch) and `evaluate_tracks`. Prints
 one JSON line per seed (observations within 0.3 px, median error, per-track bias median / p90,
 association precision at 1 px, incremental ATE % of the path, incremental Sim3 scale - 1 and the
-Ceres batch's scale error, %) and then the RMS of the two scale errors over the seeds. Renders
-are kept in `--out` (default: a temporary folder) and reused; tracks are redone per `--set`.
+Ceres batch's scale error, %, and per stereo pair the tracks' parallax^2-weighted inverse-depth
+error from both cameras' rays, %: `bench_track_bias.stereo_depth_bias`) and then the RMS of the
+two scale errors over the seeds. Renders are kept in `--out` (default: a temporary folder) and
+reused; tracks are redone per `--set`.
 
     $PY bench/bench_flight_scale.py --seeds 0-7 [--set klt.blur_match=false] [--out DIR]
 """
@@ -31,7 +33,10 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.synthetic import load_simulate_config, simulate
     from mvba.tracking import TrackConfig, track
-    from mvba.tracking.evaluate import evaluate_tracks
+    import numpy as np
+    from bench_track_bias import stereo_depth_bias
+    from mvba.rig import Rig
+    from mvba.tracking.evaluate import evaluate_tracks, true_projections
     from mvba.tracking.store import load_tracks
 
     seq = root / f"{scenario}_s{seed}_f{frames}"
@@ -41,7 +46,14 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
     if work.exists():
         shutil.rmtree(work)
     track(override(TrackConfig(), changes), seq, seq / "rig.yaml", work / "tracks")
-    ev = evaluate_tracks(load_tracks(work / "tracks"), seq)
+    tr = load_tracks(work / "tracks")
+    ev = evaluate_tracks(tr, seq)
+    rig = Rig.load(seq / "rig.yaml")
+    tp = true_projections(tr, seq, rig)
+    ok = (tp.valid & (tp.obs_points[:, 3] > 1e-9)
+          & (np.linalg.norm(tr.pixel - tp.pixel, axis=1) < 1.0))
+    stereo = {"-".join(r["pair"]): round(100 * r["both"], 3)
+              for r in stereo_depth_bias(tr, tp, rig, ok)}
     rec = reconstruct(ReconstructConfig(), work / "tracks", seq / "rig.yaml", work / "rec",
                       groundtruth=seq / "groundtruth.txt")
     cfg = override(CompareConfig(), {"reference": False, "mvba_batch": False, "plots": False})
@@ -56,7 +68,8 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
             "incremental_ate_pct": round(rep["evaluation"]["ate_rmse_percent_of_path"], 4),
             "incremental_scale_pct": round(
                 100 * (g["incremental"]["keyframes"]["ate_sim3"]["scale"] - 1), 4),
-            "ceres_scale_pct": round(100 * g["ceres_batch"]["scale_error"]["relative"], 4)}
+            "ceres_scale_pct": round(100 * g["ceres_batch"]["scale_error"]["relative"], 4),
+            "stereo_inverse_depth_bias_pct": stereo}
 
 
 def main() -> None:
