@@ -659,6 +659,22 @@ def warp_scales(camera, Hw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return singular_values_2x2(J)
 
 
+def _inverse_compositional_steps(warped, tmpl: np.ndarray, G: np.ndarray, active: np.ndarray,
+                                 iterations: int):
+    """The Gauss-Newton steps of an inverse-compositional alignment: per iteration, the rows
+    still `active` (their indices, (m,)) and their parameter updates dp = G e (m, P) from the
+    residual e = warped(rows) - template; the caller composes its warp with dp and updates
+    `active` (in place) before the next iteration."""
+    M = len(active)
+    for _ in range(iterations):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            return
+        e = warped(idx) - tmpl[idx]
+        Gi = G if len(idx) == M else G[idx]
+        yield idx, (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)
+
+
 def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray,
                       tmpl: np.ndarray, G: np.ndarray, tg: np.ndarray, iterations: int = 4,
                       return_residual: bool = False):
@@ -689,13 +705,7 @@ def refine_homography(image: np.ndarray, camera, pts: np.ndarray, Hw: np.ndarray
         return _normalised_rows(_sample_maps(image, np.ascontiguousarray(pix[..., 0], np.float32),
                                              np.ascontiguousarray(pix[..., 1], np.float32)))
 
-    for _ in range(iterations):
-        idx = np.flatnonzero(active)
-        if not len(idx):
-            break
-        e = warped(idx) - tmpl[idx]
-        Gi = G if len(idx) == M else G[idx]
-        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 8)
+    for idx, dp in _inverse_compositional_steps(warped, tmpl, G, active, iterations):
         D = np.empty((len(idx), 3, 3))
         D[:, 0, 0], D[:, 1, 0], D[:, 0, 1], D[:, 1, 1] = 1 + dp[:, 0], dp[:, 1], dp[:, 2], \
             1 + dp[:, 3]
@@ -756,13 +766,7 @@ def refine_affine_levels(images: list, level: np.ndarray, c: np.ndarray, A: np.n
             I[sel] = _normalised_rows(_sample_maps(images[L], mx, my))
         return I
 
-    for _ in range(iterations):
-        idx = np.flatnonzero(active)
-        if not len(idx):
-            break
-        e = warped(idx) - tmpl[idx]
-        Gi = G if len(idx) == M else G[idx]
-        dp = (Gi @ e[:, :, None])[:, :, 0].astype(np.float64)                # (m, 6)
+    for idx, dp in _inverse_compositional_steps(warped, tmpl, G, active, iterations):
         a11, a21, a12, a22 = 1 + dp[:, 0], dp[:, 1], dp[:, 2], 1 + dp[:, 3]
         det = a11 * a22 - a12 * a21
         det = np.where(np.abs(det) > 1e-6, det, 1e-6)
