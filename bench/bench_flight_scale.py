@@ -32,6 +32,7 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
     from mvba.config import override
     from mvba.reconstruction import ReconstructConfig, reconstruct
     from mvba.synthetic import load_simulate_config, simulate
+    from mvba.synthetic.stage import load_world
     from mvba.tracking import TrackConfig, track
     import numpy as np
     from bench_track_bias import stereo_depth_bias
@@ -47,9 +48,9 @@ def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -
         shutil.rmtree(work)
     track(override(TrackConfig(), changes), seq, seq / "rig.yaml", work / "tracks")
     tr = load_tracks(work / "tracks")
-    ev = evaluate_tracks(tr, seq)
-    rig = Rig.load(seq / "rig.yaml")
-    tp = true_projections(tr, seq, rig)
+    rig, world = Rig.load(seq / "rig.yaml"), load_world(seq)
+    tp = true_projections(tr, seq, rig, world)
+    ev = evaluate_tracks(tr, seq, rig, world, truth=tp)
     ok = (tp.valid & (tp.obs_points[:, 3] > 1e-9)
           & (np.linalg.norm(tr.pixel - tp.pixel, axis=1) < 1.0))
     stereo = {"-".join(r["pair"]): round(100 * r["both"], 3)

@@ -25,9 +25,8 @@ A file without `sigma` is valid (no a-priori precision known).
 """
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -181,7 +180,7 @@ class Rig:
         """A copy of the rig with camera `index` changed (e.g. `camera=..., cam_from_rig=...`)."""
         cams = list(self.cameras)
         old = cams[index]
-        cams[index] = dataclasses.replace(old, **changes)
+        cams[index] = replace(old, **changes)
         return Rig(cams, list(self.stereo_pairs))
 
     def has_sigma(self) -> bool:

@@ -328,6 +328,10 @@ def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
     s = t.stats["summary"]
     for c in range(4):
         assert s["mean_occupied_cells"][c] >= 0.9 * s["usable_cells"][c]
+    # the caller's own true projections give the same evaluation (bench_flight_scale's path)
+    from mvba.tracking.evaluate import true_projections
+
+    assert evaluate_tracks(t, seq, truth=true_projections(t, seq)) == r
 
 
 def test_crash_mid_run_leaves_a_valid_checkpoint(mini_seq, mini_run, tmp_path):

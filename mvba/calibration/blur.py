@@ -120,12 +120,12 @@ def edge_band(image: np.ndarray, camera, pixel_a: np.ndarray, pixel_b: np.ndarra
     local normal (mvba pixel convention: pixel (0, 0)'s centre at 0.0)."""
     ra, rb = camera.unproject(np.stack([pixel_a, pixel_b]))
     angle = float(np.arccos(np.clip(ra @ rb, -1.0, 1.0)))
+    if angle < 1e-9:
+        return np.empty(0), np.empty(0)
     length = float(np.linalg.norm(pixel_b - pixel_a))
     half = min(0.5 - ARC_FRACTION[0], 0.5 * MAX_ALONG_PX / max(length, 1e-9))
     k = max(8, int(4 * half * length) + 2)
     u = np.linspace(0.5 - half, 0.5 + half, k)[:, None]
-    if angle < 1e-9:
-        return np.empty(0), np.empty(0)
     rays = (np.sin((1 - u) * angle) * ra + np.sin(u * angle) * rb) / np.sin(angle)
     p, ok = camera.project(rays)
     if not ok.all() or not np.isfinite(p).all():

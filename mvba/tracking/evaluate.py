@@ -155,15 +155,18 @@ def true_projections(tracks, sequence_dir: str | Path, rig: Rig | None = None, w
 def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, world=None,
                     tol_px: float = 1.0, assoc_tol_px: float = 2.0, erosion_px: int = 8,
                     max_recall_samples: int = 200_000, seed: int = 0,
-                    occluder_radius_px: float = 0.0) -> dict:
-    """Accuracy, association precision/recall, track lengths, coverage (see module docstring)."""
+                    occluder_radius_px: float = 0.0,
+                    truth: TrueProjections | None = None) -> dict:
+    """Accuracy, association precision/recall, track lengths, coverage (see module docstring).
+    `truth`: the tracks' `true_projections` when the caller has them (with the same
+    `occluder_radius_px`), else computed here."""
     sequence_dir = Path(sequence_dir)
     rig = rig or Rig.load(sequence_dir / "rig.yaml")
     if world is None:
         from mvba.synthetic.stage import load_world
 
         world = load_world(sequence_dir)
-    tp = true_projections(tracks, sequence_dir, rig, world, occluder_radius_px)
+    tp = truth or true_projections(tracks, sequence_dir, rig, world, occluder_radius_px)
     uid, X, first, Xobs, pix, valid = tp.track_ids, tp.points, tp.first, tp.obs_points, \
         tp.pixel, tp.valid
     Rw, tw = tp.world_from_rig_R, tp.world_from_rig_t
