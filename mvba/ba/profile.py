@@ -217,12 +217,13 @@ class ProfileCholesky:
         cnt = rows - lo + 1
         ri = np.repeat(rows, cnt)
         cj = self._ranges(lo, cnt)
-        D = np.zeros((c - a, c - F, B, B))
-        D[ri - a, cj - F] = arr[self.off[ri] + cj - self.first[ri]]
+        # (row, 6, column, 6) layout: the dense matrix is a view of it, no transposed copy
+        D = np.zeros((c - a, B, c - F, B))
+        D[ri - a, :, cj - F, :] = arr[self.off[ri] + cj - self.first[ri]]
         if fixed is not None:
-            D[fixed[a:c], :] = 0.0
-            D[:, fixed[F:c]] = 0.0
-        return D.transpose(0, 2, 1, 3).reshape((c - a) * B, (c - F) * B)
+            D[fixed[a:c]] = 0.0
+            D[:, :, fixed[F:c]] = 0.0
+        return D.reshape((c - a) * B, (c - F) * B)
 
     def _scatter_L(self, a: int, c: int, F: int, dense: np.ndarray) -> None:
         rows = np.arange(a, c)
@@ -230,15 +231,15 @@ class ProfileCholesky:
         cnt = rows - lo + 1
         ri = np.repeat(rows, cnt)
         cj = self._ranges(lo, cnt)
-        D = dense.reshape(c - a, B, c - F, B).transpose(0, 2, 1, 3)
-        self.L[self.off[ri] + cj - self.first[ri]] = D[ri - a, cj - F]
+        D = dense.reshape(c - a, B, c - F, B)
+        self.L[self.off[ri] + cj - self.first[ri]] = D[ri - a, :, cj - F, :]
 
     def _keep_chunk(self, a: int, c: int, F: int, dense: np.ndarray) -> None:
         """Cache the dense factor rows a..c-1 (columns F..c-1) of an aligned chunk, with the
-        entries left of each row's envelope set to 0 as `_gather` returns them."""
+        entries left of each row's envelope set to 0 as `_gather` returns them. `dense` is
+        kept, not copied: the caller gives up its array."""
         if a % self.chunk:
             return
-        dense = dense.copy()
         for r in np.flatnonzero(self.first[a:c] > F):
             dense[B * r:B * r + B, :(int(self.first[a + r]) - F) * B] = 0.0
         self._chunk_L[a] = (F, c, dense)
@@ -285,7 +286,8 @@ class ProfileCholesky:
     # ------------------------------------------------------------------ factor and solve
     def _chunk_matrix(self, a: int, c: int, F: int) -> np.ndarray:
         """Rows a..c-1, columns F..c-1 of A = diag(D) - W (fixed rows: identity)."""
-        S = -self._gather(self.W, a, c, F, self.fixed)
+        S = self._gather(self.W, a, c, F, self.fixed)
+        np.negative(S, out=S)
         m = c - a
         S6 = S.reshape(m, B, c - F, B)
         k = np.arange(m)
@@ -309,8 +311,9 @@ class ProfileCholesky:
             C = np.tril(C) + np.tril(C, -1).T
             rhs = self.rhs[a:c].reshape(-1).copy()
             rhs[np.repeat(self.fixed[a:c], B)] = 0.0
+            dense = np.empty((len(C), w + len(C)))      # the factor rows L[a:c, F:c]
             if w:
-                X = self._left_factor_rows(S[:, :w], a, c, F, keep)
+                X = self._left_factor_rows(S[:, :w], a, c, F, keep, out=dense[:, :w])
                 C -= X @ X.T
                 rhs -= X @ self.y[F:a].reshape(-1)
             try:
@@ -326,29 +329,44 @@ class ProfileCholesky:
                     Lc = _shifted_cholesky(C)
             self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
                                                check_finite=False).reshape(-1, B)
-            dense = np.hstack([X, Lc]) if w else Lc
+            dense[:, w:] = Lc
             self._scatter_L(a, c, F, dense)
             self._keep_chunk(a, c, F, dense)
 
     def _left_factor_rows(self, S_left: np.ndarray, a: int, c: int, F: int,
-                          keep: int | None) -> np.ndarray:
-        """L[a:c, F:a] of a chunk from its matrix rows S[a:c, F:a]: X = S L[F:a, F:a]^-T, the
-        columns < `keep` taken from the current factor (unchanged) and only the others
-        solved for, X_r = (S_r - X_k L[s:a, F:s]^T) L[s:a, s:a]^-T."""
+                          keep: int | None, out: np.ndarray | None = None) -> np.ndarray:
+        """L[a:c, F:a] of a chunk from its matrix rows S[a:c, F:a]: X = S L[F:a, F:a]^-T, by
+        block forward substitution over the factor's aligned chunks of rows b..e,
+        X_b = (S_b - X[:, :b] L[b:e, :b]^T) L[b:e, b:e]^-T, with each chunk's cached dense
+        rows as the operands in place (no dense copy of the window L[F:a, F:a]: measured
+        15 % of a re-factorisation, docs/incremental_ba.md 3.9). The columns < `keep` are
+        taken from the current factor (unchanged) and only the others solved for. Written
+        into `out` ((c-a)*6, (a-F)*6) when given."""
         s = F if keep is None else min(max(keep, F), a)
-        if s == F:
-            Lw = self._dense_L(F, a, F)
-            return sla.solve_triangular(Lw, S_left.T, lower=True, check_finite=False).T
+        X = np.empty((S_left.shape[0], (a - F) * B)) if out is None else out
         k = (s - F) * B
-        got = self._cached_chunk(a)
-        Xk = got[2][:, (F - got[0]) * B:(F - got[0]) * B + k] if got is not None and \
-            got[0] <= F else self._gather(self.L, a, c, F, None)[:, :k]
-        if s == a:
-            return Xk.copy()
-        Lw = self._dense_L(s, a, F)                 # L[s:a, F:a]
-        R = S_left[:, k:] - Xk @ Lw[:, :k].T
-        Xr = sla.solve_triangular(Lw[:, k:], R.T, lower=True, check_finite=False).T
-        return np.hstack([Xk, Xr])
+        if k:
+            got = self._cached_chunk(a)
+            X[:, :k] = got[2][:, (F - got[0]) * B:(F - got[0]) * B + k] \
+                if got is not None and got[0] <= F else self._gather(self.L, a, c, F, None)[:, :k]
+        lo = s
+        while lo < a:
+            b = (lo // self.chunk) * self.chunk
+            e = min(b + self.chunk, a)
+            got = self._cached_chunk(b)
+            if got is not None and got[1] >= e:
+                Fb, _, dense = got                     # L[b:cb, Fb:cb]
+                rows = dense[(lo - b) * B:(e - b) * B]
+            else:
+                Fb, rows = F, self._gather(self.L, lo, e, F, None)
+            f0 = max(F, Fb)                            # rows lo..e are zero left of Fb
+            R = S_left[:, (lo - F) * B:(e - F) * B]
+            if lo > f0:
+                R = R - X[:, (f0 - F) * B:(lo - F) * B] @ rows[:, (f0 - Fb) * B:(lo - Fb) * B].T
+            X[:, (lo - F) * B:(e - F) * B] = sla.solve_triangular(
+                rows[:, (lo - Fb) * B:(e - Fb) * B], R.T, lower=True, check_finite=False).T
+            lo = e
+        return X
 
     def _back_substitute(self, change: Callable | None, threshold: float) -> int:
         """x = L^-T y from the last row down; stops early (wildfire) once every row reaching

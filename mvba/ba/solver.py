@@ -263,10 +263,14 @@ class _Scratch:
         """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`);
         `reserve` first for the largest n to allocate once."""
         buf = self._buf.get(name)
-        if buf is None or len(buf) < n * n:
+        fresh = buf is None or len(buf) < n * n
+        if fresh:
+            # zeroed by the allocator: its pages are faulted in only where written (a fill
+            # would touch all of them: 0.2 s for the 104 MB accumulator on a VM whose
+            # fresh pages come from the host, docs/incremental_ba.md 3.9)
             buf = self._buf[name] = np.zeros(n * n)
         out = buf[:n * n].reshape((n, n), order="F")
-        if zero:
+        if zero and not fresh:
             out.fill(0.0)
         return out
 
