@@ -1186,3 +1186,46 @@ def test_pose_without_information_gets_no_step():
     ec = np.linalg.norm(_centres(*clean.pose_estimates()) - _centres(pb["R"], pb["t"]), axis=1)
     others = np.arange(len(e)) != 5
     assert e[others].max() <= 1.2 * ec[others].max() + 1e-3
+
+
+def test_add_dense_equals_add_blocks_of_the_gathered_blocks():
+    """`ProfileCholesky.add_dense` (one slice add per run of consecutive keyframes) leaves W
+    and the envelope bit-identical to `add_blocks` of the blocks `_lower_blocks` gathers, for
+    random key sets with gaps, random spanned pairs, envelopes that must grow, a fixed row,
+    and a Fortran-ordered matrix whose upper triangle holds junk (as dsyrk leaves it)."""
+    import copy
+
+    from mvba.ba.profile import ProfileCholesky
+    from mvba.ba.solver import _lower_blocks
+
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        n_rows = int(rng.integers(5, 60))
+        base = ProfileCholesky(chunk=8)
+        base.grow(n_rows)
+        band = rng.integers(0, 6, n_rows)
+        i0 = np.arange(n_rows)
+        j0 = np.maximum(i0 - band, 0)
+        base.add_blocks(i0, j0, rng.normal(size=(n_rows, 6, 6)))
+        base.fixed[rng.integers(0, n_rows)] = True
+        base.dirty = n_rows
+        keys = np.sort(rng.choice(n_rows, size=int(rng.integers(1, n_rows + 1)), replace=False))
+        n = len(keys)
+        pairs = rng.random((n, n)) < rng.uniform(0.2, 1.0)
+        np.fill_diagonal(pairs, rng.random(n) < 0.8)
+        A = np.asfortranarray(rng.normal(size=(6 * n, 6 * n)))
+        A_sym = np.tril(A) + np.tril(A, -1).T          # what the lower triangle means
+        A[np.triu_indices(6 * n, 1)] = rng.normal(size=(6 * n) * (6 * n - 1) // 2) * 1e3
+        one, two = copy.deepcopy(base), copy.deepcopy(base)
+        ii, jj = np.nonzero(np.tril(pairs))
+        one.add_blocks(keys[ii], keys[jj], _lower_blocks(A, n, ii, jj))
+        two.add_dense(keys, pairs, A)
+        assert np.array_equal(one.first, two.first) and one.dirty == two.dirty
+        assert np.array_equal(one.off, two.off) and one.used == two.used
+        np.testing.assert_array_equal(one.W[:one.used], two.W[:two.used])
+        # and the blocks are those of the symmetric matrix A means
+        ref = base.dense()
+        rows = (6 * keys[:, None] + np.arange(6)).reshape(-1)
+        mask = np.kron(np.tril(pairs) | np.tril(pairs).T, np.ones((6, 6), bool))
+        ref[np.ix_(rows, rows)] -= np.where(mask, A_sym, 0.0)   # dense() is diag(D) - W
+        np.testing.assert_allclose(two.dense(), ref, rtol=0, atol=1e-12)

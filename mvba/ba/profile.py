@@ -175,14 +175,49 @@ class ProfileCholesky:
         symmetric block). Grows envelopes as needed and marks the factor out of date."""
         if len(i) == 0:
             return
+        self._make_room(i, j)
+        self.W[self.off[i] + j - self.first[i]] += blocks
+
+    def add_dense(self, keys: np.ndarray, pairs: np.ndarray, A: np.ndarray) -> None:
+        """W[keys[a], keys[b]] += block (a, b) of the symmetric (6n, 6n) matrix `A` for the
+        block pairs a >= b where `pairs[a, b]` (keys (n,) sorted, unique; only the lower
+        triangle of `A` is read, and in Fortran order, as dsyrk writes it, without a copy):
+        `add_blocks` of those blocks without gathering them, one slice add per run of
+        consecutive keyframes in a row (the diagonal blocks, made symmetric, in one add).
+        Bit-identical to `add_blocks`."""
+        n = len(keys)
+        a, b = np.nonzero(np.tril(pairs))
+        if not len(a):
+            return
+        i, j = keys[a], keys[b]
+        self._make_room(i, j)
+        V = A.T.reshape(n, B, n, B)                 # V[b, c, a, r] = A[6a + r, 6b + c]
+        d = a == b
+        if d.any():
+            Gd = np.tril(V[b[d], :, a[d], :].transpose(0, 2, 1))
+            self.W[self.off[i[d]] + j[d] - self.first[i[d]]] += \
+                Gd + np.swapaxes(np.tril(Gd, -1), 1, 2)
+        a, b, i, j = a[~d], b[~d], i[~d], j[~d]
+        if not len(a):
+            return
+        brk = np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1] + 1) | (j[1:] != j[:-1] + 1)]
+        starts = np.flatnonzero(brk).tolist()
+        ends = starts[1:] + [len(a)]
+        o = (self.off[i] + j - self.first[i]).tolist()
+        a, b = a.tolist(), b.tolist()
+        W = self.W
+        for s, e in zip(starts, ends):
+            W[o[s]:o[s] + e - s] += V[b[s]:b[e - 1] + 1, :, a[s], :].transpose(0, 2, 1)
+
+    def _make_room(self, i: np.ndarray, j: np.ndarray) -> None:
+        """Grow the envelopes of rows i to hold blocks (i, j) and mark the factor out of
+        date from the first live column."""
         out = j < self.first[i]
         if np.any(out):
             need = np.full(self.n, np.iinfo(np.int64).max)
             np.minimum.at(need, i[out], j[out])
             grow = np.flatnonzero(need < self.first)
             self._extend(grow, need[grow])
-        idx = self.off[i] + j - self.first[i]
-        self.W[idx] += blocks
         # blocks in rows or columns of fixed rows (as of the last solve) do not enter A
         live = ~(self.fixed[i] | self.fixed[j])
         if np.any(live):

@@ -308,10 +308,7 @@ class _BlockAccumulator:
                 self.pairs[pa:pa + ea - sa, pb:pb + eb - sb] = True
 
     def flush(self, system: ProfileCholesky) -> None:
-        ii, jj = np.nonzero(np.tril(self.pairs))
-        if len(ii):
-            G = _lower_blocks(self.A, len(self.union), ii, jj)
-            system.add_blocks(self.union[ii], self.union[jj], G)
+        system.add_dense(self.union, self.pairs, self.A)
 
 
 def _wAtA(w: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
