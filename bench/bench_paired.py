@@ -38,7 +38,9 @@ def export_tree(rev: str, dest: Path) -> None:
                               check=True, capture_output=True).stdout
     except subprocess.CalledProcessError as e:
         raise SystemExit(f"--baseline {rev!r}: git archive failed: "
-                         f"{e.stderr.decode().strip().splitlines()[-1]}") from None
+                         f"{(e.stderr.decode().strip().splitlines() or ['?'])[-1]}") from None
+    except FileNotFoundError:
+        raise SystemExit(f"--baseline {rev!r}: needs git on the PATH (git archive)") from None
     with tarfile.open(fileobj=BytesIO(blob)) as tf:
         tf.extractall(dest, filter="data")
 
