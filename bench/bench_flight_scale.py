@@ -28,15 +28,15 @@ def seeds_arg(text: str) -> list[int]:
 
 
 def one_seed(root: Path, scenario: str, seed: int, frames: int, changes: dict) -> dict:
+    import numpy as np
+    from bench_track_bias import stereo_depth_bias
     from mvba.compare import CompareConfig, compare_batch
     from mvba.config import override
     from mvba.reconstruction import ReconstructConfig, reconstruct
+    from mvba.rig import Rig
     from mvba.synthetic import load_simulate_config, simulate
     from mvba.synthetic.stage import load_world
     from mvba.tracking import TrackConfig, track
-    import numpy as np
-    from bench_track_bias import stereo_depth_bias
-    from mvba.rig import Rig
     from mvba.tracking.evaluate import evaluate_tracks, true_projections
     from mvba.tracking.store import load_tracks
 

@@ -85,7 +85,10 @@ def compare(old: dict, new: dict, large: float) -> list[tuple[str, str, str, str
         raise SystemExit(f"the runs differ in length ({len(o)} vs {len(n)} updates)")
     r = n / np.maximum(o, 1e-9)
     thirds = np.array_split(np.arange(len(o)), 3)
-    ms = lambda v: f"{1e3 * v:.1f}"  # noqa: E731
+
+    def ms(v: float) -> str:
+        return f"{1e3 * v:.1f}"
+
     rows = [("CPU per update, median per third (ms)",
              " / ".join(ms(np.median(o[t])) for t in thirds),
              " / ".join(ms(np.median(n[t])) for t in thirds),

@@ -47,10 +47,8 @@ def stereo_depth_bias(tr, tp, rig, ok: np.ndarray) -> list[dict]:
     meas = np.einsum("nji,nj->ni", R[tr.camera], tr.ray.astype(float))
     true = np.einsum("nji,nj->ni", R[tr.camera], tp.cam_point)
     true /= np.linalg.norm(true, axis=1, keepdims=True)
-    o = np.lexsort((tr.frame, tr.track_id))
-    first = np.r_[True, tr.track_id[o][1:] != tr.track_id[o][:-1]]
-    born_ids, born_cam = tr.track_id[o][first], tr.camera[o][first]
-    born = born_cam[np.searchsorted(born_ids, tr.track_id)]
+    # the born camera: that of the row whose ray defines the track's true point
+    born = tr.camera[tp.first][np.searchsorted(tp.track_ids, tr.track_id)]
     F = int(tr.frame.max()) + 1
     key = (tr.track_id * F + tr.frame) * 64 + tr.camera
     rows = np.flatnonzero(ok)

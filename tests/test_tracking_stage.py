@@ -328,10 +328,16 @@ def test_bundled_uav_sample_against_ground_truth(repo_root, tmp_path):
     s = t.stats["summary"]
     for c in range(4):
         assert s["mean_occupied_cells"][c] >= 0.9 * s["usable_cells"][c]
-    # the caller's own true projections give the same evaluation (bench_flight_scale's path)
+    # the caller's own true projections give the same evaluation (bench_flight_scale's path),
+    # and they are the ones used: shifted by 0.5 px, no observation is within 0.3 px of them
+    from dataclasses import replace
+
     from mvba.tracking.evaluate import true_projections
 
-    assert evaluate_tracks(t, seq, truth=true_projections(t, seq)) == r
+    tp = true_projections(t, seq)
+    assert evaluate_tracks(t, seq, truth=tp) == r
+    shifted = evaluate_tracks(t, seq, truth=replace(tp, pixel=tp.pixel + 0.5))
+    assert shifted["within_0_3px"] < 0.1 < r["within_0_3px"]
 
 
 def test_crash_mid_run_leaves_a_valid_checkpoint(mini_seq, mini_run, tmp_path):

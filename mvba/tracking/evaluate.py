@@ -166,7 +166,8 @@ def evaluate_tracks(tracks, sequence_dir: str | Path, rig: Rig | None = None, wo
         from mvba.synthetic.stage import load_world
 
         world = load_world(sequence_dir)
-    tp = truth or true_projections(tracks, sequence_dir, rig, world, occluder_radius_px)
+    tp = truth if truth is not None else \
+        true_projections(tracks, sequence_dir, rig, world, occluder_radius_px)
     uid, X, first, Xobs, pix, valid = tp.track_ids, tp.points, tp.first, tp.obs_points, \
         tp.pixel, tp.valid
     Rw, tw = tp.world_from_rig_R, tp.world_from_rig_t
