@@ -48,7 +48,7 @@ ba:  # incremental/batch BA
   pose_wildfire_threshold: 0.001  # pose back-substitution stops below this change (sigma)
   profile_chunk: 32  # keyframes per dense chunk of the profile Cholesky
   reduced_system: profile  # profile (block profile, partial re-factorisation) or dense (reference)
-  pcg_tolerance: 0.0  # CG with a partly stale factor where cheaper than re-factorising (sigma; e.g. 0.001); 0: off
+  pcg_tolerance: 0.001  # CG with a partly stale factor where cheaper than re-factorising (sigma); 0: off (always re-factorise)
   relin_test: relative  # absolute (iSAM2) or relative: skip re-linearising a common motion of poses and points
   relin_absolute_limit: 4.0  # relative test: re-linearise anyway above this delta (sigma, RMS)
   hold_at_infinity: false  # hold points whose step would take Xh below 0 on the plane at infinity (docs/incremental_ba.md)

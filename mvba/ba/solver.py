@@ -112,9 +112,10 @@ class SolverOptions:
     pose_wildfire_threshold: float = 1e-3  # pose back-substitution stops below this change (sigma)
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
-    # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off
-    # (off by default: no gain measured on the 300-keyframe revisiting loop)
-    pcg_tolerance: float = 0.0
+    # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off.
+    # Acts on revisits only (the line never chooses it): the 1,200-keyframe lawnmower's max
+    # update 3.2 -> 1.7 s, all updates 0.87x; the loop 600 neutral (docs/incremental_ba.md 3.10)
+    pcg_tolerance: float = 1e-3
     # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
