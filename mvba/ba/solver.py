@@ -113,8 +113,9 @@ class SolverOptions:
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
     # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off.
-    # Acts on revisits only (the line never chooses it): the 1,200-keyframe lawnmower's max
-    # update 3.2 -> 1.7 s, all updates 0.87x; the loop 600 neutral (docs/incremental_ba.md 3.10)
+    # Acts on revisits only (the line never chooses it); side by side with it off: the
+    # 1,200-keyframe lawnmower's updates over 1 s 96 -> 31, all updates 0.86x; the 600-keyframe
+    # loop's 0.91x (docs/incremental_ba.md 3.10)
     pcg_tolerance: float = 1e-3
     # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
