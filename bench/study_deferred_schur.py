@@ -158,9 +158,13 @@ def main() -> None:
     ap.add_argument("--pattern", default="loop", choices=["loop", "lawnmower"])
     args = ap.parse_args()
     N = args.keyframes
-    ms = [int(v) for v in args.defer.split(",")]
-    if not all(0 < m < N for m in ms):
-        raise SystemExit(f"--defer: each m must be in 1..{N - 1}, found {args.defer}")
+    try:
+        ms = [int(v) for v in args.defer.split(",")]
+    except ValueError:
+        ms = []
+    if not ms or not all(0 < m < N for m in ms):
+        raise SystemExit(f"--defer: comma-separated integers in 1..{N - 1} expected, found "
+                         f"{args.defer!r}")
     t0 = time.perf_counter()
     with blas_threads(1):
         snaps = states_before(N, ms, args.pattern)
