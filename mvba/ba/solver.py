@@ -113,7 +113,8 @@ class SolverOptions:
     profile_chunk: int = 32               # keyframes per dense chunk of the profile Cholesky
     reduced_system: Literal["profile", "dense"] = "profile"  # "dense": the reference solver
     # CG with a partly stale factor where cheaper than re-factorising: tolerance (sigma); 0: off.
-    # Acts on revisits only (the line never chooses it); side by side with it off: the
+    # Chosen where re-factorising reaches far back (revisits, deep re-linearisations; never on
+    # the 1,000-keyframe line, first at update 179 of the loop); side by side with it off: the
     # 1,200-keyframe lawnmower's updates over 1 s 96 -> 31, all updates 0.86x; the 600-keyframe
     # loop's 0.91x (docs/incremental_ba.md 3.10)
     pcg_tolerance: float = 1e-3
