@@ -770,6 +770,41 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
     assert used >= 60           # the stale path was taken in most of the 150 solves
 
 
+def test_stale_factor_pcg_in_the_solver_stays_at_the_direct_solution(monkeypatch):
+    """The incremental solver with its stale-factor PCG chosen wherever possible (cost model
+    forced: `cost_ratio` 0, `block_cost` 5) on a revisiting banded problem: CG converges in
+    most updates (a few fall back to the direct solve), and the estimates after the finishing
+    flush stay within 1 % of the poses' sigma of the solver that always re-factorises; the
+    batch from either state reaches the same optimum (1e-7 of the sigma)."""
+    import functools
+
+    import mvba.ba.solver as solver_module
+    from mvba.ba.blas import blas_threads
+    from mvba.ba.profile import StaleFactorPCG
+
+    pb = _banded_problem(outlier_frac=0.03, revisit=True)
+    with blas_threads(1):
+        direct, _ = _incremental(pb, SolverOptions(profile_chunk=4, pcg_tolerance=0.0))
+        monkeypatch.setattr(solver_module, "StaleFactorPCG", functools.partial(
+            StaleFactorPCG, cost_ratio=0.0, block_cost=5.0))
+        stale, _ = _incremental(pb, SolverOptions(profile_chunk=4))
+    iterations = np.array([h.pcg_iterations for h in stale.history])
+    limit = StaleFactorPCG().max_iterations
+    assert np.count_nonzero((iterations > 0) & (iterations < limit)) >= 20
+    assert not any(h.pcg_iterations for h in direct.history)
+    cov, _ = direct.covariances()
+    var = np.einsum("kii->ki", cov)[1:]
+    sigma_m = float(np.median(np.sqrt(var[:, 3:].sum(axis=1))))
+    sigma_gon = float(np.median(np.sqrt(var[:, :3].sum(axis=1)))) * 200 / math.pi
+    dpos, dang = _deviation_from(stale, direct)
+    assert dpos <= 0.01 * sigma_m and dang <= 0.01 * sigma_gon, (dpos, dang, sigma_m, sigma_gon)
+    a, b = stale.copy(), direct.copy()
+    a.solve_batch()
+    b.solve_batch()
+    dpos, dang = _deviation_from(a, b)
+    assert dpos <= 1e-7 * sigma_m and dang <= 1e-7 * sigma_gon, (dpos, dang)
+
+
 def test_covariances_with_only_the_gauge_pose():
     """A map of one keyframe (every pose fixed, as in a short sequence with a single keyframe):
     `covariances` gives zero pose covariance and the points' own blocks, equal to the dense
