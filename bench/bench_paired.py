@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tarfile
 import tempfile
+import time
 from io import BytesIO
 from pathlib import Path
 
@@ -46,7 +47,9 @@ def export_tree(rev: str, dest: Path) -> None:
 
 
 def run_pair(trees: dict[str, Path], args: list[str], out: Path) -> dict[str, dict]:
-    """Both benches at once; per name its summary JSON and its process's resource usage."""
+    """Both benches at once; per name its summary JSON (the one this run wrote: an --out
+    folder may hold earlier runs' cases) and its process's resource usage."""
+    started = time.time()
     procs = {}
     for name, tree in trees.items():
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(tree))
@@ -70,7 +73,8 @@ def run_pair(trees: dict[str, Path], args: list[str], out: Path) -> dict[str, di
     result = {}
     for name in trees:
         files = sorted((out / name).glob("solver_*.json"))
-        files = [f for f in files if not f.name.endswith("_progress.json")]
+        files = [f for f in files if not f.name.endswith("_progress.json")
+                 and f.stat().st_mtime >= started]
         if len(files) != 1:
             raise SystemExit(f"expected one solver_*.json in {out / name}, found {len(files)}: "
                              f"bench_paired compares the solver-only case (--keyframes N)")
