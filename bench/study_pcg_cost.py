@@ -33,7 +33,7 @@ from mvba.ba.profile import ProfileCholesky, StaleFactorPCG  # noqa: E402
 
 # one row per solve
 FIELDS = ("j0", "s", "cost_j0", "cost_s", "cost_refactored", "envelope", "refactor_cpu",
-          "solve_cpu", "iterations", "refactored_rows")
+          "solve_cpu", "iterations", "refactored_rows", "single")
 
 
 def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
@@ -45,13 +45,15 @@ def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
 
     def timed_refactor(self, j0, *a, **k):
         current.setdefault("refactored_from", j0)
+        if k.get("single"):
+            current["single"] = 1.0
         c0 = time.process_time()
         refactor(self, j0, *a, **k)
         current["refactor_cpu"] = current.get("refactor_cpu", 0.0) + time.process_time() - c0
 
-    def seen_split(self, j0, pcg):
-        s = split(self, j0, pcg)
-        current.update(j0=j0, s=s)
+    def seen_split(self, j0, pcg, jd=None):
+        s = split(self, j0, pcg, jd)
+        current.update(j0=j0, s=j0 if s is None else s)
         return s
 
     def timed_solve(self, *a, **k):
@@ -65,7 +67,7 @@ def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
         rows.append((j0, s, cost[j0] if j0 >= 0 else np.nan, cost[s] if s >= 0 else np.nan,
                      cost[current.get("refactored_from", self.n)], envelope,
                      current.get("refactor_cpu", 0.0), cpu, self.last_pcg_iterations,
-                     self.last_refactor_rows))
+                     self.last_refactor_rows, current.get("single", 0.0)))
         return x
 
     ProfileCholesky.solve, ProfileCholesky._refactor = timed_solve, timed_refactor
@@ -82,9 +84,10 @@ def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
 
 def report(r: dict[str, np.ndarray]) -> None:
     it, cpu = r["iterations"], r["solve_cpu"]
-    pcg = it > 0
-    direct = ~pcg & (r["refactored_rows"] > 0)
-    large = r["cost_refactored"] > 1e6
+    single = r["single"] > 0
+    pcg = (it > 0) & ~single
+    direct = (it == 0) & (r["refactored_rows"] > 0)
+    large = (r["cost_refactored"] > 1e6) & ~single
     unit = float(np.median(r["refactor_cpu"][large] / r["cost_refactored"][large]))
     print(f"solves {len(it)}: direct {direct.sum()}, PCG {pcg.sum()}")
     print(f"re-factorisation: {unit * 1e9:.2f} ns per cost unit (solves of > 1e6 units)")
@@ -115,14 +118,27 @@ def report(r: dict[str, np.ndarray]) -> None:
     print(f"refreshes {refresh.sum()} ({cpu[refresh].sum():.1f} s of solve CPU); solves over "
           f"0.5 s {big.sum()}: refreshes {(big & refresh).sum()}, PCG {(big & pcg).sum()}")
     print(f"PCG solves not converged in {limit} iterations: {(it >= limit).sum()}")
+    if single.any():
+        q = np.quantile(it[single], [0.5, 1.0])
+        print(f"float32 refreshes {single.sum()} ({cpu[single].sum():.1f} s of solve CPU, "
+              f"re-factorisation {r['refactor_cpu'][single].sum():.1f} s; {unit * 1e9 / 2:.2f} "
+              f"ns per unit would be 2x): "
+              f"{np.median(r['refactor_cpu'][single] / r['cost_refactored'][single]) * 1e9:.2f} "
+              f"ns per cost unit; CG iterations median {q[0]:.0f}, max {q[1]:.0f}; "
+              f"over 0.5 s {(big & single).sum()}; after an unconverged PCG solve "
+              f"{(single & (it > limit)).sum()}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--keyframes", type=int, default=1200)
     ap.add_argument("--pattern", default="lawnmower", choices=("line", "loop", "lawnmower"))
+    ap.add_argument("--save", type=Path, help="also write the per-solve records (.npz)")
     a = ap.parse_args()
-    report(record_solves(a.keyframes, a.pattern))
+    r = record_solves(a.keyframes, a.pattern)
+    if a.save:
+        np.savez(a.save, **r)
+    report(r)
 
 
 if __name__ == "__main__":

@@ -770,6 +770,66 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
     assert used >= 60           # the stale path was taken in most of the 150 solves
 
 
+def test_single_precision_refresh_is_a_preconditioner_only():
+    """The refresh after a slow stale-factor solve re-factorises every stale row in float32
+    and solves by CG with that factor: a few iterations to the dense solution; the rows are
+    marked inexact (`single_from`) with their float32 copies cached beside the float64 ones,
+    so the next direct solve recomputes them whole and equals a full float64 factorisation
+    (1e-9). With `single_refresh` off the refresh is that direct solve."""
+    from mvba.ba.blas import blas_threads
+    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+
+    refreshes = {True: 0, False: 0}
+    with blas_threads(1):
+        for single in (True, False):
+            pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0,
+                                 block_cost=0.5, refresh_iterations=4, single_refresh=single)
+            for seed in range(3):
+                rng = np.random.default_rng(20 + seed)
+                pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
+                pc.grow(3)
+                D, fixed, rhs = np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros((0, 6))
+                for step in range(40):
+                    _random_profile_step(pc, rng, 40, 5)
+                    n = pc.n
+                    while len(D) < n:
+                        M = rng.normal(size=(6, 6))
+                        D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
+                        fixed = np.r_[fixed, False]
+                        rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
+                    rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
+                    fixed[0] = True
+                    direct = step % 9 == 8
+                    refresh = pc.refresh and not direct and pc.dirty < n
+                    x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
+                    free = np.flatnonzero(~fixed)
+                    rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+                    A = pc.dense(D)[np.ix_(rows, rows)]
+                    ref = np.linalg.solve(A, rhs[free].reshape(-1))
+                    e = x[free].reshape(-1) - ref
+                    assert np.sqrt(e @ A @ e) <= 1e-8, (single, seed, step)
+                    if refresh:
+                        refreshes[single] += 1
+                        if single:
+                            assert 0 < pc.last_pcg_iterations <= 6, pc.last_pcg_iterations
+                            assert pc.single_from is not None and pc.single_from <= pc.dirty
+                            for b, d32 in pc._chunk_L32.items():
+                                got = pc._cached_chunk(b)
+                                if got is not None:
+                                    np.testing.assert_array_equal(d32, got[2].astype(np.float32))
+                        else:
+                            assert pc.last_pcg_iterations == 0 and pc.single_from is None
+                    if direct:
+                        assert pc.single_from is None
+                        np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
+                                                   atol=1e-9 * np.abs(ref).max())
+                        L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
+                        Lref = np.linalg.cholesky(A)
+                        np.testing.assert_allclose(L, Lref, rtol=0,
+                                                   atol=1e-9 * np.abs(Lref).max())
+    assert refreshes[True] >= 10 and refreshes[False] >= 10, refreshes
+
+
 def test_stale_factor_pcg_in_the_solver_stays_at_the_direct_solution(monkeypatch):
     """The incremental solver with its stale-factor PCG chosen wherever possible (cost model
     forced: `cost_ratio` 0, `block_cost` 5) on a revisiting banded problem: CG converges in

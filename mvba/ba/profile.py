@@ -18,6 +18,13 @@ Rows are processed in chunks of `chunk` block rows as dense BLAS-3 problems:
 column any row of chunk ``c = [a, b)`` reaches. Marginal covariances come from the block
 Takahashi recurrence on the same envelope (`inverse_envelope`).
 
+Stale factor (`StaleFactorPCG`): where re-factorising from the first changed row costs more
+than a CG solve, only the trailing rows are re-factorised and the system is solved by CG
+preconditioned with the partly stale factor; once CG needs many iterations, the next solve
+*refreshes* every stale row, in float32 (a preconditioner only: about twice the BLAS rate;
+the columns before its first row are kept exact), then solves by CG (one iteration, measured).
+A direct solve re-factorises every stale or float32 row in float64 (`single_from`, `dirty`).
+
 Storage: block ``(i, j)``, ``first[i] <= j <= i``, at ``off[i] + j - first[i]`` of a flat
 ``(n, 6, 6)`` array; a row whose envelope grows is moved to the end (the hole is reclaimed by
 `_compact`).
@@ -51,6 +58,9 @@ class StaleFactorPCG:
     #                                  squared of the re-factorisation (measured: a dense 230-
     #                                  keyframe loop 2x faster by PCG, a 300-keyframe line
     #                                  re-linearisation burst 0.8x; docs/incremental_ba.md)
+    single_refresh: bool = True      # the refresh re-factorises the stale rows in float32 (a
+    #                                  preconditioner only, ~2x the BLAS rate) and solves by
+    #                                  CG with it, instead of the float64 direct solve
 
 
 def _shifted_cholesky(C: np.ndarray, rel: float = 1e-9) -> np.ndarray:
@@ -103,6 +113,13 @@ class ProfileCholesky:
         # dense factor rows per aligned chunk a: (F, end, L[a:end, F:end]) as `_gather` gives
         # them (entries outside the envelope zero), kept from the last re-factorisation
         self._chunk_L: dict[int, tuple[int, int, np.ndarray]] = {}
+        # float32 copies of cached chunks for single-precision refreshes (same keys, dropped
+        # with their chunk)
+        self._chunk_L32: dict[int, np.ndarray] = {}
+        # first row whose factor row was computed in float32 (a preconditioner only; inexact
+        # in its columns >= single_from, the refresh keeps those before exact): a direct
+        # solve re-factorises from there; None: none
+        self.single_from: int | None = None
 
     # ------------------------------------------------------------------ storage
     def _reserve(self, extra: int) -> None:
@@ -228,7 +245,8 @@ class ProfileCholesky:
         self.W[:self.used] = 0.0
         self.dirty = 0
         self.factored = 0
-        self._chunk_L = {}
+        self.single_from = None
+        self._chunk_L, self._chunk_L32 = {}, {}
 
     def state(self) -> tuple:
         return (self.first.copy(), self.off.copy(), self.W[:self.used].copy(), self.used,
@@ -241,7 +259,8 @@ class ProfileCholesky:
         self.W[:used] = W
         self.dirty = 0
         self.factored = 0                  # L does not match the restored layout
-        self._chunk_L = {}
+        self.single_from = None
+        self._chunk_L, self._chunk_L32 = {}, {}
 
     # ------------------------------------------------------------------ dense gathers
     def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None
@@ -269,15 +288,22 @@ class ProfileCholesky:
         D = dense.reshape(c - a, B, c - F, B)
         self.L[self.off[ri] + cj - self.first[ri]] = D[ri - a, :, cj - F, :]
 
-    def _keep_chunk(self, a: int, c: int, F: int, dense: np.ndarray) -> None:
+    def _keep_chunk(self, a: int, c: int, F: int, dense: np.ndarray,
+                    dense32: np.ndarray | None = None) -> None:
         """Cache the dense factor rows a..c-1 (columns F..c-1) of an aligned chunk, with the
-        entries left of each row's envelope set to 0 as `_gather` returns them. `dense` is
-        kept, not copied: the caller gives up its array."""
+        entries left of each row's envelope set to 0 as `_gather` returns them (and their
+        float32 copy `dense32` when given). The arrays are kept, not copied: the caller gives
+        them up."""
         if a % self.chunk:
             return
         for r in np.flatnonzero(self.first[a:c] > F):
-            dense[B * r:B * r + B, :(int(self.first[a + r]) - F) * B] = 0.0
+            for d in (dense, dense32) if dense32 is not None else (dense,):
+                d[B * r:B * r + B, :(int(self.first[a + r]) - F) * B] = 0.0
         self._chunk_L[a] = (F, c, dense)
+        if dense32 is None:
+            self._chunk_L32.pop(a, None)
+        else:
+            self._chunk_L32[a] = dense32
 
     def _cached_chunk(self, b: int) -> tuple[int, int, np.ndarray] | None:
         """The cached dense rows of the aligned chunk starting at b, if still valid."""
@@ -288,6 +314,16 @@ class ProfileCholesky:
         if c != min(b + self.chunk, self.n) or F != int(self.first[b:c].min()):
             return None
         return got
+
+    def _cached_chunk32(self, b: int) -> tuple[int, int, np.ndarray] | None:
+        """`_cached_chunk` in float32 (converted once, kept with the chunk)."""
+        got = self._cached_chunk(b)
+        if got is None:
+            return None
+        d32 = self._chunk_L32.get(b)
+        if d32 is None:
+            d32 = self._chunk_L32[b] = got[2].astype(np.float32)
+        return got[0], got[1], d32
 
     def _dense_L(self, r0: int, r1: int, F: int) -> np.ndarray:
         """L[r0:r1, F:r1] dense (as `_gather(self.L, r0, r1, F, None)`), from the cached chunks
@@ -329,28 +365,35 @@ class ProfileCholesky:
         S6[k, :, k + a - F, :] += np.where(self.fixed[a:c, None, None], np.eye(B), self.D[a:c])
         return S
 
-    def _refactor(self, j0: int, shift: bool = False, keep: int | None = None) -> None:
+    def _refactor(self, j0: int, shift: bool = False, keep: int | None = None,
+                  single: bool = False) -> None:
         """Rows j0.. of L (and of the forward solution y) from rows < j0. `shift`: make a
         chunk that is not positive definite so by a diagonal shift (preconditioner only).
         `keep`: the matrix changed in rows and columns >= keep only (W, D; not the fixed
-        rows), so the factor's columns < keep are unchanged in every row and reused."""
+        rows), so the factor's columns < keep are unchanged in every row and reused.
+        `single`: computed in float32 (a preconditioner only; y is not updated)."""
         if j0 % self.chunk:
             a0 = (j0 // self.chunk) * self.chunk
             self._chunk_L = {b: v for b, v in self._chunk_L.items() if b < a0}
+            self._chunk_L32 = {b: v for b, v in self._chunk_L32.items() if b < a0}
+        dtype = np.float32 if single else np.float64
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
-            S = self._chunk_matrix(a, c, F)
+            S = self._chunk_matrix(a, c, F).astype(dtype, copy=False)
             w = (a - F) * B
             C = S[:, w:]
             C = np.tril(C) + np.tril(C, -1).T
-            rhs = self.rhs[a:c].reshape(-1).copy()
-            rhs[np.repeat(self.fixed[a:c], B)] = 0.0
-            dense = np.empty((len(C), w + len(C)))      # the factor rows L[a:c, F:c]
+            if not single:
+                rhs = self.rhs[a:c].reshape(-1).copy()
+                rhs[np.repeat(self.fixed[a:c], B)] = 0.0
+            dense = np.empty((len(C), w + len(C)), dtype)   # the factor rows L[a:c, F:c]
             if w:
-                X = self._left_factor_rows(S[:, :w], a, c, F, keep, out=dense[:, :w])
+                X = self._left_factor_rows(S[:, :w], a, c, F, keep, out=dense[:, :w],
+                                           single=single)
                 C -= X @ X.T
-                rhs -= X @ self.y[F:a].reshape(-1)
+                if not single:
+                    rhs -= X @ self.y[F:a].reshape(-1)
             try:
                 Lc = np.linalg.cholesky(C)
             except np.linalg.LinAlgError:
@@ -362,38 +405,45 @@ class ProfileCholesky:
                     Lc = np.linalg.cholesky(C + d * np.eye(len(C)))
                 else:
                     Lc = _shifted_cholesky(C)
-            self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
-                                               check_finite=False).reshape(-1, B)
             dense[:, w:] = Lc
+            d32 = None
+            if single:       # the reused columns stay exact (float64) in the factor
+                k = (min(max(keep, F), a) - F) * B if keep is not None and w else 0
+                d32, dense = dense, dense.astype(np.float64)
+                if k:
+                    dense[:, :k] = self._kept_columns(a, c, F, k)
+            else:
+                self.y[a:c] = sla.solve_triangular(Lc, rhs, lower=True,
+                                                   check_finite=False).reshape(-1, B)
             self._scatter_L(a, c, F, dense)
-            self._keep_chunk(a, c, F, dense)
+            self._keep_chunk(a, c, F, dense, d32)
 
     def _left_factor_rows(self, S_left: np.ndarray, a: int, c: int, F: int,
-                          keep: int | None, out: np.ndarray | None = None) -> np.ndarray:
+                          keep: int | None, out: np.ndarray | None = None,
+                          single: bool = False) -> np.ndarray:
         """L[a:c, F:a] of a chunk from its matrix rows S[a:c, F:a]: X = S L[F:a, F:a]^-T, by
         block forward substitution over the factor's aligned chunks of rows b..e,
         X_b = (S_b - X[:, :b] L[b:e, :b]^T) L[b:e, b:e]^-T, with each chunk's cached dense
         rows as the operands in place (no dense copy of the window L[F:a, F:a]: measured
         15 % of a re-factorisation, docs/incremental_ba.md 3.9). The columns < `keep` are
         taken from the current factor (unchanged) and only the others solved for. Written
-        into `out` ((c-a)*6, (a-F)*6) when given."""
+        into `out` ((c-a)*6, (a-F)*6) when given. `single`: in float32 (S_left and out too)."""
         s = F if keep is None else min(max(keep, F), a)
-        X = np.empty((S_left.shape[0], (a - F) * B)) if out is None else out
+        X = np.empty((S_left.shape[0], (a - F) * B), S_left.dtype) if out is None else out
+        cached = self._cached_chunk32 if single else self._cached_chunk
         k = (s - F) * B
         if k:
-            got = self._cached_chunk(a)
-            X[:, :k] = got[2][:, (F - got[0]) * B:(F - got[0]) * B + k] \
-                if got is not None and got[0] <= F else self._gather(self.L, a, c, F, None)[:, :k]
+            X[:, :k] = self._kept_columns(a, c, F, k)
         lo = s
         while lo < a:
             b = (lo // self.chunk) * self.chunk
             e = min(b + self.chunk, a)
-            got = self._cached_chunk(b)
+            got = cached(b)
             if got is not None and got[1] >= e:
                 Fb, _, dense = got                     # L[b:cb, Fb:cb]
                 rows = dense[(lo - b) * B:(e - b) * B]
             else:
-                Fb, rows = F, self._gather(self.L, lo, e, F, None)
+                Fb, rows = F, self._gather(self.L, lo, e, F, None).astype(X.dtype, copy=False)
             f0 = max(F, Fb)                            # rows lo..e are zero left of Fb
             R = S_left[:, (lo - F) * B:(e - F) * B]
             if lo > f0:
@@ -402,6 +452,14 @@ class ProfileCholesky:
                 rows[:, (lo - Fb) * B:(e - Fb) * B], R.T, lower=True, check_finite=False).T
             lo = e
         return X
+
+    def _kept_columns(self, a: int, c: int, F: int, k: int) -> np.ndarray:
+        """The first k columns of the current factor rows L[a:c, F:] (float64): what a
+        re-factorisation with `keep` reuses."""
+        got = self._cached_chunk(a)
+        if got is not None and got[0] <= F:
+            return got[2][:, (F - got[0]) * B:(F - got[0]) * B + k]
+        return self._gather(self.L, a, c, F, None)[:, :k]
 
     def _back_substitute(self, change: Callable | None, threshold: float) -> int:
         """x = L^-T y from the last row down; stops early (wildfire) once every row reaching
@@ -460,21 +518,34 @@ class ProfileCholesky:
         jr = int(jr[0]) if len(jr) else n
         self.last_pcg_iterations = 0
         self.last_shifted_chunks = 0
-        keep = j0 if np.array_equal(fixed, self.fixed) else None
-        if pcg is not None and j0 < n and not self.refresh and np.array_equal(fixed, self.fixed):
-            s = self._stale_split(j0, pcg)
-            if s > j0:
-                x = self._solve_stale(s, j0, D, rhs, fixed, pcg)
-                if x is not None:
-                    return x
+        same_fixed = np.array_equal(fixed, self.fixed)
+        # rows from a float32 refresh are current but inexact (in their columns >=
+        # single_from; it keeps the columns before its first row exact): a direct solve
+        # re-factorises them too, from jd
+        jd = j0 if self.single_from is None else min(j0, self.single_from)
+        keep = jd if same_fixed else None
+        if pcg is not None and jd < n and same_fixed:
+            x = None
+            refresh = self.refresh and j0 < n
+            if not refresh:
+                s = self._stale_split(j0, pcg, jd)
+                if s is not None and (s > j0 or jd < j0):
+                    x = self._solve_stale(s, j0, D, rhs, fixed, pcg)
+                    refresh = x is None and j0 < n      # CG did not converge: refresh now
+            if refresh and pcg.single_refresh:
+                # the refresh: every stale row re-factorised, in float32
+                x = self._solve_stale((j0 // self.chunk) * self.chunk, j0, D, rhs, fixed,
+                                      pcg, single=True, keep=j0)
+            if x is not None:
+                return x
         self.D[:] = D
         self.fixed[:] = fixed
         self.rhs[:] = rhs
         self.Z = None
-        jy = min(j0, jr)
+        jy = min(jd, jr)
         self.dirty_solve = jy
         a0 = (jy // self.chunk) * self.chunk
-        if j0 < n or jr < n:
+        if jd < n or jr < n:
             # chunks aligned to multiples of `chunk`: the factor rows a0.. are recomputed
             # (those in a0..j0 unchanged, recomputed for alignment)
             if self.large_threads > 1 and n - a0 >= self.large_rows:
@@ -484,10 +555,11 @@ class ProfileCholesky:
                     self._refactor(a0, keep=keep)
             else:
                 self._refactor(a0, keep=keep)
-        self.last_refactor_rows = n - a0 if (j0 < n or jr < n) else 0
+        self.last_refactor_rows = n - a0 if (jd < n or jr < n) else 0
         self.dirty = n
         self.factored = n
         self.refresh = False
+        self.single_from = None            # a0 <= jd <= every stale or float32 row
         self.last_backsub_rows = self._back_substitute(change, threshold)
         return self.x.copy()
 
@@ -498,30 +570,38 @@ class ProfileCholesky:
         span = (np.arange(self.n) - self.first + 1).astype(float)
         return np.r_[np.cumsum((span ** 2)[::-1])[::-1], 0.0]
 
-    def _stale_split(self, j0: int, pcg: "StaleFactorPCG") -> int:
-        """First row to re-factorise when the rows j0..s-1 are left stale (s == j0: direct).
-        The trailing rows s.. (all rows without a factor row among them) are the longest tail
-        whose re-factorisation costs at most one PCG solve's estimate."""
+    def _stale_split(self, j0: int, pcg: "StaleFactorPCG", jd: int | None = None
+                     ) -> int | None:
+        """First row to re-factorise when the rows j0..s-1 are left stale; None: solve
+        directly (re-factorising from `jd`, default j0, costs at most `pcg.cost_ratio` PCG
+        solves). The trailing rows s.. (all rows without a factor row among them) are the
+        longest tail whose re-factorisation costs at most one PCG solve's estimate."""
         cost = self._refactor_cost()
         envelope = float(np.sum(np.arange(self.n) - self.first + 1))
         pcg_cost = pcg.block_cost * envelope
-        if cost[j0] <= pcg.cost_ratio * pcg_cost:
-            return j0
+        if cost[j0 if jd is None else jd] <= pcg.cost_ratio * pcg_cost:
+            return None
         s = int(np.searchsorted(-cost, -pcg_cost))        # first row with cost[s] <= pcg_cost
         return max(j0, min(s, self.factored))
 
-    def _solve_stale(self, s: int, j0: int, D, rhs, fixed, pcg: "StaleFactorPCG"):
+    def _solve_stale(self, s: int, j0: int, D, rhs, fixed, pcg: "StaleFactorPCG",
+                     single: bool = False, keep: int | None = None):
         """Re-factorise rows s.. only (rows < s keep their stale factor rows: L L^T = A except
         in the leading block, which is the matrix of the last full factorisation there) and
         solve A x = rhs by CG preconditioned with L L^T, from the last solution. Returns x,
-        or None when CG did not converge within `pcg.max_iterations` (then solve directly)."""
+        or None when CG did not converge within `pcg.max_iterations` (then solve directly).
+        `single`: rows s.. in float32 (the refresh: s <= j0, aligned to a chunk; the columns
+        < `keep` reused as `_refactor` does)."""
         n = self.n
         self.D[s:] = D[s:]
         self.rhs[s:] = rhs[s:]
         self.Z = None
-        self._refactor(s, shift=True)
+        self._refactor(s, shift=True, keep=keep, single=single)
         self.factored = n
-        self.dirty = j0                   # rows j0..s-1 are stale: re-factorised later
+        # rows j0..s-1 stay stale (a refresh, s <= j0, leaves none)
+        self.dirty = j0 if s > j0 else n
+        if single:
+            self.single_from = s if self.single_from is None else min(self.single_from, s)
         self.last_refactor_rows = n - s
         chunks = self._dense_chunks(D, fixed)
         x = self.x.copy()
@@ -534,7 +614,7 @@ class ProfileCholesky:
         tol2 = pcg.tolerance ** 2
         for it in range(pcg.max_iterations + 1):
             if rz <= tol2:
-                self.last_pcg_iterations = it
+                self.last_pcg_iterations += it
                 # the stale rows drift further from A with every update: once CG needs many
                 # iterations, the next solve re-factorises them (amortised refresh)
                 self.refresh = it > pcg.refresh_iterations
@@ -551,7 +631,7 @@ class ProfileCholesky:
             rz_new = float(np.vdot(r, z))
             p_ = z + (rz_new / rz) * p_
             rz = rz_new
-        self.last_pcg_iterations = pcg.max_iterations
+        self.last_pcg_iterations += pcg.max_iterations
         return None
 
     def _dense_chunks(self, D, fixed) -> list[tuple]:
