@@ -7,17 +7,20 @@ PCG), the model's cost units (`_refactor_cost`: a block row's length squared, su
 rows re-factorised; the envelope in blocks), the CPU of the re-factorisation and of the whole
 solve, and the CG iterations. Fits the CPU per cost unit of a re-factorisation and of the CG
 part ((g + c x (iterations + 1)) units per envelope block), compares the PCG solves with the
-direct solve predicted at the same moment, and counts the refreshes (direct solves forced
-after more than `StaleFactorPCG.refresh_iterations` iterations).
+direct solve predicted at the same moment, and counts the refreshes after more than
+`StaleFactorPCG.refresh_iterations` iterations: float32 re-factorisations (the default since
+the nineteenth session, 3.12) or, with `--float64-refresh` (`single_refresh` off), float64
+direct solves.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/study_pcg_cost.py --keyframes 1200 \\
-        --pattern lawnmower
+        --pattern lawnmower [--float64-refresh] [--save solves.npz]
 
 Times are CPU seconds of this process; the fit is what matters, not the absolute values.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from pathlib import Path
@@ -28,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_reconstruct as br  # noqa: E402
+import mvba.ba.solver as solver_module  # noqa: E402
 from mvba.ba.blas import blas_threads  # noqa: E402
 from mvba.ba.profile import ProfileCholesky, StaleFactorPCG  # noqa: E402
 
@@ -36,7 +40,8 @@ FIELDS = ("j0", "s", "cost_j0", "cost_s", "cost_refactored", "envelope", "refact
           "solve_cpu", "iterations", "refactored_rows", "single")
 
 
-def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
+def record_solves(keyframes: int, pattern: str, float64_refresh: bool = False
+                  ) -> dict[str, np.ndarray]:
     """Run the flight with `ProfileCholesky` wrapped; its per-solve records by field."""
     rows: list[tuple] = []
     current: dict = {}
@@ -72,12 +77,15 @@ def record_solves(keyframes: int, pattern: str) -> dict[str, np.ndarray]:
 
     ProfileCholesky.solve, ProfileCholesky._refactor = timed_solve, timed_refactor
     ProfileCholesky._stale_split = seen_split
+    if float64_refresh:
+        solver_module.StaleFactorPCG = functools.partial(StaleFactorPCG, single_refresh=False)
     try:
         with blas_threads(1):
             br.run_solver_case(keyframes, pattern, 1, pattern != "line", False, False)
     finally:
         ProfileCholesky.solve, ProfileCholesky._refactor = solve, refactor
         ProfileCholesky._stale_split = split
+        solver_module.StaleFactorPCG = StaleFactorPCG
     table = np.array(rows, float).reshape(-1, len(FIELDS))
     return {name: table[:, i] for i, name in enumerate(FIELDS)}
 
@@ -133,9 +141,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--keyframes", type=int, default=1200)
     ap.add_argument("--pattern", default="lawnmower", choices=("line", "loop", "lawnmower"))
+    ap.add_argument("--float64-refresh", action="store_true",
+                    help="refresh by a float64 direct solve (as before the float32 refresh)")
     ap.add_argument("--save", type=Path, help="also write the per-solve records (.npz)")
     a = ap.parse_args()
-    r = record_solves(a.keyframes, a.pattern)
+    r = record_solves(a.keyframes, a.pattern, a.float64_refresh)
     if a.save:
         np.savez(a.save, **r)
     report(r)
