@@ -724,6 +724,30 @@ def test_pose_wildfire_stops_early_and_stays_close():
     assert not np.allclose(ex, exact, rtol=0, atol=1e-12)
 
 
+def _random_solves(pc, rng, steps: int):
+    """`steps` random profile updates (`_random_profile_step`), each with the inputs of a solve:
+    yields (step, D (n, 6, 6), fixed (n,), rhs (n, 6)), row 0 fixed, new rows' terms random."""
+    D, fixed, rhs = np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros((0, 6))
+    for step in range(steps):
+        _random_profile_step(pc, rng, 40, 5)
+        while len(D) < pc.n:
+            M = rng.normal(size=(6, 6))
+            D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
+            fixed = np.r_[fixed, False]
+            rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
+        rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
+        fixed[0] = True
+        yield step, D, fixed, rhs
+
+
+def _dense_reference(pc, D, fixed, rhs):
+    """The free rows, their scalar indices, the dense matrix A over them and A^-1 rhs."""
+    free = np.flatnonzero(~fixed)
+    rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
+    A = pc.dense(D)[np.ix_(rows, rows)]
+    return free, rows, A, np.linalg.solve(A, rhs[free].reshape(-1))
+
+
 def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
     """Forced stale-factor solves (only the trailing rows re-factorised, CG preconditioned
     with the partly stale factor) reach the dense solution to their tolerance after random
@@ -739,24 +763,12 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
             rng = np.random.default_rng(10 + seed)
             pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
             pc.grow(3)
-            D, fixed, rhs = np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros((0, 6))
-            for step in range(50):
-                _random_profile_step(pc, rng, 40, 5)
+            for step, D, fixed, rhs in _random_solves(pc, rng, 50):
                 n = pc.n
-                while len(D) < n:
-                    M = rng.normal(size=(6, 6))
-                    D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
-                    fixed = np.r_[fixed, False]
-                    rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
-                rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
-                fixed[0] = True
                 direct = step % 7 == 6
                 x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
                 used += pc.last_pcg_iterations > 0
-                free = np.flatnonzero(~fixed)
-                rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-                A = pc.dense(D)[np.ix_(rows, rows)]
-                ref = np.linalg.solve(A, rhs[free].reshape(-1))
+                free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
                 e = x[free].reshape(-1) - ref
                 # the stopping test r^T M^-1 r estimates e^T A e up to the spread of M^-1 A
                 assert np.sqrt(e @ A @ e) <= 1e-8, (seed, step)
@@ -788,24 +800,12 @@ def test_single_precision_refresh_is_a_preconditioner_only():
                 rng = np.random.default_rng(20 + seed)
                 pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
                 pc.grow(3)
-                D, fixed, rhs = np.zeros((0, 6, 6)), np.zeros(0, bool), np.zeros((0, 6))
-                for step in range(40):
-                    _random_profile_step(pc, rng, 40, 5)
+                for step, D, fixed, rhs in _random_solves(pc, rng, 40):
                     n = pc.n
-                    while len(D) < n:
-                        M = rng.normal(size=(6, 6))
-                        D = np.concatenate([D, (M @ M.T + 6 * np.eye(6))[None]])
-                        fixed = np.r_[fixed, False]
-                        rhs = np.concatenate([rhs, rng.normal(size=(1, 6))])
-                    rhs[-int(rng.integers(1, 8)):] += rng.normal(size=6)
-                    fixed[0] = True
                     direct = step % 9 == 8
                     refresh = pc.refresh and not direct and pc.dirty < n
                     x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
-                    free = np.flatnonzero(~fixed)
-                    rows = (6 * free[:, None] + np.arange(6)).reshape(-1)
-                    A = pc.dense(D)[np.ix_(rows, rows)]
-                    ref = np.linalg.solve(A, rhs[free].reshape(-1))
+                    free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
                     e = x[free].reshape(-1) - ref
                     assert np.sqrt(e @ A @ e) <= 1e-8, (single, seed, step)
                     if refresh:
