@@ -56,7 +56,7 @@ def record_solves(keyframes: int, pattern: str, float64_refresh: bool = False
         refactor(self, j0, *a, **k)
         current["refactor_cpu"] = current.get("refactor_cpu", 0.0) + time.process_time() - c0
 
-    def seen_split(self, j0, pcg, jd=None):
+    def seen_split(self, j0, pcg, jd):
         s = split(self, j0, pcg, jd)
         current.update(j0=j0, s=j0 if s is None else s)
         return s

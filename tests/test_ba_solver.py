@@ -812,7 +812,9 @@ def test_single_precision_refresh_is_a_preconditioner_only():
                         refreshes[single] += 1
                         if single:
                             assert 0 < pc.last_pcg_iterations <= 6, pc.last_pcg_iterations
-                            assert pc.single_from is not None and pc.single_from <= pc.dirty
+                            # every stale row refreshed (none left stale), those rows inexact
+                            assert pc.dirty == n and pc.single_from is not None \
+                                and pc.single_from < n
                             for b, d32 in pc._chunk_L32.items():
                                 got = pc._cached_chunk(b)
                                 if got is not None:

@@ -263,16 +263,17 @@ class ProfileCholesky:
         self._chunk_L, self._chunk_L32 = {}, {}
 
     # ------------------------------------------------------------------ dense gathers
-    def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None
-                ) -> np.ndarray:
-        """Dense lower part of rows a..c-1, columns F..c-1 of `arr` ((c-a)*6, (c-F)*6)."""
+    def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None,
+                dtype=np.float64) -> np.ndarray:
+        """Dense lower part of rows a..c-1, columns F..c-1 of `arr` ((c-a)*6, (c-F)*6), as
+        `dtype` (rounded once, no float64 copy first)."""
         rows = np.arange(a, c)
         lo = np.maximum(self.first[a:c], F)
         cnt = rows - lo + 1
         ri = np.repeat(rows, cnt)
         cj = self._ranges(lo, cnt)
         # (row, 6, column, 6) layout: the dense matrix is a view of it, no transposed copy
-        D = np.zeros((c - a, B, c - F, B))
+        D = np.zeros((c - a, B, c - F, B), dtype)
         D[ri - a, :, cj - F, :] = arr[self.off[ri] + cj - self.first[ri]]
         if fixed is not None:
             D[fixed[a:c]] = 0.0
@@ -296,8 +297,9 @@ class ProfileCholesky:
         them up."""
         if a % self.chunk:
             return
+        kept = [d for d in (dense, dense32) if d is not None]
         for r in np.flatnonzero(self.first[a:c] > F):
-            for d in (dense, dense32) if dense32 is not None else (dense,):
+            for d in kept:
                 d[B * r:B * r + B, :(int(self.first[a + r]) - F) * B] = 0.0
         self._chunk_L[a] = (F, c, dense)
         if dense32 is None:
@@ -355,9 +357,9 @@ class ProfileCholesky:
         return A
 
     # ------------------------------------------------------------------ factor and solve
-    def _chunk_matrix(self, a: int, c: int, F: int) -> np.ndarray:
-        """Rows a..c-1, columns F..c-1 of A = diag(D) - W (fixed rows: identity)."""
-        S = self._gather(self.W, a, c, F, self.fixed)
+    def _chunk_matrix(self, a: int, c: int, F: int, dtype=np.float64) -> np.ndarray:
+        """Rows a..c-1, columns F..c-1 of A = diag(D) - W (fixed rows: identity), as `dtype`."""
+        S = self._gather(self.W, a, c, F, self.fixed, dtype)
         np.negative(S, out=S)
         m = c - a
         S6 = S.reshape(m, B, c - F, B)
@@ -380,7 +382,7 @@ class ProfileCholesky:
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
-            S = self._chunk_matrix(a, c, F).astype(dtype, copy=False)
+            S = self._chunk_matrix(a, c, F, dtype)
             w = (a - F) * B
             C = S[:, w:]
             C = np.tril(C) + np.tril(C, -1).T
@@ -443,7 +445,7 @@ class ProfileCholesky:
                 Fb, _, dense = got                     # L[b:cb, Fb:cb]
                 rows = dense[(lo - b) * B:(e - b) * B]
             else:
-                Fb, rows = F, self._gather(self.L, lo, e, F, None).astype(X.dtype, copy=False)
+                Fb, rows = F, self._gather(self.L, lo, e, F, None, X.dtype)
             f0 = max(F, Fb)                            # rows lo..e are zero left of Fb
             R = S_left[:, (lo - F) * B:(e - F) * B]
             if lo > f0:
@@ -570,16 +572,16 @@ class ProfileCholesky:
         span = (np.arange(self.n) - self.first + 1).astype(float)
         return np.r_[np.cumsum((span ** 2)[::-1])[::-1], 0.0]
 
-    def _stale_split(self, j0: int, pcg: "StaleFactorPCG", jd: int | None = None
-                     ) -> int | None:
+    def _stale_split(self, j0: int, pcg: "StaleFactorPCG", jd: int) -> int | None:
         """First row to re-factorise when the rows j0..s-1 are left stale; None: solve
-        directly (re-factorising from `jd`, default j0, costs at most `pcg.cost_ratio` PCG
-        solves). The trailing rows s.. (all rows without a factor row among them) are the
-        longest tail whose re-factorisation costs at most one PCG solve's estimate."""
+        directly (re-factorising from `jd` <= j0, the direct solve's first row, costs at most
+        `pcg.cost_ratio` PCG solves). The trailing rows s.. (all rows without a factor row
+        among them) are the longest tail whose re-factorisation costs at most one PCG
+        solve's estimate."""
         cost = self._refactor_cost()
         envelope = float(np.sum(np.arange(self.n) - self.first + 1))
         pcg_cost = pcg.block_cost * envelope
-        if cost[j0 if jd is None else jd] <= pcg.cost_ratio * pcg_cost:
+        if cost[jd] <= pcg.cost_ratio * pcg_cost:
             return None
         s = int(np.searchsorted(-cost, -pcg_cost))        # first row with cost[s] <= pcg_cost
         return max(j0, min(s, self.factored))
