@@ -784,10 +784,11 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
 
 def test_single_precision_refresh_is_a_preconditioner_only():
     """The refresh after a slow stale-factor solve re-factorises every stale row in float32
-    and solves by CG with that factor: a few iterations to the dense solution; the rows are
-    marked inexact (`single_from`) with their float32 copies cached beside the float64 ones,
-    so the next direct solve recomputes them whole and equals a full float64 factorisation
-    (1e-9). With `single_refresh` off the refresh is that direct solve."""
+    (and every stale-factor solve its trailing rows, `single_tail`) and solves by CG with that
+    factor: a few iterations to the dense solution; the rows are marked inexact
+    (`single_from`) with their float32 copies cached beside the float64 ones, so the next
+    direct solve recomputes them whole and equals a full float64 factorisation (1e-9). With
+    `single_refresh` and `single_tail` off the refresh is that direct solve."""
     from mvba.ba.blas import blas_threads
     from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
 
@@ -795,7 +796,8 @@ def test_single_precision_refresh_is_a_preconditioner_only():
     with blas_threads(1):
         for single in (True, False):
             pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0,
-                                 block_cost=0.5, refresh_iterations=4, single_refresh=single)
+                                 block_cost=0.5, refresh_iterations=4, single_refresh=single,
+                                 single_tail=single)
             for seed in range(3):
                 rng = np.random.default_rng(20 + seed)
                 pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
@@ -830,6 +832,45 @@ def test_single_precision_refresh_is_a_preconditioner_only():
                         np.testing.assert_allclose(L, Lref, rtol=0,
                                                    atol=1e-9 * np.abs(Lref).max())
     assert refreshes[True] >= 10 and refreshes[False] >= 10, refreshes
+
+
+def test_pcg_matrix_chunks_follow_every_change_of_the_matrix():
+    """The PCG keeps its dense matrix chunks between solves (`_matrix_chunk`): after random
+    changes of W (new rows, blocks, grown envelopes), of the diagonal terms D of old rows and
+    of the fixed rows, every forced stale-factor solve still reaches the dense solution, and
+    unchanged chunks were reused (the same arrays) in most solves."""
+    from mvba.ba.blas import blas_threads
+    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+
+    pcg = StaleFactorPCG(tolerance=1e-10, max_iterations=300, cost_ratio=0.0, block_cost=0.5)
+    reused = changed = 0
+    with blas_threads(1):
+        for seed in range(3):
+            rng = np.random.default_rng(40 + seed)
+            pc = ProfileCholesky(chunk=int(rng.integers(2, 5)))
+            pc.grow(3)
+            for step, D, fixed, rhs in _random_solves(pc, rng, 60):
+                what = rng.random()
+                if what < 0.3 and pc.n > 4:          # D of an old row
+                    k = int(rng.integers(1, pc.n - 2))
+                    M = rng.normal(size=(6, 6))
+                    D[k] = M @ M.T + 6 * np.eye(6)
+                    changed += 1
+                elif what < 0.4 and pc.n > 4:        # a row fixed or released
+                    k = int(rng.integers(1, pc.n))
+                    fixed[k] = not fixed[k]
+                    changed += 1
+                before = {a: v[4] for a, v in pc._chunk_A.items()}
+                x = pc.solve(D, rhs, fixed, pcg=pcg)
+                reused += sum(pc._chunk_A.get(a, (None,) * 6)[4] is v
+                              for a, v in before.items())
+                # only aligned chunks are kept: those are the ones a change of W drops
+                assert all(a % pc.chunk == 0 for a in pc._chunk_A)
+                free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
+                e = x[free].reshape(-1) - ref
+                assert np.sqrt(e @ A @ e) <= 1e-9, (seed, step)
+                np.testing.assert_array_equal(x[fixed], 0.0)
+    assert changed >= 40 and reused >= 100, (changed, reused)
 
 
 def test_stale_factor_pcg_in_the_solver_stays_at_the_direct_solution(monkeypatch):

@@ -61,6 +61,11 @@ class StaleFactorPCG:
     single_refresh: bool = True      # the refresh re-factorises the stale rows in float32 (a
     #                                  preconditioner only, ~2x the BLAS rate) and solves by
     #                                  CG with it, instead of the float64 direct solve
+    single_precondition: bool = True  # the CG's two triangular passes per iteration with a
+    #                                  float32 copy of the factor (half their memory traffic;
+    #                                  residuals, products with A and the iterates float64)
+    single_tail: bool = True         # the trailing rows a stale-factor solve re-factorises
+    #                                  in float32 too (they only precondition its CG)
 
 
 def _shifted_cholesky(C: np.ndarray, rel: float = 1e-9) -> np.ndarray:
@@ -120,6 +125,11 @@ class ProfileCholesky:
         # in its columns >= single_from, the refresh keeps those before exact): a direct
         # solve re-factorises from there; None: none
         self.single_from: int | None = None
+        # dense matrix chunks of the PCG (`_matrix_chunk`): aligned chunk a -> (F, c, D[a:c],
+        # fixed[F:c], A[a:c, F:a], A[a:c, a:c] symmetric), kept while no block of W in rows
+        # a..c-1 changes (`_make_room` drops them); made by the first PCG solve, so a flight
+        # that never takes the PCG keeps none
+        self._chunk_A: dict[int, tuple] = {}
 
     # ------------------------------------------------------------------ storage
     def _reserve(self, extra: int) -> None:
@@ -229,6 +239,9 @@ class ProfileCholesky:
     def _make_room(self, i: np.ndarray, j: np.ndarray) -> None:
         """Grow the envelopes of rows i to hold blocks (i, j) and mark the factor out of
         date from the first live column."""
+        if self._chunk_A:
+            for a in (np.unique(i // self.chunk) * self.chunk).tolist():
+                self._chunk_A.pop(a, None)
         out = j < self.first[i]
         if np.any(out):
             need = np.full(self.n, np.iinfo(np.int64).max)
@@ -246,7 +259,7 @@ class ProfileCholesky:
         self.dirty = 0
         self.factored = 0
         self.single_from = None
-        self._chunk_L, self._chunk_L32 = {}, {}
+        self._chunk_L, self._chunk_L32, self._chunk_A = {}, {}, {}
 
     def state(self) -> tuple:
         return (self.first.copy(), self.off.copy(), self.W[:self.used].copy(), self.used,
@@ -260,7 +273,7 @@ class ProfileCholesky:
         self.dirty = 0
         self.factored = 0                  # L does not match the restored layout
         self.single_from = None
-        self._chunk_L, self._chunk_L32 = {}, {}
+        self._chunk_L, self._chunk_L32, self._chunk_A = {}, {}, {}
 
     # ------------------------------------------------------------------ dense gathers
     def _gather(self, arr: np.ndarray, a: int, c: int, F: int, fixed: np.ndarray | None,
@@ -382,16 +395,22 @@ class ProfileCholesky:
         for a in range(j0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
-            S = self._chunk_matrix(a, c, F, dtype)
             w = (a - F) * B
-            C = S[:, w:]
-            C = np.tril(C) + np.tril(C, -1).T
+            if self._chunk_A and a % self.chunk == 0:
+                # a PCG solve made the matrix chunks (aligned ones): reuse and keep them
+                S_left, C = self._matrix_chunk(a, c, F, self.D, self.fixed)
+                S_left = S_left.astype(dtype, copy=False)
+                C = C.astype(dtype)                 # a copy: updated in place below
+            else:
+                S = self._chunk_matrix(a, c, F, dtype)
+                S_left, C = S[:, :w], S[:, w:]
+                C = np.tril(C) + np.tril(C, -1).T
             if not single:
                 rhs = self.rhs[a:c].reshape(-1).copy()
                 rhs[np.repeat(self.fixed[a:c], B)] = 0.0
             dense = np.empty((len(C), w + len(C)), dtype)   # the factor rows L[a:c, F:c]
             if w:
-                X = self._left_factor_rows(S[:, :w], a, c, F, keep, out=dense[:, :w],
+                X = self._left_factor_rows(S_left, a, c, F, keep, out=dense[:, :w],
                                            single=single)
                 C -= X @ X.T
                 if not single:
@@ -532,7 +551,8 @@ class ProfileCholesky:
             if not refresh:
                 s = self._stale_split(j0, pcg, jd)
                 if s is not None and (s > j0 or jd < j0):
-                    x = self._solve_stale(s, j0, D, rhs, fixed, pcg)
+                    x = self._solve_stale(s, j0, D, rhs, fixed, pcg, single=pcg.single_tail,
+                                          keep=j0 if pcg.single_tail else None)
                     refresh = x is None and j0 < n      # CG did not converge: refresh now
             if refresh and pcg.single_refresh:
                 # the refresh: every stale row re-factorised, in float32
@@ -592,8 +612,8 @@ class ProfileCholesky:
         in the leading block, which is the matrix of the last full factorisation there) and
         solve A x = rhs by CG preconditioned with L L^T, from the last solution. Returns x,
         or None when CG did not converge within `pcg.max_iterations` (then solve directly).
-        `single`: rows s.. in float32 (the refresh: s <= j0, aligned to a chunk; the columns
-        < `keep` reused as `_refactor` does)."""
+        `single`: rows s.. in float32 (a preconditioner only), their columns < `keep` (<= j0)
+        reused exact as `_refactor` does; for the refresh s <= j0, aligned to a chunk."""
         n = self.n
         self.D[s:] = D[s:]
         self.rhs[s:] = rhs[s:]
@@ -602,10 +622,12 @@ class ProfileCholesky:
         self.factored = n
         # rows j0..s-1 stay stale (a refresh, s <= j0, leaves none)
         self.dirty = j0 if s > j0 else n
-        if single:
-            self.single_from = s if self.single_from is None else min(self.single_from, s)
+        if single:      # inexact from row s, and in the columns >= keep of the rows after
+            first = s if keep is None else min(s, keep)
+            self.single_from = first if self.single_from is None else \
+                min(self.single_from, first)
         self.last_refactor_rows = n - s
-        chunks = self._dense_chunks(D, fixed)
+        chunks = self._dense_chunks(D, fixed, single=pcg.single_precondition)
         x = self.x.copy()
         x[fixed] = 0.0
         r = rhs - self._apply(chunks, x, D, fixed)
@@ -636,48 +658,80 @@ class ProfileCholesky:
         self.last_pcg_iterations += pcg.max_iterations
         return None
 
-    def _dense_chunks(self, D, fixed) -> list[tuple]:
+    def _dense_chunks(self, D, fixed, single: bool = False) -> list[tuple]:
         """Per chunk (a, c, F): the rows a..c-1, columns F..a-1 of A = diag(D) - W, the
-        symmetric diagonal part A[a:c, a:c], and the dense factor rows L[a:c, F:c]."""
+        symmetric diagonal part A[a:c, a:c] (both `_matrix_chunk`) and the dense factor rows
+        L[a:c, F:c] (float32 with `single`)."""
         out = []
         for a in range(0, self.n, self.chunk):
             c = min(a + self.chunk, self.n)
             F = int(self.first[a:c].min())
-            Wd = self._gather(self.W, a, c, F, fixed)
-            w = (a - F) * B
-            Cd = -Wd[:, w:]
-            Cd = np.tril(Cd) + np.tril(Cd, -1).T
-            k = np.arange(c - a)
-            C6 = Cd.reshape(c - a, B, c - a, B)
-            C6[k, :, k, :] += np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
-            out.append((a, c, F, -Wd[:, :w], Cd, self._dense_L(a, c, F)))
+            Aw, Cd = self._matrix_chunk(a, c, F, D, fixed)
+            Ld = self._dense_L32(a, c, F) if single else self._dense_L(a, c, F)
+            out.append((a, c, F, Aw, Cd, Ld))
         return out
 
+    def _matrix_chunk(self, a: int, c: int, F: int, D, fixed) -> tuple[np.ndarray, np.ndarray]:
+        """(A[a:c, F:a], A[a:c, a:c] symmetric) of A = diag(D) - W (fixed rows and columns:
+        identity) for an aligned chunk (a a multiple of `chunk`), read only: from the cache
+        `_chunk_A` while it is valid (the same F, c, D[a:c] and fixed[F:c]; `_make_room` drops
+        a chunk whose rows of W change), else gathered and kept there."""
+        got = self._chunk_A.get(a)
+        if got is not None:
+            Fg, cg, Dg, fixg, Aw, Cd = got
+            if Fg == F and cg == c and np.array_equal(Dg, D[a:c]) \
+                    and np.array_equal(fixg, fixed[F:c]):
+                return Aw, Cd
+        Wd = self._gather(self.W, a, c, F, fixed)
+        w = (a - F) * B
+        Aw = np.negative(Wd[:, :w])
+        Cd = -Wd[:, w:]
+        Cd = np.tril(Cd) + np.tril(Cd, -1).T
+        k = np.arange(c - a)
+        C6 = Cd.reshape(c - a, B, c - a, B)
+        C6[k, :, k, :] += np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
+        self._chunk_A[a] = (F, c, D[a:c].copy(), fixed[F:c].copy(), Aw, Cd)
+        return Aw, Cd
+
+    def _dense_L32(self, a: int, c: int, F: int) -> np.ndarray:
+        """`_dense_L(a, c, F)` of a whole aligned chunk (F its first column) in float32: the
+        cached chunk's float32 copy (converted once, kept with it), else gathered as float32."""
+        got = self._cached_chunk32(a)
+        return got[2] if got is not None else self._gather(self.L, a, c, F, None, np.float32)
+
     @staticmethod
-    def _apply(chunks, x, D, fixed) -> np.ndarray:
-        """A x (n, 6) with A = diag(D) - W (fixed rows and columns: identity)."""
+    def _apply(chunks, x, D, fixed, panel: int = 512) -> np.ndarray:
+        """A x (n, 6) with A = diag(D) - W (fixed rows and columns: identity). Each chunk's
+        rows left of its diagonal part are read once for both of their products, in panels of
+        `panel` columns (192 x 512 float64: 0.8 MB, within the L2 cache; measured 0.67x the
+        time of the two whole-width products)."""
         y = np.zeros_like(x)
         xf = x.reshape(-1)
         yf = y.reshape(-1)
         for a, c, F, Aw, Cd, _ in chunks:
-            yf[a * B:c * B] += Cd @ xf[a * B:c * B]
-            if Aw.shape[1]:
-                yf[a * B:c * B] += Aw @ xf[F * B:a * B]
-                yf[F * B:a * B] += Aw.T @ xf[a * B:c * B]
+            xc = xf[a * B:c * B]
+            acc = Cd @ xc
+            for s in range(0, Aw.shape[1], panel):
+                P = Aw[:, s:s + panel]
+                acc += P @ xf[F * B + s:F * B + s + P.shape[1]]
+                yf[F * B + s:F * B + s + P.shape[1]] += xc @ P
+            yf[a * B:c * B] += acc
         return y
 
     @staticmethod
     def _precondition(chunks, r, fixed) -> np.ndarray:
-        """(L L^T)^-1 r (n, 6): forward then backward substitution over the dense chunks."""
+        """(L L^T)^-1 r (n, 6): forward then backward substitution over the dense chunks, in
+        the factor chunks' precision (float32: the vectors too, the result float64)."""
         n = len(r)
-        y = np.zeros(n * B)
-        rf = r.reshape(-1)
+        dtype = chunks[0][5].dtype if chunks else np.float64
+        y = np.zeros(n * B, dtype)
+        rf = r.reshape(-1).astype(dtype, copy=False)
         for a, c, F, _, _, Ld in chunks:
             w = (a - F) * B
             b = rf[a * B:c * B] - (Ld[:, :w] @ y[F * B:a * B] if w else 0.0)
             y[a * B:c * B] = sla.solve_triangular(Ld[:, w:], b, lower=True, check_finite=False)
-        x = np.zeros(n * B)
-        z = np.zeros(n * B)
+        x = np.zeros(n * B, dtype)
+        z = np.zeros(n * B, dtype)
         for a, c, F, _, _, Ld in reversed(chunks):
             w = (a - F) * B
             xc = sla.solve_triangular(Ld[:, w:], y[a * B:c * B] - z[a * B:c * B], lower=True,
@@ -685,7 +739,7 @@ class ProfileCholesky:
             x[a * B:c * B] = xc
             if w:
                 z[F * B:a * B] += Ld[:, :w].T @ xc
-        x = x.reshape(n, B)
+        x = x.astype(np.float64, copy=False).reshape(n, B)
         x[fixed] = 0.0
         return x
 

@@ -253,14 +253,22 @@ def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
 
 
 class _Scratch:
-    """Dense work matrices of one Schur update, reused from bucket to bucket (Fortran order
-    views of flat buffers). A fresh (6 nb)^2 SYRK result per bucket costs its page faults and
-    zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x 2,544 rank-27 SYRK into a
-    reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12). Dropped after the update (kept between
-    updates they raised the 1,200-keyframe lawnmower's peak RSS by 220 MB)."""
+    """Dense work matrices of the Schur updates, reused from bucket to bucket and from update
+    to update (Fortran order views of flat buffers). A fresh (6 nb)^2 SYRK result per bucket
+    costs its page faults and zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x
+    2,544 rank-27 SYRK into a reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12); a fresh merge
+    accumulator per update put the 1,200-keyframe lawnmower's Schur phase over 0.3 s in 30 of
+    its last 400 updates, kept in 2 (docs/incremental_ba.md 3.13; peak RSS +220 MB). Buffers
+    over `keep_bytes` are dropped after their update (`trim`)."""
+
+    keep_bytes = 1 << 28
 
     def __init__(self):
         self._buf: dict[str, np.ndarray] = {}
+
+    def trim(self) -> None:
+        """Drop the buffers larger than `keep_bytes`."""
+        self._buf = {k: b for k, b in self._buf.items() if b.nbytes <= self.keep_bytes}
 
     def matrix(self, name: str, n: int, zero: bool = False) -> np.ndarray:
         """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`);
@@ -496,6 +504,7 @@ class RayBundleAdjuster:
         self._sys.large_threads = self.opt.refactor_threads
         self._sys.large_rows = self.opt.refactor_threads_rows
         self._v = np.zeros(0)             # sum of B_f z_i per pose row, (6K,)
+        self._scratch = _Scratch()         # Schur work matrices, kept between updates
         self._pending_factors = 0
         self._pending_points = 0
         # factor ids by point and by pose; factors not linearised yet; factors linearised once
@@ -779,10 +788,15 @@ class RayBundleAdjuster:
         return self.factors.active[:self.factors.n].copy()
 
     def copy(self) -> "RayBundleAdjuster":
-        """A deep copy (e.g. to run `solve_batch` without touching this incremental state)."""
+        """A deep copy (e.g. to run `solve_batch` without touching this incremental state),
+        with work matrices of its own (not copies of these)."""
         import copy as _copy
 
-        return _copy.deepcopy(self)
+        scratch, self._scratch = self._scratch, _Scratch()
+        try:
+            return _copy.deepcopy(self)
+        finally:
+            self._scratch = scratch
 
     # ------------------------------------------------------------------ linearisation
     def _linearize(self, idx: np.ndarray) -> None:
@@ -999,7 +1013,7 @@ class RayBundleAdjuster:
         tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
                for b in range(nbk)]
         group_of = self._schur_groups(tks)
-        scratch = _Scratch()
+        scratch = self._scratch
         scratch.reserve("syrk", 6 * max((len(t) for t in tks), default=0))
         # all groups' accumulators live through the bucket loop: the scratch holds one
         # ("accumulator"), the first group's; further groups (rare) allocate their own
@@ -1013,6 +1027,7 @@ class RayBundleAdjuster:
                                         accs.get(group_of[0][b_i]), scratch)
         for acc in accs.values():
             acc.flush(self._sys)
+        scratch.trim()
         return int(touched.sum()), ncols
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
