@@ -66,6 +66,9 @@ class StaleFactorPCG:
     #                                  residuals, products with A and the iterates float64)
     single_tail: bool = True         # the trailing rows a stale-factor solve re-factorises
     #                                  in float32 too (they only precondition its CG)
+    max_deferrals: int = 3           # a refresh put off (`solve(defer_refresh=True)`: the
+    #                                  caller's update is heavy already) at most this many
+    #                                  solves in a row
 
 
 def _shifted_cholesky(C: np.ndarray, rel: float = 1e-9) -> np.ndarray:
@@ -115,6 +118,7 @@ class ProfileCholesky:
         #                                    by a diagonal shift (`_shifted_cholesky`)
         self.factored = 0                  # rows that have a factor row (stale or not)
         self.refresh = False               # the stale factor needed many CG iterations: refresh
+        self.deferred = 0                  # solves in a row that put the refresh off
         # dense factor rows per aligned chunk a: (F, end, L[a:end, F:end]) as `_gather` gives
         # them (entries outside the envelope zero), kept from the last re-factorisation
         self._chunk_L: dict[int, tuple[int, int, np.ndarray]] = {}
@@ -515,7 +519,7 @@ class ProfileCholesky:
 
     def solve(self, D: np.ndarray, rhs: np.ndarray, fixed: np.ndarray,
               change: Callable | None = None, threshold: float = 0.0,
-              pcg: "StaleFactorPCG | None" = None) -> np.ndarray:
+              pcg: "StaleFactorPCG | None" = None, defer_refresh: bool = False) -> np.ndarray:
         """Solve (diag(D) - W) x = rhs over the non-fixed rows; returns x (n, 6) (0 for fixed).
 
         Rows of L before the first changed row (of W, D, fixed or rhs) are reused.
@@ -524,7 +528,10 @@ class ProfileCholesky:
         (0: exact). `pcg`: when re-factorising from the first changed row would cost more
         than `pcg.cost_ratio` times a preconditioned CG solve, only the trailing rows are
         re-factorised and the system is solved by CG preconditioned with the partly stale
-        factor, to `pcg.tolerance` (see `_solve_stale`); None: always the direct solve."""
+        factor, to `pcg.tolerance` (see `_solve_stale`); None: always the direct solve.
+        `defer_refresh`: a refresh that is due waits for a later solve (at most
+        `pcg.max_deferrals` in a row; this one solves with the stale factor unless its CG does
+        not converge)."""
         n = self.n
         D = np.asarray(D, float).reshape(n, B, B)
         rhs = np.asarray(rhs, float).reshape(n, B)
@@ -548,6 +555,9 @@ class ProfileCholesky:
         if pcg is not None and jd < n and same_fixed:
             x = None
             refresh = self.refresh and j0 < n
+            if refresh and defer_refresh and self.deferred < pcg.max_deferrals:
+                refresh = False
+                self.deferred += 1
             if not refresh:
                 s = self._stale_split(j0, pcg, jd)
                 if s is not None and (s > j0 or jd < j0):
@@ -558,6 +568,7 @@ class ProfileCholesky:
                 # the refresh: every stale row re-factorised, in float32
                 x = self._solve_stale((j0 // self.chunk) * self.chunk, j0, D, rhs, fixed,
                                       pcg, single=True, keep=j0)
+                self.deferred = 0
             if x is not None:
                 return x
         self.D[:] = D
@@ -581,6 +592,7 @@ class ProfileCholesky:
         self.dirty = n
         self.factored = n
         self.refresh = False
+        self.deferred = 0
         self.single_from = None            # a0 <= jd <= every stale or float32 row
         self.last_backsub_rows = self._back_substitute(change, threshold)
         return self.x.copy()
@@ -642,6 +654,8 @@ class ProfileCholesky:
                 # the stale rows drift further from A with every update: once CG needs many
                 # iterations, the next solve re-factorises them (amortised refresh)
                 self.refresh = it > pcg.refresh_iterations
+                if not self.refresh:
+                    self.deferred = 0
                 self.last_backsub_rows = n
                 self.x[:] = x
                 return x.copy()

@@ -118,6 +118,10 @@ class SolverOptions:
     # 1,200-keyframe lawnmower's updates over 1 s 96 -> 31, all updates 0.86x; the 600-keyframe
     # loop's 0.91x (docs/incremental_ba.md 3.10)
     pcg_tolerance: float = 1e-3
+    # a refresh of the stale factor (due after a slow PCG solve) waits while an update's Schur
+    # update spans more than this many keyframe block pairs (sum over its buckets of the
+    # keyframes each touches, squared): the two largest costs of a revisit kept apart; 0: never
+    refresh_defer_blocks: float = 5e5
     # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
@@ -162,6 +166,9 @@ class SolverOptions:
         if self.refactor_threads_rows < 1:
             raise ConfigError(f"ba.refactor_threads_rows must be >= 1, found "
                               f"{self.refactor_threads_rows}")
+        if not self.refresh_defer_blocks >= 0:
+            raise ConfigError(f"ba.refresh_defer_blocks must be >= 0 (0: never defer), found "
+                              f"{self.refresh_defer_blocks}")
 
 
 @dataclass
@@ -224,6 +231,8 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     jj.flags.writeable = False
     return ii, jj
 
+
+_BACKSUB_FACTORS = 1 << 16    # factors per pass of a point back-substitution
 
 # `schur_merge`: buckets touching fewer keyframes are always scattered directly (their
 # blocks are few); a group's union of keyframes is at most this many (its dense accumulator
@@ -999,7 +1008,8 @@ class RayBundleAdjuster:
                       old_z: np.ndarray, old_pts_ok: np.ndarray) -> tuple[int, int]:
         """Replace the Schur contributions of points `pts`: remove the old ones (factor ids
         `old_ids` with their cached blocks `old_B`, point vectors `old_z` where `old_pts_ok`),
-        add the current ones. Returns (pose blocks touched, GEMM columns)."""
+        add the current ones. Returns (pose blocks touched, keyframe block pairs its buckets
+        span: the sum of their keyframes squared, a measure of its cost)."""
         f, q = self.factors, self.points
         new_ids = self._factors_of_points(pts)
         new_ids = new_ids[f.in_schur[new_ids]]
@@ -1020,15 +1030,14 @@ class RayBundleAdjuster:
         accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
                 for g, u in group_of[1].items()}
         touched = np.zeros(self.poses.n, bool)
-        ncols = 0
         for b_i in range(nbk):
             sel = used[bounds[b_i]:bounds[b_i + 1]]
-            ncols += self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
-                                        accs.get(group_of[0][b_i]), scratch)
+            self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
+                               accs.get(group_of[0][b_i]), scratch)
         for acc in accs.values():
             acc.flush(self._sys)
         scratch.trim()
-        return int(touched.sum()), ncols
+        return int(touched.sum()), int(sum(len(t) ** 2 for t in tks))
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
         """Buckets whose blocks are better summed in a dense accumulator first
@@ -1131,11 +1140,11 @@ class RayBundleAdjuster:
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
                       col: np.ndarray, touched: np.ndarray, tk: np.ndarray,
                       acc: "_BlockAccumulator | None" = None,
-                      scratch: _Scratch | None = None) -> int:
+                      scratch: _Scratch | None = None) -> None:
         """Add bucket `b_i` (points `sel`, touching keyframes `tk`, sorted) to W and v: per
         side a dense rank-3n update (SYRK, lower triangle only) over the keyframes its points
         touch. Its blocks go to `acc` when given (summed there, scattered once), else into
-        the profile. Marks them in `touched`; returns the GEMM columns per side."""
+        the profile. Marks them in `touched`."""
         npt = len(sel)
         touched[tk] = True
         nb = len(tk)
@@ -1161,13 +1170,12 @@ class RayBundleAdjuster:
                     if C is not None else dsyrk(sgn, M.T, trans=1, lower=1)
             self._v[rows] += sgn * (M @ z)
         if C is None:
-            return 3 * npt
+            return
         if acc is not None:
             acc.add(tk, C)
-            return 3 * npt
+            return
         ii, jj = _tril_pairs(nb)
         self._sys.add_blocks(tk[ii], tk[jj], _lower_blocks(C, nb, ii, jj))
-        return 3 * npt
 
     # ------------------------------------------------------------------ solve
     def _system_terms(self, damping: float = 0.0):
@@ -1222,10 +1230,12 @@ class RayBundleAdjuster:
                                      check_finite=False).reshape(-1, 6)
         return dp
 
-    def _solve_poses(self, damping: float = 0.0, exact: bool = False) -> np.ndarray:
+    def _solve_poses(self, damping: float = 0.0, exact: bool = False,
+                     defer_refresh: bool = False) -> np.ndarray:
         """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0.
         Partial re-factorisation of the block profile; the back substitution stops below
-        `pose_wildfire_threshold` (sigma) unless `exact`."""
+        `pose_wildfire_threshold` (sigma) unless `exact`. `defer_refresh`: see
+        `ProfileCholesky.solve`."""
         p = self.poses
         K = p.n
         if not np.any(~p.fixed[:K]):
@@ -1241,7 +1251,7 @@ class RayBundleAdjuster:
         def change(rows, dx):
             return _quadratic_norm(dx, p.H[rows], p.nf[rows])
 
-        return self._sys.solve(D, rhs, held, change, thr, pcg)
+        return self._sys.solve(D, rhs, held, change, thr, pcg, defer_refresh)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -1253,8 +1263,14 @@ class RayBundleAdjuster:
         fid = fid[f.in_schur[fid]]
         local = np.full(q.n, -1, np.int64)
         local[pts] = np.arange(len(pts))
-        Btdp = (np.swapaxes(f.B[fid], 1, 2) @ p.dp[f.kf[fid]][:, :, None])[:, :, 0]
-        s = _scatter_sum(local[f.pt[fid]], Btdp, len(pts))
+        # B^T dp summed per point, in passes of `_BACKSUB_FACTORS` factors: a wildfire reaches
+        # the whole map's factors, and its temporaries in one pass (~200 MB on the 1,200-
+        # keyframe lawnmower) cost their page faults every time (measured: 590 vs 135 ms)
+        s = np.zeros((len(pts), 3))
+        for a in range(0, len(fid), _BACKSUB_FACTORS):
+            fc = fid[a:a + _BACKSUB_FACTORS]
+            Btdp = (np.swapaxes(f.B[fc], 1, 2) @ p.dp[f.kf[fc]][:, :, None])[:, :, 0]
+            s += _scatter_sum(local[f.pt[fc]], Btdp, len(pts))
         dl = -(np.swapaxes(q.Linv[pts], 1, 2) @ (q.z[pts] + s)[:, :, None])[:, :, 0]
         dl[~q.active[pts]] = 0.0
         if not self.opt.hold_at_infinity:
@@ -1571,7 +1587,7 @@ class RayBundleAdjuster:
         t0 = time.perf_counter()
         if relinearize and wildfire and self.opt.relin_skip > 1:
             # a forced check between scheduled ones: the deferred point wildfire first
-            moved = np.unique(self._wildfire_points())
+            moved = np.flatnonzero(np.bincount(self._wildfire_points(), minlength=q.n))
             self._back_substitute(moved)
             st.backsubstituted_points += len(moved)
         # 1. variables to re-linearise, their linearisation points moved to the estimate
@@ -1588,12 +1604,13 @@ class RayBundleAdjuster:
         old_ok = q.in_schur[pts].copy()
         old_ids, old_B = self._refresh_points(pts)
         t3 = time.perf_counter()
-        touched, _ = self._schur_update(pts, old_ids, old_B, old_z, old_ok)
+        touched, blocks = self._schur_update(pts, old_ids, old_B, old_z, old_ok)
         st.affected_points += len(pts)
         st.affected_poses += touched
         t4 = time.perf_counter()
         # 4. solve the reduced camera system
-        dp_new = self._solve_poses()
+        heavy = 0 < self.opt.refresh_defer_blocks < blocks
+        dp_new = self._solve_poses(defer_refresh=heavy)
         st.refactored_rows += self._sys.last_refactor_rows
         st.backsubstituted_poses += self._sys.last_backsub_rows
         st.pcg_iterations += self._sys.last_pcg_iterations
@@ -1605,8 +1622,11 @@ class RayBundleAdjuster:
         bs = pts
         if wildfire:
             moved = self._wildfire_points()
-            if len(moved):
-                bs = np.union1d(pts, moved)
+            if len(moved):          # (a mask: `moved` can repeat the whole map's factors)
+                mask = np.zeros(q.n, bool)
+                mask[pts] = True
+                mask[moved] = True
+                bs = np.flatnonzero(mask)
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
