@@ -120,8 +120,10 @@ class SolverOptions:
     pcg_tolerance: float = 1e-3
     # a refresh of the stale factor (due after a slow PCG solve) waits while an update's Schur
     # update spans more than this many keyframe block pairs (sum over its buckets of the
-    # keyframes each touches, squared): the two largest costs of a revisit kept apart; 0: never
-    refresh_defer_blocks: float = 5e5
+    # keyframes each touches, squared): the two largest costs of a revisit kept apart; 0: never.
+    # Off: 5e5 gained 4 % on the lawnmower and lost 10 % (max 1.3x) on the loop, where nearly
+    # every late update is that heavy (docs/incremental_ba.md 3.13)
+    refresh_defer_blocks: float = 0.0
     # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
