@@ -740,6 +740,19 @@ def _random_solves(pc, rng, steps: int):
         yield step, D, fixed, rhs
 
 
+def _random_profile_solves(seed0: int, seeds: int, steps: int, max_chunk: int = 6):
+    """`_random_solves` on `seeds` fresh profiles (rng seed `seed0 + i`, chunk 2..max_chunk-1,
+    3 rows to start): yields (seed, pc, rng, step, D, fixed, rhs)."""
+    from mvba.ba.profile import ProfileCholesky
+
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed0 + seed)
+        pc = ProfileCholesky(chunk=int(rng.integers(2, max_chunk)))
+        pc.grow(3)
+        for step, D, fixed, rhs in _random_solves(pc, rng, steps):
+            yield seed, pc, rng, step, D, fixed, rhs
+
+
 def _dense_reference(pc, D, fixed, rhs):
     """The free rows, their scalar indices, the dense matrix A over them and A^-1 rhs."""
     free = np.flatnonzero(~fixed)
@@ -754,31 +767,27 @@ def test_stale_factor_pcg_equals_dense_and_keeps_the_factor_consistent():
     update sequences (information added to old rows: the shifted-preconditioner path); a
     direct solve after them re-factorises the stale rows and equals a full factorisation."""
     from mvba.ba.blas import blas_threads
-    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+    from mvba.ba.profile import StaleFactorPCG
 
     pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0, block_cost=0.5)
     used = 0
     with blas_threads(1):
-        for seed in range(3):
-            rng = np.random.default_rng(10 + seed)
-            pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
-            pc.grow(3)
-            for step, D, fixed, rhs in _random_solves(pc, rng, 50):
-                n = pc.n
-                direct = step % 7 == 6
-                x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
-                used += pc.last_pcg_iterations > 0
-                free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
-                e = x[free].reshape(-1) - ref
-                # the stopping test r^T M^-1 r estimates e^T A e up to the spread of M^-1 A
-                assert np.sqrt(e @ A @ e) <= 1e-8, (seed, step)
-                np.testing.assert_array_equal(x[fixed], 0.0)
-                if direct:      # the stale rows were re-factorised: L is a full factorisation
-                    np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
-                                               atol=1e-9 * np.abs(ref).max())
-                    Lref = np.linalg.cholesky(A)
-                    L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
-                    np.testing.assert_allclose(L, Lref, rtol=0, atol=1e-9 * np.abs(Lref).max())
+        for seed, pc, _, step, D, fixed, rhs in _random_profile_solves(10, 3, 50):
+            n = pc.n
+            direct = step % 7 == 6
+            x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
+            used += pc.last_pcg_iterations > 0
+            free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
+            e = x[free].reshape(-1) - ref
+            # the stopping test r^T M^-1 r estimates e^T A e up to the spread of M^-1 A
+            assert np.sqrt(e @ A @ e) <= 1e-8, (seed, step)
+            np.testing.assert_array_equal(x[fixed], 0.0)
+            if direct:      # the stale rows were re-factorised: L is a full factorisation
+                np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
+                                           atol=1e-9 * np.abs(ref).max())
+                Lref = np.linalg.cholesky(A)
+                L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
+                np.testing.assert_allclose(L, Lref, rtol=0, atol=1e-9 * np.abs(Lref).max())
     assert used >= 60           # the stale path was taken in most of the 150 solves
 
 
@@ -790,7 +799,7 @@ def test_single_precision_refresh_is_a_preconditioner_only():
     direct solve recomputes them whole and equals a full float64 factorisation (1e-9). With
     `single_refresh` and `single_tail` off the refresh is that direct solve."""
     from mvba.ba.blas import blas_threads
-    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+    from mvba.ba.profile import StaleFactorPCG
 
     refreshes = {True: 0, False: 0}
     with blas_threads(1):
@@ -798,39 +807,35 @@ def test_single_precision_refresh_is_a_preconditioner_only():
             pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0,
                                  block_cost=0.5, refresh_iterations=4, single_refresh=single,
                                  single_tail=single)
-            for seed in range(3):
-                rng = np.random.default_rng(20 + seed)
-                pc = ProfileCholesky(chunk=int(rng.integers(2, 6)))
-                pc.grow(3)
-                for step, D, fixed, rhs in _random_solves(pc, rng, 40):
-                    n = pc.n
-                    direct = step % 9 == 8
-                    refresh = pc.refresh and not direct and pc.dirty < n
-                    x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
-                    free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
-                    e = x[free].reshape(-1) - ref
-                    assert np.sqrt(e @ A @ e) <= 1e-8, (single, seed, step)
-                    if refresh:
-                        refreshes[single] += 1
-                        if single:
-                            assert 0 < pc.last_pcg_iterations <= 6, pc.last_pcg_iterations
-                            # every stale row refreshed (none left stale), those rows inexact
-                            assert pc.dirty == n and pc.single_from is not None \
-                                and pc.single_from < n
-                            for b, d32 in pc._chunk_L32.items():
-                                got = pc._cached_chunk(b)
-                                if got is not None:
-                                    np.testing.assert_array_equal(d32, got[2].astype(np.float32))
-                        else:
-                            assert pc.last_pcg_iterations == 0 and pc.single_from is None
-                    if direct:
-                        assert pc.single_from is None
-                        np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
-                                                   atol=1e-9 * np.abs(ref).max())
-                        L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
-                        Lref = np.linalg.cholesky(A)
-                        np.testing.assert_allclose(L, Lref, rtol=0,
-                                                   atol=1e-9 * np.abs(Lref).max())
+            for seed, pc, _, step, D, fixed, rhs in _random_profile_solves(20, 3, 40):
+                n = pc.n
+                direct = step % 9 == 8
+                refresh = pc.refresh and not direct and pc.dirty < n
+                x = pc.solve(D, rhs, fixed, pcg=None if direct else pcg)
+                free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
+                e = x[free].reshape(-1) - ref
+                assert np.sqrt(e @ A @ e) <= 1e-8, (single, seed, step)
+                if refresh:
+                    refreshes[single] += 1
+                    if single:
+                        assert 0 < pc.last_pcg_iterations <= 6, pc.last_pcg_iterations
+                        # every stale row refreshed (none left stale), those rows inexact
+                        assert pc.dirty == n and pc.single_from is not None \
+                            and pc.single_from < n
+                        for b, d32 in pc._chunk_L32.items():
+                            got = pc._cached_chunk(b)
+                            if got is not None:
+                                np.testing.assert_array_equal(d32, got[2].astype(np.float32))
+                    else:
+                        assert pc.last_pcg_iterations == 0 and pc.single_from is None
+                if direct:
+                    assert pc.single_from is None
+                    np.testing.assert_allclose(x[free].reshape(-1), ref, rtol=0,
+                                               atol=1e-9 * np.abs(ref).max())
+                    L = pc._gather(pc.L, 0, n, 0, None)[np.ix_(rows, rows)]
+                    Lref = np.linalg.cholesky(A)
+                    np.testing.assert_allclose(L, Lref, rtol=0,
+                                               atol=1e-9 * np.abs(Lref).max())
     assert refreshes[True] >= 10 and refreshes[False] >= 10, refreshes
 
 
@@ -887,36 +892,32 @@ def test_pcg_matrix_chunks_follow_every_change_of_the_matrix():
     of the fixed rows, every forced stale-factor solve still reaches the dense solution, and
     unchanged chunks were reused (the same arrays) in most solves."""
     from mvba.ba.blas import blas_threads
-    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
+    from mvba.ba.profile import StaleFactorPCG
 
     pcg = StaleFactorPCG(tolerance=1e-10, max_iterations=300, cost_ratio=0.0, block_cost=0.5)
     reused = changed = 0
     with blas_threads(1):
-        for seed in range(3):
-            rng = np.random.default_rng(40 + seed)
-            pc = ProfileCholesky(chunk=int(rng.integers(2, 5)))
-            pc.grow(3)
-            for step, D, fixed, rhs in _random_solves(pc, rng, 60):
-                what = rng.random()
-                if what < 0.3 and pc.n > 4:          # D of an old row
-                    k = int(rng.integers(1, pc.n - 2))
-                    M = rng.normal(size=(6, 6))
-                    D[k] = M @ M.T + 6 * np.eye(6)
-                    changed += 1
-                elif what < 0.4 and pc.n > 4:        # a row fixed or released
-                    k = int(rng.integers(1, pc.n))
-                    fixed[k] = not fixed[k]
-                    changed += 1
-                before = {a: v[4] for a, v in pc._chunk_A.items()}
-                x = pc.solve(D, rhs, fixed, pcg=pcg)
-                reused += sum(pc._chunk_A.get(a, (None,) * 6)[4] is v
-                              for a, v in before.items())
-                # only aligned chunks are kept: those are the ones a change of W drops
-                assert all(a % pc.chunk == 0 for a in pc._chunk_A)
-                free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
-                e = x[free].reshape(-1) - ref
-                assert np.sqrt(e @ A @ e) <= 1e-9, (seed, step)
-                np.testing.assert_array_equal(x[fixed], 0.0)
+        for seed, pc, rng, step, D, fixed, rhs in _random_profile_solves(40, 3, 60, 5):
+            what = rng.random()
+            if what < 0.3 and pc.n > 4:          # D of an old row
+                k = int(rng.integers(1, pc.n - 2))
+                M = rng.normal(size=(6, 6))
+                D[k] = M @ M.T + 6 * np.eye(6)
+                changed += 1
+            elif what < 0.4 and pc.n > 4:        # a row fixed or released
+                k = int(rng.integers(1, pc.n))
+                fixed[k] = not fixed[k]
+                changed += 1
+            before = {a: v[4] for a, v in pc._chunk_A.items()}
+            x = pc.solve(D, rhs, fixed, pcg=pcg)
+            reused += sum(pc._chunk_A.get(a, (None,) * 6)[4] is v
+                          for a, v in before.items())
+            # only aligned chunks are kept: those are the ones a change of W drops
+            assert all(a % pc.chunk == 0 for a in pc._chunk_A)
+            free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
+            e = x[free].reshape(-1) - ref
+            assert np.sqrt(e @ A @ e) <= 1e-9, (seed, step)
+            np.testing.assert_array_equal(x[fixed], 0.0)
     assert changed >= 40 and reused >= 100, (changed, reused)
 
 
