@@ -269,7 +269,7 @@ class _Scratch:
     costs its page faults and zeroing every time (measured: 11.3 ms vs 4.3 ms for a 2,544 x
     2,544 rank-27 SYRK into a reused buffer, 5.9 vs 0.9 ms at 1,500 rank 12); a fresh merge
     accumulator per update put the 1,200-keyframe lawnmower's Schur phase over 0.3 s in 30 of
-    its last 400 updates, kept in 2 (docs/incremental_ba.md 3.13; peak RSS +220 MB). Buffers
+    its last 400 updates, kept in 2 (docs/incremental_ba.md 3.13; peak RSS +6 %). Buffers
     over `keep_bytes` are dropped after their update (`trim`)."""
 
     keep_bytes = 1 << 28
