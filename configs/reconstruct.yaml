@@ -49,7 +49,6 @@ ba:  # incremental/batch BA
   profile_chunk: 32  # keyframes per dense chunk of the profile Cholesky
   reduced_system: profile  # profile (block profile, partial re-factorisation) or dense (reference)
   pcg_tolerance: 0.001  # CG with a partly stale factor where cheaper than re-factorising (sigma); 0: off (always re-factorise)
-  refresh_defer_blocks: 0.0  # a due refresh of the stale factor waits while the update's Schur buckets span more keyframe block pairs than this (0: never)
   relin_test: relative  # absolute (iSAM2) or relative: skip re-linearising a common motion of poses and points
   relin_absolute_limit: 4.0  # relative test: re-linearise anyway above this delta (sigma, RMS)
   hold_at_infinity: false  # hold points whose step would take Xh below 0 on the plane at infinity (docs/incremental_ba.md)

@@ -839,53 +839,6 @@ def test_single_precision_refresh_is_a_preconditioner_only():
     assert refreshes[True] >= 10 and refreshes[False] >= 10, refreshes
 
 
-def test_deferred_refresh_waits_at_most_max_deferrals_solves(monkeypatch):
-    """A due refresh asked to wait (`defer_refresh`: the caller's update is heavy) is put off
-    for at most `max_deferrals` solves in a row, each of which still reaches the dense
-    solution with the stale factor; a solve not asked to wait refreshes."""
-    from mvba.ba.blas import blas_threads
-    from mvba.ba.profile import ProfileCholesky, StaleFactorPCG
-
-    pcg = StaleFactorPCG(tolerance=1e-9, max_iterations=200, cost_ratio=0.0, block_cost=0.5,
-                         refresh_iterations=2, max_deferrals=2)
-    calls: list[bool] = []
-    stale = ProfileCholesky._solve_stale
-
-    def seen(self, s, j0, *a, **k):
-        calls.append(s <= j0 and bool(k.get("single")) and k.get("keep") == j0 and
-                     s % self.chunk == 0)
-        return stale(self, s, j0, *a, **k)
-
-    monkeypatch.setattr(ProfileCholesky, "_solve_stale", seen)
-    deferred = refreshed = 0
-    with blas_threads(1):
-        rng = np.random.default_rng(60)
-        pc = ProfileCholesky(chunk=3)
-        pc.grow(3)
-        in_a_row = 0
-        for step, D, fixed, rhs in _random_solves(pc, rng, 80):
-            defer = bool(rng.random() < 0.7)
-            due = pc.refresh and pc.dirty < pc.n
-            calls.clear()
-            x = pc.solve(D, rhs, fixed, pcg=pcg, defer_refresh=defer)
-            refresh = bool(calls) and calls[0]
-            free, rows, A, ref = _dense_reference(pc, D, fixed, rhs)
-            e = x[free].reshape(-1) - ref
-            assert np.sqrt(e @ A @ e) <= 1e-8, step
-            if due and defer and in_a_row < pcg.max_deferrals:
-                # (the count restarts once a solve with the stale factor was quick again)
-                assert not refresh and pc.deferred == (in_a_row + 1 if pc.refresh else 0), step
-                deferred += 1
-                in_a_row += 1
-            elif due:
-                assert refresh, step
-                refreshed += 1
-                in_a_row = 0
-            if not pc.refresh:
-                in_a_row = 0
-    assert deferred >= 5 and refreshed >= 5, (deferred, refreshed)
-
-
 def test_pcg_matrix_chunks_follow_every_change_of_the_matrix():
     """The PCG keeps its dense matrix chunks between solves (`_matrix_chunk`): after random
     changes of W (new rows, blocks, grown envelopes), of the diagonal terms D of old rows and

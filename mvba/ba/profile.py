@@ -66,9 +66,6 @@ class StaleFactorPCG:
     #                                  residuals, products with A and the iterates float64)
     single_tail: bool = True         # the trailing rows a stale-factor solve re-factorises
     #                                  in float32 too (they only precondition its CG)
-    max_deferrals: int = 3           # a refresh put off (`solve(defer_refresh=True)`: the
-    #                                  caller's update is heavy already) at most this many
-    #                                  solves in a row
 
 
 def _shifted_cholesky(C: np.ndarray, rel: float = 1e-9) -> np.ndarray:
@@ -118,7 +115,6 @@ class ProfileCholesky:
         #                                    by a diagonal shift (`_shifted_cholesky`)
         self.factored = 0                  # rows that have a factor row (stale or not)
         self.refresh = False               # the stale factor needed many CG iterations: refresh
-        self.deferred = 0                  # solves in a row that put the refresh off
         # dense factor rows per aligned chunk a: (F, end, L[a:end, F:end]) as `_gather` gives
         # them (entries outside the envelope zero), kept from the last re-factorisation
         self._chunk_L: dict[int, tuple[int, int, np.ndarray]] = {}
@@ -374,15 +370,18 @@ class ProfileCholesky:
         return A
 
     # ------------------------------------------------------------------ factor and solve
-    def _chunk_matrix(self, a: int, c: int, F: int, dtype=np.float64) -> np.ndarray:
-        """Rows a..c-1, columns F..c-1 of A = diag(D) - W (fixed rows: identity), as `dtype`."""
-        S = self._gather(self.W, a, c, F, self.fixed, dtype)
+    def _chunk_matrix(self, a: int, c: int, F: int, D, fixed, dtype=np.float64
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """(A[a:c, F:a], A[a:c, a:c] symmetric) of A = diag(D) - W (fixed rows and columns:
+        identity), gathered as `dtype`."""
+        S = self._gather(self.W, a, c, F, fixed, dtype)
         np.negative(S, out=S)
-        m = c - a
-        S6 = S.reshape(m, B, c - F, B)
-        k = np.arange(m)
-        S6[k, :, k + a - F, :] += np.where(self.fixed[a:c, None, None], np.eye(B), self.D[a:c])
-        return S
+        w = (a - F) * B
+        Cd = np.tril(S[:, w:]) + np.tril(S[:, w:], -1).T
+        k = np.arange(c - a)
+        Cd.reshape(c - a, B, c - a, B)[k, :, k, :] += \
+            np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
+        return S[:, :w], Cd
 
     def _refactor(self, j0: int, shift: bool = False, keep: int | None = None,
                   single: bool = False) -> None:
@@ -406,9 +405,7 @@ class ProfileCholesky:
                 S_left = S_left.astype(dtype, copy=False)
                 C = C.astype(dtype)                 # a copy: updated in place below
             else:
-                S = self._chunk_matrix(a, c, F, dtype)
-                S_left, C = S[:, :w], S[:, w:]
-                C = np.tril(C) + np.tril(C, -1).T
+                S_left, C = self._chunk_matrix(a, c, F, self.D, self.fixed, dtype)
             if not single:
                 rhs = self.rhs[a:c].reshape(-1).copy()
                 rhs[np.repeat(self.fixed[a:c], B)] = 0.0
@@ -519,7 +516,7 @@ class ProfileCholesky:
 
     def solve(self, D: np.ndarray, rhs: np.ndarray, fixed: np.ndarray,
               change: Callable | None = None, threshold: float = 0.0,
-              pcg: "StaleFactorPCG | None" = None, defer_refresh: bool = False) -> np.ndarray:
+              pcg: "StaleFactorPCG | None" = None) -> np.ndarray:
         """Solve (diag(D) - W) x = rhs over the non-fixed rows; returns x (n, 6) (0 for fixed).
 
         Rows of L before the first changed row (of W, D, fixed or rhs) are reused.
@@ -528,10 +525,7 @@ class ProfileCholesky:
         (0: exact). `pcg`: when re-factorising from the first changed row would cost more
         than `pcg.cost_ratio` times a preconditioned CG solve, only the trailing rows are
         re-factorised and the system is solved by CG preconditioned with the partly stale
-        factor, to `pcg.tolerance` (see `_solve_stale`); None: always the direct solve.
-        `defer_refresh`: a refresh that is due waits for a later solve (at most
-        `pcg.max_deferrals` in a row; this one solves with the stale factor unless its CG does
-        not converge)."""
+        factor, to `pcg.tolerance` (see `_solve_stale`); None: always the direct solve."""
         n = self.n
         D = np.asarray(D, float).reshape(n, B, B)
         rhs = np.asarray(rhs, float).reshape(n, B)
@@ -555,9 +549,6 @@ class ProfileCholesky:
         if pcg is not None and jd < n and same_fixed:
             x = None
             refresh = self.refresh and j0 < n
-            if refresh and defer_refresh and self.deferred < pcg.max_deferrals:
-                refresh = False
-                self.deferred += 1
             if not refresh:
                 s = self._stale_split(j0, pcg, jd)
                 if s is not None and (s > j0 or jd < j0):
@@ -568,7 +559,6 @@ class ProfileCholesky:
                 # the refresh: every stale row re-factorised, in float32
                 x = self._solve_stale((j0 // self.chunk) * self.chunk, j0, D, rhs, fixed,
                                       pcg, single=True, keep=j0)
-                self.deferred = 0
             if x is not None:
                 return x
         self.D[:] = D
@@ -592,7 +582,6 @@ class ProfileCholesky:
         self.dirty = n
         self.factored = n
         self.refresh = False
-        self.deferred = 0
         self.single_from = None            # a0 <= jd <= every stale or float32 row
         self.last_backsub_rows = self._back_substitute(change, threshold)
         return self.x.copy()
@@ -642,7 +631,7 @@ class ProfileCholesky:
         chunks = self._dense_chunks(D, fixed, single=pcg.single_precondition)
         x = self.x.copy()
         x[fixed] = 0.0
-        r = rhs - self._apply(chunks, x, D, fixed)
+        r = rhs - self._apply(chunks, x)
         r[fixed] = 0.0
         z = self._precondition(chunks, r, fixed)
         p_ = z.copy()
@@ -654,14 +643,12 @@ class ProfileCholesky:
                 # the stale rows drift further from A with every update: once CG needs many
                 # iterations, the next solve re-factorises them (amortised refresh)
                 self.refresh = it > pcg.refresh_iterations
-                if not self.refresh:
-                    self.deferred = 0
                 self.last_backsub_rows = n
                 self.x[:] = x
                 return x.copy()
             if it == pcg.max_iterations:
                 break
-            Ap = self._apply(chunks, p_, D, fixed)
+            Ap = self._apply(chunks, p_)
             alpha = rz / float(np.vdot(p_, Ap))
             x += alpha * p_
             r -= alpha * Ap
@@ -696,14 +683,7 @@ class ProfileCholesky:
             if Fg == F and cg == c and np.array_equal(Dg, D[a:c]) \
                     and np.array_equal(fixg, fixed[F:c]):
                 return Aw, Cd
-        Wd = self._gather(self.W, a, c, F, fixed)
-        w = (a - F) * B
-        Aw = np.negative(Wd[:, :w])
-        Cd = -Wd[:, w:]
-        Cd = np.tril(Cd) + np.tril(Cd, -1).T
-        k = np.arange(c - a)
-        C6 = Cd.reshape(c - a, B, c - a, B)
-        C6[k, :, k, :] += np.where(fixed[a:c, None, None], np.eye(B), D[a:c])
+        Aw, Cd = self._chunk_matrix(a, c, F, D, fixed)
         self._chunk_A[a] = (F, c, D[a:c].copy(), fixed[F:c].copy(), Aw, Cd)
         return Aw, Cd
 
@@ -714,7 +694,7 @@ class ProfileCholesky:
         return got[2] if got is not None else self._gather(self.L, a, c, F, None, np.float32)
 
     @staticmethod
-    def _apply(chunks, x, D, fixed, panel: int = 512) -> np.ndarray:
+    def _apply(chunks, x, panel: int = 512) -> np.ndarray:
         """A x (n, 6) with A = diag(D) - W (fixed rows and columns: identity). Each chunk's
         rows left of its diagonal part are read once for both of their products, in panels of
         `panel` columns (192 x 512 float64: 0.8 MB, within the L2 cache; measured 0.67x the

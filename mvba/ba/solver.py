@@ -118,12 +118,6 @@ class SolverOptions:
     # 1,200-keyframe lawnmower's updates over 1 s 96 -> 31, all updates 0.86x; the 600-keyframe
     # loop's 0.91x (docs/incremental_ba.md 3.10)
     pcg_tolerance: float = 1e-3
-    # a refresh of the stale factor (due after a slow PCG solve) waits while an update's Schur
-    # update spans more than this many keyframe block pairs (sum over its buckets of the
-    # keyframes each touches, squared): the two largest costs of a revisit kept apart; 0: never.
-    # Off: 5e5 gained 4 % on the lawnmower and lost 10 % (max 1.3x) on the loop, where nearly
-    # every late update is that heavy (docs/incremental_ba.md 3.13)
-    refresh_defer_blocks: float = 0.0
     # "relative": a variable over `relin_threshold` is re-linearised only when its factors'
     # predicted residual change |Ap dp + Al dl| (pose and point together, RMS, sigma) also
     # exceeds it or its own shift exceeds `relin_absolute_limit` (a common motion of poses and
@@ -168,9 +162,6 @@ class SolverOptions:
         if self.refactor_threads_rows < 1:
             raise ConfigError(f"ba.refactor_threads_rows must be >= 1, found "
                               f"{self.refactor_threads_rows}")
-        if not self.refresh_defer_blocks >= 0:
-            raise ConfigError(f"ba.refresh_defer_blocks must be >= 0 (0: never defer), found "
-                              f"{self.refresh_defer_blocks}")
 
 
 @dataclass
@@ -235,6 +226,15 @@ def _tril_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _BACKSUB_FACTORS = 1 << 16    # factors per pass of a point back-substitution
+
+
+def _unique_ids(n: int, *ids: np.ndarray) -> np.ndarray:
+    """Sorted unique values of the id arrays (each in 0..n-1), by a mask: the wildfire's ids
+    repeat up to the whole map's factors, where a sort costs tens of ms."""
+    mask = np.zeros(n, bool)
+    for a in ids:
+        mask[a] = True
+    return np.flatnonzero(mask)
 
 # `schur_merge`: buckets touching fewer keyframes are always scattered directly (their
 # blocks are few); a group's union of keyframes is at most this many (its dense accumulator
@@ -1007,16 +1007,15 @@ class RayBundleAdjuster:
         return old_ids, old_B
 
     def _schur_update(self, pts: np.ndarray, old_ids: np.ndarray, old_B: np.ndarray,
-                      old_z: np.ndarray, old_pts_ok: np.ndarray) -> tuple[int, int]:
+                      old_z: np.ndarray, old_pts_ok: np.ndarray) -> int:
         """Replace the Schur contributions of points `pts`: remove the old ones (factor ids
         `old_ids` with their cached blocks `old_B`, point vectors `old_z` where `old_pts_ok`),
-        add the current ones. Returns (pose blocks touched, keyframe block pairs its buckets
-        span: the sum of their keyframes squared, a measure of its cost)."""
+        add the current ones. Returns the number of pose blocks touched."""
         f, q = self.factors, self.points
         new_ids = self._factors_of_points(pts)
         new_ids = new_ids[f.in_schur[new_ids]]
         if len(old_ids) + len(new_ids) == 0:
-            return 0, 0
+            return 0
         sides = self._schur_sides(pts, ((old_ids, old_B, old_z, old_pts_ok),
                                         (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
         used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
@@ -1039,7 +1038,7 @@ class RayBundleAdjuster:
         for acc in accs.values():
             acc.flush(self._sys)
         scratch.trim()
-        return int(touched.sum()), int(sum(len(t) ** 2 for t in tks))
+        return int(touched.sum())
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
         """Buckets whose blocks are better summed in a dense accumulator first
@@ -1232,12 +1231,10 @@ class RayBundleAdjuster:
                                      check_finite=False).reshape(-1, 6)
         return dp
 
-    def _solve_poses(self, damping: float = 0.0, exact: bool = False,
-                     defer_refresh: bool = False) -> np.ndarray:
+    def _solve_poses(self, damping: float = 0.0, exact: bool = False) -> np.ndarray:
         """Solve the reduced camera system for all pose updates (K, 6); fixed poses get 0.
         Partial re-factorisation of the block profile; the back substitution stops below
-        `pose_wildfire_threshold` (sigma) unless `exact`. `defer_refresh`: see
-        `ProfileCholesky.solve`."""
+        `pose_wildfire_threshold` (sigma) unless `exact`."""
         p = self.poses
         K = p.n
         if not np.any(~p.fixed[:K]):
@@ -1253,7 +1250,7 @@ class RayBundleAdjuster:
         def change(rows, dx):
             return _quadratic_norm(dx, p.H[rows], p.nf[rows])
 
-        return self._sys.solve(D, rhs, held, change, thr, pcg, defer_refresh)
+        return self._sys.solve(D, rhs, held, change, thr, pcg)
 
     def _back_substitute(self, pts: np.ndarray) -> None:
         f, q, p = self.factors, self.points, self.poses
@@ -1589,7 +1586,7 @@ class RayBundleAdjuster:
         t0 = time.perf_counter()
         if relinearize and wildfire and self.opt.relin_skip > 1:
             # a forced check between scheduled ones: the deferred point wildfire first
-            moved = np.flatnonzero(np.bincount(self._wildfire_points(), minlength=q.n))
+            moved = _unique_ids(q.n, self._wildfire_points())
             self._back_substitute(moved)
             st.backsubstituted_points += len(moved)
         # 1. variables to re-linearise, their linearisation points moved to the estimate
@@ -1606,13 +1603,12 @@ class RayBundleAdjuster:
         old_ok = q.in_schur[pts].copy()
         old_ids, old_B = self._refresh_points(pts)
         t3 = time.perf_counter()
-        touched, blocks = self._schur_update(pts, old_ids, old_B, old_z, old_ok)
+        touched = self._schur_update(pts, old_ids, old_B, old_z, old_ok)
         st.affected_points += len(pts)
         st.affected_poses += touched
         t4 = time.perf_counter()
         # 4. solve the reduced camera system
-        heavy = 0 < self.opt.refresh_defer_blocks < blocks
-        dp_new = self._solve_poses(defer_refresh=heavy)
+        dp_new = self._solve_poses()
         st.refactored_rows += self._sys.last_refactor_rows
         st.backsubstituted_poses += self._sys.last_backsub_rows
         st.pcg_iterations += self._sys.last_pcg_iterations
@@ -1624,11 +1620,8 @@ class RayBundleAdjuster:
         bs = pts
         if wildfire:
             moved = self._wildfire_points()
-            if len(moved):          # (a mask: `moved` can repeat the whole map's factors)
-                mask = np.zeros(q.n, bool)
-                mask[pts] = True
-                mask[moved] = True
-                bs = np.flatnonzero(mask)
+            if len(moved):
+                bs = _unique_ids(q.n, pts, moved)
         self._back_substitute(bs)
         st.backsubstituted_points += len(bs)
         t6 = time.perf_counter()
