@@ -552,17 +552,67 @@ def test_sparse_solve_equals_dense_solve(revisit, skip, spread):
     _assert_sparse_equals_dense(b)
 
 
+@pytest.mark.parametrize("tile", [1, 5, 8, 40])
+def test_tiled_group_product_equals_unit_by_unit(monkeypatch, tile):
+    """`_BlockAccumulator.add_points` (a merged group's Schur product, one GEMM per tile pair
+    over the units, old or new sides of points, touching both tiles) equals the sum of every
+    unit's own +-B B^T (the first `nsub` subtracted) to rounding, over unions that are not a multiple of the tile and units
+    seen from scattered keyframe sets; and marks exactly the block pairs some unit links."""
+    import mvba.ba.solver as solver_mod
+
+    monkeypatch.setattr(solver_mod, "_TILE", tile)
+    rng = np.random.default_rng(tile)
+    for trial in range(6):
+        nu = int(rng.integers(1, 70))
+        nq = int(rng.integers(1, 40))
+        pos, unit = [], []
+        for u in range(nq):
+            # a few runs of keyframes (a revisit's passes)
+            ks = np.unique(np.concatenate([np.arange(s0, min(nu, s0 + int(rng.integers(1, 9))))
+                                           for s0 in rng.integers(0, nu, rng.integers(1, 4))]))
+            pos.append(ks)
+            unit.append(np.full(len(ks), u))
+        pos, unit = np.concatenate(pos), np.concatenate(unit)
+        B = rng.normal(size=(len(pos), 6, 3))
+        nsub = int(rng.integers(0, nq + 1))
+        order = rng.permutation(len(pos))
+        acc = solver_mod._BlockAccumulator(np.sort(rng.choice(1000, nu, replace=False)))
+        acc.add_points(pos[order], unit[order], B[order], nq, nsub)
+        want = np.zeros((6 * nu, 6 * nu))
+        link = np.zeros((nu, nu), bool)
+        for u in range(nq):
+            e = np.flatnonzero(unit == u)
+            M = np.zeros((6 * nu, 3))
+            for k, Bk in zip(pos[e], B[e]):
+                M[6 * k:6 * k + 6] = Bk
+            want += (-1.0 if u < nsub else 1.0) * M @ M.T
+            link[np.ix_(pos[e], pos[e])] = True
+        np.testing.assert_array_equal(np.tril(acc.pairs), np.tril(link))
+        lower = np.kron(np.tril(np.ones((nu, nu))), np.ones((6, 6))).astype(bool)
+        np.testing.assert_allclose(acc.A[lower], want[lower], rtol=0,
+                                   atol=1e-12 * max(1.0, np.abs(want).max()))
+
+
+@pytest.mark.parametrize("product", ["tiles", "buckets"])
 @pytest.mark.parametrize("max_rows", [10, 600])
-def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
+def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows, product):
     """The Schur update with buckets refined by the coarse bins their points touch and summed
     in dense accumulators before the profile (`schur_merge`; forced here for every bucket of
-    >= 2 keyframes, in groups of at most `max_rows` keyframes) gives the same reduced system
-    (blocks, v; an envelope no larger) to rounding as the plain bucket-by-bucket scatter,
-    after every update of a revisiting banded problem, and the same estimates."""
+    >= 2 keyframes, in groups of at most `max_rows` keyframes; each group's product by tiles
+    or bucket by bucket, forced) gives the same reduced system (blocks, v; an envelope no
+    larger) to rounding as the plain bucket-by-bucket scatter, after every update of a
+    revisiting banded problem, and the same estimates."""
     import mvba.ba.solver as solver_mod
 
     monkeypatch.setattr(solver_mod, "_MERGE_MIN_ROWS", 2)
     monkeypatch.setattr(solver_mod, "_MERGE_MAX_ROWS", max_rows)
+    cost = 0.0 if product == "tiles" else 1e30
+    monkeypatch.setattr(solver_mod, "_COST_TILE_UNIT", cost)
+    monkeypatch.setattr(solver_mod, "_COST_TILE_PAIR", cost)
+    tiled = []
+    group = solver_mod.RayBundleAdjuster._schur_group
+    monkeypatch.setattr(solver_mod.RayBundleAdjuster, "_schur_group",
+                        lambda self, *a: tiled.append(group(self, *a)) or tiled[-1])
     flushes = []
     flush = solver_mod._BlockAccumulator.flush
     monkeypatch.setattr(solver_mod._BlockAccumulator, "flush",
@@ -607,6 +657,7 @@ def test_merged_schur_buckets_equal_bucket_by_bucket(monkeypatch, max_rows):
         assert [h.relinearized_variables for h in b.history] == \
             [h.relinearized_variables for h in a.history]
     assert len(flushes) > 0 and (max_rows > 10 or max(flushes) <= 10)
+    assert len(tiled) > 0 and all(tiled) == (product == "tiles") and any(tiled) == all(tiled)
     (Ra, ta), (Rb, tb) = (s.pose_estimates() for s in solvers)
     np.testing.assert_allclose(_centres(Rb, tb), _centres(Ra, ta), rtol=0, atol=1e-11)
     np.testing.assert_allclose(Rb, Ra, rtol=0, atol=1e-11)

@@ -242,6 +242,14 @@ def _unique_ids(n: int, *ids: np.ndarray) -> np.ndarray:
 _MERGE_MIN_ROWS = 32
 _MERGE_MAX_ROWS = 600
 _MERGE_BIN_FACTOR = 4          # refined buckets: bins of this many `schur_bucket` widths (32)
+_TILE = 8                      # keyframes per tile of a merged group's Schur product
+# the cost model choosing a merged group's product (flop equivalents, fitted to replayed
+# updates of the loop): bucket by bucket, per entry of a bucket's (6 nb)^2 square its memory
+# traffic (+ 6 flops per point for the two sides' SYRKs); by tiles, per unit and tile pair
+# (the GEMM's 2 x 48^2 x 3 flops and the gathers), per tile pair (the Python loop)
+_COST_BUCKET_ENTRY = 135.0
+_COST_TILE_UNIT = 40e3
+_COST_TILE_PAIR = 1.5e6
 
 
 def _lower_blocks(C: np.ndarray, nb: int, ii: np.ndarray, jj: np.ndarray) -> np.ndarray:
@@ -284,16 +292,22 @@ class _Scratch:
     def matrix(self, name: str, n: int, zero: bool = False) -> np.ndarray:
         """An (n, n) Fortran-ordered work matrix (finite, otherwise undefined unless `zero`);
         `reserve` first for the largest n to allocate once."""
+        return self.array(name, (n, n), zero=zero, order="F")
+
+    def array(self, name: str, shape: tuple, dtype=np.float64, zero: bool = False,
+              order: str = "C") -> np.ndarray:
+        """A work array of `shape` (finite, otherwise undefined unless `zero`)."""
+        size = int(np.prod(shape))
         buf = self._buf.get(name)
-        fresh = buf is None or len(buf) < n * n
+        fresh = buf is None or buf.dtype != dtype or len(buf) < size
         if fresh:
             # zeroed by the allocator: its pages are faulted in only where written (a fill
             # would touch all of them: 0.2 s for the 104 MB accumulator on a VM whose
             # fresh pages come from the host, docs/incremental_ba.md 3.9)
-            buf = self._buf[name] = np.zeros(n * n)
-        out = buf[:n * n].reshape((n, n), order="F")
+            buf = self._buf[name] = np.zeros(size, dtype)
+        out = buf[:size].reshape(shape, order=order)
         if zero and not fresh:
-            out.fill(0.0)
+            out.fill(0)
         return out
 
     def reserve(self, name: str, n: int) -> None:
@@ -301,21 +315,24 @@ class _Scratch:
 
 
 class _BlockAccumulator:
-    """Lower triangles of dense symmetric (6 nb, 6 nb) updates over subsets of the keyframes
-    `union` (sorted), summed in one dense (6 nu, 6 nu) matrix and scattered into the profile
-    once (`flush`): only the block pairs some update spans (the envelope grows as the
-    updates one by one would grow it). The sums differ from adding the blocks one update
-    after the other by rounding only."""
+    """The Schur contributions of a merged group of points over the keyframes `union`
+    (sorted), summed in one dense (6 nu, 6 nu) matrix (`add_points`) and scattered into the
+    profile once (`flush`): only the block pairs some point links (the envelope grows as
+    the points' buckets one by one would grow it). The sums differ from adding the points'
+    blocks one bucket after the other by rounding only."""
 
     def __init__(self, union: np.ndarray, scratch: _Scratch | None = None):
         self.union = union
+        self.scratch = scratch if scratch is not None else _Scratch()
         nu = len(union)
         self.A = scratch.matrix("accumulator", 6 * nu, zero=True) if scratch is not None \
             else np.zeros((6 * nu, 6 * nu), order="F")
         self.pairs = np.zeros((nu, nu), bool)     # block pairs spanned (lower triangle)
 
     def add(self, tk: np.ndarray, C: np.ndarray) -> None:
-        """A[tk, tk] += C (Fortran order; only its lower triangle is used)."""
+        """A[tk, tk] += C (one bucket's SYRK result, Fortran order; only its lower triangle
+        is used), one slice add per pair of runs of consecutive keyframes; marks all the
+        block pairs of `tk`."""
         pos = np.searchsorted(self.union, tk)
         runs = _runs(pos)
         A = self.A
@@ -328,6 +345,56 @@ class _BlockAccumulator:
                 A[6 * pa:6 * pa + 6 * (ea - sa), 6 * pb:6 * pb + 6 * (eb - sb)] += \
                     C[6 * sa:6 * ea, 6 * sb:6 * eb]
                 self.pairs[pa:pa + ea - sa, pb:pb + eb - sb] = True
+
+    def add_points(self, pos: np.ndarray, unit: np.ndarray, B: np.ndarray, nunits: int,
+                   nsub: int) -> None:
+        """A += sum over units u of s_u B_u B_u^T, tile by tile; s_u = -1 for the first `nsub`
+        units, +1 for the others.
+
+        A unit is one side of a point (its old contribution, removed, or its new one): pos
+        (n,) the union positions of its (keyframe, unit) pairs, unit (n,) their unit
+        (0..nunits-1), B (n, 6, 3) their blocks. The union is cut into tiles of `_TILE`
+        keyframes; tile pair (I, J) gets one GEMM over the units that touch both, so each
+        entry of A is written once per update however many points span it (bucket by
+        bucket, a revisit's single points of ~100 keyframes wrote their squares one after
+        the other: 20x the union's entries). Marks the block pairs some unit links (those
+        of an old side included: its blocks are in the profile and must be removed)."""
+        T, nu = _TILE, len(self.union)
+        seen = self.scratch.array("seen", (nunits, nu), np.float32, zero=True)
+        seen[unit, pos] = 1.0
+        self.pairs |= (seen.T @ seen) > 0
+        # per (tile, unit) in tile-major order, the units of a tile ascending (the
+        # subtracted ones first): its rows of B^T, [column, keyframe, row]
+        tq, g = np.unique((pos // T) * nunits + unit, return_inverse=True)
+        Z = self.scratch.array("tiles", (len(tq), 3, T, 6), zero=True)
+        Z[g, :, pos % T, :] = np.swapaxes(B, 1, 2)
+        Z = Z.reshape(len(tq), 3 * 6 * T)
+        unit_of = tq % nunits
+        nt = -(-nu // T)
+        starts = np.searchsorted(tq // nunits, np.arange(nt + 1))
+        where = np.full(nunits, -1, np.int64)          # a unit's row of Z in tile I
+        A = self.A
+        for I in range(nt):
+            a, b = starts[I], starts[I + 1]
+            if a == b:
+                continue
+            where[unit_of[a:b]] = np.arange(a, b)
+            hI = 6 * (min(nu, T * (I + 1)) - T * I)
+            for J in range(I + 1):
+                c, d = starts[J], starts[J + 1]
+                if c == d:
+                    continue
+                gi = where[unit_of[c:d]]
+                common = np.flatnonzero(gi >= 0)
+                if not len(common):
+                    continue
+                X = Z[gi[common]].reshape(-1, 6 * T)
+                Y = Z[c + common].reshape(-1, 6 * T)
+                Y[:3 * int(np.searchsorted(unit_of[c + common], nsub))] *= -1.0
+                hJ = 6 * (min(nu, T * (J + 1)) - T * J)
+                # (Y^T X)^T = X^T Y, in A's Fortran order
+                A[6 * T * I:6 * T * I + hI, 6 * T * J:6 * T * J + hJ] += (Y.T @ X).T[:hI, :hJ]
+            where[unit_of[a:b]] = -1
 
     def flush(self, system: ProfileCholesky) -> None:
         system.add_dense(self.union, self.pairs, self.A)
@@ -1020,25 +1087,72 @@ class RayBundleAdjuster:
                                         (new_ids, f.B[new_ids], q.z[pts], q.in_schur[pts])))
         used, bounds, side_data, col = self._schur_buckets(len(pts), sides)
         nbk = len(bounds) - 1
-        # the keyframes each bucket's points touch (the rows of its GEMM)
-        tks = [np.unique(np.concatenate([sd[0][sd[3][b]:sd[3][b + 1]] for sd in side_data]))
-               for b in range(nbk)]
-        group_of = self._schur_groups(tks)
+        # the keyframes each bucket's points touch (the rows of its GEMM), sorted
+        K = self.poses.n
+        key = np.unique(np.concatenate([np.repeat(np.arange(nbk), np.diff(sd[3])) * K + sd[0]
+                                        for sd in side_data]))
+        tks = np.split(key % K, np.searchsorted(key // K, np.arange(1, nbk)))
+        group_of, unions = self._schur_groups(tks)
         scratch = self._scratch
-        scratch.reserve("syrk", 6 * max((len(t) for t in tks), default=0))
-        # all groups' accumulators live through the bucket loop: the scratch holds one
-        # ("accumulator"), the first group's; further groups (rare) allocate their own
-        accs = {g: _BlockAccumulator(u, scratch if g == 0 else None)
-                for g, u in group_of[1].items()}
+        direct = np.flatnonzero(group_of < 0)
+        scratch.reserve("syrk", 6 * max((len(tks[b]) for b in direct), default=0))
         touched = np.zeros(self.poses.n, bool)
-        for b_i in range(nbk):
+        for b_i in direct.tolist():
             sel = used[bounds[b_i]:bounds[b_i + 1]]
-            self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i],
-                               accs.get(group_of[0][b_i]), scratch)
-        for acc in accs.values():
+            self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i], scratch)
+        for g, union in unions.items():
+            touched[union] = True
+            acc = _BlockAccumulator(union, scratch)
+            members = np.flatnonzero(group_of == g)
+            by_buckets = float(sum(36 * len(tks[b]) ** 2 * (_COST_BUCKET_ENTRY + 6 * (
+                bounds[b + 1] - bounds[b])) for b in members.tolist()))
+            if not self._schur_group(group_of, g, side_data, acc, by_buckets):
+                for b_i in members.tolist():
+                    sel = used[bounds[b_i]:bounds[b_i + 1]]
+                    self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i], scratch,
+                                       acc)
             acc.flush(self._sys)
         scratch.trim()
         return int(touched.sum())
+
+    def _schur_group(self, group_of: np.ndarray, g: int, side_data: list[tuple],
+                     acc: "_BlockAccumulator", by_buckets: float) -> bool:
+        """Add the buckets of merged group `g` (`group_of`) to `acc` by tiles and to v (per
+        pose: + B z new, - B z old), if the cost model says that is cheaper than
+        `by_buckets`, the group's cost bucket by bucket. Tiles pay on revisits, where most
+        buckets hold one point of many keyframes; buckets pay where few buckets hold many
+        points of similar keyframes (by tiles, a point's keyframes are rounded out to whole
+        tiles and squared; a bucket's SYRK fills the lower triangle only). Returns whether
+        it added them."""
+        union = acc.union
+        npts = len(side_data[0][4])
+        entries, pos, unit = [], [], []
+        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+            bucket = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+            e = np.flatnonzero(group_of[bucket] == g)
+            entries.append(e)
+            pos.append(np.searchsorted(union, pk[e]))
+            unit.append(side * npts + pl[e])        # units: old sides, then new sides
+        pos, unit = np.concatenate(pos), np.concatenate(unit)
+        used, unit = np.unique(unit, return_inverse=True)
+        unit = unit.reshape(-1)
+        tiles_of = np.bincount(np.unique((pos // _TILE) * len(used) + unit) % len(used))
+        nt = len(np.unique(pos // _TILE))
+        by_tiles = _COST_TILE_UNIT * float(np.sum(tiles_of * (tiles_of + 1) / 2)) + \
+            _COST_TILE_PAIR * nt * (nt + 1) / 2
+        if by_tiles >= by_buckets:
+            return False
+        K = self.poses.n
+        v = np.zeros((K, 6))
+        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+            e = entries[side]
+            z = np.where(ok[pl[e]][:, None], zz[pl[e]], 0.0)
+            sgn = 1.0 if side else -1.0
+            v += sgn * _scatter_sum(pk[e], np.einsum("nac,nc->na", Bp[e], z), K)
+        self._v[:6 * K] += v.reshape(-1)
+        blocks = np.concatenate([side_data[side][2][entries[side]] for side in (0, 1)])
+        acc.add_points(pos, unit, blocks, len(used), int(np.searchsorted(used, npts)))
+        return True
 
     def _schur_groups(self, tks: list[np.ndarray]) -> tuple[np.ndarray, dict]:
         """Buckets whose blocks are better summed in a dense accumulator first
@@ -1054,18 +1168,21 @@ class RayBundleAdjuster:
             return group, {}
         cand: list[tuple[list[int], np.ndarray]] = []
         cur: list[int] = []
-        union = np.zeros(0, np.int64)
+        in_union = np.zeros(self.poses.n, bool)      # the current group's union, its size
+        size = 0
         for b, tk in enumerate(tks):
             if len(tk) < _MERGE_MIN_ROWS:
                 continue
-            u = np.union1d(union, tk)
-            if cur and len(u) > _MERGE_MAX_ROWS:
-                cand.append((cur, union))
-                cur, u = [], tk
+            extra = int(np.count_nonzero(~in_union[tk]))
+            if cur and size + extra > _MERGE_MAX_ROWS:
+                cand.append((cur, np.flatnonzero(in_union)))
+                in_union[:] = False
+                cur, size, extra = [], 0, len(tk)
             cur.append(b)
-            union = u
+            in_union[tk] = True
+            size += extra
         if cur:
-            cand.append((cur, union))
+            cand.append((cur, np.flatnonzero(in_union)))
         unions = {}
         for members, u in cand:
             blocks = sum(len(tks[b]) ** 2 for b in members)
@@ -1140,8 +1257,8 @@ class RayBundleAdjuster:
 
     def _schur_bucket(self, b_i: int, sel: np.ndarray, side_data: list[tuple],
                       col: np.ndarray, touched: np.ndarray, tk: np.ndarray,
-                      acc: "_BlockAccumulator | None" = None,
-                      scratch: _Scratch | None = None) -> None:
+                      scratch: _Scratch | None = None,
+                      acc: "_BlockAccumulator | None" = None) -> None:
         """Add bucket `b_i` (points `sel`, touching keyframes `tk`, sorted) to W and v: per
         side a dense rank-3n update (SYRK, lower triangle only) over the keyframes its points
         touch. Its blocks go to `acc` when given (summed there, scattered once), else into
