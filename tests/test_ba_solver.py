@@ -556,13 +556,14 @@ def test_sparse_solve_equals_dense_solve(revisit, skip, spread):
 def test_tiled_group_product_equals_unit_by_unit(monkeypatch, tile):
     """`_BlockAccumulator.add_points` (a merged group's Schur product, one GEMM per tile pair
     over the units, old or new sides of points, touching both tiles) equals the sum of every
-    unit's own +-B B^T (the first `nsub` subtracted) to rounding, over unions that are not a multiple of the tile and units
-    seen from scattered keyframe sets; and marks exactly the block pairs some unit links."""
+    unit's own +-B B^T (the first `nsub` subtracted) to rounding, over unions that are not a
+    multiple of the tile and units seen from scattered keyframe sets; and marks exactly the
+    block pairs some unit links."""
     import mvba.ba.solver as solver_mod
 
     monkeypatch.setattr(solver_mod, "_TILE", tile)
     rng = np.random.default_rng(tile)
-    for trial in range(6):
+    for _ in range(6):
         nu = int(rng.integers(1, 70))
         nq = int(rng.integers(1, 40))
         pos, unit = [], []

@@ -1127,7 +1127,7 @@ class RayBundleAdjuster:
         union = acc.union
         npts = len(side_data[0][4])
         entries, pos, unit = [], [], []
-        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+        for side, (pk, pl, _, starts, _, _) in enumerate(side_data):
             bucket = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
             e = np.flatnonzero(group_of[bucket] == g)
             entries.append(e)
@@ -1144,7 +1144,7 @@ class RayBundleAdjuster:
             return False
         K = self.poses.n
         v = np.zeros((K, 6))
-        for side, (pk, pl, Bp, starts, zz, ok) in enumerate(side_data):
+        for side, (pk, pl, Bp, _, zz, ok) in enumerate(side_data):
             e = entries[side]
             z = np.where(ok[pl[e]][:, None], zz[pl[e]], 0.0)
             sgn = 1.0 if side else -1.0
