@@ -325,8 +325,7 @@ class _BlockAccumulator:
         self.union = union
         self.scratch = scratch if scratch is not None else _Scratch()
         nu = len(union)
-        self.A = scratch.matrix("accumulator", 6 * nu, zero=True) if scratch is not None \
-            else np.zeros((6 * nu, 6 * nu), order="F")
+        self.A = self.scratch.matrix("accumulator", 6 * nu, zero=True)
         self.pairs = np.zeros((nu, nu), bool)     # block pairs spanned (lower triangle)
 
     def add(self, tk: np.ndarray, C: np.ndarray) -> None:
@@ -1104,9 +1103,7 @@ class RayBundleAdjuster:
             touched[union] = True
             acc = _BlockAccumulator(union, scratch)
             members = np.flatnonzero(group_of == g)
-            by_buckets = float(sum(36 * len(tks[b]) ** 2 * (_COST_BUCKET_ENTRY + 6 * (
-                bounds[b + 1] - bounds[b])) for b in members.tolist()))
-            if not self._schur_group(group_of, g, side_data, acc, by_buckets):
+            if not self._schur_group(group_of, g, side_data, acc, tks, bounds):
                 for b_i in members.tolist():
                     sel = used[bounds[b_i]:bounds[b_i + 1]]
                     self._schur_bucket(b_i, sel, side_data, col, touched, tks[b_i], scratch,
@@ -1116,10 +1113,12 @@ class RayBundleAdjuster:
         return int(touched.sum())
 
     def _schur_group(self, group_of: np.ndarray, g: int, side_data: list[tuple],
-                     acc: "_BlockAccumulator", by_buckets: float) -> bool:
-        """Add the buckets of merged group `g` (`group_of`) to `acc` by tiles and to v (per
-        pose: + B z new, - B z old), if the cost model says that is cheaper than
-        `by_buckets`, the group's cost bucket by bucket. Tiles pay on revisits, where most
+                     acc: "_BlockAccumulator", tks: list[np.ndarray],
+                     bounds: np.ndarray) -> bool:
+        """Add the buckets of merged group `g` (`group_of`; their keyframes `tks`, their
+        points' bounds `bounds`) to `acc` by tiles and to v (per pose: + B z new, - B z old),
+        if the cost model (`_COST_*`) says that is cheaper than bucket by bucket (the
+        caller's fallback). Tiles pay on revisits, where most
         buckets hold one point of many keyframes; buckets pay where few buckets hold many
         points of similar keyframes (by tiles, a point's keyframes are rounded out to whole
         tiles and squared; a bucket's SYRK fills the lower triangle only). Returns whether
@@ -1140,6 +1139,10 @@ class RayBundleAdjuster:
         nt = len(np.unique(pos // _TILE))
         by_tiles = _COST_TILE_UNIT * float(np.sum(tiles_of * (tiles_of + 1) / 2)) + \
             _COST_TILE_PAIR * nt * (nt + 1) / 2
+        members = np.flatnonzero(group_of == g)
+        nb = np.array([len(tks[b]) for b in members.tolist()], float)
+        by_buckets = float(np.sum(36 * nb ** 2 * (
+            _COST_BUCKET_ENTRY + 6 * (bounds[members + 1] - bounds[members]))))
         if by_tiles >= by_buckets:
             return False
         K = self.poses.n
